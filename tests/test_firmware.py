@@ -1,0 +1,156 @@
+"""The Arduino firmware: its C core against the Python model, its header against the MJCF, and a
+build of the sketch for the ATmega2560."""
+
+from __future__ import annotations
+
+import ctypes
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from meped_rl.export import protocol as P
+from meped_rl.export.firmware_model import FirmwareModel
+
+SKETCH = Path(__file__).resolve().parents[1] / "firmware" / "meped_servo_bridge"
+RANGES = np.array([[-0.7854, 0.7854], [-0.5236, 1.0472]] * 4)
+
+
+class _Bridge(ctypes.Structure):
+    _fields_ = [
+        ("buf", ctypes.c_uint8 * 21),
+        ("len", ctypes.c_uint8),
+        ("state", ctypes.c_uint8),
+        ("last_seq", ctypes.c_uint16),
+        ("last_accept_ms", ctypes.c_uint32),
+        ("watchdog_ms", ctypes.c_uint32),
+        ("lo", ctypes.c_int16 * 8),
+        ("hi", ctypes.c_int16 * 8),
+        ("target", ctypes.c_int16 * 8),
+        ("accepted", ctypes.c_uint32),
+        ("stale", ctypes.c_uint32),
+        ("discarded", ctypes.c_uint32),
+    ]
+
+
+@pytest.fixture(scope="module")
+def core(tmp_path_factory):
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no host C compiler (cc/gcc) to build firmware/meped_servo_bridge/bridge_core.c")
+    lib = tmp_path_factory.mktemp("core") / "bridge_core.so"
+    cmd = [cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-shared", "-fPIC",
+           str(SKETCH / "bridge_core.c"), "-o", str(lib)]  # fmt: skip
+    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    so = ctypes.CDLL(str(lib))
+    so.bridge_feed.restype = ctypes.c_uint8
+    so.bridge_feed.argtypes = [ctypes.POINTER(_Bridge), ctypes.c_uint8, ctypes.c_uint32, ctypes.c_char_p]
+    so.bridge_tick.argtypes = [ctypes.POINTER(_Bridge), ctypes.c_uint32]
+    so.bridge_crc16.restype = ctypes.c_uint16
+    so.bridge_crc16.argtypes = [ctypes.c_char_p, ctypes.c_uint8]
+    so.bridge_sizeof.restype = ctypes.c_uint16
+    assert so.bridge_sizeof() == ctypes.sizeof(_Bridge)
+    return so
+
+
+def _new(core, ranges=RANGES, watchdog_ms=200):
+    q = P.ranges_to_fixed(ranges)
+    b = _Bridge()
+    lo = (ctypes.c_int16 * 8)(*map(int, q[:, 0]))
+    hi = (ctypes.c_int16 * 8)(*map(int, q[:, 1]))
+    core.bridge_init(ctypes.byref(b), lo, hi, ctypes.c_uint32(watchdog_ms))
+    return b
+
+
+def _random_session(rng, n_events):
+    """Frames with in-order, repeated and old sequence numbers, out-of-range angles, corruption,
+    truncation and garbage, at times with gaps that sometimes exceed the watchdog."""
+    t, seq, events = 0, int(rng.integers(0, 65536)), []
+    for _ in range(n_events):
+        t += int(rng.choice([1, 5, 20, 20, 20, 150, 199, 200, 250]))
+        seq = (seq + int(rng.choice([1, 1, 1, 2, 0, -1, -3, 40000]))) % 65536
+        data = P.encode_command(seq, rng.uniform(-1.5, 1.5, 8))
+        kind = rng.integers(0, 10)
+        if kind == 0:
+            data = data[: rng.integers(1, len(data))]
+        elif kind == 1:
+            bad = bytearray(data)
+            bad[rng.integers(0, len(bad))] ^= 1 << int(rng.integers(0, 8))
+            data = bytes(bad)
+        elif kind == 2:
+            data = bytes(rng.integers(0, 256, rng.integers(1, 30), dtype=np.uint8)) + data
+        events.append((t, data))
+    return events
+
+
+def test_c_core_matches_python_model_byte_for_byte(core):
+    rng = np.random.default_rng(0)
+    events = _random_session(rng, 3000)
+    model, c = FirmwareModel(RANGES), _new(core)
+    ack = ctypes.create_string_buffer(P.ACK_LEN)
+    seen_states = set()
+    for t, data in events:
+        expected = b"".join(model.feed(data, t))
+        got = b""
+        for byte in data:
+            n = core.bridge_feed(ctypes.byref(c), byte, t, ack)
+            got += ack.raw[:n]
+        core.bridge_tick(ctypes.byref(c), t)
+        assert got == expected
+        assert c.state == int(model.state)
+        assert list(c.target) == model.targets_q.tolist()
+        seen_states.add(int(model.state))
+    assert seen_states == {1, 2}  # both RUN and HOLD were exercised
+    assert (c.accepted, c.stale) == (model.accepted, model.stale) and model.stale > 0
+
+
+def test_c_crc_matches(core):
+    assert core.bridge_crc16(b"123456789", 9) == 0x29B1
+
+
+def test_joint_config_header_matches_mjcf():
+    assets = pytest.importorskip("meped_rl.assets")
+    from meped_rl.export.firmware_config import render_joint_config
+
+    try:
+        ranges = assets.actuator_ranges("meped")
+    except (ValueError, OSError) as e:  # the MJCF not in this checkout
+        pytest.skip(f"MJCF not loadable: {e}")
+    text = render_joint_config(ranges, assets.ACTUATOR_NAMES, "meped")
+    assert (SKETCH / "joint_config.h").read_text() == text, (
+        "firmware/meped_servo_bridge/joint_config.h is out of date: "
+        "run python -m meped_rl.export.firmware_config"
+    )
+
+
+def test_sketch_builds_for_atmega2560(tmp_path):
+    missing = [
+        what
+        for what, ok in [
+            ("gcc-avr (avr-gcc)", shutil.which("avr-gcc")),
+            ("make", shutil.which("make")),
+            ("arduino-mk (/usr/share/arduino/Arduino.mk)", Path("/usr/share/arduino/Arduino.mk").exists()),
+            ("arduino-core-avr", Path("/usr/share/arduino/hardware/arduino/avr/cores/arduino").is_dir()),
+            ("avr-libc", Path("/usr/lib/avr/include/avr/io.h").exists()),
+        ]
+        if not ok
+    ]
+    if missing:
+        pytest.skip("AVR toolchain absent (apt-get install gcc-avr avr-libc arduino-core-avr arduino-mk): "
+                    + ", ".join(missing))  # fmt: skip
+    r = subprocess.run(["make", "-C", str(SKETCH), f"OBJDIR={tmp_path}"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    hexfile = tmp_path / "meped_servo_bridge.hex"
+    assert hexfile.exists() and hexfile.read_text().startswith(":")
+    # Our own sources compile without warnings (the Arduino core's are not ours).
+    names = ("meped_servo_bridge.ino", "bridge_core", "_config.h")
+    log = (r.stdout + r.stderr).splitlines()
+    ours = [line for line in log if "warning" in line and any(n in line for n in names)]
+    assert not ours, "\n".join(ours)
+    # The image fits the Mega 2560 (256 KiB flash, 8 KiB SRAM); avr-size reports the sections.
+    elf = tmp_path / "meped_servo_bridge.elf"
+    size = subprocess.run(["avr-size", str(elf)], capture_output=True, text=True, check=True)
+    text, data, bss = (int(v) for v in size.stdout.splitlines()[1].split()[:3])
+    assert text + data < 256 * 1024 - 8 * 1024 and data + bss < 8 * 1024
