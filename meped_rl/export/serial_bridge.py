@@ -1,0 +1,190 @@
+"""Host side of the serial bridge: sends joint targets to the Arduino and reads its acks (pyserial).
+
+Wire format and firmware behaviour: ``meped_rl.export.protocol`` and
+``meped_rl.export.firmware_model``. Only the standard library, numpy and pyserial are imported, so
+the runner on the robot can use this with nothing but torch, numpy and pyserial installed.
+
+One ``send`` per control step: write a command frame, wait up to ``ack_timeout_s`` for the ack of
+that sequence number (acks of older frames arriving late are skipped). After ``max_missed_acks``
+unanswered frames in a row, or on any I/O error (cable pulled, device re-enumerated), the port is
+closed and re-opened, retrying until ``reconnect_timeout_s`` has passed; then ``ConnectionError``.
+The sequence number keeps counting across reconnects; if the link was down for longer than the
+firmware's 200 ms watchdog the Arduino re-bases on the next frame (ack ``RESYNC``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import serial
+
+from meped_rl.export.protocol import (
+    ACK_LEN,
+    ACK_START,
+    SEQ_MODULUS,
+    AckFrame,
+    AckStatus,
+    FrameParser,
+    decode_ack,
+    encode_command,
+)
+
+DEFAULT_BAUD = 115_200  # firmware/meped_servo_bridge/servo_config.h: BRIDGE_BAUD
+
+
+def _open_port(port: str, baudrate: int, timeout: float) -> serial.SerialBase:
+    return serial.serial_for_url(port, baudrate=baudrate, timeout=timeout, write_timeout=max(timeout, 0.1))
+
+
+@dataclass
+class BridgeStats:
+    """Counters of a ``SerialBridge`` session."""
+
+    sent: int = 0
+    acked: int = 0
+    missed: int = 0
+    stale: int = 0
+    clamped: int = 0
+    reconnects: int = 0
+
+
+class SerialBridge:
+    """Send joint targets over a serial port (any pyserial URL: ``/dev/ttyACM0``, ``loop://``, ...).
+
+    Args:
+        port: device path or pyserial URL.
+        ranges: joint ranges ``[8, 2]`` rad (from the artefact metadata); targets are clamped to them
+            before sending. The firmware clamps again to its compiled-in ranges.
+        baudrate: must match the firmware (115200).
+        ack_timeout_s: how long ``send`` waits for the ack (keep it well under the control period).
+        max_missed_acks: consecutive unanswered frames before the port is re-opened.
+        reconnect_timeout_s: how long re-opening is retried before ``ConnectionError``.
+        boot_wait_s: pause after opening: opening the Mega's USB port resets it and its bootloader
+            runs for about 1.5 s before the sketch listens (use 2.0 on the robot, 0 for a fake).
+        opener: callable ``(port, baudrate, timeout) -> serial.SerialBase``; pyserial's by default.
+    """
+
+    def __init__(
+        self,
+        port: str,
+        ranges: np.ndarray | None = None,
+        baudrate: int = DEFAULT_BAUD,
+        ack_timeout_s: float = 0.01,
+        max_missed_acks: int = 3,
+        reconnect_timeout_s: float = 2.0,
+        boot_wait_s: float = 0.0,
+        opener: Callable[..., serial.SerialBase] | None = None,
+    ) -> None:
+        if ack_timeout_s <= 0 or reconnect_timeout_s <= 0 or boot_wait_s < 0:
+            raise ValueError("ack_timeout_s and reconnect_timeout_s must be > 0 and boot_wait_s >= 0")
+        if max_missed_acks < 1:
+            raise ValueError(f"max_missed_acks must be >= 1, got {max_missed_acks}")
+        self.port_name = port
+        self.ranges = None if ranges is None else np.asarray(ranges, dtype=np.float64)
+        self.baudrate = baudrate
+        self.ack_timeout_s = ack_timeout_s
+        self.max_missed_acks = max_missed_acks
+        self.reconnect_timeout_s = reconnect_timeout_s
+        self.boot_wait_s = boot_wait_s
+        self._opener = opener or _open_port
+        self._port: serial.SerialBase | None = None
+        self._parser = FrameParser(ACK_START, ACK_LEN)
+        self.seq = 0
+        self._missed_in_row = 0
+        self.stats = BridgeStats()
+
+    # -- connection -------------------------------------------------------------------------------
+    def open(self) -> SerialBridge:
+        """Open the port (retrying until ``reconnect_timeout_s``); returns self."""
+        deadline = time.monotonic() + self.reconnect_timeout_s
+        last_error: Exception | None = None
+        while True:
+            try:
+                self._port = self._opener(self.port_name, baudrate=self.baudrate, timeout=self.ack_timeout_s)
+                break
+            except (serial.SerialException, OSError) as e:
+                last_error = e
+                if time.monotonic() >= deadline:
+                    raise ConnectionError(
+                        f"cannot open serial port {self.port_name!r} within {self.reconnect_timeout_s} s: "
+                        f"{last_error}"
+                    ) from e
+                time.sleep(0.05)
+        if self.boot_wait_s:
+            time.sleep(self.boot_wait_s)
+        self._port.reset_input_buffer()
+        self._parser = FrameParser(ACK_START, ACK_LEN)
+        self._missed_in_row = 0
+        return self
+
+    def close(self) -> None:
+        if self._port is not None:
+            try:
+                self._port.close()
+            except (serial.SerialException, OSError):
+                pass  # closing a port whose device vanished: nothing left to release
+            self._port = None
+
+    def reconnect(self) -> None:
+        """Close and re-open the port."""
+        self.close()
+        self.stats.reconnects += 1
+        self.open()
+
+    @property
+    def is_open(self) -> bool:
+        return self._port is not None and self._port.is_open
+
+    def __enter__(self) -> SerialBridge:
+        return self.open() if not self.is_open else self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- sending ----------------------------------------------------------------------------------
+    def send(self, angles: np.ndarray) -> AckFrame | None:
+        """Send joint targets (rad, ``[8]``, ACTUATOR_NAMES order) and wait for the ack.
+
+        Returns the ack, or ``None`` when none came in time or the link failed (the port is then
+        re-opened as described in the module docstring). Raises ``ValueError`` for targets that
+        cannot be encoded (wrong shape, NaN) and ``ConnectionError`` when re-opening fails.
+        """
+        frame = encode_command(self.seq, angles, self.ranges)
+        seq = self.seq
+        self.seq = (self.seq + 1) % SEQ_MODULUS
+        if not self.is_open:
+            self.open()
+        try:
+            self._port.write(frame)
+            self.stats.sent += 1
+            ack = self._wait_ack(seq)
+        except (serial.SerialException, OSError):
+            self.reconnect()
+            return None
+        if ack is None:
+            self.stats.missed += 1
+            self._missed_in_row += 1
+            if self._missed_in_row >= self.max_missed_acks:
+                self.reconnect()
+            return None
+        self._missed_in_row = 0
+        self.stats.acked += 1
+        self.stats.stale += ack.status == AckStatus.STALE
+        self.stats.clamped += ack.clamped_mask != 0
+        return ack
+
+    def _wait_ack(self, seq: int) -> AckFrame | None:
+        deadline = time.monotonic() + self.ack_timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            self._port.timeout = remaining
+            data = self._port.read(max(1, self._port.in_waiting))
+            for raw in self._parser.feed(data):
+                ack = decode_ack(raw)
+                if ack.seq == seq:
+                    return ack
