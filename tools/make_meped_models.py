@@ -268,7 +268,7 @@ def defaults(variant: str) -> str:
 def sensors() -> str:
     touch = "\n".join(f'    <touch name="{leg}_touch" site="{leg}_foot"/>' for leg in LEGS)
     rays = "\n".join(
-        [f'    <rangefinder name="range" site="range"/>']
+        ['    <rangefinder name="range" site="range"/>']
         + [f'    <rangefinder name="range_{i}" site="range_{i}"/>' for i in range(4)]
     )
     return f"""  <sensor>
@@ -297,7 +297,8 @@ def robot_xml(variant: str) -> str:
     legs = "\n".join("  " + line for line in legs.splitlines())
     if variant == "simplified":
         eq = "\n".join(
-            f'    <joint name="{leg}_ankle_coupling" joint1="{leg}_ankle" joint2="{leg}_knee" polycoef="0 -0.01 0 0 0"/>'
+            f'    <joint name="{leg}_ankle_coupling" joint1="{leg}_ankle" joint2="{leg}_knee" '
+            'polycoef="0 -0.01 0 0 0"/>'
             for leg in LEGS
         )
         title = "MePed v2, simplified 12-DoF description (report sec. 2.3.3)"

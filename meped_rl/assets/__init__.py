@@ -42,7 +42,7 @@ def model_path(variant: str = "simplified", scene: bool = True) -> Path:
     return ASSET_DIR / (_SCENE_FILES if scene else _ROBOT_FILES)[variant]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load_model(variant: str = "simplified", scene: bool = True) -> mujoco.MjModel:
     """Compiled ``MjModel`` of ``variant`` (cached; treat it as read-only)."""
     return mujoco.MjModel.from_xml_path(str(model_path(variant, scene)))

@@ -1,0 +1,139 @@
+"""Task configuration: the command ranges, termination thresholds and domain randomisation.
+
+Plain dataclasses, validated on construction so that a bad value fails at start-up naming the field.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def _check_interval(name: str, interval: tuple[float, float], lo: float = -math.inf, hi: float = math.inf) -> None:
+    if len(interval) != 2 or not all(np.isfinite(interval)):
+        raise ValueError(f"{name} must be a finite (low, high) pair, got {interval!r}")
+    a, b = interval
+    if a > b or a < lo or b > hi:
+        raise ValueError(f"{name} must satisfy {lo} <= low <= high <= {hi}, got {interval!r}")
+
+
+@dataclass(frozen=True)
+class CommandConfig:
+    """Per-episode command ranges (body frame).
+
+    The command is ``[heading_x, heading_y, v_x, v_y]``: the heading unit vector the robot should face
+    and walk along, and the desired velocity vector (m/s). Each episode samples a heading angle from
+    ``heading_range`` (rad, 0 = the body's forward axis) and a speed from ``speed_range`` (m/s); the
+    desired velocity is ``speed * heading``. ``fixed`` pins the command instead (validated against the
+    same ranges).
+
+    The default speeds, 0.02–0.08 m/s, bracket what the SG90-driven drive-function gait reaches
+    (eq. 3.12 with L_T = 62 mm and the servo's 10.5 rad/s limit on the swing: see README).
+    """
+
+    heading_range: tuple[float, float] = (0.0, 0.0)
+    speed_range: tuple[float, float] = (0.02, 0.08)
+    fixed: tuple[float, float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        _check_interval("command.heading_range", self.heading_range, -math.pi, math.pi)
+        _check_interval("command.speed_range", self.speed_range, 0.0, 1.0)
+        if self.fixed is not None:
+            self.validate(np.asarray(self.fixed, dtype=np.float64))
+
+    def validate(self, command: np.ndarray) -> np.ndarray:
+        """Check a command against the ranges; return it as float64 ``[4]``."""
+        command = np.asarray(command, dtype=np.float64)
+        if command.shape != (4,) or not np.all(np.isfinite(command)):
+            raise ValueError(f"command must be 4 finite numbers [hx, hy, vx, vy], got {command!r}")
+        heading, velocity = command[:2], command[2:]
+        if not math.isclose(float(np.linalg.norm(heading)), 1.0, abs_tol=1e-3):
+            raise ValueError(f"command heading {heading.tolist()} must be a unit vector")
+        angle = math.atan2(heading[1], heading[0])
+        lo, hi = self.heading_range
+        if not lo - 1e-6 <= angle <= hi + 1e-6:
+            raise ValueError(f"command heading angle {angle:.4f} rad is outside heading_range {self.heading_range}")
+        speed = float(np.linalg.norm(velocity))
+        lo, hi = self.speed_range
+        if not lo - 1e-9 <= speed <= hi + 1e-9:
+            raise ValueError(f"command speed {speed:.4f} m/s is outside speed_range {self.speed_range}")
+        return command
+
+    def sample(self, random: np.random.RandomState) -> np.ndarray:
+        if self.fixed is not None:
+            return np.asarray(self.fixed, dtype=np.float64)
+        angle = random.uniform(*self.heading_range)
+        speed = random.uniform(*self.speed_range)
+        heading = np.array([math.cos(angle), math.sin(angle)])
+        return np.concatenate([heading, speed * heading])
+
+
+@dataclass(frozen=True)
+class TerminationConfig:
+    """When an episode ends as a fall.
+
+    ``max_tilt`` (rad): the angle between the body's up axis and the world's; 1.0 rad (57°) is past
+    where the MePed's wide stance can recover. ``min_height`` (m): base height above the ground under
+    it; the standing base is at ~0.10 m, and below 0.045 m the bottom plate is within 3 cm of the
+    ground, i.e. the legs have folded.
+    """
+
+    max_tilt: float = 1.0
+    min_height: float = 0.045
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.max_tilt <= math.pi:
+            raise ValueError(f"termination.max_tilt must be in (0, pi], got {self.max_tilt}")
+        if not 0.0 <= self.min_height < 0.1:
+            raise ValueError(f"termination.min_height must be in [0, 0.1), got {self.min_height}")
+
+
+@dataclass(frozen=True)
+class DomainRandomization:
+    """Sim-to-real randomisation, drawn per episode from the task's seeded RNG. Off by default.
+
+    Scales are multiplicative ``(low, high)`` ranges; ``None`` leaves a quantity at its nominal value.
+    ``obs_noise_std`` adds Gaussian noise (in each key's units) to the proprioceptive and IMU
+    observations only, never to the physics keys the rewards read. ``action_delay`` is the number of
+    control steps between the policy's action and the servo receiving it, sampled uniformly from the
+    inclusive range (a real servo bus answers one or more frames late).
+    """
+
+    friction: tuple[float, float] | None = None
+    mass_scale: tuple[float, float] | None = None
+    servo_gain_scale: tuple[float, float] | None = None
+    torque_limit_scale: tuple[float, float] | None = None
+    obs_noise_std: float = 0.0
+    action_delay: tuple[int, int] = (0, 0)
+
+    def __post_init__(self) -> None:
+        for name in ("friction", "mass_scale", "servo_gain_scale", "torque_limit_scale"):
+            value = getattr(self, name)
+            if value is not None:
+                _check_interval(f"domain_randomization.{name}", value, 1e-3, 100.0)
+        if not (np.isfinite(self.obs_noise_std) and self.obs_noise_std >= 0.0):
+            raise ValueError(f"domain_randomization.obs_noise_std must be >= 0, got {self.obs_noise_std}")
+        lo, hi = self.action_delay
+        if not (isinstance(lo, int) and isinstance(hi, int) and 0 <= lo <= hi <= 10):
+            raise ValueError(
+                f"domain_randomization.action_delay must be ints 0 <= low <= high <= 10, got {self.action_delay}"
+            )
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """Everything a MePed task takes besides its RNG."""
+
+    command: CommandConfig = field(default_factory=CommandConfig)
+    termination: TerminationConfig = field(default_factory=TerminationConfig)
+    randomization: DomainRandomization = field(default_factory=DomainRandomization)
+    init_joint_noise: float = 0.1  # rad, uniform around the zero pose, clipped to the joint ranges
+    roughness: float = 0.01  # m, peak-to-peak terrain height of `rough`
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.init_joint_noise <= 0.5:
+            raise ValueError(f"init_joint_noise must be in [0, 0.5] rad, got {self.init_joint_noise}")
+        if not 0.0 <= self.roughness <= 0.05:
+            raise ValueError(f"roughness must be in [0, 0.05] m, got {self.roughness}")

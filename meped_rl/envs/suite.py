@@ -1,0 +1,120 @@
+"""MePed tasks registered like ``dm_control.suite``: ``SUITE`` of factories and ``load``.
+
+Control runs at 50 Hz (``CONTROL_TIMESTEP`` = 20 ms) over the model's 2 ms physics step: 10 substeps.
+The 2 ms step is the largest at which the four-bar connects stay closed to < 0.1 mm under full-range
+servo steps (MuJoCo clamps a constraint's time constant to two steps); 50 Hz is the rate of the
+Arduino's servo bus frames and gives the CPG 20+ samples per gait cycle of 0.5 s or longer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import dm_env
+import mujoco
+import numpy as np
+from dm_control.rl import control
+from dm_control.utils import containers
+
+from meped_rl.assets import check_variant, model_path
+from meped_rl.envs.config import CommandConfig, DomainRandomization, TaskConfig, TerminationConfig
+from meped_rl.envs.physics import MePedPhysics
+from meped_rl.envs.tasks import Rough, Walk
+
+CONTROL_TIMESTEP = 0.02  # s
+DEFAULT_TIME_LIMIT = 20.0  # s
+TERRAIN_SIZE = 3.0  # m, half-width of the rough heightfield
+TERRAIN_MAX_HEIGHT = 0.05  # m, heightfield z scale (roughness is a fraction of it)
+TERRAIN_RESOLUTION = 121  # samples per side (5 cm spacing)
+
+SUITE = containers.TaggedTasks()
+
+
+class MePedEnvironment(control.Environment):
+    """``control.Environment`` that ends the episode (terminated) on a physics divergence.
+
+    dm-control raises ``PhysicsError`` when MuJoCo warns of an unstable state; a long training run must
+    not crash on it, so the step returns ``LAST`` with discount 0 and the last good observation, and
+    the next ``reset`` starts a clean episode. ``physics_errors`` counts them.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.physics_errors = 0
+
+    def step(self, action: np.ndarray) -> dm_env.TimeStep:
+        try:
+            return super().step(action)
+        except control.PhysicsError:
+            self.physics_errors += 1
+            self._reset_next_step = True
+            observation = self._task.last_observation
+            return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, observation)
+
+
+def make_task_config(**kwargs: Any) -> TaskConfig:
+    """``TaskConfig`` from keyword arguments; nested groups may be dicts (``command={...}``)."""
+    groups = {"command": CommandConfig, "termination": TerminationConfig, "randomization": DomainRandomization}
+    valid = {f.name for f in dataclasses.fields(TaskConfig)}
+    unknown = set(kwargs) - valid
+    if unknown:
+        raise ValueError(f"unknown task option(s) {sorted(unknown)}; valid options: {sorted(valid)}")
+    for name, cls in groups.items():
+        value = kwargs.get(name)
+        if isinstance(value, dict):
+            fields = {f.name for f in dataclasses.fields(cls)}
+            bad = set(value) - fields
+            if bad:
+                raise ValueError(f"unknown {name} option(s) {sorted(bad)}; valid: {sorted(fields)}")
+            kwargs[name] = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+    return TaskConfig(**kwargs)
+
+
+def make_physics(variant: str = "simplified", terrain: bool = False) -> MePedPhysics:
+    """Compile the scene of ``variant``; ``terrain`` swaps the floor plane for a heightfield."""
+    check_variant(variant)
+    if not terrain:
+        return MePedPhysics.from_xml_path(str(model_path(variant)))
+    spec = mujoco.MjSpec.from_file(str(model_path(variant)))
+    spec.add_hfield(name="terrain", nrow=TERRAIN_RESOLUTION, ncol=TERRAIN_RESOLUTION,
+                    size=[TERRAIN_SIZE, TERRAIN_SIZE, TERRAIN_MAX_HEIGHT, 0.05],
+                    userdata=[0.0] * (TERRAIN_RESOLUTION * TERRAIN_RESOLUTION))
+    floor = spec.geom("floor")
+    floor.type = mujoco.mjtGeom.mjGEOM_HFIELD
+    floor.hfieldname = "terrain"
+    spec.compile()
+    return MePedPhysics.from_xml_string(spec.to_xml())
+
+
+def _environment(task: Walk, physics: MePedPhysics, time_limit: float,
+                 environment_kwargs: dict | None) -> MePedEnvironment:
+    kwargs = {"control_timestep": CONTROL_TIMESTEP, **(environment_kwargs or {})}
+    return MePedEnvironment(physics, task, time_limit=time_limit, **kwargs)
+
+
+@SUITE.add("benchmarking")
+def walk(variant: str = "simplified", time_limit: float = DEFAULT_TIME_LIMIT,
+         random: int | np.random.RandomState | None = None, environment_kwargs: dict | None = None,
+         **task_kwargs: Any) -> MePedEnvironment:
+    """Walk on flat ground at the commanded heading and velocity."""
+    return _environment(Walk(make_task_config(**task_kwargs), random=random), make_physics(variant),
+                        time_limit, environment_kwargs)
+
+
+@SUITE.add("benchmarking")
+def rough(variant: str = "simplified", time_limit: float = DEFAULT_TIME_LIMIT,
+          random: int | np.random.RandomState | None = None, environment_kwargs: dict | None = None,
+          **task_kwargs: Any) -> MePedEnvironment:
+    """Walk on a seeded heightfield of ``roughness`` metres peak to peak."""
+    return _environment(Rough(make_task_config(**task_kwargs), random=random),
+                        make_physics(variant, terrain=True), time_limit, environment_kwargs)
+
+
+def load(task: str, variant: str = "simplified", random: int | np.random.RandomState | None = None,
+         environment_kwargs: dict | None = None, **task_kwargs: Any) -> MePedEnvironment:
+    """The dm-control ``Environment`` of ``task`` (``walk`` or ``rough``) for ``variant``."""
+    if task not in SUITE:
+        raise ValueError(f"unknown MePed task {task!r}; valid tasks: {', '.join(sorted(SUITE))}")
+    check_variant(variant)
+    return SUITE[task](variant=variant, random=random, environment_kwargs=environment_kwargs, **task_kwargs)

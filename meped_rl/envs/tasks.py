@@ -1,0 +1,245 @@
+"""MePed dm-control tasks: ``Walk`` on flat ground and ``Rough`` on a seeded heightfield.
+
+Style of ``dm_control.suite.quadruped``: the Task draws everything random from ``self.random`` (which
+TorchRL's wrapper reseeds), so one seed gives one trajectory.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from collections import deque
+
+import mujoco
+import numpy as np
+from dm_control.suite import base
+from dm_control.utils import rewards
+
+from meped_rl.envs.assembly import LoopCloser, place_on_ground
+from meped_rl.envs.config import TaskConfig
+from meped_rl.envs.physics import MePedPhysics
+
+#: Observation keys in the order the task writes them (README lists their units).
+PROPRIOCEPTION_KEYS = ("joint_pos", "joint_vel", "joint_pos_delta", "orientation", "angular_velocity",
+                       "linear_acceleration", "foot_contact", "range", "command")
+PHYSICS_KEYS = ("base_pos", "base_quat", "base_lin_vel", "com_pos", "com_vel", "angular_momentum",
+                "actuator_force", "foot_pos")
+_NOISY_KEYS = ("joint_pos", "joint_vel", "angular_velocity", "linear_acceleration")
+
+
+class Walk(base.Task):
+    """Walk on flat ground at a commanded heading and velocity (body frame).
+
+    Reward (in [0, 1], the task's own, usable before the ZMP/COT transforms): a tolerance on the base
+    velocity along the heading, ``1`` within ±20 % of the commanded speed and falling off as a
+    Gaussian over ``max(0.5 * speed, 0.02)`` m/s, times ``(1 + upright) / 2``.
+
+    Episodes start from the zero pose plus uniform joint noise (``init_joint_noise``), loops closed,
+    feet 1 mm above the ground. An episode terminates (discount 0) on a fall: tilt above
+    ``termination.max_tilt`` or base lower than ``termination.min_height`` above the ground, or on a
+    non-finite state.
+    """
+
+    def __init__(self, config: TaskConfig | None = None, random: int | np.random.RandomState | None = None):
+        super().__init__(random=random)
+        self.config = config or TaskConfig()
+        self._command = np.zeros(4)
+        self._prev_joint_pos = np.zeros(8)
+        self._joint_pos_delta = np.zeros(8)
+        self._actions: deque[np.ndarray] = deque()
+        self._nominal: dict[str, np.ndarray] | None = None
+        self._loops: LoopCloser | None = None
+        self.last_observation: collections.OrderedDict | None = None
+
+    # ---- episode set-up ---------------------------------------------------------------------------
+    @property
+    def command(self) -> np.ndarray:
+        return self._command.copy()
+
+    def ground_height(self, physics: MePedPhysics, xy: np.ndarray) -> float:
+        """Height of the ground under ``xy`` (flat: 0)."""
+        return 0.0
+
+    def initialize_episode(self, physics: MePedPhysics) -> None:
+        self._randomize_physics(physics)
+        self._command = self.config.command.sample(self.random)
+        m, d = physics.model, physics.data
+        lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
+        noise = self.config.init_joint_noise
+        joint_pos = np.clip(self.random.uniform(-noise, noise, size=8), lo, hi)
+        with physics.reset_context():
+            d.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
+            d.qpos[physics._idx["qpos"]] = joint_pos
+            if self._loops is None or self._loops.model is not m.ptr:
+                self._loops = LoopCloser(m.ptr)
+            self._loops.close(d.ptr)
+            foot_radius = float(m.geom_size[m.ptr.geom("FR_foot_collision").id, 0])
+            place_on_ground(m.ptr, d.ptr, physics._idx["foot_sites"], foot_radius,
+                            self.ground_height(physics, d.qpos[0:2]))
+            d.ctrl[:] = joint_pos
+        self._prev_joint_pos = physics.joint_pos().copy()
+        self._joint_pos_delta = np.zeros(8)
+        lo_delay, hi_delay = self.config.randomization.action_delay
+        delay = int(self.random.randint(lo_delay, hi_delay + 1))
+        self._actions = deque([joint_pos.copy() for _ in range(delay)], maxlen=delay + 1)
+        super().initialize_episode(physics)
+
+    def _randomize_physics(self, physics: MePedPhysics) -> None:
+        """Domain randomisation (SPEC-free, sim-to-real): rescale from the nominal model each episode."""
+        m = physics.model
+        if self._nominal is None or self._nominal["model"] is not m.ptr:
+            self._nominal = {
+                "model": m.ptr,
+                "geom_friction": m.geom_friction.copy(),
+                "body_mass": m.body_mass.copy(),
+                "body_inertia": m.body_inertia.copy(),
+                "gain": m.actuator_gainprm[:, 0].copy(),
+                "bias": m.actuator_biasprm[:, 1].copy(),
+                "forcerange": m.actuator_forcerange.copy(),
+            }
+        nom, dr = self._nominal, self.config.randomization
+        m.geom_friction[:] = nom["geom_friction"]
+        m.body_mass[:] = nom["body_mass"]
+        m.body_inertia[:] = nom["body_inertia"]
+        m.actuator_gainprm[:, 0] = nom["gain"]
+        m.actuator_biasprm[:, 1] = nom["bias"]
+        m.actuator_forcerange[:] = nom["forcerange"]
+        if dr.friction is not None:
+            m.geom_friction[:, 0] = nom["geom_friction"][:, 0] * self.random.uniform(*dr.friction)
+        if dr.mass_scale is not None:
+            scale = self.random.uniform(*dr.mass_scale, size=m.nbody)
+            m.body_mass[:] = nom["body_mass"] * scale
+            m.body_inertia[:] = nom["body_inertia"] * scale[:, None]
+        if dr.servo_gain_scale is not None:
+            scale = self.random.uniform(*dr.servo_gain_scale, size=m.nu)
+            m.actuator_gainprm[:, 0] = nom["gain"] * scale
+            m.actuator_biasprm[:, 1] = nom["bias"] * scale
+        if dr.torque_limit_scale is not None:
+            m.actuator_forcerange[:] = nom["forcerange"] * self.random.uniform(*dr.torque_limit_scale, size=(m.nu, 1))
+        if dr.mass_scale is not None:
+            mujoco.mj_setConst(m.ptr, physics.data.ptr)
+
+    # ---- stepping ---------------------------------------------------------------------------------
+    def before_step(self, action: np.ndarray, physics: MePedPhysics) -> None:
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (8,):
+            raise ValueError(f"MePed action must have shape (8,) (joint targets, rad, actuator order), "
+                             f"got shape {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"MePed action contains NaN or inf: {action.tolist()}")
+        self._actions.append(action)
+        physics.set_control(self._actions.popleft() if len(self._actions) == self._actions.maxlen else action)
+
+    def after_step(self, physics: MePedPhysics) -> None:
+        joint_pos = physics.joint_pos()
+        self._joint_pos_delta = joint_pos - self._prev_joint_pos
+        self._prev_joint_pos = joint_pos.copy()
+
+    def get_observation(self, physics: MePedPhysics) -> collections.OrderedDict:
+        obs = collections.OrderedDict(
+            joint_pos=physics.joint_pos().copy(),
+            joint_vel=physics.joint_vel().copy(),
+            joint_pos_delta=self._joint_pos_delta.copy(),
+            orientation=physics.orientation().copy(),
+            angular_velocity=physics.angular_velocity().copy(),
+            linear_acceleration=physics.linear_acceleration().copy(),
+            foot_contact=physics.foot_contact(),
+            range=physics.range(),
+            command=self._command.copy(),
+            base_pos=physics.base_pos(),
+            base_quat=physics.base_quat(),
+            base_lin_vel=physics.base_lin_vel(),
+            com_pos=physics.com_pos().copy(),
+            com_vel=physics.com_vel().copy(),
+            angular_momentum=physics.angular_momentum().copy(),
+            actuator_force=physics.actuator_force(),
+            foot_pos=physics.foot_pos(),
+        )
+        std = self.config.randomization.obs_noise_std
+        if std > 0.0:
+            for key in _NOISY_KEYS:
+                obs[key] = obs[key] + self.random.normal(0.0, std, size=obs[key].shape)
+            quat = obs["orientation"] + self.random.normal(0.0, std, size=4)
+            obs["orientation"] = quat / np.linalg.norm(quat)
+        self.last_observation = obs
+        return obs
+
+    def forward_speed(self, physics: MePedPhysics) -> float:
+        """Base velocity along the commanded heading (m/s), body frame."""
+        return float(physics.local_linear_velocity()[:2] @ self._command[:2])
+
+    def get_reward(self, physics: MePedPhysics) -> float:
+        speed = float(np.linalg.norm(self._command[2:]))
+        tracking = rewards.tolerance(
+            self.forward_speed(physics), bounds=(0.8 * speed, 1.2 * speed),
+            margin=max(0.5 * speed, 0.02), value_at_margin=0.1, sigmoid="gaussian",
+        )
+        return float(tracking * 0.5 * (1.0 + physics.upright()))
+
+    def get_termination(self, physics: MePedPhysics) -> float | None:
+        d = physics.data
+        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+            return 0.0
+        term = self.config.termination
+        if physics.upright() < math.cos(term.max_tilt):
+            return 0.0
+        if d.qpos[2] - self.ground_height(physics, d.qpos[0:2]) < term.min_height:
+            return 0.0
+        return None
+
+
+class Rough(Walk):
+    """``Walk`` on a heightfield drawn per episode from the task's RNG (reproducible per seed).
+
+    The terrain is smooth noise: uniform heights on a coarse grid (one value per ``_CELL`` metres)
+    bilinearly interpolated onto the heightfield and scaled to ``roughness`` metres peak to peak, with
+    a flat patch of radius ``_FLAT_RADIUS`` around the start so that episodes begin standing.
+    """
+
+    _CELL = 0.08
+    _FLAT_RADIUS = 0.12
+
+    def initialize_episode(self, physics: MePedPhysics) -> None:
+        self._generate_terrain(physics)
+        super().initialize_episode(physics)
+
+    def _generate_terrain(self, physics: MePedPhysics) -> None:
+        m = physics.model
+        hid = m.ptr.hfield("terrain").id
+        nrow, ncol = int(m.hfield_nrow[hid]), int(m.hfield_ncol[hid])
+        size_x, size_y = m.hfield_size[hid, 0], m.hfield_size[hid, 1]
+        coarse_r = max(2, int(2 * size_y / self._CELL) + 1)
+        coarse_c = max(2, int(2 * size_x / self._CELL) + 1)
+        coarse = self.random.uniform(0.0, 1.0, size=(coarse_r, coarse_c))
+        rows = np.linspace(0, coarse_r - 1, nrow)
+        cols = np.linspace(0, coarse_c - 1, ncol)
+        r0 = np.minimum(rows.astype(int), coarse_r - 2)
+        c0 = np.minimum(cols.astype(int), coarse_c - 2)
+        fr, fc = (rows - r0)[:, None], (cols - c0)[None, :]
+        grid = ((1 - fr) * (1 - fc) * coarse[r0][:, c0] + fr * (1 - fc) * coarse[r0 + 1][:, c0]
+                + (1 - fr) * fc * coarse[r0][:, c0 + 1] + fr * fc * coarse[r0 + 1][:, c0 + 1])
+        y = np.linspace(-size_y, size_y, nrow)[:, None]
+        x = np.linspace(-size_x, size_x, ncol)[None, :]
+        flat = np.hypot(x, y) < self._FLAT_RADIUS
+        grid = np.where(flat, 0.0, grid)
+        m.hfield_data[m.hfield_adr[hid]:m.hfield_adr[hid] + nrow * ncol] = grid.ravel()
+        scale = self.config.roughness / max(m.hfield_size[hid, 2], 1e-9)
+        m.hfield_data[m.hfield_adr[hid]:m.hfield_adr[hid] + nrow * ncol] *= min(scale, 1.0)
+        if physics.contexts:
+            with physics.contexts.gl.make_current() as ctx:
+                ctx.call(mujoco.mjr_uploadHField, m.ptr, physics.contexts.mujoco.ptr, hid)
+
+    def ground_height(self, physics: MePedPhysics, xy: np.ndarray) -> float:
+        """Terrain height (m) under ``xy``: bilinear in the heightfield."""
+        m = physics.model
+        hid = m.ptr.hfield("terrain").id
+        nrow, ncol = int(m.hfield_nrow[hid]), int(m.hfield_ncol[hid])
+        sx, sy, sz = m.hfield_size[hid, :3]
+        data = m.hfield_data[m.hfield_adr[hid]:m.hfield_adr[hid] + nrow * ncol].reshape(nrow, ncol)
+        c = np.clip((xy[0] + sx) / (2 * sx) * (ncol - 1), 0, ncol - 1.000001)
+        r = np.clip((xy[1] + sy) / (2 * sy) * (nrow - 1), 0, nrow - 1.000001)
+        r0, c0 = int(r), int(c)
+        fr, fc = r - r0, c - c0
+        h = ((1 - fr) * (1 - fc) * data[r0, c0] + fr * (1 - fc) * data[r0 + 1, c0]
+             + (1 - fr) * fc * data[r0, c0 + 1] + fr * fc * data[r0 + 1, c0 + 1])
+        return float(h * sz)
