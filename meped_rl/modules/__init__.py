@@ -1,0 +1,54 @@
+"""DNN-CPG building blocks (SPEC §2): Hopf bank, complex MLP, encoders, the core and its TorchRL actor.
+
+Input conventions of the MePed env (``meped_rl.envs``), in the order the actor concatenates them:
+
+- motion state: :data:`MOTION_STATE_KEYS` = ``command`` (4: heading unit vector 2 + desired velocity
+  vector 2, body frame, m/s);
+- robot state: :data:`ROBOT_STATE_KEYS` = joint_pos (8), joint_pos_delta (8), orientation (4,
+  quaternion w-first), angular_velocity (3), linear_acceleration (3): 26 values.
+"""
+
+from meped_rl.modules.complex import ACTIVATIONS, ComplexActivation, ComplexLinear, ComplexMLP
+from meped_rl.modules.dnn_cpg import DNNCPG, SimpleDNNCPG
+from meped_rl.modules.encoders import MotionEncoder, RobotStateEncoder, VisionEncoder
+from meped_rl.modules.hopf import (
+    INTEGRATORS,
+    HopfOscillator,
+    hopf_euler_step,
+    hopf_exact_step,
+    hopf_rk4_step,
+    hopf_vector_field,
+)
+
+MOTION_STATE_KEYS: tuple[tuple[str, int], ...] = (("command", 4),)
+ROBOT_STATE_KEYS: tuple[tuple[str, int], ...] = (
+    ("joint_pos", 8),
+    ("joint_pos_delta", 8),
+    ("orientation", 4),
+    ("angular_velocity", 3),
+    ("linear_acceleration", 3),
+)
+ROBOT_STATE_DIM = sum(size for _, size in ROBOT_STATE_KEYS)
+MOTION_STATE_DIM = sum(size for _, size in MOTION_STATE_KEYS)
+
+__all__ = [
+    "ACTIVATIONS",
+    "DNNCPG",
+    "INTEGRATORS",
+    "MOTION_STATE_DIM",
+    "MOTION_STATE_KEYS",
+    "ROBOT_STATE_DIM",
+    "ROBOT_STATE_KEYS",
+    "ComplexActivation",
+    "ComplexLinear",
+    "ComplexMLP",
+    "HopfOscillator",
+    "MotionEncoder",
+    "RobotStateEncoder",
+    "SimpleDNNCPG",
+    "VisionEncoder",
+    "hopf_euler_step",
+    "hopf_exact_step",
+    "hopf_rk4_step",
+    "hopf_vector_field",
+]

@@ -1,0 +1,223 @@
+"""Supervised data sets of ideal gaits (SPEC §3): network inputs, CPG targets and joint trajectories.
+
+A data set is a set of gait parameter points (T_st, T_sw, theta_h, theta_k). Each point gives
+
+- the motion state, the env's ``command`` (4): heading unit vector (2) and desired velocity vector
+  (2) in the body frame; the ideal gait walks straight ahead, so the heading is (1, 0) and the
+  desired velocity (v, 0) with v from eq. 3.12;
+- the CPG targets: omega_0 = 2 pi / T (or its FFT estimate, report sec. 3.3.2) and
+  mu = (theta_h / theta_ref)^2, **[choose]** so that the limit-cycle radius sqrt(mu) carries the hip
+  amplitude in units of ``theta_ref`` (0.25 rad by default: mu from 0.36 to 4 on the default
+  schedule, fast enough that the radius settles within about a gait period, rate 2 mu);
+- the joint trajectories of the drive function from t = 0 (leg 0 at phase 0), ``[N, L, 8]``, with a
+  validity mask when the gaits have different lengths (Table 3.2, ID 4).
+
+Because the command only carries the speed, a set whose commands repeat for different gaits is
+ill-posed for the full DNN-CPG; :func:`build_gait_dataset` refuses it unless told otherwise.
+:func:`gait_schedule` gives the one-parameter family the default pre-training uses (Experiment 9):
+faster gaits have a shorter period and a larger stride, the way animals speed up.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+
+import torch
+from torch import Tensor
+
+from meped_rl.gaits.drive import as_tensor, drive_function, fundamental_frequency, gait_speed
+
+DEFAULT_THETA_REF = 0.25  # rad of hip amplitude per unit of oscillator radius (mu target, [choose])
+
+
+@dataclass(frozen=True)
+class GaitParams:
+    """Gait parameter points, each field ``[N]``: durations in s, amplitudes in rad."""
+
+    t_stance: Tensor
+    t_swing: Tensor
+    theta_hip: Tensor
+    theta_knee: Tensor
+
+    def __post_init__(self) -> None:
+        tensors = {f.name: as_tensor(getattr(self, f.name), f.name).reshape(-1) for f in fields(self)}
+        sizes = {name: t.numel() for name, t in tensors.items()}
+        if len(set(sizes.values())) != 1:
+            raise ValueError(f"GaitParams fields must have the same length, got {sizes}")
+        for name in ("t_stance", "t_swing"):
+            as_tensor(tensors[name], name, positive=True)
+        for name, t in tensors.items():
+            object.__setattr__(self, name, t)
+
+    def __len__(self) -> int:
+        return self.t_stance.numel()
+
+    @property
+    def period(self) -> Tensor:
+        """T = T_st + T_sw (eq. 3.6)."""
+        return self.t_stance + self.t_swing
+
+    @property
+    def duty_factor(self) -> Tensor:
+        """beta = T_st / T (eq. 3.7)."""
+        return self.t_stance / self.period
+
+    def stacked(self) -> Tensor:
+        """``[N, 4]``: (T_st, T_sw, theta_h, theta_k) per point."""
+        return torch.stack([self.t_stance, self.t_swing, self.theta_hip, self.theta_knee], -1)
+
+
+def gait_grid(
+    t_stance: Sequence[float],
+    t_swing: Sequence[float],
+    theta_hip: Sequence[float],
+    theta_knee: Sequence[float],
+) -> GaitParams:
+    """Cartesian product of the four parameter lists."""
+    rows = list(itertools.product(t_stance, t_swing, theta_hip, theta_knee))
+    if not rows:
+        raise ValueError("gait_grid needs at least one value for each parameter")
+    return GaitParams(*torch.tensor(rows, dtype=torch.get_default_dtype()).unbind(-1))
+
+
+def gait_schedule(
+    s: Sequence[float] | Tensor,
+    period: tuple[float, float] = (1.6, 0.6),
+    duty_factor: float = 0.75,
+    theta_hip: tuple[float, float] = (0.15, 0.5),
+    theta_knee: tuple[float, float] = (0.3, 0.6),
+) -> GaitParams:
+    """Gaits along a speed schedule: every parameter linear in ``s`` in [0, 1] (slowest to fastest).
+
+    Defaults, **[choose]** for the SG90-driven MePed at the env's 0.02 s control period: T from 1.6 s
+    to 0.6 s (30–80 control steps a cycle; at T = 0.6 s a 0.5 rad hip swing takes 0.15 s, about
+    two thirds of the SG90's 10.5 rad/s no-load speed), beta = 0.75 (the report's walk, three feet
+    down), theta_h from 0.15 to 0.5 rad and theta_k from 0.3 to 0.6 rad (both inside the actuator
+    ranges, hips +-0.785, knees -0.52..1.05 rad). Speed (eq. 3.12, L_T = 62 mm) rises monotonically
+    from 12 mm/s to 103 mm/s, so the command determines the gait.
+    """
+    s = as_tensor(s, "s").reshape(-1)
+    if bool(((s < 0) | (s > 1)).any()):
+        raise ValueError(f"schedule positions s must lie in [0, 1], got {s.tolist()}")
+    if not 0.0 < duty_factor < 1.0:
+        raise ValueError(f"duty_factor must lie in (0, 1), got {duty_factor}")
+    if min(period) <= 0:
+        raise ValueError(f"period must be > 0, got {period}")
+
+    def lerp(bounds: tuple[float, float]) -> Tensor:
+        return bounds[0] + s * (bounds[1] - bounds[0])
+
+    t = lerp(period)
+    return GaitParams(duty_factor * t, (1.0 - duty_factor) * t, lerp(theta_hip), lerp(theta_knee))
+
+
+def schedule_positions(num: int, held_out: bool = False) -> Tensor:
+    """``num`` evenly spaced training positions on [0, 1], or the ``num - 1`` midpoints between them."""
+    if num < 2:
+        raise ValueError(f"num must be >= 2, got {num}")
+    grid = torch.linspace(0.0, 1.0, num, dtype=torch.get_default_dtype())
+    return 0.5 * (grid[1:] + grid[:-1]) if held_out else grid
+
+
+def mu_target(theta_hip: Tensor, theta_ref: float = DEFAULT_THETA_REF) -> Tensor:
+    """CPG amplitude target mu = (theta_h / theta_ref)^2 (see the module docstring, [choose])."""
+    theta_ref = float(as_tensor(theta_ref, "theta_ref", positive=True))
+    return (theta_hip / theta_ref) ** 2
+
+
+@dataclass(frozen=True)
+class GaitDataset:
+    """Ideal-gait supervision, ``N`` gaits of up to ``L`` control steps of ``dt`` seconds.
+
+    Attributes:
+        params: the gait points.
+        command: ``[N, 4]`` heading unit vector (2) + desired velocity (2), body frame, m/s.
+        omega0: ``[N]`` CPG fundamental frequency target (rad/s).
+        mu: ``[N]`` CPG amplitude target.
+        trajectories: ``[N, L, 8]`` ideal joint angles (rad) at t = 0, dt, ..., actuator order.
+        mask: ``[N, L]`` True where a step belongs to the gait's window.
+        dt: step (s).
+    """
+
+    params: GaitParams
+    command: Tensor
+    omega0: Tensor
+    mu: Tensor
+    trajectories: Tensor
+    mask: Tensor
+    dt: float
+
+    def __len__(self) -> int:
+        return len(self.params)
+
+    @property
+    def steps(self) -> int:
+        """L, the (padded) window length."""
+        return self.trajectories.shape[1]
+
+
+def build_gait_dataset(
+    params: GaitParams,
+    dt: float,
+    steps: int | Sequence[int],
+    *,
+    omega_source: str = "analytic",
+    theta_ref: float = DEFAULT_THETA_REF,
+    thigh_length: float | None = None,
+    require_unique_commands: bool = True,
+) -> GaitDataset:
+    """Build the supervised set for ``params`` sampled every ``dt`` seconds.
+
+    Args:
+        params: gait points.
+        dt: sampling step (s): 0.001 for the Table 3.2 runs, the env's 0.02 s control period for the
+            full DNN-CPG.
+        steps: window length, one int for all gaits or one per gait (shorter ones are masked).
+        omega_source: ``"analytic"`` (2 pi / T) or ``"fft"`` (the report's FFT of the FR hip
+            trajectory, :func:`fundamental_frequency`, over the gait's window).
+        theta_ref: scale of the mu target (:func:`mu_target`).
+        thigh_length: L_T (m) for eq. 3.12; default: the MJCF's.
+        require_unique_commands: raise if two different gaits get the same command (the network
+            could not tell them apart).
+    """
+    dt = float(as_tensor(dt, "dt", positive=True))
+    n = len(params)
+    lengths = torch.as_tensor([steps] * n if isinstance(steps, int) else list(steps), dtype=torch.long)
+    if lengths.numel() != n:
+        raise ValueError(f"steps must be one int or one per gait ({n}), got {len(lengths)}")
+    if bool((lengths < 2).any()):
+        raise ValueError(f"steps must be >= 2, got {lengths.tolist()}")
+    if omega_source not in ("analytic", "fft"):
+        raise ValueError(f"omega_source must be 'analytic' or 'fft', got {omega_source!r}")
+    length = int(lengths.max())
+    time = torch.arange(length, dtype=torch.get_default_dtype()) * dt
+    traj = drive_function(time, params.t_stance, params.t_swing, params.theta_hip, params.theta_knee)
+    mask = torch.arange(length)[None, :] < lengths[:, None]
+    traj = torch.where(mask[..., None], traj, torch.zeros_like(traj))
+    if omega_source == "analytic":
+        omega0 = 2.0 * math.pi / params.period
+    else:
+        omega0 = torch.stack([fundamental_frequency(traj[i, : lengths[i], 0], dt) for i in range(n)])
+    speed = gait_speed(params.t_stance, params.t_swing, params.theta_hip, thigh_length)
+    heading = torch.tensor([1.0, 0.0]).expand(n, 2)
+    command = torch.cat([heading, heading * speed[:, None]], dim=-1)
+    if require_unique_commands:
+        check_unique_commands(command, params)
+    return GaitDataset(params, command, omega0, mu_target(params.theta_hip, theta_ref), traj, mask, dt)
+
+
+def check_unique_commands(command: Tensor, params: GaitParams, tol: float = 1e-6) -> None:
+    """Raise ``ValueError`` if two different gait points share a command (an ill-posed data set)."""
+    same_cmd = torch.cdist(command, command) <= tol
+    same_gait = torch.cdist(params.stacked(), params.stacked()) <= tol
+    clash = (same_cmd & ~same_gait).nonzero()
+    if clash.numel():
+        i, j = clash[0].tolist()
+        raise ValueError(
+            f"gaits {i} and {j} ({params.stacked()[i].tolist()} vs {params.stacked()[j].tolist()}) have "
+            f"the same command {command[i].tolist()}: the motion state cannot determine the gait. Use a "
+            "schedule (gait_schedule) or pass require_unique_commands=False"
+        )

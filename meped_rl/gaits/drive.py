@@ -1,0 +1,148 @@
+"""The ideal walk gait of the MePed: the sinusoidal drive function of SPEC §3 (report eq. 3.6–3.12).
+
+All functions are batched: gait parameters may be Python floats or tensors of any batch shape ``P``,
+times are ``[T]`` or ``[*P, T]``; joint angles come back as ``[*P, T, 8]`` in actuator order
+(``meped_rl.assets.ACTUATOR_NAMES``: FR_hip, FR_knee, BR_hip, BR_knee, FL_hip, FL_knee, BL_hip,
+BL_knee), in radians.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+NUM_LEGS = 4
+HIP_SIGN = (1.0, 1.0, -1.0, -1.0)  # eq. 3.8 / 3.9: the left hips (legs 2, 3) are mirrored
+ANKLE_RATIO = -0.01  # simplified model (report sec. 2.3.3): theta_ankle = -0.01 * theta_knee
+
+
+def as_tensor(value: float | Tensor, name: str, *, positive: bool = False, dtype=None) -> Tensor:
+    """``value`` as a floating tensor; ``ValueError`` naming ``name`` if non-finite (or non-positive)."""
+    t = torch.as_tensor(value, dtype=dtype if dtype is not None else torch.get_default_dtype())
+    if not t.is_floating_point():
+        t = t.to(torch.get_default_dtype())
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if positive and not bool((t > 0).all()):
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+    return t
+
+
+def leg_phase(t: Tensor, t_stance: Tensor, t_swing: Tensor) -> Tensor:
+    """Shifted phase tau = (t - i T / 4) mod T of each leg i (SPEC §3 [fix]: branches apply to tau).
+
+    ``t`` is ``[..., T]``, the periods broadcast against ``t``'s batch dims; returns ``[..., T, 4]``.
+    """
+    period = (t_stance + t_swing)[..., None, None]
+    offsets = torch.arange(NUM_LEGS, dtype=t.dtype) / NUM_LEGS
+    return torch.remainder(t[..., :, None] - offsets * period, period)
+
+
+def drive_function(
+    t: Tensor,
+    t_stance: float | Tensor,
+    t_swing: float | Tensor,
+    theta_hip: float | Tensor,
+    theta_knee: float | Tensor,
+) -> Tensor:
+    """Ideal joint angles ``[*P, T, 8]`` (rad) of the walk gait, eq. 3.6–3.11 with SPEC §3's fixes.
+
+    Hip of a right leg over the shifted phase tau: 0 -> -theta_hip over the first half of stance,
+    -theta_hip -> +theta_hip over the swing (a fast half sine), +theta_hip -> 0 over the second half
+    of stance; left hips are the negative (eq. 3.9). The knee is a half-sine lift
+    ``theta_knee * sin(pi tau / ((1-beta) T) - beta pi / (2 (1-beta)))`` while the leg swings
+    (beta T / 2 <= tau < T (2 - beta) / 2, the interval on which the right hip rises and the left hip
+    falls, eq. 3.10–3.11) and 0 in stance. Legs are a quarter period apart.
+
+    Args:
+        t: times (s), ``[T]`` or ``[*P, T]``.
+        t_stance, t_swing: stance and swing durations (s), > 0, scalars or ``[*P]``.
+        theta_hip, theta_knee: hip and knee amplitudes (rad), scalars or ``[*P]``.
+    """
+    t = as_tensor(t, "t")
+    dtype = t.dtype
+    t_stance = as_tensor(t_stance, "t_stance", positive=True, dtype=dtype)
+    t_swing = as_tensor(t_swing, "t_swing", positive=True, dtype=dtype)
+    theta_hip = as_tensor(theta_hip, "theta_hip", dtype=dtype)
+    theta_knee = as_tensor(theta_knee, "theta_knee", dtype=dtype)
+    batch = torch.broadcast_shapes(t_stance.shape, t_swing.shape, theta_hip.shape, theta_knee.shape)
+    t_stance, t_swing = t_stance.expand(batch), t_swing.expand(batch)
+    t = t.expand(*batch, t.shape[-1]) if t.dim() == 1 else t
+
+    period = (t_stance + t_swing)[..., None, None]  # eq. 3.6
+    beta = t_stance[..., None, None] / period  # eq. 3.7
+    tau = leg_phase(t, t_stance, t_swing)
+    pi = math.pi
+    stance_rate = pi / (beta * period)
+    swing_rate = pi / ((1.0 - beta) * period)
+    first_stance = torch.sin(stance_rate * tau + pi)
+    swing = torch.sin(swing_rate * tau + (3.0 - 4.0 * beta) * pi / (2.0 * (1.0 - beta)))
+    second_stance = torch.sin(stance_rate * tau + (beta - 1.0) * pi / beta)
+    in_swing = (tau >= beta * period / 2) & (tau < period * (2.0 - beta) / 2)
+    in_first_stance = tau < beta * period / 2
+    hip_unit = torch.where(in_first_stance, first_stance, torch.where(in_swing, swing, second_stance))
+    hip = theta_hip[..., None, None] * torch.tensor(HIP_SIGN, dtype=dtype) * hip_unit
+    lift = torch.sin(swing_rate * tau - beta * pi / (2.0 * (1.0 - beta)))
+    knee = torch.where(in_swing, theta_knee[..., None, None] * lift, torch.zeros_like(lift))
+    return torch.stack((hip, knee), dim=-1).flatten(-2)
+
+
+def ankle_angles(joint_angles: Tensor) -> Tensor:
+    """Ankle angles ``[..., 4]`` of the simplified model: -0.01 x each knee (report sec. 2.3.3)."""
+    if joint_angles.shape[-1] != 2 * NUM_LEGS:
+        raise ValueError(f"joint_angles must have shape [..., 8], got {tuple(joint_angles.shape)}")
+    return ANKLE_RATIO * joint_angles[..., 1::2]
+
+
+def gait_speed(
+    t_stance: float | Tensor,
+    t_swing: float | Tensor,
+    theta_hip: float | Tensor,
+    thigh_length: float | None = None,
+) -> Tensor:
+    """Mean forward speed v = 2 L_T theta_hip / (T_st + T_sw) (m/s), eq. 3.12.
+
+    ``thigh_length`` defaults to the MJCF's L_T (``meped_rl.assets.thigh_length()``), the single
+    source of the number.
+    """
+    if thigh_length is None:
+        from meped_rl.assets import thigh_length as model_thigh_length
+
+        thigh_length = model_thigh_length()
+    length = as_tensor(thigh_length, "thigh_length", positive=True)
+    t_stance = as_tensor(t_stance, "t_stance", positive=True)
+    t_swing = as_tensor(t_swing, "t_swing", positive=True)
+    theta_hip = as_tensor(theta_hip, "theta_hip")
+    return 2.0 * length * theta_hip / (t_stance + t_swing)
+
+
+def fundamental_frequency(signal: Tensor, dt: float, pad_factor: int = 16) -> Tensor:
+    """Fundamental angular frequency omega_0 (rad/s) of ``signal [..., T]`` from its FFT (report 3.3.2).
+
+    The mean is removed, a Hann window applied, the signal zero-padded ``pad_factor`` times and the
+    strongest non-DC bin refined by a parabola through the log magnitudes of it and its two
+    neighbours (Gaussian interpolation, exact for a Gaussian peak, the Hann window's main lobe to
+    first order). For the drive function the strongest line is the gait frequency 2 pi / T: the hip is
+    a smooth odd-symmetric wave whose harmonics fall off as 1/k^2.
+    """
+    dt_t = as_tensor(dt, "dt", positive=True)
+    signal = as_tensor(signal, "signal")
+    if signal.shape[-1] < 4:
+        raise ValueError(f"signal needs at least 4 samples along its last dim, got {tuple(signal.shape)}")
+    if pad_factor < 1:
+        raise ValueError(f"pad_factor must be >= 1, got {pad_factor}")
+    n = signal.shape[-1]
+    window = torch.hann_window(n, periodic=False, dtype=signal.dtype)
+    x = (signal - signal.mean(-1, keepdim=True)) * window
+    nfft = pad_factor * (1 << (n - 1).bit_length())
+    mag = torch.fft.rfft(x, n=nfft).abs()
+    mag[..., 0] = 0.0
+    k = mag[..., 1:-1].argmax(-1, keepdim=True) + 1
+    log_mag = torch.log(mag.clamp_min(torch.finfo(mag.dtype).tiny))
+    left, mid, right = (log_mag.gather(-1, k + d).squeeze(-1) for d in (-1, 0, 1))
+    curvature = left - 2.0 * mid + right
+    shift = torch.where(curvature < 0, 0.5 * (left - right) / curvature, torch.zeros_like(curvature))
+    freq = (k.squeeze(-1).to(signal.dtype) + shift) / (nfft * dt_t)
+    return 2.0 * math.pi * freq
