@@ -298,7 +298,7 @@ def robot_xml(variant: str) -> str:
     if variant == "simplified":
         eq = "\n".join(
             f'    <joint name="{leg}_ankle_coupling" joint1="{leg}_ankle" joint2="{leg}_knee" '
-            'polycoef="0 -0.01 0 0 0"/>'
+            'polycoef="0 -0.01 0 0 0" solref="0.004 1" solimp="0.9999 0.9999 0.0001"/>'
             for leg in LEGS
         )
         title = "MePed v2, simplified 12-DoF description (report sec. 2.3.3)"

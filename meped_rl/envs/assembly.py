@@ -42,10 +42,11 @@ class LoopCloser:
         return b1, b2, p1, p2
 
     def residual(self, data: mujoco.MjData) -> np.ndarray:
-        """Loop error [4]: distance (m) between the two anchors of each leg's ``connect``, or the
-        ankle coupling error (rad) of the simplified model."""
+        """Loop error [4] at ``data.qpos``: distance (m) between the two anchors of each leg's
+        ``connect``, or the ankle coupling error (rad) of the simplified model. Runs ``mj_kinematics``."""
         if not self.fourbar:
             return np.abs(data.qpos[self.ankle_qpos] - ANKLE_RATIO * data.qpos[self.knee_qpos])
+        mujoco.mj_kinematics(self.model, data)
         return np.array([np.linalg.norm(np.subtract(*self._anchors(data, eq)[2:])) for eq in self.eq_ids])
 
     def close(self, data: mujoco.MjData, tol: float = 1e-10, max_iter: int = 20) -> None:
@@ -57,6 +58,7 @@ class LoopCloser:
         jac1, jac2 = np.zeros((3, m.nv)), np.zeros((3, m.nv))
         for _ in range(max_iter):
             mujoco.mj_kinematics(m, data)
+            mujoco.mj_comPos(m, data)  # mj_jac reads cdof and subtree_com
             residuals, jacobians = [], []
             for eq in self.eq_ids:
                 b1, b2, p1, p2 = self._anchors(data, eq)

@@ -132,14 +132,13 @@ class MePedBatchEnv(EnvBase):
             return
         for i, env in enumerate(self.envs):
             env.task._random = np.random.RandomState(seed + i)
+        self.reset()  # as DMControlWrapper does, so both envs draw the same episodes from a seed
 
 
 def _base_env(task: str, variant: str, seed: int, num_envs: int, from_pixels: bool,
               pixels_size: tuple[int, int], time_limit: float | None, task_kwargs: dict) -> EnvBase:
     if num_envs > 1:
-        env = MePedBatchEnv(task, variant, num_envs, from_pixels, pixels_size, time_limit, **task_kwargs)
-        env.set_seed(seed)
-        return env
+        return MePedBatchEnv(task, variant, num_envs, from_pixels, pixels_size, time_limit, **task_kwargs)
     extra = {} if time_limit is None else {"time_limit": time_limit}
     dm_env_ = load(task, variant, random=seed, **extra, **task_kwargs)
     h, w = pixels_size

@@ -160,10 +160,10 @@
     </body>
   </worldbody>
   <equality>
-    <joint name="FR_ankle_coupling" joint1="FR_ankle" joint2="FR_knee" polycoef="0 -0.01 0 0 0"/>
-    <joint name="BR_ankle_coupling" joint1="BR_ankle" joint2="BR_knee" polycoef="0 -0.01 0 0 0"/>
-    <joint name="FL_ankle_coupling" joint1="FL_ankle" joint2="FL_knee" polycoef="0 -0.01 0 0 0"/>
-    <joint name="BL_ankle_coupling" joint1="BL_ankle" joint2="BL_knee" polycoef="0 -0.01 0 0 0"/>
+    <joint name="FR_ankle_coupling" joint1="FR_ankle" joint2="FR_knee" polycoef="0 -0.01 0 0 0" solref="0.004 1" solimp="0.9999 0.9999 0.0001"/>
+    <joint name="BR_ankle_coupling" joint1="BR_ankle" joint2="BR_knee" polycoef="0 -0.01 0 0 0" solref="0.004 1" solimp="0.9999 0.9999 0.0001"/>
+    <joint name="FL_ankle_coupling" joint1="FL_ankle" joint2="FL_knee" polycoef="0 -0.01 0 0 0" solref="0.004 1" solimp="0.9999 0.9999 0.0001"/>
+    <joint name="BL_ankle_coupling" joint1="BL_ankle" joint2="BL_knee" polycoef="0 -0.01 0 0 0" solref="0.004 1" solimp="0.9999 0.9999 0.0001"/>
   </equality>
   <actuator>
     <position name="FR_hip" joint="FR_hip" class="meped"/>

@@ -1,0 +1,183 @@
+"""dm-control tasks: sensors read true values, seeds reproduce, falls and divergences end episodes."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from meped_rl.assets import VARIANTS, model_path
+from meped_rl.envs import MePedPhysics, load
+from meped_rl.envs.physics import RANGE_MAX, RANGE_MIN
+
+
+def _stand(env, seconds: float = 1.0):
+    ts = env.reset()
+    hold = ts.observation["joint_pos"].copy()
+    for _ in range(int(seconds / 0.02)):
+        ts = env.step(hold)
+    return ts
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_at_rest_the_imu_reads_gravity_and_all_feet_touch(variant):
+    env = load("walk", variant, random=0, init_joint_noise=0.0)
+    ts = _stand(env)
+    acc = ts.observation["linear_acceleration"]
+    up = env.physics.base_rotation().T @ np.array([0.0, 0.0, 1.0])  # world up in the body frame
+    assert acc @ up == pytest.approx(9.81, rel=0.02)
+    assert np.linalg.norm(acc - (acc @ up) * up) < 0.02 * 9.81
+    np.testing.assert_array_equal(ts.observation["foot_contact"], np.ones(4))
+    # the four touch sensors carry the robot's weight
+    assert env.physics.foot_forces().sum() == pytest.approx(env.physics.total_mass() * 9.81, rel=0.05)
+    np.testing.assert_allclose(np.linalg.norm(ts.observation["orientation"]), 1.0, atol=1e-9)
+
+
+def _range_physics(distance: float | None) -> MePedPhysics:
+    spec = mujoco.MjSpec.from_file(str(model_path("simplified")))
+    if distance is not None:
+        wall = spec.worldbody.add_geom()
+        wall.type = mujoco.mjtGeom.mjGEOM_BOX
+        wall.size = [0.05, 0.5, 0.5]
+        wall.pos = [distance + 0.05, 0.0, 0.0]  # near face at x = distance
+    spec.compile()
+    physics = MePedPhysics.from_xml_string(spec.to_xml())
+    with physics.reset_context():
+        physics.data.qpos[2] = 0.2
+    return physics
+
+
+@pytest.mark.parametrize("distance", [0.3, 1.0, 2.5])
+def test_range_finder_reads_a_wall_at_a_known_distance(distance):
+    physics = _range_physics(distance)
+    sensor_x = physics.data.site_xpos[physics.model.ptr.site("range").id, 0]
+    assert physics.range()[0] == pytest.approx(distance - sensor_x, abs=0.005)
+
+
+def test_range_finder_clamps_to_the_sensor_limits():
+    assert _range_physics(None).range()[0] == pytest.approx(RANGE_MAX)  # nothing ahead
+    far = _range_physics(10.0)
+    assert far.range()[0] == pytest.approx(RANGE_MAX)
+    near = _range_physics(0.07)  # 8 mm in front of the sensor
+    assert near.range()[0] == pytest.approx(RANGE_MIN)
+
+
+def _trajectory(seed: int, task: str = "walk", steps: int = 30) -> np.ndarray:
+    env = load(task, random=seed)
+    ts = env.reset()
+    rng = np.random.default_rng(123)
+    states = [ts.observation["joint_pos"]]
+    for _ in range(steps):
+        ts = env.step(rng.uniform(-0.3, 0.3, size=8))
+        states.append(np.concatenate([ts.observation["base_pos"], ts.observation["joint_pos"]]))
+    return np.concatenate(states)
+
+
+def test_same_seed_same_trajectory_and_different_seeds_differ():
+    np.testing.assert_array_equal(_trajectory(3), _trajectory(3))
+    assert not np.allclose(_trajectory(3)[:8], _trajectory(4)[:8])  # initial joint angles differ
+
+
+def test_rough_terrain_is_reproducible_per_seed():
+    def terrain(seed):
+        env = load("rough", random=seed, roughness=0.02)
+        env.reset()
+        return env.physics.model.hfield_data.copy() * env.physics.model.hfield_size[0, 2]
+
+    a, b, c = terrain(5), terrain(5), terrain(6)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert a.max() - a.min() == pytest.approx(0.02, rel=0.05)
+
+
+def test_a_forced_fall_terminates_the_episode():
+    env = load("walk", random=0)
+    env.reset()
+    with env.physics.reset_context():
+        env.physics.data.qpos[3:7] = [0.0, 1.0, 0.0, 0.0]  # on its back
+        env.physics.data.qpos[2] = 0.1
+    ts = env.step(np.zeros(8))
+    assert ts.last() and ts.discount == 0.0
+
+
+def test_command_is_sampled_in_range_and_fixed_commands_are_validated():
+    env = load("walk", random=0, command={"heading_range": (-0.5, 0.5), "speed_range": (0.02, 0.06)})
+    for _ in range(5):
+        cmd = env.reset().observation["command"]
+        assert np.linalg.norm(cmd[:2]) == pytest.approx(1.0)
+        assert abs(math.atan2(cmd[1], cmd[0])) <= 0.5
+        assert 0.02 <= np.linalg.norm(cmd[2:]) <= 0.06
+        np.testing.assert_allclose(cmd[2:], np.linalg.norm(cmd[2:]) * cmd[:2])
+    fixed = load("walk", random=0, command={"fixed": (1.0, 0.0, 0.05, 0.0)})
+    np.testing.assert_allclose(fixed.reset().observation["command"], [1.0, 0.0, 0.05, 0.0])
+    with pytest.raises(ValueError, match="speed_range"):
+        load("walk", command={"fixed": (1.0, 0.0, 0.5, 0.0)})
+    with pytest.raises(ValueError, match="unit vector"):
+        load("walk", command={"fixed": (2.0, 0.0, 0.05, 0.0)})
+
+
+def test_task_reward_is_in_unit_interval_and_rewards_tracking():
+    env = load("walk", random=0, command={"fixed": (1.0, 0.0, 0.05, 0.0)})
+    env.reset()
+    physics, task = env.physics, env.task
+    with physics.reset_context():
+        physics.data.qvel[0] = 0.05  # moving forward at the commanded speed
+    assert task.get_reward(physics) == pytest.approx(1.0, abs=1e-3)
+    with physics.reset_context():
+        physics.data.qvel[0] = -0.05
+    assert 0.0 <= task.get_reward(physics) < 0.01
+
+
+def test_bad_names_and_actions_give_clear_errors():
+    with pytest.raises(ValueError, match="rough, walk"):
+        load("run")
+    with pytest.raises(ValueError, match="simplified, meped"):
+        load("walk", variant="anymal")
+    env = load("walk", random=0)
+    env.reset()
+    with pytest.raises(ValueError, match=r"shape \(8,\)"):
+        env.step(np.zeros(7))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.full(8, np.nan))
+    with pytest.raises(ValueError, match="unknown task option"):
+        load("walk", speed=3)
+    with pytest.raises(ValueError, match="max_tilt"):
+        load("walk", termination={"max_tilt": -1.0})
+
+
+def test_physics_divergence_ends_the_episode_and_reset_recovers():
+    env = load("walk", random=0)
+    env.reset()
+    env.physics.data.qvel[:] = 1e12  # blow the state up
+    ts = env.step(np.zeros(8))
+    assert ts.last() and ts.discount == 0.0
+    assert env.physics_errors == 1
+    ts = env.reset()
+    assert np.all(np.isfinite(ts.observation["base_pos"]))
+    assert not env.step(ts.observation["joint_pos"]).last()
+
+
+def test_action_delay_postpones_the_servo_target():
+    env = load("walk", random=0, init_joint_noise=0.0, randomization={"action_delay": (2, 2)})
+    env.reset()
+    target = np.full(8, 0.2)
+    env.step(target)
+    np.testing.assert_allclose(env.physics.data.ctrl, 0.0)
+    env.step(target)
+    np.testing.assert_allclose(env.physics.data.ctrl, 0.0)
+    env.step(target)
+    np.testing.assert_allclose(env.physics.data.ctrl, 0.2)
+
+
+def test_domain_randomization_is_seeded_and_off_by_default():
+    nominal = load("walk", random=0)
+    nominal.reset()
+    kw = {"randomization": {"friction": (0.5, 1.5), "mass_scale": (0.9, 1.1), "servo_gain_scale": (0.8, 1.2),
+                            "torque_limit_scale": (0.8, 1.0)}}
+    a, b = load("walk", random=7, **kw), load("walk", random=7, **kw)
+    a.reset(), b.reset()
+    np.testing.assert_array_equal(a.physics.model.body_mass, b.physics.model.body_mass)
+    assert not np.allclose(a.physics.model.body_mass, nominal.physics.model.body_mass)
+    assert not np.allclose(a.physics.model.actuator_gainprm[:, 0], 2.0)
+    assert np.all(np.abs(a.physics.model.actuator_forcerange) <= 0.147 + 1e-12)
+    np.testing.assert_allclose(nominal.physics.model.actuator_gainprm[:, 0], 2.0)
