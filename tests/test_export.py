@@ -1,0 +1,74 @@
+"""Export with the closed-loop check in the simulator: published only when it passes."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from meped_rl.assets import ACTUATOR_NAMES, actuator_ranges
+from meped_rl.export.pipeline import deploy_wrapper, export_policy
+from meped_rl.export.runner import load_policy
+from meped_rl.export.simulate import ExportValidationError, simulate
+from meped_rl.modules import DNNCPG
+
+envs = pytest.importorskip("meped_rl.envs")
+
+
+def _core(seed=0):
+    torch.manual_seed(seed)
+    r = actuator_ranges("simplified")
+    return DNNCPG(num_oscillators=6, motion_hidden=(16,), robot_hidden=(16,), mlp_hidden=(16,),
+                  action_low=r[:, 0].tolist(), action_high=r[:, 1].tolist()).eval()  # fmt: skip
+
+
+def _env():
+    return envs.make_env("walk", variant="simplified", seed=0)
+
+
+def _export(core, out, **kw):
+    return export_policy(core, out, _env, joint_names=ACTUATOR_NAMES,
+                         joint_ranges=actuator_ranges("simplified").tolist(), **kw)  # fmt: skip
+
+
+def test_export_validates_1000_closed_loop_steps_and_publishes(tmp_path):
+    core = _core()
+    paths = _export(core, tmp_path, steps=1000)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dnn_cpg.pt", "dnn_cpg.pt.json", "dnn_cpg.pt2",
+                                                         "dnn_cpg.pt2.json"]  # fmt: skip
+    for kind, path in paths.items():
+        side = json.loads(path.with_name(path.name + ".json").read_text())
+        v = side["validation"]
+        assert v["closed_loop_steps"] == 1000 and v["max_abs_action_diff"] <= 1e-5 and side["artefact"] == kind
+        # The sidecar is the embedded metadata plus the measured check.
+        inside = load_policy(path).metadata
+        assert {k: x for k, x in side.items() if k != "validation"} == {
+            k: x for k, x in inside.items() if k != "validation"
+        }
+    # The simulator loop around the runner: the robot actually moves its joints under the policy.
+    res = simulate(load_policy(paths["torch.export"]), _env(), steps=50)
+    assert res.actions.shape == (50, 8) and torch.isfinite(res.rewards).all()
+    assert float(res.actions.std(dim=0).max()) > 1e-3
+
+
+def test_export_refuses_an_artefact_that_does_not_match(tmp_path):
+    core = _core()
+    wrong = deploy_wrapper(copy.deepcopy(core))
+    with torch.no_grad():  # a reference that differs by a small weight change
+        for p in wrong.core.mlp.parameters():
+            p.add_(1e-3)
+    with pytest.raises(ExportValidationError, match=r"differ from the eager policy .* not written"):
+        _export(core, tmp_path, steps=20, reference=wrong)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_export_arguments(tmp_path):
+    with pytest.raises(ValueError, match="unknown export formats"):
+        _export(_core(), tmp_path, formats=("onnx",))
+    vision = DNNCPG(num_oscillators=4, vision_channels=3)
+    with pytest.raises(ValueError, match="vision encoder"):
+        _export(vision, tmp_path)
+    np.testing.assert_equal(list(tmp_path.iterdir()), [])
