@@ -1,0 +1,45 @@
+"""Kinematics of the MePed: FK chain from the MJCF, the four-bar knee, support-line geometry."""
+
+from meped_rl.kinematics.chain import (
+    MePedKinematics,
+    base_dimensions,
+    center_of_mass,
+    foot_positions,
+    get_kinematics,
+)
+from meped_rl.kinematics.fourbar import (
+    FourBarGeometry,
+    fourbar_acceleration,
+    fourbar_angles,
+    fourbar_geometry,
+    fourbar_velocity,
+    knee_foot_position,
+    loop_residual,
+    passive_joint_angles,
+)
+from meped_rl.kinematics.support import (
+    SUPPORT_DIAGONALS,
+    diagonal_feet,
+    predict_next_support_line,
+    select_support_diagonal,
+)
+
+__all__ = [
+    "SUPPORT_DIAGONALS",
+    "FourBarGeometry",
+    "MePedKinematics",
+    "base_dimensions",
+    "center_of_mass",
+    "diagonal_feet",
+    "foot_positions",
+    "fourbar_acceleration",
+    "fourbar_angles",
+    "fourbar_geometry",
+    "fourbar_velocity",
+    "get_kinematics",
+    "knee_foot_position",
+    "loop_residual",
+    "passive_joint_angles",
+    "predict_next_support_line",
+    "select_support_diagonal",
+]
