@@ -1,0 +1,102 @@
+"""Policy step latency at batch 1 (µs): eager core, TorchScript, torch.export and AOTInductor.
+
+Prints one JSON line. Each figure is the median over ``--iters`` calls of the deployment signature
+``(observation [1, 26], command [1, 4], cpg_state [1, n, 2]) -> (action, next_state)`` under
+``torch.no_grad()``, the state fed back as in a control loop, after a warm-up; ``runner_*`` go
+through ``PolicyRunner.step`` (numpy in and out, input checks), what the robot loop calls.
+The default DNN-CPG architecture is used (``--checkpoint`` for a trained one: same cost).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from meped_rl.assets import ACTUATOR_NAMES, actuator_ranges
+from meped_rl.export.deploy import build_metadata, observation_layout, save_exported, save_torchscript
+from meped_rl.export.pipeline import deploy_wrapper, load_core
+from meped_rl.export.runner import load_policy
+from meped_rl.modules import DNNCPG, ROBOT_STATE_KEYS
+
+
+def _median_us(fn, state, iters: int, warmup: int = 200) -> float:
+    times = np.empty(iters)
+    with torch.no_grad():
+        for _ in range(warmup):
+            state = fn(state)
+        for i in range(iters):
+            t0 = time.perf_counter()
+            state = fn(state)
+            times[i] = time.perf_counter() - t0
+    return float(np.median(times) * 1e6)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", type=Path, default=None)
+    p.add_argument("--iters", type=int, default=3000)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-aoti", action="store_true", help="skip the AOTInductor build (it takes a minute)")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    ranges = actuator_ranges("simplified")
+    core = load_core(args.checkpoint) if args.checkpoint else DNNCPG(
+        action_low=ranges[:, 0].tolist(), action_high=ranges[:, 1].tolist()
+    )  # fmt: skip
+    policy = deploy_wrapper(core.eval()).eval()
+    obs = torch.zeros(1, 26)
+    obs[:, 16] = 1.0
+    cmd = torch.tensor([[1.0, 0.0, 0.1, 0.0]])
+    obs_np, cmd_np = obs[0].numpy(), cmd[0].numpy()
+    result: dict[str, object] = {"benchmark": "export_latency", "batch": 1, "unit": "us", "threads": args.threads,
+                                 "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
+                                 "num_oscillators": core.num_oscillators}  # fmt: skip
+
+    def loop(fn):
+        return lambda s: fn(obs, cmd, s)[1]
+
+    result["eager_us"] = _median_us(loop(policy), policy.initial_state(1), args.iters)
+    with tempfile.TemporaryDirectory() as d:
+        layout = observation_layout(ROBOT_STATE_KEYS)
+        paths = {"torchscript": Path(d) / "p.pt", "torch.export": Path(d) / "p.pt2"}
+        for kind, path in paths.items():
+            meta = build_metadata(policy, kind, layout, ACTUATOR_NAMES, ranges.tolist(), 0.02, {"class": "DNNCPG"})
+            if kind == "torchscript":
+                save_torchscript(policy, path, meta)
+            else:
+                save_exported(policy, path, meta, 26)
+        for kind, key in (("torchscript", "torchscript"), ("torch.export", "torch_export")):
+            runner = load_policy(paths[kind])
+            result[f"{key}_us"] = _median_us(loop(runner.program), runner.initial_state(1), args.iters)
+            runner.reset()
+            step = lambda s, r=runner: r.step(obs_np, cmd_np)  # noqa: E731
+            result[f"runner_{key}_us"] = _median_us(step, None, args.iters)
+        if args.no_aoti:
+            result["aoti_us"] = None
+        else:
+            try:
+                t0 = time.perf_counter()
+                program = torch.export.load(str(paths["torch.export"]))
+                pkg = torch._inductor.aoti_compile_and_package(program, package_path=str(Path(d) / "p_aoti.pt2"))
+                compiled = torch._inductor.aoti_load_package(pkg)
+                result["aoti_build_s"] = round(time.perf_counter() - t0, 1)
+                result["aoti_us"] = _median_us(loop(compiled), policy.initial_state(1), args.iters)
+            except Exception as e:  # no C++ toolchain, unsupported op, ...: report, do not fail the others
+                result["aoti_us"] = None
+                result["aoti_error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"
+    for k, v in list(result.items()):
+        if k.endswith("_us") and isinstance(v, float):
+            result[k] = round(v, 1)
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,11 @@
+# recipes/export.py: export a trained DNN-CPG for the robot, validated in closed loop in the simulator.
+# Override any key on the command line: python recipes/export.py checkpoint=path/to/ckpt.pt steps=200
+checkpoint: outputs/pretrain/checkpoint.pt  # pre-training checkpoint (meped_rl.training.pretrain)
+out_dir: outputs/export                     # artefacts: <name>.pt, <name>.pt2, and <file>.json beside each
+name: dnn_cpg
+formats: [torchscript, torch.export]        # any of: torchscript, torch.export
+task: walk                                  # env of the closed-loop check (meped_rl.envs.make_env)
+variant: simplified                         # MJCF variant: env and joint ranges (simplified, meped)
+seed: 0
+steps: 1000                                 # closed-loop validation steps (>= 1)
+tolerance: 1.0e-5                           # max |exported - eager| action difference (rad, > 0)
