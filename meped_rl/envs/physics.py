@@ -46,6 +46,10 @@ class MePedPhysics(mujoco.Physics):
             "com_vel": sensor_slice("com_vel"),
             "angmom": sensor_slice("angular_momentum"),
             "base": m.body("base").id,
+            # contiguous sensor blocks (the MJCF declares them in this order)
+            "imu": np.concatenate([sensor_slice(n) for n in ("orientation", "angular_velocity",
+                                                             "linear_acceleration")]),
+            "whole_body": np.concatenate([sensor_slice(n) for n in ("com_pos", "com_vel", "angular_momentum")]),
         }
 
     # ---- proprioception -----------------------------------------------------------------------
@@ -88,10 +92,8 @@ class MePedPhysics(mujoco.Physics):
 
     def range(self) -> np.ndarray:
         """Ultrasonic range [1] (m): nearest hit of the cone's rays, clamped to 2 cm .. 4.5 m."""
-        rays = self.data.sensordata[self._idx["range"]]
-        hits = rays[rays >= 0.0]
-        nearest = hits.min() if hits.size else RANGE_MAX
-        return np.array([min(max(nearest, RANGE_MIN), RANGE_MAX)])
+        rays = self.data.sensordata[self._idx["range"]]  # -1 where a ray hits nothing
+        return np.clip(np.where(rays < 0.0, RANGE_MAX, rays).min(keepdims=True), RANGE_MIN, RANGE_MAX)
 
     # ---- base and whole body (world frame) ----------------------------------------------------
     def base_pos(self) -> np.ndarray:

@@ -32,25 +32,50 @@ SUITE = containers.TaggedTasks()
 
 
 class MePedEnvironment(control.Environment):
-    """``control.Environment`` that ends the episode (terminated) on a physics divergence.
+    """``control.Environment`` with a flat-vector step and a clean end on physics divergence.
 
-    dm-control raises ``PhysicsError`` when MuJoCo warns of an unstable state; a long training run must
-    not crash on it, so the step returns ``LAST`` with discount 0 and the last good observation, and
-    the next ``reset`` starts a clean episode. ``physics_errors`` counts them.
+    ``step_vector`` is the control step without building dm-env structures (the batched TorchRL env
+    calls it); ``step`` wraps it into the usual ``TimeStep``. dm-control raises ``PhysicsError`` when
+    MuJoCo warns of an unstable state; a long training run must not crash on it, so the step returns
+    ``LAST`` with discount 0 and the last good observation, and the next ``reset`` starts a clean
+    episode. ``physics_errors`` counts them.
     """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.physics_errors = 0
 
-    def step(self, action: np.ndarray) -> dm_env.TimeStep:
+    def step_vector(self, action: np.ndarray) -> tuple[dm_env.StepType, float, float, np.ndarray]:
+        """One control step: ``(step_type, reward, discount, flat observation)``.
+
+        Same semantics as ``control.Environment.step`` (time limit -> discount 1, termination -> the
+        task's discount); call ``reset`` first when the previous step ended the episode.
+        """
+        if self._reset_next_step:
+            raise RuntimeError("the episode has ended: call reset() before stepping again")
+        task, physics = self._task, self._physics
         try:
-            return super().step(action)
+            task.before_step(action, physics)
+            physics.step(self._n_sub_steps)
+            task.after_step(physics)
         except control.PhysicsError:
             self.physics_errors += 1
             self._reset_next_step = True
-            observation = self._task.last_observation
-            return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, observation)
+            return dm_env.StepType.LAST, 0.0, 0.0, task.last_vector
+        reward = task.get_reward(physics)
+        vector = task.observation_vector(physics)
+        self._step_count += 1
+        discount = 1.0 if self._step_count >= self._step_limit else task.get_termination(physics)
+        if discount is None:
+            return dm_env.StepType.MID, reward, 1.0, vector
+        self._reset_next_step = True
+        return dm_env.StepType.LAST, reward, discount, vector
+
+    def step(self, action: np.ndarray) -> dm_env.TimeStep:
+        if self._reset_next_step:
+            return self.reset()
+        step_type, reward, discount, vector = self.step_vector(action)
+        return dm_env.TimeStep(step_type, reward, discount, self._task.observation_from_vector(vector))
 
 
 def make_task_config(**kwargs: Any) -> TaskConfig:

@@ -13,18 +13,36 @@ from collections import deque
 import mujoco
 import numpy as np
 from dm_control.suite import base
-from dm_control.utils import rewards
 
 from meped_rl.envs.assembly import LoopCloser, place_on_ground
 from meped_rl.envs.config import TaskConfig
 from meped_rl.envs.physics import MePedPhysics
 
-#: Observation keys in the order the task writes them (README lists their units).
-PROPRIOCEPTION_KEYS = ("joint_pos", "joint_vel", "joint_pos_delta", "orientation", "angular_velocity",
-                       "linear_acceleration", "foot_contact", "range", "command")
-PHYSICS_KEYS = ("base_pos", "base_quat", "base_lin_vel", "com_pos", "com_vel", "angular_momentum",
-                "actuator_force", "foot_pos")
+#: Observation keys in the order the task writes them, with their shapes (README lists their units).
+OBSERVATION_LAYOUT: tuple[tuple[str, tuple[int, ...]], ...] = (
+    ("joint_pos", (8,)), ("joint_vel", (8,)), ("joint_pos_delta", (8,)), ("orientation", (4,)),
+    ("angular_velocity", (3,)), ("linear_acceleration", (3,)), ("foot_contact", (4,)), ("range", (1,)),
+    ("command", (4,)), ("base_pos", (3,)), ("base_quat", (4,)), ("base_lin_vel", (3,)), ("com_pos", (3,)),
+    ("com_vel", (3,)), ("angular_momentum", (3,)), ("actuator_force", (8,)), ("foot_pos", (4, 3)),
+)
+PROPRIOCEPTION_KEYS = tuple(k for k, _ in OBSERVATION_LAYOUT[:9])
+PHYSICS_KEYS = tuple(k for k, _ in OBSERVATION_LAYOUT[9:])
+_OFFSETS = np.cumsum([0] + [int(np.prod(shape)) for _, shape in OBSERVATION_LAYOUT])
+OBSERVATION_SIZE = int(_OFFSETS[-1])
 _NOISY_KEYS = ("joint_pos", "joint_vel", "angular_velocity", "linear_acceleration")
+_NOISY = np.concatenate([np.arange(_OFFSETS[i], _OFFSETS[i + 1])
+                         for i, (k, _) in enumerate(OBSERVATION_LAYOUT) if k in _NOISY_KEYS])
+_QUAT = slice(int(_OFFSETS[3]), int(_OFFSETS[4]))
+_GAUSSIAN_SCALE = math.sqrt(-2.0 * math.log(0.1))  # dm-control's gaussian tolerance at value_at_margin=0.1
+
+
+def split_observation(vector: np.ndarray) -> collections.OrderedDict:
+    """Views of a flat observation ``[..., OBSERVATION_SIZE]`` as the named keys of ``OBSERVATION_LAYOUT``."""
+    lead = vector.shape[:-1]
+    return collections.OrderedDict(
+        (key, vector[..., _OFFSETS[i]:_OFFSETS[i + 1]].reshape(*lead, *shape))
+        for i, (key, shape) in enumerate(OBSERVATION_LAYOUT)
+    )
 
 
 class Walk(base.Task):
@@ -50,6 +68,7 @@ class Walk(base.Task):
         self._nominal: dict[str, np.ndarray] | None = None
         self._loops: LoopCloser | None = None
         self.last_observation: collections.OrderedDict | None = None
+        self.last_vector: np.ndarray | None = None
 
     # ---- episode set-up ---------------------------------------------------------------------------
     @property
@@ -135,50 +154,47 @@ class Walk(base.Task):
         self._joint_pos_delta = joint_pos - self._prev_joint_pos
         self._prev_joint_pos = joint_pos.copy()
 
-    def get_observation(self, physics: MePedPhysics) -> collections.OrderedDict:
-        obs = collections.OrderedDict(
-            joint_pos=physics.joint_pos().copy(),
-            joint_vel=physics.joint_vel().copy(),
-            joint_pos_delta=self._joint_pos_delta.copy(),
-            orientation=physics.orientation().copy(),
-            angular_velocity=physics.angular_velocity().copy(),
-            linear_acceleration=physics.linear_acceleration().copy(),
-            foot_contact=physics.foot_contact(),
-            range=physics.range(),
-            command=self._command.copy(),
-            base_pos=physics.base_pos(),
-            base_quat=physics.base_quat(),
-            base_lin_vel=physics.base_lin_vel(),
-            com_pos=physics.com_pos().copy(),
-            com_vel=physics.com_vel().copy(),
-            angular_momentum=physics.angular_momentum().copy(),
-            actuator_force=physics.actuator_force(),
-            foot_pos=physics.foot_pos(),
-        )
+    def observation_vector(self, physics: MePedPhysics) -> np.ndarray:
+        """The observation as one flat float64 vector in ``OBSERVATION_LAYOUT`` order (one gather per
+        source array: this runs every control step)."""
+        d, idx = physics.data, physics._idx
+        sd = d.sensordata
+        vector = np.concatenate([
+            d.qpos[idx["qpos"]], d.qvel[idx["qvel"]], self._joint_pos_delta, sd[idx["imu"]],
+            (sd[idx["touch"]] > 0.0).astype(np.float64), physics.range(), self._command, d.qpos[0:7],
+            d.qvel[0:3], sd[idx["whole_body"]], d.actuator_force, d.site_xpos[idx["foot_sites"]].ravel(),
+        ])
+        self.last_vector = vector
         std = self.config.randomization.obs_noise_std
         if std > 0.0:
-            for key in _NOISY_KEYS:
-                obs[key] = obs[key] + self.random.normal(0.0, std, size=obs[key].shape)
-            quat = obs["orientation"] + self.random.normal(0.0, std, size=4)
-            obs["orientation"] = quat / np.linalg.norm(quat)
-        self.last_observation = obs
-        return obs
+            vector[_NOISY] += self.random.normal(0.0, std, size=_NOISY.size)
+            quat = vector[_QUAT] + self.random.normal(0.0, std, size=4)
+            vector[_QUAT] = quat / np.linalg.norm(quat)
+        return vector
+
+    def observation_from_vector(self, vector: np.ndarray) -> collections.OrderedDict:
+        self.last_observation = split_observation(vector)
+        return self.last_observation
+
+    def get_observation(self, physics: MePedPhysics) -> collections.OrderedDict:
+        return self.observation_from_vector(self.observation_vector(physics))
 
     def forward_speed(self, physics: MePedPhysics) -> float:
         """Base velocity along the commanded heading (m/s), body frame."""
         return float(physics.local_linear_velocity()[:2] @ self._command[:2])
 
     def get_reward(self, physics: MePedPhysics) -> float:
-        speed = float(np.linalg.norm(self._command[2:]))
-        tracking = rewards.tolerance(
-            self.forward_speed(physics), bounds=(0.8 * speed, 1.2 * speed),
-            margin=max(0.5 * speed, 0.02), value_at_margin=0.1, sigmoid="gaussian",
-        )
-        return float(tracking * 0.5 * (1.0 + physics.upright()))
+        speed = math.hypot(self._command[2], self._command[3])
+        v = self.forward_speed(physics)
+        # dm_control.utils.rewards.tolerance(v, (0.8 s, 1.2 s), margin, "gaussian", value_at_margin=0.1),
+        # written out: it runs every step and the generic one costs as much as the rest of the reward
+        distance = max(0.8 * speed - v, v - 1.2 * speed, 0.0) / max(0.5 * speed, 0.02)
+        tracking = math.exp(-0.5 * (distance * _GAUSSIAN_SCALE) ** 2)
+        return tracking * 0.5 * (1.0 + physics.upright())
 
     def get_termination(self, physics: MePedPhysics) -> float | None:
         d = physics.data
-        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+        if not math.isfinite(d.qpos.sum() + d.qvel.sum()):  # any NaN/inf makes the sum non-finite
             return 0.0
         term = self.config.termination
         if physics.upright() < math.cos(term.max_tilt):

@@ -7,7 +7,8 @@
   wrapper (environment ``i`` is seeded with ``seed + i``), and runs in TorchRL's ``ParallelEnv`` to use
   several cores.
 
-Both come back inside ``TransformedEnv(..., Compose(DoubleToFloat(), InitTracker(), StepCounter()))``.
+Both come back inside ``TransformedEnv(..., Compose(DoubleToFloat(), InitTracker(), StepCounter()))``
+(the batch env emits float32 itself and skips ``DoubleToFloat``).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from torchrl.envs import (
 from torchrl.envs.libs.dm_control import DMControlWrapper
 
 from meped_rl.envs.suite import MePedEnvironment, load
+from meped_rl.envs.tasks import OBSERVATION_LAYOUT, split_observation
 
 DEFAULT_PIXELS_SIZE = (64, 64)  # (height, width) of the onboard camera image when asked for
 
@@ -39,8 +41,10 @@ class MePedBatchEnv(EnvBase):
     """``num_envs`` MePed dm-control environments stepped together as one batched TorchRL env.
 
     Done environments must be reset (TorchRL's collectors and ``rollout`` do it through ``_reset``
-    masks) before they are stepped again. Observations are float64 like the wrapper's; the factory
-    adds ``DoubleToFloat``.
+    masks) before they are stepped again. Each task writes its observation as one flat vector; the batch
+    stacks them, converts to float32 once and hands out the keys as views, so the per-robot cost stays a
+    small fraction of the physics (``benchmarks/env_throughput.py``). Observations and rewards are float32
+    (what ``DoubleToFloat`` makes of the wrapper's float64); actions are read as given.
     """
 
     def __init__(self, task: str = "walk", variant: str = "simplified", num_envs: int = 2,
@@ -59,10 +63,7 @@ class MePedBatchEnv(EnvBase):
     # ---- specs ----------------------------------------------------------------------------------
     def _make_specs(self) -> None:
         n = self.batch_size[0]
-        obs = {
-            key: Unbounded(shape=(n, *spec.shape), dtype=torch.float64)
-            for key, spec in self.envs[0].observation_spec().items()
-        }
+        obs = {key: Unbounded(shape=(n, *shape), dtype=torch.float32) for key, shape in OBSERVATION_LAYOUT}
         if self.from_pixels:
             obs["pixels"] = Bounded(0, 255, shape=(n, *self.pixels_size, 3), dtype=torch.uint8)
         self.observation_spec = Composite(obs, shape=(n,))
@@ -72,14 +73,14 @@ class MePedBatchEnv(EnvBase):
             high=torch.as_tensor(np.broadcast_to(a.maximum, (n, *a.shape)).copy()),
             shape=(n, *a.shape), dtype=torch.float64,
         )
-        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float64)
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32)
         done = Categorical(n=2, shape=(n, 1), dtype=torch.bool)
         self.done_spec = Composite(done=done.clone(), terminated=done.clone(), truncated=done.clone(), shape=(n,))
 
     # ---- helpers --------------------------------------------------------------------------------
-    def _observation_td(self, observations: list[dict[str, np.ndarray]]) -> dict[str, torch.Tensor]:
-        keys = observations[0].keys()
-        out = {key: torch.from_numpy(np.stack([o[key] for o in observations])) for key in keys}
+    def _observation_td(self) -> dict[str, torch.Tensor]:
+        vectors = np.stack([env.task.last_vector for env in self.envs]).astype(np.float32)
+        out = dict(split_observation(torch.from_numpy(vectors)))
         if self.from_pixels:
             h, w = self.pixels_size
             frames = [env.physics.render(height=h, width=w, camera_id="head") for env in self.envs]
@@ -94,8 +95,7 @@ class MePedBatchEnv(EnvBase):
         for i in np.flatnonzero(which):
             self.envs[i].reset()
             self._done[i] = False
-        observations = [env.task.last_observation for env in self.envs]
-        out = self._observation_td(observations)
+        out = self._observation_td()
         done = torch.from_numpy(self._done.copy()).unsqueeze(-1)
         out.update(done=done, terminated=done.clone(), truncated=torch.zeros_like(done))
         return TensorDict(out, batch_size=self.batch_size)
@@ -103,24 +103,18 @@ class MePedBatchEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         actions = tensordict.get("action").detach().cpu().numpy()
         n = self.batch_size[0]
-        rewards = np.zeros((n, 1))
+        rewards = np.zeros((n, 1), dtype=np.float32)
         terminated = np.zeros((n, 1), dtype=bool)
         truncated = np.zeros((n, 1), dtype=bool)
-        observations = []
         for i, env in enumerate(self.envs):
-            ts = env.step(actions[i])
-            if ts.step_type == StepType.FIRST:
-                raise RuntimeError(f"MePedBatchEnv: environment {i} was stepped after its episode ended "
-                                   "without a reset; reset done environments first")
-            rewards[i, 0] = ts.reward
-            if ts.step_type == StepType.LAST:
+            step_type, rewards[i, 0], discount, _ = env.step_vector(actions[i])
+            if step_type == StepType.LAST:
                 self._done[i] = True
-                if np.isclose(ts.discount, 1.0):
+                if discount == 1.0:
                     truncated[i, 0] = True
                 else:
                     terminated[i, 0] = True
-            observations.append(ts.observation)
-        out = self._observation_td(observations)
+        out = self._observation_td()
         out["reward"] = torch.from_numpy(rewards)
         out["terminated"] = torch.from_numpy(terminated)
         out["truncated"] = torch.from_numpy(truncated)
@@ -162,7 +156,9 @@ def make_env(task: str = "walk", variant: str = "simplified", seed: int = 0, num
     if reward not in ("task", "locomotion"):
         raise ValueError(f"unknown reward {reward!r}; valid rewards: task, locomotion")
     base = _base_env(task, variant, seed, num_envs, from_pixels, pixels_size, time_limit, task_kwargs)
-    transforms: list[Transform] = [DoubleToFloat(), InitTracker(), StepCounter()]
+    transforms: list[Transform] = [InitTracker(), StepCounter()]
+    if not isinstance(base, MePedBatchEnv):  # the batch env is float32 already
+        transforms.insert(0, DoubleToFloat())
     if reward == "locomotion":
         from meped_rl.rewards import make_reward_transform
 
