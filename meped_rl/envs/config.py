@@ -29,12 +29,13 @@ class CommandConfig:
     desired velocity is ``speed * heading``. ``fixed`` pins the command instead (validated against the
     same ranges).
 
-    The default speeds, 0.02–0.08 m/s, bracket what the SG90-driven drive-function gait reaches
-    (eq. 3.12 with L_T = 62 mm and the servo's 10.5 rad/s limit on the swing: see README).
+    The default speeds, 0.02–0.12 m/s, bracket what the SG90-driven drive-function gait reaches in
+    the simulator: 0.02 m/s at T = 1.5 s up to 0.10–0.11 m/s at T = 0.6 s (eq. 3.12 with L_T = 62 mm
+    gives 0.06–0.10 m/s there; a shorter T would need swing speeds past the servo's 10.5 rad/s).
     """
 
     heading_range: tuple[float, float] = (0.0, 0.0)
-    speed_range: tuple[float, float] = (0.02, 0.08)
+    speed_range: tuple[float, float] = (0.02, 0.12)
     fixed: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
