@@ -1,0 +1,252 @@
+"""The DNN-CPG as a TorchRL actor: a TensorDict wrapper around :class:`~meped_rl.modules.DNNCPG`.
+
+Recurrent-state contract (the one TorchRL's ``LSTMModule`` follows):
+
+- reads the oscillator state ``("cpg", "z")`` ``(n, 2)`` and ``is_init``; writes
+  ``("next", "cpg", "z")``, ``action``, ``("cpg", "omega")``, ``("cpg", "mu")`` (each ``(1,)``) and,
+  with ``horizon >= 1``, ``("cpg", "lookahead")`` ``(H, A)`` (Actor RNN, sec. 5.2.2; row 0 is the
+  action);
+- :meth:`DNNCPGActor.make_tensordict_primer` registers ``("cpg", "z")`` with the env (zeros at
+  reset); where ``is_init`` is True the state is zeroed, and a zero state is replaced by the core's
+  on-cycle initial state, so every episode starts the CPG afresh and no state leaks across episodes.
+  A ``Collector`` built with ``auto_register_policy_transforms=True`` adds the primer and an
+  ``InitTracker`` by itself.
+
+Batches: outside recurrent mode, and in recurrent mode on a 1-D ``(B,)`` batch, every element is an
+independent transition that uses its own stored ``("cpg", "z")`` (a replay-buffer sample). In
+recurrent mode (``torchrl.modules.set_recurrent_mode(True)``) a batch with two or more dims,
+``(..., T)``, is a set of sequences along its **last** dim (a ``SliceSampler`` slice): the state is
+taken from the first step and re-integrated through the slice (restarting where ``is_init`` is
+set), so gradients flow through the oscillator's dependence on omega_0 and mu.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase, TensorDictPrimer
+from torchrl.modules import recurrent_mode
+
+from meped_rl.modules.dnn_cpg import DNNCPG
+
+STATE_KEY: tuple[str, str] = ("cpg", "z")
+OMEGA_KEY: tuple[str, str] = ("cpg", "omega")
+MU_KEY: tuple[str, str] = ("cpg", "mu")
+LOOKAHEAD_KEY: tuple[str, str] = ("cpg", "lookahead")
+
+
+class DNNCPGActor(TensorDictModuleBase):
+    """TensorDict actor around a :class:`DNNCPG` core (see the module docstring for the contract).
+
+    Args:
+        core: the DNN-CPG.
+        motion_keys: observation keys concatenated (flattened, in order) into the motion state.
+        robot_state_keys: keys concatenated into the robot state.
+        pixels_key: image key for the vision encoder (``None``: no vision).
+        horizon: lookahead steps written to ``("cpg", "lookahead")``; 0 writes none.
+        action_key: where the action goes.
+    """
+
+    def __init__(
+        self,
+        core: DNNCPG,
+        motion_keys: Sequence[NestedKey] = ("command",),
+        robot_state_keys: Sequence[NestedKey] = (
+            "joint_pos",
+            "joint_pos_delta",
+            "orientation",
+            "angular_velocity",
+            "linear_acceleration",
+        ),
+        pixels_key: NestedKey | None = None,
+        horizon: int = 0,
+        action_key: NestedKey = "action",
+    ):
+        super().__init__()
+        if horizon < 0:
+            raise ValueError(f"horizon must be >= 0, got {horizon}")
+        if not motion_keys or not robot_state_keys:
+            raise ValueError("motion_keys and robot_state_keys must each name at least one key")
+        if core.has_vision != (pixels_key is not None):
+            raise ValueError("pixels_key must be given exactly when the core has a vision encoder")
+        self.core = core
+        self.motion_keys = list(motion_keys)
+        self.robot_state_keys = list(robot_state_keys)
+        self.pixels_key = pixels_key
+        self.horizon = int(horizon)
+        self.action_key = action_key
+        self.in_keys = [*self.motion_keys, *self.robot_state_keys, STATE_KEY, "is_init"]
+        if pixels_key is not None:
+            self.in_keys.append(pixels_key)
+        self.out_keys = [action_key, OMEGA_KEY, MU_KEY, ("next", *STATE_KEY)]
+        if self.horizon:
+            self.out_keys.append(LOOKAHEAD_KEY)
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """Primer registering ``("cpg", "z")`` ``(n, 2)`` float32 with the env (zeros at reset)."""
+        return TensorDictPrimer(
+            {STATE_KEY: Unbounded(shape=(self.core.num_oscillators, 2), dtype=torch.float32)},
+            expand_specs=True,
+        )
+
+    @staticmethod
+    def _features(td: TensorDictBase, keys: list[NestedKey]) -> Tensor:
+        parts = []
+        for key in keys:
+            value = td.get(key, None)
+            if value is None:
+                raise KeyError(f"DNNCPGActor needs the key {key!r}; the tensordict has {list(td.keys(True, True))}")
+            parts.append(value.reshape(*td.batch_size, -1).to(torch.float32))
+        return torch.cat(parts, dim=-1)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        core = self.core
+        batch = tuple(tensordict.batch_size)
+        motion = self._features(tensordict, self.motion_keys)
+        robot = self._features(tensordict, self.robot_state_keys)
+        z = tensordict.get(STATE_KEY, None)
+        if z is None:
+            z = torch.zeros(*batch, core.num_oscillators, 2)
+        is_init = tensordict.get("is_init", None)
+        if is_init is None:
+            is_init = torch.zeros(*batch, 1, dtype=torch.bool)
+        reset = is_init.reshape(batch)
+        pixels = tensordict.get(self.pixels_key) if self.pixels_key is not None else None
+
+        if recurrent_mode() and len(batch) >= 2:
+            actions, states, omega0, mu = core.sequence(motion, robot, z[..., 0, :, :], reset, pixels)
+            if self.horizon:
+                before = torch.cat((z[..., :1, :, :], states[..., :-1, :, :]), dim=-3)
+                before = torch.where(reset[..., None, None], torch.zeros_like(before), before)
+                lookahead = core.lookahead(motion, robot, before, self.horizon, pixels)[0]
+        else:
+            z = torch.where(reset[..., None, None], torch.zeros_like(z), z)
+            if self.horizon:
+                lookahead, states, omega0, mu = core.lookahead(motion, robot, z, self.horizon, pixels)
+                actions = lookahead[..., 0, :]
+            else:
+                actions, states, omega0, mu = core(motion, robot, z, pixels)
+        tensordict.set(self.action_key, actions)
+        tensordict.set(OMEGA_KEY, omega0)
+        tensordict.set(MU_KEY, mu)
+        tensordict.set(("next", *STATE_KEY), states)
+        if self.horizon:
+            tensordict.set(LOOKAHEAD_KEY, lookahead)
+        return tensordict
+
+
+# Default per-feature input divisors for the MePed env's keys: a typical magnitude of each quantity.
+INPUT_SCALES: dict[str, tuple[float, ...]] = {
+    "command": (1.0, 1.0, 0.1, 0.1),  # heading unit vector; desired velocity ~0.1 m/s
+    "joint_pos": (1.0,) * 8,  # rad
+    "joint_pos_delta": (0.1,) * 8,  # rad per 20 ms step
+    "orientation": (1.0,) * 4,  # unit quaternion
+    "angular_velocity": (1.0,) * 3,  # rad/s
+    "linear_acceleration": (10.0,) * 3,  # m/s^2, gravity at rest
+}
+DEFAULT_ROBOT_STATE_KEYS: tuple[str, ...] = (
+    "joint_pos",
+    "joint_pos_delta",
+    "orientation",
+    "angular_velocity",
+    "linear_acceleration",
+)
+
+
+def _specs(env_or_specs: Any) -> tuple[Composite, Any]:
+    if isinstance(env_or_specs, EnvBase):
+        return env_or_specs.observation_spec, env_or_specs.action_spec
+    if isinstance(env_or_specs, Mapping):
+        return env_or_specs["observation"], env_or_specs["action"]
+    if isinstance(env_or_specs, tuple) and len(env_or_specs) == 2:
+        return env_or_specs
+    raise TypeError(
+        "make_dnn_cpg_actor needs an EnvBase, a mapping {'observation': spec, 'action': spec} or a tuple "
+        f"(observation_spec, action_spec), got {type(env_or_specs).__name__}"
+    )
+
+
+def make_dnn_cpg_actor(
+    env_or_specs: Any,
+    *,
+    core: DNNCPG | None = None,
+    motion_keys: Sequence[NestedKey] | None = None,
+    robot_state_keys: Sequence[NestedKey] | None = None,
+    pixels_key: NestedKey | None = None,
+    horizon: int = 0,
+    bound_actions: bool = True,
+    **config: Any,
+) -> DNNCPGActor:
+    """Build a :class:`DNNCPGActor` sized from an env's (or given) specs.
+
+    Args:
+        env_or_specs: an ``EnvBase`` (its ``observation_spec`` / ``action_spec``), a mapping with
+            ``"observation"`` and ``"action"`` specs, or a tuple of the two.
+        core: an existing core (e.g. ``meped_rl.training.pretrain.load_pretrained_core(path)``); its
+            sizes are checked against the specs. Otherwise one is built from ``config``.
+        motion_keys: keys of the motion state (default ``("command",)``).
+        robot_state_keys: keys of the robot state (default: those of
+            :data:`~meped_rl.modules.ROBOT_STATE_KEYS` the spec has, in that order).
+        pixels_key: image key (``(C, H, W)`` spec) to add the vision encoder.
+        horizon: lookahead steps (0: none).
+        bound_actions: squash actions into a ``Bounded`` action spec's low/high.
+        **config: :class:`DNNCPG` arguments (sizes, widths, dt, ...); the input sizes, action size and
+            bounds come from the specs, and default input scales from :data:`INPUT_SCALES`.
+    """
+    obs_spec, action_spec = _specs(env_or_specs)
+    available = list(obs_spec.keys(True, True))
+    motion_keys = list(motion_keys) if motion_keys is not None else ["command"]
+    if robot_state_keys is None:
+        robot_state_keys = [k for k in DEFAULT_ROBOT_STATE_KEYS if k in available]
+        if not robot_state_keys:
+            raise ValueError(
+                f"none of the default robot-state keys {DEFAULT_ROBOT_STATE_KEYS} is in the observation "
+                f"spec (keys: {available}); pass robot_state_keys"
+            )
+    robot_state_keys = list(robot_state_keys)
+    batch_dims = len(obs_spec.shape)
+    missing = [k for k in [*motion_keys, *robot_state_keys] if k not in available]
+    if missing:
+        raise ValueError(f"observation spec lacks keys {missing}; it has {available}")
+
+    def size(key: NestedKey) -> int:
+        return math.prod(obs_spec[key].shape[batch_dims:])
+
+    def scales(keys: list[NestedKey]) -> list[float] | None:
+        if not all(isinstance(k, str) and k in INPUT_SCALES and len(INPUT_SCALES[k]) == size(k) for k in keys):
+            return None
+        return [s for k in keys for s in INPUT_SCALES[k]]
+
+    action_dim = math.prod(action_spec.shape[len(action_spec.shape) - 1 :])
+    sized: dict[str, Any] = {
+        "motion_dim": sum(size(k) for k in motion_keys),
+        "robot_state_dim": sum(size(k) for k in robot_state_keys),
+        "action_dim": action_dim,
+    }
+    if pixels_key is not None:
+        sized["vision_channels"] = obs_spec[pixels_key].shape[-3]
+    if bound_actions and isinstance(action_spec, Bounded):
+        low = action_spec.space.low.reshape(-1, action_dim)[0]
+        high = action_spec.space.high.reshape(-1, action_dim)[0]
+        if bool(torch.isfinite(low).all() & torch.isfinite(high).all()):
+            sized["action_low"], sized["action_high"] = low.tolist(), high.tolist()
+    if core is None:
+        kwargs = {"motion_input_scale": scales(motion_keys), "robot_input_scale": scales(robot_state_keys)}
+        kwargs.update(config)
+        kwargs.update(sized)
+        core = DNNCPG(**kwargs)
+    else:
+        if config:
+            raise ValueError(f"pass either core or DNNCPG config, not both (got {sorted(config)})")
+        for name in ("motion_dim", "robot_state_dim", "action_dim"):
+            if core.config[name] != sized[name]:
+                raise ValueError(f"core has {name}={core.config[name]} but the specs give {sized[name]}")
+    return DNNCPGActor(core, motion_keys, robot_state_keys, pixels_key, horizon)

@@ -1,0 +1,478 @@
+"""Supervised pre-training of the DNN-CPG on ideal gaits (SPEC §3, report sec. 3.3.2).
+
+Two families of runs, each selectable by name:
+
+- ``id1`` .. ``id4``: the simple DNN-CPG of Fig. 3.7 (Table 3.2), at dt = 1 ms, on the report's
+  T_st / T_sw. Its input is (omega_0, mu) with omega_0 from the FFT of the FR hip trajectory (as the
+  report) and mu from :func:`meped_rl.gaits.mu_target`. **[fix]** Table 3.2's "Timesteps" column of
+  ID 4 (400, 530, 665, 800, 930, 500) is five periods of each gait, listed in another order than the
+  T_st / T_sw columns; each gait gets round(5 T / dt) steps here (the same six numbers).
+  **[choose]** theta_h = theta_k = 30 deg (0.5236 rad), the author's public code's first set.
+- ``exp5`` .. ``exp10``: the full DNN-CPG of Fig. 3.8 (no vision) under procedures 1–4 (SPEC §3),
+  on the env's control period (0.02 s) over the gait schedule of :func:`meped_rl.gaits.gait_schedule`
+  (the command determines the gait); held-out gaits are the midpoints between the training points.
+  The trained core is the checkpoint the DDPG recipe starts from (:func:`load_pretrained_core`).
+
+Losses (**[choose]** normalisations, so that the terms are comparable and the numbers mean something):
+trajectory MSE divided by the variance of the ideal trajectories (the issue's "normalised MSE"),
+omega and mu as mean squared relative errors (0.0025 is 5 %), so slow and fast gaits count alike. "MSE(omega, mu)" is the sum of those two.
+
+Procedures (SPEC §3) as phases of (parameter group, loss terms) updates, each with its own Adam
+optimiser (**[choose]** Adam, the report names none) and learning-rate schedule:
+1. ``all <- omega_mu + trajectory``;
+2. ``motion_encoder <- omega_mu`` for ``encoder_iterations``, then ``all <- omega_mu + trajectory``;
+3. ``motion_encoder <- omega_mu`` and, simultaneously, ``all <- trajectory``;
+4. ``motion_encoder <- omega_mu`` and, simultaneously, ``complex_mlp <- trajectory``.
+
+Robot state during pre-training (**[choose]**): random plausible proprioception drawn afresh every
+iteration, independent of the target (joint angles uniform in the actuator ranges, small joint
+changes, a near-upright orientation, small angular velocity, gravity plus noise). The supervised
+gait is an open-loop function of the command and the CPG phase; feeding the ideal trajectory's own
+joint angles would let the network copy its input instead of using the CPG, a shortcut that breaks
+on the real robot. The robot-state pathway (zero-initialised output) thus learns to stay quiet, and
+RL gives it its job.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from meped_rl.gaits import (
+    GaitDataset,
+    GaitParams,
+    build_gait_dataset,
+    drive_function,
+    gait_schedule,
+    schedule_positions,
+)
+from meped_rl.modules import DNNCPG, ROBOT_STATE_DIM, SimpleDNNCPG
+from meped_rl.modules.actor import INPUT_SCALES
+
+CHECKPOINT_FORMAT = "meped_rl.pretrain/1"
+
+
+# ------------------------------------------------------------------------------------------------
+# Run definitions
+# ------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SimpleRun:
+    """A Table 3.2 row: gaits (ms), oscillators, hidden neurons."""
+
+    t_stance_ms: tuple[float, ...]
+    t_swing_ms: tuple[float, ...]
+    num_oscillators: int
+    hidden: int
+
+
+TABLE_3_2: dict[str, SimpleRun] = {
+    "id1": SimpleRun((60,), (20,), 20, 50),
+    "id2": SimpleRun((60,), (20,), 40, 200),
+    "id3": SimpleRun((60,), (20,), 20, 200),
+    "id4": SimpleRun((60, 100, 80, 120, 140, 75), (20, 33, 26, 40, 46, 25), 8, 16),
+}
+TABLE_3_2_PERIODS = 5  # Table 3.2's "Timesteps" = 5 gait periods at dt = 1 ms ([fix], see above)
+
+
+@dataclass(frozen=True)
+class FullRun:
+    """An experiment of sec. 3.3.2: procedure, initial learning rate, decay x0.95 every 20 steps."""
+
+    procedure: int
+    lr: float
+    decay: bool
+
+
+EXPERIMENTS: dict[str, FullRun] = {
+    "exp5": FullRun(3, 0.1, True),
+    "exp6": FullRun(4, 0.1, True),
+    "exp7": FullRun(1, 0.01, False),
+    "exp8": FullRun(3, 0.01, False),
+    "exp9": FullRun(2, 0.01, True),
+    "exp10": FullRun(2, 0.01, False),
+}
+RUNS: tuple[str, ...] = (*TABLE_3_2, *EXPERIMENTS)
+
+# procedure -> phases; a phase is a tuple of (parameter group, loss terms) updates; phase 0 of
+# procedure 2 runs for ``encoder_iterations``, every other phase for ``iterations``.
+Update = tuple[str, tuple[str, ...]]
+PROCEDURES: dict[int, tuple[tuple[Update, ...], ...]] = {
+    1: ((("all", ("omega_mu", "trajectory")),),),
+    2: ((("motion_encoder", ("omega_mu",)),), (("all", ("omega_mu", "trajectory")),)),
+    3: ((("motion_encoder", ("omega_mu",)), ("all", ("trajectory",))),),
+    4: ((("motion_encoder", ("omega_mu",)), ("complex_mlp", ("trajectory",))),),
+}
+
+
+def parameter_group(core: DNNCPG, name: str) -> list[nn.Parameter]:
+    """Parameters of ``"all"``, ``"motion_encoder"`` or ``"complex_mlp"``."""
+    modules = {"all": core, "motion_encoder": core.motion_encoder, "complex_mlp": core.mlp}
+    if name not in modules:
+        raise ValueError(f"unknown parameter group {name!r}; valid: {sorted(modules)}")
+    return list(modules[name].parameters())
+
+
+# ------------------------------------------------------------------------------------------------
+# Data
+# ------------------------------------------------------------------------------------------------
+def shifted_targets(dataset: GaitDataset) -> Tensor:
+    """The ideal angles each action aims at: the gait at t = k dt, k = 1..L (see ``DNNCPG``'s timing)."""
+    p = dataset.params
+    t = (torch.arange(dataset.steps, dtype=torch.get_default_dtype()) + 1) * dataset.dt
+    traj = drive_function(t, p.t_stance, p.t_swing, p.theta_hip, p.theta_knee)
+    return torch.where(dataset.mask[..., None], traj, torch.zeros_like(traj))
+
+
+def random_robot_states(shape: Sequence[int], ranges: Tensor, generator: torch.Generator) -> Tensor:
+    """Plausible proprioception ``(*shape, 26)`` carrying no information about the target (see above).
+
+    joint_pos uniform in ``ranges`` ``[8, 2]``; joint_pos_delta N(0, 0.05 rad); orientation a unit
+    quaternion (w-first) within a few degrees of upright; angular_velocity N(0, 0.5 rad/s);
+    linear_acceleration (0, 0, 9.81) + N(0, 1 m/s^2).
+    """
+    shape = tuple(shape)
+
+    def normal(*size: int) -> Tensor:
+        return torch.randn(*shape, *size, generator=generator)
+
+    low, high = ranges[:, 0].float(), ranges[:, 1].float()
+    joint_pos = low + (high - low) * torch.rand(*shape, 8, generator=generator)
+    quat = torch.cat((torch.ones(*shape, 1), 0.03 * normal(3)), -1)
+    quat = quat / quat.norm(dim=-1, keepdim=True)
+    accel = torch.tensor([0.0, 0.0, 9.81]) + normal(3)
+    state = torch.cat((joint_pos, 0.05 * normal(8), quat, 0.5 * normal(3), accel), -1)
+    assert state.shape[-1] == ROBOT_STATE_DIM
+    return state
+
+
+def full_datasets(cfg: Any) -> tuple[GaitDataset, GaitDataset]:
+    """(training, held-out) gait sets on the schedule, ``cfg`` the ``full`` config section."""
+    sched = cfg.schedule
+    kwargs = {
+        "period": tuple(sched.period),
+        "duty_factor": sched.duty_factor,
+        "theta_hip": tuple(sched.theta_hip),
+        "theta_knee": tuple(sched.theta_knee),
+    }
+    sets = []
+    for held_out in (False, True):
+        params = gait_schedule(schedule_positions(cfg.train_points, held_out=held_out), **kwargs)
+        sets.append(build_gait_dataset(params, cfg.dt, cfg.window, theta_ref=cfg.theta_ref))
+    return sets[0], sets[1]
+
+
+def simple_dataset(run: SimpleRun, cfg: Any) -> GaitDataset:
+    """The Table 3.2 gaits at ``cfg.dt`` (the ``simple`` section), omega_0 from the FFT."""
+    n = len(run.t_stance_ms)
+    params = GaitParams(
+        torch.tensor(run.t_stance_ms) / 1000.0,
+        torch.tensor(run.t_swing_ms) / 1000.0,
+        torch.full((n,), cfg.theta_hip),
+        torch.full((n,), cfg.theta_knee),
+    )
+    steps = [round(TABLE_3_2_PERIODS * float(p) / cfg.dt) for p in params.period]
+    if n == 1:
+        steps = [cfg.steps]
+    return build_gait_dataset(params, cfg.dt, steps, omega_source="fft", require_unique_commands=False)
+
+
+# ------------------------------------------------------------------------------------------------
+# Losses and metrics
+# ------------------------------------------------------------------------------------------------
+def normalised_mse(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
+    """Masked MSE / masked variance of ``target`` (``[N, L, 8]``, ``mask [N, L]``)."""
+    m = mask[..., None].to(pred.dtype).expand_as(pred)
+    count = m.sum()
+    mean = (target * m).sum() / count
+    var = (((target - mean) ** 2) * m).sum() / count
+    return (((pred - target) ** 2) * m).sum() / count / var
+
+
+def relative_mse(pred: Tensor, target: Tensor) -> Tensor:
+    """Mean squared relative error, mean(((pred - target) / target)^2) (0.0025: 5 % everywhere)."""
+    return (((pred - target) / target) ** 2).mean()
+
+
+def full_losses(
+    core: DNNCPG, data: GaitDataset, targets: Tensor, robot_states: Tensor
+) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
+    """Loss terms of the full DNN-CPG on ``data`` and (actions, omega0, mu)."""
+    zero = torch.zeros(len(data), core.num_oscillators, 2)
+    actions, _, omega0, mu = core.trajectory(data.command.float(), robot_states, zero)
+    terms = {
+        "trajectory": normalised_mse(actions, targets.float(), data.mask),
+        "omega": relative_mse(omega0[..., 0], data.omega0.float()),
+        "mu": relative_mse(mu[..., 0], data.mu.float()),
+    }
+    terms["omega_mu"] = terms["omega"] + terms["mu"]
+    return terms, actions, omega0[..., 0], mu[..., 0]
+
+
+@torch.no_grad()
+def evaluate_full(core: DNNCPG, data: GaitDataset, ranges: Tensor, seed: int = 1234) -> dict[str, float]:
+    """Held-out figures: normalised trajectory MSE, max relative omega_0 and mu errors."""
+    gen = torch.Generator().manual_seed(seed)
+    states = random_robot_states((len(data), data.steps), ranges, gen)
+    terms, _, omega0, mu = full_losses(core, data, shifted_targets(data), states)
+    return {
+        "trajectory_nmse": float(terms["trajectory"]),
+        "omega_max_rel_error": float(((omega0 - data.omega0) / data.omega0).abs().max()),
+        "mu_max_rel_error": float(((mu - data.mu) / data.mu).abs().max()),
+    }
+
+
+# ------------------------------------------------------------------------------------------------
+# Training loops
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class RunResult:
+    """What a run returns: the model, its metrics, the logged history and the figure data."""
+
+    name: str
+    model: nn.Module
+    metrics: dict[str, Any]
+    history: dict[str, list[float]]
+    figure: dict[str, Tensor]
+
+
+Logger = Callable[[str, float, int], None]
+
+
+def _no_log(name: str, value: float, step: int) -> None:
+    return None
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, disable=not enabled, dynamic_ncols=True, leave=False)
+
+
+def train_simple(name: str, cfg: Any, log: Logger = _no_log, progress: bool = True) -> RunResult:
+    """Train a Table 3.2 run (``cfg`` the whole config: ``cfg.simple`` and ``cfg.log_every``)."""
+    run = TABLE_3_2[name]
+    sc = cfg.simple
+    data = simple_dataset(run, sc)
+    targets = shifted_targets(data).float()
+    model = SimpleDNNCPG(run.num_oscillators, [run.hidden], sc.dt, activation=sc.activation)
+    opt = torch.optim.Adam(model.parameters(), lr=sc.lr)
+    omega0, mu = data.omega0.float()[:, None], data.mu.float()[:, None]
+    history: dict[str, list[float]] = {"step": [], "trajectory": []}
+    start = time.perf_counter()
+    best = math.inf
+    with _progress(sc.iterations, name, progress) as bar:
+        for it in range(sc.iterations):
+            loss = normalised_mse(model.trajectory(omega0, mu, data.steps), targets, data.mask)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            value = float(loss.detach())
+            best = min(best, value)
+            if it % cfg.log_every == 0 or it == sc.iterations - 1:
+                history["step"].append(it)
+                history["trajectory"].append(value)
+                log(f"{name}/trajectory_nmse", value, it)
+                bar.set_postfix(nmse=f"{value:.2e}")
+            bar.update()
+    wall = time.perf_counter() - start
+    with torch.no_grad():
+        pred = model.trajectory(omega0, mu, data.steps)
+        final = float(normalised_mse(pred, targets, data.mask))
+        raw = float((((pred - targets) ** 2) * data.mask[..., None]).sum() / (data.mask.sum() * 8))
+    metrics = {
+        "kind": "simple",
+        "iterations": sc.iterations,
+        "dt": sc.dt,
+        "num_oscillators": run.num_oscillators,
+        "hidden": run.hidden,
+        "final": {"trajectory_nmse": final, "trajectory_mse": raw},
+        "best": {"trajectory_nmse": best},
+        "omega0_fft": data.omega0.tolist(),
+        "omega0_fft_rel_error": ((data.omega0 * data.params.period / (2 * math.pi)) - 1).abs().max().item(),
+        "wall_time_s": wall,
+    }
+    figure = {"time": (torch.arange(data.steps) + 1) * data.dt, "ideal": targets[0], "pred": pred[0]}
+    return RunResult(name, model, metrics, history, figure)
+
+
+def build_full_core(cfg: Any, ranges: Tensor) -> DNNCPG:
+    """The full DNN-CPG core for the env: ``cfg.full.model`` widths, bounded by ``ranges`` ``[8, 2]``."""
+    mc = cfg.full.model
+    return DNNCPG(
+        num_oscillators=mc.num_oscillators,
+        dt=cfg.full.dt,
+        motion_hidden=mc.motion_hidden,
+        motion_embedding=mc.motion_embedding,
+        robot_hidden=mc.robot_hidden,
+        robot_embedding=mc.robot_embedding,
+        mlp_hidden=mc.mlp_hidden,
+        activation=mc.activation,
+        omega_range=mc.omega_range,
+        mu_range=mc.mu_range,
+        motion_input_scale=list(INPUT_SCALES["command"]),
+        robot_input_scale=[
+            s
+            for k in ("joint_pos", "joint_pos_delta", "orientation", "angular_velocity", "linear_acceleration")
+            for s in INPUT_SCALES[k]
+        ],
+        action_low=ranges[:, 0].tolist(),
+        action_high=ranges[:, 1].tolist(),
+    )
+
+
+def train_full(name: str, cfg: Any, ranges: Tensor, log: Logger = _no_log, progress: bool = True) -> RunResult:
+    """Train experiment ``name`` (exp5..exp10) and evaluate it on the held-out gaits."""
+    exp = EXPERIMENTS[name]
+    fc = cfg.full
+    train, held = full_datasets(fc)
+    targets = shifted_targets(train)
+    core = build_full_core(cfg, ranges)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    phases = PROCEDURES[exp.procedure]
+    lengths = [fc.encoder_iterations if (exp.procedure == 2 and i == 0) else fc.iterations for i in range(len(phases))]
+    history: dict[str, list[float]] = {"step": [], "trajectory": [], "omega": [], "mu": []}
+    best = {"trajectory": math.inf, "omega": math.inf, "mu": math.inf}
+    start = time.perf_counter()
+    step = 0
+    with _progress(sum(lengths), name, progress) as bar:
+        for phase, length in zip(phases, lengths, strict=True):
+            updates = []
+            for group, terms in phase:
+                params = parameter_group(core, group)
+                opt = torch.optim.Adam(params, lr=exp.lr)
+                gamma = fc.lr_decay if exp.decay else 1.0
+                sched = torch.optim.lr_scheduler.StepLR(opt, step_size=fc.lr_decay_every, gamma=gamma)
+                updates.append((params, terms, opt, sched))
+            for it in range(length):
+                states = random_robot_states((len(train), train.steps), ranges, gen)
+                losses, *_ = full_losses(core, train, targets, states)
+                grads = [
+                    torch.autograd.grad(sum(losses[t] for t in terms), params, retain_graph=True, allow_unused=True)
+                    for params, terms, _, _ in updates
+                ]
+                for (params, _, opt, sched), g in zip(updates, grads, strict=True):
+                    for p, gp in zip(params, g, strict=True):
+                        p.grad = gp
+                    opt.step()
+                    sched.step()
+                values = {k: float(losses[k].detach()) for k in ("trajectory", "omega", "mu")}
+                for k, v in values.items():
+                    best[k] = min(best[k], v)
+                if step % cfg.log_every == 0 or it == length - 1:
+                    history["step"].append(step)
+                    for k, v in values.items():
+                        history[k].append(v)
+                        log(f"{name}/train_{k}", v, step)
+                    bar.set_postfix(traj=f"{values['trajectory']:.2e}", omega=f"{values['omega']:.1e}")
+                step += 1
+                bar.update()
+    wall = time.perf_counter() - start
+    held_metrics = evaluate_full(core, held, ranges)
+    train_metrics = evaluate_full(core, train, ranges)
+    for k, v in held_metrics.items():
+        log(f"{name}/heldout_{k}", v, step)
+    with torch.no_grad():
+        gen_fig = torch.Generator().manual_seed(7)
+        idx = len(held) // 2
+        states = random_robot_states((1, held.steps), ranges, gen_fig)
+        _, pred, _, _ = full_losses(core, _subset(held, idx), shifted_targets(held)[idx : idx + 1], states)
+    metrics = {
+        "kind": "full",
+        "procedure": exp.procedure,
+        "lr": exp.lr,
+        "lr_decay": exp.decay,
+        "iterations": sum(lengths),
+        "dt": fc.dt,
+        "final": {f"{k}_{suffix}": values[k] for k, suffix in _METRIC_NAMES},
+        "best": {f"{k}_{suffix}": best[k] for k, suffix in _METRIC_NAMES},
+        "train": train_metrics,
+        "heldout": held_metrics,
+        "wall_time_s": wall,
+    }
+    figure = {
+        "time": (torch.arange(held.steps) + 1) * held.dt,
+        "ideal": shifted_targets(held)[idx].float(),
+        "pred": pred[0],
+        "gait": held.params.stacked()[idx],
+    }
+    return RunResult(name, core, metrics, history, figure)
+
+
+_METRIC_NAMES = (("trajectory", "nmse"), ("omega", "rel_mse"), ("mu", "rel_mse"))
+
+
+def _subset(data: GaitDataset, i: int) -> GaitDataset:
+    p = data.params
+    params = GaitParams(p.t_stance[i : i + 1], p.t_swing[i : i + 1], p.theta_hip[i : i + 1], p.theta_knee[i : i + 1])
+    return GaitDataset(
+        params,
+        data.command[i : i + 1],
+        data.omega0[i : i + 1],
+        data.mu[i : i + 1],
+        data.trajectories[i : i + 1],
+        data.mask[i : i + 1],
+        data.dt,
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# Checkpoints
+# ------------------------------------------------------------------------------------------------
+def save_checkpoint(path: str | Path, result: RunResult) -> Path:
+    """``torch.save`` a dict loadable with ``weights_only=True``: format, kind, config, state_dict, metrics."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model = result.model
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "kind": type(model).__name__,
+        "experiment": result.name,
+        "config": dict(model.config),
+        "state_dict": model.state_dict(),
+        "metrics": json.loads(json.dumps(result.metrics)),
+    }
+    torch.save(payload, path)
+    return path
+
+
+def load_pretrained_core(path: str | Path) -> DNNCPG:
+    """The pre-trained :class:`DNNCPG` saved at ``path`` (by the pre-training recipe).
+
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for anything else wrong: not a
+    torch file or corrupt, another format, a Table 3.2 simple DNN-CPG, or weights that do not fit the
+    stored architecture.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no pre-trained DNN-CPG checkpoint at {str(path)!r}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for a corrupt or foreign file
+        raise ValueError(f"{str(path)!r} is not a readable checkpoint ({type(err).__name__}: {err})") from err
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{str(path)!r} is not a meped_rl pre-training checkpoint (format {CHECKPOINT_FORMAT!r})")
+    if payload.get("kind") != "DNNCPG":
+        raise ValueError(
+            f"{str(path)!r} holds a {payload.get('kind')!r} ({payload.get('experiment')}), not the full DNN-CPG "
+            "actor core; pre-train one of the experiments exp5..exp10"
+        )
+    config, state = payload.get("config"), payload.get("state_dict")
+    if not isinstance(config, dict) or not isinstance(state, dict):
+        raise ValueError(f"{str(path)!r} lacks the 'config' or 'state_dict' entry")
+    try:
+        core = DNNCPG(**config)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{str(path)!r}: stored DNN-CPG config is invalid: {err}") from err
+    try:
+        core.load_state_dict(state)
+    except RuntimeError as err:
+        raise ValueError(f"{str(path)!r}: weights do not match the stored architecture: {err}") from err
+    return core

@@ -1,0 +1,47 @@
+# Supervised pre-training of the DNN-CPG (SPEC §3, report sec. 3.3.2).
+# Every knob with its default. Override on the command line: key=value or section.key=value, e.g.
+#   .venv/bin/python recipes/pretrain.py experiment=id1 simple.iterations=500
+# Write floats with a dot (1.0e-3): plain YAML reads 1e-3 as a string.
+
+run: default            # outputs go to outputs/<run>/pretrain/
+experiment: exp9        # id1..id4 (Table 3.2, simple DNN-CPG) or exp5..exp10 (full DNN-CPG); --all runs all
+select: exp9            # full run copied to outputs/<run>/pretrain/checkpoint.pt for DDPG (report: Exp. 9)
+seed: 0
+threads: 2              # torch CPU threads
+log_every: 10           # iterations between logged scalars
+progress: true          # tqdm progress bars
+figures: true           # loss.png and trajectories.png per run
+
+simple:                 # Table 3.2: Fig. 3.7 network, input (omega_0 from the FFT, mu)
+  dt: 0.001             # s (Table 3.2)
+  steps: 500            # trajectory length of IDs 1-3 (ID 4: five periods of each gait)
+  lr: 0.001             # Table 3.2
+  iterations: 1500      # Adam steps (not given by the report)
+  theta_hip: 0.5236     # rad, 30 deg (the author's public code)
+  theta_knee: 0.5236    # rad, 30 deg
+  activation: split_tanh
+
+full:                   # Experiments 5-10: Fig. 3.8 network (no vision), the DDPG actor
+  dt: 0.02              # s, the env's control period: the CPG steps once per control step
+  window: 96            # steps per gait sequence (1.92 s: longer than the slowest period)
+  train_points: 16      # gaits on the schedule; the 15 midpoints are the held-out set
+  theta_ref: 0.25       # rad: mu target = (theta_hip / theta_ref)^2
+  schedule:             # slowest -> fastest; speed (eq. 3.12) rises monotonically
+    period: [1.6, 0.6]  # s, T = T_st + T_sw
+    duty_factor: 0.75   # beta
+    theta_hip: [0.15, 0.5]   # rad
+    theta_knee: [0.3, 0.6]   # rad
+  encoder_iterations: 300    # procedure 2: motion-encoder-only phase
+  iterations: 1000      # Adam steps of the (main) phase
+  lr_decay: 0.95        # x0.95 ...
+  lr_decay_every: 20    # ... every 20 steps (experiments 5, 6, 9)
+  model:
+    num_oscillators: 12
+    motion_hidden: [64, 64]
+    motion_embedding: 16
+    robot_hidden: [64]
+    robot_embedding: 16
+    mlp_hidden: [64]
+    activation: split_tanh   # split_tanh | split_relu | modrelu
+    omega_range: [1.0, 20.0] # rad/s, bounds of the motion encoder's omega_0
+    mu_range: [0.1, 5.0]
