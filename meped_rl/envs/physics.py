@@ -55,11 +55,11 @@ class MePedPhysics(mujoco.Physics):
     # ---- proprioception -----------------------------------------------------------------------
     def joint_pos(self) -> np.ndarray:
         """Actuated joint angles [8] (rad) in actuator order."""
-        return self.data.qpos[self._idx["qpos"]]
+        return self.data.ptr.qpos[self._idx["qpos"]]
 
     def joint_vel(self) -> np.ndarray:
         """Actuated joint velocities [8] (rad/s) in actuator order."""
-        return self.data.qvel[self._idx["qvel"]]
+        return self.data.ptr.qvel[self._idx["qvel"]]
 
     def actuator_force(self) -> np.ndarray:
         """Servo torques [8] (N m), after the force-range clamp."""
@@ -80,7 +80,7 @@ class MePedPhysics(mujoco.Physics):
 
     def local_linear_velocity(self) -> np.ndarray:
         """Base linear velocity in the body frame [3] (m/s)."""
-        return self.data.sensordata[self._idx["local_vel"]]
+        return self.data.ptr.sensordata[self._idx["local_vel"]]
 
     def foot_forces(self) -> np.ndarray:
         """Normal force on each foot's touch sensor [4] (N)."""
@@ -92,8 +92,9 @@ class MePedPhysics(mujoco.Physics):
 
     def range(self) -> np.ndarray:
         """Ultrasonic range [1] (m): nearest hit of the cone's rays, clamped to 2 cm .. 4.5 m."""
-        rays = self.data.sensordata[self._idx["range"]]  # -1 where a ray hits nothing
-        return np.clip(np.where(rays < 0.0, RANGE_MAX, rays).min(keepdims=True), RANGE_MIN, RANGE_MAX)
+        rays = self.data.ptr.sensordata[self._idx["range"]].tolist()  # -1 where a ray hits nothing
+        nearest = min((r for r in rays if r >= 0.0), default=RANGE_MAX)
+        return np.array([min(max(nearest, RANGE_MIN), RANGE_MAX)])
 
     # ---- base and whole body (world frame) ----------------------------------------------------
     def base_pos(self) -> np.ndarray:
@@ -115,7 +116,7 @@ class MePedPhysics(mujoco.Physics):
 
     def upright(self) -> float:
         """Cosine of the tilt: body z axis dotted with world z (1 upright, -1 on its back)."""
-        return float(self.data.xmat[self._idx["base"], 8])
+        return float(self.data.ptr.xmat[self._idx["base"], 8])
 
     def com_pos(self) -> np.ndarray:
         """Whole-body centre of mass [3]."""

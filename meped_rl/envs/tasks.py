@@ -157,12 +157,13 @@ class Walk(base.Task):
     def observation_vector(self, physics: MePedPhysics) -> np.ndarray:
         """The observation as one flat float64 vector in ``OBSERVATION_LAYOUT`` order (one gather per
         source array: this runs every control step)."""
-        d, idx = physics.data, physics._idx
-        sd = d.sensordata
+        idx = physics._idx
+        d = physics.data.ptr  # the raw MjData: dm-control's wrapper adds a call per attribute
+        sd, qpos, qvel = d.sensordata, d.qpos, d.qvel
         vector = np.concatenate([
-            d.qpos[idx["qpos"]], d.qvel[idx["qvel"]], self._joint_pos_delta, sd[idx["imu"]],
-            (sd[idx["touch"]] > 0.0).astype(np.float64), physics.range(), self._command, d.qpos[0:7],
-            d.qvel[0:3], sd[idx["whole_body"]], d.actuator_force, d.site_xpos[idx["foot_sites"]].ravel(),
+            qpos[idx["qpos"]], qvel[idx["qvel"]], self._joint_pos_delta, sd[idx["imu"]],
+            sd[idx["touch"]] > 0.0, physics.range(), self._command, qpos[0:7],
+            qvel[0:3], sd[idx["whole_body"]], d.actuator_force, d.site_xpos[idx["foot_sites"]].ravel(),
         ])
         self.last_vector = vector
         std = self.config.randomization.obs_noise_std
@@ -193,7 +194,7 @@ class Walk(base.Task):
         return tracking * 0.5 * (1.0 + physics.upright())
 
     def get_termination(self, physics: MePedPhysics) -> float | None:
-        d = physics.data
+        d = physics.data.ptr
         if not math.isfinite(d.qpos.sum() + d.qvel.sum()):  # any NaN/inf makes the sum non-finite
             return 0.0
         term = self.config.termination
