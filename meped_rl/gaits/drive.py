@@ -20,9 +20,10 @@ ANKLE_RATIO = -0.01  # simplified model (report sec. 2.3.3): theta_ankle = -0.01
 
 def as_tensor(value: float | Tensor, name: str, *, positive: bool = False, dtype=None) -> Tensor:
     """``value`` as a floating tensor; ``ValueError`` naming ``name`` if non-finite (or non-positive)."""
-    t = torch.as_tensor(value, dtype=dtype if dtype is not None else torch.get_default_dtype())
-    if not t.is_floating_point():
-        t = t.to(torch.get_default_dtype())
+    if dtype is None:
+        is_float_tensor = isinstance(value, Tensor) and value.is_floating_point()
+        dtype = value.dtype if is_float_tensor else torch.get_default_dtype()
+    t = torch.as_tensor(value, dtype=dtype)
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name} must be finite, got {value!r}")
     if positive and not bool((t > 0).all()):

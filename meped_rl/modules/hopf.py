@@ -10,11 +10,17 @@ for mu, omega held over a step h, u = r^2 follows the logistic solution
 so (x, y) is scaled by sqrt(u_new / u) = (e^{-2 mu h} + u (1 - e^{-2 mu h}) / mu)^{-1/2} (no division
 by u, finite at u = 0; (1 - e^{-2 mu h}) / mu -> 2h as mu -> 0) and rotated by omega h. It is exact for
 any h, so it also gives a whole constant-parameter horizon in one parallel shot (:meth:`unroll`:
-m steps of h equal one step of m h). Measured against the analytic solution
-(``tests/test_modules_hopf.py``): at dt = 1 ms with the 20th harmonic of a 12.5 Hz gait
-(omega = 1571 rad/s) and at the 20 ms control step with the 12th harmonic of a 0.6 s gait
-(omega = 126 rad/s), the exact step keeps float32 round-off (~1e-6) over a second, while RK4 at
-one step per dt is off by O(1) and sub-stepped Euler needs hundreds of sub-steps.
+m steps of h equal one step of m h). Measured against the analytic solution over 1 s from
+z0 = (0.4, 0.2), mu = 1 (``tests/test_modules_hopf.py``), max error in float32:
+
+    ==========================================  =======  =========  =========  ===========  ============
+    case                                        exact    RK4 x1     RK4 x4     Euler x100   Euler x1000
+    ==========================================  =======  =========  =========  ===========  ============
+    dt = 1 ms, 20th harmonic of 12.5 Hz (1571)  1.6e-4   0.72       0.23       2.8          0.55
+    dt = 20 ms, 12th harmonic of 0.6 s (126)    7.7e-6   0.79       0.12       0.74         0.079
+    ==========================================  =======  =========  =========  ===========  ============
+
+(radius 1; "x4" = 4 sub-steps per dt; the exact step's error is float32 round-off of the phase).
 RK4 and sub-stepped Euler stay selectable (``integrator="rk4"|"euler"``, ``substeps``) for that
 comparison.
 

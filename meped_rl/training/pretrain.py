@@ -15,7 +15,8 @@ Two families of runs, each selectable by name:
 
 Losses (**[choose]** normalisations, so that the terms are comparable and the numbers mean something):
 trajectory MSE divided by the variance of the ideal trajectories (the issue's "normalised MSE"),
-omega and mu as mean squared relative errors (0.0025 is 5 %), so slow and fast gaits count alike. "MSE(omega, mu)" is the sum of those two.
+omega and mu as mean squared relative errors (0.0025 is 5 %), so slow and fast gaits count alike.
+"MSE(omega, mu)" is the sum of those two.
 
 Procedures (SPEC §3) as phases of (parameter group, loss terms) updates, each with its own Adam
 optimiser (**[choose]** Adam, the report names none) and learning-rate schedule:
