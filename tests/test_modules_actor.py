@@ -81,7 +81,9 @@ class ToyMePedEnv(EnvBase):
 
 def collect(actor, frames=20, max_steps=7):
     env = ToyMePedEnv(max_steps=max_steps)
-    collector = Collector(env, actor, frames_per_batch=frames, total_frames=frames, auto_register_policy_transforms=True)
+    collector = Collector(
+        env, actor, frames_per_batch=frames, total_frames=frames, auto_register_policy_transforms=True
+    )
     data = next(iter(collector))
     collector.shutdown()
     return data
