@@ -6,7 +6,7 @@ PIP := $(VENV)/bin/pip
 export MUJOCO_GL ?= egl
 RUN ?= demo
 
-.PHONY: setup test demo bench lint clean
+.PHONY: setup test demo bench lint firmware clean
 
 setup: $(VENV)/.installed
 
@@ -25,6 +25,10 @@ demo: setup
 bench: setup
 	$(PY) -m pytest -m slow -q
 	for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+# Builds the Arduino Mega sketch (needs Debian's gcc-avr avr-libc arduino-core-avr arduino-mk).
+firmware:
+	$(MAKE) -C firmware/meped_servo_bridge
 
 lint: setup
 	$(VENV)/bin/ruff check .
