@@ -1,0 +1,88 @@
+"""Recipe config loader: YAML + key.sub=value overrides + typed, ranged validation naming the key."""
+
+from pathlib import Path
+
+import pytest
+
+from meped_rl.training.config import ConfigError, Field, load_config
+from meped_rl.training.pretrain_run import SCHEMA, check_consistency
+
+RECIPE_CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "pretrain.yaml"
+
+SMALL = {
+    "name": Field(str),
+    "lr": Field(float, gt=0.0, high=1.0),
+    "optim": {"steps": Field(int, low=1), "betas": Field(list, item=float, length=2, low=0.0, high=1.0)},
+    "mode": Field(str, choices=("a", "b")),
+    "flag": Field(bool),
+    "maybe": Field(int, nullable=True),
+}
+
+
+@pytest.fixture
+def cfg_file(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text(
+        "name: run\nlr: 0.01\noptim:\n  steps: 10\n  betas: [0.9, 0.99]\nmode: a\nflag: true\nmaybe: null\n"
+    )
+    return path
+
+
+def test_load_and_override(cfg_file):
+    cfg = load_config(cfg_file, SMALL, ["lr=1e-4", "optim.steps=20", "optim.betas=[0.5, 0.6]", "flag=false"])
+    assert cfg.lr == pytest.approx(1e-4) and isinstance(cfg.lr, float)
+    assert cfg.optim.steps == 20 and cfg.optim.betas == [0.5, 0.6] and cfg.flag is False
+    assert cfg.maybe is None and cfg.to_dict()["optim"]["steps"] == 20
+
+
+@pytest.mark.parametrize(
+    "override,match",
+    [
+        ("lr=2.0", r"'lr'.*<= 1.0"),
+        ("lr=0", r"'lr'.*> 0.0"),
+        ("lr=fast", r"'lr'.*number"),
+        ("optim.steps=0", r"'optim.steps'.*>= 1"),
+        ("optim.steps=2.5", r"'optim.steps'.*integer"),
+        ("optim.betas=[0.5]", r"'optim.betas'.*2 items"),
+        ("optim.betas=[0.5, 2.0]", r"'optim.betas\[1\]'"),
+        ("mode=c", r"'mode'.*one of"),
+        ("flag=3", r"'flag'.*true or false"),
+        ("optim.lr=0.1", r"unknown config key 'optim.lr'.*valid keys here: \['betas', 'steps'\]"),
+        ("nope=1", r"unknown config key 'nope'"),
+        ("optim=3", r"'optim' is a section"),
+        ("lr", r"key.sub=value"),
+        ("name=", r"'name'.*required"),
+    ],
+)
+def test_bad_values_name_the_key(cfg_file, override, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config(cfg_file, SMALL, [override])
+
+
+def test_file_errors(tmp_path, cfg_file):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "missing.yaml", SMALL)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("a: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(bad, SMALL)
+    partial = tmp_path / "partial.yaml"
+    partial.write_text(cfg_file.read_text().replace("mode: a\n", ""))
+    with pytest.raises(ConfigError, match="'mode' is missing"):
+        load_config(partial, SMALL)
+    extra = tmp_path / "extra.yaml"
+    extra.write_text(cfg_file.read_text() + "surprise: 1\n")
+    with pytest.raises(ConfigError, match="unknown config key"):
+        load_config(extra, SMALL)
+
+
+def test_recipe_config_is_valid_and_consistent():
+    cfg = load_config(RECIPE_CONFIG, SCHEMA)
+    check_consistency(cfg)
+    assert cfg.experiment == "exp9" and cfg.full.dt == 0.02 and cfg.simple.dt == 0.001
+    with pytest.raises(ConfigError, match="'experiment'"):
+        load_config(RECIPE_CONFIG, SCHEMA, ["experiment=exp11"])
+    with pytest.raises(ValueError, match="full.window"):
+        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.window=20"]))
+    with pytest.raises(ValueError, match="omega_range"):
+        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.model.omega_range=[5.0, 20.0]"]))

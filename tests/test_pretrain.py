@@ -1,0 +1,131 @@
+"""Supervised pre-training (report sec. 3.3.2): loss goes down, checkpoints load safely, the recipe runs."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from meped_rl.assets import actuator_ranges
+from meped_rl.modules import DNNCPG
+from meped_rl.training.config import load_config
+from meped_rl.training.pretrain import (
+    PROCEDURES,
+    RunResult,
+    load_pretrained_core,
+    save_checkpoint,
+    train_full,
+    train_simple,
+)
+from meped_rl.training.pretrain_run import SCHEMA, write_comparison
+
+ROOT = Path(__file__).resolve().parents[1]
+RANGES = torch.as_tensor(actuator_ranges(), dtype=torch.float32)
+
+
+def config(*overrides):
+    base = ["progress=false", "figures=false", "log_every=5"]
+    return load_config(ROOT / "recipes" / "configs" / "pretrain.yaml", SCHEMA, [*base, *overrides])
+
+
+@pytest.mark.smoke
+def test_short_simple_run_lowers_the_loss():
+    torch.manual_seed(0)
+    result = train_simple("id1", config("simple.iterations=60"), progress=False)
+    hist = result.history["trajectory"]
+    assert hist[-1] < 0.5 * hist[0]
+    assert result.metrics["omega0_fft_rel_error"] < 1e-3
+
+
+@pytest.mark.smoke
+@pytest.mark.parametrize("experiment", ["exp9", "exp8", "exp7", "exp6"])  # procedures 2, 3, 1, 4
+def test_short_full_run_lowers_the_loss(experiment):
+    torch.manual_seed(0)
+    cfg = config("full.iterations=40", "full.encoder_iterations=20", "full.train_points=4", "full.window=80")
+    result = train_full(experiment, cfg, RANGES, progress=False)
+    hist = result.history
+    assert hist["omega"][-1] < hist["omega"][0]
+    if experiment != "exp6":  # Exp. 6 (LR 0.1 on the complex MLP alone) need not improve in 40 steps
+        assert hist["trajectory"][-1] < hist["trajectory"][0]
+    assert all(torch.isfinite(torch.tensor(hist[k])).all() for k in ("trajectory", "omega", "mu"))
+    assert set(result.metrics["heldout"]) == {"trajectory_nmse", "omega_max_rel_error", "mu_max_rel_error"}
+    assert len(PROCEDURES[result.metrics["procedure"]]) == (2 if experiment == "exp9" else 1)
+
+
+def tiny_result():
+    core = DNNCPG(num_oscillators=4, action_low=RANGES[:, 0].tolist(), action_high=RANGES[:, 1].tolist())
+    return RunResult("exp9", core, {"kind": "full", "wall_time_s": 1.0}, {}, {})
+
+
+def test_checkpoint_roundtrip_with_weights_only(tmp_path):
+    result = tiny_result()
+    path = save_checkpoint(tmp_path / "ck.pt", result)
+    payload = torch.load(path, weights_only=True)
+    assert payload["config"] == result.model.config and payload["kind"] == "DNNCPG"
+    core = load_pretrained_core(path)
+    x = (torch.randn(2, 4), torch.randn(2, 26), torch.zeros(2, 4, 2))
+    assert torch.equal(core(*x)[0], result.model(*x)[0])
+
+
+def test_checkpoint_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no pre-trained"):
+        load_pretrained_core(tmp_path / "none.pt")
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a torch file at all")
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        load_pretrained_core(corrupt)
+    good = save_checkpoint(tmp_path / "good.pt", tiny_result())
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[:200])
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        load_pretrained_core(truncated)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(ValueError, match="not a meped_rl pre-training checkpoint"):
+        load_pretrained_core(foreign)
+    payload = torch.load(good, weights_only=True)
+    payload["state_dict"]["mlp.layers.0.weight_real"] = torch.zeros(3, 3)
+    torch.save(payload, tmp_path / "wrong.pt")
+    with pytest.raises(ValueError, match="weights do not match"):
+        load_pretrained_core(tmp_path / "wrong.pt")
+    payload = torch.load(good, weights_only=True)
+    payload["config"]["num_oscillators"] = 0
+    torch.save(payload, tmp_path / "badcfg.pt")
+    with pytest.raises(ValueError, match="config is invalid"):
+        load_pretrained_core(tmp_path / "badcfg.pt")
+    simple = torch.load(good, weights_only=True)
+    simple["kind"] = "SimpleDNNCPG"
+    torch.save(simple, tmp_path / "simple.pt")
+    with pytest.raises(ValueError, match="not the full DNN-CPG"):
+        load_pretrained_core(tmp_path / "simple.pt")
+
+
+@pytest.mark.smoke
+def test_recipe_writes_its_outputs(tmp_path, monkeypatch):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import pretrain as recipe
+
+    args = ["--out", str(tmp_path), "run=t", "full.iterations=10", "full.encoder_iterations=5",
+            "full.train_points=3", "progress=false"]
+    assert recipe.main(args) == 0
+    out = tmp_path / "t" / "pretrain"
+    for name in ("checkpoint.pt", "metrics.json", "exp9/loss.png", "exp9/trajectories.png", "exp9/checkpoint.pt"):
+        assert (out / name).is_file(), name
+    assert list((out / "logs").rglob("train_trajectory.csv"))
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert {"final", "best", "heldout", "wall_time_s"} <= set(metrics["exp9"])
+    assert isinstance(load_pretrained_core(out / "checkpoint.pt"), DNNCPG)
+    table = write_comparison(metrics, out)
+    assert "exp9" in table and (out / "comparison.csv").is_file()
+    assert recipe.main(["--out", str(tmp_path), "full.dt=-1"]) == 2  # bad config fails at start-up
+
+
+@pytest.mark.slow
+def test_quality_bars_of_the_issue():
+    """Table 3.2 ID 1 and Experiment 9 at the recipe's default budget (the full numbers: the recipe)."""
+    torch.manual_seed(0)
+    cfg = config()
+    assert train_simple("id1", cfg, progress=False).metrics["final"]["trajectory_nmse"] <= 0.01
+    held = train_full("exp9", cfg, RANGES, progress=False).metrics["heldout"]
+    assert held["trajectory_nmse"] <= 0.02 and held["omega_max_rel_error"] <= 0.05
