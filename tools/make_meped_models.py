@@ -100,7 +100,7 @@ def base_body(body_inner: str) -> str:
     spacer_pos = [(0.0, 0.050), (0.0, -0.050)]
     spacers = [box(f"spacer_{i}", "spacer", (x, y, 0.0)) for i, (x, y) in enumerate(spacer_pos)]
     spacers += [
-        box(f"spacer_{i + 2}", "spacer", (x, 0.0, 0.0), euler="0 0 90") for i, x in enumerate((0.056, -0.056))
+        box(f"spacer_{i + 2}", "spacer", (x, 0.0, 0.0), euler="0 0 1.5708") for i, x in enumerate((0.056, -0.056))
     ]
     hip_servos = [
         box(f"{leg}_hip_servo", "sg90", (HIP_XY * sx, HIP_XY * sy, 0.0)) for leg, (sx, sy) in LEGS.items()

@@ -63,8 +63,8 @@
       <geom name="top_plate" class="inertial" type="box" size="0.061 0.061 0.0016" pos="0 0 0.01435" mass="0.0518"/>
       <geom name="spacer_0" class="inertial" type="box" size="0.01915 0.0016 0.01275" pos="0 0.05 0" mass="0.0042"/>
       <geom name="spacer_1" class="inertial" type="box" size="0.01915 0.0016 0.01275" pos="0 -0.05 0" mass="0.0042"/>
-      <geom name="spacer_2" class="inertial" type="box" size="0.01915 0.0016 0.01275" pos="0.056 0 0" mass="0.0042" euler="0 0 90"/>
-      <geom name="spacer_3" class="inertial" type="box" size="0.01915 0.0016 0.01275" pos="-0.056 0 0" mass="0.0042" euler="0 0 90"/>
+      <geom name="spacer_2" class="inertial" type="box" size="0.01915 0.0016 0.01275" pos="0.056 0 0" mass="0.0042" euler="0 0 1.5708"/>
+      <geom name="spacer_3" class="inertial" type="box" size="0.01915 0.0016 0.01275" pos="-0.056 0 0" mass="0.0042" euler="0 0 1.5708"/>
       <geom name="arduino_mega" class="inertial" type="box" size="0.05075 0.02665 0.01" pos="0 0 0" mass="0.037"/>
       <geom name="sensor_shield" class="inertial" type="box" size="0.05 0.027 0.009" pos="0 0 0.02495" mass="0.04"/>
       <geom name="FR_hip_servo" class="inertial" type="box" size="0.01615 0.01615 0.015" pos="0.0454 -0.0454 0" mass="0.009"/>
