@@ -226,3 +226,21 @@ def test_manual_primer_and_init_tracker_work_too():
     env.append_transform(actor.make_tensordict_primer())
     rollout = env.rollout(6, actor)
     assert torch.equal(rollout["cpg", "z"][1:], rollout["next", "cpg", "z"][:-1])
+
+
+def test_actor_on_the_meped_env():
+    """The real env (MuJoCo): the factory sizes itself from its specs and the state contract holds."""
+    from meped_rl.envs.torchrl_env import make_env
+
+    env = make_env("walk", num_envs=2, seed=0)
+    torch.manual_seed(0)
+    actor = make_dnn_cpg_actor(env, horizon=2)
+    assert (actor.core.motion_dim, actor.core.robot_state_dim, actor.core.action_dim) == (4, 26, 8)
+    collector = Collector(env, actor, frames_per_batch=20, total_frames=20, auto_register_policy_transforms=True)
+    data = next(iter(collector))
+    collector.shutdown()
+    assert data.shape == (2, 10)
+    assert torch.equal(data["cpg", "z"][:, 1:], data["next", "cpg", "z"][:, :-1])
+    assert float(data["cpg", "z"][:, 0].abs().max()) == 0.0 and bool(data["is_init"][:, 0].all())
+    low, high = env.action_spec.space.low[0].float(), env.action_spec.space.high[0].float()
+    assert bool(((data["action"] >= low) & (data["action"] <= high)).all())
