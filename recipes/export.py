@@ -12,49 +12,43 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from meped_rl.assets import ACTUATOR_NAMES, VARIANTS, actuator_ranges
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.export.pipeline import SUFFIX, export_policy, load_core
+from meped_rl.training.config import ConfigError, Field, load_config
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "export.yaml"
 
 
-def load_config(path: Path, overrides: list[str]) -> dict[str, Any]:
-    """The config file with ``key=value`` overrides (values parsed as YAML); checked."""
-    cfg = yaml.safe_load(path.read_text())
-    for item in overrides:
-        key, sep, value = item.partition("=")
-        if not sep or key not in cfg:
-            raise SystemExit(f"bad override {item!r}: expected key=value with key in {sorted(cfg)}")
-        cfg[key] = yaml.safe_load(value)
-    problems = []
-    if not isinstance(cfg["formats"], list) or not cfg["formats"] or any(f not in SUFFIX for f in cfg["formats"]):
-        problems.append(f"formats must be a non-empty list of {list(SUFFIX)}, got {cfg['formats']!r}")
-    if cfg["variant"] not in VARIANTS:
-        problems.append(f"variant must be one of {list(VARIANTS)}, got {cfg['variant']!r}")
-    if not isinstance(cfg["steps"], int) or cfg["steps"] < 1:
-        problems.append(f"steps must be an integer >= 1, got {cfg['steps']!r}")
-    if not isinstance(cfg["tolerance"], float) or not cfg["tolerance"] > 0:
-        problems.append(f"tolerance must be a float > 0 (write 1.0e-5, with a dot), got {cfg['tolerance']!r}")
-    if problems:
-        raise SystemExit("config error: " + "; ".join(problems))
-    return cfg
+SCHEMA: dict[str, Any] = {
+    "checkpoint": Field(str, help="pre-training checkpoint (meped_rl.training.pretrain)"),
+    "out_dir": Field(str),
+    "name": Field(str),
+    "formats": Field(list, item=str, choices=tuple(SUFFIX), min_length=1),
+    "task": Field(str, choices=("walk", "rough")),
+    "variant": Field(str, choices=VARIANTS),
+    "seed": Field(int, low=0),
+    "steps": Field(int, low=1, help="closed-loop validation steps"),
+    "tolerance": Field(float, gt=0.0, help="max |exported - eager| action difference (rad)"),
+}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
     p.add_argument("overrides", nargs="*", help="key=value")
-    args = p.parse_args()
-    cfg = load_config(args.config, args.overrides)
-
-    core = load_core(cfg["checkpoint"])
+    args = p.parse_args(argv)
+    try:
+        cfg = load_config(args.config, SCHEMA, args.overrides)
+        core = load_core(cfg["checkpoint"])
+    except (ConfigError, FileNotFoundError, TypeError, ValueError) as err:
+        print(f"export: {err}", file=sys.stderr)
+        return 2
     ranges = actuator_ranges(cfg["variant"])
     t0 = time.perf_counter()
     paths = export_policy(
@@ -74,7 +68,8 @@ def main() -> None:
         v = json.loads(Path(f"{path}.json").read_text())["validation"]
         print(f"{kind}: {path} (closed loop {v['closed_loop_steps']} steps, max |diff| {v['max_abs_action_diff']:.2e})")
     print(f"done in {time.perf_counter() - t0:.1f} s")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

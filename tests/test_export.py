@@ -72,3 +72,48 @@ def test_bad_export_arguments(tmp_path):
     with pytest.raises(ValueError, match="vision encoder"):
         _export(vision, tmp_path)
     np.testing.assert_equal(list(tmp_path.iterdir()), [])
+
+
+def _recipe():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "recipes" / "export.py"
+    spec = importlib.util.spec_from_file_location("export_recipe", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _pretrain_checkpoint(path, core):
+    from meped_rl.training.pretrain import RunResult, save_checkpoint
+
+    return save_checkpoint(path, RunResult("exp9", core, {}, {}, {}))
+
+
+def test_recipe_exports_a_pretraining_checkpoint(tmp_path, capsys):
+    ckpt = _pretrain_checkpoint(tmp_path / "ckpt.pt", _core())
+    out = tmp_path / "export"
+    assert _recipe().main([f"checkpoint={ckpt}", f"out_dir={out}", "steps=30"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["dnn_cpg.pt", "dnn_cpg.pt.json", "dnn_cpg.pt2",
+                                                     "dnn_cpg.pt2.json"]  # fmt: skip
+    assert "closed loop 30 steps" in capsys.readouterr().out
+
+
+def test_recipe_refuses_missing_foreign_and_corrupt_checkpoints(tmp_path, capsys):
+    recipe = _recipe()
+    assert recipe.main([f"checkpoint={tmp_path / 'nope.pt'}", f"out_dir={tmp_path}"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    torch.save({"format": "something else", "state_dict": {}}, tmp_path / "foreign.pt")
+    assert recipe.main([f"checkpoint={tmp_path / 'foreign.pt'}", f"out_dir={tmp_path}"]) == 2
+    assert "not a usable DNN-CPG checkpoint" in capsys.readouterr().err
+    from meped_rl.modules import SimpleDNNCPG
+
+    _pretrain_checkpoint(tmp_path / "simple.pt", SimpleDNNCPG(num_oscillators=4, hidden=(8,), dt=0.001))
+    assert recipe.main([f"checkpoint={tmp_path / 'simple.pt'}", f"out_dir={tmp_path}"]) == 2
+    assert "not the full DNN-CPG" in capsys.readouterr().err
+    (tmp_path / "trunc.pt").write_bytes((tmp_path / "simple.pt").read_bytes()[:100])
+    assert recipe.main([f"checkpoint={tmp_path / 'trunc.pt'}", f"out_dir={tmp_path}"]) == 2
+    assert "not a readable checkpoint" in capsys.readouterr().err
+    assert recipe.main(["steps=0"]) == 2
+    assert "config key 'steps'" in capsys.readouterr().err
