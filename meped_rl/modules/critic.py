@@ -1,0 +1,305 @@
+"""DDPG critics of the DNN-CPG (SPEC §6, report sec. 5.2.4): the recurrent critic and a plain MLP baseline.
+
+:class:`RecurrentCritic` (sec. 5.2.4): an *intermediate state generator* (an MLP on the motion state,
+the robot state and the oscillator output) produces the initial hidden state of a GRU, which then reads
+the last ``K`` actions and, as its final input, the action being valued; a linear head on the GRU's
+last hidden state gives Q(s, a). The action history is kept in the tensordict by TorchRL transforms
+(:func:`make_action_history_transform`: ``LastAction`` then ``CatFrames``), so every stored transition
+carries its own history and a ``(B,)`` batch of transitions is enough to train it; the GRU runs over
+the history *inside* one transition, never across transitions.
+
+:class:`MLPCritic`: Q = MLP([state, action]), the baseline.
+
+Both are plain ``nn.Module`` cores on tensors; :class:`CriticModule` reads their inputs from a
+tensordict of any batch shape (``(B,)`` transitions or ``(B, T)`` slices: every element is valued on
+its own) and writes ``state_action_value``, the key ``DDPGLoss`` expects. :func:`make_critic` sizes
+them from env specs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+from torchrl.data import Bounded, Composite
+from torchrl.envs import CatFrames, Compose, EnvBase, LastAction
+
+from meped_rl.modules._checks import check_finite, check_last_dims
+from meped_rl.modules.actor import INPUT_SCALES, STATE_KEY
+from meped_rl.modules.encoders import mlp
+
+HISTORY_KEY = "action_history"
+LAST_ACTION_KEY = "last_action"
+VALUE_KEY = "state_action_value"
+CRITIC_KINDS = ("recurrent", "mlp")
+#: Input divisors of the keys the critic may read besides the actor's (typical magnitudes).
+CRITIC_INPUT_SCALES: dict[str, float] = {"base_lin_vel": 0.1, "com_vel": 0.1, "foot_contact": 1.0}
+
+
+def make_action_history_transform(history_length: int, action_key: NestedKey = "action") -> Compose:
+    """Env transforms keeping the last ``history_length`` actions under ``action_history``.
+
+    ``LastAction`` copies each step's action into the next observation (zeros at reset), ``CatFrames``
+    stacks the last ``K`` of them (padding with the reset value) into ``action_history``
+    ``(..., K * A)``, oldest first.
+    """
+    if history_length < 1:
+        raise ValueError(f"history_length must be >= 1, got {history_length}")
+    return Compose(
+        LastAction(in_keys=[action_key], out_keys=[LAST_ACTION_KEY]),
+        CatFrames(N=history_length, dim=-1, in_keys=[LAST_ACTION_KEY], out_keys=[HISTORY_KEY]),
+    )
+
+
+class _Normalise(nn.Module):
+    """``(x - center) / scale`` with fixed buffers (saved with the weights)."""
+
+    def __init__(self, center: Tensor, scale: Tensor):
+        super().__init__()
+        if center.shape != scale.shape or not bool((scale > 0).all()) or not bool(torch.isfinite(center).all()):
+            raise ValueError(f"need finite center and positive scale of one shape, got {center}, {scale}")
+        self.register_buffer("center", center.float())
+        self.register_buffer("scale", scale.float())
+
+    def forward(self, x: Tensor) -> Tensor:
+        return (x - self.center) / self.scale
+
+
+def _action_norm(action_dim: int, low: Sequence[float] | None, high: Sequence[float] | None) -> _Normalise:
+    if low is None or high is None:
+        return _Normalise(torch.zeros(action_dim), torch.ones(action_dim))
+    low_t, high_t = torch.as_tensor(list(low)), torch.as_tensor(list(high))
+    if low_t.shape != (action_dim,) or high_t.shape != (action_dim,) or not bool((high_t > low_t).all()):
+        raise ValueError(f"action_low/high must be {action_dim} values with low < high")
+    return _Normalise(0.5 * (high_t + low_t), 0.5 * (high_t - low_t))
+
+
+def _state_norm(state_dim: int, scale: Sequence[float] | None) -> _Normalise:
+    s = torch.ones(state_dim) if scale is None else torch.as_tensor(list(scale), dtype=torch.float32)
+    if s.shape != (state_dim,):
+        raise ValueError(f"state_scale must have {state_dim} values, got {s.numel()}")
+    return _Normalise(torch.zeros(state_dim), s)
+
+
+class RecurrentCritic(nn.Module):
+    """Q(s, a) of sec. 5.2.4: intermediate state generator -> GRU over [a_{t-K} .. a_{t-1}, a_t] -> Q.
+
+    Args:
+        state_dim: size of the concatenated state (motion state, robot state, oscillator output, ...).
+        action_dim: A.
+        history_length: K, the number of past actions read before the current one.
+        state_hidden: widths of the intermediate state generator (ELU MLP, tanh output = h_0).
+        hidden_size: GRU hidden size.
+        head_hidden: widths of the MLP head on the GRU's last hidden state.
+        state_scale: per-feature divisors of the state (None: 1).
+        action_low, action_high: action bounds; actions enter the GRU mapped onto [-1, 1].
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        history_length: int,
+        state_hidden: Sequence[int] = (128,),
+        hidden_size: int = 64,
+        head_hidden: Sequence[int] = (64,),
+        state_scale: Sequence[float] | None = None,
+        action_low: Sequence[float] | None = None,
+        action_high: Sequence[float] | None = None,
+    ):
+        super().__init__()
+        for name, value in (("state_dim", state_dim), ("action_dim", action_dim),
+                            ("history_length", history_length), ("hidden_size", hidden_size)):
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        self.state_dim, self.action_dim, self.history_length = int(state_dim), int(action_dim), int(history_length)
+        self.state_norm = _state_norm(state_dim, state_scale)
+        self.action_norm = _action_norm(action_dim, action_low, action_high)
+        self.state_generator = nn.Sequential(mlp(state_dim, list(state_hidden), hidden_size), nn.Tanh())
+        self.gru = nn.GRU(action_dim, hidden_size, batch_first=True)
+        self.head = mlp(hidden_size, list(head_hidden), 1)
+
+    def forward(self, state: Tensor, action_history: Tensor, action: Tensor) -> Tensor:
+        """``state (..., S)``, ``action_history (..., K * A)`` or ``(..., K, A)``, ``action (..., A)``
+        -> Q ``(..., 1)``."""
+        check_last_dims("state", state, (self.state_dim,))
+        check_last_dims("action", action, (self.action_dim,))
+        lead = action.shape[:-1]
+        history = action_history.reshape(*lead, self.history_length, self.action_dim)
+        for name, x in (("state", state), ("action_history", history), ("action", action)):
+            check_finite(name, x)
+        h0 = self.state_generator(self.state_norm(state)).reshape(1, -1, self.gru.hidden_size)
+        seq = self.action_norm(torch.cat((history, action.unsqueeze(-2)), dim=-2))
+        _, h_last = self.gru(seq.reshape(-1, self.history_length + 1, self.action_dim), h0.contiguous())
+        return self.head(h_last[0]).reshape(*lead, 1)
+
+
+class MLPCritic(nn.Module):
+    """Baseline Q(s, a) = MLP([state / scale, normalised action]) (ELU hidden layers, linear output)."""
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        hidden: Sequence[int] = (256, 256),
+        state_scale: Sequence[float] | None = None,
+        action_low: Sequence[float] | None = None,
+        action_high: Sequence[float] | None = None,
+    ):
+        super().__init__()
+        if state_dim < 1 or action_dim < 1:
+            raise ValueError(f"state_dim and action_dim must be >= 1, got {state_dim}, {action_dim}")
+        self.state_dim, self.action_dim = int(state_dim), int(action_dim)
+        self.state_norm = _state_norm(state_dim, state_scale)
+        self.action_norm = _action_norm(action_dim, action_low, action_high)
+        self.net = mlp(state_dim + action_dim, list(hidden), 1)
+
+    def forward(self, state: Tensor, action: Tensor) -> Tensor:
+        """``state (..., S)``, ``action (..., A)`` -> Q ``(..., 1)``."""
+        check_last_dims("state", state, (self.state_dim,))
+        check_last_dims("action", action, (self.action_dim,))
+        check_finite("state", state)
+        check_finite("action", action)
+        return self.net(torch.cat((self.state_norm(state), self.action_norm(action)), dim=-1))
+
+
+class CriticModule(TensorDictModuleBase):
+    """TensorDict wrapper of a critic core: reads ``state_keys`` (flattened, concatenated in order),
+    ``action_history`` (recurrent critic only) and ``action``; writes ``state_action_value``.
+
+    Every element of the tensordict's batch (``(B,)`` or ``(B, T)``) is valued on its own.
+    """
+
+    def __init__(self, core: RecurrentCritic | MLPCritic, state_keys: Sequence[NestedKey],
+                 history_key: NestedKey = HISTORY_KEY, action_key: NestedKey = "action"):
+        super().__init__()
+        if not state_keys:
+            raise ValueError("state_keys must name at least one key")
+        self.core = core
+        self.state_keys = list(state_keys)
+        self.recurrent = isinstance(core, RecurrentCritic)
+        self.history_key = history_key
+        self.action_key = action_key
+        self.in_keys = [*self.state_keys, *([history_key] if self.recurrent else []), action_key]
+        self.out_keys = [VALUE_KEY]
+
+    def _get(self, td: TensorDictBase, key: NestedKey) -> Tensor:
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(f"the critic needs the key {key!r}; the tensordict has {list(td.keys(True, True))}")
+        return value.reshape(*td.batch_size, -1).to(torch.float32)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = torch.cat([self._get(tensordict, k) for k in self.state_keys], dim=-1)
+        action = self._get(tensordict, self.action_key)
+        if self.recurrent:
+            value = self.core(state, self._get(tensordict, self.history_key), action)
+        else:
+            value = self.core(state, action)
+        tensordict.set(VALUE_KEY, value)
+        return tensordict
+
+
+def _specs(env_or_specs: Any) -> tuple[Composite, Any]:
+    if isinstance(env_or_specs, EnvBase):
+        return env_or_specs.observation_spec, env_or_specs.action_spec
+    if isinstance(env_or_specs, Mapping):
+        return env_or_specs["observation"], env_or_specs["action"]
+    if isinstance(env_or_specs, tuple) and len(env_or_specs) == 2:
+        return env_or_specs
+    raise TypeError(f"make_critic needs an EnvBase, a mapping or a (observation, action) spec tuple, "
+                    f"got {type(env_or_specs).__name__}")
+
+
+def default_state_keys(observation_spec: Composite) -> list[NestedKey]:
+    """The critic's default state keys.
+
+    On a MePed env (one with ``command``): the motion state, the robot state
+    (``meped_rl.modules.ROBOT_STATE_KEYS``) and the oscillator state ``("cpg", "z")``, in that order. On any
+    other env: every floating-point observation key but the action history.
+    """
+    from meped_rl.modules import MOTION_STATE_KEYS, ROBOT_STATE_KEYS
+
+    available = list(observation_spec.keys(True, True))
+    if "command" not in available:
+        skip = {HISTORY_KEY, LAST_ACTION_KEY}
+        return [k for k in available if k not in skip and observation_spec[k].dtype.is_floating_point]
+    keys: list[NestedKey] = [k for k, _ in (*MOTION_STATE_KEYS, *ROBOT_STATE_KEYS) if k in available]
+    if STATE_KEY in available:
+        keys.append(STATE_KEY)
+    return keys
+
+
+def make_critic(
+    env_or_specs: Any,
+    kind: str = "recurrent",
+    state_keys: Sequence[NestedKey] | None = None,
+    extra_keys: Sequence[NestedKey] = (),
+    history_key: NestedKey = HISTORY_KEY,
+    state_hidden: Sequence[int] = (128,),
+    hidden_size: int = 64,
+    head_hidden: Sequence[int] = (64,),
+    mlp_hidden: Sequence[int] = (256, 256),
+) -> CriticModule:
+    """A critic sized from an env's (or given) specs.
+
+    Args:
+        env_or_specs: an ``EnvBase`` (with the actor's primer and, for ``kind="recurrent"``, the
+            :func:`make_action_history_transform` appended), a mapping ``{"observation", "action"}``
+            or a tuple of the two specs.
+        kind: ``"recurrent"`` (:class:`RecurrentCritic`) or ``"mlp"`` (:class:`MLPCritic`).
+        state_keys: observation keys of the state; default :func:`default_state_keys`.
+        extra_keys: appended to the state (**[choose]** e.g. ``base_lin_vel``, ``foot_contact``: the
+            critic only runs in training and may read privileged simulator quantities).
+        history_key: the ``CatFrames`` output holding the last K actions (recurrent only).
+        state_hidden, hidden_size, head_hidden: recurrent critic sizes; mlp_hidden: MLP critic widths.
+    """
+    if kind not in CRITIC_KINDS:
+        raise ValueError(f"unknown critic kind {kind!r}; valid: {', '.join(CRITIC_KINDS)}")
+    obs_spec, action_spec = _specs(env_or_specs)
+    batch_dims = len(obs_spec.shape)
+    available = list(obs_spec.keys(True, True))
+    if state_keys is None:
+        state_keys = default_state_keys(obs_spec)
+    keys = [*state_keys, *extra_keys]
+    missing = [k for k in keys if k not in available]
+    if missing:
+        raise ValueError(f"observation spec lacks critic keys {missing}; it has {available}")
+
+    def size(key: NestedKey) -> int:
+        return math.prod(obs_spec[key].shape[batch_dims:])
+
+    scale: list[float] = []
+    for k in keys:
+        name = k if isinstance(k, str) else None
+        if name in INPUT_SCALES and len(INPUT_SCALES[name]) == size(k):
+            scale += list(INPUT_SCALES[name])
+        else:
+            scale += [CRITIC_INPUT_SCALES.get(name, 1.0)] * size(k)
+    action_dim = math.prod(action_spec.shape[len(action_spec.shape) - 1:])
+    low = high = None
+    if isinstance(action_spec, Bounded):
+        lo = action_spec.space.low.reshape(-1, action_dim)[0]
+        hi = action_spec.space.high.reshape(-1, action_dim)[0]
+        if bool(torch.isfinite(lo).all() & torch.isfinite(hi).all()):
+            low, high = lo.tolist(), hi.tolist()
+    state_dim = sum(size(k) for k in keys)
+    if kind == "recurrent":
+        if history_key not in available:
+            raise ValueError(f"the recurrent critic needs {history_key!r} in the observation spec: append "
+                             "make_action_history_transform(K) to the env")
+        history = size(history_key)
+        if history % action_dim:
+            raise ValueError(f"{history_key!r} has {history} values, not a multiple of the action size {action_dim}")
+        core: RecurrentCritic | MLPCritic = RecurrentCritic(
+            state_dim, action_dim, history // action_dim, state_hidden, hidden_size, head_hidden, scale, low, high
+        )
+    else:
+        core = MLPCritic(state_dim, action_dim, mlp_hidden, scale, low, high)
+    return CriticModule(core, keys, history_key)

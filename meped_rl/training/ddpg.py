@@ -1,0 +1,399 @@
+"""Builders of the DDPG fine-tuning (SPEC §6, report ch. 5), in the style of TorchRL's sota ``ddpg/utils.py``.
+
+Each builder does one thing and takes the validated recipe config (:data:`SCHEMA`,
+``recipes/configs/train_ddpg.yaml``) or plain arguments: the env (``make_env`` with the locomotion reward,
+the actor's primer and the critic's action history), the DNN-CPG actor (pre-trained or from scratch),
+the critic (:func:`meped_rl.modules.critic.make_critic`), exploration noise (Gaussian or OU, annealed,
+projected into the joint ranges), the collector (``Collector``, or ``MultiSyncCollector`` for
+``collector.num_workers > 1``), the replay buffer (``LazyTensorStorage`` or ``LazyMemmapStorage``; random
+transitions or trajectory slices), ``DDPGLoss``, ``SoftUpdate`` and the Adam optimisers, and one
+update step (:func:`update`) with gradient clipping and a NaN guard.
+
+**Episodes = collector iterations.** Each collector iteration resets every env and runs
+``env.episode_steps`` control steps (the env's time limit, so the last step is marked ``truncated``); an
+episode ended by a fall restarts inside the batch. An iteration boundary is therefore a state from
+which nothing but RNG states carries over, which is what makes a checkpoint there resume exactly
+(:mod:`meped_rl.training.checkpoint`).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, SliceSampler, TensorDictReplayBuffer
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
+from torchrl.objectives import DDPGLoss, SoftUpdate
+
+from meped_rl.envs import CONTROL_TIMESTEP, make_env
+from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
+from meped_rl.modules.critic import CRITIC_KINDS, CriticModule, make_action_history_transform, make_critic
+from meped_rl.training.config import Config, Field
+
+_pos = Field(float, gt=0.0)
+_widths = Field(list, item=int, low=1, min_length=1)
+
+SCHEMA: dict[str, Any] = {
+    "run": Field(str, help="outputs go to outputs/<run>/ddpg"),
+    "seed": Field(int, low=0),
+    "threads": Field(int, low=1, high=256, help="torch CPU threads"),
+    "resume": Field(bool, help="continue from outputs/<run>/ddpg/checkpoint"),
+    "env": {
+        "task": Field(str, choices=("walk", "rough")),
+        "variant": Field(str, choices=("simplified", "meped")),
+        "num_envs": Field(int, low=1, high=1024, help="robots stepped together in one batched env"),
+        "episode_steps": Field(int, low=2, help="control steps per episode = per collector iteration"),
+        "reward": Field(str, choices=("task", "locomotion")),
+        "reward_weights": {
+            "stability": Field(float), "energy": Field(float), "velocity": Field(float), "task": Field(float),
+        },
+        "speed_range": Field(list, item=float, low=0.0, high=1.0, length=2, help="commanded speeds (m/s)"),
+        "heading_range": Field(list, item=float, low=-math.pi, high=math.pi, length=2, help="rad"),
+        "init_joint_noise": Field(float, low=0.0, high=0.5),
+    },
+    "actor": {
+        "init": Field(str, choices=("pretrained", "scratch")),
+        "checkpoint": Field(str, nullable=True, help="pre-training checkpoint (init=pretrained)"),
+        "horizon": Field(int, low=0, high=100, help="lookahead actions for the stability reward (0: none)"),
+        "trainable": Field(str, choices=("all", "feedback", "robot_encoder"),
+                           help="parts of the DNN-CPG DDPG trains (feedback: all but the motion encoder)"),
+    },
+    "critic": {
+        "kind": Field(str, choices=CRITIC_KINDS),
+        "history": Field(int, low=1, high=100, help="K past actions in the recurrent critic"),
+        "extra_keys": Field(list, item=str, help="privileged observation keys added to the critic's state"),
+        "state_hidden": _widths,
+        "hidden_size": Field(int, low=1),
+        "head_hidden": _widths,
+        "mlp_hidden": _widths,
+    },
+    "exploration": {
+        "kind": Field(str, choices=("gaussian", "ou")),
+        "sigma_init": Field(float, low=0.0, help="rad (Gaussian std / OU sigma)"),
+        "sigma_end": Field(float, low=0.0),
+        "annealing_iterations": Field(int, low=1, help="collector iterations from sigma_init to sigma_end"),
+        "ou_theta": _pos,
+    },
+    "collector": {
+        "total_frames": Field(int, low=1, help="env frames of the whole run (warm-up included)"),
+        "num_workers": Field(int, low=1, high=64, help="> 1: MultiSyncCollector worker processes"),
+        "warmup_frames": Field(int, low=0, help="frames collected before the first update"),
+        "warmup_policy": Field(str, choices=("policy", "random"), help="warm-up by the (noisy) actor or random"),
+    },
+    "replay_buffer": {
+        "size": Field(int, low=1),
+        "memmap": Field(bool, help="LazyMemmapStorage on disk instead of LazyTensorStorage in memory"),
+        "sampler": Field(str, choices=("random", "slice"), help="transitions, or trajectory slices"),
+        "slice_len": Field(int, low=2, help="steps per slice (sampler=slice)"),
+    },
+    "optim": {
+        "batch_size": Field(int, low=1),
+        "utd_ratio": Field(float, gt=0.0, help="gradient updates per collected frame"),
+        "actor_lr": _pos,
+        "critic_lr": _pos,
+        "weight_decay": Field(float, low=0.0),
+        "gamma": Field(float, gt=0.0, high=1.0),
+        "tau": Field(float, gt=0.0, high=1.0, help="SoftUpdate rate of the target networks"),
+        "max_grad_norm": _pos,
+        "loss_function": Field(str, choices=("l2", "smooth_l1", "l1")),
+        "critic_warmup_updates": Field(int, low=0, help="critic-only updates before the actor learns"),
+        "bc_weight": Field(float, low=0.0, help="weight of the mean squared deviation (rad^2) from the "
+                                                "initial actor's actions added to the actor loss (0: off)"),
+    },
+    "logger": {
+        "backend": Field(str, choices=("csv", "tensorboard", "wandb")),
+        "eval_every": Field(int, low=1, help="collector iterations between deterministic evaluations"),
+        "eval_episodes": Field(int, low=1),
+        "eval_seconds": _pos,
+        "eval_speed": Field(float, gt=0.0, high=1.0, help="commanded speed of the evaluations (m/s)"),
+        "checkpoint_every": Field(int, low=1, help="gradient updates between checkpoints"),
+        "progress": Field(bool),
+    },
+}
+
+
+def check_consistency(cfg: Config) -> None:
+    """Cross-key checks (``ValueError`` naming the keys)."""
+    for key in ("speed_range", "heading_range"):
+        lo, hi = cfg.env[key]
+        if lo > hi:
+            raise ValueError(f"config key 'env.{key}': low must be <= high, got {cfg.env[key]}")
+    if cfg.exploration.sigma_end > cfg.exploration.sigma_init:
+        raise ValueError("config key 'exploration.sigma_end' must be <= exploration.sigma_init")
+    if cfg.actor.init == "pretrained" and not cfg.actor.checkpoint:
+        raise ValueError("config key 'actor.checkpoint' must name a pre-training checkpoint when actor.init=pretrained")
+    if cfg.replay_buffer.sampler == "slice":
+        if cfg.replay_buffer.slice_len > cfg.env.episode_steps:
+            raise ValueError("config key 'replay_buffer.slice_len' must be <= env.episode_steps")
+        if cfg.optim.batch_size % cfg.replay_buffer.slice_len:
+            raise ValueError("config key 'optim.batch_size' must be a multiple of replay_buffer.slice_len")
+
+
+def frames_per_batch(cfg: Config) -> int:
+    """Frames of one collector iteration: every env of every worker runs one episode."""
+    return cfg.env.num_envs * cfg.env.episode_steps * cfg.collector.num_workers
+
+
+# ------------------------------------------------------------------------------------------------
+# Environment, actor, critic, exploration
+# ------------------------------------------------------------------------------------------------
+def make_base_env(env_cfg: Config, seed: int, speed_range: tuple[float, float] | None = None,
+                  num_envs: int | None = None, episode_seconds: float | None = None) -> TransformedEnv:
+    """``make_env`` for ``env_cfg`` (the ``env`` section): the episode is ``episode_steps`` control steps."""
+    lo, hi = speed_range if speed_range is not None else tuple(env_cfg.speed_range)
+    seconds = episode_seconds if episode_seconds is not None else env_cfg.episode_steps * CONTROL_TIMESTEP
+    weights = dict(env_cfg.reward_weights) if env_cfg.reward == "locomotion" else None
+    return make_env(
+        env_cfg.task, env_cfg.variant, seed=seed, num_envs=num_envs or env_cfg.num_envs,
+        time_limit=seconds, reward=env_cfg.reward, reward_weights=weights,
+        command={"heading_range": tuple(env_cfg.heading_range), "speed_range": (lo, hi)},
+        init_joint_noise=env_cfg.init_joint_noise,
+    )
+
+
+def add_policy_transforms(env: TransformedEnv, actor: DNNCPGActor, history: int) -> TransformedEnv:
+    """Append the actor's primer (its oscillator state) and the critic's action history to ``env``."""
+    env.append_transform(actor.make_tensordict_primer())
+    env.append_transform(make_action_history_transform(history))
+    return env
+
+
+def make_actor(actor_cfg: Config, env: EnvBase) -> DNNCPGActor:
+    """The DNN-CPG actor, from the pre-training checkpoint (``init=pretrained``) or freshly initialised."""
+    core = None
+    if actor_cfg.init == "pretrained":
+        from meped_rl.training.pretrain import load_pretrained_core
+
+        core = load_pretrained_core(actor_cfg.checkpoint)
+    return make_dnn_cpg_actor(env, core=core, horizon=actor_cfg.horizon)
+
+
+#: Sub-modules of the DNN-CPG core frozen by ``actor.trainable``.
+FROZEN_PARTS: dict[str, tuple[str, ...]] = {
+    "all": (), "feedback": ("motion_encoder",), "robot_encoder": ("motion_encoder", "mlp"),
+}
+
+
+def freeze_actor_parts(actor: DNNCPGActor, trainable: str) -> list[str]:
+    """Freeze (``requires_grad=False``) the core's sub-modules outside ``trainable``; return their names.
+
+    ``feedback`` keeps the motion encoder (omega_0, mu: the rhythm and amplitude the pre-training fitted)
+    and trains the robot-state pathway and the complex MLP, the part the pre-training left for RL.
+    """
+    if trainable not in FROZEN_PARTS:
+        raise ValueError(f"unknown actor.trainable {trainable!r}; valid: {sorted(FROZEN_PARTS)}")
+    for name in FROZEN_PARTS[trainable]:
+        for p in getattr(actor.core, name).parameters():
+            p.requires_grad_(False)
+    return list(FROZEN_PARTS[trainable])
+
+
+def make_train_env(cfg: Config, actor: DNNCPGActor, worker: int = 0) -> TransformedEnv:
+    """The training env of worker ``worker`` (seeds ``seed + 1000 worker + i``), with the policy transforms."""
+    env = make_base_env(cfg.env, cfg.seed + 1000 * worker)
+    return add_policy_transforms(env, actor, cfg.critic.history)
+
+
+def make_ddpg_critic(critic_cfg: Config, env: EnvBase) -> CriticModule:
+    """The critic of ``critic_cfg`` sized from ``env`` (extra keys the env lacks are an error)."""
+    return make_critic(
+        env, kind=critic_cfg.kind, extra_keys=list(critic_cfg.extra_keys), state_hidden=critic_cfg.state_hidden,
+        hidden_size=critic_cfg.hidden_size, head_hidden=critic_cfg.head_hidden, mlp_hidden=critic_cfg.mlp_hidden,
+    )
+
+
+def make_exploration(expl_cfg: Config, actor: TensorDictModuleBase, action_spec: Any,
+                     iterations: int | None = None) -> TensorDictSequential:
+    """``actor`` followed by annealed Gaussian or Ornstein-Uhlenbeck noise, projected into ``action_spec``'s
+    bounds (the joint ranges); deterministic exploration (evaluation) skips the noise.
+
+    Call ``policy[-1].step()`` once per collector iteration: sigma (Gaussian) or the noise scale (OU)
+    goes linearly from ``sigma_init`` to ``sigma_end`` over ``annealing_iterations``.
+    """
+    spec = action_spec.clone().to(torch.float32)
+    n = iterations or expl_cfg.annealing_iterations
+    if expl_cfg.kind == "gaussian":
+        noise = AdditiveGaussianModule(spec, sigma_init=float(expl_cfg.sigma_init), sigma_end=float(expl_cfg.sigma_end),
+                                       annealing_num_steps=n, safe=True)
+    else:
+        eps_end = expl_cfg.sigma_end / expl_cfg.sigma_init if expl_cfg.sigma_init > 0 else 1.0
+        noise = OrnsteinUhlenbeckProcessModule(spec, eps_init=1.0, eps_end=eps_end, annealing_num_steps=n,
+                                               theta=expl_cfg.ou_theta, sigma=expl_cfg.sigma_init,
+                                               dt=CONTROL_TIMESTEP, safe=True)
+    return TensorDictSequential(actor, noise)
+
+
+# ------------------------------------------------------------------------------------------------
+# Collector, replay buffer
+# ------------------------------------------------------------------------------------------------
+def make_collector(cfg: Config, env_factory: Callable[[int], EnvBase], policy: TensorDictModuleBase,
+                   env: EnvBase | None = None, warmup_done: int = 0) -> Collector | MultiSyncCollector:
+    """An endless collector of :func:`frames_per_batch` frames per iteration, resetting each iteration.
+
+    ``env_factory(worker)`` builds a worker's env (must pickle for ``num_workers > 1``); ``env`` is used
+    as it is by the single-process collector when given. Random warm-up frames (``warmup_policy=random``,
+    uniform in the joint ranges) are those of ``collector.warmup_frames`` not yet collected
+    (``warmup_done``, for a resumed run).
+    """
+    random_frames = 0
+    if cfg.collector.warmup_policy == "random":
+        fpb = frames_per_batch(cfg)
+        random_frames = -(-max(0, cfg.collector.warmup_frames - warmup_done) // fpb) * fpb
+    kwargs = dict(frames_per_batch=frames_per_batch(cfg), total_frames=-1, reset_at_each_iter=True,
+                  init_random_frames=random_frames or None, trust_policy=True)
+    if cfg.collector.num_workers == 1:
+        return Collector(env if env is not None else env_factory(0), policy, **kwargs)
+    factories = [functools.partial(env_factory, w) for w in range(cfg.collector.num_workers)]
+    return MultiSyncCollector(factories, policy, **kwargs)
+
+
+def make_replay_buffer(rb_cfg: Config, batch_size: int,
+                       scratch_dir: str | Path | None = None) -> TensorDictReplayBuffer:
+    """``TensorDictReplayBuffer`` over ``LazyTensorStorage`` (or ``LazyMemmapStorage`` in ``scratch_dir``).
+
+    ``sampler=random``: ``batch_size`` independent transitions ``(B,)``; ``sampler=slice``:
+    ``batch_size / slice_len`` trajectory slices of ``slice_len`` steps, returned flat (reshape with
+    :func:`as_slices`), cut at episode ends (``("collector", "traj_ids")``).
+    """
+    if rb_cfg.memmap:
+        storage = LazyMemmapStorage(rb_cfg.size, scratch_dir=None if scratch_dir is None else str(scratch_dir))
+    else:
+        storage = LazyTensorStorage(rb_cfg.size)
+    if rb_cfg.sampler == "random":
+        sampler = RandomSampler()
+    else:
+        sampler = SliceSampler(slice_len=rb_cfg.slice_len, traj_key=("collector", "traj_ids"), strict_length=True)
+    return TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size)
+
+
+def as_slices(batch: TensorDictBase, slice_len: int) -> TensorDictBase:
+    """A flat slice sample ``(B * T,)`` as ``(B, T)`` (time last, what the recurrent actor expects)."""
+    return batch.reshape(-1, slice_len)
+
+
+# ------------------------------------------------------------------------------------------------
+# Loss, target networks, optimisers, one update
+# ------------------------------------------------------------------------------------------------
+def make_loss(optim_cfg: Config, actor: DNNCPGActor, critic: CriticModule) -> tuple[DDPGLoss, SoftUpdate]:
+    """``DDPGLoss`` (target actor and target critic) with a TD(0) estimator at ``gamma``, and ``SoftUpdate``."""
+    loss = DDPGLoss(actor, critic, loss_function=optim_cfg.loss_function, delay_actor=True, delay_value=True)
+    loss.make_value_estimator(gamma=optim_cfg.gamma)
+    return loss, SoftUpdate(loss, tau=optim_cfg.tau)
+
+
+def make_optimizers(optim_cfg: Config, loss: DDPGLoss) -> dict[str, torch.optim.Adam]:
+    """Adam over the actor's and over the critic's parameters (as TorchRL's sota DDPG)."""
+    actor_params = [p for p in loss.actor_network_params.flatten_keys().values() if p.requires_grad]
+    critic_params = list(loss.value_network_params.flatten_keys().values())
+    return {
+        "actor": torch.optim.Adam(actor_params, lr=optim_cfg.actor_lr, weight_decay=optim_cfg.weight_decay),
+        "critic": torch.optim.Adam(critic_params, lr=optim_cfg.critic_lr, weight_decay=optim_cfg.weight_decay),
+    }
+
+
+class NonFiniteLossError(RuntimeError):
+    """A loss or gradient became NaN/inf: training stops, the last good checkpoint stays."""
+
+
+class BehaviourCloning(torch.nn.Module):
+    """``weight`` x mean squared difference (rad^2) between the actor's actions and a frozen reference
+    actor's (the pre-trained one) on the same states: a trust region that keeps fine-tuning near the
+    gait the pre-training fitted (as TD3+BC regularises the DDPG actor toward the data)."""
+
+    def __init__(self, actor: DNNCPGActor, weight: float):
+        super().__init__()
+        import copy
+
+        self.actor = actor
+        self.reference = copy.deepcopy(actor).requires_grad_(False)
+        self.weight = float(weight)
+
+    def forward(self, batch: TensorDictBase) -> torch.Tensor:
+        keys = self.actor.in_keys
+        with torch.no_grad():
+            target = self.reference(batch.select(*keys, strict=False).clone(False))["action"]
+        action = self.actor(batch.select(*keys, strict=False).clone(False))["action"]
+        return self.weight * ((action - target) ** 2).mean()
+
+
+def update(loss: DDPGLoss, batch: TensorDictBase, optimizers: dict[str, torch.optim.Optimizer],
+           max_grad_norm: float, train_actor: bool = True,
+           behaviour_cloning: BehaviourCloning | None = None) -> dict[str, float]:
+    """One DDPG update: critic step, then (``train_actor``) actor step, each with gradient-norm clipping;
+    ``behaviour_cloning`` adds its term to the actor loss.
+
+    Nothing is stepped if a loss or a gradient norm is not finite (:class:`NonFiniteLossError`).
+    Returns the losses, gradient norms and mean predicted / target Q.
+    """
+    out = loss(batch)
+    loss_value, loss_actor = out["loss_value"], out["loss_actor"]
+    bc = torch.zeros(())
+    if train_actor and behaviour_cloning is not None and behaviour_cloning.weight > 0:
+        bc = behaviour_cloning(batch)
+        loss_actor = loss_actor + bc
+    if not (torch.isfinite(loss_value) and torch.isfinite(loss_actor)):
+        raise NonFiniteLossError(
+            f"non-finite DDPG loss: loss_value={float(loss_value.detach())}, loss_actor={float(loss_actor.detach())}")
+    critic_opt, actor_opt = optimizers["critic"], optimizers["actor"]
+    critic_opt.zero_grad(set_to_none=True)
+    loss_value.backward()
+    critic_params = [p for g in critic_opt.param_groups for p in g["params"]]
+    critic_norm = torch.nn.utils.clip_grad_norm_(critic_params, max_grad_norm)
+    actor_norm = torch.zeros(())
+    if train_actor:
+        actor_opt.zero_grad(set_to_none=True)
+        loss_actor.backward()
+        actor_params = [p for g in actor_opt.param_groups for p in g["params"]]
+        actor_norm = torch.nn.utils.clip_grad_norm_(actor_params, max_grad_norm)
+    if not (torch.isfinite(critic_norm) and torch.isfinite(actor_norm)):
+        raise NonFiniteLossError(f"non-finite gradient norm: critic={float(critic_norm)}, actor={float(actor_norm)}")
+    critic_opt.step()
+    if train_actor:
+        actor_opt.step()
+    return {
+        "loss_value": float(loss_value.detach()), "loss_actor": float(loss_actor.detach()),
+        "grad_norm_critic": float(critic_norm), "grad_norm_actor": float(actor_norm),
+        "loss_bc": float(bc.detach()), "q_pred": float(out["pred_value"].detach().mean()), "q_target": float(out["target_value"].detach().mean()),
+    }
+
+
+def make_logger(backend: str, log_dir: str | Path, exp_name: str = "ddpg"):
+    """A TorchRL logger: ``CSVLogger`` (built directly, ``video_format="pt"``), or TensorBoard / W&B when
+    their packages are installed (an ``ImportError`` naming the package otherwise)."""
+    if backend == "csv":
+        from torchrl.record.loggers.csv import CSVLogger
+
+        return CSVLogger(exp_name=exp_name, log_dir=str(log_dir), video_format="pt")
+    if backend == "tensorboard":
+        from torchrl.record.loggers.tensorboard import TensorboardLogger
+
+        return TensorboardLogger(exp_name=exp_name, log_dir=str(log_dir))
+    if backend == "wandb":
+        from torchrl.record.loggers.wandb import WandbLogger
+
+        return WandbLogger(exp_name=exp_name, save_dir=str(log_dir), offline=True)
+    raise ValueError(f"unknown logger backend {backend!r}; valid: csv, tensorboard, wandb")
+
+
+def export_actor(path: str | Path, actor: DNNCPGActor, metrics: dict[str, Any] | None = None) -> Path:
+    """Save the actor's core in the pre-training checkpoint format, so that
+    ``meped_rl.training.pretrain.load_pretrained_core`` (evaluation, export) reads it."""
+    import json
+
+    from meped_rl.training.pretrain import CHECKPOINT_FORMAT
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    core = actor.core
+    torch.save({"format": CHECKPOINT_FORMAT, "kind": type(core).__name__, "experiment": "ddpg",
+                "config": dict(core.config), "state_dict": core.state_dict(),
+                "metrics": json.loads(json.dumps(metrics or {}))}, path)
+    return path

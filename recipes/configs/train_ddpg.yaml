@@ -1,0 +1,81 @@
+# DDPG fine-tuning of the DNN-CPG in the MePed simulation (SPEC §6, report ch. 5).
+# Every knob with its default. Override on the command line: section.key=value, e.g.
+#   .venv/bin/python recipes/train_ddpg.py run=test collector.total_frames=20000 critic.kind=mlp
+# Write floats with a dot (1.0e-4): plain YAML reads 1e-4 as a string.
+# The defaults are sized for about 10 minutes on 2 CPU cores (the `make demo` budget).
+
+run: default              # outputs go to outputs/<run>/ddpg/
+seed: 0
+threads: 1                # torch CPU threads (the env steps in the same process)
+resume: false             # continue from outputs/<run>/ddpg/checkpoint
+
+env:
+  task: walk              # walk | rough
+  variant: simplified     # simplified | meped
+  num_envs: 8             # robots in one batched env
+  episode_steps: 200      # control steps (4 s) per episode = per collector iteration
+  reward: locomotion      # locomotion (ZMP stability + COT + tracking) | task (the env's own [0, 1])
+  reward_weights:         # reward = sum of weight x term (locomotion only)
+    stability: 10.0       # M_stability (m), eq. 4.29
+    energy: 0.01          # -COT, eq. 4.37
+    velocity: 1.0         # exp(-|v - v_d|^2 / 0.025^2) of the instant base velocity
+    task: 1.0             # the task's tolerance reward (within +-20 % of the command -> 1)
+  speed_range: [0.08, 0.12]   # m/s, commanded speeds of the training episodes
+  heading_range: [0.0, 0.0]   # rad, straight ahead
+  init_joint_noise: 0.1   # rad
+
+actor:
+  init: pretrained        # pretrained | scratch
+  checkpoint: outputs/default/pretrain/checkpoint.pt
+  horizon: 0              # lookahead actions written for the stability reward (0: it predicts them)
+  trainable: feedback     # all | feedback (all but the motion encoder: omega_0, mu stay) | robot_encoder
+
+critic:
+  kind: recurrent         # recurrent (ISG MLP -> GRU over the last K actions + a) | mlp
+  history: 8              # K past actions
+  extra_keys: [base_lin_vel, foot_contact]   # privileged keys the critic reads besides the actor's
+  state_hidden: [128]
+  hidden_size: 64
+  head_hidden: [64]
+  mlp_hidden: [256, 256]  # kind=mlp
+
+exploration:
+  kind: gaussian          # gaussian | ou
+  sigma_init: 0.05        # rad
+  sigma_end: 0.01
+  annealing_iterations: 60
+  ou_theta: 0.15
+
+collector:
+  total_frames: 96000     # env frames of the whole run
+  num_workers: 1          # > 1: MultiSyncCollector, one process per worker
+  warmup_frames: 3200     # frames before the first update
+  warmup_policy: policy   # policy (the noisy actor) | random (uniform in the joint ranges)
+
+replay_buffer:
+  size: 200000
+  memmap: false           # true: LazyMemmapStorage under outputs/<run>/ddpg/replay_scratch
+  sampler: random         # random transitions | slice (trajectory slices, recurrent-mode actor)
+  slice_len: 8
+
+optim:
+  batch_size: 256
+  utd_ratio: 0.25         # gradient updates per collected frame
+  actor_lr: 1.0e-5
+  critic_lr: 1.0e-3
+  weight_decay: 0.0
+  gamma: 0.97
+  tau: 0.005
+  max_grad_norm: 1.0
+  loss_function: l2
+  critic_warmup_updates: 2000   # critic-only updates before the actor learns
+  bc_weight: 0.0          # x mean squared deviation (rad^2) from the initial actor's actions (0: off)
+
+logger:
+  backend: csv            # csv | tensorboard | wandb (optional packages)
+  eval_every: 5           # collector iterations between deterministic evaluations
+  eval_episodes: 4
+  eval_seconds: 6.0
+  eval_speed: 0.1         # m/s
+  checkpoint_every: 2000  # gradient updates between checkpoints
+  progress: true

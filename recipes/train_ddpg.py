@@ -1,0 +1,218 @@
+"""DDPG fine-tuning of the pre-trained DNN-CPG in the MePed simulation (SPEC §6, report ch. 5).
+
+    .venv/bin/python recipes/pretrain.py                        # outputs/default/pretrain/checkpoint.pt
+    .venv/bin/python recipes/train_ddpg.py                      # fine-tune it (config: configs/train_ddpg.yaml)
+    .venv/bin/python recipes/train_ddpg.py run=test collector.total_frames=16000 critic.kind=mlp
+    .venv/bin/python recipes/train_ddpg.py run=test resume=true # continue from the last checkpoint
+
+Writes outputs/<run>/ddpg/: logs/ (CSV scalars), checkpoint/ (everything to resume), actor_final.pt and
+actor_best.pt (the DNN-CPG core, loadable like a pre-training checkpoint), eval.jsonl (the periodic
+deterministic evaluations), summary.json, config.json. Exit status 3 on a NaN loss (the last good
+checkpoint is kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import random
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from meped_rl.training.checkpoint import CheckpointError, capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from meped_rl.training.config import Config, ConfigError, load_config
+from meped_rl.training.ddpg import (
+    SCHEMA,
+    BehaviourCloning,
+    NonFiniteLossError,
+    add_policy_transforms,
+    as_slices,
+    check_consistency,
+    export_actor,
+    frames_per_batch,
+    make_actor,
+    make_base_env,
+    make_collector,
+    make_ddpg_critic,
+    make_exploration,
+    make_logger,
+    make_loss,
+    make_optimizers,
+    make_replay_buffer,
+    freeze_actor_parts,
+    make_train_env,
+    update,
+)
+from meped_rl.training.evaluation import evaluate_policy, walks
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "train_ddpg.yaml"
+
+
+def batch_scalars(batch: Any) -> dict[str, float]:
+    """Training scalars of one collected batch: mean reward and terms, falls, episodes."""
+    nxt = batch["next"]
+    out = {"train/reward": float(nxt["reward"].mean()), "train/falls": float(nxt["terminated"].sum())}
+    if "reward_terms" in nxt.keys():
+        for name in nxt["reward_terms"].keys():
+            out[f"train/{name}"] = float(nxt["reward_terms", name].mean())
+    return out
+
+
+def train(cfg: Config, out: Path) -> dict[str, Any]:
+    """The training loop; returns the summary written to ``out/summary.json``."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    random.seed(cfg.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    ckpt_dir = out / "checkpoint"
+
+    # ---- env, actor, critic, exploration, loss, optimisers, replay buffer ----
+    env = make_base_env(cfg.env, cfg.seed)
+    actor = make_actor(cfg.actor, env)
+    add_policy_transforms(env, actor, cfg.critic.history)
+    critic = make_ddpg_critic(cfg.critic, env)
+    policy = make_exploration(cfg.exploration, actor, env.action_spec)
+    noise = policy[-1]
+    behaviour_cloning = BehaviourCloning(actor, cfg.optim.bc_weight)
+    freeze_actor_parts(actor, cfg.actor.trainable)
+    loss, target_net_updater = make_loss(cfg.optim, actor, critic)
+    optimizers = make_optimizers(cfg.optim, loss)
+    replay = make_replay_buffer(cfg.replay_buffer, cfg.optim.batch_size, out / "replay_scratch")
+    modules = {"loss": loss, "noise": noise, "bc_reference": behaviour_cloning.reference}
+    counters: dict[str, Any] = {"iteration": 0, "frames": 0, "updates": 0, "best_score": -math.inf}
+    payload = None
+    if cfg.resume:
+        payload = load_checkpoint(ckpt_dir, modules=modules, optimizers=optimizers, replay_buffer=replay)
+        counters.update(payload["counters"])
+        print(f"resumed from {ckpt_dir} at iteration {counters['iteration']}, {counters['updates']} updates")
+
+    # ---- collector (built after the checkpoint so its warm-up counts the frames already collected) ----
+    def env_factory(worker: int):
+        return make_train_env(cfg, actor, worker)
+
+    collector = make_collector(cfg, env_factory, policy, env=env,
+                               warmup_done=counters["frames"])
+    if payload is not None:
+        restore_rng(payload["rng"], env if cfg.collector.num_workers == 1 else None)
+        if cfg.collector.num_workers > 1:
+            collector.set_seed(cfg.seed + counters["iteration"])
+    logger = make_logger(cfg.logger.backend, out / "logs")
+    fpb = frames_per_batch(cfg)
+    pbar = tqdm(total=cfg.collector.total_frames, initial=counters["frames"], disable=not cfg.logger.progress,
+                dynamic_ncols=True, desc="ddpg")
+    weights = dict(cfg.env.reward_weights)
+    timings = {"collect": 0.0, "update": 0.0, "eval": 0.0}
+    status = "done"
+    start = time.perf_counter()
+    tick = time.perf_counter()
+
+    # ---- the loop: collect one episode per env, learn, evaluate, checkpoint ----
+    for batch in collector:
+        timings["collect"] += time.perf_counter() - tick
+        counters["iteration"] += 1
+        counters["frames"] += batch.numel()
+        replay.extend(batch.reshape(-1))
+        scalars = batch_scalars(batch)
+
+        tick = time.perf_counter()
+        losses: list[dict[str, float]] = []
+        if counters["frames"] >= cfg.collector.warmup_frames:
+            for _ in range(max(1, round(batch.numel() * cfg.optim.utd_ratio))):
+                sample = replay.sample()
+                if cfg.replay_buffer.sampler == "slice":
+                    sample = as_slices(sample, cfg.replay_buffer.slice_len)
+                train_actor = counters["updates"] >= cfg.optim.critic_warmup_updates
+                try:
+                    losses.append(update(loss, sample, optimizers, cfg.optim.max_grad_norm, train_actor,
+                                         behaviour_cloning))
+                except NonFiniteLossError as err:
+                    status = f"stopped: {err}; last good checkpoint kept at {ckpt_dir}"
+                    break
+                target_net_updater.step()
+                counters["updates"] += 1
+            collector.update_policy_weights_()
+        timings["update"] += time.perf_counter() - tick
+        if status != "done":
+            print(f"train_ddpg: {status}", file=sys.stderr)
+            break
+        noise.step()
+        for key in losses[0] if losses else ():
+            scalars[f"train/{key}"] = float(np.mean([x[key] for x in losses]))
+        scalars["train/sigma"] = float(getattr(noise, "sigma", getattr(noise, "eps", torch.zeros(()))))
+
+        tick = time.perf_counter()
+        if counters["iteration"] % cfg.logger.eval_every == 0 or counters["frames"] >= cfg.collector.total_frames:
+            summary, _, _ = evaluate_policy(actor, cfg.env.task, cfg.logger.eval_speed, cfg.logger.eval_episodes,
+                                            cfg.logger.eval_seconds, seed=cfg.seed + 10_000, variant=cfg.env.variant,
+                                            primer=actor.make_tensordict_primer(), reward_weights=weights)
+            summary.update(iteration=counters["iteration"], frames=counters["frames"], updates=counters["updates"],
+                           wall_time_s=time.perf_counter() - start)
+            with open(out / "eval.jsonl", "a") as f:
+                f.write(json.dumps(summary) + "\n")
+            for key in ("forward_speed", "speed_error", "falls", "cot", "stability", "reward", "lateral_drift"):
+                scalars[f"eval/{key}"] = float(summary[key])
+            score = summary["reward"] if walks(summary) else summary["reward"] - 1000.0
+            if score > counters["best_score"]:
+                counters["best_score"] = score
+                export_actor(out / "actor_best.pt", actor, summary)
+            pbar.set_postfix(v=f"{summary['forward_speed']:.3f}", falls=summary["falls"],
+                             stab=f"{summary['stability']:.3f}", cot=f"{summary['cot']:.1f}")
+        timings["eval"] += time.perf_counter() - tick
+        for key, value in scalars.items():
+            logger.log_scalar(key, value, step=counters["frames"])
+        pbar.update(batch.numel())
+
+        finished = counters["frames"] >= cfg.collector.total_frames
+        last_ckpt = counters.get("checkpoint_updates", 0)
+        if finished or counters["updates"] - last_ckpt >= cfg.logger.checkpoint_every:
+            counters["checkpoint_updates"] = counters["updates"]
+            save_checkpoint(ckpt_dir, config=cfg.to_dict(), modules=modules, optimizers=optimizers,
+                            replay_buffer=replay, counters=counters,
+                            rng=capture_rng(env if cfg.collector.num_workers == 1 else None))
+        if finished:
+            break
+        tick = time.perf_counter()
+    collector.shutdown()
+    pbar.close()
+    export_actor(out / "actor_final.pt", actor)
+    wall = time.perf_counter() - start
+    result = {"status": status, **{k: v for k, v in counters.items() if k != "best_score"},
+              "best_score": counters["best_score"], "wall_time_s": wall,
+              "frames_per_s": counters["frames"] / max(timings["collect"], 1e-9),
+              "updates_per_s": counters["updates"] / max(timings["update"], 1e-9), "timings_s": timings,
+              "frames_per_batch": fpb}
+    (out / "summary.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config file")
+    parser.add_argument("--out", default="outputs", help="root of the outputs folder")
+    parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. optim.actor_lr=1.0e-4")
+    args = parser.parse_args(argv)
+    try:
+        cfg = load_config(args.config, SCHEMA, args.overrides)
+        check_consistency(cfg)
+    except (ConfigError, ValueError) as err:
+        print(f"train_ddpg: {err}", file=sys.stderr)
+        return 2
+    try:
+        result = train(cfg, Path(args.out) / cfg.run / "ddpg")
+    except (CheckpointError, FileNotFoundError) as err:
+        print(f"train_ddpg: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: result[k] for k in ("status", "iteration", "frames", "updates", "wall_time_s")}))
+    return 0 if result["status"] == "done" else 3
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

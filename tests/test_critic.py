@@ -1,0 +1,119 @@
+"""Critics of SPEC §6: the recurrent critic reads the action history, shapes, specs, history transform, bad input."""
+
+import pytest
+import torch
+
+from meped_rl.envs import make_env
+from meped_rl.modules.actor import make_dnn_cpg_actor
+from meped_rl.modules.critic import (
+    HISTORY_KEY,
+    MLPCritic,
+    RecurrentCritic,
+    make_action_history_transform,
+    make_critic,
+)
+
+K, A, S = 4, 8, 10
+
+
+def _inputs(batch=(5,)):
+    g = torch.Generator().manual_seed(0)
+    return (torch.randn(*batch, S, generator=g), torch.randn(*batch, K * A, generator=g),
+            torch.randn(*batch, A, generator=g))
+
+
+def test_recurrent_critic_reads_history_in_order_and_every_input():
+    torch.manual_seed(0)
+    critic = RecurrentCritic(S, A, K, state_hidden=(16,), hidden_size=8, head_hidden=(8,))
+    state, history, action = _inputs()
+    q = critic(state, history, action)
+    assert q.shape == (5, 1)
+    h = history.reshape(5, K, A)
+    swapped = h[:, [1, 0, 2, 3]].reshape(5, K * A)  # same actions, another order
+    oldest = h.clone()
+    oldest[:, 0] += 1.0
+    for other in (critic(state, swapped, action), critic(state, oldest.reshape(5, -1), action),
+                  critic(state + 1.0, history, action), critic(state, history, action + 0.5)):
+        assert not torch.allclose(other, q)
+    # the (..., K, A) layout is the same input
+    torch.testing.assert_close(critic(state, h, action), q)
+
+
+def test_critics_value_every_batch_element_on_its_own():
+    torch.manual_seed(0)
+    rec = RecurrentCritic(S, A, K, state_hidden=(16,), hidden_size=8, head_hidden=(8,))
+    mlp = MLPCritic(S, A, hidden=(16,))
+    state, history, action = _inputs((3, 4))
+    q = rec(state, history, action)
+    assert q.shape == (3, 4, 1)
+    torch.testing.assert_close(rec(state[1, 2], history[1, 2], action[1, 2]), q[1, 2])
+    torch.testing.assert_close(rec(state.reshape(12, S), history.reshape(12, -1), action.reshape(12, A)),
+                               q.reshape(12, 1))
+    qm = mlp(state, action)
+    torch.testing.assert_close(mlp(state[2], action[2]), qm[2])
+
+
+def test_bad_inputs_are_named():
+    critic = RecurrentCritic(S, A, K)
+    state, history, action = _inputs()
+    with pytest.raises(ValueError, match="state"):
+        critic(state[:, :3], history, action)
+    with pytest.raises(ValueError, match="action_history"):
+        critic(state, history * float("nan"), action)
+    with pytest.raises(ValueError, match="history_length"):
+        RecurrentCritic(S, A, 0)
+    with pytest.raises(ValueError, match="kind"):
+        make_critic(({"x": None}, None), kind="transformer")
+
+
+@pytest.fixture(scope="module")
+def env_and_rollout():
+    torch.manual_seed(0)
+    env = make_env("walk", num_envs=2, seed=3, time_limit=0.2)  # 10-step episodes
+    actor = make_dnn_cpg_actor(env, num_oscillators=4, motion_hidden=[8], robot_hidden=[8], mlp_hidden=[8])
+    env.append_transform(actor.make_tensordict_primer())
+    env.append_transform(make_action_history_transform(K))
+    with torch.no_grad():
+        td = env.rollout(14, actor, break_when_any_done=False)
+    return env, td
+
+
+def test_action_history_holds_the_last_k_actions_and_resets(env_and_rollout):
+    _, td = env_and_rollout
+    hist = td[HISTORY_KEY].reshape(2, 14, K, A).float()
+    actions = td["action"].float()
+    starts = td["is_init"].reshape(2, 14)
+    assert starts[:, 0].all() and starts[:, 10].all() and starts.sum() == 4
+    for t in range(14):
+        since = t if t < 10 else t - 10  # steps since the episode started
+        for j in range(K):  # slot j holds the action of step t - K + j, zeros before the episode began
+            back = K - j
+            expected = actions[:, t - back] if back <= since else torch.zeros(2, A)
+            torch.testing.assert_close(hist[:, t, j], expected)
+    # the next-state history is the current one shifted by the action just taken
+    torch.testing.assert_close(td["next", HISTORY_KEY][:, 3].reshape(2, K, A).float()[:, -1], actions[:, 3])
+
+
+def test_factory_sizes_itself_from_specs(env_and_rollout):
+    env, td = env_and_rollout
+    critic = make_critic(env, extra_keys=["base_lin_vel", "foot_contact"], state_hidden=[16], hidden_size=8,
+                         head_hidden=[8])
+    # command 4 + robot state 26 + oscillator 4 x 2 + base velocity 3 + contacts 4
+    assert critic.core.state_dim == 4 + 26 + 8 + 3 + 4
+    assert critic.core.history_length == K and critic.core.action_dim == A
+    assert critic.in_keys[-2:] == [HISTORY_KEY, "action"]
+    out = critic(td.clone())
+    assert out["state_action_value"].shape == (2, 14, 1)
+    mlp = make_critic(env, kind="mlp", mlp_hidden=[16])
+    assert mlp.core.state_dim == 4 + 26 + 8 and HISTORY_KEY not in mlp.in_keys
+    assert torch.isfinite(mlp(td.clone())["state_action_value"]).all()
+    with pytest.raises(ValueError, match="lacks critic keys"):
+        make_critic(env, extra_keys=["no_such_key"])
+
+
+def test_recurrent_critic_needs_the_history_transform():
+    env = make_env("walk", num_envs=2, seed=0, time_limit=0.1)
+    with pytest.raises(ValueError, match="make_action_history_transform"):
+        make_critic(env)
+    with pytest.raises(ValueError, match="history_length"):
+        make_action_history_transform(0)

@@ -1,0 +1,190 @@
+"""DDPG builders: a dm-control suite task, the real MePed env (smoke), replay shapes, soft update, NaN guard,
+config errors."""
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from torchrl.envs import Compose, DMControlEnv, DoubleToFloat, InitTracker, StepCounter, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from meped_rl.modules.actor import STATE_KEY, make_dnn_cpg_actor
+from meped_rl.modules.critic import HISTORY_KEY, make_critic
+from meped_rl.training.config import load_config
+from meped_rl.training.ddpg import (
+    SCHEMA,
+    NonFiniteLossError,
+    add_policy_transforms,
+    as_slices,
+    check_consistency,
+    make_actor,
+    make_base_env,
+    make_collector,
+    make_ddpg_critic,
+    make_exploration,
+    make_loss,
+    make_optimizers,
+    make_replay_buffer,
+    update,
+)
+
+CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "train_ddpg.yaml"
+TINY = ["actor.init=scratch", "env.num_envs=2", "env.episode_steps=12", "optim.batch_size=16",
+        "critic.history=3", "critic.state_hidden=[16]", "critic.hidden_size=8", "critic.head_hidden=[8]",
+        "critic.mlp_hidden=[16]", "collector.warmup_frames=0", "replay_buffer.size=1000", "replay_buffer.slice_len=4"]
+TINY_CORE = {"num_oscillators": 4, "motion_hidden": [8], "robot_hidden": [8], "mlp_hidden": [8]}
+
+
+def tiny_cfg(*overrides):
+    return load_config(CONFIG, SCHEMA, [*TINY, *overrides])
+
+
+def _flat_params(module):
+    return torch.cat([p.detach().reshape(-1).clone() for p in module.parameters()])
+
+
+@pytest.mark.parametrize("kind", ["recurrent", "mlp"])
+def test_builders_train_on_a_dm_control_suite_task(kind):
+    """The same builders on pendulum swingup (TorchRL's DMControlEnv): collect, store, update."""
+    torch.manual_seed(0)
+    cfg = tiny_cfg(f"critic.kind={kind}", "critic.extra_keys=[]", "env.num_envs=1", "env.episode_steps=20",
+                   "optim.utd_ratio=0.2")
+    env = TransformedEnv(DMControlEnv("pendulum", "swingup"), Compose(DoubleToFloat(), InitTracker(), StepCounter()))
+    env.set_seed(0)
+    actor = make_dnn_cpg_actor(env, motion_keys=["velocity"], robot_state_keys=["orientation", "velocity"],
+                               dt=0.02, **TINY_CORE)
+    add_policy_transforms(env, actor, cfg.critic.history)
+    critic = make_ddpg_critic(cfg.critic, env)
+    assert critic.core.state_dim == 2 + 1 + 4 * 2  # orientation, velocity, oscillator state
+    policy = make_exploration(cfg.exploration, actor, env.action_spec)
+    loss, target_updater = make_loss(cfg.optim, actor, critic)
+    optimizers = make_optimizers(cfg.optim, loss)
+    replay = make_replay_buffer(cfg.replay_buffer, cfg.optim.batch_size)
+    collector = make_collector(cfg, lambda w: env, policy, env=env)
+    actor_before, critic_before = _flat_params(actor), _flat_params(critic)
+    for i, batch in enumerate(collector):
+        assert batch.shape == (20,) and HISTORY_KEY in batch.keys() and STATE_KEY in batch.keys(True)
+        low, high = env.action_spec.space.low, env.action_spec.space.high
+        assert ((batch["action"] >= low) & (batch["action"] <= high)).all()
+        replay.extend(batch.reshape(-1))
+        for _ in range(4):
+            out = update(loss, replay.sample(), optimizers, max_grad_norm=1.0)
+            target_updater.step()
+            assert all(math.isfinite(v) for v in out.values())
+        collector.update_policy_weights_()
+        if i == 2:
+            break
+    collector.shutdown()
+    assert len(replay) == 60
+    assert not torch.equal(_flat_params(actor), actor_before)
+    assert not torch.equal(_flat_params(critic), critic_before)
+
+
+def test_soft_update_moves_targets_by_tau():
+    """After one update, target = (1 - tau) target_old + tau online_new (SoftUpdate's definition)."""
+    torch.manual_seed(0)
+    cfg = tiny_cfg("critic.kind=mlp", "optim.tau=0.25")
+    env = make_base_env(cfg.env, 0)
+    actor = make_dnn_cpg_actor(env, **TINY_CORE)
+    add_policy_transforms(env, actor, cfg.critic.history)
+    loss, target_updater = make_loss(cfg.optim, actor, make_ddpg_critic(cfg.critic, env))
+    optimizers = make_optimizers(cfg.optim, loss)
+    with torch.no_grad():
+        data = env.rollout(12, actor).reshape(-1)
+    old_target = loss.target_value_network_params.clone()
+    update(loss, data, optimizers, max_grad_norm=10.0)
+    target_updater.step()
+    online = loss.value_network_params
+    expected = old_target.apply(lambda t, o: 0.75 * t + 0.25 * o, online)
+    for key, value in expected.items(True, True):
+        torch.testing.assert_close(loss.target_value_network_params[key], value)
+
+
+def test_nan_loss_raises_and_steps_nothing():
+    torch.manual_seed(0)
+    cfg = tiny_cfg("critic.kind=mlp")
+    env = make_base_env(cfg.env, 0)
+    actor = make_dnn_cpg_actor(env, **TINY_CORE)
+    add_policy_transforms(env, actor, cfg.critic.history)
+    critic = make_ddpg_critic(cfg.critic, env)
+    loss, _ = make_loss(cfg.optim, actor, critic)
+    optimizers = make_optimizers(cfg.optim, loss)
+    with torch.no_grad():
+        data = env.rollout(6, actor).reshape(-1)
+    data["next", "reward"][2] = float("nan")
+    before = _flat_params(critic)
+    with pytest.raises(NonFiniteLossError, match="loss_value=nan"):
+        update(loss, data, optimizers, max_grad_norm=1.0)
+    assert torch.equal(_flat_params(critic), before)
+
+
+@pytest.mark.smoke
+def test_builders_wire_the_real_env_and_carry_the_cpg_state():
+    """Tiny run on the MePed env: keys, the oscillator state through collection, replay shapes for both samplers."""
+    torch.manual_seed(0)
+    cfg = tiny_cfg("env.reward=locomotion")
+    env = make_base_env(cfg.env, 0)
+    actor = make_actor(cfg.actor, env)
+    add_policy_transforms(env, actor, cfg.critic.history)
+    critic = make_ddpg_critic(cfg.critic, env)
+    policy = make_exploration(cfg.exploration, actor, env.action_spec)
+    collector = make_collector(cfg, lambda w: env, policy, env=env)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.shape == (2, 12)
+    for key in ("action", HISTORY_KEY, STATE_KEY, ("next", STATE_KEY), ("next", "reward_terms", "stability"),
+                ("cpg", "omega"), ("cpg", "mu"), "is_init"):
+        assert key in batch.keys(True), key
+    is_init = batch["is_init"].squeeze(-1)
+    assert is_init[:, 0].all()
+    # carried: the state read at t + 1 is the one written at t (within an episode)
+    carry = ~batch["next", "done"].squeeze(-1)[:, :-1]
+    z_in, z_out = batch[STATE_KEY][:, 1:], batch["next", STATE_KEY][:, :-1]
+    assert torch.equal(z_in[carry], z_out[carry]) and z_out.abs().sum() > 0
+    # reset: at an episode start the actor ran from the core's fresh state (a zero state means "start")
+    first = batch[:, 0]
+    motion = first["command"]
+    robot = torch.cat([first[k].reshape(2, -1) for k in actor.robot_state_keys], -1)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        _, z_fresh, _, _ = actor.core(motion, robot, torch.zeros(2, actor.core.num_oscillators, 2))
+    torch.testing.assert_close(first["next", STATE_KEY], z_fresh)
+    # the primer's zeros were in the carrier at the start, never a state from another episode
+    assert torch.equal(first[STATE_KEY], torch.zeros_like(first[STATE_KEY]))
+
+    loss, _ = make_loss(cfg.optim, actor, critic)
+    optimizers = make_optimizers(cfg.optim, loss)
+    for sampler in ("random", "slice"):
+        rb_cfg = tiny_cfg(f"replay_buffer.sampler={sampler}").replay_buffer
+        replay = make_replay_buffer(rb_cfg, cfg.optim.batch_size)
+        replay.extend(batch.reshape(-1))
+        sample = replay.sample()
+        assert sample.shape == (16,)
+        if sampler == "slice":
+            sample = as_slices(sample, rb_cfg.slice_len)
+            assert sample.shape == (4, 4)
+            traj = sample["collector", "traj_ids"]
+            assert (traj == traj[:, :1]).all()  # each slice is within one trajectory
+            steps = sample["step_count"].squeeze(-1)
+            assert (steps[:, 1:] - steps[:, :-1] == 1).all()  # consecutive steps
+        out = update(loss, sample, optimizers, max_grad_norm=1.0)
+        assert math.isfinite(out["loss_value"]) and math.isfinite(out["loss_actor"])
+    critic_out = critic(batch.clone())
+    assert critic_out["state_action_value"].shape == (2, 12, 1)
+    critic_mlp = make_critic(env, kind="mlp", mlp_hidden=[8])
+    assert critic_mlp(batch.clone())["state_action_value"].shape == (2, 12, 1)
+
+
+def test_config_errors_name_the_key():
+    with pytest.raises(ValueError, match="optim.gamma"):
+        tiny_cfg("optim.gamma=2.0")
+    with pytest.raises(ValueError, match="critic.kind"):
+        tiny_cfg("critic.kind=lstm")
+    with pytest.raises(ValueError, match="env.num_envs"):
+        tiny_cfg("env.num_envs=two")
+    with pytest.raises(ValueError, match="exploration.sigma_end"):
+        check_consistency(tiny_cfg("exploration.sigma_init=0.01", "exploration.sigma_end=0.1"))
+    with pytest.raises(ValueError, match="optim.batch_size"):
+        check_consistency(tiny_cfg("replay_buffer.sampler=slice", "optim.batch_size=15"))
+    with pytest.raises(ValueError, match="actor.checkpoint"):
+        check_consistency(tiny_cfg("actor.init=pretrained", "actor.checkpoint=null"))
