@@ -37,6 +37,7 @@ from meped_rl.training.ddpg import (
     check_consistency,
     export_actor,
     frames_per_batch,
+    freeze_actor_parts,
     make_actor,
     make_base_env,
     make_collector,
@@ -46,7 +47,6 @@ from meped_rl.training.ddpg import (
     make_loss,
     make_optimizers,
     make_replay_buffer,
-    freeze_actor_parts,
     make_train_env,
     update,
 )

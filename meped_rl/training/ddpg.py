@@ -361,7 +361,8 @@ def update(loss: DDPGLoss, batch: TensorDictBase, optimizers: dict[str, torch.op
     return {
         "loss_value": float(loss_value.detach()), "loss_actor": float(loss_actor.detach()),
         "grad_norm_critic": float(critic_norm), "grad_norm_actor": float(actor_norm),
-        "loss_bc": float(bc.detach()), "q_pred": float(out["pred_value"].detach().mean()), "q_target": float(out["target_value"].detach().mean()),
+        "loss_bc": float(bc.detach()), "q_pred": float(out["pred_value"].detach().mean()),
+        "q_target": float(out["target_value"].detach().mean()),
     }
 
 
