@@ -12,12 +12,19 @@ Env keys read (``meped_rl.envs`` conventions, world frame): ``com_pos``, ``com_v
 ``("cpg", "lookahead")`` ``[H, 8]`` from the actor, and ``com_acc`` / ``angular_momentum_rate`` if the env
 provides them (else they are backward differences of ``com_vel`` / ``angular_momentum`` over the control
 step, between the step's input and output tensordicts).
+
+The per-step arithmetic runs in the float64 NumPy kernels of :mod:`meped_rl.rewards.kernels` (the same
+equations as the torch functions of :mod:`.zmp`, :mod:`.stability` and :mod:`.energy`, ~10x fewer
+microseconds per step); each transition's inputs are converted once (:class:`RewardInputs`) and its
+outputs are written from one float32 buffer.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import NamedTuple
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Binary, Composite, Unbounded
@@ -26,8 +33,8 @@ from torchrl.envs import Transform
 from meped_rl.assets import check_variant, load_model, total_mass
 from meped_rl.kinematics.chain import base_dimensions
 from meped_rl.kinematics.support import diagonal_feet, predict_next_support_line, select_support_diagonal
-from meped_rl.rewards.energy import SG90_TORQUE_CONSTANT, SG90_VOLTAGE, servo_power
-from meped_rl.rewards.stability import stability_terms
+from meped_rl.rewards import kernels
+from meped_rl.rewards.energy import SG90_TORQUE_CONSTANT, SG90_VOLTAGE
 
 TERMS, INFO, FLAGS = "reward_terms", "reward_info", "reward_flags"
 CONTROL_DT = 0.02  # s, the project's control period
@@ -41,28 +48,93 @@ def _reset_mask(tensordict: TensorDictBase | None, batch: torch.Size) -> torch.T
     return mask.reshape(batch)
 
 
-def _heading_frame(base_quat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """World unit vectors ``[..., 3]`` of the body's heading (its x axis made horizontal) and its left."""
-    w, x, y, z = base_quat.unbind(-1)
-    fx, fy = 1 - 2 * (y * y + z * z), 2 * (x * y + w * z)
-    yaw = torch.atan2(fy, fx)  # 0 when the body x axis points straight up or down: finite
-    zero = torch.zeros_like(yaw)
-    fwd = torch.stack([torch.cos(yaw), torch.sin(yaw), zero], -1)
-    left = torch.stack([-torch.sin(yaw), torch.cos(yaw), zero], -1)
-    return fwd, left
+class RewardInputs:
+    """One transition's tensors as float64 NumPy arrays ``[F, B]`` (:mod:`.kernels` layout), each converted once.
+
+    ``B`` is the flattened batch. :meth:`next` reads the step's output tensordict, :meth:`prev` its input;
+    the heading and the world desired velocity are shared by the terms that need them.
+    """
+
+    def __init__(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase):
+        self.tensordict, self.next_tensordict = tensordict, next_tensordict
+        self.batch = next_tensordict.batch_size
+        self.n = self.batch.numel()
+        self._cache: dict = {}
+
+    def _convert(self, tensor: torch.Tensor) -> np.ndarray:
+        return np.ascontiguousarray(tensor.detach().cpu().numpy().reshape(self.n, -1).T, dtype=np.float64)
+
+    def next(self, key: str, optional: bool = False) -> np.ndarray | None:
+        """``next_tensordict[key]`` as ``[F, B]`` (``None`` for a missing ``optional`` key, else ``KeyError``)."""
+        if key not in self._cache:
+            tensor = self.next_tensordict.get(key, None) if optional else self.next_tensordict.get(key)
+            self._cache[key] = None if tensor is None else self._convert(tensor)
+        return self._cache[key]
+
+    def prev(self, key: str) -> np.ndarray:
+        """``tensordict[key]`` (the step's input) as ``[F, B]``."""
+        if ("prev", key) not in self._cache:
+            self._cache["prev", key] = self._convert(self.tensordict.get(key))
+        return self._cache["prev", key]
+
+    def heading(self) -> tuple[np.ndarray, np.ndarray]:
+        """cos, sin ``[B]`` of the base's yaw (:func:`meped_rl.rewards.kernels.heading`)."""
+        if "heading" not in self._cache:
+            self._cache["heading"] = kernels.heading(self.next("base_quat"))
+        return self._cache["heading"]
+
+    def desired_velocity(self) -> np.ndarray:
+        """The next state's commanded velocity in the world, ``[3, B]`` (:func:`.kernels.desired_velocity`)."""
+        if "v_d" not in self._cache:
+            self._cache["v_d"] = kernels.desired_velocity(self.next("command"), *self.heading())
+        return self._cache["v_d"]
 
 
-def desired_velocity_world(command: torch.Tensor, base_quat: torch.Tensor) -> torch.Tensor:
-    """The command's desired velocity (body frame, entries 2:4) in the world ``[..., 3]`` (horizontal)."""
-    fwd, left = _heading_frame(base_quat)
-    return command[..., 2:3] * fwd + command[..., 3:4] * left
+class TermOutput(NamedTuple):
+    """A term's value ``[B]`` (float64), diagnostics (name → ``[k, B]`` or ``[B]``), flags (name → bool ``[B]``)."""
+
+    value: np.ndarray
+    info: dict[str, np.ndarray]
+    flags: dict[str, np.ndarray]
+
+
+def _write(
+    next_tensordict: TensorDictBase, batch: torch.Size, floats: list[tuple], flags: list[tuple]
+) -> np.ndarray:
+    """Write ``(key, array [k, B] or [B])`` as float32 ``[*batch, k]`` and ``(key, bool [B])`` as ``[*batch, 1]``.
+
+    All floats go through one float32 buffer (one cast, one tensor; each key is a view of it). Returns
+    that buffer ``[R, B]`` (rows in ``floats`` order).
+    """
+    n = batch.numel()
+    rows = np.concatenate([np.reshape(value, (-1, n)) for _, value in floats]).astype(np.float32)
+    buffer = rows.T.reshape(*batch, -1)  # [*batch, R]: each key a view of its columns
+    device = next_tensordict.device
+    moved = device is not None and device.type != "cpu"
+    i = 0
+    for key, value in floats:
+        k = value.size // n
+        tensor = torch.from_numpy(buffer[..., i:i + k])
+        next_tensordict.set(key, tensor.to(device) if moved else tensor)
+        i += k
+    if flags:
+        bits = np.array([value for _, value in flags]).T.reshape(*batch, -1)
+        for j, (key, _) in enumerate(flags):
+            tensor = torch.from_numpy(bits[..., j:j + 1])
+            next_tensordict.set(key, tensor.to(device) if moved else tensor)
+    return rows
+
+
+def _term_rows(name: str, out: TermOutput) -> tuple[list[tuple], list[tuple]]:
+    floats = [((TERMS, name), out.value), *(((INFO, k), v) for k, v in out.info.items())]
+    return floats, [((FLAGS, k), v) for k, v in out.flags.items()]
 
 
 class RewardTerm(Transform):
     """One reward term as a TorchRL transform: writes ``("reward_terms", name)`` and ``reward``.
 
     ``reward`` becomes ``weight · term``; with ``accumulate=True`` it is added to the reward already in
-    the tensordict instead. Subclasses implement :meth:`compute` (and per-env state in
+    the tensordict instead. Subclasses implement :meth:`evaluate` (and per-env state in
     :meth:`reset_state`, :meth:`extra_specs` for their diagnostics).
     """
 
@@ -72,9 +144,17 @@ class RewardTerm(Transform):
         super().__init__(in_keys=[], out_keys=[])
         self.weight, self.accumulate = float(weight), accumulate
 
-    def compute(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> torch.Tensor:
-        """The term ``[*batch]`` for the transition ``tensordict`` → ``next_tensordict`` (may add info keys)."""
+    def evaluate(self, inputs: RewardInputs) -> TermOutput:
+        """The term ``[B]``, its diagnostics and flags for the transition held by ``inputs``."""
         raise NotImplementedError
+
+    def compute(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> torch.Tensor:
+        """The term ``[*batch]`` (float64) for ``tensordict`` → ``next_tensordict``; writes its info and flags."""
+        inputs = RewardInputs(tensordict, next_tensordict)
+        out = self.evaluate(inputs)
+        floats, flags = _term_rows(self.name, out)
+        _write(next_tensordict, inputs.batch, floats[1:], flags)
+        return torch.from_numpy(out.value).reshape(inputs.batch)
 
     def reset_state(self, tensordict_reset: TensorDictBase, mask: torch.Tensor) -> None:
         """Re-initialise per-env state where ``mask [*batch]`` is true, from the reset observation."""
@@ -87,9 +167,11 @@ class RewardTerm(Transform):
         return {(TERMS, self.name): Unbounded(shape=(*batch, 1), dtype=torch.float32), **self.extra_specs(batch)}
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        inputs = RewardInputs(tensordict, next_tensordict)
         with torch.no_grad():
-            term = self.compute(tensordict, next_tensordict).float().unsqueeze(-1)
-        next_tensordict.set((TERMS, self.name), term)
+            floats, flags = _term_rows(self.name, self.evaluate(inputs))
+            _write(next_tensordict, inputs.batch, floats, flags)
+        term = next_tensordict.get((TERMS, self.name))
         reward = self.weight * term
         old = next_tensordict.get("reward", None)
         if self.accumulate and old is not None:
@@ -127,6 +209,9 @@ class ZMPStabilityReward(RewardTerm):
     line is kept at its feet's current positions), ``zmp_singular`` (normal force below 5 % of the
     weight, see :func:`meped_rl.rewards.zmp.zero_moment_point`), ``support_degenerate`` (coincident
     feet or no support normal). The value stays finite in all of them.
+
+    Computed by :func:`meped_rl.rewards.kernels.stability`, the NumPy form of
+    :func:`meped_rl.rewards.stability.stability_terms`.
     """
 
     name = "stability"
@@ -154,6 +239,9 @@ class ZMPStabilityReward(RewardTerm):
         self.mass = total_mass(variant)
         self.gravity = tuple(float(g) for g in load_model(variant).opt.gravity)
         self.base_length, self.base_width = base_dimensions(variant)
+        self._constants = kernels.stability_constants(
+            self.mass, self.gravity, step_duration, self.base_length, self.base_width, v_min
+        )
         self._state: dict[str, torch.Tensor] | None = None
 
     def extra_specs(self, batch: torch.Size) -> dict:
@@ -177,57 +265,63 @@ class ZMPStabilityReward(RewardTerm):
             m = mask.reshape(*mask.shape, *([1] * (v.ndim - mask.ndim)))
             self._state[k] = torch.where(m, v, self._state[k])
 
-    def _next_line(self, tensordict, next_td, diag, foot_pos, base_vel):
-        lookahead = tensordict.get(LOOKAHEAD_KEY, None)
+    def _lookahead_line(self, inputs: RewardInputs, diag: np.ndarray) -> np.ndarray | None:
+        """The next line's feet ``[3, 2, B]`` from ``("cpg", "lookahead")`` through FK, or ``None`` for the fallback."""
+        lookahead = inputs.tensordict.get(LOOKAHEAD_KEY, None)
         if lookahead is None:
-            lookahead = next_td.get(LOOKAHEAD_KEY, None)
+            lookahead = inputs.next_tensordict.get(LOOKAHEAD_KEY, None)
         if self.next_line == "lookahead" and lookahead is None:
             raise KeyError(f"ZMPStabilityReward(next_line='lookahead') needs {LOOKAHEAD_KEY} in the tensordict")
         if lookahead is None or self.next_line == "current":
-            return diagonal_feet(foot_pos, 1 - diag)
-        return predict_next_support_line(
-            lookahead.double(), next_td.get("base_pos").double(), next_td.get("base_quat").double(),
-            base_vel, diag, self.lookahead_dt, self.variant,
+            return None
+        nxt, batch = inputs.next_tensordict, inputs.batch
+        com_vel = torch.from_numpy(np.ascontiguousarray(inputs.next("com_vel").T)).reshape(*batch, 3)
+        a, b = predict_next_support_line(
+            lookahead.double(), nxt.get("base_pos").double(), nxt.get("base_quat").double(),
+            com_vel, torch.from_numpy(diag).reshape(batch), self.lookahead_dt, self.variant,
         )
+        return np.stack([inputs._convert(a), inputs._convert(b)], 1)
 
-    def compute(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> torch.Tensor:
-        nxt = next_tensordict
-        get = lambda key: nxt.get(key).double()  # noqa: E731
-        if self._state is None or self._state["diag"].shape != nxt.batch_size:
-            self.reset_state(nxt, torch.ones(nxt.batch_size, dtype=torch.bool))
+    def evaluate(self, inputs: RewardInputs) -> TermOutput:
+        nxt, batch, n = inputs.next_tensordict, inputs.batch, inputs.n
+        if self._state is None or self._state["diag"].shape != batch:
+            self.reset_state(nxt, torch.ones(batch, dtype=torch.bool))
         s = self._state
-        com_vel, ang_mom = get("com_vel"), get("angular_momentum")
-        com_acc = nxt.get("com_acc", None)
+        com_vel, ang_mom = inputs.next("com_vel"), inputs.next("angular_momentum")
+        com_acc = inputs.next("com_acc", optional=True)
         if com_acc is None:
-            com_acc = (com_vel - tensordict.get("com_vel").double()) / self.control_dt
-        d_l = nxt.get("angular_momentum_rate", None)
+            com_acc = (com_vel - inputs.prev("com_vel")) / self.control_dt
+        d_l = inputs.next("angular_momentum_rate", optional=True)
         if d_l is None:
-            d_l = (ang_mom - tensordict.get("angular_momentum").double()) / self.control_dt
-        foot_pos = get("foot_pos")
-        diag, supported = select_support_diagonal(nxt.get("foot_contact"), s["diag"])
-        switched = diag != s["diag"]
-        old_a, old_b = diagonal_feet(foot_pos, s["diag"])
-        s["prev_a"] = torch.where(switched.unsqueeze(-1), old_a, s["prev_a"])
-        s["prev_b"] = torch.where(switched.unsqueeze(-1), old_b, s["prev_b"])
-        s["t"] = torch.where(switched, torch.zeros_like(s["t"]), s["t"] + self.control_dt)
-        s["diag"] = diag
-        base_quat = get("base_quat")
-        fwd, _ = _heading_frame(base_quat)
-        terms = stability_terms(
-            get("com_pos"), com_vel, com_acc.double(), d_l.double(), self.mass,
-            diagonal_feet(foot_pos, diag), (s["prev_a"], s["prev_b"]),
-            self._next_line(tensordict, nxt, diag, foot_pos, com_vel),
-            s["t"], self.step_duration, desired_velocity_world(get("command"), base_quat),
-            self.base_length, self.base_width, self.gravity, fwd, self.v_min,
+            d_l = (ang_mom - inputs.prev("angular_momentum")) / self.control_dt
+        foot_pos = inputs.next("foot_pos").reshape(4, 3, n).transpose(1, 0, 2)  # [3, 4, B]
+        current = s["diag"].numpy().reshape(n)
+        diag, supported = kernels.select_support(inputs.next("foot_contact"), current)
+        switched = diag != current
+        # feet [3, line, (A, B), B] of the old line, the new current one and the other diagonal
+        feet = kernels.diagonal_feet(foot_pos, np.stack([current, diag, 1 - diag]))
+        prev = np.where(switched, feet[:, 0], np.stack([s["prev_a"].numpy().reshape(n, 3).T,
+                                                        s["prev_b"].numpy().reshape(n, 3).T], 1))
+        t = np.where(switched, 0.0, s["t"].numpy().reshape(n) + self.control_dt)
+        upcoming = self._lookahead_line(inputs, diag)
+        if upcoming is None:
+            upcoming = feet[:, 2]
+        self._state = {
+            "diag": torch.from_numpy(diag).reshape(batch),
+            "prev_a": torch.from_numpy(np.ascontiguousarray(prev[:, 0].T)).reshape(*batch, 3),
+            "prev_b": torch.from_numpy(np.ascontiguousarray(prev[:, 1].T)).reshape(*batch, 3),
+            "t": torch.from_numpy(t).reshape(batch),
+        }
+        cos, sin = inputs.heading()
+        terms = kernels.stability(
+            inputs.next("com_pos"), com_vel, com_acc, d_l, feet[:, 1], np.concatenate([prev, upcoming], 1), t,
+            inputs.desired_velocity(), np.stack([cos, sin, np.zeros_like(cos)]), self._constants,
         )
-        for k in ("zmp", "zmp_o"):
-            nxt.set((INFO, k), getattr(terms, k).float())
-        for k in ("d_edge", "sin_tau", "d_spt"):
-            nxt.set((INFO, k), getattr(terms, k).float().unsqueeze(-1))
-        nxt.set((FLAGS, "unsupported"), (~supported).unsqueeze(-1))
-        nxt.set((FLAGS, "zmp_singular"), terms.zmp_singular.unsqueeze(-1))
-        nxt.set((FLAGS, "support_degenerate"), terms.frame.degenerate.unsqueeze(-1))
-        return terms.m_stability
+        info = {"zmp": terms.zmp, "zmp_o": terms.zmp_o, "d_edge": terms.d_edge, "sin_tau": terms.sin_tau,
+                "d_spt": terms.d_spt}
+        flags = {"unsupported": ~supported, "zmp_singular": terms.zmp_singular,
+                 "support_degenerate": terms.degenerate}
+        return TermOutput(terms.m_stability, info, flags)
 
 
 class CostOfTransportReward(RewardTerm):
@@ -236,7 +330,9 @@ class CostOfTransportReward(RewardTerm):
     P from ``actuator_force`` and ``joint_vel`` (the actuated joints, in actuator order) with the SG90's
     k_m and V (:mod:`meped_rl.rewards.energy`); v = the CoM's horizontal speed (**[choose]**: the speed of
     transport, in any direction), clipped from below at ``v_min`` (default 1 cm/s, half the slowest
-    commanded speed), so COT ≤ P / (m g v_min). Info: ``cot``, ``power``.
+    commanded speed), so COT ≤ P / (m g v_min). Info: ``cot``, ``power``. Computed by
+    :func:`meped_rl.rewards.kernels.cost_of_transport`, the NumPy form of
+    :func:`meped_rl.rewards.energy.servo_power` and :func:`meped_rl.rewards.energy.cost_of_transport`.
     """
 
     name = "energy"
@@ -260,16 +356,15 @@ class CostOfTransportReward(RewardTerm):
     def extra_specs(self, batch: torch.Size) -> dict:
         return {(INFO, k): Unbounded(shape=(*batch, 1), dtype=torch.float32) for k in ("cot", "power")}
 
-    def compute(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> torch.Tensor:
-        nxt = next_tensordict
-        p_mech, p_elec = servo_power(
-            nxt.get("actuator_force").double(), nxt.get("joint_vel").double(), self.voltage, self.torque_constant
+    def evaluate(self, inputs: RewardInputs) -> TermOutput:
+        torque, joint_vel = inputs.next("actuator_force"), inputs.next("joint_vel")
+        if torque.shape != joint_vel.shape:
+            raise ValueError(f"actuator_force {torque.shape[0]} and joint_vel {joint_vel.shape[0]} entries must match")
+        cot, power = kernels.cost_of_transport(
+            torque, joint_vel, inputs.next("com_vel"), self.mass * self.gravity, self.v_min,
+            self.voltage / self.torque_constant,
         )
-        speed = torch.linalg.vector_norm(nxt.get("com_vel").double()[..., :2], dim=-1)
-        cot = (p_mech + p_elec) / (self.mass * self.gravity * speed.clamp_min(self.v_min))
-        nxt.set((INFO, "cot"), cot.float().unsqueeze(-1))
-        nxt.set((INFO, "power"), (p_mech + p_elec).float().unsqueeze(-1))
-        return -cot
+        return TermOutput(-cot, {"cot": cot, "power": power}, {})
 
 
 class VelocityTrackingReward(RewardTerm):
@@ -287,11 +382,9 @@ class VelocityTrackingReward(RewardTerm):
             raise ValueError(f"sigma must be > 0 (m/s), got {sigma}")
         self.sigma = sigma
 
-    def compute(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> torch.Tensor:
-        nxt = next_tensordict
-        v_d = desired_velocity_world(nxt.get("command").double(), nxt.get("base_quat").double())
-        err = nxt.get("base_lin_vel").double()[..., :2] - v_d[..., :2]
-        return torch.exp(-(err**2).sum(-1) / self.sigma**2)
+    def evaluate(self, inputs: RewardInputs) -> TermOutput:
+        value = kernels.velocity_tracking(inputs.next("base_lin_vel"), inputs.desired_velocity(), self.sigma)
+        return TermOutput(value, {}, {})
 
 
 class LocomotionReward(Transform):
@@ -299,7 +392,8 @@ class LocomotionReward(Transform):
 
     ``terms`` are :class:`RewardTerm` instances (their own ``weight``/``accumulate`` are ignored here);
     ``weights`` maps each term's name, and optionally ``"task"`` (the env's own reward, default 0), to a
-    weight. A term with weight 0 is still computed and written under ``("reward_terms", name)``.
+    weight. A term with weight 0 is still computed and written under ``("reward_terms", name)``. The sum
+    is taken in float32 over the float32 terms, in the order of ``terms``.
     """
 
     def __init__(self, terms: list[RewardTerm], weights: Mapping[str, float]):
@@ -314,16 +408,25 @@ class LocomotionReward(Transform):
         self.weights = {name: float(weights.get(name, 0.0)) for name in [*names, "task"]}
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        old = next_tensordict.get("reward", None)
-        total = 0.0
+        inputs = RewardInputs(tensordict, next_tensordict)
         with torch.no_grad():
-            for term in self.terms:
-                value = term.compute(tensordict, next_tensordict).float().unsqueeze(-1)
-                next_tensordict.set((TERMS, term.name), value)
-                total = total + self.weights[term.name] * value
+            outs = [term.evaluate(inputs) for term in self.terms]
+        values = [((TERMS, term.name), out.value) for term, out in zip(self.terms, outs, strict=True)]
+        floats, flags = list(values), []
+        for term, out in zip(self.terms, outs, strict=True):
+            rows = _term_rows(term.name, out)
+            floats += rows[0][1:]
+            flags += rows[1]
+        rows = _write(next_tensordict, inputs.batch, floats, flags)
+        total = np.float32(0.0)
+        for i, term in enumerate(self.terms):
+            total = total + np.float32(self.weights[term.name]) * rows[i]
+        reward = torch.from_numpy(np.asarray(total, dtype=np.float32)).reshape(*inputs.batch, 1)
+        old = next_tensordict.get("reward", None)
         if old is not None:
-            total = (total + self.weights["task"] * old.reshape(total.shape)).reshape(old.shape).to(old.dtype)
-        next_tensordict.set("reward", total)
+            reward = reward.to(old.device)
+            reward = (reward + self.weights["task"] * old.reshape(reward.shape)).reshape(old.shape).to(old.dtype)
+        next_tensordict.set("reward", reward)
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
