@@ -222,3 +222,15 @@ def test_factory_validates_kind_weights_and_options():
     with pytest.raises(ValueError, match="next_line"):
         make_reward_transform("stability", next_line="guess")
     assert make_reward_transform("energy", weights={"energy": 2.0}).weight == 2.0
+
+
+def test_single_env_resets_again_after_an_episode_ends():
+    # batch shape () (1 env): the second reset merges the fresh support-line state into the old one
+    env = make_env("walk", "simplified", seed=0, reward="locomotion", time_limit=0.1)
+    td = env.reset()
+    for _ in range(12):  # two episodes of 5 steps, reset in between by step_and_maybe_reset
+        td = env.step_and_maybe_reset(td.set("action", torch.zeros(8)))[1]
+    stab = next(t for t in env.transform if hasattr(t, "terms")).terms[0]
+    assert stab._state["t"].shape == () and math.isfinite(float(td["reward_terms", "stability"]))
+    env.reset()
+    assert float(stab._state["t"]) == 0.0

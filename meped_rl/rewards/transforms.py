@@ -262,7 +262,7 @@ class ZMPStabilityReward(RewardTerm):
             self._state = fresh
             return
         for k, v in fresh.items():
-            m = mask.reshape(*mask.shape, *([1] * (v.ndim - mask.ndim)))
+            m = mask.reshape(mask.shape + (1,) * (v.ndim - mask.ndim))  # a 1-env batch has shape ()
             self._state[k] = torch.where(m, v, self._state[k])
 
     def _lookahead_line(self, inputs: RewardInputs, diag: np.ndarray) -> np.ndarray | None:
