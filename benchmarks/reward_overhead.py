@@ -1,11 +1,16 @@
 """Reward overhead: env steps/s with and without the locomotion reward, and FK forward/backward times.
 
-Prints one JSON line. Same env construction, same actions, same process; the reward's cost is the
-difference. Goal (issue 4): the rewards cost <= 10 % of an env step.
+Prints one JSON line. For each configuration (variant, ``num_envs`` = 1, 16, 64) the same env is built
+twice, with ``reward="task"`` and ``reward="locomotion"``, both step the same scripted walk, and their
+rates are measured in alternating short windows, each figure the best of ``--repeats`` windows, so that
+other processes on the machine bias neither side of the ratio (as ``benchmarks/env_throughput.py``).
+Rates are robot-steps per second (batch size x batched steps); ``reward_cost_fraction`` is
+1 − locomotion / task, the share of an env step the reward transforms take. Goal (issue 4): <= 0.10.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 
@@ -15,22 +20,39 @@ from meped_rl.envs import make_env
 from meped_rl.gaits.drive import drive_function
 from meped_rl.kinematics import get_kinematics
 
+CONFIGS = (("simplified", 1), ("simplified", 16), ("simplified", 64), ("meped", 1))
 
-def steps_per_second(reward: str, variant: str, num_envs: int, steps: int) -> float:
-    env = make_env("walk", variant, seed=0, num_envs=num_envs, reward=reward)
-    actions = drive_function((torch.arange(1, steps + 1) * 0.02).double(), 0.6, 0.2, 0.35, 0.6).float()
-    td = env.reset()
-    for a in actions[:10]:  # warm-up
-        td["action"] = a.expand(*env.batch_size, 8)
-        td = env.step_mdp(env.step(td))
-    start = time.perf_counter()
-    for a in actions:
-        td["action"] = a.expand(*env.batch_size, 8)
-        step = env.step(td)
-        td = env.step_mdp(step)
-        if bool(step["next", "done"].any()):
-            td = env.reset()
-    return steps * num_envs / (time.perf_counter() - start)
+
+class Stepper:
+    """An env stepping a scripted walk (episodes that end are reset, as in collection)."""
+
+    def __init__(self, reward: str, variant: str, num_envs: int):
+        self.env = make_env("walk", variant, seed=0, num_envs=num_envs, reward=reward)
+        t = torch.arange(1, 41) * 0.02
+        self.actions = drive_function(t.double(), 0.6, 0.2, 0.35, 0.6).float()
+        self.batch = max(1, self.env.batch_size.numel())
+        self.td, self.k = self.env.reset(), 0
+        self.window(0.0)  # warm-up: one step
+
+    def window(self, seconds: float) -> float:
+        """Robot-steps per second over one window of ``seconds`` (at least one step)."""
+        n, start = 0, time.perf_counter()
+        while True:
+            self.td["action"] = self.actions[self.k % len(self.actions)].expand(*self.env.batch_size, 8)
+            self.td = self.env.step_and_maybe_reset(self.td)[1]
+            self.k, n = self.k + 1, n + self.batch
+            if time.perf_counter() - start >= seconds:
+                return n / (time.perf_counter() - start)
+
+
+def paired_rates(variant: str, num_envs: int, seconds: float, repeats: int) -> tuple[float, float]:
+    """Best task and locomotion rates over ``repeats`` alternating windows."""
+    task, loco = Stepper("task", variant, num_envs), Stepper("locomotion", variant, num_envs)
+    best_task = best_loco = 0.0
+    for _ in range(repeats):
+        best_task = max(best_task, task.window(seconds))
+        best_loco = max(best_loco, loco.window(seconds))
+    return best_task, best_loco
 
 
 def fk_times(batch: int, variant: str = "simplified", repeats: int = 50) -> tuple[float, float]:
@@ -51,11 +73,15 @@ def fk_times(batch: int, variant: str = "simplified", repeats: int = 50) -> tupl
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seconds", type=float, default=0.4, help="length of one measuring window")
+    parser.add_argument("--repeats", type=int, default=5, help="windows per figure (the best counts)")
+    args = parser.parse_args()
     torch.set_num_threads(1)
-    out = {"benchmark": "reward_overhead", "device": "cpu", "threads": 1}
-    for variant, num_envs in (("simplified", 1), ("simplified", 8), ("meped", 1)):
-        base = steps_per_second("task", variant, num_envs, 200)
-        loco = steps_per_second("locomotion", variant, num_envs, 200)
+    out = {"benchmark": "reward_overhead", "device": "cpu", "threads": 1, "window_s": args.seconds,
+           "repeats": args.repeats}
+    for variant, num_envs in CONFIGS:
+        base, loco = paired_rates(variant, num_envs, args.seconds, args.repeats)
         tag = f"{variant}_n{num_envs}"
         out[f"{tag}_steps_per_s_task"] = round(base, 1)
         out[f"{tag}_steps_per_s_locomotion"] = round(loco, 1)
