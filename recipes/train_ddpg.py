@@ -108,7 +108,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     fpb = frames_per_batch(cfg)
     pbar = tqdm(total=cfg.collector.total_frames, initial=counters["frames"], disable=not cfg.logger.progress,
                 dynamic_ncols=True, desc="ddpg")
-    weights = dict(cfg.env.reward_weights)
+    weights = {k: v for k, v in cfg.env.reward_weights.items() if k != "mean_velocity"}
     timings = {"collect": 0.0, "update": 0.0, "eval": 0.0}
     status = "done"
     start = time.perf_counter()
@@ -155,11 +155,17 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
                                             primer=actor.make_tensordict_primer(), reward_weights=weights)
             summary.update(iteration=counters["iteration"], frames=counters["frames"], updates=counters["updates"],
                            wall_time_s=time.perf_counter() - start)
-            with open(out / "eval.jsonl", "a") as f:
-                f.write(json.dumps(summary) + "\n")
+
             for key in ("forward_speed", "speed_error", "falls", "cot", "stability", "reward", "lateral_drift"):
                 scalars[f"eval/{key}"] = float(summary[key])
-            score = summary["reward"] if walks(summary) else summary["reward"] - 1000.0
+            # the training objective on the evaluation episodes: their per-step locomotion reward plus the
+            # mean-velocity term at the episode's mean speed; only actors meeting the walking criterion count
+            tracking = math.exp(-((summary["forward_speed"] - summary["command"]) / cfg.env.mean_velocity.sigma) ** 2)
+            score = summary["reward"] + cfg.env.reward_weights.mean_velocity * tracking
+            summary["score"] = score
+            score = score if walks(summary) else score - 1000.0
+            with open(out / "eval.jsonl", "a") as f:
+                f.write(json.dumps(summary) + "\n")
             if score > counters["best_score"]:
                 counters["best_score"] = score
                 export_actor(out / "actor_best.pt", actor, summary)

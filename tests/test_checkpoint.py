@@ -57,7 +57,7 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     env_rewards = []
     for run in ("full", "split"):
         storage = Path(tmp_path / run / "checkpoint" / "replay" / "storage")
-        env_rewards.append(np.fromfile(storage / "next" / "reward.memmap", dtype=np.float32))
+        env_rewards.append(np.fromfile(storage / "next" / "reward.memmap", dtype=np.float32)[:80])  # the rest is unused
     np.testing.assert_array_equal(*env_rewards)
 
 

@@ -188,3 +188,28 @@ def test_config_errors_name_the_key():
         check_consistency(tiny_cfg("replay_buffer.sampler=slice", "optim.batch_size=15"))
     with pytest.raises(ValueError, match="actor.checkpoint"):
         check_consistency(tiny_cfg("actor.init=pretrained", "actor.checkpoint=null"))
+
+
+def test_mean_velocity_reward_is_an_exponential_average_tracked_against_the_command():
+    from tensordict import TensorDict
+
+    from meped_rl.training.ddpg import MEAN_VELOCITY_KEY, MeanVelocityReward
+
+    tr = MeanVelocityReward(weight=2.0, sigma=0.02, time_constant=0.6, dt=0.02)
+    alpha = 1 - math.exp(-0.02 / 0.6)
+    yaw = 0.5
+    quat = torch.tensor([[math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]])
+    command = torch.tensor([[1.0, 0.0, 0.1, 0.0]])
+    v = torch.tensor([[0.08 * math.cos(yaw), 0.08 * math.sin(yaw), 0.3]])  # 0.08 m/s along the heading
+    td = tr._reset(None, TensorDict({}, batch_size=[1]))
+    for n in range(1, 41):
+        nxt = TensorDict({"base_lin_vel": v, "command": command, "base_quat": quat, "reward": torch.zeros(1, 1)},
+                         batch_size=[1])
+        nxt = tr._step(td, nxt)
+        td = TensorDict({MEAN_VELOCITY_KEY: nxt[MEAN_VELOCITY_KEY]}, batch_size=[1])
+    expected = v * torch.tensor([1.0, 1.0, 0.0]) * (1 - (1 - alpha) ** 40)  # vertical velocity ignored
+    torch.testing.assert_close(nxt[MEAN_VELOCITY_KEY], expected)
+    desired = torch.tensor([[0.1 * math.cos(yaw), 0.1 * math.sin(yaw), 0.0]])
+    term = torch.exp(-((expected - desired) ** 2).sum(-1, keepdim=True) / 0.02**2)
+    torch.testing.assert_close(nxt["reward_terms", "mean_velocity"], term)
+    torch.testing.assert_close(nxt["reward"], 2.0 * term)

@@ -29,7 +29,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, SliceSampler, TensorDictReplayBuffer
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import EnvBase, Transform, TransformedEnv
 from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
 from torchrl.objectives import DDPGLoss, SoftUpdate
 
@@ -54,6 +55,11 @@ SCHEMA: dict[str, Any] = {
         "reward": Field(str, choices=("task", "locomotion")),
         "reward_weights": {
             "stability": Field(float), "energy": Field(float), "velocity": Field(float), "task": Field(float),
+            "mean_velocity": Field(float, help="weight of MeanVelocityReward (0: not added)"),
+        },
+        "mean_velocity": {
+            "sigma": Field(float, gt=0.0, help="m/s, width of the mean-velocity tracking kernel"),
+            "time_constant": Field(float, gt=0.0, help="s, of the exponential average of the base velocity"),
         },
         "speed_range": Field(list, item=float, low=0.0, high=1.0, length=2, help="commanded speeds (m/s)"),
         "heading_range": Field(list, item=float, low=-math.pi, high=math.pi, length=2, help="rad"),
@@ -145,18 +151,84 @@ def frames_per_batch(cfg: Config) -> int:
 # ------------------------------------------------------------------------------------------------
 # Environment, actor, critic, exploration
 # ------------------------------------------------------------------------------------------------
+MEAN_VELOCITY_KEY = "mean_velocity"
+
+
+class MeanVelocityReward(Transform):
+    """Tracking of the gait-averaged base velocity: ``reward += weight * exp(-|v_bar - v_d|^2 / sigma^2)``.
+
+    **[choose]** The locomotion reward's tracking terms read the *instant* base velocity, which swings by
+    about ±0.1 m/s within each MePed gait cycle around a 0.1 m/s mean: ``velocity`` (sigma 0.025 m/s) is
+    ~0 for any gait, and the task's tolerance reward scores a slow gait as well as the commanded one.
+    Neither tells DDPG the mean speed. This term does: v_bar is an exponential average of the world
+    horizontal base velocity with time constant ``time_constant`` (0.6 s, a gait period: the in-cycle
+    swing is damped ~5x), v_d the command's desired velocity turned into the world by the base's yaw.
+    v_bar is an observation (``mean_velocity``, 3, zero at reset), so the critic's state stays Markov.
+    The term is logged under ``("reward_terms", "mean_velocity")``.
+    """
+
+    def __init__(self, weight: float = 1.0, sigma: float = 0.02, time_constant: float = 0.6,
+                 dt: float = CONTROL_TIMESTEP):
+        super().__init__(in_keys=[], out_keys=[])
+        if not (sigma > 0 and time_constant > 0 and dt > 0):
+            raise ValueError(f"sigma, time_constant and dt must be > 0, got {sigma}, {time_constant}, {dt}")
+        self.weight, self.sigma = float(weight), float(sigma)
+        self.alpha = 1.0 - math.exp(-dt / time_constant)
+
+    @staticmethod
+    def desired_world(command: torch.Tensor, base_quat: torch.Tensor) -> torch.Tensor:
+        """The command's body-frame desired velocity (entries 2:4) turned by the base yaw, world ``[..., 3]``."""
+        w, x, y, z = base_quat.unbind(-1)
+        yaw = torch.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        vx, vy = command[..., 2], command[..., 3]
+        return torch.stack((c * vx - s * vy, s * vx + c * vy, torch.zeros_like(vx)), -1)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        velocity = next_tensordict.get("base_lin_vel").float() * torch.tensor([1.0, 1.0, 0.0])
+        prev = tensordict.get(MEAN_VELOCITY_KEY, None)
+        prev = torch.zeros_like(velocity) if prev is None else prev
+        mean = prev + self.alpha * (velocity - prev)
+        desired = self.desired_world(next_tensordict.get("command").float(), next_tensordict.get("base_quat").float())
+        term = torch.exp(-((mean - desired) ** 2).sum(-1, keepdim=True) / self.sigma**2)
+        next_tensordict.set(MEAN_VELOCITY_KEY, mean)
+        next_tensordict.set(("reward_terms", "mean_velocity"), term)
+        reward = next_tensordict.get("reward")
+        next_tensordict.set("reward", reward + (self.weight * term).to(reward.dtype).reshape(reward.shape))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        batch = tensordict_reset.batch_size
+        tensordict_reset.set(MEAN_VELOCITY_KEY, torch.zeros(*batch, 3))
+        tensordict_reset.set(("reward_terms", "mean_velocity"), torch.zeros(*batch, 1))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        batch = observation_spec.shape
+        observation_spec[MEAN_VELOCITY_KEY] = Unbounded(shape=(*batch, 3), dtype=torch.float32)
+        if ("reward_terms",) not in observation_spec.keys(True):
+            observation_spec["reward_terms"] = Composite(shape=batch)
+        observation_spec["reward_terms", "mean_velocity"] = Unbounded(shape=(*batch, 1), dtype=torch.float32)
+        return observation_spec
+
+
 def make_base_env(env_cfg: Config, seed: int, speed_range: tuple[float, float] | None = None,
                   num_envs: int | None = None, episode_seconds: float | None = None) -> TransformedEnv:
-    """``make_env`` for ``env_cfg`` (the ``env`` section): the episode is ``episode_steps`` control steps."""
+    """``make_env`` for ``env_cfg`` (the ``env`` section): the episode is ``episode_steps`` control steps;
+    :class:`MeanVelocityReward` appended when its weight is not 0."""
     lo, hi = speed_range if speed_range is not None else tuple(env_cfg.speed_range)
     seconds = episode_seconds if episode_seconds is not None else env_cfg.episode_steps * CONTROL_TIMESTEP
-    weights = dict(env_cfg.reward_weights) if env_cfg.reward == "locomotion" else None
-    return make_env(
+    weights = {k: v for k, v in env_cfg.reward_weights.items() if k != "mean_velocity"}
+    env = make_env(
         env_cfg.task, env_cfg.variant, seed=seed, num_envs=num_envs or env_cfg.num_envs,
-        time_limit=seconds, reward=env_cfg.reward, reward_weights=weights,
+        time_limit=seconds, reward=env_cfg.reward, reward_weights=weights if env_cfg.reward == "locomotion" else None,
         command={"heading_range": tuple(env_cfg.heading_range), "speed_range": (lo, hi)},
         init_joint_noise=env_cfg.init_joint_noise,
     )
+    if env_cfg.reward_weights.mean_velocity != 0.0:
+        env.append_transform(MeanVelocityReward(env_cfg.reward_weights.mean_velocity, env_cfg.mean_velocity.sigma,
+                                                env_cfg.mean_velocity.time_constant))
+    return env
 
 
 def add_policy_transforms(env: TransformedEnv, actor: DNNCPGActor, history: int) -> TransformedEnv:

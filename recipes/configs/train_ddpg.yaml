@@ -18,8 +18,12 @@ env:
   reward_weights:         # reward = sum of weight x term (locomotion only)
     stability: 10.0       # M_stability (m), eq. 4.29
     energy: 0.01          # -COT, eq. 4.37
-    velocity: 1.0         # exp(-|v - v_d|^2 / 0.025^2) of the instant base velocity
-    task: 1.0             # the task's tolerance reward (within +-20 % of the command -> 1)
+    velocity: 0.0         # exp(-|v - v_d|^2 / 0.025^2) of the instant base velocity (~0 for any MePed gait)
+    task: 0.0             # the task's tolerance reward on the instant velocity
+    mean_velocity: 1.0    # exp(-|v_bar - v_d|^2 / sigma^2), v_bar the gait-averaged velocity (MeanVelocityReward)
+  mean_velocity:
+    sigma: 0.02           # m/s: 20 % of 0.1 m/s -> exp(-1)
+    time_constant: 0.6    # s, about one gait period
   speed_range: [0.08, 0.12]   # m/s, commanded speeds of the training episodes
   heading_range: [0.0, 0.0]   # rad, straight ahead
   init_joint_noise: 0.1   # rad
@@ -33,7 +37,7 @@ actor:
 critic:
   kind: recurrent         # recurrent (ISG MLP -> GRU over the last K actions + a) | mlp
   history: 8              # K past actions
-  extra_keys: [base_lin_vel, foot_contact]   # privileged keys the critic reads besides the actor's
+  extra_keys: [base_lin_vel, foot_contact, mean_velocity]   # privileged keys the critic reads besides the actor's
   state_hidden: [128]
   hidden_size: 64
   head_hidden: [64]

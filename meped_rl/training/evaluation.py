@@ -1,0 +1,379 @@
+"""Deterministic evaluation of MePed policies: episodes, metrics, plots and a rollout video.
+
+Policies: the DNN-CPG actor (pre-trained or fine-tuned) and the scripted drive-function gait
+(:class:`ScriptedGait`, SPEC §3), all as TensorDict modules run under deterministic exploration.
+
+Per episode (up to and including its first ``done`` step), from MuJoCo's own quantities:
+
+- ``forward_speed``: base displacement along the commanded heading (turned into the world by the
+  base's yaw at the start) over the elapsed time (m/s); ``lateral_drift``: the displacement across
+  it (m, signed, left positive);
+- ``fell``: the episode terminated (a fall or a physics divergence) before the time limit;
+- ``cot``: cost of transport over the episode, E / (m g d) (eq. 4.37 integrated: E = Σ P dt with P
+  the servo power of eq. 4.34–4.35, d the forward distance clipped from below at 2 cm/s x time as
+  the reward does);
+- ``stability``: mean of the stability reward term ``("reward_terms", "stability")`` (eq. 4.29);
+- ``zmp_inside``: fraction of the steps with three or more feet down whose ZMP lies inside the
+  support polygon (the convex hull of the feet down).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from meped_rl.assets import actuator_ranges, total_mass
+from meped_rl.envs import CONTROL_TIMESTEP, get_physics, make_env
+from meped_rl.gaits import drive_function, gait_schedule, gait_speed
+from meped_rl.rewards.energy import servo_power
+
+V_MIN = 0.02  # m/s, the reward's COT speed floor
+STANDARD_GRAVITY = 9.81
+
+
+# ------------------------------------------------------------------------------------------------
+# The scripted gait
+# ------------------------------------------------------------------------------------------------
+class ScriptedGait(TensorDictModuleBase):
+    """Open-loop drive-function gait (eq. 3.6–3.11): action at step k (``step_count``) = the ideal
+    angles at t = (k + 1) dt, clipped to the actuator ranges (the DNN-CPG's timing convention)."""
+
+    def __init__(self, t_stance: float, t_swing: float, theta_hip: float, theta_knee: float,
+                 variant: str = "simplified", dt: float = CONTROL_TIMESTEP):
+        super().__init__()
+        self.params = (float(t_stance), float(t_swing), float(theta_hip), float(theta_knee))
+        self.dt = float(dt)
+        ranges = torch.as_tensor(actuator_ranges(variant), dtype=torch.float32)
+        self.register_buffer("low", ranges[:, 0])
+        self.register_buffer("high", ranges[:, 1])
+        self.in_keys = ["step_count"]
+        self.out_keys = ["action"]
+
+    @property
+    def period(self) -> float:
+        return self.params[0] + self.params[1]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        steps = tensordict.get("step_count").reshape(*tensordict.batch_size, 1).to(torch.float64)
+        t = (steps + 1.0) * self.dt
+        angles = drive_function(t, *self.params)[..., 0, :].to(torch.float32)
+        tensordict.set("action", torch.clamp(angles, self.low, self.high))
+        return tensordict
+
+
+def schedule_gait_for_speed(speed: float, period: tuple[float, float] = (1.6, 0.6), duty_factor: float = 0.75,
+                            theta_hip: tuple[float, float] = (0.15, 0.5),
+                            theta_knee: tuple[float, float] = (0.3, 0.6)) -> tuple[float, float, float, float]:
+    """(T_st, T_sw, theta_h, theta_k) of the pre-training schedule (``gait_schedule``) whose eq. 3.12 speed
+    is ``speed``: the drive function the pre-trained DNN-CPG imitates at that command (bisection on s)."""
+    def v(s: float) -> float:
+        g = gait_schedule([s], period, duty_factor, theta_hip, theta_knee)
+        return float(gait_speed(g.t_stance, g.t_swing, g.theta_hip)[0])
+
+    lo, hi = 0.0, 1.0
+    if not v(lo) <= speed <= v(hi):
+        raise ValueError(f"speed {speed} m/s is outside the schedule's eq. 3.12 range [{v(lo):.4f}, {v(hi):.4f}]")
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if v(mid) < speed else (lo, mid)
+    g = gait_schedule([0.5 * (lo + hi)], period, duty_factor, theta_hip, theta_knee)
+    return float(g.t_stance[0]), float(g.t_swing[0]), float(g.theta_hip[0]), float(g.theta_knee[0])
+
+
+# ------------------------------------------------------------------------------------------------
+# Episodes
+# ------------------------------------------------------------------------------------------------
+def make_eval_env(task: str, speed: float, episodes: int, seconds: float, seed: int, variant: str = "simplified",
+                  reward_weights: dict | None = None, primer: Any = None) -> EnvBase:
+    """``episodes`` robots (one batched env) commanded straight ahead at ``speed``, locomotion reward
+    terms on, ``primer`` (an actor's) appended."""
+    env = make_env(task, variant, seed=seed, num_envs=episodes, time_limit=seconds, reward="locomotion",
+                   reward_weights=reward_weights,
+                   command={"speed_range": (speed, speed), "fixed": (1.0, 0.0, speed, 0.0)})
+    if primer is not None:
+        env.append_transform(primer)
+    return env
+
+
+def run_episodes(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase], steps: int,
+                 render: tuple[int, int] | None = None, render_every: int = 2,
+                 render_steps: int | None = None) -> tuple[TensorDictBase, list[np.ndarray]]:
+    """Roll ``policy`` deterministically for ``steps`` steps (``[envs, steps]``, ``[1, steps]`` for an unbatched
+    env); ``render=(h, w)`` films robot 0
+    with the ``track`` camera every ``render_every`` steps over the first ``render_steps`` steps (all: None)."""
+    frames: list[np.ndarray] = []
+    count = [0]
+
+    def film(*_: Any) -> None:
+        k = count[0]
+        count[0] += 1
+        if k % render_every == 0 and (render_steps is None or k < render_steps):
+            frames.append(get_physics(env, 0).render(height=render[0], width=render[1], camera_id="track"))
+
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(steps, policy, callback=film if render else None, break_when_any_done=False,
+                         break_when_all_done=True)
+    if td.batch_dims == 1:  # a single (unbatched) env: one episode
+        td = td.unsqueeze(0)
+    return td, frames
+
+
+def _first_episode_mask(td: TensorDictBase) -> torch.Tensor:
+    """``[E, T]`` True up to and including each env's first done step."""
+    done = td["next", "done"].reshape(td.shape).to(torch.int64)
+    before = torch.cumsum(done, dim=-1) - done
+    return before == 0
+
+
+def _yaw(quat: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = quat.unbind(-1)
+    return torch.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+
+
+def zmp_inside_support(zmp_xy: torch.Tensor, foot_xy: torch.Tensor,
+                       contact: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Whether ``zmp_xy [..., 2]`` is inside the convex hull of the feet down (``foot_xy [..., 4, 2]``,
+    ``contact [..., 4]`` bool), and whether that hull is a polygon (>= 3 feet down).
+
+    The hull of up to four points is the union of the triangles of any three of them, so the test is a
+    sign test against each of the four triangles whose three feet are down.
+    """
+    tris = torch.tensor([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+    p = foot_xy[..., tris, :]  # [..., 4, 3, 2]
+    down = contact[..., tris].all(-1)  # [..., 4]
+    q = zmp_xy[..., None, None, :]
+    a, b = p, torch.roll(p, -1, dims=-2)
+    cross = (b[..., 0] - a[..., 0]) * (q[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (q[..., 0] - a[..., 0])
+    inside = (cross >= 0).all(-1) | (cross <= 0).all(-1)
+    return (inside & down).any(-1), contact.sum(-1) >= 3
+
+
+def episode_metrics(td: TensorDictBase, variant: str = "simplified") -> dict[str, torch.Tensor]:
+    """Per-episode metrics ``[E]`` of a rollout ``[E, T]`` (see the module docstring)."""
+    mask = _first_episode_mask(td)
+    nxt = td["next"]
+    length = mask.sum(-1)
+    last = (length - 1).clamp_min(0)
+    idx = torch.arange(td.shape[0])
+    start, end = td["base_pos"][:, 0, :2].double(), nxt["base_pos"][idx, last, :2].double()
+    yaw0 = _yaw(td["base_quat"][:, 0].double())
+    command = td["command"][:, 0].double()
+    heading = torch.stack([torch.cos(yaw0) * command[:, 0] - torch.sin(yaw0) * command[:, 1],
+                           torch.sin(yaw0) * command[:, 0] + torch.cos(yaw0) * command[:, 1]], -1)
+    left = torch.stack([-heading[:, 1], heading[:, 0]], -1)
+    disp = end - start
+    seconds = length.double() * CONTROL_TIMESTEP
+    forward = (disp * heading).sum(-1)
+    fell = (nxt["terminated"].reshape(td.shape) & mask).any(-1)
+    p_mech, p_elec = servo_power(nxt["actuator_force"].double(), nxt["joint_vel"].double())
+    energy = ((p_mech + p_elec) * mask).sum(-1) * CONTROL_TIMESTEP
+    mass = total_mass(variant)
+    cot = energy / (mass * STANDARD_GRAVITY * torch.maximum(forward, V_MIN * seconds))
+    m = mask.double()
+    stability = (nxt["reward_terms", "stability"].reshape(td.shape).double() * m).sum(-1) / m.sum(-1)
+    inside, polygon = zmp_inside_support(nxt["reward_info", "zmp"][..., :2].double(),
+                                         nxt["foot_pos"][..., :2].double(), nxt["foot_contact"] > 0.5)
+    counted = polygon & mask
+    zmp_inside = (inside & counted).sum(-1).double() / counted.sum(-1).clamp_min(1).double()
+    return {"forward_speed": forward / seconds, "lateral_drift": (disp * left).sum(-1), "fell": fell,
+            "cot": cot, "stability": stability, "zmp_inside": zmp_inside, "seconds": seconds,
+            "speed_command": torch.linalg.vector_norm(command[:, 2:], dim=-1)}
+
+
+def summarize(metrics: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Means over episodes; ``speed_error`` is the relative error of the mean forward speed (fraction)."""
+    cmd = float(metrics["speed_command"].mean())
+    speed = float(metrics["forward_speed"].mean())
+    return {
+        "command": cmd, "episodes": int(metrics["fell"].numel()),
+        "forward_speed": speed, "forward_speed_std": float(metrics["forward_speed"].std(unbiased=False)),
+        "speed_error": (speed - cmd) / cmd if cmd > 0 else float("nan"),
+        "falls": int(metrics["fell"].sum()), "cot": float(metrics["cot"].mean()),
+        "stability": float(metrics["stability"].mean()),
+        "lateral_drift": float(metrics["lateral_drift"].abs().mean()),
+        "zmp_inside": float(metrics["zmp_inside"].mean()), "seconds": float(metrics["seconds"].mean()),
+    }
+
+
+def walks(summary: dict[str, float], tolerance: float = 0.2) -> bool:
+    """The walking criterion: mean forward speed within ``tolerance`` of the command and no falls."""
+    return abs(summary["speed_error"]) <= tolerance and summary["falls"] == 0
+
+
+def evaluate_policy(policy: TensorDictModuleBase, task: str, speed: float, episodes: int, seconds: float,
+                    seed: int = 12345, variant: str = "simplified", primer: Any = None,
+                    reward_weights: dict | None = None, render: tuple[int, int] | None = None,
+                    render_every: int = 2, render_seconds: float | None = None,
+                    ) -> tuple[dict[str, float], TensorDictBase, list[np.ndarray]]:
+    """Run ``episodes`` deterministic episodes of ``seconds`` on ``task`` at ``speed``; (summary, rollout, frames).
+
+    ``reward_weights`` set the locomotion reward whose per-step mean is reported as ``reward`` (and each term's
+    as ``term_<name>``); ``render``
+    films robot 0 (every ``render_every`` steps, the first ``render_seconds``).
+    """
+    env = make_eval_env(task, speed, episodes, seconds, seed, variant, reward_weights, primer)
+    steps = int(round(seconds / CONTROL_TIMESTEP))
+    render_steps = None if render_seconds is None else int(round(render_seconds / CONTROL_TIMESTEP))
+    td, frames = run_episodes(env, policy, steps, render, render_every, render_steps)
+    env.close()
+    summary = summarize(episode_metrics(td, variant))
+    mask = _first_episode_mask(td)
+    summary["reward"] = float((td["next", "reward"].reshape(td.shape) * mask).sum() / mask.sum())
+    for name in td["next", "reward_terms"].keys():
+        term = td["next", "reward_terms", name].reshape(td.shape)
+        summary[f"term_{name}"] = float((term * mask).sum() / mask.sum())
+    return summary, td, frames
+
+
+# ------------------------------------------------------------------------------------------------
+# Plots and video
+# ------------------------------------------------------------------------------------------------
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def gait_period(td: TensorDictBase) -> float:
+    """Gait period (s) of robot 0 from the FFT of its FR hip angle (``meped_rl.gaits.fundamental_frequency``)."""
+    from meped_rl.gaits import fundamental_frequency
+
+    hip = td["next", "joint_pos"][0, :, 0].double()
+    omega = float(fundamental_frequency(hip, CONTROL_TIMESTEP))
+    return 2 * math.pi / omega if omega > 0 else float("nan")
+
+
+def plot_rollout(td: TensorDictBase, out_dir: str | Path, title: str) -> list[Path]:
+    """Joint trajectories, body velocity, ZMP path in the support polygon and reward terms over a gait
+    cycle (as the report's Fig. 4.7/4.8) of robot 0; returns the PNG paths."""
+    from meped_rl.assets import ACTUATOR_NAMES
+
+    plt = _pyplot()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    mask = _first_episode_mask(td)[0]
+    n = int(mask.sum())
+    t = (np.arange(n) + 1) * CONTROL_TIMESTEP
+    nxt = td["next"][0, :n]
+    paths = []
+
+    fig, axes = plt.subplots(4, 2, figsize=(9, 8), sharex=True)
+    window = t <= min(t[-1], 3.0)
+    for j, name in enumerate(ACTUATOR_NAMES):
+        ax = axes[j // 2, j % 2]
+        ax.plot(t[window], td["action"][0, :n, j].numpy()[window], "k--", lw=1.0, label="target")
+        ax.plot(t[window], nxt["joint_pos"][:, j].numpy()[window], "C0", lw=1.0, label="joint")
+        ax.set_ylabel(f"{name} (rad)")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    axes[-1, 0].set_xlabel("t (s)")
+    axes[-1, 1].set_xlabel("t (s)")
+    fig.suptitle(f"{title}: joint trajectories")
+    fig.tight_layout()
+    paths.append(out_dir / "joints.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    yaw0 = float(_yaw(td["base_quat"][0, 0].double()))
+    heading = np.array([math.cos(yaw0), math.sin(yaw0)])
+    vel = nxt["base_lin_vel"][:, :2].double().numpy()
+    v_fwd, v_lat = vel @ heading, vel @ np.array([-heading[1], heading[0]])
+    k = max(1, int(round((gait_period(td) if n > 8 else 1.0) / CONTROL_TIMESTEP)))
+    smooth = np.convolve(v_fwd, np.ones(k) / k, mode="valid") if n >= k else v_fwd
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ax.plot(t, v_fwd, "C0", lw=0.6, alpha=0.6, label="forward (instant)")
+    ax.plot(t[k - 1:] if n >= k else t, smooth, "C0", lw=2, label="forward (gait-cycle mean)")
+    ax.plot(t, v_lat, "C1", lw=0.6, alpha=0.6, label="lateral")
+    ax.axhline(float(td["command"][0, 0, 2:].norm()), color="k", ls="--", label="command")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("m/s")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"{title}: body velocity")
+    fig.tight_layout()
+    paths.append(out_dir / "velocity.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    zmp = nxt["reward_info", "zmp"][:, :2].double().numpy()
+    feet = nxt["foot_pos"][:, :, :2].double().numpy()
+    contact = (nxt["foot_contact"] > 0.5).numpy()
+    start = min(n - 1, int(1.0 / CONTROL_TIMESTEP))
+    stop = min(n, start + k)
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for i in range(start, stop, max(1, (stop - start) // 6)):
+        pts = feet[i][contact[i]]
+        if len(pts) >= 3:
+            hull = _convex_hull(pts)
+            ax.fill(hull[:, 0], hull[:, 1], alpha=0.12, color="C2")
+            ax.plot(*np.vstack([hull, hull[:1]]).T, color="C2", lw=0.8)
+    ax.plot(zmp[start:stop, 0], zmp[start:stop, 1], "C3.-", lw=1, ms=3, label="ZMP (one gait cycle)")
+    ax.plot(nxt["com_pos"][start:stop, 0].numpy(), nxt["com_pos"][start:stop, 1].numpy(), "k-", lw=1, label="CoM")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"{title}: ZMP and support polygons (green)")
+    fig.tight_layout()
+    paths.append(out_dir / "zmp.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
+    tc = t[start:stop] - t[start]
+    for ax, name in zip(axes, ("stability", "energy", "velocity"), strict=True):
+        ax.plot(tc, nxt["reward_terms", name][start:stop, 0].numpy(), "C0.-", ms=3)
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("t within the gait cycle (s)")
+    fig.suptitle(f"{title}: reward terms over one gait cycle")
+    fig.tight_layout()
+    paths.append(out_dir / "reward_terms.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    return paths
+
+
+def _convex_hull(points: np.ndarray) -> np.ndarray:
+    """Convex hull (counter-clockwise) of a few 2-D points (monotone chain)."""
+    pts = sorted(map(tuple, points))
+
+    def turn(o: tuple[float, float], a: tuple[float, float], b: tuple[float, float]) -> float:
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    def half(seq: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
+        h: list[tuple[float, float]] = []
+        for p in seq:
+            while len(h) >= 2 and turn(h[-2], h[-1], p) <= 0:
+                h.pop()
+            h.append(p)
+        return h
+
+    lower, upper = half(pts), half(pts[::-1])
+    return np.array(lower[:-1] + upper[:-1])
+
+
+def write_video(frames: list[np.ndarray], path: str | Path, fps: int = int(round(0.5 / CONTROL_TIMESTEP))) -> Path:
+    """Write ``frames`` (H, W, 3 uint8) as an H.264 mp4 (imageio + imageio-ffmpeg); the default fps is real
+    time for frames filmed every second control step."""
+    import imageio.v2 as imageio
+
+    if not frames:
+        raise ValueError("no frames to write")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
+    return path

@@ -1,0 +1,114 @@
+"""Evaluation: metrics against hand-built rollouts, ZMP-in-polygon geometry, the scripted gait on the real env,
+plots and the mp4."""
+
+import math
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from meped_rl.assets import thigh_length, total_mass
+from meped_rl.gaits import drive_function, gait_speed
+from meped_rl.training.evaluation import (
+    ScriptedGait,
+    episode_metrics,
+    evaluate_policy,
+    plot_rollout,
+    schedule_gait_for_speed,
+    summarize,
+    walks,
+    write_video,
+    zmp_inside_support,
+)
+
+
+def _rollout(E=2, T=50, v=0.1, yaw=0.3, fall_at=None):
+    """A hand-built rollout: base moving at ``v`` along a heading rotated by ``yaw``, constant torques."""
+    dt = 0.02
+    t = torch.arange(T + 1, dtype=torch.float32) * dt
+    heading = torch.tensor([math.cos(yaw), math.sin(yaw)])
+    pos = torch.zeros(E, T + 1, 3)
+    pos[..., :2] = v * t[None, :, None] * heading
+    pos[..., 2] = 0.1
+    quat = torch.tensor([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]).expand(E, T + 1, 4)
+    done = torch.zeros(E, T, 1, dtype=torch.bool)
+    done[:, -1] = True
+    terminated = torch.zeros_like(done)
+    if fall_at is not None:
+        done[0, fall_at] = terminated[0, fall_at] = True
+    feet = torch.tensor([[0.05, -0.05, 0], [-0.05, -0.05, 0], [0.05, 0.05, 0], [-0.05, 0.05, 0]]).expand(E, T, 4, 3)
+
+    def step_td(sl):
+        return {"base_pos": pos[:, sl], "base_quat": quat[:, sl]}
+
+    nxt = TensorDict({**step_td(slice(1, None)), "done": done, "terminated": terminated,
+                      "actuator_force": torch.full((E, T, 8), 0.01), "joint_vel": torch.full((E, T, 8), 2.0),
+                      "reward": torch.ones(E, T, 1),
+                      "reward_terms": {"stability": torch.full((E, T, 1), 0.05)},
+                      "reward_info": {"zmp": torch.zeros(E, T, 3)}, "foot_pos": feet.clone(),
+                      "foot_contact": torch.ones(E, T, 4)}, batch_size=[E, T])
+    cmd = torch.tensor([1.0, 0.0, 0.1, 0.0]).expand(E, T, 4)
+    return TensorDict({**step_td(slice(0, T)), "command": cmd, "next": nxt}, batch_size=[E, T])
+
+
+def test_metrics_of_a_known_motion():
+    td = _rollout(fall_at=19)
+    m = episode_metrics(td)
+    torch.testing.assert_close(m["forward_speed"], torch.tensor([0.1, 0.1], dtype=torch.float64), atol=1e-6, rtol=0)
+    torch.testing.assert_close(m["lateral_drift"], torch.zeros(2, dtype=torch.float64), atol=1e-6, rtol=0)
+    assert m["fell"].tolist() == [True, False]
+    assert m["seconds"].tolist() == pytest.approx([0.4, 1.0])  # the first episode ends at its fall (step 19)
+    # COT = sum(P dt) / (m g d): P = 8 (|0.01 x 2| + |0.01| x 6 V / 0.27 N m/A) W per step
+    power = 8 * (0.01 * 2.0 + 0.01 * 6.0 / 0.27)
+    expected = power * m["seconds"] / (total_mass() * 9.81 * 0.1 * m["seconds"])
+    torch.testing.assert_close(m["cot"], expected, rtol=1e-5, atol=0)
+    assert m["zmp_inside"].tolist() == [1.0, 1.0]
+    s = summarize(m)
+    assert s["falls"] == 1 and s["speed_error"] == pytest.approx(0.0, abs=1e-5) and not walks(s)
+
+
+def test_zmp_inside_support_polygon():
+    feet = torch.tensor([[0.1, -0.1], [-0.1, -0.1], [0.1, 0.1], [-0.1, 0.1]])
+    down = torch.tensor([True, True, True, True])
+    points = torch.tensor([[0.0, 0.0], [0.09, 0.09], [0.2, 0.0], [0.0, -0.11]])
+    inside, polygon = zmp_inside_support(points, feet.expand(4, 4, 2), down.expand(4, 4))
+    assert inside.tolist() == [True, True, False, False] and polygon.all()
+    # three feet down (FR, BR, FL): the triangle's hypotenuse cuts the square's BL corner off
+    tri = torch.tensor([True, True, True, False])
+    inside, _ = zmp_inside_support(torch.tensor([[0.05, 0.05], [-0.05, 0.05]]), feet.expand(2, 4, 2), tri.expand(2, 4))
+    assert inside.tolist() == [True, False]
+    _, polygon = zmp_inside_support(torch.zeros(2), feet, torch.tensor([True, False, False, True]))
+    assert not polygon
+
+
+def test_schedule_gait_inverts_eq_3_12_and_the_scripted_gait_is_the_drive_function():
+    ts, tw, th, tk = schedule_gait_for_speed(0.08)
+    assert float(gait_speed(ts, tw, th, thigh_length())) == pytest.approx(0.08, rel=1e-6)
+    assert ts / (ts + tw) == pytest.approx(0.75)
+    with pytest.raises(ValueError, match="outside"):
+        schedule_gait_for_speed(0.5)
+    gait = ScriptedGait(0.45, 0.15, 0.3, 0.7)
+    td = TensorDict({"step_count": torch.arange(30).reshape(30, 1)}, batch_size=[30])
+    expected = drive_function((torch.arange(30) + 1) * 0.02, 0.45, 0.15, 0.3, 0.7)
+    torch.testing.assert_close(gait(td)["action"], expected.float())
+
+
+@pytest.mark.smoke
+def test_scripted_gait_walks_plausibly_on_the_real_env(tmp_path):
+    """The lead's measured gait (T = 0.6 s, theta_h = 0.3, theta_k = 0.7: 0.100 m/s over 8 s) over 3 s."""
+    summary, td, frames = evaluate_policy(ScriptedGait(0.45, 0.15, 0.3, 0.7), "walk", 0.1, episodes=2, seconds=3.0,
+                                          render=(48, 64), render_seconds=0.4)
+    assert summary["falls"] == 0 and summary["episodes"] == 2
+    assert 0.06 < summary["forward_speed"] < 0.14  # the first seconds include the start from standing
+    assert summary["lateral_drift"] < 0.05
+    assert all(math.isfinite(summary[k]) for k in ("cot", "stability", "reward", "zmp_inside"))
+    assert 1.0 < summary["cot"] < 500.0 and -1.0 < summary["stability"] < 1.0
+    assert len(frames) == 10 and frames[0].shape == (48, 64, 3)
+    video = write_video(frames, tmp_path / "v.mp4")
+    read = imageio.mimread(video)
+    assert len(read) == 10 and np.asarray(read[0]).shape == (48, 64, 3)
+    paths = plot_rollout(td, tmp_path / "plots", "scripted")
+    assert [p.name for p in paths] == ["joints.png", "velocity.png", "zmp.png", "reward_terms.png"]
+    assert all(p.stat().st_size > 1000 for p in paths)
