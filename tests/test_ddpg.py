@@ -202,7 +202,7 @@ def test_mean_velocity_reward_is_an_exponential_average_tracked_against_the_comm
     command = torch.tensor([[1.0, 0.0, 0.1, 0.0]])
     v = torch.tensor([[0.08 * math.cos(yaw), 0.08 * math.sin(yaw), 0.3]])  # 0.08 m/s along the heading
     td = tr._reset(None, TensorDict({}, batch_size=[1]))
-    for n in range(1, 41):
+    for _ in range(40):
         nxt = TensorDict({"base_lin_vel": v, "command": command, "base_quat": quat, "reward": torch.zeros(1, 1)},
                          batch_size=[1])
         nxt = tr._step(td, nxt)
