@@ -7,8 +7,10 @@
 
 Writes outputs/<run>/ddpg/: logs/ (CSV scalars), checkpoint/ (everything to resume), actor_final.pt and
 actor_best.pt (the DNN-CPG core, loadable like a pre-training checkpoint), eval.jsonl (the periodic
-deterministic evaluations), summary.json, config.json. Exit status 3 on a NaN loss (the last good
-checkpoint is kept).
+deterministic evaluations; the first, at iteration 0, is the initial actor, and ``criterion_met`` marks
+an actor that walks — speed within 20 % of the command, no falls — with a better stability reward and
+COT than it), summary.json (``criterion_wall_time_s``: wall time to the first such evaluation), config.json.
+Exit status 3 on a NaN loss (the last good checkpoint is kept).
 """
 
 from __future__ import annotations
@@ -112,6 +114,31 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     timings = {"collect": 0.0, "update": 0.0, "eval": 0.0}
     status = "done"
     start = time.perf_counter()
+
+    def evaluate() -> dict[str, Any]:
+        """Deterministic episodes of the current actor, logged to eval.jsonl (the first, at iteration 0,
+        is the initial actor: the baseline of ``criterion_met``)."""
+        summary, _, _ = evaluate_policy(actor, cfg.env.task, cfg.logger.eval_speed, cfg.logger.eval_episodes,
+                                        cfg.logger.eval_seconds, seed=cfg.seed + 10_000, variant=cfg.env.variant,
+                                        primer=actor.make_tensordict_primer(), reward_weights=weights)
+        summary.update(iteration=counters["iteration"], frames=counters["frames"], updates=counters["updates"],
+                       wall_time_s=time.perf_counter() - start + payload_wall)
+        # the training objective on the evaluation episodes: their per-step locomotion reward plus the
+        # mean-velocity term at the episode's mean speed
+        tracking = math.exp(-((summary["forward_speed"] - summary["command"]) / cfg.env.mean_velocity.sigma) ** 2)
+        summary["score"] = summary["reward"] + cfg.env.reward_weights.mean_velocity * tracking
+        base = counters.setdefault("baseline", {k: summary[k] for k in ("stability", "cot", "forward_speed")})
+        summary["criterion_met"] = bool(walks(summary) and summary["stability"] > base["stability"]
+                                        and summary["cot"] < base["cot"] and counters["iteration"] > 0)
+        if summary["criterion_met"]:
+            counters.setdefault("criterion_wall_time_s", summary["wall_time_s"])
+        with open(out / "eval.jsonl", "a") as f:
+            f.write(json.dumps(summary) + "\n")
+        return summary
+
+    payload_wall = counters.get("wall_time_s", 0.0)  # wall time before this (resumed) process
+    if payload is None:
+        evaluate()
     tick = time.perf_counter()
 
     # ---- the loop: collect one episode per env, learn, evaluate, checkpoint ----
@@ -150,22 +177,10 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
 
         tick = time.perf_counter()
         if counters["iteration"] % cfg.logger.eval_every == 0 or counters["frames"] >= cfg.collector.total_frames:
-            summary, _, _ = evaluate_policy(actor, cfg.env.task, cfg.logger.eval_speed, cfg.logger.eval_episodes,
-                                            cfg.logger.eval_seconds, seed=cfg.seed + 10_000, variant=cfg.env.variant,
-                                            primer=actor.make_tensordict_primer(), reward_weights=weights)
-            summary.update(iteration=counters["iteration"], frames=counters["frames"], updates=counters["updates"],
-                           wall_time_s=time.perf_counter() - start)
-
+            summary = evaluate()
             for key in ("forward_speed", "speed_error", "falls", "cot", "stability", "reward", "lateral_drift"):
                 scalars[f"eval/{key}"] = float(summary[key])
-            # the training objective on the evaluation episodes: their per-step locomotion reward plus the
-            # mean-velocity term at the episode's mean speed; only actors meeting the walking criterion count
-            tracking = math.exp(-((summary["forward_speed"] - summary["command"]) / cfg.env.mean_velocity.sigma) ** 2)
-            score = summary["reward"] + cfg.env.reward_weights.mean_velocity * tracking
-            summary["score"] = score
-            score = score if walks(summary) else score - 1000.0
-            with open(out / "eval.jsonl", "a") as f:
-                f.write(json.dumps(summary) + "\n")
+            score = summary["score"] if walks(summary) else summary["score"] - 1000.0  # walking actors first
             if score > counters["best_score"]:
                 counters["best_score"] = score
                 export_actor(out / "actor_best.pt", actor, summary)
@@ -180,6 +195,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
         last_ckpt = counters.get("checkpoint_updates", 0)
         if finished or counters["updates"] - last_ckpt >= cfg.logger.checkpoint_every:
             counters["checkpoint_updates"] = counters["updates"]
+            counters["wall_time_s"] = time.perf_counter() - start + payload_wall
             save_checkpoint(ckpt_dir, config=cfg.to_dict(), modules=modules, optimizers=optimizers,
                             replay_buffer=replay, counters=counters,
                             rng=capture_rng(env if cfg.collector.num_workers == 1 else None))

@@ -14,7 +14,7 @@ from meped_rl.training.evaluation import walks
 COLUMNS: tuple[tuple[str, str], ...] = (
     ("policy", "policy"), ("task", "task"), ("command", "command (m/s)"), ("forward_speed", "speed (m/s)"),
     ("speed_error", "speed error"), ("falls", "falls"), ("cot", "COT"), ("stability", "stability M (m)"),
-    ("lateral_drift", "|lateral drift| (m)"), ("zmp_inside", "ZMP in polygon"), ("reward", "reward/step"),
+    ("lateral_drift", "lateral drift (m, abs)"), ("zmp_inside", "ZMP in polygon"), ("reward", "reward/step"),
     ("walks", "walks"),
 )
 

@@ -1,0 +1,174 @@
+"""`make demo`: short pre-training, DDPG fine-tuning, evaluation and outputs/<run>/report.md, end to end.
+
+    .venv/bin/python recipes/demo.py --run demo           # ~15 min on 2 CPU cores
+    .venv/bin/python recipes/demo.py --run tiny --quick   # a seconds-long smoke run of the same pipeline
+
+Stages (each the recipe's own functions with the recipe's config file plus the overrides below):
+1. `pretrain.py` Experiment 9, shortened (the supervised fit converges in a few hundred steps);
+2. `train_ddpg.py` from that checkpoint (its config file's defaults are sized for this demo);
+3. `evaluate.py`: scripted gait, pre-trained and fine-tuned DNN-CPG on walk and rough, 10 episodes each;
+4. the report: comparison table, training curves, plots and the video.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from types import ModuleType
+
+import torch
+
+from meped_rl.assets import actuator_ranges, thigh_length
+from meped_rl.training.config import ConfigError, load_config
+from meped_rl.training.report import plot_training_curves, text_table, write_report
+
+HERE = Path(__file__).resolve().parent
+
+PRETRAIN_OVERRIDES = ["full.iterations=400", "full.encoder_iterations=150", "progress=false"]
+QUICK = {
+    "pretrain": ["full.iterations=10", "full.encoder_iterations=5", "figures=false"],
+    "ddpg": ["env.num_envs=2", "env.episode_steps=20", "collector.total_frames=120", "collector.warmup_frames=40",
+             "optim.batch_size=16", "optim.utd_ratio=0.1", "optim.critic_warmup_updates=2", "logger.eval_every=1",
+             "logger.eval_episodes=2", "logger.eval_seconds=0.4", "logger.checkpoint_every=1000",
+             "logger.progress=false", "critic.history=2", "critic.state_hidden=[16]", "critic.hidden_size=8",
+             "critic.head_hidden=[8]"],
+    "eval": ["episodes=2", "seconds=0.4", "video.seconds=0.2", "video.height=48", "video.width=64"],
+}
+
+
+def _recipe(name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(f"meped_recipe_{name}", HERE / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _load_average() -> str:
+    try:
+        return " / ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", default="demo", help="outputs go to outputs/<run>/")
+    parser.add_argument("--out", default="outputs", help="root of the outputs folder")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes everywhere (a smoke test)")
+    parser.add_argument("--ddpg", nargs="*", default=[], help="extra train_ddpg overrides, e.g. optim.actor_lr=1.0e-4")
+    args = parser.parse_args(argv)
+    root = Path(args.out) / args.run
+    stage_times: dict[str, float] = {}
+    load: dict[str, str] = {"start": _load_average()}
+    t0 = time.perf_counter()
+
+    # 1. pre-training (Experiment 9, shortened)
+    from meped_rl.training.pretrain_run import SCHEMA as PRETRAIN_SCHEMA
+    from meped_rl.training.pretrain_run import check_consistency, run_pretraining
+
+    pre_over = [f"run={args.run}", *PRETRAIN_OVERRIDES, *(QUICK["pretrain"] if args.quick else [])]
+    train_ddpg, evaluate = _recipe("train_ddpg"), _recipe("evaluate")
+    try:
+        pre_cfg = load_config(HERE / "configs" / "pretrain.yaml", PRETRAIN_SCHEMA, pre_over)
+        check_consistency(pre_cfg)
+        ddpg_over = [f"run={args.run}", f"actor.checkpoint={root / 'pretrain' / 'checkpoint.pt'}",
+                     *(QUICK["ddpg"] if args.quick else []), *args.ddpg]
+        ddpg_cfg = load_config(train_ddpg.DEFAULT_CONFIG, train_ddpg.SCHEMA, ddpg_over)
+        train_ddpg.check_consistency(ddpg_cfg)
+        eval_over = [f"run={args.run}", f"pretrained_checkpoint={root / 'pretrain' / 'checkpoint.pt'}",
+                     f"ddpg_checkpoint={root / 'ddpg' / 'actor_best.pt'}", *(QUICK["eval"] if args.quick else [])]
+        eval_cfg = load_config(evaluate.DEFAULT_CONFIG, evaluate.SCHEMA, eval_over)
+    except (ConfigError, ValueError) as err:
+        print(f"demo: {err}", file=sys.stderr)
+        return 2
+    print("== 1/4 pre-training (Experiment 9)", flush=True)
+    tick = time.perf_counter()
+    ranges = torch.as_tensor(actuator_ranges(), dtype=torch.float32)
+    pre_metrics = run_pretraining(pre_cfg, [pre_cfg.experiment], root / "pretrain", ranges)
+    stage_times["pretrain"] = time.perf_counter() - tick
+
+    # 2. DDPG fine-tuning
+    print("== 2/4 DDPG fine-tuning", flush=True)
+    tick = time.perf_counter()
+    load["ddpg start"] = _load_average()
+    ddpg = train_ddpg.train(ddpg_cfg, root / "ddpg")
+    load["ddpg end"] = _load_average()
+    stage_times["ddpg"] = time.perf_counter() - tick
+    if not (root / "ddpg" / "actor_best.pt").is_file():  # no evaluation met the criterion or ran: use the last
+        eval_cfg["ddpg_checkpoint"] = str(root / "ddpg" / "actor_final.pt")
+
+    # 3. evaluation
+    print("== 3/4 evaluation", flush=True)
+    tick = time.perf_counter()
+    results = evaluate.run_evaluation(eval_cfg, root / "eval")
+    stage_times["evaluate"] = time.perf_counter() - tick
+    print(text_table(results), flush=True)
+
+    # 4. report
+    print("== 4/4 report", flush=True)
+    curves = plot_training_curves(root / "ddpg" / "logs", root / "ddpg" / "training_curves.png",
+                                  root / "ddpg" / "eval.jsonl")
+    stage_times["total"] = time.perf_counter() - t0
+    load["end"] = _load_average()
+    report = write_report(
+        root / "report.md", title=f"MePed DNN-CPG: pre-training + DDPG fine-tuning (run `{args.run}`)",
+        results=results, sections=_sections(args, pre_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times, load),
+        figures=_figures(results, curves, pre_cfg, root),
+        video=next((r["video"] for r in results if "video" in r), None))
+    (root / "demo_summary.json").write_text(json.dumps({"stage_times_s": stage_times, "load_average": load,
+                                                         "ddpg": ddpg, "results": results}, indent=2))
+    print(f"report: {report}")
+    return 0 if ddpg["status"] == "done" else 3
+
+
+def _sections(args, pre_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times, load) -> list[tuple[str, str]]:
+    pre = next(iter(pre_metrics.values()))
+    speed = eval_cfg.speeds[0]
+    justification = (
+        f"Commanded speed {speed} m/s. Eq. 3.12, v = 2 L_T θ_h / T with L_T = {thigh_length():.3f} m, gives "
+        f"{2 * thigh_length() * 0.5 / 0.6:.3f} m/s for the fastest gait of the pre-training schedule (T = 0.6 s, "
+        "θ_h = 0.5 rad), whose 1 rad hip swing in the 0.15 s swing phase needs 6.7 rad/s mean (about 10 rad/s peak "
+        "for the half-sine), at the SG90's 10.5 rad/s no-load limit: 0.1 m/s is the top of what the servo allows "
+        "at β = 0.75. The scripted drive function measured in this simulator reaches 0.10–0.12 m/s there.")
+    train_text = (
+        f"Fine-tuning: {ddpg['frames']} env frames in {ddpg['iteration']} collector iterations, {ddpg['updates']} "
+        f"gradient updates, {ddpg['wall_time_s']:.0f} s ({ddpg['frames_per_s']:.0f} frames/s while collecting, "
+        f"{ddpg['updates_per_s']:.1f} updates/s while learning); status: {ddpg['status']}. Critic: "
+        f"{ddpg_cfg.critic.kind} (K = {ddpg_cfg.critic.history}); actor lr {ddpg_cfg.optim.actor_lr}, critic lr "
+        f"{ddpg_cfg.optim.critic_lr}, {ddpg_cfg.optim.critic_warmup_updates} critic-only warm-up updates, "
+        f"exploration {ddpg_cfg.exploration.kind} σ {ddpg_cfg.exploration.sigma_init}→{ddpg_cfg.exploration.sigma_end}"
+        f" rad; reward weights {dict(ddpg_cfg.env.reward_weights)}; training speeds {list(ddpg_cfg.env.speed_range)}"
+        " m/s. The fine-tuned policy evaluated here is `ddpg/actor_best.pt`: the actor with the best training objective"
+        " (per-step reward + mean-velocity term) among the periodic training evaluations (episodes of their own seeds,"
+        " not those of the table), actors meeting the walking criterion ranked first.")
+    machine = (
+        "Stage wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in stage_times.items()) +
+        f". CPU: {os.cpu_count()} cores ({platform.processor() or platform.machine()}), torch threads "
+        f"{ddpg_cfg.threads}; load average (1/5/15 min) " + "; ".join(f"{k}: {v}" for k, v in load.items()) + ".")
+    pre_text = (f"Pre-training (Experiment 9, shortened): final trajectory NMSE {pre['final']['trajectory_nmse']:.2e},"
+                f" held-out NMSE {pre['heldout']['trajectory_nmse']:.2e}, {pre['wall_time_s']:.0f} s.")
+    return [("Commanded speed", justification), ("Pre-training", pre_text), ("Fine-tuning", train_text),
+            ("Machine and timings", machine)]
+
+
+def _figures(results, curves, pre_cfg, root) -> list[tuple[str, Path]]:
+    figs: list[tuple[str, Path]] = []
+    if curves is not None:
+        figs.append(("DDPG training curves", curves))
+    trajectories = root / "pretrain" / pre_cfg.experiment / "trajectories.png"
+    if trajectories.is_file():
+        figs.append(("Pre-training: predicted vs ideal joint trajectories (held-out gait)", trajectories))
+    for r in results:
+        for p in r.get("plots", []):
+            figs.append((f"{r['policy']} on {r['task']}: {Path(p).stem.replace('_', ' ')}", Path(p)))
+    return figs
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

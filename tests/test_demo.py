@@ -1,0 +1,29 @@
+"""`make demo` end to end at tiny sizes: pre-training, DDPG, evaluation of the three policies, the report."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.smoke
+def test_quick_demo_writes_the_report(tmp_path):
+    spec = importlib.util.spec_from_file_location("demo_recipe", ROOT / "recipes" / "demo.py")
+    demo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(demo)
+    assert demo.main(["--run", "tiny", "--out", str(tmp_path), "--quick"]) == 0
+    root = tmp_path / "tiny"
+    report = (root / "report.md").read_text()
+    for policy in ("scripted", "pretrained", "ddpg"):
+        for task in ("walk", "rough"):
+            assert f"| {policy} | {task} |" in report
+    assert "video.mp4" in report and (root / "eval" / "video.mp4").stat().st_size > 0
+    assert "training_curves.png" in report and (root / "ddpg" / "training_curves.png").is_file()
+    for line in report.splitlines():  # every linked figure exists
+        if line.startswith("!["):
+            assert (root / line.split("](")[1].rstrip(")")).is_file(), line
+    results = json.loads((root / "eval" / "results.json").read_text())
+    assert len(results) == 6 and all(r["episodes"] == 2 for r in results)
