@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config file")
     parser.add_argument("--out", default="outputs", help="root of the outputs folder")
     parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. episodes=4")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)
     try:
         cfg = load_config(args.config, SCHEMA, args.overrides)
         if cfg.video.enabled and cfg.video.policy not in cfg.policies:

@@ -16,6 +16,7 @@ Exit status 3 on a NaN loss (the last good checkpoint is kept).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import random
@@ -97,11 +98,8 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
         print(f"resumed from {ckpt_dir} at iteration {counters['iteration']}, {counters['updates']} updates")
 
     # ---- collector (built after the checkpoint so its warm-up counts the frames already collected) ----
-    def env_factory(worker: int):
-        return make_train_env(cfg, actor, worker)
-
-    collector = make_collector(cfg, env_factory, policy, env=env,
-                               warmup_done=counters["frames"])
+    env_factory = functools.partial(make_train_env, cfg, actor)  # picklable, for worker processes
+    collector = make_collector(cfg, env_factory, policy, env=env, warmup_done=counters["frames"])
     if payload is not None:
         restore_rng(payload["rng"], env if cfg.collector.num_workers == 1 else None)
         if cfg.collector.num_workers > 1:
@@ -220,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config file")
     parser.add_argument("--out", default="outputs", help="root of the outputs folder")
     parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. optim.actor_lr=1.0e-4")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)
     try:
         cfg = load_config(args.config, SCHEMA, args.overrides)
         check_consistency(cfg)

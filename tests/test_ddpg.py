@@ -213,3 +213,46 @@ def test_mean_velocity_reward_is_an_exponential_average_tracked_against_the_comm
     term = torch.exp(-((expected - desired) ** 2).sum(-1, keepdim=True) / 0.02**2)
     torch.testing.assert_close(nxt["reward_terms", "mean_velocity"], term)
     torch.testing.assert_close(nxt["reward"], 2.0 * term)
+
+
+@pytest.mark.smoke
+def test_multi_process_collector_runs_the_recipe(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("train_ddpg_recipe", CONFIG.parents[1] / "train_ddpg.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    cfg = tiny_cfg("collector.num_workers=2", "env.episode_steps=10", "collector.total_frames=80",
+                   "collector.warmup_frames=40", "logger.eval_episodes=2", "logger.eval_seconds=0.1",
+                   "logger.progress=false", "optim.utd_ratio=0.1")
+    result = recipe.train(cfg, tmp_path)
+    assert result["status"] == "done" and result["frames_per_batch"] == 2 * 2 * 10
+    assert result["iteration"] == 2 and result["updates"] == 8  # 4 per 40-frame batch, both after the warm-up
+
+
+def test_frozen_motion_encoder_and_behaviour_cloning():
+    from meped_rl.training.ddpg import BehaviourCloning, freeze_actor_parts
+
+    torch.manual_seed(0)
+    cfg = tiny_cfg("critic.kind=mlp", "optim.actor_lr=0.01")
+    env = make_base_env(cfg.env, 0)
+    actor = make_dnn_cpg_actor(env, **TINY_CORE)
+    add_policy_transforms(env, actor, cfg.critic.history)
+    bc = BehaviourCloning(actor, weight=5.0)
+    assert freeze_actor_parts(actor, "feedback") == ["motion_encoder"]
+    loss, _ = make_loss(cfg.optim, actor, make_ddpg_critic(cfg.critic, env))
+    optimizers = make_optimizers(cfg.optim, loss)
+    with torch.no_grad():
+        data = env.rollout(12, actor).reshape(-1)
+    assert float(bc(data)) == 0.0  # the reference is the initial actor
+    encoder, rest = _flat_params(actor.core.motion_encoder), _flat_params(actor.core.mlp)
+    out = update(loss, data, optimizers, max_grad_norm=10.0, behaviour_cloning=bc)
+    assert out["loss_bc"] == 0.0
+    update(loss, data, optimizers, max_grad_norm=10.0, behaviour_cloning=bc)
+    assert torch.equal(_flat_params(actor.core.motion_encoder), encoder)  # frozen
+    assert not torch.equal(_flat_params(actor.core.mlp), rest)  # trained
+    with torch.no_grad():
+        moved = actor(data.clone())["action"]
+        ref = bc.reference(data.clone())["action"]
+    torch.testing.assert_close(bc(data), 5.0 * ((moved - ref) ** 2).mean())
+    assert float(bc(data)) > 0

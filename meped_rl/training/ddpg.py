@@ -330,8 +330,12 @@ def make_collector(cfg: Config, env_factory: Callable[[int], EnvBase], policy: T
                   init_random_frames=random_frames or None, trust_policy=True)
     if cfg.collector.num_workers == 1:
         return Collector(env if env is not None else env_factory(0), policy, **kwargs)
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
     factories = [functools.partial(env_factory, w) for w in range(cfg.collector.num_workers)]
-    return MultiSyncCollector(factories, policy, **kwargs)
+    # workers keep their own copy of the weights and take new ones at update_policy_weights_()
+    schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
+    return MultiSyncCollector(factories, policy, weight_sync_schemes=schemes, **kwargs)
 
 
 def make_replay_buffer(rb_cfg: Config, batch_size: int,
