@@ -20,11 +20,10 @@ import time
 
 import mujoco
 import torch
-from torchrl.envs import ParallelEnv
+from torchrl.envs import DoubleToFloat, InitTracker, ParallelEnv, StepCounter, TransformedEnv
 
 from meped_rl.assets import load_model
 from meped_rl.envs import CONTROL_TIMESTEP, MePedBatchEnv, load, make_env
-from meped_rl.envs.torchrl_env import DoubleToFloat, InitTracker, StepCounter, TransformedEnv
 
 
 def best_rate(run, repeats: int) -> float:

@@ -181,3 +181,48 @@ def test_domain_randomization_is_seeded_and_off_by_default():
     assert not np.allclose(a.physics.model.actuator_gainprm[:, 0], 2.0)
     assert np.all(np.abs(a.physics.model.actuator_forcerange) <= 0.147 + 1e-12)
     np.testing.assert_allclose(nominal.physics.model.actuator_gainprm[:, 0], 2.0)
+
+
+@pytest.mark.parametrize("roughness", [0.01, 0.05])
+def test_rough_episodes_start_with_every_foot_just_above_the_terrain(roughness):
+    env = load("rough", random=0, roughness=roughness)
+    for _ in range(5):
+        env.reset()
+        physics = env.physics
+        feet = physics.foot_pos()
+        radius = physics.model.geom_size[physics.model.ptr.geom("FR_foot_collision").id, 0]
+        clearance = feet[:, 2] - radius - env.task.ground_height(physics, feet[:, :2])
+        assert clearance.min() == pytest.approx(0.001, abs=1e-6)  # FOOT_CLEARANCE
+        assert np.all(clearance > 0.0)
+
+
+def test_rough_ground_height_agrees_with_mujocos_own_ray():
+    env = load("rough", random=3, roughness=0.05)
+    env.reset()
+    physics = env.physics
+    rng = np.random.default_rng(0)
+    geomid = np.zeros(1, dtype=np.int32)
+    for x, y in rng.uniform(-1.0, 1.0, size=(20, 2)):
+        # MuJoCo's ray against the heightfield (the collision surface itself): cast down from 1 m
+        dist = mujoco.mj_ray(physics.model.ptr, physics.data.ptr, np.array([x, y, 1.0]), np.array([0, 0, -1.0]),
+                             np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8), 1, -1, geomid)
+        assert 1.0 - dist == pytest.approx(float(env.task.ground_height(physics, np.array([x, y]))), abs=1e-7)
+
+
+def test_physics_accessors_equal_the_observation():
+    env = load("walk", random=0)
+    obs = env.reset().observation
+    ts = env.step(obs["joint_pos"] + 0.05)
+    physics = env.physics
+    for key, value in ts.observation.items():
+        accessor = getattr(physics, key, None)
+        if callable(accessor):
+            np.testing.assert_allclose(np.asarray(accessor()).reshape(value.shape), value, err_msg=key)
+
+
+def test_ankle_ratio_comes_from_the_mjcf():
+    from meped_rl.assets import load_model
+    from meped_rl.envs.assembly import LoopCloser
+
+    model = load_model("simplified")
+    np.testing.assert_allclose(LoopCloser(model).ankle_ratio, -0.01)  # SPEC §1

@@ -120,3 +120,13 @@ def test_threaded_batched_env_gives_the_same_numbers():
         torch.testing.assert_close(one["next", key], two["next", key], rtol=0, atol=0)
     with pytest.raises(ValueError, match="num_threads"):
         make_env("walk", num_envs=2, num_threads=3)
+
+
+def test_action_specs_are_float32_for_every_batch_size():
+    for n in (1, 2):
+        assert make_env("walk", num_envs=n).action_spec.dtype == torch.float32
+
+
+def test_get_physics_checks_the_robot_index():
+    with pytest.raises(IndexError, match="out of range"):
+        get_physics(make_env("walk", num_envs=2), 2)

@@ -1,6 +1,7 @@
 """Put a MePed pose together: close the kinematic loops and stand the robot on the ground.
 
-The simplified model's ankles follow ``ankle = -0.01 knee`` (SPEC §1); the four-bar model's passive
+The simplified model's ankles follow ``ankle = -0.01 knee`` (SPEC §1; the coefficient is read from the
+MJCF's joint equality); the four-bar model's passive
 ``coupler`` and ``shin`` joints are solved from the knee servo angle by Gauss-Newton on MuJoCo's own
 ``connect`` residual (the anchor points of both bodies, their Jacobians from ``mj_jac``), so the initial
 state satisfies the equality constraints exactly instead of being snapped together by the solver in the
@@ -9,12 +10,13 @@ first steps.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import mujoco
 import numpy as np
 
 from meped_rl.assets import LEGS
 
-ANKLE_RATIO = -0.01  # SPEC §1: theta_ankle = -0.01 theta_knee
 FOOT_CLEARANCE = 0.001  # m between the lowest foot and the ground when an episode starts
 
 
@@ -33,6 +35,9 @@ class LoopCloser:
         else:
             self.ankle_qpos = model.jnt_qposadr[[model.joint(f"{leg}_ankle").id for leg in LEGS]]
             self.knee_qpos = model.jnt_qposadr[[model.joint(f"{leg}_knee").id for leg in LEGS]]
+            # joint equality polycoef: ankle = c0 + c1 knee (+ higher terms, zero here)
+            self.ankle_ratio = np.array([model.eq_data[model.equality(f"{leg}_ankle_coupling").id, 1]
+                                         for leg in LEGS])
 
     def _anchors(self, data: mujoco.MjData, eq: int) -> tuple[int, int, np.ndarray, np.ndarray]:
         m = self.model
@@ -45,14 +50,14 @@ class LoopCloser:
         """Loop error [4] at ``data.qpos``: distance (m) between the two anchors of each leg's
         ``connect``, or the ankle coupling error (rad) of the simplified model. Runs ``mj_kinematics``."""
         if not self.fourbar:
-            return np.abs(data.qpos[self.ankle_qpos] - ANKLE_RATIO * data.qpos[self.knee_qpos])
+            return np.abs(data.qpos[self.ankle_qpos] - self.ankle_ratio * data.qpos[self.knee_qpos])
         mujoco.mj_kinematics(self.model, data)
         return np.array([np.linalg.norm(np.subtract(*self._anchors(data, eq)[2:])) for eq in self.eq_ids])
 
     def close(self, data: mujoco.MjData, tol: float = 1e-10, max_iter: int = 20) -> None:
         """Set the passive joints in ``data.qpos`` so that every loop constraint holds."""
         if not self.fourbar:
-            data.qpos[self.ankle_qpos] = ANKLE_RATIO * data.qpos[self.knee_qpos]
+            data.qpos[self.ankle_qpos] = self.ankle_ratio * data.qpos[self.knee_qpos]
             return
         m = self.model
         jac1, jac2 = np.zeros((3, m.nv)), np.zeros((3, m.nv))
@@ -75,9 +80,11 @@ class LoopCloser:
 
 
 def place_on_ground(model: mujoco.MjModel, data: mujoco.MjData, foot_sites: np.ndarray, foot_radius: float,
-                    ground_height: float = 0.0) -> None:
-    """Shift the free base vertically so the lowest foot rests ``FOOT_CLEARANCE`` above the ground."""
+                    ground_height: Callable[[np.ndarray], np.ndarray]) -> None:
+    """Shift the free base vertically so the foot closest to the ground under it rests
+    ``FOOT_CLEARANCE`` above it. ``ground_height`` maps ``[k, 2]`` positions to ``[k]`` heights."""
     mujoco.mj_kinematics(model, data)
-    lowest = data.site_xpos[foot_sites, 2].min() - foot_radius
-    data.qpos[2] += ground_height + FOOT_CLEARANCE - lowest
+    feet = data.site_xpos[foot_sites]
+    clearance = feet[:, 2] - foot_radius - ground_height(feet[:, :2])
+    data.qpos[2] += FOOT_CLEARANCE - clearance.min()
     mujoco.mj_kinematics(model, data)

@@ -106,10 +106,6 @@ class MePedPhysics(mujoco.Physics):
     def base_lin_vel(self) -> np.ndarray:
         return self.data.qvel[0:3].copy()
 
-    def base_ang_vel(self) -> np.ndarray:
-        """Base angular velocity [3] in the body frame (free-joint convention)."""
-        return self.data.qvel[3:6].copy()
-
     def base_rotation(self) -> np.ndarray:
         """Body-to-world rotation matrix [3, 3]."""
         return self.data.xmat[self._idx["base"]].reshape(3, 3)

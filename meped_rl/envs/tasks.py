@@ -75,9 +75,9 @@ class Walk(base.Task):
     def command(self) -> np.ndarray:
         return self._command.copy()
 
-    def ground_height(self, physics: MePedPhysics, xy: np.ndarray) -> float:
-        """Height of the ground under ``xy`` (flat: 0)."""
-        return 0.0
+    def ground_height(self, physics: MePedPhysics, xy: np.ndarray) -> np.ndarray:
+        """Height of the ground under positions ``xy [..., 2]`` (flat: 0), shape ``[...]``."""
+        return np.zeros(np.shape(xy)[:-1])
 
     def initialize_episode(self, physics: MePedPhysics) -> None:
         self._randomize_physics(physics)
@@ -94,7 +94,7 @@ class Walk(base.Task):
             self._loops.close(d.ptr)
             foot_radius = float(m.geom_size[m.ptr.geom("FR_foot_collision").id, 0])
             place_on_ground(m.ptr, d.ptr, physics._idx["foot_sites"], foot_radius,
-                            self.ground_height(physics, d.qpos[0:2]))
+                            lambda xy: self.ground_height(physics, xy))
             d.ctrl[:] = joint_pos
         self._prev_joint_pos = physics.joint_pos().copy()
         self._joint_pos_delta = np.zeros(8)
@@ -146,8 +146,8 @@ class Walk(base.Task):
                              f"got shape {action.shape}")
         if not np.all(np.isfinite(action)):
             raise ValueError(f"MePed action contains NaN or inf: {action.tolist()}")
-        self._actions.append(action)
-        physics.set_control(self._actions.popleft() if len(self._actions) == self._actions.maxlen else action)
+        self._actions.append(action)  # the queue holds `delay` actions before this one
+        physics.set_control(self._actions.popleft())
 
     def after_step(self, physics: MePedPhysics) -> None:
         joint_pos = physics.joint_pos()
@@ -200,7 +200,7 @@ class Walk(base.Task):
         term = self.config.termination
         if physics.upright() < math.cos(term.max_tilt):
             return 0.0
-        if d.qpos[2] - self.ground_height(physics, d.qpos[0:2]) < term.min_height:
+        if d.qpos[2] - float(self.ground_height(physics, d.qpos[0:2])) < term.min_height:
             return 0.0
         return None
 
@@ -209,12 +209,15 @@ class Rough(Walk):
     """``Walk`` on a heightfield drawn per episode from the task's RNG (reproducible per seed).
 
     The terrain is smooth noise: uniform heights on a coarse grid (one value per ``_CELL`` metres)
-    bilinearly interpolated onto the heightfield and scaled to ``roughness`` metres peak to peak, with
-    a flat patch of radius ``_FLAT_RADIUS`` around the start so that episodes begin standing.
+    bilinearly interpolated onto the heightfield and scaled to ``roughness`` metres peak to peak. It is
+    flat within ``_FLAT_RADIUS`` of the start (the feet stand 0.126 m from the centre; 0.2 m leaves a
+    heightfield cell and a foot of margin) and blends in linearly over the next ``_RAMP`` metres, so
+    episodes begin standing on level ground and the terrain has no cliff at the patch's edge.
     """
 
     _CELL = 0.08
-    _FLAT_RADIUS = 0.12
+    _FLAT_RADIUS = 0.2
+    _RAMP = 0.1
 
     def initialize_episode(self, physics: MePedPhysics) -> None:
         self._generate_terrain(physics)
@@ -237,8 +240,7 @@ class Rough(Walk):
                 + (1 - fr) * fc * coarse[r0][:, c0 + 1] + fr * fc * coarse[r0 + 1][:, c0 + 1])
         y = np.linspace(-size_y, size_y, nrow)[:, None]
         x = np.linspace(-size_x, size_x, ncol)[None, :]
-        flat = np.hypot(x, y) < self._FLAT_RADIUS
-        grid = np.where(flat, 0.0, grid)
+        grid *= np.clip((np.hypot(x, y) - self._FLAT_RADIUS) / self._RAMP, 0.0, 1.0)
         m.hfield_data[m.hfield_adr[hid]:m.hfield_adr[hid] + nrow * ncol] = grid.ravel()
         scale = self.config.roughness / max(m.hfield_size[hid, 2], 1e-9)
         m.hfield_data[m.hfield_adr[hid]:m.hfield_adr[hid] + nrow * ncol] *= min(scale, 1.0)
@@ -246,17 +248,20 @@ class Rough(Walk):
             with physics.contexts.gl.make_current() as ctx:
                 ctx.call(mujoco.mjr_uploadHField, m.ptr, physics.contexts.mujoco.ptr, hid)
 
-    def ground_height(self, physics: MePedPhysics, xy: np.ndarray) -> float:
-        """Terrain height (m) under ``xy``: bilinear in the heightfield."""
+    def ground_height(self, physics: MePedPhysics, xy: np.ndarray) -> np.ndarray:
+        """Terrain height (m) under positions ``xy [..., 2]``, ``[...]``: MuJoCo's own surface, which splits
+        each heightfield cell into two triangles along the diagonal from (row, col) to (row+1, col+1)."""
         m = physics.model
         hid = m.ptr.hfield("terrain").id
         nrow, ncol = int(m.hfield_nrow[hid]), int(m.hfield_ncol[hid])
         sx, sy, sz = m.hfield_size[hid, :3]
         data = m.hfield_data[m.hfield_adr[hid]:m.hfield_adr[hid] + nrow * ncol].reshape(nrow, ncol)
-        c = np.clip((xy[0] + sx) / (2 * sx) * (ncol - 1), 0, ncol - 1.000001)
-        r = np.clip((xy[1] + sy) / (2 * sy) * (nrow - 1), 0, nrow - 1.000001)
-        r0, c0 = int(r), int(c)
+        xy = np.asarray(xy, dtype=np.float64)
+        c = np.clip((xy[..., 0] + sx) / (2 * sx) * (ncol - 1), 0, ncol - 1.000001)
+        r = np.clip((xy[..., 1] + sy) / (2 * sy) * (nrow - 1), 0, nrow - 1.000001)
+        r0, c0 = r.astype(int), c.astype(int)
         fr, fc = r - r0, c - c0
-        h = ((1 - fr) * (1 - fc) * data[r0, c0] + fr * (1 - fc) * data[r0 + 1, c0]
-             + (1 - fr) * fc * data[r0, c0 + 1] + fr * fc * data[r0 + 1, c0 + 1])
-        return float(h * sz)
+        h00, h11 = data[r0, c0], data[r0 + 1, c0 + 1]
+        lower = h00 + (data[r0 + 1, c0] - h00) * fr + (h11 - data[r0 + 1, c0]) * fc  # triangle fr >= fc
+        upper = h00 + (data[r0, c0 + 1] - h00) * fc + (h11 - data[r0, c0 + 1]) * fr
+        return np.where(fr >= fc, lower, upper) * sz

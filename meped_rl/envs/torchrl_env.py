@@ -41,11 +41,12 @@ DEFAULT_PIXELS_SIZE = (64, 64)  # (height, width) of the onboard camera image wh
 class MePedBatchEnv(EnvBase):
     """``num_envs`` MePed dm-control environments stepped together as one batched TorchRL env.
 
+    Actions are float32 like the wrapper's after ``DoubleToFloat`` (the physics reads them as float64).
     Done environments must be reset (TorchRL's collectors and ``rollout`` do it through ``_reset``
     masks) before they are stepped again. Each task writes its observation as one flat vector; the batch
     stacks them, converts to float32 once and hands out the keys as views, so the per-robot cost stays a
     small fraction of the physics (``benchmarks/env_throughput.py``). Observations and rewards are float32
-    (what ``DoubleToFloat`` makes of the wrapper's float64); actions are read as given.
+    (what ``DoubleToFloat`` makes of the wrapper's float64).
     """
 
     def __init__(self, task: str = "walk", variant: str = "simplified", num_envs: int = 2,
@@ -76,7 +77,7 @@ class MePedBatchEnv(EnvBase):
         self.action_spec = Bounded(
             low=torch.as_tensor(np.broadcast_to(a.minimum, (n, *a.shape)).copy()),
             high=torch.as_tensor(np.broadcast_to(a.maximum, (n, *a.shape)).copy()),
-            shape=(n, *a.shape), dtype=torch.float64,
+            shape=(n, *a.shape), dtype=torch.float32,
         )
         self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32)
         done = Categorical(n=2, shape=(n, 1), dtype=torch.bool)
@@ -197,6 +198,9 @@ def make_env(task: str = "walk", variant: str = "simplified", seed: int = 0, num
 def get_physics(env: EnvBase, index: int = 0):
     """The dm-control physics of robot ``index`` inside an env built by ``make_env`` (for rendering)."""
     base = env.base_env if isinstance(env, TransformedEnv) else env
+    count = len(base.envs) if isinstance(base, MePedBatchEnv) else 1
+    if not 0 <= index < count:
+        raise IndexError(f"robot index {index} out of range for an env of {count} robot(s)")
     if isinstance(base, MePedBatchEnv):
         return base.envs[index].physics
     return base._env.physics
