@@ -1,7 +1,7 @@
 """Export a DNN-CPG checkpoint for deployment: TorchScript (.pt) and torch.export (.pt2) artefacts
 with their metadata, each validated by a closed-loop rollout in the simulator before it is written.
 
-    python recipes/export.py checkpoint=outputs/pretrain/checkpoint.pt
+    python recipes/export.py checkpoint=outputs/default/pretrain/checkpoint.pt
     python recipes/export.py --config recipes/configs/export.yaml formats=[torch.export] steps=200
 
 Run the result with the torch-only runner (``meped_rl.export.runner.load_policy``) and send its
@@ -26,7 +26,7 @@ DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "export.yaml"
 
 
 SCHEMA: dict[str, Any] = {
-    "checkpoint": Field(str, help="pre-training checkpoint (meped_rl.training.pretrain)"),
+    "checkpoint": Field(str, help="outputs/<run>/pretrain/checkpoint.pt of recipes/pretrain.py"),
     "out_dir": Field(str),
     "name": Field(str),
     "formats": Field(list, item=str, choices=tuple(SUFFIX), min_length=1),
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config, SCHEMA, args.overrides)
         core = load_core(cfg["checkpoint"])
-    except (ConfigError, FileNotFoundError, TypeError, ValueError) as err:
+    except (ConfigError, FileNotFoundError, ValueError) as err:
         print(f"export: {err}", file=sys.stderr)
         return 2
     ranges = actuator_ranges(cfg["variant"])

@@ -117,3 +117,16 @@ def test_recipe_refuses_missing_foreign_and_corrupt_checkpoints(tmp_path, capsys
     assert "not a readable checkpoint" in capsys.readouterr().err
     assert recipe.main(["steps=0"]) == 2
     assert "config key 'steps'" in capsys.readouterr().err
+
+
+def test_default_config_points_at_the_pretraining_checkpoint():
+    # recipes/pretrain.py writes <--out, default "outputs">/<run>/pretrain/checkpoint.pt.
+    from pathlib import Path
+
+    from meped_rl.training.config import load_config
+    from meped_rl.training.pretrain_run import SCHEMA as PRETRAIN_SCHEMA
+
+    recipe = _recipe()
+    cfg = load_config(recipe.DEFAULT_CONFIG, recipe.SCHEMA)
+    pretrain = load_config(recipe.DEFAULT_CONFIG.with_name("pretrain.yaml"), PRETRAIN_SCHEMA)
+    assert Path(cfg["checkpoint"]) == Path("outputs") / pretrain["run"] / "pretrain" / "checkpoint.pt"

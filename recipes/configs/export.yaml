@@ -1,6 +1,6 @@
 # recipes/export.py: export a trained DNN-CPG for the robot, validated in closed loop in the simulator.
 # Override any key on the command line: python recipes/export.py checkpoint=path/to/ckpt.pt steps=200
-checkpoint: outputs/pretrain/checkpoint.pt  # pre-training checkpoint (meped_rl.training.pretrain)
+checkpoint: outputs/default/pretrain/checkpoint.pt  # written by recipes/pretrain.py (outputs/<run>/pretrain/, run: default)
 out_dir: outputs/export                     # artefacts: <name>.pt, <name>.pt2, and <file>.json beside each
 name: dnn_cpg
 formats: [torchscript, torch.export]        # any of: torchscript, torch.export
