@@ -14,7 +14,7 @@ import json
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
@@ -23,25 +23,27 @@ from meped_rl.export.deploy import DeployPolicy, build_metadata, observation_lay
 from meped_rl.export.runner import load_policy
 from meped_rl.export.simulate import check_closed_loop
 
+if TYPE_CHECKING:
+    from meped_rl.modules import DNNCPG
+
 SUFFIX = {"torchscript": ".pt", "torch.export": ".pt2"}
 
 
-def load_core(path: str | Path) -> nn.Module:
-    """The DNN-CPG core of a pre-training checkpoint (``meped_rl.training.pretrain``), with errors
-    that name the file for a missing file or a checkpoint of another kind."""
-    from meped_rl.modules import DNNCPG
+def load_core(path: str | Path) -> DNNCPG:
+    """The DNN-CPG core of a pre-training checkpoint (``meped_rl.training.pretrain``).
+
+    ``load_pretrained_core`` already checks the file (missing, unreadable, another format, a simple
+    DNN-CPG, mismatched weights) and names it in its messages; here they get the export's wording:
+    ``FileNotFoundError`` "does not exist", ``ValueError`` "not a usable DNN-CPG checkpoint: <why>".
+    """
     from meped_rl.training.pretrain import load_pretrained_core
 
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"checkpoint {p} does not exist")
     try:
-        core = load_pretrained_core(p)
-    except (KeyError, ValueError, RuntimeError, TypeError) as e:
-        raise ValueError(f"{p}: not a usable DNN-CPG checkpoint: {e}") from e
-    if not isinstance(core, DNNCPG):
-        raise TypeError(f"{p}: holds a {type(core).__name__}, the export needs a DNNCPG core")
-    return core
+        return load_pretrained_core(path)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist (or is not a file)") from e
+    except ValueError as e:
+        raise ValueError(f"not a usable DNN-CPG checkpoint: {e}") from e
 
 
 def deploy_wrapper(core: nn.Module) -> DeployPolicy:
