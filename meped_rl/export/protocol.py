@@ -189,15 +189,6 @@ def encode_command(seq: int, angles: np.ndarray, ranges: np.ndarray | None = Non
     return bytes([COMMAND_START]) + body + _CRC.pack(crc16_ccitt(body))
 
 
-def encode_command_fixed(seq: int, angles_q: np.ndarray) -> bytes:
-    """Command frame from angles already in fixed-point counts (int16 ``[8]``)."""
-    q = [int(v) for v in np.asarray(angles_q).reshape(-1)]
-    if len(q) != N_JOINTS or not all(INT16_MIN <= v <= INT16_MAX for v in q):
-        raise ValueError(f"expected {N_JOINTS} int16 angle counts, got {q}")
-    body = _COMMAND_BODY.pack(_check_seq(seq), *q)
-    return bytes([COMMAND_START]) + body + _CRC.pack(crc16_ccitt(body))
-
-
 def _split(frame: bytes, start: int, length: int, kind: str) -> bytes:
     if len(frame) != length:
         raise FrameError(f"{kind} frame must be {length} bytes, got {len(frame)} (truncated or overlong)")
