@@ -26,7 +26,7 @@ from meped_rl.export._jit import jit_deprecation_acknowledged
 from meped_rl.export.metadata import FORMAT, FORMAT_VERSION, METADATA_FILE, dumps
 
 # Units of the observation fields (the env conventions, meped_rl.envs); the layout itself (names,
-# sizes, order) is the DNN-CPG's ROBOT_STATE_LAYOUT.
+# sizes, order) is the DNN-CPG's ROBOT_STATE_KEYS.
 OBSERVATION_UNITS: dict[str, str] = {
     "joint_pos": "rad, ACTUATOR_NAMES order",
     "joint_pos_delta": "rad, joint_pos minus joint_pos one control step earlier, 0 at reset",
