@@ -4,6 +4,7 @@ build of the sketch for the ATmega2560."""
 from __future__ import annotations
 
 import ctypes
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -11,11 +12,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from meped_rl.assets import ACTUATOR_NAMES, actuator_ranges
 from meped_rl.export import protocol as P
+from meped_rl.export.firmware_config import render_joint_config
 from meped_rl.export.firmware_model import FirmwareModel
 
 SKETCH = Path(__file__).resolve().parents[1] / "firmware" / "meped_servo_bridge"
-RANGES = np.array([[-0.7854, 0.7854], [-0.5236, 1.0472]] * 4)
+FIRMWARE_VARIANT = "meped"  # the MJCF variant joint_config.h is generated from (firmware_config default)
+RANGES = actuator_ranges(FIRMWARE_VARIANT)
 
 
 class _Bridge(ctypes.Structure):
@@ -39,7 +43,11 @@ class _Bridge(ctypes.Structure):
 def core(tmp_path_factory):
     cc = shutil.which("cc") or shutil.which("gcc")
     if cc is None:
-        pytest.skip("no host C compiler (cc/gcc) to build firmware/meped_servo_bridge/bridge_core.c")
+        why = "no host C compiler (cc/gcc) to build firmware/meped_servo_bridge/bridge_core.c"
+        # CI (CI=true) has a compiler: its absence there is a broken image, to fail rather than skip.
+        if os.environ.get("CI", "").lower() not in ("", "0", "false"):
+            pytest.fail(f"{why} (CI={os.environ['CI']!r})")
+        pytest.skip(why)
     lib = tmp_path_factory.mktemp("core") / "bridge_core.so"
     cmd = [cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-shared", "-fPIC",
            str(SKETCH / "bridge_core.c"), "-o", str(lib)]  # fmt: skip
@@ -111,14 +119,7 @@ def test_c_crc_matches(core):
 
 
 def test_joint_config_header_matches_mjcf():
-    assets = pytest.importorskip("meped_rl.assets")
-    from meped_rl.export.firmware_config import render_joint_config
-
-    try:
-        ranges = assets.actuator_ranges("meped")
-    except (ValueError, OSError) as e:  # the MJCF not in this checkout
-        pytest.skip(f"MJCF not loadable: {e}")
-    text = render_joint_config(ranges, assets.ACTUATOR_NAMES, "meped")
+    text = render_joint_config(RANGES, ACTUATOR_NAMES, FIRMWARE_VARIANT)
     assert (SKETCH / "joint_config.h").read_text() == text, (
         "firmware/meped_servo_bridge/joint_config.h is out of date: "
         "run python -m meped_rl.export.firmware_config"
