@@ -203,7 +203,8 @@ def test_factory_on_foreign_keys_and_errors():
     action = Bounded(low=-1.0, high=1.0, shape=(3,))
     actor = make_dnn_cpg_actor((spec, action), motion_keys=["target"], robot_state_keys=["position", "velocity"],
                                num_oscillators=4)
-    td = TensorDict(position=torch.randn(5, 6), velocity=torch.randn(5, 5), target=torch.randn(5, 2), batch_size=[5])
+    td = TensorDict(position=torch.randn(5, 6), velocity=torch.randn(5, 5), target=torch.randn(5, 2),
+                    is_init=torch.ones(5, 1, dtype=torch.bool), batch_size=[5])  # a first step: no state yet
     out = actor(td)
     assert out["action"].shape == (5, 3) and bool((out["action"].abs() <= 1).all())
     with pytest.raises(ValueError, match="robot_state_keys"):
@@ -218,6 +219,48 @@ def test_factory_on_foreign_keys_and_errors():
         make_actor()(TensorDict(command=torch.zeros(4)))
     with pytest.raises(ValueError, match="horizon"):
         DNNCPGActor(actor.core, horizon=-1)
+
+
+def test_default_keys_are_the_package_key_lists():
+    from meped_rl.modules import MOTION_STATE_KEYS, ROBOT_STATE_DIM, ROBOT_STATE_KEYS
+    from meped_rl.modules.actor import INPUT_SCALES
+
+    actor = make_actor()
+    assert actor.robot_state_keys == [k for k, _ in ROBOT_STATE_KEYS]
+    assert actor.motion_keys == [k for k, _ in MOTION_STATE_KEYS]
+    assert DNNCPGActor(actor.core).robot_state_keys == actor.robot_state_keys
+    assert actor.core.robot_state_dim == ROBOT_STATE_DIM
+    assert all(len(INPUT_SCALES[k]) == n for k, n in (*MOTION_STATE_KEYS, *ROBOT_STATE_KEYS))
+
+
+def _first_step(batch=3):
+    env = ToyMePedEnv()
+    td = env.reset().expand(batch).clone()
+    td["command"][:, 2] = torch.linspace(0.02, 0.1, batch)
+    return td.exclude("done", "terminated", "truncated")
+
+
+def test_missing_state_is_an_error_except_on_a_first_step():
+    """Without ("cpg", "z") every step would restart the CPG from phase 0 (DESIGN.md): refuse it."""
+    actor = make_actor(horizon=0)
+    td = _first_step()
+    with torch.no_grad():
+        given = td.clone().set(("cpg", "z"), torch.zeros(3, 6, 2)).set("is_init", torch.ones(3, 1, dtype=torch.bool))
+        reference = actor(given)
+        first = actor(td.clone().set("is_init", torch.ones(3, 1, dtype=torch.bool)))  # a first step needs none
+    assert torch.equal(first["action"], reference["action"])
+    assert torch.equal(first["next", "cpg", "z"], reference["next", "cpg", "z"])
+    partly = torch.tensor([[True], [False], [True]])
+    for is_init in (None, torch.zeros(3, 1, dtype=torch.bool), partly):
+        step = td.clone() if is_init is None else td.clone().set("is_init", is_init)
+        with pytest.raises(KeyError, match=r"make_tensordict_primer.*auto_register_policy_transforms"):
+            actor(step)
+    with pytest.raises(KeyError, match="auto_register_policy_transforms"), set_recurrent_mode(True):
+        actor(td.clone().unsqueeze(1).set("is_init", torch.zeros(3, 1, 1, dtype=torch.bool)))
+    # an env without the primer: the second step has no state to read (and so fails loudly)
+    env = TransformedEnv(ToyMePedEnv(), InitTracker())
+    with pytest.raises(KeyError, match="primer"):
+        env.rollout(3, actor)
 
 
 def test_manual_primer_and_init_tracker_work_too():

@@ -6,6 +6,8 @@ Input conventions of the MePed env (``meped_rl.envs``), in the order the actor c
   vector 2, body frame, m/s);
 - robot state: :data:`ROBOT_STATE_KEYS` = joint_pos (8), joint_pos_delta (8), orientation (4,
   quaternion w-first), angular_velocity (3), linear_acceleration (3): 26 values.
+
+Both lists live in :mod:`meped_rl.modules.keys`, the single copy every module reads.
 """
 
 from meped_rl.modules.complex import ACTIVATIONS, ComplexActivation, ComplexLinear, ComplexMLP
@@ -19,17 +21,7 @@ from meped_rl.modules.hopf import (
     hopf_rk4_step,
     hopf_vector_field,
 )
-
-MOTION_STATE_KEYS: tuple[tuple[str, int], ...] = (("command", 4),)
-ROBOT_STATE_KEYS: tuple[tuple[str, int], ...] = (
-    ("joint_pos", 8),
-    ("joint_pos_delta", 8),
-    ("orientation", 4),
-    ("angular_velocity", 3),
-    ("linear_acceleration", 3),
-)
-ROBOT_STATE_DIM = sum(size for _, size in ROBOT_STATE_KEYS)
-MOTION_STATE_DIM = sum(size for _, size in MOTION_STATE_KEYS)
+from meped_rl.modules.keys import MOTION_STATE_DIM, MOTION_STATE_KEYS, ROBOT_STATE_DIM, ROBOT_STATE_KEYS
 
 __all__ = [
     "ACTIVATIONS",

@@ -9,6 +9,9 @@ Recurrent-state contract (the one TorchRL's ``LSTMModule`` follows):
 - :meth:`DNNCPGActor.make_tensordict_primer` registers ``("cpg", "z")`` with the env (zeros at
   reset); where ``is_init`` is True the state is zeroed, and a zero state is replaced by the core's
   on-cycle initial state, so every episode starts the CPG afresh and no state leaks across episodes.
+  A tensordict without ``("cpg", "z")`` is accepted only as a first step (``is_init`` present and
+  all True); otherwise the actor raises ``KeyError`` naming the primer, instead of silently
+  restarting the CPG at every step.
   A ``Collector`` built with ``auto_register_policy_transforms=True`` adds the primer and an
   ``InitTracker`` by itself.
 
@@ -36,6 +39,7 @@ from torchrl.envs import EnvBase, TensorDictPrimer
 from torchrl.modules import recurrent_mode
 
 from meped_rl.modules.dnn_cpg import DNNCPG
+from meped_rl.modules.keys import DEFAULT_MOTION_KEYS, DEFAULT_ROBOT_STATE_KEYS
 
 STATE_KEY: tuple[str, str] = ("cpg", "z")
 OMEGA_KEY: tuple[str, str] = ("cpg", "omega")
@@ -58,14 +62,8 @@ class DNNCPGActor(TensorDictModuleBase):
     def __init__(
         self,
         core: DNNCPG,
-        motion_keys: Sequence[NestedKey] = ("command",),
-        robot_state_keys: Sequence[NestedKey] = (
-            "joint_pos",
-            "joint_pos_delta",
-            "orientation",
-            "angular_velocity",
-            "linear_acceleration",
-        ),
+        motion_keys: Sequence[NestedKey] = DEFAULT_MOTION_KEYS,
+        robot_state_keys: Sequence[NestedKey] = DEFAULT_ROBOT_STATE_KEYS,
         pixels_key: NestedKey | None = None,
         horizon: int = 0,
         action_key: NestedKey = "action",
@@ -107,18 +105,33 @@ class DNNCPGActor(TensorDictModuleBase):
             parts.append(value.reshape(*td.batch_size, -1).to(torch.float32))
         return torch.cat(parts, dim=-1)
 
+    def _missing_state(self, reset: Tensor, tensordict: TensorDictBase) -> Tensor:
+        """The zero state of a first step (``is_init`` all True); otherwise a ``KeyError``.
+
+        Without the state every step would restart the CPG from its initial phase and the robot would
+        never walk (DESIGN.md): the env must carry ``("cpg", "z")`` from one step to the next.
+        """
+        if reset.numel() and bool(reset.all()):
+            return torch.zeros(*reset.shape, self.core.num_oscillators, 2)
+        raise KeyError(
+            f"DNNCPGActor needs the oscillator state {STATE_KEY!r} on every step after the first (is_init "
+            "True); the tensordict has none, so each step would restart the CPG from phase 0. Append "
+            "actor.make_tensordict_primer() to the env, or build the Collector with "
+            f"auto_register_policy_transforms=True. Keys present: {list(tensordict.keys(True, True))}"
+        )
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         core = self.core
         batch = tuple(tensordict.batch_size)
         motion = self._features(tensordict, self.motion_keys)
         robot = self._features(tensordict, self.robot_state_keys)
-        z = tensordict.get(STATE_KEY, None)
-        if z is None:
-            z = torch.zeros(*batch, core.num_oscillators, 2)
         is_init = tensordict.get("is_init", None)
         if is_init is None:
             is_init = torch.zeros(*batch, 1, dtype=torch.bool)
         reset = is_init.reshape(batch)
+        z = tensordict.get(STATE_KEY, None)
+        if z is None:
+            z = self._missing_state(reset, tensordict)
         pixels = tensordict.get(self.pixels_key) if self.pixels_key is not None else None
 
         if recurrent_mode() and len(batch) >= 2:
@@ -152,13 +165,6 @@ INPUT_SCALES: dict[str, tuple[float, ...]] = {
     "angular_velocity": (1.0,) * 3,  # rad/s
     "linear_acceleration": (10.0,) * 3,  # m/s^2, gravity at rest
 }
-DEFAULT_ROBOT_STATE_KEYS: tuple[str, ...] = (
-    "joint_pos",
-    "joint_pos_delta",
-    "orientation",
-    "angular_velocity",
-    "linear_acceleration",
-)
 
 
 def _specs(env_or_specs: Any) -> tuple[Composite, Any]:
@@ -192,7 +198,8 @@ def make_dnn_cpg_actor(
             ``"observation"`` and ``"action"`` specs, or a tuple of the two.
         core: an existing core (e.g. ``meped_rl.training.pretrain.load_pretrained_core(path)``); its
             sizes are checked against the specs. Otherwise one is built from ``config``.
-        motion_keys: keys of the motion state (default ``("command",)``).
+        motion_keys: keys of the motion state (default: :data:`~meped_rl.modules.MOTION_STATE_KEYS`'s,
+            ``("command",)``).
         robot_state_keys: keys of the robot state (default: those of
             :data:`~meped_rl.modules.ROBOT_STATE_KEYS` the spec has, in that order).
         pixels_key: image key (``(C, H, W)`` spec) to add the vision encoder.
@@ -203,7 +210,7 @@ def make_dnn_cpg_actor(
     """
     obs_spec, action_spec = _specs(env_or_specs)
     available = list(obs_spec.keys(True, True))
-    motion_keys = list(motion_keys) if motion_keys is not None else ["command"]
+    motion_keys = list(motion_keys) if motion_keys is not None else list(DEFAULT_MOTION_KEYS)
     if robot_state_keys is None:
         robot_state_keys = [k for k in DEFAULT_ROBOT_STATE_KEYS if k in available]
         if not robot_state_keys:

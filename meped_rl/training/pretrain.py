@@ -57,6 +57,7 @@ from meped_rl.gaits import (
 )
 from meped_rl.modules import DNNCPG, ROBOT_STATE_DIM, SimpleDNNCPG
 from meped_rl.modules.actor import INPUT_SCALES
+from meped_rl.modules.keys import DEFAULT_MOTION_KEYS, DEFAULT_ROBOT_STATE_KEYS
 
 CHECKPOINT_FORMAT = "meped_rl.pretrain/1"
 
@@ -318,12 +319,8 @@ def build_full_core(cfg: Any, ranges: Tensor) -> DNNCPG:
         activation=mc.activation,
         omega_range=mc.omega_range,
         mu_range=mc.mu_range,
-        motion_input_scale=list(INPUT_SCALES["command"]),
-        robot_input_scale=[
-            s
-            for k in ("joint_pos", "joint_pos_delta", "orientation", "angular_velocity", "linear_acceleration")
-            for s in INPUT_SCALES[k]
-        ],
+        motion_input_scale=[s for k in DEFAULT_MOTION_KEYS for s in INPUT_SCALES[k]],
+        robot_input_scale=[s for k in DEFAULT_ROBOT_STATE_KEYS for s in INPUT_SCALES[k]],
         action_low=ranges[:, 0].tolist(),
         action_high=ranges[:, 1].tolist(),
     )
