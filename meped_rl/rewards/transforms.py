@@ -31,13 +31,13 @@ from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import Transform
 
 from meped_rl.assets import check_variant, load_model, total_mass
+from meped_rl.envs.suite import CONTROL_TIMESTEP
 from meped_rl.kinematics.chain import base_dimensions
 from meped_rl.kinematics.support import diagonal_feet, predict_next_support_line, select_support_diagonal
 from meped_rl.rewards import kernels
 from meped_rl.rewards.energy import SG90_TORQUE_CONSTANT, SG90_VOLTAGE
 
 TERMS, INFO, FLAGS = "reward_terms", "reward_info", "reward_flags"
-CONTROL_DT = 0.02  # s, the project's control period
 LOOKAHEAD_KEY = ("cpg", "lookahead")
 
 
@@ -220,7 +220,7 @@ class ZMPStabilityReward(RewardTerm):
         self,
         variant: str = "simplified",
         step_duration: float = 0.4,
-        control_dt: float = CONTROL_DT,
+        control_dt: float = CONTROL_TIMESTEP,
         next_line: str = "auto",
         lookahead_dt: float | None = None,
         v_min: float = 0.01,
