@@ -197,13 +197,19 @@ def test_partial_reset_resets_only_that_env_and_batched_env_matches_single():
     assert float(stab._state["t"][0]) == 0.0 and float(stab._state["t"][1]) == float(clock[1])
 
 
-def test_lookahead_next_line_is_fk_of_the_last_lookahead_step():
-    q = torch.zeros(3, 5, 8)
+@pytest.mark.parametrize("horizon", [1, 5])
+def test_lookahead_next_line_is_fk_of_the_last_lookahead_step(horizon):
+    # Timing: the actor writes the lookahead at time t; row k is the target held over [t + k dt, t + (k+1) dt],
+    # so the last row is reached at t + H dt. The base moves at constant velocity, p(s) = p0 + v s, and the
+    # reward sees the pose of the next state, p(t + dt).
+    dt, t = 0.02, 0.3
+    q = torch.zeros(3, horizon, 8)
     q[:, -1, 5] = 0.5  # FL knee up at the end of the horizon
-    pos, quat = torch.zeros(3, 3), torch.tensor([1.0, 0, 0, 0]).expand(3, 4)
-    vel = torch.tensor([0.1, 0, 0]).expand(3, 3)
-    a, b = predict_next_support_line(q, pos, quat, vel, torch.zeros(3, dtype=torch.long), 0.02)
-    feet = foot_positions(q[:, -1], pos + vel * 0.1, quat)
+    p0, vel = torch.tensor([0.01, -0.02, 0.1]), torch.tensor([0.1, 0.05, 0.0])
+    quat = torch.tensor([1.0, 0, 0, 0]).expand(3, 4)
+    base = lambda s: (p0 + vel * s).expand(3, 3)  # noqa: E731
+    a, b = predict_next_support_line(q, base(t + dt), quat, vel.expand(3, 3), torch.zeros(3, dtype=torch.long), dt)
+    feet = foot_positions(q[:, -1], base(t + horizon * dt), quat)
     torch.testing.assert_close(a, feet[:, 1])  # next line of diagonal 0 is diagonal 1: BR -> FL
     torch.testing.assert_close(b, feet[:, 2])
 

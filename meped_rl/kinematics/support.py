@@ -73,14 +73,19 @@ def predict_next_support_line(
 
     ``lookahead [..., H, 8]`` are the joint targets of the next H control steps (``("cpg", "lookahead")``);
     the next line is the *other* diagonal than ``diagonal [...]``, at the feet positions that forward
-    kinematics gives for the last lookahead step, H·dt seconds ahead, with the base moved on at its
-    current velocity ``base_vel [..., 3]`` and its orientation held (the prediction the report describes:
-    "forward kinematics and prediction from the DNN-CPG").
+    kinematics gives for the last lookahead row, with the base moved on at its velocity
+    ``base_vel [..., 3]`` and its orientation held (the prediction the report describes: "forward
+    kinematics and prediction from the DNN-CPG").
+
+    Timing convention: the lookahead is written by the actor at time t, and row k is the target applied
+    from t + k·dt to t + (k+1)·dt (row 0 is the action of the step t → t + dt), so the last row H−1 is
+    reached at t + H·dt. ``base_pos``, ``base_quat`` and ``base_vel`` are those of the step's next state,
+    at t + dt, so the base is moved on by (H − 1)·dt (not at all for H = 1).
     """
     if not torch.is_tensor(lookahead) or lookahead.ndim < 2 or lookahead.shape[-1] != 8 or lookahead.shape[-2] < 1:
         got = tuple(lookahead.shape) if torch.is_tensor(lookahead) else type(lookahead).__name__
         raise ValueError(f"lookahead must have shape [..., H, 8] with H >= 1, got {got}")
     horizon = lookahead.shape[-2]
-    pos = base_pos + base_vel * (horizon * dt)
+    pos = base_pos + base_vel * ((horizon - 1) * dt)  # row H-1 reached at t + H dt, the base pose is at t + dt
     feet = get_kinematics(variant).foot_positions(lookahead[..., -1, :].float(), pos.float(), base_quat.float())
     return diagonal_feet(feet.to(base_pos.dtype), 1 - diagonal.long())
