@@ -120,13 +120,15 @@ def test_recipe_refuses_missing_foreign_and_corrupt_checkpoints(tmp_path, capsys
 
 
 def test_default_config_points_at_the_pretraining_checkpoint():
-    # recipes/pretrain.py writes <--out, default "outputs">/<run>/pretrain/checkpoint.pt.
+    # recipes/pretrain.py writes <--out, default "outputs">/<run>/pretrain/checkpoint.pt. Only its
+    # config's `run` is read (plain YAML), so this does not depend on the rest of the pre-training schema.
     from pathlib import Path
 
+    import yaml
+
     from meped_rl.training.config import load_config
-    from meped_rl.training.pretrain_run import SCHEMA as PRETRAIN_SCHEMA
 
     recipe = _recipe()
-    cfg = load_config(recipe.DEFAULT_CONFIG, recipe.SCHEMA)
-    pretrain = load_config(recipe.DEFAULT_CONFIG.with_name("pretrain.yaml"), PRETRAIN_SCHEMA)
-    assert Path(cfg["checkpoint"]) == Path("outputs") / pretrain["run"] / "pretrain" / "checkpoint.pt"
+    cfg = load_config(recipe.DEFAULT_CONFIG, recipe.SCHEMA)  # the default export config validates
+    run = yaml.safe_load(recipe.DEFAULT_CONFIG.with_name("pretrain.yaml").read_text())["run"]
+    assert Path(cfg["checkpoint"]) == Path("outputs") / run / "pretrain" / "checkpoint.pt"
