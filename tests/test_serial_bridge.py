@@ -1,35 +1,66 @@
-"""SerialBridge against the firmware model behind a real pseudo-terminal (and pyserial's loop://)."""
+"""SerialBridge against the firmware model behind a real pseudo-terminal (and pyserial's loop://).
+
+The fake device runs on a test-controlled clock (``ManualClock``) wherever a test is not about real
+time, so a loaded machine that schedules the threads late cannot fire the 200 ms watchdog; where
+real time is the point, the timeouts are generous (they only cost time when something is wrong).
+"""
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
 import pytest
+import serial
 
+from meped_rl.assets import actuator_ranges
 from meped_rl.export import protocol as P
 from meped_rl.export.fake_device import PtyFakeDevice
-from meped_rl.export.firmware_model import BridgeState
-from meped_rl.export.serial_bridge import SerialBridge
+from meped_rl.export.firmware_model import WATCHDOG_MS, BridgeState
+from meped_rl.export.serial_bridge import DEVICE_BOOT_WAIT_S, SerialBridge, default_boot_wait, open_port
 
-RANGES = np.array([[-0.7854, 0.7854], [-0.5236, 1.0472]] * 4)
+RANGES = actuator_ranges("meped")  # the ranges firmware/meped_servo_bridge/joint_config.h holds
+ACK_S = 2.0  # ack timeout where an ack is expected: ample for a loaded 2-core machine
+
+
+class ManualClock:
+    """The fake Arduino's millis(), advanced only by the test."""
+
+    def __init__(self) -> None:
+        self.ms = 0
+        self._lock = threading.Lock()
+
+    def __call__(self) -> int:
+        with self._lock:
+            return self.ms
+
+    def advance(self, ms: int) -> None:
+        with self._lock:
+            self.ms += ms
 
 
 @pytest.fixture
-def device(tmp_path):
-    dev = PtyFakeDevice(RANGES, link=tmp_path / "ttyMEPED")
+def clock():
+    return ManualClock()
+
+
+@pytest.fixture
+def device(tmp_path, clock):
+    dev = PtyFakeDevice(RANGES, link=tmp_path / "ttyMEPED", clock=clock)
     yield dev
     dev.stop()
 
 
-def test_frames_are_acked_and_applied(device):
+def test_frames_are_acked_and_applied(device, clock):
     rng = np.random.default_rng(0)
-    with SerialBridge(device.port, ack_timeout_s=0.5) as bridge:
+    with SerialBridge(device.port, ack_timeout_s=ACK_S) as bridge:
         acks, sent = [], []
         for _ in range(30):
             angles = rng.uniform(RANGES[:, 0], RANGES[:, 1])
             acks.append(bridge.send(angles))
             sent.append(angles)
+            clock.advance(20)  # one control period on the device's clock
     # On the wire: exactly the documented frames, nothing else.
     assert bytes(device.received) == b"".join(P.encode_command(i, a) for i, a in enumerate(sent))
     assert [a.seq for a in acks] == list(range(30))
@@ -42,17 +73,20 @@ def test_frames_are_acked_and_applied(device):
 
 
 def test_device_clamps_what_the_host_did_not(device):
-    with SerialBridge(device.port, ack_timeout_s=0.5) as bridge:  # no ranges on the host side
+    with SerialBridge(device.port, ack_timeout_s=ACK_S) as bridge:  # no ranges on the host side
         ack = bridge.send(np.array([1.0, 2.0, 0, 0, 0, 0, 0, -1.0]))
     assert ack.clamped_joints == (0, 1, 7)
-    np.testing.assert_allclose(device.state()[1][[0, 1, 7]], [0.7854, 1.0472, -0.5236], atol=1e-4)
+    np.testing.assert_allclose(device.state()[1][[0, 1, 7]], [RANGES[0, 1], RANGES[1, 1], RANGES[7, 0]], atol=1e-4)
 
 
-def test_watchdog_in_real_time_then_resync(device):
-    with SerialBridge(device.port, ack_timeout_s=0.5) as bridge:
+def test_watchdog_then_resync(device, clock):
+    with SerialBridge(device.port, ack_timeout_s=ACK_S) as bridge:
         bridge.send(np.full(8, 0.1))
-        bridge.send(np.full(8, 0.2))
-        time.sleep(0.3)
+        clock.advance(20)
+        assert bridge.send(np.full(8, 0.2)).status == P.AckStatus.ACCEPTED
+        clock.advance(WATCHDOG_MS - 1)
+        assert device.state()[0] == BridgeState.RUN
+        clock.advance(1)  # WATCHDOG_MS without an accepted frame
         state, targets = device.state()
         assert state == BridgeState.HOLD
         np.testing.assert_allclose(targets, 0.2, atol=1e-4)
@@ -60,25 +94,38 @@ def test_watchdog_in_real_time_then_resync(device):
         assert device.state()[0] == BridgeState.RUN
 
 
+def test_watchdog_in_real_time(tmp_path):
+    with PtyFakeDevice(RANGES, link=tmp_path / "ttyMEPED") as device:  # the real-time clock
+        with SerialBridge(device.port, ack_timeout_s=ACK_S) as bridge:
+            bridge.send(np.full(8, 0.1))
+            bridge.send(np.full(8, 0.2))
+            time.sleep(0.3)  # at least 300 ms of silence however late the threads run
+            state, targets = device.state()
+            assert state == BridgeState.HOLD
+            np.testing.assert_allclose(targets, 0.2, atol=1e-4)
+            assert bridge.send(np.full(8, 0.0)).status == P.AckStatus.RESYNC
+
+
 def test_missed_acks_trigger_reconnect(device):
-    with SerialBridge(device.port, ack_timeout_s=0.02, max_missed_acks=3) as bridge:
+    with SerialBridge(device.port, ack_timeout_s=0.3, max_missed_acks=3) as bridge:
         assert bridge.send(np.zeros(8)) is not None
         device.mute = True
         assert [bridge.send(np.zeros(8)) for _ in range(3)] == [None] * 3
         assert bridge.stats.reconnects == 1 and bridge.stats.missed == 3
         device.mute = False
+        bridge.ack_timeout_s = ACK_S  # now an ack is expected: no hurry
         ack = bridge.send(np.zeros(8))
         assert ack is not None and ack.seq == 4
 
 
-def test_unplug_and_replug_under_the_same_name(tmp_path):
+def test_unplug_and_replug_under_the_same_name(tmp_path, clock):
     link = tmp_path / "ttyMEPED"
-    first = PtyFakeDevice(RANGES, link=link)
-    bridge = SerialBridge(str(link), ack_timeout_s=0.2, reconnect_timeout_s=2.0).open()
+    first = PtyFakeDevice(RANGES, link=link, clock=clock)
+    bridge = SerialBridge(str(link), ack_timeout_s=ACK_S, reconnect_timeout_s=5.0).open()
     try:
         assert bridge.send(np.zeros(8)).status == P.AckStatus.RESYNC
         first.unplug()
-        second = PtyFakeDevice(RANGES, link=link)  # re-enumerated board, same udev name
+        second = PtyFakeDevice(RANGES, link=link, clock=clock)  # re-enumerated board, same udev name
         try:
             replies = [bridge.send(np.full(8, 0.05)) for _ in range(3)]
             assert bridge.stats.reconnects >= 1
@@ -108,3 +155,39 @@ def test_timeout_and_bad_targets_over_loop_url():
     with pytest.raises(ValueError, match="finite"):
         bridge.send(np.full(8, np.nan))
     bridge.close()
+
+
+def test_port_is_opened_with_dtr_deasserted(device, monkeypatch):
+    # Asserting DTR resets the Mega into its bootloader (servos off): DTR must already be off when
+    # pyserial opens the device, not cleared afterwards.
+    dtr_at_open = []
+    real_open = serial.Serial.open
+
+    def spy(self):
+        dtr_at_open.append(self.dtr)
+        real_open(self)
+
+    monkeypatch.setattr(serial.Serial, "open", spy)
+    port = open_port(device.port, baudrate=115_200, timeout=0.1)
+    try:
+        assert dtr_at_open == [False] and port.is_open and port.dtr is False
+    finally:
+        port.close()
+    with SerialBridge(device.port, ack_timeout_s=ACK_S) as bridge:  # the bridge opens it the same way
+        assert bridge.send(np.zeros(8)).status == P.AckStatus.RESYNC
+    assert dtr_at_open == [False, False]
+
+
+def test_boot_wait_defaults_to_the_bootloader_time_for_real_devices_only(device, tmp_path):
+    assert DEVICE_BOOT_WAIT_S >= 1.5  # the Mega bootloader's listening time after a reset
+    for real in ("/dev/ttyACM0", "/dev/ttyUSB0", "COM3"):
+        assert default_boot_wait(real) == DEVICE_BOOT_WAIT_S
+    by_id = tmp_path / "usb-Arduino_Mega_2560-if00"  # a udev link to the board
+    by_id.symlink_to("/dev/ttyACM0")
+    assert default_boot_wait(str(by_id)) == DEVICE_BOOT_WAIT_S
+    assert default_boot_wait("loop://") == 0.0 and default_boot_wait(device.tty_name) == 0.0
+    assert SerialBridge(device.port).boot_wait_s == 0.0  # the fake behind a link to its pty
+    assert SerialBridge("/dev/ttyACM0").boot_wait_s == DEVICE_BOOT_WAIT_S
+    assert SerialBridge("/dev/ttyACM0", boot_wait_s=0.5).boot_wait_s == 0.5
+    with pytest.raises(ValueError, match="boot_wait_s"):
+        SerialBridge("/dev/ttyACM0", boot_wait_s=-1.0)

@@ -12,6 +12,7 @@ import select
 import threading
 import time
 import tty
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -25,9 +26,20 @@ class PtyFakeDevice:
 
     ``mute = True`` makes it stop answering (a hung board); ``unplug()`` hangs up the tty (a pulled
     cable); ``stop()`` ends it.
+
+    ``clock`` is the model's ``millis()``: a callable returning milliseconds (an int). By default it is
+    real time since construction; tests pass their own clock to make the watchdog deterministic
+    (time stands still until the test advances it, however slowly the threads get scheduled).
     """
 
-    def __init__(self, ranges: np.ndarray, link: str | Path | None = None, watchdog_ms: int = WATCHDOG_MS):
+    def __init__(
+        self,
+        ranges: np.ndarray,
+        link: str | Path | None = None,
+        watchdog_ms: int = WATCHDOG_MS,
+        clock: Callable[[], int] | None = None,
+    ) -> None:
+        self._clock = clock
         self.model = FirmwareModel(ranges, watchdog_ms=watchdog_ms)
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
@@ -48,6 +60,9 @@ class PtyFakeDevice:
         self._thread.start()
 
     def now_ms(self) -> int:
+        """The model's current time (ms): ``clock()``, or real time since construction."""
+        if self._clock is not None:
+            return int(self._clock())
         return int((time.monotonic() - self._t0) * 1000)
 
     def _serve(self) -> None:
