@@ -10,10 +10,28 @@ unanswered frames in a row, or on any I/O error (cable pulled, device re-enumera
 closed and re-opened, retrying until ``reconnect_timeout_s`` has passed; then ``ConnectionError``.
 The sequence number keeps counting across reconnects; if the link was down for longer than the
 firmware's 200 ms watchdog the Arduino re-bases on the next frame (ack ``RESYNC``).
+
+Hazard: opening the port can reset the Arduino. The Mega 2560 resets when the host asserts DTR (its
+auto-reset circuit, meant for uploading sketches). After a reset its bootloader listens for about
+1.5 s, then the sketch starts in ``BOOT`` with the servo pulses off: the robot goes limp (a standing
+robot falls) until the first valid frame, and frames sent meanwhile go to the bootloader. So:
+
+- ports are opened with DTR de-asserted (pyserial's ``dtr = False`` set before ``open()``, see
+  ``open_port``). On Linux the kernel still raises DTR for a moment while opening the device,
+  before pyserial can clear it, so whether the board resets depends on its USB-serial chip and
+  driver: assume that every (re)open, including each reconnect, resets it. A 10 uF capacitor
+  between RESET and GND on the Mega disables the auto-reset (remove it to upload a sketch);
+- after opening, the bridge waits ``boot_wait_s`` before the first frame: by default
+  ``DEVICE_BOOT_WAIT_S`` = 2.0 s for a device path and 0 for pyserial URLs (``loop://``, ...) and
+  pseudo-terminals such as ``fake_device`` (``default_boot_wait``). Pass it explicitly for a real
+  board behind a URL (``rfc2217://``);
+- a reconnect costs the robot its posture: set ``max_missed_acks`` well above what the host drops
+  under load, and stand the robot up again after ``stats.reconnects`` grew.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -33,10 +51,27 @@ from meped_rl.export.protocol import (
 )
 
 DEFAULT_BAUD = 115_200  # firmware/meped_servo_bridge/servo_config.h: BRIDGE_BAUD
+DEVICE_BOOT_WAIT_S = 2.0  # > the Mega bootloader's ~1.5 s after a reset (module docstring)
 
 
-def _open_port(port: str, baudrate: int, timeout: float) -> serial.SerialBase:
-    return serial.serial_for_url(port, baudrate=baudrate, timeout=timeout, write_timeout=max(timeout, 0.1))
+def open_port(port: str, baudrate: int, timeout: float) -> serial.SerialBase:
+    """Open ``port`` (device path or pyserial URL) with DTR de-asserted from the start, so that
+    pyserial does not assert it and reset the Arduino (module docstring: the kernel may still)."""
+    s = serial.serial_for_url(
+        port, baudrate=baudrate, timeout=timeout, write_timeout=max(timeout, 0.1), do_not_open=True
+    )
+    s.dtr = False  # applied by open()
+    s.open()
+    return s
+
+
+def default_boot_wait(port: str) -> float:
+    """Pause after opening ``port`` before the first frame: ``DEVICE_BOOT_WAIT_S`` for a device path
+    (``/dev/ttyACM0``, ``/dev/serial/by-id/...``, ``COM3``), 0 for a pyserial URL (``loop://``) or a
+    pseudo-terminal (``/dev/pts/N`` or a link to one), which no bootloader sits behind."""
+    if "://" in port or os.path.realpath(port).startswith("/dev/pts/"):
+        return 0.0
+    return DEVICE_BOOT_WAIT_S
 
 
 @dataclass
@@ -62,9 +97,10 @@ class SerialBridge:
         ack_timeout_s: how long ``send`` waits for the ack (keep it well under the control period).
         max_missed_acks: consecutive unanswered frames before the port is re-opened.
         reconnect_timeout_s: how long re-opening is retried before ``ConnectionError``.
-        boot_wait_s: pause after opening: opening the Mega's USB port resets it and its bootloader
-            runs for about 1.5 s before the sketch listens (use 2.0 on the robot, 0 for a fake).
-        opener: callable ``(port, baudrate, timeout) -> serial.SerialBase``; pyserial's by default.
+        boot_wait_s: pause after each open before the first frame, while the bootloader of a board
+            that the open reset runs (module docstring); ``None``: ``default_boot_wait(port)``, i.e.
+            2.0 s for a device path, 0 for a URL or a pseudo-terminal.
+        opener: callable ``(port, baudrate, timeout) -> serial.SerialBase``; ``open_port`` by default.
     """
 
     def __init__(
@@ -75,9 +111,11 @@ class SerialBridge:
         ack_timeout_s: float = 0.01,
         max_missed_acks: int = 3,
         reconnect_timeout_s: float = 2.0,
-        boot_wait_s: float = 0.0,
+        boot_wait_s: float | None = None,
         opener: Callable[..., serial.SerialBase] | None = None,
     ) -> None:
+        if boot_wait_s is None:
+            boot_wait_s = default_boot_wait(port)
         if ack_timeout_s <= 0 or reconnect_timeout_s <= 0 or boot_wait_s < 0:
             raise ValueError("ack_timeout_s and reconnect_timeout_s must be > 0 and boot_wait_s >= 0")
         if max_missed_acks < 1:
@@ -89,7 +127,7 @@ class SerialBridge:
         self.max_missed_acks = max_missed_acks
         self.reconnect_timeout_s = reconnect_timeout_s
         self.boot_wait_s = boot_wait_s
-        self._opener = opener or _open_port
+        self._opener = opener or open_port
         self._port: serial.SerialBase | None = None
         self._parser = FrameParser(ACK_START, ACK_LEN)
         self.seq = 0
