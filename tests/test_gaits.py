@@ -9,6 +9,7 @@ from meped_rl.assets import load_model, thigh_length
 from meped_rl.gaits import (
     GaitParams,
     ankle_angles,
+    ankle_ratio,
     build_gait_dataset,
     drive_function,
     fundamental_frequency,
@@ -83,6 +84,30 @@ def test_ankle_is_minus_one_percent_of_knee():
         ankle_angles(torch.zeros(3, 7))
 
 
+def test_ankle_angles_satisfy_mujocos_equality_constraints():
+    """MuJoCo's own residual of the <leg>_ankle_coupling equalities is zero at our ankle angles."""
+    import mujoco
+
+    from meped_rl.assets import ACTUATOR_NAMES
+
+    model = load_model("simplified", scene=False)
+    data = mujoco.MjData(model)
+    _, q = dense()
+    q = q[::37].double()
+    eq_rows = None
+    for row in q:
+        data.qpos[:] = model.qpos0
+        for name, angle in zip(ACTUATOR_NAMES, row.tolist(), strict=True):
+            data.qpos[model.jnt_qposadr[model.actuator(name).trnid[0]]] = angle
+        for leg, angle in zip(("FR", "BR", "FL", "BL"), ankle_angles(row).tolist(), strict=True):
+            data.qpos[model.jnt_qposadr[model.joint(f"{leg}_ankle").id]] = angle
+        mujoco.mj_forward(model, data)
+        eq_rows = data.efc_type[: data.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY
+        assert int(eq_rows.sum()) == 4
+        assert abs(data.efc_pos[: data.nefc][eq_rows]).max() < 1e-12
+    assert ankle_ratio() == pytest.approx(-0.01)
+
+
 def test_speed_eq_3_12_with_model_thigh_length():
     model = load_model("simplified")
     length = float(torch.tensor(model.body("FR_shin").pos).norm())  # hip axis -> knee axis in the MJCF
@@ -130,6 +155,18 @@ def test_dataset_targets_and_commands():
     assert torch.allclose(ds.mu, (params.theta_hip / 0.25) ** 2)
     held = schedule_positions(5, held_out=True)
     assert torch.allclose(held, torch.tensor([0.125, 0.375, 0.625, 0.875], dtype=held.dtype))
+
+
+def test_schedule_duty_factor_pair_is_interpolated():
+    s = torch.tensor([0.0, 0.5, 1.0])
+    params = gait_schedule(s, period=(1.6, 0.6), duty_factor=(0.75, 0.7))
+    assert torch.allclose(params.duty_factor, torch.tensor([0.75, 0.725, 0.7], dtype=params.duty_factor.dtype))
+    assert torch.allclose(params.period, torch.tensor([1.6, 1.1, 0.6], dtype=params.period.dtype))
+    same = gait_schedule(s, duty_factor=0.75)
+    assert torch.equal(same.t_stance, gait_schedule(s, duty_factor=(0.75, 0.75)).t_stance)
+    for bad in (1.2, (0.75, 1.0), (0.7,)):
+        with pytest.raises(ValueError, match="duty_factor"):
+            gait_schedule(s, duty_factor=bad)
 
 
 def test_dataset_refuses_ambiguous_commands_and_masks_lengths():

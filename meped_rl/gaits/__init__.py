@@ -12,9 +12,9 @@ from meped_rl.gaits.dataset import (
     schedule_positions,
 )
 from meped_rl.gaits.drive import (
-    ANKLE_RATIO,
     HIP_SIGN,
     ankle_angles,
+    ankle_ratio,
     drive_function,
     fundamental_frequency,
     gait_speed,
@@ -22,12 +22,12 @@ from meped_rl.gaits.drive import (
 )
 
 __all__ = [
-    "ANKLE_RATIO",
     "DEFAULT_THETA_REF",
     "HIP_SIGN",
     "GaitDataset",
     "GaitParams",
     "ankle_angles",
+    "ankle_ratio",
     "build_gait_dataset",
     "check_unique_commands",
     "drive_function",

@@ -86,11 +86,13 @@ def gait_grid(
 def gait_schedule(
     s: Sequence[float] | Tensor,
     period: tuple[float, float] = (1.6, 0.6),
-    duty_factor: float = 0.75,
+    duty_factor: float | tuple[float, float] = 0.75,
     theta_hip: tuple[float, float] = (0.15, 0.5),
     theta_knee: tuple[float, float] = (0.3, 0.6),
 ) -> GaitParams:
     """Gaits along a speed schedule: every parameter linear in ``s`` in [0, 1] (slowest to fastest).
+
+    ``duty_factor`` is one beta for the whole schedule or a (slowest, fastest) pair like the others.
 
     Defaults, **[choose]** for the SG90-driven MePed at the env's 0.02 s control period: T from 1.6 s
     to 0.6 s (30–80 control steps a cycle; at T = 0.6 s a 0.5 rad hip swing takes 0.15 s, about
@@ -102,16 +104,17 @@ def gait_schedule(
     s = as_tensor(s, "s").reshape(-1)
     if bool(((s < 0) | (s > 1)).any()):
         raise ValueError(f"schedule positions s must lie in [0, 1], got {s.tolist()}")
-    if not 0.0 < duty_factor < 1.0:
-        raise ValueError(f"duty_factor must lie in (0, 1), got {duty_factor}")
+    betas = (duty_factor, duty_factor) if isinstance(duty_factor, int | float) else tuple(duty_factor)
+    if len(betas) != 2 or not all(0.0 < b < 1.0 for b in betas):
+        raise ValueError(f"duty_factor must be a number or a (slowest, fastest) pair in (0, 1), got {duty_factor}")
     if min(period) <= 0:
         raise ValueError(f"period must be > 0, got {period}")
 
     def lerp(bounds: tuple[float, float]) -> Tensor:
         return bounds[0] + s * (bounds[1] - bounds[0])
 
-    t = lerp(period)
-    return GaitParams(duty_factor * t, (1.0 - duty_factor) * t, lerp(theta_hip), lerp(theta_knee))
+    t, beta = lerp(period), lerp(betas)
+    return GaitParams(beta * t, (1.0 - beta) * t, lerp(theta_hip), lerp(theta_knee))
 
 
 def schedule_positions(num: int, held_out: bool = False) -> Tensor:
