@@ -125,6 +125,82 @@ def test_stability_terms_are_continuous_through_every_phase_of_the_walk():
     assert (coarse[:, 1] > 0).all()  # the ZMP stays inside the support quadrilateral
 
 
+# ---- T_b: from the actor's omega_0, else the measured support phase, else the default ----
+
+SQUARE = ((0.06, -0.06, 0.0), (-0.06, -0.06, 0.0), (0.06, 0.06, 0.0), (-0.06, 0.06, 0.0))  # FR, BR, FL, BL
+COM_XY = (0.03, 0.01)
+# statics on flat ground: the ZMP is the CoM's vertical projection; its distances to the two diagonals
+# BL-FR (y = -x, diagonal 0) and BR-FL (y = x, diagonal 1)
+DIST = (abs(COM_XY[0] + COM_XY[1]) / math.sqrt(2), abs(COM_XY[0] - COM_XY[1]) / math.sqrt(2))
+
+
+def _omega_c(t, t_b):
+    """SPEC §4's ω_C (eq. 4.27, with the t fix), written out piecewise."""
+    if t < 0.25 * t_b:
+        return 1.0
+    if t < 0.75 * t_b:
+        return -2 * t / t_b + 1.5
+    return 0.0
+
+
+def _static(contact, batch=(), omega=None):
+    td = TensorDict({
+        "com_pos": _t(*COM_XY, 0.1), "com_vel": _t(0, 0, 0), "angular_momentum": _t(0, 0, 0),
+        "foot_pos": torch.tensor(SQUARE, dtype=torch.float64), "foot_contact": _t(*contact),
+        "base_pos": _t(0, 0, 0.1), "base_quat": _t(1, 0, 0, 0), "command": _t(1, 0, 0, 0),  # v_d = 0
+    }, batch_size=[]).expand(*batch).clone()
+    if omega is not None:
+        td["cpg", "omega"] = torch.tensor(omega, dtype=torch.float64).reshape(*batch, 1)
+    return td
+
+
+def _d_spt(tr, td):
+    nxt = td.exclude("cpg").clone()
+    tr._step(td, nxt)
+    return nxt["reward_info", "d_spt"].reshape(-1).double()
+
+
+def test_step_duration_is_pi_over_omega_from_the_actor():
+    # four feet down: the line stays diagonal 0 (next: diagonal 1), t = k dt since the reset
+    periods = (1.2, 0.6)  # slow and fast gaits: T_b = T/2 = 0.6 s and 0.3 s
+    td = _static((1, 1, 1, 1), batch=(2,), omega=[2 * math.pi / p for p in periods])
+    tr = ZMPStabilityReward("simplified", step_duration=0.4, next_line="current")
+    tr._reset(None, td.exclude("cpg").clone())
+    for k in range(1, 50):
+        got = _d_spt(tr, td)
+        for i, period in enumerate(periods):
+            w = _omega_c(k * 0.02, period / 2)
+            assert float(got[i]) == pytest.approx(w * DIST[0] + (1 - w) * DIST[1], abs=1e-7), (k, i)
+    for bad in (0.0, -3.0, float("nan")):
+        with pytest.raises(ValueError, match="omega"):
+            _d_spt(tr, _static((1, 1, 1, 1), batch=(2,), omega=[bad, 5.0]))
+    wrong = _static((1, 1, 1, 1), batch=(2,))
+    wrong["cpg", "omega"] = torch.ones(2, 3)
+    with pytest.raises(ValueError, match="omega"):
+        _d_spt(tr, wrong)
+
+
+def test_step_duration_without_omega_is_the_measured_support_phase():
+    # scripted contacts: diagonal 0 for 10 steps, diagonal 1 for 45 steps (0.9 s), then diagonal 0 again
+    diag0, diag1 = (1, 0, 0, 1), (0, 1, 1, 0)
+    tr = ZMPStabilityReward("simplified", step_duration=0.4, next_line="current")
+    tr._reset(None, _static(diag0))
+
+    def check(contact, steps, t_b, line):
+        for k in range(steps):  # the line changes at the first step of the phase: t = k dt
+            w = _omega_c(k * 0.02, t_b)
+            expected = w * DIST[line] + (1 - w) * DIST[1 - line]
+            assert float(_d_spt(tr, _static(contact))) == pytest.approx(expected, abs=1e-7), (k, t_b)
+
+    for _ in range(10):
+        _d_spt(tr, _static(diag0))
+    check(diag1, 45, 0.4, 1)  # the phase before began at the reset: not measured, the default T_b
+    check(diag0, 60, 0.9, 0)  # T_b = the 0.9 s the diagonal-1 phase lasted
+    tr._reset(None, _static(diag0))  # a reset forgets the measured phase
+    _d_spt(tr, _static(diag0))
+    check(diag1, 40, 0.4, 1)
+
+
 # ---- through the real env: finite everywhere, edge cases, resets ----
 
 

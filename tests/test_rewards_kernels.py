@@ -1,9 +1,10 @@
 """The reward transforms' NumPy kernels give the numbers of the torch reference functions (SPEC §4–5).
 
 The reference below is the straightforward composition of the pure torch functions (``stability_terms``,
-``select_support_diagonal``, ``diagonal_feet``, ``predict_next_support_line``, ``servo_power``) that the
-transforms computed before they moved to :mod:`meped_rl.rewards.kernels`; those functions are checked
-against physics and MuJoCo in test_zmp.py, test_rewards.py and test_cot.py.
+``select_support_diagonal``, ``diagonal_feet``, ``predict_next_support_line``, ``support_clock``,
+``step_duration_from_omega``, ``servo_power``) that the transforms computed before they moved to
+:mod:`meped_rl.rewards.kernels`; those functions are checked against physics, MuJoCo or the SPEC's
+definitions in test_zmp.py, test_rewards.py and test_cot.py.
 """
 
 import math
@@ -18,6 +19,7 @@ from meped_rl.gaits.drive import drive_function
 from meped_rl.kinematics import diagonal_feet, predict_next_support_line, select_support_diagonal
 from meped_rl.kinematics.chain import base_dimensions
 from meped_rl.rewards import make_reward_transform, servo_power, stability_terms
+from meped_rl.rewards.stability import step_duration_from_omega, support_clock
 
 DT, T_B, SIGMA = 0.02, 0.4, 0.025
 WEIGHTS = {"stability": 10.0, "energy": 0.01, "velocity": 1.0, "task": 0.5}
@@ -40,6 +42,8 @@ class Reference:
         self.diag, _ = select_support_diagonal(reset_td["foot_contact"], torch.zeros(reset_td.batch_size).long())
         self.prev = diagonal_feet(reset_td["foot_pos"].double(), self.diag)
         self.t = torch.zeros(reset_td.batch_size, dtype=torch.float64)
+        self.measured = torch.full(reset_td.batch_size, T_B, dtype=torch.float64)
+        self.timed = torch.zeros(reset_td.batch_size, dtype=torch.bool)
 
     def step(self, td, nxt):
         g = lambda key: nxt[key].double()  # noqa: E731
@@ -50,8 +54,12 @@ class Reference:
         switched = (diag != self.diag).unsqueeze(-1)
         old = diagonal_feet(foot_pos, self.diag)
         self.prev = tuple(torch.where(switched, o, p) for o, p in zip(old, self.prev, strict=True))
-        self.t = torch.where(switched.squeeze(-1), torch.zeros_like(self.t), self.t + DT)
+        self.t, self.measured, self.timed = support_clock(self.t, self.measured, self.timed, switched.squeeze(-1), DT)
         self.diag = diag
+        if ("cpg", "omega") in td.keys(True):
+            t_b = step_duration_from_omega(td["cpg", "omega"].double().squeeze(-1))
+        else:
+            t_b = self.measured
         v_d, fwd = _desired_velocity(g("command"), g("base_quat"))
         if ("cpg", "lookahead") in td.keys(True):
             upcoming = predict_next_support_line(td["cpg", "lookahead"].double(), g("base_pos"), g("base_quat"),
@@ -59,7 +67,7 @@ class Reference:
         else:
             upcoming = diagonal_feet(foot_pos, 1 - diag)
         s = stability_terms(g("com_pos"), com_vel, com_acc, d_l, self.mass, diagonal_feet(foot_pos, diag),
-                            self.prev, upcoming, self.t, T_B, v_d, self.length, self.width, (0.0, 0.0, -9.81),
+                            self.prev, upcoming, self.t, t_b, v_d, self.length, self.width, (0.0, 0.0, -9.81),
                             fwd, 0.01)
         p_mech, p_elec = servo_power(g("actuator_force"), g("joint_vel"))
         speed = torch.linalg.vector_norm(com_vel[..., :2], dim=-1)
@@ -105,8 +113,10 @@ def test_kernels_match_the_reference_through_a_batched_env_walk():
     walk = drive_function(t.double(), 0.6, 0.2, 0.35, 0.6).float()
     gen = torch.Generator().manual_seed(0)
     switches = 0
-    for a in walk:
+    for k, a in enumerate(walk):
         td["action"] = a.expand(3, 8) + 0.05 * torch.randn(3, 8, generator=gen) * torch.tensor([[0.0], [1.0], [2.0]])
+        if k >= 45:  # the last steps with the actor's omega_0 (T = 1.6, 1.0, 0.6 s), before from measured phases
+            td["cpg", "omega"] = 2 * math.pi / torch.tensor([[1.6], [1.0], [0.6]])
         step = env.step(td)
         before = ref.diag.clone()
         out = _compare(tr, ref, step.exclude("next"), step["next"])
@@ -114,6 +124,7 @@ def test_kernels_match_the_reference_through_a_batched_env_walk():
         assert out["reward"].shape == (3, 1) and out["reward_info", "zmp"].shape == (3, 3)
         td = env.step_mdp(step)
     assert switches >= 3  # the support line changed along the walk: the state update was exercised
+    assert (ref.timed & (ref.measured != T_B)).any()  # a complete support phase was measured: T_b != default
 
 
 def _synthetic(feet, contact, quat=(1.0, 0, 0, 0), command=(1.0, 0, 0.04, 0.0), com=(0.0, 0.0, 0.1)):
@@ -152,6 +163,7 @@ def test_kernels_match_the_reference_in_degenerate_states_and_with_a_lookahead()
     # the next support line from the actor's lookahead, through FK
     before2, nxt2 = nxt.clone(), nxt.clone()
     before2["cpg", "lookahead"] = 0.3 * torch.randn(6, 4, 8, generator=torch.Generator().manual_seed(1))
+    before2["cpg", "omega"] = torch.linspace(3.0, 10.0, 6).unsqueeze(-1)
     nxt2["com_vel"] = before2["com_vel"] + 0.01
     _compare(tr, ref, before2, nxt2)
 

@@ -134,15 +134,30 @@ def virtual_support_frame(
     return SupportFrame(0.5 * (a + b), x, _cross(z, x), z, short | bad)
 
 
+def step_duration_from_omega(omega: np.ndarray) -> np.ndarray:
+    """:func:`meped_rl.rewards.stability.step_duration_from_omega`: T_b = π / ω0 ``[B]`` (same ``ValueError``)."""
+    if not (np.isfinite(omega) & (omega > 0)).all():
+        raise ValueError(f"('cpg', 'omega') must be finite and > 0 (rad/s), got {omega}")
+    return np.pi / omega
+
+
+def support_clock(
+    t: np.ndarray, measured: np.ndarray, timed: np.ndarray, switched: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`meped_rl.rewards.stability.support_clock`: (t, measured T_b, timed) ``[B]`` after one step."""
+    ended = t + dt
+    measured = np.where(switched & timed, ended, measured)
+    return np.where(switched, 0.0, ended), measured, timed | switched
+
+
 class StabilityConstants(NamedTuple):
     """Per-robot constants of M_stability: gravity ``[3, 1]`` and its unit ``down``, mass (kg), the ZMP's
-    normal-force floor (N), T_b (s), 0.005 (L + W) of η (m), λ2, λ3 (eq. 4.30–4.32) and η's v_min."""
+    normal-force floor (N), 0.005 (L + W) of η (m), λ2, λ3 (eq. 4.30–4.32) and η's v_min."""
 
     gravity: np.ndarray
     down: np.ndarray
     mass: float
     normal_floor: float
-    step_duration: float
     eta_scale: float
     lam2: float
     lam3: float
@@ -150,8 +165,8 @@ class StabilityConstants(NamedTuple):
 
 
 def stability_constants(
-    mass: float, gravity: tuple[float, float, float], step_duration: float, base_length: float,
-    base_width: float, v_min: float, min_normal_ratio: float = 0.05,
+    mass: float, gravity: tuple[float, float, float], base_length: float, base_width: float, v_min: float,
+    min_normal_ratio: float = 0.05,
 ) -> StabilityConstants:
     """:class:`StabilityConstants` as :func:`meped_rl.rewards.stability.stability_terms` derives them."""
     g = np.asarray(gravity, dtype=np.float64).reshape(3, 1)
@@ -159,7 +174,7 @@ def stability_constants(
     lam2 = (base_length + base_width) / 8.0
     lam3 = 9.0 * (base_length + base_width) / (40.0 * base_width)
     return StabilityConstants(g, down, float(mass), min_normal_ratio * float(mass) * float(g_norm[0]),
-                              float(step_duration), 0.005 * (base_length + base_width), lam2, lam3, float(v_min))
+                              0.005 * (base_length + base_width), lam2, lam3, float(v_min))
 
 
 class Stability(NamedTuple):
@@ -177,16 +192,16 @@ class Stability(NamedTuple):
 
 def stability(
     com_pos: np.ndarray, com_vel: np.ndarray, com_acc: np.ndarray, angular_momentum_rate: np.ndarray,
-    support: np.ndarray, lines: np.ndarray, t: np.ndarray, desired_velocity: np.ndarray, forward: np.ndarray,
-    c: StabilityConstants,
+    support: np.ndarray, lines: np.ndarray, t: np.ndarray, step_duration: np.ndarray, desired_velocity: np.ndarray,
+    forward: np.ndarray, c: StabilityConstants,
 ) -> Stability:
     """:func:`meped_rl.rewards.stability.stability_terms` (eq. 4.1–4.32) in the kernels' layout.
 
     ``support [3, 2, B]`` the current line (A, B); ``lines [3, 4, B]`` previous A, B and next A, B;
-    ``t [B]`` the time since the current line appeared; the rest ``[3, B]``.
+    ``t [B]`` the time since the current line appeared, ``step_duration [B]`` T_b; the rest ``[3, B]``.
     """
     a, b = support[:, 0], support[:, 1]
-    frame = virtual_support_frame(a, b, lines, 1.0 - t / c.step_duration, c.down, forward)
+    frame = virtual_support_frame(a, b, lines, 1.0 - t / step_duration, c.down, forward)
     # zero_moment_point on the plane (origin, x), eq. 4.1-4.7; x is a unit vector already
     n = frame.x
     w = c.mass * (c.gravity - com_acc)
@@ -214,7 +229,7 @@ def stability(
     edges = np.array([v_plus, pb, v_minus, pa]).swapaxes(0, 1) - p1
     dists = _cross2(edges, zmp_o_yz[:, None, None] - p1) / np.maximum(_norm(edges), 1e-9)
     split = np.minimum(dists[0], dists[1]) + np.minimum(dists[2], dists[3])  # [2 splits, B]
-    omega_c = _clip01(-2.0 * t / c.step_duration + 1.5)  # eq. 4.27-4.28
+    omega_c = _clip01(-2.0 * t / step_duration + 1.5)  # eq. 4.27-4.28
     omega_l = 1.0 - omega_c
     d_edge = omega_c * split[0] + omega_l * split[1]
     # distances to the current and next lines (d_C, d_L), eq. 4.26

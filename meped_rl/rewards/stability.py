@@ -6,6 +6,7 @@ frame of :func:`meped_rl.rewards.zmp.virtual_support_frame` (x = 0 on the plane)
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -93,15 +94,53 @@ def sin_tau(zmp_o: torch.Tensor, com_pos: torch.Tensor, x_s: torch.Tensor, eps: 
     return (num / den.clamp_min(eps)).clamp(0.0, 1.0)
 
 
-def support_line_weights(t: torch.Tensor, step_duration: float) -> tuple[torch.Tensor, torch.Tensor]:
+def _check_step_duration(step_duration: float | torch.Tensor) -> None:
+    value = torch.as_tensor(step_duration)
+    if not (torch.isfinite(value) & (value > 0)).all():
+        raise ValueError(f"step_duration T_b must be finite and > 0 (s), got {step_duration}")
+
+
+def support_line_weights(
+    t: torch.Tensor, step_duration: float | torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """ω_C, ω_L (eq. 4.27–4.28, with SPEC's **[fix]** −2t/T_b + 1.5): 1 → 0 linearly over [0.25, 0.75] T_b.
 
-    ``t`` is the time since the current support line appeared; ω_L = 1 − ω_C. Continuous in t.
+    ``t`` is the time since the current support line appeared; ``step_duration`` T_b a float or a tensor
+    broadcasting against ``t`` (one T_b per env); ω_L = 1 − ω_C. Continuous in t.
     """
-    if step_duration <= 0:
-        raise ValueError(f"step_duration T_b must be > 0 (s), got {step_duration}")
+    _check_step_duration(step_duration)
     omega_c = (-2.0 * t / step_duration + 1.5).clamp(0.0, 1.0)
     return omega_c, 1.0 - omega_c
+
+
+def step_duration_from_omega(omega: torch.Tensor) -> torch.Tensor:
+    """T_b = π / ω0 (s, eq. 4.14 and 4.27) from the CPG's fundamental frequency ω0 (rad/s), ``[...]``.
+
+    ω0 = 2π/T for the gait period T. With the four legs a quarter period apart each leg swings for a
+    quarter of the period, the swings of the two diagonals tile it, and each diagonal support line lasts
+    the half period in which the other diagonal swings: T_b = T/2 = π/ω0. Raises ``ValueError`` for a
+    non-finite or non-positive ω0.
+    """
+    if not (torch.isfinite(omega) & (omega > 0)).all():
+        raise ValueError(f"('cpg', 'omega') must be finite and > 0 (rad/s), got {omega}")
+    return math.pi / omega
+
+
+def support_clock(
+    t: torch.Tensor, measured: torch.Tensor, timed: torch.Tensor, switched: torch.Tensor, dt: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One control step of the support-line clock: (t, measured T_b, timed), each ``[...]``.
+
+    ``t`` is the time since the current support line appeared: 0 where the line ``switched`` at this
+    step, else ``t + dt``. ``measured`` is the duration of the last *complete* support phase, the T_b
+    used when the actor gives no ω0: at a switch that ends a phase which itself began at a switch
+    (``timed``), it becomes that phase's length ``t + dt``; the first phase after a reset began at the
+    reset, not at a switch, so it is not measured (``measured`` keeps the default it was reset to) and
+    ``timed`` becomes true at the first switch. Without a switch nothing but ``t`` changes.
+    """
+    ended = t + dt
+    measured = torch.where(switched & timed, ended, measured)
+    return torch.where(switched, torch.zeros_like(t), ended), measured, timed | switched
 
 
 def stability_weights(base_length: float, base_width: float) -> tuple[float, float, float]:
@@ -132,7 +171,7 @@ def stability_terms(
     previous: tuple[torch.Tensor, torch.Tensor],
     upcoming: tuple[torch.Tensor, torch.Tensor],
     t: torch.Tensor,
-    step_duration: float,
+    step_duration: float | torch.Tensor,
     desired_velocity: torch.Tensor,
     base_length: float,
     base_width: float,
@@ -144,7 +183,8 @@ def stability_terms(
 
     ``support``, ``previous``, ``upcoming``: the (rear, front) feet of the current, previous and next
     support lines (world ``[..., 3]``); ``t`` the time since the current line appeared (= since the
-    previous one disappeared), so μ_b = 1 − t/T_b; ``desired_velocity`` world ``[..., 3]``. The ZMP is
+    previous one disappeared), so μ_b = 1 − t/T_b; ``step_duration`` T_b, a float or one per state ``[...]``
+    (:func:`step_duration_from_omega`, :func:`support_clock`); ``desired_velocity`` world ``[..., 3]``. The ZMP is
     taken on the virtual support plane, ZMP_o from the CoM velocity as the real velocity.
     d_spt = ω_C d_C + ω_L d_L with d_C, d_L the distances of ZMP_o to the current and next lines in the
     support plane. Lengths in metres; M_stability in metres.
@@ -154,6 +194,7 @@ def stability_terms(
     with the same ω_C, ω_L as d_spt between the split by the current line and the split by the next
     line, which makes both terms continuous across the change when the next line was predicted right.
     """
+    _check_step_duration(step_duration)
     a, b = support
     frame = virtual_support_frame(a, b, *previous, *upcoming, 1.0 - t / step_duration, gravity, forward)
     zmp, singular = zero_moment_point(

@@ -9,14 +9,23 @@ the observation spec and zero at reset.
 Env keys read (``meped_rl.envs`` conventions, world frame): ``com_pos``, ``com_vel``, ``angular_momentum``,
 ``foot_pos`` ``[4, 3]``, ``foot_contact``, ``base_pos``, ``base_quat`` (w-first), ``base_lin_vel``,
 ``command`` (heading 2 + desired velocity 2, body frame), ``actuator_force``, ``joint_vel``; optionally
-``("cpg", "lookahead")`` ``[H, 8]`` from the actor, and ``com_acc`` / ``angular_momentum_rate`` if the env
-provides them (else they are backward differences of ``com_vel`` / ``angular_momentum`` over the control
-step, between the step's input and output tensordicts).
+``("cpg", "lookahead")`` ``[H, 8]`` and ``("cpg", "omega")`` ``[1]`` from the actor, and ``com_acc`` /
+``angular_momentum_rate`` if the env provides them (else they are backward differences of ``com_vel`` /
+``angular_momentum`` over the control step, between the step's input and output tensordicts).
 
 The per-step arithmetic runs in the float64 NumPy kernels of :mod:`meped_rl.rewards.kernels` (the same
 equations as the torch functions of :mod:`.zmp`, :mod:`.stability` and :mod:`.energy`, ~10x fewer
 microseconds per step); each transition's inputs are converted once (:class:`RewardInputs`) and its
 outputs are written from one float32 buffer.
+
+**Limitation: nominal mass.** The stability and energy terms use the model's nominal total mass
+(:func:`meped_rl.assets.total_mass`). Domain randomisation (``DomainRandomization.mass_scale``) scales each
+body's mass (up to ±10 %), and the env does not expose the randomised mass, so under randomisation the
+total mass used here is off by up to that factor: COT = P / (m g v) by the same ratio, and in the ZMP,
+P = C − (n·(C − p) / n·W) W + (n × N) / n·W with W = m (g − a_C), the force term does not depend on m
+and only the angular-momentum term (n × N) / n·W (N = −dL/dt, measured by MuJoCo) and the ZMP's
+normal-force floor are scaled by it. The CoM, its velocity and the angular momentum are MuJoCo's, of the
+randomised robot.
 """
 
 from __future__ import annotations
@@ -39,6 +48,7 @@ from meped_rl.rewards.energy import SG90_TORQUE_CONSTANT, SG90_VOLTAGE
 
 TERMS, INFO, FLAGS = "reward_terms", "reward_info", "reward_flags"
 LOOKAHEAD_KEY = ("cpg", "lookahead")
+OMEGA_KEY = ("cpg", "omega")
 
 
 def _reset_mask(tensordict: TensorDictBase | None, batch: torch.Size) -> torch.Tensor:
@@ -197,21 +207,37 @@ class ZMPStabilityReward(RewardTerm):
     """M_stability (SPEC §4, eq. 4.1–4.32) of the transition's next state, as term ``"stability"``.
 
     Per-env state (batched, reset with the env): the support diagonal, the previous support line
-    A_F B_F (the feet of the old diagonal at the moment it was replaced) and the time since the current
-    line appeared. Support lines: :mod:`meped_rl.kinematics.support` (hysteresis rule for three or four
-    feet down). The next line: ``next_line="lookahead"`` predicts it from ``("cpg", "lookahead")`` through
-    FK (error if the key is missing), ``"current"`` takes the other diagonal's feet where they are now
-    (the fallback), ``"auto"`` uses the lookahead when present. ``step_duration`` is T_b, the time
-    between support-line changes (default 0.4 s: half the 0.8 s period of the walk that reaches the
-    task's commanded speeds). The real velocity of eq. 4.19–4.20 is the CoM velocity.
+    A_F B_F (the feet of the old diagonal at the moment it was replaced), the time since the current
+    line appeared and the measured T_b (below). Support lines: :mod:`meped_rl.kinematics.support`
+    (hysteresis rule for three or four feet down). The next line: ``next_line="lookahead"`` predicts it
+    from ``("cpg", "lookahead")`` through FK (error if the key is missing), ``"current"`` takes the other
+    diagonal's feet where they are now (the fallback), ``"auto"`` uses the lookahead when present. The
+    real velocity of eq. 4.19–4.20 is the CoM velocity.
+
+    **[choose] T_b**, the time between two adjacent steps (eq. 4.14, 4.27), per env and per step:
+
+    1. π/ω0 from ``("cpg", "omega")`` ``[*batch, 1]`` when the step's tensordict has it (the DNN-CPG actor
+       writes its fundamental ω0 = 2π/T; with the legs a quarter period apart a support line lasts T/2,
+       :func:`meped_rl.rewards.stability.step_duration_from_omega`), so μ_b and ω_C follow the commanded
+       gait, whose step time spans 0.3–0.8 s (T = 0.6–1.6 s); a non-finite or non-positive ω0 raises;
+    2. else the measured duration of the last complete support phase of that env (from one line change
+       to the next, :func:`meped_rl.rewards.stability.support_clock`; reset with the env);
+    3. else, before a phase has been measured since the reset, ``step_duration`` (default 0.4 s: half
+       the 0.8 s period of the walk that reaches the task's commanded speeds).
+
+    A fixed T_b would let μ_b and ω_C reach 0 long before the support line changes in a slow gait.
+
+    The mass m of W = m (g − a_C) is the nominal one (see *Limitation* in the module docstring).
 
     Flags: ``unsupported`` (no diagonal has both feet down: one foot, airborne, on its back — the last
     line is kept at its feet's current positions), ``zmp_singular`` (normal force below 5 % of the
     weight, see :func:`meped_rl.rewards.zmp.zero_moment_point`), ``support_degenerate`` (coincident
     feet or no support normal). The value stays finite in all of them.
 
-    Computed by :func:`meped_rl.rewards.kernels.stability`, the NumPy form of
-    :func:`meped_rl.rewards.stability.stability_terms`.
+    Computed by :func:`meped_rl.rewards.kernels.stability` (T_b by :func:`.kernels.step_duration_from_omega`
+    and :func:`.kernels.support_clock`), the NumPy forms of :func:`meped_rl.rewards.stability.stability_terms`,
+    :func:`~meped_rl.rewards.stability.step_duration_from_omega` and
+    :func:`~meped_rl.rewards.stability.support_clock`.
     """
 
     name = "stability"
@@ -232,16 +258,14 @@ class ZMPStabilityReward(RewardTerm):
         if next_line not in ("auto", "lookahead", "current"):
             raise ValueError(f"next_line must be 'auto', 'lookahead' or 'current', got {next_line!r}")
         for name, value in (("step_duration", step_duration), ("control_dt", control_dt), ("v_min", v_min)):
-            if not value > 0:
-                raise ValueError(f"{name} must be > 0, got {value}")
+            if not 0 < value < float("inf"):
+                raise ValueError(f"{name} must be finite and > 0, got {value}")
         self.step_duration, self.control_dt, self.next_line, self.v_min = step_duration, control_dt, next_line, v_min
         self.lookahead_dt = control_dt if lookahead_dt is None else lookahead_dt
         self.mass = total_mass(variant)
         self.gravity = tuple(float(g) for g in load_model(variant).opt.gravity)
         self.base_length, self.base_width = base_dimensions(variant)
-        self._constants = kernels.stability_constants(
-            self.mass, self.gravity, step_duration, self.base_length, self.base_width, v_min
-        )
+        self._constants = kernels.stability_constants(self.mass, self.gravity, self.base_length, self.base_width, v_min)
         self._state: dict[str, torch.Tensor] | None = None
 
     def extra_specs(self, batch: torch.Size) -> dict:
@@ -257,7 +281,11 @@ class ZMPStabilityReward(RewardTerm):
         contact = tensordict_reset.get("foot_contact")
         diag, _ = select_support_diagonal(contact, torch.zeros(mask.shape, dtype=torch.long))
         a, b = diagonal_feet(foot_pos, diag)
-        fresh = {"diag": diag, "prev_a": a, "prev_b": b, "t": torch.zeros(mask.shape, dtype=torch.float64)}
+        fresh = {
+            "diag": diag, "prev_a": a, "prev_b": b, "t": torch.zeros(mask.shape, dtype=torch.float64),
+            "t_b": torch.full(mask.shape, self.step_duration, dtype=torch.float64),  # measured T_b, default
+            "timed": torch.zeros(mask.shape, dtype=torch.bool),  # the current phase began at a line change
+        }
         if self._state is None or self._state["diag"].shape != mask.shape:
             self._state = fresh
             return
@@ -282,6 +310,17 @@ class ZMPStabilityReward(RewardTerm):
         )
         return np.stack([inputs._convert(a), inputs._convert(b)], 1)
 
+    def _omega_step_duration(self, inputs: RewardInputs) -> np.ndarray | None:
+        """T_b = π/ω0 ``[B]`` from ``("cpg", "omega")`` (step input, else output), ``None`` when absent."""
+        omega = inputs.tensordict.get(OMEGA_KEY, None)
+        if omega is None:
+            omega = inputs.next_tensordict.get(OMEGA_KEY, None)
+        if omega is None:
+            return None
+        if omega.numel() != inputs.n:
+            raise ValueError(f"{OMEGA_KEY} must have shape {(*inputs.batch, 1)}, got {tuple(omega.shape)}")
+        return kernels.step_duration_from_omega(inputs._convert(omega)[0])
+
     def evaluate(self, inputs: RewardInputs) -> TermOutput:
         nxt, batch, n = inputs.next_tensordict, inputs.batch, inputs.n
         if self._state is None or self._state["diag"].shape != batch:
@@ -302,7 +341,13 @@ class ZMPStabilityReward(RewardTerm):
         feet = kernels.diagonal_feet(foot_pos, np.stack([current, diag, 1 - diag]))
         prev = np.where(switched, feet[:, 0], np.stack([s["prev_a"].numpy().reshape(n, 3).T,
                                                         s["prev_b"].numpy().reshape(n, 3).T], 1))
-        t = np.where(switched, 0.0, s["t"].numpy().reshape(n) + self.control_dt)
+        t, measured, timed = kernels.support_clock(
+            s["t"].numpy().reshape(n), s["t_b"].numpy().reshape(n), s["timed"].numpy().reshape(n), switched,
+            self.control_dt,
+        )
+        step_duration = self._omega_step_duration(inputs)
+        if step_duration is None:
+            step_duration = measured
         upcoming = self._lookahead_line(inputs, diag)
         if upcoming is None:
             upcoming = feet[:, 2]
@@ -311,11 +356,13 @@ class ZMPStabilityReward(RewardTerm):
             "prev_a": torch.from_numpy(np.ascontiguousarray(prev[:, 0].T)).reshape(*batch, 3),
             "prev_b": torch.from_numpy(np.ascontiguousarray(prev[:, 1].T)).reshape(*batch, 3),
             "t": torch.from_numpy(t).reshape(batch),
+            "t_b": torch.from_numpy(measured).reshape(batch),
+            "timed": torch.from_numpy(timed).reshape(batch),
         }
         cos, sin = inputs.heading()
         terms = kernels.stability(
             inputs.next("com_pos"), com_vel, com_acc, d_l, feet[:, 1], np.concatenate([prev, upcoming], 1), t,
-            inputs.desired_velocity(), np.stack([cos, sin, np.zeros_like(cos)]), self._constants,
+            step_duration, inputs.desired_velocity(), np.stack([cos, sin, np.zeros_like(cos)]), self._constants,
         )
         info = {"zmp": terms.zmp, "zmp_o": terms.zmp_o, "d_edge": terms.d_edge, "sin_tau": terms.sin_tau,
                 "d_spt": terms.d_spt}
@@ -330,7 +377,8 @@ class CostOfTransportReward(RewardTerm):
     P from ``actuator_force`` and ``joint_vel`` (the actuated joints, in actuator order) with the SG90's
     k_m and V (:mod:`meped_rl.rewards.energy`); v = the CoM's horizontal speed (**[choose]**: the speed of
     transport, in any direction), clipped from below at ``v_min`` (default 1 cm/s, half the slowest
-    commanded speed), so COT ≤ P / (m g v_min). Info: ``cot``, ``power``. Computed by
+    commanded speed), so COT ≤ P / (m g v_min); m is the nominal mass (see *Limitation* in the module
+    docstring). Info: ``cot``, ``power``. Computed by
     :func:`meped_rl.rewards.kernels.cost_of_transport`, the NumPy form of
     :func:`meped_rl.rewards.energy.servo_power` and :func:`meped_rl.rewards.energy.cost_of_transport`.
     """
@@ -482,9 +530,9 @@ def make_reward_transform(
     - ``"stability"`` / ``"energy"`` / ``"velocity"``: that one term, ``reward = weight · term``
       (``weights[kind]``, default 1).
 
-    ``options``: ``step_duration``, ``control_dt``, ``next_line``, ``lookahead_dt``, ``v_min`` (stability),
-    ``cot_v_min``, ``voltage``, ``torque_constant`` (energy), ``sigma`` (velocity). Bad names or values
-    raise ``ValueError`` naming them.
+    ``options``: ``step_duration`` (the default T_b, see :class:`ZMPStabilityReward`), ``control_dt``,
+    ``next_line``, ``lookahead_dt``, ``v_min`` (stability), ``cot_v_min``, ``voltage``, ``torque_constant``
+    (energy), ``sigma`` (velocity). Bad names or values raise ``ValueError`` naming them.
     """
     if kind not in REWARD_KINDS:
         raise ValueError(f"unknown reward kind {kind!r}; valid kinds: {', '.join(REWARD_KINDS)}")
