@@ -259,14 +259,26 @@ def test_rewards_finite_and_flagged_on_the_back_and_on_one_foot():
 
 
 def test_partial_reset_resets_only_that_env_and_batched_env_matches_single():
-    env = make_env("walk", "simplified", seed=0, num_envs=2, reward="locomotion")
-    td = env.reset()
+    # the batched env seeds robot i with seed + i: the same episodes as a single env with that seed
+    seed, names = 4, ("stability", "energy", "velocity")
+    env = make_env("walk", "simplified", seed=seed, num_envs=2, reward="locomotion")
+    singles = [make_env("walk", "simplified", seed=seed + i, reward="locomotion") for i in range(2)]
+    td, tds = env.reset(), [e.reset() for e in singles]
     t = torch.arange(1, 31) * 0.02
     acts = drive_function(t.double(), 0.6, 0.2, 0.35, 0.6).float()
+    acts = acts + 0.03 * torch.randn(30, 8, generator=torch.Generator().manual_seed(0))
     for a in acts:
-        td["action"] = a.expand(2, 8)
-        td = env.step_mdp(env.step(td))
+        step = env.step(td.set("action", a.expand(2, 8)))
+        for i, e in enumerate(singles):
+            one = e.step(tds[i].set("action", a))
+            assert not bool(one["next", "done"])
+            for key in ("reward", *(("reward_terms", n) for n in names), ("reward_info", "zmp_o")):
+                torch.testing.assert_close(step["next", key][i], one["next", key], rtol=1e-5, atol=1e-6)
+            tds[i] = e.step_mdp(one)
+        td = env.step_mdp(step)
+    assert not torch.equal(step["next", "reward"][0], step["next", "reward"][1])  # two different episodes
     stab = next(t for t in env.transform if hasattr(t, "terms")).terms[0]
+    assert bool(stab._state["timed"].all())  # the support line changed: its state was compared too
     clock = stab._state["t"].clone()
     td["_reset"] = torch.tensor([[True], [False]])
     env.reset(td)
