@@ -1,7 +1,9 @@
 """Rewards of the MePed: ZMP stability, cost of transport, velocity tracking (SPEC §4–5).
 
-Pure tensor functions (:mod:`.zmp`, :mod:`.stability`, :mod:`.energy`) under thin TorchRL transforms
-(:mod:`.transforms`); :func:`make_reward_transform` is what ``meped_rl.envs.make_env`` appends.
+Pure torch reference functions (:mod:`.zmp`, :mod:`.stability`, :mod:`.energy`, checked against physics in
+the tests), TorchRL transforms (:mod:`.transforms`) that run the same equations as float64 NumPy kernels
+(:mod:`.kernels`, kept equal to the reference by ``tests/test_rewards_kernels.py``);
+:func:`make_reward_transform` is what ``meped_rl.envs.make_env`` appends.
 """
 
 from meped_rl.rewards.energy import (

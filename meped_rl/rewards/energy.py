@@ -8,6 +8,12 @@ train included: a vendor specification of the TowerPro SG90 lists stall torque 1
 the report's 6 V (:data:`SG90_VOLTAGE`). The electrical term |τ| V / k_m is then the power drawn to
 hold the torque τ (a stalled SG90 at the model's 0.147 N·m limit draws 0.54 A, 3.3 W); the servo's idle
 current (≈ 0.2 A) is outside eq. 4.35 and left out.
+
+**Reference, not the hot path.** These torch functions are the reference implementation that the tests check
+against physics and MuJoCo (tests/test_cot.py); the reward transforms of :mod:`meped_rl.rewards.transforms`
+run the float64 NumPy kernels of :mod:`meped_rl.rewards.kernels` instead, kept equal to these functions by
+``tests/test_rewards_kernels.py``. A fix to an equation here must land in the kernels too (and the other way
+round), with that test covering it.
 """
 
 from __future__ import annotations

@@ -2,6 +2,12 @@
 
 Pure, batched torch functions. The support-plane quantities are 2-D coordinates (y, z) in the support
 frame of :func:`meped_rl.rewards.zmp.virtual_support_frame` (x = 0 on the plane).
+
+**Reference, not the hot path.** These torch functions are the reference implementation that the tests check
+against physics and MuJoCo (tests/test_rewards.py, tests/test_zmp.py); the reward transforms of
+:mod:`meped_rl.rewards.transforms` run the float64 NumPy kernels of :mod:`meped_rl.rewards.kernels` instead,
+kept equal to these functions by ``tests/test_rewards_kernels.py``. A fix to an equation here must land in the
+kernels too (and the other way round), with that test covering it.
 """
 
 from __future__ import annotations

@@ -1,7 +1,12 @@
 """Zero moment point, support frame and virtual support plane (SPEC §4, report eq. 4.1–4.17).
 
-Pure, batched torch functions (any leading shape, world frame unless said otherwise); the reward
-transforms in :mod:`meped_rl.rewards.transforms` call them.
+Pure, batched torch functions (any leading shape, world frame unless said otherwise).
+
+**Reference, not the hot path.** These torch functions are the reference implementation that the tests check
+against physics and MuJoCo (tests/test_zmp.py, tests/test_rewards.py); the reward transforms of
+:mod:`meped_rl.rewards.transforms` run the float64 NumPy kernels of :mod:`meped_rl.rewards.kernels` instead,
+kept equal to these functions by ``tests/test_rewards_kernels.py``. A fix to an equation here must land in the
+kernels too (and the other way round), with that test covering it.
 """
 
 from __future__ import annotations
