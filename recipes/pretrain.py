@@ -5,7 +5,8 @@
     .venv/bin/python recipes/pretrain.py --all                 # every run + comparison table
     .venv/bin/python recipes/pretrain.py --config my.yaml run=test full.iterations=200
 
-Writes outputs/<run>/pretrain/: checkpoint.pt (the selected experiment's DNN-CPG core), <name>/
+Writes outputs/<run>/pretrain/: checkpoint.pt (the DNN-CPG core DDPG loads: the experiment run, or
+`select`; exp9 with --all), <name>/
 (checkpoint, loss.png, trajectories.png), metrics.json, logs/ (CSV scalars), comparison.md with --all.
 """
 
@@ -21,7 +22,13 @@ import torch
 from meped_rl.assets import actuator_ranges
 from meped_rl.training.config import ConfigError, load_config
 from meped_rl.training.pretrain import RUNS
-from meped_rl.training.pretrain_run import SCHEMA, check_consistency, run_pretraining, write_comparison
+from meped_rl.training.pretrain_run import (
+    SCHEMA,
+    check_consistency,
+    ddpg_checkpoint_note,
+    run_pretraining,
+    write_comparison,
+)
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "pretrain.yaml"
 
@@ -51,6 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.all:
         print(write_comparison(metrics, out))
     print(f"outputs in {out}")
+    print(ddpg_checkpoint_note(out))
     return 0
 
 

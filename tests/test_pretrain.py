@@ -1,5 +1,6 @@
 """Supervised pre-training (report sec. 3.3.2): loss goes down, checkpoints load safely, the recipe runs."""
 
+import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -18,7 +19,7 @@ from meped_rl.training.pretrain import (
     train_full,
     train_simple,
 )
-from meped_rl.training.pretrain_run import SCHEMA, write_comparison
+from meped_rl.training.pretrain_run import SCHEMA, ddpg_checkpoint_note, run_pretraining, write_comparison
 
 ROOT = Path(__file__).resolve().parents[1]
 RANGES = torch.as_tensor(actuator_ranges(), dtype=torch.float32)
@@ -101,11 +102,18 @@ def test_checkpoint_errors(tmp_path):
         load_pretrained_core(tmp_path / "simple.pt")
 
 
-@pytest.mark.smoke
-def test_recipe_writes_its_outputs(tmp_path, monkeypatch):
-    sys.path.insert(0, str(ROOT / "recipes"))
-    import pretrain as recipe
+def load_recipe():
+    """recipes/pretrain.py as a module, without touching sys.path or sys.modules."""
+    spec = importlib.util.spec_from_file_location("_pretrain_recipe", ROOT / "recipes" / "pretrain.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
+
+@pytest.mark.smoke
+def test_recipe_writes_its_outputs(tmp_path, capsys):
+    recipe = load_recipe()
+    assert "pretrain" not in sys.modules and str(ROOT / "recipes") not in sys.path  # nothing leaks to other tests
     args = ["--out", str(tmp_path), "run=t", "full.iterations=10", "full.encoder_iterations=5",
             "full.train_points=3", "progress=false"]
     assert recipe.main(args) == 0
@@ -119,6 +127,28 @@ def test_recipe_writes_its_outputs(tmp_path, monkeypatch):
     table = write_comparison(metrics, out)
     assert "exp9" in table and (out / "comparison.csv").is_file()
     assert recipe.main(["--out", str(tmp_path), "full.dt=-1"]) == 2  # bad config fails at start-up
+    assert f"DDPG checkpoint: {out / 'checkpoint.pt'} (exp9)" in capsys.readouterr().out
+
+
+@pytest.mark.smoke
+def test_a_single_experiment_job_writes_the_ddpg_checkpoint_for_that_experiment(tmp_path):
+    tiny = ["full.iterations=2", "full.encoder_iterations=1", "full.train_points=2", "simple.iterations=2",
+            "simple.steps=20", "figures=false"]
+    top = tmp_path / "checkpoint.pt"
+
+    def experiment():
+        return torch.load(top, weights_only=True)["experiment"]
+
+    run_pretraining(config(*tiny, "experiment=exp7"), ["exp7"], tmp_path, RANGES)
+    assert experiment() == "exp7" and isinstance(load_pretrained_core(top), DNNCPG)
+    assert ddpg_checkpoint_note(tmp_path) == f"DDPG checkpoint: {top} (exp7)"
+    run_pretraining(config(*tiny, "experiment=id1"), ["id1"], tmp_path, RANGES)  # DDPG cannot load a simple run
+    assert experiment() == "exp7"
+    run_pretraining(config(*tiny, "select=exp9"), ["exp10"], tmp_path, RANGES)  # an explicit select wins
+    assert experiment() == "exp7"
+    run_pretraining(config(*tiny), ["exp10", "exp9"], tmp_path, RANGES)  # several runs: Exp. 9 by default
+    assert experiment() == "exp9"
+    assert ddpg_checkpoint_note(tmp_path / "nowhere").startswith("no DDPG checkpoint")
 
 
 @pytest.mark.slow

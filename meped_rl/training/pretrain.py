@@ -160,7 +160,7 @@ def full_datasets(cfg: Any) -> tuple[GaitDataset, GaitDataset]:
     sched = cfg.schedule
     kwargs = {
         "period": tuple(sched.period),
-        "duty_factor": sched.duty_factor,
+        "duty_factor": tuple(sched.duty_factor),
         "theta_hip": tuple(sched.theta_hip),
         "theta_knee": tuple(sched.theta_knee),
     }

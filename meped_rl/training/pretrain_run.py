@@ -3,8 +3,9 @@
 Layout under ``<out>`` (the recipe uses ``outputs/<run>/pretrain``):
 
 - ``<name>/checkpoint.pt`` per run (:func:`meped_rl.training.pretrain.save_checkpoint`), and
-  ``checkpoint.pt`` at the top for the run named by ``select`` (Experiment 9 by default): the file the
-  DDPG recipe loads with :func:`~meped_rl.training.pretrain.load_pretrained_core`;
+  ``checkpoint.pt`` at the top, the file the DDPG recipe loads with
+  :func:`~meped_rl.training.pretrain.load_pretrained_core`, for the full run :func:`selected_run`
+  names (``select``; by default the experiment a single run trains, Experiment 9 with ``--all``);
 - ``<name>/loss.png`` (loss curves, as Fig. 3.12/3.13) and ``<name>/trajectories.png`` (predicted
   vs ideal joint trajectories, as Fig. 3.14–3.17);
 - ``metrics.json``: per run final and best MSE of trajectories, omega and mu, held-out figures for
@@ -23,6 +24,7 @@ from typing import Any
 
 import torch
 
+from meped_rl.gaits import gait_schedule, mu_target
 from meped_rl.training.config import Config, Field
 from meped_rl.training.pretrain import (
     EXPERIMENTS,
@@ -41,7 +43,10 @@ _widths = Field(list, item=int, low=1, min_length=1)
 SCHEMA: dict[str, Any] = {
     "run": Field(str, help="output folder name: outputs/<run>/pretrain"),
     "experiment": Field(str, choices=RUNS, help="run to train when --all is not given"),
-    "select": Field(str, choices=tuple(EXPERIMENTS), help="full run copied to checkpoint.pt for DDPG"),
+    "select": Field(
+        str, choices=tuple(EXPERIMENTS), nullable=True,
+        help="full run copied to checkpoint.pt for DDPG (null: the experiment run; exp9 with --all)",
+    ),
     "seed": Field(int, low=0),
     "threads": Field(int, low=1, high=256),
     "log_every": Field(int, low=1),
@@ -63,7 +68,8 @@ SCHEMA: dict[str, Any] = {
         "theta_ref": _pos_float,
         "schedule": {
             "period": Field(list, item=float, gt=0.0, length=2),
-            "duty_factor": Field(float, gt=0.0, high=0.95),
+            "duty_factor": Field(list, item=float, gt=0.0, high=0.95, length=2, help="beta, slowest -> fastest"),
+            "max_joint_speed": Field(float, gt=0.0, help="servo no-load speed (rad/s) the ideal gait must respect"),
             "theta_hip": Field(list, item=float, gt=0.0, high=0.7854, length=2),
             "theta_knee": Field(list, item=float, gt=0.0, high=1.0472, length=2),
         },
@@ -99,12 +105,75 @@ def check_consistency(cfg: Config) -> None:
             f"config key 'full.model.omega_range' {m.omega_range} must contain the schedule's omega_0 "
             f"{sorted(omegas)} (full.schedule.period {period})"
         )
+    theta_ref, theta_hip = cfg.full.theta_ref, cfg.full.schedule.theta_hip
+    mus = [float(mu_target(torch.tensor(t), theta_ref)) for t in theta_hip]
+    if not (m.mu_range[0] < min(mus) and max(mus) < m.mu_range[1]):
+        raise ValueError(
+            f"config key 'full.model.mu_range' {m.mu_range} must contain the schedule's mu targets "
+            f"(theta_hip / full.theta_ref)^2 = {[round(x, 3) for x in sorted(mus)]} (full.theta_ref {theta_ref}, "
+            f"full.schedule.theta_hip {theta_hip}): the bounded motion encoder could never reach them"
+        )
+    check_servo_speed(cfg.full.schedule)
     longest = max(period) / cfg.full.dt
     if cfg.full.window < longest:
         raise ValueError(
             f"config key 'full.window' ({cfg.full.window} steps) must cover the longest gait period "
             f"({longest:.0f} steps of full.dt)"
         )
+
+
+def peak_joint_speeds(schedule: Any, points: int = 101) -> tuple[float, float]:
+    """Peak hip and knee speeds (rad/s) of the ideal gait over the schedule (``full.schedule``).
+
+    Within the swing of duration T_sw = (1 - beta) T the hip sweeps -theta_h -> +theta_h and the knee
+    lifts 0 -> theta_k -> 0, each a half sine (SPEC §3), so their peak speeds are pi theta_h / T_sw and
+    pi theta_k / T_sw; evaluated on ``points`` schedule positions (every parameter is linear in s).
+    """
+    params = gait_schedule(
+        torch.linspace(0.0, 1.0, points, dtype=torch.float64), tuple(schedule.period), tuple(schedule.duty_factor),
+        tuple(schedule.theta_hip), tuple(schedule.theta_knee),
+    )
+    hip = math.pi * params.theta_hip / params.t_swing
+    knee = math.pi * params.theta_knee / params.t_swing
+    return float(hip.max()), float(knee.max())
+
+
+def check_servo_speed(schedule: Any) -> None:
+    """``ValueError`` naming the keys if the ideal gait asks a joint to move faster than the servo can."""
+    hip, knee = peak_joint_speeds(schedule)
+    limit = schedule.max_joint_speed
+    if max(hip, knee) > limit:
+        raise ValueError(
+            f"the schedule's ideal gait needs a peak hip speed of {hip:.2f} rad/s and knee speed of {knee:.2f} "
+            f"rad/s, above 'full.schedule.max_joint_speed' ({limit} rad/s): shorten 'full.schedule.theta_hip' / "
+            "'full.schedule.theta_knee', lengthen 'full.schedule.period', or lower the fast end of "
+            "'full.schedule.duty_factor' (a longer swing)"
+        )
+
+
+def selected_run(cfg: Config, names: Sequence[str]) -> str | None:
+    """The full run whose core becomes the top-level ``checkpoint.pt`` (DDPG's), or None.
+
+    ``select`` if set; otherwise the experiment of a single-run job (none for a Table 3.2 run, which
+    DDPG cannot load) and Experiment 9 for a job over several runs.
+    """
+    if cfg.select is not None:
+        return cfg.select
+    if len(names) == 1:
+        return names[0] if names[0] in EXPERIMENTS else None
+    return "exp9"
+
+
+def ddpg_checkpoint_note(out: Path) -> str:
+    """One line saying which file DDPG will load from ``out`` and which experiment it holds."""
+    path = out / "checkpoint.pt"
+    if not path.is_file():
+        return f"no DDPG checkpoint in {out} (train one of {', '.join(EXPERIMENTS)})"
+    try:
+        experiment = torch.load(path, map_location="cpu", weights_only=True).get("experiment")
+    except Exception as err:  # a corrupt file: say so instead of crashing the summary
+        return f"DDPG checkpoint {path} is unreadable ({type(err).__name__})"
+    return f"DDPG checkpoint: {path} ({experiment})"
 
 
 def run_one(name: str, cfg: Config, ranges: torch.Tensor, out: Path, logger: Any | None) -> RunResult:
@@ -127,7 +196,10 @@ def run_one(name: str, cfg: Config, ranges: torch.Tensor, out: Path, logger: Any
 
 
 def run_pretraining(cfg: Config, names: Sequence[str], out: Path, ranges: torch.Tensor) -> dict[str, Any]:
-    """Run ``names`` in order, write ``metrics.json`` (merged), and return the metrics of these runs."""
+    """Run ``names`` in order, write ``metrics.json`` (merged), and return the metrics of these runs.
+
+    The run named by :func:`selected_run` also becomes ``out/checkpoint.pt``, the DDPG recipe's input.
+    """
     from torchrl.record.loggers.csv import CSVLogger
 
     out.mkdir(parents=True, exist_ok=True)
@@ -136,12 +208,13 @@ def run_pretraining(cfg: Config, names: Sequence[str], out: Path, ranges: torch.
     metrics_path = out / "metrics.json"
     all_metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
     done: dict[str, Any] = {}
+    select = selected_run(cfg, names)
     for name in names:
         result = run_one(name, cfg, ranges, out, logger)
         done[name] = result.metrics
         all_metrics[name] = result.metrics
         metrics_path.write_text(json.dumps(all_metrics, indent=2))
-        if name == cfg.select:
+        if name == select:
             save_checkpoint(out / "checkpoint.pt", result)
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     return done
