@@ -86,3 +86,44 @@ def test_recipe_config_is_valid_and_consistent():
         check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.window=20"]))
     with pytest.raises(ValueError, match="omega_range"):
         check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.model.omega_range=[5.0, 20.0]"]))
+
+
+def test_mu_targets_must_fit_the_model_mu_range():
+    # theta_ref = 0.1 asks mu up to (0.585 / 0.1)^2 = 34, beyond the bounded encoder's 8
+    with pytest.raises(ValueError, match=r"full\.model\.mu_range.*full\.theta_ref"):
+        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.theta_ref=0.1"]))
+    with pytest.raises(ValueError, match=r"full\.model\.mu_range"):
+        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.model.mu_range=[0.5, 8.0]"]))  # mu from 0.36
+
+
+def test_schedule_peak_joint_speeds_match_the_drive_function_and_the_servo_limit():
+    import torch
+
+    from meped_rl.gaits import drive_function
+    from meped_rl.training.pretrain_run import peak_joint_speeds
+
+    cfg = load_config(RECIPE_CONFIG, SCHEMA)
+    sched = cfg.full.schedule
+    hip, knee = peak_joint_speeds(sched)
+    # independent truth: finite differences of the ideal gait at the schedule's fast end
+    period, beta = sched.period[1], sched.duty_factor[1]
+    t = torch.arange(0.0, 2 * period, 1e-5, dtype=torch.float64)
+    q = drive_function(t, beta * period, (1 - beta) * period, sched.theta_hip[1], sched.theta_knee[1])
+    rate = (q[1:] - q[:-1]).abs().amax(0) / 1e-5
+    assert rate[0::2].max().item() == pytest.approx(hip, rel=1e-3)
+    assert rate[1::2].max().item() == pytest.approx(knee, rel=1e-3)
+    assert max(hip, knee) <= sched.max_joint_speed
+    with pytest.raises(ValueError, match=r"full\.schedule\.max_joint_speed"):
+        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.schedule.duty_factor=[0.75, 0.75]"]))
+
+
+def test_default_schedule_covers_the_env_command_speeds():
+    from meped_rl.envs.config import CommandConfig
+    from meped_rl.gaits import gait_schedule, gait_speed
+
+    sched = load_config(RECIPE_CONFIG, SCHEMA).full.schedule
+    ends = gait_schedule([0.0, 1.0], tuple(sched.period), tuple(sched.duty_factor), tuple(sched.theta_hip),
+                         tuple(sched.theta_knee))
+    slow, fast = gait_speed(ends.t_stance, ends.t_swing, ends.theta_hip).tolist()
+    low, high = CommandConfig().speed_range
+    assert slow <= low and fast >= high

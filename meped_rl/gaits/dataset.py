@@ -99,7 +99,10 @@ def gait_schedule(
     two thirds of the SG90's 10.5 rad/s no-load speed), beta = 0.75 (the report's walk, three feet
     down), theta_h from 0.15 to 0.5 rad and theta_k from 0.3 to 0.6 rad (both inside the actuator
     ranges, hips +-0.785, knees -0.52..1.05 rad). Speed (eq. 3.12, L_T = 62 mm) rises monotonically
-    from 12 mm/s to 103 mm/s, so the command determines the gait.
+    from 12 mm/s to 103 mm/s, so the command determines the gait. At beta = 0.75 the peak hip speed
+    pi theta_h / T_sw is 2 pi v / L_T whatever T is, so faster gaits need a longer swing: the
+    pre-training recipe (``recipes/configs/pretrain.yaml``) lowers beta to 0.70 at the fast end and
+    reaches 0.12 m/s at 10.2 rad/s.
     """
     s = as_tensor(s, "s").reshape(-1)
     if bool(((s < 0) | (s > 1)).any()):

@@ -5,7 +5,8 @@
 
 run: default            # outputs go to outputs/<run>/pretrain/
 experiment: exp9        # id1..id4 (Table 3.2, simple DNN-CPG) or exp5..exp10 (full DNN-CPG); --all runs all
-select: exp9            # full run copied to outputs/<run>/pretrain/checkpoint.pt for DDPG (report: Exp. 9)
+select: null            # full run copied to outputs/<run>/pretrain/checkpoint.pt for DDPG; null: the
+                        # experiment this job runs (exp9 with --all, the report's best)
 seed: 0
 threads: 2              # torch CPU threads
 log_every: 10           # iterations between logged scalars
@@ -26,11 +27,14 @@ full:                   # Experiments 5-10: Fig. 3.8 network (no vision), the DD
   window: 96            # steps per gait sequence (1.92 s: longer than the slowest period)
   train_points: 16      # gaits on the schedule; the 15 midpoints are the held-out set
   theta_ref: 0.25       # rad: mu target = (theta_hip / theta_ref)^2
-  schedule:             # slowest -> fastest; speed (eq. 3.12) rises monotonically
+  schedule:             # slowest -> fastest, each linear; speed (eq. 3.12) rises monotonically
+                        # from 0.0116 to 0.121 m/s: covers the env's commands (0.02-0.12 m/s)
     period: [1.6, 0.6]  # s, T = T_st + T_sw
-    duty_factor: 0.75   # beta
-    theta_hip: [0.15, 0.5]   # rad
-    theta_knee: [0.3, 0.6]   # rad
+    duty_factor: [0.75, 0.70]  # beta; at beta = 0.75 the peak hip speed is 2 pi v / L_T (101 rad/s per
+                        # m/s), so 0.12 m/s would need 12.2 rad/s: the longer swing keeps it at 10.2
+    theta_hip: [0.15, 0.585]   # rad
+    theta_knee: [0.3, 0.55]    # rad (peak knee speed pi theta_k / T_sw: 9.6 rad/s at the fast end)
+    max_joint_speed: 10.47     # rad/s, the SG90 no-load speed of the MJCF (assets/meped/README.md)
   encoder_iterations: 300    # procedure 2: motion-encoder-only phase
   iterations: 1000      # Adam steps of the (main) phase
   lr_decay: 0.95        # x0.95 ...
@@ -44,4 +48,4 @@ full:                   # Experiments 5-10: Fig. 3.8 network (no vision), the DD
     mlp_hidden: [64]
     activation: split_tanh   # split_tanh | split_relu | modrelu
     omega_range: [1.0, 20.0] # rad/s, bounds of the motion encoder's omega_0
-    mu_range: [0.1, 5.0]
+    mu_range: [0.1, 8.0]     # must contain the mu targets (theta_hip / theta_ref)^2: 0.36 .. 5.48
