@@ -32,6 +32,7 @@ from tqdm.auto import tqdm
 from meped_rl.training.checkpoint import CheckpointError, capture_rng, load_checkpoint, restore_rng, save_checkpoint
 from meped_rl.training.config import Config, ConfigError, load_config
 from meped_rl.training.ddpg import (
+    EXTRA_TERMS,
     SCHEMA,
     BehaviourCloning,
     NonFiniteLossError,
@@ -108,7 +109,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     fpb = frames_per_batch(cfg)
     pbar = tqdm(total=cfg.collector.total_frames, initial=counters["frames"], disable=not cfg.logger.progress,
                 dynamic_ncols=True, desc="ddpg")
-    weights = {k: v for k, v in cfg.env.reward_weights.items() if k != "mean_velocity"}
+    weights = {k: v for k, v in cfg.env.reward_weights.items() if k not in EXTRA_TERMS}
     timings = {"collect": 0.0, "update": 0.0, "eval": 0.0}
     status = "done"
     start = time.perf_counter()

@@ -244,7 +244,7 @@ def test_frozen_motion_encoder_and_behaviour_cloning():
     optimizers = make_optimizers(cfg.optim, loss)
     with torch.no_grad():
         data = env.rollout(12, actor).reshape(-1)
-    assert float(bc(data)) == 0.0  # the reference is the initial actor
+    assert float(bc(data).detach()) == 0.0  # the reference is the initial actor
     encoder, rest = _flat_params(actor.core.motion_encoder), _flat_params(actor.core.mlp)
     out = update(loss, data, optimizers, max_grad_norm=10.0, behaviour_cloning=bc)
     assert out["loss_bc"] == 0.0
@@ -255,4 +255,28 @@ def test_frozen_motion_encoder_and_behaviour_cloning():
         moved = actor(data.clone())["action"]
         ref = bc.reference(data.clone())["action"]
     torch.testing.assert_close(bc(data), 5.0 * ((moved - ref) ** 2).mean())
-    assert float(bc(data)) > 0
+    assert float(bc(data).detach()) > 0
+
+
+def test_gait_cost_of_transport_divides_servo_power_by_the_averaged_speed():
+    from tensordict import TensorDict
+
+    from meped_rl.assets import total_mass
+    from meped_rl.training.ddpg import MEAN_VELOCITY_KEY, GaitCostOfTransport
+
+    tr = GaitCostOfTransport(weight=0.5)
+    yaw = -0.4
+    quat = torch.tensor([[math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]]).expand(3, 4)
+    heading = torch.tensor([math.cos(yaw), math.sin(yaw), 0.0])
+    mean_v = torch.stack([0.1 * heading, 0.01 * heading, -0.1 * heading])  # forward, slow, backwards
+    force = torch.full((3, 8), 0.02)
+    joint_vel = torch.full((3, 8), -1.0)  # braking: no mechanical power is recovered
+    nxt = TensorDict({"actuator_force": force, "joint_vel": joint_vel, MEAN_VELOCITY_KEY: mean_v,
+                      "command": torch.tensor([1.0, 0.0, 0.1, 0.0]).expand(3, 4), "base_quat": quat,
+                      "reward": torch.ones(3, 1)}, batch_size=[3])
+    out = tr._step(TensorDict({}, batch_size=[3]), nxt)
+    power = 8 * 0.02 * 6.0 / 0.27  # electrical only (eq. 4.35), W
+    speed = torch.tensor([0.1, 0.02, 0.02])  # clipped from below at 2 cm/s
+    expected = (power / (total_mass() * 9.81 * speed)).unsqueeze(-1)
+    torch.testing.assert_close(out["reward_terms", "gait_cot"], expected)
+    torch.testing.assert_close(out["reward"], 1.0 - 0.5 * expected)

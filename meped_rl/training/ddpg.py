@@ -63,6 +63,7 @@ SCHEMA: dict[str, Any] = {
         "reward_weights": {
             "stability": Field(float), "energy": Field(float), "velocity": Field(float), "task": Field(float),
             "mean_velocity": Field(float, help="weight of MeanVelocityReward (0: not added)"),
+            "gait_cot": Field(float, help="weight of GaitCostOfTransport (0: not added; needs mean_velocity)"),
         },
         "mean_velocity": {
             "sigma": Field(float, gt=0.0, help="m/s, width of the mean-velocity tracking kernel"),
@@ -159,6 +160,7 @@ def frames_per_batch(cfg: Config) -> int:
 # Environment, actor, critic, exploration
 # ------------------------------------------------------------------------------------------------
 MEAN_VELOCITY_KEY = "mean_velocity"
+EXTRA_TERMS = ("mean_velocity", "gait_cot")  # reward terms of this module, outside meped_rl.rewards
 
 
 class MeanVelocityReward(Transform):
@@ -219,22 +221,67 @@ class MeanVelocityReward(Transform):
         return observation_spec
 
 
+class GaitCostOfTransport(Transform):
+    """``reward += -weight * P / (m g max(v_bar_fwd, v_min))``: eq. 4.37 over the gait-averaged speed.
+
+    **[choose]** The locomotion reward's energy term divides the servo power by the *instant* forward
+    speed (clipped at 2 cm/s), which swings within each gait cycle, so it is noisy and pays for speed
+    surges. Here the speed is v_bar (:class:`MeanVelocityReward`'s ``mean_velocity``, which must come
+    first) along the commanded direction; P is the servo power of eq. 4.34–4.35
+    (:func:`meped_rl.rewards.energy.servo_power`), m the robot's mass. Logged as
+    ``("reward_terms", "gait_cot")`` (the COT itself, positive).
+    """
+
+    def __init__(self, weight: float, variant: str = "simplified", v_min: float = 0.02):
+        super().__init__(in_keys=[], out_keys=[])
+        from meped_rl.assets import total_mass
+
+        self.weight, self.v_min = float(weight), float(v_min)
+        self.mg = total_mass(variant) * 9.81
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        from meped_rl.rewards.energy import servo_power
+
+        p_mech, p_elec = servo_power(next_tensordict.get("actuator_force").float(),
+                                     next_tensordict.get("joint_vel").float())
+        desired = MeanVelocityReward.desired_world(next_tensordict.get("command").float(),
+                                                   next_tensordict.get("base_quat").float())
+        direction = desired / torch.linalg.vector_norm(desired, dim=-1, keepdim=True).clamp_min(1e-9)
+        speed = (next_tensordict.get(MEAN_VELOCITY_KEY) * direction).sum(-1)
+        cot = ((p_mech + p_elec) / (self.mg * speed.clamp_min(self.v_min))).unsqueeze(-1)
+        next_tensordict.set(("reward_terms", "gait_cot"), cot)
+        reward = next_tensordict.get("reward")
+        next_tensordict.set("reward", reward - (self.weight * cot).to(reward.dtype).reshape(reward.shape))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        tensordict_reset.set(("reward_terms", "gait_cot"), torch.zeros(*tensordict_reset.batch_size, 1))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        batch = observation_spec.shape
+        observation_spec["reward_terms", "gait_cot"] = Unbounded(shape=(*batch, 1), dtype=torch.float32)
+        return observation_spec
+
+
 def make_base_env(env_cfg: Config, seed: int, speed_range: tuple[float, float] | None = None,
                   num_envs: int | None = None, episode_seconds: float | None = None) -> TransformedEnv:
     """``make_env`` for ``env_cfg`` (the ``env`` section): the episode is ``episode_steps`` control steps;
-    :class:`MeanVelocityReward` appended when its weight is not 0."""
+    :class:`MeanVelocityReward` and :class:`GaitCostOfTransport` appended when their weights are not 0."""
     lo, hi = speed_range if speed_range is not None else tuple(env_cfg.speed_range)
     seconds = episode_seconds if episode_seconds is not None else env_cfg.episode_steps * CONTROL_TIMESTEP
-    weights = {k: v for k, v in env_cfg.reward_weights.items() if k != "mean_velocity"}
+    weights = {k: v for k, v in env_cfg.reward_weights.items() if k not in EXTRA_TERMS}
     env = make_env(
         env_cfg.task, env_cfg.variant, seed=seed, num_envs=num_envs or env_cfg.num_envs,
         time_limit=seconds, reward=env_cfg.reward, reward_weights=weights if env_cfg.reward == "locomotion" else None,
         command={"heading_range": tuple(env_cfg.heading_range), "speed_range": (lo, hi)},
         init_joint_noise=env_cfg.init_joint_noise,
     )
-    if env_cfg.reward_weights.mean_velocity != 0.0:
+    if env_cfg.reward_weights.mean_velocity != 0.0 or env_cfg.reward_weights.gait_cot != 0.0:
         env.append_transform(MeanVelocityReward(env_cfg.reward_weights.mean_velocity, env_cfg.mean_velocity.sigma,
                                                 env_cfg.mean_velocity.time_constant))
+    if env_cfg.reward_weights.gait_cot != 0.0:
+        env.append_transform(GaitCostOfTransport(env_cfg.reward_weights.gait_cot, env_cfg.variant))
     return env
 
 

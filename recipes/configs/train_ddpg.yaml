@@ -21,6 +21,7 @@ env:
     velocity: 0.0         # exp(-|v - v_d|^2 / 0.025^2) of the instant base velocity (~0 for any MePed gait)
     task: 0.0             # the task's tolerance reward on the instant velocity
     mean_velocity: 1.0    # exp(-|v_bar - v_d|^2 / sigma^2), v_bar the gait-averaged velocity (MeanVelocityReward)
+    gait_cot: 0.0         # -P / (m g v_bar_fwd): eq. 4.37 over the gait-averaged speed (GaitCostOfTransport)
   mean_velocity:
     sigma: 0.02           # m/s: 20 % of 0.1 m/s -> exp(-1)
     time_constant: 0.6    # s, about one gait period
