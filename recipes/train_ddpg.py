@@ -124,7 +124,9 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
                        wall_time_s=time.perf_counter() - start + payload_wall)
         # the training objective on the evaluation episodes: their per-step locomotion reward plus the
         # mean-velocity term at the episode's mean speed
-        tracking = math.exp(-((summary["forward_speed"] - summary["command"]) / cfg.env.mean_velocity.sigma) ** 2)
+        mv = cfg.env.mean_velocity
+        excess = max(abs(summary["forward_speed"] - summary["command"]) - mv.band * summary["command"], 0.0)
+        tracking = math.exp(-((excess / mv.sigma) ** 2))
         summary["score"] = summary["reward"] + cfg.env.reward_weights.mean_velocity * tracking
         base = counters.setdefault("baseline", {k: summary[k] for k in ("stability", "cot", "forward_speed")})
         summary["criterion_met"] = bool(walks(summary) and summary["stability"] > base["stability"]

@@ -280,3 +280,19 @@ def test_gait_cost_of_transport_divides_servo_power_by_the_averaged_speed():
     expected = (power / (total_mass() * 9.81 * speed)).unsqueeze(-1)
     torch.testing.assert_close(out["reward_terms", "gait_cot"], expected)
     torch.testing.assert_close(out["reward"], 1.0 - 0.5 * expected)
+
+
+def test_mean_velocity_band_scores_one_inside_and_a_gaussian_outside():
+    from tensordict import TensorDict
+
+    from meped_rl.training.ddpg import MEAN_VELOCITY_KEY, MeanVelocityReward
+
+    tr = MeanVelocityReward(weight=1.0, sigma=0.02, time_constant=0.6, band=0.1)
+    command = torch.tensor([[1.0, 0.0, 0.1, 0.0]]).expand(3, 4)
+    quat = torch.tensor([[1.0, 0.0, 0.0, 0.0]]).expand(3, 4)
+    held = torch.tensor([[0.105, 0.0, 0.0], [0.09, 0.0, 0.0], [0.13, 0.0, 0.0]])  # v_bar already at these speeds
+    nxt = TensorDict({"base_lin_vel": held, "command": command, "base_quat": quat, "reward": torch.zeros(3, 1)},
+                     batch_size=[3])
+    out = tr._step(TensorDict({MEAN_VELOCITY_KEY: held}, batch_size=[3]), nxt)
+    expected = torch.tensor([[1.0], [1.0], [math.exp(-((0.03 - 0.01) / 0.02) ** 2)]])
+    torch.testing.assert_close(out["reward_terms", "mean_velocity"], expected)

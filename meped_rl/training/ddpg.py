@@ -68,6 +68,7 @@ SCHEMA: dict[str, Any] = {
         "mean_velocity": {
             "sigma": Field(float, gt=0.0, help="m/s, width of the mean-velocity tracking kernel"),
             "time_constant": Field(float, gt=0.0, help="s, of the exponential average of the base velocity"),
+            "band": Field(float, low=0.0, high=1.0, help="fraction of the commanded speed scored 1 (flat top)"),
         },
         "speed_range": Field(list, item=float, low=0.0, high=1.0, length=2, help="commanded speeds (m/s)"),
         "heading_range": Field(list, item=float, low=-math.pi, high=math.pi, length=2, help="rad"),
@@ -164,7 +165,9 @@ EXTRA_TERMS = ("mean_velocity", "gait_cot")  # reward terms of this module, outs
 
 
 class MeanVelocityReward(Transform):
-    """Tracking of the gait-averaged base velocity: ``reward += weight * exp(-|v_bar - v_d|^2 / sigma^2)``.
+    """Tracking of the gait-averaged base velocity: ``reward += weight * exp(-d^2 / sigma^2)``,
+    ``d = max(|v_bar - v_d| - band |v_d|, 0)`` (1 within ``band`` of the command, a Gaussian outside, as
+    dm-control's ``tolerance``; ``band = 0``: a plain Gaussian).
 
     **[choose]** The locomotion reward's tracking terms read the *instant* base velocity, which swings by
     about ±0.1 m/s within each MePed gait cycle around a 0.1 m/s mean: ``velocity`` (sigma 0.025 m/s) is
@@ -177,11 +180,12 @@ class MeanVelocityReward(Transform):
     """
 
     def __init__(self, weight: float = 1.0, sigma: float = 0.02, time_constant: float = 0.6,
-                 dt: float = CONTROL_TIMESTEP):
+                 dt: float = CONTROL_TIMESTEP, band: float = 0.0):
         super().__init__(in_keys=[], out_keys=[])
-        if not (sigma > 0 and time_constant > 0 and dt > 0):
-            raise ValueError(f"sigma, time_constant and dt must be > 0, got {sigma}, {time_constant}, {dt}")
-        self.weight, self.sigma = float(weight), float(sigma)
+        if not (sigma > 0 and time_constant > 0 and dt > 0 and band >= 0):
+            raise ValueError(f"sigma, time_constant and dt must be > 0 and band >= 0, got {sigma}, {time_constant}, "
+                             f"{dt}, {band}")
+        self.weight, self.sigma, self.band = float(weight), float(sigma), float(band)
         self.alpha = 1.0 - math.exp(-dt / time_constant)
 
     @staticmethod
@@ -199,7 +203,9 @@ class MeanVelocityReward(Transform):
         prev = torch.zeros_like(velocity) if prev is None else prev
         mean = prev + self.alpha * (velocity - prev)
         desired = self.desired_world(next_tensordict.get("command").float(), next_tensordict.get("base_quat").float())
-        term = torch.exp(-((mean - desired) ** 2).sum(-1, keepdim=True) / self.sigma**2)
+        error = torch.linalg.vector_norm(mean - desired, dim=-1, keepdim=True)
+        excess = (error - self.band * torch.linalg.vector_norm(desired, dim=-1, keepdim=True)).clamp_min(0.0)
+        term = torch.exp(-(excess**2) / self.sigma**2)
         next_tensordict.set(MEAN_VELOCITY_KEY, mean)
         next_tensordict.set(("reward_terms", "mean_velocity"), term)
         reward = next_tensordict.get("reward")
@@ -278,8 +284,9 @@ def make_base_env(env_cfg: Config, seed: int, speed_range: tuple[float, float] |
         init_joint_noise=env_cfg.init_joint_noise,
     )
     if env_cfg.reward_weights.mean_velocity != 0.0 or env_cfg.reward_weights.gait_cot != 0.0:
-        env.append_transform(MeanVelocityReward(env_cfg.reward_weights.mean_velocity, env_cfg.mean_velocity.sigma,
-                                                env_cfg.mean_velocity.time_constant))
+        mv = env_cfg.mean_velocity
+        env.append_transform(MeanVelocityReward(env_cfg.reward_weights.mean_velocity, mv.sigma, mv.time_constant,
+                                                band=mv.band))
     if env_cfg.reward_weights.gait_cot != 0.0:
         env.append_transform(GaitCostOfTransport(env_cfg.reward_weights.gait_cot, env_cfg.variant))
     return env
