@@ -20,13 +20,13 @@ env:
     energy: 0.01          # -COT, eq. 4.37
     velocity: 0.0         # exp(-|v - v_d|^2 / 0.025^2) of the instant base velocity (~0 for any MePed gait)
     task: 0.0             # the task's tolerance reward on the instant velocity
-    mean_velocity: 1.0    # exp(-|v_bar - v_d|^2 / sigma^2), v_bar the gait-averaged velocity (MeanVelocityReward)
+    mean_velocity: 4.0    # exp(-|v_bar - v_d|^2 / sigma^2), v_bar the gait-averaged velocity (MeanVelocityReward)
     gait_cot: 0.0         # -P / (m g v_bar_fwd): eq. 4.37 over the gait-averaged speed (GaitCostOfTransport)
   mean_velocity:
     sigma: 0.02           # m/s: 20 % of 0.1 m/s -> exp(-1)
     time_constant: 0.6    # s, about one gait period
     band: 0.0             # fraction of the command scored 1 (flat top, as dm-control's tolerance); 0: Gaussian
-  speed_range: [0.08, 0.12]   # m/s, commanded speeds of the training episodes
+  speed_range: [0.09, 0.11]   # m/s, commanded speeds of the training episodes
   heading_range: [0.0, 0.0]   # rad, straight ahead
   init_joint_noise: 0.1   # rad
 
@@ -34,7 +34,7 @@ actor:
   init: pretrained        # pretrained | scratch
   checkpoint: outputs/default/pretrain/checkpoint.pt
   horizon: 0              # lookahead actions written for the stability reward (0: it predicts them)
-  trainable: feedback     # all | feedback (all but the motion encoder: omega_0, mu stay) | robot_encoder
+  trainable: all          # all | feedback (all but the motion encoder: omega_0, mu stay) | robot_encoder
 
 critic:
   kind: recurrent         # recurrent (ISG MLP -> GRU over the last K actions + a) | mlp
@@ -75,7 +75,7 @@ optim:
   max_grad_norm: 1.0
   loss_function: l2
   critic_warmup_updates: 2000   # critic-only updates before the actor learns
-  bc_weight: 0.0          # x mean squared deviation (rad^2) from the initial actor's actions (0: off)
+  bc_weight: 30.0         # x mean squared deviation (rad^2) from the initial actor's actions (0: off)
 
 logger:
   backend: csv            # csv | tensorboard | wandb (optional packages)
