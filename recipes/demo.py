@@ -144,9 +144,10 @@ def _sections(args, pre_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times, load) ->
         f"{ddpg_cfg.optim.critic_lr}, {ddpg_cfg.optim.critic_warmup_updates} critic-only warm-up updates, "
         f"exploration {ddpg_cfg.exploration.kind} σ {ddpg_cfg.exploration.sigma_init}→{ddpg_cfg.exploration.sigma_end}"
         f" rad; reward weights {dict(ddpg_cfg.env.reward_weights)}; training speeds {list(ddpg_cfg.env.speed_range)}"
-        " m/s. The fine-tuned policy evaluated here is `ddpg/actor_best.pt`: the actor with the best training objective"
-        " (per-step reward + mean-velocity term) among the periodic training evaluations (episodes of their own seeds,"
-        " not those of the table), actors meeting the walking criterion ranked first.")
+        " m/s. The fine-tuned policy evaluated here is `ddpg/actor_best.pt`, selected on the periodic training"
+        " evaluations (episodes of their own seeds, not those of the table): actors meeting the criterion (walks, and"
+        " stability and COT better than the initial actor's on the same episodes) first, then walking ones, then by"
+        " the training objective (per-step reward + mean-velocity term).")
     machine = (
         "Stage wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in stage_times.items()) +
         f". CPU: {os.cpu_count()} cores ({platform.processor() or platform.machine()}), torch threads "

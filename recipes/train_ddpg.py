@@ -181,7 +181,8 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
             summary = evaluate()
             for key in ("forward_speed", "speed_error", "falls", "cot", "stability", "reward", "lateral_drift"):
                 scalars[f"eval/{key}"] = float(summary[key])
-            score = summary["score"] if walks(summary) else summary["score"] - 1000.0  # walking actors first
+            # actors meeting the criterion first, then those that walk, then by the training objective
+            score = summary["score"] + 1000.0 * (walks(summary) + summary["criterion_met"])
             if score > counters["best_score"]:
                 counters["best_score"] = score
                 export_actor(out / "actor_best.pt", actor, summary)

@@ -25,7 +25,7 @@ env:
   mean_velocity:
     sigma: 0.02           # m/s: 20 % of 0.1 m/s -> exp(-1)
     time_constant: 0.6    # s, about one gait period
-    band: 0.0             # fraction of the command scored 1 (flat top, as dm-control's tolerance); 0: Gaussian
+    band: 0.1             # fraction of the command scored 1 (flat top, as dm-control's tolerance); 0: Gaussian
   speed_range: [0.09, 0.11]   # m/s, commanded speeds of the training episodes
   heading_range: [0.0, 0.0]   # rad, straight ahead
   init_joint_noise: 0.1   # rad
