@@ -89,7 +89,7 @@ def test_recipe_config_is_valid_and_consistent():
 
 
 def test_mu_targets_must_fit_the_model_mu_range():
-    # theta_ref = 0.1 asks mu up to (0.585 / 0.1)^2 = 34, beyond the bounded encoder's 8
+    # theta_ref = 0.1 asks mu up to (0.49 / 0.1)^2 = 24, beyond the bounded encoder's 8
     with pytest.raises(ValueError, match=r"full\.model\.mu_range.*full\.theta_ref"):
         check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.theta_ref=0.1"]))
     with pytest.raises(ValueError, match=r"full\.model\.mu_range"):
@@ -114,7 +114,7 @@ def test_schedule_peak_joint_speeds_match_the_drive_function_and_the_servo_limit
     assert rate[1::2].max().item() == pytest.approx(knee, rel=1e-3)
     assert max(hip, knee) <= sched.max_joint_speed
     with pytest.raises(ValueError, match=r"full\.schedule\.max_joint_speed"):
-        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.schedule.duty_factor=[0.75, 0.75]"]))
+        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.schedule.theta_hip=[0.15, 0.6]"]))  # 12.6 rad/s
 
 
 def test_default_schedule_covers_the_env_command_speeds():

@@ -29,13 +29,14 @@ class CommandConfig:
     desired velocity is ``speed * heading``. ``fixed`` pins the command instead (validated against the
     same ranges).
 
-    The default speeds, 0.02–0.12 m/s, bracket what the SG90-driven drive-function gait reaches in
-    the simulator: 0.02 m/s at T = 1.5 s up to 0.10–0.11 m/s at T = 0.6 s (eq. 3.12 with L_T = 62 mm
-    gives 0.06–0.10 m/s there; a shorter T would need swing speeds past the servo's 10.5 rad/s).
+    The default speeds, 0.02–0.10 m/s, are what the SG90-driven drive-function gait (duty factor 0.75)
+    supports: eq. 3.12 with L_T = 62 mm reaches 0.10 m/s at T = 0.6 s, theta_h = 0.49 rad, where the
+    swing's peak hip speed meets the servo's 10.47 rad/s (in the simulator the same gaits walk at
+    0.02 m/s for T = 1.5 s up to 0.10–0.11 m/s for T = 0.6 s).
     """
 
     heading_range: tuple[float, float] = (0.0, 0.0)
-    speed_range: tuple[float, float] = (0.02, 0.12)
+    speed_range: tuple[float, float] = (0.02, 0.10)
     fixed: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:

@@ -28,12 +28,13 @@ full:                   # Experiments 5-10: Fig. 3.8 network (no vision), the DD
   train_points: 16      # gaits on the schedule; the 15 midpoints are the held-out set
   theta_ref: 0.25       # rad: mu target = (theta_hip / theta_ref)^2
   schedule:             # slowest -> fastest, each linear; speed (eq. 3.12) rises monotonically
-                        # from 0.0116 to 0.121 m/s: covers the env's commands (0.02-0.12 m/s)
+                        # from 0.0116 to 0.101 m/s: covers the env's commands (0.02-0.10 m/s)
     period: [1.6, 0.6]  # s, T = T_st + T_sw
-    duty_factor: [0.75, 0.70]  # beta; at beta = 0.75 the peak hip speed is 2 pi v / L_T (101 rad/s per
-                        # m/s), so 0.12 m/s would need 12.2 rad/s: the longer swing keeps it at 10.2
-    theta_hip: [0.15, 0.585]   # rad
-    theta_knee: [0.3, 0.55]    # rad (peak knee speed pi theta_k / T_sw: 9.6 rad/s at the fast end)
+    duty_factor: [0.75, 0.75]  # beta = 0.75 throughout: never two legs of one side in the air (at
+                        # beta = 0.75 the peak hip speed is 2 pi v / L_T, 101 rad/s per m/s, so the
+                        # servo's 10.47 rad/s caps eq. 3.12 at ~0.10 m/s; the simulator walks faster)
+    theta_hip: [0.15, 0.49]    # rad (peak hip speed pi theta_h / T_sw: 10.3 rad/s at the fast end)
+    theta_knee: [0.3, 0.47]    # rad (peak knee speed pi theta_k / T_sw: 9.8 rad/s at the fast end)
     max_joint_speed: 10.47     # rad/s, the SG90 no-load speed of the MJCF (assets/meped/README.md)
   encoder_iterations: 300    # procedure 2: motion-encoder-only phase
   iterations: 1000      # Adam steps of the (main) phase
