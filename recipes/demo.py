@@ -26,6 +26,7 @@ import torch
 
 from meped_rl.assets import actuator_ranges, thigh_length
 from meped_rl.training.config import ConfigError, load_config
+from meped_rl.training.evaluation import schedule_gait_for_speed
 from meped_rl.training.report import plot_training_curves, text_table, write_report
 
 HERE = Path(__file__).resolve().parent
@@ -47,6 +48,11 @@ def _recipe(name: str) -> ModuleType:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def _pair(value):
+    """A config value that may be one number or a (slowest, fastest) list, as ``gait_schedule`` takes it."""
+    return tuple(value) if isinstance(value, list | tuple) else value
 
 
 def _load_average() -> str:
@@ -81,8 +87,16 @@ def main(argv: list[str] | None = None) -> int:
                      *(QUICK["ddpg"] if args.quick else []), *args.ddpg]
         ddpg_cfg = load_config(train_ddpg.DEFAULT_CONFIG, train_ddpg.SCHEMA, ddpg_over)
         train_ddpg.check_consistency(ddpg_cfg)
+        # the scripted baseline: the drive function of the pre-training schedule at the first evaluated speed
+        sched = pre_cfg.full.schedule
+        base = load_config(evaluate.DEFAULT_CONFIG, evaluate.SCHEMA, [])
+        gait = schedule_gait_for_speed(base.speeds[0], tuple(sched.period), _pair(sched.duty_factor),
+                                       tuple(sched.theta_hip), tuple(sched.theta_knee))
+        scripted = [f"scripted.{k}={v}" for k, v in zip(("t_stance", "t_swing", "theta_hip", "theta_knee"), gait,
+                                                          strict=True)]
         eval_over = [f"run={args.run}", f"pretrained_checkpoint={root / 'pretrain' / 'checkpoint.pt'}",
-                     f"ddpg_checkpoint={root / 'ddpg' / 'actor_best.pt'}", *(QUICK["eval"] if args.quick else [])]
+                     f"ddpg_checkpoint={root / 'ddpg' / 'actor_best.pt'}", "scripted.source=fixed", *scripted,
+                     *(QUICK["eval"] if args.quick else [])]
         eval_cfg = load_config(evaluate.DEFAULT_CONFIG, evaluate.SCHEMA, eval_over)
     except (ConfigError, ValueError) as err:
         print(f"demo: {err}", file=sys.stderr)

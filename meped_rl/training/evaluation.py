@@ -70,11 +70,13 @@ class ScriptedGait(TensorDictModuleBase):
         return tensordict
 
 
-def schedule_gait_for_speed(speed: float, period: tuple[float, float] = (1.6, 0.6), duty_factor: float = 0.75,
+def schedule_gait_for_speed(speed: float, period: tuple[float, float] = (1.6, 0.6),
+                            duty_factor: float | tuple[float, float] = 0.75,
                             theta_hip: tuple[float, float] = (0.15, 0.5),
                             theta_knee: tuple[float, float] = (0.3, 0.6)) -> tuple[float, float, float, float]:
-    """(T_st, T_sw, theta_h, theta_k) of the pre-training schedule (``gait_schedule``) whose eq. 3.12 speed
-    is ``speed``: the drive function the pre-trained DNN-CPG imitates at that command (bisection on s)."""
+    """(T_st, T_sw, theta_h, theta_k) of a pre-training schedule (``gait_schedule`` with these arguments)
+    whose eq. 3.12 speed is ``speed``: the drive function the pre-trained DNN-CPG imitates at that command
+    (bisection on s)."""
     def v(s: float) -> float:
         g = gait_schedule([s], period, duty_factor, theta_hip, theta_knee)
         return float(gait_speed(g.t_stance, g.t_swing, g.theta_hip)[0])
