@@ -2,9 +2,8 @@
 
 Prints one JSON line: raw ``mj_step``/s, the ceiling (that rate / substeps per control step), and env
 steps/s (robot-steps: batch size x batched steps) for 1 env (TorchRL's DMControlWrapper), for
-``num_envs`` = 4, 16 and 64 in one process (MePedBatchEnv), for 16 and 64 robots on 2 threads of one
-process, and for 2 worker processes (ParallelEnv of two MePedBatchEnv of 16), each also as a ratio to
-the ceiling.
+``num_envs`` = 4, 16 and 64 in one process (MePedBatchEnv), and for 2 worker processes (ParallelEnv of
+two MePedBatchEnv of 16), each also as a ratio to the ceiling.
 
 The raw rate is measured on the same model in the same state as the envs (a standing robot after an
 episode reset), and every figure is the best of ``--repeats`` short windows, so that other processes on
@@ -88,10 +87,6 @@ def main() -> None:
         rate = env_rate(make_env("walk", args.variant, seed=0, num_envs=n), args.seconds, args.repeats)
         out[f"env_steps_per_s_{n}"] = round(rate)
         out[f"ratio_{n}"] = round(rate / ceiling, 3)
-    for n in (16, 64):  # both cores from one process: MuJoCo releases the GIL in mj_step
-        rate = env_rate(make_env("walk", args.variant, seed=0, num_envs=n, num_threads=2), args.seconds, args.repeats)
-        out[f"env_steps_per_s_{n}_2threads"] = round(rate)
-        out[f"ratio_{n}_2threads"] = round(rate / ceiling, 3)
     parallel = ParallelEnv(2, functools.partial(MePedBatchEnv, variant=args.variant, num_envs=16),
                            mp_start_method="fork")
     env = TransformedEnv(parallel, DoubleToFloat())

@@ -109,19 +109,6 @@ def test_unknown_reward_lists_the_valid_names():
         make_env("walk", reward="speed")
 
 
-def test_threaded_batched_env_gives_the_same_numbers():
-    def rollout(threads):
-        env = make_env("walk", seed=5, num_envs=4, num_threads=threads)
-        torch.manual_seed(0)
-        return env.rollout(15, break_when_any_done=False)
-
-    one, two = rollout(1), rollout(2)
-    for key in ("base_pos", "joint_pos", "reward"):
-        torch.testing.assert_close(one["next", key], two["next", key], rtol=0, atol=0)
-    with pytest.raises(ValueError, match="num_threads"):
-        make_env("walk", num_envs=2, num_threads=3)
-
-
 def test_action_specs_are_float32_for_every_batch_size():
     for n in (1, 2):
         assert make_env("walk", num_envs=n).action_spec.dtype == torch.float32

@@ -13,7 +13,6 @@ Both come back inside ``TransformedEnv(..., Compose(DoubleToFloat(), InitTracker
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -51,14 +50,10 @@ class MePedBatchEnv(EnvBase):
 
     def __init__(self, task: str = "walk", variant: str = "simplified", num_envs: int = 2,
                  from_pixels: bool = False, pixels_size: tuple[int, int] = DEFAULT_PIXELS_SIZE,
-                 time_limit: float | None = None, num_threads: int = 1, **task_kwargs: Any) -> None:
+                 time_limit: float | None = None, **task_kwargs: Any) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        if not 1 <= num_threads <= num_envs:
-            raise ValueError(f"num_threads must be in [1, num_envs={num_envs}], got {num_threads}")
         super().__init__(batch_size=torch.Size([num_envs]))
-        self.num_threads = num_threads
-        self._pool: ThreadPoolExecutor | None = None
         extra = {} if time_limit is None else {"time_limit": time_limit}
         self.envs: list[MePedEnvironment] = [load(task, variant, **extra, **task_kwargs) for _ in range(num_envs)]
         self.from_pixels = from_pixels
@@ -106,36 +101,20 @@ class MePedBatchEnv(EnvBase):
         out.update(done=done, terminated=done.clone(), truncated=torch.zeros_like(done))
         return TensorDict(out, batch_size=self.batch_size)
 
-    def _step_range(self, start: int, stop: int, actions: np.ndarray, rewards: np.ndarray,
-                    terminated: np.ndarray, truncated: np.ndarray) -> None:
-        for i in range(start, stop):
-            step_type, rewards[i, 0], discount, _ = self.envs[i].step_vector(actions[i])
-            if step_type == StepType.LAST:
-                self._done[i] = True
-                if discount == 1.0:
-                    truncated[i, 0] = True
-                else:
-                    terminated[i, 0] = True
-
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         actions = tensordict.get("action").detach().cpu().numpy()
         n = self.batch_size[0]
         rewards = np.zeros((n, 1), dtype=np.float32)
         terminated = np.zeros((n, 1), dtype=bool)
         truncated = np.zeros((n, 1), dtype=bool)
-        if self.num_threads == 1:
-            self._step_range(0, n, actions, rewards, terminated, truncated)
-        else:
-            # MuJoCo releases the GIL inside mj_step: the robots' physics runs on several cores while
-            # their Python hooks take turns. Each robot has its own MjData and RNG, so the result does
-            # not depend on the number of threads.
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(self.num_threads, thread_name_prefix="meped_env")
-            bounds = np.linspace(0, n, self.num_threads + 1).astype(int)
-            futures = [self._pool.submit(self._step_range, a, b, actions, rewards, terminated, truncated)
-                       for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-            for future in futures:
-                future.result()
+        for i, env in enumerate(self.envs):
+            step_type, rewards[i, 0], discount, _ = env.step_vector(actions[i])
+            if step_type == StepType.LAST:
+                self._done[i] = True
+                if discount == 1.0:
+                    truncated[i, 0] = True
+                else:
+                    terminated[i, 0] = True
         out = self._observation_td()
         out["reward"] = torch.from_numpy(rewards)
         out["terminated"] = torch.from_numpy(terminated)
@@ -152,11 +131,9 @@ class MePedBatchEnv(EnvBase):
 
 
 def _base_env(task: str, variant: str, seed: int, num_envs: int, from_pixels: bool,
-              pixels_size: tuple[int, int], time_limit: float | None, num_threads: int,
-              task_kwargs: dict) -> EnvBase:
+              pixels_size: tuple[int, int], time_limit: float | None, task_kwargs: dict) -> EnvBase:
     if num_envs > 1:
-        return MePedBatchEnv(task, variant, num_envs, from_pixels, pixels_size, time_limit, num_threads,
-                             **task_kwargs)
+        return MePedBatchEnv(task, variant, num_envs, from_pixels, pixels_size, time_limit, **task_kwargs)
     extra = {} if time_limit is None else {"time_limit": time_limit}
     dm_env_ = load(task, variant, random=seed, **extra, **task_kwargs)
     h, w = pixels_size
@@ -169,20 +146,17 @@ def _base_env(task: str, variant: str, seed: int, num_envs: int, from_pixels: bo
 def make_env(task: str = "walk", variant: str = "simplified", seed: int = 0, num_envs: int = 1,
              from_pixels: bool = False, pixels_size: tuple[int, int] = DEFAULT_PIXELS_SIZE,
              time_limit: float | None = None, reward: str = "task", reward_weights: dict | None = None,
-             num_threads: int = 1, **task_kwargs: Any) -> TransformedEnv:
+             **task_kwargs: Any) -> TransformedEnv:
     """A TorchRL env of the MePed ``task`` (``walk``/``rough``) and ``variant``.
 
     ``reward="task"`` keeps the task's own [0, 1] tracking reward; ``reward="locomotion"`` replaces it by
     the composed ZMP-stability / cost-of-transport / velocity-tracking reward of ``meped_rl.rewards``
-    (weights from ``reward_weights``). ``num_threads > 1`` steps a batched env's robots on that many
-    threads (the physics of different robots runs in parallel). ``task_kwargs`` go to the task config
-    (``command``, ``termination``, ``randomization``, ``init_joint_noise``, ``roughness``).
+    (weights from ``reward_weights``). ``task_kwargs`` go to the task config (``command``,
+    ``termination``, ``randomization``, ``init_joint_noise``, ``roughness``).
     """
     if reward not in ("task", "locomotion"):
         raise ValueError(f"unknown reward {reward!r}; valid rewards: task, locomotion")
-    if num_threads != 1 and num_envs == 1:
-        raise ValueError("num_threads > 1 needs num_envs > 1 (the threads share out the robots)")
-    base = _base_env(task, variant, seed, num_envs, from_pixels, pixels_size, time_limit, num_threads, task_kwargs)
+    base = _base_env(task, variant, seed, num_envs, from_pixels, pixels_size, time_limit, task_kwargs)
     transforms: list[Transform] = [InitTracker(), StepCounter()]
     if not isinstance(base, MePedBatchEnv):  # the batch env is float32 already
         transforms.insert(0, DoubleToFloat())
