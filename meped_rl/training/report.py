@@ -84,7 +84,8 @@ def plot_training_curves(log_dir: str | Path, path: str | Path, eval_log: str | 
     if eval_log is not None and Path(eval_log).is_file():
         evals = [json.loads(line) for line in Path(eval_log).read_text().splitlines() if line.strip()]
     panels = [
-        ("training reward / step", ["train/reward", "train/stability", "train/velocity", "train/task"]),
+        ("training reward / step", ["train/reward", "train/stability", "train/energy", "train/mean_velocity",
+                                    "train/velocity"]),
         ("losses", ["train/loss_value", "train/loss_actor"]),
         ("Q", ["train/q_pred", "train/q_target"]),
     ]
