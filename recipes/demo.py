@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import math
 import os
 import platform
 import sys
@@ -132,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     load["end"] = _load_average()
     report = write_report(
         root / "report.md", title=f"MePed DNN-CPG: pre-training + DDPG fine-tuning (run `{args.run}`)",
-        results=results, sections=_sections(args, pre_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times, load),
+        results=results, sections=_sections(args, pre_cfg, pre_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times, load),
         figures=_figures(results, curves, pre_cfg, root),
         video=next((r["video"] for r in results if "video" in r), None))
     (root / "demo_summary.json").write_text(json.dumps({"stage_times_s": stage_times, "load_average": load,
@@ -141,15 +142,22 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if ddpg["status"] == "done" else 3
 
 
-def _sections(args, pre_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times, load) -> list[tuple[str, str]]:
+def _sections(args, pre_cfg, pre_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times, load) -> list[tuple[str, str]]:
     pre = next(iter(pre_metrics.values()))
     speed = eval_cfg.speeds[0]
+    sched = pre_cfg.full.schedule
+    period, theta = min(sched.period), max(sched.theta_hip)
+    beta = _pair(sched.duty_factor)
+    beta = beta[-1] if isinstance(beta, tuple) else beta
+    swing = (1 - beta) * period
     justification = (
         f"Commanded speed {speed} m/s. Eq. 3.12, v = 2 L_T θ_h / T with L_T = {thigh_length():.3f} m, gives "
-        f"{2 * thigh_length() * 0.5 / 0.6:.3f} m/s for the fastest gait of the pre-training schedule (T = 0.6 s, "
-        "θ_h = 0.5 rad), whose 1 rad hip swing in the 0.15 s swing phase needs 6.7 rad/s mean (about 10 rad/s peak "
-        "for the half-sine), at the SG90's 10.5 rad/s no-load limit: 0.1 m/s is the top of what the servo allows "
-        "at β = 0.75. The scripted drive function measured in this simulator reaches 0.10–0.12 m/s there.")
+        f"{2 * thigh_length() * theta / period:.3f} m/s for the fastest gait of the pre-training schedule "
+        f"(T = {period} s, θ_h = {theta} rad, β = {beta}), whose {2 * theta:.2f} rad hip swing in the {swing:.2f} s "
+        f"swing phase peaks at π θ_h / T_sw = {math.pi * theta / swing:.1f} rad/s (half-sine), at the SG90's "
+        "10.5 rad/s no-load limit: about 0.1 m/s is the top of what the servo allows at β = 0.75. The scripted drive "
+        "function measured in this simulator reaches 0.10–0.12 m/s at this gait (the simulator walks a little faster "
+        "than eq. 3.12 at T = 0.6 s).")
     train_text = (
         f"Fine-tuning: {ddpg['frames']} env frames in {ddpg['iteration']} collector iterations, {ddpg['updates']} "
         f"gradient updates, {ddpg['wall_time_s']:.0f} s ({ddpg['frames_per_s']:.0f} frames/s while collecting, "
