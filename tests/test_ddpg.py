@@ -193,7 +193,7 @@ def test_config_errors_name_the_key():
 def test_mean_velocity_reward_is_an_exponential_average_tracked_against_the_command():
     from tensordict import TensorDict
 
-    from meped_rl.training.ddpg import MEAN_VELOCITY_KEY, MeanVelocityReward
+    from meped_rl.rewards import MEAN_VELOCITY_KEY, MeanVelocityReward
 
     tr = MeanVelocityReward(weight=2.0, sigma=0.02, time_constant=0.6, dt=0.02)
     alpha = 1 - math.exp(-0.02 / 0.6)
@@ -262,7 +262,7 @@ def test_gait_cost_of_transport_divides_servo_power_by_the_averaged_speed():
     from tensordict import TensorDict
 
     from meped_rl.assets import total_mass
-    from meped_rl.training.ddpg import MEAN_VELOCITY_KEY, GaitCostOfTransport
+    from meped_rl.rewards import MEAN_VELOCITY_KEY, GaitCostOfTransport
 
     tr = GaitCostOfTransport(weight=0.5)
     yaw = -0.4
@@ -285,7 +285,7 @@ def test_gait_cost_of_transport_divides_servo_power_by_the_averaged_speed():
 def test_mean_velocity_band_scores_one_inside_and_a_gaussian_outside():
     from tensordict import TensorDict
 
-    from meped_rl.training.ddpg import MEAN_VELOCITY_KEY, MeanVelocityReward
+    from meped_rl.rewards import MEAN_VELOCITY_KEY, MeanVelocityReward
 
     tr = MeanVelocityReward(weight=1.0, sigma=0.02, time_constant=0.6, band=0.1)
     command = torch.tensor([[1.0, 0.0, 0.1, 0.0]]).expand(3, 4)

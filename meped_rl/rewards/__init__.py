@@ -3,7 +3,8 @@
 Pure torch reference functions (:mod:`.zmp`, :mod:`.stability`, :mod:`.energy`, checked against physics in
 the tests), TorchRL transforms (:mod:`.transforms`) that run the same equations as float64 NumPy kernels
 (:mod:`.kernels`, kept equal to the reference by ``tests/test_rewards_kernels.py``);
-:func:`make_reward_transform` is what ``meped_rl.envs.make_env`` appends.
+:func:`make_reward_transform` is what ``meped_rl.envs.make_env`` appends; :mod:`.gait_average` adds
+terms on the gait-averaged velocity that the DDPG recipe appends after it.
 """
 
 from meped_rl.rewards.energy import (
@@ -13,6 +14,7 @@ from meped_rl.rewards.energy import (
     cost_of_transport,
     servo_power,
 )
+from meped_rl.rewards.gait_average import MEAN_VELOCITY_KEY, GaitCostOfTransport, MeanVelocityReward
 from meped_rl.rewards.stability import (
     StabilityTerms,
     edge_distance,
@@ -37,12 +39,15 @@ from meped_rl.rewards.zmp import SupportFrame, virtual_support_frame, zero_momen
 
 __all__ = [
     "DEFAULT_WEIGHTS",
+    "MEAN_VELOCITY_KEY",
     "REPORT_TORQUE_CONSTANT",
     "REWARD_KINDS",
     "SG90_TORQUE_CONSTANT",
     "SG90_VOLTAGE",
     "CostOfTransportReward",
+    "GaitCostOfTransport",
     "LocomotionReward",
+    "MeanVelocityReward",
     "RewardTerm",
     "StabilityTerms",
     "SupportFrame",
