@@ -167,7 +167,9 @@ INPUT_SCALES: dict[str, tuple[float, ...]] = {
 }
 
 
-def _specs(env_or_specs: Any) -> tuple[Composite, Any]:
+def env_specs(env_or_specs: Any, builder: str = "make_dnn_cpg_actor") -> tuple[Composite, Any]:
+    """``(observation_spec, action_spec)`` of an ``EnvBase``, a mapping ``{'observation', 'action'}`` or a
+    tuple of the two (what the actor and critic factories accept); ``builder`` names the caller in errors."""
     if isinstance(env_or_specs, EnvBase):
         return env_or_specs.observation_spec, env_or_specs.action_spec
     if isinstance(env_or_specs, Mapping):
@@ -175,7 +177,7 @@ def _specs(env_or_specs: Any) -> tuple[Composite, Any]:
     if isinstance(env_or_specs, tuple) and len(env_or_specs) == 2:
         return env_or_specs
     raise TypeError(
-        "make_dnn_cpg_actor needs an EnvBase, a mapping {'observation': spec, 'action': spec} or a tuple "
+        f"{builder} needs an EnvBase, a mapping {{'observation': spec, 'action': spec}} or a tuple "
         f"(observation_spec, action_spec), got {type(env_or_specs).__name__}"
     )
 
@@ -208,7 +210,7 @@ def make_dnn_cpg_actor(
         **config: :class:`DNNCPG` arguments (sizes, widths, dt, ...); the input sizes, action size and
             bounds come from the specs, and default input scales from :data:`INPUT_SCALES`.
     """
-    obs_spec, action_spec = _specs(env_or_specs)
+    obs_spec, action_spec = env_specs(env_or_specs)
     available = list(obs_spec.keys(True, True))
     motion_keys = list(motion_keys) if motion_keys is not None else list(DEFAULT_MOTION_KEYS)
     if robot_state_keys is None:

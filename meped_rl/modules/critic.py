@@ -19,7 +19,7 @@ them from env specs.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -28,10 +28,10 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data import Bounded, Composite
-from torchrl.envs import CatFrames, Compose, EnvBase, LastAction
+from torchrl.envs import CatFrames, Compose, LastAction
 
 from meped_rl.modules._checks import check_finite, check_last_dims
-from meped_rl.modules.actor import INPUT_SCALES, STATE_KEY
+from meped_rl.modules.actor import INPUT_SCALES, STATE_KEY, env_specs
 from meped_rl.modules.encoders import mlp
 
 HISTORY_KEY = "action_history"
@@ -206,17 +206,6 @@ class CriticModule(TensorDictModuleBase):
         return tensordict
 
 
-def _specs(env_or_specs: Any) -> tuple[Composite, Any]:
-    if isinstance(env_or_specs, EnvBase):
-        return env_or_specs.observation_spec, env_or_specs.action_spec
-    if isinstance(env_or_specs, Mapping):
-        return env_or_specs["observation"], env_or_specs["action"]
-    if isinstance(env_or_specs, tuple) and len(env_or_specs) == 2:
-        return env_or_specs
-    raise TypeError(f"make_critic needs an EnvBase, a mapping or a (observation, action) spec tuple, "
-                    f"got {type(env_or_specs).__name__}")
-
-
 def default_state_keys(observation_spec: Composite) -> list[NestedKey]:
     """The critic's default state keys.
 
@@ -262,7 +251,7 @@ def make_critic(
     """
     if kind not in CRITIC_KINDS:
         raise ValueError(f"unknown critic kind {kind!r}; valid: {', '.join(CRITIC_KINDS)}")
-    obs_spec, action_spec = _specs(env_or_specs)
+    obs_spec, action_spec = env_specs(env_or_specs, "make_critic")
     batch_dims = len(obs_spec.shape)
     available = list(obs_spec.keys(True, True))
     if state_keys is None:
