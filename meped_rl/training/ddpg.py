@@ -416,14 +416,6 @@ def make_logger(backend: str, log_dir: str | Path, exp_name: str = "ddpg"):
 def export_actor(path: str | Path, actor: DNNCPGActor, metrics: dict[str, Any] | None = None) -> Path:
     """Save the actor's core in the pre-training checkpoint format, so that
     ``meped_rl.training.pretrain.load_pretrained_core`` (evaluation, export) reads it."""
-    import json
+    from meped_rl.training.pretrain import RunResult, save_checkpoint
 
-    from meped_rl.training.pretrain import CHECKPOINT_FORMAT
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    core = actor.core
-    torch.save({"format": CHECKPOINT_FORMAT, "kind": type(core).__name__, "experiment": "ddpg",
-                "config": dict(core.config), "state_dict": core.state_dict(),
-                "metrics": json.loads(json.dumps(metrics or {}))}, path)
-    return path
+    return save_checkpoint(path, RunResult("ddpg", actor.core, metrics or {}, {}, {}))
