@@ -296,3 +296,15 @@ def test_mean_velocity_band_scores_one_inside_and_a_gaussian_outside():
     out = tr._step(TensorDict({MEAN_VELOCITY_KEY: held}, batch_size=[3]), nxt)
     expected = torch.tensor([[1.0], [1.0], [math.exp(-((0.03 - 0.01) / 0.02) ** 2)]])
     torch.testing.assert_close(out["reward_terms", "mean_velocity"], expected)
+
+
+def test_exported_actor_loads_as_a_pretraining_checkpoint(tmp_path):
+    from meped_rl.envs import make_env
+    from meped_rl.modules.actor import make_dnn_cpg_actor
+    from meped_rl.training.ddpg import export_actor
+    from meped_rl.training.pretrain import load_pretrained_core
+
+    actor = make_dnn_cpg_actor(make_env("walk", seed=0), num_oscillators=4)
+    core = load_pretrained_core(export_actor(tmp_path / "actor.pt", actor, {"speed": 0.1}))
+    for name, value in actor.core.state_dict().items():
+        torch.testing.assert_close(core.state_dict()[name], value, rtol=0, atol=0)
