@@ -283,10 +283,7 @@ def plot_rollout(td: TensorDictBase, out_dir: str | Path, title: str) -> list[Pa
     axes[-1, 0].set_xlabel("t (s)")
     axes[-1, 1].set_xlabel("t (s)")
     fig.suptitle(f"{title}: joint trajectories")
-    fig.tight_layout()
-    paths.append(out_dir / "joints.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(fig, out_dir / "joints.png"))
 
     yaw0 = float(_yaw(td["base_quat"][0, 0].double()))
     heading = np.array([math.cos(yaw0), math.sin(yaw0)])
@@ -304,10 +301,7 @@ def plot_rollout(td: TensorDictBase, out_dir: str | Path, title: str) -> list[Pa
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"{title}: body velocity")
-    fig.tight_layout()
-    paths.append(out_dir / "velocity.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(fig, out_dir / "velocity.png"))
 
     zmp = nxt["reward_info", "zmp"][:, :2].double().numpy()
     feet = nxt["foot_pos"][:, :, :2].double().numpy()
@@ -329,10 +323,7 @@ def plot_rollout(td: TensorDictBase, out_dir: str | Path, title: str) -> list[Pa
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"{title}: ZMP and support polygons (green)")
-    fig.tight_layout()
-    paths.append(out_dir / "zmp.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(fig, out_dir / "zmp.png"))
 
     fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
     tc = t[start:stop] - t[start]
@@ -342,11 +333,16 @@ def plot_rollout(td: TensorDictBase, out_dir: str | Path, title: str) -> list[Pa
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("t within the gait cycle (s)")
     fig.suptitle(f"{title}: reward terms over one gait cycle")
-    fig.tight_layout()
-    paths.append(out_dir / "reward_terms.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(fig, out_dir / "reward_terms.png"))
     return paths
+
+
+def _save(fig, path: Path) -> Path:
+    """Lay out, write (100 dpi) and close a figure; return its path."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    _pyplot().close(fig)
+    return path
 
 
 def _convex_hull(points: np.ndarray) -> np.ndarray:
