@@ -20,8 +20,14 @@ import numpy as np
 import torch
 
 from meped_rl.assets import ACTUATOR_NAMES, actuator_ranges
-from meped_rl.export.deploy import build_metadata, observation_layout, save_exported, save_torchscript
-from meped_rl.export.pipeline import deploy_wrapper, load_core
+from meped_rl.export.pipeline import (
+    build_metadata,
+    deploy_wrapper,
+    load_core,
+    observation_layout,
+    save_exported,
+    save_torchscript,
+)
 from meped_rl.export.runner import load_policy
 from meped_rl.modules import DNNCPG, ROBOT_STATE_KEYS
 

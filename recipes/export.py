@@ -5,7 +5,7 @@ with their metadata, each validated by a closed-loop rollout in the simulator be
     python recipes/export.py --config recipes/configs/export.yaml formats=[torch.export] steps=200
 
 Run the result with the torch-only runner (``meped_rl.export.runner.load_policy``) and send its
-actions to the robot with ``meped_rl.export.serial_bridge.SerialBridge``.
+actions to the robot with ``meped_rl.bridge.serial_bridge.SerialBridge``.
 """
 
 from __future__ import annotations

@@ -4,6 +4,7 @@ build of the sketch for the ATmega2560."""
 from __future__ import annotations
 
 import ctypes
+import importlib.util
 import os
 import shutil
 import subprocess
@@ -13,12 +14,12 @@ import numpy as np
 import pytest
 
 from meped_rl.assets import ACTUATOR_NAMES, actuator_ranges
-from meped_rl.export import protocol as P
-from meped_rl.export.firmware_config import render_joint_config
-from meped_rl.export.firmware_model import FirmwareModel
+from meped_rl.bridge import protocol as P
+from meped_rl.bridge.firmware_model import FirmwareModel
 
-SKETCH = Path(__file__).resolve().parents[1] / "firmware" / "meped_servo_bridge"
-FIRMWARE_VARIANT = "meped"  # the MJCF variant joint_config.h is generated from (firmware_config default)
+ROOT = Path(__file__).resolve().parents[1]
+SKETCH = ROOT / "firmware" / "meped_servo_bridge"
+FIRMWARE_VARIANT = "meped"  # the MJCF variant joint_config.h is generated from (the generator's default)
 RANGES = actuator_ranges(FIRMWARE_VARIANT)
 
 
@@ -119,10 +120,13 @@ def test_c_crc_matches(core):
 
 
 def test_joint_config_header_matches_mjcf():
-    text = render_joint_config(RANGES, ACTUATOR_NAMES, FIRMWARE_VARIANT)
+    spec = importlib.util.spec_from_file_location("make_firmware_config", ROOT / "tools" / "make_firmware_config.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    text = gen.render_joint_config(RANGES, ACTUATOR_NAMES, FIRMWARE_VARIANT)
     assert (SKETCH / "joint_config.h").read_text() == text, (
         "firmware/meped_servo_bridge/joint_config.h is out of date: "
-        "run python -m meped_rl.export.firmware_config"
+        "run python tools/make_firmware_config.py"
     )
 
 

@@ -1,4 +1,4 @@
-"""The serial frame format (meped_rl.export.protocol) and the firmware's state machine model."""
+"""The serial frame format (meped_rl.bridge.protocol) and the firmware's state machine model."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import binascii
 import numpy as np
 import pytest
 
-from meped_rl.export import protocol as P
-from meped_rl.export.firmware_model import WATCHDOG_MS, BridgeState, FirmwareModel
+from meped_rl.bridge import protocol as P
+from meped_rl.bridge.firmware_model import WATCHDOG_MS, BridgeState, FirmwareModel
 
 RANGES = np.array([[-0.7854, 0.7854], [-0.5236, 1.0472]] * 4)
 

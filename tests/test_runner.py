@@ -15,15 +15,15 @@ import torch
 
 from meped_rl.assets import ACTUATOR_NAMES
 from meped_rl.export._jit import jit_deprecation_acknowledged
-from meped_rl.export.deploy import (
+from meped_rl.export.metadata import METADATA_FILE, ArtefactError
+from meped_rl.export.pipeline import (
     build_metadata,
+    deploy_wrapper,
     observation_layout,
     save_exported,
     save_torchscript,
     weights_hash,
 )
-from meped_rl.export.metadata import METADATA_FILE, ArtefactError
-from meped_rl.export.pipeline import deploy_wrapper
 from meped_rl.export.runner import load_policy
 from meped_rl.modules import DNNCPG, ROBOT_STATE_KEYS
 

@@ -15,10 +15,10 @@ import pytest
 import serial
 
 from meped_rl.assets import actuator_ranges
-from meped_rl.export import protocol as P
-from meped_rl.export.fake_device import PtyFakeDevice
-from meped_rl.export.firmware_model import WATCHDOG_MS, BridgeState
-from meped_rl.export.serial_bridge import DEVICE_BOOT_WAIT_S, SerialBridge, default_boot_wait, open_port
+from meped_rl.bridge import protocol as P
+from meped_rl.bridge.fake_device import PtyFakeDevice
+from meped_rl.bridge.firmware_model import WATCHDOG_MS, BridgeState
+from meped_rl.bridge.serial_bridge import DEVICE_BOOT_WAIT_S, SerialBridge, default_boot_wait, open_port
 
 RANGES = actuator_ranges("meped")  # the ranges firmware/meped_servo_bridge/joint_config.h holds
 ACK_S = 2.0  # ack timeout where an ack is expected: ample for a loaded 2-core machine

@@ -3,7 +3,7 @@
 #   make                                   # -> build-mega-atmega2560/meped_servo_bridge.hex
 #   make OBJDIR=/some/dir                  # build elsewhere
 #   make upload MONITOR_PORT=/dev/ttyACM0  # flash it (avrdude)
-# joint_config.h is generated from the MJCF: python -m meped_rl.export.firmware_config
+# joint_config.h is generated from the MJCF: python tools/make_firmware_config.py
 ARDUINO_DIR ?= /usr/share/arduino
 ARDMK_DIR ?= /usr/share/arduino
 TARGET = meped_servo_bridge

@@ -1,4 +1,4 @@
-/* See bridge_core.h and meped_rl/export/firmware_model.py (the specification). */
+/* See bridge_core.h and meped_rl/bridge/firmware_model.py (the specification). */
 #include "bridge_core.h"
 
 #include <string.h>

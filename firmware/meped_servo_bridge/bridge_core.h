@@ -2,8 +2,8 @@
  *
  * Plain C99 with no Arduino dependency, so the same file is compiled for the ATmega2560 and, in the
  * tests, for the host (tests/test_firmware.py drives it through ctypes and checks it byte for
- * byte against the Python model meped_rl/export/firmware_model.py, which specifies the behaviour).
- * Wire format: see meped_rl/export/protocol.py (21-byte command frame, 7-byte ack frame).
+ * byte against the Python model meped_rl/bridge/firmware_model.py, which specifies the behaviour).
+ * Wire format: see meped_rl/bridge/protocol.py (21-byte command frame, 7-byte ack frame).
  */
 #ifndef MEPED_BRIDGE_CORE_H
 #define MEPED_BRIDGE_CORE_H

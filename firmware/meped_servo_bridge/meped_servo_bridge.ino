@@ -5,7 +5,7 @@
  * When no frame is accepted for 200 ms the watchdog holds the servos at their last targets until
  * a fresh frame arrives. Before the first frame the servo outputs stay off.
  *
- * Frame format and behaviour: meped_rl/export/protocol.py and meped_rl/export/firmware_model.py
+ * Frame format and behaviour: meped_rl/bridge/protocol.py and meped_rl/bridge/firmware_model.py
  * (the specification); bridge_core.c implements them and is tested against that model on the host.
  * Build: `make` in this folder (Debian: gcc-avr avr-libc arduino-core-avr arduino-mk).
  */

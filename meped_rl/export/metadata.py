@@ -7,7 +7,7 @@ Keys (``REQUIRED_KEYS``):
 
 - ``format`` (``"meped_rl.policy"``), ``format_version`` (int), ``artefact``
   (``"torchscript"`` | ``"torch.export"``), ``project_version``, ``torch_version``;
-- ``weights_sha256``: hash of the exported weights (``deploy.weights_hash``);
+- ``weights_sha256``: hash of the exported weights (``pipeline.weights_hash``);
 - ``control_period_s``: the policy must be stepped at this period (0.02 s);
 - ``observation``, ``command``: layouts, lists of ``{"name", "size", "unit"}`` in vector order;
 - ``cpg_state_shape`` ``[n, 2]`` and ``initial_cpg_state`` (nested list ``[n, 2]``);

@@ -1,15 +1,25 @@
-"""Export a DNN-CPG core: write, load back through the runner, validate in closed loop, publish.
+"""Export a DNN-CPG core: the deploy wrapper, the artefact writers, and the validated publishing.
+
+``DeployPolicy(core)`` exposes the deployment signature
+
+    forward(observation [B, 26], command [B, 4], cpg_state [B, n, 2]) -> (action [B, 8], next_cpg_state)
+    initial_state(batch) -> cpg_state [batch, n, 2]
+
+around ``DNNCPG.forward(motion_state, robot_state, cpg_state) -> (action, next_state, omega, mu)``
+(the motion state is the command; the robot state is the observation vector).
 
 ``export_policy`` writes each requested artefact (``torchscript`` -> ``<name>.pt``,
-``torch.export`` -> ``<name>.pt2``) under a temporary name, loads it with the torch-only runner
-(the deployment path itself), runs the 1000-step closed-loop check of
-``meped_rl.export.simulate.check_closed_loop`` against the eager core, and only then renames it into
-place, with ``<name>.<suffix>.json`` beside it (the metadata plus the measured check). An artefact
-that fails is deleted and ``ExportValidationError`` raised: nothing unvalidated is ever published.
+``torch.export`` -> ``<name>.pt2``, the metadata of ``meped_rl.export.metadata`` inside) under a
+temporary name, loads it with the torch-only runner (the deployment path itself), runs the
+1000-step closed-loop check of ``meped_rl.export.simulate.check_closed_loop`` against the eager
+core, and only then renames it into place, with ``<name>.<suffix>.json`` beside it (the metadata
+plus the measured check). An artefact that fails is deleted and ``ExportValidationError`` raised:
+nothing unvalidated is ever published.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Callable, Sequence
@@ -17,14 +27,141 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
-from meped_rl.export.deploy import DeployPolicy, build_metadata, observation_layout, save_exported, save_torchscript
+import meped_rl
+from meped_rl.export._jit import jit_deprecation_acknowledged
+from meped_rl.export.metadata import FORMAT, FORMAT_VERSION, METADATA_FILE, dumps
 from meped_rl.export.runner import load_policy
 from meped_rl.export.simulate import check_closed_loop
 
 if TYPE_CHECKING:
     from meped_rl.modules import DNNCPG
+
+# Units of the observation fields (the env conventions, meped_rl.envs); the layout itself (names,
+# sizes, order) is the DNN-CPG's ROBOT_STATE_KEYS.
+OBSERVATION_UNITS: dict[str, str] = {
+    "joint_pos": "rad, ACTUATOR_NAMES order",
+    "joint_pos_delta": "rad, joint_pos minus joint_pos one control step earlier, 0 at reset",
+    "orientation": "quaternion (w, x, y, z), body to world",
+    "angular_velocity": "rad/s, body frame (gyro)",
+    "linear_acceleration": "m/s^2, body frame (accelerometer, +9.81 along body up at rest)",
+}
+COMMAND_LAYOUT: list[dict[str, Any]] = [
+    {"name": "heading", "size": 2, "unit": "unit vector, body frame"},
+    {"name": "velocity", "size": 2, "unit": "m/s, body frame"},
+]
+MAX_EXPORT_BATCH = 4096
+
+
+class DeployPolicy(nn.Module):
+    """The DNN-CPG core with the deployment signature (module docstring). Plain tensors only, so it
+    scripts and exports; the initial CPG state is a buffer, also recorded in the metadata."""
+
+    def __init__(self, core: nn.Module, initial_cpg_state: Tensor) -> None:
+        super().__init__()
+        if initial_cpg_state.dim() != 2 or initial_cpg_state.shape[-1] != 2:
+            raise ValueError(f"initial_cpg_state must be [n, 2], got {tuple(initial_cpg_state.shape)}")
+        self.core = core
+        self.register_buffer("initial_cpg_state", initial_cpg_state.detach().to(torch.float32).clone())
+
+    def forward(self, observation: Tensor, command: Tensor, cpg_state: Tensor) -> tuple[Tensor, Tensor]:
+        action, next_state, _omega, _mu = self.core(command, observation, cpg_state)
+        return action, next_state
+
+    @torch.jit.export
+    def initial_state(self, batch: int) -> Tensor:
+        """The CPG state to start an episode from, ``[batch, n, 2]``."""
+        return self.initial_cpg_state.unsqueeze(0).expand(batch, -1, -1).clone()
+
+
+def weights_hash(module: nn.Module) -> str:
+    """SHA-256 over the state dict (names, dtypes, shapes and bytes, in sorted key order)."""
+    h = hashlib.sha256()
+    for name, t in sorted(module.state_dict().items()):
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def observation_layout(names_sizes: Sequence[tuple[str, int]]) -> list[dict[str, Any]]:
+    """Metadata layout from the core's ``(name, size)`` pairs, with the units of the env keys."""
+    unknown = [n for n, _ in names_sizes if n not in OBSERVATION_UNITS]
+    if unknown:
+        raise ValueError(f"no unit known for observation fields {unknown}; known: {list(OBSERVATION_UNITS)}")
+    return [{"name": n, "size": int(s), "unit": OBSERVATION_UNITS[n]} for n, s in names_sizes]
+
+
+def build_metadata(
+    policy: DeployPolicy,
+    kind: str,
+    obs_layout: list[dict[str, Any]],
+    joint_names: Sequence[str],
+    joint_ranges: Sequence[Sequence[float]],
+    control_period_s: float,
+    model: dict[str, Any],
+    validation: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The metadata dict of ``meped_rl.export.metadata`` for ``policy`` written as ``kind``."""
+    init = policy.initial_cpg_state
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "artefact": kind,
+        "project_version": meped_rl.__version__,
+        "torch_version": torch.__version__,
+        "weights_sha256": weights_hash(policy),
+        "control_period_s": float(control_period_s),
+        "observation": obs_layout,
+        "command": COMMAND_LAYOUT,
+        "cpg_state_shape": list(init.shape),
+        "initial_cpg_state": init.tolist(),
+        "joint_names": list(joint_names),
+        "joint_ranges": [[float(lo), float(hi)] for lo, hi in joint_ranges],
+        "action_unit": "rad (joint position targets)",
+        "model": model,
+        "validation": validation or {},
+    }
+
+
+def example_inputs(policy: DeployPolicy, obs_size: int, batch: int = 2) -> tuple[Tensor, Tensor, Tensor]:
+    """Inputs of the deployment signature (a standing robot, forward command) for tracing/export."""
+    obs = torch.zeros(batch, obs_size)
+    cmd = torch.zeros(batch, 4)
+    cmd[:, 0] = 1.0
+    return obs, cmd, policy.initial_state(batch)
+
+
+def _atomic_write(path: Path, write) -> None:
+    tmp = path.with_name(f".tmp{os.getpid()}.{path.name}")  # keeps the suffix (.pt2)
+    try:
+        write(str(tmp))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def save_torchscript(policy: DeployPolicy, path: Path, metadata: dict[str, Any]) -> Path:
+    """Script ``policy`` (forward and initial_state) and save it with the metadata inside."""
+    with jit_deprecation_acknowledged("script"):
+        scripted = torch.jit.script(policy.eval())
+    extra = {METADATA_FILE: dumps(metadata)}
+    with jit_deprecation_acknowledged("save"):
+        _atomic_write(path, lambda p: torch.jit.save(scripted, p, _extra_files=extra))
+    return path
+
+
+def save_exported(policy: DeployPolicy, path: Path, metadata: dict[str, Any], obs_size: int) -> Path:
+    """``torch.export`` the forward with a dynamic batch dimension and save the ``.pt2`` program."""
+    batch = torch.export.Dim("batch", min=1, max=MAX_EXPORT_BATCH)
+    program = torch.export.export(
+        policy.eval(), example_inputs(policy, obs_size), dynamic_shapes=({0: batch}, {0: batch}, {0: batch})
+    )
+    extra = {METADATA_FILE: dumps(metadata)}
+    _atomic_write(path, lambda p: torch.export.save(program, p, extra_files=extra))
+    return path
+
 
 SUFFIX = {"torchscript": ".pt", "torch.export": ".pt2"}
 

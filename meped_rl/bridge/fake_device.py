@@ -1,7 +1,7 @@
 """A fake Arduino on a pseudo-terminal: runs ``FirmwareModel`` (the firmware's specification) in a
 thread behind a real tty, so ``SerialBridge`` and the runner can be exercised without the robot.
 
-``python -m meped_rl.export.fake_device`` prints the port to point the bridge at and runs until
+``python -m meped_rl.bridge.fake_device`` prints the port to point the bridge at and runs until
 interrupted.
 """
 
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from meped_rl.export.firmware_model import WATCHDOG_MS, FirmwareModel
+from meped_rl.bridge.firmware_model import WATCHDOG_MS, FirmwareModel
 
 
 class PtyFakeDevice:

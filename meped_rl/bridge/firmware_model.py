@@ -29,7 +29,7 @@ import enum
 
 import numpy as np
 
-from meped_rl.export.protocol import (
+from meped_rl.bridge.protocol import (
     COMMAND_LEN,
     COMMAND_START,
     AckStatus,

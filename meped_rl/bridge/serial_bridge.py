@@ -1,7 +1,7 @@
 """Host side of the serial bridge: sends joint targets to the Arduino and reads its acks (pyserial).
 
-Wire format and firmware behaviour: ``meped_rl.export.protocol`` and
-``meped_rl.export.firmware_model``. Only the standard library, numpy and pyserial are imported, so
+Wire format and firmware behaviour: ``meped_rl.bridge.protocol`` and
+``meped_rl.bridge.firmware_model``. Only the standard library, numpy and pyserial are imported, so
 the runner on the robot can use this with nothing but torch, numpy and pyserial installed.
 
 One ``send`` per control step: write a command frame, wait up to ``ack_timeout_s`` for the ack of
@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 import serial
 
-from meped_rl.export.protocol import (
+from meped_rl.bridge.protocol import (
     ACK_LEN,
     ACK_START,
     SEQ_MODULUS,
