@@ -3,11 +3,14 @@ build of the sketch for the ATmega2560."""
 
 from __future__ import annotations
 
+import binascii
 import ctypes
 import importlib.util
 import os
 import shutil
+import struct
 import subprocess
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +28,7 @@ RANGES = actuator_ranges(FIRMWARE_VARIANT)
 
 class _Bridge(ctypes.Structure):
     _fields_ = [
-        ("buf", ctypes.c_uint8 * 21),
+        ("buf", ctypes.c_uint8 * 24),
         ("len", ctypes.c_uint8),
         ("state", ctypes.c_uint8),
         ("last_seq", ctypes.c_uint16),
@@ -57,8 +60,8 @@ def core(tmp_path_factory):
     so.bridge_feed.restype = ctypes.c_uint8
     so.bridge_feed.argtypes = [ctypes.POINTER(_Bridge), ctypes.c_uint8, ctypes.c_uint32, ctypes.c_char_p]
     so.bridge_tick.argtypes = [ctypes.POINTER(_Bridge), ctypes.c_uint32]
-    so.bridge_crc16.restype = ctypes.c_uint16
-    so.bridge_crc16.argtypes = [ctypes.c_char_p, ctypes.c_uint8]
+    so.bridge_crc32.restype = ctypes.c_uint32
+    so.bridge_crc32.argtypes = [ctypes.c_char_p, ctypes.c_uint8]
     so.bridge_sizeof.restype = ctypes.c_uint16
     assert so.bridge_sizeof() == ctypes.sizeof(_Bridge)
     return so
@@ -100,23 +103,55 @@ def test_c_core_matches_python_model_byte_for_byte(core):
     model, c = FirmwareModel(RANGES), _new(core)
     ack = ctypes.create_string_buffer(P.ACK_LEN)
     seen_states = set()
+    stale_in_hold = 0
     for t, data in events:
-        expected = b"".join(model.feed(data, t))
-        got = b""
-        for byte in data:
-            n = core.bridge_feed(ctypes.byref(c), byte, t, ack)
-            got += ack.raw[:n]
+        model.tick(t)
+        held = model.state == 2
+        model_acks = model.feed(data, t)
+        expected = b"".join(model_acks)
+        got = _feed(core, c, data, t, ack)
         core.bridge_tick(ctypes.byref(c), t)
         assert got == expected
         assert c.state == int(model.state)
         assert list(c.target) == model.targets_q.tolist()
+        assert c.discarded + c.len == model.parser.discarded + model.parser.pending
         seen_states.add(int(model.state))
+        stale_in_hold += any(P.decode_ack(a).status == P.AckStatus.STALE for a in model_acks) and held
     assert seen_states == {1, 2}  # both RUN and HOLD were exercised
+    assert stale_in_hold > 0  # and old frames arriving during the hold
     assert (c.accepted, c.stale) == (model.accepted, model.stale) and model.stale > 0
 
 
 def test_c_crc_matches(core):
-    assert core.bridge_crc16(b"123456789", 9) == 0x29B1
+    assert core.bridge_crc32(b"123456789", 9) == 0xCBF43926  # the CRC-32/ISO-HDLC catalogue value
+    data = bytes(np.random.default_rng(1).integers(0, 256, 255, dtype=np.uint8))
+    assert core.bridge_crc32(data, len(data)) == zlib.crc32(data)
+
+
+def _feed(core, c, data, t, ack):
+    out = b""
+    for byte in data:
+        n = core.bridge_feed(ctypes.byref(c), byte, t, ack)
+        out += ack.raw[:n]
+    return out
+
+
+def test_c_core_ignores_noise_rich_in_start_bytes_and_old_frames(core):
+    # Half the bytes are start bytes: version 1 (CRC-16) took one window in 2^16 for a frame and
+    # switched the servos on; version 2 needs the version byte and a CRC-32 (see test_protocol.py).
+    rng = np.random.default_rng(0)
+    noise = rng.integers(0, 256, 1 << 18, dtype=np.uint8)
+    noise[rng.random(noise.size) < 0.5] = P.COMMAND_START
+    v1 = b"".join(b"\xa5" + body + binascii.crc_hqx(body, 0xFFFF).to_bytes(2, "little")
+                  for body in (struct.pack("<H8h", s, *[1000] * 8) for s in range(100)))  # fmt: skip
+    c = _new(core)
+    ack = ctypes.create_string_buffer(P.ACK_LEN)
+    assert _feed(core, c, noise.tobytes() + v1, 0, ack) == b""
+    assert c.state == 0 and c.accepted == 0  # BOOT: the servo outputs were never switched on
+    assert c.discarded + c.len == noise.size + len(v1)
+    # A valid frame after all that is still found.
+    (a,) = FirmwareModel(RANGES).feed(P.encode_command(9, np.zeros(8)), 0)
+    assert _feed(core, c, P.encode_command(9, np.zeros(8)), 0, ack) == a and c.state == 1
 
 
 def test_joint_config_header_matches_mjcf():

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import binascii
+import struct
+import zlib
 
 import numpy as np
 import pytest
@@ -13,29 +15,56 @@ from meped_rl.bridge.firmware_model import WATCHDOG_MS, BridgeState, FirmwareMod
 RANGES = np.array([[-0.7854, 0.7854], [-0.5236, 1.0472]] * 4)
 
 
-def test_crc_is_ccitt_false():
-    # Catalogue check value of CRC-16/CCITT-FALSE, and the standard library's independent CRC-CCITT.
-    assert P.crc16_ccitt(b"123456789") == 0x29B1
-    data = bytes(np.random.default_rng(0).integers(0, 256, 300, dtype=np.uint8))
-    assert P.crc16_ccitt(data) == binascii.crc_hqx(data, 0xFFFF)
+def test_crc_is_crc32_iso_hdlc():
+    # Catalogue check value of CRC-32/ISO-HDLC (the firmware's bridge_crc32 is checked against it too).
+    assert P.crc32(b"123456789") == 0xCBF43926
 
 
 def test_command_frame_layout_and_round_trip():
     angles = np.array([0.1, -0.2, 0.3, -0.4, 0.5, 0.6, -0.7, 1.0])
     frame = P.encode_command(513, angles)
-    assert len(frame) == P.COMMAND_LEN == 21 and frame[0] == 0xA5
-    assert frame[1:3] == bytes([1, 2])  # little-endian 513
-    assert int.from_bytes(frame[3:5], "little", signed=True) == 1000  # 0.1 rad in 1e-4 rad counts
+    assert len(frame) == P.COMMAND_LEN == 24 and frame[0] == 0xA5 and frame[1] == P.PROTOCOL_VERSION == 2
+    assert frame[2:4] == bytes([1, 2])  # little-endian 513
+    assert int.from_bytes(frame[4:6], "little", signed=True) == 1000  # 0.1 rad in 1e-4 rad counts
+    assert int.from_bytes(frame[20:24], "little") == binascii.crc32(frame[1:20])
     decoded = P.decode_command(frame)
     assert decoded.seq == 513
     np.testing.assert_allclose(decoded.angles, angles, atol=0.5 / P.ANGLE_SCALE)
 
 
 def test_ack_round_trip():
-    frame = P.encode_ack(65535, P.AckStatus.RESYNC, 0b10000001)
-    assert len(frame) == P.ACK_LEN == 7 and frame[0] == 0x5A
+    frame = P.encode_ack(65535, P.AckStatus.RESYNC, 0b10000001, reference=65535)
+    assert len(frame) == P.ACK_LEN == 12 and frame[0] == 0x5A and frame[1] == 2
+    assert frame[4] == 1 and frame[5] == 0b10000001 and frame[6:8] == b"\xff\xff"
+    assert int.from_bytes(frame[8:12], "little") == binascii.crc32(frame[1:8])
     ack = P.decode_ack(frame)
-    assert (ack.seq, ack.status, ack.clamped_joints) == (65535, P.AckStatus.RESYNC, (0, 7))
+    assert (ack.seq, ack.status, ack.clamped_joints, ack.reference) == (65535, P.AckStatus.RESYNC, (0, 7), 65535)
+
+
+def _v1_command(seq, angles_q):
+    """A protocol-version-1 command frame, built from its specification (21 bytes, CRC-16)."""
+    body = struct.pack("<H8h", seq, *angles_q)
+    return b"\xa5" + body + struct.pack("<H", binascii.crc_hqx(body, 0xFFFF))
+
+
+def _v1_ack(seq, status=0, mask=0):
+    body = struct.pack("<HBB", seq, status, mask)
+    return b"\x5a" + body + struct.pack("<H", binascii.crc_hqx(body, 0xFFFF))
+
+
+def test_old_protocol_version_frames_are_a_clear_error():
+    with pytest.raises(P.ProtocolVersionError, match="protocol version 1 .* speaks version 2"):
+        P.decode_command(_v1_command(7, [0] * 8))
+    with pytest.raises(P.ProtocolVersionError, match="protocol version 1"):
+        P.decode_ack(_v1_ack(7))
+    # A well-formed frame of another version (valid CRC) names its version.
+    body = struct.pack("<BH8h", 3, 7, *[0] * 8)
+    with pytest.raises(P.ProtocolVersionError, match="protocol version 3"):
+        P.decode_command(b"\xa5" + body + struct.pack("<I", zlib.crc32(body)))
+    # The firmware never acts on a v1 frame, however many arrive.
+    fw = FirmwareModel(RANGES)
+    assert fw.feed(b"".join(_v1_command(s, [1000] * 8) for s in range(300)), 0) == []
+    assert not fw.servos_enabled
 
 
 @pytest.mark.parametrize(
@@ -45,6 +74,7 @@ def test_ack_round_trip():
         (lambda f: f + b"\x00", "overlong"),
         (lambda f: b"\x00" + f[1:], "start byte"),
         (lambda f: f[:5] + bytes([f[5] ^ 0x10]) + f[6:], "CRC mismatch"),
+        (lambda f: f[:1] + bytes([f[1] ^ 0x01]) + f[2:], "CRC mismatch"),
         (lambda f: f[:-1] + bytes([f[-1] ^ 1]), "CRC mismatch"),
     ],
 )
@@ -54,14 +84,16 @@ def test_bad_frames_are_rejected_with_reason(mutate, message):
         P.decode_command(mutate(frame))
 
 
-def test_every_single_bit_flip_is_detected():
+def test_every_single_and_double_bit_flip_is_detected():
     frame = P.encode_command(42, np.linspace(-0.5, 0.5, 8))
-    for i in range(1, len(frame)):
-        for bit in range(8):
-            bad = bytearray(frame)
-            bad[i] ^= 1 << bit
-            with pytest.raises(P.FrameError):
-                P.decode_command(bytes(bad))
+    value = int.from_bytes(frame[1:], "little")
+    bits = 8 * (len(frame) - 1)
+    flips = [1 << i for i in range(bits)] + [(1 << i) | (1 << j) for i in range(bits) for j in range(i)]
+    for flip in flips:
+        bad = frame[:1] + (value ^ flip).to_bytes(len(frame) - 1, "little")
+        with pytest.raises(P.FrameError):
+            P.decode_command(bad)
+        assert P.FrameParser(P.COMMAND_START, P.COMMAND_LEN).feed(bad) == []
 
 
 def test_host_refuses_unencodable_angles_and_clamps_to_given_ranges():
@@ -77,11 +109,24 @@ def test_host_refuses_unencodable_angles_and_clamps_to_given_ranges():
     np.testing.assert_allclose(P.decode_command(frame).angles, RANGES[:, 1], atol=1e-4)
 
 
+@pytest.mark.parametrize("joint, bad", [(3, [0.5, -0.5]), (0, [np.nan, 0.5]), (7, [-0.5, np.inf])])
+def test_host_refuses_inverted_or_non_finite_ranges(joint, bad):
+    # With low > high, clipping would send a limit as the target for every angle.
+    ranges = RANGES.copy()
+    ranges[joint] = bad
+    with pytest.raises(ValueError, match=rf"low <= high; joints \[{joint}\]"):
+        P.encode_command(0, np.zeros(8), ranges=ranges)
+    with pytest.raises(ValueError, match="low <= high"):
+        P.ranges_to_fixed(ranges)
+
+
 def test_ranges_are_rounded_inwards():
     q = P.ranges_to_fixed(RANGES)
     assert np.all(q[:, 0] / P.ANGLE_SCALE >= RANGES[:, 0]) and np.all(q[:, 1] / P.ANGLE_SCALE <= RANGES[:, 1])
-    with pytest.raises(ValueError, match="lo <= hi"):
+    with pytest.raises(ValueError, match="low <= high"):
         P.ranges_to_fixed(RANGES[:, ::-1])
+    with pytest.raises(ValueError, match="hold no multiple"):  # non-empty, but empty once rounded inwards
+        P.ranges_to_fixed(np.array([[1.00001, 1.00002]] * 8))
 
 
 def test_serial_number_order_wraps():
@@ -157,8 +202,26 @@ def test_watchdog_holds_position_after_200ms_and_resyncs():
     np.testing.assert_allclose(fw.targets, 0.25)  # holds the last accepted targets
     fw.tick(5000)
     np.testing.assert_allclose(fw.targets, 0.25)
-    # A restarted host begins again at seq 0: accepted after the watchdog fired.
-    (ack,) = fw.feed(_frame(0, -0.1)[1:] + _frame(0, -0.1), 5010)  # note: leading partial frame
+    # A newer frame resumes (note: after a leading partial frame).
+    (ack,) = fw.feed(_frame(6, -0.1)[1:] + _frame(6, -0.1), 5010)
+    assert P.decode_ack(ack).status == P.AckStatus.RESYNC and fw.state == BridgeState.RUN
+    np.testing.assert_allclose(fw.targets, -0.1)
+
+
+@pytest.mark.parametrize("old_seq", [5, 4, 0, 65000])
+def test_after_the_hold_an_older_frame_never_becomes_the_target(old_seq):
+    # "instead of acting on old commands": a delayed or replayed frame arriving after the watchdog
+    # fired is refused like in RUN, and the ack tells a restarted host where to continue.
+    fw = FirmwareModel(RANGES)
+    fw.feed(_frame(5, 0.25), 1000)
+    fw.tick(1000 + WATCHDOG_MS)
+    assert fw.state == BridgeState.HOLD
+    (ack,) = fw.feed(_frame(old_seq, 0.6), 1300)
+    a = P.decode_ack(ack)
+    assert (a.status, a.reference) == (P.AckStatus.STALE, 5)
+    assert fw.state == BridgeState.HOLD and fw.stale == 1
+    np.testing.assert_allclose(fw.targets, 0.25)
+    (ack,) = fw.feed(_frame(a.reference + 1, -0.1), 1320)
     assert P.decode_ack(ack).status == P.AckStatus.RESYNC and fw.state == BridgeState.RUN
     np.testing.assert_allclose(fw.targets, -0.1)
 
@@ -176,5 +239,38 @@ def test_frame_arriving_late_after_silence_resyncs():
     # The check happens when the frame arrives, even if no tick ran in between.
     fw = FirmwareModel(RANGES)
     fw.feed(_frame(1), 0)
-    (ack,) = fw.feed(_frame(1, 0.2), 300)  # same seq, but after 300 ms of silence
+    (ack,) = fw.feed(_frame(1, 0.2), 300)  # same seq after 300 ms of silence: still stale
+    assert P.decode_ack(ack).status == P.AckStatus.STALE and fw.state == BridgeState.HOLD
+    (ack,) = fw.feed(_frame(2, 0.2), 300)
     assert P.decode_ack(ack).status == P.AckStatus.RESYNC
+
+
+def _noise(n, p_start, seed=0):
+    """``n`` bytes of line noise: each byte 0xA5 with probability ``p_start``, else uniform."""
+    rng = np.random.default_rng(seed)
+    data = rng.integers(0, 256, n, dtype=np.uint8)
+    data[rng.random(n) < p_start] = P.COMMAND_START
+    return data.tobytes()
+
+
+def test_noise_rich_in_start_bytes_never_switches_the_servos_on():
+    # Measured on 2^20 bytes of noise, half of them start bytes (~524k candidate frames).
+    p_start = 0.5
+    noise = _noise(1 << 20, p_start)
+    starts = [i for i in range(len(noise) - P.COMMAND_LEN) if noise[i] == P.COMMAND_START]
+    # Version 1's rule (CRC-16 over the 18 bytes after a start byte) takes ~n/2^16 windows for frames:
+    v1 = sum(
+        binascii.crc_hqx(noise[i + 1 : i + 19], 0xFFFF) == int.from_bytes(noise[i + 19 : i + 21], "little")
+        for i in starts
+    )
+    expected_v1 = len(starts) / 2**16
+    assert 0.25 * expected_v1 <= v1 <= 3 * expected_v1
+    # Version 2 first needs the version byte after the start byte: rarer than 1/256 in such noise ...
+    version_ok = sum(noise[i + 1] == P.PROTOCOL_VERSION for i in starts) / len(starts)
+    expected = (1 - p_start) / 256
+    assert abs(version_ok - expected) < 5 * np.sqrt(expected / len(starts))
+    # ... and then a CRC-32 match: residual false-accept rate version_ok * 2^-32 <= 2^-40 per start byte.
+    assert version_ok * 2.0**-32 <= 2.0**-40
+    fw = FirmwareModel(RANGES)
+    assert fw.feed(noise, 0) == [] and not fw.servos_enabled and fw.state == BridgeState.BOOT
+    assert fw.parser.discarded + fw.parser.pending == len(noise)

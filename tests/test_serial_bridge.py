@@ -7,8 +7,13 @@ real time is the point, the timeouts are generous (they only cost time when some
 
 from __future__ import annotations
 
+import binascii
+import os
+import select
+import struct
 import threading
 import time
+import tty
 
 import numpy as np
 import pytest
@@ -191,3 +196,60 @@ def test_boot_wait_defaults_to_the_bootloader_time_for_real_devices_only(device,
     assert SerialBridge("/dev/ttyACM0", boot_wait_s=0.5).boot_wait_s == 0.5
     with pytest.raises(ValueError, match="boot_wait_s"):
         SerialBridge("/dev/ttyACM0", boot_wait_s=-1.0)
+
+
+@pytest.mark.parametrize("bad", [[0.5, -0.5], [np.nan, 0.5], [-np.inf, 0.5]])
+def test_bridge_refuses_inverted_or_non_finite_ranges(bad):
+    # With low > high every target would be clipped to a limit and sent: refused at construction.
+    ranges = RANGES.copy()
+    ranges[2] = bad
+    with pytest.raises(ValueError, match=r"low <= high; joints \[2\]"):
+        SerialBridge("loop://", ranges=ranges)
+
+
+def test_restarted_host_continues_after_the_boards_reference(device, clock):
+    with SerialBridge(device.port, ack_timeout_s=ACK_S) as first:
+        for _ in range(40):
+            first.send(np.full(8, 0.1))
+            clock.advance(20)
+    clock.advance(WATCHDOG_MS)
+    assert device.state()[0] == BridgeState.HOLD
+    # A new host process numbers from 0 again: its first frame is older than the board's reference,
+    # so it is not applied (the hold goes on), and the bridge continues after the reference.
+    with SerialBridge(device.port, ack_timeout_s=ACK_S) as second:
+        ack = second.send(np.full(8, -0.2))
+        assert (ack.seq, ack.status, ack.reference) == (0, P.AckStatus.STALE, 39)
+        state, targets = device.state()
+        assert state == BridgeState.HOLD
+        np.testing.assert_allclose(targets, 0.1, atol=1e-4)
+        ack = second.send(np.full(8, -0.2))
+        assert (ack.seq, ack.status) == (40, P.AckStatus.RESYNC) and second.stats.stale == 1
+    np.testing.assert_allclose(device.state()[1], -0.2, atol=1e-4)
+
+
+def test_old_firmware_is_a_clear_error():
+    # A board still running protocol version 1 answers each frame with a 7-byte CRC-16 ack.
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    stop = threading.Event()
+
+    def old_firmware():
+        seq = 0
+        while not stop.is_set():
+            ready, _, _ = select.select([master], [], [], 0.01)
+            if ready and os.read(master, 256):
+                body = struct.pack("<HBB", seq, 1, 0)
+                os.write(master, b"\x5a" + body + binascii.crc_hqx(body, 0xFFFF).to_bytes(2, "little"))
+                seq += 1
+
+    thread = threading.Thread(target=old_firmware, daemon=True)
+    thread.start()
+    try:
+        with SerialBridge(os.ttyname(slave), ack_timeout_s=0.3) as bridge:
+            with pytest.raises(P.ProtocolVersionError, match="protocol version 1.*flash firmware"):
+                bridge.send(np.zeros(8))
+    finally:
+        stop.set()
+        thread.join()
+        os.close(master)
+        os.close(slave)

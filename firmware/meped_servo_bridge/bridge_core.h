@@ -3,7 +3,8 @@
  * Plain C99 with no Arduino dependency, so the same file is compiled for the ATmega2560 and, in the
  * tests, for the host (tests/test_firmware.py drives it through ctypes and checks it byte for
  * byte against the Python model meped_rl/bridge/firmware_model.py, which specifies the behaviour).
- * Wire format: see meped_rl/bridge/protocol.py (21-byte command frame, 7-byte ack frame).
+ * Wire format: see meped_rl/bridge/protocol.py (protocol version 2: 24-byte command frame, 12-byte
+ * ack frame, each with a version byte after the start byte and a CRC-32).
  */
 #ifndef MEPED_BRIDGE_CORE_H
 #define MEPED_BRIDGE_CORE_H
@@ -15,17 +16,19 @@ extern "C" {
 #endif
 
 #define BRIDGE_N_JOINTS 8
+#define BRIDGE_PROTOCOL_VERSION 2
 #define BRIDGE_CMD_START 0xA5
 #define BRIDGE_ACK_START 0x5A
-#define BRIDGE_CMD_LEN 21
-#define BRIDGE_ACK_LEN 7
+#define BRIDGE_CMD_LEN 24
+#define BRIDGE_ACK_LEN 12
+#define BRIDGE_ACK_STATUS_AT 4 /* offset of the status byte in an ack frame */
 #define BRIDGE_WATCHDOG_MS 200UL
 
 enum bridge_state { BRIDGE_BOOT = 0, BRIDGE_RUN = 1, BRIDGE_HOLD = 2 };
 enum bridge_ack_status { BRIDGE_ACK_ACCEPTED = 0, BRIDGE_ACK_RESYNC = 1, BRIDGE_ACK_STALE = 2 };
 
 typedef struct {
-    uint8_t buf[BRIDGE_CMD_LEN]; /* bytes of the frame being received; buf[0] is a start byte */
+    uint8_t buf[BRIDGE_CMD_LEN]; /* frame being received: buf[0] a start byte, buf[1] the version */
     uint8_t len;
     uint8_t state;               /* enum bridge_state */
     uint16_t last_seq;           /* sequence number of the last accepted frame */
@@ -37,11 +40,12 @@ typedef struct {
     uint32_t accepted, stale, discarded;
 } bridge_t;
 
-uint16_t bridge_crc16(const uint8_t *data, uint8_t n);
+uint32_t bridge_crc32(const uint8_t *data, uint8_t n);
 void bridge_init(bridge_t *b, const int16_t lo[BRIDGE_N_JOINTS], const int16_t hi[BRIDGE_N_JOINTS],
                  uint32_t watchdog_ms);
 /* Feed one received byte at time now_ms. Returns the number of bytes written to ack (0 or
- * BRIDGE_ACK_LEN): a complete frame with a valid CRC is answered, anything else is not. */
+ * BRIDGE_ACK_LEN): a complete frame with the version byte and a valid CRC is answered, anything
+ * else is not. */
 uint8_t bridge_feed(bridge_t *b, uint8_t byte, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN]);
 /* Watchdog: RUN -> HOLD when no frame was accepted for watchdog_ms. Call every loop(). */
 void bridge_tick(bridge_t *b, uint32_t now_ms);

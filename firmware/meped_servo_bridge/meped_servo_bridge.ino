@@ -3,7 +3,8 @@
  * Receives joint-target frames from the policy computer over USB serial (115200 baud), clamps them
  * to the joint ranges, drives the eight SG90 servos and answers each valid frame with an ack.
  * When no frame is accepted for 200 ms the watchdog holds the servos at their last targets until
- * a fresh frame arrives. Before the first frame the servo outputs stay off.
+ * a fresh frame (a sequence number newer than the last accepted one) arrives. Before the first
+ * frame the servo outputs stay off.
  *
  * Frame format and behaviour: meped_rl/bridge/protocol.py and meped_rl/bridge/firmware_model.py
  * (the specification); bridge_core.c implements them and is tested against that model on the host.
@@ -81,7 +82,7 @@ void loop() {
         uint8_t n = bridge_feed(&bridge, (uint8_t)Serial.read(), millis(), ack);
         if (n > 0) {
             Serial.write(ack, n);
-            if (ack[3] != BRIDGE_ACK_STALE) {
+            if (ack[BRIDGE_ACK_STATUS_AT] != BRIDGE_ACK_STALE) {
                 apply_targets();
             }
         }

@@ -11,16 +11,25 @@ States (``BridgeState``):
   corrupt frames). The servos keep the last targets (hold position): the robot stops moving
   instead of acting on old commands. Entered when ``now - last_accept >= WATCHDOG_MS``.
 
-Transitions on a frame with a valid CRC (see ``protocol`` for the wire format):
+Transitions on a frame with a valid version byte and CRC (see ``protocol`` for the wire format):
 
-- in ``BOOT`` or ``HOLD``: accepted whatever its sequence number, which becomes the new reference;
-  ack ``RESYNC``; state -> ``RUN``.
+- in ``BOOT``: accepted whatever its sequence number, which becomes the reference; ack ``RESYNC``;
+  state -> ``RUN`` (the servo pulses start).
+- in ``HOLD``: accepted (ack ``RESYNC``, state -> ``RUN``) only when its sequence number is newer
+  than the last accepted one; an older or repeated one is ignored (ack ``STALE``): a frame that
+  was delayed or replayed never becomes the target after the hold. A restarted host, whose
+  numbering began again, reads the reference in the ``STALE`` ack and continues after it.
 - in ``RUN``: accepted (ack ``ACCEPTED``) when its sequence number is newer than the last accepted
   one, otherwise ignored (ack ``STALE``; it does not feed the watchdog).
 
-Frames with a bad CRC are discarded without an ack. Time is the Arduino's ``millis()``: an unsigned
-32-bit millisecond counter, compared by unsigned subtraction so that its wrap after 49.7 days is
-harmless.
+Every ack carries the reference (the last accepted sequence number). Frames with a bad version
+byte or CRC (including protocol-version-1 frames) are discarded without an ack. Time is the
+Arduino's ``millis()``: an unsigned 32-bit millisecond counter, compared by unsigned subtraction so
+that its wrap after 49.7 days is harmless.
+
+What ordering cannot catch: frames the host wrote but that reached the Arduino late (held in a USB
+buffer while the host stalled) are newer than the last accepted one and are applied; the watchdog
+bounds how long the robot acts on the last accepted frame, not the age of the next one.
 """
 
 from __future__ import annotations
@@ -102,16 +111,13 @@ class FirmwareModel:
         frame = decode_command(raw)
         # The watchdog is checked before each frame too, as the firmware's loop() does per byte.
         self.tick(now_ms)
-        if self.state == BridgeState.RUN:
-            if not seq_newer(frame.seq, self.last_seq):
-                self.stale += 1
-                return encode_ack(frame.seq, AckStatus.STALE, 0)
-            status = AckStatus.ACCEPTED
-        else:
-            status = AckStatus.RESYNC
+        if self.state != BridgeState.BOOT and not seq_newer(frame.seq, self.last_seq):
+            self.stale += 1
+            return encode_ack(frame.seq, AckStatus.STALE, 0, self.last_seq)
+        status = AckStatus.ACCEPTED if self.state == BridgeState.RUN else AckStatus.RESYNC
         self.targets_q, mask = clamp_fixed(np.asarray(frame.angles_q), self.ranges_q)
         self.last_seq = frame.seq
         self.last_accept_ms = now_ms
         self.state = BridgeState.RUN
         self.accepted += 1
-        return encode_ack(frame.seq, status, mask)
+        return encode_ack(frame.seq, status, mask, self.last_seq)

@@ -5,52 +5,75 @@ with nothing but torch and numpy installed. The joint ranges are passed in (the 
 carries them in its metadata; ``meped_rl.assets.actuator_ranges`` is their source), never read from
 the MJCF here.
 
-Wire format (all multi-byte fields little-endian; the firmware in
-``firmware/meped_servo_bridge/bridge_core.c`` implements the same, byte for byte):
+Wire format, protocol version 2 (``PROTOCOL_VERSION``; all multi-byte fields little-endian; the
+firmware in ``firmware/meped_servo_bridge/bridge_core.c`` implements the same, byte for byte):
 
-Command frame, host -> Arduino, ``COMMAND_LEN`` = 21 bytes::
+Command frame, host -> Arduino, ``COMMAND_LEN`` = 24 bytes::
 
     offset size field
     0      1    start byte 0xA5 (COMMAND_START)
-    1      2    sequence number, uint16, +1 per frame, wraps 65535 -> 0
-    3      16   8 joint angles, int16 fixed point in units of 1e-4 rad (ANGLE_SCALE = 10000
+    1      1    protocol version, 2
+    2      2    sequence number, uint16, +1 per frame, wraps 65535 -> 0
+    4      16   8 joint angles, int16 fixed point in units of 1e-4 rad (ANGLE_SCALE = 10000
                 counts per rad, so +-3.2767 rad is representable), in ACTUATOR_NAMES order:
                 FR_hip, FR_knee, BR_hip, BR_knee, FL_hip, FL_knee, BL_hip, BL_knee
-    19     2    CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) over bytes 1..18
+    20     4    CRC-32 (ISO-HDLC, as zlib.crc32: reflected poly 0xEDB88320, init and final xor
+                0xFFFFFFFF) over bytes 1..19
 
-Acknowledgement frame, Arduino -> host, ``ACK_LEN`` = 7 bytes::
+Acknowledgement frame, Arduino -> host, ``ACK_LEN`` = 12 bytes::
 
     0      1    start byte 0x5A (ACK_START)
-    1      2    sequence number of the command frame answered
-    3      1    status (AckStatus): 0 accepted, 1 accepted and sequence re-based, 2 rejected as stale
-    4      1    clamp mask: bit j set when angle j was outside its joint range and was clamped
-    5      2    CRC-16/CCITT-FALSE over bytes 1..4
+    1      1    protocol version, 2
+    2      2    sequence number of the command frame answered
+    4      1    status (AckStatus): 0 accepted, 1 accepted and servos (re)started, 2 rejected as stale
+    5      1    clamp mask: bit j set when angle j was outside its joint range and was clamped
+    6      2    reference: sequence number of the last frame the Arduino accepted (after this one)
+    8      4    CRC-32 over bytes 1..7
 
-Receiving (both ends, ``FrameParser``): bytes are scanned for the start byte; once a whole frame is
-buffered its CRC is checked. A bad CRC (corrupt data, a truncated frame completed by the bytes of
-the next one, a stray start byte) discards only the start byte and the scan resumes one byte later,
-so a good frame that follows garbage is never lost. Frames with a bad CRC are never acknowledged
-(their sequence number cannot be trusted).
+Receiving (both ends, ``FrameParser``): bytes are scanned for the start byte; a start byte not
+followed by the version byte is dropped at once; once a whole frame is buffered its CRC is checked.
+A bad CRC (corrupt data, a truncated frame completed by the bytes of the next one, a stray start
+byte) discards only the start byte and the scan resumes one byte later, so a good frame that follows
+garbage is never lost. Frames with a bad CRC are never acknowledged (their sequence number cannot be
+trusted).
+
+False accepts. A run of line noise is taken for a frame only when a start byte is followed by the
+version byte and a matching CRC-32: for noise bytes that are uniform (or rich in 0xA5, which makes
+the version byte rarer still) that is at most 2^-8 * 2^-32 = 2^-40 (9.1e-13) per start byte: even
+if each of the 11520 bytes/s of a 115200-baud line began a candidate frame, one false frame in
+3.0 years (version 1, with
+a CRC-16 and no version byte, accepted one per 2^16 start bytes: every 6 s). ``tests/test_protocol.py``
+measures the parts on simulated noise and ``benchmarks/serial_false_accept.py`` prints the figures.
+
+Protocol version 1 (21-byte command and 7-byte ack frames with a CRC-16) is not spoken: the firmware
+never acts on a v1 frame (its second byte is not the version byte, so it is discarded), and
+``decode_command`` / ``decode_ack`` and ``SerialBridge`` recognise a v1 frame and raise
+``ProtocolVersionError`` saying that host and firmware speak different versions.
 
 Sequence numbers are compared in 16-bit serial-number arithmetic (RFC 1982): ``seq`` is newer than
 ``last`` when ``(seq - last) mod 65536`` lies in 1..32767. A frame that is not newer than the last
-accepted one (duplicate, reordered, replayed) is acknowledged with ``AckStatus.STALE`` and ignored.
-After power-up and after the watchdog fired (see ``firmware_model``) any sequence number is
-accepted and becomes the new reference (``AckStatus.RESYNC``), so a restarted host can take over.
+accepted one (duplicate, reordered, replayed) is acknowledged with ``AckStatus.STALE`` and ignored,
+also while the watchdog holds position (see ``firmware_model``); only after power-up is any
+sequence number accepted. A restarted host learns the Arduino's reference from the ``STALE`` ack and
+continues after it (``SerialBridge``).
 
 Angles: the host refuses non-finite angles and angles that do not fit the fixed-point range
-(``ValueError``); with ``ranges`` given it clamps to them before encoding. The Arduino clamps every
-received angle to its own compiled-in joint ranges and reports which it clamped in the ack.
+(``ValueError``); with ``ranges`` given (finite, low <= high, else ``ValueError``) it clamps to them
+before encoding. The Arduino clamps every received angle to its own compiled-in joint ranges and
+reports which it clamped in the ack.
 """
 
 from __future__ import annotations
 
+import binascii
 import enum
 import struct
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
 
+PROTOCOL_VERSION = 2
 COMMAND_START = 0xA5
 ACK_START = 0x5A
 N_JOINTS = 8
@@ -58,23 +81,28 @@ ANGLE_SCALE = 10_000  # fixed-point counts per radian (1e-4 rad resolution, belo
 INT16_MIN, INT16_MAX = -32768, 32767
 SEQ_MODULUS = 1 << 16
 
-_COMMAND_BODY = struct.Struct("<H8h")  # seq, 8 angles
-_ACK_BODY = struct.Struct("<HBB")  # seq, status, clamp mask
-_CRC = struct.Struct("<H")
-COMMAND_LEN = 1 + _COMMAND_BODY.size + _CRC.size  # 21
-ACK_LEN = 1 + _ACK_BODY.size + _CRC.size  # 7
+_COMMAND_BODY = struct.Struct("<BH8h")  # version, seq, 8 angles
+_ACK_BODY = struct.Struct("<BHBBH")  # version, seq, status, clamp mask, reference seq
+_CRC = struct.Struct("<I")
+COMMAND_LEN = 1 + _COMMAND_BODY.size + _CRC.size  # 24
+ACK_LEN = 1 + _ACK_BODY.size + _CRC.size  # 12
+V1_COMMAND_LEN, V1_ACK_LEN = 21, 7  # protocol version 1: no version byte, CRC-16/CCITT-FALSE
 
 
 class AckStatus(enum.IntEnum):
     """Status byte of an acknowledgement frame."""
 
     ACCEPTED = 0  # applied (possibly clamped, see the mask)
-    RESYNC = 1  # applied, and its sequence number became the new reference (after boot / watchdog)
-    STALE = 2  # not newer than the last accepted frame: ignored
+    RESYNC = 1  # applied, and the servos (re)started: the first frame after boot or after the watchdog
+    STALE = 2  # not newer than the last accepted frame (the ack's reference): ignored
 
 
 class FrameError(ValueError):
     """A byte string is not a valid frame; the message says which check failed."""
+
+
+class ProtocolVersionError(FrameError):
+    """A valid frame of another protocol version: host and firmware must be updated together."""
 
 
 @dataclass(frozen=True)
@@ -92,11 +120,12 @@ class CommandFrame:
 
 @dataclass(frozen=True)
 class AckFrame:
-    """A decoded acknowledgement frame."""
+    """A decoded acknowledgement frame; ``reference`` is the Arduino's last accepted sequence number."""
 
     seq: int
     status: AckStatus
     clamped_mask: int
+    reference: int = 0
 
     @property
     def clamped_joints(self) -> tuple[int, ...]:
@@ -104,15 +133,10 @@ class AckFrame:
         return tuple(j for j in range(N_JOINTS) if self.clamped_mask >> j & 1)
 
 
-def crc16_ccitt(data: bytes, crc: int = 0xFFFF) -> int:
-    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final xor); check value of
-    ``b"123456789"`` is 0x29B1. Written bit by bit, exactly as the firmware computes it."""
-    for byte in data:
-        crc ^= byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-            crc &= 0xFFFF
-    return crc
+def crc32(data: bytes) -> int:
+    """CRC-32/ISO-HDLC (``zlib.crc32``); check value of ``b"123456789"`` is 0xCBF43926. The firmware
+    computes the same bit by bit (``bridge_crc32``)."""
+    return zlib.crc32(data)
 
 
 def angles_to_fixed(angles: np.ndarray) -> np.ndarray:
@@ -140,17 +164,29 @@ def fixed_to_angles(q: np.ndarray) -> np.ndarray:
     return np.asarray(q, dtype=np.float64) / ANGLE_SCALE
 
 
-def ranges_to_fixed(ranges: np.ndarray) -> np.ndarray:
-    """Joint ranges ``[8, 2]`` rad -> int16 counts ``[8, 2]``, rounded inwards so that a clamped
-    angle lies inside the true range. Raises ``ValueError`` on a bad shape or ``lo > hi``."""
+def check_ranges(ranges: np.ndarray) -> np.ndarray:
+    """Joint ranges ``[8, 2]`` rad as float64; ``ValueError`` unless finite with low <= high."""
     r = np.asarray(ranges, dtype=np.float64)
     if r.shape != (N_JOINTS, 2):
-        raise ValueError(f"joint ranges must have shape ({N_JOINTS}, 2) [lo, hi] rad, got {r.shape}")
-    if not np.all(np.isfinite(r)) or np.any(r[:, 0] > r[:, 1]):
-        raise ValueError(f"joint ranges must be finite with lo <= hi, got {r.tolist()}")
+        raise ValueError(f"joint ranges must have shape ({N_JOINTS}, 2) [low, high] rad, got {r.shape}")
+    bad = [j for j in range(N_JOINTS) if not (np.all(np.isfinite(r[j])) and r[j, 0] <= r[j, 1])]
+    if bad:
+        raise ValueError(f"joint ranges must be finite with low <= high; joints {bad} have {r[bad].tolist()}")
+    return r
+
+
+def ranges_to_fixed(ranges: np.ndarray) -> np.ndarray:
+    """Joint ranges ``[8, 2]`` rad -> int16 counts ``[8, 2]``, rounded inwards so that a clamped
+    angle lies inside the true range. ``ValueError`` as ``check_ranges``, or when a range is too
+    narrow to hold a fixed-point value."""
+    r = check_ranges(ranges)
     lo = np.ceil(r[:, 0] * ANGLE_SCALE - 1e-9)
     hi = np.floor(r[:, 1] * ANGLE_SCALE + 1e-9)
-    return np.clip(np.stack([lo, hi], axis=1), INT16_MIN, INT16_MAX).astype(np.int16)
+    q = np.clip(np.stack([lo, hi], axis=1), INT16_MIN, INT16_MAX)
+    empty = [j for j in range(N_JOINTS) if q[j, 0] > q[j, 1]]
+    if empty:
+        raise ValueError(f"joint ranges {empty} = {r[empty].tolist()} rad hold no multiple of 1/{ANGLE_SCALE} rad")
+    return q.astype(np.int16)
 
 
 def clamp_fixed(angles_q: np.ndarray, ranges_q: np.ndarray) -> tuple[np.ndarray, int]:
@@ -168,69 +204,107 @@ def seq_newer(seq: int, last: int) -> bool:
     return 0 < d < SEQ_MODULUS // 2
 
 
-def _check_seq(seq: int) -> int:
+def _check_seq(seq: int, what: str = "sequence number") -> int:
     if not 0 <= int(seq) < SEQ_MODULUS:
-        raise ValueError(f"sequence number must be in [0, {SEQ_MODULUS - 1}], got {seq}")
+        raise ValueError(f"{what} must be in [0, {SEQ_MODULUS - 1}], got {seq}")
     return int(seq)
+
+
+def _framed(start: int, body: bytes) -> bytes:
+    return bytes([start]) + body + _CRC.pack(crc32(body))
 
 
 def encode_command(seq: int, angles: np.ndarray, ranges: np.ndarray | None = None) -> bytes:
     """Command frame for joint targets ``angles`` (rad, ``[8]``), clamped to ``ranges`` ``[8, 2]``
-    first when given."""
+    first when given (``ValueError`` for ranges that are not finite with low <= high)."""
     a = np.asarray(angles, dtype=np.float64)
     if ranges is not None:
-        r = np.asarray(ranges, dtype=np.float64)
-        if r.shape != (N_JOINTS, 2):
-            raise ValueError(f"joint ranges must have shape ({N_JOINTS}, 2), got {r.shape}")
+        r = check_ranges(ranges)
         if a.shape == (N_JOINTS,) and np.all(np.isfinite(a)):
             a = np.clip(a, r[:, 0], r[:, 1])
     q = angles_to_fixed(a)
-    body = _COMMAND_BODY.pack(_check_seq(seq), *(int(v) for v in q))
-    return bytes([COMMAND_START]) + body + _CRC.pack(crc16_ccitt(body))
+    return _framed(COMMAND_START, _COMMAND_BODY.pack(PROTOCOL_VERSION, _check_seq(seq), *(int(v) for v in q)))
 
 
-def _split(frame: bytes, start: int, length: int, kind: str) -> bytes:
+def is_v1_frame(frame: bytes, start: int, length: int) -> bool:
+    """Whether ``frame`` is a valid protocol-version-1 frame of ``length`` bytes (start byte, body,
+    CRC-16/CCITT-FALSE)."""
+    if len(frame) != length or frame[0] != start:
+        return False
+    return int.from_bytes(frame[-2:], "little") == binascii.crc_hqx(bytes(frame[1:-2]), 0xFFFF)
+
+
+def _v1_message(kind: str) -> str:
+    return (
+        f"{kind} frame is protocol version 1 (CRC-16, no version byte); this side speaks version "
+        f"{PROTOCOL_VERSION}: flash firmware/meped_servo_bridge and update meped_rl on the host together"
+    )
+
+
+def _split(frame: bytes, start: int, length: int, v1_length: int, kind: str) -> bytes:
+    if is_v1_frame(frame, start, v1_length):
+        raise ProtocolVersionError(_v1_message(kind))
     if len(frame) != length:
         raise FrameError(f"{kind} frame must be {length} bytes, got {len(frame)} (truncated or overlong)")
     if frame[0] != start:
         raise FrameError(f"{kind} frame must begin with start byte 0x{start:02X}, got 0x{frame[0]:02X}")
-    body = bytes(frame[1:-2])
-    (crc,) = _CRC.unpack(frame[-2:])
-    expected = crc16_ccitt(body)
+    body = bytes(frame[1 : -_CRC.size])
+    (crc,) = _CRC.unpack(frame[-_CRC.size :])
+    expected = crc32(body)
     if crc != expected:
-        raise FrameError(f"{kind} frame CRC mismatch: frame says 0x{crc:04X}, body gives 0x{expected:04X}")
+        raise FrameError(f"{kind} frame CRC mismatch: frame says 0x{crc:08X}, body gives 0x{expected:08X}")
+    if body[0] != PROTOCOL_VERSION:
+        raise ProtocolVersionError(
+            f"{kind} frame has protocol version {body[0]}; this side speaks version {PROTOCOL_VERSION}"
+        )
     return body
 
 
 def decode_command(frame: bytes) -> CommandFrame:
-    """Parse one command frame; ``FrameError`` on a wrong length, start byte or CRC."""
-    seq, *angles = _COMMAND_BODY.unpack(_split(frame, COMMAND_START, COMMAND_LEN, "command"))
+    """Parse one command frame; ``FrameError`` on a wrong length, start byte or CRC,
+    ``ProtocolVersionError`` for a frame of another protocol version."""
+    _, seq, *angles = _COMMAND_BODY.unpack(_split(frame, COMMAND_START, COMMAND_LEN, V1_COMMAND_LEN, "command"))
     return CommandFrame(seq=seq, angles_q=tuple(angles))
 
 
-def encode_ack(seq: int, status: AckStatus, clamped_mask: int = 0) -> bytes:
+def encode_ack(seq: int, status: AckStatus, clamped_mask: int = 0, reference: int = 0) -> bytes:
     """Acknowledgement frame (what the Arduino sends back)."""
     if not 0 <= clamped_mask < 1 << N_JOINTS:
         raise ValueError(f"clamp mask must fit {N_JOINTS} bits, got {clamped_mask}")
-    body = _ACK_BODY.pack(_check_seq(seq), int(AckStatus(status)), clamped_mask)
-    return bytes([ACK_START]) + body + _CRC.pack(crc16_ccitt(body))
+    body = _ACK_BODY.pack(
+        PROTOCOL_VERSION, _check_seq(seq), int(AckStatus(status)), clamped_mask, _check_seq(reference, "reference")
+    )
+    return _framed(ACK_START, body)
 
 
 def decode_ack(frame: bytes) -> AckFrame:
-    """Parse one acknowledgement frame; ``FrameError`` on a wrong length, start byte, CRC or status."""
-    seq, status, mask = _ACK_BODY.unpack(_split(frame, ACK_START, ACK_LEN, "ack"))
+    """Parse one acknowledgement frame; ``FrameError`` on a wrong length, start byte, CRC or status,
+    ``ProtocolVersionError`` for a frame of another protocol version."""
+    _, seq, status, mask, ref = _ACK_BODY.unpack(_split(frame, ACK_START, ACK_LEN, V1_ACK_LEN, "ack"))
     try:
         st = AckStatus(status)
     except ValueError as e:
         raise FrameError(f"ack frame has unknown status {status}") from e
-    return AckFrame(seq=seq, status=st, clamped_mask=mask)
+    return AckFrame(seq=seq, status=st, clamped_mask=mask, reference=ref)
+
+
+def find_v1_ack(data: bytes, seq: int) -> bool:
+    """Whether ``data`` (bytes received from the Arduino) holds a protocol-version-1 ack of ``seq``:
+    the firmware on the board is the old one."""
+    i = data.find(ACK_START)
+    while 0 <= i <= len(data) - V1_ACK_LEN:
+        cand = data[i : i + V1_ACK_LEN]
+        if is_v1_frame(cand, ACK_START, V1_ACK_LEN) and int.from_bytes(cand[1:3], "little") == seq:
+            return True
+        i = data.find(ACK_START, i + 1)
+    return False
 
 
 class FrameParser:
     """Incremental byte-stream parser with resynchronisation (see the module docstring).
 
-    ``feed(data)`` returns the complete frames (raw bytes, CRC checked) found so far;
-    ``discarded`` counts the bytes thrown away while hunting for a valid frame.
+    ``feed(data)`` returns the complete frames (raw bytes, version byte and CRC checked) found so
+    far; ``discarded`` counts the bytes thrown away while hunting for a valid frame.
     """
 
     def __init__(self, start: int, length: int) -> None:
@@ -250,16 +324,19 @@ class FrameParser:
             if i:
                 self.discarded += i
                 del self._buf[:i]
-            if len(self._buf) < self.length:
+            if len(self._buf) < 2:
                 return frames
-            cand = bytes(self._buf[: self.length])
-            (crc,) = _CRC.unpack(cand[-2:])
-            if crc == crc16_ccitt(cand[1:-2]):
-                frames.append(cand)
-                del self._buf[: self.length]
-            else:
-                self.discarded += 1
-                del self._buf[:1]
+            if self._buf[1] == PROTOCOL_VERSION:
+                if len(self._buf) < self.length:
+                    return frames
+                cand = bytes(self._buf[: self.length])
+                (crc,) = _CRC.unpack(cand[-_CRC.size :])
+                if crc == crc32(cand[1 : -_CRC.size]):
+                    frames.append(cand)
+                    del self._buf[: self.length]
+                    continue
+            self.discarded += 1
+            del self._buf[:1]
 
     @property
     def pending(self) -> int:

@@ -9,7 +9,13 @@ that sequence number (acks of older frames arriving late are skipped). After ``m
 unanswered frames in a row, or on any I/O error (cable pulled, device re-enumerated), the port is
 closed and re-opened, retrying until ``reconnect_timeout_s`` has passed; then ``ConnectionError``.
 The sequence number keeps counting across reconnects; if the link was down for longer than the
-firmware's 200 ms watchdog the Arduino re-bases on the next frame (ack ``RESYNC``).
+firmware's 200 ms watchdog the Arduino resumes on the next frame (ack ``RESYNC``).
+
+A ``STALE`` ack means the Arduino has accepted a newer sequence number than this bridge sent (a
+restarted host, whose numbering began again at 0): the frame was not applied, and the bridge
+continues its numbering after the ack's reference, so the next ``send`` is accepted. An ack in
+protocol version 1 (old firmware on the board) raises ``ProtocolVersionError`` instead of being
+taken for a lost link.
 
 Hazard: opening the port can reset the Arduino. The Mega 2560 resets when the host asserts DTR (its
 auto-reset circuit, meant for uploading sketches). After a reset its bootloader listens for about
@@ -42,12 +48,16 @@ import serial
 from meped_rl.bridge.protocol import (
     ACK_LEN,
     ACK_START,
+    PROTOCOL_VERSION,
     SEQ_MODULUS,
     AckFrame,
     AckStatus,
     FrameParser,
+    ProtocolVersionError,
+    check_ranges,
     decode_ack,
     encode_command,
+    find_v1_ack,
 )
 
 DEFAULT_BAUD = 115_200  # firmware/meped_servo_bridge/servo_config.h: BRIDGE_BAUD
@@ -91,8 +101,9 @@ class SerialBridge:
 
     Args:
         port: device path or pyserial URL.
-        ranges: joint ranges ``[8, 2]`` rad (from the artefact metadata); targets are clamped to them
-            before sending. The firmware clamps again to its compiled-in ranges.
+        ranges: joint ranges ``[8, 2]`` rad (from the artefact metadata), finite with low <= high
+            (``ValueError`` otherwise); targets are clamped to them before sending. The firmware
+            clamps again to its compiled-in ranges.
         baudrate: must match the firmware (115200).
         ack_timeout_s: how long ``send`` waits for the ack (keep it well under the control period).
         max_missed_acks: consecutive unanswered frames before the port is re-opened.
@@ -121,7 +132,7 @@ class SerialBridge:
         if max_missed_acks < 1:
             raise ValueError(f"max_missed_acks must be >= 1, got {max_missed_acks}")
         self.port_name = port
-        self.ranges = None if ranges is None else np.asarray(ranges, dtype=np.float64)
+        self.ranges = None if ranges is None else check_ranges(ranges)
         self.baudrate = baudrate
         self.ack_timeout_s = ack_timeout_s
         self.max_missed_acks = max_missed_acks
@@ -130,6 +141,7 @@ class SerialBridge:
         self._opener = opener or open_port
         self._port: serial.SerialBase | None = None
         self._parser = FrameParser(ACK_START, ACK_LEN)
+        self._received = bytearray()  # bytes read while waiting for the current ack
         self.seq = 0
         self._missed_in_row = 0
         self.stats = BridgeStats()
@@ -188,7 +200,8 @@ class SerialBridge:
 
         Returns the ack, or ``None`` when none came in time or the link failed (the port is then
         re-opened as described in the module docstring). Raises ``ValueError`` for targets that
-        cannot be encoded (wrong shape, NaN) and ``ConnectionError`` when re-opening fails.
+        cannot be encoded (wrong shape, NaN), ``ConnectionError`` when re-opening fails and
+        ``ProtocolVersionError`` when the board answers in protocol version 1.
         """
         frame = encode_command(self.seq, angles, self.ranges)
         seq = self.seq
@@ -210,18 +223,27 @@ class SerialBridge:
             return None
         self._missed_in_row = 0
         self.stats.acked += 1
-        self.stats.stale += ack.status == AckStatus.STALE
         self.stats.clamped += ack.clamped_mask != 0
+        if ack.status == AckStatus.STALE:
+            self.stats.stale += 1
+            self.seq = (ack.reference + 1) % SEQ_MODULUS  # continue after the Arduino's reference
         return ack
 
     def _wait_ack(self, seq: int) -> AckFrame | None:
         deadline = time.monotonic() + self.ack_timeout_s
+        self._received.clear()
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
+                if find_v1_ack(bytes(self._received), seq):
+                    raise ProtocolVersionError(
+                        f"{self.port_name}: the board answers in serial protocol version 1; this host "
+                        f"speaks version {PROTOCOL_VERSION}: flash firmware/meped_servo_bridge"
+                    )
                 return None
             self._port.timeout = remaining
             data = self._port.read(max(1, self._port.in_waiting))
+            self._received.extend(data)
             for raw in self._parser.feed(data):
                 ack = decode_ack(raw)
                 if ack.seq == seq:
