@@ -1,18 +1,19 @@
-"""TorchRL envs over the MePed tasks: specs, keys, batching, seeding, pixels, bad input."""
+"""The batched TorchRL env: specs, the dm-control reference, threads, per-robot resets, divergence, bad input."""
 
 import functools
+import math
 
+import mujoco
 import numpy as np
 import pytest
 import torch
 from torchrl.envs import ParallelEnv
 from torchrl.envs.utils import check_env_specs
 
-from meped_rl.envs import MePedBatchEnv, get_physics, make_env
+from meped_rl.envs import MePedEnv, get_physics, load, make_env
+from meped_rl.envs.tasks import OBSERVATION_LAYOUT
 
-KEYS = ("joint_pos", "joint_vel", "joint_pos_delta", "orientation", "angular_velocity", "linear_acceleration",
-        "foot_contact", "range", "command", "base_pos", "base_quat", "base_lin_vel", "com_pos", "com_vel",
-        "angular_momentum", "actuator_force", "foot_pos")
+KEYS = tuple(key for key, _ in OBSERVATION_LAYOUT)
 
 
 @pytest.mark.parametrize("task", ["walk", "rough"])
@@ -22,23 +23,57 @@ def test_check_env_specs(task, variant, num_envs):
     env = make_env(task, variant, seed=0, num_envs=num_envs)
     check_env_specs(env)
     td = env.reset()
-    assert td.batch_size == (() if num_envs == 1 else (num_envs,))
+    assert td.batch_size == (num_envs,)
     for key in KEYS:
         assert td[key].dtype == torch.float32, key
     assert td["foot_pos"].shape[-2:] == (4, 3)
 
 
-def test_single_and_batched_envs_agree_step_for_step():
-    single = make_env("walk", seed=11)
-    batched = make_env("walk", seed=11, num_envs=2)
-    actions = torch.rand(5, 8) * 0.4 - 0.2
-    s, b = single.reset(), batched.reset()
-    torch.testing.assert_close(s["joint_pos"], b["joint_pos"][0])
+def _reference_run(task, variant, seed, actions, **task_kwargs):
+    """Observations and task rewards of dm-control's env (``load``) of robot seed ``seed`` under ``actions``."""
+    ref = load(task, variant, random=seed, **task_kwargs)
+    ref.reset()  # make_env's set_seed draws one episode before the first reset, as TorchRL's wrapper did
+    obs, rewards = [ref.reset().observation], []
     for a in actions:
-        s = single.step(s.set("action", a))["next"]
-        b = batched.step(b.set("action", torch.stack([a, a])))["next"]
-        torch.testing.assert_close(s["base_pos"], b["base_pos"][0])
-        torch.testing.assert_close(s["reward"], b["reward"][0])
+        ts = ref.step(a)
+        obs.append(ts.observation)
+        rewards.append(ts.reward)
+        assert not ts.last()
+    return obs, rewards
+
+
+@pytest.mark.parametrize(("task", "variant"), [("walk", "simplified"), ("rough", "meped")])
+def test_batched_core_equals_the_dm_control_task_step_for_step(task, variant):
+    kwargs = {"randomization": {"mass_scale": (0.8, 1.2), "friction": (0.6, 1.2), "servo_gain_scale": (0.8, 1.2),
+                                "action_delay": (0, 2)}}
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.3, 0.3, size=(60, 2, 8)).astype(np.float32)
+    env = make_env(task, variant, seed=7, num_envs=2, **kwargs)
+    td = env.reset()
+    ours = [td]
+    for a in actions:
+        step = env.step(td.set("action", torch.from_numpy(a)))
+        ours.append(step["next"])
+        td = env.step_mdp(step)
+    for robot in range(2):  # robot i is the dm-control env seeded 7 + i
+        obs, rewards = _reference_run(task, variant, 7 + robot, actions[:, robot].astype(np.float64), **kwargs)
+        for k, (ref, got) in enumerate(zip(obs, ours, strict=True)):
+            for key in KEYS:
+                np.testing.assert_allclose(got[key][robot].numpy(), np.float32(ref[key]), rtol=1e-6, atol=1e-6,
+                                           err_msg=f"robot {robot} step {k} {key}")
+            if k:
+                assert float(got["reward"][robot]) == pytest.approx(rewards[k - 1], abs=1e-6)
+
+
+def test_numbers_do_not_depend_on_the_thread_count():
+    def rollout(threads):
+        env = make_env("rough", seed=3, num_envs=5, threads=threads)
+        torch.manual_seed(0)
+        return env.rollout(30)
+
+    one, two = rollout(1), rollout(2)
+    for key in ("base_pos", "joint_vel", "actuator_force", "reward"):
+        torch.testing.assert_close(one["next", key], two["next", key], rtol=0, atol=0)
 
 
 def test_same_seed_gives_the_same_rollout():
@@ -54,48 +89,90 @@ def test_same_seed_gives_the_same_rollout():
 def test_batched_env_resets_only_the_done_robots():
     env = make_env("walk", seed=0, num_envs=2)
     td = env.reset()
-    physics = get_physics(env, 0)
-    with physics.reset_context():
-        physics.data.qpos[3:7] = [0.0, 1.0, 0.0, 0.0]  # robot 0 on its back
+    env.base_env.batch.qpos[0, 3:7] = [0.0, 1.0, 0.0, 0.0]  # robot 0 on its back
     td, td_next = env.step_and_maybe_reset(td.set("action", td["joint_pos"]))
     assert td["next", "terminated"].squeeze(-1).tolist() == [True, False]
+    assert not td["next", "diverged"].any()
     assert td_next["step_count"].squeeze(-1).tolist() == [0, 1]  # robot 0 restarted
     torch.testing.assert_close(td_next["base_pos"][1], td["next", "base_pos"][1])  # robot 1 kept its state
     assert td_next["base_pos"][0, 2] > 0.09  # standing again
 
 
-def test_physics_divergence_terminates_and_env_stays_usable():
-    env = make_env("walk", seed=0)
+@pytest.mark.parametrize("reward", ["task", "locomotion"])
+def test_physics_divergence_ends_only_that_robot_unrewarded(reward):
+    env = make_env("walk", seed=0, num_envs=2, reward=reward)
     td = env.reset()
-    get_physics(env).data.qvel[:] = 1e12
-    td = env.step(td.set("action", td["joint_pos"]))
-    assert bool(td["next", "terminated"])
+    td = env.step_mdp(env.step(td.set("action", td["joint_pos"])))
+    before = td["base_pos"].clone()
+    env.base_env.batch.qvel[0] = 1e12
+    out, td_next = env.step_and_maybe_reset(td.set("action", td["joint_pos"]))
+    step = out["next"]
+    assert step["terminated"].squeeze(-1).tolist() == [True, False]
+    assert step["diverged"].squeeze(-1).tolist() == [True, False]
+    assert float(step["reward"][0]) == 0.0 and float(step["reward"][1]) != 0.0
+    torch.testing.assert_close(step["base_pos"][0], before[0])  # the last good observation, finite
+    assert all(torch.isfinite(step[key]).all() for key in KEYS)
+    step = env.step(td_next.set("action", td_next["joint_pos"]))["next"]
+    assert not step["done"].any()  # the reset robot steps normally again
+
+
+def test_time_limit_truncates_each_robot_after_its_steps():
+    env = make_env("walk", seed=0, num_envs=2, time_limit=0.1)  # 5 control steps
+    td = env.rollout(5, break_when_any_done=False)
+    assert td["next", "truncated"][:, :4].sum() == 0
+    assert td["next", "truncated"][:, 4].all() and not td["next", "terminated"].any()
+
+
+def test_action_delay_postpones_each_robots_servo_target():
+    env = make_env("walk", seed=1, num_envs=3, randomization={"action_delay": (0, 2)})
+    base = env.base_env
     td = env.reset()
-    td = env.step(td.set("action", td["joint_pos"]))
-    assert not bool(td["next", "done"])
+    delays = [robot.task.action_delay for robot in base.robots]
+    actions = [torch.full((3, 8), 0.01 * (k + 1)) for k in range(4)]
+    for k, a in enumerate(actions):
+        td = env.step_mdp(env.step(td.set("action", a)))
+        for i, d in enumerate(delays):  # MuJoCo's own ctrl of robot i: the action of d steps ago
+            if k >= d:
+                np.testing.assert_allclose(base.batch.ctrl[i], actions[k - d][i].double().numpy())
+    assert len(set(delays)) > 1  # the seed draws different delays for the robots
+
+
+def test_get_physics_mirrors_the_robot_and_passes_writes_on():
+    env = make_env("walk", seed=0, num_envs=2)
+    td = env.reset()
+    physics = get_physics(env, 1)
+    for _ in range(3):
+        td = env.step_mdp(env.step(td.set("action", td["joint_pos"])))
+        np.testing.assert_allclose(physics.data.qpos[0:3], td["base_pos"][1].double(), atol=1e-6)
+        np.testing.assert_allclose(physics.data.site_xpos[physics.model.site("FR_foot").id],
+                                   td["foot_pos"][1, 0].double(), atol=1e-6)
+    with physics.reset_context():
+        physics.data.qpos[3:7] = [0.0, 1.0, 0.0, 0.0]  # on its back, written through the physics
+    step = env.step(td.set("action", td["joint_pos"]))["next"]
+    assert step["terminated"].squeeze(-1).tolist() == [False, True]
+    with pytest.raises(IndexError, match="out of range"):
+        get_physics(env, 2)
 
 
 def test_wrong_action_shape_or_nan_is_a_clear_error():
-    env = make_env("walk", seed=0)
+    env = make_env("walk", seed=0, num_envs=2)
     td = env.reset()
-    with pytest.raises(ValueError, match="NaN"):
-        env.step(td.set("action", torch.full((8,), float("nan"))))
-    batched = MePedBatchEnv(num_envs=2)
-    td = batched.reset()
-    with pytest.raises(ValueError, match=r"shape \(8,\)"):
-        batched._step(td.set("action", torch.zeros(2, 7, dtype=torch.float64)))
+    with pytest.raises(ValueError, match=r"robot\(s\) \[1\]"):
+        env.step(td.set("action", torch.stack([torch.zeros(8), torch.full((8,), float("nan"))])))
+    with pytest.raises(ValueError, match=r"shape \(2, 8\)"):
+        env.base_env._step(td.set("action", torch.zeros(2, 7)))
 
 
 def test_pixels_from_the_onboard_camera_only_when_asked():
     assert "pixels" not in make_env("walk", seed=0).reset().keys()
     for n in (1, 2):
         td = make_env("walk", seed=0, num_envs=n, from_pixels=True, pixels_size=(32, 48)).reset()
-        assert td["pixels"].shape[-3:] == (32, 48, 3) and td["pixels"].dtype == torch.uint8
+        assert td["pixels"].shape == (n, 32, 48, 3) and td["pixels"].dtype == torch.uint8
         assert td["pixels"].float().std() > 1.0  # a real image, not a blank buffer
 
 
 def test_parallel_env_of_batched_envs():
-    env = ParallelEnv(2, functools.partial(MePedBatchEnv, num_envs=2), mp_start_method="fork")
+    env = ParallelEnv(2, functools.partial(MePedEnv, num_envs=2), mp_start_method="fork")
     try:
         td = env.rollout(3)
         assert td.batch_size == (2, 2, 3)
@@ -111,9 +188,67 @@ def test_unknown_reward_lists_the_valid_names():
 
 def test_action_specs_are_float32_for_every_batch_size():
     for n in (1, 2):
-        assert make_env("walk", num_envs=n).action_spec.dtype == torch.float32
+        spec = make_env("walk", num_envs=n).action_spec
+        assert spec.dtype == torch.float32 and spec.shape == (n, 8)
 
 
-def test_get_physics_checks_the_robot_index():
-    with pytest.raises(IndexError, match="out of range"):
-        get_physics(make_env("walk", num_envs=2), 2)
+# ---- issue 14 item 8: env arguments ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("num_envs", [0, -1, 1.5, True])
+def test_num_envs_must_be_a_positive_integer(num_envs):
+    with pytest.raises(ValueError, match="num_envs"):
+        make_env("walk", num_envs=num_envs)
+
+
+def test_numpy_integers_are_accepted_where_python_ints_are():
+    def rollout(**kwargs):
+        torch.manual_seed(0)
+        return make_env("walk", **kwargs).rollout(3)["next", "base_pos"]
+
+    numpy_ints = rollout(seed=np.int64(3), num_envs=np.int64(2), threads=np.int32(1),
+                         pixels_size=(np.int64(8), np.int64(8)),
+                         randomization={"action_delay": (np.int64(1), np.int64(2))})
+    assert numpy_ints.shape == (2, 3, 3)
+    torch.testing.assert_close(numpy_ints, rollout(seed=3, num_envs=2, randomization={"action_delay": (1, 2)}),
+                               rtol=0, atol=0)
+
+
+@pytest.mark.parametrize(("option", "value"), [("randomization", 5), ("command", "fast"), ("termination", [1.0])])
+def test_a_task_option_group_of_the_wrong_type_fails_at_construction_naming_it(option, value):
+    with pytest.raises(ValueError, match=f"'{option}'"):
+        make_env("walk", **{option: value})
+
+
+def test_a_fixed_command_off_its_heading_is_refused():
+    with pytest.raises(ValueError, match="not along its heading"):
+        make_env("walk", command={"fixed": (1.0, 0.0, 0.0, 0.05), "heading_range": (-1.0, 1.0)})
+    with pytest.raises(ValueError, match="not along its heading"):  # backwards
+        make_env("walk", command={"fixed": (1.0, 0.0, -0.05, 0.0)})
+    make_env("walk", command={"fixed": (math.cos(0.5), math.sin(0.5), 0.05 * math.cos(0.5), 0.05 * math.sin(0.5)),
+                              "heading_range": (-1.0, 1.0)})
+
+
+@pytest.mark.parametrize("time_limit", [float("nan"), 0.0, -1.0, "10"])
+def test_a_bad_time_limit_is_refused(time_limit):
+    with pytest.raises(ValueError, match="time_limit"):
+        make_env("walk", time_limit=time_limit)
+
+
+def test_threads_must_be_a_positive_integer():
+    with pytest.raises(ValueError, match="threads"):
+        make_env("walk", threads=0)
+
+
+def test_sensors_are_mujocos_own_quantities():
+    """The sensors the batch reads equal MuJoCo's arrays they stand for (checked on one MjData)."""
+    physics = load("walk", "meped", random=0).physics
+    m, d = physics.model.ptr, physics.data.ptr
+    d.qpos[7:] = np.random.default_rng(0).uniform(-0.3, 0.3, m.nq - 7)
+    d.ctrl[:] = 0.2
+    mujoco.mj_forward(m, d)
+    for site in ("FR_foot", "BL_foot"):
+        np.testing.assert_array_equal(d.sensor(f"{site}_pos").data, d.site_xpos[m.site(site).id])
+    np.testing.assert_array_equal(d.sensordata[[m.sensor(f"{a}_force").adr[0] for a in ("FR_hip", "BL_knee")]],
+                                  d.actuator_force[[m.actuator("FR_hip").id, m.actuator("BL_knee").id]])
+    assert d.sensor("base_zaxis").data[2] == d.xmat[m.body("base").id, 8]

@@ -271,6 +271,9 @@ def sensors() -> str:
         ['    <rangefinder name="range" site="range"/>']
         + [f'    <rangefinder name="range_{i}" site="range_{i}"/>' for i in range(4)]
     )
+    forces = "\n".join(f'    <actuatorfrc name="{leg}_{j}_force" actuator="{leg}_{j}"/>'
+                       for leg in LEGS for j in ("hip", "knee"))
+    feet = "\n".join(f'    <framepos name="{leg}_foot_pos" objtype="site" objname="{leg}_foot"/>' for leg in LEGS)
     return f"""  <sensor>
     <framequat name="orientation" objtype="site" objname="imu"/>
     <gyro name="angular_velocity" site="imu"/>
@@ -281,6 +284,9 @@ def sensors() -> str:
     <subtreecom name="com_pos" body="base"/>
     <subtreelinvel name="com_vel" body="base"/>
     <subtreeangmom name="angular_momentum" body="base"/>
+    <framezaxis name="base_zaxis" objtype="xbody" objname="base"/>
+{forces}
+{feet}
   </sensor>"""
 
 

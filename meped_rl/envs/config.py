@@ -6,13 +6,26 @@ Plain dataclasses, validated on construction so that a bad value fails at start-
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
 
 
+def is_integer(value: object) -> bool:
+    """True for Python and numpy integers, False for bools and everything else."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
+def _check_real(name: str, value: object) -> None:
+    if not isinstance(value, numbers.Real) or isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+
+
 def _check_interval(name: str, interval: tuple[float, float], lo: float = -math.inf, hi: float = math.inf) -> None:
-    if len(interval) != 2 or not all(np.isfinite(interval)):
+    if (not isinstance(interval, (tuple, list)) or len(interval) != 2
+            or not all(isinstance(x, numbers.Real) and not isinstance(x, bool) for x in interval)
+            or not all(np.isfinite(interval))):
         raise ValueError(f"{name} must be a finite (low, high) pair, got {interval!r}")
     a, b = interval
     if a > b or a < lo or b > hi:
@@ -58,6 +71,10 @@ class CommandConfig:
         if not lo - 1e-6 <= angle <= hi + 1e-6:
             raise ValueError(f"command heading angle {angle:.4f} rad is outside heading_range {self.heading_range}")
         speed = float(np.linalg.norm(velocity))
+        along = float(velocity @ heading) / float(np.linalg.norm(heading))
+        if not math.isclose(along, speed, rel_tol=1e-6, abs_tol=1e-9):
+            raise ValueError(f"command velocity {velocity.tolist()} is not along its heading {heading.tolist()}: "
+                             "the desired velocity is speed * heading")
         lo, hi = self.speed_range
         if not lo - 1e-9 <= speed <= hi + 1e-9:
             raise ValueError(f"command speed {speed:.4f} m/s is outside speed_range {self.speed_range}")
@@ -86,6 +103,8 @@ class TerminationConfig:
     min_height: float = 0.045
 
     def __post_init__(self) -> None:
+        _check_real("termination.max_tilt", self.max_tilt)
+        _check_real("termination.min_height", self.min_height)
         if not 0.0 < self.max_tilt <= math.pi:
             raise ValueError(f"termination.max_tilt must be in (0, pi], got {self.max_tilt}")
         if not 0.0 <= self.min_height < 0.1:
@@ -115,10 +134,12 @@ class DomainRandomization:
             value = getattr(self, name)
             if value is not None:
                 _check_interval(f"domain_randomization.{name}", value, 1e-3, 100.0)
+        _check_real("domain_randomization.obs_noise_std", self.obs_noise_std)
         if not (np.isfinite(self.obs_noise_std) and self.obs_noise_std >= 0.0):
             raise ValueError(f"domain_randomization.obs_noise_std must be >= 0, got {self.obs_noise_std}")
-        lo, hi = self.action_delay
-        if not (isinstance(lo, int) and isinstance(hi, int) and 0 <= lo <= hi <= 10):
+        delay = self.action_delay
+        if not (isinstance(delay, (tuple, list)) and len(delay) == 2 and all(map(is_integer, delay))
+                and 0 <= delay[0] <= delay[1] <= 10):
             raise ValueError(
                 f"domain_randomization.action_delay must be ints 0 <= low <= high <= 10, got {self.action_delay}"
             )
@@ -135,6 +156,14 @@ class TaskConfig:
     roughness: float = 0.01  # m, peak-to-peak terrain height of `rough`
 
     def __post_init__(self) -> None:
+        for name, cls in (("command", CommandConfig), ("termination", TerminationConfig),
+                          ("randomization", DomainRandomization)):
+            value = getattr(self, name)
+            if not isinstance(value, cls):
+                raise ValueError(f"task option {name!r} must be a {cls.__name__} or a dict of its fields, "
+                                 f"got {value!r}")
+        _check_real("init_joint_noise", self.init_joint_noise)
+        _check_real("roughness", self.roughness)
         if not 0.0 <= self.init_joint_noise <= 0.5:
             raise ValueError(f"init_joint_noise must be in [0, 0.5] rad, got {self.init_joint_noise}")
         if not 0.0 <= self.roughness <= 0.05:

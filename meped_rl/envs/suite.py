@@ -9,6 +9,7 @@ Arduino's servo bus frames and gives the CPG 20+ samples per gait cycle of 0.5 s
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from typing import Any
 
 import dm_env
@@ -112,8 +113,17 @@ def make_physics(variant: str = "simplified", terrain: bool = False) -> MePedPhy
     return MePedPhysics.from_xml_string(spec.to_xml())
 
 
+def check_time_limit(time_limit: float) -> float:
+    """Return ``time_limit`` (s) as a float, or raise ``ValueError`` unless it is a number > 0 (inf: none)."""
+    if (not isinstance(time_limit, numbers.Real) or isinstance(time_limit, (bool, np.bool_))
+            or not float(time_limit) > 0.0):  # also refuses NaN
+        raise ValueError(f"time_limit must be a number of seconds > 0 (inf for none), got {time_limit!r}")
+    return float(time_limit)
+
+
 def _environment(task: Walk, physics: MePedPhysics, time_limit: float,
                  environment_kwargs: dict | None) -> MePedEnvironment:
+    time_limit = check_time_limit(time_limit)
     kwargs = {"control_timestep": CONTROL_TIMESTEP, **(environment_kwargs or {})}
     return MePedEnvironment(physics, task, time_limit=time_limit, **kwargs)
 

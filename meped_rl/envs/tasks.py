@@ -45,6 +45,36 @@ def split_observation(vector: np.ndarray) -> collections.OrderedDict:
     )
 
 
+def tracking_reward(command: np.ndarray, forward_speed: np.ndarray, upright: np.ndarray) -> np.ndarray:
+    """The task reward of ``Walk`` for a batch: ``command [..., 4]``, base velocity along the heading
+    ``forward_speed [...]`` (m/s), ``upright [...]`` (cosine of the tilt) -> ``[...]`` in [0, 1]."""
+    speed = np.hypot(command[..., 2], command[..., 3])
+    # dm_control.utils.rewards.tolerance(v, (0.8 s, 1.2 s), margin, "gaussian", value_at_margin=0.1),
+    # written out for a batch
+    distance = np.maximum(np.maximum(0.8 * speed - forward_speed, forward_speed - 1.2 * speed), 0.0)
+    distance = distance / np.maximum(0.5 * speed, 0.02)
+    return np.exp(-0.5 * (distance * _GAUSSIAN_SCALE) ** 2) * 0.5 * (1.0 + upright)
+
+
+def heightfield_height(heights: np.ndarray, size: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Height (m) of MuJoCo's heightfield surface under ``xy [B, K, 2]`` for ``heights [B, nrow, ncol]`` (the
+    normalised ``hfield_data`` of each of B heightfields) of half-size ``size = (sx, sy, sz)``: ``[B, K]``.
+
+    MuJoCo splits each cell into two triangles along the diagonal from (row, col) to (row+1, col+1)."""
+    nrow, ncol = heights.shape[-2:]
+    sx, sy, sz = size[:3]
+    c = np.clip((xy[..., 0] + sx) / (2 * sx) * (ncol - 1), 0, ncol - 1.000001)
+    r = np.clip((xy[..., 1] + sy) / (2 * sy) * (nrow - 1), 0, nrow - 1.000001)
+    r0, c0 = r.astype(int), c.astype(int)
+    fr, fc = r - r0, c - c0
+    b = np.arange(heights.shape[0])[:, None]
+    h00, h11 = heights[b, r0, c0], heights[b, r0 + 1, c0 + 1]
+    h10, h01 = heights[b, r0 + 1, c0], heights[b, r0, c0 + 1]
+    lower = h00 + (h10 - h00) * fr + (h11 - h10) * fc  # triangle fr >= fc
+    upper = h00 + (h01 - h00) * fc + (h11 - h01) * fr
+    return np.where(fr >= fc, lower, upper) * sz
+
+
 class Walk(base.Task):
     """Walk on flat ground at a commanded heading and velocity (body frame).
 
@@ -74,6 +104,11 @@ class Walk(base.Task):
     @property
     def command(self) -> np.ndarray:
         return self._command.copy()
+
+    @property
+    def action_delay(self) -> int:
+        """Control steps between an action and the servo receiving it, this episode."""
+        return len(self._actions)
 
     def ground_height(self, physics: MePedPhysics, xy: np.ndarray) -> np.ndarray:
         """Height of the ground under positions ``xy [..., 2]`` (flat: 0), shape ``[...]``."""
@@ -185,13 +220,8 @@ class Walk(base.Task):
         return float(physics.local_linear_velocity()[:2] @ self._command[:2])
 
     def get_reward(self, physics: MePedPhysics) -> float:
-        speed = math.hypot(self._command[2], self._command[3])
-        v = self.forward_speed(physics)
-        # dm_control.utils.rewards.tolerance(v, (0.8 s, 1.2 s), margin, "gaussian", value_at_margin=0.1),
-        # written out: it runs every step and the generic one costs as much as the rest of the reward
-        distance = max(0.8 * speed - v, v - 1.2 * speed, 0.0) / max(0.5 * speed, 0.02)
-        tracking = math.exp(-0.5 * (distance * _GAUSSIAN_SCALE) ** 2)
-        return tracking * 0.5 * (1.0 + physics.upright())
+        return float(tracking_reward(self._command, np.float64(self.forward_speed(physics)),
+                                     np.float64(physics.upright())))
 
     def get_termination(self, physics: MePedPhysics) -> float | None:
         d = physics.data.ptr
@@ -249,19 +279,10 @@ class Rough(Walk):
                 ctx.call(mujoco.mjr_uploadHField, m.ptr, physics.contexts.mujoco.ptr, hid)
 
     def ground_height(self, physics: MePedPhysics, xy: np.ndarray) -> np.ndarray:
-        """Terrain height (m) under positions ``xy [..., 2]``, ``[...]``: MuJoCo's own surface, which splits
-        each heightfield cell into two triangles along the diagonal from (row, col) to (row+1, col+1)."""
+        """Terrain height (m) under positions ``xy [..., 2]``, ``[...]``: MuJoCo's own surface."""
         m = physics.model
         hid = m.ptr.hfield("terrain").id
         nrow, ncol = int(m.hfield_nrow[hid]), int(m.hfield_ncol[hid])
-        sx, sy, sz = m.hfield_size[hid, :3]
-        data = m.hfield_data[m.hfield_adr[hid]:m.hfield_adr[hid] + nrow * ncol].reshape(nrow, ncol)
+        data = m.hfield_data[m.hfield_adr[hid]:m.hfield_adr[hid] + nrow * ncol].reshape(1, nrow, ncol)
         xy = np.asarray(xy, dtype=np.float64)
-        c = np.clip((xy[..., 0] + sx) / (2 * sx) * (ncol - 1), 0, ncol - 1.000001)
-        r = np.clip((xy[..., 1] + sy) / (2 * sy) * (nrow - 1), 0, nrow - 1.000001)
-        r0, c0 = r.astype(int), c.astype(int)
-        fr, fc = r - r0, c - c0
-        h00, h11 = data[r0, c0], data[r0 + 1, c0 + 1]
-        lower = h00 + (data[r0 + 1, c0] - h00) * fr + (h11 - data[r0 + 1, c0]) * fc  # triangle fr >= fc
-        upper = h00 + (data[r0, c0 + 1] - h00) * fc + (h11 - data[r0, c0 + 1]) * fr
-        return np.where(fr >= fc, lower, upper) * sz
+        return heightfield_height(data, m.hfield_size[hid], xy.reshape(1, -1, 2)).reshape(xy.shape[:-1])

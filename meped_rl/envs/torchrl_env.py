@@ -1,153 +1,357 @@
-"""TorchRL environments over the MePed dm-control tasks.
+"""The TorchRL env of the MePed tasks: ``MePedEnv``, B robots stepped together, for every B (1 included).
 
-- ``num_envs == 1``: TorchRL's own ``DMControlWrapper`` around ``load(...)``.
-- ``num_envs > 1``: ``MePedBatchEnv``, one ``EnvBase`` stepping ``num_envs`` dm-control environments in
-  one call, so TorchRL's per-step overhead (spec checks, tensordict building, transforms) is paid once
-  per batch instead of once per robot. It has the same keys, specs and seeding semantics as the
-  wrapper (environment ``i`` is seeded with ``seed + i``), and runs in TorchRL's ``ParallelEnv`` to use
-  several cores.
+Physics runs in one ``mujoco.batch.Batch`` (persistent: one ``MjData`` per robot, its integration state
+-- warm start and controls included -- kept between calls, so a control step is bit-identical to
+``mj_step`` on one ``MjData``), each robot on its own ``MjModel`` (per-robot domain randomisation and
+terrain), the control step's substeps in one call with the GIL released, on ``threads`` threads; the
+numbers do not depend on the thread count. The step is vectorised over the batch: the observation is
+gathered from ``sensordata`` (IMU, touch, rangefinder, subtree CoM / velocity / momentum, actuator
+forces, foot positions, base z axis) and the state rows (joint and base ``qpos`` / ``qvel``), the task
+reward, falls, time limits and physics divergence are array expressions (no per-robot Python).
 
-Both come back inside ``TransformedEnv(..., Compose(DoubleToFloat(), InitTracker(), StepCounter()))``
-(the batch env emits float32 itself and skips ``DoubleToFloat``).
+Resets are per robot and reuse the dm-control ``Task`` of ``meped_rl.envs.tasks`` (``load``): each robot
+owns a ``MePedEnvironment`` whose ``reset`` draws the episode (domain randomisation, terrain, command,
+action delay, initial pose with closed loops, standing on the ground) from the robot's RNG (robot ``i``
+seeded ``seed + i``); its state is then copied into the batch. The dm-control env stays the single-robot
+reference: with the same seed and actions both produce the same observations (``tests/test_batch_env.py``).
+
+Divergence: a step during which MuJoCo raises a warning (dm-control's ``PhysicsError``) or whose state is
+not finite ends that robot's episode as ``terminated``, with ``diverged`` set, reward 0 and the last good
+observation (the state MuJoCo reset to is not one the robot reached); ``make_env`` keeps the reward of a
+diverged step at 0 after the reward transforms too.
+
+Observation noise (``randomization.obs_noise_std``) is drawn for the whole batch from one extra RNG
+(seeded from ``seed`` and the batch size), so it differs from the dm-control task's own draws.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
+import mujoco
 import numpy as np
 import torch
-from dm_env import StepType
+from mujoco import batch as mjbatch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import (
-    Compose,
-    DoubleToFloat,
-    EnvBase,
-    InitTracker,
-    StepCounter,
-    Transform,
-    TransformedEnv,
-)
-from torchrl.envs.libs.dm_control import DMControlWrapper
+from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transform, TransformedEnv
 
-from meped_rl.envs.suite import MePedEnvironment, load
-from meped_rl.envs.tasks import OBSERVATION_LAYOUT, split_observation
+from meped_rl.assets import ACTUATOR_NAMES, FOOT_SITES, LEGS
+from meped_rl.envs.config import is_integer
+from meped_rl.envs.physics import RANGE_MAX, RANGE_MIN, RANGE_RAYS, MePedPhysics
+from meped_rl.envs.suite import CONTROL_TIMESTEP, DEFAULT_TIME_LIMIT, MePedEnvironment, check_time_limit, load
+from meped_rl.envs.tasks import (
+    _NOISY,
+    _OFFSETS,
+    _QUAT,
+    OBSERVATION_LAYOUT,
+    OBSERVATION_SIZE,
+    Rough,
+    heightfield_height,
+    split_observation,
+    tracking_reward,
+)
 
 DEFAULT_PIXELS_SIZE = (64, 64)  # (height, width) of the onboard camera image when asked for
+_INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION.value
+_STAGE_VEL = mujoco.mjtStage.mjSTAGE_VEL.value
+_SLOT = {key: slice(int(_OFFSETS[i]), int(_OFFSETS[i + 1])) for i, (key, _) in enumerate(OBSERVATION_LAYOUT)}
 
 
-class MePedBatchEnv(EnvBase):
-    """``num_envs`` MePed dm-control environments stepped together as one batched TorchRL env.
+def _check_count(name: str, value: Any, minimum: int) -> int:
+    if not is_integer(value) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
 
-    Actions are float32 like the wrapper's after ``DoubleToFloat`` (the physics reads them as float64).
-    Done environments must be reset (TorchRL's collectors and ``rollout`` do it through ``_reset``
-    masks) before they are stepped again. Each task writes its observation as one flat vector; the batch
-    stacks them, converts to float32 once and hands out the keys as views, so the per-robot cost stays a
-    small fraction of the physics (``benchmarks/env_throughput.py``). Observations and rewards are float32
-    (what ``DoubleToFloat`` makes of the wrapper's float64).
+
+class _SensorLayout:
+    """Column indices of every observed quantity in ``sensordata`` and the state arrays of one model."""
+
+    def __init__(self, physics: MePedPhysics) -> None:
+        m = physics.model.ptr
+
+        def cols(*names: str) -> np.ndarray:
+            return np.concatenate([np.arange(m.sensor(n).adr[0], m.sensor(n).adr[0] + m.sensor(n).dim[0])
+                                   for n in names])
+
+        joints = [m.actuator(name).trnid[0] for name in ACTUATOR_NAMES]
+        self.qpos = m.jnt_qposadr[joints]
+        self.qvel = m.jnt_dofadr[joints]
+        self.imu = cols("orientation", "angular_velocity", "linear_acceleration")
+        self.touch = cols(*(f"{leg}_touch" for leg in LEGS))
+        self.range = cols(*RANGE_RAYS)
+        self.whole_body = cols("com_pos", "com_vel", "angular_momentum")
+        self.force = cols(*(f"{name}_force" for name in ACTUATOR_NAMES))
+        self.feet = cols(*(f"{site}_pos" for site in FOOT_SITES))
+        self.local_vel = cols("local_linear_velocity")
+        self.upright = cols("base_zaxis")[2]  # world z of the body's z axis: xmat[base, 8]
+
+
+class MePedEnv(EnvBase):
+    """``num_envs`` MePed robots of one ``task`` and ``variant``, batch size ``(num_envs,)`` (see the module
+    docstring). Observations, actions and rewards are float32 (the physics runs in float64).
+
+    Done robots must be reset (TorchRL's collectors and ``rollout`` do it through ``_reset`` masks) before
+    they are stepped again. ``batch`` is the ``mujoco.batch.Batch``: write its state fields
+    (``env.batch.qvel[i] = ...``) to change a robot's state before the next step.
     """
 
-    def __init__(self, task: str = "walk", variant: str = "simplified", num_envs: int = 2,
+    def __init__(self, task: str = "walk", variant: str = "simplified", num_envs: int = 1, threads: int = 1,
                  from_pixels: bool = False, pixels_size: tuple[int, int] = DEFAULT_PIXELS_SIZE,
                  time_limit: float | None = None, **task_kwargs: Any) -> None:
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        num_envs = _check_count("num_envs", num_envs, 1)
+        threads = _check_count("threads", threads, 1)
+        if len(pixels_size) != 2 or not all(is_integer(s) and s > 0 for s in pixels_size):
+            raise ValueError(f"pixels_size must be (height, width) positive integers, got {pixels_size!r}")
+        time_limit = check_time_limit(DEFAULT_TIME_LIMIT if time_limit is None else time_limit)
         super().__init__(batch_size=torch.Size([num_envs]))
-        extra = {} if time_limit is None else {"time_limit": time_limit}
-        self.envs: list[MePedEnvironment] = [load(task, variant, **extra, **task_kwargs) for _ in range(num_envs)]
-        self.from_pixels = from_pixels
-        self.pixels_size = tuple(pixels_size)
+        self.robots: list[MePedEnvironment] = [load(task, variant, time_limit=time_limit, **task_kwargs)
+                                               for _ in range(num_envs)]
+        physics = self.robots[0].physics
+        self.config = self.robots[0].task.config
+        self.from_pixels = bool(from_pixels)
+        self.pixels_size = (int(pixels_size[0]), int(pixels_size[1]))
+        self._layout = _SensorLayout(physics)
+        self._nsub = int(round(CONTROL_TIMESTEP / physics.timestep()))
+        self._step_limit = math.inf if math.isinf(time_limit) else time_limit / (physics.timestep() * self._nsub)
+        self.batch = mjbatch.Batch(physics.model.ptr, num_envs, nthread=threads, persistent=True)
+        self.batch.set_models([robot.physics.model.ptr for robot in self.robots])
+        self._qpos, self._qvel = self.batch.bind("qpos"), self.batch.bind("qvel")
+        self._ctrl, self._sensordata = self.batch.bind("ctrl"), self.batch.bind("sensordata")
+        self._rough = isinstance(self.robots[0].task, Rough)
+        if self._rough:
+            m = physics.model.ptr
+            self._hfield = m.hfield("terrain").id
+            self._hfield_size = m.hfield_size[self._hfield].copy()
+            self._heights = np.zeros((num_envs, int(m.hfield_nrow[self._hfield]), int(m.hfield_ncol[self._hfield])))
+        depth = self.config.randomization.action_delay[1] + 1
+        self._rows = np.arange(num_envs)
+        self._history = np.zeros((num_envs, depth, 8))  # [:, k]: the action of k control steps ago
+        self._delay = np.zeros(num_envs, dtype=np.int64)
+        self._command = np.zeros((num_envs, 4))
+        self._prev_joint_pos = np.zeros((num_envs, 8))
+        self._obs = np.zeros((num_envs, OBSERVATION_SIZE))
+        self._step_count = np.zeros(num_envs, dtype=np.int64)
         self._done = np.zeros(num_envs, dtype=bool)
+        self._noise_random = np.random.RandomState()
+        self._watched: set[int] = set()  # robots whose dm-control physics mirrors the batch (get_physics)
+        self.physics_errors = 0
         self._make_specs()
 
     # ---- specs ----------------------------------------------------------------------------------
     def _make_specs(self) -> None:
         n = self.batch_size[0]
         obs = {key: Unbounded(shape=(n, *shape), dtype=torch.float32) for key, shape in OBSERVATION_LAYOUT}
+        obs["diverged"] = Categorical(n=2, shape=(n, 1), dtype=torch.bool)
         if self.from_pixels:
             obs["pixels"] = Bounded(0, 255, shape=(n, *self.pixels_size, 3), dtype=torch.uint8)
         self.observation_spec = Composite(obs, shape=(n,))
-        a = self.envs[0].action_spec()
-        self.action_spec = Bounded(
-            low=torch.as_tensor(np.broadcast_to(a.minimum, (n, *a.shape)).copy()),
-            high=torch.as_tensor(np.broadcast_to(a.maximum, (n, *a.shape)).copy()),
-            shape=(n, *a.shape), dtype=torch.float32,
-        )
+        lo, hi = self.robots[0].physics.model.actuator_ctrlrange.T
+        self.action_spec = Bounded(low=torch.tensor(np.broadcast_to(lo, (n, 8)), dtype=torch.float32),
+                                   high=torch.tensor(np.broadcast_to(hi, (n, 8)), dtype=torch.float32),
+                                   shape=(n, 8), dtype=torch.float32)
         self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32)
         done = Categorical(n=2, shape=(n, 1), dtype=torch.bool)
         self.done_spec = Composite(done=done.clone(), terminated=done.clone(), truncated=done.clone(), shape=(n,))
 
-    # ---- helpers --------------------------------------------------------------------------------
-    def _observation_td(self) -> dict[str, torch.Tensor]:
-        vectors = np.stack([env.task.last_vector for env in self.envs]).astype(np.float32)
-        out = dict(split_observation(torch.from_numpy(vectors)))
-        if self.from_pixels:
-            h, w = self.pixels_size
-            frames = [env.physics.render(height=h, width=w, camera_id="head") for env in self.envs]
-            out["pixels"] = torch.from_numpy(np.stack(frames))
+    # ---- dm-control physics of one robot (rendering, inspection) ---------------------------------
+    def physics(self, index: int) -> MePedPhysics:
+        """Robot ``index``'s dm-control physics, holding the batch's state and derived fields, kept so
+        after every step and reset from now on; state written into it reaches the batch at the next step."""
+        n = self.batch_size[0]
+        if not is_integer(index) or not 0 <= index < n:
+            raise IndexError(f"robot index {index!r} out of range for an env of {n} robot(s)")
+        index = int(index)
+        self._watched.add(index)
+        physics = self.robots[index].physics
+        self.batch.get_data(index, physics.data.ptr)
+        return physics
+
+    def _push_watched(self) -> None:
+        for i in self._watched:
+            physics = self.robots[i].physics
+            mujoco.mj_getState(physics.model.ptr, physics.data.ptr, self.batch.state[i], _INTEGRATION)
+
+    def _pull_watched(self) -> None:
+        for i in self._watched:
+            self.batch.get_data(i, self.robots[i].physics.data.ptr)
+
+    def _pixels(self) -> torch.Tensor:
+        h, w = self.pixels_size
+        frames = []
+        for i, robot in enumerate(self.robots):
+            self.batch.get_data(i, robot.physics.data.ptr)
+            frames.append(robot.physics.render(height=h, width=w, camera_id="head"))
+        return torch.from_numpy(np.stack(frames))
+
+    # ---- vectorised observation ----------------------------------------------------------------
+    def _observe(self, rows: np.ndarray | slice, joint_pos_delta: np.ndarray) -> np.ndarray:
+        """The observation ``[len(rows), OBSERVATION_SIZE]`` (float64) of ``rows`` from the batch's arrays."""
+        lay, sd, qpos, qvel = self._layout, self._sensordata[rows], self._qpos[rows], self._qvel[rows]
+        out = np.empty((sd.shape[0], OBSERVATION_SIZE))
+        out[:, _SLOT["joint_pos"]] = qpos[:, lay.qpos]
+        out[:, _SLOT["joint_vel"]] = qvel[:, lay.qvel]
+        out[:, _SLOT["joint_pos_delta"]] = joint_pos_delta
+        out[:, _SLOT["orientation"].start:_SLOT["linear_acceleration"].stop] = sd[:, lay.imu]
+        out[:, _SLOT["foot_contact"]] = sd[:, lay.touch] > 0.0
+        rays = sd[:, lay.range]  # -1 where a ray hits nothing
+        nearest = np.where(rays >= 0.0, rays, np.inf).min(axis=1)
+        out[:, _SLOT["range"].start] = np.clip(np.where(np.isinf(nearest), RANGE_MAX, nearest), RANGE_MIN, RANGE_MAX)
+        out[:, _SLOT["command"]] = self._command[rows]
+        out[:, _SLOT["base_pos"].start:_SLOT["base_quat"].stop] = qpos[:, 0:7]
+        out[:, _SLOT["base_lin_vel"]] = qvel[:, 0:3]
+        out[:, _SLOT["com_pos"].start:_SLOT["angular_momentum"].stop] = sd[:, lay.whole_body]
+        out[:, _SLOT["actuator_force"]] = sd[:, lay.force]
+        out[:, _SLOT["foot_pos"]] = sd[:, lay.feet]
         return out
+
+    def _add_noise(self, obs: np.ndarray) -> None:
+        std = self.config.randomization.obs_noise_std
+        if std > 0.0:
+            obs[:, _NOISY] += self._noise_random.normal(0.0, std, size=(obs.shape[0], _NOISY.size))
+            quat = obs[:, _QUAT] + self._noise_random.normal(0.0, std, size=(obs.shape[0], 4))
+            obs[:, _QUAT] = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+
+    def _ground_height(self, xy: np.ndarray) -> np.ndarray:
+        if not self._rough:
+            return np.zeros(xy.shape[0])
+        return heightfield_height(self._heights, self._hfield_size, xy[:, None, :])[:, 0]
+
+    def _output(self, extra: dict[str, torch.Tensor]) -> TensorDictBase:
+        out = dict(split_observation(torch.from_numpy(self._obs.astype(np.float32))), **extra)
+        if self.from_pixels:
+            out["pixels"] = self._pixels()
+        return TensorDict(out, batch_size=self.batch_size)
 
     # ---- EnvBase API ----------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         n = self.batch_size[0]
         mask = None if tensordict is None else tensordict.get("_reset", None)
-        which = np.ones(n, dtype=bool) if mask is None else mask.reshape(n).cpu().numpy()
-        for i in np.flatnonzero(which):
-            self.envs[i].reset()
-            self._done[i] = False
-        out = self._observation_td()
+        rows = self._rows if mask is None else np.flatnonzero(mask.reshape(n).cpu().numpy())
+        self._push_watched()
+        for i in rows:
+            robot = self.robots[i]
+            robot.reset()
+            m, d = robot.physics.model.ptr, robot.physics.data.ptr
+            mujoco.mj_getState(m, d, self.batch.state[i], _INTEGRATION)
+            self._command[i] = robot.task.command
+            self._delay[i] = robot.task.action_delay
+            self._history[i] = robot.physics.joint_pos()
+            if self._rough:
+                nrow, ncol = self._heights.shape[1:]
+                adr = m.hfield_adr[self._hfield]
+                self._heights[i] = m.hfield_data[adr:adr + nrow * ncol].reshape(nrow, ncol)
+        if len(rows):
+            self.batch.forward(rows)
+            obs = self._observe(rows, np.zeros((len(rows), 8)))
+            self._prev_joint_pos[rows] = obs[:, _SLOT["joint_pos"]]
+            self._add_noise(obs)
+            self._obs[rows] = obs
+            self._step_count[rows] = 0
+            self._done[rows] = False
+        self._pull_watched()
         done = torch.from_numpy(self._done.copy()).unsqueeze(-1)
-        out.update(done=done, terminated=done.clone(), truncated=torch.zeros_like(done))
-        return TensorDict(out, batch_size=self.batch_size)
+        return self._output({"done": done, "terminated": done.clone(), "truncated": torch.zeros_like(done),
+                             "diverged": torch.zeros_like(done)})
+
+    def _check_action(self, action: torch.Tensor) -> np.ndarray:
+        n = self.batch_size[0]
+        if tuple(action.shape) != (n, 8):
+            raise ValueError(f"MePed action must have shape ({n}, 8) (per robot: shape (8,) joint targets, rad, "
+                             f"actuator order), got shape {tuple(action.shape)}")
+        a = action.detach().cpu().numpy().astype(np.float64)
+        bad = ~np.isfinite(a).all(axis=1)
+        if bad.any():
+            raise ValueError(f"MePed action contains NaN or inf for robot(s) {np.flatnonzero(bad).tolist()}")
+        if self._done.any():
+            raise RuntimeError(f"robot(s) {np.flatnonzero(self._done).tolist()} ended their episode: "
+                               "reset them before stepping again")
+        return a
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        actions = tensordict.get("action").detach().cpu().numpy()
-        n = self.batch_size[0]
-        rewards = np.zeros((n, 1), dtype=np.float32)
-        terminated = np.zeros((n, 1), dtype=bool)
-        truncated = np.zeros((n, 1), dtype=bool)
-        for i, env in enumerate(self.envs):
-            step_type, rewards[i, 0], discount, _ = env.step_vector(actions[i])
-            if step_type == StepType.LAST:
-                self._done[i] = True
-                if discount == 1.0:
-                    truncated[i, 0] = True
-                else:
-                    terminated[i, 0] = True
-        out = self._observation_td()
-        out["reward"] = torch.from_numpy(rewards)
-        out["terminated"] = torch.from_numpy(terminated)
-        out["truncated"] = torch.from_numpy(truncated)
-        out["done"] = torch.from_numpy(terminated | truncated)
-        return TensorDict(out, batch_size=self.batch_size)
+        action = self._check_action(tensordict.get("action"))
+        history = self._history
+        history[:, 1:] = history[:, :-1]
+        history[:, 0] = action
+        self._ctrl[:] = history[self._rows, self._delay]
+        self._push_watched()
+        warnings = self.batch.warning[:, :, 1].copy()
+        failed = np.zeros(self.batch_size[0], dtype=bool)
+        try:
+            self.batch.step(nstep=self._nsub, stage=_STAGE_VEL)
+        except mjbatch.SimulationError as error:  # a MuJoCo error in some robots: they keep their state
+            failed[np.asarray(error.ids)] = True
+        diverged = (failed | (self.batch.warning[:, :, 1] > warnings).any(axis=1)
+                    | ~np.isfinite(self._qpos).all(axis=1) | ~np.isfinite(self._qvel).all(axis=1))
+        joint_pos = self._qpos[:, self._layout.qpos]
+        obs = self._observe(slice(None), joint_pos - self._prev_joint_pos)
+        self._prev_joint_pos = joint_pos
+        sd, cmd = self._sensordata, self._command
+        upright = sd[:, self._layout.upright]
+        reward = tracking_reward(cmd, np.einsum("bi,bi->b", sd[:, self._layout.local_vel[:2]], cmd[:, :2]), upright)
+        term = self.config.termination
+        fall = ((upright < math.cos(term.max_tilt))
+                | (self._qpos[:, 2] - self._ground_height(self._qpos[:, 0:2]) < term.min_height))
+        self._step_count += 1
+        truncated = (self._step_count >= self._step_limit) & ~diverged
+        terminated = diverged | (fall & ~truncated)
+        if diverged.any():
+            self.physics_errors += int(diverged.sum())
+            obs[diverged] = self._obs[diverged]
+            reward[diverged] = 0.0
+        self._add_noise(obs)
+        self._obs = obs
+        self._done = terminated | truncated
+        self._pull_watched()
+        col = np.newaxis
+        return self._output({
+            "reward": torch.from_numpy(reward[:, col].astype(np.float32)),
+            "terminated": torch.from_numpy(terminated[:, col]), "truncated": torch.from_numpy(truncated[:, col]),
+            "done": torch.from_numpy(self._done[:, col].copy()), "diverged": torch.from_numpy(diverged[:, col]),
+        })
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
             return
-        for i, env in enumerate(self.envs):
-            env.task._random = np.random.RandomState(seed + i)
-        self.reset()  # as DMControlWrapper does, so both envs draw the same episodes from a seed
+        if not is_integer(seed) or seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+        n = self.batch_size[0]
+        for i, robot in enumerate(self.robots):
+            robot.task._random = np.random.RandomState(int(seed) + i)
+        self._noise_random = np.random.RandomState([int(seed) % 2**32, n, 0x6E6F6973])  # "nois"
+        self.reset()
+
+    @property
+    def randoms(self) -> list[np.random.RandomState]:
+        """Every RNG the env draws from: each robot's task RNG, then the observation-noise RNG."""
+        return [robot.task.random for robot in self.robots] + [self._noise_random]
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        self.__dict__.pop("batch", None)  # the batch's threads and per-robot MjData go with it
+        super().close(raise_if_closed=raise_if_closed)
 
 
-def _base_env(task: str, variant: str, seed: int, num_envs: int, from_pixels: bool,
-              pixels_size: tuple[int, int], time_limit: float | None, task_kwargs: dict) -> EnvBase:
-    if num_envs > 1:
-        return MePedBatchEnv(task, variant, num_envs, from_pixels, pixels_size, time_limit, **task_kwargs)
-    extra = {} if time_limit is None else {"time_limit": time_limit}
-    dm_env_ = load(task, variant, random=seed, **extra, **task_kwargs)
-    h, w = pixels_size
-    return DMControlWrapper(
-        dm_env_, from_pixels=from_pixels, pixels_only=False,
-        render_kwargs={"camera_id": "head", "height": h, "width": w}, camera_id="head",
-    )
+class ZeroRewardOnDivergence(Transform):
+    """Sets the reward of a diverged step (``diverged``) to 0 after every reward transform, so no reward is
+    computed from the stale observation such a step returns."""
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=["reward", "diverged"], out_keys=["reward"])
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        diverged = next_tensordict.get("diverged")
+        reward = next_tensordict.get("reward")
+        next_tensordict.set("reward", torch.where(diverged.reshape(reward.shape), torch.zeros_like(reward), reward))
+        return next_tensordict
 
 
 def make_env(task: str = "walk", variant: str = "simplified", seed: int = 0, num_envs: int = 1,
              from_pixels: bool = False, pixels_size: tuple[int, int] = DEFAULT_PIXELS_SIZE,
              time_limit: float | None = None, reward: str = "task", reward_weights: dict | None = None,
-             **task_kwargs: Any) -> TransformedEnv:
-    """A TorchRL env of the MePed ``task`` (``walk``/``rough``) and ``variant``.
+             threads: int = 1, **task_kwargs: Any) -> TransformedEnv:
+    """A TorchRL env of ``num_envs`` robots (batch ``(num_envs,)``) of the MePed ``task`` (``walk``/``rough``)
+    and ``variant``, robot ``i`` seeded ``seed + i``, physics on ``threads`` threads.
 
     ``reward="task"`` keeps the task's own [0, 1] tracking reward; ``reward="locomotion"`` replaces it by
     the composed ZMP-stability / cost-of-transport / velocity-tracking reward of ``meped_rl.rewards``
@@ -156,25 +360,24 @@ def make_env(task: str = "walk", variant: str = "simplified", seed: int = 0, num
     """
     if reward not in ("task", "locomotion"):
         raise ValueError(f"unknown reward {reward!r}; valid rewards: task, locomotion")
-    base = _base_env(task, variant, seed, num_envs, from_pixels, pixels_size, time_limit, task_kwargs)
+    if not is_integer(seed) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    base = MePedEnv(task, variant, num_envs, threads, from_pixels, pixels_size, time_limit, **task_kwargs)
     transforms: list[Transform] = [InitTracker(), StepCounter()]
-    if not isinstance(base, MePedBatchEnv):  # the batch env is float32 already
-        transforms.insert(0, DoubleToFloat())
     if reward == "locomotion":
         from meped_rl.rewards import make_reward_transform
 
         transforms.append(make_reward_transform("locomotion", variant=variant, weights=reward_weights))
+    transforms.append(ZeroRewardOnDivergence())
     env = TransformedEnv(base, Compose(*transforms))
-    env.set_seed(seed)
+    env.set_seed(int(seed))
     return env
 
 
-def get_physics(env: EnvBase, index: int = 0):
-    """The dm-control physics of robot ``index`` inside an env built by ``make_env`` (for rendering)."""
+def get_physics(env: EnvBase, index: int = 0) -> MePedPhysics:
+    """The dm-control physics of robot ``index`` inside an env built by ``make_env`` (for rendering and
+    inspection; see ``MePedEnv.physics``)."""
     base = env.base_env if isinstance(env, TransformedEnv) else env
-    count = len(base.envs) if isinstance(base, MePedBatchEnv) else 1
-    if not 0 <= index < count:
-        raise IndexError(f"robot index {index} out of range for an env of {count} robot(s)")
-    if isinstance(base, MePedBatchEnv):
-        return base.envs[index].physics
-    return base._env.physics
+    if not isinstance(base, MePedEnv):
+        raise TypeError(f"get_physics needs a MePed env, got a {type(base).__name__}")
+    return base.physics(index)

@@ -57,20 +57,20 @@ def simulate(
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     td = env.reset()
-    if td.batch_size != torch.Size([]):
-        raise ValueError(f"simulate drives one robot; the env has batch size {tuple(td.batch_size)}")
+    if td.batch_size != torch.Size([1]):
+        raise ValueError(f"simulate drives one robot; the env has batch size {tuple(td.batch_size)}, not (1,)")
     state = runner.initial_state(1)
     ref_state = reference_initial_state.clone() if reference_initial_state is not None else state.clone()
     actions, rewards, diffs, episodes = [], [], [], 1
     for _ in range(steps):
-        obs = observation_vector(td, runner.obs_layout).unsqueeze(0)
-        cmd = td["command"].unsqueeze(0)
+        obs = observation_vector(td, runner.obs_layout)
+        cmd = td["command"]
         action, state = runner(obs, cmd, state)
         if reference is not None:
             with torch.no_grad():
                 ref_action, ref_state = reference(obs, cmd, ref_state)
             diffs.append((action - ref_action).abs().max())
-        td["action"] = action[0]
+        td["action"] = action
         td = env.step(td)
         actions.append(action[0])
         rewards.append(td["next", "reward"].reshape(()))

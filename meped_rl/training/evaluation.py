@@ -109,8 +109,7 @@ def make_eval_env(task: str, speed: float, episodes: int, seconds: float, seed: 
 def run_episodes(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase], steps: int,
                  render: tuple[int, int] | None = None, render_every: int = 2,
                  render_steps: int | None = None) -> tuple[TensorDictBase, list[np.ndarray]]:
-    """Roll ``policy`` deterministically for ``steps`` steps (``[envs, steps]``, ``[1, steps]`` for an unbatched
-    env); ``render=(h, w)`` films robot 0
+    """Roll ``policy`` deterministically for ``steps`` steps (``[envs, steps]``); ``render=(h, w)`` films robot 0
     with the ``track`` camera every ``render_every`` steps over the first ``render_steps`` steps (all: None)."""
     frames: list[np.ndarray] = []
     count = [0]
@@ -124,8 +123,6 @@ def run_episodes(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.rollout(steps, policy, callback=film if render else None, break_when_any_done=False,
                          break_when_all_done=True)
-    if td.batch_dims == 1:  # a single (unbatched) env: one episode
-        td = td.unsqueeze(0)
     return td, frames
 
 

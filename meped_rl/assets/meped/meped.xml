@@ -220,5 +220,18 @@
     <subtreecom name="com_pos" body="base"/>
     <subtreelinvel name="com_vel" body="base"/>
     <subtreeangmom name="angular_momentum" body="base"/>
+    <framezaxis name="base_zaxis" objtype="xbody" objname="base"/>
+    <actuatorfrc name="FR_hip_force" actuator="FR_hip"/>
+    <actuatorfrc name="FR_knee_force" actuator="FR_knee"/>
+    <actuatorfrc name="BR_hip_force" actuator="BR_hip"/>
+    <actuatorfrc name="BR_knee_force" actuator="BR_knee"/>
+    <actuatorfrc name="FL_hip_force" actuator="FL_hip"/>
+    <actuatorfrc name="FL_knee_force" actuator="FL_knee"/>
+    <actuatorfrc name="BL_hip_force" actuator="BL_hip"/>
+    <actuatorfrc name="BL_knee_force" actuator="BL_knee"/>
+    <framepos name="FR_foot_pos" objtype="site" objname="FR_foot"/>
+    <framepos name="BR_foot_pos" objtype="site" objname="BR_foot"/>
+    <framepos name="FL_foot_pos" objtype="site" objname="FL_foot"/>
+    <framepos name="BL_foot_pos" objtype="site" objname="BL_foot"/>
   </sensor>
 </mujoco>
