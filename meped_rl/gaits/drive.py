@@ -10,12 +10,20 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor
 
 NUM_LEGS = 4
 HIP_SIGN = (1.0, 1.0, -1.0, -1.0)  # eq. 3.8 / 3.9: the left hips (legs 2, 3) are mirrored
+
+#: Phase offsets of legs FR, BR, FL, BL as fractions of the period (leg i lags leg 0 by offset_i T).
+#: The report's walk (eq. 3.6): a quarter period apart, FR -> BR -> FL -> BL.
+WALK_OFFSETS = (0.0, 0.25, 0.5, 0.75)
+#: **[choose]** trot: the diagonal pairs FR+BL and BR+FL in phase, the pairs half a period apart.
+TROT_OFFSETS = (0.0, 0.5, 0.5, 0.0)
+PHASE_PATTERNS = {"walk": WALK_OFFSETS, "trot": TROT_OFFSETS}
 
 
 def as_tensor(value: float | Tensor, name: str, *, positive: bool = False, dtype=None) -> Tensor:
@@ -31,14 +39,16 @@ def as_tensor(value: float | Tensor, name: str, *, positive: bool = False, dtype
     return t
 
 
-def leg_phase(t: Tensor, t_stance: Tensor, t_swing: Tensor) -> Tensor:
-    """Shifted phase tau = (t - i T / 4) mod T of each leg i (SPEC §3 [fix]: branches apply to tau).
+def leg_phase(t: Tensor, t_stance: Tensor, t_swing: Tensor, offsets: Tensor | None = None) -> Tensor:
+    """Shifted phase tau = (t - offset_i T) mod T of each leg i (SPEC §3 [fix]: branches apply to tau).
 
-    ``t`` is ``[..., T]``, the periods broadcast against ``t``'s batch dims; returns ``[..., T, 4]``.
+    ``t`` is ``[..., T]``, the periods broadcast against ``t``'s batch dims; ``offsets`` ``[..., 4]``
+    (fractions of the period, default :data:`WALK_OFFSETS`: i / 4); returns ``[..., T, 4]``.
     """
     period = (t_stance + t_swing)[..., None, None]
-    offsets = torch.arange(NUM_LEGS, dtype=t.dtype) / NUM_LEGS
-    return torch.remainder(t[..., :, None] - offsets * period, period)
+    if offsets is None:
+        offsets = torch.tensor(WALK_OFFSETS, dtype=t.dtype)
+    return torch.remainder(t[..., :, None] - offsets[..., None, :] * period, period)
 
 
 def drive_function(
@@ -47,6 +57,8 @@ def drive_function(
     t_swing: float | Tensor,
     theta_hip: float | Tensor,
     theta_knee: float | Tensor,
+    phase_offsets: Sequence[float] | Tensor | None = None,
+    hip_scale: Sequence[float] | Tensor | None = None,
 ) -> Tensor:
     """Ideal joint angles ``[*P, T, 8]`` (rad) of the walk gait, eq. 3.6–3.11 with SPEC §3's fixes.
 
@@ -61,6 +73,10 @@ def drive_function(
         t: times (s), ``[T]`` or ``[*P, T]``.
         t_stance, t_swing: stance and swing durations (s), > 0, scalars or ``[*P]``.
         theta_hip, theta_knee: hip and knee amplitudes (rad), scalars or ``[*P]``.
+        phase_offsets: leg phase offsets ``[4]`` or ``[*P, 4]`` in periods (default
+            :data:`WALK_OFFSETS`; :data:`TROT_OFFSETS` for the trot). The report's gait is the default.
+        hip_scale: per-leg factor ``[4]`` or ``[*P, 4]`` on ``theta_hip`` (default 1): the steering of
+            :func:`steering_hip_scale`; a negative factor runs that leg's stroke backwards.
     """
     t = as_tensor(t, "t")
     dtype = t.dtype
@@ -68,13 +84,20 @@ def drive_function(
     t_swing = as_tensor(t_swing, "t_swing", positive=True, dtype=dtype)
     theta_hip = as_tensor(theta_hip, "theta_hip", dtype=dtype)
     theta_knee = as_tensor(theta_knee, "theta_knee", dtype=dtype)
-    batch = torch.broadcast_shapes(t_stance.shape, t_swing.shape, theta_hip.shape, theta_knee.shape)
+    offsets = as_tensor(WALK_OFFSETS if phase_offsets is None else phase_offsets, "phase_offsets", dtype=dtype)
+    scale = as_tensor(1.0 if hip_scale is None else hip_scale, "hip_scale", dtype=dtype)
+    for name, value in (("phase_offsets", offsets), ("hip_scale", scale)):
+        if value.dim() and value.shape[-1] != NUM_LEGS:
+            raise ValueError(f"{name} must have shape [..., {NUM_LEGS}] (legs FR, BR, FL, BL), got {tuple(value.shape)}")
+    batch = torch.broadcast_shapes(t_stance.shape, t_swing.shape, theta_hip.shape, theta_knee.shape,
+                                   offsets.shape[:-1], scale.shape[:-1] if scale.dim() else ())
     t_stance, t_swing = t_stance.expand(batch), t_swing.expand(batch)
+    offsets = offsets.expand(*batch, NUM_LEGS)
     t = t.expand(*batch, t.shape[-1]) if t.dim() == 1 else t
 
     period = (t_stance + t_swing)[..., None, None]  # eq. 3.6
     beta = t_stance[..., None, None] / period  # eq. 3.7
-    tau = leg_phase(t, t_stance, t_swing)
+    tau = leg_phase(t, t_stance, t_swing, offsets)
     pi = math.pi
     stance_rate = pi / (beta * period)
     swing_rate = pi / ((1.0 - beta) * period)
@@ -84,10 +107,29 @@ def drive_function(
     in_swing = (tau >= beta * period / 2) & (tau < period * (2.0 - beta) / 2)
     in_first_stance = tau < beta * period / 2
     hip_unit = torch.where(in_first_stance, first_stance, torch.where(in_swing, swing, second_stance))
-    hip = theta_hip[..., None, None] * torch.tensor(HIP_SIGN, dtype=dtype) * hip_unit
+    hip_amplitude = theta_hip[..., None] * torch.tensor(HIP_SIGN, dtype=dtype) * scale  # [*P, 4]
+    hip = hip_amplitude[..., None, :] * hip_unit
     lift = torch.sin(swing_rate * tau - beta * pi / (2.0 * (1.0 - beta)))
     knee = torch.where(in_swing, theta_knee[..., None, None] * lift, torch.zeros_like(lift))
     return torch.stack((hip, knee), dim=-1).flatten(-2)
+
+
+def steering_hip_scale(steer: float | Tensor) -> Tensor:
+    """Per-leg hip factors ``[..., 4]`` (FR, BR, FL, BL) that steer a gait by ``steer`` in [-1, 1].
+
+    **[choose]** differential stride: ``steer > 0`` turns left (counter-clockwise seen from above,
+    positive yaw rate) by shortening the left legs' stride, ``1 - 2 steer``, the right legs keeping
+    theirs; ``steer < 0`` mirrors it. ``|steer| = 0.5`` pivots on one side (its hips stand still,
+    its feet still lift), ``|steer| = 1`` turns in place (that side strokes backwards as far as
+    the other forwards). Stride lengths, hence the hips' peak speeds, never exceed the straight
+    gait's, so a gait inside the SG90's speed limit stays inside it when steered.
+    """
+    steer = as_tensor(steer, "steer")
+    if bool((steer.abs() > 1.0).any()):
+        raise ValueError(f"steer must lie in [-1, 1], got {steer.tolist()}")
+    left = 1.0 - 2.0 * steer.clamp_min(0.0)
+    right = 1.0 + 2.0 * steer.clamp_max(0.0)
+    return torch.stack((right, right, left, left), dim=-1)
 
 
 @functools.cache
