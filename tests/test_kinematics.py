@@ -6,7 +6,15 @@ import pytest
 import torch
 
 from meped_rl.assets import FOOT_SITES, VARIANTS, actuator_ranges, load_model
-from meped_rl.kinematics import base_dimensions, center_of_mass, foot_positions, get_kinematics
+from meped_rl.kinematics import (
+    base_dimensions,
+    center_of_mass,
+    foot_positions,
+    get_kinematics,
+    heading_to_world,
+    model_gravity,
+    yaw,
+)
 from meped_rl.kinematics.chain import UPSTREAM_JOINT_TYPE_MAP
 
 
@@ -104,3 +112,22 @@ def test_base_dimensions_from_the_collision_outline():
     model = load_model("simplified")
     half = model.geom("base_collision").size[:2]
     assert base_dimensions("simplified") == pytest.approx(tuple(2 * half))
+
+
+def test_yaw_is_the_heading_of_the_body_x_axis_and_turns_heading_vectors_into_the_world():
+    rng = np.random.default_rng(3)
+    quat = rng.normal(size=(200, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    mats = np.zeros((200, 9))
+    for q, m in zip(quat, mats, strict=True):
+        mujoco.mju_quat2Mat(m, q)
+    x_axis = mats.reshape(-1, 3, 3)[:, :, 0]  # body x in the world
+    heading = x_axis[:, :2] / np.linalg.norm(x_axis[:, :2], axis=1, keepdims=True)
+    psi = yaw(torch.from_numpy(quat))
+    np.testing.assert_allclose(torch.stack([psi.cos(), psi.sin()], 1).numpy(), heading, atol=1e-12)
+    v = torch.tensor([0.1, -0.02], dtype=torch.float64)  # broadcast: one vector, 200 orientations
+    world = heading_to_world(v, torch.from_numpy(quat))
+    assert world.shape == (200, 3) and bool((world[:, 2] == 0).all())
+    left = np.stack([-heading[:, 1], heading[:, 0]], 1)
+    np.testing.assert_allclose(world[:, :2].numpy(), 0.1 * heading - 0.02 * left, atol=1e-12)
+    assert model_gravity("simplified") == tuple(load_model("simplified").opt.gravity)

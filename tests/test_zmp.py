@@ -82,7 +82,23 @@ def test_airborne_zmp_is_finite_and_flagged():
 
 def test_bad_shapes_name_the_argument():
     with pytest.raises(ValueError, match=r"com_acc must have shape \[\.\.\., 3\]"):
-        zero_moment_point(_t(0, 0, 0), _t(0, 0), _t(0, 0, 0), 1.0, _t(0, 0, 0), _t(0, 0, 1))
+        zero_moment_point(_t(0, 0, 0), _t(0, 0), _t(0, 0, 0), 1.0, _t(0, 0, 0), _t(0, 0, 1), G)
+
+
+def test_one_plane_and_one_acceleration_broadcast_over_a_batch_of_coms():
+    # issue 13: one plane for a batch of CoMs raised "linalg.cross: inputs must have the same number of dims"
+    coms = torch.tensor([[0.01, 0.02, 0.1], [-0.03, 0.0, 0.12], [0.0, 0.05, 0.08]], dtype=torch.float64)
+    acc, dl = _t(0.5, -0.2, 0.1), _t(0.001, -0.002, 0.0005)
+    batched = zero_moment_point(coms, acc, dl, 0.345, _t(0, 0, 0), _t(0, 0, 1), G)
+    assert batched.shape == (3, 3)
+    for i in range(3):  # each row equals the unbatched call
+        torch.testing.assert_close(batched[i], zero_moment_point(coms[i], acc, dl, 0.345, _t(0, 0, 0), _t(0, 0, 1), G))
+    # and one support line for a batch of next lines (mu per row)
+    bl, fr = _t(-0.1, 0.1, 0), _t(0.1, -0.1, 0)
+    nxt = torch.stack([_t(-0.1, -0.1, 0), _t(-0.1, -0.1, 0.02)])
+    frame = virtual_support_frame(bl, fr, bl, fr, nxt, _t(0.1, 0.1, 0), _t(0.0, 0.0), G)
+    assert frame.x.shape == (2, 3)
+    torch.testing.assert_close(frame.x[0], virtual_support_frame(bl, fr, bl, fr, nxt[0], _t(0.1, 0.1, 0), 0.0, G).x)
 
 
 # ---- against MuJoCo: ZMP from the body accelerations vs the centre of pressure of the contact forces ----

@@ -1,4 +1,4 @@
-"""Kinematics of the MePed: FK chain from the MJCF, the four-bar knee, support-line geometry."""
+"""Kinematics of the MePed: FK chain from the MJCF, the four-bar knee, support-line geometry, the heading."""
 
 from meped_rl.kinematics.chain import (
     MePedKinematics,
@@ -6,6 +6,7 @@ from meped_rl.kinematics.chain import (
     center_of_mass,
     foot_positions,
     get_kinematics,
+    model_gravity,
 )
 from meped_rl.kinematics.fourbar import (
     FourBarGeometry,
@@ -17,10 +18,11 @@ from meped_rl.kinematics.fourbar import (
     loop_residual,
     passive_joint_angles,
 )
+from meped_rl.kinematics.frames import heading_to_world, yaw
 from meped_rl.kinematics.support import (
     SUPPORT_DIAGONALS,
     diagonal_feet,
-    predict_next_support_line,
+    predict_foot_positions,
     select_support_diagonal,
 )
 
@@ -37,9 +39,12 @@ __all__ = [
     "fourbar_geometry",
     "fourbar_velocity",
     "get_kinematics",
+    "heading_to_world",
     "knee_foot_position",
     "loop_residual",
+    "model_gravity",
     "passive_joint_angles",
-    "predict_next_support_line",
+    "predict_foot_positions",
     "select_support_diagonal",
+    "yaw",
 ]

@@ -200,3 +200,9 @@ def base_dimensions(variant: str = "simplified") -> tuple[float, float]:
     pts = np.concatenate(corners)
     extent = pts.max(0) - pts.min(0)
     return float(extent[0]), float(extent[1])
+
+
+@functools.cache
+def model_gravity(variant: str = "simplified") -> tuple[float, float, float]:
+    """The model's gravity vector (m/s², world frame), ``MjModel.opt.gravity``: what every reward reads."""
+    return tuple(float(g) for g in load_model(variant, scene=False).opt.gravity)

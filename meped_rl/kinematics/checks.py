@@ -15,7 +15,11 @@ def check_last_dim(name: str, x: object, *size: int) -> torch.Tensor:
 
 
 def check_finite(name: str, x: torch.Tensor) -> torch.Tensor:
-    """Return ``x`` if every entry is finite, else raise ``ValueError`` naming it."""
-    if not bool(torch.isfinite(x).all()):
+    """Return ``x`` if every entry is finite, else raise ``ValueError`` naming it.
+
+    Skipped while ``torch.compile`` traces (a data-dependent branch would break the graph): callers of a
+    compiled function check their inputs before the call.
+    """
+    if not torch.compiler.is_compiling() and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} contains NaN or inf")
     return x

@@ -18,14 +18,14 @@ there is no support line: the last diagonal is kept, its feet's current position
 state is flagged ``supported = False``.
 
 The next support line is the other diagonal: predicted from the actor's lookahead through forward
-kinematics (:func:`predict_next_support_line`), or, as the fallback, at its feet's current positions.
+kinematics (:func:`predict_foot_positions`), or, as the fallback, at its feet's current positions.
 """
 
 from __future__ import annotations
 
 import torch
 
-from meped_rl.kinematics.chain import get_kinematics
+from meped_rl.kinematics.chain import MePedKinematics
 from meped_rl.kinematics.checks import check_last_dim
 
 # (rear foot A, front foot B) of each diagonal, leg indices in LEGS order
@@ -60,22 +60,22 @@ def diagonal_feet(foot_pos: torch.Tensor, diagonal: torch.Tensor) -> tuple[torch
     return ab[..., 0, :], ab[..., 1, :]
 
 
-def predict_next_support_line(
+def predict_foot_positions(
     lookahead: torch.Tensor,
     base_pos: torch.Tensor,
     base_quat: torch.Tensor,
     base_vel: torch.Tensor,
-    diagonal: torch.Tensor,
-    dt: float,
-    variant: str = "simplified",
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The next support line (A_L, B_L), each ``[..., 3]``, from the actor's lookahead (SPEC §4, 4.8–4.17).
+    dt: float | torch.Tensor,
+    kinematics: MePedKinematics,
+) -> torch.Tensor:
+    """The feet ``[..., 4, 3]`` at the end of the actor's lookahead (SPEC §4, eq. 4.8–4.17: A_L, B_L).
 
     ``lookahead [..., H, 8]`` are the joint targets of the next H control steps (``("cpg", "lookahead")``);
-    the next line is the *other* diagonal than ``diagonal [...]``, at the feet positions that forward
-    kinematics gives for the last lookahead row, with the base moved on at its velocity
+    the feet are where forward kinematics (``kinematics``, :class:`meped_rl.kinematics.MePedKinematics`,
+    differentiable) puts them for the last row, with the base moved on at its velocity
     ``base_vel [..., 3]`` and its orientation held (the prediction the report describes: "forward
-    kinematics and prediction from the DNN-CPG").
+    kinematics and prediction from the DNN-CPG"). The next support line is the other diagonal's two
+    feet of these (:func:`diagonal_feet`).
 
     Timing convention: the lookahead is written by the actor at time t, and row k is the target applied
     from t + k·dt to t + (k+1)·dt (row 0 is the action of the step t → t + dt), so the last row H−1 is
@@ -86,6 +86,6 @@ def predict_next_support_line(
         got = tuple(lookahead.shape) if torch.is_tensor(lookahead) else type(lookahead).__name__
         raise ValueError(f"lookahead must have shape [..., H, 8] with H >= 1, got {got}")
     horizon = lookahead.shape[-2]
-    pos = base_pos + base_vel * ((horizon - 1) * dt)  # row H-1 reached at t + H dt, the base pose is at t + dt
-    feet = get_kinematics(variant).foot_positions(lookahead[..., -1, :].float(), pos.float(), base_quat.float())
-    return diagonal_feet(feet.to(base_pos.dtype), 1 - diagonal.long())
+    dtype = kinematics.dtype
+    pos = base_pos.to(dtype) + base_vel.to(dtype) * ((horizon - 1) * dt)  # row H-1 reached at t + H dt
+    return kinematics.foot_positions(lookahead[..., -1, :].to(dtype), pos, base_quat.to(dtype))

@@ -1,10 +1,10 @@
 """Rewards of the MePed: ZMP stability, cost of transport, velocity tracking (SPEC §4–5).
 
-Pure torch reference functions (:mod:`.zmp`, :mod:`.stability`, :mod:`.energy`, checked against physics in
-the tests), TorchRL transforms (:mod:`.transforms`) that run the same equations as float64 NumPy kernels
-(:mod:`.kernels`, kept equal to the reference by ``tests/test_rewards_kernels.py``);
-:func:`make_reward_transform` is what ``meped_rl.envs.make_env`` appends; :mod:`.gait_average` adds
-terms on the gait-averaged velocity that the DDPG recipe appends after it.
+One implementation of each equation, in batched torch functions (:mod:`.zmp`, :mod:`.stability`,
+:mod:`.energy`, :mod:`.tracking`), checked against physics in the tests; :func:`.step.reward_step` composes
+them into one control step, which :class:`LocomotionReward` (:mod:`.transforms`) runs compiled, with one
+dict of terms and one of weights, the per-robot reward state carried in the tensordict.
+:func:`make_reward_transform` is what ``meped_rl.envs.make_env`` appends.
 """
 
 from meped_rl.rewards.energy import (
@@ -14,9 +14,10 @@ from meped_rl.rewards.energy import (
     cost_of_transport,
     servo_power,
 )
-from meped_rl.rewards.gait_average import MEAN_VELOCITY_KEY, GaitCostOfTransport, MeanVelocityReward
 from meped_rl.rewards.stability import (
+    StabilityConstants,
     StabilityTerms,
+    SupportLines,
     edge_distance,
     modified_zmp,
     sin_tau,
@@ -25,14 +26,14 @@ from meped_rl.rewards.stability import (
     support_line_weights,
     zmp_gain,
 )
+from meped_rl.rewards.step import TERM_NAMES, RewardState, reward_step
+from meped_rl.rewards.tracking import band_tracking, gait_cost_of_transport, mean_velocity_step, velocity_tracking
 from meped_rl.rewards.transforms import (
     DEFAULT_WEIGHTS,
+    MEAN_VELOCITY_KEY,
     REWARD_KINDS,
-    CostOfTransportReward,
     LocomotionReward,
-    RewardTerm,
-    VelocityTrackingReward,
-    ZMPStabilityReward,
+    RewardOptions,
     make_reward_transform,
 )
 from meped_rl.rewards.zmp import SupportFrame, virtual_support_frame, zero_moment_point
@@ -44,24 +45,28 @@ __all__ = [
     "REWARD_KINDS",
     "SG90_TORQUE_CONSTANT",
     "SG90_VOLTAGE",
-    "CostOfTransportReward",
-    "GaitCostOfTransport",
+    "TERM_NAMES",
     "LocomotionReward",
-    "MeanVelocityReward",
-    "RewardTerm",
+    "RewardOptions",
+    "RewardState",
+    "StabilityConstants",
     "StabilityTerms",
     "SupportFrame",
-    "VelocityTrackingReward",
-    "ZMPStabilityReward",
+    "SupportLines",
+    "band_tracking",
     "cost_of_transport",
     "edge_distance",
+    "gait_cost_of_transport",
     "make_reward_transform",
+    "mean_velocity_step",
     "modified_zmp",
+    "reward_step",
     "servo_power",
     "sin_tau",
     "stability_terms",
     "stability_weights",
     "support_line_weights",
+    "velocity_tracking",
     "virtual_support_frame",
     "zero_moment_point",
     "zmp_gain",

@@ -9,11 +9,8 @@ the report's 6 V (:data:`SG90_VOLTAGE`). The electrical term |τ| V / k_m is the
 hold the torque τ (a stalled SG90 at the model's 0.147 N·m limit draws 0.54 A, 3.3 W); the servo's idle
 current (≈ 0.2 A) is outside eq. 4.35 and left out.
 
-**Reference, not the hot path.** These torch functions are the reference implementation that the tests check
-against physics and MuJoCo (tests/test_cot.py); the reward transforms of :mod:`meped_rl.rewards.transforms`
-run the float64 NumPy kernels of :mod:`meped_rl.rewards.kernels` instead, kept equal to these functions by
-``tests/test_rewards_kernels.py``. A fix to an equation here must land in the kernels too (and the other way
-round), with that test covering it.
+These torch functions are what the reward transform runs (compiled, :mod:`meped_rl.rewards.step`) and what
+tests/test_cot.py checks against MuJoCo's joint power.
 """
 
 from __future__ import annotations
@@ -23,7 +20,6 @@ import torch
 REPORT_TORQUE_CONSTANT = 472.22  # the report's k_m, "kg m A^-1" (kept for reference only)
 SG90_TORQUE_CONSTANT = 0.27  # N m / A, see the module docstring
 SG90_VOLTAGE = 6.0  # V
-STANDARD_GRAVITY = 9.81  # m / s^2
 
 
 def servo_power(
@@ -39,7 +35,7 @@ def servo_power(
     """
     if torque.shape != joint_vel.shape:
         raise ValueError(f"torque {tuple(torque.shape)} and joint_vel {tuple(joint_vel.shape)} must match")
-    if voltage <= 0 or torque_constant <= 0:
+    if not torch.compiler.is_compiling() and not (voltage > 0 and torque_constant > 0):
         raise ValueError(f"voltage and torque_constant must be > 0, got {voltage}, {torque_constant}")
     p_mech = (torque * joint_vel).clamp_min(0.0).sum(-1)
     p_elec = (torque.abs() * (voltage / torque_constant)).sum(-1)
@@ -49,24 +45,25 @@ def servo_power(
 def cost_of_transport(
     torque: torch.Tensor,
     joint_vel: torch.Tensor,
-    mass: float,
+    mass: float | torch.Tensor,
     speed: torch.Tensor,
+    gravity: float | torch.Tensor,
     voltage: float = SG90_VOLTAGE,
     torque_constant: float = SG90_TORQUE_CONSTANT,
-    v_min: float = 0.01,
-    gravity: float = STANDARD_GRAVITY,
+    v_min: float | torch.Tensor = 0.01,
 ) -> torch.Tensor:
     """COT = P / (m g v) (eq. 4.37), ``[...]``, dimensionless; the energy reward is −COT.
 
     ``torque``, ``joint_vel`` ``[..., J]`` (actuator forces and the actuated joints' velocities), ``speed``
-    ``[...]`` the forward speed (m/s). **[fix]** v → 0: the speed is clipped from below at ``v_min``
+    ``[...]`` the speed of transport (m/s), ``gravity`` the magnitude |g| of the model's gravity (m/s²,
+    :func:`meped_rl.kinematics.model_gravity`). **[fix]** v → 0: the speed is clipped from below at ``v_min``
     (default 1 cm/s), so standing still costs P / (m g v_min), finite, instead of inf.
     """
     if torque.ndim < 1 or speed.shape != torque.shape[:-1]:
         raise ValueError(
             f"speed must have torque's leading shape {tuple(torque.shape[:-1])}, got {tuple(speed.shape)}"
         )
-    if mass <= 0 or v_min <= 0:
-        raise ValueError(f"mass and v_min must be > 0, got {mass}, {v_min}")
+    if not torch.compiler.is_compiling() and not (mass > 0 and v_min > 0 and gravity > 0):
+        raise ValueError(f"mass, v_min and gravity must be > 0, got {mass}, {v_min}, {gravity}")
     p_mech, p_elec = servo_power(torque, joint_vel, voltage, torque_constant)
     return (p_mech + p_elec) / (mass * gravity * speed.clamp_min(v_min))

@@ -1,13 +1,10 @@
 """Modified ZMP and the stability reward M_stability (SPEC §4, report eq. 4.18–4.32).
 
-Pure, batched torch functions. The support-plane quantities are 2-D coordinates (y, z) in the support
-frame of :func:`meped_rl.rewards.zmp.virtual_support_frame` (x = 0 on the plane).
-
-**Reference, not the hot path.** These torch functions are the reference implementation that the tests check
-against physics and MuJoCo (tests/test_rewards.py, tests/test_zmp.py); the reward transforms of
-:mod:`meped_rl.rewards.transforms` run the float64 NumPy kernels of :mod:`meped_rl.rewards.kernels` instead,
-kept equal to these functions by ``tests/test_rewards_kernels.py``. A fix to an equation here must land in the
-kernels too (and the other way round), with that test covering it.
+Pure, batched torch functions (any leading shape; ``[..., 3]`` arguments broadcast against each other).
+The support-plane quantities are 2-D coordinates (y, z) in the support frame of
+:func:`meped_rl.rewards.zmp.virtual_support_frame` (x = 0 on the plane). These are the functions the
+reward transform runs (compiled, :mod:`meped_rl.rewards.step`) and the tests check
+(tests/test_rewards.py, tests/test_zmp.py).
 """
 
 from __future__ import annotations
@@ -18,17 +15,20 @@ from typing import NamedTuple
 import torch
 
 from meped_rl.kinematics.checks import check_last_dim
-from meped_rl.rewards.zmp import GRAVITY, SupportFrame, virtual_support_frame, zero_moment_point
+from meped_rl.rewards.zmp import SupportFrame, virtual_support_frame, zero_moment_point
 
 
-def zmp_gain(desired_speed: torch.Tensor, base_length: float, base_width: float, v_min: float = 0.01) -> torch.Tensor:
+def zmp_gain(
+    desired_speed: torch.Tensor, base_length: float | torch.Tensor, base_width: float | torch.Tensor,
+    v_min: float | torch.Tensor = 0.01,
+) -> torch.Tensor:
     """η = 0.005 (L + W) / ‖v_d‖ (eq. 4.21), in seconds.
 
     **[fix]** ‖v_d‖ → 0 (standing still) would make η infinite: the speed is clipped from below at
     ``v_min`` (default 1 cm/s, half the slowest commanded speed), so η ≤ 0.005 (L + W) / v_min
     (0.122 s for the MePed's 12.2 × 12.2 cm base) and is exact above ``v_min``.
     """
-    if v_min <= 0:
+    if not torch.compiler.is_compiling() and not bool(torch.as_tensor(v_min) > 0):
         raise ValueError(f"v_min must be > 0 (m/s), got {v_min}")
     return 0.005 * (base_length + base_width) / desired_speed.clamp_min(v_min)
 
@@ -101,6 +101,8 @@ def sin_tau(zmp_o: torch.Tensor, com_pos: torch.Tensor, x_s: torch.Tensor, eps: 
 
 
 def _check_step_duration(step_duration: float | torch.Tensor) -> None:
+    if torch.compiler.is_compiling():  # the compiled caller checks its inputs before the call
+        return
     value = torch.as_tensor(step_duration)
     if not (torch.isfinite(value) & (value > 0)).all():
         raise ValueError(f"step_duration T_b must be finite and > 0 (s), got {step_duration}")
@@ -127,7 +129,7 @@ def step_duration_from_omega(omega: torch.Tensor) -> torch.Tensor:
     the half period in which the other diagonal swings: T_b = T/2 = π/ω0. Raises ``ValueError`` for a
     non-finite or non-positive ω0.
     """
-    if not (torch.isfinite(omega) & (omega > 0)).all():
+    if not torch.compiler.is_compiling() and not (torch.isfinite(omega) & (omega > 0)).all():
         raise ValueError(f"('cpg', 'omega') must be finite and > 0 (rad/s), got {omega}")
     return math.pi / omega
 
@@ -149,7 +151,36 @@ def support_clock(
     return torch.where(switched, torch.zeros_like(t), ended), measured, timed | switched
 
 
-def stability_weights(base_length: float, base_width: float) -> tuple[float, float, float]:
+class SupportLines(NamedTuple):
+    """The (rear A, front B) feet of the current, previous and next support lines, world ``[..., 3]``.
+
+    The previous line A_F B_F is stored by the reward (the old diagonal's feet when it was replaced), the
+    next one A_L B_L is predicted (the actor's lookahead through FK) or the other diagonal's feet now.
+    """
+
+    a: torch.Tensor
+    b: torch.Tensor
+    a_prev: torch.Tensor
+    b_prev: torch.Tensor
+    a_next: torch.Tensor
+    b_next: torch.Tensor
+
+
+class StabilityConstants(NamedTuple):
+    """The robot's constants of M_stability: mass m (kg), gravity (m/s², world ``[3]``), the base's length L
+    and width W (m, eq. 4.21, 4.30–4.32) and η's speed floor ``v_min`` (m/s, :func:`zmp_gain`). Numbers or
+    0-d tensors (a 1-d ``gravity``)."""
+
+    mass: float | torch.Tensor
+    gravity: tuple[float, float, float] | torch.Tensor
+    base_length: float | torch.Tensor
+    base_width: float | torch.Tensor
+    v_min: float | torch.Tensor = 0.01
+
+
+def stability_weights(
+    base_length: float | torch.Tensor, base_width: float | torch.Tensor
+) -> tuple[float | torch.Tensor, float | torch.Tensor, float | torch.Tensor]:
     """λ1 = 1, λ2 = (L + W)/8, λ3 = 9 (L + W)/(40 W) (eq. 4.30–4.32)."""
     return 1.0, (base_length + base_width) / 8.0, 9.0 * (base_length + base_width) / (40.0 * base_width)
 
@@ -172,28 +203,23 @@ def stability_terms(
     com_vel: torch.Tensor,
     com_acc: torch.Tensor,
     angular_momentum_rate: torch.Tensor,
-    mass: float,
-    support: tuple[torch.Tensor, torch.Tensor],
-    previous: tuple[torch.Tensor, torch.Tensor],
-    upcoming: tuple[torch.Tensor, torch.Tensor],
+    lines: SupportLines,
     t: torch.Tensor,
     step_duration: float | torch.Tensor,
     desired_velocity: torch.Tensor,
-    base_length: float,
-    base_width: float,
-    gravity: tuple[float, float, float] = GRAVITY,
+    constants: StabilityConstants,
     forward: torch.Tensor | None = None,
-    v_min: float = 0.01,
 ) -> StabilityTerms:
     """M_stability = λ1 d_edge − λ2 |sin τ| − λ3 d_spt (eq. 4.29) and its parts, for one state.
 
-    ``support``, ``previous``, ``upcoming``: the (rear, front) feet of the current, previous and next
-    support lines (world ``[..., 3]``); ``t`` the time since the current line appeared (= since the
-    previous one disappeared), so μ_b = 1 − t/T_b; ``step_duration`` T_b, a float or one per state ``[...]``
-    (:func:`step_duration_from_omega`, :func:`support_clock`); ``desired_velocity`` world ``[..., 3]``. The ZMP is
-    taken on the virtual support plane, ZMP_o from the CoM velocity as the real velocity.
-    d_spt = ω_C d_C + ω_L d_L with d_C, d_L the distances of ZMP_o to the current and next lines in the
-    support plane. Lengths in metres; M_stability in metres.
+    ``lines``: the current, previous and next support lines (:class:`SupportLines`); ``t`` the time since
+    the current line appeared (= since the previous one disappeared), so μ_b = 1 − t/T_b;
+    ``step_duration`` T_b, a float or one per state ``[...]`` (:func:`step_duration_from_omega`,
+    :func:`support_clock`); ``desired_velocity`` world ``[..., 3]``; ``forward`` the heading used when the
+    support line degenerates (:func:`meped_rl.rewards.zmp.virtual_support_frame`). The ZMP is taken on the
+    virtual support plane, ZMP_o from the CoM velocity as the real velocity. d_spt = ω_C d_C + ω_L d_L
+    with d_C, d_L the distances of ZMP_o to the current and next lines in the support plane. Lengths in
+    metres; M_stability in metres.
 
     **[choose]** d_edge: eq. 4.22 splits the quadrilateral (A, B, A_L, B_L) by the support line, so at
     a support-line change (the next line becomes the current one) its value would jump; it is blended
@@ -201,12 +227,15 @@ def stability_terms(
     line, which makes both terms continuous across the change when the next line was predicted right.
     """
     _check_step_duration(step_duration)
-    a, b = support
-    frame = virtual_support_frame(a, b, *previous, *upcoming, 1.0 - t / step_duration, gravity, forward)
+    a, b = lines.a, lines.b
+    upcoming = (lines.a_next, lines.b_next)
+    c = constants
+    frame = virtual_support_frame(a, b, lines.a_prev, lines.b_prev, *upcoming, 1.0 - t / step_duration, c.gravity,
+                                  forward)
     zmp, singular = zero_moment_point(
-        com_pos, com_acc, angular_momentum_rate, mass, frame.origin, frame.x, gravity, return_singular=True
+        com_pos, com_acc, angular_momentum_rate, c.mass, frame.origin, frame.x, c.gravity, return_singular=True
     )
-    eta = zmp_gain(torch.linalg.vector_norm(desired_velocity, dim=-1), base_length, base_width, v_min)
+    eta = zmp_gain(torch.linalg.vector_norm(desired_velocity, dim=-1), c.base_length, c.base_width, c.v_min)
     zmp_yz = frame.to_local(zmp)[..., 1:]
     zmp_o_yz = modified_zmp(
         zmp_yz, frame.vector_to_local(com_vel)[..., 1:], frame.vector_to_local(desired_velocity)[..., 1:], eta
@@ -219,6 +248,6 @@ def stability_terms(
     d_edge = omega_c * edge_distance(zmp_o_yz, a2, b2, c2, d2)[0] + omega_l * edge_distance(zmp_o_yz, c2, d2, a2, b2)[0]
     s_tau = sin_tau(zmp_o, com_pos, frame.x)
     d_spt = omega_c * line_distance(zmp_o_yz, a2, b2) + omega_l * line_distance(zmp_o_yz, c2, d2)
-    lam1, lam2, lam3 = stability_weights(base_length, base_width)
+    lam1, lam2, lam3 = stability_weights(c.base_length, c.base_width)
     m = lam1 * d_edge - lam2 * s_tau - lam3 * d_spt
     return StabilityTerms(zmp, zmp_o, frame, d_edge, s_tau, d_spt, m, singular)

@@ -1,12 +1,10 @@
 """Zero moment point, support frame and virtual support plane (SPEC §4, report eq. 4.1–4.17).
 
-Pure, batched torch functions (any leading shape, world frame unless said otherwise).
-
-**Reference, not the hot path.** These torch functions are the reference implementation that the tests check
-against physics and MuJoCo (tests/test_zmp.py, tests/test_rewards.py); the reward transforms of
-:mod:`meped_rl.rewards.transforms` run the float64 NumPy kernels of :mod:`meped_rl.rewards.kernels` instead,
-kept equal to these functions by ``tests/test_rewards_kernels.py``. A fix to an equation here must land in the
-kernels too (and the other way round), with that test covering it.
+Pure, batched torch functions: every ``[..., 3]`` argument broadcasts against the others like a torch
+operation (one plane for a batch of CoMs, one gravity for all). World frame unless said otherwise. These
+are the functions the reward transform runs (compiled, :mod:`meped_rl.rewards.step`) and the tests check
+against MuJoCo (tests/test_zmp.py, tests/test_rewards.py). ``gravity`` is the model's
+(:func:`meped_rl.kinematics.model_gravity`).
 """
 
 from __future__ import annotations
@@ -16,8 +14,6 @@ from typing import NamedTuple
 import torch
 
 from meped_rl.kinematics.checks import check_last_dim
-
-GRAVITY = (0.0, 0.0, -9.81)
 
 
 def _unit(v: torch.Tensor, eps: float = 1e-12) -> tuple[torch.Tensor, torch.Tensor]:
@@ -37,7 +33,7 @@ def zero_moment_point(
     mass: float | torch.Tensor,
     plane_point: torch.Tensor,
     plane_normal: torch.Tensor,
-    gravity: tuple[float, float, float] | torch.Tensor = GRAVITY,
+    gravity: tuple[float, float, float] | torch.Tensor,
     min_normal_ratio: float = 0.05,
     return_singular: bool = False,
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
@@ -55,22 +51,24 @@ def zero_moment_point(
 
     Degenerate case: when the force along the normal ``|n·W|`` is below ``min_normal_ratio · m|g|``
     (airborne, free fall), ``n·W`` is clamped to that magnitude (keeping its sign), so P stays finite and
-    continuous; ``return_singular=True`` also returns that flag ``[...]``.
+    continuous; ``return_singular=True`` also returns that flag ``[...]``. ``mass`` is a number or a tensor
+    broadcasting against the leading shape.
     """
     for name, x in (("com_pos", com_pos), ("com_acc", com_acc), ("angular_momentum_rate", angular_momentum_rate),
                     ("plane_point", plane_point), ("plane_normal", plane_normal)):
         check_last_dim(name, x, 3)
     dtype = com_pos.dtype
-    com_acc, angular_momentum_rate = com_acc.to(dtype), angular_momentum_rate.to(dtype)
-    plane_point, plane_normal = plane_point.to(dtype), plane_normal.to(dtype)
     g = _vec(gravity, com_pos)
+    com_pos, com_acc, angular_momentum_rate, plane_point, plane_normal, g = torch.broadcast_tensors(
+        com_pos, com_acc.to(dtype), angular_momentum_rate.to(dtype), plane_point.to(dtype), plane_normal.to(dtype), g
+    )
     mass = torch.as_tensor(mass, dtype=dtype, device=com_pos.device)
     n, _ = _unit(plane_normal)
     w = mass.unsqueeze(-1) * (g - com_acc)
     nn = -angular_momentum_rate
     h = (n * (com_pos - plane_point)).sum(-1, keepdim=True)
     den = (n * w).sum(-1, keepdim=True)
-    floor = min_normal_ratio * mass.unsqueeze(-1) * torch.linalg.vector_norm(g)
+    floor = min_normal_ratio * mass.unsqueeze(-1) * torch.linalg.vector_norm(g, dim=-1, keepdim=True)
     singular = den.abs() < floor
     den = torch.where(singular, torch.where(den < 0, -floor, floor), den)
     p = com_pos - h * w / den + torch.linalg.cross(n, nn) / den
@@ -138,7 +136,7 @@ def virtual_support_frame(
     a_next: torch.Tensor,
     b_next: torch.Tensor,
     mu: torch.Tensor | float,
-    gravity: tuple[float, float, float] | torch.Tensor = GRAVITY,
+    gravity: tuple[float, float, float] | torch.Tensor,
     forward: torch.Tensor | None = None,
     eps_length: float = 1e-3,
     eps_area: float = 1e-5,
@@ -147,7 +145,8 @@ def virtual_support_frame(
 
     ``mu`` is μ_b = 1 − t/T_b (eq. 4.14, clipped to [0, 1]): x_s = unit(μ n1 + (1 − μ) n2) blends the
     plane through the previous line (n1) into the plane through the next one (n2); z_s = unit(AB);
-    y_s = z_s × x_s. All points ``[..., 3]``, world frame.
+    y_s = z_s × x_s. All points ``[..., 3]``, world frame, broadcasting against each other (``mu`` against
+    their leading shape).
 
     Degenerate geometry, flagged in ``degenerate`` and never NaN:
 
@@ -160,11 +159,15 @@ def virtual_support_frame(
     for name, x in (("a", a), ("b", b), ("a_prev", a_prev), ("b_prev", b_prev), ("a_next", a_next),
                     ("b_next", b_next)):
         check_last_dim(name, x, 3)
-    down, _ = _unit(_vec(gravity, a).expand_as(a))
+    fwd = _vec((1.0, 0.0, 0.0), a) if forward is None else forward.to(a.dtype)
+    a, b, a_prev, b_prev, a_next, b_next, fwd, g = torch.broadcast_tensors(
+        a, b, a_prev.to(a.dtype), b_prev.to(a.dtype), a_next.to(a.dtype), b_next.to(a.dtype), fwd, _vec(gravity, a)
+    )
+    mu = torch.as_tensor(mu, dtype=a.dtype, device=a.device).clamp(0.0, 1.0).unsqueeze(-1)
+    down, _ = _unit(g)
     ab = b - a
     z, length = _unit(ab)
     short = length < eps_length
-    fwd = _vec((1.0, 0.0, 0.0), a).expand_as(a) if forward is None else forward.to(a.dtype).expand_as(a)
     fwd, _ = _unit(fwd - (fwd * down).sum(-1, keepdim=True) * down)
     z = torch.where(short.unsqueeze(-1), fwd, z)
     ab = torch.where(short.unsqueeze(-1), z * eps_length, ab)
@@ -173,7 +176,6 @@ def virtual_support_frame(
     fallback = torch.where((fb_norm < 1e-6).unsqueeze(-1), side, fallback)
     n1 = _blend_normal(ab, a, b, a_prev, b_prev, down, fallback, eps_area)
     n2 = _blend_normal(ab, a, b, a_next, b_next, down, fallback, eps_area)
-    mu = torch.as_tensor(mu, dtype=a.dtype, device=a.device).clamp(0.0, 1.0).unsqueeze(-1)
     x, x_norm = _unit(mu * n1 + (1.0 - mu) * n2)
     x = torch.where((x_norm < 1e-6).unsqueeze(-1), fallback, x)
     x, _ = _unit(x - (x * z).sum(-1, keepdim=True) * z)

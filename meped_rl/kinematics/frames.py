@@ -1,0 +1,33 @@
+"""Heading of the base: its yaw and the turn of a body-heading-frame vector into the world.
+
+One implementation for everything that needs the robot's heading (the rewards' desired velocity, the
+gait-averaged terms): the heading is the body x axis made horizontal, (cos ψ, sin ψ, 0), with ψ the
+yaw of the base quaternion (w-first, body → world). ψ is finite for any quaternion (0 when the body
+x axis points straight up or down).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from meped_rl.kinematics.checks import check_last_dim
+
+
+def yaw(quat: torch.Tensor) -> torch.Tensor:
+    """Yaw ψ ``[...]`` (rad, in (−π, π]) of the body x axis, from ``quat [..., 4]`` (w-first, body → world)."""
+    check_last_dim("quat", quat, 4)
+    w, x, y, z = quat.unbind(-1)
+    return torch.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+
+
+def heading_to_world(vec: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
+    """A horizontal vector ``vec [..., 2]`` of the heading frame turned into the world ``[..., 3]`` (z = 0).
+
+    The heading frame is the world frame turned by the base's yaw (:func:`yaw`), e.g. the command's
+    desired velocity (SPEC §4, v_d of eq. 4.18–4.21). ``vec`` and ``quat`` broadcast against each other.
+    """
+    check_last_dim("vec", vec, 2)
+    psi = yaw(quat)
+    c, s = torch.cos(psi), torch.sin(psi)
+    vx, vy = vec[..., 0], vec[..., 1]
+    return torch.stack(torch.broadcast_tensors(c * vx - s * vy, s * vx + c * vy, torch.zeros_like(vx * c)), -1)
