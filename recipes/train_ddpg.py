@@ -32,7 +32,6 @@ from tqdm.auto import tqdm
 from meped_rl.training.checkpoint import CheckpointError, capture_rng, load_checkpoint, restore_rng, save_checkpoint
 from meped_rl.training.config import Config, ConfigError, load_config
 from meped_rl.training.ddpg import (
-    EXTRA_TERMS,
     SCHEMA,
     BehaviourCloning,
     NonFiniteLossError,
@@ -52,6 +51,7 @@ from meped_rl.training.ddpg import (
     make_optimizers,
     make_replay_buffer,
     make_train_env,
+    reward_weights,
     update,
 )
 from meped_rl.training.evaluation import evaluate_policy, walks
@@ -109,7 +109,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     fpb = frames_per_batch(cfg)
     pbar = tqdm(total=cfg.collector.total_frames, initial=counters["frames"], disable=not cfg.logger.progress,
                 dynamic_ncols=True, desc="ddpg")
-    weights = {k: v for k, v in cfg.env.reward_weights.items() if k not in EXTRA_TERMS}
+    weights = reward_weights(cfg.env)  # the training reward's terms (evaluated with the default options)
     timings = {"collect": 0.0, "update": 0.0, "eval": 0.0}
     status = "done"
     start = time.perf_counter()
@@ -122,12 +122,9 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
                                         primer=actor.make_tensordict_primer(), reward_weights=weights)
         summary.update(iteration=counters["iteration"], frames=counters["frames"], updates=counters["updates"],
                        wall_time_s=time.perf_counter() - start + payload_wall)
-        # the training objective on the evaluation episodes: their per-step locomotion reward plus the
-        # mean-velocity term at the episode's mean speed
-        mv = cfg.env.mean_velocity
-        excess = max(abs(summary["forward_speed"] - summary["command"]) - mv.band * summary["command"], 0.0)
-        tracking = math.exp(-((excess / mv.sigma) ** 2))
-        summary["score"] = summary["reward"] + cfg.env.reward_weights.mean_velocity * tracking
+        # the training objective on the evaluation episodes: the per-step mean of the reward, whose sum
+        # includes the logged gait-averaged terms ("reward_terms", "mean_velocity"/"gait_cot")
+        summary["score"] = summary["reward"]
         base = counters.setdefault("baseline", {k: summary[k] for k in ("stability", "cot", "forward_speed")})
         summary["criterion_met"] = bool(walks(summary) and summary["stability"] > base["stability"]
                                         and summary["cot"] < base["cot"] and counters["iteration"] > 0)

@@ -42,7 +42,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
 from meped_rl.modules.critic import CRITIC_KINDS, CriticModule, make_action_history_transform, make_critic
-from meped_rl.rewards.gait_average import GaitCostOfTransport, MeanVelocityReward
+from meped_rl.rewards import make_reward_transform
 from meped_rl.training.config import Config, Field
 
 _pos = Field(float, gt=0.0)
@@ -61,8 +61,8 @@ SCHEMA: dict[str, Any] = {
         "reward": Field(str, choices=("task", "locomotion")),
         "reward_weights": {
             "stability": Field(float), "energy": Field(float), "velocity": Field(float), "task": Field(float),
-            "mean_velocity": Field(float, help="weight of MeanVelocityReward (0: not added)"),
-            "gait_cot": Field(float, help="weight of GaitCostOfTransport (0: not added; needs mean_velocity)"),
+            "mean_velocity": Field(float, help="weight of the gait-averaged velocity tracking term"),
+            "gait_cot": Field(float, help="weight of the gait-averaged cost-of-transport term (-COT)"),
         },
         "mean_velocity": {
             "sigma": Field(float, gt=0.0, help="m/s, width of the mean-velocity tracking kernel"),
@@ -159,28 +159,34 @@ def frames_per_batch(cfg: Config) -> int:
 # ------------------------------------------------------------------------------------------------
 # Environment, actor, critic, exploration
 # ------------------------------------------------------------------------------------------------
-EXTRA_TERMS = ("mean_velocity", "gait_cot")  # terms the recipe appends after make_env's locomotion reward
+def reward_weights(env_cfg: Config) -> dict[str, float]:
+    """Every term's weight for ``env_cfg``: the ``reward_weights`` (``reward=locomotion``), or the task's own
+    reward plus the gait-averaged terms, the others 0 (``reward=task``)."""
+    weights = dict(env_cfg.reward_weights.items())
+    if env_cfg.reward == "task":
+        kept = ("mean_velocity", "gait_cot")
+        return {k: 1.0 if k == "task" else (v if k in kept else 0.0) for k, v in weights.items()}
+    return weights
 
 
 def make_base_env(env_cfg: Config, seed: int, speed_range: tuple[float, float] | None = None,
                   num_envs: int | None = None, episode_seconds: float | None = None) -> TransformedEnv:
-    """``make_env`` for ``env_cfg`` (the ``env`` section): the episode is ``episode_steps`` control steps;
-    :class:`MeanVelocityReward` and :class:`GaitCostOfTransport` appended when their weights are not 0."""
+    """``make_env`` for ``env_cfg`` (the ``env`` section): the episode is ``episode_steps`` control steps, the
+    reward :func:`meped_rl.rewards.make_reward_transform` with :func:`reward_weights` and the mean-velocity
+    options."""
     lo, hi = speed_range if speed_range is not None else tuple(env_cfg.speed_range)
     seconds = episode_seconds if episode_seconds is not None else env_cfg.episode_steps * CONTROL_TIMESTEP
-    weights = {k: v for k, v in env_cfg.reward_weights.items() if k not in EXTRA_TERMS}
     env = make_env(
         env_cfg.task, env_cfg.variant, seed=seed, num_envs=num_envs or env_cfg.num_envs,
-        time_limit=seconds, reward=env_cfg.reward, reward_weights=weights if env_cfg.reward == "locomotion" else None,
+        time_limit=seconds, reward="task",
         command={"heading_range": tuple(env_cfg.heading_range), "speed_range": (lo, hi)},
         init_joint_noise=env_cfg.init_joint_noise,
     )
-    if env_cfg.reward_weights.mean_velocity != 0.0 or env_cfg.reward_weights.gait_cot != 0.0:
-        mv = env_cfg.mean_velocity
-        env.append_transform(MeanVelocityReward(env_cfg.reward_weights.mean_velocity, mv.sigma, mv.time_constant,
-                                                band=mv.band))
-    if env_cfg.reward_weights.gait_cot != 0.0:
-        env.append_transform(GaitCostOfTransport(env_cfg.reward_weights.gait_cot, env_cfg.variant))
+    mv = env_cfg.mean_velocity
+    env.append_transform(make_reward_transform(
+        "locomotion", env_cfg.variant, reward_weights(env_cfg),
+        mean_velocity_sigma=mv.sigma, mean_velocity_time_constant=mv.time_constant, mean_velocity_band=mv.band,
+    ))
     return env
 
 

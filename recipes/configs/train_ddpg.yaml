@@ -20,8 +20,8 @@ env:
     energy: 0.01          # -COT, eq. 4.37
     velocity: 0.0         # exp(-|v - v_d|^2 / 0.025^2) of the instant base velocity (~0 for any MePed gait)
     task: 0.0             # the task's tolerance reward on the instant velocity
-    mean_velocity: 4.0    # exp(-|v_bar - v_d|^2 / sigma^2), v_bar the gait-averaged velocity (MeanVelocityReward)
-    gait_cot: 0.0         # -P / (m g v_bar_fwd): eq. 4.37 over the gait-averaged speed (GaitCostOfTransport)
+    mean_velocity: 4.0    # exp(-|v_bar - v_d|^2 / sigma^2), v_bar the gait-averaged velocity (env.mean_velocity)
+    gait_cot: 0.0         # -P / (m g v_bar_fwd): eq. 4.37 over the gait-averaged speed
   mean_velocity:
     sigma: 0.02           # m/s: 20 % of 0.1 m/s -> exp(-1)
     time_constant: 0.6    # s, about one gait period
@@ -33,7 +33,8 @@ env:
 actor:
   init: pretrained        # pretrained | scratch
   checkpoint: outputs/default/pretrain/checkpoint.pt
-  horizon: 0              # lookahead actions written for the stability reward (0: it predicts them)
+  horizon: 8              # lookahead actions ("cpg", "lookahead"): the stability reward's next support line
+                          # through FK (8 x 20 ms = one swing at T = 0.6 s, beta = 0.75); 0: the other diagonal now
   trainable: all          # all | feedback (all but the motion encoder: omega_0, mu stay) | robot_encoder
 
 critic:
