@@ -1,70 +1,80 @@
-"""Env throughput against the raw MuJoCo ceiling of the same model (issue: the MePed in MuJoCo).
+"""Env throughput against the raw MuJoCo ceiling of the same model (issue 9 item 1).
 
-Prints one JSON line: raw ``mj_step``/s, the ceiling (that rate / substeps per control step), and env
-steps/s (robot-steps: batch size x batched steps) for 1 env (TorchRL's DMControlWrapper), for
-``num_envs`` = 4, 16 and 64 in one process (MePedBatchEnv), and for 2 worker processes (ParallelEnv of
-two MePedBatchEnv of 16), each also as a ratio to the ceiling.
+Prints one JSON line: for each configuration the ceiling (raw ``mj_step``/s on one ``MjData`` / substeps
+per control step) and env steps/s (robot-steps: batch size x batched steps) of ``make_env`` (the full TransformedEnv
+as collectors step it, resets of ended episodes included) at 1, 16 and 64 robots on one thread and 64
+robots on 2 threads, each also as a ratio to the one-thread ceiling; and the machine's load average
+before and after (other processes share the cores: a loaded machine lowers the threaded figure most).
 
 The raw rate is measured on the same model in the same state as the envs (a standing robot after an
-episode reset), and every figure is the best of ``--repeats`` short windows, so that other processes on
-the machine bias neither side of the ratio.
+episode reset), in windows alternating with the env's, and each figure is the best of ``--repeats``
+windows, so that other processes on the machine bias neither side of a ratio.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import json
+import os
 import time
+from collections.abc import Callable
 
 import mujoco
 import torch
-from torchrl.envs import DoubleToFloat, InitTracker, ParallelEnv, StepCounter, TransformedEnv
 
 from meped_rl.assets import load_model
-from meped_rl.envs import CONTROL_TIMESTEP, MePedBatchEnv, load, make_env
+from meped_rl.envs import CONTROL_TIMESTEP, load, make_env
+
+CONFIGS = ((1, 1), (16, 1), (64, 1), (64, 2))  # (robots, threads)
 
 
-def best_rate(run, repeats: int) -> float:
-    """Highest of ``repeats`` measurements of ``run() -> (count, seconds)``."""
-    return max(count / seconds for count, seconds in (run() for _ in range(repeats)))
-
-
-def raw_mj_step_rate(variant: str, seconds: float, repeats: int) -> float:
+def raw_mj_step_window(variant: str, substeps: int) -> Callable[[float], tuple[int, float]]:
+    """A window of raw ``mj_step`` on one ``MjData`` from the state of a standing robot after a reset."""
     env = load("walk", variant, random=0)
     env.reset()
     model, data = env.physics.model.ptr, env.physics.data.ptr
     state = mujoco.MjData(model)
     mujoco.mj_copyData(state, model, data)
 
-    def run() -> tuple[int, float]:
+    def run(seconds: float) -> tuple[int, float]:
         mujoco.mj_copyData(data, model, state)
         n, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds / repeats:
-            mujoco.mj_step(model, data, 100)
-            n += 100
+        while time.perf_counter() - start < seconds:
+            mujoco.mj_step(model, data, substeps)  # one control step per call, as the env steps
+            n += substeps
         return n, time.perf_counter() - start
 
-    return best_rate(run, repeats)
+    return run
 
 
-def env_rate(env, seconds: float, repeats: int) -> float:
-    """Robot-steps per second holding the zero pose (episodes that end are reset as in collection)."""
+def env_window(env) -> Callable[[float], tuple[int, float]]:
+    """A window of robot-steps holding the zero pose (episodes that end are reset as in collection)."""
     td = env.reset()
-    batch = max(1, td.batch_size.numel())
+    batch = td.batch_size.numel()
     action = torch.zeros(env.action_spec.shape)
     for _ in range(5):
         td = env.step_and_maybe_reset(td.set("action", action))[1]
 
-    def run() -> tuple[int, float]:
+    def run(seconds: float) -> tuple[int, float]:
         nonlocal td
         n, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds / repeats:
+        while time.perf_counter() - start < seconds:
             td = env.step_and_maybe_reset(td.set("action", action))[1]
             n += batch
         return n, time.perf_counter() - start
 
-    return best_rate(run, repeats)
+    return run
+
+
+def best_rates(runs: list[Callable[[float], tuple[int, float]]], seconds: float, repeats: int) -> list[float]:
+    """Best rate of each run over ``repeats`` rounds that alternate between them (windows of ``seconds``),
+    so a change of the machine's load affects all of them alike."""
+    best = [0.0] * len(runs)
+    for _ in range(repeats):
+        for k, run in enumerate(runs):
+            count, elapsed = run(seconds)
+            best[k] = max(best[k], count / elapsed)
+    return best
 
 
 def main() -> None:
@@ -74,30 +84,21 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    model = load_model(args.variant)
-    substeps = round(CONTROL_TIMESTEP / model.opt.timestep)
-    raw = raw_mj_step_rate(args.variant, args.seconds, args.repeats)
-    ceiling = raw / substeps
-    out = {"benchmark": "env_throughput", "variant": args.variant, "substeps": substeps,
-           "raw_mj_step_per_s": round(raw), "ceiling_env_steps_per_s": round(ceiling)}
-    rate = env_rate(make_env("walk", args.variant, seed=0), args.seconds, args.repeats)
-    out["env_steps_per_s_1"] = round(rate)
-    out["ratio_1"] = round(rate / ceiling, 3)
-    for n in (4, 16, 64):
-        rate = env_rate(make_env("walk", args.variant, seed=0, num_envs=n), args.seconds, args.repeats)
-        out[f"env_steps_per_s_{n}"] = round(rate)
-        out[f"ratio_{n}"] = round(rate / ceiling, 3)
-    parallel = ParallelEnv(2, functools.partial(MePedBatchEnv, variant=args.variant, num_envs=16),
-                           mp_start_method="fork")
-    env = TransformedEnv(parallel, DoubleToFloat())
-    env.append_transform(InitTracker())
-    env.append_transform(StepCounter())
-    try:
-        rate = env_rate(env, args.seconds, args.repeats)
-    finally:
-        parallel.close()
-    out["env_steps_per_s_2workers_x16"] = round(rate)
-    out["ratio_2workers_x16"] = round(rate / ceiling, 3)
+    substeps = round(CONTROL_TIMESTEP / load_model(args.variant).opt.timestep)
+    load_before = os.getloadavg()[0]
+    raw = raw_mj_step_window(args.variant, substeps)
+    out = {"benchmark": "env_throughput", "variant": args.variant, "substeps": substeps, "cpus": os.cpu_count(),
+           "load_avg_1min_before": round(load_before, 2)}
+    for robots, threads in CONFIGS:
+        env = make_env("walk", args.variant, seed=0, num_envs=robots, threads=threads)
+        raw_rate, env_rate = best_rates([raw, env_window(env)], args.seconds / args.repeats, args.repeats)
+        env.close()
+        ceiling = raw_rate / substeps  # env steps/s if the env cost nothing but one thread's mj_step
+        name = f"{robots}x{threads}thread"
+        out[f"ceiling_{name}"] = round(ceiling)
+        out[f"env_steps_per_s_{name}"] = round(env_rate)
+        out[f"ratio_{name}"] = round(env_rate / ceiling, 3)
+    out["load_avg_1min_after"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out))
 
 

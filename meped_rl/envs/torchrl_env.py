@@ -49,7 +49,6 @@ from meped_rl.envs.tasks import (
     OBSERVATION_SIZE,
     Rough,
     heightfield_height,
-    split_observation,
     tracking_reward,
 )
 
@@ -57,6 +56,7 @@ DEFAULT_PIXELS_SIZE = (64, 64)  # (height, width) of the onboard camera image wh
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION.value
 _STAGE_VEL = mujoco.mjtStage.mjSTAGE_VEL.value
 _SLOT = {key: slice(int(_OFFSETS[i]), int(_OFFSETS[i + 1])) for i, (key, _) in enumerate(OBSERVATION_LAYOUT)}
+_SPLIT = tuple((key, _SLOT[key], shape) for key, shape in OBSERVATION_LAYOUT)
 
 
 def _check_count(name: str, value: Any, minimum: int) -> int:
@@ -86,6 +86,20 @@ class _SensorLayout:
         self.feet = cols(*(f"{site}_pos" for site in FOOT_SITES))
         self.local_vel = cols("local_linear_velocity")
         self.upright = cols("base_zaxis")[2]  # world z of the body's z axis: xmat[base, 8]
+        # one gather from the row [qpos | qvel | sensordata] fills every observation column read directly;
+        # joint_pos_delta, foot_contact (touch > 0 in place), range and command are filled in after it
+        nq, nv = m.nq, m.nv
+        parts = {
+            "joint_pos": self.qpos, "joint_vel": nq + self.qvel, "joint_pos_delta": np.zeros(8, dtype=int),
+            "orientation": nq + nv + self.imu[:4], "angular_velocity": nq + nv + self.imu[4:7],
+            "linear_acceleration": nq + nv + self.imu[7:], "foot_contact": nq + nv + self.touch,
+            "range": np.zeros(1, dtype=int), "command": np.zeros(4, dtype=int), "base_pos": np.arange(3),
+            "base_quat": np.arange(3, 7), "base_lin_vel": nq + np.arange(3),
+            "com_pos": nq + nv + self.whole_body[:3], "com_vel": nq + nv + self.whole_body[3:6],
+            "angular_momentum": nq + nv + self.whole_body[6:], "actuator_force": nq + nv + self.force,
+            "foot_pos": nq + nv + self.feet,
+        }
+        self.gather = np.concatenate([parts[key] for key, _ in OBSERVATION_LAYOUT])
 
 
 class MePedEnv(EnvBase):
@@ -136,7 +150,8 @@ class MePedEnv(EnvBase):
         self._done = np.zeros(num_envs, dtype=bool)
         self._noise_random = np.random.RandomState()
         self._watched: set[int] = set()  # robots whose dm-control physics mirrors the batch (get_physics)
-        self.physics_errors = 0
+        self._warnings = np.zeros(self.batch.warning.shape[:2], dtype=self.batch.warning.dtype)
+        self._physics_errors = np.zeros(1, dtype=np.int64)
         self._make_specs()
 
     # ---- specs ----------------------------------------------------------------------------------
@@ -188,22 +203,15 @@ class MePedEnv(EnvBase):
     # ---- vectorised observation ----------------------------------------------------------------
     def _observe(self, rows: np.ndarray | slice, joint_pos_delta: np.ndarray) -> np.ndarray:
         """The observation ``[len(rows), OBSERVATION_SIZE]`` (float64) of ``rows`` from the batch's arrays."""
-        lay, sd, qpos, qvel = self._layout, self._sensordata[rows], self._qpos[rows], self._qvel[rows]
-        out = np.empty((sd.shape[0], OBSERVATION_SIZE))
-        out[:, _SLOT["joint_pos"]] = qpos[:, lay.qpos]
-        out[:, _SLOT["joint_vel"]] = qvel[:, lay.qvel]
+        lay, sd = self._layout, self._sensordata[rows]
+        out = np.concatenate([self._qpos[rows], self._qvel[rows], sd], axis=1)[:, lay.gather]
         out[:, _SLOT["joint_pos_delta"]] = joint_pos_delta
-        out[:, _SLOT["orientation"].start:_SLOT["linear_acceleration"].stop] = sd[:, lay.imu]
-        out[:, _SLOT["foot_contact"]] = sd[:, lay.touch] > 0.0
+        contact = out[:, _SLOT["foot_contact"]]
+        np.greater(contact, 0.0, out=contact)
         rays = sd[:, lay.range]  # -1 where a ray hits nothing
-        nearest = np.where(rays >= 0.0, rays, np.inf).min(axis=1)
-        out[:, _SLOT["range"].start] = np.clip(np.where(np.isinf(nearest), RANGE_MAX, nearest), RANGE_MIN, RANGE_MAX)
+        nearest = np.where(rays >= 0.0, rays, RANGE_MAX).min(axis=1)
+        out[:, _SLOT["range"].start] = np.clip(nearest, RANGE_MIN, RANGE_MAX)
         out[:, _SLOT["command"]] = self._command[rows]
-        out[:, _SLOT["base_pos"].start:_SLOT["base_quat"].stop] = qpos[:, 0:7]
-        out[:, _SLOT["base_lin_vel"]] = qvel[:, 0:3]
-        out[:, _SLOT["com_pos"].start:_SLOT["angular_momentum"].stop] = sd[:, lay.whole_body]
-        out[:, _SLOT["actuator_force"]] = sd[:, lay.force]
-        out[:, _SLOT["foot_pos"]] = sd[:, lay.feet]
         return out
 
     def _add_noise(self, obs: np.ndarray) -> None:
@@ -219,10 +227,15 @@ class MePedEnv(EnvBase):
         return heightfield_height(self._heights, self._hfield_size, xy[:, None, :])[:, 0]
 
     def _output(self, extra: dict[str, torch.Tensor]) -> TensorDictBase:
-        out = dict(split_observation(torch.from_numpy(self._obs.astype(np.float32))), **extra)
+        obs = self._obs.astype(np.float32)
+        n = obs.shape[0]
+        out = {key: torch.from_numpy(obs[:, sl].reshape(n, *shape)) for key, sl, shape in _SPLIT}
+        out.update(extra)
         if self.from_pixels:
             out["pixels"] = self._pixels()
-        return TensorDict(out, batch_size=self.batch_size)
+        # the keys and shapes are the specs' by construction: skip TensorDict's per-entry checks (a
+        # fifth of the step's TorchRL overhead)
+        return TensorDict._new_unsafe(out, batch_size=self.batch_size)
 
     # ---- EnvBase API ----------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
@@ -261,55 +274,67 @@ class MePedEnv(EnvBase):
             raise ValueError(f"MePed action must have shape ({n}, 8) (per robot: shape (8,) joint targets, rad, "
                              f"actuator order), got shape {tuple(action.shape)}")
         a = action.detach().cpu().numpy().astype(np.float64)
-        bad = ~np.isfinite(a).all(axis=1)
-        if bad.any():
-            raise ValueError(f"MePed action contains NaN or inf for robot(s) {np.flatnonzero(bad).tolist()}")
+        if not np.isfinite(a.sum()):  # any NaN or inf makes the sum non-finite (a cheap first check)
+            bad = np.flatnonzero(~np.isfinite(a).all(axis=1)).tolist()
+            if bad:
+                raise ValueError(f"MePed action contains NaN or inf for robot(s) {bad}")
         if self._done.any():
             raise RuntimeError(f"robot(s) {np.flatnonzero(self._done).tolist()} ended their episode: "
                                "reset them before stepping again")
         return a
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # no attribute is assigned here: EnvBase is an nn.Module, whose __setattr__ costs more than the
+        # array operations; the per-robot state arrays are updated in place
         action = self._check_action(tensordict.get("action"))
-        history = self._history
-        history[:, 1:] = history[:, :-1]
-        history[:, 0] = action
-        self._ctrl[:] = history[self._rows, self._delay]
+        if self._history.shape[1] > 1:
+            history = self._history
+            history[:, 1:] = history[:, :-1]
+            history[:, 0] = action
+            self._ctrl[:] = history[self._rows, self._delay]
+        else:
+            self._ctrl[:] = action
         self._push_watched()
-        warnings = self.batch.warning[:, :, 1].copy()
-        failed = np.zeros(self.batch_size[0], dtype=bool)
+        warnings = self.batch.warning[:, :, 1]
+        np.copyto(self._warnings, warnings)
+        failed = None
         try:
             self.batch.step(nstep=self._nsub, stage=_STAGE_VEL)
         except mjbatch.SimulationError as error:  # a MuJoCo error in some robots: they keep their state
-            failed[np.asarray(error.ids)] = True
-        diverged = (failed | (self.batch.warning[:, :, 1] > warnings).any(axis=1)
-                    | ~np.isfinite(self._qpos).all(axis=1) | ~np.isfinite(self._qvel).all(axis=1))
-        joint_pos = self._qpos[:, self._layout.qpos]
+            failed = np.isin(self._rows, error.ids)
+        qpos, sd, cmd, lay = self._qpos, self._sensordata, self._command, self._layout
+        # a MuJoCo warning (what dm-control raises PhysicsError for) or a non-finite state
+        diverged = (warnings > self._warnings).any(axis=1) | ~np.isfinite(qpos.sum(axis=1) + self._qvel.sum(axis=1))
+        if failed is not None:
+            diverged |= failed
+        joint_pos = qpos[:, lay.qpos]
         obs = self._observe(slice(None), joint_pos - self._prev_joint_pos)
-        self._prev_joint_pos = joint_pos
-        sd, cmd = self._sensordata, self._command
-        upright = sd[:, self._layout.upright]
-        reward = tracking_reward(cmd, np.einsum("bi,bi->b", sd[:, self._layout.local_vel[:2]], cmd[:, :2]), upright)
+        self._prev_joint_pos[:] = joint_pos
+        upright = sd[:, lay.upright]
+        reward = tracking_reward(cmd, np.einsum("bi,bi->b", sd[:, lay.local_vel[:2]], cmd[:, :2]), upright)
         term = self.config.termination
-        fall = ((upright < math.cos(term.max_tilt))
-                | (self._qpos[:, 2] - self._ground_height(self._qpos[:, 0:2]) < term.min_height))
-        self._step_count += 1
+        fall = (upright < math.cos(term.max_tilt)) | (qpos[:, 2] - self._ground_height(qpos[:, 0:2]) < term.min_height)
+        self._step_count[:] += 1
         truncated = (self._step_count >= self._step_limit) & ~diverged
         terminated = diverged | (fall & ~truncated)
         if diverged.any():
-            self.physics_errors += int(diverged.sum())
+            self._physics_errors[0] += int(diverged.sum())
             obs[diverged] = self._obs[diverged]
             reward[diverged] = 0.0
         self._add_noise(obs)
-        self._obs = obs
-        self._done = terminated | truncated
+        self._obs[:] = obs
+        np.logical_or(terminated, truncated, out=self._done)
         self._pull_watched()
-        col = np.newaxis
         return self._output({
-            "reward": torch.from_numpy(reward[:, col].astype(np.float32)),
-            "terminated": torch.from_numpy(terminated[:, col]), "truncated": torch.from_numpy(truncated[:, col]),
-            "done": torch.from_numpy(self._done[:, col].copy()), "diverged": torch.from_numpy(diverged[:, col]),
+            "reward": torch.from_numpy(reward[:, None].astype(np.float32)),
+            "terminated": torch.from_numpy(terminated[:, None]), "truncated": torch.from_numpy(truncated[:, None]),
+            "done": torch.from_numpy(self._done[:, None].copy()), "diverged": torch.from_numpy(diverged[:, None]),
         })
+
+    @property
+    def physics_errors(self) -> int:
+        """Robot-steps that diverged since the env was made."""
+        return int(self._physics_errors[0])
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
@@ -341,8 +366,9 @@ class ZeroRewardOnDivergence(Transform):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         diverged = next_tensordict.get("diverged")
-        reward = next_tensordict.get("reward")
-        next_tensordict.set("reward", torch.where(diverged.reshape(reward.shape), torch.zeros_like(reward), reward))
+        if diverged.any():
+            reward = next_tensordict.get("reward")
+            next_tensordict.set("reward", reward.masked_fill(diverged.reshape(reward.shape), 0.0))
         return next_tensordict
 
 
