@@ -3,7 +3,9 @@
 Prints one JSON line. Each figure is the median over ``--iters`` calls of the deployment signature
 ``(observation [1, 26], command [1, 4], cpg_state [1, n, 2]) -> (action, next_state)`` under
 ``torch.no_grad()``, the state fed back as in a control loop, after a warm-up; ``runner_*`` go
-through ``PolicyRunner.step`` (numpy in and out, input checks), what the robot loop calls.
+through ``PolicyRunner.step`` (numpy in and out, input, command-limit and output checks), what the
+robot loop calls, and ``runner_over_program_*`` is its ratio to the bare program call; ``load_*_ms``
+is ``load_policy`` (archive CRCs, metadata and weights-hash checks, one probe step).
 The default DNN-CPG architecture is used (``--checkpoint`` for a trained one: same cost).
 """
 
@@ -80,11 +82,16 @@ def main() -> None:
             else:
                 save_exported(policy, path, meta, 26)
         for kind, key in (("torchscript", "torchscript"), ("torch.export", "torch_export")):
-            runner = load_policy(paths[kind])
+            t0 = time.perf_counter()
+            runner = load_policy(paths[kind])  # archive CRCs, metadata, weights hash, one probe step
+            result[f"load_{key}_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
             result[f"{key}_us"] = _median_us(loop(runner.program), runner.initial_state(1), args.iters)
             runner.reset()
             step = lambda s, r=runner: r.step(obs_np, cmd_np)  # noqa: E731
             result[f"runner_{key}_us"] = _median_us(step, None, args.iters)
+            # What PolicyRunner.step adds to the program's own call (numpy in/out, input, command-limit
+            # and output checks), as a ratio measured in the same run.
+            result[f"runner_over_program_{key}"] = round(result[f"runner_{key}_us"] / result[f"{key}_us"], 2)
         if args.no_aoti:
             result["aoti_us"] = None
         else:

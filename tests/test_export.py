@@ -94,10 +94,33 @@ def _pretrain_checkpoint(path, core):
 def test_recipe_exports_a_pretraining_checkpoint(tmp_path, capsys):
     ckpt = _pretrain_checkpoint(tmp_path / "ckpt.pt", _core())
     out = tmp_path / "export"
-    assert _recipe().main([f"checkpoint={ckpt}", f"out_dir={out}", "steps=30"]) == 0
+    assert _recipe().main([f"checkpoint={ckpt}", f"out_dir={out}", "steps=30", "command.speed_range=[0.03,0.05]"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["dnn_cpg.pt", "dnn_cpg.pt.json", "dnn_cpg.pt2",
                                                      "dnn_cpg.pt2.json"]  # fmt: skip
     assert "closed loop 30 steps" in capsys.readouterr().out
+    # The env's command ranges are the artefact's command limits: the runner refuses a faster command.
+    runner = load_policy(out / "dnn_cpg.pt2")
+    assert runner.metadata["command_limits"] == {"heading_range": [0.0, 0.0], "speed_range": [0.03, 0.05]}
+    with pytest.raises(ValueError, match="speed 0.08 m/s outside speed_range"):
+        runner.step(np.zeros(26), np.array([1.0, 0.0, 0.08, 0.0]))
+
+
+@pytest.mark.parametrize("name", ["../../x", "sub/x", "/tmp/x", ".hidden", "", "a\\b", "x" * 101])
+def test_export_name_must_be_a_plain_file_stem(tmp_path, name):
+    out = tmp_path / "a" / "b"
+    with pytest.raises(ValueError, match="plain file stem"):
+        _export(_core(), out, name=name, steps=1)
+    assert not any(p.is_file() for p in tmp_path.rglob("*"))
+
+
+def test_recipe_refuses_a_name_that_leaves_out_dir(tmp_path, capsys):
+    # Before: name=../../x wrote x.pt two levels above out_dir.
+    ckpt = _pretrain_checkpoint(tmp_path / "ckpt.pt", _core())
+    out = tmp_path / "a" / "b"
+    args = [f"checkpoint={ckpt}", f"out_dir={out}", "name=../../x", "steps=5", "formats=[torchscript]"]
+    assert _recipe().main(args) == 2
+    assert "plain file stem" in capsys.readouterr().err
+    assert [p.name for p in tmp_path.rglob("*")] == ["ckpt.pt"]
 
 
 def test_recipe_refuses_missing_foreign_and_corrupt_checkpoints(tmp_path, capsys):

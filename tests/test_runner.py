@@ -200,3 +200,176 @@ def test_only_the_jit_deprecation_warning_is_silenced(artefacts, tmp_path):
         load_policy(tmp_path / "again.pt")
     with pytest.warns(DeprecationWarning, match="something else"), jit_deprecation_acknowledged("script"):
         warnings.warn("something else is deprecated", DeprecationWarning, stacklevel=1)
+
+
+def _meta(policy, kind="torchscript", **changes):
+    meta = build_metadata(policy, kind, observation_layout(ROBOT_STATE_KEYS), ACTUATOR_NAMES, RANGES, 0.02,
+                          {"class": "DNNCPG"})  # fmt: skip
+    meta.update(changes)
+    return meta
+
+
+def _save(policy, path, meta):
+    if path.suffix == ".pt2":
+        return save_exported(policy, path, meta, 26)
+    return save_torchscript(policy, path, meta)
+
+
+def _member_offset(path, member_suffix):
+    """File offset of the data of the largest zip member whose name ends with ``member_suffix``."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        info = max((i for i in z.infolist() if member_suffix in i.filename), key=lambda i: i.file_size)
+    raw = path.read_bytes()
+    name_len = int.from_bytes(raw[info.header_offset + 26 : info.header_offset + 28], "little")
+    extra_len = int.from_bytes(raw[info.header_offset + 28 : info.header_offset + 30], "little")
+    return info.header_offset + 30 + name_len + extra_len, info.file_size
+
+
+@pytest.mark.parametrize("kind, member", [("torchscript", "/data/"), ("torch.export", "/data/weights/weight_")])
+def test_a_flipped_byte_in_the_weights_is_refused(artefacts, tmp_path, kind, member):
+    # Before: the artefact loaded and gave different actions for about half of such flips.
+    src = artefacts[1][kind]
+    offset, size = _member_offset(src, member)
+    for k, at in enumerate((offset + size // 2, offset + size - 1)):
+        raw = bytearray(src.read_bytes())
+        raw[at] ^= 0x04
+        bad = tmp_path / f"flip{k}{src.suffix}"
+        bad.write_bytes(bytes(raw))
+        with pytest.raises(ArtefactError, match="fails its CRC-32 check"):
+            load_policy(bad)
+
+
+@pytest.mark.parametrize("suffix", [".pt", ".pt2"])
+def test_weights_that_do_not_match_weights_sha256_are_refused(tmp_path, suffix):
+    kind = "torchscript" if suffix == ".pt" else "torch.export"
+    policy, other = deploy_wrapper(_core(0)), deploy_wrapper(_core(1))
+    # The metadata of one export written with the weights of another, and a made-up hash.
+    _save(other, tmp_path / f"swapped{suffix}", _meta(policy, kind))
+    with pytest.raises(ArtefactError, match="weights hash to .* weights_sha256 says"):
+        load_policy(tmp_path / f"swapped{suffix}")
+    _save(policy, tmp_path / f"made_up{suffix}", _meta(policy, kind, weights_sha256="0" * 64))
+    with pytest.raises(ArtefactError, match="weights_sha256 says 0000"):
+        load_policy(tmp_path / f"made_up{suffix}")
+
+
+def _inverted(meta):
+    meta["joint_ranges"][3] = [1.0, -1.0]
+
+
+def _nan_range(meta):
+    meta["joint_ranges"][0] = [float("nan"), 1.0]
+
+
+def _nan_initial_state(meta):
+    meta["initial_cpg_state"][2][1] = float("nan")
+
+
+def _obs_size(meta):
+    meta["observation"][0]["size"] = 7
+
+
+def _duplicate_field(meta):
+    meta["observation"][1]["name"] = meta["observation"][0]["name"]
+
+
+def _seven_joints(meta):
+    meta["joint_names"], meta["joint_ranges"] = meta["joint_names"][:7], meta["joint_ranges"][:7]
+
+
+def _speed_range(meta):
+    meta["command_limits"]["speed_range"] = [0.1, 0.02]
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (_inverted, r"joint_ranges must be finite \[low, high\] with low < high: BR_knee \[1.0, -1.0\]"),
+        (_nan_range, r"low < high: FR_hip \[nan, 1.0\]"),
+        (lambda m: m.update(control_period_s=-0.02), "control_period_s must be a finite number > 0"),
+        (lambda m: m.update(control_period_s=float("inf")), "control_period_s must be a finite number > 0"),
+        (_nan_initial_state, "initial_cpg_state must be 6 finite"),
+        (lambda m: m.update(cpg_state_shape=[6, 3]), r"cpg_state_shape must be \[n >= 1, 2\]"),
+        (_obs_size, "does not run on the metadata's layouts"),
+        (_duplicate_field, "repeats field names"),
+        (_seven_joints, r"action of shape \(1, 8\) .* metadata says 7 joints"),
+        (_speed_range, "speed_range must be finite with 0 <= low <= high"),
+        (lambda m: m.update(format_version=1), "v1; this runner reads 'meped_rl.policy' v2 only: re-export"),
+        (lambda m: m.pop("command_limits"), "metadata lacks command_limits"),
+    ],
+)
+def test_inconsistent_metadata_is_refused_on_load(tmp_path, mutate, message):
+    # Before: inverted ranges, a negative period, a NaN initial state and a wrong action width loaded,
+    # and step() then returned NaN actions or actions for the wrong joints without an error.
+    policy = deploy_wrapper(_core())
+    meta = _meta(policy)
+    mutate(meta)
+    _save(policy, tmp_path / "bad.pt", meta)
+    with pytest.raises(ArtefactError, match=message):
+        load_policy(tmp_path / "bad.pt")
+
+
+def test_build_metadata_refuses_what_the_runner_would():
+    with pytest.raises(ArtefactError, match="low < high"):
+        build_metadata(deploy_wrapper(_core()), "torchscript", observation_layout(ROBOT_STATE_KEYS),
+                       ACTUATOR_NAMES, [[1.0, -1.0]] * 8, 0.02, {})  # fmt: skip
+
+
+def test_non_finite_cpg_state_is_refused(artefacts):
+    runner = load_policy(artefacts[1]["torchscript"])
+    obs, cmd = _inputs(2)
+    state = runner.initial_state(2)
+    state[1, 3, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"cpg_state has non-finite entries \(batch rows \[1\]\)"):
+        runner(obs, cmd, state)
+
+
+class _NaNWhenTilted(torch.nn.Module):
+    """A deployed policy that breaks (NaN action) when orientation[1] exceeds 0.5."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+        self.register_buffer("initial_cpg_state", policy.initial_cpg_state.clone())
+
+    def forward(self, observation, command, cpg_state):
+        action, next_state = self.policy(observation, command, cpg_state)
+        return torch.where(observation[:, 17:18] > 0.5, torch.nan, action), next_state
+
+
+def test_a_non_finite_action_is_never_returned():
+    from meped_rl.export.runner import NonFiniteOutputError, PolicyRunner
+
+    program = _NaNWhenTilted(deploy_wrapper(_core())).eval()
+    runner = PolicyRunner(program, _meta(program), source="nan-policy")
+    obs, cmd = _inputs(1)
+    obs[0, 17] = 0.0
+    runner.step(obs[0].numpy(), cmd[0].numpy())  # finite: fine
+    held = runner.state.clone()
+    obs[0, 17] = 0.9
+    with pytest.raises(NonFiniteOutputError, match="non-finite action .* no joint target is returned"):
+        runner.step(obs[0].numpy(), cmd[0].numpy())
+    torch.testing.assert_close(runner.state, held, rtol=0, atol=0)  # the held state is not advanced
+
+
+@pytest.mark.parametrize(
+    "command, why",
+    [
+        ([1.0, 0.0, 1e6, 0.0], r"speed 1e\+06 m/s outside speed_range \[0.02, 0.1\] m/s"),
+        ([1.0, 0.0, 0.0, 0.0], "speed 0 m/s outside speed_range"),
+        ([0.0, 1.0, 0.0, 0.05], r"heading angle 1.571 rad outside heading_range \[0, 0\] rad"),
+        ([2.0, 0.0, 0.05, 0.0], "heading is not a unit vector"),
+        ([1.0, 0.0, 0.0, 0.05], "velocity is not along the heading"),
+        ([1.0, 0.0, -0.05, 0.0], "velocity is not along the heading"),
+    ],
+)
+def test_commands_the_env_would_refuse_are_refused(artefacts, command, why):
+    # Before: a 1e6 m/s command went through to the policy.
+    runner = load_policy(artefacts[1]["torch.export"])
+    assert runner.metadata["command_limits"] == {"heading_range": [0.0, 0.0], "speed_range": [0.02, 0.1]}
+    obs, _ = _inputs(1)
+    with pytest.raises(ValueError, match=why):
+        runner.step(obs[0].numpy(), np.array(command))
+    for speed in (0.02, 0.1):  # the limits themselves, as float32, are accepted
+        assert np.isfinite(runner.step(obs[0].numpy(), np.array([1.0, 0.0, speed, 0.0], dtype=np.float32))).all()

@@ -19,9 +19,9 @@ nothing unvalidated is ever published.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
+import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,11 +31,12 @@ from torch import Tensor, nn
 
 import meped_rl
 from meped_rl.export._jit import jit_deprecation_acknowledged
-from meped_rl.export.metadata import FORMAT, FORMAT_VERSION, METADATA_FILE, dumps
-from meped_rl.export.runner import load_policy
+from meped_rl.export.metadata import FORMAT, FORMAT_VERSION, METADATA_FILE, check, dumps
+from meped_rl.export.runner import load_policy, weights_hash
 from meped_rl.export.simulate import check_closed_loop
 
 if TYPE_CHECKING:
+    from meped_rl.envs.config import CommandConfig
     from meped_rl.modules import DNNCPG
 
 # Units of the observation fields (the env conventions, meped_rl.envs); the layout itself (names,
@@ -52,6 +53,7 @@ COMMAND_LAYOUT: list[dict[str, Any]] = [
     {"name": "velocity", "size": 2, "unit": "m/s, body frame"},
 ]
 MAX_EXPORT_BATCH = 4096
+_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,99}")
 
 
 class DeployPolicy(nn.Module):
@@ -75,16 +77,6 @@ class DeployPolicy(nn.Module):
         return self.initial_cpg_state.unsqueeze(0).expand(batch, -1, -1).clone()
 
 
-def weights_hash(module: nn.Module) -> str:
-    """SHA-256 over the state dict (names, dtypes, shapes and bytes, in sorted key order)."""
-    h = hashlib.sha256()
-    for name, t in sorted(module.state_dict().items()):
-        t = t.detach().cpu().contiguous()
-        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
-
-
 def observation_layout(names_sizes: Sequence[tuple[str, int]]) -> list[dict[str, Any]]:
     """Metadata layout from the core's ``(name, size)`` pairs, with the units of the env keys."""
     unknown = [n for n, _ in names_sizes if n not in OBSERVATION_UNITS]
@@ -102,10 +94,17 @@ def build_metadata(
     control_period_s: float,
     model: dict[str, Any],
     validation: dict[str, Any] | None = None,
+    command: CommandConfig | None = None,
 ) -> dict[str, Any]:
-    """The metadata dict of ``meped_rl.export.metadata`` for ``policy`` written as ``kind``."""
+    """The metadata dict of ``meped_rl.export.metadata`` for ``policy`` written as ``kind``, checked
+    (``ArtefactError`` for bad joint ranges, control period, ...). ``command``: the command ranges of
+    the env the policy runs in (default: the env's default ``CommandConfig``), recorded as
+    ``command_limits``."""
+    from meped_rl.envs.config import CommandConfig
+
+    command = command or CommandConfig()
     init = policy.initial_cpg_state
-    return {
+    meta = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "artefact": kind,
@@ -115,6 +114,8 @@ def build_metadata(
         "control_period_s": float(control_period_s),
         "observation": obs_layout,
         "command": COMMAND_LAYOUT,
+        "command_limits": {"heading_range": [float(v) for v in command.heading_range],
+                           "speed_range": [float(v) for v in command.speed_range]},  # fmt: skip
         "cpg_state_shape": list(init.shape),
         "initial_cpg_state": init.tolist(),
         "joint_names": list(joint_names),
@@ -123,6 +124,7 @@ def build_metadata(
         "model": model,
         "validation": validation or {},
     }
+    return check(meta, f"{kind} export")
 
 
 def example_inputs(policy: DeployPolicy, obs_size: int, batch: int = 2) -> tuple[Tensor, Tensor, Tensor]:
@@ -191,6 +193,17 @@ def deploy_wrapper(core: nn.Module) -> DeployPolicy:
     return DeployPolicy(core, torch.zeros(core.num_oscillators, 2))
 
 
+def check_name(name: str) -> str:
+    """``name`` if it is a plain file stem (letters, digits, ``_ . -``, not starting with a dot), so
+    that ``<out_dir>/<name>.pt`` stays inside ``out_dir``; ``ValueError`` otherwise."""
+    if not (isinstance(name, str) and _NAME.fullmatch(name)):
+        raise ValueError(
+            f"artefact name {name!r} must be a plain file stem: 1-100 letters, digits, '_', '.', '-', "
+            "not starting with '.' (no directories: the files go to out_dir)"
+        )
+    return name
+
+
 def export_policy(
     core: nn.Module,
     out_dir: str | Path,
@@ -204,14 +217,18 @@ def export_policy(
     tol: float = 1.0e-5,
     extra_model_info: dict[str, Any] | None = None,
     reference: DeployPolicy | None = None,
+    command: CommandConfig | None = None,
 ) -> dict[str, Path]:
     """Write, validate and publish the artefacts (module docstring); returns ``{format: path}``.
 
-    ``env_factory()`` builds a fresh single-robot env for each check; ``reference`` defaults to the
-    eager ``DeployPolicy`` of ``core``.
+    ``env_factory()`` builds a fresh single-robot env for each check, whose commands must lie in
+    ``command`` (the ranges recorded as the artefact's ``command_limits``; default: the env's
+    default ``CommandConfig``); ``reference`` defaults to the eager ``DeployPolicy`` of ``core``.
+    ``name`` must be a plain file stem (``check_name``).
     """
     from meped_rl.modules import ROBOT_STATE_KEYS
 
+    check_name(name)
     unknown = [f for f in formats if f not in SUFFIX]
     if unknown or not formats:
         raise ValueError(f"unknown export formats {unknown}; valid: {list(SUFFIX)}")
@@ -228,7 +245,7 @@ def export_policy(
         final = out / f"{name}{SUFFIX[kind]}"
         staging = out / f".unvalidated.{final.name}"
         meta = build_metadata(policy, kind, layout, joint_names, joint_ranges, control_period_s, model,
-                              validation={"closed_loop_steps": steps, "tolerance": tol})  # fmt: skip
+                              validation={"closed_loop_steps": steps, "tolerance": tol}, command=command)  # fmt: skip
         try:
             if kind == "torchscript":
                 save_torchscript(policy, staging, meta)

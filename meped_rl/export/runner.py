@@ -9,23 +9,41 @@ that cannot import them).
     action = runner.step(observation, command)       # [26], [4] -> [8] rad; keeps the CPG state
 
 Both artefacts compute ``forward(observation [B, 26], command [B, 4], cpg_state [B, n, 2]) ->
-(action [B, 8], next_cpg_state [B, n, 2])``; the vector layouts, units, joint order and ranges and
-the control period come from the artefact's metadata (``meped_rl.export.metadata``), and inputs
-are checked against them with errors that name the expected layout.
+(action [B, 8], next_cpg_state [B, n, 2])``; the vector layouts, units, joint order and ranges, the
+command limits and the control period come from the artefact's metadata
+(``meped_rl.export.metadata``).
+
+Loading checks, each failure an ``ArtefactError`` naming the file and the problem: the zip
+archive's CRC-32 of every member (a changed byte anywhere), the metadata (``metadata.check``), the
+program's tensors against ``weights_sha256``, and one probe step from the initial CPG state whose
+action must have one finite entry per joint and whose next state the metadata's shape.
+
+Stepping never returns a non-finite joint target (on the robot a target is a servo command):
+inputs are checked first (``ValueError`` naming the layout field: non-finite observation, command
+or CPG state entries, a wrong shape, a command outside ``command_limits`` such as a speed the env
+would refuse), and a non-finite action or next CPG state raises ``NonFiniteOutputError`` with the
+runner's held state left as it was. The choice is to fail loudly rather than substitute a target:
+the caller stops sending, and the servo bridge's 200 ms watchdog holds the robot's position
+(``meped_rl.bridge.firmware_model``).
 """
 
 from __future__ import annotations
 
+import hashlib
+import math
+import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from meped_rl.export._jit import jit_deprecation_acknowledged
 from meped_rl.export.metadata import (
     METADATA_FILE,
     ArtefactError,
+    check,
     describe_layout,
     field_of_index,
     layout_size,
@@ -33,11 +51,55 @@ from meped_rl.export.metadata import (
 )
 
 ArrayLike = np.ndarray | torch.Tensor
+HEADING_NORM_TOL = 1e-3  # |heading| must be 1 within this (as meped_rl.envs.config.CommandConfig)
+HEADING_ANGLE_TOL = 1e-5  # rad, beyond heading_range (float32 commands)
+SPEED_TOL = 1e-6  # m/s, beyond speed_range
+ALONG_TOL = 1e-4  # relative: the velocity must be speed * heading
+
+
+class NonFiniteOutputError(RuntimeError):
+    """The program produced a NaN or infinite action or CPG state: no joint target is returned."""
+
+
+def weights_hash(module: nn.Module) -> str:
+    """SHA-256 over every parameter and buffer (names, dtypes, shapes and bytes, in sorted name
+    order), non-persistent buffers included: the tensors the program computes with."""
+    tensors = dict(module.named_parameters())
+    tensors.update(module.named_buffers())
+    h = hashlib.sha256()
+    for name, t in sorted(tensors.items()):
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def _unreadable(path: Path, kind: str, e: Exception) -> ArtefactError:
+    return ArtefactError(
+        f"{path}: cannot load as a {kind} artefact ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+        "the file is truncated, corrupt, or not a meped_rl policy "
+        "(.pt2 files are read as torch.export programs, anything else as TorchScript)"
+    )
+
+
+def _check_archive(path: Path, kind: str) -> None:
+    """Both artefact kinds are zip archives holding a CRC-32 per member: verify them all."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except Exception as e:  # BadZipFile, EOFError, zlib.error, OSError, ...
+        raise _unreadable(path, kind, e) from e
+    if bad is not None:
+        raise ArtefactError(
+            f"{path}: corrupt: archive member {bad!r} fails its CRC-32 check (the file changed after it "
+            "was written); copy or re-export it"
+        )
 
 
 def _load_program(path: Path) -> tuple[Any, dict[str, Any], str]:
     extra = {METADATA_FILE: ""}
     kind = "torch.export" if path.suffix == ".pt2" else "torchscript"
+    _check_archive(path, kind)
     try:
         if kind == "torch.export":
             program = torch.export.load(str(path), extra_files=extra).module()
@@ -45,15 +107,17 @@ def _load_program(path: Path) -> tuple[Any, dict[str, Any], str]:
             with jit_deprecation_acknowledged("load"):
                 program = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
     except Exception as e:  # torch raises RuntimeError, ValueError, KeyError, zipfile errors, ...
-        raise ArtefactError(
-            f"{path}: cannot load as a {kind} artefact ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
-            "the file is truncated, corrupt, or not a meped_rl policy "
-            "(.pt2 files are read as torch.export programs, anything else as TorchScript)"
-        ) from e
+        raise _unreadable(path, kind, e) from e
     meta = loads(extra[METADATA_FILE], str(path))
     if meta["artefact"] != kind:
         raise ArtefactError(f"{path}: metadata says a {meta['artefact']} artefact, the file loaded as {kind}")
     return program, meta, kind
+
+
+def _all_finite(t: torch.Tensor) -> bool:
+    """Whether every entry is finite: a NaN or infinity makes the sum non-finite; a finite sum's
+    overflow is told apart by the exact check."""
+    return math.isfinite(float(t.sum())) or bool(torch.isfinite(t).all())
 
 
 class PolicyRunner:
@@ -61,7 +125,7 @@ class PolicyRunner:
 
     def __init__(self, program: Any, metadata: dict[str, Any], source: str = "<policy>") -> None:
         self.program = program
-        self.metadata = metadata
+        self.metadata = check(metadata, source)
         self.source = source
         self.obs_layout = metadata["observation"]
         self.cmd_layout = metadata["command"]
@@ -70,14 +134,41 @@ class PolicyRunner:
         self.state_shape = tuple(int(v) for v in metadata["cpg_state_shape"])
         self.joint_names: tuple[str, ...] = tuple(metadata["joint_names"])
         self.joint_ranges = np.asarray(metadata["joint_ranges"], dtype=np.float64)
+        self.heading_range = tuple(float(v) for v in metadata["command_limits"]["heading_range"])
+        self.speed_range = tuple(float(v) for v in metadata["command_limits"]["speed_range"])
         self.control_period_s = float(metadata["control_period_s"])
         self._initial = torch.tensor(metadata["initial_cpg_state"], dtype=torch.float32)
-        if tuple(self._initial.shape) != self.state_shape:
+        actual = weights_hash(program)
+        if actual != metadata["weights_sha256"]:
             raise ArtefactError(
-                f"{source}: initial_cpg_state has shape {tuple(self._initial.shape)}, "
-                f"cpg_state_shape says {self.state_shape}"
+                f"{source}: the program's weights hash to {actual}, the metadata's weights_sha256 says "
+                f"{metadata['weights_sha256']}: the weights were changed or the metadata belongs to another export"
             )
+        self._probe()
         self.state = self.initial_state(1)
+
+    def _probe(self) -> None:
+        """One step from the initial state on a neutral input: output widths as the metadata says."""
+        cmd = torch.zeros(1, self.cmd_size)
+        cmd[0, 0] = 1.0
+        try:
+            with torch.no_grad():
+                action, next_state = self.program(torch.zeros(1, self.obs_size), cmd, self.initial_state(1))
+        except Exception as e:
+            raise ArtefactError(
+                f"{self.source}: the program does not run on the metadata's layouts (observation "
+                f"{self.obs_size}, command {self.cmd_size}, cpg_state {self.state_shape}): "
+                f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"
+            ) from e
+        n = len(self.joint_names)
+        if tuple(action.shape) != (1, n) or tuple(next_state.shape) != (1, *self.state_shape):
+            raise ArtefactError(
+                f"{self.source}: the program returns an action of shape {tuple(action.shape)} and a CPG state of "
+                f"shape {tuple(next_state.shape)}; the metadata says {n} joints ({', '.join(self.joint_names)}) "
+                f"and cpg_state_shape {list(self.state_shape)}"
+            )
+        if not (bool(torch.isfinite(action).all()) and bool(torch.isfinite(next_state).all())):
+            raise ArtefactError(f"{self.source}: the program's first step from its initial state is not finite")
 
     def initial_state(self, batch: int = 1) -> torch.Tensor:
         """The CPG state to start from, ``[batch, n, 2]``."""
@@ -104,6 +195,30 @@ class PolicyRunner:
             raise ValueError(f"{what} has non-finite entries: {', '.join(field_of_index(layout, i) for i in idx)}")
         return t
 
+    def _check_command_limits(self, cmd: torch.Tensor) -> None:
+        """Refuse commands the env would refuse (``metadata.command_limits``). Plain float64 math per
+        row: at batch 1 it costs a few microseconds, where tensor ops would cost more than the step."""
+        (h_lo, h_hi), (s_lo, s_hi) = self.heading_range, self.speed_range
+        for row, (hx, hy, vx, vy) in enumerate(cmd.tolist()):
+            norm, speed = math.hypot(hx, hy), math.hypot(vx, vy)
+            angle = math.atan2(hy, hx)
+            along = (hx * vx + hy * vy) / max(norm, 1e-12)
+            if abs(norm - 1) > HEADING_NORM_TOL:
+                why = "heading is not a unit vector"
+            elif not h_lo - HEADING_ANGLE_TOL <= angle <= h_hi + HEADING_ANGLE_TOL:
+                why = f"heading angle {angle:.4g} rad outside heading_range [{h_lo:g}, {h_hi:g}] rad"
+            elif not s_lo - SPEED_TOL <= speed <= s_hi + SPEED_TOL:
+                why = f"speed {speed:.4g} m/s outside speed_range [{s_lo:g}, {s_hi:g}] m/s"
+            elif abs(along - speed) > ALONG_TOL * speed + 1e-7:
+                why = "velocity is not along the heading (speed * heading)"
+            else:
+                continue
+            raise ValueError(
+                f"command {[hx, hy, vx, vy]} (row {row}): {why}; the artefact's command_limits (what its env "
+                f"accepts) are heading_range {list(self.heading_range)} rad, speed_range "
+                f"{list(self.speed_range)} m/s, velocity = speed * heading"
+            )
+
     def __call__(
         self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -116,8 +231,18 @@ class PolicyRunner:
                 f"batch mismatch: observation {tuple(obs.shape)}, command {tuple(cmd.shape)}, cpg_state "
                 f"{tuple(state.shape)}; expected (B, {self.obs_size}), (B, {self.cmd_size}), (B, {self.state_shape})"
             )
+        if not _all_finite(state):
+            rows = sorted({int(i) for i in torch.nonzero(~torch.isfinite(state))[:, 0]})
+            raise ValueError(f"cpg_state has non-finite entries (batch rows {rows}); restart with reset()")
+        self._check_command_limits(cmd)
         with torch.no_grad():
             action, next_state = self.program(obs, cmd, state)
+        for name, t in (("action", action), ("next CPG state", next_state)):
+            if not _all_finite(t):
+                raise NonFiniteOutputError(
+                    f"{self.source}: the policy produced a non-finite {name} from finite inputs; no joint "
+                    "target is returned (stop sending: the servo bridge's watchdog holds position)"
+                )
         return action, next_state
 
     def step(self, observation: ArrayLike, command: ArrayLike) -> np.ndarray:
@@ -135,7 +260,7 @@ def load_policy(path: str | Path) -> PolicyRunner:
     """Load a TorchScript (``.pt``) or ``torch.export`` (``.pt2``) policy with its metadata.
 
     Raises ``FileNotFoundError`` for a missing file and ``ArtefactError`` for one that is truncated,
-    corrupt, or lacks the meped_rl metadata.
+    corrupt, lacks the meped_rl metadata or does not match it (module docstring).
     """
     p = Path(path)
     if not p.is_file():

@@ -2,10 +2,13 @@
 # Override any key on the command line: python recipes/export.py checkpoint=path/to/ckpt.pt steps=200
 checkpoint: outputs/default/pretrain/checkpoint.pt  # written by recipes/pretrain.py (outputs/<run>/pretrain/, run: default)
 out_dir: outputs/export                     # artefacts: <name>.pt, <name>.pt2, and <file>.json beside each
-name: dnn_cpg
+name: dnn_cpg                               # file stem only: <out_dir>/<name>.pt, ... (no directories)
 formats: [torchscript, torch.export]        # any of: torchscript, torch.export
 task: walk                                  # env of the closed-loop check (meped_rl.envs.make_env)
 variant: simplified                         # MJCF variant: env and joint ranges (simplified, meped)
 seed: 0
+command:                                    # the env's command ranges (meped_rl.envs.config.CommandConfig),
+  heading_range: [0.0, 0.0]                 # also stored in the artefact: the runner refuses commands outside
+  speed_range: [0.02, 0.10]                 # rad and m/s
 steps: 1000                                 # closed-loop validation steps (>= 1)
 tolerance: 1.0e-5                           # max |exported - eager| action difference (rad, > 0)
