@@ -1,6 +1,5 @@
 """Servo power and cost of transport (SPEC §5) against MuJoCo's actuator forces and joint velocities."""
 
-import math
 
 import numpy as np
 import pytest
@@ -39,7 +38,7 @@ def test_mechanical_power_matches_mujoco_and_gait_cot_is_plausible(variant):
     t = torch.arange(1, 151) * 0.02
     actions = drive_function(t.double(), 0.6, 0.2, 0.35, 0.6).float()
     ours, truth, power, dist = [], [], [], 0.0
-    start = physics.data.qpos[:2].copy()
+    start = td["base_pos"][0, :2].double().numpy()
     for k, a in enumerate(actions):
         td["action"] = a.expand(2, 8)
         step = env.step(td)
@@ -52,8 +51,9 @@ def test_mechanical_power_matches_mujoco_and_gait_cot_is_plausible(variant):
             power.append(float(nxt["reward_info", "power"]))
         td = env.step_mdp(step)
     np.testing.assert_allclose(ours, truth, rtol=1e-4, atol=1e-6)
-    dist = float(np.linalg.norm(physics.data.qpos[:2] - start))
+    dist = float(np.linalg.norm(nxt["base_pos"][:2].double().numpy() - start))
     speed = dist / (len(actions) * 0.02)
-    cot = np.mean(power) / (total_mass(variant) * np.linalg.norm(model_gravity(variant)) * speed)  # energy per weight per distance
+    g = np.linalg.norm(model_gravity(variant))
+    cot = np.mean(power) / (total_mass(variant) * g * speed)  # energy per weight per distance
     # measured ~42 (6.6-7.1 W at 4.5-5 cm/s) for this 0.35 kg servo robot: the SG90s' holding current dominates
     assert speed > 0.01 and 5.0 < cot < 100.0

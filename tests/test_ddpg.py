@@ -190,31 +190,6 @@ def test_config_errors_name_the_key():
         check_consistency(tiny_cfg("actor.init=pretrained", "actor.checkpoint=null"))
 
 
-def test_mean_velocity_reward_is_an_exponential_average_tracked_against_the_command():
-    from tensordict import TensorDict
-
-    from meped_rl.rewards import MEAN_VELOCITY_KEY, MeanVelocityReward
-
-    tr = MeanVelocityReward(weight=2.0, sigma=0.02, time_constant=0.6, dt=0.02)
-    alpha = 1 - math.exp(-0.02 / 0.6)
-    yaw = 0.5
-    quat = torch.tensor([[math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]])
-    command = torch.tensor([[1.0, 0.0, 0.1, 0.0]])
-    v = torch.tensor([[0.08 * math.cos(yaw), 0.08 * math.sin(yaw), 0.3]])  # 0.08 m/s along the heading
-    td = tr._reset(None, TensorDict({}, batch_size=[1]))
-    for _ in range(40):
-        nxt = TensorDict({"base_lin_vel": v, "command": command, "base_quat": quat, "reward": torch.zeros(1, 1)},
-                         batch_size=[1])
-        nxt = tr._step(td, nxt)
-        td = TensorDict({MEAN_VELOCITY_KEY: nxt[MEAN_VELOCITY_KEY]}, batch_size=[1])
-    expected = v * torch.tensor([1.0, 1.0, 0.0]) * (1 - (1 - alpha) ** 40)  # vertical velocity ignored
-    torch.testing.assert_close(nxt[MEAN_VELOCITY_KEY], expected)
-    desired = torch.tensor([[0.1 * math.cos(yaw), 0.1 * math.sin(yaw), 0.0]])
-    term = torch.exp(-((expected - desired) ** 2).sum(-1, keepdim=True) / 0.02**2)
-    torch.testing.assert_close(nxt["reward_terms", "mean_velocity"], term)
-    torch.testing.assert_close(nxt["reward"], 2.0 * term)
-
-
 @pytest.mark.smoke
 def test_multi_process_collector_runs_the_recipe(tmp_path):
     import importlib.util
@@ -256,46 +231,6 @@ def test_frozen_motion_encoder_and_behaviour_cloning():
         ref = bc.reference(data.clone())["action"]
     torch.testing.assert_close(bc(data), 5.0 * ((moved - ref) ** 2).mean())
     assert float(bc(data).detach()) > 0
-
-
-def test_gait_cost_of_transport_divides_servo_power_by_the_averaged_speed():
-    from tensordict import TensorDict
-
-    from meped_rl.assets import total_mass
-    from meped_rl.rewards import MEAN_VELOCITY_KEY, GaitCostOfTransport
-
-    tr = GaitCostOfTransport(weight=0.5)
-    yaw = -0.4
-    quat = torch.tensor([[math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]]).expand(3, 4)
-    heading = torch.tensor([math.cos(yaw), math.sin(yaw), 0.0])
-    mean_v = torch.stack([0.1 * heading, 0.01 * heading, -0.1 * heading])  # forward, slow, backwards
-    force = torch.full((3, 8), 0.02)
-    joint_vel = torch.full((3, 8), -1.0)  # braking: no mechanical power is recovered
-    nxt = TensorDict({"actuator_force": force, "joint_vel": joint_vel, MEAN_VELOCITY_KEY: mean_v,
-                      "command": torch.tensor([1.0, 0.0, 0.1, 0.0]).expand(3, 4), "base_quat": quat,
-                      "reward": torch.ones(3, 1)}, batch_size=[3])
-    out = tr._step(TensorDict({}, batch_size=[3]), nxt)
-    power = 8 * 0.02 * 6.0 / 0.27  # electrical only (eq. 4.35), W
-    speed = torch.tensor([0.1, 0.02, 0.02])  # clipped from below at 2 cm/s
-    expected = (power / (total_mass() * 9.81 * speed)).unsqueeze(-1)
-    torch.testing.assert_close(out["reward_terms", "gait_cot"], expected)
-    torch.testing.assert_close(out["reward"], 1.0 - 0.5 * expected)
-
-
-def test_mean_velocity_band_scores_one_inside_and_a_gaussian_outside():
-    from tensordict import TensorDict
-
-    from meped_rl.rewards import MEAN_VELOCITY_KEY, MeanVelocityReward
-
-    tr = MeanVelocityReward(weight=1.0, sigma=0.02, time_constant=0.6, band=0.1)
-    command = torch.tensor([[1.0, 0.0, 0.1, 0.0]]).expand(3, 4)
-    quat = torch.tensor([[1.0, 0.0, 0.0, 0.0]]).expand(3, 4)
-    held = torch.tensor([[0.105, 0.0, 0.0], [0.09, 0.0, 0.0], [0.13, 0.0, 0.0]])  # v_bar already at these speeds
-    nxt = TensorDict({"base_lin_vel": held, "command": command, "base_quat": quat, "reward": torch.zeros(3, 1)},
-                     batch_size=[3])
-    out = tr._step(TensorDict({MEAN_VELOCITY_KEY: held}, batch_size=[3]), nxt)
-    expected = torch.tensor([[1.0], [1.0], [math.exp(-((0.03 - 0.01) / 0.02) ** 2)]])
-    torch.testing.assert_close(out["reward_terms", "mean_velocity"], expected)
 
 
 def test_exported_actor_loads_as_a_pretraining_checkpoint(tmp_path):

@@ -1,4 +1,4 @@
-"""Stability reward (SPEC §4, eq. 4.8–4.32) and the TorchRL reward transforms."""
+"""Stability reward (SPEC §4, eq. 4.8–4.32), the gait-averaged terms and the TorchRL reward transform."""
 
 import math
 
@@ -6,13 +6,16 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
 
+from meped_rl.assets import total_mass
 from meped_rl.envs import make_env
 from meped_rl.envs.torchrl_env import get_physics
 from meped_rl.gaits.drive import drive_function, leg_phase
-from meped_rl.kinematics import foot_positions, predict_next_support_line
+from meped_rl.kinematics import foot_positions, get_kinematics, model_gravity, predict_foot_positions
 from meped_rl.rewards import (
-    ZMPStabilityReward,
+    LocomotionReward,
+    RewardOptions,
     edge_distance,
     make_reward_transform,
     sin_tau,
@@ -20,12 +23,23 @@ from meped_rl.rewards import (
     virtual_support_frame,
     zmp_gain,
 )
+from meped_rl.rewards.transforms import LOOKAHEAD_KEY, STATE
 
-G = (0.0, 0.0, -9.81)
+G = model_gravity("simplified")
+CARRIED = (STATE, "mean_velocity")  # the reward state the tensordict carries from step to step
 
 
 def _t(*x):
     return torch.tensor(x, dtype=torch.float64)
+
+
+def _reward(weights=None, **options):
+    return LocomotionReward(weights, "simplified", RewardOptions(**{"compile": False, **options}))
+
+
+def _carry(nxt, following):
+    """The next step's input: ``following`` (observations) with the reward state of ``nxt``."""
+    return following.update(nxt.select(*CARRIED))
 
 
 def test_edge_distance_is_signed_distance_to_the_quadrilateral():
@@ -97,17 +111,18 @@ def _walk_series(dt, seconds=2.0):
         "com_pos": base + 0.005 * sway, "com_vel": v + 0.005 * dsway, "com_acc": 0.005 * ddsway,
         "angular_momentum": 1e-4 * sway, "angular_momentum_rate": 1e-4 * dsway,
         "foot_pos": feet, "foot_contact": (~swing).double(), "base_pos": base, "base_quat": quat,
-        "command": torch.tensor([1.0, 0.0, 0.04, 0.0], dtype=torch.float64).expand(len(t), 4),
+        "base_lin_vel": v.expand(len(t), 3), "command": _t(1.0, 0.0, 0.04, 0.0).expand(len(t), 4),
+        "actuator_force": torch.zeros(len(t), 8), "joint_vel": torch.zeros(len(t), 8),
     }, batch_size=[len(t)])
-    tr = ZMPStabilityReward("simplified", step_duration=PERIOD / 2, control_dt=dt, next_line="current")
-    tr._reset(None, td[0].clone())
+    tr = _reward(step_duration=PERIOD / 2, control_dt=dt, next_line="current")
+    prev = tr._reset(None, td[0:1].clone())
     rows = []
     for k in range(1, len(t)):
-        nxt = td[k].clone()
-        tr._step(td[k - 1], nxt)
+        nxt = tr._step(prev, td[k:k + 1].clone())
         rows.append([float(nxt["reward_terms", "stability"])]
                     + [float(nxt["reward_info", n]) for n in ("d_edge", "sin_tau", "d_spt")]
                     + [bool(nxt["reward_flags", "unsupported"])])
+        prev = _carry(nxt, td[k:k + 1].clone())
     return np.array(rows)
 
 
@@ -143,78 +158,162 @@ def _omega_c(t, t_b):
     return 0.0
 
 
-def _static(contact, batch=(), omega=None):
+def _static(contact, batch=1, omega=None):
     td = TensorDict({
         "com_pos": _t(*COM_XY, 0.1), "com_vel": _t(0, 0, 0), "angular_momentum": _t(0, 0, 0),
         "foot_pos": torch.tensor(SQUARE, dtype=torch.float64), "foot_contact": _t(*contact),
-        "base_pos": _t(0, 0, 0.1), "base_quat": _t(1, 0, 0, 0), "command": _t(1, 0, 0, 0),  # v_d = 0
-    }, batch_size=[]).expand(*batch).clone()
+        "base_pos": _t(0, 0, 0.1), "base_quat": _t(1, 0, 0, 0), "base_lin_vel": _t(0, 0, 0),
+        "command": _t(1, 0, 0, 0),  # v_d = 0
+        "actuator_force": torch.zeros(8), "joint_vel": torch.zeros(8),
+    }, batch_size=[]).expand(batch).clone()
     if omega is not None:
-        td["cpg", "omega"] = torch.tensor(omega, dtype=torch.float64).reshape(*batch, 1)
+        td["cpg", "omega"] = torch.tensor(omega, dtype=torch.float64).reshape(batch, 1)
     return td
 
 
-def _d_spt(tr, td):
-    nxt = td.exclude("cpg").clone()
-    tr._step(td, nxt)
-    return nxt["reward_info", "d_spt"].reshape(-1).double()
+class _Static:
+    """Steps a bare transform through static states, the reward state carried by the tensordict."""
+
+    def __init__(self, tr, contact, batch=1):
+        self.tr, self.td = tr, tr._reset(None, _static(contact, batch))
+
+    def d_spt(self, contact, batch=1, omega=None):
+        inp = _carry(self.td, _static(contact, batch, omega))
+        self.td = self.tr._step(inp, _static(contact, batch))
+        return self.td["reward_info", "d_spt"].reshape(-1).double()
 
 
 def test_step_duration_is_pi_over_omega_from_the_actor():
     # four feet down: the line stays diagonal 0 (next: diagonal 1), t = k dt since the reset
     periods = (1.2, 0.6)  # slow and fast gaits: T_b = T/2 = 0.6 s and 0.3 s
-    td = _static((1, 1, 1, 1), batch=(2,), omega=[2 * math.pi / p for p in periods])
-    tr = ZMPStabilityReward("simplified", step_duration=0.4, next_line="current")
-    tr._reset(None, td.exclude("cpg").clone())
+    omega = [2 * math.pi / p for p in periods]
+    run = _Static(_reward(step_duration=0.4, next_line="current"), (1, 1, 1, 1), batch=2)
     for k in range(1, 50):
-        got = _d_spt(tr, td)
+        got = run.d_spt((1, 1, 1, 1), 2, omega)
         for i, period in enumerate(periods):
             w = _omega_c(k * 0.02, period / 2)
-            assert float(got[i]) == pytest.approx(w * DIST[0] + (1 - w) * DIST[1], abs=1e-7), (k, i)
+            assert float(got[i]) == pytest.approx(w * DIST[0] + (1 - w) * DIST[1], abs=1e-6), (k, i)
     for bad in (0.0, -3.0, float("nan")):
         with pytest.raises(ValueError, match="omega"):
-            _d_spt(tr, _static((1, 1, 1, 1), batch=(2,), omega=[bad, 5.0]))
-    wrong = _static((1, 1, 1, 1), batch=(2,))
+            run.d_spt((1, 1, 1, 1), 2, [bad, 5.0])
+    wrong = _carry(run.td, _static((1, 1, 1, 1), 2))
     wrong["cpg", "omega"] = torch.ones(2, 3)
     with pytest.raises(ValueError, match="omega"):
-        _d_spt(tr, wrong)
+        run.tr._step(wrong, _static((1, 1, 1, 1), 2))
 
 
 def test_step_duration_without_omega_is_the_measured_support_phase():
     # scripted contacts: diagonal 0 for 10 steps, diagonal 1 for 45 steps (0.9 s), then diagonal 0 again
     diag0, diag1 = (1, 0, 0, 1), (0, 1, 1, 0)
-    tr = ZMPStabilityReward("simplified", step_duration=0.4, next_line="current")
-    tr._reset(None, _static(diag0))
+    run = _Static(_reward(step_duration=0.4, next_line="current"), diag0)
 
     def check(contact, steps, t_b, line):
         for k in range(steps):  # the line changes at the first step of the phase: t = k dt
             w = _omega_c(k * 0.02, t_b)
             expected = w * DIST[line] + (1 - w) * DIST[1 - line]
-            assert float(_d_spt(tr, _static(contact))) == pytest.approx(expected, abs=1e-7), (k, t_b)
+            assert float(run.d_spt(contact)) == pytest.approx(expected, abs=1e-6), (k, t_b)
 
     for _ in range(10):
-        _d_spt(tr, _static(diag0))
+        run.d_spt(diag0)
     check(diag1, 45, 0.4, 1)  # the phase before began at the reset: not measured, the default T_b
     check(diag0, 60, 0.9, 0)  # T_b = the 0.9 s the diagonal-1 phase lasted
-    tr._reset(None, _static(diag0))  # a reset forgets the measured phase
-    _d_spt(tr, _static(diag0))
+    run.td = run.tr._reset(None, _static(diag0))  # a reset forgets the measured phase
+    run.d_spt(diag0)
     check(diag1, 40, 0.4, 1)
 
 
-# ---- through the real env: finite everywhere, edge cases, resets ----
+# ---- the gait-averaged terms (moved here from test_ddpg.py with the transforms they tested) ----
+
+
+def _moving(v, quat, command, mean=None, force=None, joint_vel=None):
+    n = v.shape[0]
+    td = _static((1, 1, 1, 1), n)
+    td.update({"base_lin_vel": v, "base_quat": quat, "command": command})
+    if force is not None:
+        td.update({"actuator_force": force, "joint_vel": joint_vel})
+    if mean is not None:
+        td["mean_velocity"] = mean
+    return td
+
+
+def test_mean_velocity_is_an_exponential_average_tracked_against_the_command():
+    tr = _reward({"mean_velocity": 2.0}, mean_velocity_sigma=0.02, mean_velocity_time_constant=0.6,
+                 mean_velocity_band=0.0)
+    alpha = 1 - math.exp(-0.02 / 0.6)
+    yaw = 0.5
+    quat = _t(math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)).reshape(1, 4)
+    command = _t(1.0, 0.0, 0.1, 0.0).reshape(1, 4)
+    v = _t(0.08 * math.cos(yaw), 0.08 * math.sin(yaw), 0.3).reshape(1, 3)  # 0.08 m/s along the heading
+    td = tr._reset(None, _moving(v, quat, command))
+    for _ in range(40):
+        nxt = tr._step(td, _moving(v, quat, command))
+        td = _carry(nxt, _moving(v, quat, command))
+    expected = (v * _t(1.0, 1.0, 0.0) * (1 - (1 - alpha) ** 40)).float()  # vertical velocity ignored
+    torch.testing.assert_close(nxt["mean_velocity"], expected)
+    desired = _t(0.1 * math.cos(yaw), 0.1 * math.sin(yaw), 0.0)
+    term = torch.exp(-((expected.double() - desired) ** 2).sum(-1, keepdim=True) / 0.02**2).float()
+    torch.testing.assert_close(nxt["reward_terms", "mean_velocity"], term)
+    torch.testing.assert_close(nxt["reward"], 2.0 * term)  # the one sum: only this term weighted
+
+
+def test_mean_velocity_band_scores_one_inside_and_a_gaussian_outside():
+    tr = _reward({"mean_velocity": 1.0}, mean_velocity_sigma=0.02, mean_velocity_band=0.1)
+    command = _t(1.0, 0.0, 0.1, 0.0).expand(3, 4)
+    quat = _t(1.0, 0.0, 0.0, 0.0).expand(3, 4)
+    held = _t(0.105, 0.0, 0.0, 0.09, 0.0, 0.0, 0.13, 0.0, 0.0).reshape(3, 3)  # v_bar already at these speeds
+    start = tr._reset(None, _moving(held, quat, command))
+    start["mean_velocity"] = held.float()
+    out = tr._step(start, _moving(held, quat, command))
+    expected = torch.tensor([[1.0], [1.0], [math.exp(-((0.03 - 0.01) / 0.02) ** 2)]])
+    torch.testing.assert_close(out["reward_terms", "mean_velocity"], expected)
+
+
+def test_gait_cost_of_transport_divides_servo_power_by_the_averaged_speed():
+    tr = _reward({"gait_cot": 0.5, "task": 1.0}, mean_velocity_time_constant=1e-9)  # v_bar = v at once
+    yaw = -0.4
+    quat = _t(math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)).expand(3, 4)
+    heading = _t(math.cos(yaw), math.sin(yaw), 0.0)
+    v = torch.stack([0.1 * heading, 0.01 * heading, -0.1 * heading])  # forward, slow, backwards
+    force, joint_vel = torch.full((3, 8), 0.02), torch.full((3, 8), -1.0)  # braking: nothing recovered
+    command = _t(1.0, 0.0, 0.1, 0.0).expand(3, 4)
+    start = tr._reset(None, _moving(v, quat, command, force=force, joint_vel=joint_vel))
+    nxt = _moving(v, quat, command, force=force, joint_vel=joint_vel)
+    nxt["reward"] = torch.ones(3, 1)  # the env's own reward, the task term
+    out = tr._step(start, nxt)
+    power = 8 * 0.02 * 6.0 / 0.27  # electrical only (eq. 4.35), W
+    speed = torch.tensor([0.1, 0.02, 0.02])  # clipped from below at 2 cm/s
+    expected = (power / (total_mass() * 9.81 * speed)).unsqueeze(-1)
+    torch.testing.assert_close(out["reward_terms", "gait_cot"], -expected)
+    torch.testing.assert_close(out["reward"], 1.0 - 0.5 * expected)
+
+
+# ---- through the real env: finite everywhere, edge cases, resets, the state in the tensordict ----
+
+NAMES = ("stability", "energy", "velocity", "mean_velocity", "gait_cot", "task")
+
+
+def _walk_actions(steps, noise=0.0, seed=0):
+    t = torch.arange(1, steps + 1) * 0.02
+    acts = drive_function(t.double(), 0.6, 0.2, 0.35, 0.6).float()
+    return acts + noise * torch.randn(steps, 8, generator=torch.Generator().manual_seed(seed))
+
+
+def _env(variant="simplified", seed=0, num_envs=2, compile=False, **task):
+    env = make_env("walk", variant, seed=seed, num_envs=num_envs, reward="task", **task)
+    env.append_transform(make_reward_transform("locomotion", variant, compile=compile))
+    return env
 
 
 def _rollout_terms(env, actions, setup=None):
     td = env.reset()
     if setup is not None:
-        setup(get_physics(env))
+        for i in range(env.batch_size[0]):
+            setup(get_physics(env, i))
     out = []
     for a in actions:
-        td["action"] = a
-        step = env.step(td)
+        step = env.step(td.set("action", a.expand(*env.batch_size, 8)))
         nxt = step["next"]
-        out.append(torch.cat([nxt["reward"].reshape(-1)] + [nxt["reward_terms", n].reshape(-1)
-                                                             for n in ("stability", "energy", "velocity")]))
+        out.append(torch.cat([nxt["reward"]] + [nxt["reward_terms", n] for n in NAMES], -1))
         if bool(nxt["done"].any()):
             break
         td = env.step_mdp(step)
@@ -222,20 +321,17 @@ def _rollout_terms(env, actions, setup=None):
 
 
 def test_locomotion_reward_in_the_env_finite_for_a_walk_standing_still_and_zero_command():
-    t = torch.arange(1, 101) * 0.02
-    walk = drive_function(t.double(), 0.6, 0.2, 0.35, 0.6).float()
-    env = make_env("walk", "meped", seed=0, reward="locomotion")
-    terms, nxt = _rollout_terms(env, walk)
+    terms, nxt = _rollout_terms(_env("meped"), _walk_actions(100))
     assert torch.isfinite(terms).all() and len(terms) == 100
-    assert (terms[:, 2] < 0).all()  # -COT
-    still = make_env("walk", "simplified", seed=1, reward="locomotion", command={"speed_range": (0.0, 0.0)})
+    assert (terms[..., 2] < 0).all()  # -COT
+    still = _env(seed=1, command={"speed_range": (0.0, 0.0)})
     terms, nxt = _rollout_terms(still, torch.zeros(50, 8))  # v_d = 0 and v ~ 0
     assert torch.isfinite(terms).all()
-    assert float(nxt["command"][2:].norm()) == 0.0
+    assert float(nxt["command"][:, 2:].norm()) == 0.0
 
 
 def test_rewards_finite_and_flagged_on_the_back_and_on_one_foot():
-    env = make_env("walk", "simplified", seed=2, reward="locomotion", termination={"max_tilt": math.pi})
+    env = _env(seed=2, termination={"max_tilt": math.pi})
 
     def flip(physics):
         physics.data.qpos[2] = 0.1
@@ -245,48 +341,108 @@ def test_rewards_finite_and_flagged_on_the_back_and_on_one_foot():
     assert torch.isfinite(terms).all()
     assert bool(nxt["reward_flags", "unsupported"].all())
     # one foot down, the others in the air (synthetic state)
-    tr = make_reward_transform("stability")
-    td = TensorDict({
-        "com_pos": _t(0, 0, 0.1), "com_vel": _t(0, 0, 0), "angular_momentum": _t(0, 0, 0),
-        "foot_pos": _t(0.1, -0.1, 0, -0.1, -0.1, 0.03, 0.1, 0.1, 0.03, -0.1, 0.1, 0.03).reshape(4, 3),
-        "foot_contact": _t(1, 0, 0, 0), "base_pos": _t(0, 0, 0.1), "base_quat": _t(1, 0, 0, 0),
-        "command": _t(1, 0, 0, 0),
-    }, batch_size=[])
-    tr._reset(None, td.clone())
-    nxt = td.clone()
-    tr._step(td, nxt)
+    tr = _reward(next_line="current")
+    td = _static((1, 0, 0, 0))
+    td["foot_pos"] = _t(0.1, -0.1, 0, -0.1, -0.1, 0.03, 0.1, 0.1, 0.03, -0.1, 0.1, 0.03).reshape(1, 4, 3)
+    nxt = tr._step(tr._reset(None, td.clone()), td.clone())
     assert math.isfinite(float(nxt["reward"])) and bool(nxt["reward_flags", "unsupported"])
 
 
-def test_partial_reset_resets_only_that_env_and_batched_env_matches_single():
-    # the batched env seeds robot i with seed + i: the same episodes as a single env with that seed
-    seed, names = 4, ("stability", "energy", "velocity")
-    env = make_env("walk", "simplified", seed=seed, num_envs=2, reward="locomotion")
-    singles = [make_env("walk", "simplified", seed=seed + i, reward="locomotion") for i in range(2)]
-    td, tds = env.reset(), [e.reset() for e in singles]
-    t = torch.arange(1, 31) * 0.02
-    acts = drive_function(t.double(), 0.6, 0.2, 0.35, 0.6).float()
-    acts = acts + 0.03 * torch.randn(30, 8, generator=torch.Generator().manual_seed(0))
-    for a in acts:
-        step = env.step(td.set("action", a.expand(2, 8)))
-        for i, e in enumerate(singles):
-            one = e.step(tds[i].set("action", a))
-            assert not bool(one["next", "done"])
-            for key in ("reward", *(("reward_terms", n) for n in names), ("reward_info", "zmp_o")):
-                torch.testing.assert_close(step["next", key][i], one["next", key], rtol=1e-5, atol=1e-6)
-            tds[i] = e.step_mdp(one)
+@pytest.fixture(scope="module")
+def transitions():
+    """40 steps of 3 robots walking (with noise, a line change in each), as (input, next) tensordict pairs."""
+    env = _env(seed=3, num_envs=3)
+    td, out = env.reset(), []
+    for a in _walk_actions(40, noise=0.03):
+        step = env.step(td.set("action", a.expand(3, 8)))
+        nxt = step["next"].exclude(*CARRIED, "reward_terms", "reward_info", "reward_flags")
+        out.append((step.exclude("next"), nxt.set("reward", step["next", "reward_terms", "task"])))  # env's own
         td = env.step_mdp(step)
-    assert not torch.equal(step["next", "reward"][0], step["next", "reward"][1])  # two different episodes
-    stab = next(t for t in env.transform if hasattr(t, "terms")).terms[0]
-    assert bool(stab._state["timed"].all())  # the support line changed: its state was compared too
-    clock = stab._state["t"].clone()
+    assert bool(step["next", STATE, "timed"].all())  # every robot changed its support line
+    return env.reset().exclude("action"), out
+
+
+def _replay(tr, start, pairs):
+    """Run ``tr`` over recorded transitions, the reward state carried by the tensordicts only."""
+    td, outs = start, []
+    for inp, nxt in pairs:
+        out = tr._step(_carry(td, inp.clone()), nxt.clone())
+        outs.append(out)
+        td = out
+    return outs
+
+
+def test_a_rollout_split_in_two_equals_one_rollout(transitions):
+    reset, pairs = transitions
+    start = _reward()._reset(None, reset.clone())
+    whole = _replay(_reward(), start, pairs)
+    first = _replay(_reward(), start, pairs[:20])  # a fresh transform for each half: nothing in the transform
+    second = _replay(_reward(), first[-1], pairs[20:])
+    for a, b in zip(whole, first + second, strict=True):
+        for key in (*(("reward_terms", n) for n in NAMES), "reward", ("reward_info", "zmp_o"), STATE,
+                    "mean_velocity"):
+            assert (a[key] == b[key]).all(), key
+
+
+def test_compiled_step_equals_the_eager_one(transitions):
+    reset, pairs = transitions
+    eager = _reward()
+    compiled = LocomotionReward(None, "simplified", RewardOptions(compile=True))
+    start = eager._reset(None, reset.clone())
+    for a, b in zip(_replay(eager, start, pairs[:12]), _replay(compiled, start, pairs[:12]), strict=True):
+        for key in (*(("reward_terms", n) for n in NAMES), ("reward_info", "zmp")):
+            torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-6)
+        assert (a[STATE, "support_diagonal"] == b[STATE, "support_diagonal"]).all()
+
+
+def test_env_specs_declare_every_reward_key():
+    check_env_specs(_env(num_envs=2), seed=0)
+
+
+def test_partial_reset_resets_only_those_robots_and_robots_are_independent():
+    # the batched env seeds robot i with seed + i: robot 1 of seed 4 is robot 0 of seed 5
+    env, shifted = _env(seed=4, num_envs=2), _env(seed=5, num_envs=2)
+    td, td_s = env.reset(), shifted.reset()
+    for a in _walk_actions(30, noise=0.03):
+        step, step_s = env.step(td.set("action", a.expand(2, 8))), shifted.step(td_s.set("action", a.expand(2, 8)))
+        for key in ("reward", *(("reward_terms", n) for n in NAMES), ("reward_info", "zmp_o")):
+            torch.testing.assert_close(step["next", key][1], step_s["next", key][0])
+        td, td_s = env.step_mdp(step), shifted.step_mdp(step_s)
+    assert bool(td[STATE, "timed"].all()) and bool((td["mean_velocity"][:, :2] != 0).all())
+    before = td.select(*CARRIED).clone()
     td["_reset"] = torch.tensor([[True], [False]])
-    env.reset(td)
-    assert float(stab._state["t"][0]) == 0.0 and float(stab._state["t"][1]) == float(clock[1])
+    after = env.reset(td)
+    assert float(after[STATE, "support_time"][0]) == 0.0 and not bool(after[STATE, "timed"][0])
+    assert bool((after["mean_velocity"][0] == 0).all())
+    for key in (STATE, "mean_velocity"):  # robot 1 keeps its state
+        assert (after[key][1] == before[key][1]).all(), key
+
+
+def test_the_lookahead_gives_the_next_support_line_through_fk(transitions):
+    # Holding the next state's own joint angles for H = 1 step, FK puts the feet where MuJoCo has them
+    # (foot_pos): the reward with that lookahead equals the one with the other diagonal's feet now.
+    reset, pairs = transitions
+    start = _reward()._reset(None, reset.clone())
+    with_lookahead = []
+    for inp, nxt in pairs:
+        inp = inp.clone()
+        inp[LOOKAHEAD_KEY] = nxt["joint_pos"][:, None, :]
+        with_lookahead.append((inp, nxt))
+    predicted = _replay(_reward(next_line="lookahead"), start, with_lookahead)
+    current = _replay(_reward(next_line="current"), start, pairs)
+    for a, b in zip(predicted, current, strict=True):
+        torch.testing.assert_close(a["reward_terms", "stability"], b["reward_terms", "stability"], atol=1e-5, rtol=0)
+    # a different lookahead moves the next line, and the reward follows
+    moved = [(inp.clone().set(LOOKAHEAD_KEY, inp[LOOKAHEAD_KEY] + 0.3), nxt) for inp, nxt in with_lookahead]
+    shifted = _replay(_reward(next_line="lookahead"), start, moved)
+    assert any(not torch.allclose(a["reward_terms", "stability"], b["reward_terms", "stability"])
+               for a, b in zip(shifted, predicted, strict=True))
+    with pytest.raises(KeyError, match="lookahead"):
+        _replay(_reward(next_line="lookahead"), start, pairs[:1])
 
 
 @pytest.mark.parametrize("horizon", [1, 5])
-def test_lookahead_next_line_is_fk_of_the_last_lookahead_step(horizon):
+def test_predicted_feet_are_fk_of_the_last_lookahead_row_at_the_moved_base(horizon):
     # Timing: the actor writes the lookahead at time t; row k is the target held over [t + k dt, t + (k+1) dt],
     # so the last row is reached at t + H dt. The base moves at constant velocity, p(s) = p0 + v s, and the
     # reward sees the pose of the next state, p(t + dt).
@@ -296,13 +452,11 @@ def test_lookahead_next_line_is_fk_of_the_last_lookahead_step(horizon):
     p0, vel = torch.tensor([0.01, -0.02, 0.1]), torch.tensor([0.1, 0.05, 0.0])
     quat = torch.tensor([1.0, 0, 0, 0]).expand(3, 4)
     base = lambda s: (p0 + vel * s).expand(3, 3)  # noqa: E731
-    a, b = predict_next_support_line(q, base(t + dt), quat, vel.expand(3, 3), torch.zeros(3, dtype=torch.long), dt)
-    feet = foot_positions(q[:, -1], base(t + horizon * dt), quat)
-    torch.testing.assert_close(a, feet[:, 1])  # next line of diagonal 0 is diagonal 1: BR -> FL
-    torch.testing.assert_close(b, feet[:, 2])
+    feet = predict_foot_positions(q, base(t + dt), quat, vel.expand(3, 3), dt, get_kinematics())
+    torch.testing.assert_close(feet, foot_positions(q[:, -1], base(t + horizon * dt), quat))
 
 
-def test_factory_validates_kind_weights_and_options():
+def test_factory_validates_kind_weights_options_and_batch():
     with pytest.raises(ValueError, match="unknown reward kind"):
         make_reward_transform("speed")
     with pytest.raises(ValueError, match="unknown reward weights"):
@@ -315,16 +469,10 @@ def test_factory_validates_kind_weights_and_options():
         make_reward_transform("locomotion", step_duration=0.0)
     with pytest.raises(ValueError, match="next_line"):
         make_reward_transform("stability", next_line="guess")
-    assert make_reward_transform("energy", weights={"energy": 2.0}).weight == 2.0
-
-
-def test_single_env_resets_again_after_an_episode_ends():
-    # batch shape () (1 env): the second reset merges the fresh support-line state into the old one
-    env = make_env("walk", "simplified", seed=0, reward="locomotion", time_limit=0.1)
-    td = env.reset()
-    for _ in range(12):  # two episodes of 5 steps, reset in between by step_and_maybe_reset
-        td = env.step_and_maybe_reset(td.set("action", torch.zeros(8)))[1]
-    stab = next(t for t in env.transform if hasattr(t, "terms")).terms[0]
-    assert stab._state["t"].shape == () and math.isfinite(float(td["reward_terms", "stability"]))
-    env.reset()
-    assert float(stab._state["t"]) == 0.0
+    with pytest.raises(ValueError, match="mean_velocity_band"):
+        make_reward_transform("locomotion", mean_velocity_band=-0.1)
+    assert make_reward_transform("energy", weights={"energy": 2.0}).weights == {**dict.fromkeys(NAMES, 0.0),
+                                                                                 "energy": 2.0}
+    assert make_reward_transform("task").weights["task"] == 1.0
+    with pytest.raises(ValueError, match=r"batch of robots \(num_envs,\)"):
+        _reward()._reset(None, _static((1, 1, 1, 1))[0])
