@@ -252,3 +252,23 @@ def test_sensors_are_mujocos_own_quantities():
     np.testing.assert_array_equal(d.sensordata[[m.sensor(f"{a}_force").adr[0] for a in ("FR_hip", "BL_knee")]],
                                   d.actuator_force[[m.actuator("FR_hip").id, m.actuator("BL_knee").id]])
     assert d.sensor("base_zaxis").data[2] == d.xmat[m.body("base").id, 8]
+
+
+def test_observation_noise_only_on_the_noisy_keys_and_seeded():
+    def first_step(seed):
+        env = make_env("walk", seed=seed, num_envs=2, randomization={"obs_noise_std": 0.01})
+        td = env.reset()
+        return env.step(td.set("action", torch.zeros(2, 8)))["next"], env.base_env
+
+    step, base = first_step(4)
+    # MuJoCo's own state: the physics keys carry none, the joint angles do (robot-wise different draws)
+    np.testing.assert_allclose(step["base_pos"].double(), base.batch.qpos[:, 0:3], atol=1e-6)
+    qpos = base.batch.qpos[:, base._layout.qpos]
+    noise = step["joint_pos"].double().numpy() - qpos
+    assert 0.003 < noise.std() < 0.03 and not np.allclose(noise[0], noise[1])
+    np.testing.assert_allclose(step["orientation"].norm(dim=-1), 1.0, atol=1e-6)
+    again, _ = first_step(4)
+    torch.testing.assert_close(step["joint_pos"], again["joint_pos"], rtol=0, atol=0)
+    clean = make_env("walk", seed=4, num_envs=2)
+    np.testing.assert_allclose(clean.reset()["joint_pos"].double(), clean.base_env.batch.qpos[:, base._layout.qpos],
+                               atol=1e-6)  # off by default
