@@ -56,7 +56,8 @@ DEFAULT_PIXELS_SIZE = (64, 64)  # (height, width) of the onboard camera image wh
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION.value
 _STAGE_VEL = mujoco.mjtStage.mjSTAGE_VEL.value
 _SLOT = {key: slice(int(_OFFSETS[i]), int(_OFFSETS[i + 1])) for i, (key, _) in enumerate(OBSERVATION_LAYOUT)}
-_SPLIT = tuple((key, _SLOT[key], shape) for key, shape in OBSERVATION_LAYOUT)
+_KEYS = tuple(key for key, _ in OBSERVATION_LAYOUT)
+_SIZES = tuple(_SLOT[key].stop - _SLOT[key].start for key in _KEYS)
 
 
 def _check_count(name: str, value: Any, minimum: int) -> int:
@@ -227,9 +228,9 @@ class MePedEnv(EnvBase):
         return heightfield_height(self._heights, self._hfield_size, xy[:, None, :])[:, 0]
 
     def _output(self, extra: dict[str, torch.Tensor]) -> TensorDictBase:
-        obs = self._obs.astype(np.float32)
-        n = obs.shape[0]
-        out = {key: torch.from_numpy(obs[:, sl].reshape(n, *shape)) for key, sl, shape in _SPLIT}
+        n = self.batch_size[0]
+        out = dict(zip(_KEYS, torch.from_numpy(self._obs.astype(np.float32)).split(_SIZES, dim=1), strict=True))
+        out["foot_pos"] = out["foot_pos"].view(n, 4, 3)
         out.update(extra)
         if self.from_pixels:
             out["pixels"] = self._pixels()
@@ -394,7 +395,7 @@ def make_env(task: str = "walk", variant: str = "simplified", seed: int = 0, num
         from meped_rl.rewards import make_reward_transform
 
         transforms.append(make_reward_transform("locomotion", variant=variant, weights=reward_weights))
-    transforms.append(ZeroRewardOnDivergence())
+        transforms.append(ZeroRewardOnDivergence())  # the task reward of a diverged step is 0 already
     env = TransformedEnv(base, Compose(*transforms))
     env.set_seed(int(seed))
     return env
