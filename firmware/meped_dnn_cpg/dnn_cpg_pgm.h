@@ -1,0 +1,43 @@
+/* Flash access for the model tables: avr-libc's PROGMEM on the AVR, plain memory on the host. */
+#ifndef MEPED_DNN_CPG_PGM_H
+#define MEPED_DNN_CPG_PGM_H
+
+#include <stdint.h>
+#include <string.h>
+
+#ifdef __AVR__
+#include <avr/pgmspace.h>
+#define DNN_PGM_FLOAT(p) pgm_read_float(p)
+#define DNN_PGM_I8(p) ((int8_t)pgm_read_byte(p))
+#define DNN_PGM_I16(p) ((int16_t)pgm_read_word(p))
+#define DNN_PGM_I32(p) ((int32_t)pgm_read_dword(p))
+#define DNN_PGM_COPY(dst, src, n) memcpy_P((dst), (src), (n))
+#else
+#define PROGMEM
+#define DNN_PGM_FLOAT(p) (*(const float *)(p))
+#define DNN_PGM_I8(p) (*(const int8_t *)(p))
+#define DNN_PGM_I16(p) (*(const int16_t *)(p))
+#define DNN_PGM_I32(p) (*(const int32_t *)(p))
+#define DNN_PGM_COPY(dst, src, n) memcpy((dst), (src), (n))
+#endif
+
+/* A float dense layer (motion encoder): y = W x + b, then ELU when elu != 0. */
+typedef struct {
+    const float *w; /* rows x cols, row-major */
+    const float *b;
+    uint8_t rows, cols, elu;
+} dnn_flayer_t;
+
+enum { DNN_ACT_LINEAR = 0, DNN_ACT_ELU = 1, DNN_ACT_TANH = 2, DNN_ACT_RAW = 3 };
+
+/* A fixed-point dense layer: acc_i = b_i + sum_j W_ij x_j, the row's accumulator holding
+ * facc[i] fractional bits; the output is int16 with out_frac fractional bits (LINEAR, ELU), Q14
+ * (TANH), or the int32 accumulator itself (RAW). */
+typedef struct {
+    const void *w;       /* rows x cols, row-major, int8_t or int16_t (DNN_CPG_WEIGHT_BITS) */
+    const int32_t *b;    /* rows, or NULL */
+    const int8_t *facc;  /* rows */
+    uint8_t rows, cols, act, out_frac;
+} dnn_qlayer_t;
+
+#endif
