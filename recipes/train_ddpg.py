@@ -10,7 +10,16 @@ actor_best.pt (the DNN-CPG core, loadable like a pre-training checkpoint), eval.
 deterministic evaluations; the first, at iteration 0, is the initial actor, and ``criterion_met`` marks
 an actor that walks — speed within 20 % of the command, no falls — with a better stability reward and
 COT than it), summary.json (``criterion_wall_time_s``: wall time to the first such evaluation), config.json.
-Exit status 3 on a NaN loss (the last good checkpoint is kept).
+
+Resuming (``resume=true``) takes the newest complete checkpoint (``checkpoint.tmp``, ``checkpoint``, then
+``checkpoint.old``: see :mod:`meped_rl.training.checkpoint`) and refuses a config that differs from the
+checkpoint's in any key but ``checkpoint.RESUMABLE_KEYS``; rows of eval.jsonl and of the CSV logs written
+after that checkpoint (by a run killed later) are removed first, so that the resumed run does not
+duplicate them (TensorBoard / W&B logs are not rewound).
+
+Exit status: 0 done; 2 a bad config or an unreadable, incomplete or mismatched checkpoint (one-line
+message); 3 the training diverged (a NaN/inf loss, gradient or parameter, or a NaN/inf the actor or env
+refuses): the last good checkpoint is kept and no actor_final.pt is written.
 """
 
 from __future__ import annotations
@@ -29,7 +38,16 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from meped_rl.training.checkpoint import CheckpointError, capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from meped_rl.training.checkpoint import (
+    CheckpointError,
+    capture_rng,
+    check_resumable,
+    find_checkpoint,
+    load_checkpoint,
+    read_checkpoint,
+    restore_rng,
+    save_checkpoint,
+)
 from meped_rl.training.config import Config, ConfigError, load_config
 from meped_rl.training.ddpg import (
     SCHEMA,
@@ -69,18 +87,80 @@ def batch_scalars(batch: Any) -> dict[str, float]:
     return out
 
 
+def diverged(err: Exception) -> bool:
+    """Whether ``err`` means the training diverged: the update's NaN guard, or a finite-value check of the
+    actor or env (their ``ValueError`` messages say "NaN or inf", e.g. ``omega0 contains non-finite values (NaN
+    or inf)`` from an actor whose exploded weights overflow)."""
+    return isinstance(err, NonFiniteLossError) or (isinstance(err, ValueError) and "NaN or inf" in str(err))
+
+
+def check_parameters_finite(module: torch.nn.Module) -> None:
+    """:class:`NonFiniteLossError` naming the first parameter of ``module`` holding NaN or inf."""
+    for name, p in module.named_parameters():
+        if not bool(torch.isfinite(p).all()):
+            raise NonFiniteLossError(f"parameter {name} holds NaN or inf after the update")
+
+
+def rewind_logs(out: Path, iteration: int, frames: int) -> None:
+    """Drop the rows of ``out/eval.jsonl`` after ``iteration`` and of the CSV logs under ``out/logs`` after
+    step ``frames`` (and any partly written last row), so that a resumed run does not duplicate them."""
+    def keep_eval(line: str) -> bool:
+        try:
+            return json.loads(line)["iteration"] <= iteration
+        except (ValueError, KeyError, TypeError):
+            return False
+
+    def keep_csv(line: str) -> bool:
+        step, _, value = line.partition(",")
+        try:
+            float(value)
+            return int(step) <= frames
+        except ValueError:
+            return False
+
+    files = [(out / "eval.jsonl", keep_eval)] + [(f, keep_csv) for f in sorted((out / "logs").rglob("*.csv"))]
+    for file, keep in files:
+        if not file.is_file():
+            continue
+        lines = file.read_text().splitlines(keepends=True)
+        kept = [line for line in lines if line.endswith("\n") and keep(line)]
+        if kept != lines:
+            tmp = file.with_name(file.name + ".tmp")
+            tmp.write_text("".join(kept))
+            tmp.replace(file)
+
+
+def open_resume(cfg: Config, out: Path) -> tuple[Path, dict[str, Any]]:
+    """(checkpoint directory, its payload) to resume ``cfg`` from, checked against ``cfg``; logs rewound."""
+    path = find_checkpoint(out / "checkpoint")
+    if path.name != "checkpoint":
+        print(f"train_ddpg: resuming from {path} (the newest complete checkpoint)", file=sys.stderr)
+    payload = read_checkpoint(path)
+    check_resumable(payload["config"], cfg.to_dict(), str(path))
+    frames = payload["counters"]["frames"]
+    if frames >= cfg.collector.total_frames:
+        raise CheckpointError(f"checkpoint {str(path)!r} has already collected {frames} frames: nothing left to do "
+                              f"with collector.total_frames={cfg.collector.total_frames}")
+    rewind_logs(out, payload["counters"]["iteration"], frames)
+    return path, payload
+
+
 def train(cfg: Config, out: Path) -> dict[str, Any]:
     """The training loop; returns the summary written to ``out/summary.json``."""
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
+    ckpt_dir = out / "checkpoint"
+    resume_from = open_resume(cfg, out)[0] if cfg.resume else None
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-    ckpt_dir = out / "checkpoint"
 
     # ---- env, actor, critic, exploration, loss, optimisers, replay buffer ----
     env = make_base_env(cfg.env, cfg.seed)
-    actor = make_actor(cfg.actor, env)
+    try:
+        actor = make_actor(cfg.actor, env)
+    except (FileNotFoundError, ValueError) as err:
+        raise CheckpointError(f"actor.checkpoint: {err}") from err
     add_policy_transforms(env, actor, cfg.critic.history)
     critic = make_ddpg_critic(cfg.critic, env)
     policy = make_exploration(cfg.exploration, actor, env.action_spec)
@@ -93,10 +173,10 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     modules = {"loss": loss, "noise": noise, "bc_reference": behaviour_cloning.reference}
     counters: dict[str, Any] = {"iteration": 0, "frames": 0, "updates": 0, "best_score": -math.inf}
     payload = None
-    if cfg.resume:
-        payload = load_checkpoint(ckpt_dir, modules=modules, optimizers=optimizers, replay_buffer=replay)
+    if resume_from is not None:
+        payload = load_checkpoint(resume_from, modules=modules, optimizers=optimizers, replay_buffer=replay)
         counters.update(payload["counters"])
-        print(f"resumed from {ckpt_dir} at iteration {counters['iteration']}, {counters['updates']} updates")
+        print(f"resumed from {resume_from} at iteration {counters['iteration']}, {counters['updates']} updates")
 
     # ---- collector (built after the checkpoint so its warm-up counts the frames already collected) ----
     env_factory = functools.partial(make_train_env, cfg, actor)  # picklable, for worker processes
@@ -140,52 +220,55 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     tick = time.perf_counter()
 
     # ---- the loop: collect one episode per env, learn, evaluate, checkpoint ----
-    for batch in collector:
-        timings["collect"] += time.perf_counter() - tick
-        counters["iteration"] += 1
-        counters["frames"] += batch.numel()
-        replay.extend(batch.reshape(-1))
-        scalars = batch_scalars(batch)
+    batches = iter(collector)
+    while True:
+        try:
+            batch = next(batches)
+            timings["collect"] += time.perf_counter() - tick
+            counters["iteration"] += 1
+            counters["frames"] += batch.numel()
+            replay.extend(batch.reshape(-1))
+            scalars = batch_scalars(batch)
 
-        tick = time.perf_counter()
-        losses: list[dict[str, float]] = []
-        if counters["frames"] >= cfg.collector.warmup_frames:
-            for _ in range(max(1, round(batch.numel() * cfg.optim.utd_ratio))):
-                sample = replay.sample()
-                if cfg.replay_buffer.sampler == "slice":
-                    sample = as_slices(sample, cfg.replay_buffer.slice_len)
-                train_actor = counters["updates"] >= cfg.optim.critic_warmup_updates
-                try:
+            tick = time.perf_counter()
+            losses: list[dict[str, float]] = []
+            if counters["frames"] >= cfg.collector.warmup_frames:
+                for _ in range(max(1, round(batch.numel() * cfg.optim.utd_ratio))):
+                    sample = replay.sample()
+                    if cfg.replay_buffer.sampler == "slice":
+                        sample = as_slices(sample, cfg.replay_buffer.slice_len)
+                    train_actor = counters["updates"] >= cfg.optim.critic_warmup_updates
                     losses.append(update(loss, sample, optimizers, cfg.optim.max_grad_norm, train_actor,
                                          behaviour_cloning))
-                except NonFiniteLossError as err:
-                    status = f"stopped: {err}; last good checkpoint kept at {ckpt_dir}"
-                    break
-                target_net_updater.step()
-                counters["updates"] += 1
-            collector.update_policy_weights_()
-        timings["update"] += time.perf_counter() - tick
-        if status != "done":
+                    target_net_updater.step()
+                    counters["updates"] += 1
+                check_parameters_finite(loss)
+                collector.update_policy_weights_()
+            timings["update"] += time.perf_counter() - tick
+            noise.step()
+            for key in losses[0] if losses else ():
+                scalars[f"train/{key}"] = float(np.mean([x[key] for x in losses]))
+            scalars["train/sigma"] = float(getattr(noise, "sigma", getattr(noise, "eps", torch.zeros(()))))
+
+            tick = time.perf_counter()
+            if counters["iteration"] % cfg.logger.eval_every == 0 or counters["frames"] >= cfg.collector.total_frames:
+                summary = evaluate()
+                for key in ("forward_speed", "speed_error", "falls", "cot", "stability", "reward", "lateral_drift"):
+                    scalars[f"eval/{key}"] = float(summary[key])
+                # actors meeting the criterion first, then those that walk, then by the training objective
+                score = summary["score"] + 1000.0 * (walks(summary) + summary["criterion_met"])
+                if score > counters["best_score"]:
+                    counters["best_score"] = score
+                    export_actor(out / "actor_best.pt", actor, summary)
+                pbar.set_postfix(v=f"{summary['forward_speed']:.3f}", falls=summary["falls"],
+                                 stab=f"{summary['stability']:.3f}", cot=f"{summary['cot']:.1f}")
+            timings["eval"] += time.perf_counter() - tick
+        except (NonFiniteLossError, ValueError) as err:
+            if not diverged(err):
+                raise
+            status = f"stopped: {err}; last good checkpoint kept at {ckpt_dir}"
             print(f"train_ddpg: {status}", file=sys.stderr)
             break
-        noise.step()
-        for key in losses[0] if losses else ():
-            scalars[f"train/{key}"] = float(np.mean([x[key] for x in losses]))
-        scalars["train/sigma"] = float(getattr(noise, "sigma", getattr(noise, "eps", torch.zeros(()))))
-
-        tick = time.perf_counter()
-        if counters["iteration"] % cfg.logger.eval_every == 0 or counters["frames"] >= cfg.collector.total_frames:
-            summary = evaluate()
-            for key in ("forward_speed", "speed_error", "falls", "cot", "stability", "reward", "lateral_drift"):
-                scalars[f"eval/{key}"] = float(summary[key])
-            # actors meeting the criterion first, then those that walk, then by the training objective
-            score = summary["score"] + 1000.0 * (walks(summary) + summary["criterion_met"])
-            if score > counters["best_score"]:
-                counters["best_score"] = score
-                export_actor(out / "actor_best.pt", actor, summary)
-            pbar.set_postfix(v=f"{summary['forward_speed']:.3f}", falls=summary["falls"],
-                             stab=f"{summary['stability']:.3f}", cot=f"{summary['cot']:.1f}")
-        timings["eval"] += time.perf_counter() - tick
         for key, value in scalars.items():
             logger.log_scalar(key, value, step=counters["frames"])
         pbar.update(batch.numel())
@@ -203,7 +286,8 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
         tick = time.perf_counter()
     collector.shutdown()
     pbar.close()
-    export_actor(out / "actor_final.pt", actor)
+    if status == "done":
+        export_actor(out / "actor_final.pt", actor)
     wall = time.perf_counter() - start
     result = {"status": status, **{k: v for k, v in counters.items() if k != "best_score"},
               "best_score": counters["best_score"], "wall_time_s": wall,
@@ -212,6 +296,11 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
               "frames_per_batch": fpb}
     (out / "summary.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def _first_line(err: Exception) -> str:
+    """The first line of ``err``'s message (torch's load errors add paragraphs of advice)."""
+    return (str(err).strip().splitlines() or [type(err).__name__])[0]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -224,12 +313,12 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(args.config, SCHEMA, args.overrides)
         check_consistency(cfg)
     except (ConfigError, ValueError) as err:
-        print(f"train_ddpg: {err}", file=sys.stderr)
+        print(f"train_ddpg: {_first_line(err)}", file=sys.stderr)
         return 2
     try:
         result = train(cfg, Path(args.out) / cfg.run / "ddpg")
     except (CheckpointError, FileNotFoundError) as err:
-        print(f"train_ddpg: {err}", file=sys.stderr)
+        print(f"train_ddpg: {_first_line(err)}", file=sys.stderr)
         return 2
     print(json.dumps({k: result[k] for k in ("status", "iteration", "frames", "updates", "wall_time_s")}))
     return 0 if result["status"] == "done" else 3

@@ -1,15 +1,23 @@
 """DDPG checkpoints: resume reproduces the uninterrupted run exactly; RNG round trip; bad checkpoints; NaN stop."""
 
+import hashlib
 import importlib.util
+import json
 import random
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
 from meped_rl.envs import make_env
-from meped_rl.training.checkpoint import CheckpointError, capture_rng, load_checkpoint, read_checkpoint, restore_rng
+from meped_rl.training.checkpoint import (
+    FORMAT,
+    CheckpointError,
+    capture_rng,
+    load_checkpoint,
+    read_checkpoint,
+    restore_rng,
+)
 from meped_rl.training.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,23 +62,23 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     fb = torch.load(tmp_path / "split" / "actor_final.pt", weights_only=True)["state_dict"]
     assert all(torch.equal(fa[k], fb[k]) for k in fa)
     # the replay buffer was restored too: the resumed buffer holds all 80 frames
-    env_rewards = []
-    for run in ("full", "split"):
-        storage = Path(tmp_path / run / "checkpoint" / "replay" / "storage")
-        env_rewards.append(np.fromfile(storage / "next" / "reward.memmap", dtype=np.float32)[:80])  # the rest is unused
-    np.testing.assert_array_equal(*env_rewards)
+    replays = [torch.load(tmp_path / run / "checkpoint" / "replay.pt", weights_only=True)["columns"]
+               for run in ("full", "split")]
+    assert replays[0].keys() == replays[1].keys() and replays[0]["next/reward"].shape == (80, 1)
+    for key in replays[0].keys() - {"collector/traj_ids"}:  # the collector numbers trajectories anew on resume
+        assert torch.equal(replays[0][key], replays[1][key]), key
 
 
 def test_rng_round_trip_includes_the_env_tasks():
     env = make_env("walk", num_envs=2, seed=5, time_limit=0.1)
     state = capture_rng(env)
-    draws = (torch.rand(3), random.random(), [e.task.random.uniform() for e in env.base_env.envs])
+    draws = (torch.rand(3), random.random(), [r.uniform() for r in env.base_env.randoms])
     torch.rand(5)
     random.random()
-    for e in env.base_env.envs:
-        e.task.random.uniform(size=7)
+    for r in env.base_env.randoms:
+        r.uniform(size=7)
     restore_rng(state, env)
-    again = (torch.rand(3), random.random(), [e.task.random.uniform() for e in env.base_env.envs])
+    again = (torch.rand(3), random.random(), [r.uniform() for r in env.base_env.randoms])
     assert torch.equal(draws[0], again[0]) and draws[1] == again[1] and draws[2] == again[2]
     with pytest.raises(CheckpointError, match="env RNG states"):
         restore_rng(state, make_env("walk", num_envs=3, seed=5, time_limit=0.1))
@@ -80,20 +88,31 @@ class Evil:
     """An arbitrary pickled object: ``torch.load(weights_only=True)`` refuses to build it."""
 
 
-def test_missing_corrupt_and_foreign_checkpoints_are_clear_errors(tmp_path):
+def _with_manifest(ckpt: Path) -> Path:
+    """Give ``ckpt`` a manifest whose hash matches its state.pt (so that only the content is wrong)."""
+    digest = hashlib.sha256((ckpt / "state.pt").read_bytes()).hexdigest()
+    (ckpt / "manifest.json").write_text(json.dumps({"format": FORMAT, "files": {"state.pt": digest}}))
+    return ckpt
+
+
+def test_missing_incomplete_corrupt_and_foreign_checkpoints_are_clear_errors(tmp_path):
     with pytest.raises(CheckpointError, match="no DDPG checkpoint"):
         read_checkpoint(tmp_path / "nothing")
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "state.pt").write_bytes(b"not a torch file")
-    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+    with pytest.raises(CheckpointError, match="missing manifest.json: an interrupted write"):
         read_checkpoint(bad)
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        read_checkpoint(_with_manifest(bad))
     torch.save({"format": "something/else"}, bad / "state.pt")
+    with pytest.raises(CheckpointError, match="SHA-256 does not match"):
+        read_checkpoint(bad)
     with pytest.raises(CheckpointError, match="not a meped_rl DDPG checkpoint"):
-        read_checkpoint(bad)
-    torch.save({"format": "meped_rl.ddpg/1", "x": Evil()}, bad / "state.pt")
+        read_checkpoint(_with_manifest(bad))
+    torch.save({"format": FORMAT, "x": Evil()}, bad / "state.pt")
     with pytest.raises(CheckpointError, match="not a readable checkpoint"):
-        read_checkpoint(bad)
+        read_checkpoint(_with_manifest(bad))
 
 
 def test_weights_that_do_not_fit_name_the_part(tmp_path):

@@ -1,15 +1,32 @@
-"""DDPG training checkpoints: everything needed to resume, in safe formats.
+"""DDPG training checkpoints: everything needed to resume (DESIGN "Checkpoints"), in formats that cannot
+execute code, checked before use.
 
-A checkpoint is a directory::
+A checkpoint (format :data:`FORMAT`) is a directory::
 
-    <dir>/state.pt      torch.save of plain containers of tensors/numbers/strings, read back with
-                        torch.load(weights_only=True): format tag, config, module state_dicts (loss
-                        module = actor, critic and both targets; exploration noise), optimiser
-                        state_dicts, counters, RNG states (torch, Python, each env task's)
-    <dir>/replay/       the replay buffer (``ReplayBuffer.dumps``: memory-mapped tensors + JSON)
+    <dir>/state.pt       torch.save of plain containers of tensors/numbers/strings, read back with
+                         torch.load(weights_only=True): format tag, config, module state_dicts (loss
+                         module = actor, critic and both targets; exploration noise; BC reference),
+                         optimiser state_dicts, counters, RNG states (torch, Python, each env task's)
+                         and the replay buffer's layout (rows, writer cursor, write count, the dtype
+                         and row shape of every column)
+    <dir>/replay.pt      the replay buffer's filled rows: torch.save of {"columns": {"next/reward":
+                         tensor, ...}}, read with weights_only=True (absent while the buffer is empty)
+    <dir>/manifest.json  the format and the SHA-256 of each file above, written last
 
-It is written to ``<dir>.tmp`` and renamed over ``<dir>`` only when complete, so a crash (or a NaN
-stop) never leaves a half-written checkpoint in place of the last good one.
+Nothing is unpickled beyond plain containers and tensors (TorchRL's own ``ReplayBuffer.loads`` is not
+used: its memmap format unpickles non-tensor entries). A checkpoint is *complete* when its manifest
+names exactly its files and every hash matches; a deleted, truncated or altered file is a
+:class:`CheckpointError` naming it. Every field of ``state.pt`` is validated (config against the
+recipe's schema, counters against that config, RNG states by type and length, weights finite) before
+anything is built from it, so a broken or hostile checkpoint fails with a message naming the field.
+
+Writing goes to ``<dir>.tmp``; when its manifest is written, ``<dir>`` is renamed to ``<dir>.old``,
+``<dir>.tmp`` to ``<dir>`` and ``<dir>.old`` removed. A stop anywhere in this leaves at least one
+complete checkpoint: :func:`find_checkpoint` takes the newest complete one, in the order
+``<dir>.tmp`` (written last), ``<dir>``, ``<dir>.old``.
+
+Resuming is allowed only with the config that wrote the checkpoint, except the keys of
+:data:`RESUMABLE_KEYS` (:func:`check_resumable`).
 
 Env RNG states are those of each dm-control task (``task.random``) of a single-process env; with
 TorchRL's multi-process collector the envs live in other processes, their states are not captured
@@ -18,23 +35,40 @@ and a resumed run re-seeds them (``seed + iteration``): it continues correctly b
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
+import os
 import random
 import shutil
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase, TransformedEnv
 
-FORMAT = "meped_rl.ddpg/1"
-_UNSAFE_REPLAY_FILES = ("prefetch.pkl", "transform.t")  # pickled extras ReplayBuffer.loads would read
+from meped_rl.training.config import ConfigError, validate
+from meped_rl.training.ddpg import SCHEMA, frames_per_batch
+
+FORMAT = "meped_rl.ddpg/2"
+OLD_FORMATS = ("meped_rl.ddpg/1",)
+STATE, REPLAY, MANIFEST = "state.pt", "replay.pt", "manifest.json"
+MODULES = ("loss", "noise", "bc_reference")
+OPTIMIZERS = ("actor", "critic")
+
+#: Config keys that may differ between the run that wrote a checkpoint and the one resuming from it:
+#: where outputs go, CPU threads, the run's length, progress bar, evaluation and checkpoint periods.
+#: Every other key shapes the model, the data or the optimisation, and a change is refused.
+RESUMABLE_KEYS = frozenset({"run", "resume", "threads", "collector.total_frames", "logger.progress",
+                            "logger.eval_every", "logger.checkpoint_every"})
 
 
 class CheckpointError(ValueError):
-    """A missing, corrupt or foreign checkpoint (the message says which and why)."""
+    """A missing, corrupt, incomplete or foreign checkpoint (the message says which file or field and why)."""
 
 
 # ---- RNG states as weights_only-loadable values ------------------------------------------------------
@@ -49,17 +83,13 @@ def _np_state_from_dict(d: dict[str, Any]) -> tuple:
 
 
 def _task_randoms(env: EnvBase) -> list[np.random.RandomState]:
-    """The RandomState of each dm-control task inside a MePed (or any DMControlWrapper) env."""
-    from meped_rl.envs import MePedBatchEnv
+    """Every RandomState a MePed env draws from (each robot's task RNG, then the observation noise's)."""
+    from meped_rl.envs import MePedEnv
 
     base = env.base_env if isinstance(env, TransformedEnv) else env
-    if isinstance(base, MePedBatchEnv):
-        return [e.task.random for e in base.envs]
-    dm_env = getattr(base, "_env", None)
-    task = getattr(dm_env, "task", None)
-    if task is None:
-        raise TypeError(f"cannot find the dm-control task RNG of a {type(base).__name__}")
-    return [task.random]
+    if not isinstance(base, MePedEnv):
+        raise TypeError(f"cannot find the task RNGs of a {type(base).__name__}: a MePed env is needed")
+    return base.randoms
 
 
 def capture_rng(env: EnvBase | None = None) -> dict[str, Any]:
@@ -75,7 +105,7 @@ def capture_rng(env: EnvBase | None = None) -> dict[str, Any]:
 
 
 def restore_rng(state: dict[str, Any], env: EnvBase | None = None) -> None:
-    """Inverse of :func:`capture_rng`."""
+    """Inverse of :func:`capture_rng` (``state`` as checked by :func:`check_rng`)."""
     torch.set_rng_state(state["torch"])
     py = state["python"]
     random.setstate((py["version"], tuple(py["state"]), py["gauss"]))
@@ -87,7 +117,288 @@ def restore_rng(state: dict[str, Any], env: EnvBase | None = None) -> None:
             r.set_state(_np_state_from_dict(s))
 
 
+# ---- field checks ------------------------------------------------------------------------------------
+def _fail(where: str, field: str, why: str) -> CheckpointError:
+    return CheckpointError(f"checkpoint {where!r}: {field} {why}")
+
+
+def _int(value: Any, where: str, field: str, low: int = 0, high: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _fail(where, field, f"must be an integer, got {type(value).__name__} {value!r}")
+    if value < low or (high is not None and value > high):
+        raise _fail(where, field, f"must be in [{low}, {high if high is not None else 'inf'}], got {value}")
+    return value
+
+
+def _float(value: Any, where: str, field: str, *, low: float = -math.inf, allow_neg_inf: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _fail(where, field, f"must be a number, got {type(value).__name__} {value!r}")
+    if not (math.isfinite(value) or (allow_neg_inf and value == -math.inf)) or value < low:
+        raise _fail(where, field, f"must be a finite number >= {low}, got {value}")
+    return float(value)
+
+
+def _mapping(value: Any, where: str, field: str, required: tuple[str, ...] = (),
+             optional: tuple[str, ...] = (), exact: bool = True) -> Mapping[str, Any]:
+    if not isinstance(value, Mapping):
+        raise _fail(where, field, f"must be a mapping, got {type(value).__name__}")
+    missing = [k for k in required if k not in value]
+    if missing:
+        raise _fail(where, field, f"lacks {missing}")
+    extra = sorted(str(k) for k in value if k not in required and k not in optional)
+    if exact and extra:
+        raise _fail(where, field, f"has unknown entries {extra}")
+    return value
+
+
+def check_counters(counters: Any, config: Mapping[str, Any], where: str) -> None:
+    """The training counters against the (validated) config that wrote them.
+
+    A checkpoint is written after a complete collector iteration, each of exactly
+    :func:`~meped_rl.training.ddpg.frames_per_batch` frames, with at most ``max(1, round(fpb x utd))``
+    updates, and the run stops at the first iteration reaching ``collector.total_frames``.
+    """
+    keys = ("iteration", "frames", "updates", "checkpoint_updates", "wall_time_s", "best_score", "baseline")
+    _mapping(counters, where, "counters", keys, optional=("criterion_wall_time_s",))
+    fpb = frames_per_batch(config)
+    total = config["collector"]["total_frames"]
+    iteration = _int(counters["iteration"], where, "counters.iteration", 1, -(-total // fpb))
+    frames = _int(counters["frames"], where, "counters.frames")
+    if frames != iteration * fpb:
+        raise _fail(where, "counters.frames", f"must be iteration x frames per batch = {iteration * fpb}, got {frames}")
+    per_iteration = max(1, round(fpb * config["optim"]["utd_ratio"]))
+    updates = _int(counters["updates"], where, "counters.updates", 0, iteration * per_iteration)
+    if _int(counters["checkpoint_updates"], where, "counters.checkpoint_updates") != updates:
+        raise _fail(where, "counters.checkpoint_updates", f"must equal counters.updates ({updates})")
+    wall = _float(counters["wall_time_s"], where, "counters.wall_time_s", low=0.0)
+    _float(counters["best_score"], where, "counters.best_score", allow_neg_inf=True)
+    baseline = _mapping(counters["baseline"], where, "counters.baseline", ("stability", "cot", "forward_speed"))
+    for key, value in baseline.items():
+        _float(value, where, f"counters.baseline.{key}")
+    if "criterion_wall_time_s" in counters:
+        crit = _float(counters["criterion_wall_time_s"], where, "counters.criterion_wall_time_s", low=0.0)
+        if crit > wall:
+            raise _fail(where, "counters.criterion_wall_time_s", f"({crit}) must be <= counters.wall_time_s ({wall})")
+
+
+def check_rng(rng: Any, where: str, single_process: bool) -> None:
+    """RNG states of the right type and length; env RNG states only from a ``single_process`` collector
+    (how many the env has is checked by :func:`restore_rng`)."""
+    _mapping(rng, where, "rng", ("torch", "python"), optional=("env",))
+    t = rng["torch"]
+    n = torch.get_rng_state().numel()
+    if not isinstance(t, torch.Tensor) or t.dtype != torch.uint8 or tuple(t.shape) != (n,):
+        raise _fail(where, "rng.torch", f"must be a uint8 tensor of {n} bytes")
+    py = _mapping(rng["python"], where, "rng.python", ("version", "state", "gauss"))
+    version, internal, _ = random.getstate()
+    if py["version"] != version:
+        raise _fail(where, "rng.python.version", f"must be {version}, got {py['version']!r}")
+    state = py["state"]
+    if not isinstance(state, list | tuple) or len(state) != len(internal):
+        raise _fail(where, "rng.python.state", f"must be a list of {len(internal)} integers")
+    for i, v in enumerate(state):
+        _int(v, where, f"rng.python.state[{i}]", 0, 2**32 - 1)
+    if py["gauss"] is not None:
+        _float(py["gauss"], where, "rng.python.gauss")
+    if not single_process:
+        if "env" in rng:
+            raise _fail(where, "rng.env", "must be absent for a multi-process collector")
+        return
+    if not isinstance(rng.get("env"), list) or not 1 <= len(rng["env"]) <= 4096:
+        raise _fail(where, "rng.env", "must be a list of 1 to 4096 env RNG states")
+    for i, s in enumerate(rng["env"]):
+        f = f"rng.env[{i}]"
+        _mapping(s, where, f, ("name", "keys", "pos", "has_gauss", "cached_gaussian"))
+        if s["name"] != "MT19937":
+            raise _fail(where, f"{f}.name", f"must be 'MT19937', got {s['name']!r}")
+        k = s["keys"]
+        if not isinstance(k, torch.Tensor) or k.dtype != torch.int64 or tuple(k.shape) != (624,) \
+                or bool(((k < 0) | (k >= 2**32)).any()):
+            raise _fail(where, f"{f}.keys", "must be an int64 tensor of 624 values in [0, 2**32)")
+        _int(s["pos"], where, f"{f}.pos", 0, 624)
+        _int(s["has_gauss"], where, f"{f}.has_gauss", 0, 1)
+        _float(s["cached_gaussian"], where, f"{f}.cached_gaussian")
+
+
+def _check_tensors(state: Any, where: str, field: str) -> None:
+    """A state_dict-like mapping whose leaves are finite tensors or plain numbers/strings/bools/None."""
+    if isinstance(state, Mapping):
+        for k, v in state.items():
+            _check_tensors(v, where, f"{field}.{k}")
+    elif isinstance(state, list | tuple):
+        for i, v in enumerate(state):
+            _check_tensors(v, where, f"{field}[{i}]")
+    elif isinstance(state, torch.Tensor):
+        if (state.is_floating_point() or state.is_complex()) and not bool(torch.isfinite(state).all()):
+            raise _fail(where, field, "holds NaN or inf")
+    elif isinstance(state, float) and not math.isfinite(state):
+        raise _fail(where, field, f"must be finite, got {state}")
+    elif state is not None and not isinstance(state, int | float | str | bool):
+        raise _fail(where, field, f"has an unexpected {type(state).__name__}")
+
+
+def check_replay_layout(layout: Any, counters: Mapping[str, Any], config: Mapping[str, Any], where: str) -> None:
+    """The replay buffer's rows, cursor and write count against the frames collected (``None``: empty)."""
+    frames, size = counters["frames"], config["replay_buffer"]["size"]
+    if layout is None:
+        if frames:
+            raise _fail(where, "replay", f"is missing, but {frames} frames were collected")
+        return
+    _mapping(layout, where, "replay", ("rows", "max_size", "cursor", "write_count", "columns"))
+    expected = {"rows": min(frames, size), "max_size": size, "cursor": frames % size, "write_count": frames}
+    for key, value in expected.items():
+        if _int(layout[key], where, f"replay.{key}") != value:
+            raise _fail(where, f"replay.{key}", f"must be {value} ({frames} frames in a buffer of {size}), "
+                                                f"got {layout[key]}")
+    columns = _mapping(layout["columns"], where, "replay.columns", exact=False)
+    if not columns:
+        raise _fail(where, "replay.columns", "is empty")
+    for name, col in columns.items():
+        _mapping(col, where, f"replay.columns[{name!r}]", ("dtype", "shape"))
+        if not isinstance(col["dtype"], str) or not isinstance(getattr(torch, col["dtype"], None), torch.dtype):
+            raise _fail(where, f"replay.columns[{name!r}].dtype", f"is not a torch dtype: {col['dtype']!r}")
+        if not isinstance(col["shape"], list) or len(col["shape"]) > 8:
+            raise _fail(where, f"replay.columns[{name!r}].shape", "must be a list of at most 8 sizes")
+        for i, s in enumerate(col["shape"]):
+            _int(s, where, f"replay.columns[{name!r}].shape[{i}]", 1, 2**20)
+
+
+def check_payload(payload: Any, where: str) -> dict[str, Any]:
+    """Every field of a ``state.pt`` payload (see the module docstring); returns it."""
+    fields = ("format", "config", "modules", "optimizers", "counters", "rng", "replay")
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else None
+        if found in OLD_FORMATS:
+            raise CheckpointError(_old_format_message(where, found))
+        raise CheckpointError(f"{where!r} is not a meped_rl DDPG checkpoint (format {FORMAT!r})")
+    _mapping(payload, where, "state", fields)
+    try:
+        config = validate(payload["config"], SCHEMA)
+    except ConfigError as err:
+        raise _fail(where, "config", f"is not a valid train_ddpg config: {err}") from None
+    check_counters(payload["counters"], config, where)
+    check_rng(payload["rng"], where, config["collector"]["num_workers"] == 1)
+    for group, names in (("modules", MODULES), ("optimizers", OPTIMIZERS)):
+        _mapping(payload[group], where, group, names)
+        for name in names:
+            _mapping(payload[group][name], where, f"{group}.{name}", exact=False)
+            _check_tensors(payload[group][name], where, f"{group}.{name}")
+    for name in OPTIMIZERS:
+        _mapping(payload["optimizers"][name], where, f"optimizers.{name}", ("state", "param_groups"))
+    check_replay_layout(payload["replay"], payload["counters"], config, where)
+    return payload
+
+
+# ---- files and hashes --------------------------------------------------------------------------------
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def check_complete(path: str | Path) -> dict[str, str]:
+    """The manifest's ``{file: sha256}`` of the checkpoint ``path`` after checking every file's hash.
+
+    Raises :class:`CheckpointError` naming the file that is missing, extra, truncated or altered.
+    """
+    path = Path(path)
+    manifest = path / MANIFEST
+    if not manifest.is_file():
+        if (path / STATE).is_file() or (path / "replay").is_dir():
+            _old_format_error(path)
+        raise CheckpointError(f"no complete DDPG checkpoint at {str(path)!r} (missing {MANIFEST})")
+    try:
+        data = json.loads(manifest.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"{str(manifest)!r} is not a readable manifest ({err})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise CheckpointError(f"{str(manifest)!r} is not a meped_rl DDPG checkpoint manifest (format {FORMAT!r})")
+    files = data.get("files")
+    if not isinstance(files, dict) or STATE not in files or not set(files) <= {STATE, REPLAY} \
+            or not all(isinstance(h, str) for h in files.values()):
+        raise CheckpointError(f"{str(manifest)!r}: 'files' must map {STATE} (and {REPLAY}) to SHA-256 hashes")
+    present = {p.name for p in path.iterdir()} - {MANIFEST}
+    if present - set(files):
+        extra = sorted(present - set(files))
+        raise CheckpointError(f"checkpoint {str(path)!r} holds files its manifest does not list: {extra}")
+    for name, digest in files.items():
+        file = path / name
+        if not file.is_file():
+            raise CheckpointError(f"checkpoint file {str(file)!r} is missing")
+        if _sha256(file) != digest:
+            raise CheckpointError(f"checkpoint file {str(file)!r} is truncated or altered (SHA-256 does not match "
+                                  f"the manifest)")
+    return files
+
+
+def _old_format_error(path: Path) -> None:
+    """Raise the error for a directory without a manifest: an old-format checkpoint or an interrupted write."""
+    found = None
+    try:
+        payload = torch.load(path / STATE, map_location="cpu", weights_only=True)
+        found = payload.get("format") if isinstance(payload, dict) else None
+    except Exception:  # missing or unreadable: an interrupted write
+        pass
+    if found in OLD_FORMATS:
+        raise CheckpointError(_old_format_message(str(path), found))
+    raise CheckpointError(f"no complete DDPG checkpoint at {str(path)!r} (missing {MANIFEST}: an interrupted write)")
+
+
+def _old_format_message(where: str, found: str) -> str:
+    return (f"checkpoint {where!r} has the old format {found!r} (its replay buffer is read by unpickling); this "
+            f"version reads {FORMAT!r}: start a new run (resume=false) or resume with the version that wrote it")
+
+
+def _load(file: Path) -> Any:
+    try:
+        return torch.load(file, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for corrupt or foreign files
+        raise CheckpointError(f"{str(file)!r} is not a readable checkpoint ({type(err).__name__}: {err})") from err
+
+
+def find_checkpoint(path: str | Path) -> Path:
+    """The newest complete checkpoint among ``<path>.tmp``, ``<path>`` and ``<path>.old`` (see the module
+    docstring); :class:`CheckpointError` listing why each candidate was refused when none is complete."""
+    path = Path(path)
+    candidates = [path.with_name(path.name + ".tmp"), path, path.with_name(path.name + ".old")]
+    problems = []
+    for candidate in candidates:
+        if not candidate.is_dir():
+            continue
+        try:
+            check_complete(candidate)
+            return candidate
+        except CheckpointError as err:
+            problems.append(str(err))
+    if not problems:
+        raise CheckpointError(f"no DDPG checkpoint at {str(path)!r}")
+    if len(problems) == 1:
+        raise CheckpointError(problems[0])
+    raise CheckpointError("no complete DDPG checkpoint: " + "; ".join(problems))
+
+
 # ---- save / load -------------------------------------------------------------------------------------
+def _replay_columns(replay_buffer: ReplayBuffer) -> dict[str, torch.Tensor]:
+    """The filled rows of ``replay_buffer``'s storage, one plain tensor per leaf key ("next/reward")."""
+    rows = replay_buffer.storage.get(torch.arange(len(replay_buffer)))
+    columns = {}
+    for key, value in rows.items(include_nested=True, leaves_only=True):
+        parts = (key,) if isinstance(key, str) else key
+        name = "/".join(parts)
+        if not isinstance(value, torch.Tensor) or any("/" in p for p in parts):
+            raise TypeError(f"replay buffer entry {name!r} cannot be checkpointed: only tensors under keys "
+                            "without '/' are saved")
+        columns[name] = value.as_subclass(torch.Tensor).contiguous()
+    return columns
+
+
 def save_checkpoint(path: str | Path, *, config: dict[str, Any], modules: dict[str, torch.nn.Module],
                     optimizers: dict[str, torch.optim.Optimizer], replay_buffer: ReplayBuffer | None,
                     counters: dict[str, int | float], rng: dict[str, Any]) -> Path:
@@ -97,6 +408,17 @@ def save_checkpoint(path: str | Path, *, config: dict[str, Any], modules: dict[s
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
+    layout = None
+    files: dict[str, str] = {}
+    if replay_buffer is not None and len(replay_buffer) > 0:
+        columns = _replay_columns(replay_buffer)
+        writer = replay_buffer.writer.state_dict()
+        layout = {"rows": len(replay_buffer), "max_size": replay_buffer.storage.max_size,
+                  "cursor": int(writer["_cursor"]), "write_count": int(writer["_write_count"]),
+                  "columns": {n: {"dtype": str(c.dtype).removeprefix("torch."), "shape": list(c.shape[1:])}
+                              for n, c in columns.items()}}
+        torch.save({"columns": columns}, tmp / REPLAY)
+        files[REPLAY] = _sha256(tmp / REPLAY)
     payload = {
         "format": FORMAT,
         "config": json.loads(json.dumps(config)),
@@ -104,52 +426,98 @@ def save_checkpoint(path: str | Path, *, config: dict[str, Any], modules: dict[s
         "optimizers": {name: o.state_dict() for name, o in optimizers.items()},
         "counters": dict(counters),
         "rng": rng,
-        "has_replay": replay_buffer is not None and len(replay_buffer) > 0,
+        "replay": layout,
     }
-    torch.save(payload, tmp / "state.pt")
-    if payload["has_replay"]:
-        replay_buffer.dumps(tmp / "replay")
-        for name in _UNSAFE_REPLAY_FILES:  # ours hold no prefetch queue or transform: never keep pickles
-            (tmp / "replay" / name).unlink(missing_ok=True)
+    torch.save(payload, tmp / STATE)
+    files[STATE] = _sha256(tmp / STATE)
+    for name in files:
+        _fsync(tmp / name)
+    (tmp / MANIFEST).write_text(json.dumps({"format": FORMAT, "files": files}, indent=1))
+    _fsync(tmp / MANIFEST)
+    _fsync(tmp)
     old = path.with_name(path.name + ".old")
     if path.exists():
         if old.exists():
             shutil.rmtree(old)
         path.rename(old)
     tmp.rename(path)
+    _fsync(path.parent)
     if old.exists():
         shutil.rmtree(old)
     return path
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """The checkpoint's ``state.pt`` payload (``torch.load(weights_only=True)``), checked.
+    """The checkpoint's ``state.pt`` payload (``torch.load(weights_only=True)``) after checking the
+    manifest's hashes and every field (:func:`check_payload`).
 
-    Raises :class:`CheckpointError` for a missing directory or file, an unreadable/corrupt file or
-    another format.
+    Raises :class:`CheckpointError` for a missing, incomplete, corrupt, invalid or old-format checkpoint.
     """
     path = Path(path)
-    state = path / "state.pt"
-    if not state.is_file():
-        raise CheckpointError(f"no DDPG checkpoint at {str(path)!r} (missing {state.name})")
-    try:
-        payload = torch.load(state, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many types for corrupt or foreign files
-        raise CheckpointError(f"{str(state)!r} is not a readable checkpoint ({type(err).__name__}: {err})") from err
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise CheckpointError(f"{str(state)!r} is not a meped_rl DDPG checkpoint (format {FORMAT!r})")
-    for key in ("config", "modules", "optimizers", "counters", "rng"):
-        if key not in payload:
-            raise CheckpointError(f"{str(state)!r} lacks the {key!r} entry")
+    if not path.is_dir():
+        raise CheckpointError(f"no DDPG checkpoint at {str(path)!r}")
+    files = check_complete(path)
+    payload = check_payload(_load(path / STATE), str(path))
+    if (payload["replay"] is None) != (REPLAY not in files):
+        raise CheckpointError(f"checkpoint {str(path)!r}: the manifest and state.pt disagree on the replay buffer")
     return payload
+
+
+def check_resumable(saved: Mapping[str, Any], config: Mapping[str, Any], where: str,
+                    may_change: frozenset[str] = RESUMABLE_KEYS) -> None:
+    """:class:`CheckpointError` naming each key of ``config`` that differs from the checkpoint's ``saved``
+    config, unless it is one of ``may_change``."""
+    def flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, Mapping) else {f"{prefix}{k}": v})
+        return out
+
+    a, b = flat(saved), flat(json.loads(json.dumps(dict(config))))
+    changed = [k for k in sorted(set(a) | set(b)) if k not in may_change and a.get(k) != b.get(k)]
+    if changed:
+        diff = ", ".join(f"{k} ({a.get(k)!r} -> {b.get(k)!r})" for k in changed)
+        raise CheckpointError(f"cannot resume from {where!r} with a different config: {diff}; only "
+                              f"{sorted(may_change)} may change on resume")
+
+
+def _load_replay(path: Path, layout: Mapping[str, Any], replay_buffer: ReplayBuffer) -> None:
+    """Fill the empty ``replay_buffer`` from ``path/replay.pt``, checked against ``layout``."""
+    file = path / REPLAY
+    data = _load(file)
+    _mapping(data, str(file), "contents", ("columns",))
+    columns = _mapping(data["columns"], str(file), "columns", exact=False)
+    expected = layout["columns"]
+    if set(columns) != set(expected):
+        raise CheckpointError(f"{str(file)!r}: columns {sorted(set(expected) - set(columns))} missing, "
+                              f"{sorted(set(columns) - set(expected))} unexpected")
+    rows = layout["rows"]
+    for name, col in expected.items():
+        t = columns[name]
+        shape = [rows, *col["shape"]]
+        if not isinstance(t, torch.Tensor) or str(t.dtype).removeprefix("torch.") != col["dtype"] \
+                or list(t.shape) != shape:
+            what = f"{t.dtype} {list(t.shape)}" if isinstance(t, torch.Tensor) else type(t).__name__
+            raise CheckpointError(f"{str(file)!r}: column {name!r} must be {col['dtype']} {shape}, got {what}")
+    if len(replay_buffer) or replay_buffer.storage.max_size != layout["max_size"]:
+        raise CheckpointError(f"{str(file)!r}: the replay buffer to fill must be empty and hold {layout['max_size']} "
+                              f"rows (has {len(replay_buffer)} of {replay_buffer.storage.max_size})")
+    td = TensorDict(batch_size=[rows])
+    for name, t in columns.items():
+        td.set(tuple(name.split("/")), t)
+    # write in round-robin order so that the storage's last-written index is the writer's cursor - 1
+    order = (torch.arange(rows) + layout["cursor"]) % rows if rows == layout["max_size"] else torch.arange(rows)
+    replay_buffer.storage.set(order, td[order])
+    replay_buffer.writer.load_state_dict({"_cursor": layout["cursor"], "_write_count": layout["write_count"]})
 
 
 def load_checkpoint(path: str | Path, *, modules: dict[str, torch.nn.Module],
                     optimizers: dict[str, torch.optim.Optimizer] | None = None,
                     replay_buffer: ReplayBuffer | None = None) -> dict[str, Any]:
-    """Load a checkpoint into ``modules`` / ``optimizers`` / ``replay_buffer``; return the payload.
+    """Load the checkpoint ``path`` (:func:`read_checkpoint`) into ``modules`` / ``optimizers`` / the empty
+    ``replay_buffer``; return the payload.
 
-    Shapes or names that do not fit the built modules are a :class:`CheckpointError` naming the part.
+    Names or shapes that do not fit the built modules are a :class:`CheckpointError` naming the part.
     """
     path = Path(path)
     payload = read_checkpoint(path)
@@ -158,20 +526,20 @@ def load_checkpoint(path: str | Path, *, modules: dict[str, torch.nn.Module],
             raise CheckpointError(f"checkpoint {str(path)!r} has no {name!r} weights")
         try:
             module.load_state_dict(payload["modules"][name])
-        except (RuntimeError, KeyError) as err:
+        except (RuntimeError, KeyError, TypeError) as err:
             raise CheckpointError(f"checkpoint {str(path)!r}: {name!r} weights do not fit the model: {err}") from err
     for name, opt in (optimizers or {}).items():
+        state = payload["optimizers"][name]
+        params = [p for g in opt.param_groups for p in g["params"]]
         try:
-            opt.load_state_dict(payload["optimizers"][name])
-        except (KeyError, ValueError) as err:
+            opt.load_state_dict(state)
+        except (KeyError, ValueError, TypeError) as err:
             raise CheckpointError(f"checkpoint {str(path)!r}: optimiser {name!r} state does not fit: {err}") from err
-    if replay_buffer is not None and payload.get("has_replay"):
-        replay = path / "replay"
-        unsafe = [f for f in _UNSAFE_REPLAY_FILES if (replay / f).exists()]
-        if unsafe:
-            raise CheckpointError(f"checkpoint {str(path)!r}: refusing pickled replay-buffer files {unsafe}")
-        try:
-            replay_buffer.loads(replay)
-        except Exception as err:
-            raise CheckpointError(f"checkpoint {str(path)!r}: replay buffer unreadable ({err})") from err
+        for i, p in enumerate(params):
+            for key, value in opt.state.get(p, {}).items():
+                if not isinstance(value, torch.Tensor) or (value.dim() and value.shape != p.shape):
+                    raise CheckpointError(f"checkpoint {str(path)!r}: optimizers.{name}.state[{i}].{key} does not "
+                                          f"fit its parameter {list(p.shape)}")
+    if replay_buffer is not None and payload["replay"] is not None:
+        _load_replay(path, payload["replay"], replay_buffer)
     return payload

@@ -207,7 +207,10 @@ def load_config(path: str | Path, schema: Mapping[str, Any], overrides: Iterable
     if not path.is_file():
         raise ConfigError(f"config file {str(path)!r} does not exist")
     try:
-        raw = yaml.safe_load(path.read_text()) or {}
+        raw = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"config file {str(path)!r} is not a UTF-8 text (YAML) file ({err.reason} at byte "
+                          f"{err.start})") from None
     except yaml.YAMLError as err:
         raise ConfigError(f"config file {str(path)!r} is not valid YAML: {err}") from None
     if not isinstance(raw, dict):

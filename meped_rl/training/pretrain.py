@@ -60,6 +60,7 @@ from meped_rl.modules.actor import INPUT_SCALES
 from meped_rl.modules.keys import DEFAULT_MOTION_KEYS, DEFAULT_ROBOT_STATE_KEYS
 
 CHECKPOINT_FORMAT = "meped_rl.pretrain/1"
+MAX_STORED_SIZE = 4096  # largest width or count a loaded DNN-CPG config may name (the defaults use <= 64)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -465,6 +466,10 @@ def load_pretrained_core(path: str | Path) -> DNNCPG:
     config, state = payload.get("config"), payload.get("state_dict")
     if not isinstance(config, dict) or not isinstance(state, dict):
         raise ValueError(f"{str(path)!r} lacks the 'config' or 'state_dict' entry")
+    for key, value in config.items():  # sizes are checked before DNNCPG allocates them
+        sizes = value if isinstance(value, list) else [value]
+        if len(sizes) > 64 or any(type(v) is int and v > MAX_STORED_SIZE for v in sizes):
+            raise ValueError(f"{str(path)!r}: stored DNN-CPG config {key!r} exceeds the size limit {MAX_STORED_SIZE}")
     try:
         core = DNNCPG(**config)
     except (TypeError, ValueError) as err:
