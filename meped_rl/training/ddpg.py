@@ -144,6 +144,9 @@ def check_consistency(cfg: Config) -> None:
         raise ValueError("config key 'exploration.sigma_end' must be <= exploration.sigma_init")
     if cfg.actor.init == "pretrained" and not cfg.actor.checkpoint:
         raise ValueError("config key 'actor.checkpoint' must name a pre-training checkpoint when actor.init=pretrained")
+    if cfg.replay_buffer.size < cfg.optim.batch_size:
+        raise ValueError(f"config key 'replay_buffer.size' ({cfg.replay_buffer.size}) must be >= optim.batch_size "
+                         f"({cfg.optim.batch_size})")
     if cfg.replay_buffer.sampler == "slice":
         if cfg.replay_buffer.slice_len > cfg.env.episode_steps:
             raise ValueError("config key 'replay_buffer.slice_len' must be <= env.episode_steps")
