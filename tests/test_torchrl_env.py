@@ -272,3 +272,30 @@ def test_observation_noise_only_on_the_noisy_keys_and_seeded():
     clean = make_env("walk", seed=4, num_envs=2)
     np.testing.assert_allclose(clean.reset()["joint_pos"].double(), clean.base_env.batch.qpos[:, base._layout.qpos],
                                atol=1e-6)  # off by default
+
+
+def test_falls_and_time_limits_end_the_same_steps_as_the_dm_control_task():
+    kwargs = {"termination": {"max_tilt": 0.1, "min_height": 0.09}, "roughness": 0.03}
+    env = make_env("rough", "simplified", seed=2, num_envs=3, time_limit=0.6, **kwargs)
+    refs = [load("rough", "simplified", random=2 + i, time_limit=0.6, **kwargs) for i in range(3)]
+    for ref in refs:  # make_env's set_seed draws one episode before the first reset
+        ref.reset()
+        ref.reset()
+    td = env.reset()
+    rng = np.random.default_rng(1)
+    lo, hi = env.action_spec.space.low[0].numpy(), env.action_spec.space.high[0].numpy()
+    ended = {}
+    for k in range(30):
+        a = rng.uniform(lo, hi, size=(3, 8)).astype(np.float32)  # violent targets: some robots fall
+        out, td = env.step_and_maybe_reset(td.set("action", torch.from_numpy(a)))
+        nxt = out["next"]
+        for i, ref in enumerate(refs):
+            if i in ended:
+                continue
+            ts = ref.step(a[i].astype(np.float64))
+            assert bool(nxt["done"][i]) == ts.last(), (i, k)
+            if ts.last():
+                assert bool(nxt["terminated"][i]) == (ts.discount == 0.0)
+                assert bool(nxt["truncated"][i]) == (ts.discount == 1.0)
+                ended[i] = (k, ts.discount)
+    assert {d for _, d in ended.values()} == {0.0, 1.0}  # both a fall and a time limit happened
