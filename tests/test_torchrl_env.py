@@ -59,10 +59,11 @@ def test_batched_core_equals_the_dm_control_task_step_for_step(task, variant):
         obs, rewards = _reference_run(task, variant, 7 + robot, actions[:, robot].astype(np.float64), **kwargs)
         for k, (ref, got) in enumerate(zip(obs, ours, strict=True)):
             for key in KEYS:
-                np.testing.assert_allclose(got[key][robot].numpy(), np.float32(ref[key]), rtol=1e-6, atol=1e-6,
-                                           err_msg=f"robot {robot} step {k} {key}")
+                # bit-identical: the batch steps as mj_step does (warm start kept), and reads the same values
+                np.testing.assert_array_equal(got[key][robot].numpy(), np.float32(ref[key]),
+                                              err_msg=f"robot {robot} step {k} {key}")
             if k:
-                assert float(got["reward"][robot]) == pytest.approx(rewards[k - 1], abs=1e-6)
+                assert float(got["reward"][robot]) == np.float32(rewards[k - 1])
 
 
 def test_numbers_do_not_depend_on_the_thread_count():
