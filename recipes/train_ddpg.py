@@ -29,6 +29,7 @@ import functools
 import json
 import math
 import random
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -169,6 +170,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     freeze_actor_parts(actor, cfg.actor.trainable)
     loss, target_net_updater = make_loss(cfg.optim, actor, critic)
     optimizers = make_optimizers(cfg.optim, loss)
+    shutil.rmtree(out / "replay_scratch", ignore_errors=True)  # an earlier process's memmap files (resume reloads)
     replay = make_replay_buffer(cfg.replay_buffer, cfg.optim.batch_size, out / "replay_scratch")
     modules = {"loss": loss, "noise": noise, "bc_reference": behaviour_cloning.reference}
     counters: dict[str, Any] = {"iteration": 0, "frames": 0, "updates": 0, "best_score": -math.inf}

@@ -39,11 +39,13 @@ def _cfg(recipe, *overrides):
     return load_config(recipe.DEFAULT_CONFIG, recipe.SCHEMA, [*TINY, *overrides])
 
 
-def test_resume_reproduces_the_uninterrupted_run(tmp_path):
+@pytest.mark.parametrize("replay", [(), ("replay_buffer.memmap=true", "replay_buffer.sampler=slice",
+                                           "replay_buffer.slice_len=4")], ids=["memory-random", "memmap-slice"])
+def test_resume_reproduces_the_uninterrupted_run(tmp_path, replay):
     recipe = _recipe()
-    full = recipe.train(_cfg(recipe, "collector.total_frames=80"), tmp_path / "full")
-    recipe.train(_cfg(recipe, "collector.total_frames=40"), tmp_path / "split")
-    resumed = recipe.train(_cfg(recipe, "collector.total_frames=80", "resume=true"), tmp_path / "split")
+    full = recipe.train(_cfg(recipe, "collector.total_frames=80", *replay), tmp_path / "full")
+    recipe.train(_cfg(recipe, "collector.total_frames=40", *replay), tmp_path / "split")
+    resumed = recipe.train(_cfg(recipe, "collector.total_frames=80", "resume=true", *replay), tmp_path / "split")
     for key in ("iteration", "frames", "updates"):
         assert full[key] == resumed[key]
     assert full["updates"] == 8  # 2 updates (20 frames x 0.1) after each of the 4 iterations (20-frame warm-up)
