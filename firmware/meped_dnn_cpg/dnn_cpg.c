@@ -12,51 +12,94 @@ typedef int16_t dnn_w_t;
 #define DNN_PGM_W(p) DNN_PGM_I16(p)
 #endif
 
-/* acc + sum_j w[j] x[j] for n >= 1 (w in flash). The int8 AVR path is hand-written: avr-gcc's
- * widening multiply costs about 66 cycles per term, this loop 24 (two hardware multiplies). */
-static int32_t dot(const dnn_w_t *w, const int16_t *x, uint8_t n, int32_t acc) {
+/* Row pairs of a layer are stored interleaved, w0[0], w1[0], w0[1], w1[1], ... (an odd last row on
+ * its own), so each activation is loaded once for two rows. acc[0..1] += sum_j w_r[j] x[j], n >= 1
+ * (w in flash). The int8 AVR path is hand-written: avr-gcc's widening multiply-accumulate costs about
+ * 66 cycles per term, this loop about 20.5 (two hardware multiplies per term). */
+static void dot2(const dnn_w_t *w, const int16_t *x, uint8_t n, int32_t *acc) {
 #if defined(__AVR__) && DNN_CPG_WEIGHT_BITS == 8
-    uint8_t zero = 0, wb, xl, xh;
+    int32_t a0 = acc[0], a1 = acc[1];
+    uint8_t zero = 0, w0, w1, xl, xh;
     __asm__ volatile(
         "1:\n\t"
-        "lpm %[wb], Z+\n\t"
+        "lpm %[w0], Z+\n\t"
+        "lpm %[w1], Z+\n\t"
         "ld %[xl], X+\n\t"
         "ld %[xh], X+\n\t"
-        "mulsu %[wb], %[xl]\n\t" /* w * x_lo: signed 16-bit at byte 0; C = its sign */
-        "sbc %C[acc], %[zero]\n\t"
-        "sbc %D[acc], %[zero]\n\t"
-        "add %A[acc], r0\n\t"
-        "adc %B[acc], r1\n\t"
-        "adc %C[acc], %[zero]\n\t"
-        "adc %D[acc], %[zero]\n\t"
-        "muls %[wb], %[xh]\n\t" /* w * x_hi: signed 16-bit at byte 1 */
-        "sbc %D[acc], %[zero]\n\t"
-        "add %B[acc], r0\n\t"
-        "adc %C[acc], r1\n\t"
-        "adc %D[acc], %[zero]\n\t"
+        "mulsu %[w0], %[xl]\n\t" /* w * x_lo: signed 16-bit at byte 0; C = its sign */
+        "sbc %C[a0], %[zero]\n\t"
+        "sbc %D[a0], %[zero]\n\t"
+        "add %A[a0], r0\n\t"
+        "adc %B[a0], r1\n\t"
+        "adc %C[a0], %[zero]\n\t"
+        "adc %D[a0], %[zero]\n\t"
+        "muls %[w0], %[xh]\n\t" /* w * x_hi: signed 16-bit at byte 1 */
+        "sbc %D[a0], %[zero]\n\t"
+        "add %B[a0], r0\n\t"
+        "adc %C[a0], r1\n\t"
+        "adc %D[a0], %[zero]\n\t"
+        "mulsu %[w1], %[xl]\n\t"
+        "sbc %C[a1], %[zero]\n\t"
+        "sbc %D[a1], %[zero]\n\t"
+        "add %A[a1], r0\n\t"
+        "adc %B[a1], r1\n\t"
+        "adc %C[a1], %[zero]\n\t"
+        "adc %D[a1], %[zero]\n\t"
+        "muls %[w1], %[xh]\n\t"
+        "sbc %D[a1], %[zero]\n\t"
+        "add %B[a1], r0\n\t"
+        "adc %C[a1], r1\n\t"
+        "adc %D[a1], %[zero]\n\t"
         "dec %[n]\n\t"
         "brne 1b\n\t"
         "clr __zero_reg__\n\t"
-        : [acc] "+r"(acc), [n] "+r"(n), [wb] "=&a"(wb), [xl] "=&a"(xl), [xh] "=&a"(xh), "+z"(w), "+x"(x)
+        : [a0] "+r"(a0), [a1] "+r"(a1), [n] "+r"(n), [w0] "=&a"(w0), [w1] "=&a"(w1), [xl] "=&a"(xl),
+          [xh] "=&a"(xh), "+z"(w), "+x"(x)
         : [zero] "r"(zero)
         : "r0", "memory");
-    return acc;
+    acc[0] = a0;
+    acc[1] = a1;
 #else
+    for (uint8_t j = 0; j < n; ++j) {
+        acc[0] += (int32_t)DNN_PGM_W(w + 2 * j) * (int32_t)x[j];
+        acc[1] += (int32_t)DNN_PGM_W(w + 2 * j + 1) * (int32_t)x[j];
+    }
+#endif
+}
+
+/* The odd last row: acc + sum_j w[j] x[j] (plain C: one row per layer at most). */
+static int32_t dot1(const dnn_w_t *w, const int16_t *x, uint8_t n, int32_t acc) {
     for (uint8_t j = 0; j < n; ++j) {
         acc += (int32_t)DNN_PGM_W(w + j) * (int32_t)x[j];
     }
     return acc;
-#endif
 }
 
 static int16_t sat16(int32_t v) {
     return v > 32767 ? 32767 : (v < -32768 ? -32768 : (int16_t)v);
 }
 
+/* v >> s (arithmetic) for 0 <= s < 32, by whole bytes first: avr-gcc shifts by a variable count
+ * one bit per loop turn, 4-6 cycles per bit on 32 bits. */
+static int32_t sar32(int32_t v, uint8_t s) {
+    if (s >= 16) {
+        v >>= 16;
+        s = (uint8_t)(s - 16);
+    }
+    if (s >= 8) {
+        v >>= 8;
+        s = (uint8_t)(s - 8);
+    }
+    while (s--) {
+        v >>= 1;
+    }
+    return v;
+}
+
 /* v / 2^s rounded half up (s > 0), v * 2^-s saturated (s < 0). */
 static int32_t shift_round(int32_t v, int8_t s) {
     if (s > 0) {
-        return (v + ((int32_t)1 << (s - 1))) >> s;
+        return (sar32(v, (uint8_t)(s - 1)) + 1) >> 1;
     }
     if (s < 0) {
         int32_t lim = INT32_MAX >> -s;
@@ -69,26 +112,26 @@ static int16_t float_to_q(float v, float mult) {
     float q = v * mult;
     if (q >= 32767.0f) return 32767;
     if (q <= -32768.0f) return -32768;
-    return (int16_t)lrintf(q);
+    return (int16_t)(q >= 0.0f ? (int32_t)(q + 0.5f) : -(int32_t)(0.5f - q)); /* round half away */
 }
 
 /* f(|x|) in Q14 from a 257-entry table of f on [0, 8] (step 1/32), x = acc / 2^facc, linear
- * interpolation; |x| >= 8 gives the last entry. */
+ * interpolation on 8 fraction bits (|x| truncated to 1/8192 first); |x| >= 8 gives the last entry. */
 static int16_t lut_q14(const int16_t *table, int32_t acc, int8_t facc) {
-    uint32_t a = acc < 0 ? (uint32_t)0 - (uint32_t)acc : (uint32_t)acc;
+    int32_t a = acc < 0 ? -acc : acc;
     if (facc > 13) {
-        uint8_t s = (uint8_t)(facc - 13);
-        a = (a + ((uint32_t)1 << (s - 1))) >> s;
+        a = sar32(a, (uint8_t)(facc - 13));
     } else if (facc < 13) {
         uint8_t s = (uint8_t)(13 - facc);
-        a = a >= (0x10000UL >> s) ? 0x10000UL : a << s;
+        a = a >= (int32_t)(0x10000L >> s) ? 0x10000L : a << s;
     }
-    if (a >= 0x10000UL) {
+    if (a >= 0x10000L) {
         return DNN_PGM_I16(table + 256);
     }
-    uint8_t i = (uint8_t)(a >> 8), f = (uint8_t)(a & 0xFF);
-    int16_t t0 = DNN_PGM_I16(table + i), t1 = DNN_PGM_I16(table + i + 1);
-    return (int16_t)(t0 + (int16_t)(((int32_t)(t1 - t0) * f + 128) >> 8));
+    uint16_t q = (uint16_t)a;
+    const int16_t *t = table + (q >> 8);
+    int16_t t0 = DNN_PGM_I16(t), d = (int16_t)(DNN_PGM_I16(t + 1) - t0);
+    return (int16_t)(t0 + (int16_t)(((int32_t)d * (uint8_t)q + 128) >> 8));
 }
 
 /* One fixed-point layer (descriptor in flash); bias_ram overrides the flash bias when not NULL. */
@@ -97,20 +140,33 @@ static void run_qlayer(const dnn_qlayer_t *desc, const int32_t *bias_ram, const 
     dnn_qlayer_t L;
     DNN_PGM_COPY(&L, desc, sizeof(L));
     const dnn_w_t *w = (const dnn_w_t *)L.w;
-    for (uint8_t i = 0; i < L.rows; ++i, w += L.cols) {
-        int32_t acc = bias_ram ? bias_ram[i] : (L.b ? DNN_PGM_I32(L.b + i) : 0);
-        acc = dot(w, x, L.cols, acc);
+    int32_t acc[2];
+    for (uint8_t i = 0; i < L.rows; ++i) {
+        uint8_t pair = (uint8_t)(i & 1);
+        if (!pair) {
+            for (uint8_t r = 0; r < 2 && i + r < L.rows; ++r) {
+                acc[r] = bias_ram ? bias_ram[i + r] : (L.b ? DNN_PGM_I32(L.b + i + r) : 0);
+            }
+            if (i + 1 < L.rows) {
+                dnn_w_t const *wp = w;
+                dot2(wp, x, L.cols, acc);
+                w += 2 * L.cols;
+            } else {
+                acc[0] = dot1(w, x, L.cols, acc[0]);
+            }
+        }
+        int32_t a = acc[pair];
         int8_t fa = DNN_PGM_I8(L.facc + i);
         if (L.act == DNN_ACT_RAW) {
-            y32[i] = acc;
+            y32[i] = a;
         } else if (L.act == DNN_ACT_TANH) {
-            int16_t t = lut_q14(DNN_CPG_TANH_LUT, acc, fa);
-            y[i] = acc < 0 ? (int16_t)-t : t;
-        } else if (L.act == DNN_ACT_ELU && acc < 0) {
-            int16_t e = lut_q14(DNN_CPG_EXPM1_LUT, acc, fa); /* expm1(-|x|), Q14 */
+            int16_t t = lut_q14(DNN_CPG_TANH_LUT, a, fa);
+            y[i] = a < 0 ? (int16_t)-t : t;
+        } else if (L.act == DNN_ACT_ELU && a < 0) {
+            int16_t e = lut_q14(DNN_CPG_EXPM1_LUT, a, fa); /* expm1(-|x|), Q14 */
             y[i] = (int16_t)shift_round(e, (int8_t)(14 - L.out_frac));
         } else {
-            y[i] = sat16(shift_round(acc, (int8_t)(fa - L.out_frac)));
+            y[i] = sat16(shift_round(a, (int8_t)(fa - L.out_frac)));
         }
     }
 }
@@ -183,9 +239,12 @@ void dnn_cpg_step(dnn_cpg_t *s, const float *obs, int16_t *target_q) {
         }
         s->started = 1;
     }
+    /* Every harmonic obeys the same radial equation u' = 2u(mu - u) from the same on-cycle start, so
+     * they share one radius and one scale per step (computed from the first oscillator). */
+    float x0 = s->z[0][0], y0 = s->z[0][1];
+    float scale = 1.0f / sqrtf(s->decay + (x0 * x0 + y0 * y0) * s->growth);
     for (uint8_t k = 0; k < DNN_CPG_N_OSC; ++k) {
         float x = s->z[k][0], y = s->z[k][1];
-        float scale = 1.0f / sqrtf(s->decay + (x * x + y * y) * s->growth);
         float c = s->rot_c[k], sn = s->rot_s[k];
         s->z[k][0] = scale * (c * x - sn * y);
         s->z[k][1] = scale * (sn * x + c * y);
