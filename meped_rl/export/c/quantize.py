@@ -1,0 +1,125 @@
+"""Fixed-point formats and layers of the C export (see the package docstring)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from meped_rl.export.c.graph import CGraph, mlp_forward, motion_forward
+
+CALIBRATION_MARGIN = 2.0  # activation formats hold twice the largest magnitude of the calibration set
+WEIGHT_BITS: tuple[int, ...] = (8, 16)
+ANGLE_SCALE = 10_000  # 1e-4 rad counts, as meped_rl.bridge.protocol.ANGLE_SCALE
+LUT_STEP = 1.0 / 32.0  # tanh / expm1 tables: 257 entries on [0, 8]
+_ACC_LIMIT = 0.9 * 2.0**31
+
+
+def _frac_for(max_abs: float, cap: int = 14) -> int:
+    """Fractional bits of an int16 holding magnitudes up to ``max_abs``."""
+    if not max_abs > 0:
+        return cap
+    return int(max(0, min(cap, math.floor(math.log2(32767.0 / max_abs)))))
+
+
+@dataclass
+class QLayer:
+    w: np.ndarray  # int rows x cols
+    b: np.ndarray | None  # int32 rows
+    facc: np.ndarray  # int8 rows
+    act: str  # LINEAR | ELU | TANH | RAW
+    out_frac: int
+
+
+def quantize_layer(w: np.ndarray, b: np.ndarray | None, in_frac: np.ndarray, bits: int, act: str,
+                   out_frac: int = 0) -> QLayer:  # fmt: skip
+    """int weights per row scaled by 2^facc (the largest at full width, the accumulator bounded below
+    2^31 for any int16 input), for integer inputs x_q = x 2^in_frac."""
+    v = w * np.exp2(-np.asarray(in_frac, dtype=np.float64))[None, :]
+    qmax = 2 ** (bits - 1) - 1
+    rows = v.shape[0]
+    facc = np.zeros(rows, dtype=np.int64)
+    for i in range(rows):
+        m = float(np.abs(v[i]).max())
+        f = 30 if m == 0 else math.floor(math.log2(qmax / m))
+        l1 = float(np.abs(v[i]).sum()) * 32768.0 + (abs(float(b[i])) if b is not None else 0.0)
+        if l1 > 0:
+            f = min(f, math.floor(math.log2(_ACC_LIMIT / l1)))
+        facc[i] = max(-8, min(f, 30))
+    wq = np.clip(np.rint(v * np.exp2(facc)[:, None]), -qmax, qmax).astype(np.int64)
+    bq = None if b is None else np.clip(np.rint(b * np.exp2(facc)), -(2**31) + 1, 2**31 - 1).astype(np.int64)
+    return QLayer(wq, bq, facc, act, out_frac)
+
+
+def interleave_rows(w: np.ndarray) -> np.ndarray:
+    """Flash order of a weight matrix for the runtime's two-row kernel: each row pair interleaved
+    column by column (w0[0], w1[0], w0[1], ...), an odd last row as it is."""
+    pairs = w[: len(w) // 2 * 2].reshape(-1, 2, w.shape[1]).transpose(0, 2, 1).reshape(-1)
+    return np.concatenate([pairs, w[len(w) // 2 * 2 :].reshape(-1)])
+
+
+def lut_table_q14(fn) -> np.ndarray:
+    x = np.arange(257) * LUT_STEP
+    return np.rint(fn(x) * 16384.0).astype(np.int64)
+
+
+@dataclass
+class QModel:
+    """The fixed-point part, ready to render."""
+
+    robot_in_frac: np.ndarray
+    robot: list[QLayer]
+    z_frac: int
+    memb_frac: int
+    c1: QLayer
+    c1m: QLayer
+    main: list[QLayer]
+
+
+def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: int = 8,
+                           margin: float = CALIBRATION_MARGIN) -> QModel:  # fmt: skip
+    """Formats from the calibration inputs ``obs [N, D]``, ``cmd [N, M]`` and the quantised layers."""
+    if bits not in WEIGHT_BITS:
+        raise ValueError(f"weight_bits must be one of {WEIGHT_BITS}, got {bits}")
+    obs, cmd = np.atleast_2d(np.asarray(obs, np.float64)), np.atleast_2d(np.asarray(cmd, np.float64))
+    if not (np.isfinite(obs).all() and np.isfinite(cmd).all()) or len(obs) == 0:
+        raise ValueError("calibration observations and commands must be finite and non-empty")
+    u = obs / g.robot_scale
+    in_frac = np.array([_frac_for(margin * float(np.abs(u[:, j]).max())) for j in range(u.shape[1])])
+    trace: list[np.ndarray] = []
+    mlp_forward(g.robot_layers, u, trace)
+    _, mu, memb = motion_forward(g, cmd)
+    z_frac = _frac_for(math.sqrt(g.mu_range[1]))
+    remb_frac = min(_frac_for(margin * float(np.abs(trace[-1]).max())), z_frac)
+    memb_frac = _frac_for(margin * float(np.abs(memb).max()))
+    robot, frac = [], in_frac
+    for i, layer in enumerate(g.robot_layers):
+        last = i == len(g.robot_layers) - 1
+        out = remb_frac if last else _frac_for(margin * float(np.abs(trace[i]).max()))
+        robot.append(quantize_layer(layer.w, layer.b, frac, bits, "LINEAR" if last else "ELU", out))
+        frac = np.full(layer.w.shape[0], out)
+    n, em = g.num_oscillators, g.motion_embedding
+    wr, wi, br, bi = g.complex_layers[0]
+    block = np.block([[wr, -wi], [wi, wr]])  # over [xr (n + E), xi (n + E)]
+    n_in = wr.shape[1]
+    cols_zr, cols_zi = np.arange(n), n_in + np.arange(n)
+    cols_memb, cols_remb = n + np.arange(em), np.arange(n + em, n_in)
+    c1_frac = np.concatenate([np.full(2 * n, z_frac), np.full(len(cols_remb), remb_frac)])
+    c1 = quantize_layer(block[:, np.concatenate([cols_zr, cols_zi, cols_remb])], np.concatenate([br, bi]),
+                        c1_frac, bits, "TANH")  # fmt: skip
+    c1m = quantize_layer(block[:, cols_memb], None, np.full(em, memb_frac), bits, "RAW")
+    main = []
+    for i, (wr, wi, br, bi) in enumerate(g.complex_layers[1:], start=1):
+        if i < len(g.complex_layers) - 1:
+            main.append(quantize_layer(np.block([[wr, -wi], [wi, wr]]), np.concatenate([br, bi]),
+                                       np.full(2 * wr.shape[1], 14), bits, "TANH"))  # fmt: skip
+            continue
+        w, b = np.concatenate([wr, -wi], axis=1), br
+        if g.action_center is not None:  # squash folded in: tanh((r - c) / h)
+            w, b = w / g.action_half[:, None], (b - g.action_center) / g.action_half
+            main.append(quantize_layer(w, b, np.full(w.shape[1], 14), bits, "TANH"))
+        else:  # raw real part, straight in 1e-4 rad counts
+            main.append(quantize_layer(w * ANGLE_SCALE, b * ANGLE_SCALE, np.full(w.shape[1], 14), bits, "LINEAR", 0))
+    del mu
+    return QModel(in_frac, robot, z_frac, memb_frac, c1, c1m, main)
