@@ -4,20 +4,13 @@
 #include <math.h>
 #include <string.h>
 
-#if DNN_CPG_WEIGHT_BITS == 8
-typedef int8_t dnn_w_t;
-#define DNN_PGM_W(p) DNN_PGM_I8(p)
-#else
-typedef int16_t dnn_w_t;
-#define DNN_PGM_W(p) DNN_PGM_I16(p)
-#endif
-
 /* Row pairs of a layer are stored interleaved, w0[0], w1[0], w0[1], w1[1], ... (an odd last row on
- * its own), so each activation is loaded once for two rows. acc[0..1] += sum_j w_r[j] x[j], n >= 1
- * (w in flash). The int8 AVR path is hand-written: avr-gcc's widening multiply-accumulate costs about
- * 66 cycles per term, this loop about 20.5 (two hardware multiplies per term). */
-static void dot2(const dnn_w_t *w, const int16_t *x, uint8_t n, int32_t *acc) {
-#if defined(__AVR__) && DNN_CPG_WEIGHT_BITS == 8
+ * its own), so each activation is loaded once for two rows: acc[0..1] += sum_j w_r[j] x[j], n >= 1,
+ * w in flash. On the AVR the loops are hand-written (avr-gcc's widening multiply-accumulate costs
+ * about 66 cycles per term): int8 weights about 20.5 cycles per term (two hardware multiplies),
+ * int16 weights about 31.5 (four). */
+__attribute__((noinline)) static void dot2_i8(const int8_t *w, const int16_t *x, uint8_t n, int32_t *acc) {
+#ifdef __AVR__
     int32_t a0 = acc[0], a1 = acc[1];
     uint8_t zero = 0, w0, w1, xl, xh;
     __asm__ volatile(
@@ -61,16 +54,82 @@ static void dot2(const dnn_w_t *w, const int16_t *x, uint8_t n, int32_t *acc) {
     acc[1] = a1;
 #else
     for (uint8_t j = 0; j < n; ++j) {
-        acc[0] += (int32_t)DNN_PGM_W(w + 2 * j) * (int32_t)x[j];
-        acc[1] += (int32_t)DNN_PGM_W(w + 2 * j + 1) * (int32_t)x[j];
+        acc[0] += (int32_t)w[2 * j] * (int32_t)x[j];
+        acc[1] += (int32_t)w[2 * j + 1] * (int32_t)x[j];
     }
 #endif
 }
 
-/* The odd last row: acc + sum_j w[j] x[j] (plain C: one row per layer at most). */
-static int32_t dot1(const dnn_w_t *w, const int16_t *x, uint8_t n, int32_t acc) {
+__attribute__((noinline)) static void dot2_i16(const int16_t *w, const int16_t *x, uint8_t n, int32_t *acc) {
+#ifdef __AVR__
+    int32_t a0 = acc[0], a1 = acc[1];
+    uint8_t zero = 0, l0, h0, l1, h1, xl, xh;
+    __asm__ volatile(
+        "1:\n\t"
+        "lpm %[l0], Z+\n\t"
+        "lpm %[h0], Z+\n\t"
+        "lpm %[l1], Z+\n\t"
+        "lpm %[h1], Z+\n\t"
+        "ld %[xl], X+\n\t"
+        "ld %[xh], X+\n\t"
+        "mul %[l0], %[xl]\n\t" /* unsigned, byte 0 */
+        "add %A[a0], r0\n\t"
+        "adc %B[a0], r1\n\t"
+        "adc %C[a0], %[zero]\n\t"
+        "adc %D[a0], %[zero]\n\t"
+        "mulsu %[h0], %[xl]\n\t" /* signed, byte 1; C = its sign */
+        "sbc %D[a0], %[zero]\n\t"
+        "add %B[a0], r0\n\t"
+        "adc %C[a0], r1\n\t"
+        "adc %D[a0], %[zero]\n\t"
+        "mulsu %[xh], %[l0]\n\t" /* signed, byte 1 */
+        "sbc %D[a0], %[zero]\n\t"
+        "add %B[a0], r0\n\t"
+        "adc %C[a0], r1\n\t"
+        "adc %D[a0], %[zero]\n\t"
+        "muls %[h0], %[xh]\n\t" /* signed, byte 2 */
+        "add %C[a0], r0\n\t"
+        "adc %D[a0], r1\n\t"
+        "mul %[l1], %[xl]\n\t"
+        "add %A[a1], r0\n\t"
+        "adc %B[a1], r1\n\t"
+        "adc %C[a1], %[zero]\n\t"
+        "adc %D[a1], %[zero]\n\t"
+        "mulsu %[h1], %[xl]\n\t"
+        "sbc %D[a1], %[zero]\n\t"
+        "add %B[a1], r0\n\t"
+        "adc %C[a1], r1\n\t"
+        "adc %D[a1], %[zero]\n\t"
+        "mulsu %[xh], %[l1]\n\t"
+        "sbc %D[a1], %[zero]\n\t"
+        "add %B[a1], r0\n\t"
+        "adc %C[a1], r1\n\t"
+        "adc %D[a1], %[zero]\n\t"
+        "muls %[h1], %[xh]\n\t"
+        "add %C[a1], r0\n\t"
+        "adc %D[a1], r1\n\t"
+        "dec %[n]\n\t"
+        "brne 1b\n\t"
+        "clr __zero_reg__\n\t"
+        : [a0] "+r"(a0), [a1] "+r"(a1), [n] "+r"(n), [l0] "=&a"(l0), [h0] "=&a"(h0), [l1] "=&a"(l1),
+          [h1] "=&a"(h1), [xl] "=&a"(xl), [xh] "=&a"(xh), "+z"(w), "+x"(x)
+        : [zero] "r"(zero)
+        : "r0", "memory");
+    acc[0] = a0;
+    acc[1] = a1;
+#else
     for (uint8_t j = 0; j < n; ++j) {
-        acc += (int32_t)DNN_PGM_W(w + j) * (int32_t)x[j];
+        acc[0] += (int32_t)w[2 * j] * (int32_t)x[j];
+        acc[1] += (int32_t)w[2 * j + 1] * (int32_t)x[j];
+    }
+#endif
+}
+
+/* The odd last row of a layer: acc + sum_j w[j] x[j] (plain C: one row per layer at most). */
+static int32_t dot1(const void *w, uint8_t bits, const int16_t *x, uint8_t n, int32_t acc) {
+    for (uint8_t j = 0; j < n; ++j) {
+        int32_t wj = bits == 8 ? DNN_PGM_I8((const int8_t *)w + j) : DNN_PGM_I16((const int16_t *)w + j);
+        acc += wj * (int32_t)x[j];
     }
     return acc;
 }
@@ -139,7 +198,8 @@ static void run_qlayer(const dnn_qlayer_t *desc, const int32_t *bias_ram, const 
                        int32_t *y32) {
     dnn_qlayer_t L;
     DNN_PGM_COPY(&L, desc, sizeof(L));
-    const dnn_w_t *w = (const dnn_w_t *)L.w;
+    const uint8_t *w = (const uint8_t *)L.w;
+    uint16_t row_bytes = (uint16_t)L.cols * (L.bits / 8);
     int32_t acc[2];
     for (uint8_t i = 0; i < L.rows; ++i) {
         uint8_t pair = (uint8_t)(i & 1);
@@ -148,11 +208,14 @@ static void run_qlayer(const dnn_qlayer_t *desc, const int32_t *bias_ram, const 
                 acc[r] = bias_ram ? bias_ram[i + r] : (L.b ? DNN_PGM_I32(L.b + i + r) : 0);
             }
             if (i + 1 < L.rows) {
-                dnn_w_t const *wp = w;
-                dot2(wp, x, L.cols, acc);
-                w += 2 * L.cols;
+                if (L.bits == 8) {
+                    dot2_i8((const int8_t *)w, x, L.cols, acc);
+                } else {
+                    dot2_i16((const int16_t *)w, x, L.cols, acc);
+                }
+                w += 2 * row_bytes;
             } else {
-                acc[0] = dot1(w, x, L.cols, acc[0]);
+                acc[0] = dot1(w, L.bits, x, L.cols, acc[0]);
             }
         }
         int32_t a = acc[pair];

@@ -34,10 +34,10 @@ enum { DNN_ACT_LINEAR = 0, DNN_ACT_ELU = 1, DNN_ACT_TANH = 2, DNN_ACT_RAW = 3 };
  * facc[i] fractional bits; the output is int16 with out_frac fractional bits (LINEAR, ELU), Q14
  * (TANH), or the int32 accumulator itself (RAW). */
 typedef struct {
-    const void *w;       /* rows x cols, row-major, int8_t or int16_t (DNN_CPG_WEIGHT_BITS) */
+    const void *w;       /* rows x cols, int8_t or int16_t (bits), row pairs interleaved (dnn_cpg.c) */
     const int32_t *b;    /* rows, or NULL */
     const int8_t *facc;  /* rows */
-    uint8_t rows, cols, act, out_frac;
+    uint8_t rows, cols, act, out_frac, bits;
 } dnn_qlayer_t;
 
 #endif

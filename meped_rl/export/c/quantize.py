@@ -30,6 +30,7 @@ class QLayer:
     facc: np.ndarray  # int8 rows
     act: str  # LINEAR | ELU | TANH | RAW
     out_frac: int
+    bits: int  # weight width: 8 or 16
 
 
 def quantize_layer(w: np.ndarray, b: np.ndarray | None, in_frac: np.ndarray, bits: int, act: str,
@@ -49,7 +50,7 @@ def quantize_layer(w: np.ndarray, b: np.ndarray | None, in_frac: np.ndarray, bit
         facc[i] = max(-8, min(f, 30))
     wq = np.clip(np.rint(v * np.exp2(facc)[:, None]), -qmax, qmax).astype(np.int64)
     bq = None if b is None else np.clip(np.rint(b * np.exp2(facc)), -(2**31) + 1, 2**31 - 1).astype(np.int64)
-    return QLayer(wq, bq, facc, act, out_frac)
+    return QLayer(wq, bq, facc, act, out_frac, bits)
 
 
 def interleave_rows(w: np.ndarray) -> np.ndarray:
@@ -77,11 +78,15 @@ class QModel:
     main: list[QLayer]
 
 
-def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: int = 8,
+def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: int = 8, output_bits: int = 16,
                            margin: float = CALIBRATION_MARGIN) -> QModel:  # fmt: skip
-    """Formats from the calibration inputs ``obs [N, D]``, ``cmd [N, M]`` and the quantised layers."""
-    if bits not in WEIGHT_BITS:
-        raise ValueError(f"weight_bits must be one of {WEIGHT_BITS}, got {bits}")
+    """Formats from the calibration inputs ``obs [N, D]``, ``cmd [N, M]`` and the quantised layers:
+    ``bits`` wide weights everywhere but in the last layer, ``output_bits`` there (its rounding goes
+    straight into the joint targets: with int8 it alone moved them by up to 6e-3 rad on a rollout of
+    the pre-trained core, measured against the float64 graph)."""
+    for name, value in (("weight_bits", bits), ("output_weight_bits", output_bits)):
+        if value not in WEIGHT_BITS:
+            raise ValueError(f"{name} must be one of {WEIGHT_BITS}, got {value}")
     obs, cmd = np.atleast_2d(np.asarray(obs, np.float64)), np.atleast_2d(np.asarray(cmd, np.float64))
     if not (np.isfinite(obs).all() and np.isfinite(cmd).all()) or len(obs) == 0:
         raise ValueError("calibration observations and commands must be finite and non-empty")
@@ -118,8 +123,9 @@ def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: in
         w, b = np.concatenate([wr, -wi], axis=1), br
         if g.action_center is not None:  # squash folded in: tanh((r - c) / h)
             w, b = w / g.action_half[:, None], (b - g.action_center) / g.action_half
-            main.append(quantize_layer(w, b, np.full(w.shape[1], 14), bits, "TANH"))
+            main.append(quantize_layer(w, b, np.full(w.shape[1], 14), output_bits, "TANH"))
         else:  # raw real part, straight in 1e-4 rad counts
-            main.append(quantize_layer(w * ANGLE_SCALE, b * ANGLE_SCALE, np.full(w.shape[1], 14), bits, "LINEAR", 0))
+            main.append(quantize_layer(w * ANGLE_SCALE, b * ANGLE_SCALE, np.full(w.shape[1], 14), output_bits,
+                                       "LINEAR", 0))  # fmt: skip
     del mu
     return QModel(in_frac, robot, z_frac, memb_frac, c1, c1m, main)

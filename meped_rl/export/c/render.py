@@ -50,13 +50,12 @@ def _layout_macros(prefix: str, layout: Sequence[dict[str, Any]]) -> list[str]:
 
 
 def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cmd_layout: Sequence[dict[str, Any]],
-                  bits: int, info: dict[str, Any]) -> str:  # fmt: skip
+                  info: dict[str, Any]) -> str:  # fmt: skip
     """The text of ``dnn_cpg_model.h``."""
     obs_dim, cmd_dim = q.robot[0].w.shape[1], g.motion_layers[0].w.shape[1]
     if sum(int(f["size"]) for f in obs_layout) != obs_dim or sum(int(f["size"]) for f in cmd_layout) != cmd_dim:
         raise ValueError(f"layouts (observation {obs_layout}, command {cmd_layout}) do not match the core's "
                          f"inputs ({obs_dim}, {cmd_dim})")  # fmt: skip
-    wtype = "int8_t" if bits == 8 else "int16_t"
     qlayers: list[tuple[str, QLayer]] = [(f"ROBOT{i}", layer) for i, layer in enumerate(q.robot)]
     qlayers += [("C1", q.c1), ("C1M", q.c1m)] + [(f"MAIN{i}", layer) for i, layer in enumerate(q.main)]
     fwidth = max(max(layer.w.shape) for layer in g.motion_layers)
@@ -70,7 +69,6 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         "",
         '#include "dnn_cpg_pgm.h"',
         "",
-        f"#define DNN_CPG_WEIGHT_BITS {bits}",
         f"#define DNN_CPG_N_OSC {g.num_oscillators}",
         f"#define DNN_CPG_MOTION_DIM {cmd_dim}",
         f"#define DNN_CPG_OBS_DIM {obs_dim}",
@@ -111,6 +109,7 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
     out.append("static const dnn_flayer_t DNN_CPG_MOTION[DNN_CPG_N_MOTION_LAYERS] PROGMEM = {\n"
                + ",\n".join(descs) + "};")  # fmt: skip
     for name, layer in qlayers:
+        wtype = "int8_t" if layer.bits == 8 else "int16_t"
         out.append(f"static const {wtype} DNN_CPG_{name}_W[{layer.w.size}] PROGMEM = "
                    f"{{\n    {c_ints(interleave_rows(layer.w))}}};")
         if layer.b is not None:
@@ -122,7 +121,7 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
     def desc(name: str, layer: QLayer, bias: bool = True) -> str:
         b = f"DNN_CPG_{name}_B" if (layer.b is not None and bias) else "0"
         return (f"{{DNN_CPG_{name}_W, {b}, DNN_CPG_{name}_FACC, {layer.w.shape[0]}, {layer.w.shape[1]}, "
-                f"DNN_ACT_{layer.act}, {layer.out_frac}}}")  # fmt: skip
+                f"DNN_ACT_{layer.act}, {layer.out_frac}, {layer.bits}}}")  # fmt: skip
 
     robot = ",\n    ".join(desc(f"ROBOT{i}", layer) for i, layer in enumerate(q.robot))
     main = ",\n    ".join(desc(f"MAIN{i}", layer) for i, layer in enumerate(q.main))
@@ -142,17 +141,18 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
     return "\n".join(out)
 
 
-def weight_bytes(q: QModel, g: CGraph, bits: int) -> int:
+def weight_bytes(q: QModel, g: CGraph) -> int:
     """Flash bytes of the model's tables (fixed-point weights, biases, formats, float motion encoder)."""
     layers = [*q.robot, q.c1, q.c1m, *q.main]
-    n = sum(layer.w.size * bits // 8 + (0 if layer.b is None else 4 * layer.b.size) + layer.facc.size
+    n = sum(layer.w.size * layer.bits // 8 + (0 if layer.b is None else 4 * layer.b.size) + layer.facc.size
             for layer in layers)  # fmt: skip
     return n + sum(4 * (layer.w.size + layer.b.size) for layer in g.motion_layers) + 2 * 2 * 257
 
 
 def write_c_export(core: nn.Module, out_dir: str | Path, calibration: tuple[np.ndarray, np.ndarray],
                    obs_layout: Sequence[dict[str, Any]], cmd_layout: Sequence[dict[str, Any]],
-                   weight_bits: int = 8, info: dict[str, Any] | None = None) -> Path:  # fmt: skip
+                   weight_bits: int = 8, output_weight_bits: int = 16,
+                   info: dict[str, Any] | None = None) -> Path:  # fmt: skip
     """Write the runtime and ``dnn_cpg_model.h`` for ``core`` into ``out_dir``; returns the folder.
 
     ``calibration``: (observations [N, D], commands [N, M]) the activation formats are sized on (a
@@ -160,8 +160,8 @@ def write_c_export(core: nn.Module, out_dir: str | Path, calibration: tuple[np.n
     AVR's flash (read with LPM): ``ValueError`` when they cannot.
     """
     g = extract(core)
-    q = calibrate_and_quantize(g, *calibration, bits=weight_bits)
-    nbytes = weight_bytes(q, g, weight_bits)
+    q = calibrate_and_quantize(g, *calibration, bits=weight_bits, output_bits=output_weight_bits)
+    nbytes = weight_bytes(q, g)
     if nbytes > 60_000:
         raise ValueError(f"the model's tables take {nbytes} bytes of flash; the AVR runtime reads them with LPM "
                          "from the first 64 KiB: use weight_bits=8 or a smaller core")  # fmt: skip
@@ -169,6 +169,6 @@ def write_c_export(core: nn.Module, out_dir: str | Path, calibration: tuple[np.n
     out.mkdir(parents=True, exist_ok=True)
     for name in RUNTIME_FILES:
         shutil.copyfile(RUNTIME_DIR / name, out / name)
-    meta = {"weight_bits": weight_bits, "table_bytes": nbytes, **(info or {})}
-    (out / MODEL_HEADER).write_text(render_header(g, q, obs_layout, cmd_layout, weight_bits, meta))
+    meta = {"weight_bits": weight_bits, "output_weight_bits": output_weight_bits, "table_bytes": nbytes, **(info or {})}
+    (out / MODEL_HEADER).write_text(render_header(g, q, obs_layout, cmd_layout, meta))
     return out
