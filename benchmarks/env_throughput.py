@@ -3,8 +3,10 @@
 Prints one JSON line: for each configuration the ceiling (raw ``mj_step``/s on one ``MjData`` / substeps
 per control step) and env steps/s (robot-steps: batch size x batched steps) of ``make_env`` (the full TransformedEnv
 as collectors step it, resets of ended episodes included) at 1, 16 and 64 robots on one thread and 64
-robots on 2 threads, each also as a ratio to the one-thread ceiling; and the machine's load average
-before and after (other processes share the cores: a loaded machine lowers the threaded figure most).
+robots on 2 threads, each also as a ratio to the one-thread ceiling (wall clock), and for one thread also
+as the ratio of the rates per CPU-second of this process (``ratio_cpu_time_*``: what the env costs per
+robot-step against ``mj_step``, less sensitive to what else runs); and the machine's load average before
+and after (other processes share the cores: a loaded machine lowers the threaded figure most).
 
 The raw rate is measured on the same model in the same state as the envs (a standing robot after an
 episode reset), in windows alternating with the env's, and each figure is the best of ``--repeats``
@@ -28,7 +30,7 @@ from meped_rl.envs import CONTROL_TIMESTEP, load, make_env
 CONFIGS = ((1, 1), (16, 1), (64, 1), (64, 2))  # (robots, threads)
 
 
-def raw_mj_step_window(variant: str, substeps: int) -> Callable[[float], tuple[int, float]]:
+def raw_mj_step_window(variant: str, substeps: int) -> Callable[[float], tuple[int, float, float]]:
     """A window of raw ``mj_step`` on one ``MjData`` from the state of a standing robot after a reset."""
     env = load("walk", variant, random=0)
     env.reset()
@@ -36,18 +38,18 @@ def raw_mj_step_window(variant: str, substeps: int) -> Callable[[float], tuple[i
     state = mujoco.MjData(model)
     mujoco.mj_copyData(state, model, data)
 
-    def run(seconds: float) -> tuple[int, float]:
+    def run(seconds: float) -> tuple[int, float, float]:
         mujoco.mj_copyData(data, model, state)
-        n, start = 0, time.perf_counter()
+        n, start, cpu = 0, time.perf_counter(), time.process_time()
         while time.perf_counter() - start < seconds:
             mujoco.mj_step(model, data, substeps)  # one control step per call, as the env steps
             n += substeps
-        return n, time.perf_counter() - start
+        return n, time.perf_counter() - start, time.process_time() - cpu
 
     return run
 
 
-def env_window(env) -> Callable[[float], tuple[int, float]]:
+def env_window(env) -> Callable[[float], tuple[int, float, float]]:
     """A window of robot-steps holding the zero pose (episodes that end are reset as in collection)."""
     td = env.reset()
     batch = td.batch_size.numel()
@@ -55,25 +57,26 @@ def env_window(env) -> Callable[[float], tuple[int, float]]:
     for _ in range(5):
         td = env.step_and_maybe_reset(td.set("action", action))[1]
 
-    def run(seconds: float) -> tuple[int, float]:
+    def run(seconds: float) -> tuple[int, float, float]:
         nonlocal td
-        n, start = 0, time.perf_counter()
+        n, start, cpu = 0, time.perf_counter(), time.process_time()
         while time.perf_counter() - start < seconds:
             td = env.step_and_maybe_reset(td.set("action", action))[1]
             n += batch
-        return n, time.perf_counter() - start
+        return n, time.perf_counter() - start, time.process_time() - cpu
 
     return run
 
 
-def best_rates(runs: list[Callable[[float], tuple[int, float]]], seconds: float, repeats: int) -> list[float]:
-    """Best rate of each run over ``repeats`` rounds that alternate between them (windows of ``seconds``),
-    so a change of the machine's load affects all of them alike."""
-    best = [0.0] * len(runs)
+def best_rates(runs: list[Callable[[float], tuple[int, float, float]]], seconds: float,
+               repeats: int) -> list[tuple[float, float]]:
+    """Best (wall-clock, CPU-time) rate of each run over ``repeats`` rounds that alternate between them
+    (windows of ``seconds``), so a change of the machine's load affects all of them alike."""
+    best = [(0.0, 0.0)] * len(runs)
     for _ in range(repeats):
         for k, run in enumerate(runs):
-            count, elapsed = run(seconds)
-            best[k] = max(best[k], count / elapsed)
+            count, wall, cpu = run(seconds)
+            best[k] = (max(best[k][0], count / wall), max(best[k][1], count / max(cpu, 1e-9)))
     return best
 
 
@@ -91,13 +94,16 @@ def main() -> None:
            "load_avg_1min_before": round(load_before, 2)}
     for robots, threads in CONFIGS:
         env = make_env("walk", args.variant, seed=0, num_envs=robots, threads=threads)
-        raw_rate, env_rate = best_rates([raw, env_window(env)], args.seconds / args.repeats, args.repeats)
+        (raw_wall, raw_cpu), (env_wall, env_cpu) = best_rates([raw, env_window(env)], args.seconds / args.repeats,
+                                                              args.repeats)
         env.close()
-        ceiling = raw_rate / substeps  # env steps/s if the env cost nothing but one thread's mj_step
+        ceiling = raw_wall / substeps  # env steps/s if the env cost nothing but one thread's mj_step
         name = f"{robots}x{threads}thread"
         out[f"ceiling_{name}"] = round(ceiling)
-        out[f"env_steps_per_s_{name}"] = round(env_rate)
-        out[f"ratio_{name}"] = round(env_rate / ceiling, 3)
+        out[f"env_steps_per_s_{name}"] = round(env_wall)
+        out[f"ratio_{name}"] = round(env_wall / ceiling, 3)
+        if threads == 1:  # per CPU-second of this process: what the env costs, whatever the others run
+            out[f"ratio_cpu_time_{name}"] = round(env_cpu * substeps / raw_cpu, 3)
     out["load_avg_1min_after"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out))
 
