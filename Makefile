@@ -6,7 +6,7 @@ PIP := $(VENV)/bin/pip
 export MUJOCO_GL ?= egl
 RUN ?= demo
 
-.PHONY: setup test demo bench lint firmware clean
+.PHONY: setup test demo bench lint firmware firmware-sim clean
 
 setup: $(VENV)/.installed
 
@@ -29,6 +29,11 @@ bench: setup
 # Builds the Arduino Mega sketch (needs Debian's gcc-avr avr-libc arduino-core-avr arduino-mk).
 firmware:
 	$(MAKE) -C firmware/meped_servo_bridge
+
+# The DNN-CPG's C export on the ATmega2560 in simavr (needs gcc-avr avr-libc simavr): one JSON line with
+# cycles_per_step, ms_per_step, sram_bytes, flash_bytes.
+firmware-sim: setup
+	$(PY) benchmarks/firmware_sim.py
 
 lint: setup
 	$(VENV)/bin/ruff check .

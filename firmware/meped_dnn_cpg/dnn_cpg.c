@@ -281,14 +281,14 @@ void dnn_cpg_set_command(dnn_cpg_t *s, const float *cmd) {
         s->rot_s[k] = sinf(angle);
     }
     int16_t memb[DNN_CPG_MOTION_EMB];
-    int32_t acc[DNN_CPG_C1_ROWS];
     for (uint8_t j = 0; j < DNN_CPG_MOTION_EMB; ++j) {
         memb[j] = float_to_q(x[2 + j], DNN_CPG_MEMB_MULT);
     }
-    run_qlayer(&DNN_CPG_C1M, NULL, memb, NULL, acc);
+    /* The motion embedding's term of the first complex layer, then its own bias, in its formats. */
+    run_qlayer(&DNN_CPG_C1M, NULL, memb, NULL, s->c1_bias);
     for (uint8_t i = 0; i < DNN_CPG_C1_ROWS; ++i) {
         int8_t shift = (int8_t)(DNN_PGM_I8(DNN_CPG_C1M_FACC + i) - DNN_PGM_I8(DNN_CPG_C1_FACC + i));
-        s->c1_bias[i] = DNN_PGM_I32(DNN_CPG_C1_B + i) + shift_round(acc[i], shift);
+        s->c1_bias[i] = DNN_PGM_I32(DNN_CPG_C1_B + i) + shift_round(s->c1_bias[i], shift);
     }
 }
 

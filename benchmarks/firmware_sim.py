@@ -1,0 +1,141 @@
+"""The DNN-CPG's C export on the ATmega2560 at 16 MHz, measured cycle-accurately in simavr.
+
+Prints one JSON line. The policy (``--checkpoint``, default the pre-training checkpoint of
+``recipes/pretrain.py``; a freshly built default-architecture core when there is none) is exported
+with the formats calibrated on a torch closed-loop rollout of ``--steps`` steps in MuJoCo, whose
+observations and commands are then replayed in simavr and on the host build:
+
+- ``cycles_per_step`` (median over the steps after the first), ``cycles_per_step_max``,
+  ``ms_per_step`` at 16 MHz against ``budget_ms`` (half the 20 ms control period);
+  ``command_change_cycles`` / ``_ms``: the first step's ``dnn_cpg_set_command`` (the float motion
+  encoder, run again only when the command changes);
+- ``sram_bytes`` = data + bss of the policy-only program + the peak stack depth of the harness run
+  (free RAM painted at start-up), ``flash_bytes`` = text + data of the policy-only program;
+- ``avr_vs_host_max_counts``: the AVR targets against the host build's on the same inputs (1e-4 rad);
+  ``host_vs_torch_max_rad``: the host build against the torch core on them (open loop on the record);
+- the arithmetic chosen by these measurements: ``all_int16`` repeats the run with int16 weights in
+  every layer; ``float_cycles_per_mac_upper`` is the float motion encoder's cost per multiply-add
+  (its whole command-change time over its multiply-adds: an upper bound);
+- ``small_core``: a smaller architecture (8 oscillators, 32 hidden units) built fresh, for what fits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from meped_rl.assets import actuator_ranges
+from meped_rl.export.c import avr, closed_loop, graph, host, render
+from meped_rl.export.pipeline import COMMAND_LAYOUT, load_core, observation_layout
+from meped_rl.modules import DNNCPG, ROBOT_STATE_KEYS
+
+DEFAULT_CHECKPOINT = Path("outputs/default/pretrain/checkpoint.pt")
+F_MHZ = avr.AVR_F_CPU / 1e6
+BUDGET_MS = 10.0
+SMALL = {"num_oscillators": 8, "robot_hidden": (32,), "robot_embedding": 8, "mlp_hidden": (32,)}
+
+
+def _macs(core: torch.nn.Module) -> dict[str, int]:
+    g = graph.extract(core)
+    n, em = g.num_oscillators, g.motion_embedding
+    robot = sum(layer.w.size for layer in g.robot_layers)
+    wr = g.complex_layers[0][0]
+    er = wr.shape[1] - n - em
+    step = robot + 2 * wr.shape[0] * (2 * n + er)
+    for i, (wr, _, _, _) in enumerate(g.complex_layers[1:], start=1):
+        step += (4 if i < len(g.complex_layers) - 1 else 2) * wr.size
+    motion = sum(layer.w.size for layer in g.motion_layers)
+    return {"step": step, "motion_float": motion}
+
+
+def _torch_replay(core: torch.nn.Module, obs: np.ndarray, cmd: np.ndarray, init: np.ndarray) -> np.ndarray:
+    state, out = None, []
+    with torch.no_grad():
+        for o, c, start in zip(obs, cmd, init, strict=True):
+            if start or state is None:
+                state = torch.zeros(1, core.num_oscillators, 2)
+            a, state, _, _ = core(torch.as_tensor(c[None]), torch.as_tensor(o[None]), state)
+            out.append(a[0].numpy())
+    return np.stack(out)
+
+
+def _host_replay(policy: host.HostPolicy, obs: np.ndarray, cmd: np.ndarray, init: np.ndarray) -> np.ndarray:
+    out = []
+    for i, (o, c) in enumerate(zip(obs, cmd, strict=True)):
+        if init[i] or i == 0:
+            policy.reset()
+        out.append(policy.step_q(o, c))
+    return np.stack(out)
+
+
+def measure(core: torch.nn.Module, rec: tuple[np.ndarray, np.ndarray, np.ndarray], work: Path,
+            weight_bits: int = 8, output_bits: int = 16) -> dict[str, float | int]:  # fmt: skip
+    obs, cmd, init = rec
+    d = render.write_c_export(core, work, (obs, cmd), observation_layout(ROBOT_STATE_KEYS), COMMAND_LAYOUT,
+                              weight_bits=weight_bits, output_weight_bits=output_bits)  # fmt: skip
+    sim = avr.simulate_avr(d, obs, cmd, init)
+    h = _host_replay(host.load_host_policy(d), obs, cmd, init)
+    t = _torch_replay(core, obs, cmd, init)
+    steady = sim.step_cycles[1:]
+    macs = _macs(core)
+    sizes = sim.policy_sizes
+    return {
+        "cycles_per_step": int(np.median(steady)),
+        "cycles_per_step_max": int(steady.max()),
+        "ms_per_step": round(float(np.median(steady)) / F_MHZ / 1e3, 2),
+        "command_change_cycles": int(sim.command_cycles[0]),
+        "command_change_ms": round(float(sim.command_cycles[0]) / F_MHZ / 1e3, 1),
+        "sram_bytes": sizes["data"] + sizes["bss"] + sim.stack_bytes,
+        "sram_data_bss_bytes": sizes["data"] + sizes["bss"],
+        "stack_peak_bytes": sim.stack_bytes,
+        "flash_bytes": sizes["text"] + sizes["data"],
+        "avr_vs_host_max_counts": int(np.abs(sim.targets_q.astype(int) - h.astype(int)).max()),
+        "host_vs_torch_max_rad": round(float(np.abs(h / host.ANGLE_SCALE - t).max()), 5),
+        "macs_per_step": macs["step"],
+        "float_cycles_per_mac_upper": round(sim.command_cycles[0] / macs["motion_float"], 1),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", type=Path, default=None)
+    p.add_argument("--steps", type=int, default=100, help="recorded closed-loop steps replayed in simavr")
+    p.add_argument("--speed", type=float, default=0.06, help="commanded forward speed of the recording (m/s)")
+    args = p.parse_args()
+    why = avr.avr_toolchain_missing()
+    if why:
+        print(json.dumps({"benchmark": "firmware_sim", "skipped": why}))
+        return
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    r = actuator_ranges("simplified")
+    bounds = {"action_low": r[:, 0].tolist(), "action_high": r[:, 1].tolist()}
+    ckpt = args.checkpoint or (DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None)
+    core = load_core(ckpt) if ckpt else DNNCPG(**bounds).eval()
+    rec = closed_loop.record_inputs(core, args.speed, args.steps)
+    result: dict[str, object] = {"benchmark": "firmware_sim", "mcu": avr.AVR_MCU, "f_mhz": F_MHZ, "budget_ms": BUDGET_MS,
+                                 "policy": str(ckpt) if ckpt else "untrained default DNNCPG",
+                                 "recorded_steps": args.steps}  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        result.update(measure(core, rec, Path(tmp) / "int8"))
+        result["within_budget"] = result["ms_per_step"] <= BUDGET_MS
+        full16 = measure(core, rec, Path(tmp) / "int16", weight_bits=16)
+        result["all_int16"] = {k: full16[k] for k in ("cycles_per_step", "ms_per_step", "host_vs_torch_max_rad",
+                                                      "flash_bytes")}  # fmt: skip
+        small = DNNCPG(**SMALL, **bounds).eval()
+        with torch.no_grad():  # a robot-state encoder that is used, as after RL (it starts at zero)
+            small.robot_encoder.net[-1].weight.normal_(0.0, 0.1)
+        s = measure(small, rec, Path(tmp) / "small")
+        result["small_core"] = {"config": {k: list(v) if isinstance(v, tuple) else v for k, v in SMALL.items()},
+                                **{k: s[k] for k in ("cycles_per_step", "ms_per_step", "sram_bytes", "flash_bytes",
+                                                     "macs_per_step")}}  # fmt: skip
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
