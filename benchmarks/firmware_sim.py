@@ -118,8 +118,8 @@ def main() -> None:
     ckpt = args.checkpoint or (DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None)
     core = load_core(ckpt) if ckpt else DNNCPG(**bounds).eval()
     rec = closed_loop.record_inputs(core, args.speed, args.steps)
-    result: dict[str, object] = {"benchmark": "firmware_sim", "mcu": avr.AVR_MCU, "f_mhz": F_MHZ, "budget_ms": BUDGET_MS,
-                                 "policy": str(ckpt) if ckpt else "untrained default DNNCPG",
+    result: dict[str, object] = {"benchmark": "firmware_sim", "mcu": avr.AVR_MCU, "f_mhz": F_MHZ,
+                                 "budget_ms": BUDGET_MS, "policy": str(ckpt) if ckpt else "untrained default DNNCPG",
                                  "recorded_steps": args.steps}  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         result.update(measure(core, rec, Path(tmp) / "int8"))
