@@ -241,7 +241,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
                         sample = as_slices(sample, cfg.replay_buffer.slice_len)
                     train_actor = counters["updates"] >= cfg.optim.critic_warmup_updates
                     losses.append(update(loss, sample, optimizers, cfg.optim.max_grad_norm, train_actor,
-                                         behaviour_cloning))
+                                         behaviour_cloning, compile=cfg.optim.compile))
                     target_net_updater.step()
                     counters["updates"] += 1
                 check_parameters_finite(loss)

@@ -117,3 +117,46 @@ def test_recurrent_critic_needs_the_history_transform():
         make_critic(env)
     with pytest.raises(ValueError, match="history_length"):
         make_action_history_transform(0)
+
+
+def test_written_out_gru_is_torchs_gru():
+    """The critic's GRU (written out for torch.compile) against nn.GRU with the same weights: same last state
+    over a sequence, and an nn.GRU state dict loads into it (old checkpoints)."""
+    from meped_rl.modules.critic import GRU
+
+    torch.manual_seed(0)
+    reference = torch.nn.GRU(A, 8, batch_first=True)
+    gru = GRU(A, 8)
+    gru.load_state_dict(reference.state_dict())
+    x, h0 = torch.randn(5, K + 1, A), torch.randn(5, 8)
+    torch.testing.assert_close(gru(x, h0), reference(x, h0.unsqueeze(0))[1][0])
+    torch.manual_seed(1)
+    fresh_gru = GRU(A, 8)
+    torch.manual_seed(1)
+    fresh_reference = torch.nn.GRU(A, 8, batch_first=True)
+    for a, b in zip(fresh_gru.parameters(), fresh_reference.parameters(), strict=True):
+        assert torch.equal(a, b)  # nn.GRU's initialisation, so a seed gives the critic it gave before
+
+
+@pytest.mark.parametrize("kind", ["recurrent", "mlp"])
+def test_value_pair_is_two_critic_values_with_the_second_held(kind):
+    """value_pair = (Q(s, a), Q(s, a_pi)) as forward gives them; the second passes gradient to a_pi only."""
+    torch.manual_seed(0)
+    if kind == "recurrent":
+        critic = RecurrentCritic(S, A, K, state_hidden=(16,), hidden_size=8, head_hidden=(8,))
+    else:
+        critic = MLPCritic(S, A, hidden=(16,))
+    state, history, action = _inputs()
+    policy_action = torch.randn(5, A, requires_grad=True)
+
+    def value(a):
+        return critic(state, history, a) if kind == "recurrent" else critic(state, a)
+
+    q, q_pi = critic.value_pair(state, history, action, policy_action)
+    torch.testing.assert_close(q, value(action))
+    torch.testing.assert_close(q_pi, value(policy_action))
+    grad_a, = torch.autograd.grad(q_pi.sum(), policy_action, retain_graph=True)
+    torch.testing.assert_close(grad_a, torch.autograd.grad(value(policy_action).sum(), policy_action)[0])
+    params = list(critic.parameters())
+    assert all(g is None for g in torch.autograd.grad(q_pi.sum(), params, allow_unused=True))
+    assert all(g is not None for g in torch.autograd.grad(q.sum(), params, allow_unused=True))

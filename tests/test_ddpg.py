@@ -219,7 +219,9 @@ def test_frozen_motion_encoder_and_behaviour_cloning():
     optimizers = make_optimizers(cfg.optim, loss)
     with torch.no_grad():
         data = env.rollout(12, actor).reshape(-1)
-    assert float(bc(data).detach()) == 0.0  # the reference is the initial actor
+    inputs = actor.transition_inputs(data)
+    with torch.no_grad():
+        assert float(bc(actor(data.clone())["action"], inputs)) == 0.0  # the reference is the initial actor
     encoder, rest = _flat_params(actor.core.motion_encoder), _flat_params(actor.core.mlp)
     out = update(loss, data, optimizers, max_grad_norm=10.0, behaviour_cloning=bc)
     assert out["loss_bc"] == 0.0
@@ -229,8 +231,8 @@ def test_frozen_motion_encoder_and_behaviour_cloning():
     with torch.no_grad():
         moved = actor(data.clone())["action"]
         ref = bc.reference(data.clone())["action"]
-    torch.testing.assert_close(bc(data), 5.0 * ((moved - ref) ** 2).mean())
-    assert float(bc(data).detach()) > 0
+        torch.testing.assert_close(bc(moved, inputs), 5.0 * ((moved - ref) ** 2).mean())
+        assert float(bc(moved, inputs)) > 0
 
 
 def test_exported_actor_loads_as_a_pretraining_checkpoint(tmp_path):
@@ -243,3 +245,84 @@ def test_exported_actor_loads_as_a_pretraining_checkpoint(tmp_path):
     core = load_pretrained_core(export_actor(tmp_path / "actor.pt", actor, {"speed": 0.1}))
     for name, value in actor.core.state_dict().items():
         torch.testing.assert_close(core.state_dict()[name], value, rtol=0, atol=0)
+
+
+def _update_setup(kind="recurrent", bc_weight=5.0):
+    """A tiny actor, critic, loss, optimisers, a frozen BC reference away from the actor, and replay data."""
+    import copy
+
+    from meped_rl.training.ddpg import BehaviourCloning
+
+    torch.manual_seed(0)
+    cfg = tiny_cfg(f"critic.kind={kind}", "optim.actor_lr=0.01")
+    env = make_base_env(cfg.env, 0)
+    actor = make_dnn_cpg_actor(env, **TINY_CORE)
+    add_policy_transforms(env, actor, cfg.critic.history)
+    critic = make_ddpg_critic(cfg.critic, env)
+    with torch.no_grad():
+        data = env.rollout(12, actor).reshape(-1)
+        data["next", "terminated"][3] = True  # one transition that does not bootstrap
+    bc = BehaviourCloning(actor, bc_weight)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    setups = []
+    for _ in range(2):
+        a, c, b = copy.deepcopy(actor), copy.deepcopy(critic), copy.deepcopy(bc)
+        loss, target_updater = make_loss(cfg.optim, a, c)
+        setups.append((loss, target_updater, make_optimizers(cfg.optim, loss), b))
+    return setups, data
+
+
+@pytest.mark.parametrize("kind", ["recurrent", "mlp"])
+def test_update_is_torchrls_ddpg_loss(kind):
+    """Three updates of the fused update and of TorchRL's DDPGLoss (its forward, a backward per loss, the BC
+    term through the actor modules) move the actor, the critic and the targets alike."""
+    (fused, reference), data = _update_setup(kind)
+    for _ in range(3):
+        out = update(fused[0], data, fused[2], max_grad_norm=1.0, behaviour_cloning=fused[3])
+        fused[1].step()
+        loss, target_updater, optimizers, bc = reference
+        td = loss(data.clone())
+        actor = loss.actor_network
+        action = actor(data.select(*actor.in_keys, strict=False).clone(False))["action"]
+        with torch.no_grad():
+            target = bc.reference(data.select(*actor.in_keys, strict=False).clone(False))["action"]
+        loss_actor = td["loss_actor"] + bc.weight * ((action - target) ** 2).mean()
+        for opt in optimizers.values():
+            opt.zero_grad(set_to_none=True)
+        td["loss_value"].backward()
+        loss_actor.backward()
+        for opt in optimizers.values():
+            torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], 1.0)
+            opt.step()
+        target_updater.step()
+        assert out["loss_value"] == pytest.approx(float(td["loss_value"].detach()), rel=1e-5)
+        assert out["loss_actor"] == pytest.approx(float(loss_actor.detach()), rel=1e-5)
+    for name in ("actor_network_params", "value_network_params", "target_actor_network_params",
+                 "target_value_network_params"):
+        got, want = getattr(fused[0], name), getattr(reference[0], name)
+        for key, value in want.items(True, True):
+            torch.testing.assert_close(got[key], value, rtol=1e-5, atol=1e-6)
+
+
+def test_update_is_deterministic_on_cpu():
+    (first, second), data = _update_setup()
+    for loss, target_updater, optimizers, bc in (first, second):
+        for i in range(3):
+            update(loss, data, optimizers, max_grad_norm=1.0, train_actor=i > 0, behaviour_cloning=bc)
+            target_updater.step()
+    assert torch.equal(_flat_params(first[0]), _flat_params(second[0]))
+
+
+@pytest.mark.slow
+def test_compiled_update_gives_the_eager_numbers():
+    """optim.compile: the torch.compile-d losses give the eager update's parameters (critic-only, then full).
+    Slow: about 2 min of compilation on 2 cores from a cold cache."""
+    (eager, compiled), data = _update_setup()
+    for compile_, (loss, target_updater, optimizers, bc) in ((False, eager), (True, compiled)):
+        for i in range(3):
+            update(loss, data, optimizers, max_grad_norm=1.0, train_actor=i > 0, behaviour_cloning=bc,
+                   compile=compile_)
+            target_updater.step()
+    torch.testing.assert_close(_flat_params(compiled[0]), _flat_params(eager[0]), rtol=1e-5, atol=1e-6)

@@ -46,3 +46,18 @@ def test_complex_mlp_shapes_and_linear_layers():
     mlp = ComplexMLP(6, [8, 5], 3)
     assert mlp(torch.randn(2, 9, 6, 2)).shape == (2, 9, 3, 2)
     assert sum(isinstance(m, ComplexLinear) for m in mlp.modules()) == 3
+
+
+@pytest.mark.parametrize("activation", ["split_tanh", "split_relu", "modrelu"])
+def test_flat_layout_is_the_same_mlp(activation):
+    """forward_flat on [Re | Im] and real() give the (..., F, 2) forward's numbers (modReLU's bias set non-zero)."""
+    torch.manual_seed(0)
+    mlp = ComplexMLP(6, [8, 5], 3, activation)
+    for m in mlp.modules():
+        if isinstance(m, ComplexActivation) and m.modrelu_bias is not None:
+            m.modrelu_bias.data.normal_()
+    x = torch.randn(4, 7, 6, 2)
+    y = mlp(x)
+    flat = mlp.forward_flat(torch.cat((x[..., 0], x[..., 1]), dim=-1))
+    torch.testing.assert_close(torch.stack((flat[..., :3], flat[..., 3:]), dim=-1), y)
+    torch.testing.assert_close(mlp.real(x), y[..., 0])

@@ -120,8 +120,8 @@ class DNNCPGActor(TensorDictModuleBase):
             f"auto_register_policy_transforms=True. Keys present: {list(tensordict.keys(True, True))}"
         )
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        core = self.core
+    def _inputs(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]:
+        """(motion state, robot state, stored oscillator state, reset flags ``batch``, pixels) of ``tensordict``."""
         batch = tuple(tensordict.batch_size)
         motion = self._features(tensordict, self.motion_keys)
         robot = self._features(tensordict, self.robot_state_keys)
@@ -133,15 +133,27 @@ class DNNCPGActor(TensorDictModuleBase):
         if z is None:
             z = self._missing_state(reset, tensordict)
         pixels = tensordict.get(self.pixels_key) if self.pixels_key is not None else None
+        return motion, robot, z, reset, pixels
 
+    def transition_inputs(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+        """The core's inputs for independent transitions: (motion state, robot state, oscillator state zeroed
+        where ``is_init``, pixels); ``self.core(*inputs)[0]`` is the action :meth:`forward` writes (outside
+        recurrent mode). The tensor form the fused DDPG update (:mod:`meped_rl.training.ddpg_update`) uses."""
+        motion, robot, z, reset, pixels = self._inputs(tensordict)
+        return motion, robot, torch.where(reset[..., None, None], torch.zeros_like(z), z), pixels
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        core = self.core
+        batch = tuple(tensordict.batch_size)
         if recurrent_mode() and len(batch) >= 2:
+            motion, robot, z, reset, pixels = self._inputs(tensordict)
             actions, states, omega0, mu = core.sequence(motion, robot, z[..., 0, :, :], reset, pixels)
             if self.horizon:
                 before = torch.cat((z[..., :1, :, :], states[..., :-1, :, :]), dim=-3)
                 before = torch.where(reset[..., None, None], torch.zeros_like(before), before)
                 lookahead = core.lookahead(motion, robot, before, self.horizon, pixels)[0]
         else:
-            z = torch.where(reset[..., None, None], torch.zeros_like(z), z)
+            motion, robot, z, pixels = self.transition_inputs(tensordict)
             if self.horizon:
                 lookahead, states, omega0, mu = core.lookahead(motion, robot, z, self.horizon, pixels)
                 actions = lookahead[..., 0, :]

@@ -1,7 +1,10 @@
 """Complex-valued dense layers in real arithmetic (SPEC §2, the complex MLP of Fig. 3.7/3.8).
 
 A complex feature vector is stored as ``(..., F, 2)`` real, the last dim (real, imag), the same layout
-as the oscillator state, so the harmonics z_k feed the first layer as they are. No complex dtype is
+as the oscillator state, so the harmonics z_k feed the first layer as they are. Inside the MLP the
+features travel in the flat layout ``(..., 2F)`` = [Re, Im] (:meth:`ComplexMLP.forward_flat`): each
+layer is one real matmul with the block weight and the activations run on contiguous memory (the
+interleaved pairs cost a strided, 2-wide loop per element in compiled kernels). No complex dtype is
 used anywhere: ONNX and most embedded runtimes have none, and TorchScript / ``torch.export`` handle
 the real form directly.
 
@@ -54,14 +57,17 @@ class ComplexLinear(nn.Module):
     def extra_repr(self) -> str:
         return f"in_features={self.in_features}, out_features={self.out_features}, bias={self.bias_real is not None}"
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward_flat(self, flat: Tensor) -> Tensor:
+        """The layer on the flat layout ``(..., 2 in)`` = [Re x, Im x] -> ``(..., 2 out)`` = [Re y, Im y]."""
         wr, wi = self.weight_real, self.weight_imag
         block = torch.cat((torch.cat((wr, -wi), 1), torch.cat((wi, wr), 1)), 0)
-        flat = torch.cat((x[..., 0], x[..., 1]), dim=-1)
         bias = None
         if self.bias_real is not None and self.bias_imag is not None:
             bias = torch.cat((self.bias_real, self.bias_imag))
-        y = nn.functional.linear(flat, block, bias)
+        return nn.functional.linear(flat, block, bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = self.forward_flat(torch.cat((x[..., 0], x[..., 1]), dim=-1))
         return torch.stack((y[..., : self.out_features], y[..., self.out_features :]), dim=-1)
 
 
@@ -93,6 +99,17 @@ class ComplexActivation(nn.Module):
         norm = torch.sqrt((h * h).sum(-1, keepdim=True) + self.eps)
         return torch.relu(norm + bias.unsqueeze(-1)) * h / norm
 
+    def forward_flat(self, flat: Tensor) -> Tensor:
+        """The activation on the flat layout ``(..., 2 F)`` = [Re h, Im h]."""
+        if self.kind != "modrelu":
+            return self.forward(flat)  # split activations act on every real number alike
+        bias = self.modrelu_bias
+        assert bias is not None
+        re, im = flat.chunk(2, dim=-1)
+        norm = torch.sqrt(re * re + im * im + self.eps)
+        gain = torch.relu(norm + bias) / norm
+        return flat * torch.cat((gain, gain), dim=-1)
+
 
 class ComplexMLP(nn.Module):
     """Complex dense layers ``in -> hidden... -> out`` with an activation after every hidden layer.
@@ -113,5 +130,17 @@ class ComplexMLP(nn.Module):
         self.in_features = in_features
         self.out_features = out_features
 
+    def forward_flat(self, flat: Tensor) -> Tensor:
+        """The MLP on the flat layout ``(..., 2 in)`` = [Re x, Im x] -> ``(..., 2 out)`` = [Re y, Im y]: one
+        real matmul a layer and the activations on contiguous halves, no reshuffling between layers."""
+        for layer in self.layers:
+            flat = layer.forward_flat(flat)
+        return flat
+
     def forward(self, x: Tensor) -> Tensor:
-        return self.layers(x)
+        y = self.forward_flat(torch.cat((x[..., 0], x[..., 1]), dim=-1))
+        return torch.stack((y[..., : self.out_features], y[..., self.out_features :]), dim=-1)
+
+    def real(self, x: Tensor) -> Tensor:
+        """Re of :meth:`forward` ``(..., out)``, without building the imaginary half's layout."""
+        return self.forward_flat(torch.cat((x[..., 0], x[..., 1]), dim=-1))[..., : self.out_features]

@@ -30,7 +30,7 @@ from torch import Tensor, nn
 from torchrl.data import Bounded, Composite
 from torchrl.envs import CatFrames, Compose, LastAction
 
-from meped_rl.modules._checks import check_finite, check_last_dims
+from meped_rl.modules._checks import check_finite, check_last_dims, eager
 from meped_rl.modules.actor import INPUT_SCALES, STATE_KEY, env_specs
 from meped_rl.modules.encoders import mlp
 
@@ -122,7 +122,7 @@ class RecurrentCritic(nn.Module):
         self.state_norm = _state_norm(state_dim, state_scale)
         self.action_norm = _action_norm(action_dim, action_low, action_high)
         self.state_generator = nn.Sequential(mlp(state_dim, list(state_hidden), hidden_size), nn.Tanh())
-        self.gru = nn.GRU(action_dim, hidden_size, batch_first=True)
+        self.gru = GRU(action_dim, hidden_size)
         self.head = mlp(hidden_size, list(head_hidden), 1)
 
     def forward(self, state: Tensor, action_history: Tensor, action: Tensor) -> Tensor:
@@ -132,12 +132,63 @@ class RecurrentCritic(nn.Module):
         check_last_dims("action", action, (self.action_dim,))
         lead = action.shape[:-1]
         history = action_history.reshape(*lead, self.history_length, self.action_dim)
-        for name, x in (("state", state), ("action_history", history), ("action", action)):
-            check_finite(name, x)
-        h0 = self.state_generator(self.state_norm(state)).reshape(1, -1, self.gru.hidden_size)
-        seq = self.action_norm(torch.cat((history, action.unsqueeze(-2)), dim=-2))
-        _, h_last = self.gru(seq.reshape(-1, self.history_length + 1, self.action_dim), h0.contiguous())
-        return self.head(h_last[0]).reshape(*lead, 1)
+        if eager():
+            for name, x in (("state", state), ("action_history", history), ("action", action)):
+                check_finite(name, x)
+        h0 = self.state_generator(self.state_norm(state))
+        return self.head(self.gru(self.action_norm(torch.cat((history, action.unsqueeze(-2)), dim=-2)), h0))
+
+    def value_pair(self, state: Tensor, action_history: Tensor, action: Tensor,
+                   policy_action: Tensor) -> tuple[Tensor, Tensor]:
+        """``(Q(s, a), Q(s, a_pi))`` of a flat ``(N,)`` batch, the two critic values of a DDPG update.
+
+        The first carries gradients to the critic's parameters (the TD loss); the second is computed with
+        the parameters held (gradient to ``policy_action`` only, the actor loss). The state generator and
+        the GRU over the K past actions, common to both, run once; only the last GRU step (the valued
+        action) and the head run twice. Equal to :meth:`forward` on each action.
+        """
+        n = action.shape[0]
+        h0 = self.state_generator(self.state_norm(state))
+        h_hist = self.gru(self.action_norm(action_history.reshape(n, self.history_length, self.action_dim)), h0)
+        q = self.head(self.gru(self.action_norm(action).unsqueeze(-2), h_hist))
+        h_pi = self.gru(self.action_norm(policy_action).unsqueeze(-2), h_hist.detach(), held=True)
+        head = {k: v.detach() for k, v in self.head.named_parameters()}
+        return q, torch.func.functional_call(self.head, head, (h_pi,))
+
+
+class GRU(nn.Module):
+    """One-layer GRU (PyTorch's equations, gate order r, z, n) returning the last hidden state.
+
+    It has ``nn.GRU``'s parameters, initialisation and state-dict names (``weight_ih_l0``, ...; it takes
+    them from an ``nn.GRU`` it builds), so checkpoints of either load into the other; the recurrence is
+    written out (one input matmul for all steps, then one matmul per step) because ``torch.compile``
+    does not trace ``nn.GRU``. ``tests/test_critic.py`` checks it against ``nn.GRU``.
+    """
+
+    def __init__(self, input_size: int, hidden_size: int):
+        super().__init__()
+        for name, param in nn.GRU(input_size, hidden_size, batch_first=True).named_parameters():
+            self.register_parameter(name, param)
+        self.hidden_size = int(hidden_size)
+
+    def forward(self, inputs: Tensor, h: Tensor, held: bool = False) -> Tensor:
+        """Hidden state after ``inputs (..., T, I)`` from ``h (..., H)``; ``held``: the parameters detached
+        (no gradient to them)."""
+        w_ih, b_ih, w_hh, b_hh = self.weight_ih_l0, self.bias_ih_l0, self.weight_hh_l0, self.bias_hh_l0
+        if held:
+            w_ih, b_ih, w_hh, b_hh = w_ih.detach(), b_ih.detach(), w_hh.detach(), b_hh.detach()
+        # the hidden biases of r and z add to the input gates; that of n is scaled by r, so stays per step
+        # (a bias-free matmul per step: a broadcast bias in the matmul costs as much as a third of it on CPU)
+        b_hr, b_hz, b_hn = b_hh.chunk(3)
+        gates_in = nn.functional.linear(inputs, w_ih, b_ih + torch.cat((b_hr, b_hz, torch.zeros_like(b_hn))))
+        for t in range(inputs.shape[-2]):
+            x_r, x_z, x_n = gates_in[..., t, :].chunk(3, dim=-1)
+            h_r, h_z, h_n = torch.matmul(h, w_hh.t()).chunk(3, dim=-1)
+            r = torch.sigmoid(x_r + h_r)
+            z = torch.sigmoid(x_z + h_z)
+            n = torch.tanh(x_n + r * (h_n + b_hn))
+            h = n + z * (h - n)
+        return h
 
 
 class MLPCritic(nn.Module):
@@ -164,9 +215,17 @@ class MLPCritic(nn.Module):
         """``state (..., S)``, ``action (..., A)`` -> Q ``(..., 1)``."""
         check_last_dims("state", state, (self.state_dim,))
         check_last_dims("action", action, (self.action_dim,))
-        check_finite("state", state)
-        check_finite("action", action)
+        if eager():
+            check_finite("state", state)
+            check_finite("action", action)
         return self.net(torch.cat((self.state_norm(state), self.action_norm(action)), dim=-1))
+
+    def value_pair(self, state: Tensor, action_history: Tensor | None, action: Tensor,
+                   policy_action: Tensor) -> tuple[Tensor, Tensor]:
+        """``(Q(s, a), Q(s, a_pi))``, the second with the parameters held (see
+        :meth:`RecurrentCritic.value_pair`); ``action_history`` is unused."""
+        held = {k: v.detach() for k, v in self.named_parameters()}
+        return self(state, action), torch.func.functional_call(self, held, (state, policy_action))
 
 
 class CriticModule(TensorDictModuleBase):
@@ -195,13 +254,15 @@ class CriticModule(TensorDictModuleBase):
             raise KeyError(f"the critic needs the key {key!r}; the tensordict has {list(td.keys(True, True))}")
         return value.reshape(*td.batch_size, -1).to(torch.float32)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def state_inputs(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor | None]:
+        """The core's inputs besides the action: (state, action history or ``None`` for the MLP critic)."""
         state = torch.cat([self._get(tensordict, k) for k in self.state_keys], dim=-1)
+        return state, self._get(tensordict, self.history_key) if self.recurrent else None
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state, history = self.state_inputs(tensordict)
         action = self._get(tensordict, self.action_key)
-        if self.recurrent:
-            value = self.core(state, self._get(tensordict, self.history_key), action)
-        else:
-            value = self.core(state, action)
+        value = self.core(state, history, action) if history is not None else self.core(state, action)
         tensordict.set(VALUE_KEY, value)
         return tensordict
 

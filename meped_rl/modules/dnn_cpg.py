@@ -36,11 +36,6 @@ from meped_rl.modules.encoders import MotionEncoder, RobotStateEncoder, VisionEn
 from meped_rl.modules.hopf import HopfOscillator
 
 
-def _lift(real: Tensor) -> Tensor:
-    """Real features ``(..., F)`` as complex ``(..., F, 2)`` with zero imaginary part."""
-    return torch.stack((real, torch.zeros_like(real)), dim=-1)
-
-
 class SimpleDNNCPG(nn.Module):
     """Fig. 3.7: Hopf bank at k omega_0 -> complex MLP -> real part, 8 joint activations."""
 
@@ -66,12 +61,12 @@ class SimpleDNNCPG(nn.Module):
     def forward(self, omega0: Tensor, mu: Tensor, cpg_state: Tensor) -> tuple[Tensor, Tensor]:
         """One step: ``omega0, mu (..., 1)``, ``cpg_state (..., n, 2)`` -> (output (..., 8), next state)."""
         z = self.oscillator.step(self.oscillator.resolve(cpg_state, mu), omega0, mu)
-        return self.mlp(z)[..., 0], z
+        return self.mlp.real(z), z
 
     def trajectory(self, omega0: Tensor, mu: Tensor, steps: int) -> Tensor:
         """Outputs ``(..., steps, 8)`` of the first ``steps`` steps from the initial state."""
         z0 = self.oscillator.initial_state(mu)
-        return self.mlp(self.oscillator.unroll(z0, omega0, mu, steps))[..., 0]
+        return self.mlp.real(self.oscillator.unroll(z0, omega0, mu, steps))
 
 
 class DNNCPG(nn.Module):
@@ -209,7 +204,9 @@ class DNNCPG(nn.Module):
 
     def readout(self, harmonics: Tensor, embedding: Tensor) -> Tensor:
         """Complex MLP on [harmonics, lifted embedding] -> real part -> bounded action ``(..., A)``."""
-        raw = self.mlp(torch.cat((harmonics, _lift(embedding)), dim=-2))[..., 0]
+        # [Re | Im] of [harmonics, embedding lifted to complex]: the flat layout of the complex MLP
+        flat = torch.cat((harmonics[..., 0], embedding, harmonics[..., 1], torch.zeros_like(embedding)), dim=-1)
+        raw = self.mlp.forward_flat(flat)[..., : self.action_dim]
         if self.bounded:
             return self.action_center + self.action_half_range * torch.tanh(
                 (raw - self.action_center) / self.action_half_range

@@ -36,8 +36,9 @@ from torchrl.data import (
     TensorDictReplayBuffer,
 )
 from torchrl.envs import EnvBase, TransformedEnv
-from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
+from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule, recurrent_mode
 from torchrl.objectives import DDPGLoss, SoftUpdate
+from torchrl.objectives.utils import distance_loss
 
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
@@ -121,6 +122,8 @@ SCHEMA: dict[str, Any] = {
         "critic_warmup_updates": Field(int, low=0, help="critic-only updates before the actor learns"),
         "bc_weight": Field(float, low=0.0, help="weight of the mean squared deviation (rad^2) from the "
                                                 "initial actor's actions added to the actor loss (0: off)"),
+        "compile": Field(bool, help="torch.compile the update's losses (same numbers; ~25 s of compilation at the "
+                                    "start of the run)"),
     },
     "logger": {
         "backend": Field(str, choices=("csv", "tensorboard", "wandb")),
@@ -320,20 +323,42 @@ def as_slices(batch: TensorDictBase, slice_len: int) -> TensorDictBase:
 # ------------------------------------------------------------------------------------------------
 # Loss, target networks, optimisers, one update
 # ------------------------------------------------------------------------------------------------
+class ForeachSoftUpdate(SoftUpdate):
+    """TorchRL's ``SoftUpdate`` (target <- (1 - tau) target + tau online) as one ``torch._foreach_lerp_``
+    over every target tensor, instead of a ``TensorDict`` operation per network (0.6 ms -> 0.05 ms an
+    update on this 2-core machine)."""
+
+    def step(self) -> None:
+        if not self.initialized:
+            raise RuntimeError("ForeachSoftUpdate must be initialised (init_()) before step()")
+        pairs = self.__dict__.get("_pairs")
+        if pairs is None:
+            targets, sources = [], []
+            for key, source in self._sources.items(True, True):
+                key = key if isinstance(key, tuple) else (key,)
+                targets.append(self._targets.get(("target_" + key[0], *key[1:])).data)
+                sources.append(source.data)
+            pairs = self.__dict__["_pairs"] = (targets, sources)
+        torch._foreach_lerp_(pairs[0], pairs[1], 1.0 - self.eps)
+
+
 def make_loss(optim_cfg: Config, actor: DNNCPGActor, critic: CriticModule) -> tuple[DDPGLoss, SoftUpdate]:
-    """``DDPGLoss`` (target actor and target critic) with a TD(0) estimator at ``gamma``, and ``SoftUpdate``."""
+    """``DDPGLoss`` (target actor and target critic) with a TD(0) estimator at ``gamma``, and its soft
+    target update (:class:`ForeachSoftUpdate`)."""
     loss = DDPGLoss(actor, critic, loss_function=optim_cfg.loss_function, delay_actor=True, delay_value=True)
     loss.make_value_estimator(gamma=optim_cfg.gamma)
-    return loss, SoftUpdate(loss, tau=optim_cfg.tau)
+    return loss, ForeachSoftUpdate(loss, tau=optim_cfg.tau)
 
 
 def make_optimizers(optim_cfg: Config, loss: DDPGLoss) -> dict[str, torch.optim.Adam]:
-    """Adam over the actor's and over the critic's parameters (as TorchRL's sota DDPG)."""
+    """Adam over the actor's and over the critic's parameters (as TorchRL's sota DDPG), the fused kernel
+    (one call for all tensors: 0.23 ms a step instead of 1.1 ms for the DDPG networks on one CPU core)."""
     actor_params = [p for p in loss.actor_network_params.flatten_keys().values() if p.requires_grad]
     critic_params = list(loss.value_network_params.flatten_keys().values())
+    kwargs = {"weight_decay": optim_cfg.weight_decay, "fused": True}
     return {
-        "actor": torch.optim.Adam(actor_params, lr=optim_cfg.actor_lr, weight_decay=optim_cfg.weight_decay),
-        "critic": torch.optim.Adam(critic_params, lr=optim_cfg.critic_lr, weight_decay=optim_cfg.weight_decay),
+        "actor": torch.optim.Adam(actor_params, lr=optim_cfg.actor_lr, **kwargs),
+        "critic": torch.optim.Adam(critic_params, lr=optim_cfg.critic_lr, **kwargs),
     }
 
 
@@ -350,45 +375,102 @@ class BehaviourCloning(torch.nn.Module):
         super().__init__()
         import copy
 
-        self.actor = actor
         self.reference = copy.deepcopy(actor).requires_grad_(False)
         self.weight = float(weight)
 
-    def forward(self, batch: TensorDictBase) -> torch.Tensor:
-        keys = self.actor.in_keys
+    def forward(self, action: torch.Tensor, inputs: tuple[torch.Tensor | None, ...]) -> torch.Tensor:
+        """The term for the actor's ``action`` on the states ``inputs`` (``DNNCPGActor.transition_inputs``)."""
         with torch.no_grad():
-            target = self.reference(batch.select(*keys, strict=False).clone(False))["action"]
-        action = self.actor(batch.select(*keys, strict=False).clone(False))["action"]
+            target = self.reference.core(*inputs)[0]
         return self.weight * ((action - target) ** 2).mean()
+
+
+def _core_params(params: TensorDictBase) -> dict[str, torch.Tensor]:
+    """A ``DDPGLoss`` parameter set of a wrapper (``DNNCPGActor`` / ``CriticModule``) as its core's names."""
+    return dict(params.get("core").flatten_keys(".").items())
+
+
+def _critic_value(core: torch.nn.Module, state: torch.Tensor, history: torch.Tensor | None,
+                  action: torch.Tensor, params: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+    args = (state, action) if history is None else (state, history, action)
+    return core(*args) if params is None else torch.func.functional_call(core, params, args)
+
+
+def _ddpg_losses(actor: DNNCPGActor, critic: CriticModule, target_actor: dict[str, torch.Tensor],
+                 target_critic: dict[str, torch.Tensor], behaviour_cloning: BehaviourCloning | None,
+                 gamma: float, loss_function: str, train_actor: bool, batch: tuple) -> tuple[torch.Tensor, ...]:
+    """The DDPG losses of a flat batch of transitions on tensors (what ``DDPGLoss`` computes, SPEC §6).
+
+    TD(0) target ``r + gamma (1 - terminated) Q'(s', pi'(s'))`` from the target actor and critic; value
+    loss ``distance(Q(s, a), target)``; actor loss ``-Q(s, pi(s))`` with the critic held, plus the
+    behaviour-cloning term. One actor pass with gradients (shared by the actor loss and the BC term, which
+    ``DDPGLoss`` would run twice) and one critic history pass for both critic values
+    (:meth:`~meped_rl.modules.critic.RecurrentCritic.value_pair`). Returns (loss_value, loss_actor, loss_bc,
+    Q(s, a), target).
+    """
+    obs, next_obs, state, next_state, action, reward, terminated = batch
+    with torch.no_grad():
+        next_action = torch.func.functional_call(actor.core, target_actor, next_obs)[0]
+        next_value = _critic_value(critic.core, *next_state, next_action, target_critic)
+        target = reward + gamma * (~terminated).to(reward.dtype) * next_value
+    zero = torch.zeros((), dtype=reward.dtype)
+    loss_actor = loss_bc = zero
+    if train_actor:
+        policy_action = actor.core(*obs)[0]
+        value, policy_value = critic.core.value_pair(*state, action, policy_action)
+        loss_actor = -policy_value.mean()
+        if behaviour_cloning is not None and behaviour_cloning.weight > 0:
+            loss_bc = behaviour_cloning(policy_action, obs)
+    else:
+        value = _critic_value(critic.core, *state, action)
+    loss_value = distance_loss(value, target, loss_function=loss_function).mean()
+    return loss_value, loss_actor + loss_bc, loss_bc, value.detach(), target
+
+
+_compiled_ddpg_losses = torch.compile(_ddpg_losses, dynamic=False)
 
 
 def update(loss: DDPGLoss, batch: TensorDictBase, optimizers: dict[str, torch.optim.Optimizer],
            max_grad_norm: float, train_actor: bool = True,
-           behaviour_cloning: BehaviourCloning | None = None) -> dict[str, float]:
-    """One DDPG update: critic step, then (``train_actor``) actor step, each with gradient-norm clipping;
-    ``behaviour_cloning`` adds its term to the actor loss.
+           behaviour_cloning: BehaviourCloning | None = None, compile: bool = False) -> dict[str, float]:
+    """One DDPG update of ``loss``'s actor and critic on a replay sample: the losses (:func:`_ddpg_losses`,
+    ``torch.compile``-d when ``compile``), one backward pass, gradient-norm clipping of each network, then
+    the critic's and (``train_actor``) the actor's Adam steps; ``behaviour_cloning`` adds its term to the
+    actor loss. Every element of ``batch`` (``(B,)`` transitions or ``(B, T)`` slices) is one transition.
 
     Nothing is stepped if a loss or a gradient norm is not finite (:class:`NonFiniteLossError`).
     Returns the losses, gradient norms and mean predicted / target Q.
     """
-    out = loss(batch)
-    loss_value, loss_actor = out["loss_value"], out["loss_actor"]
-    bc = torch.zeros(())
-    if train_actor and behaviour_cloning is not None and behaviour_cloning.weight > 0:
-        bc = behaviour_cloning(batch)
-        loss_actor = loss_actor + bc
+    actor, critic = loss.actor_network, loss.value_network
+    if not isinstance(actor, DNNCPGActor) or not isinstance(critic, CriticModule):
+        raise TypeError(f"update needs a DDPGLoss of a DNNCPGActor and a CriticModule, got "
+                        f"{type(actor).__name__} and {type(critic).__name__}")
+    written = set(actor.out_keys) - {actor.action_key}
+    if written & set(critic.state_keys):
+        raise ValueError(f"the critic reads {sorted(written & set(critic.state_keys))}, which the actor writes: "
+                         "update values the stored ones and cannot recompute them for the actor loss")
+    if recurrent_mode() and batch.ndim >= 2:
+        raise ValueError("update treats every element as one transition; in recurrent mode the DNN-CPG actor "
+                         "re-integrates (B, T) slices instead (set_recurrent_mode(False) around the update)")
+    flat = batch.reshape(-1)
+    nxt = flat.get("next")
+    tensors = (actor.transition_inputs(flat), actor.transition_inputs(nxt), critic.state_inputs(flat),
+               critic.state_inputs(nxt), flat.get("action"), nxt.get("reward"), nxt.get("terminated"))
+    losses = _compiled_ddpg_losses if compile else _ddpg_losses
+    loss_value, loss_actor, bc, q_pred, q_target = losses(
+        actor, critic, _core_params(loss.target_actor_network_params), _core_params(loss.target_value_network_params),
+        behaviour_cloning, float(loss.value_estimator.gamma), loss.loss_function, train_actor, tensors)
     if not (torch.isfinite(loss_value) and torch.isfinite(loss_actor)):
         raise NonFiniteLossError(
             f"non-finite DDPG loss: loss_value={float(loss_value.detach())}, loss_actor={float(loss_actor.detach())}")
     critic_opt, actor_opt = optimizers["critic"], optimizers["actor"]
     critic_opt.zero_grad(set_to_none=True)
-    loss_value.backward()
+    actor_opt.zero_grad(set_to_none=True)
+    (loss_value + loss_actor).backward() if train_actor else loss_value.backward()
     critic_params = [p for g in critic_opt.param_groups for p in g["params"]]
     critic_norm = torch.nn.utils.clip_grad_norm_(critic_params, max_grad_norm)
     actor_norm = torch.zeros(())
     if train_actor:
-        actor_opt.zero_grad(set_to_none=True)
-        loss_actor.backward()
         actor_params = [p for g in actor_opt.param_groups for p in g["params"]]
         actor_norm = torch.nn.utils.clip_grad_norm_(actor_params, max_grad_norm)
     if not (torch.isfinite(critic_norm) and torch.isfinite(actor_norm)):
@@ -399,8 +481,7 @@ def update(loss: DDPGLoss, batch: TensorDictBase, optimizers: dict[str, torch.op
     return {
         "loss_value": float(loss_value.detach()), "loss_actor": float(loss_actor.detach()),
         "grad_norm_critic": float(critic_norm), "grad_norm_actor": float(actor_norm),
-        "loss_bc": float(bc.detach()), "q_pred": float(out["pred_value"].detach().mean()),
-        "q_target": float(out["target_value"].detach().mean()),
+        "loss_bc": float(bc.detach()), "q_pred": float(q_pred.mean()), "q_target": float(q_target.mean()),
     }
 
 
