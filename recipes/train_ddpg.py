@@ -42,6 +42,7 @@ from tqdm.auto import tqdm
 from meped_rl.training.checkpoint import (
     CheckpointError,
     capture_rng,
+    check_replay_columns,
     check_resumable,
     find_checkpoint,
     load_checkpoint,
@@ -229,6 +230,8 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
             timings["collect"] += time.perf_counter() - tick
             counters["iteration"] += 1
             counters["frames"] += batch.numel()
+            if payload is not None and counters["iteration"] == payload["counters"]["iteration"] + 1:
+                check_replay_columns(payload["replay"], batch.reshape(-1), str(resume_from))
             replay.extend(batch.reshape(-1))
             scalars = batch_scalars(batch)
 

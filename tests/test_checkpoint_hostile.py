@@ -166,6 +166,17 @@ def test_a_replay_file_that_disagrees_with_the_layout_is_an_error_naming_the_col
         RECIPE.train(_cfg("collector.total_frames=80", "resume=true"), run)
 
 
+def test_a_consistently_forged_replay_without_a_column_is_refused_before_training(run):
+    ckpt = run / "checkpoint"
+    data = torch.load(ckpt / "replay.pt", weights_only=True)
+    del data["columns"]["next/reward"]
+    torch.save(data, ckpt / "replay.pt")
+    _edit_state(ckpt, lambda s: s["replay"]["columns"].pop("next/reward"))  # layout, file and hashes agree
+    with pytest.raises(CheckpointError, match=r"columns \['next/reward'\] do not match the transitions"):
+        RECIPE.train(_cfg("collector.total_frames=80", "resume=true"), run)
+    assert read_checkpoint(ckpt)["counters"]["iteration"] == 2  # nothing trained on it, nothing saved
+
+
 # ---- 3. every field of state.pt is checked -----------------------------------------------------------
 @pytest.mark.parametrize(("edit", "field"), [
     (lambda s: s["counters"].update(frames=-20), "counters.frames"),

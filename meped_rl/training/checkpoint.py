@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase, TransformedEnv
 
@@ -385,9 +385,8 @@ def find_checkpoint(path: str | Path) -> Path:
 
 
 # ---- save / load -------------------------------------------------------------------------------------
-def _replay_columns(replay_buffer: ReplayBuffer) -> dict[str, torch.Tensor]:
-    """The filled rows of ``replay_buffer``'s storage, one plain tensor per leaf key ("next/reward")."""
-    rows = replay_buffer.storage.get(torch.arange(len(replay_buffer)))
+def _columns(rows: TensorDictBase) -> dict[str, torch.Tensor]:
+    """The leaves of ``rows`` as plain tensors named by their joined keys ("next/reward")."""
     columns = {}
     for key, value in rows.items(include_nested=True, leaves_only=True):
         parts = (key,) if isinstance(key, str) else key
@@ -397,6 +396,20 @@ def _replay_columns(replay_buffer: ReplayBuffer) -> dict[str, torch.Tensor]:
                             "without '/' are saved")
         columns[name] = value.as_subclass(torch.Tensor).contiguous()
     return columns
+
+
+def check_replay_columns(layout: Mapping[str, Any] | None, batch: TensorDictBase, where: str) -> None:
+    """:class:`CheckpointError` unless the restored replay buffer's ``layout`` has exactly the columns,
+    dtypes and row shapes of ``batch``, a flat batch of transitions the resumed run collected."""
+    if layout is None:
+        return
+    found = {n: {"dtype": str(c.dtype).removeprefix("torch."), "shape": list(c.shape[1:])}
+             for n, c in _columns(batch).items()}
+    found["index"] = {"dtype": "int64", "shape": []}  # each row's storage index, added by TensorDictReplayBuffer
+    if found != layout["columns"]:
+        wrong = sorted(n for n in set(found) | set(layout["columns"]) if found.get(n) != layout["columns"].get(n))
+        raise CheckpointError(f"checkpoint {where!r}: the replay buffer's columns {wrong} do not match the "
+                              "transitions this run collects")
 
 
 def save_checkpoint(path: str | Path, *, config: dict[str, Any], modules: dict[str, torch.nn.Module],
@@ -411,7 +424,7 @@ def save_checkpoint(path: str | Path, *, config: dict[str, Any], modules: dict[s
     layout = None
     files: dict[str, str] = {}
     if replay_buffer is not None and len(replay_buffer) > 0:
-        columns = _replay_columns(replay_buffer)
+        columns = _columns(replay_buffer.storage.get(torch.arange(len(replay_buffer))))
         writer = replay_buffer.writer.state_dict()
         layout = {"rows": len(replay_buffer), "max_size": replay_buffer.storage.max_size,
                   "cursor": int(writer["_cursor"]), "write_count": int(writer["_write_count"]),
