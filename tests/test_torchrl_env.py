@@ -300,3 +300,12 @@ def test_falls_and_time_limits_end_the_same_steps_as_the_dm_control_task():
                 assert bool(nxt["truncated"][i]) == (ts.discount == 1.0)
                 ended[i] = (k, ts.discount)
     assert {d for _, d in ended.values()} == {0.0, 1.0}  # both a fall and a time limit happened
+
+
+def test_numpy_numbers_and_arrays_are_accepted_in_the_task_options():
+    env = make_env("walk", seed=1, num_envs=2, time_limit=np.float64(1.0), init_joint_noise=np.float32(0.05),
+                   command={"heading_range": np.array([-0.5, 0.5]), "speed_range": np.array([0.02, 0.05])},
+                   randomization={"action_delay": np.array([0, 1]), "friction": np.array([0.8, 1.2])})
+    assert env.rollout(3).shape == (2, 3)
+    with pytest.raises(ValueError, match="speed_range"):
+        make_env("walk", command={"speed_range": (True, 0.1)})

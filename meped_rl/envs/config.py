@@ -23,7 +23,7 @@ def _check_real(name: str, value: object) -> None:
 
 
 def _check_interval(name: str, interval: tuple[float, float], lo: float = -math.inf, hi: float = math.inf) -> None:
-    if (not isinstance(interval, (tuple, list)) or len(interval) != 2
+    if (not isinstance(interval, (tuple, list, np.ndarray)) or len(interval) != 2
             or not all(isinstance(x, numbers.Real) and not isinstance(x, bool) for x in interval)
             or not all(np.isfinite(interval))):
         raise ValueError(f"{name} must be a finite (low, high) pair, got {interval!r}")
@@ -138,7 +138,7 @@ class DomainRandomization:
         if not (np.isfinite(self.obs_noise_std) and self.obs_noise_std >= 0.0):
             raise ValueError(f"domain_randomization.obs_noise_std must be >= 0, got {self.obs_noise_std}")
         delay = self.action_delay
-        if not (isinstance(delay, (tuple, list)) and len(delay) == 2 and all(map(is_integer, delay))
+        if not (isinstance(delay, (tuple, list, np.ndarray)) and len(delay) == 2 and all(map(is_integer, delay))
                 and 0 <= delay[0] <= delay[1] <= 10):
             raise ValueError(
                 f"domain_randomization.action_delay must be ints 0 <= low <= high <= 10, got {self.action_delay}"
