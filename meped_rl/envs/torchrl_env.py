@@ -5,15 +5,18 @@ Physics runs in one ``mujoco.batch.Batch`` (persistent: one ``MjData`` per robot
 ``mj_step`` on one ``MjData``), each robot on its own ``MjModel`` (per-robot domain randomisation and
 terrain), the control step's substeps in one call with the GIL released, on ``threads`` threads; the
 numbers do not depend on the thread count. The step is vectorised over the batch: the observation is
-gathered from ``sensordata`` (IMU, touch, rangefinder, subtree CoM / velocity / momentum, actuator
-forces, foot positions, base z axis) and the state rows (joint and base ``qpos`` / ``qvel``), the task
-reward, falls, time limits and physics divergence are array expressions (no per-robot Python).
+gathered from ``sensordata`` (the robot's sensors of SPEC §1 -- IMU, bump switches as touch sensors, the
+ultrasonic cone of rangefinders -- and for the rewards subtree CoM / velocity / momentum, actuator
+forces, foot positions and the base z axis) and the state rows (joint and base ``qpos`` / ``qvel``);
+the task reward, falls, time limits and physics divergence are array expressions (no per-robot Python).
 
 Resets are per robot and reuse the dm-control ``Task`` of ``meped_rl.envs.tasks`` (``load``): each robot
 owns a ``MePedEnvironment`` whose ``reset`` draws the episode (domain randomisation, terrain, command,
 action delay, initial pose with closed loops, standing on the ground) from the robot's RNG (robot ``i``
 seeded ``seed + i``); its state is then copied into the batch. The dm-control env stays the single-robot
-reference: with the same seed and actions both produce the same observations (``tests/test_batch_env.py``).
+reference: with the same seed and actions both produce bit-identical observations and task rewards
+(``tests/test_torchrl_env.py``). ``benchmarks/physics_backend.py`` is why this is ``mujoco.batch`` and not
+``mujoco.rollout``: the rollout's state rows carry no solver warm start, so it drifts from ``mj_step``.
 
 Divergence: a step during which MuJoCo raises a warning (dm-control's ``PhysicsError``) or whose state is
 not finite ends that robot's episode as ``terminated``, with ``diverged`` set, reward 0 and the last good
