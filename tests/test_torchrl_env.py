@@ -309,3 +309,10 @@ def test_numpy_numbers_and_arrays_are_accepted_in_the_task_options():
     assert env.rollout(3).shape == (2, 3)
     with pytest.raises(ValueError, match="speed_range"):
         make_env("walk", command={"speed_range": (True, 0.1)})
+
+
+def test_unknown_task_or_variant_lists_the_valid_names():
+    with pytest.raises(ValueError, match="valid tasks: rough, walk"):
+        make_env("jump")
+    with pytest.raises(ValueError, match="valid variants: simplified, meped"):
+        make_env("walk", variant="mini")
