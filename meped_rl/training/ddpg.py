@@ -4,10 +4,11 @@ Each builder does one thing and takes the validated recipe config (:data:`SCHEMA
 ``recipes/configs/train_ddpg.yaml``) or plain arguments: the env (``make_env`` with the locomotion reward,
 the actor's primer and the critic's action history), the DNN-CPG actor (pre-trained or from scratch),
 the critic (:func:`meped_rl.modules.critic.make_critic`), exploration noise (Gaussian or OU, annealed,
-projected into the joint ranges), the collector (``Collector``, or ``MultiSyncCollector`` for
-``collector.num_workers > 1``), the replay buffer (``LazyTensorStorage`` or ``LazyMemmapStorage``; random
-transitions or trajectory slices), ``DDPGLoss``, ``SoftUpdate`` and the Adam optimisers, and one
-update step (:func:`update`) with gradient clipping and a NaN guard.
+projected into the joint ranges), the collector (``Collector``, ``MultiSyncCollector`` for
+``collector.num_workers > 1``, or TorchRL's ``RayCollector`` for ``collector.backend=ray``), the replay
+buffer (``LazyTensorStorage`` or ``LazyMemmapStorage``; random transitions or trajectory slices),
+``DDPGLoss``, the soft target update and the fused Adam optimisers, and one update step (:func:`update`:
+the DDPG losses as tensor code, optionally ``torch.compile``-d) with gradient clipping and a NaN guard.
 
 **Episodes = collector iterations.** Each collector iteration resets every env and runs
 ``env.episode_steps`` control steps (the env's time limit, so the last step is marked ``truncated``); an
@@ -99,7 +100,10 @@ SCHEMA: dict[str, Any] = {
     },
     "collector": {
         "total_frames": Field(int, low=1, help="env frames of the whole run (warm-up included)"),
-        "num_workers": Field(int, low=1, high=64, help="> 1: MultiSyncCollector worker processes"),
+        "backend": Field(str, choices=("local", "ray"), help="local processes, or TorchRL's RayCollector"),
+        "num_workers": Field(int, low=1, high=64, help="local: > 1 MultiSyncCollector processes; ray: Ray actors"),
+        "ray_address": Field(str, nullable=True, help="backend=ray: ray.init address (auto, ray://head:10001; "
+                                                      "null: the running cluster, or a new local one)"),
         "warmup_frames": Field(int, low=0, help="frames collected before the first update"),
         "warmup_policy": Field(str, choices=("policy", "random"), help="warm-up by the (noisy) actor or random"),
     },
@@ -272,18 +276,22 @@ def make_exploration(expl_cfg: Config, actor: TensorDictModuleBase, action_spec:
 # Collector, replay buffer
 # ------------------------------------------------------------------------------------------------
 def make_collector(cfg: Config, env_factory: Callable[[int], EnvBase], policy: TensorDictModuleBase,
-                   env: EnvBase | None = None, warmup_done: int = 0) -> Collector | MultiSyncCollector:
+                   env: EnvBase | None = None, warmup_done: int = 0) -> Any:
     """An endless collector of :func:`frames_per_batch` frames per iteration, resetting each iteration.
 
-    ``env_factory(worker)`` builds a worker's env (must pickle for ``num_workers > 1``); ``env`` is used
-    as it is by the single-process collector when given. Random warm-up frames (``warmup_policy=random``,
-    uniform in the joint ranges) are those of ``collector.warmup_frames`` not yet collected
-    (``warmup_done``, for a resumed run).
+    ``collector.backend=local``: a ``Collector`` in this process (``num_workers = 1``) or a
+    ``MultiSyncCollector`` of ``num_workers`` processes; ``ray``: :func:`make_ray_collector`.
+    ``env_factory(worker)`` builds a worker's env (must pickle for ``num_workers > 1`` and for Ray); ``env``
+    is used as it is by the single-process collector when given. Random warm-up frames
+    (``warmup_policy=random``, uniform in the joint ranges) are those of ``collector.warmup_frames`` not yet
+    collected (``warmup_done``, for a resumed run).
     """
     random_frames = 0
     if cfg.collector.warmup_policy == "random":
         fpb = frames_per_batch(cfg)
         random_frames = -(-max(0, cfg.collector.warmup_frames - warmup_done) // fpb) * fpb
+    if cfg.collector.backend == "ray":
+        return make_ray_collector(cfg, env_factory, policy, random_frames)
     kwargs = dict(frames_per_batch=frames_per_batch(cfg), total_frames=-1, reset_at_each_iter=True,
                   init_random_frames=random_frames or None, trust_policy=True)
     if cfg.collector.num_workers == 1:
@@ -294,6 +302,35 @@ def make_collector(cfg: Config, env_factory: Callable[[int], EnvBase], policy: T
     # workers keep their own copy of the weights and take new ones at update_policy_weights_()
     schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
     return MultiSyncCollector(factories, policy, weight_sync_schemes=schemes, **kwargs)
+
+
+def make_ray_collector(cfg: Config, env_factory: Callable[[int], EnvBase], policy: TensorDictModuleBase,
+                       random_frames: int = 0) -> Any:
+    """TorchRL's ``RayCollector`` (``collector.backend=ray``): ``collector.num_workers`` Ray actors, each a
+    ``Collector`` of one env of ``env.num_envs`` robots (``env_factory(worker)``, seeds ``seed + 1000 worker``),
+    one CPU each, anywhere on the cluster; each iteration gathers one episode per robot from every worker
+    (``sync=True``) and ``update_policy_weights_()`` sends the learner's weights (and the exploration noise's
+    annealed scale, a buffer) to all of them.
+
+    Joins the running Ray cluster (``ray.init()`` already called, or ``collector.ray_address``: ``"auto"``,
+    ``"ray://head:10001"``), or starts a local one on this machine (``ray_address: null``). Every node
+    needs this package and its dependencies installed (the ``distributed`` extra for Ray itself).
+    """
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:
+        raise ImportError("collector.backend=ray needs Ray: pip install -e '.[distributed]'")
+    from torchrl.collectors.distributed import RayCollector
+
+    workers = cfg.collector.num_workers
+    collector = RayCollector(
+        [functools.partial(env_factory, w) for w in range(workers)], policy,
+        frames_per_batch=frames_per_batch(cfg), total_frames=cfg.collector.total_frames, reset_at_each_iter=True,
+        init_random_frames=random_frames, trust_policy=True, sync=True, num_collectors=workers,
+        ray_init_config={"address": cfg.collector.ray_address}, remote_configs={"num_cpus": 1},
+    )
+    collector.update_policy_weights_(policy)  # the weight sync starts from the learner's policy
+    return collector
 
 
 def make_replay_buffer(rb_cfg: Config, batch_size: int,

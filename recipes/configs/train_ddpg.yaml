@@ -55,7 +55,9 @@ exploration:
 
 collector:
   total_frames: 96000     # env frames of the whole run
-  num_workers: 1          # > 1: MultiSyncCollector, one process per worker
+  backend: local          # local | ray (TorchRL's RayCollector: workers anywhere on a Ray cluster; `distributed` extra)
+  num_workers: 1          # local: > 1 MultiSyncCollector, one process per worker; ray: Ray actors (one CPU each)
+  ray_address: null       # backend=ray: null (the running cluster, or a new local one) | auto | ray://head:10001
   warmup_frames: 3200     # frames before the first update
   warmup_policy: policy   # policy (the noisy actor) | random (uniform in the joint ranges)
 
