@@ -1,0 +1,186 @@
+"""The C export of the DNN-CPG: the host build against the torch core (open and closed loop), the
+generated header against the layouts, refusals, and the AVR build in simavr against the host build."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from meped_rl.assets import actuator_ranges
+from meped_rl.export.c import avr, graph, host, quantize, render
+from meped_rl.export.pipeline import COMMAND_LAYOUT, observation_layout
+from meped_rl.modules import DNNCPG, ROBOT_STATE_KEYS
+
+OBS_LAYOUT = observation_layout(ROBOT_STATE_KEYS)
+TOL_RAD = 0.01  # issue 12: joint targets within 0.01 rad of the torch actor
+
+
+def _need_cc() -> None:
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        why = "no host C compiler (cc/gcc) to build the C export"
+        if os.environ.get("CI", "").lower() not in ("", "0", "false"):
+            pytest.fail(why)
+        pytest.skip(why)
+
+
+def _core(seed: int = 0, motion_dim: int = 4, **kw) -> DNNCPG:
+    torch.manual_seed(seed)
+    r = actuator_ranges("simplified")
+    core = DNNCPG(num_oscillators=6, motion_dim=motion_dim, motion_hidden=(16,), robot_hidden=(16,), mlp_hidden=(24,),
+                  action_low=r[:, 0].tolist(), action_high=r[:, 1].tolist(), **kw).eval()  # fmt: skip
+    with torch.no_grad():  # a robot-state encoder that is used (it starts at zero, as before RL)
+        core.robot_encoder.net[-1].weight.normal_(0.0, 0.3)
+    return core
+
+
+def _inputs(steps: int, motion_dim: int = 4, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(steps, 26)) * np.r_[np.full(16, 0.3), np.ones(4), np.full(3, 2.0), np.full(3, 5.0)]
+    cmd = np.zeros((steps, motion_dim))
+    cmd[:, 0], cmd[: steps // 2, -1], cmd[steps // 2 :, -1] = 1.0, 0.05, 0.09  # the command changes mid-way
+    return obs.astype(np.float32), cmd.astype(np.float32)
+
+
+def _torch_actions(core: DNNCPG, obs: np.ndarray, cmd: np.ndarray) -> np.ndarray:
+    state, out = torch.zeros(1, core.num_oscillators, 2), []
+    with torch.no_grad():
+        for o, c in zip(obs, cmd, strict=True):
+            a, state, _, _ = core(torch.as_tensor(c[None]), torch.as_tensor(o[None]), state)
+            out.append(a[0].numpy())
+    return np.stack(out)
+
+
+def _export(core, tmp_path, obs, cmd, cmd_layout=COMMAND_LAYOUT, **kw):
+    return render.write_c_export(core, tmp_path / "c", (obs, cmd), OBS_LAYOUT, cmd_layout, **kw)
+
+
+@pytest.mark.parametrize(("weight_bits", "tol"), [(16, TOL_RAD), (8, 2 * TOL_RAD)])
+def test_host_build_reproduces_the_torch_core_over_300_steps(tmp_path, weight_bits, tol):
+    # A random core with a strongly used robot-state encoder and wide inputs: int16 weights meet the
+    # issue's 0.01 rad; int8 hidden weights stay within 0.02 rad here (0.0037 rad on the pre-trained
+    # core's rollout, benchmarks/firmware_sim.py), the last layer being int16 in both.
+    _need_cc()
+    core = _core()
+    obs, cmd = _inputs(300)
+    policy = host.load_host_policy(_export(core, tmp_path, obs, cmd, weight_bits=weight_bits))
+    ours = np.stack([policy.step(o, c) for o, c in zip(obs, cmd, strict=True)])
+    ref = _torch_actions(core, obs, cmd)
+    err = np.abs(ours - ref).max()
+    assert err < tol, err
+    assert np.abs(ref).std(0).min() > 0.02  # the targets move: the check is not on a constant
+    # reset() restarts the oscillators like a fresh episode
+    policy.reset()
+    np.testing.assert_allclose(policy.step(obs[0], cmd[0]), ours[0], atol=1e-12)
+
+
+def test_a_three_number_command_follows_the_core(tmp_path):
+    # The command is about to become [v_x, v_y, yaw_rate]: the export takes its width from the core
+    # and its layout from the metadata, nothing hard-coded.
+    _need_cc()
+    layout = [{"name": "velocity", "size": 2, "unit": "m/s, body frame"},
+              {"name": "yaw_rate", "size": 1, "unit": "rad/s"}]  # fmt: skip
+    core = _core(motion_dim=3)
+    obs, cmd = _inputs(120, motion_dim=3)
+    d = _export(core, tmp_path, obs, cmd, cmd_layout=layout)
+    header = (d / render.MODEL_HEADER).read_text()
+    assert "#define DNN_CPG_MOTION_DIM 3" in header and "#define DNN_CPG_CMD_YAW_RATE_AT 2" in header
+    policy = host.load_host_policy(d)
+    ours = np.stack([policy.step(o, c) for o, c in zip(obs, cmd, strict=True)])
+    assert np.abs(ours - _torch_actions(core, obs, cmd)).max() < TOL_RAD
+
+
+def test_header_offsets_follow_the_observation_layout(tmp_path):
+    core = _core()
+    obs, cmd = _inputs(10)
+    header = (_export(core, tmp_path, obs, cmd) / render.MODEL_HEADER).read_text()
+    at = 0
+    for field in OBS_LAYOUT:
+        name = field["name"].upper()
+        assert re.search(rf"#define DNN_CPG_OBS_{name}_AT {at}\b", header)
+        assert re.search(rf"#define DNN_CPG_OBS_{name}_SIZE {field['size']}\b", header)
+        at += field["size"]
+    assert f"#define DNN_CPG_OBS_DIM {at}" in header
+    with pytest.raises(ValueError, match="do not match the core's inputs"):
+        _export(core, tmp_path, obs, cmd, cmd_layout=[{"name": "v", "size": 3, "unit": "m/s"}])
+
+
+def test_quantized_rows_use_the_width_and_cannot_overflow():
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=(8, 64)) * np.logspace(-3, 1, 8)[:, None]
+    for bits in quantize.WEIGHT_BITS:
+        q = quantize.quantize_layer(w, rng.normal(size=8), np.full(64, 12), bits, "TANH")
+        # any int16 input: the int32 accumulator stays in range
+        assert np.all(np.abs(q.w).sum(1) * 32768 + np.abs(q.b) < 2**31)
+        # the dequantised weights are the float ones within half a step of each row's scale
+        deq = q.w * np.exp2(-q.facc)[:, None] * 2.0**12
+        step = np.exp2(12 - q.facc)[:, None]
+        assert np.all(np.abs(deq - w) <= 0.5 * step + 1e-12)
+    q8 = quantize.quantize_layer(w, None, np.zeros(64), 8, "RAW")
+    assert np.all(np.abs(q8.w).max(1) >= 64)  # the largest weight of each row uses the top bit
+
+
+def test_refuses_what_it_does_not_implement(tmp_path):
+    obs, cmd = _inputs(5)
+    with pytest.raises(ValueError, match="vision encoder"):
+        graph.extract(DNNCPG(num_oscillators=4, vision_channels=3))
+    with pytest.raises(ValueError, match="exact Hopf step only"):
+        graph.extract(DNNCPG(num_oscillators=4, integrator="rk4"))
+    with pytest.raises(ValueError, match="split_tanh only"):
+        graph.extract(DNNCPG(num_oscillators=4, activation="modrelu"))
+    with pytest.raises(ValueError, match="weight_bits must be one of"):
+        _export(_core(), tmp_path, obs, cmd, weight_bits=4)
+
+    class Shifted(DNNCPG):  # a forward the export's reading of the weights does not describe
+        def forward(self, *args, **kw):
+            action, *rest = super().forward(*args, **kw)
+            return (action + 0.01, *rest)
+
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match="does not reproduce core.forward"):
+        graph.extract(Shifted(num_oscillators=4).eval())
+
+
+@pytest.mark.skipif(avr.avr_toolchain_missing() is not None, reason=str(avr.avr_toolchain_missing()))
+def test_avr_build_in_simavr_matches_the_host_build(tmp_path):
+    core = _core()
+    obs, cmd = _inputs(30)
+    reset = np.zeros(30, bool)
+    reset[[0, 20]] = True  # an episode restart in the middle
+    d = _export(core, tmp_path, obs, cmd)
+    sim = avr.simulate_avr(d, obs, cmd, reset)
+    policy = host.load_host_policy(d)
+    ours = []
+    for o, c, r in zip(obs, cmd, reset, strict=True):
+        if r:
+            policy.reset()
+        ours.append(policy.step_q(o, c))
+    # the same integer pipeline; the float parts (Hopf step, motion encoder) use avr-libc's libm
+    assert np.abs(sim.targets_q.astype(int) - np.stack(ours).astype(int)).max() <= 2
+    assert np.all(sim.step_cycles > 1000) and sim.command_cycles[0] > sim.command_cycles[1]
+    assert sim.command_cycles[15] > sim.command_cycles[14]  # the command changed at step 15: encoder re-run
+    total_sram = sim.policy_sizes["data"] + sim.policy_sizes["bss"] + sim.stack_bytes
+    assert 0 < sim.stack_bytes and total_sram < 8192
+
+
+def test_closed_loop_1000_steps_in_mujoco_against_the_torch_core(tmp_path):
+    """The C policy drives the robot for 1000 steps with the torch core alongside on the same
+    observations: every joint target within the bound, no fall either way. (The walking metrics of
+    a trained policy, C against torch, are benchmarks/c_policy_closed_loop.py's: a random core does
+    not walk, its speed is noise.)"""
+    _need_cc()
+    pytest.importorskip("meped_rl.envs")
+    from meped_rl.export.c import closed_loop
+
+    core = _core(seed=3)
+    rec = closed_loop.record_inputs(core, speed=0.06, steps=100)
+    policy = host.load_host_policy(_export(core, tmp_path, rec[0], rec[1]))
+    res = closed_loop.compare_closed_loop(core, policy, speed=0.06, steps=1000)
+    c, t = res["c"], res["torch"]
+    assert c["steps"] == t["steps"] == 1000 and c["falls"] == t["falls"] == 0
+    assert 0 < res["max_joint_target_diff_rad"] < 2 * TOL_RAD
+    assert all(np.isfinite([c["forward_speed"], c["yaw_rate"], c["cot"], t["cot"]]))
