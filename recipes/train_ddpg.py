@@ -96,11 +96,18 @@ def diverged(err: Exception) -> bool:
     return isinstance(err, NonFiniteLossError) or (isinstance(err, ValueError) and "NaN or inf" in str(err))
 
 
-def check_parameters_finite(module: torch.nn.Module) -> None:
-    """:class:`NonFiniteLossError` naming the first parameter of ``module`` holding NaN or inf."""
-    for name, p in module.named_parameters():
+def check_update(loss: torch.nn.Module, actor: torch.nn.Module, transitions: Any) -> None:
+    """:class:`NonFiniteLossError` if the updates left a parameter of ``loss`` (actor, critic, targets)
+    holding NaN or inf, or left finite actor weights whose actions on ``transitions`` (states collected
+    this iteration) are not finite; the actor's own checks raise the ``ValueError`` :func:`diverged`
+    recognises when its oscillator inputs overflow."""
+    for name, p in loss.named_parameters():
         if not bool(torch.isfinite(p).all()):
             raise NonFiniteLossError(f"parameter {name} holds NaN or inf after the update")
+    with torch.no_grad():
+        action = actor(transitions.select(*actor.in_keys, strict=False).clone(False))["action"]
+    if not bool(torch.isfinite(action).all()):
+        raise NonFiniteLossError("the updated actor's actions hold NaN or inf")
 
 
 def rewind_logs(out: Path, iteration: int, frames: int) -> None:
@@ -223,6 +230,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     tick = time.perf_counter()
 
     # ---- the loop: collect one episode per env, learn, evaluate, checkpoint ----
+    checkpointed = resume_from is not None
     batches = iter(collector)
     while True:
         try:
@@ -247,7 +255,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
                                          behaviour_cloning, compile=cfg.optim.compile))
                     target_net_updater.step()
                     counters["updates"] += 1
-                check_parameters_finite(loss)
+                check_update(loss, actor, batch.reshape(-1)[:16])
                 collector.update_policy_weights_()
             timings["update"] += time.perf_counter() - tick
             noise.step()
@@ -271,7 +279,8 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
         except (NonFiniteLossError, ValueError) as err:
             if not diverged(err):
                 raise
-            status = f"stopped: {err}; last good checkpoint kept at {ckpt_dir}"
+            kept = f"last good checkpoint kept at {ckpt_dir}" if checkpointed else "no checkpoint was written"
+            status = f"stopped: {err}; {kept}"
             print(f"train_ddpg: {status}", file=sys.stderr)
             break
         for key, value in scalars.items():
@@ -286,6 +295,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
             save_checkpoint(ckpt_dir, config=cfg.to_dict(), modules=modules, optimizers=optimizers,
                             replay_buffer=replay, counters=counters,
                             rng=capture_rng(env if cfg.collector.num_workers == 1 else None))
+            checkpointed = True
         if finished:
             break
         tick = time.perf_counter()

@@ -256,13 +256,14 @@ def _main(tmp_path, *overrides, config=None):
 
 
 def test_an_exploding_update_exits_3_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
-    code = _main(tmp_path, "collector.total_frames=200", "collector.warmup_frames=0", "optim.critic_warmup_updates=0",
+    # the first iteration's 2 updates train the critic only; the actor's first step (lr 1e12) explodes it
+    code = _main(tmp_path, "collector.total_frames=200", "collector.warmup_frames=0", "optim.critic_warmup_updates=2",
                  "optim.bc_weight=0.0", "optim.actor_lr=1.0e12", "optim.max_grad_norm=1.0e6")
     err = capsys.readouterr().err
     assert code == 3 and "last good checkpoint kept" in err
     out = tmp_path / "t" / "ddpg"
     kept = read_checkpoint(out / "checkpoint")  # finite weights (read_checkpoint checks them)
-    assert kept["counters"]["frames"] < 200 and not (out / "actor_final.pt").exists()
+    assert kept["counters"]["iteration"] == 1 and not (out / "actor_final.pt").exists()
 
 
 def test_the_actors_non_finite_omega_error_counts_as_diverged():
