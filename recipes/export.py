@@ -1,8 +1,10 @@
-"""Export a DNN-CPG checkpoint for deployment: TorchScript (.pt) and torch.export (.pt2) artefacts
-with their metadata, each validated by a closed-loop rollout in the simulator before it is written.
+"""Export a DNN-CPG checkpoint for deployment: TorchScript (.pt), torch.export (.pt2) and C (the
+Arduino Mega firmware's policy, ``<name>_c/``) artefacts with their metadata, each validated by a
+closed-loop rollout in the simulator before it is written.
 
     python recipes/export.py checkpoint=outputs/default/pretrain/checkpoint.pt
     python recipes/export.py --config recipes/configs/export.yaml formats=[torch.export] steps=200
+    python recipes/export.py formats=[c]      # then: make -C firmware/meped_dnn_cpg MODEL_DIR=outputs/export/dnn_cpg_c
 
 Run the result with the torch-only runner (``meped_rl.export.runner.load_policy``) and send its
 actions to the robot with ``meped_rl.bridge.serial_bridge.SerialBridge``.
@@ -20,6 +22,7 @@ from typing import Any
 from meped_rl.assets import ACTUATOR_NAMES, VARIANTS, actuator_ranges
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.envs.config import CommandConfig
+from meped_rl.export.c.publish import export_c
 from meped_rl.export.pipeline import SUFFIX, check_name, export_policy, load_core
 from meped_rl.training.config import ConfigError, Field, load_config
 
@@ -30,7 +33,7 @@ SCHEMA: dict[str, Any] = {
     "checkpoint": Field(str, help="outputs/<run>/pretrain/checkpoint.pt of recipes/pretrain.py"),
     "out_dir": Field(str),
     "name": Field(str, help="file stem of the artefacts in out_dir (no directories)"),
-    "formats": Field(list, item=str, choices=tuple(SUFFIX), min_length=1),
+    "formats": Field(list, item=str, choices=(*SUFFIX, "c"), min_length=1),
     "task": Field(str, choices=("walk", "rough")),
     "variant": Field(str, choices=VARIANTS),
     "seed": Field(int, low=0),
@@ -40,6 +43,11 @@ SCHEMA: dict[str, Any] = {
     },
     "steps": Field(int, low=1, help="closed-loop validation steps"),
     "tolerance": Field(float, gt=0.0, help="max |exported - eager| action difference (rad)"),
+    "c": {  # the C export (meped_rl.export.c): fixed point, so its own tolerance
+        "weight_bits": Field(int, choices=(8, 16), help="weights of the hidden layers (the last is int16)"),
+        "tolerance": Field(float, gt=0.0, help="max |C - eager| joint-target difference (rad)"),
+        "calibration_steps": Field(int, low=1, help="closed-loop steps the fixed-point formats are sized on"),
+    },
 }
 
 
@@ -59,20 +67,21 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     ranges = actuator_ranges(cfg["variant"])
     t0 = time.perf_counter()
-    paths = export_policy(
-        core,
-        cfg["out_dir"],
-        lambda: make_env(cfg["task"], variant=cfg["variant"], seed=cfg["seed"], command=command),
-        name=cfg["name"],
-        formats=cfg["formats"],
-        joint_names=ACTUATOR_NAMES,
-        joint_ranges=ranges.tolist(),
-        control_period_s=CONTROL_TIMESTEP,
-        steps=cfg["steps"],
-        tol=cfg["tolerance"],
-        extra_model_info={"checkpoint": str(cfg["checkpoint"]), "variant": cfg["variant"]},
-        command=command,
-    )
+
+    def env_factory():
+        return make_env(cfg["task"], variant=cfg["variant"], seed=cfg["seed"], command=command)
+
+    common = {"name": cfg["name"], "joint_names": ACTUATOR_NAMES, "joint_ranges": ranges.tolist(),
+              "control_period_s": CONTROL_TIMESTEP, "steps": cfg["steps"], "command": command,
+              "extra_model_info": {"checkpoint": str(cfg["checkpoint"]), "variant": cfg["variant"]}}  # fmt: skip
+    torch_formats = [f for f in cfg["formats"] if f != "c"]
+    paths = {}
+    if torch_formats:
+        paths = export_policy(core, cfg["out_dir"], env_factory, formats=torch_formats, tol=cfg["tolerance"], **common)
+    if "c" in cfg["formats"]:
+        paths["c"] = export_c(core, cfg["out_dir"], env_factory, tol=cfg["c"]["tolerance"],
+                              weight_bits=cfg["c"]["weight_bits"], calibration_steps=cfg["c"]["calibration_steps"],
+                              **common)  # fmt: skip
     for kind, path in paths.items():
         v = json.loads(Path(f"{path}.json").read_text())["validation"]
         print(f"{kind}: {path} (closed loop {v['closed_loop_steps']} steps, max |diff| {v['max_abs_action_diff']:.2e})")

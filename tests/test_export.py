@@ -155,3 +155,27 @@ def test_default_config_points_at_the_pretraining_checkpoint():
     cfg = load_config(recipe.DEFAULT_CONFIG, recipe.SCHEMA)  # the default export config validates
     run = yaml.safe_load(recipe.DEFAULT_CONFIG.with_name("pretrain.yaml").read_text())["run"]
     assert Path(cfg["checkpoint"]) == Path("outputs") / run / "pretrain" / "checkpoint.pt"
+
+
+def test_recipe_exports_c_validated_in_closed_loop(tmp_path):
+    import shutil
+
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no host C compiler (cc/gcc) to validate the C export")
+    ckpt = _pretrain_checkpoint(tmp_path / "ckpt.pt", _core())
+    out = tmp_path / "export"
+    args = [f"checkpoint={ckpt}", f"out_dir={out}", "formats=[c]", "steps=60", "c.calibration_steps=40"]
+    assert _recipe().main(args) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["dnn_cpg_c", "dnn_cpg_c.json"]
+    side = json.loads((out / "dnn_cpg_c.json").read_text())
+    assert side["artefact"] == "c" and side["validation"]["closed_loop_steps"] == 60
+    assert 0 < side["validation"]["max_abs_action_diff"] <= 0.01
+    assert side["joint_names"] == list(ACTUATOR_NAMES) and side["command"][0]["name"] == "heading"
+    assert sorted(p.name for p in (out / "dnn_cpg_c").iterdir()) == [
+        "dnn_cpg.c", "dnn_cpg.h", "dnn_cpg_model.h", "dnn_cpg_pgm.h"]  # fmt: skip
+    # A tolerance the fixed-point policy cannot meet: refused, nothing published.
+    strict = tmp_path / "strict"
+    with pytest.raises(ExportValidationError, match="not written"):
+        _recipe().main([f"checkpoint={ckpt}", f"out_dir={strict}", "formats=[c]", "steps=20",
+                        "c.calibration_steps=20", "c.tolerance=1.0e-7"])  # fmt: skip
+    assert list(strict.iterdir()) == []

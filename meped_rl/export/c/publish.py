@@ -1,0 +1,120 @@
+"""The ``c`` format of ``recipes/export.py``: write, validate in closed loop, then publish.
+
+``export_c(core, out_dir, env_factory, ...)`` follows the other formats (``meped_rl.export.pipeline``):
+
+1. a closed-loop rollout of the eager policy in ``env_factory()`` gives the calibration set of the
+   fixed-point formats;
+2. the C folder is written under a staging name, compiled for the host, and driven through
+   ``meped_rl.export.simulate.check_closed_loop`` (``steps`` steps in the simulator, every joint target
+   within ``tol`` of the eager policy's, ``ExportValidationError`` otherwise);
+3. only then is it renamed to ``<out_dir>/<name>_c/`` with ``<name>_c.json`` beside it: the metadata
+   of the other artefacts (layouts, joint names and ranges, control period, command limits, weights
+   hash) with ``artefact: "c"``, the C build's figures and the measured check. A failed folder is deleted.
+
+Build the firmware from that folder (``firmware/meped_dnn_cpg``'s Makefile, ``MODEL_DIR=...``).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from meped_rl.export.c.host import HostPolicy, load_host_policy
+from meped_rl.export.c.render import MODEL_HEADER, write_c_export
+
+C_TOLERANCE = 0.01  # rad: issue 12's bound on the C policy's joint targets against the torch actor
+
+
+class HostRunner:
+    """A ``HostPolicy`` behind the runner interface ``simulate`` drives. The C policy holds its own
+    oscillator state: the state tensor passed around is a placeholder, and ``initial_state`` (called
+    at every episode start) restarts the C oscillators."""
+
+    def __init__(self, policy: HostPolicy, obs_layout: list[dict[str, Any]], source: str) -> None:
+        self.policy, self.obs_layout, self.source = policy, obs_layout, source
+
+    def initial_state(self, batch: int = 1) -> Tensor:
+        if batch != 1:
+            raise ValueError(f"the C policy steps one robot, got batch {batch}")
+        self.policy.reset()
+        return torch.zeros(1, 1)
+
+    def __call__(self, observation: Tensor, command: Tensor, state: Tensor) -> tuple[Tensor, Tensor]:
+        action = self.policy.step(np.asarray(observation[0]), np.asarray(command[0]))
+        return torch.as_tensor(action, dtype=torch.float32)[None], state
+
+
+def _calibration_rollout(policy: nn.Module, env: Any, obs_layout: list[dict[str, Any]],
+                         steps: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    from meped_rl.export.simulate import observation_vector
+
+    td, state, obs, cmd = env.reset(), policy.initial_state(1), [], []
+    with torch.no_grad():
+        for _ in range(steps):
+            o, c = observation_vector(td, obs_layout), td["command"].to(torch.float32)
+            action, state = policy(o, c, state)
+            obs.append(o[0].numpy())
+            cmd.append(c[0].numpy())
+            td["action"] = action
+            td = env.step_mdp(env.step(td))
+            if bool(td["done"].any()):
+                td, state = env.reset(), policy.initial_state(1)
+    return np.stack(obs), np.stack(cmd)
+
+
+def export_c(core: nn.Module, out_dir: str | Path, env_factory: Callable[[], Any], name: str = "dnn_cpg",
+             joint_names: Sequence[str] = (), joint_ranges: Sequence[Sequence[float]] = (),
+             control_period_s: float = 0.02, steps: int = 1000, tol: float = C_TOLERANCE,
+             calibration_steps: int = 300, weight_bits: int = 8, command: Any = None,
+             extra_model_info: dict[str, Any] | None = None) -> Path:  # fmt: skip
+    """Write, validate and publish ``<out_dir>/<name>_c/`` (module docstring); returns the folder."""
+    from meped_rl.export.pipeline import (
+        build_metadata,
+        check_name,
+        deploy_wrapper,
+        observation_layout,
+    )
+    from meped_rl.export.simulate import check_closed_loop
+    from meped_rl.modules import ROBOT_STATE_KEYS
+
+    check_name(name)
+    if steps < 1 or calibration_steps < 1 or not tol > 0:
+        raise ValueError(f"need steps >= 1, calibration_steps >= 1 and tol > 0, got {steps}, {calibration_steps}, "
+                         f"{tol}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    policy = deploy_wrapper(core).eval()
+    layout = observation_layout(ROBOT_STATE_KEYS)
+    model = {"class": type(core).__name__, "config": dict(getattr(core, "config", None) or {}),
+             **(extra_model_info or {})}
+    meta = build_metadata(policy, "torch.export", layout, joint_names, joint_ranges, control_period_s, model,
+                          command=command)  # fmt: skip
+    meta["artefact"] = "c"
+    final, staging = out / f"{name}_c", out / f".unvalidated.{name}_c"
+    shutil.rmtree(staging, ignore_errors=True)
+    try:
+        calib = _calibration_rollout(policy, env_factory(), layout, calibration_steps)
+        info = {"policy": model["class"], "calibration": f"{calibration_steps} closed-loop simulator steps"}
+        write_c_export(core, staging, calib, layout, meta["command"], weight_bits=weight_bits, info=info)
+        runner = HostRunner(load_host_policy(staging), layout, str(final))
+        report = check_closed_loop(runner, env_factory(), policy, steps=steps, tol=tol,
+                                   reference_initial_state=policy.initial_state(1))
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    for built in staging.glob("*.so"):
+        built.unlink()
+    shutil.rmtree(final, ignore_errors=True)
+    staging.rename(final)
+    meta["validation"] = report
+    meta["c"] = {"folder": final.name, "model_header": MODEL_HEADER, "weight_bits": weight_bits,
+                 "action_unit": "1e-4 rad counts (int16), as the serial protocol"}  # fmt: skip
+    Path(f"{final}.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
+    return final
