@@ -150,6 +150,17 @@ def test_a_deleted_replay_file_is_an_error_naming_it(run):
         RECIPE.train(_cfg("collector.total_frames=80", "resume=true"), run)
 
 
+def test_a_broken_checkpoint_exits_2_with_one_line_naming_the_file(run, capsys):
+    outputs = run.parent / "outputs"
+    (outputs / "r").mkdir(parents=True)
+    run = run.rename(outputs / "r" / "ddpg")  # where main() looks for run=r
+    victim = _largest_replay_file(run / "checkpoint")
+    victim.unlink()
+    assert RECIPE.main(["--out", str(outputs), "run=r", *TINY, "collector.total_frames=80", "resume=true"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("train_ddpg: ") and victim.name in err and "\n" not in err
+
+
 def test_a_replay_file_that_disagrees_with_the_layout_is_an_error_naming_the_column(run):
     ckpt = run / "checkpoint"
     data = torch.load(ckpt / "replay.pt", weights_only=True)

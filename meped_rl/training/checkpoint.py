@@ -356,9 +356,9 @@ def _old_format_message(where: str, found: str) -> str:
             f"version reads {FORMAT!r}: start a new run (resume=false) or resume with the version that wrote it")
 
 
-def _load(file: Path) -> Any:
+def _load(file: Path, mmap: bool = False) -> Any:
     try:
-        return torch.load(file, map_location="cpu", weights_only=True)
+        return torch.load(file, map_location="cpu", weights_only=True, mmap=mmap)
     except Exception as err:  # torch raises many types for corrupt or foreign files
         raise CheckpointError(f"{str(file)!r} is not a readable checkpoint ({type(err).__name__}: {err})") from err
 
@@ -497,7 +497,7 @@ def check_resumable(saved: Mapping[str, Any], config: Mapping[str, Any], where: 
 def _load_replay(path: Path, layout: Mapping[str, Any], replay_buffer: ReplayBuffer) -> None:
     """Fill the empty ``replay_buffer`` from ``path/replay.pt``, checked against ``layout``."""
     file = path / REPLAY
-    data = _load(file)
+    data = _load(file, mmap=True)  # the tensors are copied into the storage below
     _mapping(data, str(file), "contents", ("columns",))
     columns = _mapping(data["columns"], str(file), "columns", exact=False)
     expected = layout["columns"]
@@ -519,8 +519,11 @@ def _load_replay(path: Path, layout: Mapping[str, Any], replay_buffer: ReplayBuf
     for name, t in columns.items():
         td.set(tuple(name.split("/")), t)
     # write in round-robin order so that the storage's last-written index is the writer's cursor - 1
-    order = (torch.arange(rows) + layout["cursor"]) % rows if rows == layout["max_size"] else torch.arange(rows)
-    replay_buffer.storage.set(order, td[order])
+    if rows == layout["max_size"]:
+        order = (torch.arange(rows) + layout["cursor"]) % rows
+        replay_buffer.storage.set(order, td[order])
+    else:
+        replay_buffer.storage.set(torch.arange(rows), td)
     replay_buffer.writer.load_state_dict({"_cursor": layout["cursor"], "_write_count": layout["write_count"]})
 
 
