@@ -13,7 +13,8 @@ COT than it), summary.json (``criterion_wall_time_s``: wall time to the first su
 
 Resuming (``resume=true``) takes the newest complete checkpoint (``checkpoint.tmp``, ``checkpoint``, then
 ``checkpoint.old``: see :mod:`meped_rl.training.checkpoint`) and refuses a config that differs from the
-checkpoint's in any key but ``checkpoint.RESUMABLE_KEYS``; rows of eval.jsonl and of the CSV logs written
+checkpoint's in any key but those of ``checkpoint.RESUMABLE_KEYS`` (run, threads, collector.total_frames,
+logger.progress, logger.eval_every, logger.checkpoint_every); rows of eval.jsonl and of the CSV logs written
 after that checkpoint (by a run killed later) are removed first, so that the resumed run does not
 duplicate them (TensorBoard / W&B logs are not rewound).
 
@@ -139,8 +140,8 @@ def rewind_logs(out: Path, iteration: int, frames: int) -> None:
             tmp.replace(file)
 
 
-def open_resume(cfg: Config, out: Path) -> tuple[Path, dict[str, Any]]:
-    """(checkpoint directory, its payload) to resume ``cfg`` from, checked against ``cfg``; logs rewound."""
+def open_resume(cfg: Config, out: Path) -> Path:
+    """The checkpoint directory to resume ``cfg`` from, checked against ``cfg``; logs rewound to it."""
     path = find_checkpoint(out / "checkpoint")
     if path.name != "checkpoint":
         print(f"train_ddpg: resuming from {path} (the newest complete checkpoint)", file=sys.stderr)
@@ -151,7 +152,7 @@ def open_resume(cfg: Config, out: Path) -> tuple[Path, dict[str, Any]]:
         raise CheckpointError(f"checkpoint {str(path)!r} has already collected {frames} frames: nothing left to do "
                               f"with collector.total_frames={cfg.collector.total_frames}")
     rewind_logs(out, payload["counters"]["iteration"], frames)
-    return path, payload
+    return path
 
 
 def train(cfg: Config, out: Path) -> dict[str, Any]:
@@ -160,7 +161,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     ckpt_dir = out / "checkpoint"
-    resume_from = open_resume(cfg, out)[0] if cfg.resume else None
+    resume_from = open_resume(cfg, out) if cfg.resume else None
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
 
