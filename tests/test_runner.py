@@ -373,3 +373,41 @@ def test_commands_the_env_would_refuse_are_refused(artefacts, command, why):
         runner.step(obs[0].numpy(), np.array(command))
     for speed in (0.02, 0.1):  # the limits themselves, as float32, are accepted
         assert np.isfinite(runner.step(obs[0].numpy(), np.array([1.0, 0.0, speed, 0.0], dtype=np.float32))).all()
+
+
+def test_load_sets_the_thread_count(artefacts):
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        load_policy(artefacts[1]["torchscript"])
+        assert torch.get_num_threads() == 1  # one thread unless told otherwise
+        load_policy(artefacts[1]["torchscript"], threads=None)
+        assert torch.get_num_threads() == 1
+        torch.set_num_threads(2)
+        load_policy(artefacts[1]["torch.export"], threads=None)
+        assert torch.get_num_threads() == 2  # None leaves torch's setting alone
+        with pytest.raises(ValueError, match="threads must be >= 1"):
+            load_policy(artefacts[1]["torchscript"], threads=0)
+    finally:
+        torch.set_num_threads(before)
+
+
+@pytest.mark.slow  # the AOTInductor build compiles C++ (about 30 s here)
+def test_aoti_package_steps_like_the_eager_policy(artefacts, tmp_path):
+    from meped_rl.export.runner import compile_aoti_package
+
+    policy, paths = artefacts
+    pkg = compile_aoti_package(paths["torch.export"], tmp_path / "p_aoti.pt2")
+    runner = load_policy(pkg)
+    assert runner.metadata["artefact"] == "aotinductor"
+    assert runner.metadata["weights_sha256"] == load_policy(paths["torch.export"]).metadata["weights_sha256"]
+    obs, cmd = _inputs(1)
+    state = policy.initial_state(1)
+    for _ in range(50):
+        with torch.no_grad():
+            ref, state = policy(obs, cmd, state)
+        np.testing.assert_allclose(runner.step(obs[0].numpy(), cmd[0].numpy()), ref[0].numpy(), atol=1e-5)
+    (tmp_path / "ts.pt2").write_bytes(paths["torchscript"].read_bytes())
+    with pytest.raises(ArtefactError, match="cannot load as a torch.export artefact"):
+        compile_aoti_package(tmp_path / "ts.pt2", tmp_path / "x.pt2")
+    assert not (tmp_path / "x.pt2").exists()

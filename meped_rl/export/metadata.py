@@ -36,7 +36,7 @@ from typing import Any
 METADATA_FILE = "meped_rl_metadata.json"
 FORMAT = "meped_rl.policy"
 FORMAT_VERSION = 2
-ARTEFACT_KINDS: tuple[str, ...] = ("torchscript", "torch.export")
+ARTEFACT_KINDS: tuple[str, ...] = ("torchscript", "torch.export", "aotinductor")
 COMMAND_FIELDS: tuple[tuple[str, int], ...] = (("heading", 2), ("velocity", 2))
 REQUIRED_KEYS: tuple[str, ...] = (
     "format", "format_version", "artefact", "project_version", "torch_version", "weights_sha256",

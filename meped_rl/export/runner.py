@@ -1,10 +1,11 @@
-"""Torch-only runner for exported DNN-CPG policies (TorchScript ``.pt`` or ``torch.export`` ``.pt2``).
+"""Torch-only runner for exported DNN-CPG policies: TorchScript ``.pt``, ``torch.export`` ``.pt2``, and
+AOTInductor packages (``.pt2`` archives holding a compiled ``.so``, written by ``compile_aoti_package``).
 
 Runs on the robot's computer with only ``torch`` and ``numpy`` installed: nothing on this module's
 import path imports TorchRL, tensordict, MuJoCo or dm-control (a test checks it in a subprocess
 that cannot import them).
 
-    runner = load_policy("outputs/export/dnn_cpg.pt2")
+    runner = load_policy("outputs/export/dnn_cpg.pt2")   # threads=1: torch.set_num_threads(1)
     runner.reset()                                   # CPG state from the artefact, batch 1
     action = runner.step(observation, command)       # [26], [4] -> [8] rad; keeps the CPG state
 
@@ -15,8 +16,15 @@ command limits and the control period come from the artefact's metadata
 
 Loading checks, each failure an ``ArtefactError`` naming the file and the problem: the zip
 archive's CRC-32 of every member (a changed byte anywhere), the metadata (``metadata.check``), the
-program's tensors against ``weights_sha256``, and one probe step from the initial CPG state whose
-action must have one finite entry per joint and whose next state the metadata's shape.
+program's tensors against ``weights_sha256`` (TorchScript and torch.export; an AOTInductor package's
+weights are compiled into its ``.so``, which the CRCs protect, and were checked against the same hash
+when it was packaged), and one probe step from the initial CPG state whose action must have one
+finite entry per joint and whose next state the metadata's shape.
+
+Threads: ``load_policy(path, threads=1)`` sets torch's intra-op thread count (process-wide) to 1
+unless told otherwise: a batch-1 step is a few small kernels, and on a loaded 2-core machine torch's
+default thread count made it 20-30x slower (5.4 ms instead of 0.2 ms per step measured for ``.pt``).
+``threads=None`` leaves torch's setting alone.
 
 Stepping never returns a non-finite joint target (on the robot a target is a servo command):
 inputs are checked first (``ValueError`` naming the layout field: non-finite observation, command
@@ -30,6 +38,7 @@ the caller stops sending, and the servo bridge's 200 ms watchdog holds the robot
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import zipfile
 from pathlib import Path
@@ -96,12 +105,47 @@ def _check_archive(path: Path, kind: str) -> None:
         )
 
 
+AOTI_MARKER = "/data/aotinductor/"  # archive members of an AOTInductor package
+AOTI_METADATA = f"extra/{METADATA_FILE}"  # where compile_aoti_package puts the metadata in the package
+
+
+def _kind(path: Path) -> str:
+    if path.suffix != ".pt2":
+        return "torchscript"
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = archive.namelist()
+    except Exception:  # unreadable: reported by _check_archive with the kind's wording
+        return "torch.export"
+    return "aotinductor" if any(AOTI_MARKER in n for n in names) else "torch.export"
+
+
+def _aoti_metadata(path: Path) -> str:
+    with zipfile.ZipFile(path) as archive:
+        members = [n for n in archive.namelist() if n.endswith("/" + AOTI_METADATA)]
+        return archive.read(members[0]).decode() if members else ""
+
+
+class _AOTIProgram:
+    """An AOTInductor package's model with the two-output call of the other artefacts."""
+
+    def __init__(self, model: Any) -> None:
+        self.model = model
+
+    def __call__(self, observation: torch.Tensor, command: torch.Tensor, cpg_state: torch.Tensor) -> Any:
+        action, next_state = self.model(observation, command, cpg_state)
+        return action, next_state
+
+
 def _load_program(path: Path) -> tuple[Any, dict[str, Any], str]:
     extra = {METADATA_FILE: ""}
-    kind = "torch.export" if path.suffix == ".pt2" else "torchscript"
+    kind = _kind(path)
     _check_archive(path, kind)
     try:
-        if kind == "torch.export":
+        if kind == "aotinductor":
+            program = _AOTIProgram(torch._inductor.aoti_load_package(str(path)))
+            extra[METADATA_FILE] = _aoti_metadata(path)
+        elif kind == "torch.export":
             program = torch.export.load(str(path), extra_files=extra).module()
         else:
             with jit_deprecation_acknowledged("load"):
@@ -138,7 +182,7 @@ class PolicyRunner:
         self.speed_range = tuple(float(v) for v in metadata["command_limits"]["speed_range"])
         self.control_period_s = float(metadata["control_period_s"])
         self._initial = torch.tensor(metadata["initial_cpg_state"], dtype=torch.float32)
-        actual = weights_hash(program)
+        actual = metadata["weights_sha256"] if isinstance(program, _AOTIProgram) else weights_hash(program)
         if actual != metadata["weights_sha256"]:
             raise ArtefactError(
                 f"{source}: the program's weights hash to {actual}, the metadata's weights_sha256 says "
@@ -256,14 +300,52 @@ class PolicyRunner:
         return out[0] if single else out
 
 
-def load_policy(path: str | Path) -> PolicyRunner:
-    """Load a TorchScript (``.pt``) or ``torch.export`` (``.pt2``) policy with its metadata.
+def load_policy(path: str | Path, threads: int | None = 1) -> PolicyRunner:
+    """Load a TorchScript (``.pt``), ``torch.export`` or AOTInductor (``.pt2``) policy with its metadata,
+    after setting torch's thread count to ``threads`` (None: leave it).
 
-    Raises ``FileNotFoundError`` for a missing file and ``ArtefactError`` for one that is truncated,
-    corrupt, lacks the meped_rl metadata or does not match it (module docstring).
+    Raises ``FileNotFoundError`` for a missing file, ``ValueError`` for ``threads < 1`` and
+    ``ArtefactError`` for a file that is truncated, corrupt, lacks the meped_rl metadata or does not
+    match it (module docstring).
     """
     p = Path(path)
+    if threads is not None:
+        if int(threads) < 1:
+            raise ValueError(f"threads must be >= 1 (or None to keep torch's setting), got {threads}")
+        torch.set_num_threads(int(threads))
     if not p.is_file():
         raise FileNotFoundError(f"policy artefact {p} does not exist")
     program, meta, _ = _load_program(p)
     return PolicyRunner(program, meta, source=str(p))
+
+
+def compile_aoti_package(program_path: str | Path, package_path: str | Path) -> Path:
+    """Compile a validated ``torch.export`` artefact into an AOTInductor package (needs a C++ compiler;
+    about half a minute), with the same metadata (``artefact: "aotinductor"``, the source's weights
+    hash) inside; the package is loaded back and probed before this returns. Export time only: the
+    runner loads the package without a compiler."""
+    src, dst = Path(program_path), Path(package_path)
+    if dst.suffix != ".pt2":
+        raise ValueError(f"an AOTInductor package must be named *.pt2, got {dst}")
+    extra = {METADATA_FILE: ""}
+    _check_archive(src, "torch.export")
+    try:
+        program = torch.export.load(str(src), extra_files=extra)
+    except Exception as e:
+        raise _unreadable(src, "torch.export", e) from e
+    source_meta = loads(extra[METADATA_FILE], str(src))
+    if source_meta["artefact"] != "torch.export":
+        raise ArtefactError(f"{src}: a {source_meta['artefact']} artefact; AOTInductor compiles torch.export ones")
+    meta = dict(source_meta, artefact="aotinductor")
+    tmp = dst.with_name(f".tmp.{dst.name}")
+    try:
+        torch._inductor.aoti_compile_and_package(program, package_path=str(tmp))
+        with zipfile.ZipFile(tmp) as archive:
+            root = archive.namelist()[0].split("/")[0]
+        with zipfile.ZipFile(tmp, "a") as archive:
+            archive.writestr(f"{root}/{AOTI_METADATA}", json.dumps(check(meta, str(dst)), indent=1, sort_keys=True))
+        load_policy(tmp, threads=None)  # the package loads and its probe step runs
+        tmp.replace(dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return dst
