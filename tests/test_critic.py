@@ -12,6 +12,7 @@ from meped_rl.modules.critic import (
     make_action_history_transform,
     make_critic,
 )
+from meped_rl.modules.keys import MOTION_STATE_DIM
 
 K, A, S = 4, 8, 10
 
@@ -99,13 +100,13 @@ def test_factory_sizes_itself_from_specs(env_and_rollout):
     critic = make_critic(env, extra_keys=["base_lin_vel", "foot_contact"], state_hidden=[16], hidden_size=8,
                          head_hidden=[8])
     # command 4 + robot state 26 + oscillator 4 x 2 + base velocity 3 + contacts 4
-    assert critic.core.state_dim == 4 + 26 + 8 + 3 + 4
+    assert critic.core.state_dim == MOTION_STATE_DIM + 26 + 8 + 3 + 4
     assert critic.core.history_length == K and critic.core.action_dim == A
     assert critic.in_keys[-2:] == [HISTORY_KEY, "action"]
     out = critic(td.clone())
     assert out["state_action_value"].shape == (2, 14, 1)
     mlp = make_critic(env, kind="mlp", mlp_hidden=[16])
-    assert mlp.core.state_dim == 4 + 26 + 8 and HISTORY_KEY not in mlp.in_keys
+    assert mlp.core.state_dim == MOTION_STATE_DIM + 26 + 8 and HISTORY_KEY not in mlp.in_keys
     assert torch.isfinite(mlp(td.clone())["state_action_value"]).all()
     with pytest.raises(ValueError, match="lacks critic keys"):
         make_critic(env, extra_keys=["no_such_key"])

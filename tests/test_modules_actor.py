@@ -19,6 +19,7 @@ from torchrl.modules.utils import get_primers_from_module
 from torchrl.objectives import DDPGLoss
 
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
+from meped_rl.modules.keys import MOTION_STATE_DIM
 
 
 class ToyMePedEnv(EnvBase):
@@ -97,7 +98,8 @@ def make_actor(horizon=3):
 def test_factory_sizes_from_specs():
     actor = make_actor()
     core = actor.core
-    assert (core.motion_dim, core.robot_state_dim, core.action_dim, core.num_oscillators) == (4, 26, 8, 6)
+    dims = (core.motion_dim, core.robot_state_dim, core.action_dim, core.num_oscillators)
+    assert dims == (4, 26, 8, 6)  # the toy env's command
     assert core.config["action_low"][:2] == pytest.approx([-0.7854, -0.5236])
     assert core.config["robot_input_scale"][-1] == 10.0  # linear acceleration ~ g
     primer = get_primers_from_module(actor)
@@ -278,7 +280,7 @@ def test_actor_on_the_meped_env():
     env = make_env("walk", num_envs=2, seed=0)
     torch.manual_seed(0)
     actor = make_dnn_cpg_actor(env, horizon=2)
-    assert (actor.core.motion_dim, actor.core.robot_state_dim, actor.core.action_dim) == (4, 26, 8)
+    assert (actor.core.motion_dim, actor.core.robot_state_dim, actor.core.action_dim) == (MOTION_STATE_DIM, 26, 8)
     collector = Collector(env, actor, frames_per_batch=20, total_frames=20, auto_register_policy_transforms=True)
     data = next(iter(collector))
     collector.shutdown()

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from meped_rl.assets import actuator_ranges
-from meped_rl.modules import DNNCPG, ROBOT_STATE_DIM, ROBOT_STATE_KEYS, SimpleDNNCPG
+from meped_rl.modules import DNNCPG, MOTION_STATE_DIM, ROBOT_STATE_DIM, ROBOT_STATE_KEYS, SimpleDNNCPG
 
 RANGES = torch.as_tensor(actuator_ranges(), dtype=torch.float32)
 
@@ -18,7 +18,8 @@ def make_core(**kw):
 
 def inputs(*batch, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return torch.randn(*batch, 4, generator=g), torch.randn(*batch, 26, generator=g), torch.zeros(*batch, 6, 2)
+    return (torch.randn(*batch, MOTION_STATE_DIM, generator=g), torch.randn(*batch, 26, generator=g),
+            torch.zeros(*batch, 6, 2))
 
 
 def test_robot_state_keys_constant():
@@ -73,7 +74,7 @@ def test_lookahead_and_sequence_match_stepping():
         assert torch.allclose(acts[:, h], ah, atol=1e-5)
     T = 6
     g = torch.Generator().manual_seed(1)
-    cmds, rss = torch.randn(3, T, 4, generator=g), torch.randn(3, T, 26, generator=g)
+    cmds, rss = torch.randn(3, T, MOTION_STATE_DIM, generator=g), torch.randn(3, T, 26, generator=g)
     reset = torch.zeros(3, T, dtype=torch.bool)
     reset[1, 3] = True
     seq, states, _, _ = core.sequence(cmds, rss, z, reset)
@@ -115,14 +116,14 @@ def test_vision_encoder_path():
 def test_bad_inputs_are_named():
     core = make_core()
     cmd, rs, z = inputs(2)
-    with pytest.raises(ValueError, match=r"motion_state must have shape \[\.\.\., 4\]"):
+    with pytest.raises(ValueError, match=rf"motion_state must have shape \[\.\.\., {MOTION_STATE_DIM}\]"):
         core(torch.zeros(2, 3), rs, z)
     with pytest.raises(ValueError, match=r"robot_state must have shape \[\.\.\., 26\]"):
         core(cmd, torch.zeros(2, 25), z)
     with pytest.raises(ValueError, match=r"cpg_state must have shape \[\.\.\., 6, 2\]"):
         core(cmd, rs, torch.zeros(2, 5, 2))
     bad = cmd.clone()
-    bad[0, 2] = float("nan")
+    bad[0, -1] = float("nan")
     with pytest.raises(ValueError, match="motion_state contains non-finite"):
         core(bad, rs, z)
     with pytest.raises(ValueError, match="cpg_state contains non-finite"):
@@ -143,3 +144,35 @@ def test_simple_dnn_cpg_trajectory_matches_stepping():
     for t in range(10):
         out, z = model(omega0, mu, z)
         assert torch.allclose(traj[:, t], out, atol=1e-5)
+
+
+def test_config_dataclass_is_what_a_checkpoint_stores(tmp_path):
+    """DNNCPG(config) and DNNCPG(**fields) build the same core; dict(config) = asdict(config), plain values
+    (lists, as checkpoints stored them before the dataclass), round-trips through torch.save(weights_only)."""
+    import dataclasses
+
+    from meped_rl.modules import DNNCPGConfig
+
+    config = DNNCPGConfig(num_oscillators=6, motion_hidden=(16,), action_low=RANGES[:, 0].tolist(),
+                          action_high=RANGES[:, 1].tolist())
+    torch.manual_seed(0)
+    core = DNNCPG(config)
+    torch.manual_seed(0)
+    same = DNNCPG(num_oscillators=6, motion_hidden=[16], action_low=RANGES[:, 0], action_high=RANGES[:, 1])
+    assert core.config is config and same.config == config
+    for (name, a), (_, b) in zip(core.state_dict().items(), same.state_dict().items(), strict=True):
+        assert torch.equal(a, b), name
+    stored = dict(core.config)
+    assert stored == dataclasses.asdict(config) and stored["motion_hidden"] == [16]
+    assert all(type(v) in (int, float, str, list, type(None)) for v in stored.values())
+    torch.save({"config": stored}, tmp_path / "c.pt")
+    loaded = torch.load(tmp_path / "c.pt", weights_only=True)["config"]
+    assert DNNCPG(**loaded).config == config
+    with pytest.raises(TypeError, match="not both"):
+        DNNCPG(config, num_oscillators=4)
+    with pytest.raises(TypeError, match="unknown_size"):
+        DNNCPG(unknown_size=3)
+    with pytest.raises(ValueError, match="mlp_hidden"):
+        DNNCPGConfig(mlp_hidden=[0])
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.num_oscillators = 3

@@ -8,10 +8,16 @@ Input conventions of the MePed env (``meped_rl.envs``), in the order the actor c
   quaternion w-first), angular_velocity (3), linear_acceleration (3): 26 values.
 
 Both lists live in :mod:`meped_rl.modules.keys`, the single copy every module reads.
+
+The cores (oscillators, complex MLP, encoders, :class:`DNNCPG`) are imported here and need only torch:
+the torch-only runner (``meped_rl.export.runner``) imports this package on the robot's host. The
+TensorDict/TorchRL side, :class:`~meped_rl.modules.actor.DNNCPGActor`, :func:`make_dnn_cpg_actor`, the
+critics and their factories, is exported lazily: its module is imported on first access of the name
+(``meped_rl.modules.DNNCPGActor``), so ``import meped_rl.modules`` alone never loads torchrl or tensordict.
 """
 
 from meped_rl.modules.complex import ACTIVATIONS, ComplexActivation, ComplexLinear, ComplexMLP
-from meped_rl.modules.dnn_cpg import DNNCPG, SimpleDNNCPG
+from meped_rl.modules.dnn_cpg import DNNCPG, DNNCPGConfig, SimpleDNNCPG, SimpleDNNCPGConfig
 from meped_rl.modules.encoders import MotionEncoder, RobotStateEncoder, VisionEncoder
 from meped_rl.modules.hopf import (
     INTEGRATORS,
@@ -26,6 +32,7 @@ from meped_rl.modules.keys import MOTION_STATE_DIM, MOTION_STATE_KEYS, ROBOT_STA
 __all__ = [
     "ACTIVATIONS",
     "DNNCPG",
+    "DNNCPGConfig",
     "INTEGRATORS",
     "MOTION_STATE_DIM",
     "MOTION_STATE_KEYS",
@@ -38,9 +45,34 @@ __all__ = [
     "MotionEncoder",
     "RobotStateEncoder",
     "SimpleDNNCPG",
+    "SimpleDNNCPGConfig",
     "VisionEncoder",
     "hopf_euler_step",
     "hopf_exact_step",
     "hopf_rk4_step",
     "hopf_vector_field",
 ]
+
+#: Names exported from the TorchRL-dependent modules, imported on first access (module ``__getattr__``).
+_LAZY: dict[str, str] = {
+    **dict.fromkeys(("DNNCPGActor", "make_dnn_cpg_actor", "env_specs", "INPUT_SCALES", "STATE_KEY", "OMEGA_KEY",
+                     "MU_KEY", "LOOKAHEAD_KEY"), "meped_rl.modules.actor"),
+    **dict.fromkeys(("RecurrentCritic", "MLPCritic", "CriticModule", "GRU", "make_critic",
+                     "make_action_history_transform", "default_state_keys", "CRITIC_KINDS", "HISTORY_KEY",
+                     "VALUE_KEY"), "meped_rl.modules.critic"),
+}
+__all__ += sorted(_LAZY)
+
+
+def __getattr__(name: str) -> object:
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))

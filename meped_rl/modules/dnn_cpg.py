@@ -24,7 +24,8 @@ hard clip.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field, fields
 from typing import Any, Optional
 
 import torch
@@ -34,29 +35,71 @@ from meped_rl.modules._checks import check_finite, check_last_dims, eager
 from meped_rl.modules.complex import ComplexMLP
 from meped_rl.modules.encoders import MotionEncoder, RobotStateEncoder, VisionEncoder
 from meped_rl.modules.hopf import HopfOscillator
+from meped_rl.modules.keys import MOTION_STATE_DIM, ROBOT_STATE_DIM
+
+
+class _FieldMapping(Mapping):
+    """Read-only mapping view of a config dataclass: ``dict(config)`` is ``dataclasses.asdict(config)``
+    (the plain values a checkpoint stores), ``Core(**config)`` rebuilds the architecture, ``config[name]``
+    reads a field, and a config equals the dict of its fields."""
+
+    def __getitem__(self, name: str) -> Any:
+        if name not in self._names():
+            raise KeyError(name)
+        return getattr(self, name)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names())
+
+    def __len__(self) -> int:
+        return len(self._names())
+
+    def _names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(self))
+
+
+def _ints(name: str, values: Sequence[int]) -> list[int]:
+    out = [int(v) for v in values]
+    if any(v < 1 for v in out):
+        raise ValueError(f"{name} must be widths >= 1, got {out}")
+    return out
+
+
+def _floats(values: Sequence[float] | None) -> list[float] | None:
+    return None if values is None else [float(v) for v in values]
+
+
+@dataclass(frozen=True, eq=False)
+class SimpleDNNCPGConfig(_FieldMapping):
+    """Architecture of :class:`SimpleDNNCPG` (Fig. 3.7): n harmonics, complex MLP widths, oscillator step (s),
+    outputs, complex activation."""
+
+    num_oscillators: int = 20
+    hidden: list[int] = field(default_factory=lambda: [50])
+    dt: float = 0.001
+    out_features: int = 8
+    activation: str = "split_tanh"
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "num_oscillators", int(self.num_oscillators))
+        set_(self, "hidden", _ints("hidden", self.hidden))
+        set_(self, "dt", float(self.dt))
+        set_(self, "out_features", int(self.out_features))
 
 
 class SimpleDNNCPG(nn.Module):
-    """Fig. 3.7: Hopf bank at k omega_0 -> complex MLP -> real part, 8 joint activations."""
+    """Fig. 3.7: Hopf bank at k omega_0 -> complex MLP -> real part, 8 joint activations.
 
-    def __init__(
-        self,
-        num_oscillators: int = 20,
-        hidden: Sequence[int] = (50,),
-        dt: float = 0.001,
-        out_features: int = 8,
-        activation: str = "split_tanh",
-    ):
+    ``SimpleDNNCPG(config)``, or ``SimpleDNNCPG(*values, **fields)`` of :class:`SimpleDNNCPGConfig`.
+    """
+
+    def __init__(self, *args: Any, **fields: Any):
         super().__init__()
-        self.config: dict[str, Any] = {
-            "num_oscillators": int(num_oscillators),
-            "hidden": [int(h) for h in hidden],
-            "dt": float(dt),
-            "out_features": int(out_features),
-            "activation": activation,
-        }
-        self.oscillator = HopfOscillator(num_oscillators, dt)
-        self.mlp = ComplexMLP(num_oscillators, list(hidden), out_features, activation)
+        self.config: SimpleDNNCPGConfig = _resolve(SimpleDNNCPGConfig, args, fields)
+        cfg = self.config
+        self.oscillator = HopfOscillator(cfg.num_oscillators, cfg.dt)
+        self.mlp = ComplexMLP(cfg.num_oscillators, list(cfg.hidden), cfg.out_features, cfg.activation)
 
     def forward(self, omega0: Tensor, mu: Tensor, cpg_state: Tensor) -> tuple[Tensor, Tensor]:
         """One step: ``omega0, mu (..., 1)``, ``cpg_state (..., n, 2)`` -> (output (..., 8), next state)."""
@@ -69,14 +112,16 @@ class SimpleDNNCPG(nn.Module):
         return self.mlp.real(self.oscillator.unroll(z0, omega0, mu, steps))
 
 
-class DNNCPG(nn.Module):
-    """The full DNN-CPG core (Fig. 3.8), the actor of DDPG.
+@dataclass(frozen=True, eq=False)
+class DNNCPGConfig(_FieldMapping):
+    """Architecture of :class:`DNNCPG` (Fig. 3.8), plain values (what a checkpoint stores, ``dict(config)``).
 
-    Args:
+    Attributes:
         num_oscillators: n harmonics of the CPG.
         dt: oscillator step (s): the env's control period (0.02 s).
         motion_dim, robot_state_dim, action_dim: input and output sizes (defaults: the MePed env's
-            ``command`` (4), :data:`meped_rl.modules.ROBOT_STATE_KEYS` (26), 8 joints).
+            :data:`~meped_rl.modules.keys.MOTION_STATE_DIM` and :data:`~meped_rl.modules.keys.ROBOT_STATE_DIM`,
+            8 joints).
         motion_hidden, motion_embedding: motion encoder widths and embedding size.
         robot_hidden, robot_embedding: robot-state encoder widths and embedding size.
         mlp_hidden: hidden widths of the complex MLP.
@@ -87,75 +132,86 @@ class DNNCPG(nn.Module):
         vision_channels: image channels of the optional vision encoder (0: none).
         vision_embedding: its embedding size.
         integrator, substeps: see :class:`~meped_rl.modules.hopf.HopfOscillator`.
-
-    :attr:`config` holds every constructor argument (plain Python values) so ``DNNCPG(**config)``
-    rebuilds the architecture.
     """
 
-    def __init__(
-        self,
-        num_oscillators: int = 12,
-        dt: float = 0.02,
-        motion_dim: int = 4,
-        robot_state_dim: int = 26,
-        action_dim: int = 8,
-        motion_hidden: Sequence[int] = (64, 64),
-        motion_embedding: int = 16,
-        robot_hidden: Sequence[int] = (64,),
-        robot_embedding: int = 16,
-        mlp_hidden: Sequence[int] = (64,),
-        activation: str = "split_tanh",
-        omega_range: Sequence[float] = (1.0, 20.0),
-        mu_range: Sequence[float] = (0.1, 5.0),
-        motion_input_scale: Sequence[float] | None = None,
-        robot_input_scale: Sequence[float] | None = None,
-        action_low: Sequence[float] | None = None,
-        action_high: Sequence[float] | None = None,
-        vision_channels: int = 0,
-        vision_embedding: int = 16,
-        integrator: str = "exact",
-        substeps: int = 1,
-    ):
-        super().__init__()
+    num_oscillators: int = 12
+    dt: float = 0.02
+    motion_dim: int = MOTION_STATE_DIM
+    robot_state_dim: int = ROBOT_STATE_DIM
+    action_dim: int = 8
+    motion_hidden: list[int] = field(default_factory=lambda: [64, 64])
+    motion_embedding: int = 16
+    robot_hidden: list[int] = field(default_factory=lambda: [64])
+    robot_embedding: int = 16
+    mlp_hidden: list[int] = field(default_factory=lambda: [64])
+    activation: str = "split_tanh"
+    omega_range: list[float] = field(default_factory=lambda: [1.0, 20.0])
+    mu_range: list[float] = field(default_factory=lambda: [0.1, 5.0])
+    motion_input_scale: list[float] | None = None
+    robot_input_scale: list[float] | None = None
+    action_low: list[float] | None = None
+    action_high: list[float] | None = None
+    vision_channels: int = 0
+    vision_embedding: int = 16
+    integrator: str = "exact"
+    substeps: int = 1
 
-        def floats(x: Sequence[float] | None) -> list[float] | None:
-            return None if x is None else [float(v) for v in x]
-
-        self.config: dict[str, Any] = {
-            "num_oscillators": int(num_oscillators),
-            "dt": float(dt),
-            "motion_dim": int(motion_dim),
-            "robot_state_dim": int(robot_state_dim),
-            "action_dim": int(action_dim),
-            "motion_hidden": [int(h) for h in motion_hidden],
-            "motion_embedding": int(motion_embedding),
-            "robot_hidden": [int(h) for h in robot_hidden],
-            "robot_embedding": int(robot_embedding),
-            "mlp_hidden": [int(h) for h in mlp_hidden],
-            "activation": activation,
-            "omega_range": floats(omega_range),
-            "mu_range": floats(mu_range),
-            "motion_input_scale": floats(motion_input_scale),
-            "robot_input_scale": floats(robot_input_scale),
-            "action_low": floats(action_low),
-            "action_high": floats(action_high),
-            "vision_channels": int(vision_channels),
-            "vision_embedding": int(vision_embedding),
-            "integrator": integrator,
-            "substeps": int(substeps),
-        }
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        for name in ("num_oscillators", "motion_dim", "robot_state_dim", "action_dim", "motion_embedding",
+                     "robot_embedding", "vision_channels", "vision_embedding", "substeps"):
+            set_(self, name, int(getattr(self, name)))
         for name in ("num_oscillators", "motion_dim", "robot_state_dim", "action_dim"):
-            if self.config[name] < 1:
-                raise ValueError(f"{name} must be >= 1, got {self.config[name]}")
-        self.num_oscillators = int(num_oscillators)
-        self.motion_dim = int(motion_dim)
-        self.robot_state_dim = int(robot_state_dim)
-        self.action_dim = int(action_dim)
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("motion_hidden", "robot_hidden", "mlp_hidden"):
+            set_(self, name, _ints(name, getattr(self, name)))
+        for name in ("omega_range", "mu_range", "motion_input_scale", "robot_input_scale", "action_low",
+                     "action_high"):
+            set_(self, name, _floats(getattr(self, name)))
+        set_(self, "dt", float(self.dt))
+        if (self.action_low is None) != (self.action_high is None):
+            raise ValueError("action_low and action_high must be given together")
+
+
+def _resolve(kind: type, args: tuple[Any, ...], fields_: dict[str, Any]) -> Any:
+    """The config of a core built as ``Core(config)``, or as ``Core(*values, **fields)`` in the config's field
+    order (the constructor's arguments before the dataclass)."""
+    if len(args) == 1 and isinstance(args[0], kind):
+        if fields_:
+            raise TypeError(f"pass a {kind.__name__} or its fields, not both (got {sorted(fields_)})")
+        return args[0]
+    return kind(*args, **fields_)
+
+
+class DNNCPG(nn.Module):
+    """The full DNN-CPG core (Fig. 3.8), the actor of DDPG.
+
+    ``DNNCPG(config)`` with a :class:`DNNCPGConfig`, or ``DNNCPG(*values, **fields)``. :attr:`config`
+    is that dataclass; ``dict(core.config)`` (``dataclasses.asdict``) is what a checkpoint stores, and
+    ``DNNCPG(**stored)`` rebuilds the architecture (checkpoints written before the dataclass store the same
+    dict).
+    """
+
+    def __init__(self, *args: Any, **fields: Any):
+        super().__init__()
+        self.config: DNNCPGConfig = _resolve(DNNCPGConfig, args, fields)
+        cfg = self.config
+        num_oscillators, dt, integrator, substeps = cfg.num_oscillators, cfg.dt, cfg.integrator, cfg.substeps
+        motion_dim, motion_hidden, motion_embedding = cfg.motion_dim, cfg.motion_hidden, cfg.motion_embedding
+        robot_state_dim, robot_hidden, robot_embedding = cfg.robot_state_dim, cfg.robot_hidden, cfg.robot_embedding
+        action_dim, mlp_hidden, activation = cfg.action_dim, cfg.mlp_hidden, cfg.activation
+        vision_channels, vision_embedding = cfg.vision_channels, cfg.vision_embedding
+        action_low, action_high = cfg.action_low, cfg.action_high
+        self.num_oscillators = num_oscillators
+        self.motion_dim = motion_dim
+        self.robot_state_dim = robot_state_dim
+        self.action_dim = action_dim
         self.oscillator = HopfOscillator(num_oscillators, dt, integrator, substeps)
         self.motion_encoder = MotionEncoder(
-            motion_dim, motion_hidden, motion_embedding, omega_range, mu_range, motion_input_scale
+            motion_dim, motion_hidden, motion_embedding, cfg.omega_range, cfg.mu_range, cfg.motion_input_scale
         )
-        self.robot_encoder = RobotStateEncoder(robot_state_dim, robot_hidden, robot_embedding, robot_input_scale)
+        self.robot_encoder = RobotStateEncoder(robot_state_dim, robot_hidden, robot_embedding, cfg.robot_input_scale)
         self.vision_encoder = VisionEncoder(vision_channels, vision_embedding) if vision_channels > 0 else None
         self.has_vision = vision_channels > 0
         embed = motion_embedding + robot_embedding + (vision_embedding if self.has_vision else 0)
@@ -164,9 +220,7 @@ class DNNCPG(nn.Module):
         self.bounded = action_low is not None or action_high is not None
         low = torch.zeros(action_dim)
         high = torch.zeros(action_dim)
-        if self.bounded:
-            if action_low is None or action_high is None:
-                raise ValueError("action_low and action_high must be given together")
+        if action_low is not None and action_high is not None:
             low = torch.as_tensor(list(action_low), dtype=torch.float32)
             high = torch.as_tensor(list(action_high), dtype=torch.float32)
             if low.shape != (action_dim,) or high.shape != (action_dim,):
