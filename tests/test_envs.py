@@ -1,6 +1,5 @@
 """dm-control tasks: sensors read true values, seeds reproduce, falls and divergences end episodes."""
 
-import math
 
 import mujoco
 import numpy as np
@@ -101,30 +100,43 @@ def test_a_forced_fall_terminates_the_episode():
 
 
 def test_command_is_sampled_in_range_and_fixed_commands_are_validated():
-    env = load("walk", random=0, command={"heading_range": (-0.5, 0.5), "speed_range": (0.02, 0.06)})
-    for _ in range(5):
-        cmd = env.reset().observation["command"]
-        assert np.linalg.norm(cmd[:2]) == pytest.approx(1.0)
-        assert abs(math.atan2(cmd[1], cmd[0])) <= 0.5
-        assert 0.02 <= np.linalg.norm(cmd[2:]) <= 0.06
-        np.testing.assert_allclose(cmd[2:], np.linalg.norm(cmd[2:]) * cmd[:2])
-    fixed = load("walk", random=0, command={"fixed": (1.0, 0.0, 0.05, 0.0)})
-    np.testing.assert_allclose(fixed.reset().observation["command"], [1.0, 0.0, 0.05, 0.0])
-    with pytest.raises(ValueError, match="speed_range"):
-        load("walk", command={"fixed": (1.0, 0.0, 0.5, 0.0)})
-    with pytest.raises(ValueError, match="unit vector"):
-        load("walk", command={"fixed": (2.0, 0.0, 0.05, 0.0)})
+    env = load("walk", random=0, time_limit=12.0,
+               command={"forward_range": (0.02, 0.06), "yaw_rate_range": (-0.3, 0.2)})
+    for _ in range(3):
+        commands = [env.reset().observation["command"].copy()]
+        for _ in range(600):
+            ts = env.step(np.zeros(8))
+            commands.append(ts.observation["command"].copy())
+            if ts.last():
+                break
+        commands = np.array(commands)
+        assert commands.shape[1] == 2
+        assert np.all((0.02 <= commands[:, 0]) & (commands[:, 0] <= 0.06))
+        assert np.all((-0.3 <= commands[:, 1]) & (commands[:, 1] <= 0.2))
+        assert len(np.unique(commands[:, 0])) > 2  # resampled (and ramped) within the episode
+    fixed = load("walk", random=0, command={"fixed": (0.05, -0.2)})
+    np.testing.assert_array_equal(fixed.reset().observation["command"], [0.05, -0.2])
+    with pytest.raises(ValueError, match=r"v_forward 0.5 m/s is outside command.forward_range \[0, 0.24\]"):
+        load("walk", command={"fixed": (0.5, 0.0)})
+    with pytest.raises(ValueError, match="yaw_rate -0.7 rad/s is outside command.yaw_rate_range"):
+        load("walk", command={"sequence": [(1.0, 0.1, 0.0), (1.0, 0.1, -0.7)]})
+    with pytest.raises(ValueError, match="2 finite numbers"):
+        load("walk", command={"fixed": (1.0, 0.0, 0.05, 0.0)})
 
 
 def test_task_reward_is_in_unit_interval_and_rewards_tracking():
-    env = load("walk", random=0, command={"fixed": (1.0, 0.0, 0.05, 0.0)})
+    env = load("walk", random=0, command={"fixed": (0.05, 0.3)})
     env.reset()
     physics, task = env.physics, env.task
     with physics.reset_context():
-        physics.data.qvel[0] = 0.05  # moving forward at the commanded speed
+        physics.data.qvel[0] = 0.05  # moving forward at the commanded speed ...
+        physics.data.qvel[5] = 0.3  # ... and turning at the commanded rate (body z = world z: upright)
     assert task.get_reward(physics) == pytest.approx(1.0, abs=1e-3)
     with physics.reset_context():
-        physics.data.qvel[0] = -0.05
+        physics.data.qvel[5] = -0.3  # turning the wrong way
+    assert 0.0 <= task.get_reward(physics) < 0.01
+    with physics.reset_context():
+        physics.data.qvel[0], physics.data.qvel[5] = -0.05, 0.3
     assert 0.0 <= task.get_reward(physics) < 0.01
 
 

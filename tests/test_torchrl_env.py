@@ -1,7 +1,6 @@
 """The batched TorchRL env: specs, the dm-control reference, threads, per-robot resets, divergence, bad input."""
 
 import functools
-import math
 
 import mujoco
 import numpy as np
@@ -221,13 +220,17 @@ def test_a_task_option_group_of_the_wrong_type_fails_at_construction_naming_it(o
         make_env("walk", **{option: value})
 
 
-def test_a_fixed_command_off_its_heading_is_refused():
-    with pytest.raises(ValueError, match="not along its heading"):
-        make_env("walk", command={"fixed": (1.0, 0.0, 0.0, 0.05), "heading_range": (-1.0, 1.0)})
-    with pytest.raises(ValueError, match="not along its heading"):  # backwards
-        make_env("walk", command={"fixed": (1.0, 0.0, -0.05, 0.0)})
-    make_env("walk", command={"fixed": (math.cos(0.5), math.sin(0.5), 0.05 * math.cos(0.5), 0.05 * math.sin(0.5)),
-                              "heading_range": (-1.0, 1.0)})
+def test_a_command_outside_its_range_is_refused_naming_the_field():
+    with pytest.raises(ValueError, match="v_forward -0.05 m/s is outside command.forward_range"):  # backwards
+        make_env("walk", command={"fixed": (-0.05, 0.0)})
+    with pytest.raises(ValueError, match="yaw_rate 0.6 rad/s is outside command.yaw_rate_range"):
+        make_env("walk", command={"fixed": (0.05, 0.6)})
+    with pytest.raises(ValueError, match="forward_range must satisfy"):
+        make_env("walk", command={"forward_range": (0.1, 0.5)})
+    with pytest.raises(ValueError, match="fixed and command.sequence are exclusive"):
+        make_env("walk", command={"fixed": (0.05, 0.0), "sequence": [(1.0, 0.05, 0.0)]})
+    assert make_env("walk", command={"fixed": (0.05, 0.6), "yaw_rate_range": (-1.0, 1.0)}).reset()["command"].tolist() \
+        == [[pytest.approx(0.05), pytest.approx(0.6)]]
 
 
 @pytest.mark.parametrize("time_limit", [float("nan"), 0.0, -1.0, "10"])
@@ -304,11 +307,11 @@ def test_falls_and_time_limits_end_the_same_steps_as_the_dm_control_task():
 
 def test_numpy_numbers_and_arrays_are_accepted_in_the_task_options():
     env = make_env("walk", seed=1, num_envs=2, time_limit=np.float64(1.0), init_joint_noise=np.float32(0.05),
-                   command={"heading_range": np.array([-0.5, 0.5]), "speed_range": np.array([0.02, 0.05])},
+                   command={"yaw_rate_range": np.array([-0.5, 0.5]), "forward_range": np.array([0.02, 0.05])},
                    randomization={"action_delay": np.array([0, 1]), "friction": np.array([0.8, 1.2])})
     assert env.rollout(3).shape == (2, 3)
-    with pytest.raises(ValueError, match="speed_range"):
-        make_env("walk", command={"speed_range": (True, 0.1)})
+    with pytest.raises(ValueError, match="forward_range"):
+        make_env("walk", command={"forward_range": (True, 0.1)})
 
 
 def test_unknown_task_or_variant_lists_the_valid_names():

@@ -1,4 +1,4 @@
-"""Task configuration: the command ranges, termination thresholds and domain randomisation.
+"""Task configuration: the command (``meped_rl.envs.command``), termination thresholds and domain randomisation.
 
 Plain dataclasses, validated on construction so that a bad value fails at start-up naming the field.
 """
@@ -10,6 +10,8 @@ import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from meped_rl.envs.command import CommandConfig
 
 
 def is_integer(value: object) -> bool:
@@ -30,63 +32,6 @@ def _check_interval(name: str, interval: tuple[float, float], lo: float = -math.
     a, b = interval
     if a > b or a < lo or b > hi:
         raise ValueError(f"{name} must satisfy {lo} <= low <= high <= {hi}, got {interval!r}")
-
-
-@dataclass(frozen=True)
-class CommandConfig:
-    """Per-episode command ranges (body frame).
-
-    The command is ``[heading_x, heading_y, v_x, v_y]``: the heading unit vector the robot should face
-    and walk along, and the desired velocity vector (m/s). Each episode samples a heading angle from
-    ``heading_range`` (rad, 0 = the body's forward axis) and a speed from ``speed_range`` (m/s); the
-    desired velocity is ``speed * heading``. ``fixed`` pins the command instead (validated against the
-    same ranges).
-
-    The default speeds, 0.02–0.10 m/s, are what the SG90-driven drive-function gait (duty factor 0.75)
-    supports: eq. 3.12 with L_T = 62 mm reaches 0.10 m/s at T = 0.6 s, theta_h = 0.49 rad, where the
-    swing's peak hip speed meets the servo's 10.47 rad/s (in the simulator the same gaits walk at
-    0.02 m/s for T = 1.5 s up to 0.10–0.11 m/s for T = 0.6 s).
-    """
-
-    heading_range: tuple[float, float] = (0.0, 0.0)
-    speed_range: tuple[float, float] = (0.02, 0.10)
-    fixed: tuple[float, float, float, float] | None = None
-
-    def __post_init__(self) -> None:
-        _check_interval("command.heading_range", self.heading_range, -math.pi, math.pi)
-        _check_interval("command.speed_range", self.speed_range, 0.0, 1.0)
-        if self.fixed is not None:
-            self.validate(np.asarray(self.fixed, dtype=np.float64))
-
-    def validate(self, command: np.ndarray) -> np.ndarray:
-        """Check a command against the ranges; return it as float64 ``[4]``."""
-        command = np.asarray(command, dtype=np.float64)
-        if command.shape != (4,) or not np.all(np.isfinite(command)):
-            raise ValueError(f"command must be 4 finite numbers [hx, hy, vx, vy], got {command!r}")
-        heading, velocity = command[:2], command[2:]
-        if not math.isclose(float(np.linalg.norm(heading)), 1.0, abs_tol=1e-3):
-            raise ValueError(f"command heading {heading.tolist()} must be a unit vector")
-        angle = math.atan2(heading[1], heading[0])
-        lo, hi = self.heading_range
-        if not lo - 1e-6 <= angle <= hi + 1e-6:
-            raise ValueError(f"command heading angle {angle:.4f} rad is outside heading_range {self.heading_range}")
-        speed = float(np.linalg.norm(velocity))
-        along = float(velocity @ heading) / float(np.linalg.norm(heading))
-        if not math.isclose(along, speed, rel_tol=1e-6, abs_tol=1e-9):
-            raise ValueError(f"command velocity {velocity.tolist()} is not along its heading {heading.tolist()}: "
-                             "the desired velocity is speed * heading")
-        lo, hi = self.speed_range
-        if not lo - 1e-9 <= speed <= hi + 1e-9:
-            raise ValueError(f"command speed {speed:.4f} m/s is outside speed_range {self.speed_range}")
-        return command
-
-    def sample(self, random: np.random.RandomState) -> np.ndarray:
-        if self.fixed is not None:
-            return np.asarray(self.fixed, dtype=np.float64)
-        angle = random.uniform(*self.heading_range)
-        speed = random.uniform(*self.speed_range)
-        heading = np.array([math.cos(angle), math.sin(angle)])
-        return np.concatenate([heading, speed * heading])
 
 
 @dataclass(frozen=True)

@@ -19,11 +19,11 @@ from dm_control.rl import control
 from dm_control.utils import containers
 
 from meped_rl.assets import check_variant, model_path
-from meped_rl.envs.config import CommandConfig, DomainRandomization, TaskConfig, TerminationConfig
+from meped_rl.envs.command import CommandConfig
+from meped_rl.envs.config import DomainRandomization, TaskConfig, TerminationConfig
 from meped_rl.envs.physics import MePedPhysics
-from meped_rl.envs.tasks import Rough, Walk
+from meped_rl.envs.tasks import CONTROL_TIMESTEP, Rough, Walk
 
-CONTROL_TIMESTEP = 0.02  # s
 DEFAULT_TIME_LIMIT = 20.0  # s
 TERRAIN_SIZE = 3.0  # m, half-width of the rough heightfield
 TERRAIN_MAX_HEIGHT = 0.05  # m, heightfield z scale (roughness is a fraction of it)
@@ -124,6 +124,7 @@ def check_time_limit(time_limit: float) -> float:
 def _environment(task: Walk, physics: MePedPhysics, time_limit: float,
                  environment_kwargs: dict | None) -> MePedEnvironment:
     time_limit = check_time_limit(time_limit)
+    task.episode_duration = time_limit  # the length of the command schedules it draws
     kwargs = {"control_timestep": CONTROL_TIMESTEP, **(environment_kwargs or {})}
     return MePedEnvironment(physics, task, time_limit=time_limit, **kwargs)
 

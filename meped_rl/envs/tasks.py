@@ -15,15 +15,18 @@ import numpy as np
 from dm_control.suite import base
 
 from meped_rl.envs.assembly import LoopCloser, place_on_ground
+from meped_rl.envs.command import CommandSchedule, forward_speed, schedule_command, yaw_rate
 from meped_rl.envs.config import TaskConfig
 from meped_rl.envs.physics import MePedPhysics
+
+CONTROL_TIMESTEP = 0.02  # s, the control period (50 Hz; meped_rl.envs.suite says why)
 
 #: Observation keys in the order the task writes them, with their shapes (README lists their units).
 OBSERVATION_LAYOUT: tuple[tuple[str, tuple[int, ...]], ...] = (
     ("joint_pos", (8,)), ("joint_vel", (8,)), ("joint_pos_delta", (8,)), ("orientation", (4,)),
     ("angular_velocity", (3,)), ("linear_acceleration", (3,)), ("foot_contact", (4,)), ("range", (1,)),
-    ("command", (4,)), ("base_pos", (3,)), ("base_quat", (4,)), ("base_lin_vel", (3,)), ("com_pos", (3,)),
-    ("com_vel", (3,)), ("angular_momentum", (3,)), ("actuator_force", (8,)), ("foot_pos", (4, 3)),
+    ("command", (2,)), ("base_pos", (3,)), ("base_quat", (4,)), ("base_lin_vel", (3,)), ("base_ang_vel", (3,)),
+    ("com_pos", (3,)), ("com_vel", (3,)), ("angular_momentum", (3,)), ("actuator_force", (8,)), ("foot_pos", (4, 3)),
 )
 PROPRIOCEPTION_KEYS = tuple(k for k, _ in OBSERVATION_LAYOUT[:9])
 PHYSICS_KEYS = tuple(k for k, _ in OBSERVATION_LAYOUT[9:])
@@ -45,15 +48,29 @@ def split_observation(vector: np.ndarray) -> collections.OrderedDict:
     )
 
 
-def tracking_reward(command: np.ndarray, forward_speed: np.ndarray, upright: np.ndarray) -> np.ndarray:
-    """The task reward of ``Walk`` for a batch: ``command [..., 4]``, base velocity along the heading
-    ``forward_speed [...]`` (m/s), ``upright [...]`` (cosine of the tilt) -> ``[...]`` in [0, 1]."""
-    speed = np.hypot(command[..., 2], command[..., 3])
-    # dm_control.utils.rewards.tolerance(v, (0.8 s, 1.2 s), margin, "gaussian", value_at_margin=0.1),
-    # written out for a batch
-    distance = np.maximum(np.maximum(0.8 * speed - forward_speed, forward_speed - 1.2 * speed), 0.0)
-    distance = distance / np.maximum(0.5 * speed, 0.02)
-    return np.exp(-0.5 * (distance * _GAUSSIAN_SCALE) ** 2) * 0.5 * (1.0 + upright)
+#: Floors of the tracking tolerances' margins: m/s for the forward speed, rad/s for the yaw rate.
+SPEED_MARGIN, YAW_RATE_MARGIN = 0.02, 0.1
+
+
+def _tolerance(value: np.ndarray, target: np.ndarray, margin_floor: float) -> np.ndarray:
+    """dm_control.utils.rewards.tolerance(value, (0.8 c, 1.2 c) sorted, max(0.5 |c|, floor), "gaussian",
+    value_at_margin=0.1) for a batch of targets ``c``, written out."""
+    size = np.abs(target)
+    distance = np.maximum(np.maximum(target - 0.2 * size - value, value - target - 0.2 * size), 0.0)
+    distance = distance / np.maximum(0.5 * size, margin_floor)
+    return np.exp(-0.5 * (distance * _GAUSSIAN_SCALE) ** 2)
+
+
+def tracking_reward(command: np.ndarray, forward_speed: np.ndarray, yaw_rate: np.ndarray,
+                    upright: np.ndarray) -> np.ndarray:
+    """The task reward of ``Walk`` for a batch, in [0, 1]: ``command [..., 2]`` (``meped_rl.envs.command``),
+    the base's velocity along its heading ``forward_speed [...]`` (m/s), its yaw rate about world z
+    ``yaw_rate [...]`` (rad/s) and ``upright [...]`` (cosine of the tilt).
+
+    The product of two tolerances, each 1 within ±20 % of its commanded value and a Gaussian outside
+    over max(50 % of it, :data:`SPEED_MARGIN` / :data:`YAW_RATE_MARGIN`), times ``(1 + upright) / 2``."""
+    return (_tolerance(forward_speed, command[..., 0], SPEED_MARGIN)
+            * _tolerance(yaw_rate, command[..., 1], YAW_RATE_MARGIN) * 0.5 * (1.0 + upright))
 
 
 def heightfield_height(heights: np.ndarray, size: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -76,11 +93,13 @@ def heightfield_height(heights: np.ndarray, size: np.ndarray, xy: np.ndarray) ->
 
 
 class Walk(base.Task):
-    """Walk on flat ground at a commanded heading and velocity (body frame).
+    """Walk on flat ground following the command ``[v_forward, yaw_rate]`` (``meped_rl.envs.command``).
 
-    Reward (in [0, 1], the task's own, usable before the ZMP/COT transforms): a tolerance on the base
-    velocity along the heading, ``1`` within ±20 % of the commanded speed and falling off as a
-    Gaussian over ``max(0.5 * speed, 0.02)`` m/s, times ``(1 + upright) / 2``.
+    The command follows the episode's schedule (drawn at the episode's start from the task's RNG for
+    ``episode_duration`` seconds, which the suite sets to the time limit); after control step ``n`` it
+    is the schedule's value at ``n * CONTROL_TIMESTEP``, and the step's reward scores that command.
+    Reward (in [0, 1], the task's own, usable before the ZMP/COT transforms): :func:`tracking_reward`
+    of the base's velocity along its heading and its yaw rate.
 
     Episodes start from the zero pose plus uniform joint noise (``init_joint_noise``), loops closed,
     feet 1 mm above the ground. An episode terminates (discount 0) on a fall: tilt above
@@ -91,7 +110,10 @@ class Walk(base.Task):
     def __init__(self, config: TaskConfig | None = None, random: int | np.random.RandomState | None = None):
         super().__init__(random=random)
         self.config = config or TaskConfig()
-        self._command = np.zeros(4)
+        self._command = np.zeros(2)
+        self._schedule = np.zeros((1, 2)), np.zeros((1, 2, 2))  # knot times [1, K], values [1, K, 2]
+        self._steps = 0
+        self.episode_duration = math.inf  # s, the schedule's length (the suite sets the time limit)
         self._prev_joint_pos = np.zeros(8)
         self._joint_pos_delta = np.zeros(8)
         self._actions: deque[np.ndarray] = deque()
@@ -103,7 +125,17 @@ class Walk(base.Task):
     # ---- episode set-up ---------------------------------------------------------------------------
     @property
     def command(self) -> np.ndarray:
+        """The current command ``[v_forward, yaw_rate]``."""
         return self._command.copy()
+
+    @property
+    def command_schedule(self) -> CommandSchedule:
+        """This episode's command schedule."""
+        return CommandSchedule(self._schedule[0][0].copy(), self._schedule[1][0].copy())
+
+    def _update_command(self) -> None:
+        t = np.array([self._steps * CONTROL_TIMESTEP])
+        self._command = schedule_command(*self._schedule, t)[0]
 
     @property
     def action_delay(self) -> int:
@@ -116,7 +148,10 @@ class Walk(base.Task):
 
     def initialize_episode(self, physics: MePedPhysics) -> None:
         self._randomize_physics(physics)
-        self._command = self.config.command.sample(self.random)
+        schedule = self.config.command.schedule(self.random, self.episode_duration)
+        self._schedule = schedule.times[None], schedule.values[None]
+        self._steps = 0
+        self._update_command()
         m, d = physics.model, physics.data
         lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
         noise = self.config.init_joint_noise
@@ -188,6 +223,8 @@ class Walk(base.Task):
         joint_pos = physics.joint_pos()
         self._joint_pos_delta = joint_pos - self._prev_joint_pos
         self._prev_joint_pos = joint_pos.copy()
+        self._steps += 1
+        self._update_command()
 
     def observation_vector(self, physics: MePedPhysics) -> np.ndarray:
         """The observation as one flat float64 vector in ``OBSERVATION_LAYOUT`` order (one gather per
@@ -198,7 +235,7 @@ class Walk(base.Task):
         vector = np.concatenate([
             qpos[idx["qpos"]], qvel[idx["qvel"]], self._joint_pos_delta, sd[idx["imu"]],
             sd[idx["touch"]] > 0.0, physics.range(), self._command, qpos[0:7],
-            qvel[0:3], sd[idx["whole_body"]], d.actuator_force, d.site_xpos[idx["foot_sites"]].ravel(),
+            qvel[0:6], sd[idx["whole_body"]], d.actuator_force, d.site_xpos[idx["foot_sites"]].ravel(),
         ])
         self.last_vector = vector
         std = self.config.randomization.obs_noise_std
@@ -215,13 +252,11 @@ class Walk(base.Task):
     def get_observation(self, physics: MePedPhysics) -> collections.OrderedDict:
         return self.observation_from_vector(self.observation_vector(physics))
 
-    def forward_speed(self, physics: MePedPhysics) -> float:
-        """Base velocity along the commanded heading (m/s), body frame."""
-        return float(physics.local_linear_velocity()[:2] @ self._command[:2])
-
     def get_reward(self, physics: MePedPhysics) -> float:
-        return float(tracking_reward(self._command, np.float64(self.forward_speed(physics)),
-                                     np.float64(physics.upright())))
+        d = physics.data.ptr
+        quat = d.qpos[None, 3:7]
+        return float(tracking_reward(self._command[None], forward_speed(d.qvel[None, 0:3], quat),
+                                     yaw_rate(d.qvel[None, 3:6], quat), np.float64(physics.upright()))[0])
 
     def get_termination(self, physics: MePedPhysics) -> float | None:
         d = physics.data.ptr

@@ -8,11 +8,12 @@ numbers do not depend on the thread count. The step is vectorised over the batch
 gathered from ``sensordata`` (the robot's sensors of SPEC §1 -- IMU, bump switches as touch sensors, the
 ultrasonic cone of rangefinders -- and for the rewards subtree CoM / velocity / momentum, actuator
 forces, foot positions and the base z axis) and the state rows (joint and base ``qpos`` / ``qvel``);
-the task reward, falls, time limits and physics divergence are array expressions (no per-robot Python).
+the command (every robot's schedule, ``meped_rl.envs.command``, evaluated at its episode time), the task
+reward, falls, time limits and physics divergence are array expressions (no per-robot Python).
 
 Resets are per robot and reuse the dm-control ``Task`` of ``meped_rl.envs.tasks`` (``load``): each robot
-owns a ``MePedEnvironment`` whose ``reset`` draws the episode (domain randomisation, terrain, command,
-action delay, initial pose with closed loops, standing on the ground) from the robot's RNG (robot ``i``
+owns a ``MePedEnvironment`` whose ``reset`` draws the episode (domain randomisation, terrain, command
+schedule, action delay, initial pose with closed loops, standing on the ground) from the robot's RNG (robot ``i``
 seeded ``seed + i``); its state is then copied into the batch. The dm-control env stays the single-robot
 reference: with the same seed and actions both produce bit-identical observations and task rewards
 (``tests/test_torchrl_env.py``). ``benchmarks/physics_backend.py`` is why this is ``mujoco.batch`` and not
@@ -41,6 +42,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transform, TransformedEnv
 
 from meped_rl.assets import ACTUATOR_NAMES, FOOT_SITES, LEGS
+from meped_rl.envs.command import forward_speed, schedule_command, yaw_rate
 from meped_rl.envs.config import is_integer
 from meped_rl.envs.physics import RANGE_MAX, RANGE_MIN, RANGE_RAYS, MePedPhysics
 from meped_rl.envs.suite import CONTROL_TIMESTEP, DEFAULT_TIME_LIMIT, MePedEnvironment, check_time_limit, load
@@ -88,7 +90,6 @@ class _SensorLayout:
         self.whole_body = cols("com_pos", "com_vel", "angular_momentum")
         self.force = cols(*(f"{name}_force" for name in ACTUATOR_NAMES))
         self.feet = cols(*(f"{site}_pos" for site in FOOT_SITES))
-        self.local_vel = cols("local_linear_velocity")
         self.upright = cols("base_zaxis")[2]  # world z of the body's z axis: xmat[base, 8]
         # one gather from the row [qpos | qvel | sensordata] fills every observation column read directly;
         # joint_pos_delta, foot_contact (touch > 0 in place), range and command are filled in after it
@@ -97,8 +98,8 @@ class _SensorLayout:
             "joint_pos": self.qpos, "joint_vel": nq + self.qvel, "joint_pos_delta": np.zeros(8, dtype=int),
             "orientation": nq + nv + self.imu[:4], "angular_velocity": nq + nv + self.imu[4:7],
             "linear_acceleration": nq + nv + self.imu[7:], "foot_contact": nq + nv + self.touch,
-            "range": np.zeros(1, dtype=int), "command": np.zeros(4, dtype=int), "base_pos": np.arange(3),
-            "base_quat": np.arange(3, 7), "base_lin_vel": nq + np.arange(3),
+            "range": np.zeros(1, dtype=int), "command": np.zeros(2, dtype=int), "base_pos": np.arange(3),
+            "base_quat": np.arange(3, 7), "base_lin_vel": nq + np.arange(3), "base_ang_vel": nq + np.arange(3, 6),
             "com_pos": nq + nv + self.whole_body[:3], "com_vel": nq + nv + self.whole_body[3:6],
             "angular_momentum": nq + nv + self.whole_body[6:], "actuator_force": nq + nv + self.force,
             "foot_pos": nq + nv + self.feet,
@@ -147,7 +148,10 @@ class MePedEnv(EnvBase):
         self._rows = np.arange(num_envs)
         self._history = np.zeros((num_envs, depth, 8))  # [:, k]: the action of k control steps ago
         self._delay = np.zeros(num_envs, dtype=np.int64)
-        self._command = np.zeros((num_envs, 4))
+        self._command = np.zeros((num_envs, 2))
+        knots = self.config.command.max_knots(time_limit)
+        self._knot_times = np.zeros((num_envs, knots))  # every robot's command schedule (padded knots)
+        self._knot_values = np.zeros((num_envs, knots, 2))
         self._prev_joint_pos = np.zeros((num_envs, 8))
         self._obs = np.zeros((num_envs, OBSERVATION_SIZE))
         self._step_count = np.zeros(num_envs, dtype=np.int64)
@@ -253,6 +257,7 @@ class MePedEnv(EnvBase):
             m, d = robot.physics.model.ptr, robot.physics.data.ptr
             mujoco.mj_getState(m, d, self.batch.state[i], _INTEGRATION)
             self._command[i] = robot.task.command
+            self._knot_times[i], self._knot_values[i] = robot.task.command_schedule.padded(self._knot_times.shape[1])
             self._delay[i] = robot.task.action_delay
             self._history[i] = robot.physics.joint_pos()
             if self._rough:
@@ -311,11 +316,14 @@ class MePedEnv(EnvBase):
         diverged = (warnings > self._warnings).any(axis=1) | ~np.isfinite(qpos.sum(axis=1) + self._qvel.sum(axis=1))
         if failed is not None:
             diverged |= failed
+        # every robot's command at its episode time after this step (the task's schedule, as arrays)
+        cmd[:] = schedule_command(self._knot_times, self._knot_values, (self._step_count + 1) * CONTROL_TIMESTEP)
         joint_pos = qpos[:, lay.qpos]
         obs = self._observe(slice(None), joint_pos - self._prev_joint_pos)
         self._prev_joint_pos[:] = joint_pos
         upright = sd[:, lay.upright]
-        reward = tracking_reward(cmd, np.einsum("bi,bi->b", sd[:, lay.local_vel[:2]], cmd[:, :2]), upright)
+        quat, qvel = qpos[:, 3:7], self._qvel
+        reward = tracking_reward(cmd, forward_speed(qvel[:, 0:3], quat), yaw_rate(qvel[:, 3:6], quat), upright)
         term = self.config.termination
         fall = (upright < math.cos(term.max_tilt)) | (qpos[:, 2] - self._ground_height(qpos[:, 0:2]) < term.min_height)
         self._step_count[:] += 1

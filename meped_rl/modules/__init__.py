@@ -2,8 +2,8 @@
 
 Input conventions of the MePed env (``meped_rl.envs``), in the order the actor concatenates them:
 
-- motion state: :data:`MOTION_STATE_KEYS` = ``command`` (4: heading unit vector 2 + desired velocity
-  vector 2, body frame, m/s);
+- motion state: :data:`MOTION_STATE_KEYS` = ``command`` (2: ``[v_forward (m/s), yaw_rate
+  (rad/s)]``, heading frame);
 - robot state: :data:`ROBOT_STATE_KEYS` = joint_pos (8), joint_pos_delta (8), orientation (4,
   quaternion w-first), angular_velocity (3), linear_acceleration (3): 26 values.
 

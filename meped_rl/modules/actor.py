@@ -170,7 +170,7 @@ class DNNCPGActor(TensorDictModuleBase):
 
 # Default per-feature input divisors for the MePed env's keys: a typical magnitude of each quantity.
 INPUT_SCALES: dict[str, tuple[float, ...]] = {
-    "command": (1.0, 1.0, 0.1, 0.1),  # heading unit vector; desired velocity ~0.1 m/s
+    "command": (0.1, 0.5),  # v_forward ~0.1 m/s, yaw rate ~0.5 rad/s
     "joint_pos": (1.0,) * 8,  # rad
     "joint_pos_delta": (0.1,) * 8,  # rad per 20 ms step
     "orientation": (1.0,) * 4,  # unit quaternion

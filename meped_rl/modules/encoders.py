@@ -1,6 +1,6 @@
 """The DNN-CPG's encoders (SPEC §2, report sec. 3.2.3, Fig. 3.8).
 
-- :class:`MotionEncoder`: motion state (heading + desired velocity) -> (omega_0, mu) for the CPG and
+- :class:`MotionEncoder`: motion state (the command [v_forward, yaw_rate]) -> (omega_0, mu) for the CPG and
   an embedding for the complex MLP (the "pedunculopontine nucleus").
 - :class:`RobotStateEncoder`: proprioception (joint angles, their change since the last step,
   orientation, angular velocity, linear acceleration) -> embedding (the "proprioceptive pathway").

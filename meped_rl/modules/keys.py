@@ -6,8 +6,8 @@ take the key lists from here without an import cycle.
 
 from __future__ import annotations
 
-#: Motion state: ``command`` (4: heading unit vector 2 + desired velocity vector 2, body frame, m/s).
-MOTION_STATE_KEYS: tuple[tuple[str, int], ...] = (("command", 4),)
+#: Motion state: ``command`` (2: ``[v_forward (m/s), yaw_rate (rad/s)]``, heading frame, meped_rl.envs.command).
+MOTION_STATE_KEYS: tuple[tuple[str, int], ...] = (("command", 2),)
 #: Robot state, (key, size): joint angles, their change since the last control step, orientation
 #: (quaternion w-first), body-frame angular velocity and linear acceleration: 26 values.
 ROBOT_STATE_KEYS: tuple[tuple[str, int], ...] = (

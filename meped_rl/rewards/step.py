@@ -23,10 +23,17 @@ from meped_rl.kinematics.frames import heading_to_world
 from meped_rl.kinematics.support import diagonal_feet, predict_foot_positions, select_support_diagonal
 from meped_rl.rewards.energy import cost_of_transport, servo_power
 from meped_rl.rewards.stability import StabilityConstants, SupportLines, stability_terms, support_clock
-from meped_rl.rewards.tracking import band_tracking, gait_cost_of_transport, mean_velocity_step, velocity_tracking
+from meped_rl.rewards.tracking import (
+    band_tracking,
+    gait_cost_of_transport,
+    mean_velocity_step,
+    velocity_tracking,
+    yaw_rate,
+    yaw_rate_tracking,
+)
 
 #: The reward terms, in the order of :func:`reward_step`'s ``values`` columns; ``task`` is the env's own reward.
-TERM_NAMES = ("stability", "energy", "velocity", "mean_velocity", "gait_cot", "task")
+TERM_NAMES = ("stability", "energy", "velocity", "mean_velocity", "gait_cot", "yaw_rate", "task")
 #: Diagnostics after the terms: (name, width). ``zmp``/``zmp_o`` world points, ``cot`` and ``power`` (W)
 #: of the instant energy term.
 INFO_COLUMNS = (("zmp", 3), ("zmp_o", 3), ("d_edge", 1), ("sin_tau", 1), ("d_spt", 1), ("cot", 1), ("power", 1))
@@ -65,6 +72,7 @@ class RewardConstants(NamedTuple):
     mean_velocity_sigma: torch.Tensor
     mean_velocity_band: torch.Tensor
     gait_cot_v_min: torch.Tensor
+    yaw_rate_sigma: torch.Tensor
     weights: torch.Tensor
 
 
@@ -105,8 +113,8 @@ def reward_step(
     """Every reward term of the transition into ``obs`` (the next state's keys, ``[B, ...]``).
 
     ``obs``: ``com_pos``, ``com_vel``, ``angular_momentum``, ``foot_pos [B, 4, 3]``, ``foot_contact``,
-    ``base_pos``, ``base_quat``, ``base_lin_vel``, ``command``, ``actuator_force``, ``joint_vel``, ``reward``
-    (the env's own, the ``task`` term), optionally ``com_acc`` and ``angular_momentum_rate``; without them
+    ``base_pos``, ``base_quat``, ``base_lin_vel``, ``base_ang_vel``, ``command``, ``actuator_force``, ``joint_vel``,
+    ``reward`` (the env's own, the ``task`` term), optionally ``com_acc`` and ``angular_momentum_rate``; without them
     they are backward differences against ``previous`` (``com_vel``, ``angular_momentum`` of the step's
     input) over the control step. ``lookahead [B, H, 8]`` (with ``kinematics``) predicts the next support
     line (:func:`meped_rl.kinematics.predict_foot_positions`), else it is the other diagonal's feet now;
@@ -114,7 +122,8 @@ def reward_step(
 
     Terms (SPEC §4–5): ``stability`` M_stability (eq. 4.29); ``energy`` −COT (eq. 4.37, v the CoM's horizontal
     speed clipped at ``cot_v_min``); ``velocity`` exp(−‖v − v_d‖²/σ²) of the instant base velocity;
-    ``mean_velocity`` the band tracking of v̄; ``gait_cot`` −P/(m g v̄·d̂); ``task`` the env's reward.
+    ``mean_velocity`` the band tracking of v̄; ``gait_cot`` −P/(m g v̄·d̂); ``yaw_rate`` exp(−(ω_z − ω_d)²/σ²) of
+    the base's yaw rate; ``task`` the env's reward. v_d is the command's v_forward along the heading.
     """
     f64 = torch.float64
     com_pos, com_vel = obs["com_pos"].to(f64), obs["com_vel"].to(f64)
@@ -148,7 +157,9 @@ def reward_step(
         next_feet = predict_foot_positions(lookahead, obs["base_pos"], base_quat, com_vel, c.lookahead_dt, kinematics)
     a_next, b_next = diagonal_feet(next_feet.to(f64), 1 - diag)
 
-    desired = heading_to_world(obs["command"][..., 2:4].to(f64), base_quat)
+    # the command [v_forward, yaw_rate] (meped_rl.envs.command): v_d is v_forward along the heading
+    command = obs["command"].to(f64)
+    desired = heading_to_world(torch.nn.functional.pad(command[..., :1], (0, 1)), base_quat)
     forward = heading_to_world(torch.tensor([1.0, 0.0], dtype=f64, device=base_quat.device), base_quat)
     stab = stability_terms(com_pos, com_vel, com_acc, d_l, SupportLines(a, b, prev_a, prev_b, a_next, b_next), t,
                            step_duration, desired, c.stability, forward)
@@ -166,6 +177,7 @@ def reward_step(
         velocity_tracking(base_vel, desired, c.sigma),
         band_tracking(mean, desired, c.mean_velocity_sigma, c.mean_velocity_band),
         -gait_cost_of_transport(p_mech + p_elec, mean, desired, mass * c.gravity_norm, c.gait_cot_v_min),
+        yaw_rate_tracking(yaw_rate(obs["base_ang_vel"].to(f64), base_quat), command[..., 1], c.yaw_rate_sigma),
         obs["reward"].to(f64).reshape(batch),
     ], -1)
     reward = (terms * c.weights).sum(-1, keepdim=True)

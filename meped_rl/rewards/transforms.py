@@ -17,7 +17,8 @@ The env's batch is ``(num_envs,)`` (1 included).
 
 Env keys read (``meped_rl.envs`` conventions, world frame): ``com_pos``, ``com_vel``, ``angular_momentum``,
 ``foot_pos`` ``[4, 3]``, ``foot_contact``, ``base_pos``, ``base_quat`` (w-first), ``base_lin_vel``,
-``command`` (heading 2 + desired velocity 2, body frame), ``actuator_force``, ``joint_vel``, ``reward``;
+``base_ang_vel`` (body frame), ``command`` (``[v_forward, yaw_rate]``, heading frame), ``actuator_force``,
+``joint_vel``, ``reward``;
 ``com_acc`` / ``angular_momentum_rate`` if the env provides them (else backward differences of ``com_vel`` /
 ``angular_momentum`` against the step's input); from the actor, when present, ``("cpg", "lookahead")``
 ``[H, 8]`` (the next support line through FK, SPEC §4 eq. 4.8–4.17) and ``("cpg", "omega")`` ``[1]`` (T_b).
@@ -66,12 +67,12 @@ OMEGA_KEY = ("cpg", "omega")
 #: The reward state's keys under ``"reward_state"`` (``mean_velocity`` is a top-level key), RewardState order.
 STATE_NAMES = ("support_diagonal", "previous_line", "support_time", "step_duration", "timed")
 _OBS_KEYS = ("com_pos", "com_vel", "angular_momentum", "foot_pos", "foot_contact", "base_pos", "base_quat",
-             "base_lin_vel", "command", "actuator_force", "joint_vel")
+             "base_lin_vel", "base_ang_vel", "command", "actuator_force", "joint_vel")
 _OPTIONAL_KEYS = ("com_acc", "angular_momentum_rate")
 
 REWARD_KINDS = ("locomotion", "task", *TERM_NAMES[:-1])
 DEFAULT_WEIGHTS = {"stability": 10.0, "energy": 0.01, "velocity": 1.0, "mean_velocity": 0.0, "gait_cot": 0.0,
-                   "task": 0.0}
+                   "yaw_rate": 0.0, "task": 0.0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,7 +86,8 @@ class RewardOptions:
     Energy (SPEC §5): ``cot_v_min`` (m/s), ``voltage`` (V), ``torque_constant`` (N·m/A). Tracking: ``sigma``
     (m/s) of the instant term; ``mean_velocity_sigma`` (m/s), ``mean_velocity_time_constant`` (s) and
     ``mean_velocity_band`` (fraction of the command scored 1) of the gait-averaged one (the DDPG recipe's
-    defaults); ``gait_cot_v_min`` (m/s). ``compile``: run the step through ``torch.compile``.
+    defaults); ``gait_cot_v_min`` (m/s); ``yaw_rate_sigma`` (rad/s) of the yaw-rate term. ``compile``: run the
+    step through ``torch.compile``.
     """
 
     step_duration: float = 0.4
@@ -101,6 +103,7 @@ class RewardOptions:
     mean_velocity_time_constant: float = 0.6
     mean_velocity_band: float = 0.1
     gait_cot_v_min: float = 0.02
+    yaw_rate_sigma: float = 0.2
     compile: bool = True
 
     def __post_init__(self) -> None:
@@ -174,7 +177,7 @@ class LocomotionReward(Transform):
             scalar(g_norm), scalar(o.control_dt), scalar(o.control_dt if o.lookahead_dt is None else o.lookahead_dt),
             scalar(o.voltage), scalar(o.torque_constant), scalar(o.cot_v_min), scalar(o.sigma),
             scalar(average_rate(o.control_dt, o.mean_velocity_time_constant)), scalar(o.mean_velocity_sigma),
-            scalar(o.mean_velocity_band), scalar(o.gait_cot_v_min),
+            scalar(o.mean_velocity_band), scalar(o.gait_cot_v_min), scalar(o.yaw_rate_sigma),
             torch.tensor([self.weights[name] for name in TERM_NAMES], dtype=f64),
         )
         self._kinematics = get_kinematics(self.variant, f64) if o.next_line != "current" else None

@@ -20,7 +20,6 @@ which nothing but RNG states carries over, which is what makes a checkpoint ther
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -71,8 +70,8 @@ SCHEMA: dict[str, Any] = {
             "time_constant": Field(float, gt=0.0, help="s, of the exponential average of the base velocity"),
             "band": Field(float, low=0.0, high=1.0, help="fraction of the commanded speed scored 1 (flat top)"),
         },
-        "speed_range": Field(list, item=float, low=0.0, high=1.0, length=2, help="commanded speeds (m/s)"),
-        "heading_range": Field(list, item=float, low=-math.pi, high=math.pi, length=2, help="rad"),
+        "speed_range": Field(list, item=float, low=0.0, high=0.3, length=2, help="commanded forward speeds (m/s)"),
+        "yaw_rate_range": Field(list, item=float, low=-1.0, high=1.0, length=2, help="commanded yaw rates (rad/s)"),
         "init_joint_noise": Field(float, low=0.0, high=0.5),
     },
     "actor": {
@@ -143,7 +142,7 @@ SCHEMA: dict[str, Any] = {
 
 def check_consistency(cfg: Config) -> None:
     """Cross-key checks (``ValueError`` naming the keys)."""
-    for key in ("speed_range", "heading_range"):
+    for key in ("speed_range", "yaw_rate_range"):
         lo, hi = cfg.env[key]
         if lo > hi:
             raise ValueError(f"config key 'env.{key}': low must be <= high, got {cfg.env[key]}")
@@ -189,7 +188,7 @@ def make_base_env(env_cfg: Config, seed: int, speed_range: tuple[float, float] |
     env = make_env(
         env_cfg.task, env_cfg.variant, seed=seed, num_envs=num_envs or env_cfg.num_envs,
         time_limit=seconds, reward="task",
-        command={"heading_range": tuple(env_cfg.heading_range), "speed_range": (lo, hi)},
+        command={"forward_range": (lo, hi), "yaw_rate_range": tuple(env_cfg.yaw_rate_range)},
         init_joint_noise=env_cfg.init_joint_noise,
     )
     mv = env_cfg.mean_velocity

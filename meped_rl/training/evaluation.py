@@ -3,11 +3,15 @@
 Policies: the DNN-CPG actor (pre-trained or fine-tuned) and the scripted drive-function gait
 (:class:`ScriptedGait`, SPEC §3), all as TensorDict modules run under deterministic exploration.
 
-Per episode (up to and including its first ``done`` step), from MuJoCo's own quantities:
+Per episode (up to and including its first ``done`` step), from MuJoCo's own quantities, for the
+command ``[v_forward, yaw_rate]`` of ``meped_rl.envs.command`` (fixed or a scripted sequence):
 
-- ``forward_speed``: base displacement along the commanded heading (turned into the world by the
-  base's yaw at the start) over the elapsed time (m/s); ``lateral_drift``: the displacement across
-  it (m, signed, left positive);
+- ``forward_speed``: the base's displacement along its heading, step by step (each step's displacement
+  projected on the heading halfway through it), over the elapsed time (m/s); ``yaw_rate``: the change
+  of the unwrapped heading angle over the elapsed time (rad/s); ``speed_command`` / ``yaw_rate_command``:
+  the episode's mean command; ``heading_drift``: |heading change| per metre walked (deg/m, the figure
+  of merit of a zero yaw-rate command); ``lateral_drift``: the displacement across the initial
+  heading (m, signed, left positive);
 - ``fell``: the episode terminated (a fall or a physics divergence) before the time limit;
 - ``cot``: cost of transport over the episode, E / (m g d) (eq. 4.37 integrated: E = Σ P dt with P
   the servo power of eq. 4.34–4.35, d the forward distance clipped from below at 2 cm/s x time as
@@ -95,12 +99,14 @@ def schedule_gait_for_speed(speed: float, period: tuple[float, float] = (1.6, 0.
 # Episodes
 # ------------------------------------------------------------------------------------------------
 def make_eval_env(task: str, speed: float, episodes: int, seconds: float, seed: int, variant: str = "simplified",
-                  reward_weights: dict | None = None, primer: Any = None) -> EnvBase:
-    """``episodes`` robots (one batched env) commanded straight ahead at ``speed``, locomotion reward
+                  reward_weights: dict | None = None, primer: Any = None, yaw_rate: float = 0.0,
+                  sequence: Sequence[tuple[float, float, float]] | None = None) -> EnvBase:
+    """``episodes`` robots (one batched env) with the fixed command ``[speed, yaw_rate]`` (or the scripted
+    ``sequence`` of ``(duration, v_forward, yaw_rate)`` segments, ``speed`` then unused), locomotion reward
     terms on, ``primer`` (an actor's) appended."""
+    command = {"fixed": (speed, yaw_rate)} if sequence is None else {"sequence": tuple(map(tuple, sequence))}
     env = make_env(task, variant, seed=seed, num_envs=episodes, time_limit=seconds, reward="locomotion",
-                   reward_weights=reward_weights,
-                   command={"speed_range": (speed, speed), "fixed": (1.0, 0.0, speed, 0.0)})
+                   reward_weights=reward_weights, command=command)
     if primer is not None:
         env.append_transform(primer)
     return env
@@ -163,39 +169,51 @@ def episode_metrics(td: TensorDictBase, variant: str = "simplified") -> dict[str
     length = mask.sum(-1)
     last = (length - 1).clamp_min(0)
     idx = torch.arange(td.shape[0])
+    m = mask.double()
     start, end = td["base_pos"][:, 0, :2].double(), nxt["base_pos"][idx, last, :2].double()
-    yaw0 = _yaw(td["base_quat"][:, 0].double())
-    command = td["command"][:, 0].double()
-    heading = torch.stack([torch.cos(yaw0) * command[:, 0] - torch.sin(yaw0) * command[:, 1],
-                           torch.sin(yaw0) * command[:, 0] + torch.cos(yaw0) * command[:, 1]], -1)
-    left = torch.stack([-heading[:, 1], heading[:, 0]], -1)
+    yaw_before, yaw_after = _yaw(td["base_quat"].double()), _yaw(nxt["base_quat"].double())
+    turn = torch.remainder(yaw_after - yaw_before + math.pi, 2 * math.pi) - math.pi  # each step's yaw change
+    mid = yaw_before + 0.5 * turn
+    step = (nxt["base_pos"][..., :2] - td["base_pos"][..., :2]).double()
+    along = step[..., 0] * torch.cos(mid) + step[..., 1] * torch.sin(mid)
+    yaw0 = yaw_before[:, 0]
+    left = torch.stack([-torch.sin(yaw0), torch.cos(yaw0)], -1)
     disp = end - start
     seconds = length.double() * CONTROL_TIMESTEP
-    forward = (disp * heading).sum(-1)
+    forward = (along * m).sum(-1)
+    heading_change = (turn * m).sum(-1)
+    command = (td["command"].double() * m[..., None]).sum(-2) / m.sum(-1, keepdim=True).clamp_min(1.0)
     fell = (nxt["terminated"].reshape(td.shape) & mask).any(-1)
     p_mech, p_elec = servo_power(nxt["actuator_force"].double(), nxt["joint_vel"].double())
     energy = ((p_mech + p_elec) * mask).sum(-1) * CONTROL_TIMESTEP
     mass = total_mass(variant)
     cot = energy / (mass * STANDARD_GRAVITY * torch.maximum(forward, V_MIN * seconds))
-    m = mask.double()
     stability = (nxt["reward_terms", "stability"].reshape(td.shape).double() * m).sum(-1) / m.sum(-1)
     inside, polygon = zmp_inside_support(nxt["reward_info", "zmp"][..., :2].double(),
                                          nxt["foot_pos"][..., :2].double(), nxt["foot_contact"] > 0.5)
     counted = polygon & mask
     zmp_inside = (inside & counted).sum(-1).double() / counted.sum(-1).clamp_min(1).double()
-    return {"forward_speed": forward / seconds, "lateral_drift": (disp * left).sum(-1), "fell": fell,
+    path = (step.norm(dim=-1) * m).sum(-1)
+    return {"forward_speed": forward / seconds, "yaw_rate": heading_change / seconds,
+            "heading_drift": torch.rad2deg(heading_change.abs()) / path.clamp_min(1e-6),
+            "lateral_drift": (disp * left).sum(-1), "fell": fell,
             "cot": cot, "stability": stability, "zmp_inside": zmp_inside, "seconds": seconds,
-            "speed_command": torch.linalg.vector_norm(command[:, 2:], dim=-1)}
+            "speed_command": command[:, 0], "yaw_rate_command": command[:, 1]}
 
 
-def summarize(metrics: dict[str, torch.Tensor]) -> dict[str, float]:
-    """Means over episodes; ``speed_error`` is the relative error of the mean forward speed (fraction)."""
-    cmd = float(metrics["speed_command"].mean())
-    speed = float(metrics["forward_speed"].mean())
+def summarize(metrics: dict[str, torch.Tensor]) -> dict[str, Any]:
+    """Means over episodes. ``command`` is the mean ``[v_forward, yaw_rate]``; ``speed_error`` and
+    ``yaw_rate_error`` are the relative errors (fractions) of the mean forward speed and yaw rate against
+    it (NaN for a zero command), ``*_error_abs`` the same in m/s and rad/s."""
+    cmd, cmd_yaw = float(metrics["speed_command"].mean()), float(metrics["yaw_rate_command"].mean())
+    speed, rate = float(metrics["forward_speed"].mean()), float(metrics["yaw_rate"].mean())
     return {
-        "command": cmd, "episodes": int(metrics["fell"].numel()),
+        "command": [cmd, cmd_yaw], "episodes": int(metrics["fell"].numel()),
         "forward_speed": speed, "forward_speed_std": float(metrics["forward_speed"].std(unbiased=False)),
-        "speed_error": (speed - cmd) / cmd if cmd > 0 else float("nan"),
+        "speed_error": (speed - cmd) / cmd if cmd > 0 else float("nan"), "speed_error_abs": speed - cmd,
+        "yaw_rate": rate, "yaw_rate_std": float(metrics["yaw_rate"].std(unbiased=False)),
+        "yaw_rate_error": (rate - cmd_yaw) / abs(cmd_yaw) if cmd_yaw != 0 else float("nan"),
+        "yaw_rate_error_abs": rate - cmd_yaw, "heading_drift": float(metrics["heading_drift"].mean()),
         "falls": int(metrics["fell"].sum()), "cot": float(metrics["cot"].mean()),
         "stability": float(metrics["stability"].mean()),
         "lateral_drift": float(metrics["lateral_drift"].abs().mean()),
@@ -211,15 +229,17 @@ def walks(summary: dict[str, float], tolerance: float = 0.2) -> bool:
 def evaluate_policy(policy: TensorDictModuleBase, task: str, speed: float, episodes: int, seconds: float,
                     seed: int = 12345, variant: str = "simplified", primer: Any = None,
                     reward_weights: dict | None = None, render: tuple[int, int] | None = None,
-                    render_every: int = 2, render_seconds: float | None = None,
-                    ) -> tuple[dict[str, float], TensorDictBase, list[np.ndarray]]:
-    """Run ``episodes`` deterministic episodes of ``seconds`` on ``task`` at ``speed``; (summary, rollout, frames).
+                    render_every: int = 2, render_seconds: float | None = None, yaw_rate: float = 0.0,
+                    sequence: Sequence[tuple[float, float, float]] | None = None,
+                    ) -> tuple[dict[str, Any], TensorDictBase, list[np.ndarray]]:
+    """Run ``episodes`` deterministic episodes of ``seconds`` on ``task`` with the command ``[speed, yaw_rate]``
+    (or the scripted ``sequence``, :func:`make_eval_env`); (summary, rollout, frames).
 
     ``reward_weights`` set the locomotion reward whose per-step mean is reported as ``reward`` (and each term's
     as ``term_<name>``); ``render``
     films robot 0 (every ``render_every`` steps, the first ``render_seconds``).
     """
-    env = make_eval_env(task, speed, episodes, seconds, seed, variant, reward_weights, primer)
+    env = make_eval_env(task, speed, episodes, seconds, seed, variant, reward_weights, primer, yaw_rate, sequence)
     steps = int(round(seconds / CONTROL_TIMESTEP))
     render_steps = None if render_seconds is None else int(round(render_seconds / CONTROL_TIMESTEP))
     td, frames = run_episodes(env, policy, steps, render, render_every, render_steps)
@@ -282,17 +302,17 @@ def plot_rollout(td: TensorDictBase, out_dir: str | Path, title: str) -> list[Pa
     fig.suptitle(f"{title}: joint trajectories")
     paths.append(_save(fig, out_dir / "joints.png"))
 
-    yaw0 = float(_yaw(td["base_quat"][0, 0].double()))
-    heading = np.array([math.cos(yaw0), math.sin(yaw0)])
+    yaw = _yaw(nxt["base_quat"].double()).numpy()
     vel = nxt["base_lin_vel"][:, :2].double().numpy()
-    v_fwd, v_lat = vel @ heading, vel @ np.array([-heading[1], heading[0]])
+    v_fwd = vel[:, 0] * np.cos(yaw) + vel[:, 1] * np.sin(yaw)  # heading frame
+    v_lat = -vel[:, 0] * np.sin(yaw) + vel[:, 1] * np.cos(yaw)
     k = max(1, int(round((gait_period(td) if n > 8 else 1.0) / CONTROL_TIMESTEP)))
     smooth = np.convolve(v_fwd, np.ones(k) / k, mode="valid") if n >= k else v_fwd
     fig, ax = plt.subplots(figsize=(8, 3.5))
     ax.plot(t, v_fwd, "C0", lw=0.6, alpha=0.6, label="forward (instant)")
     ax.plot(t[k - 1:] if n >= k else t, smooth, "C0", lw=2, label="forward (gait-cycle mean)")
     ax.plot(t, v_lat, "C1", lw=0.6, alpha=0.6, label="lateral")
-    ax.axhline(float(td["command"][0, 0, 2:].norm()), color="k", ls="--", label="command")
+    ax.plot(t, nxt["command"][:, 0].numpy(), "k--", label="command")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("m/s")
     ax.grid(alpha=0.3)

@@ -12,7 +12,7 @@ from typing import Any
 from meped_rl.training.evaluation import walks
 
 COLUMNS: tuple[tuple[str, str], ...] = (
-    ("policy", "policy"), ("task", "task"), ("command", "command (m/s)"), ("forward_speed", "speed (m/s)"),
+    ("policy", "policy"), ("task", "task"), ("command", "command (m/s, rad/s)"), ("forward_speed", "speed (m/s)"),
     ("speed_error", "speed error"), ("falls", "falls"), ("cot", "COT"), ("stability", "stability M (m)"),
     ("lateral_drift", "lateral drift (m, abs)"), ("zmp_inside", "ZMP in polygon"), ("reward", "reward/step"),
     ("walks", "walks"),
@@ -20,8 +20,10 @@ COLUMNS: tuple[tuple[str, str], ...] = (
 
 
 def _fmt(key: str, value: Any) -> str:
-    if key == "speed_error":
+    if key in ("speed_error", "yaw_rate_error"):
         return f"{100 * value:+.1f} %"
+    if key == "command" and isinstance(value, list):
+        return "[" + ", ".join(f"{v:.3g}" for v in value) + "]"
     if key == "zmp_inside":
         return f"{100 * value:.0f} %"
     if key == "walks":
@@ -104,7 +106,7 @@ def plot_training_curves(log_dir: str | Path, path: str | Path, eval_log: str | 
         if evals:
             ax.plot([e["frames"] for e in evals], [e[key] for e in evals], "C0o-", ms=3)
             if key == "forward_speed":
-                cmd = evals[0]["command"]
+                cmd = evals[0]["command"][0]  # [v_forward, yaw_rate]
                 ax.axhspan(0.8 * cmd, 1.2 * cmd, color="C2", alpha=0.15, label="command ±20 %")
                 ax.legend(fontsize=8)
         ax.set_title(title)

@@ -27,7 +27,7 @@ env:
     time_constant: 0.6    # s, about one gait period
     band: 0.1             # fraction of the command scored 1 (flat top, as dm-control's tolerance); 0: Gaussian
   speed_range: [0.09, 0.11]   # m/s, commanded speeds of the training episodes
-  heading_range: [0.0, 0.0]   # rad, straight ahead
+  yaw_rate_range: [0.0, 0.0]  # rad/s, straight ahead (meped_rl.envs.command)
   init_joint_noise: 0.1   # rad
 
 actor:
