@@ -127,13 +127,16 @@ def _aoti_metadata(path: Path) -> str:
 
 
 class _AOTIProgram:
-    """An AOTInductor package's model with the two-output call of the other artefacts."""
+    """An AOTInductor package's model with the two-output call of the other artefacts. It calls the
+    compiled model's loader with the flat input list directly: the package's own ``__call__`` flattens
+    and unflattens its arguments with pytree, which cost more than the model itself at batch 1."""
 
     def __init__(self, model: Any) -> None:
         self.model = model
+        self._run = model.loader.run
 
     def __call__(self, observation: torch.Tensor, command: torch.Tensor, cpg_state: torch.Tensor) -> Any:
-        action, next_state = self.model(observation, command, cpg_state)
+        action, next_state = self._run([observation.contiguous(), command.contiguous(), cpg_state.contiguous()])
         return action, next_state
 
 
@@ -182,6 +185,7 @@ class PolicyRunner:
         self.speed_range = tuple(float(v) for v in metadata["command_limits"]["speed_range"])
         self.control_period_s = float(metadata["control_period_s"])
         self._initial = torch.tensor(metadata["initial_cpg_state"], dtype=torch.float32)
+        self._needs_no_grad = not isinstance(program, _AOTIProgram)
         actual = metadata["weights_sha256"] if isinstance(program, _AOTIProgram) else weights_hash(program)
         if actual != metadata["weights_sha256"]:
             raise ArtefactError(
@@ -225,7 +229,15 @@ class PolicyRunner:
         self.state = self.initial_state(batch)
 
     def _check(self, x: ArrayLike, layout: list[dict[str, Any]], size: int, what: str) -> torch.Tensor:
-        t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x, dtype=torch.float32)
+        if not isinstance(x, torch.Tensor):  # numpy in: checked in numpy, handed over without a copy
+            a = np.ascontiguousarray(x, dtype=np.float32)
+            if a.ndim == 1 and a.shape[0] == size:
+                if not np.isfinite(a.sum()) and not np.isfinite(a).all():
+                    bad = ", ".join(field_of_index(layout, int(i)) for i in np.nonzero(~np.isfinite(a))[0])
+                    raise ValueError(f"{what} has non-finite entries: {bad}")
+                return torch.from_numpy(a).unsqueeze(0)
+            x = a
+        t = torch.as_tensor(x, dtype=torch.float32)
         if t.dim() == 1:
             t = t.unsqueeze(0)
         if t.dim() != 2 or t.shape[-1] != size:
@@ -233,9 +245,8 @@ class PolicyRunner:
                 f"{what} has shape {tuple(np.shape(x))}; expected ({size},) or (B, {size}) laid out as "
                 f"{describe_layout(layout)}"
             )
-        bad = ~torch.isfinite(t)
-        if bool(bad.any()):
-            idx = sorted({int(i) for i in torch.nonzero(bad)[:, 1]})
+        if not _all_finite(t):
+            idx = sorted({int(i) for i in torch.nonzero(~torch.isfinite(t))[:, 1]})
             raise ValueError(f"{what} has non-finite entries: {', '.join(field_of_index(layout, i) for i in idx)}")
         return t
 
@@ -267,26 +278,35 @@ class PolicyRunner:
         self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Pure step: ``(observation [B, D], command [B, 4], cpg_state [B, n, 2]) -> (action, next_state)``."""
+        return self._step(observation, command, cpg_state, check_state=True)
+
+    def _step(self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor,
+              check_state: bool) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
         obs = self._check(observation, self.obs_layout, self.obs_size, "observation")
         cmd = self._check(command, self.cmd_layout, self.cmd_size, "command")
-        state = torch.as_tensor(cpg_state, dtype=torch.float32)
-        if state.shape != (obs.shape[0], *self.state_shape) or cmd.shape[0] != obs.shape[0]:
+        state = cpg_state if not check_state else torch.as_tensor(cpg_state, dtype=torch.float32)
+        if (check_state and tuple(state.shape) != (obs.shape[0], *self.state_shape)) or not (
+                obs.shape[0] == cmd.shape[0] == state.shape[0]):  # fmt: skip
             raise ValueError(
                 f"batch mismatch: observation {tuple(obs.shape)}, command {tuple(cmd.shape)}, cpg_state "
                 f"{tuple(state.shape)}; expected (B, {self.obs_size}), (B, {self.cmd_size}), (B, {self.state_shape})"
             )
-        if not _all_finite(state):
+        if check_state and not _all_finite(state):
             rows = sorted({int(i) for i in torch.nonzero(~torch.isfinite(state))[:, 0]})
             raise ValueError(f"cpg_state has non-finite entries (batch rows {rows}); restart with reset()")
         self._check_command_limits(cmd)
-        with torch.no_grad():
+        if self._needs_no_grad:
+            with torch.no_grad():
+                action, next_state = self.program(obs, cmd, state)
+        else:  # a compiled AOTInductor model records no autograd graph
             action, next_state = self.program(obs, cmd, state)
-        for name, t in (("action", action), ("next CPG state", next_state)):
-            if not _all_finite(t):
-                raise NonFiniteOutputError(
-                    f"{self.source}: the policy produced a non-finite {name} from finite inputs; no joint "
-                    "target is returned (stop sending: the servo bridge's watchdog holds position)"
-                )
+        if not math.isfinite(float(action.sum()) + float(next_state.sum())):  # inf - inf is NaN: caught too
+            for name, t in (("action", action), ("next CPG state", next_state)):
+                if not bool(torch.isfinite(t).all()):
+                    raise NonFiniteOutputError(
+                        f"{self.source}: the policy produced a non-finite {name} from finite inputs; no joint "
+                        "target is returned (stop sending: the servo bridge's watchdog holds position)"
+                    )
         return action, next_state
 
     def step(self, observation: ArrayLike, command: ArrayLike) -> np.ndarray:
@@ -295,7 +315,8 @@ class PolicyRunner:
         single = np.ndim(observation) == 1
         if single and self.state.shape[0] != 1:
             raise ValueError(f"runner holds a batch of {self.state.shape[0]} states; pass (B, {self.obs_size})")
-        action, self.state = self(observation, command, self.state)
+        # the held state is the program's own last output, already checked finite
+        action, self.state = self._step(observation, command, self.state, check_state=False)
         out = action.numpy()
         return out[0] if single else out
 
