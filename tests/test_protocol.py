@@ -274,3 +274,92 @@ def test_noise_rich_in_start_bytes_never_switches_the_servos_on():
     fw = FirmwareModel(RANGES)
     assert fw.feed(noise, 0) == [] and not fw.servos_enabled and fw.state == BridgeState.BOOT
     assert fw.parser.discarded + fw.parser.pending == len(noise)
+
+
+# -- motion frames (firmware/meped_dnn_cpg) ---------------------------------------------------------------
+OBS_LAYOUT = [{"name": "joint_pos", "size": 8, "unit": "rad"}, {"name": "joint_pos_delta", "size": 8, "unit": "rad"},
+              {"name": "orientation", "size": 4, "unit": "quat"}, {"name": "angular_velocity", "size": 3, "unit": "rad/s"},
+              {"name": "linear_acceleration", "size": 3, "unit": "m/s^2"}]  # fmt: skip
+
+
+def test_motion_frame_layout_and_round_trip():
+    cmd, sen = np.array([1.0, 0.0, 0.06, 0.0]), np.arange(10) * 0.5 - 2.0
+    frame = P.encode_motion(258, cmd, sen)
+    assert len(frame) == P.motion_frame_len(4, 10) == 4 + 56 + 4
+    assert frame[0] == P.MOTION_START == 0xA6 and frame[1] == P.PROTOCOL_VERSION and frame[2:4] == bytes([2, 1])
+    assert struct.unpack("<4f", frame[4:20]) == tuple(np.float32(cmd))  # float32 little-endian
+    assert struct.unpack("<f", frame[20:24])[0] == -2.0
+    assert int.from_bytes(frame[-4:], "little") == zlib.crc32(frame[1:-4])
+    m = P.decode_motion(frame, 4, 10)
+    assert m.seq == 258 and np.array_equal(m.command, np.float32(cmd)) and np.array_equal(m.sensors, np.float32(sen))
+    # Another policy's widths: a wrong length, not a silent misreading.
+    with pytest.raises(P.FrameError, match="must be 60 bytes"):
+        P.decode_motion(frame, 3, 10)
+    assert [f["name"] for f in P.sensor_layout(OBS_LAYOUT)] == ["orientation", "angular_velocity",
+                                                                "linear_acceleration"]  # fmt: skip
+
+
+def test_motion_frame_refuses_bad_values_and_flipped_bits():
+    with pytest.raises(ValueError, match="finite"):
+        P.encode_motion(1, [1.0, np.nan, 0.0], np.zeros(10))
+    with pytest.raises(ValueError, match="finite"):
+        P.encode_motion(1, [1e39], np.zeros(1))  # not a float32
+    with pytest.raises(ValueError, match="1..61 values"):
+        P.encode_motion(1, np.zeros(40), np.zeros(40))
+    frame = P.encode_motion(7, [0.1, 0.2, 0.3], np.ones(10))
+    for i in range(1, len(frame)):
+        for bit in range(8):
+            bad = bytearray(frame)
+            bad[i] ^= 1 << bit
+            assert P.FrameParser(P.MOTION_START, len(frame)).feed(bytes(bad)) == []
+
+
+def _motion(seq, cmd=(1.0, 0.0, 0.05, 0.0), sen=None):
+    return P.encode_motion(seq, cmd, np.arange(10, dtype=float) if sen is None else sen)
+
+
+def test_motion_model_steps_at_the_period_and_builds_the_observation():
+    from meped_rl.bridge.firmware_model import MotionFirmwareModel
+
+    m = MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4)
+    m.tick(0)
+    assert not m.step_due(0) and not m.servos_enabled  # BOOT: no policy, servos limp
+    (ack,) = m.feed(_motion(5), 3)
+    assert P.decode_ack(ack).status == P.AckStatus.RESYNC and m.restarts == 1
+    assert m.step_due(3)  # a (re)start steps at once
+    obs = m.observation()
+    assert obs.shape == (26,) and np.all(obs[:16] == 0)
+    assert np.array_equal(obs[16:], np.arange(10, dtype=np.float32))  # the host's readings, in layout order
+    first = np.array([1000, -2000, 0, 0, 0, 0, 0, 30000], dtype=np.int16)  # the last one beyond the range
+    assert m.apply(first, 3) == 1 << 7
+    assert not m.step_due(22) and m.step_due(23)  # then every 20 ms
+    obs = m.observation()
+    np.testing.assert_allclose(obs[:8], m.targets, atol=1e-7)
+    np.testing.assert_allclose(obs[8:16], m.targets, atol=1e-7)  # change since the previous step (from 0)
+    m.apply(first // 2, 23)
+    moved = (m.targets_q.astype(int) - m.prev_targets_q) / P.ANGLE_SCALE  # the clamped targets' change
+    assert moved[0] == -0.05 and moved[7] == 0.0
+    np.testing.assert_allclose(m.observation()[8:16], moved, atol=1e-6)
+    # A stale frame changes nothing; a newer one replaces the command and sensors.
+    m.feed(_motion(4, cmd=(1.0, 0.0, 0.09, 0.0)), 30)
+    assert m.command[2] == np.float32(0.05)
+    m.feed(_motion(6, cmd=(1.0, 0.0, 0.09, 0.0)), 31)
+    assert m.command[2] == np.float32(0.09)
+
+
+def test_motion_model_holds_after_the_watchdog_and_restarts_the_policy():
+    from meped_rl.bridge.firmware_model import MotionFirmwareModel
+
+    m = MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4)
+    m.feed(_motion(1), 0)
+    m.apply(np.full(8, 500, np.int16), 0)
+    m.tick(200)
+    assert m.state == BridgeState.HOLD and not m.step_due(400)  # no policy step: the targets hold
+    assert np.all(m.targets_q == 500)
+    (ack,) = m.feed(_motion(1), 401)  # the old frame again: ignored
+    assert P.decode_ack(ack).status == P.AckStatus.STALE and m.state == BridgeState.HOLD
+    (ack,) = m.feed(_motion(2), 402)
+    assert P.decode_ack(ack).status == P.AckStatus.RESYNC and m.restarts == 2 and m.step_due(402)
+    assert np.all(m.observation()[8:16] == 0)  # restart: no joint change carried over the hold
+    with pytest.raises(ValueError, match="lacks"):
+        MotionFirmwareModel(RANGES, OBS_LAYOUT[2:], motion_dim=4)

@@ -41,13 +41,18 @@ import numpy as np
 from meped_rl.bridge.protocol import (
     COMMAND_LEN,
     COMMAND_START,
+    MEGA_FIELDS,
+    MOTION_START,
     AckStatus,
     FrameParser,
     clamp_fixed,
     decode_command,
+    decode_motion,
     encode_ack,
     fixed_to_angles,
+    motion_frame_len,
     ranges_to_fixed,
+    sensor_layout,
     seq_newer,
 )
 
@@ -107,17 +112,103 @@ class FirmwareModel:
         if self.state == BridgeState.RUN and ((now_ms - self.last_accept_ms) & _U32) >= self.watchdog_ms:
             self.state = BridgeState.HOLD
 
-    def _on_frame(self, raw: bytes, now_ms: int) -> bytes:
-        frame = decode_command(raw)
+    def _sequence(self, seq: int, now_ms: int) -> AckStatus:
+        """The state rules for a valid frame (module docstring): its ack status, the state updated."""
         # The watchdog is checked before each frame too, as the firmware's loop() does per byte.
         self.tick(now_ms)
-        if self.state != BridgeState.BOOT and not seq_newer(frame.seq, self.last_seq):
+        if self.state != BridgeState.BOOT and not seq_newer(seq, self.last_seq):
             self.stale += 1
-            return encode_ack(frame.seq, AckStatus.STALE, 0, self.last_seq)
+            return AckStatus.STALE
         status = AckStatus.ACCEPTED if self.state == BridgeState.RUN else AckStatus.RESYNC
-        self.targets_q, mask = clamp_fixed(np.asarray(frame.angles_q), self.ranges_q)
-        self.last_seq = frame.seq
+        self.last_seq = seq
         self.last_accept_ms = now_ms
         self.state = BridgeState.RUN
         self.accepted += 1
+        return status
+
+    def _on_frame(self, raw: bytes, now_ms: int) -> bytes:
+        frame = decode_command(raw)
+        status = self._sequence(frame.seq, now_ms)
+        if status == AckStatus.STALE:
+            return encode_ack(frame.seq, status, 0, self.last_seq)
+        self.targets_q, mask = clamp_fixed(np.asarray(frame.angles_q), self.ranges_q)
         return encode_ack(frame.seq, status, mask, self.last_seq)
+
+
+class MotionFirmwareModel(FirmwareModel):
+    """The firmware of ``firmware/meped_dnn_cpg``: the host sends only motion frames (the command and
+    its sensor readings, ``protocol.encode_motion``) and the Mega runs the DNN-CPG at the control
+    period and drives the servos. Same states, sequence rules, acks and watchdog as the joint-target
+    bridge; what changes:
+
+    - an accepted frame's command and sensors become the policy's inputs (ack clamp mask 0);
+    - a RESYNC (the first frame after boot or after a hold) restarts the policy: ``restarts`` counts
+      them, the oscillators start again and ``joint_pos_delta`` is 0 at the first step;
+    - in RUN, a policy step is due (``step_due``) at the first ``tick`` after a (re)start and then
+      every ``period_ms``; the step reads ``observation()`` (``joint_pos`` = the current targets,
+      ``joint_pos_delta`` = their change over the last step, the other fields from the last frame, in
+      the policy's observation layout) and its targets go through ``apply`` (clamped to the ranges);
+    - in HOLD no step runs: the servos keep the last targets, as with the joint-target bridge. Before
+      the first frame the targets are 0 (the neutral pose) and the outputs off.
+    """
+
+    def __init__(self, ranges: np.ndarray, obs_layout: list[dict], motion_dim: int,
+                 watchdog_ms: int = WATCHDOG_MS, period_ms: int = 20) -> None:  # fmt: skip
+        super().__init__(ranges, watchdog_ms)
+        if period_ms <= 0:
+            raise ValueError(f"period_ms must be positive, got {period_ms}")
+        names = [f["name"] for f in obs_layout]
+        missing = [n for n in MEGA_FIELDS if n not in names]
+        if missing:
+            raise ValueError(f"the observation layout lacks {missing}: the Mega computes them from its targets")
+        self.obs_layout, self.motion_dim, self.period_ms = obs_layout, int(motion_dim), int(period_ms)
+        self.sensor_dim = sum(int(f["size"]) for f in sensor_layout(obs_layout))
+        self.parser = FrameParser(MOTION_START, motion_frame_len(self.motion_dim, self.sensor_dim))
+        self.command = np.zeros(self.motion_dim, dtype=np.float32)
+        self.sensors = np.zeros(self.sensor_dim, dtype=np.float32)
+        self.prev_targets_q = self.targets_q.copy()
+        self.last_step_ms = 0
+        self.fresh = False  # a (re)start happened: the next step restarts the policy
+        self.restarts = 0
+        self.steps = 0
+
+    def _on_frame(self, raw: bytes, now_ms: int) -> bytes:
+        frame = decode_motion(raw, self.motion_dim, self.sensor_dim)
+        status = self._sequence(frame.seq, now_ms)
+        if status != AckStatus.STALE:
+            self.command, self.sensors = frame.command, frame.sensors
+            if status == AckStatus.RESYNC:
+                self.fresh = True
+                self.restarts += 1
+        return encode_ack(frame.seq, status, 0, self.last_seq)
+
+    def step_due(self, now_ms: int) -> bool:
+        """Whether the policy steps now (call after ``tick``): RUN, and a (re)start or a period elapsed."""
+        now_ms &= _U32
+        return self.state == BridgeState.RUN and (self.fresh or ((now_ms - self.last_step_ms) & _U32)
+                                                   >= self.period_ms)  # fmt: skip
+
+    def observation(self) -> np.ndarray:
+        """The policy's observation vector (float32, layout order) for the step that is due."""
+        joint = fixed_to_angles(self.targets_q).astype(np.float32)
+        delta = np.zeros_like(joint) if self.fresh else joint - fixed_to_angles(self.prev_targets_q).astype(np.float32)
+        parts, k = [], 0
+        for f in self.obs_layout:
+            n = int(f["size"])
+            if f["name"] == "joint_pos":
+                parts.append(joint)
+            elif f["name"] == "joint_pos_delta":
+                parts.append(delta)
+            else:
+                parts.append(self.sensors[k : k + n])
+                k += n
+        return np.concatenate(parts).astype(np.float32)
+
+    def apply(self, targets_q: np.ndarray, now_ms: int) -> int:
+        """The step's targets (1e-4 rad counts) become the servo targets, clamped; returns the clamp mask."""
+        self.prev_targets_q = self.targets_q.copy()
+        self.targets_q, mask = clamp_fixed(np.asarray(targets_q), self.ranges_q)
+        self.last_step_ms = now_ms & _U32
+        self.fresh = False
+        self.steps += 1
+        return mask

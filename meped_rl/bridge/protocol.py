@@ -342,3 +342,70 @@ class FrameParser:
     def pending(self) -> int:
         """Bytes buffered towards a frame not yet complete."""
         return len(self._buf)
+
+
+# -- the motion-command frame (firmware/meped_dnn_cpg: the Mega runs the DNN-CPG itself) ------------------
+MOTION_START = 0xA6
+#: Observation fields the Mega computes itself from the joint targets it drives (the SG90s have no
+#: position feedback): ``joint_pos`` = its current targets, ``joint_pos_delta`` = their change over the
+#: last control step. Every other field of the policy's observation layout comes from the host.
+MEGA_FIELDS: tuple[str, ...] = ("joint_pos", "joint_pos_delta")
+MAX_MOTION_VALUES = 61  # the whole frame fits the firmware's 255-byte buffer
+
+
+def sensor_layout(obs_layout: list[dict]) -> list[dict]:
+    """The observation fields the host sends in a motion frame, in layout order (all but ``MEGA_FIELDS``)."""
+    return [f for f in obs_layout if f["name"] not in MEGA_FIELDS]
+
+
+def motion_frame_len(motion_dim: int, sensor_dim: int) -> int:
+    """Length of a motion frame: start, version, sequence number, the floats, CRC-32."""
+    if motion_dim < 1 or sensor_dim < 0 or motion_dim + sensor_dim > MAX_MOTION_VALUES:
+        raise ValueError(f"a motion frame carries 1..{MAX_MOTION_VALUES} values: command {motion_dim} + "
+                         f"sensors {sensor_dim}")  # fmt: skip
+    return 4 + 4 * (motion_dim + sensor_dim) + _CRC.size
+
+
+@dataclass(frozen=True)
+class MotionFrame:
+    """A decoded motion frame: sequence number, the motion command and the host's sensor readings."""
+
+    seq: int
+    command: np.ndarray  # float32 [M]
+    sensors: np.ndarray  # float32 [K]
+
+
+def encode_motion(seq: int, command: np.ndarray, sensors: np.ndarray) -> bytes:
+    """Motion frame, host -> Arduino (protocol version 2, firmware/meped_dnn_cpg)::
+
+        offset   size  field
+        0        1     start byte 0xA6 (MOTION_START)
+        1        1     protocol version, 2
+        2        2     sequence number, uint16 (as the command frame)
+        4        4 M   the motion command, float32 little-endian, the policy's command layout
+        4 + 4 M  4 K   the host's readings of the observation fields the Mega lacks (``sensor_layout``:
+                       orientation, angular velocity, linear acceleration), float32
+        end - 4  4     CRC-32 over bytes 1 .. end - 5
+
+    M and K are the policy's (the firmware compiles them from the export's metadata); acks are the
+    command frame's. ``ValueError`` for non-finite values or more than ``MAX_MOTION_VALUES``.
+    """
+    cmd = np.asarray(command, dtype=np.float64).reshape(-1)
+    sen = np.asarray(sensors, dtype=np.float64).reshape(-1)
+    motion_frame_len(len(cmd), len(sen))
+    values = np.concatenate([cmd, sen])
+    if not np.all(np.isfinite(values)) or np.any(np.abs(values) > np.finfo(np.float32).max):
+        raise ValueError(f"motion frame values must be finite float32 numbers, got command {cmd.tolist()}, "
+                         f"sensors {sen.tolist()}")  # fmt: skip
+    body = struct.pack("<BH", PROTOCOL_VERSION, _check_seq(seq)) + values.astype("<f4").tobytes()
+    return _framed(MOTION_START, body)
+
+
+def decode_motion(frame: bytes, motion_dim: int, sensor_dim: int) -> MotionFrame:
+    """Parse one motion frame of a policy with ``motion_dim`` command and ``sensor_dim`` sensor values;
+    ``FrameError`` on a wrong length, start byte or CRC, ``ProtocolVersionError`` for another version."""
+    n = motion_frame_len(motion_dim, sensor_dim)
+    body = _split(frame, MOTION_START, n, -1, "motion")
+    _, seq = struct.unpack_from("<BH", body)
+    values = np.frombuffer(body[3:], dtype="<f4").astype(np.float32)
+    return MotionFrame(seq=seq, command=values[:motion_dim].copy(), sensors=values[motion_dim:].copy())
