@@ -1,11 +1,19 @@
-"""Reward overhead: env steps/s with and without the locomotion reward, and FK forward/backward times.
+"""Reward overhead: the locomotion reward's time per step ÷ the env's step time, measured in the same run.
 
-Prints one JSON line. For each configuration (variant, ``num_envs`` = 1, 16, 64) the same env is built
-twice, with ``reward="task"`` and ``reward="locomotion"``, both step the same scripted walk, and their
-rates are measured in alternating short windows, each figure the best of ``--repeats`` windows, so that
-other processes on the machine bias neither side of the ratio (as ``benchmarks/env_throughput.py``).
-Rates are robot-steps per second (batch size x batched steps); ``reward_cost_fraction`` is
-1 − locomotion / task, the share of an env step the reward transforms take. Goal (issue 4): <= 0.10.
+Prints one JSON line. For ``num_envs`` = 1, 16 and 64 (simplified model) an env without the reward
+(``reward="task"``) steps a scripted walk; its batched step time is the baseline. The reward transform
+(:class:`meped_rl.rewards.LocomotionReward`, everything it does in a step: reading the keys, the compiled
+step, writing terms, diagnostics and state) then runs over transitions recorded from that env, in
+alternating short windows with the env so that other processes on the machine bias neither side; each
+figure is the best of ``--repeats`` windows. Three reward configurations:
+
+- ``compiled``: the default (``torch.compile``), next support line from the other diagonal's feet;
+- ``compiled_lookahead``: the same with an 8-step ``("cpg", "lookahead")`` (the DDPG recipe's default),
+  the next line through the pytorch-kinematics FK;
+- ``eager``: ``compile=False``, the same torch functions op by op (what compiling saves).
+
+``*_fraction`` = reward time ÷ env step time; target (issue 9): <= 0.10 at 16 robots. Also the FK
+(forward and forward + backward) times of one batch.
 """
 
 from __future__ import annotations
@@ -19,44 +27,72 @@ import torch
 from meped_rl.envs import make_env
 from meped_rl.gaits.drive import drive_function
 from meped_rl.kinematics import get_kinematics
+from meped_rl.rewards import LocomotionReward, RewardOptions
+from meped_rl.rewards.transforms import LOOKAHEAD_KEY
 
-CONFIGS = (("simplified", 1), ("simplified", 16), ("simplified", 64), ("meped", 1))
+ROBOTS = (1, 16, 64)
+HORIZON = 8
 
 
 class Stepper:
-    """An env stepping a scripted walk (episodes that end are reset, as in collection)."""
+    """An env without the reward stepping a scripted walk (episodes that end are reset, as in collection)."""
 
-    def __init__(self, reward: str, variant: str, num_envs: int):
-        self.env = make_env("walk", variant, seed=0, num_envs=num_envs, reward=reward)
+    def __init__(self, num_envs: int):
+        self.env = make_env("walk", "simplified", seed=0, num_envs=num_envs, reward="task")
         t = torch.arange(1, 41) * 0.02
         self.actions = drive_function(t.double(), 0.6, 0.2, 0.35, 0.6).float()
-        self.batch = max(1, self.env.batch_size.numel())
         self.td, self.k = self.env.reset(), 0
-        self.window(0.0)  # warm-up: one step
+
+    def step(self) -> tuple:
+        self.td["action"] = self.actions[self.k % len(self.actions)].expand(*self.env.batch_size, 8)
+        self.k += 1
+        step, self.td = self.env.step_and_maybe_reset(self.td)
+        return step
 
     def window(self, seconds: float) -> float:
-        """Robot-steps per second over one window of ``seconds`` (at least one step)."""
+        """Seconds per batched env step over one window of ``seconds`` (at least one step)."""
         n, start = 0, time.perf_counter()
         while True:
-            self.td["action"] = self.actions[self.k % len(self.actions)].expand(*self.env.batch_size, 8)
-            self.td = self.env.step_and_maybe_reset(self.td)[1]
-            self.k, n = self.k + 1, n + self.batch
+            self.step()
+            n += 1
             if time.perf_counter() - start >= seconds:
-                return n / (time.perf_counter() - start)
+                return (time.perf_counter() - start) / n
 
 
-def paired_rates(variant: str, num_envs: int, seconds: float, repeats: int) -> tuple[float, float]:
-    """Best task and locomotion rates over ``repeats`` alternating windows."""
-    task, loco = Stepper("task", variant, num_envs), Stepper("locomotion", variant, num_envs)
-    best_task = best_loco = 0.0
-    for _ in range(repeats):
-        best_task = max(best_task, task.window(seconds))
-        best_loco = max(best_loco, loco.window(seconds))
-    return best_task, best_loco
+class RewardRunner:
+    """The reward transform over transitions recorded from ``stepper``'s env, state carried by the tds."""
+
+    def __init__(self, stepper: Stepper, compile: bool, lookahead: bool, count: int = 40):
+        self.transform = LocomotionReward({"stability": 10.0, "energy": 0.01, "mean_velocity": 4.0}, "simplified",
+                                          RewardOptions(compile=compile))
+        self.pairs = []
+        for _ in range(count):
+            step = stepper.step()
+            inp, nxt = step.exclude("next"), step["next"]
+            if lookahead:
+                inp[LOOKAHEAD_KEY] = nxt["joint_pos"][:, None, :].expand(-1, HORIZON, 8).clone()
+            self.pairs.append((inp, nxt))
+        self.state = self.transform._reset(None, stepper.env.reset())
+        self.k = 0
+        self.window(0.0)  # compiles (when compiled) outside the windows
+
+    def step(self) -> None:
+        inp, nxt = self.pairs[self.k % len(self.pairs)]
+        self.k += 1
+        inp = inp.clone(False).update(self.state.select("reward_state", "mean_velocity"))
+        self.state = self.transform._step(inp, nxt.clone(False))
+
+    def window(self, seconds: float) -> float:
+        n, start = 0, time.perf_counter()
+        while True:
+            self.step()
+            n += 1
+            if time.perf_counter() - start >= seconds:
+                return (time.perf_counter() - start) / n
 
 
-def fk_times(batch: int, variant: str = "simplified", repeats: int = 50) -> tuple[float, float]:
-    kin = get_kinematics(variant)
+def fk_times(batch: int, repeats: int = 50) -> tuple[float, float]:
+    kin = get_kinematics("simplified")
     q = torch.zeros(batch, 8, requires_grad=True)
     pos, quat = torch.zeros(batch, 3), torch.tensor([1.0, 0, 0, 0]).expand(batch, 4)
     with torch.no_grad():
@@ -73,19 +109,27 @@ def fk_times(batch: int, variant: str = "simplified", repeats: int = 50) -> tupl
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--seconds", type=float, default=0.4, help="length of one measuring window")
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=0.3, help="length of one measuring window")
     parser.add_argument("--repeats", type=int, default=5, help="windows per figure (the best counts)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     out = {"benchmark": "reward_overhead", "device": "cpu", "threads": 1, "window_s": args.seconds,
-           "repeats": args.repeats}
-    for variant, num_envs in CONFIGS:
-        base, loco = paired_rates(variant, num_envs, args.seconds, args.repeats)
-        tag = f"{variant}_n{num_envs}"
-        out[f"{tag}_steps_per_s_task"] = round(base, 1)
-        out[f"{tag}_steps_per_s_locomotion"] = round(loco, 1)
-        out[f"{tag}_reward_cost_fraction"] = round(1.0 - loco / base, 3)
+           "repeats": args.repeats, "variant": "simplified"}
+    configs = {"compiled": (True, False), "compiled_lookahead": (True, True), "eager": (False, False)}
+    for n in ROBOTS:
+        stepper = Stepper(n)
+        runners = {name: RewardRunner(stepper, *flags) for name, flags in configs.items()}
+        env_best = float("inf")
+        best = dict.fromkeys(configs, float("inf"))
+        for _ in range(args.repeats):
+            env_best = min(env_best, stepper.window(args.seconds))
+            for name, runner in runners.items():
+                best[name] = min(best[name], runner.window(args.seconds))
+        out[f"n{n}_env_step_ms"] = round(1e3 * env_best, 4)
+        for name in configs:
+            out[f"n{n}_reward_{name}_ms"] = round(1e3 * best[name], 4)
+            out[f"n{n}_reward_{name}_fraction"] = round(best[name] / env_best, 4)
     for batch in (1, 1024):
         fwd, fwd_bwd = fk_times(batch)
         out[f"fk_forward_ms_b{batch}"] = round(1e3 * fwd, 3)
