@@ -277,9 +277,8 @@ def test_noise_rich_in_start_bytes_never_switches_the_servos_on():
 
 
 # -- motion frames (firmware/meped_dnn_cpg) ---------------------------------------------------------------
-OBS_LAYOUT = [{"name": "joint_pos", "size": 8, "unit": "rad"}, {"name": "joint_pos_delta", "size": 8, "unit": "rad"},
-              {"name": "orientation", "size": 4, "unit": "quat"}, {"name": "angular_velocity", "size": 3, "unit": "rad/s"},
-              {"name": "linear_acceleration", "size": 3, "unit": "m/s^2"}]  # fmt: skip
+OBS_LAYOUT = [{"name": n, "size": k, "unit": "-"} for n, k in (("joint_pos", 8), ("joint_pos_delta", 8),
+              ("orientation", 4), ("angular_velocity", 3), ("linear_acceleration", 3))]  # fmt: skip
 
 
 def test_motion_frame_layout_and_round_trip():
