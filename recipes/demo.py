@@ -39,7 +39,7 @@ QUICK = {
              "optim.batch_size=16", "optim.utd_ratio=0.1", "optim.critic_warmup_updates=2", "logger.eval_every=1",
              "logger.eval_episodes=2", "logger.eval_seconds=0.4", "logger.checkpoint_every=1000",
              "logger.progress=false", "critic.history=2", "critic.state_hidden=[16]", "critic.hidden_size=8",
-             "critic.head_hidden=[8]"],
+             "critic.head_hidden=[8]", "optim.compile=false"],
     "eval": ["episodes=2", "seconds=0.4", "video.seconds=0.2", "video.height=48", "video.width=64"],
 }
 

@@ -25,7 +25,7 @@ TINY = ["actor.init=scratch", "env.num_envs=2", "env.episode_steps=10", "optim.b
         "optim.critic_warmup_updates=2", "critic.history=2", "critic.state_hidden=[8]", "critic.hidden_size=8",
         "critic.head_hidden=[8]", "collector.warmup_frames=20", "replay_buffer.size=500", "logger.eval_every=100",
         "logger.eval_episodes=1", "logger.eval_seconds=0.1", "logger.checkpoint_every=1", "logger.progress=false",
-        "optim.bc_weight=1.0", "actor.trainable=all"]
+        "optim.bc_weight=1.0", "actor.trainable=all", "optim.compile=false"]
 
 
 def _recipe():
