@@ -463,7 +463,10 @@ def _ddpg_losses(actor: DNNCPGActor, critic: CriticModule, target_actor: dict[st
     return loss_value, loss_actor + loss_bc, loss_bc, value.detach(), target
 
 
-_compiled_ddpg_losses = torch.compile(_ddpg_losses, dynamic=False)
+@functools.cache
+def _compiled_ddpg_losses() -> Callable[..., tuple[torch.Tensor, ...]]:
+    """:func:`_ddpg_losses` under ``torch.compile`` (made on first use: importing this module stays cheap)."""
+    return torch.compile(_ddpg_losses, dynamic=False)
 
 
 def update(loss: DDPGLoss, batch: TensorDictBase, optimizers: dict[str, torch.optim.Optimizer],
@@ -492,7 +495,7 @@ def update(loss: DDPGLoss, batch: TensorDictBase, optimizers: dict[str, torch.op
     nxt = flat.get("next")
     tensors = (actor.transition_inputs(flat), actor.transition_inputs(nxt), critic.state_inputs(flat),
                critic.state_inputs(nxt), flat.get("action"), nxt.get("reward"), nxt.get("terminated"))
-    losses = _compiled_ddpg_losses if compile else _ddpg_losses
+    losses = _compiled_ddpg_losses() if compile else _ddpg_losses
     loss_value, loss_actor, bc, q_pred, q_target = losses(
         actor, critic, _core_params(loss.target_actor_network_params), _core_params(loss.target_value_network_params),
         behaviour_cloning, float(loss.value_estimator.gamma), loss.loss_function, train_actor, tensors)
