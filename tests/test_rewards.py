@@ -111,7 +111,8 @@ def _walk_series(dt, seconds=2.0):
         "com_pos": base + 0.005 * sway, "com_vel": v + 0.005 * dsway, "com_acc": 0.005 * ddsway,
         "angular_momentum": 1e-4 * sway, "angular_momentum_rate": 1e-4 * dsway,
         "foot_pos": feet, "foot_contact": (~swing).double(), "base_pos": base, "base_quat": quat,
-        "base_lin_vel": v.expand(len(t), 3), "command": _t(1.0, 0.0, 0.04, 0.0).expand(len(t), 4),
+        "base_lin_vel": v.expand(len(t), 3), "base_ang_vel": torch.zeros(len(t), 3),
+        "command": _t(0.04, 0.0).expand(len(t), 2),
         "actuator_force": torch.zeros(len(t), 8), "joint_vel": torch.zeros(len(t), 8),
     }, batch_size=[len(t)])
     tr = _reward(step_duration=PERIOD / 2, control_dt=dt, next_line="current")
@@ -163,7 +164,7 @@ def _static(contact, batch=1, omega=None):
         "com_pos": _t(*COM_XY, 0.1), "com_vel": _t(0, 0, 0), "angular_momentum": _t(0, 0, 0),
         "foot_pos": torch.tensor(SQUARE, dtype=torch.float64), "foot_contact": _t(*contact),
         "base_pos": _t(0, 0, 0.1), "base_quat": _t(1, 0, 0, 0), "base_lin_vel": _t(0, 0, 0),
-        "command": _t(1, 0, 0, 0),  # v_d = 0
+        "base_ang_vel": _t(0, 0, 0), "command": _t(0, 0),  # v_d = 0
         "actuator_force": torch.zeros(8), "joint_vel": torch.zeros(8),
     }, batch_size=[]).expand(batch).clone()
     if omega is not None:
@@ -242,7 +243,7 @@ def test_mean_velocity_is_an_exponential_average_tracked_against_the_command():
     alpha = 1 - math.exp(-0.02 / 0.6)
     yaw = 0.5
     quat = _t(math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)).reshape(1, 4)
-    command = _t(1.0, 0.0, 0.1, 0.0).reshape(1, 4)
+    command = _t(0.1, 0.0).reshape(1, 2)
     v = _t(0.08 * math.cos(yaw), 0.08 * math.sin(yaw), 0.3).reshape(1, 3)  # 0.08 m/s along the heading
     td = tr._reset(None, _moving(v, quat, command))
     for _ in range(40):
@@ -258,7 +259,7 @@ def test_mean_velocity_is_an_exponential_average_tracked_against_the_command():
 
 def test_mean_velocity_band_scores_one_inside_and_a_gaussian_outside():
     tr = _reward({"mean_velocity": 1.0}, mean_velocity_sigma=0.02, mean_velocity_band=0.1)
-    command = _t(1.0, 0.0, 0.1, 0.0).expand(3, 4)
+    command = _t(0.1, 0.0).expand(3, 2)
     quat = _t(1.0, 0.0, 0.0, 0.0).expand(3, 4)
     held = _t(0.105, 0.0, 0.0, 0.09, 0.0, 0.0, 0.13, 0.0, 0.0).reshape(3, 3)  # v_bar already at these speeds
     start = tr._reset(None, _moving(held, quat, command))
@@ -275,7 +276,7 @@ def test_gait_cost_of_transport_divides_servo_power_by_the_averaged_speed():
     heading = _t(math.cos(yaw), math.sin(yaw), 0.0)
     v = torch.stack([0.1 * heading, 0.01 * heading, -0.1 * heading])  # forward, slow, backwards
     force, joint_vel = torch.full((3, 8), 0.02), torch.full((3, 8), -1.0)  # braking: nothing recovered
-    command = _t(1.0, 0.0, 0.1, 0.0).expand(3, 4)
+    command = _t(0.1, 0.0).expand(3, 2)
     start = tr._reset(None, _moving(v, quat, command, force=force, joint_vel=joint_vel))
     nxt = _moving(v, quat, command, force=force, joint_vel=joint_vel)
     nxt["reward"] = torch.ones(3, 1)  # the env's own reward, the task term
@@ -289,7 +290,7 @@ def test_gait_cost_of_transport_divides_servo_power_by_the_averaged_speed():
 
 # ---- through the real env: finite everywhere, edge cases, resets, the state in the tensordict ----
 
-NAMES = ("stability", "energy", "velocity", "mean_velocity", "gait_cot", "task")
+NAMES = ("stability", "energy", "velocity", "mean_velocity", "gait_cot", "yaw_rate", "task")
 
 
 def _walk_actions(steps, noise=0.0, seed=0):
@@ -324,10 +325,10 @@ def test_locomotion_reward_in_the_env_finite_for_a_walk_standing_still_and_zero_
     terms, nxt = _rollout_terms(_env("meped"), _walk_actions(100))
     assert torch.isfinite(terms).all() and len(terms) == 100
     assert (terms[..., 2] < 0).all()  # -COT
-    still = _env(seed=1, command={"speed_range": (0.0, 0.0)})
+    still = _env(seed=1, command={"fixed": (0.0, 0.0)})
     terms, nxt = _rollout_terms(still, torch.zeros(50, 8))  # v_d = 0 and v ~ 0
     assert torch.isfinite(terms).all()
-    assert float(nxt["command"][:, 2:].norm()) == 0.0
+    assert float(nxt["command"].norm()) == 0.0
 
 
 def test_rewards_finite_and_flagged_on_the_back_and_on_one_foot():
