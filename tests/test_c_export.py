@@ -13,10 +13,11 @@ import torch
 
 from meped_rl.assets import actuator_ranges
 from meped_rl.export.c import avr, graph, host, quantize, render
-from meped_rl.export.pipeline import COMMAND_LAYOUT, observation_layout
+from meped_rl.export.pipeline import observation_layout
 from meped_rl.modules import DNNCPG, ROBOT_STATE_KEYS
 
 OBS_LAYOUT = observation_layout(ROBOT_STATE_KEYS)
+COMMAND_LAYOUT = [{"name": "heading", "size": 2, "unit": "unit vector"}, {"name": "velocity", "size": 2, "unit": "m/s"}]
 TOL_RAD = 0.01  # issue 12: joint targets within 0.01 rad of the torch actor
 
 

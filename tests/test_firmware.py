@@ -194,3 +194,105 @@ def test_sketch_builds_for_atmega2560(tmp_path):
     size = subprocess.run(["avr-size", str(elf)], capture_output=True, text=True, check=True)
     text, data, bss = (int(v) for v in size.stdout.splitlines()[1].split()[:3])
     assert text + data < 256 * 1024 - 8 * 1024 and data + bss < 8 * 1024
+
+
+# -- the DNN-CPG firmware's motion core (firmware/meped_dnn_cpg/motion_core.c) -------------------------------
+DNN = ROOT / "firmware" / "meped_dnn_cpg"
+
+
+@pytest.fixture(scope="module")
+def motion(tmp_path_factory):
+    """The motion core compiled for the host with the C export of a small core, and its layout."""
+    import torch
+
+    from meped_rl.export.c import render
+    from meped_rl.export.pipeline import observation_layout
+    from meped_rl.modules import DNNCPG, ROBOT_STATE_KEYS
+
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no host C compiler (cc/gcc) to build firmware/meped_dnn_cpg/motion_core.c")
+    torch.manual_seed(0)
+    core = DNNCPG(num_oscillators=4, motion_dim=4, motion_hidden=(8,), robot_hidden=(8,), mlp_hidden=(8,)).eval()
+    cmd_layout = [{"name": "command", "size": 4, "unit": "-"}]
+    layout = observation_layout(ROBOT_STATE_KEYS)
+    rng = np.random.default_rng(0)
+    d = render.write_c_export(core, tmp_path_factory.mktemp("export"), (rng.normal(size=(20, 26)), np.ones((20, 4))),
+                              layout, cmd_layout)  # fmt: skip
+    lib = d / "motion_core.so"
+    cmd = [cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-shared", "-fPIC", f"-I{d}", f"-I{SKETCH}",
+           str(DNN / "motion_core.c"), str(SKETCH / "bridge_core.c"), "-o", str(lib)]  # fmt: skip
+    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    so = ctypes.CDLL(str(lib))
+    m, k = 4, sum(f["size"] for f in P.sensor_layout(layout))
+
+    class Motion(ctypes.Structure):
+        _fields_ = [("buf", ctypes.c_uint8 * P.motion_frame_len(m, k)), ("len", ctypes.c_uint8),
+                    ("state", ctypes.c_uint8), ("fresh", ctypes.c_uint8), ("last_seq", ctypes.c_uint16),
+                    ("last_accept_ms", ctypes.c_uint32), ("watchdog_ms", ctypes.c_uint32),
+                    ("last_step_ms", ctypes.c_uint32), ("lo", ctypes.c_int16 * 8), ("hi", ctypes.c_int16 * 8),
+                    ("target", ctypes.c_int16 * 8), ("prev_target", ctypes.c_int16 * 8),
+                    ("command", ctypes.c_float * m), ("sensors", ctypes.c_float * k),
+                    ("accepted", ctypes.c_uint32), ("stale", ctypes.c_uint32), ("discarded", ctypes.c_uint32),
+                    ("restarts", ctypes.c_uint32), ("steps", ctypes.c_uint32)]  # fmt: skip
+
+    so.motion_sizeof.restype = ctypes.c_uint16
+    assert so.motion_sizeof() == ctypes.sizeof(Motion)
+    so.motion_feed.restype = ctypes.c_uint8
+    so.motion_feed.argtypes = [ctypes.POINTER(Motion), ctypes.c_uint8, ctypes.c_uint32, ctypes.c_char_p]
+    so.motion_tick.argtypes = [ctypes.POINTER(Motion), ctypes.c_uint32]
+    so.motion_step_due.restype = ctypes.c_uint8
+    so.motion_step_due.argtypes = [ctypes.POINTER(Motion), ctypes.c_uint32]
+    so.motion_apply.restype = ctypes.c_uint8
+    so.motion_apply.argtypes = [ctypes.POINTER(Motion), ctypes.POINTER(ctypes.c_int16), ctypes.c_uint32]
+    return so, Motion, layout, m, k
+
+
+def test_motion_core_matches_the_python_model(motion):
+    from meped_rl.bridge.firmware_model import MotionFirmwareModel
+
+    so, Motion, layout, m, k = motion
+    q = P.ranges_to_fixed(RANGES)
+    c = Motion()
+    so.motion_init(ctypes.byref(c), (ctypes.c_int16 * 8)(*map(int, q[:, 0])), (ctypes.c_int16 * 8)(*map(int, q[:, 1])),
+                   ctypes.c_uint32(200))  # fmt: skip
+    model = MotionFirmwareModel(RANGES, layout, motion_dim=m)
+    rng = np.random.default_rng(0)
+    ack = ctypes.create_string_buffer(P.ACK_LEN)
+    obs = (ctypes.c_float * 26)()
+    t, seq, steps, states = 0, 100, 0, set()
+    for _ in range(2500):
+        t += int(rng.choice([1, 7, 20, 20, 21, 150, 250]))
+        seq = (seq + int(rng.choice([1, 1, 1, 0, -2, 3]))) % 65536
+        data = P.encode_motion(seq, rng.normal(size=m), rng.normal(size=k))
+        kind = rng.integers(0, 8)
+        if kind == 0:
+            data = data[: rng.integers(1, len(data))]
+        elif kind == 1:
+            bad = bytearray(data)
+            bad[rng.integers(0, len(bad))] ^= 1 << int(rng.integers(0, 8))
+            data = bytes(bad)
+        elif kind == 2:
+            data = bytes([P.MOTION_START]) + bytes(rng.integers(0, 256, 9, dtype=np.uint8)) + data
+        model.tick(t)
+        expected = b"".join(model.feed(data, t))
+        got = b""
+        for b in data:
+            n = so.motion_feed(ctypes.byref(c), b, t, ack)
+            got += ack.raw[:n]
+        so.motion_tick(ctypes.byref(c), t)
+        assert got == expected and c.state == int(model.state)
+        due = model.step_due(t)
+        assert bool(so.motion_step_due(ctypes.byref(c), t)) == due
+        if due:
+            so.motion_observation(ctypes.byref(c), obs)
+            np.testing.assert_allclose(np.frombuffer(obs, np.float32), model.observation(), rtol=0, atol=1e-7)
+            targets = rng.integers(-12000, 12000, 8).astype(np.int16)
+            mask = so.motion_apply(ctypes.byref(c), targets.ctypes.data_as(ctypes.POINTER(ctypes.c_int16)), t)
+            assert mask == model.apply(targets, t)
+            steps += 1
+        assert list(c.target) == model.targets_q.tolist()
+        assert (c.accepted, c.stale, c.restarts, c.steps) == (model.accepted, model.stale, model.restarts, model.steps)
+        assert c.discarded + c.len == model.parser.discarded + model.parser.pending
+        states.add(int(model.state))
+    assert states == {1, 2} and steps > 100 and model.restarts > 1 and model.stale > 0

@@ -49,6 +49,30 @@ def _layout_macros(prefix: str, layout: Sequence[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def _motion_firmware_macros(obs_layout: Sequence[dict[str, Any]]) -> list[str]:
+    """Where the motion firmware (``motion_core.c``) puts the Mega's own fields and the host's sensor
+    values (``meped_rl.bridge.protocol.sensor_layout``) in the observation vector."""
+    from meped_rl.bridge.protocol import MEGA_FIELDS
+
+    at, offsets, sensors = 0, {}, []
+    for f in obs_layout:
+        n = int(f["size"])
+        offsets[f["name"]] = at
+        if f["name"] not in MEGA_FIELDS:
+            sensors += list(range(at, at + n))
+        at += n
+    if any(name not in offsets for name in MEGA_FIELDS):
+        return ["/* no joint_pos / joint_pos_delta in the layout: motion_core.c does not apply */"]
+    index = ", ".join(str(i) for i in sensors + [0])  # one spare entry: never an empty initialiser
+    return [
+        "/* Motion firmware: the Mega's own fields and the host's sensor values in the observation. */",
+        f"#define DNN_CPG_JOINT_POS_AT {offsets['joint_pos']}",
+        f"#define DNN_CPG_JOINT_DELTA_AT {offsets['joint_pos_delta']}",
+        f"#define DNN_CPG_SENSOR_DIM {len(sensors)}",
+        f"#define DNN_CPG_SENSOR_OBS_INDEX_INIT {{{index}}}",
+    ]
+
+
 def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cmd_layout: Sequence[dict[str, Any]],
                   info: dict[str, Any]) -> str:  # fmt: skip
     """The text of ``dnn_cpg_model.h``."""
@@ -93,6 +117,7 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         "/* Observation layout (the robot state, in this order) and command layout. */",
         *_layout_macros("DNN_CPG_OBS", obs_layout),
         *_layout_macros("DNN_CPG_CMD", cmd_layout),
+        *_motion_firmware_macros(obs_layout),
         "",
         f"static const int16_t DNN_CPG_TANH_LUT[257] PROGMEM = {{\n    {c_ints(lut_table_q14(np.tanh))}}};",
         f"static const int16_t DNN_CPG_EXPM1_LUT[257] PROGMEM = "

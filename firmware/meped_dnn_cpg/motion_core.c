@@ -1,0 +1,138 @@
+/* See motion_core.h and meped_rl/bridge/firmware_model.py:MotionFirmwareModel (the specification). */
+#include "motion_core.h"
+
+#include <string.h>
+
+static const uint8_t SENSOR_OBS_INDEX[DNN_CPG_SENSOR_DIM + 1] = DNN_CPG_SENSOR_OBS_INDEX_INIT;
+
+void motion_init(motion_t *m, const int16_t lo[BRIDGE_N_JOINTS], const int16_t hi[BRIDGE_N_JOINTS],
+                 uint32_t watchdog_ms) {
+    memset(m, 0, sizeof(*m));
+    memcpy(m->lo, lo, sizeof(m->lo));
+    memcpy(m->hi, hi, sizeof(m->hi));
+    m->watchdog_ms = watchdog_ms;
+    m->state = BRIDGE_BOOT;
+}
+
+uint16_t motion_sizeof(void) { return (uint16_t)sizeof(motion_t); }
+
+void motion_tick(motion_t *m, uint32_t now_ms) {
+    if (m->state == BRIDGE_RUN && (uint32_t)(now_ms - m->last_accept_ms) >= m->watchdog_ms) {
+        m->state = BRIDGE_HOLD;
+    }
+}
+
+static uint8_t seq_newer(uint16_t seq, uint16_t last) {
+    uint16_t d = (uint16_t)(seq - last);
+    return d != 0 && d < 0x8000;
+}
+
+static uint8_t write_ack(uint8_t ack[BRIDGE_ACK_LEN], uint16_t seq, uint8_t status, uint16_t reference) {
+    ack[0] = BRIDGE_ACK_START;
+    ack[1] = BRIDGE_PROTOCOL_VERSION;
+    ack[2] = (uint8_t)(seq & 0xFF);
+    ack[3] = (uint8_t)(seq >> 8);
+    ack[BRIDGE_ACK_STATUS_AT] = status;
+    ack[5] = 0;
+    ack[6] = (uint8_t)(reference & 0xFF);
+    ack[7] = (uint8_t)(reference >> 8);
+    uint32_t crc = bridge_crc32(ack + 1, 7);
+    for (uint8_t k = 0; k < 4; ++k) {
+        ack[8 + k] = (uint8_t)(crc >> (8 * k));
+    }
+    return BRIDGE_ACK_LEN;
+}
+
+static uint8_t on_frame(motion_t *m, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN]) {
+    uint16_t seq = (uint16_t)(m->buf[2] | ((uint16_t)m->buf[3] << 8));
+    motion_tick(m, now_ms);
+    if (m->state != BRIDGE_BOOT && !seq_newer(seq, m->last_seq)) {
+        m->stale++;
+        return write_ack(ack, seq, BRIDGE_ACK_STALE, m->last_seq);
+    }
+    uint8_t status = (m->state == BRIDGE_RUN) ? BRIDGE_ACK_ACCEPTED : BRIDGE_ACK_RESYNC;
+    memcpy(m->command, m->buf + 4, sizeof(m->command)); /* float32 little-endian, as the AVR and x86 */
+    memcpy(m->sensors, m->buf + 4 + sizeof(m->command), sizeof(m->sensors));
+    if (status == BRIDGE_ACK_RESYNC) {
+        m->fresh = 1;
+        m->restarts++;
+    }
+    m->last_seq = seq;
+    m->last_accept_ms = now_ms;
+    m->state = BRIDGE_RUN;
+    m->accepted++;
+    return write_ack(ack, seq, status, seq);
+}
+
+/* Drop the start byte and resume at the next start byte; again while the byte after it is not the
+ * version byte (the joint-target bridge's resynchronisation, bridge_core.c). */
+static void drop_start(motion_t *m) {
+    do {
+        uint8_t i = 1;
+        while (i < m->len && m->buf[i] != MOTION_START) {
+            ++i;
+        }
+        m->discarded += i;
+        m->len = (uint8_t)(m->len - i);
+        memmove(m->buf, m->buf + i, m->len);
+    } while (m->len >= 2 && m->buf[1] != BRIDGE_PROTOCOL_VERSION);
+}
+
+uint8_t motion_feed(motion_t *m, uint8_t byte, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN]) {
+    if (m->len == 0 && byte != MOTION_START) {
+        m->discarded++;
+        return 0;
+    }
+    m->buf[m->len++] = byte;
+    if (m->len == 2 && m->buf[1] != BRIDGE_PROTOCOL_VERSION) {
+        drop_start(m);
+        return 0;
+    }
+    if (m->len < MOTION_FRAME_LEN) {
+        return 0;
+    }
+    const uint8_t *c = m->buf + MOTION_FRAME_LEN - 4;
+    uint32_t crc = (uint32_t)c[0] | ((uint32_t)c[1] << 8) | ((uint32_t)c[2] << 16) | ((uint32_t)c[3] << 24);
+    if (crc == bridge_crc32(m->buf + 1, MOTION_FRAME_LEN - 5)) {
+        uint8_t n = on_frame(m, now_ms, ack);
+        m->len = 0;
+        return n;
+    }
+    drop_start(m);
+    return 0;
+}
+
+uint8_t motion_step_due(const motion_t *m, uint32_t now_ms) {
+    return m->state == BRIDGE_RUN && (m->fresh || (uint32_t)(now_ms - m->last_step_ms) >= MOTION_PERIOD_MS);
+}
+
+void motion_observation(const motion_t *m, float *obs) {
+    for (uint8_t j = 0; j < BRIDGE_N_JOINTS; ++j) {
+        float now = (float)m->target[j] / 10000.0f;
+        obs[DNN_CPG_JOINT_POS_AT + j] = now;
+        obs[DNN_CPG_JOINT_DELTA_AT + j] = m->fresh ? 0.0f : now - (float)m->prev_target[j] / 10000.0f;
+    }
+    for (uint8_t k = 0; k < DNN_CPG_SENSOR_DIM; ++k) {
+        obs[SENSOR_OBS_INDEX[k]] = m->sensors[k];
+    }
+}
+
+uint8_t motion_apply(motion_t *m, const int16_t target[BRIDGE_N_JOINTS], uint32_t now_ms) {
+    uint8_t mask = 0;
+    memcpy(m->prev_target, m->target, sizeof(m->target));
+    for (uint8_t j = 0; j < BRIDGE_N_JOINTS; ++j) {
+        int16_t a = target[j];
+        if (a < m->lo[j]) {
+            a = m->lo[j];
+            mask |= (uint8_t)(1u << j);
+        } else if (a > m->hi[j]) {
+            a = m->hi[j];
+            mask |= (uint8_t)(1u << j);
+        }
+        m->target[j] = a;
+    }
+    m->last_step_ms = now_ms;
+    m->fresh = 0;
+    m->steps++;
+    return mask;
+}

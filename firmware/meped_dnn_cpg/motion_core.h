@@ -1,0 +1,62 @@
+/* Motion-command core of the DNN-CPG firmware: the motion-frame parser, the sequence rules and the
+ * watchdog (as the joint-target bridge's), the policy's step timing and its observation vector.
+ *
+ * Plain C99, built for the ATmega2560 and, in the tests, for the host (tests/test_firmware.py checks
+ * it against the Python model meped_rl/bridge/firmware_model.py:MotionFirmwareModel, the
+ * specification). Frame format: meped_rl/bridge/protocol.py:encode_motion. Sizes and the
+ * observation layout come from the C export's dnn_cpg_model.h. */
+#ifndef MEPED_MOTION_CORE_H
+#define MEPED_MOTION_CORE_H
+
+#include <stdint.h>
+
+#include "bridge_core.h"
+#include "dnn_cpg_model.h"
+
+#ifndef DNN_CPG_JOINT_POS_AT
+#error "the policy's observation layout has no joint_pos / joint_pos_delta for the Mega to fill in"
+#endif
+#if DNN_CPG_ACTION_DIM != BRIDGE_N_JOINTS
+#error "the policy's action is not the 8 joint targets the servo outputs drive"
+#endif
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define MOTION_START 0xA6
+#define MOTION_FRAME_LEN (4 + 4 * (DNN_CPG_MOTION_DIM + DNN_CPG_SENSOR_DIM) + 4)
+#define MOTION_PERIOD_MS 20UL /* the control period: the policy steps every 20 ms */
+
+typedef struct {
+    uint8_t buf[MOTION_FRAME_LEN]; /* frame being received */
+    uint8_t len;
+    uint8_t state; /* enum bridge_state */
+    uint8_t fresh; /* a (re)start: the next step restarts the policy, joint change 0 */
+    uint16_t last_seq;
+    uint32_t last_accept_ms, watchdog_ms, last_step_ms;
+    int16_t lo[BRIDGE_N_JOINTS], hi[BRIDGE_N_JOINTS];                /* joint ranges, 1e-4 rad */
+    int16_t target[BRIDGE_N_JOINTS], prev_target[BRIDGE_N_JOINTS];   /* servo targets, 1e-4 rad */
+    float command[DNN_CPG_MOTION_DIM], sensors[DNN_CPG_SENSOR_DIM]; /* from the last accepted frame */
+    uint32_t accepted, stale, discarded, restarts, steps;
+} motion_t;
+
+void motion_init(motion_t *m, const int16_t lo[BRIDGE_N_JOINTS], const int16_t hi[BRIDGE_N_JOINTS],
+                 uint32_t watchdog_ms);
+/* Feed one received byte; returns the ack length written (0 or BRIDGE_ACK_LEN). */
+uint8_t motion_feed(motion_t *m, uint8_t byte, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN]);
+/* Watchdog: RUN -> HOLD when no frame was accepted for watchdog_ms. */
+void motion_tick(motion_t *m, uint32_t now_ms);
+/* Whether the policy steps now: RUN, and a (re)start or MOTION_PERIOD_MS since the last step. */
+uint8_t motion_step_due(const motion_t *m, uint32_t now_ms);
+/* The observation vector (DNN_CPG_OBS_DIM) of the step that is due. */
+void motion_observation(const motion_t *m, float *obs);
+/* The step's targets become the servo targets, clamped; returns the clamp mask. */
+uint8_t motion_apply(motion_t *m, const int16_t target[BRIDGE_N_JOINTS], uint32_t now_ms);
+uint16_t motion_sizeof(void);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif
