@@ -315,7 +315,7 @@ def test_numpy_numbers_and_arrays_are_accepted_in_the_task_options():
 
 
 def test_unknown_task_or_variant_lists_the_valid_names():
-    with pytest.raises(ValueError, match="valid tasks: rough, walk"):
+    with pytest.raises(ValueError, match="valid tasks: obstacles, rough, search, walk"):
         make_env("jump")
     with pytest.raises(ValueError, match="valid variants: simplified, meped"):
         make_env("walk", variant="mini")

@@ -19,6 +19,7 @@ from dm_control.rl import control
 from dm_control.utils import containers
 
 from meped_rl.assets import check_variant, model_path
+from meped_rl.envs.arena import BEHAVIOUR_TIME_LIMIT, ArenaTask, make_arena_physics
 from meped_rl.envs.command import CommandConfig
 from meped_rl.envs.config import DomainRandomization, TaskConfig, TerminationConfig
 from meped_rl.envs.physics import MePedPhysics
@@ -147,9 +148,29 @@ def rough(variant: str = "simplified", time_limit: float = DEFAULT_TIME_LIMIT,
                         make_physics(variant, terrain=True), time_limit, environment_kwargs)
 
 
+@SUITE.add("behaviours")
+def obstacles(variant: str = "simplified", time_limit: float = BEHAVIOUR_TIME_LIMIT,
+              random: int | np.random.RandomState | None = None, environment_kwargs: dict | None = None,
+              **task_kwargs: Any) -> MePedEnvironment:
+    """Reach a goal 2-3 m away through seeded obstacles, seen as a beacon (``meped_rl.envs.arena``)."""
+    task_kwargs.setdefault("command", {"fixed": (0.0, 0.0)})  # a behaviour writes the command
+    return _environment(ArenaTask("obstacles", make_task_config(**task_kwargs), random=random),
+                        make_arena_physics(variant), time_limit, environment_kwargs)
+
+
+@SUITE.add("behaviours")
+def search(variant: str = "simplified", time_limit: float = BEHAVIOUR_TIME_LIMIT,
+           random: int | np.random.RandomState | None = None, environment_kwargs: dict | None = None,
+           **task_kwargs: Any) -> MePedEnvironment:
+    """Find a red ball out of view in a seeded arena, with the camera (``meped_rl.envs.arena``)."""
+    task_kwargs.setdefault("command", {"fixed": (0.0, 0.0)})
+    return _environment(ArenaTask("search", make_task_config(**task_kwargs), random=random),
+                        make_arena_physics(variant), time_limit, environment_kwargs)
+
+
 def load(task: str, variant: str = "simplified", random: int | np.random.RandomState | None = None,
          environment_kwargs: dict | None = None, **task_kwargs: Any) -> MePedEnvironment:
-    """The dm-control ``Environment`` of ``task`` (``walk`` or ``rough``) for ``variant``."""
+    """The dm-control ``Environment`` of ``task`` (``walk``, ``rough``, ``obstacles``, ``search``) for ``variant``."""
     if task not in SUITE:
         raise ValueError(f"unknown MePed task {task!r}; valid tasks: {', '.join(sorted(SUITE))}")
     check_variant(variant)

@@ -402,6 +402,10 @@ def make_env(task: str = "walk", variant: str = "simplified", seed: int = 0, num
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     base = MePedEnv(task, variant, num_envs, threads, from_pixels, pixels_size, time_limit, **task_kwargs)
     transforms: list[Transform] = [InitTracker(), StepCounter()]
+    if task in ("obstacles", "search"):  # the beacon / privileged object, success and collision keys
+        from meped_rl.envs.arena import ArenaObservations
+
+        transforms.append(ArenaObservations(task))
     if reward == "locomotion":
         from meped_rl.rewards import make_reward_transform
 

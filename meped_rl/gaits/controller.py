@@ -77,13 +77,13 @@ class GaitInverse:
                              indexing="ij")
         self.positions, self.steers = fp.ravel(), fs.ravel()
         self.velocities = _bilinear(measured, positions, steers, self.positions, self.steers)  # [N, 2]
-        self._scaled = torch.as_tensor(self.velocities / np.array(METRIC))
+        self._scaled = self.velocities / np.array(METRIC)
 
     def __call__(self, command: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``command [B, 2]`` -> (position, steer, walking) ``[B]`` each; ``walking`` is False to stand."""
         command = command.to(torch.float64)
-        scaled = command / torch.tensor(METRIC, dtype=torch.float64)
-        best = torch.cdist(scaled, self._scaled).argmin(dim=1)
+        scaled = (command / torch.tensor(METRIC, dtype=torch.float64)).numpy()
+        best = torch.as_tensor(np.square(scaled[:, None, :] - self._scaled[None]).sum(axis=-1).argmin(axis=1))
         position = torch.as_tensor(self.positions)[best]
         steer = torch.as_tensor(self.steers)[best]
         walking = (command[:, 0].abs() >= STAND_SPEED) | (command[:, 1].abs() >= STAND_YAW_RATE)
@@ -110,6 +110,8 @@ class GaitController(TensorDictModuleBase):
         self.phase = torch.zeros(num_envs, dtype=torch.float64)
         self.gait = torch.zeros(num_envs, 3, dtype=torch.float64)  # position, steer, amplitude
         self.previous = torch.zeros(num_envs, 8, dtype=torch.float64)
+        self._command = torch.full((num_envs, 2), math.nan)
+        self._chosen = self.inverse(torch.zeros(num_envs, 2))
 
     def reset(self, mask: Tensor | None = None) -> None:
         """Restart the gait (phase 0, standing, targets 0) of the robots in ``mask [B]`` (default: all)."""
@@ -123,7 +125,11 @@ class GaitController(TensorDictModuleBase):
         if tuple(command.shape) != (self.num_envs, 2) or not bool(torch.isfinite(command).all()):
             raise ValueError(f"command must be finite [v_forward, yaw_rate] of shape ({self.num_envs}, 2), "
                              f"got shape {tuple(command.shape)}")
-        position, steer, walking = self.inverse(command)
+        # the nearest-gait search only when a command changes (a behaviour writes it at a few Hz)
+        if command.dtype != self._command.dtype or not torch.equal(command, self._command):
+            self._command = command.clone()
+            self._chosen = self.inverse(command)
+        position, steer, walking = self._chosen
         goal = torch.stack((torch.where(walking, position, self.gait[:, 0]),
                             torch.where(walking, steer, self.gait[:, 1]), walking.to(torch.float64)), dim=1)
         step = torch.tensor(SLEW_RATES, dtype=torch.float64) * self.dt

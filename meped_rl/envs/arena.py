@@ -1,0 +1,298 @@
+"""The behaviour tasks of issue 11: ``obstacles`` (reach a beacon through obstacles) and ``search`` (find a
+red ball with the camera), as dm-control Tasks on a seeded arena, and their batched-env observations.
+
+**The arena** (:func:`make_arena_physics`): the MePed scene plus a static body ``arena`` holding four
+boundary walls (the square :data:`ARENA_HALF` m from the start, 0.3 m tall) and a fixed pool of
+obstacle bodies (:data:`OBSTACLE_POOL`: four boxes, two walls, three cylinders, all 0.3 m tall so the
+ultrasonic cone, 0.1 m above the ground, sees them), plus a static body ``target`` with a green goal
+site (seen by no sensor) and a red ball ``object`` (radius 4 cm, no collision: success is measured, the
+ball is not pushed). Every layout moves the same bodies (``body_pos`` / ``body_quat`` of the robot's own
+``MjModel``): the model's structure is the same for every layout, so the per-robot models stay one
+``mujoco.batch.Batch``. Unused pool bodies are parked 100 m away, beyond the range finder's 4.5 m.
+Obstacles are static geoms with ``contype 1, conaffinity 2``, like the floor: they collide with the
+robot's collision geoms and with nothing else.
+
+**Layouts** are drawn at every episode start from the task's RNG (so from the env's seed):
+:data:`TRAINING_SEEDS` is the seed range training draws from, :data:`EVALUATION_SEEDS` the disjoint range
+``recipes/evaluate_behaviours.py`` uses. The robot starts at the origin facing +x.
+
+- ``obstacles``: a goal 2-3 m away in a uniform direction; five obstacles near the straight path (along
+  it at 20-80 %, up to 0.4 m beside it; anywhere if no such place is free), the other four anywhere;
+  every obstacle clears the start by 0.35 m and the goal by 0.25 m and overlaps no other. The policy sees ``beacon`` =
+  ``[cos b, sin b, d]``: the goal's bearing ``b`` in the body's heading frame (rad, positive to the
+  left) and its distance ``d`` (m). Success: ``d <= SUCCESS_RADIUS`` (0.15 m).
+- ``search``: four obstacles of the pool (drawn), the ball 1.0-2.5 m away at a bearing of 60-180 deg
+  either side, out of the head camera's view (half-width 32 deg at 64x48, fovy 50 deg) at the start.
+  The policy sees the camera, ``range`` and proprioception; ``object_privileged`` (the ball's
+  ``[cos b, sin b, d]``) is for a critic only. Success: ``d <= SUCCESS_RADIUS`` and ``|b| <=
+  FACING_ANGLE`` (30 deg).
+
+**Collision**: any contact between the arena's geoms (walls, obstacles) and a robot geom other than a
+foot: contact sensors ``arena_contacts`` (the robot's subtree against the arena's) minus
+``<leg>_foot_arena`` (each foot against the arena), all ``data="found"`` (the number of contacts).
+
+Observation keys added by :class:`ArenaObservations` (``make_env`` appends it for these tasks) and by
+the dm-control Tasks' observation dicts: ``beacon`` (obstacles) or ``object_privileged`` (search),
+``success`` and ``collision``. The step's ``reward`` stays the locomotion tracking reward of the task's
+command (fixed at 0 here): the behaviours' rewards belong with their training (issue 11 item 2).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import Transform
+
+from meped_rl.assets import LEGS, check_variant, model_path
+from meped_rl.envs.command import heading_yaw
+from meped_rl.envs.physics import MePedPhysics
+from meped_rl.envs.tasks import Walk
+
+ARENA_HALF = 3.6  # m, half-width of the square inside the boundary walls
+OBSTACLE_HALF_HEIGHT = 0.15  # m: 0.3 m tall
+SUCCESS_RADIUS = 0.15  # m, base centre to goal / ball centre
+FACING_ANGLE = math.radians(30.0)  # rad, |bearing| of the ball at a search success
+OBJECT_RADIUS = 0.04  # m
+PARKED = 100.0  # m, where unused pool bodies wait
+BEHAVIOUR_TIME_LIMIT = 60.0  # s, the default episode of both tasks (the issue's 60 s search target)
+TRAINING_SEEDS = range(0, 1_000_000_000)
+EVALUATION_SEEDS = range(1_000_000_000, 2**32 - 1)
+
+#: The obstacle pool: (name, geom type, size) -- box and wall half-sizes (x, y), cylinder radius.
+OBSTACLE_POOL: tuple[tuple[str, str, tuple[float, ...]], ...] = (
+    ("box_0", "box", (0.10, 0.10)), ("box_1", "box", (0.15, 0.08)), ("box_2", "box", (0.08, 0.08)),
+    ("box_3", "box", (0.12, 0.12)), ("wall_0", "box", (0.40, 0.02)), ("wall_1", "box", (0.60, 0.02)),
+    ("cylinder_0", "cylinder", (0.05,)), ("cylinder_1", "cylinder", (0.08,)), ("cylinder_2", "cylinder", (0.12,)),
+)
+#: Radius (m) of the disc each pool obstacle covers in the ground plane, whatever its yaw.
+POOL_RADII = np.array([math.hypot(*size) if kind == "box" else size[0] for _, kind, size in OBSTACLE_POOL])
+START_CLEARANCE, GOAL_CLEARANCE, GAP = 0.35, 0.25, 0.05  # m
+_GEOM_TYPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER}
+
+
+def make_arena_physics(variant: str = "simplified") -> MePedPhysics:
+    """The arena scene of ``variant`` (module docstring): walls, the obstacle pool, goal, ball, sensors."""
+    check_variant(variant)
+    spec = mujoco.MjSpec.from_file(str(model_path(variant)))
+    arena = spec.worldbody.add_body(name="arena")
+    grey = [0.55, 0.5, 0.45, 1.0]
+    for k, (x, y, hx, hy) in enumerate([(ARENA_HALF + 0.05, 0, 0.05, ARENA_HALF + 0.1),
+                                        (-ARENA_HALF - 0.05, 0, 0.05, ARENA_HALF + 0.1),
+                                        (0, ARENA_HALF + 0.05, ARENA_HALF + 0.1, 0.05),
+                                        (0, -ARENA_HALF - 0.05, ARENA_HALF + 0.1, 0.05)]):
+        arena.add_geom(name=f"boundary_{k}", type=mujoco.mjtGeom.mjGEOM_BOX, pos=[x, y, OBSTACLE_HALF_HEIGHT],
+                       size=[hx, hy, OBSTACLE_HALF_HEIGHT], contype=1, conaffinity=2, rgba=grey)
+    for k, (name, kind, size) in enumerate(OBSTACLE_POOL):
+        body = arena.add_body(name=name, pos=[PARKED + 2 * k, PARKED, OBSTACLE_HALF_HEIGHT])
+        full = [*size, OBSTACLE_HALF_HEIGHT] if kind == "box" else [size[0], OBSTACLE_HALF_HEIGHT, 0.0]
+        body.add_geom(name=f"{name}_geom", type=_GEOM_TYPES[kind], size=full, contype=1, conaffinity=2,
+                      rgba=[0.35, 0.45, 0.6, 1.0] if kind == "box" else [0.6, 0.55, 0.3, 1.0])
+    target = spec.worldbody.add_body(name="target", pos=[PARKED, -PARKED, 0.0])
+    target.add_site(name="goal", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[SUCCESS_RADIUS, 0.002, 0],
+                    rgba=[0.1, 0.8, 0.2, 0.6])
+    target.add_geom(name="object", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[OBJECT_RADIUS, 0, 0],
+                    pos=[0.0, 0.0, OBJECT_RADIUS], contype=0, conaffinity=0, rgba=[0.9, 0.05, 0.05, 1.0])
+    found = 1  # mjtConDataField: the number of matching contacts
+    spec.add_sensor(name="arena_contacts", type=mujoco.mjtSensor.mjSENS_CONTACT, objtype=mujoco.mjtObj.mjOBJ_XBODY,
+                    objname="base", reftype=mujoco.mjtObj.mjOBJ_XBODY, refname="arena", intprm=[found, 0, 1])
+    for leg in LEGS:
+        spec.add_sensor(name=f"{leg}_foot_arena", type=mujoco.mjtSensor.mjSENS_CONTACT,
+                        objtype=mujoco.mjtObj.mjOBJ_GEOM, objname=f"{leg}_foot_collision",
+                        reftype=mujoco.mjtObj.mjOBJ_XBODY, refname="arena", intprm=[found, 0, 1])
+    spec.compile()
+    return MePedPhysics.from_xml_string(spec.to_xml())
+
+
+def sensor_columns(model: mujoco.MjModel) -> tuple[int, np.ndarray]:
+    """``sensordata`` columns of the robot-arena contact count and of the four feet-arena counts."""
+    feet = np.array([int(model.sensor(f"{leg}_foot_arena").adr[0]) for leg in LEGS])
+    return int(model.sensor("arena_contacts").adr[0]), feet
+
+
+def collisions(sensordata: np.ndarray, columns: tuple[int, np.ndarray]) -> np.ndarray:
+    """True where a non-foot robot geom touches the arena: ``sensordata [..., nsensordata]`` -> ``[...]``."""
+    total, feet = columns
+    return sensordata[..., total] > sensordata[..., feet].sum(axis=-1)
+
+
+def body_frame_beacon(base_pos: np.ndarray, base_quat: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """``[cos b, sin b, d]`` ``[..., 3]`` of ``target [..., 2]`` (world xy) seen from a base at ``base_pos
+    [..., 3]`` with ``base_quat [..., 4]`` (w first): bearing ``b`` in the heading frame, distance ``d``."""
+    delta = np.asarray(target, dtype=np.float64) - np.asarray(base_pos, dtype=np.float64)[..., :2]
+    distance = np.hypot(delta[..., 0], delta[..., 1])
+    bearing = np.arctan2(delta[..., 1], delta[..., 0]) - heading_yaw(np.asarray(base_quat, dtype=np.float64))
+    return np.stack((np.cos(bearing), np.sin(bearing), distance), axis=-1)
+
+
+def is_success(task: str, beacon: np.ndarray) -> np.ndarray:
+    """Success of ``task`` (``obstacles`` / ``search``) for ``beacon [..., 3]`` of the goal or ball."""
+    near = beacon[..., 2] <= SUCCESS_RADIUS
+    if task == "search":
+        near &= beacon[..., 0] >= math.cos(FACING_ANGLE)
+    return near
+
+
+@dataclass(frozen=True)
+class Layout:
+    """One arena: ``obstacles [N, 3]`` (x, y, yaw) of the pool (parked ones at ``PARKED``), ``active [N]``,
+    and the ``target [2]`` (goal or ball, world xy)."""
+
+    obstacles: np.ndarray
+    active: np.ndarray
+    target: np.ndarray
+
+
+def _place(k: int, sample, placed: list[int], xy: np.ndarray, target: np.ndarray) -> bool:
+    """Put pool obstacle ``k`` at the first of 100 ``sample()`` points that clears the start, the target,
+    the walls and the ``placed`` obstacles; False (it stays parked) if none does."""
+    for _ in range(100):
+        p = sample()
+        r = POOL_RADII[k]
+        if (abs(p[0]) > ARENA_HALF - r or abs(p[1]) > ARENA_HALF - r or np.hypot(*p) < r + START_CLEARANCE
+                or np.hypot(*(p - target)) < r + GOAL_CLEARANCE):
+            continue
+        if all(np.hypot(*(p - xy[j])) >= r + POOL_RADII[j] + GAP for j in placed):
+            xy[k] = p
+            placed.append(k)
+            return True
+    return False
+
+
+def draw_layout(task: str, random: np.random.RandomState) -> Layout:
+    """The layout of ``task`` drawn from ``random`` (module docstring)."""
+    n = len(OBSTACLE_POOL)
+    xy = np.zeros((n, 2))
+    if task == "obstacles":
+        angle, distance = random.uniform(-math.pi, math.pi), random.uniform(2.0, 3.0)
+        target = distance * np.array([math.cos(angle), math.sin(angle)])
+        normal = np.array([-target[1], target[0]]) / distance
+        order = random.permutation(n)
+        near_path = {int(k) for k in order[:5]}
+        chosen = order
+    elif task == "search":
+        angle = random.choice([-1.0, 1.0]) * random.uniform(math.radians(60.0), math.pi)
+        target = random.uniform(1.0, 2.5) * np.array([math.cos(angle), math.sin(angle)])
+        chosen, near_path, normal = random.permutation(n)[:4], set(), np.zeros(2)
+    else:
+        raise ValueError(f"unknown arena task {task!r}; valid: obstacles, search")
+    placed: list[int] = []
+    def near():
+        return random.uniform(0.2, 0.8) * target + random.uniform(-0.4, 0.4) * normal
+
+    def anywhere():
+        return random.uniform(-ARENA_HALF, ARENA_HALF, size=2)
+
+    for k in chosen:
+        k = int(k)
+        if not (k in near_path and _place(k, near, placed, xy, target)):
+            _place(k, anywhere, placed, xy, target)
+    active = np.zeros(n, dtype=bool)
+    active[placed] = True
+    yaw = random.uniform(-math.pi, math.pi, size=n)
+    parked = np.stack([PARKED + 2.0 * np.arange(n), np.full(n, PARKED)], axis=1)
+    obstacles = np.concatenate([np.where(active[:, None], xy, parked), yaw[:, None]], axis=1)
+    return Layout(obstacles=obstacles, active=active, target=target)
+
+
+def apply_layout(model: mujoco.MjModel, layout: Layout) -> None:
+    """Move the pool bodies and the target of ``model`` (an arena model) to ``layout``."""
+    for k, (name, _, _) in enumerate(OBSTACLE_POOL):
+        body = model.body(name)
+        x, y, yaw = layout.obstacles[k]
+        body.pos[:] = (x, y, OBSTACLE_HALF_HEIGHT)
+        body.quat[:] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+    model.body("target").pos[:] = (*layout.target, 0.0)
+
+
+class ArenaTask(Walk):
+    """``Walk`` in the arena of ``kind`` (``obstacles`` / ``search``): module docstring.
+
+    The command stays the task's (fixed ``[0, 0]`` by default): a behaviour writes it for the
+    locomotion controller. ``layout`` is the episode's :class:`Layout`."""
+
+    def __init__(self, kind: str, config=None, random: int | np.random.RandomState | None = None) -> None:
+        if kind not in ("obstacles", "search"):
+            raise ValueError(f"unknown arena task {kind!r}; valid: obstacles, search")
+        super().__init__(config, random=random)
+        self.kind = kind
+        self.layout: Layout | None = None
+        self._columns: tuple[int, np.ndarray] | None = None
+        self._physics: MePedPhysics | None = None
+
+    @property
+    def target(self) -> np.ndarray:
+        """World xy of this episode's goal (obstacles) or ball (search)."""
+        if self.layout is None:
+            raise RuntimeError("no episode yet: reset the environment first")
+        return self.layout.target.copy()
+
+    def initialize_episode(self, physics: MePedPhysics) -> None:
+        self.layout = draw_layout(self.kind, self.random)
+        apply_layout(physics.model.ptr, self.layout)
+        self._columns = sensor_columns(physics.model.ptr)
+        self._physics = physics
+        super().initialize_episode(physics)
+
+    def extra_observation(self, physics: MePedPhysics) -> dict[str, np.ndarray]:
+        """``beacon`` or ``object_privileged``, ``success`` and ``collision`` of the current state."""
+        d = physics.data.ptr
+        beacon = body_frame_beacon(d.qpos[0:3], d.qpos[3:7], self.target)
+        key = "beacon" if self.kind == "obstacles" else "object_privileged"
+        return {key: beacon, "success": np.array([is_success(self.kind, beacon)]),
+                "collision": np.array([collisions(d.sensordata, self._columns)])}
+
+    def observation_from_vector(self, vector: np.ndarray) -> collections.OrderedDict:
+        observation = super().observation_from_vector(vector)
+        observation.update(self.extra_observation(self._physics))
+        return observation
+
+
+class ArenaObservations(Transform):
+    """Adds the arena keys (module docstring) to a ``MePedEnv`` of an arena task, per robot, from the
+    batch's state: the base pose in the observation, each robot's target (read at its reset) and the
+    contact sensors in the batch's ``sensordata``."""
+
+    def __init__(self, kind: str) -> None:
+        if kind not in ("obstacles", "search"):
+            raise ValueError(f"unknown arena task {kind!r}; valid: obstacles, search")
+        self.kind = kind
+        self.key = "beacon" if kind == "obstacles" else "object_privileged"
+        super().__init__(in_keys=["base_pos", "base_quat"], out_keys=[self.key, "success", "collision"])
+        self._targets: np.ndarray | None = None
+
+    def _base(self) -> Any:
+        return self.parent.base_env
+
+    def _add(self, tensordict: TensorDictBase) -> TensorDictBase:
+        base = self._base()
+        pos = base.batch.bind("qpos")[:, 0:3]
+        quat = base.batch.bind("qpos")[:, 3:7]
+        beacon = body_frame_beacon(pos, quat, self._targets)
+        sensordata = base.batch.bind("sensordata")
+        columns = sensor_columns(base.robots[0].physics.model.ptr)
+        tensordict.set(self.key, torch.as_tensor(beacon, dtype=torch.float32))
+        tensordict.set("success", torch.as_tensor(is_success(self.kind, beacon))[:, None])
+        tensordict.set("collision", torch.as_tensor(collisions(sensordata, columns))[:, None])
+        return tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        self._targets = np.stack([robot.task.target for robot in self._base().robots])
+        return self._add(tensordict_reset)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._add(next_tensordict)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        n = observation_spec.shape[0]
+        observation_spec[self.key] = Unbounded(shape=(n, 3), dtype=torch.float32)
+        observation_spec["success"] = Categorical(n=2, shape=(n, 1), dtype=torch.bool)
+        observation_spec["collision"] = Categorical(n=2, shape=(n, 1), dtype=torch.bool)
+        return observation_spec
