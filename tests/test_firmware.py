@@ -296,3 +296,36 @@ def test_motion_core_matches_the_python_model(motion):
         assert c.discarded + c.len == model.parser.discarded + model.parser.pending
         states.add(int(model.state))
     assert states == {1, 2} and steps > 100 and model.restarts > 1 and model.stale > 0
+
+
+def test_dnn_cpg_firmware_builds_and_fits(tmp_path):
+    """The motion-command firmware with the default-architecture policy: builds for the ATmega2560
+    without warnings from our sources, flash <= 128 KiB, static RAM leaves the policy's stack room
+    within 6 KiB (benchmarks/firmware_sim.py measures the peak stack), and the policy tables sit
+    where LPM reads them."""
+    import torch
+
+    from meped_rl.export.c import avr, render
+    from meped_rl.export.pipeline import observation_layout
+    from meped_rl.modules import DNNCPG, ROBOT_STATE_KEYS
+
+    if not (shutil.which("avr-gcc") and shutil.which("make") and Path("/usr/share/arduino/Arduino.mk").exists()):
+        pytest.skip("AVR toolchain absent (apt-get install gcc-avr avr-libc arduino-core-avr arduino-mk)")
+    torch.manual_seed(0)
+    core = DNNCPG(motion_dim=4).eval()
+    rng = np.random.default_rng(0)
+    model = render.write_c_export(core, tmp_path / "model", (rng.normal(size=(30, 26)), np.ones((30, 4))),
+                                  observation_layout(ROBOT_STATE_KEYS), [{"name": "command", "size": 4, "unit": "-"}])
+    out = tmp_path / "build"
+    r = subprocess.run(["make", "-C", str(DNN), f"OBJDIR={out}", f"MODEL_DIR={model}"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    log = (r.stdout + r.stderr).splitlines()
+    ours = [line for line in log if "warning:" in line and any(n in line for n in ("meped_dnn_cpg.ino", "dnn_cpg",
+                                                                                  "motion_core", "bridge_core"))]
+    assert not ours, "\n".join(ours)
+    elf = out / "meped_dnn_cpg.elf"
+    size = subprocess.run(["avr-size", str(elf)], capture_output=True, text=True, check=True)
+    text, data, bss = (int(v) for v in size.stdout.splitlines()[1].split()[:3])
+    assert text + data <= 128 * 1024 and data + bss <= 6 * 1024 - 1024
+    if shutil.which("avr-nm"):
+        avr._check_low_flash(elf)
