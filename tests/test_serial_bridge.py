@@ -253,3 +253,25 @@ def test_old_firmware_is_a_clear_error():
         thread.join()
         os.close(master)
         os.close(slave)
+
+
+def test_motion_frames_reach_the_dnn_cpg_firmware_model(tmp_path, clock):
+    from meped_rl.bridge.firmware_model import MotionFirmwareModel
+
+    layout = [{"name": n, "size": k, "unit": "-"} for n, k in (("joint_pos", 8), ("joint_pos_delta", 8),
+              ("orientation", 4), ("angular_velocity", 3), ("linear_acceleration", 3))]  # fmt: skip
+    model = MotionFirmwareModel(RANGES, layout, motion_dim=4)
+    dev = PtyFakeDevice(RANGES, link=tmp_path / "ttyMEPED", clock=clock, model=model)
+    try:
+        with SerialBridge(dev.port, ack_timeout_s=ACK_S) as bridge:
+            acks = []
+            for i in range(5):
+                acks.append(bridge.send_motion([1.0, 0.0, 0.02 * i, 0.0], np.arange(10) + i))
+                clock.advance(20)
+        assert [a.status for a in acks] == [P.AckStatus.RESYNC] + [P.AckStatus.ACCEPTED] * 4
+        assert bytes(dev.received) == b"".join(
+            P.encode_motion(i, [1.0, 0.0, 0.02 * i, 0.0], np.arange(10) + i) for i in range(5))  # fmt: skip
+        assert model.command[2] == np.float32(0.08) and np.array_equal(model.sensors, np.arange(10) + 4.0)
+        assert model.restarts == 1 and model.step_due(clock())
+    finally:
+        dev.stop()

@@ -30,6 +30,8 @@ class PtyFakeDevice:
     ``clock`` is the model's ``millis()``: a callable returning milliseconds (an int). By default it is
     real time since construction; tests pass their own clock to make the watchdog deterministic
     (time stands still until the test advances it, however slowly the threads get scheduled).
+    ``model`` replaces the joint-target bridge's model (``FirmwareModel(ranges, watchdog_ms)``), e.g.
+    by the DNN-CPG firmware's ``MotionFirmwareModel``.
     """
 
     def __init__(
@@ -38,9 +40,10 @@ class PtyFakeDevice:
         link: str | Path | None = None,
         watchdog_ms: int = WATCHDOG_MS,
         clock: Callable[[], int] | None = None,
+        model: FirmwareModel | None = None,
     ) -> None:
         self._clock = clock
-        self.model = FirmwareModel(ranges, watchdog_ms=watchdog_ms)
+        self.model = model if model is not None else FirmwareModel(ranges, watchdog_ms=watchdog_ms)
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         self.tty_name = os.ttyname(self._slave)

@@ -1,4 +1,5 @@
-"""Host side of the serial bridge: sends joint targets to the Arduino and reads its acks (pyserial).
+"""Host side of the serial bridge: sends joint targets (or, to the DNN-CPG firmware, motion frames)
+to the Arduino and reads its acks (pyserial).
 
 Wire format and firmware behaviour: ``meped_rl.bridge.protocol`` and
 ``meped_rl.bridge.firmware_model``. Only the standard library, numpy and pyserial are imported, so
@@ -57,6 +58,7 @@ from meped_rl.bridge.protocol import (
     check_ranges,
     decode_ack,
     encode_command,
+    encode_motion,
     find_v1_ack,
 )
 
@@ -203,7 +205,16 @@ class SerialBridge:
         cannot be encoded (wrong shape, NaN), ``ConnectionError`` when re-opening fails and
         ``ProtocolVersionError`` when the board answers in protocol version 1.
         """
-        frame = encode_command(self.seq, angles, self.ranges)
+        return self._send_frame(lambda seq: encode_command(seq, angles, self.ranges))
+
+    def send_motion(self, command: np.ndarray, sensors: np.ndarray) -> AckFrame | None:
+        """Send a motion frame (``protocol.encode_motion``: the policy's command and the host's IMU
+        readings) to the DNN-CPG firmware (``firmware/meped_dnn_cpg``), which runs the policy itself;
+        acks, reconnects and sequence numbers as ``send``."""
+        return self._send_frame(lambda seq: encode_motion(seq, command, sensors))
+
+    def _send_frame(self, encode: Callable[[int], bytes]) -> AckFrame | None:
+        frame = encode(self.seq)
         seq = self.seq
         self.seq = (self.seq + 1) % SEQ_MODULUS
         if not self.is_open:
