@@ -16,7 +16,9 @@ from meped_rl.gaits import (
     gait_grid,
     gait_schedule,
     gait_speed,
+    library_dataset,
     schedule_positions,
+    select_library_gaits,
 )
 
 TS, TW, TH, TK = 0.6, 0.2, 0.4, 0.5
@@ -148,11 +150,14 @@ def test_dataset_targets_and_commands():
     ds = build_gait_dataset(params, 0.02, 96)
     assert ds.trajectories.shape == (5, 96, 8) and bool(ds.mask.all())
     assert torch.allclose(ds.omega0, 2 * math.pi / params.period)
-    assert torch.allclose(ds.command[:, :2], torch.tensor([1.0, 0.0]).expand(5, 2))
-    speed = ds.command[:, 2]
+    assert ds.command.shape == (5, 2) and bool((ds.command[:, 1] == 0).all())  # [v_forward, yaw_rate]: straight
+    speed = ds.command[:, 0]
     assert bool((speed[1:] > speed[:-1]).all())  # the schedule's speed is monotonic: command -> gait
     assert torch.allclose(speed, 2 * thigh_length() * params.theta_hip / params.period)
     assert torch.allclose(ds.mu, (params.theta_hip / 0.25) ** 2)
+    ahead = drive_function(torch.arange(1, 97) * 0.02, params.t_stance, params.t_swing, params.theta_hip,
+                           params.theta_knee)
+    assert torch.allclose(ds.targets, ahead, atol=1e-5)  # one step ahead of the trajectories
     held = schedule_positions(5, held_out=True)
     assert torch.allclose(held, torch.tensor([0.125, 0.375, 0.625, 0.875], dtype=held.dtype))
 
@@ -178,3 +183,25 @@ def test_dataset_refuses_ambiguous_commands_and_masks_lengths():
     assert ds.mask.sum(-1).tolist() == [400, 665]
     assert float(ds.trajectories[0, 400:].abs().max()) == 0.0
     assert torch.allclose(ds.omega0, 2 * math.pi / params.period, rtol=1e-3)
+
+
+def test_library_dataset_pairs_each_gait_with_its_measured_command():
+    from meped_rl.gaits.library import Gait, GaitMeasurement, load_gait_library
+
+    rows, _ = load_gait_library("simplified")
+    chosen = select_library_gaits(rows, ("trot", "stand"), exclude_positions=(0.5,))
+    assert {m.gait.pattern for m in chosen} == {"trot", "stand"}
+    assert all(m.forward_speed >= -0.01 and m.gait.position != 0.5 for m in chosen)
+    ds = library_dataset(chosen, 0.02, 64)
+    i = ds.names.index("trot_s0.75_steer+0.50")
+    m = next(r for r in chosen if r.gait.name == "trot_s0.75_steer+0.50")
+    assert ds.command[i].tolist() == pytest.approx([m.forward_speed, m.yaw_rate])  # measured, not eq. 3.12
+    t = torch.arange(65, dtype=torch.float64) * 0.02
+    assert torch.allclose(ds.trajectories[i], m.gait.joint_targets(t[:-1]).float())
+    assert torch.allclose(ds.targets[i], m.gait.joint_targets(t[1:]).float())
+    assert ds.omega0[i] == pytest.approx(2 * math.pi / sum(m.gait.parameters()[k] for k in ("t_stance", "t_swing")))
+    stand = ds.names.index("stand")
+    assert float(ds.mu[stand]) == pytest.approx(0.2) and float(ds.targets[stand].abs().max()) == 0.0
+    twin = GaitMeasurement(Gait("trot", 0.0, 0.1), m.forward_speed + 1e-4, 0.0, 0.0, m.yaw_rate, 0.0, 20.0, 0, 3)
+    with pytest.raises(ValueError, match="nearly the same measured command"):
+        library_dataset([m, twin], 0.02, 64)

@@ -9,11 +9,13 @@ import pytest
 import torch
 
 from meped_rl.assets import actuator_ranges
+from meped_rl.gaits.library import load_gait_library
 from meped_rl.modules import DNNCPG
 from meped_rl.training.config import load_config
 from meped_rl.training.pretrain import (
     PROCEDURES,
     RunResult,
+    full_datasets,
     load_pretrained_core,
     save_checkpoint,
     train_full,
@@ -39,11 +41,27 @@ def test_short_simple_run_lowers_the_loss():
     assert result.metrics["omega0_fft_rel_error"] < 1e-3
 
 
+def test_library_pretraining_holds_out_gaits_between_library_points():
+    cfg = config("full.iterations=30", "full.encoder_iterations=30")
+    train, held = full_datasets(cfg.full)
+    assert "stand" in train.names and not any("_s0.38_" in n or "_s0.62_" in n for n in train.names)
+    assert held.names and all("_s0.38_" in n or "_s0.62_" in n for n in held.names)
+    rows = {m.gait.name: m for m in load_gait_library("simplified")[0]}
+    for data in (train, held):  # each gait with the command it achieves in MuJoCo
+        measured = torch.tensor([[rows[n].forward_speed, rows[n].yaw_rate] for n in data.names], dtype=torch.float64)
+        assert torch.allclose(data.command.double(), measured, atol=1e-7)
+    torch.manual_seed(0)
+    result = train_full("exp9", cfg, RANGES, progress=False)
+    assert result.history["omega"][-1] < 0.5 * result.history["omega"][0]
+    assert set(result.metrics["heldout"]) == {"trajectory_nmse", "omega_max_rel_error", "mu_max_rel_error"}
+
+
 @pytest.mark.smoke
 @pytest.mark.parametrize("experiment", ["exp9", "exp8", "exp7", "exp6"])  # procedures 2, 3, 1, 4
 def test_short_full_run_lowers_the_loss(experiment):
     torch.manual_seed(0)
-    cfg = config("full.iterations=40", "full.encoder_iterations=20", "full.train_points=4", "full.window=80")
+    cfg = config("full.iterations=40", "full.encoder_iterations=20", "full.source=schedule", "full.train_points=4",
+                 "full.window=80")
     result = train_full(experiment, cfg, RANGES, progress=False)
     hist = result.history
     assert hist["omega"][-1] < hist["omega"][0]

@@ -5,11 +5,14 @@ from meped_rl.gaits.dataset import (
     GaitDataset,
     GaitParams,
     build_gait_dataset,
+    check_command_separation,
     check_unique_commands,
     gait_grid,
     gait_schedule,
+    library_dataset,
     mu_target,
     schedule_positions,
+    select_library_gaits,
 )
 from meped_rl.gaits.drive import (
     HIP_SIGN,
@@ -29,6 +32,7 @@ __all__ = [
     "ankle_angles",
     "ankle_ratio",
     "build_gait_dataset",
+    "check_command_separation",
     "check_unique_commands",
     "drive_function",
     "fundamental_frequency",
@@ -36,6 +40,8 @@ __all__ = [
     "gait_schedule",
     "gait_speed",
     "leg_phase",
+    "library_dataset",
     "mu_target",
     "schedule_positions",
+    "select_library_gaits",
 ]

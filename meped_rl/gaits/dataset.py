@@ -1,16 +1,28 @@
 """Supervised data sets of ideal gaits (SPEC §3): network inputs, CPG targets and joint trajectories.
 
-A data set is a set of gait parameter points (T_st, T_sw, theta_h, theta_k). Each point gives
+A data set is a set of gaits. Each gives
 
-- the motion state, the env's ``command`` (4): heading unit vector (2) and desired velocity vector
-  (2) in the body frame; the ideal gait walks straight ahead, so the heading is (1, 0) and the
-  desired velocity (v, 0) with v from eq. 3.12;
+- the motion state, the env's ``command`` (2, ``[v_forward, yaw_rate]``, ``meped_rl.envs.command``):
+  for the schedule sets of :func:`build_gait_dataset` (straight walks, the Table 3.2 runs) ``[v, 0]``
+  with v from eq. 3.12; for the gait library (:func:`library_dataset`) the command each gait *really*
+  achieves in MuJoCo, its measured mean forward speed and yaw rate;
 - the CPG targets: omega_0 = 2 pi / T (or its FFT estimate, report sec. 3.3.2) and
   mu = (theta_h / theta_ref)^2, **[choose]** so that the limit-cycle radius sqrt(mu) carries the hip
   amplitude in units of ``theta_ref`` (0.25 rad by default: mu from 0.36 to 4 on the default
   schedule, fast enough that the radius settles within about a gait period, rate 2 mu);
 - the joint trajectories of the drive function from t = 0 (leg 0 at phase 0), ``[N, L, 8]``, with a
-  validity mask when the gaits have different lengths (Table 3.2, ID 4).
+  validity mask when the gaits have different lengths (Table 3.2, ID 4), and the targets one step
+  ahead (t = dt .. L dt: what each action of the DNN-CPG aims at).
+
+**[choose] Which library gaits go in** (:func:`select_library_gaits`): the trot family plus ``stand``.
+Measured on the simplified model (``gait_library_simplified.json``), the trot's straight speed rises
+monotonically with its schedule position, 0.024 -> 0.235 m/s, and its cost of transport is lower than
+the walk's at every speed both reach (e.g. 0.051 m/s: trot COT 31, walk 46; 0.098 m/s: walk 31, trot
+between 22 and 17); the walk plateaus near 0.02 m/s over a third of its schedule (T 1.0 -> 0.85 s), so
+with both families (or the walk alone) one measured command would name several gaits, and the walk
+is never the efficient choice. Between stand ``[0, 0]`` and the slowest trot ``[0.024, 0]`` the network
+interpolates (amplitude from mu). Gaits that fell, walk backwards (the fast trots steered at ±1) or
+turn faster than ``max_yaw_rate`` are left out.
 
 Because the command only carries the speed, a set whose commands repeat for different gaits is
 ill-posed for the full DNN-CPG; :func:`build_gait_dataset` refuses it unless told otherwise.
@@ -146,6 +158,8 @@ class GaitDataset:
         trajectories: ``[N, L, 8]`` ideal joint angles (rad) at t = 0, dt, ..., actuator order.
         mask: ``[N, L]`` True where a step belongs to the gait's window.
         dt: step (s).
+        targets: ``[N, L, 8]`` the joint angles one step ahead, at t = dt, ..., L dt.
+        names: one name per gait (the library's), or empty.
     """
 
     params: GaitParams
@@ -155,6 +169,8 @@ class GaitDataset:
     trajectories: Tensor
     mask: Tensor
     dt: float
+    targets: Tensor
+    names: tuple[str, ...] = ()
 
     def __len__(self) -> int:
         return len(self.params)
@@ -200,19 +216,19 @@ def build_gait_dataset(
         raise ValueError(f"omega_source must be 'analytic' or 'fft', got {omega_source!r}")
     length = int(lengths.max())
     time = torch.arange(length, dtype=torch.get_default_dtype()) * dt
-    traj = drive_function(time, params.t_stance, params.t_swing, params.theta_hip, params.theta_knee)
     mask = torch.arange(length)[None, :] < lengths[:, None]
-    traj = torch.where(mask[..., None], traj, torch.zeros_like(traj))
+    traj, targets = (torch.where(mask[..., None], drive_function(t, params.t_stance, params.t_swing, params.theta_hip,
+                                                                 params.theta_knee), 0.0)
+                     for t in (time, time + dt))
     if omega_source == "analytic":
         omega0 = 2.0 * math.pi / params.period
     else:
         omega0 = torch.stack([fundamental_frequency(traj[i, : lengths[i], 0], dt) for i in range(n)])
     speed = gait_speed(params.t_stance, params.t_swing, params.theta_hip, thigh_length)
-    heading = torch.tensor([1.0, 0.0]).expand(n, 2)
-    command = torch.cat([heading, heading * speed[:, None]], dim=-1)
+    command = torch.stack([speed, torch.zeros_like(speed)], dim=-1)
     if require_unique_commands:
         check_unique_commands(command, params)
-    return GaitDataset(params, command, omega0, mu_target(params.theta_hip, theta_ref), traj, mask, dt)
+    return GaitDataset(params, command, omega0, mu_target(params.theta_hip, theta_ref), traj, mask, dt, targets)
 
 
 def check_unique_commands(command: Tensor, params: GaitParams, tol: float = 1e-6) -> None:
@@ -227,3 +243,67 @@ def check_unique_commands(command: Tensor, params: GaitParams, tol: float = 1e-6
             f"the same command {command[i].tolist()}: the motion state cannot determine the gait. Use a "
             "schedule (gait_schedule) or pass require_unique_commands=False"
         )
+
+
+# ------------------------------------------------------------------------------------------------
+# The measured gait library (meped_rl.gaits.library)
+# ------------------------------------------------------------------------------------------------
+#: Command scales (m/s, rad/s) of :func:`check_command_separation`: the actor's input scales.
+COMMAND_SCALE = (0.1, 0.5)
+
+
+def select_library_gaits(measurements: Sequence, patterns: Sequence[str] = ("trot", "stand"),
+                         min_forward_speed: float = -0.01, max_yaw_rate: float = 1.0,
+                         exclude_positions: Sequence[float] = ()) -> list:
+    """The ``GaitMeasurement`` s of ``patterns`` that never fell, do not walk backwards (forward speed at
+    least ``min_forward_speed``, m/s), turn at most ``max_yaw_rate`` (rad/s), and whose schedule position
+    is not in ``exclude_positions`` (see the module docstring for the choice)."""
+    unknown = set(patterns) - {"walk", "trot", "stand"}
+    if unknown:
+        raise ValueError(f"unknown gait patterns {sorted(unknown)}; valid: stand, trot, walk")
+    kept = [m for m in measurements
+            if m.gait.pattern in patterns and m.falls == 0 and m.forward_speed >= min_forward_speed
+            and abs(m.yaw_rate) <= max_yaw_rate
+            and not any(abs(m.gait.position - p) < 1e-9 for p in exclude_positions if m.gait.pattern != "stand")]
+    if not kept:
+        raise ValueError(f"no gait of the library passes the selection (patterns {list(patterns)})")
+    return kept
+
+
+def check_command_separation(command: Tensor, names: Sequence[str], min_distance: float = 0.01) -> None:
+    """Raise ``ValueError`` if two gaits' commands ``[N, 2]`` lie closer than ``min_distance`` in units of
+    :data:`COMMAND_SCALE` (the network could not tell them apart: the command must determine the gait)."""
+    scaled = command / torch.tensor(COMMAND_SCALE, dtype=command.dtype)
+    dist = torch.cdist(scaled, scaled) + torch.eye(len(command), dtype=command.dtype) * 1e9
+    i, j = divmod(int(dist.argmin()), len(command))
+    if float(dist[i, j]) < min_distance:
+        raise ValueError(f"gaits {names[i]} and {names[j]} have nearly the same measured command "
+                         f"({command[i].tolist()} vs {command[j].tolist()}): the command cannot determine the gait")
+
+
+def library_dataset(measurements: Sequence, dt: float, steps: int, theta_ref: float = DEFAULT_THETA_REF,
+                    mu_floor: float = 0.2) -> GaitDataset:
+    """The supervised set of library gaits (``meped_rl.gaits.library.GaitMeasurement`` s): each gait's drive
+    function (phase pattern and steering included, ``Gait.joint_targets``) over ``steps`` steps of ``dt``,
+    paired with the command it achieves in MuJoCo, ``[forward_speed, yaw_rate]``.
+
+    omega_0 = 2 pi / T; mu = (theta_h / theta_ref)^2 (:func:`mu_target`) floored at ``mu_floor`` (``stand``
+    has no amplitude; the floor keeps its target inside the motion encoder's mu range, and the complex
+    MLP, which reads the command, holds the joints still)."""
+    dt = float(as_tensor(dt, "dt", positive=True))
+    if steps < 2:
+        raise ValueError(f"steps must be >= 2, got {steps}")
+    gaits = [m.gait for m in measurements]
+    names = tuple(g.name for g in gaits)
+    command = torch.tensor([[m.forward_speed, m.yaw_rate] for m in measurements], dtype=torch.float64)
+    check_command_separation(command, names)
+    rows = [g.parameters() for g in gaits]
+    params = GaitParams(*(torch.tensor([r[k] for r in rows], dtype=torch.float64)
+                          for k in ("t_stance", "t_swing", "theta_hip", "theta_knee")))
+    time = torch.arange(steps + 1, dtype=torch.float64) * dt
+    angles = torch.stack([g.joint_targets(time) for g in gaits]).to(torch.get_default_dtype())
+    omega0 = 2.0 * math.pi / params.period
+    mu = mu_target(params.theta_hip, theta_ref).clamp_min(mu_floor)
+    mask = torch.ones(len(gaits), steps, dtype=torch.bool)
+    return GaitDataset(params, command.to(torch.get_default_dtype()), omega0, mu, angles[:, :-1], mask, dt,
+                       angles[:, 1:], names)

@@ -51,9 +51,10 @@ from meped_rl.gaits import (
     GaitDataset,
     GaitParams,
     build_gait_dataset,
-    drive_function,
     gait_schedule,
+    library_dataset,
     schedule_positions,
+    select_library_gaits,
 )
 from meped_rl.modules import DNNCPG, ROBOT_STATE_DIM, SimpleDNNCPG
 from meped_rl.modules.actor import INPUT_SCALES
@@ -126,14 +127,6 @@ def parameter_group(core: DNNCPG, name: str) -> list[nn.Parameter]:
 # ------------------------------------------------------------------------------------------------
 # Data
 # ------------------------------------------------------------------------------------------------
-def shifted_targets(dataset: GaitDataset) -> Tensor:
-    """The ideal angles each action aims at: the gait at t = k dt, k = 1..L (see ``DNNCPG``'s timing)."""
-    p = dataset.params
-    t = (torch.arange(dataset.steps, dtype=torch.get_default_dtype()) + 1) * dataset.dt
-    traj = drive_function(t, p.t_stance, p.t_swing, p.theta_hip, p.theta_knee)
-    return torch.where(dataset.mask[..., None], traj, torch.zeros_like(traj))
-
-
 def random_robot_states(shape: Sequence[int], ranges: Tensor, generator: torch.Generator) -> Tensor:
     """Plausible proprioception ``(*shape, 26)`` carrying no information about the target (see above).
 
@@ -157,7 +150,26 @@ def random_robot_states(shape: Sequence[int], ranges: Tensor, generator: torch.G
 
 
 def full_datasets(cfg: Any) -> tuple[GaitDataset, GaitDataset]:
-    """(training, held-out) gait sets on the schedule, ``cfg`` the ``full`` config section."""
+    """(training, held-out) gait sets, ``cfg`` the ``full`` config section: ``source: library`` the measured
+    gait library of ``cfg.library.variant`` (:func:`meped_rl.gaits.library_dataset`; held out: every gait at
+    the schedule positions ``cfg.library.held_out_positions``, between the training positions), or
+    ``source: schedule`` the eq. 3.12-labelled schedule (held out: the midpoints)."""
+    if cfg.source == "library":
+        from meped_rl.gaits.library import load_gait_library
+
+        lib = cfg.library
+        rows, _ = load_gait_library(lib.variant)
+        held_positions = tuple(lib.held_out_positions)
+        train_rows = select_library_gaits(rows, tuple(lib.patterns), lib.min_forward_speed, lib.max_yaw_rate,
+                                          exclude_positions=held_positions)
+        held_rows = [m for m in select_library_gaits(rows, tuple(lib.patterns), lib.min_forward_speed,
+                                                     lib.max_yaw_rate)
+                     if m.gait.pattern != "stand" and any(abs(m.gait.position - p) < 1e-9 for p in held_positions)]
+        if not held_rows:
+            raise ValueError(f"config key 'full.library.held_out_positions': no selected gait at "
+                             f"{list(held_positions)}")
+        return (library_dataset(train_rows, cfg.dt, cfg.window, cfg.theta_ref),
+                library_dataset(held_rows, cfg.dt, cfg.window, cfg.theta_ref))
     sched = cfg.schedule
     kwargs = {
         "period": tuple(sched.period),
@@ -224,7 +236,7 @@ def evaluate_full(core: DNNCPG, data: GaitDataset, ranges: Tensor, seed: int = 1
     """Held-out figures: normalised trajectory MSE, max relative omega_0 and mu errors."""
     gen = torch.Generator().manual_seed(seed)
     states = random_robot_states((len(data), data.steps), ranges, gen)
-    terms, _, omega0, mu = full_losses(core, data, shifted_targets(data), states)
+    terms, _, omega0, mu = full_losses(core, data, data.targets, states)
     return {
         "trajectory_nmse": float(terms["trajectory"]),
         "omega_max_rel_error": float(((omega0 - data.omega0) / data.omega0).abs().max()),
@@ -264,7 +276,7 @@ def train_simple(name: str, cfg: Any, log: Logger = _no_log, progress: bool = Tr
     run = TABLE_3_2[name]
     sc = cfg.simple
     data = simple_dataset(run, sc)
-    targets = shifted_targets(data).float()
+    targets = data.targets.float()
     model = SimpleDNNCPG(run.num_oscillators, [run.hidden], sc.dt, activation=sc.activation)
     opt = torch.optim.Adam(model.parameters(), lr=sc.lr)
     omega0, mu = data.omega0.float()[:, None], data.mu.float()[:, None]
@@ -332,7 +344,7 @@ def train_full(name: str, cfg: Any, ranges: Tensor, log: Logger = _no_log, progr
     exp = EXPERIMENTS[name]
     fc = cfg.full
     train, held = full_datasets(fc)
-    targets = shifted_targets(train)
+    targets = train.targets
     core = build_full_core(cfg, ranges)
     gen = torch.Generator().manual_seed(cfg.seed)
     phases = PROCEDURES[exp.procedure]
@@ -382,7 +394,7 @@ def train_full(name: str, cfg: Any, ranges: Tensor, log: Logger = _no_log, progr
         gen_fig = torch.Generator().manual_seed(7)
         idx = len(held) // 2
         states = random_robot_states((1, held.steps), ranges, gen_fig)
-        _, pred, _, _ = full_losses(core, _subset(held, idx), shifted_targets(held)[idx : idx + 1], states)
+        _, pred, _, _ = full_losses(core, _subset(held, idx), held.targets[idx : idx + 1], states)
     metrics = {
         "kind": "full",
         "procedure": exp.procedure,
@@ -398,7 +410,7 @@ def train_full(name: str, cfg: Any, ranges: Tensor, log: Logger = _no_log, progr
     }
     figure = {
         "time": (torch.arange(held.steps) + 1) * held.dt,
-        "ideal": shifted_targets(held)[idx].float(),
+        "ideal": held.targets[idx].float(),
         "pred": pred[0],
         "gait": held.params.stacked()[idx],
     }
@@ -419,6 +431,8 @@ def _subset(data: GaitDataset, i: int) -> GaitDataset:
         data.trajectories[i : i + 1],
         data.mask[i : i + 1],
         data.dt,
+        data.targets[i : i + 1],
+        data.names[i : i + 1],
     )
 
 

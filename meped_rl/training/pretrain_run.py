@@ -64,6 +64,15 @@ SCHEMA: dict[str, Any] = {
     "full": {
         "dt": Field(float, gt=0.0, high=0.1, help="CPG step = the env's control period"),
         "window": Field(int, low=2, help="steps per gait sequence"),
+        "source": Field(str, choices=("library", "schedule"),
+                        help="the measured gait library (command = measured speed, yaw rate) or the eq. 3.12 schedule"),
+        "library": {
+            "variant": Field(str, choices=("simplified", "meped"), help="whose measured library"),
+            "patterns": Field(list, item=str, min_length=1, help="gait patterns taken (walk, trot, stand)"),
+            "held_out_positions": Field(list, item=float, low=0.0, high=1.0, help="schedule positions held out"),
+            "min_forward_speed": Field(float, help="m/s: gaits walking slower (backwards) are left out"),
+            "max_yaw_rate": Field(float, gt=0.0, help="rad/s: gaits turning faster are left out"),
+        },
         "train_points": Field(int, low=2, help="schedule points; held-out = the midpoints"),
         "theta_ref": _pos_float,
         "schedule": {

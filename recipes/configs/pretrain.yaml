@@ -25,6 +25,16 @@ simple:                 # Table 3.2: Fig. 3.7 network, input (omega_0 from the F
 full:                   # Experiments 5-10: Fig. 3.8 network (no vision), the DDPG actor
   dt: 0.02              # s, the env's control period: the CPG steps once per control step
   window: 96            # steps per gait sequence (1.92 s: longer than the slowest period)
+  source: library       # library: the gaits measured in MuJoCo (meped_rl/gaits/gait_library_<variant>.json),
+                        # each paired with the command it really achieves [v_forward, yaw_rate];
+                        # schedule: the eq. 3.12-labelled walk schedule below (straight only)
+  library:
+    variant: simplified
+    patterns: [trot, stand]   # the trot is cheaper than the walk at every speed and monotone in its
+                              # schedule (0.024 -> 0.235 m/s); the walk plateaus (meped_rl.gaits.dataset)
+    held_out_positions: [0.375, 0.625]   # every gait at these schedule positions: between library points
+    min_forward_speed: -0.01  # m/s: the fast trots steered at +-1 walk backwards; left out
+    max_yaw_rate: 1.0         # rad/s
   train_points: 16      # gaits on the schedule; the 15 midpoints are the held-out set
   theta_ref: 0.25       # rad: mu target = (theta_hip / theta_ref)^2
   schedule:             # slowest -> fastest, each linear; speed (eq. 3.12) rises monotonically
