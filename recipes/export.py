@@ -21,7 +21,7 @@ from typing import Any
 
 from meped_rl.assets import ACTUATOR_NAMES, VARIANTS, actuator_ranges
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
-from meped_rl.envs.config import CommandConfig
+from meped_rl.envs.command import CommandConfig
 from meped_rl.export.c.publish import export_c
 from meped_rl.export.pipeline import SUFFIX, check_name, export_policy, load_core
 from meped_rl.training.config import ConfigError, Field, load_config
@@ -38,8 +38,8 @@ SCHEMA: dict[str, Any] = {
     "variant": Field(str, choices=VARIANTS),
     "seed": Field(int, low=0),
     "command": {  # the env's CommandConfig: the closed-loop check's commands, and the runner's limits
-        "heading_range": Field(list, item=float, length=2, help="rad, 0 = the body's forward axis"),
-        "speed_range": Field(list, item=float, length=2, help="m/s"),
+        "forward_range": Field(list, item=float, length=2, help="m/s, v_forward (meped_rl.envs.command)"),
+        "yaw_rate_range": Field(list, item=float, length=2, help="rad/s, counter-clockwise"),
     },
     "steps": Field(int, low=1, help="closed-loop validation steps"),
     "tolerance": Field(float, gt=0.0, help="max |exported - eager| action difference (rad)"),
@@ -59,8 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config, SCHEMA, args.overrides)
         check_name(cfg["name"])
-        command = CommandConfig(heading_range=tuple(cfg["command"]["heading_range"]),
-                                speed_range=tuple(cfg["command"]["speed_range"]))  # fmt: skip
+        command = CommandConfig(forward_range=tuple(cfg["command"]["forward_range"]),
+                                yaw_rate_range=tuple(cfg["command"]["yaw_rate_range"]))  # fmt: skip
         core = load_core(cfg["checkpoint"])
     except (ConfigError, FileNotFoundError, ValueError) as err:
         print(f"export: {err}", file=sys.stderr)

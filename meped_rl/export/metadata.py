@@ -12,10 +12,11 @@ Keys (``REQUIRED_KEYS``), all checked by ``loads`` (``validate``) when an artefa
   the loaded program's own tensors by the runner;
 - ``control_period_s``: the policy must be stepped at this period (0.02 s); finite, > 0;
 - ``observation``, ``command``: layouts, lists of ``{"name", "size", "unit"}`` in vector order
-  (names unique, sizes positive integers; the command is ``heading[2], velocity[2]``);
-- ``command_limits``: what the env accepts (``meped_rl.envs.config.CommandConfig``):
-  ``heading_range`` (rad, within [-pi, pi]) and ``speed_range`` (m/s, >= 0), each ``[low, high]``
-  with low <= high; the runner refuses a command outside them;
+  (names unique, sizes positive integers; the command is ``v_forward[1], yaw_rate[1]``,
+  ``meped_rl.envs.command``);
+- ``command_limits``: what the env accepts (``meped_rl.envs.command.CommandConfig``):
+  ``forward_range`` (m/s, >= 0) and ``yaw_rate_range`` (rad/s), each ``[low, high]`` with low <= high;
+  the runner refuses a command outside them;
 - ``cpg_state_shape`` ``[n, 2]`` and ``initial_cpg_state`` (nested list ``[n, 2]``, finite);
 - ``joint_names`` (``ACTUATOR_NAMES`` order of the action) and ``joint_ranges`` ``[8, 2]`` rad,
   finite with low < high, one per joint name;
@@ -37,7 +38,7 @@ METADATA_FILE = "meped_rl_metadata.json"
 FORMAT = "meped_rl.policy"
 FORMAT_VERSION = 2
 ARTEFACT_KINDS: tuple[str, ...] = ("torchscript", "torch.export", "aotinductor")
-COMMAND_FIELDS: tuple[tuple[str, int], ...] = (("heading", 2), ("velocity", 2))
+COMMAND_FIELDS: tuple[tuple[str, int], ...] = (("v_forward", 1), ("yaw_rate", 1))
 REQUIRED_KEYS: tuple[str, ...] = (
     "format", "format_version", "artefact", "project_version", "torch_version", "weights_sha256",
     "control_period_s", "observation", "command", "command_limits", "cpg_state_shape", "initial_cpg_state",
@@ -117,14 +118,14 @@ def validate(meta: dict[str, Any]) -> list[str]:
     if not problems and [(f["name"], f["size"]) for f in meta["command"]] != list(COMMAND_FIELDS):
         problems.append(f"command layout must be {list(COMMAND_FIELDS)}, got {meta['command']!r}")
     limits = meta["command_limits"]
-    if not (isinstance(limits, dict) and set(limits) == {"heading_range", "speed_range"}):
-        problems.append(f"command_limits must have exactly heading_range and speed_range, got {limits!r}")
+    if not (isinstance(limits, dict) and set(limits) == {"forward_range", "yaw_rate_range"}):
+        problems.append(f"command_limits must have exactly forward_range and yaw_rate_range, got {limits!r}")
     else:
-        h, s = limits["heading_range"], limits["speed_range"]
-        if not (_finite_pair(h) and -math.pi <= h[0] <= h[1] <= math.pi):
-            problems.append(f"command_limits.heading_range must be finite with -pi <= low <= high <= pi, got {h!r}")
-        if not (_finite_pair(s) and 0 <= s[0] <= s[1]):
-            problems.append(f"command_limits.speed_range must be finite with 0 <= low <= high, got {s!r}")
+        f, w = limits["forward_range"], limits["yaw_rate_range"]
+        if not (_finite_pair(f) and 0 <= f[0] <= f[1]):
+            problems.append(f"command_limits.forward_range must be finite with 0 <= low <= high, got {f!r}")
+        if not (_finite_pair(w) and w[0] <= w[1]):
+            problems.append(f"command_limits.yaw_rate_range must be finite with low <= high, got {w!r}")
     shape = meta["cpg_state_shape"]
     if not (isinstance(shape, list) and len(shape) == 2 and all(isinstance(v, int) for v in shape)
             and shape[0] >= 1 and shape[1] == 2):  # fmt: skip

@@ -36,7 +36,7 @@ from meped_rl.export.runner import load_policy, weights_hash
 from meped_rl.export.simulate import check_closed_loop
 
 if TYPE_CHECKING:
-    from meped_rl.envs.config import CommandConfig
+    from meped_rl.envs.command import CommandConfig
     from meped_rl.modules import DNNCPG
 
 # Units of the observation fields (the env conventions, meped_rl.envs); the layout itself (names,
@@ -49,8 +49,8 @@ OBSERVATION_UNITS: dict[str, str] = {
     "linear_acceleration": "m/s^2, body frame (accelerometer, +9.81 along body up at rest)",
 }
 COMMAND_LAYOUT: list[dict[str, Any]] = [
-    {"name": "heading", "size": 2, "unit": "unit vector, body frame"},
-    {"name": "velocity", "size": 2, "unit": "m/s, body frame"},
+    {"name": "v_forward", "size": 1, "unit": "m/s, along the heading (meped_rl.envs.command)"},
+    {"name": "yaw_rate", "size": 1, "unit": "rad/s, about world z, counter-clockwise"},
 ]
 MAX_EXPORT_BATCH = 4096
 _NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,99}")
@@ -100,7 +100,7 @@ def build_metadata(
     (``ArtefactError`` for bad joint ranges, control period, ...). ``command``: the command ranges of
     the env the policy runs in (default: the env's default ``CommandConfig``), recorded as
     ``command_limits``."""
-    from meped_rl.envs.config import CommandConfig
+    from meped_rl.envs.command import CommandConfig
 
     command = command or CommandConfig()
     init = policy.initial_cpg_state
@@ -114,8 +114,8 @@ def build_metadata(
         "control_period_s": float(control_period_s),
         "observation": obs_layout,
         "command": COMMAND_LAYOUT,
-        "command_limits": {"heading_range": [float(v) for v in command.heading_range],
-                           "speed_range": [float(v) for v in command.speed_range]},  # fmt: skip
+        "command_limits": {"forward_range": [float(v) for v in command.forward_range],
+                           "yaw_rate_range": [float(v) for v in command.yaw_rate_range]},  # fmt: skip
         "cpg_state_shape": list(init.shape),
         "initial_cpg_state": init.tolist(),
         "joint_names": list(joint_names),

@@ -60,10 +60,7 @@ from meped_rl.export.metadata import (
 )
 
 ArrayLike = np.ndarray | torch.Tensor
-HEADING_NORM_TOL = 1e-3  # |heading| must be 1 within this (as meped_rl.envs.config.CommandConfig)
-HEADING_ANGLE_TOL = 1e-5  # rad, beyond heading_range (float32 commands)
-SPEED_TOL = 1e-6  # m/s, beyond speed_range
-ALONG_TOL = 1e-4  # relative: the velocity must be speed * heading
+COMMAND_TOL = 1e-6  # m/s or rad/s beyond forward_range / yaw_rate_range (float32 commands)
 
 
 class NonFiniteOutputError(RuntimeError):
@@ -181,8 +178,8 @@ class PolicyRunner:
         self.state_shape = tuple(int(v) for v in metadata["cpg_state_shape"])
         self.joint_names: tuple[str, ...] = tuple(metadata["joint_names"])
         self.joint_ranges = np.asarray(metadata["joint_ranges"], dtype=np.float64)
-        self.heading_range = tuple(float(v) for v in metadata["command_limits"]["heading_range"])
-        self.speed_range = tuple(float(v) for v in metadata["command_limits"]["speed_range"])
+        self.forward_range = tuple(float(v) for v in metadata["command_limits"]["forward_range"])
+        self.yaw_rate_range = tuple(float(v) for v in metadata["command_limits"]["yaw_rate_range"])
         self.control_period_s = float(metadata["control_period_s"])
         self._initial = torch.tensor(metadata["initial_cpg_state"], dtype=torch.float32)
         self._needs_no_grad = not isinstance(program, _AOTIProgram)
@@ -253,31 +250,23 @@ class PolicyRunner:
     def _check_command_limits(self, cmd: torch.Tensor) -> None:
         """Refuse commands the env would refuse (``metadata.command_limits``). Plain float64 math per
         row: at batch 1 it costs a few microseconds, where tensor ops would cost more than the step."""
-        (h_lo, h_hi), (s_lo, s_hi) = self.heading_range, self.speed_range
-        for row, (hx, hy, vx, vy) in enumerate(cmd.tolist()):
-            norm, speed = math.hypot(hx, hy), math.hypot(vx, vy)
-            angle = math.atan2(hy, hx)
-            along = (hx * vx + hy * vy) / max(norm, 1e-12)
-            if abs(norm - 1) > HEADING_NORM_TOL:
-                why = "heading is not a unit vector"
-            elif not h_lo - HEADING_ANGLE_TOL <= angle <= h_hi + HEADING_ANGLE_TOL:
-                why = f"heading angle {angle:.4g} rad outside heading_range [{h_lo:g}, {h_hi:g}] rad"
-            elif not s_lo - SPEED_TOL <= speed <= s_hi + SPEED_TOL:
-                why = f"speed {speed:.4g} m/s outside speed_range [{s_lo:g}, {s_hi:g}] m/s"
-            elif abs(along - speed) > ALONG_TOL * speed + 1e-7:
-                why = "velocity is not along the heading (speed * heading)"
+        (f_lo, f_hi), (w_lo, w_hi) = self.forward_range, self.yaw_rate_range
+        for row, (v, w) in enumerate(cmd.tolist()):
+            if not f_lo - COMMAND_TOL <= v <= f_hi + COMMAND_TOL:
+                why = f"v_forward {v:.4g} m/s outside forward_range [{f_lo:g}, {f_hi:g}] m/s"
+            elif not w_lo - COMMAND_TOL <= w <= w_hi + COMMAND_TOL:
+                why = f"yaw_rate {w:.4g} rad/s outside yaw_rate_range [{w_lo:g}, {w_hi:g}] rad/s"
             else:
                 continue
             raise ValueError(
-                f"command {[hx, hy, vx, vy]} (row {row}): {why}; the artefact's command_limits (what its env "
-                f"accepts) are heading_range {list(self.heading_range)} rad, speed_range "
-                f"{list(self.speed_range)} m/s, velocity = speed * heading"
+                f"command {[v, w]} (row {row}): {why}; the artefact's command_limits (what its env accepts) are "
+                f"forward_range {list(self.forward_range)} m/s, yaw_rate_range {list(self.yaw_rate_range)} rad/s"
             )
 
     def __call__(
         self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Pure step: ``(observation [B, D], command [B, 4], cpg_state [B, n, 2]) -> (action, next_state)``."""
+        """Pure step: ``(observation [B, D], command [B, 2], cpg_state [B, n, 2]) -> (action, next_state)``."""
         return self._step(observation, command, cpg_state, check_state=True)
 
     def _step(self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor,

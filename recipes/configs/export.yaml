@@ -7,9 +7,9 @@ formats: [torchscript, torch.export]        # any of: torchscript, torch.export,
 task: walk                                  # env of the closed-loop check (meped_rl.envs.make_env)
 variant: simplified                         # MJCF variant: env and joint ranges (simplified, meped)
 seed: 0
-command:                                    # the env's command ranges (meped_rl.envs.config.CommandConfig),
-  heading_range: [0.0, 0.0]                 # also stored in the artefact: the runner refuses commands outside
-  speed_range: [0.02, 0.10]                 # rad and m/s
+command:                                    # the env's command ranges (meped_rl.envs.command.CommandConfig),
+  forward_range: [0.0, 0.24]                # m/s, also stored in the artefact: the runner refuses commands outside
+  yaw_rate_range: [-0.5, 0.5]               # rad/s
 steps: 1000                                 # closed-loop validation steps (>= 1)
 tolerance: 1.0e-5                           # max |exported - eager| action difference (rad, > 0)
 c:                                          # the C export (formats: [c]): fixed point on the ATmega2560
