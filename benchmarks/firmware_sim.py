@@ -16,7 +16,10 @@ observations and commands are then replayed in simavr and on the host build:
 - the arithmetic chosen by these measurements: ``all_int16`` repeats the run with int16 weights in
   every layer; ``float_cycles_per_mac_upper`` is the float motion encoder's cost per multiply-add
   (its whole command-change time over its multiply-adds: an upper bound);
-- ``small_core``: a smaller architecture (8 oscillators, 32 hidden units) built fresh, for what fits.
+- ``small_core``: a smaller architecture (8 oscillators, 32 hidden units) built fresh, for what fits;
+- ``firmware``: the whole motion-command firmware (``firmware/meped_dnn_cpg``, arduino-mk) with this
+  policy: ``flash_bytes``, ``sram_bytes`` = its data + bss + the policy's peak stack above (the
+  loop's own frames are a few dozen bytes more), or why it was not built.
 """
 
 from __future__ import annotations
@@ -101,6 +104,23 @@ def measure(core: torch.nn.Module, rec: tuple[np.ndarray, np.ndarray, np.ndarray
     }
 
 
+def _firmware_sizes(export_dir: Path, stack_bytes: int, work: Path) -> dict[str, object]:
+    """Build the sketch with this export (needs arduino-mk) and report its flash and static RAM."""
+    import shutil
+    import subprocess
+
+    sketch = Path(__file__).resolve().parents[1] / "firmware" / "meped_dnn_cpg"
+    if not (shutil.which("make") and Path("/usr/share/arduino/Arduino.mk").exists()):
+        return {"skipped": "arduino-mk not installed (apt-get install arduino-core-avr arduino-mk)"}
+    r = subprocess.run(["make", "-C", str(sketch), f"OBJDIR={work}", f"MODEL_DIR={export_dir}"],
+                       capture_output=True, text=True)  # fmt: skip
+    if r.returncode:
+        return {"skipped": f"sketch build failed: {(r.stdout + r.stderr)[-300:]}"}
+    out = subprocess.run(["avr-size", str(work / "meped_dnn_cpg.elf")], capture_output=True, text=True, check=True)
+    text, data, bss = (int(v) for v in out.stdout.splitlines()[1].split()[:3])
+    return {"flash_bytes": text + data, "data_bss_bytes": data + bss, "sram_bytes": data + bss + stack_bytes}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", type=Path, default=None)
@@ -124,6 +144,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         result.update(measure(core, rec, Path(tmp) / "int8"))
         result["within_budget"] = result["ms_per_step"] <= BUDGET_MS
+        result["firmware"] = _firmware_sizes(Path(tmp) / "int8", int(result["stack_peak_bytes"]), Path(tmp) / "fw")
         full16 = measure(core, rec, Path(tmp) / "int16", weight_bits=16)
         result["all_int16"] = {k: full16[k] for k in ("cycles_per_step", "ms_per_step", "host_vs_torch_max_rad",
                                                       "flash_bytes")}  # fmt: skip

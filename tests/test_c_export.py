@@ -168,20 +168,24 @@ def test_avr_build_in_simavr_matches_the_host_build(tmp_path):
     assert 0 < sim.stack_bytes and total_sram < 8192
 
 
-def test_closed_loop_1000_steps_in_mujoco_against_the_torch_core(tmp_path):
-    """The C policy drives the robot for 1000 steps with the torch core alongside on the same
+@pytest.mark.parametrize("steps", [200, pytest.param(1000, marks=pytest.mark.slow)])
+def test_closed_loop_in_mujoco_against_the_torch_core(tmp_path, steps):
+    """The C policy drives the robot for ``steps`` steps (the issue's 1000 in the slow suite: about
+    25 s here) with the torch core alongside on the same
     observations: every joint target within the bound, no fall either way. (The walking metrics of
     a trained policy, C against torch, are benchmarks/c_policy_closed_loop.py's: a random core does
     not walk, its speed is noise.)"""
     _need_cc()
     pytest.importorskip("meped_rl.envs")
     from meped_rl.export.c import closed_loop
+    from meped_rl.modules import MOTION_STATE_DIM
 
-    core = _core(seed=3)
+    core = _core(seed=3, motion_dim=MOTION_STATE_DIM)  # the env's command width
     rec = closed_loop.record_inputs(core, speed=0.06, steps=100)
-    policy = host.load_host_policy(_export(core, tmp_path, rec[0], rec[1]))
-    res = closed_loop.compare_closed_loop(core, policy, speed=0.06, steps=1000)
+    cmd_layout = [{"name": "command", "size": MOTION_STATE_DIM, "unit": "-"}]
+    policy = host.load_host_policy(_export(core, tmp_path, rec[0], rec[1], cmd_layout=cmd_layout))
+    res = closed_loop.compare_closed_loop(core, policy, speed=0.06, steps=steps)
     c, t = res["c"], res["torch"]
-    assert c["steps"] == t["steps"] == 1000 and c["falls"] == t["falls"] == 0
+    assert c["steps"] == t["steps"] == steps and c["falls"] == t["falls"] == 0
     assert 0 < res["max_joint_target_diff_rad"] < 2 * TOL_RAD
     assert all(np.isfinite([c["forward_speed"], c["yaw_rate"], c["cot"], t["cot"]]))

@@ -170,7 +170,9 @@ def test_recipe_exports_c_validated_in_closed_loop(tmp_path):
     side = json.loads((out / "dnn_cpg_c.json").read_text())
     assert side["artefact"] == "c" and side["validation"]["closed_loop_steps"] == 60
     assert 0 < side["validation"]["max_abs_action_diff"] <= 0.01
-    assert side["joint_names"] == list(ACTUATOR_NAMES) and side["command"][0]["name"] == "heading"
+    from meped_rl.export.pipeline import COMMAND_LAYOUT
+
+    assert side["joint_names"] == list(ACTUATOR_NAMES) and side["command"] == COMMAND_LAYOUT
     assert sorted(p.name for p in (out / "dnn_cpg_c").iterdir()) == [
         "dnn_cpg.c", "dnn_cpg.h", "dnn_cpg_model.h", "dnn_cpg_pgm.h"]  # fmt: skip
     # A tolerance the fixed-point policy cannot meet: refused, nothing published.
