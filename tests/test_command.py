@@ -56,7 +56,7 @@ def test_sampled_segments_stand_turn_in_place_and_stay_in_range():
     cfg = CommandConfig(segment_duration=(2.0, 3.0), ramp_duration=0.5, p_stand=0.3, p_turn_in_place=0.3)
     schedule = cfg.schedule(np.random.RandomState(0), 2000.0)
     held = schedule.values[::2]  # the knots at each segment's start (after its ramp)
-    assert np.all((held[:, 0] >= 0.0) & (held[:, 0] <= 0.24)) and np.all(np.abs(held[:, 1]) <= 0.5)
+    assert np.all((held[:, 0] >= 0.0) & (held[:, 0] <= 0.235)) and np.all(np.abs(held[:, 1]) <= 0.5)
     stand = np.all(held == 0.0, axis=1).mean()
     turn_in_place = ((held[:, 0] == 0.0) & (held[:, 1] != 0.0)).mean()
     assert 0.2 < stand < 0.4 and 0.2 < turn_in_place < 0.4

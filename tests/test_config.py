@@ -85,7 +85,10 @@ def test_recipe_config_is_valid_and_consistent():
     with pytest.raises(ValueError, match="full.window"):
         check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.window=20"]))
     with pytest.raises(ValueError, match="omega_range"):
-        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.model.omega_range=[5.0, 20.0]"]))
+        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.model.omega_range=[6.0, 20.0]"]))  # trot: 5.2
+    with pytest.raises(ValueError, match="omega_range"):
+        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.source=schedule", "full.window=80",
+                                                              "full.model.omega_range=[5.0, 20.0]"]))
 
 
 def test_mu_targets_must_fit_the_model_mu_range():
@@ -93,7 +96,10 @@ def test_mu_targets_must_fit_the_model_mu_range():
     with pytest.raises(ValueError, match=r"full\.model\.mu_range.*full\.theta_ref"):
         check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.theta_ref=0.1"]))
     with pytest.raises(ValueError, match=r"full\.model\.mu_range"):
-        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.model.mu_range=[0.5, 8.0]"]))  # mu from 0.36
+        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.model.mu_range=[1.5, 8.0]"]))  # trot from 1.44
+    with pytest.raises(ValueError, match=r"full\.model\.mu_range"):
+        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.source=schedule", "full.window=80",
+                                                              "full.model.mu_range=[0.5, 8.0]"]))  # from 0.36
 
 
 def test_schedule_peak_joint_speeds_match_the_drive_function_and_the_servo_limit():
@@ -114,16 +120,16 @@ def test_schedule_peak_joint_speeds_match_the_drive_function_and_the_servo_limit
     assert rate[1::2].max().item() == pytest.approx(knee, rel=1e-3)
     assert max(hip, knee) <= sched.max_joint_speed
     with pytest.raises(ValueError, match=r"full\.schedule\.max_joint_speed"):
-        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.schedule.theta_hip=[0.15, 0.6]"]))  # 12.6 rad/s
+        check_consistency(load_config(RECIPE_CONFIG, SCHEMA, ["full.source=schedule", "full.window=80",
+                                                              "full.schedule.theta_hip=[0.15, 0.6]"]))  # 12.6 rad/s
 
 
-def test_default_schedule_covers_the_env_command_speeds():
-    from meped_rl.envs.config import CommandConfig
-    from meped_rl.gaits import gait_schedule, gait_speed
+def test_default_library_set_covers_the_env_command_ranges():
+    from meped_rl.envs.command import CommandConfig
+    from meped_rl.training.pretrain import full_datasets
 
-    sched = load_config(RECIPE_CONFIG, SCHEMA).full.schedule
-    ends = gait_schedule([0.0, 1.0], tuple(sched.period), tuple(sched.duty_factor), tuple(sched.theta_hip),
-                         tuple(sched.theta_knee))
-    slow, fast = gait_speed(ends.t_stance, ends.t_swing, ends.theta_hip).tolist()
-    low, high = CommandConfig().speed_range
-    assert slow <= low and fast >= high
+    train, _ = full_datasets(load_config(RECIPE_CONFIG, SCHEMA).full)
+    (v_lo, v_hi), (w_lo, w_hi) = CommandConfig().forward_range, CommandConfig().yaw_rate_range
+    v, w = train.command[:, 0], train.command[:, 1]
+    assert float(v.min()) <= v_lo + 1e-3 and float(v.max()) >= v_hi - 1e-3  # stand .. the fastest trot
+    assert float(w.min()) <= w_lo and float(w.max()) >= w_hi

@@ -116,7 +116,7 @@ def test_command_is_sampled_in_range_and_fixed_commands_are_validated():
         assert len(np.unique(commands[:, 0])) > 2  # resampled (and ramped) within the episode
     fixed = load("walk", random=0, command={"fixed": (0.05, -0.2)})
     np.testing.assert_array_equal(fixed.reset().observation["command"], [0.05, -0.2])
-    with pytest.raises(ValueError, match=r"v_forward 0.5 m/s is outside command.forward_range \[0, 0.24\]"):
+    with pytest.raises(ValueError, match=r"v_forward 0.5 m/s is outside command.forward_range \[0, 0.235\]"):
         load("walk", command={"fixed": (0.5, 0.0)})
     with pytest.raises(ValueError, match="yaw_rate -0.7 rad/s is outside command.yaw_rate_range"):
         load("walk", command={"sequence": [(1.0, 0.1, 0.0), (1.0, 0.1, -0.7)]})
@@ -141,7 +141,7 @@ def test_task_reward_is_in_unit_interval_and_rewards_tracking():
 
 
 def test_bad_names_and_actions_give_clear_errors():
-    with pytest.raises(ValueError, match="rough, walk"):
+    with pytest.raises(ValueError, match="valid tasks: obstacles, rough, search, walk"):
         load("run")
     with pytest.raises(ValueError, match="simplified, meped"):
         load("walk", variant="anymal")

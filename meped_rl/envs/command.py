@@ -6,9 +6,10 @@ ground (:func:`heading_yaw`); ``yaw_rate`` (rad/s) is the base's angular velocit
 counter-clockwise seen from above. There is no lateral velocity: no gait of the gait library
 (``meped_rl.gaits.library``) strafes. Standing still is ``[0, 0]``, turning in place ``[0, w]``.
 
-Ranges (:class:`CommandConfig`): forward ``0 .. 0.24`` m/s by default (the fastest trot of the measured
-gait library walks at 0.235 m/s), yaw rate ``±0.5`` rad/s. A command outside the configured ranges is an
-error at construction (``ValueError`` naming the field); nothing is clipped silently.
+Ranges (:class:`CommandConfig`): forward ``0 .. 0.235`` m/s by default (the fastest trot of the measured
+gait library of the simplified model; 0.250 m/s on the four-bar model), yaw rate ``±0.5`` rad/s. A command
+outside the configured ranges is an error at construction (``ValueError`` naming the field); nothing is
+clipped silently.
 
 Schedules (SPEC-free, the issue's "commands change within an episode"): an episode's command is a
 piecewise-linear function of time, drawn at the episode's start from the robot's own RNG and stored as
@@ -112,7 +113,7 @@ class CommandConfig:
     episode. ``sequence``: ``((duration, v_forward, yaw_rate), ...)`` scripted segments.
     """
 
-    forward_range: tuple[float, float] = (0.0, 0.24)
+    forward_range: tuple[float, float] = (0.0, 0.235)
     yaw_rate_range: tuple[float, float] = (-0.5, 0.5)
     segment_duration: tuple[float, float] = (2.0, 4.0)
     ramp_duration: float = 0.5

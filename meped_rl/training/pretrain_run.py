@@ -107,22 +107,38 @@ def check_consistency(cfg: Config) -> None:
     for key in ("omega_range", "mu_range"):
         if not m[key][0] < m[key][1]:
             raise ValueError(f"config key 'full.model.{key}': low must be < high, got {m[key]}")
-    period = cfg.full.schedule.period
+    theta_ref = cfg.full.theta_ref
+    if cfg.full.source == "library":  # the library's schedules (meped_rl.gaits.library.SCHEDULES) and stand
+        from meped_rl.gaits.library import SCHEDULES, Gait
+
+        unknown = set(cfg.full.library.patterns) - {"walk", "trot", "stand"}
+        if unknown:
+            raise ValueError(f"config key 'full.library.patterns': unknown patterns {sorted(unknown)}; "
+                             "valid: stand, trot, walk")
+        gaits = [SCHEDULES[p] for p in cfg.full.library.patterns if p != "stand"]
+        period = [t for g in gaits for t in g["period"]]
+        theta_hip = [t for g in gaits for t in g["theta_hip"]]
+        if "stand" in cfg.full.library.patterns:
+            stand = Gait("stand").parameters()
+            period.append(stand["t_stance"] + stand["t_swing"])
+        source = "the library's"
+    else:
+        period, theta_hip, source = list(cfg.full.schedule.period), list(cfg.full.schedule.theta_hip), "the schedule's"
     omegas = [2 * math.pi / p for p in period]
     if not (m.omega_range[0] < min(omegas) and max(omegas) < m.omega_range[1]):
         raise ValueError(
-            f"config key 'full.model.omega_range' {m.omega_range} must contain the schedule's omega_0 "
-            f"{sorted(omegas)} (full.schedule.period {period})"
+            f"config key 'full.model.omega_range' {m.omega_range} must contain {source} omega_0 "
+            f"{sorted(omegas)} (periods {period} s)"
         )
-    theta_ref, theta_hip = cfg.full.theta_ref, cfg.full.schedule.theta_hip
     mus = [float(mu_target(torch.tensor(t), theta_ref)) for t in theta_hip]
-    if not (m.mu_range[0] < min(mus) and max(mus) < m.mu_range[1]):
+    if theta_hip and not (m.mu_range[0] < min(mus) and max(mus) < m.mu_range[1]):
         raise ValueError(
-            f"config key 'full.model.mu_range' {m.mu_range} must contain the schedule's mu targets "
+            f"config key 'full.model.mu_range' {m.mu_range} must contain {source} mu targets "
             f"(theta_hip / full.theta_ref)^2 = {[round(x, 3) for x in sorted(mus)]} (full.theta_ref {theta_ref}, "
-            f"full.schedule.theta_hip {theta_hip}): the bounded motion encoder could never reach them"
+            f"theta_hip {theta_hip}): the bounded motion encoder could never reach them"
         )
-    check_servo_speed(cfg.full.schedule)
+    if cfg.full.source == "schedule":
+        check_servo_speed(cfg.full.schedule)
     longest = max(period) / cfg.full.dt
     if cfg.full.window < longest:
         raise ValueError(

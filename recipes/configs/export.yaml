@@ -8,7 +8,7 @@ task: walk                                  # env of the closed-loop check (mepe
 variant: simplified                         # MJCF variant: env and joint ranges (simplified, meped)
 seed: 0
 command:                                    # the env's command ranges (meped_rl.envs.command.CommandConfig),
-  forward_range: [0.0, 0.24]                # m/s, also stored in the artefact: the runner refuses commands outside
+  forward_range: [0.0, 0.235]               # m/s, also stored in the artefact: the runner refuses commands outside
   yaw_rate_range: [-0.5, 0.5]               # rad/s
 steps: 1000                                 # closed-loop validation steps (>= 1)
 tolerance: 1.0e-5                           # max |exported - eager| action difference (rad, > 0)

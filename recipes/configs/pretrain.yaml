@@ -24,7 +24,8 @@ simple:                 # Table 3.2: Fig. 3.7 network, input (omega_0 from the F
 
 full:                   # Experiments 5-10: Fig. 3.8 network (no vision), the DDPG actor
   dt: 0.02              # s, the env's control period: the CPG steps once per control step
-  window: 96            # steps per gait sequence (1.92 s: longer than the slowest period)
+  window: 64            # steps per gait sequence (1.28 s: longer than the slowest library period, 1.2 s;
+                        # source=schedule needs 80, its slowest period is 1.6 s)
   source: library       # library: the gaits measured in MuJoCo (meped_rl/gaits/gait_library_<variant>.json),
                         # each paired with the command it really achieves [v_forward, yaw_rate];
                         # schedule: the eq. 3.12-labelled walk schedule below (straight only)
