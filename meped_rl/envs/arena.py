@@ -2,14 +2,14 @@
 red ball with the camera), as dm-control Tasks on a seeded arena, and their batched-env observations.
 
 **The arena** (:func:`make_arena_physics`): the MePed scene plus a static body ``arena`` holding four
-boundary walls (the square :data:`ARENA_HALF` m from the start, 0.3 m tall) and a fixed pool of
-obstacle bodies (:data:`OBSTACLE_POOL`: four boxes, two walls, three cylinders, all 0.3 m tall so the
-ultrasonic cone, 0.1 m above the ground, sees them), plus a static body ``target`` with a green goal
-site (seen by no sensor) and a red ball ``object`` (radius 4 cm, no collision: success is measured, the
-ball is not pushed). Every layout moves the same bodies (``body_pos`` / ``body_quat`` of the robot's own
-``MjModel``): the model's structure is the same for every layout, so the per-robot models stay one
-``mujoco.batch.Batch``. Unused pool bodies are parked 100 m away, beyond the range finder's 4.5 m.
-Obstacles are static geoms with ``contype 1, conaffinity 2``, like the floor: they collide with the
+boundary walls (the square :data:`ARENA_HALF` m from the start, 0.3 m tall) and a fixed pool of obstacle
+bodies (:data:`OBSTACLE_POOL`: four boxes, two walls, three cylinders, all 0.3 m tall so the ultrasonic
+cone, 0.1 m above the ground, sees them), plus a static body ``target`` with a green goal site (seen by
+no sensor, in no default rendering) and a red ball ``object`` (radius 4 cm, no collision: success is
+measured, the ball is not pushed). Every layout moves the same bodies (``body_pos`` / ``body_quat`` of
+the robot's own ``MjModel``): the model's structure is the same for every layout, so the per-robot models
+stay one ``mujoco.batch.Batch``. Unused pool bodies are parked 100 m away, beyond the range finder's 4.5
+m. Obstacles are static geoms with ``contype 1, conaffinity 2``, like the floor: they collide with the
 robot's collision geoms and with nothing else.
 
 **Layouts** are drawn at every episode start from the task's RNG (so from the env's seed):
@@ -97,7 +97,7 @@ def make_arena_physics(variant: str = "simplified") -> MePedPhysics:
                       rgba=[0.35, 0.45, 0.6, 1.0] if kind == "box" else [0.6, 0.55, 0.3, 1.0])
     target = spec.worldbody.add_body(name="target", pos=[PARKED, -PARKED, 0.0])
     target.add_site(name="goal", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[SUCCESS_RADIUS, 0.002, 0],
-                    rgba=[0.1, 0.8, 0.2, 0.6])
+                    rgba=[0.1, 0.8, 0.2, 0.6], group=5)  # group 5: not drawn by default (no camera cue)
     target.add_geom(name="object", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[OBJECT_RADIUS, 0, 0],
                     pos=[0.0, 0.0, OBJECT_RADIUS], contype=0, conaffinity=0, rgba=[0.9, 0.05, 0.05, 1.0])
     found = 1  # mjtConDataField: the number of matching contacts

@@ -1,0 +1,165 @@
+"""Evaluation of a behaviour on seeded arena layouts (issue 11 item 4): one robot per layout, all in one
+batched env, the behaviour writing the command of the scripted gait controller (or, later, of the
+locomotion DNN-CPG).
+
+Per episode (layout): success (``success`` first set, ``meped_rl.envs.arena``), time to the goal /
+object (s), collisions (``collision`` set after at least ``COLLISION_GAP`` steps, 0.5 s, without it:
+a scrape whose contacts flicker with the gait counts once), a fall (the
+env's termination), and for successes the path length (the base's xy path up to the success) over
+the straight-line distance from the start to the goal / object. An episode ends at its first success,
+fall or the time limit; the batch runs until every episode has ended.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from meped_rl.behaviours.baselines import EVERY
+from meped_rl.behaviours.camera import HeadCameras
+from meped_rl.envs import make_env
+from meped_rl.envs.arena import OBSTACLE_POOL, SUCCESS_RADIUS, Layout
+from meped_rl.envs.tasks import CONTROL_TIMESTEP
+from meped_rl.gaits.controller import GaitController
+
+COLLISION_GAP = int(round(0.5 / CONTROL_TIMESTEP))  # control steps
+
+
+def run_layouts(task: str, make_behaviour: Callable[[int], Any], episodes: int, seed: int, seconds: float,
+                variant: str = "simplified", threads: int = 1, strip_every: float = 0.0) -> dict[str, Any]:
+    """Run ``episodes`` layouts of ``task`` (robot ``i`` seeded ``seed + i``) under ``make_behaviour(num_envs)``.
+
+    Returns per-episode ``metrics`` (lists), the ``layouts`` and ``paths`` (xy ``[T_i, 2]``) for plots and,
+    when ``strip_every`` > 0, robot 0's camera frames every ``strip_every`` seconds (``strip``)."""
+    env = make_env(task, variant=variant, seed=seed, num_envs=episodes, time_limit=seconds, threads=threads)
+    behaviour, controller = make_behaviour(episodes), GaitController(episodes, variant, CONTROL_TIMESTEP)
+    cameras = HeadCameras(env) if task == "search" else None
+    td = env.reset()
+    base = env.base_env
+    layouts = [robot.task.layout for robot in base.robots]
+    steps = int(round(seconds / CONTROL_TIMESTEP)) - 1  # the last step truncates every episode
+    ended = np.zeros(episodes, dtype=bool)
+    success, fall = np.zeros(episodes, dtype=bool), np.zeros(episodes, dtype=bool)
+    time_to = np.full(episodes, math.nan)
+    collisions = np.zeros(episodes, dtype=int)
+    clear_steps = np.full(episodes, COLLISION_GAP)  # control steps since the last contact
+    paths = [[row] for row in td["base_pos"][:, :2].double().numpy()]
+    strip: list[np.ndarray] = []
+    strip_steps = int(round(strip_every / CONTROL_TIMESTEP)) if strip_every > 0 else 0
+    for step in range(steps):
+        if cameras is not None and behaviour.calls % EVERY == 0:
+            td.set("pixels", cameras.render())
+            if strip_steps and step % strip_steps == 0:
+                strip.append(td["pixels"][0].numpy())
+        td = controller(behaviour(td))
+        td, td_root = env.step_and_maybe_reset(td)
+        nxt = td["next"]
+        live = ~ended
+        xy = nxt["base_pos"][:, :2].double().numpy()
+        for i in np.flatnonzero(live):
+            paths[i].append(xy[i])
+        hit = nxt["collision"][:, 0].numpy()
+        collisions += hit & (clear_steps >= COLLISION_GAP) & live
+        clear_steps = np.where(hit, 0, clear_steps + 1)
+        won = nxt["success"][:, 0].numpy() & live
+        success |= won
+        time_to[won] = (step + 1) * CONTROL_TIMESTEP
+        fell = nxt["terminated"][:, 0].numpy() & live & ~won
+        fall |= fell
+        ended |= won | fell | nxt["done"][:, 0].numpy()
+        td = td_root
+        if ended.all():
+            break
+    if cameras is not None:
+        cameras.close()
+    env.close()
+    targets = np.stack([layout.target for layout in layouts])
+    paths_np = [np.asarray(p) for p in paths]
+    length = np.array([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in paths_np])
+    straight = np.linalg.norm(targets - np.stack([p[0] for p in paths_np]), axis=1)
+    metrics = {"success": success.tolist(), "time_to_target_s": [None if math.isnan(t) else float(t) for t in time_to],
+               "collisions": collisions.tolist(), "fall": fall.tolist(),
+               "path_ratio": [float(r) if s else None for r, s in zip(length / straight, success, strict=True)]}
+    return {"metrics": metrics, "layouts": layouts, "paths": paths_np, "strip": strip}
+
+
+def summarize(metrics: dict[str, list]) -> dict[str, float]:
+    """Success rate, mean time to target over successes, collisions per episode, falls, mean path ratio."""
+    n = len(metrics["success"])
+    times = [t for t in metrics["time_to_target_s"] if t is not None]
+    ratios = [r for r in metrics["path_ratio"] if r is not None]
+    return {"episodes": n, "success_rate": sum(metrics["success"]) / n,
+            "mean_time_to_target_s": float(np.mean(times)) if times else None,
+            "collisions_per_episode": sum(metrics["collisions"]) / n, "falls": int(sum(metrics["fall"])),
+            "mean_path_ratio": float(np.mean(ratios)) if ratios else None}
+
+
+def _draw_layout(ax, layout: Layout) -> None:
+    import matplotlib.patches as patches
+    import matplotlib.transforms as mtransforms
+
+    for k, (_, kind, size) in enumerate(OBSTACLE_POOL):
+        if not layout.active[k]:
+            continue
+        x, y, yaw = layout.obstacles[k]
+        if kind == "box":
+            patch = patches.Rectangle((-size[0], -size[1]), 2 * size[0], 2 * size[1], color="0.45")
+            patch.set_transform(mtransforms.Affine2D().rotate(yaw).translate(x, y) + ax.transData)
+        else:
+            patch = patches.Circle((x, y), size[0], color="0.45")
+        ax.add_patch(patch)
+
+
+def plot_paths(result: dict[str, Any], path: str | Path, title: str, count: int = 6) -> Path:
+    """Top-down plot of the first ``count`` episodes: obstacles, start, goal / object and the base's path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.patches as patches
+    import matplotlib.pyplot as plt
+
+    count = min(count, len(result["paths"]))
+    cols = min(count, 3)
+    rows = math.ceil(count / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 4 * rows), squeeze=False)
+    for i, ax in enumerate(axes.ravel()):
+        if i >= count:
+            ax.axis("off")
+            continue
+        layout, xy = result["layouts"][i], result["paths"][i]
+        ok = result["metrics"]["success"][i]
+        _draw_layout(ax, layout)
+        ax.add_patch(patches.Circle(tuple(layout.target), SUCCESS_RADIUS, color="tab:red", alpha=0.5))
+        ax.plot(xy[:, 0], xy[:, 1], color="tab:green" if ok else "tab:blue", lw=1.5)
+        ax.plot(*xy[0], "ko", ms=4)
+        reach = max(3.0, float(np.abs(np.concatenate([xy, layout.target[None]])).max()) + 0.3)
+        ax.set_xlim(-reach, reach)
+        ax.set_ylim(-reach, reach)
+        ax.set_aspect("equal")
+        ax.set_title(f"episode {i}: {'success' if ok else 'no success'}, "
+                     f"{result['metrics']['collisions'][i]} collisions", fontsize=9)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def save_strip(frames: list[np.ndarray], path: str | Path) -> Path:
+    """The camera frames side by side as one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    plt.imsave(path, np.concatenate(frames, axis=1))
+    return path
+

@@ -1,0 +1,13 @@
+# Evaluation of the behaviours of issue 11 on unseen arena layouts (meped_rl.envs.arena.EVALUATION_SEEDS).
+# Every knob with its default; override on the command line, e.g.
+#   .venv/bin/python recipes/evaluate_behaviours.py run=demo episodes=6 behaviours=[obstacles]
+
+run: default               # outputs go to outputs/<run>/behaviours/
+seed_offset: 0             # layout i uses seed EVALUATION_SEEDS.start + seed_offset + i
+threads: 2                 # physics threads of the batched env
+variant: simplified
+behaviours: [obstacles, search]   # obstacles: Braitenberg avoidance | search: random-walk search with a colour detector
+episodes: 50               # layouts per behaviour, one robot each, all in one batched env
+seconds: 60.0              # time limit of an episode
+plot_episodes: 6           # episodes drawn in the top-down path plot
+strip_every: 4.0           # s between the frames of the camera strip (search, robot 0); 0: none

@@ -1,0 +1,86 @@
+"""Evaluate the behaviours of issue 11 on unseen seeded layouts: the scripted baselines today.
+
+    .venv/bin/python recipes/evaluate_behaviours.py                          # 50 layouts per behaviour
+    .venv/bin/python recipes/evaluate_behaviours.py run=demo episodes=6 behaviours=[obstacles]
+
+Each behaviour (``obstacles``: ``BraitenbergAvoidance``; ``search``: ``RandomWalkSearch``, both of
+``meped_rl.behaviours.baselines``) writes the command of the scripted gait controller
+(``meped_rl.gaits.controller``) at 5 Hz, on ``episodes`` layouts from ``EVALUATION_SEEDS`` (which
+training never uses). Writes outputs/<run>/behaviours/: results.json (per behaviour the summary and
+every episode's metrics), <behaviour>_paths.png (top-down paths with the obstacles) and, for search,
+search_camera.png (robot 0's camera every ``strip_every`` s); prints one JSON line of the summaries.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+from meped_rl.behaviours.baselines import BraitenbergAvoidance, RandomWalkSearch
+from meped_rl.behaviours.evaluation import plot_paths, run_layouts, save_strip, summarize
+from meped_rl.envs.arena import EVALUATION_SEEDS
+from meped_rl.training.config import Config, ConfigError, Field, load_config
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "evaluate_behaviours.yaml"
+BASELINES = {"obstacles": BraitenbergAvoidance, "search": RandomWalkSearch}
+
+SCHEMA: dict[str, Any] = {
+    "run": Field(str),
+    "seed_offset": Field(int, low=0, high=1_000_000),
+    "threads": Field(int, low=1, high=256),
+    "variant": Field(str, choices=("simplified", "meped")),
+    "behaviours": Field(list, item=str, choices=tuple(BASELINES), min_length=1),
+    "episodes": Field(int, low=1, high=1024),
+    "seconds": Field(float, gt=0.0),
+    "plot_episodes": Field(int, low=0, high=64),
+    "strip_every": Field(float, low=0.0),
+}
+
+
+def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
+    """Run every behaviour of ``cfg``; write the results and plots under ``out``; the summaries."""
+    out.mkdir(parents=True, exist_ok=True)
+    seed = EVALUATION_SEEDS.start + cfg.seed_offset
+    results: dict[str, Any] = {}
+    for task in cfg.behaviours:
+        baseline = BASELINES[task]
+        make = partial(RandomWalkSearch, seed=seed) if task == "search" else baseline  # its walk seeded too
+        start = time.perf_counter()
+        run = run_layouts(task, make, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
+                          strip_every=cfg.strip_every if task == "search" else 0.0)
+        summary = summarize(run["metrics"]) | {"baseline": baseline.__name__, "seed": seed,
+                                               "seconds": cfg.seconds, "wall_time_s": time.perf_counter() - start}
+        files = []
+        if cfg.plot_episodes:
+            files.append(str(plot_paths(run, out / f"{task}_paths.png", f"{baseline.__name__} on {task}",
+                                        cfg.plot_episodes)))
+        if run["strip"]:
+            files.append(str(save_strip(run["strip"], out / f"{task}_camera.png")))
+        results[task] = {"summary": summary, "episodes": run["metrics"], "files": files}
+    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    return {task: r["summary"] for task, r in results.items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config file")
+    parser.add_argument("--out", default="outputs", help="root of the outputs folder")
+    parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. episodes=6")
+    args = parser.parse_intermixed_args(argv)
+    try:
+        cfg = load_config(args.config, SCHEMA, args.overrides)
+    except ConfigError as err:
+        print(f"evaluate_behaviours: {err}", file=sys.stderr)
+        return 2
+    summaries = evaluate(cfg, Path(args.out) / cfg.run / "behaviours")
+    print(json.dumps(summaries))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
