@@ -1,0 +1,99 @@
+"""The scripted behaviour baselines (meped_rl.behaviours.baselines) on hand-made layouts in MuJoCo."""
+
+import math
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from meped_rl.behaviours.baselines import EVERY, BraitenbergAvoidance, RandomWalkSearch, red_pixels
+from meped_rl.behaviours.camera import HeadCameras
+from meped_rl.envs import load, make_env
+from meped_rl.envs.arena import OBSTACLE_POOL, Layout, apply_layout, body_frame_beacon, is_success
+from meped_rl.gaits.controller import GaitController
+
+NONE = np.tile([100.0, 100.0, 0.0], (len(OBSTACLE_POOL), 1))
+
+
+def _layout(target, **placed):
+    obstacles, active = NONE.copy(), np.zeros(len(OBSTACLE_POOL), dtype=bool)
+    for name, xy_yaw in placed.items():
+        k = [n for n, _, _ in OBSTACLE_POOL].index(name)
+        obstacles[k], active[k] = xy_yaw, True
+    return Layout(obstacles, active, np.asarray(target, dtype=np.float64))
+
+
+def _inputs(distance, bearing):
+    return TensorDict({"range": torch.tensor([[distance]]),
+                       "beacon": torch.tensor([[math.cos(bearing), math.sin(bearing), 2.0]])}, batch_size=[1])
+
+
+def test_avoidance_decides_at_5_hz_and_turns_away_below_the_range_threshold():
+    behaviour = BraitenbergAvoidance(1)
+    v, w = behaviour(_inputs(4.5, 0.4))["command"][0].tolist()
+    assert v > 0.0 and w > 0.0  # the beacon to the left: walk and turn left
+    for _ in range(EVERY - 1):  # held between decisions, whatever the range says
+        assert behaviour(_inputs(0.2, 0.4))["command"][0].tolist() == [v, w]
+    v, w = behaviour(_inputs(0.2, 0.4))["command"][0].tolist()
+    assert v == 0.0 and w > 0.0  # blocked: turn in place
+    for _ in range(3 * EVERY):
+        v, w = behaviour(_inputs(4.5, -1.0))["command"][0].tolist()
+    assert v == 0.0 and w > 0.0  # clear again: the extra turn keeps the side though the beacon is now right
+    for _ in range(5 * EVERY):
+        v, w = behaviour(_inputs(4.5, -1.0))["command"][0].tolist()
+    assert v > 0.0 and w == 0.0  # then it walks straight past
+
+
+def test_avoidance_goes_round_a_wall_to_the_goal_without_collision():
+    env = make_env("obstacles", num_envs=1, seed=0, time_limit=60.0)
+    model = env.base_env.robots[0].physics.model.ptr
+    layout = _layout([2.2, 0.0], wall_1=(1.0, 0.0, math.pi / 2))  # a 1.2 m wall across the straight path
+    behaviour, controller = BraitenbergAvoidance(1), GaitController(1)
+    td = env.reset()
+    apply_layout(model, layout)  # replaces the drawn layout before the first step
+    qpos = env.base_env.batch.qpos
+    reached, collided = False, False
+    for _ in range(2500):
+        beacon = body_frame_beacon(qpos[:, 0:3], qpos[:, 3:7], layout.target[None])
+        td["beacon"] = torch.as_tensor(beacon, dtype=torch.float32)
+        td = env.step(controller(behaviour(td)))["next"]
+        collided |= bool(td["collision"].any())
+        if is_success("obstacles", body_frame_beacon(qpos[:, 0:3], qpos[:, 3:7], layout.target[None]))[0]:
+            reached = True
+            break
+    assert reached and not collided
+
+
+def test_colour_detector_sees_the_ball_on_its_side():
+    env = load("search", random=0)
+    env.reset()
+    physics = env.physics
+    m, d = physics.model.ptr, physics.data.ptr
+    for bearing in (0.3, -0.3):  # ball to the left, then to the right of the heading
+        apply_layout(m, _layout([1.0 * math.cos(bearing), 1.0 * math.sin(bearing)]))
+        mujoco.mj_forward(m, d)
+        image = torch.from_numpy(physics.render(48, 64, camera_id="head").copy())[None]
+        count, column, _ = red_pixels(image)
+        assert count[0] >= 3 and np.sign(column[0]) == -np.sign(bearing)  # image column -1 is the left
+
+
+def test_search_approaches_a_ball_in_view_and_faces_it():
+    env = make_env("search", num_envs=1, seed=0, time_limit=60.0)
+    model = env.base_env.robots[0].physics.model.ptr
+    layout = _layout([1.0, 0.25])
+    behaviour, controller = RandomWalkSearch(1, seed=0), GaitController(1)
+    td = env.reset()
+    apply_layout(model, layout)
+    cameras = HeadCameras(env)
+    qpos = env.base_env.batch.qpos
+    found = False
+    for _ in range(1500):
+        if behaviour.calls % EVERY == 0:
+            td["pixels"] = cameras.render()
+        td = env.step(controller(behaviour(td)))["next"]
+        if is_success("search", body_frame_beacon(qpos[:, 0:3], qpos[:, 3:7], layout.target[None]))[0]:
+            found = True
+            break
+    cameras.close()
+    assert found
