@@ -16,6 +16,7 @@ from meped_rl.envs.arena import (
     TRAINING_SEEDS,
     Layout,
     apply_layout,
+    check_training_seeds,
     draw_layout,
 )
 
@@ -48,6 +49,14 @@ def test_layouts_come_from_the_seed_and_keep_the_model_structure(task):
     assert (ma.nbody, ma.ngeom, ma.nsensordata) == (mc.nbody, mc.ngeom, mc.nsensordata)
     assert not np.array_equal(ma.body_pos, mc.body_pos)
     assert TRAINING_SEEDS.stop <= EVALUATION_SEEDS.start
+
+
+def test_training_seeds_never_reach_the_evaluation_range():
+    check_training_seeds(0, 64)
+    with pytest.raises(ValueError, match="kept for evaluation"):
+        check_training_seeds(EVALUATION_SEEDS.start - 10, 64)
+    with pytest.raises(ValueError, match="kept for evaluation"):
+        check_training_seeds(EVALUATION_SEEDS.start + 5, 1)
 
 
 def test_obstacle_layouts_keep_their_clearances():

@@ -78,6 +78,15 @@ START_CLEARANCE, GOAL_CLEARANCE, GAP = 0.35, 0.25, 0.05  # m
 _GEOM_TYPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER}
 
 
+def check_training_seeds(seed: int, num_envs: int) -> None:
+    """``ValueError`` unless robots ``seed .. seed + num_envs - 1`` all lie in :data:`TRAINING_SEEDS` (a
+    training run on these tasks calls it, so it never draws an evaluation layout's RNG)."""
+    if not (TRAINING_SEEDS.start <= seed and seed + num_envs <= TRAINING_SEEDS.stop):
+        raise ValueError(f"training seeds {seed} .. {seed + num_envs - 1} leave TRAINING_SEEDS "
+                         f"[{TRAINING_SEEDS.start}, {TRAINING_SEEDS.stop}): seeds from {EVALUATION_SEEDS.start} "
+                         "on are kept for evaluation")
+
+
 def make_arena_physics(variant: str = "simplified") -> MePedPhysics:
     """The arena scene of ``variant`` (module docstring): walls, the obstacle pool, goal, ball, sensors."""
     check_variant(variant)
