@@ -1,5 +1,6 @@
 """Stability reward (SPEC §4, eq. 4.8–4.32), the gait-averaged terms and the TorchRL reward transform."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -477,3 +478,34 @@ def test_factory_validates_kind_weights_options_and_batch():
     assert make_reward_transform("task").weights["task"] == 1.0
     with pytest.raises(ValueError, match=r"batch of robots \(num_envs,\)"):
         _reward()._reset(None, _static((1, 1, 1, 1))[0])
+
+
+def test_the_ddpg_recipe_defaults_feed_the_actors_lookahead_to_the_stability_reward():
+    from pathlib import Path
+
+    from meped_rl.training.config import load_config
+    from meped_rl.training.ddpg import SCHEMA, add_policy_transforms, make_actor, make_base_env
+
+    config = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "train_ddpg.yaml"
+    cfg = load_config(config, SCHEMA, ["actor.init=scratch", "env.num_envs=2"])
+    assert cfg.actor.horizon > 0  # the default run writes ("cpg", "lookahead")
+    torch.manual_seed(0)
+    env = make_base_env(cfg.env, 0)
+    actor = make_actor(cfg.actor, env)
+    add_policy_transforms(env, actor, cfg.critic.history)
+    with torch.no_grad():
+        td = env.rollout(6, actor)
+    assert td[LOOKAHEAD_KEY].shape == (2, 6, cfg.actor.horizon, 8)
+    # the env's reward used it: replaying the steps with the lookahead reproduces the logged term, and the
+    # fallback (the other diagonal's feet now) gives another one
+    reward = next(t for t in env.transform if isinstance(t, LocomotionReward))
+    options = dataclasses.replace(reward.options, compile=False)
+    pairs = [(td[:, k].exclude("next"), td[:, k]["next"].exclude(*CARRIED, "reward_terms", "reward_info",
+                                                                   "reward_flags").set(
+        "reward", td[:, k]["next", "reward_terms", "task"])) for k in range(6)]
+    start = td[:, 0].exclude("next")
+    for next_line, same in (("lookahead", True), ("current", False)):
+        tr = LocomotionReward(reward.weights, "simplified", dataclasses.replace(options, next_line=next_line))
+        outs = _replay(tr, start, pairs)
+        got = torch.stack([o["reward_terms", "stability"] for o in outs], 1)
+        assert torch.allclose(got, td["next", "reward_terms", "stability"], atol=1e-5) == same, next_line
