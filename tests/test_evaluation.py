@@ -49,7 +49,7 @@ def _rollout(E=2, T=50, v=0.1, yaw=0.3, fall_at=None):
                       "reward_terms": {"stability": torch.full((E, T, 1), 0.05)},
                       "reward_info": {"zmp": torch.zeros(E, T, 3)}, "foot_pos": feet.clone(),
                       "foot_contact": torch.ones(E, T, 4)}, batch_size=[E, T])
-    cmd = torch.tensor([1.0, 0.0, 0.1, 0.0]).expand(E, T, 4)
+    cmd = torch.tensor([0.1, 0.0]).expand(E, T, 2)
     return TensorDict({**step_td(slice(0, T)), "command": cmd, "next": nxt}, batch_size=[E, T])
 
 
@@ -65,8 +65,32 @@ def test_metrics_of_a_known_motion():
     expected = power * m["seconds"] / (total_mass() * 9.81 * 0.1 * m["seconds"])
     torch.testing.assert_close(m["cot"], expected, rtol=1e-5, atol=0)
     assert m["zmp_inside"].tolist() == [1.0, 1.0]
+    torch.testing.assert_close(m["yaw_rate"], torch.zeros(2, dtype=torch.float64), atol=1e-6, rtol=0)
     s = summarize(m)
     assert s["falls"] == 1 and s["speed_error"] == pytest.approx(0.0, abs=1e-5) and not walks(s)
+    assert s["command"] == pytest.approx([0.1, 0.0]) and math.isnan(s["yaw_rate_error"])
+
+
+def test_metrics_of_a_turn_on_a_circle():
+    """Base on a circle of radius v / w, facing along it: forward speed v, yaw rate w, drift w / v."""
+    E, T, dt, v, w = 1, 200, 0.02, 0.08, 0.4
+    t = torch.arange(T + 1, dtype=torch.float64) * dt
+    psi = w * t
+    pos = torch.zeros(E, T + 1, 3, dtype=torch.float64)
+    pos[0, :, 0], pos[0, :, 1] = v / w * torch.sin(psi), v / w * (1 - torch.cos(psi))
+    quat = torch.stack([torch.cos(psi / 2), 0 * psi, 0 * psi, torch.sin(psi / 2)], -1)[None]
+    td = _rollout(E=E, T=T)
+    for key, value in (("base_pos", pos), ("base_quat", quat)):
+        td[key] = value[:, :-1].float()
+        td["next", key] = value[:, 1:].float()
+    td["command"] = torch.tensor([v, w]).expand(E, T, 2).clone()
+    m = episode_metrics(td)
+    assert float(m["forward_speed"][0]) == pytest.approx(v * 2 / w * math.sin(w * dt / 2) / dt, rel=1e-4)  # chords
+    assert float(m["yaw_rate"][0]) == pytest.approx(w, rel=1e-4)
+    chord = 2 * v / w * math.sin(w * dt / 2)
+    assert float(m["heading_drift"][0]) == pytest.approx(math.degrees(w * dt) / chord, rel=1e-4)
+    s = summarize(m)
+    assert s["yaw_rate_error"] == pytest.approx(0.0, abs=1e-3) and s["speed_error"] == pytest.approx(0.0, abs=1e-3)
 
 
 def test_zmp_inside_support_polygon():

@@ -319,3 +319,21 @@ def test_unknown_task_or_variant_lists_the_valid_names():
         make_env("jump")
     with pytest.raises(ValueError, match="valid variants: simplified, meped"):
         make_env("walk", variant="mini")
+
+
+def test_watching_a_robot_through_get_physics_leaves_its_trajectory_unchanged():
+    """Regression: the watched robot's state pushed into the batch carried stale controls (it froze)."""
+    def rollout(watch: bool):
+        env = make_env("walk", seed=4, num_envs=2, time_limit=1.0)
+        actions = torch.tensor(np.random.default_rng(0).uniform(-0.3, 0.3, size=(2, 30, 8)), dtype=torch.float32)
+        td = env.reset()
+        positions = []
+        for k in range(30):
+            td["action"] = actions[:, k]
+            td = env.step(td)["next"]
+            if watch:
+                get_physics(env, 0)
+            positions.append(td["base_pos"].clone())
+        return torch.stack(positions)
+
+    torch.testing.assert_close(rollout(True), rollout(False), rtol=0, atol=0)

@@ -296,6 +296,7 @@ class MePedEnv(EnvBase):
         # no attribute is assigned here: EnvBase is an nn.Module, whose __setattr__ costs more than the
         # array operations; the per-robot state arrays are updated in place
         action = self._check_action(tensordict.get("action"))
+        self._push_watched()  # before the controls: the pushed state carries ctrl too
         if self._history.shape[1] > 1:
             history = self._history
             history[:, 1:] = history[:, :-1]
@@ -303,7 +304,6 @@ class MePedEnv(EnvBase):
             self._ctrl[:] = history[self._rows, self._delay]
         else:
             self._ctrl[:] = action
-        self._push_watched()
         warnings = self.batch.warning[:, :, 1]
         np.copyto(self._warnings, warnings)
         failed = None
