@@ -79,7 +79,7 @@ optim:
   loss_function: l2
   critic_warmup_updates: 2000   # critic-only updates before the actor learns
   bc_weight: 30.0         # x mean squared deviation (rad^2) from the initial actor's actions (0: off)
-  compile: true           # torch.compile the update's losses (same numbers, ~2.8x the updates/s; ~25 s to compile)
+  compile: true           # torch.compile the update's losses: same numbers, 1.5-2.8x the eager updates/s (benchmarks/update_speed.py), 10-25 s to compile
 
 logger:
   backend: csv            # csv | tensorboard | wandb (optional packages)
