@@ -94,15 +94,16 @@ def _pretrain_checkpoint(path, core):
 def test_recipe_exports_a_pretraining_checkpoint(tmp_path, capsys):
     ckpt = _pretrain_checkpoint(tmp_path / "ckpt.pt", _core())
     out = tmp_path / "export"
-    assert _recipe().main([f"checkpoint={ckpt}", f"out_dir={out}", "steps=30", "command.speed_range=[0.03,0.05]"]) == 0
+    args = [f"checkpoint={ckpt}", f"out_dir={out}", "steps=30", "command.forward_range=[0.03,0.05]"]
+    assert _recipe().main(args) == 0
     assert sorted(p.name for p in out.iterdir()) == ["dnn_cpg.pt", "dnn_cpg.pt.json", "dnn_cpg.pt2",
                                                      "dnn_cpg.pt2.json"]  # fmt: skip
     assert "closed loop 30 steps" in capsys.readouterr().out
     # The env's command ranges are the artefact's command limits: the runner refuses a faster command.
     runner = load_policy(out / "dnn_cpg.pt2")
-    assert runner.metadata["command_limits"] == {"heading_range": [0.0, 0.0], "speed_range": [0.03, 0.05]}
-    with pytest.raises(ValueError, match="speed 0.08 m/s outside speed_range"):
-        runner.step(np.zeros(26), np.array([1.0, 0.0, 0.08, 0.0]))
+    assert runner.metadata["command_limits"]["forward_range"] == [0.03, 0.05]
+    with pytest.raises(ValueError, match="v_forward 0.08 m/s outside forward_range"):
+        runner.step(np.zeros(26), np.array([0.08, 0.0]))
 
 
 @pytest.mark.parametrize("name", ["../../x", "sub/x", "/tmp/x", ".hidden", "", "a\\b", "x" * 101])

@@ -58,7 +58,7 @@ def _inputs(batch, seed=1):
     g = torch.Generator().manual_seed(seed)
     obs = torch.randn(batch, 26, generator=g) * 0.3
     obs[:, 16] += 1.0  # roughly upright quaternion
-    cmd = torch.tensor([[1.0, 0.0, 0.1, 0.0]]).repeat(batch, 1)
+    cmd = torch.tensor([[0.05, 0.1]]).repeat(batch, 1)  # [v_forward (m/s), yaw_rate (rad/s)]
     return obs, cmd
 
 
@@ -151,18 +151,18 @@ def test_runs_where_torchrl_and_tensordict_cannot_be_imported(artefacts, tmp_pat
 def test_wrong_shapes_and_values_name_the_layout(artefacts):
     runner = load_policy(artefacts[1]["torch.export"])
     with pytest.raises(ValueError, match=r"expected \(26,\) or \(B, 26\) laid out as joint_pos\[0:8\] \(rad"):
-        runner.step(np.zeros(25), np.zeros(4))
-    with pytest.raises(ValueError, match=r"command .* heading\[0:2\]"):
+        runner.step(np.zeros(25), np.zeros(2))
+    with pytest.raises(ValueError, match=r"command .* v_forward\[0:1\]"):
         runner.step(np.zeros(26), np.zeros(3))
     bad = np.zeros(26)
     bad[17] = np.nan
     with pytest.raises(ValueError, match=r"non-finite entries: orientation\[1\]"):
-        runner.step(bad, np.zeros(4))
+        runner.step(bad, np.zeros(2))
     with pytest.raises(ValueError, match="batch mismatch"):
-        runner(np.zeros((2, 26)), np.zeros((3, 4)), runner.initial_state(2))
+        runner(np.zeros((2, 26)), np.zeros((3, 2)), runner.initial_state(2))
     runner.reset(3)
     with pytest.raises(ValueError, match="holds a batch of 3"):
-        runner.step(np.zeros(26), np.zeros(4))
+        runner.step(np.zeros(26), np.zeros(2))
 
 
 def test_missing_truncated_and_foreign_files(artefacts, tmp_path):
@@ -278,8 +278,8 @@ def _seven_joints(meta):
     meta["joint_names"], meta["joint_ranges"] = meta["joint_names"][:7], meta["joint_ranges"][:7]
 
 
-def _speed_range(meta):
-    meta["command_limits"]["speed_range"] = [0.1, 0.02]
+def _forward_range(meta):
+    meta["command_limits"]["forward_range"] = [0.1, 0.02]
 
 
 @pytest.mark.parametrize(
@@ -294,7 +294,7 @@ def _speed_range(meta):
         (_obs_size, "does not run on the metadata's layouts"),
         (_duplicate_field, "repeats field names"),
         (_seven_joints, r"action of shape \(1, 8\) .* metadata says 7 joints"),
-        (_speed_range, "speed_range must be finite with 0 <= low <= high"),
+        (_forward_range, "forward_range must be finite with 0 <= low <= high"),
         (lambda m: m.update(format_version=1), "v1; this runner reads 'meped_rl.policy' v2 only: re-export"),
         (lambda m: m.pop("command_limits"), "metadata lacks command_limits"),
     ],
@@ -356,23 +356,21 @@ def test_a_non_finite_action_is_never_returned():
 @pytest.mark.parametrize(
     "command, why",
     [
-        ([1.0, 0.0, 1e6, 0.0], r"speed 1e\+06 m/s outside speed_range \[0.02, 0.1\] m/s"),
-        ([1.0, 0.0, 0.0, 0.0], "speed 0 m/s outside speed_range"),
-        ([0.0, 1.0, 0.0, 0.05], r"heading angle 1.571 rad outside heading_range \[0, 0\] rad"),
-        ([2.0, 0.0, 0.05, 0.0], "heading is not a unit vector"),
-        ([1.0, 0.0, 0.0, 0.05], "velocity is not along the heading"),
-        ([1.0, 0.0, -0.05, 0.0], "velocity is not along the heading"),
+        ([1e6, 0.0], r"v_forward 1e\+06 m/s outside forward_range \[0, 0.235\] m/s"),
+        ([-0.01, 0.0], "v_forward -0.01 m/s outside forward_range"),
+        ([0.05, 2.0], r"yaw_rate 2 rad/s outside yaw_rate_range \[-0.5, 0.5\] rad/s"),
+        ([0.05, -0.6], "yaw_rate -0.6 rad/s outside yaw_rate_range"),
     ],
 )
 def test_commands_the_env_would_refuse_are_refused(artefacts, command, why):
     # Before: a 1e6 m/s command went through to the policy.
     runner = load_policy(artefacts[1]["torch.export"])
-    assert runner.metadata["command_limits"] == {"heading_range": [0.0, 0.0], "speed_range": [0.02, 0.1]}
+    assert runner.metadata["command_limits"] == {"forward_range": [0.0, 0.235], "yaw_rate_range": [-0.5, 0.5]}
     obs, _ = _inputs(1)
     with pytest.raises(ValueError, match=why):
         runner.step(obs[0].numpy(), np.array(command))
-    for speed in (0.02, 0.1):  # the limits themselves, as float32, are accepted
-        assert np.isfinite(runner.step(obs[0].numpy(), np.array([1.0, 0.0, speed, 0.0], dtype=np.float32))).all()
+    for limit in ([0.0, -0.5], [0.235, 0.5]):  # the limits themselves, as float32, are accepted
+        assert np.isfinite(runner.step(obs[0].numpy(), np.array(limit, dtype=np.float32))).all()
 
 
 def test_load_sets_the_thread_count(artefacts):

@@ -130,8 +130,8 @@ def build_metadata(
 def example_inputs(policy: DeployPolicy, obs_size: int, batch: int = 2) -> tuple[Tensor, Tensor, Tensor]:
     """Inputs of the deployment signature (a standing robot, forward command) for tracing/export."""
     obs = torch.zeros(batch, obs_size)
-    cmd = torch.zeros(batch, 4)
-    cmd[:, 0] = 1.0
+    cmd = torch.zeros(batch, int(policy.core.motion_dim))  # the core's command width
+    cmd[:, 0] = 0.05
     return obs, cmd, policy.initial_state(batch)
 
 
@@ -239,7 +239,8 @@ def export_policy(
     policy = deploy_wrapper(core).eval()
     ref = (reference or policy).eval()
     layout = observation_layout(ROBOT_STATE_KEYS)
-    model = {"class": type(core).__name__, "config": getattr(core, "config", {}), **(extra_model_info or {})}
+    model = {"class": type(core).__name__, "config": dict(getattr(core, "config", None) or {}),
+             **(extra_model_info or {})}  # the config is a mapping (DNNCPGConfig): JSON wants a dict
     written: dict[str, Path] = {}
     for kind in formats:
         final = out / f"{name}{SUFFIX[kind]}"
