@@ -14,6 +14,7 @@ from meped_rl.kinematics import (
     heading_to_world,
     model_gravity,
     yaw,
+    yaw_rate,
 )
 from meped_rl.kinematics.chain import UPSTREAM_JOINT_TYPE_MAP
 
@@ -131,3 +132,22 @@ def test_yaw_is_the_heading_of_the_body_x_axis_and_turns_heading_vectors_into_th
     left = np.stack([-heading[:, 1], heading[:, 0]], 1)
     np.testing.assert_allclose(world[:, :2].numpy(), 0.1 * heading - 0.02 * left, atol=1e-12)
     assert model_gravity("simplified") == tuple(load_model("simplified").opt.gravity)
+
+
+def test_yaw_rate_is_the_world_z_angular_velocity_and_the_yaw_derivative_when_upright():
+    rng = np.random.default_rng(4)
+    dt = 1e-6
+    for k in range(50):
+        quat = rng.normal(size=4) if k < 25 else np.array([1.0, *(0.002 * rng.normal(size=2)), rng.normal()])
+        quat /= np.linalg.norm(quat)
+        omega = rng.normal(size=3)  # body-frame angular velocity (MuJoCo's free-joint qvel[3:6])
+        world = np.zeros(3)
+        mujoco.mju_rotVecQuat(world, omega, quat)
+        rate = float(yaw_rate(torch.from_numpy(omega), torch.from_numpy(quat)))
+        assert rate == pytest.approx(world[2], abs=1e-12)
+        if k >= 25:  # nearly upright: the heading turns at that rate
+            later = quat.copy()
+            mujoco.mju_quatIntegrate(later, omega, dt)
+            psi = yaw(torch.from_numpy(np.stack([quat, later])))
+            finite = float(torch.atan2(torch.sin(psi[1] - psi[0]), torch.cos(psi[1] - psi[0]))) / dt
+            assert rate == pytest.approx(finite, rel=0.02, abs=0.02)

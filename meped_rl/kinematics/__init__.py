@@ -18,7 +18,7 @@ from meped_rl.kinematics.fourbar import (
     loop_residual,
     passive_joint_angles,
 )
-from meped_rl.kinematics.frames import heading_to_world, yaw
+from meped_rl.kinematics.frames import heading_to_world, yaw, yaw_rate
 from meped_rl.kinematics.support import (
     SUPPORT_DIAGONALS,
     diagonal_feet,
@@ -47,4 +47,5 @@ __all__ = [
     "predict_foot_positions",
     "select_support_diagonal",
     "yaw",
+    "yaw_rate",
 ]

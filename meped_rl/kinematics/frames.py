@@ -1,4 +1,4 @@
-"""Heading of the base: its yaw and the turn of a body-heading-frame vector into the world.
+"""Heading of the base: its yaw, its yaw rate and the turn of a heading-frame vector into the world.
 
 One implementation for everything that needs the robot's heading (the rewards' desired velocity, the
 gait-averaged terms): the heading is the body x axis made horizontal, (cos ψ, sin ψ, 0), with ψ the
@@ -31,3 +31,14 @@ def heading_to_world(vec: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
     c, s = torch.cos(psi), torch.sin(psi)
     vx, vy = vec[..., 0], vec[..., 1]
     return torch.stack(torch.broadcast_tensors(c * vx - s * vy, s * vx + c * vy, torch.zeros_like(vx * c)), -1)
+
+
+def yaw_rate(body_ang_vel: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
+    """Angular velocity about world z ``[...]`` (rad/s) of body-frame angular velocities ``[..., 3]`` (MuJoCo's
+    free-joint ``qvel[3:6]``, the env's ``base_ang_vel``) for ``quat [..., 4]`` (w-first, body → world): the
+    third row of the rotation matrix dotted with the body rates."""
+    check_last_dim("body_ang_vel", body_ang_vel, 3)
+    check_last_dim("quat", quat, 4)
+    w, x, y, z = quat.unbind(-1)
+    wx, wy, wz = body_ang_vel.unbind(-1)
+    return 2 * (x * z - w * y) * wx + 2 * (y * z + w * x) * wy + (1 - 2 * (x * x + y * y)) * wz

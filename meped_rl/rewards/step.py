@@ -19,7 +19,7 @@ from typing import NamedTuple
 import torch
 
 from meped_rl.kinematics.chain import MePedKinematics
-from meped_rl.kinematics.frames import heading_to_world
+from meped_rl.kinematics.frames import heading_to_world, yaw_rate
 from meped_rl.kinematics.support import diagonal_feet, predict_foot_positions, select_support_diagonal
 from meped_rl.rewards.energy import cost_of_transport, servo_power
 from meped_rl.rewards.stability import StabilityConstants, SupportLines, stability_terms, support_clock
@@ -28,7 +28,6 @@ from meped_rl.rewards.tracking import (
     gait_cost_of_transport,
     mean_velocity_step,
     velocity_tracking,
-    yaw_rate,
     yaw_rate_tracking,
 )
 

@@ -24,14 +24,6 @@ def velocity_tracking(velocity: torch.Tensor, desired: torch.Tensor, sigma: floa
     return torch.exp(-(err * err).sum(-1) / (sigma * sigma))
 
 
-def yaw_rate(body_ang_vel: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
-    """Angular velocity about world z ``[...]`` (rad/s) of body-frame angular velocities ``[..., 3]`` (MuJoCo's
-    free-joint ``qvel[3:6]``, the env's ``base_ang_vel``) for ``quat [..., 4]`` (w-first, body → world)."""
-    w, x, y, z = quat.unbind(-1)
-    wx, wy, wz = body_ang_vel.unbind(-1)
-    return 2 * (x * z - w * y) * wx + 2 * (y * z + w * x) * wy + (1 - 2 * (x * x + y * y)) * wz
-
-
 def yaw_rate_tracking(rate: torch.Tensor, desired: torch.Tensor, sigma: float | torch.Tensor) -> torch.Tensor:
     """exp(−(ω_z − ω_d)² / σ²) ``[...]`` of the yaw rate against the command's, in [0, 1]."""
     err = rate - desired
