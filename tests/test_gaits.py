@@ -202,6 +202,11 @@ def test_library_dataset_pairs_each_gait_with_its_measured_command():
     assert ds.omega0[i] == pytest.approx(2 * math.pi / sum(m.gait.parameters()[k] for k in ("t_stance", "t_swing")))
     stand = ds.names.index("stand")
     assert float(ds.mu[stand]) == pytest.approx(0.2) and float(ds.targets[stand].abs().max()) == 0.0
+    assert float(ds.omega0[stand]) == pytest.approx(float(ds.omega0.min()))  # the slowest trot's, not its own
+    # the fastest trot steered turns less than the one before it: left out, the straight one kept
+    names = {m.gait.name for m in chosen}
+    assert "trot_s1.00_steer+0.00" in names and "trot_s1.00_steer+0.50" not in names
+    assert "trot_s0.88_steer+0.50" in names and "trot_s1.00_steer-0.25" not in names
     twin = GaitMeasurement(Gait("trot", 0.0, 0.1), m.forward_speed + 1e-4, 0.0, 0.0, m.yaw_rate, 0.0, 20.0, 0, 3)
     with pytest.raises(ValueError, match="nearly the same measured command"):
         library_dataset([m, twin], 0.02, 64)

@@ -22,7 +22,11 @@ between 22 and 17); the walk plateaus near 0.02 m/s over a third of its schedule
 with both families (or the walk alone) one measured command would name several gaits, and the walk
 is never the efficient choice. Between stand ``[0, 0]`` and the slowest trot ``[0.024, 0]`` the network
 interpolates (amplitude from mu). Gaits that fell, walk backwards (the fast trots steered at ±1) or
-turn faster than ``max_yaw_rate`` are left out.
+turn faster than ``max_yaw_rate`` are left out, and so is every gait past the point where its steering
+family folds back: along the schedule, at one steering value, forward speed and |yaw rate| rise
+together up to T = 0.46 s (position 0.875); the fastest trot (T = 0.35 s) steered at ±0.25 or ±0.5
+turns *less* than the one before it (e.g. steer +0.5: 0.945 -> 0.54 rad/s), landing on commands
+near slower gaits of another period, so the command would not determine the gait.
 
 Because the command only carries the speed, a set whose commands repeat for different gaits is
 ill-posed for the full DNN-CPG; :func:`build_gait_dataset` refuses it unless told otherwise.
@@ -252,18 +256,39 @@ def check_unique_commands(command: Tensor, params: GaitParams, tol: float = 1e-6
 COMMAND_SCALE = (0.1, 0.5)
 
 
+#: Slack of the fold-back test (m/s, rad/s): measurement noise of forward speed and yaw rate.
+MONOTONE_SLACK = (0.01, 0.02)
+
+
+def _monotone(family: list) -> list:
+    """The gaits of one (pattern, steer) family, by schedule position, up to the first whose forward speed
+    or |yaw rate| falls below the previous one's (beyond :data:`MONOTONE_SLACK`)."""
+    kept = []
+    for m in sorted(family, key=lambda m: m.gait.position):
+        if kept and (m.forward_speed < kept[-1].forward_speed - MONOTONE_SLACK[0]
+                     or abs(m.yaw_rate) < abs(kept[-1].yaw_rate) - MONOTONE_SLACK[1]):
+            break
+        kept.append(m)
+    return kept
+
+
 def select_library_gaits(measurements: Sequence, patterns: Sequence[str] = ("trot", "stand"),
                          min_forward_speed: float = -0.01, max_yaw_rate: float = 1.0,
                          exclude_positions: Sequence[float] = ()) -> list:
     """The ``GaitMeasurement`` s of ``patterns`` that never fell, do not walk backwards (forward speed at
-    least ``min_forward_speed``, m/s), turn at most ``max_yaw_rate`` (rad/s), and whose schedule position
-    is not in ``exclude_positions`` (see the module docstring for the choice)."""
+    least ``min_forward_speed``, m/s), turn at most ``max_yaw_rate`` (rad/s), lie before their steering
+    family folds back (:func:`_monotone`), and whose schedule position is not in ``exclude_positions``
+    (see the module docstring for the choice)."""
     unknown = set(patterns) - {"walk", "trot", "stand"}
     if unknown:
         raise ValueError(f"unknown gait patterns {sorted(unknown)}; valid: stand, trot, walk")
+    families: dict = {}
+    for m in measurements:
+        if m.gait.pattern in patterns and m.falls == 0:
+            families.setdefault((m.gait.pattern, m.gait.steer), []).append(m)
+    monotone = {id(m) for family in families.values() for m in _monotone(family)}
     kept = [m for m in measurements
-            if m.gait.pattern in patterns and m.falls == 0 and m.forward_speed >= min_forward_speed
-            and abs(m.yaw_rate) <= max_yaw_rate
+            if id(m) in monotone and m.forward_speed >= min_forward_speed and abs(m.yaw_rate) <= max_yaw_rate
             and not any(abs(m.gait.position - p) < 1e-9 for p in exclude_positions if m.gait.pattern != "stand")]
     if not kept:
         raise ValueError(f"no gait of the library passes the selection (patterns {list(patterns)})")
@@ -287,9 +312,11 @@ def library_dataset(measurements: Sequence, dt: float, steps: int, theta_ref: fl
     function (phase pattern and steering included, ``Gait.joint_targets``) over ``steps`` steps of ``dt``,
     paired with the command it achieves in MuJoCo, ``[forward_speed, yaw_rate]``.
 
-    omega_0 = 2 pi / T; mu = (theta_h / theta_ref)^2 (:func:`mu_target`) floored at ``mu_floor`` (``stand``
-    has no amplitude; the floor keeps its target inside the motion encoder's mu range, and the complex
-    MLP, which reads the command, holds the joints still)."""
+    omega_0 = 2 pi / T; mu = (theta_h / theta_ref)^2 (:func:`mu_target`) floored at ``mu_floor``. A gait
+    without amplitude (``stand``) has no rhythm of its own: **[choose]** its omega_0 target is the slowest
+    other gait's, so that the encoder's omega_0 stays smooth around the command [0, 0] (its neighbours
+    are the slowest trots), and its mu target is the floor, which keeps it inside the encoder's bounded
+    mu range (the complex MLP, which reads the command, holds the joints still)."""
     dt = float(as_tensor(dt, "dt", positive=True))
     if steps < 2:
         raise ValueError(f"steps must be >= 2, got {steps}")
@@ -303,6 +330,9 @@ def library_dataset(measurements: Sequence, dt: float, steps: int, theta_ref: fl
     time = torch.arange(steps + 1, dtype=torch.float64) * dt
     angles = torch.stack([g.joint_targets(time) for g in gaits]).to(torch.get_default_dtype())
     omega0 = 2.0 * math.pi / params.period
+    still = params.theta_hip == 0.0
+    if bool(still.any()) and not bool(still.all()):
+        omega0 = torch.where(still, omega0[~still].min(), omega0)
     mu = mu_target(params.theta_hip, theta_ref).clamp_min(mu_floor)
     mask = torch.ones(len(gaits), steps, dtype=torch.bool)
     return GaitDataset(params, command.to(torch.get_default_dtype()), omega0, mu, angles[:, :-1], mask, dt,
