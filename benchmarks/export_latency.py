@@ -84,7 +84,8 @@ def main() -> None:
     policy = deploy_wrapper(core.eval()).eval()
     obs = torch.zeros(1, 26)
     obs[:, 16] = 1.0
-    cmd = torch.tensor([[1.0, 0.0, 0.1, 0.0]])
+    cmd = torch.zeros(1, core.motion_dim)  # the core's command width; 0.05 in the first entry (forward)
+    cmd[0, 0] = 0.05
     obs_np, cmd_np = obs[0].numpy(), cmd[0].numpy()
     result: dict[str, object] = {"benchmark": "export_latency", "batch": 1, "unit": "us", "threads": args.threads,
                                  "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),

@@ -135,11 +135,19 @@ def main() -> None:
     torch.manual_seed(0)
     r = actuator_ranges("simplified")
     bounds = {"action_low": r[:, 0].tolist(), "action_high": r[:, 1].tolist()}
+    from meped_rl.modules import MOTION_STATE_DIM
+
     ckpt = args.checkpoint or (DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None)
     core = load_core(ckpt) if ckpt else DNNCPG(**bounds).eval()
+    if core.motion_dim != MOTION_STATE_DIM:  # a checkpoint of an older command layout: the env cannot drive it
+        if args.checkpoint:
+            raise SystemExit(f"{ckpt}: the core reads a {core.motion_dim}-number command, the env gives "
+                             f"{MOTION_STATE_DIM}: re-run recipes/pretrain.py")  # fmt: skip
+        ckpt, core = None, DNNCPG(**bounds).eval()
     rec = closed_loop.record_inputs(core, args.speed, args.steps)
     result: dict[str, object] = {"benchmark": "firmware_sim", "mcu": avr.AVR_MCU, "f_mhz": F_MHZ,
-                                 "budget_ms": BUDGET_MS, "policy": str(ckpt) if ckpt else "untrained default DNNCPG",
+                                 "budget_ms": BUDGET_MS,
+                                 "policy": str(ckpt) if ckpt else "untrained default DNNCPG (no matching checkpoint)",
                                  "recorded_steps": args.steps}  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         result.update(measure(core, rec, Path(tmp) / "int8"))

@@ -229,10 +229,10 @@ class PolicyRunner:
         if not isinstance(x, torch.Tensor):  # numpy in: checked in numpy, handed over without a copy
             a = np.ascontiguousarray(x, dtype=np.float32)
             if a.ndim == 1 and a.shape[0] == size:
-                if not np.isfinite(a.sum()) and not np.isfinite(a).all():
+                if not math.isfinite(float(a.sum())) and not np.isfinite(a).all():
                     bad = ", ".join(field_of_index(layout, int(i)) for i in np.nonzero(~np.isfinite(a))[0])
                     raise ValueError(f"{what} has non-finite entries: {bad}")
-                return torch.from_numpy(a).unsqueeze(0)
+                return torch.from_numpy(a.reshape(1, size))
             x = a
         t = torch.as_tensor(x, dtype=torch.float32)
         if t.dim() == 1:
