@@ -261,10 +261,3 @@ def yaw_rate(body_ang_vel: np.ndarray, quat: np.ndarray) -> np.ndarray:
     wx, wy, wz = np.moveaxis(np.asarray(body_ang_vel), -1, 0)
     return 2.0 * (x * z - w * y) * wx + 2.0 * (y * z + w * x) * wy + (1.0 - 2.0 * (x * x + y * y)) * wz
 
-
-def desired_world_velocity(command: np.ndarray, quat: np.ndarray) -> np.ndarray:
-    """The desired base velocity ``[..., 3]`` in the world (z = 0) of ``command [..., 2]`` for a base of
-    orientation ``quat [..., 4]``: ``v_forward`` along the heading (SPEC §4's v_d)."""
-    h = heading_vector(quat)
-    v = np.asarray(command)[..., :1]
-    return np.concatenate([v * h, np.zeros_like(v * h[..., :1])], axis=-1)
