@@ -2,8 +2,9 @@
 
 **[choose]** 64 x 48 pixels (:data:`CAMERA_SIZE`, height x width 48 x 64), rendered only when a behaviour
 reads it (5 Hz for the scripted baselines, below the OV7670's 15 frames/s at this size), with MuJoCo's
-shadows and reflections off: on a software GL they cost 20x the rest of the frame (7 ms against 150 ms
-for a frame on this project's 2-core CI machine) and a low-resolution sensor sees neither reliably.
+shadows and reflections off: on a software GL (this project's 2-core machine, EGL on Mesa) a frame
+then takes about 20 ms against 150 ms for dm-control's default ``physics.render`` of the same view,
+and a low-resolution sensor sees neither reliably.
 One ``mujoco.Renderer`` serves every robot: the arena models share their structure and assets, and
 the scene is built from each robot's own ``MjData`` (copied out of the env's ``mujoco.batch.Batch``).
 """
