@@ -97,3 +97,25 @@ def test_search_approaches_a_ball_in_view_and_faces_it():
             break
     cameras.close()
     assert found
+
+
+def test_recipe_writes_results_and_plots_and_prints_one_json_line(tmp_path, capsys):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "recipes" / "evaluate_behaviours.py"
+    spec = importlib.util.spec_from_file_location("evaluate_behaviours", path)
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    assert recipe.main(["--out", str(tmp_path), "run=t", "episodes=2", "seconds=1.0", "plot_episodes=2",
+                        "strip_every=0.4"]) == 0
+    summaries = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(summaries) == {"obstacles", "search"} and summaries["search"]["episodes"] == 2
+    out = tmp_path / "t" / "behaviours"
+    results = json.loads((out / "results.json").read_text())
+    assert len(results["obstacles"]["episodes"]["success"]) == 2
+    assert {p.name for p in out.iterdir()} == {"results.json", "obstacles_paths.png", "search_paths.png",
+                                               "search_camera.png"}
+    assert recipe.main(["--out", str(tmp_path), "episodes=0"]) == 2
+    assert "episodes" in capsys.readouterr().err
