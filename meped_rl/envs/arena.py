@@ -276,6 +276,7 @@ class ArenaObservations(Transform):
         self.key = "beacon" if kind == "obstacles" else "object_privileged"
         super().__init__(in_keys=["base_pos", "base_quat"], out_keys=[self.key, "success", "collision"])
         self._targets: np.ndarray | None = None
+        self._columns: tuple[int, np.ndarray] | None = None
 
     def _base(self) -> Any:
         return self.parent.base_env
@@ -286,7 +287,9 @@ class ArenaObservations(Transform):
         quat = base.batch.bind("qpos")[:, 3:7]
         beacon = body_frame_beacon(pos, quat, self._targets)
         sensordata = base.batch.bind("sensordata")
-        columns = sensor_columns(base.robots[0].physics.model.ptr)
+        if self._columns is None:  # every robot's model has the same sensors
+            self._columns = sensor_columns(base.robots[0].physics.model.ptr)
+        columns = self._columns
         tensordict.set(self.key, torch.as_tensor(beacon, dtype=torch.float32))
         tensordict.set("success", torch.as_tensor(is_success(self.kind, beacon))[:, None])
         tensordict.set("collision", torch.as_tensor(collisions(sensordata, columns))[:, None])
