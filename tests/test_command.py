@@ -30,7 +30,8 @@ def _expected(t: float) -> np.ndarray:
 def test_a_scripted_sequence_is_followed_exactly_by_every_robot():
     env = make_env("walk", seed=3, num_envs=2, time_limit=5.0,
                    command={"sequence": SEQUENCE, "ramp_duration": RAMP})
-    td = env.rollout(240, break_when_any_done=False)
+    td = env.rollout(240, lambda td: td.set("action", torch.zeros(2, 8)), break_when_any_done=False)
+    assert not td["next", "done"].any()
     commands = torch.cat([td["command"][:, :1], td["next", "command"]], dim=1).double().numpy()
     expected = np.stack([_expected(k * CONTROL_TIMESTEP) for k in range(commands.shape[1])])
     for robot in commands:
@@ -42,7 +43,12 @@ def test_resampled_commands_are_seeded_per_robot():
     def commands(seed: int, num_envs: int) -> np.ndarray:
         env = make_env("walk", seed=seed, num_envs=num_envs, time_limit=8.0,
                        command={"segment_duration": (1.0, 2.0), "ramp_duration": 0.4})
-        return env.rollout(300, break_when_any_done=False)["next", "command"].numpy()
+        def still(td):  # zero targets: nobody falls, so no episode restarts within the 6 s
+            return td.set("action", torch.zeros(num_envs, 8))
+
+        td = env.rollout(300, still, break_when_any_done=False)
+        assert not td["next", "done"].any()
+        return td["next", "command"].numpy()
 
     three = commands(10, 3)
     one = commands(11, 1)

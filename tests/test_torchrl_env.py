@@ -44,7 +44,8 @@ def _reference_run(task, variant, seed, actions, **task_kwargs):
 @pytest.mark.parametrize(("task", "variant"), [("walk", "simplified"), ("rough", "meped")])
 def test_batched_core_equals_the_dm_control_task_step_for_step(task, variant):
     kwargs = {"randomization": {"mass_scale": (0.8, 1.2), "friction": (0.6, 1.2), "servo_gain_scale": (0.8, 1.2),
-                                "action_delay": (0, 2)}}
+                                "action_delay": (0, 2)},
+              "command": {"segment_duration": (0.3, 0.5), "ramp_duration": 0.2}}  # several segments and ramps
     rng = np.random.default_rng(0)
     actions = rng.uniform(-0.3, 0.3, size=(60, 2, 8)).astype(np.float32)
     env = make_env(task, variant, seed=7, num_envs=2, **kwargs)
@@ -63,6 +64,7 @@ def test_batched_core_equals_the_dm_control_task_step_for_step(task, variant):
                                               err_msg=f"robot {robot} step {k} {key}")
             if k:
                 assert float(got["reward"][robot]) == np.float32(rewards[k - 1])
+        assert len({tuple(o["command"]) for o in obs}) > 10  # the command changed within the episode
 
 
 def test_numbers_do_not_depend_on_the_thread_count():

@@ -205,7 +205,12 @@ class Walk(base.Task):
             m.actuator_biasprm[:, 1] = nom["bias"] * scale
         if dr.torque_limit_scale is not None:
             m.actuator_forcerange[:] = nom["forcerange"] * self.random.uniform(*dr.torque_limit_scale, size=(m.nu, 1))
-        if dr.mass_scale is not None:
+        if dr.payload is not None:
+            base = m.ptr.body("base").id
+            factor = 1.0 + self.random.uniform(*dr.payload) * nom["body_mass"].sum() / m.body_mass[base]
+            m.body_mass[base] *= factor
+            m.body_inertia[base] *= factor
+        if dr.mass_scale is not None or dr.payload is not None:
             mujoco.mj_setConst(m.ptr, physics.data.ptr)
 
     # ---- stepping ---------------------------------------------------------------------------------
@@ -218,12 +223,12 @@ class Walk(base.Task):
             raise ValueError(f"MePed action contains NaN or inf: {action.tolist()}")
         self._actions.append(action)  # the queue holds `delay` actions before this one
         physics.set_control(self._actions.popleft())
+        self._steps += 1  # counted here: dm-control's Task.initialize_episode calls after_step too
 
     def after_step(self, physics: MePedPhysics) -> None:
         joint_pos = physics.joint_pos()
         self._joint_pos_delta = joint_pos - self._prev_joint_pos
         self._prev_joint_pos = joint_pos.copy()
-        self._steps += 1
         self._update_command()
 
     def observation_vector(self, physics: MePedPhysics) -> np.ndarray:
