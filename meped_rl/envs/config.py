@@ -64,13 +64,16 @@ class DomainRandomization:
     ``obs_noise_std`` adds Gaussian noise (in each key's units) to the proprioceptive and IMU
     observations only, never to the physics keys the rewards read. ``action_delay`` is the number of
     control steps between the policy's action and the servo receiving it, sampled uniformly from the
-    inclusive range (a real servo bus answers one or more frames late).
+    inclusive range (a real servo bus answers one or more frames late). ``payload`` adds a load of that
+    fraction of the robot's nominal total mass to the base body (its mass and inertia scaled by one
+    factor: a load of the base's own shape, CoM unchanged), after ``mass_scale``.
     """
 
     friction: tuple[float, float] | None = None
     mass_scale: tuple[float, float] | None = None
     servo_gain_scale: tuple[float, float] | None = None
     torque_limit_scale: tuple[float, float] | None = None
+    payload: tuple[float, float] | None = None
     obs_noise_std: float = 0.0
     action_delay: tuple[int, int] = (0, 0)
 
@@ -79,6 +82,8 @@ class DomainRandomization:
             value = getattr(self, name)
             if value is not None:
                 _check_interval(f"domain_randomization.{name}", value, 1e-3, 100.0)
+        if self.payload is not None:
+            _check_interval("domain_randomization.payload", self.payload, 0.0, 10.0)
         _check_real("domain_randomization.obs_noise_std", self.obs_noise_std)
         if not (np.isfinite(self.obs_noise_std) and self.obs_noise_std >= 0.0):
             raise ValueError(f"domain_randomization.obs_noise_std must be >= 0, got {self.obs_noise_std}")
