@@ -1,6 +1,10 @@
 """Does a pre-trained DNN-CPG alone follow commands? A small grid of fixed commands in MuJoCo (issue 10).
 
     .venv/bin/python tools/measure_command_following.py outputs/<run>/pretrain/checkpoint.pt --out grid.json
+    .venv/bin/python tools/measure_command_following.py gait_controller --out scripted.json  # the baseline
+
+``gait_controller`` instead of a checkpoint runs the scripted library gait controller
+(``meped_rl.gaits.controller.GaitController``: the nearest interpolated library trot, open loop).
 
 Forward speeds x yaw rates (defaults 0.03, 0.05, 0.1, 0.15 m/s x -0.4, 0, 0.4 rad/s), ``episodes`` episodes a
 cell on flat ground, seeds from ``--seed`` (default 900001, used nowhere else in the project). Prints one JSON
@@ -25,7 +29,7 @@ KEYS = ("command", "forward_speed", "speed_error", "yaw_rate", "yaw_rate_error",
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("checkpoint")
+    parser.add_argument("checkpoint", help="a pre-training checkpoint, or gait_controller")
     parser.add_argument("--speeds", type=float, nargs="+", default=[0.03, 0.05, 0.1, 0.15])
     parser.add_argument("--yaw-rates", type=float, nargs="+", default=[-0.4, 0.0, 0.4])
     parser.add_argument("--episodes", type=int, default=3)
@@ -35,15 +39,25 @@ def main() -> None:
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    core = load_pretrained_core(args.checkpoint)
-    probe = make_eval_env(args.task, 0.05, 1, 0.1, 0)
-    actor = make_dnn_cpg_actor(probe, core=core)
-    probe.close()
+    if args.checkpoint == "gait_controller":
+        from meped_rl.gaits.controller import GaitController
+
+        def policy():
+            return GaitController(args.episodes), None
+    else:
+        core = load_pretrained_core(args.checkpoint)
+        probe = make_eval_env(args.task, 0.05, 1, 0.1, 0)
+        actor = make_dnn_cpg_actor(probe, core=core)
+        probe.close()
+
+        def policy():
+            return actor, actor.make_tensordict_primer()
     rows = []
     for speed in args.speeds:
         for rate in args.yaw_rates:
-            summary, _, _ = evaluate_policy(actor, args.task, speed, args.episodes, args.seconds, args.seed,
-                                            primer=actor.make_tensordict_primer(), yaw_rate=rate)
+            module, primer = policy()
+            summary, _, _ = evaluate_policy(module, args.task, speed, args.episodes, args.seconds, args.seed,
+                                            primer=primer, yaw_rate=rate)
             row = {k: summary[k] for k in KEYS}
             rows.append(row)
             print(json.dumps(row), flush=True)
