@@ -89,9 +89,12 @@ def test_measured_labels_make_sense(variant):
         for m in straight:  # open-loop drift is smaller than what half a steering turns
             steered = min(abs(by_gait[Gait(pattern, m.gait.position, s)].yaw_rate) for s in (-0.5, 0.5))
             assert abs(m.yaw_rate) < 0.5 * steered, m.gait.name
-        for m in rows:
-            if m.gait.pattern == pattern and abs(m.gait.steer) >= 0.25 and m.gait.position > 0.0:
-                assert math.copysign(1.0, m.yaw_rate) == math.copysign(1.0, m.gait.steer), m.gait.name
+        for position in {m.gait.position for m in straight}:
+            turns = [m.yaw_rate for m in sorted((m for m in rows if m.gait.pattern == pattern
+                                                  and m.gait.position == position), key=lambda m: m.gait.steer)]
+            if pattern == "trot":  # the controller's gait: more steer, faster left turn, everywhere
+                assert turns == sorted(turns), (position, turns)
+            assert turns[0] < 0.0 < turns[-1] and turns[1] < 0.0 < turns[-2], (pattern, position, turns)
     fastest_trot = max(m.forward_speed for m in rows if m.gait.pattern == "trot")
     fastest_walk = max(m.forward_speed for m in rows if m.gait.pattern == "walk")
     assert fastest_trot > 0.15 and fastest_trot > fastest_walk

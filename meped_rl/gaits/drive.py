@@ -88,7 +88,8 @@ def drive_function(
     scale = as_tensor(1.0 if hip_scale is None else hip_scale, "hip_scale", dtype=dtype)
     for name, value in (("phase_offsets", offsets), ("hip_scale", scale)):
         if value.dim() and value.shape[-1] != NUM_LEGS:
-            raise ValueError(f"{name} must have shape [..., {NUM_LEGS}] (legs FR, BR, FL, BL), got {tuple(value.shape)}")
+            raise ValueError(f"{name} must have shape [..., {NUM_LEGS}] (legs FR, BR, FL, BL), "
+                             f"got {tuple(value.shape)}")
     batch = torch.broadcast_shapes(t_stance.shape, t_swing.shape, theta_hip.shape, theta_knee.shape,
                                    offsets.shape[:-1], scale.shape[:-1] if scale.dim() else ())
     t_stance, t_swing = t_stance.expand(batch), t_swing.expand(batch)

@@ -21,7 +21,9 @@ monotonically along its schedule, 0.024 -> 0.24 m/s, at a lower cost of transpor
 every speed both reach; the walk plateaus near 0.02 m/s for periods between about 1.0 and 0.85 s
 before it speeds up to about 0.1 m/s at T = 0.6 s, so the walk's schedule position does not follow
 from its measured speed there. Steering turns both gaits, up to about 0.8 rad/s in place for the
-trot, with the sign of ``steer``.
+trot, with the sign of ``steer``; the trot's yaw rate rises monotonically with ``steer`` at every
+position, while the fastest walk drifts by up to 0.07 rad/s straight ahead, more than a quarter
+steer turns it.
 
 :func:`measure_gait` runs one gait; ``tools/measure_gait_library.py`` measures the whole library and
 writes ``gait_library_<variant>.json`` beside this module, which :func:`load_gait_library` reads.
@@ -133,12 +135,6 @@ def default_gait_library(positions: tuple[float, ...] = DEFAULT_POSITIONS,
     return gaits
 
 
-def _yaw(quat: np.ndarray) -> np.ndarray:
-    """Heading angle (rad) of w-first quaternions ``[..., 4]``: rotation about world z."""
-    w, x, y, z = np.moveaxis(quat, -1, 0)
-    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
 def measure_gait(gait: Gait, variant: str = "simplified", task: str = "walk", episodes: int = 3,
                  seconds: float = 6.0, warmup: float = 1.5, seed: int = 0, **task_kwargs) -> GaitMeasurement:
     """Run ``gait`` open loop for ``episodes`` episodes of ``seconds`` on ``task`` and measure it.
@@ -148,9 +144,11 @@ def measure_gait(gait: Gait, variant: str = "simplified", task: str = "walk", ep
     out of every average. An episode that ends in a fall counts in ``falls`` and its steps up to the
     fall still count.
     """
-    from meped_rl.assets import load_model, total_mass
+    from meped_rl.assets import total_mass
     from meped_rl.envs import load
     from meped_rl.envs.suite import CONTROL_TIMESTEP
+    from meped_rl.kinematics import model_gravity
+    from meped_rl.kinematics import yaw as base_yaw
     from meped_rl.rewards.energy import servo_power
 
     if episodes < 1 or not 0.0 <= warmup < seconds:
@@ -158,7 +156,7 @@ def measure_gait(gait: Gait, variant: str = "simplified", task: str = "walk", ep
     steps = int(round(seconds / CONTROL_TIMESTEP))
     start = int(round(warmup / CONTROL_TIMESTEP))
     targets = gait.joint_targets(torch.arange(1, steps + 1, dtype=torch.float64) * CONTROL_TIMESTEP).numpy()
-    mass, gravity = total_mass(variant), float(np.linalg.norm(load_model(variant).opt.gravity))
+    mass, gravity = total_mass(variant), float(np.linalg.norm(model_gravity(variant)))
     forward, lateral, yaw_rates, cots, falls = [], [], [], [], 0
     for k in range(episodes):
         env = load(task, variant, random=seed + k, time_limit=seconds + 1.0, **task_kwargs)
@@ -175,7 +173,7 @@ def measure_gait(gait: Gait, variant: str = "simplified", task: str = "walk", ep
             if step_type.last():
                 falls += int(discount == 0.0)
                 break
-        pos, yaw = np.asarray(pos)[start:], np.unwrap(_yaw(np.asarray(quat)))[start:]
+        pos, yaw = np.asarray(pos)[start:], np.unwrap(base_yaw(torch.as_tensor(np.asarray(quat))).numpy())[start:]
         if len(pos) < 2:
             continue
         step = np.diff(pos[:, :2], axis=0)
