@@ -25,7 +25,7 @@ from pytorch_kinematics import mjcf as _pk_mjcf
 from pytorch_kinematics.transforms import quaternion_to_matrix
 
 from meped_rl.assets import ACTUATOR_NAMES, FOOT_SITES, LEGS, check_variant, load_model, model_path
-from meped_rl.kinematics.checks import check_finite, check_last_dim
+from meped_rl.checks import check_finite, check_last_dims
 from meped_rl.kinematics.fourbar import fourbar_geometry, passive_joint_angles
 
 # pytorch-kinematics 0.10.0 keys its MuJoCo joint-type map by ``mjtJoint`` enum members, but looks it up
@@ -81,7 +81,7 @@ class MePedKinematics:
 
     def full_joint_angles(self, joint_pos: torch.Tensor) -> torch.Tensor:
         """Every hinge angle of the chain ``[..., n]`` (``self.joint_names`` order) from the 8 actuated ones."""
-        check_last_dim("joint_pos", joint_pos, len(ACTUATOR_NAMES))
+        check_last_dims("joint_pos", joint_pos, len(ACTUATOR_NAMES))
         joint_pos = joint_pos.to(self.dtype)
         full = joint_pos.new_zeros(*joint_pos.shape[:-1], len(self.joint_names))
         full = full.index_copy(-1, self._act_index, joint_pos)
@@ -99,7 +99,7 @@ class MePedKinematics:
         base_quat: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Rotations ``[..., F, 3, 3]`` and origins ``[..., F, 3]`` of ``frames`` (world or base frame)."""
-        check_last_dim("joint_pos", joint_pos, len(ACTUATOR_NAMES))
+        check_last_dims("joint_pos", joint_pos, len(ACTUATOR_NAMES))
         check_finite("joint_pos", joint_pos)
         lead = joint_pos.shape[:-1]
         th = self.full_joint_angles(joint_pos).reshape(-1, len(self.joint_names))
@@ -109,8 +109,8 @@ class MePedKinematics:
         if (base_pos is None) != (base_quat is None):
             raise ValueError("give both base_pos and base_quat, or neither")
         if base_pos is not None:
-            check_last_dim("base_pos", base_pos, 3)
-            check_last_dim("base_quat", base_quat, 4)
+            check_last_dims("base_pos", base_pos, 3)
+            check_last_dims("base_quat", base_quat, 4)
             if base_pos.shape[:-1] != lead or base_quat.shape[:-1] != lead:
                 raise ValueError(
                     f"base_pos/base_quat must have leading shape {tuple(lead)} like joint_pos, got "

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import torch
 
-from meped_rl.kinematics.checks import check_last_dim
+from meped_rl.checks import check_last_dims
 
 
 def yaw(quat: torch.Tensor) -> torch.Tensor:
     """Yaw ψ ``[...]`` (rad, in (−π, π]) of the body x axis, from ``quat [..., 4]`` (w-first, body → world)."""
-    check_last_dim("quat", quat, 4)
+    check_last_dims("quat", quat, 4)
     w, x, y, z = quat.unbind(-1)
     return torch.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
 
@@ -26,7 +26,7 @@ def heading_to_world(vec: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
     The heading frame is the world frame turned by the base's yaw (:func:`yaw`), e.g. the command's
     desired velocity (SPEC §4, v_d of eq. 4.18–4.21). ``vec`` and ``quat`` broadcast against each other.
     """
-    check_last_dim("vec", vec, 2)
+    check_last_dims("vec", vec, 2)
     psi = yaw(quat)
     c, s = torch.cos(psi), torch.sin(psi)
     vx, vy = vec[..., 0], vec[..., 1]
@@ -37,8 +37,8 @@ def yaw_rate(body_ang_vel: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
     """Angular velocity about world z ``[...]`` (rad/s) of body-frame angular velocities ``[..., 3]`` (MuJoCo's
     free-joint ``qvel[3:6]``, the env's ``base_ang_vel``) for ``quat [..., 4]`` (w-first, body → world): the
     third row of the rotation matrix dotted with the body rates."""
-    check_last_dim("body_ang_vel", body_ang_vel, 3)
-    check_last_dim("quat", quat, 4)
+    check_last_dims("body_ang_vel", body_ang_vel, 3)
+    check_last_dims("quat", quat, 4)
     w, x, y, z = quat.unbind(-1)
     wx, wy, wz = body_ang_vel.unbind(-1)
     return 2 * (x * z - w * y) * wx + 2 * (y * z + w * x) * wy + (1 - 2 * (x * x + y * y)) * wz

@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import torch
 
+from meped_rl.checks import check_last_dims
 from meped_rl.kinematics.chain import MePedKinematics
-from meped_rl.kinematics.checks import check_last_dim
 
 # (rear foot A, front foot B) of each diagonal, leg indices in LEGS order
 SUPPORT_DIAGONALS: tuple[tuple[int, int], tuple[int, int]] = ((3, 0), (1, 2))
@@ -41,7 +41,7 @@ def select_support_diagonal(
     ``foot_contact [..., 4]`` (any dtype, > 0.5 means down, ``LEGS`` order); ``current [...]`` the
     diagonal in use. Hysteresis rule of the module docstring.
     """
-    check_last_dim("foot_contact", foot_contact, 4)
+    check_last_dims("foot_contact", foot_contact, 4)
     down = foot_contact > 0.5
     full = down[..., _DIAG[:, 0]] & down[..., _DIAG[:, 1]]  # [..., 2]
     current = current.long()
@@ -53,7 +53,7 @@ def select_support_diagonal(
 
 def diagonal_feet(foot_pos: torch.Tensor, diagonal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Rear foot A and front foot B ``[..., 3]`` of ``diagonal [...]`` from ``foot_pos [..., 4, 3]``."""
-    check_last_dim("foot_pos", foot_pos, 4, 3)
+    check_last_dims("foot_pos", foot_pos, 4, 3)
     legs = _DIAG.to(foot_pos.device)[diagonal.long()]  # [..., 2]
     idx = legs.unsqueeze(-1).expand(*legs.shape, 3)
     ab = torch.gather(foot_pos, -2, idx)

@@ -30,7 +30,7 @@ from torch import Tensor, nn
 from torchrl.data import Bounded, Composite
 from torchrl.envs import CatFrames, Compose, LastAction
 
-from meped_rl.modules._checks import check_finite, check_last_dims, eager
+from meped_rl.checks import check_finite, check_last_dims, eager
 from meped_rl.modules.actor import INPUT_SCALES, STATE_KEY, env_specs
 from meped_rl.modules.encoders import mlp
 
@@ -128,8 +128,8 @@ class RecurrentCritic(nn.Module):
     def forward(self, state: Tensor, action_history: Tensor, action: Tensor) -> Tensor:
         """``state (..., S)``, ``action_history (..., K * A)`` or ``(..., K, A)``, ``action (..., A)``
         -> Q ``(..., 1)``."""
-        check_last_dims("state", state, (self.state_dim,))
-        check_last_dims("action", action, (self.action_dim,))
+        check_last_dims("state", state, self.state_dim)
+        check_last_dims("action", action, self.action_dim)
         lead = action.shape[:-1]
         history = action_history.reshape(*lead, self.history_length, self.action_dim)
         if eager():
@@ -213,8 +213,8 @@ class MLPCritic(nn.Module):
 
     def forward(self, state: Tensor, action: Tensor) -> Tensor:
         """``state (..., S)``, ``action (..., A)`` -> Q ``(..., 1)``."""
-        check_last_dims("state", state, (self.state_dim,))
-        check_last_dims("action", action, (self.action_dim,))
+        check_last_dims("state", state, self.state_dim)
+        check_last_dims("action", action, self.action_dim)
         if eager():
             check_finite("state", state)
             check_finite("action", action)

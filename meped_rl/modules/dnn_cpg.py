@@ -31,7 +31,7 @@ from typing import Any, Optional
 import torch
 from torch import Tensor, nn
 
-from meped_rl.modules._checks import check_finite, check_last_dims, eager
+from meped_rl.checks import check_finite, check_last_dims, eager
 from meped_rl.modules.complex import ComplexMLP
 from meped_rl.modules.encoders import MotionEncoder, RobotStateEncoder, VisionEncoder
 from meped_rl.modules.hopf import HopfOscillator
@@ -234,9 +234,9 @@ class DNNCPG(nn.Module):
     def _check_inputs(
         self, motion_state: Tensor, robot_state: Tensor, cpg_state: Tensor, pixels: Optional[Tensor]  # noqa: UP045
     ) -> None:
-        check_last_dims("motion_state", motion_state, (self.motion_dim,))
-        check_last_dims("robot_state", robot_state, (self.robot_state_dim,))
-        check_last_dims("cpg_state", cpg_state, (self.num_oscillators, 2))
+        check_last_dims("motion_state", motion_state, self.motion_dim)
+        check_last_dims("robot_state", robot_state, self.robot_state_dim)
+        check_last_dims("cpg_state", cpg_state, self.num_oscillators, 2)
         check_finite("motion_state", motion_state)
         check_finite("robot_state", robot_state)
         check_finite("cpg_state", cpg_state)

@@ -36,7 +36,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from meped_rl.modules._checks import check_last_dims, check_positive, eager
+from meped_rl.checks import check_last_dims, check_positive, eager
 
 INTEGRATORS: tuple[str, ...] = ("exact", "rk4", "euler")
 
@@ -123,9 +123,9 @@ class HopfOscillator(nn.Module):
         return torch.where(unstarted, self.initial_state(mu).to(z.dtype), z)
 
     def _check(self, z: Tensor, omega0: Tensor, mu: Tensor) -> None:
-        check_last_dims("cpg_state", z, (self.num_oscillators, 2))
-        check_last_dims("omega0", omega0, (1,))
-        check_last_dims("mu", mu, (1,))
+        check_last_dims("cpg_state", z, self.num_oscillators, 2)
+        check_last_dims("omega0", omega0, 1)
+        check_last_dims("mu", mu, 1)
         check_positive("omega0", omega0)
         check_positive("mu", mu)
         if not bool(torch.isfinite(z).all()):

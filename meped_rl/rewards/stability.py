@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import torch
 
-from meped_rl.kinematics.checks import check_last_dim
+from meped_rl.checks import check_last_dims
 from meped_rl.rewards.zmp import SupportFrame, virtual_support_frame, zero_moment_point
 
 
@@ -72,7 +72,7 @@ def edge_distance(
     towards the vertices, and d_spt pulls the ZMP towards the line.)
     """
     for name, x in (("p", p), ("a", a), ("b", b), ("c", c), ("d", d)):
-        check_last_dim(name, x, 2)
+        check_last_dims(name, x, 2)
     swap = (_cross2(b - a, c - a) > _cross2(b - a, d - a)).unsqueeze(-1)  # c left of d: V+ = d
     v_plus, v_minus = torch.where(swap, d, c), torch.where(swap, c, d)
     dists = torch.stack(

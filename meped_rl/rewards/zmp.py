@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import torch
 
-from meped_rl.kinematics.checks import check_last_dim
+from meped_rl.checks import check_last_dims
 
 
 def _unit(v: torch.Tensor, eps: float = 1e-12) -> tuple[torch.Tensor, torch.Tensor]:
@@ -56,7 +56,7 @@ def zero_moment_point(
     """
     for name, x in (("com_pos", com_pos), ("com_acc", com_acc), ("angular_momentum_rate", angular_momentum_rate),
                     ("plane_point", plane_point), ("plane_normal", plane_normal)):
-        check_last_dim(name, x, 3)
+        check_last_dims(name, x, 3)
     dtype = com_pos.dtype
     g = _vec(gravity, com_pos)
     com_pos, com_acc, angular_momentum_rate, plane_point, plane_normal, g = torch.broadcast_tensors(
@@ -158,7 +158,7 @@ def virtual_support_frame(
     """
     for name, x in (("a", a), ("b", b), ("a_prev", a_prev), ("b_prev", b_prev), ("a_next", a_next),
                     ("b_next", b_next)):
-        check_last_dim(name, x, 3)
+        check_last_dims(name, x, 3)
     fwd = _vec((1.0, 0.0, 0.0), a) if forward is None else forward.to(a.dtype)
     a, b, a_prev, b_prev, a_next, b_next, fwd, g = torch.broadcast_tensors(
         a, b, a_prev.to(a.dtype), b_prev.to(a.dtype), a_next.to(a.dtype), b_next.to(a.dtype), fwd, _vec(gravity, a)
