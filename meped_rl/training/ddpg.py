@@ -525,8 +525,9 @@ def update(loss: DDPGLoss, batch: TensorDictBase, optimizers: dict[str, torch.op
 
 
 def make_logger(backend: str, log_dir: str | Path, exp_name: str = "ddpg"):
-    """A TorchRL logger: ``CSVLogger`` (built directly, ``video_format="pt"``), or TensorBoard / W&B when
-    their packages are installed (an ``ImportError`` naming the package otherwise)."""
+    """A TorchRL logger: ``CSVLogger`` (built directly, ``video_format="pt"``: TorchRL's ``get_logger("csv")``
+    forces mp4 videos, which need ``torchcodec``), or TensorBoard / W&B when their packages are installed
+    (an ``ImportError`` naming the package otherwise)."""
     if backend == "csv":
         from torchrl.record.loggers.csv import CSVLogger
 

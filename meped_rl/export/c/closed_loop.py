@@ -24,6 +24,7 @@ from torch import nn
 
 from meped_rl.export.c.host import HostPolicy
 from meped_rl.export.simulate import observation_vector
+from meped_rl.kinematics import yaw as base_yaw
 
 
 def _obs_layout() -> list[dict[str, Any]]:
@@ -73,17 +74,12 @@ class _CDriver:
         return td
 
 
-def _yaw(quat: torch.Tensor) -> torch.Tensor:
-    w, x, y, z = quat.double().unbind(-1)
-    return torch.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
-
-
 def _metrics(td: Any, variant: str) -> dict[str, float]:
     from meped_rl.envs import CONTROL_TIMESTEP
     from meped_rl.training.evaluation import episode_metrics, summarize
 
     s = summarize(episode_metrics(td, variant))
-    yaw = torch.cat([_yaw(td["base_quat"][0, :1]), _yaw(td["next", "base_quat"][0])])
+    yaw = torch.cat([base_yaw(td["base_quat"][0, :1].double()), base_yaw(td["next", "base_quat"][0].double())])
     turned = float(torch.diff(yaw).remainder(2 * math.pi).add(math.pi).remainder(2 * math.pi).sub(math.pi).sum())
     return {"forward_speed": s["forward_speed"], "yaw_rate": turned / (td.shape[1] * CONTROL_TIMESTEP),
             "falls": s["falls"], "cot": s["cot"], "steps": int(td.shape[1])}  # fmt: skip
