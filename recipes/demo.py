@@ -6,7 +6,8 @@
 Stages (each the recipe's own functions with the recipe's config file plus the overrides below):
 1. `pretrain.py` Experiment 9, shortened (the supervised fit converges in a few hundred steps);
 2. `train_ddpg.py` from that checkpoint (its config file's defaults are sized for this demo);
-3. `evaluate.py`: scripted gait, pre-trained and fine-tuned DNN-CPG on walk and rough, 10 episodes each;
+3. `evaluate.py` preset=demo: gait controller, pre-trained and fine-tuned DNN-CPG on walk and rough, a small
+   command grid (5 episodes a cell);
 4. the report: comparison table, training curves, plots and the video.
 """
 
@@ -27,7 +28,6 @@ import torch
 
 from meped_rl.assets import actuator_ranges, thigh_length
 from meped_rl.training.config import ConfigError, load_config
-from meped_rl.training.evaluation import schedule_gait_for_speed
 from meped_rl.training.report import plot_training_curves, text_table, write_report
 
 HERE = Path(__file__).resolve().parent
@@ -40,7 +40,7 @@ QUICK = {
              "logger.eval_episodes=2", "logger.eval_seconds=0.4", "logger.checkpoint_every=1000",
              "logger.progress=false", "critic.history=2", "critic.state_hidden=[16]", "critic.hidden_size=8",
              "critic.head_hidden=[8]", "optim.compile=false"],
-    "eval": ["episodes=2", "seconds=0.4", "video.seconds=0.2", "video.height=48", "video.width=64"],
+    "eval": ["preset=quick", "episodes=2", "seconds=0.4", "video.seconds=0.2", "video.height=48", "video.width=64"],
 }
 
 
@@ -88,17 +88,11 @@ def main(argv: list[str] | None = None) -> int:
                      *(QUICK["ddpg"] if args.quick else []), *args.ddpg]
         ddpg_cfg = load_config(train_ddpg.DEFAULT_CONFIG, train_ddpg.SCHEMA, ddpg_over)
         train_ddpg.check_consistency(ddpg_cfg)
-        # the scripted baseline: the drive function of the pre-training schedule at the first evaluated speed
-        sched = pre_cfg.full.schedule
-        base = load_config(evaluate.DEFAULT_CONFIG, evaluate.SCHEMA, [])
-        gait = schedule_gait_for_speed(base.speeds[0], tuple(sched.period), _pair(sched.duty_factor),
-                                       tuple(sched.theta_hip), tuple(sched.theta_knee))
-        scripted = [f"scripted.{k}={v}" for k, v in zip(("t_stance", "t_swing", "theta_hip", "theta_knee"), gait,
-                                                          strict=True)]
+        # the scripted baseline is the gait controller; the grid is evaluate.py's demo (or quick) preset
         eval_over = [f"run={args.run}", f"pretrained_checkpoint={root / 'pretrain' / 'checkpoint.pt'}",
-                     f"ddpg_checkpoint={root / 'ddpg' / 'actor_best.pt'}", "scripted.source=fixed", *scripted,
+                     f"ddpg_checkpoint={root / 'ddpg' / 'actor_best.pt'}", "preset=demo",
                      *(QUICK["eval"] if args.quick else [])]
-        eval_cfg = load_config(evaluate.DEFAULT_CONFIG, evaluate.SCHEMA, eval_over)
+        eval_cfg = evaluate.load_evaluate_config(evaluate.DEFAULT_CONFIG, eval_over)
     except (ConfigError, ValueError) as err:
         print(f"demo: {err}", file=sys.stderr)
         return 2

@@ -1,58 +1,97 @@
-"""Deterministic evaluation of MePed policies on `walk` and `rough` (issue: DDPG fine-tuning, report ch. 5).
+"""The evaluation grid of commandable locomotion (issue 10 item 5): policies x tasks x variants x domain
+randomisation x commands [v_forward, yaw_rate], deterministic episodes on evaluation seeds.
 
-    .venv/bin/python recipes/evaluate.py run=demo                       # all policies of configs/evaluate.yaml
-    .venv/bin/python recipes/evaluate.py policies=[scripted] tasks=[walk] speeds=[0.05,0.1]
+    .venv/bin/python recipes/evaluate.py run=default                     # the full grid of configs/evaluate.yaml
+    .venv/bin/python recipes/evaluate.py preset=quick policies=[scripted] # a few seconds
+    .venv/bin/python recipes/evaluate.py policies=[scripted] variants=[simplified] episodes=5
 
-For each policy (scripted drive-function gait, pre-trained DNN-CPG, DDPG-fine-tuned DNN-CPG), task and
-commanded speed, runs `episodes` deterministic episodes and writes outputs/<run>/eval/: results.json,
-table.md (also printed), plots/<policy>_<task>/ (joints, velocity, ZMP, reward terms) and video.mp4.
+Policies: ``scripted`` (the gait controller of ``meped_rl.gaits.controller`` on the measured gait library),
+``pretrained`` and ``ddpg`` (DNN-CPG checkpoints of ``pretrain.py`` / ``train_ddpg.py``). Cells: every
+forward speed of ``speeds`` (plus, with ``fastest: true``, the fastest straight gait of the variant's
+measured library) x every yaw rate of ``yaw_rates``, on each task of ``tasks`` and variant of
+``variants``, with randomisation off and/or on (``randomization``; the ranges of ``randomization_ranges``,
+those of ``train_ddpg.yaml``). All episodes of all cells of one policy x task x variant x randomisation run
+as robots of one batched env (at most ``max_robots`` a env): episode ``k`` of cell ``c`` is robot seed
+``seed + c * episodes + k``, the same for every policy, and ``seed`` must lie in the evaluation seeds
+(``meped_rl.envs.arena.EVALUATION_SEEDS``), which no training run draws.
+
+Writes outputs/<run>/eval/: ``results.json`` (one row per cell: ``policy``, ``task``, ``variant``,
+``randomization``, ``command``, ``forward_speed``, ``yaw_rate``, ``speed_error``, ``yaw_rate_error``,
+``falls``, ``episodes``, ``cot`` and the other figures of ``meped_rl.training.evaluation.summarize``;
+errors of a zero command are null), ``table.md`` (also printed) and plots/: commanded against achieved
+speed and yaw rate, COT against speed per gait (the library's walk-only and trot-only curves and each
+policy's straight cells), a footfall diagram per policy, the top-down path of the ``path``
+command sequence (straight, left turn, right turn, stop), the rollout plots of each group's first cell,
+and a video. ``preset=quick`` (or ``preset=demo``) sets a small grid first; later overrides still apply.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
+from meped_rl.envs import CONTROL_TIMESTEP, make_env
+from meped_rl.envs.arena import EVALUATION_SEEDS
+from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS
+from meped_rl.gaits.library import load_gait_library
 from meped_rl.training.config import Config, ConfigError, Field, load_config
-from meped_rl.training.evaluation import (
-    ScriptedGait,
-    evaluate_policy,
-    make_eval_env,
-    plot_rollout,
-    schedule_gait_for_speed,
-    write_video,
-)
-from meped_rl.training.report import markdown_table, text_table
+from meped_rl.training.evaluation import episode_metrics, plot_rollout, run_episodes, summarize, write_video
+from meped_rl.training.gait_analysis import library_cot_curves, plot_cot_curves, plot_footfall
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "evaluate.yaml"
 POLICIES = ("scripted", "pretrained", "ddpg")
+VARIANTS = ("simplified", "meped")
+#: Overrides applied before the command line's (``preset=NAME``).
+PRESETS: dict[str, list[str]] = {
+    "full": [],
+    "quick": ["variants=[simplified]", "speeds=[0.1]", "fastest=false", "yaw_rates=[0.0]", "randomization=[false]",
+              "episodes=2", "seconds=1.0", "path.durations=[0.4,0.4,0.4,0.4]",
+              "video.seconds=0.4", "video.height=48", "video.width=64"],
+    "demo": ["variants=[simplified]", "speeds=[0.05,0.1]", "fastest=true", "yaw_rates=[-0.4,0.0,0.4]",
+             "randomization=[false]", "episodes=5", "seconds=8.0"],
+}
+RESULT_KEYS = ("policy", "task", "variant", "randomization", "command", "forward_speed", "yaw_rate", "speed_error",
+               "yaw_rate_error", "falls", "episodes", "cot")
 
 SCHEMA: dict[str, Any] = {
     "run": Field(str),
-    "seed": Field(int, low=0),
+    "seed": Field(int, low=EVALUATION_SEEDS.start, high=EVALUATION_SEEDS.stop - 1_000_000,
+                  help="first robot seed; evaluation seeds only"),
     "threads": Field(int, low=1, high=256),
-    "variant": Field(str, choices=("simplified", "meped")),
+    "variants": Field(list, item=str, choices=VARIANTS, min_length=1),
     "policies": Field(list, item=str, choices=POLICIES, min_length=1),
     "pretrained_checkpoint": Field(str),
     "ddpg_checkpoint": Field(str),
     "tasks": Field(list, item=str, choices=("walk", "rough"), min_length=1),
-    "speeds": Field(list, item=float, gt=0.0, high=1.0, min_length=1),
+    "speeds": Field(list, item=float, low=0.0, high=FORWARD_LIMITS[1], min_length=0),
+    "fastest": Field(bool, help="add the fastest straight gait of the variant's measured library"),
+    "yaw_rates": Field(list, item=float, low=YAW_RATE_LIMITS[0], high=YAW_RATE_LIMITS[1], min_length=1),
+    "randomization": Field(list, item=bool, min_length=1),
+    "randomization_ranges": {
+        "friction": Field(list, item=float, length=2, gt=0.0), "mass_scale": Field(list, item=float, length=2, gt=0.0),
+        "payload": Field(list, item=float, length=2, low=0.0, high=2.0),
+        "servo_gain_scale": Field(list, item=float, length=2, gt=0.0),
+        "action_delay": Field(list, item=int, length=2, low=0, high=10),
+    },
     "episodes": Field(int, low=1, high=1024),
     "seconds": Field(float, gt=0.0),
+    "max_robots": Field(int, low=1, high=4096, help="robots of one batched env"),
     "reward_weights": {"stability": Field(float), "energy": Field(float), "velocity": Field(float),
                        "task": Field(float)},
-    "scripted": {
-        "source": Field(str, choices=("schedule", "fixed")),
-        "t_stance": Field(float, gt=0.0), "t_swing": Field(float, gt=0.0),
-        "theta_hip": Field(float, low=0.0, high=0.7854), "theta_knee": Field(float, low=0.0, high=1.0472),
-    },
     "plots": Field(bool),
+    "path": {"durations": Field(list, item=float, gt=0.0, min_length=1),
+             "speeds": Field(list, item=float, low=FORWARD_LIMITS[0], high=FORWARD_LIMITS[1], min_length=1),
+             "yaw_rates": Field(list, item=float, low=YAW_RATE_LIMITS[0], high=YAW_RATE_LIMITS[1], min_length=1),
+             "ramp_duration": Field(float, low=0.0, high=60.0)},
     "video": {
         "enabled": Field(bool), "policy": Field(str, choices=POLICIES),
         "height": Field(int, low=16, high=2160), "width": Field(int, low=16, high=3840),
@@ -61,64 +100,294 @@ SCHEMA: dict[str, Any] = {
 }
 
 
-def make_policy(name: str, cfg: Config, speed: float) -> tuple[Any, Any]:
-    """(policy module, primer or None) of ``name`` at commanded ``speed``."""
+def load_evaluate_config(path: str | Path = DEFAULT_CONFIG, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """The config at ``path`` with a ``preset=NAME`` override's :data:`PRESETS` applied first, then the
+    other overrides; ``ConfigError`` naming what is wrong."""
+    presets = [o.split("=", 1)[1].strip() for o in overrides if o.split("=", 1)[0].strip() == "preset"]
+    rest = [o for o in overrides if o.split("=", 1)[0].strip() != "preset"]
+    expanded: list[str] = []
+    for name in presets:
+        if name not in PRESETS:
+            raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
+        expanded += PRESETS[name]
+    cfg = load_config(path, SCHEMA, [*expanded, *rest])
+    check_config(cfg)
+    return cfg
+
+
+def check_config(cfg: Config) -> None:
+    """Cross-key checks: the video's policy is evaluated, the path's lists have one length, there is at
+    least one commanded speed."""
+    if cfg.video.enabled and cfg.video.policy not in cfg.policies:
+        raise ConfigError(f"config key 'video.policy': {cfg.video.policy!r} is not in policies {cfg.policies}")
+    if not cfg.speeds and not cfg.fastest:
+        raise ConfigError("config key 'speeds': empty and fastest is false: no commanded speed to evaluate")
+    lengths = {key: len(cfg.path[key]) for key in ("durations", "speeds", "yaw_rates")}
+    if len(set(lengths.values())) != 1:
+        raise ConfigError(f"config keys 'path.durations', 'path.speeds', 'path.yaw_rates' must have one length "
+                          f"(one segment each), got {lengths}")
+
+
+def fastest_speed(variant: str) -> float:
+    """The fastest measured forward speed of a straight (steer 0), fall-free gait of ``variant``'s library."""
+    rows, _ = load_gait_library(variant)
+    return max(m.forward_speed for m in rows if m.gait.steer == 0.0 and m.falls == 0)
+
+
+def grid_commands(cfg: Config, variant: str) -> list[tuple[float, float]]:
+    """The commands ``(v_forward, yaw_rate)`` of ``variant``'s cells: speeds (+ fastest) x yaw rates."""
+    speeds = [float(s) for s in cfg.speeds]
+    if cfg.fastest:
+        speeds.append(round(fastest_speed(variant), 4))
+    speeds = sorted(set(speeds))
+    return [(v, float(w)) for v in speeds for w in cfg.yaw_rates]
+
+
+def randomization_kwargs(cfg: Config, on: bool) -> dict[str, Any]:
+    """The env's ``randomization`` dict: the configured ranges when ``on``, nothing randomised otherwise."""
+    if not on:
+        return {}
+    r = cfg.randomization_ranges
+    return {"friction": tuple(r.friction), "mass_scale": tuple(r.mass_scale), "payload": tuple(r.payload),
+            "servo_gain_scale": tuple(r.servo_gain_scale), "action_delay": tuple(r.action_delay)}
+
+
+def make_grid_env(cfg: Config, task: str, variant: str, randomized: bool, commands: list[tuple[float, float]],
+                  seed: int, seconds: float, primer: Any = None, sequence: list | None = None) -> Any:
+    """One batched env with robot ``i`` seeded ``seed + i`` holding the fixed command ``commands[i]`` (or all
+    the scripted ``sequence``), locomotion reward terms on, ``primer`` appended."""
+    command: dict[str, Any] = {"forward_range": FORWARD_LIMITS, "yaw_rate_range": YAW_RATE_LIMITS}
+    if sequence is None:
+        command["fixed"] = commands[0]
+    else:
+        command.update(sequence=tuple(map(tuple, sequence)), ramp_duration=cfg.path.ramp_duration)
+    env = make_env(task, variant, seed=seed, num_envs=len(commands), time_limit=seconds, reward="locomotion",
+                   reward_weights=dict(cfg.reward_weights), command=command,
+                   randomization=randomization_kwargs(cfg, randomized))
+    if sequence is None:
+        for robot, cmd in zip(env.base_env.robots, commands, strict=True):  # each robot's own fixed command
+            config = robot.task.config
+            robot.task.config = dataclasses.replace(config, command=dataclasses.replace(config.command, fixed=cmd))
+    if primer is not None:
+        env.append_transform(primer)
+    return env
+
+
+def make_policy(name: str, cfg: Config, variant: str, num_envs: int) -> tuple[Any, Any]:
+    """(policy module, primer factory or None) of ``name`` for ``num_envs`` robots of ``variant``."""
+    if name == "scripted":
+        from meped_rl.gaits.controller import GaitController
+
+        return GaitController(num_envs, variant, CONTROL_TIMESTEP), None
     from meped_rl.modules.actor import make_dnn_cpg_actor
     from meped_rl.training.pretrain import load_pretrained_core
 
-    if name == "scripted":
-        sc = cfg.scripted
-        params = schedule_gait_for_speed(speed) if sc.source == "schedule" else (
-            sc.t_stance, sc.t_swing, sc.theta_hip, sc.theta_knee)
-        return ScriptedGait(*params, variant=cfg.variant), None
-    path = cfg.pretrained_checkpoint if name == "pretrained" else cfg.ddpg_checkpoint
-    core = load_pretrained_core(path)
-    probe = make_eval_env("walk", speed, 1, 0.1, 0, cfg.variant)
+    core = load_pretrained_core(cfg.pretrained_checkpoint if name == "pretrained" else cfg.ddpg_checkpoint)
+    probe = make_env("walk", variant, num_envs=1, time_limit=0.1, command={"fixed": (0.0, 0.0)})
     actor = make_dnn_cpg_actor(probe, core=core)
     probe.close()
-    return actor, actor.make_tensordict_primer()
+    return actor, actor.make_tensordict_primer
+
+
+def rollout(name: str, cfg: Config, task: str, variant: str, randomized: bool, commands: list[tuple[float, float]],
+            seed: int, seconds: float, sequence: list | None = None, render: tuple[int, int] | None = None,
+            render_seconds: float | None = None) -> tuple[Any, list[np.ndarray]]:
+    """Deterministic rollout ``[robots, steps]`` of policy ``name`` on one grid env (see :func:`make_grid_env`)."""
+    policy, primer = make_policy(name, cfg, variant, len(commands))
+    env = make_grid_env(cfg, task, variant, randomized, commands, seed, seconds, primer() if primer else None,
+                        sequence)
+    steps = int(round(seconds / CONTROL_TIMESTEP))
+    render_steps = None if render_seconds is None else int(round(render_seconds / CONTROL_TIMESTEP))
+    td, frames = run_episodes(env, policy, steps, render, 2, render_steps)
+    env.close()
+    return td, frames
+
+
+def evaluate_group(name: str, cfg: Config, task: str, variant: str, randomized: bool,
+                   film: bool) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Every cell of one policy x task x variant x randomisation: (rows, extras) -- extras holds the first
+    chunk's rollout (``td``), the robots' commands and the video frames."""
+    cells = grid_commands(cfg, variant)
+    robots = [c for c in cells for _ in range(cfg.episodes)]
+    metrics: dict[str, list[torch.Tensor]] = {}
+    extras: dict[str, Any] = {"frames": []}
+    for start in range(0, len(robots), cfg.max_robots):
+        chunk = robots[start:start + cfg.max_robots]
+        render = (cfg.video.height, cfg.video.width) if film and start == 0 else None
+        td, frames = rollout(name, cfg, task, variant, randomized, chunk, cfg.seed + start, cfg.seconds,
+                             render=render, render_seconds=cfg.video.seconds)
+        if start == 0:
+            extras.update(td=td, commands=chunk, frames=frames)
+        for key, value in episode_metrics(td, variant).items():
+            metrics.setdefault(key, []).append(value)
+    per_robot = {key: torch.cat(values) for key, values in metrics.items()}
+    rows = []
+    for c, command in enumerate(cells):
+        part = {key: value[c * cfg.episodes:(c + 1) * cfg.episodes] for key, value in per_robot.items()}
+        summary = summarize(part)
+        summary.update(policy=name, task=task, variant=variant, randomization=bool(randomized),
+                       command=[command[0], command[1]])
+        rows.append(summary)
+    return rows, extras
 
 
 def run_evaluation(cfg: Config, out: Path) -> list[dict[str, Any]]:
-    """Evaluate every policy x task x speed of ``cfg``; write results, table, plots and video under ``out``."""
+    """Evaluate the grid of ``cfg``; write results, table, plots and video under ``out``; return the rows."""
     torch.set_num_threads(cfg.threads)
     out.mkdir(parents=True, exist_ok=True)
-    weights = dict(cfg.reward_weights)
     results: list[dict[str, Any]] = []
-    video_path = None
+    video_done = False
     for name in cfg.policies:
-        for task in cfg.tasks:
-            for k, speed in enumerate(cfg.speeds):
-                policy, primer = make_policy(name, cfg, speed)
-                film = cfg.video.enabled and name == cfg.video.policy and task == cfg.tasks[0] and k == 0
-                start = time.perf_counter()
-                summary, td, frames = evaluate_policy(
-                    policy, task, speed, cfg.episodes, cfg.seconds, cfg.seed, cfg.variant, primer, weights,
-                    render=(cfg.video.height, cfg.video.width) if film else None,
-                    render_seconds=cfg.video.seconds)
-                summary.update(policy=name, task=task, wall_time_s=time.perf_counter() - start)
-                results.append(summary)
-                if cfg.plots and k == 0:
-                    summary["plots"] = [str(p) for p in plot_rollout(td, out / "plots" / f"{name}_{task}",
-                                                                     f"{name} on {task} at {speed:.2f} m/s")]
-                if film:
-                    video_path = write_video(frames, out / "video.mp4")
-                    summary["video"] = str(video_path)
-    (out / "results.json").write_text(json.dumps(results, indent=2))
-    (out / "table.md").write_text(markdown_table(results))
+        for variant in cfg.variants:
+            for task in cfg.tasks:
+                for randomized in cfg.randomization:
+                    film = cfg.video.enabled and name == cfg.video.policy and not video_done
+                    tick = time.perf_counter()
+                    rows, extras = evaluate_group(name, cfg, task, variant, randomized, film)
+                    wall = time.perf_counter() - tick
+                    for row in rows:
+                        row["wall_time_s"] = wall / len(rows)
+                    if cfg.plots:
+                        tag = f"{name}_{variant}_{task}_{'dr' if randomized else 'nodr'}"
+                        v, w = extras["commands"][0]
+                        rows[0]["plots"] = [str(p) for p in plot_rollout(
+                            extras["td"], out / "plots" / tag, f"{name} ({variant}) on {task} at [{v:.3g}, {w:.3g}]")]
+                        rows[0]["plots"].append(str(_footfall(extras, out / "plots" / tag / "footfall.png",
+                                                              f"{name} ({variant}, {task})")))
+                    if film and extras["frames"]:
+                        rows[0]["video"] = str(write_video(extras["frames"], out / "video.mp4"))
+                        video_done = True
+                    results += rows
+    if cfg.plots:
+        figures = grid_plots(cfg, results, out / "plots")
+        for name, paths in figures.items():
+            first = next(r for r in results if r["policy"] == name)
+            first.setdefault("plots", []).extend(str(p) for p in paths)
+    (out / "results.json").write_text(json.dumps(_json_rows(results), indent=2))
+    (out / "table.md").write_text(grid_table(results))
     return results
+
+
+def _footfall(extras: dict[str, Any], path: Path, title: str) -> Path:
+    """Footfall diagram of the group's robot whose command is nearest 0.1 m/s straight ahead."""
+    commands = np.asarray(extras["commands"])
+    k = int(np.argmin(np.abs(commands[:, 0] - 0.1) + np.abs(commands[:, 1])))
+    td = extras["td"]
+    done = td["next", "done"][k].reshape(-1).numpy()
+    n = int(np.argmax(done)) + 1 if done.any() else len(done)
+    v, w = commands[k]
+    return plot_footfall(td["next", "foot_contact"][k, :n].numpy(), CONTROL_TIMESTEP, path,
+                         f"{title} at [{v:.3g} m/s, {w:.3g} rad/s]", td["next", "command"][k, :n].numpy())
+
+
+def grid_plots(cfg: Config, results: list[dict[str, Any]], out: Path) -> dict[str, list[Path]]:
+    """Per policy: commanded vs achieved speed and yaw rate, and the top-down path of the ``path`` segments;
+    one COT-vs-speed figure (library gaits and every policy) -- keyed by policy (the COT one by the first)."""
+    from meped_rl.training.evaluation import _pyplot
+
+    plt = _pyplot()
+    out.mkdir(parents=True, exist_ok=True)
+    figures: dict[str, list[Path]] = {name: [] for name in cfg.policies}
+    for name in cfg.policies:
+        rows = [r for r in results if r["policy"] == name]
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+        for k, (variant, task, dr) in enumerate(sorted({(r["variant"], r["task"], r["randomization"]) for r in rows})):
+            sel = [r for r in rows if (r["variant"], r["task"], r["randomization"]) == (variant, task, dr)]
+            label = f"{variant} {task}{' DR' if dr else ''}"
+            axes[0].plot([r["command"][0] for r in sel], [r["forward_speed"] for r in sel], f"C{k}o", alpha=0.7,
+                         label=label)
+            axes[1].plot([r["command"][1] for r in sel], [r["yaw_rate"] for r in sel], f"C{k}o", alpha=0.7,
+                         label=label)
+        for ax, what, unit in ((axes[0], "forward speed", "m/s"), (axes[1], "yaw rate", "rad/s")):
+            lo, hi = ax.get_xlim()
+            ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="achieved = commanded")
+            ax.set_xlabel(f"commanded {what} ({unit})")
+            ax.set_ylabel(f"achieved {what} ({unit})")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        fig.suptitle(f"{name}: commanded vs achieved (mean over episodes, every cell)")
+        fig.tight_layout()
+        figures[name].append(out / f"{name}_command_tracking.png")
+        fig.savefig(figures[name][-1], dpi=100)
+        plt.close(fig)
+        figures[name].append(plot_path(cfg, name, out / f"{name}_path.png"))
+    variant = cfg.variants[0]
+    straight = {f"{r['policy']} ({r['task']}{', DR' if r['randomization'] else ''})": [] for r in results
+                if r["variant"] == variant}
+    for r in results:
+        if r["variant"] == variant and r["command"][1] == 0.0 and r["command"][0] > 0.0:
+            straight[f"{r['policy']} ({r['task']}{', DR' if r['randomization'] else ''})"].append(
+                (r["forward_speed"], r["cot"]))
+    cot = plot_cot_curves(library_cot_curves(variant), {k: v for k, v in straight.items() if v},
+                          out / "cot_vs_speed.png", f"COT against speed ({variant})")
+    figures[cfg.policies[0]].append(cot)
+    return figures
+
+
+def plot_path(cfg: Config, name: str, path: Path) -> Path:
+    """Top-down path of one episode of the ``path`` segments (first variant, flat, randomisation off)."""
+    from meped_rl.training.evaluation import _pyplot
+
+    plt = _pyplot()
+    sequence = [list(row) for row in zip(cfg.path.durations, cfg.path.speeds, cfg.path.yaw_rates, strict=True)]
+    seconds = sum(row[0] for row in sequence) + cfg.path.ramp_duration
+    td, _ = rollout(name, cfg, "walk", cfg.variants[0], False, [(0.0, 0.0)], cfg.seed, seconds, sequence=sequence)
+    pos = torch.cat([td["base_pos"][0, :1], td["next", "base_pos"][0]])[:, :2].numpy()
+    cmd = td["next", "command"][0].numpy()
+    fig, ax = plt.subplots(figsize=(6, 6))
+    kinds = np.where(cmd[:, 0] < 1e-3, np.where(np.abs(cmd[:, 1]) < 1e-3, 0, 3), np.sign(cmd[:, 1]).astype(int) % 3)
+    labels = {0: "stop", 1: "left turn (yaw > 0)", 2: "right turn (yaw < 0)", 3: "turn in place"}
+    straight = (cmd[:, 0] >= 1e-3) & (np.abs(cmd[:, 1]) < 1e-3)
+    ax.plot(pos[:, 0], pos[:, 1], "k-", lw=0.8)
+    ax.plot(*pos[1:][straight].T, "C0.", ms=3, label="straight")
+    for kind, colour in ((1, "C1"), (2, "C2"), (0, "C3"), (3, "C4")):
+        sel = ~straight & (kinds == kind)
+        if sel.any():
+            ax.plot(*pos[1:][sel].T, f"{colour}.", ms=3, label=labels[kind])
+    ax.plot(*pos[0], "ks", label="start")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"{name}: path of the command sequence {sequence}", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _json_rows(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows with NaN (the relative error of a zero command) as null, so results.json is strict JSON."""
+    def clean(v: Any) -> Any:
+        return None if isinstance(v, float) and not math.isfinite(v) else v
+
+    return [{k: clean(v) for k, v in r.items()} for r in results]
+
+
+def grid_table(results: list[dict[str, Any]]) -> str:
+    """The grid as a markdown table: one row per cell."""
+    def pct(v: float) -> str:
+        return "–" if not math.isfinite(v) else f"{100 * v:+.0f} %"
+
+    lines = ["| policy | task | variant | DR | v cmd (m/s) | yaw cmd (rad/s) | v (m/s) | v error | yaw rate (rad/s) "
+             "| yaw error | drift (°/m) | falls | COT |", "|" + "---|" * 13]
+    for r in results:
+        lines.append(f"| {r['policy']} | {r['task']} | {r['variant']} | {'on' if r['randomization'] else 'off'} "
+                     f"| {r['command'][0]:.3f} | {r['command'][1]:+.2f} | {r['forward_speed']:.3f} "
+                     f"| {pct(r['speed_error'])} | {r['yaw_rate']:+.3f} | {pct(r['yaw_rate_error'])} "
+                     f"| {r['heading_drift']:.1f} | {r['falls']}/{r['episodes']} | {r['cot']:.1f} |")
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config file")
     parser.add_argument("--out", default="outputs", help="root of the outputs folder")
-    parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. episodes=4")
+    parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. episodes=4 or preset=quick")
     args = parser.parse_intermixed_args(argv)
     try:
-        cfg = load_config(args.config, SCHEMA, args.overrides)
-        if cfg.video.enabled and cfg.video.policy not in cfg.policies:
-            raise ConfigError(f"config key 'video.policy': {cfg.video.policy!r} is not in policies {cfg.policies}")
+        cfg = load_evaluate_config(args.config, args.overrides)
     except ConfigError as err:
         print(f"evaluate: {err}", file=sys.stderr)
         return 2
@@ -127,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as err:
         print(f"evaluate: {err}", file=sys.stderr)
         return 2
-    print(text_table(results))
+    print(grid_table(results))
     print(f"outputs in {Path(args.out) / cfg.run / 'eval'}")
     return 0
 

@@ -56,7 +56,8 @@ def test_classes_stand_and_other():
 def test_transition_speed():
     assert transition_speed([0.1, 0.02, 0.05, 0.15], ["trot", "stand", "walk", "trot"]) == pytest.approx(0.075)
     assert transition_speed([0.02, 0.05], ["trot", "trot"]) is None
-    assert transition_speed([0.02, 0.05, 0.1], ["walk", "other", "other"]) == pytest.approx(0.035)
+    assert transition_speed([0.02, 0.05, 0.1], ["trot", "other", "trot"]) is None  # a drift is no transition
+    assert transition_speed([0.02, 0.05, 0.1, 0.2], ["trot", "other", "walk", "trot"]) == pytest.approx(0.06)
 
 
 def test_bad_contacts_are_refused():

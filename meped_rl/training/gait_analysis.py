@@ -13,8 +13,8 @@ From a rollout's ``foot_contact [..., T, 4]`` (legs FR, BR, FL, BL; the touch se
   time), otherwise the pattern of ``PHASE_PATTERNS`` nearest in circular distance (mean over the legs
   of the shortest distance on the unit circle of offsets), ``other`` when none is within
   :data:`MATCH_TOLERANCE` of a period;
-- **transition speed**: the midpoint between adjacent commanded speeds where the class changes from
-  walk to trot (or the first change of class, if no walk -> trot change occurs).
+- **transition speed**: the midpoint between adjacent commanded speeds where the class changes between
+  walk and trot (``stand`` and ``other`` points left out).
 
 COT curves: the gait library's walk-only and trot-only gaits (straight, no falls) give (measured speed,
 COT) per schedule position (``meped_rl.gaits.library``: mean servo power / (m g max(|v|, 0.01 m/s)));
@@ -99,16 +99,12 @@ def classify_gait(offsets: np.ndarray, duty: np.ndarray) -> list[str]:
 
 
 def transition_speed(speeds: Sequence[float], classes: Sequence[str]) -> float | None:
-    """The commanded speed of a walk -> trot change (midpoint of the two speeds around it; else of the
-    first change of class between walking gaits) along ``speeds`` sorted ascending; None if none."""
+    """The commanded speed of the first change between walk and trot along ``speeds`` (sorted ascending):
+    the midpoint of the two speeds around it; None if there is none. ``stand`` and ``other`` points are
+    left out (a phase pattern drifting off the trot is no gait transition)."""
     order = np.argsort(speeds)
-    s = [float(speeds[i]) for i in order]
-    c = [classes[i] for i in order]
-    moving = [(v, k) for v, k in zip(s, c, strict=True) if k != "stand"]
-    for (v0, k0), (v1, k1) in zip(moving[:-1], moving[1:], strict=True):
-        if k0 == "walk" and k1 == "trot":
-            return 0.5 * (v0 + v1)
-    for (v0, k0), (v1, k1) in zip(moving[:-1], moving[1:], strict=True):
+    gaits = [(float(speeds[i]), classes[i]) for i in order if classes[i] in ("walk", "trot")]
+    for (v0, k0), (v1, k1) in zip(gaits[:-1], gaits[1:], strict=True):
         if k0 != k1:
             return 0.5 * (v0 + v1)
     return None

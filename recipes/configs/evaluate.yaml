@@ -1,34 +1,45 @@
-# Deterministic evaluation of MePed policies: scripted drive-function gait, pre-trained DNN-CPG, DDPG-fine-tuned.
-# Every knob with its default; override on the command line, e.g.
-#   .venv/bin/python recipes/evaluate.py run=demo episodes=4 speeds=[0.05,0.1] tasks=[walk]
+# The evaluation grid of commandable locomotion (recipes/evaluate.py): policies x tasks x variants x domain
+# randomisation x commands [v_forward m/s, yaw_rate rad/s]. Every knob with its default; override on the
+# command line, e.g.
+#   .venv/bin/python recipes/evaluate.py preset=quick                      # a few seconds
+#   .venv/bin/python recipes/evaluate.py policies=[scripted] episodes=5 variants=[simplified]
 # Write floats with a dot (1.0e-3).
 
 run: default               # outputs go to outputs/<run>/eval/
-seed: 12345                # episode i uses seed + i (different from the training seeds)
+seed: 1000000000           # episode k of cell c: robot seed seed + c * episodes + k (evaluation seeds only)
 threads: 1
-variant: simplified
-policies: [scripted, pretrained, ddpg]   # any of scripted | pretrained | ddpg
+variants: [simplified, meped]
+policies: [scripted, pretrained, ddpg]   # scripted: the gait controller on the measured library
 pretrained_checkpoint: outputs/default/pretrain/checkpoint.pt
 ddpg_checkpoint: outputs/default/ddpg/actor_best.pt   # actor_best.pt or actor_final.pt of train_ddpg
 tasks: [walk, rough]
-speeds: [0.1]              # m/s, commanded straight ahead
-episodes: 10               # per policy x task x speed
+speeds: [0.02, 0.03, 0.05, 0.08, 0.10]   # m/s
+fastest: true              # also the fastest straight gait of the variant's measured library (0.235 / 0.25 m/s)
+yaw_rates: [-0.4, -0.2, 0.0, 0.2, 0.4]  # rad/s; every speed x every yaw rate is a cell
+randomization: [false, true]            # each cell with the ranges below off and on
+randomization_ranges:      # those of train_ddpg.yaml's env.randomization (drawn per episode)
+  friction: [0.5, 1.25]    # x the nominal sliding friction
+  mass_scale: [0.8, 1.2]   # x each body's mass and inertia
+  payload: [0.0, 0.5]      # a load of this fraction of the robot's mass on the base
+  servo_gain_scale: [0.8, 1.2]   # x each servo's position gain (kp and its bias)
+  action_delay: [1, 2]     # control steps of 20 ms: 20-40 ms action latency
+episodes: 20               # per cell
 seconds: 8.0               # per episode
-reward_weights:            # the locomotion reward whose per-step mean is reported (train_ddpg's, but
-  stability: 10.0          # its mean-velocity term: the table shows the mean speed itself)
+max_robots: 256            # robots of one batched env (the cells' episodes are split into envs of this size)
+reward_weights:            # the locomotion reward whose terms the metrics read (stability, ZMP)
+  stability: 10.0
   energy: 0.01
   velocity: 0.0
   task: 0.0
-scripted:
-  source: schedule         # schedule: the pre-training gait schedule at each speed (eq. 3.12) | fixed: below
-  t_stance: 0.45           # s (fixed)
-  t_swing: 0.15            # s
-  theta_hip: 0.3           # rad
-  theta_knee: 0.7          # rad
-plots: true                # joints, velocity, ZMP, reward terms per policy x task (first speed)
+plots: true                # tracking, COT vs speed, footfalls, path, rollout plots
+path:                      # the top-down path figure: segments straight, left turn, right turn, stop
+  durations: [4.0, 4.0, 4.0, 2.0]   # s
+  speeds: [0.1, 0.1, 0.1, 0.0]      # m/s
+  yaw_rates: [0.0, 0.4, -0.4, 0.0]  # rad/s
+  ramp_duration: 0.5       # s, linear ramp between segments
 video:
   enabled: true
-  policy: ddpg             # which policy is filmed (on the first task and speed)
+  policy: ddpg             # which policy is filmed (robot 0 of its first group)
   height: 240
   width: 320
   seconds: 6.0             # filmed at 25 frames/s (every second control step)

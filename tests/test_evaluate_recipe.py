@@ -1,0 +1,88 @@
+"""recipes/evaluate.py: the command grid (rows, per-robot commands in one batched env, randomisation, plots,
+strict JSON) on a tiny grid of the scripted gait controller, and its config errors."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from meped_rl.assets import total_mass
+from meped_rl.envs import make_env
+from meped_rl.gaits.controller import GaitController
+from meped_rl.training.evaluation import episode_metrics, run_episodes
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEC = importlib.util.spec_from_file_location("evaluate_recipe", ROOT / "recipes" / "evaluate.py")
+evaluate = importlib.util.module_from_spec(SPEC)
+SPEC.loader.exec_module(evaluate)
+
+TINY = ["preset=quick", "policies=[scripted]", "speeds=[0.0,0.1]", "yaw_rates=[-0.4,0.4]", "seconds=1.0",
+        "video.enabled=false"]
+
+
+def test_grid_rows_commands_and_outputs(tmp_path):
+    cfg = evaluate.load_evaluate_config(overrides=[*TINY, "tasks=[walk]"])
+    results = evaluate.run_evaluation(cfg, tmp_path)
+    assert [r["command"] for r in results] == [[0.0, -0.4], [0.0, 0.4], [0.1, -0.4], [0.1, 0.4]]
+    for r in results:
+        assert set(evaluate.RESULT_KEYS) <= set(r)
+        assert (r["policy"], r["task"], r["variant"], r["randomization"], r["episodes"]) == (
+            "scripted", "walk", "simplified", False, 2)
+    # each robot got its cell's command: the turns follow the sign of the commanded yaw rate
+    for r in results:
+        assert np.sign(r["yaw_rate"]) == np.sign(r["command"][1])
+    rows = json.loads((tmp_path / "results.json").read_text())  # strict JSON: a zero speed's error is null
+    assert rows[0]["speed_error"] is None and rows[2]["speed_error"] is not None
+    for name in ("scripted_command_tracking.png", "scripted_path.png", "cot_vs_speed.png"):
+        assert (tmp_path / "plots" / name).stat().st_size > 0
+    assert (tmp_path / "plots" / "scripted_simplified_walk_nodr" / "footfall.png").is_file()
+    assert "| scripted | walk | simplified | off | 0.100 | +0.40 |" in (tmp_path / "table.md").read_text()
+
+
+def test_a_cell_in_the_batched_grid_env_equals_the_same_robot_alone():
+    """Robot 3 of a grid env (seed s + 3, command [0.1, 0.4]) walks as a one-robot env with that seed and
+    the command set the env's own way."""
+    cfg = evaluate.load_evaluate_config(overrides=TINY)
+    commands = [(0.0, -0.4), (0.0, 0.4), (0.1, -0.4), (0.1, 0.4)]
+    td, _ = evaluate.rollout("scripted", cfg, "walk", "simplified", False, commands, cfg.seed, 1.0)
+    grid = episode_metrics(td)
+    alone_env = make_env("walk", seed=cfg.seed + 3, num_envs=1, time_limit=1.0, reward="locomotion",
+                         reward_weights=dict(cfg.reward_weights), command={"fixed": (0.1, 0.4)})
+    alone, _ = run_episodes(alone_env, GaitController(1), 50)
+    single = episode_metrics(alone)
+    for key in ("forward_speed", "yaw_rate", "cot"):
+        assert float(grid[key][3]) == pytest.approx(float(single[key][0]), rel=1e-9, abs=1e-12)
+    assert float(grid["forward_speed"][3]) != pytest.approx(float(grid["forward_speed"][2]), rel=1e-3)
+
+
+def test_randomization_on_applies_the_configured_ranges():
+    cfg = evaluate.load_evaluate_config(overrides=TINY)
+    env = evaluate.make_grid_env(cfg, "walk", "simplified", True, [(0.1, 0.0)] * 3, cfg.seed, 1.0)
+    masses = []
+    for robot in env.base_env.robots:
+        m = robot.physics.model.ptr
+        masses.append(m.body_subtreemass[m.body("base").id] / total_mass("simplified"))
+        assert robot.task.action_delay in (1, 2)
+    assert len(set(masses)) == 3 and all(0.8 <= x <= 1.2 * 1.5 for x in masses)
+    off = evaluate.make_grid_env(cfg, "walk", "simplified", False, [(0.1, 0.0)], cfg.seed, 1.0)
+    m = off.base_env.robots[0].physics.model.ptr
+    assert m.body_subtreemass[m.body("base").id] == pytest.approx(total_mass("simplified"))
+
+
+def test_fastest_is_the_library_trot_and_joins_the_speeds():
+    cfg = evaluate.load_evaluate_config(overrides=[*TINY, "fastest=true"])
+    top = evaluate.fastest_speed("simplified")
+    assert 0.15 < top <= 0.3
+    assert max(v for v, _ in evaluate.grid_commands(cfg, "simplified")) == pytest.approx(top, abs=1e-4)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("seed=12345", "seed"), ("preset=huge", "preset"), ("path.speeds=[0.1]", "path"),
+    ("yaw_rates=[2.0]", "yaw_rates"), ("video.enabled=true", "video.policy")])
+def test_bad_config_exits_2_naming_the_key(override, message, capsys):
+    code = evaluate.main(["preset=quick", "policies=[scripted]", "video.enabled=false", override, "--out",
+                          "/nonexistent"])
+    assert code == 2
+    assert message in capsys.readouterr().err
