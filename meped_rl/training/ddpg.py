@@ -73,6 +73,15 @@ SCHEMA: dict[str, Any] = {
         "speed_range": Field(list, item=float, low=0.0, high=0.3, length=2, help="commanded forward speeds (m/s)"),
         "yaw_rate_range": Field(list, item=float, low=-1.0, high=1.0, length=2, help="commanded yaw rates (rad/s)"),
         "init_joint_noise": Field(float, low=0.0, high=0.5),
+        "randomization": {
+            "enabled": Field(bool, help="domain randomisation of the training episodes"),
+            "friction": Field(list, item=float, length=2, gt=0.0, help="x the nominal sliding friction"),
+            "mass_scale": Field(list, item=float, length=2, gt=0.0, help="x each body's mass and inertia"),
+            "payload": Field(list, item=float, length=2, low=0.0, high=2.0,
+                             help="load on the base, fraction of the robot's mass"),
+            "servo_gain_scale": Field(list, item=float, length=2, gt=0.0, help="x each servo's position gain"),
+            "action_delay": Field(list, item=int, length=2, low=0, high=10, help="control steps of action latency"),
+        },
     },
     "actor": {
         "init": Field(str, choices=("pretrained", "scratch")),
@@ -180,9 +189,9 @@ def reward_weights(env_cfg: Config) -> dict[str, float]:
 
 def make_base_env(env_cfg: Config, seed: int, speed_range: tuple[float, float] | None = None,
                   num_envs: int | None = None, episode_seconds: float | None = None) -> TransformedEnv:
-    """``make_env`` for ``env_cfg`` (the ``env`` section): the episode is ``episode_steps`` control steps, the
-    reward :func:`meped_rl.rewards.make_reward_transform` with :func:`reward_weights` and the mean-velocity
-    options."""
+    """``make_env`` for ``env_cfg`` (the ``env`` section): the episode is ``episode_steps`` control steps,
+    domain randomisation ``env.randomization`` when enabled, the reward
+    :func:`meped_rl.rewards.make_reward_transform` with :func:`reward_weights` and the mean-velocity options."""
     lo, hi = speed_range if speed_range is not None else tuple(env_cfg.speed_range)
     seconds = episode_seconds if episode_seconds is not None else env_cfg.episode_steps * CONTROL_TIMESTEP
     env = make_env(
@@ -190,6 +199,8 @@ def make_base_env(env_cfg: Config, seed: int, speed_range: tuple[float, float] |
         time_limit=seconds, reward="task",
         command={"forward_range": (lo, hi), "yaw_rate_range": tuple(env_cfg.yaw_rate_range)},
         init_joint_noise=env_cfg.init_joint_noise,
+        randomization={k: tuple(v) for k, v in env_cfg.randomization.items() if k != "enabled"}
+        if env_cfg.randomization.enabled else {},
     )
     mv = env_cfg.mean_velocity
     env.append_transform(make_reward_transform(

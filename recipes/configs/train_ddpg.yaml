@@ -29,6 +29,13 @@ env:
   speed_range: [0.09, 0.11]   # m/s, commanded speeds of the training episodes
   yaw_rate_range: [0.0, 0.0]  # rad/s, straight ahead (meped_rl.envs.command)
   init_joint_noise: 0.1   # rad
+  randomization:          # domain randomisation, drawn per episode from each robot's seeded RNG (issue 10 item 4)
+    enabled: true
+    friction: [0.5, 1.25]         # x the nominal sliding friction (all geoms, one factor an episode)
+    mass_scale: [0.8, 1.2]        # x each body's mass and inertia (independently per body)
+    payload: [0.0, 0.5]           # a load of up to +50 % of the robot's mass on the base
+    servo_gain_scale: [0.8, 1.2]  # x each servo's position gain (kp and its bias, per servo)
+    action_delay: [1, 2]          # control steps of 20 ms: 20-40 ms between the action and the servo
 
 actor:
   init: pretrained        # pretrained | scratch
