@@ -182,6 +182,7 @@ def plot_cot_curves(library: dict[str, list[dict[str, float]]],
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for k, (pattern, rows) in enumerate(library.items()):
+        rows = sorted(rows, key=lambda r: r["forward_speed"])  # the walk's speed is not monotonic in position
         ax.plot([r["forward_speed"] for r in rows], [r["cot"] for r in rows], f"C{k}o-",
                 label=f"{pattern} only (library, open loop)")
     for k, (name, pts) in enumerate(closed_loop.items()):
