@@ -406,6 +406,8 @@ def train_full(name: str, cfg: Any, ranges: Tensor, log: Logger = _no_log, progr
         "best": {f"{k}_{suffix}": best[k] for k, suffix in _METRIC_NAMES},
         "train": train_metrics,
         "heldout": held_metrics,
+        "data": {"source": fc.source, "train_gaits": len(train), "heldout_gaits": len(held),
+                 "heldout_names": list(held.names)},
         "wall_time_s": wall,
     }
     figure = {
