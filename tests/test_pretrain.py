@@ -54,6 +54,8 @@ def test_library_pretraining_holds_out_gaits_between_library_points():
     result = train_full("exp9", cfg, RANGES, progress=False)
     assert result.history["omega"][-1] < 0.5 * result.history["omega"][0]
     assert set(result.metrics["heldout"]) == {"trajectory_nmse", "omega_max_rel_error", "mu_max_rel_error"}
+    assert result.metrics["data"] == {"source": "library", "train_gaits": len(train), "heldout_gaits": len(held),
+                                      "heldout_names": list(held.names)}
 
 
 @pytest.mark.smoke
