@@ -203,8 +203,8 @@ def episode_metrics(td: TensorDictBase, variant: str = "simplified") -> dict[str
 
 def summarize(metrics: dict[str, torch.Tensor]) -> dict[str, Any]:
     """Means over episodes. ``command`` is the mean ``[v_forward, yaw_rate]``; ``speed_error`` and
-    ``yaw_rate_error`` are the relative errors (fractions) of the mean forward speed and yaw rate against
-    it (NaN for a zero command), ``*_error_abs`` the same in m/s and rad/s."""
+    ``yaw_rate_error`` are the relative errors (measured − command) / |command| (fractions) of the mean
+    forward speed and yaw rate (NaN for a zero command), ``*_error_abs`` the differences in m/s and rad/s."""
     cmd, cmd_yaw = float(metrics["speed_command"].mean()), float(metrics["yaw_rate_command"].mean())
     speed, rate = float(metrics["forward_speed"].mean()), float(metrics["yaw_rate"].mean())
     return {
