@@ -509,3 +509,24 @@ def test_the_ddpg_recipe_defaults_feed_the_actors_lookahead_to_the_stability_rew
         outs = _replay(tr, start, pairs)
         got = torch.stack([o["reward_terms", "stability"] for o in outs], 1)
         assert torch.allclose(got, td["next", "reward_terms", "stability"], atol=1e-5) == same, next_line
+
+
+def test_envs_of_many_kinds_never_exhaust_the_compilers_recompile_limit():
+    """One process steps envs of batch 1 and 2, with and without the actor's omega (the test suite, an
+    evaluation grid of scripted and DNN-CPG policies): one compiled reward step shared by all of them ran
+    out of Dynamo's recompilations (``torch._dynamo.exc.Unsupported: recompile limit exceeded``, at the
+    default 8 in the full test suite; here the limit is lowered to 2); one compiled copy per input
+    signature holds at most the size-1 graph or the static + dynamic pair of larger batches."""
+    import torch._dynamo
+    from tensordict.nn import TensorDictModule
+
+    def omega_policy(n: int) -> TensorDictModule:
+        def act(command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            return torch.zeros(n, 8), torch.full((n, 1), 2 * math.pi / 0.8)
+
+        return TensorDictModule(act, in_keys=["command"], out_keys=["action", ("cpg", "omega")])
+
+    with torch._dynamo.config.patch(recompile_limit=2):
+        for n, policy in ((1, None), (2, None), (2, omega_policy(2))):
+            td = make_env("walk", num_envs=n, reward="locomotion", seed=n).rollout(2, policy)
+            assert bool(torch.isfinite(td["next", "reward"]).all())

@@ -36,8 +36,11 @@ randomised robot.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import itertools
 import math
-from collections.abc import Mapping
+import types
+from collections.abc import Callable, Mapping
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -121,15 +124,23 @@ class RewardOptions:
             raise ValueError(f"reward option mean_velocity_band must be >= 0, got {self.mean_velocity_band!r}")
 
 
-_COMPILED_STEP = None
+@functools.cache
+def _compiled_step(signature: tuple) -> Callable:
+    """``torch.compile(reward_step)`` for one input ``signature``, built once per process.
+
+    Dynamo counts recompilations per code object and gives up after ``recompile_limit`` (8): one compiled
+    ``reward_step`` shared by every transform of a process that builds many envs (variants, batch size 1
+    and larger, with or without the actor's lookahead and omega) ran out of recompilations in the test
+    suite. Each signature gets its own copy of the code object, so its cache holds only the one or two
+    graphs of its batch sizes (size 1 is specialised, larger ones share a dynamic graph).
+    """
+    code = reward_step.__code__.replace(co_name=f"{reward_step.__name__}_{next(_COPIES)}")
+    step = types.FunctionType(code, reward_step.__globals__, code.co_name, reward_step.__defaults__,
+                              reward_step.__closure__)
+    return torch.compile(step, fullgraph=True)
 
 
-def _compiled_step():
-    """``torch.compile(reward_step)``, built once per process and shared by every transform (one cache)."""
-    global _COMPILED_STEP
-    if _COMPILED_STEP is None:
-        _COMPILED_STEP = torch.compile(reward_step, fullgraph=True)
-    return _COMPILED_STEP
+_COPIES = itertools.count()  # names the code copies: reward_step_0, reward_step_1, ...
 
 
 class LocomotionReward(Transform):
@@ -268,21 +279,30 @@ class LocomotionReward(Transform):
         batch = next_tensordict.batch_size
         _check_batch(batch)
         n = batch[0]
-        obs = {key: next_tensordict.get(key) for key in _OBS_KEYS}
+        # contiguous copies: the env's keys are views of one observation row, a stacked or cloned td's are
+        # not, and the compiled step would recompile for every new combination of strides
+        obs = {key: next_tensordict.get(key).contiguous() for key in _OBS_KEYS}
         for key in _OPTIONAL_KEYS:
             value = next_tensordict.get(key, None)
             if value is not None:
-                obs[key] = value
+                obs[key] = value.contiguous()
         reward = next_tensordict.get("reward", None)
-        obs["reward"] = torch.zeros(n, 1) if reward is None else reward
-        previous = {key: tensordict.get(key) for key in ("com_vel", "angular_momentum")}
+        obs["reward"] = torch.zeros(n, 1) if reward is None else reward.contiguous()
+        previous = {key: tensordict.get(key).contiguous() for key in ("com_vel", "angular_momentum")}
         state = self.read_state(tensordict)
         if state is None:  # used without a reset (a bare transform): start from the step's input state
             state = self._fresh_state(tensordict)
+        state = type(state)(*(None if x is None else x.contiguous() for x in state))
         lookahead, omega = self._actor_inputs(tensordict, next_tensordict, n)
-        step = _compiled_step() if self.options.compile else reward_step
+        if self.options.compile:
+            signature = (self.variant, self._kinematics is None, n == 1, omega is None, tuple(obs),
+                         tuple(x is None for x in state), None if lookahead is None else tuple(lookahead.shape[1:]))
+            step = _compiled_step(signature)
+        else:
+            step = reward_step
         with torch.no_grad():
-            out = step(obs, previous, state, self.constants, self._kinematics, lookahead, omega)
+            out = step(obs, previous, state, self.constants, self._kinematics,
+                       None if lookahead is None else lookahead.contiguous(), omega)
         values, i = out.values, 0
         terms, info = {}, {}
         for name in TERM_NAMES:
