@@ -243,7 +243,7 @@ def _first_step(batch=3):
 
 
 def test_missing_state_is_an_error_except_on_a_first_step():
-    """Without ("cpg", "z") every step would restart the CPG from phase 0 (DESIGN.md): refuse it."""
+    """Without ("cpg", "z") every step would restart the CPG from phase 0: refuse it."""
     actor = make_actor(horizon=0)
     td = _first_step()
     with torch.no_grad():

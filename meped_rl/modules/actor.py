@@ -109,7 +109,7 @@ class DNNCPGActor(TensorDictModuleBase):
         """The zero state of a first step (``is_init`` all True); otherwise a ``KeyError``.
 
         Without the state every step would restart the CPG from its initial phase and the robot would
-        never walk (DESIGN.md): the env must carry ``("cpg", "z")`` from one step to the next.
+        never walk (docs/ARCHITECTURE.md, "DNN-CPG"): the env must carry ``("cpg", "z")`` from one step to the next.
         """
         if reset.numel() and bool(reset.all()):
             return torch.zeros(*reset.shape, self.core.num_oscillators, 2)

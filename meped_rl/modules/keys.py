@@ -1,4 +1,4 @@
-"""Observation keys of the MePed env the DNN-CPG reads, in the order it concatenates them (DESIGN.md).
+"""Observation keys of the MePed env the DNN-CPG reads, in the order it concatenates them (README key table).
 
 A leaf module (no imports from the package), so that every other module, ``actor.py`` included, can
 take the key lists from here without an import cycle.

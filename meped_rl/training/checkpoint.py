@@ -1,4 +1,4 @@
-"""DDPG training checkpoints: everything needed to resume (DESIGN "Checkpoints"), in formats that cannot
+"""DDPG training checkpoints: everything needed to resume (docs/ARCHITECTURE.md, "Replay"), in formats that cannot
 execute code, checked before use.
 
 A checkpoint (format :data:`FORMAT`) is a directory::
