@@ -38,10 +38,13 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from meped_rl.assets import actuator_ranges, total_mass
 from meped_rl.envs import CONTROL_TIMESTEP, get_physics, make_env
 from meped_rl.gaits import drive_function, gait_schedule, gait_speed
+from meped_rl.kinematics import model_gravity
+from meped_rl.kinematics import yaw as base_yaw
 from meped_rl.rewards.energy import servo_power
+from meped_rl.rewards.transforms import RewardOptions
 
-V_MIN = 0.02  # m/s, the reward's COT speed floor
-STANDARD_GRAVITY = 9.81
+#: m/s: the episode's COT divides by at least this mean speed, the floor of the reward's gait-averaged COT
+V_MIN = RewardOptions().gait_cot_v_min
 
 
 # ------------------------------------------------------------------------------------------------
@@ -139,11 +142,6 @@ def _first_episode_mask(td: TensorDictBase) -> torch.Tensor:
     return before == 0
 
 
-def _yaw(quat: torch.Tensor) -> torch.Tensor:
-    w, x, y, z = quat.unbind(-1)
-    return torch.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
-
-
 def zmp_inside_support(zmp_xy: torch.Tensor, foot_xy: torch.Tensor,
                        contact: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Whether ``zmp_xy [..., 2]`` is inside the convex hull of the feet down (``foot_xy [..., 4, 2]``,
@@ -171,7 +169,7 @@ def episode_metrics(td: TensorDictBase, variant: str = "simplified") -> dict[str
     idx = torch.arange(td.shape[0])
     m = mask.double()
     start, end = td["base_pos"][:, 0, :2].double(), nxt["base_pos"][idx, last, :2].double()
-    yaw_before, yaw_after = _yaw(td["base_quat"].double()), _yaw(nxt["base_quat"].double())
+    yaw_before, yaw_after = base_yaw(td["base_quat"].double()), base_yaw(nxt["base_quat"].double())
     turn = torch.remainder(yaw_after - yaw_before + math.pi, 2 * math.pi) - math.pi  # each step's yaw change
     mid = yaw_before + 0.5 * turn
     step = (nxt["base_pos"][..., :2] - td["base_pos"][..., :2]).double()
@@ -187,7 +185,8 @@ def episode_metrics(td: TensorDictBase, variant: str = "simplified") -> dict[str
     p_mech, p_elec = servo_power(nxt["actuator_force"].double(), nxt["joint_vel"].double())
     energy = ((p_mech + p_elec) * mask).sum(-1) * CONTROL_TIMESTEP
     mass = total_mass(variant)
-    cot = energy / (mass * STANDARD_GRAVITY * torch.maximum(forward, V_MIN * seconds))
+    gravity = math.sqrt(sum(g * g for g in model_gravity(variant)))
+    cot = energy / (mass * gravity * torch.maximum(forward, V_MIN * seconds))
     stability = (nxt["reward_terms", "stability"].reshape(td.shape).double() * m).sum(-1) / m.sum(-1)
     inside, polygon = zmp_inside_support(nxt["reward_info", "zmp"][..., :2].double(),
                                          nxt["foot_pos"][..., :2].double(), nxt["foot_contact"] > 0.5)
@@ -302,7 +301,7 @@ def plot_rollout(td: TensorDictBase, out_dir: str | Path, title: str) -> list[Pa
     fig.suptitle(f"{title}: joint trajectories")
     paths.append(_save(fig, out_dir / "joints.png"))
 
-    yaw = _yaw(nxt["base_quat"].double()).numpy()
+    yaw = base_yaw(nxt["base_quat"].double()).numpy()
     vel = nxt["base_lin_vel"][:, :2].double().numpy()
     v_fwd = vel[:, 0] * np.cos(yaw) + vel[:, 1] * np.sin(yaw)  # heading frame
     v_lat = -vel[:, 0] * np.sin(yaw) + vel[:, 1] * np.cos(yaw)
