@@ -9,14 +9,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from meped_rl.assets import thigh_length, total_mass
-from meped_rl.gaits import drive_function, gait_speed
+from meped_rl.assets import total_mass
+from meped_rl.gaits.controller import GaitController
 from meped_rl.training.evaluation import (
-    ScriptedGait,
     episode_metrics,
     evaluate_policy,
     plot_rollout,
-    schedule_gait_for_speed,
     summarize,
     walks,
     write_video,
@@ -107,22 +105,10 @@ def test_zmp_inside_support_polygon():
     assert not polygon
 
 
-def test_schedule_gait_inverts_eq_3_12_and_the_scripted_gait_is_the_drive_function():
-    ts, tw, th, tk = schedule_gait_for_speed(0.08)
-    assert float(gait_speed(ts, tw, th, thigh_length())) == pytest.approx(0.08, rel=1e-6)
-    assert ts / (ts + tw) == pytest.approx(0.75)
-    with pytest.raises(ValueError, match="outside"):
-        schedule_gait_for_speed(0.5)
-    gait = ScriptedGait(0.45, 0.15, 0.3, 0.7)
-    td = TensorDict({"step_count": torch.arange(30).reshape(30, 1)}, batch_size=[30])
-    expected = drive_function((torch.arange(30) + 1) * 0.02, 0.45, 0.15, 0.3, 0.7)
-    torch.testing.assert_close(gait(td)["action"], expected.float())
-
-
 @pytest.mark.smoke
 def test_scripted_gait_walks_plausibly_on_the_real_env(tmp_path):
-    """The lead's measured gait (T = 0.6 s, theta_h = 0.3, theta_k = 0.7: 0.100 m/s over 8 s) over 3 s."""
-    summary, td, frames = evaluate_policy(ScriptedGait(0.45, 0.15, 0.3, 0.7), "walk", 0.1, episodes=2, seconds=3.0,
+    """The gait controller on the measured library, commanded 0.1 m/s straight ahead, over 3 s."""
+    summary, td, frames = evaluate_policy(GaitController(2), "walk", 0.1, episodes=2, seconds=3.0,
                                           render=(48, 64), render_seconds=0.4)
     assert summary["falls"] == 0 and summary["episodes"] == 2
     assert 0.06 < summary["forward_speed"] < 0.14  # the first seconds include the start from standing

@@ -1,7 +1,8 @@
 """Deterministic evaluation of MePed policies: episodes, metrics, plots and a rollout video.
 
-Policies: the DNN-CPG actor (pre-trained or fine-tuned) and the scripted drive-function gait
-(:class:`ScriptedGait`, SPEC §3), all as TensorDict modules run under deterministic exploration.
+Policies: the DNN-CPG actor (pre-trained or fine-tuned) and the scripted gait controller on the measured
+gait library (:class:`meped_rl.gaits.controller.GaitController`), all as TensorDict modules run under
+deterministic exploration.
 
 Per episode (up to and including its first ``done`` step), from MuJoCo's own quantities, for the
 command ``[v_forward, yaw_rate]`` of ``meped_rl.envs.command`` (fixed or a scripted sequence):
@@ -35,9 +36,8 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from meped_rl.assets import actuator_ranges, total_mass
+from meped_rl.assets import total_mass
 from meped_rl.envs import CONTROL_TIMESTEP, get_physics, make_env
-from meped_rl.gaits import drive_function, gait_schedule, gait_speed
 from meped_rl.kinematics import model_gravity
 from meped_rl.kinematics import yaw as base_yaw
 from meped_rl.rewards.energy import servo_power
@@ -45,57 +45,6 @@ from meped_rl.rewards.transforms import RewardOptions
 
 #: m/s: the episode's COT divides by at least this mean speed, the floor of the reward's gait-averaged COT
 V_MIN = RewardOptions().gait_cot_v_min
-
-
-# ------------------------------------------------------------------------------------------------
-# The scripted gait
-# ------------------------------------------------------------------------------------------------
-class ScriptedGait(TensorDictModuleBase):
-    """Open-loop drive-function gait (eq. 3.6–3.11): action at step k (``step_count``) = the ideal
-    angles at t = (k + 1) dt, clipped to the actuator ranges (the DNN-CPG's timing convention)."""
-
-    def __init__(self, t_stance: float, t_swing: float, theta_hip: float, theta_knee: float,
-                 variant: str = "simplified", dt: float = CONTROL_TIMESTEP):
-        super().__init__()
-        self.params = (float(t_stance), float(t_swing), float(theta_hip), float(theta_knee))
-        self.dt = float(dt)
-        ranges = torch.as_tensor(actuator_ranges(variant), dtype=torch.float32)
-        self.register_buffer("low", ranges[:, 0])
-        self.register_buffer("high", ranges[:, 1])
-        self.in_keys = ["step_count"]
-        self.out_keys = ["action"]
-
-    @property
-    def period(self) -> float:
-        return self.params[0] + self.params[1]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        steps = tensordict.get("step_count").reshape(*tensordict.batch_size, 1).to(torch.float64)
-        t = (steps + 1.0) * self.dt
-        angles = drive_function(t, *self.params)[..., 0, :].to(torch.float32)
-        tensordict.set("action", torch.clamp(angles, self.low, self.high))
-        return tensordict
-
-
-def schedule_gait_for_speed(speed: float, period: tuple[float, float] = (1.6, 0.6),
-                            duty_factor: float | tuple[float, float] = 0.75,
-                            theta_hip: tuple[float, float] = (0.15, 0.5),
-                            theta_knee: tuple[float, float] = (0.3, 0.6)) -> tuple[float, float, float, float]:
-    """(T_st, T_sw, theta_h, theta_k) of a pre-training schedule (``gait_schedule`` with these arguments)
-    whose eq. 3.12 speed is ``speed``: the drive function the pre-trained DNN-CPG imitates at that command
-    (bisection on s)."""
-    def v(s: float) -> float:
-        g = gait_schedule([s], period, duty_factor, theta_hip, theta_knee)
-        return float(gait_speed(g.t_stance, g.t_swing, g.theta_hip)[0])
-
-    lo, hi = 0.0, 1.0
-    if not v(lo) <= speed <= v(hi):
-        raise ValueError(f"speed {speed} m/s is outside the schedule's eq. 3.12 range [{v(lo):.4f}, {v(hi):.4f}]")
-    for _ in range(50):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if v(mid) < speed else (lo, mid)
-    g = gait_schedule([0.5 * (lo + hi)], period, duty_factor, theta_hip, theta_knee)
-    return float(g.t_stance[0]), float(g.t_swing[0]), float(g.theta_hip[0]), float(g.theta_knee[0])
 
 
 # ------------------------------------------------------------------------------------------------
