@@ -36,7 +36,7 @@ import torch
 from meped_rl.envs import CONTROL_TIMESTEP
 from meped_rl.envs.command import forward_speed
 from meped_rl.training.config import ConfigError
-from meped_rl.training.evaluation import _pyplot, episode_metrics, summarize
+from meped_rl.training.evaluation import episode_metrics, summarize
 from meped_rl.training.gait_analysis import (
     classify_gait,
     cot_at_speed,
@@ -48,6 +48,7 @@ from meped_rl.training.gait_analysis import (
     plot_gait_vs_speed,
     transition_speed,
 )
+from meped_rl.training.plotting import pyplot
 
 HERE = Path(__file__).resolve().parent
 SEED = 1_000_500_000  # evaluation seeds (meped_rl.envs.arena.EVALUATION_SEEDS), apart from evaluate.py's
@@ -137,7 +138,7 @@ def speed_ramp(evaluate: ModuleType, cfg: Any, name: str, top: float, args: argp
                         "forward_speed": float(speed[:, s:s + w].mean()), "gait": g["gait"],
                         "duty_factor": g["duty_factor"]})
     up = [x for x in windows if x["t"] <= 10.5]
-    plt = _pyplot()
+    plt = pyplot()
     t = (np.arange(command.shape[1]) + 1) * CONTROL_TIMESTEP
     fig, ax = plt.subplots(figsize=(9, 3.5))
     ax.plot(t, command[0], "k--", label="command")

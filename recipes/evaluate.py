@@ -283,9 +283,9 @@ def _footfall(extras: dict[str, Any], path: Path, title: str) -> Path:
 def grid_plots(cfg: Config, results: list[dict[str, Any]], out: Path) -> dict[str, list[Path]]:
     """Per policy: commanded vs achieved speed and yaw rate, and the top-down path of the ``path`` segments;
     one COT-vs-speed figure (library gaits and every policy) -- keyed by policy (the COT one by the first)."""
-    from meped_rl.training.evaluation import _pyplot
+    from meped_rl.training.plotting import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     out.mkdir(parents=True, exist_ok=True)
     figures: dict[str, list[Path]] = {name: [] for name in cfg.policies}
     for name in cfg.policies:
@@ -326,9 +326,9 @@ def grid_plots(cfg: Config, results: list[dict[str, Any]], out: Path) -> dict[st
 
 def plot_path(cfg: Config, name: str, path: Path) -> Path:
     """Top-down path of one episode of the ``path`` segments (first variant, flat, randomisation off)."""
-    from meped_rl.training.evaluation import _pyplot
+    from meped_rl.training.plotting import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     sequence = [list(row) for row in zip(cfg.path.durations, cfg.path.speeds, cfg.path.yaw_rates, strict=True)]
     seconds = sum(row[0] for row in sequence) + cfg.path.ramp_duration
     td, _ = rollout(name, cfg, "walk", cfg.variants[0], False, [(0.0, 0.0)], cfg.seed, seconds, sequence=sequence)

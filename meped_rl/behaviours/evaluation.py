@@ -116,12 +116,11 @@ def _draw_layout(ax, layout: Layout) -> None:
 
 def plot_paths(result: dict[str, Any], path: str | Path, title: str, count: int = 6) -> Path:
     """Top-down plot of the first ``count`` episodes: obstacles, start, goal / object and the base's path."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.patches as patches
-    import matplotlib.pyplot as plt
 
+    from meped_rl.training.plotting import pyplot, save_figure
+
+    plt = pyplot()
     count = min(count, len(result["paths"]))
     cols = min(count, 3)
     rows = math.ceil(count / cols)
@@ -143,21 +142,14 @@ def plot_paths(result: dict[str, Any], path: str | Path, title: str, count: int 
         ax.set_title(f"episode {i}: {'success' if ok else 'no success'}, "
                      f"{result['metrics']['collisions'][i]} collisions", fontsize=9)
     fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
 
 
 def save_strip(frames: list[np.ndarray], path: str | Path) -> Path:
     """The camera frames side by side as one PNG."""
-    import matplotlib
+    from meped_rl.training.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     plt.imsave(path, np.concatenate(frames, axis=1))

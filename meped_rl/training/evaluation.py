@@ -42,6 +42,7 @@ from meped_rl.kinematics import model_gravity
 from meped_rl.kinematics import yaw as base_yaw
 from meped_rl.rewards.energy import servo_power
 from meped_rl.rewards.transforms import RewardOptions
+from meped_rl.training.plotting import pyplot, save_figure
 
 #: m/s: the episode's COT divides by at least this mean speed, the floor of the reward's gait-averaged COT
 V_MIN = RewardOptions().gait_cot_v_min
@@ -204,15 +205,6 @@ def evaluate_policy(policy: TensorDictModuleBase, task: str, speed: float, episo
 # ------------------------------------------------------------------------------------------------
 # Plots and video
 # ------------------------------------------------------------------------------------------------
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def gait_period(td: TensorDictBase) -> float:
     """Gait period (s) of robot 0 from the FFT of its FR hip angle (``meped_rl.gaits.fundamental_frequency``)."""
     from meped_rl.gaits import fundamental_frequency
@@ -227,7 +219,7 @@ def plot_rollout(td: TensorDictBase, out_dir: str | Path, title: str) -> list[Pa
     cycle (as the report's Fig. 4.7/4.8) of robot 0; returns the PNG paths."""
     from meped_rl.assets import ACTUATOR_NAMES
 
-    plt = _pyplot()
+    plt = pyplot()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     mask = _first_episode_mask(td)[0]
@@ -248,7 +240,7 @@ def plot_rollout(td: TensorDictBase, out_dir: str | Path, title: str) -> list[Pa
     axes[-1, 0].set_xlabel("t (s)")
     axes[-1, 1].set_xlabel("t (s)")
     fig.suptitle(f"{title}: joint trajectories")
-    paths.append(_save(fig, out_dir / "joints.png"))
+    paths.append(save_figure(fig, out_dir / "joints.png"))
 
     yaw = base_yaw(nxt["base_quat"].double()).numpy()
     vel = nxt["base_lin_vel"][:, :2].double().numpy()
@@ -266,7 +258,7 @@ def plot_rollout(td: TensorDictBase, out_dir: str | Path, title: str) -> list[Pa
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"{title}: body velocity")
-    paths.append(_save(fig, out_dir / "velocity.png"))
+    paths.append(save_figure(fig, out_dir / "velocity.png"))
 
     zmp = nxt["reward_info", "zmp"][:, :2].double().numpy()
     feet = nxt["foot_pos"][:, :, :2].double().numpy()
@@ -288,7 +280,7 @@ def plot_rollout(td: TensorDictBase, out_dir: str | Path, title: str) -> list[Pa
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"{title}: ZMP and support polygons (green)")
-    paths.append(_save(fig, out_dir / "zmp.png"))
+    paths.append(save_figure(fig, out_dir / "zmp.png"))
 
     fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
     tc = t[start:stop] - t[start]
@@ -298,16 +290,8 @@ def plot_rollout(td: TensorDictBase, out_dir: str | Path, title: str) -> list[Pa
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("t within the gait cycle (s)")
     fig.suptitle(f"{title}: reward terms over one gait cycle")
-    paths.append(_save(fig, out_dir / "reward_terms.png"))
+    paths.append(save_figure(fig, out_dir / "reward_terms.png"))
     return paths
-
-
-def _save(fig, path: Path) -> Path:
-    """Lay out, write (100 dpi) and close a figure; return its path."""
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    _pyplot().close(fig)
-    return path
 
 
 def _convex_hull(points: np.ndarray) -> np.ndarray:

@@ -32,6 +32,7 @@ import numpy as np
 
 from meped_rl.assets import LEGS
 from meped_rl.gaits.drive import PHASE_PATTERNS
+from meped_rl.training.plotting import pyplot, save_figure
 
 STAND_DUTY = 0.97  # every foot down for at least this fraction of the steps: standing (or shuffling)
 MATCH_TOLERANCE = 0.1  # fraction of a period: farther than this from every pattern is "other"
@@ -139,20 +140,11 @@ def cot_at_speed(curve: Sequence[dict[str, float]], speed: float) -> float:
 # ------------------------------------------------------------------------------------------------
 # Plots
 # ------------------------------------------------------------------------------------------------
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_footfall(contact: np.ndarray, dt: float, path: str | Path, title: str,
                   command: np.ndarray | None = None) -> Path:
     """Footfall diagram of one robot: a bar per leg where its foot is down (``contact [T, 4]``), with the
     commanded forward speed (``command [T, 2]``) under it if given."""
-    plt = _pyplot()
+    plt = pyplot()
     down = _check_contact(contact)
     t = np.arange(down.shape[0]) * dt
     rows = 2 if command is not None else 1
@@ -172,14 +164,14 @@ def plot_footfall(contact: np.ndarray, dt: float, path: str | Path, title: str,
         axes[1, 0].set_ylabel("v command (m/s)")
         axes[1, 0].grid(alpha=0.3)
     axes[-1, 0].set_xlabel("t (s)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_cot_curves(library: dict[str, list[dict[str, float]]],
                     closed_loop: dict[str, Sequence[tuple[float, float]]], path: str | Path, title: str) -> Path:
     """COT against forward speed: the library's walk-only and trot-only curves (open loop) and each
     ``closed_loop`` name's (achieved speed, COT) points."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for k, (pattern, rows) in enumerate(library.items()):
         rows = sorted(rows, key=lambda r: r["forward_speed"])  # the walk's speed is not monotonic in position
@@ -194,14 +186,14 @@ def plot_cot_curves(library: dict[str, list[dict[str, float]]],
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     ax.set_title(title)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_gait_vs_speed(speeds: Sequence[float], duty: np.ndarray, offsets: np.ndarray, path: str | Path,
                        title: str, transition: float | None = None) -> Path:
     """Mean duty factor and each leg's phase offset (``duty [N]``, ``offsets [N, 4]``) against the commanded
     speed, the walk / trot templates dotted and the transition speed as a vertical line."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
     axes[0].plot(speeds, duty, "k.-")
     axes[0].axhline(0.75, color="C0", ls=":", label="walk beta 0.75")
@@ -219,13 +211,4 @@ def plot_gait_vs_speed(speeds: Sequence[float], duty: np.ndarray, offsets: np.nd
         if transition is not None:
             ax.axvline(transition, color="r", lw=1)
     fig.suptitle(title)
-    return _save(fig, path)
-
-
-def _save(fig, path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    _pyplot().close(fig)
-    return path
+    return save_figure(fig, path)

@@ -26,6 +26,7 @@ import torch
 
 from meped_rl.gaits import gait_schedule, mu_target
 from meped_rl.training.config import Config, Field
+from meped_rl.training.plotting import pyplot, save_figure
 from meped_rl.training.pretrain import (
     EXPERIMENTS,
     RUNS,
@@ -286,18 +287,9 @@ def write_comparison(metrics: dict[str, Any], out: Path) -> str:
     return text
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_losses(result: RunResult, path: Path) -> None:
     """Training loss curves (log scale), as the report's Fig. 3.12 / 3.13."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     labels = {"trajectory": "trajectory (normalised MSE)", "omega": "omega (rel. MSE)", "mu": "mu (rel. MSE)"}
     for key, label in labels.items():
@@ -308,16 +300,14 @@ def plot_losses(result: RunResult, path: Path) -> None:
     ax.set_title(f"{result.name}: training loss")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def plot_trajectories(result: RunResult, path: Path) -> None:
     """Predicted vs ideal joint trajectories, as the report's Fig. 3.14–3.17."""
     from meped_rl.assets import ACTUATOR_NAMES
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(4, 2, figsize=(9, 8), sharex=True)
     t = result.figure["time"].numpy()
     ideal, pred = result.figure["ideal"].numpy(), result.figure["pred"].numpy()
@@ -335,6 +325,4 @@ def plot_trajectories(result: RunResult, path: Path) -> None:
         ts, tw, th, tk = result.figure["gait"].tolist()
         title += f" (held-out gait T_st={ts:.3f} s, T_sw={tw:.3f} s, θ_h={th:.2f}, θ_k={tk:.2f} rad)"
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)

@@ -74,11 +74,9 @@ def read_csv_scalars(log_dir: str | Path) -> dict[str, tuple[list[float], list[f
 
 def plot_training_curves(log_dir: str | Path, path: str | Path, eval_log: str | Path | None = None) -> Path | None:
     """Training curves (reward and terms per step, losses, the periodic evaluations) vs env frames."""
-    import matplotlib
+    from meped_rl.training.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     scalars = read_csv_scalars(log_dir)
     if not scalars:
         return None
@@ -112,12 +110,7 @@ def plot_training_curves(log_dir: str | Path, path: str | Path, eval_log: str | 
         ax.set_title(title)
         ax.set_xlabel("env frames")
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def write_report(path: str | Path, *, title: str, results: Sequence[dict[str, Any]],
