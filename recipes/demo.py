@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
-import math
 import os
 import platform
 import sys
@@ -26,7 +25,7 @@ from types import ModuleType
 
 import torch
 
-from meped_rl.assets import actuator_ranges, thigh_length
+from meped_rl.assets import actuator_ranges
 from meped_rl.training.config import ConfigError, load_config
 from meped_rl.training.report import plot_training_curves, text_table, write_report
 
@@ -49,11 +48,6 @@ def _recipe(name: str) -> ModuleType:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
-
-
-def _pair(value):
-    """A config value that may be one number or a (slowest, fastest) list, as ``gait_schedule`` takes it."""
-    return tuple(value) if isinstance(value, list | tuple) else value
 
 
 def _load_average() -> str:
@@ -138,20 +132,20 @@ def main(argv: list[str] | None = None) -> int:
 
 def _sections(args, pre_cfg, pre_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times, load) -> list[tuple[str, str]]:
     pre = next(iter(pre_metrics.values()))
-    speed = eval_cfg.speeds[0]
-    sched = pre_cfg.full.schedule
-    period, theta = min(sched.period), max(sched.theta_hip)
-    beta = _pair(sched.duty_factor)
-    beta = beta[-1] if isinstance(beta, tuple) else beta
-    swing = (1 - beta) * period
-    justification = (
-        f"Commanded speed {speed} m/s. Eq. 3.12, v = 2 L_T θ_h / T with L_T = {thigh_length():.3f} m, gives "
-        f"{2 * thigh_length() * theta / period:.3f} m/s for the fastest gait of the pre-training schedule "
-        f"(T = {period} s, θ_h = {theta} rad, β = {beta}), whose {2 * theta:.2f} rad hip swing in the {swing:.2f} s "
-        f"swing phase peaks at π θ_h / T_sw = {math.pi * theta / swing:.1f} rad/s (half-sine), at the SG90's "
-        "10.5 rad/s no-load limit: about 0.1 m/s is the top of what the servo allows at β = 0.75. The scripted drive "
-        "function measured in this simulator reaches 0.10–0.12 m/s at this gait (the simulator walks a little faster "
-        "than eq. 3.12 at T = 0.6 s).")
+    env = ddpg_cfg.env
+    dr = env.randomization
+    randomised = (f"domain randomisation on (friction ×{list(dr.friction)}, mass ×{list(dr.mass_scale)}, payload "
+                  f"{list(dr.payload)} of the robot's mass, servo gain ×{list(dr.servo_gain_scale)}, action delay "
+                  f"{list(dr.action_delay)} control steps)" if dr.enabled else "no domain randomisation")
+    commands = (
+        f"Training commands [v_forward, yaw_rate]: v_forward in {list(env.speed_range)} m/s, yaw rate in "
+        f"{list(env.yaw_rate_range)} rad/s, on `{env.task}` ({env.variant}), {randomised}. Pre-training: the "
+        f"{pre_cfg.full.source} gaits (`meped_rl/gaits/library.py`: each drive-function gait paired with the forward "
+        "speed and yaw rate it reaches in MuJoCo). The table's commands (speeds "
+        f"{list(eval_cfg.speeds)} m/s{' and the fastest library gait' if eval_cfg.fastest else ''} x yaw rates "
+        f"{list(eval_cfg.yaw_rates)} rad/s, {eval_cfg.episodes} episodes of {eval_cfg.seconds} s a cell) run on "
+        f"evaluation seeds from {eval_cfg.seed}, which no training run uses; commands other than the training ones "
+        "measure how far the policy generalises.")
     train_text = (
         f"Fine-tuning: {ddpg['frames']} env frames in {ddpg['iteration']} collector iterations, {ddpg['updates']} "
         f"gradient updates, {ddpg['wall_time_s']:.0f} s ({ddpg['frames_per_s']:.0f} frames/s while collecting, "
@@ -159,8 +153,8 @@ def _sections(args, pre_cfg, pre_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times,
         f"{ddpg_cfg.critic.kind} (K = {ddpg_cfg.critic.history}); actor lr {ddpg_cfg.optim.actor_lr}, critic lr "
         f"{ddpg_cfg.optim.critic_lr}, {ddpg_cfg.optim.critic_warmup_updates} critic-only warm-up updates, "
         f"exploration {ddpg_cfg.exploration.kind} σ {ddpg_cfg.exploration.sigma_init}→{ddpg_cfg.exploration.sigma_end}"
-        f" rad; reward weights {dict(ddpg_cfg.env.reward_weights)}; training speeds {list(ddpg_cfg.env.speed_range)}"
-        " m/s. The fine-tuned policy evaluated here is `ddpg/actor_best.pt`, selected on the periodic training"
+        f" rad; reward weights {dict(ddpg_cfg.env.reward_weights)}. The fine-tuned policy evaluated here is"
+        " `ddpg/actor_best.pt`, selected on the periodic training"
         " evaluations (episodes of their own seeds, not those of the table): actors meeting the criterion (walks, and"
         " stability and COT better than the initial actor's on the same episodes) first, then walking ones, then by"
         " the training objective (per-step reward + mean-velocity term).")
@@ -170,7 +164,7 @@ def _sections(args, pre_cfg, pre_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times,
         f"{ddpg_cfg.threads}; load average (1/5/15 min) " + "; ".join(f"{k}: {v}" for k, v in load.items()) + ".")
     pre_text = (f"Pre-training (Experiment 9, shortened): final trajectory NMSE {pre['final']['trajectory_nmse']:.2e},"
                 f" held-out NMSE {pre['heldout']['trajectory_nmse']:.2e}, {pre['wall_time_s']:.0f} s.")
-    return [("Commanded speed", justification), ("Pre-training", pre_text), ("Fine-tuning", train_text),
+    return [("Commands", commands), ("Pre-training", pre_text), ("Fine-tuning", train_text),
             ("Machine and timings", machine)]
 
 
