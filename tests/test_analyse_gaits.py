@@ -1,13 +1,12 @@
 """recipes/analyse_gaits.py: a tiny speed sweep of the gait controller writes strict JSON and the plots."""
 
-import importlib.util
 import json
 from pathlib import Path
 
+from recipe_helpers import load_recipe
+
 ROOT = Path(__file__).resolve().parents[1]
-SPEC = importlib.util.spec_from_file_location("analyse_gaits_recipe", ROOT / "recipes" / "analyse_gaits.py")
-analyse = importlib.util.module_from_spec(SPEC)
-SPEC.loader.exec_module(analyse)
+analyse = load_recipe("analyse_gaits")
 
 
 def test_tiny_sweep_of_the_gait_controller(tmp_path):

@@ -5,6 +5,7 @@ import math
 import mujoco
 import numpy as np
 import torch
+from recipe_helpers import load_recipe
 from tensordict import TensorDict
 
 from meped_rl.behaviours.baselines import EVERY, BraitenbergAvoidance, RandomWalkSearch, red_pixels
@@ -100,14 +101,9 @@ def test_search_approaches_a_ball_in_view_and_faces_it():
 
 
 def test_recipe_writes_results_and_plots_and_prints_one_json_line(tmp_path, capsys):
-    import importlib.util
     import json
-    from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "recipes" / "evaluate_behaviours.py"
-    spec = importlib.util.spec_from_file_location("evaluate_behaviours", path)
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
+    recipe = load_recipe("evaluate_behaviours")
     assert recipe.main(["--out", str(tmp_path), "run=t", "episodes=2", "seconds=1.0", "plot_episodes=2",
                         "strip_every=0.4"]) == 0
     summaries = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

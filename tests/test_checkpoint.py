@@ -1,13 +1,13 @@
 """DDPG checkpoints: resume reproduces the uninterrupted run exactly; RNG round trip; bad checkpoints; NaN stop."""
 
 import hashlib
-import importlib.util
 import json
 import random
 from pathlib import Path
 
 import pytest
 import torch
+from recipe_helpers import TINY_DDPG, load_recipe
 
 from meped_rl.envs import make_env
 from meped_rl.training.checkpoint import (
@@ -20,29 +20,15 @@ from meped_rl.training.checkpoint import (
 )
 from meped_rl.training.config import load_config
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = ["actor.init=scratch", "env.num_envs=2", "env.episode_steps=10", "optim.batch_size=8", "optim.utd_ratio=0.1",
-        "optim.critic_warmup_updates=2", "critic.history=2", "critic.state_hidden=[8]", "critic.hidden_size=8",
-        "critic.head_hidden=[8]", "collector.warmup_frames=20", "replay_buffer.size=500", "logger.eval_every=100",
-        "logger.eval_episodes=1", "logger.eval_seconds=0.1", "logger.checkpoint_every=1", "logger.progress=false",
-        "optim.bc_weight=1.0", "actor.trainable=all", "optim.compile=false"]
-
-
-def _recipe():
-    spec = importlib.util.spec_from_file_location("train_ddpg_recipe", ROOT / "recipes" / "train_ddpg.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 def _cfg(recipe, *overrides):
-    return load_config(recipe.DEFAULT_CONFIG, recipe.SCHEMA, [*TINY, *overrides])
+    return load_config(recipe.DEFAULT_CONFIG, recipe.SCHEMA, [*TINY_DDPG, *overrides])
 
 
 @pytest.mark.parametrize("replay", [(), ("replay_buffer.memmap=true", "replay_buffer.sampler=slice",
                                            "replay_buffer.slice_len=4")], ids=["memory-random", "memmap-slice"])
 def test_resume_reproduces_the_uninterrupted_run(tmp_path, replay):
-    recipe = _recipe()
+    recipe = load_recipe("train_ddpg")
     full = recipe.train(_cfg(recipe, "collector.total_frames=80", *replay), tmp_path / "full")
     recipe.train(_cfg(recipe, "collector.total_frames=40", *replay), tmp_path / "split")
     resumed = recipe.train(_cfg(recipe, "collector.total_frames=80", "resume=true", *replay), tmp_path / "split")
@@ -118,14 +104,14 @@ def test_missing_incomplete_corrupt_and_foreign_checkpoints_are_clear_errors(tmp
 
 
 def test_weights_that_do_not_fit_name_the_part(tmp_path):
-    recipe = _recipe()
+    recipe = load_recipe("train_ddpg")
     recipe.train(_cfg(recipe, "collector.total_frames=40"), tmp_path)
     with pytest.raises(CheckpointError, match="'loss' weights do not fit"):
         load_checkpoint(tmp_path / "checkpoint", modules={"loss": torch.nn.Linear(2, 2)})
 
 
 def test_nan_loss_stops_with_a_message_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
-    recipe = _recipe()
+    recipe = load_recipe("train_ddpg")
     real_update = recipe.update
     calls = {"n": 0}
 

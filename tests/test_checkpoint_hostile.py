@@ -6,7 +6,6 @@ the two renames of the atomic write, a kill after the last checkpoint, a changed
 """
 
 import hashlib
-import importlib.util
 import json
 import pickle
 import shutil
@@ -14,32 +13,18 @@ from pathlib import Path
 
 import pytest
 import torch
+from recipe_helpers import TINY_DDPG, load_recipe
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from meped_rl.training.checkpoint import CheckpointError, read_checkpoint
 from meped_rl.training.config import ConfigError, load_config
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = ["actor.init=scratch", "env.num_envs=2", "env.episode_steps=10", "optim.batch_size=8", "optim.utd_ratio=0.1",
-        "optim.critic_warmup_updates=2", "critic.history=2", "critic.state_hidden=[8]", "critic.hidden_size=8",
-        "critic.head_hidden=[8]", "collector.warmup_frames=20", "replay_buffer.size=500", "logger.eval_every=100",
-        "logger.eval_episodes=1", "logger.eval_seconds=0.1", "logger.checkpoint_every=1", "logger.progress=false",
-        "optim.bc_weight=1.0", "actor.trainable=all", "optim.compile=false"]
-
-
-def _recipe():
-    spec = importlib.util.spec_from_file_location("train_ddpg_recipe", ROOT / "recipes" / "train_ddpg.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-RECIPE = _recipe()
+RECIPE = load_recipe("train_ddpg")
 
 
 def _cfg(*overrides):
-    return load_config(RECIPE.DEFAULT_CONFIG, RECIPE.SCHEMA, [*TINY, *overrides])
+    return load_config(RECIPE.DEFAULT_CONFIG, RECIPE.SCHEMA, [*TINY_DDPG, *overrides])
 
 
 @pytest.fixture(scope="module")
@@ -156,7 +141,7 @@ def test_a_broken_checkpoint_exits_2_with_one_line_naming_the_file(run, capsys):
     run = run.rename(outputs / "r" / "ddpg")  # where main() looks for run=r
     victim = _largest_replay_file(run / "checkpoint")
     victim.unlink()
-    assert RECIPE.main(["--out", str(outputs), "run=r", *TINY, "collector.total_frames=80", "resume=true"]) == 2
+    assert RECIPE.main(["--out", str(outputs), "run=r", *TINY_DDPG, "collector.total_frames=80", "resume=true"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("train_ddpg: ") and victim.name in err and "\n" not in err
 
@@ -262,7 +247,7 @@ def test_resuming_a_finished_run_says_there_is_nothing_left(run):
 
 # ---- 5. exit codes and start-up checks ---------------------------------------------------------------
 def _main(tmp_path, *overrides, config=None):
-    argv = ["--out", str(tmp_path), "run=t", *TINY, *overrides]
+    argv = ["--out", str(tmp_path), "run=t", *TINY_DDPG, *overrides]
     return RECIPE.main(argv if config is None else ["--config", str(config), *argv])
 
 

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from recipe_helpers import load_recipe
 from torchrl.envs import Compose, DMControlEnv, DoubleToFloat, InitTracker, StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -192,11 +193,7 @@ def test_config_errors_name_the_key():
 
 @pytest.mark.smoke
 def test_multi_process_collector_runs_the_recipe(tmp_path):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("train_ddpg_recipe", CONFIG.parents[1] / "train_ddpg.py")
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
+    recipe = load_recipe("train_ddpg")
     cfg = tiny_cfg("collector.num_workers=2", "env.episode_steps=10", "collector.total_frames=80",
                    "collector.warmup_frames=40", "logger.eval_episodes=2", "logger.eval_seconds=0.1",
                    "logger.progress=false", "optim.utd_ratio=0.1")

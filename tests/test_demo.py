@@ -1,19 +1,17 @@
 """`make demo` end to end at tiny sizes: pre-training, DDPG, evaluation of the three policies, the report."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from recipe_helpers import load_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.smoke
 def test_quick_demo_writes_the_report(tmp_path):
-    spec = importlib.util.spec_from_file_location("demo_recipe", ROOT / "recipes" / "demo.py")
-    demo = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(demo)
+    demo = load_recipe("demo")
     assert demo.main(["--run", "tiny", "--out", str(tmp_path), "--quick"]) == 0
     root = tmp_path / "tiny"
     report = (root / "report.md").read_text()

@@ -1,12 +1,12 @@
 """recipes/evaluate.py: the command grid (rows, per-robot commands in one batched env, randomisation, plots,
 strict JSON) on a tiny grid of the scripted gait controller, and its config errors."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from recipe_helpers import load_recipe
 
 from meped_rl.assets import total_mass
 from meped_rl.envs import make_env
@@ -14,9 +14,7 @@ from meped_rl.gaits.controller import GaitController
 from meped_rl.training.evaluation import episode_metrics, run_episodes
 
 ROOT = Path(__file__).resolve().parents[1]
-SPEC = importlib.util.spec_from_file_location("evaluate_recipe", ROOT / "recipes" / "evaluate.py")
-evaluate = importlib.util.module_from_spec(SPEC)
-SPEC.loader.exec_module(evaluate)
+evaluate = load_recipe("evaluate")
 
 TINY = ["preset=quick", "policies=[scripted]", "speeds=[0.0,0.1]", "yaw_rates=[-0.4,0.4]", "seconds=1.0",
         "video.enabled=false"]

@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from recipe_helpers import load_recipe
 
 from meped_rl.assets import ACTUATOR_NAMES, actuator_ranges
 from meped_rl.export.pipeline import deploy_wrapper, export_policy
@@ -74,17 +75,6 @@ def test_bad_export_arguments(tmp_path):
     np.testing.assert_equal(list(tmp_path.iterdir()), [])
 
 
-def _recipe():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "recipes" / "export.py"
-    spec = importlib.util.spec_from_file_location("export_recipe", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _pretrain_checkpoint(path, core):
     from meped_rl.training.pretrain import RunResult, save_checkpoint
 
@@ -95,7 +85,7 @@ def test_recipe_exports_a_pretraining_checkpoint(tmp_path, capsys):
     ckpt = _pretrain_checkpoint(tmp_path / "ckpt.pt", _core())
     out = tmp_path / "export"
     args = [f"checkpoint={ckpt}", f"out_dir={out}", "steps=30", "command.forward_range=[0.03,0.05]"]
-    assert _recipe().main(args) == 0
+    assert load_recipe("export").main(args) == 0
     assert sorted(p.name for p in out.iterdir()) == ["dnn_cpg.pt", "dnn_cpg.pt.json", "dnn_cpg.pt2",
                                                      "dnn_cpg.pt2.json"]  # fmt: skip
     assert "closed loop 30 steps" in capsys.readouterr().out
@@ -119,13 +109,13 @@ def test_recipe_refuses_a_name_that_leaves_out_dir(tmp_path, capsys):
     ckpt = _pretrain_checkpoint(tmp_path / "ckpt.pt", _core())
     out = tmp_path / "a" / "b"
     args = [f"checkpoint={ckpt}", f"out_dir={out}", "name=../../x", "steps=5", "formats=[torchscript]"]
-    assert _recipe().main(args) == 2
+    assert load_recipe("export").main(args) == 2
     assert "plain file stem" in capsys.readouterr().err
     assert [p.name for p in tmp_path.rglob("*")] == ["ckpt.pt"]
 
 
 def test_recipe_refuses_missing_foreign_and_corrupt_checkpoints(tmp_path, capsys):
-    recipe = _recipe()
+    recipe = load_recipe("export")
     assert recipe.main([f"checkpoint={tmp_path / 'nope.pt'}", f"out_dir={tmp_path}"]) == 2
     assert "does not exist" in capsys.readouterr().err
     torch.save({"format": "something else", "state_dict": {}}, tmp_path / "foreign.pt")
@@ -152,7 +142,7 @@ def test_default_config_points_at_the_pretraining_checkpoint():
 
     from meped_rl.training.config import load_config
 
-    recipe = _recipe()
+    recipe = load_recipe("export")
     cfg = load_config(recipe.DEFAULT_CONFIG, recipe.SCHEMA)  # the default export config validates
     run = yaml.safe_load(recipe.DEFAULT_CONFIG.with_name("pretrain.yaml").read_text())["run"]
     assert Path(cfg["checkpoint"]) == Path("outputs") / run / "pretrain" / "checkpoint.pt"
@@ -166,7 +156,7 @@ def test_recipe_exports_c_validated_in_closed_loop(tmp_path):
     ckpt = _pretrain_checkpoint(tmp_path / "ckpt.pt", _core())
     out = tmp_path / "export"
     args = [f"checkpoint={ckpt}", f"out_dir={out}", "formats=[c]", "steps=60", "c.calibration_steps=40"]
-    assert _recipe().main(args) == 0
+    assert load_recipe("export").main(args) == 0
     assert sorted(p.name for p in out.iterdir()) == ["dnn_cpg_c", "dnn_cpg_c.json"]
     side = json.loads((out / "dnn_cpg_c.json").read_text())
     assert side["artefact"] == "c" and side["validation"]["closed_loop_steps"] == 60
@@ -179,6 +169,6 @@ def test_recipe_exports_c_validated_in_closed_loop(tmp_path):
     # A tolerance the fixed-point policy cannot meet: refused, nothing published.
     strict = tmp_path / "strict"
     with pytest.raises(ExportValidationError, match="not written"):
-        _recipe().main([f"checkpoint={ckpt}", f"out_dir={strict}", "formats=[c]", "steps=20",
+        load_recipe("export").main([f"checkpoint={ckpt}", f"out_dir={strict}", "formats=[c]", "steps=20",
                         "c.calibration_steps=20", "c.tolerance=1.0e-7"])  # fmt: skip
     assert list(strict.iterdir()) == []

@@ -1,12 +1,12 @@
 """Supervised pre-training (report sec. 3.3.2): loss goes down, checkpoints load safely, the recipe runs."""
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
 
 import pytest
 import torch
+from recipe_helpers import load_recipe
 
 from meped_rl.assets import actuator_ranges
 from meped_rl.gaits.library import load_gait_library
@@ -122,17 +122,11 @@ def test_checkpoint_errors(tmp_path):
         load_pretrained_core(tmp_path / "simple.pt")
 
 
-def load_recipe():
-    """recipes/pretrain.py as a module, without touching sys.path or sys.modules."""
-    spec = importlib.util.spec_from_file_location("_pretrain_recipe", ROOT / "recipes" / "pretrain.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.mark.smoke
 def test_recipe_writes_its_outputs(tmp_path, capsys):
-    recipe = load_recipe()
+    recipe = load_recipe("pretrain")
     assert "pretrain" not in sys.modules and str(ROOT / "recipes") not in sys.path  # nothing leaks to other tests
     args = ["--out", str(tmp_path), "run=t", "full.iterations=10", "full.encoder_iterations=5",
             "full.train_points=3", "progress=false"]

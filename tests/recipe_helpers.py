@@ -1,0 +1,25 @@
+"""Helpers the recipe tests share: load a recipe script as a module, and the DDPG recipe's tiny settings."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from types import ModuleType
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: Overrides that make a `recipes/train_ddpg.py` run take seconds: a scratch actor, 2 robots, tiny networks.
+TINY_DDPG = ["actor.init=scratch", "env.num_envs=2", "env.episode_steps=10", "optim.batch_size=8",
+             "optim.utd_ratio=0.1", "optim.critic_warmup_updates=2", "critic.history=2", "critic.state_hidden=[8]",
+             "critic.hidden_size=8", "critic.head_hidden=[8]", "collector.warmup_frames=20",
+             "replay_buffer.size=500", "logger.eval_every=100", "logger.eval_episodes=1", "logger.eval_seconds=0.1",
+             "logger.checkpoint_every=1", "logger.progress=false", "optim.bc_weight=1.0", "actor.trainable=all",
+             "optim.compile=false"]
+
+
+def load_recipe(name: str) -> ModuleType:
+    """``recipes/<name>.py`` imported as a module (the recipes are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(f"{name}_recipe", ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
