@@ -11,7 +11,7 @@ from meped_rl.gaits.dataset import gait_schedule
 from meped_rl.gaits.drive import TROT_OFFSETS, drive_function, steering_hip_scale
 from meped_rl.gaits.library import SCHEDULES
 
-COMMANDS = torch.tensor([[0.05, 0.0], [0.15, 0.0], [0.0, 0.4], [0.08, -0.3], [0.0, 0.0]])
+COMMANDS = torch.tensor([[0.05, 0.0], [0.15, 0.0], [0.0, 0.4], [0.08, -0.3], [0.0, 0.0], [0.22, 0.0]])
 #: forward speed within 0.015 m/s and yaw rate within 0.05 rad/s of the command, measured over 5 s
 SPEED_TOL, YAW_TOL = 0.015, 0.05
 

@@ -7,11 +7,13 @@ eq. 3.6–3.11) of the gait the measured library (``meped_rl.gaits.library``) sa
 
 **[choose] Inverting the library.** Only the trot family and ``stand`` are used: the trot's measured
 speed rises monotonically along its schedule (the walk's plateaus, so its position does not follow
-from a speed) and steering turns it up to about ±1.2 rad/s. The measured (v, yaw rate) of the trot at
-schedule positions 0 .. 0.875 and every steering value of the library (position 1.0 is left out: its
-yaw rate falls again when steered) are bilinearly interpolated onto a fine (position, steer) grid
+from a speed) and steering turns it up to 1.3–1.5 rad/s in place. The measured (v, yaw rate) of the trot
+at every schedule position and steering value of the library are bilinearly interpolated onto a fine
+(position, steer) grid
 (:data:`FINE_POSITIONS` x :data:`FINE_STEERS`); a command maps to the grid point whose interpolated
-(v, yaw rate) is nearest in the metric ``(dv / 0.05 m/s)^2 + (dw / 0.25 rad/s)^2``. A command with
+(v, yaw rate) is nearest (a search, not an inverse: at position 1.0 a steered trot turns less than at
+0.875, and the search simply finds the turn elsewhere; the straight trot at 1.0 is the library's fastest,
+0.24 m/s) in the metric ``(dv / 0.05 m/s)^2 + (dw / 0.25 rad/s)^2``. A command with
 ``|v| < STAND_SPEED`` and ``|yaw_rate| < STAND_YAW_RATE`` (about half of the slowest trot's speed and of
 the smallest steered yaw rate) stands: hip and knee amplitudes 0.
 
@@ -41,7 +43,7 @@ from meped_rl.gaits.drive import TROT_OFFSETS, drive_function, steering_hip_scal
 from meped_rl.gaits.library import SCHEDULES, load_gait_library
 
 SERVO_SPEED = math.pi / 3.0 / 0.1  # rad/s, SG90 (SPEC §1 [choose]: 0.1 s per 60 deg)
-MAX_POSITION = 0.875  # the fastest trot position used (see the module docstring)
+MAX_POSITION = 1.0  # the fastest trot position used (see the module docstring)
 FINE_POSITIONS = 57  # interpolation grid: positions 0 .. MAX_POSITION
 FINE_STEERS = 81  # steering values -1 .. 1
 METRIC = (0.05, 0.25)  # (m/s, rad/s): the scale of a speed and a yaw-rate error in the nearest-gait search
