@@ -54,7 +54,7 @@ VARIANTS = ("simplified", "meped")
 PRESETS: dict[str, list[str]] = {
     "full": [],
     "quick": ["variants=[simplified]", "speeds=[0.1]", "fastest=false", "yaw_rates=[0.0]", "randomization=[false]",
-              "episodes=2", "seconds=1.0", "path.durations=[0.4,0.4,0.4,0.4]",
+              "episodes=2", "seconds=1.0", "path.durations=[0.4,0.4,0.4,0.4]", "path.ramp_duration=0.2",
               "video.seconds=0.4", "video.height=48", "video.width=64"],
     "demo": ["variants=[simplified]", "speeds=[0.05,0.1]", "fastest=true", "yaw_rates=[-0.4,0.0,0.4]",
              "randomization=[false]", "episodes=5", "seconds=8.0"],

@@ -78,6 +78,10 @@ from meped_rl.training.ddpg import (
 from meped_rl.training.evaluation import evaluate_policy, walks
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "train_ddpg.yaml"
+#: The periodic evaluation's episodes (model selection) use seeds ``seed + SELECTION_SEEDS + k``: inside the
+#: training range (``meped_rl.envs.arena.TRAINING_SEEDS``: the final evaluation's seeds stay unseen) and far
+#: from the training robots' ``seed + 1000 * worker + i``.
+SELECTION_SEEDS = 500_000_000
 
 
 def batch_scalars(batch: Any) -> dict[str, float]:
@@ -192,9 +196,12 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     # ---- collector (built after the checkpoint so its warm-up counts the frames already collected) ----
     env_factory = functools.partial(make_train_env, cfg, actor)  # picklable, for worker processes
     collector = make_collector(cfg, env_factory, policy, env=env, warmup_done=counters["frames"])
+    # the env's RNG states are checkpointed only when it is the one that collects: Ray or worker processes
+    # step envs of their own, which a resumed run re-seeds instead
+    in_process = cfg.collector.backend == "local" and cfg.collector.num_workers == 1
     if payload is not None:
-        restore_rng(payload["rng"], env if cfg.collector.num_workers == 1 else None)
-        if cfg.collector.num_workers > 1:
+        restore_rng(payload["rng"], env if in_process else None)
+        if not in_process:
             collector.set_seed(cfg.seed + counters["iteration"])
     logger = make_logger(cfg.logger.backend, out / "logs")
     fpb = frames_per_batch(cfg)
@@ -209,8 +216,9 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
         """Deterministic episodes of the current actor, logged to eval.jsonl (the first, at iteration 0,
         is the initial actor: the baseline of ``criterion_met``)."""
         summary, _, _ = evaluate_policy(actor, cfg.env.task, cfg.logger.eval_speed, cfg.logger.eval_episodes,
-                                        cfg.logger.eval_seconds, seed=cfg.seed + 10_000, variant=cfg.env.variant,
-                                        primer=actor.make_tensordict_primer(), reward_weights=weights)
+                                        cfg.logger.eval_seconds, seed=cfg.seed + SELECTION_SEEDS,
+                                        variant=cfg.env.variant, primer=actor.make_tensordict_primer(),
+                                        reward_weights=weights)
         summary.update(iteration=counters["iteration"], frames=counters["frames"], updates=counters["updates"],
                        wall_time_s=time.perf_counter() - start + payload_wall)
         # the training objective on the evaluation episodes: the per-step mean of the reward, whose sum
@@ -295,7 +303,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
             counters["wall_time_s"] = time.perf_counter() - start + payload_wall
             save_checkpoint(ckpt_dir, config=cfg.to_dict(), modules=modules, optimizers=optimizers,
                             replay_buffer=replay, counters=counters,
-                            rng=capture_rng(env if cfg.collector.num_workers == 1 else None))
+                            rng=capture_rng(env if in_process else None))
             checkpointed = True
         if finished:
             break

@@ -98,3 +98,15 @@ def test_heading_yaw_follows_a_turn_and_ignores_pitch():
     quat = np.zeros(4)
     mujoco.mju_mulQuat(quat, yaw_q, pitch_q)
     assert heading_yaw(quat) == pytest.approx(0.7, abs=1e-12)
+
+
+def test_a_ramp_longer_than_a_segment_it_ramps_into_is_refused():
+    """The ramp into a segment runs at its start: longer than that segment, the schedule's knots would
+    go backwards in time (0.2 s segments with a 0.5 s ramp gave times 0, 0.2, 0.7, 0.4, 0.9)."""
+    with pytest.raises(ValueError, match="ramp_duration"):
+        CommandConfig(sequence=((0.2, 0.1, 0.0), (0.2, 0.2, 0.0), (1.0, 0.05, 0.0)), ramp_duration=0.5)
+    with pytest.raises(ValueError, match="ramp_duration"):
+        CommandConfig(segment_duration=(0.1, 0.2), ramp_duration=0.5)
+    schedule = CommandConfig(sequence=((0.2, 0.1, 0.0), (0.5, 0.2, 0.0), (0.1, 0.05, 0.0)), ramp_duration=0.5)
+    times = schedule.schedule(np.random.RandomState(0), 1.0).times
+    assert bool(np.all(np.diff(times) >= 0.0))

@@ -526,6 +526,9 @@ def test_envs_of_many_kinds_never_exhaust_the_compilers_recompile_limit():
 
         return TensorDictModule(act, in_keys=["command"], out_keys=["action", ("cpg", "omega")])
 
+    from meped_rl.rewards import transforms
+
+    transforms._compiled_step.cache_clear()  # fresh compiled copies: earlier tests' graphs do not count
     with torch._dynamo.config.patch(recompile_limit=2):
         for n, policy in ((1, None), (2, None), (2, omega_policy(2))):
             td = make_env("walk", num_envs=n, reward="locomotion", seed=n).rollout(2, policy)

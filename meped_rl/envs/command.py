@@ -141,6 +141,13 @@ class CommandConfig:
             set_(self, "fixed", tuple(float(x) for x in self.validate(self.fixed, "command.fixed")))
         if self.sequence is not None:
             set_(self, "sequence", self._check_sequence(self.sequence))
+        # a segment's ramp (at its start) must end before the next segment begins
+        ramped = [d for d, *_ in self.sequence[1:-1]] if self.sequence is not None else [self.segment_duration[0]]
+        shortest = min(ramped, default=math.inf)
+        if ramp > shortest + _TOL:
+            source = "sequence" if self.sequence is not None else "segment_duration"
+            raise ValueError(f"command.ramp_duration ({ramp:g} s) must not exceed the shortest segment "
+                             f"({shortest:g} s of command.{source})")
 
     # ---- validation -------------------------------------------------------------------------------
     def validate(self, command: Sequence[float] | np.ndarray, name: str = "command") -> np.ndarray:

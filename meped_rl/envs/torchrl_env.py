@@ -45,7 +45,7 @@ from meped_rl.assets import ACTUATOR_NAMES, FOOT_SITES, LEGS
 from meped_rl.envs.command import forward_speed, schedule_command, yaw_rate
 from meped_rl.envs.config import is_integer
 from meped_rl.envs.physics import RANGE_MAX, RANGE_MIN, RANGE_RAYS, MePedPhysics
-from meped_rl.envs.suite import CONTROL_TIMESTEP, DEFAULT_TIME_LIMIT, MePedEnvironment, check_time_limit, load
+from meped_rl.envs.suite import CONTROL_TIMESTEP, MePedEnvironment, check_time_limit, load
 from meped_rl.envs.tasks import (
     _NOISY,
     _OFFSETS,
@@ -123,17 +123,16 @@ class MePedEnv(EnvBase):
         threads = _check_count("threads", threads, 1)
         if len(pixels_size) != 2 or not all(is_integer(s) and s > 0 for s in pixels_size):
             raise ValueError(f"pixels_size must be (height, width) positive integers, got {pixels_size!r}")
-        time_limit = check_time_limit(DEFAULT_TIME_LIMIT if time_limit is None else time_limit)
+        limit = {} if time_limit is None else {"time_limit": check_time_limit(time_limit)}  # else the task's own
         super().__init__(batch_size=torch.Size([num_envs]))
-        self.robots: list[MePedEnvironment] = [load(task, variant, time_limit=time_limit, **task_kwargs)
-                                               for _ in range(num_envs)]
+        self.robots: list[MePedEnvironment] = [load(task, variant, **limit, **task_kwargs) for _ in range(num_envs)]
         physics = self.robots[0].physics
         self.config = self.robots[0].task.config
         self.from_pixels = bool(from_pixels)
         self.pixels_size = (int(pixels_size[0]), int(pixels_size[1]))
         self._layout = _SensorLayout(physics)
         self._nsub = int(round(CONTROL_TIMESTEP / physics.timestep()))
-        self._step_limit = math.inf if math.isinf(time_limit) else time_limit / (physics.timestep() * self._nsub)
+        self._step_limit = self.robots[0]._step_limit  # dm-control's: time_limit / control_timestep, or inf
         self.batch = mjbatch.Batch(physics.model.ptr, num_envs, nthread=threads, persistent=True)
         self.batch.set_models([robot.physics.model.ptr for robot in self.robots])
         self._qpos, self._qvel = self.batch.bind("qpos"), self.batch.bind("qvel")
@@ -149,7 +148,7 @@ class MePedEnv(EnvBase):
         self._history = np.zeros((num_envs, depth, 8))  # [:, k]: the action of k control steps ago
         self._delay = np.zeros(num_envs, dtype=np.int64)
         self._command = np.zeros((num_envs, 2))
-        knots = self.config.command.max_knots(time_limit)
+        knots = self.config.command.max_knots(self.robots[0].task.episode_duration)
         self._knot_times = np.zeros((num_envs, knots))  # every robot's command schedule (padded knots)
         self._knot_values = np.zeros((num_envs, knots, 2))
         self._prev_joint_pos = np.zeros((num_envs, 8))

@@ -277,7 +277,8 @@ def check_payload(payload: Any, where: str) -> dict[str, Any]:
     except ConfigError as err:
         raise _fail(where, "config", f"is not a valid train_ddpg config: {err}") from None
     check_counters(payload["counters"], config, where)
-    check_rng(payload["rng"], where, config["collector"]["num_workers"] == 1)
+    collector = config["collector"]
+    check_rng(payload["rng"], where, collector.get("backend", "local") == "local" and collector["num_workers"] == 1)
     for group, names in (("modules", MODULES), ("optimizers", OPTIMIZERS)):
         _mapping(payload[group], where, group, names)
         for name in names:

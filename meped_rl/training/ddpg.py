@@ -51,7 +51,8 @@ _widths = Field(list, item=int, low=1, min_length=1)
 
 SCHEMA: dict[str, Any] = {
     "run": Field(str, help="outputs go to outputs/<run>/ddpg"),
-    "seed": Field(int, low=0),
+    "seed": Field(int, low=0, high=100_000_000, help="robot i of worker w is seeded seed + 1000 w + i; the "
+                  "periodic evaluation seed + 500 000 000 + k, both inside the training seed range"),
     "threads": Field(int, low=1, high=256, help="torch CPU threads"),
     "resume": Field(bool, help="continue from outputs/<run>/ddpg/checkpoint"),
     "env": {
