@@ -48,7 +48,7 @@ from meped_rl.training.gait_analysis import (
     plot_gait_vs_speed,
     transition_speed,
 )
-from meped_rl.training.plotting import pyplot
+from meped_rl.training.plotting import pyplot, save_figure
 
 HERE = Path(__file__).resolve().parent
 SEED = 1_000_500_000  # evaluation seeds (meped_rl.envs.arena.EVALUATION_SEEDS), apart from evaluate.py's
@@ -151,9 +151,7 @@ def speed_ramp(evaluate: ModuleType, cfg: Any, name: str, top: float, args: argp
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     ax.set_title(f"{name}: 20 s speed ramp {RAMP_LOW} -> {top:.3f} -> {RAMP_LOW} m/s")
-    fig.tight_layout()
-    fig.savefig(out / f"{name}_ramp.png", dpi=100)
-    plt.close(fig)
+    save_figure(fig, out / f"{name}_ramp.png")
     plot_footfall(contact[0], CONTROL_TIMESTEP, out / f"{name}_ramp_footfall.png", f"{name}, speed ramp",
                   nxt["command"][0].numpy())
     return {"ramp": {"top_speed": top, "falls": int(metrics["fell"].sum()), "episodes": int(metrics["fell"].numel()),

@@ -283,7 +283,7 @@ def _footfall(extras: dict[str, Any], path: Path, title: str) -> Path:
 def grid_plots(cfg: Config, results: list[dict[str, Any]], out: Path) -> dict[str, list[Path]]:
     """Per policy: commanded vs achieved speed and yaw rate, and the top-down path of the ``path`` segments;
     one COT-vs-speed figure (library gaits and every policy) -- keyed by policy (the COT one by the first)."""
-    from meped_rl.training.plotting import pyplot
+    from meped_rl.training.plotting import pyplot, save_figure
 
     plt = pyplot()
     out.mkdir(parents=True, exist_ok=True)
@@ -306,10 +306,7 @@ def grid_plots(cfg: Config, results: list[dict[str, Any]], out: Path) -> dict[st
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
         fig.suptitle(f"{name}: commanded vs achieved (mean over episodes, every cell)")
-        fig.tight_layout()
-        figures[name].append(out / f"{name}_command_tracking.png")
-        fig.savefig(figures[name][-1], dpi=100)
-        plt.close(fig)
+        figures[name].append(save_figure(fig, out / f"{name}_command_tracking.png"))
         figures[name].append(plot_path(cfg, name, out / f"{name}_path.png"))
     variant = cfg.variants[0]
     straight = {f"{r['policy']} ({r['task']}{', DR' if r['randomization'] else ''})": [] for r in results
@@ -326,7 +323,7 @@ def grid_plots(cfg: Config, results: list[dict[str, Any]], out: Path) -> dict[st
 
 def plot_path(cfg: Config, name: str, path: Path) -> Path:
     """Top-down path of one episode of the ``path`` segments (first variant, flat, randomisation off)."""
-    from meped_rl.training.plotting import pyplot
+    from meped_rl.training.plotting import pyplot, save_figure
 
     plt = pyplot()
     sequence = [list(row) for row in zip(cfg.path.durations, cfg.path.speeds, cfg.path.yaw_rates, strict=True)]
@@ -351,10 +348,7 @@ def plot_path(cfg: Config, name: str, path: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"{name}: path of the command sequence {sequence}", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _json_rows(results: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -174,6 +174,8 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     try:
         actor = make_actor(cfg.actor, env)
     except (FileNotFoundError, ValueError) as err:
+        if cfg.actor.init != "pretrained":  # a scratch actor reads no checkpoint: the error is about something else
+            raise
         raise CheckpointError(f"actor.checkpoint: {err}") from err
     add_policy_transforms(env, actor, cfg.critic.history)
     critic = make_ddpg_critic(cfg.critic, env)

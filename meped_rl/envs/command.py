@@ -6,10 +6,10 @@ ground (:func:`heading_yaw`); ``yaw_rate`` (rad/s) is the base's angular velocit
 counter-clockwise seen from above. There is no lateral velocity: no gait of the gait library
 (``meped_rl.gaits.library``) strafes. Standing still is ``[0, 0]``, turning in place ``[0, w]``.
 
-Ranges (:class:`CommandConfig`): forward ``0 .. 0.235`` m/s by default (the fastest trot of the measured
-gait library of the simplified model; 0.250 m/s on the four-bar model), yaw rate ``±0.5`` rad/s. A command
-outside the configured ranges is an error at construction (``ValueError`` naming the field); nothing is
-clipped silently.
+Ranges (:class:`CommandConfig`): forward ``0 .. 0.235`` m/s by default (the fastest trot of the measured gait
+library of the simplified model measures 0.240 m/s, the four-bar model's 0.244 m/s), yaw rate ``±0.5`` rad/s.
+A command outside the configured ranges is an error at construction (``ValueError`` naming the field); nothing
+is clipped silently.
 
 Schedules (SPEC-free, the issue's "commands change within an episode"): an episode's command is a
 piecewise-linear function of time, drawn at the episode's start from the robot's own RNG and stored as
@@ -42,8 +42,8 @@ import numpy as np
 COMMAND_FIELDS: tuple[str, ...] = ("v_forward", "yaw_rate")
 COMMAND_UNITS: tuple[str, ...] = ("m/s", "rad/s")
 COMMAND_SIZE = len(COMMAND_FIELDS)
-#: Hard bounds of any configured range: no library gait walks backwards, and the trot's fastest
-#: in-place turn is about 0.8 rad/s.
+#: Hard bounds of any configured range: no library gait walks backwards, and the trot turns in place at
+#: 1.3–1.5 rad/s at most (its fastest schedule positions).
 FORWARD_LIMITS = (0.0, 0.3)  # m/s
 YAW_RATE_LIMITS = (-1.0, 1.0)  # rad/s
 #: Segments drawn for an episode without a time limit (then the last command is held).

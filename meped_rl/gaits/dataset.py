@@ -16,7 +16,7 @@ A data set is a set of gaits. Each gives
 
 **[choose] Which library gaits go in** (:func:`select_library_gaits`): the trot family plus ``stand``.
 Measured on the simplified model (``gait_library_simplified.json``), the trot's straight speed rises
-monotonically with its schedule position, 0.024 -> 0.235 m/s, and its cost of transport is lower than
+monotonically with its schedule position, 0.024 -> 0.24 m/s, and its cost of transport is lower than
 the walk's at every speed both reach (e.g. 0.051 m/s: trot COT 31, walk 46; 0.098 m/s: walk 31, trot
 between 22 and 17); the walk plateaus near 0.02 m/s over a third of its schedule (T 1.0 -> 0.85 s), so
 with both families (or the walk alone) one measured command would name several gaits, and the walk

@@ -16,14 +16,13 @@ The library is a two-parameter family, so that a measured command picks one gait
 - the pattern: the report's walk (beta 0.75, legs a quarter period apart) and a trot (beta 0.5, the
   diagonal pairs in phase), plus ``stand`` (all targets 0: the command "stand still").
 
-What the simulator shows (the committed files, 3 episodes x 6 s a gait): the trot's speed rises
-monotonically along its schedule, 0.024 -> 0.24 m/s, at a lower cost of transport than the walk at
-every speed both reach; the walk plateaus near 0.02 m/s for periods between about 1.0 and 0.85 s
-before it speeds up to about 0.1 m/s at T = 0.6 s, so the walk's schedule position does not follow
-from its measured speed there. Steering turns both gaits, up to about 0.8 rad/s in place for the
-trot, with the sign of ``steer``; the trot's yaw rate rises monotonically with ``steer`` at every
-position, while the fastest walk drifts by up to 0.07 rad/s straight ahead, more than a quarter
-steer turns it.
+What the simulator shows (the committed files, 3 episodes x 6 s a gait): the trot's speed rises monotonically
+along its schedule, 0.024 -> 0.24 m/s, at a lower cost of transport than the walk at every speed both reach;
+the walk plateaus near 0.02 m/s for periods between about 1.0 and 0.85 s before it speeds up to about 0.1 m/s
+at T = 0.6 s, so the walk's schedule position does not follow from its measured speed there. Steering turns
+both gaits, the trot in place at 0.4 rad/s at the slow end of its schedule up to 1.3–1.5 rad/s at the fast
+end, with the sign of ``steer``; the trot's yaw rate rises monotonically with ``steer`` at every position,
+while the fastest walk drifts by up to 0.07 rad/s straight ahead, more than a quarter steer turns it.
 
 :func:`measure_gait` runs one gait; ``tools/measure_gait_library.py`` measures the whole library and
 writes ``gait_library_<variant>.json`` beside this module, which :func:`load_gait_library` reads.

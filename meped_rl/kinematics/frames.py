@@ -1,9 +1,10 @@
 """Heading of the base: its yaw, its yaw rate and the turn of a heading-frame vector into the world.
 
-One implementation for everything that needs the robot's heading (the rewards' desired velocity, the
-gait-averaged terms): the heading is the body x axis made horizontal, (cos ψ, sin ψ, 0), with ψ the
-yaw of the base quaternion (w-first, body → world). ψ is finite for any quaternion (0 when the body
-x axis points straight up or down).
+The torch implementation for everything that needs the robot's heading in tensors (the rewards' desired
+velocity, the gait-averaged terms, evaluation; its NumPy twin in :mod:`meped_rl.envs.command` serves the env's
+vectorised NumPy step and is tested against MuJoCo the same way): the heading is the body x axis made
+horizontal, (cos ψ, sin ψ, 0), with ψ the yaw of the base quaternion (w-first, body → world). ψ is finite for
+any quaternion (0 when the body x axis points straight up or down).
 """
 
 from __future__ import annotations

@@ -24,13 +24,14 @@ Env keys read (``meped_rl.envs`` conventions, world frame): ``com_pos``, ``com_v
 ``[H, 8]`` (the next support line through FK, SPEC §4 eq. 4.8–4.17) and ``("cpg", "omega")`` ``[1]`` (T_b).
 
 **Limitation: nominal mass.** The stability and energy terms use the model's nominal total mass
-(:func:`meped_rl.assets.total_mass`). Domain randomisation (``DomainRandomization.mass_scale``) scales each
-body's mass (up to ±10 %), and the env does not expose the randomised mass, so under randomisation the
-total mass used here is off by up to that factor: COT = P / (m g v) by the same ratio, and in the ZMP,
-P = C − (n·(C − p) / n·W) W + (n × N) / n·W with W = m (g − a_C), the force term does not depend on m
-and only the angular-momentum term (n × N) / n·W (N = −dL/dt, measured by MuJoCo) and the ZMP's
-normal-force floor are scaled by it. The CoM, its velocity and the angular momentum are MuJoCo's, of the
-randomised robot.
+(:func:`meped_rl.assets.total_mass`). Domain randomisation scales each body's mass
+(``DomainRandomization.mass_scale``, ×0.8–1.2 in the DDPG recipe's defaults) and adds a payload (up to +50 %
+of the robot's mass there), and the env does not expose the randomised mass, so under randomisation the total
+mass used here is off by up to that factor (the real robot up to about 1.7× the nominal mass): COT = P / (m g
+v) by the same ratio, and in the ZMP, P = C − (n·(C − p) / n·W) W + (n × N) / n·W with W = m (g − a_C), the
+force term does not depend on m and only the angular-momentum term (n × N) / n·W (N = −dL/dt, measured by
+MuJoCo) and the ZMP's normal-force floor are scaled by it. The CoM, its velocity and the angular momentum are
+MuJoCo's, of the randomised robot.
 """
 
 from __future__ import annotations
@@ -158,7 +159,7 @@ class LocomotionReward(Transform):
     2. else the measured duration of the robot's last complete support phase (from one line change to the
        next, :func:`meped_rl.rewards.stability.support_clock`; reset with the robot);
     3. else, before a phase has been measured since the reset, ``options.step_duration`` (default 0.4 s:
-       half the 0.8 s period of the walk that reaches the task's commanded speeds).
+       half the 0.8 s period of the report's Table 3.2 walk, T_st 0.6 s + T_sw 0.2 s; the actor's ω0 replaces it).
 
     Support lines: :mod:`meped_rl.kinematics.support` (hysteresis rule for three or four feet down); the
     previous line is the old diagonal's feet at the moment it was replaced. Flags: ``unsupported`` (no

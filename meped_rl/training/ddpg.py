@@ -41,6 +41,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate
 from torchrl.objectives.utils import distance_loss
 
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
+from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
 from meped_rl.modules.critic import CRITIC_KINDS, CriticModule, make_action_history_transform, make_critic
 from meped_rl.rewards import make_reward_transform
@@ -71,8 +72,10 @@ SCHEMA: dict[str, Any] = {
             "time_constant": Field(float, gt=0.0, help="s, of the exponential average of the base velocity"),
             "band": Field(float, low=0.0, high=1.0, help="fraction of the commanded speed scored 1 (flat top)"),
         },
-        "speed_range": Field(list, item=float, low=0.0, high=0.3, length=2, help="commanded forward speeds (m/s)"),
-        "yaw_rate_range": Field(list, item=float, low=-1.0, high=1.0, length=2, help="commanded yaw rates (rad/s)"),
+        "speed_range": Field(list, item=float, low=FORWARD_LIMITS[0], high=FORWARD_LIMITS[1], length=2,
+                             help="commanded forward speeds (m/s)"),
+        "yaw_rate_range": Field(list, item=float, low=YAW_RATE_LIMITS[0], high=YAW_RATE_LIMITS[1], length=2,
+                                help="commanded yaw rates (rad/s)"),
         "init_joint_noise": Field(float, low=0.0, high=0.5),
         "randomization": {
             "enabled": Field(bool, help="domain randomisation of the training episodes"),
