@@ -34,6 +34,16 @@ ROBOTS = (1, 16, 64)
 HORIZON = 8
 
 
+def time_window(step, seconds: float) -> float:
+    """Seconds per call of ``step`` over one window of ``seconds`` (at least one call)."""
+    n, start = 0, time.perf_counter()
+    while True:
+        step()
+        n += 1
+        if time.perf_counter() - start >= seconds:
+            return (time.perf_counter() - start) / n
+
+
 class Stepper:
     """An env without the reward stepping a scripted walk (episodes that end are reset, as in collection)."""
 
@@ -51,12 +61,7 @@ class Stepper:
 
     def window(self, seconds: float) -> float:
         """Seconds per batched env step over one window of ``seconds`` (at least one step)."""
-        n, start = 0, time.perf_counter()
-        while True:
-            self.step()
-            n += 1
-            if time.perf_counter() - start >= seconds:
-                return (time.perf_counter() - start) / n
+        return time_window(self.step, seconds)
 
 
 class RewardRunner:
@@ -83,12 +88,8 @@ class RewardRunner:
         self.state = self.transform._step(inp, nxt.clone(False))
 
     def window(self, seconds: float) -> float:
-        n, start = 0, time.perf_counter()
-        while True:
-            self.step()
-            n += 1
-            if time.perf_counter() - start >= seconds:
-                return (time.perf_counter() - start) / n
+        """Seconds per reward step over one window of ``seconds`` (at least one step)."""
+        return time_window(self.step, seconds)
 
 
 def fk_times(batch: int, repeats: int = 50) -> tuple[float, float]:

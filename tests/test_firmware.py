@@ -76,6 +76,17 @@ def _new(core, ranges=RANGES, watchdog_ms=200):
     return b
 
 
+def _truncate_or_flip(data: bytes, kind: int, rng: np.random.Generator) -> bytes:
+    """``data`` cut short (kind 0) or with one bit flipped (kind 1); unchanged for any other kind."""
+    if kind == 0:
+        return data[: rng.integers(1, len(data))]
+    if kind == 1:
+        bad = bytearray(data)
+        bad[rng.integers(0, len(bad))] ^= 1 << int(rng.integers(0, 8))
+        return bytes(bad)
+    return data
+
+
 def _random_session(rng, n_events):
     """Frames with in-order, repeated and old sequence numbers, out-of-range angles, corruption,
     truncation and garbage, at times with gaps that sometimes exceed the watchdog."""
@@ -85,13 +96,8 @@ def _random_session(rng, n_events):
         seq = (seq + int(rng.choice([1, 1, 1, 2, 0, -1, -3, 40000]))) % 65536
         data = P.encode_command(seq, rng.uniform(-1.5, 1.5, 8))
         kind = rng.integers(0, 10)
-        if kind == 0:
-            data = data[: rng.integers(1, len(data))]
-        elif kind == 1:
-            bad = bytearray(data)
-            bad[rng.integers(0, len(bad))] ^= 1 << int(rng.integers(0, 8))
-            data = bytes(bad)
-        elif kind == 2:
+        data = _truncate_or_flip(data, kind, rng)
+        if kind == 2:
             data = bytes(rng.integers(0, 256, rng.integers(1, 30), dtype=np.uint8)) + data
         events.append((t, data))
     return events
@@ -266,13 +272,8 @@ def test_motion_core_matches_the_python_model(motion):
         seq = (seq + int(rng.choice([1, 1, 1, 0, -2, 3]))) % 65536
         data = P.encode_motion(seq, rng.normal(size=m), rng.normal(size=k))
         kind = rng.integers(0, 8)
-        if kind == 0:
-            data = data[: rng.integers(1, len(data))]
-        elif kind == 1:
-            bad = bytearray(data)
-            bad[rng.integers(0, len(bad))] ^= 1 << int(rng.integers(0, 8))
-            data = bytes(bad)
-        elif kind == 2:
+        data = _truncate_or_flip(data, kind, rng)
+        if kind == 2:
             data = bytes([P.MOTION_START]) + bytes(rng.integers(0, 256, 9, dtype=np.uint8)) + data
         model.tick(t)
         expected = b"".join(model.feed(data, t))
