@@ -151,3 +151,17 @@ def test_yaw_rate_is_the_world_z_angular_velocity_and_the_yaw_derivative_when_up
             psi = yaw(torch.from_numpy(np.stack([quat, later])))
             finite = float(torch.atan2(torch.sin(psi[1] - psi[0]), torch.cos(psi[1] - psi[0]))) / dt
             assert rate == pytest.approx(finite, rel=0.02, abs=0.02)
+
+
+def test_world_to_heading_inverts_heading_to_world_and_drops_the_vertical():
+    from meped_rl.kinematics import heading_to_world, world_to_heading
+
+    psi = torch.linspace(-3.0, 3.0, 7, dtype=torch.float64)
+    quat = torch.stack([torch.cos(psi / 2), 0 * psi, 0 * psi, torch.sin(psi / 2)], -1)
+    f64 = torch.float64
+    vec = torch.stack([torch.linspace(-1, 1, 7, dtype=f64), torch.linspace(0.5, -0.3, 7, dtype=f64)], -1)
+    world = heading_to_world(vec, quat) + torch.tensor([0.0, 0.0, 0.7], dtype=torch.float64)
+    torch.testing.assert_close(world_to_heading(world, quat), vec)
+    # along the heading (cos psi, sin psi) is (1, 0); to its left (-sin psi, cos psi) is (0, 1)
+    along = torch.stack([torch.cos(psi), torch.sin(psi), 0 * psi], -1)
+    torch.testing.assert_close(world_to_heading(along, quat), torch.tensor([[1.0, 0.0]], dtype=f64).expand(7, 2))

@@ -250,12 +250,39 @@ def test_mean_velocity_is_an_exponential_average_tracked_against_the_command():
     for _ in range(40):
         nxt = tr._step(td, _moving(v, quat, command))
         td = _carry(nxt, _moving(v, quat, command))
-    expected = (v * _t(1.0, 1.0, 0.0) * (1 - (1 - alpha) ** 40)).float()  # vertical velocity ignored
+    # heading frame (forward, left, yaw rate): the vertical velocity is ignored, no turn
+    expected = (_t(0.08, 0.0, 0.0) * (1 - (1 - alpha) ** 40)).reshape(1, 3).float()
     torch.testing.assert_close(nxt["mean_velocity"], expected)
-    desired = _t(0.1 * math.cos(yaw), 0.1 * math.sin(yaw), 0.0)
-    term = torch.exp(-((expected.double() - desired) ** 2).sum(-1, keepdim=True) / 0.02**2).float()
+    term = torch.exp(-((expected.double()[:, :2] - _t(0.1, 0.0)) ** 2).sum(-1, keepdim=True) / 0.02**2).float()
     torch.testing.assert_close(nxt["reward_terms", "mean_velocity"], term)
     torch.testing.assert_close(nxt["reward"], 2.0 * term)  # the one sum: only this term weighted
+
+
+def test_a_steady_turn_averages_to_the_commanded_twist():
+    """A robot walking 0.1 m/s along its heading while turning at 0.4 rad/s (the heading and the world velocity
+    rotate every step): the heading-frame average settles at (0.1, 0, 0.4) exactly, so the command [0.1, 0.4]
+    scores 1 on both tracking terms, and the command [0.1, 0] loses only on the yaw-rate term."""
+    tr = _reward({"mean_velocity": 1.0, "yaw_rate": 1.0}, mean_velocity_sigma=0.02, mean_velocity_band=0.0,
+                 yaw_rate_sigma=0.1)
+    omega, speed, dt = 0.4, 0.1, 0.02
+    command = torch.tensor([[speed, omega], [speed, 0.0]], dtype=torch.float64)
+
+    def state(k):
+        psi = omega * dt * k
+        quat = _t(math.cos(psi / 2), 0.0, 0.0, math.sin(psi / 2)).expand(2, 4)
+        v = _t(speed * math.cos(psi), speed * math.sin(psi), 0.0).expand(2, 3)
+        td = _moving(v, quat, command)
+        td["base_ang_vel"] = _t(0.0, 0.0, omega).expand(2, 3).clone()  # body z = world z: upright
+        return td
+
+    td = tr._reset(None, state(0))
+    for k in range(1, 400):  # 8 s, 13 time constants
+        nxt = tr._step(td, state(k))
+        td = _carry(nxt, state(k))
+    torch.testing.assert_close(nxt["mean_velocity"], _t(speed, 0.0, omega).expand(2, 3).float(), atol=1e-5, rtol=0)
+    torch.testing.assert_close(nxt["reward_terms", "mean_velocity"], torch.ones(2, 1), atol=1e-4, rtol=0)
+    torch.testing.assert_close(nxt["reward_terms", "yaw_rate"],
+                               torch.tensor([[1.0], [math.exp(-(omega / 0.1) ** 2)]]), atol=1e-4, rtol=0)
 
 
 def test_mean_velocity_band_scores_one_inside_and_a_gaussian_outside():

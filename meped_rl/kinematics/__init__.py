@@ -18,7 +18,7 @@ from meped_rl.kinematics.fourbar import (
     loop_residual,
     passive_joint_angles,
 )
-from meped_rl.kinematics.frames import heading_to_world, yaw, yaw_rate
+from meped_rl.kinematics.frames import heading_to_world, world_to_heading, yaw, yaw_rate
 from meped_rl.kinematics.support import (
     SUPPORT_DIAGONALS,
     diagonal_feet,
@@ -40,6 +40,7 @@ __all__ = [
     "fourbar_velocity",
     "get_kinematics",
     "heading_to_world",
+    "world_to_heading",
     "knee_foot_position",
     "loop_residual",
     "model_gravity",

@@ -34,6 +34,16 @@ def heading_to_world(vec: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
     return torch.stack(torch.broadcast_tensors(c * vx - s * vy, s * vx + c * vy, torch.zeros_like(vx * c)), -1)
 
 
+def world_to_heading(vec: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
+    """The horizontal part of a world vector ``vec [..., 3]`` in the heading frame ``[..., 2]`` (forward, left):
+    the inverse of :func:`heading_to_world` on horizontal vectors (the vertical component is dropped)."""
+    check_last_dims("vec", vec, 3)
+    psi = yaw(quat)
+    c, s = torch.cos(psi), torch.sin(psi)
+    vx, vy = vec[..., 0], vec[..., 1]
+    return torch.stack(torch.broadcast_tensors(c * vx + s * vy, c * vy - s * vx), -1)
+
+
 def yaw_rate(body_ang_vel: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
     """Angular velocity about world z ``[...]`` (rad/s) of body-frame angular velocities ``[..., 3]`` (MuJoCo's
     free-joint ``qvel[3:6]``, the env's ``base_ang_vel``) for ``quat [..., 4]`` (w-first, body → world): the

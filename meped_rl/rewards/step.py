@@ -27,6 +27,7 @@ from meped_rl.rewards.tracking import (
     band_tracking,
     gait_cost_of_transport,
     mean_velocity_step,
+    planar_twist,
     velocity_tracking,
     yaw_rate_tracking,
 )
@@ -44,7 +45,8 @@ class RewardState(NamedTuple):
     """Per-robot reward state ``[B, ...]``: the support diagonal (long, 0/1), the previous support line
     (A_F, B_F) ``[B, 2, 3]``, the time since the current line appeared (s), the measured T_b (s, the last
     complete support phase), whether the current phase began at a line change (bool), and the
-    gait-averaged velocity v̄ ``[B, 3]``."""
+    gait-averaged planar twist in the heading frame ``[B, 3]``, ``[v̄_forward, v̄_left, ω̄_z]``
+    (:func:`meped_rl.rewards.tracking.planar_twist`)."""
 
     diagonal: torch.Tensor
     previous_line: torch.Tensor
@@ -121,8 +123,9 @@ def reward_step(
 
     Terms (SPEC §4–5): ``stability`` M_stability (eq. 4.29); ``energy`` −COT (eq. 4.37, v the CoM's horizontal
     speed clipped at ``cot_v_min``); ``velocity`` exp(−‖v − v_d‖²/σ²) of the instant base velocity;
-    ``mean_velocity`` the band tracking of v̄; ``gait_cot`` −P/(m g v̄·d̂); ``yaw_rate`` exp(−(ω_z − ω_d)²/σ²) of
-    the base's yaw rate; ``task`` the env's reward. v_d is the command's v_forward along the heading.
+    ``mean_velocity`` the band tracking of the gait-averaged heading-frame velocity (v̄_forward, v̄_left)
+    against (v_forward, 0); ``gait_cot`` −P/(m g v̄_forward); ``yaw_rate`` exp(−(ω̄_z − ω_d)²/σ²) of the
+    gait-averaged yaw rate; ``task`` the env's reward. v_d is the command's v_forward along the heading.
     """
     f64 = torch.float64
     com_pos, com_vel = obs["com_pos"].to(f64), obs["com_vel"].to(f64)
@@ -168,15 +171,19 @@ def reward_step(
     speed = torch.linalg.vector_norm(com_vel[..., :2], dim=-1)  # [choose] the speed of transport, any direction
     mass = c.stability.mass
     cot = cost_of_transport(torque, joint_vel, mass, speed, c.gravity_norm, c.voltage, c.torque_constant, c.cot_v_min)
-    mean = mean_velocity_step(state.mean_velocity.to(f64), base_vel, c.mean_velocity_alpha)
+    rate = yaw_rate(obs["base_ang_vel"].to(f64), base_quat)
+    mean = mean_velocity_step(state.mean_velocity.to(f64), planar_twist(base_vel, rate, base_quat),
+                              c.mean_velocity_alpha)
+    desired_heading = torch.nn.functional.pad(command[..., :1], (0, 1))  # (v_forward, 0) in the heading frame
     batch = com_pos.shape[:-1]
     terms = torch.stack([
         stab.m_stability,
         -cot,
         velocity_tracking(base_vel, desired, c.sigma),
-        band_tracking(mean, desired, c.mean_velocity_sigma, c.mean_velocity_band),
-        -gait_cost_of_transport(p_mech + p_elec, mean, desired, mass * c.gravity_norm, c.gait_cot_v_min),
-        yaw_rate_tracking(yaw_rate(obs["base_ang_vel"].to(f64), base_quat), command[..., 1], c.yaw_rate_sigma),
+        band_tracking(mean[..., :2], desired_heading, c.mean_velocity_sigma, c.mean_velocity_band),
+        -gait_cost_of_transport(p_mech + p_elec, mean[..., :2], desired_heading, mass * c.gravity_norm,
+                                c.gait_cot_v_min),
+        yaw_rate_tracking(mean[..., 2], command[..., 1], c.yaw_rate_sigma),
         obs["reward"].to(f64).reshape(batch),
     ], -1)
     reward = (terms * c.weights).sum(-1, keepdim=True)

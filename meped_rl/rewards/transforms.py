@@ -8,7 +8,8 @@
   selection; diagnostics under ``("reward_info", k)`` and degenerate-geometry flags under
   ``("reward_flags", k)`` (bool);
 - the per-robot reward state (:class:`meped_rl.rewards.step.RewardState`) under ``("reward_state", k)``
-  and ``mean_velocity`` (v̄, which the critic may read): declared observation specs, initialised at
+  and ``mean_velocity`` (the gait-averaged heading-frame twist ``[v̄_forward, v̄_left, ω̄_z]``, which the critic
+  may read): declared observation specs, initialised at
   reset for the robots the ``_reset`` mask names and kept for the others, read back from the step's input
   tensordict (the way a primer carries recurrent state). Nothing about an episode lives in the transform,
   so a rollout split in two equals one rollout, and any robot's state can be stored and restored.
@@ -90,8 +91,8 @@ class RewardOptions:
     Energy (SPEC §5): ``cot_v_min`` (m/s), ``voltage`` (V), ``torque_constant`` (N·m/A). Tracking: ``sigma``
     (m/s) of the instant term; ``mean_velocity_sigma`` (m/s), ``mean_velocity_time_constant`` (s) and
     ``mean_velocity_band`` (fraction of the command scored 1) of the gait-averaged one (the DDPG recipe's
-    defaults); ``gait_cot_v_min`` (m/s); ``yaw_rate_sigma`` (rad/s) of the yaw-rate term. ``compile``: run the
-    step through ``torch.compile``.
+    defaults); ``gait_cot_v_min`` (m/s); ``yaw_rate_sigma`` (rad/s) of the (gait-averaged) yaw-rate term.
+    ``compile``: run the step through ``torch.compile``.
     """
 
     step_duration: float = 0.4
