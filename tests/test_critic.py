@@ -7,6 +7,7 @@ from meped_rl.envs import make_env
 from meped_rl.modules.actor import make_dnn_cpg_actor
 from meped_rl.modules.critic import (
     HISTORY_KEY,
+    CriticConfig,
     MLPCritic,
     RecurrentCritic,
     make_action_history_transform,
@@ -15,6 +16,8 @@ from meped_rl.modules.critic import (
 from meped_rl.modules.keys import MOTION_STATE_DIM
 
 K, A, S = 4, 8, 10
+SMALL = CriticConfig(history=K, state_hidden=(16,), hidden_size=8, head_hidden=(8,))
+SMALL_MLP = CriticConfig(kind="mlp", mlp_hidden=(16,))
 
 
 def _inputs(batch=(5,)):
@@ -25,7 +28,7 @@ def _inputs(batch=(5,)):
 
 def test_recurrent_critic_reads_history_in_order_and_every_input():
     torch.manual_seed(0)
-    critic = RecurrentCritic(S, A, K, state_hidden=(16,), hidden_size=8, head_hidden=(8,))
+    critic = RecurrentCritic(S, A, SMALL)
     state, history, action = _inputs()
     q = critic(state, history, action)
     assert q.shape == (5, 1)
@@ -42,8 +45,8 @@ def test_recurrent_critic_reads_history_in_order_and_every_input():
 
 def test_critics_value_every_batch_element_on_its_own():
     torch.manual_seed(0)
-    rec = RecurrentCritic(S, A, K, state_hidden=(16,), hidden_size=8, head_hidden=(8,))
-    mlp = MLPCritic(S, A, hidden=(16,))
+    rec = RecurrentCritic(S, A, SMALL)
+    mlp = MLPCritic(S, A, SMALL_MLP)
     state, history, action = _inputs((3, 4))
     q = rec(state, history, action)
     assert q.shape == (3, 4, 1)
@@ -55,16 +58,18 @@ def test_critics_value_every_batch_element_on_its_own():
 
 
 def test_bad_inputs_are_named():
-    critic = RecurrentCritic(S, A, K)
+    critic = RecurrentCritic(S, A, CriticConfig(history=K))
     state, history, action = _inputs()
     with pytest.raises(ValueError, match="state"):
         critic(state[:, :3], history, action)
     with pytest.raises(ValueError, match="action_history"):
         critic(state, history * float("nan"), action)
-    with pytest.raises(ValueError, match="history_length"):
-        RecurrentCritic(S, A, 0)
+    with pytest.raises(ValueError, match="history"):
+        CriticConfig(history=0)
     with pytest.raises(ValueError, match="kind"):
-        make_critic(({"x": None}, None), kind="transformer")
+        CriticConfig(kind="transformer")
+    with pytest.raises(ValueError, match="state_hidden"):
+        CriticConfig(state_hidden=(16, 0))
 
 
 @pytest.fixture(scope="module")
@@ -97,19 +102,21 @@ def test_action_history_holds_the_last_k_actions_and_resets(env_and_rollout):
 
 def test_factory_sizes_itself_from_specs(env_and_rollout):
     env, td = env_and_rollout
-    critic = make_critic(env, extra_keys=["base_lin_vel", "foot_contact"], state_hidden=[16], hidden_size=8,
-                         head_hidden=[8])
+    critic = make_critic(env, CriticConfig(history=K, extra_keys=("base_lin_vel", "foot_contact"),
+                                           state_hidden=(16,), hidden_size=8, head_hidden=(8,)))
     # command 4 + robot state 26 + oscillator 4 x 2 + base velocity 3 + contacts 4
     assert critic.core.state_dim == MOTION_STATE_DIM + 26 + 8 + 3 + 4
     assert critic.core.history_length == K and critic.core.action_dim == A
     assert critic.in_keys[-2:] == [HISTORY_KEY, "action"]
     out = critic(td.clone())
     assert out["state_action_value"].shape == (2, 14, 1)
-    mlp = make_critic(env, kind="mlp", mlp_hidden=[16])
+    mlp = make_critic(env, SMALL_MLP)
     assert mlp.core.state_dim == MOTION_STATE_DIM + 26 + 8 and HISTORY_KEY not in mlp.in_keys
     assert torch.isfinite(mlp(td.clone())["state_action_value"]).all()
     with pytest.raises(ValueError, match="lacks critic keys"):
-        make_critic(env, extra_keys=["no_such_key"])
+        make_critic(env, CriticConfig(history=K, extra_keys=("no_such_key",)))
+    with pytest.raises(ValueError, match=r"critic history 3 .* make_action_history_transform\(3\)"):
+        make_critic(env, CriticConfig(history=3))  # the env keeps K = 4 past actions
 
 
 def test_recurrent_critic_needs_the_history_transform():
@@ -144,9 +151,9 @@ def test_value_pair_is_two_critic_values_with_the_second_held(kind):
     """value_pair = (Q(s, a), Q(s, a_pi)) as forward gives them; the second passes gradient to a_pi only."""
     torch.manual_seed(0)
     if kind == "recurrent":
-        critic = RecurrentCritic(S, A, K, state_hidden=(16,), hidden_size=8, head_hidden=(8,))
+        critic = RecurrentCritic(S, A, SMALL)
     else:
-        critic = MLPCritic(S, A, hidden=(16,))
+        critic = MLPCritic(S, A, SMALL_MLP)
     state, history, action = _inputs()
     policy_action = torch.randn(5, A, requires_grad=True)
 

@@ -11,7 +11,7 @@ from torchrl.envs import Compose, DMControlEnv, DoubleToFloat, InitTracker, Step
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from meped_rl.modules.actor import STATE_KEY, make_dnn_cpg_actor
-from meped_rl.modules.critic import HISTORY_KEY, make_critic
+from meped_rl.modules.critic import HISTORY_KEY, CriticConfig, make_critic
 from meped_rl.training.config import load_config
 from meped_rl.training.ddpg import (
     SCHEMA,
@@ -172,7 +172,7 @@ def test_builders_wire_the_real_env_and_carry_the_cpg_state():
         assert math.isfinite(out["loss_value"]) and math.isfinite(out["loss_actor"])
     critic_out = critic(batch.clone())
     assert critic_out["state_action_value"].shape == (2, 12, 1)
-    critic_mlp = make_critic(env, kind="mlp", mlp_hidden=[8])
+    critic_mlp = make_critic(env, CriticConfig(kind="mlp", mlp_hidden=(8,)))
     assert critic_mlp(batch.clone())["state_action_value"].shape == (2, 12, 1)
 
 

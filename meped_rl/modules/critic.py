@@ -13,13 +13,15 @@ the history *inside* one transition, never across transitions.
 Both are plain ``nn.Module`` cores on tensors; :class:`CriticModule` reads their inputs from a
 tensordict of any batch shape (``(B,)`` transitions or ``(B, T)`` slices: every element is valued on
 its own) and writes ``state_action_value``, the key ``DDPGLoss`` expects. :func:`make_critic` sizes
-them from env specs.
+them from env specs; :class:`CriticConfig` is their architecture (the DDPG recipe's ``critic`` section) and
+:class:`InputNormalisation` their fixed input scaling.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -40,6 +42,59 @@ VALUE_KEY = "state_action_value"
 CRITIC_KINDS = ("recurrent", "mlp")
 #: Input divisors of the keys the critic may read besides the actor's (typical magnitudes).
 CRITIC_INPUT_SCALES: dict[str, float] = {"base_lin_vel": 0.1, "com_vel": 0.1, "foot_contact": 1.0}
+
+
+def _widths(name: str, value: Sequence[int]) -> tuple[int, ...]:
+    widths = tuple(value)
+    if not widths or not all(isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in widths):
+        raise ValueError(f"{name} must be one or more integers >= 1, got {value!r}")
+    return widths
+
+
+@dataclass(frozen=True)
+class CriticConfig:
+    """Architecture of the critic (SPEC §6, report sec. 5.2.4), plain values: the DDPG recipe's ``critic`` section.
+
+    Attributes:
+        kind: ``"recurrent"`` (:class:`RecurrentCritic`) or ``"mlp"`` (:class:`MLPCritic`).
+        history: K, the past actions the recurrent critic reads (the env's
+            :func:`make_action_history_transform` ``(K)``; :func:`make_critic` checks that they agree).
+        extra_keys: observation keys appended to the default state (**[choose]** e.g. ``base_lin_vel``,
+            ``foot_contact``: the critic only runs in training and may read privileged simulator quantities).
+        state_hidden: widths of the recurrent critic's intermediate state generator (ELU MLP, tanh output = h_0).
+        hidden_size: its GRU hidden size.
+        head_hidden: widths of its MLP head on the GRU's last hidden state.
+        mlp_hidden: widths of the MLP critic.
+    """
+
+    kind: str = "recurrent"
+    history: int = 8
+    extra_keys: tuple[str, ...] = ()
+    state_hidden: tuple[int, ...] = (128,)
+    hidden_size: int = 64
+    head_hidden: tuple[int, ...] = (64,)
+    mlp_hidden: tuple[int, ...] = (256, 256)
+
+    def __post_init__(self) -> None:
+        if self.kind not in CRITIC_KINDS:
+            raise ValueError(f"unknown critic kind {self.kind!r}; valid: {', '.join(CRITIC_KINDS)}")
+        for name in ("history", "hidden_size"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        for name in ("state_hidden", "head_hidden", "mlp_hidden"):
+            object.__setattr__(self, name, _widths(name, getattr(self, name)))
+        object.__setattr__(self, "extra_keys", tuple(self.extra_keys))
+
+
+@dataclass(frozen=True)
+class InputNormalisation:
+    """A critic's fixed input scaling: the state divided by ``state_scale`` (None: 1), the action mapped from
+    ``[action_low, action_high]`` onto [-1, 1] (None: as it is)."""
+
+    state_scale: Sequence[float] | None = None
+    action_low: Sequence[float] | None = None
+    action_high: Sequence[float] | None = None
 
 
 def make_action_history_transform(history_length: int, action_key: NestedKey = "action") -> Compose:
@@ -93,37 +148,22 @@ class RecurrentCritic(nn.Module):
     Args:
         state_dim: size of the concatenated state (motion state, robot state, oscillator output, ...).
         action_dim: A.
-        history_length: K, the number of past actions read before the current one.
-        state_hidden: widths of the intermediate state generator (ELU MLP, tanh output = h_0).
-        hidden_size: GRU hidden size.
-        head_hidden: widths of the MLP head on the GRU's last hidden state.
-        state_scale: per-feature divisors of the state (None: 1).
-        action_low, action_high: action bounds; actions enter the GRU mapped onto [-1, 1].
+        config: the sizes (``state_hidden``, ``hidden_size``, ``head_hidden``) and K (``history``).
+        norm: the input scaling (actions enter the GRU mapped onto [-1, 1] when their bounds are given).
     """
 
-    def __init__(
-        self,
-        state_dim: int,
-        action_dim: int,
-        history_length: int,
-        state_hidden: Sequence[int] = (128,),
-        hidden_size: int = 64,
-        head_hidden: Sequence[int] = (64,),
-        state_scale: Sequence[float] | None = None,
-        action_low: Sequence[float] | None = None,
-        action_high: Sequence[float] | None = None,
-    ):
+    def __init__(self, state_dim: int, action_dim: int, config: CriticConfig = CriticConfig(),
+                 norm: InputNormalisation = InputNormalisation()):
         super().__init__()
-        for name, value in (("state_dim", state_dim), ("action_dim", action_dim),
-                            ("history_length", history_length), ("hidden_size", hidden_size)):
+        for name, value in (("state_dim", state_dim), ("action_dim", action_dim)):
             if value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
-        self.state_dim, self.action_dim, self.history_length = int(state_dim), int(action_dim), int(history_length)
-        self.state_norm = _state_norm(state_dim, state_scale)
-        self.action_norm = _action_norm(action_dim, action_low, action_high)
-        self.state_generator = nn.Sequential(mlp(state_dim, list(state_hidden), hidden_size), nn.Tanh())
-        self.gru = GRU(action_dim, hidden_size)
-        self.head = mlp(hidden_size, list(head_hidden), 1)
+        self.state_dim, self.action_dim, self.history_length = int(state_dim), int(action_dim), config.history
+        self.state_norm = _state_norm(state_dim, norm.state_scale)
+        self.action_norm = _action_norm(action_dim, norm.action_low, norm.action_high)
+        self.state_generator = nn.Sequential(mlp(state_dim, list(config.state_hidden), config.hidden_size), nn.Tanh())
+        self.gru = GRU(action_dim, config.hidden_size)
+        self.head = mlp(config.hidden_size, list(config.head_hidden), 1)
 
     def forward(self, state: Tensor, action_history: Tensor, action: Tensor) -> Tensor:
         """``state (..., S)``, ``action_history (..., K * A)`` or ``(..., K, A)``, ``action (..., A)``
@@ -192,24 +232,18 @@ class GRU(nn.Module):
 
 
 class MLPCritic(nn.Module):
-    """Baseline Q(s, a) = MLP([state / scale, normalised action]) (ELU hidden layers, linear output)."""
+    """Baseline Q(s, a) = MLP([state / scale, normalised action]) (ELU hidden layers of ``config.mlp_hidden``,
+    linear output)."""
 
-    def __init__(
-        self,
-        state_dim: int,
-        action_dim: int,
-        hidden: Sequence[int] = (256, 256),
-        state_scale: Sequence[float] | None = None,
-        action_low: Sequence[float] | None = None,
-        action_high: Sequence[float] | None = None,
-    ):
+    def __init__(self, state_dim: int, action_dim: int, config: CriticConfig = CriticConfig(kind="mlp"),
+                 norm: InputNormalisation = InputNormalisation()):
         super().__init__()
         if state_dim < 1 or action_dim < 1:
             raise ValueError(f"state_dim and action_dim must be >= 1, got {state_dim}, {action_dim}")
         self.state_dim, self.action_dim = int(state_dim), int(action_dim)
-        self.state_norm = _state_norm(state_dim, state_scale)
-        self.action_norm = _action_norm(action_dim, action_low, action_high)
-        self.net = mlp(state_dim + action_dim, list(hidden), 1)
+        self.state_norm = _state_norm(state_dim, norm.state_scale)
+        self.action_norm = _action_norm(action_dim, norm.action_low, norm.action_high)
+        self.net = mlp(state_dim + action_dim, list(config.mlp_hidden), 1)
 
     def forward(self, state: Tensor, action: Tensor) -> Tensor:
         """``state (..., S)``, ``action (..., A)`` -> Q ``(..., 1)``."""
@@ -286,38 +320,24 @@ def default_state_keys(observation_spec: Composite) -> list[NestedKey]:
     return keys
 
 
-def make_critic(
-    env_or_specs: Any,
-    kind: str = "recurrent",
-    state_keys: Sequence[NestedKey] | None = None,
-    extra_keys: Sequence[NestedKey] = (),
-    history_key: NestedKey = HISTORY_KEY,
-    state_hidden: Sequence[int] = (128,),
-    hidden_size: int = 64,
-    head_hidden: Sequence[int] = (64,),
-    mlp_hidden: Sequence[int] = (256, 256),
-) -> CriticModule:
-    """A critic sized from an env's (or given) specs.
+def make_critic(env_or_specs: Any, config: CriticConfig = CriticConfig(),
+                state_keys: Sequence[NestedKey] | None = None, history_key: NestedKey = HISTORY_KEY) -> CriticModule:
+    """The critic of ``config`` sized from an env's (or given) specs.
 
     Args:
         env_or_specs: an ``EnvBase`` (with the actor's primer and, for ``kind="recurrent"``, the
-            :func:`make_action_history_transform` appended), a mapping ``{"observation", "action"}``
-            or a tuple of the two specs.
-        kind: ``"recurrent"`` (:class:`RecurrentCritic`) or ``"mlp"`` (:class:`MLPCritic`).
-        state_keys: observation keys of the state; default :func:`default_state_keys`.
-        extra_keys: appended to the state (**[choose]** e.g. ``base_lin_vel``, ``foot_contact``: the
-            critic only runs in training and may read privileged simulator quantities).
+            :func:`make_action_history_transform` ``(config.history)`` appended), a mapping
+            ``{"observation", "action"}`` or a tuple of the two specs.
+        config: kind, sizes and extra state keys (:class:`CriticConfig`).
+        state_keys: observation keys of the state before ``config.extra_keys``; default :func:`default_state_keys`.
         history_key: the ``CatFrames`` output holding the last K actions (recurrent only).
-        state_hidden, hidden_size, head_hidden: recurrent critic sizes; mlp_hidden: MLP critic widths.
     """
-    if kind not in CRITIC_KINDS:
-        raise ValueError(f"unknown critic kind {kind!r}; valid: {', '.join(CRITIC_KINDS)}")
     obs_spec, action_spec = env_specs(env_or_specs, "make_critic")
     batch_dims = len(obs_spec.shape)
     available = list(obs_spec.keys(True, True))
     if state_keys is None:
         state_keys = default_state_keys(obs_spec)
-    keys = [*state_keys, *extra_keys]
+    keys = [*state_keys, *config.extra_keys]
     missing = [k for k in keys if k not in available]
     if missing:
         raise ValueError(f"observation spec lacks critic keys {missing}; it has {available}")
@@ -340,16 +360,16 @@ def make_critic(
         if bool(torch.isfinite(lo).all() & torch.isfinite(hi).all()):
             low, high = lo.tolist(), hi.tolist()
     state_dim = sum(size(k) for k in keys)
-    if kind == "recurrent":
+    norm = InputNormalisation(scale, low, high)
+    if config.kind == "recurrent":
         if history_key not in available:
             raise ValueError(f"the recurrent critic needs {history_key!r} in the observation spec: append "
                              "make_action_history_transform(K) to the env")
         history = size(history_key)
-        if history % action_dim:
-            raise ValueError(f"{history_key!r} has {history} values, not a multiple of the action size {action_dim}")
-        core: RecurrentCritic | MLPCritic = RecurrentCritic(
-            state_dim, action_dim, history // action_dim, state_hidden, hidden_size, head_hidden, scale, low, high
-        )
+        if history != config.history * action_dim:
+            raise ValueError(f"{history_key!r} has {history} values, not critic history {config.history} x the "
+                             f"action size {action_dim}: append make_action_history_transform({config.history})")
+        core: RecurrentCritic | MLPCritic = RecurrentCritic(state_dim, action_dim, config, norm)
     else:
-        core = MLPCritic(state_dim, action_dim, mlp_hidden, scale, low, high)
+        core = MLPCritic(state_dim, action_dim, config, norm)
     return CriticModule(core, keys, history_key)

@@ -43,7 +43,13 @@ from torchrl.objectives.utils import distance_loss
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
-from meped_rl.modules.critic import CRITIC_KINDS, CriticModule, make_action_history_transform, make_critic
+from meped_rl.modules.critic import (
+    CRITIC_KINDS,
+    CriticConfig,
+    CriticModule,
+    make_action_history_transform,
+    make_critic,
+)
 from meped_rl.rewards import make_reward_transform
 from meped_rl.training.config import Config, Field
 
@@ -259,10 +265,7 @@ def make_train_env(cfg: Config, actor: DNNCPGActor, worker: int = 0) -> Transfor
 
 def make_ddpg_critic(critic_cfg: Config, env: EnvBase) -> CriticModule:
     """The critic of ``critic_cfg`` sized from ``env`` (extra keys the env lacks are an error)."""
-    return make_critic(
-        env, kind=critic_cfg.kind, extra_keys=list(critic_cfg.extra_keys), state_hidden=critic_cfg.state_hidden,
-        hidden_size=critic_cfg.hidden_size, head_hidden=critic_cfg.head_hidden, mlp_hidden=critic_cfg.mlp_hidden,
-    )
+    return make_critic(env, CriticConfig(**critic_cfg))
 
 
 def make_exploration(expl_cfg: Config, actor: TensorDictModuleBase, action_spec: Any,
