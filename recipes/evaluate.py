@@ -44,7 +44,14 @@ from meped_rl.envs.arena import EVALUATION_SEEDS
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS
 from meped_rl.gaits.library import load_gait_library
 from meped_rl.training.config import Config, ConfigError, Field, load_config
-from meped_rl.training.evaluation import episode_metrics, plot_rollout, run_episodes, summarize, write_video
+from meped_rl.training.evaluation import (
+    Filming,
+    episode_metrics,
+    plot_rollout,
+    run_episodes,
+    summarize,
+    write_video,
+)
 from meped_rl.training.gait_analysis import library_cot_curves, plot_cot_curves, plot_footfall
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "evaluate.yaml"
@@ -197,8 +204,7 @@ def rollout(name: str, cfg: Config, task: str, variant: str, randomized: bool, c
     env = make_grid_env(cfg, task, variant, randomized, commands, seed, seconds, primer() if primer else None,
                         sequence)
     steps = int(round(seconds / CONTROL_TIMESTEP))
-    render_steps = None if render_seconds is None else int(round(render_seconds / CONTROL_TIMESTEP))
-    td, frames = run_episodes(env, policy, steps, render, 2, render_steps)
+    td, frames = run_episodes(env, policy, steps, None if render is None else Filming(render, 2, render_seconds))
     env.close()
     return td, frames
 

@@ -75,7 +75,7 @@ from meped_rl.training.ddpg import (
     reward_weights,
     update,
 )
-from meped_rl.training.evaluation import evaluate_policy, walks
+from meped_rl.training.evaluation import EvalEpisodes, evaluate_policy, walks
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "train_ddpg.yaml"
 #: The periodic evaluation's episodes (model selection) use seeds ``seed + SELECTION_SEEDS + k``: inside the
@@ -217,10 +217,10 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     def evaluate() -> dict[str, Any]:
         """Deterministic episodes of the current actor, logged to eval.jsonl (the first, at iteration 0,
         is the initial actor: the baseline of ``criterion_met``)."""
-        summary, _, _ = evaluate_policy(actor, cfg.env.task, cfg.logger.eval_speed, cfg.logger.eval_episodes,
-                                        cfg.logger.eval_seconds, seed=cfg.seed + SELECTION_SEEDS,
-                                        variant=cfg.env.variant, primer=actor.make_tensordict_primer(),
-                                        reward_weights=weights)
+        episodes = EvalEpisodes(cfg.env.task, cfg.logger.eval_speed, cfg.logger.eval_episodes,
+                                cfg.logger.eval_seconds, seed=cfg.seed + SELECTION_SEEDS, variant=cfg.env.variant,
+                                reward_weights=weights)
+        summary, _, _ = evaluate_policy(actor, episodes, primer=actor.make_tensordict_primer())
         summary.update(iteration=counters["iteration"], frames=counters["frames"], updates=counters["updates"],
                        wall_time_s=time.perf_counter() - start + payload_wall)
         # the training objective on the evaluation episodes: the per-step mean of the reward, whose sum

@@ -12,6 +12,8 @@ from tensordict import TensorDict
 from meped_rl.assets import total_mass
 from meped_rl.gaits.controller import GaitController
 from meped_rl.training.evaluation import (
+    EvalEpisodes,
+    Filming,
     episode_metrics,
     evaluate_policy,
     plot_rollout,
@@ -108,8 +110,8 @@ def test_zmp_inside_support_polygon():
 @pytest.mark.smoke
 def test_scripted_gait_walks_plausibly_on_the_real_env(tmp_path):
     """The gait controller on the measured library, commanded 0.1 m/s straight ahead, over 3 s."""
-    summary, td, frames = evaluate_policy(GaitController(2), "walk", 0.1, episodes=2, seconds=3.0,
-                                          render=(48, 64), render_seconds=0.4)
+    summary, td, frames = evaluate_policy(GaitController(2), EvalEpisodes("walk", 0.1, episodes=2, seconds=3.0),
+                                          film=Filming((48, 64), seconds=0.4))
     assert summary["falls"] == 0 and summary["episodes"] == 2
     assert 0.06 < summary["forward_speed"] < 0.14  # the first seconds include the start from standing
     assert summary["lateral_drift"] < 0.05

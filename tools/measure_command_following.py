@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from meped_rl.modules.actor import make_dnn_cpg_actor
-from meped_rl.training.evaluation import evaluate_policy, make_eval_env
+from meped_rl.training.evaluation import EvalEpisodes, evaluate_policy, make_eval_env
 from meped_rl.training.pretrain import load_pretrained_core
 
 KEYS = ("command", "forward_speed", "speed_error", "yaw_rate", "yaw_rate_error", "yaw_rate_error_abs",
@@ -46,7 +46,7 @@ def main() -> None:
             return GaitController(args.episodes), None
     else:
         core = load_pretrained_core(args.checkpoint)
-        probe = make_eval_env(args.task, 0.05, 1, 0.1, 0)
+        probe = make_eval_env(EvalEpisodes(args.task, 0.05, 1, 0.1, seed=0))
         actor = make_dnn_cpg_actor(probe, core=core)
         probe.close()
 
@@ -56,8 +56,8 @@ def main() -> None:
     for speed in args.speeds:
         for rate in args.yaw_rates:
             module, primer = policy()
-            summary, _, _ = evaluate_policy(module, args.task, speed, args.episodes, args.seconds, args.seed,
-                                            primer=primer, yaw_rate=rate)
+            episodes = EvalEpisodes(args.task, speed, args.episodes, args.seconds, args.seed, yaw_rate=rate)
+            summary, _, _ = evaluate_policy(module, episodes, primer=primer)
             row = {k: summary[k] for k in KEYS}
             rows.append(row)
             print(json.dumps(row), flush=True)

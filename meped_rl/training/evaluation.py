@@ -25,7 +25,8 @@ command ``[v_forward, yaw_rate]`` of ``meped_rl.envs.command`` (fixed or a scrip
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -51,36 +52,67 @@ V_MIN = RewardOptions().gait_cot_v_min
 # ------------------------------------------------------------------------------------------------
 # Episodes
 # ------------------------------------------------------------------------------------------------
-def make_eval_env(task: str, speed: float, episodes: int, seconds: float, seed: int, variant: str = "simplified",
-                  reward_weights: dict | None = None, primer: Any = None, yaw_rate: float = 0.0,
-                  sequence: Sequence[tuple[float, float, float]] | None = None) -> EnvBase:
-    """``episodes`` robots (one batched env) with the fixed command ``[speed, yaw_rate]`` (or the scripted
-    ``sequence`` of ``(duration, v_forward, yaw_rate)`` segments, ``speed`` then unused), locomotion reward
-    terms on, ``primer`` (an actor's) appended."""
-    command = {"fixed": (speed, yaw_rate)} if sequence is None else {"sequence": tuple(map(tuple, sequence))}
-    env = make_env(task, variant, seed=seed, num_envs=episodes, time_limit=seconds, reward="locomotion",
-                   reward_weights=reward_weights, command=command)
+@dataclass(frozen=True)
+class EvalEpisodes:
+    """Deterministic evaluation episodes: ``episodes`` robots of one batched env on ``task`` (``variant``) for
+    ``seconds``, robot i seeded ``seed + i``, under the fixed command ``[speed, yaw_rate]`` or the scripted
+    ``sequence`` of ``(duration, v_forward, yaw_rate)`` segments (``speed`` and ``yaw_rate`` then unused),
+    scored by the locomotion reward with ``reward_weights`` (None: its defaults)."""
+
+    task: str
+    speed: float
+    episodes: int
+    seconds: float
+    seed: int = 12345
+    variant: str = "simplified"
+    yaw_rate: float = 0.0
+    sequence: Sequence[tuple[float, float, float]] | None = None
+    reward_weights: Mapping[str, float] | None = None
+
+    @property
+    def steps(self) -> int:
+        """Control steps of an episode."""
+        return int(round(self.seconds / CONTROL_TIMESTEP))
+
+
+@dataclass(frozen=True)
+class Filming:
+    """Film robot 0 with the ``track`` camera: ``size`` = (height, width) pixels, every ``every`` control
+    steps, over the first ``seconds`` (None: the whole rollout)."""
+
+    size: tuple[int, int]
+    every: int = 2
+    seconds: float | None = None
+
+
+def make_eval_env(spec: EvalEpisodes, primer: Any = None) -> EnvBase:
+    """The batched env of ``spec`` with the locomotion reward terms on and ``primer`` (an actor's) appended."""
+    command = ({"fixed": (spec.speed, spec.yaw_rate)} if spec.sequence is None
+               else {"sequence": tuple(map(tuple, spec.sequence))})
+    weights = None if spec.reward_weights is None else dict(spec.reward_weights)
+    env = make_env(spec.task, spec.variant, seed=spec.seed, num_envs=spec.episodes, time_limit=spec.seconds,
+                   reward="locomotion", reward_weights=weights, command=command)
     if primer is not None:
         env.append_transform(primer)
     return env
 
 
 def run_episodes(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase], steps: int,
-                 render: tuple[int, int] | None = None, render_every: int = 2,
-                 render_steps: int | None = None) -> tuple[TensorDictBase, list[np.ndarray]]:
-    """Roll ``policy`` deterministically for ``steps`` steps (``[envs, steps]``); ``render=(h, w)`` films robot 0
-    with the ``track`` camera every ``render_every`` steps over the first ``render_steps`` steps (all: None)."""
+                 film: Filming | None = None) -> tuple[TensorDictBase, list[np.ndarray]]:
+    """Roll ``policy`` deterministically for ``steps`` steps (``[envs, steps]``), filming as ``film`` says
+    (no frames: None)."""
     frames: list[np.ndarray] = []
     count = [0]
+    last = None if film is None or film.seconds is None else int(round(film.seconds / CONTROL_TIMESTEP))
 
-    def film(*_: Any) -> None:
+    def shoot(*_: Any) -> None:
         k = count[0]
         count[0] += 1
-        if k % render_every == 0 and (render_steps is None or k < render_steps):
-            frames.append(get_physics(env, 0).render(height=render[0], width=render[1], camera_id="track"))
+        if k % film.every == 0 and (last is None or k < last):
+            frames.append(get_physics(env, 0).render(height=film.size[0], width=film.size[1], camera_id="track"))
 
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.rollout(steps, policy, callback=film if render else None, break_when_any_done=False,
+        td = env.rollout(steps, policy, callback=shoot if film is not None else None, break_when_any_done=False,
                          break_when_all_done=True)
     return td, frames
 
@@ -175,25 +207,18 @@ def walks(summary: dict[str, float], tolerance: float = 0.2) -> bool:
     return abs(summary["speed_error"]) <= tolerance and summary["falls"] == 0
 
 
-def evaluate_policy(policy: TensorDictModuleBase, task: str, speed: float, episodes: int, seconds: float,
-                    seed: int = 12345, variant: str = "simplified", primer: Any = None,
-                    reward_weights: dict | None = None, render: tuple[int, int] | None = None,
-                    render_every: int = 2, render_seconds: float | None = None, yaw_rate: float = 0.0,
-                    sequence: Sequence[tuple[float, float, float]] | None = None,
-                    ) -> tuple[dict[str, Any], TensorDictBase, list[np.ndarray]]:
-    """Run ``episodes`` deterministic episodes of ``seconds`` on ``task`` with the command ``[speed, yaw_rate]``
-    (or the scripted ``sequence``, :func:`make_eval_env`); (summary, rollout, frames).
+def evaluate_policy(policy: TensorDictModuleBase, spec: EvalEpisodes, primer: Any = None,
+                    film: Filming | None = None) -> tuple[dict[str, Any], TensorDictBase, list[np.ndarray]]:
+    """Run the deterministic episodes of ``spec`` (:func:`make_eval_env`, ``primer`` appended) filmed as
+    ``film`` says; (summary, rollout, frames).
 
-    ``reward_weights`` set the locomotion reward whose per-step mean is reported as ``reward`` (and each term's
-    as ``term_<name>``); ``render``
-    films robot 0 (every ``render_every`` steps, the first ``render_seconds``).
+    The summary holds :func:`summarize`'s figures, the per-step mean of the locomotion reward (``reward``)
+    and of each of its terms (``term_<name>``).
     """
-    env = make_eval_env(task, speed, episodes, seconds, seed, variant, reward_weights, primer, yaw_rate, sequence)
-    steps = int(round(seconds / CONTROL_TIMESTEP))
-    render_steps = None if render_seconds is None else int(round(render_seconds / CONTROL_TIMESTEP))
-    td, frames = run_episodes(env, policy, steps, render, render_every, render_steps)
+    env = make_eval_env(spec, primer)
+    td, frames = run_episodes(env, policy, spec.steps, film)
     env.close()
-    summary = summarize(episode_metrics(td, variant))
+    summary = summarize(episode_metrics(td, spec.variant))
     mask = _first_episode_mask(td)
     summary["reward"] = float((td["next", "reward"].reshape(td.shape) * mask).sum() / mask.sum())
     for name in td["next", "reward_terms"].keys():

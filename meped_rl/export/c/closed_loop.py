@@ -87,9 +87,9 @@ def _metrics(td: Any, variant: str) -> dict[str, float]:
 
 def _rollout(policy: Any, speed: float, steps: int, seed: int, variant: str) -> Any:
     from meped_rl.envs import CONTROL_TIMESTEP
-    from meped_rl.training.evaluation import make_eval_env, run_episodes
+    from meped_rl.training.evaluation import EvalEpisodes, make_eval_env, run_episodes
 
-    env = make_eval_env("walk", speed, 1, steps * CONTROL_TIMESTEP, seed, variant)
+    env = make_eval_env(EvalEpisodes("walk", speed, 1, steps * CONTROL_TIMESTEP, seed, variant))
     td, _ = run_episodes(env, policy, steps)
     env.close()
     return td
