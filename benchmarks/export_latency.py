@@ -28,6 +28,7 @@ import torch
 
 from meped_rl.assets import ACTUATOR_NAMES, actuator_ranges
 from meped_rl.export.pipeline import (
+    DeployTarget,
     build_metadata,
     deploy_wrapper,
     load_core,
@@ -99,7 +100,8 @@ def main() -> None:
         layout = observation_layout(ROBOT_STATE_KEYS)
         paths = {"torchscript": Path(d) / "p.pt", "torch.export": Path(d) / "p.pt2"}
         for kind, path in paths.items():
-            meta = build_metadata(policy, kind, layout, ACTUATOR_NAMES, ranges.tolist(), 0.02, {"class": "DNNCPG"})
+            meta = build_metadata(policy, kind, layout, DeployTarget(ACTUATOR_NAMES, ranges.tolist(), 0.02),
+                                  {"class": "DNNCPG"})
             if kind == "torchscript":
                 save_torchscript(policy, path, meta)
             else:

@@ -19,11 +19,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from meped_rl.assets import ACTUATOR_NAMES, VARIANTS, actuator_ranges
-from meped_rl.envs import CONTROL_TIMESTEP, make_env
+from meped_rl.assets import VARIANTS
+from meped_rl.envs import make_env
 from meped_rl.envs.command import CommandConfig
 from meped_rl.export.c.publish import export_c
-from meped_rl.export.pipeline import SUFFIX, check_name, export_policy, load_core
+from meped_rl.export.pipeline import SUFFIX, DeployTarget, check_name, export_policy, load_core
 from meped_rl.training.config import ConfigError, Field, load_config
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "export.yaml"
@@ -65,15 +65,14 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, FileNotFoundError, ValueError) as err:
         print(f"export: {err}", file=sys.stderr)
         return 2
-    ranges = actuator_ranges(cfg["variant"])
     t0 = time.perf_counter()
 
     def env_factory():
         return make_env(cfg["task"], variant=cfg["variant"], seed=cfg["seed"], command=command)
 
-    common = {"name": cfg["name"], "joint_names": ACTUATOR_NAMES, "joint_ranges": ranges.tolist(),
-              "control_period_s": CONTROL_TIMESTEP, "steps": cfg["steps"], "command": command,
-              "extra_model_info": {"checkpoint": str(cfg["checkpoint"]), "variant": cfg["variant"]}}  # fmt: skip
+    target = DeployTarget.of_variant(cfg["variant"], command,
+                                     {"checkpoint": str(cfg["checkpoint"]), "variant": cfg["variant"]})
+    common = {"target": target, "name": cfg["name"], "steps": cfg["steps"]}
     torch_formats = [f for f in cfg["formats"] if f != "c"]
     paths = {}
     if torch_formats:

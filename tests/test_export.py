@@ -11,7 +11,7 @@ import torch
 from recipe_helpers import load_recipe
 
 from meped_rl.assets import ACTUATOR_NAMES, actuator_ranges
-from meped_rl.export.pipeline import deploy_wrapper, export_policy
+from meped_rl.export.pipeline import DeployTarget, deploy_wrapper, export_policy
 from meped_rl.export.runner import load_policy
 from meped_rl.export.simulate import ExportValidationError, simulate
 from meped_rl.modules import DNNCPG
@@ -31,8 +31,7 @@ def _env():
 
 
 def _export(core, out, **kw):
-    return export_policy(core, out, _env, joint_names=ACTUATOR_NAMES,
-                         joint_ranges=actuator_ranges("simplified").tolist(), **kw)  # fmt: skip
+    return export_policy(core, out, _env, DeployTarget.of_variant("simplified"), **kw)
 
 
 def test_export_validates_1000_closed_loop_steps_and_publishes(tmp_path):

@@ -17,6 +17,7 @@ from meped_rl.assets import ACTUATOR_NAMES
 from meped_rl.export._jit import jit_deprecation_acknowledged
 from meped_rl.export.metadata import METADATA_FILE, ArtefactError
 from meped_rl.export.pipeline import (
+    DeployTarget,
     build_metadata,
     deploy_wrapper,
     observation_layout,
@@ -45,7 +46,7 @@ def artefacts(tmp_path_factory):
     layout = observation_layout(ROBOT_STATE_KEYS)
     paths = {}
     for kind, path in (("torchscript", d / "p.pt"), ("torch.export", d / "p.pt2")):
-        meta = build_metadata(policy, kind, layout, ACTUATOR_NAMES, RANGES, 0.02, {"class": "DNNCPG"})
+        meta = build_metadata(policy, kind, layout, DeployTarget(ACTUATOR_NAMES, RANGES, 0.02), {"class": "DNNCPG"})
         if kind == "torchscript":
             save_torchscript(policy, path, meta)
         else:
@@ -203,8 +204,8 @@ def test_only_the_jit_deprecation_warning_is_silenced(artefacts, tmp_path):
 
 
 def _meta(policy, kind="torchscript", **changes):
-    meta = build_metadata(policy, kind, observation_layout(ROBOT_STATE_KEYS), ACTUATOR_NAMES, RANGES, 0.02,
-                          {"class": "DNNCPG"})  # fmt: skip
+    meta = build_metadata(policy, kind, observation_layout(ROBOT_STATE_KEYS),
+                          DeployTarget(ACTUATOR_NAMES, RANGES, 0.02), {"class": "DNNCPG"})  # fmt: skip
     meta.update(changes)
     return meta
 
@@ -313,7 +314,7 @@ def test_inconsistent_metadata_is_refused_on_load(tmp_path, mutate, message):
 def test_build_metadata_refuses_what_the_runner_would():
     with pytest.raises(ArtefactError, match="low < high"):
         build_metadata(deploy_wrapper(_core()), "torchscript", observation_layout(ROBOT_STATE_KEYS),
-                       ACTUATOR_NAMES, [[1.0, -1.0]] * 8, 0.02, {})  # fmt: skip
+                       DeployTarget(ACTUATOR_NAMES, [[1.0, -1.0]] * 8, 0.02), {})  # fmt: skip
 
 
 def test_non_finite_cpg_state_is_refused(artefacts):

@@ -22,7 +22,8 @@ from __future__ import annotations
 import json
 import os
 import re
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -56,6 +57,36 @@ MAX_EXPORT_BATCH = 4096
 _NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,99}")
 
 
+@dataclass(frozen=True)
+class DeployTarget:
+    """The robot an artefact is for, as its metadata records it: the joints' names and ranges (rad, the
+    actuator order), the control period (s), the command ranges of the env it runs in (None: the env's
+    default ``CommandConfig``, recorded as ``command_limits``) and ``model_info`` added to the metadata's
+    ``model`` (where the weights came from: checkpoint, variant)."""
+
+    joint_names: Sequence[str] = ()
+    joint_ranges: Sequence[Sequence[float]] = ()
+    control_period_s: float = 0.02
+    command: CommandConfig | None = None
+    model_info: Mapping[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def of_variant(cls, variant: str, command: CommandConfig | None = None,
+                   model_info: Mapping[str, Any] | None = None) -> DeployTarget:
+        """The MePed ``variant``'s joints (names, ranges from its MJCF) at the env's control period."""
+        from meped_rl.assets import ACTUATOR_NAMES, actuator_ranges
+        from meped_rl.envs import CONTROL_TIMESTEP
+
+        return cls(tuple(ACTUATOR_NAMES), actuator_ranges(variant).tolist(), CONTROL_TIMESTEP, command,
+                   dict(model_info or {}))
+
+    def model(self, core: nn.Module) -> dict[str, Any]:
+        """The metadata's ``model``: the core's class and config (a mapping, ``DNNCPGConfig``: JSON wants a
+        dict), then :attr:`model_info`."""
+        return {"class": type(core).__name__, "config": dict(getattr(core, "config", None) or {}),
+                **self.model_info}
+
+
 class DeployPolicy(nn.Module):
     """The DNN-CPG core with the deployment signature (module docstring). Plain tensors only, so it
     scripts and exports; the initial CPG state is a buffer, also recorded in the metadata."""
@@ -85,24 +116,13 @@ def observation_layout(names_sizes: Sequence[tuple[str, int]]) -> list[dict[str,
     return [{"name": n, "size": int(s), "unit": OBSERVATION_UNITS[n]} for n, s in names_sizes]
 
 
-def build_metadata(
-    policy: DeployPolicy,
-    kind: str,
-    obs_layout: list[dict[str, Any]],
-    joint_names: Sequence[str],
-    joint_ranges: Sequence[Sequence[float]],
-    control_period_s: float,
-    model: dict[str, Any],
-    validation: dict[str, Any] | None = None,
-    command: CommandConfig | None = None,
-) -> dict[str, Any]:
-    """The metadata dict of ``meped_rl.export.metadata`` for ``policy`` written as ``kind``, checked
-    (``ArtefactError`` for bad joint ranges, control period, ...). ``command``: the command ranges of
-    the env the policy runs in (default: the env's default ``CommandConfig``), recorded as
-    ``command_limits``."""
+def build_metadata(policy: DeployPolicy, kind: str, obs_layout: list[dict[str, Any]], target: DeployTarget,
+                   model: dict[str, Any], validation: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The metadata dict of ``meped_rl.export.metadata`` for ``policy`` written as ``kind`` for ``target``,
+    checked (``ArtefactError`` for bad joint ranges, control period, ...)."""
     from meped_rl.envs.command import CommandConfig
 
-    command = command or CommandConfig()
+    command = target.command or CommandConfig()
     init = policy.initial_cpg_state
     meta = {
         "format": FORMAT,
@@ -111,15 +131,15 @@ def build_metadata(
         "project_version": meped_rl.__version__,
         "torch_version": torch.__version__,
         "weights_sha256": weights_hash(policy),
-        "control_period_s": float(control_period_s),
+        "control_period_s": float(target.control_period_s),
         "observation": obs_layout,
         "command": COMMAND_LAYOUT,
         "command_limits": {"forward_range": [float(v) for v in command.forward_range],
                            "yaw_rate_range": [float(v) for v in command.yaw_rate_range]},  # fmt: skip
         "cpg_state_shape": list(init.shape),
         "initial_cpg_state": init.tolist(),
-        "joint_names": list(joint_names),
-        "joint_ranges": [[float(lo), float(hi)] for lo, hi in joint_ranges],
+        "joint_names": list(target.joint_names),
+        "joint_ranges": [[float(lo), float(hi)] for lo, hi in target.joint_ranges],
         "action_unit": "rad (joint position targets)",
         "model": model,
         "validation": validation or {},
@@ -208,23 +228,18 @@ def export_policy(
     core: nn.Module,
     out_dir: str | Path,
     env_factory: Callable[[], Any],
+    target: DeployTarget = DeployTarget(),
     name: str = "dnn_cpg",
     formats: Sequence[str] = ("torchscript", "torch.export"),
-    joint_names: Sequence[str] = (),
-    joint_ranges: Sequence[Sequence[float]] = (),
-    control_period_s: float = 0.02,
     steps: int = 1000,
     tol: float = 1.0e-5,
-    extra_model_info: dict[str, Any] | None = None,
     reference: DeployPolicy | None = None,
-    command: CommandConfig | None = None,
 ) -> dict[str, Path]:
-    """Write, validate and publish the artefacts (module docstring); returns ``{format: path}``.
+    """Write, validate and publish the artefacts for ``target`` (module docstring); returns ``{format: path}``.
 
-    ``env_factory()`` builds a fresh single-robot env for each check, whose commands must lie in
-    ``command`` (the ranges recorded as the artefact's ``command_limits``; default: the env's
-    default ``CommandConfig``); ``reference`` defaults to the eager ``DeployPolicy`` of ``core``.
-    ``name`` must be a plain file stem (``check_name``).
+    ``env_factory()`` builds a fresh single-robot env for each check of ``steps`` steps (max |action
+    difference| ``tol``), whose commands must lie in ``target.command``; ``reference`` defaults to the
+    eager ``DeployPolicy`` of ``core``. ``name`` must be a plain file stem (``check_name``).
     """
     from meped_rl.modules import ROBOT_STATE_KEYS
 
@@ -239,14 +254,13 @@ def export_policy(
     policy = deploy_wrapper(core).eval()
     ref = (reference or policy).eval()
     layout = observation_layout(ROBOT_STATE_KEYS)
-    model = {"class": type(core).__name__, "config": dict(getattr(core, "config", None) or {}),
-             **(extra_model_info or {})}  # the config is a mapping (DNNCPGConfig): JSON wants a dict
+    model = target.model(core)
     written: dict[str, Path] = {}
     for kind in formats:
         final = out / f"{name}{SUFFIX[kind]}"
         staging = out / f".unvalidated.{final.name}"
-        meta = build_metadata(policy, kind, layout, joint_names, joint_ranges, control_period_s, model,
-                              validation={"closed_loop_steps": steps, "tolerance": tol}, command=command)  # fmt: skip
+        meta = build_metadata(policy, kind, layout, target, model,
+                              validation={"closed_loop_steps": steps, "tolerance": tol})
         try:
             if kind == "torchscript":
                 save_torchscript(policy, staging, meta)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -69,13 +69,13 @@ def _calibration_rollout(policy: nn.Module, env: Any, obs_layout: list[dict[str,
     return np.stack(obs), np.stack(cmd)
 
 
-def export_c(core: nn.Module, out_dir: str | Path, env_factory: Callable[[], Any], name: str = "dnn_cpg",
-             joint_names: Sequence[str] = (), joint_ranges: Sequence[Sequence[float]] = (),
-             control_period_s: float = 0.02, steps: int = 1000, tol: float = C_TOLERANCE,
-             calibration_steps: int = 300, weight_bits: int = 8, command: Any = None,
-             extra_model_info: dict[str, Any] | None = None) -> Path:  # fmt: skip
-    """Write, validate and publish ``<out_dir>/<name>_c/`` (module docstring); returns the folder."""
+def export_c(core: nn.Module, out_dir: str | Path, env_factory: Callable[[], Any], target: Any = None,
+             name: str = "dnn_cpg", steps: int = 1000, tol: float = C_TOLERANCE, calibration_steps: int = 300,
+             weight_bits: int = 8) -> Path:  # fmt: skip
+    """Write, validate and publish ``<out_dir>/<name>_c/`` (module docstring) for ``target`` (a
+    ``meped_rl.export.pipeline.DeployTarget``; None: its defaults); returns the folder."""
     from meped_rl.export.pipeline import (
+        DeployTarget,
         build_metadata,
         check_name,
         deploy_wrapper,
@@ -92,10 +92,9 @@ def export_c(core: nn.Module, out_dir: str | Path, env_factory: Callable[[], Any
     out.mkdir(parents=True, exist_ok=True)
     policy = deploy_wrapper(core).eval()
     layout = observation_layout(ROBOT_STATE_KEYS)
-    model = {"class": type(core).__name__, "config": dict(getattr(core, "config", None) or {}),
-             **(extra_model_info or {})}
-    meta = build_metadata(policy, "torch.export", layout, joint_names, joint_ranges, control_period_s, model,
-                          command=command)  # fmt: skip
+    target = target or DeployTarget()
+    model = target.model(core)
+    meta = build_metadata(policy, "torch.export", layout, target, model)
     meta["artefact"] = "c"
     final, staging = out / f"{name}_c", out / f".unvalidated.{name}_c"
     shutil.rmtree(staging, ignore_errors=True)
