@@ -9,7 +9,6 @@ from meped_rl.assets import load_model, thigh_length
 from meped_rl.gaits import (
     GaitParams,
     ankle_angles,
-    ankle_ratio,
     build_gait_dataset,
     drive_function,
     fundamental_frequency,
@@ -107,7 +106,15 @@ def test_ankle_angles_satisfy_mujocos_equality_constraints():
         eq_rows = data.efc_type[: data.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY
         assert int(eq_rows.sum()) == 4
         assert abs(data.efc_pos[: data.nefc][eq_rows]).max() < 1e-12
-    assert ankle_ratio() == pytest.approx(-0.01)
+    from meped_rl.assets import ankle_ratio, model_path
+
+    assert ankle_ratio() == pytest.approx(-0.01) and ankle_ratio(model) == ankle_ratio()
+    edited = mujoco.MjModel.from_xml_path(str(model_path("simplified", scene=False)))  # not the cached model
+    edited.eq_data[edited.equality("BL_ankle_coupling").id, 2] = 0.1  # a quadratic term: no longer a ratio
+    with pytest.raises(ValueError, match="BL_ankle_coupling polycoef .* not linear through zero"):
+        ankle_ratio(edited)
+    with pytest.raises(ValueError, match="no equality FR_ankle_coupling"):
+        ankle_ratio(load_model("meped", scene=False))
 
 
 def test_speed_eq_3_12_with_model_thigh_length():

@@ -64,3 +64,31 @@ def total_mass(variant: str = "simplified") -> float:
     """Total robot mass (kg) from the compiled model."""
     model = load_model(variant)
     return float(model.body_subtreemass[model.body("base").id])
+
+
+def ankle_ratio(model: mujoco.MjModel | None = None) -> float:
+    """θ_ankle / θ_knee of the simplified model's ankle coupling (SPEC §1, report sec. 2.3.3: -0.01) in
+    ``model`` (None: the simplified model), the one reader of it (gait ankle angles, loop closer, FK chain).
+
+    Read from the equality constraints ``<leg>_ankle_coupling``: ``polycoef`` (``eq_data[:5]``) with joint1
+    the ankle and joint2 the knee, of which ``eq_data[1]`` is the linear coefficient. ``ValueError`` if a
+    leg's coupling is missing, not a joint equality ankle <- knee, not linear through zero, or differs from
+    the other legs'.
+    """
+    model = load_model("simplified", scene=False) if model is None else model
+    ratios = []
+    for leg in LEGS:
+        try:
+            eq = model.equality(f"{leg}_ankle_coupling")
+        except KeyError:
+            raise ValueError(f"the model has no equality {leg}_ankle_coupling (not the simplified MePed?)") from None
+        joints = (model.joint(int(eq.obj1id[0])).name, model.joint(int(eq.obj2id[0])).name)
+        coef = [float(c) for c in eq.data[:5]]
+        if int(eq.type[0]) != mujoco.mjtEq.mjEQ_JOINT or joints != (f"{leg}_ankle", f"{leg}_knee"):
+            raise ValueError(f"{leg}_ankle_coupling must be a joint equality ankle <- knee, got {joints}")
+        if any(coef[k] != 0.0 for k in (0, 2, 3, 4)):
+            raise ValueError(f"{leg}_ankle_coupling polycoef {coef} is not linear through zero")
+        ratios.append(coef[1])
+    if len(set(ratios)) != 1:
+        raise ValueError(f"the legs' ankle couplings differ: {dict(zip(LEGS, ratios, strict=True))}")
+    return ratios[0]

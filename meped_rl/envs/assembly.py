@@ -15,7 +15,7 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
-from meped_rl.assets import LEGS
+from meped_rl.assets import LEGS, ankle_ratio
 
 FOOT_CLEARANCE = 0.001  # m between the lowest foot and the ground when an episode starts
 
@@ -35,9 +35,7 @@ class LoopCloser:
         else:
             self.ankle_qpos = model.jnt_qposadr[[model.joint(f"{leg}_ankle").id for leg in LEGS]]
             self.knee_qpos = model.jnt_qposadr[[model.joint(f"{leg}_knee").id for leg in LEGS]]
-            # joint equality polycoef: ankle = c0 + c1 knee (+ higher terms, zero here)
-            self.ankle_ratio = np.array([model.eq_data[model.equality(f"{leg}_ankle_coupling").id, 1]
-                                         for leg in LEGS])
+            self.ankle_ratio = ankle_ratio(model)
 
     def _anchors(self, data: mujoco.MjData, eq: int) -> tuple[int, int, np.ndarray, np.ndarray]:
         m = self.model

@@ -17,7 +17,6 @@ from meped_rl.gaits.dataset import (
 from meped_rl.gaits.drive import (
     HIP_SIGN,
     ankle_angles,
-    ankle_ratio,
     drive_function,
     fundamental_frequency,
     gait_speed,
@@ -30,7 +29,6 @@ __all__ = [
     "GaitDataset",
     "GaitParams",
     "ankle_angles",
-    "ankle_ratio",
     "build_gait_dataset",
     "check_command_separation",
     "check_unique_commands",

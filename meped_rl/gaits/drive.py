@@ -8,7 +8,6 @@ BL_knee), in radians.
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Sequence
 
@@ -133,37 +132,11 @@ def steering_hip_scale(steer: float | Tensor) -> Tensor:
     return torch.stack((right, right, left, left), dim=-1)
 
 
-@functools.cache
-def ankle_ratio() -> float:
-    """theta_ankle / theta_knee of the simplified model (report sec. 2.3.3, SPEC §1: -0.01).
-
-    Read, on first use (so importing this module compiles no MuJoCo model), from the MJCF's equality
-    constraints ``<leg>_ankle_coupling``: ``polycoef`` (``eq_data[:5]``) with joint1 the ankle and
-    joint2 the knee, of which ``eq_data[1]`` is the linear coefficient. ``ValueError`` if a leg's
-    coupling is missing, not linear through zero, or differs from the others'.
-    """
-    import mujoco
-
-    from meped_rl.assets import LEGS, load_model
-
-    model = load_model("simplified", scene=False)
-    ratios = []
-    for leg in LEGS:
-        eq = model.equality(f"{leg}_ankle_coupling")
-        joints = (model.joint(int(eq.obj1id[0])).name, model.joint(int(eq.obj2id[0])).name)
-        coef = [float(c) for c in eq.data[:5]]
-        if int(eq.type[0]) != mujoco.mjtEq.mjEQ_JOINT or joints != (f"{leg}_ankle", f"{leg}_knee"):
-            raise ValueError(f"{leg}_ankle_coupling must be a joint equality ankle <- knee, got {joints}")
-        if any(coef[k] != 0.0 for k in (0, 2, 3, 4)):
-            raise ValueError(f"{leg}_ankle_coupling polycoef {coef} is not linear through zero")
-        ratios.append(coef[1])
-    if len(set(ratios)) != 1:
-        raise ValueError(f"the legs' ankle couplings differ: {dict(zip(LEGS, ratios, strict=True))}")
-    return ratios[0]
-
-
 def ankle_angles(joint_angles: Tensor) -> Tensor:
-    """Ankle angles ``[..., 4]`` of the simplified model: :func:`ankle_ratio` (-0.01) x each knee."""
+    """Ankle angles ``[..., 4]`` of the simplified model: :func:`meped_rl.assets.ankle_ratio` (-0.01, read
+    from the MJCF on first use) x each knee."""
+    from meped_rl.assets import ankle_ratio
+
     if joint_angles.shape[-1] != 2 * NUM_LEGS:
         raise ValueError(f"joint_angles must have shape [..., 8], got {tuple(joint_angles.shape)}")
     return ankle_ratio() * joint_angles[..., 1::2]

@@ -24,7 +24,7 @@ import torch
 from pytorch_kinematics import mjcf as _pk_mjcf
 from pytorch_kinematics.transforms import quaternion_to_matrix
 
-from meped_rl.assets import ACTUATOR_NAMES, FOOT_SITES, LEGS, check_variant, load_model, model_path
+from meped_rl.assets import ACTUATOR_NAMES, FOOT_SITES, LEGS, ankle_ratio, check_variant, load_model, model_path
 from meped_rl.checks import check_finite, check_last_dims
 from meped_rl.kinematics.fourbar import fourbar_geometry, passive_joint_angles
 
@@ -61,8 +61,7 @@ class MePedKinematics:
         self._knee_cols = torch.tensor([2 * i + 1 for i in range(len(LEGS))], device=self.device)
         if variant == "simplified":
             self._ankle_index = torch.tensor([index[f"{leg}_ankle"] for leg in LEGS], device=self.device)
-            coef = np.stack([model.equality(f"{leg}_ankle_coupling").data[:5] for leg in LEGS])
-            self._ankle_coef = torch.tensor(coef, dtype=dtype, device=self.device)  # [4, 5]
+            self._ankle_ratio = ankle_ratio(model)
         else:
             self._fourbar = fourbar_geometry(variant)
             self._coupler_index = torch.tensor([index[f"{leg}_coupler"] for leg in LEGS], device=self.device)
@@ -87,8 +86,7 @@ class MePedKinematics:
         full = full.index_copy(-1, self._act_index, joint_pos)
         knee = joint_pos.index_select(-1, self._knee_cols)
         if self.variant == "simplified":
-            powers = torch.stack([knee**k for k in range(5)], dim=-1)  # qpos0 = 0 for every hinge
-            full = full.index_copy(-1, self._ankle_index, (powers * self._ankle_coef).sum(-1))
+            full = full.index_copy(-1, self._ankle_index, self._ankle_ratio * knee)  # qpos0 = 0 for every hinge
         else:
             coupler, shin = passive_joint_angles(knee, self._fourbar)
             full = full.index_copy(-1, self._coupler_index, coupler).index_copy(-1, self._shin_index, shin)
