@@ -238,3 +238,22 @@ def test_ankle_ratio_comes_from_the_mjcf():
 
     model = load_model("simplified")
     np.testing.assert_allclose(LoopCloser(model).ankle_ratio, -0.01)  # SPEC §1
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_rough_and_arena_scenes_keep_the_robot_as_the_mjcf_compiles_it(variant):
+    """The terrain and arena scenes are compiled once from their MjSpec: the robot's quantities equal those of
+    the MJCF compiled directly (an XML round trip of the spec rounded joint ranges, inertias and quaternions)."""
+    from meped_rl.envs.arena import make_arena_physics
+    from meped_rl.envs.suite import make_physics
+
+    reference = mujoco.MjModel.from_xml_path(str(model_path(variant)))
+    robot = [reference.body(i).name for i in range(reference.nbody) if reference.body(i).rootid[0] != 0]
+    for physics in (make_physics(variant, terrain=True), make_arena_physics(variant)):
+        model = physics.model.ptr
+        np.testing.assert_array_equal(model.actuator_ctrlrange, reference.actuator_ctrlrange)
+        np.testing.assert_array_equal(model.eq_data, reference.eq_data)
+        for name in robot:
+            for field in ("inertia", "quat", "ipos", "iquat", "mass"):
+                np.testing.assert_array_equal(getattr(model.body(name), field), getattr(reference.body(name), field),
+                                              err_msg=f"{variant} {name} {field}")

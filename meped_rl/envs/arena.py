@@ -47,6 +47,7 @@ from typing import Any
 import mujoco
 import numpy as np
 import torch
+from dm_control.mujoco import wrapper
 from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import Transform
@@ -116,8 +117,7 @@ def make_arena_physics(variant: str = "simplified") -> MePedPhysics:
         spec.add_sensor(name=f"{leg}_foot_arena", type=mujoco.mjtSensor.mjSENS_CONTACT,
                         objtype=mujoco.mjtObj.mjOBJ_GEOM, objname=f"{leg}_foot_collision",
                         reftype=mujoco.mjtObj.mjOBJ_XBODY, refname="arena", intprm=[found, 0, 1])
-    spec.compile()
-    return MePedPhysics.from_xml_string(spec.to_xml())
+    return MePedPhysics.from_model(wrapper.MjModel(spec.compile()))  # compiled once, no XML round trip
 
 
 def sensor_columns(model: mujoco.MjModel) -> tuple[int, np.ndarray]:

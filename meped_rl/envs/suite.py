@@ -15,6 +15,7 @@ from typing import Any
 import dm_env
 import mujoco
 import numpy as np
+from dm_control.mujoco import wrapper
 from dm_control.rl import control
 from dm_control.utils import containers
 
@@ -110,8 +111,7 @@ def make_physics(variant: str = "simplified", terrain: bool = False) -> MePedPhy
     floor = spec.geom("floor")
     floor.type = mujoco.mjtGeom.mjGEOM_HFIELD
     floor.hfieldname = "terrain"
-    spec.compile()
-    return MePedPhysics.from_xml_string(spec.to_xml())
+    return MePedPhysics.from_model(wrapper.MjModel(spec.compile()))  # compiled once, no XML round trip
 
 
 def check_time_limit(time_limit: float) -> float:
