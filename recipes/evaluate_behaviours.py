@@ -1,14 +1,20 @@
-"""Evaluate the behaviours of issue 11 on unseen seeded layouts: the scripted baselines today.
+"""Evaluate the behaviours of issue 11 on unseen seeded layouts: the scripted baselines and the learned
+obstacle behaviour.
 
     .venv/bin/python recipes/evaluate_behaviours.py                          # 50 layouts per behaviour
     .venv/bin/python recipes/evaluate_behaviours.py run=demo episodes=6 behaviours=[obstacles]
+    .venv/bin/python recipes/evaluate_behaviours.py behaviours=[obstacles] \
+        learned_obstacles=outputs/default/behaviour/obstacles/behaviour_best.pt
 
-Each behaviour (``obstacles``: ``BraitenbergAvoidance``; ``search``: ``RandomWalkSearch``, both of
+Each baseline (``obstacles``: ``BraitenbergAvoidance``; ``search``: ``RandomWalkSearch``, both of
 ``meped_rl.behaviours.baselines``) writes the command of the scripted gait controller
 (``meped_rl.gaits.controller``) at 5 Hz, on ``episodes`` layouts from ``EVALUATION_SEEDS`` (which
-training never uses). Writes outputs/<run>/behaviours/: results.json (per behaviour the summary and
-every episode's metrics), <behaviour>_paths.png (top-down paths with the obstacles) and, for search,
-search_camera.png (robot 0's camera every ``strip_every`` s); prints one JSON line of the summaries.
+training never uses). With ``learned_obstacles`` (a ``recipes/train_behaviour.py`` checkpoint) the
+learned behaviour (``meped_rl.behaviours.policy.LearnedObstacleBehaviour``) runs the same obstacles
+layouts as ``obstacles_learned``, walked by the frozen DNN-CPG it was trained over (or ``locomotion``).
+Writes outputs/<run>/behaviours/: results.json (per entry the summary and every episode's metrics),
+<entry>_paths.png (top-down paths with the obstacles) and, for search, search_camera.png (robot 0's
+camera every ``strip_every`` s); prints one JSON line of the summaries.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from typing import Any
 
 from meped_rl.behaviours.baselines import BraitenbergAvoidance, RandomWalkSearch
 from meped_rl.behaviours.evaluation import plot_paths, run_layouts, save_strip, summarize
+from meped_rl.behaviours.policy import LearnedObstacleBehaviour, load_behaviour
 from meped_rl.envs.arena import EVALUATION_SEEDS
 from meped_rl.training.config import Config, ConfigError, Field, load_config
 
@@ -39,7 +46,18 @@ SCHEMA: dict[str, Any] = {
     "seconds": Field(float, gt=0.0),
     "plot_episodes": Field(int, low=0, high=64),
     "strip_every": Field(float, low=0.0),
+    "learned_obstacles": Field(str, nullable=True, help="behaviour checkpoint of recipes/train_behaviour.py"),
+    "locomotion": Field(str, nullable=True, help="DNN-CPG checkpoint under the learned behaviour (null: its own)"),
 }
+
+
+def _record(out: Path, name: str, title: str, run: dict[str, Any], summary: dict[str, Any], cfg: Config) -> dict:
+    files = []
+    if cfg.plot_episodes:
+        files.append(str(plot_paths(run, out / f"{name}_paths.png", title, cfg.plot_episodes)))
+    if run["strip"]:
+        files.append(str(save_strip(run["strip"], out / f"{name}_camera.png")))
+    return {"summary": summary, "episodes": run["metrics"], "files": files}
 
 
 def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
@@ -55,13 +73,18 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
                           strip_every=cfg.strip_every if task == "search" else 0.0)
         summary = summarize(run["metrics"]) | {"baseline": baseline.__name__, "seed": seed,
                                                "seconds": cfg.seconds, "wall_time_s": time.perf_counter() - start}
-        files = []
-        if cfg.plot_episodes:
-            files.append(str(plot_paths(run, out / f"{task}_paths.png", f"{baseline.__name__} on {task}",
-                                        cfg.plot_episodes)))
-        if run["strip"]:
-            files.append(str(save_strip(run["strip"], out / f"{task}_camera.png")))
-        results[task] = {"summary": summary, "episodes": run["metrics"], "files": files}
+        results[task] = _record(out, task, f"{baseline.__name__} on {task}", run, summary, cfg)
+        if task == "obstacles" and cfg.learned_obstacles:
+            actor, meta = load_behaviour(cfg.learned_obstacles)
+            locomotion = cfg.locomotion or meta["locomotion"]
+            start = time.perf_counter()
+            run = run_layouts(task, partial(LearnedObstacleBehaviour, actor=actor, meta=meta), cfg.episodes, seed,
+                              cfg.seconds, cfg.variant, cfg.threads, locomotion=locomotion)
+            summary = summarize(run["metrics"]) | {"behaviour": str(cfg.learned_obstacles), "locomotion": locomotion,
+                                                   "seed": seed, "seconds": cfg.seconds,
+                                                   "wall_time_s": time.perf_counter() - start}
+            results["obstacles_learned"] = _record(out, "obstacles_learned", "learned behaviour on obstacles",
+                                                   run, summary, cfg)
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     return {task: r["summary"] for task, r in results.items()}
 
@@ -77,7 +100,11 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         print(f"evaluate_behaviours: {err}", file=sys.stderr)
         return 2
-    summaries = evaluate(cfg, Path(args.out) / cfg.run / "behaviours")
+    try:
+        summaries = evaluate(cfg, Path(args.out) / cfg.run / "behaviours")
+    except (FileNotFoundError, ValueError) as err:  # an unreadable behaviour or locomotion checkpoint
+        print(f"evaluate_behaviours: {str(err).splitlines()[0]}", file=sys.stderr)
+        return 2
     print(json.dumps(summaries))
     return 0
 

@@ -1,6 +1,6 @@
 """Evaluation of a behaviour on seeded arena layouts (issue 11 item 4): one robot per layout, all in one
-batched env, the behaviour writing the command of the scripted gait controller (or, later, of the
-locomotion DNN-CPG).
+batched env, the behaviour writing the command of the scripted gait controller or of the frozen
+locomotion DNN-CPG (``locomotion``: its checkpoint).
 
 Per episode (layout): success (``success`` first set, ``meped_rl.envs.arena``), time to the goal /
 object (s), collisions (``collision`` set after at least ``COLLISION_GAP`` steps, 0.5 s, without it:
@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from meped_rl.behaviours.baselines import EVERY
 from meped_rl.behaviours.camera import HeadCameras
@@ -30,13 +31,23 @@ COLLISION_GAP = int(round(0.5 / CONTROL_TIMESTEP))  # control steps
 
 
 def run_layouts(task: str, make_behaviour: Callable[[int], Any], episodes: int, seed: int, seconds: float,
-                variant: str = "simplified", threads: int = 1, strip_every: float = 0.0) -> dict[str, Any]:
-    """Run ``episodes`` layouts of ``task`` (robot ``i`` seeded ``seed + i``) under ``make_behaviour(num_envs)``.
+                variant: str = "simplified", threads: int = 1, strip_every: float = 0.0,
+                locomotion: str | Path | None = None) -> dict[str, Any]:
+    """Run ``episodes`` layouts of ``task`` (robot ``i`` seeded ``seed + i``) under ``make_behaviour(num_envs)``,
+    walked by the scripted gait controller (``locomotion=None``) or the frozen DNN-CPG of the checkpoint
+    ``locomotion``.
 
     Returns per-episode ``metrics`` (lists), the ``layouts`` and ``paths`` (xy ``[T_i, 2]``) for plots and,
     when ``strip_every`` > 0, robot 0's camera frames every ``strip_every`` seconds (``strip``)."""
     env = make_env(task, variant=variant, seed=seed, num_envs=episodes, time_limit=seconds, threads=threads)
-    behaviour, controller = make_behaviour(episodes), GaitController(episodes, variant, CONTROL_TIMESTEP)
+    behaviour = make_behaviour(episodes)
+    if locomotion is None:
+        controller = GaitController(episodes, variant, CONTROL_TIMESTEP)
+    else:
+        from meped_rl.behaviours.env import load_locomotion
+
+        controller = load_locomotion(env, locomotion)
+        env.append_transform(controller.make_tensordict_primer())
     cameras = HeadCameras(env) if task == "search" else None
     td = env.reset()
     base = env.base_env
@@ -55,7 +66,8 @@ def run_layouts(task: str, make_behaviour: Callable[[int], Any], episodes: int, 
             td.set("pixels", cameras.render())
             if strip_steps and step % strip_steps == 0:
                 strip.append(td["pixels"][0].numpy())
-        td = controller(behaviour(td))
+        with torch.no_grad():
+            td = controller(behaviour(td))
         td, td_root = env.step_and_maybe_reset(td)
         nxt = td["next"]
         live = ~ended

@@ -33,8 +33,21 @@ foot: contact sensors ``arena_contacts`` (the robot's subtree against the arena'
 
 Observation keys added by :class:`ArenaObservations` (``make_env`` appends it for these tasks) and by
 the dm-control Tasks' observation dicts: ``beacon`` (obstacles) or ``object_privileged`` (search),
-``success`` and ``collision``. The step's ``reward`` stays the locomotion tracking reward of the task's
-command (fixed at 0 here): the behaviours' rewards belong with their training (issue 11 item 2).
+``success`` and ``collision``. The control step's ``reward`` stays the locomotion tracking reward of the
+task's command (fixed at 0 here); the behaviour's reward, per behaviour step
+(``meped_rl.behaviours.env.BehaviourEnv``), is :func:`behaviour_reward`.
+
+**[choose] Behaviour reward** (obstacles), the sum of four terms per behaviour step (:class:`RewardWeights`):
+
+- ``progress``: ``10 x`` the decrease of the goal distance (m) over the step: dense, and summing to 10 x the
+  start distance along any path that reaches the goal, so detours cost nothing but time (discounting);
+  at 0.1 m/s a 0.2 s step earns at most 0.2;
+- ``success``: ``+10`` at the step that reaches the goal (``SUCCESS_RADIUS``), as much as 1 m of progress:
+  worth finishing instead of hovering near the goal;
+- ``collision``: ``-2`` for a step with any non-foot contact with the arena: ten steps of full-speed
+  progress, so pushing along a wall never pays, while a detour of a few steps does;
+- ``fall``: ``-10`` when the locomotion policy falls (the episode ends): the behaviour must not steer the
+  gait into one (the command box is the one the DNN-CPG tracks without falls).
 """
 
 from __future__ import annotations
@@ -139,6 +152,38 @@ def body_frame_beacon(base_pos: np.ndarray, base_quat: np.ndarray, target: np.nd
     distance = np.hypot(delta[..., 0], delta[..., 1])
     bearing = np.arctan2(delta[..., 1], delta[..., 0]) - heading_yaw(np.asarray(base_quat, dtype=np.float64))
     return np.stack((np.cos(bearing), np.sin(bearing), distance), axis=-1)
+
+
+#: The behaviour reward's terms, in the order of :func:`behaviour_reward`'s dict.
+REWARD_TERMS: tuple[str, ...] = ("progress", "success", "collision", "fall")
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the behaviour reward's terms (module docstring): per m of progress, per success, per step in
+    collision, per fall (the last two enter negated)."""
+
+    progress: float = 10.0
+    success: float = 10.0
+    collision: float = 2.0
+    fall: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in REWARD_TERMS:
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"reward weight {name!r} must be a finite number >= 0, got {value!r}")
+
+
+def behaviour_reward(progress: np.ndarray, success: np.ndarray, collision: np.ndarray, fall: np.ndarray,
+                     weights: RewardWeights) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The behaviour step's reward ``[B]`` and its weighted terms (:data:`REWARD_TERMS`) from ``progress [B]``
+    (m the goal distance fell), and the step's ``success``, ``collision`` (any contact) and ``fall`` flags."""
+    terms = {"progress": weights.progress * np.asarray(progress, dtype=np.float64),
+             "success": weights.success * np.asarray(success, dtype=np.float64),
+             "collision": -weights.collision * np.asarray(collision, dtype=np.float64),
+             "fall": -weights.fall * np.asarray(fall, dtype=np.float64)}
+    return sum(terms.values()), terms
 
 
 def is_success(task: str, beacon: np.ndarray) -> np.ndarray:

@@ -1,0 +1,146 @@
+"""The learned obstacle-negotiation behaviour (issue 11 item 2, report §4.4 behaviour 3): an MLP on the
+range history, the beacon and a few proprioceptive keys (``meped_rl.behaviours.env.ACTOR_KEYS``) whose
+tanh output is the normalised motion command of the frozen locomotion DNN-CPG.
+
+- :class:`BehaviourMLP`: the network on tensors (``forward(obs) -> (action,)``, the tuple the DDPG update
+  of ``meped_rl.training.ddpg`` indexes like the DNN-CPG core's);
+- :class:`BehaviourActor`: its TensorDict wrapper (``core``, ``transition_inputs``): what ``DDPGLoss``,
+  the exploration noise and the collectors of ``meped_rl.training.ddpg`` drive;
+- :func:`save_behaviour` / :func:`load_behaviour`: a checkpoint (weights, widths, hold steps, command box,
+  locomotion checkpoint path);
+- :class:`LearnedObstacleBehaviour`: the trained actor as a per-control-step module of
+  ``meped_rl.behaviours.evaluation.run_layouts`` (same interface as the scripted baselines), building the
+  same observation as ``BehaviourEnv`` at every ``hold_steps``-th call.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor, nn
+
+from meped_rl.behaviours.baselines import EVERY, _ScriptedBehaviour
+from meped_rl.behaviours.env import ACTOR_KEYS, RANGE_HISTORY, check_command_box, command_from_action
+from meped_rl.modules.encoders import mlp
+
+FORMAT = "meped_rl.behaviour/1"
+
+
+class BehaviourMLP(nn.Module):
+    """``action = tanh(MLP(obs))`` in ``[-1, 1]^action_dim`` (ELU hidden layers)."""
+
+    def __init__(self, obs_dim: int, hidden: Sequence[int] = (64, 64), action_dim: int = 2) -> None:
+        super().__init__()
+        if obs_dim < 1 or action_dim < 1 or not hidden or min(hidden) < 1:
+            raise ValueError(f"need obs_dim, action_dim >= 1 and hidden widths >= 1, got {obs_dim}, {action_dim}, "
+                             f"{list(hidden)}")
+        self.obs_dim, self.hidden, self.action_dim = int(obs_dim), [int(h) for h in hidden], int(action_dim)
+        self.net = mlp(self.obs_dim, self.hidden, self.action_dim)
+
+    def forward(self, obs: Tensor) -> tuple[Tensor]:
+        return (torch.tanh(self.net(obs)),)
+
+
+class BehaviourActor(TensorDictModuleBase):
+    """Reads ``keys`` (flattened, concatenated in order), writes ``action``."""
+
+    def __init__(self, core: BehaviourMLP, keys: Sequence[str] = ACTOR_KEYS, action_key: str = "action") -> None:
+        super().__init__()
+        self.core = core
+        self.in_keys = list(keys)
+        self.out_keys = [action_key]
+        self.action_key = action_key
+
+    def transition_inputs(self, tensordict: TensorDictBase) -> tuple[Tensor]:
+        """The core's input ``(obs,)`` of every element of ``tensordict``."""
+        lead = tensordict.batch_size
+        return (torch.cat([tensordict.get(k).reshape(*lead, -1).to(torch.float32) for k in self.in_keys], dim=-1),)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.action_key, self.core(*self.transition_inputs(tensordict))[0])
+        return tensordict
+
+
+def make_behaviour_actor(observation_spec: Any, hidden: Sequence[int] = (64, 64)) -> BehaviourActor:
+    """A fresh :class:`BehaviourActor` sized from a ``BehaviourEnv``'s observation spec."""
+    batch_dims = len(observation_spec.shape)
+    obs_dim = sum(int(np.prod(observation_spec[k].shape[batch_dims:])) for k in ACTOR_KEYS)
+    return BehaviourActor(BehaviourMLP(obs_dim, hidden))
+
+
+def save_behaviour(path: str | Path, actor: BehaviourActor, hold_steps: int, command_low: Sequence[float],
+                   command_high: Sequence[float], locomotion: str, metrics: dict[str, Any] | None = None) -> Path:
+    """Write ``actor`` and what it needs to run (:func:`load_behaviour`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    core = actor.core
+    torch.save({"format": FORMAT, "obs_dim": core.obs_dim, "hidden": core.hidden, "keys": actor.in_keys,
+                "hold_steps": int(hold_steps), "command_low": [float(x) for x in command_low],
+                "command_high": [float(x) for x in command_high], "locomotion": str(locomotion),
+                "metrics": metrics or {}, "state_dict": core.state_dict()}, path)
+    return path
+
+
+def load_behaviour(path: str | Path) -> tuple[BehaviourActor, dict[str, Any]]:
+    """The actor saved at ``path`` and its metadata (``hold_steps``, ``command_low``/``high``, ``locomotion``);
+    ``FileNotFoundError`` / ``ValueError`` naming the file otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no behaviour checkpoint at {str(path)!r}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for a corrupt or foreign file
+        raise ValueError(f"{str(path)!r} is not a readable checkpoint ({type(err).__name__}: {err})") from err
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{str(path)!r} is not a behaviour checkpoint (format {FORMAT!r})")
+    if list(payload["keys"]) != list(ACTOR_KEYS):
+        raise ValueError(f"{str(path)!r} reads keys {payload['keys']}, this version builds {list(ACTOR_KEYS)}")
+    core = BehaviourMLP(payload["obs_dim"], payload["hidden"])
+    core.load_state_dict(payload["state_dict"])
+    actor = BehaviourActor(core, payload["keys"])
+    actor.eval()
+    return actor, {k: payload[k] for k in ("hold_steps", "command_low", "command_high", "locomotion", "metrics")}
+
+
+class LearnedObstacleBehaviour(_ScriptedBehaviour):
+    """The trained actor deciding every :data:`~meped_rl.behaviours.baselines.EVERY` control steps on the
+    observation ``BehaviourEnv`` builds (range history of the decisions, beacon, gyro, last action); reads
+    ``range``, ``beacon``, ``angular_velocity``, ``is_init``; writes ``command``."""
+
+    in_keys = ["range", "beacon", "angular_velocity", "is_init"]
+
+    def __init__(self, num_envs: int, actor: BehaviourActor, meta: dict[str, Any]) -> None:
+        super().__init__(num_envs)
+        if meta["hold_steps"] != EVERY:
+            raise ValueError(f"the behaviour was trained holding each command {meta['hold_steps']} control steps; "
+                             f"the evaluation decides every {EVERY}")
+        self.actor = actor
+        self.low, self.high = check_command_box(meta["command_low"], meta["command_high"])
+        self.range = np.zeros((num_envs, RANGE_HISTORY), dtype=np.float32)
+        self.last_action = np.zeros((num_envs, 2), dtype=np.float32)
+        self.fresh = np.ones(num_envs, dtype=bool)
+
+    def restart(self, rows: np.ndarray) -> None:
+        super().restart(rows)
+        self.last_action[rows] = 0.0
+        self.fresh[rows] = True
+
+    def decide(self, tensordict: TensorDictBase) -> None:
+        reading = tensordict.get("range").reshape(self.num_envs).numpy()
+        self.range[:, :-1] = self.range[:, 1:]
+        self.range[:, -1] = reading
+        self.range[self.fresh] = reading[self.fresh, None]
+        self.fresh[:] = False
+        obs = tensordict.select("beacon", "angular_velocity").clone()
+        obs.set("range_history", torch.from_numpy(self.range.copy()))
+        obs.set("last_action", torch.from_numpy(self.last_action.copy()))
+        with torch.no_grad():
+            action = self.actor(obs)["action"].clamp(-1.0, 1.0)
+        self.last_action[:] = action.numpy()
+        self.command[:] = command_from_action(action, self.low, self.high).double().numpy()

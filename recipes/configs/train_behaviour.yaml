@@ -1,0 +1,64 @@
+# DDPG training of a behaviour of issue 11 over the frozen locomotion DNN-CPG (recipes/train_behaviour.py).
+# Every knob with its default. Override on the command line: section.key=value, e.g.
+#   .venv/bin/python recipes/train_behaviour.py run=test collector.total_frames=4800
+# Write floats with a dot (1.0e-4). The defaults are sized for about 30 minutes on 2 CPU cores.
+
+run: default              # outputs go to outputs/<run>/behaviour/<behaviour>/
+behaviour: obstacles      # obstacles (the MLP on range + beacon); search does not fit this wave's budget
+seed: 0                   # robot i is seeded seed + i, the model-selection episodes seed + 500 000 000 + k:
+                          # both inside meped_rl.envs.arena.TRAINING_SEEDS (the evaluation's seeds stay unseen)
+threads: 1                # torch CPU threads (the env steps in the same process)
+
+env:
+  variant: simplified
+  num_envs: 8             # robots in one batched env
+  seconds: 60.0           # episode time limit (s): 300 behaviour steps = one collector iteration
+  hold_steps: 10          # control steps (20 ms) a command is held: 5 Hz (meped_rl.behaviours.env)
+  command_low: [0.0, -0.5]    # [v_forward (m/s), yaw_rate (rad/s)] at action -1: what the DNN-CPG tracks
+  command_high: [0.1, 0.5]    # ... at action +1
+  reward_weights:         # meped_rl.envs.arena.behaviour_reward
+    progress: 10.0        # per m the goal distance falls
+    success: 10.0         # at the step that reaches the goal
+    collision: 2.0        # per behaviour step with a non-foot contact (negated)
+    fall: 10.0            # per fall of the locomotion policy (negated)
+
+locomotion:
+  checkpoint: outputs/default/pretrain/checkpoint.pt   # the frozen DNN-CPG (pre-training or ddpg/actor_*.pt)
+
+actor:
+  hidden: [64, 64]        # ELU MLP widths, tanh output
+
+critic:
+  mlp_hidden: [256, 256]  # Q = MLP([actor's keys, action])
+
+exploration:
+  kind: gaussian          # gaussian | ou (its dt is the control step's: far slower than a behaviour step)
+  sigma_init: 0.4         # std in action units ([-1, 1] spans the command box)
+  sigma_end: 0.1
+  annealing_iterations: 60  # collector iterations from sigma_init to sigma_end
+  ou_theta: 0.15
+
+collector:
+  total_frames: 240000    # behaviour steps of the whole run (warm-up included): 100 iterations of 8 x 300
+  warmup_frames: 4800     # frames before the first update
+  warmup_policy: random   # random (uniform commands) | policy
+
+replay_buffer:
+  size: 300000
+
+optim:
+  batch_size: 256
+  utd_ratio: 0.5          # gradient updates per collected frame
+  actor_lr: 3.0e-4
+  critic_lr: 1.0e-3
+  weight_decay: 0.0
+  gamma: 0.97             # 33 behaviour steps (6.6 s) horizon
+  tau: 0.005
+  max_grad_norm: 10.0
+  loss_function: l2
+  critic_warmup_updates: 1000   # critic-only updates before the actor learns
+
+logger:
+  eval_every: 10          # collector iterations between deterministic model-selection evaluations
+  eval_episodes: 8
+  progress: false

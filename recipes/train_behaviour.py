@@ -1,0 +1,272 @@
+"""DDPG training of a behaviour of issue 11 over the frozen locomotion DNN-CPG (report §3.2.4, §4.4).
+
+    .venv/bin/python recipes/train_behaviour.py                              # obstacles, ~30 min on 2 cores
+    .venv/bin/python recipes/train_behaviour.py run=test collector.total_frames=4800 logger.eval_every=1
+    .venv/bin/python recipes/evaluate_behaviours.py behaviours=[obstacles] \
+        learned_obstacles=outputs/default/behaviour/obstacles/behaviour_best.pt
+
+The env is ``meped_rl.behaviours.env.BehaviourEnv`` (a behaviour step holds the command
+``env.hold_steps`` control steps while the frozen DNN-CPG of ``locomotion.checkpoint`` walks it); the
+actor is ``meped_rl.behaviours.policy.BehaviourActor`` (an MLP on ``range_history``, ``beacon``,
+``angular_velocity``, ``last_action``), the critic an MLP on the same keys and the action. Exploration,
+collector, replay buffer, ``DDPGLoss``, soft target update, optimisers and the update step are the
+locomotion recipe's builders (``meped_rl.training.ddpg``), one collector iteration one episode per robot.
+Every ``logger.eval_every`` iterations the deterministic actor runs ``logger.eval_episodes`` episodes on
+model-selection layouts (seeds ``seed + SELECTION_SEEDS + k``, training range); the best by success rate,
+then fewer collisions, then return is kept.
+
+Training seeds: robots ``seed .. seed + num_envs - 1`` and the model-selection seeds are checked against
+``meped_rl.envs.arena.TRAINING_SEEDS`` before anything runs (the 50 evaluation layouts stay unseen).
+
+Writes outputs/<run>/behaviour/<behaviour>/: logs/ (CSV scalars), eval.jsonl, behaviour_best.pt,
+behaviour_final.pt (``meped_rl.behaviours.policy.load_behaviour``), summary.json, config.json.
+Exit status 0 done; 2 a bad config or locomotion checkpoint; 3 the training diverged (NaN/inf).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import random
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from meped_rl.behaviours.env import BehaviourEnv, check_command_box
+from meped_rl.behaviours.policy import BehaviourActor, make_behaviour_actor, save_behaviour
+from meped_rl.envs.arena import REWARD_TERMS, check_training_seeds
+from meped_rl.modules.critic import CriticConfig, make_critic
+from meped_rl.training.config import Config, ConfigError, Field, load_config
+from meped_rl.training.ddpg import (
+    NonFiniteLossError,
+    make_collector,
+    make_exploration,
+    make_logger,
+    make_loss,
+    make_optimizers,
+    make_replay_buffer,
+    update,
+)
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "train_behaviour.yaml"
+SELECTION_SEEDS = 500_000_000  # as recipes/train_ddpg.py: model selection inside the training range
+_pos = Field(float, gt=0.0)
+_widths = Field(list, item=int, low=1, min_length=1)
+_weight = Field(float, low=0.0)
+
+SCHEMA: dict[str, Any] = {
+    "run": Field(str),
+    "behaviour": Field(str, choices=("obstacles", "search")),
+    "seed": Field(int, low=0, high=100_000_000),
+    "threads": Field(int, low=1, high=256),
+    "env": {
+        "variant": Field(str, choices=("simplified", "meped")),
+        "num_envs": Field(int, low=1, high=1024),
+        "seconds": _pos,
+        "hold_steps": Field(int, low=1, high=100),
+        "command_low": Field(list, item=float, length=2),
+        "command_high": Field(list, item=float, length=2),
+        "reward_weights": {k: _weight for k in REWARD_TERMS},
+    },
+    "locomotion": {"checkpoint": Field(str)},
+    "actor": {"hidden": _widths},
+    "critic": {"mlp_hidden": _widths},
+    "exploration": {
+        "kind": Field(str, choices=("gaussian", "ou")), "sigma_init": Field(float, low=0.0),
+        "sigma_end": Field(float, low=0.0), "annealing_iterations": Field(int, low=1), "ou_theta": _pos,
+    },
+    "collector": {
+        "total_frames": Field(int, low=1), "warmup_frames": Field(int, low=0),
+        "warmup_policy": Field(str, choices=("policy", "random")),
+    },
+    "replay_buffer": {"size": Field(int, low=1)},
+    "optim": {
+        "batch_size": Field(int, low=1), "utd_ratio": Field(float, gt=0.0), "actor_lr": _pos, "critic_lr": _pos,
+        "weight_decay": Field(float, low=0.0), "gamma": Field(float, gt=0.0, high=1.0),
+        "tau": Field(float, gt=0.0, high=1.0), "max_grad_norm": _pos,
+        "loss_function": Field(str, choices=("l2", "smooth_l1", "l1")), "critic_warmup_updates": Field(int, low=0),
+    },
+    "logger": {"eval_every": Field(int, low=1), "eval_episodes": Field(int, low=1, high=256), "progress": Field(bool)},
+}
+
+
+def check_config(cfg: Config) -> None:
+    """Cross-key checks (``ValueError`` naming the keys), the training seeds among them."""
+    if cfg.behaviour != "obstacles":
+        raise ValueError("behaviour=search is not implemented: the camera behaviour did not fit this wave's budget "
+                         "(issue 11 item 3); train behaviour=obstacles")
+    check_command_box(cfg.env.command_low, cfg.env.command_high)
+    if cfg.exploration.sigma_end > cfg.exploration.sigma_init:
+        raise ValueError("config key 'exploration.sigma_end' must be <= exploration.sigma_init")
+    if cfg.replay_buffer.size < cfg.optim.batch_size:
+        raise ValueError("config key 'replay_buffer.size' must be >= optim.batch_size")
+    check_training_seeds(cfg.seed, cfg.env.num_envs)
+    check_training_seeds(cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes)
+
+
+def make_behaviour_env(cfg: Config, seed: int, num_envs: int) -> BehaviourEnv:
+    """A ``BehaviourEnv`` of ``cfg``'s task, robots seeded ``seed + i`` (checked to be training seeds)."""
+    check_training_seeds(seed, num_envs)
+    e = cfg.env
+    return BehaviourEnv(cfg.behaviour, cfg.locomotion.checkpoint, num_envs=num_envs, seed=seed, variant=e.variant,
+                        hold_steps=e.hold_steps, time_limit=e.seconds, command_low=e.command_low,
+                        command_high=e.command_high, weights=dict(e.reward_weights.items()), threads=1)
+
+
+def builder_config(cfg: Config, episode_steps: int) -> Config:
+    """The sections ``meped_rl.training.ddpg``'s builders read, from ``cfg`` (one local collector, random
+    transitions)."""
+    return Config(
+        env=Config(num_envs=cfg.env.num_envs, episode_steps=episode_steps),
+        collector=Config(**cfg.collector, backend="local", num_workers=1, ray_address=None),
+        replay_buffer=Config(size=cfg.replay_buffer.size, memmap=False, sampler="random", slice_len=2),
+    )
+
+
+def evaluate(env: BehaviourEnv, actor: BehaviourActor, seed: int) -> dict[str, float]:
+    """One deterministic episode per robot of ``env`` (re-seeded ``seed``: the same layouts every time):
+    success rate, collisions per episode (behaviour steps in contact), falls, mean return."""
+    env.set_seed(seed)
+    n = env.batch_size[0]
+    td = env.reset()
+    ended = np.zeros(n, dtype=bool)
+    success, fall = ended.copy(), ended.copy()
+    collisions, ret = np.zeros(n), np.zeros(n)
+    with torch.no_grad():
+        for _ in range(env.episode_steps):
+            td = actor(td)
+            td, root = env.step_and_maybe_reset(td)
+            nxt, live = td["next"], ~ended
+            ret += nxt["reward"][:, 0].numpy() * live
+            collisions += nxt["collision"][:, 0].numpy() * live
+            success |= nxt["success"][:, 0].numpy() & live
+            fall |= nxt["reward_terms", "fall"][:, 0].numpy().astype(bool) & live
+            ended |= nxt["done"][:, 0].numpy()
+            td = root
+            if ended.all():
+                break
+    return {"success_rate": float(success.mean()), "collision_steps_per_episode": float(collisions.mean()),
+            "falls": int(fall.sum()), "return": float(ret.mean())}
+
+
+def train(cfg: Config, out: Path) -> dict[str, Any]:
+    """The training loop; returns the summary written to ``out/summary.json``."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    random.seed(cfg.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    env = make_behaviour_env(cfg, cfg.seed, cfg.env.num_envs)
+    eval_env = make_behaviour_env(cfg, cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes)
+    bcfg = builder_config(cfg, env.episode_steps)
+    actor = make_behaviour_actor(env.observation_spec, cfg.actor.hidden)
+    critic = make_critic(env, CriticConfig(kind="mlp", mlp_hidden=tuple(cfg.critic.mlp_hidden)),
+                         state_keys=list(actor.in_keys))
+    policy = make_exploration(cfg.exploration, actor, env.action_spec)
+    noise = policy[-1]
+    loss, target_updater = make_loss(cfg.optim, actor, critic)
+    optimizers = make_optimizers(cfg.optim, loss)
+    replay = make_replay_buffer(bcfg.replay_buffer, cfg.optim.batch_size)
+    collector = make_collector(bcfg, lambda worker: env, policy, env=env)
+    logger = make_logger("csv", out / "logs", exp_name="behaviour")
+    meta = {"hold_steps": cfg.env.hold_steps, "command_low": cfg.env.command_low,
+            "command_high": cfg.env.command_high, "locomotion": cfg.locomotion.checkpoint}
+    counters = {"iteration": 0, "frames": 0, "updates": 0}
+    best: tuple[float, ...] = (-math.inf,)
+    status, start = "done", time.perf_counter()
+    timings = {"collect": 0.0, "update": 0.0, "eval": 0.0}
+
+    def select() -> None:
+        nonlocal best
+        tick = time.perf_counter()
+        summary = evaluate(eval_env, actor, cfg.seed + SELECTION_SEEDS) | counters
+        summary["wall_time_s"] = time.perf_counter() - start
+        with open(out / "eval.jsonl", "a") as f:
+            f.write(json.dumps(summary) + "\n")
+        score = (summary["success_rate"], -summary["collision_steps_per_episode"], summary["return"])
+        if score > best:
+            best = score
+            save_behaviour(out / "behaviour_best.pt", actor, metrics=summary, **meta)
+        if cfg.logger.progress:
+            print(json.dumps(summary), flush=True)
+        timings["eval"] += time.perf_counter() - tick
+
+    select()
+    tick = time.perf_counter()
+    for batch in collector:
+        timings["collect"] += time.perf_counter() - tick
+        counters["iteration"] += 1
+        counters["frames"] += batch.numel()
+        flat = batch.reshape(-1)
+        replay.extend(flat)
+        nxt = flat["next"]
+        scalars = {"train/reward": float(nxt["reward"].mean()), "train/success": float(nxt["success"].sum()),
+                   "train/collision_steps": float(nxt["collision"].sum()), "train/sigma": float(noise.sigma)}
+        scalars |= {f"train/{k}": float(nxt["reward_terms", k].mean()) for k in REWARD_TERMS}
+        tick = time.perf_counter()
+        losses = []
+        try:
+            if counters["frames"] >= cfg.collector.warmup_frames:
+                for _ in range(max(1, round(batch.numel() * cfg.optim.utd_ratio))):
+                    train_actor = counters["updates"] >= cfg.optim.critic_warmup_updates
+                    losses.append(update(loss, replay.sample(), optimizers, cfg.optim.max_grad_norm, train_actor))
+                    target_updater.step()
+                    counters["updates"] += 1
+                collector.update_policy_weights_()
+        except NonFiniteLossError as err:
+            status = f"stopped: {err}"
+            print(f"train_behaviour: {status}", file=sys.stderr)
+            break
+        timings["update"] += time.perf_counter() - tick
+        noise.step()
+        for key in losses[0] if losses else ():
+            scalars[f"train/{key}"] = float(np.mean([x[key] for x in losses]))
+        for key, value in scalars.items():
+            logger.log_scalar(key, value, step=counters["frames"])
+        finished = counters["frames"] >= cfg.collector.total_frames
+        if counters["iteration"] % cfg.logger.eval_every == 0 or finished:
+            select()
+        if finished:
+            break
+        tick = time.perf_counter()
+    collector.shutdown()
+    eval_env.close()
+    if status == "done":
+        save_behaviour(out / "behaviour_final.pt", actor, metrics=dict(counters), **meta)
+    result = {"status": status, **counters, "best": list(best), "wall_time_s": time.perf_counter() - start,
+              "timings_s": timings}
+    (out / "summary.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config file")
+    parser.add_argument("--out", default="outputs", help="root of the outputs folder")
+    parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. collector.total_frames=4800")
+    args = parser.parse_intermixed_args(argv)
+    try:
+        cfg = load_config(args.config, SCHEMA, args.overrides)
+        check_config(cfg)
+    except (ConfigError, ValueError) as err:
+        print(f"train_behaviour: {err}", file=sys.stderr)
+        return 2
+    try:
+        result = train(cfg, Path(args.out) / cfg.run / "behaviour" / cfg.behaviour)
+    except (FileNotFoundError, ValueError) as err:
+        if "NaN or inf" in str(err):
+            print(f"train_behaviour: diverged: {err}", file=sys.stderr)
+            return 3
+        print(f"train_behaviour: {str(err).splitlines()[0]}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: result[k] for k in ("status", "iteration", "frames", "updates", "wall_time_s")}))
+    return 0 if result["status"] == "done" else 3
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,182 @@
+"""The behaviour layer of issue 11 (meped_rl.behaviours.env / policy, recipes/train_behaviour.py): the command
+held for N locomotion steps, the action bounds, the reward against MuJoCo's geometry, the training seeds
+and a tiny training run."""
+
+from __future__ import annotations
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from meped_rl.behaviours.env import BehaviourEnv, check_command_box, command_from_action
+from meped_rl.behaviours.policy import LearnedObstacleBehaviour, load_behaviour, make_behaviour_actor
+from meped_rl.envs import make_env
+from meped_rl.envs.arena import EVALUATION_SEEDS, TRAINING_SEEDS, RewardWeights, behaviour_reward
+from meped_rl.envs.torchrl_env import MePedEnv
+from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
+from meped_rl.training.ddpg import export_actor
+from tests.recipe_helpers import load_recipe
+
+LOW, HIGH = np.array([0.0, -0.5]), np.array([0.1, 0.5])
+
+
+class CountingActor(DNNCPGActor):
+    """The DNN-CPG actor, recording the command of every call (one call = one locomotion control step)."""
+
+    def __init__(self, core):
+        super().__init__(core)
+        self.commands: list[torch.Tensor] = []
+
+    def forward(self, tensordict):
+        self.commands.append(tensordict.get("command").clone())
+        return super().forward(tensordict)
+
+
+@pytest.fixture(scope="module")
+def core():
+    torch.manual_seed(0)
+    return make_dnn_cpg_actor(make_env("obstacles", num_envs=1)).core
+
+
+@pytest.fixture(scope="module")
+def locomotion_checkpoint(tmp_path_factory, core):
+    return export_actor(tmp_path_factory.mktemp("loco") / "loco.pt", DNNCPGActor(core))
+
+
+def test_a_behaviour_step_holds_the_command_for_hold_steps_locomotion_steps(core):
+    counting = CountingActor(core)
+    env = BehaviourEnv("obstacles", counting, num_envs=2, seed=3, hold_steps=7, time_limit=1.4)
+    td = env.reset()
+    inner_steps = env.inner.base_env._step_count.copy()
+    action = torch.tensor([[1.0, -1.0], [-0.5, 0.25]])
+    td = env.step(td.set("action", action))["next"]
+    assert len(counting.commands) == 7
+    assert (env.inner.base_env._step_count - inner_steps == 7).all()  # MuJoCo's robots stepped 7 times
+    expected = torch.tensor([[0.1, -0.5], [0.025, 0.125]])
+    for command in counting.commands:
+        torch.testing.assert_close(command, expected)
+    env.step(td.set("action", -action))
+    assert len(counting.commands) == 14
+    assert env.episode_steps == 10  # 1.4 s / (7 x 20 ms)
+
+
+def test_actions_map_onto_the_command_box_and_are_bounded():
+    a = torch.tensor([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.0], [5.0, -7.0]])
+    c = command_from_action(a, LOW, HIGH)
+    torch.testing.assert_close(c, torch.tensor([[0.0, -0.5], [0.1, 0.5], [0.05, 0.0], [0.1, -0.5]]))
+    with pytest.raises(ValueError, match="v_forward"):
+        check_command_box([0.0, -0.5], [0.5, 0.5])  # beyond FORWARD_LIMITS' 0.3 m/s
+    with pytest.raises(ValueError, match="yaw_rate"):
+        check_command_box([0.0, 0.5], [0.1, 0.5])  # empty
+    with pytest.raises(ValueError, match="multiple"):
+        BehaviourEnv("obstacles", torch.nn.Identity(), hold_steps=7, time_limit=1.0)
+
+
+def test_progress_reward_is_the_decrease_of_the_goal_distance_from_mujoco_positions(core):
+    env = BehaviourEnv("obstacles", DNNCPGActor(core), num_envs=2, seed=11)
+    td = env.reset()
+    base = env.inner.base_env
+
+    def distances():
+        out = []
+        for i, robot in enumerate(base.robots):
+            data = mujoco.MjData(robot.physics.model.ptr)
+            base.batch.get_data(i, data)
+            goal = robot.physics.model.ptr.body("target").pos[:2]
+            out.append(np.hypot(*(data.qpos[:2] - goal)))
+        return np.array(out)
+
+    before = distances()
+    td = env.step(td.set("action", torch.tensor([[1.0, 0.0], [0.0, 1.0]])))["next"]
+    after = distances()
+    np.testing.assert_allclose(td["progress"][:, 0].numpy(), before - after, atol=1e-5)
+    np.testing.assert_allclose(td["reward_terms", "progress"][:, 0].numpy(), 10.0 * (before - after), atol=1e-4)
+    assert not td["success"].any() and not td["terminated"].any()
+
+
+def test_reward_terms_and_weights():
+    w = RewardWeights(progress=2.0, success=5.0, collision=1.5, fall=4.0)
+    reward, terms = behaviour_reward(np.array([0.1, -0.2, 0.0]), np.array([True, False, False]),
+                                     np.array([False, True, False]), np.array([False, False, True]), w)
+    np.testing.assert_allclose(reward, [0.2 + 5.0, -0.4 - 1.5, -4.0])
+    assert set(terms) == {"progress", "success", "collision", "fall"}
+    with pytest.raises(ValueError, match="collision"):
+        RewardWeights(collision=-1.0)
+
+
+def test_training_refuses_evaluation_seeds_and_draws_only_training_seeds(tmp_path, monkeypatch,
+                                                                          locomotion_checkpoint):
+    recipe = load_recipe("train_behaviour")
+    from meped_rl.training.config import load_config
+
+    cfg = load_config(recipe.DEFAULT_CONFIG, recipe.SCHEMA, [f"locomotion.checkpoint={locomotion_checkpoint}"])
+    with pytest.raises(ValueError, match="TRAINING_SEEDS"):
+        recipe.make_behaviour_env(cfg, EVALUATION_SEEDS.start, 1)
+    with pytest.raises(ValueError, match="TRAINING_SEEDS"):
+        recipe.make_behaviour_env(cfg, TRAINING_SEEDS.stop - 1, 2)
+    seen: list[tuple[int, int]] = []
+    original = MePedEnv._set_seed
+
+    def record(self, seed):
+        seen.append((int(seed), self.batch_size[0]))
+        return original(self, seed)
+
+    monkeypatch.setattr(MePedEnv, "_set_seed", record)
+    assert recipe.main(["--out", str(tmp_path), *TINY, f"locomotion.checkpoint={locomotion_checkpoint}"]) == 0
+    assert seen, "no env was seeded"
+    assert all(seed + n <= EVALUATION_SEEDS.start for seed, n in seen)
+
+
+TINY = ["run=t", "env.num_envs=2", "env.seconds=0.6", "collector.total_frames=9", "collector.warmup_frames=3",
+        "optim.batch_size=4", "optim.critic_warmup_updates=2", "logger.eval_every=1", "logger.eval_episodes=2",
+        "actor.hidden=[8]", "critic.mlp_hidden=[8]", "replay_buffer.size=100"]
+
+
+def test_tiny_training_run_writes_a_behaviour_the_evaluation_runs(tmp_path, capsys, locomotion_checkpoint):
+    recipe = load_recipe("train_behaviour")
+    assert recipe.main(["--out", str(tmp_path), *TINY, f"locomotion.checkpoint={locomotion_checkpoint}"]) == 0
+    out = tmp_path / "t" / "behaviour" / "obstacles"
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["status"] == "done" and summary["frames"] >= 9 and summary["updates"] > 0
+    rows = [json.loads(line) for line in (out / "eval.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == list(range(len(rows))) and len(rows) >= 3
+    actor, meta = load_behaviour(out / "behaviour_final.pt")
+    assert meta["hold_steps"] == 10 and meta["locomotion"] == str(locomotion_checkpoint)
+    behaviour = LearnedObstacleBehaviour(2, actor, meta)
+    td = make_env("obstacles", num_envs=2, seed=5).reset()
+    command = behaviour(td)["command"]
+    low, high = torch.tensor(LOW, dtype=torch.float32), torch.tensor(HIGH, dtype=torch.float32)
+    assert ((command >= low) & (command <= high)).all()
+    assert recipe.main(["--out", str(tmp_path), "behaviour=search"]) == 2
+
+
+def test_learned_behaviour_sees_what_the_behaviour_env_shows_its_actor(core):
+    """The evaluation's per-control-step module and the training env give the actor the same observations,
+    so the same actor issues the same commands on the same layouts."""
+    torch.manual_seed(1)
+    env = BehaviourEnv("obstacles", DNNCPGActor(core), num_envs=2, seed=21)
+    actor = make_behaviour_actor(env.observation_spec, [16])
+    td = env.reset()
+    trained = []
+    with torch.no_grad():
+        for _ in range(3):
+            td = actor(td)
+            trained.append(command_from_action(td["action"], LOW, HIGH))
+            td = env.step(td)["next"]
+    locomotion = DNNCPGActor(core)
+    inner = make_env("obstacles", num_envs=2, seed=21)
+    inner.append_transform(locomotion.make_tensordict_primer())
+    behaviour = LearnedObstacleBehaviour(2, actor, {"hold_steps": 10, "command_low": LOW, "command_high": HIGH})
+    td = inner.reset()
+    issued = []
+    with torch.no_grad():
+        for step in range(30):
+            td = locomotion(behaviour(td))
+            if step % 10 == 0:
+                issued.append(td["command"].clone())
+            td = inner.step_and_maybe_reset(td)[1]
+    for a, b in zip(trained, issued, strict=True):
+        torch.testing.assert_close(a, b)
