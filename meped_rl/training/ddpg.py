@@ -499,9 +499,13 @@ def update(loss: DDPGLoss, batch: TensorDictBase, optimizers: dict[str, torch.op
     Returns the losses, gradient norms and mean predicted / target Q.
     """
     actor, critic = loss.actor_network, loss.value_network
-    if not isinstance(actor, DNNCPGActor) or not isinstance(critic, CriticModule):
-        raise TypeError(f"update needs a DDPGLoss of a DNNCPGActor and a CriticModule, got "
-                        f"{type(actor).__name__} and {type(critic).__name__}")
+    # a DNNCPGActor, or any actor with its interface: a ``core`` returning (action, ...) and transition_inputs
+    # (the behaviour networks of meped_rl.behaviours.policy)
+    actor_ok = isinstance(actor, DNNCPGActor) or (callable(getattr(actor, "transition_inputs", None))
+                                                  and isinstance(getattr(actor, "core", None), torch.nn.Module))
+    if not actor_ok or not isinstance(critic, CriticModule):
+        raise TypeError(f"update needs a DDPGLoss of a DNNCPGActor (or an actor with its core / transition_inputs "
+                        f"interface) and a CriticModule, got {type(actor).__name__} and {type(critic).__name__}")
     written = set(actor.out_keys) - {actor.action_key}
     if written & set(critic.state_keys):
         raise ValueError(f"the critic reads {sorted(written & set(critic.state_keys))}, which the actor writes: "
