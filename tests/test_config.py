@@ -133,3 +133,45 @@ def test_default_library_set_covers_the_env_command_ranges():
     v, w = train.command[:, 0], train.command[:, 1]
     assert float(v.min()) <= v_lo + 1e-3 and float(v.max()) >= v_hi - 1e-3  # stand .. the fastest trot
     assert float(w.min()) <= w_lo and float(w.max()) >= w_hi
+
+
+def test_dataclass_fields_take_their_kinds_from_the_dataclass():
+    from meped_rl.envs.config import DomainRandomization, TaskConfig
+    from meped_rl.modules.critic import CriticConfig
+    from meped_rl.training.config import dataclass_fields
+
+    fields = dataclass_fields(DomainRandomization, {"friction": "friction", "delay": "action_delay"}, delay="steps")
+    assert fields == {"friction": Field(list, item=float, length=2, nullable=True),
+                      "delay": Field(list, item=int, length=2, help="steps")}
+    assert dataclass_fields(CriticConfig, ["state_hidden", "kind"]) == {"state_hidden": Field(list, item=int),
+                                                                        "kind": Field(str)}
+    with pytest.raises(TypeError, match="TaskConfig.command"):
+        dataclass_fields(TaskConfig, ["command"])
+    with pytest.raises(TypeError, match="no field"):
+        dataclass_fields(TaskConfig, ["speed"])
+
+
+def test_build_names_the_config_key_of_the_value_the_dataclass_refuses(tmp_path):
+    """The dataclass's own checks (CommandConfig's ranges) are the only ones, reported under the config's keys."""
+    from meped_rl.envs.command import FORWARD_LIMITS, CommandConfig
+    from meped_rl.training.config import build, dataclass_fields
+
+    keys = {"forward_range": "env.speed_range", "segment_duration": "env.segments"}
+    schema = {"env": dataclass_fields(CommandConfig, {"speed_range": "forward_range", "segments": "segment_duration"})}
+    path = tmp_path / "c.yaml"
+    path.write_text("env:\n  speed_range: [0.0, 0.1]\n  segments: [2.0, 4.0]\n")
+
+    def command(*overrides):
+        env = load_config(path, schema, overrides).env
+        return build(CommandConfig, {"forward_range": env.speed_range, "segment_duration": env.segments}, keys,
+                     ramp_duration=0.5)
+
+    assert command().forward_range == (0.0, 0.1) and command().segment_duration == (2.0, 4.0)
+    with pytest.raises(ConfigError, match=r"config key 'env.speed_range': command.forward_range must satisfy"):
+        command(f"env.speed_range=[0.0, {FORWARD_LIMITS[1] + 0.1}]")
+    with pytest.raises(ConfigError, match=r"config key 'env.speed_range'"):
+        command("env.speed_range=[0.1, 0.0]")  # low > high
+    with pytest.raises(ConfigError, match=r"config key 'env.segments': command.ramp_duration \(0.5 s\)"):
+        command("env.segments=[0.2, 1.0]")  # shorter than the fixed 0.5 s ramp
+    with pytest.raises(ConfigError, match=r"'env.speed_range'.*expected 2 items"):
+        command("env.speed_range=[0.1]")  # the kind, from the dataclass's field type

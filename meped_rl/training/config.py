@@ -6,17 +6,28 @@ coerces and range-checks every value, and returns a :class:`Config` (a dict with
 Any problem raises :class:`ConfigError` naming the dotted key and what is allowed, before any work
 starts. Override values are parsed as YAML (``lr=0.01``, ``model.hidden=[64,64]``, ``figures=false``);
 ``1e-4`` (which PyYAML reads as a string) is accepted for float fields.
+
+A section that configures a dataclass of the package (the env's ``TaskConfig`` parts, the critic's
+``CriticConfig``) is not declared a second time: :func:`dataclass_fields` derives its leaves (kinds,
+lengths, null) from the dataclass's fields, and :func:`build` constructs the dataclass from the
+validated values, so that the dataclass's own checks are the only ones, their ``ValueError`` re-raised
+as a :class:`ConfigError` naming the config key of the value refused.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import types
+import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import yaml
+
+_T = TypeVar("_T")
 
 
 class ConfigError(ValueError):
@@ -218,3 +229,57 @@ def load_config(path: str | Path, schema: Mapping[str, Any], overrides: Iterable
     apply_overrides(raw, overrides, schema)
     return validate(raw, schema)
 
+
+
+def _field_of(kind: Any, help: str, where: str) -> Field:
+    """The :class:`Field` of a dataclass field annotated ``kind`` (scalars; tuples of them; ``X | None``)."""
+    args = typing.get_args(kind)
+    if typing.get_origin(kind) in (typing.Union, types.UnionType) and type(None) in args:
+        rest = [a for a in args if a is not type(None)]
+        if len(rest) == 1:
+            return dataclasses.replace(_field_of(rest[0], help, where), nullable=True)
+    if kind in (int, float, bool, str):
+        return Field(kind, help=help)
+    if typing.get_origin(kind) is tuple and args:
+        items = set(args) - {Ellipsis}
+        if len(items) == 1 and next(iter(items)) in (int, float, str):
+            length = None if Ellipsis in args else len(args)
+            return Field(list, item=next(iter(items)), length=length, help=help)
+    raise TypeError(f"{where}: no config field for the type {kind!r}")
+
+
+def dataclass_fields(cls: type, names: Mapping[str, str] | Iterable[str], **help: str) -> dict[str, Field]:
+    """Schema leaves ``{config key: Field}`` for fields of the dataclass ``cls``: ``names`` maps each config key
+    to its field (an iterable: the same names), ``help`` gives a key's help text.
+
+    The kind comes from the field's type (``float``, ``int``, ``bool``, ``str``; a tuple of one of them -> a
+    list, of that length when fixed; ``| None`` -> null allowed); the allowed values are left to ``cls``
+    itself, checked by :func:`build`.
+    """
+    names = dict(names) if isinstance(names, Mapping) else {n: n for n in names}
+    hints = typing.get_type_hints(cls)
+    unknown = sorted(set(names.values()) - set(hints))
+    if unknown:
+        raise TypeError(f"{cls.__name__} has no field(s) {unknown}")
+    return {key: _field_of(hints[name], help.get(key, ""), f"{cls.__name__}.{name}") for key, name in names.items()}
+
+
+def build(cls: type[_T], values: Mapping[str, Any], keys: Mapping[str, str], **fixed: Any) -> _T:
+    """``cls(**values, **fixed)`` (``values``: field name -> validated config value, lists as tuples), or a
+    :class:`ConfigError` naming the config key(s) ``keys[field]`` of the value(s) ``cls`` refuses (the key whose
+    value ``cls`` refuses on its own; all of them for a refused combination)."""
+    def make(**kwargs: Any) -> _T:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in kwargs.items()}, **fixed)
+
+    try:
+        return make(**values)
+    except (ValueError, TypeError) as err:
+        alone = []
+        for name, value in values.items():
+            try:
+                make(**{name: value})
+            except (ValueError, TypeError):
+                alone.append(keys[name])
+        named = alone or [keys[name] for name in values]
+        where = f"config key {named[0]!r}" if len(named) == 1 else f"config keys {named}"
+        raise ConfigError(f"{where}: {err}") from None
