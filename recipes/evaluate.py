@@ -39,11 +39,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from meped_rl.assets import VARIANTS
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.envs.arena import EVALUATION_SEEDS
-from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS
+from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig
+from meped_rl.envs.config import DomainRandomization
+from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.gaits.library import load_gait_library
-from meped_rl.training.config import Config, ConfigError, Field, load_config
+from meped_rl.training.config import Config, ConfigError, Field, build, dataclass_fields, load_config
 from meped_rl.training.evaluation import (
     Filming,
     episode_metrics,
@@ -56,7 +59,8 @@ from meped_rl.training.gait_analysis import library_cot_curves, plot_cot_curves,
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "evaluate.yaml"
 POLICIES = ("scripted", "pretrained", "ddpg")
-VARIANTS = ("simplified", "meped")
+#: ``randomization_ranges`` keys: the env's ``DomainRandomization`` fields of the same names
+RANDOMIZATION_KEYS = ("friction", "mass_scale", "payload", "servo_gain_scale", "action_delay")
 #: Overrides applied before the command line's (``preset=NAME``).
 PRESETS: dict[str, list[str]] = {
     "full": [],
@@ -78,27 +82,22 @@ SCHEMA: dict[str, Any] = {
     "policies": Field(list, item=str, choices=POLICIES, min_length=1),
     "pretrained_checkpoint": Field(str),
     "ddpg_checkpoint": Field(str),
-    "tasks": Field(list, item=str, choices=("walk", "rough"), min_length=1),
+    "tasks": Field(list, item=str, choices=LOCOMOTION_TASKS, min_length=1),
     "speeds": Field(list, item=float, low=0.0, high=FORWARD_LIMITS[1], min_length=0),
     "fastest": Field(bool, help="add the fastest straight gait of the variant's measured library"),
     "yaw_rates": Field(list, item=float, low=YAW_RATE_LIMITS[0], high=YAW_RATE_LIMITS[1], min_length=1),
     "randomization": Field(list, item=bool, min_length=1),
-    "randomization_ranges": {
-        "friction": Field(list, item=float, length=2, gt=0.0), "mass_scale": Field(list, item=float, length=2, gt=0.0),
-        "payload": Field(list, item=float, length=2, low=0.0, high=2.0),
-        "servo_gain_scale": Field(list, item=float, length=2, gt=0.0),
-        "action_delay": Field(list, item=int, length=2, low=0, high=10),
-    },
+    "randomization_ranges": dataclass_fields(DomainRandomization, RANDOMIZATION_KEYS),
     "episodes": Field(int, low=1, high=1024),
     "seconds": Field(float, gt=0.0),
     "max_robots": Field(int, low=1, high=4096, help="robots of one batched env"),
     "reward_weights": {"stability": Field(float), "energy": Field(float), "velocity": Field(float),
                        "task": Field(float)},
     "plots": Field(bool),
-    "path": {"durations": Field(list, item=float, gt=0.0, min_length=1),
-             "speeds": Field(list, item=float, low=FORWARD_LIMITS[0], high=FORWARD_LIMITS[1], min_length=1),
-             "yaw_rates": Field(list, item=float, low=YAW_RATE_LIMITS[0], high=YAW_RATE_LIMITS[1], min_length=1),
-             "ramp_duration": Field(float, low=0.0, high=60.0)},
+    # the scripted segments (duration, v_forward, yaw_rate) of a CommandConfig sequence, checked by it
+    "path": {"durations": Field(list, item=float, min_length=1), "speeds": Field(list, item=float, min_length=1),
+             "yaw_rates": Field(list, item=float, min_length=1),
+             **dataclass_fields(CommandConfig, ["ramp_duration"])},
     "video": {
         "enabled": Field(bool), "policy": Field(str, choices=POLICIES),
         "height": Field(int, low=16, high=2160), "width": Field(int, low=16, high=3840),
@@ -123,8 +122,8 @@ def load_evaluate_config(path: str | Path = DEFAULT_CONFIG, overrides: list[str]
 
 
 def check_config(cfg: Config) -> None:
-    """Cross-key checks: the video's policy is evaluated, the path's lists have one length, there is at
-    least one commanded speed."""
+    """Cross-key checks: the video's policy is evaluated, the path's lists have one length and make a command
+    sequence the env accepts, there is at least one commanded speed, the randomisation ranges are the env's."""
     if cfg.video.enabled and cfg.video.policy not in cfg.policies:
         raise ConfigError(f"config key 'video.policy': {cfg.video.policy!r} is not in policies {cfg.policies}")
     if not cfg.speeds and not cfg.fastest:
@@ -133,6 +132,18 @@ def check_config(cfg: Config) -> None:
     if len(set(lengths.values())) != 1:
         raise ConfigError(f"config keys 'path.durations', 'path.speeds', 'path.yaw_rates' must have one length "
                           f"(one segment each), got {lengths}")
+    try:
+        path_command(cfg)
+    except ValueError as err:
+        raise ConfigError(f"config key 'path': {err}") from None
+    randomization(cfg, True)
+
+
+def path_command(cfg: Config) -> CommandConfig:
+    """The ``path`` segments as the env's scripted command (the full command ranges)."""
+    sequence = tuple(zip(cfg.path.durations, cfg.path.speeds, cfg.path.yaw_rates, strict=True))
+    return CommandConfig(forward_range=FORWARD_LIMITS, yaw_rate_range=YAW_RATE_LIMITS, sequence=sequence,
+                         ramp_duration=cfg.path.ramp_duration)
 
 
 def fastest_speed(variant: str) -> float:
@@ -150,13 +161,11 @@ def grid_commands(cfg: Config, variant: str) -> list[tuple[float, float]]:
     return [(v, float(w)) for v in speeds for w in cfg.yaw_rates]
 
 
-def randomization_kwargs(cfg: Config, on: bool) -> dict[str, Any]:
-    """The env's ``randomization`` dict: the configured ranges when ``on``, nothing randomised otherwise."""
+def randomization(cfg: Config, on: bool) -> DomainRandomization:
+    """The env's randomisation: the configured ranges when ``on``, nothing randomised otherwise."""
     if not on:
-        return {}
-    r = cfg.randomization_ranges
-    return {"friction": tuple(r.friction), "mass_scale": tuple(r.mass_scale), "payload": tuple(r.payload),
-            "servo_gain_scale": tuple(r.servo_gain_scale), "action_delay": tuple(r.action_delay)}
+        return DomainRandomization()
+    return build(DomainRandomization, cfg.randomization_ranges, RANDOMIZATION_KEYS, "randomization_ranges.")
 
 
 def make_grid_env(cfg: Config, task: str, variant: str, randomized: bool, commands: list[tuple[float, float]],
@@ -170,7 +179,7 @@ def make_grid_env(cfg: Config, task: str, variant: str, randomized: bool, comman
         command.update(sequence=tuple(map(tuple, sequence)), ramp_duration=cfg.path.ramp_duration)
     env = make_env(task, variant, seed=seed, num_envs=len(commands), time_limit=seconds, reward="locomotion",
                    reward_weights=dict(cfg.reward_weights), command=command,
-                   randomization=randomization_kwargs(cfg, randomized))
+                   randomization=randomization(cfg, randomized))
     if sequence is None:
         for robot, cmd in zip(env.base_env.robots, commands, strict=True):  # each robot's own fixed command
             config = robot.task.config

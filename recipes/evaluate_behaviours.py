@@ -27,6 +27,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+from meped_rl.assets import VARIANTS
 from meped_rl.behaviours.baselines import BraitenbergAvoidance, RandomWalkSearch
 from meped_rl.behaviours.evaluation import plot_paths, run_layouts, save_strip, summarize
 from meped_rl.behaviours.policy import LearnedObstacleBehaviour, load_behaviour
@@ -40,7 +41,7 @@ SCHEMA: dict[str, Any] = {
     "run": Field(str),
     "seed_offset": Field(int, low=0, high=1_000_000),
     "threads": Field(int, low=1, high=256),
-    "variant": Field(str, choices=("simplified", "meped")),
+    "variant": Field(str, choices=VARIANTS),
     "behaviours": Field(list, item=str, choices=tuple(BASELINES), min_length=1),
     "episodes": Field(int, low=1, high=1024),
     "seconds": Field(float, gt=0.0),

@@ -22,11 +22,13 @@ from typing import Any
 from meped_rl.assets import VARIANTS
 from meped_rl.envs import make_env
 from meped_rl.envs.command import CommandConfig
+from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.export.c.publish import export_c
 from meped_rl.export.pipeline import SUFFIX, DeployTarget, check_name, export_policy, load_core
-from meped_rl.training.config import ConfigError, Field, load_config
+from meped_rl.training.config import ConfigError, Field, build, dataclass_fields, load_config
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "export.yaml"
+COMMAND_KEYS = ("forward_range", "yaw_rate_range")
 
 
 SCHEMA: dict[str, Any] = {
@@ -34,13 +36,12 @@ SCHEMA: dict[str, Any] = {
     "out_dir": Field(str),
     "name": Field(str, help="file stem of the artefacts in out_dir (no directories)"),
     "formats": Field(list, item=str, choices=(*SUFFIX, "c"), min_length=1),
-    "task": Field(str, choices=("walk", "rough")),
+    "task": Field(str, choices=LOCOMOTION_TASKS),
     "variant": Field(str, choices=VARIANTS),
     "seed": Field(int, low=0),
-    "command": {  # the env's CommandConfig: the closed-loop check's commands, and the runner's limits
-        "forward_range": Field(list, item=float, length=2, help="m/s, v_forward (meped_rl.envs.command)"),
-        "yaw_rate_range": Field(list, item=float, length=2, help="rad/s, counter-clockwise"),
-    },
+    # the env's CommandConfig: the closed-loop check's commands, and the runner's limits
+    "command": dataclass_fields(CommandConfig, COMMAND_KEYS, forward_range="m/s, v_forward (meped_rl.envs.command)",
+                                yaw_rate_range="rad/s, counter-clockwise"),
     "steps": Field(int, low=1, help="closed-loop validation steps"),
     "tolerance": Field(float, gt=0.0, help="max |exported - eager| action difference (rad)"),
     "c": {  # the C export (meped_rl.export.c): fixed point, so its own tolerance
@@ -59,8 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config, SCHEMA, args.overrides)
         check_name(cfg["name"])
-        command = CommandConfig(forward_range=tuple(cfg["command"]["forward_range"]),
-                                yaw_rate_range=tuple(cfg["command"]["yaw_rate_range"]))  # fmt: skip
+        command = build(CommandConfig, cfg.command, COMMAND_KEYS, "command.")
         core = load_core(cfg["checkpoint"])
     except (ConfigError, FileNotFoundError, ValueError) as err:
         print(f"export: {err}", file=sys.stderr)

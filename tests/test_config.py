@@ -156,15 +156,13 @@ def test_build_names_the_config_key_of_the_value_the_dataclass_refuses(tmp_path)
     from meped_rl.envs.command import FORWARD_LIMITS, CommandConfig
     from meped_rl.training.config import build, dataclass_fields
 
-    keys = {"forward_range": "env.speed_range", "segment_duration": "env.segments"}
-    schema = {"env": dataclass_fields(CommandConfig, {"speed_range": "forward_range", "segments": "segment_duration"})}
+    keys = {"speed_range": "forward_range", "segments": "segment_duration"}
+    schema = {"env": dataclass_fields(CommandConfig, keys)}
     path = tmp_path / "c.yaml"
     path.write_text("env:\n  speed_range: [0.0, 0.1]\n  segments: [2.0, 4.0]\n")
 
     def command(*overrides):
-        env = load_config(path, schema, overrides).env
-        return build(CommandConfig, {"forward_range": env.speed_range, "segment_duration": env.segments}, keys,
-                     ramp_duration=0.5)
+        return build(CommandConfig, load_config(path, schema, overrides).env, keys, "env.", ramp_duration=0.5)
 
     assert command().forward_range == (0.0, 0.1) and command().segment_duration == (2.0, 4.0)
     with pytest.raises(ConfigError, match=r"config key 'env.speed_range': command.forward_range must satisfy"):

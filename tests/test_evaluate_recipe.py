@@ -78,7 +78,11 @@ def test_fastest_is_the_library_trot_and_joins_the_speeds():
 
 @pytest.mark.parametrize("override, message", [
     ("seed=12345", "seed"), ("preset=huge", "preset"), ("path.speeds=[0.1]", "path"),
-    ("yaw_rates=[2.0]", "yaw_rates"), ("video.enabled=true", "video.policy")])
+    ("yaw_rates=[2.0]", "yaw_rates"), ("video.enabled=true", "video.policy"),
+    ("path.ramp_duration=5.0", "config key 'path': command.ramp_duration"),
+    ("path.speeds=[0.1,0.1,0.5,0.0]", "config key 'path': command.sequence"),
+    ("randomization_ranges.payload=[0.5,0.1]", "config key 'randomization_ranges.payload'"),
+    ("tasks=[search]", "config key 'tasks[0]'")])
 def test_bad_config_exits_2_naming_the_key(override, message, capsys):
     code = evaluate.main(["preset=quick", "policies=[scripted]", "video.enabled=false", override, "--out",
                           "/nonexistent"])

@@ -113,6 +113,17 @@ def test_recipe_refuses_a_name_that_leaves_out_dir(tmp_path, capsys):
     assert [p.name for p in tmp_path.rglob("*")] == ["ckpt.pt"]
 
 
+def test_recipe_names_the_bad_command_key(tmp_path, capsys):
+    """The command section is the env's CommandConfig, refused under the recipe's key (before any checkpoint is
+    read)."""
+    recipe = load_recipe("export")
+    assert recipe.main([f"checkpoint={tmp_path / 'nope.pt'}", f"out_dir={tmp_path}",
+                        "command.forward_range=[0.2, 0.1]"]) == 2
+    assert "config key 'command.forward_range': command.forward_range must satisfy" in capsys.readouterr().err
+    assert recipe.main([f"checkpoint={tmp_path / 'nope.pt'}", "task=obstacles"]) == 2
+    assert "config key 'task'" in capsys.readouterr().err
+
+
 def test_recipe_refuses_missing_foreign_and_corrupt_checkpoints(tmp_path, capsys):
     recipe = load_recipe("export")
     assert recipe.main([f"checkpoint={tmp_path / 'nope.pt'}", f"out_dir={tmp_path}"]) == 2

@@ -168,6 +168,12 @@ def search(variant: str = "simplified", time_limit: float = BEHAVIOUR_TIME_LIMIT
                         make_arena_physics(variant), time_limit, environment_kwargs)
 
 
+#: The suite's tasks by tag: walking under a command (the DNN-CPG's training and evaluation tasks), and the
+#: arena behaviours that write the command themselves.
+LOCOMOTION_TASKS: tuple[str, ...] = tuple(SUITE.tagged("benchmarking"))
+BEHAVIOUR_TASKS: tuple[str, ...] = tuple(SUITE.tagged("behaviours"))
+
+
 def load(task: str, variant: str = "simplified", random: int | np.random.RandomState | None = None,
          environment_kwargs: dict | None = None, **task_kwargs: Any) -> MePedEnvironment:
     """The dm-control ``Environment`` of ``task`` (``walk``, ``rough``, ``obstacles``, ``search``) for ``variant``."""

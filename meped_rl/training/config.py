@@ -264,22 +264,29 @@ def dataclass_fields(cls: type, names: Mapping[str, str] | Iterable[str], **help
     return {key: _field_of(hints[name], help.get(key, ""), f"{cls.__name__}.{name}") for key, name in names.items()}
 
 
-def build(cls: type[_T], values: Mapping[str, Any], keys: Mapping[str, str], **fixed: Any) -> _T:
-    """``cls(**values, **fixed)`` (``values``: field name -> validated config value, lists as tuples), or a
-    :class:`ConfigError` naming the config key(s) ``keys[field]`` of the value(s) ``cls`` refuses (the key whose
-    value ``cls`` refuses on its own; all of them for a refused combination)."""
-    def make(**kwargs: Any) -> _T:
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in kwargs.items()}, **fixed)
+def build(cls: type[_T], section: Mapping[str, Any], names: Mapping[str, str] | Iterable[str], prefix: str = "",
+          **fixed: Any) -> _T:
+    """The dataclass ``cls`` of the config keys ``names`` of ``section`` (as :func:`dataclass_fields`: a mapping
+    config key -> field, or the same names) and the fields ``fixed``; lists become tuples.
+
+    A value ``cls`` refuses raises :class:`ConfigError` naming its dotted key (``prefix`` + key): the key whose
+    value ``cls`` refuses on its own, or all of them for a refused combination.
+    """
+    names = dict(names) if isinstance(names, Mapping) else {n: n for n in names}
+
+    def make(keys: Iterable[str]) -> _T:
+        values = {names[k]: tuple(section[k]) if isinstance(section[k], list) else section[k] for k in keys}
+        return cls(**values, **fixed)
 
     try:
-        return make(**values)
+        return make(names)
     except (ValueError, TypeError) as err:
         alone = []
-        for name, value in values.items():
+        for key in names:
             try:
-                make(**{name: value})
+                make([key])
             except (ValueError, TypeError):
-                alone.append(keys[name])
-        named = alone or [keys[name] for name in values]
+                alone.append(prefix + key)
+        named = alone or [prefix + key for key in names]
         where = f"config key {named[0]!r}" if len(named) == 1 else f"config keys {named}"
         raise ConfigError(f"{where}: {err}") from None

@@ -24,7 +24,9 @@ from typing import Any
 
 import torch
 
+from meped_rl.assets import VARIANTS
 from meped_rl.gaits import gait_schedule, mu_target
+from meped_rl.modules.complex import ACTIVATIONS
 from meped_rl.training.config import Config, Field
 from meped_rl.training.plotting import pyplot, save_figure
 from meped_rl.training.pretrain import (
@@ -38,7 +40,7 @@ from meped_rl.training.pretrain import (
 )
 
 _pos_float = Field(float, gt=0.0)
-_activation = Field(str, choices=("split_tanh", "split_relu", "modrelu"))
+_activation = Field(str, choices=tuple(ACTIVATIONS))
 _widths = Field(list, item=int, low=1, min_length=1)
 
 SCHEMA: dict[str, Any] = {
@@ -68,7 +70,7 @@ SCHEMA: dict[str, Any] = {
         "source": Field(str, choices=("library", "schedule"),
                         help="the measured gait library (command = measured speed, yaw rate) or the eq. 3.12 schedule"),
         "library": {
-            "variant": Field(str, choices=("simplified", "meped"), help="whose measured library"),
+            "variant": Field(str, choices=VARIANTS, help="whose measured library"),
             "patterns": Field(list, item=str, min_length=1, help="gait patterns taken (walk, trot, stand)"),
             "held_out_positions": Field(list, item=float, low=0.0, high=1.0, help="schedule positions held out"),
             "min_forward_speed": Field(float, help="m/s: gaits walking slower (backwards) are left out"),
