@@ -7,9 +7,10 @@
 
 Writes outputs/<run>/ddpg/: logs/ (CSV scalars), checkpoint/ (everything to resume), actor_final.pt and
 actor_best.pt (the DNN-CPG core, loadable like a pre-training checkpoint), eval.jsonl (the periodic
-deterministic evaluations; the first, at iteration 0, is the initial actor, and ``criterion_met`` marks
-an actor that walks — speed within 20 % of the command, no falls — with a better stability reward and
-COT than it), summary.json (``criterion_wall_time_s``: wall time to the first such evaluation), config.json.
+deterministic evaluations at the commands paired from ``logger.eval_speeds`` and ``eval_yaw_rates``; the first, at
+iteration 0, is the initial actor, and ``criterion_met`` marks an actor that walks at every evaluation
+command — speed within 20 %, no falls — with a better mean stability reward and COT than it),
+summary.json (``criterion_wall_time_s``: wall time to the first such evaluation), config.json.
 
 Resuming (``resume=true``) takes the newest complete checkpoint (``checkpoint.tmp``, ``checkpoint``, then
 ``checkpoint.old``: see :mod:`meped_rl.training.checkpoint`) and refuses a config that differs from the
@@ -75,7 +76,7 @@ from meped_rl.training.ddpg import (
     reward_weights,
     update,
 )
-from meped_rl.training.evaluation import EvalEpisodes, evaluate_policy, walks
+from meped_rl.training.evaluation import EvalEpisodes, evaluate_commands
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "train_ddpg.yaml"
 #: The periodic evaluation's episodes (model selection) use seeds ``seed + SELECTION_SEEDS + k``: inside the
@@ -215,19 +216,19 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     start = time.perf_counter()
 
     def evaluate() -> dict[str, Any]:
-        """Deterministic episodes of the current actor, logged to eval.jsonl (the first, at iteration 0,
-        is the initial actor: the baseline of ``criterion_met``)."""
-        episodes = EvalEpisodes(cfg.env.task, cfg.logger.eval_speed, cfg.logger.eval_episodes,
-                                cfg.logger.eval_seconds, seed=cfg.seed + SELECTION_SEEDS, variant=cfg.env.variant,
-                                reward_weights=weights)
-        summary, _, _ = evaluate_policy(actor, episodes, primer=actor.make_tensordict_primer())
+        """Deterministic episodes of the current actor at each evaluation command, logged to eval.jsonl (the
+        first, at iteration 0, is the initial actor: the baseline of ``criterion_met``)."""
+        episodes = EvalEpisodes(cfg.env.task, 0.0, cfg.logger.eval_episodes, cfg.logger.eval_seconds,
+                                seed=cfg.seed + SELECTION_SEEDS, variant=cfg.env.variant, reward_weights=weights)
+        commands = list(zip(cfg.logger.eval_speeds, cfg.logger.eval_yaw_rates, strict=True))
+        summary = evaluate_commands(actor, episodes, commands, primer=actor.make_tensordict_primer())
         summary.update(iteration=counters["iteration"], frames=counters["frames"], updates=counters["updates"],
                        wall_time_s=time.perf_counter() - start + payload_wall)
         # the training objective on the evaluation episodes: the per-step mean of the reward, whose sum
-        # includes the logged gait-averaged terms ("reward_terms", "mean_velocity"/"gait_cot")
+        # includes the logged gait-averaged terms ("reward_terms", "mean_velocity"/"yaw_rate"/"gait_cot")
         summary["score"] = summary["reward"]
-        base = counters.setdefault("baseline", {k: summary[k] for k in ("stability", "cot", "forward_speed")})
-        summary["criterion_met"] = bool(walks(summary) and summary["stability"] > base["stability"]
+        base = counters.setdefault("baseline", {k: summary[k] for k in ("stability", "cot")})
+        summary["criterion_met"] = bool(summary["walks"] and summary["stability"] > base["stability"]
                                         and summary["cot"] < base["cot"] and counters["iteration"] > 0)
         if summary["criterion_met"]:
             counters.setdefault("criterion_wall_time_s", summary["wall_time_s"])
@@ -277,14 +278,15 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
             tick = time.perf_counter()
             if counters["iteration"] % cfg.logger.eval_every == 0 or counters["frames"] >= cfg.collector.total_frames:
                 summary = evaluate()
-                for key in ("forward_speed", "speed_error", "falls", "cot", "stability", "reward", "lateral_drift"):
+                for key in ("speed_error", "yaw_rate_error_abs", "falls", "cot", "stability", "reward",
+                            "lateral_drift"):
                     scalars[f"eval/{key}"] = float(summary[key])
                 # actors meeting the criterion first, then those that walk, then by the training objective
-                score = summary["score"] + 1000.0 * (walks(summary) + summary["criterion_met"])
+                score = summary["score"] + 1000.0 * (summary["walks"] + summary["criterion_met"])
                 if score > counters["best_score"]:
                     counters["best_score"] = score
                     export_actor(out / "actor_best.pt", actor, summary)
-                pbar.set_postfix(v=f"{summary['forward_speed']:.3f}", falls=summary["falls"],
+                pbar.set_postfix(v_err=f"{summary['speed_error']:.2f}", falls=summary["falls"],
                                  stab=f"{summary['stability']:.3f}", cot=f"{summary['cot']:.1f}")
             timings["eval"] += time.perf_counter() - tick
         except (NonFiniteLossError, ValueError) as err:

@@ -13,7 +13,8 @@ TINY_DDPG = ["actor.init=scratch", "env.num_envs=2", "env.episode_steps=10", "op
              "optim.utd_ratio=0.1", "optim.critic_warmup_updates=2", "critic.history=2", "critic.state_hidden=[8]",
              "critic.hidden_size=8", "critic.head_hidden=[8]", "collector.warmup_frames=20",
              "replay_buffer.size=500", "logger.eval_every=100", "logger.eval_episodes=1", "logger.eval_seconds=0.1",
-             "logger.checkpoint_every=1", "logger.progress=false", "optim.bc_weight=1.0", "actor.trainable=all",
+             "logger.eval_speeds=[0.1]", "logger.eval_yaw_rates=[0.0]", "logger.checkpoint_every=1",
+             "logger.progress=false", "optim.bc_weight=1.0", "actor.trainable=all",
              "optim.compile=false"]
 
 

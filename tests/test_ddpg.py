@@ -189,6 +189,10 @@ def test_config_errors_name_the_key():
         check_consistency(tiny_cfg("replay_buffer.sampler=slice", "optim.batch_size=15"))
     with pytest.raises(ValueError, match="actor.checkpoint"):
         check_consistency(tiny_cfg("actor.init=pretrained", "actor.checkpoint=null"))
+    with pytest.raises(ValueError, match="logger.eval_yaw_rates"):
+        check_consistency(tiny_cfg("logger.eval_speeds=[0.1,0.2]", "logger.eval_yaw_rates=[0.0]"))
+    with pytest.raises(ValueError, match=r"logger.eval_speeds\[0\]"):
+        tiny_cfg("logger.eval_speeds=[0.5]")  # beyond the command's forward limit
 
 
 @pytest.mark.smoke

@@ -15,6 +15,7 @@ from meped_rl.training.evaluation import (
     EvalEpisodes,
     Filming,
     episode_metrics,
+    evaluate_commands,
     evaluate_policy,
     plot_rollout,
     summarize,
@@ -105,6 +106,23 @@ def test_zmp_inside_support_polygon():
     assert inside.tolist() == [True, False]
     _, polygon = zmp_inside_support(torch.zeros(2), feet, torch.tensor([True, False, False, True]))
     assert not polygon
+
+
+def test_a_command_set_is_evaluated_command_by_command():
+    """Each command runs its own episodes (its own seeds) and the set's figures are over the commands: the
+    relative speed error only over those that move, the falls a total."""
+    commands = [(0.1, 0.0), (0.0, 0.4)]
+    spec = EvalEpisodes("walk", 0.0, episodes=2, seconds=1.0, seed=77)
+    summary = evaluate_commands(GaitController(2), spec, commands)
+    rows = summary["commands"]
+    np.testing.assert_allclose([r["command"] for r in rows], commands, atol=1e-6)
+    alone, _, _ = evaluate_policy(GaitController(2), EvalEpisodes("walk", 0.0, 2, 1.0, seed=79, yaw_rate=0.4))
+    assert rows[1]["yaw_rate"] == pytest.approx(alone["yaw_rate"], abs=1e-9)  # command 1: seeds 77 + 2 k
+    assert summary["speed_error"] == pytest.approx(abs(rows[0]["speed_error"]))  # turning in place has none
+    assert summary["yaw_rate_error_abs"] == pytest.approx(np.mean([abs(r["yaw_rate_error_abs"]) for r in rows]))
+    assert summary["episodes"] == 4 and summary["falls"] == sum(r["falls"] for r in rows)
+    with pytest.raises(ValueError, match="at least one command"):
+        evaluate_commands(GaitController(2), spec, [])
 
 
 @pytest.mark.smoke

@@ -72,11 +72,13 @@ SCHEMA: dict[str, Any] = {
             "stability": Field(float), "energy": Field(float), "velocity": Field(float), "task": Field(float),
             "mean_velocity": Field(float, help="weight of the gait-averaged velocity tracking term"),
             "gait_cot": Field(float, help="weight of the gait-averaged cost-of-transport term (-COT)"),
+            "yaw_rate": Field(float, help="weight of the gait-averaged yaw-rate tracking term"),
         },
         "mean_velocity": {
             "sigma": Field(float, gt=0.0, help="m/s, width of the mean-velocity tracking kernel"),
             "time_constant": Field(float, gt=0.0, help="s, of the exponential average of the base velocity"),
             "band": Field(float, low=0.0, high=1.0, help="fraction of the commanded speed scored 1 (flat top)"),
+            "yaw_rate_sigma": Field(float, gt=0.0, help="rad/s, width of the gait-averaged yaw-rate kernel"),
         },
         "speed_range": Field(list, item=float, low=FORWARD_LIMITS[0], high=FORWARD_LIMITS[1], length=2,
                              help="commanded forward speeds (m/s)"),
@@ -152,7 +154,10 @@ SCHEMA: dict[str, Any] = {
         "eval_every": Field(int, low=1, help="collector iterations between deterministic evaluations"),
         "eval_episodes": Field(int, low=1),
         "eval_seconds": _pos,
-        "eval_speed": Field(float, gt=0.0, high=1.0, help="commanded speed of the evaluations (m/s)"),
+        "eval_speeds": Field(list, item=float, min_length=1, low=FORWARD_LIMITS[0], high=FORWARD_LIMITS[1],
+                             help="v_forward of each evaluation command (m/s), paired with eval_yaw_rates"),
+        "eval_yaw_rates": Field(list, item=float, min_length=1, low=YAW_RATE_LIMITS[0], high=YAW_RATE_LIMITS[1],
+                                help="yaw rate of each evaluation command (rad/s), paired with eval_speeds"),
         "checkpoint_every": Field(int, low=1, help="gradient updates between checkpoints"),
         "progress": Field(bool),
     },
@@ -165,6 +170,9 @@ def check_consistency(cfg: Config) -> None:
         lo, hi = cfg.env[key]
         if lo > hi:
             raise ValueError(f"config key 'env.{key}': low must be <= high, got {cfg.env[key]}")
+    if len(cfg.logger.eval_speeds) != len(cfg.logger.eval_yaw_rates):
+        raise ValueError(f"config keys 'logger.eval_speeds' ({len(cfg.logger.eval_speeds)} items) and "
+                         f"'logger.eval_yaw_rates' ({len(cfg.logger.eval_yaw_rates)}) must pair up: same length")
     if cfg.exploration.sigma_end > cfg.exploration.sigma_init:
         raise ValueError("config key 'exploration.sigma_end' must be <= exploration.sigma_init")
     if cfg.actor.init == "pretrained" and not cfg.actor.checkpoint:
@@ -192,7 +200,7 @@ def reward_weights(env_cfg: Config) -> dict[str, float]:
     reward plus the gait-averaged terms, the others 0 (``reward=task``)."""
     weights = dict(env_cfg.reward_weights.items())
     if env_cfg.reward == "task":
-        kept = ("mean_velocity", "gait_cot")
+        kept = ("mean_velocity", "gait_cot", "yaw_rate")
         return {k: 1.0 if k == "task" else (v if k in kept else 0.0) for k, v in weights.items()}
     return weights
 
@@ -216,6 +224,7 @@ def make_base_env(env_cfg: Config, seed: int, speed_range: tuple[float, float] |
     env.append_transform(make_reward_transform(
         "locomotion", env_cfg.variant, reward_weights(env_cfg),
         mean_velocity_sigma=mv.sigma, mean_velocity_time_constant=mv.time_constant, mean_velocity_band=mv.band,
+        yaw_rate_sigma=mv.yaw_rate_sigma,
     ))
     return env
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -225,6 +225,36 @@ def evaluate_policy(policy: TensorDictModuleBase, spec: EvalEpisodes, primer: An
         term = td["next", "reward_terms", name].reshape(td.shape)
         summary[f"term_{name}"] = float((term * mask).sum() / mask.sum())
     return summary, td, frames
+
+
+def evaluate_commands(policy: TensorDictModuleBase, spec: EvalEpisodes, commands: Sequence[tuple[float, float]],
+                      primer: Any = None, tolerance: float = 0.2) -> dict[str, Any]:
+    """:func:`evaluate_policy` of ``spec`` at each fixed command ``(v_forward, yaw_rate)`` of ``commands`` (robot
+    seeds ``spec.seed + k * spec.episodes + i`` for command k), summarised over the set.
+
+    ``commands`` holds each command's own summary (a few figures); the set's figures are the means over
+    commands of ``reward``, ``stability``, ``cot`` and ``lateral_drift``, of the absolute relative speed error
+    ``speed_error`` (commands with v_forward > 0) and of ``yaw_rate_error_abs`` (rad/s); ``falls`` and
+    ``episodes`` are totals, ``walks`` whether every command :func:`walks` (``tolerance``).
+    """
+    if not commands:
+        raise ValueError("evaluate_commands needs at least one command")
+    rows = []
+    for k, (speed, rate) in enumerate(commands):
+        cell = replace(spec, speed=float(speed), yaw_rate=float(rate), sequence=None,
+                       seed=spec.seed + k * spec.episodes)
+        summary, _, _ = evaluate_policy(policy, cell, primer=primer)
+        rows.append(summary)
+    moving = [r for r in rows if r["command"][0] > 0]
+    return {
+        "commands": [{k: r[k] for k in ("command", "forward_speed", "speed_error", "yaw_rate", "yaw_rate_error_abs",
+                                         "falls", "cot", "reward")} for r in rows],
+        **{k: float(np.mean([r[k] for r in rows])) for k in ("reward", "stability", "cot", "lateral_drift")},
+        "speed_error": float(np.mean([abs(r["speed_error"]) for r in moving])) if moving else float("nan"),
+        "yaw_rate_error_abs": float(np.mean([abs(r["yaw_rate_error_abs"]) for r in rows])),
+        "falls": sum(r["falls"] for r in rows), "episodes": sum(r["episodes"] for r in rows),
+        "walks": all(r["falls"] == 0 and (r["command"][0] <= 0 or abs(r["speed_error"]) <= tolerance) for r in rows),
+    }
 
 
 # ------------------------------------------------------------------------------------------------

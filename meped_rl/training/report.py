@@ -98,14 +98,13 @@ def plot_training_curves(log_dir: str | Path, path: str | Path, eval_log: str | 
         ax.set_xlabel("env frames")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    eval_panels = [("eval forward speed (m/s)", "forward_speed"), ("eval stability M (m)", "stability"),
-                   ("eval COT", "cot")]
+    eval_panels = [("eval mean |speed error| (fraction of the command)", "speed_error"),
+                   ("eval stability M (m)", "stability"), ("eval COT", "cot")]
     for ax, (title, key) in zip(axes[1], eval_panels, strict=True):
         if evals:
             ax.plot([e["frames"] for e in evals], [e[key] for e in evals], "C0o-", ms=3)
-            if key == "forward_speed":
-                cmd = evals[0]["command"][0]  # [v_forward, yaw_rate]
-                ax.axhspan(0.8 * cmd, 1.2 * cmd, color="C2", alpha=0.15, label="command ±20 %")
+            if key == "speed_error":  # over the evaluation commands (meped_rl.training.evaluation.evaluate_commands)
+                ax.axhline(0.1, color="C2", ls="--", label="10 %")
                 ax.legend(fontsize=8)
         ax.set_title(title)
         ax.set_xlabel("env frames")

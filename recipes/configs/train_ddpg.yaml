@@ -22,12 +22,15 @@ env:
     task: 0.0             # the task's tolerance reward on the instant velocity
     mean_velocity: 4.0    # exp(-|v_bar - v_d|^2 / sigma^2), v_bar the gait-averaged velocity (env.mean_velocity)
     gait_cot: 0.0         # -P / (m g v_bar_fwd): eq. 4.37 over the gait-averaged speed
+    yaw_rate: 2.0         # exp(-(w_bar - w_d)^2 / yaw_rate_sigma^2), w_bar the gait-averaged yaw rate
   mean_velocity:
     sigma: 0.02           # m/s: 20 % of 0.1 m/s -> exp(-1)
     time_constant: 0.6    # s, about one gait period
     band: 0.1             # fraction of the command scored 1 (flat top, as dm-control's tolerance); 0: Gaussian
-  speed_range: [0.09, 0.11]   # m/s, commanded speeds of the training episodes
-  yaw_rate_range: [0.0, 0.0]  # rad/s, straight ahead (meped_rl.envs.command)
+    yaw_rate_sigma: 0.1   # rad/s: 25 % of 0.4 rad/s -> exp(-1)
+  speed_range: [0.0, 0.235]   # m/s, commanded forward speeds of the training episodes: standing still to the
+                              # fastest trot of the gait library (meped_rl.envs.command)
+  yaw_rate_range: [-0.5, 0.5] # rad/s; each episode's command changes every 2-4 s with 0.5 s ramps
   init_joint_noise: 0.1   # rad
   randomization:          # domain randomisation, drawn per episode from each robot's seeded RNG (issue 10 item 4)
     enabled: true
@@ -90,9 +93,10 @@ optim:
 
 logger:
   backend: csv            # csv | tensorboard | wandb (optional packages)
-  eval_every: 5           # collector iterations between deterministic evaluations
-  eval_episodes: 4
-  eval_seconds: 6.0
-  eval_speed: 0.1         # m/s
+  eval_every: 10          # collector iterations between deterministic evaluations
+  eval_episodes: 2         # robots per evaluation command
+  eval_seconds: 5.0
+  eval_speeds: [0.05, 0.2, 0.1, 0.1, 0.0]      # m/s: the evaluation commands [v_forward, yaw_rate], paired
+  eval_yaw_rates: [0.0, 0.0, 0.4, -0.4, 0.4]   # rad/s   (slow, fast, left, right, turning in place)
   checkpoint_every: 2000  # gradient updates between checkpoints
   progress: true
