@@ -46,7 +46,16 @@ from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig
 from meped_rl.envs.config import DomainRandomization
 from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.gaits.library import load_gait_library
-from meped_rl.training.config import Config, ConfigError, Field, build, dataclass_fields, load_config
+from meped_rl.training.config import (
+    Config,
+    ConfigError,
+    Field,
+    Section,
+    build,
+    dataclass_fields,
+    dataclass_section,
+    load_config,
+)
 from meped_rl.training.evaluation import (
     Filming,
     episode_metrics,
@@ -87,7 +96,7 @@ SCHEMA: dict[str, Any] = {
     "fastest": Field(bool, help="add the fastest straight gait of the variant's measured library"),
     "yaw_rates": Field(list, item=float, low=YAW_RATE_LIMITS[0], high=YAW_RATE_LIMITS[1], min_length=1),
     "randomization": Field(list, item=bool, min_length=1),
-    "randomization_ranges": dataclass_fields(DomainRandomization, RANDOMIZATION_KEYS),
+    "randomization_ranges": dataclass_section(DomainRandomization, RANDOMIZATION_KEYS),
     "episodes": Field(int, low=1, high=1024),
     "seconds": Field(float, gt=0.0),
     "max_robots": Field(int, low=1, high=4096, help="robots of one batched env"),
@@ -95,9 +104,8 @@ SCHEMA: dict[str, Any] = {
                        "task": Field(float)},
     "plots": Field(bool),
     # the scripted segments (duration, v_forward, yaw_rate) of a CommandConfig sequence, checked by it
-    "path": {"durations": Field(list, item=float, min_length=1), "speeds": Field(list, item=float, min_length=1),
-             "yaw_rates": Field(list, item=float, min_length=1),
-             **dataclass_fields(CommandConfig, ["ramp_duration"])},
+    "path": Section({**{key: Field(list, item=float, min_length=1) for key in ("durations", "speeds", "yaw_rates")},
+                     **dataclass_fields(CommandConfig, ["ramp_duration"])}, lambda path, _: path_command(path)),
     "video": {
         "enabled": Field(bool), "policy": Field(str, choices=POLICIES),
         "height": Field(int, low=16, high=2160), "width": Field(int, low=16, high=3840),
@@ -122,28 +130,26 @@ def load_evaluate_config(path: str | Path = DEFAULT_CONFIG, overrides: list[str]
 
 
 def check_config(cfg: Config) -> None:
-    """Cross-key checks: the video's policy is evaluated, the path's lists have one length and make a command
-    sequence the env accepts, there is at least one commanded speed, the randomisation ranges are the env's."""
+    """Cross-key checks: the video's policy is evaluated, there is at least one commanded speed."""
     if cfg.video.enabled and cfg.video.policy not in cfg.policies:
         raise ConfigError(f"config key 'video.policy': {cfg.video.policy!r} is not in policies {cfg.policies}")
     if not cfg.speeds and not cfg.fastest:
         raise ConfigError("config key 'speeds': empty and fastest is false: no commanded speed to evaluate")
-    lengths = {key: len(cfg.path[key]) for key in ("durations", "speeds", "yaw_rates")}
+
+
+def path_command(path: Config) -> CommandConfig:
+    """The ``path`` section's segments as the env's scripted command (the full command ranges); ``ConfigError``
+    naming ``path`` for segments it refuses."""
+    lengths = {key: len(path[key]) for key in ("durations", "speeds", "yaw_rates")}
     if len(set(lengths.values())) != 1:
         raise ConfigError(f"config keys 'path.durations', 'path.speeds', 'path.yaw_rates' must have one length "
                           f"(one segment each), got {lengths}")
     try:
-        path_command(cfg)
+        return CommandConfig(forward_range=FORWARD_LIMITS, yaw_rate_range=YAW_RATE_LIMITS,
+                             sequence=tuple(zip(path.durations, path.speeds, path.yaw_rates, strict=True)),
+                             ramp_duration=path.ramp_duration)
     except ValueError as err:
         raise ConfigError(f"config key 'path': {err}") from None
-    randomization(cfg, True)
-
-
-def path_command(cfg: Config) -> CommandConfig:
-    """The ``path`` segments as the env's scripted command (the full command ranges)."""
-    sequence = tuple(zip(cfg.path.durations, cfg.path.speeds, cfg.path.yaw_rates, strict=True))
-    return CommandConfig(forward_range=FORWARD_LIMITS, yaw_rate_range=YAW_RATE_LIMITS, sequence=sequence,
-                         ramp_duration=cfg.path.ramp_duration)
 
 
 def fastest_speed(variant: str) -> float:

@@ -25,7 +25,7 @@ from meped_rl.envs.command import CommandConfig
 from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.export.c.publish import export_c
 from meped_rl.export.pipeline import SUFFIX, DeployTarget, check_name, export_policy, load_core
-from meped_rl.training.config import ConfigError, Field, build, dataclass_fields, load_config
+from meped_rl.training.config import ConfigError, Field, build, dataclass_section, load_config
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "export.yaml"
 COMMAND_KEYS = ("forward_range", "yaw_rate_range")
@@ -40,8 +40,8 @@ SCHEMA: dict[str, Any] = {
     "variant": Field(str, choices=VARIANTS),
     "seed": Field(int, low=0),
     # the env's CommandConfig: the closed-loop check's commands, and the runner's limits
-    "command": dataclass_fields(CommandConfig, COMMAND_KEYS, forward_range="m/s, v_forward (meped_rl.envs.command)",
-                                yaw_rate_range="rad/s, counter-clockwise"),
+    "command": dataclass_section(CommandConfig, COMMAND_KEYS, forward_range="m/s, v_forward (meped_rl.envs.command)",
+                                 yaw_rate_range="rad/s, counter-clockwise"),
     "steps": Field(int, low=1, help="closed-loop validation steps"),
     "tolerance": Field(float, gt=0.0, help="max |exported - eager| action difference (rad)"),
     "c": {  # the C export (meped_rl.export.c): fixed point, so its own tolerance

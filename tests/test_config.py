@@ -151,25 +151,32 @@ def test_dataclass_fields_take_their_kinds_from_the_dataclass():
         dataclass_fields(TaskConfig, ["speed"])
 
 
-def test_build_names_the_config_key_of_the_value_the_dataclass_refuses(tmp_path):
-    """The dataclass's own checks (CommandConfig's ranges) are the only ones, reported under the config's keys."""
+def test_a_dataclass_section_is_checked_by_the_dataclass_under_the_config_keys(tmp_path):
+    """The dataclass's own checks (CommandConfig's ranges) are the only ones, run by load_config and reported under
+    the config's keys; build gives the dataclass."""
     from meped_rl.envs.command import FORWARD_LIMITS, CommandConfig
-    from meped_rl.training.config import build, dataclass_fields
+    from meped_rl.training.config import Section, build, builds, dataclass_fields, dataclass_section
 
     keys = {"speed_range": "forward_range", "segments": "segment_duration"}
-    schema = {"env": dataclass_fields(CommandConfig, keys)}
+    schema = {"env": dataclass_section(CommandConfig, keys, {"steps": Field(int)}), "ramp": Field(float)}
     path = tmp_path / "c.yaml"
-    path.write_text("env:\n  speed_range: [0.0, 0.1]\n  segments: [2.0, 4.0]\n")
-
-    def command(*overrides):
-        return build(CommandConfig, load_config(path, schema, overrides).env, keys, "env.", ramp_duration=0.5)
-
-    assert command().forward_range == (0.0, 0.1) and command().segment_duration == (2.0, 4.0)
-    with pytest.raises(ConfigError, match=r"config key 'env.speed_range': command.forward_range must satisfy"):
-        command(f"env.speed_range=[0.0, {FORWARD_LIMITS[1] + 0.1}]")
-    with pytest.raises(ConfigError, match=r"config key 'env.speed_range'"):
-        command("env.speed_range=[0.1, 0.0]")  # low > high
-    with pytest.raises(ConfigError, match=r"config key 'env.segments': command.ramp_duration \(0.5 s\)"):
-        command("env.segments=[0.2, 1.0]")  # shorter than the fixed 0.5 s ramp
-    with pytest.raises(ConfigError, match=r"'env.speed_range'.*expected 2 items"):
-        command("env.speed_range=[0.1]")  # the kind, from the dataclass's field type
+    path.write_text("env:\n  speed_range: [0.0, 0.1]\n  segments: [2.0, 4.0]\n  steps: 3\nramp: 0.5\n")
+    cfg = load_config(path, schema)
+    command = build(CommandConfig, cfg.env, keys, "env.", ramp_duration=cfg.ramp)
+    assert command.forward_range == (0.0, 0.1) and command.segment_duration == (2.0, 4.0) and cfg.env.steps == 3
+    for override, match in [
+        (f"env.speed_range=[0.0, {FORWARD_LIMITS[1] + 0.1}]", r"config key 'env.speed_range': command.forward_range "
+                                                              "must satisfy"),
+        ("env.speed_range=[0.1, 0.0]", r"config key 'env.speed_range'"),  # low > high
+        ("env.segments=[0.2, 1.0]", r"config key 'env.segments': command.ramp_duration \(0.5 s\)"),  # the default ramp
+        ("env.speed_range=[0.1]", r"'env.speed_range'.*expected 2 items"),  # the kind, from the dataclass's field type
+    ]:
+        with pytest.raises(ConfigError, match=match):
+            load_config(path, schema, [override])
+    # a combination refused (each value alone is allowed): every key of the section named
+    kinds = ["p_stand", "p_straight"]
+    mix = {"mix": Section(dataclass_fields(CommandConfig, kinds), builds(CommandConfig, kinds))}
+    path.write_text("mix:\n  p_stand: 0.5\n  p_straight: 0.2\n")
+    assert load_config(path, mix).mix.p_stand == 0.5
+    with pytest.raises(ConfigError, match=r"config keys \['mix.p_stand', 'mix.p_straight'\]: .* must be <= 1"):
+        load_config(path, mix, ["mix.p_straight=0.6"])

@@ -20,7 +20,7 @@ import dataclasses
 import math
 import types
 import typing
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -77,6 +77,16 @@ class Field:
         if self.nullable:
             parts.append("or null")
         return ", ".join(parts)
+
+
+class Section(dict):
+    """A schema section (``{name: Field or section}``) with ``checks`` run on its validated values by
+    :func:`validate`, each called as ``check(section, prefix)`` (``prefix``: the section's dotted key and a dot)
+    and raising :class:`ConfigError` naming the key it refuses."""
+
+    def __init__(self, fields: Mapping[str, Any], *checks: Callable[[Config, str], Any]):
+        super().__init__(fields)
+        self.checks = checks
 
 
 class Config(dict):
@@ -181,6 +191,8 @@ def validate(raw: Mapping[str, Any], schema: Mapping[str, Any], prefix: str = ""
             out[name] = validate(raw[name], spec, key + ".")
         else:
             out[name] = validate_value(raw[name], spec, key)
+    for check in getattr(schema, "checks", ()):
+        check(out, prefix)
     return out
 
 
@@ -290,3 +302,17 @@ def build(cls: type[_T], section: Mapping[str, Any], names: Mapping[str, str] | 
         named = alone or [prefix + key for key in names]
         where = f"config key {named[0]!r}" if len(named) == 1 else f"config keys {named}"
         raise ConfigError(f"{where}: {err}") from None
+
+
+def dataclass_section(cls: type, names: Mapping[str, str] | Iterable[str], more: Mapping[str, Any] | None = None,
+                      **help: str) -> Section:
+    """A section whose keys ``names`` are fields of the dataclass ``cls`` (:func:`dataclass_fields`), with the
+    keys ``more`` besides; validating it builds ``cls`` from them (:func:`build`), so ``cls``'s own checks are
+    the section's."""
+    return Section({**dataclass_fields(cls, names, **help), **(more or {})}, builds(cls, names))
+
+
+def builds(cls: type, names: Mapping[str, str] | Iterable[str]) -> Callable[[Config, str], Any]:
+    """A :class:`Section` check building ``cls`` from the section's keys ``names`` (:func:`build`)."""
+    names = dict(names) if isinstance(names, Mapping) else list(names)
+    return lambda section, prefix: build(cls, section, names, prefix)
