@@ -306,10 +306,10 @@ def build(cls: type[_T], section: Mapping[str, Any], names: Mapping[str, str] | 
 
 def dataclass_section(cls: type, names: Mapping[str, str] | Iterable[str], more: Mapping[str, Any] | None = None,
                       **help: str) -> Section:
-    """A section whose keys ``names`` are fields of the dataclass ``cls`` (:func:`dataclass_fields`), with the
-    keys ``more`` besides; validating it builds ``cls`` from them (:func:`build`), so ``cls``'s own checks are
-    the section's."""
-    return Section({**dataclass_fields(cls, names, **help), **(more or {})}, builds(cls, names))
+    """A section of the keys ``more`` then the keys ``names`` that are fields of the dataclass ``cls``
+    (:func:`dataclass_fields`); validating it builds ``cls`` from them (:func:`build`), so ``cls``'s own checks
+    are the section's."""
+    return Section({**(more or {}), **dataclass_fields(cls, names, **help)}, builds(cls, names))
 
 
 def builds(cls: type, names: Mapping[str, str] | Iterable[str]) -> Callable[[Config, str], Any]:
