@@ -7,8 +7,9 @@
 
 The env is ``meped_rl.behaviours.env.BehaviourEnv`` (a behaviour step holds the command
 ``env.hold_steps`` control steps while the frozen DNN-CPG of ``locomotion.checkpoint`` walks it); the
-actor is ``meped_rl.behaviours.policy.BehaviourActor`` (an MLP on ``range_history``, ``beacon``,
-``angular_velocity``, ``last_action``), the critic an MLP on the same keys and the action. Exploration,
+actor is ``meped_rl.behaviours.policy.BehaviourActor`` (an MLP on ``range_history``, ``action_history``,
+``beacon``, ``angular_velocity``), the critic an MLP on the same keys, the privileged
+``obstacle_privileged`` (the nearest obstacles' bearings and clearances) and the action. Exploration,
 collector, replay buffer, ``DDPGLoss``, soft target update, optimisers and the update step are the
 locomotion recipe's builders (``meped_rl.training.ddpg``), one collector iteration one episode per robot.
 Every ``logger.eval_every`` iterations the deterministic actor runs ``logger.eval_episodes`` episodes on
@@ -37,7 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from meped_rl.behaviours.env import BehaviourEnv, check_command_box
+from meped_rl.behaviours.env import PRIVILEGED_KEYS, BehaviourEnv, check_command_box
 from meped_rl.behaviours.policy import BehaviourActor, make_behaviour_actor, save_behaviour
 from meped_rl.envs.arena import REWARD_TERMS, check_training_seeds
 from meped_rl.modules.critic import CriticConfig, make_critic
@@ -166,7 +167,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     bcfg = builder_config(cfg, env.episode_steps)
     actor = make_behaviour_actor(env.observation_spec, cfg.actor.hidden)
     critic = make_critic(env, CriticConfig(kind="mlp", mlp_hidden=tuple(cfg.critic.mlp_hidden)),
-                         state_keys=list(actor.in_keys))
+                         state_keys=[*actor.in_keys, *PRIVILEGED_KEYS])
     policy = make_exploration(cfg.exploration, actor, env.action_spec)
     noise = policy[-1]
     loss, target_updater = make_loss(cfg.optim, actor, critic)

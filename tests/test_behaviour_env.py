@@ -180,3 +180,21 @@ def test_learned_behaviour_sees_what_the_behaviour_env_shows_its_actor(core):
             td = inner.step_and_maybe_reset(td)[1]
     for a, b in zip(trained, issued, strict=True):
         torch.testing.assert_close(a, b)
+
+
+def test_nearest_obstacles_measures_clearance_to_the_rotated_footprints():
+    from meped_rl.envs.arena import OBSTACLE_POOL, PARKED, Layout, nearest_obstacles
+
+    n = len(OBSTACLE_POOL)
+    names = [name for name, _, _ in OBSTACLE_POOL]
+    obstacles = np.array([[PARKED + 2 * k, PARKED, 0.0] for k in range(n)])
+    active = np.zeros(n, dtype=bool)
+    wall, cyl = names.index("wall_1"), names.index("cylinder_2")  # 0.6 x 0.02 half-sizes; radius 0.12
+    obstacles[wall], obstacles[cyl] = (1.0, 0.0, np.pi / 2), (0.0, -2.0, 0.0)  # the wall turned across +x
+    active[[wall, cyl]] = True
+    yaw = np.pi / 2  # the robot faces +y
+    quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    rows = nearest_obstacles(Layout(obstacles, active, np.zeros(2)), np.array([0.0, 0.3, 0.1]), quat, count=3)
+    np.testing.assert_allclose(rows[0], [0.0, -1.0, 0.98], atol=1e-9)  # the wall's face x = 0.98, to the right
+    np.testing.assert_allclose(rows[1], [-1.0, 0.0, 2.3 - 0.12], atol=1e-9)  # the cylinder behind
+    np.testing.assert_allclose(rows[2, 2], 3.6 - 0.3, atol=1e-9)  # the +y boundary wall ahead

@@ -22,11 +22,15 @@ decision. At 0.1 m/s the base moves 2 cm per behaviour step, small against the r
 0.45 m avoidance distance. A 60 s episode is 300 behaviour steps.
 
 Observations (the behaviour actor reads :data:`ACTOR_KEYS`): ``range_history`` ``[B, K]`` (the range
-finder at the last ``K`` behaviour steps, oldest first, the reset reading repeated at the start: the
-sensor sees only ahead, so the history is the memory of what was ahead while turning), ``beacon``
-(``[cos b, sin b, d]`` of the goal, obstacles task), ``angular_velocity`` (gyro, body frame) and
-``last_action`` (the previous action, zeros at reset); and ``success``, ``collision`` (any control step
-of the hold in contact), ``progress`` (m the goal distance fell over the step) for logging.
+finder at the last ``K`` = :data:`HISTORY` behaviour steps, 3.2 s, oldest first, the reset reading
+repeated at the start) and ``action_history`` ``[B, 2 K]`` (the last ``K`` actions, zeros at reset): the
+sensor sees only ahead, so these are the memory of what was ahead and of how the robot turned since --
+what the scripted baseline keeps in its state machine (a turn of 1 s, then 3 s walking on); ``beacon``
+(``[cos b, sin b, d]`` of the goal, obstacles task) and ``angular_velocity`` (gyro, body frame).
+For a critic only: ``obstacle_privileged`` ``[B, 9]``, the nearest three obstacles (walls included) as
+``[cos b, sin b, clearance]`` (:func:`meped_rl.envs.arena.nearest_obstacles`). And ``success``,
+``collision`` (any control step of the hold in contact), ``progress`` (m the goal distance fell over the
+step) for logging.
 The reward is :func:`meped_rl.envs.arena.behaviour_reward` (``reward_terms`` holds its terms).
 """
 
@@ -43,15 +47,24 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
-from meped_rl.envs.arena import BEHAVIOUR_TIME_LIMIT, REWARD_TERMS, RewardWeights, behaviour_reward
+from meped_rl.envs.arena import (
+    BEHAVIOUR_TIME_LIMIT,
+    REWARD_TERMS,
+    RewardWeights,
+    behaviour_reward,
+    nearest_obstacles,
+)
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
 
 HOLD_STEPS = 10  # control steps per behaviour step (module docstring)
-RANGE_HISTORY = 4  # behaviour steps of range readings in the observation
+_LATCHED = ("beacon", "angular_velocity", "range", "base_pos", "base_quat")
+HISTORY = 16  # behaviour steps of range readings and of actions in the observation (3.2 s)
 COMMAND_LOW = (0.0, -0.5)  # (m/s, rad/s)
 COMMAND_HIGH = (0.1, 0.5)
-ACTOR_KEYS: tuple[str, ...] = ("range_history", "beacon", "angular_velocity", "last_action")
+ACTOR_KEYS: tuple[str, ...] = ("range_history", "action_history", "beacon", "angular_velocity")
+PRIVILEGED_KEYS: tuple[str, ...] = ("obstacle_privileged",)
+NEAREST = 3  # obstacles in obstacle_privileged
 
 
 def check_command_box(low: Sequence[float], high: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
@@ -127,12 +140,13 @@ class BehaviourEnv(EnvBase):
             self.inner.append_transform(self.locomotion.make_tensordict_primer())
         n = num_envs
         self._inner_td: TensorDictBase | None = None
-        self._range = np.zeros((n, RANGE_HISTORY), dtype=np.float32)
-        self._last_action = np.zeros((n, 2), dtype=np.float32)
+        self._range = np.zeros((n, HISTORY), dtype=np.float32)
+        self._actions = np.zeros((n, HISTORY, 2), dtype=np.float32)
         self._distance = np.zeros(n)
         self.observation_spec = Composite(
-            range_history=Unbounded(shape=(n, RANGE_HISTORY)), beacon=Unbounded(shape=(n, 3)),
-            angular_velocity=Unbounded(shape=(n, 3)), last_action=Bounded(-1.0, 1.0, shape=(n, 2)),
+            range_history=Unbounded(shape=(n, HISTORY)), action_history=Bounded(-1.0, 1.0, shape=(n, 2 * HISTORY)),
+            beacon=Unbounded(shape=(n, 3)), angular_velocity=Unbounded(shape=(n, 3)),
+            obstacle_privileged=Unbounded(shape=(n, 3 * NEAREST)),
             progress=Unbounded(shape=(n, 1)),
             success=Categorical(2, shape=(n, 1), dtype=torch.bool),
             collision=Categorical(2, shape=(n, 1), dtype=torch.bool),
@@ -144,16 +158,21 @@ class BehaviourEnv(EnvBase):
         self.reward_spec = Unbounded(shape=(n, 1))
 
     # ---- helpers ---------------------------------------------------------------------------------
-    def _observation(self, extra: dict[str, torch.Tensor]) -> TensorDictBase:
+    def _observation(self, extra: dict[str, torch.Tensor], layouts: list) -> TensorDictBase:
         inner = self._inner_obs
-        out = {"range_history": torch.from_numpy(self._range.copy()), "beacon": inner["beacon"],
-               "angular_velocity": inner["angular_velocity"], "last_action": torch.from_numpy(self._last_action.copy())}
+        pos, quat = inner["base_pos"].double().numpy(), inner["base_quat"].double().numpy()
+        nearest = np.stack([nearest_obstacles(layout, p, q, NEAREST).reshape(-1)
+                            for layout, p, q in zip(layouts, pos, quat, strict=True)])
+        out = {"range_history": torch.from_numpy(self._range.copy()),
+               "action_history": torch.from_numpy(self._actions.reshape(len(pos), -1).copy()),
+               "beacon": inner["beacon"].clone(), "angular_velocity": inner["angular_velocity"].clone(),
+               "obstacle_privileged": torch.as_tensor(nearest, dtype=torch.float32)}
         out.update(extra)
         return TensorDict(out, batch_size=self.batch_size)
 
     def _set_obs(self, rows: np.ndarray, source: TensorDictBase) -> None:
         """Latch the inner observation of ``rows`` from ``source`` (one control step's output)."""
-        for key in ("beacon", "angular_velocity", "range"):
+        for key in _LATCHED:
             self._inner_obs[key][rows] = source[key][rows]
 
     # ---- EnvBase API -----------------------------------------------------------------------------
@@ -168,15 +187,16 @@ class BehaviourEnv(EnvBase):
             request = self._inner_td.clone(False)
             request.set("_reset", mask.reshape(n, 1).clone())
             self._inner_td = self.inner.reset(request)
-        self._inner_obs = {k: self._inner_td[k].clone() for k in ("beacon", "angular_velocity", "range")}
+        self._inner_obs = {k: self._inner_td[k].clone() for k in _LATCHED}
         reading = self._inner_obs["range"].numpy()
         self._range[rows] = reading[rows]
-        self._last_action[rows] = 0.0
+        self._actions[rows] = 0.0
         self._distance[rows] = self._inner_obs["beacon"][rows, 2].double().numpy()
         zeros = torch.zeros((n, 1), dtype=torch.bool)
         return self._observation({"progress": torch.zeros((n, 1)), "success": zeros, "collision": zeros.clone(),
                                   "reward_terms": TensorDict({k: torch.zeros((n, 1)) for k in REWARD_TERMS}, [n]),
-                                  "done": zeros.clone(), "terminated": zeros.clone(), "truncated": zeros.clone()})
+                                  "done": zeros.clone(), "terminated": zeros.clone(), "truncated": zeros.clone()},
+                                 self._layouts())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.batch_size[0]
@@ -187,6 +207,7 @@ class BehaviourEnv(EnvBase):
         ended = np.zeros(n, dtype=bool)
         success, fell, truncated = ended.copy(), ended.copy(), ended.copy()
         contact_steps = np.zeros(n)
+        layouts = self._layouts()  # a robot restarted inside the hold keeps its episode's layout here
         inner = self._inner_td
         for _ in range(self.hold_steps):
             inner.set("command", command.clone())
@@ -208,7 +229,8 @@ class BehaviourEnv(EnvBase):
         self._inner_td = inner
         self._range[:, :-1] = self._range[:, 1:]
         self._range[:, -1] = self._inner_obs["range"][:, 0].numpy()
-        self._last_action[:] = action.clamp(-1.0, 1.0).numpy()
+        self._actions[:, :-1] = self._actions[:, 1:]
+        self._actions[:, -1] = action.clamp(-1.0, 1.0).numpy()
         distance = self._inner_obs["beacon"][:, 2].double().numpy()
         progress = self._distance - distance
         self._distance = distance
@@ -221,7 +243,10 @@ class BehaviourEnv(EnvBase):
             "reward_terms": TensorDict({k: as_col(v) for k, v in terms.items()}, [n]),
             "reward": as_col(reward), "terminated": as_col(terminated, torch.bool),
             "truncated": as_col(truncated & ~terminated, torch.bool),
-            "done": as_col(terminated | truncated, torch.bool)})
+            "done": as_col(terminated | truncated, torch.bool)}, layouts)
+
+    def _layouts(self) -> list:
+        return [robot.task.layout for robot in self.inner.base_env.robots]
 
     def _set_seed(self, seed: int | None) -> None:
         self.inner.set_seed(seed)

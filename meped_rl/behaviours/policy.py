@@ -26,7 +26,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 
 from meped_rl.behaviours.baselines import EVERY, _ScriptedBehaviour
-from meped_rl.behaviours.env import ACTOR_KEYS, RANGE_HISTORY, check_command_box, command_from_action
+from meped_rl.behaviours.env import ACTOR_KEYS, HISTORY, check_command_box, command_from_action
 from meped_rl.modules.encoders import mlp
 
 FORMAT = "meped_rl.behaviour/1"
@@ -110,7 +110,7 @@ def load_behaviour(path: str | Path) -> tuple[BehaviourActor, dict[str, Any]]:
 
 class LearnedObstacleBehaviour(_ScriptedBehaviour):
     """The trained actor deciding every :data:`~meped_rl.behaviours.baselines.EVERY` control steps on the
-    observation ``BehaviourEnv`` builds (range history of the decisions, beacon, gyro, last action); reads
+    observation ``BehaviourEnv`` builds (range and action histories of the decisions, beacon, gyro); reads
     ``range``, ``beacon``, ``angular_velocity``, ``is_init``; writes ``command``."""
 
     in_keys = ["range", "beacon", "angular_velocity", "is_init"]
@@ -122,13 +122,13 @@ class LearnedObstacleBehaviour(_ScriptedBehaviour):
                              f"the evaluation decides every {EVERY}")
         self.actor = actor
         self.low, self.high = check_command_box(meta["command_low"], meta["command_high"])
-        self.range = np.zeros((num_envs, RANGE_HISTORY), dtype=np.float32)
-        self.last_action = np.zeros((num_envs, 2), dtype=np.float32)
+        self.range = np.zeros((num_envs, HISTORY), dtype=np.float32)
+        self.actions = np.zeros((num_envs, HISTORY, 2), dtype=np.float32)
         self.fresh = np.ones(num_envs, dtype=bool)
 
     def restart(self, rows: np.ndarray) -> None:
         super().restart(rows)
-        self.last_action[rows] = 0.0
+        self.actions[rows] = 0.0
         self.fresh[rows] = True
 
     def decide(self, tensordict: TensorDictBase) -> None:
@@ -139,8 +139,9 @@ class LearnedObstacleBehaviour(_ScriptedBehaviour):
         self.fresh[:] = False
         obs = tensordict.select("beacon", "angular_velocity").clone()
         obs.set("range_history", torch.from_numpy(self.range.copy()))
-        obs.set("last_action", torch.from_numpy(self.last_action.copy()))
+        obs.set("action_history", torch.from_numpy(self.actions.reshape(self.num_envs, -1).copy()))
         with torch.no_grad():
             action = self.actor(obs)["action"].clamp(-1.0, 1.0)
-        self.last_action[:] = action.numpy()
+        self.actions[:, :-1] = self.actions[:, 1:]
+        self.actions[:, -1] = action.numpy()
         self.command[:] = command_from_action(action, self.low, self.high).double().numpy()

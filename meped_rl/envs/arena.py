@@ -86,6 +86,11 @@ OBSTACLE_POOL: tuple[tuple[str, str, tuple[float, ...]], ...] = (
     ("box_3", "box", (0.12, 0.12)), ("wall_0", "box", (0.40, 0.02)), ("wall_1", "box", (0.60, 0.02)),
     ("cylinder_0", "cylinder", (0.05,)), ("cylinder_1", "cylinder", (0.08,)), ("cylinder_2", "cylinder", (0.12,)),
 )
+#: The four boundary walls: centre (x, y) and half-sizes (x, y), m.
+BOUNDARY: tuple[tuple[float, float, float, float], ...] = (
+    (ARENA_HALF + 0.05, 0.0, 0.05, ARENA_HALF + 0.1), (-ARENA_HALF - 0.05, 0.0, 0.05, ARENA_HALF + 0.1),
+    (0.0, ARENA_HALF + 0.05, ARENA_HALF + 0.1, 0.05), (0.0, -ARENA_HALF - 0.05, ARENA_HALF + 0.1, 0.05),
+)
 #: Radius (m) of the disc each pool obstacle covers in the ground plane, whatever its yaw.
 POOL_RADII = np.array([math.hypot(*size) if kind == "box" else size[0] for _, kind, size in OBSTACLE_POOL])
 START_CLEARANCE, GOAL_CLEARANCE, GAP = 0.35, 0.25, 0.05  # m
@@ -107,10 +112,7 @@ def make_arena_physics(variant: str = "simplified") -> MePedPhysics:
     spec = mujoco.MjSpec.from_file(str(model_path(variant)))
     arena = spec.worldbody.add_body(name="arena")
     grey = [0.55, 0.5, 0.45, 1.0]
-    for k, (x, y, hx, hy) in enumerate([(ARENA_HALF + 0.05, 0, 0.05, ARENA_HALF + 0.1),
-                                        (-ARENA_HALF - 0.05, 0, 0.05, ARENA_HALF + 0.1),
-                                        (0, ARENA_HALF + 0.05, ARENA_HALF + 0.1, 0.05),
-                                        (0, -ARENA_HALF - 0.05, ARENA_HALF + 0.1, 0.05)]):
+    for k, (x, y, hx, hy) in enumerate(BOUNDARY):
         arena.add_geom(name=f"boundary_{k}", type=mujoco.mjtGeom.mjGEOM_BOX, pos=[x, y, OBSTACLE_HALF_HEIGHT],
                        size=[hx, hy, OBSTACLE_HALF_HEIGHT], contype=1, conaffinity=2, rgba=grey)
     for k, (name, kind, size) in enumerate(OBSTACLE_POOL):
@@ -192,6 +194,35 @@ def is_success(task: str, beacon: np.ndarray) -> np.ndarray:
     if task == "search":
         near &= beacon[..., 0] >= math.cos(FACING_ANGLE)
     return near
+
+
+def nearest_obstacles(layout: Layout, base_pos: np.ndarray, base_quat: np.ndarray, count: int = 3) -> np.ndarray:
+    """``[count, 3]``: ``[cos b, sin b, c]`` of the ``count`` nearest obstacles of ``layout`` (active pool
+    bodies and boundary walls), nearest first: ``c`` the ground-plane clearance (m) from the base centre to
+    the obstacle's footprint (box: rotated rectangle, cylinder: disc), ``b`` the bearing of its nearest
+    point in the heading frame. Privileged (a critic's input: the robot's one range finder sees ahead only)."""
+    xy = np.asarray(base_pos, dtype=np.float64)[:2]
+    yaw = float(heading_yaw(np.asarray(base_quat, dtype=np.float64)))
+    rows = []
+    shapes = [(x, y, 0.0, "box", (hx, hy)) for x, y, hx, hy in BOUNDARY]
+    shapes += [(*layout.obstacles[k], kind, size) for k, (_, kind, size) in enumerate(OBSTACLE_POOL)
+               if layout.active[k]]
+    for x, y, angle, kind, size in shapes:
+        delta = xy - (x, y)
+        if kind == "box":
+            c, s = math.cos(angle), math.sin(angle)
+            local = np.array([c * delta[0] + s * delta[1], -s * delta[0] + c * delta[1]])
+            nearest_local = np.clip(local, -np.asarray(size), np.asarray(size))
+            nearest = np.array([x, y]) + np.array([c * nearest_local[0] - s * nearest_local[1],
+                                                   s * nearest_local[0] + c * nearest_local[1]])
+        else:
+            norm = max(float(np.hypot(*delta)), 1e-9)
+            nearest = np.array([x, y]) + delta / norm * min(size[0], norm)
+        gap = nearest - xy
+        rows.append((float(np.hypot(*gap)), math.atan2(gap[1], gap[0]) - yaw))
+    rows.sort()
+    rows += [(PARKED, 0.0)] * max(0, count - len(rows))
+    return np.array([[math.cos(b), math.sin(b), c] for c, b in rows[:count]])
 
 
 @dataclass(frozen=True)
