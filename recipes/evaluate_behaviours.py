@@ -11,7 +11,9 @@ Each baseline (``obstacles``: ``BraitenbergAvoidance``; ``search``: ``RandomWalk
 (``meped_rl.gaits.controller``) at 5 Hz, on ``episodes`` layouts from ``EVALUATION_SEEDS`` (which
 training never uses). With ``learned_obstacles`` (a ``recipes/train_behaviour.py`` checkpoint) the
 learned behaviour (``meped_rl.behaviours.policy.LearnedObstacleBehaviour``) runs the same obstacles
-layouts as ``obstacles_learned``, walked by the frozen DNN-CPG it was trained over (or ``locomotion``).
+layouts as ``obstacles_learned``, walked by the frozen DNN-CPG it was trained over (or ``locomotion``),
+and so does the Braitenberg baseline over that DNN-CPG (``obstacles_baseline_dnn_cpg``: its 0.2 m/s cruise
+command is beyond the DNN-CPG's 0.1 m/s box, which the learned behaviour's actions cannot leave).
 Writes outputs/<run>/behaviours/: results.json (per entry the summary and every episode's metrics),
 <entry>_paths.png (top-down paths with the obstacles) and, for search, search_camera.png (robot 0's
 camera every ``strip_every`` s); prints one JSON line of the summaries.
@@ -86,6 +88,14 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
                                                    "wall_time_s": time.perf_counter() - start}
             results["obstacles_learned"] = _record(out, "obstacles_learned", "learned behaviour on obstacles",
                                                    run, summary, cfg)
+            start = time.perf_counter()  # the baseline over the same DNN-CPG: the locomotion's share of the gap
+            run = run_layouts(task, baseline, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
+                              locomotion=locomotion)
+            summary = summarize(run["metrics"]) | {"baseline": baseline.__name__, "locomotion": locomotion,
+                                                   "seed": seed, "seconds": cfg.seconds,
+                                                   "wall_time_s": time.perf_counter() - start}
+            results["obstacles_baseline_dnn_cpg"] = _record(out, "obstacles_baseline_dnn_cpg",
+                                                            f"{baseline.__name__} over the DNN-CPG", run, summary, cfg)
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     return {task: r["summary"] for task, r in results.items()}
 

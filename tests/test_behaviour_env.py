@@ -151,6 +151,16 @@ def test_tiny_training_run_writes_a_behaviour_the_evaluation_runs(tmp_path, caps
     low, high = torch.tensor(LOW, dtype=torch.float32), torch.tensor(HIGH, dtype=torch.float32)
     assert ((command >= low) & (command <= high)).all()
     assert recipe.main(["--out", str(tmp_path), "behaviour=search"]) == 2
+    capsys.readouterr()
+    evaluate = load_recipe("evaluate_behaviours")
+    args = ["--out", str(tmp_path), "run=e", "episodes=2", "seconds=1.0", "plot_episodes=2", "behaviours=[obstacles]"]
+    assert evaluate.main([*args, f"learned_obstacles={out / 'behaviour_best.pt'}"]) == 0
+    summaries = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(summaries) == {"obstacles", "obstacles_learned", "obstacles_baseline_dnn_cpg"}
+    assert summaries["obstacles_learned"]["locomotion"] == str(locomotion_checkpoint)
+    assert (tmp_path / "e" / "behaviours" / "obstacles_learned_paths.png").is_file()
+    assert evaluate.main([*args, f"learned_obstacles={tmp_path / 'missing.pt'}"]) == 2
+    assert "no behaviour checkpoint" in capsys.readouterr().err
 
 
 def test_learned_behaviour_sees_what_the_behaviour_env_shows_its_actor(core):
