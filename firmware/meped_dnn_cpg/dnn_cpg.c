@@ -4,143 +4,197 @@
 #include <math.h>
 #include <string.h>
 
-/* Row pairs of a layer are stored interleaved, w0[0], w1[0], w0[1], w1[1], ... (an odd last row on
- * its own), so each activation is loaded once for two rows: acc[0..1] += sum_j w_r[j] x[j], n >= 1,
- * w in flash. On the AVR the loops are hand-written (avr-gcc's widening multiply-accumulate costs
- * about 66 cycles per term): int8 weights about 20.5 cycles per term (two hardware multiplies),
- * int16 weights about 31.5 (four). */
-__attribute__((noinline)) static void dot2_i8(const int8_t *w, const int16_t *x, uint8_t n, int32_t *acc) {
+/* Stage markers of the simavr harness's profile build (sim_main.c, -DDNN_CPG_PROFILE); none otherwise. */
+#ifdef DNN_CPG_PROFILE
+void dnn_cpg_mark(uint8_t stage);
+#define MARK(stage) dnn_cpg_mark(stage)
+#else
+#define MARK(stage) ((void)0)
+#endif
+
+/* The multiply-accumulate kernels: a whole layer, four rows at a time, out[r] = b'_r + corr +
+ * sum_j W'_rj x'_j modulo 2^32 over offset-binary operands (W' = W + 2^(bits-1), x' = x + 2^15:
+ * all products unsigned, so no sign extension; the offsets' terms are constants of the row, in its
+ * bias b', or of the input, corr = -2^(bits-1) sum_j x'_j, the same for every row). In flash each
+ * group of four rows is its four biases (32 bits, little-endian) then its weights column by column
+ * (w0[j], w1[j], w2[j], w3[j]; int16 low byte first), so each activation is loaded once for four
+ * rows. On the AVR (cycles, measured in simavr): per row and column 14 with int8 weights (LPM, two
+ * MULs, seven adds), 26 with int16 (two LPMs, four MULs); per column 8 (two loads, the offset, the
+ * loop); per group of four rows about 130 (biases, corr, stores). */
+/* the kernels' other inputs, in RAM (registers are short), read there by name in the assembly */
+static volatile uint32_t layer_corr __attribute__((used));
+static volatile uint8_t layer_cols __attribute__((used)), layer_groups __attribute__((used));
+static uint32_t layer_acc[DNN_CPG_MAX_ROWS4]; /* the kernels' output */
+
+#define DNN_ROW8(a)              \
+    "lpm %[w], Z+\n\t"           \
+    "mul %[w], %[xl]\n\t"        \
+    "add %A[" a "], r0\n\t"      \
+    "adc %B[" a "], r1\n\t"      \
+    "adc %C[" a "], %[zero]\n\t" \
+    "adc %D[" a "], %[zero]\n\t" \
+    "mul %[w], %[xh]\n\t"        \
+    "add %B[" a "], r0\n\t"      \
+    "adc %C[" a "], r1\n\t"      \
+    "adc %D[" a "], %[zero]\n\t"
+#define DNN_ROW16(a)             \
+    "lpm %[w], Z+\n\t"           \
+    "lpm %[wh], Z+\n\t"          \
+    "mul %[w], %[xl]\n\t"        \
+    "add %A[" a "], r0\n\t"      \
+    "adc %B[" a "], r1\n\t"      \
+    "adc %C[" a "], %[zero]\n\t" \
+    "adc %D[" a "], %[zero]\n\t" \
+    "mul %[wh], %[xh]\n\t"       \
+    "add %C[" a "], r0\n\t"      \
+    "adc %D[" a "], r1\n\t"      \
+    "mul %[wh], %[xl]\n\t"       \
+    "add %B[" a "], r0\n\t"      \
+    "adc %C[" a "], r1\n\t"      \
+    "adc %D[" a "], %[zero]\n\t" \
+    "mul %[w], %[xh]\n\t"        \
+    "add %B[" a "], r0\n\t"      \
+    "adc %C[" a "], r1\n\t"      \
+    "adc %D[" a "], %[zero]\n\t"
+/* a group's start: its four biases from flash, plus corr */
+#define DNN_BIAS(a)                         \
+    "lpm %A[" a "], Z+\n\t"                 \
+    "lpm %B[" a "], Z+\n\t"                 \
+    "lpm %C[" a "], Z+\n\t"                 \
+    "lpm %D[" a "], Z+\n\t"                 \
+    "lds %[w], layer_corr\n\t"              \
+    "add %A[" a "], %[w]\n\t"               \
+    "lds %[w], layer_corr+1\n\t"            \
+    "adc %B[" a "], %[w]\n\t"               \
+    "lds %[w], layer_corr+2\n\t"            \
+    "adc %C[" a "], %[w]\n\t"               \
+    "lds %[w], layer_corr+3\n\t"            \
+    "adc %D[" a "], %[w]\n\t"
+#define DNN_STORE(a)          \
+    "st Y+, %A[" a "]\n\t"    \
+    "st Y+, %B[" a "]\n\t"    \
+    "st Y+, %C[" a "]\n\t"    \
+    "st Y+, %D[" a "]\n\t"
+
+__attribute__((noinline)) static void layer_u8(const uint8_t *w, const int16_t *x) {
 #ifdef __AVR__
-    int32_t a0 = acc[0], a1 = acc[1];
-    uint8_t zero = 0, w0, w1, xl, xh;
+    uint32_t a0, a1, a2, a3;
+    uint8_t zero = 0, wv, xl, xh, n;
     __asm__ volatile(
+        "push r28\n\t" /* Y (the frame pointer) walks layer_acc */
+        "push r29\n\t"
+        "ldi r28, lo8(layer_acc)\n\t"
+        "ldi r29, hi8(layer_acc)\n\t"
+        "10:\n\t"
+        DNN_BIAS("a0") DNN_BIAS("a1") DNN_BIAS("a2") DNN_BIAS("a3")
+        "lds %[n], layer_cols\n\t"
         "1:\n\t"
-        "lpm %[w0], Z+\n\t"
-        "lpm %[w1], Z+\n\t"
         "ld %[xl], X+\n\t"
         "ld %[xh], X+\n\t"
-        "mulsu %[w0], %[xl]\n\t" /* w * x_lo: signed 16-bit at byte 0; C = its sign */
-        "sbc %C[a0], %[zero]\n\t"
-        "sbc %D[a0], %[zero]\n\t"
-        "add %A[a0], r0\n\t"
-        "adc %B[a0], r1\n\t"
-        "adc %C[a0], %[zero]\n\t"
-        "adc %D[a0], %[zero]\n\t"
-        "muls %[w0], %[xh]\n\t" /* w * x_hi: signed 16-bit at byte 1 */
-        "sbc %D[a0], %[zero]\n\t"
-        "add %B[a0], r0\n\t"
-        "adc %C[a0], r1\n\t"
-        "adc %D[a0], %[zero]\n\t"
-        "mulsu %[w1], %[xl]\n\t"
-        "sbc %C[a1], %[zero]\n\t"
-        "sbc %D[a1], %[zero]\n\t"
-        "add %A[a1], r0\n\t"
-        "adc %B[a1], r1\n\t"
-        "adc %C[a1], %[zero]\n\t"
-        "adc %D[a1], %[zero]\n\t"
-        "muls %[w1], %[xh]\n\t"
-        "sbc %D[a1], %[zero]\n\t"
-        "add %B[a1], r0\n\t"
-        "adc %C[a1], r1\n\t"
-        "adc %D[a1], %[zero]\n\t"
+        "subi %[xh], 0x80\n\t" /* x' = x + 2^15 */
+        DNN_ROW8("a0") DNN_ROW8("a1") DNN_ROW8("a2") DNN_ROW8("a3")
         "dec %[n]\n\t"
         "brne 1b\n\t"
+        DNN_STORE("a0") DNN_STORE("a1") DNN_STORE("a2") DNN_STORE("a3")
+        "lds %[w], layer_cols\n\t" /* back to x[0] */
+        "sub r26, %[w]\n\t"
+        "sbc r27, %[zero]\n\t"
+        "sub r26, %[w]\n\t"
+        "sbc r27, %[zero]\n\t"
+        "lds %[w], layer_groups\n\t"
+        "dec %[w]\n\t"
+        "sts layer_groups, %[w]\n\t"
+        "breq 11f\n\t"
+        "rjmp 10b\n\t"
+        "11:\n\t"
+        "pop r29\n\t"
+        "pop r28\n\t"
         "clr __zero_reg__\n\t"
-        : [a0] "+r"(a0), [a1] "+r"(a1), [n] "+r"(n), [w0] "=&a"(w0), [w1] "=&a"(w1), [xl] "=&a"(xl),
-          [xh] "=&a"(xh), "+z"(w), "+x"(x)
+        : [a0] "=&r"(a0), [a1] "=&r"(a1), [a2] "=&r"(a2), [a3] "=&r"(a3), [n] "=&r"(n), [w] "=&r"(wv),
+          [xl] "=&r"(xl), [xh] "=&d"(xh), "+z"(w), "+x"(x)
         : [zero] "r"(zero)
         : "r0", "memory");
-    acc[0] = a0;
-    acc[1] = a1;
 #else
-    for (uint8_t j = 0; j < n; ++j) {
-        acc[0] += (int32_t)w[2 * j] * (int32_t)x[j];
-        acc[1] += (int32_t)w[2 * j + 1] * (int32_t)x[j];
+    uint32_t *out = layer_acc;
+    for (uint8_t g = 0; g < layer_groups; ++g, out += 4) {
+        for (uint8_t r = 0; r < 4; ++r, w += 4) {
+            out[r] = layer_corr + ((uint32_t)w[0] | ((uint32_t)w[1] << 8) | ((uint32_t)w[2] << 16) | ((uint32_t)w[3] << 24));
+        }
+        for (uint8_t j = 0; j < layer_cols; ++j, w += 4) {
+            uint32_t xo = (uint16_t)((uint16_t)x[j] ^ 0x8000u);
+            for (uint8_t r = 0; r < 4; ++r) {
+                out[r] += (uint32_t)w[r] * xo;
+            }
+        }
     }
 #endif
 }
 
-__attribute__((noinline)) static void dot2_i16(const int16_t *w, const int16_t *x, uint8_t n, int32_t *acc) {
+__attribute__((noinline)) static void layer_u16(const uint8_t *w, const int16_t *x) {
 #ifdef __AVR__
-    int32_t a0 = acc[0], a1 = acc[1];
-    uint8_t zero = 0, l0, h0, l1, h1, xl, xh;
+    uint32_t a0, a1, a2, a3;
+    uint8_t zero = 0, wv, wh, xl, xh, n;
     __asm__ volatile(
+        "push r28\n\t" /* Y (the frame pointer) walks layer_acc */
+        "push r29\n\t"
+        "ldi r28, lo8(layer_acc)\n\t"
+        "ldi r29, hi8(layer_acc)\n\t"
+        "10:\n\t"
+        DNN_BIAS("a0") DNN_BIAS("a1") DNN_BIAS("a2") DNN_BIAS("a3")
+        "lds %[n], layer_cols\n\t"
         "1:\n\t"
-        "lpm %[l0], Z+\n\t"
-        "lpm %[h0], Z+\n\t"
-        "lpm %[l1], Z+\n\t"
-        "lpm %[h1], Z+\n\t"
         "ld %[xl], X+\n\t"
         "ld %[xh], X+\n\t"
-        "mul %[l0], %[xl]\n\t" /* unsigned, byte 0 */
-        "add %A[a0], r0\n\t"
-        "adc %B[a0], r1\n\t"
-        "adc %C[a0], %[zero]\n\t"
-        "adc %D[a0], %[zero]\n\t"
-        "mulsu %[h0], %[xl]\n\t" /* signed, byte 1; C = its sign */
-        "sbc %D[a0], %[zero]\n\t"
-        "add %B[a0], r0\n\t"
-        "adc %C[a0], r1\n\t"
-        "adc %D[a0], %[zero]\n\t"
-        "mulsu %[xh], %[l0]\n\t" /* signed, byte 1 */
-        "sbc %D[a0], %[zero]\n\t"
-        "add %B[a0], r0\n\t"
-        "adc %C[a0], r1\n\t"
-        "adc %D[a0], %[zero]\n\t"
-        "muls %[h0], %[xh]\n\t" /* signed, byte 2 */
-        "add %C[a0], r0\n\t"
-        "adc %D[a0], r1\n\t"
-        "mul %[l1], %[xl]\n\t"
-        "add %A[a1], r0\n\t"
-        "adc %B[a1], r1\n\t"
-        "adc %C[a1], %[zero]\n\t"
-        "adc %D[a1], %[zero]\n\t"
-        "mulsu %[h1], %[xl]\n\t"
-        "sbc %D[a1], %[zero]\n\t"
-        "add %B[a1], r0\n\t"
-        "adc %C[a1], r1\n\t"
-        "adc %D[a1], %[zero]\n\t"
-        "mulsu %[xh], %[l1]\n\t"
-        "sbc %D[a1], %[zero]\n\t"
-        "add %B[a1], r0\n\t"
-        "adc %C[a1], r1\n\t"
-        "adc %D[a1], %[zero]\n\t"
-        "muls %[h1], %[xh]\n\t"
-        "add %C[a1], r0\n\t"
-        "adc %D[a1], r1\n\t"
+        "subi %[xh], 0x80\n\t"
+        DNN_ROW16("a0") DNN_ROW16("a1") DNN_ROW16("a2") DNN_ROW16("a3")
         "dec %[n]\n\t"
-        "brne 1b\n\t"
+        "breq 2f\n\t" /* the loop is beyond brne's reach */
+        "rjmp 1b\n\t"
+        "2:\n\t"
+        DNN_STORE("a0") DNN_STORE("a1") DNN_STORE("a2") DNN_STORE("a3")
+        "lds %[w], layer_cols\n\t"
+        "sub r26, %[w]\n\t"
+        "sbc r27, %[zero]\n\t"
+        "sub r26, %[w]\n\t"
+        "sbc r27, %[zero]\n\t"
+        "lds %[w], layer_groups\n\t"
+        "dec %[w]\n\t"
+        "sts layer_groups, %[w]\n\t"
+        "breq 11f\n\t"
+        "rjmp 10b\n\t"
+        "11:\n\t"
+        "pop r29\n\t"
+        "pop r28\n\t"
         "clr __zero_reg__\n\t"
-        : [a0] "+r"(a0), [a1] "+r"(a1), [n] "+r"(n), [l0] "=&a"(l0), [h0] "=&a"(h0), [l1] "=&a"(l1),
-          [h1] "=&a"(h1), [xl] "=&a"(xl), [xh] "=&a"(xh), "+z"(w), "+x"(x)
+        : [a0] "=&r"(a0), [a1] "=&r"(a1), [a2] "=&r"(a2), [a3] "=&r"(a3), [n] "=&r"(n), [w] "=&r"(wv),
+          [wh] "=&r"(wh), [xl] "=&r"(xl), [xh] "=&d"(xh), "+z"(w), "+x"(x)
         : [zero] "r"(zero)
         : "r0", "memory");
-    acc[0] = a0;
-    acc[1] = a1;
 #else
-    for (uint8_t j = 0; j < n; ++j) {
-        acc[0] += (int32_t)w[2 * j] * (int32_t)x[j];
-        acc[1] += (int32_t)w[2 * j + 1] * (int32_t)x[j];
+    uint32_t *out = layer_acc;
+    for (uint8_t g = 0; g < layer_groups; ++g, out += 4) {
+        for (uint8_t r = 0; r < 4; ++r, w += 4) {
+            out[r] = layer_corr + ((uint32_t)w[0] | ((uint32_t)w[1] << 8) | ((uint32_t)w[2] << 16) | ((uint32_t)w[3] << 24));
+        }
+        for (uint8_t j = 0; j < layer_cols; ++j, w += 8) {
+            uint16_t xo = (uint16_t)((uint16_t)x[j] ^ 0x8000u);
+            uint32_t xl = xo & 0xFF, xh = xo >> 8;
+            for (uint8_t r = 0; r < 4; ++r) {
+                uint32_t wl = w[2 * r], wh = w[2 * r + 1];
+                out[r] += ((wh * xh) << 16) + ((wh * xl + wl * xh) << 8) + wl * xl;
+            }
+        }
     }
 #endif
 }
 
-/* The odd last row of a layer: acc + sum_j w[j] x[j] (plain C: one row per layer at most). */
-static int32_t dot1(const void *w, uint8_t bits, const int16_t *x, uint8_t n, int32_t acc) {
-    for (uint8_t j = 0; j < n; ++j) {
-        int32_t wj = bits == 8 ? DNN_PGM_I8((const int8_t *)w + j) : DNN_PGM_I16((const int16_t *)w + j);
-        acc += wj * (int32_t)x[j];
-    }
-    return acc;
-}
-
-static int16_t sat16(int32_t v) {
+static inline int16_t sat16(int32_t v) {
     return v > 32767 ? 32767 : (v < -32768 ? -32768 : (int16_t)v);
 }
 
 /* v >> s (arithmetic) for 0 <= s < 32, by whole bytes first: avr-gcc shifts by a variable count
  * one bit per loop turn, 4-6 cycles per bit on 32 bits. */
-static int32_t sar32(int32_t v, uint8_t s) {
+static inline int32_t sar32(int32_t v, uint8_t s) {
     if (s >= 16) {
         v >>= 16;
         s = (uint8_t)(s - 16);
@@ -156,7 +210,7 @@ static int32_t sar32(int32_t v, uint8_t s) {
 }
 
 /* v / 2^s rounded half up (s > 0), v * 2^-s saturated (s < 0). */
-static int32_t shift_round(int32_t v, int8_t s) {
+static inline int32_t shift_round(int32_t v, int8_t s) {
     if (s > 0) {
         return (sar32(v, (uint8_t)(s - 1)) + 1) >> 1;
     }
@@ -167,169 +221,374 @@ static int32_t shift_round(int32_t v, int8_t s) {
     return v;
 }
 
+/* round(v * mult) half away from zero, saturated to int16, from the bits of the float product
+ * (avr-libc's float compare and conversion routines cost several hundred cycles). */
 static int16_t float_to_q(float v, float mult) {
-    float q = v * mult;
-    if (q >= 32767.0f) return 32767;
-    if (q <= -32768.0f) return -32768;
-    return (int16_t)(q >= 0.0f ? (int32_t)(q + 0.5f) : -(int32_t)(0.5f - q)); /* round half away */
+    union {
+        float f;
+        uint32_t u;
+    } b;
+    b.f = v * mult;
+    uint8_t hi = (uint8_t)(b.u >> 24);
+    uint8_t e = (uint8_t)((uint8_t)(hi << 1) | (uint8_t)((uint8_t)(b.u >> 16) >> 7));
+    if (e < 126) { /* |q| < 0.5 (and zero, subnormals) */
+        return 0;
+    }
+    if (e >= 142) { /* |q| >= 2^15 (and inf, nan) */
+        return (hi & 0x80) ? -32768 : 32767;
+    }
+    /* |q| = m 2^(e - 150), m = 1.mantissa in 24 bits; 2|q| = m >> (149 - e), 8 <= 149 - e <= 23 */
+    uint8_t sh = (uint8_t)(149 - e);
+    uint16_t m2;
+    if (sh >= 16) {
+        m2 = (uint8_t)((uint8_t)(b.u >> 16) | 0x80);
+        sh = (uint8_t)(sh - 16);
+    } else {
+        m2 = (uint16_t)((uint16_t)(b.u >> 8) | 0x8000u);
+        sh = (uint8_t)(sh - 8);
+    }
+    while (sh--) {
+        m2 >>= 1;
+    }
+    uint16_t mag = (uint16_t)((m2 + 1u) >> 1);
+    if (hi & 0x80) {
+        return (int16_t)-(int32_t)mag;
+    }
+    return mag > 32767 ? 32767 : (int16_t)mag;
 }
 
 /* f(|x|) in Q14 from a 257-entry table of f on [0, 8] (step 1/32), x = acc / 2^facc, linear
- * interpolation on 8 fraction bits (|x| truncated to 1/8192 first); |x| >= 8 gives the last entry. */
-static int16_t lut_q14(const int16_t *table, int32_t acc, int8_t facc) {
-    int32_t a = acc < 0 ? -acc : acc;
-    if (facc > 13) {
-        a = sar32(a, (uint8_t)(facc - 13));
-    } else if (facc < 13) {
+ * interpolation on 8 fraction bits (|x| truncated to 1/8192 first); |x| >= 8 gives the last entry.
+ * On the AVR in assembly (about 60 cycles; avr-gcc's code took 150): |acc| >> (facc - 13) by whole
+ * bytes, then bits; the interpolation d f / 256 as dh f + (dl f + 128) / 256 (d = 256 dh + dl). */
+static inline __attribute__((always_inline)) int16_t lut_q14(const int16_t *table, int32_t acc, int8_t facc) {
+    uint32_t a = acc < 0 ? (uint32_t)0 - (uint32_t)acc : (uint32_t)acc;
+    if (facc < 13) {
         uint8_t s = (uint8_t)(13 - facc);
-        a = a >= (int32_t)(0x10000L >> s) ? 0x10000L : a << s;
+        if (a >= (0x10000UL >> s)) {
+            return DNN_PGM_I16(table + 256);
+        }
+        acc = (int32_t)(a << s);
+        facc = 13;
     }
-    if (a >= 0x10000L) {
+#ifdef __AVR__
+    uint8_t s = (uint8_t)(facc - 13), zero, t1l, t1h;
+    uint16_t t0;
+    __asm__(
+        "sbrs %D[a], 7\n\t"
+        "rjmp 1f\n\t"
+        "com %D[a]\n\t"
+        "com %C[a]\n\t"
+        "com %B[a]\n\t"
+        "neg %A[a]\n\t"
+        "sbci %B[a], 0xFF\n\t"
+        "sbci %C[a], 0xFF\n\t"
+        "sbci %D[a], 0xFF\n\t"
+        "1:\n\t"
+        "cpi %[s], 16\n\t"
+        "brlo 2f\n\t"
+        "movw %A[a], %C[a]\n\t"
+        "clr %C[a]\n\t"
+        "clr %D[a]\n\t"
+        "subi %[s], 16\n\t"
+        "2:\n\t"
+        "cpi %[s], 8\n\t"
+        "brlo 3f\n\t"
+        "mov %A[a], %B[a]\n\t"
+        "mov %B[a], %C[a]\n\t"
+        "mov %C[a], %D[a]\n\t"
+        "clr %D[a]\n\t"
+        "subi %[s], 8\n\t"
+        "3:\n\t"
+        "tst %[s]\n\t"
+        "breq 5f\n\t"
+        "4:\n\t"
+        "lsr %D[a]\n\t"
+        "ror %C[a]\n\t"
+        "ror %B[a]\n\t"
+        "ror %A[a]\n\t"
+        "dec %[s]\n\t"
+        "brne 4b\n\t"
+        "5:\n\t"
+        "clr %[zero]\n\t"
+        "or %D[a], %C[a]\n\t"
+        "brne 6f\n\t" /* |x| >= 8 */
+        "add r30, %B[a]\n\t"
+        "adc r31, %[zero]\n\t"
+        "add r30, %B[a]\n\t"
+        "adc r31, %[zero]\n\t"
+        "lpm %A[t0], Z+\n\t"
+        "lpm %B[t0], Z+\n\t"
+        "lpm %[t1l], Z+\n\t"
+        "lpm %[t1h], Z\n\t"
+        "sub %[t1l], %A[t0]\n\t"
+        "sbc %[t1h], %B[t0]\n\t"
+        "mul %[t1l], %A[a]\n\t"
+        "sbrc r0, 7\n\t"
+        "inc r1\n\t"
+        "add %A[t0], r1\n\t"
+        "adc %B[t0], %[zero]\n\t"
+        "mulsu %[t1h], %A[a]\n\t"
+        "add %A[t0], r0\n\t"
+        "adc %B[t0], r1\n\t"
+        "clr __zero_reg__\n\t"
+        "rjmp 7f\n\t"
+        "6:\n\t"
+        "subi r30, 0x00\n\t" /* table + 256 entries */
+        "sbci r31, 0xFE\n\t"
+        "lpm %A[t0], Z+\n\t"
+        "lpm %B[t0], Z\n\t"
+        "7:\n\t"
+        : [a] "+a"(acc), [s] "+d"(s), [t0] "=&r"(t0), [t1l] "=&r"(t1l), [t1h] "=&a"(t1h), [zero] "=&r"(zero),
+          "+z"(table)
+        :
+        : "r0");
+    return (int16_t)t0;
+#else
+    uint8_t s = (uint8_t)(facc - 13);
+    a = acc < 0 ? (uint32_t)0 - (uint32_t)acc : (uint32_t)acc;
+    a >>= s;
+    if (a >= 0x10000UL) {
         return DNN_PGM_I16(table + 256);
     }
     uint16_t q = (uint16_t)a;
     const int16_t *t = table + (q >> 8);
     int16_t t0 = DNN_PGM_I16(t), d = (int16_t)(DNN_PGM_I16(t + 1) - t0);
     return (int16_t)(t0 + (int16_t)(((int32_t)d * (uint8_t)q + 128) >> 8));
+#endif
 }
 
-/* One fixed-point layer (descriptor in flash); bias_ram overrides the flash bias when not NULL. */
-static void run_qlayer(const dnn_qlayer_t *desc, const int32_t *bias_ram, const int16_t *x, int16_t *y,
+/* The activation of one row: acc with facc fractional bits -> int16 (see dnn_qlayer_t). */
+static inline __attribute__((always_inline)) int16_t activate(int32_t a, int8_t fa, uint8_t act, uint8_t out_frac) {
+    if (act == DNN_ACT_TANH) {
+        int16_t t = lut_q14(DNN_CPG_TANH_LUT, a, fa);
+        return a < 0 ? (int16_t)-t : t;
+    }
+    if (act == DNN_ACT_ELU && a < 0) {
+        int16_t e = lut_q14(DNN_CPG_EXPM1_LUT, a, fa); /* expm1(-|x|), Q14 */
+        return (int16_t)shift_round(e, (int8_t)(14 - out_frac));
+    }
+    return sat16(shift_round(a, (int8_t)(fa - out_frac)));
+}
+
+/* One fixed-point layer (descriptor in flash); bias_add (RAM, or NULL) is added to the accumulators. */
+static void run_qlayer(const dnn_qlayer_t *desc, const int32_t *bias_add, const int16_t *x, int16_t *y,
                        int32_t *y32) {
     dnn_qlayer_t L;
     DNN_PGM_COPY(&L, desc, sizeof(L));
-    const uint8_t *w = (const uint8_t *)L.w;
-    uint16_t row_bytes = (uint16_t)L.cols * (L.bits / 8);
-    int32_t acc[2];
-    for (uint8_t i = 0; i < L.rows; ++i) {
-        uint8_t pair = (uint8_t)(i & 1);
-        if (!pair) {
-            for (uint8_t r = 0; r < 2 && i + r < L.rows; ++r) {
-                acc[r] = bias_ram ? bias_ram[i + r] : (L.b ? DNN_PGM_I32(L.b + i + r) : 0);
-            }
-            if (i + 1 < L.rows) {
-                if (L.bits == 8) {
-                    dot2_i8((const int8_t *)w, x, L.cols, acc);
-                } else {
-                    dot2_i16((const int16_t *)w, x, L.cols, acc);
-                }
-                w += 2 * row_bytes;
-            } else {
-                acc[0] = dot1(w, L.bits, x, L.cols, acc[0]);
-            }
+    uint32_t sx = 0;
+    for (uint8_t j = 0; j < L.cols; ++j) {
+        sx += (uint16_t)((uint16_t)x[j] ^ 0x8000u);
+    }
+    layer_corr = (uint32_t)0 - (L.bits == 8 ? sx << 7 : sx << 15);
+    layer_cols = L.cols;
+    layer_groups = (uint8_t)((L.rows + 3u) / 4u);
+    if (L.bits == 8) {
+        layer_u8(L.w, x);
+    } else {
+        layer_u16(L.w, x);
+    }
+    if (bias_add) {
+        for (uint8_t i = 0; i < L.rows; ++i) {
+            layer_acc[i] += (uint32_t)bias_add[i];
         }
-        int32_t a = acc[pair];
-        int8_t fa = DNN_PGM_I8(L.facc + i);
-        if (L.act == DNN_ACT_RAW) {
-            y32[i] = a;
-        } else if (L.act == DNN_ACT_TANH) {
-            int16_t t = lut_q14(DNN_CPG_TANH_LUT, a, fa);
-            y[i] = a < 0 ? (int16_t)-t : t;
-        } else if (L.act == DNN_ACT_ELU && a < 0) {
-            int16_t e = lut_q14(DNN_CPG_EXPM1_LUT, a, fa); /* expm1(-|x|), Q14 */
-            y[i] = (int16_t)shift_round(e, (int8_t)(14 - L.out_frac));
-        } else {
-            y[i] = sat16(shift_round(a, (int8_t)(fa - L.out_frac)));
+    }
+    const int8_t *fp = L.facc;
+    if (L.act == DNN_ACT_RAW) {
+        memcpy(y32, layer_acc, (uint16_t)L.rows * sizeof(int32_t));
+    } else if (L.act == DNN_ACT_TANH) {
+        for (uint8_t i = 0; i < L.rows; ++i) {
+            y[i] = activate((int32_t)layer_acc[i], DNN_PGM_I8(fp++), DNN_ACT_TANH, 0);
+        }
+    } else {
+        for (uint8_t i = 0; i < L.rows; ++i) {
+            y[i] = activate((int32_t)layer_acc[i], DNN_PGM_I8(fp++), L.act, L.out_frac);
         }
     }
 }
 
+/* sin(2 pi p / 2^32) in Q15 from a 1025-entry table over one turn, linear interpolation on 8 bits. */
+static int16_t sin_q15(uint32_t p) {
+    uint16_t top = (uint16_t)(p >> 16);
+    const int16_t *t = DNN_CPG_SIN_LUT + (top >> 6);
+    int16_t t0 = DNN_PGM_I16(t), d = (int16_t)(DNN_PGM_I16(t + 1) - t0);
+    uint8_t f = (uint8_t)(top << 2) | (uint8_t)((uint8_t)(p >> 8) >> 6);
+    return (int16_t)(t0 + (int16_t)(((int32_t)d * f + 128) >> 8));
+}
+
+/* r sin in Q13: r unsigned Q14 (the radius), sin Q15, the product's high half rounded. */
+static int16_t radius_times(uint16_t r, int16_t sn) {
+    return (int16_t)(((int32_t)sn * r + 0x8000L) >> 16);
+}
+
 static int16_t buf_a[DNN_CPG_MAX_WIDTH], buf_b[DNN_CPG_MAX_WIDTH];
-static int16_t c1_in[DNN_CPG_C1_COLS]; /* [x_1..x_n, y_1..y_n, robot embedding] */
+static int16_t harmonics[2 * DNN_CPG_N_OSC]; /* [x_1..x_n, y_1..y_n] */
 
 void dnn_cpg_reset(dnn_cpg_t *s) {
     s->started = 0;
-    memset(s->z, 0, sizeof(s->z));
+    s->prepared = 0;
 }
 
 uint16_t dnn_cpg_sizeof(void) { return (uint16_t)sizeof(dnn_cpg_t); }
 
-void dnn_cpg_set_command(dnn_cpg_t *s, const float *cmd) {
-    if (s->have_cmd && memcmp(s->cmd, cmd, sizeof(s->cmd)) == 0) {
-        return;
-    }
-    memcpy(s->cmd, cmd, sizeof(s->cmd));
-    s->have_cmd = 1;
-    float a[DNN_CPG_MAX_FWIDTH], b[DNN_CPG_MAX_FWIDTH];
+void dnn_cpg_command_in_effect(const dnn_cpg_t *s, float *cmd) { memcpy(cmd, s->cmd, sizeof(s->cmd)); }
+
+static void encoder_start(dnn_cpg_t *s, const float *cmd) {
+    memcpy(s->enc_cmd, cmd, sizeof(s->enc_cmd));
     for (uint8_t j = 0; j < DNN_CPG_MOTION_DIM; ++j) {
-        a[j] = cmd[j] / DNN_PGM_FLOAT(DNN_CPG_MOTION_SCALE + j);
+        s->enc_a[j] = cmd[j] / DNN_PGM_FLOAT(DNN_CPG_MOTION_SCALE + j);
     }
-    float *x = a, *y = b;
-    for (uint8_t l = 0; l < DNN_CPG_N_MOTION_LAYERS; ++l) {
-        dnn_flayer_t L;
-        DNN_PGM_COPY(&L, DNN_CPG_MOTION + l, sizeof(L));
-        for (uint8_t i = 0; i < L.rows; ++i) {
-            float acc = 0.0f;
-            for (uint8_t j = 0; j < L.cols; ++j) {
-                acc += DNN_PGM_FLOAT(L.w + (uint16_t)i * L.cols + j) * x[j];
-            }
-            acc += DNN_PGM_FLOAT(L.b + i);
-            y[i] = (L.elu && acc < 0.0f) ? expf(acc) - 1.0f : acc;
-        }
-        float *t = x;
-        x = y;
-        y = t;
+    s->enc_layer = 0;
+    s->enc_row = 0;
+    s->encoding = 1;
+}
+
+void dnn_cpg_set_command(dnn_cpg_t *s, const float *cmd) {
+    memcpy(s->latest, cmd, sizeof(s->latest));
+    s->have_latest = 1;
+    if (!s->encoding && s->have_cmd && memcmp(s->cmd, cmd, sizeof(s->cmd)) != 0) {
+        encoder_start(s, cmd);
     }
-    /* x: [omega0 logit, mu logit, motion embedding] (the head's output) */
-    s->omega0 = DNN_CPG_OMEGA_LOW + DNN_CPG_OMEGA_SPAN / (1.0f + expf(-x[0]));
-    s->mu = DNN_CPG_MU_LOW + DNN_CPG_MU_SPAN / (1.0f + expf(-x[1]));
-    s->decay = expf(-2.0f * s->mu * DNN_CPG_DT);
-    s->growth = (1.0f - s->decay) / s->mu;
-    for (uint8_t k = 0; k < DNN_CPG_N_OSC; ++k) {
-        float angle = (s->omega0 * (float)(k + 1)) * DNN_CPG_DT;
-        s->rot_c[k] = cosf(angle);
-        s->rot_s[k] = sinf(angle);
-    }
+}
+
+/* The head's output (omega0 logit, mu logit, motion embedding) -> the step's coefficients. */
+static void encoder_finish(dnn_cpg_t *s, const float *x) {
+    float omega0 = DNN_CPG_OMEGA_LOW + DNN_CPG_OMEGA_SPAN / (1.0f + expf(-x[0]));
+    float mu = DNN_CPG_MU_LOW + DNN_CPG_MU_SPAN / (1.0f + expf(-x[1]));
+    s->enc_mu = mu;
+    s->enc_decay = expf(-2.0f * mu * DNN_CPG_DT);
+    s->enc_growth = (1.0f - s->enc_decay) / mu;
+    s->enc_dphase = (uint32_t)(omega0 * DNN_CPG_DT * DNN_CPG_TURN_COUNTS + 0.5f);
     int16_t memb[DNN_CPG_MOTION_EMB];
     for (uint8_t j = 0; j < DNN_CPG_MOTION_EMB; ++j) {
         memb[j] = float_to_q(x[2 + j], DNN_CPG_MEMB_MULT);
     }
-    /* The motion embedding's term of the first complex layer, then its own bias, in its formats. */
-    run_qlayer(&DNN_CPG_C1M, NULL, memb, NULL, s->c1_bias);
+    /* The motion embedding's term of the first complex layer, in that layer's formats. */
+    run_qlayer(&DNN_CPG_C1M, NULL, memb, NULL, s->enc_c1_bias);
     for (uint8_t i = 0; i < DNN_CPG_C1_ROWS; ++i) {
-        int8_t shift = (int8_t)(DNN_PGM_I8(DNN_CPG_C1M_FACC + i) - DNN_PGM_I8(DNN_CPG_C1_FACC + i));
-        s->c1_bias[i] = DNN_PGM_I32(DNN_CPG_C1_B + i) + shift_round(s->c1_bias[i], shift);
+        int8_t shift = (int8_t)(DNN_PGM_I8(DNN_CPG_C1M_FACC + i) - DNN_PGM_I8(DNN_CPG_C1Z_FACC + i));
+        s->enc_c1_bias[i] = shift_round(s->enc_c1_bias[i], shift);
     }
 }
 
-void dnn_cpg_step(dnn_cpg_t *s, const float *obs, int16_t *target_q) {
-    /* Exact Hopf step (meped_rl.modules.hopf.hopf_exact_step), from the on-cycle state at a start. */
-    if (!s->started) {
-        float r = sqrtf(s->mu);
-        for (uint8_t k = 0; k < DNN_CPG_N_OSC; ++k) {
-            s->z[k][0] = r;
-            s->z[k][1] = 0.0f;
+/* One slice of the motion encoder; 1 when its command took effect. */
+static uint8_t encoder_slice(dnn_cpg_t *s) {
+    if (!s->encoding) {
+        return 0;
+    }
+    if (s->enc_layer == DNN_CPG_N_MOTION_LAYERS) { /* the last slice: coefficients, then they take effect */
+        encoder_finish(s, (DNN_CPG_N_MOTION_LAYERS & 1) ? s->enc_b : s->enc_a);
+        memcpy(s->cmd, s->enc_cmd, sizeof(s->cmd));
+        s->mu = s->enc_mu;
+        s->decay = s->enc_decay;
+        s->growth = s->enc_growth;
+        s->dphase = s->enc_dphase;
+        memcpy(s->c1_bias, s->enc_c1_bias, sizeof(s->c1_bias));
+        s->have_cmd = 1;
+        s->encoding = 0;
+        s->prepared = 0;
+        if (s->have_latest && memcmp(s->latest, s->cmd, sizeof(s->cmd)) != 0) {
+            encoder_start(s, s->latest);
         }
-        s->started = 1;
+        return 1;
     }
-    /* Every harmonic obeys the same radial equation u' = 2u(mu - u) from the same on-cycle start, so
-     * they share one radius and one scale per step (computed from the first oscillator). */
-    float x0 = s->z[0][0], y0 = s->z[0][1];
-    float scale = 1.0f / sqrtf(s->decay + (x0 * x0 + y0 * y0) * s->growth);
+    /* float rows, whole, up to DNN_CPG_ENCODE_MACS multiply-adds (at least one row) */
+    uint16_t used = 0;
+    while (s->enc_layer < DNN_CPG_N_MOTION_LAYERS) {
+        dnn_flayer_t L;
+        DNN_PGM_COPY(&L, DNN_CPG_MOTION + s->enc_layer, sizeof(L));
+        if (used > 0 && used + L.cols > DNN_CPG_ENCODE_MACS) {
+            break;
+        }
+        const float *x = (s->enc_layer & 1) ? s->enc_b : s->enc_a;
+        float *y = (s->enc_layer & 1) ? s->enc_a : s->enc_b;
+        uint8_t i = s->enc_row;
+        const float *w = L.w + (uint16_t)i * L.cols;
+        float acc = 0.0f;
+        for (uint8_t j = 0; j < L.cols; ++j) {
+            acc += DNN_PGM_FLOAT(w + j) * x[j];
+        }
+        acc += DNN_PGM_FLOAT(L.b + i);
+        y[i] = (L.elu && acc < 0.0f) ? expf(acc) - 1.0f : acc;
+        used = (uint16_t)(used + L.cols);
+        if (++s->enc_row == L.rows) {
+            s->enc_row = 0;
+            s->enc_layer++;
+        }
+    }
+    return 0;
+}
+
+/* The next step's observation-independent part: the exact Hopf step (meped_rl.modules.hopf.
+ * hopf_exact_step) and the harmonics' term of the first complex layer (with its bias and the
+ * command's term). Every harmonic obeys the same radial equation u' = 2u(mu - u) from the same
+ * on-cycle start, so they share one radius; the k-th turns k times as fast: phase k phi, with phi
+ * a 32-bit fraction of a turn advanced by omega0 dt each step (it wraps exactly). */
+static void prepare(dnn_cpg_t *s) {
+    MARK(0);
+    float r = s->radius;
+    r = r / sqrtf(s->decay + (r * r) * s->growth);
+    s->radius = r;
+    s->phase += s->dphase;
+    uint16_t rq = (uint16_t)(r * (2.0f * DNN_CPG_Z_MULT) + 0.5f); /* r 2^(z_frac + 1) < 2^16 */
+    uint32_t p = 0;
     for (uint8_t k = 0; k < DNN_CPG_N_OSC; ++k) {
-        float x = s->z[k][0], y = s->z[k][1];
-        float c = s->rot_c[k], sn = s->rot_s[k];
-        s->z[k][0] = scale * (c * x - sn * y);
-        s->z[k][1] = scale * (sn * x + c * y);
-        c1_in[k] = float_to_q(s->z[k][0], DNN_CPG_Z_MULT);
-        c1_in[DNN_CPG_N_OSC + k] = float_to_q(s->z[k][1], DNN_CPG_Z_MULT);
+        p += s->phase;
+        harmonics[k] = radius_times(rq, sin_q15(p + 0x40000000UL));
+        harmonics[DNN_CPG_N_OSC + k] = radius_times(rq, sin_q15(p));
     }
-    /* Robot-state encoder; its last layer writes the embedding into c1_in. */
+    MARK(1);
+    run_qlayer(&DNN_CPG_C1Z, s->c1_bias, harmonics, NULL, s->c1_pre);
+    MARK(2);
+    s->prepared = 1;
+}
+
+uint8_t dnn_cpg_background(dnn_cpg_t *s) {
+    uint8_t took_effect = encoder_slice(s);
+    if (s->started && !s->prepared) {
+        prepare(s);
+    }
+    return took_effect;
+}
+
+void dnn_cpg_step(dnn_cpg_t *s, const float *obs, int16_t *target_q) {
+    /* A (re)start runs on the latest command: encode it now unless it is the one in effect. */
+    if (!s->have_cmd || (!s->started && (s->encoding || memcmp(s->latest, s->cmd, sizeof(s->cmd)) != 0))) {
+        if (!s->encoding || memcmp(s->enc_cmd, s->latest, sizeof(s->enc_cmd)) != 0) {
+            encoder_start(s, s->latest);
+        }
+        while (!encoder_slice(s)) {
+        }
+    }
+    if (!s->started) { /* on the cycle at phase 0 */
+        s->radius = sqrtf(s->mu);
+        s->phase = 0;
+        s->started = 1;
+        s->prepared = 0;
+    }
+    if (!s->prepared) { /* no dnn_cpg_background since the last step (or a (re)start) */
+        prepare(s);
+    }
+    MARK(3);
+    /* Robot-state encoder; its last layer gives the robot embedding. */
     for (uint8_t j = 0; j < DNN_CPG_OBS_DIM; ++j) {
         buf_a[j] = float_to_q(obs[j], DNN_PGM_FLOAT(DNN_CPG_ROBOT_IN_MULT + j));
     }
+    MARK(4);
     int16_t *x = buf_a, *y = buf_b;
     for (uint8_t l = 0; l < DNN_CPG_N_ROBOT_LAYERS; ++l) {
-        int16_t *out = (l + 1 == DNN_CPG_N_ROBOT_LAYERS) ? c1_in + 2 * DNN_CPG_N_OSC : y;
-        run_qlayer(DNN_CPG_ROBOT + l, NULL, x, out, NULL);
+        run_qlayer(DNN_CPG_ROBOT + l, NULL, x, y, NULL);
         int16_t *t = x;
         x = y;
         y = t;
     }
-    /* Complex MLP: first layer with the per-command bias, then the rest; the last gives the targets. */
-    run_qlayer(&DNN_CPG_C1, s->c1_bias, c1_in, buf_a, NULL);
-    x = buf_a;
-    y = buf_b;
+    MARK(5);
+    /* Complex MLP: the first layer's robot-embedding part on top of the prepared term, then the rest;
+     * the last gives the targets. */
+    run_qlayer(&DNN_CPG_C1R, s->c1_pre, x, y, NULL);
+    MARK(6);
+    x = y;
+    y = (x == buf_a) ? buf_b : buf_a;
     for (uint8_t l = 0; l < DNN_CPG_N_MAIN_LAYERS; ++l) {
         run_qlayer(DNN_CPG_MAIN + l, NULL, x, y, NULL);
         int16_t *t = x;
@@ -345,4 +604,6 @@ void dnn_cpg_step(dnn_cpg_t *s, const float *obs, int16_t *target_q) {
         target_q[j] = x[j];
 #endif
     }
+    s->prepared = 0;
+    MARK(7);
 }

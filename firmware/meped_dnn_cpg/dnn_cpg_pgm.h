@@ -11,6 +11,7 @@
 #define DNN_PGM_I8(p) ((int8_t)pgm_read_byte(p))
 #define DNN_PGM_I16(p) ((int16_t)pgm_read_word(p))
 #define DNN_PGM_I32(p) ((int32_t)pgm_read_dword(p))
+#define DNN_PGM_U32(p) ((uint32_t)pgm_read_dword(p))
 #define DNN_PGM_COPY(dst, src, n) memcpy_P((dst), (src), (n))
 #else
 #define PROGMEM
@@ -18,6 +19,7 @@
 #define DNN_PGM_I8(p) (*(const int8_t *)(p))
 #define DNN_PGM_I16(p) (*(const int16_t *)(p))
 #define DNN_PGM_I32(p) (*(const int32_t *)(p))
+#define DNN_PGM_U32(p) (*(const uint32_t *)(p))
 #define DNN_PGM_COPY(dst, src, n) memcpy((dst), (src), (n))
 #endif
 
@@ -32,11 +34,12 @@ enum { DNN_ACT_LINEAR = 0, DNN_ACT_ELU = 1, DNN_ACT_TANH = 2, DNN_ACT_RAW = 3 };
 
 /* A fixed-point dense layer: acc_i = b_i + sum_j W_ij x_j, the row's accumulator holding
  * facc[i] fractional bits; the output is int16 with out_frac fractional bits (LINEAR, ELU), Q14
- * (TANH), or the int32 accumulator itself (RAW). */
+ * (TANH), or the int32 accumulator itself (RAW). w: groups of four rows (padded), each its four
+ * biases with the offsets' corrections (uint32, modulo 2^32) then its weights offset binary
+ * (W + 2^(bits-1)), column by column (dnn_cpg.c). */
 typedef struct {
-    const void *w;       /* rows x cols, int8_t or int16_t (bits), row pairs interleaved (dnn_cpg.c) */
-    const int32_t *b;    /* rows, or NULL */
-    const int8_t *facc;  /* rows */
+    const uint8_t *w;
+    const int8_t *facc; /* rows */
     uint8_t rows, cols, act, out_frac, bits;
 } dnn_qlayer_t;
 

@@ -29,6 +29,7 @@ int main(void) {
     dnn_cpg_reset(&policy);
     dnn_cpg_set_command(&policy, cmd);
     dnn_cpg_step(&policy, obs, t);
+    dnn_cpg_background(&policy);
     for (uint8_t j = 0; j < DNN_CPG_ACTION_DIM; ++j) out_target[j] = t[j];
     return 0;
 }
@@ -76,12 +77,38 @@ def _check_low_flash(elf: Path) -> None:
 class SimResult:
     """A simavr run of the harness: per-step cycles and targets, the peak stack, the sizes."""
 
-    command_cycles: np.ndarray  # [N] dnn_cpg_set_command (the motion encoder when the command changed)
-    step_cycles: np.ndarray  # [N] dnn_cpg_step
+    command_cycles: np.ndarray  # [N] dnn_cpg_set_command
+    step_cycles: np.ndarray  # [N] dnn_cpg_step (at a (re)start with the whole motion encoder)
+    background_cycles: np.ndarray  # [N] dnn_cpg_background after the step (an encoder slice, the next Hopf step)
+    took_effect: np.ndarray  # [N] bool: a new command took effect in that background call
     targets_q: np.ndarray  # [N, A] joint targets, 1e-4 rad
     stack_bytes: int  # peak stack depth over the run (painted RAM)
     state_bytes: int
     policy_sizes: dict[str, int]  # avr-size of the policy-only program (text, data, bss)
+
+
+# dnn_cpg.c's MARKs: between steps (dnn_cpg_background) the Hopf step and the harmonics' part of the first
+# complex layer; in the step the rest (None: the harness's own code between the two)
+PROFILE_STAGES: tuple[str | None, ...] = ("hopf", "complex_layer_1_harmonics", None, "obs_to_fixed", "robot_encoder",
+                                          "complex_layer_1_robot", "complex_layers_rest_and_targets")  # fmt: skip
+
+
+def _build_and_run(src: Path, work: Path, obs: np.ndarray, cmd: np.ndarray, reset: np.ndarray, timeout_s: float,
+                   defines: tuple[str, ...] = ()) -> tuple[str, Path]:  # fmt: skip
+    """Build ``sim_main.c`` with the export for the ATmega2560, run it in simavr; (its output, the elf)."""
+    work.mkdir(parents=True, exist_ok=True)
+    (work / "sim_inputs.h").write_text(render_sim_inputs(obs, cmd, reset))
+    shutil.copyfile(RUNTIME_DIR / "sim_main.c", work / "sim_main.c")
+    elf = work / "sim.elf"
+    cmd_line = ["avr-gcc", *AVR_CFLAGS, *defines, f"-I{src}", f"-I{work}", str(work / "sim_main.c"),
+                str(src / "dnn_cpg.c"), "-o", str(elf), "-lm"]  # fmt: skip
+    res = subprocess.run(cmd_line, capture_output=True, text=True)
+    if res.returncode:
+        raise RuntimeError(f"avr-gcc failed on sim_main.c:\n{res.stderr[-2000:]}")
+    _check_low_flash(elf)
+    run = subprocess.run(["simavr", "-m", AVR_MCU, "-f", str(AVR_F_CPU), str(elf)], capture_output=True,
+                         text=True, timeout=timeout_s, errors="replace")  # fmt: skip
+    return re.sub(r"\x1b\[[0-9;]*m", "", run.stdout + run.stderr), elf
 
 
 def simulate_avr(export_dir: str | Path, obs: np.ndarray, cmd: np.ndarray, reset: np.ndarray,
@@ -92,26 +119,35 @@ def simulate_avr(export_dir: str | Path, obs: np.ndarray, cmd: np.ndarray, reset
         raise FileNotFoundError(why)
     src = Path(export_dir)
     work = Path(work_dir) if work_dir else src / "avr"
-    work.mkdir(parents=True, exist_ok=True)
-    (work / "sim_inputs.h").write_text(render_sim_inputs(obs, cmd, reset))
+    text, _ = _build_and_run(src, work, obs, cmd, reset, timeout_s)
+    size_elf = work / "policy.elf"
     (work / "size_main.c").write_text(_SIZE_MAIN)
-    shutil.copyfile(RUNTIME_DIR / "sim_main.c", work / "sim_main.c")
-    inc = [f"-I{src}", f"-I{work}"]
-    sim_elf, size_elf = work / "sim.elf", work / "policy.elf"
-    for elf, main in ((sim_elf, work / "sim_main.c"), (size_elf, work / "size_main.c")):
-        cmd_line = ["avr-gcc", *AVR_CFLAGS, *inc, str(main), str(src / "dnn_cpg.c"), "-o", str(elf), "-lm"]
-        res = subprocess.run(cmd_line, capture_output=True, text=True)
-        if res.returncode:
-            raise RuntimeError(f"avr-gcc failed on {main.name}:\n{res.stderr[-2000:]}")
-    _check_low_flash(sim_elf)
-    run = subprocess.run(["simavr", "-m", AVR_MCU, "-f", str(AVR_F_CPU), str(sim_elf)], capture_output=True,
-                         text=True, timeout=timeout_s, errors="replace")  # fmt: skip
-    text = re.sub(r"\x1b\[[0-9;]*m", "", run.stdout + run.stderr)
+    res = subprocess.run(["avr-gcc", *AVR_CFLAGS, f"-I{src}", str(work / "size_main.c"), str(src / "dnn_cpg.c"),
+                          "-o", str(size_elf), "-lm"], capture_output=True, text=True)  # fmt: skip
+    if res.returncode:
+        raise RuntimeError(f"avr-gcc failed on size_main.c:\n{res.stderr[-2000:]}")
     steps = [list(map(int, m.group(1).split())) for m in re.finditer(r"^S ([-\d ]+?)\.?$", text, re.M)]
     stack = re.search(r"^STACK (\d+)", text, re.M)
     state = re.search(r"^STATE (\d+)", text, re.M)
     if len(steps) != len(obs) or stack is None or state is None:
         raise RuntimeError(f"simavr output incomplete ({len(steps)} of {len(obs)} steps):\n{text[-2000:]}")
     arr = np.asarray(steps, dtype=np.int64)
-    return SimResult(arr[:, 1], arr[:, 2], arr[:, 3:].astype(np.int16), int(stack.group(1)), int(state.group(1)),
-                     _avr_sizes(size_elf))  # fmt: skip
+    return SimResult(arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4].astype(bool), arr[:, 5:].astype(np.int16),
+                     int(stack.group(1)), int(state.group(1)), _avr_sizes(size_elf))  # fmt: skip
+
+
+def profile_avr(export_dir: str | Path, obs: np.ndarray, cmd: np.ndarray, reset: np.ndarray,
+                work_dir: str | Path | None = None, timeout_s: float = 120.0) -> dict[str, int]:  # fmt: skip
+    """Median cycles of each stage of ``dnn_cpg_step`` (``PROFILE_STAGES``, the runtime's ``MARK``s)
+    over the steps after the first, from a build with the stage markers (each adds ~40 cycles)."""
+    why = avr_toolchain_missing()
+    if why:
+        raise FileNotFoundError(why)
+    src = Path(export_dir)
+    work = Path(work_dir) if work_dir else src / "avr_profile"
+    text, _ = _build_and_run(src, work, obs, cmd, reset, timeout_s, ("-DDNN_CPG_PROFILE",))
+    rows = [list(map(int, m.group(1).split())) for m in re.finditer(r"^P ([-\d ]+?)\.?$", text, re.M)]
+    if len(rows) != len(obs) or len(rows[0]) != len(PROFILE_STAGES) + 1:
+        raise RuntimeError(f"simavr profile output incomplete ({len(rows)} of {len(obs)} steps):\n{text[-2000:]}")
+    arr = np.asarray(rows, dtype=np.int64)[1:, 1:]
+    return {name: int(np.median(arr[:, k])) for k, name in enumerate(PROFILE_STAGES) if name}

@@ -13,7 +13,11 @@ from meped_rl.export.c.render import MODEL_HEADER
 
 
 class HostPolicy:
-    """The generated C compiled for the host, through ctypes: ``reset()``, ``step(obs, cmd) -> rad``."""
+    """The generated C compiled for the host, through ctypes: ``reset()``, ``step(obs, cmd) -> rad``.
+
+    A step runs as the firmware's loop does: ``dnn_cpg_set_command``, ``dnn_cpg_step``, then
+    ``dnn_cpg_background`` (a slice of the motion encoder, the next Hopf step): a new command takes
+    effect ``DNN_CPG_ENCODER_SLICES`` steps later (``command_in_effect``)."""
 
     def __init__(self, library: Path, obs_dim: int, cmd_dim: int, action_dim: int) -> None:
         import ctypes
@@ -26,6 +30,8 @@ class HostPolicy:
         self._obs = (ctypes.c_float * obs_dim)()
         self._cmd = (ctypes.c_float * cmd_dim)()
         self._out = (ctypes.c_int16 * action_dim)()
+        self._effect = (ctypes.c_float * cmd_dim)()
+        self.lib.dnn_cpg_background.restype = ctypes.c_uint8
         self.reset()
 
     def reset(self) -> None:
@@ -42,7 +48,14 @@ class HostPolicy:
         self._cmd[:] = cmd.tolist()
         self.lib.dnn_cpg_set_command(self._state, self._cmd)
         self.lib.dnn_cpg_step(self._state, self._obs, self._out)
-        return np.frombuffer(self._out, dtype=np.int16).copy()
+        out = np.frombuffer(self._out, dtype=np.int16).copy()
+        self.lib.dnn_cpg_background(self._state)
+        return out
+
+    def command_in_effect(self) -> np.ndarray:
+        """The command the next step runs on (float32)."""
+        self.lib.dnn_cpg_command_in_effect(self._state, self._effect)
+        return np.frombuffer(self._effect, dtype=np.float32).copy()
 
     def step(self, obs: np.ndarray, cmd: np.ndarray) -> np.ndarray:
         """Joint targets (rad, float64)."""

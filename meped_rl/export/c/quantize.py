@@ -53,11 +53,35 @@ def quantize_layer(w: np.ndarray, b: np.ndarray | None, in_frac: np.ndarray, bit
     return QLayer(wq, bq, facc, act, out_frac, bits)
 
 
-def interleave_rows(w: np.ndarray) -> np.ndarray:
-    """Flash order of a weight matrix for the runtime's two-row kernel: each row pair interleaved
-    column by column (w0[0], w1[0], w0[1], ...), an odd last row as it is."""
-    pairs = w[: len(w) // 2 * 2].reshape(-1, 2, w.shape[1]).transpose(0, 2, 1).reshape(-1)
-    return np.concatenate([pairs, w[len(w) // 2 * 2 :].reshape(-1)])
+KERNEL_ROWS = 4  # the runtime's multiply-accumulate kernels take four rows at a time
+
+
+def kernel_tables(layer: QLayer) -> np.ndarray:
+    """Flash bytes of a layer for the runtime's kernels (``dnn_cpg.c``).
+
+    Rows are padded with zero rows to a multiple of ``KERNEL_ROWS``; each group of four is its four
+    32-bit biases (little-endian), then its weights column by column (w0[j], w1[j], w2[j], w3[j];
+    int16 weights low byte first). Weights are offset
+    binary, ``W' = W + 2^(bits-1)``, and the kernels multiply them with ``x' = x + 2^15``, so the bias
+    carries the row's offset terms, ``-2^15 sum_j W'_j + n 2^(bits+14)``, modulo 2^32 (the input's
+    term, ``-2^(bits-1) sum_j x'_j``, is added per layer at run time).
+    """
+    rows, cols = layer.w.shape
+    pad = -rows % KERNEL_ROWS
+    w = np.vstack([layer.w.astype(np.int64), np.zeros((pad, cols), np.int64)])
+    b = np.zeros(rows + pad, np.int64)
+    if layer.b is not None:
+        b[:rows] = layer.b
+    wo = w + (1 << (layer.bits - 1))
+    const = -32768 * wo.sum(1) + cols * (1 << (layer.bits + 14))
+    groups = wo.reshape(-1, KERNEL_ROWS, cols).transpose(0, 2, 1)  # [group, column, row]
+    if layer.bits == 8:
+        data = groups.reshape(-1)
+    else:
+        lo, hi = groups & 0xFF, groups >> 8
+        data = np.stack([lo, hi], axis=-1).reshape(-1)
+    bias = ((b + const) % 2**32).astype("<u4").view(np.uint8).reshape(-1, KERNEL_ROWS * 4)
+    return np.concatenate([bias, data.reshape(len(bias), -1)], axis=1).reshape(-1).astype(np.uint8)
 
 
 def lut_table_q14(fn) -> np.ndarray:
@@ -73,8 +97,9 @@ class QModel:
     robot: list[QLayer]
     z_frac: int
     memb_frac: int
-    c1: QLayer
-    c1m: QLayer
+    c1z: QLayer  # first complex layer, its harmonics' columns and bias (RAW: precomputed between steps)
+    c1r: QLayer  # its robot-embedding columns, same row formats (TANH, in the step)
+    c1m: QLayer  # its motion-embedding columns (RAW, once per command)
     main: list[QLayer]
 
 
@@ -113,6 +138,8 @@ def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: in
     c1_frac = np.concatenate([np.full(2 * n, z_frac), np.full(len(cols_remb), remb_frac)])
     c1 = quantize_layer(block[:, np.concatenate([cols_zr, cols_zi, cols_remb])], np.concatenate([br, bi]),
                         c1_frac, bits, "TANH")  # fmt: skip
+    c1z = QLayer(c1.w[:, : 2 * n], c1.b, c1.facc, "RAW", 0, bits)
+    c1r = QLayer(c1.w[:, 2 * n :], None, c1.facc, "TANH", 0, bits)
     c1m = quantize_layer(block[:, cols_memb], None, np.full(em, memb_frac), bits, "RAW")
     main = []
     for i, (wr, wi, br, bi) in enumerate(g.complex_layers[1:], start=1):
@@ -128,4 +155,4 @@ def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: in
             main.append(quantize_layer(w * ANGLE_SCALE, b * ANGLE_SCALE, np.full(w.shape[1], 14), output_bits,
                                        "LINEAR", 0))  # fmt: skip
     del mu
-    return QModel(in_frac, robot, z_frac, memb_frac, c1, c1m, main)
+    return QModel(in_frac, robot, z_frac, memb_frac, c1z, c1r, c1m, main)

@@ -16,13 +16,28 @@ from meped_rl.export.c.quantize import (
     QLayer,
     QModel,
     calibrate_and_quantize,
-    interleave_rows,
+    kernel_tables,
     lut_table_q14,
 )
 
 RUNTIME_DIR = Path(__file__).resolve().parents[3] / "firmware" / "meped_dnn_cpg"
 RUNTIME_FILES: tuple[str, ...] = ("dnn_cpg.c", "dnn_cpg.h", "dnn_cpg_pgm.h")
 MODEL_HEADER = "dnn_cpg_model.h"
+ENCODER_SLICE_MACS = 320  # float multiply-adds of the motion encoder per control period (dnn_cpg_encode)
+SIN_TABLE = 1024  # entries of the harmonics' sine table over one turn (+1 for the interpolation)
+
+
+def encoder_slices(layer_shapes: Sequence[tuple[int, int]], slice_macs: int = ENCODER_SLICE_MACS) -> int:
+    """Control periods the background motion encoder takes (``dnn_cpg_encode``): whole float rows,
+    up to ``slice_macs`` multiply-adds per period (at least one row), then one period for the
+    coefficients and the first complex layer's per-command bias. ``layer_shapes``: (rows, cols)."""
+    slices, used = 1, 0
+    for rows, cols in layer_shapes:
+        for _ in range(rows):
+            if used > 0 and used + cols > slice_macs:
+                slices, used = slices + 1, 0
+            used += cols
+    return slices + 1
 
 
 def _c_ident(name: str) -> str:
@@ -81,7 +96,7 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         raise ValueError(f"layouts (observation {obs_layout}, command {cmd_layout}) do not match the core's "
                          f"inputs ({obs_dim}, {cmd_dim})")  # fmt: skip
     qlayers: list[tuple[str, QLayer]] = [(f"ROBOT{i}", layer) for i, layer in enumerate(q.robot)]
-    qlayers += [("C1", q.c1), ("C1M", q.c1m)] + [(f"MAIN{i}", layer) for i, layer in enumerate(q.main)]
+    qlayers += [("C1Z", q.c1z), ("C1R", q.c1r), ("C1M", q.c1m)] + [(f"MAIN{i}", layer) for i, layer in enumerate(q.main)]
     fwidth = max(max(layer.w.shape) for layer in g.motion_layers)
     width = max(max(layer.w.shape) for _, layer in qlayers)
     out: list[str] = [
@@ -101,8 +116,8 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         f"#define DNN_CPG_MOTION_EMB {g.motion_embedding}",
         f"#define DNN_CPG_MAX_FWIDTH {fwidth}",
         f"#define DNN_CPG_MAX_WIDTH {width}",
-        f"#define DNN_CPG_C1_ROWS {q.c1.w.shape[0]}",
-        f"#define DNN_CPG_C1_COLS {q.c1.w.shape[1]}",
+        f"#define DNN_CPG_MAX_ROWS4 {max(-(-layer.w.shape[0] // 4) * 4 for _, layer in qlayers)} /* rows, padded */",
+        f"#define DNN_CPG_C1_ROWS {q.c1z.w.shape[0]}",
         f"#define DNN_CPG_N_MOTION_LAYERS {len(g.motion_layers)}",
         f"#define DNN_CPG_N_ROBOT_LAYERS {len(q.robot)}",
         f"#define DNN_CPG_N_MAIN_LAYERS {len(q.main)}",
@@ -113,6 +128,10 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         f"#define DNN_CPG_MU_SPAN {float(np.float32(g.mu_range[1] - g.mu_range[0]))!r}f",
         f"#define DNN_CPG_Z_MULT {float(2.0**q.z_frac)!r}f /* harmonics in Q{q.z_frac} */",
         f"#define DNN_CPG_MEMB_MULT {float(2.0**q.memb_frac)!r}f /* motion embedding in Q{q.memb_frac} */",
+        f"#define DNN_CPG_TURN_COUNTS {float(np.float32(2.0**32 / (2.0 * np.pi)))!r}f /* phase counts per rad */",
+        f"#define DNN_CPG_ENCODE_MACS {ENCODER_SLICE_MACS} /* float multiply-adds per encoder slice */",
+        f"#define DNN_CPG_ENCODER_SLICES {encoder_slices([layer.w.shape for layer in g.motion_layers])}"
+        " /* control periods a new command takes to come into effect */",
         "",
         "/* Observation layout (the robot state, in this order) and command layout. */",
         *_layout_macros("DNN_CPG_OBS", obs_layout),
@@ -122,6 +141,8 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         f"static const int16_t DNN_CPG_TANH_LUT[257] PROGMEM = {{\n    {c_ints(lut_table_q14(np.tanh))}}};",
         f"static const int16_t DNN_CPG_EXPM1_LUT[257] PROGMEM = "
         f"{{\n    {c_ints(lut_table_q14(lambda x: np.expm1(-x)))}}};",
+        f"static const int16_t DNN_CPG_SIN_LUT[{SIN_TABLE + 1}] PROGMEM = {{\n    "
+        f"{c_ints(np.minimum(np.rint(32768.0 * np.sin(2 * np.pi * np.arange(SIN_TABLE + 1) / SIN_TABLE)), 32767))}}};",
         f"static const float DNN_CPG_MOTION_SCALE[{cmd_dim}] PROGMEM = {{{c_floats(g.motion_scale)}}};",
         f"static const float DNN_CPG_ROBOT_IN_MULT[{obs_dim}] PROGMEM = {{\n    "
         f"{c_floats(np.exp2(q.robot_in_frac) / g.robot_scale)}}};",
@@ -134,18 +155,13 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
     out.append("static const dnn_flayer_t DNN_CPG_MOTION[DNN_CPG_N_MOTION_LAYERS] PROGMEM = {\n"
                + ",\n".join(descs) + "};")  # fmt: skip
     for name, layer in qlayers:
-        wtype = "int8_t" if layer.bits == 8 else "int16_t"
-        out.append(f"static const {wtype} DNN_CPG_{name}_W[{layer.w.size}] PROGMEM = "
-                   f"{{\n    {c_ints(interleave_rows(layer.w))}}};")
-        if layer.b is not None:
-            out.append(f"static const int32_t DNN_CPG_{name}_B[{layer.b.size}] PROGMEM = "
-                       f"{{\n    {c_ints(layer.b, 8)}}};")
+        data = kernel_tables(layer)
+        out.append(f"static const uint8_t DNN_CPG_{name}_W[{data.size}] PROGMEM = {{\n    {c_ints(data)}}};")
         out.append(f"static const int8_t DNN_CPG_{name}_FACC[{layer.facc.size}] PROGMEM = "
                    f"{{\n    {c_ints(layer.facc)}}};")
 
-    def desc(name: str, layer: QLayer, bias: bool = True) -> str:
-        b = f"DNN_CPG_{name}_B" if (layer.b is not None and bias) else "0"
-        return (f"{{DNN_CPG_{name}_W, {b}, DNN_CPG_{name}_FACC, {layer.w.shape[0]}, {layer.w.shape[1]}, "
+    def desc(name: str, layer: QLayer) -> str:
+        return (f"{{DNN_CPG_{name}_W, DNN_CPG_{name}_FACC, {layer.w.shape[0]}, {layer.w.shape[1]}, "
                 f"DNN_ACT_{layer.act}, {layer.out_frac}, {layer.bits}}}")  # fmt: skip
 
     robot = ",\n    ".join(desc(f"ROBOT{i}", layer) for i, layer in enumerate(q.robot))
@@ -153,8 +169,10 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
     out += [
         f"static const dnn_qlayer_t DNN_CPG_ROBOT[DNN_CPG_N_ROBOT_LAYERS] PROGMEM = {{\n    {robot}}};",
         f"static const dnn_qlayer_t DNN_CPG_MAIN[DNN_CPG_N_MAIN_LAYERS] PROGMEM = {{\n    {main}}};",
-        "/* First complex layer: its bias is added per command (with the motion embedding's term). */",
-        f"static const dnn_qlayer_t DNN_CPG_C1 PROGMEM = {desc('C1', q.c1, bias=False)};",
+        "/* First complex layer: harmonics' part with the bias (between steps), robot-embedding part (in the",
+        " * step), motion-embedding part (per command), all in the same row formats. */",
+        f"static const dnn_qlayer_t DNN_CPG_C1Z PROGMEM = {desc('C1Z', q.c1z)};",
+        f"static const dnn_qlayer_t DNN_CPG_C1R PROGMEM = {desc('C1R', q.c1r)};",
         f"static const dnn_qlayer_t DNN_CPG_C1M PROGMEM = {desc('C1M', q.c1m)};",
     ]
     if g.action_center is not None:
@@ -167,11 +185,13 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
 
 
 def weight_bytes(q: QModel, g: CGraph) -> int:
-    """Flash bytes of the model's tables (fixed-point weights, biases, formats, float motion encoder)."""
-    layers = [*q.robot, q.c1, q.c1m, *q.main]
-    n = sum(layer.w.size * layer.bits // 8 + (0 if layer.b is None else 4 * layer.b.size) + layer.facc.size
-            for layer in layers)  # fmt: skip
-    return n + sum(4 * (layer.w.size + layer.b.size) for layer in g.motion_layers) + 2 * 2 * 257
+    """Flash bytes of the model's tables (fixed-point weights, biases, formats, float motion encoder,
+    the tanh / expm1 / sine tables)."""
+    layers = [*q.robot, q.c1z, q.c1r, q.c1m, *q.main]
+    n = 0
+    for layer in layers:
+        n += kernel_tables(layer).size + layer.facc.size
+    return n + sum(4 * (layer.w.size + layer.b.size) for layer in g.motion_layers) + 2 * (2 * 257 + SIN_TABLE + 1)
 
 
 def write_c_export(core: nn.Module, out_dir: str | Path, calibration: tuple[np.ndarray, np.ndarray],
