@@ -13,7 +13,9 @@ training never uses). With ``learned_obstacles`` (a ``recipes/train_behaviour.py
 learned behaviour (``meped_rl.behaviours.policy.LearnedObstacleBehaviour``) runs the same obstacles
 layouts as ``obstacles_learned``, walked by the frozen DNN-CPG it was trained over (or ``locomotion``),
 and so does the Braitenberg baseline over that DNN-CPG (``obstacles_baseline_dnn_cpg``: its 0.2 m/s cruise
-command is beyond the DNN-CPG's 0.1 m/s box, which the learned behaviour's actions cannot leave).
+command is beyond the DNN-CPG's 0.1 m/s box, which the learned behaviour's actions cannot leave); on the
+search layouts the combined controller (``meped_rl.behaviours.combined.SubsumptionSearch``: the random-walk
+search suppressed by the learned obstacle behaviour near obstacles) runs as ``search_combined``.
 Writes outputs/<run>/behaviours/: results.json (per entry the summary and every episode's metrics),
 <entry>_paths.png (top-down paths with the obstacles) and, for search, search_camera.png (robot 0's
 camera every ``strip_every`` s); prints one JSON line of the summaries.
@@ -31,6 +33,7 @@ from typing import Any
 
 from meped_rl.assets import VARIANTS
 from meped_rl.behaviours.baselines import BraitenbergAvoidance, RandomWalkSearch
+from meped_rl.behaviours.combined import SubsumptionSearch
 from meped_rl.behaviours.evaluation import plot_paths, run_layouts, save_strip, summarize
 from meped_rl.behaviours.policy import LearnedObstacleBehaviour, load_behaviour
 from meped_rl.envs.arena import EVALUATION_SEEDS
@@ -96,6 +99,17 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
                                                    "wall_time_s": time.perf_counter() - start}
             results["obstacles_baseline_dnn_cpg"] = _record(out, "obstacles_baseline_dnn_cpg",
                                                             f"{baseline.__name__} over the DNN-CPG", run, summary, cfg)
+        if task == "search" and cfg.learned_obstacles:
+            actor, meta = load_behaviour(cfg.learned_obstacles)
+            locomotion = cfg.locomotion or meta["locomotion"]
+            start = time.perf_counter()
+            run = run_layouts(task, partial(SubsumptionSearch, actor=actor, meta=meta, seed=seed), cfg.episodes,
+                              seed, cfg.seconds, cfg.variant, cfg.threads, locomotion=locomotion)
+            summary = summarize(run["metrics"]) | {"behaviour": "SubsumptionSearch", "obstacle_layer":
+                                                   str(cfg.learned_obstacles), "locomotion": locomotion, "seed": seed,
+                                                   "seconds": cfg.seconds, "wall_time_s": time.perf_counter() - start}
+            results["search_combined"] = _record(out, "search_combined", "random-walk search subsumed by the "
+                                                 "learned obstacle behaviour", run, summary, cfg)
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     return {task: r["summary"] for task, r in results.items()}
 

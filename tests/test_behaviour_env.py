@@ -98,11 +98,12 @@ def test_progress_reward_is_the_decrease_of_the_goal_distance_from_mujoco_positi
 
 
 def test_reward_terms_and_weights():
-    w = RewardWeights(progress=2.0, success=5.0, collision=1.5, fall=4.0)
+    w = RewardWeights(progress=2.0, success=5.0, collision=1.5, fall=4.0, proximity=3.0)
     reward, terms = behaviour_reward(np.array([0.1, -0.2, 0.0]), np.array([True, False, False]),
-                                     np.array([False, True, False]), np.array([False, False, True]), w)
-    np.testing.assert_allclose(reward, [0.2 + 5.0, -0.4 - 1.5, -4.0])
-    assert set(terms) == {"progress", "success", "collision", "fall"}
+                                     np.array([False, True, False]), np.array([False, False, True]),
+                                     np.array([4.0, 0.15, 0.0]), w)
+    np.testing.assert_allclose(reward, [0.2 + 5.0, -0.4 - 1.5 - 1.5, -4.0 - 3.0])
+    assert set(terms) == {"progress", "success", "collision", "fall", "proximity"}
     with pytest.raises(ValueError, match="collision"):
         RewardWeights(collision=-1.0)
 
@@ -154,9 +155,11 @@ def test_tiny_training_run_writes_a_behaviour_the_evaluation_runs(tmp_path, caps
     capsys.readouterr()
     evaluate = load_recipe("evaluate_behaviours")
     args = ["--out", str(tmp_path), "run=e", "episodes=2", "seconds=1.0", "plot_episodes=2", "behaviours=[obstacles]"]
+    args = [*args[:-1], "behaviours=[obstacles,search]", "strip_every=0.0"]
     assert evaluate.main([*args, f"learned_obstacles={out / 'behaviour_best.pt'}"]) == 0
     summaries = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert set(summaries) == {"obstacles", "obstacles_learned", "obstacles_baseline_dnn_cpg"}
+    assert set(summaries) == {"obstacles", "obstacles_learned", "obstacles_baseline_dnn_cpg", "search",
+                              "search_combined"}
     assert summaries["obstacles_learned"]["locomotion"] == str(locomotion_checkpoint)
     assert (tmp_path / "e" / "behaviours" / "obstacles_learned_paths.png").is_file()
     assert evaluate.main([*args, f"learned_obstacles={tmp_path / 'missing.pt'}"]) == 2
@@ -208,3 +211,32 @@ def test_nearest_obstacles_measures_clearance_to_the_rotated_footprints():
     np.testing.assert_allclose(rows[0], [0.0, -1.0, 0.98], atol=1e-9)  # the wall's face x = 0.98, to the right
     np.testing.assert_allclose(rows[1], [-1.0, 0.0, 2.3 - 0.12], atol=1e-9)  # the cylinder behind
     np.testing.assert_allclose(rows[2, 2], 3.6 - 0.3, atol=1e-9)  # the +y boundary wall ahead
+
+
+def test_subsumption_lets_the_obstacle_layer_override_the_search_near_obstacles():
+    from tensordict import TensorDict
+
+    from meped_rl.behaviours.baselines import EVERY, PASS_TIME
+    from meped_rl.behaviours.combined import SubsumptionSearch
+    from meped_rl.behaviours.policy import BehaviourActor, BehaviourMLP
+
+    torch.manual_seed(0)
+    actor = BehaviourActor(BehaviourMLP(16 + 32 + 3 + 3, [8]))
+    meta = {"hold_steps": 10, "command_low": LOW, "command_high": HIGH}
+    combined = SubsumptionSearch(3, actor, meta, seed=4)
+    pixels = torch.zeros(3, 48, 64, 3, dtype=torch.uint8)
+    pixels[2, 20:28, 28:36, 0] = 255  # a red blob ahead of robot 2
+    td = TensorDict({"range": torch.tensor([[0.2], [2.0], [0.2]]), "pixels": pixels,
+                     "angular_velocity": torch.zeros(3, 3), "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3])
+    command = combined(td)["command"]
+    assert combined.active.tolist() == [True, False, False]  # robot 2 homes on the ball: no override
+    torch.testing.assert_close(command[0].double(), torch.as_tensor(combined.obstacle.command[0]))
+    torch.testing.assert_close(command[1].double(), torch.as_tensor(np.clip(combined.search.command[1], LOW, HIGH)))
+    td.set("is_init", torch.zeros(3, 1, dtype=torch.bool))
+    td.set("range", torch.full((3, 1), 2.0))
+    decisions = int(round(PASS_TIME / 0.2))
+    for step in range(1, EVERY * (decisions + 1) + 1):
+        combined(td)
+        if step == EVERY:
+            assert combined.active[0]  # the range cleared, the obstacle layer still holds it
+    assert not combined.active[0]  # PASS_TIME later the search has it back

@@ -234,7 +234,7 @@ class BehaviourEnv(EnvBase):
         distance = self._inner_obs["beacon"][:, 2].double().numpy()
         progress = self._distance - distance
         self._distance = distance
-        reward, terms = behaviour_reward(progress, success, contact_steps > 0, fell, self.weights)
+        reward, terms = behaviour_reward(progress, success, contact_steps > 0, fell, self._range[:, -1], self.weights)
         terminated = success | fell
         as_col = lambda x, dtype=torch.float32: torch.as_tensor(x[:, None], dtype=dtype)  # noqa: E731
         return self._observation({

@@ -47,7 +47,9 @@ task's command (fixed at 0 here); the behaviour's reward, per behaviour step
 - ``collision``: ``-2`` for a step with any non-foot contact with the arena: ten steps of full-speed
   progress, so pushing along a wall never pays, while a detour of a few steps does;
 - ``fall``: ``-10`` when the locomotion policy falls (the episode ends): the behaviour must not steer the
-  gait into one (the command box is the one the DNN-CPG tracks without falls).
+  gait into one (the command box is the one the DNN-CPG tracks without falls);
+- ``proximity``: ``-1 x max(0, 1 - range / PROXIMITY_RANGE)`` (0.3 m) of the range finder at the step's end:
+  a warning before the contact, from the sensor the actor reads (a contact is rarer and comes later).
 """
 
 from __future__ import annotations
@@ -157,18 +159,20 @@ def body_frame_beacon(base_pos: np.ndarray, base_quat: np.ndarray, target: np.nd
 
 
 #: The behaviour reward's terms, in the order of :func:`behaviour_reward`'s dict.
-REWARD_TERMS: tuple[str, ...] = ("progress", "success", "collision", "fall")
+REWARD_TERMS: tuple[str, ...] = ("progress", "success", "collision", "fall", "proximity")
+PROXIMITY_RANGE = 0.3  # m, the range below which the proximity term counts
 
 
 @dataclass(frozen=True)
 class RewardWeights:
     """Weights of the behaviour reward's terms (module docstring): per m of progress, per success, per step in
-    collision, per fall (the last two enter negated)."""
+    collision, per fall, per step at range 0 (the last three enter negated)."""
 
     progress: float = 10.0
     success: float = 10.0
     collision: float = 2.0
     fall: float = 10.0
+    proximity: float = 1.0
 
     def __post_init__(self) -> None:
         for name in REWARD_TERMS:
@@ -178,13 +182,16 @@ class RewardWeights:
 
 
 def behaviour_reward(progress: np.ndarray, success: np.ndarray, collision: np.ndarray, fall: np.ndarray,
-                     weights: RewardWeights) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+                     range_: np.ndarray, weights: RewardWeights) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """The behaviour step's reward ``[B]`` and its weighted terms (:data:`REWARD_TERMS`) from ``progress [B]``
-    (m the goal distance fell), and the step's ``success``, ``collision`` (any contact) and ``fall`` flags."""
+    (m the goal distance fell), the step's ``success``, ``collision`` (any contact) and ``fall`` flags and the
+    range finder's reading ``range_`` (m) at its end."""
     terms = {"progress": weights.progress * np.asarray(progress, dtype=np.float64),
              "success": weights.success * np.asarray(success, dtype=np.float64),
              "collision": -weights.collision * np.asarray(collision, dtype=np.float64),
-             "fall": -weights.fall * np.asarray(fall, dtype=np.float64)}
+             "fall": -weights.fall * np.asarray(fall, dtype=np.float64),
+             "proximity": -weights.proximity * np.clip(1.0 - np.asarray(range_, dtype=np.float64) / PROXIMITY_RANGE,
+                                                       0.0, None)}
     return sum(terms.values()), terms
 
 

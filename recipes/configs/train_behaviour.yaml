@@ -21,6 +21,7 @@ env:
     success: 10.0         # at the step that reaches the goal
     collision: 2.0        # per behaviour step with a non-foot contact (negated)
     fall: 10.0            # per fall of the locomotion policy (negated)
+    proximity: 1.0        # x max(0, 1 - range / 0.3 m) per behaviour step (negated)
 
 locomotion:
   checkpoint: outputs/default/pretrain/checkpoint.pt   # the frozen DNN-CPG (pre-training or ddpg/actor_*.pt)
