@@ -75,7 +75,7 @@ SCHEMA: dict[str, Any] = {
         "reward_weights": {k: _weight for k in REWARD_TERMS},
     },
     "locomotion": {"checkpoint": Field(str)},
-    "actor": {"hidden": _widths},
+    "actor": {"hidden": _widths, "prior": Field(str, choices=("homing", "none"))},
     "critic": {"mlp_hidden": _widths},
     "exploration": {
         "kind": Field(str, choices=("gaussian", "ou")), "sigma_init": Field(float, low=0.0),
@@ -165,7 +165,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     env = make_behaviour_env(cfg, cfg.seed, cfg.env.num_envs)
     eval_env = make_behaviour_env(cfg, cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes)
     bcfg = builder_config(cfg, env.episode_steps)
-    actor = make_behaviour_actor(env.observation_spec, cfg.actor.hidden)
+    actor = make_behaviour_actor(env.observation_spec, cfg.actor.hidden, prior=cfg.actor.prior == "homing")
     critic = make_critic(env, CriticConfig(kind="mlp", mlp_hidden=tuple(cfg.critic.mlp_hidden)),
                          state_keys=[*actor.in_keys, *PRIVILEGED_KEYS])
     policy = make_exploration(cfg.exploration, actor, env.action_spec)

@@ -171,7 +171,7 @@ def test_learned_behaviour_sees_what_the_behaviour_env_shows_its_actor(core):
     so the same actor issues the same commands on the same layouts."""
     torch.manual_seed(1)
     env = BehaviourEnv("obstacles", DNNCPGActor(core), num_envs=2, seed=21)
-    actor = make_behaviour_actor(env.observation_spec, [16])
+    actor = make_behaviour_actor(env.observation_spec, [16], prior=False)  # every input counts
     td = env.reset()
     trained = []
     with torch.no_grad():
@@ -240,3 +240,20 @@ def test_subsumption_lets_the_obstacle_layer_override_the_search_near_obstacles(
         if step == EVERY:
             assert combined.active[0]  # the range cleared, the obstacle layer still holds it
     assert not combined.active[0]  # PASS_TIME later the search has it back
+
+
+def test_the_untrained_actor_with_the_homing_prior_steers_to_the_beacon():
+    from meped_rl.behaviours.policy import HOMING_COS, HOMING_SPEED, HOMING_YAW
+
+    env = BehaviourEnv("obstacles", torch.nn.Identity(), num_envs=3)
+    actor = make_behaviour_actor(env.observation_spec, [8])
+    bearing = torch.tensor([0.0, 0.5, -2.0])
+    td = env.observation_spec.zero()
+    td.set("beacon", torch.stack((bearing.cos(), bearing.sin(), torch.full((3,), 2.0)), dim=-1))
+    td.set("range_history", torch.rand(3, 16))  # the MLP's inputs do not count yet: its last layer is zero
+    action = actor(td)["action"]
+    speed = torch.tanh(HOMING_SPEED * (bearing.cos() - HOMING_COS))
+    expected = torch.stack((speed, torch.tanh(HOMING_YAW * bearing)), -1)
+    torch.testing.assert_close(action, expected)
+    assert action[1, 1] > 0 > action[2, 1]  # turns toward the beacon's side
+    assert action[2, 0] < -0.99  # the beacon behind: no forward speed

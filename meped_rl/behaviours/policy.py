@@ -3,7 +3,7 @@ range history, the beacon and a few proprioceptive keys (``meped_rl.behaviours.e
 tanh output is the normalised motion command of the frozen locomotion DNN-CPG.
 
 - :class:`BehaviourMLP`: the network on tensors (``forward(obs) -> (action,)``, the tuple the DDPG update
-  of ``meped_rl.training.ddpg`` indexes like the DNN-CPG core's);
+  of ``meped_rl.training.ddpg`` indexes like the DNN-CPG core's), optionally with the homing prior below;
 - :class:`BehaviourActor`: its TensorDict wrapper (``core``, ``transition_inputs``): what ``DDPGLoss``,
   the exploration noise and the collectors of ``meped_rl.training.ddpg`` drive;
 - :func:`save_behaviour` / :func:`load_behaviour`: a checkpoint (weights, widths, hold steps, command box,
@@ -11,6 +11,15 @@ tanh output is the normalised motion command of the frozen locomotion DNN-CPG.
 - :class:`LearnedObstacleBehaviour`: the trained actor as a per-control-step module of
   ``meped_rl.behaviours.evaluation.run_layouts`` (same interface as the scripted baselines), building the
   same observation as ``BehaviourEnv`` at every ``hold_steps``-th call.
+
+**[choose] The homing prior** (``prior=True``, the recipe's default): ``action = tanh(MLP(obs) + g(beacon))``
+with the fixed pre-activation ``g = [HOMING_SPEED x (cos b - HOMING_COS), HOMING_YAW x b]`` (``b`` the
+beacon's bearing) and the MLP's last layer zero at the start, so the untrained behaviour walks to the
+beacon (yaw rate ~0.76 of the box's at b = 0.5 rad, full speed ahead, none beyond ~70 deg: the seek term of
+the Braitenberg baseline) and DDPG learns what the beacon alone does not give -- the way round what the
+range finder sees. Without it a 10-minute development run (55 000 behaviour steps) learnt neither homing
+nor avoidance (progress ~10 % of the possible, no success): the 30-minute budget holds too few episodes
+to discover homing by exploration as well.
 """
 
 from __future__ import annotations
@@ -29,22 +38,36 @@ from meped_rl.behaviours.baselines import EVERY, _ScriptedBehaviour
 from meped_rl.behaviours.env import ACTOR_KEYS, HISTORY, check_command_box, command_from_action
 from meped_rl.modules.encoders import mlp
 
-FORMAT = "meped_rl.behaviour/1"
+FORMAT = "meped_rl.behaviour/2"
+HOMING_SPEED, HOMING_COS, HOMING_YAW = 3.0, 0.7, 2.0  # the homing prior's gains (module docstring)
 
 
 class BehaviourMLP(nn.Module):
-    """``action = tanh(MLP(obs))`` in ``[-1, 1]^action_dim`` (ELU hidden layers)."""
+    """``action = tanh(MLP(obs) [+ g(beacon)])`` in ``[-1, 1]^2`` (ELU hidden layers; module docstring).
 
-    def __init__(self, obs_dim: int, hidden: Sequence[int] = (64, 64), action_dim: int = 2) -> None:
+    ``beacon_at``: the index of the beacon's ``cos b`` in ``obs`` (``sin b`` follows), for the homing prior
+    (``None``: no prior)."""
+
+    def __init__(self, obs_dim: int, hidden: Sequence[int] = (64, 64), beacon_at: int | None = None) -> None:
         super().__init__()
-        if obs_dim < 1 or action_dim < 1 or not hidden or min(hidden) < 1:
-            raise ValueError(f"need obs_dim, action_dim >= 1 and hidden widths >= 1, got {obs_dim}, {action_dim}, "
-                             f"{list(hidden)}")
-        self.obs_dim, self.hidden, self.action_dim = int(obs_dim), [int(h) for h in hidden], int(action_dim)
+        if obs_dim < 1 or not hidden or min(hidden) < 1:
+            raise ValueError(f"need obs_dim >= 1 and hidden widths >= 1, got {obs_dim}, {list(hidden)}")
+        if beacon_at is not None and not 0 <= beacon_at <= obs_dim - 2:
+            raise ValueError(f"beacon_at must index cos b, sin b inside the {obs_dim} inputs, got {beacon_at}")
+        self.obs_dim, self.hidden, self.action_dim = int(obs_dim), [int(h) for h in hidden], 2
+        self.beacon_at = beacon_at
         self.net = mlp(self.obs_dim, self.hidden, self.action_dim)
+        if beacon_at is not None:  # the untrained behaviour is the prior
+            nn.init.zeros_(self.net[-1].weight)
+            nn.init.zeros_(self.net[-1].bias)
 
     def forward(self, obs: Tensor) -> tuple[Tensor]:
-        return (torch.tanh(self.net(obs)),)
+        pre = self.net(obs)
+        if self.beacon_at is not None:
+            cos_b, sin_b = obs[..., self.beacon_at], obs[..., self.beacon_at + 1]
+            prior = torch.stack((HOMING_SPEED * (cos_b - HOMING_COS), HOMING_YAW * torch.atan2(sin_b, cos_b)), dim=-1)
+            pre = pre + prior
+        return (torch.tanh(pre),)
 
 
 class BehaviourActor(TensorDictModuleBase):
@@ -67,11 +90,13 @@ class BehaviourActor(TensorDictModuleBase):
         return tensordict
 
 
-def make_behaviour_actor(observation_spec: Any, hidden: Sequence[int] = (64, 64)) -> BehaviourActor:
-    """A fresh :class:`BehaviourActor` sized from a ``BehaviourEnv``'s observation spec."""
+def make_behaviour_actor(observation_spec: Any, hidden: Sequence[int] = (64, 64), prior: bool = True) -> BehaviourActor:
+    """A fresh :class:`BehaviourActor` sized from a ``BehaviourEnv``'s observation spec, with the homing prior
+    when ``prior``."""
     batch_dims = len(observation_spec.shape)
-    obs_dim = sum(int(np.prod(observation_spec[k].shape[batch_dims:])) for k in ACTOR_KEYS)
-    return BehaviourActor(BehaviourMLP(obs_dim, hidden))
+    sizes = [int(np.prod(observation_spec[k].shape[batch_dims:])) for k in ACTOR_KEYS]
+    beacon_at = sum(sizes[:ACTOR_KEYS.index("beacon")]) if prior else None
+    return BehaviourActor(BehaviourMLP(sum(sizes), hidden, beacon_at))
 
 
 def save_behaviour(path: str | Path, actor: BehaviourActor, hold_steps: int, command_low: Sequence[float],
@@ -80,7 +105,8 @@ def save_behaviour(path: str | Path, actor: BehaviourActor, hold_steps: int, com
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     core = actor.core
-    torch.save({"format": FORMAT, "obs_dim": core.obs_dim, "hidden": core.hidden, "keys": actor.in_keys,
+    torch.save({"format": FORMAT, "obs_dim": core.obs_dim, "hidden": core.hidden, "beacon_at": core.beacon_at,
+                "keys": actor.in_keys,
                 "hold_steps": int(hold_steps), "command_low": [float(x) for x in command_low],
                 "command_high": [float(x) for x in command_high], "locomotion": str(locomotion),
                 "metrics": metrics or {}, "state_dict": core.state_dict()}, path)
@@ -101,7 +127,7 @@ def load_behaviour(path: str | Path) -> tuple[BehaviourActor, dict[str, Any]]:
         raise ValueError(f"{str(path)!r} is not a behaviour checkpoint (format {FORMAT!r})")
     if list(payload["keys"]) != list(ACTOR_KEYS):
         raise ValueError(f"{str(path)!r} reads keys {payload['keys']}, this version builds {list(ACTOR_KEYS)}")
-    core = BehaviourMLP(payload["obs_dim"], payload["hidden"])
+    core = BehaviourMLP(payload["obs_dim"], payload["hidden"], payload["beacon_at"])
     core.load_state_dict(payload["state_dict"])
     actor = BehaviourActor(core, payload["keys"])
     actor.eval()

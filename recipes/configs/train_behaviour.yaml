@@ -28,6 +28,8 @@ locomotion:
 
 actor:
   hidden: [64, 64]        # ELU MLP widths, tanh output
+  prior: homing           # homing: tanh(MLP + fixed beacon-homing term), the MLP's last layer zero at the start
+                          # (meped_rl.behaviours.policy) | none: tanh(MLP)
 
 critic:
   mlp_hidden: [256, 256]  # Q = MLP([actor's keys, action])
