@@ -5,10 +5,12 @@
 
 Stages (each the recipe's own functions with the recipe's config file plus the overrides below):
 1. `pretrain.py` Experiment 9, shortened (the supervised fit converges in a few hundred steps);
-2. `train_ddpg.py` from that checkpoint (its config file's defaults are sized for this demo);
-3. `evaluate.py` preset=demo: gait controller, pre-trained and fine-tuned DNN-CPG on walk and rough, a small
-   command grid (5 episodes a cell);
-4. the report: comparison table, training curves, plots and the video.
+2. `calibrate.py`: the closed-loop command calibration of that network's motion encoder;
+3. `train_ddpg.py` from the calibrated checkpoint over the whole command space (its config file's defaults are
+   sized for this demo);
+4. `evaluate.py` preset=demo: gait controller, pre-trained, calibrated and fine-tuned DNN-CPG on walk and rough,
+   a small command grid (5 episodes a cell);
+5. the report: comparison table, training curves, plots and the video.
 """
 
 from __future__ import annotations
@@ -40,6 +42,9 @@ QUICK = {
              "logger.eval_yaw_rates=[0.0]", "logger.checkpoint_every=1000",
              "logger.progress=false", "critic.history=2", "critic.state_hidden=[16]", "critic.hidden_size=8",
              "critic.head_hidden=[8]", "optim.compile=false"],
+    "calibrate": ["calibration.speeds=[0.0,0.1]", "calibration.yaw_rates=[0.0,0.3]", "calibration.episodes=1",
+                  "calibration.seconds=1.2", "calibration.settle=0.2", "calibration.rounds=1",
+                  "calibration.samples=20", "calibration.iterations=5", "figures=false"],
     "eval": ["preset=quick", "episodes=2", "seconds=0.4", "video.seconds=0.2", "video.height=48", "video.width=64"],
 }
 
@@ -75,30 +80,40 @@ def main(argv: list[str] | None = None) -> int:
     from meped_rl.training.pretrain_run import check_consistency, run_pretraining
 
     pre_over = [f"run={args.run}", *PRETRAIN_OVERRIDES, *(QUICK["pretrain"] if args.quick else [])]
-    train_ddpg, evaluate = _recipe("train_ddpg"), _recipe("evaluate")
+    train_ddpg, evaluate, calibrate = _recipe("train_ddpg"), _recipe("evaluate"), _recipe("calibrate")
     try:
         pre_cfg = load_config(HERE / "configs" / "pretrain.yaml", PRETRAIN_SCHEMA, pre_over)
         check_consistency(pre_cfg)
-        ddpg_over = [f"run={args.run}", f"actor.checkpoint={root / 'pretrain' / 'checkpoint.pt'}",
+        cal_over = [f"run={args.run}", f"checkpoint={root / 'pretrain' / 'checkpoint.pt'}",
+                    *(QUICK["calibrate"] if args.quick else [])]
+        cal_cfg = load_config(calibrate.DEFAULT_CONFIG, calibrate.SCHEMA, cal_over)
+        ddpg_over = [f"run={args.run}", f"actor.checkpoint={root / 'calibrate' / 'checkpoint.pt'}",
                      *(QUICK["ddpg"] if args.quick else []), *args.ddpg]
         ddpg_cfg = load_config(train_ddpg.DEFAULT_CONFIG, train_ddpg.SCHEMA, ddpg_over)
         train_ddpg.check_consistency(ddpg_cfg)
         # the scripted baseline is the gait controller; the grid is evaluate.py's demo (or quick) preset
         eval_over = [f"run={args.run}", f"pretrained_checkpoint={root / 'pretrain' / 'checkpoint.pt'}",
+                     f"calibrated_checkpoint={root / 'calibrate' / 'checkpoint.pt'}",
                      f"ddpg_checkpoint={root / 'ddpg' / 'actor_best.pt'}", "preset=demo",
                      *(QUICK["eval"] if args.quick else [])]
         eval_cfg = evaluate.load_evaluate_config(evaluate.DEFAULT_CONFIG, eval_over)
     except (ConfigError, ValueError) as err:
         print(f"demo: {err}", file=sys.stderr)
         return 2
-    print("== 1/4 pre-training (Experiment 9)", flush=True)
+    print("== 1/5 pre-training (Experiment 9)", flush=True)
     tick = time.perf_counter()
     ranges = torch.as_tensor(actuator_ranges(), dtype=torch.float32)
     pre_metrics = run_pretraining(pre_cfg, [pre_cfg.experiment], root / "pretrain", ranges)
     stage_times["pretrain"] = time.perf_counter() - tick
 
-    # 2. DDPG fine-tuning
-    print("== 2/4 DDPG fine-tuning", flush=True)
+    # 2. command calibration
+    print("== 2/5 command calibration", flush=True)
+    tick = time.perf_counter()
+    cal_metrics = calibrate.run_calibration(cal_cfg, root / "calibrate")
+    stage_times["calibrate"] = time.perf_counter() - tick
+
+    # 3. DDPG fine-tuning
+    print("== 3/5 DDPG fine-tuning", flush=True)
     tick = time.perf_counter()
     load["ddpg start"] = _load_average()
     ddpg = train_ddpg.train(ddpg_cfg, root / "ddpg")
@@ -107,22 +122,23 @@ def main(argv: list[str] | None = None) -> int:
     if not (root / "ddpg" / "actor_best.pt").is_file():  # no evaluation met the criterion or ran: use the last
         eval_cfg["ddpg_checkpoint"] = str(root / "ddpg" / "actor_final.pt")
 
-    # 3. evaluation
-    print("== 3/4 evaluation", flush=True)
+    # 4. evaluation
+    print("== 4/5 evaluation", flush=True)
     tick = time.perf_counter()
     results = evaluate.run_evaluation(eval_cfg, root / "eval")
     stage_times["evaluate"] = time.perf_counter() - tick
     print(text_table(results), flush=True)
 
-    # 4. report
-    print("== 4/4 report", flush=True)
+    # 5. report
+    print("== 5/5 report", flush=True)
     curves = plot_training_curves(root / "ddpg" / "logs", root / "ddpg" / "training_curves.png",
                                   root / "ddpg" / "eval.jsonl")
     stage_times["total"] = time.perf_counter() - t0
     load["end"] = _load_average()
     report = write_report(
         root / "report.md", title=f"MePed DNN-CPG: pre-training + DDPG fine-tuning (run `{args.run}`)",
-        results=results, sections=_sections(args, pre_cfg, pre_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times, load),
+        results=results, sections=_sections(args, pre_cfg, pre_metrics, cal_metrics, ddpg, ddpg_cfg, eval_cfg,
+                                            stage_times, load),
         figures=_figures(results, curves, pre_cfg, root),
         video=next((r["video"] for r in results if "video" in r), None))
     (root / "demo_summary.json").write_text(json.dumps({"stage_times_s": stage_times, "load_average": load,
@@ -131,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if ddpg["status"] == "done" else 3
 
 
-def _sections(args, pre_cfg, pre_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times, load) -> list[tuple[str, str]]:
+def _sections(args, pre_cfg, pre_metrics, cal_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times,
+              load) -> list[tuple[str, str]]:
     pre = next(iter(pre_metrics.values()))
     env = ddpg_cfg.env
     dr = env.randomization
@@ -165,14 +182,25 @@ def _sections(args, pre_cfg, pre_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times,
         f"{ddpg_cfg.threads}; load average (1/5/15 min) " + "; ".join(f"{k}: {v}" for k, v in load.items()) + ".")
     pre_text = (f"Pre-training (Experiment 9, shortened): final trajectory NMSE {pre['final']['trajectory_nmse']:.2e},"
                 f" held-out NMSE {pre['heldout']['trajectory_nmse']:.2e}, {pre['wall_time_s']:.0f} s.")
-    return [("Commands", commands), ("Pre-training", pre_text), ("Fine-tuning", train_text),
-            ("Machine and timings", machine)]
+    first, last = cal_metrics["rounds"][0], cal_metrics["rounds"][-1]
+    cal_text = (f"Command calibration (`meped_rl/training/calibration.py`): {len(cal_metrics['rounds']) - 1} rounds "
+                "of measuring the network's achieved speed and yaw rate on a grid of commands (training seeds), "
+                "correcting each command by 0.7 of the error it leaves and re-fitting the motion encoder alone. "
+                f"On that grid: mean |speed error| {first['speed_error_mean']:.0%} → {last['speed_error_mean']:.0%}, "
+                f"mean |yaw-rate error| {first['yaw_rate_error_abs_mean']:.3f} → "
+                f"{last['yaw_rate_error_abs_mean']:.3f} rad/s, {cal_metrics['wall_time_s']:.0f} s.")
+    return [("Commands", commands), ("Pre-training", pre_text), ("Command calibration", cal_text),
+            ("Fine-tuning", train_text), ("Machine and timings", machine)]
 
 
 def _figures(results, curves, pre_cfg, root) -> list[tuple[str, Path]]:
     figs: list[tuple[str, Path]] = []
     if curves is not None:
         figs.append(("DDPG training curves", curves))
+    command_map = root / "calibrate" / "command_map.png"
+    if command_map.is_file():
+        figs.append(("Command calibration: commanded vs achieved on the calibration grid, before and after",
+                     command_map))
     trajectories = root / "pretrain" / pre_cfg.experiment / "trajectories.png"
     if trajectories.is_file():
         figs.append(("Pre-training: predicted vs ideal joint trajectories (held-out gait)", trajectories))

@@ -6,7 +6,8 @@ randomisation x commands [v_forward, yaw_rate], deterministic episodes on evalua
     .venv/bin/python recipes/evaluate.py policies=[scripted] variants=[simplified] episodes=5
 
 Policies: ``scripted`` (the gait controller of ``meped_rl.gaits.controller`` on the measured gait library),
-``pretrained`` and ``ddpg`` (DNN-CPG checkpoints of ``pretrain.py`` / ``train_ddpg.py``). Cells: every
+``pretrained``, ``calibrated`` and ``ddpg`` (DNN-CPG checkpoints of ``pretrain.py``, ``calibrate.py`` and
+``train_ddpg.py``). Cells: every
 forward speed of ``speeds`` (plus, with ``fastest: true``, the fastest straight gait of the variant's
 measured library) x every yaw rate of ``yaw_rates``, on each task of ``tasks`` and variant of
 ``variants``, with randomisation off and/or on (``randomization``; the ranges of ``randomization_ranges``,
@@ -67,7 +68,10 @@ from meped_rl.training.evaluation import (
 from meped_rl.training.gait_analysis import library_cot_curves, plot_cot_curves, plot_footfall
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "evaluate.yaml"
-POLICIES = ("scripted", "pretrained", "ddpg")
+POLICIES = ("scripted", "pretrained", "calibrated", "ddpg")
+#: The config key of each DNN-CPG policy's checkpoint.
+CHECKPOINT_KEYS = {"pretrained": "pretrained_checkpoint", "calibrated": "calibrated_checkpoint",
+                   "ddpg": "ddpg_checkpoint"}
 #: ``randomization_ranges`` keys: the env's ``DomainRandomization`` fields of the same names
 RANDOMIZATION_KEYS = ("friction", "mass_scale", "payload", "servo_gain_scale", "action_delay")
 #: Overrides applied before the command line's (``preset=NAME``).
@@ -90,6 +94,7 @@ SCHEMA: dict[str, Any] = {
     "variants": Field(list, item=str, choices=VARIANTS, min_length=1),
     "policies": Field(list, item=str, choices=POLICIES, min_length=1),
     "pretrained_checkpoint": Field(str),
+    "calibrated_checkpoint": Field(str, help="recipes/calibrate.py's checkpoint of the pre-trained network"),
     "ddpg_checkpoint": Field(str),
     "tasks": Field(list, item=str, choices=LOCOMOTION_TASKS, min_length=1),
     "speeds": Field(list, item=float, low=0.0, high=FORWARD_LIMITS[1], min_length=0),
@@ -204,7 +209,7 @@ def make_policy(name: str, cfg: Config, variant: str, num_envs: int) -> tuple[An
     from meped_rl.modules.actor import make_dnn_cpg_actor
     from meped_rl.training.pretrain import load_pretrained_core
 
-    core = load_pretrained_core(cfg.pretrained_checkpoint if name == "pretrained" else cfg.ddpg_checkpoint)
+    core = load_pretrained_core(cfg[CHECKPOINT_KEYS[name]])
     probe = make_env("walk", variant, num_envs=1, time_limit=0.1, command={"fixed": (0.0, 0.0)})
     actor = make_dnn_cpg_actor(probe, core=core)
     probe.close()

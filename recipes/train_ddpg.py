@@ -236,9 +236,18 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
             f.write(json.dumps(summary) + "\n")
         return summary
 
+    def select(summary: dict[str, Any]) -> None:
+        """Keep the best evaluated actor as actor_best.pt: actors meeting the criterion first, then those that
+        walk, then by the training objective; the initial actor competes too, so fine-tuning that only made
+        the evaluations worse leaves its starting point as the best."""
+        score = summary["score"] + 1000.0 * (summary["walks"] + summary["criterion_met"])
+        if score > counters["best_score"]:
+            counters["best_score"] = score
+            export_actor(out / "actor_best.pt", actor, summary)
+
     payload_wall = counters.get("wall_time_s", 0.0)  # wall time before this (resumed) process
     if payload is None:
-        evaluate()
+        select(evaluate())
     tick = time.perf_counter()
 
     # ---- the loop: collect one episode per env, learn, evaluate, checkpoint ----
@@ -281,11 +290,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
                 for key in ("speed_error", "yaw_rate_error_abs", "falls", "cot", "stability", "reward",
                             "lateral_drift"):
                     scalars[f"eval/{key}"] = float(summary[key])
-                # actors meeting the criterion first, then those that walk, then by the training objective
-                score = summary["score"] + 1000.0 * (summary["walks"] + summary["criterion_met"])
-                if score > counters["best_score"]:
-                    counters["best_score"] = score
-                    export_actor(out / "actor_best.pt", actor, summary)
+                select(summary)
                 pbar.set_postfix(v_err=f"{summary['speed_error']:.2f}", falls=summary["falls"],
                                  stab=f"{summary['stability']:.3f}", cot=f"{summary['cot']:.1f}")
             timings["eval"] += time.perf_counter() - tick

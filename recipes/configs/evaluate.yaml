@@ -9,8 +9,9 @@ run: default               # outputs go to outputs/<run>/eval/
 seed: 1000000000           # episode k of cell c: robot seed seed + c * episodes + k (evaluation seeds only)
 threads: 1
 variants: [simplified, meped]
-policies: [scripted, pretrained, ddpg]   # scripted: the gait controller on the measured library
+policies: [scripted, pretrained, calibrated, ddpg]   # scripted: the gait controller on the measured library
 pretrained_checkpoint: outputs/default/pretrain/checkpoint.pt
+calibrated_checkpoint: outputs/default/calibrate/checkpoint.pt   # recipes/calibrate.py of the pre-trained one
 ddpg_checkpoint: outputs/default/ddpg/actor_best.pt   # actor_best.pt or actor_final.pt of train_ddpg
 tasks: [walk, rough]
 speeds: [0.02, 0.03, 0.05, 0.08, 0.10]   # m/s

@@ -1,0 +1,293 @@
+"""Closed-loop command calibration of a DNN-CPG's motion encoder (issue 10: each gait paired with the command
+it really achieves).
+
+The command ``[v_forward, yaw_rate]`` reaches the DNN-CPG only through its motion encoder ME: c ↦ (ω0, μ, e)
+(:class:`meped_rl.modules.encoders.MotionEncoder`); the oscillators, the complex MLP and the robot-state
+encoder never see it. Pre-training on the measured gait library teaches c ↦ gait, but the network's gait at c
+does not achieve exactly c in MuJoCo: the fit is approximate (held-out trajectory nMSE ~0.03), the robot-state
+feedback changes the gait, and the library's speeds are not linear in the drive-function parameters. Measured
+on unseen seeds, the pre-trained network walked 12–30 % faster than commanded from 0.03 to 0.15 m/s and turned
+half as fast as commanded at 0.2 m/s.
+
+Calibration applies the gait library's principle to the network itself (**[choose]**, this module), as
+iterative learning control on the command:
+
+1. **measure** the map A: c ↦ achieved(c) of the current network on a grid of commands, in MuJoCo, from the
+   base's own displacement and heading after a settling time (:func:`measure_command_map`), and interpolate
+   it between the grid's commands (:func:`interpolate_command_map`: a smoothed thin-plate spline, axes scaled
+   to the grid's spans);
+2. **correct** each command by the error it leaves: g(c) = c + λ (c − Â(c)), clipped to the grid's command
+   box. A global inverse of A was tried first and rejected: the measured map is not monotone everywhere (the
+   pre-trained network's fastest commands walk slower than its middle ones), and the inverse then jumped
+   between branches (mean speed error 18 % → 25 % after two rounds); the damped correction (λ = 0.7) only ever
+   moves a command by a fraction of its own error;
+3. **re-train the motion encoder alone** so that ME'(c) = ME(g(c)) on a dense set of commands
+   (:func:`fit_motion_encoder`): the network, commanded c, now produces the gait that came closer to c.
+   Nothing else changes, so the gaits themselves (and what DDPG or the export see of them) are the network's own.
+
+Each round re-measures the calibrated network (:func:`calibrate`); the history of every round's measured
+errors is returned, so that what calibration bought is on record in ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from meped_rl.envs import CONTROL_TIMESTEP, make_env
+from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS
+from meped_rl.kinematics import yaw as base_yaw
+from meped_rl.modules.actor import make_dnn_cpg_actor
+from meped_rl.modules.dnn_cpg import DNNCPG
+from meped_rl.training.plotting import pyplot, save_figure
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """The calibration's grid, episodes and fit (validated here, ``ValueError`` naming the field).
+
+    ``speeds`` (m/s) x ``yaw_rates`` (rad/s): the measured grid; the calibrated network is asked for commands in
+    ``[0, max(speeds)] x [min(yaw_rates), max(yaw_rates)]``. ``episodes`` robots per command (seeds
+    ``seed + k``), ``seconds`` per episode, of which the first ``settle`` are not measured (the start from
+    standing). ``rounds`` measure-correct-fit rounds, ``gain`` λ of the correction; ``smoothing`` of the
+    spline fit (in the grid's scaled units); ``samples`` random commands added to the grid for the encoder
+    fit, ``iterations`` Adam steps at ``lr`` (cosine-annealed). ``task``/``variant``: the measuring env (flat
+    ground, nominal robot).
+    """
+
+    speeds: tuple[float, ...] = (0.0, 0.03, 0.06, 0.1, 0.14, 0.18, 0.235)
+    yaw_rates: tuple[float, ...] = (-0.5, -0.25, 0.0, 0.25, 0.5)
+    episodes: int = 2
+    seconds: float = 6.0
+    settle: float = 2.0
+    rounds: int = 3
+    gain: float = 0.7
+    smoothing: float = 1e-2
+    samples: int = 2000
+    iterations: int = 1000
+    lr: float = 3e-3
+    seed: int = 0
+    task: str = "walk"
+    variant: str = "simplified"
+
+    def __post_init__(self) -> None:
+        for name, values, (lo, hi) in (("speeds", self.speeds, FORWARD_LIMITS),
+                                       ("yaw_rates", self.yaw_rates, YAW_RATE_LIMITS)):
+            values = tuple(float(v) for v in values)
+            if len(values) < 2 or len(set(values)) != len(values) or not all(lo <= v <= hi for v in values):
+                raise ValueError(f"calibration.{name} must be >= 2 distinct values in [{lo}, {hi}], got {values}")
+            object.__setattr__(self, name, values)
+        for name in ("episodes", "rounds", "samples", "iterations"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < (0 if name == "samples" else 1):
+                raise ValueError(f"calibration.{name} must be a positive integer, got {value!r}")
+        if not (math.isfinite(self.seconds) and math.isfinite(self.settle) and 0 <= self.settle < self.seconds):
+            raise ValueError(f"calibration.settle must be in [0, seconds), got settle={self.settle}, "
+                             f"seconds={self.seconds}")
+        if self.seconds - self.settle < 1.0:
+            raise ValueError("calibration.seconds - settle must leave at least 1 s (a gait cycle) to measure")
+        if not (isinstance(self.gain, int | float) and 0 < self.gain <= 1):
+            raise ValueError(f"calibration.gain must be in (0, 1], got {self.gain!r}")
+        for name in ("smoothing", "lr"):
+            value = getattr(self, name)
+            positive = value > 0 if name == "lr" else value >= 0
+            if not (isinstance(value, int | float) and math.isfinite(value) and positive):
+                raise ValueError(f"calibration.{name} must be finite and {'> 0' if name == 'lr' else '>= 0'}, "
+                                 f"got {value!r}")
+
+    def grid(self) -> torch.Tensor:
+        """The measured commands ``[S*Y, 2]`` (every speed x every yaw rate)."""
+        v, w = torch.meshgrid(torch.tensor(self.speeds), torch.tensor(self.yaw_rates), indexing="ij")
+        return torch.stack([v.reshape(-1), w.reshape(-1)], -1)
+
+    def box(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(low, high) ``[2]`` of the commands the calibrated network serves."""
+        return (torch.tensor([0.0, min(self.yaw_rates)]), torch.tensor([max(self.speeds), max(self.yaw_rates)]))
+
+
+def measure_command_map(core: DNNCPG, commands: torch.Tensor, config: CalibrationConfig) -> dict[str, torch.Tensor]:
+    """What ``core`` achieves at each command of ``commands [N, 2]``: ``forward_speed`` and ``yaw_rate`` ``[N]``
+    (means over ``config.episodes`` robots), ``fell [N]`` (any of them fell).
+
+    One batched env of N x episodes robots, robot ``k * episodes + i`` seeded ``config.seed + k * episodes + i``
+    and holding command k; from MuJoCo's base pose after ``config.settle`` seconds: the displacement along the
+    heading (each step's, projected on the heading halfway through it) and the unwrapped heading change, over
+    the measured time.
+    """
+    if commands.ndim != 2 or commands.shape[-1] != 2 or not bool(torch.isfinite(commands).all()):
+        raise ValueError(f"commands must be finite [N, 2], got shape {tuple(commands.shape)}")
+    per = torch.repeat_interleave(commands.double(), config.episodes, dim=0)
+    env = make_env(config.task, config.variant, seed=config.seed, num_envs=per.shape[0], time_limit=config.seconds,
+                   reward="task", command={"forward_range": FORWARD_LIMITS, "yaw_rate_range": YAW_RATE_LIMITS,
+                                           "fixed": tuple(map(float, per[0]))})
+    for robot, command in zip(env.base_env.robots, per.tolist(), strict=True):  # each robot its own command
+        task_config = robot.task.config
+        robot.task.config = dataclasses.replace(task_config, command=dataclasses.replace(
+            task_config.command, fixed=tuple(command)))
+    actor = make_dnn_cpg_actor(env, core=core)
+    env.append_transform(actor.make_tensordict_primer())
+    steps = int(round(config.seconds / CONTROL_TIMESTEP))
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(steps, actor, break_when_any_done=False)
+    env.close()
+    start = int(round(config.settle / CONTROL_TIMESTEP))
+    pos, nxt_pos = td["base_pos"][:, start:, :2].double(), td["next", "base_pos"][:, start:, :2].double()
+    before, after = base_yaw(td["base_quat"][:, start:].double()), base_yaw(td["next", "base_quat"][:, start:].double())
+    turn = torch.remainder(after - before + math.pi, 2 * math.pi) - math.pi
+    mid = before + 0.5 * turn
+    step = nxt_pos - pos
+    along = step[..., 0] * torch.cos(mid) + step[..., 1] * torch.sin(mid)
+    seconds = (steps - start) * CONTROL_TIMESTEP
+    fell = td["next", "terminated"].reshape(td.shape).any(-1)
+    shape = (commands.shape[0], config.episodes)
+    return {"forward_speed": (along.sum(-1) / seconds).reshape(shape).mean(-1),
+            "yaw_rate": (turn.sum(-1) / seconds).reshape(shape).mean(-1), "fell": fell.reshape(shape).any(-1)}
+
+
+def interpolate_command_map(commands: torch.Tensor, achieved: torch.Tensor, queries: torch.Tensor,
+                            low: torch.Tensor, high: torch.Tensor, smoothing: float = 1e-2) -> torch.Tensor:
+    """Â(queries) ``[M, 2]``: what the commands ``queries [M, 2]`` achieve, interpolated from the measured pairs
+    (``commands [N, 2]`` achieved ``achieved [N, 2]``) by a smoothed thin-plate spline with a linear part,
+    both axes divided by the grid's spans ``high - low``."""
+    from scipy.interpolate import RBFInterpolator
+
+    span = (high - low).double().clamp_min(1e-9)
+    fit = RBFInterpolator((commands.double() / span).numpy(), (achieved.double() / span).numpy(),
+                          kernel="thin_plate_spline", smoothing=smoothing)
+    return (torch.from_numpy(fit((queries.double() / span).numpy())) * span).to(queries.dtype)
+
+
+def corrected_commands(queries: torch.Tensor, predicted: torch.Tensor, gain: float, low: torch.Tensor,
+                       high: torch.Tensor) -> torch.Tensor:
+    """g(c) = clip(c + λ (c − Â(c)), low, high) ``[M, 2]``: each command moved against the error it leaves."""
+    out = queries + gain * (queries - predicted)
+    return torch.maximum(torch.minimum(out, high.to(out.dtype)), low.to(out.dtype))
+
+
+def _encoder_outputs(core: DNNCPG, commands: torch.Tensor) -> torch.Tensor:
+    """(ω0, μ) scaled to [0, 1] over their ranges, then the embedding: the motion encoder's output ``[M, 2+E]``."""
+    omega, mu, embedding = core.motion_encoder(commands)
+    me = core.motion_encoder
+    scaled = (torch.cat([omega, mu], -1) - me.low) / me.span
+    return torch.cat([scaled, embedding], -1)
+
+
+def fit_motion_encoder(core: DNNCPG, inputs: torch.Tensor, sources: torch.Tensor, iterations: int,
+                       lr: float) -> tuple[DNNCPG, float]:
+    """A copy of ``core`` whose motion encoder maps ``inputs [M, 2]`` to what ``core``'s maps ``sources [M, 2]``
+    to (mean squared error over the scaled outputs, Adam); (new core, final loss)."""
+    new = copy.deepcopy(core)
+    with torch.no_grad():
+        target = _encoder_outputs(core, sources.float())
+    optimiser = torch.optim.Adam(new.motion_encoder.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, iterations)
+    loss = torch.zeros(())
+    for _ in range(iterations):
+        optimiser.zero_grad()
+        loss = torch.nn.functional.mse_loss(_encoder_outputs(new, inputs.float()), target)
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+    return new, float(loss.detach())
+
+
+def _errors(commands: torch.Tensor, measured: dict[str, torch.Tensor]) -> dict[str, Any]:
+    """The grid's tracking figures: mean |relative speed error| (commands of at least 0.03 m/s), mean
+    |yaw-rate error| (rad/s), worst of each, falls."""
+    moving = commands[:, 0] >= 0.03
+    rel = ((measured["forward_speed"] - commands[:, 0]) / commands[:, 0].clamp_min(1e-9))[moving].abs()
+    yaw = (measured["yaw_rate"] - commands[:, 1]).abs()
+    return {"speed_error_mean": float(rel.mean()), "speed_error_max": float(rel.max()),
+            "yaw_rate_error_abs_mean": float(yaw.mean()), "yaw_rate_error_abs_max": float(yaw.max()),
+            "falls": int(measured["fell"].sum())}
+
+
+Measure = Callable[[DNNCPG, torch.Tensor, CalibrationConfig], dict[str, torch.Tensor]]
+
+
+def calibrate(core: DNNCPG, config: CalibrationConfig,
+              measure: Measure = measure_command_map) -> tuple[DNNCPG, list[dict[str, Any]]]:
+    """``config.rounds`` rounds of measure, correct, fit (module docstring); (calibrated core, history).
+
+    ``history[r]`` holds round r's measured grid errors before its fit (``history[-1]``: the calibrated
+    network's, measured once more after the last round) and the encoder fit's loss. ``measure`` is
+    :func:`measure_command_map` (MuJoCo), or any function of the same signature.
+    """
+    grid = config.grid()
+    low, high = config.box()
+    generator = torch.Generator().manual_seed(config.seed)
+    extra = low + (high - low) * torch.rand(config.samples, 2, generator=generator, dtype=torch.float64)
+    inputs = torch.cat([grid.double(), extra])
+    history: list[dict[str, Any]] = []
+    current = core
+    for r in range(config.rounds + 1):
+        measured = measure(current, grid, config)
+        row: dict[str, Any] = {"round": r, **_errors(grid.double(), measured),
+                               "achieved": torch.stack([measured["forward_speed"], measured["yaw_rate"]], -1).tolist()}
+        if r < config.rounds:
+            ok = ~measured["fell"]
+            achieved = torch.stack([measured["forward_speed"], measured["yaw_rate"]], -1)[ok]
+            predicted = interpolate_command_map(grid.double()[ok], achieved, inputs, low, high, config.smoothing)
+            sources = corrected_commands(inputs, predicted, config.gain, low, high)
+            current, row["fit_loss"] = fit_motion_encoder(current, inputs, sources, config.iterations, config.lr)
+        history.append(row)
+    return current, history
+
+
+def grid_summary(history: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``history`` without the per-command achieved lists (for printing)."""
+    return [{k: v for k, v in row.items() if k != "achieved"} for row in history]
+
+
+def save_calibrated(source: str | Path, core: DNNCPG, history: Sequence[dict[str, Any]], config: CalibrationConfig,
+                    path: str | Path) -> Path:
+    """The pre-training checkpoint ``source`` with ``core``'s weights and the calibration's ``history`` and
+    ``config`` under ``metrics["calibration"]``, saved at ``path`` (the same format: DDPG, the evaluation
+    and the export load it like any pre-training checkpoint)."""
+    payload = torch.load(Path(source), map_location="cpu", weights_only=True)
+    payload["state_dict"] = core.state_dict()
+    payload["experiment"] = f"{payload.get('experiment')}+calibration"
+    payload["metrics"] = {**payload.get("metrics", {}), "calibration": {
+        "config": dataclasses.asdict(config), "rounds": json.loads(json.dumps(list(history)))}}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(payload, path)
+    return path
+
+
+def plot_command_map(history: Sequence[dict[str, Any]], config: CalibrationConfig, path: str | Path) -> Path:
+    """Commanded against achieved forward speed and yaw rate on the grid, before (round 0) and after
+    calibration (the last round): one line per yaw rate (speeds) and per speed (yaw rates)."""
+    plt = pyplot()
+    grid = config.grid().numpy()
+    fig, axes = plt.subplots(2, 2, figsize=(10, 8))
+    for row, (r, name) in enumerate(((history[0], "pre-trained"), (history[-1], "calibrated"))):
+        achieved = np.asarray(r["achieved"])
+        for k, w in enumerate(config.yaw_rates):
+            sel = np.isclose(grid[:, 1], w)
+            axes[row, 0].plot(grid[sel, 0], achieved[sel, 0], f"C{k}o-", ms=3, label=f"yaw rate {w:+.2f}")
+        for k, v in enumerate(config.speeds):
+            sel = np.isclose(grid[:, 0], v)
+            axes[row, 1].plot(grid[sel, 1], achieved[sel, 1], f"C{k}o-", ms=3, label=f"{v:.3f} m/s")
+        for col, (what, unit) in enumerate((("forward speed", "m/s"), ("yaw rate", "rad/s"))):
+            ax = axes[row, col]
+            lo, hi = grid[:, col].min(), grid[:, col].max()
+            ax.plot([lo, hi], [lo, hi], "k--", lw=1)
+            ax.set_xlabel(f"commanded {what} ({unit})")
+            ax.set_ylabel(f"achieved {what} ({unit})")
+            ax.set_title(f"{name}: mean |speed error| {r['speed_error_mean']:.0%}, mean |yaw error| "
+                         f"{r['yaw_rate_error_abs_mean']:.3f} rad/s", fontsize=9)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=6)
+    fig.suptitle(f"Command calibration ({config.rounds} rounds, {config.task}, seeds {config.seed}+)")
+    return save_figure(fig, path)

@@ -1,0 +1,153 @@
+"""Closed-loop command calibration (meped_rl.training.calibration): the map's interpolation, the damped
+correction, the motion-encoder fit, the measurement in MuJoCo, the checkpoint and the recipe's errors."""
+
+import math
+
+import pytest
+import torch
+
+from meped_rl.assets import actuator_ranges
+from meped_rl.modules import DNNCPG
+from meped_rl.training.calibration import (
+    CalibrationConfig,
+    _encoder_outputs,
+    calibrate,
+    corrected_commands,
+    fit_motion_encoder,
+    interpolate_command_map,
+    measure_command_map,
+    save_calibrated,
+)
+from meped_rl.training.pretrain import load_pretrained_core
+from tests.recipe_helpers import load_recipe
+
+RANGES = torch.as_tensor(actuator_ranges(), dtype=torch.float32)
+LOW, HIGH = torch.tensor([0.0, -0.5], dtype=torch.float64), torch.tensor([0.24, 0.5], dtype=torch.float64)
+
+
+def _core(seed=0):
+    torch.manual_seed(seed)
+    return DNNCPG(num_oscillators=4, motion_hidden=[16], mlp_hidden=[16], robot_hidden=[16],
+                  action_low=RANGES[:, 0].tolist(), action_high=RANGES[:, 1].tolist())
+
+
+def _linear_plant(matrix, offset):
+    """achieved = M c + b: a linear 'robot' with cross-coupling, for the algorithm's own tests."""
+    return lambda c: c @ matrix.T + offset
+
+
+def test_the_spline_reproduces_a_linear_map_between_the_grid_points():
+    plant = _linear_plant(torch.tensor([[0.8, 0.01], [0.05, 0.6]], dtype=torch.float64),
+                          torch.tensor([0.003, -0.02], dtype=torch.float64))
+    grid = CalibrationConfig().grid().double()
+    queries = LOW + (HIGH - LOW) * torch.rand(50, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    predicted = interpolate_command_map(grid, plant(grid), queries, LOW, HIGH, smoothing=0.0)
+    torch.testing.assert_close(predicted, plant(queries), atol=1e-9, rtol=0)  # the spline's linear part is exact
+
+
+def test_the_damped_correction_moves_each_command_by_a_fraction_of_its_error_and_stays_in_the_box():
+    c = torch.tensor([[0.1, 0.2], [0.2, 0.45], [0.0, 0.0]], dtype=torch.float64)
+    achieved = torch.tensor([[0.12, 0.15], [0.1, 0.3], [0.0, 0.0]], dtype=torch.float64)
+    out = corrected_commands(c, achieved, 0.5, LOW, HIGH)
+    torch.testing.assert_close(out[0], torch.tensor([0.09, 0.225], dtype=torch.float64))
+    torch.testing.assert_close(out[1], torch.tensor([0.24, 0.5], dtype=torch.float64))  # 0.25, 0.525 clipped
+    torch.testing.assert_close(out[2], torch.zeros(2, dtype=torch.float64))  # standing still stays put
+
+
+def test_the_motion_encoder_fit_moves_only_the_motion_encoder():
+    core = _core()
+    inputs = LOW.float() + (HIGH - LOW).float() * torch.rand(256, 2, generator=torch.Generator().manual_seed(2))
+    sources = inputs * torch.tensor([1.3, 0.7])  # ask for the gaits of other commands
+    new, loss = fit_motion_encoder(core, inputs, sources, iterations=300, lr=3e-3)
+    with torch.no_grad():
+        want = torch.cat(core.motion_encoder(sources)[:2], -1)
+        got = torch.cat(new.motion_encoder(inputs)[:2], -1)
+    assert loss < 1e-3 and float((got - want).abs().max()) < 0.05 * float(want.abs().max())
+    for name, p in core.state_dict().items():
+        if not name.startswith("motion_encoder."):
+            assert torch.equal(p, new.state_dict()[name]), name  # oscillators, MLP, robot encoder untouched
+    assert not torch.equal(core.motion_encoder.head.weight, new.motion_encoder.head.weight)
+
+
+def test_iterated_rounds_shrink_the_error_of_a_linear_plant_geometrically():
+    """A network commanded c walks A(G(c)), G the command its motion encoder has learnt to serve c with; each
+    round G <- G(c + lambda (c - A(G(c)))). For A = 0.8 I the error shrinks by (1 - 0.8 lambda) a round."""
+    gain, scale = 0.5, 0.8
+    config = CalibrationConfig(rounds=3, gain=gain, samples=400, iterations=800, episodes=1)
+    grid = config.grid()
+    plant = _linear_plant(scale * torch.eye(2, dtype=torch.float64), torch.zeros(2, dtype=torch.float64))
+
+    def measure(core, commands, _config):
+        with torch.no_grad():  # the command the motion encoder's (omega0, mu) come from, read back through
+            served = _served(core, commands)  # the original encoder: G(c)
+        walked = plant(served.double())
+        return {"forward_speed": walked[:, 0], "yaw_rate": walked[:, 1], "fell": torch.zeros(len(commands), dtype=bool)}
+
+    original = _core()
+
+    def _served(core, commands):
+        # G(c): the command whose original encoding is nearest to core's encoding of c (a dense search)
+        dense = torch.cartesian_prod(torch.linspace(0, 0.24, 97), torch.linspace(-0.5, 0.5, 81))
+        ref = _encoder_outputs(original, dense)
+        enc = _encoder_outputs(core, commands.float())
+        return dense[torch.cdist(enc, ref).argmin(-1)]
+
+    _, history = calibrate(original, config, measure)
+    inner = (grid[:, 0] >= 0.03) & (grid[:, 0] <= 0.14) & (grid[:, 1].abs() <= 0.25)  # not clipped at the box
+    errors = [float((torch.tensor(h["achieved"], dtype=torch.float64)[inner, 0] / grid[inner, 0] - 1).abs().mean())
+              for h in history]
+    assert errors[0] == pytest.approx(1 - scale, abs=0.01)
+    for r in range(1, 4):  # within the dense search's resolution
+        assert errors[r] == pytest.approx((1 - scale) * (1 - scale * gain) ** r, abs=0.025), errors
+
+
+@pytest.mark.smoke
+def test_measurement_reads_the_robots_own_motion_in_mujoco():
+    config = CalibrationConfig(episodes=2, seconds=1.5, settle=0.5, seed=3)
+    core = _core()
+    commands = torch.tensor([[0.0, 0.0], [0.1, 0.3]])
+    first = measure_command_map(core, commands, config)
+    again = measure_command_map(core, commands, config)
+    for key in ("forward_speed", "yaw_rate", "fell"):
+        assert first[key].shape == (2,)
+        torch.testing.assert_close(first[key], again[key])  # same seeds, same numbers
+    assert all(math.isfinite(float(x)) for x in torch.cat([first["forward_speed"], first["yaw_rate"]]))
+    with pytest.raises(ValueError, match="commands"):
+        measure_command_map(core, torch.tensor([0.1, 0.0]), config)
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="calibration.gain"):
+        CalibrationConfig(gain=0.0)
+    with pytest.raises(ValueError, match="calibration.speeds"):
+        CalibrationConfig(speeds=(0.1, 0.1))
+    with pytest.raises(ValueError, match="calibration.yaw_rates"):
+        CalibrationConfig(yaw_rates=(-2.0, 0.0))
+    with pytest.raises(ValueError, match="calibration.settle"):
+        CalibrationConfig(seconds=2.0, settle=2.5)
+    with pytest.raises(ValueError, match="calibration.rounds"):
+        CalibrationConfig(rounds=0)
+
+
+def test_the_calibrated_checkpoint_loads_like_a_pretraining_one(tmp_path):
+    from meped_rl.training.pretrain import RunResult, save_checkpoint
+
+    core = _core()
+    source = save_checkpoint(tmp_path / "pre.pt", RunResult("exp9", core, {"final": {}}, {}, {}))
+    calibrated = _core(seed=5)
+    history = [{"round": 0, "speed_error_mean": 0.2, "achieved": [[0.0, 0.0]]}]
+    path = save_calibrated(source, calibrated, history, CalibrationConfig(), tmp_path / "cal" / "checkpoint.pt")
+    loaded = load_pretrained_core(path)
+    for name, p in calibrated.state_dict().items():
+        assert torch.equal(loaded.state_dict()[name], p)
+    payload = torch.load(path, weights_only=True)
+    assert payload["experiment"] == "exp9+calibration"
+    assert payload["metrics"]["calibration"]["rounds"][0]["speed_error_mean"] == 0.2
+
+
+def test_recipe_refuses_bad_values_naming_the_key(capsys):
+    calibrate_recipe = load_recipe("calibrate")
+    assert calibrate_recipe.main(["calibration.gain=2.0"]) == 2
+    assert "calibration.gain" in capsys.readouterr().err
+    assert calibrate_recipe.main(["checkpoint=missing.pt", "calibration.rounds=1"]) == 2
+    assert "missing.pt" in capsys.readouterr().err
