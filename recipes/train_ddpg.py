@@ -1,6 +1,7 @@
 """DDPG fine-tuning of the pre-trained DNN-CPG in the MePed simulation (SPEC §6, report ch. 5).
 
     .venv/bin/python recipes/pretrain.py                        # outputs/default/pretrain/checkpoint.pt
+    .venv/bin/python recipes/calibrate.py                       # outputs/default/calibrate/checkpoint.pt
     .venv/bin/python recipes/train_ddpg.py                      # fine-tune it (config: configs/train_ddpg.yaml)
     .venv/bin/python recipes/train_ddpg.py run=test collector.total_frames=16000 critic.kind=mlp
     .venv/bin/python recipes/train_ddpg.py run=test resume=true # continue from the last checkpoint

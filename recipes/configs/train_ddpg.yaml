@@ -42,7 +42,7 @@ env:
 
 actor:
   init: pretrained        # pretrained | scratch
-  checkpoint: outputs/default/pretrain/checkpoint.pt
+  checkpoint: outputs/default/calibrate/checkpoint.pt   # recipes/calibrate.py's (or pretrain/checkpoint.pt)
   horizon: 8              # lookahead actions ("cpg", "lookahead"): the stability reward's next support line
                           # through FK (8 x 20 ms = one swing at T = 0.6 s, beta = 0.75); 0: the other diagonal now
   trainable: all          # all | feedback (all but the motion encoder: omega_0, mu stay) | robot_encoder
