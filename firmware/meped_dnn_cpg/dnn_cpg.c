@@ -24,7 +24,7 @@ void dnn_cpg_mark(uint8_t stage);
 /* the kernels' other inputs, in RAM (registers are short), read there by name in the assembly */
 static volatile uint32_t layer_corr __attribute__((used));
 static volatile uint8_t layer_cols __attribute__((used)), layer_groups __attribute__((used));
-static uint32_t layer_acc[DNN_CPG_MAX_ROWS4]; /* the kernels' output */
+uint32_t dnn_cpg_layer_acc[DNN_CPG_MAX_ROWS4]; /* the kernels' output (not static: written in assembly) */
 
 #define DNN_ROW8(a)              \
     "lpm %[w], Z+\n\t"           \
@@ -81,10 +81,10 @@ __attribute__((noinline)) static void layer_u8(const uint8_t *w, const int16_t *
     uint32_t a0, a1, a2, a3;
     uint8_t zero = 0, wv, xl, xh, n;
     __asm__ volatile(
-        "push r28\n\t" /* Y (the frame pointer) walks layer_acc */
+        "push r28\n\t" /* Y (the frame pointer) walks dnn_cpg_layer_acc */
         "push r29\n\t"
-        "ldi r28, lo8(layer_acc)\n\t"
-        "ldi r29, hi8(layer_acc)\n\t"
+        "ldi r28, lo8(dnn_cpg_layer_acc)\n\t"
+        "ldi r29, hi8(dnn_cpg_layer_acc)\n\t"
         "10:\n\t"
         DNN_BIAS("a0") DNN_BIAS("a1") DNN_BIAS("a2") DNN_BIAS("a3")
         "lds %[n], layer_cols\n\t"
@@ -115,7 +115,7 @@ __attribute__((noinline)) static void layer_u8(const uint8_t *w, const int16_t *
         : [zero] "r"(zero)
         : "r0", "memory");
 #else
-    uint32_t *out = layer_acc;
+    uint32_t *out = dnn_cpg_layer_acc;
     for (uint8_t g = 0; g < layer_groups; ++g, out += 4) {
         for (uint8_t r = 0; r < 4; ++r, w += 4) {
             out[r] = layer_corr + ((uint32_t)w[0] | ((uint32_t)w[1] << 8) | ((uint32_t)w[2] << 16) | ((uint32_t)w[3] << 24));
@@ -135,10 +135,10 @@ __attribute__((noinline)) static void layer_u16(const uint8_t *w, const int16_t 
     uint32_t a0, a1, a2, a3;
     uint8_t zero = 0, wv, wh, xl, xh, n;
     __asm__ volatile(
-        "push r28\n\t" /* Y (the frame pointer) walks layer_acc */
+        "push r28\n\t" /* Y (the frame pointer) walks dnn_cpg_layer_acc */
         "push r29\n\t"
-        "ldi r28, lo8(layer_acc)\n\t"
-        "ldi r29, hi8(layer_acc)\n\t"
+        "ldi r28, lo8(dnn_cpg_layer_acc)\n\t"
+        "ldi r29, hi8(dnn_cpg_layer_acc)\n\t"
         "10:\n\t"
         DNN_BIAS("a0") DNN_BIAS("a1") DNN_BIAS("a2") DNN_BIAS("a3")
         "lds %[n], layer_cols\n\t"
@@ -171,7 +171,7 @@ __attribute__((noinline)) static void layer_u16(const uint8_t *w, const int16_t 
         : [zero] "r"(zero)
         : "r0", "memory");
 #else
-    uint32_t *out = layer_acc;
+    uint32_t *out = dnn_cpg_layer_acc;
     for (uint8_t g = 0; g < layer_groups; ++g, out += 4) {
         for (uint8_t r = 0; r < 4; ++r, w += 4) {
             out[r] = layer_corr + ((uint32_t)w[0] | ((uint32_t)w[1] << 8) | ((uint32_t)w[2] << 16) | ((uint32_t)w[3] << 24));
@@ -209,9 +209,19 @@ static inline int32_t sar32(int32_t v, uint8_t s) {
     return v;
 }
 
-/* v / 2^s rounded half up (s > 0), v * 2^-s saturated (s < 0). */
+/* 2^(s - 1), s = 1..24: the rounding term of shift_round (avr-gcc shifts 1 by a variable count bit by bit) */
+static const uint32_t HALF_ULP[25] PROGMEM = {
+    0, 1UL << 0, 1UL << 1, 1UL << 2, 1UL << 3, 1UL << 4, 1UL << 5, 1UL << 6, 1UL << 7, 1UL << 8, 1UL << 9,
+    1UL << 10, 1UL << 11, 1UL << 12, 1UL << 13, 1UL << 14, 1UL << 15, 1UL << 16, 1UL << 17, 1UL << 18,
+    1UL << 19, 1UL << 20, 1UL << 21, 1UL << 22, 1UL << 23};
+
+/* v / 2^s rounded half up (s > 0), v * 2^-s saturated (s < 0). For 0 < s <= 24, (v + 2^(s-1)) >> s:
+ * the accumulators stay below 0.9 2^31 (quantize.py), so adding 2^23 cannot overflow. */
 static inline int32_t shift_round(int32_t v, int8_t s) {
     if (s > 0) {
+        if (s <= 24) {
+            return sar32(v + (int32_t)DNN_PGM_U32(HALF_ULP + s), (uint8_t)s);
+        }
         return (sar32(v, (uint8_t)(s - 1)) + 1) >> 1;
     }
     if (s < 0) {
@@ -365,8 +375,9 @@ static inline __attribute__((always_inline)) int16_t activate(int32_t a, int8_t 
         return a < 0 ? (int16_t)-t : t;
     }
     if (act == DNN_ACT_ELU && a < 0) {
-        int16_t e = lut_q14(DNN_CPG_EXPM1_LUT, a, fa); /* expm1(-|x|), Q14 */
-        return (int16_t)shift_round(e, (int8_t)(14 - out_frac));
+        int16_t e = lut_q14(DNN_CPG_EXPM1_LUT, a, fa); /* expm1(-|x|), Q14, to out_frac <= 14 bits */
+        uint8_t k = (uint8_t)(14 - out_frac);
+        return k ? (int16_t)((int16_t)(e + (int16_t)(1 << (k - 1))) >> k) : e;
     }
     return sat16(shift_round(a, (int8_t)(fa - out_frac)));
 }
@@ -388,21 +399,22 @@ static void run_qlayer(const dnn_qlayer_t *desc, const int32_t *bias_add, const 
     } else {
         layer_u16(L.w, x);
     }
-    if (bias_add) {
-        for (uint8_t i = 0; i < L.rows; ++i) {
-            layer_acc[i] += (uint32_t)bias_add[i];
-        }
-    }
     const int8_t *fp = L.facc;
     if (L.act == DNN_ACT_RAW) {
-        memcpy(y32, layer_acc, (uint16_t)L.rows * sizeof(int32_t));
+        for (uint8_t i = 0; i < L.rows; ++i) {
+            y32[i] = (int32_t)(dnn_cpg_layer_acc[i] + (bias_add ? (uint32_t)bias_add[i] : 0u));
+        }
+    } else if (L.act == DNN_ACT_TANH && bias_add) {
+        for (uint8_t i = 0; i < L.rows; ++i) {
+            y[i] = activate((int32_t)(dnn_cpg_layer_acc[i] + (uint32_t)bias_add[i]), DNN_PGM_I8(fp++), DNN_ACT_TANH, 0);
+        }
     } else if (L.act == DNN_ACT_TANH) {
         for (uint8_t i = 0; i < L.rows; ++i) {
-            y[i] = activate((int32_t)layer_acc[i], DNN_PGM_I8(fp++), DNN_ACT_TANH, 0);
+            y[i] = activate((int32_t)dnn_cpg_layer_acc[i], DNN_PGM_I8(fp++), DNN_ACT_TANH, 0);
         }
     } else {
         for (uint8_t i = 0; i < L.rows; ++i) {
-            y[i] = activate((int32_t)layer_acc[i], DNN_PGM_I8(fp++), L.act, L.out_frac);
+            y[i] = activate((int32_t)dnn_cpg_layer_acc[i], DNN_PGM_I8(fp++), L.act, L.out_frac);
         }
     }
 }
@@ -452,21 +464,23 @@ void dnn_cpg_set_command(dnn_cpg_t *s, const float *cmd) {
 }
 
 /* The head's output (omega0 logit, mu logit, motion embedding) -> the step's coefficients. */
-static void encoder_finish(dnn_cpg_t *s, const float *x) {
+static void encoder_coefficients(dnn_cpg_t *s, const float *x) {
     float omega0 = DNN_CPG_OMEGA_LOW + DNN_CPG_OMEGA_SPAN / (1.0f + expf(-x[0]));
     float mu = DNN_CPG_MU_LOW + DNN_CPG_MU_SPAN / (1.0f + expf(-x[1]));
     s->enc_mu = mu;
     s->enc_decay = expf(-2.0f * mu * DNN_CPG_DT);
     s->enc_growth = (1.0f - s->enc_decay) / mu;
     s->enc_dphase = (uint32_t)(omega0 * DNN_CPG_DT * DNN_CPG_TURN_COUNTS + 0.5f);
-    int16_t memb[DNN_CPG_MOTION_EMB];
     for (uint8_t j = 0; j < DNN_CPG_MOTION_EMB; ++j) {
-        memb[j] = float_to_q(x[2 + j], DNN_CPG_MEMB_MULT);
+        s->enc_memb[j] = float_to_q(x[2 + j], DNN_CPG_MEMB_MULT);
     }
-    /* The motion embedding's term of the first complex layer, in that layer's formats. */
-    run_qlayer(&DNN_CPG_C1M, NULL, memb, NULL, s->enc_c1_bias);
+}
+
+/* The motion embedding's term of the first complex layer, in its robot-embedding part's formats. */
+static void encoder_c1_term(dnn_cpg_t *s) {
+    run_qlayer(&DNN_CPG_C1M, NULL, s->enc_memb, NULL, s->enc_c1_bias);
     for (uint8_t i = 0; i < DNN_CPG_C1_ROWS; ++i) {
-        int8_t shift = (int8_t)(DNN_PGM_I8(DNN_CPG_C1M_FACC + i) - DNN_PGM_I8(DNN_CPG_C1Z_FACC + i));
+        int8_t shift = (int8_t)(DNN_PGM_I8(DNN_CPG_C1M_FACC + i) - DNN_PGM_I8(DNN_CPG_C1R_FACC + i));
         s->enc_c1_bias[i] = shift_round(s->enc_c1_bias[i], shift);
     }
 }
@@ -476,8 +490,13 @@ static uint8_t encoder_slice(dnn_cpg_t *s) {
     if (!s->encoding) {
         return 0;
     }
-    if (s->enc_layer == DNN_CPG_N_MOTION_LAYERS) { /* the last slice: coefficients, then they take effect */
-        encoder_finish(s, (DNN_CPG_N_MOTION_LAYERS & 1) ? s->enc_b : s->enc_a);
+    if (s->enc_layer == DNN_CPG_N_MOTION_LAYERS) { /* a slice: the coefficients */
+        encoder_coefficients(s, (DNN_CPG_N_MOTION_LAYERS & 1) ? s->enc_b : s->enc_a);
+        s->enc_layer++;
+        return 0;
+    }
+    if (s->enc_layer > DNN_CPG_N_MOTION_LAYERS) { /* the last slice: the per-command term, then all take effect */
+        encoder_c1_term(s);
         memcpy(s->cmd, s->enc_cmd, sizeof(s->cmd));
         s->mu = s->enc_mu;
         s->decay = s->enc_decay;
@@ -492,12 +511,14 @@ static uint8_t encoder_slice(dnn_cpg_t *s) {
         }
         return 1;
     }
-    /* float rows, whole, up to DNN_CPG_ENCODE_MACS multiply-adds (at least one row) */
+    /* float rows, whole, up to DNN_CPG_ENCODE_MACS multiply-adds a slice (at least one row), an ELU
+     * row counting DNN_CPG_ENCODE_ELU_MACS more (its expf costs about as many) */
     uint16_t used = 0;
     while (s->enc_layer < DNN_CPG_N_MOTION_LAYERS) {
         dnn_flayer_t L;
         DNN_PGM_COPY(&L, DNN_CPG_MOTION + s->enc_layer, sizeof(L));
-        if (used > 0 && used + L.cols > DNN_CPG_ENCODE_MACS) {
+        uint16_t cost = (uint16_t)(L.cols + (L.elu ? DNN_CPG_ENCODE_ELU_MACS : 0));
+        if (used > 0 && used + cost > DNN_CPG_ENCODE_MACS) {
             break;
         }
         const float *x = (s->enc_layer & 1) ? s->enc_b : s->enc_a;
@@ -510,7 +531,7 @@ static uint8_t encoder_slice(dnn_cpg_t *s) {
         }
         acc += DNN_PGM_FLOAT(L.b + i);
         y[i] = (L.elu && acc < 0.0f) ? expf(acc) - 1.0f : acc;
-        used = (uint16_t)(used + L.cols);
+        used = (uint16_t)(used + cost);
         if (++s->enc_row == L.rows) {
             s->enc_row = 0;
             s->enc_layer++;
@@ -538,7 +559,11 @@ static void prepare(dnn_cpg_t *s) {
         harmonics[DNN_CPG_N_OSC + k] = radius_times(rq, sin_q15(p));
     }
     MARK(1);
-    run_qlayer(&DNN_CPG_C1Z, s->c1_bias, harmonics, NULL, s->c1_pre);
+    run_qlayer(&DNN_CPG_C1Z, NULL, harmonics, NULL, s->c1_pre);
+    for (uint8_t i = 0; i < DNN_CPG_C1_ROWS; ++i) { /* to the robot-embedding part's formats, with the command's term */
+        int8_t shift = (int8_t)(DNN_PGM_I8(DNN_CPG_C1Z_FACC + i) - DNN_PGM_I8(DNN_CPG_C1R_FACC + i));
+        s->c1_pre[i] = shift_round(s->c1_pre[i], shift) + s->c1_bias[i];
+    }
     MARK(2);
     s->prepared = 1;
 }

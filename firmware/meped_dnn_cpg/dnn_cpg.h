@@ -44,6 +44,7 @@ typedef struct {
     float enc_a[DNN_CPG_MAX_FWIDTH], enc_b[DNN_CPG_MAX_FWIDTH];
     float enc_mu, enc_decay, enc_growth;
     uint32_t enc_dphase;
+    int16_t enc_memb[DNN_CPG_MOTION_EMB];
     int32_t enc_c1_bias[DNN_CPG_C1_ROWS];
     uint8_t enc_layer, enc_row, encoding;
     uint8_t have_cmd, have_latest, started, prepared;

@@ -11,9 +11,12 @@
  * the servo outputs stay off.
  *
  * Behaviour: meped_rl/bridge/firmware_model.py (MotionFirmwareModel, the specification), which
- * motion_core.c implements and is tested against. Measured in simavr (benchmarks/firmware_sim.py):
- * a command change re-runs the float motion encoder once (about 120 ms for the default core: the
- * servos hold meanwhile); a step costs what ms_per_step reports.
+ * motion_core.c implements and is tested against. After each step the loop runs the policy's work
+ * between steps (dnn_cpg_background: the next step's Hopf step and harmonics' term, and a slice of
+ * the float motion encoder while a new command is being encoded: it takes effect
+ * DNN_CPG_ENCODER_SLICES periods later, the CPG running on the previous one meanwhile; specification
+ * MotionEncoderSchedule in firmware_model.py). Measured in simavr (benchmarks/firmware_sim.py):
+ * ms_per_step, period_ms_max, command_latency_steps.
  * Build: `make MODEL_DIR=<export folder>` here (Debian: gcc-avr avr-libc arduino-core-avr arduino-mk).
  */
 #include <Arduino.h>
@@ -56,5 +59,6 @@ void loop() {
         dnn_cpg_step(&policy, obs, target);
         motion_apply(&link_state, target, now);
         servo_pwm_write(link_state.target);
+        dnn_cpg_background(&policy);
     }
 }

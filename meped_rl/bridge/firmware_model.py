@@ -212,3 +212,74 @@ class MotionFirmwareModel(FirmwareModel):
         self.fresh = False
         self.steps += 1
         return mask
+
+
+class MotionEncoderSchedule:
+    """When a motion command takes effect in ``firmware/meped_dnn_cpg`` (its ``dnn_cpg.c``): the
+    specification of the background motion encoder, one call per control period in the firmware's
+    order, ``set_command``, ``step``, ``background``.
+
+    - The float motion encoder runs in ``slices`` bounded pieces, one per ``background`` call (after
+      the step): a command given while none is being encoded, and that differs from the one in
+      effect, takes effect at the step ``slices`` periods later; the steps between run the CPG on
+      the previous command. A command given while one is being encoded waits: when that one takes
+      effect, the latest command (if it differs) is encoded next; the commands in between are
+      skipped (a ramp is followed in steps of ``slices`` periods).
+    - A (re)start (``reset``, and the first step ever) runs on the latest command: its step encodes
+      it at once, unless it is already in effect (that step then takes the whole encoder's time).
+    """
+
+    def __init__(self, slices: int) -> None:
+        if slices < 1:
+            raise ValueError(f"slices must be at least 1, got {slices}")
+        self.slices = int(slices)
+        self.in_effect: np.ndarray | None = None
+        self.latest: np.ndarray | None = None
+        self.encoding: np.ndarray | None = None
+        self.left = 0
+        self.restarting = True
+
+    def reset(self) -> None:
+        """An episode (re)start: the next step begins from the oscillators' initial state."""
+        self.restarting = True
+
+    def set_command(self, command: np.ndarray) -> None:
+        self.latest = np.array(command, dtype=np.float32)
+        idle = self.encoding is None and self.in_effect is not None
+        if idle and not np.array_equal(self.latest, self.in_effect):
+            self.encoding, self.left = self.latest.copy(), self.slices
+
+    def step(self) -> np.ndarray:
+        """The command this step runs on."""
+        if self.latest is None:
+            raise ValueError("set_command before the first step")
+        stale = self.in_effect is None or self.encoding is not None or not np.array_equal(self.latest, self.in_effect)
+        if self.in_effect is None or (self.restarting and stale):
+            self.in_effect, self.encoding = self.latest.copy(), None
+        self.restarting = False
+        return self.in_effect
+
+    def background(self) -> bool:
+        """One encoder slice; True when a new command took effect (from the next step on)."""
+        if self.encoding is None:
+            return False
+        self.left -= 1
+        if self.left > 0:
+            return False
+        self.in_effect, self.encoding = self.encoding, None
+        if not np.array_equal(self.latest, self.in_effect):
+            self.encoding, self.left = self.latest.copy(), self.slices
+        return True
+
+
+def commands_in_effect(commands: np.ndarray, restarts: np.ndarray, slices: int) -> np.ndarray:
+    """The command each step runs on (``MotionEncoderSchedule``) for the commands given at each step
+    ``[N, M]`` and the episode starts ``[N]``."""
+    schedule, out = MotionEncoderSchedule(slices), []
+    for cmd, restart in zip(np.asarray(commands, np.float32), np.asarray(restarts, bool), strict=True):
+        if restart:
+            schedule.reset()
+        schedule.set_command(cmd)
+        out.append(schedule.step())
+        schedule.background()
+    return np.stack(out)

@@ -34,9 +34,10 @@ class QLayer:
 
 
 def quantize_layer(w: np.ndarray, b: np.ndarray | None, in_frac: np.ndarray, bits: int, act: str,
-                   out_frac: int = 0) -> QLayer:  # fmt: skip
-    """int weights per row scaled by 2^facc (the largest at full width, the accumulator bounded below
-    2^31 for any int16 input), for integer inputs x_q = x 2^in_frac."""
+                   out_frac: int = 0, in_max: float = 32768.0, extra: np.ndarray | None = None) -> QLayer:  # fmt: skip
+    """int weights per row scaled by 2^facc (the largest at full width), for integer inputs
+    x_q = x 2^in_frac, |x_q| <= in_max; the accumulator stays below 2^31 for any such input, with
+    ``extra`` (per row, real units: the largest magnitude of terms added to it elsewhere)."""
     v = w * np.exp2(-np.asarray(in_frac, dtype=np.float64))[None, :]
     qmax = 2 ** (bits - 1) - 1
     rows = v.shape[0]
@@ -44,7 +45,8 @@ def quantize_layer(w: np.ndarray, b: np.ndarray | None, in_frac: np.ndarray, bit
     for i in range(rows):
         m = float(np.abs(v[i]).max())
         f = 30 if m == 0 else math.floor(math.log2(qmax / m))
-        l1 = float(np.abs(v[i]).sum()) * 32768.0 + (abs(float(b[i])) if b is not None else 0.0)
+        l1 = float(np.abs(v[i]).sum()) * in_max + (abs(float(b[i])) if b is not None else 0.0)
+        l1 += float(extra[i]) if extra is not None else 0.0
         if l1 > 0:
             f = min(f, math.floor(math.log2(_ACC_LIMIT / l1)))
         facc[i] = max(-8, min(f, 30))
@@ -98,7 +100,7 @@ class QModel:
     z_frac: int
     memb_frac: int
     c1z: QLayer  # first complex layer, its harmonics' columns and bias (RAW: precomputed between steps)
-    c1r: QLayer  # its robot-embedding columns, same row formats (TANH, in the step)
+    c1r: QLayer  # its robot-embedding columns (TANH, in the step; the other two terms are shifted to its formats)
     c1m: QLayer  # its motion-embedding columns (RAW, once per command)
     main: list[QLayer]
 
@@ -135,24 +137,24 @@ def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: in
     n_in = wr.shape[1]
     cols_zr, cols_zi = np.arange(n), n_in + np.arange(n)
     cols_memb, cols_remb = n + np.arange(em), np.arange(n + em, n_in)
-    c1_frac = np.concatenate([np.full(2 * n, z_frac), np.full(len(cols_remb), remb_frac)])
-    c1 = quantize_layer(block[:, np.concatenate([cols_zr, cols_zi, cols_remb])], np.concatenate([br, bi]),
-                        c1_frac, bits, "TANH")  # fmt: skip
-    c1z = QLayer(c1.w[:, : 2 * n], c1.b, c1.facc, "RAW", 0, bits)
-    c1r = QLayer(c1.w[:, 2 * n :], None, c1.facc, "TANH", 0, bits)
-    c1m = quantize_layer(block[:, cols_memb], None, np.full(em, memb_frac), bits, "RAW")
+    z_max = math.sqrt(g.mu_range[1])  # the harmonics' radius bound
+    w_z, w_m, b1 = block[:, np.concatenate([cols_zr, cols_zi])], block[:, cols_memb], np.concatenate([br, bi])
+    c1z = quantize_layer(w_z, b1, np.full(2 * n, z_frac), bits, "RAW", in_max=math.ceil(z_max * 2.0**z_frac))
+    c1m = quantize_layer(w_m, None, np.full(em, memb_frac), bits, "RAW")
+    others = np.abs(w_z).sum(1) * z_max + np.abs(w_m).sum(1) * 32768.0 * 2.0**-memb_frac + np.abs(b1)
+    c1r = quantize_layer(block[:, cols_remb], None, np.full(len(cols_remb), remb_frac), bits, "TANH", extra=others)
     main = []
     for i, (wr, wi, br, bi) in enumerate(g.complex_layers[1:], start=1):
         if i < len(g.complex_layers) - 1:
             main.append(quantize_layer(np.block([[wr, -wi], [wi, wr]]), np.concatenate([br, bi]),
-                                       np.full(2 * wr.shape[1], 14), bits, "TANH"))  # fmt: skip
+                                       np.full(2 * wr.shape[1], 14), bits, "TANH", in_max=16384.0))  # fmt: skip
             continue
         w, b = np.concatenate([wr, -wi], axis=1), br
         if g.action_center is not None:  # squash folded in: tanh((r - c) / h)
             w, b = w / g.action_half[:, None], (b - g.action_center) / g.action_half
-            main.append(quantize_layer(w, b, np.full(w.shape[1], 14), output_bits, "TANH"))
+            main.append(quantize_layer(w, b, np.full(w.shape[1], 14), output_bits, "TANH", in_max=16384.0))
         else:  # raw real part, straight in 1e-4 rad counts
             main.append(quantize_layer(w * ANGLE_SCALE, b * ANGLE_SCALE, np.full(w.shape[1], 14), output_bits,
-                                       "LINEAR", 0))  # fmt: skip
+                                       "LINEAR", 0, in_max=16384.0))  # fmt: skip
     del mu
     return QModel(in_frac, robot, z_frac, memb_frac, c1z, c1r, c1m, main)

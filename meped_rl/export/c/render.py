@@ -23,21 +23,25 @@ from meped_rl.export.c.quantize import (
 RUNTIME_DIR = Path(__file__).resolve().parents[3] / "firmware" / "meped_dnn_cpg"
 RUNTIME_FILES: tuple[str, ...] = ("dnn_cpg.c", "dnn_cpg.h", "dnn_cpg_pgm.h")
 MODEL_HEADER = "dnn_cpg_model.h"
-ENCODER_SLICE_MACS = 320  # float multiply-adds of the motion encoder per control period (dnn_cpg_encode)
+ENCODER_SLICE_MACS = 216  # float multiply-adds of the motion encoder per control period (dnn_cpg_background)
+ENCODER_ELU_MACS = 8  # what an ELU row's expf counts for in a slice (about 2500 cycles, a multiply-add 300)
 SIN_TABLE = 1024  # entries of the harmonics' sine table over one turn (+1 for the interpolation)
 
 
-def encoder_slices(layer_shapes: Sequence[tuple[int, int]], slice_macs: int = ENCODER_SLICE_MACS) -> int:
-    """Control periods the background motion encoder takes (``dnn_cpg_encode``): whole float rows,
-    up to ``slice_macs`` multiply-adds per period (at least one row), then one period for the
-    coefficients and the first complex layer's per-command bias. ``layer_shapes``: (rows, cols)."""
+def encoder_slices(layer_shapes: Sequence[tuple[int, int]], slice_macs: int = ENCODER_SLICE_MACS,
+                   elu_macs: int = ENCODER_ELU_MACS) -> int:  # fmt: skip
+    """Control periods the background motion encoder takes (``dnn_cpg_background``): whole float
+    rows, up to ``slice_macs`` multiply-adds per period (at least one row; a row with an ELU, all
+    layers but the last, counts ``elu_macs`` more), then one period for the coefficients and one for
+    the first complex layer's per-command term. ``layer_shapes``: (rows, cols) of each layer."""
     slices, used = 1, 0
-    for rows, cols in layer_shapes:
+    for i, (rows, cols) in enumerate(layer_shapes):
+        cost = cols + (elu_macs if i < len(layer_shapes) - 1 else 0)
         for _ in range(rows):
-            if used > 0 and used + cols > slice_macs:
+            if used > 0 and used + cost > slice_macs:
                 slices, used = slices + 1, 0
-            used += cols
-    return slices + 1
+            used += cost
+    return slices + 2
 
 
 def _c_ident(name: str) -> str:
@@ -96,7 +100,8 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         raise ValueError(f"layouts (observation {obs_layout}, command {cmd_layout}) do not match the core's "
                          f"inputs ({obs_dim}, {cmd_dim})")  # fmt: skip
     qlayers: list[tuple[str, QLayer]] = [(f"ROBOT{i}", layer) for i, layer in enumerate(q.robot)]
-    qlayers += [("C1Z", q.c1z), ("C1R", q.c1r), ("C1M", q.c1m)] + [(f"MAIN{i}", layer) for i, layer in enumerate(q.main)]
+    qlayers += [("C1Z", q.c1z), ("C1R", q.c1r), ("C1M", q.c1m)]
+    qlayers += [(f"MAIN{i}", layer) for i, layer in enumerate(q.main)]
     fwidth = max(max(layer.w.shape) for layer in g.motion_layers)
     width = max(max(layer.w.shape) for _, layer in qlayers)
     out: list[str] = [
@@ -116,7 +121,7 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         f"#define DNN_CPG_MOTION_EMB {g.motion_embedding}",
         f"#define DNN_CPG_MAX_FWIDTH {fwidth}",
         f"#define DNN_CPG_MAX_WIDTH {width}",
-        f"#define DNN_CPG_MAX_ROWS4 {max(-(-layer.w.shape[0] // 4) * 4 for _, layer in qlayers)} /* rows, padded */",
+        f"#define DNN_CPG_MAX_ROWS4 {max(-(-layer.w.shape[0] // 4) * 4 for _, layer in qlayers)}",
         f"#define DNN_CPG_C1_ROWS {q.c1z.w.shape[0]}",
         f"#define DNN_CPG_N_MOTION_LAYERS {len(g.motion_layers)}",
         f"#define DNN_CPG_N_ROBOT_LAYERS {len(q.robot)}",
@@ -130,6 +135,7 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         f"#define DNN_CPG_MEMB_MULT {float(2.0**q.memb_frac)!r}f /* motion embedding in Q{q.memb_frac} */",
         f"#define DNN_CPG_TURN_COUNTS {float(np.float32(2.0**32 / (2.0 * np.pi)))!r}f /* phase counts per rad */",
         f"#define DNN_CPG_ENCODE_MACS {ENCODER_SLICE_MACS} /* float multiply-adds per encoder slice */",
+        f"#define DNN_CPG_ENCODE_ELU_MACS {ENCODER_ELU_MACS} /* what an ELU's expf counts for */",
         f"#define DNN_CPG_ENCODER_SLICES {encoder_slices([layer.w.shape for layer in g.motion_layers])}"
         " /* control periods a new command takes to come into effect */",
         "",
