@@ -73,6 +73,7 @@ SCHEMA: dict[str, Any] = {
         "command_low": Field(list, item=float, length=2),
         "command_high": Field(list, item=float, length=2),
         "reward_weights": {k: _weight for k in REWARD_TERMS},
+        "collision_ends_episode": Field(bool),
     },
     "locomotion": {"checkpoint": Field(str)},
     "actor": {"hidden": _widths, "prior": Field(str, choices=("homing", "none"))},
@@ -116,7 +117,8 @@ def make_behaviour_env(cfg: Config, seed: int, num_envs: int) -> BehaviourEnv:
     e = cfg.env
     return BehaviourEnv(cfg.behaviour, cfg.locomotion.checkpoint, num_envs=num_envs, seed=seed, variant=e.variant,
                         hold_steps=e.hold_steps, time_limit=e.seconds, command_low=e.command_low,
-                        command_high=e.command_high, weights=dict(e.reward_weights.items()), threads=1)
+                        command_high=e.command_high, weights=dict(e.reward_weights.items()),
+                        collision_ends_episode=e.collision_ends_episode, threads=1)
 
 
 def builder_config(cfg: Config, episode_steps: int) -> Config:

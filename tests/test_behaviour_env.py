@@ -257,3 +257,14 @@ def test_the_untrained_actor_with_the_homing_prior_steers_to_the_beacon():
     torch.testing.assert_close(action, expected)
     assert action[1, 1] > 0 > action[2, 1]  # turns toward the beacon's side
     assert action[2, 0] < -0.99  # the beacon behind: no forward speed
+
+
+@pytest.mark.parametrize("ends", [True, False])
+def test_a_box_against_the_body_is_a_collision_that_ends_training_episodes(core, ends):
+    env = BehaviourEnv("obstacles", DNNCPGActor(core), num_envs=2, seed=3, collision_ends_episode=ends)
+    td = env.reset()
+    env.inner.base_env.robots[0].physics.model.ptr.body("box_3").pos[:] = (0.18, 0.0, 0.15)  # 6 cm from the base
+    td = env.step(td.set("action", torch.zeros(2, 2)))["next"]
+    assert td["collision"][:, 0].tolist() == [True, False]
+    assert td["reward_terms", "collision"][:, 0].tolist() == [-5.0, 0.0]
+    assert td["terminated"][:, 0].tolist() == [ends, False]

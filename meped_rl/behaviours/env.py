@@ -10,9 +10,16 @@ One behaviour step of :class:`BehaviourEnv`:
 2. for ``hold_steps`` control steps (50 Hz) the command is written into the locomotion env's
    ``command`` and the frozen DNN-CPG actor (no gradient, ``requires_grad=False``) turns it into the
    joint targets of the arena env (``make_env("obstacles" | "search")``);
-3. the episode of a robot ends at its first success (``terminated``), fall (``terminated``) or time
-   limit (``truncated``) inside the hold; its observation and reward stop there (a robot that
-   fell or timed out is restarted by the locomotion env at once, and again by this env's reset).
+3. the episode of a robot ends at its first success (``terminated``), fall (``terminated``), collision
+   (``terminated``, only with ``collision_ends_episode``) or time limit (``truncated``) inside the hold;
+   its observation and reward stop there (a robot that fell or timed out is restarted by the locomotion
+   env at once, and again by this env's reset).
+
+**[choose] Training ends an episode at its first collision** (``collision_ends_episode``, the recipe's
+default): with the penalty paid once instead of at every step against a wall, walking toward the goal is
+worth more than standing still from any start (10 per m of progress against 5 for the contact), where
+with per-step penalties a 10-minute run learnt to stand still (no progress, no collision). The evaluation
+(``meped_rl.behaviours.evaluation``) lets episodes run on after contacts and counts them.
 
 **[choose] hold_steps = 10 (0.2 s, 5 Hz)**: the scripted baselines' rate (``baselines.BEHAVIOUR_RATE``),
 a third of a trot period at 0.6 s, so one command lasts long enough for the CPG's rhythm and amplitude to
@@ -115,7 +122,8 @@ class BehaviourEnv(EnvBase):
                  num_envs: int = 1, seed: int = 0, variant: str = "simplified", hold_steps: int = HOLD_STEPS,
                  time_limit: float = BEHAVIOUR_TIME_LIMIT, command_low: Sequence[float] = COMMAND_LOW,
                  command_high: Sequence[float] = COMMAND_HIGH,
-                 weights: RewardWeights | Mapping[str, float] | None = None, threads: int = 1) -> None:
+                 weights: RewardWeights | Mapping[str, float] | None = None, collision_ends_episode: bool = False,
+                 threads: int = 1) -> None:
         if task != "obstacles":
             raise ValueError(f"BehaviourEnv learns the 'obstacles' task (beacon + range), got {task!r}")
         if not isinstance(hold_steps, int) or hold_steps < 1:
@@ -126,6 +134,7 @@ class BehaviourEnv(EnvBase):
                              f"= {hold_steps * CONTROL_TIMESTEP} s")
         super().__init__(batch_size=torch.Size([num_envs]))
         self.task, self.hold_steps, self.variant = task, hold_steps, variant
+        self.collision_ends_episode = bool(collision_ends_episode)
         self.episode_steps = int(round(steps)) // hold_steps
         self.low, self.high = check_command_box(command_low, command_high)
         self.weights = weights if isinstance(weights, RewardWeights) else RewardWeights(**(weights or {}))
@@ -216,11 +225,12 @@ class BehaviourEnv(EnvBase):
             out, inner = self.inner.step_and_maybe_reset(inner)
             nxt = out["next"]
             live = ~ended
-            contact_steps += nxt["collision"][:, 0].numpy() & live
+            hit = nxt["collision"][:, 0].numpy() & live
+            contact_steps += hit
             won = nxt["success"][:, 0].numpy() & live
             fall = nxt["terminated"][:, 0].numpy() & live & ~won
             timeout = nxt["truncated"][:, 0].numpy() & live & ~won & ~fall
-            newly = won | fall | timeout
+            newly = won | fall | timeout | (hit & self.collision_ends_episode)
             self._set_obs(np.flatnonzero(live), nxt)  # the last observation of every robot still running
             success |= won
             fell |= fall
@@ -235,7 +245,7 @@ class BehaviourEnv(EnvBase):
         progress = self._distance - distance
         self._distance = distance
         reward, terms = behaviour_reward(progress, success, contact_steps > 0, fell, self._range[:, -1], self.weights)
-        terminated = success | fell
+        terminated = success | fell | ((contact_steps > 0) & self.collision_ends_episode)
         as_col = lambda x, dtype=torch.float32: torch.as_tensor(x[:, None], dtype=dtype)  # noqa: E731
         return self._observation({
             "progress": as_col(progress), "success": as_col(success, torch.bool),

@@ -44,11 +44,11 @@ task's command (fixed at 0 here); the behaviour's reward, per behaviour step
   at 0.1 m/s a 0.2 s step earns at most 0.2;
 - ``success``: ``+10`` at the step that reaches the goal (``SUCCESS_RADIUS``), as much as 1 m of progress:
   worth finishing instead of hovering near the goal;
-- ``collision``: ``-2`` for a step with any non-foot contact with the arena: ten steps of full-speed
-  progress, so pushing along a wall never pays, while a detour of a few steps does;
+- ``collision``: ``-5`` for a step with any non-foot contact with the arena (half a metre of progress);
+  training ends the episode there (``BehaviourEnv(collision_ends_episode=True)``), so it is paid once;
 - ``fall``: ``-10`` when the locomotion policy falls (the episode ends): the behaviour must not steer the
   gait into one (the command box is the one the DNN-CPG tracks without falls);
-- ``proximity``: ``-1 x max(0, 1 - range / PROXIMITY_RANGE)`` (0.3 m) of the range finder at the step's end:
+- ``proximity``: ``-0.5 x max(0, 1 - range / PROXIMITY_RANGE)`` (0.3 m) of the range finder at the step's end:
   a warning before the contact, from the sensor the actor reads (a contact is rarer and comes later).
 """
 
@@ -170,9 +170,9 @@ class RewardWeights:
 
     progress: float = 10.0
     success: float = 10.0
-    collision: float = 2.0
+    collision: float = 5.0
     fall: float = 10.0
-    proximity: float = 1.0
+    proximity: float = 0.5
 
     def __post_init__(self) -> None:
         for name in REWARD_TERMS:

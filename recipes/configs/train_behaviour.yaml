@@ -16,12 +16,13 @@ env:
   hold_steps: 10          # control steps (20 ms) a command is held: 5 Hz (meped_rl.behaviours.env)
   command_low: [0.0, -0.5]    # [v_forward (m/s), yaw_rate (rad/s)] at action -1: what the DNN-CPG tracks
   command_high: [0.1, 0.5]    # ... at action +1
+  collision_ends_episode: true   # a contact ends the training episode (meped_rl.behaviours.env)
   reward_weights:         # meped_rl.envs.arena.behaviour_reward
     progress: 10.0        # per m the goal distance falls
     success: 10.0         # at the step that reaches the goal
-    collision: 2.0        # per behaviour step with a non-foot contact (negated)
+    collision: 5.0        # per behaviour step with a non-foot contact (negated): once, as it ends the episode
     fall: 10.0            # per fall of the locomotion policy (negated)
-    proximity: 1.0        # x max(0, 1 - range / 0.3 m) per behaviour step (negated)
+    proximity: 0.5        # x max(0, 1 - range / 0.3 m) per behaviour step (negated)
 
 locomotion:
   checkpoint: outputs/default/pretrain/checkpoint.pt   # the frozen DNN-CPG (pre-training or ddpg/actor_*.pt)
@@ -38,11 +39,11 @@ exploration:
   kind: gaussian          # gaussian | ou (its dt is the control step's: far slower than a behaviour step)
   sigma_init: 0.4         # std in action units ([-1, 1] spans the command box)
   sigma_end: 0.1
-  annealing_iterations: 60  # collector iterations from sigma_init to sigma_end
+  annealing_iterations: 30  # collector iterations from sigma_init to sigma_end
   ou_theta: 0.15
 
 collector:
-  total_frames: 240000    # behaviour steps of the whole run (warm-up included): 100 iterations of 8 x 300
+  total_frames: 96000     # behaviour steps of the whole run (warm-up included): 40 iterations of 8 x 300
   warmup_frames: 4800     # frames before the first update
   warmup_policy: random   # random (uniform commands) | policy
 
@@ -55,7 +56,7 @@ optim:
   actor_lr: 3.0e-4
   critic_lr: 1.0e-3
   weight_decay: 0.0
-  gamma: 0.97             # 33 behaviour steps (6.6 s) horizon
+  gamma: 0.98             # 50 behaviour steps (10 s) horizon: a detour round an obstacle
   tau: 0.005
   max_grad_norm: 10.0
   loss_function: l2
