@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from meped_rl.assets import actuator_ranges
+from meped_rl.bridge.firmware_model import commands_in_effect
 from meped_rl.export.c import avr, graph, host, quantize, render
 from meped_rl.export.pipeline import observation_layout
 from meped_rl.modules import DNNCPG, ROBOT_STATE_KEYS
@@ -60,23 +61,74 @@ def _export(core, tmp_path, obs, cmd, cmd_layout=COMMAND_LAYOUT, **kw):
     return render.write_c_export(core, tmp_path / "c", (obs, cmd), OBS_LAYOUT, cmd_layout, **kw)
 
 
+def _slices(d) -> int:
+    header = (d / render.MODEL_HEADER).read_text()
+    return int(re.search(r"#define DNN_CPG_ENCODER_SLICES (\d+)", header).group(1))
+
+
+def _starts(n: int) -> np.ndarray:
+    out = np.zeros(n, bool)
+    out[0] = True
+    return out
+
+
 @pytest.mark.parametrize(("weight_bits", "tol"), [(16, TOL_RAD), (8, 2 * TOL_RAD)])
 def test_host_build_reproduces_the_torch_core_over_300_steps(tmp_path, weight_bits, tol):
     # A random core with a strongly used robot-state encoder and wide inputs: int16 weights meet the
-    # issue's 0.01 rad; int8 hidden weights stay within 0.02 rad here (0.0037 rad on the pre-trained
-    # core's rollout, benchmarks/firmware_sim.py), the last layer being int16 in both.
+    # issue's 0.01 rad; int8 hidden weights stay within 0.02 rad here (0.005 rad on the default
+    # core's rollout, benchmarks/firmware_sim.py), the last layer being int16 in both. The command
+    # changes half-way: the torch core gets it when the C encoder has it in effect
+    # (commands_in_effect: DNN_CPG_ENCODER_SLICES steps later), the C policy meanwhile runs on the
+    # previous one, so the torch core given the change at once is further off in the meantime.
     _need_cc()
     core = _core()
     obs, cmd = _inputs(300)
-    policy = host.load_host_policy(_export(core, tmp_path, obs, cmd, weight_bits=weight_bits))
+    d = _export(core, tmp_path, obs, cmd, weight_bits=weight_bits)
+    policy = host.load_host_policy(d)
     ours = np.stack([policy.step(o, c) for o, c in zip(obs, cmd, strict=True)])
-    ref = _torch_actions(core, obs, cmd)
+    slices = _slices(d)
+    assert slices == render.encoder_slices([layer.w.shape for layer in graph.extract(core).motion_layers]) > 1
+    ref = _torch_actions(core, obs, commands_in_effect(cmd, _starts(300), slices))
     err = np.abs(ours - ref).max()
     assert err < tol, err
     assert np.abs(ref).std(0).min() > 0.02  # the targets move: the check is not on a constant
+    if weight_bits == 16:  # (with int8 weights the rounding hides it)
+        at_once, window = _torch_actions(core, obs, cmd), slice(150, 150 + slices)
+        assert np.abs(ours - at_once)[window].max() > 2 * np.abs(ours - ref)[window].max()  # the latency is real
     # reset() restarts the oscillators like a fresh episode
     policy.reset()
     np.testing.assert_allclose(policy.step(obs[0], cmd[0]), ours[0], atol=1e-12)
+
+
+def test_the_command_in_effect_follows_the_schedule(tmp_path):
+    # firmware_model.MotionEncoderSchedule is the specification: a change takes effect
+    # DNN_CPG_ENCODER_SLICES steps later, a ramp is followed in steps of that many, a restart
+    # encodes the latest command at once.
+    _need_cc()
+    core = _core()
+    obs, _ = _inputs(80)
+    cmd = np.zeros((80, 4), np.float32)
+    cmd[:, 0] = 1.0
+    cmd[:, 3] = 0.05
+    cmd[10:, 3] = 0.07  # a change
+    cmd[30:50, 3] = 0.07 + 0.001 * np.arange(20)  # a ramp: a new command every step
+    restarts = np.zeros(80, bool)
+    restarts[[0, 62]] = True  # a restart while the ramp's last command is being encoded
+    d = _export(core, tmp_path, obs, cmd)
+    slices = _slices(d)
+    spec = commands_in_effect(cmd, restarts, slices)
+    assert not np.array_equal(spec[10 + slices - 1], cmd[10]) and np.array_equal(spec[10 + slices], cmd[10])
+    policy = host.load_host_policy(d)
+    after = []
+    for o, c, r in zip(obs, cmd, restarts, strict=True):
+        if r:
+            policy.reset()
+        policy.step_q(o, c)
+        after.append(policy.command_in_effect())  # the command the next step runs on
+    for t in range(79):
+        if not restarts[t + 1]:
+            np.testing.assert_array_equal(after[t], spec[t + 1], err_msg=f"step {t + 1}")
+    assert len({tuple(c) for c in spec[30:62]}) > 2  # the ramp was followed, in steps
 
 
 def test_a_three_number_command_follows_the_core(tmp_path):
@@ -108,6 +160,33 @@ def test_header_offsets_follow_the_observation_layout(tmp_path):
     assert f"#define DNN_CPG_OBS_DIM {at}" in header
     with pytest.raises(ValueError, match="do not match the core's inputs"):
         _export(core, tmp_path, obs, cmd, cmd_layout=[{"name": "v", "size": 3, "unit": "m/s"}])
+
+
+@pytest.mark.parametrize("bits", quantize.WEIGHT_BITS)
+def test_kernel_tables_give_the_integer_layer(bits):
+    # The runtime's tables (offset-binary weights in groups of four rows, biases with the offsets'
+    # terms, dnn_cpg.c) read back as the kernels do, modulo 2^32, against the plain integer product.
+    rng = np.random.default_rng(bits)
+    rows, cols, qmax = 7, 19, 2 ** (bits - 1) - 1
+    layer = quantize.QLayer(rng.integers(-qmax, qmax + 1, (rows, cols)), rng.integers(-(2**26), 2**26, rows),
+                            np.zeros(rows, np.int64), "RAW", 0, bits)  # fmt: skip
+    lim = 32768 if bits == 8 else 2048  # the true sums within int32, as quantize_layer bounds them
+    x = rng.integers(-lim, lim, cols)
+    data = quantize.kernel_tables(layer)
+    width = bits // 8
+    group = 16 + 4 * cols * width
+    assert data.size == 2 * group  # rows padded to 8
+    xo = (x + 32768).astype(np.uint64)
+    corr = (-(1 << (bits - 1)) * int(xo.sum())) % 2**32
+    got = []
+    for g in range(2):
+        block = data[g * group : (g + 1) * group].astype(np.uint64)
+        acc = block[:16].reshape(4, 4) @ (np.uint64(1) << (8 * np.arange(4, dtype=np.uint64)))
+        w = block[16:].reshape(cols, 4, width) @ (np.uint64(1) << (8 * np.arange(width, dtype=np.uint64)))
+        got.append((acc + corr + (w * xo[:, None]).sum(0)) % 2**32)
+    got = np.concatenate(got)[:rows].astype(np.int64)
+    got = np.where(got >= 2**31, got - 2**32, got)
+    np.testing.assert_array_equal(got, layer.w @ x + layer.b)
 
 
 def test_quantized_rows_use_the_width_and_cannot_overflow():
@@ -150,8 +229,9 @@ def test_refuses_what_it_does_not_implement(tmp_path):
 def test_avr_build_in_simavr_matches_the_host_build(tmp_path):
     core = _core()
     obs, cmd = _inputs(30)
+    cmd[15:, -1] = 0.09  # the command changes at step 15
     reset = np.zeros(30, bool)
-    reset[[0, 20]] = True  # an episode restart in the middle
+    reset[[0, 24]] = True  # an episode restart
     d = _export(core, tmp_path, obs, cmd)
     sim = avr.simulate_avr(d, obs, cmd, reset)
     policy = host.load_host_policy(d)
@@ -160,12 +240,19 @@ def test_avr_build_in_simavr_matches_the_host_build(tmp_path):
         if r:
             policy.reset()
         ours.append(policy.step_q(o, c))
-    # the same integer pipeline; the float parts (Hopf step, motion encoder) use avr-libc's libm
+    # the same integer pipeline; the float parts (Hopf radius, motion encoder) use avr-libc's libm
     assert np.abs(sim.targets_q.astype(int) - np.stack(ours).astype(int)).max() <= 2
-    assert np.all(sim.step_cycles > 1000) and sim.command_cycles[0] > sim.command_cycles[1]
-    assert sim.command_cycles[15] > sim.command_cycles[14]  # the command changed at step 15: encoder re-run
+    slices = _slices(d)
+    # the first step encodes its command at once; the change is encoded between steps and takes
+    # effect after DNN_CPG_ENCODER_SLICES of them, the steps meanwhile costing what the others do
+    steady = np.median(sim.step_cycles[1:])
+    assert sim.step_cycles[0] > 3 * steady and np.all(sim.step_cycles[1:24] < 1.1 * steady)
+    assert np.flatnonzero(sim.took_effect).tolist() == [15 + slices - 1]
+    assert sim.background_cycles[15] > 1.2 * np.median(sim.background_cycles[1:])
     total_sram = sim.policy_sizes["data"] + sim.policy_sizes["bss"] + sim.stack_bytes
     assert 0 < sim.stack_bytes and total_sram < 8192
+    profile = avr.profile_avr(d, obs, cmd, reset)
+    assert set(profile) == {name for name in avr.PROFILE_STAGES if name} and min(profile.values()) > 0
 
 
 @pytest.mark.parametrize("steps", [200, pytest.param(1000, marks=pytest.mark.slow)])

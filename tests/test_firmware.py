@@ -330,3 +330,24 @@ def test_dnn_cpg_firmware_builds_and_fits(tmp_path):
     assert text + data <= 128 * 1024 and data + bss <= 6 * 1024 - 1024
     if shutil.which("avr-nm"):
         avr._check_low_flash(elf)
+
+
+# -- the DNN-CPG's background motion encoder: its schedule (firmware_model.MotionEncoderSchedule) --------------
+def test_motion_encoder_schedule_by_hand():
+    from meped_rl.bridge.firmware_model import commands_in_effect
+
+    a, b = np.array([0.05, 0.0]), np.array([0.08, 0.1])
+    ramp = [np.array([0.1 + 0.01 * i, 0.0]) for i in range(8)]
+    cmd = [a] * 5 + [b] * 5 + ramp + [ramp[-1]] * 6
+    starts = np.zeros(len(cmd), bool)
+    starts[0] = True
+    got = commands_in_effect(np.stack(cmd), starts, slices=3)
+    names = {tuple(np.float32(v)): k for k, v in [("a", a), ("b", b)] + [(f"r{i}", r) for i, r in enumerate(ramp)]}
+    seq = "".join(f"{names[tuple(c)]} " for c in got).split()
+    # b given at step 5 takes effect at 8; the ramp from step 10: r0 at 13, then the latest when that
+    # one took effect (r2 at 16, r5 at 19), the ramp's end r7 at 22
+    assert seq == ["a"] * 8 + ["b"] * 5 + ["r0"] * 3 + ["r2"] * 3 + ["r5"] * 3 + ["r7"] * 2
+    starts[20] = True  # a restart while r7 is being encoded: it takes effect at once
+    assert names[tuple(commands_in_effect(np.stack(cmd), starts, slices=3)[20])] == "r7"
+    with pytest.raises(ValueError, match="slices must be at least 1"):
+        commands_in_effect(np.stack(cmd), starts, slices=0)
