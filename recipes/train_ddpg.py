@@ -168,6 +168,9 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     random.seed(cfg.seed)
     ckpt_dir = out / "checkpoint"
     resume_from = open_resume(cfg, out) if cfg.resume else None
+    if resume_from is None:  # a fresh run into a used folder starts its logs afresh instead of appending
+        (out / "eval.jsonl").unlink(missing_ok=True)
+        shutil.rmtree(out / "logs", ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
 

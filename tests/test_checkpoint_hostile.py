@@ -310,3 +310,10 @@ def test_a_replay_buffer_smaller_than_the_batch_is_refused_at_start_up(tmp_path,
     assert _main(tmp_path, "replay_buffer.size=4", "collector.total_frames=40") == 2
     err = capsys.readouterr().err
     assert "replay_buffer.size" in err and "optim.batch_size" in err
+
+
+def test_a_fresh_run_into_a_used_folder_starts_its_logs_afresh(run):
+    before = (run / "eval.jsonl").read_text().splitlines()
+    RECIPE.train(_cfg("collector.total_frames=20"), run)  # resume=false: a new run in the same folder
+    after = [json.loads(line)["frames"] for line in (run / "eval.jsonl").read_text().splitlines()]
+    assert len(before) >= 2 and after == sorted(after) and after[0] == 0 and max(after) <= 20
