@@ -19,13 +19,14 @@ class HostPolicy:
     ``dnn_cpg_background`` (a slice of the motion encoder, the next Hopf step): a new command takes
     effect ``DNN_CPG_ENCODER_SLICES`` steps later (``command_in_effect``)."""
 
-    def __init__(self, library: Path, obs_dim: int, cmd_dim: int, action_dim: int) -> None:
+    def __init__(self, library: Path, obs_dim: int, cmd_dim: int, action_dim: int, encoder_slices: int) -> None:
         import ctypes
 
         self._ct = ctypes
         self.lib = ctypes.CDLL(str(library))
         self.lib.dnn_cpg_sizeof.restype = ctypes.c_uint16
         self.obs_dim, self.cmd_dim, self.action_dim = obs_dim, cmd_dim, action_dim
+        self.encoder_slices = encoder_slices  # steps a new command takes to come into effect
         self._state = ctypes.create_string_buffer(int(self.lib.dnn_cpg_sizeof()))
         self._obs = (ctypes.c_float * obs_dim)()
         self._cmd = (ctypes.c_float * cmd_dim)()
@@ -86,4 +87,5 @@ def load_host_policy(export_dir: str | Path) -> HostPolicy:
         raise ValueError(f"{export_dir}/{MODEL_HEADER} lacks {name}")
 
     lib = build_host(export_dir)
-    return HostPolicy(lib, define("DNN_CPG_OBS_DIM"), define("DNN_CPG_MOTION_DIM"), define("DNN_CPG_ACTION_DIM"))
+    return HostPolicy(lib, define("DNN_CPG_OBS_DIM"), define("DNN_CPG_MOTION_DIM"), define("DNN_CPG_ACTION_DIM"),
+                      define("DNN_CPG_ENCODER_SLICES"))  # fmt: skip

@@ -6,7 +6,10 @@
    fixed-point formats;
 2. the C folder is written under a staging name, compiled for the host, and driven through
    ``meped_rl.export.simulate.check_closed_loop`` (``steps`` steps in the simulator, every joint target
-   within ``tol`` of the eager policy's, ``ExportValidationError`` otherwise);
+   within ``tol`` of the eager policy's, ``ExportValidationError`` otherwise). The eager policy is
+   given the commands the C policy has in effect (``ScheduledReference``: its motion encoder runs
+   between steps, so a new command takes effect ``DNN_CPG_ENCODER_SLICES`` steps later,
+   ``meped_rl.bridge.firmware_model.MotionEncoderSchedule``);
 3. only then is it renamed to ``<out_dir>/<name>_c/`` with ``<name>_c.json`` beside it: the metadata
    of the other artefacts (layouts, joint names and ranges, control period, command limits, weights
    hash) with ``artefact: "c"``, the C build's figures and the measured check. A failed folder is deleted.
@@ -49,6 +52,25 @@ class HostRunner:
     def __call__(self, observation: Tensor, command: Tensor, state: Tensor) -> tuple[Tensor, Tensor]:
         action = self.policy.step(np.asarray(observation[0]), np.asarray(command[0]))
         return torch.as_tensor(action, dtype=torch.float32)[None], state
+
+
+class ScheduledReference:
+    """The eager policy given, at each step, the command the C policy runs on
+    (``MotionEncoderSchedule``); an all-zero state (an episode start) restarts the schedule too."""
+
+    def __init__(self, policy: nn.Module, encoder_slices: int) -> None:
+        from meped_rl.bridge.firmware_model import MotionEncoderSchedule
+
+        self.policy, self.schedule = policy, MotionEncoderSchedule(encoder_slices)
+
+    def __call__(self, observation: Tensor, command: Tensor, state: Tensor) -> tuple[Tensor, Tensor]:
+        if not bool(state.any()):
+            self.schedule.reset()
+        self.schedule.set_command(command[0].numpy())
+        in_effect = torch.as_tensor(self.schedule.step(), dtype=command.dtype)[None]
+        out = self.policy(observation, in_effect, state)
+        self.schedule.background()
+        return out
 
 
 def _calibration_rollout(policy: nn.Module, env: Any, obs_layout: list[dict[str, Any]],
@@ -102,9 +124,10 @@ def export_c(core: nn.Module, out_dir: str | Path, env_factory: Callable[[], Any
         calib = _calibration_rollout(policy, env_factory(), layout, calibration_steps)
         info = {"policy": model["class"], "calibration": f"{calibration_steps} closed-loop simulator steps"}
         write_c_export(core, staging, calib, layout, meta["command"], weight_bits=weight_bits, info=info)
-        runner = HostRunner(load_host_policy(staging), layout, str(final))
-        report = check_closed_loop(runner, env_factory(), policy, steps=steps, tol=tol,
-                                   reference_initial_state=policy.initial_state(1))
+        host = load_host_policy(staging)
+        runner = HostRunner(host, layout, str(final))
+        report = check_closed_loop(runner, env_factory(), ScheduledReference(policy, host.encoder_slices), steps=steps,
+                                   tol=tol, reference_initial_state=policy.initial_state(1))  # fmt: skip
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -114,6 +137,7 @@ def export_c(core: nn.Module, out_dir: str | Path, env_factory: Callable[[], Any
     staging.rename(final)
     meta["validation"] = report
     meta["c"] = {"folder": final.name, "model_header": MODEL_HEADER, "weight_bits": weight_bits,
-                 "action_unit": "1e-4 rad counts (int16), as the serial protocol"}  # fmt: skip
+                 "action_unit": "1e-4 rad counts (int16), as the serial protocol",
+                 "command_latency_steps": host.encoder_slices}  # fmt: skip
     Path(f"{final}.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
     return final
