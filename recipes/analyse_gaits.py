@@ -4,8 +4,8 @@ curves, a 20 s speed ramp and footfall diagrams, for the scripted gait controlle
     .venv/bin/python recipes/analyse_gaits.py                                  # scripted + pretrained
     .venv/bin/python recipes/analyse_gaits.py --policies scripted --episodes 2 --seconds 4 --sweep 4
 
-For each policy (``recipes/evaluate.py``'s: ``scripted`` the gait controller, ``pretrained`` / ``ddpg``
-checkpoints), on flat ground (``walk``) without randomisation:
+For each policy (``recipes/evaluate.py``'s: ``scripted`` the gait controller, ``pretrained`` / ``calibrated`` /
+``ddpg`` checkpoints), on flat ground (``walk``) without randomisation:
 
 1. **speed sweep**: ``--sweep`` straight commands from 0.02 m/s to the fastest straight gait of the measured
    library, ``--episodes`` episodes of ``--seconds`` each (one batched env); per command the achieved speed,
@@ -163,8 +163,9 @@ def speed_ramp(evaluate: ModuleType, cfg: Any, name: str, top: float, args: argp
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policies", nargs="+", default=["scripted", "pretrained"],
-                        choices=("scripted", "pretrained", "ddpg"))
+                        choices=("scripted", "pretrained", "calibrated", "ddpg"))
     parser.add_argument("--pretrained-checkpoint", default="outputs/default/pretrain/checkpoint.pt")
+    parser.add_argument("--calibrated-checkpoint", default="outputs/default/calibrate/checkpoint.pt")
     parser.add_argument("--ddpg-checkpoint", default="outputs/default/ddpg/actor_best.pt")
     parser.add_argument("--variant", default="simplified", choices=("simplified", "meped"))
     parser.add_argument("--sweep", type=int, default=10, help="commanded speeds from 0.02 m/s to the fastest")
@@ -183,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = evaluate.load_evaluate_config(overrides=[
             f"seed={args.seed}", f"variants=[{args.variant}]", f"pretrained_checkpoint={args.pretrained_checkpoint}",
-            f"ddpg_checkpoint={args.ddpg_checkpoint}", "video.enabled=false"])
+            f"calibrated_checkpoint={args.calibrated_checkpoint}", f"ddpg_checkpoint={args.ddpg_checkpoint}",
+            "video.enabled=false"])
     except ConfigError as err:
         print(f"analyse_gaits: {err}", file=sys.stderr)
         return 2
