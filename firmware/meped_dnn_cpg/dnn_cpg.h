@@ -6,16 +6,19 @@
  *     from them the Hopf coefficients, the phase increment and the motion embedding's contribution
  *     to the first complex layer (a per-command bias). omega0 must be float-exact: the oscillator
  *     phase integrates it over thousands of steps. It runs in the background, a bounded slice per
- *     control period (dnn_cpg_encode, after the step): a new command takes effect
+ *     control period (dnn_cpg_background, after the step): a new command takes effect
  *     DNN_CPG_ENCODER_SLICES steps later, the CPG running on the previous one meanwhile
  *     (specification: meped_rl/bridge/firmware_model.py:MotionEncoderSchedule). Only a (re)start
  *     encodes at once, in its first step;
- *   - every step: the exact Hopf step (one float radius shared by all harmonics, a 32-bit phase
- *     accumulator, the harmonics r (cos k phi, sin k phi) from a sine table), then the robot-state
- *     encoder and the complex layers in fixed point: int8 (or int16) weights with a power-of-two
- *     scale per output row, int16 activations, 32-bit accumulators (an AVR assembly kernel over four
- *     rows at a time), tanh and ELU by table with linear interpolation; the last layer has the
- *     squash folded in and yields the joint targets in 1e-4 rad counts (the serial protocol's unit).
+ *   - between steps (dnn_cpg_background, after the step): the next step's exact Hopf step (one
+ *     float radius shared by all harmonics, a 32-bit phase accumulator, the harmonics
+ *     r (cos k phi, sin k phi) from a sine table) and the harmonics' term of the first complex
+ *     layer, which does not depend on the observation;
+ *   - the step: the robot-state encoder and the rest of the complex layers in fixed point: int8 (or
+ *     int16) weights with a power-of-two scale per output row, int16 activations, 32-bit
+ *     accumulators (an AVR assembly kernel over a whole layer, four rows per activation load),
+ *     tanh and ELU by table with linear interpolation; the last layer has the squash folded in
+ *     and yields the joint targets in 1e-4 rad counts (the serial protocol's unit).
  * The model (sizes, layouts, formats, weights) is the generated header dnn_cpg_model.h
  * (meped_rl/export/c/render.py). */
 #ifndef MEPED_DNN_CPG_H
@@ -54,7 +57,7 @@ typedef struct {
  * encodes the latest command first if it is not the one in effect). */
 void dnn_cpg_reset(dnn_cpg_t *s);
 /* Give the motion command (DNN_CPG_MOTION_DIM values, layout in dnn_cpg_model.h). A command that
- * differs from the one in effect is encoded by dnn_cpg_encode (when the encoder is busy, the latest
+ * differs from the one in effect is encoded by dnn_cpg_background (when the encoder is busy, the latest
  * command is encoded next). */
 void dnn_cpg_set_command(dnn_cpg_t *s, const float *cmd);
 /* One control step: observation (DNN_CPG_OBS_DIM values, layout in dnn_cpg_model.h) -> joint

@@ -109,8 +109,8 @@ def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: in
                            margin: float = CALIBRATION_MARGIN) -> QModel:  # fmt: skip
     """Formats from the calibration inputs ``obs [N, D]``, ``cmd [N, M]`` and the quantised layers:
     ``bits`` wide weights everywhere but in the last layer, ``output_bits`` there (its rounding goes
-    straight into the joint targets: with int8 it alone moved them by up to 6e-3 rad on a rollout of
-    the pre-trained core, measured against the float64 graph)."""
+    straight into the joint targets; int8 there saves 0.8 ms of the AVR step, int16 keeps a margin:
+    ``benchmarks/firmware_sim.py`` measures both)."""
     for name, value in (("weight_bits", bits), ("output_weight_bits", output_bits)):
         if value not in WEIGHT_BITS:
             raise ValueError(f"{name} must be one of {WEIGHT_BITS}, got {value}")
