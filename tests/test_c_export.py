@@ -214,6 +214,10 @@ def test_refuses_what_it_does_not_implement(tmp_path):
         graph.extract(DNNCPG(num_oscillators=4, activation="modrelu"))
     with pytest.raises(ValueError, match="weight_bits must be one of"):
         _export(_core(), tmp_path, obs, cmd, weight_bits=4)
+    torch.manual_seed(0)
+    wide = DNNCPG(num_oscillators=4, motion_dim=4, motion_hidden=(16,), robot_hidden=(16,), mlp_hidden=(128,)).eval()
+    with pytest.raises(ValueError, match=r"MAIN0 8x256.*at most 252 x 255"):
+        _export(wide, tmp_path, obs, cmd)
 
     class Shifted(DNNCPG):  # a forward the export's reading of the weights does not describe
         def forward(self, *args, **kw):
