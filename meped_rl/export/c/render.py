@@ -102,8 +102,8 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
     qlayers: list[tuple[str, QLayer]] = [(f"ROBOT{i}", layer) for i, layer in enumerate(q.robot)]
     qlayers += [("C1Z", q.c1z), ("C1R", q.c1r), ("C1M", q.c1m)]
     qlayers += [(f"MAIN{i}", layer) for i, layer in enumerate(q.main)]
-    shapes = [(name, layer.w.shape) for name, layer in qlayers] + [(f"M{i}", layer.w.shape)
-                                                                  for i, layer in enumerate(g.motion_layers)]  # fmt: skip
+    shapes = [(name, layer.w.shape) for name, layer in qlayers]
+    shapes += [(f"M{i}", layer.w.shape) for i, layer in enumerate(g.motion_layers)]
     too_big = [f"{name} {rows}x{cols}" for name, (rows, cols) in shapes if rows > 252 or cols > 255]
     if too_big:
         raise ValueError(f"layers {too_big}: the runtime counts rows (padded to 4) and columns in 8 bits, at most "
