@@ -5,7 +5,9 @@ control steps on the flat ``walk`` task at a fixed forward command (``meped_rl.t
 env, metrics and summary, so the figures are those of the rest of the project):
 
 - the C policy (``HostPolicy``) drives the robot; the torch core sees the same observations with its
-  own CPG state, and the largest joint-target difference over the rollout is recorded;
+  own CPG state and the commands the C policy has in effect (its motion encoder runs between steps:
+  ``meped_rl.bridge.firmware_model.MotionEncoderSchedule``), and the largest joint-target difference
+  over the rollout is recorded;
 - the torch core drives the robot.
 
 Each rollout reports forward speed, yaw rate (base yaw change over the elapsed time), falls and COT.
@@ -41,8 +43,9 @@ class _TorchDriver:
         self.core, self.state, self.layout = core.eval(), None, _obs_layout()
         self.inputs: list[tuple[np.ndarray, np.ndarray, bool]] = []
 
-    def act(self, td: Any) -> torch.Tensor:
-        obs, cmd = observation_vector(td, self.layout), td["command"].to(torch.float32)
+    def act(self, td: Any, command: torch.Tensor | None = None) -> torch.Tensor:
+        obs = observation_vector(td, self.layout)
+        cmd = td["command"].to(torch.float32) if command is None else command
         init = bool(td.get("is_init", torch.zeros(1, dtype=torch.bool)).any()) or self.state is None
         if init:
             self.state = torch.zeros(obs.shape[0], self.core.num_oscillators, 2)
@@ -60,15 +63,21 @@ class _CDriver:
     """The C policy as a rollout policy, with the torch core alongside on the same observations."""
 
     def __init__(self, host: HostPolicy, core: nn.Module) -> None:
+        from meped_rl.bridge.firmware_model import MotionEncoderSchedule
+
         self.host, self.torch, self.layout = host, _TorchDriver(core), _obs_layout()
+        self.schedule = MotionEncoderSchedule(host.encoder_slices)
         self.max_diff = 0.0
 
     def __call__(self, td: Any) -> Any:
         obs, cmd = observation_vector(td, self.layout), td["command"].to(torch.float32)
         if bool(td.get("is_init", torch.zeros(1, dtype=torch.bool)).any()):
             self.host.reset()
+            self.schedule.reset()
         action = torch.as_tensor(self.host.step(obs[0].numpy(), cmd[0].numpy()), dtype=torch.float32)[None]
-        ref = self.torch.act(td)
+        self.schedule.set_command(cmd[0].numpy())
+        ref = self.torch.act(td, torch.as_tensor(self.schedule.step())[None])
+        self.schedule.background()
         self.max_diff = max(self.max_diff, float((action - ref).abs().max()))
         td["action"] = action
         return td
