@@ -5,6 +5,7 @@ import math
 
 import pytest
 import torch
+from recipe_helpers import load_recipe
 
 from meped_rl.assets import actuator_ranges
 from meped_rl.modules import DNNCPG
@@ -19,7 +20,6 @@ from meped_rl.training.calibration import (
     save_calibrated,
 )
 from meped_rl.training.pretrain import load_pretrained_core
-from tests.recipe_helpers import load_recipe
 
 RANGES = torch.as_tensor(actuator_ranges(), dtype=torch.float32)
 LOW, HIGH = torch.tensor([0.0, -0.5], dtype=torch.float64), torch.tensor([0.24, 0.5], dtype=torch.float64)

@@ -1,4 +1,4 @@
-"""`make demo` end to end at tiny sizes: pre-training, DDPG, evaluation of the three policies, the report."""
+"""`make demo` end to end at tiny sizes: pre-training, calibration, DDPG, evaluation of four policies, the report."""
 
 import json
 from pathlib import Path
@@ -15,7 +15,7 @@ def test_quick_demo_writes_the_report(tmp_path):
     assert demo.main(["--run", "tiny", "--out", str(tmp_path), "--quick"]) == 0
     root = tmp_path / "tiny"
     report = (root / "report.md").read_text()
-    for policy in ("scripted", "pretrained", "ddpg"):
+    for policy in ("scripted", "pretrained", "calibrated", "ddpg"):
         for task in ("walk", "rough"):
             assert f"| {policy} | {task} |" in report
     assert "video.mp4" in report and (root / "eval" / "video.mp4").stat().st_size > 0
@@ -24,4 +24,6 @@ def test_quick_demo_writes_the_report(tmp_path):
         if line.startswith("!["):
             assert (root / line.split("](")[1].rstrip(")")).is_file(), line
     results = json.loads((root / "eval" / "results.json").read_text())
-    assert len(results) == 6 and all(r["episodes"] == 2 for r in results)
+    assert len(results) == 8 and all(r["episodes"] == 2 for r in results)
+    calibration = json.loads((root / "calibrate" / "metrics.json").read_text())
+    assert len(calibration["rounds"]) == 2 and "Command calibration" in report
