@@ -92,6 +92,7 @@ SCHEMA: dict[str, Any] = {
         "weight_decay": Field(float, low=0.0), "gamma": Field(float, gt=0.0, high=1.0),
         "tau": Field(float, gt=0.0, high=1.0), "max_grad_norm": _pos,
         "loss_function": Field(str, choices=("l2", "smooth_l1", "l1")), "critic_warmup_updates": Field(int, low=0),
+        "compile": Field(bool, help="torch.compile the update's losses (ddpg.update)"),
     },
     "logger": {"eval_every": Field(int, low=1), "eval_episodes": Field(int, low=1, high=256), "progress": Field(bool)},
 }
@@ -217,7 +218,8 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
             if counters["frames"] >= cfg.collector.warmup_frames:
                 for _ in range(max(1, round(batch.numel() * cfg.optim.utd_ratio))):
                     train_actor = counters["updates"] >= cfg.optim.critic_warmup_updates
-                    losses.append(update(loss, replay.sample(), optimizers, cfg.optim.max_grad_norm, train_actor))
+                    losses.append(update(loss, replay.sample(), optimizers, cfg.optim.max_grad_norm, train_actor,
+                                         compile=cfg.optim.compile))
                     target_updater.step()
                     counters["updates"] += 1
                 collector.update_policy_weights_()

@@ -39,11 +39,11 @@ exploration:
   kind: gaussian          # gaussian | ou (its dt is the control step's: far slower than a behaviour step)
   sigma_init: 0.4         # std in action units ([-1, 1] spans the command box)
   sigma_end: 0.1
-  annealing_iterations: 30  # collector iterations from sigma_init to sigma_end
+  annealing_iterations: 40  # collector iterations from sigma_init to sigma_end
   ou_theta: 0.15
 
 collector:
-  total_frames: 96000     # behaviour steps of the whole run (warm-up included): 40 iterations of 8 x 300
+  total_frames: 144000    # behaviour steps of the whole run (warm-up included): 60 iterations of 8 x 300
   warmup_frames: 4800     # frames before the first update
   warmup_policy: random   # random (uniform commands) | policy
 
@@ -61,8 +61,9 @@ optim:
   max_grad_norm: 10.0
   loss_function: l2
   critic_warmup_updates: 1000   # critic-only updates before the actor learns
+  compile: true           # torch.compile the update's losses (meped_rl.training.ddpg.update): same numbers, faster
 
 logger:
-  eval_every: 10          # collector iterations between deterministic model-selection evaluations
+  eval_every: 5           # collector iterations between deterministic model-selection evaluations
   eval_episodes: 8
   progress: false
