@@ -133,7 +133,7 @@ def test_training_refuses_evaluation_seeds_and_draws_only_training_seeds(tmp_pat
 
 TINY = ["run=t", "env.num_envs=2", "env.seconds=0.6", "collector.total_frames=9", "collector.warmup_frames=3",
         "optim.batch_size=4", "optim.critic_warmup_updates=2", "logger.eval_every=1", "logger.eval_episodes=2",
-        "actor.hidden=[8]", "critic.mlp_hidden=[8]", "replay_buffer.size=100"]
+        "actor.hidden=[8]", "critic.mlp_hidden=[8]", "replay_buffer.size=100", "optim.compile=false"]
 
 
 def test_tiny_training_run_writes_a_behaviour_the_evaluation_runs(tmp_path, capsys, locomotion_checkpoint):
