@@ -162,14 +162,15 @@ def test_header_offsets_follow_the_observation_layout(tmp_path):
         _export(core, tmp_path, obs, cmd, cmd_layout=[{"name": "v", "size": 3, "unit": "m/s"}])
 
 
-@pytest.mark.parametrize("bits", quantize.WEIGHT_BITS)
-def test_kernel_tables_give_the_integer_layer(bits):
+@pytest.mark.parametrize(("bits", "low_products"), [(8, True), (16, True), (16, False)])
+def test_kernel_tables_give_the_integer_layer(bits, low_products):
     # The runtime's tables (offset-binary weights in groups of four rows, biases with the offsets'
-    # terms, dnn_cpg.c) read back as the kernels do, modulo 2^32, against the plain integer product.
-    rng = np.random.default_rng(bits)
+    # terms, dnn_cpg.c) read back as the kernels do, modulo 2^32, against the plain integer product;
+    # without the low x low byte products within what their mean in the bias leaves.
+    rng = np.random.default_rng(bits + low_products)
     rows, cols, qmax = 7, 19, 2 ** (bits - 1) - 1
     layer = quantize.QLayer(rng.integers(-qmax, qmax + 1, (rows, cols)), rng.integers(-(2**26), 2**26, rows),
-                            np.zeros(rows, np.int64), "RAW", 0, bits)  # fmt: skip
+                            np.zeros(rows, np.int64), "RAW", 0, bits, low_products)  # fmt: skip
     lim = 32768 if bits == 8 else 2048  # the true sums within int32, as quantize_layer bounds them
     x = rng.integers(-lim, lim, cols)
     data = quantize.kernel_tables(layer)
@@ -182,11 +183,20 @@ def test_kernel_tables_give_the_integer_layer(bits):
     for g in range(2):
         block = data[g * group : (g + 1) * group].astype(np.uint64)
         acc = block[:16].reshape(4, 4) @ (np.uint64(1) << (8 * np.arange(4, dtype=np.uint64)))
-        w = block[16:].reshape(cols, 4, width) @ (np.uint64(1) << (8 * np.arange(width, dtype=np.uint64)))
-        got.append((acc + corr + (w * xo[:, None]).sum(0)) % 2**32)
+        wb = block[16:].reshape(cols, 4, width)
+        w = wb @ (np.uint64(1) << (8 * np.arange(width, dtype=np.uint64)))
+        prod = w * xo[:, None]
+        if not low_products:  # what the DNN_W16_HI kernel leaves out
+            prod -= wb[..., 0] * (xo[:, None] & np.uint64(0xFF))
+        got.append((acc + corr + prod.sum(0)) % 2**32)
     got = np.concatenate(got)[:rows].astype(np.int64)
     got = np.where(got >= 2**31, got - 2**32, got)
-    np.testing.assert_array_equal(got, layer.w @ x + layer.b)
+    exact = layer.w @ x + layer.b
+    if low_products:
+        np.testing.assert_array_equal(got, exact)
+    else:
+        low = (layer.w + 32768) & 0xFF
+        assert np.all(np.abs(got - exact) <= 128 * low.sum(1) + 1) and not np.array_equal(got, exact)
 
 
 def test_quantized_rows_use_the_width_and_cannot_overflow():

@@ -19,8 +19,9 @@ void dnn_cpg_mark(uint8_t stage);
  * group of four rows is its four biases (32 bits, little-endian) then its weights column by column
  * (w0[j], w1[j], w2[j], w3[j]; int16 low byte first), so each activation is loaded once for four
  * rows. On the AVR (cycles, measured in simavr): per row and column 14 with int8 weights (LPM, two
- * MULs, seven adds), 26 with int16 (two LPMs, four MULs); per column 8 (two loads, the offset, the
- * loop); per group of four rows about 130 (biases, corr, stores). */
+ * MULs, seven adds), 26 with int16 (two LPMs, four MULs), 20 with int16 without the low x low byte
+ * products (DNN_W16_HI: their mean is in the bias, quantize.kernel_tables); per column 8 (two
+ * loads, the offset, the loop); per group of four rows about 130 (biases, corr, stores). */
 /* the kernels' other inputs, in RAM (registers are short), read there by name in the assembly */
 static volatile uint32_t layer_corr __attribute__((used));
 static volatile uint8_t layer_cols __attribute__((used)), layer_groups __attribute__((used));
@@ -45,6 +46,20 @@ uint32_t dnn_cpg_layer_acc[DNN_CPG_MAX_ROWS4]; /* the kernels' output (not stati
     "adc %B[" a "], r1\n\t"      \
     "adc %C[" a "], %[zero]\n\t" \
     "adc %D[" a "], %[zero]\n\t" \
+    "mul %[wh], %[xh]\n\t"       \
+    "add %C[" a "], r0\n\t"      \
+    "adc %D[" a "], r1\n\t"      \
+    "mul %[wh], %[xl]\n\t"       \
+    "add %B[" a "], r0\n\t"      \
+    "adc %C[" a "], r1\n\t"      \
+    "adc %D[" a "], %[zero]\n\t" \
+    "mul %[w], %[xh]\n\t"        \
+    "add %B[" a "], r0\n\t"      \
+    "adc %C[" a "], r1\n\t"      \
+    "adc %D[" a "], %[zero]\n\t"
+#define DNN_ROW16_HI(a)          \
+    "lpm %[w], Z+\n\t"           \
+    "lpm %[wh], Z+\n\t"          \
     "mul %[wh], %[xh]\n\t"       \
     "add %C[" a "], r0\n\t"      \
     "adc %D[" a "], r1\n\t"      \
@@ -182,6 +197,64 @@ __attribute__((noinline)) static void layer_u16(const uint8_t *w, const int16_t 
             for (uint8_t r = 0; r < 4; ++r) {
                 uint32_t wl = w[2 * r], wh = w[2 * r + 1];
                 out[r] += ((wh * xh) << 16) + ((wh * xl + wl * xh) << 8) + wl * xl;
+            }
+        }
+    }
+#endif
+}
+
+__attribute__((noinline)) static void layer_u16_hi(const uint8_t *w, const int16_t *x) {
+#ifdef __AVR__
+    uint32_t a0, a1, a2, a3;
+    uint8_t zero = 0, wv, wh, xl, xh, n;
+    __asm__ volatile(
+        "push r28\n\t" /* Y (the frame pointer) walks dnn_cpg_layer_acc */
+        "push r29\n\t"
+        "ldi r28, lo8(dnn_cpg_layer_acc)\n\t"
+        "ldi r29, hi8(dnn_cpg_layer_acc)\n\t"
+        "10:\n\t"
+        DNN_BIAS("a0") DNN_BIAS("a1") DNN_BIAS("a2") DNN_BIAS("a3")
+        "lds %[n], layer_cols\n\t"
+        "1:\n\t"
+        "ld %[xl], X+\n\t"
+        "ld %[xh], X+\n\t"
+        "subi %[xh], 0x80\n\t"
+        DNN_ROW16_HI("a0") DNN_ROW16_HI("a1") DNN_ROW16_HI("a2") DNN_ROW16_HI("a3")
+        "dec %[n]\n\t"
+        "breq 2f\n\t" /* the loop is beyond brne's reach */
+        "rjmp 1b\n\t"
+        "2:\n\t"
+        DNN_STORE("a0") DNN_STORE("a1") DNN_STORE("a2") DNN_STORE("a3")
+        "lds %[w], layer_cols\n\t"
+        "sub r26, %[w]\n\t"
+        "sbc r27, %[zero]\n\t"
+        "sub r26, %[w]\n\t"
+        "sbc r27, %[zero]\n\t"
+        "lds %[w], layer_groups\n\t"
+        "dec %[w]\n\t"
+        "sts layer_groups, %[w]\n\t"
+        "breq 11f\n\t"
+        "rjmp 10b\n\t"
+        "11:\n\t"
+        "pop r29\n\t"
+        "pop r28\n\t"
+        "clr __zero_reg__\n\t"
+        : [a0] "=&r"(a0), [a1] "=&r"(a1), [a2] "=&r"(a2), [a3] "=&r"(a3), [n] "=&r"(n), [w] "=&r"(wv),
+          [wh] "=&r"(wh), [xl] "=&r"(xl), [xh] "=&d"(xh), "+z"(w), "+x"(x)
+        : [zero] "r"(zero)
+        : "r0", "memory");
+#else
+    uint32_t *out = dnn_cpg_layer_acc;
+    for (uint8_t g = 0; g < layer_groups; ++g, out += 4) {
+        for (uint8_t r = 0; r < 4; ++r, w += 4) {
+            out[r] = layer_corr + ((uint32_t)w[0] | ((uint32_t)w[1] << 8) | ((uint32_t)w[2] << 16) | ((uint32_t)w[3] << 24));
+        }
+        for (uint8_t j = 0; j < layer_cols; ++j, w += 8) {
+            uint16_t xo = (uint16_t)((uint16_t)x[j] ^ 0x8000u);
+            uint32_t xl = xo & 0xFF, xh = xo >> 8;
+            for (uint8_t r = 0; r < 4; ++r) {
+                uint32_t wl = w[2 * r], wh = w[2 * r + 1];
+                out[r] += ((wh * xh) << 16) + ((wh * xl + wl * xh) << 8);
             }
         }
     }
@@ -382,23 +455,31 @@ static inline __attribute__((always_inline)) int16_t activate(int32_t a, int8_t 
     return sat16(shift_round(a, (int8_t)(fa - out_frac)));
 }
 
+/* The accumulators of row groups g0 .. g0 + ng - 1 (four rows each) of a layer into dnn_cpg_layer_acc. */
+static void layer_groups_acc(const dnn_qlayer_t *L, uint8_t g0, uint8_t ng, const int16_t *x) {
+    uint32_t sx = 0;
+    for (uint8_t j = 0; j < L->cols; ++j) {
+        sx += (uint16_t)((uint16_t)x[j] ^ 0x8000u);
+    }
+    layer_corr = (uint32_t)0 - (L->bits == DNN_W8 ? sx << 7 : sx << 15);
+    layer_cols = L->cols;
+    layer_groups = ng;
+    const uint8_t *w = L->w + g0 * (uint16_t)(16u + 4u * L->cols * (L->bits == DNN_W8 ? 1u : 2u));
+    if (L->bits == DNN_W8) {
+        layer_u8(w, x);
+    } else if (L->bits == DNN_W16) {
+        layer_u16(w, x);
+    } else {
+        layer_u16_hi(w, x);
+    }
+}
+
 /* One fixed-point layer (descriptor in flash); bias_add (RAM, or NULL) is added to the accumulators. */
 static void run_qlayer(const dnn_qlayer_t *desc, const int32_t *bias_add, const int16_t *x, int16_t *y,
                        int32_t *y32) {
     dnn_qlayer_t L;
     DNN_PGM_COPY(&L, desc, sizeof(L));
-    uint32_t sx = 0;
-    for (uint8_t j = 0; j < L.cols; ++j) {
-        sx += (uint16_t)((uint16_t)x[j] ^ 0x8000u);
-    }
-    layer_corr = (uint32_t)0 - (L.bits == 8 ? sx << 7 : sx << 15);
-    layer_cols = L.cols;
-    layer_groups = (uint8_t)((L.rows + 3u) / 4u);
-    if (L.bits == 8) {
-        layer_u8(L.w, x);
-    } else {
-        layer_u16(L.w, x);
-    }
+    layer_groups_acc(&L, 0, (uint8_t)((L.rows + 3u) / 4u), x);
     const int8_t *fp = L.facc;
     if (L.act == DNN_ACT_RAW) {
         for (uint8_t i = 0; i < L.rows; ++i) {
@@ -416,6 +497,17 @@ static void run_qlayer(const dnn_qlayer_t *desc, const int32_t *bias_add, const 
         for (uint8_t i = 0; i < L.rows; ++i) {
             y[i] = activate((int32_t)dnn_cpg_layer_acc[i], DNN_PGM_I8(fp++), L.act, L.out_frac);
         }
+    }
+}
+
+/* Row groups g0 .. g0 + ng - 1 of a RAW layer: y32 indexed by the layer's rows. */
+static void run_raw_groups(const dnn_qlayer_t *desc, uint8_t g0, uint8_t ng, const int16_t *x, int32_t *y32) {
+    dnn_qlayer_t L;
+    DNN_PGM_COPY(&L, desc, sizeof(L));
+    layer_groups_acc(&L, g0, ng, x);
+    uint8_t i0 = (uint8_t)(4u * g0), i1 = (uint8_t)(4u * (g0 + ng)) < L.rows ? (uint8_t)(4u * (g0 + ng)) : L.rows;
+    for (uint8_t i = i0; i < i1; ++i) {
+        y32[i] = (int32_t)dnn_cpg_layer_acc[i - i0];
     }
 }
 
@@ -476,10 +568,14 @@ static void encoder_coefficients(dnn_cpg_t *s, const float *x) {
     }
 }
 
-/* The motion embedding's term of the first complex layer, in its robot-embedding part's formats. */
-static void encoder_c1_term(dnn_cpg_t *s) {
-    run_qlayer(&DNN_CPG_C1M, NULL, s->enc_memb, NULL, s->enc_c1_bias);
-    for (uint8_t i = 0; i < DNN_CPG_C1_ROWS; ++i) {
+/* The motion embedding's term of the first complex layer, in its robot-embedding part's formats:
+ * half of its row groups (half = 0, 1: two slices). */
+static void encoder_c1_term(dnn_cpg_t *s, uint8_t half) {
+    uint8_t groups = (uint8_t)((DNN_CPG_C1_ROWS + 3u) / 4u), first = (uint8_t)(groups / 2u);
+    uint8_t g0 = half ? first : 0, ng = half ? (uint8_t)(groups - first) : first;
+    run_raw_groups(&DNN_CPG_C1M, g0, ng, s->enc_memb, s->enc_c1_bias);
+    uint8_t i1 = (uint8_t)(4u * (g0 + ng)) < DNN_CPG_C1_ROWS ? (uint8_t)(4u * (g0 + ng)) : DNN_CPG_C1_ROWS;
+    for (uint8_t i = (uint8_t)(4u * g0); i < i1; ++i) {
         int8_t shift = (int8_t)(DNN_PGM_I8(DNN_CPG_C1M_FACC + i) - DNN_PGM_I8(DNN_CPG_C1R_FACC + i));
         s->enc_c1_bias[i] = shift_round(s->enc_c1_bias[i], shift);
     }
@@ -495,8 +591,13 @@ static uint8_t encoder_slice(dnn_cpg_t *s) {
         s->enc_layer++;
         return 0;
     }
-    if (s->enc_layer > DNN_CPG_N_MOTION_LAYERS) { /* the last slice: the per-command term, then all take effect */
-        encoder_c1_term(s);
+    if (s->enc_layer == DNN_CPG_N_MOTION_LAYERS + 1) { /* a slice: half the per-command term */
+        encoder_c1_term(s, 0);
+        s->enc_layer++;
+        return 0;
+    }
+    if (s->enc_layer > DNN_CPG_N_MOTION_LAYERS) { /* the last slice: the other half, then all take effect */
+        encoder_c1_term(s, 1);
         memcpy(s->cmd, s->enc_cmd, sizeof(s->cmd));
         s->mu = s->enc_mu;
         s->decay = s->enc_decay;

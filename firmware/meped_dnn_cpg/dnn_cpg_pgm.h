@@ -31,6 +31,8 @@ typedef struct {
 } dnn_flayer_t;
 
 enum { DNN_ACT_LINEAR = 0, DNN_ACT_ELU = 1, DNN_ACT_TANH = 2, DNN_ACT_RAW = 3 };
+/* weight formats (dnn_qlayer_t.bits): int8, int16, int16 without the low x low byte products */
+enum { DNN_W8 = 8, DNN_W16 = 16, DNN_W16_HI = 15 };
 
 /* A fixed-point dense layer: acc_i = b_i + sum_j W_ij x_j, the row's accumulator holding
  * facc[i] fractional bits; the output is int16 with out_frac fractional bits (LINEAR, ELU), Q14
@@ -40,7 +42,7 @@ enum { DNN_ACT_LINEAR = 0, DNN_ACT_ELU = 1, DNN_ACT_TANH = 2, DNN_ACT_RAW = 3 };
 typedef struct {
     const uint8_t *w;
     const int8_t *facc; /* rows */
-    uint8_t rows, cols, act, out_frac, bits;
+    uint8_t rows, cols, act, out_frac, bits; /* bits: DNN_W8, DNN_W16, DNN_W16_HI */
 } dnn_qlayer_t;
 
 #endif

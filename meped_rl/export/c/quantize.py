@@ -31,6 +31,7 @@ class QLayer:
     act: str  # LINEAR | ELU | TANH | RAW
     out_frac: int
     bits: int  # weight width: 8 or 16
+    low_products: bool = True  # int16: False leaves the low x low byte products out (the runtime's DNN_W16_HI)
 
 
 def quantize_layer(w: np.ndarray, b: np.ndarray | None, in_frac: np.ndarray, bits: int, act: str,
@@ -66,7 +67,10 @@ def kernel_tables(layer: QLayer) -> np.ndarray:
     int16 weights low byte first). Weights are offset
     binary, ``W' = W + 2^(bits-1)``, and the kernels multiply them with ``x' = x + 2^15``, so the bias
     carries the row's offset terms, ``-2^15 sum_j W'_j + n 2^(bits+14)``, modulo 2^32 (the input's
-    term, ``-2^(bits-1) sum_j x'_j``, is added per layer at run time).
+    term, ``-2^(bits-1) sum_j x'_j``, is added per layer at run time). Without ``low_products`` the
+    int16 kernel leaves out the low-byte x low-byte products (a third fewer multiplies): their mean
+    over a uniform low byte, ``127.5 sum_j lo(W'_j)``, is in the bias; what is left is below one
+    low-byte step of the input times the row's low bytes.
     """
     rows, cols = layer.w.shape
     pad = -rows % KERNEL_ROWS
@@ -82,6 +86,8 @@ def kernel_tables(layer: QLayer) -> np.ndarray:
     else:
         lo, hi = groups & 0xFF, groups >> 8
         data = np.stack([lo, hi], axis=-1).reshape(-1)
+        if not layer.low_products:
+            const = const + np.rint(127.5 * (wo & 0xFF).sum(1)).astype(np.int64)
     bias = ((b + const) % 2**32).astype("<u4").view(np.uint8).reshape(-1, KERNEL_ROWS * 4)
     return np.concatenate([bias, data.reshape(len(bias), -1)], axis=1).reshape(-1).astype(np.uint8)
 
@@ -106,12 +112,15 @@ class QModel:
 
 
 def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: int = 8, output_bits: int = 16,
-                           margin: float = CALIBRATION_MARGIN) -> QModel:  # fmt: skip
+                           cpg_bits: int = 16, margin: float = CALIBRATION_MARGIN) -> QModel:  # fmt: skip
     """Formats from the calibration inputs ``obs [N, D]``, ``cmd [N, M]`` and the quantised layers:
-    ``bits`` wide weights everywhere but in the last layer, ``output_bits`` there (its rounding goes
-    straight into the joint targets; int8 there saves 0.8 ms of the AVR step, int16 keeps a margin:
-    ``benchmarks/firmware_sim.py`` measures both)."""
-    for name, value in (("weight_bits", bits), ("output_weight_bits", output_bits)):
+    ``bits`` wide weights in the robot-state encoder and the first complex layer's robot-embedding
+    part, ``output_bits`` in the last layer, ``cpg_bits`` in the first complex layer's harmonics and
+    motion-embedding parts (computed between steps and once per command). Chosen by measurement on
+    a pre-trained core's rollout (float64 emulation against the float graph): int8 weights in the
+    harmonics' part alone moved the targets by 0.012 rad, in the motion part 0.010, in the last
+    layer 0.023 (int16 there: 0.0002); in the robot-state encoder and the robot part 0.0001."""
+    for name, value in (("weight_bits", bits), ("output_weight_bits", output_bits), ("cpg_weight_bits", cpg_bits)):
         if value not in WEIGHT_BITS:
             raise ValueError(f"{name} must be one of {WEIGHT_BITS}, got {value}")
     obs, cmd = np.atleast_2d(np.asarray(obs, np.float64)), np.atleast_2d(np.asarray(cmd, np.float64))
@@ -139,8 +148,9 @@ def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: in
     cols_memb, cols_remb = n + np.arange(em), np.arange(n + em, n_in)
     z_max = math.sqrt(g.mu_range[1])  # the harmonics' radius bound
     w_z, w_m, b1 = block[:, np.concatenate([cols_zr, cols_zi])], block[:, cols_memb], np.concatenate([br, bi])
-    c1z = quantize_layer(w_z, b1, np.full(2 * n, z_frac), bits, "RAW", in_max=math.ceil(z_max * 2.0**z_frac))
-    c1m = quantize_layer(w_m, None, np.full(em, memb_frac), bits, "RAW")
+    c1z = quantize_layer(w_z, b1, np.full(2 * n, z_frac), cpg_bits, "RAW", in_max=math.ceil(z_max * 2.0**z_frac))
+    c1m = quantize_layer(w_m, None, np.full(em, memb_frac), cpg_bits, "RAW")
+    c1z.low_products = c1m.low_products = False  # between steps and per command: time is short there
     others = np.abs(w_z).sum(1) * z_max + np.abs(w_m).sum(1) * 32768.0 * 2.0**-memb_frac + np.abs(b1)
     c1r = quantize_layer(block[:, cols_remb], None, np.full(len(cols_remb), remb_frac), bits, "TANH", extra=others)
     main = []

@@ -23,16 +23,23 @@ from meped_rl.export.c.quantize import (
 RUNTIME_DIR = Path(__file__).resolve().parents[3] / "firmware" / "meped_dnn_cpg"
 RUNTIME_FILES: tuple[str, ...] = ("dnn_cpg.c", "dnn_cpg.h", "dnn_cpg_pgm.h")
 MODEL_HEADER = "dnn_cpg_model.h"
-ENCODER_SLICE_MACS = 216  # float multiply-adds of the motion encoder per control period (dnn_cpg_background)
+ENCODER_SLICE_MACS = 150  # float multiply-adds of the motion encoder per control period (dnn_cpg_background)
 ENCODER_ELU_MACS = 8  # what an ELU row's expf counts for in a slice (about 2500 cycles, a multiply-add 300)
 SIN_TABLE = 1024  # entries of the harmonics' sine table over one turn (+1 for the interpolation)
+
+
+def bits_code(layer: QLayer) -> str:
+    """The runtime's weight format of a layer (``dnn_cpg_pgm.h``)."""
+    if layer.bits == 8:
+        return "DNN_W8"
+    return "DNN_W16" if layer.low_products else "DNN_W16_HI"
 
 
 def encoder_slices(layer_shapes: Sequence[tuple[int, int]], slice_macs: int = ENCODER_SLICE_MACS,
                    elu_macs: int = ENCODER_ELU_MACS) -> int:  # fmt: skip
     """Control periods the background motion encoder takes (``dnn_cpg_background``): whole float
     rows, up to ``slice_macs`` multiply-adds per period (at least one row; a row with an ELU, all
-    layers but the last, counts ``elu_macs`` more), then one period for the coefficients and one for
+    layers but the last, counts ``elu_macs`` more), then one period for the coefficients and two for
     the first complex layer's per-command term. ``layer_shapes``: (rows, cols) of each layer."""
     slices, used = 1, 0
     for i, (rows, cols) in enumerate(layer_shapes):
@@ -41,7 +48,7 @@ def encoder_slices(layer_shapes: Sequence[tuple[int, int]], slice_macs: int = EN
             if used > 0 and used + cost > slice_macs:
                 slices, used = slices + 1, 0
             used += cost
-    return slices + 2
+    return slices + 3
 
 
 def _c_ident(name: str) -> str:
@@ -174,7 +181,7 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
 
     def desc(name: str, layer: QLayer) -> str:
         return (f"{{DNN_CPG_{name}_W, DNN_CPG_{name}_FACC, {layer.w.shape[0]}, {layer.w.shape[1]}, "
-                f"DNN_ACT_{layer.act}, {layer.out_frac}, {layer.bits}}}")  # fmt: skip
+                f"DNN_ACT_{layer.act}, {layer.out_frac}, {bits_code(layer)}}}")  # fmt: skip
 
     robot = ",\n    ".join(desc(f"ROBOT{i}", layer) for i, layer in enumerate(q.robot))
     main = ",\n    ".join(desc(f"MAIN{i}", layer) for i, layer in enumerate(q.main))
@@ -208,7 +215,7 @@ def weight_bytes(q: QModel, g: CGraph) -> int:
 
 def write_c_export(core: nn.Module, out_dir: str | Path, calibration: tuple[np.ndarray, np.ndarray],
                    obs_layout: Sequence[dict[str, Any]], cmd_layout: Sequence[dict[str, Any]],
-                   weight_bits: int = 8, output_weight_bits: int = 16,
+                   weight_bits: int = 8, output_weight_bits: int = 16, cpg_weight_bits: int = 16,
                    info: dict[str, Any] | None = None) -> Path:  # fmt: skip
     """Write the runtime and ``dnn_cpg_model.h`` for ``core`` into ``out_dir``; returns the folder.
 
@@ -217,7 +224,8 @@ def write_c_export(core: nn.Module, out_dir: str | Path, calibration: tuple[np.n
     AVR's flash (read with LPM): ``ValueError`` when they cannot.
     """
     g = extract(core)
-    q = calibrate_and_quantize(g, *calibration, bits=weight_bits, output_bits=output_weight_bits)
+    q = calibrate_and_quantize(g, *calibration, bits=weight_bits, output_bits=output_weight_bits,
+                               cpg_bits=cpg_weight_bits)  # fmt: skip
     nbytes = weight_bytes(q, g)
     if nbytes > 60_000:
         raise ValueError(f"the model's tables take {nbytes} bytes of flash; the AVR runtime reads them with LPM "
@@ -226,6 +234,7 @@ def write_c_export(core: nn.Module, out_dir: str | Path, calibration: tuple[np.n
     out.mkdir(parents=True, exist_ok=True)
     for name in RUNTIME_FILES:
         shutil.copyfile(RUNTIME_DIR / name, out / name)
-    meta = {"weight_bits": weight_bits, "output_weight_bits": output_weight_bits, "table_bytes": nbytes, **(info or {})}
+    meta = {"weight_bits": weight_bits, "output_weight_bits": output_weight_bits, "cpg_weight_bits": cpg_weight_bits,
+            "table_bytes": nbytes, **(info or {})}  # fmt: skip
     (out / MODEL_HEADER).write_text(render_header(g, q, obs_layout, cmd_layout, meta))
     return out
