@@ -52,6 +52,7 @@ SCHEMA: dict[str, Any] = {
     "seconds": Field(float, gt=0.0),
     "plot_episodes": Field(int, low=0, high=64),
     "strip_every": Field(float, low=0.0),
+    "baselines": Field(bool, help="run the scripted baselines on the gait controller (false: only the learned)"),
     "learned_obstacles": Field(str, nullable=True, help="behaviour checkpoint of recipes/train_behaviour.py"),
     "locomotion": Field(str, nullable=True, help="DNN-CPG checkpoint under the learned behaviour (null: its own)"),
 }
@@ -74,12 +75,13 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
     for task in cfg.behaviours:
         baseline = BASELINES[task]
         make = partial(RandomWalkSearch, seed=seed) if task == "search" else baseline  # its walk seeded too
-        start = time.perf_counter()
-        run = run_layouts(task, make, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
-                          strip_every=cfg.strip_every if task == "search" else 0.0)
-        summary = summarize(run["metrics"]) | {"baseline": baseline.__name__, "seed": seed,
-                                               "seconds": cfg.seconds, "wall_time_s": time.perf_counter() - start}
-        results[task] = _record(out, task, f"{baseline.__name__} on {task}", run, summary, cfg)
+        if cfg.baselines:
+            start = time.perf_counter()
+            run = run_layouts(task, make, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
+                              strip_every=cfg.strip_every if task == "search" else 0.0)
+            summary = summarize(run["metrics"]) | {"baseline": baseline.__name__, "seed": seed,
+                                                   "seconds": cfg.seconds, "wall_time_s": time.perf_counter() - start}
+            results[task] = _record(out, task, f"{baseline.__name__} on {task}", run, summary, cfg)
         if task == "obstacles" and cfg.learned_obstacles:
             actor, meta = load_behaviour(cfg.learned_obstacles)
             locomotion = cfg.locomotion or meta["locomotion"]

@@ -162,6 +162,10 @@ def test_tiny_training_run_writes_a_behaviour_the_evaluation_runs(tmp_path, caps
                               "search_combined"}
     assert summaries["obstacles_learned"]["locomotion"] == str(locomotion_checkpoint)
     assert (tmp_path / "e" / "behaviours" / "obstacles_learned_paths.png").is_file()
+    assert evaluate.main([*args[:-2], "behaviours=[obstacles]", "baselines=false",
+                          f"learned_obstacles={out / 'behaviour_best.pt'}"]) == 0
+    assert set(json.loads(capsys.readouterr().out.strip().splitlines()[-1])) == {"obstacles_learned",
+                                                                                "obstacles_baseline_dnn_cpg"}
     assert evaluate.main([*args, f"learned_obstacles={tmp_path / 'missing.pt'}"]) == 2
     assert "no behaviour checkpoint" in capsys.readouterr().err
 

@@ -11,5 +11,6 @@ episodes: 50               # layouts per behaviour, one robot each, all in one b
 seconds: 60.0              # time limit of an episode
 plot_episodes: 6           # episodes drawn in the top-down path plot
 strip_every: 4.0           # s between the frames of the camera strip (search, robot 0); 0: none
+baselines: true            # the scripted baselines on the gait controller (false: only the learned entries)
 learned_obstacles: null    # a recipes/train_behaviour.py checkpoint (behaviour_best.pt): also run it on the obstacles layouts
 locomotion: null           # DNN-CPG checkpoint walking the learned behaviour; null: the one it was trained over
