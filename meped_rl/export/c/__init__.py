@@ -8,10 +8,11 @@
   the weights in flash (``PROGMEM``), the tanh / expm1 / sine tables, the motion encoder's schedule.
 
 What runs where, and in which arithmetic (**[choose] by measurement**, ``benchmarks/firmware_sim.py``,
-simavr, ATmega2560 at 16 MHz; figures for the default architecture of ``recipes/configs/pretrain.yaml``):
+simavr, ATmega2560 at 16 MHz; figures for the default architecture of ``recipes/configs/pretrain.yaml``,
+pre-trained):
 
-- **the step** (``dnn_cpg_step``, 153 k cycles = 9.6 ms, of which: observation to fixed point 7 k,
-  robot-state encoder 59 k, the first complex layer's robot-embedding part 53 k, the last layer and
+- **the step** (``dnn_cpg_step``, 153 k cycles = 9.5 ms, of which: observation to fixed point 7 k,
+  robot-state encoder 57 k, the first complex layer's robot-embedding part 54 k, the last layer and
   the targets 34 k): the robot-state encoder and the complex MLP in fixed point, int8 weights
   (int16 in the last layer) with a power-of-two scale per output row, int16 activations, 32-bit
   accumulators. The multiply-adds are an AVR assembly kernel over a whole layer (``dnn_cpg.c``),
@@ -20,25 +21,32 @@ simavr, ATmega2560 at 16 MHz; figures for the default architecture of ``recipes/
   four rows; avr-gcc's own widening multiply-add took ~66, the previous two-row kernel 20.5 per
   weight. tanh / expm1 by 257-entry table with linear interpolation (assembly, ~60 cycles a row;
   avr-gcc's code 150); the squash folded into the last layer: targets in 1e-4 rad counts
-  (``meped_rl.bridge.protocol`` units). With int8 weights in the last layer too the step takes
-  8.8 ms (``int8_output``); int16 everywhere 13.6 ms.
-- **between steps** (``dnn_cpg_background``, 4.9 ms, after the targets are out): the next step's
-  observation-independent part: the exact Hopf step and the harmonics' term of the first complex
-  layer (72 k cycles). Every harmonic obeys the same radial equation from the same on-cycle start,
-  so they share one float radius (the Hopf decay and growth exact); the k-th harmonic's phase is
-  k phi, phi a 32-bit fraction of a turn advanced by omega0 dt (wraps exactly), cos / sin from a
-  1025-entry Q15 sine table with linear interpolation.
+  (``meped_rl.bridge.protocol`` units). int8 weights in the last layer would save 0.8 ms but moved
+  the pre-trained core's targets by 0.016 rad; int16 everywhere takes 13.5 ms.
+- **between steps** (``dnn_cpg_background``, 6.3 ms, after the targets are out): the next step's
+  observation-independent part: the exact Hopf step (7 k cycles) and the harmonics' term of the
+  first complex layer (95 k). Every harmonic obeys the same radial equation from the same on-cycle
+  start, so they share one float radius (the Hopf decay and growth exact); the k-th harmonic's
+  phase is k phi, phi a 32-bit fraction of a turn advanced by omega0 dt (wraps exactly), cos / sin
+  from a 1025-entry Q15 sine table with linear interpolation. Its weights are int16 (int8 there
+  alone moved the pre-trained core's targets by 0.012 rad), through a kernel without the low x low
+  byte products (20 cycles a weight; their mean is in the bias).
 - **the motion encoder** (command -> omega0, mu, embedding) in **float**: omega0 is integrated into
   the oscillator phase over thousands of steps, so it must be float-exact (int16 weights and
   activations give omega0 errors up to 3e-4 rad/s: 0.07 rad of the 12th harmonic's phase over
   1000 steps). It runs in the background, in slices of ``render.ENCODER_SLICE_MACS`` float
-  multiply-adds (~60 k cycles) per control period, after the step: a new command takes effect
-  ``DNN_CPG_ENCODER_SLICES`` steps later (33 for the default core, 0.66 s), the CPG running on the
+  multiply-adds (~270 cycles each) per control period, after the step: a new command takes effect
+  ``DNN_CPG_ENCODER_SLICES`` steps later (49 for the default core, 0.98 s), the CPG running on the
   previous command meanwhile; no step waits for it (the worst step across a command change is the
-  steady one, 9.6 ms; a period's work at most 18.5 ms of the 20). A command given meanwhile waits
-  for the current encoding (a ramp is followed in steps). Specification:
+  steady one, 9.6 ms; a period's work at most 18.7 ms of the 20). A command given meanwhile waits
+  for the current encoding (a ramp is followed in steps). The motion embedding's term of the first
+  complex layer (int16 weights, 0.010 rad with int8) takes the last two slices. Specification:
   ``meped_rl.bridge.firmware_model.MotionEncoderSchedule``. Only a (re)start encodes at once, in
-  its first step (129 ms: before it the servos are off or holding).
+  its first step (~135 ms: before it the servos are off or holding).
+
+Measured against the torch core (pre-trained default core): 0.0014 rad over 1000 closed-loop MuJoCo
+steps, speed 1.005 x, no falls (``benchmarks/c_policy_closed_loop.py``); the previous runtime
+(int8 everywhere but the last layer) 0.0127 rad.
 
 Fixed-point formats: weights per row scaled by 2^facc (the largest at full width, bounded so the
 accumulator cannot overflow for any input in its format's range: the tanh outputs' Q14, the
