@@ -526,7 +526,7 @@ static int16_t radius_times(uint16_t r, int16_t sn) {
 }
 
 static int16_t buf_a[DNN_CPG_MAX_WIDTH], buf_b[DNN_CPG_MAX_WIDTH];
-static int16_t harmonics[2 * DNN_CPG_N_OSC]; /* [x_1..x_n, y_1..y_n] */
+static int16_t harmonics[3 * DNN_CPG_N_OSC]; /* [x_k + y_k, y_k, x_k], k = 1..n */
 
 void dnn_cpg_reset(dnn_cpg_t *s) {
     s->started = 0;
@@ -656,13 +656,22 @@ static void prepare(dnn_cpg_t *s) {
     uint32_t p = 0;
     for (uint8_t k = 0; k < DNN_CPG_N_OSC; ++k) {
         p += s->phase;
-        harmonics[k] = radius_times(rq, sin_q15(p + 0x40000000UL));
-        harmonics[DNN_CPG_N_OSC + k] = radius_times(rq, sin_q15(p));
+        int16_t x = radius_times(rq, sin_q15(p + 0x40000000UL)), y = radius_times(rq, sin_q15(p));
+        harmonics[k] = sat16((int32_t)x + y);
+        harmonics[DNN_CPG_N_OSC + k] = y;
+        harmonics[2 * DNN_CPG_N_OSC + k] = x;
     }
     MARK(1);
-    run_qlayer(&DNN_CPG_C1Z, NULL, harmonics, NULL, s->c1_pre);
+    /* The complex product in three multiplies: A over x + y, B over y, C over x (with the biases);
+     * real rows A + B, imaginary rows A + C, in A's row formats. */
+    const uint8_t h = DNN_CPG_C1_ROWS / 2;
+    run_qlayer(&DNN_CPG_C1A, NULL, harmonics, NULL, s->c1_pre);
+    memcpy(s->c1_pre + h, s->c1_pre, h * sizeof(int32_t));
+    run_qlayer(&DNN_CPG_C1B, s->c1_pre, harmonics + DNN_CPG_N_OSC, NULL, s->c1_pre);
+    run_qlayer(&DNN_CPG_C1C, s->c1_pre + h, harmonics + 2 * DNN_CPG_N_OSC, NULL, s->c1_pre + h);
     for (uint8_t i = 0; i < DNN_CPG_C1_ROWS; ++i) { /* to the robot-embedding part's formats, with the command's term */
-        int8_t shift = (int8_t)(DNN_PGM_I8(DNN_CPG_C1Z_FACC + i) - DNN_PGM_I8(DNN_CPG_C1R_FACC + i));
+        uint8_t k = i < h ? i : (uint8_t)(i - h);
+        int8_t shift = (int8_t)(DNN_PGM_I8(DNN_CPG_C1A_FACC + k) - DNN_PGM_I8(DNN_CPG_C1R_FACC + i));
         s->c1_pre[i] = shift_round(s->c1_pre[i], shift) + s->c1_bias[i];
     }
     MARK(2);

@@ -35,14 +35,16 @@ class QLayer:
 
 
 def quantize_layer(w: np.ndarray, b: np.ndarray | None, in_frac: np.ndarray, bits: int, act: str,
-                   out_frac: int = 0, in_max: float = 32768.0, extra: np.ndarray | None = None) -> QLayer:  # fmt: skip
+                   out_frac: int = 0, in_max: float = 32768.0, extra: np.ndarray | None = None,
+                   facc: np.ndarray | None = None) -> QLayer:  # fmt: skip
     """int weights per row scaled by 2^facc (the largest at full width), for integer inputs
     x_q = x 2^in_frac, |x_q| <= in_max; the accumulator stays below 2^31 for any such input, with
-    ``extra`` (per row, real units: the largest magnitude of terms added to it elsewhere)."""
+    ``extra`` (per row, real units: the largest magnitude of terms added to it elsewhere). ``facc``:
+    the rows' scales given (at most what this would choose)."""
     v = w * np.exp2(-np.asarray(in_frac, dtype=np.float64))[None, :]
     qmax = 2 ** (bits - 1) - 1
     rows = v.shape[0]
-    facc = np.zeros(rows, dtype=np.int64)
+    given, facc = facc, np.zeros(rows, dtype=np.int64)
     for i in range(rows):
         m = float(np.abs(v[i]).max())
         f = 30 if m == 0 else math.floor(math.log2(qmax / m))
@@ -51,6 +53,10 @@ def quantize_layer(w: np.ndarray, b: np.ndarray | None, in_frac: np.ndarray, bit
         if l1 > 0:
             f = min(f, math.floor(math.log2(_ACC_LIMIT / l1)))
         facc[i] = max(-8, min(f, 30))
+    if given is not None:
+        if np.any(np.asarray(given) > facc):
+            raise ValueError("given row scales exceed what the weights' width and the accumulator allow")
+        facc = np.asarray(given, dtype=np.int64).copy()
     wq = np.clip(np.rint(v * np.exp2(facc)[:, None]), -qmax, qmax).astype(np.int64)
     bq = None if b is None else np.clip(np.rint(b * np.exp2(facc)), -(2**31) + 1, 2**31 - 1).astype(np.int64)
     return QLayer(wq, bq, facc, act, out_frac, bits)
@@ -105,7 +111,8 @@ class QModel:
     robot: list[QLayer]
     z_frac: int
     memb_frac: int
-    c1z: QLayer  # first complex layer, its harmonics' columns and bias (RAW: precomputed between steps)
+    c1z: tuple[QLayer, QLayer, QLayer]  # first complex layer, its harmonics' part (RAW, between steps): A, B, C
+    # of the 3-multiply complex product, over [x + y], [y], [x]: real = A + B, imaginary = A + C
     c1r: QLayer  # its robot-embedding columns (TANH, in the step; the other two terms are shifted to its formats)
     c1m: QLayer  # its motion-embedding columns (RAW, once per command)
     main: list[QLayer]
@@ -147,10 +154,18 @@ def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: in
     cols_zr, cols_zi = np.arange(n), n_in + np.arange(n)
     cols_memb, cols_remb = n + np.arange(em), np.arange(n + em, n_in)
     z_max = math.sqrt(g.mu_range[1])  # the harmonics' radius bound
-    w_z, w_m, b1 = block[:, np.concatenate([cols_zr, cols_zi])], block[:, cols_memb], np.concatenate([br, bi])
-    c1z = quantize_layer(w_z, b1, np.full(2 * n, z_frac), cpg_bits, "RAW", in_max=math.ceil(z_max * 2.0**z_frac))
+    zr, zi = wr[:, :n], wi[:, :n]  # the complex weights of the harmonics
+    w_m, b1 = block[:, cols_memb], np.concatenate([br, bi])
+    zin = np.full(n, z_frac)
+    zmax = math.ceil(z_max * 2.0**z_frac)  # x + y is saturated to int16 (beyond only at r = sqrt(mu_max), 45 deg)
+    gauss = [(zr, None, 32768.0), (-(zr + zi), br, zmax), (zi - zr, bi, zmax)]  # A over x + y, B over y, C over x
+    own = [quantize_layer(w, b, zin, cpg_bits, "RAW", in_max=m).facc for w, b, m in gauss]
+    common = np.minimum.reduce(own) - 1  # A + B and A + C: each below half the bound
+    c1z = tuple(quantize_layer(w, b, zin, cpg_bits, "RAW", in_max=m, facc=common) for w, b, m in gauss)
     c1m = quantize_layer(w_m, None, np.full(em, memb_frac), cpg_bits, "RAW")
-    c1z.low_products = c1m.low_products = False  # between steps and per command: time is short there
+    for layer in (*c1z, c1m):
+        layer.low_products = False  # between steps and per command: time is short there
+    w_z = block[:, np.concatenate([cols_zr, cols_zi])]
     others = np.abs(w_z).sum(1) * z_max + np.abs(w_m).sum(1) * 32768.0 * 2.0**-memb_frac + np.abs(b1)
     c1r = quantize_layer(block[:, cols_remb], None, np.full(len(cols_remb), remb_frac), bits, "TANH", extra=others)
     main = []

@@ -107,7 +107,7 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         raise ValueError(f"layouts (observation {obs_layout}, command {cmd_layout}) do not match the core's "
                          f"inputs ({obs_dim}, {cmd_dim})")  # fmt: skip
     qlayers: list[tuple[str, QLayer]] = [(f"ROBOT{i}", layer) for i, layer in enumerate(q.robot)]
-    qlayers += [("C1Z", q.c1z), ("C1R", q.c1r), ("C1M", q.c1m)]
+    qlayers += [("C1A", q.c1z[0]), ("C1B", q.c1z[1]), ("C1C", q.c1z[2]), ("C1R", q.c1r), ("C1M", q.c1m)]
     qlayers += [(f"MAIN{i}", layer) for i, layer in enumerate(q.main)]
     shapes = [(name, layer.w.shape) for name, layer in qlayers]
     shapes += [(f"M{i}", layer.w.shape) for i, layer in enumerate(g.motion_layers)]
@@ -135,7 +135,7 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         f"#define DNN_CPG_MAX_FWIDTH {fwidth}",
         f"#define DNN_CPG_MAX_WIDTH {width}",
         f"#define DNN_CPG_MAX_ROWS4 {max(-(-layer.w.shape[0] // 4) * 4 for _, layer in qlayers)}",
-        f"#define DNN_CPG_C1_ROWS {q.c1z.w.shape[0]}",
+        f"#define DNN_CPG_C1_ROWS {q.c1r.w.shape[0]} /* real rows, then imaginary */",
         f"#define DNN_CPG_N_MOTION_LAYERS {len(g.motion_layers)}",
         f"#define DNN_CPG_N_ROBOT_LAYERS {len(q.robot)}",
         f"#define DNN_CPG_N_MAIN_LAYERS {len(q.main)}",
@@ -188,9 +188,11 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
     out += [
         f"static const dnn_qlayer_t DNN_CPG_ROBOT[DNN_CPG_N_ROBOT_LAYERS] PROGMEM = {{\n    {robot}}};",
         f"static const dnn_qlayer_t DNN_CPG_MAIN[DNN_CPG_N_MAIN_LAYERS] PROGMEM = {{\n    {main}}};",
-        "/* First complex layer: harmonics' part with the bias (between steps), robot-embedding part (in the",
-        " * step), motion-embedding part (per command), all in the same row formats. */",
-        f"static const dnn_qlayer_t DNN_CPG_C1Z PROGMEM = {desc('C1Z', q.c1z)};",
+        "/* First complex layer: the harmonics' part with the bias (between steps; the three products A, B, C of",
+        " * the complex multiply: real = A + B, imaginary = A + C), the robot-embedding part (in the step), the",
+        " * motion-embedding part (per command); each with its row formats. */",
+        *[f"static const dnn_qlayer_t DNN_CPG_{n} PROGMEM = {desc(n, layer)};"
+          for n, layer in zip(("C1A", "C1B", "C1C"), q.c1z, strict=True)],
         f"static const dnn_qlayer_t DNN_CPG_C1R PROGMEM = {desc('C1R', q.c1r)};",
         f"static const dnn_qlayer_t DNN_CPG_C1M PROGMEM = {desc('C1M', q.c1m)};",
     ]
@@ -206,7 +208,7 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
 def weight_bytes(q: QModel, g: CGraph) -> int:
     """Flash bytes of the model's tables (fixed-point weights, biases, formats, float motion encoder,
     the tanh / expm1 / sine tables)."""
-    layers = [*q.robot, q.c1z, q.c1r, q.c1m, *q.main]
+    layers = [*q.robot, *q.c1z, q.c1r, q.c1m, *q.main]
     n = 0
     for layer in layers:
         n += kernel_tables(layer).size + layer.facc.size
