@@ -195,6 +195,36 @@ def test_config_errors_name_the_key():
         tiny_cfg("logger.eval_speeds=[0.5]")  # beyond the command's forward limit
 
 
+def test_env_and_critic_sections_are_checked_by_the_envs_and_critics_own_configs():
+    """env.speed_range / yaw_rate_range / init_joint_noise / randomization are the env's TaskConfig fields and
+    critic the CriticConfig: their values are refused by those dataclasses, under the recipe's keys, at load."""
+    from meped_rl.envs.command import FORWARD_LIMITS
+    from meped_rl.training.ddpg import task_config
+
+    for override, match in [
+        ("env.speed_range=[0.2, 0.1]", r"config key 'env.speed_range': command.forward_range must satisfy"),
+        (f"env.speed_range=[0.0, {FORWARD_LIMITS[1] + 0.01}]", r"config key 'env.speed_range'"),
+        ("env.yaw_rate_range=[0.0]", r"config key 'env.yaw_rate_range': expected 2 items"),
+        ("env.init_joint_noise=0.6", r"config key 'env.init_joint_noise': init_joint_noise must be in \[0, 0.5\]"),
+        ("env.randomization.payload=[0.5, 0.1]", r"config key 'env.randomization.payload'"),
+        ("env.randomization.action_delay=[0, 11]", r"config key 'env.randomization.action_delay'"),
+        ("env.task=obstacles", r"config key 'env.task'.*one of \['walk', 'rough'\]"),
+        ("critic.history=0", r"config key 'critic.history': history must be an integer >= 1"),
+        ("critic.state_hidden=[]", r"config key 'critic.state_hidden'"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            tiny_cfg(override)
+    cfg = tiny_cfg("env.speed_range=[0.05, 0.1]", "env.randomization.enabled=true",
+                   "env.randomization.payload=[0.1, 0.2]")
+    env = make_base_env(cfg.env, 0)
+    config = env.base_env.robots[0].task.config  # what the env runs with
+    assert config == task_config(cfg.env)
+    assert config.command.forward_range == (0.05, 0.1) and config.randomization.payload == (0.1, 0.2)
+    assert config.init_joint_noise == cfg.env.init_joint_noise
+    off = tiny_cfg("env.randomization.enabled=false")
+    assert task_config(off.env).randomization == type(config.randomization)()  # nothing randomised
+
+
 @pytest.mark.smoke
 def test_multi_process_collector_runs_the_recipe(tmp_path):
     recipe = load_recipe("train_ddpg")

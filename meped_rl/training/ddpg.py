@@ -19,6 +19,7 @@ which nothing but RNG states carries over, which is what makes a checkpoint ther
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
 from pathlib import Path
@@ -40,21 +41,28 @@ from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModu
 from torchrl.objectives import DDPGLoss, SoftUpdate
 from torchrl.objectives.utils import distance_loss
 
+from meped_rl.assets import VARIANTS
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
-from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS
+from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig
+from meped_rl.envs.config import DomainRandomization, TaskConfig
+from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
 from meped_rl.modules.critic import (
-    CRITIC_KINDS,
     CriticConfig,
     CriticModule,
     make_action_history_transform,
     make_critic,
 )
 from meped_rl.rewards import make_reward_transform
-from meped_rl.training.config import Config, Field
+from meped_rl.training.config import Config, Field, Section, build, builds, dataclass_fields, dataclass_section
 
 _pos = Field(float, gt=0.0)
-_widths = Field(list, item=int, low=1, min_length=1)
+#: ``env`` keys that are fields of the env's ``CommandConfig`` (recipe name: field), and of its ``TaskConfig``;
+#: ``env.randomization`` keys that are its ``DomainRandomization``'s; ``critic``: every ``CriticConfig`` field
+COMMAND_KEYS = {"speed_range": "forward_range", "yaw_rate_range": "yaw_rate_range"}
+TASK_KEYS = ("init_joint_noise",)
+RANDOMIZATION_KEYS = ("friction", "mass_scale", "payload", "servo_gain_scale", "action_delay")
+CRITIC_KEYS = tuple(f.name for f in dataclasses.fields(CriticConfig))
 
 SCHEMA: dict[str, Any] = {
     "run": Field(str, help="outputs go to outputs/<run>/ddpg"),
@@ -62,9 +70,9 @@ SCHEMA: dict[str, Any] = {
                   "periodic evaluation seed + 500 000 000 + k, both inside the training seed range"),
     "threads": Field(int, low=1, high=256, help="torch CPU threads"),
     "resume": Field(bool, help="continue from outputs/<run>/ddpg/checkpoint"),
-    "env": {
-        "task": Field(str, choices=("walk", "rough")),
-        "variant": Field(str, choices=("simplified", "meped")),
+    "env": Section({
+        "task": Field(str, choices=LOCOMOTION_TASKS),
+        "variant": Field(str, choices=VARIANTS),
         "num_envs": Field(int, low=1, high=1024, help="robots stepped together in one batched env"),
         "episode_steps": Field(int, low=2, help="control steps per episode = per collector iteration"),
         "reward": Field(str, choices=("task", "locomotion")),
@@ -80,21 +88,17 @@ SCHEMA: dict[str, Any] = {
             "band": Field(float, low=0.0, high=1.0, help="fraction of the commanded speed scored 1 (flat top)"),
             "yaw_rate_sigma": Field(float, gt=0.0, help="rad/s, width of the gait-averaged yaw-rate kernel"),
         },
-        "speed_range": Field(list, item=float, low=FORWARD_LIMITS[0], high=FORWARD_LIMITS[1], length=2,
-                             help="commanded forward speeds (m/s)"),
-        "yaw_rate_range": Field(list, item=float, low=YAW_RATE_LIMITS[0], high=YAW_RATE_LIMITS[1], length=2,
-                                help="commanded yaw rates (rad/s)"),
-        "init_joint_noise": Field(float, low=0.0, high=0.5),
-        "randomization": {
-            "enabled": Field(bool, help="domain randomisation of the training episodes"),
-            "friction": Field(list, item=float, length=2, gt=0.0, help="x the nominal sliding friction"),
-            "mass_scale": Field(list, item=float, length=2, gt=0.0, help="x each body's mass and inertia"),
-            "payload": Field(list, item=float, length=2, low=0.0, high=2.0,
-                             help="load on the base, fraction of the robot's mass"),
-            "servo_gain_scale": Field(list, item=float, length=2, gt=0.0, help="x each servo's position gain"),
-            "action_delay": Field(list, item=int, length=2, low=0, high=10, help="control steps of action latency"),
-        },
-    },
+        # the env's TaskConfig: its command ranges, initial joint noise and randomisation, checked by it
+        **dataclass_fields(CommandConfig, COMMAND_KEYS, speed_range="commanded forward speeds (m/s)",
+                           yaw_rate_range="commanded yaw rates (rad/s)"),
+        **dataclass_fields(TaskConfig, TASK_KEYS, init_joint_noise="rad, uniform around the zero pose"),
+        "randomization": dataclass_section(
+            DomainRandomization, RANDOMIZATION_KEYS, {"enabled": Field(bool, help="domain randomisation of the "
+                                                                       "training episodes")},
+            friction="x the nominal sliding friction", mass_scale="x each body's mass and inertia",
+            payload="load on the base, fraction of the robot's mass", servo_gain_scale="x each servo's position gain",
+            action_delay="control steps of action latency"),
+    }, builds(CommandConfig, COMMAND_KEYS), builds(TaskConfig, TASK_KEYS)),
     "actor": {
         "init": Field(str, choices=("pretrained", "scratch")),
         "checkpoint": Field(str, nullable=True, help="pre-training checkpoint (init=pretrained)"),
@@ -102,15 +106,9 @@ SCHEMA: dict[str, Any] = {
         "trainable": Field(str, choices=("all", "feedback", "robot_encoder"),
                            help="parts of the DNN-CPG DDPG trains (feedback: all but the motion encoder)"),
     },
-    "critic": {
-        "kind": Field(str, choices=CRITIC_KINDS),
-        "history": Field(int, low=1, high=100, help="K past actions in the recurrent critic"),
-        "extra_keys": Field(list, item=str, help="privileged observation keys added to the critic's state"),
-        "state_hidden": _widths,
-        "hidden_size": Field(int, low=1),
-        "head_hidden": _widths,
-        "mlp_hidden": _widths,
-    },
+    "critic": dataclass_section(CriticConfig, CRITIC_KEYS, kind="recurrent or mlp (meped_rl.modules.critic)",
+                                history="K past actions in the recurrent critic",
+                                extra_keys="privileged observation keys added to the critic's state"),
     "exploration": {
         "kind": Field(str, choices=("gaussian", "ou")),
         "sigma_init": Field(float, low=0.0, help="rad (Gaussian std / OU sigma)"),
@@ -165,11 +163,8 @@ SCHEMA: dict[str, Any] = {
 
 
 def check_consistency(cfg: Config) -> None:
-    """Cross-key checks (``ValueError`` naming the keys)."""
-    for key in ("speed_range", "yaw_rate_range"):
-        lo, hi = cfg.env[key]
-        if lo > hi:
-            raise ValueError(f"config key 'env.{key}': low must be <= high, got {cfg.env[key]}")
+    """Cross-key checks (``ValueError`` naming the keys) across sections; each section's own values are checked
+    while the config loads (the env's and the critic's by their dataclasses)."""
     if len(cfg.logger.eval_speeds) != len(cfg.logger.eval_yaw_rates):
         raise ValueError(f"config keys 'logger.eval_speeds' ({len(cfg.logger.eval_speeds)} items) and "
                          f"'logger.eval_yaw_rates' ({len(cfg.logger.eval_yaw_rates)}) must pair up: same length")
@@ -205,20 +200,27 @@ def reward_weights(env_cfg: Config) -> dict[str, float]:
     return weights
 
 
+def task_config(env_cfg: Config) -> TaskConfig:
+    """The env's ``TaskConfig`` of the recipe's ``env`` section (checked by it when the config loaded): the command
+    ranges, the initial joint noise and, when ``randomization.enabled``, the randomisation ranges."""
+    command = build(CommandConfig, env_cfg, COMMAND_KEYS, "env.")
+    randomization = (build(DomainRandomization, env_cfg.randomization, RANDOMIZATION_KEYS, "env.randomization.")
+                     if env_cfg.randomization.enabled else DomainRandomization())
+    return build(TaskConfig, env_cfg, TASK_KEYS, "env.", command=command, randomization=randomization)
+
+
 def make_base_env(env_cfg: Config, seed: int, speed_range: tuple[float, float] | None = None,
                   num_envs: int | None = None, episode_seconds: float | None = None) -> TransformedEnv:
     """``make_env`` for ``env_cfg`` (the ``env`` section): the episode is ``episode_steps`` control steps,
     domain randomisation ``env.randomization`` when enabled, the reward
     :func:`meped_rl.rewards.make_reward_transform` with :func:`reward_weights` and the mean-velocity options."""
-    lo, hi = speed_range if speed_range is not None else tuple(env_cfg.speed_range)
+    task = task_config(env_cfg)
+    command = task.command if speed_range is None else dataclasses.replace(task.command, forward_range=speed_range)
     seconds = episode_seconds if episode_seconds is not None else env_cfg.episode_steps * CONTROL_TIMESTEP
     env = make_env(
         env_cfg.task, env_cfg.variant, seed=seed, num_envs=num_envs or env_cfg.num_envs,
-        time_limit=seconds, reward="task",
-        command={"forward_range": (lo, hi), "yaw_rate_range": tuple(env_cfg.yaw_rate_range)},
-        init_joint_noise=env_cfg.init_joint_noise,
-        randomization={k: tuple(v) for k, v in env_cfg.randomization.items() if k != "enabled"}
-        if env_cfg.randomization.enabled else {},
+        time_limit=seconds, reward="task", command=command, init_joint_noise=task.init_joint_noise,
+        randomization=task.randomization,
     )
     mv = env_cfg.mean_velocity
     env.append_transform(make_reward_transform(
@@ -274,7 +276,7 @@ def make_train_env(cfg: Config, actor: DNNCPGActor, worker: int = 0) -> Transfor
 
 def make_ddpg_critic(critic_cfg: Config, env: EnvBase) -> CriticModule:
     """The critic of ``critic_cfg`` sized from ``env`` (extra keys the env lacks are an error)."""
-    return make_critic(env, CriticConfig(**critic_cfg))
+    return make_critic(env, build(CriticConfig, critic_cfg, CRITIC_KEYS, "critic."))
 
 
 def make_exploration(expl_cfg: Config, actor: TensorDictModuleBase, action_spec: Any,
