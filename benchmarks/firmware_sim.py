@@ -92,8 +92,9 @@ def measure(core: torch.nn.Module, rec: tuple[np.ndarray, np.ndarray, np.ndarray
     d = render.write_c_export(core, work, (obs, cmd), observation_layout(ROBOT_STATE_KEYS), COMMAND_LAYOUT,
                               weight_bits=weight_bits, output_weight_bits=output_bits)  # fmt: skip
     sim = avr.simulate_avr(d, obs, cmd, init)
-    h = _host_replay(host.load_host_policy(d), obs, cmd, init)
-    slices = render.encoder_slices([layer.w.shape for layer in graph.extract(core).motion_layers])
+    policy = host.load_host_policy(d)
+    h = _host_replay(policy, obs, cmd, init)
+    slices = policy.encoder_slices
     t = _torch_replay(core, obs, commands_in_effect(cmd, init, slices), init)
     steady = sim.step_cycles[1:]
     took = np.flatnonzero(sim.took_effect[change_at:])
