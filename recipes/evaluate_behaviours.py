@@ -31,6 +31,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import meped_rl.behaviours  # noqa: F401 -- first: it selects headless EGL rendering before mujoco is imported
 from meped_rl.assets import VARIANTS
 from meped_rl.behaviours.baselines import BraitenbergAvoidance, RandomWalkSearch
 from meped_rl.behaviours.combined import SubsumptionSearch

@@ -272,3 +272,19 @@ def test_a_box_against_the_body_is_a_collision_that_ends_training_episodes(core,
     assert td["collision"][:, 0].tolist() == [True, False]
     assert td["reward_terms", "collision"][:, 0].tolist() == [-5.0, 0.0]
     assert td["terminated"][:, 0].tolist() == [ends, False]
+
+
+def test_the_evaluation_recipe_renders_headless_when_run_as_a_script(tmp_path):
+    """The script's first import selects EGL before mujoco loads (a module importing mujoco first made
+    MuJoCo pick GLFW, which fails without a display)."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.recipe_helpers import ROOT
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY")}
+    done = subprocess.run([sys.executable, str(ROOT / "recipes" / "evaluate_behaviours.py"), "--out", str(tmp_path),
+                           "behaviours=[search]", "episodes=1", "seconds=0.4", "plot_episodes=0"],
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
