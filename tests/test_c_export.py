@@ -87,8 +87,8 @@ def test_host_build_reproduces_the_torch_core_over_300_steps(tmp_path, weight_bi
     policy = host.load_host_policy(d)
     ours = np.stack([policy.step(o, c) for o, c in zip(obs, cmd, strict=True)])
     slices = _slices(d)
-    float_layers = quantize.float_motion_layers(graph.extract(core))
-    assert slices == policy.encoder_slices == render.encoder_slices([layer.w.shape for layer in float_layers]) > 1
+    motion = graph.extract(core).motion_layers
+    assert slices == policy.encoder_slices == render.encoder_slices([layer.w.shape for layer in motion]) > 1
     ref = _torch_actions(core, obs, commands_in_effect(cmd, _starts(300), slices))
     err = np.abs(ours - ref).max()
     assert err < tol, err

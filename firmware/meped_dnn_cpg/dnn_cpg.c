@@ -555,7 +555,7 @@ void dnn_cpg_set_command(dnn_cpg_t *s, const float *cmd) {
     }
 }
 
-/* The float head's output (omega0 logit, mu logit) -> the step's coefficients. */
+/* The head's output (omega0 logit, mu logit, motion embedding) -> the step's coefficients. */
 static void encoder_coefficients(dnn_cpg_t *s, const float *x) {
     float omega0 = DNN_CPG_OMEGA_LOW + DNN_CPG_OMEGA_SPAN / (1.0f + expf(-x[0]));
     float mu = DNN_CPG_MU_LOW + DNN_CPG_MU_SPAN / (1.0f + expf(-x[1]));
@@ -563,17 +563,9 @@ static void encoder_coefficients(dnn_cpg_t *s, const float *x) {
     s->enc_decay = expf(-2.0f * mu * DNN_CPG_DT);
     s->enc_growth = (1.0f - s->enc_decay) / mu;
     s->enc_dphase = (uint32_t)(omega0 * DNN_CPG_DT * DNN_CPG_TURN_COUNTS + 0.5f);
-}
-
-/* The motion embedding from the head's input (the trunk's output) in fixed point (the embedding is
- * rounded to int16 for the first complex layer anyway). */
-static void encoder_embedding(dnn_cpg_t *s, const float *head_in) {
-    dnn_qlayer_t L;
-    DNN_PGM_COPY(&L, &DNN_CPG_MEMB, sizeof(L));
-    for (uint8_t j = 0; j < L.cols; ++j) { /* buf_a: free between steps */
-        buf_a[j] = float_to_q(head_in[j], DNN_CPG_TRUNK_MULT);
+    for (uint8_t j = 0; j < DNN_CPG_MOTION_EMB; ++j) {
+        s->enc_memb[j] = float_to_q(x[2 + j], DNN_CPG_MEMB_MULT);
     }
-    run_qlayer(&DNN_CPG_MEMB, NULL, buf_a, s->enc_memb, NULL);
 }
 
 /* The motion embedding's term of the first complex layer, in its robot-embedding part's formats:
@@ -599,12 +591,7 @@ static uint8_t encoder_slice(dnn_cpg_t *s) {
         s->enc_layer++;
         return 0;
     }
-    if (s->enc_layer == DNN_CPG_N_MOTION_LAYERS + 1) { /* a slice: the motion embedding */
-        encoder_embedding(s, ((DNN_CPG_N_MOTION_LAYERS - 1) & 1) ? s->enc_b : s->enc_a);
-        s->enc_layer++;
-        return 0;
-    }
-    if (s->enc_layer == DNN_CPG_N_MOTION_LAYERS + 2) { /* a slice: half the per-command term */
+    if (s->enc_layer == DNN_CPG_N_MOTION_LAYERS + 1) { /* a slice: half the per-command term */
         encoder_c1_term(s, 0);
         s->enc_layer++;
         return 0;

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from meped_rl.export.c.graph import CGraph, Dense, mlp_forward, motion_forward
+from meped_rl.export.c.graph import CGraph, mlp_forward, motion_forward
 
 CALIBRATION_MARGIN = 2.0  # activation formats hold twice the largest magnitude of the calibration set
 WEIGHT_BITS: tuple[int, ...] = (8, 16)
@@ -111,8 +111,6 @@ class QModel:
     robot: list[QLayer]
     z_frac: int
     memb_frac: int
-    trunk_frac: int  # the motion head's input (the trunk's output), for its embedding rows
-    memb: QLayer  # the motion head's embedding rows (LINEAR, once per command; its omega0 and mu rows stay float)
     c1z: tuple[QLayer, QLayer, QLayer]  # first complex layer, its harmonics' part (RAW, between steps): A, B, C
     # of the 3-multiply complex product, over [x + y], [y], [x]: real = A + B, imaginary = A + C
     c1r: QLayer  # its robot-embedding columns (TANH, in the step; the other two terms are shifted to its formats)
@@ -143,13 +141,6 @@ def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: in
     z_frac = _frac_for(math.sqrt(g.mu_range[1]))
     remb_frac = min(_frac_for(margin * float(np.abs(trace[-1]).max())), z_frac)
     memb_frac = _frac_for(margin * float(np.abs(memb).max()))
-    trunk_out: list[np.ndarray] = [cmd / g.motion_scale]
-    mlp_forward(g.motion_layers, trunk_out[0], trunk_out)
-    head = g.motion_layers[-1]
-    trunk_frac = _frac_for(margin * float(np.abs(trunk_out[-2]).max()))
-    memb_rows = quantize_layer(head.w[2:], head.b[2:], np.full(head.w.shape[1], trunk_frac), cpg_bits, "LINEAR",
-                               memb_frac)  # fmt: skip
-    memb_rows.low_products = False
     robot, frac = [], in_frac
     for i, layer in enumerate(g.robot_layers):
         last = i == len(g.robot_layers) - 1
@@ -191,11 +182,4 @@ def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: in
             main.append(quantize_layer(w * ANGLE_SCALE, b * ANGLE_SCALE, np.full(w.shape[1], 14), output_bits,
                                        "LINEAR", 0, in_max=16384.0))  # fmt: skip
     del mu
-    return QModel(in_frac, robot, z_frac, memb_frac, trunk_frac, memb_rows, c1z, c1r, c1m, main)
-
-
-def float_motion_layers(g: CGraph) -> list[Dense]:
-    """The motion encoder's layers the runtime runs in float: the trunk and the head's omega0 and mu
-    rows (its embedding rows are ``QModel.memb``)."""
-    head = g.motion_layers[-1]
-    return [*g.motion_layers[:-1], Dense(head.w[:2], head.b[:2])]
+    return QModel(in_frac, robot, z_frac, memb_frac, c1z, c1r, c1m, main)
