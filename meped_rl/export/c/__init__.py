@@ -23,9 +23,10 @@ pre-trained):
   avr-gcc's code 150); the squash folded into the last layer: targets in 1e-4 rad counts
   (``meped_rl.bridge.protocol`` units). int8 weights in the last layer would save 0.8 ms but moved
   the pre-trained core's targets by 0.016 rad; int16 everywhere takes 13.5 ms.
-- **between steps** (``dnn_cpg_background``, 6.3 ms, after the targets are out): the next step's
+- **between steps** (``dnn_cpg_background``, 5.9 ms, after the targets are out): the next step's
   observation-independent part: the exact Hopf step (7 k cycles) and the harmonics' term of the
-  first complex layer (95 k). Every harmonic obeys the same radial equation from the same on-cycle
+  first complex layer (87 k; the complex product in three multiplies, A over x + y, B over y, C
+  over x, instead of four). Every harmonic obeys the same radial equation from the same on-cycle
   start, so they share one float radius (the Hopf decay and growth exact); the k-th harmonic's
   phase is k phi, phi a 32-bit fraction of a turn advanced by omega0 dt (wraps exactly), cos / sin
   from a 1025-entry Q15 sine table with linear interpolation. Its weights are int16 (int8 there
@@ -38,9 +39,10 @@ pre-trained):
   multiply-adds (~270 cycles each) per control period, after the step: a new command takes effect
   ``DNN_CPG_ENCODER_SLICES`` steps later (49 for the default core, 0.98 s), the CPG running on the
   previous command meanwhile; no step waits for it (the worst step across a command change is the
-  steady one, 9.6 ms; a period's work at most 18.7 ms of the 20). A command given meanwhile waits
+  steady one, 9.6 ms; a period's work at most 18.2 ms of the 20). A command given meanwhile waits
   for the current encoding (a ramp is followed in steps). The motion embedding's term of the first
-  complex layer (int16 weights, 0.010 rad with int8) takes the last two slices. Specification:
+  complex layer (int16 weights, 0.010 rad with int8) takes the last two slices; the embedding
+  itself stays float (with the trunk's output in int16 the export's validation measured 0.011 rad). Specification:
   ``meped_rl.bridge.firmware_model.MotionEncoderSchedule``. Only a (re)start encodes at once, in
   its first step (~135 ms: before it the servos are off or holding).
 
