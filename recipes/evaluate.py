@@ -217,14 +217,15 @@ def make_policy(name: str, cfg: Config, variant: str, num_envs: int) -> tuple[An
 
 
 def rollout(name: str, cfg: Config, task: str, variant: str, randomized: bool, commands: list[tuple[float, float]],
-            seed: int, seconds: float, sequence: list | None = None, render: tuple[int, int] | None = None,
-            render_seconds: float | None = None) -> tuple[Any, list[np.ndarray]]:
-    """Deterministic rollout ``[robots, steps]`` of policy ``name`` on one grid env (see :func:`make_grid_env`)."""
+            seed: int, seconds: float, sequence: list | None = None,
+            film: Filming | None = None) -> tuple[Any, list[np.ndarray]]:
+    """Deterministic rollout ``[robots, steps]`` of policy ``name`` on one grid env (see :func:`make_grid_env`),
+    filmed as ``film`` says."""
     policy, primer = make_policy(name, cfg, variant, len(commands))
     env = make_grid_env(cfg, task, variant, randomized, commands, seed, seconds, primer() if primer else None,
                         sequence)
     steps = int(round(seconds / CONTROL_TIMESTEP))
-    td, frames = run_episodes(env, policy, steps, None if render is None else Filming(render, 2, render_seconds))
+    td, frames = run_episodes(env, policy, steps, film)
     env.close()
     return td, frames
 
@@ -239,9 +240,8 @@ def evaluate_group(name: str, cfg: Config, task: str, variant: str, randomized: 
     extras: dict[str, Any] = {"frames": []}
     for start in range(0, len(robots), cfg.max_robots):
         chunk = robots[start:start + cfg.max_robots]
-        render = (cfg.video.height, cfg.video.width) if film and start == 0 else None
-        td, frames = rollout(name, cfg, task, variant, randomized, chunk, cfg.seed + start, cfg.seconds,
-                             render=render, render_seconds=cfg.video.seconds)
+        video = Filming((cfg.video.height, cfg.video.width), seconds=cfg.video.seconds) if film and start == 0 else None
+        td, frames = rollout(name, cfg, task, variant, randomized, chunk, cfg.seed + start, cfg.seconds, film=video)
         if start == 0:
             extras.update(td=td, commands=chunk, frames=frames)
         for key, value in episode_metrics(td, variant).items():
