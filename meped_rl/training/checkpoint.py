@@ -172,7 +172,7 @@ def check_counters(counters: Any, config: Mapping[str, Any], where: str) -> None
         raise _fail(where, "counters.checkpoint_updates", f"must equal counters.updates ({updates})")
     wall = _float(counters["wall_time_s"], where, "counters.wall_time_s", low=0.0)
     _float(counters["best_score"], where, "counters.best_score", allow_neg_inf=True)
-    baseline = _mapping(counters["baseline"], where, "counters.baseline", ("stability", "cot", "forward_speed"))
+    baseline = _mapping(counters["baseline"], where, "counters.baseline", ("stability", "cot"))
     for key, value in baseline.items():
         _float(value, where, f"counters.baseline.{key}")
     if "criterion_wall_time_s" in counters:
