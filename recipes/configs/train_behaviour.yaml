@@ -1,7 +1,8 @@
 # DDPG training of a behaviour of issue 11 over the frozen locomotion DNN-CPG (recipes/train_behaviour.py).
 # Every knob with its default. Override on the command line: section.key=value, e.g.
 #   .venv/bin/python recipes/train_behaviour.py run=test collector.total_frames=4800
-# Write floats with a dot (1.0e-4). The defaults are sized for about 30 minutes on 2 CPU cores.
+# Write floats with a dot (1.0e-4). The defaults are sized for 30 minutes on 2 CPU cores shared with other
+# work (40 iterations took 30 min here, 45 s each: 24 000 control steps of the DNN-CPG and 1200 updates).
 
 run: default              # outputs go to outputs/<run>/behaviour/<behaviour>/
 behaviour: obstacles      # obstacles (the MLP on range + beacon); search does not fit this wave's budget
@@ -43,7 +44,7 @@ exploration:
   ou_theta: 0.15
 
 collector:
-  total_frames: 144000    # behaviour steps of the whole run (warm-up included): 60 iterations of 8 x 300
+  total_frames: 96000     # behaviour steps of the whole run (warm-up included): 40 iterations of 8 x 300
   warmup_frames: 4800     # frames before the first update
   warmup_policy: random   # random (uniform commands) | policy
 
