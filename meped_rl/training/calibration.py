@@ -20,7 +20,10 @@ iterative learning control on the command:
    box. A global inverse of A was tried first and rejected: the measured map is not monotone everywhere (the
    pre-trained network's fastest commands walk slower than its middle ones), and the inverse then jumped
    between branches (mean speed error 18 % → 25 % after two rounds); the damped correction (λ = 0.7) only ever
-   moves a command by a fraction of its own error;
+   moves a command by a fraction of its own error. Letting the corrected commands leave the box up to the
+   command's hard limits (0.3 m/s, ±1 rad/s) was tried too: the encoder then has to serve commands far outside
+   what pre-training showed it, its fit failed (loss 0.13 against 0.01) and the grid's mean speed error rose
+   16 % → 23 % in three rounds;
 3. **re-train the motion encoder alone** so that ME'(c) = ME(g(c)) on a dense set of commands
    (:func:`fit_motion_encoder`): the network, commanded c, now produces the gait that came closer to c.
    Nothing else changes, so the gaits themselves (and what DDPG or the export see of them) are the network's own.
