@@ -25,6 +25,7 @@ void dnn_cpg_mark(uint8_t stage);
 /* the kernels' other inputs, in RAM (registers are short), read there by name in the assembly */
 static volatile uint32_t layer_corr __attribute__((used));
 static volatile uint8_t layer_cols __attribute__((used)), layer_groups __attribute__((used));
+static uint32_t *volatile layer_out __attribute__((used)); /* where the next group's sums go */
 uint32_t dnn_cpg_layer_acc[DNN_CPG_MAX_ROWS4]; /* the kernels' output (not static: written in assembly) */
 
 #define DNN_ROW8(a)              \
@@ -86,20 +87,32 @@ uint32_t dnn_cpg_layer_acc[DNN_CPG_MAX_ROWS4]; /* the kernels' output (not stati
     "lds %[w], layer_corr+3\n\t"            \
     "adc %D[" a "], %[w]\n\t"
 #define DNN_STORE(a)          \
-    "st Y+, %A[" a "]\n\t"    \
-    "st Y+, %B[" a "]\n\t"    \
-    "st Y+, %C[" a "]\n\t"    \
-    "st Y+, %D[" a "]\n\t"
+    "st X+, %A[" a "]\n\t"    \
+    "st X+, %B[" a "]\n\t"    \
+    "st X+, %C[" a "]\n\t"    \
+    "st X+, %D[" a "]\n\t"
+/* a group's end: back to x[0] (X), the four sums stored through X at layer_out, which moves on */
+#define DNN_GROUP_END                                                   \
+    "lds %[w], layer_cols\n\t"                                          \
+    "sub r26, %[w]\n\t"                                                 \
+    "sbc r27, %[zero]\n\t"                                              \
+    "sub r26, %[w]\n\t"                                                 \
+    "sbc r27, %[zero]\n\t"                                              \
+    "mov %[xl], r26\n\t"                                                \
+    "mov %[xh], r27\n\t"                                                \
+    "lds r26, layer_out\n\t"                                            \
+    "lds r27, layer_out+1\n\t"                                          \
+    DNN_STORE("a0") DNN_STORE("a1") DNN_STORE("a2") DNN_STORE("a3")       \
+    "sts layer_out, r26\n\t"                                            \
+    "sts layer_out+1, r27\n\t"                                          \
+    "mov r26, %[xl]\n\t"                                                \
+    "mov r27, %[xh]\n\t"
 
 __attribute__((noinline)) static void layer_u8(const uint8_t *w, const int16_t *x) {
 #ifdef __AVR__
     uint32_t a0, a1, a2, a3;
     uint8_t zero = 0, wv, xl, xh, n;
     __asm__ volatile(
-        "push r28\n\t" /* Y (the frame pointer) walks dnn_cpg_layer_acc */
-        "push r29\n\t"
-        "ldi r28, lo8(dnn_cpg_layer_acc)\n\t"
-        "ldi r29, hi8(dnn_cpg_layer_acc)\n\t"
         "10:\n\t"
         DNN_BIAS("a0") DNN_BIAS("a1") DNN_BIAS("a2") DNN_BIAS("a3")
         "lds %[n], layer_cols\n\t"
@@ -110,20 +123,13 @@ __attribute__((noinline)) static void layer_u8(const uint8_t *w, const int16_t *
         DNN_ROW8("a0") DNN_ROW8("a1") DNN_ROW8("a2") DNN_ROW8("a3")
         "dec %[n]\n\t"
         "brne 1b\n\t"
-        DNN_STORE("a0") DNN_STORE("a1") DNN_STORE("a2") DNN_STORE("a3")
-        "lds %[w], layer_cols\n\t" /* back to x[0] */
-        "sub r26, %[w]\n\t"
-        "sbc r27, %[zero]\n\t"
-        "sub r26, %[w]\n\t"
-        "sbc r27, %[zero]\n\t"
+        DNN_GROUP_END
         "lds %[w], layer_groups\n\t"
         "dec %[w]\n\t"
         "sts layer_groups, %[w]\n\t"
         "breq 11f\n\t"
         "rjmp 10b\n\t"
         "11:\n\t"
-        "pop r29\n\t"
-        "pop r28\n\t"
         "clr __zero_reg__\n\t"
         : [a0] "=&r"(a0), [a1] "=&r"(a1), [a2] "=&r"(a2), [a3] "=&r"(a3), [n] "=&r"(n), [w] "=&r"(wv),
           [xl] "=&r"(xl), [xh] "=&d"(xh), "+z"(w), "+x"(x)
@@ -145,104 +151,43 @@ __attribute__((noinline)) static void layer_u8(const uint8_t *w, const int16_t *
 #endif
 }
 
-__attribute__((noinline)) static void layer_u16(const uint8_t *w, const int16_t *x) {
-#ifdef __AVR__
-    uint32_t a0, a1, a2, a3;
-    uint8_t zero = 0, wv, wh, xl, xh, n;
-    __asm__ volatile(
-        "push r28\n\t" /* Y (the frame pointer) walks dnn_cpg_layer_acc */
-        "push r29\n\t"
-        "ldi r28, lo8(dnn_cpg_layer_acc)\n\t"
-        "ldi r29, hi8(dnn_cpg_layer_acc)\n\t"
-        "10:\n\t"
-        DNN_BIAS("a0") DNN_BIAS("a1") DNN_BIAS("a2") DNN_BIAS("a3")
-        "lds %[n], layer_cols\n\t"
-        "1:\n\t"
-        "ld %[xl], X+\n\t"
-        "ld %[xh], X+\n\t"
-        "subi %[xh], 0x80\n\t"
-        DNN_ROW16("a0") DNN_ROW16("a1") DNN_ROW16("a2") DNN_ROW16("a3")
-        "dec %[n]\n\t"
-        "breq 2f\n\t" /* the loop is beyond brne's reach */
-        "rjmp 1b\n\t"
-        "2:\n\t"
-        DNN_STORE("a0") DNN_STORE("a1") DNN_STORE("a2") DNN_STORE("a3")
-        "lds %[w], layer_cols\n\t"
-        "sub r26, %[w]\n\t"
-        "sbc r27, %[zero]\n\t"
-        "sub r26, %[w]\n\t"
-        "sbc r27, %[zero]\n\t"
-        "lds %[w], layer_groups\n\t"
-        "dec %[w]\n\t"
-        "sts layer_groups, %[w]\n\t"
-        "breq 11f\n\t"
-        "rjmp 10b\n\t"
-        "11:\n\t"
-        "pop r29\n\t"
-        "pop r28\n\t"
-        "clr __zero_reg__\n\t"
-        : [a0] "=&r"(a0), [a1] "=&r"(a1), [a2] "=&r"(a2), [a3] "=&r"(a3), [n] "=&r"(n), [w] "=&r"(wv),
-          [wh] "=&r"(wh), [xl] "=&r"(xl), [xh] "=&d"(xh), "+z"(w), "+x"(x)
-        : [zero] "r"(zero)
-        : "r0", "memory");
-#else
-    uint32_t *out = dnn_cpg_layer_acc;
-    for (uint8_t g = 0; g < layer_groups; ++g, out += 4) {
-        for (uint8_t r = 0; r < 4; ++r, w += 4) {
-            out[r] = layer_corr + ((uint32_t)w[0] | ((uint32_t)w[1] << 8) | ((uint32_t)w[2] << 16) | ((uint32_t)w[3] << 24));
-        }
-        for (uint8_t j = 0; j < layer_cols; ++j, w += 8) {
-            uint16_t xo = (uint16_t)((uint16_t)x[j] ^ 0x8000u);
-            uint32_t xl = xo & 0xFF, xh = xo >> 8;
-            for (uint8_t r = 0; r < 4; ++r) {
-                uint32_t wl = w[2 * r], wh = w[2 * r + 1];
-                out[r] += ((wh * xh) << 16) + ((wh * xl + wl * xh) << 8) + wl * xl;
-            }
-        }
-    }
-#endif
-}
+/* int16 weights; low: with the low x low byte products (DNN_W16), else without (DNN_W16_HI) */
+#define DNN_U16_ASM(ROW)                                            \
+    "10:\n\t"                                                       \
+    DNN_BIAS("a0") DNN_BIAS("a1") DNN_BIAS("a2") DNN_BIAS("a3")     \
+    "lds %[n], layer_cols\n\t"                                      \
+    "1:\n\t"                                                        \
+    "ld %[xl], X+\n\t"                                              \
+    "ld %[xh], X+\n\t"                                              \
+    "subi %[xh], 0x80\n\t"                                          \
+    ROW("a0") ROW("a1") ROW("a2") ROW("a3")                         \
+    "dec %[n]\n\t"                                                  \
+    "breq 2f\n\t" /* the loop is beyond brne's reach */             \
+    "rjmp 1b\n\t"                                                   \
+    "2:\n\t"                                                        \
+    DNN_GROUP_END                                                   \
+    "lds %[w], layer_groups\n\t"                                    \
+    "dec %[w]\n\t"                                                  \
+    "sts layer_groups, %[w]\n\t"                                    \
+    "breq 11f\n\t"                                                  \
+    "rjmp 10b\n\t"                                                  \
+    "11:\n\t"                                                       \
+    "clr __zero_reg__\n\t"
+#define DNN_U16_OPERANDS                                                                              \
+    : [a0] "=&r"(a0), [a1] "=&r"(a1), [a2] "=&r"(a2), [a3] "=&r"(a3), [n] "=&r"(n), [w] "=&r"(wv),  \
+      [wh] "=&r"(wh), [xl] "=&r"(xl), [xh] "=&d"(xh), "+z"(w), "+x"(x)                               \
+    : [zero] "r"(zero)                                                                                \
+    : "r0", "memory"
 
-__attribute__((noinline)) static void layer_u16_hi(const uint8_t *w, const int16_t *x) {
+__attribute__((noinline)) static void layer_u16(const uint8_t *w, const int16_t *x, uint8_t low) {
 #ifdef __AVR__
     uint32_t a0, a1, a2, a3;
     uint8_t zero = 0, wv, wh, xl, xh, n;
-    __asm__ volatile(
-        "push r28\n\t" /* Y (the frame pointer) walks dnn_cpg_layer_acc */
-        "push r29\n\t"
-        "ldi r28, lo8(dnn_cpg_layer_acc)\n\t"
-        "ldi r29, hi8(dnn_cpg_layer_acc)\n\t"
-        "10:\n\t"
-        DNN_BIAS("a0") DNN_BIAS("a1") DNN_BIAS("a2") DNN_BIAS("a3")
-        "lds %[n], layer_cols\n\t"
-        "1:\n\t"
-        "ld %[xl], X+\n\t"
-        "ld %[xh], X+\n\t"
-        "subi %[xh], 0x80\n\t"
-        DNN_ROW16_HI("a0") DNN_ROW16_HI("a1") DNN_ROW16_HI("a2") DNN_ROW16_HI("a3")
-        "dec %[n]\n\t"
-        "breq 2f\n\t" /* the loop is beyond brne's reach */
-        "rjmp 1b\n\t"
-        "2:\n\t"
-        DNN_STORE("a0") DNN_STORE("a1") DNN_STORE("a2") DNN_STORE("a3")
-        "lds %[w], layer_cols\n\t"
-        "sub r26, %[w]\n\t"
-        "sbc r27, %[zero]\n\t"
-        "sub r26, %[w]\n\t"
-        "sbc r27, %[zero]\n\t"
-        "lds %[w], layer_groups\n\t"
-        "dec %[w]\n\t"
-        "sts layer_groups, %[w]\n\t"
-        "breq 11f\n\t"
-        "rjmp 10b\n\t"
-        "11:\n\t"
-        "pop r29\n\t"
-        "pop r28\n\t"
-        "clr __zero_reg__\n\t"
-        : [a0] "=&r"(a0), [a1] "=&r"(a1), [a2] "=&r"(a2), [a3] "=&r"(a3), [n] "=&r"(n), [w] "=&r"(wv),
-          [wh] "=&r"(wh), [xl] "=&r"(xl), [xh] "=&d"(xh), "+z"(w), "+x"(x)
-        : [zero] "r"(zero)
-        : "r0", "memory");
+    if (low) {
+        __asm__ volatile(DNN_U16_ASM(DNN_ROW16) DNN_U16_OPERANDS);
+    } else {
+        __asm__ volatile(DNN_U16_ASM(DNN_ROW16_HI) DNN_U16_OPERANDS);
+    }
 #else
     uint32_t *out = dnn_cpg_layer_acc;
     for (uint8_t g = 0; g < layer_groups; ++g, out += 4) {
@@ -254,7 +199,7 @@ __attribute__((noinline)) static void layer_u16_hi(const uint8_t *w, const int16
             uint32_t xl = xo & 0xFF, xh = xo >> 8;
             for (uint8_t r = 0; r < 4; ++r) {
                 uint32_t wl = w[2 * r], wh = w[2 * r + 1];
-                out[r] += ((wh * xh) << 16) + ((wh * xl + wl * xh) << 8);
+                out[r] += ((wh * xh) << 16) + ((wh * xl + wl * xh) << 8) + (low ? wl * xl : 0u);
             }
         }
     }
@@ -464,13 +409,12 @@ static void layer_groups_acc(const dnn_qlayer_t *L, uint8_t g0, uint8_t ng, cons
     layer_corr = (uint32_t)0 - (L->bits == DNN_W8 ? sx << 7 : sx << 15);
     layer_cols = L->cols;
     layer_groups = ng;
+    layer_out = dnn_cpg_layer_acc;
     const uint8_t *w = L->w + g0 * (uint16_t)(16u + 4u * L->cols * (L->bits == DNN_W8 ? 1u : 2u));
     if (L->bits == DNN_W8) {
         layer_u8(w, x);
-    } else if (L->bits == DNN_W16) {
-        layer_u16(w, x);
     } else {
-        layer_u16_hi(w, x);
+        layer_u16(w, x, L->bits == DNN_W16);
     }
 }
 
