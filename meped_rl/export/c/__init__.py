@@ -11,7 +11,7 @@ What runs where, and in which arithmetic (**[choose] by measurement**, ``benchma
 simavr, ATmega2560 at 16 MHz; figures for the default architecture of ``recipes/configs/pretrain.yaml``,
 pre-trained):
 
-- **the step** (``dnn_cpg_step``, 153 k cycles = 9.5 ms, of which: observation to fixed point 7 k,
+- **the step** (``dnn_cpg_step``, 153 k cycles = 9.6 ms, of which: observation to fixed point 7 k,
   robot-state encoder 57 k, the first complex layer's robot-embedding part 54 k, the last layer and
   the targets 34 k): the robot-state encoder and the complex MLP in fixed point, int8 weights
   (int16 in the last layer) with a power-of-two scale per output row, int16 activations, 32-bit
@@ -39,7 +39,7 @@ pre-trained):
   multiply-adds (~270 cycles each) per control period, after the step: a new command takes effect
   ``DNN_CPG_ENCODER_SLICES`` steps later (49 for the default core, 0.98 s), the CPG running on the
   previous command meanwhile; no step waits for it (the worst step across a command change is the
-  steady one, 9.6 ms; a period's work at most 18.2 ms of the 20). A command given meanwhile waits
+  steady one, 9.6 ms; a period's work at most 18.3 ms of the 20). A command given meanwhile waits
   for the current encoding (a ramp is followed in steps). The motion embedding's term of the first
   complex layer (int16 weights, 0.010 rad with int8) takes the last two slices; the embedding
   itself stays float (with the trunk's output in int16 the export's validation measured 0.011 rad). Specification:
