@@ -136,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     stage_times["total"] = time.perf_counter() - t0
     load["end"] = _load_average()
     report = write_report(
-        root / "report.md", title=f"MePed DNN-CPG: pre-training, command calibration, DDPG fine-tuning (run `{args.run}`)",
+        root / "report.md",
+        title=f"MePed DNN-CPG: pre-training, command calibration, DDPG fine-tuning (run `{args.run}`)",
         results=results, sections=_sections(args, pre_cfg, pre_metrics, cal_metrics, ddpg, ddpg_cfg, eval_cfg,
                                             stage_times, load),
         figures=_figures(results, curves, pre_cfg, root),

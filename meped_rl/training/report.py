@@ -123,7 +123,8 @@ def write_report(path: str | Path, *, title: str, results: Sequence[dict[str, An
     def rel(p: str | Path) -> str:
         return os.path.relpath(Path(p), base)
 
-    lines = [f"# {title}", "", "## Scripted gait vs pre-trained vs calibrated vs fine-tuned", "", markdown_table(results)]
+    lines = [f"# {title}", "", "## Scripted gait vs pre-trained vs calibrated vs fine-tuned", "",
+             markdown_table(results)]
     lines.append("*speed*: base displacement along the command over the episode time; *falls*: episodes ended "
                  "by a fall; *COT*: servo energy / (m g distance), eq. 4.37; *stability M*: mean of eq. 4.29; "
                  "*ZMP in polygon*: steps with >= 3 feet down whose ZMP is inside their convex hull; *walks*: "
