@@ -88,7 +88,8 @@ optim:
   max_grad_norm: 1.0
   loss_function: l2
   critic_warmup_updates: 2000   # critic-only updates before the actor learns
-  bc_weight: 30.0         # x mean squared deviation (rad^2) from the initial actor's actions (0: off)
+  bc_weight: 100.0        # x mean squared deviation (rad^2) from the initial actor's actions (0: off); over the
+                          # command space 30 let the critic drift the gait (selection yaw error 0.016 -> 0.15 rad/s)
   compile: true           # torch.compile the update's losses: same numbers, 1.5-2.8x the eager updates/s (benchmarks/update_speed.py), 10-25 s to compile
 
 logger:
