@@ -29,7 +29,6 @@ and a video. ``preset=quick`` (or ``preset=demo``) sets a small grid first; late
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -62,6 +61,7 @@ from meped_rl.training.evaluation import (
     episode_metrics,
     plot_rollout,
     run_episodes,
+    set_fixed_commands,
     summarize,
     write_video,
 )
@@ -192,9 +192,7 @@ def make_grid_env(cfg: Config, task: str, variant: str, randomized: bool, comman
                    reward_weights=dict(cfg.reward_weights), command=command,
                    randomization=randomization(cfg, randomized))
     if sequence is None:
-        for robot, cmd in zip(env.base_env.robots, commands, strict=True):  # each robot's own fixed command
-            config = robot.task.config
-            robot.task.config = dataclasses.replace(config, command=dataclasses.replace(config.command, fixed=cmd))
+        set_fixed_commands(env, commands)  # each robot's own fixed command
     if primer is not None:
         env.append_transform(primer)
     return env

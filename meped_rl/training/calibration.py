@@ -49,9 +49,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS
-from meped_rl.kinematics import yaw as base_yaw
 from meped_rl.modules.actor import make_dnn_cpg_actor
 from meped_rl.modules.dnn_cpg import DNNCPG
+from meped_rl.training.evaluation import heading_steps, set_fixed_commands
 from meped_rl.training.plotting import pyplot, save_figure
 
 
@@ -133,10 +133,7 @@ def measure_command_map(core: DNNCPG, commands: torch.Tensor, config: Calibratio
     env = make_env(config.task, config.variant, seed=config.seed, num_envs=per.shape[0], time_limit=config.seconds,
                    reward="task", command={"forward_range": FORWARD_LIMITS, "yaw_rate_range": YAW_RATE_LIMITS,
                                            "fixed": tuple(map(float, per[0]))})
-    for robot, command in zip(env.base_env.robots, per.tolist(), strict=True):  # each robot its own command
-        task_config = robot.task.config
-        robot.task.config = dataclasses.replace(task_config, command=dataclasses.replace(
-            task_config.command, fixed=tuple(command)))
+    set_fixed_commands(env, per.tolist())  # each robot its own command
     actor = make_dnn_cpg_actor(env, core=core)
     env.append_transform(actor.make_tensordict_primer())
     steps = int(round(config.seconds / CONTROL_TIMESTEP))
@@ -144,12 +141,7 @@ def measure_command_map(core: DNNCPG, commands: torch.Tensor, config: Calibratio
         td = env.rollout(steps, actor, break_when_any_done=False)
     env.close()
     start = int(round(config.settle / CONTROL_TIMESTEP))
-    pos, nxt_pos = td["base_pos"][:, start:, :2].double(), td["next", "base_pos"][:, start:, :2].double()
-    before, after = base_yaw(td["base_quat"][:, start:].double()), base_yaw(td["next", "base_quat"][:, start:].double())
-    turn = torch.remainder(after - before + math.pi, 2 * math.pi) - math.pi
-    mid = before + 0.5 * turn
-    step = nxt_pos - pos
-    along = step[..., 0] * torch.cos(mid) + step[..., 1] * torch.sin(mid)
+    along, turn, _, _ = (x[:, start:] for x in heading_steps(td))
     seconds = (steps - start) * CONTROL_TIMESTEP
     fell = td["next", "terminated"].reshape(td.shape).any(-1)
     shape = (commands.shape[0], config.episodes)

@@ -142,6 +142,29 @@ def zmp_inside_support(zmp_xy: torch.Tensor, foot_xy: torch.Tensor,
     return (inside & down).any(-1), contact.sum(-1) >= 3
 
 
+def heading_steps(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each step's motion of a rollout ``[E, T]`` from MuJoCo's base pose: (displacement along the heading
+    halfway through the step (m), heading change wrapped to (−π, π] (rad), horizontal displacement ``[E, T, 2]``
+    (m), yaw before the step (rad)), float64."""
+    before, after = base_yaw(td["base_quat"].double()), base_yaw(td["next", "base_quat"].double())
+    turn = torch.remainder(after - before + math.pi, 2 * math.pi) - math.pi
+    mid = before + 0.5 * turn
+    step = td["next", "base_pos"][..., :2].double() - td["base_pos"][..., :2].double()  # exact differences
+    along = step[..., 0] * torch.cos(mid) + step[..., 1] * torch.sin(mid)
+    return along, turn, step, before
+
+
+def set_fixed_commands(env: EnvBase, commands: Sequence[Sequence[float]]) -> None:
+    """Give robot ``i`` of the batched ``env`` (``make_env``'s, before its first reset) the fixed command
+    ``commands[i]`` ``(v_forward, yaw_rate)``, checked against the env's command ranges at reset."""
+    robots = env.base_env.robots
+    if len(commands) != len(robots):
+        raise ValueError(f"{len(commands)} commands for {len(robots)} robots")
+    for robot, command in zip(robots, commands, strict=True):
+        config = robot.task.config
+        robot.task.config = replace(config, command=replace(config.command, fixed=tuple(map(float, command))))
+
+
 def episode_metrics(td: TensorDictBase, variant: str = "simplified") -> dict[str, torch.Tensor]:
     """Per-episode metrics ``[E]`` of a rollout ``[E, T]`` (see the module docstring)."""
     mask = _first_episode_mask(td)
@@ -151,11 +174,7 @@ def episode_metrics(td: TensorDictBase, variant: str = "simplified") -> dict[str
     idx = torch.arange(td.shape[0])
     m = mask.double()
     start, end = td["base_pos"][:, 0, :2].double(), nxt["base_pos"][idx, last, :2].double()
-    yaw_before, yaw_after = base_yaw(td["base_quat"].double()), base_yaw(nxt["base_quat"].double())
-    turn = torch.remainder(yaw_after - yaw_before + math.pi, 2 * math.pi) - math.pi  # each step's yaw change
-    mid = yaw_before + 0.5 * turn
-    step = (nxt["base_pos"][..., :2] - td["base_pos"][..., :2]).double()
-    along = step[..., 0] * torch.cos(mid) + step[..., 1] * torch.sin(mid)
+    along, turn, step, yaw_before = heading_steps(td)
     yaw0 = yaw_before[:, 0]
     left = torch.stack([-torch.sin(yaw0), torch.cos(yaw0)], -1)
     disp = end - start
@@ -235,7 +254,8 @@ def evaluate_commands(policy: TensorDictModuleBase, spec: EvalEpisodes, commands
     ``commands`` holds each command's own summary (a few figures); the set's figures are the means over
     commands of ``reward``, ``stability``, ``cot`` and ``lateral_drift``, of the absolute relative speed error
     ``speed_error`` (commands with v_forward > 0) and of ``yaw_rate_error_abs`` (rad/s); ``falls`` and
-    ``episodes`` are totals, ``walks`` whether every command :func:`walks` (``tolerance``).
+    ``episodes`` are totals, ``walks`` whether every command :func:`walks` (``tolerance``; a command to stand
+    still: without a fall).
     """
     if not commands:
         raise ValueError("evaluate_commands needs at least one command")
@@ -253,7 +273,7 @@ def evaluate_commands(policy: TensorDictModuleBase, spec: EvalEpisodes, commands
         "speed_error": float(np.mean([abs(r["speed_error"]) for r in moving])) if moving else float("nan"),
         "yaw_rate_error_abs": float(np.mean([abs(r["yaw_rate_error_abs"]) for r in rows])),
         "falls": sum(r["falls"] for r in rows), "episodes": sum(r["episodes"] for r in rows),
-        "walks": all(r["falls"] == 0 and (r["command"][0] <= 0 or abs(r["speed_error"]) <= tolerance) for r in rows),
+        "walks": all(walks(r, tolerance) if r["command"][0] > 0 else r["falls"] == 0 for r in rows),
     }
 
 
