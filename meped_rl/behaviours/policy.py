@@ -37,6 +37,7 @@ from torch import Tensor, nn
 from meped_rl.behaviours.baselines import EVERY, _ScriptedBehaviour
 from meped_rl.behaviours.env import ACTOR_KEYS, HISTORY, check_command_box, command_from_action
 from meped_rl.modules.encoders import mlp
+from meped_rl.training.pretrain import read_weights_file
 
 FORMAT = "meped_rl.behaviour/2"
 HOMING_SPEED, HOMING_COS, HOMING_YAW = 3.0, 0.7, 2.0  # the homing prior's gains (module docstring)
@@ -117,14 +118,7 @@ def load_behaviour(path: str | Path) -> tuple[BehaviourActor, dict[str, Any]]:
     """The actor saved at ``path`` and its metadata (``hold_steps``, ``command_low``/``high``, ``locomotion``);
     ``FileNotFoundError`` / ``ValueError`` naming the file otherwise."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no behaviour checkpoint at {str(path)!r}")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many types for a corrupt or foreign file
-        raise ValueError(f"{str(path)!r} is not a readable checkpoint ({type(err).__name__}: {err})") from err
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise ValueError(f"{str(path)!r} is not a behaviour checkpoint (format {FORMAT!r})")
+    payload = read_weights_file(path, FORMAT, "behaviour", "behaviour")
     if list(payload["keys"]) != list(ACTOR_KEYS):
         raise ValueError(f"{str(path)!r} reads keys {payload['keys']}, this version builds {list(ACTOR_KEYS)}")
     core = BehaviourMLP(payload["obs_dim"], payload["hidden"], payload["beacon_at"])

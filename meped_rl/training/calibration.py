@@ -53,6 +53,7 @@ from meped_rl.modules.actor import make_dnn_cpg_actor
 from meped_rl.modules.dnn_cpg import DNNCPG
 from meped_rl.training.evaluation import heading_steps, set_fixed_commands
 from meped_rl.training.plotting import pyplot, save_figure
+from meped_rl.training.pretrain import CHECKPOINT_FORMAT, read_weights_file
 
 
 @dataclass(frozen=True)
@@ -249,7 +250,7 @@ def save_calibrated(source: str | Path, core: DNNCPG, history: Sequence[dict[str
     """The pre-training checkpoint ``source`` with ``core``'s weights and the calibration's ``history`` and
     ``config`` under ``metrics["calibration"]``, saved at ``path`` (the same format: DDPG, the evaluation
     and the export load it like any pre-training checkpoint)."""
-    payload = torch.load(Path(source), map_location="cpu", weights_only=True)
+    payload = read_weights_file(source, CHECKPOINT_FORMAT, "pre-trained DNN-CPG", "meped_rl pre-training")
     payload["state_dict"] = core.state_dict()
     payload["experiment"] = f"{payload.get('experiment')}+calibration"
     payload["metrics"] = {**payload.get("metrics", {}), "calibration": {

@@ -458,6 +458,24 @@ def save_checkpoint(path: str | Path, result: RunResult) -> Path:
     return path
 
 
+def read_weights_file(path: str | Path, fmt: str, name: str, kind: str) -> dict[str, Any]:
+    """The dict saved at ``path`` (``torch.load(weights_only=True)``: no code runs) whose ``format`` is ``fmt``.
+
+    ``FileNotFoundError`` ("no <name> checkpoint at ...") for a missing file, ``ValueError`` naming the file for
+    an unreadable one or one that is not a dict of format ``fmt`` ("not a <kind> checkpoint").
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no {name} checkpoint at {str(path)!r}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for a corrupt or foreign file
+        raise ValueError(f"{str(path)!r} is not a readable checkpoint ({type(err).__name__}: {err})") from err
+    if not isinstance(payload, dict) or payload.get("format") != fmt:
+        raise ValueError(f"{str(path)!r} is not a {kind} checkpoint (format {fmt!r})")
+    return payload
+
+
 def load_pretrained_core(path: str | Path) -> DNNCPG:
     """The pre-trained :class:`DNNCPG` saved at ``path`` (by the pre-training recipe).
 
@@ -466,14 +484,7 @@ def load_pretrained_core(path: str | Path) -> DNNCPG:
     stored architecture.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no pre-trained DNN-CPG checkpoint at {str(path)!r}")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many types for a corrupt or foreign file
-        raise ValueError(f"{str(path)!r} is not a readable checkpoint ({type(err).__name__}: {err})") from err
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{str(path)!r} is not a meped_rl pre-training checkpoint (format {CHECKPOINT_FORMAT!r})")
+    payload = read_weights_file(path, CHECKPOINT_FORMAT, "pre-trained DNN-CPG", "meped_rl pre-training")
     if payload.get("kind") != "DNNCPG":
         raise ValueError(
             f"{str(path)!r} holds a {payload.get('kind')!r} ({payload.get('experiment')}), not the full DNN-CPG "
