@@ -110,3 +110,70 @@ def test_a_ramp_longer_than_a_segment_it_ramps_into_is_refused():
     schedule = CommandConfig(sequence=((0.2, 0.1, 0.0), (0.5, 0.2, 0.0), (0.1, 0.05, 0.0)), ramp_duration=0.5)
     times = schedule.schedule(np.random.RandomState(0), 1.0).times
     assert bool(np.all(np.diff(times) >= 0.0))
+
+
+# ---- the command envelope (issue 10: commands outside the supported range get a clear error) -------------
+def test_the_supported_envelope_is_the_slowest_measured_cap_of_both_variants_and_directions():
+    """Independent truth: the committed MuJoCo measurements of the gait library and its finer envelope grid
+    (``tests/test_gait_library.py`` re-measures rows of both); each knot is the running minimum over |yaw rate|
+    of the lowest of the four caps (two variants, two turning directions), rounded down to the mm/s."""
+    from meped_rl.envs.command import SUPPORTED_ENVELOPE
+    from meped_rl.gaits.library import command_envelope
+
+    rates = tuple(round(0.05 * k, 2) for k in range(11))
+    caps = {(variant, sign): dict(command_envelope(variant, tuple(sign * w for w in rates)))
+            for variant in ("simplified", "meped") for sign in (1.0, -1.0)}
+    lowest = np.minimum.accumulate([min(c[s * w] for (_, s), c in caps.items()) for w in rates])
+    expected = np.floor(lowest * 1000.0 + 1e-9) / 1000.0
+    knots = dict(SUPPORTED_ENVELOPE)
+    from meped_rl.envs.command import envelope_speed
+
+    np.testing.assert_allclose(envelope_speed(np.array(rates)), expected, atol=1e-12)
+    assert set(knots) <= set(rates)  # the knots are measured yaw rates (the merged ones are equal)
+    # the box's fast corners are infeasible: at 0.4 rad/s no gait reaches even 0.21 m/s, straight ahead 0.24
+    assert max(c[s * 0.4] for (_, s), c in caps.items()) < 0.21 < 0.24 <= min(c[0.0] for c in caps.values())
+
+
+def test_commands_above_the_envelope_are_refused_naming_it():
+    cfg = CommandConfig(envelope=True)
+    with pytest.raises(ValueError, match=r"above the command envelope's 0\.188 m/s at yaw_rate 0\.5"):
+        CommandConfig(envelope=True, fixed=(0.235, 0.5))  # the old box's corner
+    with pytest.raises(ValueError, match="command.sequence\\[1\\].*envelope"):
+        CommandConfig(envelope=True, sequence=((1.0, 0.1, 0.0), (1.0, 0.2, -0.4)))
+    assert cfg.validate([0.188, -0.5]).tolist() == [0.188, -0.5]
+    assert cfg.validate([0.235, 0.0]).tolist() == [0.235, 0.0]  # straight: the range's top is below the cap
+    # linear between knots: at 0.075 rad/s halfway between 0.215 and 0.201 m/s
+    assert float(cfg.max_forward_speed(-0.075)) == pytest.approx(0.208, abs=1e-12)
+    CommandConfig(fixed=(0.235, 0.5))  # the box alone (the default) still accepts it
+    with pytest.raises(ValueError, match="fixed"):
+        make_env("walk", command={"fixed": (0.23, 0.3), "envelope": True})
+    with pytest.raises(ValueError, match="yaw_rate_range"):
+        CommandConfig(envelope=True, yaw_rate_range=(-0.8, 0.8))  # nothing measured beyond 0.5 rad/s
+    with pytest.raises(ValueError, match="forward_range low"):
+        CommandConfig(envelope=True, forward_range=(0.2, 0.235))  # 0.2 m/s cannot turn at 0.5 rad/s
+    with pytest.raises(ValueError, match="envelope must be true or false"):
+        CommandConfig(envelope="supported")
+
+
+def test_sampled_commands_stay_below_the_envelope_with_the_same_draws():
+    box = CommandConfig(segment_duration=(1.0, 1.0), ramp_duration=0.0)
+    capped = CommandConfig(segment_duration=(1.0, 1.0), ramp_duration=0.0, envelope=True)
+    a = box.schedule(np.random.RandomState(4), 3000.0).values
+    b = capped.schedule(np.random.RandomState(4), 3000.0).values
+    assert len(a) == len(b) and np.array_equal(a[:, 1], b[:, 1])  # same stream: the yaw rates are the same
+    assert np.all(b[:, 0] <= capped.max_forward_speed(b[:, 1]) + 1e-12) and np.all(b[:, 0] <= a[:, 0] + 1e-12)
+    fast_turns = (np.abs(a[:, 1]) >= 0.15) & (a[:, 0] > 0.188)
+    assert fast_turns.sum() > 20 and not np.any((np.abs(b[:, 1]) >= 0.15) & (b[:, 0] > 0.188 + 1e-12))
+    # the cap is used all the way up: turning commands near 0.188 m/s are drawn
+    assert np.max(b[np.abs(b[:, 1]) >= 0.15, 0]) > 0.18
+
+
+def test_the_nearest_supported_command_keeps_the_yaw_rate():
+    cfg = CommandConfig(envelope=True)
+    out = cfg.nearest_supported(np.array([[0.24, 0.4], [0.24, -0.05], [0.1, 0.3], [0.29, 0.9], [-0.1, 0.0]]))
+    np.testing.assert_allclose(out, [[0.188, 0.4], [0.215, -0.05], [0.1, 0.3], [0.188, 0.5], [0.0, 0.0]],
+                               atol=1e-12)
+    for command in out:  # every one is accepted
+        cfg.validate(command)
+    with pytest.raises(ValueError, match="finite"):
+        cfg.nearest_supported(np.array([np.nan, 0.0]))

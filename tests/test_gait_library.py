@@ -8,7 +8,16 @@ import torch
 from meped_rl.assets import VARIANTS
 from meped_rl.gaits import drive_function
 from meped_rl.gaits.drive import TROT_OFFSETS, steering_hip_scale
-from meped_rl.gaits.library import Gait, default_gait_library, load_gait_library, measure_gait
+from meped_rl.gaits.library import (
+    Gait,
+    GaitMeasurement,
+    default_gait_library,
+    envelope_gaits,
+    envelope_path,
+    fastest_forward_speed,
+    load_gait_library,
+    measure_gait,
+)
 
 TS, TW, TH, TK = 0.4, 0.4, 0.4, 0.5  # a trot: beta = 0.5
 T = TS + TW
@@ -112,3 +121,33 @@ def test_bad_gait_and_library_file(tmp_path):
     bad.write_text('{"format": "other"}')
     with pytest.raises(ValueError, match="not a gait library"):
         load_gait_library(path=bad)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_committed_envelope_grid_is_what_the_simulator_measures(variant):
+    rows, settings = load_gait_library(variant, envelope_path(variant))
+    assert [m.gait for m in rows] == envelope_gaits()
+    assert not set(envelope_gaits()) & set(default_gait_library())  # only gaits the library lacks
+    by_gait = {m.gait: m for m in rows}
+    again = measure_gait(Gait("trot", 0.9375, 0.25), variant=variant, **settings)  # the fastest 0.4 rad/s turn
+    assert again == by_gait[again.gait]
+    assert again.yaw_rate > 0.4 and again.forward_speed > 0.19
+
+
+def _row(position: float, steer: float, v: float, w: float, falls: int = 0) -> GaitMeasurement:
+    return GaitMeasurement(Gait("trot", position, steer), v, 0.0, 0.0, w, 0.0, 10.0, falls, 3)
+
+
+def test_fastest_forward_speed_interpolates_along_each_steering_curve():
+    rows = [_row(1.0, 0.0, 0.24, -0.02), _row(1.0, 0.25, 0.16, 0.42), _row(1.0, 0.5, 0.10, 0.66),
+            _row(0.5, 0.0, 0.05, 0.0), _row(0.5, 0.5, 0.03, 0.40),
+            _row(0.9, 0.25, 0.30, 0.30, falls=1)]  # a gait that fell never counts
+    speed, (a, b) = fastest_forward_speed(rows, 0.2)
+    # between (-0.02, 0.24) and (0.42, 0.16): 0.24 + (0.22 / 0.44) * (0.16 - 0.24) = 0.20
+    assert speed == pytest.approx(0.20, abs=1e-12) and (a.steer, b.steer) == (0.0, 0.25)
+    assert fastest_forward_speed(rows, 0.5)[0] == pytest.approx(0.16 + (0.08 / 0.24) * (0.10 - 0.16), abs=1e-12)
+    # straight ahead: the gait drifting 0.02 rad/s at 0.24 m/s (4.8 deg/m) is within the 5 deg/m target
+    assert fastest_forward_speed(rows, 0.0)[0] == 0.24
+    assert fastest_forward_speed(rows, 0.0, drift=0.0)[0] == pytest.approx(0.24 - (0.02 / 0.44) * 0.08, abs=1e-12)
+    with pytest.raises(ValueError, match="no measured gait turns at 0.7"):
+        fastest_forward_speed(rows, 0.7)

@@ -8,6 +8,8 @@ checks they equal the committed rows.
 
     .venv/bin/python tools/measure_gait_library.py            # both variants, the default settings
     .venv/bin/python tools/measure_gait_library.py --variant meped --episodes 5
+    .venv/bin/python tools/measure_gait_library.py --envelope  # the envelope's finer grid of fast trots:
+                                                               # gait_envelope_<variant>.json
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ import time
 from meped_rl.assets import VARIANTS
 from meped_rl.gaits.library import (
     default_gait_library,
+    envelope_gaits,
+    envelope_path,
     library_path,
     measure_gait,
     save_gait_library,
@@ -26,9 +30,9 @@ from meped_rl.gaits.library import (
 DEFAULT_SETTINGS = {"task": "walk", "episodes": 3, "seconds": 6.0, "warmup": 1.5, "seed": 0}
 
 
-def measure_library(variant: str, settings: dict) -> list:
+def measure_library(variant: str, settings: dict, gaits: list) -> list:
     rows = []
-    for gait in default_gait_library():
+    for gait in gaits:
         m = measure_gait(gait, variant=variant, **settings)
         print(f"{variant:10s} {gait.name:28s} v {m.forward_speed:+.3f} m/s  yaw {m.yaw_rate:+.3f} rad/s  "
               f"COT {m.cot:7.1f}  falls {m.falls}", flush=True)
@@ -41,11 +45,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variant", choices=VARIANTS, action="append", help="default: every variant")
     parser.add_argument("--episodes", type=int, default=DEFAULT_SETTINGS["episodes"])
     parser.add_argument("--seconds", type=float, default=DEFAULT_SETTINGS["seconds"])
+    parser.add_argument("--envelope", action="store_true",
+                        help="measure the command envelope's finer grid of fast trots instead of the library")
     args = parser.parse_args(argv)
     settings = DEFAULT_SETTINGS | {"episodes": args.episodes, "seconds": args.seconds}
+    gaits, where = (envelope_gaits(), envelope_path) if args.envelope else (default_gait_library(), library_path)
     for variant in args.variant or VARIANTS:
         start = time.perf_counter()
-        path = save_gait_library(measure_library(variant, settings), library_path(variant), settings)
+        path = save_gait_library(measure_library(variant, settings, gaits), where(variant), settings)
         print(f"wrote {path} in {time.perf_counter() - start:.0f} s")
     return 0
 

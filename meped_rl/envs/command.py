@@ -11,6 +11,19 @@ library of the simplified model measures 0.240 m/s, the four-bar model's 0.244 m
 A command outside the configured ranges is an error at construction (``ValueError`` naming the field); nothing
 is clipped silently.
 
+The command envelope (issue 10: "commands outside the supported range get a clear error"): steering the
+library's gaits costs forward speed (differential stride shortens one side's stride), so the box's fast
+corners are out of reach: no measured gait turns at 0.4 rad/s faster than 0.20 m/s, against 0.24 m/s
+straight ahead. :data:`SUPPORTED_ENVELOPE` is the measured cap, the fastest forward speed at each |yaw rate|
+(``tools/measure_gait_library.py --envelope``, :func:`meped_rl.gaits.library.command_envelope`). With
+``envelope=True`` a :class:`CommandConfig` serves exactly ``forward_range x yaw_rate_range`` below that cap:
+a ``fixed`` or ``sequence`` command above it is a ``ValueError`` naming the cap, and sampled segments draw
+their speed below it. **[choose]** an error, not a clip-and-flag: a clipped command would leave the reward,
+the evaluation and the caller disagreeing about what was asked, where a refused one says it at once, as the
+box already does. ``envelope`` is ``False`` by default (the box alone, as before) because the evaluation
+grid and the calibration probe commands beyond the envelope on purpose;
+:meth:`CommandConfig.nearest_supported` is the supported command a caller should send instead.
+
 Schedules (SPEC-free, the issue's "commands change within an episode"): an episode's command is a
 piecewise-linear function of time, drawn at the episode's start from the robot's own RNG and stored as
 knots (:class:`CommandSchedule`). **[choose]** Sampled schedules are segments of ``segment_duration``
@@ -46,6 +59,15 @@ COMMAND_SIZE = len(COMMAND_FIELDS)
 #: 1.3–1.5 rad/s at most (its fastest schedule positions).
 FORWARD_LIMITS = (0.0, 0.3)  # m/s
 YAW_RATE_LIMITS = (-1.0, 1.0)  # rad/s
+#: **[choose]** The supported command envelope ``((|yaw_rate| rad/s, fastest v_forward m/s), ...)``, linear
+#: between its knots every 0.05 rad/s: at each knot the lowest of the two turning directions and the two model
+#: variants of :func:`meped_rl.gaits.library.command_envelope` (the committed measurements, 3 episodes x 6 s a
+#: gait, flat ground), made non-increasing in |yaw rate| (a running minimum: the measured caps dip to 0.1885 m/s
+#: at 0.15 rad/s and come back to 0.19-0.22 m/s between 0.2 and 0.5 rad/s, between measured steering values of
+#: the chaotic fastest trots) and rounded down to the mm/s; ``tests/test_command.py`` checks it against those
+#: measurements. The knots from 0.15 to 0.5 rad/s are equal and merged.
+SUPPORTED_ENVELOPE: tuple[tuple[float, float], ...] = (
+    (0.0, 0.240), (0.05, 0.215), (0.1, 0.201), (0.15, 0.188), (0.5, 0.188))
 #: Segments drawn for an episode without a time limit (then the last command is held).
 MAX_SEGMENTS = 256
 _TOL = 1e-9
@@ -60,6 +82,18 @@ def _pair(name: str, value: object, lo: float, hi: float, positive: bool = False
     if a > b or a < lo or b > hi or (positive and a <= 0.0):
         raise ValueError(f"{name} must satisfy {lo} {'<' if positive else '<='} low <= high <= {hi}, got {value!r}")
     return a, b
+
+
+def envelope_speed(yaw_rate: np.ndarray | float,
+                   envelope: Sequence[tuple[float, float]] = SUPPORTED_ENVELOPE) -> np.ndarray:
+    """The envelope's fastest forward speed (m/s) at each ``yaw_rate`` (rad/s): linear in ``|yaw_rate|`` between
+    the knots; ``ValueError`` beyond the last knot (no gait measured there)."""
+    knots = np.asarray(envelope, dtype=np.float64)
+    w = np.abs(np.asarray(yaw_rate, dtype=np.float64))
+    if not np.all(np.isfinite(w)) or np.any(w > knots[-1, 0] + _TOL):
+        raise ValueError(f"yaw_rate {yaw_rate} rad/s: the command envelope covers |yaw_rate| <= {knots[-1, 0]:g} "
+                         "rad/s")
+    return np.interp(w, knots[:, 0], knots[:, 1])
 
 
 def _probability(name: str, value: object) -> float:
@@ -110,7 +144,9 @@ class CommandConfig:
     ``segment_duration`` (s, a (low, high) range) and ``ramp_duration`` (s, >= 0): the sampled segments
     and the ramps between segments (also those of ``sequence``). ``p_stand``, ``p_turn_in_place``,
     ``p_straight``: segment kinds (their sum at most 1). ``fixed``: one ``(v_forward, yaw_rate)`` for the
-    episode. ``sequence``: ``((duration, v_forward, yaw_rate), ...)`` scripted segments.
+    episode. ``sequence``: ``((duration, v_forward, yaw_rate), ...)`` scripted segments. ``envelope``: also
+    cap the forward speed at :data:`SUPPORTED_ENVELOPE` (module docstring): commands above it are refused, and
+    sampled segments draw their speed below it.
     """
 
     forward_range: tuple[float, float] = (0.0, 0.235)
@@ -122,6 +158,7 @@ class CommandConfig:
     p_straight: float = 0.2
     fixed: tuple[float, float] | None = None
     sequence: tuple[tuple[float, float, float], ...] | None = None
+    envelope: bool = False
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -135,6 +172,20 @@ class CommandConfig:
         p = [_probability(f"command.{n}", getattr(self, n)) for n in ("p_stand", "p_turn_in_place", "p_straight")]
         if sum(p) > 1.0 + _TOL:
             raise ValueError(f"command.p_stand + p_turn_in_place + p_straight must be <= 1, got {sum(p)}")
+        if not isinstance(self.envelope, (bool, np.bool_)):
+            raise ValueError(f"command.envelope must be true or false, got {self.envelope!r}")
+        if self.envelope:
+            (v_lo, _), (w_lo, w_hi) = self.forward_range, self.yaw_rate_range
+            reach = max(abs(w_lo), abs(w_hi))
+            if reach > SUPPORTED_ENVELOPE[-1][0] + _TOL:
+                raise ValueError(f"command.yaw_rate_range {self.yaw_rate_range} reaches beyond the command envelope's "
+                                 f"|yaw_rate| <= {SUPPORTED_ENVELOPE[-1][0]:g} rad/s")
+            # the cap is piecewise linear: its least value over the yaw range is at a knot or an end
+            inside = [w for w, _ in SUPPORTED_ENVELOPE if (w_lo <= w <= w_hi) or (w_lo <= -w <= w_hi)]
+            slowest = float(np.min(envelope_speed(np.array([w_lo, w_hi, *inside]))))
+            if v_lo > slowest + _TOL:
+                raise ValueError(f"command.forward_range low {v_lo:g} m/s is above the command envelope's "
+                                 f"{slowest:.3f} m/s somewhere in yaw_rate_range {self.yaw_rate_range}")
         if self.fixed is not None and self.sequence is not None:
             raise ValueError("command.fixed and command.sequence are exclusive: give one of them")
         if self.fixed is not None:
@@ -164,7 +215,31 @@ class CommandConfig:
                 range_name = "forward_range" if field == "v_forward" else "yaw_rate_range"
                 raise ValueError(f"{name}: {field} {value:g} {unit} is outside command.{range_name} "
                                  f"[{lo:g}, {hi:g}] {unit}")
+        if self.envelope:
+            cap = float(envelope_speed(array[1]))
+            if array[0] > cap + _TOL:
+                raise ValueError(f"{name}: v_forward {array[0]:g} m/s is above the command envelope's {cap:.3f} m/s "
+                                 f"at yaw_rate {array[1]:g} rad/s (the fastest measured gait turning at that rate; "
+                                 "command.envelope)")
         return array
+
+    def max_forward_speed(self, yaw_rate: np.ndarray | float) -> np.ndarray:
+        """The fastest commandable forward speed (m/s) at ``yaw_rate`` (rad/s, inside ``yaw_rate_range``): the
+        top of ``forward_range``, capped by the envelope when ``envelope``."""
+        top = np.full(np.shape(yaw_rate), self.forward_range[1])
+        return np.minimum(top, envelope_speed(yaw_rate)) if self.envelope else top
+
+    def nearest_supported(self, commands: np.ndarray) -> np.ndarray:
+        """The supported command ``[..., 2]`` nearest each of ``commands [..., 2]``. **[choose]** the yaw rate is
+        kept (clipped to ``yaw_rate_range``) and the forward speed clipped to ``forward_range`` and lowered to
+        :meth:`max_forward_speed` at that yaw rate: asked for more than the gaits can, the robot turns as
+        commanded as fast as it can turn so (an obstacle layer's turn matters more than its speed)."""
+        commands = np.asarray(commands, dtype=np.float64)
+        if commands.shape[-1:] != (COMMAND_SIZE,) or not np.all(np.isfinite(commands)):
+            raise ValueError(f"commands must be finite [..., 2], got shape {commands.shape}")
+        w = np.clip(commands[..., 1], *self.yaw_rate_range)
+        v = np.clip(commands[..., 0], self.forward_range[0], self.max_forward_speed(w))
+        return np.stack([v, w], axis=-1)
 
     def _check_sequence(self, sequence: object) -> tuple[tuple[float, float, float], ...]:
         if not isinstance(sequence, (tuple, list)) or not sequence:
@@ -223,6 +298,12 @@ class CommandConfig:
         u = random.uniform()
         v, w = random.uniform(v_lo, v_hi), random.uniform(w_lo, w_hi)
         zero_speed, zero_yaw = v_lo == 0.0, w_lo <= 0.0 <= w_hi
+
+        def below_cap(rate: float) -> float:  # the same draw, rescaled into [v_lo, the envelope's cap at rate]
+            if not self.envelope or v_hi == v_lo:
+                return v
+            return v_lo + (v - v_lo) * (float(self.max_forward_speed(rate)) - v_lo) / (v_hi - v_lo)
+
         if zero_speed and u < self.p_stand:
             return np.array([0.0, 0.0]) if zero_yaw else np.array([0.0, w])
         u -= self.p_stand
@@ -230,8 +311,8 @@ class CommandConfig:
             return np.array([0.0, w])
         u -= self.p_turn_in_place
         if zero_yaw and u < self.p_straight:
-            return np.array([v, 0.0])
-        return np.array([v, w])
+            return np.array([below_cap(0.0), 0.0])
+        return np.array([below_cap(w), w])
 
 
 # ---- frames: one implementation of the heading-frame quantities (numpy, any leading shape) ---------

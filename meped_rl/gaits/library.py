@@ -56,6 +56,11 @@ SCHEDULES: dict[str, dict[str, tuple[float, float] | float]] = {
 }
 DEFAULT_POSITIONS = (0.0, 0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0)
 DEFAULT_STEERS = (-1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0)
+#: **[choose]** the finer grid of the command envelope (:func:`envelope_gaits`): the fast end of the trot, where
+#: the library's steering values 0 and +-0.25 are too far apart (at the fastest position a quarter steer already
+#: costs 30 % of the speed), steered in steps of 1/16.
+ENVELOPE_POSITIONS = (0.75, 0.8125, 0.875, 0.9375, 1.0)
+ENVELOPE_STEERS = (-0.375, -0.25, -0.1875, -0.125, -0.0625, 0.0, 0.0625, 0.125, 0.1875, 0.25, 0.375)
 
 
 @dataclass(frozen=True)
@@ -134,6 +139,13 @@ def default_gait_library(positions: tuple[float, ...] = DEFAULT_POSITIONS,
     return gaits
 
 
+def envelope_gaits(positions: tuple[float, ...] = ENVELOPE_POSITIONS,
+                   steers: tuple[float, ...] = ENVELOPE_STEERS) -> list[Gait]:
+    """The trots of the envelope's finer grid that the default library does not already hold."""
+    library = set(default_gait_library())
+    return [g for g in (Gait("trot", p, s) for p in positions for s in steers) if g not in library]
+
+
 def measure_gait(gait: Gait, variant: str = "simplified", task: str = "walk", episodes: int = 3,
                  seconds: float = 6.0, warmup: float = 1.5, seed: int = 0, **task_kwargs) -> GaitMeasurement:
     """Run ``gait`` open loop for ``episodes`` episodes of ``seconds`` on ``task`` and measure it.
@@ -196,6 +208,61 @@ def measure_gait(gait: Gait, variant: str = "simplified", task: str = "walk", ep
 def library_path(variant: str) -> Path:
     """Where the measured library of ``variant`` is stored."""
     return LIBRARY_DIR / f"gait_library_{variant}.json"
+
+
+def envelope_path(variant: str) -> Path:
+    """Where the envelope's extra measured gaits (:func:`envelope_gaits`) of ``variant`` are stored."""
+    return LIBRARY_DIR / f"gait_envelope_{variant}.json"
+
+
+def fastest_forward_speed(measurements: list[GaitMeasurement], yaw_rate: float,
+                          drift: float = math.radians(5.0)) -> tuple[float, tuple[Gait, Gait]]:
+    """The fastest forward speed (m/s) that the measured gaits reach while turning at ``yaw_rate`` (rad/s), and
+    the two neighbouring gaits it lies between (issue 10: the command envelope).
+
+    Each pattern at each schedule position is a curve over its steering values: ordered by ``steer``, every
+    pair of neighbouring fall-free gaits whose measured yaw rates bracket ``yaw_rate`` gives, by linear
+    interpolation along the segment between them, one forward speed at exactly that yaw rate; and a gait whose
+    own yaw rate is within ``drift`` (rad/m, default 5 deg/m: issue 10's heading-drift target) times its speed
+    of ``yaw_rate`` counts as turning at it (the fastest straight trot of the simplified model drifts by
+    -0.020 rad/s at 0.240 m/s, 4.8 deg/m). **[choose]** The envelope is the largest of those speeds: a gait
+    between two measured neighbours is taken to do what the straight line between their measurements says
+    (steering is continuous), and nothing is extrapolated beyond the measured gaits. ``ValueError`` when no
+    measured gait reaches ``yaw_rate``.
+    """
+    if not math.isfinite(yaw_rate):
+        raise ValueError(f"yaw_rate must be finite, got {yaw_rate}")
+    curves: dict[tuple[str, float], list[GaitMeasurement]] = {}
+    for m in measurements:
+        if m.gait.pattern != "stand" and m.falls == 0:
+            curves.setdefault((m.gait.pattern, m.gait.position), []).append(m)
+    best: tuple[float, tuple[Gait, Gait]] | None = None
+    for curve in curves.values():
+        curve = sorted(curve, key=lambda m: m.gait.steer)
+        for m in curve:
+            close = abs(m.yaw_rate - yaw_rate) <= drift * abs(m.forward_speed)
+            if close and (best is None or m.forward_speed > best[0]):
+                best = (m.forward_speed, (m.gait, m.gait))
+        for a, b in zip(curve[:-1], curve[1:], strict=True):
+            lo, hi = sorted((a.yaw_rate, b.yaw_rate))
+            if not lo <= yaw_rate <= hi:
+                continue
+            f = 0.0 if hi == lo else (yaw_rate - a.yaw_rate) / (b.yaw_rate - a.yaw_rate)
+            speed = a.forward_speed + f * (b.forward_speed - a.forward_speed)
+            if best is None or speed > best[0]:
+                best = (speed, (a.gait, b.gait))
+    if best is None:
+        raise ValueError(f"no measured gait turns at {yaw_rate} rad/s")
+    return best
+
+
+def command_envelope(variant: str = "simplified",
+                     yaw_rates: tuple[float, ...] = (-0.5, -0.4, -0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3, 0.4, 0.5),
+                     ) -> list[tuple[float, float]]:
+    """``(yaw_rate, fastest forward speed)`` pairs of ``variant``: :func:`fastest_forward_speed` over its
+    committed library and the envelope's finer grid of fast trots (:func:`envelope_path`)."""
+    rows = load_gait_library(variant)[0] + load_gait_library(variant, envelope_path(variant))[0]
+    return [(float(w), fastest_forward_speed(rows, float(w))[0]) for w in yaw_rates]
 
 
 def save_gait_library(measurements: list[GaitMeasurement], path: str | Path, settings: dict) -> Path:
