@@ -9,14 +9,17 @@ hold), and the rule is what the scripted baselines already do inside themselves 
 
 :class:`SubsumptionSearch` runs both layers at every decision (5 Hz):
 
-- the search layer, ``RandomWalkSearch`` (the camera's colour detector and a random walk), writes its
-  command, clipped into the obstacle behaviour's command box (what the DNN-CPG tracks);
+- the search layer, ``RandomWalkSearch`` (the camera's colour detector and a random walk) or the learned
+  search (``meped_rl.behaviours.search.LearnedSearchBehaviour``: the detector CNN on the camera and the
+  DDPG actor), writes its command, clipped into the obstacle behaviour's command box (what the DNN-CPG
+  tracks);
 - the obstacle layer, ``LearnedObstacleBehaviour``, reads the range and a *virtual beacon* 1 m straight
   ahead (``[1, 0, 1]``: the search has no goal position; "go on the way you are heading"), so it steers
   round what is in front and then walks on;
 - the obstacle layer's command suppresses the search's while the range is below ``threshold`` (the
   baseline's 0.45 m) and for ``hold`` s (3 s, the baseline's pass time) after, except while the search is
-  homing on the ball (seen within ``MEMORY``): close up the ball itself echoes.
+  homing on the ball (seen within ``MEMORY``, by the colour detector or the learned detector: each search
+  layer's ``seen``, the seconds since its last sighting): close up the ball itself echoes.
 
 Both layers decide at every decision, suppressed or not, so each keeps its own state (the obstacle layer's
 range and action histories hold its own last actions, not the search's it was overridden by).
@@ -49,14 +52,19 @@ class SubsumptionSearch(_ScriptedBehaviour):
     ``range``, ``pixels``, ``angular_velocity``, ``is_init``; writes ``command``. ``active`` marks the robots
     whose last decision the obstacle layer made."""
 
-    in_keys = ["range", "pixels", "angular_velocity", "is_init"]
+    in_keys = ["range", "pixels", "angular_velocity", "is_init"]  # what either search layer reads
 
     def __init__(self, num_envs: int, actor: BehaviourActor, meta: dict[str, Any], seed: int = 0,
-                 threshold: float = AVOID_RANGE, hold: float = PASS_TIME) -> None:
+                 threshold: float = AVOID_RANGE, hold: float = PASS_TIME,
+                 search: _ScriptedBehaviour | None = None) -> None:
+        """``search``: the search layer (``None``: ``RandomWalkSearch`` seeded ``seed``), a module of the
+        scripted behaviours' interface with a ``seen`` array (s since its last sighting of the ball)."""
         super().__init__(num_envs)
         if threshold <= 0.0 or hold < 0.0:
             raise ValueError(f"threshold must be > 0 and hold >= 0, got {threshold}, {hold}")
-        self.search = RandomWalkSearch(num_envs, seed=seed)
+        if search is not None and (getattr(search, "num_envs", None) != num_envs or not hasattr(search, "seen")):
+            raise ValueError(f"the search layer must drive {num_envs} robots and report 'seen', got {search!r}")
+        self.search = search if search is not None else RandomWalkSearch(num_envs, seed=seed)
         self.obstacle = LearnedObstacleBehaviour(num_envs, actor, meta)
         self.threshold, self.hold = float(threshold), float(hold)
         self.since_blocked = np.full(num_envs, np.inf)  # s since the range was last below threshold

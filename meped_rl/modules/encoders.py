@@ -13,6 +13,7 @@ as 0.5.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -102,16 +103,53 @@ class RobotStateEncoder(nn.Module):
         return self.net(robot_state / self.input_scale)
 
 
+class SpatialSoftmax(nn.Module):
+    """Feature maps ``(N, C, H, W)`` -> ``(N, 3 C)``: per channel the expected image position ``(x, y)`` under
+    the softmax of the map over its pixels (Levine et al. 2016, "End-to-end training of deep visuomotor
+    policies") and the log of the mean of exp(map) over the pixels (how strongly the channel fires anywhere).
+
+    ``x`` runs from -1 (the left edge) to +1 (the right edge), ``y`` from -1 (top) to +1
+    (bottom), at the pixel centres ``(2 j + 1) / W - 1``: a map with all its mass on pixel ``(i, j)`` gives
+    exactly that pixel's centre, so the position of what a channel detects survives the pooling.
+    """
+
+    def forward(self, maps: Tensor) -> Tensor:
+        n, c, h, w = maps.shape
+        flat = maps.reshape(n, c, h * w)
+        weights = torch.softmax(flat, dim=-1).reshape(n, c, h, w)
+        xs = (2.0 * torch.arange(w, dtype=maps.dtype, device=maps.device) + 1.0) / w - 1.0
+        ys = (2.0 * torch.arange(h, dtype=maps.dtype, device=maps.device) + 1.0) / h - 1.0
+        x = (weights.sum(dim=2) * xs).sum(dim=-1)
+        y = (weights.sum(dim=3) * ys).sum(dim=-1)
+        strength = torch.logsumexp(flat, dim=-1) - math.log(h * w)
+        return torch.cat((x, y, strength), dim=-1)
+
+
+POOLINGS = ("average", "spatial_softmax")
+
+
 class VisionEncoder(nn.Module):
     """Camera image ``(..., C, H, W)`` (float, 0..1, TorchRL's ``ToTensorImage`` layout) -> ``(..., E)``.
 
-    Three stride-2 convolutions (16, 32, 32 channels, ELU), global average pooling and a linear
-    layer: small enough for the 64x64-ish images of the onboard camera at the control rate.
+    Three stride-2 convolutions (16, 32, 32 channels, ELU), a pooling and a linear layer: small enough for
+    the 64x64-ish images of the onboard camera at the control rate.
+
+    ``pooling``: ``"average"`` (the default, global average pooling: what the DNN-CPG's checkpoints hold) or
+    ``"spatial_softmax"`` (:class:`SpatialSoftmax`: the expected position and strength of each channel,
+    issue 11's object search, which needs *where* the object is -- an average over the image keeps only
+    whether). **[choose]** spatial softmax over CoordConv: it hands the linear layer each channel's image
+    position directly (96 numbers for 32 channels), where coordinate channels would still have to be
+    decoded from an average.
     """
 
-    def __init__(self, in_channels: int = 3, embedding: int = 16):
+    def __init__(self, in_channels: int = 3, embedding: int = 16, pooling: str = "average"):
         super().__init__()
+        if pooling not in POOLINGS:
+            raise ValueError(f"VisionEncoder pooling must be one of {POOLINGS}, got {pooling!r}")
         self.in_channels = int(in_channels)
+        self.pooling = pooling
+        head: list[nn.Module] = ([nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(32, embedding)]
+                                 if pooling == "average" else [SpatialSoftmax(), nn.Linear(3 * 32, embedding)])
         self.net = nn.Sequential(
             nn.Conv2d(in_channels, 16, 5, stride=2, padding=2),
             nn.ELU(),
@@ -119,9 +157,7 @@ class VisionEncoder(nn.Module):
             nn.ELU(),
             nn.Conv2d(32, 32, 3, stride=2, padding=1),
             nn.ELU(),
-            nn.AdaptiveAvgPool2d(1),
-            nn.Flatten(),
-            nn.Linear(32, embedding),
+            *head,
         )
 
     def forward(self, pixels: Tensor) -> Tensor:
