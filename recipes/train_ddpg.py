@@ -73,9 +73,11 @@ from meped_rl.training.ddpg import (
     make_loss,
     make_optimizers,
     make_replay_buffer,
+    make_target_smoothing,
     make_train_env,
     reward_weights,
     update,
+    update_schedule,
 )
 from meped_rl.training.evaluation import EvalEpisodes, evaluate_commands
 
@@ -190,6 +192,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     freeze_actor_parts(actor, cfg.actor.trainable)
     loss, target_net_updater = make_loss(cfg.optim, actor, critic)
     optimizers = make_optimizers(cfg.optim, loss)
+    smoothing = make_target_smoothing(cfg.optim, env.action_spec)
     shutil.rmtree(out / "replay_scratch", ignore_errors=True)  # an earlier process's memmap files (resume reloads)
     replay = make_replay_buffer(cfg.replay_buffer, cfg.optim.batch_size, out / "replay_scratch")
     modules = {"loss": loss, "noise": noise, "bc_reference": behaviour_cloning.reference}
@@ -275,10 +278,11 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
                     sample = replay.sample()
                     if cfg.replay_buffer.sampler == "slice":
                         sample = as_slices(sample, cfg.replay_buffer.slice_len)
-                    train_actor = counters["updates"] >= cfg.optim.critic_warmup_updates
+                    train_actor, step_targets = update_schedule(counters["updates"], cfg.optim)
                     losses.append(update(loss, sample, optimizers, cfg.optim.max_grad_norm, train_actor,
-                                         behaviour_cloning, compile=cfg.optim.compile))
-                    target_net_updater.step()
+                                         behaviour_cloning, compile=cfg.optim.compile, smoothing=smoothing))
+                    if step_targets:
+                        target_net_updater.step()
                     counters["updates"] += 1
                 check_update(loss, actor, batch.reshape(-1)[:16])
                 collector.update_policy_weights_()

@@ -25,9 +25,15 @@ def _cfg(recipe, *overrides):
     return load_config(recipe.DEFAULT_CONFIG, recipe.SCHEMA, [*TINY_DDPG, *overrides])
 
 
+TD3 = ("critic.twin=true", "optim.policy_delay=2", "optim.target_noise=0.05", "optim.noise_clip=0.1")
+
+
 @pytest.mark.parametrize("replay", [(), ("replay_buffer.memmap=true", "replay_buffer.sampler=slice",
-                                           "replay_buffer.slice_len=4")], ids=["memory-random", "memmap-slice"])
+                                           "replay_buffer.slice_len=4"), TD3], ids=["memory-random", "memmap-slice",
+                                                                                 "td3"])
 def test_resume_reproduces_the_uninterrupted_run(tmp_path, replay):
+    """Also TD3's twin critic, its delayed actor and target steps and its smoothing noise (drawn from torch's
+    global generator, whose state the checkpoint holds)."""
     recipe = load_recipe("train_ddpg")
     full = recipe.train(_cfg(recipe, "collector.total_frames=80", *replay), tmp_path / "full")
     recipe.train(_cfg(recipe, "collector.total_frames=40", *replay), tmp_path / "split")
@@ -108,6 +114,33 @@ def test_weights_that_do_not_fit_name_the_part(tmp_path):
     recipe.train(_cfg(recipe, "collector.total_frames=40"), tmp_path)
     with pytest.raises(CheckpointError, match="'loss' weights do not fit"):
         load_checkpoint(tmp_path / "checkpoint", modules={"loss": torch.nn.Linear(2, 2)})
+
+
+def test_a_twin_critic_checkpoint_does_not_load_into_a_single_critic(tmp_path):
+    """The twin critic's weights (members.0, members.1) against a one-critic loss, either way round: the
+    config check names critic.twin, and the weights themselves do not fit."""
+    from meped_rl.training.checkpoint import check_resumable
+    from meped_rl.training.ddpg import add_policy_transforms, make_actor, make_base_env, make_ddpg_critic, make_loss
+
+    recipe = load_recipe("train_ddpg")
+    for name, twin in (("twin", "true"), ("single", "false")):
+        recipe.train(_cfg(recipe, "collector.total_frames=40", f"critic.twin={twin}"), tmp_path / name)
+    twin_ckpt = read_checkpoint(tmp_path / "twin" / "checkpoint")
+    assert any(".members.1." in k for k in twin_ckpt["modules"]["loss"])
+    with pytest.raises(CheckpointError, match=r"different config: critic.twin \(True -> False\)"):
+        check_resumable(twin_ckpt["config"], _cfg(recipe, "critic.twin=false").to_dict(), "twin")
+
+    def loss_of(twin):
+        cfg = _cfg(recipe, f"critic.twin={twin}")
+        env = make_base_env(cfg.env, cfg.seed)
+        actor = make_actor(cfg.actor, env)
+        add_policy_transforms(env, actor, cfg.critic.history)
+        return make_loss(cfg.optim, actor, make_ddpg_critic(cfg.critic, env))[0]
+
+    for ckpt, other in (("twin", "false"), ("single", "true")):
+        with pytest.raises(CheckpointError, match="'loss' weights do not fit the model"):
+            load_checkpoint(tmp_path / ckpt / "checkpoint", modules={"loss": loss_of(other)})
+    load_checkpoint(tmp_path / "twin" / "checkpoint", modules={"loss": loss_of("true")})  # and it fits its own
 
 
 def test_nan_loss_stops_with_a_message_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):

@@ -233,7 +233,8 @@ def test_resuming_after_a_kill_past_the_last_checkpoint_duplicates_no_log_rows(r
         assert series == logged_before[name], name  # and the repeated iteration logged the same values
 
 
-@pytest.mark.parametrize("change", ["seed=1", "env.variant=meped", "critic.history=3", "optim.actor_lr=1.0e-3"])
+@pytest.mark.parametrize("change", ["seed=1", "env.variant=meped", "critic.history=3", "optim.actor_lr=1.0e-3",
+                                    "critic.twin=true", "optim.policy_delay=2"])
 def test_resuming_with_a_different_config_names_the_changed_key(run, change):
     key = change.split("=")[0]
     with pytest.raises(CheckpointError, match=f"different config: {key} "):

@@ -10,6 +10,7 @@ from meped_rl.modules.critic import (
     CriticConfig,
     MLPCritic,
     RecurrentCritic,
+    TwinCritic,
     make_action_history_transform,
     make_critic,
 )
@@ -168,3 +169,53 @@ def test_value_pair_is_two_critic_values_with_the_second_held(kind):
     params = list(critic.parameters())
     assert all(g is None for g in torch.autograd.grad(q_pi.sum(), params, allow_unused=True))
     assert all(g is not None for g in torch.autograd.grad(q.sum(), params, allow_unused=True))
+
+
+@pytest.mark.parametrize("kind", ["recurrent", "mlp"])
+def test_twin_critic_values_with_both_members_and_the_first_for_the_actor(kind):
+    """TwinCritic (TD3, issue 10): forward = [Q_1, Q_2] of its members run alone; value_pair = (both values of
+    a, Q_1 of a_pi with the parameters held: gradient to a_pi only, none to either member)."""
+    torch.manual_seed(0)
+    cls, config = (RecurrentCritic, SMALL) if kind == "recurrent" else (MLPCritic, SMALL_MLP)
+    first, second = cls(S, A, config), cls(S, A, config)
+    twin = TwinCritic([first, second])
+    state, history, action = _inputs()
+    args = (state, history) if kind == "recurrent" else (state,)
+    q = twin(*args, action)
+    assert q.shape == (5, 2)
+    torch.testing.assert_close(q[:, :1], first(*args, action))
+    torch.testing.assert_close(q[:, 1:], second(*args, action))
+    assert not torch.allclose(q[:, 0], q[:, 1])  # independently initialised
+    policy_action = torch.randn(5, A, requires_grad=True)
+    q_pair, q_pi = twin.value_pair(state, history if kind == "recurrent" else None, action, policy_action)
+    torch.testing.assert_close(q_pair, q)
+    torch.testing.assert_close(q_pi, first(*args, policy_action))
+    grad_a, = torch.autograd.grad(q_pi.sum(), policy_action, retain_graph=True)
+    torch.testing.assert_close(grad_a, torch.autograd.grad(first(*args, policy_action).sum(), policy_action)[0])
+    params = list(twin.parameters())
+    assert all(g is None for g in torch.autograd.grad(q_pi.sum(), params, allow_unused=True))
+    assert all(g is not None for g in torch.autograd.grad(q_pair.sum(), params, allow_unused=True))
+
+
+def test_twin_critic_from_the_factory_and_bad_members(env_and_rollout):
+    env, td = env_and_rollout
+    torch.manual_seed(0)
+    twin = make_critic(env, CriticConfig(history=K, state_hidden=(16,), hidden_size=8, head_hidden=(8,), twin=True))
+    assert isinstance(twin.core, TwinCritic) and twin.recurrent and twin.in_keys[-2:] == [HISTORY_KEY, "action"]
+    out = twin(td.clone())["state_action_value"]
+    assert out.shape == (2, 14, 2)
+    names = set(twin.core.state_dict())
+    assert {n.split(".", 2)[1] for n in names} == {"0", "1"}  # members.0.*, members.1.*: one set of weights each
+    for p0, p1 in zip(twin.core.members[0].parameters(), twin.core.members[1].parameters(), strict=True):
+        assert p0.shape == p1.shape
+    assert not torch.equal(twin.core.members[0].head[-1].weight, twin.core.members[1].head[-1].weight)
+    mlp_twin = make_critic(env, CriticConfig(kind="mlp", mlp_hidden=(8,), twin=True))
+    assert not mlp_twin.recurrent and mlp_twin(td.clone())["state_action_value"].shape == (2, 14, 2)
+    with pytest.raises(ValueError, match="two critics of one kind"):
+        TwinCritic([RecurrentCritic(S, A, SMALL), MLPCritic(S, A, SMALL_MLP)])
+    with pytest.raises(ValueError, match="two critics of one kind"):
+        TwinCritic([MLPCritic(S, A, SMALL_MLP)] * 3)
+    with pytest.raises(ValueError, match="same state and action sizes"):
+        TwinCritic([MLPCritic(S, A, SMALL_MLP), MLPCritic(S + 1, A, SMALL_MLP)])
+    with pytest.raises(ValueError, match="twin must be true or false"):
+        CriticConfig(twin="yes")

@@ -27,7 +27,9 @@ from meped_rl.training.ddpg import (
     make_loss,
     make_optimizers,
     make_replay_buffer,
+    make_target_smoothing,
     update,
+    update_schedule,
 )
 
 CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "train_ddpg.yaml"
@@ -193,6 +195,17 @@ def test_config_errors_name_the_key():
         check_consistency(tiny_cfg("logger.eval_speeds=[0.1,0.2]", "logger.eval_yaw_rates=[0.0]"))
     with pytest.raises(ValueError, match=r"logger.eval_speeds\[0\]"):
         tiny_cfg("logger.eval_speeds=[0.5]")  # beyond the command's forward limit
+    # TD3's options
+    with pytest.raises(ValueError, match="optim.policy_delay"):
+        tiny_cfg("optim.policy_delay=0")
+    with pytest.raises(ValueError, match="optim.target_noise"):
+        tiny_cfg("optim.target_noise=-0.1")
+    with pytest.raises(ValueError, match="optim.noise_clip"):
+        tiny_cfg("optim.noise_clip=-0.1")
+    with pytest.raises(ValueError, match="config key 'optim.noise_clip' must be > 0 when optim.target_noise > 0"):
+        check_consistency(tiny_cfg("optim.target_noise=0.05", "optim.noise_clip=0.0"))
+    with pytest.raises(ValueError, match="critic.twin"):
+        tiny_cfg("critic.twin=maybe")
 
 
 def test_env_and_critic_sections_are_checked_by_the_envs_and_critics_own_configs():
@@ -357,3 +370,149 @@ def test_compiled_update_gives_the_eager_numbers():
                    compile=compile_)
             target_updater.step()
     torch.testing.assert_close(_flat_params(compiled[0]), _flat_params(eager[0]), rtol=1e-5, atol=1e-6)
+
+
+# ---- TD3 (issue 10): twin critics, target-policy smoothing, delayed actor and target updates -------------
+def _td3_setup(kind, *overrides):
+    """A tiny actor, twin critic and loss whose targets differ from the online networks, and replay data."""
+    torch.manual_seed(0)
+    cfg = tiny_cfg(f"critic.kind={kind}", "critic.twin=true", "optim.target_noise=0.05", "optim.noise_clip=0.1",
+                   "optim.actor_lr=0.01", *overrides)
+    env = make_base_env(cfg.env, 0)
+    actor = make_dnn_cpg_actor(env, **TINY_CORE)
+    add_policy_transforms(env, actor, cfg.critic.history)
+    critic = make_ddpg_critic(cfg.critic, env)
+    loss, target_updater = make_loss(cfg.optim, actor, critic)
+    with torch.no_grad():
+        data = env.rollout(12, actor).reshape(-1)
+        data["next", "terminated"][3] = True  # one transition that does not bootstrap
+        for params, core in ((loss.target_actor_network_params, actor.core),
+                             (loss.target_value_network_params, critic.core)):
+            weights = dict(params.get("core").flatten_keys(".").items())
+            for name, _ in core.named_parameters():  # the weights; the buffers (input scales) stay
+                weights[name].add_(0.05 * torch.randn_like(weights[name]))
+    return cfg, env, actor, critic, loss, target_updater, data
+
+
+def _target_cores(loss, actor, critic):
+    """Copies of the actor's and critic's cores holding the loss's target weights (loaded by name)."""
+    import copy
+
+    cores = []
+    for core, params in ((actor.core, loss.target_actor_network_params),
+                         (critic.core, loss.target_value_network_params)):
+        target = copy.deepcopy(core)
+        weights = dict(params.get("core").flatten_keys(".").items())
+        target.load_state_dict({name: weights[name] for name in core.state_dict()})  # every saved tensor, by name
+        cores.append(target)
+    return cores
+
+
+@pytest.mark.parametrize("kind", ["recurrent", "mlp"])
+def test_td3_target_is_the_smaller_twin_value_of_the_clipped_smoothed_target_action(kind):
+    """The TD target by hand on a tiny net: y = r + gamma (1 - d) min(Q'_1, Q'_2)(s', clip(pi'(s') + noise, low,
+    high)) with each target critic run alone; the value loss = mean (Q_1 - y)^2 + mean (Q_2 - y)^2."""
+    from meped_rl.training.ddpg import _core_params, _ddpg_losses, transition_tensors
+
+    cfg, env, actor, critic, loss, _, data = _td3_setup(kind)
+    # shift the second target critic's output bias so that the two target values cross (the min picks from both)
+    nxt = data["next"]
+    with torch.no_grad():
+        target_actor, target_critic = _target_cores(loss, actor, critic)
+        gap = (target_critic(*critic.state_inputs(nxt), target_actor(*actor.transition_inputs(nxt))[0])
+               if kind == "recurrent" else
+               target_critic(critic.state_inputs(nxt)[0], target_actor(*actor.transition_inputs(nxt))[0]))
+        weights = dict(loss.target_value_network_params.get("core").flatten_keys(".").items())
+        last_bias = [k for k in weights if k.startswith("members.1.") and k.endswith("bias")][-1]
+        weights[last_bias].sub_((gap[:, 1] - gap[:, 0]).median())
+    target_actor, target_critic = _target_cores(loss, actor, critic)
+    low = env.action_spec.space.low.reshape(-1, 8)[0]
+    high = env.action_spec.space.high.reshape(-1, 8)[0]
+    n = data.shape[0]
+    noise = 0.5 * torch.where(torch.arange(n * 8).reshape(n, 8) % 3 == 0, -1.0, 1.0)  # pushes some past the range
+    with torch.no_grad():
+        pi_next = target_actor(*actor.transition_inputs(nxt))[0]
+        assert ((pi_next + noise > high) | (pi_next + noise < low)).any()  # the clip to the joint range acts
+        a_next = torch.maximum(torch.minimum(pi_next + noise, high), low)
+        state_next, hist_next = critic.state_inputs(nxt)
+        args_next = (state_next, hist_next) if kind == "recurrent" else (state_next,)
+        q1_next = target_critic.members[0](*args_next, a_next)
+        q2_next = target_critic.members[1](*args_next, a_next)
+        assert (q1_next < q2_next).any() and (q2_next < q1_next).any()  # the min picks from both critics
+        done = nxt["terminated"].float()
+        y = nxt["reward"] + cfg.optim.gamma * (1 - done) * torch.minimum(q1_next, q2_next)
+        state, hist = critic.state_inputs(data)
+        args = (state, hist) if kind == "recurrent" else (state,)
+        q1, q2 = critic.core.members[0](*args, data["action"]), critic.core.members[1](*args, data["action"])
+        want_loss = ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()
+    loss_value, _, _, value, target = _ddpg_losses(
+        actor, critic, _core_params(loss.target_actor_network_params), _core_params(loss.target_value_network_params),
+        None, cfg.optim.gamma, "l2", False, transition_tensors(actor, critic, data), (noise, low, high))
+    torch.testing.assert_close(target, y)
+    torch.testing.assert_close(target[3], nxt["reward"][3])  # terminated: no bootstrap
+    torch.testing.assert_close(value, torch.cat((q1, q2), -1))
+    torch.testing.assert_close(loss_value.detach(), want_loss)
+
+
+def test_target_smoothing_noise_is_clipped_gaussian():
+    """TargetSmoothing.noise: N(0, sigma^2) clipped to +-noise_clip: every value within the clip, the clipped
+    fraction P(|z| > clip / sigma) of a standard normal, the unclipped values' spread that of N(0, sigma^2)."""
+    from meped_rl.training.ddpg import TargetSmoothing
+
+    cfg = tiny_cfg("optim.target_noise=0.05", "optim.noise_clip=0.1")
+    env = make_base_env(cfg.env, 0)
+    smoothing = make_target_smoothing(cfg.optim, env.action_spec)
+    assert smoothing.sigma == 0.05 and smoothing.noise_clip == 0.1 and smoothing.low.shape == (8,)
+    torch.testing.assert_close(smoothing.high, env.action_spec.space.high[0])
+    torch.manual_seed(0)
+    x = smoothing.noise((200_000, 8))
+    assert x.shape == (200_000, 8) and float(x.abs().max()) == pytest.approx(0.1)
+    clipped = float((x.abs() >= 0.1).float().mean())
+    assert clipped == pytest.approx(math.erfc(2.0 / math.sqrt(2.0)), abs=0.002)  # P(|z| > 2) = 0.0455
+    assert float(x.mean()) == pytest.approx(0.0, abs=5e-4)
+    # a N(0, 1) truncated to |z| < 2 has variance 1 - 2 * 2 phi(2) / (2 Phi(2) - 1) = 0.7737
+    inner = x[x.abs() < 0.1]
+    phi2 = math.exp(-2.0) / math.sqrt(2 * math.pi)
+    assert float(inner.var()) == pytest.approx(0.05 ** 2 * (1 - 4 * phi2 / math.erf(2 / math.sqrt(2))), rel=0.02)
+    assert make_target_smoothing(tiny_cfg().optim, env.action_spec) is None  # target_noise 0: DDPG's target
+    with pytest.raises(ValueError, match="noise_clip must be a finite number > 0"):
+        TargetSmoothing(0.05, 0.0, smoothing.low, smoothing.high)
+    with pytest.raises(ValueError, match="low < high"):
+        TargetSmoothing(0.05, 0.1, smoothing.high, smoothing.low)
+
+
+def test_update_schedule_delays_the_actor_and_the_targets():
+    """policy_delay d: the actor and the targets step at updates 0, d, 2d, ...; the actor only after the warm-up;
+    d = 1 is DDPG's schedule (targets every update, the actor every update after the warm-up)."""
+    cfg = tiny_cfg("optim.policy_delay=2", "optim.critic_warmup_updates=4").optim
+    assert [update_schedule(u, cfg) for u in range(8)] == [
+        (False, True), (False, False), (False, True), (False, False),
+        (True, True), (False, False), (True, True), (False, False)]
+    ddpg = tiny_cfg("optim.policy_delay=1", "optim.critic_warmup_updates=2").optim
+    assert [update_schedule(u, ddpg) for u in range(4)] == [(False, True), (False, True), (True, True), (True, True)]
+
+
+def test_td3_update_steps_the_actor_and_targets_every_policy_delay_updates():
+    """Seven TD3 updates with policy_delay 3 on the recipe's schedule: the critic moves at each, the actor and
+    both target networks only at updates 0, 3 and 6; every step is finite."""
+    cfg, env, actor, critic, loss, target_updater, data = _td3_setup("mlp", "optim.policy_delay=3",
+                                                                     "optim.critic_warmup_updates=0")
+    optimizers = make_optimizers(cfg.optim, loss)
+    smoothing = make_target_smoothing(cfg.optim, env.action_spec)
+
+    def snapshot():
+        return (_flat_params(actor), _flat_params(critic), loss.target_actor_network_params.clone(),
+                loss.target_value_network_params.clone())
+
+    for u in range(7):
+        before = snapshot()
+        train_actor, step_targets = update_schedule(u, cfg.optim)
+        out = update(loss, data, optimizers, 1.0, train_actor, compile=False, smoothing=smoothing)
+        if step_targets:
+            target_updater.step()
+        after = snapshot()
+        assert all(math.isfinite(v) for v in out.values())
+        assert not torch.equal(before[1], after[1])  # the critics every update
+        assert (not torch.equal(before[0], after[0])) == (u % 3 == 0), u
+        for old, new in zip(before[2:], after[2:], strict=True):
+            assert (old != new).any() == (u % 3 == 0), u

@@ -12,8 +12,10 @@ the history *inside* one transition, never across transitions.
 
 Both are plain ``nn.Module`` cores on tensors; :class:`CriticModule` reads their inputs from a
 tensordict of any batch shape (``(B,)`` transitions or ``(B, T)`` slices: every element is valued on
-its own) and writes ``state_action_value``, the key ``DDPGLoss`` expects. :func:`make_critic` sizes
-them from env specs; :class:`CriticConfig` is their architecture (the DDPG recipe's ``critic`` section) and
+its own) and writes ``state_action_value``, the key ``DDPGLoss`` expects. :class:`TwinCritic` holds two
+independently initialised critics of one kind (``critic.twin``: TD3's clipped double-Q, Fujimoto et al.
+2018, issue 10) and values with both. :func:`make_critic` sizes them from env specs; :class:`CriticConfig`
+is their architecture (the DDPG recipe's ``critic`` section) and
 :class:`InputNormalisation` their fixed input scaling.
 """
 
@@ -65,6 +67,8 @@ class CriticConfig:
         hidden_size: its GRU hidden size.
         head_hidden: widths of its MLP head on the GRU's last hidden state.
         mlp_hidden: widths of the MLP critic.
+        twin: two critics of this architecture, independently initialised (:class:`TwinCritic`): the TD3
+            update takes the smaller of their target values (clipped double-Q, Fujimoto et al. 2018).
     """
 
     kind: str = "recurrent"
@@ -74,10 +78,13 @@ class CriticConfig:
     hidden_size: int = 64
     head_hidden: tuple[int, ...] = (64,)
     mlp_hidden: tuple[int, ...] = (256, 256)
+    twin: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in CRITIC_KINDS:
             raise ValueError(f"unknown critic kind {self.kind!r}; valid: {', '.join(CRITIC_KINDS)}")
+        if not isinstance(self.twin, bool):
+            raise ValueError(f"twin must be true or false, got {self.twin!r}")
         for name in ("history", "hidden_size"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -262,21 +269,59 @@ class MLPCritic(nn.Module):
         return self(state, action), torch.func.functional_call(self, held, (state, policy_action))
 
 
+class TwinCritic(nn.Module):
+    """Two critics of one kind valuing the same inputs: Q ``(..., 2)``, ``[Q_1, Q_2]`` (TD3's twin critics,
+    Fujimoto et al. 2018, sec. 4.1; issue 10).
+
+    Each member keeps its own parameters and initialisation (``members.0.*``, ``members.1.*`` in the state
+    dict); the update trains both on one TD target, the smaller of their target values (clipped double-Q),
+    and the actor on ``Q_1`` alone, as in the paper.
+    """
+
+    def __init__(self, members: Sequence[RecurrentCritic | MLPCritic]):
+        super().__init__()
+        members = list(members)
+        kinds = {type(m) for m in members}
+        if len(members) != 2 or len(kinds) != 1 or not kinds <= {RecurrentCritic, MLPCritic}:
+            raise ValueError(f"TwinCritic needs two critics of one kind (RecurrentCritic or MLPCritic), got "
+                             f"{[type(m).__name__ for m in members]}")
+        dims = {(m.state_dim, m.action_dim) for m in members}
+        if len(dims) != 1:
+            raise ValueError(f"TwinCritic's members must read the same state and action sizes, got {sorted(dims)}")
+        self.members = nn.ModuleList(members)
+        self.recurrent = isinstance(members[0], RecurrentCritic)
+        self.state_dim, self.action_dim = members[0].state_dim, members[0].action_dim
+
+    def forward(self, *inputs: Tensor) -> Tensor:
+        """The members' inputs (``state, action_history, action`` or ``state, action``) -> ``(..., 2)``."""
+        return torch.cat([m(*inputs) for m in self.members], dim=-1)
+
+    def value_pair(self, state: Tensor, action_history: Tensor | None, action: Tensor,
+                   policy_action: Tensor) -> tuple[Tensor, Tensor]:
+        """``([Q_1(s, a), Q_2(s, a)], Q_1(s, a_pi))``: both values for the TD loss, the first critic's value
+        of the policy's action, parameters held, for the actor loss (see :meth:`RecurrentCritic.value_pair`)."""
+        first, second = self.members
+        q1, q1_pi = first.value_pair(state, action_history, action, policy_action)
+        q2 = second(state, action_history, action) if self.recurrent else second(state, action)
+        return torch.cat((q1, q2), dim=-1), q1_pi
+
+
 class CriticModule(TensorDictModuleBase):
     """TensorDict wrapper of a critic core: reads ``state_keys`` (flattened, concatenated in order),
-    ``action_history`` (recurrent critic only) and ``action``; writes ``state_action_value``.
+    ``action_history`` (recurrent critic only) and ``action``; writes ``state_action_value`` (``(..., 1)``, or
+    ``(..., 2)`` for a :class:`TwinCritic`).
 
     Every element of the tensordict's batch (``(B,)`` or ``(B, T)``) is valued on its own.
     """
 
-    def __init__(self, core: RecurrentCritic | MLPCritic, state_keys: Sequence[NestedKey],
+    def __init__(self, core: RecurrentCritic | MLPCritic | TwinCritic, state_keys: Sequence[NestedKey],
                  history_key: NestedKey = HISTORY_KEY, action_key: NestedKey = "action"):
         super().__init__()
         if not state_keys:
             raise ValueError("state_keys must name at least one key")
         self.core = core
         self.state_keys = list(state_keys)
-        self.recurrent = isinstance(core, RecurrentCritic)
+        self.recurrent = isinstance(core, RecurrentCritic) or (isinstance(core, TwinCritic) and core.recurrent)
         self.history_key = history_key
         self.action_key = action_key
         self.in_keys = [*self.state_keys, *([history_key] if self.recurrent else []), action_key]
@@ -369,7 +414,8 @@ def make_critic(env_or_specs: Any, config: CriticConfig = CriticConfig(),
         if history != config.history * action_dim:
             raise ValueError(f"{history_key!r} has {history} values, not critic history {config.history} x the "
                              f"action size {action_dim}: append make_action_history_transform({config.history})")
-        core: RecurrentCritic | MLPCritic = RecurrentCritic(state_dim, action_dim, config, norm)
-    else:
-        core = MLPCritic(state_dim, action_dim, config, norm)
-    return CriticModule(core, keys, history_key)
+    kind = RecurrentCritic if config.kind == "recurrent" else MLPCritic
+    if config.twin:
+        twin = TwinCritic([kind(state_dim, action_dim, config, norm) for _ in range(2)])
+        return CriticModule(twin, keys, history_key)
+    return CriticModule(kind(state_dim, action_dim, config, norm), keys, history_key)

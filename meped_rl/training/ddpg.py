@@ -10,6 +10,12 @@ buffer (``LazyTensorStorage`` or ``LazyMemmapStorage``; random transitions or tr
 ``DDPGLoss``, the soft target update and the fused Adam optimisers, and one update step (:func:`update`:
 the DDPG losses as tensor code, optionally ``torch.compile``-d) with gradient clipping and a NaN guard.
 
+**TD3** (Fujimoto et al. 2018; issue 10) is the same update with three options: twin critics and the
+smaller of their target values (``critic.twin``), target-policy smoothing noise (``optim.target_noise``,
+``optim.noise_clip``: :class:`TargetSmoothing`) and delayed actor and target updates (``optim.policy_delay``:
+:func:`update_schedule`). With ``twin: false``, ``target_noise: 0`` and ``policy_delay: 1`` it is DDPG,
+number for number.
+
 **Episodes = collector iterations.** Each collector iteration resets every env and runs
 ``env.episode_steps`` control steps (the env's time limit, so the last step is marked ``truncated``); an
 episode ended by a fall restarts inside the batch. An iteration boundary is therefore a state from
@@ -21,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -108,7 +115,9 @@ SCHEMA: dict[str, Any] = {
     },
     "critic": dataclass_section(CriticConfig, CRITIC_KEYS, kind="recurrent or mlp (meped_rl.modules.critic)",
                                 history="K past actions in the recurrent critic",
-                                extra_keys="privileged observation keys added to the critic's state"),
+                                extra_keys="privileged observation keys added to the critic's state",
+                                twin="two critics, TD target from the smaller target value (TD3's clipped "
+                                     "double-Q)"),
     "exploration": {
         "kind": Field(str, choices=("gaussian", "ou")),
         "sigma_init": Field(float, low=0.0, help="rad (Gaussian std / OU sigma)"),
@@ -142,6 +151,11 @@ SCHEMA: dict[str, Any] = {
         "max_grad_norm": _pos,
         "loss_function": Field(str, choices=("l2", "smooth_l1", "l1")),
         "critic_warmup_updates": Field(int, low=0, help="critic-only updates before the actor learns"),
+        "policy_delay": Field(int, low=1, high=100, help="TD3: the actor and the target networks step every "
+                                                         "policy_delay-th update (1: every update, DDPG)"),
+        "target_noise": Field(float, low=0.0, high=1.0, help="TD3: rad, std of the Gaussian noise added to the "
+                                                             "target actor's action in the TD target (0: none)"),
+        "noise_clip": Field(float, low=0.0, high=1.0, help="TD3: rad, that noise clipped to +-noise_clip"),
         "bc_weight": Field(float, low=0.0, help="weight of the mean squared deviation (rad^2) from the "
                                                 "initial actor's actions added to the actor loss (0: off)"),
         "compile": Field(bool, help="torch.compile the update's losses (same numbers; ~25 s of compilation at the "
@@ -170,6 +184,9 @@ def check_consistency(cfg: Config) -> None:
                          f"'logger.eval_yaw_rates' ({len(cfg.logger.eval_yaw_rates)}) must pair up: same length")
     if cfg.exploration.sigma_end > cfg.exploration.sigma_init:
         raise ValueError("config key 'exploration.sigma_end' must be <= exploration.sigma_init")
+    if cfg.optim.target_noise > 0 and cfg.optim.noise_clip <= 0:
+        raise ValueError(f"config key 'optim.noise_clip' must be > 0 when optim.target_noise > 0 (got "
+                         f"{cfg.optim.noise_clip}: the clipped noise would be 0)")
     if cfg.actor.init == "pretrained" and not cfg.actor.checkpoint:
         raise ValueError("config key 'actor.checkpoint' must name a pre-training checkpoint when actor.init=pretrained")
     if cfg.replay_buffer.size < cfg.optim.batch_size:
@@ -427,6 +444,57 @@ def make_optimizers(optim_cfg: Config, loss: DDPGLoss) -> dict[str, torch.optim.
     }
 
 
+@dataclasses.dataclass(frozen=True)
+class TargetSmoothing:
+    """TD3's target-policy smoothing (Fujimoto et al. 2018, eq. 14; issue 10): the TD target values
+    ``a' = clip(pi'(s') + clip(eps, -noise_clip, noise_clip), low, high)``, ``eps ~ N(0, sigma^2)`` per action
+    element, instead of ``pi'(s')``, so that the critic cannot fit a narrow peak of Q at the target
+    action. ``low``/``high`` are the joint ranges (rad) of the action spec.
+
+    The noise is drawn eagerly from torch's global generator (:meth:`noise`) and passed into the losses,
+    so the compiled and the eager update draw the same numbers and a checkpoint's RNG state resumes them.
+    """
+
+    sigma: float
+    noise_clip: float
+    low: torch.Tensor
+    high: torch.Tensor
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.sigma) and self.sigma > 0):
+            raise ValueError(f"target smoothing sigma must be a finite number > 0, got {self.sigma}")
+        if not (math.isfinite(self.noise_clip) and self.noise_clip > 0):
+            raise ValueError(f"target smoothing noise_clip must be a finite number > 0, got {self.noise_clip}")
+        if self.low.shape != self.high.shape or self.low.ndim != 1 or not bool((self.high > self.low).all()):
+            raise ValueError(f"target smoothing needs action bounds low < high of one shape (A,), got "
+                             f"{self.low} and {self.high}")
+
+    def noise(self, shape: torch.Size | tuple[int, ...]) -> torch.Tensor:
+        """``clip(eps, -noise_clip, noise_clip)`` of ``shape``, ``eps ~ N(0, sigma^2)``."""
+        return (torch.randn(shape) * self.sigma).clamp_(-self.noise_clip, self.noise_clip)
+
+
+def make_target_smoothing(optim_cfg: Config, action_spec: Any) -> TargetSmoothing | None:
+    """The :class:`TargetSmoothing` of ``optim.target_noise`` / ``noise_clip`` within ``action_spec``'s bounds
+    (one robot's row of a batched spec); ``None`` when ``target_noise`` is 0 (DDPG's target)."""
+    if optim_cfg.target_noise == 0:
+        return None
+    action_dim = action_spec.shape[-1]
+    low = action_spec.space.low.reshape(-1, action_dim)[0].to(torch.float32).clone()
+    high = action_spec.space.high.reshape(-1, action_dim)[0].to(torch.float32).clone()
+    return TargetSmoothing(float(optim_cfg.target_noise), float(optim_cfg.noise_clip), low, high)
+
+
+def update_schedule(updates: int, optim_cfg: Config) -> tuple[bool, bool]:
+    """``(train_actor, step_targets)`` of the update after ``updates`` earlier ones (issue 10, TD3's delayed
+    policy updates, Fujimoto et al. 2018 sec. 5.2): the actor and the soft target update step every
+    ``optim.policy_delay``-th update (``updates % policy_delay == 0``), the actor only once the
+    ``optim.critic_warmup_updates`` critic-only updates are done. ``policy_delay: 1`` is DDPG's schedule: the
+    targets every update, the actor every update after the warm-up."""
+    due = updates % optim_cfg.policy_delay == 0
+    return due and updates >= optim_cfg.critic_warmup_updates, due
+
+
 class NonFiniteLossError(RuntimeError):
     """A loss or gradient became NaN/inf: training stops, the last good checkpoint stays."""
 
@@ -463,20 +531,27 @@ def _critic_value(core: torch.nn.Module, state: torch.Tensor, history: torch.Ten
 
 def _ddpg_losses(actor: DNNCPGActor, critic: CriticModule, target_actor: dict[str, torch.Tensor],
                  target_critic: dict[str, torch.Tensor], behaviour_cloning: BehaviourCloning | None,
-                 gamma: float, loss_function: str, train_actor: bool, batch: tuple) -> tuple[torch.Tensor, ...]:
-    """The DDPG losses of a flat batch of transitions on tensors (what ``DDPGLoss`` computes, SPEC §6).
+                 gamma: float, loss_function: str, train_actor: bool, batch: tuple,
+                 smoothing: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, ...]:
+    """The DDPG / TD3 losses of a flat batch of transitions on tensors (what ``DDPGLoss`` computes, SPEC §6;
+    with twin critics and ``smoothing``, what TorchRL's ``TD3Loss`` computes, Fujimoto et al. 2018).
 
-    TD(0) target ``r + gamma (1 - terminated) Q'(s', pi'(s'))`` from the target actor and critic; value
-    loss ``distance(Q(s, a), target)``; actor loss ``-Q(s, pi(s))`` with the critic held, plus the
-    behaviour-cloning term. One actor pass with gradients (shared by the actor loss and the BC term, which
-    ``DDPGLoss`` would run twice) and one critic history pass for both critic values
+    TD(0) target ``r + gamma (1 - terminated) min_i Q'_i(s', a')`` from the target actor and critic(s), with
+    ``a' = pi'(s')``, or ``clip(pi'(s') + noise, low, high)`` given ``smoothing = (noise, low, high)``
+    (:class:`TargetSmoothing`); the min is over the twin critics (one critic: its value). Value loss: the
+    sum over the critics of ``mean distance(Q_i(s, a), target)``; actor loss ``-Q_1(s, pi(s))`` with the
+    critic held, plus the behaviour-cloning term. One actor pass with gradients (shared by the actor loss
+    and the BC term, which ``DDPGLoss`` would run twice) and one critic history pass for both critic values
     (:meth:`~meped_rl.modules.critic.RecurrentCritic.value_pair`). Returns (loss_value, loss_actor, loss_bc,
-    Q(s, a), target).
+    Q(s, a) ``(N, critics)``, target).
     """
     obs, next_obs, state, next_state, action, reward, terminated = batch
     with torch.no_grad():
         next_action = torch.func.functional_call(actor.core, target_actor, next_obs)[0]
-        next_value = _critic_value(critic.core, *next_state, next_action, target_critic)
+        if smoothing is not None:
+            noise, low, high = smoothing
+            next_action = torch.clamp(next_action + noise, low, high)
+        next_value = _critic_value(critic.core, *next_state, next_action, target_critic).amin(-1, keepdim=True)
         target = reward + gamma * (~terminated).to(reward.dtype) * next_value
     zero = torch.zeros((), dtype=reward.dtype)
     loss_actor = loss_bc = zero
@@ -488,8 +563,18 @@ def _ddpg_losses(actor: DNNCPGActor, critic: CriticModule, target_actor: dict[st
             loss_bc = behaviour_cloning(policy_action, obs)
     else:
         value = _critic_value(critic.core, *state, action)
-    loss_value = distance_loss(value, target, loss_function=loss_function).mean()
+    # the mean over (N, critics) x critics: the sum of each critic's mean (for one critic the DDPG loss, bit for bit)
+    loss_value = distance_loss(value, target.expand_as(value), loss_function=loss_function).mean() * value.shape[-1]
     return loss_value, loss_actor + loss_bc, loss_bc, value.detach(), target
+
+
+def transition_tensors(actor: DNNCPGActor, critic: CriticModule, batch: TensorDictBase) -> tuple:
+    """The tensors :func:`_ddpg_losses` reads from a batch of transitions (flattened): the actor's inputs at
+    ``s`` and ``s'``, the critic's at ``s`` and ``s'``, the action, the reward and ``terminated``."""
+    flat = batch.reshape(-1)
+    nxt = flat.get("next")
+    return (actor.transition_inputs(flat), actor.transition_inputs(nxt), critic.state_inputs(flat),
+            critic.state_inputs(nxt), flat.get("action"), nxt.get("reward"), nxt.get("terminated"))
 
 
 @functools.cache
@@ -500,11 +585,14 @@ def _compiled_ddpg_losses() -> Callable[..., tuple[torch.Tensor, ...]]:
 
 def update(loss: DDPGLoss, batch: TensorDictBase, optimizers: dict[str, torch.optim.Optimizer],
            max_grad_norm: float, train_actor: bool = True,
-           behaviour_cloning: BehaviourCloning | None = None, compile: bool = False) -> dict[str, float]:
+           behaviour_cloning: BehaviourCloning | None = None, compile: bool = False,
+           smoothing: TargetSmoothing | None = None) -> dict[str, float]:
     """One DDPG update of ``loss``'s actor and critic on a replay sample: the losses (:func:`_ddpg_losses`,
     ``torch.compile``-d when ``compile``), one backward pass, gradient-norm clipping of each network, then
     the critic's and (``train_actor``) the actor's Adam steps; ``behaviour_cloning`` adds its term to the
     actor loss. Every element of ``batch`` (``(B,)`` transitions or ``(B, T)`` slices) is one transition.
+    A twin critic (:class:`~meped_rl.modules.critic.TwinCritic`) and ``smoothing`` make it TD3's critic
+    update; the delay of its actor and target updates is the caller's (:func:`update_schedule`).
 
     Nothing is stepped if a loss or a gradient norm is not finite (:class:`NonFiniteLossError`).
     Returns the losses, gradient norms and mean predicted / target Q.
@@ -524,14 +612,14 @@ def update(loss: DDPGLoss, batch: TensorDictBase, optimizers: dict[str, torch.op
     if recurrent_mode() and batch.ndim >= 2:
         raise ValueError("update treats every element as one transition; in recurrent mode the DNN-CPG actor "
                          "re-integrates (B, T) slices instead (set_recurrent_mode(False) around the update)")
-    flat = batch.reshape(-1)
-    nxt = flat.get("next")
-    tensors = (actor.transition_inputs(flat), actor.transition_inputs(nxt), critic.state_inputs(flat),
-               critic.state_inputs(nxt), flat.get("action"), nxt.get("reward"), nxt.get("terminated"))
+    tensors = transition_tensors(actor, critic, batch)
+    smooth = None
+    if smoothing is not None:
+        smooth = (smoothing.noise(tensors[4].shape), smoothing.low, smoothing.high)
     losses = _compiled_ddpg_losses() if compile else _ddpg_losses
     loss_value, loss_actor, bc, q_pred, q_target = losses(
         actor, critic, _core_params(loss.target_actor_network_params), _core_params(loss.target_value_network_params),
-        behaviour_cloning, float(loss.value_estimator.gamma), loss.loss_function, train_actor, tensors)
+        behaviour_cloning, float(loss.value_estimator.gamma), loss.loss_function, train_actor, tensors, smooth)
     if not (torch.isfinite(loss_value) and torch.isfinite(loss_actor)):
         raise NonFiniteLossError(
             f"non-finite DDPG loss: loss_value={float(loss_value.detach())}, loss_actor={float(loss_actor.detach())}")
