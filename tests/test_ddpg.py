@@ -454,6 +454,46 @@ def test_td3_target_is_the_smaller_twin_value_of_the_clipped_smoothed_target_act
     torch.testing.assert_close(loss_value.detach(), want_loss)
 
 
+def test_td3_losses_are_torchrls_td3_loss():
+    """The twin-critic losses with smoothing against TorchRL's TD3Loss holding the same online and target weights:
+    both draw the smoothing noise as clip(randn * sigma) from torch's generator, so with one seed they see the
+    same noise and give the same value loss (summed over the critics) and actor loss (-Q_1). TD3Loss values s'
+    on the actor's input keys only, so the check uses the MLP critic on the actor's observations."""
+    import copy
+
+    from torchrl.objectives import TD3Loss
+
+    from meped_rl.modules.critic import CriticModule
+    from meped_rl.training.ddpg import _core_params, _ddpg_losses, transition_tensors
+
+    cfg, env, actor, critic, loss, _, data = _td3_setup("mlp", "critic.extra_keys=[]")
+    smoothing = make_target_smoothing(cfg.optim, env.action_spec)
+    single = CriticModule(copy.deepcopy(critic.core.members[0]), critic.state_keys, critic.history_key)
+    ref = TD3Loss(copy.deepcopy(actor), single, bounds=(smoothing.low, smoothing.high), num_qvalue_nets=2,
+                  policy_noise=smoothing.sigma, noise_clip=smoothing.noise_clip, loss_function="l2",
+                  deactivate_vmap=True)
+    ref.make_value_estimator(gamma=cfg.optim.gamma)
+    with torch.no_grad():
+        for mine, theirs in ((loss.value_network_params, ref.qvalue_network_params),
+                             (loss.target_value_network_params, ref.target_qvalue_network_params)):
+            for key, value in theirs.items(True, True):
+                for i in range(2):
+                    value[i].copy_(mine["core", "members", str(i), *key[1:]])
+        for mine, theirs in ((loss.actor_network_params, ref.actor_network_params),
+                             (loss.target_actor_network_params, ref.target_actor_network_params)):
+            for key, value in theirs.items(True, True):
+                value.copy_(mine[key])
+    torch.manual_seed(3)
+    td = ref(data.clone())
+    torch.manual_seed(3)
+    tensors = transition_tensors(actor, critic, data)
+    loss_value, loss_actor, _, _, _ = _ddpg_losses(
+        actor, critic, _core_params(loss.target_actor_network_params), _core_params(loss.target_value_network_params),
+        None, cfg.optim.gamma, "l2", True, tensors, (smoothing.noise(tensors[4].shape), smoothing.low, smoothing.high))
+    torch.testing.assert_close(loss_value.detach(), td["loss_qvalue"].detach())
+    torch.testing.assert_close(loss_actor.detach(), td["loss_actor"].detach())
+
+
 def test_target_smoothing_noise_is_clipped_gaussian():
     """TargetSmoothing.noise: N(0, sigma^2) clipped to +-noise_clip: every value within the clip, the clipped
     fraction P(|z| > clip / sigma) of a standard normal, the unclipped values' spread that of N(0, sigma^2)."""
@@ -516,3 +556,25 @@ def test_td3_update_steps_the_actor_and_targets_every_policy_delay_updates():
         assert (not torch.equal(before[0], after[0])) == (u % 3 == 0), u
         for old, new in zip(before[2:], after[2:], strict=True):
             assert (old != new).any() == (u % 3 == 0), u
+
+
+@pytest.mark.slow
+def test_compiled_td3_update_gives_the_eager_numbers():
+    """optim.compile with TD3's options: the compiled losses (twin critic, smoothing noise passed in) give the eager
+    update's parameters over three scheduled updates with the same draws. Slow: minutes of compilation."""
+    runs = []
+    for compile_ in (False, True):
+        cfg, env, actor, critic, loss, target_updater, data = _td3_setup("recurrent", "optim.policy_delay=2",
+                                                                         "optim.critic_warmup_updates=1")
+        optimizers = make_optimizers(cfg.optim, loss)
+        smoothing = make_target_smoothing(cfg.optim, env.action_spec)
+        torch.manual_seed(1)
+        for u in range(4):
+            train_actor, step_targets = update_schedule(u, cfg.optim)
+            update(loss, data, optimizers, 1.0, train_actor, compile=compile_, smoothing=smoothing)
+            if step_targets:
+                target_updater.step()
+        runs.append(_flat_params(loss))
+    # Adam divides each gradient element by its own scale, so the compiled kernels' rounding in a near-zero element
+    # reaches a fraction of one step: 1e-4 is 1 % of the actor's step (lr 0.01); measured 1.9e-5 on 1 of 4084
+    torch.testing.assert_close(runs[1], runs[0], rtol=1e-5, atol=1e-4)
