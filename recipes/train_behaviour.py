@@ -8,13 +8,26 @@
 The env is ``meped_rl.behaviours.env.BehaviourEnv`` (a behaviour step holds the command
 ``env.hold_steps`` control steps while the frozen DNN-CPG of ``locomotion.checkpoint`` walks it); the
 actor is ``meped_rl.behaviours.policy.BehaviourActor`` (an MLP on ``range_history``, ``action_history``,
-``beacon``, ``angular_velocity``), the critic an MLP on the same keys, the privileged
+``beacon``, ``angular_velocity`` and, with ``actor.inputs=echo_memory``, the default, the dead-reckoned
+``echo_memory``), the critic an MLP on the same keys, the privileged
 ``obstacle_privileged`` (the nearest obstacles' bearings and clearances) and the action. Exploration,
 collector, replay buffer, ``DDPGLoss``, soft target update, optimisers and the update step are the
 locomotion recipe's builders (``meped_rl.training.ddpg``), one collector iteration one episode per robot.
 Every ``logger.eval_every`` iterations the deterministic actor runs ``logger.eval_episodes`` episodes on
 model-selection layouts (seeds ``seed + SELECTION_SEEDS + k``, training range); the best by success rate,
-then fewer collisions, then return is kept.
+then return is kept. [choose] Return, not fewer collisions, breaks ties: a selection episode ends at its
+first contact, so with no success yet "no collision" picked an actor that stood still (over the calibrated
+DNN-CPG: iteration 5, return 0.02, no contact) over one that walked toward the goal (iteration 10, return
+4.5, 7 of 8 ending at a contact); the return already charges each contact (``reward_weights.collision``).
+
+**[choose] Contact curriculum** (``env.contact_curriculum``, default 0.5): while fewer than that fraction of
+``collector.total_frames`` are collected, a training episode ends at its first contact (``env.
+collision_ends_episode``): the actor learns to avoid, a contact costing the rest of the episode; from then
+on episodes run on after contacts, each counted collision (``meped_rl.behaviours.evaluation``) paying
+``reward_weights.collision``, so the actor meets what the evaluation meets -- the robot against an
+obstacle, which it cannot back away from (the DNN-CPG has no reverse gait: -0.1..-0.02 m/s commands stand,
+measured 0.0002 m/s) -- and learns to turn free. 1.0 keeps the first-contact end throughout (the earlier
+recipe). Model selection always ends its episodes at the first contact.
 
 Training seeds: robots ``seed .. seed + num_envs - 1`` and the model-selection seeds are checked against
 ``meped_rl.envs.arena.TRAINING_SEEDS`` before anything runs (the 50 evaluation layouts stay unseen).
@@ -39,8 +52,8 @@ import numpy as np
 import torch
 
 from meped_rl.behaviours.env import PRIVILEGED_KEYS, BehaviourEnv, check_command_box
-from meped_rl.behaviours.policy import BehaviourActor, make_behaviour_actor, save_behaviour
-from meped_rl.envs.arena import REWARD_TERMS, check_training_seeds
+from meped_rl.behaviours.policy import KEY_SETS, BehaviourActor, make_behaviour_actor, save_behaviour
+from meped_rl.envs.arena import OBSTACLE_REWARD_TERMS, check_training_seeds
 from meped_rl.modules.critic import CriticConfig, make_critic
 from meped_rl.training.config import Config, ConfigError, Field, load_config
 from meped_rl.training.ddpg import (
@@ -72,11 +85,14 @@ SCHEMA: dict[str, Any] = {
         "hold_steps": Field(int, low=1, high=100),
         "command_low": Field(list, item=float, length=2),
         "command_high": Field(list, item=float, length=2),
-        "reward_weights": {k: _weight for k in REWARD_TERMS},
+        "reward_weights": {k: _weight for k in OBSTACLE_REWARD_TERMS},
         "collision_ends_episode": Field(bool),
+        "contact_curriculum": Field(float, low=0.0, high=1.0, help="fraction of the frames after which training "
+                                    "episodes run on after a contact (1.0: never)"),
     },
     "locomotion": {"checkpoint": Field(str)},
-    "actor": {"hidden": _widths, "prior": Field(str, choices=("homing", "none"))},
+    "actor": {"hidden": _widths, "prior": Field(str, choices=("homing", "none")),
+              "inputs": Field(str, choices=tuple(KEY_SETS), help="the actor's observation keys (policy.KEY_SETS)")},
     "critic": {"mlp_hidden": _widths},
     "exploration": {
         "kind": Field(str, choices=("gaussian", "ou")), "sigma_init": Field(float, low=0.0),
@@ -112,14 +128,15 @@ def check_config(cfg: Config) -> None:
     check_training_seeds(cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes)
 
 
-def make_behaviour_env(cfg: Config, seed: int, num_envs: int) -> BehaviourEnv:
-    """A ``BehaviourEnv`` of ``cfg``'s task, robots seeded ``seed + i`` (checked to be training seeds)."""
+def make_behaviour_env(cfg: Config, seed: int, num_envs: int, selection: bool = False) -> BehaviourEnv:
+    """A ``BehaviourEnv`` of ``cfg``'s task, robots seeded ``seed + i`` (checked to be training seeds); a
+    ``selection`` env ends its episodes at the first contact."""
     check_training_seeds(seed, num_envs)
     e = cfg.env
     return BehaviourEnv(cfg.behaviour, cfg.locomotion.checkpoint, num_envs=num_envs, seed=seed, variant=e.variant,
                         hold_steps=e.hold_steps, time_limit=e.seconds, command_low=e.command_low,
                         command_high=e.command_high, weights=dict(e.reward_weights.items()),
-                        collision_ends_episode=e.collision_ends_episode, threads=1)
+                        collision_ends_episode=True if selection else e.collision_ends_episode, threads=1)
 
 
 def builder_config(cfg: Config, episode_steps: int) -> Config:
@@ -166,9 +183,10 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     env = make_behaviour_env(cfg, cfg.seed, cfg.env.num_envs)
-    eval_env = make_behaviour_env(cfg, cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes)
+    eval_env = make_behaviour_env(cfg, cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes, selection=True)
     bcfg = builder_config(cfg, env.episode_steps)
-    actor = make_behaviour_actor(env.observation_spec, cfg.actor.hidden, prior=cfg.actor.prior == "homing")
+    actor = make_behaviour_actor(env.observation_spec, cfg.actor.hidden, prior=cfg.actor.prior == "homing",
+                                 keys=KEY_SETS[cfg.actor.inputs])
     critic = make_critic(env, CriticConfig(kind="mlp", mlp_hidden=tuple(cfg.critic.mlp_hidden)),
                          state_keys=[*actor.in_keys, *PRIVILEGED_KEYS])
     policy = make_exploration(cfg.exploration, actor, env.action_spec)
@@ -192,7 +210,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
         summary["wall_time_s"] = time.perf_counter() - start
         with open(out / "eval.jsonl", "a") as f:
             f.write(json.dumps(summary) + "\n")
-        score = (summary["success_rate"], -summary["collision_steps_per_episode"], summary["return"])
+        score = (summary["success_rate"], summary["return"])
         if score > best:
             best = score
             save_behaviour(out / "behaviour_best.pt", actor, metrics=summary, **meta)
@@ -210,8 +228,9 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
         replay.extend(flat)
         nxt = flat["next"]
         scalars = {"train/reward": float(nxt["reward"].mean()), "train/success": float(nxt["success"].sum()),
-                   "train/collision_steps": float(nxt["collision"].sum()), "train/sigma": float(noise.sigma)}
-        scalars |= {f"train/{k}": float(nxt["reward_terms", k].mean()) for k in REWARD_TERMS}
+                   "train/collision_steps": float(nxt["collision"].sum()), "train/sigma": float(noise.sigma),
+                   "train/ends_at_contact": float(env.collision_ends_episode)}
+        scalars |= {f"train/{k}": float(nxt["reward_terms", k].mean()) for k in OBSTACLE_REWARD_TERMS}
         tick = time.perf_counter()
         losses = []
         try:
@@ -229,6 +248,8 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
             break
         timings["update"] += time.perf_counter() - tick
         noise.step()
+        if counters["frames"] >= cfg.env.contact_curriculum * cfg.collector.total_frames:
+            env.collision_ends_episode = False  # the next iteration's episodes run on after contacts
         for key in losses[0] if losses else ():
             scalars[f"train/{key}"] = float(np.mean([x[key] for x in losses]))
         for key, value in scalars.items():

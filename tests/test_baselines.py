@@ -111,7 +111,27 @@ def test_recipe_writes_results_and_plots_and_prints_one_json_line(tmp_path, caps
     out = tmp_path / "t" / "behaviours"
     results = json.loads((out / "results.json").read_text())
     assert len(results["obstacles"]["episodes"]["success"]) == 2
-    assert {p.name for p in out.iterdir()} == {"results.json", "obstacles_paths.png", "search_paths.png",
-                                               "search_camera.png"}
+    names = {p.name for p in out.iterdir()}
+    expected = {"results.json", "obstacles_paths.png", "search_paths.png", "search_camera.png"}
+    assert expected <= names and all(n.endswith(".mp4") for n in names - expected)  # (and videos, if written)
     assert recipe.main(["--out", str(tmp_path), "episodes=0"]) == 2
     assert "episodes" in capsys.readouterr().err
+
+
+def test_collisions_count_contact_onsets_a_gait_flicker_once_and_contact_time_apart():
+    """A contact flickering with 0.2 s gaps (a leg touching once a stride) is one collision; one after a 0.6 s
+    gap is another; a robot whose episode ended counts nothing; contact seconds add every step in contact."""
+    from meped_rl.behaviours.evaluation import COLLISION_GAP, CollisionCounter, summarize
+
+    assert COLLISION_GAP == 25  # 0.5 s of 20 ms control steps
+    pattern = [1, 1, 1] + [0] * 10 + [1, 1] + [0] * 30 + [1] + [0] * 5
+    counter = CollisionCounter(3)
+    for k, hit in enumerate(pattern):
+        counter.update(np.array([bool(hit), bool(hit), False]), np.array([True, k < 20, True]))
+    assert counter.onsets.tolist() == [2, 1, 0] and counter.steps.tolist() == [6, 5, 0]
+    metrics = {"success": [True, False, True], "time_to_target_s": [10.0, None, 20.0],
+               "collisions": counter.onsets.tolist(), "fall": [False] * 3, "path_ratio": [1.5, None, 2.5],
+               "collision_free": (counter.steps == 0).tolist(), "contact_s": (counter.steps * 0.02).tolist()}
+    s = summarize(metrics)
+    assert s["collisions_per_episode"] == 1.0 and s["collision_free_rate"] == 1 / 3
+    assert math.isclose(s["contact_s_per_episode"], 0.22 / 3) and s["mean_time_to_target_s"] == 15.0

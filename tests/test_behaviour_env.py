@@ -11,10 +11,26 @@ import numpy as np
 import pytest
 import torch
 
-from meped_rl.behaviours.env import BehaviourEnv, check_command_box, command_from_action
+from meped_rl.behaviours.env import (
+    ACTOR_KEYS,
+    ECHO_KEY,
+    ECHO_POINTS,
+    MEMORY_ACTOR_KEYS,
+    SENSOR_OFFSET,
+    BehaviourEnv,
+    EchoMemory,
+    check_command_box,
+    command_from_action,
+)
 from meped_rl.behaviours.policy import LearnedObstacleBehaviour, load_behaviour, make_behaviour_actor
 from meped_rl.envs import make_env
-from meped_rl.envs.arena import EVALUATION_SEEDS, TRAINING_SEEDS, RewardWeights, behaviour_reward
+from meped_rl.envs.arena import (
+    EVALUATION_SEEDS,
+    OBSTACLE_REWARD_TERMS,
+    TRAINING_SEEDS,
+    RewardWeights,
+    behaviour_reward,
+)
 from meped_rl.envs.torchrl_env import MePedEnv
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
 from meped_rl.training.ddpg import export_actor
@@ -98,12 +114,17 @@ def test_progress_reward_is_the_decrease_of_the_goal_distance_from_mujoco_positi
 
 
 def test_reward_terms_and_weights():
-    w = RewardWeights(progress=2.0, success=5.0, collision=1.5, fall=4.0, proximity=3.0)
-    reward, terms = behaviour_reward(np.array([0.1, -0.2, 0.0]), np.array([True, False, False]),
-                                     np.array([False, True, False]), np.array([False, False, True]),
-                                     np.array([4.0, 0.15, 0.0]), w)
+    w = RewardWeights(progress=2.0, success=5.0, collision=1.5, fall=4.0, proximity=3.0, clearance=2.0)
+    args = (np.array([0.1, -0.2, 0.0]), np.array([True, False, False]), np.array([False, True, False]),
+            np.array([False, False, True]), np.array([4.0, 0.15, 0.0]), w)
+    reward, terms = behaviour_reward(*args)
     np.testing.assert_allclose(reward, [0.2 + 5.0, -0.4 - 1.5 - 1.5, -4.0 - 3.0])
-    assert set(terms) == {"progress", "success", "collision", "fall", "proximity"}
+    assert set(terms) == {"progress", "success", "collision", "fall", "proximity"}  # no clearance given: no term
+    # clearance 0.4 m: none; 0.2 m: half way from 0.3 to 0.1 m; 0.05 m: the full weight
+    reward, terms = behaviour_reward(*args, clearance=np.array([0.4, 0.2, 0.05]))
+    assert tuple(terms) == OBSTACLE_REWARD_TERMS
+    np.testing.assert_allclose(terms["clearance"], [0.0, -1.0, -2.0])
+    np.testing.assert_allclose(reward, [0.2 + 5.0, -0.4 - 1.5 - 1.5 - 1.0, -4.0 - 3.0 - 2.0])
     with pytest.raises(ValueError, match="collision"):
         RewardWeights(collision=-1.0)
 
@@ -151,10 +172,18 @@ def test_tiny_training_run_writes_a_behaviour_the_evaluation_runs(tmp_path, caps
     command = behaviour(td)["command"]
     low, high = torch.tensor(LOW, dtype=torch.float32), torch.tensor(HIGH, dtype=torch.float32)
     assert ((command >= low) & (command <= high)).all()
+    assert actor.in_keys == list(MEMORY_ACTOR_KEYS)  # the default reads the echo memory
     assert recipe.main(["--out", str(tmp_path), "behaviour=search"]) == 2
     capsys.readouterr()
     evaluate = load_recipe("evaluate_behaviours")
     args = ["--out", str(tmp_path), "run=e", "episodes=2", "seconds=1.0", "plot_episodes=2", "behaviours=[obstacles]"]
+    assert evaluate.main([*args, "baselines=false", f"learned_obstacles={out / 'behaviour_best.pt'}"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["obstacles_learned"]["episodes"] == 2
+    # the combined controller's obstacle layer passes no IMU orientation yet: a range-history behaviour there
+    assert recipe.main(["--out", str(tmp_path), *TINY, "run=h", "actor.inputs=history",
+                        f"locomotion.checkpoint={locomotion_checkpoint}"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "h" / "behaviour" / "obstacles"
     args = [*args[:-1], "behaviours=[obstacles,search]", "strip_every=0.0"]
     assert evaluate.main([*args, f"learned_obstacles={out / 'behaviour_best.pt'}"]) == 0
     summaries = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -170,19 +199,23 @@ def test_tiny_training_run_writes_a_behaviour_the_evaluation_runs(tmp_path, caps
     assert "no behaviour checkpoint" in capsys.readouterr().err
 
 
-def test_learned_behaviour_sees_what_the_behaviour_env_shows_its_actor(core):
-    """The evaluation's per-control-step module and the training env give the actor the same observations,
-    so the same actor issues the same commands on the same layouts."""
+@pytest.mark.parametrize("keys", [ACTOR_KEYS, MEMORY_ACTOR_KEYS])
+def test_learned_behaviour_sees_what_the_behaviour_env_shows_its_actor(core, keys):
+    """The evaluation's per-control-step module and the training env give the actor the same observations
+    (the echo memory dead-reckoned the same way), so the same actor issues the same commands on the same
+    layouts."""
     torch.manual_seed(1)
     env = BehaviourEnv("obstacles", DNNCPGActor(core), num_envs=2, seed=21)
-    actor = make_behaviour_actor(env.observation_spec, [16], prior=False)  # every input counts
+    actor = make_behaviour_actor(env.observation_spec, [16], prior=False, keys=keys)  # every input counts
     td = env.reset()
     trained = []
     with torch.no_grad():
-        for _ in range(3):
+        for _ in range(5):
             td = actor(td)
             trained.append(command_from_action(td["action"], LOW, HIGH))
             td = env.step(td)["next"]
+    if ECHO_KEY in keys:
+        assert td[ECHO_KEY][:, 2].any(), "no echo remembered: the test would not compare the memory"
     locomotion = DNNCPGActor(core)
     inner = make_env("obstacles", num_envs=2, seed=21)
     inner.append_transform(locomotion.make_tensordict_primer())
@@ -190,7 +223,7 @@ def test_learned_behaviour_sees_what_the_behaviour_env_shows_its_actor(core):
     td = inner.reset()
     issued = []
     with torch.no_grad():
-        for step in range(30):
+        for step in range(50):
             td = locomotion(behaviour(td))
             if step % 10 == 0:
                 issued.append(td["command"].clone())
@@ -268,10 +301,19 @@ def test_a_box_against_the_body_is_a_collision_that_ends_training_episodes(core,
     env = BehaviourEnv("obstacles", DNNCPGActor(core), num_envs=2, seed=3, collision_ends_episode=ends)
     td = env.reset()
     env.inner.base_env.robots[0].physics.model.ptr.body("box_3").pos[:] = (0.18, 0.0, 0.15)  # 6 cm from the base
+    layout = env.inner.base_env.robots[0].task.layout  # what the privileged clearance reads: the same box
+    layout.obstacles[3, :2], layout.active[3] = (0.18, 0.0), True
     td = env.step(td.set("action", torch.zeros(2, 2)))["next"]
     assert td["collision"][:, 0].tolist() == [True, False]
     assert td["reward_terms", "collision"][:, 0].tolist() == [-5.0, 0.0]
     assert td["terminated"][:, 0].tolist() == [ends, False]
+    assert td["reward_terms", "clearance"][0, 0] < -0.25  # the box (it shoves the base back) within 0.2 m
+    if not ends:  # the episode runs on; the box pushed against the body again within 0.5 s: no new onset
+        x, y = env.inner.base_env.batch.qpos[0, :2]
+        env.inner.base_env.robots[0].physics.model.ptr.body("box_3").pos[:] = (x + 0.18, y, 0.15)
+        td = env.step(td.set("action", torch.zeros(2, 2)))["next"]
+        assert td["collision"][:, 0].tolist() == [True, False]
+        assert td["reward_terms", "collision"][:, 0].tolist() == [0.0, 0.0]
 
 
 def test_the_evaluation_recipe_renders_headless_when_run_as_a_script(tmp_path):
@@ -288,3 +330,78 @@ def test_the_evaluation_recipe_renders_headless_when_run_as_a_script(tmp_path):
                            "behaviours=[search]", "episodes=1", "seconds=0.4", "plot_episodes=0"],
                           env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
+
+
+def test_echo_memory_keeps_a_seen_box_where_mujoco_has_it_while_the_robot_turns_away():
+    """The echo of a box 0.4 m ahead, dead-reckoned from the IMU's heading and the command while the scripted
+    gait turns in place for 3 s (about 1.3 rad, the box long out of the cone), stays where the box's face point
+    is in the true base frame (MuJoCo's qpos), up to the base's own drift (the odometry's one unseen motion:
+    the command says 0 m/s) and 5 mm."""
+    from meped_rl.envs.arena import OBSTACLE_POOL
+    from meped_rl.envs.command import heading_yaw
+    from meped_rl.envs.tasks import CONTROL_TIMESTEP
+    from meped_rl.gaits.controller import GaitController
+
+    env = BehaviourEnv("obstacles", GaitController(1, "simplified", CONTROL_TIMESTEP), num_envs=1, seed=3)
+    td = env.reset()
+    model = env.inner.base_env.robots[0].physics.model.ptr
+    for k, (name, _, _) in enumerate(OBSTACLE_POOL):  # everything parked but one box across the heading
+        model.body(name).pos[:] = (100.0 + 2 * k, 100.0, 0.15)
+    physics = env.inner.base_env.physics(0)
+    base, yaw0 = physics.data.qpos[:2].copy(), float(heading_yaw(physics.data.qpos[3:7].copy()))
+    heading = np.array([np.cos(yaw0), np.sin(yaw0)])
+    face = base + (SENSOR_OFFSET + 0.4) * heading  # the box's near face, 0.4 m beyond the sensor
+    half = 0.12  # box_3's half size
+    model.body("box_3").pos[:] = (*(face + half * heading), 0.15)
+    model.body("box_3").quat[:] = (np.cos(yaw0 / 2), 0.0, 0.0, np.sin(yaw0 / 2))
+    td = env.step(td.set("action", torch.tensor([[-1.0, 0.0]])))["next"]  # stand one step: the sensor sees it
+    assert abs(float(td["range_history"][0, -1]) - 0.4) < 0.01
+    rows = td[ECHO_KEY].reshape(ECHO_POINTS, 3).numpy()
+    seen = rows[rows[:, 2] == 1.0, :2]  # (the reset's echo of the drawn layout may be there too)
+    assert np.linalg.norm(seen - [SENSOR_OFFSET + 0.4, 0.0], axis=1).min() < 0.01
+    for _ in range(15):  # turn left in place at 0.5 rad/s
+        td = env.step(td.set("action", torch.tensor([[-1.0, 1.0]])))["next"]
+    physics = env.inner.base_env.physics(0)
+    xy, yaw = physics.data.qpos[:2].copy(), float(heading_yaw(physics.data.qpos[3:7].copy()))
+    assert 1.0 < (yaw - yaw0) % (2 * np.pi) < 2.2  # it turned well away: the box is to the right now
+    rot = np.array([[np.cos(yaw), np.sin(yaw)], [-np.sin(yaw), np.cos(yaw)]])
+    truth = rot @ (face - xy)  # the face point in the true base frame
+    rows = td[ECHO_KEY].reshape(ECHO_POINTS, 3).numpy()
+    remembered = rows[rows[:, 2] == 1.0, :2]
+    assert truth[1] < -0.25 and len(remembered) >= 1
+    error = np.linalg.norm(remembered - truth, axis=1).min()
+    drift = np.linalg.norm(xy - base)
+    assert error <= drift + 0.005, (error, drift)
+    assert float(td["range_history"][0, -1]) > 1.0  # the cone no longer sees it
+
+
+def test_echo_memory_odometry_and_nearest_points_on_an_analytic_path():
+    memory = EchoMemory(2, points=3, steps=4, max_range=1.0)
+    memory.reset(np.array([0, 1]), np.zeros(2))
+    memory.record(np.array([0.5, 2.0]))  # robot 1: beyond max_range, no echo
+    for k in range(50):  # a quarter turn left in 1 s while walking at 0.1 m/s: an arc of radius 0.2 / pi
+        memory.integrate(np.array([0.1, 0.0]), np.array([np.pi / 2 * (k + 1) / 50, 0.0]), 0.02)
+    np.testing.assert_allclose(memory.pose[0, 2], np.pi / 2)
+    np.testing.assert_allclose(memory.pose[0, :2], [0.2 / np.pi, 0.2 / np.pi], atol=2e-3)  # the arc's chord
+    obs = memory.observation().reshape(2, 3, 3)
+    x, y = memory.pose[0, :2]
+    point = np.array([SENSOR_OFFSET + 0.5, 0.0])  # recorded at the origin facing +x
+    np.testing.assert_allclose(obs[0, 0], [point[1] - y, -(point[0] - x), 1.0], atol=1e-6)  # now to the right
+    np.testing.assert_array_equal(obs[0, 1:], 0.0)
+    np.testing.assert_array_equal(obs[1], 0.0)
+    for r in (0.9, 0.3, 0.6, 0.2):  # robot 0 has room for 4: the first echo (0.5) drops out
+        memory.record(np.array([r, 0.1]))
+    obs = memory.observation().reshape(2, 3, 3)
+    np.testing.assert_allclose(obs[0, :, 0], SENSOR_OFFSET + np.array([0.2, 0.3, 0.6]), atol=1e-6)  # nearest first
+    np.testing.assert_allclose(obs[1, :, 0], SENSOR_OFFSET + 0.1, atol=1e-6)  # robot 1 did not move
+    with pytest.raises(ValueError, match="points"):
+        EchoMemory(1, points=0)
+
+
+@pytest.mark.parametrize("variant", ["simplified", "meped"])
+def test_sensor_offset_is_the_range_finders_site(variant):
+    from meped_rl.envs.arena import make_arena_physics
+
+    model = make_arena_physics(variant).model.ptr
+    assert model.site_bodyid[model.site("range").id] == model.body("base").id
+    np.testing.assert_allclose(model.site("range").pos, [SENSOR_OFFSET, 0.0, 0.0], atol=1e-9)

@@ -15,11 +15,13 @@ One behaviour step of :class:`BehaviourEnv`:
    its observation and reward stop there (a robot that fell or timed out is restarted by the locomotion
    env at once, and again by this env's reset).
 
-**[choose] Training ends an episode at its first collision** (``collision_ends_episode``, the recipe's
-default): with the penalty paid once instead of at every step against a wall, walking toward the goal is
-worth more than standing still from any start (10 per m of progress against 5 for the contact), where
-with per-step penalties a 10-minute run learnt to stand still (no progress, no collision). The evaluation
-(``meped_rl.behaviours.evaluation``) lets episodes run on after contacts and counts them.
+**[choose] The collision penalty is paid per counted collision**, the evaluation's contact onset
+(``meped_rl.behaviours.evaluation.CollisionCounter``: a contact after 0.5 s clear), not per step in
+contact: with per-step penalties a 10-minute run learnt to stand still (no progress, no collision).
+``collision_ends_episode`` ends the episode at the first contact (the recipe does so for the first part of
+training, then lets episodes run on so the actor meets the states after a contact and learns to get
+away: ``recipes/train_behaviour.py``'s ``env.contact_curriculum``). The evaluation lets episodes run on
+after contacts and counts them the same way.
 
 **[choose] hold_steps = 10 (0.2 s, 5 Hz)**: the scripted baselines' rate (``baselines.BEHAVIOUR_RATE``),
 a third of a trot period at 0.6 s, so one command lasts long enough for the CPG's rhythm and amplitude to
@@ -34,11 +36,25 @@ repeated at the start) and ``action_history`` ``[B, 2 K]`` (the last ``K`` actio
 sensor sees only ahead, so these are the memory of what was ahead and of how the robot turned since --
 what the scripted baseline keeps in its state machine (a turn of 1 s, then 3 s walking on); ``beacon``
 (``[cos b, sin b, d]`` of the goal, obstacles task) and ``angular_velocity`` (gyro, body frame).
+``echo_memory`` ``[B, 3 N]`` (:class:`EchoMemory`, N = :data:`ECHO_POINTS`): the nearest remembered echoes
+of the range finder in the current body frame, ``[x, y, 1]`` each (zeros where fewer are remembered).
 For a critic only: ``obstacle_privileged`` ``[B, 9]``, the nearest three obstacles (walls included) as
 ``[cos b, sin b, clearance]`` (:func:`meped_rl.envs.arena.nearest_obstacles`). And ``success``,
 ``collision`` (any control step of the hold in contact), ``progress`` (m the goal distance fell over the
 step) for logging.
-The reward is :func:`meped_rl.envs.arena.behaviour_reward` (``reward_terms`` holds its terms).
+The reward is :func:`meped_rl.envs.arena.behaviour_reward` (``reward_terms`` holds its terms); its
+``clearance`` term reads the nearest obstacle's clearance (``obstacle_privileged``'s first row).
+
+**[choose] The echo memory** (issue 11 helper-D diagnosis): on 50 unseen layouts 285 of 325 contacts of
+the Braitenberg baseline over the calibrated DNN-CPG were a front shin touching an obstacle 60-90 deg to the
+side -- an obstacle the 15 deg cone had seen or passed seconds earlier and no longer sees. The range
+history says when something was ahead, not where it is now. :class:`EchoMemory` dead-reckons each echo
+(the range reading's point on the sensor's axis, up to :data:`ECHO_RANGE`) from onboard signals only --
+the IMU's heading and the commanded forward speed (the robot has no speed sensor; the calibrated
+DNN-CPG tracks it within ~5 %, and it cannot walk backwards: measured 0.0002 m/s for -0.05..-0.1 m/s) --
+keeps them :data:`ECHO_STEPS` behaviour steps (12.8 s: passing the 1.2 m wall at 0.1 m/s takes 12 s),
+and shows the actor the :data:`ECHO_POINTS` nearest in today's body frame: where the obstacle beside the
+leg is.
 """
 
 from __future__ import annotations
@@ -53,25 +69,33 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from meped_rl.behaviours.evaluation import CollisionCounter
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.envs.arena import (
     BEHAVIOUR_TIME_LIMIT,
-    REWARD_TERMS,
+    OBSTACLE_REWARD_TERMS,
     RewardWeights,
     behaviour_reward,
     nearest_obstacles,
 )
-from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS
+from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, heading_yaw
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
 
 HOLD_STEPS = 10  # control steps per behaviour step (module docstring)
-_LATCHED = ("beacon", "angular_velocity", "range", "base_pos", "base_quat")
+_LATCHED = ("beacon", "angular_velocity", "range", "base_pos", "base_quat", "orientation")
 HISTORY = 16  # behaviour steps of range readings and of actions in the observation (3.2 s)
 COMMAND_LOW = (0.0, -0.5)  # (m/s, rad/s)
 COMMAND_HIGH = (0.1, 0.5)
 ACTOR_KEYS: tuple[str, ...] = ("range_history", "action_history", "beacon", "angular_velocity")
 PRIVILEGED_KEYS: tuple[str, ...] = ("obstacle_privileged",)
 NEAREST = 3  # obstacles in obstacle_privileged
+ECHO_KEY = "echo_memory"
+#: The actor keys with the echo memory (the recipe's default; ACTOR_KEYS stays the key set of older checkpoints).
+MEMORY_ACTOR_KEYS: tuple[str, ...] = (*ACTOR_KEYS, ECHO_KEY)
+ECHO_POINTS = 8  # remembered echoes in the observation (nearest first)
+ECHO_STEPS = 64  # behaviour steps an echo is remembered (12.8 s)
+ECHO_RANGE = 1.0  # m: farther readings leave no echo (the avoidance acts within ~0.5 m)
+SENSOR_OFFSET = 0.062  # m, the range finder's site ahead of the base centre (both variants' MJCF)
 
 
 def check_command_box(low: Sequence[float], high: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
@@ -91,6 +115,80 @@ def command_from_action(action: torch.Tensor, low: np.ndarray, high: np.ndarray)
     lo = torch.as_tensor(low, dtype=torch.float32)
     hi = torch.as_tensor(high, dtype=torch.float32)
     return lo + (action.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo)
+
+
+class EchoMemory:
+    """Dead-reckoned echoes of the range finder (module docstring), per robot, in an odometry frame whose
+    origin is the robot's reset position (axes: the IMU's heading reference).
+
+    :meth:`integrate` advances the odometry pose by one control step (``theta`` = the IMU's heading now,
+    then ``xy += v dt [cos theta, sin theta]``). [choose] The heading, not the integral of the 50 Hz gyro
+    samples: turning in place at 0.5 rad/s those read 13 % low (1.285 against 1.483 rad in 3 s over the
+    calibrated DNN-CPG, the free joint's own angular velocity alike) -- likely an aliasing: the gait's 0.6 s
+    period is 30 control steps exactly, so the samples keep hitting the same phases of the stride's yaw motion
+    (not checked at the 2 ms substep rate); the IMU's orientation output gives the heading itself.
+    Translation is the untracked error: turning in place the base drifts ~4 cm in 3 s. :meth:`record` shifts the
+    ring of :data:`ECHO_STEPS` echoes by one behaviour step and stores the reading's point ``xy + (SENSOR_OFFSET +
+    r) [cos theta, sin theta]`` where ``r <= ECHO_RANGE`` (none otherwise); :meth:`observation` gives the ``points``
+    nearest in the current body frame as ``[x, y, 1]`` rows, zeros where fewer are remembered.
+    """
+
+    def __init__(self, num_envs: int, points: int = ECHO_POINTS, steps: int = ECHO_STEPS,
+                 max_range: float = ECHO_RANGE) -> None:
+        if not (points >= 1 and steps >= 1 and max_range > 0.0):
+            raise ValueError(f"EchoMemory needs points >= 1, steps >= 1, max_range > 0; got {points}, {steps}, "
+                             f"{max_range}")
+        self.points, self.max_range = int(points), float(max_range)
+        self.pose = np.zeros((num_envs, 3))  # x, y (m), theta (rad) in the odometry frame
+        self.echoes = np.full((num_envs, int(steps), 2), np.nan)  # oldest first; NaN: no echo
+
+    def reset(self, rows: np.ndarray, heading: np.ndarray) -> None:
+        """Forget robots ``rows`` (an index or boolean array): at the origin with ``heading [len(rows)]`` (rad),
+        no echoes."""
+        self.pose[rows, :2] = 0.0
+        self.pose[rows, 2] = heading
+        self.echoes[rows] = np.nan
+
+    def integrate(self, forward_speed: np.ndarray, heading: np.ndarray, dt: float,
+                  rows: np.ndarray | None = None) -> None:
+        """One control step of ``dt`` s at ``forward_speed`` (m/s, commanded) ending at ``heading`` (rad, the
+        IMU's), ``[B]`` each, for ``rows`` (all when ``None``)."""
+        rows = slice(None) if rows is None else rows
+        theta = np.asarray(heading, dtype=np.float64)[rows]
+        step = np.asarray(forward_speed, dtype=np.float64)[rows] * dt
+        self.pose[rows, 0] += step * np.cos(theta)
+        self.pose[rows, 1] += step * np.sin(theta)
+        self.pose[rows, 2] = theta
+
+    def record(self, range_: np.ndarray, rows: np.ndarray | None = None) -> None:
+        """Append the echo of ``range_ [B]`` (m) at the current pose of ``rows`` (all when ``None``), dropping
+        their oldest."""
+        rows = slice(None) if rows is None else rows
+        r = np.asarray(range_, dtype=np.float64).reshape(-1)[rows]
+        pose = self.pose[rows]
+        point = pose[:, :2] + (SENSOR_OFFSET + r)[:, None] * np.stack((np.cos(pose[:, 2]), np.sin(pose[:, 2])), 1)
+        point[r > self.max_range] = np.nan
+        ring = self.echoes[rows]
+        ring[:, :-1] = ring[:, 1:]
+        ring[:, -1] = point
+        self.echoes[rows] = ring
+
+    def observation(self) -> np.ndarray:
+        """``[B, 3 points]`` float32: the nearest echoes in the body frame (x ahead, y left), ``[x, y, 1]``."""
+        delta = self.echoes - self.pose[:, None, :2]
+        c, s = np.cos(self.pose[:, 2])[:, None], np.sin(self.pose[:, 2])[:, None]
+        body = np.stack((c * delta[..., 0] + s * delta[..., 1], -s * delta[..., 0] + c * delta[..., 1]), axis=-1)
+        distance = np.where(np.isnan(body[..., 0]), np.inf, np.hypot(body[..., 0], body[..., 1]))
+        order = np.argsort(distance, axis=1, kind="stable")[:, :self.points]
+        nearest = np.take_along_axis(body, order[..., None], axis=1)
+        present = np.isfinite(np.take_along_axis(distance, order, axis=1))
+        out = np.concatenate((np.where(present[..., None], nearest, 0.0), present[..., None]), axis=-1)
+        return out.reshape(len(out), -1).astype(np.float32)
+
+
+def imu_heading(orientation: torch.Tensor) -> np.ndarray:
+    """``[B]`` heading (rad) of the IMU's orientation quaternions ``[B, 4]`` (w first)."""
+    return heading_yaw(orientation.double().numpy())
 
 
 def load_locomotion(env: EnvBase, checkpoint: str | Path) -> DNNCPGActor:
@@ -152,14 +250,17 @@ class BehaviourEnv(EnvBase):
         self._range = np.zeros((n, HISTORY), dtype=np.float32)
         self._actions = np.zeros((n, HISTORY, 2), dtype=np.float32)
         self._distance = np.zeros(n)
+        self._memory = EchoMemory(n)
+        self._contacts = CollisionCounter(n)
         self.observation_spec = Composite(
             range_history=Unbounded(shape=(n, HISTORY)), action_history=Bounded(-1.0, 1.0, shape=(n, 2 * HISTORY)),
             beacon=Unbounded(shape=(n, 3)), angular_velocity=Unbounded(shape=(n, 3)),
             obstacle_privileged=Unbounded(shape=(n, 3 * NEAREST)),
+            echo_memory=Unbounded(shape=(n, 3 * ECHO_POINTS)),
             progress=Unbounded(shape=(n, 1)),
             success=Categorical(2, shape=(n, 1), dtype=torch.bool),
             collision=Categorical(2, shape=(n, 1), dtype=torch.bool),
-            reward_terms=Composite({k: Unbounded(shape=(n, 1)) for k in REWARD_TERMS}, shape=(n,)),
+            reward_terms=Composite({k: Unbounded(shape=(n, 1)) for k in OBSTACLE_REWARD_TERMS}, shape=(n,)),
             shape=(n,))
         self.action_spec = Bounded(-1.0, 1.0, shape=(n, 2))
         flag = Categorical(2, shape=(n, 1), dtype=torch.bool)
@@ -167,15 +268,19 @@ class BehaviourEnv(EnvBase):
         self.reward_spec = Unbounded(shape=(n, 1))
 
     # ---- helpers ---------------------------------------------------------------------------------
-    def _observation(self, extra: dict[str, torch.Tensor], layouts: list) -> TensorDictBase:
+    def _nearest(self, layouts: list) -> np.ndarray:
+        """``[B, 3 NEAREST]``: ``nearest_obstacles`` of every robot's latched pose in its layout."""
+        pos, quat = self._inner_obs["base_pos"].double().numpy(), self._inner_obs["base_quat"].double().numpy()
+        return np.stack([nearest_obstacles(layout, p, q, NEAREST).reshape(-1)
+                         for layout, p, q in zip(layouts, pos, quat, strict=True)])
+
+    def _observation(self, extra: dict[str, torch.Tensor], nearest: np.ndarray) -> TensorDictBase:
         inner = self._inner_obs
-        pos, quat = inner["base_pos"].double().numpy(), inner["base_quat"].double().numpy()
-        nearest = np.stack([nearest_obstacles(layout, p, q, NEAREST).reshape(-1)
-                            for layout, p, q in zip(layouts, pos, quat, strict=True)])
         out = {"range_history": torch.from_numpy(self._range.copy()),
-               "action_history": torch.from_numpy(self._actions.reshape(len(pos), -1).copy()),
+               "action_history": torch.from_numpy(self._actions.reshape(len(nearest), -1).copy()),
                "beacon": inner["beacon"].clone(), "angular_velocity": inner["angular_velocity"].clone(),
-               "obstacle_privileged": torch.as_tensor(nearest, dtype=torch.float32)}
+               "obstacle_privileged": torch.as_tensor(nearest, dtype=torch.float32),
+               ECHO_KEY: torch.from_numpy(self._memory.observation())}
         out.update(extra)
         return TensorDict(out, batch_size=self.batch_size)
 
@@ -201,11 +306,15 @@ class BehaviourEnv(EnvBase):
         self._range[rows] = reading[rows]
         self._actions[rows] = 0.0
         self._distance[rows] = self._inner_obs["beacon"][rows, 2].double().numpy()
+        self._memory.reset(rows, imu_heading(self._inner_obs["orientation"])[rows])
+        self._contacts.restart(rows)
+        self._memory.record(reading[:, 0], rows)
         zeros = torch.zeros((n, 1), dtype=torch.bool)
+        terms = TensorDict({k: torch.zeros((n, 1)) for k in OBSTACLE_REWARD_TERMS}, [n])
         return self._observation({"progress": torch.zeros((n, 1)), "success": zeros, "collision": zeros.clone(),
-                                  "reward_terms": TensorDict({k: torch.zeros((n, 1)) for k in REWARD_TERMS}, [n]),
+                                  "reward_terms": terms,
                                   "done": zeros.clone(), "terminated": zeros.clone(), "truncated": zeros.clone()},
-                                 self._layouts())
+                                 self._nearest(self._layouts()))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.batch_size[0]
@@ -216,6 +325,7 @@ class BehaviourEnv(EnvBase):
         ended = np.zeros(n, dtype=bool)
         success, fell, truncated = ended.copy(), ended.copy(), ended.copy()
         contact_steps = np.zeros(n)
+        onsets = self._contacts.onsets.copy()
         layouts = self._layouts()  # a robot restarted inside the hold keeps its episode's layout here
         inner = self._inner_td
         for _ in range(self.hold_steps):
@@ -227,11 +337,14 @@ class BehaviourEnv(EnvBase):
             live = ~ended
             hit = nxt["collision"][:, 0].numpy() & live
             contact_steps += hit
+            self._contacts.update(hit, live)
             won = nxt["success"][:, 0].numpy() & live
             fall = nxt["terminated"][:, 0].numpy() & live & ~won
             timeout = nxt["truncated"][:, 0].numpy() & live & ~won & ~fall
             newly = won | fall | timeout | (hit & self.collision_ends_episode)
             self._set_obs(np.flatnonzero(live), nxt)  # the last observation of every robot still running
+            self._memory.integrate(command[:, 0].numpy(), imu_heading(nxt["orientation"]), CONTROL_TIMESTEP,
+                                   rows=live)
             success |= won
             fell |= fall
             truncated |= timeout
@@ -241,10 +354,14 @@ class BehaviourEnv(EnvBase):
         self._range[:, -1] = self._inner_obs["range"][:, 0].numpy()
         self._actions[:, :-1] = self._actions[:, 1:]
         self._actions[:, -1] = action.clamp(-1.0, 1.0).numpy()
+        self._memory.record(self._range[:, -1])
         distance = self._inner_obs["beacon"][:, 2].double().numpy()
         progress = self._distance - distance
         self._distance = distance
-        reward, terms = behaviour_reward(progress, success, contact_steps > 0, fell, self._range[:, -1], self.weights)
+        nearest = self._nearest(layouts)
+        onset = self._contacts.onsets > onsets  # a counted collision in this step
+        reward, terms = behaviour_reward(progress, success, onset, fell, self._range[:, -1], self.weights,
+                                         clearance=nearest[:, 2])
         terminated = success | fell | ((contact_steps > 0) & self.collision_ends_episode)
         as_col = lambda x, dtype=torch.float32: torch.as_tensor(x[:, None], dtype=dtype)  # noqa: E731
         return self._observation({
@@ -253,7 +370,7 @@ class BehaviourEnv(EnvBase):
             "reward_terms": TensorDict({k: as_col(v) for k, v in terms.items()}, [n]),
             "reward": as_col(reward), "terminated": as_col(terminated, torch.bool),
             "truncated": as_col(truncated & ~terminated, torch.bool),
-            "done": as_col(terminated | truncated, torch.bool)}, layouts)
+            "done": as_col(terminated | truncated, torch.bool)}, nearest)
 
     def _layouts(self) -> list:
         return [robot.task.layout for robot in self.inner.base_env.robots]

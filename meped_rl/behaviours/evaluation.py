@@ -8,6 +8,15 @@ a scrape whose contacts flicker with the gait counts once), a fall (the
 env's termination), and for successes the path length (the base's xy path up to the success) over
 the straight-line distance from the start to the goal / object. An episode ends at its first success,
 fall or the time limit; the batch runs until every episode has ended.
+
+**What a collision count is.** Contact *onsets*, not control steps in contact: a control step whose
+``collision`` flag (any non-foot robot geom touching the arena) is set after at least ``COLLISION_GAP``
+control steps (0.5 s) without it. Episodes run on after a contact. A robot pressed against an obstacle whose
+leg touches it once a stride (0.6 s) therefore counts about once per stride: on 50 unseen layouts, 285 of
+the Braitenberg baseline's 325 counted collisions over the calibrated DNN-CPG came within 3 s of the end of
+a contact with the same obstacle (the robot could not get away: no reverse gait). So two more per-episode
+figures: ``collision_free`` (no contact at all) and ``contact_s`` (seconds in contact), which do not depend
+on the gap.
 """
 
 from __future__ import annotations
@@ -28,6 +37,27 @@ from meped_rl.envs.tasks import CONTROL_TIMESTEP
 from meped_rl.gaits.controller import GaitController
 
 COLLISION_GAP = int(round(0.5 / CONTROL_TIMESTEP))  # control steps
+
+
+class CollisionCounter:
+    """Per robot: collisions (contact onsets after ``gap`` clear control steps, module docstring) and control
+    steps in contact, of the control steps passed to :meth:`update` while ``live``."""
+
+    def __init__(self, num_envs: int, gap: int = COLLISION_GAP) -> None:
+        self.gap = int(gap)
+        self.onsets = np.zeros(num_envs, dtype=int)
+        self.steps = np.zeros(num_envs, dtype=int)
+        self._clear = np.full(num_envs, self.gap)  # control steps since the last contact
+
+    def restart(self, rows: np.ndarray) -> None:
+        """New episodes for robots ``rows``: nothing counted, clear of contacts."""
+        self.onsets[rows], self.steps[rows], self._clear[rows] = 0, 0, self.gap
+
+    def update(self, hit: np.ndarray, live: np.ndarray) -> None:
+        """One control step's ``collision`` flags ``hit [B]`` of the robots whose episode runs (``live [B]``)."""
+        self.onsets += hit & (self._clear >= self.gap) & live
+        self.steps += hit & live
+        self._clear = np.where(hit, 0, self._clear + 1)
 
 
 def run_layouts(task: str, make_behaviour: Callable[[int], Any], episodes: int, seed: int, seconds: float,
@@ -56,8 +86,7 @@ def run_layouts(task: str, make_behaviour: Callable[[int], Any], episodes: int, 
     ended = np.zeros(episodes, dtype=bool)
     success, fall = np.zeros(episodes, dtype=bool), np.zeros(episodes, dtype=bool)
     time_to = np.full(episodes, math.nan)
-    collisions = np.zeros(episodes, dtype=int)
-    clear_steps = np.full(episodes, COLLISION_GAP)  # control steps since the last contact
+    counter = CollisionCounter(episodes)
     paths = [[row] for row in td["base_pos"][:, :2].double().numpy()]
     strip: list[np.ndarray] = []
     strip_steps = int(round(strip_every / CONTROL_TIMESTEP)) if strip_every > 0 else 0
@@ -74,9 +103,7 @@ def run_layouts(task: str, make_behaviour: Callable[[int], Any], episodes: int, 
         xy = nxt["base_pos"][:, :2].double().numpy()
         for i in np.flatnonzero(live):
             paths[i].append(xy[i])
-        hit = nxt["collision"][:, 0].numpy()
-        collisions += hit & (clear_steps >= COLLISION_GAP) & live
-        clear_steps = np.where(hit, 0, clear_steps + 1)
+        counter.update(nxt["collision"][:, 0].numpy(), live)
         won = nxt["success"][:, 0].numpy() & live
         success |= won
         time_to[won] = (step + 1) * CONTROL_TIMESTEP
@@ -94,20 +121,27 @@ def run_layouts(task: str, make_behaviour: Callable[[int], Any], episodes: int, 
     length = np.array([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in paths_np])
     straight = np.linalg.norm(targets - np.stack([p[0] for p in paths_np]), axis=1)
     metrics = {"success": success.tolist(), "time_to_target_s": [None if math.isnan(t) else float(t) for t in time_to],
-               "collisions": collisions.tolist(), "fall": fall.tolist(),
+               "collisions": counter.onsets.tolist(), "fall": fall.tolist(),
+               "collision_free": (counter.steps == 0).tolist(),
+               "contact_s": (counter.steps * CONTROL_TIMESTEP).tolist(),
                "path_ratio": [float(r) if s else None for r, s in zip(length / straight, success, strict=True)]}
     return {"metrics": metrics, "layouts": layouts, "paths": paths_np, "strip": strip}
 
 
 def summarize(metrics: dict[str, list]) -> dict[str, float]:
-    """Success rate, mean time to target over successes, collisions per episode, falls, mean path ratio."""
+    """Success rate, mean time to target over successes, collisions per episode, falls, mean path ratio, and
+    (where ``metrics`` has them) the collision-free rate and the seconds in contact per episode."""
     n = len(metrics["success"])
     times = [t for t in metrics["time_to_target_s"] if t is not None]
     ratios = [r for r in metrics["path_ratio"] if r is not None]
-    return {"episodes": n, "success_rate": sum(metrics["success"]) / n,
-            "mean_time_to_target_s": float(np.mean(times)) if times else None,
-            "collisions_per_episode": sum(metrics["collisions"]) / n, "falls": int(sum(metrics["fall"])),
-            "mean_path_ratio": float(np.mean(ratios)) if ratios else None}
+    out = {"episodes": n, "success_rate": sum(metrics["success"]) / n,
+           "mean_time_to_target_s": float(np.mean(times)) if times else None,
+           "collisions_per_episode": sum(metrics["collisions"]) / n, "falls": int(sum(metrics["fall"])),
+           "mean_path_ratio": float(np.mean(ratios)) if ratios else None}
+    if "collision_free" in metrics:
+        out["collision_free_rate"] = sum(metrics["collision_free"]) / n
+        out["contact_s_per_episode"] = float(sum(metrics["contact_s"]) / n)
+    return out
 
 
 def _draw_layout(ax, layout: Layout) -> None:

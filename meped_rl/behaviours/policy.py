@@ -35,7 +35,17 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 
 from meped_rl.behaviours.baselines import EVERY, _ScriptedBehaviour
-from meped_rl.behaviours.env import ACTOR_KEYS, HISTORY, check_command_box, command_from_action
+from meped_rl.behaviours.env import (
+    ACTOR_KEYS,
+    ECHO_KEY,
+    HISTORY,
+    MEMORY_ACTOR_KEYS,
+    EchoMemory,
+    check_command_box,
+    command_from_action,
+    imu_heading,
+)
+from meped_rl.envs.tasks import CONTROL_TIMESTEP
 from meped_rl.modules.encoders import mlp
 from meped_rl.training.pretrain import read_weights_file
 
@@ -91,13 +101,21 @@ class BehaviourActor(TensorDictModuleBase):
         return tensordict
 
 
-def make_behaviour_actor(observation_spec: Any, hidden: Sequence[int] = (64, 64), prior: bool = True) -> BehaviourActor:
-    """A fresh :class:`BehaviourActor` sized from a ``BehaviourEnv``'s observation spec, with the homing prior
-    when ``prior``."""
+#: The actor key sets a behaviour may read: the original (range and action history) and with the echo memory.
+KEY_SETS: dict[str, tuple[str, ...]] = {"history": ACTOR_KEYS, "echo_memory": MEMORY_ACTOR_KEYS}
+
+
+def make_behaviour_actor(observation_spec: Any, hidden: Sequence[int] = (64, 64), prior: bool = True,
+                         keys: Sequence[str] = ACTOR_KEYS) -> BehaviourActor:
+    """A fresh :class:`BehaviourActor` on ``keys`` (one of :data:`KEY_SETS`) sized from a ``BehaviourEnv``'s
+    observation spec, with the homing prior when ``prior``."""
+    keys = tuple(keys)
+    if keys not in KEY_SETS.values():
+        raise ValueError(f"behaviour actor keys {list(keys)} are none of {[list(v) for v in KEY_SETS.values()]}")
     batch_dims = len(observation_spec.shape)
-    sizes = [int(np.prod(observation_spec[k].shape[batch_dims:])) for k in ACTOR_KEYS]
-    beacon_at = sum(sizes[:ACTOR_KEYS.index("beacon")]) if prior else None
-    return BehaviourActor(BehaviourMLP(sum(sizes), hidden, beacon_at))
+    sizes = [int(np.prod(observation_spec[k].shape[batch_dims:])) for k in keys]
+    beacon_at = sum(sizes[:keys.index("beacon")]) if prior else None
+    return BehaviourActor(BehaviourMLP(sum(sizes), hidden, beacon_at), keys)
 
 
 def save_behaviour(path: str | Path, actor: BehaviourActor, hold_steps: int, command_low: Sequence[float],
@@ -119,8 +137,9 @@ def load_behaviour(path: str | Path) -> tuple[BehaviourActor, dict[str, Any]]:
     ``FileNotFoundError`` / ``ValueError`` naming the file otherwise."""
     path = Path(path)
     payload = read_weights_file(path, FORMAT, "behaviour", "behaviour")
-    if list(payload["keys"]) != list(ACTOR_KEYS):
-        raise ValueError(f"{str(path)!r} reads keys {payload['keys']}, this version builds {list(ACTOR_KEYS)}")
+    if tuple(payload["keys"]) not in KEY_SETS.values():
+        raise ValueError(f"{str(path)!r} reads keys {payload['keys']}, this version builds one of "
+                         f"{[list(v) for v in KEY_SETS.values()]}")
     core = BehaviourMLP(payload["obs_dim"], payload["hidden"], payload["beacon_at"])
     core.load_state_dict(payload["state_dict"])
     actor = BehaviourActor(core, payload["keys"])
@@ -130,8 +149,10 @@ def load_behaviour(path: str | Path) -> tuple[BehaviourActor, dict[str, Any]]:
 
 class LearnedObstacleBehaviour(_ScriptedBehaviour):
     """The trained actor deciding every :data:`~meped_rl.behaviours.baselines.EVERY` control steps on the
-    observation ``BehaviourEnv`` builds (range and action histories of the decisions, beacon, gyro); reads
-    ``range``, ``beacon``, ``angular_velocity``, ``is_init``; writes ``command``."""
+    observation ``BehaviourEnv`` builds (range and action histories of the decisions, beacon, gyro, and the
+    echo memory, for an actor that reads it: dead-reckoned at every control step from the IMU's heading and
+    the held command, as in the env); reads ``range``, ``beacon``, ``angular_velocity``, ``is_init`` (and
+    ``orientation`` with the echo memory); writes ``command``."""
 
     in_keys = ["range", "beacon", "angular_velocity", "is_init"]
 
@@ -145,11 +166,28 @@ class LearnedObstacleBehaviour(_ScriptedBehaviour):
         self.range = np.zeros((num_envs, HISTORY), dtype=np.float32)
         self.actions = np.zeros((num_envs, HISTORY, 2), dtype=np.float32)
         self.fresh = np.ones(num_envs, dtype=bool)
+        self.memory = EchoMemory(num_envs) if ECHO_KEY in actor.in_keys else None
 
     def restart(self, rows: np.ndarray) -> None:
         super().restart(rows)
         self.actions[rows] = 0.0
         self.fresh[rows] = True
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """With the echo memory: restart it for the robots marked ``is_init`` (all at the first call without
+        the key) at the IMU's heading, and dead-reckon the control step that led to ``tensordict`` (the held
+        command, the heading now) for the others; then decide as the scripted behaviours do."""
+        if self.memory is not None:
+            if "orientation" not in tensordict.keys():
+                raise KeyError("the echo-memory behaviour reads 'orientation' (the IMU's quaternion) every control "
+                               "step; pass it with the range")
+            heading = imu_heading(tensordict.get("orientation"))
+            is_init = tensordict.get("is_init", None)
+            init = (np.full(self.num_envs, self.calls == 0) if is_init is None
+                    else is_init.reshape(self.num_envs).numpy().astype(bool))
+            self.memory.reset(init, heading[init])
+            self.memory.integrate(self.command[:, 0], heading, CONTROL_TIMESTEP, rows=~init)
+        return super().forward(tensordict)
 
     def decide(self, tensordict: TensorDictBase) -> None:
         reading = tensordict.get("range").reshape(self.num_envs).numpy()
@@ -160,6 +198,9 @@ class LearnedObstacleBehaviour(_ScriptedBehaviour):
         obs = tensordict.select("beacon", "angular_velocity").clone()
         obs.set("range_history", torch.from_numpy(self.range.copy()))
         obs.set("action_history", torch.from_numpy(self.actions.reshape(self.num_envs, -1).copy()))
+        if self.memory is not None:
+            self.memory.record(reading)
+            obs.set(ECHO_KEY, torch.from_numpy(self.memory.observation()))
         with torch.no_grad():
             action = self.actor(obs)["action"].clamp(-1.0, 1.0)
         self.actions[:, :-1] = self.actions[:, 1:]

@@ -37,7 +37,7 @@ the dm-control Tasks' observation dicts: ``beacon`` (obstacles) or ``object_priv
 task's command (fixed at 0 here); the behaviour's reward, per behaviour step
 (``meped_rl.behaviours.env.BehaviourEnv``), is :func:`behaviour_reward`.
 
-**[choose] Behaviour reward** (obstacles), the sum of four terms per behaviour step (:class:`RewardWeights`):
+**[choose] Behaviour reward** (obstacles), the sum of six terms per behaviour step (:class:`RewardWeights`):
 
 - ``progress``: ``10 x`` the decrease of the goal distance (m) over the step: dense, and summing to 10 x the
   start distance along any path that reaches the goal, so detours cost nothing but time (discounting);
@@ -49,7 +49,15 @@ task's command (fixed at 0 here); the behaviour's reward, per behaviour step
 - ``fall``: ``-10`` when the locomotion policy falls (the episode ends): the behaviour must not steer the
   gait into one (the command box is the one the DNN-CPG tracks without falls);
 - ``proximity``: ``-0.5 x max(0, 1 - range / PROXIMITY_RANGE)`` (0.3 m) of the range finder at the step's end:
-  a warning before the contact, from the sensor the actor reads (a contact is rarer and comes later).
+  a warning before the contact, from the sensor the actor reads (a contact is rarer and comes later);
+- ``clearance``: ``-0.5 x clip((CLEARANCE_FAR - c) / (CLEARANCE_FAR - CLEARANCE_NEAR), 0, 1)`` of the
+  nearest obstacle's clearance ``c`` (m, base centre to footprint, :func:`nearest_obstacles`; 0 when the
+  caller passes none): the warning on the sides the range finder does not see. [choose] 0.10 m (a
+  splayed front shin reaches 0.09-0.13 m from the centre, so ~0.1 m is a contact) to 0.30 m, at most 0.5
+  a step: a pass 0.2 m beside an obstacle for 2 s costs 2.5 (a quarter of a success, or of a metre of
+  progress), the same pass 0.3 m off costs nothing. The diagnosis (``meped_rl.behaviours.env``): 285 of
+  325 contacts of the baseline were front shins touching an obstacle to the side, where ``proximity`` is
+  blind. The reward may read privileged state (only the actor may not): the critic sees the same obstacles.
 """
 
 from __future__ import annotations
@@ -158,21 +166,26 @@ def body_frame_beacon(base_pos: np.ndarray, base_quat: np.ndarray, target: np.nd
     return np.stack((np.cos(bearing), np.sin(bearing), distance), axis=-1)
 
 
-#: The behaviour reward's terms, in the order of :func:`behaviour_reward`'s dict.
+#: The behaviour reward's terms, in the order of :func:`behaviour_reward`'s dict (every behaviour's) ...
 REWARD_TERMS: tuple[str, ...] = ("progress", "success", "collision", "fall", "proximity")
+#: ... and with the clearance term (the obstacles behaviour's: its caller passes the clearance).
+OBSTACLE_REWARD_TERMS: tuple[str, ...] = (*REWARD_TERMS, "clearance")
 PROXIMITY_RANGE = 0.3  # m, the range below which the proximity term counts
+CLEARANCE_NEAR, CLEARANCE_FAR = 0.10, 0.30  # m, the clearance term's full and zero penalty
 
 
 @dataclass(frozen=True)
 class RewardWeights:
     """Weights of the behaviour reward's terms (module docstring): per m of progress, per success, per step in
-    collision, per fall, per step at range 0 (the last three enter negated)."""
+    collision, per fall, per step at range 0, per step at clearance ``CLEARANCE_NEAR`` (the last four enter
+    negated)."""
 
     progress: float = 10.0
     success: float = 10.0
     collision: float = 5.0
     fall: float = 10.0
     proximity: float = 0.5
+    clearance: float = 0.5
 
     def __post_init__(self) -> None:
         for name in REWARD_TERMS:
@@ -182,16 +195,21 @@ class RewardWeights:
 
 
 def behaviour_reward(progress: np.ndarray, success: np.ndarray, collision: np.ndarray, fall: np.ndarray,
-                     range_: np.ndarray, weights: RewardWeights) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """The behaviour step's reward ``[B]`` and its weighted terms (:data:`REWARD_TERMS`) from ``progress [B]``
-    (m the goal distance fell), the step's ``success``, ``collision`` (any contact) and ``fall`` flags and the
-    range finder's reading ``range_`` (m) at its end."""
+                     range_: np.ndarray, weights: RewardWeights,
+                     clearance: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The behaviour step's reward ``[B]`` and its weighted terms (:data:`REWARD_TERMS`, and
+    :data:`OBSTACLE_REWARD_TERMS` with ``clearance``) from ``progress [B]`` (m the goal distance fell), the
+    step's ``success``, ``collision`` (any contact) and ``fall`` flags, the range finder's reading ``range_``
+    (m) and the nearest obstacle's ``clearance`` (m; ``None``: no such term) at its end."""
     terms = {"progress": weights.progress * np.asarray(progress, dtype=np.float64),
              "success": weights.success * np.asarray(success, dtype=np.float64),
              "collision": -weights.collision * np.asarray(collision, dtype=np.float64),
              "fall": -weights.fall * np.asarray(fall, dtype=np.float64),
              "proximity": -weights.proximity * np.clip(1.0 - np.asarray(range_, dtype=np.float64) / PROXIMITY_RANGE,
                                                        0.0, None)}
+    if clearance is not None:
+        near = (CLEARANCE_FAR - np.asarray(clearance, dtype=np.float64)) / (CLEARANCE_FAR - CLEARANCE_NEAR)
+        terms["clearance"] = -weights.clearance * np.clip(near, 0.0, 1.0)
     return sum(terms.values()), terms
 
 

@@ -17,21 +17,26 @@ env:
   hold_steps: 10          # control steps (20 ms) a command is held: 5 Hz (meped_rl.behaviours.env)
   command_low: [0.0, -0.5]    # [v_forward (m/s), yaw_rate (rad/s)] at action -1: what the DNN-CPG tracks
   command_high: [0.1, 0.5]    # ... at action +1
-  collision_ends_episode: true   # a contact ends the training episode (meped_rl.behaviours.env)
+  collision_ends_episode: true   # a contact ends the training episode (meped_rl.behaviours.env) ...
+  contact_curriculum: 0.5        # ... until this fraction of total_frames; then episodes run on after contacts
   reward_weights:         # meped_rl.envs.arena.behaviour_reward
     progress: 10.0        # per m the goal distance falls
     success: 10.0         # at the step that reaches the goal
-    collision: 5.0        # per behaviour step with a non-foot contact (negated): once, as it ends the episode
+    collision: 5.0        # per counted collision (a non-foot contact after 0.5 s clear; negated)
     fall: 10.0            # per fall of the locomotion policy (negated)
     proximity: 0.5        # x max(0, 1 - range / 0.3 m) per behaviour step (negated)
+    clearance: 0.5        # x clip((0.3 m - c) / 0.2 m, 0, 1), c the nearest obstacle's clearance (negated)
 
 locomotion:
-  checkpoint: outputs/default/pretrain/checkpoint.pt   # the frozen DNN-CPG (pre-training or ddpg/actor_*.pt)
+  checkpoint: outputs/default/calibrate/checkpoint.pt  # the frozen DNN-CPG: the calibrated one (recipes/calibrate.py;
+                          # 5.4 % speed error against the pre-trained one's 12 %), or pretrain / ddpg/actor_*.pt
 
 actor:
   hidden: [64, 64]        # ELU MLP widths, tanh output
   prior: homing           # homing: tanh(MLP + fixed beacon-homing term), the MLP's last layer zero at the start
                           # (meped_rl.behaviours.policy) | none: tanh(MLP)
+  inputs: echo_memory     # echo_memory: + the dead-reckoned echoes (meped_rl.behaviours.env.EchoMemory) |
+                          # history: range and action history, beacon, gyro only (the checkpoints before it)
 
 critic:
   mlp_hidden: [256, 256]  # Q = MLP([actor's keys, action])
