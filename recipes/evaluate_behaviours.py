@@ -1,10 +1,12 @@
-"""Evaluate the behaviours of issue 11 on unseen seeded layouts: the scripted baselines and the learned
-obstacle behaviour.
+"""Evaluate the behaviours of issue 11 on unseen seeded layouts: the scripted baselines, the learned
+obstacle behaviour and the learned search.
 
     .venv/bin/python recipes/evaluate_behaviours.py                          # 50 layouts per behaviour
     .venv/bin/python recipes/evaluate_behaviours.py run=demo episodes=6 behaviours=[obstacles]
     .venv/bin/python recipes/evaluate_behaviours.py behaviours=[obstacles] \
         learned_obstacles=outputs/default/behaviour/obstacles/behaviour_best.pt
+    .venv/bin/python recipes/evaluate_behaviours.py behaviours=[search] \
+        learned_search=outputs/default/behaviour/search/search_best.pt
 
 Each baseline (``obstacles``: ``BraitenbergAvoidance``; ``search``: ``RandomWalkSearch``, both of
 ``meped_rl.behaviours.baselines``) writes the command of the scripted gait controller
@@ -16,9 +18,16 @@ and so does the Braitenberg baseline over that DNN-CPG (``obstacles_baseline_dnn
 command is beyond the DNN-CPG's 0.1 m/s box, which the learned behaviour's actions cannot leave); on the
 search layouts the combined controller (``meped_rl.behaviours.combined.SubsumptionSearch``: the random-walk
 search suppressed by the learned obstacle behaviour near obstacles) runs as ``search_combined``.
+With ``learned_search`` (a ``recipes/train_search.py`` checkpoint) the learned search
+(``meped_rl.behaviours.search.LearnedSearchBehaviour``: its detector CNN on the camera, its DDPG actor) runs
+the search layouts as ``search_learned``, its prior alone (the same detector, the MLP's output zero) as
+``search_prior``, both walked by the frozen DNN-CPG it was trained over (or ``locomotion``); with
+``learned_obstacles`` as well, the combined controller with the learned search as its search layer runs
+as ``search_combined_learned``.
 Writes outputs/<run>/behaviours/: results.json (per entry the summary and every episode's metrics),
-<entry>_paths.png (top-down paths with the obstacles) and, for search, search_camera.png (robot 0's
-camera every ``strip_every`` s); prints one JSON line of the summaries.
+<entry>_paths.png (top-down paths with the obstacles) and, for the search entries, <entry>_camera.png (robot
+0's camera every ``strip_every`` s) and, with ``video``, <entry>_camera.mp4 (robot 0's camera at every 5 Hz
+decision, real time); prints one JSON line of the summaries.
 """
 
 from __future__ import annotations
@@ -31,14 +40,18 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 import meped_rl.behaviours  # noqa: F401 -- first: it selects headless EGL rendering before mujoco is imported
 from meped_rl.assets import VARIANTS
-from meped_rl.behaviours.baselines import BraitenbergAvoidance, RandomWalkSearch
+from meped_rl.behaviours.baselines import DECISION_DT, BraitenbergAvoidance, RandomWalkSearch
 from meped_rl.behaviours.combined import SubsumptionSearch
 from meped_rl.behaviours.evaluation import plot_paths, run_layouts, save_strip, summarize
 from meped_rl.behaviours.policy import LearnedObstacleBehaviour, load_behaviour
+from meped_rl.behaviours.search import LearnedSearchBehaviour, load_detector, load_search, make_search_actor
 from meped_rl.envs.arena import EVALUATION_SEEDS
 from meped_rl.training.config import Config, ConfigError, Field, load_config
+from meped_rl.training.evaluation import write_video
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "evaluate_behaviours.yaml"
 BASELINES = {"obstacles": BraitenbergAvoidance, "search": RandomWalkSearch}
@@ -53,18 +66,38 @@ SCHEMA: dict[str, Any] = {
     "seconds": Field(float, gt=0.0),
     "plot_episodes": Field(int, low=0, high=64),
     "strip_every": Field(float, low=0.0),
+    "video": Field(bool, help="search entries: robot 0's camera at every decision as an mp4"),
     "baselines": Field(bool, help="run the scripted baselines on the gait controller (false: only the learned)"),
     "learned_obstacles": Field(str, nullable=True, help="behaviour checkpoint of recipes/train_behaviour.py"),
+    "learned_search": Field(str, nullable=True, help="search checkpoint of recipes/train_search.py"),
+    "search_prior": Field(bool, help="with learned_search: also run its prior alone (search_prior)"),
     "locomotion": Field(str, nullable=True, help="DNN-CPG checkpoint under the learned behaviour (null: its own)"),
 }
+
+
+def _combined(num_envs: int, search_actor: Any, search_meta: dict, detector: Any, obstacle_actor: Any,
+              obstacle_meta: dict, seed: int) -> SubsumptionSearch:
+    """The combined controller with the learned search as its search layer."""
+    search = LearnedSearchBehaviour(num_envs, search_actor, search_meta, detector)
+    return SubsumptionSearch(num_envs, obstacle_actor, obstacle_meta, seed=seed, search=search)
+
+
+def _strip_every(cfg: Config) -> float:
+    """Seconds between the camera frames a search run keeps: every decision for the video, else the strip's."""
+    return DECISION_DT if cfg.video else cfg.strip_every
 
 
 def _record(out: Path, name: str, title: str, run: dict[str, Any], summary: dict[str, Any], cfg: Config) -> dict:
     files = []
     if cfg.plot_episodes:
         files.append(str(plot_paths(run, out / f"{name}_paths.png", title, cfg.plot_episodes)))
-    if run["strip"]:
-        files.append(str(save_strip(run["strip"], out / f"{name}_camera.png")))
+    frames = run["strip"]
+    if frames and cfg.strip_every > 0:
+        every = max(1, round(cfg.strip_every / DECISION_DT)) if cfg.video else 1
+        files.append(str(save_strip(frames[::every], out / f"{name}_camera.png")))
+    if frames and cfg.video:  # robot 0's camera at 5 Hz, in real time, 4x enlarged
+        big = [np.kron(frame, np.ones((4, 4, 1), dtype=np.uint8)) for frame in frames]
+        files.append(str(write_video(big, out / f"{name}_camera.mp4", fps=round(1.0 / DECISION_DT))))
     return {"summary": summary, "episodes": run["metrics"], "files": files}
 
 
@@ -79,7 +112,7 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
         if cfg.baselines:
             start = time.perf_counter()
             run = run_layouts(task, make, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
-                              strip_every=cfg.strip_every if task == "search" else 0.0)
+                              strip_every=_strip_every(cfg) if task == "search" else 0.0)
             summary = summarize(run["metrics"]) | {"baseline": baseline.__name__, "seed": seed,
                                                    "seconds": cfg.seconds, "wall_time_s": time.perf_counter() - start}
             results[task] = _record(out, task, f"{baseline.__name__} on {task}", run, summary, cfg)
@@ -113,6 +146,37 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
                                                    "seconds": cfg.seconds, "wall_time_s": time.perf_counter() - start}
             results["search_combined"] = _record(out, "search_combined", "random-walk search subsumed by the "
                                                  "learned obstacle behaviour", run, summary, cfg)
+        if task == "search" and cfg.learned_search:
+            actor, meta = load_search(cfg.learned_search)
+            detector = load_detector(meta["detector"])
+            locomotion = cfg.locomotion or meta["locomotion"]
+            entries = [("search_learned", "learned search (detector CNN + DDPG actor)", actor)]
+            if cfg.search_prior:
+                entries.append(("search_prior", "the search prior alone (detector CNN)", make_search_actor()))
+            for name, title, search_actor in entries:
+                start = time.perf_counter()
+                make = partial(LearnedSearchBehaviour, actor=search_actor, meta=meta, detector=detector)
+                run = run_layouts(task, make, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
+                                  strip_every=_strip_every(cfg), locomotion=locomotion)
+                summary = summarize(run["metrics"]) | {"behaviour": str(cfg.learned_search), "actor": name,
+                                                       "locomotion": locomotion, "seed": seed, "seconds": cfg.seconds,
+                                                       "wall_time_s": time.perf_counter() - start}
+                results[name] = _record(out, name, title, run, summary, cfg)
+            if cfg.learned_obstacles:
+                obstacle_actor, obstacle_meta = load_behaviour(cfg.learned_obstacles)
+                combined = partial(_combined, search_actor=actor, search_meta=meta, detector=detector,
+                                   obstacle_actor=obstacle_actor, obstacle_meta=obstacle_meta, seed=seed)
+                start = time.perf_counter()
+                run = run_layouts(task, combined, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
+                                  strip_every=_strip_every(cfg), locomotion=locomotion)
+                summary = summarize(run["metrics"]) | {"behaviour": "SubsumptionSearch", "search_layer":
+                                                       str(cfg.learned_search), "obstacle_layer":
+                                                       str(cfg.learned_obstacles), "locomotion": locomotion,
+                                                       "seed": seed, "seconds": cfg.seconds,
+                                                       "wall_time_s": time.perf_counter() - start}
+                results["search_combined_learned"] = _record(out, "search_combined_learned", "learned search "
+                                                             "subsumed by the learned obstacle behaviour", run,
+                                                             summary, cfg)
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     return {task: r["summary"] for task, r in results.items()}
 

@@ -186,6 +186,7 @@ def test_search_env_rewards_progress_to_the_ball_and_shows_the_critic_its_visibi
     env.close()
 
 
+@pytest.mark.slow
 def test_the_detector_learns_the_balls_bearing_from_rendered_frames():
     """Frames of the ball at known places in front of a standing robot, labelled by MuJoCo's geometry (the
     projection's visibility, the heading-frame bearing and distance): after a short fit the detector reads the
@@ -197,7 +198,7 @@ def test_the_detector_learns_the_balls_bearing_from_rendered_frames():
     random = np.random.RandomState(0)
     zero = env.reset().set("action", torch.zeros(8, *env.action_spec.shape[1:]))
     pixels, labels = [], []
-    for _ in range(32):
+    for _ in range(56):
         bearing = random.uniform(-0.8, 0.8, size=8)  # some outside the +-32 deg view
         distance = random.uniform(0.4, 2.0, size=8)
         for model, b, d in zip(models, bearing, distance, strict=True):
@@ -211,10 +212,10 @@ def test_the_detector_learns_the_balls_bearing_from_rendered_frames():
     cameras.close()
     pixels, labels = torch.cat(pixels), torch.cat(labels)
     torch.manual_seed(0)
-    detector, history = train_detector(pixels[:208], labels[:208], epochs=30, batch_size=16, lr=3e-3, seed=0,
+    detector, history = train_detector(pixels[:384], labels[:384], epochs=60, batch_size=16, lr=2e-3, seed=0,
                                        embedding=16)
     assert history[-1]["bce"] < history[0]["bce"]
-    held = detector_metrics(detector, pixels[208:], labels[208:])
+    held = detector_metrics(detector, pixels[384:], labels[384:])
     assert held["accuracy"] >= 0.85 and held["bearing_mae_deg"] < 6.0, held
 
 

@@ -110,7 +110,7 @@ def detector_loss(output: Tensor, labels: Tensor) -> tuple[Tensor, dict[str, flo
     weight = visible / visible.sum().clamp(min=1.0)
     bearing = (weight * (output[:, 1] - labels[:, 1]) ** 2).sum()
     distance = (weight * (output[:, 2] - labels[:, 2]) ** 2).sum()
-    return bce + bearing + distance, {"bce": float(bce), "bearing_mse": float(bearing), "distance_mse": float(distance)}
+    return bce + bearing + distance, {"bce": bce.item(), "bearing_mse": bearing.item(), "distance_mse": distance.item()}
 
 
 def detector_metrics(detector: ObjectDetector, pixels: Tensor, labels: Tensor, batch: int = 512) -> dict[str, float]:

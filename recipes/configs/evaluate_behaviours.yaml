@@ -11,6 +11,10 @@ episodes: 50               # layouts per behaviour, one robot each, all in one b
 seconds: 60.0              # time limit of an episode
 plot_episodes: 6           # episodes drawn in the top-down path plot
 strip_every: 4.0           # s between the frames of the camera strip (search, robot 0); 0: none
+video: true                # search entries: robot 0's camera at every decision (5 Hz) as <entry>_camera.mp4
 baselines: true            # the scripted baselines on the gait controller (false: only the learned entries)
 learned_obstacles: null    # a recipes/train_behaviour.py checkpoint (behaviour_best.pt): also run it on the obstacles layouts
+learned_search: null       # a recipes/train_search.py checkpoint (search_best.pt): run it (and, with learned_obstacles,
+                           # the combined controller with it as the search layer) on the search layouts
+search_prior: true         # with learned_search: also run its prior alone (the same detector, no learned MLP)
 locomotion: null           # DNN-CPG checkpoint walking the learned behaviour; null: the one it was trained over

@@ -1,0 +1,302 @@
+"""The learned object search of issue 11 (report §3.2.3, §4.4 behaviour 4): the camera's object detector,
+then DDPG of the search behaviour over the frozen locomotion DNN-CPG.
+
+    .venv/bin/python recipes/train_search.py locomotion.checkpoint=outputs/demo/calibrate/checkpoint.pt
+    .venv/bin/python recipes/evaluate_behaviours.py behaviours=[search] \
+        learned_search=outputs/default/behaviour/search/search_best.pt
+
+1. **Detector** (``meped_rl.behaviours.search.ObjectDetector``: the DNN-CPG's ``VisionEncoder`` with spatial
+   softmax and a linear head), unless ``detector.checkpoint`` names one: ``detector.robots`` robots walk
+   ``detector.steps`` behaviour steps of ``search`` episodes (``collect_frames``: half homing on the ball's
+   true bearing with noise, half at random), and the frames with the simulator's labels (visible, bearing,
+   distance) fit it (``train_detector``); a second set on other seeds measures it (``detector.json``).
+2. **DDPG**: ``meped_rl.behaviours.search.SearchEnv`` (camera frame and the detector's output at every
+   behaviour step), the actor ``SearchMLP`` (the search prior plus an MLP on the detector's history, the
+   time since the last sighting, the range and action histories and the gyro), the critic an MLP on the
+   same keys, the privileged ``object_privileged`` (the ball's bearing, distance, visibility) and the
+   action. Exploration, collector, ``DDPGLoss``, soft target update, optimisers and the update step are the
+   locomotion recipe's builders (``meped_rl.training.ddpg``), through ``recipes/train_behaviour.py``'s
+   ``builder_config`` and model-selection ``evaluate``; the replay buffer keeps no pixels (the detector is
+   frozen: its output is what the actor reads). The prior alone is the model selection's iteration 0.
+
+**[choose] An anchor to the prior** (``optim.bc_weight``, the locomotion recipe's behaviour-cloning term:
+``weight x`` the mean squared difference between the actor's actions and the untrained actor's -- the prior's
+-- on the same states): without it (``bc_weight=0``) the first actor updates after the critic's warm-up
+took the model selection's success from 8/8 (the prior) to 1/8 within one iteration (a critic fitted on
+4800 transitions does not yet rank actions far from the data), and the training reward from 0.17 to 0.00.
+
+Every seed is a training seed (``meped_rl.envs.arena.TRAINING_SEEDS``): the robots ``seed + i``, the
+detector's frames ``seed + DETECTOR_SEEDS + i`` (validation ``+ 1000``), the model selection ``seed +
+SELECTION_SEEDS + k``; the 50 evaluation layouts stay unseen.
+
+Writes outputs/<run>/behaviour/search/: detector.pt, detector.json, logs/ (CSV scalars), eval.jsonl,
+search_best.pt, search_final.pt (``meped_rl.behaviours.search.load_search``), summary.json, config.json.
+Exit status 0 done; 2 a bad config or checkpoint; 3 the training diverged (NaN/inf).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import random
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import meped_rl.behaviours  # noqa: F401 -- first: it selects headless EGL rendering before mujoco is imported
+from meped_rl.behaviours.env import check_command_box
+from meped_rl.behaviours.search import (
+    ACTOR_KEYS,
+    PRIVILEGED_KEYS,
+    SearchEnv,
+    collect_frames,
+    detector_metrics,
+    load_detector,
+    make_search_actor,
+    save_detector,
+    save_search,
+    train_detector,
+)
+from meped_rl.envs.arena import REWARD_TERMS, check_training_seeds
+from meped_rl.modules.critic import CriticConfig, make_critic
+from meped_rl.training.config import Config, ConfigError, Field, load_config
+from meped_rl.training.ddpg import (
+    BehaviourCloning,
+    NonFiniteLossError,
+    make_collector,
+    make_exploration,
+    make_logger,
+    make_loss,
+    make_optimizers,
+    make_replay_buffer,
+    update,
+)
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "train_search.yaml"
+DETECTOR_SEEDS = 700_000_000  # the detector's frames, inside the training range, apart from the robots' seeds
+_spec = importlib.util.spec_from_file_location("train_behaviour_recipe", Path(__file__).with_name("train_behaviour.py"))
+train_behaviour = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(train_behaviour)
+SELECTION_SEEDS = train_behaviour.SELECTION_SEEDS
+_pos = Field(float, gt=0.0)
+_widths = Field(list, item=int, low=1, min_length=1)
+_weight = Field(float, low=0.0)
+
+SCHEMA: dict[str, Any] = {
+    "run": Field(str),
+    "seed": Field(int, low=0, high=100_000_000),
+    "threads": Field(int, low=1, high=256),
+    "env": {
+        "variant": Field(str, choices=("simplified", "meped")),
+        "num_envs": Field(int, low=1, high=1024),
+        "seconds": _pos,
+        "hold_steps": Field(int, low=1, high=100),
+        "command_low": Field(list, item=float, length=2),
+        "command_high": Field(list, item=float, length=2),
+        "reward_weights": {k: _weight for k in REWARD_TERMS},
+        "collision_ends_episode": Field(bool),
+    },
+    "locomotion": {"checkpoint": Field(str)},
+    "detector": {
+        "checkpoint": Field(str, nullable=True, help="a trained detector.pt (null: collect frames and train one)"),
+        "robots": Field(int, low=1, high=256), "steps": Field(int, low=1), "validation_steps": Field(int, low=1),
+        "episode_seconds": _pos, "epochs": Field(int, low=1), "batch_size": Field(int, low=1), "lr": _pos,
+        "embedding": Field(int, low=1, high=1024),
+    },
+    "actor": {"hidden": _widths, "prior": Field(str, choices=("search", "none"))},
+    "critic": {"mlp_hidden": _widths},
+    "exploration": {
+        "kind": Field(str, choices=("gaussian", "ou")), "sigma_init": Field(float, low=0.0),
+        "sigma_end": Field(float, low=0.0), "annealing_iterations": Field(int, low=1), "ou_theta": _pos,
+    },
+    "collector": {
+        "total_frames": Field(int, low=1), "warmup_frames": Field(int, low=0),
+        "warmup_policy": Field(str, choices=("policy", "random")),
+    },
+    "replay_buffer": {"size": Field(int, low=1)},
+    "optim": {
+        "batch_size": Field(int, low=1), "utd_ratio": Field(float, gt=0.0), "actor_lr": _pos, "critic_lr": _pos,
+        "weight_decay": Field(float, low=0.0), "gamma": Field(float, gt=0.0, high=1.0),
+        "tau": Field(float, gt=0.0, high=1.0), "max_grad_norm": _pos,
+        "loss_function": Field(str, choices=("l2", "smooth_l1", "l1")), "critic_warmup_updates": Field(int, low=0),
+        "compile": Field(bool, help="torch.compile the update's losses (ddpg.update)"),
+        "bc_weight": Field(float, low=0.0, help="weight of the squared distance to the initial actor's actions"),
+    },
+    "logger": {"eval_every": Field(int, low=1), "eval_episodes": Field(int, low=1, high=256), "progress": Field(bool)},
+}
+
+
+def check_config(cfg: Config) -> None:
+    """Cross-key checks (``ValueError`` naming the keys), the training seeds among them."""
+    check_command_box(cfg.env.command_low, cfg.env.command_high)
+    if cfg.exploration.sigma_end > cfg.exploration.sigma_init:
+        raise ValueError("config key 'exploration.sigma_end' must be <= exploration.sigma_init")
+    if cfg.replay_buffer.size < cfg.optim.batch_size:
+        raise ValueError("config key 'replay_buffer.size' must be >= optim.batch_size")
+    check_training_seeds(cfg.seed, cfg.env.num_envs)
+    check_training_seeds(cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes)
+    check_training_seeds(cfg.seed + DETECTOR_SEEDS, cfg.detector.robots + 1000)
+
+
+def make_search_env(cfg: Config, detector: Any, seed: int, num_envs: int) -> SearchEnv:
+    """A ``SearchEnv`` of ``cfg``, robots seeded ``seed + i`` (checked to be training seeds)."""
+    check_training_seeds(seed, num_envs)
+    e = cfg.env
+    return SearchEnv(cfg.locomotion.checkpoint, detector, num_envs=num_envs, seed=seed, variant=e.variant,
+                     hold_steps=e.hold_steps, time_limit=e.seconds, command_low=e.command_low,
+                     command_high=e.command_high, weights=dict(e.reward_weights.items()),
+                     collision_ends_episode=e.collision_ends_episode, threads=1)
+
+
+def fit_detector(cfg: Config, out: Path) -> Path:
+    """Stage 1 (module docstring): the detector's checkpoint path (``detector.checkpoint`` or a new one)."""
+    d = cfg.detector
+    if d.checkpoint:
+        load_detector(d.checkpoint)  # fails early, naming the file
+        return Path(d.checkpoint)
+    tick = time.perf_counter()
+    seed = cfg.seed + DETECTOR_SEEDS
+    pixels, labels = collect_frames(cfg.locomotion.checkpoint, d.robots, d.steps, seed, cfg.env.variant,
+                                    d.episode_seconds)
+    held_pixels, held_labels = collect_frames(cfg.locomotion.checkpoint, d.robots, d.validation_steps, seed + 1000,
+                                              cfg.env.variant, d.episode_seconds)
+    collect_s = time.perf_counter() - tick
+    tick = time.perf_counter()
+    detector, history = train_detector(pixels, labels, d.epochs, d.batch_size, d.lr, cfg.seed, d.embedding)
+    metrics = {"train": detector_metrics(detector, pixels, labels),
+               "validation": detector_metrics(detector, held_pixels, held_labels),
+               "epochs": history, "collect_s": collect_s, "fit_s": time.perf_counter() - tick}
+    (out / "detector.json").write_text(json.dumps(metrics, indent=1))
+    if cfg.logger.progress:
+        print(json.dumps({"detector": metrics["validation"], "collect_s": collect_s}), flush=True)
+    return save_detector(out / "detector.pt", detector, metrics["validation"])
+
+
+def train(cfg: Config, out: Path) -> dict[str, Any]:
+    """Both stages; returns the summary written to ``out/summary.json``."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    random.seed(cfg.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    start = time.perf_counter()
+    detector_path = fit_detector(cfg, out)
+    detector_s = time.perf_counter() - start
+    detector = load_detector(detector_path)
+    env = make_search_env(cfg, detector, cfg.seed, cfg.env.num_envs)
+    eval_env = make_search_env(cfg, detector, cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes)
+    bcfg = train_behaviour.builder_config(cfg, env.episode_steps)
+    actor = make_search_actor(cfg.actor.hidden, prior=cfg.actor.prior == "search")
+    critic = make_critic(env, CriticConfig(kind="mlp", mlp_hidden=tuple(cfg.critic.mlp_hidden)),
+                         state_keys=[*ACTOR_KEYS, *PRIVILEGED_KEYS])
+    policy = make_exploration(cfg.exploration, actor, env.action_spec)
+    noise = policy[-1]
+    loss, target_updater = make_loss(cfg.optim, actor, critic)
+    optimizers = make_optimizers(cfg.optim, loss)
+    anchor = BehaviourCloning(actor, cfg.optim.bc_weight) if cfg.optim.bc_weight > 0 else None  # the prior's actions
+    replay = make_replay_buffer(bcfg.replay_buffer, cfg.optim.batch_size)
+    collector = make_collector(bcfg, lambda worker: env, policy, env=env)
+    logger = make_logger("csv", out / "logs", exp_name="search")
+    meta = {"detector": str(detector_path), "hold_steps": cfg.env.hold_steps, "command_low": cfg.env.command_low,
+            "command_high": cfg.env.command_high, "locomotion": cfg.locomotion.checkpoint}
+    counters = {"iteration": 0, "frames": 0, "updates": 0}
+    best: tuple[float, ...] = (-math.inf,)
+    status = "done"
+    timings = {"detector": detector_s, "collect": 0.0, "update": 0.0, "eval": 0.0}
+
+    def select() -> None:
+        nonlocal best
+        tick = time.perf_counter()
+        summary = train_behaviour.evaluate(eval_env, actor, cfg.seed + SELECTION_SEEDS) | counters
+        summary["wall_time_s"] = time.perf_counter() - start
+        with open(out / "eval.jsonl", "a") as f:
+            f.write(json.dumps(summary) + "\n")
+        score = (summary["success_rate"], -summary["collision_steps_per_episode"], summary["return"])
+        if score > best:
+            best = score
+            save_search(out / "search_best.pt", actor, metrics=summary, **meta)
+        if cfg.logger.progress:
+            print(json.dumps(summary), flush=True)
+        timings["eval"] += time.perf_counter() - tick
+
+    select()
+    tick = time.perf_counter()
+    for batch in collector:
+        timings["collect"] += time.perf_counter() - tick
+        counters["iteration"] += 1
+        counters["frames"] += batch.numel()
+        flat = batch.reshape(-1).exclude("pixels", ("next", "pixels"))  # the actor reads the detector's output
+        replay.extend(flat)
+        nxt = flat["next"]
+        scalars = {"train/reward": float(nxt["reward"].mean()), "train/success": float(nxt["success"].sum()),
+                   "train/collision_steps": float(nxt["collision"].sum()), "train/sigma": float(noise.sigma)}
+        scalars |= {f"train/{k}": float(nxt["reward_terms", k].mean()) for k in REWARD_TERMS}
+        tick = time.perf_counter()
+        losses = []
+        try:
+            if counters["frames"] >= cfg.collector.warmup_frames:
+                for _ in range(max(1, round(batch.numel() * cfg.optim.utd_ratio))):
+                    train_actor = counters["updates"] >= cfg.optim.critic_warmup_updates
+                    losses.append(update(loss, replay.sample(), optimizers, cfg.optim.max_grad_norm, train_actor,
+                                         behaviour_cloning=anchor, compile=cfg.optim.compile))
+                    target_updater.step()
+                    counters["updates"] += 1
+                collector.update_policy_weights_()
+        except NonFiniteLossError as err:
+            status = f"stopped: {err}"
+            print(f"train_search: {status}", file=sys.stderr)
+            break
+        timings["update"] += time.perf_counter() - tick
+        noise.step()
+        for key in losses[0] if losses else ():
+            scalars[f"train/{key}"] = float(np.mean([x[key] for x in losses]))
+        for key, value in scalars.items():
+            logger.log_scalar(key, value, step=counters["frames"])
+        finished = counters["frames"] >= cfg.collector.total_frames
+        if counters["iteration"] % cfg.logger.eval_every == 0 or finished:
+            select()
+        if finished:
+            break
+        tick = time.perf_counter()
+    collector.shutdown()
+    eval_env.close()
+    if status == "done":
+        save_search(out / "search_final.pt", actor, metrics=dict(counters), **meta)
+    result = {"status": status, **counters, "best": list(best), "wall_time_s": time.perf_counter() - start,
+              "timings_s": timings}
+    (out / "summary.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config file")
+    parser.add_argument("--out", default="outputs", help="root of the outputs folder")
+    parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. collector.total_frames=4800")
+    args = parser.parse_intermixed_args(argv)
+    try:
+        cfg = load_config(args.config, SCHEMA, args.overrides)
+        check_config(cfg)
+    except (ConfigError, ValueError) as err:
+        print(f"train_search: {err}", file=sys.stderr)
+        return 2
+    try:
+        result = train(cfg, Path(args.out) / cfg.run / "behaviour" / "search")
+    except (FileNotFoundError, ValueError) as err:
+        if "NaN or inf" in str(err):
+            print(f"train_search: diverged: {err}", file=sys.stderr)
+            return 3
+        print(f"train_search: {str(err).splitlines()[0]}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: result[k] for k in ("status", "iteration", "frames", "updates", "wall_time_s")}))
+    return 0 if result["status"] == "done" else 3
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
