@@ -78,7 +78,8 @@ class SubsumptionSearch(_ScriptedBehaviour):
         # the layers keep their own clocks and restarts; this module only arbitrates at their decisions
         decide = self.calls % EVERY == 0
         search_cmd = self.search(tensordict)["command"].double().numpy().copy()
-        inputs = tensordict.select("range", "angular_velocity", "is_init", strict=False).clone(False)
+        # the obstacle layer reads the range, the gyro and (an echo-memory actor) the IMU orientation
+        inputs = tensordict.select("range", "angular_velocity", "orientation", "is_init", strict=False).clone(False)
         inputs.set("beacon", torch.tensor(VIRTUAL_BEACON).expand(self.num_envs, 3).clone())
         obstacle_cmd = self.obstacle(inputs)["command"].double().numpy()
         is_init = tensordict.get("is_init", None)
