@@ -71,6 +71,7 @@ SCHEMA: dict[str, Any] = {
     "learned_obstacles": Field(str, nullable=True, help="behaviour checkpoint of recipes/train_behaviour.py"),
     "learned_search": Field(str, nullable=True, help="search checkpoint of recipes/train_search.py"),
     "search_prior": Field(bool, help="with learned_search: also run its prior alone (search_prior)"),
+    "random_walk_combined": Field(bool, help="with learned_obstacles: run search_combined (the random-walk layer)"),
     "locomotion": Field(str, nullable=True, help="DNN-CPG checkpoint under the learned behaviour (null: its own)"),
 }
 
@@ -135,7 +136,7 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
                                                    "wall_time_s": time.perf_counter() - start}
             results["obstacles_baseline_dnn_cpg"] = _record(out, "obstacles_baseline_dnn_cpg",
                                                             f"{baseline.__name__} over the DNN-CPG", run, summary, cfg)
-        if task == "search" and cfg.learned_obstacles:
+        if task == "search" and cfg.learned_obstacles and cfg.random_walk_combined:
             actor, meta = load_behaviour(cfg.learned_obstacles)
             locomotion = cfg.locomotion or meta["locomotion"]
             start = time.perf_counter()

@@ -16,5 +16,6 @@ baselines: true            # the scripted baselines on the gait controller (fals
 learned_obstacles: null    # a recipes/train_behaviour.py checkpoint (behaviour_best.pt): also run it on the obstacles layouts
 learned_search: null       # a recipes/train_search.py checkpoint (search_best.pt): run it (and, with learned_obstacles,
                            # the combined controller with it as the search layer) on the search layouts
+random_walk_combined: true # with learned_obstacles: the combined controller over the random-walk search (search_combined)
 search_prior: true         # with learned_search: also run its prior alone (the same detector, no learned MLP)
 locomotion: null           # DNN-CPG checkpoint walking the learned behaviour; null: the one it was trained over
