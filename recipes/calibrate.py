@@ -32,7 +32,8 @@ from meped_rl.training.pretrain import load_pretrained_core
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "calibrate.yaml"
 CALIBRATION_KEYS = ("speeds", "yaw_rates", "episodes", "seconds", "settle", "rounds", "gain", "smoothing",
-                    "samples", "iterations", "lr", "seed", "task", "variant")
+                    "samples", "iterations", "lr", "seed", "task", "variant", "envelope",
+                    "past_peak")
 SCHEMA: dict[str, Any] = {
     "run": Field(str, help="outputs go to outputs/<run>/calibrate"),
     "checkpoint": Field(str, help="the pre-training checkpoint to calibrate"),

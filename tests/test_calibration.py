@@ -1,6 +1,7 @@
 """Closed-loop command calibration (meped_rl.training.calibration): the map's interpolation, the damped
 correction, the motion-encoder fit, the measurement in MuJoCo, the checkpoint and the recipe's errors."""
 
+import dataclasses
 import math
 
 import pytest
@@ -15,8 +16,10 @@ from meped_rl.training.calibration import (
     calibrate,
     corrected_commands,
     fit_motion_encoder,
+    fit_sources,
     interpolate_command_map,
     measure_command_map,
+    peak_speeds,
     save_calibrated,
 )
 from meped_rl.training.pretrain import load_pretrained_core
@@ -73,7 +76,8 @@ def test_iterated_rounds_shrink_the_error_of_a_linear_plant_geometrically():
     """A network commanded c walks A(G(c)), G the command its motion encoder has learnt to serve c with; each
     round G <- G(c + lambda (c - A(G(c)))). For A = 0.8 I the error shrinks by (1 - 0.8 lambda) a round."""
     gain, scale = 0.5, 0.8
-    config = CalibrationConfig(rounds=3, gain=gain, samples=400, iterations=800, episodes=1)
+    # the box alone: the envelope's flat region above its cap is another test's
+    config = CalibrationConfig(rounds=3, gain=gain, samples=400, iterations=800, episodes=1, envelope=False)
     grid = config.grid()
     plant = _linear_plant(scale * torch.eye(2, dtype=torch.float64), torch.zeros(2, dtype=torch.float64))
 
@@ -99,6 +103,64 @@ def test_iterated_rounds_shrink_the_error_of_a_linear_plant_geometrically():
     assert errors[0] == pytest.approx(1 - scale, abs=0.01)
     for r in range(1, 4):  # within the dense search's resolution
         assert errors[r] == pytest.approx((1 - scale) * (1 - scale * gain) ** r, abs=0.025), errors
+
+
+def test_with_the_envelope_the_grid_ends_at_its_cap_and_faster_commands_get_the_caps_gait():
+    """The supported envelope (0.240 m/s straight, 0.188 m/s at |yaw rate| >= 0.15 rad/s): every grid column ends
+    at its cap, and the encoder fit serves a command above the envelope what it serves its nearest supported
+    command (the cap at its yaw rate)."""
+    config = CalibrationConfig(speeds=(0.0, 0.06, 0.14, 0.18, 0.24), yaw_rates=(-0.5, 0.0, 0.5))
+    grid = config.grid()
+    for w, cap in ((-0.5, 0.188), (0.0, 0.24), (0.5, 0.188)):
+        column = sorted(float(v) for v, rate in grid.tolist() if rate == w)
+        assert column[-1] == pytest.approx(cap, abs=1e-6) and column[-2] < cap - 0.02  # 0.18 left out at 0.188
+    assert CalibrationConfig(envelope=False).grid().shape == (40, 2)  # 8 speeds x 5 yaw rates
+    with pytest.raises(ValueError, match="calibration.speeds / yaw_rates.*yaw_rate_range"):
+        CalibrationConfig(yaw_rates=(-0.8, 0.0, 0.8))  # the envelope is measured up to 0.5 rad/s
+
+    # the fit's sources: commands above the envelope get exactly those of their nearest supported command
+    plant = _linear_plant(torch.tensor([[0.8, 0.01], [0.05, 0.6]], dtype=torch.float64),
+                          torch.tensor([0.003, -0.02], dtype=torch.float64))
+    achieved = plant(grid.double())
+    measured = {"forward_speed": achieved[:, 0], "yaw_rate": achieved[:, 1], "fell": torch.zeros(len(grid), dtype=bool)}
+    asked = torch.tensor([[0.24, 0.4], [0.22, -0.3], [0.1, 0.2], [0.2, 0.0]], dtype=torch.float64)
+    nearest = torch.tensor([[0.188, 0.4], [0.188, -0.3], [0.1, 0.2], [0.2, 0.0]], dtype=torch.float64)
+    sources = fit_sources(config, grid, measured, asked)
+    torch.testing.assert_close(sources, fit_sources(config, grid, measured, nearest), atol=1e-12, rtol=0)
+    # and those are the damped corrections of the (linear, so exactly interpolated) plant, inside the box and, the
+    # plant rising in every column, not past the column's top at the source's yaw rate (linear between the
+    # columns at 0, +-0.5 rad/s: 0.24 and 0.188 m/s)
+    low, high = config.box()
+    want = (nearest + config.gain * (nearest - plant(nearest))).clamp(low.double(), high.double())
+    tops = 0.24 - want[:, 1].abs() / 0.5 * (0.24 - 0.188)
+    want[:, 0] = torch.minimum(want[:, 0], tops)
+    torch.testing.assert_close(sources, want, atol=1e-6, rtol=0)
+    free = fit_sources(dataclasses.replace(config, past_peak=True), grid, measured, asked)
+    assert float(free[0, 0]) > 0.2 > 0.188 + 1e-6 >= float(sources[0, 0])  # past_peak: it may leave the column
+
+
+def test_no_correction_asks_past_the_commanded_speed_the_map_walks_fastest_at():
+    """A map that rises to 0.22 m/s at the command 0.18 m/s and falls beyond (the pre-trained network's shape
+    above 0.2 m/s): the plain correction of the slow top command pushes it on to the box's edge; capped, the
+    fastest commands are served the 0.18 m/s command's gait, the fastest the map has."""
+    config = CalibrationConfig(speeds=(0.0, 0.06, 0.12, 0.18, 0.24), yaw_rates=(-0.5, 0.0, 0.5), envelope=False)
+    grid = config.grid().double()
+
+    def walked(c):  # a tent in the speed: up to the command 0.18 m/s at 1.22 times it, then down to 0.15 m/s
+        v = torch.where(c[:, 0] <= 0.18, 1.22 * c[:, 0], 0.2196 - (c[:, 0] - 0.18) * (0.0696 / 0.06))
+        return torch.stack([v, c[:, 1]], -1)
+
+    achieved = walked(grid)
+    measured = {"forward_speed": achieved[:, 0], "yaw_rate": achieved[:, 1], "fell": torch.zeros(len(grid), dtype=bool)}
+    asked = torch.tensor([[0.24, 0.0], [0.22, 0.3], [0.1, -0.2]], dtype=torch.float64)
+    torch.testing.assert_close(peak_speeds(grid, achieved, asked[:, 1]), torch.full((3,), 0.18, dtype=torch.float64),
+                               atol=1e-7, rtol=0)
+    capped = fit_sources(config, grid, measured, asked)
+    free = fit_sources(dataclasses.replace(config, past_peak=True), grid, measured, asked)
+    assert float(free[0, 0]) == pytest.approx(0.24, abs=1e-7)  # 0.24 + 0.7 (0.24 - 0.15), clipped at the box
+    assert capped[:2, 0].tolist() == pytest.approx([0.18, 0.18], abs=1e-7)
+    torch.testing.assert_close(capped[2], free[2])  # below the peak the correction is the plain one
+    torch.testing.assert_close(capped[:, 1], free[:, 1])  # and the yaw rate is never capped
 
 
 @pytest.mark.smoke

@@ -26,6 +26,17 @@ while the fastest walk drifts by up to 0.07 rad/s straight ahead, more than a qu
 
 :func:`measure_gait` runs one gait; ``tools/measure_gait_library.py`` measures the whole library and
 writes ``gait_library_<variant>.json`` beside this module, which :func:`load_gait_library` reads.
+
+**The command envelope** (issue 10): which commands the gaits can serve at all. Steering by differential
+stride costs speed, and at the fast end of the trot it is not smooth: a quarter steer at the fastest position
+loses 30 % of the speed, and neighbouring steering values of the fastest trots differ by up to 0.05 m/s
+(at positions 0.94-1 the episodes themselves differ by up to 0.03 m/s and 0.08 rad/s). A finer grid of those
+trots (:data:`ENVELOPE_POSITIONS` x :data:`ENVELOPE_STEERS`, ``gait_envelope_<variant>.json``, the same
+measurement settings) resolves it, and :func:`command_envelope` reads the fastest forward speed at each yaw
+rate off the union (:func:`fastest_forward_speed`). Measured (both variants, both turning directions): 0.240 /
+0.244 m/s straight ahead, 0.19-0.23 m/s at 0.2 rad/s, 0.199-0.203 m/s at 0.4 rad/s, 0.189-0.195 m/s at 0.5 rad/s,
+the fastest turns coming from position 0.94 rather than the fastest one (``docs/command_envelope.png``);
+``meped_rl.envs.command.SUPPORTED_ENVELOPE`` is its conservative, monotone version.
 """
 
 from __future__ import annotations

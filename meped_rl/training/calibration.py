@@ -30,6 +30,30 @@ iterative learning control on the command:
 
 Each round re-measures the calibrated network (:func:`calibrate`); the history of every round's measured
 errors is returned, so that what calibration bought is on record in ``metrics.json``.
+
+**The command envelope** (issue 10, ``envelope=True``, the default; ``meped_rl.envs.command.SUPPORTED_ENVELOPE``):
+steering costs the gaits forward speed, and no measured gait turns at 0.25-0.5 rad/s faster than 0.188 m/s
+(0.24 m/s straight ahead). The uncapped grid's fast turning corners ([0.235, +-0.5], [0.235, +-0.25], ...) were
+infeasible targets: their corrections ran into the box's corner whatever the network did, and the spline through
+them bent the map of their feasible neighbours. With the envelope, **[choose]** (a) each grid column (one yaw
+rate) keeps the speeds more than 0.02 m/s below the envelope's cap at its yaw rate and ends at the cap itself, so
+every measured command is feasible and the fastest one of every yaw rate is measured; (b) every fit command
+above the envelope is served the corrected gait of its nearest supported command
+(:meth:`meped_rl.envs.command.CommandConfig.nearest_supported`: the yaw rate kept, the speed lowered to the cap),
+so an infeasible command asks the calibrated network for the fastest gait that turns as commanded instead of
+dragging the encoder fit.
+
+**Not past the map's peak** (``past_peak=False``, the default). The damped correction assumes that a faster
+command walks faster. Above 0.2 m/s the pre-trained network's map is not monotone: measured on training seeds
+(3 robots a command, straight ahead), commands 0.16 / 0.2 / 0.22 / 0.235 / 0.25 / 0.27 m/s walked 0.192 /
+0.223 / 0.178 / 0.125 / 0.207 / 0.173 m/s. Its motion encoder's frequency at 0.24 m/s is 15.1 rad/s (a period
+of 0.417 s) where the fastest library trot, 0.240 m/s, has 0.35 s: the pre-training fit falls short at the
+library's edge. There a slow top command was corrected ever faster, into the box's edge and the fit's
+extrapolation, and stayed slow (0.24 m/s commanded walked -18 % on unseen seeds). **[choose]** A correction's
+forward speed is capped at the command its yaw rate's grid column walks fastest at (:func:`peak_speeds`): a
+command the network cannot reach is served the network's fastest gait, never one past it. In a column that
+still rises at its top (the envelope's cap) that is the top itself, so no correction leaves the measured map,
+where the spline would extrapolate (``past_peak=True``: up to the box, as before the envelope).
 """
 
 from __future__ import annotations
@@ -48,12 +72,15 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
-from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS
+from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig
 from meped_rl.modules.actor import make_dnn_cpg_actor
 from meped_rl.modules.dnn_cpg import DNNCPG
 from meped_rl.training.evaluation import heading_steps, set_fixed_commands
 from meped_rl.training.plotting import pyplot, save_figure
 from meped_rl.training.pretrain import CHECKPOINT_FORMAT, read_weights_file
+
+#: m/s: with the envelope, a grid speed this close below its column's cap is left out (the cap replaces it).
+ENVELOPE_MARGIN = 0.02
 
 
 @dataclass(frozen=True)
@@ -66,10 +93,12 @@ class CalibrationConfig:
     standing). ``rounds`` measure-correct-fit rounds, ``gain`` λ of the correction; ``smoothing`` of the
     spline fit (in the grid's scaled units); ``samples`` random commands added to the grid for the encoder
     fit, ``iterations`` Adam steps at ``lr`` (cosine-annealed). ``task``/``variant``: the measuring env (flat
-    ground, nominal robot).
+    ground, nominal robot). ``envelope``: cap the grid and the served commands at the supported command
+    envelope; ``past_peak``: let a correction ask for a faster command than the one the measured map walks
+    fastest at (module docstring: false, the default, stops it there).
     """
 
-    speeds: tuple[float, ...] = (0.0, 0.03, 0.06, 0.1, 0.14, 0.18, 0.235)
+    speeds: tuple[float, ...] = (0.0, 0.03, 0.06, 0.1, 0.14, 0.18, 0.21, 0.24)
     yaw_rates: tuple[float, ...] = (-0.5, -0.25, 0.0, 0.25, 0.5)
     episodes: int = 2
     seconds: float = 6.0
@@ -83,6 +112,8 @@ class CalibrationConfig:
     seed: int = 0
     task: str = "walk"
     variant: str = "simplified"
+    envelope: bool = True
+    past_peak: bool = False
 
     def __post_init__(self) -> None:
         for name, values, (lo, hi) in (("speeds", self.speeds, FORWARD_LIMITS),
@@ -108,11 +139,31 @@ class CalibrationConfig:
             if not (isinstance(value, int | float) and math.isfinite(value) and positive):
                 raise ValueError(f"calibration.{name} must be finite and {'> 0' if name == 'lr' else '>= 0'}, "
                                  f"got {value!r}")
+        for name in ("envelope", "past_peak"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"calibration.{name} must be true or false, got {getattr(self, name)!r}")
+        try:
+            self.commands()
+        except ValueError as err:
+            raise ValueError(f"calibration.speeds / yaw_rates with envelope={self.envelope}: {err}") from None
+
+    def commands(self) -> CommandConfig:
+        """The commands the calibrated network serves: the grid's box, below the envelope when ``envelope``."""
+        return CommandConfig(forward_range=(0.0, max(self.speeds)), yaw_rate_range=(min(self.yaw_rates),
+                                                                                     max(self.yaw_rates)),
+                             envelope=self.envelope)
 
     def grid(self) -> torch.Tensor:
-        """The measured commands ``[S*Y, 2]`` (every speed x every yaw rate)."""
-        v, w = torch.meshgrid(torch.tensor(self.speeds), torch.tensor(self.yaw_rates), indexing="ij")
-        return torch.stack([v.reshape(-1), w.reshape(-1)], -1)
+        """The measured commands ``[N, 2]``: every speed x every yaw rate, speed-major; with ``envelope``, each
+        yaw rate's speeds up to :data:`ENVELOPE_MARGIN` below the envelope's cap, then the cap (module
+        docstring)."""
+        if not self.envelope:
+            v, w = torch.meshgrid(torch.tensor(self.speeds), torch.tensor(self.yaw_rates), indexing="ij")
+            return torch.stack([v.reshape(-1), w.reshape(-1)], -1)
+        caps = {w: float(self.commands().max_forward_speed(w)) for w in self.yaw_rates}
+        rows = [(v, w) for v in sorted(self.speeds) for w in self.yaw_rates if v < caps[w] - ENVELOPE_MARGIN]
+        rows += [(caps[w], w) for w in self.yaw_rates]
+        return torch.tensor(sorted(rows, key=lambda c: (c[0], self.yaw_rates.index(c[1]))))
 
     def box(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(low, high) ``[2]`` of the commands the calibrated network serves."""
@@ -208,6 +259,34 @@ def _errors(commands: torch.Tensor, measured: dict[str, torch.Tensor]) -> dict[s
             "falls": int(measured["fell"].sum())}
 
 
+def fit_sources(config: CalibrationConfig, grid: torch.Tensor, measured: dict[str, torch.Tensor],
+                inputs: torch.Tensor) -> torch.Tensor:
+    """The commands ``[M, 2]`` whose current gaits the calibrated encoder must serve at ``inputs [M, 2]``: the
+    damped correction g of each input's nearest supported command (itself without the envelope; module
+    docstring), from the map ``measured`` on ``grid`` (its fall-free commands)."""
+    low, high = config.box()
+    served = torch.from_numpy(config.commands().nearest_supported(inputs.double().numpy()))
+    ok = ~measured["fell"]
+    achieved = torch.stack([measured["forward_speed"], measured["yaw_rate"]], -1)[ok].double()
+    predicted = interpolate_command_map(grid.double()[ok], achieved, served, low, high, config.smoothing)
+    sources = corrected_commands(served, predicted, config.gain, low, high)
+    if not config.past_peak:
+        sources[:, 0] = torch.minimum(sources[:, 0], peak_speeds(grid[ok], achieved, sources[:, 1]))
+    return sources
+
+
+def peak_speeds(grid: torch.Tensor, achieved: torch.Tensor, yaw_rates: torch.Tensor) -> torch.Tensor:
+    """The commanded speed ``[M]`` at which the measured map walks fastest, at each of ``yaw_rates [M]``: in each
+    grid column (one commanded yaw rate) the command of the highest achieved forward speed, linear in the yaw
+    rate between columns (the end columns held beyond them)."""
+    rates = sorted(set(grid[:, 1].tolist()))
+    peaks = []
+    for w in rates:
+        column = grid[:, 1] == w
+        peaks.append(float(grid[column, 0][achieved[column, 0].argmax()]))
+    return torch.from_numpy(np.interp(yaw_rates.double().numpy(), rates, peaks)).to(yaw_rates.dtype)
+
+
 Measure = Callable[[DNNCPG, torch.Tensor, CalibrationConfig], dict[str, torch.Tensor]]
 
 
@@ -231,10 +310,7 @@ def calibrate(core: DNNCPG, config: CalibrationConfig,
         row: dict[str, Any] = {"round": r, **_errors(grid.double(), measured),
                                "achieved": torch.stack([measured["forward_speed"], measured["yaw_rate"]], -1).tolist()}
         if r < config.rounds:
-            ok = ~measured["fell"]
-            achieved = torch.stack([measured["forward_speed"], measured["yaw_rate"]], -1)[ok]
-            predicted = interpolate_command_map(grid.double()[ok], achieved, inputs, low, high, config.smoothing)
-            sources = corrected_commands(inputs, predicted, config.gain, low, high)
+            sources = fit_sources(config, grid, measured, inputs)
             current, row["fit_loss"] = fit_motion_encoder(current, inputs, sources, config.iterations, config.lr)
         history.append(row)
     return current, history
@@ -274,6 +350,8 @@ def plot_command_map(history: Sequence[dict[str, Any]], config: CalibrationConfi
             axes[row, 0].plot(grid[sel, 0], achieved[sel, 0], f"C{k}o-", ms=3, label=f"yaw rate {w:+.2f}")
         for k, v in enumerate(config.speeds):
             sel = np.isclose(grid[:, 0], v)
+            if not sel.any():
+                continue
             axes[row, 1].plot(grid[sel, 1], achieved[sel, 1], f"C{k}o-", ms=3, label=f"{v:.3f} m/s")
         for col, (what, unit) in enumerate((("forward speed", "m/s"), ("yaw rate", "rad/s"))):
             ax = axes[row, col]
@@ -285,5 +363,7 @@ def plot_command_map(history: Sequence[dict[str, Any]], config: CalibrationConfi
                          f"{r['yaw_rate_error_abs_mean']:.3f} rad/s", fontsize=9)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=6)
-    fig.suptitle(f"Command calibration ({config.rounds} rounds, {config.task}, seeds {config.seed}+)")
+    capped = ", grid capped at the command envelope" if config.envelope else ""
+    fig.suptitle(f"Command calibration ({config.rounds} rounds, {config.task}, {config.variant} model, "
+                 f"seeds {config.seed}+{capped})")
     return save_figure(fig, path)

@@ -9,8 +9,9 @@ threads: 1                # torch CPU threads
 figures: true             # command_map.png
 
 calibration:
-  speeds: [0.0, 0.03, 0.06, 0.1, 0.14, 0.18, 0.235]   # m/s: the measured grid x ...
-  yaw_rates: [-0.5, -0.25, 0.0, 0.25, 0.5]            # rad/s (commands served: this box)
+  speeds: [0.0, 0.03, 0.06, 0.1, 0.14, 0.18, 0.21, 0.24]   # m/s: the measured grid x ... (0.24: the fastest
+                                                          # straight trot, the envelope's cap at yaw rate 0)
+  yaw_rates: [-0.5, -0.25, 0.0, 0.25, 0.5]            # rad/s (commands served: this box, below the envelope)
   episodes: 2             # robots per grid command
   seconds: 6.0            # per episode, of which ...
   settle: 2.0             # ... the first seconds (the start from standing) are not measured
@@ -22,4 +23,8 @@ calibration:
   lr: 3.0e-3              # ... from this rate
   seed: 0                 # robot seeds seed + k (training seeds: never the evaluation's, from 10^9)
   task: walk              # the measuring env: flat ground, nominal robot
-  variant: simplified
+  variant: simplified     # simplified | meped (the four-bar model)
+  envelope: true          # cap the grid and the served commands at the supported command envelope
+                          # (meped_rl.envs.command.SUPPORTED_ENVELOPE): faster commands get the cap's gait
+  past_peak: false        # false: no correction asks for a faster command than the one the measured map walks
+                          # fastest at (the pre-trained map is not monotone above 0.2 m/s)
