@@ -201,14 +201,15 @@ def test_the_detector_learns_the_balls_bearing_from_rendered_frames():
     for _ in range(56):
         bearing = random.uniform(-0.8, 0.8, size=8)  # some outside the +-32 deg view
         distance = random.uniform(0.4, 2.0, size=8)
-        for model, b, d in zip(models, bearing, distance, strict=True):
-            apply_layout(model, _layout([d * math.cos(b), d * math.sin(b)]))
-        td = env.step(zero.clone())["next"]
+        targets = np.stack((distance * np.cos(bearing), distance * np.sin(bearing)), axis=1)
+        for model, target in zip(models, targets, strict=True):
+            apply_layout(model, _layout(target))
+        env.step(zero.clone())
         pixels.append(cameras.render())
-        privileged = td["object_privileged"]
-        truth = torch.atan2(privileged[:, 1], privileged[:, 0])
+        qpos = env.base_env.batch.qpos  # the ball seen from where the base stands now
+        truth = torch.as_tensor(body_frame_beacon(qpos[:, 0:3], qpos[:, 3:7], targets), dtype=torch.float32)
         visible = torch.as_tensor(cameras.project("object")[:, 0], dtype=torch.float32)
-        labels.append(torch.stack((visible, truth, privileged[:, 2]), dim=-1))
+        labels.append(torch.stack((visible, torch.atan2(truth[:, 1], truth[:, 0]), truth[:, 2]), dim=-1))
     cameras.close()
     pixels, labels = torch.cat(pixels), torch.cat(labels)
     torch.manual_seed(0)
