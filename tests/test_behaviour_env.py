@@ -164,6 +164,9 @@ def test_tiny_training_run_writes_a_behaviour_the_evaluation_runs(tmp_path, caps
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["status"] == "done" and summary["frames"] >= 9 and summary["updates"] > 0
     rows = [json.loads(line) for line in (out / "eval.jsonl").read_text().splitlines()]
+    ends = (out / "logs" / "behaviour" / "scalars" / "train" / "ends_at_contact.csv").read_text().split()
+    flags = [float(line.split(",")[1]) for line in ends]  # the contact curriculum: 0.5 of the 9 frames
+    assert flags[0] == 1.0 and flags[-1] == 0.0 and flags == sorted(flags, reverse=True)
     assert [r["iteration"] for r in rows] == list(range(len(rows))) and len(rows) >= 3
     actor, meta = load_behaviour(out / "behaviour_final.pt")
     assert meta["hold_steps"] == 10 and meta["locomotion"] == str(locomotion_checkpoint)
