@@ -4,11 +4,18 @@ import math
 
 import mujoco
 import numpy as np
+import pytest
 import torch
 from recipe_helpers import load_recipe
 from tensordict import TensorDict
 
-from meped_rl.behaviours.baselines import EVERY, BraitenbergAvoidance, RandomWalkSearch, red_pixels
+from meped_rl.behaviours.baselines import (
+    EVERY,
+    BraitenbergAvoidance,
+    RandomWalkSearch,
+    _ScriptedBehaviour,
+    red_pixels,
+)
 from meped_rl.behaviours.camera import HeadCameras
 from meped_rl.envs import load, make_env
 from meped_rl.envs.arena import OBSTACLE_POOL, Layout, apply_layout, body_frame_beacon, is_success
@@ -135,3 +142,43 @@ def test_collisions_count_contact_onsets_a_gait_flicker_once_and_contact_time_ap
     s = summarize(metrics)
     assert s["collisions_per_episode"] == 1.0 and s["collision_free_rate"] == 1 / 3
     assert math.isclose(s["contact_s_per_episode"], 0.22 / 3) and s["mean_time_to_target_s"] == 15.0
+
+
+class _Straight(_ScriptedBehaviour):
+    """Walks straight on at 0.15 m/s."""
+
+    def decide(self, tensordict):
+        self.command[:] = (0.15, 0.0)
+
+
+def test_collision_classes_sort_by_bearing_motion_sonar_and_repeat():
+    from meped_rl.behaviours.evaluation import collision_classes
+
+    def event(bearing, command, min_range, repeat):
+        return {"bearing_deg": bearing, "command": command, "min_range_m": min_range, "repeat": repeat}
+
+    classes = collision_classes([event(10.0, [0.1, 0.0], 0.3, False), event(-75.0, [0.0, 0.5], 4.5, True),
+                                 event(150.0, [0.05, 0.2], 0.44, True), event(-30.0, [0.01, 0.05], 0.46, False)])
+    assert classes == {"all": 4, "first": 2, "repeat": 2, "first:ahead:walking:seen": 1,
+                       "repeat:side:turning:unseen": 1, "repeat:rear:walking:seen": 1, "first:ahead:walking:unseen": 1}
+
+
+@pytest.mark.slow
+def test_contact_log_names_what_mujoco_touched_on_a_straight_walk():
+    """Robots walking straight on meet an obstacle or the boundary: one record per counted collision, the
+    touched geom an obstacle of the layout in MuJoCo's contact list, each robot's first in front of the base's
+    centre line (|bearing| < 90 deg: walking straight on, nothing comes from behind), while walking."""
+    from meped_rl.behaviours.evaluation import collision_classes, run_layouts
+
+    run = run_layouts("obstacles", _Straight, 2, 1_000_000_007, 40.0, record_contacts=True)
+    events = run["contacts"]
+    assert len(events) == sum(run["metrics"]["collisions"]) > 0
+    for e in events:
+        assert e["obstacle"].startswith("boundary_") or e["obstacle"].endswith("_geom")
+        assert e["parts"] and not any("foot" in p for p in e["parts"])
+    firsts = [next(e for e in events if e["robot"] == i) for i in {e["robot"] for e in events}]
+    for e in firsts:
+        assert abs(e["bearing_deg"]) < 90.0 and np.allclose(e["command"], [0.15, 0.0]) and not e["repeat"]
+    classes = collision_classes(events)
+    assert classes["all"] == len(events) and classes["first"] + classes.get("repeat", 0) == len(events)
+    assert sum(v for k, v in classes.items() if k.startswith("first:") and ":walking:" in k) >= len(firsts)

@@ -21,18 +21,21 @@ on the gap.
 
 from __future__ import annotations
 
+import collections
 import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import mujoco
 import numpy as np
 import torch
 
 from meped_rl.behaviours.baselines import EVERY
 from meped_rl.behaviours.camera import HeadCameras
 from meped_rl.envs import make_env
-from meped_rl.envs.arena import OBSTACLE_POOL, SUCCESS_RADIUS, Layout
+from meped_rl.envs.arena import OBSTACLE_POOL, SUCCESS_RADIUS, Layout, footprint_nearest, obstacle_shapes
+from meped_rl.envs.command import heading_yaw
 from meped_rl.envs.tasks import CONTROL_TIMESTEP
 from meped_rl.gaits.controller import GaitController
 
@@ -60,15 +63,103 @@ class CollisionCounter:
         self._clear = np.where(hit, 0, self._clear + 1)
 
 
+#: The classes of :func:`collision_classes`: the obstacle's bearing (deg) from the heading up to which it is
+#: ``ahead``, then ``side`` (beyond: ``rear``); a command below ``TURN_SPEED`` m/s turning faster than
+#: ``TURN_RATE`` rad/s is ``turning`` in place; ``seen`` if the range read below ``SEEN_RANGE`` m (the
+#: baseline's avoidance distance) in the last ``SEEN_WINDOW`` s; ``repeat`` if the collision came within
+#: ``REPEAT_WINDOW`` s of the end of a contact with the same obstacle (the end: 0.5 s clear).
+AHEAD_DEG, SIDE_DEG = 30.0, 120.0
+TURN_SPEED, TURN_RATE = 0.02, 0.1
+SEEN_RANGE, SEEN_WINDOW, REPEAT_WINDOW = 0.45, 1.0, 3.0
+
+
+class ContactLog:
+    """A record per counted collision of every robot of a batched arena env (helper D's diagnosis of issue
+    11): the time, the command, the arena geom touched and the robot geoms touching it (MuJoCo's contact
+    list), the bearing of the obstacle's nearest footprint point from the heading (deg), the least range of
+    the last ``SEEN_WINDOW`` s, and whether it repeats a contact with the same obstacle."""
+
+    def __init__(self, base_env: Any, layouts: list[Layout]) -> None:
+        self.base = base_env
+        self.models = [robot.physics.model.ptr for robot in base_env.robots]
+        self.datas = [mujoco.MjData(model) for model in self.models]
+        self.shapes = [obstacle_shapes(layout) for layout in layouts]
+        n = len(layouts)
+        self.window = int(round(SEEN_WINDOW / CONTROL_TIMESTEP))
+        self.ranges = np.full((n, self.window), np.inf)
+        self.last_end: dict[int, tuple[int, str]] = {}  # robot -> (control step, geom) of its last contact's end
+        self.open: dict[int, dict[str, Any]] = {}  # robot -> the record of its ongoing contact
+        self.clear = np.full(n, COLLISION_GAP)
+        self.events: list[dict[str, Any]] = []
+
+    def _touched(self, i: int) -> tuple[str, list[str]]:
+        model, data = self.models[i], self.datas[i]
+        self.base.batch.get_data(i, data)
+        arena, parts = set(), set()
+        for contact in data.contact[:data.ncon]:
+            names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+                     for g in (contact.geom1, contact.geom2)]
+            for ours, theirs in (names, names[::-1]):
+                if theirs in self.shapes[i] and ours.endswith("_collision") and not ours.endswith("foot_collision"):
+                    arena.add(theirs)
+                    parts.add(ours)
+        return (sorted(arena)[0] if arena else ""), sorted(parts)
+
+    def update(self, step: int, onset: np.ndarray, hit: np.ndarray, range_: np.ndarray, command: np.ndarray,
+               pos: np.ndarray, quat: np.ndarray) -> None:
+        """One control step ``step``: the counted collisions ``onset [B]``, contacts ``hit [B]``, the range
+        ``[B]`` (m), the commands ``[B, 2]`` and the base poses (``pos [B, 3]``, ``quat [B, 4]``) after it."""
+        self.ranges[:, :-1], self.ranges[:, -1] = self.ranges[:, 1:], range_
+        for i in np.flatnonzero(onset):
+            geom, parts = self._touched(int(i))
+            yaw = float(heading_yaw(np.asarray(quat[i], dtype=np.float64)))
+            bearing = math.nan
+            if geom:
+                gap = footprint_nearest(self.shapes[i][geom], pos[i, :2]) - pos[i, :2]
+                bearing = (math.degrees(math.atan2(gap[1], gap[0]) - yaw) + 180.0) % 360.0 - 180.0
+            last = self.last_end.get(int(i))
+            repeat = last is not None and last[1] == geom and (step - last[0]) * CONTROL_TIMESTEP <= REPEAT_WINDOW
+            self.events.append(record := {
+                "robot": int(i), "time_s": step * CONTROL_TIMESTEP, "command": [float(c) for c in command[i]],
+                "obstacle": geom, "parts": parts, "bearing_deg": bearing,
+                "min_range_m": float(self.ranges[i].min()), "repeat": bool(repeat), "duration_s": 0.0})
+            self.open[int(i)] = record
+        for i in list(self.open):
+            if hit[i]:
+                self.open[i]["duration_s"] = step * CONTROL_TIMESTEP - self.open[i]["time_s"] + CONTROL_TIMESTEP
+            elif self.clear[i] + 1 >= COLLISION_GAP:
+                self.last_end[i] = (step, self.open.pop(i)["obstacle"])
+        self.clear = np.where(hit, 0, self.clear + 1)
+
+
+def collision_classes(events: list[dict[str, Any]]) -> dict[str, int]:
+    """Counts of ``events`` (:class:`ContactLog`) by ``first`` / ``repeat``, then ``ahead`` / ``side`` / ``rear``,
+    ``walking`` / ``turning`` (in place) and ``seen`` / ``unseen`` (thresholds above), keys joined by ``:``,
+    plus ``all`` and the totals per first key."""
+    counts: collections.Counter[str] = collections.Counter()
+    for e in events:
+        b = abs(e["bearing_deg"])
+        where = "ahead" if b <= AHEAD_DEG else "side" if b <= SIDE_DEG else "rear"
+        v, w = e["command"]
+        motion = "turning" if v < TURN_SPEED and abs(w) > TURN_RATE else "walking"
+        seen = "seen" if e["min_range_m"] < SEEN_RANGE else "unseen"
+        first = "repeat" if e["repeat"] else "first"
+        counts[f"{first}:{where}:{motion}:{seen}"] += 1
+        counts[first] += 1
+        counts["all"] += 1
+    return dict(sorted(counts.items()))
+
+
 def run_layouts(task: str, make_behaviour: Callable[[int], Any], episodes: int, seed: int, seconds: float,
                 variant: str = "simplified", threads: int = 1, strip_every: float = 0.0,
-                locomotion: str | Path | None = None) -> dict[str, Any]:
+                locomotion: str | Path | None = None, record_contacts: bool = False) -> dict[str, Any]:
     """Run ``episodes`` layouts of ``task`` (robot ``i`` seeded ``seed + i``) under ``make_behaviour(num_envs)``,
     walked by the scripted gait controller (``locomotion=None``) or the frozen DNN-CPG of the checkpoint
     ``locomotion``.
 
     Returns per-episode ``metrics`` (lists), the ``layouts`` and ``paths`` (xy ``[T_i, 2]``) for plots and,
-    when ``strip_every`` > 0, robot 0's camera frames every ``strip_every`` seconds (``strip``)."""
+    when ``strip_every`` > 0, robot 0's camera frames every ``strip_every`` seconds (``strip``); with
+    ``record_contacts`` also ``contacts``, a :class:`ContactLog` record per counted collision."""
     env = make_env(task, variant=variant, seed=seed, num_envs=episodes, time_limit=seconds, threads=threads)
     behaviour = make_behaviour(episodes)
     if locomotion is None:
@@ -87,6 +178,7 @@ def run_layouts(task: str, make_behaviour: Callable[[int], Any], episodes: int, 
     success, fall = np.zeros(episodes, dtype=bool), np.zeros(episodes, dtype=bool)
     time_to = np.full(episodes, math.nan)
     counter = CollisionCounter(episodes)
+    log = ContactLog(base, layouts) if record_contacts else None
     paths = [[row] for row in td["base_pos"][:, :2].double().numpy()]
     strip: list[np.ndarray] = []
     strip_steps = int(round(strip_every / CONTROL_TIMESTEP)) if strip_every > 0 else 0
@@ -97,13 +189,19 @@ def run_layouts(task: str, make_behaviour: Callable[[int], Any], episodes: int, 
                 strip.append(td["pixels"][0].numpy())
         with torch.no_grad():
             td = controller(behaviour(td))
+        command = td["command"].double().numpy()
         td, td_root = env.step_and_maybe_reset(td)
         nxt = td["next"]
         live = ~ended
         xy = nxt["base_pos"][:, :2].double().numpy()
         for i in np.flatnonzero(live):
             paths[i].append(xy[i])
-        counter.update(nxt["collision"][:, 0].numpy(), live)
+        onsets = counter.onsets.copy()
+        hit = nxt["collision"][:, 0].numpy()
+        counter.update(hit, live)
+        if log is not None:
+            log.update(step, counter.onsets > onsets, hit & live, nxt["range"][:, 0].double().numpy(), command,
+                       nxt["base_pos"].double().numpy(), nxt["base_quat"].double().numpy())
         won = nxt["success"][:, 0].numpy() & live
         success |= won
         time_to[won] = (step + 1) * CONTROL_TIMESTEP
@@ -125,7 +223,10 @@ def run_layouts(task: str, make_behaviour: Callable[[int], Any], episodes: int, 
                "collision_free": (counter.steps == 0).tolist(),
                "contact_s": (counter.steps * CONTROL_TIMESTEP).tolist(),
                "path_ratio": [float(r) if s else None for r, s in zip(length / straight, success, strict=True)]}
-    return {"metrics": metrics, "layouts": layouts, "paths": paths_np, "strip": strip}
+    out = {"metrics": metrics, "layouts": layouts, "paths": paths_np, "strip": strip}
+    if log is not None:
+        out["contacts"] = log.events
+    return out
 
 
 def summarize(metrics: dict[str, list]) -> dict[str, float]:

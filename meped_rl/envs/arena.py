@@ -221,6 +221,29 @@ def is_success(task: str, beacon: np.ndarray) -> np.ndarray:
     return near
 
 
+def obstacle_shapes(layout: Layout) -> dict[str, tuple[float, float, float, str, tuple[float, ...]]]:
+    """Every obstacle of ``layout`` by geom name (``boundary_k``, active ``<pool name>_geom``): its footprint
+    ``(x, y, yaw, kind, size)`` (kind ``box`` with half-sizes or ``cylinder`` with the radius)."""
+    shapes = {f"boundary_{k}": (x, y, 0.0, "box", (hx, hy)) for k, (x, y, hx, hy) in enumerate(BOUNDARY)}
+    shapes |= {f"{name}_geom": (*(float(v) for v in layout.obstacles[k]), kind, size)
+               for k, (name, kind, size) in enumerate(OBSTACLE_POOL) if layout.active[k]}
+    return shapes
+
+
+def footprint_nearest(shape: tuple[float, float, float, str, tuple[float, ...]], xy: np.ndarray) -> np.ndarray:
+    """The point ``[2]`` of the footprint ``shape`` (:func:`obstacle_shapes`) nearest the ground point ``xy``."""
+    x, y, angle, kind, size = shape
+    delta = np.asarray(xy, dtype=np.float64) - (x, y)
+    if kind == "box":
+        c, s = math.cos(angle), math.sin(angle)
+        local = np.array([c * delta[0] + s * delta[1], -s * delta[0] + c * delta[1]])
+        nearest_local = np.clip(local, -np.asarray(size), np.asarray(size))
+        return np.array([x, y]) + np.array([c * nearest_local[0] - s * nearest_local[1],
+                                            s * nearest_local[0] + c * nearest_local[1]])
+    norm = max(float(np.hypot(*delta)), 1e-9)
+    return np.array([x, y]) + delta / norm * min(size[0], norm)
+
+
 def nearest_obstacles(layout: Layout, base_pos: np.ndarray, base_quat: np.ndarray, count: int = 3) -> np.ndarray:
     """``[count, 3]``: ``[cos b, sin b, c]`` of the ``count`` nearest obstacles of ``layout`` (active pool
     bodies and boundary walls), nearest first: ``c`` the ground-plane clearance (m) from the base centre to
@@ -229,21 +252,8 @@ def nearest_obstacles(layout: Layout, base_pos: np.ndarray, base_quat: np.ndarra
     xy = np.asarray(base_pos, dtype=np.float64)[:2]
     yaw = float(heading_yaw(np.asarray(base_quat, dtype=np.float64)))
     rows = []
-    shapes = [(x, y, 0.0, "box", (hx, hy)) for x, y, hx, hy in BOUNDARY]
-    shapes += [(*layout.obstacles[k], kind, size) for k, (_, kind, size) in enumerate(OBSTACLE_POOL)
-               if layout.active[k]]
-    for x, y, angle, kind, size in shapes:
-        delta = xy - (x, y)
-        if kind == "box":
-            c, s = math.cos(angle), math.sin(angle)
-            local = np.array([c * delta[0] + s * delta[1], -s * delta[0] + c * delta[1]])
-            nearest_local = np.clip(local, -np.asarray(size), np.asarray(size))
-            nearest = np.array([x, y]) + np.array([c * nearest_local[0] - s * nearest_local[1],
-                                                   s * nearest_local[0] + c * nearest_local[1]])
-        else:
-            norm = max(float(np.hypot(*delta)), 1e-9)
-            nearest = np.array([x, y]) + delta / norm * min(size[0], norm)
-        gap = nearest - xy
+    for shape in obstacle_shapes(layout).values():
+        gap = footprint_nearest(shape, xy) - xy
         rows.append((float(np.hypot(*gap)), math.atan2(gap[1], gap[0]) - yaw))
     rows.sort()
     rows += [(PARKED, 0.0)] * max(0, count - len(rows))
