@@ -71,6 +71,15 @@ def test_library_gaits_respect_the_servo_speed_limit():
         assert bool((q >= ranges[:, 0] - 1e-9).all() and (q <= ranges[:, 1] + 1e-9).all()), gait.name
 
 
+def _assert_same_measurement(again: GaitMeasurement, committed: GaitMeasurement) -> None:
+    """The same gait, falls and episodes, and the same numbers to 1e-6 relative: the committed files were measured
+    on another machine, whose floating-point sums differ from this one's in the last digits (seen: 1e-14 m/s on the
+    simplified model, 1e-11 m/s on the four-bar one, whose closed loops amplify them)."""
+    assert (again.gait, again.falls, again.episodes) == (committed.gait, committed.falls, committed.episodes)
+    for name in ("forward_speed", "forward_speed_std", "lateral_speed", "yaw_rate", "yaw_rate_std", "cot"):
+        assert getattr(again, name) == pytest.approx(getattr(committed, name), rel=1e-6, abs=1e-9), name
+
+
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_committed_library_is_what_the_simulator_measures(variant):
     rows, settings = load_gait_library(variant)
@@ -78,7 +87,7 @@ def test_committed_library_is_what_the_simulator_measures(variant):
     by_gait = {m.gait: m for m in rows}
     for gait in (Gait("walk", 0.5, 0.0), Gait("trot", 1.0, -0.5)):
         again = measure_gait(gait, variant=variant, **settings)
-        assert again == by_gait[gait]
+        _assert_same_measurement(again, by_gait[gait])
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -130,7 +139,7 @@ def test_committed_envelope_grid_is_what_the_simulator_measures(variant):
     assert not set(envelope_gaits()) & set(default_gait_library())  # only gaits the library lacks
     by_gait = {m.gait: m for m in rows}
     again = measure_gait(Gait("trot", 0.9375, 0.25), variant=variant, **settings)  # the fastest 0.4 rad/s turn
-    assert again == by_gait[again.gait]
+    _assert_same_measurement(again, by_gait[again.gait])
     assert again.yaw_rate > 0.4 and again.forward_speed > 0.19
 
 
