@@ -54,6 +54,15 @@ forward speed is capped at the command its yaw rate's grid column walks fastest 
 command the network cannot reach is served the network's fastest gait, never one past it. In a column that
 still rises at its top (the envelope's cap) that is the top itself, so no correction leaves the measured map,
 where the spline would extrapolate (``past_peak=True``: up to the box, as before the envelope).
+
+What the two bought (the demo's pre-trained network, grid speeds up to 0.24 m/s): on the training grid after
+three rounds the envelope alone left a mean speed error of 8.6 % and 0.24 m/s straight at -27 %; with the peak cap
+5.2 % and -9 %. On unseen seeds (10^9 on, 5 episodes x 8 s, flat, 0.03-0.2 m/s and 0.24 x 0, +-0.2, +-0.4 rad/s),
+against the earlier calibration on the same seeds: within 10 % in 25/25 cells at 0.03-0.15 m/s (22/25), 0.24 m/s
+straight -11 % (-10 %) with a heading drift of 4.2 deg/m (20.0), and at 0.2-0.24 m/s every turn in the commanded
+direction (the earlier one turned left at -0.4 rad/s); the yaw-rate error at 0.03-0.15 m/s and |yaw rate| >= 0.2
+rad/s rose 5.2 % -> 7.5 % (18/20 cells within 15 % in both). Four episodes a command instead of two (less seed
+noise in the map) gave 25/25 and 8.3 %: not better, so ``episodes`` stays 2.
 """
 
 from __future__ import annotations
