@@ -241,6 +241,25 @@ def test_resuming_with_a_different_config_names_the_changed_key(run, change):
         RECIPE.train(_cfg("collector.total_frames=80", "resume=true", change), run)
 
 
+def test_a_checkpoint_from_before_td3s_options_resumes_as_ddpg(run):
+    """A checkpoint whose config lacks critic.twin / optim.policy_delay / target_noise / noise_clip (written before
+    they existed) reads as the DDPG it ran: it resumes with those values and refuses a twin critic by name."""
+    def drop(state):
+        del state["config"]["critic"]["twin"]
+        for key in ("policy_delay", "target_noise", "noise_clip"):
+            del state["config"]["optim"][key]
+
+    _edit_state(run / "checkpoint", drop)
+    config = read_checkpoint(run / "checkpoint")["config"]
+    assert config["critic"]["twin"] is False and config["optim"]["policy_delay"] == 1
+    assert config["optim"]["target_noise"] == 0.0
+    with pytest.raises(CheckpointError, match=r"different config: critic.twin \(False -> True\)"):
+        RECIPE.train(_cfg("collector.total_frames=60", "resume=true", "critic.twin=true"), run)
+    ddpg = ("critic.twin=false", "optim.policy_delay=1", "optim.target_noise=0.0", "optim.noise_clip=0.1")
+    result = RECIPE.train(_cfg("collector.total_frames=60", "resume=true", *ddpg), run)
+    assert result["status"] == "done" and result["iteration"] == 3
+
+
 def test_resuming_a_finished_run_says_there_is_nothing_left(run):
     with pytest.raises(CheckpointError, match="nothing left to do"):
         RECIPE.train(_cfg("collector.total_frames=40", "resume=true"), run)

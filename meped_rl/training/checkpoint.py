@@ -60,6 +60,11 @@ STATE, REPLAY, MANIFEST = "state.pt", "replay.pt", "manifest.json"
 MODULES = ("loss", "noise", "bc_reference")
 OPTIMIZERS = ("actor", "critic")
 
+#: Config keys added to the recipe after checkpoints of this format were first written, with the value those
+#: checkpoints ran with (filled in where absent, so they still resume): TD3's options (issue 10) as DDPG's.
+ADDED_KEYS: dict[tuple[str, str], Any] = {("critic", "twin"): False, ("optim", "policy_delay"): 1,
+                                          ("optim", "target_noise"): 0.0, ("optim", "noise_clip"): 0.1}
+
 #: Config keys that may differ between the run that wrote a checkpoint and the one resuming from it:
 #: where outputs go, CPU threads, the run's length, progress bar, evaluation and checkpoint periods.
 #: Every other key shapes the model, the data or the optimisation, and a change is refused.
@@ -272,6 +277,10 @@ def check_payload(payload: Any, where: str) -> dict[str, Any]:
             raise CheckpointError(_old_format_message(where, found))
         raise CheckpointError(f"{where!r} is not a meped_rl DDPG checkpoint (format {FORMAT!r})")
     _mapping(payload, where, "state", fields)
+    if isinstance(payload["config"], dict):
+        for (section, key), value in ADDED_KEYS.items():
+            if isinstance(payload["config"].get(section), dict):
+                payload["config"][section].setdefault(key, value)
     try:
         config = validate(payload["config"], SCHEMA)
     except ConfigError as err:
