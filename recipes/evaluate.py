@@ -7,14 +7,13 @@ randomisation x commands [v_forward, yaw_rate], deterministic episodes on evalua
 
 Policies: ``scripted`` (the gait controller of ``meped_rl.gaits.controller`` on the measured gait library),
 ``pretrained``, ``calibrated`` and ``ddpg`` (DNN-CPG checkpoints of ``pretrain.py``, ``calibrate.py`` and
-``train_ddpg.py``). Cells: every
-forward speed of ``speeds`` (plus, with ``fastest: true``, the fastest straight gait of the variant's
-measured library) x every yaw rate of ``yaw_rates``, on each task of ``tasks`` and variant of
-``variants``, with randomisation off and/or on (``randomization``; the ranges of ``randomization_ranges``,
-those of ``train_ddpg.yaml``). All episodes of all cells of one policy x task x variant x randomisation run
-as robots of one batched env (at most ``max_robots`` a env): episode ``k`` of cell ``c`` is robot seed
-``seed + c * episodes + k``, the same for every policy, and ``seed`` must lie in the evaluation seeds
-(``meped_rl.envs.arena.EVALUATION_SEEDS``), which no training run draws.
+``train_ddpg.py``). Cells: every forward speed of ``speeds`` x every yaw rate of ``yaw_rates`` (plus, with
+``fastest: true``, one cell per yaw rate at the fastest supported speed: the variant's fastest straight gait, capped
+by the command envelope), on each task of ``tasks`` and variant of ``variants``, with randomisation off and/or on
+(``randomization``; the ranges of ``randomization_ranges``, those of ``train_ddpg.yaml``). All episodes of all cells
+of one policy x task x variant x randomisation run as robots of one batched env (at most ``max_robots`` a env):
+episode ``k`` of cell ``c`` is robot seed ``seed + c * episodes + k``, the same for every policy, and ``seed`` must
+lie in the evaluation seeds (``meped_rl.envs.arena.EVALUATION_SEEDS``), which no training run draws.
 
 Writes outputs/<run>/eval/: ``results.json`` (one row per cell: ``policy``, ``task``, ``variant``,
 ``randomization``, ``command``, ``forward_speed``, ``yaw_rate``, ``speed_error``, ``yaw_rate_error``,
@@ -42,7 +41,7 @@ import torch
 from meped_rl.assets import VARIANTS
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.envs.arena import EVALUATION_SEEDS
-from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig
+from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig, envelope_speed
 from meped_rl.envs.config import DomainRandomization
 from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.gaits.library import load_gait_library
@@ -98,7 +97,7 @@ SCHEMA: dict[str, Any] = {
     "ddpg_checkpoint": Field(str),
     "tasks": Field(list, item=str, choices=LOCOMOTION_TASKS, min_length=1),
     "speeds": Field(list, item=float, low=0.0, high=FORWARD_LIMITS[1], min_length=0),
-    "fastest": Field(bool, help="add the fastest straight gait of the variant's measured library"),
+    "fastest": Field(bool, help="add a cell per yaw rate at the fastest supported speed (library, envelope)"),
     "yaw_rates": Field(list, item=float, low=YAW_RATE_LIMITS[0], high=YAW_RATE_LIMITS[1], min_length=1),
     "randomization": Field(list, item=bool, min_length=1),
     "randomization_ranges": dataclass_section(DomainRandomization, RANDOMIZATION_KEYS),
@@ -164,12 +163,15 @@ def fastest_speed(variant: str) -> float:
 
 
 def grid_commands(cfg: Config, variant: str) -> list[tuple[float, float]]:
-    """The commands ``(v_forward, yaw_rate)`` of ``variant``'s cells: speeds (+ fastest) x yaw rates."""
-    speeds = [float(s) for s in cfg.speeds]
+    """The commands ``(v_forward, yaw_rate)`` of ``variant``'s cells: speeds x yaw rates, plus with ``fastest``
+    one cell per yaw rate at the fastest *supported* speed there, the smaller of the variant's fastest straight
+    gait and the command envelope's cap at that yaw rate (:func:`meped_rl.envs.command.envelope_speed`: no gait
+    turns at 0.4 rad/s faster than 0.20 m/s, so a [0.24, 0.4] cell would measure an impossible command)."""
+    straight = fastest_speed(variant)
+    cells = {(float(v), float(w)) for v in cfg.speeds for w in cfg.yaw_rates}
     if cfg.fastest:
-        speeds.append(round(fastest_speed(variant), 4))
-    speeds = sorted(set(speeds))
-    return [(v, float(w)) for v in speeds for w in cfg.yaw_rates]
+        cells |= {(round(min(straight, float(envelope_speed(w))), 4), float(w)) for w in cfg.yaw_rates}
+    return sorted(cells)
 
 
 def randomization(cfg: Config, on: bool) -> DomainRandomization:

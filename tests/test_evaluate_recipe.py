@@ -10,6 +10,7 @@ from recipe_helpers import load_recipe
 
 from meped_rl.assets import total_mass
 from meped_rl.envs import make_env
+from meped_rl.envs.command import FORWARD_LIMITS, SUPPORTED_ENVELOPE, CommandConfig
 from meped_rl.gaits.controller import GaitController
 from meped_rl.training.evaluation import episode_metrics, run_episodes
 
@@ -69,11 +70,19 @@ def test_randomization_on_applies_the_configured_ranges():
     assert m.body_subtreemass[m.body("base").id] == pytest.approx(total_mass("simplified"))
 
 
-def test_fastest_is_the_library_trot_and_joins_the_speeds():
-    cfg = evaluate.load_evaluate_config(overrides=[*TINY, "fastest=true"])
-    top = evaluate.fastest_speed("simplified")
+@pytest.mark.parametrize("variant", ["simplified", "meped"])
+def test_fastest_cells_are_the_supported_top_speed_at_each_yaw_rate(variant):
+    cfg = evaluate.load_evaluate_config(overrides=[*TINY, "fastest=true", "yaw_rates=[-0.4,0.0,0.4]"])
+    top = evaluate.fastest_speed(variant)
     assert 0.15 < top <= 0.3
-    assert max(v for v, _ in evaluate.grid_commands(cfg, "simplified")) == pytest.approx(top, abs=1e-4)
+    cells = evaluate.grid_commands(cfg, variant)
+    fastest = {w: max(v for v, yaw in cells if yaw == w) for w in (-0.4, 0.0, 0.4)}
+    # straight: the library's fastest trot, unless the envelope caps it (the four-bar trot's 0.244 > 0.240)
+    assert fastest[0.0] == pytest.approx(min(top, SUPPORTED_ENVELOPE[0][1]), abs=1e-4)
+    # turning: the envelope's cap, well below the straight top speed (no gait turns at 0.4 rad/s above 0.2 m/s)
+    assert fastest[0.4] == fastest[-0.4] < 0.2 < fastest[0.0]
+    for v, w in cells:  # every cell is a command the env serves with the envelope on
+        CommandConfig(forward_range=FORWARD_LIMITS, yaw_rate_range=(-0.5, 0.5), envelope=True).validate((v, w), "cell")
 
 
 @pytest.mark.parametrize("override, message", [

@@ -15,7 +15,8 @@ calibrated_checkpoint: outputs/default/calibrate/checkpoint.pt   # recipes/calib
 ddpg_checkpoint: outputs/default/ddpg/actor_best.pt   # actor_best.pt or actor_final.pt of train_ddpg
 tasks: [walk, rough]
 speeds: [0.02, 0.03, 0.05, 0.08, 0.10]   # m/s
-fastest: true              # also the fastest straight gait of the variant's measured library (0.235 / 0.25 m/s)
+fastest: true              # also, per yaw rate, the fastest supported speed: the library's fastest straight trot
+                           # capped by the command envelope (0.240 m/s straight, 0.188 m/s at |yaw rate| >= 0.15)
 yaw_rates: [-0.4, -0.2, 0.0, 0.2, 0.4]  # rad/s; every speed x every yaw rate is a cell
 randomization: [false, true]            # each cell with the ranges below off and on
 randomization_ranges:      # those of train_ddpg.yaml's env.randomization (drawn per episode)
