@@ -161,7 +161,8 @@ def _sections(args, pre_cfg, pre_metrics, cal_metrics, ddpg, ddpg_cfg, eval_cfg,
         f"{list(env.yaw_rate_range)} rad/s, on `{env.task}` ({env.variant}), {randomised}. Pre-training: the "
         f"{pre_cfg.full.source} gaits (`meped_rl/gaits/library.py`: each drive-function gait paired with the forward "
         "speed and yaw rate it reaches in MuJoCo). The table's commands (speeds "
-        f"{list(eval_cfg.speeds)} m/s{' and the fastest library gait' if eval_cfg.fastest else ''} x yaw rates "
+        f"{list(eval_cfg.speeds)} m/s{' and the top speed of the command envelope' if eval_cfg.fastest else ''}"
+        " x yaw rates "
         f"{list(eval_cfg.yaw_rates)} rad/s, {eval_cfg.episodes} episodes of {eval_cfg.seconds} s a cell) run on "
         f"evaluation seeds from {eval_cfg.seed}, which no training run uses; commands other than the training ones "
         "measure how far the policy generalises.")
