@@ -1,8 +1,11 @@
 # DDPG training of a behaviour of issue 11 over the frozen locomotion DNN-CPG (recipes/train_behaviour.py).
 # Every knob with its default. Override on the command line: section.key=value, e.g.
 #   .venv/bin/python recipes/train_behaviour.py run=test collector.total_frames=4800
-# Write floats with a dot (1.0e-4). The defaults are sized for 30 minutes on 2 CPU cores shared with other
-# work (40 iterations took 30 min here, 45 s each: 24 000 control steps of the DNN-CPG and 1200 updates).
+# Write floats with a dot (1.0e-4). The defaults are sized for 30 minutes on 2 CPU cores: 20 iterations of
+# 8 x 300 behaviour steps (24 000 control steps of the DNN-CPG) and 1200 updates each. The earlier recipe's
+# 40 iterations took 27 min (45 s each) on the shared machine; these 20 took 41 min under load 4-6
+# (collection 1313 s, updates 846 s, selection 289 s): about 15 min idle at the earlier 45 s an iteration
+# (estimated, not timed idle). 40 iterations were not measured with these settings.
 
 run: default              # outputs go to outputs/<run>/behaviour/<behaviour>/
 behaviour: obstacles      # obstacles (the MLP on range + beacon); search does not fit this wave's budget
@@ -45,11 +48,11 @@ exploration:
   kind: gaussian          # gaussian | ou (its dt is the control step's: far slower than a behaviour step)
   sigma_init: 0.4         # std in action units ([-1, 1] spans the command box)
   sigma_end: 0.1
-  annealing_iterations: 40  # collector iterations from sigma_init to sigma_end
+  annealing_iterations: 20  # collector iterations from sigma_init to sigma_end
   ou_theta: 0.15
 
 collector:
-  total_frames: 96000     # behaviour steps of the whole run (warm-up included): 40 iterations of 8 x 300
+  total_frames: 48000     # behaviour steps of the whole run (warm-up included): 20 iterations of 8 x 300
   warmup_frames: 4800     # frames before the first update
   warmup_policy: random   # random (uniform commands) | policy
 
