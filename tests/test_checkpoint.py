@@ -26,14 +26,15 @@ def _cfg(recipe, *overrides):
 
 
 TD3 = ("critic.twin=true", "optim.policy_delay=2", "optim.target_noise=0.05", "optim.noise_clip=0.1")
+DDPG = ("critic.twin=false", "optim.policy_delay=1", "optim.target_noise=0.0")
 
 
-@pytest.mark.parametrize("replay", [(), ("replay_buffer.memmap=true", "replay_buffer.sampler=slice",
-                                           "replay_buffer.slice_len=4"), TD3], ids=["memory-random", "memmap-slice",
-                                                                                 "td3"])
+@pytest.mark.parametrize("replay", [TD3, ("replay_buffer.memmap=true", "replay_buffer.sampler=slice",
+                                          "replay_buffer.slice_len=4", *TD3), DDPG],
+                         ids=["td3-memory-random", "td3-memmap-slice", "ddpg"])
 def test_resume_reproduces_the_uninterrupted_run(tmp_path, replay):
-    """Also TD3's twin critic, its delayed actor and target steps and its smoothing noise (drawn from torch's
-    global generator, whose state the checkpoint holds)."""
+    """TD3's twin critic, its delayed actor and target steps and its smoothing noise (drawn from torch's global
+    generator, whose state the checkpoint holds), and DDPG's update."""
     recipe = load_recipe("train_ddpg")
     full = recipe.train(_cfg(recipe, "collector.total_frames=80", *replay), tmp_path / "full")
     recipe.train(_cfg(recipe, "collector.total_frames=40", *replay), tmp_path / "split")

@@ -35,7 +35,9 @@ from meped_rl.training.ddpg import (
 CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "train_ddpg.yaml"
 TINY = ["actor.init=scratch", "optim.compile=false", "env.num_envs=2", "env.episode_steps=12", "optim.batch_size=16",
         "critic.history=3", "critic.state_hidden=[16]", "critic.hidden_size=8", "critic.head_hidden=[8]",
-        "critic.mlp_hidden=[16]", "collector.warmup_frames=0", "replay_buffer.size=1000", "replay_buffer.slice_len=4"]
+        "critic.mlp_hidden=[16]", "collector.warmup_frames=0", "replay_buffer.size=1000", "replay_buffer.slice_len=4",
+        # DDPG (the recipe's default is TD3): the TD3 tests add their options
+        "critic.twin=false", "optim.policy_delay=1", "optim.target_noise=0.0"]
 TINY_CORE = {"num_oscillators": 4, "motion_hidden": [8], "robot_hidden": [8], "mlp_hidden": [8]}
 
 

@@ -55,7 +55,7 @@ critic:
   hidden_size: 64
   head_hidden: [64]
   mlp_hidden: [256, 256]  # kind=mlp
-  twin: false             # TD3's twin critics: the TD target takes the smaller of the two target values
+  twin: true              # TD3's twin critics: the TD target takes the smaller of the two target values (false: DDPG)
 
 exploration:
   kind: gaussian          # gaussian | ou
@@ -89,9 +89,14 @@ optim:
   max_grad_norm: 1.0
   loss_function: l2
   critic_warmup_updates: 2000   # critic-only updates before the actor learns
-  policy_delay: 1         # TD3: the actor and the target networks step every policy_delay-th update (1: DDPG)
-  target_noise: 0.0       # TD3: rad, std of the smoothing noise on the target action (0: none, DDPG)
-  noise_clip: 0.1         # TD3: rad, the smoothing noise clipped to +-noise_clip
+  policy_delay: 2         # TD3: the actor and the target networks step every policy_delay-th update (1: DDPG)
+  target_noise: 0.05      # TD3: rad, std of the smoothing noise on the target action (0: none, DDPG); [choose] the
+                          # exploration's sigma_init (TD3's 0.2 is for actions in [-1, 1]: 0.16 rad here, 3x it)
+  noise_clip: 0.1         # TD3: rad, the smoothing noise clipped to +-noise_clip (2 sigma; TD3: 2.5 sigma)
+                          # [choose] TD3 (twin, delay 2, smoothing) over DDPG: seed 0, 60 iterations, selection
+                          # commands: speed error <= 13 % at every evaluation (DDPG 14-20 % from iteration 20; delay 2
+                          # alone 8-14 %), the selected actor more stable and lower-COT than its start (DDPG's never);
+                          # but the yaw error creeps 0.019 -> 0.054 rad/s by iteration 60 and the COT gain is smaller
   bc_weight: 100.0        # x mean squared deviation (rad^2) from the initial actor's actions (0: off); over the
                           # command space 30 let the critic drift the gait (selection yaw error 0.016 -> 0.15 rad/s)
   compile: true           # torch.compile the update's losses: same numbers, 1.5-2.8x the eager updates/s (benchmarks/update_speed.py), 10-25 s to compile
