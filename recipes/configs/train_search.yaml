@@ -28,7 +28,8 @@ env:
     proximity: 0.0        # none: the ball itself echoes in the range finder
 
 locomotion:
-  checkpoint: outputs/demo/calibrate/checkpoint.pt   # the frozen DNN-CPG (the demo's calibrated network)
+  checkpoint: outputs/default/calibrate/checkpoint.pt  # the frozen DNN-CPG: the calibrated one (recipes/calibrate.py;
+                          # after `make demo`: outputs/demo/calibrate/checkpoint.pt), as in train_behaviour.yaml
 
 detector:
   checkpoint: null        # a detector.pt of an earlier run; null: collect frames and train one (stage 1)
