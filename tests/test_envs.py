@@ -89,6 +89,27 @@ def test_rough_terrain_is_reproducible_per_seed():
     assert a.max() - a.min() == pytest.approx(0.02, rel=0.05)
 
 
+def test_rough_resets_make_no_rendering_contexts_and_a_rendering_physics_shows_the_new_terrain():
+    """A reset draws a new terrain; it is uploaded to the renderer only where one exists (dm-control's
+    ``contexts`` property would create one, ~110 MB a robot), and a physics that renders shows the new terrain:
+    the second episode renders as a physics that first rendered in it."""
+    quiet = load("rough", random=5, roughness=0.05)
+    quiet.reset()
+    quiet.reset()
+    assert quiet.physics._contexts is None
+
+    rendering = load("rough", random=5, roughness=0.05)
+    rendering.reset()
+    first = rendering.physics.render(height=48, width=64, camera_id="track")
+    rendering.reset()
+    second = rendering.physics.render(height=48, width=64, camera_id="track")
+    late = load("rough", random=5, roughness=0.05)
+    late.reset()
+    late.reset()
+    np.testing.assert_array_equal(second, late.physics.render(height=48, width=64, camera_id="track"))
+    assert not np.array_equal(first, second)
+
+
 def test_a_forced_fall_terminates_the_episode():
     env = load("walk", random=0)
     env.reset()

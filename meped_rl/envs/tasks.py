@@ -314,9 +314,13 @@ class Rough(Walk):
         m.hfield_data[m.hfield_adr[hid]:m.hfield_adr[hid] + nrow * ncol] = grid.ravel()
         scale = self.config.roughness / max(m.hfield_size[hid, 2], 1e-9)
         m.hfield_data[m.hfield_adr[hid]:m.hfield_adr[hid] + nrow * ncol] *= min(scale, 1.0)
-        if physics.contexts:
-            with physics.contexts.gl.make_current() as ctx:
-                ctx.call(mujoco.mjr_uploadHField, m.ptr, physics.contexts.mujoco.ptr, hid)
+        # only a physics that already renders needs the new terrain uploaded: dm-control's ``contexts`` property
+        # *creates* the EGL and MuJoCo rendering contexts when there are none (~110 MB a robot with software
+        # rendering: 256 rough robots of the evaluation grid ran out of 24 GB), so it is read only when they exist
+        contexts = getattr(physics, "_contexts", None)
+        if contexts:
+            with contexts.gl.make_current() as ctx:
+                ctx.call(mujoco.mjr_uploadHField, m.ptr, contexts.mujoco.ptr, hid)
 
     def ground_height(self, physics: MePedPhysics, xy: np.ndarray) -> np.ndarray:
         """Terrain height (m) under positions ``xy [..., 2]``, ``[...]``: MuJoCo's own surface."""
