@@ -6,7 +6,7 @@
 Stages (each the recipe's own functions with the recipe's config file plus the overrides below):
 1. `pretrain.py` Experiment 9, shortened (the supervised fit converges in a few hundred steps);
 2. `calibrate.py`: the closed-loop command calibration of that network's motion encoder;
-3. `train_ddpg.py` from the calibrated checkpoint over the whole command space, the first 20 of its config
+3. `train_ddpg.py` from the calibrated checkpoint over the whole command space, the first 10 of its config
    file's 60 iterations (`DDPG_OVERRIDES`);
 4. `evaluate.py` preset=demo: gait controller, pre-trained, calibrated and fine-tuned DNN-CPG on walk and rough,
    a small command grid (5 episodes a cell);
@@ -34,12 +34,13 @@ from meped_rl.training.report import plot_training_curves, text_table, write_rep
 HERE = Path(__file__).resolve().parent
 
 PRETRAIN_OVERRIDES = ["full.iterations=400", "full.encoder_iterations=150", "progress=false"]
-#: The first 20 of train_ddpg.yaml's 60 iterations (``collector.total_frames`` only stops the run: the 20 are that
-#: run's first 20, number for number). In the 60-iteration TD3 run from the demo's calibrated network (seed 0)
-#: model selection kept iteration 10, the only one meeting the criterion; at iterations 20-40 the selection
-#: commands' speed error was 9.2-10.0 % (iteration 10: 9.9 %, the start: 4.7 %) and the yaw-rate error rose
-#: 0.026 -> 0.042 rad/s. The 60 iterations took 25 min on an idle 2-core machine, over the demo's budget.
-DDPG_OVERRIDES = ["collector.total_frames=32000"]
+#: The first 10 of train_ddpg.yaml's 60 iterations (``collector.total_frames`` only stops the run: the 10 are that
+#: run's first 10, number for number). In the 60-iteration TD3 run from the demo's calibrated network (seed 0)
+#: model selection kept iteration 10, the only one meeting the criterion; at iterations 20-50 the selection
+#: commands' speed error was 9.2-12 % (iteration 10: 9.9 %, the start: 4.7 %) and the yaw-rate error rose
+#: 0.026 -> 0.042 rad/s. The 60 iterations took 20 min on 2 cores, and 20 of them 16 min for the whole demo,
+#: over its 15-minute budget; the 10 keep the same selected actor and the same evaluation table.
+DDPG_OVERRIDES = ["collector.total_frames=16000"]
 QUICK = {
     "pretrain": ["full.iterations=10", "full.encoder_iterations=5", "figures=false"],
     "ddpg": ["env.num_envs=2", "env.episode_steps=20", "collector.total_frames=120", "collector.warmup_frames=40",

@@ -3,7 +3,7 @@
 #   .venv/bin/python recipes/train_ddpg.py run=test collector.total_frames=20000 critic.kind=mlp
 # Write floats with a dot (1.0e-4): plain YAML reads 1e-4 as a string.
 # The defaults: 60 iterations of 8 robots x 4 s, about 20 minutes on 2 CPU cores with TD3 (90-100 frames/s,
-# 25 updates/s; the DDPG defaults ran at ~210 frames/s); `make demo` runs the first 20 (recipes/demo.py).
+# 25 updates/s; the DDPG defaults ran at ~210 frames/s); `make demo` runs the first 10 (recipes/demo.py).
 
 run: default              # outputs go to outputs/<run>/ddpg/
 seed: 0
