@@ -15,7 +15,9 @@ TINY_DDPG = ["actor.init=scratch", "env.num_envs=2", "env.episode_steps=10", "op
              "replay_buffer.size=500", "logger.eval_every=100", "logger.eval_episodes=1", "logger.eval_seconds=0.1",
              "logger.eval_speeds=[0.1]", "logger.eval_yaw_rates=[0.0]", "logger.checkpoint_every=1",
              "logger.progress=false", "optim.bc_weight=1.0", "actor.trainable=all",
-             "optim.compile=false"]
+             "optim.compile=false",
+             # DDPG (the recipe's default is TD3): the checkpoint tests change these keys on purpose
+             "critic.twin=false", "optim.policy_delay=1", "optim.target_noise=0.0"]
 
 
 def load_recipe(name: str) -> ModuleType:

@@ -292,7 +292,8 @@ def test_falls_and_time_limits_end_the_same_steps_as_the_dm_control_task():
     lo, hi = env.action_spec.space.low[0].numpy(), env.action_spec.space.high[0].numpy()
     ended = {}
     for k in range(30):
-        a = rng.uniform(lo, hi, size=(3, 8)).astype(np.float32)  # violent targets: some robots fall
+        a = rng.uniform(lo, hi, size=(3, 8)).astype(np.float32)  # violent targets: robots 1 and 2 fall
+        a[0] = 0.0  # robot 0 holds the zero pose: it stands until the time limit (whatever MuJoCo's version)
         out, td = env.step_and_maybe_reset(td.set("action", torch.from_numpy(a)))
         nxt = out["next"]
         for i, ref in enumerate(refs):
