@@ -57,6 +57,7 @@ from meped_rl.envs.arena import OBSTACLE_REWARD_TERMS, check_training_seeds
 from meped_rl.modules.critic import CriticConfig, make_critic
 from meped_rl.training.config import Config, ConfigError, Field, load_config
 from meped_rl.training.ddpg import (
+    BehaviourCloning,
     NonFiniteLossError,
     make_collector,
     make_exploration,
@@ -175,6 +176,47 @@ def evaluate(env: BehaviourEnv, actor: BehaviourActor, seed: int) -> dict[str, f
             "falls": int(fall.sum()), "return": float(ret.mean())}
 
 
+
+def update_round(cfg: Config, loss: Any, replay: Any, optimizers: dict[str, torch.optim.Optimizer],
+                 target_updater: Any, counters: dict[str, int], frames: int,
+                 behaviour_cloning: BehaviourCloning | None = None) -> list[dict[str, float]]:
+    """The gradient updates after a collector iteration of ``frames`` frames (this recipe's and
+    ``recipes/train_search.py``'s): none before ``collector.warmup_frames`` frames are in, else
+    ``optim.utd_ratio`` per frame (at least one), the actor only after ``optim.critic_warmup_updates``, each
+    followed by the soft target update; ``counters["updates"]`` counts them. Each update's losses;
+    ``NonFiniteLossError`` from ``ddpg.update`` passes through."""
+    losses: list[dict[str, float]] = []
+    if counters["frames"] < cfg.collector.warmup_frames:
+        return losses
+    for _ in range(max(1, round(frames * cfg.optim.utd_ratio))):
+        train_actor = counters["updates"] >= cfg.optim.critic_warmup_updates
+        losses.append(update(loss, replay.sample(), optimizers, cfg.optim.max_grad_norm, train_actor,
+                             behaviour_cloning=behaviour_cloning, compile=cfg.optim.compile))
+        target_updater.step()
+        counters["updates"] += 1
+    return losses
+
+
+def loss_scalars(losses: list[dict[str, float]]) -> dict[str, float]:
+    """The iteration's mean of each logged loss value, as ``train/<name>`` scalars (none without updates)."""
+    return {f"train/{key}": float(np.mean([x[key] for x in losses])) for key in (losses[0] if losses else ())}
+
+
+def run_training(name: str, train_fn: Any, cfg: Config, out: Path) -> int:
+    """Run ``train_fn(cfg, out)`` as recipe ``name``'s main does: exit status 0 done, 2 a missing file or bad
+    value (its first line on stderr), 3 a divergence (a NaN or inf, or a stopped run); the summary's counters
+    printed as one JSON line."""
+    try:
+        result = train_fn(cfg, out)
+    except (FileNotFoundError, ValueError) as err:
+        if "NaN or inf" in str(err):
+            print(f"{name}: diverged: {err}", file=sys.stderr)
+            return 3
+        print(f"{name}: {str(err).splitlines()[0]}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: result[k] for k in ("status", "iteration", "frames", "updates", "wall_time_s")}))
+    return 0 if result["status"] == "done" else 3
+
 def train(cfg: Config, out: Path) -> dict[str, Any]:
     """The training loop; returns the summary written to ``out/summary.json``."""
     torch.set_num_threads(cfg.threads)
@@ -232,15 +274,9 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
                    "train/ends_at_contact": float(env.collision_ends_episode)}
         scalars |= {f"train/{k}": float(nxt["reward_terms", k].mean()) for k in OBSTACLE_REWARD_TERMS}
         tick = time.perf_counter()
-        losses = []
         try:
-            if counters["frames"] >= cfg.collector.warmup_frames:
-                for _ in range(max(1, round(batch.numel() * cfg.optim.utd_ratio))):
-                    train_actor = counters["updates"] >= cfg.optim.critic_warmup_updates
-                    losses.append(update(loss, replay.sample(), optimizers, cfg.optim.max_grad_norm, train_actor,
-                                         compile=cfg.optim.compile))
-                    target_updater.step()
-                    counters["updates"] += 1
+            losses = update_round(cfg, loss, replay, optimizers, target_updater, counters, batch.numel())
+            if losses:
                 collector.update_policy_weights_()
         except NonFiniteLossError as err:
             status = f"stopped: {err}"
@@ -250,8 +286,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
         noise.step()
         if counters["frames"] >= cfg.env.contact_curriculum * cfg.collector.total_frames:
             env.collision_ends_episode = False  # the next iteration's episodes run on after contacts
-        for key in losses[0] if losses else ():
-            scalars[f"train/{key}"] = float(np.mean([x[key] for x in losses]))
+        scalars |= loss_scalars(losses)
         for key, value in scalars.items():
             logger.log_scalar(key, value, step=counters["frames"])
         finished = counters["frames"] >= cfg.collector.total_frames
@@ -282,16 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError) as err:
         print(f"train_behaviour: {err}", file=sys.stderr)
         return 2
-    try:
-        result = train(cfg, Path(args.out) / cfg.run / "behaviour" / cfg.behaviour)
-    except (FileNotFoundError, ValueError) as err:
-        if "NaN or inf" in str(err):
-            print(f"train_behaviour: diverged: {err}", file=sys.stderr)
-            return 3
-        print(f"train_behaviour: {str(err).splitlines()[0]}", file=sys.stderr)
-        return 2
-    print(json.dumps({k: result[k] for k in ("status", "iteration", "frames", "updates", "wall_time_s")}))
-    return 0 if result["status"] == "done" else 3
+    return run_training("train_behaviour", train, cfg, Path(args.out) / cfg.run / "behaviour" / cfg.behaviour)
 
 
 if __name__ == "__main__":

@@ -46,7 +46,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 import meped_rl.behaviours  # noqa: F401 -- first: it selects headless EGL rendering before mujoco is imported
@@ -75,7 +74,6 @@ from meped_rl.training.ddpg import (
     make_loss,
     make_optimizers,
     make_replay_buffer,
-    update,
 )
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "train_search.yaml"
@@ -238,15 +236,10 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
                    "train/collision_steps": float(nxt["collision"].sum()), "train/sigma": float(noise.sigma)}
         scalars |= {f"train/{k}": float(nxt["reward_terms", k].mean()) for k in REWARD_TERMS}
         tick = time.perf_counter()
-        losses = []
         try:
-            if counters["frames"] >= cfg.collector.warmup_frames:
-                for _ in range(max(1, round(batch.numel() * cfg.optim.utd_ratio))):
-                    train_actor = counters["updates"] >= cfg.optim.critic_warmup_updates
-                    losses.append(update(loss, replay.sample(), optimizers, cfg.optim.max_grad_norm, train_actor,
-                                         behaviour_cloning=anchor, compile=cfg.optim.compile))
-                    target_updater.step()
-                    counters["updates"] += 1
+            losses = train_behaviour.update_round(cfg, loss, replay, optimizers, target_updater, counters,
+                                                  batch.numel(), behaviour_cloning=anchor)
+            if losses:
                 collector.update_policy_weights_()
         except NonFiniteLossError as err:
             status = f"stopped: {err}"
@@ -254,8 +247,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
             break
         timings["update"] += time.perf_counter() - tick
         noise.step()
-        for key in losses[0] if losses else ():
-            scalars[f"train/{key}"] = float(np.mean([x[key] for x in losses]))
+        scalars |= train_behaviour.loss_scalars(losses)
         for key, value in scalars.items():
             logger.log_scalar(key, value, step=counters["frames"])
         finished = counters["frames"] >= cfg.collector.total_frames
@@ -286,16 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError) as err:
         print(f"train_search: {err}", file=sys.stderr)
         return 2
-    try:
-        result = train(cfg, Path(args.out) / cfg.run / "behaviour" / "search")
-    except (FileNotFoundError, ValueError) as err:
-        if "NaN or inf" in str(err):
-            print(f"train_search: diverged: {err}", file=sys.stderr)
-            return 3
-        print(f"train_search: {str(err).splitlines()[0]}", file=sys.stderr)
-        return 2
-    print(json.dumps({k: result[k] for k in ("status", "iteration", "frames", "updates", "wall_time_s")}))
-    return 0 if result["status"] == "done" else 3
+    return train_behaviour.run_training("train_search", train, cfg, Path(args.out) / cfg.run / "behaviour" / "search")
 
 
 if __name__ == "__main__":
