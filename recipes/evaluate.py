@@ -7,7 +7,9 @@ randomisation x commands [v_forward, yaw_rate], deterministic episodes on evalua
 
 Policies: ``scripted`` (the gait controller of ``meped_rl.gaits.controller`` on the measured gait library),
 ``pretrained``, ``calibrated`` and ``ddpg`` (DNN-CPG checkpoints of ``pretrain.py``, ``calibrate.py`` and
-``train_ddpg.py``). Cells: every forward speed of ``speeds`` x every yaw rate of ``yaw_rates`` (plus, with
+``train_ddpg.py``), each DNN-CPG open loop and/or behind the heading hold (``heading_hold.enabled``;
+``meped_rl.modules.heading_hold``, gains ``heading_hold.k_p`` / ``k_i``; the scripted controller runs open loop
+only). Cells: every forward speed of ``speeds`` x every yaw rate of ``yaw_rates`` (plus, with
 ``fastest: true``, one cell per yaw rate at the fastest supported speed: the variant's fastest straight gait, capped
 by the command envelope), on each task of ``tasks`` and variant of ``variants``, with randomisation off and/or on
 (``randomization``; the ranges of ``randomization_ranges``, those of ``train_ddpg.yaml``). All episodes of all cells
@@ -16,7 +18,7 @@ episode ``k`` of cell ``c`` is robot seed ``seed + c * episodes + k``, the same 
 lie in the evaluation seeds (``meped_rl.envs.arena.EVALUATION_SEEDS``), which no training run draws.
 
 Writes outputs/<run>/eval/: ``results.json`` (one row per cell: ``policy``, ``task``, ``variant``,
-``randomization``, ``command``, ``forward_speed``, ``yaw_rate``, ``speed_error``, ``yaw_rate_error``,
+``randomization``, ``heading_hold``, ``command``, ``forward_speed``, ``yaw_rate``, ``speed_error``, ``yaw_rate_error``,
 ``falls``, ``episodes``, ``cot`` and the other figures of ``meped_rl.training.evaluation.summarize``;
 errors of a zero command are null), ``table.md`` (also printed) and plots/: commanded against achieved
 speed and yaw rate, COT against speed per gait (the library's walk-only and trot-only curves and each
@@ -77,13 +79,13 @@ RANDOMIZATION_KEYS = ("friction", "mass_scale", "payload", "servo_gain_scale", "
 PRESETS: dict[str, list[str]] = {
     "full": [],
     "quick": ["variants=[simplified]", "speeds=[0.1]", "fastest=false", "yaw_rates=[0.0]", "randomization=[false]",
-              "episodes=2", "seconds=1.0", "path.durations=[0.4,0.4,0.4,0.4]", "path.ramp_duration=0.2",
-              "video.seconds=0.4", "video.height=48", "video.width=64"],
+              "heading_hold.enabled=[false]", "episodes=2", "seconds=1.0", "path.durations=[0.4,0.4,0.4,0.4]",
+              "path.ramp_duration=0.2", "video.seconds=0.4", "video.height=48", "video.width=64"],
     "demo": ["variants=[simplified]", "speeds=[0.05,0.1]", "fastest=true", "yaw_rates=[-0.4,0.0,0.4]",
-             "randomization=[false]", "episodes=5", "seconds=8.0"],
+             "randomization=[false]", "heading_hold.enabled=[false,true]", "episodes=5", "seconds=8.0"],
 }
-RESULT_KEYS = ("policy", "task", "variant", "randomization", "command", "forward_speed", "yaw_rate", "speed_error",
-               "yaw_rate_error", "falls", "episodes", "cot")
+RESULT_KEYS = ("policy", "task", "variant", "randomization", "heading_hold", "command", "forward_speed", "yaw_rate",
+               "speed_error", "yaw_rate_error", "falls", "episodes", "cot")
 
 SCHEMA: dict[str, Any] = {
     "run": Field(str),
@@ -101,6 +103,9 @@ SCHEMA: dict[str, Any] = {
     "yaw_rates": Field(list, item=float, low=YAW_RATE_LIMITS[0], high=YAW_RATE_LIMITS[1], min_length=1),
     "randomization": Field(list, item=bool, min_length=1),
     "randomization_ranges": dataclass_section(DomainRandomization, RANDOMIZATION_KEYS),
+    "heading_hold": {"enabled": Field(list, item=bool, min_length=1,
+                                      help="each DNN-CPG policy open loop (false) and/or behind the heading hold"),
+                     "k_p": Field(float, low=0.0, high=10.0), "k_i": Field(float, low=0.0, high=10.0)},
     "episodes": Field(int, low=1, high=1024),
     "seconds": Field(float, gt=0.0),
     "max_robots": Field(int, low=1, high=4096, help="robots of one batched env"),
@@ -200,9 +205,12 @@ def make_grid_env(cfg: Config, task: str, variant: str, randomized: bool, comman
     return env
 
 
-def make_policy(name: str, cfg: Config, variant: str, num_envs: int) -> tuple[Any, Any]:
-    """(policy module, primer factory or None) of ``name`` for ``num_envs`` robots of ``variant``."""
+def make_policy(name: str, cfg: Config, variant: str, num_envs: int, hold: bool = False) -> tuple[Any, Any]:
+    """(policy module, primer factory or None) of ``name`` for ``num_envs`` robots of ``variant``; with ``hold``
+    the DNN-CPG behind the heading hold of ``cfg.heading_hold``'s gains."""
     if name == "scripted":
+        if hold:
+            raise ValueError("the scripted gait controller has no heading hold (it reads the env's command)")
         from meped_rl.gaits.controller import GaitController
 
         return GaitController(num_envs, variant, CONTROL_TIMESTEP), None
@@ -210,6 +218,11 @@ def make_policy(name: str, cfg: Config, variant: str, num_envs: int) -> tuple[An
     from meped_rl.training.pretrain import load_pretrained_core
 
     core = load_pretrained_core(cfg[CHECKPOINT_KEYS[name]])
+    if hold:
+        from meped_rl.modules.heading_hold import HeadingHold, with_heading_hold
+
+        policy = with_heading_hold(core, HeadingHold(CONTROL_TIMESTEP, cfg.heading_hold.k_p, cfg.heading_hold.k_i))
+        return policy, policy.make_tensordict_primer
     probe = make_env("walk", variant, num_envs=1, time_limit=0.1, command={"fixed": (0.0, 0.0)})
     actor = make_dnn_cpg_actor(probe, core=core)
     probe.close()
@@ -217,11 +230,11 @@ def make_policy(name: str, cfg: Config, variant: str, num_envs: int) -> tuple[An
 
 
 def rollout(name: str, cfg: Config, task: str, variant: str, randomized: bool, commands: list[tuple[float, float]],
-            seed: int, seconds: float, sequence: list | None = None,
-            film: Filming | None = None) -> tuple[Any, list[np.ndarray]]:
-    """Deterministic rollout ``[robots, steps]`` of policy ``name`` on one grid env (see :func:`make_grid_env`),
-    filmed as ``film`` says."""
-    policy, primer = make_policy(name, cfg, variant, len(commands))
+            seed: int, seconds: float, sequence: list | None = None, film: Filming | None = None,
+            hold: bool = False) -> tuple[Any, list[np.ndarray]]:
+    """Deterministic rollout ``[robots, steps]`` of policy ``name`` (behind the heading hold with ``hold``) on
+    one grid env (see :func:`make_grid_env`), filmed as ``film`` says."""
+    policy, primer = make_policy(name, cfg, variant, len(commands), hold)
     env = make_grid_env(cfg, task, variant, randomized, commands, seed, seconds, primer() if primer else None,
                         sequence)
     steps = int(round(seconds / CONTROL_TIMESTEP))
@@ -231,9 +244,10 @@ def rollout(name: str, cfg: Config, task: str, variant: str, randomized: bool, c
 
 
 def evaluate_group(name: str, cfg: Config, task: str, variant: str, randomized: bool,
-                   film: bool) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Every cell of one policy x task x variant x randomisation: (rows, extras) -- extras holds the first
-    chunk's rollout (``td``), the robots' commands and the video frames."""
+                   film: bool, hold: bool = False) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Every cell of one policy (open loop or behind the heading hold) x task x variant x randomisation:
+    (rows, extras) -- extras holds the first chunk's rollout (``td``), the robots' commands and the video
+    frames."""
     cells = grid_commands(cfg, variant)
     robots = [c for c in cells for _ in range(cfg.episodes)]
     metrics: dict[str, list[torch.Tensor]] = {}
@@ -241,7 +255,8 @@ def evaluate_group(name: str, cfg: Config, task: str, variant: str, randomized: 
     for start in range(0, len(robots), cfg.max_robots):
         chunk = robots[start:start + cfg.max_robots]
         video = Filming((cfg.video.height, cfg.video.width), seconds=cfg.video.seconds) if film and start == 0 else None
-        td, frames = rollout(name, cfg, task, variant, randomized, chunk, cfg.seed + start, cfg.seconds, film=video)
+        td, frames = rollout(name, cfg, task, variant, randomized, chunk, cfg.seed + start, cfg.seconds, film=video,
+                             hold=hold)
         if start == 0:
             extras.update(td=td, commands=chunk, frames=frames)
         for key, value in episode_metrics(td, variant).items():
@@ -252,7 +267,7 @@ def evaluate_group(name: str, cfg: Config, task: str, variant: str, randomized: 
         part = {key: value[c * cfg.episodes:(c + 1) * cfg.episodes] for key, value in per_robot.items()}
         summary = summarize(part)
         summary.update(policy=name, task=task, variant=variant, randomization=bool(randomized),
-                       command=[command[0], command[1]])
+                       heading_hold=bool(hold), command=[command[0], command[1]])
         rows.append(summary)
     return rows, extras
 
@@ -263,27 +278,28 @@ def run_evaluation(cfg: Config, out: Path) -> list[dict[str, Any]]:
     out.mkdir(parents=True, exist_ok=True)
     results: list[dict[str, Any]] = []
     video_done = False
-    for name in cfg.policies:
-        for variant in cfg.variants:
-            for task in cfg.tasks:
-                for randomized in cfg.randomization:
-                    film = cfg.video.enabled and name == cfg.video.policy and not video_done
-                    tick = time.perf_counter()
-                    rows, extras = evaluate_group(name, cfg, task, variant, randomized, film)
-                    wall = time.perf_counter() - tick
-                    for row in rows:
-                        row["wall_time_s"] = wall / len(rows)
-                    if cfg.plots:
-                        tag = f"{name}_{variant}_{task}_{'dr' if randomized else 'nodr'}"
-                        v, w = extras["commands"][0]
-                        rows[0]["plots"] = [str(p) for p in plot_rollout(
-                            extras["td"], out / "plots" / tag, f"{name} ({variant}) on {task} at [{v:.3g}, {w:.3g}]")]
-                        rows[0]["plots"].append(str(_footfall(extras, out / "plots" / tag / "footfall.png",
-                                                              f"{name} ({variant}, {task})")))
-                    if film and extras["frames"]:
-                        rows[0]["video"] = str(write_video(extras["frames"], out / "video.mp4"))
-                        video_done = True
-                    results += rows
+    groups = [(name, hold, variant, task, randomized) for name in cfg.policies
+              for hold in holds(cfg, name) for variant in cfg.variants for task in cfg.tasks
+              for randomized in cfg.randomization]
+    for name, hold, variant, task, randomized in groups:
+        film = cfg.video.enabled and name == cfg.video.policy and not video_done
+        tick = time.perf_counter()
+        rows, extras = evaluate_group(name, cfg, task, variant, randomized, film, hold)
+        wall = time.perf_counter() - tick
+        for row in rows:
+            row["wall_time_s"] = wall / len(rows)
+        if cfg.plots:
+            tag = f"{name}{'_hold' if hold else ''}_{variant}_{task}_{'dr' if randomized else 'nodr'}"
+            v, w = extras["commands"][0]
+            label = f"{name}{' + heading hold' if hold else ''}"
+            rows[0]["plots"] = [str(p) for p in plot_rollout(
+                extras["td"], out / "plots" / tag, f"{label} ({variant}) on {task} at [{v:.3g}, {w:.3g}]")]
+            rows[0]["plots"].append(str(_footfall(extras, out / "plots" / tag / "footfall.png",
+                                                  f"{label} ({variant}, {task})")))
+        if film and extras["frames"]:
+            rows[0]["video"] = str(write_video(extras["frames"], out / "video.mp4"))
+            video_done = True
+        results += rows
     if cfg.plots:
         figures = grid_plots(cfg, results, out / "plots")
         for name, paths in figures.items():
@@ -292,6 +308,12 @@ def run_evaluation(cfg: Config, out: Path) -> list[dict[str, Any]]:
     (out / "results.json").write_text(json.dumps(_json_rows(results), indent=2))
     (out / "table.md").write_text(grid_table(results))
     return results
+
+
+def holds(cfg: Config, name: str) -> list[bool]:
+    """The heading-hold settings policy ``name`` is evaluated with: ``heading_hold.enabled``, open loop only for
+    the scripted controller."""
+    return [False] if name == "scripted" else list(dict.fromkeys(cfg.heading_hold.enabled))
 
 
 def _footfall(extras: dict[str, Any], path: Path, title: str) -> Path:
@@ -317,9 +339,11 @@ def grid_plots(cfg: Config, results: list[dict[str, Any]], out: Path) -> dict[st
     for name in cfg.policies:
         rows = [r for r in results if r["policy"] == name]
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-        for k, (variant, task, dr) in enumerate(sorted({(r["variant"], r["task"], r["randomization"]) for r in rows})):
-            sel = [r for r in rows if (r["variant"], r["task"], r["randomization"]) == (variant, task, dr)]
-            label = f"{variant} {task}{' DR' if dr else ''}"
+        groups = sorted({(r["variant"], r["task"], r["randomization"], r["heading_hold"]) for r in rows})
+        for k, group in enumerate(groups):
+            sel = [r for r in rows if (r["variant"], r["task"], r["randomization"], r["heading_hold"]) == group]
+            variant, task, dr, hold = group
+            label = f"{variant} {task}{' DR' if dr else ''}{' hold' if hold else ''}"
             axes[0].plot([r["command"][0] for r in sel], [r["forward_speed"] for r in sel], f"C{k}o", alpha=0.7,
                          label=label)
             axes[1].plot([r["command"][1] for r in sel], [r["yaw_rate"] for r in sel], f"C{k}o", alpha=0.7,
@@ -335,12 +359,14 @@ def grid_plots(cfg: Config, results: list[dict[str, Any]], out: Path) -> dict[st
         figures[name].append(save_figure(fig, out / f"{name}_command_tracking.png"))
         figures[name].append(plot_path(cfg, name, out / f"{name}_path.png"))
     variant = cfg.variants[0]
-    straight = {f"{r['policy']} ({r['task']}{', DR' if r['randomization'] else ''})": [] for r in results
-                if r["variant"] == variant}
+    def label(r: dict[str, Any]) -> str:
+        return (f"{r['policy']}{' + hold' if r['heading_hold'] else ''} "
+                f"({r['task']}{', DR' if r['randomization'] else ''})")
+
+    straight: dict[str, list[tuple[float, float]]] = {label(r): [] for r in results if r["variant"] == variant}
     for r in results:
         if r["variant"] == variant and r["command"][1] == 0.0 and r["command"][0] > 0.0:
-            straight[f"{r['policy']} ({r['task']}{', DR' if r['randomization'] else ''})"].append(
-                (r["forward_speed"], r["cot"]))
+            straight[label(r)].append((r["forward_speed"], r["cot"]))
     cot = plot_cot_curves(library_cot_curves(variant), {k: v for k, v in straight.items() if v},
                           out / "cot_vs_speed.png", f"COT against speed ({variant})")
     figures[cfg.policies[0]].append(cot)
@@ -348,13 +374,16 @@ def grid_plots(cfg: Config, results: list[dict[str, Any]], out: Path) -> dict[st
 
 
 def plot_path(cfg: Config, name: str, path: Path) -> Path:
-    """Top-down path of one episode of the ``path`` segments (first variant, flat, randomisation off)."""
+    """Top-down path of one episode of the ``path`` segments (first variant, flat, randomisation off, behind
+    the heading hold where ``heading_hold.enabled`` has it)."""
     from meped_rl.training.plotting import pyplot, save_figure
 
     plt = pyplot()
     sequence = [list(row) for row in zip(cfg.path.durations, cfg.path.speeds, cfg.path.yaw_rates, strict=True)]
     seconds = sum(row[0] for row in sequence) + cfg.path.ramp_duration
-    td, _ = rollout(name, cfg, "walk", cfg.variants[0], False, [(0.0, 0.0)], cfg.seed, seconds, sequence=sequence)
+    hold = holds(cfg, name)[-1]
+    td, _ = rollout(name, cfg, "walk", cfg.variants[0], False, [(0.0, 0.0)], cfg.seed, seconds, sequence=sequence,
+                    hold=hold)
     pos = torch.cat([td["base_pos"][0, :1], td["next", "base_pos"][0]])[:, :2].numpy()
     cmd = td["next", "command"][0].numpy()
     fig, ax = plt.subplots(figsize=(6, 6))
@@ -373,7 +402,7 @@ def plot_path(cfg: Config, name: str, path: Path) -> Path:
     ax.set_ylabel("y (m)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    ax.set_title(f"{name}: path of the command sequence {sequence}", fontsize=8)
+    ax.set_title(f"{name}{' + heading hold' if hold else ''}: path of the command sequence {sequence}", fontsize=8)
     return save_figure(fig, path)
 
 
@@ -390,10 +419,11 @@ def grid_table(results: list[dict[str, Any]]) -> str:
     def pct(v: float) -> str:
         return "–" if not math.isfinite(v) else f"{100 * v:+.0f} %"
 
-    lines = ["| policy | task | variant | DR | v cmd (m/s) | yaw cmd (rad/s) | v (m/s) | v error | yaw rate (rad/s) "
-             "| yaw error | drift (°/m) | falls | COT |", "|" + "---|" * 13]
+    lines = ["| policy | heading hold | task | variant | DR | v cmd (m/s) | yaw cmd (rad/s) | v (m/s) | v error "
+             "| yaw rate (rad/s) | yaw error | drift (°/m) | falls | COT |", "|" + "---|" * 14]
     for r in results:
-        lines.append(f"| {r['policy']} | {r['task']} | {r['variant']} | {'on' if r['randomization'] else 'off'} "
+        lines.append(f"| {r['policy']} | {'on' if r['heading_hold'] else 'off'} | {r['task']} | {r['variant']} "
+                     f"| {'on' if r['randomization'] else 'off'} "
                      f"| {r['command'][0]:.3f} | {r['command'][1]:+.2f} | {r['forward_speed']:.3f} "
                      f"| {pct(r['speed_error'])} | {r['yaw_rate']:+.3f} | {pct(r['yaw_rate_error'])} "
                      f"| {r['heading_drift']:.1f} | {r['falls']}/{r['episodes']} | {r['cot']:.1f} |")

@@ -6,12 +6,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from recipe_helpers import load_recipe
 
 from meped_rl.assets import total_mass
 from meped_rl.envs import make_env
 from meped_rl.envs.command import FORWARD_LIMITS, SUPPORTED_ENVELOPE, CommandConfig
 from meped_rl.gaits.controller import GaitController
+from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
+from meped_rl.training.ddpg import export_actor
 from meped_rl.training.evaluation import episode_metrics, run_episodes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,7 +40,26 @@ def test_grid_rows_commands_and_outputs(tmp_path):
     for name in ("scripted_command_tracking.png", "scripted_path.png", "cot_vs_speed.png"):
         assert (tmp_path / "plots" / name).stat().st_size > 0
     assert (tmp_path / "plots" / "scripted_simplified_walk_nodr" / "footfall.png").is_file()
-    assert "| scripted | walk | simplified | off | 0.100 | +0.40 |" in (tmp_path / "table.md").read_text()
+    assert "| scripted | off | walk | simplified | off | 0.100 | +0.40 |" in (tmp_path / "table.md").read_text()
+
+
+def test_dnn_cpg_rows_open_loop_and_behind_the_heading_hold(tmp_path):
+    torch.manual_seed(0)
+    actor = DNNCPGActor(make_dnn_cpg_actor(make_env("walk", num_envs=1)).core)
+    checkpoint = export_actor(tmp_path / "actor.pt", actor)
+    cfg = evaluate.load_evaluate_config(overrides=[
+        *TINY, "tasks=[walk]", "policies=[scripted,ddpg]", f"ddpg_checkpoint={checkpoint}", "speeds=[0.1]",
+        "yaw_rates=[0.0]", "heading_hold.enabled=[false,true]"])
+    results = evaluate.run_evaluation(cfg, tmp_path / "eval")
+    assert [(r["policy"], r["heading_hold"]) for r in results] == [
+        ("scripted", False), ("ddpg", False), ("ddpg", True)]  # the scripted controller runs open loop only
+    open_loop, held = results[1], results[2]
+    assert open_loop["command"] == held["command"] == [0.1, 0.0]
+    assert open_loop["yaw_rate"] != held["yaw_rate"]  # the loop changed what the network was given
+    assert (tmp_path / "eval" / "plots" / "ddpg_hold_simplified_walk_nodr" / "footfall.png").is_file()
+    assert "| ddpg | on | walk |" in (tmp_path / "eval" / "table.md").read_text()
+    with pytest.raises(ValueError, match="no heading hold"):
+        evaluate.make_policy("scripted", cfg, "simplified", 1, hold=True)
 
 
 def test_a_cell_in_the_batched_grid_env_equals_the_same_robot_alone():

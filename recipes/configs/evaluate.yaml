@@ -25,6 +25,10 @@ randomization_ranges:      # those of train_ddpg.yaml's env.randomization (drawn
   payload: [0.0, 0.5]      # a load of this fraction of the robot's mass on the base
   servo_gain_scale: [0.8, 1.2]   # x each servo's position gain (kp and its bias)
   action_delay: [1, 2]     # control steps of 20 ms: 20-40 ms action latency
+heading_hold:              # meped_rl.modules.heading_hold: the IMU heading fed back into the yaw-rate command
+  enabled: [false, true]   # each DNN-CPG policy open loop and behind the hold (the scripted controller: open loop)
+  k_p: 1.0                 # 1/s, yaw rate per radian of heading error
+  k_i: 0.5                 # 1/s^2, on the heading error's integral
 episodes: 20               # per cell
 seconds: 8.0               # per episode
 max_robots: 256            # robots of one batched env (the cells' episodes are split into envs of this size)
