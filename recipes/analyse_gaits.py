@@ -8,9 +8,10 @@ For each policy (``recipes/evaluate.py``'s: ``scripted`` the gait controller, ``
 ``ddpg`` checkpoints), on flat ground (``walk``) without randomisation:
 
 1. **speed sweep**: ``--sweep`` straight commands from 0.02 m/s to the fastest straight gait of the measured
-   library, ``--episodes`` episodes of ``--seconds`` each (one batched env); per command the achieved speed,
-   COT (``meped_rl.training.evaluation``), duty factor, phase offsets and gait class of the foot contacts after
-   ``--warmup`` s (``meped_rl.training.gait_analysis``); the transition speed if the class changes; the COT
+   library, ``--episodes`` episodes of ``--seconds`` each (one batched env); per command, after ``--warmup`` s
+   (the window of the library's own labels, which leave out 1.5 s), the achieved speed, COT
+   (``meped_rl.training.evaluation``), duty factor, phase offsets and gait class of the foot contacts
+   (``meped_rl.training.gait_analysis``); the transition speed if the class changes; the COT
    against the best library gait's at the same speed (walk-only / trot-only curves, open loop);
 2. **speed ramp**: 0.02 -> fastest -> 0.02 m/s over 20 s (a ``sequence`` command: 0.5 s at 0.02, a 9.5 s
    ramp up, 0.5 s at the top, a 9.5 s ramp down), ``--episodes`` episodes: falls, the gait-cycle-mean speed
@@ -86,7 +87,7 @@ def speed_sweep(evaluate: ModuleType, cfg: Any, name: str, speeds: list[float], 
     """Part 1 of the module docstring for policy ``name``."""
     commands = [(v, 0.0) for v in speeds for _ in range(args.episodes)]
     td, _ = evaluate.rollout(name, cfg, "walk", args.variant, False, commands, args.seed, args.seconds)
-    metrics = episode_metrics(td, args.variant)
+    metrics = episode_metrics(td, args.variant, settle=args.warmup)  # after the warm-up, as the library's labels
     start = int(round(args.warmup / CONTROL_TIMESTEP))
     contact = td["next", "foot_contact"][:, start:].numpy()
     library = library_cot_curves(args.variant)
@@ -171,7 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sweep", type=int, default=10, help="commanded speeds from 0.02 m/s to the fastest")
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--seconds", type=float, default=8.0)
-    parser.add_argument("--warmup", type=float, default=2.0, help="s left out of the contact analysis")
+    parser.add_argument("--warmup", type=float, default=2.0,
+                        help="s left out of the speed, COT and contact analysis")
     parser.add_argument("--no-ramp", action="store_true", help="skip the 20 s ramp")
     parser.add_argument("--seed", type=int, default=SEED)
     parser.add_argument("--run", default="default")

@@ -17,6 +17,10 @@ of one policy x task x variant x randomisation run as robots of one batched env 
 episode ``k`` of cell ``c`` is robot seed ``seed + c * episodes + k``, the same for every policy, and ``seed`` must
 lie in the evaluation seeds (``meped_rl.envs.arena.EVALUATION_SEEDS``), which no training run draws.
 
+The tracking figures (speed, yaw rate, their errors, heading drift, COT) leave out the first ``settle``
+seconds of each episode (2 s: the start from the zero pose, the window the calibration measures after; the
+gait library's labels leave out 1.5 s); each is also in the row over the whole episode as ``<key>_episode``.
+
 Writes outputs/<run>/eval/: ``results.json`` (one row per cell: ``policy``, ``task``, ``variant``,
 ``randomization``, ``heading_hold``, ``command``, ``forward_speed``, ``yaw_rate``, ``speed_error``, ``yaw_rate_error``,
 ``falls``, ``episodes``, ``cot`` and the other figures of ``meped_rl.training.evaluation.summarize``;
@@ -79,11 +83,14 @@ RANDOMIZATION_KEYS = ("friction", "mass_scale", "payload", "servo_gain_scale", "
 PRESETS: dict[str, list[str]] = {
     "full": [],
     "quick": ["variants=[simplified]", "speeds=[0.1]", "fastest=false", "yaw_rates=[0.0]", "randomization=[false]",
-              "heading_hold.enabled=[false]", "episodes=2", "seconds=1.0", "path.durations=[0.4,0.4,0.4,0.4]",
-              "path.ramp_duration=0.2", "video.seconds=0.4", "video.height=48", "video.width=64"],
+              "heading_hold.enabled=[false]", "episodes=2", "seconds=1.0", "settle=0.4",
+              "path.durations=[0.4,0.4,0.4,0.4]", "path.ramp_duration=0.2", "video.seconds=0.4", "video.height=48",
+              "video.width=64"],
     "demo": ["variants=[simplified]", "speeds=[0.05,0.1]", "fastest=true", "yaw_rates=[-0.4,0.0,0.4]",
              "randomization=[false]", "heading_hold.enabled=[false,true]", "episodes=5", "seconds=8.0"],
 }
+#: Figures also reported over the whole episode (``<key>_episode``), start from the zero pose included.
+EPISODE_KEYS = ("forward_speed", "speed_error", "yaw_rate", "yaw_rate_error", "heading_drift", "cot")
 RESULT_KEYS = ("policy", "task", "variant", "randomization", "heading_hold", "command", "forward_speed", "yaw_rate",
                "speed_error", "yaw_rate_error", "falls", "episodes", "cot")
 
@@ -108,6 +115,7 @@ SCHEMA: dict[str, Any] = {
                      "k_p": Field(float, low=0.0, high=10.0), "k_i": Field(float, low=0.0, high=10.0)},
     "episodes": Field(int, low=1, high=1024),
     "seconds": Field(float, gt=0.0),
+    "settle": Field(float, low=0.0, help="seconds after the start left out of the tracking figures"),
     "max_robots": Field(int, low=1, high=4096, help="robots of one batched env"),
     "reward_weights": {"stability": Field(float), "energy": Field(float), "velocity": Field(float),
                        "task": Field(float)},
@@ -139,9 +147,13 @@ def load_evaluate_config(path: str | Path = DEFAULT_CONFIG, overrides: list[str]
 
 
 def check_config(cfg: Config) -> None:
-    """Cross-key checks: the video's policy is evaluated, there is at least one commanded speed."""
+    """Cross-key checks: the video's policy is evaluated, there is at least one commanded speed, the settle
+    leaves a tracking window."""
     if cfg.video.enabled and cfg.video.policy not in cfg.policies:
         raise ConfigError(f"config key 'video.policy': {cfg.video.policy!r} is not in policies {cfg.policies}")
+    if cfg.settle >= cfg.seconds:
+        raise ConfigError(f"config key 'settle': {cfg.settle} s leaves nothing of the {cfg.seconds} s episodes to "
+                          "measure; it must be below 'seconds'")
     if not cfg.speeds and not cfg.fastest:
         raise ConfigError("config key 'speeds': empty and fastest is false: no commanded speed to evaluate")
 
@@ -251,6 +263,7 @@ def evaluate_group(name: str, cfg: Config, task: str, variant: str, randomized: 
     cells = grid_commands(cfg, variant)
     robots = [c for c in cells for _ in range(cfg.episodes)]
     metrics: dict[str, list[torch.Tensor]] = {}
+    whole: dict[str, list[torch.Tensor]] = {}
     extras: dict[str, Any] = {"frames": []}
     for start in range(0, len(robots), cfg.max_robots):
         chunk = robots[start:start + cfg.max_robots]
@@ -259,13 +272,18 @@ def evaluate_group(name: str, cfg: Config, task: str, variant: str, randomized: 
                              hold=hold)
         if start == 0:
             extras.update(td=td, commands=chunk, frames=frames)
-        for key, value in episode_metrics(td, variant).items():
+        for key, value in episode_metrics(td, variant, cfg.settle).items():
             metrics.setdefault(key, []).append(value)
+        for key, value in episode_metrics(td, variant).items():
+            whole.setdefault(key, []).append(value)
     per_robot = {key: torch.cat(values) for key, values in metrics.items()}
+    per_robot_whole = {key: torch.cat(values) for key, values in whole.items()}
     rows = []
     for c, command in enumerate(cells):
-        part = {key: value[c * cfg.episodes:(c + 1) * cfg.episodes] for key, value in per_robot.items()}
-        summary = summarize(part)
+        cell = slice(c * cfg.episodes, (c + 1) * cfg.episodes)
+        summary = summarize({key: value[cell] for key, value in per_robot.items()})
+        episode = summarize({key: value[cell] for key, value in per_robot_whole.items()})
+        summary.update({f"{key}_episode": episode[key] for key in EPISODE_KEYS})
         summary.update(policy=name, task=task, variant=variant, randomization=bool(randomized),
                        heading_hold=bool(hold), command=[command[0], command[1]])
         rows.append(summary)

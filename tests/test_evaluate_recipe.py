@@ -30,6 +30,8 @@ def test_grid_rows_commands_and_outputs(tmp_path):
     assert [r["command"] for r in results] == [[0.0, -0.4], [0.0, 0.4], [0.1, -0.4], [0.1, 0.4]]
     for r in results:
         assert set(evaluate.RESULT_KEYS) <= set(r)
+        assert {f"{key}_episode" for key in evaluate.EPISODE_KEYS} <= set(r)  # the whole episode's figures too
+        assert r["yaw_rate"] != r["yaw_rate_episode"]  # the settle (0.4 s of 1 s) left the start out
         assert (r["policy"], r["task"], r["variant"], r["randomization"], r["episodes"]) == (
             "scripted", "walk", "simplified", False, 2)
     # each robot got its cell's command: the turns follow the sign of the commanded yaw rate
@@ -108,7 +110,7 @@ def test_fastest_cells_are_the_supported_top_speed_at_each_yaw_rate(variant):
 
 
 @pytest.mark.parametrize("override, message", [
-    ("seed=12345", "seed"), ("preset=huge", "preset"), ("path.speeds=[0.1]", "path"),
+    ("seed=12345", "seed"), ("preset=huge", "preset"), ("path.speeds=[0.1]", "path"), ("settle=1.0", "settle"),
     ("yaw_rates=[2.0]", "yaw_rates"), ("video.enabled=true", "video.policy"),
     ("path.ramp_duration=5.0", "config key 'path': command.ramp_duration"),
     ("path.speeds=[0.1,0.1,0.5,0.0]", "config key 'path': command.sequence"),

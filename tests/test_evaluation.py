@@ -94,6 +94,35 @@ def test_metrics_of_a_turn_on_a_circle():
     assert s["yaw_rate_error"] == pytest.approx(0.0, abs=1e-3) and s["speed_error"] == pytest.approx(0.0, abs=1e-3)
 
 
+def test_settle_leaves_the_start_out_of_the_tracking_window():
+    """A start from rest: the base accelerates uniformly to v in 1 s, then holds v for 2 s, and turns at
+    0.1 rad/s only after the first second. Over the whole episode the mean speed is 2.5 v / 3; after a 1 s
+    settle it is v."""
+    E, T, dt, v = 1, 150, 0.02, 0.2
+    t = torch.arange(T + 1, dtype=torch.float64) * dt
+    x = torch.where(t < 1.0, 0.5 * v * t ** 2, 0.5 * v + v * (t - 1.0))
+    psi = torch.where(t < 1.0, torch.zeros_like(t), 0.1 * (t - 1.0))  # a slow turn, zero during the start
+    pos = torch.zeros(E, T + 1, 3, dtype=torch.float64)
+    pos[0, :, 0] = x  # on the x axis; the heading turns, so each step counts x's step times cos(heading)
+    quat = torch.stack([torch.cos(psi / 2), 0 * psi, 0 * psi, torch.sin(psi / 2)], -1)[None]
+    td = _rollout(E=E, T=T)
+    for key, value in (("base_pos", pos), ("base_quat", quat)):
+        td[key] = value[:, :-1].float()
+        td["next", key] = value[:, 1:].float()
+    whole, steady = episode_metrics(td), episode_metrics(td, settle=1.0)
+    assert float(whole["yaw_rate"][0]) == pytest.approx(0.1 * 2 / 3, rel=1e-4)
+    assert float(steady["yaw_rate"][0]) == pytest.approx(0.1, rel=1e-4)
+    mid = 0.5 * (psi[:-1] + psi[1:])
+    along = (x[1:] - x[:-1]) * torch.cos(mid)
+    assert float(whole["forward_speed"][0]) == pytest.approx(float(along.sum()) / 3.0, rel=1e-5)
+    assert float(steady["forward_speed"][0]) == pytest.approx(float(along[50:].sum()) / 2.0, rel=1e-5)
+    assert float(steady["forward_speed"][0]) == pytest.approx(v, rel=0.01)
+    assert float(whole["forward_speed"][0]) == pytest.approx(2.5 * v / 3, rel=0.01)
+    assert whole["seconds"].tolist() == steady["seconds"].tolist() == pytest.approx([3.0])  # the episode's length
+    with pytest.raises(ValueError, match="settle"):
+        episode_metrics(td, settle=-1.0)
+
+
 def test_zmp_inside_support_polygon():
     feet = torch.tensor([[0.1, -0.1], [-0.1, -0.1], [0.1, 0.1], [-0.1, 0.1]])
     down = torch.tensor([True, True, True, True])

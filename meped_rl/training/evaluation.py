@@ -5,7 +5,11 @@ gait library (:class:`meped_rl.gaits.controller.GaitController`), all as TensorD
 deterministic exploration.
 
 Per episode (up to and including its first ``done`` step), from MuJoCo's own quantities, for the
-command ``[v_forward, yaw_rate]`` of ``meped_rl.envs.command`` (fixed or a scripted sequence):
+command ``[v_forward, yaw_rate]`` of ``meped_rl.envs.command`` (fixed or a scripted sequence). The tracking
+figures (``forward_speed``, ``yaw_rate``, the mean command, ``heading_drift``, ``cot``) are measured over the
+steps after the first ``settle`` seconds (:func:`episode_metrics`; 0 by default: the whole episode), the
+window the gait library's labels (1.5 s warm-up) and the calibration (2 s) measure after the start from the
+zero pose; the others over the whole episode:
 
 - ``forward_speed``: the base's displacement along its heading, step by step (each step's displacement
   projected on the heading halfway through it), over the elapsed time (m/s); ``yaw_rate``: the change
@@ -165,30 +169,36 @@ def set_fixed_commands(env: EnvBase, commands: Sequence[Sequence[float]]) -> Non
         robot.task.config = replace(config, command=replace(config.command, fixed=tuple(map(float, command))))
 
 
-def episode_metrics(td: TensorDictBase, variant: str = "simplified") -> dict[str, torch.Tensor]:
-    """Per-episode metrics ``[E]`` of a rollout ``[E, T]`` (see the module docstring)."""
+def episode_metrics(td: TensorDictBase, variant: str = "simplified", settle: float = 0.0) -> dict[str, torch.Tensor]:
+    """Per-episode metrics ``[E]`` of a rollout ``[E, T]`` (see the module docstring); the tracking figures
+    leave out the first ``settle`` seconds (an episode that ends within them measures its last step)."""
+    if not (math.isfinite(settle) and settle >= 0):
+        raise ValueError(f"settle must be a finite number of seconds >= 0, got {settle}")
     mask = _first_episode_mask(td)
     nxt = td["next"]
     length = mask.sum(-1)
     last = (length - 1).clamp_min(0)
     idx = torch.arange(td.shape[0])
-    m = mask.double()
+    first = torch.minimum(torch.full_like(last, int(round(settle / CONTROL_TIMESTEP))), last)
+    steps = torch.arange(td.shape[1])
+    m_all = mask.double()
+    m = (mask & (steps >= first[:, None])).double()  # the tracking window
     start, end = td["base_pos"][:, 0, :2].double(), nxt["base_pos"][idx, last, :2].double()
     along, turn, step, yaw_before = heading_steps(td)
     yaw0 = yaw_before[:, 0]
     left = torch.stack([-torch.sin(yaw0), torch.cos(yaw0)], -1)
     disp = end - start
-    seconds = length.double() * CONTROL_TIMESTEP
+    seconds = m.sum(-1) * CONTROL_TIMESTEP
     forward = (along * m).sum(-1)
     heading_change = (turn * m).sum(-1)
     command = (td["command"].double() * m[..., None]).sum(-2) / m.sum(-1, keepdim=True).clamp_min(1.0)
     fell = (nxt["terminated"].reshape(td.shape) & mask).any(-1)
     p_mech, p_elec = servo_power(nxt["actuator_force"].double(), nxt["joint_vel"].double())
-    energy = ((p_mech + p_elec) * mask).sum(-1) * CONTROL_TIMESTEP
+    energy = ((p_mech + p_elec) * m).sum(-1) * CONTROL_TIMESTEP
     mass = total_mass(variant)
     gravity = math.sqrt(sum(g * g for g in model_gravity(variant)))
     cot = energy / (mass * gravity * torch.maximum(forward, V_MIN * seconds))
-    stability = (nxt["reward_terms", "stability"].reshape(td.shape).double() * m).sum(-1) / m.sum(-1)
+    stability = (nxt["reward_terms", "stability"].reshape(td.shape).double() * m_all).sum(-1) / m_all.sum(-1)
     inside, polygon = zmp_inside_support(nxt["reward_info", "zmp"][..., :2].double(),
                                          nxt["foot_pos"][..., :2].double(), nxt["foot_contact"] > 0.5)
     counted = polygon & mask
@@ -197,7 +207,8 @@ def episode_metrics(td: TensorDictBase, variant: str = "simplified") -> dict[str
     return {"forward_speed": forward / seconds, "yaw_rate": heading_change / seconds,
             "heading_drift": torch.rad2deg(heading_change.abs()) / path.clamp_min(1e-6),
             "lateral_drift": (disp * left).sum(-1), "fell": fell,
-            "cot": cot, "stability": stability, "zmp_inside": zmp_inside, "seconds": seconds,
+            "cot": cot, "stability": stability, "zmp_inside": zmp_inside,
+            "seconds": length.double() * CONTROL_TIMESTEP,
             "speed_command": command[:, 0], "yaw_rate_command": command[:, 1]}
 
 
