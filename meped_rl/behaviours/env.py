@@ -59,13 +59,15 @@ leg is.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torch import nn
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
@@ -202,6 +204,51 @@ def load_locomotion(env: EnvBase, checkpoint: str | Path) -> DNNCPGActor:
     return actor
 
 
+@dataclass
+class HoldOutcome:
+    """What happened to each robot ``[n]`` during one behaviour step's hold (:func:`hold_command`): its episode
+    ended by a success, a fall or the time limit, the number of control steps in contact, and whether it ended
+    at all (any of those, or a contact when contacts end episodes)."""
+
+    success: np.ndarray
+    fell: np.ndarray
+    truncated: np.ndarray
+    contact_steps: np.ndarray
+    ended: np.ndarray
+
+
+def hold_command(inner: EnvBase, inner_td: TensorDictBase, locomotion: nn.Module, command: torch.Tensor,
+                 hold_steps: int, collision_ends_episode: bool,
+                 on_step: Callable[[TensorDictBase, np.ndarray, np.ndarray], None]) -> tuple[TensorDictBase,
+                                                                                          HoldOutcome]:
+    """Hold the locomotion ``command [n, 2]`` for ``hold_steps`` control steps of the ``inner`` env from
+    ``inner_td``: the frozen ``locomotion`` DNN-CPG acts each step, the inner env restarts a robot whose inner
+    episode ends. ``on_step(next, live, hit)`` sees each step's output with the robots whose behaviour step is
+    still running (``live``) and those in contact (``hit``), before the step's endings are counted. Returns the
+    inner tensordict to go on from and the :class:`HoldOutcome`."""
+    n = command.shape[0]
+    ended = np.zeros(n, dtype=bool)
+    outcome = HoldOutcome(ended.copy(), ended.copy(), ended.copy(), np.zeros(n), ended)
+    for _ in range(hold_steps):
+        inner_td.set("command", command.clone())
+        with torch.no_grad():
+            inner_td = locomotion(inner_td)
+        out, inner_td = inner.step_and_maybe_reset(inner_td)
+        nxt = out["next"]
+        live = ~ended
+        hit = nxt["collision"][:, 0].numpy() & live
+        outcome.contact_steps += hit
+        won = nxt["success"][:, 0].numpy() & live
+        fall = nxt["terminated"][:, 0].numpy() & live & ~won
+        timeout = nxt["truncated"][:, 0].numpy() & live & ~won & ~fall
+        on_step(nxt, live, hit)
+        outcome.success |= won
+        outcome.fell |= fall
+        outcome.truncated |= timeout
+        ended |= won | fall | timeout | (hit & collision_ends_episode)
+    return inner_td, outcome
+
+
 class BehaviourEnv(EnvBase):
     """Behaviour steps over the frozen locomotion DNN-CPG (module docstring).
 
@@ -322,34 +369,18 @@ class BehaviourEnv(EnvBase):
         if not bool(torch.isfinite(action).all()):
             raise ValueError("behaviour action contains NaN or inf")
         command = command_from_action(action, self.low, self.high)
-        ended = np.zeros(n, dtype=bool)
-        success, fell, truncated = ended.copy(), ended.copy(), ended.copy()
-        contact_steps = np.zeros(n)
         onsets = self._contacts.onsets.copy()
         layouts = self._layouts()  # a robot restarted inside the hold keeps its episode's layout here
-        inner = self._inner_td
-        for _ in range(self.hold_steps):
-            inner.set("command", command.clone())
-            with torch.no_grad():
-                inner = self.locomotion(inner)
-            out, inner = self.inner.step_and_maybe_reset(inner)
-            nxt = out["next"]
-            live = ~ended
-            hit = nxt["collision"][:, 0].numpy() & live
-            contact_steps += hit
+
+        def on_step(nxt: TensorDictBase, live: np.ndarray, hit: np.ndarray) -> None:
             self._contacts.update(hit, live)
-            won = nxt["success"][:, 0].numpy() & live
-            fall = nxt["terminated"][:, 0].numpy() & live & ~won
-            timeout = nxt["truncated"][:, 0].numpy() & live & ~won & ~fall
-            newly = won | fall | timeout | (hit & self.collision_ends_episode)
             self._set_obs(np.flatnonzero(live), nxt)  # the last observation of every robot still running
             self._memory.integrate(command[:, 0].numpy(), imu_heading(nxt["orientation"]), CONTROL_TIMESTEP,
                                    rows=live)
-            success |= won
-            fell |= fall
-            truncated |= timeout
-            ended |= newly
-        self._inner_td = inner
+
+        self._inner_td, held = hold_command(self.inner, self._inner_td, self.locomotion, command, self.hold_steps,
+                                            self.collision_ends_episode, on_step)
+        success, fell, truncated, contact_steps = held.success, held.fell, held.truncated, held.contact_steps
         self._range[:, :-1] = self._range[:, 1:]
         self._range[:, -1] = self._inner_obs["range"][:, 0].numpy()
         self._actions[:, :-1] = self._actions[:, 1:]

@@ -53,6 +53,7 @@ from meped_rl.behaviours.env import (
     HOLD_STEPS,
     check_command_box,
     command_from_action,
+    hold_command,
     load_locomotion,
 )
 from meped_rl.behaviours.policy import HOMING_COS, HOMING_SPEED, HOMING_YAW, BehaviourActor
@@ -401,30 +402,15 @@ class SearchEnv(EnvBase):
         if not bool(torch.isfinite(action).all()):
             raise ValueError("behaviour action contains NaN or inf")
         command = command_from_action(action, self.low, self.high)
-        ended = np.zeros(n, dtype=bool)
-        success, fell, truncated = ended.copy(), ended.copy(), ended.copy()
-        contact_steps = np.zeros(n)
-        inner = self._inner_td
-        for _ in range(self.hold_steps):
-            inner.set("command", command.clone())
-            with torch.no_grad():
-                inner = self.locomotion(inner)
-            out, inner = self.inner.step_and_maybe_reset(inner)
-            nxt = out["next"]
-            live = ~ended
-            hit = nxt["collision"][:, 0].numpy() & live
-            contact_steps += hit
-            won = nxt["success"][:, 0].numpy() & live
-            fall = nxt["terminated"][:, 0].numpy() & live & ~won
-            timeout = nxt["truncated"][:, 0].numpy() & live & ~won & ~fall
+
+        def latch(nxt: TensorDictBase, live: np.ndarray, hit: np.ndarray) -> None:
             rows = np.flatnonzero(live)
             for key in _LATCHED:  # the last observation of every robot still running
                 self._inner_obs[key][rows] = nxt[key][rows]
-            success |= won
-            fell |= fall
-            truncated |= timeout
-            ended |= won | fall | timeout | (hit & self.collision_ends_episode)
-        self._inner_td = inner
+
+        self._inner_td, held = hold_command(self.inner, self._inner_td, self.locomotion, command, self.hold_steps,
+                                            self.collision_ends_episode, latch)
+        success, fell, truncated, contact_steps = held.success, held.fell, held.truncated, held.contact_steps
         # a robot whose episode ended inside the hold was restarted by the inner env: its frame shows the new
         # start, but its episode is over (its observation is not used again before this env's reset)
         pixels, visible, vision = self._look()
