@@ -231,7 +231,8 @@ def make_policy(name: str, cfg: Config, variant: str, num_envs: int, hold: bool 
 
     core = load_pretrained_core(cfg[CHECKPOINT_KEYS[name]])
     if hold:
-        from meped_rl.modules.heading_hold import HeadingHold, with_heading_hold
+        from meped_rl.modules.actor import with_heading_hold
+        from meped_rl.modules.heading_hold import HeadingHold
 
         policy = with_heading_hold(core, HeadingHold(CONTROL_TIMESTEP, cfg.heading_hold.k_p, cfg.heading_hold.k_i))
         return policy, policy.make_tensordict_primer

@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
-from meped_rl.modules.actor import make_dnn_cpg_actor
-from meped_rl.modules.heading_hold import COMMAND_KEY, STATE_KEY, HeadingHold, heading, with_heading_hold
+from meped_rl.modules.actor import HOLD_COMMAND_KEY, HOLD_STATE_KEY, make_dnn_cpg_actor, with_heading_hold
+from meped_rl.modules.heading_hold import HeadingHold, heading
 
 DT = CONTROL_TIMESTEP
 
@@ -137,11 +137,11 @@ def test_policy_in_the_env_keeps_the_command_and_carries_its_state():
     assert torch.equal(td["command"], torch.tensor([0.1, 0.0]).expand(2, 6, 2))  # the env's command, untouched
     psi = heading(td["orientation"])
     # first step: the target is the initial heading; every step the loop's yaw command is k_p times the error
-    np.testing.assert_allclose(td["next", *STATE_KEY][:, 0, 0], psi[:, 0], atol=1e-6)
-    expected = (2.0 * (td["next", *STATE_KEY][..., 0] - psi)).clamp(-0.5, 0.5)
-    np.testing.assert_allclose(td[COMMAND_KEY][..., 1], expected, atol=1e-5)
-    np.testing.assert_allclose(td[STATE_KEY][:, 1:], td["next", *STATE_KEY][:, :-1])  # carried by the primer
-    assert td[COMMAND_KEY][:, 1:, 1].abs().max() > 0  # the robot turned, and the loop answered
+    np.testing.assert_allclose(td["next", *HOLD_STATE_KEY][:, 0, 0], psi[:, 0], atol=1e-6)
+    expected = (2.0 * (td["next", *HOLD_STATE_KEY][..., 0] - psi)).clamp(-0.5, 0.5)
+    np.testing.assert_allclose(td[HOLD_COMMAND_KEY][..., 1], expected, atol=1e-5)
+    np.testing.assert_allclose(td[HOLD_STATE_KEY][:, 1:], td["next", *HOLD_STATE_KEY][:, :-1])  # carried by the primer
+    assert td[HOLD_COMMAND_KEY][:, 1:, 1].abs().max() > 0  # the robot turned, and the loop answered
 
 
 def test_missing_state_after_the_first_step_is_an_error():

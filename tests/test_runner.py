@@ -410,3 +410,43 @@ def test_aoti_package_steps_like_the_eager_policy(artefacts, tmp_path):
     with pytest.raises(ArtefactError, match="cannot load as a torch.export artefact"):
         compile_aoti_package(tmp_path / "ts.pt2", tmp_path / "x.pt2")
     assert not (tmp_path / "x.pt2").exists()
+
+
+def _yawed(obs, psi):
+    """``obs`` with its orientation (entries 16:20, after joint_pos and joint_pos_delta) a yaw of ``psi``."""
+    out = obs.clone()
+    out[:, 16:20] = torch.tensor([np.cos(psi / 2), 0.0, 0.0, np.sin(psi / 2)], dtype=torch.float32)
+    return out
+
+
+def test_heading_hold_steps_like_the_loop_in_front_of_the_eager_policy(artefacts):
+    from meped_rl.modules.heading_hold import HeadingHold
+
+    policy, paths = artefacts
+    runner = load_policy(paths["torchscript"])
+    hold = runner.enable_heading_hold(k_p=1.5, k_i=0.3)
+    assert (hold.k_p, hold.k_i, hold.low, hold.high) == (1.5, 0.3, *runner.yaw_rate_range)
+    reference = HeadingHold(0.02, 1.5, 0.3, runner.yaw_rate_range)
+    obs, cmd = _inputs(1)
+    runner.reset()
+    s, h = policy.initial_state(1), reference.initial_state(_yawed(obs, 0.4)[:, 16:20])
+    for k in range(6):  # the robot turns right of the target: the loop asks for more yaw rate
+        o = _yawed(obs, 0.4 - 0.05 * k)
+        a = runner.step(o[0].numpy(), cmd[0].numpy())
+        with torch.no_grad():
+            held, h = reference(cmd, o[:, 16:20], h)
+            ref, s = policy(o, held, s)
+        np.testing.assert_allclose(a, ref[0].numpy(), atol=1e-6)
+        assert float(held[0, 1]) > float(cmd[0, 1]) or k == 0
+    # a command the artefact refuses is refused before the loop, which keeps its state
+    state = runner._hold_state.clone()
+    with pytest.raises(ValueError, match="yaw_rate"):
+        runner.step(obs[0].numpy(), np.array([0.05, 3.0], dtype=np.float32))
+    assert torch.equal(runner._hold_state, state)
+    runner.reset()  # a new episode: the target restarts at the next step's heading (1 rad, not the old target)
+    first = runner.step(_yawed(obs, 1.0)[0].numpy(), cmd[0].numpy())
+    e = 0.1 * 0.02  # the first step's error: the target moved by the commanded yaw rate over one step
+    with torch.no_grad():
+        ref, _ = policy(_yawed(obs, 1.0), torch.tensor([[0.05, 0.1 + 1.5 * e + 0.3 * e * 0.02]]),
+                        policy.initial_state(1))
+    np.testing.assert_allclose(first, ref[0].numpy(), atol=1e-6)

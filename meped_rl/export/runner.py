@@ -8,6 +8,14 @@ that cannot import them).
     runner = load_policy("outputs/export/dnn_cpg.pt2")   # threads=1: torch.set_num_threads(1)
     runner.reset()                                   # CPG state from the artefact, batch 1
     action = runner.step(observation, command)       # [26], [4] -> [8] rad; keeps the CPG state
+    runner.enable_heading_hold()                     # optional: the IMU heading fed back into the yaw rate
+
+``enable_heading_hold(k_p, k_i)`` puts the heading hold of ``meped_rl.modules.heading_hold`` (the loop the
+evaluation grid measures, ``recipes/evaluate.py heading_hold.enabled``) in front of the program in
+:meth:`PolicyRunner.step`: the commanded yaw rate becomes a heading the robot keeps, read from the
+observation's ``orientation`` quaternion. Its state (target heading, integral) is held beside the CPG state,
+starts from the heading of the first step after ``reset()``, and is left as it was when a step fails. The
+pure ``__call__`` stays open loop.
 
 Both artefacts compute ``forward(observation [B, 26], command [B, 4], cpg_state [B, n, 2]) ->
 (action [B, 8], next_cpg_state [B, n, 2])``; the vector layouts, units, joint order and ranges, the
@@ -58,6 +66,7 @@ from meped_rl.export.metadata import (
     layout_size,
     loads,
 )
+from meped_rl.modules.heading_hold import DEFAULT_GAINS, HeadingHold
 
 ArrayLike = np.ndarray | torch.Tensor
 COMMAND_TOL = 1e-6  # m/s or rad/s beyond forward_range / yaw_rate_range (float32 commands)
@@ -191,6 +200,8 @@ class PolicyRunner:
             )
         self._probe()
         self.state = self.initial_state(1)
+        self.heading_hold: HeadingHold | None = None
+        self._hold_state: torch.Tensor | None = None
 
     def _probe(self) -> None:
         """One step from the initial state on a neutral input: output widths as the metadata says."""
@@ -222,8 +233,25 @@ class PolicyRunner:
         return self._initial.expand(batch, *self.state_shape).clone()
 
     def reset(self, batch: int = 1) -> None:
-        """Restart the oscillators (a new episode)."""
+        """Restart the oscillators (a new episode), and the heading hold's target at the next step's heading."""
         self.state = self.initial_state(batch)
+        self._hold_state = None
+
+    def enable_heading_hold(self, k_p: float = DEFAULT_GAINS[0], k_i: float = DEFAULT_GAINS[1]) -> HeadingHold:
+        """Feed the IMU heading back into the yaw-rate command in :meth:`step` (module docstring) with gains
+        ``k_p`` (1/s) and ``k_i`` (1/s^2), the output clipped to the artefact's ``yaw_rate_range``; the loop's
+        target restarts at the next step's heading. ``ValueError`` for bad gains or an observation without a
+        4-value ``orientation`` field."""
+        starts = np.cumsum([0] + [int(f["size"]) for f in self.obs_layout])
+        found = [(int(start), int(f["size"])) for start, f in zip(starts, self.obs_layout, strict=False)
+                 if f["name"] == "orientation"]
+        if not found or found[0][1] != 4:
+            raise ValueError(f"{self.source}: the heading hold reads the observation's 'orientation' quaternion "
+                             f"(4 values); this artefact's observation is {describe_layout(self.obs_layout)}")
+        self._orientation = slice(found[0][0], found[0][0] + 4)
+        self.heading_hold = HeadingHold(self.control_period_s, k_p, k_i, self.yaw_rate_range)
+        self._hold_state = None
+        return self.heading_hold
 
     def _check(self, x: ArrayLike, layout: list[dict[str, Any]], size: int, what: str) -> torch.Tensor:
         if not isinstance(x, torch.Tensor):  # numpy in: checked in numpy, handed over without a copy
@@ -304,8 +332,19 @@ class PolicyRunner:
         single = np.ndim(observation) == 1
         if single and self.state.shape[0] != 1:
             raise ValueError(f"runner holds a batch of {self.state.shape[0]} states; pass (B, {self.obs_size})")
+        hold_state = None
+        if self.heading_hold is not None:
+            observation = self._check(observation, self.obs_layout, self.obs_size, "observation")
+            command = self._check(command, self.cmd_layout, self.cmd_size, "command")
+            self._check_command_limits(command)  # what was asked, before the loop changes it
+            q = observation[:, self._orientation]
+            state = self._hold_state if self._hold_state is not None else self.heading_hold.initial_state(q)
+            with torch.no_grad():
+                command, hold_state = self.heading_hold(command, q, state)
         # the held state is the program's own last output, already checked finite
         action, self.state = self._step(observation, command, self.state, check_state=False)
+        if hold_state is not None:
+            self._hold_state = hold_state
         out = action.numpy()
         return out[0] if single else out
 

@@ -19,6 +19,7 @@ critics and their factories, is exported lazily: its module is imported on first
 from meped_rl.modules.complex import ACTIVATIONS, ComplexActivation, ComplexLinear, ComplexMLP
 from meped_rl.modules.dnn_cpg import DNNCPG, DNNCPGConfig, SimpleDNNCPG, SimpleDNNCPGConfig
 from meped_rl.modules.encoders import MotionEncoder, RobotStateEncoder, VisionEncoder
+from meped_rl.modules.heading_hold import HeadingHold
 from meped_rl.modules.hopf import (
     INTEGRATORS,
     HopfOscillator,
@@ -41,6 +42,7 @@ __all__ = [
     "ComplexActivation",
     "ComplexLinear",
     "ComplexMLP",
+    "HeadingHold",
     "HopfOscillator",
     "MotionEncoder",
     "RobotStateEncoder",
@@ -56,7 +58,8 @@ __all__ = [
 #: Names exported from the TorchRL-dependent modules, imported on first access (module ``__getattr__``).
 _LAZY: dict[str, str] = {
     **dict.fromkeys(("DNNCPGActor", "make_dnn_cpg_actor", "env_specs", "INPUT_SCALES", "STATE_KEY", "OMEGA_KEY",
-                     "MU_KEY", "LOOKAHEAD_KEY"), "meped_rl.modules.actor"),
+                     "MU_KEY", "LOOKAHEAD_KEY", "HeadingHoldModule", "HeadingHoldPolicy", "with_heading_hold",
+                     "HOLD_STATE_KEY", "HOLD_COMMAND_KEY"), "meped_rl.modules.actor"),
     **dict.fromkeys(("RecurrentCritic", "MLPCritic", "CriticModule", "GRU", "make_critic",
                      "make_action_history_transform", "default_state_keys", "CRITIC_KINDS", "HISTORY_KEY",
                      "VALUE_KEY"), "meped_rl.modules.critic"),

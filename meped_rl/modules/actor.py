@@ -1,5 +1,9 @@
 """The DNN-CPG as a TorchRL actor: a TensorDict wrapper around :class:`~meped_rl.modules.DNNCPG`.
 
+:class:`HeadingHoldPolicy` (:func:`with_heading_hold`) puts the heading hold of
+:mod:`meped_rl.modules.heading_hold` in front of the actor: the actor then reads the loop's command
+``("heading_hold", "command")`` instead of the env's ``command``.
+
 Recurrent-state contract (the one TorchRL's ``LSTMModule`` follows):
 
 - reads the oscillator state ``("cpg", "z")`` ``(n, 2)`` and ``is_init``; writes
@@ -31,20 +35,24 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs import EnvBase, TensorDictPrimer
+from torchrl.envs import Compose, EnvBase, TensorDictPrimer
 from torchrl.modules import recurrent_mode
 
 from meped_rl.modules.dnn_cpg import DNNCPG
+from meped_rl.modules.heading_hold import HeadingHold
 from meped_rl.modules.keys import DEFAULT_MOTION_KEYS, DEFAULT_ROBOT_STATE_KEYS
 
 STATE_KEY: tuple[str, str] = ("cpg", "z")
 OMEGA_KEY: tuple[str, str] = ("cpg", "omega")
 MU_KEY: tuple[str, str] = ("cpg", "mu")
 LOOKAHEAD_KEY: tuple[str, str] = ("cpg", "lookahead")
+#: The heading hold's state (target heading, integral) and the command it gives the DNN-CPG.
+HOLD_STATE_KEY: tuple[str, str] = ("heading_hold", "state")
+HOLD_COMMAND_KEY: tuple[str, str] = ("heading_hold", "command")
 
 
 class DNNCPGActor(TensorDictModuleBase):
@@ -271,3 +279,56 @@ def make_dnn_cpg_actor(
             if core.config[name] != sized[name]:
                 raise ValueError(f"core has {name}={core.config[name]} but the specs give {sized[name]}")
     return DNNCPGActor(core, motion_keys, robot_state_keys, pixels_key, horizon)
+
+
+class HeadingHoldModule(TensorDictModuleBase):
+    """TensorDict wrapper of :class:`~meped_rl.modules.heading_hold.HeadingHold`: reads ``command``,
+    ``orientation`` and ``("heading_hold", "state")`` (re-initialised to the current heading where ``is_init``), writes
+    ``("heading_hold", "command")`` and ``("next", "heading_hold", "state")``. ``command`` itself is left as
+    the env wrote it, so the rewards and the evaluation see what was asked, the DNN-CPG what the loop makes of
+    it."""
+
+    def __init__(self, hold: HeadingHold, command_key: NestedKey = "command",
+                 orientation_key: NestedKey = "orientation", out_key: NestedKey = HOLD_COMMAND_KEY) -> None:
+        super().__init__()
+        self.hold = hold
+        self.in_keys = [command_key, orientation_key, HOLD_STATE_KEY, "is_init"]
+        self.out_keys = [out_key, ("next", *HOLD_STATE_KEY)]
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """Primer registering ``("heading_hold", "state")`` ``(2,)`` float32 with the env (zeros at reset)."""
+        return TensorDictPrimer({HOLD_STATE_KEY: Unbounded(shape=(2,), dtype=torch.float32)}, expand_specs=True)
+
+    def forward(self, tensordict):
+        command_key, orientation_key = self.in_keys[:2]
+        batch = tuple(tensordict.batch_size)
+        orientation = tensordict.get(orientation_key).to(torch.float32)
+        first = self.hold.initial_state(orientation)
+        state = tensordict.get(HOLD_STATE_KEY, None)
+        is_init = tensordict.get("is_init", None)
+        if state is None:
+            if is_init is None or not bool(is_init.all()):
+                raise KeyError(f"HeadingHoldModule needs the state {HOLD_STATE_KEY!r} on every step after the first "
+                               "(is_init True); append its make_tensordict_primer() to the env")
+            state = first
+        elif is_init is not None:
+            state = torch.where(is_init.reshape(*batch, 1), first, state)
+        command, state = self.hold(tensordict.get(command_key).to(torch.float32), orientation, state)
+        tensordict.set(self.out_keys[0], command)
+        tensordict.set(self.out_keys[1], state)
+        return tensordict
+
+
+class HeadingHoldPolicy(TensorDictSequential):
+    """:class:`HeadingHoldModule` then a DNN-CPG actor that reads the loop's command; its
+    :meth:`make_tensordict_primer` registers both recurrent states."""
+
+    def make_tensordict_primer(self) -> Compose:
+        return Compose(*(module.make_tensordict_primer() for module in self.module))
+
+
+def with_heading_hold(core: DNNCPG, hold: HeadingHold, **actor_kwargs: Any) -> HeadingHoldPolicy:
+    """A :class:`HeadingHoldPolicy` around ``core``: the actor is a
+    :class:`DNNCPGActor` whose motion state is ``("heading_hold", "command")``."""
+    actor = DNNCPGActor(core, motion_keys=[HOLD_COMMAND_KEY], **actor_kwargs)
+    return HeadingHoldPolicy(HeadingHoldModule(hold), actor)

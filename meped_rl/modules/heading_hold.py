@@ -31,11 +31,12 @@ and the held integral are the anti-windup of a turn the gait cannot follow (e.g.
 ``w_min``/``w_max`` are the command range the network was trained on (``CommandConfig``'s ±0.5 rad/s).
 The gains are chosen from measurements on the evaluation grid (README "Heading hold"): :data:`DEFAULT_GAINS`.
 
-:class:`HeadingHold` is the plain ``nn.Module`` (tensors in and out, scriptable); :class:`HeadingHoldModule`
-is its TensorDict wrapper with the recurrent-state contract of :class:`~meped_rl.modules.actor.DNNCPGActor`
+:class:`HeadingHold` is the plain ``nn.Module`` (tensors in and out, scriptable, torch only: the robot's runner
+uses it, ``meped_rl.export.runner.PolicyRunner.enable_heading_hold``); its TensorDict wrapper
+:class:`~meped_rl.modules.actor.HeadingHoldModule` has the recurrent-state contract of the DNN-CPG actor
 (state ``("heading_hold", "state")`` = (target heading, integral) read, ``("next", "heading_hold", "state")``
-written, re-initialised where ``is_init``, a primer registering it), and :func:`with_heading_hold` puts it in
-front of a DNN-CPG core.
+written, re-initialised where ``is_init``, a primer registering it), and
+:func:`~meped_rl.modules.actor.with_heading_hold` puts it in front of a DNN-CPG core.
 """
 
 from __future__ import annotations
@@ -43,16 +44,10 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
-from tensordict.utils import NestedKey
 from torch import Tensor, nn
-from torchrl.data import Unbounded
-from torchrl.envs import Compose, TensorDictPrimer
 
 #: ``(k_p (1/s), k_i (1/s^2))``: **[choose]** from the gain sweep of README "Heading hold".
 DEFAULT_GAINS: tuple[float, float] = (1.0, 0.5)
-STATE_KEY: tuple[str, str] = ("heading_hold", "state")
-COMMAND_KEY: tuple[str, str] = ("heading_hold", "command")
 STANDING = 1e-3  # |v| (m/s) and |w| (rad/s) below which a command stands still
 
 
@@ -121,58 +116,3 @@ class HeadingHold(nn.Module):
         corrected = (w + self.k_p * error + self.k_i * integral).clamp(self.low, self.high)
         out = torch.stack((v, torch.where(standing, w, corrected)), dim=-1)
         return out, torch.stack((wrap(psi + error), integral), dim=-1)
-
-
-class HeadingHoldModule(TensorDictModuleBase):
-    """TensorDict wrapper of :class:`HeadingHold`: reads ``command``, ``orientation`` and
-    ``("heading_hold", "state")`` (re-initialised to the current heading where ``is_init``), writes
-    ``("heading_hold", "command")`` and ``("next", "heading_hold", "state")``. ``command`` itself is left as
-    the env wrote it, so the rewards and the evaluation see what was asked, the DNN-CPG what the loop makes of
-    it."""
-
-    def __init__(self, hold: HeadingHold, command_key: NestedKey = "command",
-                 orientation_key: NestedKey = "orientation", out_key: NestedKey = COMMAND_KEY) -> None:
-        super().__init__()
-        self.hold = hold
-        self.in_keys = [command_key, orientation_key, STATE_KEY, "is_init"]
-        self.out_keys = [out_key, ("next", *STATE_KEY)]
-
-    def make_tensordict_primer(self) -> TensorDictPrimer:
-        """Primer registering ``("heading_hold", "state")`` ``(2,)`` float32 with the env (zeros at reset)."""
-        return TensorDictPrimer({STATE_KEY: Unbounded(shape=(2,), dtype=torch.float32)}, expand_specs=True)
-
-    def forward(self, tensordict):
-        command_key, orientation_key = self.in_keys[:2]
-        batch = tuple(tensordict.batch_size)
-        orientation = tensordict.get(orientation_key).to(torch.float32)
-        first = self.hold.initial_state(orientation)
-        state = tensordict.get(STATE_KEY, None)
-        is_init = tensordict.get("is_init", None)
-        if state is None:
-            if is_init is None or not bool(is_init.all()):
-                raise KeyError(f"HeadingHoldModule needs the state {STATE_KEY!r} on every step after the first "
-                               "(is_init True); append its make_tensordict_primer() to the env")
-            state = first
-        elif is_init is not None:
-            state = torch.where(is_init.reshape(*batch, 1), first, state)
-        command, state = self.hold(tensordict.get(command_key).to(torch.float32), orientation, state)
-        tensordict.set(self.out_keys[0], command)
-        tensordict.set(self.out_keys[1], state)
-        return tensordict
-
-
-class HeadingHoldPolicy(TensorDictSequential):
-    """:class:`HeadingHoldModule` then a DNN-CPG actor that reads the loop's command; its
-    :meth:`make_tensordict_primer` registers both recurrent states."""
-
-    def make_tensordict_primer(self) -> Compose:
-        return Compose(*(module.make_tensordict_primer() for module in self.module))
-
-
-def with_heading_hold(core: nn.Module, hold: HeadingHold, **actor_kwargs) -> HeadingHoldPolicy:
-    """A :class:`HeadingHoldPolicy` around ``core``: the actor is a
-    :class:`~meped_rl.modules.actor.DNNCPGActor` whose motion state is ``("heading_hold", "command")``."""
-    from meped_rl.modules.actor import DNNCPGActor
-
-    actor = DNNCPGActor(core, motion_keys=[COMMAND_KEY], **actor_kwargs)
-    return HeadingHoldPolicy(HeadingHoldModule(hold), actor)
