@@ -170,9 +170,12 @@ def _sections(args, pre_cfg, pre_metrics, cal_metrics, ddpg, ddpg_cfg, eval_cfg,
         "speed and yaw rate it reaches in MuJoCo). The table's commands (speeds "
         f"{list(eval_cfg.speeds)} m/s{' and the top speed of the command envelope' if eval_cfg.fastest else ''}"
         " x yaw rates "
-        f"{list(eval_cfg.yaw_rates)} rad/s, {eval_cfg.episodes} episodes of {eval_cfg.seconds} s a cell) run on "
+        f"{list(eval_cfg.yaw_rates)} rad/s, {eval_cfg.episodes} episodes of {eval_cfg.seconds} s a cell, the first "
+        f"{eval_cfg.settle} s left out of the tracking figures and kept in the `*_episode` ones) run on "
         f"evaluation seeds from {eval_cfg.seed}, which no training run uses; commands other than the training ones "
-        "measure how far the policy generalises.")
+        "measure how far the policy generalises. Each DNN-CPG runs open loop and behind the heading hold "
+        f"(`meped_rl.modules.heading_hold`, k_p {eval_cfg.heading_hold.k_p}, k_i {eval_cfg.heading_hold.k_i}): "
+        "the IMU heading fed back into the yaw-rate command.")
     train_text = (
         f"Fine-tuning: {ddpg['frames']} env frames in {ddpg['iteration']} collector iterations, {ddpg['updates']} "
         f"gradient updates, {ddpg['wall_time_s']:.0f} s ({ddpg['frames_per_s']:.0f} frames/s while collecting, "
@@ -215,7 +218,8 @@ def _figures(results, curves, pre_cfg, root) -> list[tuple[str, Path]]:
         figs.append(("Pre-training: predicted vs ideal joint trajectories (held-out gait)", trajectories))
     for r in results:
         for p in r.get("plots", []):
-            figs.append((f"{r['policy']} on {r['task']}: {Path(p).stem.replace('_', ' ')}", Path(p)))
+            hold = " + heading hold" if r.get("heading_hold") else ""
+            figs.append((f"{r['policy']}{hold} on {r['task']}: {Path(p).stem.replace('_', ' ')}", Path(p)))
     return figs
 
 
