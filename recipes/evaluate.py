@@ -17,9 +17,10 @@ of one policy x task x variant x randomisation run as robots of one batched env 
 episode ``k`` of cell ``c`` is robot seed ``seed + c * episodes + k``, the same for every policy, and ``seed`` must
 lie in the evaluation seeds (``meped_rl.envs.arena.EVALUATION_SEEDS``), which no training run draws.
 
-The tracking figures (speed, yaw rate, their errors, heading drift, COT) leave out the first ``settle``
-seconds of each episode (2 s: the start from the zero pose, the window the calibration measures after; the
-gait library's labels leave out 1.5 s); each is also in the row over the whole episode as ``<key>_episode``.
+The tracking figures (speed, yaw rate, their errors, COT) leave out the first ``settle`` seconds of each
+episode (2 s: the start from the zero pose, the window the calibration measures after; the gait library's
+labels leave out 1.5 s); each is also in the row over the whole episode as ``<key>_episode``. The heading drift
+is over the whole episode (``meped_rl.training.evaluation``).
 
 Writes outputs/<run>/eval/: ``results.json`` (one row per cell: ``policy``, ``task``, ``variant``,
 ``randomization``, ``heading_hold``, ``command``, ``forward_speed``, ``yaw_rate``, ``speed_error``, ``yaw_rate_error``,
@@ -90,7 +91,7 @@ PRESETS: dict[str, list[str]] = {
              "randomization=[false]", "heading_hold.enabled=[false,true]", "episodes=5", "seconds=8.0"],
 }
 #: Figures also reported over the whole episode (``<key>_episode``), start from the zero pose included.
-EPISODE_KEYS = ("forward_speed", "speed_error", "yaw_rate", "yaw_rate_error", "heading_drift", "cot")
+EPISODE_KEYS = ("forward_speed", "speed_error", "yaw_rate", "yaw_rate_error", "cot")
 RESULT_KEYS = ("policy", "task", "variant", "randomization", "heading_hold", "command", "forward_speed", "yaw_rate",
                "speed_error", "yaw_rate_error", "falls", "episodes", "cot")
 

@@ -119,6 +119,9 @@ def test_settle_leaves_the_start_out_of_the_tracking_window():
     assert float(steady["forward_speed"][0]) == pytest.approx(v, rel=0.01)
     assert float(whole["forward_speed"][0]) == pytest.approx(2.5 * v / 3, rel=0.01)
     assert whole["seconds"].tolist() == steady["seconds"].tolist() == pytest.approx([3.0])  # the episode's length
+    # the heading drift is the whole episode's in both: 0.2 rad turned over the 0.5 m walked
+    assert float(steady["heading_drift"][0]) == float(whole["heading_drift"][0])
+    assert float(whole["heading_drift"][0]) == pytest.approx(math.degrees(0.1 * 2.0) / (0.5 * v + 2 * v), rel=1e-4)
     with pytest.raises(ValueError, match="settle"):
         episode_metrics(td, settle=-1.0)
 

@@ -5,11 +5,14 @@ gait library (:class:`meped_rl.gaits.controller.GaitController`), all as TensorD
 deterministic exploration.
 
 Per episode (up to and including its first ``done`` step), from MuJoCo's own quantities, for the
-command ``[v_forward, yaw_rate]`` of ``meped_rl.envs.command`` (fixed or a scripted sequence). The tracking
-figures (``forward_speed``, ``yaw_rate``, the mean command, ``heading_drift``, ``cot``) are measured over the
-steps after the first ``settle`` seconds (:func:`episode_metrics`; 0 by default: the whole episode), the
-window the gait library's labels (1.5 s warm-up) and the calibration (2 s) measure after the start from the
-zero pose; the others over the whole episode:
+command ``[v_forward, yaw_rate]`` of ``meped_rl.envs.command`` (fixed or a scripted sequence). The rates
+(``forward_speed``, ``yaw_rate``, the mean command, ``cot``) are measured over the steps after the first
+``settle`` seconds (:func:`episode_metrics`; 0 by default: the whole episode), the window the gait library's
+labels (1.5 s warm-up) and the calibration (2 s) measure after the start from the zero pose; the others over
+the whole episode. **[choose]** ``heading_drift`` too: it is how far the heading ends from where it started,
+and behind a heading hold (``meped_rl.modules.heading_hold``) a window after the start would measure the
+loop's correction of the start's deviation instead (e.g. 7.6 deg/m at 0.03 m/s, against 2.8 over the episode):
+
 
 - ``forward_speed``: the base's displacement along its heading, step by step (each step's displacement
   projected on the heading halfway through it), over the elapsed time (m/s); ``yaw_rate``: the change
@@ -191,6 +194,7 @@ def episode_metrics(td: TensorDictBase, variant: str = "simplified", settle: flo
     seconds = m.sum(-1) * CONTROL_TIMESTEP
     forward = (along * m).sum(-1)
     heading_change = (turn * m).sum(-1)
+    episode_turn = (turn * m_all).sum(-1)
     command = (td["command"].double() * m[..., None]).sum(-2) / m.sum(-1, keepdim=True).clamp_min(1.0)
     fell = (nxt["terminated"].reshape(td.shape) & mask).any(-1)
     p_mech, p_elec = servo_power(nxt["actuator_force"].double(), nxt["joint_vel"].double())
@@ -203,9 +207,9 @@ def episode_metrics(td: TensorDictBase, variant: str = "simplified", settle: flo
                                          nxt["foot_pos"][..., :2].double(), nxt["foot_contact"] > 0.5)
     counted = polygon & mask
     zmp_inside = (inside & counted).sum(-1).double() / counted.sum(-1).clamp_min(1).double()
-    path = (step.norm(dim=-1) * m).sum(-1)
+    path = (step.norm(dim=-1) * m_all).sum(-1)
     return {"forward_speed": forward / seconds, "yaw_rate": heading_change / seconds,
-            "heading_drift": torch.rad2deg(heading_change.abs()) / path.clamp_min(1e-6),
+            "heading_drift": torch.rad2deg(episode_turn.abs()) / path.clamp_min(1e-6),
             "lateral_drift": (disp * left).sum(-1), "fell": fell,
             "cot": cot, "stability": stability, "zmp_inside": zmp_inside,
             "seconds": length.double() * CONTROL_TIMESTEP,

@@ -31,8 +31,8 @@ heading_hold:              # meped_rl.modules.heading_hold: the IMU heading fed 
   k_i: 0.5                 # 1/s^2, on the heading error's integral
 episodes: 20               # per cell
 seconds: 8.0               # per episode
-settle: 2.0                # s left out of the tracking figures (the start from the zero pose; the calibration's
-                           # window); each row has them over the whole episode too (<key>_episode)
+settle: 2.0                # s left out of the speed, yaw-rate and COT figures (the start from the zero pose; the
+                           # calibration's window); each row has them over the whole episode too (<key>_episode)
 max_robots: 256            # robots of one batched env (the cells' episodes are split into envs of this size)
 reward_weights:            # the locomotion reward whose terms the metrics read (stability, ZMP)
   stability: 10.0
