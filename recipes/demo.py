@@ -52,7 +52,8 @@ QUICK = {
     "calibrate": ["calibration.speeds=[0.0,0.1]", "calibration.yaw_rates=[0.0,0.3]", "calibration.episodes=1",
                   "calibration.seconds=1.2", "calibration.settle=0.2", "calibration.rounds=1",
                   "calibration.samples=20", "calibration.iterations=5", "figures=false"],
-    "eval": ["preset=quick", "episodes=2", "seconds=0.4", "video.seconds=0.2", "video.height=48", "video.width=64"],
+    "eval": ["preset=quick", "episodes=2", "seconds=0.4", "settle=0.2", "heading_hold.enabled=[false,true]",
+             "video.seconds=0.2", "video.height=48", "video.width=64"],
 }
 
 

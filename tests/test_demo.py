@@ -17,13 +17,14 @@ def test_quick_demo_writes_the_report(tmp_path):
     report = (root / "report.md").read_text()
     for policy in ("scripted", "pretrained", "calibrated", "ddpg"):
         for task in ("walk", "rough"):
-            assert f"| {policy} | {task} |" in report
+            assert f"| {policy} | off | {task} |" in report  # open loop
+            assert (f"| {policy} | on | {task} |" in report) == (policy != "scripted")  # the DNN-CPGs held too
     assert "video.mp4" in report and (root / "eval" / "video.mp4").stat().st_size > 0
     assert "training_curves.png" in report and (root / "ddpg" / "training_curves.png").is_file()
     for line in report.splitlines():  # every linked figure exists
         if line.startswith("!["):
             assert (root / line.split("](")[1].rstrip(")")).is_file(), line
     results = json.loads((root / "eval" / "results.json").read_text())
-    assert len(results) == 8 and all(r["episodes"] == 2 for r in results)
+    assert len(results) == 14 and all(r["episodes"] == 2 for r in results)  # 4 open-loop policies + 3 held, 2 tasks
     calibration = json.loads((root / "calibrate" / "metrics.json").read_text())
     assert len(calibration["rounds"]) == 2 and "Command calibration" in report
