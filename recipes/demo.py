@@ -1,10 +1,11 @@
 """`make demo`: short pre-training, DDPG fine-tuning, evaluation and outputs/<run>/report.md, end to end.
 
-    .venv/bin/python recipes/demo.py --run demo           # ~15 min on 2 CPU cores
+    .venv/bin/python recipes/demo.py --run demo           # ~10 min on 2 CPU cores
     .venv/bin/python recipes/demo.py --run tiny --quick   # a seconds-long smoke run of the same pipeline
 
 Stages (each the recipe's own functions with the recipe's config file plus the overrides below):
-1. `pretrain.py` Experiment 9, shortened (the supervised fit converges in a few hundred steps);
+1. `pretrain.py` Experiment 9 with its config file's 3000 + 600 iterations (a shorter fit, 400 + 150, converged
+   on the trajectory loss but left the fastest trot of the gait library out of the calibrated network's reach);
 2. `calibrate.py`: the closed-loop command calibration of that network's motion encoder;
 3. `train_ddpg.py` from the calibrated checkpoint over the whole command space, the first 10 of its config
    file's 60 iterations (`DDPG_OVERRIDES`);
@@ -33,7 +34,7 @@ from meped_rl.training.report import plot_training_curves, text_table, write_rep
 
 HERE = Path(__file__).resolve().parent
 
-PRETRAIN_OVERRIDES = ["full.iterations=400", "full.encoder_iterations=150", "progress=false"]
+PRETRAIN_OVERRIDES = ["progress=false"]  # pretrain.yaml's Experiment 9 as it is (3000 + 600 iterations)
 #: The first 10 of train_ddpg.yaml's 60 iterations (``collector.total_frames`` only stops the run: the 10 are that
 #: run's first 10, number for number). In the 60-iteration TD3 run from the demo's calibrated network (seed 0)
 #: model selection kept iteration 10, the only one meeting the criterion; at iterations 20-50 the selection
@@ -83,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     load: dict[str, str] = {"start": _load_average()}
     t0 = time.perf_counter()
 
-    # 1. pre-training (Experiment 9, shortened)
+    # 1. pre-training (Experiment 9)
     from meped_rl.training.pretrain_run import SCHEMA as PRETRAIN_SCHEMA
     from meped_rl.training.pretrain_run import check_consistency, run_pretraining
 
@@ -193,7 +194,7 @@ def _sections(args, pre_cfg, pre_metrics, cal_metrics, ddpg, ddpg_cfg, eval_cfg,
         "Stage wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in stage_times.items()) +
         f". CPU: {os.cpu_count()} cores ({platform.processor() or platform.machine()}), torch threads "
         f"{ddpg_cfg.threads}; load average (1/5/15 min) " + "; ".join(f"{k}: {v}" for k, v in load.items()) + ".")
-    pre_text = (f"Pre-training (Experiment 9, shortened): final trajectory NMSE {pre['final']['trajectory_nmse']:.2e},"
+    pre_text = (f"Pre-training (Experiment 9): final trajectory NMSE {pre['final']['trajectory_nmse']:.2e},"
                 f" held-out NMSE {pre['heldout']['trajectory_nmse']:.2e}, {pre['wall_time_s']:.0f} s.")
     first, last = cal_metrics["rounds"][0], cal_metrics["rounds"][-1]
     cal_text = (f"Command calibration (`meped_rl/training/calibration.py`): {len(cal_metrics['rounds']) - 1} rounds "

@@ -47,8 +47,10 @@ full:                   # Experiments 5-10: Fig. 3.8 network (no vision), the DD
     theta_hip: [0.15, 0.49]    # rad (peak hip speed pi theta_h / T_sw: 10.3 rad/s at the fast end)
     theta_knee: [0.3, 0.47]    # rad (peak knee speed pi theta_k / T_sw: 9.8 rad/s at the fast end)
     max_joint_speed: 10.47     # rad/s, the SG90 no-load speed of the MJCF (assets/meped/README.md)
-  encoder_iterations: 300    # procedure 2: motion-encoder-only phase
-  iterations: 1000      # Adam steps of the (main) phase
+  encoder_iterations: 600    # procedure 2: motion-encoder-only phase
+  iterations: 3000      # Adam steps of the (main) phase: 400 / 150 left the fastest library trot out of
+                        # reach (the calibrated network topped at 0.211 m/s for 0.24), 1000 / 300 at 0.216,
+                        # 3000 / 600 at 0.225 m/s (45 s on 2 cores; README "What make demo shows")
   lr_decay: 0.95        # x0.95 ...
   lr_decay_every: 20    # ... every 20 steps (experiments 5, 6, 9)
   model:
