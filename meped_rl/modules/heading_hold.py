@@ -1,11 +1,11 @@
 """Heading hold: an outer loop on the IMU that makes the yaw-rate command a heading the robot keeps.
 
 The DNN-CPG takes ``[v_forward, yaw_rate]`` open loop: a zero yaw rate is a gait without steering, and any
-asymmetry of the gait, the ground or the payload turns the robot slowly (1.5-9.4 deg/m at 0.1 m/s, 4.4-13.8
-with domain randomisation, README "Commandable locomotion"). Issue 10 asks for less than 5 deg/m. This loop
-closes it on the IMU's heading:
+asymmetry of the gait, the ground or the payload turns the robot slowly (up to 7.7 deg/m at omega = 0 on the
+evaluation grid, 13.8 for the previous release's network: README "Measured"). Issue 10 asks for less than
+5 deg/m. This loop closes it on the IMU's heading:
 
-    psi_k   = atan2(2 (w z + x y), 1 - 2 (y^2 + z^2))           heading of the IMU quaternion q_k = (w, x, y, z)
+    psi_k   = atan2(2 (w z + x y), w^2 + x^2 - y^2 - z^2)       heading of the IMU quaternion q_k = (w, x, y, z)
     t_k     = t_{k-1} + w_cmd,k dt                            target heading, the integral of the command
     e_k     = clip(wrap(t_k - psi_k), -e_max, e_max)          heading error; t_k <- psi_k + e_k (anti-windup)
     s_k     = clip(s_{k-1} + e_k dt, -s_max, s_max)           its integral (only with k_i > 0), held while
