@@ -299,7 +299,7 @@ class HeadingHoldModule(TensorDictModuleBase):
         """Primer registering ``("heading_hold", "state")`` ``(2,)`` float32 with the env (zeros at reset)."""
         return TensorDictPrimer({HOLD_STATE_KEY: Unbounded(shape=(2,), dtype=torch.float32)}, expand_specs=True)
 
-    def forward(self, tensordict):
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         command_key, orientation_key = self.in_keys[:2]
         batch = tuple(tensordict.batch_size)
         orientation = tensordict.get(orientation_key).to(torch.float32)
@@ -324,6 +324,7 @@ class HeadingHoldPolicy(TensorDictSequential):
     :meth:`make_tensordict_primer` registers both recurrent states."""
 
     def make_tensordict_primer(self) -> Compose:
+        """The hold's primer, then the actor's."""
         return Compose(*(module.make_tensordict_primer() for module in self.module))
 
 
