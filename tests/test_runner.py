@@ -443,6 +443,8 @@ def test_heading_hold_steps_like_the_loop_in_front_of_the_eager_policy(artefacts
     with pytest.raises(ValueError, match="yaw_rate"):
         runner.step(obs[0].numpy(), np.array([0.05, 3.0], dtype=np.float32))
     assert torch.equal(runner._hold_state, state)
+    with pytest.raises(ValueError, match="batch mismatch"):  # checked before the loop, as without it
+        runner.step(torch.cat([obs, obs]), cmd)
     runner.reset()  # a new episode: the target restarts at the next step's heading (1 rad, not the old target)
     first = runner.step(_yawed(obs, 1.0)[0].numpy(), cmd[0].numpy())
     e = 0.1 * 0.02  # the first step's error: the target moved by the commanded yaw rate over one step

@@ -202,6 +202,7 @@ class PolicyRunner:
         self.state = self.initial_state(1)
         self.heading_hold: HeadingHold | None = None
         self._hold_state: torch.Tensor | None = None
+        self._orientation = slice(0, 0)  # the observation's quaternion, set by enable_heading_hold
 
     def _probe(self) -> None:
         """One step from the initial state on a neutral input: output widths as the metadata says."""
@@ -295,10 +296,13 @@ class PolicyRunner:
         self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Pure step: ``(observation [B, D], command [B, 2], cpg_state [B, n, 2]) -> (action, next_state)``."""
-        return self._step(observation, command, cpg_state, check_state=True)
+        action, next_state, _ = self._step(observation, command, cpg_state, check_state=True)
+        return action, next_state
 
-    def _step(self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor,
-              check_state: bool) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    def _step(self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor, check_state: bool,
+              hold: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:  # fmt: skip
+        """Checked inputs -> (action, next CPG state, next heading-hold state or None); with ``hold`` the command,
+        once checked against the artefact's limits as it was asked, goes through :attr:`heading_hold` first."""
         obs = self._check(observation, self.obs_layout, self.obs_size, "observation")
         cmd = self._check(command, self.cmd_layout, self.cmd_size, "command")
         state = cpg_state if not check_state else torch.as_tensor(cpg_state, dtype=torch.float32)
@@ -312,6 +316,12 @@ class PolicyRunner:
             rows = sorted({int(i) for i in torch.nonzero(~torch.isfinite(state))[:, 0]})
             raise ValueError(f"cpg_state has non-finite entries (batch rows {rows}); restart with reset()")
         self._check_command_limits(cmd)
+        hold_state = None
+        if hold:
+            q = obs[:, self._orientation]
+            start = self._hold_state if self._hold_state is not None else self.heading_hold.initial_state(q)
+            with torch.no_grad():
+                cmd, hold_state = self.heading_hold(cmd, q, start)
         if self._needs_no_grad:
             with torch.no_grad():
                 action, next_state = self.program(obs, cmd, state)
@@ -324,7 +334,7 @@ class PolicyRunner:
                         f"{self.source}: the policy produced a non-finite {name} from finite inputs; no joint "
                         "target is returned (stop sending: the servo bridge's watchdog holds position)"
                     )
-        return action, next_state
+        return action, next_state, hold_state
 
     def step(self, observation: ArrayLike, command: ArrayLike) -> np.ndarray:
         """One control step from the held CPG state; returns the joint targets (rad), ``[8]`` for a
@@ -332,17 +342,9 @@ class PolicyRunner:
         single = np.ndim(observation) == 1
         if single and self.state.shape[0] != 1:
             raise ValueError(f"runner holds a batch of {self.state.shape[0]} states; pass (B, {self.obs_size})")
-        hold_state = None
-        if self.heading_hold is not None:
-            observation = self._check(observation, self.obs_layout, self.obs_size, "observation")
-            command = self._check(command, self.cmd_layout, self.cmd_size, "command")
-            self._check_command_limits(command)  # what was asked, before the loop changes it
-            q = observation[:, self._orientation]
-            state = self._hold_state if self._hold_state is not None else self.heading_hold.initial_state(q)
-            with torch.no_grad():
-                command, hold_state = self.heading_hold(command, q, state)
         # the held state is the program's own last output, already checked finite
-        action, self.state = self._step(observation, command, self.state, check_state=False)
+        action, self.state, hold_state = self._step(observation, command, self.state, check_state=False,
+                                                    hold=self.heading_hold is not None)
         if hold_state is not None:
             self._hold_state = hold_state
         out = action.numpy()

@@ -54,7 +54,9 @@ STANDING = 1e-3  # |v| (m/s) and |w| (rad/s) below which a command stands still
 def heading(orientation: Tensor) -> Tensor:
     """Heading angle (rad, counter-clockwise from world x) of the body x axis projected on the ground, from
     quaternions ``[..., 4]`` (w, x, y, z; need not be normalised): ``atan2`` of the rotation matrix's first
-    column."""
+    column. The same angle as :func:`meped_rl.kinematics.yaw` for unit quaternions; a copy here because this
+    module stays scriptable and importable without the kinematics package (pytorch-kinematics, MuJoCo), which
+    the robot's torch-only runner must not load."""
     w, x, y, z = orientation.unbind(-1)
     return torch.atan2(2 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
