@@ -1,6 +1,6 @@
 """`make demo`: short pre-training, DDPG fine-tuning, evaluation and outputs/<run>/report.md, end to end.
 
-    .venv/bin/python recipes/demo.py --run demo           # ~10 min on 2 CPU cores
+    .venv/bin/python recipes/demo.py --run demo           # ~12 min on 2 CPU cores (11.5 measured)
     .venv/bin/python recipes/demo.py --run tiny --quick   # a seconds-long smoke run of the same pipeline
 
 Stages (each the recipe's own functions with the recipe's config file plus the overrides below):
