@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import binascii
 import os
+import re
 import select
 import struct
 import threading
@@ -23,10 +24,19 @@ from meped_rl.assets import actuator_ranges
 from meped_rl.bridge import protocol as P
 from meped_rl.bridge.fake_device import PtyFakeDevice
 from meped_rl.bridge.firmware_model import WATCHDOG_MS, BridgeState
-from meped_rl.bridge.serial_bridge import DEVICE_BOOT_WAIT_S, SerialBridge, default_boot_wait, open_port
+from meped_rl.bridge.serial_bridge import (
+    ACK_TIMEOUT_MAX_S,
+    BOOT_WAIT_MAX_S,
+    DEVICE_BOOT_WAIT_S,
+    MAX_MISSED_ACKS_MAX,
+    RECONNECT_TIMEOUT_MAX_S,
+    SerialBridge,
+    default_boot_wait,
+    open_port,
+)
 
 RANGES = actuator_ranges("meped")  # the ranges firmware/meped_servo_bridge/joint_config.h holds
-ACK_S = 2.0  # ack timeout where an ack is expected: ample for a loaded 2-core machine
+ACK_S = ACK_TIMEOUT_MAX_S  # ack timeout where an ack is expected: the most allowed, ample for a loaded machine
 
 
 class ManualClock:
@@ -275,3 +285,76 @@ def test_motion_frames_reach_the_dnn_cpg_firmware_model(tmp_path, clock):
         assert model.restarts == 1 and model.step_due(clock())
     finally:
         dev.stop()
+
+
+# -- every wait bounded ---------------------------------------------------------------------------------------
+_SECONDS = {"ack_timeout_s": (ACK_TIMEOUT_MAX_S, False), "reconnect_timeout_s": (RECONNECT_TIMEOUT_MAX_S, False),
+            "boot_wait_s": (BOOT_WAIT_MAX_S, True)}  # fmt: skip
+_NOT_SECONDS = [float("nan"), float("inf"), float("-inf"), -1.0, 1e9, True, False, "0.1", 1j, [0.1], np.float64("nan")]
+
+
+@pytest.mark.parametrize("name", sorted(_SECONDS))
+def test_every_wait_is_checked_at_construction_and_on_assignment(name):
+    high, zero_ok = _SECONDS[name]
+    bad = [*_NOT_SECONDS, np.nextafter(high, np.inf), high * (1 + 1e-7)] + ([] if zero_ok else [0.0, 0])
+    if name == "ack_timeout_s":
+        bad.append(None)  # (None is boot_wait_s's default: the port's)
+    for value in bad:
+        bound = re.escape(repr(high))
+        message = rf"^{name} must be a number of seconds in [\[(]0, {bound}\], got {re.escape(repr(value))}"
+        with pytest.raises(ValueError, match=message) as err:
+            SerialBridge("loop://", **{name: value})
+        if isinstance(value, float) and value > high:  # the message tells the value from the bound
+            assert repr(value) != repr(high) and repr(value) in str(err.value)
+    bridge = SerialBridge("loop://", **{name: high})
+    assert getattr(bridge, name) == high
+    for value in bad:
+        with pytest.raises(ValueError, match=f"^{name} must be"):
+            setattr(bridge, name, value)
+        assert getattr(bridge, name) == high  # unchanged
+    setattr(bridge, name, np.float32(high / 2))  # numpy numbers are numbers
+    assert getattr(bridge, name) == high / 2 and type(getattr(bridge, name)) is float
+
+
+def test_missed_ack_count_and_baudrate_are_integers_in_range():
+    for value in (0, -1, MAX_MISSED_ACKS_MAX + 1, 2.0, True, float("nan"), "3", None):
+        with pytest.raises(ValueError, match=rf"^max_missed_acks must be an integer in \[1, {MAX_MISSED_ACKS_MAX}\], "
+                                             rf"got {re.escape(repr(value))}$"):  # fmt: skip
+            SerialBridge("loop://", max_missed_acks=value)
+    assert SerialBridge("loop://", max_missed_acks=np.int64(MAX_MISSED_ACKS_MAX)).max_missed_acks == MAX_MISSED_ACKS_MAX
+    for value in (0, 115200.0, True, "115200"):
+        with pytest.raises(ValueError, match="^baudrate must be an integer"):
+            SerialBridge("loop://", baudrate=value)
+
+
+def test_bounds_suit_the_control_loop():
+    assert 5 * WATCHDOG_MS / 1000 == ACK_TIMEOUT_MAX_S  # five watchdog periods, fifty 20 ms periods
+    assert DEVICE_BOOT_WAIT_S < BOOT_WAIT_MAX_S <= RECONNECT_TIMEOUT_MAX_S <= 10.0
+
+
+def test_a_silent_device_costs_one_bounded_wait(device):
+    # A hung board (the fake, muted): each send returns None after the ack timeout; the reconnect after
+    # max_missed_acks re-opens within its own bound; nothing waits past max_send_s.
+    with SerialBridge(device.port, ack_timeout_s=0.05, max_missed_acks=2, reconnect_timeout_s=0.5) as bridge:
+        device.mute = True
+        for _ in range(3):
+            t0 = time.monotonic()
+            assert bridge.send(np.zeros(8)) is None
+            elapsed = time.monotonic() - t0
+            assert 0.05 <= elapsed < bridge.max_send_s + 0.5  # (slack: a loaded machine's scheduling)
+        assert bridge.stats.reconnects == 1 and bridge.stats.missed == 3
+
+
+def test_reopening_stops_at_its_deadline():
+    calls = []
+
+    def failing(port, baudrate, timeout):
+        calls.append(time.monotonic())
+        raise serial.SerialException("no such device")
+
+    bridge = SerialBridge("/dev/ttyMEPED-absent", reconnect_timeout_s=0.3, boot_wait_s=0, opener=failing)
+    t0 = time.monotonic()
+    with pytest.raises(ConnectionError, match=r"within 0\.3 s: no such device"):
+        bridge.open()
+    assert 0.3 <= time.monotonic() - t0 < 0.3 + 0.5 and len(calls) > 2
+    assert calls[-1] - t0 >= 0.3  # the last try is at (not before) the deadline: the pause was cut to it

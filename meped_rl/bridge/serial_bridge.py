@@ -34,10 +34,30 @@ robot falls) until the first valid frame, and frames sent meanwhile go to the bo
   board behind a URL (``rfc2217://``);
 - a reconnect costs the robot its posture: set ``max_missed_acks`` well above what the host drops
   under load, and stand the robot up again after ``stats.reconnects`` grew.
+
+Every wait is bounded. The waits are parameters, checked when set (at construction and on assignment):
+real numbers of seconds (not booleans), finite, within their ranges, ``ValueError`` naming the
+parameter, the value and the range otherwise:
+
+- ``ack_timeout_s`` in (0, ``ACK_TIMEOUT_MAX_S`` = 1.0] s: five of the firmware's 200 ms watchdog
+  periods, fifty 20 ms control periods; waiting longer for one ack is no control loop's;
+- ``reconnect_timeout_s`` in (0, ``RECONNECT_TIMEOUT_MAX_S`` = 10.0] s: a re-enumerating USB device
+  is back within a few seconds;
+- ``boot_wait_s`` in [0, ``BOOT_WAIT_MAX_S`` = 5.0] s: above ``DEVICE_BOOT_WAIT_S`` (2.0 s, the Mega
+  bootloader's ~1.5 s with margin), room for a slower bootloader;
+- ``max_missed_acks`` an integer in [1, ``MAX_MISSED_ACKS_MAX`` = 1000] (20 s of silence at 50 Hz).
+
+Each loop has a deadline: waiting for an ack ends after ``ack_timeout_s`` (each read is given the
+time left), a write after ``write_timeout_s(ack_timeout_s)`` (pyserial's write timeout), re-opening
+after ``reconnect_timeout_s`` (each retry pause cut to the time left). So ``send`` returns or raises
+within ``max_send_s`` = write timeout + ack timeout + reconnect timeout + boot wait (plus the
+scheduler's and the opener's own latency).
 """
 
 from __future__ import annotations
 
+import math
+import numbers
 import os
 import time
 from collections.abc import Callable
@@ -64,13 +84,47 @@ from meped_rl.bridge.protocol import (
 
 DEFAULT_BAUD = 115_200  # firmware/meped_servo_bridge/servo_config.h: BRIDGE_BAUD
 DEVICE_BOOT_WAIT_S = 2.0  # > the Mega bootloader's ~1.5 s after a reset (module docstring)
+ACK_TIMEOUT_MAX_S = 1.0  # the bounds of the waits (module docstring)
+RECONNECT_TIMEOUT_MAX_S = 10.0
+BOOT_WAIT_MAX_S = 5.0
+MAX_MISSED_ACKS_MAX = 1000
+WRITE_TIMEOUT_MIN_S = 0.1  # a frame (24 to 255 bytes at 115200 baud: at most 22 ms) is written well within
+
+
+def write_timeout_s(ack_timeout_s: float) -> float:
+    """pyserial's write timeout of a port opened with ack timeout ``ack_timeout_s``: the larger of the
+    two and ``WRITE_TIMEOUT_MIN_S``."""
+    return max(ack_timeout_s, WRITE_TIMEOUT_MIN_S)
+
+
+def check_seconds(name: str, value: object, high: float, zero_ok: bool = False) -> float:
+    """``value`` as float seconds, or ``ValueError`` naming ``name``, the value and the allowed range:
+    a real number (not a bool), finite, in ``(0, high]`` (``[0, high]`` with ``zero_ok``). Bounds are
+    printed with ``repr``, so a value just beyond one is not shown equal to it."""
+    low = "[0" if zero_ok else "(0"
+    allowed = f"a number of seconds in {low}, {high!r}]"
+    if not isinstance(value, numbers.Real) or isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be {allowed}, got {value!r} ({type(value).__name__})")
+    v = float(value)
+    if not math.isfinite(v) or v > high or v < 0 or (v == 0 and not zero_ok):
+        raise ValueError(f"{name} must be {allowed}, got {value!r}")
+    return v
+
+
+def check_count(name: str, value: object, low: int, high: int) -> int:
+    """``value`` as int, or ``ValueError`` naming ``name``, the value and ``[low, high]``: an integer
+    (not a bool, not a float)."""
+    if not isinstance(value, numbers.Integral) or isinstance(value, (bool, np.bool_)) or not low <= value <= high:
+        raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
+    return int(value)
 
 
 def open_port(port: str, baudrate: int, timeout: float) -> serial.SerialBase:
     """Open ``port`` (device path or pyserial URL) with DTR de-asserted from the start, so that
-    pyserial does not assert it and reset the Arduino (module docstring: the kernel may still)."""
+    pyserial does not assert it and reset the Arduino (module docstring: the kernel may still).
+    ``timeout``: the read timeout (s); writes time out after ``write_timeout_s(timeout)``."""
     s = serial.serial_for_url(
-        port, baudrate=baudrate, timeout=timeout, write_timeout=max(timeout, 0.1), do_not_open=True
+        port, baudrate=baudrate, timeout=timeout, write_timeout=write_timeout_s(timeout), do_not_open=True
     )
     s.dtr = False  # applied by open()
     s.open()
@@ -106,14 +160,21 @@ class SerialBridge:
         ranges: joint ranges ``[8, 2]`` rad (from the artefact metadata), finite with low <= high
             (``ValueError`` otherwise); targets are clamped to them before sending. The firmware
             clamps again to its compiled-in ranges.
-        baudrate: must match the firmware (115200).
-        ack_timeout_s: how long ``send`` waits for the ack (keep it well under the control period).
-        max_missed_acks: consecutive unanswered frames before the port is re-opened.
-        reconnect_timeout_s: how long re-opening is retried before ``ConnectionError``.
+        baudrate: must match the firmware (115200); a positive integer.
+        ack_timeout_s: how long ``send`` waits for the ack (keep it well under the control period),
+            in (0, ``ACK_TIMEOUT_MAX_S`` = 1.0] s.
+        max_missed_acks: consecutive unanswered frames before the port is re-opened, an integer in
+            [1, ``MAX_MISSED_ACKS_MAX`` = 1000].
+        reconnect_timeout_s: how long re-opening is retried before ``ConnectionError``, in
+            (0, ``RECONNECT_TIMEOUT_MAX_S`` = 10.0] s.
         boot_wait_s: pause after each open before the first frame, while the bootloader of a board
             that the open reset runs (module docstring); ``None``: ``default_boot_wait(port)``, i.e.
-            2.0 s for a device path, 0 for a URL or a pseudo-terminal.
+            2.0 s for a device path, 0 for a URL or a pseudo-terminal; else in
+            [0, ``BOOT_WAIT_MAX_S`` = 5.0] s.
         opener: callable ``(port, baudrate, timeout) -> serial.SerialBase``; ``open_port`` by default.
+
+    Each bound is checked at construction and when the attribute is assigned later (``ValueError``
+    naming the parameter, the value and the allowed range; module docstring).
     """
 
     def __init__(
@@ -129,13 +190,9 @@ class SerialBridge:
     ) -> None:
         if boot_wait_s is None:
             boot_wait_s = default_boot_wait(port)
-        if ack_timeout_s <= 0 or reconnect_timeout_s <= 0 or boot_wait_s < 0:
-            raise ValueError("ack_timeout_s and reconnect_timeout_s must be > 0 and boot_wait_s >= 0")
-        if max_missed_acks < 1:
-            raise ValueError(f"max_missed_acks must be >= 1, got {max_missed_acks}")
         self.port_name = port
         self.ranges = None if ranges is None else check_ranges(ranges)
-        self.baudrate = baudrate
+        self.baudrate = check_count("baudrate", baudrate, 1, 1 << 31)
         self.ack_timeout_s = ack_timeout_s
         self.max_missed_acks = max_missed_acks
         self.reconnect_timeout_s = reconnect_timeout_s
@@ -148,6 +205,45 @@ class SerialBridge:
         self._missed_in_row = 0
         self.stats = BridgeStats()
 
+    # -- the bounded waits (module docstring) -------------------------------------------------------
+    @property
+    def ack_timeout_s(self) -> float:
+        return self._ack_timeout_s
+
+    @ack_timeout_s.setter
+    def ack_timeout_s(self, value: float) -> None:
+        self._ack_timeout_s = check_seconds("ack_timeout_s", value, ACK_TIMEOUT_MAX_S)
+
+    @property
+    def reconnect_timeout_s(self) -> float:
+        return self._reconnect_timeout_s
+
+    @reconnect_timeout_s.setter
+    def reconnect_timeout_s(self, value: float) -> None:
+        self._reconnect_timeout_s = check_seconds("reconnect_timeout_s", value, RECONNECT_TIMEOUT_MAX_S)
+
+    @property
+    def boot_wait_s(self) -> float:
+        return self._boot_wait_s
+
+    @boot_wait_s.setter
+    def boot_wait_s(self, value: float) -> None:
+        self._boot_wait_s = check_seconds("boot_wait_s", value, BOOT_WAIT_MAX_S, zero_ok=True)
+
+    @property
+    def max_missed_acks(self) -> int:
+        return self._max_missed_acks
+
+    @max_missed_acks.setter
+    def max_missed_acks(self, value: int) -> None:
+        self._max_missed_acks = check_count("max_missed_acks", value, 1, MAX_MISSED_ACKS_MAX)
+
+    @property
+    def max_send_s(self) -> float:
+        """The longest one ``send`` waits before it returns or raises (module docstring): write
+        timeout, ack timeout, reconnect timeout and boot wait, plus scheduling latency."""
+        return write_timeout_s(self.ack_timeout_s) + self.ack_timeout_s + self.reconnect_timeout_s + self.boot_wait_s
+
     # -- connection -------------------------------------------------------------------------------
     def open(self) -> SerialBridge:
         """Open the port (retrying until ``reconnect_timeout_s``); returns self."""
@@ -159,12 +255,13 @@ class SerialBridge:
                 break
             except (serial.SerialException, OSError) as e:
                 last_error = e
-                if time.monotonic() >= deadline:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
                     raise ConnectionError(
-                        f"cannot open serial port {self.port_name!r} within {self.reconnect_timeout_s} s: "
+                        f"cannot open serial port {self.port_name!r} within {self.reconnect_timeout_s!r} s: "
                         f"{last_error}"
                     ) from e
-                time.sleep(0.05)
+                time.sleep(min(0.05, remaining))
         if self.boot_wait_s:
             time.sleep(self.boot_wait_s)
         self._port.reset_input_buffer()
