@@ -299,6 +299,30 @@ def test_motion_core_matches_the_python_model(motion):
     assert states == {1, 2} and steps > 100 and model.restarts > 1 and model.stale > 0
 
 
+@pytest.mark.xfail(strict=True, reason="motion_core.c does not yet check a frame's values (MotionFirmwareModel, "
+                   "the specification, drops non-finite and absurd ones): it must, and then this marker goes")
+def test_motion_core_drops_forged_frames_as_the_model_does(motion):
+    from meped_rl.bridge.firmware_model import MotionFirmwareModel
+
+    so, Motion, layout, m, k = motion
+    q = P.ranges_to_fixed(RANGES)
+    c = Motion()
+    so.motion_init(ctypes.byref(c), (ctypes.c_int16 * 8)(*map(int, q[:, 0])), (ctypes.c_int16 * 8)(*map(int, q[:, 1])),
+                   ctypes.c_uint32(200))  # fmt: skip
+    model = MotionFirmwareModel(RANGES, layout, motion_dim=m)
+    ack = ctypes.create_string_buffer(P.ACK_LEN)
+    for seq, bad in enumerate([float("nan"), float("inf"), 1e30]):
+        body = struct.pack("<BH", P.PROTOCOL_VERSION, seq) + struct.pack(f"<{m + k}f", bad, *[0.0] * (m + k - 1))
+        frame = bytes([P.MOTION_START]) + body + struct.pack("<I", zlib.crc32(body))  # a valid CRC
+        expected = b"".join(model.feed(frame, seq))
+        got = b""
+        for b in frame:
+            n = so.motion_feed(ctypes.byref(c), b, seq, ack)
+            got += ack.raw[:n]
+        assert expected == b"" and model.rejected == seq + 1
+        assert got == expected and c.state == int(model.state) == 0, f"the C core acted on a frame carrying {bad}"
+
+
 def test_dnn_cpg_firmware_builds_and_fits(tmp_path):
     """The motion-command firmware with the default-architecture policy: builds for the ATmega2560
     without warnings from our sources, flash <= 128 KiB, static RAM leaves the policy's stack room

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import binascii
+import re
 import struct
 import zlib
 
@@ -301,8 +302,8 @@ def test_motion_frame_layout_and_round_trip():
 def test_motion_frame_refuses_bad_values_and_flipped_bits():
     with pytest.raises(ValueError, match="finite"):
         P.encode_motion(1, [1.0, np.nan, 0.0], np.zeros(10))
-    with pytest.raises(ValueError, match="finite"):
-        P.encode_motion(1, [1e39], np.zeros(1))  # not a float32
+    with pytest.raises(ValueError, match=r"command\[0\] = 1e\+39 is beyond \+-10000\.0"):
+        P.encode_motion(1, [1e39], np.zeros(1))  # not even a float32
     with pytest.raises(ValueError, match="1..61 values"):
         P.encode_motion(1, np.zeros(40), np.zeros(40))
     frame = P.encode_motion(7, [0.1, 0.2, 0.3], np.ones(10))
@@ -362,3 +363,113 @@ def test_motion_model_holds_after_the_watchdog_and_restarts_the_policy():
     assert np.all(m.observation()[8:16] == 0)  # restart: no joint change carried over the hold
     with pytest.raises(ValueError, match="lacks"):
         MotionFirmwareModel(RANGES, OBS_LAYOUT[2:], motion_dim=4)
+
+
+# -- forged motion frames: valid CRC, values the firmware must not act on ------------------------------------
+def _forged_motion(seq, values, start=P.MOTION_START, version=P.PROTOCOL_VERSION):
+    """A motion frame built from the wire format alone (struct, zlib), bypassing encode_motion's checks."""
+    body = struct.pack("<BH", version, seq) + struct.pack(f"<{len(values)}f", *values)
+    return bytes([start]) + body + struct.pack("<I", zlib.crc32(body))
+
+
+LIMITS = np.array([[-1.0, 1.0], [-1.0, 1.0], [0.0, 0.235], [-0.5, 0.5]])  # heading (2), v_forward, yaw_rate
+
+
+def _good(seq, v=0.05):
+    return [1.0, 0.0, v, 0.0] + list(np.arange(10, dtype=float))
+
+
+@pytest.mark.parametrize(("at", "value", "field", "why"), [
+    (2, float("nan"), r"command\[2\]", "is not finite"),
+    (3, float("-inf"), r"command\[3\]", "is not finite"),
+    (2, 5.0, r"command\[2\]", r"is outside its range \[0\.0, 0\.235\]"),
+    (2, -0.001, r"command\[2\]", r"is outside its range \[0\.0, 0\.235\]"),
+    (3, 0.5000001, r"command\[3\]", r"is outside its range \[-0\.5, 0\.5\]"),
+    (6, 1e30, r"orientation\[2\]", r"is beyond \+-10000\.0 \(MOTION_VALUE_MAX\)"),
+    (12, float("inf"), r"linear_acceleration\[1\]", "is not finite"),
+    (13, -2e4, r"linear_acceleration\[2\]", r"is beyond \+-10000\.0"),
+])  # fmt: skip
+def test_forged_motion_frames_are_dropped_like_corrupt_ones(at, value, field, why):
+    from meped_rl.bridge.firmware_model import MotionFirmwareModel
+
+    m = MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4, command_limits=LIMITS)
+    forged = _good(7)
+    forged[at] = value
+    assert m.feed(_forged_motion(7, forged), 0) == []  # in BOOT: no ack, the servos stay off
+    assert m.state == BridgeState.BOOT and m.accepted == 0 and m.rejected == 1
+    carried = re.escape(repr(float(np.float32(value))))  # the value as the frame carries it (float32)
+    assert re.match(rf"motion frame 7 dropped: {field} = {carried} {why}", m.last_rejection), m.last_rejection
+    (ack,) = m.feed(_forged_motion(8, _good(8)), 10)  # the next good frame: accepted, from BOOT
+    assert P.decode_ack(ack).status == P.AckStatus.RESYNC and m.command[2] == np.float32(0.05)
+    # In RUN: the forged frame is not applied, its sequence number not taken, the watchdog not fed.
+    assert m.feed(_forged_motion(9, forged), 150) == []
+    assert m.command[2] == np.float32(0.05) and np.array_equal(m.sensors, np.arange(10, dtype=np.float32))
+    assert m.last_seq == 8 and m.rejected == 2
+    m.tick(10 + WATCHDOG_MS)
+    assert m.state == BridgeState.HOLD  # as if nothing had come since the good frame
+    (ack,) = m.feed(_forged_motion(9, _good(9, 0.06)), 220)  # the dropped number is still free
+    assert P.decode_ack(ack).status == P.AckStatus.RESYNC and m.command[2] == np.float32(0.06)
+    # The host refuses to send what the firmware would drop, naming the value as it was given (the
+    # host's encoder knows no layout: sensors by index).
+    host_field = field if at < 4 else rf"sensors\[{at - 4}\]"
+    given = re.escape(repr(float(value)))
+    with pytest.raises(ValueError, match=rf"^motion frame refused: {host_field} = {given} {why}"):
+        P.encode_motion(10, forged[:4], forged[4:], command_limits=LIMITS)
+
+
+def test_the_command_limits_are_met_exactly():
+    from meped_rl.bridge.firmware_model import MotionFirmwareModel
+
+    m = MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4, command_limits=LIMITS)
+    edge = [-1.0, 1.0, 0.235, -0.5] + [-1e4, 1e4] + [0.0] * 8  # float32(0.235) is the limit's float32
+    (ack,) = m.feed(P.encode_motion(1, edge[:4], edge[4:], command_limits=LIMITS), 0)
+    assert P.decode_ack(ack).status == P.AckStatus.RESYNC and m.command[2] == np.float32(0.235)
+    beyond = list(edge)
+    beyond[2] = float(np.nextafter(np.float32(0.235), np.float32(1)))  # one float32 step above
+    assert m.feed(_forged_motion(2, beyond), 5) == [] and m.rejected == 1
+    # Without the export's limits, only the absurd is refused.
+    free = MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4)
+    assert len(free.feed(_forged_motion(1, [5.0, -9999.0, 0.0, 0.0] + [0.0] * 10), 0)) == 1
+    assert free.feed(_forged_motion(2, [5.0, -10001.0, 0.0, 0.0] + [0.0] * 10), 1) == [] and free.rejected == 1
+    for bad in ([[0.0, 1.0]] * 3, [[0.0, np.nan]] * 4, [[1.0, 0.0]] * 4, [[0.0, 1e5]] * 4):
+        with pytest.raises(ValueError, match="command_limits must"):
+            MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4, command_limits=np.array(bad))
+
+
+def test_motion_frames_of_another_shape_or_a_bad_crc_or_sequence_are_not_applied():
+    from meped_rl.bridge.firmware_model import MotionFirmwareModel
+
+    m = MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4, command_limits=LIMITS)
+    (ack,) = m.feed(_forged_motion(5, _good(5)), 0)
+    assert P.decode_ack(ack).status == P.AckStatus.RESYNC
+    crc_bad = bytearray(_forged_motion(6, _good(6, 0.2)))
+    crc_bad[-1] ^= 0x01
+    forged = [
+        _forged_motion(6, _good(6, 0.2)[:-1]),  # one value short: another policy's frame, its own CRC valid
+        _forged_motion(6, _good(6, 0.2) + [0.0]),  # one value more
+        bytes(crc_bad),
+        _forged_motion(6, _good(6, 0.2), version=1),  # another protocol version
+        _forged_motion(6, _good(6, 0.2), start=P.COMMAND_START),  # a joint-target frame's start byte
+        _forged_motion(6, _good(6, 0.2))[:-5],  # truncated
+    ]
+    for i, frame in enumerate(forged):
+        assert m.feed(frame, 1 + i) == [], i
+    assert m.feed(_forged_motion(5, _good(5, 0.2)), 10) != []  # a replay: acked STALE ...
+    assert m.stale == 1 and m.accepted == 1 and m.command[2] == np.float32(0.05)  # ... nothing applied
+    (ack,) = m.feed(b"\x00" * 3 + _forged_motion(6, _good(6, 0.1)), 20)  # a good frame after all that is found
+    assert P.decode_ack(ack).status == P.AckStatus.ACCEPTED and m.command[2] == np.float32(0.1)
+
+
+@pytest.mark.parametrize(("command", "what"), [
+    ([1.0, True, 0.0], r"command\[1\] must be a real number, got True"),
+    (np.array([1.0, 0.5j]), "command must be real numbers .* got dtype complex128"),
+    (np.array([True, False]), "command must be real numbers .* got dtype bool"),
+    (["0.1"], "command must be real numbers .* got dtype <U3"),
+    ([0.1, 1j], r"command\[1\] must be a real number, got 1j"),
+])  # fmt: skip
+def test_motion_values_must_be_real_numbers_not_cast(command, what):
+    with pytest.raises(ValueError, match=what):
+        P.encode_motion(1, command, np.zeros(3))
+    with pytest.raises(ValueError, match=what.replace("command", "sensors")):
+        P.encode_motion(1, [0.0], command)
+    assert P.encode_motion(1, np.array([1, 0], dtype=np.int64), np.zeros(3, np.float32))  # integers are numbers

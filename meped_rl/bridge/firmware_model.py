@@ -45,6 +45,8 @@ from meped_rl.bridge.protocol import (
     MOTION_START,
     AckStatus,
     FrameParser,
+    check_command_limits,
+    check_motion_values,
     clamp_fixed,
     decode_command,
     decode_motion,
@@ -105,7 +107,7 @@ class FirmwareModel:
         now_ms &= _U32
         acks = [self._on_frame(frame, now_ms) for frame in self.parser.feed(data)]
         self.tick(now_ms)
-        return acks
+        return [a for a in acks if a is not None]
 
     def tick(self, now_ms: int) -> None:
         """Watchdog: RUN -> HOLD once no frame was accepted for ``watchdog_ms``."""
@@ -126,7 +128,8 @@ class FirmwareModel:
         self.accepted += 1
         return status
 
-    def _on_frame(self, raw: bytes, now_ms: int) -> bytes:
+    def _on_frame(self, raw: bytes, now_ms: int) -> bytes | None:
+        """The ack of a frame whose version byte and CRC are valid (None: dropped without an ack)."""
         frame = decode_command(raw)
         status = self._sequence(frame.seq, now_ms)
         if status == AckStatus.STALE:
@@ -149,11 +152,27 @@ class MotionFirmwareModel(FirmwareModel):
       ``joint_pos_delta`` = their change over the last step, the other fields from the last frame, in
       the policy's observation layout) and its targets go through ``apply`` (clamped to the ranges);
     - in HOLD no step runs: the servos keep the last targets, as with the joint-target bridge. Before
-      the first frame the targets are 0 (the neutral pose) and the outputs off.
+      the first frame the targets are 0 (the neutral pose) and the outputs off;
+    - a frame whose version byte and CRC are valid but whose values must not reach the policy
+      (``protocol.check_motion_values``: a value not finite or beyond ``MOTION_VALUE_MAX``, a command
+      value outside ``command_limits``) is dropped as a corrupt frame is: no ack, its sequence number
+      not taken as the reference, the watchdog not fed, the command and sensors unchanged.
+      ``rejected`` counts them, ``last_rejection`` says why the last one was. A host that keeps
+      sending such frames gets no acks and the robot holds after the watchdog period.
+
+    Args:
+        ranges: joint ranges ``[8, 2]`` (rad) compiled into the firmware.
+        obs_layout: the policy's observation layout (with ``joint_pos`` and ``joint_pos_delta``).
+        motion_dim: the command's width M.
+        watchdog_ms, period_ms: the watchdog and the control period (ms).
+        command_limits: ``[M, 2]`` low and high of each command value, the export's command ranges
+            (``dnn_cpg_model.h``: ``DNN_CPG_CMD_LOW_INIT`` / ``DNN_CPG_CMD_HIGH_INIT``); None: each
+            value within +-``MOTION_VALUE_MAX``.
     """
 
     def __init__(self, ranges: np.ndarray, obs_layout: list[dict], motion_dim: int,
-                 watchdog_ms: int = WATCHDOG_MS, period_ms: int = 20) -> None:  # fmt: skip
+                 watchdog_ms: int = WATCHDOG_MS, period_ms: int = 20,
+                 command_limits: np.ndarray | None = None) -> None:  # fmt: skip
         super().__init__(ranges, watchdog_ms)
         if period_ms <= 0:
             raise ValueError(f"period_ms must be positive, got {period_ms}")
@@ -163,6 +182,11 @@ class MotionFirmwareModel(FirmwareModel):
             raise ValueError(f"the observation layout lacks {missing}: the Mega computes them from its targets")
         self.obs_layout, self.motion_dim, self.period_ms = obs_layout, int(motion_dim), int(period_ms)
         self.sensor_dim = sum(int(f["size"]) for f in sensor_layout(obs_layout))
+        self.sensor_names = [f["name"] if int(f["size"]) == 1 else f"{f['name']}[{i}]"
+                             for f in sensor_layout(obs_layout) for i in range(int(f["size"]))]  # fmt: skip
+        self.command_limits = None if command_limits is None else check_command_limits(command_limits, self.motion_dim)
+        self.rejected = 0
+        self.last_rejection: str | None = None
         self.parser = FrameParser(MOTION_START, motion_frame_len(self.motion_dim, self.sensor_dim))
         self.command = np.zeros(self.motion_dim, dtype=np.float32)
         self.sensors = np.zeros(self.sensor_dim, dtype=np.float32)
@@ -172,8 +196,13 @@ class MotionFirmwareModel(FirmwareModel):
         self.restarts = 0
         self.steps = 0
 
-    def _on_frame(self, raw: bytes, now_ms: int) -> bytes:
+    def _on_frame(self, raw: bytes, now_ms: int) -> bytes | None:
         frame = decode_motion(raw, self.motion_dim, self.sensor_dim)
+        problem = check_motion_values(frame.command, frame.sensors, self.command_limits, self.sensor_names)
+        if problem:
+            self.rejected += 1
+            self.last_rejection = f"motion frame {frame.seq} dropped: {problem}"
+            return None
         status = self._sequence(frame.seq, now_ms)
         if status != AckStatus.STALE:
             self.command, self.sensors = frame.command, frame.sensors

@@ -351,6 +351,13 @@ MOTION_START = 0xA6
 #: last control step. Every other field of the policy's observation layout comes from the host.
 MEGA_FIELDS: tuple[str, ...] = ("joint_pos", "joint_pos_delta")
 MAX_MOTION_VALUES = 61  # the whole frame fits the firmware's 255-byte buffer
+#: **[choose]** The largest magnitude of any value a motion frame may carry, and of any observation value
+#: the C policy is given (``meped_rl.export.c.host``): above every reading of the MePed's sensors (joint
+#: angles within +-3.2767 rad, a unit quaternion, +-2000 deg/s = 35 rad/s gyros, even a +-200 g = 1962 m/s^2
+#: accelerometer, and the simulator's contact spikes), and far below float32 overflow; the C runtime's
+#: fixed-point inputs saturate long before it. A value beyond is a fault or a forgery, not a reading. Command
+#: values are held to their export's ranges (``check_motion_values``); this bound applies where none is known.
+MOTION_VALUE_MAX = 1e4
 
 
 def sensor_layout(obs_layout: list[dict]) -> list[dict]:
@@ -375,7 +382,8 @@ class MotionFrame:
     sensors: np.ndarray  # float32 [K]
 
 
-def encode_motion(seq: int, command: np.ndarray, sensors: np.ndarray) -> bytes:
+def encode_motion(seq: int, command: np.ndarray, sensors: np.ndarray,
+                  command_limits: np.ndarray | None = None) -> bytes:  # fmt: skip
     """Motion frame, host -> Arduino (protocol version 2, firmware/meped_dnn_cpg)::
 
         offset   size  field
@@ -388,24 +396,87 @@ def encode_motion(seq: int, command: np.ndarray, sensors: np.ndarray) -> bytes:
         end - 4  4     CRC-32 over bytes 1 .. end - 5
 
     M and K are the policy's (the firmware compiles them from the export's metadata); acks are the
-    command frame's. ``ValueError`` for non-finite values or more than ``MAX_MOTION_VALUES``.
+    command frame's. ``ValueError`` (``check_motion_values``) for values the firmware would drop: not
+    real numbers (booleans and complex numbers are refused, not cast), not finite, beyond
+    ``MOTION_VALUE_MAX``, a command outside ``command_limits`` (``[M, 2]``, low and high of each
+    value, when given), or more than ``MAX_MOTION_VALUES`` values.
     """
-    cmd = np.asarray(command, dtype=np.float64).reshape(-1)
-    sen = np.asarray(sensors, dtype=np.float64).reshape(-1)
+    cmd, sen = real_values(command, "command"), real_values(sensors, "sensors")
     motion_frame_len(len(cmd), len(sen))
+    problem = check_motion_values(cmd, sen, command_limits)
+    if problem:
+        raise ValueError(f"motion frame refused: {problem}")
     values = np.concatenate([cmd, sen])
-    if not np.all(np.isfinite(values)) or np.any(np.abs(values) > np.finfo(np.float32).max):
-        raise ValueError(f"motion frame values must be finite float32 numbers, got command {cmd.tolist()}, "
-                         f"sensors {sen.tolist()}")  # fmt: skip
     body = struct.pack("<BH", PROTOCOL_VERSION, _check_seq(seq)) + values.astype("<f4").tobytes()
     return _framed(MOTION_START, body)
 
 
 def decode_motion(frame: bytes, motion_dim: int, sensor_dim: int) -> MotionFrame:
     """Parse one motion frame of a policy with ``motion_dim`` command and ``sensor_dim`` sensor values;
-    ``FrameError`` on a wrong length, start byte or CRC, ``ProtocolVersionError`` for another version."""
+    ``FrameError`` on a wrong length, start byte or CRC, ``ProtocolVersionError`` for another version.
+    The values are not judged here: ``check_motion_values`` says whether the firmware may act on them."""
     n = motion_frame_len(motion_dim, sensor_dim)
     body = _split(frame, MOTION_START, n, -1, "motion")
     _, seq = struct.unpack_from("<BH", body)
     values = np.frombuffer(body[3:], dtype="<f4").astype(np.float32)
     return MotionFrame(seq=seq, command=values[:motion_dim].copy(), sensors=values[motion_dim:].copy())
+
+
+def real_values(values: object, name: str) -> np.ndarray:
+    """``values`` flattened to float64, or ``ValueError`` naming ``name``: real numbers only (integer or
+    floating dtypes; booleans, complex numbers, strings and objects are refused, not cast, also as
+    elements of a list)."""
+    if isinstance(values, (list, tuple)):
+        flat = np.asarray(values, dtype=object).reshape(-1)
+        odd = [i for i, v in enumerate(flat) if isinstance(v, (bool, np.bool_, complex, np.complexfloating))]
+        if odd:
+            raise ValueError(f"{name}[{odd[0]}] must be a real number, got {flat[odd[0]]!r}")
+    try:
+        a = np.asarray(values)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name} must be real numbers, got {values!r}") from e
+    if a.dtype.kind not in "fiu":
+        raise ValueError(f"{name} must be real numbers (integer or floating), got dtype {a.dtype}")
+    return a.astype(np.float64).reshape(-1)
+
+
+def check_command_limits(limits: np.ndarray, motion_dim: int) -> np.ndarray:
+    """Command limits ``[motion_dim, 2]`` (low, high of each command value) as float64; ``ValueError``
+    unless finite, with low <= high and within ``MOTION_VALUE_MAX``."""
+    r = real_values(limits, "command_limits")
+    if r.size != 2 * motion_dim:
+        raise ValueError(f"command_limits must be [{motion_dim}, 2] (low, high of each command value), "
+                         f"got {np.shape(limits)}")  # fmt: skip
+    r = r.reshape(motion_dim, 2)
+    ok = np.all(np.isfinite(r), axis=1) & (-MOTION_VALUE_MAX <= r[:, 0]) & (r[:, 0] <= r[:, 1])
+    bad = np.flatnonzero(~(ok & (r[:, 1] <= MOTION_VALUE_MAX))).tolist()
+    if bad:
+        raise ValueError(f"command_limits must be finite with -{MOTION_VALUE_MAX!r} <= low <= high <= "
+                         f"{MOTION_VALUE_MAX!r}; command values {bad} have {r[bad].tolist()}")  # fmt: skip
+    return r
+
+
+def check_motion_values(command: np.ndarray, sensors: np.ndarray, command_limits: np.ndarray | None = None,
+                        sensor_names: list[str] | None = None) -> str | None:  # fmt: skip
+    """Why a motion frame's values must not reach the policy, or ``None`` when they may: the first value
+    that is not finite, beyond ``MOTION_VALUE_MAX`` in magnitude, or (a command value) outside its
+    ``command_limits`` row, compared as the float32 the frame carries (a limit is met exactly). The
+    message names the value (``command[j]``, ``sensors[k]`` or ``sensor_names[k]``) and the bound,
+    printed with ``repr``."""
+    cmd = np.asarray(command, dtype=np.float64).reshape(-1)
+    sen = np.asarray(sensors, dtype=np.float64).reshape(-1)
+    named = [(f"command[{j}]", v) for j, v in enumerate(cmd)]
+    named += [(sensor_names[k] if sensor_names else f"sensors[{k}]", v) for k, v in enumerate(sen)]
+    for name, v in named:
+        if not np.isfinite(v):
+            return f"{name} = {float(v)!r} is not finite"
+        if abs(v) > MOTION_VALUE_MAX:
+            return f"{name} = {float(v)!r} is beyond +-{MOTION_VALUE_MAX!r} (MOTION_VALUE_MAX)"
+    if command_limits is not None:
+        r = check_command_limits(command_limits, len(cmd))
+        c32, lo32, hi32 = cmd.astype(np.float32), r[:, 0].astype(np.float32), r[:, 1].astype(np.float32)
+        for j in range(len(cmd)):
+            if not lo32[j] <= c32[j] <= hi32[j]:
+                return (f"command[{j}] = {float(cmd[j])!r} is outside its range [{float(r[j, 0])!r}, "
+                        f"{float(r[j, 1])!r}]")  # fmt: skip
+    return None

@@ -304,11 +304,14 @@ class SerialBridge:
         """
         return self._send_frame(lambda seq: encode_command(seq, angles, self.ranges))
 
-    def send_motion(self, command: np.ndarray, sensors: np.ndarray) -> AckFrame | None:
+    def send_motion(self, command: np.ndarray, sensors: np.ndarray,
+                    command_limits: np.ndarray | None = None) -> AckFrame | None:  # fmt: skip
         """Send a motion frame (``protocol.encode_motion``: the policy's command and the host's IMU
         readings) to the DNN-CPG firmware (``firmware/meped_dnn_cpg``), which runs the policy itself;
-        acks, reconnects and sequence numbers as ``send``."""
-        return self._send_frame(lambda seq: encode_motion(seq, command, sensors))
+        acks, reconnects and sequence numbers as ``send``. Values the firmware would drop (not finite,
+        beyond ``protocol.MOTION_VALUE_MAX``, a command outside ``command_limits`` ``[M, 2]`` when
+        given: the export's command ranges) are a ``ValueError`` before anything is written."""
+        return self._send_frame(lambda seq: encode_motion(seq, command, sensors, command_limits))
 
     def _send_frame(self, encode: Callable[[int], bytes]) -> AckFrame | None:
         frame = encode(self.seq)
