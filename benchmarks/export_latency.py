@@ -1,17 +1,17 @@
 """Policy step latency at batch 1 (µs): eager core, TorchScript, torch.export, AOTInductor, and the C export.
 
 Prints one JSON line. Each figure is the median over ``--iters`` calls of the deployment signature
-``(observation [1, 26], command [1, 4], cpg_state [1, n, 2]) -> (action, next_state)`` under
-``torch.no_grad()``, the state fed back as in a control loop, after a warm-up; ``runner_*`` go
-through ``PolicyRunner.step`` (numpy in and out, input, command-limit and output checks), what the
-robot loop calls, for every format (the AOTInductor package written by
-``runner.compile_aoti_package`` and loaded by ``load_policy``), and ``runner_over_program_*`` is its
-ratio to the bare program call; ``load_*_ms`` is ``load_policy`` (archive CRCs, metadata and
-weights-hash checks, one probe step). ``c_host_us`` is the C export's step compiled for this CPU
-(``meped_rl.export.c.host``, through ctypes). ``runner_torchscript_default_threads_us`` is the
-TorchScript runner with torch's default thread count, the setting ``load_policy`` now replaces by
-``--threads`` (1). The default DNN-CPG architecture is used (``--checkpoint`` for a trained one:
-same cost).
+``(observation [1, 26], command [1, 2], cpg_state [1, n, 2]) -> (action, next_state)`` under
+``torch.no_grad()``, the state fed back as in a control loop, after a warm-up; ``runner_*`` go through
+``PolicyRunner.step`` (numpy in and out, input, command-limit and envelope checks, the clamp to the joint
+ranges, the output check), what the robot loop calls, for every format (the AOTInductor package written by
+``runner.compile_aoti_package`` and loaded by ``load_policy`` against the digest its build wrote), and
+``runner_over_program_*`` is its ratio to the bare program call; ``load_*_ms`` is ``load_policy`` (archive
+CRCs, member checks and seal, metadata and weights-hash checks, one probe step). ``c_host_us`` is the C
+export's step compiled for this CPU (``meped_rl.export.c.host``, through ctypes).
+``runner_torchscript_default_threads_us`` is the TorchScript runner with torch's default thread count, the
+setting ``load_policy`` now replaces by ``--threads`` (1). The default DNN-CPG architecture is used
+(``--checkpoint`` for a trained one: same cost).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from meped_rl.assets import ACTUATOR_NAMES, actuator_ranges
+from meped_rl.export.archive import read_digest_file
 from meped_rl.export.pipeline import (
     DeployTarget,
     build_metadata,
@@ -121,7 +122,8 @@ def main() -> None:
                 result["aoti_error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"
         for kind, key, path in kinds:
             t0 = time.perf_counter()
-            runner = load_policy(path, threads=args.threads)  # archive CRCs, metadata, weights hash, one probe step
+            pin = read_digest_file(f"{path}.sha256") if kind == "aotinductor" else None  # native code: pinned
+            runner = load_policy(path, threads=args.threads, sha256=pin)  # archive checks, seal, metadata, probe
             result[f"load_{key}_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
             assert runner.metadata["artefact"] == kind
             result[f"{key}_us"] = _median_us(loop(runner.program), runner.initial_state(1), args.iters)

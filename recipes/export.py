@@ -28,7 +28,7 @@ from meped_rl.export.pipeline import SUFFIX, DeployTarget, check_name, export_po
 from meped_rl.training.config import ConfigError, Field, build, dataclass_section, load_config
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "export.yaml"
-COMMAND_KEYS = ("forward_range", "yaw_rate_range")
+COMMAND_KEYS = ("forward_range", "yaw_rate_range", "envelope")
 
 
 SCHEMA: dict[str, Any] = {

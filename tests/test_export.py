@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 
 import numpy as np
@@ -11,6 +12,7 @@ import torch
 from recipe_helpers import load_recipe
 
 from meped_rl.assets import ACTUATOR_NAMES, actuator_ranges
+from meped_rl.export.archive import read_digest_file
 from meped_rl.export.pipeline import DeployTarget, deploy_wrapper, export_policy
 from meped_rl.export.runner import load_policy
 from meped_rl.export.simulate import ExportValidationError, simulate
@@ -27,7 +29,7 @@ def _core(seed=0):
 
 
 def _env():
-    return envs.make_env("walk", variant="simplified", seed=0)
+    return envs.make_env("walk", variant="simplified", seed=0, command={"envelope": True})
 
 
 def _export(core, out, **kw):
@@ -37,15 +39,19 @@ def _export(core, out, **kw):
 def test_export_validates_1000_closed_loop_steps_and_publishes(tmp_path):
     core = _core()
     paths = _export(core, tmp_path, steps=1000)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["dnn_cpg.pt", "dnn_cpg.pt.json", "dnn_cpg.pt2",
-                                                         "dnn_cpg.pt2.json"]  # fmt: skip
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dnn_cpg.pt", "dnn_cpg.pt.json", "dnn_cpg.pt.sha256",
+                                                         "dnn_cpg.pt2", "dnn_cpg.pt2.json", "dnn_cpg.pt2.sha256"]
     for kind, path in paths.items():
         side = json.loads(path.with_name(path.name + ".json").read_text())
         v = side["validation"]
         assert v["closed_loop_steps"] == 1000 and v["max_abs_action_diff"] <= 1e-5 and side["artefact"] == kind
-        # The sidecar is the embedded metadata plus the measured check.
+        # the digest beside it is the published file's own (sha256sum's), and pins it on load
+        pin = read_digest_file(f"{path}.sha256")
+        assert pin == side["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+        assert load_policy(path, sha256=pin).metadata["artefact"] == kind
+        # The sidecar is the embedded metadata plus the measured check and the file's digest.
         inside = load_policy(path).metadata
-        assert {k: x for k, x in side.items() if k != "validation"} == {
+        assert {k: x for k, x in side.items() if k not in ("validation", "sha256")} == {
             k: x for k, x in inside.items() if k != "validation"
         }
     # The simulator loop around the runner: the robot actually moves its joints under the policy.
@@ -85,8 +91,8 @@ def test_recipe_exports_a_pretraining_checkpoint(tmp_path, capsys):
     out = tmp_path / "export"
     args = [f"checkpoint={ckpt}", f"out_dir={out}", "steps=30", "command.forward_range=[0.03,0.05]"]
     assert load_recipe("export").main(args) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["dnn_cpg.pt", "dnn_cpg.pt.json", "dnn_cpg.pt2",
-                                                     "dnn_cpg.pt2.json"]  # fmt: skip
+    assert sorted(p.name for p in out.iterdir()) == ["dnn_cpg.pt", "dnn_cpg.pt.json", "dnn_cpg.pt.sha256",
+                                                     "dnn_cpg.pt2", "dnn_cpg.pt2.json", "dnn_cpg.pt2.sha256"]
     assert "closed loop 30 steps" in capsys.readouterr().out
     # The env's command ranges are the artefact's command limits: the runner refuses a faster command.
     runner = load_policy(out / "dnn_cpg.pt2")

@@ -15,6 +15,7 @@ import torch
 
 from meped_rl.assets import ACTUATOR_NAMES
 from meped_rl.export._jit import jit_deprecation_acknowledged
+from meped_rl.export.archive import read_digest_file
 from meped_rl.export.metadata import METADATA_FILE, ArtefactError
 from meped_rl.export.pipeline import (
     DeployTarget,
@@ -58,7 +59,8 @@ def artefacts(tmp_path_factory):
 def _inputs(batch, seed=1):
     g = torch.Generator().manual_seed(seed)
     obs = torch.randn(batch, 26, generator=g) * 0.3
-    obs[:, 16] += 1.0  # roughly upright quaternion
+    obs[:, 16] += 1.0  # roughly upright quaternion, normalised
+    obs[:, 16:20] /= obs[:, 16:20].norm(dim=1, keepdim=True)
     cmd = torch.tensor([[0.05, 0.1]]).repeat(batch, 1)  # [v_forward (m/s), yaw_rate (rad/s)]
     return obs, cmd
 
@@ -178,12 +180,12 @@ def test_missing_truncated_and_foreign_files(artefacts, tmp_path):
     # A plain checkpoint (state dict) is not an artefact.
     sd = tmp_path / "state_dict.pt"
     torch.save(_core().state_dict(), sd)
-    with pytest.raises(ArtefactError, match="cannot load as a torchscript artefact"):
+    with pytest.raises(ArtefactError, match="'.format_version' is not one a torchscript artefact holds"):
         load_policy(sd)
-    # TorchScript without our metadata.
+    # TorchScript without our metadata (and so without the seal over it).
     with jit_deprecation_acknowledged("script"), jit_deprecation_acknowledged("save"):
         torch.jit.save(torch.jit.script(torch.nn.Linear(2, 2)), str(tmp_path / "other.pt"))
-    with pytest.raises(ArtefactError, match=f"no {METADATA_FILE}"):
+    with pytest.raises(ArtefactError, match=f"no {METADATA_FILE}|no extra/meped_rl_integrity.json"):
         load_policy(tmp_path / "other.pt")
     # A .pt2 renamed to .pt is refused with the reason.
     renamed = tmp_path / "renamed.pt"
@@ -286,17 +288,19 @@ def _forward_range(meta):
 @pytest.mark.parametrize(
     "mutate, message",
     [
-        (_inverted, r"joint_ranges must be finite \[low, high\] with low < high: BR_knee \[1.0, -1.0\]"),
-        (_nan_range, r"low < high: FR_hip \[nan, 1.0\]"),
-        (lambda m: m.update(control_period_s=-0.02), "control_period_s must be a finite number > 0"),
-        (lambda m: m.update(control_period_s=float("inf")), "control_period_s must be a finite number > 0"),
+        (_inverted,
+         r"joint_ranges must be finite \[low, high\] with -pi <= low < high <= pi rad: BR_knee \[1.0, -1.0\]"),
+        (_nan_range, r"low < high <= pi rad: FR_hip \[nan, 1.0\]"),
+        (lambda m: m.update(control_period_s=-0.02), r"control_period_s must be a number in \(0, 0.1\] s, got -0.02"),
+        (lambda m: m.update(control_period_s=float("inf")), "control_period_s must be a number in"),
+        (lambda m: m.update(control_period_s=5.0), r"control_period_s must be a number in \(0, 0.1\] s, got 5.0"),
         (_nan_initial_state, "initial_cpg_state must be 6 finite"),
         (lambda m: m.update(cpg_state_shape=[6, 3]), r"cpg_state_shape must be \[n >= 1, 2\]"),
         (_obs_size, "does not run on the metadata's layouts"),
         (_duplicate_field, "repeats field names"),
         (_seven_joints, r"action of shape \(1, 8\) .* metadata says 7 joints"),
-        (_forward_range, "forward_range must be finite with 0 <= low <= high"),
-        (lambda m: m.update(format_version=1), "v1; this runner reads 'meped_rl.policy' v2 only: re-export"),
+        (_forward_range, r"forward_range must be finite with 0.0 <= low <= high <= 0.3 m/s, got \[0.1, 0.02\]"),
+        (lambda m: m.update(format_version=1), "v1; this runner reads 'meped_rl.policy' v3 only: re-export"),
         (lambda m: m.pop("command_limits"), "metadata lacks command_limits"),
     ],
 )
@@ -357,9 +361,9 @@ def test_a_non_finite_action_is_never_returned():
 @pytest.mark.parametrize(
     "command, why",
     [
-        ([1e6, 0.0], r"v_forward 1e\+06 m/s outside forward_range \[0, 0.235\] m/s"),
+        ([1e6, 0.0], r"v_forward 1e\+06 m/s outside forward_range \[0.0, 0.235\] m/s"),
         ([-0.01, 0.0], "v_forward -0.01 m/s outside forward_range"),
-        ([0.05, 2.0], r"yaw_rate 2 rad/s outside yaw_rate_range \[-0.5, 0.5\] rad/s"),
+        ([0.05, 2.0], r"yaw_rate 2.0 rad/s outside yaw_rate_range \[-0.5, 0.5\] rad/s"),
         ([0.05, -0.6], "yaw_rate -0.6 rad/s outside yaw_rate_range"),
     ],
 )
@@ -370,7 +374,8 @@ def test_commands_the_env_would_refuse_are_refused(artefacts, command, why):
     obs, _ = _inputs(1)
     with pytest.raises(ValueError, match=why):
         runner.step(obs[0].numpy(), np.array(command))
-    for limit in ([0.0, -0.5], [0.235, 0.5]):  # the limits themselves, as float32, are accepted
+    # the limits themselves, as float32, are accepted, up to the envelope's speed at the yaw rate
+    for limit in ([0.0, -0.5], [0.235, 0.0], [0.188, 0.5], [0.188, -0.5]):
         assert np.isfinite(runner.step(obs[0].numpy(), np.array(limit, dtype=np.float32))).all()
 
 
@@ -385,7 +390,7 @@ def test_load_sets_the_thread_count(artefacts):
         torch.set_num_threads(2)
         load_policy(artefacts[1]["torch.export"], threads=None)
         assert torch.get_num_threads() == 2  # None leaves torch's setting alone
-        with pytest.raises(ValueError, match="threads must be >= 1"):
+        with pytest.raises(ValueError, match="threads must be an integer >= 1"):
             load_policy(artefacts[1]["torchscript"], threads=0)
     finally:
         torch.set_num_threads(before)
@@ -397,7 +402,9 @@ def test_aoti_package_steps_like_the_eager_policy(artefacts, tmp_path):
 
     policy, paths = artefacts
     pkg = compile_aoti_package(paths["torch.export"], tmp_path / "p_aoti.pt2")
-    runner = load_policy(pkg)
+    with pytest.raises(ArtefactError, match="runs native code when loaded"):
+        load_policy(pkg)  # the package's library is loaded only against the digest its build wrote
+    runner = load_policy(pkg, sha256=read_digest_file(f"{pkg}.sha256"))
     assert runner.metadata["artefact"] == "aotinductor"
     assert runner.metadata["weights_sha256"] == load_policy(paths["torch.export"]).metadata["weights_sha256"]
     obs, cmd = _inputs(1)
@@ -407,7 +414,7 @@ def test_aoti_package_steps_like_the_eager_policy(artefacts, tmp_path):
             ref, state = policy(obs, cmd, state)
         np.testing.assert_allclose(runner.step(obs[0].numpy(), cmd[0].numpy()), ref[0].numpy(), atol=1e-5)
     (tmp_path / "ts.pt2").write_bytes(paths["torchscript"].read_bytes())
-    with pytest.raises(ArtefactError, match="cannot load as a torch.export artefact"):
+    with pytest.raises(ArtefactError, match="holds a torchscript program; a file named"):
         compile_aoti_package(tmp_path / "ts.pt2", tmp_path / "x.pt2")
     assert not (tmp_path / "x.pt2").exists()
 

@@ -9,12 +9,14 @@ around ``DNNCPG.forward(motion_state, robot_state, cpg_state) -> (action, next_s
 (the motion state is the command; the robot state is the observation vector).
 
 ``export_policy`` writes each requested artefact (``torchscript`` -> ``<name>.pt``,
-``torch.export`` -> ``<name>.pt2``, the metadata of ``meped_rl.export.metadata`` inside) under a
-temporary name, loads it with the torch-only runner (the deployment path itself), runs the
-1000-step closed-loop check of ``meped_rl.export.simulate.check_closed_loop`` against the eager
-core, and only then renames it into place, with ``<name>.<suffix>.json`` beside it (the metadata
-plus the measured check). An artefact that fails is deleted and ``ExportValidationError`` raised:
-nothing unvalidated is ever published.
+``torch.export`` -> ``<name>.pt2``, the metadata of ``meped_rl.export.metadata`` inside, sealed by
+``meped_rl.export.archive.seal``) under a temporary name, loads it with the torch-only runner (the
+deployment path itself), runs the 1000-step closed-loop check of
+``meped_rl.export.simulate.check_closed_loop`` against the eager core, and only then renames it into
+place, with ``<name>.<suffix>.json`` beside it (the metadata plus the measured check and the file's
+``sha256``) and ``<name>.<suffix>.sha256`` (``sha256sum`` format: the digest to pin on the robot,
+``load_policy(path, sha256=...)``). An artefact that fails is deleted and ``ExportValidationError``
+raised: nothing unvalidated is ever published.
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ from torch import Tensor, nn
 
 import meped_rl
 from meped_rl.export._jit import jit_deprecation_acknowledged
-from meped_rl.export.metadata import FORMAT, FORMAT_VERSION, METADATA_FILE, check, dumps
+from meped_rl.export.archive import seal, write_digest_file
+from meped_rl.export.metadata import FORMAT, FORMAT_VERSION, METADATA_FILE, ArtefactError, check, dumps, envelope_speed
 from meped_rl.export.runner import load_policy, weights_hash
 from meped_rl.export.simulate import check_closed_loop
 
@@ -61,14 +64,17 @@ _NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,99}")
 class DeployTarget:
     """The robot an artefact is for, as its metadata records it: the joints' names and ranges (rad, the
     actuator order), the control period (s), the command ranges of the env it runs in (None: the env's
-    default ``CommandConfig``, recorded as ``command_limits``) and ``model_info`` added to the metadata's
-    ``model`` (where the weights came from: checkpoint, variant)."""
+    default ``CommandConfig`` drawn below the envelope, ``envelope=True``; recorded as ``command_limits``), the
+    command envelope (None: the gaits' measured ``SUPPORTED_ENVELOPE``, recorded as ``command_envelope``;
+    every command of ``command`` must lie below it: :func:`check_box_in_envelope`) and ``model_info`` added to the
+    metadata's ``model`` (where the weights came from: checkpoint, variant)."""
 
     joint_names: Sequence[str] = ()
     joint_ranges: Sequence[Sequence[float]] = ()
     control_period_s: float = 0.02
     command: CommandConfig | None = None
     model_info: Mapping[str, Any] = field(default_factory=dict)
+    command_envelope: Sequence[Sequence[float]] | None = None
 
     @classmethod
     def of_variant(cls, variant: str, command: CommandConfig | None = None,
@@ -120,9 +126,11 @@ def build_metadata(policy: DeployPolicy, kind: str, obs_layout: list[dict[str, A
                    model: dict[str, Any], validation: dict[str, Any] | None = None) -> dict[str, Any]:
     """The metadata dict of ``meped_rl.export.metadata`` for ``policy`` written as ``kind`` for ``target``,
     checked (``ArtefactError`` for bad joint ranges, control period, ...)."""
-    from meped_rl.envs.command import CommandConfig
+    from meped_rl.envs.command import SUPPORTED_ENVELOPE, CommandConfig
 
-    command = target.command or CommandConfig()
+    command = target.command or CommandConfig(envelope=True)
+    envelope = SUPPORTED_ENVELOPE if target.command_envelope is None else target.command_envelope
+    check_box_in_envelope(command, envelope)
     init = policy.initial_cpg_state
     meta = {
         "format": FORMAT,
@@ -136,6 +144,7 @@ def build_metadata(policy: DeployPolicy, kind: str, obs_layout: list[dict[str, A
         "command": COMMAND_LAYOUT,
         "command_limits": {"forward_range": [float(v) for v in command.forward_range],
                            "yaw_rate_range": [float(v) for v in command.yaw_rate_range]},  # fmt: skip
+        "command_envelope": [[float(w), float(v)] for w, v in envelope],
         "cpg_state_shape": list(init.shape),
         "initial_cpg_state": init.tolist(),
         "joint_names": list(target.joint_names),
@@ -147,6 +156,28 @@ def build_metadata(policy: DeployPolicy, kind: str, obs_layout: list[dict[str, A
     return check(meta, f"{kind} export")
 
 
+def check_box_in_envelope(command: CommandConfig, envelope: Sequence[Sequence[float]]) -> None:
+    """``ArtefactError`` unless every command ``command`` serves lies below ``envelope``, the artefact's
+    ``command_envelope`` (its runner refuses a faster command): ``command.envelope`` draws below the gaits'
+    envelope, else the box's fastest speed must be below the envelope at the box's largest |yaw rate| (the
+    envelope's speed falls as |yaw rate| rises, so that corner is the binding one)."""
+    from meped_rl.envs.command import SUPPORTED_ENVELOPE
+
+    if command.envelope and [list(map(float, k)) for k in envelope] == [list(k) for k in SUPPORTED_ENVELOPE]:
+        return
+    (_, v_hi), (w_lo, w_hi) = command.forward_range, command.yaw_rate_range
+    reach = max(abs(float(w_lo)), abs(float(w_hi)))
+    knots = [[float(w), float(v)] for w, v in envelope]
+    if reach > knots[-1][0] or v_hi > envelope_speed(knots, reach) + 1e-9:
+        cap = envelope_speed(knots, min(reach, knots[-1][0]))
+        raise ArtefactError(
+            f"command box forward_range {list(command.forward_range)!r} m/s x yaw_rate_range "
+            f"{list(command.yaw_rate_range)!r} rad/s reaches above the command envelope stored in the artefact "
+            f"({cap!r} m/s at |yaw_rate| {reach!r} rad/s), which its runner refuses: set command.envelope: true "
+            "(commands drawn below the envelope) or lower forward_range"
+        )
+
+
 def example_inputs(policy: DeployPolicy, obs_size: int, batch: int = 2) -> tuple[Tensor, Tensor, Tensor]:
     """Inputs of the deployment signature (a standing robot, forward command) for tracing/export."""
     obs = torch.zeros(batch, obs_size)
@@ -156,16 +187,18 @@ def example_inputs(policy: DeployPolicy, obs_size: int, batch: int = 2) -> tuple
 
 
 def _atomic_write(path: Path, write) -> None:
+    """``write(tmp)`` writes torch's archive, :func:`seal` seals it, and only then it takes ``path``'s name."""
     tmp = path.with_name(f".tmp{os.getpid()}.{path.name}")  # keeps the suffix (.pt2)
     try:
         write(str(tmp))
+        seal(tmp)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
 
 
 def save_torchscript(policy: DeployPolicy, path: Path, metadata: dict[str, Any]) -> Path:
-    """Script ``policy`` (forward and initial_state) and save it with the metadata inside."""
+    """Script ``policy`` (forward and initial_state) and save it, sealed, with the metadata inside."""
     with jit_deprecation_acknowledged("script"):
         scripted = torch.jit.script(policy.eval())
     extra = {METADATA_FILE: dumps(metadata)}
@@ -175,7 +208,7 @@ def save_torchscript(policy: DeployPolicy, path: Path, metadata: dict[str, Any])
 
 
 def save_exported(policy: DeployPolicy, path: Path, metadata: dict[str, Any], obs_size: int) -> Path:
-    """``torch.export`` the forward with a dynamic batch dimension and save the ``.pt2`` program."""
+    """``torch.export`` the forward with a dynamic batch dimension and save the sealed ``.pt2`` program."""
     batch = torch.export.Dim("batch", min=1, max=MAX_EXPORT_BATCH)
     program = torch.export.export(
         policy.eval(), example_inputs(policy, obs_size), dynamic_shapes=({0: batch}, {0: batch}, {0: batch})
@@ -272,7 +305,10 @@ def export_policy(
             staging.unlink(missing_ok=True)
             raise
         os.replace(staging, final)
+        digest = runner.sha256
+        write_digest_file(final, digest)
         meta["validation"] = report
+        meta["sha256"] = digest
         Path(f"{final}.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
         written[kind] = final
     return written

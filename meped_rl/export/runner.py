@@ -22,32 +22,41 @@ Both artefacts compute ``forward(observation [B, 26], command [B, 4], cpg_state 
 command limits and the control period come from the artefact's metadata
 (``meped_rl.export.metadata``).
 
-Loading checks, each failure an ``ArtefactError`` naming the file and the problem: the zip
-archive's CRC-32 of every member (a changed byte anywhere), the metadata (``metadata.check``), the
-program's tensors against ``weights_sha256`` (TorchScript and torch.export; an AOTInductor package's
-weights are compiled into its ``.so``, which the CRCs protect, and were checked against the same hash
-when it was packaged), and one probe step from the initial CPG state whose action must have one
-finite entry per joint and whose next state the metadata's shape.
+Loading (``load_policy(path, sha256=None)``): the file's bytes are read once and checked by
+``meped_rl.export.archive.open_verified`` before any torch loader sees them (the pinned ``sha256``, required
+for an AOTInductor package since its ``.so`` is native code; the archive's structure, CRCs and members; its
+seal over metadata, weights and program), then loaded from those bytes; then the metadata
+(``metadata.check``), the program's tensors against ``weights_sha256`` (TorchScript and torch.export; an
+AOTInductor package's weights are compiled into its ``.so``, covered by the seal and the pinned digest), and
+one probe step from the initial CPG state whose action must have one finite entry per joint and whose next
+state the metadata's shape. Each failure is an ``ArtefactError`` naming the file and the problem.
 
 Threads: ``load_policy(path, threads=1)`` sets torch's intra-op thread count (process-wide) to 1
 unless told otherwise: a batch-1 step is a few small kernels, and on a loaded 2-core machine torch's
 default thread count made it 20-30x slower (5.4 ms instead of 0.2 ms per step measured for ``.pt``).
 ``threads=None`` leaves torch's setting alone.
 
-Stepping never returns a non-finite joint target (on the robot a target is a servo command):
-inputs are checked first (``ValueError`` naming the layout field: non-finite observation, command
-or CPG state entries, a wrong shape, a command outside ``command_limits`` such as a speed the env
-would refuse), and a non-finite action or next CPG state raises ``NonFiniteOutputError`` with the
-runner's held state left as it was. The choice is to fail loudly rather than substitute a target:
-the caller stops sending, and the servo bridge's 200 ms watchdog holds the robot's position
-(``meped_rl.bridge.firmware_model``).
+Stepping never returns a joint target outside the artefact's ``joint_ranges`` nor a non-finite one (on the
+robot a target is a servo command). Inputs are checked first, each a ``ValueError`` naming the input and
+layout field: a wrong shape; a dtype that is not real (bool, complex, object); non-finite entries or entries
+beyond :data:`OBSERVATION_BOUNDS` (observation) or ``MAX_CPG_STATE`` (a CPG state passed in); a command
+outside ``command_limits`` or faster than ``command_envelope`` at its yaw rate (what the gaits can serve).
+The program's action is clamped to ``joint_ranges`` (**[choose]** a clamp, not an error: the policy's own
+output layer keeps targets inside the ranges, so a clamp only acts on rounding or a wrong program, and a
+servo must never see a target beyond its joint's range); a non-finite action or next CPG state raises
+``NonFiniteOutputError`` with the runner's held state left as it was. For non-finite outputs the choice is
+to fail loudly rather than substitute a target: the caller stops sending, and the servo bridge's 200 ms
+watchdog holds the robot's position (``meped_rl.bridge.firmware_model``).
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
+import shutil
+import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -57,11 +66,13 @@ import torch
 from torch import nn
 
 from meped_rl.export._jit import jit_deprecation_acknowledged
+from meped_rl.export.archive import METADATA_MEMBER, VerifiedArchive, open_verified, seal, write_digest_file
 from meped_rl.export.metadata import (
-    METADATA_FILE,
+    MAX_CPG_STATE,
     ArtefactError,
     check,
     describe_layout,
+    envelope_speed,
     field_of_index,
     layout_size,
     loads,
@@ -92,44 +103,8 @@ def weights_hash(module: nn.Module) -> str:
 def _unreadable(path: Path, kind: str, e: Exception) -> ArtefactError:
     return ArtefactError(
         f"{path}: cannot load as a {kind} artefact ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
-        "the file is truncated, corrupt, or not a meped_rl policy "
-        "(.pt2 files are read as torch.export programs, anything else as TorchScript)"
+        "the file is truncated, corrupt, or not a meped_rl policy"
     )
-
-
-def _check_archive(path: Path, kind: str) -> None:
-    """Both artefact kinds are zip archives holding a CRC-32 per member: verify them all."""
-    try:
-        with zipfile.ZipFile(path) as archive:
-            bad = archive.testzip()
-    except Exception as e:  # BadZipFile, EOFError, zlib.error, OSError, ...
-        raise _unreadable(path, kind, e) from e
-    if bad is not None:
-        raise ArtefactError(
-            f"{path}: corrupt: archive member {bad!r} fails its CRC-32 check (the file changed after it "
-            "was written); copy or re-export it"
-        )
-
-
-AOTI_MARKER = "/data/aotinductor/"  # archive members of an AOTInductor package
-AOTI_METADATA = f"extra/{METADATA_FILE}"  # where compile_aoti_package puts the metadata in the package
-
-
-def _kind(path: Path) -> str:
-    if path.suffix != ".pt2":
-        return "torchscript"
-    try:
-        with zipfile.ZipFile(path) as archive:
-            names = archive.namelist()
-    except Exception:  # unreadable: reported by _check_archive with the kind's wording
-        return "torch.export"
-    return "aotinductor" if any(AOTI_MARKER in n for n in names) else "torch.export"
-
-
-def _aoti_metadata(path: Path) -> str:
-    with zipfile.ZipFile(path) as archive:
-        members = [n for n in archive.namelist() if n.endswith("/" + AOTI_METADATA)]
-        return archive.read(members[0]).decode() if members else ""
 
 
 class _AOTIProgram:
@@ -146,25 +121,53 @@ class _AOTIProgram:
         return action, next_state
 
 
-def _load_program(path: Path) -> tuple[Any, dict[str, Any], str]:
-    extra = {METADATA_FILE: ""}
-    kind = _kind(path)
-    _check_archive(path, kind)
+def _load_aoti(verified: VerifiedArchive) -> Any:
+    """The package's compiled model, loaded from the verified bytes through a private copy (the loader
+    wants a path; the user's file is not read again)."""
+    folder = tempfile.mkdtemp(prefix="meped_rl_aoti_")  # mode 0700
+    try:
+        copy = Path(folder) / "package.pt2"
+        copy.write_bytes(verified.data)
+        return torch._inductor.aoti_load_package(str(copy))
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _load_program(path: Path, sha256: str | None = None) -> tuple[Any, dict[str, Any], str, str]:
+    """(program, metadata, kind, file SHA-256) of a verified artefact (module docstring)."""
+    verified = open_verified(path, sha256)
+    kind = verified.kind
     try:
         if kind == "aotinductor":
-            program = _AOTIProgram(torch._inductor.aoti_load_package(str(path)))
-            extra[METADATA_FILE] = _aoti_metadata(path)
+            program = _AOTIProgram(_load_aoti(verified))
         elif kind == "torch.export":
-            program = torch.export.load(str(path), extra_files=extra).module()
+            # torch's deserializer falls back to an unrestricted unpickler when the safe one refuses the
+            # sample inputs: the safe one must accept them here first
+            torch.load(io.BytesIO(verified.read("data/sample_inputs/model.pt")), weights_only=True)
+            program = torch.export.load(io.BytesIO(verified.data)).module()
         else:
             with jit_deprecation_acknowledged("load"):
-                program = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
-    except Exception as e:  # torch raises RuntimeError, ValueError, KeyError, zipfile errors, ...
+                program = torch.jit.load(io.BytesIO(verified.data), map_location="cpu")
+    except Exception as e:  # torch raises RuntimeError, ValueError, KeyError, pickle errors, ...
         raise _unreadable(path, kind, e) from e
-    meta = loads(extra[METADATA_FILE], str(path))
+    try:
+        text = verified.read(METADATA_MEMBER)
+    except KeyError:
+        text = b""
+    meta = loads(text, str(path))
     if meta["artefact"] != kind:
         raise ArtefactError(f"{path}: metadata says a {meta['artefact']} artefact, the file loaded as {kind}")
-    return program, meta, kind
+    return program, meta, kind, verified.sha256
+
+
+#: **[choose]** Magnitude bounds of the observation fields (per entry, the layout's units): far beyond anything
+#: the MePed's sensors report (joints within ±pi, a unit quaternion, a gyro's ±35 rad/s, an accelerometer's
+#: ±16 g), near enough that a scaled or garbage vector (1e30) is refused. A field not named here: ``1e3``.
+OBSERVATION_BOUNDS: dict[str, float] = {"joint_pos": 2 * math.pi, "joint_pos_delta": 2 * math.pi,
+                                        "orientation": 1.1, "angular_velocity": 100.0,
+                                        "linear_acceleration": 2000.0}  # fmt: skip
+DEFAULT_OBSERVATION_BOUND = 1.0e3
+_REAL_KINDS = "fiu"  # numpy dtype kinds accepted as input: floating and integer (not bool, complex, object)
 
 
 def _all_finite(t: torch.Tensor) -> bool:
@@ -173,13 +176,30 @@ def _all_finite(t: torch.Tensor) -> bool:
     return math.isfinite(float(t.sum())) or bool(torch.isfinite(t).all())
 
 
-class PolicyRunner:
-    """Steps an exported policy; see the module docstring. Construct with ``load_policy``."""
+def _f32(x: float) -> str:
+    """A float32 input as the shortest decimal that reads back as that float32 (``-0.01``, not the float64
+    expansion ``-0.009999999776482582``): the number the check compared, in every digit it has."""
+    return str(np.float32(x))
 
-    def __init__(self, program: Any, metadata: dict[str, Any], source: str = "<policy>") -> None:
+
+def _real_dtype(x: Any) -> str | None:
+    """The dtype's name when ``x`` is an array or tensor of a dtype that is not real (bool, complex, object)."""
+    if isinstance(x, torch.Tensor):
+        return None if not (x.dtype == torch.bool or x.dtype.is_complex) else str(x.dtype)
+    dtype = np.asarray(x).dtype
+    return None if dtype.kind in _REAL_KINDS else str(dtype)
+
+
+class PolicyRunner:
+    """Steps an exported policy; see the module docstring. Construct with ``load_policy``; ``sha256`` is the
+    artefact file's digest (None when the program did not come from a file)."""
+
+    def __init__(self, program: Any, metadata: dict[str, Any], source: str = "<policy>",
+                 sha256: str | None = None) -> None:  # fmt: skip
         self.program = program
         self.metadata = check(metadata, source)
         self.source = source
+        self.sha256 = sha256
         self.obs_layout = metadata["observation"]
         self.cmd_layout = metadata["command"]
         self.obs_size = layout_size(self.obs_layout)
@@ -187,8 +207,14 @@ class PolicyRunner:
         self.state_shape = tuple(int(v) for v in metadata["cpg_state_shape"])
         self.joint_names: tuple[str, ...] = tuple(metadata["joint_names"])
         self.joint_ranges = np.asarray(metadata["joint_ranges"], dtype=np.float64)
+        self._action_low_t = torch.from_numpy(self.joint_ranges[:, 0].astype(np.float32))
+        self._action_high_t = torch.from_numpy(self.joint_ranges[:, 1].astype(np.float32))
+        self._obs_bound = np.concatenate([
+            np.full(int(f["size"]), OBSERVATION_BOUNDS.get(f["name"], DEFAULT_OBSERVATION_BOUND))
+            for f in self.obs_layout])  # fmt: skip
         self.forward_range = tuple(float(v) for v in metadata["command_limits"]["forward_range"])
         self.yaw_rate_range = tuple(float(v) for v in metadata["command_limits"]["yaw_rate_range"])
+        self.command_envelope: list[list[float]] = [[float(w), float(v)] for w, v in metadata["command_envelope"]]
         self.control_period_s = float(metadata["control_period_s"])
         self._initial = torch.tensor(metadata["initial_cpg_state"], dtype=torch.float32)
         self._needs_no_grad = not isinstance(program, _AOTIProgram)
@@ -254,42 +280,63 @@ class PolicyRunner:
         self._hold_state = None
         return self.heading_hold
 
-    def _check(self, x: ArrayLike, layout: list[dict[str, Any]], size: int, what: str) -> torch.Tensor:
-        if not isinstance(x, torch.Tensor):  # numpy in: checked in numpy, handed over without a copy
-            a = np.ascontiguousarray(x, dtype=np.float32)
-            if a.ndim == 1 and a.shape[0] == size:
-                if not math.isfinite(float(a.sum())) and not np.isfinite(a).all():
-                    bad = ", ".join(field_of_index(layout, int(i)) for i in np.nonzero(~np.isfinite(a))[0])
-                    raise ValueError(f"{what} has non-finite entries: {bad}")
-                return torch.from_numpy(a.reshape(1, size))
-            x = a
-        t = torch.as_tensor(x, dtype=torch.float32)
-        if t.dim() == 1:
-            t = t.unsqueeze(0)
-        if t.dim() != 2 or t.shape[-1] != size:
+    def _refuse(self, a: np.ndarray, layout: list[dict[str, Any]], what: str, bound: np.ndarray | None) -> None:
+        """``ValueError`` naming the entries of ``a [B, D]`` (float64) that are non-finite or beyond ``bound``."""
+        cols = sorted({int(i) for i in np.nonzero(~np.isfinite(a))[1]})
+        if cols:
+            raise ValueError(f"{what} has non-finite entries: {', '.join(field_of_index(layout, i) for i in cols)}")
+        over = np.nonzero(np.abs(a) > bound)
+        parts = [f"{field_of_index(layout, int(j))} = {float(a[i, j])!r} (bound {float(bound[j])!r})"
+                 for i, j in zip(*over, strict=True)][:8]  # fmt: skip
+        raise ValueError(f"{what} has entries beyond their magnitude bounds: {', '.join(parts)}; laid out as "
+                         f"{describe_layout(layout)}")  # fmt: skip
+
+    def _check(self, x: ArrayLike, layout: list[dict[str, Any]], size: int, what: str,
+               bound: np.ndarray | None) -> torch.Tensor:  # fmt: skip
+        """``x`` as a float32 tensor ``[B, size]`` after the shape, dtype, finiteness and (with ``bound``)
+        magnitude checks; ``ValueError`` naming ``what`` and the layout field otherwise."""
+        if isinstance(x, np.ndarray) and x.ndim == 1 and x.shape[0] == size and x.dtype.kind in "f":
+            # the robot loop's case, checked in numpy before the float32 cast (1e300 must not become inf)
+            ok = (np.abs(x) <= bound).all() if bound is not None else math.isfinite(float(x.sum()))
+            if not ok:
+                self._refuse(x.astype(np.float64).reshape(1, size), layout, what, bound)
+            return torch.from_numpy(x.astype(np.float32, copy=False).reshape(1, size))
+        bad = _real_dtype(x)
+        if bad is not None:
+            raise ValueError(f"{what} has dtype {bad}; expected real numbers (float32), laid out as "
+                             f"{describe_layout(layout)}")  # fmt: skip
+        a = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+        if a.ndim == 1:
+            a = a.reshape(1, -1)
+        if a.ndim != 2 or a.shape[-1] != size:
             raise ValueError(
                 f"{what} has shape {tuple(np.shape(x))}; expected ({size},) or (B, {size}) laid out as "
                 f"{describe_layout(layout)}"
             )
-        if not _all_finite(t):
-            idx = sorted({int(i) for i in torch.nonzero(~torch.isfinite(t))[:, 1]})
-            raise ValueError(f"{what} has non-finite entries: {', '.join(field_of_index(layout, i) for i in idx)}")
-        return t
+        a64 = a.astype(np.float64)
+        if not (np.isfinite(a64).all() and (bound is None or (np.abs(a64) <= bound).all())):
+            self._refuse(a64, layout, what, bound)
+        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
 
     def _check_command_limits(self, cmd: torch.Tensor) -> None:
-        """Refuse commands the env would refuse (``metadata.command_limits``). Plain float64 math per
-        row: at batch 1 it costs a few microseconds, where tensor ops would cost more than the step."""
+        """Refuse commands the env would refuse (``metadata.command_limits``) and commands faster than the
+        gaits serve at their yaw rate (``metadata.command_envelope``). Plain float math per row: at batch 1 it
+        costs a few microseconds, where tensor ops would cost more than the step."""
         (f_lo, f_hi), (w_lo, w_hi) = self.forward_range, self.yaw_rate_range
         for row, (v, w) in enumerate(cmd.tolist()):
             if not f_lo - COMMAND_TOL <= v <= f_hi + COMMAND_TOL:
-                why = f"v_forward {v:.4g} m/s outside forward_range [{f_lo:g}, {f_hi:g}] m/s"
+                why = f"v_forward {_f32(v)} m/s outside forward_range [{f_lo!r}, {f_hi!r}] m/s"
             elif not w_lo - COMMAND_TOL <= w <= w_hi + COMMAND_TOL:
-                why = f"yaw_rate {w:.4g} rad/s outside yaw_rate_range [{w_lo:g}, {w_hi:g}] rad/s"
+                why = f"yaw_rate {_f32(w)} rad/s outside yaw_rate_range [{w_lo!r}, {w_hi!r}] rad/s"
+            elif v > (cap := envelope_speed(self.command_envelope, w)) + COMMAND_TOL:
+                why = (f"v_forward {_f32(v)} m/s at yaw_rate {_f32(w)} rad/s is faster than the command envelope's "
+                       f"{cap!r} m/s there (the fastest the gaits walk while turning at that rate)")
             else:
                 continue
             raise ValueError(
-                f"command {[v, w]} (row {row}): {why}; the artefact's command_limits (what its env accepts) are "
-                f"forward_range {list(self.forward_range)} m/s, yaw_rate_range {list(self.yaw_rate_range)} rad/s"
+                f"command [{_f32(v)}, {_f32(w)}] (row {row}): {why}; the artefact's command_limits are forward_range "
+                f"{list(self.forward_range)} m/s, yaw_rate_range {list(self.yaw_rate_range)} rad/s, below "
+                f"command_envelope {self.command_envelope} ([|yaw_rate|, v_max] knots)"
             )
 
     def __call__(
@@ -299,22 +346,36 @@ class PolicyRunner:
         action, next_state, _ = self._step(observation, command, cpg_state, check_state=True)
         return action, next_state
 
+    def _check_state(self, cpg_state: Any, batch: int) -> torch.Tensor:
+        bad = _real_dtype(cpg_state)
+        if bad is not None:
+            raise ValueError(f"cpg_state has dtype {bad}; expected float32 of shape (B, {list(self.state_shape)})")
+        state = torch.as_tensor(cpg_state, dtype=torch.float32)
+        if tuple(state.shape) != (batch, *self.state_shape):
+            raise ValueError(f"batch mismatch: cpg_state {tuple(state.shape)}, expected ({batch}, "
+                             f"{', '.join(map(str, self.state_shape))}) for a batch of {batch} observations")
+        if not _all_finite(state):
+            rows = sorted({int(i) for i in torch.nonzero(~torch.isfinite(state))[:, 0]})
+            raise ValueError(f"cpg_state has non-finite entries (batch rows {rows}); restart with reset()")
+        if float(state.abs().max()) > MAX_CPG_STATE:
+            rows = sorted({int(i) for i in torch.nonzero(state.abs() > MAX_CPG_STATE)[:, 0]})
+            raise ValueError(f"cpg_state has entries beyond ±{MAX_CPG_STATE!r} (batch rows {rows}): not an "
+                             "oscillator state (their limit cycle has radius about 1); restart with reset()")
+        return state
+
     def _step(self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor, check_state: bool,
               hold: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:  # fmt: skip
-        """Checked inputs -> (action, next CPG state, next heading-hold state or None); with ``hold`` the command,
-        once checked against the artefact's limits as it was asked, goes through :attr:`heading_hold` first."""
-        obs = self._check(observation, self.obs_layout, self.obs_size, "observation")
-        cmd = self._check(command, self.cmd_layout, self.cmd_size, "command")
-        state = cpg_state if not check_state else torch.as_tensor(cpg_state, dtype=torch.float32)
-        if (check_state and tuple(state.shape) != (obs.shape[0], *self.state_shape)) or not (
-                obs.shape[0] == cmd.shape[0] == state.shape[0]):  # fmt: skip
+        """Checked inputs -> (clamped action, next CPG state, next heading-hold state or None); with ``hold``
+        the command, once checked against the artefact's limits as it was asked, goes through
+        :attr:`heading_hold` first."""
+        obs = self._check(observation, self.obs_layout, self.obs_size, "observation", self._obs_bound)
+        cmd = self._check(command, self.cmd_layout, self.cmd_size, "command", None)
+        state = self._check_state(cpg_state, obs.shape[0]) if check_state else cpg_state
+        if not obs.shape[0] == cmd.shape[0] == state.shape[0]:
             raise ValueError(
                 f"batch mismatch: observation {tuple(obs.shape)}, command {tuple(cmd.shape)}, cpg_state "
                 f"{tuple(state.shape)}; expected (B, {self.obs_size}), (B, {self.cmd_size}), (B, {self.state_shape})"
             )
-        if check_state and not _all_finite(state):
-            rows = sorted({int(i) for i in torch.nonzero(~torch.isfinite(state))[:, 0]})
-            raise ValueError(f"cpg_state has non-finite entries (batch rows {rows}); restart with reset()")
         self._check_command_limits(cmd)
         hold_state = None
         if hold:
@@ -327,6 +388,7 @@ class PolicyRunner:
                 action, next_state = self.program(obs, cmd, state)
         else:  # a compiled AOTInductor model records no autograd graph
             action, next_state = self.program(obs, cmd, state)
+        torch.clamp(action, self._action_low_t, self._action_high_t, out=action)  # NaN stays NaN
         if not math.isfinite(float(action.sum()) + float(next_state.sum())):  # inf - inf is NaN: caught too
             for name, t in (("action", action), ("next CPG state", next_state)):
                 if not bool(torch.isfinite(t).all()):
@@ -337,8 +399,8 @@ class PolicyRunner:
         return action, next_state, hold_state
 
     def step(self, observation: ArrayLike, command: ArrayLike) -> np.ndarray:
-        """One control step from the held CPG state; returns the joint targets (rad), ``[8]`` for a
-        single observation or ``[B, 8]`` for a batch (then ``reset(B)`` first)."""
+        """One control step from the held CPG state; returns the joint targets (rad, inside the artefact's
+        ``joint_ranges``), ``[8]`` for a single observation or ``[B, 8]`` for a batch (then ``reset(B)`` first)."""
         single = np.ndim(observation) == 1
         if single and self.state.shape[0] != 1:
             raise ValueError(f"runner holds a batch of {self.state.shape[0]} states; pass (B, {self.obs_size})")
@@ -351,40 +413,47 @@ class PolicyRunner:
         return out[0] if single else out
 
 
-def load_policy(path: str | Path, threads: int | None = 1) -> PolicyRunner:
+def load_policy(path: str | Path, threads: int | None = 1, sha256: str | None = None) -> PolicyRunner:
     """Load a TorchScript (``.pt``), ``torch.export`` or AOTInductor (``.pt2``) policy with its metadata,
-    after setting torch's thread count to ``threads`` (None: leave it).
+    after setting torch's thread count to ``threads`` (None: leave it). ``sha256`` pins the file's digest
+    (its ``<path>.sha256``, written by the export): required for an AOTInductor package, whose ``.so`` is
+    native code; checked before anything else is read when given.
 
-    Raises ``FileNotFoundError`` for a missing file, ``ValueError`` for ``threads < 1`` and
-    ``ArtefactError`` for a file that is truncated, corrupt, lacks the meped_rl metadata or does not
-    match it (module docstring).
+    Raises ``FileNotFoundError`` for a missing file, ``ValueError`` for ``threads < 1`` or a malformed
+    ``sha256`` and ``ArtefactError`` for a file that is not a regular file, is truncated, corrupt, edited
+    after its export, not the pinned one, lacks the meped_rl metadata or does not match it (module docstring).
     """
     p = Path(path)
     if threads is not None:
-        if int(threads) < 1:
-            raise ValueError(f"threads must be >= 1 (or None to keep torch's setting), got {threads}")
-        torch.set_num_threads(int(threads))
-    if not p.is_file():
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"threads must be an integer >= 1 (or None to keep torch's setting), got {threads!r}")
+        torch.set_num_threads(threads)
+    if not p.exists():
         raise FileNotFoundError(f"policy artefact {p} does not exist")
-    program, meta, _ = _load_program(p)
-    return PolicyRunner(program, meta, source=str(p))
+    if not p.is_file():
+        raise ArtefactError(f"{p}: not a regular file (a directory or a device), not a policy artefact")
+    program, meta, _, digest = _load_program(p, sha256)
+    return PolicyRunner(program, meta, source=str(p), sha256=digest)
 
 
 def compile_aoti_package(program_path: str | Path, package_path: str | Path) -> Path:
     """Compile a validated ``torch.export`` artefact into an AOTInductor package (needs a C++ compiler;
     about half a minute), with the same metadata (``artefact: "aotinductor"``, the source's weights
-    hash) inside; the package is loaded back and probed before this returns. Export time only: the
+    hash) inside, sealed, and its digest in ``<package>.sha256`` (what ``load_policy(package, sha256=...)``
+    pins on the robot); the package is loaded back and probed before this returns. Export time only: the
     runner loads the package without a compiler."""
     src, dst = Path(program_path), Path(package_path)
     if dst.suffix != ".pt2":
         raise ValueError(f"an AOTInductor package must be named *.pt2, got {dst}")
-    extra = {METADATA_FILE: ""}
-    _check_archive(src, "torch.export")
+    verified = open_verified(src)
+    if verified.kind != "torch.export":
+        raise ArtefactError(f"{src}: a {verified.kind} artefact; AOTInductor compiles torch.export ones")
     try:
-        program = torch.export.load(str(src), extra_files=extra)
+        torch.load(io.BytesIO(verified.read("data/sample_inputs/model.pt")), weights_only=True)
+        program = torch.export.load(io.BytesIO(verified.data))
     except Exception as e:
         raise _unreadable(src, "torch.export", e) from e
-    source_meta = loads(extra[METADATA_FILE], str(src))
+    source_meta = loads(verified.read(METADATA_MEMBER), str(src))
     if source_meta["artefact"] != "torch.export":
         raise ArtefactError(f"{src}: a {source_meta['artefact']} artefact; AOTInductor compiles torch.export ones")
     meta = dict(source_meta, artefact="aotinductor")
@@ -394,9 +463,11 @@ def compile_aoti_package(program_path: str | Path, package_path: str | Path) -> 
         with zipfile.ZipFile(tmp) as archive:
             root = archive.namelist()[0].split("/")[0]
         with zipfile.ZipFile(tmp, "a") as archive:
-            archive.writestr(f"{root}/{AOTI_METADATA}", json.dumps(check(meta, str(dst)), indent=1, sort_keys=True))
-        load_policy(tmp, threads=None)  # the package loads and its probe step runs
+            archive.writestr(f"{root}/{METADATA_MEMBER}", json.dumps(check(meta, str(dst)), indent=1, sort_keys=True))
+        digest = seal(tmp)
+        load_policy(tmp, threads=None, sha256=digest)  # the package loads and its probe step runs
         tmp.replace(dst)
+        write_digest_file(dst, digest)
     finally:
         tmp.unlink(missing_ok=True)
     return dst

@@ -10,6 +10,7 @@ seed: 0
 command:                                    # the env's command ranges (meped_rl.envs.command.CommandConfig),
   forward_range: [0.0, 0.235]               # m/s, also stored in the artefact: the runner refuses commands outside
   yaw_rate_range: [-0.5, 0.5]               # rad/s
+  envelope: true                            # draw below the gaits' envelope, stored in the artefact (the runner refuses above)
 steps: 1000                                 # closed-loop validation steps (>= 1)
 tolerance: 1.0e-5                           # max |exported - eager| action difference (rad, > 0)
 c:                                          # the C export (formats: [c]): fixed point on the ATmega2560
