@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from meped_rl.envs import CONTROL_TIMESTEP, CommandConfig, load, make_env
-from meped_rl.envs.command import heading_yaw, yaw_rate
+from meped_rl.envs.command import envelope_speed, heading_yaw, yaw_rate
 
 SEQUENCE = [(1.0, 0.1, 0.0), (1.5, 0.08, 0.4), (1.0, 0.08, -0.4), (1.0, 0.0, 0.0)]  # straight, left, right, stop
 RAMP = 0.3
@@ -177,3 +177,20 @@ def test_the_nearest_supported_command_keeps_the_yaw_rate():
         cfg.validate(command)
     with pytest.raises(ValueError, match="finite"):
         cfg.nearest_supported(np.array([np.nan, 0.0]))
+
+
+def test_limits_in_messages_are_the_numbers_compared_in_every_digit():
+    # %g printed the limit 0.2350001 as 0.235: a message that says 0.235 > 0.235
+    config = CommandConfig(forward_range=(0.0, 0.2350001))
+    with pytest.raises(ValueError, match=r"v_forward 0\.2350003 m/s is outside command\.forward_range "
+                                         r"\[0\.0, 0\.2350001\] m/s"):
+        config.validate([0.2350003, 0.0])
+    with pytest.raises(ValueError, match=r"ramp_duration \(0\.5000001 s\) must not exceed the shortest segment "
+                                         r"\(0\.5 s"):
+        CommandConfig(ramp_duration=0.5000001, segment_duration=(0.5, 1.0))
+    with pytest.raises(ValueError, match=r"v_forward 0\.2400001 m/s is above the command envelope's 0\.24 m/s "
+                                         r"at yaw_rate 0\.0 rad/s"):
+        CommandConfig(forward_range=(0.0, 0.3), envelope=True).validate([0.2400001, 0.0])
+    with pytest.raises(ValueError, match=r"yaw_rate \[0\.5000001\] rad/s: the command envelope covers \|yaw_rate\| "
+                                         r"<= 0\.5 rad/s"):
+        envelope_speed(np.array([0.1, 0.5000001]))  # the value out of range, not the whole array

@@ -137,7 +137,7 @@ def test_command_is_sampled_in_range_and_fixed_commands_are_validated():
         assert len(np.unique(commands[:, 0])) > 2  # resampled (and ramped) within the episode
     fixed = load("walk", random=0, command={"fixed": (0.05, -0.2)})
     np.testing.assert_array_equal(fixed.reset().observation["command"], [0.05, -0.2])
-    with pytest.raises(ValueError, match=r"v_forward 0.5 m/s is outside command.forward_range \[0, 0.235\]"):
+    with pytest.raises(ValueError, match=r"v_forward 0.5 m/s is outside command.forward_range \[0.0, 0.235\] m/s"):
         load("walk", command={"fixed": (0.5, 0.0)})
     with pytest.raises(ValueError, match="yaw_rate -0.7 rad/s is outside command.yaw_rate_range"):
         load("walk", command={"sequence": [(1.0, 0.1, 0.0), (1.0, 0.1, -0.7)]})

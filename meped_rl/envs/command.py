@@ -73,6 +73,12 @@ MAX_SEGMENTS = 256
 _TOL = 1e-9
 
 
+def _num(value: float) -> str:
+    """``value`` as the shortest decimal that reads back as the same float: an error message shows the numbers
+    the comparison made (``0.2350001``, not ``%g``'s ``0.235``)."""
+    return repr(float(value))
+
+
 def _pair(name: str, value: object, lo: float, hi: float, positive: bool = False) -> tuple[float, float]:
     if (not isinstance(value, (tuple, list, np.ndarray)) or len(value) != 2
             or not all(isinstance(x, numbers.Real) and not isinstance(x, (bool, np.bool_)) for x in value)
@@ -90,9 +96,11 @@ def envelope_speed(yaw_rate: np.ndarray | float,
     the knots; ``ValueError`` beyond the last knot (no gait measured there)."""
     knots = np.asarray(envelope, dtype=np.float64)
     w = np.abs(np.asarray(yaw_rate, dtype=np.float64))
-    if not np.all(np.isfinite(w)) or np.any(w > knots[-1, 0] + _TOL):
-        raise ValueError(f"yaw_rate {yaw_rate} rad/s: the command envelope covers |yaw_rate| <= {knots[-1, 0]:g} "
-                         "rad/s")
+    outside = ~np.isfinite(w) | (w > knots[-1, 0] + _TOL)
+    if np.any(outside):
+        bad = np.asarray(yaw_rate, dtype=np.float64)[outside].tolist()  # Python floats: printed exactly
+        raise ValueError(f"yaw_rate {bad[0] if np.ndim(yaw_rate) == 0 else bad} rad/s: the command envelope covers "
+                         f"|yaw_rate| <= {_num(knots[-1, 0])} rad/s")
     return np.interp(w, knots[:, 0], knots[:, 1])
 
 
@@ -179,13 +187,13 @@ class CommandConfig:
             reach = max(abs(w_lo), abs(w_hi))
             if reach > SUPPORTED_ENVELOPE[-1][0] + _TOL:
                 raise ValueError(f"command.yaw_rate_range {self.yaw_rate_range} reaches beyond the command envelope's "
-                                 f"|yaw_rate| <= {SUPPORTED_ENVELOPE[-1][0]:g} rad/s")
+                                 f"|yaw_rate| <= {_num(SUPPORTED_ENVELOPE[-1][0])} rad/s")
             # the cap is piecewise linear: its least value over the yaw range is at a knot or an end
             inside = [w for w, _ in SUPPORTED_ENVELOPE if (w_lo <= w <= w_hi) or (w_lo <= -w <= w_hi)]
             slowest = float(np.min(envelope_speed(np.array([w_lo, w_hi, *inside]))))
             if v_lo > slowest + _TOL:
-                raise ValueError(f"command.forward_range low {v_lo:g} m/s is above the command envelope's "
-                                 f"{slowest:.3f} m/s somewhere in yaw_rate_range {self.yaw_rate_range}")
+                raise ValueError(f"command.forward_range low {_num(v_lo)} m/s is above the command envelope's "
+                                 f"{_num(slowest)} m/s somewhere in yaw_rate_range {self.yaw_rate_range}")
         if self.fixed is not None and self.sequence is not None:
             raise ValueError("command.fixed and command.sequence are exclusive: give one of them")
         if self.fixed is not None:
@@ -197,8 +205,8 @@ class CommandConfig:
         shortest = min(ramped, default=math.inf)
         if ramp > shortest + _TOL:
             source = "sequence" if self.sequence is not None else "segment_duration"
-            raise ValueError(f"command.ramp_duration ({ramp:g} s) must not exceed the shortest segment "
-                             f"({shortest:g} s of command.{source})")
+            raise ValueError(f"command.ramp_duration ({_num(ramp)} s) must not exceed the shortest segment "
+                             f"({_num(shortest)} s of command.{source})")
 
     # ---- validation -------------------------------------------------------------------------------
     def validate(self, command: Sequence[float] | np.ndarray, name: str = "command") -> np.ndarray:
@@ -213,14 +221,14 @@ class CommandConfig:
                                                  (self.forward_range, self.yaw_rate_range), strict=True):
             if not lo - _TOL <= value <= hi + _TOL:
                 range_name = "forward_range" if field == "v_forward" else "yaw_rate_range"
-                raise ValueError(f"{name}: {field} {value:g} {unit} is outside command.{range_name} "
-                                 f"[{lo:g}, {hi:g}] {unit}")
+                raise ValueError(f"{name}: {field} {_num(value)} {unit} is outside command.{range_name} "
+                                 f"[{_num(lo)}, {_num(hi)}] {unit}")
         if self.envelope:
             cap = float(envelope_speed(array[1]))
             if array[0] > cap + _TOL:
-                raise ValueError(f"{name}: v_forward {array[0]:g} m/s is above the command envelope's {cap:.3f} m/s "
-                                 f"at yaw_rate {array[1]:g} rad/s (the fastest measured gait turning at that rate; "
-                                 "command.envelope)")
+                raise ValueError(f"{name}: v_forward {_num(array[0])} m/s is above the command envelope's {_num(cap)} "
+                                 f"m/s at yaw_rate {_num(array[1])} rad/s (the fastest measured gait turning at that "
+                                 "rate; command.envelope)")
         return array
 
     def max_forward_speed(self, yaw_rate: np.ndarray | float) -> np.ndarray:

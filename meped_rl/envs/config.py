@@ -29,9 +29,9 @@ def _check_interval(name: str, interval: tuple[float, float], lo: float = -math.
             or not all(isinstance(x, numbers.Real) and not isinstance(x, bool) for x in interval)
             or not all(np.isfinite(interval))):
         raise ValueError(f"{name} must be a finite (low, high) pair, got {interval!r}")
-    a, b = interval
-    if a > b or a < lo or b > hi:
-        raise ValueError(f"{name} must satisfy {lo} <= low <= high <= {hi}, got {interval!r}")
+    a, b = float(interval[0]), float(interval[1])
+    if a > b or a < lo or b > hi:  # the pair printed as Python floats: every digit the comparison saw
+        raise ValueError(f"{name} must satisfy {lo!r} <= low <= high <= {hi!r}, got ({a!r}, {b!r})")
 
 
 @dataclass(frozen=True)
@@ -51,9 +51,9 @@ class TerminationConfig:
         _check_real("termination.max_tilt", self.max_tilt)
         _check_real("termination.min_height", self.min_height)
         if not 0.0 < self.max_tilt <= math.pi:
-            raise ValueError(f"termination.max_tilt must be in (0, pi], got {self.max_tilt}")
+            raise ValueError(f"termination.max_tilt must be in (0, pi], got {float(self.max_tilt)!r}")
         if not 0.0 <= self.min_height < 0.1:
-            raise ValueError(f"termination.min_height must be in [0, 0.1), got {self.min_height}")
+            raise ValueError(f"termination.min_height must be in [0, 0.1), got {float(self.min_height)!r}")
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,7 @@ class DomainRandomization:
             _check_interval("domain_randomization.payload", self.payload, 0.0, 10.0)
         _check_real("domain_randomization.obs_noise_std", self.obs_noise_std)
         if not (np.isfinite(self.obs_noise_std) and self.obs_noise_std >= 0.0):
-            raise ValueError(f"domain_randomization.obs_noise_std must be >= 0, got {self.obs_noise_std}")
+            raise ValueError(f"domain_randomization.obs_noise_std must be >= 0, got {float(self.obs_noise_std)!r}")
         delay = self.action_delay
         if not (isinstance(delay, (tuple, list, np.ndarray)) and len(delay) == 2 and all(map(is_integer, delay))
                 and 0 <= delay[0] <= delay[1] <= 10):
@@ -115,6 +115,6 @@ class TaskConfig:
         _check_real("init_joint_noise", self.init_joint_noise)
         _check_real("roughness", self.roughness)
         if not 0.0 <= self.init_joint_noise <= 0.5:
-            raise ValueError(f"init_joint_noise must be in [0, 0.5] rad, got {self.init_joint_noise}")
+            raise ValueError(f"init_joint_noise must be in [0, 0.5] rad, got {float(self.init_joint_noise)!r}")
         if not 0.0 <= self.roughness <= 0.05:
-            raise ValueError(f"roughness must be in [0, 0.05] m, got {self.roughness}")
+            raise ValueError(f"roughness must be in [0, 0.05] m, got {float(self.roughness)!r}")
