@@ -91,6 +91,20 @@ def test_actions_map_onto_the_command_box_and_are_bounded():
         BehaviourEnv("obstacles", torch.nn.Identity(), hold_steps=7, time_limit=1.0)
 
 
+def test_a_training_env_refuses_evaluation_seeds_and_an_evaluation_env_takes_them():
+    with pytest.raises(ValueError, match="kept for evaluation"):
+        BehaviourEnv("obstacles", torch.nn.Identity(), seed=EVALUATION_SEEDS.start)
+    with pytest.raises(ValueError, match="kept for evaluation"):
+        BehaviourEnv("obstacles", torch.nn.Identity(), num_envs=3, seed=TRAINING_SEEDS.stop - 2)
+    with pytest.raises(ValueError, match="training must be true or false"):
+        BehaviourEnv("obstacles", torch.nn.Identity(), training=1)
+    env = BehaviourEnv("obstacles", torch.nn.Identity(), num_envs=2, seed=5)
+    with pytest.raises(ValueError, match="kept for evaluation"):
+        env.set_seed(EVALUATION_SEEDS.start)
+    evaluation = BehaviourEnv("obstacles", torch.nn.Identity(), seed=EVALUATION_SEEDS.start, training=False)
+    evaluation.set_seed(EVALUATION_SEEDS.start + 1)
+
+
 def test_progress_reward_is_the_decrease_of_the_goal_distance_from_mujoco_positions(core):
     env = BehaviourEnv("obstacles", DNNCPGActor(core), num_envs=2, seed=11)
     td = env.reset()

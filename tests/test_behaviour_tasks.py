@@ -59,6 +59,18 @@ def test_training_seeds_never_reach_the_evaluation_range():
         check_training_seeds(EVALUATION_SEEDS.start + 5, 1)
 
 
+@pytest.mark.parametrize(("seed", "num_envs", "match"), [
+    (True, 1, "training seed must be an integer"), (1.0, 1, "training seed must be an integer"),
+    ("3", 1, "training seed must be an integer"), (0, True, "number of training robots"),
+    (0, 2.0, "number of training robots"), (0, 0, "number of training robots"), (0, -3, "number of training robots"),
+])
+def test_training_seed_checks_refuse_bools_floats_and_empty_counts(seed, num_envs, match):
+    # a bool seed is seed 1 to numpy, a float one its truncation, a count <= 0 no robots: none of them a seed range
+    with pytest.raises(ValueError, match=match):
+        check_training_seeds(seed, num_envs)
+    check_training_seeds(np.int64(5), np.int32(2))  # numpy integers are integers
+
+
 def test_obstacle_layouts_keep_their_clearances():
     random = np.random.RandomState(0)
     for _ in range(50):

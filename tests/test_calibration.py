@@ -191,6 +191,20 @@ def test_config_errors_name_the_field():
         CalibrationConfig(rounds=0)
 
 
+def test_the_measurement_stays_on_training_seeds_and_locomotion_tasks():
+    # the evaluation's layouts and terrain stay unseen: every measuring robot is seeded from TRAINING_SEEDS
+    from meped_rl.envs.arena import EVALUATION_SEEDS, TRAINING_SEEDS
+
+    for seed in (EVALUATION_SEEDS.start, TRAINING_SEEDS.stop - 5, True, -1):
+        with pytest.raises(ValueError, match=rf"calibration.seed {seed!r} \(\d+ measuring robots"):
+            CalibrationConfig(seed=seed)
+    with pytest.raises(ValueError, match="calibration.task must be a locomotion task .* got 'obstacles'"):
+        CalibrationConfig(task="obstacles")
+    config = CalibrationConfig(seed=TRAINING_SEEDS.stop - 200)  # the grid's robots fit, 150 x 2 do not
+    with pytest.raises(ValueError, match=r"calibration.seed .* \(300 measuring robots.* kept for evaluation"):
+        measure_command_map(_core(), torch.zeros(150, 2), config)
+
+
 def test_the_calibrated_checkpoint_loads_like_a_pretraining_one(tmp_path):
     from meped_rl.training.pretrain import RunResult, save_checkpoint
 

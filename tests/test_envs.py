@@ -178,6 +178,16 @@ def test_bad_names_and_actions_give_clear_errors():
         load("walk", termination={"max_tilt": -1.0})
 
 
+@pytest.mark.parametrize("random", ["x", 1.5, True, -1, 2**32, np.random.default_rng(0)])
+def test_walk_refuses_a_random_that_is_no_seed_naming_it(random):
+    from meped_rl.envs.tasks import Walk
+
+    with pytest.raises(ValueError, match=r"random must be .*\[0, 4294967295\], got"):
+        Walk(random=random)
+    Walk(random=np.random.RandomState(0))
+    Walk(random=np.uint32(2**32 - 1))
+
+
 def test_physics_divergence_ends_the_episode_and_reset_recovers():
     env = load("walk", random=0)
     env.reset()

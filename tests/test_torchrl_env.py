@@ -165,6 +165,17 @@ def test_wrong_action_shape_or_nan_is_a_clear_error():
         env.base_env._step(td.set("action", torch.zeros(2, 7)))
 
 
+def test_seeds_beyond_numpys_range_are_refused_naming_the_range():
+    for seed in (2**32, -1, True, 1.0):
+        with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 4294967295\], got"):
+            make_env("walk", seed=seed)
+    with pytest.raises(ValueError, match=r"in \[0, 4294967294\] \(robots seeded seed \+ 0 \.\. 1"):
+        make_env("walk", seed=2**32 - 1, num_envs=2)  # robot 1 would be seeded 2**32
+    env = make_env("walk", seed=2**32 - 2, num_envs=2)  # the last two seeds numpy takes
+    with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 4294967294\]"):
+        env.set_seed(2**32 - 1)
+
+
 def test_pixels_from_the_onboard_camera_only_when_asked():
     assert "pixels" not in make_env("walk", seed=0).reset().keys()
     for n in (1, 2):

@@ -78,6 +78,7 @@ from meped_rl.envs.arena import (
     OBSTACLE_REWARD_TERMS,
     RewardWeights,
     behaviour_reward,
+    check_training_seeds,
     nearest_obstacles,
 )
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, heading_yaw
@@ -257,6 +258,11 @@ class BehaviourEnv(EnvBase):
         locomotion: the locomotion checkpoint path, or a ready ``DNNCPGActor`` (any module reading the
             arena env's keys and writing ``action``, e.g. a step counter in a test).
         num_envs: robots, robot ``i`` seeded ``seed + i``.
+        seed: the first robot's seed.
+        training: the env serves a training run (the default): ``seed .. seed + num_envs - 1``, and every seed
+            :meth:`set_seed` is given later, must lie in :data:`~meped_rl.envs.arena.TRAINING_SEEDS`
+            (``ValueError`` otherwise: the evaluation layouts stay unseen). ``False`` for an evaluation, on any
+            seeds (:data:`~meped_rl.envs.arena.EVALUATION_SEEDS` among them).
         hold_steps: control steps per behaviour step.
         time_limit: s, a multiple of ``hold_steps`` control steps.
         command_low, command_high: the command box the action maps onto.
@@ -268,9 +274,13 @@ class BehaviourEnv(EnvBase):
                  time_limit: float = BEHAVIOUR_TIME_LIMIT, command_low: Sequence[float] = COMMAND_LOW,
                  command_high: Sequence[float] = COMMAND_HIGH,
                  weights: RewardWeights | Mapping[str, float] | None = None, collision_ends_episode: bool = False,
-                 threads: int = 1) -> None:
+                 threads: int = 1, training: bool = True) -> None:
         if task != "obstacles":
             raise ValueError(f"BehaviourEnv learns the 'obstacles' task (beacon + range), got {task!r}")
+        if not isinstance(training, bool):
+            raise ValueError(f"BehaviourEnv: training must be true or false, got {training!r}")
+        if training:
+            check_training_seeds(seed, num_envs)
         if not isinstance(hold_steps, int) or hold_steps < 1:
             raise ValueError(f"hold_steps must be an integer >= 1, got {hold_steps!r}")
         steps = time_limit / CONTROL_TIMESTEP
@@ -279,6 +289,7 @@ class BehaviourEnv(EnvBase):
                              f"= {hold_steps * CONTROL_TIMESTEP} s")
         super().__init__(batch_size=torch.Size([num_envs]))
         self.task, self.hold_steps, self.variant = task, hold_steps, variant
+        self.for_training = training  # not `training`: nn.Module's train/eval flag
         self.collision_ends_episode = bool(collision_ends_episode)
         self.episode_steps = int(round(steps)) // hold_steps
         self.low, self.high = check_command_box(command_low, command_high)
@@ -407,6 +418,8 @@ class BehaviourEnv(EnvBase):
         return [robot.task.layout for robot in self.inner.base_env.robots]
 
     def _set_seed(self, seed: int | None) -> None:
+        if seed is not None and self.for_training:
+            check_training_seeds(seed, self.batch_size[0])
         self.inner.set_seed(seed)
 
     def close(self, *, raise_if_closed: bool = True) -> None:

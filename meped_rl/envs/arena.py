@@ -77,6 +77,7 @@ from torchrl.envs import Transform
 
 from meped_rl.assets import LEGS, check_variant, model_path
 from meped_rl.envs.command import heading_yaw
+from meped_rl.envs.config import is_integer
 from meped_rl.envs.physics import MePedPhysics
 from meped_rl.envs.tasks import Walk
 
@@ -108,8 +109,15 @@ _GEOM_TYPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGE
 
 
 def check_training_seeds(seed: int, num_envs: int) -> None:
-    """``ValueError`` unless robots ``seed .. seed + num_envs - 1`` all lie in :data:`TRAINING_SEEDS` (a
-    training run on these tasks calls it, so it never draws an evaluation layout's RNG)."""
+    """``ValueError`` unless ``seed`` is an integer, ``num_envs`` an integer >= 1 (bools refused, numpy integers
+    accepted) and robots ``seed .. seed + num_envs - 1`` all lie in :data:`TRAINING_SEEDS` (a training run on
+    these tasks calls it, so it never draws an evaluation layout's RNG)."""
+    if not is_integer(num_envs) or num_envs < 1:
+        raise ValueError(f"the number of training robots must be an integer >= 1, got {num_envs!r}")
+    if not is_integer(seed):
+        raise ValueError(f"training seed must be an integer in [{TRAINING_SEEDS.start}, {TRAINING_SEEDS.stop - 1}], "
+                         f"got {seed!r} ({type(seed).__name__})")
+    seed, num_envs = int(seed), int(num_envs)
     if not (TRAINING_SEEDS.start <= seed and seed + num_envs <= TRAINING_SEEDS.stop):
         raise ValueError(f"training seeds {seed} .. {seed + num_envs - 1} leave TRAINING_SEEDS "
                          f"[{TRAINING_SEEDS.start}, {TRAINING_SEEDS.stop}): seeds from {EVALUATION_SEEDS.start} "

@@ -19,6 +19,32 @@ def is_integer(value: object) -> bool:
     return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
 
 
+#: The seeds numpy's ``RandomState`` takes: ``0 .. 2**32 - 1``.
+MAX_SEED = 2**32 - 1
+
+
+def check_seed(name: str, seed: object, count: int = 1) -> int:
+    """``seed`` as an int, or ``ValueError`` naming ``name``, the value and the allowed range unless it is an
+    integer (bools refused) with ``seed .. seed + count - 1`` (the seeds of ``count`` robots) all in ``0 ..
+    MAX_SEED``, the range numpy's ``RandomState`` takes."""
+    top = MAX_SEED - (count - 1)
+    if not is_integer(seed) or not 0 <= seed <= top:
+        robots = "" if count == 1 else f" (robots seeded {name} + 0 .. {count - 1} must stay <= {MAX_SEED})"
+        raise ValueError(f"{name} must be an integer in [0, {top}]{robots}, got {seed!r}")
+    return int(seed)
+
+
+def check_random(random: object) -> None:
+    """``ValueError`` naming ``random`` unless it is ``None``, a ``numpy.random.RandomState`` or a seed
+    (:func:`check_seed`): what a dm-control task draws from."""
+    if random is None or isinstance(random, np.random.RandomState):
+        return
+    if not is_integer(random):
+        raise ValueError(f"random must be None, a numpy.random.RandomState or an integer seed in [0, {MAX_SEED}], "
+                         f"got {random!r} ({type(random).__name__})")
+    check_seed("random", random)
+
+
 def _check_real(name: str, value: object) -> None:
     if not isinstance(value, numbers.Real) or isinstance(value, (bool, np.bool_)):
         raise ValueError(f"{name} must be a number, got {value!r}")

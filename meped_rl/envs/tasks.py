@@ -16,7 +16,7 @@ from dm_control.suite import base
 
 from meped_rl.envs.assembly import LoopCloser, place_on_ground
 from meped_rl.envs.command import CommandSchedule, forward_speed, schedule_command, yaw_rate
-from meped_rl.envs.config import TaskConfig
+from meped_rl.envs.config import TaskConfig, check_random
 from meped_rl.envs.physics import MePedPhysics
 
 CONTROL_TIMESTEP = 0.02  # s, the control period (50 Hz; meped_rl.envs.suite says why)
@@ -108,6 +108,7 @@ class Walk(base.Task):
     """
 
     def __init__(self, config: TaskConfig | None = None, random: int | np.random.RandomState | None = None):
+        check_random(random)  # before numpy sees it: its errors name no parameter
         super().__init__(random=random)
         self.config = config or TaskConfig()
         self._command = np.zeros(2)

@@ -43,7 +43,7 @@ from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transform, 
 
 from meped_rl.assets import ACTUATOR_NAMES, FOOT_SITES, LEGS
 from meped_rl.envs.command import forward_speed, schedule_command, yaw_rate
-from meped_rl.envs.config import is_integer
+from meped_rl.envs.config import check_seed, is_integer
 from meped_rl.envs.physics import RANGE_MAX, RANGE_MIN, RANGE_RAYS, MePedPhysics
 from meped_rl.envs.suite import CONTROL_TIMESTEP, MePedEnvironment, check_time_limit, load
 from meped_rl.envs.tasks import (
@@ -350,9 +350,8 @@ class MePedEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
             return
-        if not is_integer(seed) or seed < 0:
-            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
         n = self.batch_size[0]
+        seed = check_seed("seed", seed, n)
         for i, robot in enumerate(self.robots):
             robot.task._random = np.random.RandomState(int(seed) + i)
         self._noise_random = np.random.RandomState([int(seed) % 2**32, n, 0x6E6F6973])  # "nois"
@@ -388,7 +387,8 @@ def make_env(task: str = "walk", variant: str = "simplified", seed: int = 0, num
              time_limit: float | None = None, reward: str = "task", reward_weights: dict | None = None,
              threads: int = 1, **task_kwargs: Any) -> TransformedEnv:
     """A TorchRL env of ``num_envs`` robots (batch ``(num_envs,)``) of the MePed ``task`` (``walk``/``rough``)
-    and ``variant``, robot ``i`` seeded ``seed + i``, physics on ``threads`` threads.
+    and ``variant``, robot ``i`` seeded ``seed + i`` (all of them numpy seeds, ``0 .. 2**32 - 1``: ``ValueError``
+    otherwise), physics on ``threads`` threads.
 
     ``reward="task"`` keeps the task's own [0, 1] tracking reward; ``reward="locomotion"`` replaces it by
     the composed ZMP-stability / cost-of-transport / velocity-tracking reward of ``meped_rl.rewards``
@@ -397,8 +397,7 @@ def make_env(task: str = "walk", variant: str = "simplified", seed: int = 0, num
     """
     if reward not in ("task", "locomotion"):
         raise ValueError(f"unknown reward {reward!r}; valid rewards: task, locomotion")
-    if not is_integer(seed) or seed < 0:
-        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    check_seed("seed", seed, num_envs if is_integer(num_envs) and num_envs >= 1 else 1)  # num_envs: MePedEnv's
     base = MePedEnv(task, variant, num_envs, threads, from_pixels, pixels_size, time_limit, **task_kwargs)
     transforms: list[Transform] = [InitTracker(), StepCounter()]
     if task in ("obstacles", "search"):  # the beacon / privileged object, success and collision keys

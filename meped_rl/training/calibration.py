@@ -81,7 +81,9 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
+from meped_rl.envs.arena import check_training_seeds
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig
+from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.modules.actor import make_dnn_cpg_actor
 from meped_rl.modules.dnn_cpg import DNNCPG
 from meped_rl.training.evaluation import heading_steps, set_fixed_commands
@@ -101,8 +103,10 @@ class CalibrationConfig:
     ``seed + k``), ``seconds`` per episode, of which the first ``settle`` are not measured (the start from
     standing). ``rounds`` measure-correct-fit rounds, ``gain`` λ of the correction; ``smoothing`` of the
     spline fit (in the grid's scaled units); ``samples`` random commands added to the grid for the encoder
-    fit, ``iterations`` Adam steps at ``lr`` (cosine-annealed). ``task``/``variant``: the measuring env (flat
-    ground, nominal robot). ``envelope``: cap the grid and the served commands at the supported command
+    fit, ``iterations`` Adam steps at ``lr`` (cosine-annealed). ``seed``: the first robot's seed; every robot's
+    seed is a training seed (:data:`meped_rl.envs.arena.TRAINING_SEEDS`: the evaluation's, from 10^9, stay
+    unseen). ``task``/``variant``: the measuring env, a locomotion task (``walk``: flat ground, nominal robot;
+    ``rough``). ``envelope``: cap the grid and the served commands at the supported command
     envelope; ``past_peak``: let a correction ask for a faster command than the one the measured map walks
     fastest at (module docstring: false, the default, stops it there).
     """
@@ -155,6 +159,10 @@ class CalibrationConfig:
             self.commands()
         except ValueError as err:
             raise ValueError(f"calibration.speeds / yaw_rates with envelope={self.envelope}: {err}") from None
+        if not isinstance(self.task, str) or self.task not in LOCOMOTION_TASKS:
+            raise ValueError(f"calibration.task must be a locomotion task ({', '.join(LOCOMOTION_TASKS)}: the "
+                             f"DNN-CPG walking under a command), got {self.task!r}")
+        check_calibration_seeds(self, self.grid().shape[0] * self.episodes)
 
     def commands(self) -> CommandConfig:
         """The commands the calibrated network serves: the grid's box, below the envelope when ``envelope``."""
@@ -179,18 +187,30 @@ class CalibrationConfig:
         return (torch.tensor([0.0, min(self.yaw_rates)]), torch.tensor([max(self.speeds), max(self.yaw_rates)]))
 
 
+def check_calibration_seeds(config: CalibrationConfig, robots: int) -> None:
+    """``ValueError`` naming ``calibration.seed`` unless the seeds ``config.seed .. config.seed + robots - 1`` of
+    a measurement's robots are all training seeds (:func:`meped_rl.envs.arena.check_training_seeds`)."""
+    try:
+        check_training_seeds(config.seed, robots)
+    except ValueError as err:
+        raise ValueError(f"calibration.seed {config.seed!r} ({robots} measuring robots, seeded seed + 0 .. "
+                         f"{robots - 1}): {err}") from None
+
+
 def measure_command_map(core: DNNCPG, commands: torch.Tensor, config: CalibrationConfig) -> dict[str, torch.Tensor]:
     """What ``core`` achieves at each command of ``commands [N, 2]``: ``forward_speed`` and ``yaw_rate`` ``[N]``
     (means over ``config.episodes`` robots), ``fell [N]`` (any of them fell).
 
     One batched env of N x episodes robots, robot ``k * episodes + i`` seeded ``config.seed + k * episodes + i``
-    and holding command k; from MuJoCo's base pose after ``config.settle`` seconds: the displacement along the
+    and holding command k (training seeds, else ``ValueError``: :func:`check_calibration_seeds`); from MuJoCo's
+    base pose after ``config.settle`` seconds: the displacement along the
     heading (each step's, projected on the heading halfway through it) and the unwrapped heading change, over
     the measured time.
     """
     if commands.ndim != 2 or commands.shape[-1] != 2 or not bool(torch.isfinite(commands).all()):
         raise ValueError(f"commands must be finite [N, 2], got shape {tuple(commands.shape)}")
     per = torch.repeat_interleave(commands.double(), config.episodes, dim=0)
+    check_calibration_seeds(config, per.shape[0])
     env = make_env(config.task, config.variant, seed=config.seed, num_envs=per.shape[0], time_limit=config.seconds,
                    reward="task", command={"forward_range": FORWARD_LIMITS, "yaw_rate_range": YAW_RATE_LIMITS,
                                            "fixed": tuple(map(float, per[0]))})
