@@ -105,6 +105,14 @@ def test_a_training_env_refuses_evaluation_seeds_and_an_evaluation_env_takes_the
     evaluation.set_seed(EVALUATION_SEEDS.start + 1)
 
 
+@pytest.mark.parametrize("dtype", [torch.bool, torch.int64, torch.complex64])
+def test_a_behaviour_action_must_be_floating_point(dtype):
+    # True is no command in [-1, 1]: it used to be cast to 1.0 without a word
+    env = BehaviourEnv("obstacles", torch.nn.Identity(), num_envs=2, seed=5)
+    with pytest.raises(ValueError, match=rf"floating point .* got dtype {dtype}"):
+        env.step(env.reset().set("action", torch.ones(2, 2, dtype=dtype)))
+
+
 def test_progress_reward_is_the_decrease_of_the_goal_distance_from_mujoco_positions(core):
     env = BehaviourEnv("obstacles", DNNCPGActor(core), num_envs=2, seed=11)
     td = env.reset()

@@ -188,6 +188,15 @@ def test_walk_refuses_a_random_that_is_no_seed_naming_it(random):
     Walk(random=np.uint32(2**32 - 1))
 
 
+@pytest.mark.parametrize("dtype", [bool, np.int64, np.complex128, object])
+def test_a_dm_control_action_must_be_floating_point(dtype):
+    env = load("walk", random=0)
+    env.reset()
+    with pytest.raises(ValueError, match=r"floating point .* got dtype"):
+        env.step(np.zeros(8, dtype=dtype))
+    env.step(np.zeros(8, dtype=np.float32))
+
+
 def test_physics_divergence_ends_the_episode_and_reset_recovers():
     env = load("walk", random=0)
     env.reset()

@@ -165,6 +165,15 @@ def test_wrong_action_shape_or_nan_is_a_clear_error():
         env.base_env._step(td.set("action", torch.zeros(2, 7)))
 
 
+@pytest.mark.parametrize("dtype", [torch.bool, torch.int64, torch.complex64])
+def test_an_action_of_another_dtype_than_floating_point_is_refused(dtype):
+    # a bool or integer tensor is no joint angle: it used to be cast to 0 / 1 rad without a word
+    env = make_env("walk", seed=0, num_envs=2)
+    td = env.reset()
+    with pytest.raises(ValueError, match=rf"floating point .* got dtype {dtype}"):
+        env.step(td.set("action", torch.zeros(2, 8, dtype=dtype)))
+
+
 def test_seeds_beyond_numpys_range_are_refused_naming_the_range():
     for seed in (2**32, -1, True, 1.0):
         with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 4294967295\], got"):

@@ -376,7 +376,11 @@ class BehaviourEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.batch_size[0]
-        action = tensordict.get("action").reshape(n, 2).to(torch.float32)
+        action = tensordict.get("action")
+        if not action.dtype.is_floating_point:  # bool, integer, complex: no silent cast
+            raise ValueError(f"behaviour action (key 'action') must be floating point (float32 in [-1, 1], shape "
+                             f"({n}, 2)), got dtype {action.dtype}")
+        action = action.reshape(n, 2).to(torch.float32)
         if not bool(torch.isfinite(action).all()):
             raise ValueError("behaviour action contains NaN or inf")
         command = command_from_action(action, self.low, self.high)

@@ -216,7 +216,13 @@ class Walk(base.Task):
 
     # ---- stepping ---------------------------------------------------------------------------------
     def before_step(self, action: np.ndarray, physics: MePedPhysics) -> None:
-        action = np.asarray(action, dtype=np.float64)
+        """Queue ``action`` (8 joint targets, rad, a floating dtype) and send the servos the one due now;
+        ``ValueError`` for another shape or dtype, or a non-finite entry."""
+        action = np.asarray(action)
+        if action.dtype.kind != "f":  # bool, integer, complex or object: not joint angles (no silent cast)
+            raise ValueError(f"MePed action must be floating point (float64 joint targets, rad, shape (8,)), "
+                             f"got dtype {action.dtype}")
+        action = action.astype(np.float64, copy=False)
         if action.shape != (8,):
             raise ValueError(f"MePed action must have shape (8,) (joint targets, rad, actuator order), "
                              f"got shape {action.shape}")

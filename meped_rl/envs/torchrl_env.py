@@ -277,11 +277,16 @@ class MePedEnv(EnvBase):
                              "diverged": torch.zeros_like(done)})
 
     def _check_action(self, action: torch.Tensor) -> np.ndarray:
+        """``action`` as float64 ``[n, 8]``; ``ValueError`` for another shape, a non-floating dtype (bool,
+        integer, complex: no silent cast) or a non-finite entry, ``RuntimeError`` while a robot is done."""
         n = self.batch_size[0]
+        if not action.dtype.is_floating_point:
+            raise ValueError(f"MePed action (key 'action') must be floating point (float32, shape ({n}, 8): joint "
+                             f"targets, rad), got dtype {action.dtype}")
         if tuple(action.shape) != (n, 8):
             raise ValueError(f"MePed action must have shape ({n}, 8) (per robot: shape (8,) joint targets, rad, "
                              f"actuator order), got shape {tuple(action.shape)}")
-        a = action.detach().cpu().numpy().astype(np.float64)
+        a = action.detach().cpu().to(torch.float64).numpy()
         if not np.isfinite(a.sum()):  # any NaN or inf makes the sum non-finite (a cheap first check)
             bad = np.flatnonzero(~np.isfinite(a).all(axis=1)).tolist()
             if bad:
