@@ -111,10 +111,29 @@ def test_standing_passes_unchanged_and_resets_the_target():
 
 
 @pytest.mark.parametrize("kwargs", [{"dt": 0.0}, {"dt": DT, "k_p": -1.0}, {"dt": DT, "k_i": float("nan")},
-                                    {"dt": DT, "max_error": 0.0}, {"dt": DT, "yaw_rate_range": (0.1, 0.5)}])
+                                    {"dt": DT, "max_error": 0.0}, {"dt": DT, "yaw_rate_range": (0.1, 0.5)},
+                                    {"dt": DT, "k_p": True}, {"dt": True}, {"dt": DT, "k_i": "0.5"},
+                                    {"dt": DT, "max_error": torch.tensor(0.5)},
+                                    {"dt": DT, "yaw_rate_range": (-0.5, True)},
+                                    {"dt": DT, "yaw_rate_range": (-0.5, 0.0, 0.5)}])
 def test_bad_arguments_are_errors_naming_them(kwargs):
     with pytest.raises(ValueError, match="HeadingHold"):
         HeadingHold(**kwargs)
+
+
+@pytest.mark.parametrize("quaternion", [[float("nan"), 0.0, 0.0, 1.0], [1.0, 0.0, float("inf"), 0.0], [0.0] * 4])
+def test_an_orientation_without_a_heading_is_an_error_naming_it(quaternion):
+    # its heading would be NaN (or an arbitrary 0), and reach the DNN-CPG's command as if the policy had failed
+    eager = HeadingHold(DT, k_p=1.0, k_i=0.2)
+    scripted = torch.jit.script(eager)
+    good = yaw_quaternion(0.1).float()
+    bad = torch.stack([good, torch.tensor(quaternion)])
+    state = eager.initial_state(torch.stack([good, good]))
+    for hold, error in ((eager, ValueError), (scripted, torch.jit.Error)):
+        with pytest.raises(error, match="HeadingHold: the orientation input"):
+            hold(torch.tensor([[0.1, 0.0], [0.1, 0.0]]), bad, state)
+        with pytest.raises(error, match="HeadingHold: the orientation input"):
+            hold.initial_state(bad)
 
 
 def test_scripts_and_matches_eager():

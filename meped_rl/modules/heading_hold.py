@@ -42,6 +42,7 @@ written, re-initialised where ``is_init``, a primer registering it), and
 from __future__ import annotations
 
 import math
+import numbers
 
 import torch
 from torch import Tensor, nn
@@ -61,13 +62,30 @@ def heading(orientation: Tensor) -> Tensor:
     return torch.atan2(2 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
 
+def check_orientation(orientation: Tensor) -> None:
+    """``ValueError`` (``torch.jit.Error`` carrying its message when scripted) unless every quaternion of
+    ``orientation [..., 4]`` is finite with a nonzero norm: the heading of any other is undefined (NaN, or an
+    arbitrary 0 for a zero quaternion), and would reach the DNN-CPG's command as if the policy had failed."""
+    norm = (orientation * orientation).sum(-1)  # NaN for a NaN entry, inf for an inf one, 0 for a zero quaternion
+    if not bool(((norm > 0) & (norm < math.inf)).all()):
+        raise ValueError("HeadingHold: the orientation input (the IMU quaternion w, x, y, z) has a non-finite entry "
+                         "or a zero norm: its heading is undefined")
+
+
 def wrap(angle: Tensor) -> Tensor:
     """``angle`` wrapped to ``[-pi, pi)``."""
     return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
 
 
+def _is_real(value: object) -> bool:
+    """A real number, bools excluded (``True`` is no gain)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
 class HeadingHold(nn.Module):
     """The heading-hold loop of the module docstring on ``[..., 2]`` commands.
+
+    Every argument is checked here (``ValueError`` naming it): numbers (bools refused), finite, in range.
 
     Args:
         dt: control period (s).
@@ -82,12 +100,16 @@ class HeadingHold(nn.Module):
         super().__init__()
         for name, value, positive in (("dt", dt, True), ("k_p", k_p, False), ("k_i", k_i, False),
                                       ("max_error", max_error, True)):
-            if not math.isfinite(value) or value < 0 or (positive and value == 0):
-                raise ValueError(f"HeadingHold: {name} must be finite and {'> 0' if positive else '>= 0'}, "
-                                 f"got {value}")
+            if not _is_real(value) or not math.isfinite(value) or value < 0 or (positive and value == 0):
+                raise ValueError(f"HeadingHold: {name} must be a finite number {'> 0' if positive else '>= 0'}, "
+                                 f"got {value!r}")
+        if (not isinstance(yaw_rate_range, (tuple, list)) or len(yaw_rate_range) != 2
+                or not all(_is_real(v) for v in yaw_rate_range)):
+            raise ValueError(f"HeadingHold: yaw_rate_range must be a (low, high) pair of numbers, "
+                             f"got {yaw_rate_range!r}")
         low, high = (float(v) for v in yaw_rate_range)
         if not (math.isfinite(low) and math.isfinite(high) and low < 0 < high):
-            raise ValueError(f"HeadingHold: yaw_rate_range must be finite with low < 0 < high, got {yaw_rate_range}")
+            raise ValueError(f"HeadingHold: yaw_rate_range must be finite with low < 0 < high, got {yaw_rate_range!r}")
         self.dt, self.k_p, self.k_i = float(dt), float(k_p), float(k_i)
         self.low, self.high, self.max_error = low, high, float(max_error)
         self.standing = STANDING
@@ -96,14 +118,17 @@ class HeadingHold(nn.Module):
 
     @torch.jit.export
     def initial_state(self, orientation: Tensor) -> Tensor:
-        """The state ``[..., 2]`` of an episode's first step: target = the current heading, integral 0."""
+        """The state ``[..., 2]`` of an episode's first step: target = the current heading, integral 0
+        (``ValueError`` for a non-finite or zero quaternion: :func:`check_orientation`)."""
+        check_orientation(orientation)
         psi = heading(orientation)
         return torch.stack((psi, torch.zeros_like(psi)), dim=-1)
 
     def forward(self, command: Tensor, orientation: Tensor, state: Tensor) -> tuple[Tensor, Tensor]:
         """``(command [..., 2] for the DNN-CPG, next state [..., 2] = (target heading, integral))`` from the
         commanded ``[v_forward, yaw_rate]``, the IMU quaternion and the state (:meth:`initial_state` at an
-        episode's first step)."""
+        episode's first step). ``ValueError`` for a non-finite or zero quaternion (:func:`check_orientation`)."""
+        check_orientation(orientation)
         psi = heading(orientation)
         v, w = command[..., 0], command[..., 1]
         error = wrap(state[..., 0] + w * self.dt - psi).clamp(-self.max_error, self.max_error)
