@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import os
 
 import numpy as np
 import pytest
@@ -147,6 +148,49 @@ def test_recipe_refuses_missing_foreign_and_corrupt_checkpoints(tmp_path, capsys
     assert "not a readable checkpoint" in capsys.readouterr().err
     assert recipe.main(["steps=0"]) == 2
     assert "config key 'steps'" in capsys.readouterr().err
+
+
+def test_recipe_refuses_a_checkpoint_of_another_architecture_before_any_work(tmp_path, capsys):
+    # a three-number command and a vision encoder are DNN-CPGs too, but not the robot's policy: refused up front,
+    # naming the checkpoint and the sizes, not deep inside the export
+    r = actuator_ranges("simplified")
+    torch.manual_seed(0)
+    wide = DNNCPG(num_oscillators=4, motion_dim=3, motion_hidden=(8,), robot_hidden=(8,), mlp_hidden=(8,),
+                  action_low=r[:, 0].tolist(), action_high=r[:, 1].tolist()).eval()  # fmt: skip
+    ckpt = _pretrain_checkpoint(tmp_path / "wide.pt", wide)
+    out = tmp_path / "export"
+    assert load_recipe("export").main([f"checkpoint={ckpt}", f"out_dir={out}", "steps=5"]) == 2
+    err = capsys.readouterr().err
+    assert f"checkpoint {str(ckpt)!r} holds a DNN-CPG of another architecture" in err
+    assert "motion_dim 3 (the deploy signature's command [v_forward, yaw_rate]: 2)" in err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_recipe_refuses_an_out_dir_it_cannot_write(tmp_path, capsys):
+    ckpt = _pretrain_checkpoint(tmp_path / "ckpt.pt", _core())
+    (tmp_path / "taken").write_text("a file")
+    assert load_recipe("export").main([f"checkpoint={ckpt}", f"out_dir={tmp_path / 'taken'}", "steps=5"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"export: out_dir {str(tmp_path / 'taken')!r} is a file, not a folder\n"
+    under = tmp_path / "taken" / "sub"
+    assert load_recipe("export").main([f"checkpoint={ckpt}", f"out_dir={under}", "steps=5"]) == 2
+    assert f"out_dir {str(under)!r} is not a writable folder" in capsys.readouterr().err
+    assert (tmp_path / "taken").read_text() == "a file"
+
+
+def test_a_failing_c_compiler_is_one_line_and_exit_status_2(tmp_path, capsys, monkeypatch):
+    fake = tmp_path / "bin"
+    fake.mkdir()
+    (fake / "cc").write_text("#!/bin/sh\necho 'In function main:' >&2\necho 'dnn_cpg.c:7:3: error: boom' >&2\nexit 1\n")
+    (fake / "cc").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{fake}:{os.environ['PATH']}")
+    ckpt = _pretrain_checkpoint(tmp_path / "ckpt.pt", _core())
+    out = tmp_path / "export"
+    args = [f"checkpoint={ckpt}", f"out_dir={out}", "formats=[c]", "steps=5", "c.calibration_steps=5"]
+    assert load_recipe("export").main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("export: the C compiler cc failed (exit status 1) on dnn_cpg.c: dnn_cpg.c:7:3: error: boom")
+    assert len(err.strip().splitlines()) == 1 and list(out.iterdir()) == []  # nothing of the C export left
 
 
 def test_default_config_points_at_the_pretraining_checkpoint():
