@@ -341,3 +341,19 @@ def test_bool_and_complex_commands_are_refused(artefacts):
     for cmd, dtype in ((np.array([True, False]), "bool"), (np.array([0.05, 0.0], dtype=np.complex64), "complex64")):
         with pytest.raises(ValueError, match=f"command has dtype {dtype}"):
             runner.step(_obs()[0].numpy(), cmd)
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.3])
+def test_the_robot_loops_step_equals_the_checked_path(offset):
+    """``step`` on a float32 numpy observation (the robot loop's case, checked in plain floats) returns the same
+    joint targets and CPG states, bit for bit, as on a torch tensor (the general, tensor-checked path)."""
+    program = _Offset(_policy(), offset).eval()
+    fast, checked = (PolicyRunner(program, _meta(program, "torchscript"), source="p") for _ in range(2))
+    g = torch.Generator().manual_seed(3)
+    for _ in range(20):
+        obs = _obs()[0] + 0.1 * torch.randn(26, generator=g)
+        obs[16:20] /= obs[16:20].norm()
+        cmd = torch.tensor([0.1, 0.2])
+        a_fast, a_checked = fast.step(obs.numpy(), cmd.numpy()), checked.step(obs, cmd)
+        np.testing.assert_array_equal(a_fast, a_checked)
+        assert torch.equal(fast.state, checked.state)

@@ -212,6 +212,10 @@ class PolicyRunner:
         self._obs_bound = np.concatenate([
             np.full(int(f["size"]), OBSERVATION_BOUNDS.get(f["name"], DEFAULT_OBSERVATION_BOUND))
             for f in self.obs_layout])  # fmt: skip
+        # the robot loop's one-observation step, in plain floats (_step_one)
+        self._obs_bound_list: list[float] = self._obs_bound.astype(np.float32).tolist()
+        self._low_list: list[float] = self._action_low_t.tolist()
+        self._high_list: list[float] = self._action_high_t.tolist()
         self.forward_range = tuple(float(v) for v in metadata["command_limits"]["forward_range"])
         self.yaw_rate_range = tuple(float(v) for v in metadata["command_limits"]["yaw_rate_range"])
         self.command_envelope: list[list[float]] = [[float(w), float(v)] for w, v in metadata["command_envelope"]]
@@ -390,17 +394,54 @@ class PolicyRunner:
             action, next_state = self.program(obs, cmd, state)
         torch.clamp(action, self._action_low_t, self._action_high_t, out=action)  # NaN stays NaN
         if not math.isfinite(float(action.sum()) + float(next_state.sum())):  # inf - inf is NaN: caught too
-            for name, t in (("action", action), ("next CPG state", next_state)):
-                if not bool(torch.isfinite(t).all()):
-                    raise NonFiniteOutputError(
-                        f"{self.source}: the policy produced a non-finite {name} from finite inputs; no joint "
-                        "target is returned (stop sending: the servo bridge's watchdog holds position)"
-                    )
+            self._refuse_output(action, next_state)
         return action, next_state, hold_state
+
+    def _refuse_output(self, action: torch.Tensor, next_state: torch.Tensor) -> None:
+        """``NonFiniteOutputError`` naming the program's non-finite output."""
+        name = "action" if not bool(torch.isfinite(action).all()) else "next CPG state"
+        raise NonFiniteOutputError(
+            f"{self.source}: the policy produced a non-finite {name} from finite inputs; no joint target is "
+            "returned (stop sending: the servo bridge's watchdog holds position)"
+        )
+
+    def _step_one(self, observation: np.ndarray, command: np.ndarray) -> np.ndarray | None:
+        """:meth:`step` for the robot loop's case (float32 observation ``[D]``, float command ``[2]``, batch 1,
+        no heading hold): the same checks and clamp as :meth:`_step` in plain Python floats, about a third of
+        its cost at batch 1, where each tensor op costs microseconds. ``None`` when an input fails a check:
+        :meth:`step` then takes the checked path, which raises the error naming it."""
+        for x, bound in zip(observation.tolist(), self._obs_bound_list, strict=True):
+            if not -bound <= x <= bound:  # NaN fails too
+                return None
+        v, w = command.tolist()
+        (f_lo, f_hi), (w_lo, w_hi) = self.forward_range, self.yaw_rate_range
+        if not (f_lo - COMMAND_TOL <= v <= f_hi + COMMAND_TOL and w_lo - COMMAND_TOL <= w <= w_hi + COMMAND_TOL
+                and v <= envelope_speed(self.command_envelope, w) + COMMAND_TOL):
+            return None
+        obs = torch.from_numpy(observation.reshape(1, -1))
+        cmd = torch.from_numpy(command.astype(np.float32, copy=False).reshape(1, 2))
+        if self._needs_no_grad:
+            with torch.no_grad():
+                action, next_state = self.program(obs, cmd, self.state)
+        else:
+            action, next_state = self.program(obs, cmd, self.state)
+        raw = action.tolist()[0]
+        if not math.isfinite(sum(raw) + float(next_state.sum())):  # NaN, inf, or inf - inf
+            self._refuse_output(action, next_state)
+        self.state = next_state
+        return np.array([min(max(x, lo), hi) for x, lo, hi in zip(raw, self._low_list, self._high_list,
+                                                                  strict=True)], dtype=np.float32)  # fmt: skip
 
     def step(self, observation: ArrayLike, command: ArrayLike) -> np.ndarray:
         """One control step from the held CPG state; returns the joint targets (rad, inside the artefact's
         ``joint_ranges``), ``[8]`` for a single observation or ``[B, 8]`` for a batch (then ``reset(B)`` first)."""
+        if (type(observation) is np.ndarray and observation.dtype == np.float32 and observation.shape
+                == (self.obs_size,) and type(command) is np.ndarray and command.dtype.kind == "f"
+                and command.shape == (2,) and self.cmd_size == 2 and self.heading_hold is None
+                and self.state.shape[0] == 1):
+            action = self._step_one(observation, command)
+            if action is not None:
+                return action
         single = np.ndim(observation) == 1
         if single and self.state.shape[0] != 1:
             raise ValueError(f"runner holds a batch of {self.state.shape[0]} states; pass (B, {self.obs_size})")
