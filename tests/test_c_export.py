@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -291,3 +292,104 @@ def test_closed_loop_in_mujoco_against_the_torch_core(tmp_path, steps):
     assert c["steps"] == t["steps"] == steps and c["falls"] == t["falls"] == 0
     assert 0 < res["max_joint_target_diff_rad"] < 2 * TOL_RAD
     assert all(np.isfinite([c["forward_speed"], c["yaw_rate"], c["cot"], t["cot"]]))
+
+
+# -- inputs checked before the compiled code, sources verified before the compiler ----------------------------
+LIMITS = np.array([[0.0, 0.235], [-0.5, 0.5]])  # the export's command ranges: v_forward (m/s), yaw_rate (rad/s)
+
+
+def _limited_export(tmp_path):
+    """A two-number command ([v_forward, yaw_rate], the deploy signature's) exported with its ranges."""
+    from meped_rl.export.pipeline import COMMAND_LAYOUT
+
+    core = _core(motion_dim=2)
+    obs, cmd = _inputs(20, motion_dim=2)
+    return _export(core, tmp_path, obs, cmd, cmd_layout=COMMAND_LAYOUT, command_limits=LIMITS), obs
+
+
+@pytest.mark.parametrize(("cmd", "obs_at", "obs_value", "match"), [
+    ([float("nan"), 0.0], None, 0.0, r"command v_forward = nan is not finite"),
+    ([0.1, float("inf")], None, 0.0, r"command yaw_rate = inf is not finite"),
+    ([1e30, 0.0], None, 0.0, r"command v_forward = 1e\+30 is beyond \+-10000\.0"),
+    ([5.0, 0.0], None, 0.0, r"command v_forward = 5\.0 is outside its range \[0\.0, 0\.235\]"),
+    ([0.1, -0.5000001], None, 0.0, r"command yaw_rate = -0\.5000001 is outside its range \[-0\.5, 0\.5\]"),
+    ([0.1, 0.0], 21, float("nan"), r"observation angular_velocity\[1\] = nan is not finite"),
+    ([0.1, 0.0], 25, 1e30, r"observation linear_acceleration\[2\] = 1e\+30 is beyond"),
+    ([0.1, 0.0], 0, -float("inf"), r"observation joint_pos\[0\] = -inf is not finite"),
+])
+def test_the_host_policy_refuses_bad_inputs_before_the_compiled_code_sees_them(tmp_path, cmd, obs_at, obs_value,
+                                                                               match):
+    # NaN, inf, 1e30 and a 5 m/s command used to go straight into dnn_cpg_set_command / dnn_cpg_step
+    _need_cc()
+    d, obs = _limited_export(tmp_path)
+    header = (d / render.MODEL_HEADER).read_text()
+    assert "#define DNN_CPG_CMD_LOW_INIT {0.0f, -0.5f}" in header
+    assert "#define DNN_CPG_CMD_HIGH_INIT {0.235f, 0.5f}" in header
+    policy = host.load_host_policy(d)
+    good = policy.step(obs[0], [0.1, 0.0])
+    policy.reset()
+    bad_obs = obs[0].astype(np.float64)  # float64 input: 1e30 as given, not its float32
+    if obs_at is not None:
+        bad_obs[obs_at] = obs_value
+    with pytest.raises(ValueError, match="C policy " + match):
+        policy.step(bad_obs, np.array(cmd))
+    # the compiled policy's state is untouched: the next step is a fresh episode's first
+    np.testing.assert_array_equal(policy.step(obs[0], [0.1, 0.0]), good)
+    policy.step(obs[1], LIMITS[:, 1].astype(np.float32))  # a limit itself is met exactly
+    with pytest.raises(ValueError, match=r"C policy command must be real numbers .* got dtype bool"):
+        policy.step(obs[1], np.array([True, False]))
+    with pytest.raises(ValueError, match=r"expected observation \(26,\) and command \(2,\)"):
+        policy.step(obs[1], [0.1, 0.0, 0.0])
+
+
+def test_the_host_build_compiles_only_the_sources_the_export_wrote(tmp_path, monkeypatch):
+    import hashlib
+    import json
+    import subprocess
+
+    _need_cc()
+    d, _ = _limited_export(tmp_path)
+    hashes = render.parse_manifest((d / render.SOURCES_MANIFEST).read_text(), "manifest")
+    assert sorted(hashes) == sorted([*render.RUNTIME_FILES, render.MODEL_HEADER])
+    assert all(hashlib.sha256((d / n).read_bytes()).hexdigest() == h for n, h in hashes.items())
+    compiled = []
+    real_run = subprocess.run
+    monkeypatch.setattr(subprocess, "run", lambda cmd, *a, **kw: compiled.append(cmd) or real_run(cmd, *a, **kw))
+
+    def refused(match: str) -> None:
+        with pytest.raises(ValueError, match=match):
+            host.load_host_policy(d)
+        assert compiled == [] and not (d / "libdnn_cpg.so").exists()  # nothing compiled
+
+    original = (d / "dnn_cpg.c").read_bytes()
+    (d / "dnn_cpg.c").write_bytes(original + b"\n/* edited */\n")
+    refused(rf"{d / 'dnn_cpg.c'}: its SHA-256 is [0-9a-f]{{64}}, the export's manifest says {hashes['dnn_cpg.c']}")
+    (d / "dnn_cpg.c").write_bytes(original)
+    (d / "extra.h").write_text("#define DNN_CPG_OBS_DIM 3\n")
+    refused(r"extra.h: a C source the export did not write")
+    (d / "extra.h").unlink()
+    pgm = (d / "dnn_cpg_pgm.h").read_bytes()
+    (d / "dnn_cpg_pgm.h").unlink()
+    refused(r"dnn_cpg_pgm.h: listed in the export's manifest but missing")
+    (d / "dnn_cpg_pgm.h").write_bytes(pgm)
+    manifest = (d / render.SOURCES_MANIFEST).read_text()
+    (d / render.SOURCES_MANIFEST).write_text(manifest.replace("  dnn_cpg.c", "  ../dnn_cpg.c"))
+    refused(r"SHA256SUMS: line \d .* is not a sha256sum line")
+    (d / render.SOURCES_MANIFEST).unlink()
+    refused(r"no SHA256SUMS .* export it again")
+    # the published metadata is the authority where it lies beside the folder: a manifest rewritten to match an
+    # edited source disagrees with it
+    (d / render.SOURCES_MANIFEST).write_text(manifest)
+    (Path(f"{d}.json")).write_text(json.dumps({"c": {"sources_sha256": hashes}}))
+    header = (d / render.MODEL_HEADER).read_text()
+    (d / render.MODEL_HEADER).write_text(header.replace("{0.235f, 0.5f}", "{5.0f, 0.5f}"))
+    refused(r"dnn_cpg_model.h: its SHA-256 is")
+    (d / render.SOURCES_MANIFEST).write_text(render.render_manifest(render.source_hashes(d)))
+    refused(r"SHA256SUMS and .*json's c.sources_sha256 disagree")
+    if avr.avr_toolchain_missing() is None:
+        with pytest.raises(ValueError, match="disagree"):
+            avr.simulate_avr(d, np.zeros((1, 26)), np.zeros((1, 2)), np.ones(1, bool))
+    (d / render.MODEL_HEADER).write_text(header)
+    (d / render.SOURCES_MANIFEST).write_text(manifest)
+    assert host.load_host_policy(d).command_limits.tolist() == LIMITS.tolist()
+    assert len(compiled) == 1 and str(d / "dnn_cpg.c") not in compiled[0]  # the verified copy was compiled

@@ -225,7 +225,18 @@ def test_recipe_exports_c_validated_in_closed_loop(tmp_path):
 
     assert side["joint_names"] == list(ACTUATOR_NAMES) and side["command"] == COMMAND_LAYOUT
     assert sorted(p.name for p in (out / "dnn_cpg_c").iterdir()) == [
-        "dnn_cpg.c", "dnn_cpg.h", "dnn_cpg_model.h", "dnn_cpg_pgm.h"]  # fmt: skip
+        "SHA256SUMS", "dnn_cpg.c", "dnn_cpg.h", "dnn_cpg_model.h", "dnn_cpg_pgm.h"]  # fmt: skip
+    # The published metadata holds every source's SHA-256; the host build and the policy's checks follow it.
+    assert side["c"]["sources_sha256"] == {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+                                           for p in (out / "dnn_cpg_c").iterdir() if p.suffix in (".c", ".h")}
+    from meped_rl.export.c.host import load_host_policy
+
+    policy = load_host_policy(out / "dnn_cpg_c")
+    low, high = side["command_limits"]["forward_range"]
+    with pytest.raises(ValueError, match=rf"command v_forward = 5\.0 is outside its range \[{low!r}, {high!r}\]"):
+        policy.step(np.zeros(26), np.array([5.0, 0.0]))
+    for p in (out / "dnn_cpg_c").glob("*.so"):
+        p.unlink()
     # A tolerance the fixed-point policy cannot meet: refused, nothing published.
     strict = tmp_path / "strict"
     with pytest.raises(ExportValidationError, match="not written"):

@@ -4,8 +4,11 @@
 
 - ``dnn_cpg.c``, ``dnn_cpg.h``, ``dnn_cpg_pgm.h``: the runtime (copied from ``firmware/meped_dnn_cpg``);
 - ``dnn_cpg_model.h``: generated here: sizes, the observation and command layouts (offsets of each
-  field, from the metadata, so the C side follows whatever the core reads), the number formats,
-  the weights in flash (``PROGMEM``), the tanh / expm1 / sine tables, the motion encoder's schedule.
+  field, from the metadata, so the C side follows whatever the core reads), the command ranges when
+  given, the number formats, the weights in flash (``PROGMEM``), the tanh / expm1 / sine tables, the
+  motion encoder's schedule;
+- ``SHA256SUMS``: the SHA-256 of those four files (``sha256sum -c``); the host and AVR builds
+  (``host``, ``avr``) compile nothing that does not match it.
 
 What runs where, and in which arithmetic (**[choose] by measurement**, ``benchmarks/firmware_sim.py``,
 simavr, ATmega2560 at 16 MHz; figures for the default architecture of ``recipes/configs/pretrain.yaml``,

@@ -1,4 +1,8 @@
-"""The C export built for the ATmega2560 and run cycle-accurately in simavr (16 MHz)."""
+"""The C export built for the ATmega2560 and run cycle-accurately in simavr (16 MHz).
+
+As for the host build, the export folder's C sources are verified against its manifest before avr-gcc runs
+(``meped_rl.export.c.host.verify_sources``: an edited, added or missing source is a ``ValueError`` naming it).
+"""
 
 from __future__ import annotations
 
@@ -10,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from meped_rl.export.c.host import verify_sources
 from meped_rl.export.c.render import RUNTIME_DIR, c_floats, c_ints
 
 AVR_MCU = "atmega2560"
@@ -113,11 +118,13 @@ def _build_and_run(src: Path, work: Path, obs: np.ndarray, cmd: np.ndarray, rese
 
 def simulate_avr(export_dir: str | Path, obs: np.ndarray, cmd: np.ndarray, reset: np.ndarray,
                  work_dir: str | Path | None = None, timeout_s: float = 120.0) -> SimResult:  # fmt: skip
-    """Build the C export for the ATmega2560 and run it in simavr (16 MHz) on recorded inputs."""
+    """Build the C export for the ATmega2560 (its sources verified first) and run it in simavr (16 MHz) on
+    recorded inputs."""
     why = avr_toolchain_missing()
     if why:
         raise FileNotFoundError(why)
     src = Path(export_dir)
+    verify_sources(src)
     work = Path(work_dir) if work_dir else src / "avr"
     text, _ = _build_and_run(src, work, obs, cmd, reset, timeout_s)
     size_elf = work / "policy.elf"
@@ -139,11 +146,13 @@ def simulate_avr(export_dir: str | Path, obs: np.ndarray, cmd: np.ndarray, reset
 def profile_avr(export_dir: str | Path, obs: np.ndarray, cmd: np.ndarray, reset: np.ndarray,
                 work_dir: str | Path | None = None, timeout_s: float = 120.0) -> dict[str, int]:  # fmt: skip
     """Median cycles of each stage of ``dnn_cpg_step`` (``PROFILE_STAGES``, the runtime's ``MARK``s)
-    over the steps after the first, from a build with the stage markers (each adds ~40 cycles)."""
+    over the steps after the first, from a build with the stage markers (each adds ~40 cycles); the sources
+    verified first."""
     why = avr_toolchain_missing()
     if why:
         raise FileNotFoundError(why)
     src = Path(export_dir)
+    verify_sources(src)
     work = Path(work_dir) if work_dir else src / "avr_profile"
     text, _ = _build_and_run(src, work, obs, cmd, reset, timeout_s, ("-DDNN_CPG_PROFILE",))
     rows = [list(map(int, m.group(1).split())) for m in re.finditer(r"^P ([-\d ]+?)\.?$", text, re.M)]

@@ -12,9 +12,14 @@
    ``meped_rl.bridge.firmware_model.MotionEncoderSchedule``);
 3. only then is it renamed to ``<out_dir>/<name>_c/`` with ``<name>_c.json`` beside it: the metadata
    of the other artefacts (layouts, joint names and ranges, control period, command limits, weights
-   hash) with ``artefact: "c"``, the C build's figures and the measured check. A failed folder is deleted.
+   hash) with ``artefact: "c"``, the C build's figures, the SHA-256 of every C source of the folder
+   (``c.sources_sha256``, also the folder's ``SHA256SUMS``) and the measured check. A failed folder is
+   deleted.
 
-Build the firmware from that folder (``firmware/meped_dnn_cpg``'s Makefile, ``MODEL_DIR=...``).
+The header records the command limits (``DNN_CPG_CMD_LOW_INIT`` / ``DNN_CPG_CMD_HIGH_INIT``, in the
+command layout's order): the host policy refuses a command outside them (``meped_rl.export.c.host``), and
+compiles only sources that match ``c.sources_sha256``. Build the firmware from that folder
+(``firmware/meped_dnn_cpg``'s Makefile, ``MODEL_DIR=...``) after ``sha256sum -c SHA256SUMS`` in it.
 """
 
 from __future__ import annotations
@@ -30,9 +35,23 @@ import torch
 from torch import Tensor, nn
 
 from meped_rl.export.c.host import HostPolicy, load_host_policy
-from meped_rl.export.c.render import MODEL_HEADER, write_c_export
+from meped_rl.export.c.render import MODEL_HEADER, SOURCES_MANIFEST, parse_manifest, write_c_export
 
 C_TOLERANCE = 0.01  # rad: issue 12's bound on the C policy's joint targets against the torch actor
+#: The metadata's ``command_limits`` entry of each command field (``meped_rl.export.pipeline.COMMAND_LAYOUT``).
+LIMIT_KEYS: dict[str, str] = {"v_forward": "forward_range", "yaw_rate": "yaw_rate_range"}
+
+
+def command_limit_rows(meta: dict[str, Any]) -> np.ndarray:
+    """``[M, 2]`` low and high of each command value, in the metadata's command layout order, from its
+    ``command_limits``; ``ValueError`` for a command field it has no range for."""
+    rows = []
+    for f in meta["command"]:
+        key = LIMIT_KEYS.get(f["name"])
+        if key is None or key not in meta["command_limits"]:
+            raise ValueError(f"no command limit for the command field {f['name']!r} (known: {LIMIT_KEYS})")
+        rows += [[float(v) for v in meta["command_limits"][key]]] * int(f["size"])
+    return np.asarray(rows, dtype=np.float64)
 
 
 class HostRunner:
@@ -123,8 +142,10 @@ def export_c(core: nn.Module, out_dir: str | Path, env_factory: Callable[[], Any
     try:
         calib = _calibration_rollout(policy, env_factory(), layout, calibration_steps)
         info = {"policy": model["class"], "calibration": f"{calibration_steps} closed-loop simulator steps"}
-        write_c_export(core, staging, calib, layout, meta["command"], weight_bits=weight_bits, info=info)
-        host = load_host_policy(staging)
+        write_c_export(core, staging, calib, layout, meta["command"], weight_bits=weight_bits, info=info,
+                       command_limits=command_limit_rows(meta))
+        sources = parse_manifest((staging / SOURCES_MANIFEST).read_text(), str(staging / SOURCES_MANIFEST))
+        host = load_host_policy(staging, sources)  # the build validated is that of the published hashes
         runner = HostRunner(host, layout, str(final))
         report = check_closed_loop(runner, env_factory(), ScheduledReference(policy, host.encoder_slices), steps=steps,
                                    tol=tol, reference_initial_state=policy.initial_state(1))  # fmt: skip
@@ -138,6 +159,7 @@ def export_c(core: nn.Module, out_dir: str | Path, env_factory: Callable[[], Any
     meta["validation"] = report
     meta["c"] = {"folder": final.name, "model_header": MODEL_HEADER, "weight_bits": weight_bits,
                  "action_unit": "1e-4 rad counts (int16), as the serial protocol",
-                 "command_latency_steps": host.encoder_slices}  # fmt: skip
+                 "command_latency_steps": host.encoder_slices, "sources_manifest": SOURCES_MANIFEST,
+                 "sources_sha256": sources}  # fmt: skip
     Path(f"{final}.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
     return final

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
+import re
 import shutil
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +25,10 @@ from meped_rl.export.c.quantize import (
 RUNTIME_DIR = Path(__file__).resolve().parents[3] / "firmware" / "meped_dnn_cpg"
 RUNTIME_FILES: tuple[str, ...] = ("dnn_cpg.c", "dnn_cpg.h", "dnn_cpg_pgm.h")
 MODEL_HEADER = "dnn_cpg_model.h"
+#: The export folder's manifest: the SHA-256 of every C source it holds, in ``sha256sum`` format (``sha256sum -c
+#: SHA256SUMS`` in the folder checks it); ``meped_rl.export.c.host`` compiles nothing that does not match it.
+SOURCES_MANIFEST = "SHA256SUMS"
+_MANIFEST_LINE = re.compile(r"([0-9a-f]{64})  ([A-Za-z0-9_][A-Za-z0-9_.-]*\.[ch])")
 ENCODER_SLICE_MACS = 150  # float multiply-adds of the motion encoder per control period (dnn_cpg_background)
 ENCODER_ELU_MACS = 8  # what an ELU row's expf counts for in a slice (about 2500 cycles, a multiply-add 300)
 SIN_TABLE = 1024  # entries of the harmonics' sine table over one turn (+1 for the interpolation)
@@ -99,13 +105,32 @@ def _motion_firmware_macros(obs_layout: Sequence[dict[str, Any]]) -> list[str]:
     ]
 
 
+def _command_limit_macros(command_limits: np.ndarray | None, cmd_dim: int) -> list[str]:
+    """``DNN_CPG_CMD_LOW_INIT`` / ``DNN_CPG_CMD_HIGH_INIT``: the export's command ranges (float32), one entry per
+    command value; without ``command_limits`` a comment saying there are none."""
+    if command_limits is None:
+        return ["/* no command limits given: each command value within +-MOTION_VALUE_MAX (meped_rl.bridge) */"]
+    from meped_rl.bridge.protocol import check_command_limits
+
+    r = check_command_limits(command_limits, cmd_dim).astype(np.float32)
+
+    def floats(values: np.ndarray) -> str:  # each float32 as its shortest decimal (0.235f, which reads back exactly)
+        return ", ".join(f"{v!s}f" for v in values)
+
+    return ["/* The export's command ranges (low, high of each command value): what the policy was validated on. */",
+            f"#define DNN_CPG_CMD_LOW_INIT {{{floats(r[:, 0])}}}",
+            f"#define DNN_CPG_CMD_HIGH_INIT {{{floats(r[:, 1])}}}"]
+
+
 def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cmd_layout: Sequence[dict[str, Any]],
-                  info: dict[str, Any]) -> str:  # fmt: skip
-    """The text of ``dnn_cpg_model.h``."""
+                  info: dict[str, Any], command_limits: np.ndarray | None = None) -> str:  # fmt: skip
+    """The text of ``dnn_cpg_model.h``; ``command_limits`` ``[M, 2]``: the command ranges it records
+    (:func:`_command_limit_macros`)."""
     obs_dim, cmd_dim = q.robot[0].w.shape[1], g.motion_layers[0].w.shape[1]
     if sum(int(f["size"]) for f in obs_layout) != obs_dim or sum(int(f["size"]) for f in cmd_layout) != cmd_dim:
         raise ValueError(f"layouts (observation {obs_layout}, command {cmd_layout}) do not match the core's "
                          f"inputs ({obs_dim}, {cmd_dim})")  # fmt: skip
+    limit_macros = _command_limit_macros(command_limits, cmd_dim)
     qlayers: list[tuple[str, QLayer]] = [(f"ROBOT{i}", layer) for i, layer in enumerate(q.robot)]
     qlayers += [("C1A", q.c1z[0]), ("C1B", q.c1z[1]), ("C1C", q.c1z[2]), ("C1R", q.c1r), ("C1M", q.c1m)]
     qlayers += [(f"MAIN{i}", layer) for i, layer in enumerate(q.main)]
@@ -155,6 +180,7 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         "/* Observation layout (the robot state, in this order) and command layout. */",
         *_layout_macros("DNN_CPG_OBS", obs_layout),
         *_layout_macros("DNN_CPG_CMD", cmd_layout),
+        *limit_macros,
         *_motion_firmware_macros(obs_layout),
         "",
         f"static const int16_t DNN_CPG_TANH_LUT[257] PROGMEM = {{\n    {c_ints(lut_table_q14(np.tanh))}}};",
@@ -215,15 +241,47 @@ def weight_bytes(q: QModel, g: CGraph) -> int:
     return n + sum(4 * (layer.w.size + layer.b.size) for layer in g.motion_layers) + 2 * (2 * 257 + SIN_TABLE + 1)
 
 
+def source_hashes(folder: str | Path) -> dict[str, str]:
+    """``{name: SHA-256 hex}`` of the C sources (``*.c``, ``*.h``) at the top level of ``folder``."""
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(Path(folder).iterdir()) if p.suffix in (".c", ".h") and p.is_file()}  # fmt: skip
+
+
+def render_manifest(hashes: Mapping[str, str]) -> str:
+    """The text of :data:`SOURCES_MANIFEST` for ``hashes`` (``sha256sum`` lines, sorted by name)."""
+    return "".join(f"{digest}  {name}\n" for name, digest in sorted(hashes.items()))
+
+
+def parse_manifest(text: str, source: str) -> dict[str, str]:
+    """``{name: SHA-256 hex}`` of a :data:`SOURCES_MANIFEST` text; ``ValueError`` naming ``source`` for a line
+    that is not ``<64 lowercase hex digits>  <name>.c|.h`` (a plain file name), a name given twice, or no line."""
+    hashes: dict[str, str] = {}
+    for number, line in enumerate(text.splitlines(), 1):
+        m = _MANIFEST_LINE.fullmatch(line)
+        if m is None or m.group(2) in hashes:
+            raise ValueError(f"{source}: line {number} {line[:120]!r} is not a sha256sum line of a C source of the "
+                             "export folder (64 lowercase hex digits, two spaces, a .c or .h file name), or names "
+                             "it twice")  # fmt: skip
+        hashes[m.group(2)] = m.group(1)
+    if not hashes:
+        raise ValueError(f"{source}: lists no C source")
+    return hashes
+
+
 def write_c_export(core: nn.Module, out_dir: str | Path, calibration: tuple[np.ndarray, np.ndarray],
                    obs_layout: Sequence[dict[str, Any]], cmd_layout: Sequence[dict[str, Any]],
                    weight_bits: int = 8, output_weight_bits: int = 16, cpg_weight_bits: int = 16,
-                   info: dict[str, Any] | None = None) -> Path:  # fmt: skip
-    """Write the runtime and ``dnn_cpg_model.h`` for ``core`` into ``out_dir``; returns the folder.
+                   info: dict[str, Any] | None = None, command_limits: np.ndarray | None = None) -> Path:  # fmt: skip
+    """Write the runtime, ``dnn_cpg_model.h`` for ``core`` and the manifest :data:`SOURCES_MANIFEST` of their
+    SHA-256 into ``out_dir``; returns the folder.
 
     ``calibration``: (observations [N, D], commands [N, M]) the activation formats are sized on (a
-    closed-loop rollout of the policy). The fixed-point weights must sit in the first 64 KiB of the
-    AVR's flash (read with LPM): ``ValueError`` when they cannot.
+    closed-loop rollout of the policy). ``command_limits``: ``[M, 2]`` low and high of each command value,
+    recorded in the header (``DNN_CPG_CMD_LOW_INIT`` / ``DNN_CPG_CMD_HIGH_INIT``), where the host policy
+    (``meped_rl.export.c.host``) reads the ranges it refuses commands outside of; None: no ranges (each value
+    within +-``MOTION_VALUE_MAX``). The fixed-point weights must sit in the first 64 KiB of the AVR's flash
+    (read with LPM): ``ValueError`` when they cannot. A C source already in ``out_dir`` that is not one the
+    export writes is left out of the manifest (the host build then refuses the folder).
     """
     g = extract(core)
     q = calibrate_and_quantize(g, *calibration, bits=weight_bits, output_bits=output_weight_bits,
@@ -238,5 +296,8 @@ def write_c_export(core: nn.Module, out_dir: str | Path, calibration: tuple[np.n
         shutil.copyfile(RUNTIME_DIR / name, out / name)
     meta = {"weight_bits": weight_bits, "output_weight_bits": output_weight_bits, "cpg_weight_bits": cpg_weight_bits,
             "table_bytes": nbytes, **(info or {})}  # fmt: skip
-    (out / MODEL_HEADER).write_text(render_header(g, q, obs_layout, cmd_layout, meta))
+    (out / MODEL_HEADER).write_text(render_header(g, q, obs_layout, cmd_layout, meta, command_limits))
+    written = source_hashes(out)
+    (out / SOURCES_MANIFEST).write_text(render_manifest({name: written[name] for name in (*RUNTIME_FILES,
+                                                                                           MODEL_HEADER)}))
     return out
