@@ -75,6 +75,7 @@ from meped_rl.training.ddpg import (
     make_replay_buffer,
     make_target_smoothing,
     make_train_env,
+    reward_options,
     reward_weights,
     update,
     update_schedule,
@@ -217,7 +218,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     fpb = frames_per_batch(cfg)
     pbar = tqdm(total=cfg.collector.total_frames, initial=counters["frames"], disable=not cfg.logger.progress,
                 dynamic_ncols=True, desc="ddpg")
-    weights = reward_weights(cfg.env)  # the training reward's terms (evaluated with the default options)
+    weights, options = reward_weights(cfg.env), reward_options(cfg.env)  # selection scores the training reward
     timings = {"collect": 0.0, "update": 0.0, "eval": 0.0}
     status = "done"
     start = time.perf_counter()
@@ -226,7 +227,8 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
         """Deterministic episodes of the current actor at each evaluation command, logged to eval.jsonl (the
         first, at iteration 0, is the initial actor: the baseline of ``criterion_met``)."""
         episodes = EvalEpisodes(cfg.env.task, 0.0, cfg.logger.eval_episodes, cfg.logger.eval_seconds,
-                                seed=cfg.seed + SELECTION_SEEDS, variant=cfg.env.variant, reward_weights=weights)
+                                seed=cfg.seed + SELECTION_SEEDS, variant=cfg.env.variant, reward_weights=weights,
+                                reward_options=options)
         commands = list(zip(cfg.logger.eval_speeds, cfg.logger.eval_yaw_rates, strict=True))
         summary = evaluate_commands(actor, episodes, commands, primer=actor.make_tensordict_primer())
         summary.update(iteration=counters["iteration"], frames=counters["frames"], updates=counters["updates"],

@@ -275,7 +275,7 @@ def test_manual_primer_and_init_tracker_work_too():
 
 def test_actor_on_the_meped_env():
     """The real env (MuJoCo): the factory sizes itself from its specs and the state contract holds."""
-    from meped_rl.envs.torchrl_env import make_env
+    from meped_rl.envs import make_env
 
     env = make_env("walk", num_envs=2, seed=0)
     torch.manual_seed(0)

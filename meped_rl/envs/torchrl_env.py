@@ -21,8 +21,9 @@ reference: with the same seed and actions both produce bit-identical observation
 
 Divergence: a step during which MuJoCo raises a warning (dm-control's ``PhysicsError``) or whose state is
 not finite ends that robot's episode as ``terminated``, with ``diverged`` set, reward 0 and the last good
-observation (the state MuJoCo reset to is not one the robot reached); ``make_env`` keeps the reward of a
-diverged step at 0 after the reward transforms too.
+observation (the state MuJoCo reset to is not one the robot reached); every env built by
+``meped_rl.envs.spec`` keeps the reward of a diverged step at 0 after the reward transforms too
+(:class:`ZeroRewardOnDivergence`).
 
 Observation noise (``randomization.obs_noise_std``) is drawn for the whole batch from one extra RNG
 (seeded from ``seed`` and the batch size), so it differs from the dm-control task's own draws.
@@ -39,7 +40,7 @@ import torch
 from mujoco import batch as mjbatch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transform, TransformedEnv
+from torchrl.envs import EnvBase, Transform, TransformedEnv
 
 from meped_rl.assets import ACTUATOR_NAMES, FOOT_SITES, LEGS
 from meped_rl.envs.command import forward_speed, schedule_command, yaw_rate
@@ -385,38 +386,6 @@ class ZeroRewardOnDivergence(Transform):
             reward = next_tensordict.get("reward")
             next_tensordict.set("reward", reward.masked_fill(diverged.reshape(reward.shape), 0.0))
         return next_tensordict
-
-
-def make_env(task: str = "walk", variant: str = "simplified", seed: int = 0, num_envs: int = 1,
-             from_pixels: bool = False, pixels_size: tuple[int, int] = DEFAULT_PIXELS_SIZE,
-             time_limit: float | None = None, reward: str = "task", reward_weights: dict | None = None,
-             threads: int = 1, **task_kwargs: Any) -> TransformedEnv:
-    """A TorchRL env of ``num_envs`` robots (batch ``(num_envs,)``) of the MePed ``task`` (``walk``/``rough``)
-    and ``variant``, robot ``i`` seeded ``seed + i`` (all of them numpy seeds, ``0 .. 2**32 - 1``: ``ValueError``
-    otherwise), physics on ``threads`` threads.
-
-    ``reward="task"`` keeps the task's own [0, 1] tracking reward; ``reward="locomotion"`` replaces it by
-    the composed ZMP-stability / cost-of-transport / velocity-tracking reward of ``meped_rl.rewards``
-    (weights from ``reward_weights``). ``task_kwargs`` go to the task config (``command``,
-    ``termination``, ``randomization``, ``init_joint_noise``, ``roughness``).
-    """
-    if reward not in ("task", "locomotion"):
-        raise ValueError(f"unknown reward {reward!r}; valid rewards: task, locomotion")
-    check_seed("seed", seed, num_envs if is_integer(num_envs) and num_envs >= 1 else 1)  # num_envs: MePedEnv's
-    base = MePedEnv(task, variant, num_envs, threads, from_pixels, pixels_size, time_limit, **task_kwargs)
-    transforms: list[Transform] = [InitTracker(), StepCounter()]
-    if task in ("obstacles", "search"):  # the beacon / privileged object, success and collision keys
-        from meped_rl.envs.arena import ArenaObservations
-
-        transforms.append(ArenaObservations(task))
-    if reward == "locomotion":
-        from meped_rl.rewards import make_reward_transform
-
-        transforms.append(make_reward_transform("locomotion", variant=variant, weights=reward_weights))
-        transforms.append(ZeroRewardOnDivergence())  # the task reward of a diverged step is 0 already
-    env = TransformedEnv(base, Compose(*transforms))
-    env.set_seed(int(seed))
-    return env
 
 
 def get_physics(env: EnvBase, index: int = 0) -> MePedPhysics:

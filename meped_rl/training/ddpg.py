@@ -1,7 +1,7 @@
 """Builders of the DDPG fine-tuning (SPEC §6, report ch. 5), in the style of TorchRL's sota ``ddpg/utils.py``.
 
 Each builder does one thing and takes the validated recipe config (:data:`SCHEMA`,
-``recipes/configs/train_ddpg.yaml``) or plain arguments: the env (``make_env`` with the locomotion reward,
+``recipes/configs/train_ddpg.yaml``) or plain arguments: the env (an ``EnvSpec`` with the locomotion reward,
 the actor's primer and the critic's action history), the DNN-CPG actor (pre-trained or from scratch),
 the critic (:func:`meped_rl.modules.critic.make_critic`), exploration noise (Gaussian or OU, annealed,
 projected into the joint ranges), the collector (``Collector``, ``MultiSyncCollector`` for
@@ -49,7 +49,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate
 from torchrl.objectives.utils import distance_loss
 
 from meped_rl.assets import VARIANTS
-from meped_rl.envs import CONTROL_TIMESTEP, make_env
+from meped_rl.envs import CONTROL_TIMESTEP, EnvSpec
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig
 from meped_rl.envs.config import DomainRandomization, TaskConfig
 from meped_rl.envs.suite import LOCOMOTION_TASKS
@@ -60,7 +60,6 @@ from meped_rl.modules.critic import (
     make_action_history_transform,
     make_critic,
 )
-from meped_rl.rewards import make_reward_transform
 from meped_rl.training.config import Config, Field, Section, build, builds, dataclass_fields, dataclass_section
 
 _pos = Field(float, gt=0.0)
@@ -226,26 +225,32 @@ def task_config(env_cfg: Config) -> TaskConfig:
     return build(TaskConfig, env_cfg, TASK_KEYS, "env.", command=command, randomization=randomization)
 
 
-def make_base_env(env_cfg: Config, seed: int, speed_range: tuple[float, float] | None = None,
-                  num_envs: int | None = None, episode_seconds: float | None = None) -> TransformedEnv:
-    """``make_env`` for ``env_cfg`` (the ``env`` section): the episode is ``episode_steps`` control steps,
-    domain randomisation ``env.randomization`` when enabled, the reward
-    :func:`meped_rl.rewards.make_reward_transform` with :func:`reward_weights` and the mean-velocity options."""
+def reward_options(env_cfg: Config) -> dict[str, float]:
+    """The reward's options of ``env_cfg`` (its ``mean_velocity`` section): the gait-averaged velocity and
+    yaw-rate terms' widths, time constant and band, as :class:`meped_rl.rewards.RewardOptions` names them."""
+    mv = env_cfg.mean_velocity
+    return {"mean_velocity_sigma": mv.sigma, "mean_velocity_time_constant": mv.time_constant,
+            "mean_velocity_band": mv.band, "yaw_rate_sigma": mv.yaw_rate_sigma}
+
+
+def env_spec(env_cfg: Config, speed_range: tuple[float, float] | None = None, num_envs: int | None = None,
+             episode_seconds: float | None = None) -> EnvSpec:
+    """The :class:`meped_rl.envs.EnvSpec` of ``env_cfg`` (the ``env`` section): episodes of ``episode_steps``
+    control steps, domain randomisation ``env.randomization`` when enabled, the locomotion reward with
+    :func:`reward_weights` and :func:`reward_options`."""
     task = task_config(env_cfg)
     command = task.command if speed_range is None else dataclasses.replace(task.command, forward_range=speed_range)
     seconds = episode_seconds if episode_seconds is not None else env_cfg.episode_steps * CONTROL_TIMESTEP
-    env = make_env(
-        env_cfg.task, env_cfg.variant, seed=seed, num_envs=num_envs or env_cfg.num_envs,
-        time_limit=seconds, reward="task", command=command, init_joint_noise=task.init_joint_noise,
-        randomization=task.randomization,
-    )
-    mv = env_cfg.mean_velocity
-    env.append_transform(make_reward_transform(
-        "locomotion", env_cfg.variant, reward_weights(env_cfg),
-        mean_velocity_sigma=mv.sigma, mean_velocity_time_constant=mv.time_constant, mean_velocity_band=mv.band,
-        yaw_rate_sigma=mv.yaw_rate_sigma,
-    ))
-    return env
+    return EnvSpec(env_cfg.task, env_cfg.variant, num_envs or env_cfg.num_envs, seconds, "locomotion",
+                   reward_weights(env_cfg), reward_options(env_cfg),
+                   {"command": command, "init_joint_noise": task.init_joint_noise,
+                    "randomization": task.randomization})  # fmt: skip
+
+
+def make_base_env(env_cfg: Config, seed: int, speed_range: tuple[float, float] | None = None,
+                  num_envs: int | None = None, episode_seconds: float | None = None) -> TransformedEnv:
+    """The env of :func:`env_spec`, robot ``i`` seeded ``seed + i``, without the policy's transforms."""
+    return env_spec(env_cfg, speed_range, num_envs, episode_seconds).build(seed)
 
 
 def add_policy_transforms(env: TransformedEnv, actor: DNNCPGActor, history: int) -> TransformedEnv:
@@ -287,8 +292,7 @@ def freeze_actor_parts(actor: DNNCPGActor, trainable: str) -> list[str]:
 
 def make_train_env(cfg: Config, actor: DNNCPGActor, worker: int = 0) -> TransformedEnv:
     """The training env of worker ``worker`` (seeds ``seed + 1000 worker + i``), with the policy transforms."""
-    env = make_base_env(cfg.env, cfg.seed + 1000 * worker)
-    return add_policy_transforms(env, actor, cfg.critic.history)
+    return env_spec(cfg.env).build(cfg.seed + 1000 * worker, actor.make_tensordict_primer(), cfg.critic.history)
 
 
 def make_ddpg_critic(critic_cfg: Config, env: EnvBase) -> CriticModule:

@@ -64,7 +64,8 @@ class EvalEpisodes:
     """Deterministic evaluation episodes: ``episodes`` robots of one batched env on ``task`` (``variant``) for
     ``seconds``, robot i seeded ``seed + i``, under the fixed command ``[speed, yaw_rate]`` or the scripted
     ``sequence`` of ``(duration, v_forward, yaw_rate)`` segments (``speed`` and ``yaw_rate`` then unused),
-    scored by the locomotion reward with ``reward_weights`` (None: its defaults)."""
+    scored by the locomotion reward with ``reward_weights`` and ``reward_options`` (None: their defaults; a
+    training run's model selection passes its own, so that selection and training score the same reward)."""
 
     task: str
     speed: float
@@ -75,6 +76,7 @@ class EvalEpisodes:
     yaw_rate: float = 0.0
     sequence: Sequence[tuple[float, float, float]] | None = None
     reward_weights: Mapping[str, float] | None = None
+    reward_options: Mapping[str, Any] | None = None
 
     @property
     def steps(self) -> int:
@@ -98,7 +100,7 @@ def make_eval_env(spec: EvalEpisodes, primer: Any = None) -> EnvBase:
                else {"sequence": tuple(map(tuple, spec.sequence))})
     weights = None if spec.reward_weights is None else dict(spec.reward_weights)
     env = make_env(spec.task, spec.variant, seed=spec.seed, num_envs=spec.episodes, time_limit=spec.seconds,
-                   reward="locomotion", reward_weights=weights, command=command)
+                   reward="locomotion", reward_weights=weights, reward_options=spec.reward_options, command=command)
     if primer is not None:
         env.append_transform(primer)
     return env
