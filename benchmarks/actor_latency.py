@@ -1,4 +1,4 @@
-"""DNN-CPG actor step latency (issue: the DNN-CPG); one JSON line.
+"""DNN-CPG actor step latency; one JSON line.
 
 The TensorDict actor (``make_dnn_cpg_actor`` on the walk env's specs, default sizes) steps at batch 1
 and 1024, without and with a lookahead of ``--horizon`` steps (Actor RNN, sec. 5.2.2); figures are the

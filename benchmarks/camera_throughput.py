@@ -1,4 +1,4 @@
-"""The head camera's cost against the physics (issue 11 item 5): what a camera frame costs the ``search``
+"""The head camera's cost against the physics: what a camera frame costs the ``search``
 training.
 
 Prints one JSON line: for a batch of ``--robots`` robots of the ``search`` arena, rendered frames/s of

@@ -1,4 +1,4 @@
-"""The DDPG / TD3 critic against measured returns, and its push on the actor's speed and turning (issue 10).
+"""The DDPG / TD3 critic against measured returns, and its push on the actor's speed and turning.
 
 For a ``recipes/train_ddpg.py`` run and copies of its checkpoint's ``state.pt`` taken during the run (the
 weights after iteration k; the final checkpoint's replay buffer holds every frame, in the order collected),

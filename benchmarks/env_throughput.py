@@ -1,4 +1,4 @@
-"""Env throughput against the raw MuJoCo ceiling of the same model (issue 9 item 1).
+"""Env throughput against the raw MuJoCo ceiling of the same model.
 
 Prints one JSON line: for each configuration the ceiling (raw ``mj_step``/s on one ``MjData`` / substeps
 per control step) and env steps/s (robot-steps: batch size x batched steps) of ``make_env`` (the full TransformedEnv

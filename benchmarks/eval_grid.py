@@ -1,5 +1,5 @@
 """The evaluation grid's batching (recipes/evaluate.py): every cell's episodes as robots of one batched env,
-against one env per cell (the recipe before issue 10), same commands, seeds and policy, measured in the same run.
+against one env per cell, same commands, seeds and policy, measured in the same run.
 
     .venv/bin/python benchmarks/eval_grid.py [--cells 6] [--episodes 4] [--seconds 2.0]
 

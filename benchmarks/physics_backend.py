@@ -1,4 +1,4 @@
-"""Which MuJoCo batch stepper the env core uses (issue 9 item 1): ``mujoco.rollout`` or ``mujoco.batch``.
+"""Which MuJoCo batch stepper the env core uses: ``mujoco.rollout`` or ``mujoco.batch``.
 
 Prints one JSON line: for B robots (one ``MjModel`` each, as for per-robot domain randomisation) and 1 or 2
 threads, control steps/s (B x one call of ``substeps`` substeps) of

@@ -12,7 +12,7 @@ figure is the best of ``--repeats`` windows. Three reward configurations:
   the next line through the pytorch-kinematics FK;
 - ``eager``: ``compile=False``, the same torch functions op by op (what compiling saves).
 
-``*_fraction`` = reward time ÷ env step time; target (issue 9): <= 0.10 at 16 robots. Also the FK
+``*_fraction`` = reward time ÷ env step time; target: <= 0.10 at 16 robots. Also the FK
 (forward and forward + backward) times of one batch.
 """
 

@@ -1,4 +1,4 @@
-"""Throughput of the DDPG recipe's loop and its wall time to the walking criterion (issue: DDPG fine-tuning).
+"""Throughput of the DDPG recipe's loop and its wall time to the walking criterion (DDPG fine-tuning).
 
 Runs `recipes/train_ddpg.py`'s own `train` (its config file plus `--set` overrides) from a pre-training
 checkpoint (`--pretrained`, or a shortened Experiment 9 pre-training made here) and prints one JSON line:

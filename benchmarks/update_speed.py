@@ -1,11 +1,11 @@
-"""DDPG gradient updates/s of the default recipe config, before and after the fused update (issue 9 item 4).
+"""DDPG gradient updates/s of the default recipe config, of the unfused and the fused update.
 
 The default ``recipes/configs/train_ddpg.yaml`` (DNN-CPG actor, recurrent critic with its K = 8 action
 history, target networks, behaviour cloning, batch 256), on a replay buffer filled by a rollout of the
 actor in the default env, one torch thread. Each mode runs in its own process, one after the other in
 this run, and times what the recipe's update phase does per update: sample, ``update``, ``SoftUpdate``.
 
-- ``baseline``: today's code (``--baseline``, default ``/tmp/meped_baseline``, a checkout of the commit
+- ``baseline``: the unfused update (``--baseline``, default ``/tmp/meped_baseline``, a checkout of the commit
   before the fused update: ``DDPGLoss`` forward, two backward passes), skipped if absent;
 - ``eager``: the fused update (``optim.compile=false``);
 - ``compiled``: the fused update with ``torch.compile`` of its losses (``optim.compile=true``); its

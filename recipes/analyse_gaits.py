@@ -1,4 +1,4 @@
-"""Gait transition and efficient gait (issue 10 item 3): speed sweep, duty factor and phase pattern, COT
+"""Gait transition and efficient gait: speed sweep, duty factor and phase pattern, COT
 curves, a 20 s speed ramp and footfall diagrams, for the scripted gait controller and DNN-CPG checkpoints.
 
     .venv/bin/python recipes/analyse_gaits.py                                  # scripted + pretrained

@@ -1,4 +1,4 @@
-"""Closed-loop command calibration of a pre-trained DNN-CPG (``meped_rl.training.calibration``, issue 10).
+"""Closed-loop command calibration of a pre-trained DNN-CPG (``meped_rl.training.calibration``).
 
     .venv/bin/python recipes/calibrate.py                                  # outputs/default/calibrate/
     .venv/bin/python recipes/calibrate.py run=test checkpoint=outputs/test/pretrain/checkpoint.pt

@@ -1,4 +1,4 @@
-"""The evaluation grid of commandable locomotion (issue 10 item 5): policies x tasks x variants x domain
+"""The evaluation grid of commandable locomotion: policies x tasks x variants x domain
 randomisation x commands [v_forward, yaw_rate], deterministic episodes on evaluation seeds.
 
     .venv/bin/python recipes/evaluate.py run=default                     # the full grid of configs/evaluate.yaml

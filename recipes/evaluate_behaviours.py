@@ -1,4 +1,4 @@
-"""Evaluate the behaviours of issue 11 on unseen seeded layouts: the scripted baselines, the learned
+"""Evaluate the behaviours (obstacles, search) on unseen seeded layouts: the scripted baselines, the learned
 obstacle behaviour and the learned search.
 
     .venv/bin/python recipes/evaluate_behaviours.py                          # 50 layouts per behaviour

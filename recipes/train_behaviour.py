@@ -1,4 +1,4 @@
-"""DDPG training of a behaviour of issue 11 over the frozen locomotion DNN-CPG (report §3.2.4, §4.4).
+"""DDPG training of the obstacle behaviour over the frozen locomotion DNN-CPG (report §3.2.4, §4.4).
 
     .venv/bin/python recipes/train_behaviour.py                              # obstacles, ~30 min on 2 cores
     .venv/bin/python recipes/train_behaviour.py run=test collector.total_frames=4800 logger.eval_every=1
@@ -118,8 +118,8 @@ SCHEMA: dict[str, Any] = {
 def check_config(cfg: Config) -> None:
     """Cross-key checks (``ValueError`` naming the keys), the training seeds among them."""
     if cfg.behaviour != "obstacles":
-        raise ValueError("behaviour=search is not implemented: the camera behaviour did not fit this wave's budget "
-                         "(issue 11 item 3); train behaviour=obstacles")
+        raise ValueError("behaviour=search is not trained by this recipe: the camera search has its own, "
+                         "recipes/train_search.py; train behaviour=obstacles here")
     check_command_box(cfg.env.command_low, cfg.env.command_high)
     if cfg.exploration.sigma_end > cfg.exploration.sigma_init:
         raise ValueError("config key 'exploration.sigma_end' must be <= exploration.sigma_init")

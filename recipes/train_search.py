@@ -1,4 +1,4 @@
-"""The learned object search of issue 11 (report §3.2.3, §4.4 behaviour 4): the camera's object detector,
+"""The learned object search (report §3.2.3, §4.4 behaviour 4): the camera's object detector,
 then DDPG of the search behaviour over the frozen locomotion DNN-CPG.
 
     .venv/bin/python recipes/train_search.py locomotion.checkpoint=outputs/demo/calibrate/checkpoint.pt

@@ -1,4 +1,4 @@
-"""Does a pre-trained DNN-CPG alone follow commands? A small grid of fixed commands in MuJoCo (issue 10).
+"""Does a pre-trained DNN-CPG alone follow commands? A small grid of fixed commands in MuJoCo.
 
     .venv/bin/python tools/measure_command_following.py outputs/<run>/pretrain/checkpoint.pt --out grid.json
     .venv/bin/python tools/measure_command_following.py gait_controller --out scripted.json  # the baseline

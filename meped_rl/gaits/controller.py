@@ -1,6 +1,6 @@
 """A scripted controller that follows the motion command ``[v_forward, yaw_rate]`` with library gaits.
 
-The baseline of commandable locomotion (issue 11) and the locomotion layer under the scripted
+The baseline of commandable locomotion and the locomotion layer under the scripted
 behaviours (``meped_rl.behaviours``): it reads ``command`` (``meped_rl.envs.command``: m/s along the
 heading, rad/s about world z) and writes ``action``, the joint targets of the drive function (SPEC §3,
 eq. 3.6–3.11) of the gait the measured library (``meped_rl.gaits.library``) says walks at that command.

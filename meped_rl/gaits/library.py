@@ -1,4 +1,4 @@
-"""A gait library measured in the simulator: walk, trot, turning and turning in place (issue 10).
+"""A gait library measured in the simulator: walk, trot, turning and turning in place.
 
 Eq. 3.12 labels a drive-function gait with a speed the simulated MePed does not reach (about half of it
 at small hip amplitudes, more than it at large ones): pre-training on those labels teaches wrong
@@ -27,7 +27,7 @@ while the fastest walk drifts by up to 0.07 rad/s straight ahead, more than a qu
 :func:`measure_gait` runs one gait; ``tools/measure_gait_library.py`` measures the whole library and
 writes ``gait_library_<variant>.json`` beside this module, which :func:`load_gait_library` reads.
 
-**The command envelope** (issue 10): which commands the gaits can serve at all. Steering by differential
+**The command envelope**: which commands the gaits can serve at all. Steering by differential
 stride costs speed, and at the fast end of the trot it is not smooth: a quarter steer at the fastest position
 loses 30 % of the speed, and neighbouring steering values of the fastest trots differ by up to 0.05 m/s
 (at positions 0.94-1 the episodes themselves differ by up to 0.03 m/s and 0.08 rad/s). A finer grid of those
@@ -229,12 +229,12 @@ def envelope_path(variant: str) -> Path:
 def fastest_forward_speed(measurements: list[GaitMeasurement], yaw_rate: float,
                           drift: float = math.radians(5.0)) -> tuple[float, tuple[Gait, Gait]]:
     """The fastest forward speed (m/s) that the measured gaits reach while turning at ``yaw_rate`` (rad/s), and
-    the two neighbouring gaits it lies between (issue 10: the command envelope).
+    the two neighbouring gaits it lies between (the command envelope).
 
     Each pattern at each schedule position is a curve over its steering values: ordered by ``steer``, every
     pair of neighbouring fall-free gaits whose measured yaw rates bracket ``yaw_rate`` gives, by linear
     interpolation along the segment between them, one forward speed at exactly that yaw rate; and a gait whose
-    own yaw rate is within ``drift`` (rad/m, default 5 deg/m: issue 10's heading-drift target) times its speed
+    own yaw rate is within ``drift`` (rad/m, default 5 deg/m: the evaluation's heading-drift target) times its speed
     of ``yaw_rate`` counts as turning at it (the fastest straight trot of the simplified model drifts by
     -0.020 rad/s at 0.240 m/s, 4.8 deg/m). **[choose]** The envelope is the largest of those speeds: a gait
     between two measured neighbours is taken to do what the straight line between their measurements says

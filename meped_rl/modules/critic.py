@@ -14,7 +14,7 @@ Both are plain ``nn.Module`` cores on tensors; :class:`CriticModule` reads their
 tensordict of any batch shape (``(B,)`` transitions or ``(B, T)`` slices: every element is valued on
 its own) and writes ``state_action_value``, the key ``DDPGLoss`` expects. :class:`TwinCritic` holds two
 independently initialised critics of one kind (``critic.twin``: TD3's clipped double-Q, Fujimoto et al.
-2018, issue 10) and values with both. :func:`make_critic` sizes them from env specs; :class:`CriticConfig`
+2018) and values with both. :func:`make_critic` sizes them from env specs; :class:`CriticConfig`
 is their architecture (the DDPG recipe's ``critic`` section) and
 :class:`InputNormalisation` their fixed input scaling.
 """
@@ -271,7 +271,7 @@ class MLPCritic(nn.Module):
 
 class TwinCritic(nn.Module):
     """Two critics of one kind valuing the same inputs: Q ``(..., 2)``, ``[Q_1, Q_2]`` (TD3's twin critics,
-    Fujimoto et al. 2018, sec. 4.1; issue 10).
+    Fujimoto et al. 2018, sec. 4.1).
 
     Each member keeps its own parameters and initialisation (``members.0.*``, ``members.1.*`` in the state
     dict); the update trains both on one TD target, the smaller of their target values (clipped double-Q),

@@ -136,7 +136,7 @@ class VisionEncoder(nn.Module):
 
     ``pooling``: ``"average"`` (the default, global average pooling: what the DNN-CPG's checkpoints hold) or
     ``"spatial_softmax"`` (:class:`SpatialSoftmax`: the expected position and strength of each channel,
-    issue 11's object search, which needs *where* the object is -- an average over the image keeps only
+    for the object search, which needs *where* the object is -- an average over the image keeps only
     whether). **[choose]** spatial softmax over CoordConv: it hands the linear layer each channel's image
     position directly (96 numbers for 32 channels), where coordinate channels would still have to be
     decoded from an average.

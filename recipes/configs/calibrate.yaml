@@ -27,4 +27,4 @@ calibration:
   envelope: true          # cap the grid and the served commands at the supported command envelope
                           # (meped_rl.envs.command.SUPPORTED_ENVELOPE): faster commands get the cap's gait
   past_peak: false        # false: no correction asks for a faster command than the one the measured map walks
-                          # fastest at (the pre-trained map is not monotone above 0.2 m/s)
+                          # fastest at

@@ -31,8 +31,7 @@ full:                   # Experiments 5-10: Fig. 3.8 network (no vision), the DD
                         # schedule: the eq. 3.12-labelled walk schedule below (straight only)
   library:
     variant: simplified
-    patterns: [trot, stand]   # the trot is cheaper than the walk at every speed and monotone in its
-                              # schedule (0.024 -> 0.235 m/s); the walk plateaus (meped_rl.gaits.dataset)
+    patterns: [trot, stand]   # library gait patterns fitted, any of walk, trot, stand (meped_rl.gaits.dataset)
     held_out_positions: [0.375, 0.625]   # every gait at these schedule positions: between library points
     min_forward_speed: -0.01  # m/s: the fast trots steered at +-1 walk backwards; left out
     max_yaw_rate: 1.0         # rad/s
@@ -43,14 +42,12 @@ full:                   # Experiments 5-10: Fig. 3.8 network (no vision), the DD
     period: [1.6, 0.6]  # s, T = T_st + T_sw
     duty_factor: [0.75, 0.75]  # beta = 0.75 throughout: never two legs of one side in the air (at
                         # beta = 0.75 the peak hip speed is 2 pi v / L_T, 101 rad/s per m/s, so the
-                        # servo's 10.47 rad/s caps eq. 3.12 at ~0.10 m/s; the simulator walks faster)
+                        # servo's 10.47 rad/s caps eq. 3.12 at ~0.10 m/s)
     theta_hip: [0.15, 0.49]    # rad (peak hip speed pi theta_h / T_sw: 10.3 rad/s at the fast end)
     theta_knee: [0.3, 0.47]    # rad (peak knee speed pi theta_k / T_sw: 9.8 rad/s at the fast end)
     max_joint_speed: 10.47     # rad/s, the SG90 no-load speed of the MJCF (assets/meped/README.md)
   encoder_iterations: 600    # procedure 2: motion-encoder-only phase
-  iterations: 3000      # Adam steps of the (main) phase: 400 / 150 left the fastest library trot out of
-                        # reach (the calibrated network topped at 0.211 m/s for 0.24), 1000 / 300 at 0.216,
-                        # 3000 / 600 at 0.225 m/s (45 s on 2 cores; README "What make demo shows")
+  iterations: 3000      # Adam steps of the (main) phase (its effect on the top speed: docs/RESULTS.md)
   lr_decay: 0.95        # x0.95 ...
   lr_decay_every: 20    # ... every 20 steps (experiments 5, 6, 9)
   model:

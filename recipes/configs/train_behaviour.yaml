@@ -1,14 +1,11 @@
-# DDPG training of a behaviour of issue 11 over the frozen locomotion DNN-CPG (recipes/train_behaviour.py).
+# DDPG training of the obstacle behaviour over the frozen locomotion DNN-CPG (recipes/train_behaviour.py).
 # Every knob with its default. Override on the command line: section.key=value, e.g.
 #   .venv/bin/python recipes/train_behaviour.py run=test collector.total_frames=4800
-# Write floats with a dot (1.0e-4). The defaults are sized for 30 minutes on 2 CPU cores: 20 iterations of
-# 8 x 300 behaviour steps (24 000 control steps of the DNN-CPG) and 1200 updates each. The earlier recipe's
-# 40 iterations took 27 min (45 s each) on the shared machine; these 20 took 41 min under load 4-6
-# (collection 1313 s, updates 846 s, selection 289 s): about 15 min idle at the earlier 45 s an iteration
-# (estimated, not timed idle). 40 iterations were not measured with these settings.
+# Write floats with a dot (1.0e-4). The defaults: 20 iterations of 8 x 300 behaviour steps (24 000 control
+# steps of the DNN-CPG) and 1200 updates each. Measured run times: docs/RESULTS.md.
 
 run: default              # outputs go to outputs/<run>/behaviour/<behaviour>/
-behaviour: obstacles      # obstacles (the MLP on range + beacon); search does not fit this wave's budget
+behaviour: obstacles      # obstacles (the MLP on range + beacon); the search: recipes/train_search.py
 seed: 0                   # robot i is seeded seed + i, the model-selection episodes seed + 500 000 000 + k:
                           # both inside meped_rl.envs.arena.TRAINING_SEEDS (the evaluation's seeds stay unseen)
 threads: 1                # torch CPU threads (the env steps in the same process)
@@ -31,15 +28,15 @@ env:
     clearance: 0.5        # x clip((0.3 m - c) / 0.2 m, 0, 1), c the nearest obstacle's clearance (negated)
 
 locomotion:
-  checkpoint: outputs/default/calibrate/checkpoint.pt  # the frozen DNN-CPG: the calibrated one (recipes/calibrate.py;
-                          # 5.4 % speed error against the pre-trained one's 12 %), or pretrain / ddpg/actor_*.pt
+  checkpoint: outputs/default/calibrate/checkpoint.pt  # the frozen DNN-CPG: the calibrated one (recipes/calibrate.py),
+                          # or pretrain/checkpoint.pt, ddpg/actor_*.pt
 
 actor:
   hidden: [64, 64]        # ELU MLP widths, tanh output
   prior: homing           # homing: tanh(MLP + fixed beacon-homing term), the MLP's last layer zero at the start
                           # (meped_rl.behaviours.policy) | none: tanh(MLP)
   inputs: echo_memory     # echo_memory: + the dead-reckoned echoes (meped_rl.behaviours.env.EchoMemory) |
-                          # history: range and action history, beacon, gyro only (the checkpoints before it)
+                          # history: range and action history, beacon, gyro only (checkpoints without the echo memory)
 
 critic:
   mlp_hidden: [256, 256]  # Q = MLP([actor's keys, action])

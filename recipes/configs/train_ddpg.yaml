@@ -2,8 +2,8 @@
 # Every knob with its default. Override on the command line: section.key=value, e.g.
 #   .venv/bin/python recipes/train_ddpg.py run=test collector.total_frames=20000 critic.kind=mlp
 # Write floats with a dot (1.0e-4): plain YAML reads 1e-4 as a string.
-# The defaults: 60 iterations of 8 robots x 4 s, about 20 minutes on 2 CPU cores with TD3 (90-100 frames/s,
-# 25 updates/s; the DDPG defaults ran at ~210 frames/s); `make demo` runs the first 10 (recipes/demo.py).
+# The defaults: 60 iterations of 8 robots x 4 s; `make demo` runs the first 10 (recipes/demo.py).
+# Measured run times and the DDPG / TD3 comparison: docs/RESULTS.md.
 
 run: default              # outputs go to outputs/<run>/ddpg/
 seed: 0
@@ -19,7 +19,7 @@ env:
   reward_weights:         # reward = sum of weight x term (locomotion only)
     stability: 10.0       # M_stability (m), eq. 4.29
     energy: 0.01          # -COT, eq. 4.37
-    velocity: 0.0         # exp(-|v - v_d|^2 / 0.025^2) of the instant base velocity (~0 for any MePed gait)
+    velocity: 0.0         # exp(-|v - v_d|^2 / 0.025^2) of the instant base velocity
     task: 0.0             # the task's tolerance reward on the instant velocity
     mean_velocity: 4.0    # exp(-|v_bar - v_d|^2 / sigma^2), v_bar the gait-averaged velocity (env.mean_velocity)
     gait_cot: 0.0         # -P / (m g v_bar_fwd): eq. 4.37 over the gait-averaged speed
@@ -33,7 +33,7 @@ env:
                               # fastest trot of the gait library (meped_rl.envs.command)
   yaw_rate_range: [-0.5, 0.5] # rad/s; each episode's command changes every 2-4 s with 0.5 s ramps
   init_joint_noise: 0.1   # rad
-  randomization:          # domain randomisation, drawn per episode from each robot's seeded RNG (issue 10 item 4)
+  randomization:          # domain randomisation, drawn per episode from each robot's seeded RNG
     enabled: true
     friction: [0.5, 1.25]         # x the nominal sliding friction (all geoms, one factor an episode)
     mass_scale: [0.8, 1.2]        # x each body's mass and inertia (independently per body)
@@ -94,13 +94,8 @@ optim:
   target_noise: 0.05      # TD3: rad, std of the smoothing noise on the target action (0: none, DDPG); [choose] the
                           # exploration's sigma_init (TD3's 0.2 is for actions in [-1, 1]: 0.16 rad here, 3x it)
   noise_clip: 0.1         # TD3: rad, the smoothing noise clipped to +-noise_clip (2 sigma; TD3: 2.5 sigma)
-                          # [choose] TD3 (twin, delay 2, smoothing) over DDPG: seed 0, 60 iterations, selection
-                          # commands: speed error <= 13 % at every evaluation (DDPG 14-20 % from iteration 20; delay 2
-                          # alone 8-14 %), the selected actor more stable and lower-COT than its start (DDPG's never);
-                          # but the yaw error creeps 0.019 -> 0.054 rad/s by iteration 60 and the COT gain is smaller
-  bc_weight: 100.0        # x mean squared deviation (rad^2) from the initial actor's actions (0: off); over the
-                          # command space 30 let the critic drift the gait (selection yaw error 0.016 -> 0.15 rad/s)
-  compile: true           # torch.compile the update's losses: same numbers, 1.5-2.8x the eager updates/s (benchmarks/update_speed.py), 10-25 s to compile
+  bc_weight: 100.0        # x mean squared deviation (rad^2) from the initial actor's actions (0: off)
+  compile: true           # torch.compile the update's losses: same numbers, faster (benchmarks/update_speed.py)
 
 logger:
   backend: csv            # csv | tensorboard | wandb (optional packages)

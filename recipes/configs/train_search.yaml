@@ -1,11 +1,9 @@
-# The learned object search of issue 11 (recipes/train_search.py): the camera's object detector, then DDPG of
+# The learned object search (recipes/train_search.py): the camera's object detector, then DDPG of
 # the search behaviour over the frozen locomotion DNN-CPG. Every knob with its default. Override on the
 # command line: section.key=value, e.g.
 #   .venv/bin/python recipes/train_search.py run=test collector.total_frames=4800
-# Write floats with a dot (1.0e-4). The defaults are sized for 30 minutes on 2 idle CPU cores. Measured on
-# the shared 2-core machine at a load average of 5-6: the detector stage 4.6 min (frames 184 s, fit 91 s),
-# DDPG 27.8 min (10 iterations of 8 x 300 behaviour steps: collection 18.4 min, 6000 updates 4.6 min, four
-# model selections 4.7 min); 8 robots x 300 behaviour steps are 2400 camera frames an iteration.
+# Write floats with a dot (1.0e-4). The defaults: a detector stage, then 10 iterations of 8 robots x 300
+# behaviour steps (2400 camera frames an iteration). Measured run times: docs/RESULTS.md.
 
 run: default              # outputs go to outputs/<run>/behaviour/search/
 seed: 0                   # robot i is seeded seed + i, the detector's frames seed + 700 000 000 + i, the model
