@@ -37,6 +37,7 @@ import torch
 from meped_rl.envs import CONTROL_TIMESTEP
 from meped_rl.envs.command import forward_speed
 from meped_rl.training.config import ConfigError
+from meped_rl.training.console import quiet_libraries
 from meped_rl.training.evaluation import episode_metrics, summarize
 from meped_rl.training.gait_analysis import (
     classify_gait,
@@ -162,6 +163,7 @@ def speed_ramp(evaluate: ModuleType, cfg: Any, name: str, top: float, args: argp
 
 
 def main(argv: list[str] | None = None) -> int:
+    quiet_libraries()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policies", nargs="+", default=["scripted", "pretrained"],
                         choices=("scripted", "pretrained", "calibrated", "ddpg"))

@@ -28,6 +28,7 @@ from meped_rl.training.calibration import (
     save_calibrated,
 )
 from meped_rl.training.config import Config, ConfigError, Field, build, dataclass_section, load_config
+from meped_rl.training.console import quiet_libraries
 from meped_rl.training.pretrain import load_pretrained_core
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "calibrate.yaml"
@@ -65,6 +66,7 @@ def run_calibration(cfg: Config, out: Path) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    quiet_libraries()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config file")
     parser.add_argument("--out", default="outputs", help="root of the outputs folder")

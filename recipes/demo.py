@@ -30,6 +30,7 @@ import torch
 
 from meped_rl.assets import actuator_ranges
 from meped_rl.training.config import ConfigError, load_config
+from meped_rl.training.console import quiet_libraries
 from meped_rl.training.report import plot_training_curves, text_table, write_report
 
 HERE = Path(__file__).resolve().parent
@@ -73,6 +74,7 @@ def _load_average() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    quiet_libraries()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", default="demo", help="outputs go to outputs/<run>/")
     parser.add_argument("--out", default="outputs", help="root of the outputs folder")

@@ -62,6 +62,7 @@ from meped_rl.training.config import (
     dataclass_section,
     load_config,
 )
+from meped_rl.training.console import quiet_libraries
 from meped_rl.training.evaluation import (
     Filming,
     episode_metrics,
@@ -451,6 +452,7 @@ def grid_table(results: list[dict[str, Any]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    quiet_libraries()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config file")
     parser.add_argument("--out", default="outputs", help="root of the outputs folder")

@@ -51,6 +51,7 @@ from meped_rl.behaviours.policy import LearnedObstacleBehaviour, load_behaviour
 from meped_rl.behaviours.search import LearnedSearchBehaviour, load_detector, load_search, make_search_actor
 from meped_rl.envs.arena import EVALUATION_SEEDS
 from meped_rl.training.config import Config, ConfigError, Field, load_config
+from meped_rl.training.console import quiet_libraries
 from meped_rl.training.evaluation import write_video
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "evaluate_behaviours.yaml"
@@ -183,6 +184,7 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    quiet_libraries()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config file")
     parser.add_argument("--out", default="outputs", help="root of the outputs folder")

@@ -37,6 +37,7 @@ from meped_rl.export.c.publish import export_c
 from meped_rl.export.pipeline import SUFFIX, DeployTarget, check_name, export_policy, load_core
 from meped_rl.modules.keys import MOTION_STATE_DIM, ROBOT_STATE_DIM
 from meped_rl.training.config import ConfigError, Field, build, dataclass_section, load_config
+from meped_rl.training.console import quiet_libraries
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "export.yaml"
 COMMAND_KEYS = ("forward_range", "yaw_rate_range", "envelope")
@@ -105,6 +106,7 @@ def compiler_failure(err: subprocess.CalledProcessError) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    quiet_libraries()
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
     p.add_argument("overrides", nargs="*", help="key=value")

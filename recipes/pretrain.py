@@ -21,6 +21,7 @@ import torch
 
 from meped_rl.assets import actuator_ranges
 from meped_rl.training.config import ConfigError, load_config
+from meped_rl.training.console import quiet_libraries
 from meped_rl.training.pretrain import RUNS
 from meped_rl.training.pretrain_run import (
     SCHEMA,
@@ -34,6 +35,7 @@ DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "pretrain.yaml"
 
 
 def main(argv: list[str] | None = None) -> int:
+    quiet_libraries()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config file")
     parser.add_argument("--all", action="store_true", help="run every Table 3.2 run and Experiment 5-10")

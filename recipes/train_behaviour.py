@@ -56,6 +56,7 @@ from meped_rl.behaviours.policy import KEY_SETS, BehaviourActor, make_behaviour_
 from meped_rl.envs.arena import OBSTACLE_REWARD_TERMS, check_training_seeds
 from meped_rl.modules.critic import CriticConfig, make_critic
 from meped_rl.training.config import Config, ConfigError, Field, load_config
+from meped_rl.training.console import quiet_libraries
 from meped_rl.training.ddpg import (
     BehaviourCloning,
     NonFiniteLossError,
@@ -306,6 +307,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    quiet_libraries()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config file")
     parser.add_argument("--out", default="outputs", help="root of the outputs folder")

@@ -54,6 +54,7 @@ from meped_rl.training.checkpoint import (
     save_checkpoint,
 )
 from meped_rl.training.config import Config, ConfigError, load_config
+from meped_rl.training.console import quiet_libraries
 from meped_rl.training.ddpg import (
     SCHEMA,
     BehaviourCloning,
@@ -347,6 +348,7 @@ def _first_line(err: Exception) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    quiet_libraries()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config file")
     parser.add_argument("--out", default="outputs", help="root of the outputs folder")
