@@ -228,8 +228,9 @@ class GRU(nn.Module):
         # (a bias-free matmul per step: a broadcast bias in the matmul costs as much as a third of it on CPU)
         b_hr, b_hz, b_hn = b_hh.chunk(3)
         gates_in = nn.functional.linear(inputs, w_ih, b_ih + torch.cat((b_hr, b_hz, torch.zeros_like(b_hn))))
-        for t in range(inputs.shape[-2]):
-            x_r, x_z, x_n = gates_in[..., t, :].chunk(3, dim=-1)
+        # one unbind, not a slice per step: the backward of T slices allocates T zero tensors of the whole input
+        for x_t in gates_in.unbind(-2):
+            x_r, x_z, x_n = x_t.chunk(3, dim=-1)
             h_r, h_z, h_n = torch.matmul(h, w_hh.t()).chunk(3, dim=-1)
             r = torch.sigmoid(x_r + h_r)
             z = torch.sigmoid(x_z + h_z)

@@ -377,9 +377,10 @@ class DNNCPG(nn.Module):
         omega0, mu, embedding = self.encode(motion_states, robot_states, pixels)
         z = cpg_state
         states = []
-        for t in range(motion_states.shape[-2]):
-            z = torch.where(reset[..., t, None, None], torch.zeros_like(z), z)
-            z = self.oscillator.step(self.oscillator.resolve(z, mu[..., t, :]), omega0[..., t, :], mu[..., t, :])
+        # one unbind per input, not a slice per step (the backward of a slice allocates the whole input's zeros)
+        for r_t, omega_t, mu_t in zip(reset.unbind(-1), omega0.unbind(-2), mu.unbind(-2), strict=True):
+            z = torch.where(r_t[..., None, None], torch.zeros_like(z), z)
+            z = self.oscillator.step(self.oscillator.resolve(z, mu_t), omega_t, mu_t)
             states.append(z)
         stacked = torch.stack(states, dim=-3)
         return self.readout(stacked, embedding), stacked, omega0, mu
