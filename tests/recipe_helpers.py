@@ -1,10 +1,13 @@
-"""Helpers the recipe tests share: load a recipe script as a module, and the DDPG recipe's tiny settings."""
+"""Helpers the recipe tests share: load a recipe script as a module, the DDPG recipe's tiny settings, and a
+pre-training checkpoint with forged action bounds (every loader of one must refuse it)."""
 
 from __future__ import annotations
 
 import importlib.util
 from pathlib import Path
 from types import ModuleType
+
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -26,3 +29,17 @@ def load_recipe(name: str) -> ModuleType:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def forge_action_bounds(source: Path, dest: Path, scale: float = 1.0, shift: float = 0.0) -> Path:
+    """A copy at ``dest`` of the pre-training checkpoint ``source`` whose action bounds are scaled by ``scale``
+    about zero, then shifted by ``shift`` rad, consistently: the config's ``action_low`` / ``action_high`` and the
+    core's ``action_center`` / ``action_half_range`` buffers agree, so only the actuator-range check can tell."""
+    payload = torch.load(source, weights_only=True)
+    config, state = payload["config"], payload["state_dict"]
+    config["action_low"] = [scale * x + shift for x in config["action_low"]]
+    config["action_high"] = [scale * x + shift for x in config["action_high"]]
+    state["action_center"] = scale * state["action_center"] + shift
+    state["action_half_range"] = scale * state["action_half_range"]
+    torch.save(payload, dest)
+    return dest

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from recipe_helpers import load_recipe
+from recipe_helpers import forge_action_bounds, load_recipe
 
 from meped_rl.assets import actuator_ranges
 from meped_rl.gaits.library import load_gait_library
@@ -108,7 +108,7 @@ def test_checkpoint_errors(tmp_path):
     payload = torch.load(good, weights_only=True)
     payload["state_dict"]["mlp.layers.0.weight_real"] = torch.zeros(3, 3)
     torch.save(payload, tmp_path / "wrong.pt")
-    with pytest.raises(ValueError, match="weights do not match"):
+    with pytest.raises(ValueError, match="state_dict does not fit the model"):
         load_pretrained_core(tmp_path / "wrong.pt")
     payload = torch.load(good, weights_only=True)
     payload["config"]["num_oscillators"] = 0
@@ -122,6 +122,72 @@ def test_checkpoint_errors(tmp_path):
         load_pretrained_core(tmp_path / "simple.pt")
 
 
+@pytest.mark.parametrize(("scale", "shift", "joint"), [(100.0, 0.0, "FR_hip"), (1.0, 5.0, "FR_hip"),
+                                                       (1.0, -5.0, "FR_hip")], ids=["x100", "+5rad", "-5rad"])
+def test_action_bounds_outside_the_actuator_ranges_are_refused(tmp_path, scale, shift, joint):
+    good = save_checkpoint(tmp_path / "good.pt", tiny_result())
+    forged = forge_action_bounds(good, tmp_path / "forged.pt", scale, shift)
+    with pytest.raises(ValueError, match=rf"forged.pt'.*action bounds of joint {joint} are .* outside the simplified "
+                                         r"model's actuator range \[-0.785"):
+        load_pretrained_core(forged)
+    narrower = forge_action_bounds(good, tmp_path / "narrower.pt", 0.5)  # inside the ranges: still safe
+    assert torch.equal(load_pretrained_core(narrower).action_half_range, 0.5 * RANGES.diff(dim=1)[:, 0] / 2)
+
+
+def test_unbounded_cores_and_bound_buffers_that_differ_from_the_stored_bounds_are_refused(tmp_path):
+    unbounded = save_checkpoint(tmp_path / "unbounded.pt", RunResult("exp9", DNNCPG(num_oscillators=4), {}, {}, {}))
+    with pytest.raises(ValueError, match="unbounded.pt'.*has no action bounds"):
+        load_pretrained_core(unbounded)
+    payload = torch.load(save_checkpoint(tmp_path / "good.pt", tiny_result()), weights_only=True)
+    payload["state_dict"]["action_center"] = payload["state_dict"]["action_center"] + 5.0  # the config stays right
+    torch.save(payload, tmp_path / "shifted.pt")
+    with pytest.raises(ValueError, match=r"shifted.pt': state_dict\['action_center'\]\[0\] \(joint FR_hip\) is 5.0, "
+                                         r"the model's action bounds give 0.0"):
+        load_pretrained_core(tmp_path / "shifted.pt")
+
+
+@pytest.mark.parametrize(("value", "why"), [(float("nan"), "holds NaN or inf"), (float("inf"), "holds NaN or inf"),
+                                            (1e7, r"holds \|value\| 10000000.0, beyond the bound 1000000.0")])
+def test_non_finite_or_absurd_weights_are_refused_naming_the_tensor(tmp_path, value, why):
+    payload = torch.load(save_checkpoint(tmp_path / "good.pt", tiny_result()), weights_only=True)
+    key = next(k for k, v in payload["state_dict"].items() if v.is_floating_point() and "weight" in k)
+    payload["state_dict"][key][0] = value
+    torch.save(payload, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match=rf"bad.pt': state_dict\['{key}'\] {why}"):
+        load_pretrained_core(tmp_path / "bad.pt")
+
+
+def test_missing_or_mistyped_entries_name_the_entry(tmp_path):
+    payload = torch.load(save_checkpoint(tmp_path / "good.pt", tiny_result()), weights_only=True)
+    torch.save({k: v for k, v in payload.items() if k != "config"}, tmp_path / "noconfig.pt")
+    with pytest.raises(ValueError, match="noconfig.pt' lacks the 'config' entry"):
+        load_pretrained_core(tmp_path / "noconfig.pt")
+    torch.save(payload | {"state_dict": list(payload["state_dict"].values())}, tmp_path / "list.pt")
+    with pytest.raises(ValueError, match="list.pt': entry 'state_dict' must be a dict, got list"):
+        load_pretrained_core(tmp_path / "list.pt")
+
+
+def test_directories_links_and_saving_through_a_symlink(tmp_path):
+    (tmp_path / "dir.pt").mkdir()
+    with pytest.raises(ValueError, match="dir.pt' is a directory, not a pre-trained DNN-CPG checkpoint file"):
+        load_pretrained_core(tmp_path / "dir.pt")
+    with pytest.raises(ValueError, match="dir.pt' is a directory, not a checkpoint file: refusing to replace it"):
+        save_checkpoint(tmp_path / "dir.pt", tiny_result())
+    (tmp_path / "dangling.pt").symlink_to(tmp_path / "gone.pt")
+    with pytest.raises(FileNotFoundError, match="dangling.pt' \\(a symlink to the missing '.*gone.pt'\\)"):
+        load_pretrained_core(tmp_path / "dangling.pt")
+    good = save_checkpoint(tmp_path / "good.pt", tiny_result())
+    before = good.read_bytes()
+    (tmp_path / "link.pt").symlink_to(good)
+    assert isinstance(load_pretrained_core(tmp_path / "link.pt"), DNNCPG)  # reading through a link is harmless
+    with pytest.raises(ValueError, match="link.pt' is a symlink .*: refusing to write a checkpoint file through it"):
+        save_checkpoint(tmp_path / "link.pt", tiny_result())
+    assert (tmp_path / "link.pt").is_symlink() and good.read_bytes() == before  # neither the link nor its target
+    (tmp_path / "good.pt.tmp").symlink_to(tmp_path / "victim")  # a planted link where the partial write goes
+    (tmp_path / "victim").write_text("keep")
+    save_checkpoint(good, tiny_result())
+    assert (tmp_path / "victim").read_text() == "keep" and not (tmp_path / "good.pt.tmp").exists()
+    assert isinstance(load_pretrained_core(good), DNNCPG)
 
 
 @pytest.mark.smoke

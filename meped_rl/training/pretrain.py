@@ -38,6 +38,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import stat
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -47,6 +49,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from meped_rl.assets import ACTUATOR_NAMES, VARIANTS, actuator_ranges
 from meped_rl.gaits import (
     GaitDataset,
     GaitParams,
@@ -62,6 +65,13 @@ from meped_rl.modules.keys import DEFAULT_MOTION_KEYS, DEFAULT_ROBOT_STATE_KEYS
 
 CHECKPOINT_FORMAT = "meped_rl.pretrain/1"
 MAX_STORED_SIZE = 4096  # largest width or count a loaded DNN-CPG config may name (the defaults use <= 64)
+#: Largest |value| a loaded floating tensor may hold: trained weights and buffers stay below 100 (the largest are
+#: the oscillators' harmonic numbers and the encoders' output spans); beyond this a file is forged or diverged.
+MAX_ABS_WEIGHT = 1e6
+BOUND_TOLERANCE = 1e-6  # rad: stored action bounds may exceed the actuator ranges by float32 rounding only
+#: State-dict entries derived from the action bounds (a key ending in one of these): the DNN-CPG's output
+#: squashing, the critic's action normalisation. :func:`load_weights` refuses a loaded one that differs.
+BOUND_KEYS = ("action_center", "action_half_range", "action_norm.center", "action_norm.scale")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -441,10 +451,48 @@ def _subset(data: GaitDataset, i: int) -> GaitDataset:
 # ------------------------------------------------------------------------------------------------
 # Checkpoints
 # ------------------------------------------------------------------------------------------------
-def save_checkpoint(path: str | Path, result: RunResult) -> Path:
-    """``torch.save`` a dict loadable with ``weights_only=True``: format, kind, config, state_dict, metrics."""
+def check_weights_target(path: str | Path, directory: bool = False,
+                         error: type[ValueError] = ValueError) -> Path:
+    """``path`` as a place a checkpoint may be written: nothing yet, or a regular file (a directory when
+    ``directory``) that the save replaces. ``error`` (``ValueError`` or a subclass) naming the path if it is a
+    symlink (a save never writes or deletes through a link: what it names may belong to anyone) or already
+    something else (a directory where a file goes, a file where a directory goes, a pipe)."""
     path = Path(path)
+    what = "a checkpoint directory" if directory else "a checkpoint file"
+    if path.is_symlink():
+        raise error(f"{str(path)!r} is a symlink (to {os.readlink(path)!r}): refusing to write {what} through it; "
+                    "save to a real path")
+    if path.exists() and not (path.is_dir() if directory else path.is_file()):
+        raise error(f"{str(path)!r} {path_kind(path)}, not {what}: refusing to replace it")
+    return path
+
+
+def write_weights_file(path: str | Path, payload: dict[str, Any]) -> Path:
+    """``torch.save(payload)`` to ``path`` atomically: into ``<path>.tmp`` (created anew, never through a
+    link), then renamed over ``path``, so a stop mid-save leaves the previous file or none, never a truncated
+    one. ``path`` must pass :func:`check_weights_target`; a stale ``<path>.tmp`` file or link is removed first
+    (a link itself, never what it names), anything else there is refused the same way."""
+    path = check_weights_target(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    if tmp.is_symlink() or tmp.is_file():
+        tmp.unlink()  # a stale partial write (or a link, removed itself: its target is not touched)
+    check_weights_target(tmp)
+    with open(tmp, "xb") as f:
+        try:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        except BaseException:
+            tmp.unlink(missing_ok=True)  # what this call created, half written
+            raise
+    os.replace(tmp, path)
+    return path
+
+
+def save_checkpoint(path: str | Path, result: RunResult) -> Path:
+    """``torch.save`` a dict loadable with ``weights_only=True``: format, kind, config, state_dict, metrics
+    (written by :func:`write_weights_file`: atomic, refused on a symlink or a directory)."""
     model = result.model
     payload = {
         "format": CHECKPOINT_FORMAT,
@@ -454,34 +502,190 @@ def save_checkpoint(path: str | Path, result: RunResult) -> Path:
         "state_dict": model.state_dict(),
         "metrics": json.loads(json.dumps(result.metrics)),
     }
-    torch.save(payload, path)
-    return path
+    return write_weights_file(path, payload)
+
+
+def path_kind(path: Path) -> str:
+    """What the existing ``path`` is, as the end of a sentence: "is a directory", "is a regular file", "is not a
+    regular file (a pipe, socket or device)" (a link is followed)."""
+    mode = path.stat().st_mode
+    if stat.S_ISDIR(mode):
+        return "is a directory"
+    if stat.S_ISREG(mode):
+        return "is a regular file"
+    return "is not a regular file (a pipe, socket or device)"
+
+
+def missing_path(path: Path) -> str:
+    """``str(path)!r``, with "(a symlink to the missing ...)" when ``path`` is a dangling link."""
+    dangling = f" (a symlink to the missing {os.readlink(path)!r})" if path.is_symlink() else ""
+    return f"{str(path)!r}{dangling}"
 
 
 def read_weights_file(path: str | Path, fmt: str, name: str, kind: str) -> dict[str, Any]:
     """The dict saved at ``path`` (``torch.load(weights_only=True)``: no code runs) whose ``format`` is ``fmt``.
 
-    ``FileNotFoundError`` ("no <name> checkpoint at ...") for a missing file, ``ValueError`` naming the file for
-    an unreadable one or one that is not a dict of format ``fmt`` ("not a <kind> checkpoint").
+    A symlink is followed (reading through it is harmless; only saving refuses links). ``FileNotFoundError``
+    ("no <name> checkpoint at ...") for a missing file or a dangling link, ``ValueError`` naming the file for a
+    directory or another non-regular file, an unreadable (corrupt, truncated) file, or one that is not a dict
+    of format ``fmt`` ("not a <kind> checkpoint").
     """
     path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no {name} checkpoint at {missing_path(path)}")
     if not path.is_file():
-        raise FileNotFoundError(f"no {name} checkpoint at {str(path)!r}")
+        raise ValueError(f"{str(path)!r} {path_kind(path)}, not a {name} checkpoint file")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types for a corrupt or foreign file
         raise ValueError(f"{str(path)!r} is not a readable checkpoint ({type(err).__name__}: {err})") from err
     if not isinstance(payload, dict) or payload.get("format") != fmt:
-        raise ValueError(f"{str(path)!r} is not a {kind} checkpoint (format {fmt!r})")
+        found = f"; it has format {payload.get('format')!r}" if isinstance(payload, dict) and "format" in payload \
+            else ""
+        raise ValueError(f"{str(path)!r} is not a {kind} checkpoint (format {fmt!r}{found})")
     return payload
 
 
-def load_pretrained_core(path: str | Path) -> DNNCPG:
-    """The pre-trained :class:`DNNCPG` saved at ``path`` (by the pre-training recipe).
+def checkpoint_entry(payload: dict[str, Any], path: str | Path, key: str, types: type | tuple[type, ...]) -> Any:
+    """``payload[key]`` of the checkpoint ``path``, a ``types`` instance (``bool`` is no ``int`` here);
+    ``ValueError`` naming the file and the entry otherwise."""
+    if key not in payload:
+        raise ValueError(f"{str(path)!r} lacks the {key!r} entry")
+    value = payload[key]
+    allowed = types if isinstance(types, tuple) else (types,)
+    if (isinstance(value, bool) and bool not in allowed) or not isinstance(value, allowed):
+        names = " or ".join("None" if t is type(None) else t.__name__ for t in allowed)
+        article = "an" if names[0] in "aeiou" else "a"
+        raise ValueError(f"{str(path)!r}: entry {key!r} must be {article} {names}, got {type(value).__name__} "
+                         f"{value!r:.80}")
+    return value
 
-    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for anything else wrong: not a
-    torch file or corrupt, another format, a Table 3.2 simple DNN-CPG, or weights that do not fit the
-    stored architecture.
+
+def checkpoint_sizes(payload: dict[str, Any], path: str | Path, key: str) -> list[int]:
+    """``payload[key]`` of the checkpoint ``path``: layer widths, a list of 1 to 64 integers in
+    ``[1, MAX_STORED_SIZE]`` (checked before anything is allocated); ``ValueError`` naming the file and the
+    entry otherwise."""
+    sizes = checkpoint_entry(payload, path, key, list)
+    if not 1 <= len(sizes) <= 64 or not all(type(v) is int and 1 <= v <= MAX_STORED_SIZE for v in sizes):
+        raise ValueError(f"{str(path)!r}: entry {key!r} must list 1 to 64 widths in [1, {MAX_STORED_SIZE}], got "
+                         f"{sizes!r:.80}")
+    return sizes
+
+
+def checkpoint_size(payload: dict[str, Any], path: str | Path, key: str) -> int:
+    """``payload[key]`` of the checkpoint ``path``: one width or count, an integer in ``[1, MAX_STORED_SIZE]``;
+    ``ValueError`` naming the file and the entry otherwise."""
+    size = checkpoint_entry(payload, path, key, int)
+    if not 1 <= size <= MAX_STORED_SIZE:
+        raise ValueError(f"{str(path)!r}: entry {key!r} must be in [1, {MAX_STORED_SIZE}], got {size!r}")
+    return size
+
+
+def check_stored_sizes(config: dict[str, Any], path: str | Path, what: str) -> None:
+    """``ValueError`` naming the file and the key if a stored size (an int, or a list of them) of ``what``
+    exceeds :data:`MAX_STORED_SIZE` or a list is longer than 64: checked before anything is allocated."""
+    for key, value in config.items():
+        sizes = value if isinstance(value, list) else [value]
+        if len(sizes) > 64 or any(type(v) is int and v > MAX_STORED_SIZE for v in sizes):
+            raise ValueError(f"{str(path)!r}: stored {what} config {key!r} exceeds the size limit {MAX_STORED_SIZE}")
+
+
+def weight_problem(state: Any, max_abs: float = MAX_ABS_WEIGHT) -> tuple[str, str] | None:
+    """The first ``(key, why)`` of a state_dict-like mapping (nested mappings joined by ``.``) whose floating
+    tensor holds NaN or inf or a value beyond ``max_abs`` in magnitude; ``None`` when every one is fit."""
+    if not isinstance(state, dict):
+        return None
+    for key, value in state.items():
+        if isinstance(value, dict):
+            inner = weight_problem(value, max_abs)
+            if inner is not None:
+                return f"{key}.{inner[0]}", inner[1]
+        elif isinstance(value, torch.Tensor) and (value.is_floating_point() or value.is_complex()) and value.numel():
+            if not bool(torch.isfinite(value).all()):
+                return str(key), "holds NaN or inf"
+            peak = float(value.abs().max())
+            if peak > max_abs:
+                return str(key), f"holds |value| {peak!r}, beyond the bound {max_abs!r} of a trained weight"
+    return None
+
+
+def _is_bound_key(key: str) -> bool:
+    return any(key == k or key.endswith("." + k) for k in BOUND_KEYS)
+
+
+def load_weights(module: nn.Module, state: Any, path: str | Path, field: str = "state_dict",
+                 error: type[ValueError] = ValueError) -> None:
+    """``module.load_state_dict(state)``, ``state`` being the entry ``field`` of the checkpoint ``path``, after
+    checking that
+
+    - every floating tensor is finite and within :data:`MAX_ABS_WEIGHT` (:func:`weight_problem`), and
+    - every entry derived from the action bounds (:data:`BOUND_KEYS`) equals ``module``'s own, to
+      :data:`BOUND_TOLERANCE`: ``module`` was built from checked bounds (a pre-training checkpoint's
+      :func:`action_bounds_problem`, the env's action spec) and a loaded entry must not widen, scale or
+      shift them.
+
+    ``error`` (``ValueError`` or a subclass) naming the file and the tensor's key otherwise, or what does not
+    fit (a missing, unexpected or wrong-shaped tensor: torch's message, on one line).
+    """
+    where = str(path)
+    if not isinstance(state, dict):
+        raise error(f"{where!r}: entry {field!r} must be a dict of tensors, got {type(state).__name__}")
+    problem = weight_problem(state)
+    if problem is not None:
+        raise error(f"{where!r}: {field}[{problem[0]!r}] {problem[1]}")
+    for key, own in module.state_dict().items():
+        stored = state.get(key)
+        if not (_is_bound_key(key) and isinstance(stored, torch.Tensor) and stored.shape == own.shape):
+            continue  # load_state_dict reports a missing or misshapen entry
+        wrong = (stored.double() - own.double()).abs() > BOUND_TOLERANCE
+        if bool(wrong.any()):
+            i = int(wrong.flatten().nonzero()[0, 0])
+            joint = f" (joint {ACTUATOR_NAMES[i]})" if own.numel() == len(ACTUATOR_NAMES) else ""
+            raise error(f"{where!r}: {field}[{key!r}][{i}]{joint} is {float(stored.flatten()[i])!r}, the model's "
+                        f"action bounds give {float(own.flatten()[i])!r}")
+    try:
+        module.load_state_dict(state)
+    except (RuntimeError, KeyError, TypeError, ValueError) as err:
+        raise error(f"{where!r}: {field} does not fit the model: {' '.join(str(err).split())}") from err
+
+
+def action_bounds_problem(config: dict[str, Any], variant: str | None = None) -> str | None:
+    """Why the action bounds of a stored DNN-CPG ``config`` are unfit for the robot (``None``: they are fit).
+
+    The bounds (``action_low`` / ``action_high``: the joint ranges the core's output is squashed into) must be
+    present, one pair per actuator of :data:`meped_rl.assets.ACTUATOR_NAMES`, and lie inside the MuJoCo model's
+    actuator ranges (:func:`meped_rl.assets.actuator_ranges`) of ``variant`` (``None``: of every variant), to
+    :data:`BOUND_TOLERANCE` rad. **[choose]** Inside, not equal: narrower bounds still never command a joint
+    past its servo's range; wider, scaled or shifted ones would.
+    """
+    low, high = config.get("action_low"), config.get("action_high")
+    if low is None or high is None:
+        return "has no action bounds (action_low / action_high): its raw output would reach the servos unbounded"
+    if not (isinstance(low, list | tuple) and isinstance(high, list | tuple)
+            and len(low) == len(high) == len(ACTUATOR_NAMES)):
+        return f"must bound {len(ACTUATOR_NAMES)} joints ({', '.join(ACTUATOR_NAMES)}) with action_low / action_high"
+    for v in (VARIANTS if variant is None else (variant,)):
+        ranges = actuator_ranges(v)
+        for joint, lo, hi, (r_lo, r_hi) in zip(ACTUATOR_NAMES, low, high, ranges, strict=True):
+            if not (isinstance(lo, int | float) and isinstance(hi, int | float)) or math.isnan(lo) or math.isnan(hi) \
+                    or lo < r_lo - BOUND_TOLERANCE or hi > r_hi + BOUND_TOLERANCE:
+                return (f"action bounds of joint {joint} are [{lo!r}, {hi!r}] rad, outside the {v} model's actuator "
+                        f"range [{float(r_lo)!r}, {float(r_hi)!r}] rad")
+    return None
+
+
+def read_pretrained(path: str | Path, variant: str | None = None) -> tuple[DNNCPG, dict[str, Any]]:
+    """The pre-trained :class:`DNNCPG` saved at ``path`` (by the pre-training recipe, the DDPG recipe's
+    ``export_actor`` or the calibration) and the file's whole payload (format, kind, experiment, config,
+    state_dict, metrics).
+
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming the file (and the entry or
+    tensor key) for anything else wrong: a directory or non-regular file, not a torch file or corrupt,
+    another format, a Table 3.2 simple DNN-CPG, a missing or mistyped ``config`` / ``state_dict``, stored
+    sizes beyond :data:`MAX_STORED_SIZE`, an invalid config, action bounds outside the actuator ranges of
+    ``variant`` (``None``: every variant; :func:`action_bounds_problem`), or weights :func:`load_weights`
+    refuses (non-finite or absurd, action-bound buffers ``action_center`` / ``action_half_range`` that differ
+    from the stored bounds, tensors that do not fit the stored architecture).
     """
     path = Path(path)
     payload = read_weights_file(path, CHECKPOINT_FORMAT, "pre-trained DNN-CPG", "meped_rl pre-training")
@@ -490,19 +694,21 @@ def load_pretrained_core(path: str | Path) -> DNNCPG:
             f"{str(path)!r} holds a {payload.get('kind')!r} ({payload.get('experiment')}), not the full DNN-CPG "
             "actor core; pre-train one of the experiments exp5..exp10"
         )
-    config, state = payload.get("config"), payload.get("state_dict")
-    if not isinstance(config, dict) or not isinstance(state, dict):
-        raise ValueError(f"{str(path)!r} lacks the 'config' or 'state_dict' entry")
-    for key, value in config.items():  # sizes are checked before DNNCPG allocates them
-        sizes = value if isinstance(value, list) else [value]
-        if len(sizes) > 64 or any(type(v) is int and v > MAX_STORED_SIZE for v in sizes):
-            raise ValueError(f"{str(path)!r}: stored DNN-CPG config {key!r} exceeds the size limit {MAX_STORED_SIZE}")
+    config = checkpoint_entry(payload, path, "config", dict)
+    state = checkpoint_entry(payload, path, "state_dict", dict)
+    check_stored_sizes(config, path, "DNN-CPG")  # before DNNCPG allocates them
     try:
         core = DNNCPG(**config)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{str(path)!r}: stored DNN-CPG config is invalid: {err}") from err
-    try:
-        core.load_state_dict(state)
-    except RuntimeError as err:
-        raise ValueError(f"{str(path)!r}: weights do not match the stored architecture: {err}") from err
-    return core
+    problem = action_bounds_problem(dict(core.config), variant)
+    if problem is not None:
+        raise ValueError(f"{str(path)!r}: the DNN-CPG {problem}")
+    load_weights(core, state, path)
+    return core, payload
+
+
+def load_pretrained_core(path: str | Path, variant: str | None = None) -> DNNCPG:
+    """The pre-trained :class:`DNNCPG` saved at ``path``, checked as :func:`read_pretrained` says (the same
+    errors)."""
+    return read_pretrained(path, variant)[0]
