@@ -14,9 +14,12 @@ from meped_rl.training.checkpoint import (
     FORMAT,
     CheckpointError,
     capture_rng,
+    check_optimizer_hyperparameters,
+    find_checkpoint,
     load_checkpoint,
     read_checkpoint,
     restore_rng,
+    save_checkpoint,
 )
 from meped_rl.training.config import load_config
 
@@ -113,7 +116,7 @@ def test_missing_incomplete_corrupt_and_foreign_checkpoints_are_clear_errors(tmp
 def test_weights_that_do_not_fit_name_the_part(tmp_path):
     recipe = load_recipe("train_ddpg")
     recipe.train(_cfg(recipe, "collector.total_frames=40"), tmp_path)
-    with pytest.raises(CheckpointError, match="'loss' weights do not fit"):
+    with pytest.raises(CheckpointError, match="modules.loss does not fit the model"):
         load_checkpoint(tmp_path / "checkpoint", modules={"loss": torch.nn.Linear(2, 2)})
 
 
@@ -139,7 +142,7 @@ def test_a_twin_critic_checkpoint_does_not_load_into_a_single_critic(tmp_path):
         return make_loss(cfg.optim, actor, make_ddpg_critic(cfg.critic, env))[0]
 
     for ckpt, other in (("twin", "false"), ("single", "true")):
-        with pytest.raises(CheckpointError, match="'loss' weights do not fit the model"):
+        with pytest.raises(CheckpointError, match="modules.loss does not fit the model"):
             load_checkpoint(tmp_path / ckpt / "checkpoint", modules={"loss": loss_of(other)})
     load_checkpoint(tmp_path / "twin" / "checkpoint", modules={"loss": loss_of("true")})  # and it fits its own
 
@@ -162,3 +165,60 @@ def test_nan_loss_stops_with_a_message_and_keeps_the_last_good_checkpoint(tmp_pa
     assert "last good checkpoint kept" in capsys.readouterr().err
     kept = read_checkpoint(tmp_path / "checkpoint")
     assert kept["counters"]["iteration"] == 1 and kept["counters"]["updates"] == 2
+
+
+@pytest.mark.parametrize(("key", "value", "shown"), [
+    ("lr", 1e6, "1000000.0, the config gives 1e-05"),
+    ("betas", (0.0, 0.999), r"\(0.0, 0.999\), the config gives \(0.9"),
+    ("weight_decay", 0.5, "0.5, the config gives 0.0"), ("eps", 1, "1, the config gives 1e-08"),
+    ("amsgrad", 1, "1, the config gives False"), ("lr", torch.tensor(1e-5), "tensor"),
+])
+def test_stored_optimiser_hyperparameters_must_be_the_configs(key, value, shown):
+    adam = torch.optim.Adam(torch.nn.Linear(2, 2).parameters(), lr=1e-5, weight_decay=0.0)  # as make_optimizers
+    state = adam.state_dict()
+    state["param_groups"][0][key] = value
+    with pytest.raises(CheckpointError, match=rf"checkpoint 'ck': optimizers.actor.param_groups\[0\].{key} of "
+                                              rf"optimiser 'actor' is {shown}"):
+        check_optimizer_hyperparameters(state, adam, "ck", "actor")
+    state = adam.state_dict()
+    state["param_groups"][0]["new_option"] = 1.0
+    with pytest.raises(CheckpointError, match="new_option of optimiser 'actor' is not a hyper-parameter of the"):
+        check_optimizer_hyperparameters(state, adam, "ck", "actor")
+    state = adam.state_dict()
+    del state["param_groups"][0]["decoupled_weight_decay"]  # written by a torch without it: the config's value
+    check_optimizer_hyperparameters(state, adam, "ck", "actor")
+    assert state["param_groups"][0]["decoupled_weight_decay"] is False
+    check_optimizer_hyperparameters(adam.state_dict(), adam, "ck", "actor")
+
+
+def _save(path):
+    return save_checkpoint(path, config={}, modules={"m": torch.nn.Linear(1, 1)}, optimizers={}, replay_buffer=None,
+                           counters={}, rng={})
+
+
+@pytest.mark.parametrize("suffix", ["", ".tmp", ".old"])
+def test_a_save_through_a_symlink_is_refused_and_touches_nothing(tmp_path, suffix):
+    victim = tmp_path / "victim"
+    _save(victim)
+    before = {p.name: p.read_bytes() for p in victim.iterdir()}
+    (tmp_path / f"checkpoint{suffix}").symlink_to(victim, target_is_directory=True)
+    with pytest.raises(CheckpointError, match=f"checkpoint{suffix}' is a symlink .*: refusing to write a checkpoint "
+                                              "directory through it"):
+        _save(tmp_path / "checkpoint")
+    assert {p.name: p.read_bytes() for p in victim.iterdir()} == before
+    assert (tmp_path / f"checkpoint{suffix}").is_symlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["victim", f"checkpoint{suffix}"])
+
+
+def test_a_file_given_as_a_checkpoint_directory_is_named_as_a_file(tmp_path):
+    (tmp_path / "checkpoint").write_text("not a directory")
+    for call in (read_checkpoint, find_checkpoint):
+        with pytest.raises(CheckpointError, match="checkpoint' is a regular file, not a DDPG checkpoint "
+                                                  r"\(a directory of state.pt, manifest.json\)"):
+            call(tmp_path / "checkpoint")
+    with pytest.raises(CheckpointError, match="checkpoint' is a regular file, not a checkpoint directory: refusing"):
+        _save(tmp_path / "checkpoint")
+    assert (tmp_path / "checkpoint").read_text() == "not a directory"
+    (tmp_path / "dangling").symlink_to(tmp_path / "gone")
+    with pytest.raises(CheckpointError, match="no DDPG checkpoint at '.*dangling' \\(a symlink to the missing"):
+        read_checkpoint(tmp_path / "dangling")

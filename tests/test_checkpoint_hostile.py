@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from recipe_helpers import TINY_DDPG, load_recipe
+from recipe_helpers import TINY_DDPG, forge_action_bounds, load_recipe
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
@@ -193,6 +193,33 @@ def test_a_nonsense_field_of_state_pt_is_an_error_naming_it(run, edit, field):
         read_checkpoint(run / "checkpoint")
 
 
+@pytest.mark.parametrize("key", ["actor_network_params.core.action_half_range",
+                                 "target_actor_network_params.core.action_center",
+                                 "value_network_params.core.action_norm.scale"])
+def test_resumed_action_bounds_must_be_the_built_models(run, key):
+    """Finite, consistently rehashed action-bound buffers x100: the resumed actor would command the joints far past
+    their servos' ranges (and the critic would judge actions in another box); refused naming the tensor."""
+    _edit_state(run / "checkpoint", lambda s: s["modules"]["loss"].update({key: 100.0 * s["modules"]["loss"][key]}))
+    with pytest.raises(CheckpointError, match=rf"checkpoint'?: modules.loss\['{key}'\]\[\d\] .* is .*, the model's "
+                                              "action bounds give"):
+        RECIPE.train(_cfg("collector.total_frames=80", "resume=true"), run)
+
+
+def test_resumed_optimiser_hyperparameters_must_be_the_configs(run):
+    _edit_state(run / "checkpoint", lambda s: s["optimizers"]["actor"]["param_groups"][0].update(lr=1e6))
+    with pytest.raises(CheckpointError, match=r"checkpoint '.*checkpoint': optimizers.actor.param_groups\[0\].lr of "
+                                              "optimiser 'actor' is 1000000.0, the config gives 1e-05"):
+        RECIPE.train(_cfg("collector.total_frames=80", "resume=true"), run)
+
+
+def test_resumed_weights_beyond_a_trained_weights_size_name_the_tensor(run):
+    key = "value_network_params.core.head.0.weight"
+    _edit_state(run / "checkpoint", lambda s: s["modules"]["loss"][key].fill_(1e9))  # finite: read_checkpoint passes it
+    with pytest.raises(CheckpointError, match=rf"modules.loss\['{key}'\] holds \|value\| 1000000000.0, beyond the "
+                                              "bound 1000000.0"):
+        RECIPE.train(_cfg("collector.total_frames=80", "resume=true"), run)
+
+
 # ---- 4. resume windows -------------------------------------------------------------------------------
 def test_a_stop_between_the_two_renames_resumes_from_the_newer_checkpoint(run, capsys):
     older = run.parent / "iteration2"
@@ -303,6 +330,22 @@ def test_an_unreadable_actor_checkpoint_exits_2_with_one_line(tmp_path, capsys):
     assert _main(tmp_path, "actor.init=pretrained", f"actor.checkpoint={bad}") == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("train_ddpg: actor.checkpoint:") and str(bad) in err and "\n" not in err
+
+
+@pytest.mark.parametrize(("scale", "shift"), [(100.0, 0.0), (1.0, 5.0)], ids=["x100", "+5rad"])
+def test_a_pretrained_actor_with_action_bounds_outside_the_joint_ranges_exits_2(tmp_path, capsys, scale, shift):
+    from meped_rl.assets import actuator_ranges
+    from meped_rl.modules import DNNCPG
+    from meped_rl.training.pretrain import RunResult, save_checkpoint
+
+    ranges = actuator_ranges()
+    core = DNNCPG(num_oscillators=4, action_low=ranges[:, 0].tolist(), action_high=ranges[:, 1].tolist())
+    good = save_checkpoint(tmp_path / "good.pt", RunResult("exp9", core, {}, {}, {}))
+    forged = forge_action_bounds(good, tmp_path / "forged.pt", scale, shift)
+    assert _main(tmp_path, "actor.init=pretrained", f"actor.checkpoint={forged}", "collector.total_frames=20") == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"train_ddpg: actor.checkpoint: {str(forged)!r}") and "\n" not in err
+    assert "action bounds of joint FR_hip" in err and "outside the simplified model's actuator range" in err
 
 
 def test_a_pretraining_checkpoint_with_huge_sizes_is_refused_before_allocating(tmp_path):

@@ -23,7 +23,14 @@ anything is built from it, so a broken or hostile checkpoint fails with a messag
 Writing goes to ``<dir>.tmp``; when its manifest is written, ``<dir>`` is renamed to ``<dir>.old``,
 ``<dir>.tmp`` to ``<dir>`` and ``<dir>.old`` removed. A stop anywhere in this leaves at least one
 complete checkpoint: :func:`find_checkpoint` takes the newest complete one, in the order
-``<dir>.tmp`` (written last), ``<dir>``, ``<dir>.old``.
+``<dir>.tmp`` (written last), ``<dir>``, ``<dir>.old``. A save refuses to start when any of the three
+is a symlink or not a directory (nothing is renamed or removed through a link, no file is replaced by
+a directory).
+
+Loading checks the weights as :func:`meped_rl.training.pretrain.load_weights` does (finite, of a trained
+size, the entries derived from the action bounds equal to the built model's) and every optimiser's
+hyper-parameters against those the config built (:func:`check_optimizer_hyperparameters`): a state
+cannot change the learning rate, betas or weight decay the run trains with.
 
 Resuming is allowed only with the config that wrote the checkpoint, except the keys of
 :data:`RESUMABLE_KEYS` (:func:`check_resumable`).
@@ -53,6 +60,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 
 from meped_rl.training.config import ConfigError, validate
 from meped_rl.training.ddpg import SCHEMA, frames_per_batch
+from meped_rl.training.pretrain import check_weights_target, load_weights, missing_path, path_kind
 
 FORMAT = "meped_rl.ddpg/2"
 OLD_FORMATS = ("meped_rl.ddpg/1",)
@@ -366,6 +374,10 @@ def _old_format_message(where: str, found: str) -> str:
             f"version reads {FORMAT!r}: start a new run (resume=false) or resume with the version that wrote it")
 
 
+def _not_a_directory(path: Path) -> str:
+    return f"{str(path)!r} {path_kind(path)}, not a DDPG checkpoint (a directory of {STATE}, {MANIFEST})"
+
+
 def _load(file: Path, mmap: bool = False) -> Any:
     try:
         return torch.load(file, map_location="cpu", weights_only=True, mmap=mmap)
@@ -380,7 +392,10 @@ def find_checkpoint(path: str | Path) -> Path:
     candidates = [path.with_name(path.name + ".tmp"), path, path.with_name(path.name + ".old")]
     problems = []
     for candidate in candidates:
+        if not candidate.exists():
+            continue
         if not candidate.is_dir():
+            problems.append(_not_a_directory(candidate))
             continue
         try:
             check_complete(candidate)
@@ -425,9 +440,13 @@ def check_replay_columns(layout: Mapping[str, Any] | None, batch: TensorDictBase
 def save_checkpoint(path: str | Path, *, config: dict[str, Any], modules: dict[str, torch.nn.Module],
                     optimizers: dict[str, torch.optim.Optimizer], replay_buffer: ReplayBuffer | None,
                     counters: dict[str, int | float], rng: dict[str, Any]) -> Path:
-    """Write the checkpoint directory ``path`` atomically (see the module docstring)."""
+    """Write the checkpoint directory ``path`` atomically (see the module docstring); :class:`CheckpointError`
+    naming the path, before anything is written, if ``path``, ``<path>.tmp`` or ``<path>.old`` is a symlink or
+    not a directory (:func:`meped_rl.training.pretrain.check_weights_target`)."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp, old = path.with_name(path.name + ".tmp"), path.with_name(path.name + ".old")
+    for target in (path, tmp, old):
+        check_weights_target(target, directory=True, error=CheckpointError)
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
@@ -458,7 +477,6 @@ def save_checkpoint(path: str | Path, *, config: dict[str, Any], modules: dict[s
     (tmp / MANIFEST).write_text(json.dumps({"format": FORMAT, "files": files}, indent=1))
     _fsync(tmp / MANIFEST)
     _fsync(tmp)
-    old = path.with_name(path.name + ".old")
     if path.exists():
         if old.exists():
             shutil.rmtree(old)
@@ -474,11 +492,14 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """The checkpoint's ``state.pt`` payload (``torch.load(weights_only=True)``) after checking the
     manifest's hashes and every field (:func:`check_payload`).
 
-    Raises :class:`CheckpointError` for a missing, incomplete, corrupt, invalid or old-format checkpoint.
+    Raises :class:`CheckpointError` for a missing (or dangling link), incomplete, corrupt, invalid or old-format
+    checkpoint, and one naming what ``path`` is when it is no directory (a file, a pipe).
     """
     path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"no DDPG checkpoint at {missing_path(path)}")
     if not path.is_dir():
-        raise CheckpointError(f"no DDPG checkpoint at {str(path)!r}")
+        raise CheckpointError(_not_a_directory(path))
     files = check_complete(path)
     payload = check_payload(_load(path / STATE), str(path))
     if (payload["replay"] is None) != (REPLAY not in files):
@@ -502,6 +523,38 @@ def check_resumable(saved: Mapping[str, Any], config: Mapping[str, Any], where: 
         diff = ", ".join(f"{k} ({a.get(k)!r} -> {b.get(k)!r})" for k in changed)
         raise CheckpointError(f"cannot resume from {where!r} with a different config: {diff}; only "
                               f"{sorted(may_change)} may change on resume")
+
+
+def _same_hyperparameter(stored: Any, built: Any) -> bool:
+    if isinstance(stored, list | tuple) and isinstance(built, list | tuple):
+        return len(stored) == len(built) and all(map(_same_hyperparameter, stored, built))
+    return type(stored) is type(built) and stored == built
+
+
+def check_optimizer_hyperparameters(stored: Mapping[str, Any], optimizer: torch.optim.Optimizer, where: str,
+                                    name: str) -> None:
+    """:class:`CheckpointError` naming the checkpoint ``where``, the optimiser ``name``, the hyper-parameter and
+    both values unless the stored optimiser state ``stored`` has ``optimizer``'s parameter groups with the same
+    hyper-parameters (every entry but ``params``: lr, betas, eps, weight_decay, amsgrad, fused, ...), of the
+    same type; one ``stored`` lacks (written by a torch release without that option) is filled in from
+    ``optimizer``'s. ``optimizer`` was built from the config; ``load_state_dict`` replaces its hyper-parameters
+    by the stored ones (a stored lr of 1e6 would train with it), and resuming must not change them."""
+    groups = stored["param_groups"]
+    field = f"optimizers.{name}.param_groups"
+    if not isinstance(groups, list) or len(groups) != len(optimizer.param_groups):
+        raise _fail(where, field, f"must be a list of the {len(optimizer.param_groups)} parameter groups of the "
+                                  f"config's {type(optimizer).__name__}")
+    for i, (saved, built) in enumerate(zip(groups, optimizer.param_groups, strict=True)):
+        _mapping(saved, where, f"{field}[{i}]", ("params",), exact=False)
+        for key in sorted((set(saved) | set(built)) - {"params"}, key=str):
+            if key not in built:
+                raise _fail(where, f"{field}[{i}].{key}", f"of optimiser {name!r} is not a hyper-parameter of the "
+                                                          f"config's {type(optimizer).__name__}")
+            if key not in saved:  # a torch release that had not this option: it loads with the config's
+                saved[key] = built[key]
+            elif not _same_hyperparameter(saved[key], built[key]):
+                raise _fail(where, f"{field}[{i}].{key}", f"of optimiser {name!r} is {saved[key]!r}, the config "
+                                                          f"gives {built[key]!r}")
 
 
 def _load_replay(path: Path, layout: Mapping[str, Any], replay_buffer: ReplayBuffer) -> None:
@@ -543,19 +596,20 @@ def load_checkpoint(path: str | Path, *, modules: dict[str, torch.nn.Module],
     """Load the checkpoint ``path`` (:func:`read_checkpoint`) into ``modules`` / ``optimizers`` / the empty
     ``replay_buffer``; return the payload.
 
-    Names or shapes that do not fit the built modules are a :class:`CheckpointError` naming the part.
+    A :class:`CheckpointError` names the file and the part otherwise: weights that do not fit the built modules
+    or that :func:`meped_rl.training.pretrain.load_weights` refuses (naming the tensor's key: non-finite, beyond
+    a trained weight's size, action bounds other than the built model's), optimiser hyper-parameters other than
+    the config's (:func:`check_optimizer_hyperparameters`), optimiser states that do not fit the parameters.
     """
     path = Path(path)
     payload = read_checkpoint(path)
     for name, module in modules.items():
         if name not in payload["modules"]:
             raise CheckpointError(f"checkpoint {str(path)!r} has no {name!r} weights")
-        try:
-            module.load_state_dict(payload["modules"][name])
-        except (RuntimeError, KeyError, TypeError) as err:
-            raise CheckpointError(f"checkpoint {str(path)!r}: {name!r} weights do not fit the model: {err}") from err
+        load_weights(module, payload["modules"][name], path, f"modules.{name}", CheckpointError)
     for name, opt in (optimizers or {}).items():
         state = payload["optimizers"][name]
+        check_optimizer_hyperparameters(state, opt, str(path), name)
         params = [p for g in opt.param_groups for p in g["params"]]
         try:
             opt.load_state_dict(state)

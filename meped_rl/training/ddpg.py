@@ -261,7 +261,11 @@ def add_policy_transforms(env: TransformedEnv, actor: DNNCPGActor, history: int)
 
 
 def make_actor(actor_cfg: Config, env: EnvBase) -> DNNCPGActor:
-    """The DNN-CPG actor, from the pre-training checkpoint (``init=pretrained``) or freshly initialised."""
+    """The DNN-CPG actor, from the pre-training checkpoint (``init=pretrained``) or freshly initialised.
+
+    The checkpoint is read by :func:`meped_rl.training.pretrain.load_pretrained_core`: ``FileNotFoundError`` for
+    a missing one, ``ValueError`` naming the file for one it refuses (action bounds outside the actuator ranges,
+    non-finite weights, ...)."""
     core = None
     if actor_cfg.init == "pretrained":
         from meped_rl.training.pretrain import load_pretrained_core
@@ -670,7 +674,8 @@ def make_logger(backend: str, log_dir: str | Path, exp_name: str = "ddpg"):
 
 def export_actor(path: str | Path, actor: DNNCPGActor, metrics: dict[str, Any] | None = None) -> Path:
     """Save the actor's core in the pre-training checkpoint format, so that
-    ``meped_rl.training.pretrain.load_pretrained_core`` (evaluation, export) reads it."""
+    ``meped_rl.training.pretrain.load_pretrained_core`` (evaluation, export) reads it; atomically, ``ValueError``
+    if ``path`` is a symlink or a directory (:func:`meped_rl.training.pretrain.write_weights_file`)."""
     from meped_rl.training.pretrain import RunResult, save_checkpoint
 
     return save_checkpoint(path, RunResult("ddpg", actor.core, metrics or {}, {}, {}))
