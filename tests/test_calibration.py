@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from recipe_helpers import load_recipe
+from recipe_helpers import forge_action_bounds, load_recipe
 
 from meped_rl.assets import actuator_ranges
 from meped_rl.modules import DNNCPG
@@ -219,6 +219,44 @@ def test_the_calibrated_checkpoint_loads_like_a_pretraining_one(tmp_path):
     payload = torch.load(path, weights_only=True)
     assert payload["experiment"] == "exp9+calibration"
     assert payload["metrics"]["calibration"]["rounds"][0]["speed_error_mean"] == 0.2
+
+
+def test_saving_a_calibration_refuses_unsafe_sources_cores_and_targets(tmp_path, capsys):
+    """A source with action bounds x100 or shifted 5 rad (refused by the recipe's load too), a core of another
+    architecture or with a NaN weight, a symlinked or directory target: a ValueError naming the file, and nothing
+    written (nor through the link)."""
+    from meped_rl.training.pretrain import RunResult, save_checkpoint
+
+    core = _core()
+    source = save_checkpoint(tmp_path / "pre.pt", RunResult("exp9", core, {"final": {}}, {}, {}))
+    history, config = [{"round": 0, "achieved": [[0.0, 0.0]]}], CalibrationConfig()
+    out = tmp_path / "cal.pt"
+    for scale, shift in ((100.0, 0.0), (1.0, 5.0)):
+        forged = forge_action_bounds(source, tmp_path / "forged.pt", scale, shift)
+        with pytest.raises(ValueError, match="forged.pt'.*action bounds of joint FR_hip .* outside"):
+            save_calibrated(forged, core, history, config, out)
+        assert load_recipe("calibrate").main([f"checkpoint={forged}", "--out", str(tmp_path)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"calibrate: checkpoint: {str(forged)!r}") and "action bounds of joint FR_hip" in err
+    other = DNNCPG(num_oscillators=4, motion_hidden=[8], mlp_hidden=[16], robot_hidden=[16],
+                   action_low=RANGES[:, 0].tolist(), action_high=RANGES[:, 1].tolist())
+    with pytest.raises(ValueError, match=r"config differs from that of '.*pre.pt' in \['motion_hidden'\]"):
+        save_calibrated(source, other, history, config, out)
+    diverged = _core()
+    with torch.no_grad():
+        next(diverged.mlp.parameters()).fill_(float("nan"))
+    with pytest.raises(ValueError, match=r"calibrated core's 'mlp\..*' holds NaN or inf: refusing to save it as"):
+        save_calibrated(source, diverged, history, config, out)
+    assert not out.exists()
+    victim = tmp_path / "victim.pt"
+    victim.write_bytes(b"someone else's")
+    out.symlink_to(victim)
+    with pytest.raises(ValueError, match="cal.pt' is a symlink .*: refusing to write a checkpoint file through it"):
+        save_calibrated(source, core, history, config, out)
+    assert victim.read_bytes() == b"someone else's" and out.is_symlink()
+    (tmp_path / "dir.pt").mkdir()
+    with pytest.raises(ValueError, match="dir.pt' is a directory, not a checkpoint file"):
+        save_calibrated(source, core, history, config, tmp_path / "dir.pt")
 
 
 def test_recipe_refuses_bad_values_naming_the_key(capsys):
