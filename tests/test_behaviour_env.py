@@ -21,8 +21,16 @@ from meped_rl.behaviours.env import (
     EchoMemory,
     check_command_box,
     command_from_action,
+    load_locomotion,
 )
-from meped_rl.behaviours.policy import LearnedObstacleBehaviour, load_behaviour, make_behaviour_actor
+from meped_rl.behaviours.policy import (
+    BehaviourActor,
+    BehaviourMLP,
+    LearnedObstacleBehaviour,
+    load_behaviour,
+    make_behaviour_actor,
+    save_behaviour,
+)
 from meped_rl.envs import make_env
 from meped_rl.envs.arena import (
     EVALUATION_SEEDS,
@@ -34,7 +42,7 @@ from meped_rl.envs.arena import (
 from meped_rl.envs.torchrl_env import MePedEnv
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
 from meped_rl.training.ddpg import export_actor
-from tests.recipe_helpers import load_recipe
+from tests.recipe_helpers import forge_action_bounds, load_recipe
 
 LOW, HIGH = np.array([0.0, -0.5]), np.array([0.1, 0.5])
 
@@ -430,3 +438,59 @@ def test_sensor_offset_is_the_range_finders_site(variant):
     model = make_arena_physics(variant).model.ptr
     assert model.site_bodyid[model.site("range").id] == model.body("base").id
     np.testing.assert_allclose(model.site("range").pos, [SENSOR_OFFSET, 0.0, 0.0], atol=1e-9)
+
+
+@pytest.mark.parametrize(("scale", "shift"), [(100.0, 0.0), (1.0, 5.0)], ids=["x100", "+5rad"])
+def test_the_locomotion_checkpoint_must_bound_the_joints_inside_their_ranges(tmp_path, locomotion_checkpoint, scale,
+                                                                             shift):
+    forged = forge_action_bounds(locomotion_checkpoint, tmp_path / "forged.pt", scale, shift)
+    with pytest.raises(ValueError, match="forged.pt'.*action bounds of joint FR_hip .* outside the simplified model"):
+        load_locomotion(make_env("obstacles", num_envs=1), forged)
+
+
+@pytest.fixture
+def behaviour_checkpoint(tmp_path):
+    actor = BehaviourActor(BehaviourMLP(12, [8], beacon_at=5), ACTOR_KEYS)  # widths only: nothing runs it
+    return save_behaviour(tmp_path / "behaviour.pt", actor, 10, LOW, HIGH, "loco.pt")
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda p: p.pop("hold_steps"), "lacks the 'hold_steps' entry"),
+    (lambda p: p.pop("state_dict"), "lacks the 'state_dict' entry"),
+    (lambda p: p.update(keys="range_history"), "entry 'keys' must be a list, got str"),
+    (lambda p: p.update(keys=["range_history"]), r"entry 'keys' is \['range_history'\], this version builds"),
+    (lambda p: p.update(hidden=[10**12]), r"entry 'hidden' must list 1 to 64 widths in \[1, 4096\]"),
+    (lambda p: p.update(hidden=[8.0]), r"entry 'hidden' must list 1 to 64 widths"),
+    (lambda p: p.update(obs_dim=True), "entry 'obs_dim' must be an int, got bool"),
+    (lambda p: p.update(beacon_at="5"), "entry 'beacon_at' must be an int or None, got str"),
+    (lambda p: p.update(beacon_at=10**6), "stored behaviour widths are invalid: beacon_at must index"),
+    (lambda p: p.update(command_low=[0.0, "x"]), "entries 'command_low' / 'command_high' must list numbers"),
+    (lambda p: p.update(command_high=[9.0, 0.5]), "entries 'command_low' / 'command_high': command v_forward range"),
+    (lambda p: p.update(locomotion=None), "entry 'locomotion' must be a str, got NoneType"),
+    (lambda p: p.update(state_dict=[]), "entry 'state_dict' must be a dict, got list"),
+    (lambda p: p["state_dict"].pop("net.0.bias"), "state_dict does not fit the model: .*Missing key.*net.0.bias"),
+    (lambda p: p["state_dict"].update({"net.0.weight": torch.zeros(3, 3)}), "state_dict does not fit the model"),
+    (lambda p: p["state_dict"]["net.0.weight"].fill_(float("nan")), r"state_dict\['net.0.weight'\] holds NaN or inf"),
+    (lambda p: p["state_dict"]["net.0.bias"].fill_(-1e7), r"state_dict\['net.0.bias'\] holds \|value\| 10000000.0"),
+])
+def test_a_broken_behaviour_checkpoint_is_a_value_error_naming_the_file_and_the_entry(behaviour_checkpoint, edit,
+                                                                                      message):
+    load_behaviour(behaviour_checkpoint)  # the untouched file loads
+    payload = torch.load(behaviour_checkpoint, weights_only=True)
+    edit(payload)
+    torch.save(payload, behaviour_checkpoint)
+    with pytest.raises(ValueError, match=f"behaviour.pt'.*{message}"):
+        load_behaviour(behaviour_checkpoint)
+
+
+def test_a_behaviour_is_not_saved_through_a_symlink_nor_read_from_a_directory(tmp_path, behaviour_checkpoint):
+    actor, _ = load_behaviour(behaviour_checkpoint)
+    victim = tmp_path / "victim.pt"
+    victim.write_bytes(b"keep")
+    (tmp_path / "link.pt").symlink_to(victim)
+    with pytest.raises(ValueError, match="link.pt' is a symlink"):
+        save_behaviour(tmp_path / "link.pt", actor, 10, LOW, HIGH, "loco.pt")
+    assert victim.read_bytes() == b"keep"
+    (tmp_path / "dir.pt").mkdir()
+    with pytest.raises(ValueError, match="dir.pt' is a directory, not a behaviour checkpoint file"):
+        load_behaviour(tmp_path / "dir.pt")

@@ -24,8 +24,11 @@ from meped_rl.behaviours.search import (
     ObjectDetector,
     SearchEnv,
     detector_metrics,
+    load_detector,
     load_search,
     make_search_actor,
+    save_detector,
+    save_search,
     search_prior,
     train_detector,
 )
@@ -262,3 +265,55 @@ def test_tiny_search_training_writes_a_behaviour_the_evaluation_runs(tmp_path, c
     assert (tmp_path / "e" / "behaviours" / "search_learned_camera.png").is_file()
     assert evaluate.main([*args[:-1], f"learned_search={tmp_path / 'missing.pt'}"]) == 2
     assert "no search behaviour checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda p: p.pop("embedding"), "lacks the 'embedding' entry"),
+    (lambda p: p.update(embedding=4.0), "entry 'embedding' must be an int, got float"),
+    (lambda p: p.update(embedding=10**9), r"entry 'embedding' must be in \[1, 4096\]"),
+    (lambda p: p.update(metrics=[]), "entry 'metrics' must be a dict, got list"),
+    (lambda p: p.pop("state_dict"), "lacks the 'state_dict' entry"),
+    (lambda p: p.update(embedding=8), "state_dict does not fit the model: .*size mismatch"),
+    (lambda p: p["state_dict"]["head.1.weight"].fill_(float("inf")), r"state_dict\['head.1.weight'\] holds NaN or inf"),
+])
+def test_a_broken_detector_checkpoint_is_a_value_error_naming_the_file_and_the_entry(tmp_path, edit, message):
+    path = save_detector(tmp_path / "detector.pt", ObjectDetector(4))
+    load_detector(path)
+    payload = torch.load(path, weights_only=True)
+    edit(payload)
+    torch.save(payload, path)
+    with pytest.raises(ValueError, match=f"detector.pt'.*{message}"):
+        load_detector(path)
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda p: p.pop("detector"), "lacks the 'detector' entry"),
+    (lambda p: p.update(detector=3), "entry 'detector' must be a str, got int"),
+    (lambda p: p.update(prior="yes"), "entry 'prior' must be a bool, got str"),
+    (lambda p: p.update(keys=None), "entry 'keys' must be a list, got NoneType"),
+    (lambda p: p.update(hidden=[0]), r"entry 'hidden' must list 1 to 64 widths in \[1, 4096\], got \[0\]"),
+    (lambda p: p.pop("hold_steps"), "lacks the 'hold_steps' entry"),
+    (lambda p: p.update(command_low=(0.0, -0.5)), "entry 'command_low' must be a list, got tuple"),
+    (lambda p: p.update(hidden=[16]), "state_dict does not fit the model: .*size mismatch"),
+    (lambda p: p["state_dict"]["net.0.weight"].fill_(float("nan")), r"state_dict\['net.0.weight'\] holds NaN or inf"),
+])
+def test_a_broken_search_checkpoint_is_a_value_error_naming_the_file_and_the_entry(tmp_path, edit, message):
+    path = save_search(tmp_path / "search.pt", make_search_actor([8]), "detector.pt", 10, LOW, HIGH, "loco.pt")
+    actor, meta = load_search(path)
+    assert meta["detector"] == "detector.pt" and meta["hold_steps"] == 10 and meta["command_low"] == [0.0, -0.5]
+    payload = torch.load(path, weights_only=True)
+    edit(payload)
+    torch.save(payload, path)
+    with pytest.raises(ValueError, match=f"search.pt'.*{message}"):
+        load_search(path)
+
+
+def test_search_checkpoints_are_not_saved_through_a_symlink(tmp_path):
+    victim = tmp_path / "victim.pt"
+    victim.write_bytes(b"keep")
+    for name, save in (("detector", lambda p: save_detector(p, ObjectDetector(4))),
+                       ("search", lambda p: save_search(p, make_search_actor([8]), "d.pt", 10, LOW, HIGH, "l.pt"))):
+        (tmp_path / f"{name}.pt").symlink_to(victim)
+        with pytest.raises(ValueError, match=f"{name}.pt' is a symlink"):
+            save(tmp_path / f"{name}.pt")
+    assert victim.read_bytes() == b"keep"

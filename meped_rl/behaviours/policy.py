@@ -47,7 +47,14 @@ from meped_rl.behaviours.env import (
 )
 from meped_rl.envs.tasks import CONTROL_TIMESTEP
 from meped_rl.modules.encoders import mlp
-from meped_rl.training.pretrain import read_weights_file
+from meped_rl.training.pretrain import (
+    checkpoint_entry,
+    checkpoint_size,
+    checkpoint_sizes,
+    load_weights,
+    read_weights_file,
+    write_weights_file,
+)
 
 FORMAT = "meped_rl.behaviour/2"
 HOMING_SPEED, HOMING_COS, HOMING_YAW = 3.0, 0.7, 2.0  # the homing prior's gains (module docstring)
@@ -120,31 +127,69 @@ def make_behaviour_actor(observation_spec: Any, hidden: Sequence[int] = (64, 64)
 
 def save_behaviour(path: str | Path, actor: BehaviourActor, hold_steps: int, command_low: Sequence[float],
                    command_high: Sequence[float], locomotion: str, metrics: dict[str, Any] | None = None) -> Path:
-    """Write ``actor`` and what it needs to run (:func:`load_behaviour`)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write ``actor`` and what it needs to run (:func:`load_behaviour`), atomically; ``ValueError`` if ``path``
+    is a symlink or a directory (:func:`meped_rl.training.pretrain.write_weights_file`)."""
     core = actor.core
-    torch.save({"format": FORMAT, "obs_dim": core.obs_dim, "hidden": core.hidden, "beacon_at": core.beacon_at,
-                "keys": actor.in_keys,
-                "hold_steps": int(hold_steps), "command_low": [float(x) for x in command_low],
-                "command_high": [float(x) for x in command_high], "locomotion": str(locomotion),
-                "metrics": metrics or {}, "state_dict": core.state_dict()}, path)
-    return path
+    return write_weights_file(path, {
+        "format": FORMAT, "obs_dim": core.obs_dim, "hidden": core.hidden, "beacon_at": core.beacon_at,
+        "keys": actor.in_keys, **behaviour_meta(hold_steps, command_low, command_high, locomotion, metrics),
+        "state_dict": core.state_dict()})
+
+
+def behaviour_meta(hold_steps: int, command_low: Sequence[float], command_high: Sequence[float], locomotion: str,
+                   metrics: dict[str, Any] | None) -> dict[str, Any]:
+    """The entries a behaviour checkpoint stores beside the weights (:func:`read_behaviour_meta`)."""
+    return {"hold_steps": int(hold_steps), "command_low": [float(x) for x in command_low],
+            "command_high": [float(x) for x in command_high], "locomotion": str(locomotion),
+            "metrics": metrics or {}}
+
+
+def read_behaviour_meta(payload: dict[str, Any], path: str | Path) -> dict[str, Any]:
+    """``hold_steps``, ``command_low`` / ``command_high``, ``locomotion`` and ``metrics`` of the behaviour
+    checkpoint ``path``, checked: a positive integer, a command box :func:`check_command_box` accepts, a path,
+    a dict; ``ValueError`` naming the file and the entry otherwise."""
+    hold_steps = checkpoint_size(payload, path, "hold_steps")
+    low = checkpoint_entry(payload, path, "command_low", list)
+    high = checkpoint_entry(payload, path, "command_high", list)
+    if not all(type(x) in (int, float) for x in (*low, *high)):
+        raise ValueError(f"{str(path)!r}: entries 'command_low' / 'command_high' must list numbers, got {low!r:.80} "
+                         f"and {high!r:.80}")
+    try:
+        check_command_box(low, high)
+    except ValueError as err:
+        raise ValueError(f"{str(path)!r}: entries 'command_low' / 'command_high': {err}") from None
+    return {"hold_steps": hold_steps, "command_low": low, "command_high": high,
+            "locomotion": checkpoint_entry(payload, path, "locomotion", str),
+            "metrics": checkpoint_entry(payload, path, "metrics", dict)}
 
 
 def load_behaviour(path: str | Path) -> tuple[BehaviourActor, dict[str, Any]]:
-    """The actor saved at ``path`` and its metadata (``hold_steps``, ``command_low``/``high``, ``locomotion``);
-    ``FileNotFoundError`` / ``ValueError`` naming the file otherwise."""
+    """The actor saved at ``path`` and its metadata (``hold_steps``, ``command_low``/``high``, ``locomotion``,
+    ``metrics``: :func:`read_behaviour_meta`).
+
+    ``FileNotFoundError`` for a missing file; ``ValueError`` naming the file (and the entry or the tensor's key)
+    for anything else: what :func:`meped_rl.training.pretrain.read_weights_file` refuses, a missing or mistyped
+    entry, keys of none of :data:`KEY_SETS`, sizes out of range, weights that are non-finite, absurd or do not
+    fit the stored widths (:func:`meped_rl.training.pretrain.load_weights`).
+    """
     path = Path(path)
     payload = read_weights_file(path, FORMAT, "behaviour", "behaviour")
-    if tuple(payload["keys"]) not in KEY_SETS.values():
-        raise ValueError(f"{str(path)!r} reads keys {payload['keys']}, this version builds one of "
+    keys = checkpoint_entry(payload, path, "keys", list)
+    if tuple(keys) not in KEY_SETS.values():
+        raise ValueError(f"{str(path)!r}: entry 'keys' is {keys!r:.200}, this version builds one of "
                          f"{[list(v) for v in KEY_SETS.values()]}")
-    core = BehaviourMLP(payload["obs_dim"], payload["hidden"], payload["beacon_at"])
-    core.load_state_dict(payload["state_dict"])
-    actor = BehaviourActor(core, payload["keys"])
+    obs_dim = checkpoint_size(payload, path, "obs_dim")
+    hidden = checkpoint_sizes(payload, path, "hidden")
+    beacon_at = checkpoint_entry(payload, path, "beacon_at", (int, type(None)))
+    meta = read_behaviour_meta(payload, path)
+    try:
+        core = BehaviourMLP(obs_dim, hidden, beacon_at)
+    except ValueError as err:
+        raise ValueError(f"{str(path)!r}: stored behaviour widths are invalid: {err}") from None
+    load_weights(core, checkpoint_entry(payload, path, "state_dict", dict), path)
+    actor = BehaviourActor(core, keys)
     actor.eval()
-    return actor, {k: payload[k] for k in ("hold_steps", "command_low", "command_high", "locomotion", "metrics")}
+    return actor, meta
 
 
 class LearnedObstacleBehaviour(_ScriptedBehaviour):

@@ -56,12 +56,26 @@ from meped_rl.behaviours.env import (
     hold_command,
     load_locomotion,
 )
-from meped_rl.behaviours.policy import HOMING_COS, HOMING_SPEED, HOMING_YAW, BehaviourActor
+from meped_rl.behaviours.policy import (
+    HOMING_COS,
+    HOMING_SPEED,
+    HOMING_YAW,
+    BehaviourActor,
+    behaviour_meta,
+    read_behaviour_meta,
+)
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.envs.arena import BEHAVIOUR_TIME_LIMIT, REWARD_TERMS, RewardWeights, behaviour_reward
 from meped_rl.modules.actor import DNNCPGActor
 from meped_rl.modules.encoders import VisionEncoder, mlp
-from meped_rl.training.pretrain import read_weights_file
+from meped_rl.training.pretrain import (
+    checkpoint_entry,
+    checkpoint_size,
+    checkpoint_sizes,
+    load_weights,
+    read_weights_file,
+    write_weights_file,
+)
 
 DETECTOR_FORMAT = "meped_rl.search_detector/1"
 SEARCH_FORMAT = "meped_rl.search_behaviour/1"
@@ -159,19 +173,24 @@ def train_detector(pixels: Tensor, labels: Tensor, epochs: int = 20, batch_size:
 
 
 def save_detector(path: str | Path, detector: ObjectDetector, metrics: dict[str, Any] | None = None) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"format": DETECTOR_FORMAT, "embedding": detector.embedding, "metrics": metrics or {},
-                "state_dict": detector.state_dict()}, path)
-    return path
+    """Write ``detector`` (:func:`load_detector`), atomically; ``ValueError`` if ``path`` is a symlink or a
+    directory (:func:`meped_rl.training.pretrain.write_weights_file`)."""
+    return write_weights_file(path, {"format": DETECTOR_FORMAT, "embedding": detector.embedding,
+                                     "metrics": metrics or {}, "state_dict": detector.state_dict()})
 
 
 def load_detector(path: str | Path) -> ObjectDetector:
-    """The detector saved at ``path`` (eval mode, no gradients); ``FileNotFoundError`` / ``ValueError`` naming
-    the file otherwise."""
+    """The detector saved at ``path`` (eval mode, no gradients).
+
+    ``FileNotFoundError`` for a missing file; ``ValueError`` naming the file (and the entry or the tensor's key)
+    for anything else: what :func:`meped_rl.training.pretrain.read_weights_file` refuses, a missing or mistyped
+    ``embedding`` / ``state_dict`` / ``metrics``, an embedding out of range, weights that are non-finite, absurd
+    or do not fit (:func:`meped_rl.training.pretrain.load_weights`).
+    """
     payload = read_weights_file(path, DETECTOR_FORMAT, "object detector", "search object detector")
-    detector = ObjectDetector(payload["embedding"])
-    detector.load_state_dict(payload["state_dict"])
+    detector = ObjectDetector(checkpoint_size(payload, path, "embedding"))
+    checkpoint_entry(payload, path, "metrics", dict)
+    load_weights(detector, checkpoint_entry(payload, path, "state_dict", dict), path)
     detector.eval()
     detector.requires_grad_(False)
     return detector
@@ -272,29 +291,34 @@ def save_search(path: str | Path, actor: BehaviourActor, detector: str | Path, h
                 command_low: Sequence[float], command_high: Sequence[float], locomotion: str,
                 metrics: dict[str, Any] | None = None) -> Path:
     """Write the search actor and what it runs with (:func:`load_search`): the detector's checkpoint path,
-    hold steps, command box, locomotion checkpoint path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    hold steps, command box, locomotion checkpoint path; atomically, ``ValueError`` if ``path`` is a symlink or
+    a directory (:func:`meped_rl.training.pretrain.write_weights_file`)."""
     core = actor.core
-    torch.save({"format": SEARCH_FORMAT, "hidden": core.hidden, "prior": core.prior, "keys": list(actor.in_keys),
-                "detector": str(detector), "hold_steps": int(hold_steps),
-                "command_low": [float(x) for x in command_low], "command_high": [float(x) for x in command_high],
-                "locomotion": str(locomotion), "metrics": metrics or {}, "state_dict": core.state_dict()}, path)
-    return path
+    return write_weights_file(path, {
+        "format": SEARCH_FORMAT, "hidden": core.hidden, "prior": core.prior, "keys": list(actor.in_keys),
+        "detector": str(detector), **behaviour_meta(hold_steps, command_low, command_high, locomotion, metrics),
+        "state_dict": core.state_dict()})
 
 
 def load_search(path: str | Path) -> tuple[BehaviourActor, dict[str, Any]]:
-    """The search actor saved at ``path`` and its metadata; ``FileNotFoundError`` / ``ValueError`` naming the
-    file otherwise."""
+    """The search actor saved at ``path`` and its metadata (``detector``, the detector checkpoint's path, and
+    those of :func:`meped_rl.behaviours.policy.read_behaviour_meta`).
+
+    ``FileNotFoundError`` for a missing file; ``ValueError`` naming the file (and the entry or the tensor's key)
+    for anything else: what :func:`meped_rl.training.pretrain.read_weights_file` refuses, a missing or mistyped
+    entry, keys other than :data:`ACTOR_KEYS`, widths out of range, weights that are non-finite, absurd or do
+    not fit (:func:`meped_rl.training.pretrain.load_weights`).
+    """
     payload = read_weights_file(path, SEARCH_FORMAT, "search behaviour", "search behaviour")
-    if list(payload["keys"]) != list(ACTOR_KEYS):
-        raise ValueError(f"{str(path)!r} reads keys {payload['keys']}, this version builds {list(ACTOR_KEYS)}")
-    core = SearchMLP(payload["hidden"], payload["prior"])
-    core.load_state_dict(payload["state_dict"])
+    keys = checkpoint_entry(payload, path, "keys", list)
+    if keys != list(ACTOR_KEYS):
+        raise ValueError(f"{str(path)!r}: entry 'keys' is {keys!r:.200}, this version builds {list(ACTOR_KEYS)}")
+    core = SearchMLP(checkpoint_sizes(payload, path, "hidden"), checkpoint_entry(payload, path, "prior", bool))
+    meta = {"detector": checkpoint_entry(payload, path, "detector", str), **read_behaviour_meta(payload, path)}
+    load_weights(core, checkpoint_entry(payload, path, "state_dict", dict), path)
     actor = BehaviourActor(core, ACTOR_KEYS)
     actor.eval()
-    return actor, {k: payload[k] for k in ("detector", "hold_steps", "command_low", "command_high", "locomotion",
-                                           "metrics")}
+    return actor, meta
 
 
 # ---- the behaviour env -----------------------------------------------------------------------------------
