@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from recipe_helpers import load_recipe
+from recipe_helpers import forge_action_bounds, load_recipe
 
 from meped_rl.assets import total_mass
 from meped_rl.envs import make_env
@@ -62,6 +62,16 @@ def test_dnn_cpg_rows_open_loop_and_behind_the_heading_hold(tmp_path):
     assert "| ddpg | on | walk |" in (tmp_path / "eval" / "table.md").read_text()
     with pytest.raises(ValueError, match="no heading hold"):
         evaluate.make_policy("scripted", cfg, "simplified", 1, hold=True)
+
+
+@pytest.mark.parametrize(("scale", "shift"), [(100.0, 0.0), (1.0, 5.0)], ids=["x100", "+5rad"])
+def test_a_checkpoint_with_action_bounds_outside_the_joint_ranges_exits_2(tmp_path, capsys, scale, shift):
+    actor = make_dnn_cpg_actor(make_env("walk", num_envs=1), num_oscillators=4)
+    forged = forge_action_bounds(export_actor(tmp_path / "actor.pt", actor), tmp_path / "forged.pt", scale, shift)
+    code = evaluate.main([*TINY, "tasks=[walk]", "policies=[ddpg]", f"ddpg_checkpoint={forged}", "speeds=[0.1]",
+                          "yaw_rates=[0.0]", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and str(forged) in err and "action bounds of joint FR_hip" in err and "outside" in err
 
 
 def test_a_cell_in_the_batched_grid_env_equals_the_same_robot_alone():
