@@ -357,3 +357,70 @@ def test_the_robot_loops_step_equals_the_checked_path(offset):
         a_fast, a_checked = fast.step(obs.numpy(), cmd.numpy()), checked.step(obs, cmd)
         np.testing.assert_array_equal(a_fast, a_checked)
         assert torch.equal(fast.state, checked.state)
+
+
+class _Broken(torch.nn.Module):
+    """A deployed policy whose output is made unfit by ``breakage``: a wrong program."""
+
+    def __init__(self, policy, breakage: str):
+        super().__init__()
+        self.policy, self.breakage = policy, breakage
+        self.register_buffer("initial_cpg_state", policy.initial_cpg_state.clone())
+        self.armed = False  # the load-time probe step sees the intact program
+
+    def forward(self, observation, command, cpg_state):
+        action, next_state = self.policy(observation, command, cpg_state)
+        if not self.armed:
+            return action, next_state
+        if self.breakage == "inf_action":
+            return action + torch.inf, next_state
+        if self.breakage == "huge_state":
+            return action, next_state * 1e30
+        return torch.cat((action, action[:, :1]), dim=-1), next_state  # nine joint targets
+
+
+@pytest.mark.parametrize("path", ["step", "call"])
+@pytest.mark.parametrize("breakage, error, message", [
+    ("inf_action", "NonFiniteOutputError", "a non-finite action"),
+    ("huge_state", "NonFiniteOutputError", r"a next CPG state of magnitude .* beyond ±10.0"),
+    ("nine_targets", "ArtefactError", r"an action of shape \(1, 9\) .* the metadata says \(1, 8\)"),
+])
+def test_an_unfit_program_output_is_refused_not_clamped(path, breakage, error, message):
+    # Before: the tensor path clamped an infinite target to the joint limit and returned it, and a next CPG state
+    # of 1e30 went back into the next step; nine targets raised zip()'s error.
+    from meped_rl.export import runner as runner_mod
+
+    program = _Broken(_policy(), breakage).eval()
+    runner = PolicyRunner(program, _meta(program, "torchscript"), source="broken")
+    program.armed = True
+    held = runner.state.clone()
+    with pytest.raises(getattr(runner_mod, error), match=message):
+        if path == "step":
+            runner.step(_obs()[0].numpy(), np.array([0.05, 0.0], dtype=np.float32))
+        else:
+            runner(_obs(), torch.tensor([[0.05, 0.0]]), runner.initial_state(1))
+    assert torch.equal(runner.state, held)
+
+
+@pytest.mark.parametrize("batch", [0, -1, 4097, 2.0, True, "2", None, [2]])
+def test_a_bad_batch_is_named(artefacts, batch):
+    runner = load_policy(artefacts[1]["torchscript"])
+    with pytest.raises(ValueError, match=r"batch must be an integer in \[1, 4096\]"):
+        runner.reset(batch)
+
+
+def test_empty_batches_bools_in_lists_and_half_floats(artefacts):
+    runner = load_policy(artefacts[1]["torch.export"])
+    with pytest.raises(ValueError, match=r"observation has shape \(0, 26\); expected .* 1 <= B <= 4096"):
+        runner(torch.zeros(0, 26), torch.zeros(0, 2), torch.zeros(0, 12, 2))
+    obs = _obs()[0].tolist()
+    obs[3] = True
+    with pytest.raises(ValueError, match="observation has dtype bool"):
+        runner.step(obs, [0.05, 0.0])
+    # float16 and bfloat16 are real numbers: widened, then checked and run like float32
+    for dtype in (torch.float16, torch.bfloat16):
+        runner.reset()
+        half = runner.step(_obs()[0].to(dtype), torch.tensor([0.05, 0.0]))
+        runner.reset()
+        np.testing.assert_array_equal(half, runner.step(_obs()[0].to(dtype).float().numpy(),
+                                                        np.array([0.05, 0.0], dtype=np.float32)))

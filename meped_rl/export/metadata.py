@@ -51,6 +51,8 @@ FORMAT = "meped_rl.policy"
 FORMAT_VERSION = 3
 MAX_CONTROL_PERIOD_S = 0.1
 MAX_CPG_STATE = 10.0
+#: The largest batch an artefact runs: the ``torch.export`` programs' dynamic batch dimension goes up to it.
+MAX_BATCH = 4096
 #: ``meped_rl.envs.command.FORWARD_LIMITS`` / ``YAW_RATE_LIMITS`` (a test checks they agree): this module
 #: imports nothing of the package beyond the standard library.
 FORWARD_LIMITS = (0.0, 0.3)

@@ -35,7 +35,16 @@ from torch import Tensor, nn
 import meped_rl
 from meped_rl.export._jit import jit_deprecation_acknowledged
 from meped_rl.export.archive import seal, write_digest_file
-from meped_rl.export.metadata import FORMAT, FORMAT_VERSION, METADATA_FILE, ArtefactError, check, dumps, envelope_speed
+from meped_rl.export.metadata import (
+    FORMAT,
+    FORMAT_VERSION,
+    MAX_BATCH,
+    METADATA_FILE,
+    ArtefactError,
+    check,
+    dumps,
+    envelope_speed,
+)
 from meped_rl.export.runner import load_policy, weights_hash
 from meped_rl.export.simulate import check_closed_loop
 
@@ -56,7 +65,7 @@ COMMAND_LAYOUT: list[dict[str, Any]] = [
     {"name": "v_forward", "size": 1, "unit": "m/s, along the heading (meped_rl.envs.command)"},
     {"name": "yaw_rate", "size": 1, "unit": "rad/s, about world z, counter-clockwise"},
 ]
-MAX_EXPORT_BATCH = 4096
+MAX_EXPORT_BATCH = MAX_BATCH
 _NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,99}")
 
 

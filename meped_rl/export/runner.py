@@ -68,6 +68,7 @@ from torch import nn
 from meped_rl.export._jit import jit_deprecation_acknowledged
 from meped_rl.export.archive import METADATA_MEMBER, VerifiedArchive, open_verified, seal, write_digest_file
 from meped_rl.export.metadata import (
+    MAX_BATCH,
     MAX_CPG_STATE,
     ArtefactError,
     check,
@@ -176,6 +177,11 @@ def _all_finite(t: torch.Tensor) -> bool:
     return math.isfinite(float(t.sum())) or bool(torch.isfinite(t).all())
 
 
+def _holds_bool(x: list | tuple) -> bool:
+    """Whether a (nested) list of numbers holds a bool, which numpy would read as 0 or 1 without a word."""
+    return any(_holds_bool(v) if isinstance(v, list | tuple) else isinstance(v, bool | np.bool_) for v in x)
+
+
 def _f32(x: float) -> str:
     """A float32 input as the shortest decimal that reads back as that float32 (``-0.01``, not the float64
     expansion ``-0.009999999776482582``): the number the check compared, in every digit it has."""
@@ -258,10 +264,12 @@ class PolicyRunner:
             raise ArtefactError(f"{self.source}: the program's first step from its initial state is not finite")
 
     def initial_state(self, batch: int = 1) -> torch.Tensor:
-        """The CPG state to start from, ``[batch, n, 2]``."""
-        if batch < 1:
-            raise ValueError(f"batch must be >= 1, got {batch}")
-        return self._initial.expand(batch, *self.state_shape).clone()
+        """The CPG state to start from, ``[batch, n, 2]``; ``ValueError`` unless ``batch`` is an integer in
+        ``1 .. MAX_BATCH`` (the exported programs' batch range)."""
+        if not isinstance(batch, int | np.integer) or isinstance(batch, bool) or not 1 <= batch <= MAX_BATCH:
+            raise ValueError(f"batch must be an integer in [1, {MAX_BATCH}] (the programs' batch range), got "
+                             f"{batch!r}")
+        return self._initial.expand(int(batch), *self.state_shape).clone()
 
     def reset(self, batch: int = 1) -> None:
         """Restart the oscillators (a new episode), and the heading hold's target at the next step's heading."""
@@ -306,17 +314,25 @@ class PolicyRunner:
                 self._refuse(x.astype(np.float64).reshape(1, size), layout, what, bound)
             return torch.from_numpy(x.astype(np.float32, copy=False).reshape(1, size))
         bad = _real_dtype(x)
+        if bad is None and isinstance(x, list | tuple) and _holds_bool(x):
+            bad = "bool (a True / False among the numbers)"
         if bad is not None:
             raise ValueError(f"{what} has dtype {bad}; expected real numbers (float32), laid out as "
                              f"{describe_layout(layout)}")  # fmt: skip
-        a = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+        if isinstance(x, torch.Tensor):  # float16 / bfloat16 have no numpy twin: widened first
+            a = (x if x.dtype in (torch.float32, torch.float64) or not x.is_floating_point() else x.double())
+            a = a.detach().cpu().numpy()
+        else:
+            a = np.asarray(x)
         if a.ndim == 1:
             a = a.reshape(1, -1)
-        if a.ndim != 2 or a.shape[-1] != size:
+        if a.ndim != 2 or a.shape[-1] != size or a.shape[0] == 0:
             raise ValueError(
-                f"{what} has shape {tuple(np.shape(x))}; expected ({size},) or (B, {size}) laid out as "
-                f"{describe_layout(layout)}"
+                f"{what} has shape {tuple(np.shape(x))}; expected ({size},) or (B, {size}) with 1 <= B <= "
+                f"{MAX_BATCH}, laid out as {describe_layout(layout)}"
             )
+        if a.shape[0] > MAX_BATCH:
+            raise ValueError(f"{what} holds a batch of {a.shape[0]}; the programs run batches up to {MAX_BATCH}")
         a64 = a.astype(np.float64)
         if not (np.isfinite(a64).all() and (bound is None or (np.abs(a64) <= bound).all())):
             self._refuse(a64, layout, what, bound)
@@ -392,17 +408,36 @@ class PolicyRunner:
                 action, next_state = self.program(obs, cmd, state)
         else:  # a compiled AOTInductor model records no autograd graph
             action, next_state = self.program(obs, cmd, state)
-        torch.clamp(action, self._action_low_t, self._action_high_t, out=action)  # NaN stays NaN
-        if not math.isfinite(float(action.sum()) + float(next_state.sum())):  # inf - inf is NaN: caught too
+        if (tuple(action.shape) != (obs.shape[0], len(self.joint_names))
+                or tuple(next_state.shape) != (obs.shape[0], *self.state_shape)):
+            self._refuse_shapes(tuple(action.shape), tuple(next_state.shape), obs.shape[0])
+        # checked before the clamp, which would turn an infinite target into a joint limit
+        if not (math.isfinite(float(action.sum())) and float(next_state.abs().max()) <= MAX_CPG_STATE):
             self._refuse_output(action, next_state)
+        torch.clamp(action, self._action_low_t, self._action_high_t, out=action)
         return action, next_state, hold_state
 
     def _refuse_output(self, action: torch.Tensor, next_state: torch.Tensor) -> None:
-        """``NonFiniteOutputError`` naming the program's non-finite output."""
-        name = "action" if not bool(torch.isfinite(action).all()) else "next CPG state"
+        """``NonFiniteOutputError`` naming the program's unfit output: a non-finite action, or a next CPG state
+        that is not finite or beyond ``MAX_CPG_STATE`` (no oscillator state: fed back, it would drive the next
+        steps)."""
+        if not bool(torch.isfinite(action).all()):
+            what = "a non-finite action"
+        elif not bool(torch.isfinite(next_state).all()):
+            what = "a non-finite next CPG state"
+        else:
+            what = (f"a next CPG state of magnitude {float(next_state.abs().max())!r}, beyond ±{MAX_CPG_STATE!r} "
+                    "(the oscillators' limit cycle has radius about 1)")
         raise NonFiniteOutputError(
-            f"{self.source}: the policy produced a non-finite {name} from finite inputs; no joint target is "
-            "returned (stop sending: the servo bridge's watchdog holds position)"
+            f"{self.source}: the policy produced {what} from checked inputs; no joint target is returned and the "
+            "held state is kept (stop sending: the servo bridge's watchdog holds position)"
+        )
+
+    def _refuse_shapes(self, action: tuple[int, ...], next_state: tuple[int, ...], batch: int) -> None:
+        raise ArtefactError(
+            f"{self.source}: the program returned an action of shape {action} and a CPG state of shape "
+            f"{next_state} for a batch of {batch}; the metadata says ({batch}, {len(self.joint_names)}) and "
+            f"({batch}, {', '.join(map(str, self.state_shape))})"
         )
 
     def _step_one(self, observation: np.ndarray, command: np.ndarray) -> np.ndarray | None:
@@ -426,7 +461,9 @@ class PolicyRunner:
         else:
             action, next_state = self.program(obs, cmd, self.state)
         raw = action.tolist()[0]
-        if not math.isfinite(sum(raw) + float(next_state.sum())):  # NaN, inf, or inf - inf
+        if len(raw) != len(self._low_list) or tuple(next_state.shape) != (1, *self.state_shape):
+            self._refuse_shapes(tuple(action.shape), tuple(next_state.shape), 1)
+        if not (math.isfinite(sum(raw)) and float(next_state.abs().max()) <= MAX_CPG_STATE):  # NaN fails too
             self._refuse_output(action, next_state)
         self.state = next_state
         return np.array([min(max(x, lo), hi) for x, lo, hi in zip(raw, self._low_list, self._high_list,
