@@ -473,3 +473,17 @@ def test_motion_values_must_be_real_numbers_not_cast(command, what):
     with pytest.raises(ValueError, match=what.replace("command", "sensors")):
         P.encode_motion(1, [0.0], command)
     assert P.encode_motion(1, np.array([1, 0], dtype=np.int64), np.zeros(3, np.float32))  # integers are numbers
+
+
+@pytest.mark.parametrize("seq", [1.5, True, "1", None, -1, 65536])
+def test_a_sequence_number_must_be_an_integer_in_range(seq):
+    # Before: 1.5 was sent as 1 without a word, and "1" or None raised from int().
+    with pytest.raises(ValueError, match=r"sequence number must be an integer in \[0, 65535\], got"):
+        P.encode_command(seq, np.zeros(8))
+
+
+@pytest.mark.parametrize("decode, args", [("decode_command", ()), ("decode_ack", ()), ("decode_motion", (2, 14))])
+def test_decoders_refuse_what_is_not_bytes(decode, args):
+    # Before: a str reached the start-byte check's format code ("Unknown format code 'X'").
+    with pytest.raises(P.FrameError, match="frame must be bytes .* got str"):
+        getattr(P, decode)("not a frame", *args)

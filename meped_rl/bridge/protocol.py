@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import binascii
 import enum
+import numbers
 import struct
 import zlib
 from dataclasses import dataclass
@@ -205,8 +206,10 @@ def seq_newer(seq: int, last: int) -> bool:
 
 
 def _check_seq(seq: int, what: str = "sequence number") -> int:
-    if not 0 <= int(seq) < SEQ_MODULUS:
-        raise ValueError(f"{what} must be in [0, {SEQ_MODULUS - 1}], got {seq}")
+    """``seq`` as an int; ``ValueError`` naming ``what`` unless it is an integer (bools and floats refused: 1.5
+    would be sent as 1) in ``0 .. SEQ_MODULUS - 1``."""
+    if not isinstance(seq, numbers.Integral) or isinstance(seq, bool | np.bool_) or not 0 <= seq < SEQ_MODULUS:
+        raise ValueError(f"{what} must be an integer in [0, {SEQ_MODULUS - 1}], got {seq!r}")
     return int(seq)
 
 
@@ -242,6 +245,8 @@ def _v1_message(kind: str) -> str:
 
 
 def _split(frame: bytes, start: int, length: int, v1_length: int, kind: str) -> bytes:
+    if not isinstance(frame, bytes | bytearray | memoryview):
+        raise FrameError(f"{kind} frame must be bytes (as read from the serial port), got {type(frame).__name__}")
     if is_v1_frame(frame, start, v1_length):
         raise ProtocolVersionError(_v1_message(kind))
     if len(frame) != length:
