@@ -487,3 +487,17 @@ def test_decoders_refuse_what_is_not_bytes(decode, args):
     # Before: a str reached the start-byte check's format code ("Unknown format code 'X'").
     with pytest.raises(P.FrameError, match="frame must be bytes .* got str"):
         getattr(P, decode)("not a frame", *args)
+
+
+def test_the_firmware_model_names_a_bad_argument():
+    # Before: TypeErrors from deep code ("'str' object cannot be interpreted as an integer", "'<=' not supported").
+    model = FirmwareModel(np.tile([[-1.0, 1.0]], (8, 1)))
+    with pytest.raises(ValueError, match="feed: data must be the bytes received, got str"):
+        model.feed("not bytes", 0)
+    with pytest.raises(ValueError, match="feed: now_ms must be an integer"):
+        model.feed(b"", float("nan"))
+    for bad in (None, 0, 1.5, True):
+        with pytest.raises(ValueError, match="watchdog_ms must be a positive integer"):
+            FirmwareModel(np.tile([[-1.0, 1.0]], (8, 1)), watchdog_ms=bad)
+    with pytest.raises(ValueError, match="joint ranges must be numbers"):
+        FirmwareModel([["a", "b"]] * 8)

@@ -358,3 +358,9 @@ def test_reopening_stops_at_its_deadline():
         bridge.open()
     assert 0.3 <= time.monotonic() - t0 < 0.3 + 0.5 and len(calls) > 2
     assert calls[-1] - t0 >= 0.3  # the last try is at (not before) the deadline: the pause was cut to it
+
+
+@pytest.mark.parametrize("port", [None, b"loop://", "", 3])
+def test_a_bad_port_is_named(port):
+    with pytest.raises(ValueError, match="port must be a serial port name or pyserial URL"):
+        SerialBridge(port)

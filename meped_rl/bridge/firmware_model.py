@@ -35,6 +35,7 @@ bounds how long the robot acts on the last accepted frame, not the age of the ne
 from __future__ import annotations
 
 import enum
+import numbers
 
 import numpy as np
 
@@ -70,6 +71,10 @@ class BridgeState(enum.IntEnum):
     HOLD = 2
 
 
+def _is_int(value: object) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool | np.bool_)
+
+
 class FirmwareModel:
     """The firmware's state machine. ``feed(data, now_ms)`` processes received bytes at time
     ``now_ms`` and returns the ack frames to send; ``tick(now_ms)`` only runs the watchdog.
@@ -80,8 +85,8 @@ class FirmwareModel:
     """
 
     def __init__(self, ranges: np.ndarray, watchdog_ms: int = WATCHDOG_MS) -> None:
-        if watchdog_ms <= 0:
-            raise ValueError(f"watchdog_ms must be positive, got {watchdog_ms}")
+        if not _is_int(watchdog_ms) or watchdog_ms <= 0:
+            raise ValueError(f"watchdog_ms must be a positive integer (ms), got {watchdog_ms!r}")
         self.ranges_q = ranges_to_fixed(ranges)
         self.watchdog_ms = int(watchdog_ms)
         self.parser = FrameParser(COMMAND_START, COMMAND_LEN)
@@ -103,7 +108,12 @@ class FirmwareModel:
         return self.state != BridgeState.BOOT
 
     def feed(self, data: bytes, now_ms: int) -> list[bytes]:
-        """Process ``data`` received at ``now_ms``; return the ack frames, in order."""
+        """Process ``data`` received at ``now_ms``; return the ack frames, in order. ``ValueError`` unless
+        ``data`` is bytes and ``now_ms`` an integer (the firmware's ``millis()``)."""
+        if not isinstance(data, bytes | bytearray | memoryview):
+            raise ValueError(f"feed: data must be the bytes received, got {type(data).__name__}")
+        if not _is_int(now_ms):
+            raise ValueError(f"feed: now_ms must be an integer (millis()), got {now_ms!r}")
         now_ms &= _U32
         acks = [self._on_frame(frame, now_ms) for frame in self.parser.feed(data)]
         self.tick(now_ms)

@@ -166,8 +166,11 @@ def fixed_to_angles(q: np.ndarray) -> np.ndarray:
 
 
 def check_ranges(ranges: np.ndarray) -> np.ndarray:
-    """Joint ranges ``[8, 2]`` rad as float64; ``ValueError`` unless finite with low <= high."""
-    r = np.asarray(ranges, dtype=np.float64)
+    """Joint ranges ``[8, 2]`` rad as float64; ``ValueError`` unless real numbers, finite with low <= high."""
+    try:
+        r = np.asarray(ranges, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"joint ranges must be numbers, shape ({N_JOINTS}, 2) [low, high] rad: {err}") from None
     if r.shape != (N_JOINTS, 2):
         raise ValueError(f"joint ranges must have shape ({N_JOINTS}, 2) [low, high] rad, got {r.shape}")
     bad = [j for j in range(N_JOINTS) if not (np.all(np.isfinite(r[j])) and r[j, 0] <= r[j, 1])]

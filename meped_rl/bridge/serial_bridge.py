@@ -188,6 +188,9 @@ class SerialBridge:
         boot_wait_s: float | None = None,
         opener: Callable[..., serial.SerialBase] | None = None,
     ) -> None:
+        if not isinstance(port, str) or not port:
+            raise ValueError(f"port must be a serial port name or pyserial URL (a non-empty str, e.g. "
+                             f"'/dev/ttyACM0' or 'loop://'), got {port!r}")
         if boot_wait_s is None:
             boot_wait_s = default_boot_wait(port)
         self.port_name = port
