@@ -49,7 +49,7 @@ from meped_rl.behaviours.combined import SubsumptionSearch
 from meped_rl.behaviours.evaluation import plot_paths, run_layouts, save_strip, summarize
 from meped_rl.behaviours.policy import LearnedObstacleBehaviour, load_behaviour
 from meped_rl.behaviours.search import LearnedSearchBehaviour, load_detector, load_search, make_search_actor
-from meped_rl.envs.arena import EVALUATION_SEEDS
+from meped_rl.envs.seeds import EVALUATION_SEEDS
 from meped_rl.training.config import Config, ConfigError, Field, load_config
 from meped_rl.training.console import quiet_libraries
 from meped_rl.training.evaluation import write_video

@@ -33,12 +33,11 @@ from meped_rl.behaviours.policy import (
 )
 from meped_rl.envs import make_env
 from meped_rl.envs.arena import (
-    EVALUATION_SEEDS,
     OBSTACLE_REWARD_TERMS,
-    TRAINING_SEEDS,
     RewardWeights,
     behaviour_reward,
 )
+from meped_rl.envs.seeds import EVALUATION_SEEDS, TRAINING_SEEDS
 from meped_rl.envs.torchrl_env import MePedEnv
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
 from meped_rl.training.ddpg import export_actor

@@ -10,13 +10,10 @@ import torch
 from meped_rl.assets import LEGS
 from meped_rl.envs import load, make_env
 from meped_rl.envs.arena import (
-    EVALUATION_SEEDS,
     OBSTACLE_POOL,
     POOL_RADII,
-    TRAINING_SEEDS,
     Layout,
     apply_layout,
-    check_training_seeds,
     draw_layout,
 )
 
@@ -48,27 +45,6 @@ def test_layouts_come_from_the_seed_and_keep_the_model_structure(task):
     ma, mc = a.physics.model.ptr, c.physics.model.ptr
     assert (ma.nbody, ma.ngeom, ma.nsensordata) == (mc.nbody, mc.ngeom, mc.nsensordata)
     assert not np.array_equal(ma.body_pos, mc.body_pos)
-    assert TRAINING_SEEDS.stop <= EVALUATION_SEEDS.start
-
-
-def test_training_seeds_never_reach_the_evaluation_range():
-    check_training_seeds(0, 64)
-    with pytest.raises(ValueError, match="kept for evaluation"):
-        check_training_seeds(EVALUATION_SEEDS.start - 10, 64)
-    with pytest.raises(ValueError, match="kept for evaluation"):
-        check_training_seeds(EVALUATION_SEEDS.start + 5, 1)
-
-
-@pytest.mark.parametrize(("seed", "num_envs", "match"), [
-    (True, 1, "training seed must be an integer"), (1.0, 1, "training seed must be an integer"),
-    ("3", 1, "training seed must be an integer"), (0, True, "number of training robots"),
-    (0, 2.0, "number of training robots"), (0, 0, "number of training robots"), (0, -3, "number of training robots"),
-])
-def test_training_seed_checks_refuse_bools_floats_and_empty_counts(seed, num_envs, match):
-    # a bool seed is seed 1 to numpy, a float one its truncation, a count <= 0 no robots: none of them a seed range
-    with pytest.raises(ValueError, match=match):
-        check_training_seeds(seed, num_envs)
-    check_training_seeds(np.int64(5), np.int32(2))  # numpy integers are integers
 
 
 def test_obstacle_layouts_keep_their_clearances():

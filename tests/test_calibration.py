@@ -193,7 +193,7 @@ def test_config_errors_name_the_field():
 
 def test_the_measurement_stays_on_training_seeds_and_locomotion_tasks():
     # the evaluation's layouts and terrain stay unseen: every measuring robot is seeded from TRAINING_SEEDS
-    from meped_rl.envs.arena import EVALUATION_SEEDS, TRAINING_SEEDS
+    from meped_rl.envs.seeds import EVALUATION_SEEDS, TRAINING_SEEDS
 
     for seed in (EVALUATION_SEEDS.start, TRAINING_SEEDS.stop - 5, True, -1):
         with pytest.raises(ValueError, match=rf"calibration.seed {seed!r} \(\d+ measuring robots"):

@@ -1,4 +1,4 @@
-"""The behaviour tasks of issue 11: ``obstacles`` (reach a beacon through obstacles) and ``search`` (find a
+"""The behaviour tasks: ``obstacles`` (reach a beacon through obstacles) and ``search`` (find a
 red ball with the camera), as dm-control Tasks on a seeded arena, and their batched-env observations.
 
 **The arena** (:func:`make_arena_physics`): the MePed scene plus a static body ``arena`` holding four
@@ -12,9 +12,11 @@ stay one ``mujoco.batch.Batch``. Unused pool bodies are parked 100 m away, beyon
 m. Obstacles are static geoms with ``contype 1, conaffinity 2``, like the floor: they collide with the
 robot's collision geoms and with nothing else.
 
-**Layouts** are drawn at every episode start from the task's RNG (so from the env's seed):
-:data:`TRAINING_SEEDS` is the seed range training draws from, :data:`EVALUATION_SEEDS` the disjoint range
-``recipes/evaluate_behaviours.py`` uses. The robot starts at the origin facing +x.
+**Layouts** are drawn at every episode start from the task's RNG (so from the env's seed): training draws from
+:data:`meped_rl.envs.seeds.TRAINING_SEEDS`, ``recipes/evaluate_behaviours.py`` from the disjoint
+:data:`meped_rl.envs.seeds.EVALUATION_SEEDS` (the seed policy, :mod:`meped_rl.envs.seeds`; both names and
+:func:`~meped_rl.envs.seeds.check_training_seeds` are importable from here too). The robot starts at the origin
+facing +x.
 
 - ``obstacles``: a goal 2-3 m away in a uniform direction; five obstacles near the straight path (along
   it at 20-80 %, up to 0.4 m beside it; anywhere if no such place is free), the other four anywhere;
@@ -77,8 +79,8 @@ from torchrl.envs import Transform
 
 from meped_rl.assets import LEGS, check_variant, model_path
 from meped_rl.envs.command import heading_yaw
-from meped_rl.envs.config import is_integer
 from meped_rl.envs.physics import MePedPhysics
+from meped_rl.envs.seeds import EVALUATION_SEEDS, TRAINING_SEEDS, check_training_seeds  # noqa: F401 -- re-exported
 from meped_rl.envs.tasks import Walk
 
 ARENA_HALF = 3.6  # m, half-width of the square inside the boundary walls
@@ -87,9 +89,7 @@ SUCCESS_RADIUS = 0.15  # m, base centre to goal / ball centre
 FACING_ANGLE = math.radians(30.0)  # rad, |bearing| of the ball at a search success
 OBJECT_RADIUS = 0.04  # m
 PARKED = 100.0  # m, where unused pool bodies wait
-BEHAVIOUR_TIME_LIMIT = 60.0  # s, the default episode of both tasks (the issue's 60 s search target)
-TRAINING_SEEDS = range(0, 1_000_000_000)
-EVALUATION_SEEDS = range(1_000_000_000, 2**32 - 1)
+BEHAVIOUR_TIME_LIMIT = 60.0  # s, the default episode of both tasks (the search's 60 s target)
 
 #: The obstacle pool: (name, geom type, size) -- box and wall half-sizes (x, y), cylinder radius.
 OBSTACLE_POOL: tuple[tuple[str, str, tuple[float, ...]], ...] = (
@@ -106,22 +106,6 @@ BOUNDARY: tuple[tuple[float, float, float, float], ...] = (
 POOL_RADII = np.array([math.hypot(*size) if kind == "box" else size[0] for _, kind, size in OBSTACLE_POOL])
 START_CLEARANCE, GOAL_CLEARANCE, GAP = 0.35, 0.25, 0.05  # m
 _GEOM_TYPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER}
-
-
-def check_training_seeds(seed: int, num_envs: int) -> None:
-    """``ValueError`` unless ``seed`` is an integer, ``num_envs`` an integer >= 1 (bools refused, numpy integers
-    accepted) and robots ``seed .. seed + num_envs - 1`` all lie in :data:`TRAINING_SEEDS` (a training run on
-    these tasks calls it, so it never draws an evaluation layout's RNG)."""
-    if not is_integer(num_envs) or num_envs < 1:
-        raise ValueError(f"the number of training robots must be an integer >= 1, got {num_envs!r}")
-    if not is_integer(seed):
-        raise ValueError(f"training seed must be an integer in [{TRAINING_SEEDS.start}, {TRAINING_SEEDS.stop - 1}], "
-                         f"got {seed!r} ({type(seed).__name__})")
-    seed, num_envs = int(seed), int(num_envs)
-    if not (TRAINING_SEEDS.start <= seed and seed + num_envs <= TRAINING_SEEDS.stop):
-        raise ValueError(f"training seeds {seed} .. {seed + num_envs - 1} leave TRAINING_SEEDS "
-                         f"[{TRAINING_SEEDS.start}, {TRAINING_SEEDS.stop}): seeds from {EVALUATION_SEEDS.start} "
-                         "on are kept for evaluation")
 
 
 def make_arena_physics(variant: str = "simplified") -> MePedPhysics:
