@@ -1,5 +1,5 @@
-"""The evaluation grid's batching (recipes/evaluate.py): every cell's episodes as robots of one batched env,
-against one env per cell, same commands, seeds and policy, measured in the same run.
+"""The evaluation grid's batching (``meped_rl.training.grid``, run by recipes/evaluate.py): every cell's episodes as
+robots of one batched env, against one env per cell, same commands, seeds and policy, measured in the same run.
 
     .venv/bin/python benchmarks/eval_grid.py [--cells 6] [--episodes 4] [--seconds 2.0]
 
@@ -10,7 +10,6 @@ per second, and the speed-up ratio; the per-cell forward speeds of both ways agr
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import time
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import torch
 
 from meped_rl.training.evaluation import episode_metrics
+from meped_rl.training.grid import load_evaluate_config, rollout
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -29,24 +29,22 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=2.0)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    spec = importlib.util.spec_from_file_location("evaluate_recipe", ROOT / "recipes" / "evaluate.py")
-    evaluate = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(evaluate)
-    cfg = evaluate.load_evaluate_config(overrides=["preset=quick", "policies=[scripted]", "video.enabled=false"])
+    cfg = load_evaluate_config(ROOT / "recipes" / "configs" / "evaluate.yaml",
+                               ["preset=quick", "policies=[scripted]", "video.enabled=false"])
     cells = [(0.02 + 0.2 * k / max(1, args.cells - 1), 0.4 * (k % 3 - 1)) for k in range(args.cells)]
     robots = [c for c in cells for _ in range(args.episodes)]
     for n in (len(robots), args.episodes):  # the reward's compilation at both batch sizes, before timing
-        evaluate.rollout("scripted", cfg, "walk", "simplified", False, robots[:n], cfg.seed, 0.1)
+        rollout("scripted", cfg, "walk", "simplified", False, robots[:n], cfg.seed, 0.1)
 
     tick = time.perf_counter()
-    td, _ = evaluate.rollout("scripted", cfg, "walk", "simplified", False, robots, cfg.seed, args.seconds)
+    td, _ = rollout("scripted", cfg, "walk", "simplified", False, robots, cfg.seed, args.seconds)
     batched = time.perf_counter() - tick
     grid_speed = episode_metrics(td)["forward_speed"]
 
     tick = time.perf_counter()
     speeds = []
     for c, cell in enumerate(cells):
-        td, _ = evaluate.rollout("scripted", cfg, "walk", "simplified", False, [cell] * args.episodes,
+        td, _ = rollout("scripted", cfg, "walk", "simplified", False, [cell] * args.episodes,
                                  cfg.seed + c * args.episodes, args.seconds)
         speeds.append(episode_metrics(td)["forward_speed"])
     per_cell = time.perf_counter() - tick

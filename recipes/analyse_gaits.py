@@ -23,12 +23,10 @@ Writes outputs/<run>/gait_analysis/: analysis.json (printed as a summary) and th
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import math
 import sys
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -36,6 +34,7 @@ import torch
 
 from meped_rl.envs import CONTROL_TIMESTEP
 from meped_rl.envs.command import forward_speed
+from meped_rl.envs.seeds import GAIT_ANALYSIS_SEED
 from meped_rl.training.config import ConfigError
 from meped_rl.training.console import quiet_libraries
 from meped_rl.training.evaluation import episode_metrics, summarize
@@ -50,19 +49,12 @@ from meped_rl.training.gait_analysis import (
     plot_gait_vs_speed,
     transition_speed,
 )
+from meped_rl.training.grid import fastest_speed, load_evaluate_config, rollout
 from meped_rl.training.plotting import pyplot, save_figure
 
-HERE = Path(__file__).resolve().parent
-SEED = 1_000_500_000  # evaluation seeds (meped_rl.envs.arena.EVALUATION_SEEDS), apart from evaluate.py's
+EVALUATE_CONFIG = Path(__file__).resolve().parent / "configs" / "evaluate.yaml"
 RAMP_LOW = 0.02  # m/s
 WINDOW = 2.0  # s, the ramp's gait-class windows
-
-
-def _evaluate_recipe() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("meped_recipe_evaluate", HERE / "evaluate.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def circular_mean(offsets: np.ndarray) -> np.ndarray:
@@ -83,11 +75,11 @@ def gait_of(contact: np.ndarray) -> dict[str, Any]:
             "gait_per_episode": classes}
 
 
-def speed_sweep(evaluate: ModuleType, cfg: Any, name: str, speeds: list[float], args: argparse.Namespace,
+def speed_sweep(cfg: Any, name: str, speeds: list[float], args: argparse.Namespace,
                 out: Path) -> dict[str, Any]:
     """Part 1 of the module docstring for policy ``name``."""
     commands = [(v, 0.0) for v in speeds for _ in range(args.episodes)]
-    td, _ = evaluate.rollout(name, cfg, "walk", args.variant, False, commands, args.seed, args.seconds)
+    td, _ = rollout(name, cfg, "walk", args.variant, False, commands, args.seed, args.seconds)
     metrics = episode_metrics(td, args.variant, settle=args.warmup)  # after the warm-up, as the library's labels
     start = int(round(args.warmup / CONTROL_TIMESTEP))
     contact = td["next", "foot_contact"][:, start:].numpy()
@@ -114,13 +106,13 @@ def speed_sweep(evaluate: ModuleType, cfg: Any, name: str, speeds: list[float], 
     return {"sweep": rows, "transition_speed": transition}
 
 
-def speed_ramp(evaluate: ModuleType, cfg: Any, name: str, top: float, args: argparse.Namespace,
+def speed_ramp(cfg: Any, name: str, top: float, args: argparse.Namespace,
                out: Path) -> dict[str, Any]:
     """Part 2 of the module docstring for policy ``name``."""
     sequence = [[0.5, RAMP_LOW, 0.0], [10.0, top, 0.0], [10.0, RAMP_LOW, 0.0]]
     cfg["path"]["ramp_duration"] = 9.5
     seconds = 20.0
-    td, _ = evaluate.rollout(name, cfg, "walk", args.variant, False, [(RAMP_LOW, 0.0)] * args.episodes, args.seed,
+    td, _ = rollout(name, cfg, "walk", args.variant, False, [(RAMP_LOW, 0.0)] * args.episodes, args.seed,
                              seconds, sequence=sequence)
     metrics = episode_metrics(td, args.variant)
     nxt = td["next"]
@@ -177,16 +169,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=float, default=2.0,
                         help="s left out of the speed, COT and contact analysis")
     parser.add_argument("--no-ramp", action="store_true", help="skip the 20 s ramp")
-    parser.add_argument("--seed", type=int, default=SEED)
+    parser.add_argument("--seed", type=int, default=GAIT_ANALYSIS_SEED)
     parser.add_argument("--run", default="default")
     parser.add_argument("--out", default="outputs")
     args = parser.parse_args(argv)
     if args.sweep < 2 or args.episodes < 1 or not 0.0 <= args.warmup < args.seconds - 1.0:
         print("analyse_gaits: need --sweep >= 2, --episodes >= 1 and 0 <= --warmup < --seconds - 1", file=sys.stderr)
         return 2
-    evaluate = _evaluate_recipe()
     try:
-        cfg = evaluate.load_evaluate_config(overrides=[
+        cfg = load_evaluate_config(EVALUATE_CONFIG, [
             f"seed={args.seed}", f"variants=[{args.variant}]", f"pretrained_checkpoint={args.pretrained_checkpoint}",
             f"calibrated_checkpoint={args.calibrated_checkpoint}", f"ddpg_checkpoint={args.ddpg_checkpoint}",
             "video.enabled=false"])
@@ -196,15 +187,15 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     out = Path(args.out) / args.run / "gait_analysis"
     out.mkdir(parents=True, exist_ok=True)
-    top = evaluate.fastest_speed(args.variant)
+    top = fastest_speed(args.variant)
     speeds = [round(float(v), 4) for v in np.linspace(RAMP_LOW, top, args.sweep)]
     library = library_cot_curves(args.variant)
     report: dict[str, Any] = {"variant": args.variant, "library_cot": library, "policies": {}}
     try:
         for name in args.policies:
-            result = speed_sweep(evaluate, cfg, name, speeds, args, out)
+            result = speed_sweep(cfg, name, speeds, args, out)
             if not args.no_ramp:
-                result.update(speed_ramp(evaluate, cfg, name, top, args, out))
+                result.update(speed_ramp(cfg, name, top, args, out))
             report["policies"][name] = result
     except (FileNotFoundError, ValueError) as err:
         print(f"analyse_gaits: {err}", file=sys.stderr)

@@ -1,5 +1,5 @@
-"""recipes/evaluate.py: the command grid (rows, per-robot commands in one batched env, randomisation, plots,
-strict JSON) on a tiny grid of the scripted gait controller, and its config errors."""
+"""meped_rl.training.grid and recipes/evaluate.py: the command grid (rows, per-robot commands in one batched env,
+randomisation, plots, strict JSON) on a tiny grid of the scripted gait controller, and the recipe's config errors."""
 
 import json
 from pathlib import Path
@@ -14,23 +14,25 @@ from meped_rl.envs import make_env
 from meped_rl.envs.command import FORWARD_LIMITS, SUPPORTED_ENVELOPE, CommandConfig
 from meped_rl.gaits.controller import GaitController
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
+from meped_rl.training import grid
 from meped_rl.training.ddpg import export_actor
 from meped_rl.training.evaluation import episode_metrics, run_episodes
 
 ROOT = Path(__file__).resolve().parents[1]
 evaluate = load_recipe("evaluate")
+CONFIG = ROOT / "recipes" / "configs" / "evaluate.yaml"
 
 TINY = ["preset=quick", "policies=[scripted]", "speeds=[0.0,0.1]", "yaw_rates=[-0.4,0.4]", "seconds=1.0",
         "video.enabled=false"]
 
 
 def test_grid_rows_commands_and_outputs(tmp_path):
-    cfg = evaluate.load_evaluate_config(overrides=[*TINY, "tasks=[walk]"])
-    results = evaluate.run_evaluation(cfg, tmp_path)
+    cfg = grid.load_evaluate_config(CONFIG, [*TINY, "tasks=[walk]"])
+    results = grid.run_evaluation(cfg, tmp_path)
     assert [r["command"] for r in results] == [[0.0, -0.4], [0.0, 0.4], [0.1, -0.4], [0.1, 0.4]]
     for r in results:
-        assert set(evaluate.RESULT_KEYS) <= set(r)
-        assert {f"{key}_episode" for key in evaluate.EPISODE_KEYS} <= set(r)  # the whole episode's figures too
+        assert set(grid.RESULT_KEYS) <= set(r)
+        assert {f"{key}_episode" for key in grid.EPISODE_KEYS} <= set(r)  # the whole episode's figures too
         assert r["yaw_rate"] != r["yaw_rate_episode"]  # the settle (0.4 s of 1 s) left the start out
         assert (r["policy"], r["task"], r["variant"], r["randomization"], r["episodes"]) == (
             "scripted", "walk", "simplified", False, 2)
@@ -49,10 +51,10 @@ def test_dnn_cpg_rows_open_loop_and_behind_the_heading_hold(tmp_path):
     torch.manual_seed(0)
     actor = DNNCPGActor(make_dnn_cpg_actor(make_env("walk", num_envs=1)).core)
     checkpoint = export_actor(tmp_path / "actor.pt", actor)
-    cfg = evaluate.load_evaluate_config(overrides=[
+    cfg = grid.load_evaluate_config(CONFIG, [
         *TINY, "tasks=[walk]", "policies=[scripted,ddpg]", f"ddpg_checkpoint={checkpoint}", "speeds=[0.1]",
         "yaw_rates=[0.0]", "heading_hold.enabled=[false,true]"])
-    results = evaluate.run_evaluation(cfg, tmp_path / "eval")
+    results = grid.run_evaluation(cfg, tmp_path / "eval")
     assert [(r["policy"], r["heading_hold"]) for r in results] == [
         ("scripted", False), ("ddpg", False), ("ddpg", True)]  # the scripted controller runs open loop only
     open_loop, held = results[1], results[2]
@@ -61,7 +63,7 @@ def test_dnn_cpg_rows_open_loop_and_behind_the_heading_hold(tmp_path):
     assert (tmp_path / "eval" / "plots" / "ddpg_hold_simplified_walk_nodr" / "footfall.png").is_file()
     assert "| ddpg | on | walk |" in (tmp_path / "eval" / "table.md").read_text()
     with pytest.raises(ValueError, match="no heading hold"):
-        evaluate.make_policy("scripted", cfg, "simplified", 1, hold=True)
+        grid.make_policy("scripted", cfg, "simplified", 1, hold=True)
 
 
 @pytest.mark.parametrize(("scale", "shift"), [(100.0, 0.0), (1.0, 5.0)], ids=["x100", "+5rad"])
@@ -77,39 +79,39 @@ def test_a_checkpoint_with_action_bounds_outside_the_joint_ranges_exits_2(tmp_pa
 def test_a_cell_in_the_batched_grid_env_equals_the_same_robot_alone():
     """Robot 3 of a grid env (seed s + 3, command [0.1, 0.4]) walks as a one-robot env with that seed and
     the command set the env's own way."""
-    cfg = evaluate.load_evaluate_config(overrides=TINY)
+    cfg = grid.load_evaluate_config(CONFIG, TINY)
     commands = [(0.0, -0.4), (0.0, 0.4), (0.1, -0.4), (0.1, 0.4)]
-    td, _ = evaluate.rollout("scripted", cfg, "walk", "simplified", False, commands, cfg.seed, 1.0)
-    grid = episode_metrics(td)
+    td, _ = grid.rollout("scripted", cfg, "walk", "simplified", False, commands, cfg.seed, 1.0)
+    batched = episode_metrics(td)
     alone_env = make_env("walk", seed=cfg.seed + 3, num_envs=1, time_limit=1.0, reward="locomotion",
                          reward_weights=dict(cfg.reward_weights), command={"fixed": (0.1, 0.4)})
     alone, _ = run_episodes(alone_env, GaitController(1), 50)
     single = episode_metrics(alone)
     for key in ("forward_speed", "yaw_rate", "cot"):
-        assert float(grid[key][3]) == pytest.approx(float(single[key][0]), rel=1e-9, abs=1e-12)
-    assert float(grid["forward_speed"][3]) != pytest.approx(float(grid["forward_speed"][2]), rel=1e-3)
+        assert float(batched[key][3]) == pytest.approx(float(single[key][0]), rel=1e-9, abs=1e-12)
+    assert float(batched["forward_speed"][3]) != pytest.approx(float(batched["forward_speed"][2]), rel=1e-3)
 
 
 def test_randomization_on_applies_the_configured_ranges():
-    cfg = evaluate.load_evaluate_config(overrides=TINY)
-    env = evaluate.make_grid_env(cfg, "walk", "simplified", True, [(0.1, 0.0)] * 3, cfg.seed, 1.0)
+    cfg = grid.load_evaluate_config(CONFIG, TINY)
+    env = grid.make_grid_env(cfg, "walk", "simplified", True, [(0.1, 0.0)] * 3, cfg.seed, 1.0)
     masses = []
     for robot in env.base_env.robots:
         m = robot.physics.model.ptr
         masses.append(m.body_subtreemass[m.body("base").id] / total_mass("simplified"))
         assert robot.task.action_delay in (1, 2)
     assert len(set(masses)) == 3 and all(0.8 <= x <= 1.2 * 1.5 for x in masses)
-    off = evaluate.make_grid_env(cfg, "walk", "simplified", False, [(0.1, 0.0)], cfg.seed, 1.0)
+    off = grid.make_grid_env(cfg, "walk", "simplified", False, [(0.1, 0.0)], cfg.seed, 1.0)
     m = off.base_env.robots[0].physics.model.ptr
     assert m.body_subtreemass[m.body("base").id] == pytest.approx(total_mass("simplified"))
 
 
 @pytest.mark.parametrize("variant", ["simplified", "meped"])
 def test_fastest_cells_are_the_supported_top_speed_at_each_yaw_rate(variant):
-    cfg = evaluate.load_evaluate_config(overrides=[*TINY, "fastest=true", "yaw_rates=[-0.4,0.0,0.4]"])
-    top = evaluate.fastest_speed(variant)
+    cfg = grid.load_evaluate_config(CONFIG, [*TINY, "fastest=true", "yaw_rates=[-0.4,0.0,0.4]"])
+    top = grid.fastest_speed(variant)
     assert 0.15 < top <= 0.3
-    cells = evaluate.grid_commands(cfg, variant)
+    cells = grid.grid_commands(cfg, variant)
     fastest = {w: max(v for v, yaw in cells if yaw == w) for w in (-0.4, 0.0, 0.4)}
     # straight: the library's fastest trot, unless the envelope caps it (the four-bar trot's 0.244 > 0.240)
     assert fastest[0.0] == pytest.approx(min(top, SUPPORTED_ENVELOPE[0][1]), abs=1e-4)
