@@ -1,7 +1,8 @@
 """Throughput of the DDPG recipe's loop and its wall time to the walking criterion (DDPG fine-tuning).
 
-Runs `recipes/train_ddpg.py`'s own `train` (its config file plus `--set` overrides) from a pre-training
-checkpoint (`--pretrained`, or a shortened Experiment 9 pre-training made here) and prints one JSON line:
+Runs the DDPG recipe's loop (`meped_rl.training.ddpg_run.train` on `recipes/configs/train_ddpg.yaml` plus `--set`
+overrides) from a pre-training checkpoint (`--pretrained`, or a shortened Experiment 9 pre-training made here) and
+prints one JSON line:
 env frames/s while collecting, gradient updates/s while learning, and the wall time from the start of
 training to the first periodic evaluation meeting the criterion (speed within 20 % of the command, no
 falls, stability reward and COT better than the pre-trained actor's on the same episodes; null if never).
@@ -13,7 +14,6 @@ falls, stability reward and COT better than the pre-trained actor's on the same 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import sys
@@ -23,13 +23,6 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _recipe():
-    spec = importlib.util.spec_from_file_location("train_ddpg_recipe", ROOT / "recipes" / "train_ddpg.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _pretrain(out: Path) -> Path:
@@ -49,17 +42,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pretrained", help="pre-training checkpoint (default: pre-train one here)")
     parser.add_argument("--set", nargs="*", default=[], help="train_ddpg overrides, e.g. collector.total_frames=8000")
     args = parser.parse_args(argv)
-    recipe = _recipe()
     from meped_rl.training.config import load_config
+    from meped_rl.training.ddpg import SCHEMA, check_consistency
+    from meped_rl.training.ddpg_run import train
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         pretrained = Path(args.pretrained) if args.pretrained else _pretrain(tmp / "pretrain")
-        cfg = load_config(recipe.DEFAULT_CONFIG, recipe.SCHEMA,
+        cfg = load_config(ROOT / "recipes" / "configs" / "train_ddpg.yaml", SCHEMA,
                           ["run=bench", f"actor.checkpoint={pretrained}", "logger.progress=false", *args.set])
-        recipe.check_consistency(cfg)
+        check_consistency(cfg)
         load_before = os.getloadavg()[0]
-        result = recipe.train(cfg, tmp / "ddpg")
+        result = train(cfg, tmp / "ddpg")
         evals = [json.loads(x) for x in (tmp / "ddpg" / "eval.jsonl").read_text().splitlines() if x.strip()]
     print(json.dumps({
         "env_frames_per_s": round(result["frames_per_s"], 1),

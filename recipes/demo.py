@@ -3,7 +3,7 @@
     .venv/bin/python recipes/demo.py --run demo           # ~12 min on 2 CPU cores (11.5 measured)
     .venv/bin/python recipes/demo.py --run tiny --quick   # a seconds-long smoke run of the same pipeline
 
-Stages (each the recipe's own functions with the recipe's config file plus the overrides below):
+Stages (each the package's job behind the recipe, with the recipe's config file plus the overrides below):
 1. `pretrain.py` Experiment 9 with its config file's 3000 + 600 iterations (a shorter fit, 400 + 150, converged
    on the trajectory loss but left the fastest trot of the gait library out of the calibrated network's reach);
 2. `calibrate.py`: the closed-loop command calibration of that network's motion encoder;
@@ -17,23 +17,25 @@ Stages (each the recipe's own functions with the recipe's config file plus the o
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import platform
 import sys
 import time
 from pathlib import Path
-from types import ModuleType
 
 import torch
 
 from meped_rl.assets import actuator_ranges
+from meped_rl.training import calibration_run, ddpg_run, grid
 from meped_rl.training.config import ConfigError, load_config
 from meped_rl.training.console import quiet_libraries
+from meped_rl.training.ddpg import SCHEMA as DDPG_SCHEMA
+from meped_rl.training.ddpg import check_consistency as check_ddpg_consistency
 from meped_rl.training.report import plot_training_curves, text_table, write_report
 
 HERE = Path(__file__).resolve().parent
+CONFIGS = HERE / "configs"
 
 PRETRAIN_OVERRIDES = ["progress=false"]  # pretrain.yaml's Experiment 9 as it is (3000 + 600 iterations)
 #: The first 10 of train_ddpg.yaml's 60 iterations (``collector.total_frames`` only stops the run: the 10 are that
@@ -57,13 +59,6 @@ QUICK = {
     "eval": ["preset=quick", "episodes=2", "seconds=0.4", "settle=0.2", "heading_hold.enabled=[false,true]",
              "video.seconds=0.2", "video.height=48", "video.width=64"],
 }
-
-
-def _recipe(name: str) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(f"meped_recipe_{name}", HERE / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _load_average() -> str:
@@ -91,23 +86,22 @@ def main(argv: list[str] | None = None) -> int:
     from meped_rl.training.pretrain_run import check_consistency, run_pretraining
 
     pre_over = [f"run={args.run}", *PRETRAIN_OVERRIDES, *(QUICK["pretrain"] if args.quick else [])]
-    train_ddpg, evaluate, calibrate = _recipe("train_ddpg"), _recipe("evaluate"), _recipe("calibrate")
     try:
-        pre_cfg = load_config(HERE / "configs" / "pretrain.yaml", PRETRAIN_SCHEMA, pre_over)
+        pre_cfg = load_config(CONFIGS / "pretrain.yaml", PRETRAIN_SCHEMA, pre_over)
         check_consistency(pre_cfg)
         cal_over = [f"run={args.run}", f"checkpoint={root / 'pretrain' / 'checkpoint.pt'}",
                     *(QUICK["calibrate"] if args.quick else [])]
-        cal_cfg = load_config(calibrate.DEFAULT_CONFIG, calibrate.SCHEMA, cal_over)
+        cal_cfg = load_config(CONFIGS / "calibrate.yaml", calibration_run.SCHEMA, cal_over)
         ddpg_over = [f"run={args.run}", f"actor.checkpoint={root / 'calibrate' / 'checkpoint.pt'}", *DDPG_OVERRIDES,
                      *(QUICK["ddpg"] if args.quick else []), *args.ddpg]
-        ddpg_cfg = load_config(train_ddpg.DEFAULT_CONFIG, train_ddpg.SCHEMA, ddpg_over)
-        train_ddpg.check_consistency(ddpg_cfg)
+        ddpg_cfg = load_config(CONFIGS / "train_ddpg.yaml", DDPG_SCHEMA, ddpg_over)
+        check_ddpg_consistency(ddpg_cfg)
         # the scripted baseline is the gait controller; the grid is evaluate.py's demo (or quick) preset
         eval_over = [f"run={args.run}", f"pretrained_checkpoint={root / 'pretrain' / 'checkpoint.pt'}",
                      f"calibrated_checkpoint={root / 'calibrate' / 'checkpoint.pt'}",
                      f"ddpg_checkpoint={root / 'ddpg' / 'actor_best.pt'}", "preset=demo",
                      *(QUICK["eval"] if args.quick else [])]
-        eval_cfg = evaluate.load_evaluate_config(evaluate.DEFAULT_CONFIG, eval_over)
+        eval_cfg = grid.load_evaluate_config(CONFIGS / "evaluate.yaml", eval_over)
     except (ConfigError, ValueError) as err:
         print(f"demo: {err}", file=sys.stderr)
         return 2
@@ -120,14 +114,14 @@ def main(argv: list[str] | None = None) -> int:
     # 2. command calibration
     print("== 2/5 command calibration", flush=True)
     tick = time.perf_counter()
-    cal_metrics = calibrate.run_calibration(cal_cfg, root / "calibrate")
+    cal_metrics = calibration_run.run_calibration(cal_cfg, root / "calibrate")
     stage_times["calibrate"] = time.perf_counter() - tick
 
     # 3. DDPG fine-tuning
     print("== 3/5 DDPG fine-tuning", flush=True)
     tick = time.perf_counter()
     load["ddpg start"] = _load_average()
-    ddpg = train_ddpg.train(ddpg_cfg, root / "ddpg")
+    ddpg = ddpg_run.train(ddpg_cfg, root / "ddpg")
     load["ddpg end"] = _load_average()
     stage_times["ddpg"] = time.perf_counter() - tick
     if not (root / "ddpg" / "actor_best.pt").is_file():  # no evaluation met the criterion or ran: use the last
@@ -136,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     # 4. evaluation
     print("== 4/5 evaluation", flush=True)
     tick = time.perf_counter()
-    results = evaluate.run_evaluation(eval_cfg, root / "eval")
+    results = grid.run_evaluation(eval_cfg, root / "eval")
     stage_times["evaluate"] = time.perf_counter() - tick
     print(text_table(results), flush=True)
 

@@ -1,4 +1,4 @@
-"""Hostile and broken DDPG checkpoints, resume windows and the recipe's exit codes (issue 14).
+"""Hostile and broken DDPG checkpoints, resume windows and the recipe's exit codes.
 
 Every case is built from a real tiny training run, then damaged as an attacker or an unlucky user would:
 a pickle that runs code, a deleted or truncated file, nonsense counters or RNG states, a stop between
@@ -19,6 +19,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from meped_rl.training.checkpoint import CheckpointError, read_checkpoint
 from meped_rl.training.config import ConfigError, load_config
+from meped_rl.training.ddpg_run import diverged
 
 RECIPE = load_recipe("train_ddpg")
 
@@ -321,7 +322,7 @@ def test_the_actors_non_finite_omega_error_counts_as_diverged():
     td = env.reset()
     with pytest.raises(ValueError, match="omega0 contains non-finite values") as info:
         actor(td)
-    assert RECIPE.diverged(info.value)
+    assert diverged(info.value)
 
 
 def test_an_unreadable_actor_checkpoint_exits_2_with_one_line(tmp_path, capsys):
