@@ -30,7 +30,7 @@ measured 0.0002 m/s) -- and learns to turn free. 1.0 keeps the first-contact end
 recipe). Model selection always ends its episodes at the first contact.
 
 Training seeds: robots ``seed .. seed + num_envs - 1`` and the model-selection seeds are checked against
-``meped_rl.envs.arena.TRAINING_SEEDS`` before anything runs (the 50 evaluation layouts stay unseen).
+``meped_rl.envs.seeds.TRAINING_SEEDS`` before anything runs (the 50 evaluation layouts stay unseen).
 
 Writes outputs/<run>/behaviour/<behaviour>/: logs/ (CSV scalars), eval.jsonl, behaviour_best.pt,
 behaviour_final.pt (``meped_rl.behaviours.policy.load_behaviour``), summary.json, config.json.
@@ -48,17 +48,17 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from meped_rl.behaviours.env import PRIVILEGED_KEYS, BehaviourEnv, check_command_box
-from meped_rl.behaviours.policy import KEY_SETS, BehaviourActor, make_behaviour_actor, save_behaviour
-from meped_rl.envs.arena import OBSTACLE_REWARD_TERMS, check_training_seeds
+from meped_rl.behaviours.policy import KEY_SETS, make_behaviour_actor, save_behaviour
+from meped_rl.behaviours.training import builder_config, evaluate, loss_scalars, run_training, update_round
+from meped_rl.envs.arena import OBSTACLE_REWARD_TERMS
+from meped_rl.envs.seeds import MAX_RUN_SEED, SELECTION_SEEDS, check_training_seeds
 from meped_rl.modules.critic import CriticConfig, make_critic
 from meped_rl.training.config import Config, ConfigError, Field, load_config
 from meped_rl.training.console import quiet_libraries
 from meped_rl.training.ddpg import (
-    BehaviourCloning,
     NonFiniteLossError,
     make_collector,
     make_exploration,
@@ -66,11 +66,9 @@ from meped_rl.training.ddpg import (
     make_loss,
     make_optimizers,
     make_replay_buffer,
-    update,
 )
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "train_behaviour.yaml"
-SELECTION_SEEDS = 500_000_000  # as recipes/train_ddpg.py: model selection inside the training range
 _pos = Field(float, gt=0.0)
 _widths = Field(list, item=int, low=1, min_length=1)
 _weight = Field(float, low=0.0)
@@ -78,7 +76,7 @@ _weight = Field(float, low=0.0)
 SCHEMA: dict[str, Any] = {
     "run": Field(str),
     "behaviour": Field(str, choices=("obstacles", "search")),
-    "seed": Field(int, low=0, high=100_000_000),
+    "seed": Field(int, low=0, high=MAX_RUN_SEED),
     "threads": Field(int, low=1, high=256),
     "env": {
         "variant": Field(str, choices=("simplified", "meped")),
@@ -140,83 +138,6 @@ def make_behaviour_env(cfg: Config, seed: int, num_envs: int, selection: bool = 
                         command_high=e.command_high, weights=dict(e.reward_weights.items()),
                         collision_ends_episode=True if selection else e.collision_ends_episode, threads=1)
 
-
-def builder_config(cfg: Config, episode_steps: int) -> Config:
-    """The sections ``meped_rl.training.ddpg``'s builders read, from ``cfg`` (one local collector, random
-    transitions)."""
-    return Config(
-        env=Config(num_envs=cfg.env.num_envs, episode_steps=episode_steps),
-        collector=Config(**cfg.collector, backend="local", num_workers=1, ray_address=None),
-        replay_buffer=Config(size=cfg.replay_buffer.size, memmap=False, sampler="random", slice_len=2),
-    )
-
-
-def evaluate(env: BehaviourEnv, actor: BehaviourActor, seed: int) -> dict[str, float]:
-    """One deterministic episode per robot of ``env`` (re-seeded ``seed``: the same layouts every time):
-    success rate, collisions per episode (behaviour steps in contact), falls, mean return."""
-    env.set_seed(seed)
-    n = env.batch_size[0]
-    td = env.reset()
-    ended = np.zeros(n, dtype=bool)
-    success, fall = ended.copy(), ended.copy()
-    collisions, ret = np.zeros(n), np.zeros(n)
-    with torch.no_grad():
-        for _ in range(env.episode_steps):
-            td = actor(td)
-            td, root = env.step_and_maybe_reset(td)
-            nxt, live = td["next"], ~ended
-            ret += nxt["reward"][:, 0].numpy() * live
-            collisions += nxt["collision"][:, 0].numpy() * live
-            success |= nxt["success"][:, 0].numpy() & live
-            fall |= nxt["reward_terms", "fall"][:, 0].numpy().astype(bool) & live
-            ended |= nxt["done"][:, 0].numpy()
-            td = root
-            if ended.all():
-                break
-    return {"success_rate": float(success.mean()), "collision_steps_per_episode": float(collisions.mean()),
-            "falls": int(fall.sum()), "return": float(ret.mean())}
-
-
-
-def update_round(cfg: Config, loss: Any, replay: Any, optimizers: dict[str, torch.optim.Optimizer],
-                 target_updater: Any, counters: dict[str, int], frames: int,
-                 behaviour_cloning: BehaviourCloning | None = None) -> list[dict[str, float]]:
-    """The gradient updates after a collector iteration of ``frames`` frames (this recipe's and
-    ``recipes/train_search.py``'s): none before ``collector.warmup_frames`` frames are in, else
-    ``optim.utd_ratio`` per frame (at least one), the actor only after ``optim.critic_warmup_updates``, each
-    followed by the soft target update; ``counters["updates"]`` counts them. Each update's losses;
-    ``NonFiniteLossError`` from ``ddpg.update`` passes through."""
-    losses: list[dict[str, float]] = []
-    if counters["frames"] < cfg.collector.warmup_frames:
-        return losses
-    for _ in range(max(1, round(frames * cfg.optim.utd_ratio))):
-        train_actor = counters["updates"] >= cfg.optim.critic_warmup_updates
-        losses.append(update(loss, replay.sample(), optimizers, cfg.optim.max_grad_norm, train_actor,
-                             behaviour_cloning=behaviour_cloning, compile=cfg.optim.compile))
-        target_updater.step()
-        counters["updates"] += 1
-    return losses
-
-
-def loss_scalars(losses: list[dict[str, float]]) -> dict[str, float]:
-    """The iteration's mean of each logged loss value, as ``train/<name>`` scalars (none without updates)."""
-    return {f"train/{key}": float(np.mean([x[key] for x in losses])) for key in (losses[0] if losses else ())}
-
-
-def run_training(name: str, train_fn: Any, cfg: Config, out: Path) -> int:
-    """Run ``train_fn(cfg, out)`` as recipe ``name``'s main does: exit status 0 done, 2 a missing file or bad
-    value (its first line on stderr), 3 a divergence (a NaN or inf, or a stopped run); the summary's counters
-    printed as one JSON line."""
-    try:
-        result = train_fn(cfg, out)
-    except (FileNotFoundError, ValueError) as err:
-        if "NaN or inf" in str(err):
-            print(f"{name}: diverged: {err}", file=sys.stderr)
-            return 3
-        print(f"{name}: {str(err).splitlines()[0]}", file=sys.stderr)
-        return 2
-    print(json.dumps({k: result[k] for k in ("status", "iteration", "frames", "updates", "wall_time_s")}))
-    return 0 if result["status"] == "done" else 3
 
 def train(cfg: Config, out: Path) -> dict[str, Any]:
     """The training loop; returns the summary written to ``out/summary.json``."""

@@ -15,7 +15,7 @@ then DDPG of the search behaviour over the frozen locomotion DNN-CPG.
    time since the last sighting, the range and action histories and the gyro), the critic an MLP on the
    same keys, the privileged ``object_privileged`` (the ball's bearing, distance, visibility) and the
    action. Exploration, collector, ``DDPGLoss``, soft target update, optimisers and the update step are the
-   locomotion recipe's builders (``meped_rl.training.ddpg``), through ``recipes/train_behaviour.py``'s
+   locomotion recipe's builders (``meped_rl.training.ddpg``), through ``meped_rl.behaviours.training``'s
    ``builder_config`` and model-selection ``evaluate``; the replay buffer keeps no pixels (the detector is
    frozen: its output is what the actor reads). The prior alone is the model selection's iteration 0.
 
@@ -25,7 +25,7 @@ then DDPG of the search behaviour over the frozen locomotion DNN-CPG.
 took the model selection's success from 8/8 (the prior) to 1/8 within one iteration (a critic fitted on
 4800 transitions does not yet rank actions far from the data), and the training reward from 0.17 to 0.00.
 
-Every seed is a training seed (``meped_rl.envs.arena.TRAINING_SEEDS``): the robots ``seed + i``, the
+Every seed is a training seed (``meped_rl.envs.seeds.TRAINING_SEEDS``): the robots ``seed + i``, the
 detector's frames ``seed + DETECTOR_SEEDS + i`` (validation ``+ 1000``), the model selection ``seed +
 SELECTION_SEEDS + k``; the 50 evaluation layouts stay unseen.
 
@@ -37,7 +37,6 @@ Exit status 0 done; 2 a bad config or checkpoint; 3 the training diverged (NaN/i
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import math
 import random
@@ -62,7 +61,15 @@ from meped_rl.behaviours.search import (
     save_search,
     train_detector,
 )
-from meped_rl.envs.arena import REWARD_TERMS, check_training_seeds
+from meped_rl.behaviours.training import builder_config, evaluate, loss_scalars, run_training, update_round
+from meped_rl.envs.arena import REWARD_TERMS
+from meped_rl.envs.seeds import (
+    DETECTOR_SEEDS,
+    DETECTOR_VALIDATION_OFFSET,
+    MAX_RUN_SEED,
+    SELECTION_SEEDS,
+    check_training_seeds,
+)
 from meped_rl.modules.critic import CriticConfig, make_critic
 from meped_rl.training.config import Config, ConfigError, Field, load_config
 from meped_rl.training.console import quiet_libraries
@@ -78,18 +85,13 @@ from meped_rl.training.ddpg import (
 )
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "train_search.yaml"
-DETECTOR_SEEDS = 700_000_000  # the detector's frames, inside the training range, apart from the robots' seeds
-_spec = importlib.util.spec_from_file_location("train_behaviour_recipe", Path(__file__).with_name("train_behaviour.py"))
-train_behaviour = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(train_behaviour)
-SELECTION_SEEDS = train_behaviour.SELECTION_SEEDS
 _pos = Field(float, gt=0.0)
 _widths = Field(list, item=int, low=1, min_length=1)
 _weight = Field(float, low=0.0)
 
 SCHEMA: dict[str, Any] = {
     "run": Field(str),
-    "seed": Field(int, low=0, high=100_000_000),
+    "seed": Field(int, low=0, high=MAX_RUN_SEED),
     "threads": Field(int, low=1, high=256),
     "env": {
         "variant": Field(str, choices=("simplified", "meped")),
@@ -140,7 +142,7 @@ def check_config(cfg: Config) -> None:
         raise ValueError("config key 'replay_buffer.size' must be >= optim.batch_size")
     check_training_seeds(cfg.seed, cfg.env.num_envs)
     check_training_seeds(cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes)
-    check_training_seeds(cfg.seed + DETECTOR_SEEDS, cfg.detector.robots + 1000)
+    check_training_seeds(cfg.seed + DETECTOR_SEEDS, cfg.detector.robots + DETECTOR_VALIDATION_OFFSET)
 
 
 def make_search_env(cfg: Config, detector: Any, seed: int, num_envs: int) -> SearchEnv:
@@ -163,7 +165,8 @@ def fit_detector(cfg: Config, out: Path) -> Path:
     seed = cfg.seed + DETECTOR_SEEDS
     pixels, labels = collect_frames(cfg.locomotion.checkpoint, d.robots, d.steps, seed, cfg.env.variant,
                                     d.episode_seconds)
-    held_pixels, held_labels = collect_frames(cfg.locomotion.checkpoint, d.robots, d.validation_steps, seed + 1000,
+    held_pixels, held_labels = collect_frames(cfg.locomotion.checkpoint, d.robots, d.validation_steps,
+                                              seed + DETECTOR_VALIDATION_OFFSET,
                                               cfg.env.variant, d.episode_seconds)
     collect_s = time.perf_counter() - tick
     tick = time.perf_counter()
@@ -190,7 +193,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     detector = load_detector(detector_path)
     env = make_search_env(cfg, detector, cfg.seed, cfg.env.num_envs)
     eval_env = make_search_env(cfg, detector, cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes)
-    bcfg = train_behaviour.builder_config(cfg, env.episode_steps)
+    bcfg = builder_config(cfg, env.episode_steps)
     actor = make_search_actor(cfg.actor.hidden, prior=cfg.actor.prior == "search")
     critic = make_critic(env, CriticConfig(kind="mlp", mlp_hidden=tuple(cfg.critic.mlp_hidden)),
                          state_keys=[*ACTOR_KEYS, *PRIVILEGED_KEYS])
@@ -212,7 +215,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     def select() -> None:
         nonlocal best
         tick = time.perf_counter()
-        summary = train_behaviour.evaluate(eval_env, actor, cfg.seed + SELECTION_SEEDS) | counters
+        summary = evaluate(eval_env, actor, cfg.seed + SELECTION_SEEDS) | counters
         summary["wall_time_s"] = time.perf_counter() - start
         with open(out / "eval.jsonl", "a") as f:
             f.write(json.dumps(summary) + "\n")
@@ -238,7 +241,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
         scalars |= {f"train/{k}": float(nxt["reward_terms", k].mean()) for k in REWARD_TERMS}
         tick = time.perf_counter()
         try:
-            losses = train_behaviour.update_round(cfg, loss, replay, optimizers, target_updater, counters,
+            losses = update_round(cfg, loss, replay, optimizers, target_updater, counters,
                                                   batch.numel(), behaviour_cloning=anchor)
             if losses:
                 collector.update_policy_weights_()
@@ -248,7 +251,7 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
             break
         timings["update"] += time.perf_counter() - tick
         noise.step()
-        scalars |= train_behaviour.loss_scalars(losses)
+        scalars |= loss_scalars(losses)
         for key, value in scalars.items():
             logger.log_scalar(key, value, step=counters["frames"])
         finished = counters["frames"] >= cfg.collector.total_frames
@@ -280,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError) as err:
         print(f"train_search: {err}", file=sys.stderr)
         return 2
-    return train_behaviour.run_training("train_search", train, cfg, Path(args.out) / cfg.run / "behaviour" / "search")
+    return run_training("train_search", train, cfg, Path(args.out) / cfg.run / "behaviour" / "search")
 
 
 if __name__ == "__main__":
