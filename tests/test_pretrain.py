@@ -157,6 +157,33 @@ def test_non_finite_or_absurd_weights_are_refused_naming_the_tensor(tmp_path, va
         load_pretrained_core(tmp_path / "bad.pt")
 
 
+def test_integer_weights_are_refused_not_cast(tmp_path):
+    # Before: load_state_dict cast an int64 tensor into the float parameter, truncating every weight.
+    payload = torch.load(save_checkpoint(tmp_path / "good.pt", tiny_result()), weights_only=True)
+    key = next(k for k, v in payload["state_dict"].items() if v.is_floating_point() and "weight" in k)
+    payload["state_dict"][key] = (payload["state_dict"][key] * 10).to(torch.int64)
+    torch.save(payload, tmp_path / "ints.pt")
+    with pytest.raises(ValueError, match=rf"ints.pt': state_dict\['{key}'\] has dtype torch.int64, the model's is "
+                                         "torch.float32"):
+        load_pretrained_core(tmp_path / "ints.pt")
+
+
+def test_a_flipped_byte_in_a_weight_is_refused(tmp_path):
+    # Before: torch's reader does not check the archive's CRC-32s: the file loaded with one weight changed.
+    import zipfile
+
+    good = save_checkpoint(tmp_path / "good.pt", tiny_result())
+    with zipfile.ZipFile(good) as archive:
+        info = max((i for i in archive.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
+    raw = bytearray(good.read_bytes())
+    name_len = int.from_bytes(raw[info.header_offset + 26: info.header_offset + 28], "little")
+    extra_len = int.from_bytes(raw[info.header_offset + 28: info.header_offset + 30], "little")
+    raw[info.header_offset + 30 + name_len + extra_len + info.file_size // 2] ^= 0x01  # one bit of a float
+    (tmp_path / "flipped.pt").write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match=r"flipped.pt' is corrupt: archive member .* fails its CRC-32 check"):
+        load_pretrained_core(tmp_path / "flipped.pt")
+
+
 def test_missing_or_mistyped_entries_name_the_entry(tmp_path):
     payload = torch.load(save_checkpoint(tmp_path / "good.pt", tiny_result()), weights_only=True)
     torch.save({k: v for k, v in payload.items() if k != "config"}, tmp_path / "noconfig.pt")

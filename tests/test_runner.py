@@ -153,7 +153,8 @@ def test_runs_where_torchrl_and_tensordict_cannot_be_imported(artefacts, tmp_pat
 
 def test_wrong_shapes_and_values_name_the_layout(artefacts):
     runner = load_policy(artefacts[1]["torch.export"])
-    with pytest.raises(ValueError, match=r"expected \(26,\) or \(B, 26\) with 1 <= B <= 4096, laid out as joint_pos\[0:8\] \(rad"):
+    with pytest.raises(ValueError,
+                       match=r"expected \(26,\) or \(B, 26\) with 1 <= B <= 4096, laid out as joint_pos\[0:8\] \(rad"):
         runner.step(np.zeros(25), np.zeros(2))
     with pytest.raises(ValueError, match=r"command .* v_forward\[0:1\]"):
         runner.step(np.zeros(26), np.zeros(3))

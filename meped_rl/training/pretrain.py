@@ -41,6 +41,7 @@ import math
 import os
 import stat
 import time
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -522,19 +523,34 @@ def missing_path(path: Path) -> str:
     return f"{str(path)!r}{dangling}"
 
 
+def _crc_failure(path: Path) -> str | None:
+    """The first member of the zip archive ``torch.save`` wrote at ``path`` whose CRC-32 fails (torch's reader
+    does not check them: a flipped byte in a tensor loads as a changed weight); ``None`` when every member
+    passes or the file is no zip archive (``torch.load`` then says what it is)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError) as err:
+        return None if isinstance(err, zipfile.BadZipFile) else f"unreadable archive ({err})"
+    return None if bad is None else f"archive member {bad!r} fails its CRC-32 check"
+
+
 def read_weights_file(path: str | Path, fmt: str, name: str, kind: str) -> dict[str, Any]:
     """The dict saved at ``path`` (``torch.load(weights_only=True)``: no code runs) whose ``format`` is ``fmt``.
 
     A symlink is followed (reading through it is harmless; only saving refuses links). ``FileNotFoundError``
     ("no <name> checkpoint at ...") for a missing file or a dangling link, ``ValueError`` naming the file for a
-    directory or another non-regular file, an unreadable (corrupt, truncated) file, or one that is not a dict
-    of format ``fmt`` ("not a <kind> checkpoint").
+    directory or another non-regular file, an unreadable (corrupt, truncated) file or one whose archive
+    members fail their CRC-32 check, or one that is not a dict of format ``fmt`` ("not a <kind> checkpoint").
     """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no {name} checkpoint at {missing_path(path)}")
     if not path.is_file():
         raise ValueError(f"{str(path)!r} {path_kind(path)}, not a {name} checkpoint file")
+    corrupt = _crc_failure(path)
+    if corrupt is not None:
+        raise ValueError(f"{str(path)!r} is corrupt: {corrupt} (the file changed after it was saved)")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types for a corrupt or foreign file
@@ -635,6 +651,10 @@ def load_weights(module: nn.Module, state: Any, path: str | Path, field: str = "
         raise error(f"{where!r}: {field}[{problem[0]!r}] {problem[1]}")
     for key, own in module.state_dict().items():
         stored = state.get(key)
+        if isinstance(stored, torch.Tensor) and stored.dtype != own.dtype and (
+                own.is_floating_point() or own.is_complex()):
+            # load_state_dict would cast an integer (or other) tensor into the float parameter without a word
+            raise error(f"{where!r}: {field}[{key!r}] has dtype {stored.dtype}, the model's is {own.dtype}")
         if not (_is_bound_key(key) and isinstance(stored, torch.Tensor) and stored.shape == own.shape):
             continue  # load_state_dict reports a missing or misshapen entry
         wrong = (stored.double() - own.double()).abs() > BOUND_TOLERANCE
