@@ -21,8 +21,8 @@ from meped_rl.behaviours.env import (
     EchoMemory,
     check_command_box,
     command_from_action,
-    load_locomotion,
 )
+from meped_rl.behaviours.locomotion import load_locomotion
 from meped_rl.behaviours.policy import (
     BehaviourActor,
     BehaviourMLP,

@@ -72,6 +72,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from meped_rl.behaviours.evaluation import CollisionCounter
+from meped_rl.behaviours.locomotion import load_locomotion
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.envs.arena import (
     BEHAVIOUR_TIME_LIMIT,
@@ -82,7 +83,7 @@ from meped_rl.envs.arena import (
     nearest_obstacles,
 )
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, heading_yaw
-from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
+from meped_rl.modules.actor import DNNCPGActor
 
 HOLD_STEPS = 10  # control steps per behaviour step (module docstring)
 _LATCHED = ("beacon", "angular_velocity", "range", "base_pos", "base_quat", "orientation")
@@ -192,17 +193,6 @@ class EchoMemory:
 def imu_heading(orientation: torch.Tensor) -> np.ndarray:
     """``[B]`` heading (rad) of the IMU's orientation quaternions ``[B, 4]`` (w first)."""
     return heading_yaw(orientation.double().numpy())
-
-
-def load_locomotion(env: EnvBase, checkpoint: str | Path) -> DNNCPGActor:
-    """The frozen locomotion DNN-CPG of ``checkpoint`` (a pre-training or ``export_actor`` file) sized for
-    ``env``, in eval mode with ``requires_grad=False``."""
-    from meped_rl.training.pretrain import load_pretrained_core
-
-    actor = make_dnn_cpg_actor(env, core=load_pretrained_core(checkpoint))
-    actor.eval()
-    actor.requires_grad_(False)
-    return actor
 
 
 @dataclass

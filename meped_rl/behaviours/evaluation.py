@@ -33,6 +33,7 @@ import torch
 
 from meped_rl.behaviours.baselines import EVERY
 from meped_rl.behaviours.camera import HeadCameras
+from meped_rl.behaviours.locomotion import load_locomotion
 from meped_rl.envs import make_env
 from meped_rl.envs.arena import OBSTACLE_POOL, SUCCESS_RADIUS, Layout, footprint_nearest, obstacle_shapes
 from meped_rl.envs.command import heading_yaw
@@ -165,8 +166,6 @@ def run_layouts(task: str, make_behaviour: Callable[[int], Any], episodes: int, 
     if locomotion is None:
         controller = GaitController(episodes, variant, CONTROL_TIMESTEP)
     else:
-        from meped_rl.behaviours.env import load_locomotion
-
         controller = load_locomotion(env, locomotion)
         env.append_transform(controller.make_tensordict_primer())
     cameras = HeadCameras(env) if task == "search" else None

@@ -54,8 +54,8 @@ from meped_rl.behaviours.env import (
     check_command_box,
     command_from_action,
     hold_command,
-    load_locomotion,
 )
+from meped_rl.behaviours.locomotion import load_locomotion
 from meped_rl.behaviours.policy import (
     HOMING_COS,
     HOMING_SPEED,
