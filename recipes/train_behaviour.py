@@ -12,13 +12,16 @@ actor is ``meped_rl.behaviours.policy.BehaviourActor`` (an MLP on ``range_histor
 ``echo_memory``), the critic an MLP on the same keys, the privileged
 ``obstacle_privileged`` (the nearest obstacles' bearings and clearances) and the action. Exploration,
 collector, replay buffer, ``DDPGLoss``, soft target update, optimisers and the update step are the
-locomotion recipe's builders (``meped_rl.training.ddpg``), one collector iteration one episode per robot.
-Every ``logger.eval_every`` iterations the deterministic actor runs ``logger.eval_episodes`` episodes on
-model-selection layouts (seeds ``seed + SELECTION_SEEDS + k``, training range); the best by success rate,
-then return is kept. [choose] Return, not fewer collisions, breaks ties: a selection episode ends at its
-first contact, so with no success yet "no collision" picked an actor that stood still (over the calibrated
-DNN-CPG: iteration 5, return 0.02, no contact) over one that walked toward the goal (iteration 10, return
-4.5, 7 of 8 ending at a contact); the return already charges each contact (``reward_weights.collision``).
+locomotion recipe's builders (``meped_rl.training.ddpg``) and the loop its off-policy loop
+(``meped_rl.training.loop``, through ``meped_rl.behaviours.training.train_behaviour``), one collector iteration
+one episode per robot: DDPG by default, TD3 with ``critic.twin``, ``optim.policy_delay``, ``optim.target_noise``,
+a pull toward the initial actor with ``optim.bc_weight``. Every ``logger.eval_every`` iterations the
+deterministic actor runs ``logger.eval_episodes`` episodes on model-selection layouts (seeds ``seed +
+SELECTION_SEEDS + k``, training range); the best by success rate, then return is kept. [choose] Return, not
+fewer collisions, breaks ties: a selection episode ends at its first contact, so with no success yet "no
+collision" picked an actor that stood still (over the calibrated DNN-CPG: iteration 5, return 0.02, no contact)
+over one that walked toward the goal (iteration 10, return 4.5, 7 of 8 ending at a contact); the return already
+charges each contact (``reward_weights.collision``).
 
 **[choose] Contact curriculum** (``env.contact_curriculum``, default 0.5): while fewer than that fraction of
 ``collector.total_frames`` are collected, a training episode ends at its first contact (``env.
@@ -33,40 +36,41 @@ Training seeds: robots ``seed .. seed + num_envs - 1`` and the model-selection s
 ``meped_rl.envs.seeds.TRAINING_SEEDS`` before anything runs (the 50 evaluation layouts stay unseen).
 
 Writes outputs/<run>/behaviour/<behaviour>/: logs/ (CSV scalars), eval.jsonl, behaviour_best.pt,
-behaviour_final.pt (``meped_rl.behaviours.policy.load_behaviour``), summary.json, config.json.
-Exit status 0 done; 2 a bad config or locomotion checkpoint; 3 the training diverged (NaN/inf).
+behaviour_final.pt (``meped_rl.behaviours.policy.load_behaviour``), checkpoint/ (everything to resume, every
+``logger.checkpoint_every`` updates and at the end: ``meped_rl.training.checkpoint``), summary.json, config.json.
+``resume=true`` continues from the newest complete checkpoint with the same config (run, threads,
+collector.total_frames, logger.progress / eval_every / checkpoint_every may change; the contact curriculum follows
+the resumed run's total_frames), the same numbers as an uninterrupted run.
+Exit status 0 done; 2 a bad config, locomotion checkpoint or a checkpoint that cannot be resumed; 3 the training
+diverged (NaN/inf): the last good checkpoint is kept and no behaviour_final.pt written.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import math
-import random
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from meped_rl.behaviours.env import PRIVILEGED_KEYS, BehaviourEnv, check_command_box
 from meped_rl.behaviours.policy import KEY_SETS, make_behaviour_actor, save_behaviour
-from meped_rl.behaviours.training import builder_config, evaluate, loss_scalars, run_training, update_round
+from meped_rl.behaviours.training import (
+    CHECKPOINT_EVERY,
+    RESUME,
+    TD3_CRITIC,
+    TD3_OPTIM,
+    check_sections,
+    run_kind,
+    run_training,
+    start_run,
+    train_behaviour,
+)
 from meped_rl.envs.arena import OBSTACLE_REWARD_TERMS
 from meped_rl.envs.seeds import MAX_RUN_SEED, SELECTION_SEEDS, check_training_seeds
 from meped_rl.modules.critic import CriticConfig, make_critic
 from meped_rl.training.config import Config, ConfigError, Field, load_config
 from meped_rl.training.console import quiet_libraries
-from meped_rl.training.ddpg import (
-    NonFiniteLossError,
-    make_collector,
-    make_exploration,
-    make_logger,
-    make_loss,
-    make_optimizers,
-    make_replay_buffer,
-)
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "train_behaviour.yaml"
 _pos = Field(float, gt=0.0)
@@ -78,6 +82,7 @@ SCHEMA: dict[str, Any] = {
     "behaviour": Field(str, choices=("obstacles", "search")),
     "seed": Field(int, low=0, high=MAX_RUN_SEED),
     "threads": Field(int, low=1, high=256),
+    "resume": RESUME,
     "env": {
         "variant": Field(str, choices=("simplified", "meped")),
         "num_envs": Field(int, low=1, high=1024),
@@ -93,7 +98,7 @@ SCHEMA: dict[str, Any] = {
     "locomotion": {"checkpoint": Field(str)},
     "actor": {"hidden": _widths, "prior": Field(str, choices=("homing", "none")),
               "inputs": Field(str, choices=tuple(KEY_SETS), help="the actor's observation keys (policy.KEY_SETS)")},
-    "critic": {"mlp_hidden": _widths},
+    "critic": {"mlp_hidden": _widths, **TD3_CRITIC},
     "exploration": {
         "kind": Field(str, choices=("gaussian", "ou")), "sigma_init": Field(float, low=0.0),
         "sigma_end": Field(float, low=0.0), "annealing_iterations": Field(int, low=1), "ou_theta": _pos,
@@ -109,9 +114,13 @@ SCHEMA: dict[str, Any] = {
         "tau": Field(float, gt=0.0, high=1.0), "max_grad_norm": _pos,
         "loss_function": Field(str, choices=("l2", "smooth_l1", "l1")), "critic_warmup_updates": Field(int, low=0),
         "compile": Field(bool, help="torch.compile the update's losses (ddpg.update)"),
+        "bc_weight": Field(float, low=0.0, help="weight of the squared distance to the initial actor's actions"),
+        **TD3_OPTIM,
     },
-    "logger": {"eval_every": Field(int, low=1), "eval_episodes": Field(int, low=1, high=256), "progress": Field(bool)},
+    "logger": {"eval_every": Field(int, low=1), "eval_episodes": Field(int, low=1, high=256), "progress": Field(bool),
+               "checkpoint_every": CHECKPOINT_EVERY},
 }
+RUN = run_kind("train_behaviour", SCHEMA)
 
 
 def check_config(cfg: Config) -> None:
@@ -120,10 +129,7 @@ def check_config(cfg: Config) -> None:
         raise ValueError("behaviour=search is not trained by this recipe: the camera search has its own, "
                          "recipes/train_search.py; train behaviour=obstacles here")
     check_command_box(cfg.env.command_low, cfg.env.command_high)
-    if cfg.exploration.sigma_end > cfg.exploration.sigma_init:
-        raise ValueError("config key 'exploration.sigma_end' must be <= exploration.sigma_init")
-    if cfg.replay_buffer.size < cfg.optim.batch_size:
-        raise ValueError("config key 'replay_buffer.size' must be >= optim.batch_size")
+    check_sections(cfg)
     check_training_seeds(cfg.seed, cfg.env.num_envs)
     check_training_seeds(cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes)
 
@@ -140,91 +146,36 @@ def make_behaviour_env(cfg: Config, seed: int, num_envs: int, selection: bool = 
 
 
 def train(cfg: Config, out: Path) -> dict[str, Any]:
-    """The training loop; returns the summary written to ``out/summary.json``."""
-    torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    random.seed(cfg.seed)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    """The training run (:func:`meped_rl.behaviours.training.train_behaviour`); returns the summary written to
+    ``out/summary.json``."""
+    resume_from = start_run(cfg, out, RUN)
+    start = time.perf_counter()
     env = make_behaviour_env(cfg, cfg.seed, cfg.env.num_envs)
     eval_env = make_behaviour_env(cfg, cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes, selection=True)
-    bcfg = builder_config(cfg, env.episode_steps)
     actor = make_behaviour_actor(env.observation_spec, cfg.actor.hidden, prior=cfg.actor.prior == "homing",
                                  keys=KEY_SETS[cfg.actor.inputs])
-    critic = make_critic(env, CriticConfig(kind="mlp", mlp_hidden=tuple(cfg.critic.mlp_hidden)),
+    critic = make_critic(env, CriticConfig(kind="mlp", mlp_hidden=tuple(cfg.critic.mlp_hidden), twin=cfg.critic.twin),
                          state_keys=[*actor.in_keys, *PRIVILEGED_KEYS])
-    policy = make_exploration(cfg.exploration, actor, env.action_spec)
-    noise = policy[-1]
-    loss, target_updater = make_loss(cfg.optim, actor, critic)
-    optimizers = make_optimizers(cfg.optim, loss)
-    replay = make_replay_buffer(bcfg.replay_buffer, cfg.optim.batch_size)
-    collector = make_collector(bcfg, lambda worker: env, policy, env=env)
-    logger = make_logger("csv", out / "logs", exp_name="behaviour")
     meta = {"hold_steps": cfg.env.hold_steps, "command_low": cfg.env.command_low,
             "command_high": cfg.env.command_high, "locomotion": cfg.locomotion.checkpoint}
-    counters = {"iteration": 0, "frames": 0, "updates": 0}
-    best: tuple[float, ...] = (-math.inf,)
-    status, start = "done", time.perf_counter()
-    timings = {"collect": 0.0, "update": 0.0, "eval": 0.0}
 
-    def select() -> None:
-        nonlocal best
-        tick = time.perf_counter()
-        summary = evaluate(eval_env, actor, cfg.seed + SELECTION_SEEDS) | counters
-        summary["wall_time_s"] = time.perf_counter() - start
-        with open(out / "eval.jsonl", "a") as f:
-            f.write(json.dumps(summary) + "\n")
-        score = (summary["success_rate"], summary["return"])
-        if score > best:
-            best = score
-            save_behaviour(out / "behaviour_best.pt", actor, metrics=summary, **meta)
-        if cfg.logger.progress:
-            print(json.dumps(summary), flush=True)
-        timings["eval"] += time.perf_counter() - tick
-
-    select()
-    tick = time.perf_counter()
-    for batch in collector:
-        timings["collect"] += time.perf_counter() - tick
-        counters["iteration"] += 1
-        counters["frames"] += batch.numel()
-        flat = batch.reshape(-1)
-        replay.extend(flat)
-        nxt = flat["next"]
+    def batch_scalars(batch: Any) -> dict[str, float]:
+        nxt = batch.reshape(-1)["next"]
         scalars = {"train/reward": float(nxt["reward"].mean()), "train/success": float(nxt["success"].sum()),
-                   "train/collision_steps": float(nxt["collision"].sum()), "train/sigma": float(noise.sigma),
+                   "train/collision_steps": float(nxt["collision"].sum()),
                    "train/ends_at_contact": float(env.collision_ends_episode)}
-        scalars |= {f"train/{k}": float(nxt["reward_terms", k].mean()) for k in OBSTACLE_REWARD_TERMS}
-        tick = time.perf_counter()
-        try:
-            losses = update_round(cfg, loss, replay, optimizers, target_updater, counters, batch.numel())
-            if losses:
-                collector.update_policy_weights_()
-        except NonFiniteLossError as err:
-            status = f"stopped: {err}"
-            print(f"train_behaviour: {status}", file=sys.stderr)
-            break
-        timings["update"] += time.perf_counter() - tick
-        noise.step()
+        return scalars | {f"train/{k}": float(nxt["reward_terms", k].mean()) for k in OBSTACLE_REWARD_TERMS}
+
+    def curriculum(counters: dict[str, Any]) -> None:
         if counters["frames"] >= cfg.env.contact_curriculum * cfg.collector.total_frames:
             env.collision_ends_episode = False  # the next iteration's episodes run on after contacts
-        scalars |= loss_scalars(losses)
-        for key, value in scalars.items():
-            logger.log_scalar(key, value, step=counters["frames"])
-        finished = counters["frames"] >= cfg.collector.total_frames
-        if counters["iteration"] % cfg.logger.eval_every == 0 or finished:
-            select()
-        if finished:
-            break
-        tick = time.perf_counter()
-    collector.shutdown()
-    eval_env.close()
-    if status == "done":
-        save_behaviour(out / "behaviour_final.pt", actor, metrics=dict(counters), **meta)
-    result = {"status": status, **counters, "best": list(best), "wall_time_s": time.perf_counter() - start,
-              "timings_s": timings}
-    (out / "summary.json").write_text(json.dumps(result, indent=2))
-    return result
+
+    return train_behaviour(
+        cfg, out, RUN, env=env, eval_env=eval_env, actor=actor, critic=critic, resume_from=resume_from,
+        score=lambda row: (row["success_rate"], row["return"]),
+        save=lambda path, metrics: save_behaviour(path, actor, metrics=metrics, **meta),
+        best_name="behaviour_best.pt", final_name="behaviour_final.pt", batch_scalars=batch_scalars,
+        exp_name="behaviour", start=start, after_iteration=curriculum)
 
 
 def main(argv: list[str] | None = None) -> int:

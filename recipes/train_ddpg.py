@@ -6,6 +6,9 @@
     .venv/bin/python recipes/train_ddpg.py run=test collector.total_frames=16000 critic.kind=mlp
     .venv/bin/python recipes/train_ddpg.py run=test resume=true # continue from the last checkpoint
 
+The loop is the package's off-policy loop (``meped_rl.training.loop``, driven by ``meped_rl.training.ddpg_run``),
+the one the behaviour recipes run too.
+
 Writes outputs/<run>/ddpg/: logs/ (CSV scalars), checkpoint/ (everything to resume), actor_final.pt and
 actor_best.pt (the DNN-CPG core, loadable like a pre-training checkpoint), eval.jsonl (the periodic
 deterministic evaluations at the commands paired from ``logger.eval_speeds`` and ``eval_yaw_rates``; the first, at

@@ -15,9 +15,11 @@ then DDPG of the search behaviour over the frozen locomotion DNN-CPG.
    time since the last sighting, the range and action histories and the gyro), the critic an MLP on the
    same keys, the privileged ``object_privileged`` (the ball's bearing, distance, visibility) and the
    action. Exploration, collector, ``DDPGLoss``, soft target update, optimisers and the update step are the
-   locomotion recipe's builders (``meped_rl.training.ddpg``), through ``meped_rl.behaviours.training``'s
-   ``builder_config`` and model-selection ``evaluate``; the replay buffer keeps no pixels (the detector is
-   frozen: its output is what the actor reads). The prior alone is the model selection's iteration 0.
+   locomotion recipe's builders (``meped_rl.training.ddpg``) and the loop its off-policy loop
+   (``meped_rl.training.loop``), through ``meped_rl.behaviours.training.train_behaviour`` and its model-selection
+   ``evaluate``: DDPG by default, TD3 with ``critic.twin``, ``optim.policy_delay``, ``optim.target_noise``; the
+   replay buffer keeps no pixels (the detector is frozen: its output is what the actor reads). The prior alone
+   is the model selection's iteration 0.
 
 **[choose] An anchor to the prior** (``optim.bc_weight``, the locomotion recipe's behaviour-cloning term:
 ``weight x`` the mean squared difference between the actor's actions and the untrained actor's -- the prior's
@@ -30,7 +32,11 @@ detector's frames ``seed + DETECTOR_SEEDS + i`` (validation ``+ 1000``), the mod
 SELECTION_SEEDS + k``; the 50 evaluation layouts stay unseen.
 
 Writes outputs/<run>/behaviour/search/: detector.pt, detector.json, logs/ (CSV scalars), eval.jsonl,
-search_best.pt, search_final.pt (``meped_rl.behaviours.search.load_search``), summary.json, config.json.
+search_best.pt, search_final.pt (``meped_rl.behaviours.search.load_search``), checkpoint/ (everything to resume,
+every ``logger.checkpoint_every`` updates and at the end), summary.json, config.json. ``resume=true`` continues
+the DDPG stage from the newest complete checkpoint with the same config (as ``recipes/train_behaviour.py``), with
+the detector this run trained (``detector.pt``; or ``detector.checkpoint``), the same numbers as an uninterrupted
+run.
 Exit status 0 done; 2 a bad config or checkpoint; 3 the training diverged (NaN/inf).
 """
 
@@ -38,14 +44,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import random
 import sys
 import time
 from pathlib import Path
 from typing import Any
-
-import torch
 
 import meped_rl.behaviours  # noqa: F401 -- first: it selects headless EGL rendering before mujoco is imported
 from meped_rl.behaviours.env import check_command_box
@@ -61,7 +63,17 @@ from meped_rl.behaviours.search import (
     save_search,
     train_detector,
 )
-from meped_rl.behaviours.training import builder_config, evaluate, loss_scalars, run_training, update_round
+from meped_rl.behaviours.training import (
+    CHECKPOINT_EVERY,
+    RESUME,
+    TD3_CRITIC,
+    TD3_OPTIM,
+    check_sections,
+    run_kind,
+    run_training,
+    start_run,
+    train_behaviour,
+)
 from meped_rl.envs.arena import REWARD_TERMS
 from meped_rl.envs.seeds import (
     DETECTOR_SEEDS,
@@ -73,16 +85,6 @@ from meped_rl.envs.seeds import (
 from meped_rl.modules.critic import CriticConfig, make_critic
 from meped_rl.training.config import Config, ConfigError, Field, load_config
 from meped_rl.training.console import quiet_libraries
-from meped_rl.training.ddpg import (
-    BehaviourCloning,
-    NonFiniteLossError,
-    make_collector,
-    make_exploration,
-    make_logger,
-    make_loss,
-    make_optimizers,
-    make_replay_buffer,
-)
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "train_search.yaml"
 _pos = Field(float, gt=0.0)
@@ -93,6 +95,7 @@ SCHEMA: dict[str, Any] = {
     "run": Field(str),
     "seed": Field(int, low=0, high=MAX_RUN_SEED),
     "threads": Field(int, low=1, high=256),
+    "resume": RESUME,
     "env": {
         "variant": Field(str, choices=("simplified", "meped")),
         "num_envs": Field(int, low=1, high=1024),
@@ -111,7 +114,7 @@ SCHEMA: dict[str, Any] = {
         "embedding": Field(int, low=1, high=1024),
     },
     "actor": {"hidden": _widths, "prior": Field(str, choices=("search", "none"))},
-    "critic": {"mlp_hidden": _widths},
+    "critic": {"mlp_hidden": _widths, **TD3_CRITIC},
     "exploration": {
         "kind": Field(str, choices=("gaussian", "ou")), "sigma_init": Field(float, low=0.0),
         "sigma_end": Field(float, low=0.0), "annealing_iterations": Field(int, low=1), "ou_theta": _pos,
@@ -128,18 +131,18 @@ SCHEMA: dict[str, Any] = {
         "loss_function": Field(str, choices=("l2", "smooth_l1", "l1")), "critic_warmup_updates": Field(int, low=0),
         "compile": Field(bool, help="torch.compile the update's losses (ddpg.update)"),
         "bc_weight": Field(float, low=0.0, help="weight of the squared distance to the initial actor's actions"),
+        **TD3_OPTIM,
     },
-    "logger": {"eval_every": Field(int, low=1), "eval_episodes": Field(int, low=1, high=256), "progress": Field(bool)},
+    "logger": {"eval_every": Field(int, low=1), "eval_episodes": Field(int, low=1, high=256), "progress": Field(bool),
+               "checkpoint_every": CHECKPOINT_EVERY},
 }
+RUN = run_kind("train_search", SCHEMA)
 
 
 def check_config(cfg: Config) -> None:
     """Cross-key checks (``ValueError`` naming the keys), the training seeds among them."""
     check_command_box(cfg.env.command_low, cfg.env.command_high)
-    if cfg.exploration.sigma_end > cfg.exploration.sigma_init:
-        raise ValueError("config key 'exploration.sigma_end' must be <= exploration.sigma_init")
-    if cfg.replay_buffer.size < cfg.optim.batch_size:
-        raise ValueError("config key 'replay_buffer.size' must be >= optim.batch_size")
+    check_sections(cfg)
     check_training_seeds(cfg.seed, cfg.env.num_envs)
     check_training_seeds(cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes)
     check_training_seeds(cfg.seed + DETECTOR_SEEDS, cfg.detector.robots + DETECTOR_VALIDATION_OFFSET)
@@ -155,12 +158,14 @@ def make_search_env(cfg: Config, detector: Any, seed: int, num_envs: int) -> Sea
                      collision_ends_episode=e.collision_ends_episode, threads=1)
 
 
-def fit_detector(cfg: Config, out: Path) -> Path:
-    """Stage 1 (module docstring): the detector's checkpoint path (``detector.checkpoint`` or a new one)."""
+def fit_detector(cfg: Config, out: Path, resume: bool = False) -> Path:
+    """Stage 1 (module docstring): the detector's checkpoint path (``detector.checkpoint``, the one this run
+    trained when it ``resume``-s, or a new one)."""
     d = cfg.detector
-    if d.checkpoint:
-        load_detector(d.checkpoint)  # fails early, naming the file
-        return Path(d.checkpoint)
+    if d.checkpoint or resume:
+        path = Path(d.checkpoint or out / "detector.pt")
+        load_detector(path)  # fails early, naming the file
+        return path
     tick = time.perf_counter()
     seed = cfg.seed + DETECTOR_SEEDS
     pixels, labels = collect_frames(cfg.locomotion.checkpoint, d.robots, d.steps, seed, cfg.env.variant,
@@ -181,93 +186,36 @@ def fit_detector(cfg: Config, out: Path) -> Path:
 
 
 def train(cfg: Config, out: Path) -> dict[str, Any]:
-    """Both stages; returns the summary written to ``out/summary.json``."""
-    torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    random.seed(cfg.seed)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    """Both stages (the second: :func:`meped_rl.behaviours.training.train_behaviour`); returns the summary written
+    to ``out/summary.json``."""
+    resume_from = start_run(cfg, out, RUN)
     start = time.perf_counter()
-    detector_path = fit_detector(cfg, out)
+    detector_path = fit_detector(cfg, out, resume=resume_from is not None)
     detector_s = time.perf_counter() - start
     detector = load_detector(detector_path)
     env = make_search_env(cfg, detector, cfg.seed, cfg.env.num_envs)
     eval_env = make_search_env(cfg, detector, cfg.seed + SELECTION_SEEDS, cfg.logger.eval_episodes)
-    bcfg = builder_config(cfg, env.episode_steps)
     actor = make_search_actor(cfg.actor.hidden, prior=cfg.actor.prior == "search")
-    critic = make_critic(env, CriticConfig(kind="mlp", mlp_hidden=tuple(cfg.critic.mlp_hidden)),
+    critic = make_critic(env, CriticConfig(kind="mlp", mlp_hidden=tuple(cfg.critic.mlp_hidden), twin=cfg.critic.twin),
                          state_keys=[*ACTOR_KEYS, *PRIVILEGED_KEYS])
-    policy = make_exploration(cfg.exploration, actor, env.action_spec)
-    noise = policy[-1]
-    loss, target_updater = make_loss(cfg.optim, actor, critic)
-    optimizers = make_optimizers(cfg.optim, loss)
-    anchor = BehaviourCloning(actor, cfg.optim.bc_weight) if cfg.optim.bc_weight > 0 else None  # the prior's actions
-    replay = make_replay_buffer(bcfg.replay_buffer, cfg.optim.batch_size)
-    collector = make_collector(bcfg, lambda worker: env, policy, env=env)
-    logger = make_logger("csv", out / "logs", exp_name="search")
     meta = {"detector": str(detector_path), "hold_steps": cfg.env.hold_steps, "command_low": cfg.env.command_low,
             "command_high": cfg.env.command_high, "locomotion": cfg.locomotion.checkpoint}
-    counters = {"iteration": 0, "frames": 0, "updates": 0}
-    best: tuple[float, ...] = (-math.inf,)
-    status = "done"
-    timings = {"detector": detector_s, "collect": 0.0, "update": 0.0, "eval": 0.0}
 
-    def select() -> None:
-        nonlocal best
-        tick = time.perf_counter()
-        summary = evaluate(eval_env, actor, cfg.seed + SELECTION_SEEDS) | counters
-        summary["wall_time_s"] = time.perf_counter() - start
-        with open(out / "eval.jsonl", "a") as f:
-            f.write(json.dumps(summary) + "\n")
-        score = (summary["success_rate"], -summary["collision_steps_per_episode"], summary["return"])
-        if score > best:
-            best = score
-            save_search(out / "search_best.pt", actor, metrics=summary, **meta)
-        if cfg.logger.progress:
-            print(json.dumps(summary), flush=True)
-        timings["eval"] += time.perf_counter() - tick
+    def transitions(batch: Any) -> Any:
+        return batch.reshape(-1).exclude("pixels", ("next", "pixels"))  # the actor reads the detector's output
 
-    select()
-    tick = time.perf_counter()
-    for batch in collector:
-        timings["collect"] += time.perf_counter() - tick
-        counters["iteration"] += 1
-        counters["frames"] += batch.numel()
-        flat = batch.reshape(-1).exclude("pixels", ("next", "pixels"))  # the actor reads the detector's output
-        replay.extend(flat)
-        nxt = flat["next"]
+    def batch_scalars(batch: Any) -> dict[str, float]:
+        nxt = batch.reshape(-1)["next"]
         scalars = {"train/reward": float(nxt["reward"].mean()), "train/success": float(nxt["success"].sum()),
-                   "train/collision_steps": float(nxt["collision"].sum()), "train/sigma": float(noise.sigma)}
-        scalars |= {f"train/{k}": float(nxt["reward_terms", k].mean()) for k in REWARD_TERMS}
-        tick = time.perf_counter()
-        try:
-            losses = update_round(cfg, loss, replay, optimizers, target_updater, counters,
-                                                  batch.numel(), behaviour_cloning=anchor)
-            if losses:
-                collector.update_policy_weights_()
-        except NonFiniteLossError as err:
-            status = f"stopped: {err}"
-            print(f"train_search: {status}", file=sys.stderr)
-            break
-        timings["update"] += time.perf_counter() - tick
-        noise.step()
-        scalars |= loss_scalars(losses)
-        for key, value in scalars.items():
-            logger.log_scalar(key, value, step=counters["frames"])
-        finished = counters["frames"] >= cfg.collector.total_frames
-        if counters["iteration"] % cfg.logger.eval_every == 0 or finished:
-            select()
-        if finished:
-            break
-        tick = time.perf_counter()
-    collector.shutdown()
-    eval_env.close()
-    if status == "done":
-        save_search(out / "search_final.pt", actor, metrics=dict(counters), **meta)
-    result = {"status": status, **counters, "best": list(best), "wall_time_s": time.perf_counter() - start,
-              "timings_s": timings}
-    (out / "summary.json").write_text(json.dumps(result, indent=2))
-    return result
+                   "train/collision_steps": float(nxt["collision"].sum())}
+        return scalars | {f"train/{k}": float(nxt["reward_terms", k].mean()) for k in REWARD_TERMS}
+
+    return train_behaviour(
+        cfg, out, RUN, env=env, eval_env=eval_env, actor=actor, critic=critic, resume_from=resume_from,
+        score=lambda row: (row["success_rate"], -row["collision_steps_per_episode"], row["return"]),
+        save=lambda path, metrics: save_search(path, actor, metrics=metrics, **meta),
+        best_name="search_best.pt", final_name="search_final.pt", batch_scalars=batch_scalars, exp_name="search",
+        start=start, transitions=transitions, timings={"detector": detector_s})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,9 +1,11 @@
-"""Helpers the recipe tests share: load a recipe script as a module, the DDPG recipe's tiny settings, and a
-pre-training checkpoint with forged action bounds (every loader of one must refuse it)."""
+"""Helpers the recipe tests share: load a recipe script as a module, the DDPG recipe's tiny settings, a
+pre-training checkpoint with forged action bounds (every loader of one must refuse it), and the comparison of an
+uninterrupted training run with a stopped and resumed one."""
 
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 from types import ModuleType
 
@@ -43,3 +45,32 @@ def forge_action_bounds(source: Path, dest: Path, scale: float = 1.0, shift: flo
     state["action_half_range"] = scale * state["action_half_range"]
     torch.save(payload, dest)
     return dest
+
+
+def assert_same_run(full: Path, split: Path, actors: tuple[str, ...]) -> None:
+    """The training outputs ``full`` (an uninterrupted run) and ``split`` (stopped, then resumed) hold the same
+    evaluation rows (wall times aside), the same ``actors`` files' tensors, and checkpoints of the same weights,
+    optimiser states and replay buffer (trajectory ids aside: the collector numbers them anew on resume)."""
+    def rows(out: Path) -> list[dict]:
+        return [{k: v for k, v in json.loads(line).items() if k != "wall_time_s"}
+                for line in (out / "eval.jsonl").read_text().splitlines()]
+
+    assert rows(full) == rows(split)
+    for name in actors:
+        a = torch.load(full / name, weights_only=True)["state_dict"]
+        b = torch.load(split / name, weights_only=True)["state_dict"]
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
+    a, b = (torch.load(out / "checkpoint" / "state.pt", weights_only=True) for out in (full, split))
+    assert {k: a["counters"][k] for k in ("iteration", "frames", "updates", "best_score")} == \
+        {k: b["counters"][k] for k in ("iteration", "frames", "updates", "best_score")}
+    for name, state in a["modules"].items():
+        assert state.keys() == b["modules"][name].keys()
+        assert all(torch.equal(state[k], b["modules"][name][k]) for k in state), name
+    for name, opt in a["optimizers"].items():
+        for i, entry in opt["state"].items():
+            for k, v in entry.items():
+                assert torch.equal(torch.as_tensor(v), torch.as_tensor(b["optimizers"][name]["state"][i][k])), (name, k)
+    ra, rb = (torch.load(out / "checkpoint" / "replay.pt", weights_only=True)["columns"] for out in (full, split))
+    assert ra.keys() == rb.keys()
+    for key in ra.keys() - {"collector/traj_ids"}:
+        assert torch.equal(ra[key], rb[key]), key

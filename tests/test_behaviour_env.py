@@ -41,7 +41,7 @@ from meped_rl.envs.seeds import EVALUATION_SEEDS, TRAINING_SEEDS
 from meped_rl.envs.torchrl_env import MePedEnv
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
 from meped_rl.training.ddpg import export_actor
-from tests.recipe_helpers import forge_action_bounds, load_recipe
+from tests.recipe_helpers import assert_same_run, forge_action_bounds, load_recipe
 
 LOW, HIGH = np.array([0.0, -0.5]), np.array([0.1, 0.5])
 
@@ -184,6 +184,29 @@ def test_training_refuses_evaluation_seeds_and_draws_only_training_seeds(tmp_pat
 TINY = ["run=t", "env.num_envs=2", "env.seconds=0.6", "collector.total_frames=9", "collector.warmup_frames=3",
         "optim.batch_size=4", "optim.critic_warmup_updates=2", "logger.eval_every=1", "logger.eval_episodes=2",
         "actor.hidden=[8]", "critic.mlp_hidden=[8]", "replay_buffer.size=100", "optim.compile=false"]
+
+
+@pytest.mark.parametrize("td3", [(), ("critic.twin=true", "optim.policy_delay=2", "optim.target_noise=0.1",
+                                          "optim.bc_weight=1.0")], ids=["ddpg", "td3-bc"])
+def test_a_stopped_and_resumed_behaviour_training_is_the_uninterrupted_one(tmp_path, capsys, locomotion_checkpoint,
+                                                                             td3):
+    """4 iterations straight, or 2 then a resume to 4: the same rows, weights, optimisers and replay buffer; the
+    contact curriculum (off after the first iteration) is restored from the counters."""
+    recipe = load_recipe("train_behaviour")
+    args = ["--out", str(tmp_path), *TINY, "logger.eval_every=2", "env.contact_curriculum=0.0", *td3,
+            f"locomotion.checkpoint={locomotion_checkpoint}"]
+    assert recipe.main([*args, "run=full", "collector.total_frames=24"]) == 0
+    assert recipe.main([*args, "run=split", "collector.total_frames=12"]) == 0
+    assert recipe.main([*args, "run=split", "collector.total_frames=24", "resume=true"]) == 0
+    assert "resumed from" in capsys.readouterr().out
+    full, split = (tmp_path / run / "behaviour" / "obstacles" for run in ("full", "split"))
+    assert_same_run(full, split, ("behaviour_best.pt", "behaviour_final.pt"))
+    flags = (split / "logs" / "behaviour" / "scalars" / "train" / "ends_at_contact.csv").read_text().split()
+    assert [float(line.split(",")[1]) for line in flags] == [1.0, 0.0, 0.0, 0.0]
+    assert recipe.main([*args, "run=split", "collector.total_frames=24", "resume=true"]) == 2  # nothing left
+    assert "nothing left to do" in capsys.readouterr().err
+    assert recipe.main([*args, "run=split", "collector.total_frames=36", "resume=true", "optim.gamma=0.5"]) == 2
+    assert "optim.gamma" in capsys.readouterr().err
 
 
 def test_tiny_training_run_writes_a_behaviour_the_evaluation_runs(tmp_path, capsys, locomotion_checkpoint):

@@ -148,10 +148,10 @@ def test_a_twin_critic_checkpoint_does_not_load_into_a_single_critic(tmp_path):
 
 
 def test_nan_loss_stops_with_a_message_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
-    from meped_rl.training import ddpg_run
+    from meped_rl.training import ddpg_run, loop
 
     recipe = load_recipe("train_ddpg")
-    real_update = ddpg_run.update
+    real_update = loop.update
     calls = {"n": 0}
 
     def failing_update(*args, **kwargs):
@@ -160,7 +160,7 @@ def test_nan_loss_stops_with_a_message_and_keeps_the_last_good_checkpoint(tmp_pa
             raise ddpg_run.NonFiniteLossError("non-finite DDPG loss: loss_value=nan")
         return real_update(*args, **kwargs)
 
-    monkeypatch.setattr(ddpg_run, "update", failing_update)  # the loop the recipe runs
+    monkeypatch.setattr(loop, "update", failing_update)  # the loop the recipe runs
     cfg = _cfg(recipe, "collector.total_frames=80", "collector.warmup_frames=0")
     result = recipe.train(cfg, tmp_path)
     assert result["status"].startswith("stopped: non-finite DDPG loss")

@@ -19,6 +19,7 @@ from meped_rl.training.ddpg import (
     add_policy_transforms,
     as_slices,
     check_consistency,
+    frames_per_batch,
     make_actor,
     make_base_env,
     make_collector,
@@ -66,7 +67,7 @@ def test_builders_train_on_a_dm_control_suite_task(kind):
     loss, target_updater = make_loss(cfg.optim, actor, critic)
     optimizers = make_optimizers(cfg.optim, loss)
     replay = make_replay_buffer(cfg.replay_buffer, cfg.optim.batch_size)
-    collector = make_collector(cfg, lambda w: env, policy, env=env)
+    collector = make_collector(cfg.collector, frames_per_batch(cfg), lambda w: env, policy, env=env)
     actor_before, critic_before = _flat_params(actor), _flat_params(critic)
     for i, batch in enumerate(collector):
         assert batch.shape == (20,) and HISTORY_KEY in batch.keys() and STATE_KEY in batch.keys(True)
@@ -134,7 +135,7 @@ def test_builders_wire_the_real_env_and_carry_the_cpg_state():
     add_policy_transforms(env, actor, cfg.critic.history)
     critic = make_ddpg_critic(cfg.critic, env)
     policy = make_exploration(cfg.exploration, actor, env.action_spec)
-    collector = make_collector(cfg, lambda w: env, policy, env=env)
+    collector = make_collector(cfg.collector, frames_per_batch(cfg), lambda w: env, policy, env=env)
     batch = next(iter(collector))
     collector.shutdown()
     assert batch.shape == (2, 12)

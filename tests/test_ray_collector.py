@@ -50,7 +50,7 @@ def test_ray_collector_gathers_from_two_workers_and_takes_new_weights(local_clus
     add_policy_transforms(env, actor, cfg.critic.history)
     policy = make_exploration(cfg.exploration, actor, env.action_spec)
     env_factory = lambda w: make_train_env(cfg, actor, w)  # noqa: E731 (pickled by Ray's cloudpickle)
-    collector = make_collector(cfg, env_factory, policy)
+    collector = make_collector(cfg.collector, frames_per_batch(cfg), env_factory, policy)
     try:
         assert type(collector).__name__ == "RayCollector"
         batches = iter(collector)
@@ -82,4 +82,4 @@ def test_ray_backend_without_ray_names_the_extra(monkeypatch):
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
     cfg = load_config(CONFIG, SCHEMA, TINY)
     with pytest.raises(ImportError, match="distributed"):
-        make_collector(cfg, lambda w: None, None)
+        make_collector(cfg.collector, frames_per_batch(cfg), lambda w: None, None)

@@ -37,7 +37,7 @@ from meped_rl.envs.arena import OBSTACLE_POOL, Layout, apply_layout, body_frame_
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
 from meped_rl.modules.encoders import SpatialSoftmax, VisionEncoder
 from meped_rl.training.ddpg import export_actor
-from tests.recipe_helpers import load_recipe
+from tests.recipe_helpers import assert_same_run, load_recipe
 
 LOW, HIGH = np.array([0.0, -0.5]), np.array([0.1, 0.5])
 NONE = np.tile([100.0, 100.0, 0.0], (len(OBSTACLE_POOL), 1))
@@ -241,6 +241,22 @@ TINY = ["run=t", "env.num_envs=2", "env.seconds=1.0", "detector.robots=2", "dete
         "detector.embedding=4", "actor.hidden=[8]", "critic.mlp_hidden=[8]", "collector.total_frames=20",
         "collector.warmup_frames=10", "optim.batch_size=8", "optim.utd_ratio=0.1", "optim.critic_warmup_updates=1",
         "replay_buffer.size=200", "logger.eval_every=1", "logger.eval_episodes=1", "logger.progress=false"]
+
+
+def test_a_stopped_and_resumed_search_training_is_the_uninterrupted_one(tmp_path, capsys, core):
+    """4 iterations straight, or 2 then a resume to 4 (with the detector the first part trained): the same rows,
+    weights, optimisers and replay buffer."""
+    locomotion = export_actor(tmp_path / "loco.pt", DNNCPGActor(core))
+    recipe = load_recipe("train_search")
+    args = ["--out", str(tmp_path), *TINY, "logger.eval_every=2", f"locomotion.checkpoint={locomotion}"]
+    assert recipe.main([*args, "run=full", "collector.total_frames=40"]) == 0
+    assert recipe.main([*args, "run=split", "collector.total_frames=20"]) == 0
+    detector = (tmp_path / "split" / "behaviour" / "search" / "detector.pt").read_bytes()
+    assert recipe.main([*args, "run=split", "collector.total_frames=40", "resume=true"]) == 0
+    assert "resumed from" in capsys.readouterr().out
+    full, split = (tmp_path / run / "behaviour" / "search" for run in ("full", "split"))
+    assert (split / "detector.pt").read_bytes() == detector  # not trained again
+    assert_same_run(full, split, ("search_best.pt", "search_final.pt"))
 
 
 @pytest.mark.slow

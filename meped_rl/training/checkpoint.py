@@ -1,5 +1,5 @@
-"""DDPG training checkpoints: everything needed to resume (docs/ARCHITECTURE.md, "Replay"), in formats that cannot
-execute code, checked before use.
+"""Off-policy training checkpoints (:mod:`meped_rl.training.loop`): everything needed to resume
+(docs/ARCHITECTURE.md, "Replay"), in formats that cannot execute code, checked before use.
 
 A checkpoint (format :data:`FORMAT`) is a directory::
 
@@ -35,7 +35,11 @@ cannot change the learning rate, betas or weight decay the run trains with.
 Resuming is allowed only with the config that wrote the checkpoint, except the keys of
 :data:`RESUMABLE_KEYS` (:func:`check_resumable`).
 
-Env RNG states are those of each dm-control task (``task.random``) of a single-process env; with
+Which recipe's config a checkpoint holds, and how its counters follow from that config, is a :class:`RunKind`:
+:data:`DDPG_RUN` (``recipes/train_ddpg.py``, the default of every reader here) or a behaviour recipe's.
+
+Env RNG states are those of each dm-control task (``task.random``) of a single-process env (of the MePed env
+a behaviour env steps, its ``inner``); with
 TorchRL's multi-process collector the envs live in other processes, their states are not captured
 and a resumed run re-seeds them (``seed + iteration``): it continues correctly but not bit-for-bit.
 """
@@ -48,7 +52,8 @@ import math
 import os
 import random
 import shutil
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +74,7 @@ MODULES = ("loss", "noise", "bc_reference")
 OPTIMIZERS = ("actor", "critic")
 
 #: Config keys added to the recipe after checkpoints of this format were first written, with the value those
-#: checkpoints ran with (filled in where absent, so they still resume): TD3's options (issue 10) as DDPG's.
+#: checkpoints ran with (filled in where absent, so they still resume): TD3's options as DDPG's.
 ADDED_KEYS: dict[tuple[str, str], Any] = {("critic", "twin"): False, ("optim", "policy_delay"): 1,
                                           ("optim", "target_noise"): 0.0, ("optim", "noise_clip"): 0.1}
 
@@ -82,6 +87,53 @@ RESUMABLE_KEYS = frozenset({"run", "resume", "threads", "collector.total_frames"
 
 class CheckpointError(ValueError):
     """A missing, corrupt, incomplete or foreign checkpoint (the message says which file or field and why)."""
+
+
+def _check_ddpg_counters(counters: Mapping[str, Any], where: str) -> None:
+    """The locomotion recipe's own counters: the model selection's baseline and the criterion's wall time."""
+    baseline = _mapping(counters["baseline"], where, "counters.baseline", ("stability", "cot"))
+    for key, value in baseline.items():
+        _float(value, where, f"counters.baseline.{key}")
+    if "criterion_wall_time_s" in counters:
+        crit = _float(counters["criterion_wall_time_s"], where, "counters.criterion_wall_time_s", low=0.0)
+        if crit > counters["wall_time_s"]:
+            raise _fail(where, "counters.criterion_wall_time_s",
+                        f"({crit}) must be <= counters.wall_time_s ({counters['wall_time_s']})")
+
+
+def _single_process(config: Mapping[str, Any]) -> bool:
+    collector = config["collector"]
+    return collector.get("backend", "local") == "local" and collector.get("num_workers", 1) == 1
+
+
+@dataclass(frozen=True)
+class RunKind:
+    """What the checkpoints of one training recipe are checked against.
+
+    ``name``: the recipe (in messages); ``schema``: its config schema (a stored config must validate);
+    ``frames_per_batch(config)``: the frames of one collector iteration of a (validated) config;
+    ``counters`` / ``optional_counters``: the recipe's own counters beyond the loop's (iteration, frames, updates,
+    checkpoint_updates, wall_time_s, best_score), checked by ``check_counters(counters, where)``;
+    ``added_keys``: config keys added after checkpoints were first written, with the value they ran with;
+    ``resumable_keys``: the keys a resumed run may change; ``single_process(config)``: whether the training env
+    steps in this process (its RNG states are then in the checkpoint).
+    """
+
+    name: str
+    schema: Mapping[str, Any]
+    frames_per_batch: Callable[[Mapping[str, Any]], int]
+    counters: tuple[str, ...] = ()
+    optional_counters: tuple[str, ...] = ()
+    check_counters: Callable[[Mapping[str, Any], str], None] | None = None
+    added_keys: Mapping[tuple[str, str], Any] = field(default_factory=dict)
+    resumable_keys: frozenset[str] = RESUMABLE_KEYS
+    single_process: Callable[[Mapping[str, Any]], bool] = _single_process
+
+
+#: The locomotion recipe's checkpoints (``recipes/train_ddpg.py``, :mod:`meped_rl.training.ddpg_run`).
+DDPG_RUN = RunKind("train_ddpg", SCHEMA, frames_per_batch, counters=("baseline",),
+                   optional_counters=("criterion_wall_time_s",), check_counters=_check_ddpg_counters,
+                   added_keys=ADDED_KEYS)
 
 
 # ---- RNG states as weights_only-loadable values ------------------------------------------------------
@@ -99,6 +151,7 @@ def _task_randoms(env: EnvBase) -> list[np.random.RandomState]:
     """Every RandomState a MePed env draws from (each robot's task RNG, then the observation noise's)."""
     from meped_rl.envs import MePedEnv
 
+    env = getattr(env, "inner", env)  # a behaviour env steps a MePed env of its own
     base = env.base_env if isinstance(env, TransformedEnv) else env
     if not isinstance(base, MePedEnv):
         raise TypeError(f"cannot find the task RNGs of a {type(base).__name__}: a MePed env is needed")
@@ -164,16 +217,17 @@ def _mapping(value: Any, where: str, field: str, required: tuple[str, ...] = (),
     return value
 
 
-def check_counters(counters: Any, config: Mapping[str, Any], where: str) -> None:
+def check_counters(counters: Any, config: Mapping[str, Any], where: str, kind: RunKind = DDPG_RUN) -> None:
     """The training counters against the (validated) config that wrote them.
 
-    A checkpoint is written after a complete collector iteration, each of exactly
-    :func:`~meped_rl.training.ddpg.frames_per_batch` frames, with at most ``max(1, round(fpb x utd))``
-    updates, and the run stops at the first iteration reaching ``collector.total_frames``.
+    A checkpoint is written after a complete collector iteration, each of exactly ``kind.frames_per_batch(config)``
+    frames, with at most ``max(1, round(fpb x utd))`` updates, and the run stops at the first iteration reaching
+    ``collector.total_frames``. ``best_score`` is a number or a list of numbers (``-inf`` allowed: nothing
+    selected yet).
     """
-    keys = ("iteration", "frames", "updates", "checkpoint_updates", "wall_time_s", "best_score", "baseline")
-    _mapping(counters, where, "counters", keys, optional=("criterion_wall_time_s",))
-    fpb = frames_per_batch(config)
+    keys = ("iteration", "frames", "updates", "checkpoint_updates", "wall_time_s", "best_score", *kind.counters)
+    _mapping(counters, where, "counters", keys, optional=kind.optional_counters)
+    fpb = kind.frames_per_batch(config)
     total = config["collector"]["total_frames"]
     iteration = _int(counters["iteration"], where, "counters.iteration", 1, -(-total // fpb))
     frames = _int(counters["frames"], where, "counters.frames")
@@ -183,15 +237,17 @@ def check_counters(counters: Any, config: Mapping[str, Any], where: str) -> None
     updates = _int(counters["updates"], where, "counters.updates", 0, iteration * per_iteration)
     if _int(counters["checkpoint_updates"], where, "counters.checkpoint_updates") != updates:
         raise _fail(where, "counters.checkpoint_updates", f"must equal counters.updates ({updates})")
-    wall = _float(counters["wall_time_s"], where, "counters.wall_time_s", low=0.0)
-    _float(counters["best_score"], where, "counters.best_score", allow_neg_inf=True)
-    baseline = _mapping(counters["baseline"], where, "counters.baseline", ("stability", "cot"))
-    for key, value in baseline.items():
-        _float(value, where, f"counters.baseline.{key}")
-    if "criterion_wall_time_s" in counters:
-        crit = _float(counters["criterion_wall_time_s"], where, "counters.criterion_wall_time_s", low=0.0)
-        if crit > wall:
-            raise _fail(where, "counters.criterion_wall_time_s", f"({crit}) must be <= counters.wall_time_s ({wall})")
+    _float(counters["wall_time_s"], where, "counters.wall_time_s", low=0.0)
+    best = counters["best_score"]
+    if isinstance(best, list | tuple):
+        if not 1 <= len(best) <= 8:
+            raise _fail(where, "counters.best_score", f"must be a number or a list of 1 to 8 numbers, got {best!r}")
+        for i, value in enumerate(best):
+            _float(value, where, f"counters.best_score[{i}]", allow_neg_inf=True)
+    else:
+        _float(best, where, "counters.best_score", allow_neg_inf=True)
+    if kind.check_counters is not None:
+        kind.check_counters(counters, where)
 
 
 def check_rng(rng: Any, where: str, single_process: bool) -> None:
@@ -276,8 +332,8 @@ def check_replay_layout(layout: Any, counters: Mapping[str, Any], config: Mappin
             _int(s, where, f"replay.columns[{name!r}].shape[{i}]", 1, 2**20)
 
 
-def check_payload(payload: Any, where: str) -> dict[str, Any]:
-    """Every field of a ``state.pt`` payload (see the module docstring); returns it."""
+def check_payload(payload: Any, where: str, kind: RunKind = DDPG_RUN) -> dict[str, Any]:
+    """Every field of a ``state.pt`` payload of a ``kind`` run (see the module docstring); returns it."""
     fields = ("format", "config", "modules", "optimizers", "counters", "rng", "replay")
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else None
@@ -286,16 +342,15 @@ def check_payload(payload: Any, where: str) -> dict[str, Any]:
         raise CheckpointError(f"{where!r} is not a meped_rl DDPG checkpoint (format {FORMAT!r})")
     _mapping(payload, where, "state", fields)
     if isinstance(payload["config"], dict):
-        for (section, key), value in ADDED_KEYS.items():
+        for (section, key), value in kind.added_keys.items():
             if isinstance(payload["config"].get(section), dict):
                 payload["config"][section].setdefault(key, value)
     try:
-        config = validate(payload["config"], SCHEMA)
+        config = validate(payload["config"], kind.schema)
     except ConfigError as err:
-        raise _fail(where, "config", f"is not a valid train_ddpg config: {err}") from None
-    check_counters(payload["counters"], config, where)
-    collector = config["collector"]
-    check_rng(payload["rng"], where, collector.get("backend", "local") == "local" and collector["num_workers"] == 1)
+        raise _fail(where, "config", f"is not a valid {kind.name} config: {err}") from None
+    check_counters(payload["counters"], config, where, kind)
+    check_rng(payload["rng"], where, kind.single_process(config))
     for group, names in (("modules", MODULES), ("optimizers", OPTIMIZERS)):
         _mapping(payload[group], where, group, names)
         for name in names:
@@ -488,9 +543,9 @@ def save_checkpoint(path: str | Path, *, config: dict[str, Any], modules: dict[s
     return path
 
 
-def read_checkpoint(path: str | Path) -> dict[str, Any]:
+def read_checkpoint(path: str | Path, kind: RunKind = DDPG_RUN) -> dict[str, Any]:
     """The checkpoint's ``state.pt`` payload (``torch.load(weights_only=True)``) after checking the
-    manifest's hashes and every field (:func:`check_payload`).
+    manifest's hashes and every field (:func:`check_payload`) against ``kind``.
 
     Raises :class:`CheckpointError` for a missing (or dangling link), incomplete, corrupt, invalid or old-format
     checkpoint, and one naming what ``path`` is when it is no directory (a file, a pipe).
@@ -501,7 +556,7 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     if not path.is_dir():
         raise CheckpointError(_not_a_directory(path))
     files = check_complete(path)
-    payload = check_payload(_load(path / STATE), str(path))
+    payload = check_payload(_load(path / STATE), str(path), kind)
     if (payload["replay"] is None) != (REPLAY not in files):
         raise CheckpointError(f"checkpoint {str(path)!r}: the manifest and state.pt disagree on the replay buffer")
     return payload
@@ -592,9 +647,9 @@ def _load_replay(path: Path, layout: Mapping[str, Any], replay_buffer: ReplayBuf
 
 def load_checkpoint(path: str | Path, *, modules: dict[str, torch.nn.Module],
                     optimizers: dict[str, torch.optim.Optimizer] | None = None,
-                    replay_buffer: ReplayBuffer | None = None) -> dict[str, Any]:
-    """Load the checkpoint ``path`` (:func:`read_checkpoint`) into ``modules`` / ``optimizers`` / the empty
-    ``replay_buffer``; return the payload.
+                    replay_buffer: ReplayBuffer | None = None, kind: RunKind = DDPG_RUN) -> dict[str, Any]:
+    """Load the checkpoint ``path`` of a ``kind`` run (:func:`read_checkpoint`) into ``modules`` / ``optimizers`` /
+    the empty ``replay_buffer``; return the payload.
 
     A :class:`CheckpointError` names the file and the part otherwise: weights that do not fit the built modules
     or that :func:`meped_rl.training.pretrain.load_weights` refuses (naming the tensor's key: non-finite, beyond
@@ -602,7 +657,7 @@ def load_checkpoint(path: str | Path, *, modules: dict[str, torch.nn.Module],
     the config's (:func:`check_optimizer_hyperparameters`), optimiser states that do not fit the parameters.
     """
     path = Path(path)
-    payload = read_checkpoint(path)
+    payload = read_checkpoint(path, kind)
     for name, module in modules.items():
         if name not in payload["modules"]:
             raise CheckpointError(f"checkpoint {str(path)!r} has no {name!r} weights")

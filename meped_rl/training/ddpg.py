@@ -10,7 +10,7 @@ buffer (``LazyTensorStorage`` or ``LazyMemmapStorage``; random transitions or tr
 ``DDPGLoss``, the soft target update and the fused Adam optimisers, and one update step (:func:`update`:
 the DDPG losses as tensor code, optionally ``torch.compile``-d) with gradient clipping and a NaN guard.
 
-**TD3** (Fujimoto et al. 2018; issue 10) is the same update with three options: twin critics and the
+**TD3** (Fujimoto et al. 2018) is the same update with three options: twin critics and the
 smaller of their target values (``critic.twin``), target-policy smoothing noise (``optim.target_noise``,
 ``optim.noise_clip``: :class:`TargetSmoothing`) and delayed actor and target updates (``optim.policy_delay``:
 :func:`update_schedule`). With ``twin: false``, ``target_noise: 0`` and ``policy_delay: 1`` it is DDPG,
@@ -328,42 +328,44 @@ def make_exploration(expl_cfg: Config, actor: TensorDictModuleBase, action_spec:
 # ------------------------------------------------------------------------------------------------
 # Collector, replay buffer
 # ------------------------------------------------------------------------------------------------
-def make_collector(cfg: Config, env_factory: Callable[[int], EnvBase], policy: TensorDictModuleBase,
-                   env: EnvBase | None = None, warmup_done: int = 0) -> Any:
-    """An endless collector of :func:`frames_per_batch` frames per iteration, resetting each iteration.
+def make_collector(collector_cfg: Config, frames_per_batch: int, env_factory: Callable[[int], EnvBase],
+                   policy: TensorDictModuleBase, env: EnvBase | None = None, warmup_done: int = 0) -> Any:
+    """An endless collector of ``frames_per_batch`` frames per iteration (one episode of every env of every worker:
+    :func:`frames_per_batch`), resetting each iteration, for the ``collector`` section ``collector_cfg``.
 
-    ``collector.backend=local``: a ``Collector`` in this process (``num_workers = 1``) or a
-    ``MultiSyncCollector`` of ``num_workers`` processes; ``ray``: :func:`make_ray_collector`.
-    ``env_factory(worker)`` builds a worker's env (must pickle for ``num_workers > 1`` and for Ray); ``env``
-    is used as it is by the single-process collector when given. Random warm-up frames
-    (``warmup_policy=random``, uniform in the joint ranges) are those of ``collector.warmup_frames`` not yet
+    ``backend=local`` (or no ``backend`` key): a ``Collector`` in this process (``num_workers = 1``, or no
+    ``num_workers`` key) or a ``MultiSyncCollector`` of ``num_workers`` processes; ``ray``:
+    :func:`make_ray_collector`. ``env_factory(worker)`` builds a worker's env (must pickle for ``num_workers > 1``
+    and for Ray); ``env`` is used as it is by the single-process collector when given. Random warm-up frames
+    (``warmup_policy=random``, uniform in the action spec's bounds) are those of ``warmup_frames`` not yet
     collected (``warmup_done``, for a resumed run).
     """
+    backend, workers = collector_cfg.get("backend", "local"), collector_cfg.get("num_workers", 1)
     random_frames = 0
-    if cfg.collector.warmup_policy == "random":
-        fpb = frames_per_batch(cfg)
-        random_frames = -(-max(0, cfg.collector.warmup_frames - warmup_done) // fpb) * fpb
-    if cfg.collector.backend == "ray":
-        return make_ray_collector(cfg, env_factory, policy, random_frames)
-    kwargs = dict(frames_per_batch=frames_per_batch(cfg), total_frames=-1, reset_at_each_iter=True,
+    if collector_cfg.warmup_policy == "random":
+        fpb = frames_per_batch
+        random_frames = -(-max(0, collector_cfg.warmup_frames - warmup_done) // fpb) * fpb
+    if backend == "ray":
+        return make_ray_collector(collector_cfg, frames_per_batch, env_factory, policy, random_frames)
+    kwargs = dict(frames_per_batch=frames_per_batch, total_frames=-1, reset_at_each_iter=True,
                   init_random_frames=random_frames or None, trust_policy=True)
-    if cfg.collector.num_workers == 1:
+    if workers == 1:
         return Collector(env if env is not None else env_factory(0), policy, **kwargs)
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
-    factories = [functools.partial(env_factory, w) for w in range(cfg.collector.num_workers)]
+    factories = [functools.partial(env_factory, w) for w in range(workers)]
     # workers keep their own copy of the weights and take new ones at update_policy_weights_()
     schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
     return MultiSyncCollector(factories, policy, weight_sync_schemes=schemes, **kwargs)
 
 
-def make_ray_collector(cfg: Config, env_factory: Callable[[int], EnvBase], policy: TensorDictModuleBase,
-                       random_frames: int = 0) -> Any:
+def make_ray_collector(collector_cfg: Config, frames_per_batch: int, env_factory: Callable[[int], EnvBase],
+                       policy: TensorDictModuleBase, random_frames: int = 0) -> Any:
     """TorchRL's ``RayCollector`` (``collector.backend=ray``): ``collector.num_workers`` Ray actors, each a
     ``Collector`` of one env of ``env.num_envs`` robots (``env_factory(worker)``, seeds ``seed + 1000 worker``),
     one CPU each, anywhere on the cluster; each iteration gathers one episode per robot from every worker
-    (``sync=True``) and ``update_policy_weights_()`` sends the learner's weights (and the exploration noise's
-    annealed scale, a buffer) to all of them.
+    (``sync=True``, ``frames_per_batch`` frames in all) and ``update_policy_weights_()`` sends the learner's
+    weights (and the exploration noise's annealed scale, a buffer) to all of them.
 
     Joins the running Ray cluster (``ray.init()`` already called, or ``collector.ray_address``: ``"auto"``,
     ``"ray://head:10001"``), or starts a local one on this machine (``ray_address: null``). Every node
@@ -375,12 +377,12 @@ def make_ray_collector(cfg: Config, env_factory: Callable[[int], EnvBase], polic
         raise ImportError("collector.backend=ray needs Ray: pip install -e '.[distributed]'")
     from torchrl.collectors.distributed import RayCollector
 
-    workers = cfg.collector.num_workers
+    workers = collector_cfg.num_workers
     collector = RayCollector(
         [functools.partial(env_factory, w) for w in range(workers)], policy,
-        frames_per_batch=frames_per_batch(cfg), total_frames=cfg.collector.total_frames, reset_at_each_iter=True,
+        frames_per_batch=frames_per_batch, total_frames=collector_cfg.total_frames, reset_at_each_iter=True,
         init_random_frames=random_frames, trust_policy=True, sync=True, num_collectors=workers,
-        ray_init_config={"address": cfg.collector.ray_address}, remote_configs={"num_cpus": 1},
+        ray_init_config={"address": collector_cfg.ray_address}, remote_configs={"num_cpus": 1},
     )
     collector.update_policy_weights_(policy)  # the weight sync starts from the learner's policy
     return collector
@@ -388,17 +390,18 @@ def make_ray_collector(cfg: Config, env_factory: Callable[[int], EnvBase], polic
 
 def make_replay_buffer(rb_cfg: Config, batch_size: int,
                        scratch_dir: str | Path | None = None) -> TensorDictReplayBuffer:
-    """``TensorDictReplayBuffer`` over ``LazyTensorStorage`` (or ``LazyMemmapStorage`` in ``scratch_dir``).
+    """``TensorDictReplayBuffer`` over ``LazyTensorStorage`` (or ``LazyMemmapStorage`` in ``scratch_dir``) for the
+    ``replay_buffer`` section ``rb_cfg`` (``size``; without ``memmap`` / ``sampler`` keys: in memory, random).
 
     ``sampler=random``: ``batch_size`` independent transitions ``(B,)``; ``sampler=slice``:
     ``batch_size / slice_len`` trajectory slices of ``slice_len`` steps, returned flat (reshape with
     :func:`as_slices`), cut at episode ends (``("collector", "traj_ids")``).
     """
-    if rb_cfg.memmap:
+    if rb_cfg.get("memmap", False):
         storage = LazyMemmapStorage(rb_cfg.size, scratch_dir=None if scratch_dir is None else str(scratch_dir))
     else:
         storage = LazyTensorStorage(rb_cfg.size)
-    if rb_cfg.sampler == "random":
+    if rb_cfg.get("sampler", "random") == "random":
         sampler = RandomSampler()
     else:
         sampler = SliceSampler(slice_len=rb_cfg.slice_len, traj_key=("collector", "traj_ids"), strict_length=True)
@@ -454,7 +457,7 @@ def make_optimizers(optim_cfg: Config, loss: DDPGLoss) -> dict[str, torch.optim.
 
 @dataclasses.dataclass(frozen=True)
 class TargetSmoothing:
-    """TD3's target-policy smoothing (Fujimoto et al. 2018, eq. 14; issue 10): the TD target values
+    """TD3's target-policy smoothing (Fujimoto et al. 2018, eq. 14): the TD target values
     ``a' = clip(pi'(s') + clip(eps, -noise_clip, noise_clip), low, high)``, ``eps ~ N(0, sigma^2)`` per action
     element, instead of ``pi'(s')``, so that the critic cannot fit a narrow peak of Q at the target
     action. ``low``/``high`` are the joint ranges (rad) of the action spec.
@@ -494,7 +497,7 @@ def make_target_smoothing(optim_cfg: Config, action_spec: Any) -> TargetSmoothin
 
 
 def update_schedule(updates: int, optim_cfg: Config) -> tuple[bool, bool]:
-    """``(train_actor, step_targets)`` of the update after ``updates`` earlier ones (issue 10, TD3's delayed
+    """``(train_actor, step_targets)`` of the update after ``updates`` earlier ones (TD3's delayed
     policy updates, Fujimoto et al. 2018 sec. 5.2): the actor and the soft target update step every
     ``optim.policy_delay``-th update (``updates % policy_delay == 0``), the actor only once the
     ``optim.critic_warmup_updates`` critic-only updates are done. ``policy_delay: 1`` is DDPG's schedule: the

@@ -9,6 +9,7 @@ behaviour: obstacles      # obstacles (the MLP on range + beacon); the search: r
 seed: 0                   # robot i is seeded seed + i, the model-selection episodes seed + 500 000 000 + k:
                           # both inside meped_rl.envs.arena.TRAINING_SEEDS (the evaluation's seeds stay unseen)
 threads: 1                # torch CPU threads (the env steps in the same process)
+resume: false             # continue from the newest complete checkpoint under the run's folder (checkpoint/)
 
 env:
   variant: simplified
@@ -39,6 +40,7 @@ actor:
                           # history: range and action history, beacon, gyro only (checkpoints without the echo memory)
 
 critic:
+  twin: false             # TD3's twin critics (the smaller target value); false: DDPG's one critic
   mlp_hidden: [256, 256]  # Q = MLP([actor's keys, action])
 
 exploration:
@@ -68,8 +70,13 @@ optim:
   loss_function: l2
   critic_warmup_updates: 1000   # critic-only updates before the actor learns
   compile: true           # torch.compile the update's losses (meped_rl.training.ddpg.update): same numbers, faster
+  bc_weight: 0.0          # x mean squared distance to the initial actor's actions; 0: none
+  policy_delay: 1         # TD3: the actor and the targets step every policy_delay-th update (1: DDPG)
+  target_noise: 0.0       # TD3: std (action units) of the target action's smoothing noise (0.0: DDPG's target)
+  noise_clip: 0.2         # TD3: that noise clipped to +-noise_clip
 
 logger:
   eval_every: 5           # collector iterations between deterministic model-selection evaluations
   eval_episodes: 8
+  checkpoint_every: 1     # gradient updates between checkpoints (1: after every iteration with updates) and at the end
   progress: false

@@ -9,6 +9,7 @@ run: default              # outputs go to outputs/<run>/behaviour/search/
 seed: 0                   # robot i is seeded seed + i, the detector's frames seed + 700 000 000 + i, the model
                           # selection seed + 500 000 000 + k: all inside meped_rl.envs.arena.TRAINING_SEEDS
 threads: 1                # torch CPU threads (the env steps in the same process)
+resume: false             # continue from the newest complete checkpoint under the run's folder (checkpoint/)
 
 env:
   variant: simplified
@@ -46,6 +47,7 @@ actor:
                           # (meped_rl.behaviours.search) | none: tanh(MLP)
 
 critic:
+  twin: false             # TD3's twin critics (the smaller target value); false: DDPG's one critic
   mlp_hidden: [256, 256]  # Q = MLP([actor's keys, object_privileged, action])
 
 exploration:
@@ -76,8 +78,12 @@ optim:
   critic_warmup_updates: 1200   # critic-only updates before the actor learns (two iterations' worth)
   compile: false          # torch.compile the update's losses (its compile time is a large share of this budget)
   bc_weight: 10.0         # x mean squared distance to the prior's actions (recipes/train_search.py); 0: none
+  policy_delay: 1         # TD3: the actor and the targets step every policy_delay-th update (1: DDPG)
+  target_noise: 0.0       # TD3: std (action units) of the target action's smoothing noise (0.0: DDPG's target)
+  noise_clip: 0.2         # TD3: that noise clipped to +-noise_clip
 
 logger:
   eval_every: 3           # collector iterations between deterministic model-selection evaluations
   eval_episodes: 8
+  checkpoint_every: 1     # gradient updates between checkpoints (1: after every iteration with updates) and at the end
   progress: true
