@@ -209,6 +209,34 @@ def test_a_stopped_and_resumed_behaviour_training_is_the_uninterrupted_one(tmp_p
     assert "optim.gamma" in capsys.readouterr().err
 
 
+def test_a_diverged_behaviour_training_exits_3_and_keeps_the_last_good_checkpoint(tmp_path, capsys, monkeypatch,
+                                                                                 locomotion_checkpoint):
+    from meped_rl.training import loop
+    from meped_rl.training.checkpoint import read_checkpoint
+
+    real_update, calls = loop.update, {"n": 0}
+
+    def failing_update(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > 3:  # the second iteration's updates (3 an iteration)
+            raise loop.NonFiniteLossError("non-finite DDPG loss: loss_value=nan")
+        return real_update(*args, **kwargs)
+
+    monkeypatch.setattr(loop, "update", failing_update)
+    recipe = load_recipe("train_behaviour")
+    args = ["--out", str(tmp_path), *TINY, "collector.total_frames=24",
+            f"locomotion.checkpoint={locomotion_checkpoint}"]
+    assert recipe.main(args) == 3
+    captured = capsys.readouterr()
+    assert "train_behaviour: stopped: non-finite DDPG loss" in captured.err
+    assert "last good checkpoint kept" in captured.err
+    assert json.loads(captured.out.strip().splitlines()[-1])["status"].startswith("stopped")
+    out = tmp_path / "t" / "behaviour" / "obstacles"
+    assert not (out / "behaviour_final.pt").exists() and (out / "behaviour_best.pt").is_file()
+    kept = read_checkpoint(out / "checkpoint", recipe.RUN)
+    assert kept["counters"]["iteration"] == 1 and kept["counters"]["updates"] == 3
+
+
 def test_tiny_training_run_writes_a_behaviour_the_evaluation_runs(tmp_path, capsys, locomotion_checkpoint):
     recipe = load_recipe("train_behaviour")
     assert recipe.main(["--out", str(tmp_path), *TINY, f"locomotion.checkpoint={locomotion_checkpoint}"]) == 0
