@@ -218,7 +218,9 @@ class PolicyRunner:
         self._obs_bound = np.concatenate([
             np.full(int(f["size"]), OBSERVATION_BOUNDS.get(f["name"], DEFAULT_OBSERVATION_BOUND))
             for f in self.obs_layout])  # fmt: skip
-        # the robot loop's one-observation step, in plain floats (_step_one)
+        # the robot loop's one-observation step, in plain floats, fed two persistent input tensors (_step_one)
+        self._obs_in, self._cmd_in = torch.zeros(1, self.obs_size), torch.zeros(1, self.cmd_size)
+        self._obs_in_np, self._cmd_in_np = self._obs_in.numpy(), self._cmd_in.numpy()
         self._obs_bound_list: list[float] = self._obs_bound.astype(np.float32).tolist()
         self._low_list: list[float] = self._action_low_t.tolist()
         self._high_list: list[float] = self._action_high_t.tolist()
@@ -453,18 +455,20 @@ class PolicyRunner:
         if not (f_lo - COMMAND_TOL <= v <= f_hi + COMMAND_TOL and w_lo - COMMAND_TOL <= w <= w_hi + COMMAND_TOL
                 and v <= envelope_speed(self.command_envelope, w) + COMMAND_TOL):
             return None
-        obs = torch.from_numpy(observation.reshape(1, -1))
-        cmd = torch.from_numpy(command.astype(np.float32, copy=False).reshape(1, 2))
+        # copied into the same two input tensors every step: a program is fastest fed the tensors it saw last
+        self._obs_in_np[0] = observation
+        self._cmd_in_np[0] = command
         if self._needs_no_grad:
             with torch.no_grad():
-                action, next_state = self.program(obs, cmd, self.state)
+                action, next_state = self.program(self._obs_in, self._cmd_in, self.state)
         else:
-            action, next_state = self.program(obs, cmd, self.state)
+            action, next_state = self.program(self._obs_in, self._cmd_in, self.state)
         raw = action.tolist()[0]
         if len(raw) != len(self._low_list) or tuple(next_state.shape) != (1, *self.state_shape):
             self._refuse_shapes(tuple(action.shape), tuple(next_state.shape), 1)
-        if not (math.isfinite(sum(raw)) and float(next_state.abs().max()) <= MAX_CPG_STATE):  # NaN fails too
-            self._refuse_output(action, next_state)
+        z = next_state.view(-1).tolist()  # plain floats: two more tensor ops would cost as much as all of this
+        if not (math.isfinite(sum(raw) + sum(z)) and max(z) <= MAX_CPG_STATE and min(z) >= -MAX_CPG_STATE):
+            self._refuse_output(action, next_state)  # a NaN or inf makes a sum non-finite: max / min see no NaN
         self.state = next_state
         return np.array([min(max(x, lo), hi) for x, lo, hi in zip(raw, self._low_list, self._high_list,
                                                                   strict=True)], dtype=np.float32)  # fmt: skip
