@@ -187,7 +187,7 @@ TINY = ["run=t", "env.num_envs=2", "env.seconds=0.6", "collector.total_frames=9"
 
 
 @pytest.mark.parametrize("td3", [(), ("critic.twin=true", "optim.policy_delay=2", "optim.target_noise=0.1",
-                                          "optim.bc_weight=1.0")], ids=["ddpg", "td3-bc"])
+                                          "optim.bc_weight=1.0", "exploration.kind=ou")], ids=["ddpg", "td3-bc-ou"])
 def test_a_stopped_and_resumed_behaviour_training_is_the_uninterrupted_one(tmp_path, capsys, locomotion_checkpoint,
                                                                              td3):
     """4 iterations straight, or 2 then a resume to 4: the same rows, weights, optimisers and replay buffer; the

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
 from meped_rl.envs import CONTROL_TIMESTEP
 from meped_rl.training.checkpoint import CheckpointError, RunKind
@@ -143,8 +143,13 @@ def train_behaviour(cfg: Config, out: Path, kind: RunKind, *, env: EnvBase, eval
         raise ValueError(f"{kind.name}: the env's episodes of {env.episode_steps} steps are not the config's "
                          f"({episode_steps(cfg.env)})")
 
+    # is_init marks each episode's first step: the OU noise restarts there instead of running on from the last
+    # iteration's episode (which a resumed run could not repeat)
+    collect_env = TransformedEnv(env, InitTracker())
+
     def collector(frames_done: int) -> Any:
-        return make_collector(cfg.collector, fpb, lambda worker: env, policy, env=env, warmup_done=frames_done)
+        return make_collector(cfg.collector, fpb, lambda worker: collect_env, policy, env=collect_env,
+                              warmup_done=frames_done)
 
     def report(row: dict[str, Any]) -> None:
         if cfg.logger.progress:
@@ -158,7 +163,7 @@ def train_behaviour(cfg: Config, out: Path, kind: RunKind, *, env: EnvBase, eval
     run = RunSpec(out, cfg, kind, schedule, resume_from=resume_from, seed=cfg.seed, timings=dict(timings or {}),
                   start=start)
     try:
-        return train_off_policy(run, make_collector=collector, env=env, actor=actor, noise=policy[-1],
+        return train_off_policy(run, make_collector=collector, env=collect_env, actor=actor, noise=policy[-1],
                                 learner=learner, selection=selection,
                                 logger=make_logger("csv", out / "logs", exp_name=exp_name),
                                 batch_scalars=batch_scalars, transitions=transitions, after_iteration=after_iteration,
