@@ -1,7 +1,10 @@
-"""Builders of the DDPG fine-tuning (SPEC §6, report ch. 5), in the style of TorchRL's sota ``ddpg/utils.py``.
+"""Builders of the DDPG fine-tuning (SPEC §6, report ch. 5), in the style of TorchRL's sota ``ddpg/utils.py``;
+the behaviour recipes build their learners with them too, and every recipe runs them in
+:func:`meped_rl.training.loop.train_off_policy`.
 
-Each builder does one thing and takes the validated recipe config (:data:`SCHEMA`,
-``recipes/configs/train_ddpg.yaml``) or plain arguments: the env (an ``EnvSpec`` with the locomotion reward,
+Each builder does one thing and takes its section of a validated recipe config (:data:`SCHEMA`,
+``recipes/configs/train_ddpg.yaml``; the behaviour recipes' sections of the same names) or plain arguments (the
+env builders of the locomotion recipe take its whole config): the env (an ``EnvSpec`` with the locomotion reward,
 the actor's primer and the critic's action history), the DNN-CPG actor (pre-trained or from scratch),
 the critic (:func:`meped_rl.modules.critic.make_critic`), exploration noise (Gaussian or OU, annealed,
 projected into the joint ranges), the collector (``Collector``, ``MultiSyncCollector`` for
