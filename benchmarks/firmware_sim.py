@@ -2,25 +2,31 @@
 
 Prints one JSON line. The policy (``--checkpoint``, default the pre-training checkpoint of
 ``recipes/pretrain.py``; a freshly built default-architecture core when there is none, its
-robot-state encoder made used, as after RL) is exported with the formats calibrated on a torch
-closed-loop rollout of ``--steps`` steps in MuJoCo, whose observations and commands (the command
-changed half-way, ``--command-change``) are then replayed in simavr and on the host build, the
-firmware's loop order (set the command, step, ``dnn_cpg_background``):
+robot-state encoder made used, as after RL) is exported with the deploy signature's command and ranges
+(``[v_forward, yaw_rate]``, ``--limits``, the motion table over them) and the formats calibrated on a torch
+closed-loop rollout of ``--steps`` steps in MuJoCo, whose observations and commands (the command changed
+half-way, ``--command-change``, and restarted with another command at three quarters) are then replayed in
+simavr and on the host build, the firmware's loop order (set the command, step):
 
-- ``cycles_per_step`` (median over the steps after the first), ``cycles_per_step_max``,
-  ``ms_per_step`` at 16 MHz against ``budget_ms`` (half the 20 ms control period), ``within_budget``;
-- ``worst_ms_per_step_on_command_change``: the longest step from the command change until the new
-  command took effect; ``command_latency_steps``: how many steps later it took effect (the header's
-  ``DNN_CPG_ENCODER_SLICES``, measured); ``background_ms`` (median, the next step's Hopf step and
-  harmonics' term), ``background_ms_max`` (with a motion-encoder slice), ``period_ms_max``: the
-  largest set-command + step + background of a period (of the 20 ms); ``restart_step_ms``: the first
-  step, which encodes its command at once (the servos are not driven before it);
-- ``profile``: median cycles of each stage (``meped_rl.export.c.avr.PROFILE_STAGES``);
+- ``cycles_per_step`` (median over the steps that keep their command), ``cycles_per_step_max``,
+  ``ms_per_step`` at 16 MHz; ``command_change_ms``: set-command + step of a step that brings a new command
+  (the largest); ``first_step_ms``: the first step after a (re)start with its command; ``period_ms_max``: the
+  largest set-command + step of any step, against ``period_ms`` (20);
+- ``command_latency_steps``: 0 when the targets of the step that brings the new command are those of the
+  tabulated core given it (closer than given the previous command, ``latency_check``);
+- ``profile``: median cycles of each stage (``meped_rl.export.c.avr.PROFILE_STAGES`` and ``ENCODE_STAGES``);
 - ``sram_bytes`` = data + bss of the policy-only program + the peak stack depth of the harness run
   (free RAM painted at start-up), ``flash_bytes`` = text + data of the policy-only program;
+  ``motion_table``: its nodes, flash bytes and its error against the float encoder over the command box and
+  over the command envelope (``meped_rl.envs.command.SUPPORTED_ENVELOPE``), 8 points a cell and axis;
 - ``avr_vs_host_max_counts``: the AVR targets against the host build's on the same inputs (1e-4 rad);
-  ``host_vs_torch_max_rad``: the host build against the torch core on them (open loop on the record,
-  the torch core given the command in effect at each step, ``commands_in_effect``);
+  ``host_vs_spec_max_rad``: the host build against the torch core with the export's motion table
+  (``meped_rl.export.c.table.tabulated_core``), ``host_vs_torch_max_rad``: against the torch core itself
+  (open loop on the record);
+- ``closed_loop`` (``--closed-loop-steps``, 0: skipped): the host build driving the MuJoCo robot, with the
+  tabulated and the plain torch core alongside, at a fixed command (``meped_rl.export.c.closed_loop``: speeds,
+  falls) and under the export validation's changing commands (``recipes/configs/export.yaml``'s command box and
+  envelope, seed 0): the largest joint-target difference from each;
 - the arithmetic chosen by these measurements: ``all_int16`` repeats the run with int16 weights in
   every layer, ``int8_output`` with int8 weights in the last layer too;
 - ``small_core``: a smaller architecture (8 oscillators, 32 hidden units) built fresh, for comparison;
@@ -40,26 +46,24 @@ import numpy as np
 import torch
 
 from meped_rl.assets import actuator_ranges
-from meped_rl.bridge.firmware_model import commands_in_effect
-from meped_rl.export.c import avr, closed_loop, graph, host, render
+from meped_rl.export.c import avr, closed_loop, graph, host, render, table
 from meped_rl.export.pipeline import COMMAND_LAYOUT, load_core, observation_layout
 from meped_rl.modules import DNNCPG, ROBOT_STATE_KEYS
 
 DEFAULT_CHECKPOINT = Path("outputs/default/pretrain/checkpoint.pt")
 F_MHZ = avr.AVR_F_CPU / 1e6
-BUDGET_MS = 10.0
 SMALL = {"num_oscillators": 8, "robot_hidden": (32,), "robot_embedding": 8, "mlp_hidden": (32,)}
 
 
 def _macs(core: torch.nn.Module) -> dict[str, int]:
-    """Fixed-point multiply-adds of a step and of the work between steps (the harmonics' term)."""
+    """Fixed-point multiply-adds of a step (the harmonics' term is a phase-table read: four a row)."""
     g = graph.extract(core)
     n, em = g.num_oscillators, g.motion_embedding
     hidden, n_in = g.complex_layers[0][0].shape
     step = sum(layer.w.size for layer in g.robot_layers) + 2 * hidden * (n_in - n - em)
     for i, (wr, _, _, _) in enumerate(g.complex_layers[1:], start=1):
         step += (4 if i < len(g.complex_layers) - 1 else 2) * wr.size
-    return {"step": step, "background": 2 * hidden * 2 * n}
+    return {"step": step + 4 * 2 * hidden}
 
 
 def _torch_replay(core: torch.nn.Module, obs: np.ndarray, cmd: np.ndarray, init: np.ndarray) -> np.ndarray:
@@ -86,43 +90,101 @@ def _ms(cycles: float) -> float:
     return round(float(cycles) / F_MHZ / 1e3, 2)
 
 
+def _inside_envelope(cmd: np.ndarray) -> np.ndarray:
+    from meped_rl.envs.command import SUPPORTED_ENVELOPE, envelope_speed
+
+    w = np.clip(cmd[:, 1], -SUPPORTED_ENVELOPE[-1][0], SUPPORTED_ENVELOPE[-1][0])
+    return cmd[:, 0] <= envelope_speed(w) + 1e-9
+
+
 def measure(core: torch.nn.Module, rec: tuple[np.ndarray, np.ndarray, np.ndarray], work: Path, change_at: int,
-            weight_bits: int = 8, output_bits: int = 16) -> dict[str, object]:  # fmt: skip
+            limits: np.ndarray, weight_bits: int = 8, output_bits: int = 16) -> dict[str, object]:  # fmt: skip
     obs, cmd, init = rec
     d = render.write_c_export(core, work, (obs, cmd), observation_layout(ROBOT_STATE_KEYS), COMMAND_LAYOUT,
-                              weight_bits=weight_bits, output_weight_bits=output_bits)  # fmt: skip
+                              weight_bits=weight_bits, output_weight_bits=output_bits,
+                              command_limits=limits)  # fmt: skip
     sim = avr.simulate_avr(d, obs, cmd, init)
     policy = host.load_host_policy(d)
-    h = _host_replay(policy, obs, cmd, init)
-    slices = policy.encoder_slices
-    t = _torch_replay(core, obs, commands_in_effect(cmd, init, slices), init)
-    steady = sim.step_cycles[1:]
-    took = np.flatnonzero(sim.took_effect[change_at:])
-    latency = int(took[0]) + 1 if len(took) else -1
-    window = sim.step_cycles[change_at : change_at + max(latency, 1) + 1]
-    period = (sim.command_cycles + sim.step_cycles + sim.background_cycles)[1:]
+    h = _host_replay(policy, obs, cmd, init) / host.ANGLE_SCALE
+    spec_core = table.tabulated_core(core, policy.motion_table)
+    spec, plain = _torch_replay(spec_core, obs, cmd, init), _torch_replay(core, obs, cmd, init)
+    late = _torch_replay(spec_core, obs, np.concatenate([cmd[:1], cmd[:-1]]), init)
+    period = sim.command_cycles + sim.step_cycles
+    kept = ~sim.encoded
+    changes = np.flatnonzero(sim.encoded[1:]) + 1
     sizes = sim.policy_sizes
+    g = graph.extract(core)
+    at_change = {"vs_tabulated_core_given_it_rad": round(float(np.abs(h - spec)[change_at].max()), 5),
+                 "vs_tabulated_core_given_the_previous_rad": round(float(np.abs(h - late)[change_at].max()), 5)}
     return {
-        "cycles_per_step": int(np.median(steady)),
-        "cycles_per_step_max": int(steady.max()),
-        "ms_per_step": _ms(np.median(steady)),
-        "worst_ms_per_step_on_command_change": _ms(window.max()),
-        "command_latency_steps": latency,
-        "encoder_slices": slices,
-        "background_ms": _ms(np.median(sim.background_cycles[1:])),
-        "background_ms_max": _ms(sim.background_cycles[1:].max()),
+        "cycles_per_step": int(np.median(sim.step_cycles[kept])),
+        "cycles_per_step_max": int(sim.step_cycles.max()),
+        "ms_per_step": _ms(np.median(sim.step_cycles[kept])),
+        "command_change_ms": _ms(period[changes].max()) if len(changes) else None,
+        "first_step_ms": _ms(period[0]),
         "period_ms_max": _ms(period.max()),
-        "restart_step_ms": _ms(sim.step_cycles[0]),
+        "period_ms": 20.0,
+        "command_latency_steps": int(at_change["vs_tabulated_core_given_it_rad"]
+                                     >= at_change["vs_tabulated_core_given_the_previous_rad"]),  # fmt: skip
+        "latency_check": at_change,
         "profile": avr.profile_avr(d, obs, cmd, init),
         "sram_bytes": sizes["data"] + sizes["bss"] + sim.stack_bytes,
         "sram_data_bss_bytes": sizes["data"] + sizes["bss"],
         "stack_peak_bytes": sim.stack_bytes,
         "flash_bytes": sizes["text"] + sizes["data"],
-        "avr_vs_host_max_counts": int(np.abs(sim.targets_q.astype(int) - h.astype(int)).max()),
-        "host_vs_torch_max_rad": round(float(np.abs(h / host.ANGLE_SCALE - t).max()), 5),
+        "motion_table": {"nodes": policy.motion_table.counts, "flash_bytes": policy.motion_table.flash_bytes(),
+                         "error_vs_float_encoder_box": table.table_error(g, policy.motion_table),
+                         "error_vs_float_encoder_envelope": table.table_error(g, policy.motion_table,
+                                                                              inside=_inside_envelope)},
+        "avr_vs_host_max_counts": int(np.abs(sim.targets_q.astype(int) - np.round(h * host.ANGLE_SCALE)).max()),
+        "host_vs_spec_max_rad": round(float(np.abs(h - spec).max()), 5),
+        "host_vs_torch_max_rad": round(float(np.abs(h - plain).max()), 5),
         "macs_per_step": _macs(core)["step"],
-        "macs_between_steps": _macs(core)["background"],
+        "export_dir": d,
     }
+
+
+def _closed_loop(core: torch.nn.Module, export_dir: Path, steps: int, speed: float,
+                 limits: np.ndarray) -> dict[str, object]:  # fmt: skip
+    """The host build in closed loop: at a fixed command, and under the export validation's changing commands."""
+    from meped_rl.envs import make_env
+    from meped_rl.envs.command import CommandConfig
+    from meped_rl.export.pipeline import deploy_wrapper
+    from meped_rl.export.simulate import simulate
+
+    policy = host.load_host_policy(export_dir)
+    fixed = closed_loop.compare_closed_loop(core, policy, speed=speed, steps=steps)
+    layout = observation_layout(ROBOT_STATE_KEYS)
+    spec = deploy_wrapper(table.tabulated_core(core, policy.motion_table)).eval()
+    plain = deploy_wrapper(core).eval()
+
+    class Runner:
+        obs_layout, source = layout, str(export_dir)
+
+        def initial_state(self, batch: int = 1) -> torch.Tensor:
+            policy.reset()
+            return torch.zeros(1, 1)
+
+        def __call__(self, o: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            return torch.as_tensor(policy.step(o[0].numpy(), c[0].numpy()), dtype=torch.float32)[None], s
+
+    command = CommandConfig(forward_range=tuple(limits[0]), yaw_rate_range=tuple(limits[1]), envelope=True)
+    changing = {}
+    for name, ref in (("vs_tabulated_core", spec), ("vs_torch", plain)):
+        res = simulate(Runner(), make_env("walk", variant="simplified", seed=0, command=command), steps, ref,
+                       ref.initial_state(1))  # fmt: skip
+        changing[f"max_joint_target_diff_{name}_rad"] = round(res.max_abs_diff, 5)
+        changing[f"median_joint_target_diff_{name}_rad"] = round(float(res.diff_per_step.median()), 5)
+    c, t = fixed["c"], fixed["torch"]
+    return {"steps": steps,
+            "fixed_command": {"speed_command": speed,
+                              "max_joint_target_diff_vs_tabulated_core_rad": round(fixed["max_joint_target_diff_rad"],
+                                                                                   5),
+                              "max_joint_target_diff_vs_torch_rad": round(fixed["max_joint_target_diff_torch_rad"], 5),
+                              "speed_c": round(c["forward_speed"], 5), "speed_torch": round(t["forward_speed"], 5),
+                              "yaw_rate_c": round(c["yaw_rate"], 5), "yaw_rate_torch": round(t["yaw_rate"], 5),
+                              "falls_c": c["falls"], "falls_torch": t["falls"]},
+            "changing_commands": changing}  # fmt: skip
 
 
 def _firmware_sizes(export_dir: Path, stack_bytes: int, work: Path) -> dict[str, object]:
@@ -156,6 +218,11 @@ def main() -> None:
     p.add_argument("--speed", type=float, default=0.06, help="commanded forward speed of the recording (m/s)")
     p.add_argument("--command-change", type=float, nargs=2, default=(0.02, 0.2),
                    help="added to the recorded command [v_forward, yaw_rate] from half-way on")  # fmt: skip
+    p.add_argument("--restart-change", type=float, nargs=2, default=(-0.04, -0.35),
+                   help="added to it again at the restart three quarters of the way")  # fmt: skip
+    p.add_argument("--limits", type=float, nargs=4, default=(0.0, 0.235, -0.5, 0.5),
+                   help="the command ranges: v_forward low high, yaw_rate low high")  # fmt: skip
+    p.add_argument("--closed-loop-steps", type=int, default=1000, help="closed-loop MuJoCo steps (0: skip)")
     args = p.parse_args()
     why = avr.avr_toolchain_missing()
     if why:
@@ -176,30 +243,37 @@ def main() -> None:
         ckpt, core = None, None
     if core is None:
         core = _used(DNNCPG(**bounds).eval())
+    limits = np.asarray(args.limits, np.float64).reshape(2, 2)
     obs, cmd, init = closed_loop.record_inputs(core, args.speed, args.steps)
-    change_at = args.steps // 2
-    cmd = cmd.copy()
+    change_at, restart_at = args.steps // 2, 3 * args.steps // 4
+    cmd, init = cmd.copy(), init.copy()
     cmd[change_at:] += np.asarray(args.command_change, np.float32)
+    cmd[restart_at:] += np.asarray(args.restart_change, np.float32)
+    init[restart_at] = True
     rec = (obs, cmd, init)
     result: dict[str, object] = {"benchmark": "firmware_sim", "mcu": avr.AVR_MCU, "f_mhz": F_MHZ,
-                                 "budget_ms": BUDGET_MS,
                                  "policy": str(ckpt) if ckpt else "untrained default DNNCPG, robot encoder used "
                                  "(no matching checkpoint)",
-                                 "recorded_steps": args.steps, "command_change_at": change_at}  # fmt: skip
+                                 "recorded_steps": args.steps, "command_change_at": change_at,
+                                 "restart_at": restart_at, "command_limits": limits.tolist()}  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
-        result.update(measure(core, rec, Path(tmp) / "int8", change_at))
-        result["within_budget"] = result["ms_per_step"] <= BUDGET_MS
-        result["firmware"] = _firmware_sizes(Path(tmp) / "int8", int(result["stack_peak_bytes"]), Path(tmp) / "fw")
-        keys = ("cycles_per_step", "ms_per_step", "host_vs_torch_max_rad", "flash_bytes")
-        full16 = measure(core, rec, Path(tmp) / "int16", change_at, weight_bits=16)
+        main_run = measure(core, rec, Path(tmp) / "int8", change_at, limits)
+        export_dir = main_run.pop("export_dir")
+        result.update(main_run)
+        result["within_period"] = result["period_ms_max"] < result["period_ms"]
+        result["firmware"] = _firmware_sizes(export_dir, int(result["stack_peak_bytes"]), Path(tmp) / "fw")
+        if args.closed_loop_steps > 0:
+            result["closed_loop"] = _closed_loop(core, export_dir, args.closed_loop_steps, args.speed, limits)
+        keys = ("cycles_per_step", "ms_per_step", "host_vs_spec_max_rad", "flash_bytes")
+        full16 = measure(core, rec, Path(tmp) / "int16", change_at, limits, weight_bits=16)
         result["all_int16"] = {k: full16[k] for k in keys}
-        out8 = measure(core, rec, Path(tmp) / "out8", change_at, output_bits=8)
+        out8 = measure(core, rec, Path(tmp) / "out8", change_at, limits, output_bits=8)
         result["int8_output"] = {k: out8[k] for k in keys}
         small = _used(DNNCPG(**SMALL, **bounds).eval())
-        s = measure(small, rec, Path(tmp) / "small", change_at)
+        s = measure(small, rec, Path(tmp) / "small", change_at, limits)
         result["small_core"] = {"config": {k: list(v) if isinstance(v, tuple) else v for k, v in SMALL.items()},
-                                **{k: s[k] for k in ("cycles_per_step", "ms_per_step", "sram_bytes", "flash_bytes",
-                                                     "macs_per_step")}}  # fmt: skip
+                                **{k: s[k] for k in ("cycles_per_step", "ms_per_step", "command_change_ms",
+                                                     "sram_bytes", "flash_bytes", "macs_per_step")}}  # fmt: skip
     print(json.dumps(result))
 
 

@@ -13,14 +13,13 @@ import pytest
 import torch
 
 from meped_rl.assets import actuator_ranges
-from meped_rl.bridge.firmware_model import commands_in_effect
-from meped_rl.export.c import avr, graph, host, quantize, render
+from meped_rl.export.c import avr, graph, host, quantize, render, table
 from meped_rl.export.pipeline import observation_layout
 from meped_rl.modules import DNNCPG, ROBOT_STATE_KEYS
 
 OBS_LAYOUT = observation_layout(ROBOT_STATE_KEYS)
 COMMAND_LAYOUT = [{"name": "heading", "size": 2, "unit": "unit vector"}, {"name": "velocity", "size": 2, "unit": "m/s"}]
-TOL_RAD = 0.01  # issue 12: joint targets within 0.01 rad of the torch actor
+TOL_RAD = 0.01  # joint targets within 0.01 rad of the reference (the export's C tolerance)
 
 
 def _need_cc() -> None:
@@ -62,50 +61,41 @@ def _export(core, tmp_path, obs, cmd, cmd_layout=COMMAND_LAYOUT, **kw):
     return render.write_c_export(core, tmp_path / "c", (obs, cmd), OBS_LAYOUT, cmd_layout, **kw)
 
 
-def _slices(d) -> int:
-    header = (d / render.MODEL_HEADER).read_text()
-    return int(re.search(r"#define DNN_CPG_ENCODER_SLICES (\d+)", header).group(1))
-
-
-def _starts(n: int) -> np.ndarray:
-    out = np.zeros(n, bool)
-    out[0] = True
-    return out
+def _delayed(cmd: np.ndarray) -> np.ndarray:
+    """The commands one step late (what a runtime whose commands took effect a step after they came would run)."""
+    return np.concatenate([cmd[:1], cmd[:-1]])
 
 
 @pytest.mark.parametrize(("weight_bits", "tol"), [(16, TOL_RAD), (8, 2 * TOL_RAD)])
 def test_host_build_reproduces_the_torch_core_over_300_steps(tmp_path, weight_bits, tol):
     # A random core with a strongly used robot-state encoder and wide inputs: int16 weights meet the
-    # issue's 0.01 rad; int8 hidden weights stay within 0.02 rad here (0.005 rad on the default
-    # core's rollout, benchmarks/firmware_sim.py), the last layer being int16 in both. The command
-    # changes half-way: the torch core gets it when the C encoder has it in effect
-    # (commands_in_effect: DNN_CPG_ENCODER_SLICES steps later), the C policy meanwhile runs on the
-    # previous one, so the torch core given the change at once is further off in the meantime.
+    # 0.01 rad bound; int8 hidden weights stay within 0.02 rad here (the default core's rollout,
+    # benchmarks/firmware_sim.py, is closer), the last layer being int16 in both. The command changes
+    # half-way, between the two values of the calibration commands, which the motion table holds as
+    # nodes: the C policy runs on it from that step on, as the torch core does.
     _need_cc()
     core = _core()
     obs, cmd = _inputs(300)
     d = _export(core, tmp_path, obs, cmd, weight_bits=weight_bits)
     policy = host.load_host_policy(d)
+    assert policy.motion_table.counts == [1, 1, 1, table.MAX_NODES]  # one axis changes: the others hold one node
     ours = np.stack([policy.step(o, c) for o, c in zip(obs, cmd, strict=True)])
-    slices = _slices(d)
-    motion = graph.extract(core).motion_layers
-    assert slices == policy.encoder_slices == render.encoder_slices([layer.w.shape for layer in motion]) > 1
-    ref = _torch_actions(core, obs, commands_in_effect(cmd, _starts(300), slices))
+    ref = _torch_actions(core, obs, cmd)
     err = np.abs(ours - ref).max()
     assert err < tol, err
     assert np.abs(ref).std(0).min() > 0.02  # the targets move: the check is not on a constant
-    if weight_bits == 16:  # (with int8 weights the rounding hides it)
-        at_once, window = _torch_actions(core, obs, cmd), slice(150, 150 + slices)
-        assert np.abs(ours - at_once)[window].max() > 2 * np.abs(ours - ref)[window].max()  # the latency is real
+    if weight_bits == 16:  # the change counts at its step (with int8 weights the rounding hides a step's delay)
+        late = _torch_actions(core, obs, _delayed(cmd))
+        assert np.abs(ours - late)[150].max() > 3 * np.abs(ours - ref)[150].max()
     # reset() restarts the oscillators like a fresh episode
     policy.reset()
     np.testing.assert_allclose(policy.step(obs[0], cmd[0]), ours[0], atol=1e-12)
 
 
-def test_the_command_in_effect_follows_the_schedule(tmp_path):
-    # firmware_model.MotionEncoderSchedule is the specification: a change takes effect
-    # DNN_CPG_ENCODER_SLICES steps later, a ramp is followed in steps of that many, a restart
-    # encodes the latest command at once.
+def test_a_new_command_changes_the_targets_at_the_next_step(tmp_path):
+    # set_command then step: the step runs on the command it was given (command_in_effect), a ramp with a
+    # new command every step included, and a restart; the targets follow the torch core with the C export's
+    # motion table (table.tabulated_core) step for step, the change steps included.
     _need_cc()
     core = _core()
     obs, _ = _inputs(80)
@@ -113,24 +103,79 @@ def test_the_command_in_effect_follows_the_schedule(tmp_path):
     cmd[:, 0] = 1.0
     cmd[:, 3] = 0.05
     cmd[10:, 3] = 0.07  # a change
-    cmd[30:50, 3] = 0.07 + 0.001 * np.arange(20)  # a ramp: a new command every step
+    cmd[30:50, 3] = 0.075 + 0.005 * np.arange(20)  # a ramp: a new command every step
+    cmd[60:, 3] = 0.06
     restarts = np.zeros(80, bool)
-    restarts[[0, 62]] = True  # a restart while the ramp's last command is being encoded
-    d = _export(core, tmp_path, obs, cmd)
-    slices = _slices(d)
-    spec = commands_in_effect(cmd, restarts, slices)
-    assert not np.array_equal(spec[10 + slices - 1], cmd[10]) and np.array_equal(spec[10 + slices], cmd[10])
+    restarts[[0, 60]] = True  # a restart with a new command
+    d = _export(core, tmp_path, obs, cmd, weight_bits=16)  # int16 weights: a step's delay stands out of the rounding
     policy = host.load_host_policy(d)
-    after = []
+    spec = table.tabulated_core(core, policy.motion_table)
+    ours, encoded = [], []
     for o, c, r in zip(obs, cmd, restarts, strict=True):
         if r:
             policy.reset()
-        policy.step_q(o, c)
-        after.append(policy.command_in_effect())  # the command the next step runs on
-    for t in range(79):
-        if not restarts[t + 1]:
-            np.testing.assert_array_equal(after[t], spec[t + 1], err_msg=f"step {t + 1}")
-    assert len({tuple(c) for c in spec[30:62]}) > 2  # the ramp was followed, in steps
+        ours.append(policy.step(o, c))
+        encoded.append(policy.encoded)
+        np.testing.assert_array_equal(policy.command_in_effect(), c)
+    ours = np.stack(ours)
+    changed = np.r_[True, np.any(cmd[1:] != cmd[:-1], axis=1)]
+    assert encoded == changed.tolist()  # encoded at the first step (after reset()'s clean state), then per change
+    ref = np.concatenate([_torch_actions(spec, obs[:60], cmd[:60]), _torch_actions(spec, obs[60:], cmd[60:])])
+    err = np.abs(ours - ref).max(axis=1)
+    assert err.max() < TOL_RAD, err.max()
+    late = np.concatenate([_torch_actions(spec, obs[:60], _delayed(cmd[:60])),
+                           _torch_actions(spec, obs[60:], cmd[60:])])  # fmt: skip
+    steps = np.flatnonzero(changed & ~restarts)  # at each change a command one step late is further off
+    off = np.abs(ours - late).max(axis=1)[steps]
+    assert np.all(off > err[steps]) and off.sum() > 3 * err[steps].sum(), (off, err[steps])
+
+
+def test_motion_table_matches_the_float_encoder_within_the_interpolation_bound(tmp_path):
+    # At its nodes the table holds the float encoder's outputs (omega0, mu in float32, the embedding to half a
+    # count); between them its multilinear error stays within h^2 / 8 times the encoder's largest second
+    # derivative along each axis, per cell (estimated by second differences on a grid of 8 points a cell). The C
+    # build reads the same values as the specification (MotionTable.encode) on random commands.
+    _need_cc()
+    core = _core(motion_dim=2)
+    g = graph.extract(core)
+    box = np.array([[0.0, 0.235], [-0.5, 0.5]])
+    tab = table.build_table(g, box, [9, 7])
+    grid = np.stack(np.meshgrid(*tab.nodes, indexing="ij"), -1).reshape(-1, 2).astype(np.float64)
+    omega, mu, memb = graph.motion_forward(g, grid)
+    got = tab.encode(grid)
+    np.testing.assert_allclose(got[0], omega, rtol=1e-6)
+    np.testing.assert_allclose(got[1], mu, rtol=1e-6)
+    assert np.abs(got[2] - memb).max() <= 0.5 * 2.0**-tab.memb_frac + 1e-12
+    fine = [np.concatenate([np.linspace(a, b, 9)[:-1] for a, b in zip(n[:-1], n[1:], strict=True)] + [n[-1:]])
+            for n in tab.nodes]  # fmt: skip
+    pts = np.stack(np.meshgrid(*fine, indexing="ij"), -1)
+    y = np.concatenate([np.stack(graph.motion_forward(g, pts.reshape(-1, 2))[:2], 1),
+                        graph.motion_forward(g, pts.reshape(-1, 2))[2]], 1).reshape(*pts.shape[:2], -1)
+    err = np.abs(np.concatenate([np.stack(tab.encode(pts.reshape(-1, 2))[:2], 1), tab.encode(pts.reshape(-1, 2))[2]],
+                                1).reshape(y.shape) - y)  # fmt: skip
+    for i in range(len(tab.nodes[0]) - 1):
+        for j in range(len(tab.nodes[1]) - 1):
+            cell = y[8 * i : 8 * i + 9, 8 * j : 8 * j + 9]
+            hv, hw = np.diff(tab.nodes[0])[i], np.diff(tab.nodes[1])[j]
+            fvv = np.abs(np.diff(cell, 2, axis=0)).max(axis=(0, 1)) / (hv / 8) ** 2
+            fww = np.abs(np.diff(cell, 2, axis=1)).max(axis=(0, 1)) / (hw / 8) ** 2
+            rounding = np.r_[1e-6, 1e-6, np.full(memb.shape[1], 2.0**-tab.memb_frac)]
+            bound = 1.05 * (hv**2 * fvv + hw**2 * fww) / 8 + rounding
+            assert np.all(err[8 * i : 8 * i + 9, 8 * j : 8 * j + 9] <= bound), (i, j)
+    err_all = table.table_error(g, tab)
+    assert 0 < err_all["omega0_max"] == pytest.approx(float(err[..., 0].max()), rel=1e-6)
+    # the C build reads the table as the specification does
+    obs, cmd = _inputs(20, motion_dim=2)
+    from meped_rl.export.pipeline import COMMAND_LAYOUT
+
+    d = _export(core, tmp_path, obs, cmd, cmd_layout=COMMAND_LAYOUT, command_limits=box, table_nodes=[9, 7])
+    policy = host.load_host_policy(d)
+    rng = np.random.default_rng(0)
+    for c in np.c_[rng.uniform(0.0, 0.235, 50), rng.uniform(-0.5, 0.5, 50)].astype(np.float32):
+        policy.step(obs[0], c)
+        om, m, e = policy.motion()
+        so, sm, se = policy.motion_table.encode(c[None])
+        assert (om, m) == (float(so[0]), float(sm[0])) and np.array_equal(e, se[0])
 
 
 def test_a_three_number_command_follows_the_core(tmp_path):
@@ -256,19 +301,46 @@ def test_avr_build_in_simavr_matches_the_host_build(tmp_path):
         if r:
             policy.reset()
         ours.append(policy.step_q(o, c))
-    # the same integer pipeline; the float parts (Hopf radius, motion encoder) use avr-libc's libm
+    # the same integer pipeline; the float parts (Hopf radius, motion table) use avr-libc's libm
     assert np.abs(sim.targets_q.astype(int) - np.stack(ours).astype(int)).max() <= 2
-    slices = _slices(d)
-    # the first step encodes its command at once; the change is encoded between steps and takes
-    # effect after DNN_CPG_ENCODER_SLICES of them, the steps meanwhile costing what the others do
+    # the first command and the change are encoded in set_command, the steps cost the same with or without one
+    assert np.flatnonzero(sim.encoded).tolist() == [0, 15]
     steady = np.median(sim.step_cycles[1:])
-    assert sim.step_cycles[0] > 3 * steady and np.all(sim.step_cycles[1:24] < 1.1 * steady)
-    assert np.flatnonzero(sim.took_effect).tolist() == [15 + slices - 1]
-    assert sim.background_cycles[15] > 1.2 * np.median(sim.background_cycles[1:])
+    assert np.all(np.abs(sim.step_cycles - steady) < 0.05 * steady)
+    assert sim.command_cycles[15] > 20 * np.median(sim.command_cycles[1:15])
     total_sram = sim.policy_sizes["data"] + sim.policy_sizes["bss"] + sim.stack_bytes
     assert 0 < sim.stack_bytes and total_sram < 8192
     profile = avr.profile_avr(d, obs, cmd, reset)
-    assert set(profile) == {name for name in avr.PROFILE_STAGES if name} and min(profile.values()) > 0
+    expected = {name for name in avr.PROFILE_STAGES if name} | set(avr.ENCODE_STAGES)
+    assert set(profile) == expected and min(profile.values()) > 0
+
+
+PERIOD_CYCLES = avr.AVR_F_CPU // 50  # the 20 ms control period at 16 MHz
+
+
+@pytest.mark.skipif(avr.avr_toolchain_missing() is not None, reason=str(avr.avr_toolchain_missing()))
+def test_default_core_first_step_and_a_command_change_fit_one_period_in_simavr(tmp_path):
+    # The default architecture with the deploy signature's command and ranges: the first step after a (re)start
+    # and every step that brings a new command (set_command + step) within one 20 ms period on the ATmega2560.
+    from meped_rl.export.pipeline import COMMAND_LAYOUT
+    from meped_rl.modules import MOTION_STATE_DIM
+
+    torch.manual_seed(0)
+    r = actuator_ranges("simplified")
+    core = DNNCPG(motion_dim=MOTION_STATE_DIM, action_low=r[:, 0].tolist(), action_high=r[:, 1].tolist()).eval()
+    with torch.no_grad():
+        core.robot_encoder.net[-1].weight.normal_(0.0, 0.3)
+    obs, _ = _inputs(12, motion_dim=2)
+    cmd = np.tile(np.float32([0.1, 0.0]), (12, 1))
+    cmd[4:, 1], cmd[6:, 0], cmd[9:] = 0.3, 0.2, (0.05, -0.2)  # changes at 4, 6 and with the restart at 9
+    reset = np.zeros(12, bool)
+    reset[[0, 9]] = True
+    d = _export(core, tmp_path, obs, cmd, cmd_layout=COMMAND_LAYOUT, command_limits=LIMITS)
+    sim = avr.simulate_avr(d, obs, cmd, reset)
+    period = sim.command_cycles + sim.step_cycles
+    assert np.flatnonzero(sim.encoded).tolist() == [0, 4, 6, 9]
+    assert period.max() < PERIOD_CYCLES, period.tolist()
+    assert period[0] == pytest.approx(period[9], rel=0.05)  # a restart costs what the first step does
 
 
 @pytest.mark.parametrize("steps", [200, pytest.param(1000, marks=pytest.mark.slow)])
@@ -290,7 +362,8 @@ def test_closed_loop_in_mujoco_against_the_torch_core(tmp_path, steps):
     res = closed_loop.compare_closed_loop(core, policy, speed=0.06, steps=steps)
     c, t = res["c"], res["torch"]
     assert c["steps"] == t["steps"] == steps and c["falls"] == t["falls"] == 0
-    assert 0 < res["max_joint_target_diff_rad"] < 2 * TOL_RAD
+    assert 0 < res["max_joint_target_diff_rad"] < 2 * TOL_RAD  # against the tabulated core
+    assert res["max_joint_target_diff_torch_rad"] > 0
     assert all(np.isfinite([c["forward_speed"], c["yaw_rate"], c["cot"], t["cot"]]))
 
 

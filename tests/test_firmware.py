@@ -7,6 +7,7 @@ import binascii
 import ctypes
 import importlib.util
 import os
+import re
 import shutil
 import struct
 import subprocess
@@ -206,9 +207,9 @@ def test_sketch_builds_for_atmega2560(tmp_path):
 DNN = ROOT / "firmware" / "meped_dnn_cpg"
 
 
-@pytest.fixture(scope="module")
-def motion(tmp_path_factory):
-    """The motion core compiled for the host with the C export of a small core, and its layout."""
+def _motion_core(out_dir: Path, m: int = 4, command_limits: np.ndarray | None = None):
+    """The motion core compiled for the host with the C export of a small core of an ``m``-number command (with
+    ``command_limits`` recorded when given), and its layout."""
     import torch
 
     from meped_rl.export.c import render
@@ -219,18 +220,18 @@ def motion(tmp_path_factory):
     if cc is None:
         pytest.skip("no host C compiler (cc/gcc) to build firmware/meped_dnn_cpg/motion_core.c")
     torch.manual_seed(0)
-    core = DNNCPG(num_oscillators=4, motion_dim=4, motion_hidden=(8,), robot_hidden=(8,), mlp_hidden=(8,)).eval()
-    cmd_layout = [{"name": "command", "size": 4, "unit": "-"}]
+    core = DNNCPG(num_oscillators=4, motion_dim=m, motion_hidden=(8,), robot_hidden=(8,), mlp_hidden=(8,)).eval()
+    cmd_layout = [{"name": "command", "size": m, "unit": "-"}]
     layout = observation_layout(ROBOT_STATE_KEYS)
     rng = np.random.default_rng(0)
-    d = render.write_c_export(core, tmp_path_factory.mktemp("export"), (rng.normal(size=(20, 26)), np.ones((20, 4))),
-                              layout, cmd_layout)  # fmt: skip
+    d = render.write_c_export(core, out_dir, (rng.normal(size=(20, 26)), np.full((20, m), 0.1)), layout, cmd_layout,
+                              command_limits=command_limits)  # fmt: skip
     lib = d / "motion_core.so"
     cmd = [cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-shared", "-fPIC", f"-I{d}", f"-I{SKETCH}",
            str(DNN / "motion_core.c"), str(SKETCH / "bridge_core.c"), "-o", str(lib)]  # fmt: skip
     subprocess.run(cmd, check=True, capture_output=True, text=True)
     so = ctypes.CDLL(str(lib))
-    m, k = 4, sum(f["size"] for f in P.sensor_layout(layout))
+    k = sum(f["size"] for f in P.sensor_layout(layout))
 
     class Motion(ctypes.Structure):
         _fields_ = [("buf", ctypes.c_uint8 * P.motion_frame_len(m, k)), ("len", ctypes.c_uint8),
@@ -240,7 +241,8 @@ def motion(tmp_path_factory):
                     ("target", ctypes.c_int16 * 8), ("prev_target", ctypes.c_int16 * 8),
                     ("command", ctypes.c_float * m), ("sensors", ctypes.c_float * k),
                     ("accepted", ctypes.c_uint32), ("stale", ctypes.c_uint32), ("discarded", ctypes.c_uint32),
-                    ("restarts", ctypes.c_uint32), ("steps", ctypes.c_uint32)]  # fmt: skip
+                    ("restarts", ctypes.c_uint32), ("steps", ctypes.c_uint32),
+                    ("rejected", ctypes.c_uint32)]  # fmt: skip
 
     so.motion_sizeof.restype = ctypes.c_uint16
     assert so.motion_sizeof() == ctypes.sizeof(Motion)
@@ -252,6 +254,11 @@ def motion(tmp_path_factory):
     so.motion_apply.restype = ctypes.c_uint8
     so.motion_apply.argtypes = [ctypes.POINTER(Motion), ctypes.POINTER(ctypes.c_int16), ctypes.c_uint32]
     return so, Motion, layout, m, k
+
+
+@pytest.fixture(scope="module")
+def motion(tmp_path_factory):
+    return _motion_core(tmp_path_factory.mktemp("export"))
 
 
 def test_motion_core_matches_the_python_model(motion):
@@ -299,8 +306,6 @@ def test_motion_core_matches_the_python_model(motion):
     assert states == {1, 2} and steps > 100 and model.restarts > 1 and model.stale > 0
 
 
-@pytest.mark.xfail(strict=True, reason="motion_core.c does not yet check a frame's values (MotionFirmwareModel, "
-                   "the specification, drops non-finite and absurd ones): it must, and then this marker goes")
 def test_motion_core_drops_forged_frames_as_the_model_does(motion):
     from meped_rl.bridge.firmware_model import MotionFirmwareModel
 
@@ -321,13 +326,52 @@ def test_motion_core_drops_forged_frames_as_the_model_does(motion):
             got += ack.raw[:n]
         assert expected == b"" and model.rejected == seq + 1
         assert got == expected and c.state == int(model.state) == 0, f"the C core acted on a frame carrying {bad}"
+        assert c.rejected == model.rejected and c.accepted == 0
+
+
+def _frame(seq: int, values: list[float]) -> bytes:
+    body = struct.pack("<BH", P.PROTOCOL_VERSION, seq) + struct.pack(f"<{len(values)}f", *values)
+    return bytes([P.MOTION_START]) + body + struct.pack("<I", zlib.crc32(body))  # a valid CRC
+
+
+def test_motion_core_refuses_commands_outside_the_exports_ranges(tmp_path):
+    # motion_core.c reads the export's command ranges (DNN_CPG_CMD_LOW_INIT / HIGH_INIT of dnn_cpg_model.h):
+    # a frame whose command lies outside them is dropped unanswered, as MotionFirmwareModel does, a limit itself
+    # is met exactly (float32), and random values inside and out agree with the model frame by frame.
+    from meped_rl.bridge.firmware_model import MotionFirmwareModel
+
+    limits = np.array([[0.0, 0.235], [-0.5, 0.5]])
+    so, Motion, layout, m, k = _motion_core(tmp_path, m=2, command_limits=limits)
+    value_max = re.search(r"#define MOTION_VALUE_MAX (\S+)f", (DNN / "motion_core.h").read_text()).group(1)
+    assert float(value_max) == P.MOTION_VALUE_MAX
+    q = P.ranges_to_fixed(RANGES)
+    c = Motion()
+    so.motion_init(ctypes.byref(c), (ctypes.c_int16 * 8)(*map(int, q[:, 0])), (ctypes.c_int16 * 8)(*map(int, q[:, 1])),
+                   ctypes.c_uint32(200))  # fmt: skip
+    model = MotionFirmwareModel(RANGES, layout, motion_dim=m, command_limits=limits)
+    ack = ctypes.create_string_buffer(P.ACK_LEN)
+    rng = np.random.default_rng(1)
+    cases = [[0.3, 0.0], [0.1, -0.6], [-0.01, 0.0], [0.235, 0.5], [0.0, -0.5], [0.2350001, 0.0]]
+    cases += rng.uniform([-0.1, -0.7], [0.35, 0.7], (200, 2)).tolist()
+    sensors = [0.0] * k
+    for seq, cmd in enumerate(cases):
+        frame = _frame(seq, [*cmd, *sensors])
+        expected = b"".join(model.feed(frame, seq))
+        got = b""
+        for b in frame:
+            n = so.motion_feed(ctypes.byref(c), b, seq, ack)
+            got += ack.raw[:n]
+        assert got == expected, (seq, cmd, model.last_rejection)
+        assert (c.accepted, c.rejected) == (model.accepted, model.rejected)
+    assert model.rejected > 50 and model.accepted > 50
+    assert model.accepted >= 2 and list(c.command) == [np.float32(v) for v in model.command]
 
 
 def test_dnn_cpg_firmware_builds_and_fits(tmp_path):
-    """The motion-command firmware with the default-architecture policy: builds for the ATmega2560
-    without warnings from our sources, flash <= 128 KiB, static RAM leaves the policy's stack room
-    within 6 KiB (benchmarks/firmware_sim.py measures the peak stack), and the policy tables sit
-    where LPM reads them."""
+    """The motion-command firmware with the default-architecture policy and the deploy signature's command
+    and ranges (its motion table over them): builds for the ATmega2560 without warnings from our sources,
+    flash <= 128 KiB, static RAM leaves the policy's stack room within 6 KiB (benchmarks/firmware_sim.py
+    measures the peak stack), and the policy tables sit where LPM reads them."""
     import torch
 
     from meped_rl.export.c import avr, render
@@ -336,11 +380,14 @@ def test_dnn_cpg_firmware_builds_and_fits(tmp_path):
 
     if not (shutil.which("avr-gcc") and shutil.which("make") and Path("/usr/share/arduino/Arduino.mk").exists()):
         pytest.skip("AVR toolchain absent (apt-get install gcc-avr avr-libc arduino-core-avr arduino-mk)")
+    from meped_rl.export.pipeline import COMMAND_LAYOUT
+
     torch.manual_seed(0)
-    core = DNNCPG(motion_dim=4).eval()
+    core = DNNCPG(motion_dim=2).eval()
     rng = np.random.default_rng(0)
-    model = render.write_c_export(core, tmp_path / "model", (rng.normal(size=(30, 26)), np.ones((30, 4))),
-                                  observation_layout(ROBOT_STATE_KEYS), [{"name": "command", "size": 4, "unit": "-"}])
+    model = render.write_c_export(core, tmp_path / "model", (rng.normal(size=(30, 26)), np.full((30, 2), 0.1)),
+                                  observation_layout(ROBOT_STATE_KEYS), COMMAND_LAYOUT,
+                                  command_limits=np.array([[0.0, 0.235], [-0.5, 0.5]]))  # fmt: skip
     out = tmp_path / "build"
     r = subprocess.run(["make", "-C", str(DNN), f"OBJDIR={out}", f"MODEL_DIR={model}"], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -354,24 +401,3 @@ def test_dnn_cpg_firmware_builds_and_fits(tmp_path):
     assert text + data <= 128 * 1024 and data + bss <= 6 * 1024 - 1024
     if shutil.which("avr-nm"):
         avr._check_low_flash(elf)
-
-
-# -- the DNN-CPG's background motion encoder: its schedule (firmware_model.MotionEncoderSchedule) --------------
-def test_motion_encoder_schedule_by_hand():
-    from meped_rl.bridge.firmware_model import commands_in_effect
-
-    a, b = np.array([0.05, 0.0]), np.array([0.08, 0.1])
-    ramp = [np.array([0.1 + 0.01 * i, 0.0]) for i in range(8)]
-    cmd = [a] * 5 + [b] * 5 + ramp + [ramp[-1]] * 6
-    starts = np.zeros(len(cmd), bool)
-    starts[0] = True
-    got = commands_in_effect(np.stack(cmd), starts, slices=3)
-    names = {tuple(np.float32(v)): k for k, v in [("a", a), ("b", b)] + [(f"r{i}", r) for i, r in enumerate(ramp)]}
-    seq = "".join(f"{names[tuple(c)]} " for c in got).split()
-    # b given at step 5 takes effect at 8; the ramp from step 10: r0 at 13, then the latest when that
-    # one took effect (r2 at 16, r5 at 19), the ramp's end r7 at 22
-    assert seq == ["a"] * 8 + ["b"] * 5 + ["r0"] * 3 + ["r2"] * 3 + ["r5"] * 3 + ["r7"] * 2
-    starts[20] = True  # a restart while r7 is being encoded: it takes effect at once
-    assert names[tuple(commands_in_effect(np.stack(cmd), starts, slices=3)[20])] == "r7"
-    with pytest.raises(ValueError, match="slices must be at least 1"):
-        commands_in_effect(np.stack(cmd), starts, slices=0)

@@ -444,210 +444,221 @@ static void run_qlayer(const dnn_qlayer_t *desc, const int32_t *bias_add, const 
     }
 }
 
-/* Row groups g0 .. g0 + ng - 1 of a RAW layer: y32 indexed by the layer's rows. */
-static void run_raw_groups(const dnn_qlayer_t *desc, uint8_t g0, uint8_t ng, const int16_t *x, int32_t *y32) {
+/* A RAW layer's accumulators (descriptor in flash) into dnn_cpg_layer_acc. */
+static void raw_acc(const dnn_qlayer_t *desc, const int16_t *x) {
     dnn_qlayer_t L;
     DNN_PGM_COPY(&L, desc, sizeof(L));
-    layer_groups_acc(&L, g0, ng, x);
-    uint8_t i0 = (uint8_t)(4u * g0), i1 = (uint8_t)(4u * (g0 + ng)) < L.rows ? (uint8_t)(4u * (g0 + ng)) : L.rows;
-    for (uint8_t i = i0; i < i1; ++i) {
-        y32[i] = (int32_t)dnn_cpg_layer_acc[i - i0];
-    }
-}
-
-/* sin(2 pi p / 2^32) in Q15 from a 1025-entry table over one turn, linear interpolation on 8 bits. */
-static int16_t sin_q15(uint32_t p) {
-    uint16_t top = (uint16_t)(p >> 16);
-    const int16_t *t = DNN_CPG_SIN_LUT + (top >> 6);
-    int16_t t0 = DNN_PGM_I16(t), d = (int16_t)(DNN_PGM_I16(t + 1) - t0);
-    uint8_t f = (uint8_t)(top << 2) | (uint8_t)((uint8_t)(p >> 8) >> 6);
-    return (int16_t)(t0 + (int16_t)(((int32_t)d * f + 128) >> 8));
-}
-
-/* r sin in Q13: r unsigned Q14 (the radius), sin Q15, the product's high half rounded. */
-static int16_t radius_times(uint16_t r, int16_t sn) {
-    return (int16_t)(((int32_t)sn * r + 0x8000L) >> 16);
+    layer_groups_acc(&L, 0, (uint8_t)((L.rows + 3u) / 4u), x);
 }
 
 static int16_t buf_a[DNN_CPG_MAX_WIDTH], buf_b[DNN_CPG_MAX_WIDTH];
-static int16_t harmonics[3 * DNN_CPG_N_OSC]; /* [x_k + y_k, y_k, x_k], k = 1..n */
+static int32_t c1_pre[DNN_CPG_C1_ROWS]; /* the first complex layer's harmonics term, bias and command term */
 
-void dnn_cpg_reset(dnn_cpg_t *s) {
-    s->started = 0;
-    s->prepared = 0;
-}
+#if (DNN_CPG_PHASE_N & (DNN_CPG_PHASE_N - 1)) != 0 || DNN_CPG_PHASE_N > 256
+#error "the harmonics' phase table needs a power of two of at most 256 phases"
+#endif
+
+static const uint8_t GRID_N[DNN_CPG_MOTION_DIM] = DNN_CPG_GRID_N_INIT;
+static const uint16_t GRID_STRIDE[DNN_CPG_MOTION_DIM] = DNN_CPG_GRID_STRIDE_INIT;
+static const uint16_t GRID_AT[DNN_CPG_MOTION_DIM] = DNN_CPG_GRID_AT_INIT;
+
+void dnn_cpg_reset(dnn_cpg_t *s) { s->started = 0; }
 
 uint16_t dnn_cpg_sizeof(void) { return (uint16_t)sizeof(dnn_cpg_t); }
 
 void dnn_cpg_command_in_effect(const dnn_cpg_t *s, float *cmd) { memcpy(cmd, s->cmd, sizeof(s->cmd)); }
 
-static void encoder_start(dnn_cpg_t *s, const float *cmd) {
-    memcpy(s->enc_cmd, cmd, sizeof(s->enc_cmd));
-    for (uint8_t j = 0; j < DNN_CPG_MOTION_DIM; ++j) {
-        s->enc_a[j] = cmd[j] / DNN_PGM_FLOAT(DNN_CPG_MOTION_SCALE + j);
-    }
-    s->enc_layer = 0;
-    s->enc_row = 0;
-    s->encoding = 1;
-}
-
-void dnn_cpg_set_command(dnn_cpg_t *s, const float *cmd) {
-    memcpy(s->latest, cmd, sizeof(s->latest));
-    s->have_latest = 1;
-    if (!s->encoding && s->have_cmd && memcmp(s->cmd, cmd, sizeof(s->cmd)) != 0) {
-        encoder_start(s, cmd);
-    }
-}
-
-/* The head's output (omega0 logit, mu logit, motion embedding) -> the step's coefficients. */
-static void encoder_coefficients(dnn_cpg_t *s, const float *x) {
-    float omega0 = DNN_CPG_OMEGA_LOW + DNN_CPG_OMEGA_SPAN / (1.0f + expf(-x[0]));
-    float mu = DNN_CPG_MU_LOW + DNN_CPG_MU_SPAN / (1.0f + expf(-x[1]));
-    s->enc_mu = mu;
-    s->enc_decay = expf(-2.0f * mu * DNN_CPG_DT);
-    s->enc_growth = (1.0f - s->enc_decay) / mu;
-    s->enc_dphase = (uint32_t)(omega0 * DNN_CPG_DT * DNN_CPG_TURN_COUNTS + 0.5f);
+void dnn_cpg_motion(const dnn_cpg_t *s, float *out) {
+    out[0] = s->omega0;
+    out[1] = s->mu;
     for (uint8_t j = 0; j < DNN_CPG_MOTION_EMB; ++j) {
-        s->enc_memb[j] = float_to_q(x[2 + j], DNN_CPG_MEMB_MULT);
+        out[2 + j] = (float)s->memb[j];
     }
 }
 
-/* The motion embedding's term of the first complex layer, in its robot-embedding part's formats:
- * half of its row groups (half = 0, 1: two slices). */
-static void encoder_c1_term(dnn_cpg_t *s, uint8_t half) {
-    uint8_t groups = (uint8_t)((DNN_CPG_C1_ROWS + 3u) / 4u), first = (uint8_t)(groups / 2u);
-    uint8_t g0 = half ? first : 0, ng = half ? (uint8_t)(groups - first) : first;
-    run_raw_groups(&DNN_CPG_C1M, g0, ng, s->enc_memb, s->enc_c1_bias);
-    uint8_t i1 = (uint8_t)(4u * (g0 + ng)) < DNN_CPG_C1_ROWS ? (uint8_t)(4u * (g0 + ng)) : DNN_CPG_C1_ROWS;
-    for (uint8_t i = (uint8_t)(4u * g0); i < i1; ++i) {
-        int8_t shift = (int8_t)(DNN_PGM_I8(DNN_CPG_C1M_FACC + i) - DNN_PGM_I8(DNN_CPG_C1R_FACC + i));
-        s->enc_c1_bias[i] = shift_round(s->enc_c1_bias[i], shift);
+/* omega0, mu and the motion embedding of cmd from the table, multilinear between the nodes (the
+ * specification: meped_rl/export/c/table.py, MotionTable.encode, in the same arithmetic). */
+static void table_encode(dnn_cpg_t *s, const float *cmd) {
+    float f[DNN_CPG_MOTION_DIM];
+    uint16_t base = 0;
+    for (uint8_t d = 0; d < DNN_CPG_MOTION_DIM; ++d) {
+        uint8_t n = GRID_N[d], i = 0;
+        f[d] = 0.0f;
+        if (n < 2) {
+            continue;
+        }
+        const float *nodes = DNN_CPG_GRID_NODES + GRID_AT[d];
+        float x = cmd[d], lo = DNN_PGM_FLOAT(nodes), hi = DNN_PGM_FLOAT(nodes + n - 1);
+        x = x < lo ? lo : (x > hi ? hi : x); /* NaN stays NaN: refused before (motion_core.c, host.py) */
+        uint8_t top = (uint8_t)(n - 2); /* the cell: the last i <= n - 2 with nodes[i] <= x, by bisection */
+        while (i < top) {
+            uint8_t mid = (uint8_t)((i + top + 1) >> 1);
+            if (x >= DNN_PGM_FLOAT(nodes + mid)) {
+                i = mid;
+            } else {
+                top = (uint8_t)(mid - 1);
+            }
+        }
+        float a = DNN_PGM_FLOAT(nodes + i);
+        f[d] = (x - a) / (DNN_PGM_FLOAT(nodes + i + 1) - a);
+        base = (uint16_t)(base + i * GRID_STRIDE[d]);
     }
+    float omega = 0.0f, mu = 0.0f;
+    int32_t acc[DNN_CPG_MOTION_EMB];
+    memset(acc, 0, sizeof(acc));
+    for (uint8_t corner = 0; corner < (1u << DNN_CPG_MOTION_DIM); ++corner) {
+        float w = 1.0f;
+        uint16_t idx = base;
+        uint8_t skip = 0;
+        for (uint8_t d = 0; d < DNN_CPG_MOTION_DIM; ++d) {
+            if (GRID_N[d] < 2) {
+                skip |= (uint8_t)((corner >> d) & 1u);
+            } else if ((corner >> d) & 1u) {
+                w = w * f[d];
+                idx = (uint16_t)(idx + GRID_STRIDE[d]);
+            } else {
+                w = w * (1.0f - f[d]);
+            }
+        }
+        if (skip) {
+            continue;
+        }
+        dnn_far_t om = dnn_cpg_omega_mu_at(idx), m = dnn_cpg_memb_at(idx);
+        omega = omega + w * DNN_FAR_FLOAT(om);
+        mu = mu + w * DNN_FAR_FLOAT(om + 4u);
+        uint16_t wq = (uint16_t)(w * 32768.0f + 0.5f);
+        for (uint8_t j = 0; j < DNN_CPG_MOTION_EMB; ++j, m += 2u) {
+            acc[j] += (int32_t)DNN_FAR_I16(m) * (int32_t)wq;
+        }
+    }
+    for (uint8_t j = 0; j < DNN_CPG_MOTION_EMB; ++j) {
+        s->memb[j] = sat16((acc[j] + 16384) >> 15);
+    }
+    s->omega0 = omega;
+    s->mu = mu;
 }
 
-/* One slice of the motion encoder; 1 when its command took effect. */
-static uint8_t encoder_slice(dnn_cpg_t *s) {
-    if (!s->encoding) {
-        return 0;
+/* The coefficients of the exact Hopf step and the motion embedding's term of the first complex layer, in its
+ * robot-embedding part's formats. */
+static void encode(dnn_cpg_t *s, const float *cmd) {
+    MARK(8);
+    table_encode(s, cmd);
+    MARK(9);
+    s->decay = expf(-2.0f * s->mu * DNN_CPG_DT);
+    s->growth = (1.0f - s->decay) / s->mu;
+    s->dphase = (uint32_t)(s->omega0 * DNN_CPG_DT * DNN_CPG_TURN_COUNTS + 0.5f);
+    MARK(10);
+    raw_acc(&DNN_CPG_C1M, s->memb);
+    for (uint8_t i = 0; i < DNN_CPG_C1_ROWS; ++i) {
+        s->c1_bias[i] = shift_round((int32_t)dnn_cpg_layer_acc[i], DNN_PGM_I8(DNN_CPG_C1M_SHIFT + i)) +
+                        DNN_PGM_I32(DNN_CPG_C1_BIAS + i);
     }
-    if (s->enc_layer == DNN_CPG_N_MOTION_LAYERS) { /* a slice: the coefficients */
-        encoder_coefficients(s, (DNN_CPG_N_MOTION_LAYERS & 1) ? s->enc_b : s->enc_a);
-        s->enc_layer++;
-        return 0;
-    }
-    if (s->enc_layer == DNN_CPG_N_MOTION_LAYERS + 1) { /* a slice: half the per-command term */
-        encoder_c1_term(s, 0);
-        s->enc_layer++;
-        return 0;
-    }
-    if (s->enc_layer > DNN_CPG_N_MOTION_LAYERS) { /* the last slice: the other half, then all take effect */
-        encoder_c1_term(s, 1);
-        memcpy(s->cmd, s->enc_cmd, sizeof(s->cmd));
-        s->mu = s->enc_mu;
-        s->decay = s->enc_decay;
-        s->growth = s->enc_growth;
-        s->dphase = s->enc_dphase;
-        memcpy(s->c1_bias, s->enc_c1_bias, sizeof(s->c1_bias));
-        s->have_cmd = 1;
-        s->encoding = 0;
-        s->prepared = 0;
-        if (s->have_latest && memcmp(s->latest, s->cmd, sizeof(s->cmd)) != 0) {
-            encoder_start(s, s->latest);
-        }
-        return 1;
-    }
-    /* float rows, whole, up to DNN_CPG_ENCODE_MACS multiply-adds a slice (at least one row), an ELU
-     * row counting DNN_CPG_ENCODE_ELU_MACS more (its expf costs about as many) */
-    uint16_t used = 0;
-    while (s->enc_layer < DNN_CPG_N_MOTION_LAYERS) {
-        dnn_flayer_t L;
-        DNN_PGM_COPY(&L, DNN_CPG_MOTION + s->enc_layer, sizeof(L));
-        uint16_t cost = (uint16_t)(L.cols + (L.elu ? DNN_CPG_ENCODE_ELU_MACS : 0));
-        if (used > 0 && used + cost > DNN_CPG_ENCODE_MACS) {
-            break;
-        }
-        const float *x = (s->enc_layer & 1) ? s->enc_b : s->enc_a;
-        float *y = (s->enc_layer & 1) ? s->enc_a : s->enc_b;
-        uint8_t i = s->enc_row;
-        const float *w = L.w + (uint16_t)i * L.cols;
-        float acc = 0.0f;
-        for (uint8_t j = 0; j < L.cols; ++j) {
-            acc += DNN_PGM_FLOAT(w + j) * x[j];
-        }
-        acc += DNN_PGM_FLOAT(L.b + i);
-        y[i] = (L.elu && acc < 0.0f) ? expf(acc) - 1.0f : acc;
-        used = (uint16_t)(used + cost);
-        if (++s->enc_row == L.rows) {
-            s->enc_row = 0;
-            s->enc_layer++;
-        }
-    }
-    return 0;
+    MARK(11);
+    memcpy(s->cmd, cmd, sizeof(s->cmd));
+    s->have_cmd = 1;
 }
 
-/* The next step's observation-independent part: the exact Hopf step (meped_rl.modules.hopf.
- * hopf_exact_step) and the harmonics' term of the first complex layer (with its bias and the
- * command's term). Every harmonic obeys the same radial equation u' = 2u(mu - u) from the same
- * on-cycle start, so they share one radius; the k-th turns k times as fast: phase k phi, with phi
- * a 32-bit fraction of a turn advanced by omega0 dt each step (it wraps exactly). */
-static void prepare(dnn_cpg_t *s) {
+uint8_t dnn_cpg_set_command(dnn_cpg_t *s, const float *cmd) {
+    if (s->have_cmd && memcmp(s->cmd, cmd, sizeof(s->cmd)) == 0) {
+        return 0;
+    }
+    encode(s, cmd);
+    return 1;
+}
+
+/* One row of the harmonics' term: the cubic through the row's four samples t[0..3] (flash), weights w (times the
+ * radius), sum_k w[k] t[k] >> DNN_CPG_PHASE_SHIFT rounded. On the AVR in assembly (about 30 cycles a product:
+ * a signed 16 x 16 bit product as four MULs, the cross terms sign-extended into the top byte). */
+#ifdef __AVR__
+#define DNN_MAC16                    \
+    "lpm %[tl], Z+\n\t"              \
+    "lpm %[th], Z+\n\t"              \
+    "ld %[wl], X+\n\t"               \
+    "ld %[wh], X+\n\t"               \
+    "mul %[tl], %[wl]\n\t"           \
+    "add %A[acc], r0\n\t"            \
+    "adc %B[acc], r1\n\t"            \
+    "adc %C[acc], %[zero]\n\t"       \
+    "adc %D[acc], %[zero]\n\t"       \
+    "muls %[th], %[wh]\n\t"          \
+    "add %C[acc], r0\n\t"            \
+    "adc %D[acc], r1\n\t"            \
+    "mulsu %[th], %[wl]\n\t"         \
+    "sbc %D[acc], %[zero]\n\t"       \
+    "add %B[acc], r0\n\t"            \
+    "adc %C[acc], r1\n\t"            \
+    "adc %D[acc], %[zero]\n\t"       \
+    "mulsu %[wh], %[tl]\n\t"         \
+    "sbc %D[acc], %[zero]\n\t"       \
+    "add %B[acc], r0\n\t"            \
+    "adc %C[acc], r1\n\t"            \
+    "adc %D[acc], %[zero]\n\t"
+#endif
+static inline int32_t phase_row(const int16_t *t, const int16_t *w) {
+#ifdef __AVR__
+    int32_t acc = (int32_t)(DNN_CPG_PHASE_SHIFT > 0 ? (1L << (DNN_CPG_PHASE_SHIFT - 1)) : 0);
+    uint8_t tl, th, wl, wh, zero = 0;
+    __asm__ volatile(DNN_MAC16 DNN_MAC16 DNN_MAC16 DNN_MAC16 "clr __zero_reg__\n\t"
+                     : [acc] "+r"(acc), [tl] "=&a"(tl), [th] "=&a"(th), [wl] "=&a"(wl), [wh] "=&a"(wh), "+z"(t),
+                       "+x"(w)
+                     : [zero] "r"(zero)
+                     : "r0", "memory");
+#else
+    int32_t acc = (int32_t)w[0] * DNN_PGM_I16(t) + (int32_t)w[1] * DNN_PGM_I16(t + 1) +
+                  (int32_t)w[2] * DNN_PGM_I16(t + 2) + (int32_t)w[3] * DNN_PGM_I16(t + 3);
+#if DNN_CPG_PHASE_SHIFT > 0
+    acc += 1L << (DNN_CPG_PHASE_SHIFT - 1);
+#endif
+#endif
+#if DNN_CPG_PHASE_SHIFT > 0
+    return acc >> DNN_CPG_PHASE_SHIFT;
+#else
+    return acc;
+#endif
+}
+
+/* The step's observation-independent part: the exact Hopf step (meped_rl.modules.hopf.hopf_exact_step)
+ * and the harmonics' term of the first complex layer with its bias and the command's term. Every
+ * harmonic obeys the same radial equation u' = 2u(mu - u) from the same on-cycle start, so they share
+ * one radius r; the k-th turns k times as fast: phase k phi, with phi a 32-bit fraction of a turn
+ * advanced by omega0 dt each step (it wraps exactly). The term is then r G(phi), G read from the
+ * phase table (meped_rl/export/c/quantize.py, phase_table) with a Catmull-Rom cubic. */
+static void oscillators(dnn_cpg_t *s) {
     MARK(0);
     float r = s->radius;
     r = r / sqrtf(s->decay + (r * r) * s->growth);
     s->radius = r;
     s->phase += s->dphase;
-    uint16_t rq = (uint16_t)(r * (2.0f * DNN_CPG_Z_MULT) + 0.5f); /* r 2^(z_frac + 1) < 2^16 */
-    uint32_t p = 0;
-    for (uint8_t k = 0; k < DNN_CPG_N_OSC; ++k) {
-        p += s->phase;
-        int16_t x = radius_times(rq, sin_q15(p + 0x40000000UL)), y = radius_times(rq, sin_q15(p));
-        harmonics[k] = sat16((int32_t)x + y);
-        harmonics[DNN_CPG_N_OSC + k] = y;
-        harmonics[2 * DNN_CPG_N_OSC + k] = x;
-    }
+    const uint8_t bits = (uint8_t)(__builtin_ctz(DNN_CPG_PHASE_N));
+    uint8_t j = (uint8_t)(s->phase >> (32 - bits));
+    float t = (float)(s->phase & (0xFFFFFFFFUL >> bits)) * (1.0f / (float)(1UL << (32 - bits)));
+    float t2 = t * t, t3 = t2 * t, rm = r * (0.5f * DNN_CPG_PHASE_WEIGHT_MULT);
+    int16_t w[4];
+    w[0] = float_to_q(2.0f * t2 - t - t3, rm);
+    w[1] = float_to_q(2.0f - 5.0f * t2 + 3.0f * t3, rm);
+    w[2] = float_to_q(t + 4.0f * t2 - 3.0f * t3, rm);
+    w[3] = float_to_q(t3 - t2, rm);
     MARK(1);
-    /* The complex product in three multiplies: A over x + y, B over y, C over x (with the biases);
-     * real rows A + B, imaginary rows A + C, in A's row formats. */
     const uint8_t h = DNN_CPG_C1_ROWS / 2;
-    run_qlayer(&DNN_CPG_C1A, NULL, harmonics, NULL, s->c1_pre);
-    memcpy(s->c1_pre + h, s->c1_pre, h * sizeof(int32_t));
-    run_qlayer(&DNN_CPG_C1B, s->c1_pre, harmonics + DNN_CPG_N_OSC, NULL, s->c1_pre);
-    run_qlayer(&DNN_CPG_C1C, s->c1_pre + h, harmonics + 2 * DNN_CPG_N_OSC, NULL, s->c1_pre + h);
-    for (uint8_t i = 0; i < DNN_CPG_C1_ROWS; ++i) { /* to the robot-embedding part's formats, with the command's term */
-        uint8_t k = i < h ? i : (uint8_t)(i - h);
-        int8_t shift = (int8_t)(DNN_PGM_I8(DNN_CPG_C1A_FACC + k) - DNN_PGM_I8(DNN_CPG_C1R_FACC + i));
-        s->c1_pre[i] = shift_round(s->c1_pre[i], shift) + s->c1_bias[i];
+    const int16_t *re = DNN_CPG_PHASE_RE + j, *im = DNN_CPG_PHASE_IM + j;
+    for (uint8_t i = 0; i < h; ++i, re += DNN_CPG_PHASE_N + 3, im += DNN_CPG_PHASE_N + 3) {
+        c1_pre[i] = phase_row(re, w) + s->c1_bias[i];
+        c1_pre[h + i] = phase_row(im, w) + s->c1_bias[h + i];
     }
     MARK(2);
-    s->prepared = 1;
-}
-
-uint8_t dnn_cpg_background(dnn_cpg_t *s) {
-    uint8_t took_effect = encoder_slice(s);
-    if (s->started && !s->prepared) {
-        prepare(s);
-    }
-    return took_effect;
 }
 
 void dnn_cpg_step(dnn_cpg_t *s, const float *obs, int16_t *target_q) {
-    /* A (re)start runs on the latest command: encode it now unless it is the one in effect. */
-    if (!s->have_cmd || (!s->started && (s->encoding || memcmp(s->latest, s->cmd, sizeof(s->cmd)) != 0))) {
-        if (!s->encoding || memcmp(s->enc_cmd, s->latest, sizeof(s->enc_cmd)) != 0) {
-            encoder_start(s, s->latest);
-        }
-        while (!encoder_slice(s)) {
-        }
+    if (!s->have_cmd) { /* no command given: none to run on */
+        memset(target_q, 0, DNN_CPG_ACTION_DIM * sizeof(int16_t));
+        return;
     }
     if (!s->started) { /* on the cycle at phase 0 */
         s->radius = sqrtf(s->mu);
         s->phase = 0;
         s->started = 1;
-        s->prepared = 0;
     }
-    if (!s->prepared) { /* no dnn_cpg_background since the last step (or a (re)start) */
-        prepare(s);
-    }
+    oscillators(s);
     MARK(3);
     /* Robot-state encoder; its last layer gives the robot embedding. */
     for (uint8_t j = 0; j < DNN_CPG_OBS_DIM; ++j) {
@@ -662,9 +673,9 @@ void dnn_cpg_step(dnn_cpg_t *s, const float *obs, int16_t *target_q) {
         y = t;
     }
     MARK(5);
-    /* Complex MLP: the first layer's robot-embedding part on top of the prepared term, then the rest;
+    /* Complex MLP: the first layer's robot-embedding part on top of the oscillators' term, then the rest;
      * the last gives the targets. */
-    run_qlayer(&DNN_CPG_C1R, s->c1_pre, x, y, NULL);
+    run_qlayer(&DNN_CPG_C1R, c1_pre, x, y, NULL);
     MARK(6);
     x = y;
     y = (x == buf_a) ? buf_b : buf_a;
@@ -683,6 +694,5 @@ void dnn_cpg_step(dnn_cpg_t *s, const float *obs, int16_t *target_q) {
         target_q[j] = x[j];
 #endif
     }
-    s->prepared = 0;
     MARK(7);
 }

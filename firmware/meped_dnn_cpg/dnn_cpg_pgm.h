@@ -13,6 +13,12 @@
 #define DNN_PGM_I32(p) ((int32_t)pgm_read_dword(p))
 #define DNN_PGM_U32(p) ((uint32_t)pgm_read_dword(p))
 #define DNN_PGM_COPY(dst, src, n) memcpy_P((dst), (src), (n))
+/* Tables that may lie beyond the first 64 KiB (the motion table): a section after the code, read with ELPM. */
+#define DNN_PGM_FAR __attribute__((section(".text.dnn_cpg_far")))
+typedef uint32_t dnn_far_t;
+#define DNN_FAR_ADDR(sym) pgm_get_far_address(sym)
+#define DNN_FAR_FLOAT(a) pgm_read_float_far(a)
+#define DNN_FAR_I16(a) ((int16_t)pgm_read_word_far(a))
 #else
 #define PROGMEM
 #define DNN_PGM_FLOAT(p) (*(const float *)(p))
@@ -21,14 +27,12 @@
 #define DNN_PGM_I32(p) (*(const int32_t *)(p))
 #define DNN_PGM_U32(p) (*(const uint32_t *)(p))
 #define DNN_PGM_COPY(dst, src, n) memcpy((dst), (src), (n))
+#define DNN_PGM_FAR
+typedef uintptr_t dnn_far_t;
+#define DNN_FAR_ADDR(sym) ((uintptr_t)(sym))
+#define DNN_FAR_FLOAT(a) (*(const float *)(a))
+#define DNN_FAR_I16(a) (*(const int16_t *)(a))
 #endif
-
-/* A float dense layer (motion encoder): y = W x + b, then ELU when elu != 0. */
-typedef struct {
-    const float *w; /* rows x cols, row-major */
-    const float *b;
-    uint8_t rows, cols, elu;
-} dnn_flayer_t;
 
 enum { DNN_ACT_LINEAR = 0, DNN_ACT_ELU = 1, DNN_ACT_TANH = 2, DNN_ACT_RAW = 3 };
 /* weight formats (dnn_qlayer_t.bits): int8, int16, int16 without the low x low byte products */

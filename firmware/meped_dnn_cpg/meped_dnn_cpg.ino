@@ -11,12 +11,11 @@
  * the servo outputs stay off.
  *
  * Behaviour: meped_rl/bridge/firmware_model.py (MotionFirmwareModel, the specification), which
- * motion_core.c implements and is tested against. After each step the loop runs the policy's work
- * between steps (dnn_cpg_background: the next step's Hopf step and harmonics' term, and a slice of
- * the float motion encoder while a new command is being encoded: it takes effect
- * DNN_CPG_ENCODER_SLICES periods later, the CPG running on the previous one meanwhile; specification
- * MotionEncoderSchedule in firmware_model.py). Measured in simavr (benchmarks/firmware_sim.py):
- * ms_per_step, period_ms_max, command_latency_steps.
+ * motion_core.c implements and is tested against; a frame with values the policy must not see (not
+ * finite, beyond MOTION_VALUE_MAX, a command outside the export's ranges) is dropped unanswered. A new
+ * command is encoded from the export's motion table in dnn_cpg_set_command and the step that follows
+ * runs on it. Measured in simavr: the policy (benchmarks/firmware_sim.py) and this whole sketch, serial
+ * link and PWM included (benchmarks/firmware_sil.py).
  * Build: `make MODEL_DIR=<export folder>` here (Debian: gcc-avr avr-libc arduino-core-avr arduino-mk).
  */
 #include <Arduino.h>
@@ -59,6 +58,5 @@ void loop() {
         dnn_cpg_step(&policy, obs, target);
         motion_apply(&link_state, target, now);
         servo_pwm_write(link_state.target);
-        dnn_cpg_background(&policy);
     }
 }

@@ -4,6 +4,10 @@
 #include <string.h>
 
 static const uint8_t SENSOR_OBS_INDEX[DNN_CPG_SENSOR_DIM + 1] = DNN_CPG_SENSOR_OBS_INDEX_INIT;
+#ifdef DNN_CPG_CMD_LOW_INIT
+static const float CMD_LOW[DNN_CPG_MOTION_DIM] = DNN_CPG_CMD_LOW_INIT;
+static const float CMD_HIGH[DNN_CPG_MOTION_DIM] = DNN_CPG_CMD_HIGH_INIT;
+#endif
 
 void motion_init(motion_t *m, const int16_t lo[BRIDGE_N_JOINTS], const int16_t hi[BRIDGE_N_JOINTS],
                  uint32_t watchdog_ms) {
@@ -43,8 +47,31 @@ static uint8_t write_ack(uint8_t ack[BRIDGE_ACK_LEN], uint16_t seq, uint8_t stat
     return BRIDGE_ACK_LEN;
 }
 
+/* Whether a frame's values may reach the policy (motion_core.h; the model's protocol.check_motion_values):
+ * every value finite and within +-MOTION_VALUE_MAX (a NaN fails both comparisons), each command value within
+ * its range, compared as the float32 the frame carries. */
+static uint8_t values_ok(const uint8_t *values) {
+    for (uint8_t k = 0; k < DNN_CPG_MOTION_DIM + DNN_CPG_SENSOR_DIM; ++k) {
+        float v;
+        memcpy(&v, values + 4 * k, sizeof(v));
+        if (!(v >= -MOTION_VALUE_MAX && v <= MOTION_VALUE_MAX)) {
+            return 0;
+        }
+#ifdef DNN_CPG_CMD_LOW_INIT
+        if (k < DNN_CPG_MOTION_DIM && !(v >= CMD_LOW[k] && v <= CMD_HIGH[k])) {
+            return 0;
+        }
+#endif
+    }
+    return 1;
+}
+
 static uint8_t on_frame(motion_t *m, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN]) {
     uint16_t seq = (uint16_t)(m->buf[2] | ((uint16_t)m->buf[3] << 8));
+    if (!values_ok(m->buf + 4)) { /* dropped as a corrupt frame: no ack, the watchdog not fed */
+        m->rejected++;
+        return 0;
+    }
     motion_tick(m, now_ms);
     if (m->state != BRIDGE_BOOT && !seq_newer(seq, m->last_seq)) {
         m->stale++;

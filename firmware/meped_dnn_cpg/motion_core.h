@@ -3,8 +3,8 @@
  *
  * Plain C99, built for the ATmega2560 and, in the tests, for the host (tests/test_firmware.py checks
  * it against the Python model meped_rl/bridge/firmware_model.py:MotionFirmwareModel, the
- * specification). Frame format: meped_rl/bridge/protocol.py:encode_motion. Sizes and the
- * observation layout come from the C export's dnn_cpg_model.h. */
+ * specification). Frame format: meped_rl/bridge/protocol.py:encode_motion. Sizes, the observation
+ * layout and the command ranges come from the C export's dnn_cpg_model.h. */
 #ifndef MEPED_MOTION_CORE_H
 #define MEPED_MOTION_CORE_H
 
@@ -27,6 +27,10 @@ extern "C" {
 #define MOTION_START 0xA6
 #define MOTION_FRAME_LEN (4 + 4 * (DNN_CPG_MOTION_DIM + DNN_CPG_SENSOR_DIM) + 4)
 #define MOTION_PERIOD_MS 20UL /* the control period: the policy steps every 20 ms */
+/* A frame's values must be finite and within +-MOTION_VALUE_MAX (meped_rl.bridge.protocol.MOTION_VALUE_MAX), its
+ * command values within the export's command ranges (DNN_CPG_CMD_LOW_INIT / DNN_CPG_CMD_HIGH_INIT, when the
+ * export records them); a frame that breaks this is dropped as a corrupt one is (no ack, counted in rejected). */
+#define MOTION_VALUE_MAX 1e4f
 
 typedef struct {
     uint8_t buf[MOTION_FRAME_LEN]; /* frame being received */
@@ -38,7 +42,7 @@ typedef struct {
     int16_t lo[BRIDGE_N_JOINTS], hi[BRIDGE_N_JOINTS];                /* joint ranges, 1e-4 rad */
     int16_t target[BRIDGE_N_JOINTS], prev_target[BRIDGE_N_JOINTS];   /* servo targets, 1e-4 rad */
     float command[DNN_CPG_MOTION_DIM], sensors[DNN_CPG_SENSOR_DIM]; /* from the last accepted frame */
-    uint32_t accepted, stale, discarded, restarts, steps;
+    uint32_t accepted, stale, discarded, restarts, steps, rejected;
 } motion_t;
 
 void motion_init(motion_t *m, const int16_t lo[BRIDGE_N_JOINTS], const int16_t hi[BRIDGE_N_JOINTS],

@@ -1,11 +1,12 @@
-/* simavr harness of the DNN-CPG (benchmarks/firmware_sim.py builds and runs it): runs the policy as
- * the firmware's loop does on the recorded inputs of sim_inputs.h (set the command, step, then the
- * work between steps) and prints, per step, the cycles of dnn_cpg_set_command, dnn_cpg_step and
- * dnn_cpg_background (Timer1 at the CPU clock), whether a new command took effect, and the joint
- * targets; at the end the peak stack depth (the free RAM is painted at start-up) and the policy
- * state's size. Output on USART0:
- *   S <step> <command cycles> <step cycles> <background cycles> <took effect> <target 0> ... <target A-1>
+/* simavr harness of the DNN-CPG (meped_rl/export/c/avr.py builds and runs it): runs the policy as
+ * the firmware's loop does on the recorded inputs of sim_inputs.h (set the command, then step) and
+ * prints, per step, the cycles of dnn_cpg_set_command and dnn_cpg_step (Timer1 at the CPU clock),
+ * whether the command was encoded (it differed from the one before), and the joint targets; at the
+ * end the peak stack depth (the free RAM is painted at start-up) and the policy state's size.
+ * Output on USART0:
+ *   S <step> <command cycles> <step cycles> <encoded> <target 0> ... <target A-1>
  *   P <step> <cycles between MARK k-1 and k, k = 1..7>   (profile build, -DDNN_CPG_PROFILE: dnn_cpg.c)
+ *   E <step> <cycles between MARK k-1 and k, k = 9..11>  (profile build, a step whose command was encoded)
  *   STACK <bytes used below RAMEND at the deepest>
  *   STATE <sizeof(dnn_cpg_t)>
  * then the CPU sleeps with interrupts off, which ends the simulation. */
@@ -64,7 +65,7 @@ static uint16_t stack_used(void) {
 static dnn_cpg_t policy;
 
 #ifdef DNN_CPG_PROFILE
-#define N_MARKS 8
+#define N_MARKS 12
 static uint32_t marks[N_MARKS];
 void dnn_cpg_mark(uint8_t stage) { marks[stage] = cycles(); }
 #endif
@@ -86,21 +87,24 @@ int main(void) {
             dnn_cpg_reset(&policy);
         }
         uint32_t t0 = cycles();
-        dnn_cpg_set_command(&policy, cmd);
+        uint8_t encoded = dnn_cpg_set_command(&policy, cmd);
         uint32_t t1 = cycles();
         dnn_cpg_step(&policy, obs, target);
         uint32_t t2 = cycles();
-        uint8_t took_effect = dnn_cpg_background(&policy);
-        uint32_t t3 = cycles();
-        printf("S %u %lu %lu %lu %u", i, (unsigned long)(t1 - t0), (unsigned long)(t2 - t1), (unsigned long)(t3 - t2),
-               took_effect);
+#ifdef DNN_CPG_PROFILE
+        if (encoded) {
+            printf("E %u %lu %lu %lu\n", i, (unsigned long)(marks[9] - marks[8]), (unsigned long)(marks[10] - marks[9]),
+                   (unsigned long)(marks[11] - marks[10]));
+        }
+#endif
+        printf("S %u %lu %lu %u", i, (unsigned long)(t1 - t0), (unsigned long)(t2 - t1), encoded);
         for (uint8_t j = 0; j < DNN_CPG_ACTION_DIM; ++j) {
             printf(" %d", target[j]);
         }
         printf("\n");
 #ifdef DNN_CPG_PROFILE
         printf("P %u", i);
-        for (uint8_t k = 1; k < N_MARKS; ++k) {
+        for (uint8_t k = 1; k < 8; ++k) {
             printf(" %lu", (unsigned long)(marks[k] - marks[k - 1]));
         }
         printf("\n");

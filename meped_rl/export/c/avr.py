@@ -34,7 +34,6 @@ int main(void) {
     dnn_cpg_reset(&policy);
     dnn_cpg_set_command(&policy, cmd);
     dnn_cpg_step(&policy, obs, t);
-    dnn_cpg_background(&policy);
     for (uint8_t j = 0; j < DNN_CPG_ACTION_DIM; ++j) out_target[j] = t[j];
     return 0;
 }
@@ -70,11 +69,13 @@ def _avr_sizes(elf: Path) -> dict[str, int]:
 
 
 def _check_low_flash(elf: Path) -> None:
-    """The fixed-point tables are read with LPM (first 64 KiB of flash): check where they landed."""
+    """The fixed-point tables are read with LPM (first 64 KiB of flash): check where they landed (the motion
+    table, ``DNN_CPG_FAR_*``, is read with ELPM wherever it lies)."""
     syms = subprocess.run(["avr-nm", "-S", str(elf)], check=True, capture_output=True, text=True).stdout
     for line in syms.splitlines():
         parts = line.split()
-        if len(parts) == 4 and parts[3].startswith("DNN_CPG_") and int(parts[0], 16) + int(parts[1], 16) > 0x10000:
+        if (len(parts) == 4 and parts[3].startswith("DNN_CPG_") and not parts[3].startswith("DNN_CPG_FAR_")
+                and int(parts[0], 16) + int(parts[1], 16) > 0x10000):  # fmt: skip
             raise ValueError(f"{elf}: {parts[3]} lies beyond the first 64 KiB of flash, where LPM cannot read it")
 
 
@@ -82,20 +83,22 @@ def _check_low_flash(elf: Path) -> None:
 class SimResult:
     """A simavr run of the harness: per-step cycles and targets, the peak stack, the sizes."""
 
-    command_cycles: np.ndarray  # [N] dnn_cpg_set_command
-    step_cycles: np.ndarray  # [N] dnn_cpg_step (at a (re)start with the whole motion encoder)
-    background_cycles: np.ndarray  # [N] dnn_cpg_background after the step (an encoder slice, the next Hopf step)
-    took_effect: np.ndarray  # [N] bool: a new command took effect in that background call
+    command_cycles: np.ndarray  # [N] dnn_cpg_set_command (the motion table and the embedding's term, when encoded)
+    step_cycles: np.ndarray  # [N] dnn_cpg_step
+    encoded: np.ndarray  # [N] bool: the step's command differed from the one before (it was encoded)
     targets_q: np.ndarray  # [N, A] joint targets, 1e-4 rad
     stack_bytes: int  # peak stack depth over the run (painted RAM)
     state_bytes: int
     policy_sizes: dict[str, int]  # avr-size of the policy-only program (text, data, bss)
 
 
-# dnn_cpg.c's MARKs: between steps (dnn_cpg_background) the Hopf step and the harmonics' part of the first
-# complex layer; in the step the rest (None: the harness's own code between the two)
+# dnn_cpg.c's MARKs in the step: the Hopf step, the harmonics' part of the first complex layer, then the rest
+# (None: between the two, nothing but the marks)
 PROFILE_STAGES: tuple[str | None, ...] = ("hopf", "complex_layer_1_harmonics", None, "obs_to_fixed", "robot_encoder",
                                           "complex_layer_1_robot", "complex_layers_rest_and_targets")  # fmt: skip
+# and in dnn_cpg_set_command, when it encodes a command: the motion table, the Hopf coefficients, the motion
+# embedding's term of the first complex layer
+ENCODE_STAGES: tuple[str, ...] = ("motion_table", "hopf_coefficients", "complex_layer_1_motion")
 
 
 def _build_and_run(src: Path, work: Path, obs: np.ndarray, cmd: np.ndarray, reset: np.ndarray, timeout_s: float,
@@ -139,15 +142,15 @@ def simulate_avr(export_dir: str | Path, obs: np.ndarray, cmd: np.ndarray, reset
     if len(steps) != len(obs) or stack is None or state is None:
         raise RuntimeError(f"simavr output incomplete ({len(steps)} of {len(obs)} steps):\n{text[-2000:]}")
     arr = np.asarray(steps, dtype=np.int64)
-    return SimResult(arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4].astype(bool), arr[:, 5:].astype(np.int16),
+    return SimResult(arr[:, 1], arr[:, 2], arr[:, 3].astype(bool), arr[:, 4:].astype(np.int16),
                      int(stack.group(1)), int(state.group(1)), _avr_sizes(size_elf))  # fmt: skip
 
 
 def profile_avr(export_dir: str | Path, obs: np.ndarray, cmd: np.ndarray, reset: np.ndarray,
                 work_dir: str | Path | None = None, timeout_s: float = 120.0) -> dict[str, int]:  # fmt: skip
-    """Median cycles of each stage of ``dnn_cpg_step`` (``PROFILE_STAGES``, the runtime's ``MARK``s)
-    over the steps after the first, from a build with the stage markers (each adds ~40 cycles); the sources
-    verified first."""
+    """Median cycles of each stage of ``dnn_cpg_step`` (``PROFILE_STAGES``, the runtime's ``MARK``s) over the
+    steps after the first, and of ``dnn_cpg_set_command``'s (``ENCODE_STAGES``) over the steps that encoded a
+    command, from a build with the stage markers (each adds ~40 cycles); the sources verified first."""
     why = avr_toolchain_missing()
     if why:
         raise FileNotFoundError(why)
@@ -159,4 +162,9 @@ def profile_avr(export_dir: str | Path, obs: np.ndarray, cmd: np.ndarray, reset:
     if len(rows) != len(obs) or len(rows[0]) != len(PROFILE_STAGES) + 1:
         raise RuntimeError(f"simavr profile output incomplete ({len(rows)} of {len(obs)} steps):\n{text[-2000:]}")
     arr = np.asarray(rows, dtype=np.int64)[1:, 1:]
-    return {name: int(np.median(arr[:, k])) for k, name in enumerate(PROFILE_STAGES) if name}
+    out = {name: int(np.median(arr[:, k])) for k, name in enumerate(PROFILE_STAGES) if name}
+    enc = [list(map(int, m.group(1).split())) for m in re.finditer(r"^E ([-\d ]+?)\.?$", text, re.M)]
+    if enc:
+        earr = np.asarray(enc, dtype=np.int64)[:, 1:]
+        out.update({name: int(np.median(earr[:, k])) for k, name in enumerate(ENCODE_STAGES)})
+    return out

@@ -1,13 +1,13 @@
-"""The C policy against the torch core in closed loop in MuJoCo (issue 12, item 4).
+"""The C policy against the torch core in closed loop in MuJoCo.
 
 ``compare_closed_loop(core, host, speed, steps)`` runs two rollouts of one robot, each of ``steps``
 control steps on the flat ``walk`` task at a fixed forward command (``meped_rl.training.evaluation``'s
 env, metrics and summary, so the figures are those of the rest of the project):
 
-- the C policy (``HostPolicy``) drives the robot; the torch core sees the same observations with its
-  own CPG state and the commands the C policy has in effect (its motion encoder runs between steps:
-  ``meped_rl.bridge.firmware_model.MotionEncoderSchedule``), and the largest joint-target difference
-  over the rollout is recorded;
+- the C policy (``HostPolicy``) drives the robot; alongside it on the same observations and commands, each
+  with its own CPG state, the torch core with its motion encoder tabulated as the C export's
+  (``meped_rl.export.c.table.tabulated_core``: what the C computes, up to its fixed-point arithmetic) and the
+  torch core itself; the largest joint-target difference from each over the rollout is recorded;
 - the torch core drives the robot.
 
 Each rollout reports forward speed, yaw rate (base yaw change over the elapsed time), falls and COT.
@@ -60,25 +60,25 @@ class _TorchDriver:
 
 
 class _CDriver:
-    """The C policy as a rollout policy, with the torch core alongside on the same observations."""
+    """The C policy as a rollout policy, with its specification (the tabulated core) and the torch core alongside
+    on the same observations."""
 
     def __init__(self, host: HostPolicy, core: nn.Module) -> None:
-        from meped_rl.bridge.firmware_model import MotionEncoderSchedule
+        from meped_rl.export.c.table import tabulated_core
 
-        self.host, self.torch, self.layout = host, _TorchDriver(core), _obs_layout()
-        self.schedule = MotionEncoderSchedule(host.encoder_slices)
-        self.max_diff = 0.0
+        if host.motion_table is None:
+            raise ValueError("the host policy has no motion table: load it with load_host_policy")
+        self.host, self.layout = host, _obs_layout()
+        self.spec, self.torch = _TorchDriver(tabulated_core(core, host.motion_table)), _TorchDriver(core)
+        self.max_diff = self.max_diff_torch = 0.0
 
     def __call__(self, td: Any) -> Any:
         obs, cmd = observation_vector(td, self.layout), td["command"].to(torch.float32)
         if bool(td.get("is_init", torch.zeros(1, dtype=torch.bool)).any()):
             self.host.reset()
-            self.schedule.reset()
         action = torch.as_tensor(self.host.step(obs[0].numpy(), cmd[0].numpy()), dtype=torch.float32)[None]
-        self.schedule.set_command(cmd[0].numpy())
-        ref = self.torch.act(td, torch.as_tensor(self.schedule.step())[None])
-        self.schedule.background()
-        self.max_diff = max(self.max_diff, float((action - ref).abs().max()))
+        self.max_diff = max(self.max_diff, float((action - self.spec.act(td)).abs().max()))
+        self.max_diff_torch = max(self.max_diff_torch, float((action - self.torch.act(td)).abs().max()))
         td["action"] = action
         return td
 
@@ -115,10 +115,12 @@ def record_inputs(core: nn.Module, speed: float, steps: int, seed: int = 0,
 
 def compare_closed_loop(core: nn.Module, host: HostPolicy, speed: float = 0.06, steps: int = 1000, seed: int = 0,
                         variant: str = "simplified") -> dict[str, Any]:  # fmt: skip
-    """Both rollouts (module docstring): ``{"c": metrics, "torch": metrics, "max_joint_target_diff_rad"}``."""
+    """Both rollouts (module docstring): ``{"c": metrics, "torch": metrics, "max_joint_target_diff_rad": from the
+    tabulated core, "max_joint_target_diff_torch_rad": from the torch core}``."""
     c_driver = _CDriver(host, core)
     host.reset()
     c_td = _rollout(c_driver, speed, steps, seed, variant)
     t_td = _rollout(_TorchDriver(core), speed, steps, seed, variant)
     return {"c": _metrics(c_td, variant), "torch": _metrics(t_td, variant),
-            "max_joint_target_diff_rad": c_driver.max_diff}  # fmt: skip
+            "max_joint_target_diff_rad": c_driver.max_diff,
+            "max_joint_target_diff_torch_rad": c_driver.max_diff_torch}  # fmt: skip

@@ -28,6 +28,7 @@ import numpy as np
 from meped_rl.bridge.protocol import MOTION_VALUE_MAX, check_command_limits, real_values
 from meped_rl.export.c.quantize import ANGLE_SCALE
 from meped_rl.export.c.render import MODEL_HEADER, SOURCES_MANIFEST, parse_manifest, render_manifest
+from meped_rl.export.c.table import MotionTable, parse_table
 
 _LAYOUT_MACRO = re.compile(r"#define DNN_CPG_(OBS|CMD)_\w+_AT (\d+) /\* (\S+?)\[(\d+)\]: ")
 
@@ -40,22 +41,22 @@ def _entry_names(fields: Sequence[tuple[str, int]]) -> list[str]:
 class HostPolicy:
     """The generated C compiled for the host, through ctypes: ``reset()``, ``step(obs, cmd) -> rad``.
 
-    A step runs as the firmware's loop does: ``dnn_cpg_set_command``, ``dnn_cpg_step``, then
-    ``dnn_cpg_background`` (a slice of the motion encoder, the next Hopf step): a new command takes
-    effect ``DNN_CPG_ENCODER_SLICES`` steps later (``command_in_effect``).
+    A step runs as the firmware's loop does: ``dnn_cpg_set_command`` (the command encoded from the motion table
+    when it differs from the one in effect), then ``dnn_cpg_step`` on it: a new command changes the joint
+    targets at that step.
 
     Args:
         library: the shared library of :func:`build_host`.
         obs_dim, cmd_dim, action_dim: the export's widths.
-        encoder_slices: steps a new command takes to come into effect.
         command_limits: ``[cmd_dim, 2]`` low and high of each command value (the export's command ranges);
             None: each value within +-``MOTION_VALUE_MAX``.
         obs_names, cmd_names: one name per value, for the messages (default ``observation[k]``, ``command[j]``).
+        motion_table: the export's motion table (``meped_rl.export.c.table.MotionTable``), for :meth:`motion`.
     """
 
-    def __init__(self, library: Path, obs_dim: int, cmd_dim: int, action_dim: int, encoder_slices: int,
+    def __init__(self, library: Path, obs_dim: int, cmd_dim: int, action_dim: int,
                  command_limits: np.ndarray | None = None, obs_names: Sequence[str] | None = None,
-                 cmd_names: Sequence[str] | None = None) -> None:  # fmt: skip
+                 cmd_names: Sequence[str] | None = None, motion_table: MotionTable | None = None) -> None:  # fmt: skip
         import ctypes
 
         self.obs_dim, self.cmd_dim, self.action_dim = obs_dim, cmd_dim, action_dim
@@ -68,13 +69,14 @@ class HostPolicy:
         self._ct = ctypes
         self.lib = ctypes.CDLL(str(library))
         self.lib.dnn_cpg_sizeof.restype = ctypes.c_uint16
-        self.encoder_slices = encoder_slices
+        self.lib.dnn_cpg_set_command.restype = ctypes.c_uint8
+        self.motion_table = motion_table
         self._state = ctypes.create_string_buffer(int(self.lib.dnn_cpg_sizeof()))
         self._obs = (ctypes.c_float * obs_dim)()
         self._cmd = (ctypes.c_float * cmd_dim)()
         self._out = (ctypes.c_int16 * action_dim)()
         self._effect = (ctypes.c_float * cmd_dim)()
-        self.lib.dnn_cpg_background.restype = ctypes.c_uint8
+        self.encoded = False  # whether the last step's command was encoded (it differed from the one before)
         self.reset()
 
     def reset(self) -> None:
@@ -114,16 +116,24 @@ class HostPolicy:
         obs, cmd = self.check_inputs(obs, cmd)
         self._obs[:] = obs.tolist()
         self._cmd[:] = cmd.tolist()
-        self.lib.dnn_cpg_set_command(self._state, self._cmd)
+        self.encoded = bool(self.lib.dnn_cpg_set_command(self._state, self._cmd))
         self.lib.dnn_cpg_step(self._state, self._obs, self._out)
-        out = np.frombuffer(self._out, dtype=np.int16).copy()
-        self.lib.dnn_cpg_background(self._state)
-        return out
+        return np.frombuffer(self._out, dtype=np.int16).copy()
 
     def command_in_effect(self) -> np.ndarray:
-        """The command the next step runs on (float32)."""
+        """The command the last step ran on (float32)."""
         self.lib.dnn_cpg_command_in_effect(self._state, self._effect)
         return np.frombuffer(self._effect, dtype=np.float32).copy()
+
+    def motion(self) -> tuple[float, float, np.ndarray]:
+        """``(omega0, mu, embedding)`` the motion table gave for the command in effect (the embedding in its
+        units: the runtime's counts over ``2^memb_frac``); needs ``motion_table``."""
+        if self.motion_table is None:
+            raise ValueError("this host policy was built without its motion table")
+        out = (self._ct.c_float * (2 + self.motion_table.memb_q.shape[1]))()
+        self.lib.dnn_cpg_motion(self._state, out)
+        v = np.frombuffer(out, dtype=np.float32)
+        return float(v[0]), float(v[1]), v[2:].astype(np.float64) / 2.0**self.motion_table.memb_frac
 
     def step(self, obs: np.ndarray, cmd: np.ndarray) -> np.ndarray:
         """Joint targets (rad, float64)."""
@@ -243,7 +253,7 @@ def _float_list(header: str, name: str, source: str) -> list[float] | None:
 
 def load_host_policy(export_dir: str | Path, manifest: Mapping[str, str] | None = None) -> HostPolicy:
     """Verify (:func:`verify_sources`), build (into the folder) and load the host library of a C export, with
-    its widths, layout names and command ranges read from the verified ``dnn_cpg_model.h``."""
+    its widths, layout names, command ranges and motion table read from the verified ``dnn_cpg_model.h``."""
     src = Path(export_dir)
     sources = verify_sources(src, manifest)
     source = f"{src}/{MODEL_HEADER}"
@@ -260,6 +270,7 @@ def load_host_policy(export_dir: str | Path, manifest: Mapping[str, str] | None 
     obs_dim, cmd_dim = define("DNN_CPG_OBS_DIM"), define("DNN_CPG_MOTION_DIM")
     low, high = (_float_list(header, f"DNN_CPG_CMD_{end}_INIT", source) for end in ("LOW", "HIGH"))
     limits = None if low is None or high is None else np.stack([low, high], axis=1)
+    table = parse_table(header, source)
     lib = compile_sources(sources, src / "libdnn_cpg.so")  # the bytes verified and read here
-    return HostPolicy(lib, obs_dim, cmd_dim, define("DNN_CPG_ACTION_DIM"), define("DNN_CPG_ENCODER_SLICES"),
-                      limits, _layout(header, "OBS", obs_dim, source), _layout(header, "CMD", cmd_dim, source))
+    return HostPolicy(lib, obs_dim, cmd_dim, define("DNN_CPG_ACTION_DIM"), limits, _layout(header, "OBS", obs_dim,
+                      source), _layout(header, "CMD", cmd_dim, source), table)  # fmt: skip

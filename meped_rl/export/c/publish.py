@@ -6,14 +6,15 @@
    fixed-point formats;
 2. the C folder is written under a staging name, compiled for the host, and driven through
    ``meped_rl.export.simulate.check_closed_loop`` (``steps`` steps in the simulator, every joint target
-   within ``tol`` of the eager policy's, ``ExportValidationError`` otherwise). The eager policy is
-   given the commands the C policy has in effect (``ScheduledReference``: its motion encoder runs
-   between steps, so a new command takes effect ``DNN_CPG_ENCODER_SLICES`` steps later,
-   ``meped_rl.bridge.firmware_model.MotionEncoderSchedule``);
+   within ``tol`` of the reference's, ``ExportValidationError`` otherwise). The reference is the eager
+   policy with its motion encoder tabulated as the C export's (``meped_rl.export.c.table.tabulated_core``):
+   the check measures the C code's fixed-point arithmetic; the table's own effect, against the eager
+   policy itself, is measured on the same rollout and published (``c.vs_eager``);
 3. only then is it renamed to ``<out_dir>/<name>_c/`` with ``<name>_c.json`` beside it: the metadata
    of the other artefacts (layouts, joint names and ranges, control period, command limits, weights
-   hash) with ``artefact: "c"``, the C build's figures, the SHA-256 of every C source of the folder
-   (``c.sources_sha256``, also the folder's ``SHA256SUMS``) and the measured check. A failed folder is
+   hash) with ``artefact: "c"``, the C build's figures, the motion table (nodes, flash bytes, its error
+   against the float encoder over the command box, ``c.motion_table``), the SHA-256 of every C source of the
+   folder (``c.sources_sha256``, also the folder's ``SHA256SUMS``) and the measured check. A failed folder is
    deleted.
 
 The header records the command limits (``DNN_CPG_CMD_LOW_INIT`` / ``DNN_CPG_CMD_HIGH_INIT``, in the
@@ -34,10 +35,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from meped_rl.export.c.graph import extract
 from meped_rl.export.c.host import HostPolicy, load_host_policy
 from meped_rl.export.c.render import MODEL_HEADER, SOURCES_MANIFEST, parse_manifest, write_c_export
+from meped_rl.export.c.table import table_error as motion_table_error
+from meped_rl.export.c.table import tabulated_core
 
-C_TOLERANCE = 0.01  # rad: issue 12's bound on the C policy's joint targets against the torch actor
+C_TOLERANCE = 0.01  # rad: the bound on the C policy's joint targets against its torch specification
 #: The metadata's ``command_limits`` entry of each command field (``meped_rl.export.pipeline.COMMAND_LAYOUT``).
 LIMIT_KEYS: dict[str, str] = {"v_forward": "forward_range", "yaw_rate": "yaw_rate_range"}
 
@@ -73,23 +77,21 @@ class HostRunner:
         return torch.as_tensor(action, dtype=torch.float32)[None], state
 
 
-class ScheduledReference:
-    """The eager policy given, at each step, the command the C policy runs on
-    (``MotionEncoderSchedule``); an all-zero state (an episode start) restarts the schedule too."""
+class _Alongside:
+    """The reference of the check (``spec``: the eager policy with the C export's motion table) with the eager
+    policy itself alongside on the same inputs and its own state; ``max_diff_eager`` is the largest difference of
+    the reference's actions from the eager policy's (the table's effect)."""
 
-    def __init__(self, policy: nn.Module, encoder_slices: int) -> None:
-        from meped_rl.bridge.firmware_model import MotionEncoderSchedule
-
-        self.policy, self.schedule = policy, MotionEncoderSchedule(encoder_slices)
+    def __init__(self, spec: nn.Module, eager: nn.Module) -> None:
+        self.spec, self.eager, self.state, self.max_diff_eager = spec, eager, None, 0.0
 
     def __call__(self, observation: Tensor, command: Tensor, state: Tensor) -> tuple[Tensor, Tensor]:
-        if not bool(state.any()):
-            self.schedule.reset()
-        self.schedule.set_command(command[0].numpy())
-        in_effect = torch.as_tensor(self.schedule.step(), dtype=command.dtype)[None]
-        out = self.policy(observation, in_effect, state)
-        self.schedule.background()
-        return out
+        if self.state is None or not bool(state.any()):  # an episode start (an all-zero state)
+            self.state = state.clone()
+        out, next_state = self.spec(observation, command, state)
+        eager_out, self.state = self.eager(observation, command, self.state)
+        self.max_diff_eager = max(self.max_diff_eager, float((out - eager_out).abs().max()))
+        return out, next_state
 
 
 def _calibration_rollout(policy: nn.Module, env: Any, obs_layout: list[dict[str, Any]],
@@ -147,8 +149,11 @@ def export_c(core: nn.Module, out_dir: str | Path, env_factory: Callable[[], Any
         sources = parse_manifest((staging / SOURCES_MANIFEST).read_text(), str(staging / SOURCES_MANIFEST))
         host = load_host_policy(staging, sources)  # the build validated is that of the published hashes
         runner = HostRunner(host, layout, str(final))
-        report = check_closed_loop(runner, env_factory(), ScheduledReference(policy, host.encoder_slices), steps=steps,
-                                   tol=tol, reference_initial_state=policy.initial_state(1))  # fmt: skip
+        spec = deploy_wrapper(tabulated_core(core, host.motion_table)).eval()
+        eager = _Alongside(spec, policy)
+        report = check_closed_loop(runner, env_factory(), eager, steps=steps, tol=tol,
+                                   reference_initial_state=policy.initial_state(1))  # fmt: skip
+        table_error = motion_table_error(extract(core), host.motion_table)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -159,7 +164,9 @@ def export_c(core: nn.Module, out_dir: str | Path, env_factory: Callable[[], Any
     meta["validation"] = report
     meta["c"] = {"folder": final.name, "model_header": MODEL_HEADER, "weight_bits": weight_bits,
                  "action_unit": "1e-4 rad counts (int16), as the serial protocol",
-                 "command_latency_steps": host.encoder_slices, "sources_manifest": SOURCES_MANIFEST,
-                 "sources_sha256": sources}  # fmt: skip
+                 "command_latency_steps": 0, "sources_manifest": SOURCES_MANIFEST, "sources_sha256": sources,
+                 "vs_eager": {"max_abs_action_diff": eager.max_diff_eager, "closed_loop_steps": steps},
+                 "motion_table": {"nodes": host.motion_table.counts, "flash_bytes": host.motion_table.flash_bytes(),
+                                  "error_vs_float_encoder": table_error}}  # fmt: skip
     Path(f"{final}.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
     return final

@@ -14,6 +14,8 @@ WEIGHT_BITS: tuple[int, ...] = (8, 16)
 ANGLE_SCALE = 10_000  # 1e-4 rad counts, as meped_rl.bridge.protocol.ANGLE_SCALE
 LUT_STEP = 1.0 / 32.0  # tanh / expm1 tables: 257 entries on [0, 8]
 _ACC_LIMIT = 0.9 * 2.0**31
+PHASE_POINTS = 128  # phases of the harmonics' table over one turn
+PHASE_WEIGHT_FRAC = 13  # the interpolation weights times the radius, in Q13 (|w r| < 1.25 sqrt(mu_max) < 4)
 
 
 def _frac_for(max_abs: float, cap: int = 14) -> int:
@@ -109,24 +111,30 @@ class QModel:
 
     robot_in_frac: np.ndarray
     robot: list[QLayer]
-    z_frac: int
     memb_frac: int
-    c1z: tuple[QLayer, QLayer, QLayer]  # first complex layer, its harmonics' part (RAW, between steps): A, B, C
-    # of the 3-multiply complex product, over [x + y], [y], [x]: real = A + B, imaginary = A + C
-    c1r: QLayer  # its robot-embedding columns (TANH, in the step; the other two terms are shifted to its formats)
+    phase: np.ndarray  # first complex layer, its harmonics' term at unit radius over the phase (phase_table)
+    phase_shift: int
+    c1_bias: np.ndarray  # its bias, int32 in the robot-embedding part's row formats
+    c1r: QLayer  # its robot-embedding columns (TANH, in the step; the other terms are added in its formats)
     c1m: QLayer  # its motion-embedding columns (RAW, once per command)
     main: list[QLayer]
 
 
 def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: int = 8, output_bits: int = 16,
-                           cpg_bits: int = 16, margin: float = CALIBRATION_MARGIN) -> QModel:  # fmt: skip
+                           cpg_bits: int = 16, margin: float = CALIBRATION_MARGIN,
+                           memb_frac: int | None = None, phase_points: int = PHASE_POINTS) -> QModel:  # fmt: skip
     """Formats from the calibration inputs ``obs [N, D]``, ``cmd [N, M]`` and the quantised layers:
     ``bits`` wide weights in the robot-state encoder and the first complex layer's robot-embedding
     part, ``output_bits`` in the last layer, ``cpg_bits`` in the first complex layer's harmonics and
-    motion-embedding parts (computed between steps and once per command). Chosen by measurement on
-    a pre-trained core's rollout (float64 emulation against the float graph): int8 weights in the
-    harmonics' part alone moved the targets by 0.012 rad, in the motion part 0.010, in the last
-    layer 0.023 (int16 there: 0.0002); in the robot-state encoder and the robot part 0.0001."""
+    motion-embedding parts (the harmonics' part every step, the motion part once per command);
+    ``memb_frac``: the motion embedding's fractional bits (default: from the calibration commands; the
+    export takes its motion table's, ``table.build_table``); ``phase_points``: the harmonics' phase table's
+    (:func:`phase_table`). Chosen by measurement on a pre-trained core's rollout: int8 weights in the motion
+    part moved the host build's targets from the tabulated core's by 0.005 rad (int16: 0.0014), in the last
+    layer by 0.016 (``benchmarks/firmware_sim.py``); in the robot-state encoder and the robot part 0.0001
+    (float64 emulation against the float graph)."""
+    if phase_points < 4 or phase_points > 256 or phase_points & (phase_points - 1):
+        raise ValueError(f"phase_points must be a power of two in 4..256, got {phase_points}")
     for name, value in (("weight_bits", bits), ("output_weight_bits", output_bits), ("cpg_weight_bits", cpg_bits)):
         if value not in WEIGHT_BITS:
             raise ValueError(f"{name} must be one of {WEIGHT_BITS}, got {value}")
@@ -138,9 +146,9 @@ def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: in
     trace: list[np.ndarray] = []
     mlp_forward(g.robot_layers, u, trace)
     _, mu, memb = motion_forward(g, cmd)
-    z_frac = _frac_for(math.sqrt(g.mu_range[1]))
-    remb_frac = min(_frac_for(margin * float(np.abs(trace[-1]).max())), z_frac)
-    memb_frac = _frac_for(margin * float(np.abs(memb).max()))
+    remb_frac = _frac_for(margin * float(np.abs(trace[-1]).max()))
+    if memb_frac is None:
+        memb_frac = _frac_for(margin * float(np.abs(memb).max()))
     robot, frac = [], in_frac
     for i, layer in enumerate(g.robot_layers):
         last = i == len(g.robot_layers) - 1
@@ -154,20 +162,14 @@ def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: in
     cols_zr, cols_zi = np.arange(n), n_in + np.arange(n)
     cols_memb, cols_remb = n + np.arange(em), np.arange(n + em, n_in)
     z_max = math.sqrt(g.mu_range[1])  # the harmonics' radius bound
-    zr, zi = wr[:, :n], wi[:, :n]  # the complex weights of the harmonics
     w_m, b1 = block[:, cols_memb], np.concatenate([br, bi])
-    zin = np.full(n, z_frac)
-    zmax = math.ceil(z_max * 2.0**z_frac)  # x + y is saturated to int16 (beyond only at r = sqrt(mu_max), 45 deg)
-    gauss = [(zr, None, 32768.0), (-(zr + zi), br, zmax), (zi - zr, bi, zmax)]  # A over x + y, B over y, C over x
-    own = [quantize_layer(w, b, zin, cpg_bits, "RAW", in_max=m).facc for w, b, m in gauss]
-    common = np.minimum.reduce(own) - 1  # A + B and A + C: each below half the bound
-    c1z = tuple(quantize_layer(w, b, zin, cpg_bits, "RAW", in_max=m, facc=common) for w, b, m in gauss)
-    c1m = quantize_layer(w_m, None, np.full(em, memb_frac), cpg_bits, "RAW")
-    for layer in (*c1z, c1m):
-        layer.low_products = False  # between steps and per command: time is short there
     w_z = block[:, np.concatenate([cols_zr, cols_zi])]
     others = np.abs(w_z).sum(1) * z_max + np.abs(w_m).sum(1) * 32768.0 * 2.0**-memb_frac + np.abs(b1)
     c1r = quantize_layer(block[:, cols_remb], None, np.full(len(cols_remb), remb_frac), bits, "TANH", extra=others)
+    c1m = quantize_layer(w_m, None, np.full(em, memb_frac), cpg_bits, "RAW")
+    c1m.low_products = False  # a third fewer multiplies; once per command
+    phase, phase_shift = phase_table(g, c1r.facc, phase_points)
+    c1_bias = np.rint(b1 * np.exp2(c1r.facc)).astype(np.int64)
     main = []
     for i, (wr, wi, br, bi) in enumerate(g.complex_layers[1:], start=1):
         if i < len(g.complex_layers) - 1:
@@ -182,4 +184,32 @@ def calibrate_and_quantize(g: CGraph, obs: np.ndarray, cmd: np.ndarray, bits: in
             main.append(quantize_layer(w * ANGLE_SCALE, b * ANGLE_SCALE, np.full(w.shape[1], 14), output_bits,
                                        "LINEAR", 0, in_max=16384.0))  # fmt: skip
     del mu
-    return QModel(in_frac, robot, z_frac, memb_frac, c1z, c1r, c1m, main)
+    return QModel(in_frac, robot, memb_frac, phase, phase_shift, c1_bias, c1r, c1m, main)
+
+
+
+
+def phase_table(g: CGraph, row_facc: np.ndarray, points: int = PHASE_POINTS) -> tuple[np.ndarray, int]:
+    """The first complex layer's harmonics term at unit radius, ``G(phi)`` (real rows, then imaginary), sampled at
+    ``points`` phases over one turn, and the right shift of the runtime's product.
+
+    Every harmonic has the same radius r and the k-th the phase k phi, so the term is ``r G(phi)``, ``G`` a
+    trigonometric polynomial of the first complex layer's harmonic weights. The runtime interpolates ``G``
+    between the samples with a Catmull-Rom cubic whose four weights it multiplies by the radius once a step
+    (``PHASE_WEIGHT_FRAC`` fractional bits): four multiply-adds a row instead of the 2 ``n`` of the complex
+    product. Returns ``(table, shift)``: ``table [rows, points + 3]`` int16, row i's samples at phases
+    ``2 pi (m - 1) / points`` (m = 0 .. points + 2: one before the turn, two after, so that every cell has its
+    four) in ``2^(row_facc[i] + shift - PHASE_WEIGHT_FRAC)``; ``shift`` the same for every row, as large as the
+    samples' int16 range allows, so that ``(sum_k w_k r G_k) >> shift`` lands in ``row_facc``."""
+    wr, wi, _, _ = g.complex_layers[0]
+    n = g.num_oscillators
+    phi = 2.0 * np.pi * (np.arange(points + 3) - 1) / points
+    k = np.arange(1, n + 1)
+    c, s = np.cos(np.outer(k, phi)), np.sin(np.outer(k, phi))  # [n, P]
+    table = np.concatenate([wr[:, :n] @ c - wi[:, :n] @ s, wi[:, :n] @ c + wr[:, :n] @ s], axis=0)
+    own = np.array([_frac_for(float(np.abs(row).max()), cap=30) for row in table])
+    shift = int(np.min(own + PHASE_WEIGHT_FRAC - np.asarray(row_facc)))
+    if shift < 0:
+        raise ValueError(f"the harmonics' term does not fit the first complex layer's row formats (shift {shift})")
+    frac = np.asarray(row_facc) + shift - PHASE_WEIGHT_FRAC
+    return np.clip(np.rint(table * np.exp2(frac)[:, None]), -32768, 32767).astype(np.int64), shift

@@ -15,12 +15,14 @@ from torch import nn
 from meped_rl.export.c.graph import CGraph, extract
 from meped_rl.export.c.quantize import (
     ANGLE_SCALE,
+    PHASE_WEIGHT_FRAC,
     QLayer,
     QModel,
     calibrate_and_quantize,
     kernel_tables,
     lut_table_q14,
 )
+from meped_rl.export.c.table import MotionTable, build_table, command_box, render_table
 
 RUNTIME_DIR = Path(__file__).resolve().parents[3] / "firmware" / "meped_dnn_cpg"
 RUNTIME_FILES: tuple[str, ...] = ("dnn_cpg.c", "dnn_cpg.h", "dnn_cpg_pgm.h")
@@ -29,9 +31,6 @@ MODEL_HEADER = "dnn_cpg_model.h"
 #: SHA256SUMS`` in the folder checks it); ``meped_rl.export.c.host`` compiles nothing that does not match it.
 SOURCES_MANIFEST = "SHA256SUMS"
 _MANIFEST_LINE = re.compile(r"([0-9a-f]{64})  ([A-Za-z0-9_][A-Za-z0-9_.-]*\.[ch])")
-ENCODER_SLICE_MACS = 150  # float multiply-adds of the motion encoder per control period (dnn_cpg_background)
-ENCODER_ELU_MACS = 8  # what an ELU row's expf counts for in a slice (about 2500 cycles, a multiply-add 300)
-SIN_TABLE = 1024  # entries of the harmonics' sine table over one turn (+1 for the interpolation)
 
 
 def bits_code(layer: QLayer) -> str:
@@ -39,22 +38,6 @@ def bits_code(layer: QLayer) -> str:
     if layer.bits == 8:
         return "DNN_W8"
     return "DNN_W16" if layer.low_products else "DNN_W16_HI"
-
-
-def encoder_slices(layer_shapes: Sequence[tuple[int, int]], slice_macs: int = ENCODER_SLICE_MACS,
-                   elu_macs: int = ENCODER_ELU_MACS) -> int:  # fmt: skip
-    """Control periods the background motion encoder takes (``dnn_cpg_background``): whole float
-    rows, up to ``slice_macs`` multiply-adds per period (at least one row; a row with an ELU, all
-    layers but the last, counts ``elu_macs`` more), then one period for the coefficients and two for
-    the first complex layer's per-command term. ``layer_shapes``: (rows, cols) of each layer."""
-    slices, used = 1, 0
-    for i, (rows, cols) in enumerate(layer_shapes):
-        cost = cols + (elu_macs if i < len(layer_shapes) - 1 else 0)
-        for _ in range(rows):
-            if used > 0 and used + cost > slice_macs:
-                slices, used = slices + 1, 0
-            used += cost
-    return slices + 3
 
 
 def _c_ident(name: str) -> str:
@@ -122,25 +105,30 @@ def _command_limit_macros(command_limits: np.ndarray | None, cmd_dim: int) -> li
             f"#define DNN_CPG_CMD_HIGH_INIT {{{floats(r[:, 1])}}}"]
 
 
-def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cmd_layout: Sequence[dict[str, Any]],
-                  info: dict[str, Any], command_limits: np.ndarray | None = None) -> str:  # fmt: skip
-    """The text of ``dnn_cpg_model.h``; ``command_limits`` ``[M, 2]``: the command ranges it records
-    (:func:`_command_limit_macros`)."""
+def _qlayers(q: QModel) -> list[tuple[str, QLayer]]:
+    """The fixed-point layers by their header names; ``ValueError`` for one the runtime cannot hold."""
+    qlayers: list[tuple[str, QLayer]] = [(f"ROBOT{i}", layer) for i, layer in enumerate(q.robot)]
+    qlayers += [("C1R", q.c1r), ("C1M", q.c1m)]
+    qlayers += [(f"MAIN{i}", layer) for i, layer in enumerate(q.main)]
+    too_big = [f"{name} {rows}x{cols}" for name, (rows, cols) in ((n, layer.w.shape) for n, layer in qlayers)
+               if rows > 252 or cols > 255]  # fmt: skip
+    if too_big:
+        raise ValueError(f"layers {too_big}: the runtime counts rows (padded to 4) and columns in 8 bits, at most "
+                         "252 x 255")  # fmt: skip
+    return qlayers
+
+
+def render_header(g: CGraph, q: QModel, table: MotionTable, obs_layout: Sequence[dict[str, Any]],
+                  cmd_layout: Sequence[dict[str, Any]], info: dict[str, Any],
+                  command_limits: np.ndarray | None = None) -> str:  # fmt: skip
+    """The text of ``dnn_cpg_model.h`` (``table``: the motion encoder's, ``meped_rl.export.c.table``);
+    ``command_limits`` ``[M, 2]``: the command ranges it records (:func:`_command_limit_macros`)."""
     obs_dim, cmd_dim = q.robot[0].w.shape[1], g.motion_layers[0].w.shape[1]
     if sum(int(f["size"]) for f in obs_layout) != obs_dim or sum(int(f["size"]) for f in cmd_layout) != cmd_dim:
         raise ValueError(f"layouts (observation {obs_layout}, command {cmd_layout}) do not match the core's "
                          f"inputs ({obs_dim}, {cmd_dim})")  # fmt: skip
     limit_macros = _command_limit_macros(command_limits, cmd_dim)
-    qlayers: list[tuple[str, QLayer]] = [(f"ROBOT{i}", layer) for i, layer in enumerate(q.robot)]
-    qlayers += [("C1A", q.c1z[0]), ("C1B", q.c1z[1]), ("C1C", q.c1z[2]), ("C1R", q.c1r), ("C1M", q.c1m)]
-    qlayers += [(f"MAIN{i}", layer) for i, layer in enumerate(q.main)]
-    shapes = [(name, layer.w.shape) for name, layer in qlayers]
-    shapes += [(f"M{i}", layer.w.shape) for i, layer in enumerate(g.motion_layers)]
-    too_big = [f"{name} {rows}x{cols}" for name, (rows, cols) in shapes if rows > 252 or cols > 255]
-    if too_big:
-        raise ValueError(f"layers {too_big}: the runtime counts rows (padded to 4) and columns in 8 bits, at most "
-                         "252 x 255")  # fmt: skip
-    fwidth = max(max(layer.w.shape) for layer in g.motion_layers)
+    qlayers = _qlayers(q)
     width = max(max(layer.w.shape) for _, layer in qlayers)
     out: list[str] = [
         "/* Generated by meped_rl/export/c (render.py, avr.py); do not edit.",
@@ -157,11 +145,9 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         f"#define DNN_CPG_ACTION_DIM {q.main[-1].w.shape[0]}",
         f"#define DNN_CPG_DT {float(np.float32(g.dt))!r}f",
         f"#define DNN_CPG_MOTION_EMB {g.motion_embedding}",
-        f"#define DNN_CPG_MAX_FWIDTH {fwidth}",
         f"#define DNN_CPG_MAX_WIDTH {width}",
         f"#define DNN_CPG_MAX_ROWS4 {max(-(-layer.w.shape[0] // 4) * 4 for _, layer in qlayers)}",
         f"#define DNN_CPG_C1_ROWS {q.c1r.w.shape[0]} /* real rows, then imaginary */",
-        f"#define DNN_CPG_N_MOTION_LAYERS {len(g.motion_layers)}",
         f"#define DNN_CPG_N_ROBOT_LAYERS {len(q.robot)}",
         f"#define DNN_CPG_N_MAIN_LAYERS {len(q.main)}",
         f"#define DNN_CPG_BOUNDED {int(g.action_center is not None)}",
@@ -169,13 +155,11 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         f"#define DNN_CPG_OMEGA_SPAN {float(np.float32(g.omega_range[1] - g.omega_range[0]))!r}f",
         f"#define DNN_CPG_MU_LOW {float(np.float32(g.mu_range[0]))!r}f",
         f"#define DNN_CPG_MU_SPAN {float(np.float32(g.mu_range[1] - g.mu_range[0]))!r}f",
-        f"#define DNN_CPG_Z_MULT {float(2.0**q.z_frac)!r}f /* harmonics in Q{q.z_frac} */",
-        f"#define DNN_CPG_MEMB_MULT {float(2.0**q.memb_frac)!r}f /* motion embedding in Q{q.memb_frac} */",
+        f"#define DNN_CPG_PHASE_N {q.phase.shape[1] - 3} /* phases of the harmonics' table over one turn */",
+        f"#define DNN_CPG_PHASE_SHIFT {q.phase_shift} /* its product's right shift to the first layer's formats */",
+        f"#define DNN_CPG_PHASE_WEIGHT_MULT {float(2.0**PHASE_WEIGHT_FRAC)!r}f"
+        f" /* its weights times r, Q{PHASE_WEIGHT_FRAC} */",
         f"#define DNN_CPG_TURN_COUNTS {float(np.float32(2.0**32 / (2.0 * np.pi)))!r}f /* phase counts per rad */",
-        f"#define DNN_CPG_ENCODE_MACS {ENCODER_SLICE_MACS} /* float multiply-adds per encoder slice */",
-        f"#define DNN_CPG_ENCODE_ELU_MACS {ENCODER_ELU_MACS} /* what an ELU's expf counts for */",
-        f"#define DNN_CPG_ENCODER_SLICES {encoder_slices([layer.w.shape for layer in g.motion_layers])}"
-        " /* control periods a new command takes to come into effect */",
         "",
         "/* Observation layout (the robot state, in this order) and command layout. */",
         *_layout_macros("DNN_CPG_OBS", obs_layout),
@@ -186,19 +170,10 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
         f"static const int16_t DNN_CPG_TANH_LUT[257] PROGMEM = {{\n    {c_ints(lut_table_q14(np.tanh))}}};",
         f"static const int16_t DNN_CPG_EXPM1_LUT[257] PROGMEM = "
         f"{{\n    {c_ints(lut_table_q14(lambda x: np.expm1(-x)))}}};",
-        f"static const int16_t DNN_CPG_SIN_LUT[{SIN_TABLE + 1}] PROGMEM = {{\n    "
-        f"{c_ints(np.minimum(np.rint(32768.0 * np.sin(2 * np.pi * np.arange(SIN_TABLE + 1) / SIN_TABLE)), 32767))}}};",
-        f"static const float DNN_CPG_MOTION_SCALE[{cmd_dim}] PROGMEM = {{{c_floats(g.motion_scale)}}};",
         f"static const float DNN_CPG_ROBOT_IN_MULT[{obs_dim}] PROGMEM = {{\n    "
         f"{c_floats(np.exp2(q.robot_in_frac) / g.robot_scale)}}};",
     ]
-    for i, layer in enumerate(g.motion_layers):
-        out.append(f"static const float DNN_CPG_M{i}_W[{layer.w.size}] PROGMEM = {{\n    {c_floats(layer.w)}}};")
-        out.append(f"static const float DNN_CPG_M{i}_B[{layer.b.size}] PROGMEM = {{\n    {c_floats(layer.b)}}};")
-    descs = [f"    {{DNN_CPG_M{i}_W, DNN_CPG_M{i}_B, {layer.w.shape[0]}, {layer.w.shape[1]}, "
-             f"{int(i < len(g.motion_layers) - 1)}}}" for i, layer in enumerate(g.motion_layers)]  # fmt: skip
-    out.append("static const dnn_flayer_t DNN_CPG_MOTION[DNN_CPG_N_MOTION_LAYERS] PROGMEM = {\n"
-               + ",\n".join(descs) + "};")  # fmt: skip
+    out += render_table(table)
     for name, layer in qlayers:
         data = kernel_tables(layer)
         out.append(f"static const uint8_t DNN_CPG_{name}_W[{data.size}] PROGMEM = {{\n    {c_ints(data)}}};")
@@ -214,13 +189,17 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
     out += [
         f"static const dnn_qlayer_t DNN_CPG_ROBOT[DNN_CPG_N_ROBOT_LAYERS] PROGMEM = {{\n    {robot}}};",
         f"static const dnn_qlayer_t DNN_CPG_MAIN[DNN_CPG_N_MAIN_LAYERS] PROGMEM = {{\n    {main}}};",
-        "/* First complex layer: the harmonics' part with the bias (between steps; the three products A, B, C of",
-        " * the complex multiply: real = A + B, imaginary = A + C), the robot-embedding part (in the step), the",
-        " * motion-embedding part (per command); each with its row formats. */",
-        *[f"static const dnn_qlayer_t DNN_CPG_{n} PROGMEM = {desc(n, layer)};"
-          for n, layer in zip(("C1A", "C1B", "C1C"), q.c1z, strict=True)],
+        "/* First complex layer, in its robot-embedding part's row formats: that part (in the step), the",
+        " * motion-embedding part (per command; DNN_CPG_C1M_SHIFT: its right shift to those formats), the bias, and",
+        " * the harmonics' term at unit radius over the phase (real rows, then imaginary; row i's samples at",
+        " * phases 2 pi (m - 1) / DNN_CPG_PHASE_N, m = 0 .. DNN_CPG_PHASE_N + 2), cubic between the samples. */",
         f"static const dnn_qlayer_t DNN_CPG_C1R PROGMEM = {desc('C1R', q.c1r)};",
         f"static const dnn_qlayer_t DNN_CPG_C1M PROGMEM = {desc('C1M', q.c1m)};",
+        f"static const int8_t DNN_CPG_C1M_SHIFT[{q.c1r.facc.size}] PROGMEM = "
+        f"{{\n    {c_ints(q.c1m.facc - q.c1r.facc)}}};",
+        f"static const int32_t DNN_CPG_C1_BIAS[{q.c1_bias.size}] PROGMEM = {{\n    {c_ints(q.c1_bias, 8)}}};",
+        *[f"static const int16_t DNN_CPG_PHASE_{part}[{half.size}] PROGMEM = {{\n    {c_ints(half)}}};"
+          for part, half in zip(("RE", "IM"), np.split(q.phase, 2), strict=True)],
     ]
     if g.action_center is not None:
         out.append(f"static const int16_t DNN_CPG_ACTION_CENTER_Q[{len(g.action_center)}] PROGMEM = "
@@ -231,14 +210,14 @@ def render_header(g: CGraph, q: QModel, obs_layout: Sequence[dict[str, Any]], cm
     return "\n".join(out)
 
 
-def weight_bytes(q: QModel, g: CGraph) -> int:
-    """Flash bytes of the model's tables (fixed-point weights, biases, formats, float motion encoder,
-    the tanh / expm1 / sine tables)."""
-    layers = [*q.robot, *q.c1z, q.c1r, q.c1m, *q.main]
+def weight_bytes(q: QModel) -> int:
+    """Flash bytes of the model's tables read with LPM (fixed-point weights, biases, formats, the tanh / expm1 /
+    sine tables); the motion table (``MotionTable.flash_bytes``) is read with ELPM, wherever it lies."""
+    layers = [*q.robot, q.c1r, q.c1m, *q.main]
     n = 0
     for layer in layers:
         n += kernel_tables(layer).size + layer.facc.size
-    return n + sum(4 * (layer.w.size + layer.b.size) for layer in g.motion_layers) + 2 * (2 * 257 + SIN_TABLE + 1)
+    return n + 2 * 2 * 257 + 2 * q.phase.size + 4 * q.c1_bias.size + q.c1r.facc.size
 
 
 def source_hashes(folder: str | Path) -> dict[str, str]:
@@ -271,7 +250,8 @@ def parse_manifest(text: str, source: str) -> dict[str, str]:
 def write_c_export(core: nn.Module, out_dir: str | Path, calibration: tuple[np.ndarray, np.ndarray],
                    obs_layout: Sequence[dict[str, Any]], cmd_layout: Sequence[dict[str, Any]],
                    weight_bits: int = 8, output_weight_bits: int = 16, cpg_weight_bits: int = 16,
-                   info: dict[str, Any] | None = None, command_limits: np.ndarray | None = None) -> Path:  # fmt: skip
+                   info: dict[str, Any] | None = None, command_limits: np.ndarray | None = None,
+                   table_nodes: Sequence[int] | None = None) -> Path:  # fmt: skip
     """Write the runtime, ``dnn_cpg_model.h`` for ``core`` and the manifest :data:`SOURCES_MANIFEST` of their
     SHA-256 into ``out_dir``; returns the folder.
 
@@ -279,14 +259,19 @@ def write_c_export(core: nn.Module, out_dir: str | Path, calibration: tuple[np.n
     closed-loop rollout of the policy). ``command_limits``: ``[M, 2]`` low and high of each command value,
     recorded in the header (``DNN_CPG_CMD_LOW_INIT`` / ``DNN_CPG_CMD_HIGH_INIT``), where the host policy
     (``meped_rl.export.c.host``) reads the ranges it refuses commands outside of; None: no ranges (each value
-    within +-``MOTION_VALUE_MAX``). The fixed-point weights must sit in the first 64 KiB of the AVR's flash
+    within +-``MOTION_VALUE_MAX``). The motion encoder is tabulated (``meped_rl.export.c.table``) over the box of
+    ``command_limits``, or without them over the calibration commands' range (a command beyond it is read at the
+    box's edge), with ``table_nodes`` nodes per command value (default ``table.default_counts``). The
+    fixed-point weights must sit in the first 64 KiB of the AVR's flash
     (read with LPM): ``ValueError`` when they cannot. A C source already in ``out_dir`` that is not one the
     export writes is left out of the manifest (the host build then refuses the folder).
     """
     g = extract(core)
+    table = build_table(g, command_box(command_limits, calibration[1]), table_nodes)
     q = calibrate_and_quantize(g, *calibration, bits=weight_bits, output_bits=output_weight_bits,
-                               cpg_bits=cpg_weight_bits)  # fmt: skip
-    nbytes = weight_bytes(q, g)
+                               cpg_bits=cpg_weight_bits, memb_frac=table.memb_frac)  # fmt: skip
+    _qlayers(q)
+    nbytes = weight_bytes(q)
     if nbytes > 60_000:
         raise ValueError(f"the model's tables take {nbytes} bytes of flash; the AVR runtime reads them with LPM "
                          "from the first 64 KiB: use weight_bits=8 or a smaller core")  # fmt: skip
@@ -295,8 +280,9 @@ def write_c_export(core: nn.Module, out_dir: str | Path, calibration: tuple[np.n
     for name in RUNTIME_FILES:
         shutil.copyfile(RUNTIME_DIR / name, out / name)
     meta = {"weight_bits": weight_bits, "output_weight_bits": output_weight_bits, "cpg_weight_bits": cpg_weight_bits,
-            "table_bytes": nbytes, **(info or {})}  # fmt: skip
-    (out / MODEL_HEADER).write_text(render_header(g, q, obs_layout, cmd_layout, meta, command_limits))
+            "table_bytes": nbytes, "motion_table_nodes": table.counts, "motion_table_bytes": table.flash_bytes(),
+            **(info or {})}  # fmt: skip
+    (out / MODEL_HEADER).write_text(render_header(g, q, table, obs_layout, cmd_layout, meta, command_limits))
     written = source_hashes(out)
     (out / SOURCES_MANIFEST).write_text(render_manifest({name: written[name] for name in (*RUNTIME_FILES,
                                                                                            MODEL_HEADER)}))
