@@ -14,8 +14,9 @@ surfaces, each against the contract its docstrings state:
    (seal left, re-sealed, re-sealed with the original's pinned digest), crafted zip members, wrong ``sha256=``
    pins, renamed suffixes, files that are no artefact at all;
 3. ``env``: ``meped_rl.envs.make_env`` arguments (seeds, robots, time limit, task options) and ``env.step`` actions;
-4. ``config``: ``meped_rl.training.config.load_config`` with every recipe's ``SCHEMA`` and ``key=value``
-   overrides (wrong types, out-of-range values, NaN, unknown keys, malformed overrides) and broken config files;
+4. ``config``: ``meped_rl.training.config.load_config`` with every recipe's ``SCHEMA`` (imported from the package
+   module that owns the recipe's job: ``recipe_schemas``) and ``key=value`` overrides (wrong types, out-of-range
+   values, NaN, unknown keys, malformed overrides) and broken config files;
 5. ``checkpoint``: ``meped_rl.training.pretrain.load_pretrained_core`` on mutated copies of a tiny checkpoint;
 6. ``bridge``: ``meped_rl.bridge.protocol``, ``firmware_model.FirmwareModel`` / ``MotionFirmwareModel`` and
    ``serial_bridge.SerialBridge`` (constructor and setters; ``send`` against a fake port answering hostile bytes);
@@ -1293,19 +1294,23 @@ KNOWN_BAD: dict[str, list[str]] = {
 }
 
 
-def _load_recipe(name: str) -> Any:
-    import importlib.util
+def recipe_schemas() -> dict[str, Any]:
+    """Each of ``RECIPES``' config ``SCHEMA``, from the package module that owns the recipe's job."""
+    from meped_rl.behaviours import evaluation_config, training_config
+    from meped_rl.export import recipe_config
+    from meped_rl.training import calibration_run, ddpg, grid, pretrain_run
 
-    spec = importlib.util.spec_from_file_location(f"{name}_recipe", ROOT / "recipes" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    schemas = {"calibrate": calibration_run.SCHEMA, "evaluate": grid.SCHEMA,
+               "evaluate_behaviours": evaluation_config.SCHEMA, "export": recipe_config.SCHEMA,
+               "pretrain": pretrain_run.SCHEMA, "train_behaviour": training_config.OBSTACLE_SCHEMA,
+               "train_ddpg": ddpg.SCHEMA, "train_search": training_config.SEARCH_SCHEMA}
+    return {name: schemas[name] for name in RECIPES}
 
 
 def setup_config(fx: Fx) -> str | None:
     from meped_rl.training.config import ConfigError, load_config
 
-    fx.schemas = {name: _load_recipe(name).SCHEMA for name in RECIPES}
+    fx.schemas = recipe_schemas()
     fx.load_config = load_config
     fx.ConfigError = ConfigError
     return None

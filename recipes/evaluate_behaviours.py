@@ -43,38 +43,18 @@ from typing import Any
 import numpy as np
 
 import meped_rl.behaviours  # noqa: F401 -- first: it selects headless EGL rendering before mujoco is imported
-from meped_rl.assets import VARIANTS
-from meped_rl.behaviours.baselines import DECISION_DT, BraitenbergAvoidance, RandomWalkSearch
+from meped_rl.behaviours.baselines import DECISION_DT, RandomWalkSearch
 from meped_rl.behaviours.combined import SubsumptionSearch
 from meped_rl.behaviours.evaluation import plot_paths, run_layouts, save_strip, summarize
+from meped_rl.behaviours.evaluation_config import BASELINES, SCHEMA
 from meped_rl.behaviours.policy import LearnedObstacleBehaviour, load_behaviour
 from meped_rl.behaviours.search import LearnedSearchBehaviour, load_detector, load_search, make_search_actor
 from meped_rl.envs.seeds import EVALUATION_SEEDS
-from meped_rl.training.config import Config, ConfigError, Field, load_config
+from meped_rl.training.config import Config, ConfigError, load_config
 from meped_rl.training.console import quiet_libraries
 from meped_rl.training.evaluation import write_video
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "evaluate_behaviours.yaml"
-BASELINES = {"obstacles": BraitenbergAvoidance, "search": RandomWalkSearch}
-
-SCHEMA: dict[str, Any] = {
-    "run": Field(str),
-    "seed_offset": Field(int, low=0, high=1_000_000),
-    "threads": Field(int, low=1, high=256),
-    "variant": Field(str, choices=VARIANTS),
-    "behaviours": Field(list, item=str, choices=tuple(BASELINES), min_length=1),
-    "episodes": Field(int, low=1, high=1024),
-    "seconds": Field(float, gt=0.0),
-    "plot_episodes": Field(int, low=0, high=64),
-    "strip_every": Field(float, low=0.0),
-    "video": Field(bool, help="search entries: robot 0's camera at every decision as an mp4"),
-    "baselines": Field(bool, help="run the scripted baselines on the gait controller (false: only the learned)"),
-    "learned_obstacles": Field(str, nullable=True, help="behaviour checkpoint of recipes/train_behaviour.py"),
-    "learned_search": Field(str, nullable=True, help="search checkpoint of recipes/train_search.py"),
-    "search_prior": Field(bool, help="with learned_search: also run its prior alone (search_prior)"),
-    "random_walk_combined": Field(bool, help="with learned_obstacles: run search_combined (the random-walk layer)"),
-    "locomotion": Field(str, nullable=True, help="DNN-CPG checkpoint under the learned behaviour (null: its own)"),
-}
 
 
 def _combined(num_envs: int, search_actor: Any, search_meta: dict, detector: Any, obstacle_actor: Any,

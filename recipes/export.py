@@ -28,40 +28,17 @@ import time
 from pathlib import Path
 from typing import Any
 
-from meped_rl.assets import ACTUATOR_NAMES, VARIANTS
+from meped_rl.assets import ACTUATOR_NAMES
 from meped_rl.envs import make_env
 from meped_rl.envs.command import CommandConfig
-from meped_rl.envs.config import MAX_SEED
-from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.export.c.publish import export_c
-from meped_rl.export.pipeline import SUFFIX, DeployTarget, check_name, export_policy, load_core
+from meped_rl.export.pipeline import DeployTarget, check_name, export_policy, load_core
+from meped_rl.export.recipe_config import COMMAND_KEYS, SCHEMA
 from meped_rl.modules.keys import MOTION_STATE_DIM, ROBOT_STATE_DIM
-from meped_rl.training.config import ConfigError, Field, build, dataclass_section, load_config
+from meped_rl.training.config import ConfigError, build, load_config
 from meped_rl.training.console import quiet_libraries
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "export.yaml"
-COMMAND_KEYS = ("forward_range", "yaw_rate_range", "envelope")
-
-
-SCHEMA: dict[str, Any] = {
-    "checkpoint": Field(str, help="outputs/<run>/pretrain/checkpoint.pt of recipes/pretrain.py"),
-    "out_dir": Field(str),
-    "name": Field(str, help="file stem of the artefacts in out_dir (no directories)"),
-    "formats": Field(list, item=str, choices=(*SUFFIX, "c"), min_length=1),
-    "task": Field(str, choices=LOCOMOTION_TASKS),
-    "variant": Field(str, choices=VARIANTS),
-    "seed": Field(int, low=0, high=MAX_SEED),
-    # the env's CommandConfig: the closed-loop check's commands, and the runner's limits
-    "command": dataclass_section(CommandConfig, COMMAND_KEYS, forward_range="m/s, v_forward (meped_rl.envs.command)",
-                                 yaw_rate_range="rad/s, counter-clockwise"),
-    "steps": Field(int, low=1, help="closed-loop validation steps"),
-    "tolerance": Field(float, gt=0.0, help="max |exported - eager| action difference (rad)"),
-    "c": {  # the C export (meped_rl.export.c): fixed point, so its own tolerance
-        "weight_bits": Field(int, choices=(8, 16), help="weights of the hidden layers (the last is int16)"),
-        "tolerance": Field(float, gt=0.0, help="max |C - eager| joint-target difference (rad)"),
-        "calibration_steps": Field(int, low=1, help="closed-loop steps the fixed-point formats are sized on"),
-    },
-}
 
 
 def check_deployable(core: Any, checkpoint: str | Path) -> None:
