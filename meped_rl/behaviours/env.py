@@ -1,7 +1,14 @@
 """The behaviour layer of issue 11 item 2 (report §3.2.4, Fig. 3.9): a TorchRL env whose action is the
 motion command of the frozen locomotion DNN-CPG, held for :data:`HOLD_STEPS` control steps.
 
-One behaviour step of :class:`BehaviourEnv`:
+:class:`BehaviourLayerEnv` is that env for any :class:`Sensor`: the sensor names the arena task, the inner keys it
+latches and its observation keys, and keeps the state behind them (histories, memories, a camera); the env holds
+the command, ends the episodes, pays the reward and checks the seeds. :class:`BehaviourEnv` is it on a
+:class:`RangeSensor` (the obstacle negotiation: the range finder, its echo memory, the goal beacon),
+``meped_rl.behaviours.search.SearchEnv`` on a ``CameraSensor`` (the object search: the head camera and its
+detector).
+
+One behaviour step:
 
 1. the action ``a`` in ``[-1, 1]^2`` is mapped affinely onto the command box ``[low, high]``
    (:func:`command_from_action`; default ``v_forward`` 0..0.1 m/s, ``yaw_rate`` -0.5..0.5 rad/s, the
@@ -15,9 +22,10 @@ One behaviour step of :class:`BehaviourEnv`:
    its observation and reward stop there (a robot that fell or timed out is restarted by the locomotion
    env at once, and again by this env's reset).
 
-**[choose] The collision penalty is paid per counted collision**, the evaluation's contact onset
-(``meped_rl.behaviours.evaluation.CollisionCounter``: a contact after 0.5 s clear), not per step in
-contact: with per-step penalties a 10-minute run learnt to stand still (no progress, no collision).
+**[choose] The obstacle behaviour's collision penalty is paid per counted collision**, the evaluation's contact
+onset (``meped_rl.behaviours.evaluation.CollisionCounter``: a contact after 0.5 s clear), not per step in
+contact: with per-step penalties a 10-minute run learnt to stand still (no progress, no collision). (The
+search env pays it per behaviour step in contact: ``collision_onsets=False``.)
 ``collision_ends_episode`` ends the episode at the first contact (the recipe does so for the first part of
 training, then lets episodes run on so the actor meets the states after a contact and learns to get
 away: ``recipes/train_behaviour.py``'s ``env.contact_curriculum``). The evaluation lets episodes run on
@@ -30,8 +38,8 @@ and below the OV7670's 15 frames/s at 64x48, so a camera behaviour reads a fresh
 decision. At 0.1 m/s the base moves 2 cm per behaviour step, small against the range finder's
 0.45 m avoidance distance. A 60 s episode is 300 behaviour steps.
 
-Observations (the behaviour actor reads :data:`ACTOR_KEYS`): ``range_history`` ``[B, K]`` (the range
-finder at the last ``K`` = :data:`HISTORY` behaviour steps, 3.2 s, oldest first, the reset reading
+The :class:`RangeSensor`'s observations (the behaviour actor reads :data:`ACTOR_KEYS`): ``range_history``
+``[B, K]`` (the range finder at the last ``K`` = :data:`HISTORY` behaviour steps, 3.2 s, oldest first, the reset reading
 repeated at the start) and ``action_history`` ``[B, 2 K]`` (the last ``K`` actions, zeros at reset): the
 sensor sees only ahead, so these are the memory of what was ahead and of how the robot turned since --
 what the scripted baseline keeps in its state machine (a turn of 1 s, then 3 s walking on); ``beacon``
@@ -68,7 +76,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs import EnvBase
 
 from meped_rl.behaviours.evaluation import CollisionCounter
@@ -86,7 +94,6 @@ from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, heading_yaw
 from meped_rl.modules.actor import DNNCPGActor
 
 HOLD_STEPS = 10  # control steps per behaviour step (module docstring)
-_LATCHED = ("beacon", "angular_velocity", "range", "base_pos", "base_quat", "orientation")
 HISTORY = 16  # behaviour steps of range readings and of actions in the observation (3.2 s)
 COMMAND_LOW = (0.0, -0.5)  # (m/s, rad/s)
 COMMAND_HIGH = (0.1, 0.5)
@@ -240,11 +247,136 @@ def hold_command(inner: EnvBase, inner_td: TensorDictBase, locomotion: nn.Module
     return inner_td, outcome
 
 
-class BehaviourEnv(EnvBase):
-    """Behaviour steps over the frozen locomotion DNN-CPG (module docstring).
+class Sensor:
+    """What a behaviour perceives, for :class:`BehaviourLayerEnv`: the inner arena task it runs on, the inner keys
+    it latches, its observation keys and the state behind them. The env calls, per robot batch of ``n``:
+
+    - :meth:`bind` once, with the inner env (built for :attr:`task`);
+    - :meth:`reset` when robots ``rows`` (an index array) start an episode, after the env latched every robot's
+      inner observation afresh;
+    - per behaviour step: :meth:`start_step` before the hold, :meth:`hold_step` after each of its control steps
+      (after the env latched the robots still running), :meth:`end_step` after it with the step's action;
+    - :meth:`observation` after a reset and after each step, :meth:`clearance` after each step, :meth:`close`.
+
+    ``latched`` is the env's dict of the inner keys :attr:`latched` (and ``range`` and :attr:`goal`): each robot's
+    values at its last control step inside its episode. Every method has a no-op default but :meth:`specs`,
+    :meth:`observation` and :meth:`reset`.
+    """
+
+    #: The inner arena task (``make_env(task)``).
+    task: str = ""
+    #: Inner keys the observation reads, latched at each robot's last control step inside its episode.
+    latched: tuple[str, ...] = ()
+    #: The latched inner key whose column 2 is the distance (m) to the goal; progress is the fall of it.
+    goal: str = ""
+    #: The reward's terms (``meped_rl.envs.arena.REWARD_TERMS``, or ``OBSTACLE_REWARD_TERMS`` with a clearance).
+    reward_terms: tuple[str, ...] = ()
+
+    def bind(self, inner: EnvBase) -> None:
+        """The inner env (its batch size is the env's)."""
+
+    def specs(self) -> dict[str, TensorSpec]:
+        """The specs of the keys :meth:`observation` writes."""
+        raise NotImplementedError
+
+    def reset(self, rows: np.ndarray, latched: dict[str, torch.Tensor]) -> None:
+        raise NotImplementedError
+
+    def start_step(self) -> None:
+        """A behaviour step's hold is about to start."""
+
+    def hold_step(self, nxt: TensorDictBase, live: np.ndarray, command: torch.Tensor) -> None:
+        """One control step's inner output ``nxt`` under ``command [n, 2]``, ``live [n]`` the robots whose
+        behaviour step still runs."""
+
+    def end_step(self, action: np.ndarray, latched: dict[str, torch.Tensor]) -> None:
+        """The hold is over; ``action [n, 2]`` (clamped to ``[-1, 1]``) was the step's."""
+
+    def observation(self, latched: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def clearance(self) -> np.ndarray | None:
+        """``[n]`` the nearest obstacle's clearance (m) for the reward's ``clearance`` term, ``None``: no such
+        term."""
+        return None
+
+    def close(self) -> None:
+        """Release what :meth:`bind` acquired."""
+
+
+class RangeSensor(Sensor):
+    """The obstacle negotiation's perception (module docstring) on the ``obstacles`` task: ``range_history``,
+    ``action_history``, ``beacon``, ``angular_velocity``, ``echo_memory`` (:class:`EchoMemory`) and, for a critic,
+    ``obstacle_privileged`` (whose first clearance is the reward's ``clearance`` term)."""
+
+    task, goal, reward_terms = "obstacles", "beacon", OBSTACLE_REWARD_TERMS
+    latched = ("beacon", "angular_velocity", "range", "base_pos", "base_quat", "orientation")
+
+    def bind(self, inner: EnvBase) -> None:
+        self.inner = inner
+        n = self.n = inner.batch_size[0]
+        self.range = np.zeros((n, HISTORY), dtype=np.float32)
+        self.actions = np.zeros((n, HISTORY, 2), dtype=np.float32)
+        self.memory = EchoMemory(n)
+        self.nearest = np.zeros((n, 3 * NEAREST))
+        self._layouts = self.layouts()
+
+    def specs(self) -> dict[str, TensorSpec]:
+        n = self.n
+        return {"range_history": Unbounded(shape=(n, HISTORY)),
+                "action_history": Bounded(-1.0, 1.0, shape=(n, 2 * HISTORY)),
+                "beacon": Unbounded(shape=(n, 3)), "angular_velocity": Unbounded(shape=(n, 3)),
+                "obstacle_privileged": Unbounded(shape=(n, 3 * NEAREST)),
+                ECHO_KEY: Unbounded(shape=(n, 3 * ECHO_POINTS))}
+
+    def layouts(self) -> list:
+        """Every robot's arena layout now."""
+        return [robot.task.layout for robot in self.inner.base_env.robots]
+
+    def _measure_nearest(self, layouts: list, latched: dict[str, torch.Tensor]) -> None:
+        """``nearest_obstacles`` of every robot's latched pose in its layout."""
+        pos, quat = latched["base_pos"].double().numpy(), latched["base_quat"].double().numpy()
+        self.nearest = np.stack([nearest_obstacles(layout, p, q, NEAREST).reshape(-1)
+                                 for layout, p, q in zip(layouts, pos, quat, strict=True)])
+
+    def reset(self, rows: np.ndarray, latched: dict[str, torch.Tensor]) -> None:
+        reading = latched["range"].numpy()
+        self.range[rows] = reading[rows]
+        self.actions[rows] = 0.0
+        self.memory.reset(rows, imu_heading(latched["orientation"])[rows])
+        self.memory.record(reading[:, 0], rows)
+        self._measure_nearest(self.layouts(), latched)
+
+    def start_step(self) -> None:
+        self._layouts = self.layouts()  # a robot restarted inside the hold keeps its episode's layout here
+
+    def hold_step(self, nxt: TensorDictBase, live: np.ndarray, command: torch.Tensor) -> None:
+        self.memory.integrate(command[:, 0].numpy(), imu_heading(nxt["orientation"]), CONTROL_TIMESTEP, rows=live)
+
+    def end_step(self, action: np.ndarray, latched: dict[str, torch.Tensor]) -> None:
+        self.range[:, :-1] = self.range[:, 1:]
+        self.range[:, -1] = latched["range"][:, 0].numpy()
+        self.actions[:, :-1] = self.actions[:, 1:]
+        self.actions[:, -1] = action
+        self.memory.record(self.range[:, -1])
+        self._measure_nearest(self._layouts, latched)
+
+    def observation(self, latched: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return {"range_history": torch.from_numpy(self.range.copy()),
+                "action_history": torch.from_numpy(self.actions.reshape(self.n, -1).copy()),
+                "beacon": latched["beacon"].clone(), "angular_velocity": latched["angular_velocity"].clone(),
+                "obstacle_privileged": torch.as_tensor(self.nearest, dtype=torch.float32),
+                ECHO_KEY: torch.from_numpy(self.memory.observation())}
+
+    def clearance(self) -> np.ndarray:
+        return self.nearest[:, 2]
+
+
+class BehaviourLayerEnv(EnvBase):
+    """Behaviour steps over the frozen locomotion DNN-CPG (module docstring) on what ``sensor`` perceives.
 
     Args:
-        task: ``obstacles`` (the learned behaviour of this module's keys).
+        sensor: a fresh :class:`Sensor` (the env binds it to its inner env ``make_env(sensor.task)``).
         locomotion: the locomotion checkpoint path, or a ready ``DNNCPGActor`` (any module reading the
             arena env's keys and writing ``action``, e.g. a step counter in a test).
         num_envs: robots, robot ``i`` seeded ``seed + i``.
@@ -257,18 +389,23 @@ class BehaviourEnv(EnvBase):
         time_limit: s, a multiple of ``hold_steps`` control steps.
         command_low, command_high: the command box the action maps onto.
         weights: :class:`~meped_rl.envs.arena.RewardWeights` (or a mapping of its fields).
+        collision_ends_episode: a control step in contact ends the robot's episode (``terminated``).
+        collision_onsets: the reward's ``collision`` term is paid per counted collision (the evaluation's
+            ``CollisionCounter`` onset, module docstring); ``False``: per behaviour step with any contact.
+
+    The output: the sensor's keys, ``progress`` (m the goal distance fell over the step), ``success``,
+    ``collision`` (any control step of the hold in contact), ``reward_terms``, ``reward``, ``done``,
+    ``terminated``, ``truncated``.
     """
 
-    def __init__(self, task: str = "obstacles", locomotion: str | Path | torch.nn.Module = "",
-                 num_envs: int = 1, seed: int = 0, variant: str = "simplified", hold_steps: int = HOLD_STEPS,
+    def __init__(self, sensor: Sensor, locomotion: str | Path | torch.nn.Module = "", num_envs: int = 1,
+                 seed: int = 0, variant: str = "simplified", hold_steps: int = HOLD_STEPS,
                  time_limit: float = BEHAVIOUR_TIME_LIMIT, command_low: Sequence[float] = COMMAND_LOW,
                  command_high: Sequence[float] = COMMAND_HIGH,
                  weights: RewardWeights | Mapping[str, float] | None = None, collision_ends_episode: bool = False,
-                 threads: int = 1, training: bool = True) -> None:
-        if task != "obstacles":
-            raise ValueError(f"BehaviourEnv learns the 'obstacles' task (beacon + range), got {task!r}")
+                 threads: int = 1, training: bool = True, collision_onsets: bool = True) -> None:
         if not isinstance(training, bool):
-            raise ValueError(f"BehaviourEnv: training must be true or false, got {training!r}")
+            raise ValueError(f"{type(self).__name__}: training must be true or false, got {training!r}")
         if training:
             check_training_seeds(seed, num_envs)
         if not isinstance(hold_steps, int) or hold_steps < 1:
@@ -278,13 +415,15 @@ class BehaviourEnv(EnvBase):
             raise ValueError(f"time_limit {time_limit} s must be a multiple of hold_steps x {CONTROL_TIMESTEP} s "
                              f"= {hold_steps * CONTROL_TIMESTEP} s")
         super().__init__(batch_size=torch.Size([num_envs]))
-        self.task, self.hold_steps, self.variant = task, hold_steps, variant
+        self.sensor, self.task, self.hold_steps, self.variant = sensor, sensor.task, hold_steps, variant
         self.for_training = training  # not `training`: nn.Module's train/eval flag
         self.collision_ends_episode = bool(collision_ends_episode)
+        self.collision_onsets = bool(collision_onsets)
         self.episode_steps = int(round(steps)) // hold_steps
         self.low, self.high = check_command_box(command_low, command_high)
         self.weights = weights if isinstance(weights, RewardWeights) else RewardWeights(**(weights or {}))
-        self.inner = make_env(task, variant, seed=seed, num_envs=num_envs, time_limit=time_limit, threads=threads)
+        self.inner = make_env(sensor.task, variant, seed=seed, num_envs=num_envs, time_limit=time_limit,
+                              threads=threads)
         if isinstance(locomotion, torch.nn.Module):
             self.locomotion = locomotion
         else:
@@ -293,49 +432,26 @@ class BehaviourEnv(EnvBase):
             self.locomotion = load_locomotion(self.inner, locomotion)
         if isinstance(self.locomotion, DNNCPGActor):
             self.inner.append_transform(self.locomotion.make_tensordict_primer())
+        sensor.bind(self.inner)
         n = num_envs
+        self._latched_keys = tuple(dict.fromkeys(("range", sensor.goal, *sensor.latched)))
         self._inner_td: TensorDictBase | None = None
-        self._range = np.zeros((n, HISTORY), dtype=np.float32)
-        self._actions = np.zeros((n, HISTORY, 2), dtype=np.float32)
+        self._latched: dict[str, torch.Tensor] = {}
         self._distance = np.zeros(n)
-        self._memory = EchoMemory(n)
         self._contacts = CollisionCounter(n)
         self.observation_spec = Composite(
-            range_history=Unbounded(shape=(n, HISTORY)), action_history=Bounded(-1.0, 1.0, shape=(n, 2 * HISTORY)),
-            beacon=Unbounded(shape=(n, 3)), angular_velocity=Unbounded(shape=(n, 3)),
-            obstacle_privileged=Unbounded(shape=(n, 3 * NEAREST)),
-            echo_memory=Unbounded(shape=(n, 3 * ECHO_POINTS)),
-            progress=Unbounded(shape=(n, 1)),
+            sensor.specs(), progress=Unbounded(shape=(n, 1)),
             success=Categorical(2, shape=(n, 1), dtype=torch.bool),
             collision=Categorical(2, shape=(n, 1), dtype=torch.bool),
-            reward_terms=Composite({k: Unbounded(shape=(n, 1)) for k in OBSTACLE_REWARD_TERMS}, shape=(n,)),
+            reward_terms=Composite({k: Unbounded(shape=(n, 1)) for k in sensor.reward_terms}, shape=(n,)),
             shape=(n,))
         self.action_spec = Bounded(-1.0, 1.0, shape=(n, 2))
         flag = Categorical(2, shape=(n, 1), dtype=torch.bool)
         self.full_done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=(n,))
         self.reward_spec = Unbounded(shape=(n, 1))
 
-    # ---- helpers ---------------------------------------------------------------------------------
-    def _nearest(self, layouts: list) -> np.ndarray:
-        """``[B, 3 NEAREST]``: ``nearest_obstacles`` of every robot's latched pose in its layout."""
-        pos, quat = self._inner_obs["base_pos"].double().numpy(), self._inner_obs["base_quat"].double().numpy()
-        return np.stack([nearest_obstacles(layout, p, q, NEAREST).reshape(-1)
-                         for layout, p, q in zip(layouts, pos, quat, strict=True)])
-
-    def _observation(self, extra: dict[str, torch.Tensor], nearest: np.ndarray) -> TensorDictBase:
-        inner = self._inner_obs
-        out = {"range_history": torch.from_numpy(self._range.copy()),
-               "action_history": torch.from_numpy(self._actions.reshape(len(nearest), -1).copy()),
-               "beacon": inner["beacon"].clone(), "angular_velocity": inner["angular_velocity"].clone(),
-               "obstacle_privileged": torch.as_tensor(nearest, dtype=torch.float32),
-               ECHO_KEY: torch.from_numpy(self._memory.observation())}
-        out.update(extra)
-        return TensorDict(out, batch_size=self.batch_size)
-
-    def _set_obs(self, rows: np.ndarray, source: TensorDictBase) -> None:
-        """Latch the inner observation of ``rows`` from ``source`` (one control step's output)."""
-        for key in _LATCHED:
-            self._inner_obs[key][rows] = source[key][rows]
+    def _observation(self, extra: dict[str, torch.Tensor]) -> TensorDictBase:
+        return TensorDict({**self.sensor.observation(self._latched), **extra}, batch_size=self.batch_size)
 
     # ---- EnvBase API -----------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
@@ -349,20 +465,15 @@ class BehaviourEnv(EnvBase):
             request = self._inner_td.clone(False)
             request.set("_reset", mask.reshape(n, 1).clone())
             self._inner_td = self.inner.reset(request)
-        self._inner_obs = {k: self._inner_td[k].clone() for k in _LATCHED}
-        reading = self._inner_obs["range"].numpy()
-        self._range[rows] = reading[rows]
-        self._actions[rows] = 0.0
-        self._distance[rows] = self._inner_obs["beacon"][rows, 2].double().numpy()
-        self._memory.reset(rows, imu_heading(self._inner_obs["orientation"])[rows])
+        self._latched = {k: self._inner_td[k].clone() for k in self._latched_keys}
+        self._distance[rows] = self._latched[self.sensor.goal][rows, 2].double().numpy()
         self._contacts.restart(rows)
-        self._memory.record(reading[:, 0], rows)
+        self.sensor.reset(rows, self._latched)
         zeros = torch.zeros((n, 1), dtype=torch.bool)
-        terms = TensorDict({k: torch.zeros((n, 1)) for k in OBSTACLE_REWARD_TERMS}, [n])
+        terms = TensorDict({k: torch.zeros((n, 1)) for k in self.sensor.reward_terms}, [n])
         return self._observation({"progress": torch.zeros((n, 1)), "success": zeros, "collision": zeros.clone(),
                                   "reward_terms": terms,
-                                  "done": zeros.clone(), "terminated": zeros.clone(), "truncated": zeros.clone()},
-                                 self._nearest(self._layouts()))
+                                  "done": zeros.clone(), "terminated": zeros.clone(), "truncated": zeros.clone()})
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.batch_size[0]
@@ -370,34 +481,32 @@ class BehaviourEnv(EnvBase):
         if not action.dtype.is_floating_point:  # bool, integer, complex: no silent cast
             raise ValueError(f"behaviour action (key 'action') must be floating point (float32 in [-1, 1], shape "
                              f"({n}, 2)), got dtype {action.dtype}")
-        action = action.reshape(n, 2).to(torch.float32)
+        action = action.reshape(n, 2).to(torch.float32).detach()
         if not bool(torch.isfinite(action).all()):
             raise ValueError("behaviour action contains NaN or inf")
         command = command_from_action(action, self.low, self.high)
         onsets = self._contacts.onsets.copy()
-        layouts = self._layouts()  # a robot restarted inside the hold keeps its episode's layout here
+        self.sensor.start_step()
 
         def on_step(nxt: TensorDictBase, live: np.ndarray, hit: np.ndarray) -> None:
             self._contacts.update(hit, live)
-            self._set_obs(np.flatnonzero(live), nxt)  # the last observation of every robot still running
-            self._memory.integrate(command[:, 0].numpy(), imu_heading(nxt["orientation"]), CONTROL_TIMESTEP,
-                                   rows=live)
+            rows = np.flatnonzero(live)
+            for key in self._latched_keys:  # the last observation of every robot still running
+                self._latched[key][rows] = nxt[key][rows]
+            self.sensor.hold_step(nxt, live, command)
 
         self._inner_td, held = hold_command(self.inner, self._inner_td, self.locomotion, command, self.hold_steps,
                                             self.collision_ends_episode, on_step)
         success, fell, truncated, contact_steps = held.success, held.fell, held.truncated, held.contact_steps
-        self._range[:, :-1] = self._range[:, 1:]
-        self._range[:, -1] = self._inner_obs["range"][:, 0].numpy()
-        self._actions[:, :-1] = self._actions[:, 1:]
-        self._actions[:, -1] = action.clamp(-1.0, 1.0).numpy()
-        self._memory.record(self._range[:, -1])
-        distance = self._inner_obs["beacon"][:, 2].double().numpy()
+        # a robot whose episode ended inside the hold was restarted by the inner env: what the sensor reads of it
+        # now (a camera frame) shows the new start, but its episode is over (not read again before the reset)
+        self.sensor.end_step(action.clamp(-1.0, 1.0).numpy(), self._latched)
+        distance = self._latched[self.sensor.goal][:, 2].double().numpy()
         progress = self._distance - distance
         self._distance = distance
-        nearest = self._nearest(layouts)
-        onset = self._contacts.onsets > onsets  # a counted collision in this step
-        reward, terms = behaviour_reward(progress, success, onset, fell, self._range[:, -1], self.weights,
-                                         clearance=nearest[:, 2])
+        collision = self._contacts.onsets > onsets if self.collision_onsets else contact_steps > 0
+        reward, terms = behaviour_reward(progress, success, collision, fell, self._latched["range"][:, 0].numpy(),
+                                         self.weights, clearance=self.sensor.clearance())
         terminated = success | fell | ((contact_steps > 0) & self.collision_ends_episode)
         as_col = lambda x, dtype=torch.float32: torch.as_tensor(x[:, None], dtype=dtype)  # noqa: E731
         return self._observation({
@@ -406,10 +515,7 @@ class BehaviourEnv(EnvBase):
             "reward_terms": TensorDict({k: as_col(v) for k, v in terms.items()}, [n]),
             "reward": as_col(reward), "terminated": as_col(terminated, torch.bool),
             "truncated": as_col(truncated & ~terminated, torch.bool),
-            "done": as_col(terminated | truncated, torch.bool)}, nearest)
-
-    def _layouts(self) -> list:
-        return [robot.task.layout for robot in self.inner.base_env.robots]
+            "done": as_col(terminated | truncated, torch.bool)})
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None and self.for_training:
@@ -417,5 +523,23 @@ class BehaviourEnv(EnvBase):
         self.inner.set_seed(seed)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
+        self.sensor.close()
         self.inner.close(raise_if_closed=raise_if_closed)
         super().close(raise_if_closed=raise_if_closed)
+
+
+class BehaviourEnv(BehaviourLayerEnv):
+    """The obstacle behaviour's env: :class:`BehaviourLayerEnv` on a :class:`RangeSensor`, collisions paid per
+    onset. ``task``: ``obstacles`` (``ValueError`` otherwise); the other arguments are
+    :class:`BehaviourLayerEnv`'s."""
+
+    def __init__(self, task: str = "obstacles", locomotion: str | Path | torch.nn.Module = "",
+                 num_envs: int = 1, seed: int = 0, variant: str = "simplified", hold_steps: int = HOLD_STEPS,
+                 time_limit: float = BEHAVIOUR_TIME_LIMIT, command_low: Sequence[float] = COMMAND_LOW,
+                 command_high: Sequence[float] = COMMAND_HIGH,
+                 weights: RewardWeights | Mapping[str, float] | None = None, collision_ends_episode: bool = False,
+                 threads: int = 1, training: bool = True) -> None:
+        if task != RangeSensor.task:
+            raise ValueError(f"BehaviourEnv learns the 'obstacles' task (beacon + range), got {task!r}")
+        super().__init__(RangeSensor(), locomotion, num_envs, seed, variant, hold_steps, time_limit, command_low,
+                         command_high, weights, collision_ends_episode, threads, training)

@@ -12,11 +12,12 @@
   :data:`HISTORY` frames (``vision_history``, oldest first), the range and action histories, the time since
   the detector last saw the ball (``unseen``, s, from the episode start before the first sighting) and the
   gyro. No key holds the ball's position.
-- :class:`SearchEnv`: the behaviour layer of ``meped_rl.behaviours.env`` on the ``search`` task (a behaviour
-  step holds the command :data:`~meped_rl.behaviours.env.HOLD_STEPS` control steps of the frozen DNN-CPG),
-  plus the camera frame ``pixels`` rendered at every behaviour step (5 Hz) and, for a critic only,
-  ``object_privileged`` = ``[cos b, sin b, d, visible]``. Reward: ``meped_rl.envs.arena.behaviour_reward``
-  with progress = the fall of the ball's distance.
+- :class:`SearchEnv`: the behaviour layer ``meped_rl.behaviours.env.BehaviourLayerEnv`` on the ``search`` task
+  (a behaviour step holds the command :data:`~meped_rl.behaviours.env.HOLD_STEPS` control steps of the frozen
+  DNN-CPG) with a :class:`CameraSensor`: the camera frame ``pixels`` rendered at every behaviour step (5 Hz),
+  the :class:`SearchMemory` keys and, for a critic only, ``object_privileged`` = ``[cos b, sin b, d, visible]``.
+  Reward: ``meped_rl.envs.arena.behaviour_reward`` with progress = the fall of the ball's distance, the
+  collision term per behaviour step in contact.
 - :class:`SearchMLP`: ``action = tanh(MLP(obs) + prior(obs))``, the MLP's last layer zero at the start.
 
 **[choose] The search prior** (:func:`search_prior`, a fixed pre-activation of the two commands, from the
@@ -41,7 +42,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, TensorSpec, Unbounded
 from torchrl.envs import EnvBase
 
 from meped_rl.behaviours.baselines import DECISION_DT, EVERY, _ScriptedBehaviour
@@ -51,11 +52,11 @@ from meped_rl.behaviours.env import (
     COMMAND_LOW,
     HISTORY,
     HOLD_STEPS,
+    BehaviourLayerEnv,
+    Sensor,
     check_command_box,
     command_from_action,
-    hold_command,
 )
-from meped_rl.behaviours.locomotion import load_locomotion
 from meped_rl.behaviours.policy import (
     HOMING_COS,
     HOMING_SPEED,
@@ -64,9 +65,7 @@ from meped_rl.behaviours.policy import (
     behaviour_meta,
     read_behaviour_meta,
 )
-from meped_rl.envs import CONTROL_TIMESTEP, make_env
-from meped_rl.envs.arena import BEHAVIOUR_TIME_LIMIT, REWARD_TERMS, RewardWeights, behaviour_reward
-from meped_rl.modules.actor import DNNCPGActor
+from meped_rl.envs.arena import BEHAVIOUR_TIME_LIMIT, REWARD_TERMS, RewardWeights
 from meped_rl.modules.encoders import VisionEncoder, mlp
 from meped_rl.training.pretrain import (
     checkpoint_entry,
@@ -82,7 +81,6 @@ SEARCH_FORMAT = "meped_rl.search_behaviour/1"
 VISION = 3  # [p visible, bearing, distance] per frame
 ACTOR_KEYS: tuple[str, ...] = ("vision_history", "unseen", "range_history", "action_history", "angular_velocity")
 PRIVILEGED_KEYS: tuple[str, ...] = ("object_privileged",)
-_LATCHED = ("angular_velocity", "range", "object_privileged")
 UNSEEN_SCALE = 10.0  # s: ``unseen`` enters the MLP divided by this
 # the prior's constants (module docstring): s, m, s, s, s, m; pre-activations (tanh(3) = 0.995: a full command)
 MEMORY, LOST_CLOSE, SCAN_TIME, WANDER_WALK, WANDER_TURN, AVOID = 1.6, 0.5, 12.6, 5.0, 3.0, 0.35
@@ -322,146 +320,87 @@ def load_search(path: str | Path) -> tuple[BehaviourActor, dict[str, Any]]:
 
 
 # ---- the behaviour env -----------------------------------------------------------------------------------
-class SearchEnv(EnvBase):
+class CameraSensor(Sensor):
+    """The search's perception (module docstring) on the ``search`` task: the head camera's frame ``pixels``
+    (rendered at every reset and behaviour step), ``range_history``, ``action_history``, ``angular_velocity``,
+    with a ``detector`` also ``vision_history`` and ``unseen`` (:class:`SearchMemory`), and for a critic
+    ``object_privileged`` = ``[cos b, sin b, d, visible]``. ``detector``: an :class:`ObjectDetector`, or
+    ``None``: no ``vision_history`` / ``unseen`` keys (e.g. to collect its training frames)."""
+
+    task, goal, reward_terms = "search", "object_privileged", REWARD_TERMS
+    latched = ("angular_velocity", "range", "object_privileged")
+
+    def __init__(self, detector: ObjectDetector | None = None) -> None:
+        self.detector = detector
+
+    def bind(self, inner: EnvBase) -> None:
+        self.cameras = HeadCameras(inner)
+        self.n = inner.batch_size[0]
+        self.memory = SearchMemory(self.n)
+
+    def specs(self) -> dict[str, TensorSpec]:
+        n = self.n
+        obs = {"pixels": Bounded(0, 255, shape=(n, *CAMERA_SIZE, 3), dtype=torch.uint8),
+               "range_history": Unbounded(shape=(n, HISTORY)),
+               "action_history": Bounded(-1.0, 1.0, shape=(n, 2 * HISTORY)),
+               "angular_velocity": Unbounded(shape=(n, 3)), "object_privileged": Unbounded(shape=(n, 4))}
+        if self.detector is not None:
+            obs |= {"vision_history": Unbounded(shape=(n, HISTORY * VISION)), "unseen": Unbounded(shape=(n, 1))}
+        return obs
+
+    def _look(self) -> np.ndarray:
+        """Render every robot's frame, note the ball's ``visible`` flag (``HeadCameras.project``); returns the
+        detector's output (zeros without one)."""
+        self.pixels = self.cameras.render()
+        self.visible = self.cameras.project("object")[:, 0]
+        return (self.detector.features(self.pixels).numpy() if self.detector is not None
+                else np.zeros((self.n, VISION), dtype=np.float32))
+
+    def reset(self, rows: np.ndarray, latched: dict[str, Tensor]) -> None:
+        self.memory.restart(rows, latched["range"][:, 0].numpy(), self._look())
+
+    def end_step(self, action: np.ndarray, latched: dict[str, Tensor]) -> None:
+        self.memory.push(latched["range"][:, 0].numpy(), self._look())
+        self.memory.act(action)
+
+    def observation(self, latched: dict[str, Tensor]) -> dict[str, Tensor]:
+        memory = self.memory.observation()
+        out = {"pixels": self.pixels, "range_history": torch.from_numpy(self.memory.range.copy()),
+               "action_history": memory["action_history"], "angular_velocity": latched["angular_velocity"].clone(),
+               "object_privileged": torch.cat((latched["object_privileged"],
+                                               torch.as_tensor(self.visible[:, None], dtype=torch.float32)), -1)}
+        if self.detector is not None:
+            out |= {"vision_history": memory["vision_history"], "unseen": memory["unseen"]}
+        return out
+
+    def close(self) -> None:
+        self.cameras.close()
+
+
+class SearchEnv(BehaviourLayerEnv):
     """Behaviour steps of the ``search`` task over the frozen locomotion DNN-CPG, with the camera (module
-    docstring). Arguments as ``meped_rl.behaviours.env.BehaviourEnv``'s, plus ``detector`` (an
-    :class:`ObjectDetector`, or ``None``: no ``vision_history`` / ``unseen`` keys, e.g. to collect its
-    training frames)."""
+    docstring): ``meped_rl.behaviours.env.BehaviourLayerEnv`` on a :class:`CameraSensor` of ``detector``,
+    collisions paid per behaviour step in contact. The other arguments are ``BehaviourLayerEnv``'s (the training
+    seeds checked unless ``training=False``)."""
 
     def __init__(self, locomotion: str | Path | nn.Module, detector: ObjectDetector | None = None,
                  num_envs: int = 1, seed: int = 0, variant: str = "simplified", hold_steps: int = HOLD_STEPS,
                  time_limit: float = BEHAVIOUR_TIME_LIMIT, command_low: Sequence[float] = COMMAND_LOW,
                  command_high: Sequence[float] = COMMAND_HIGH,
                  weights: RewardWeights | Mapping[str, float] | None = None, collision_ends_episode: bool = False,
-                 threads: int = 1) -> None:
-        if not isinstance(hold_steps, int) or hold_steps < 1:
-            raise ValueError(f"hold_steps must be an integer >= 1, got {hold_steps!r}")
-        steps = time_limit / CONTROL_TIMESTEP
-        if abs(steps - round(steps)) > 1e-6 or round(steps) % hold_steps:
-            raise ValueError(f"time_limit {time_limit} s must be a multiple of hold_steps x {CONTROL_TIMESTEP} s "
-                             f"= {hold_steps * CONTROL_TIMESTEP} s")
-        super().__init__(batch_size=torch.Size([num_envs]))
-        self.hold_steps, self.variant = hold_steps, variant
-        self.collision_ends_episode = bool(collision_ends_episode)
-        self.episode_steps = int(round(steps)) // hold_steps
-        self.low, self.high = check_command_box(command_low, command_high)
-        self.weights = weights if isinstance(weights, RewardWeights) else RewardWeights(**(weights or {}))
+                 threads: int = 1, training: bool = True) -> None:
+        super().__init__(CameraSensor(detector), locomotion, num_envs, seed, variant, hold_steps, time_limit,
+                         command_low, command_high, weights, collision_ends_episode, threads, training,
+                         collision_onsets=False)
         self.detector = detector
-        self.inner = make_env("search", variant, seed=seed, num_envs=num_envs, time_limit=time_limit, threads=threads)
-        if isinstance(locomotion, nn.Module):
-            self.locomotion = locomotion
-        else:
-            if not str(locomotion):
-                raise ValueError("locomotion must name a locomotion DNN-CPG checkpoint (or be a module)")
-            self.locomotion = load_locomotion(self.inner, locomotion)
-        if isinstance(self.locomotion, DNNCPGActor):
-            self.inner.append_transform(self.locomotion.make_tensordict_primer())
-        self.cameras = HeadCameras(self.inner)
-        n = num_envs
-        self.memory = SearchMemory(n)
-        self._inner_td: TensorDictBase | None = None
-        self._distance = np.zeros(n)
-        obs = {"pixels": Bounded(0, 255, shape=(n, *CAMERA_SIZE, 3), dtype=torch.uint8),
-               "range_history": Unbounded(shape=(n, HISTORY)),
-               "action_history": Bounded(-1.0, 1.0, shape=(n, 2 * HISTORY)),
-               "angular_velocity": Unbounded(shape=(n, 3)), "object_privileged": Unbounded(shape=(n, 4)),
-               "progress": Unbounded(shape=(n, 1)), "success": Categorical(2, shape=(n, 1), dtype=torch.bool),
-               "collision": Categorical(2, shape=(n, 1), dtype=torch.bool),
-               "reward_terms": Composite({k: Unbounded(shape=(n, 1)) for k in REWARD_TERMS}, shape=(n,))}
-        if detector is not None:
-            obs |= {"vision_history": Unbounded(shape=(n, HISTORY * VISION)), "unseen": Unbounded(shape=(n, 1))}
-        self.observation_spec = Composite(obs, shape=(n,))
-        self.action_spec = Bounded(-1.0, 1.0, shape=(n, 2))
-        flag = Categorical(2, shape=(n, 1), dtype=torch.bool)
-        self.full_done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=(n,))
-        self.reward_spec = Unbounded(shape=(n, 1))
 
-    def _look(self) -> tuple[Tensor, np.ndarray, np.ndarray]:
-        """Every robot's frame, the ball's ``visible`` flag (``HeadCameras.project``) and the detector's output
-        (zeros without one)."""
-        pixels = self.cameras.render()
-        visible = self.cameras.project("object")[:, 0]
-        n = self.batch_size[0]
-        vision = (self.detector.features(pixels).numpy() if self.detector is not None
-                  else np.zeros((n, VISION), dtype=np.float32))
-        return pixels, visible, vision
+    @property
+    def cameras(self) -> HeadCameras:
+        return self.sensor.cameras
 
-    def _observation(self, pixels: Tensor, visible: np.ndarray, extra: dict[str, Any]) -> TensorDictBase:
-        obs = self._inner_obs
-        out = {"pixels": pixels, "range_history": torch.from_numpy(self.memory.range.copy()),
-               "action_history": self.memory.observation()["action_history"],
-               "angular_velocity": obs["angular_velocity"].clone(),
-               "object_privileged": torch.cat((obs["object_privileged"], torch.as_tensor(visible[:, None],
-                                                                                        dtype=torch.float32)), -1)}
-        if self.detector is not None:
-            memory = self.memory.observation()
-            out |= {"vision_history": memory["vision_history"], "unseen": memory["unseen"]}
-        out.update(extra)
-        return TensorDict(out, batch_size=self.batch_size)
-
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
-        n = self.batch_size[0]
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        if mask is None or self._inner_td is None:
-            rows = np.ones(n, dtype=bool)
-            self._inner_td = self.inner.reset()
-        else:
-            rows = mask.reshape(n).numpy().copy()
-            request = self._inner_td.clone(False)
-            request.set("_reset", mask.reshape(n, 1).clone())
-            self._inner_td = self.inner.reset(request)
-        self._inner_obs = {k: self._inner_td[k].clone() for k in _LATCHED}
-        pixels, visible, vision = self._look()
-        self.memory.restart(rows, self._inner_obs["range"][:, 0].numpy(), vision)
-        self._distance[rows] = self._inner_obs["object_privileged"][rows, 2].double().numpy()
-        zeros = torch.zeros((n, 1), dtype=torch.bool)
-        return self._observation(pixels, visible, {
-            "progress": torch.zeros((n, 1)), "success": zeros, "collision": zeros.clone(),
-            "reward_terms": TensorDict({k: torch.zeros((n, 1)) for k in REWARD_TERMS}, [n]),
-            "done": zeros.clone(), "terminated": zeros.clone(), "truncated": zeros.clone()})
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        n = self.batch_size[0]
-        action = tensordict.get("action").reshape(n, 2).to(torch.float32).detach()
-        if not bool(torch.isfinite(action).all()):
-            raise ValueError("behaviour action contains NaN or inf")
-        command = command_from_action(action, self.low, self.high)
-
-        def latch(nxt: TensorDictBase, live: np.ndarray, hit: np.ndarray) -> None:
-            rows = np.flatnonzero(live)
-            for key in _LATCHED:  # the last observation of every robot still running
-                self._inner_obs[key][rows] = nxt[key][rows]
-
-        self._inner_td, held = hold_command(self.inner, self._inner_td, self.locomotion, command, self.hold_steps,
-                                            self.collision_ends_episode, latch)
-        success, fell, truncated, contact_steps = held.success, held.fell, held.truncated, held.contact_steps
-        # a robot whose episode ended inside the hold was restarted by the inner env: its frame shows the new
-        # start, but its episode is over (its observation is not used again before this env's reset)
-        pixels, visible, vision = self._look()
-        self.memory.push(self._inner_obs["range"][:, 0].numpy(), vision)
-        self.memory.act(action.clamp(-1.0, 1.0).numpy())
-        distance = self._inner_obs["object_privileged"][:, 2].double().numpy()
-        progress = self._distance - distance
-        self._distance = distance
-        reward, terms = behaviour_reward(progress, success, contact_steps > 0, fell, self.memory.range[:, -1],
-                                         self.weights)
-        terminated = success | fell | ((contact_steps > 0) & self.collision_ends_episode)
-        as_col = lambda x, dtype=torch.float32: torch.as_tensor(x[:, None], dtype=dtype)  # noqa: E731
-        return self._observation(pixels, visible, {
-            "progress": as_col(progress), "success": as_col(success, torch.bool),
-            "collision": as_col(contact_steps > 0, torch.bool),
-            "reward_terms": TensorDict({k: as_col(v) for k, v in terms.items()}, [n]),
-            "reward": as_col(reward), "terminated": as_col(terminated, torch.bool),
-            "truncated": as_col(truncated & ~terminated, torch.bool),
-            "done": as_col(terminated | truncated, torch.bool)})
-
-    def _set_seed(self, seed: int | None) -> None:
-        self.inner.set_seed(seed)
-
-    def close(self, *, raise_if_closed: bool = True) -> None:
-        self.cameras.close()
-        self.inner.close(raise_if_closed=raise_if_closed)
-        super().close(raise_if_closed=raise_if_closed)
+    @property
+    def memory(self) -> SearchMemory:
+        return self.sensor.memory
 
 
 # ---- the detector's training frames ----------------------------------------------------------------------
@@ -475,9 +414,6 @@ def collect_frames(locomotion: str | Path | nn.Module, num_envs: int, steps: int
     frames of the ball at every distance and bearing in view, walking as the search does) with an
     exploration noise of 0.5 in action units; the other half act uniformly at random (frames without the
     ball, turning and near obstacles)."""
-    from meped_rl.envs.arena import check_training_seeds
-
-    check_training_seeds(seed, num_envs)
     env = SearchEnv(locomotion, None, num_envs=num_envs, seed=seed, variant=variant, time_limit=time_limit)
     generator = torch.Generator().manual_seed(seed)
     homing = torch.arange(num_envs) % 2 == 0
