@@ -25,6 +25,32 @@ _pos = Field(float, gt=0.0)
 _widths = Field(list, item=int, low=1, min_length=1)
 _weight = Field(float, low=0.0)
 
+#: The learner's sections, the same for both behaviours: exploration, collector, replay buffer, the DDPG / TD3
+#: update and the logger.
+_LEARNER: dict[str, Any] = {
+    "exploration": {
+        "kind": Field(str, choices=("gaussian", "ou")), "sigma_init": Field(float, low=0.0),
+        "sigma_end": Field(float, low=0.0), "annealing_iterations": Field(int, low=1), "ou_theta": _pos,
+    },
+    "collector": {
+        "total_frames": Field(int, low=1), "warmup_frames": Field(int, low=0),
+        "warmup_policy": Field(str, choices=("policy", "random")),
+    },
+    "replay_buffer": {"size": Field(int, low=1)},
+    "optim": {
+        "batch_size": Field(int, low=1), "utd_ratio": Field(float, gt=0.0), "actor_lr": _pos, "critic_lr": _pos,
+        "weight_decay": Field(float, low=0.0), "gamma": Field(float, gt=0.0, high=1.0),
+        "tau": Field(float, gt=0.0, high=1.0), "max_grad_norm": _pos,
+        "loss_function": Field(str, choices=("l2", "smooth_l1", "l1")), "critic_warmup_updates": Field(int, low=0),
+        "compile": Field(bool, help="torch.compile the update's losses (ddpg.update)"),
+        "bc_weight": Field(float, low=0.0, help="weight of the squared distance to the initial actor's actions"),
+        **TD3_OPTIM,
+    },
+    "logger": {"eval_every": Field(int, low=1), "eval_episodes": Field(int, low=1, high=256), "progress": Field(bool),
+               "checkpoint_every": CHECKPOINT_EVERY},
+}
+
+
 #: ``recipes/train_behaviour.py``: DDPG / TD3 of the obstacle behaviour over the frozen locomotion DNN-CPG.
 OBSTACLE_SCHEMA: dict[str, Any] = {
     "run": Field(str),
@@ -48,26 +74,7 @@ OBSTACLE_SCHEMA: dict[str, Any] = {
     "actor": {"hidden": _widths, "prior": Field(str, choices=("homing", "none")),
               "inputs": Field(str, choices=tuple(KEY_SETS), help="the actor's observation keys (policy.KEY_SETS)")},
     "critic": {"mlp_hidden": _widths, **TD3_CRITIC},
-    "exploration": {
-        "kind": Field(str, choices=("gaussian", "ou")), "sigma_init": Field(float, low=0.0),
-        "sigma_end": Field(float, low=0.0), "annealing_iterations": Field(int, low=1), "ou_theta": _pos,
-    },
-    "collector": {
-        "total_frames": Field(int, low=1), "warmup_frames": Field(int, low=0),
-        "warmup_policy": Field(str, choices=("policy", "random")),
-    },
-    "replay_buffer": {"size": Field(int, low=1)},
-    "optim": {
-        "batch_size": Field(int, low=1), "utd_ratio": Field(float, gt=0.0), "actor_lr": _pos, "critic_lr": _pos,
-        "weight_decay": Field(float, low=0.0), "gamma": Field(float, gt=0.0, high=1.0),
-        "tau": Field(float, gt=0.0, high=1.0), "max_grad_norm": _pos,
-        "loss_function": Field(str, choices=("l2", "smooth_l1", "l1")), "critic_warmup_updates": Field(int, low=0),
-        "compile": Field(bool, help="torch.compile the update's losses (ddpg.update)"),
-        "bc_weight": Field(float, low=0.0, help="weight of the squared distance to the initial actor's actions"),
-        **TD3_OPTIM,
-    },
-    "logger": {"eval_every": Field(int, low=1), "eval_episodes": Field(int, low=1, high=256), "progress": Field(bool),
-               "checkpoint_every": CHECKPOINT_EVERY},
+    **_LEARNER,
 }
 
 #: ``recipes/train_search.py``: the search's detector CNN, then DDPG / TD3 of the search behaviour.
@@ -95,26 +102,7 @@ SEARCH_SCHEMA: dict[str, Any] = {
     },
     "actor": {"hidden": _widths, "prior": Field(str, choices=("search", "none"))},
     "critic": {"mlp_hidden": _widths, **TD3_CRITIC},
-    "exploration": {
-        "kind": Field(str, choices=("gaussian", "ou")), "sigma_init": Field(float, low=0.0),
-        "sigma_end": Field(float, low=0.0), "annealing_iterations": Field(int, low=1), "ou_theta": _pos,
-    },
-    "collector": {
-        "total_frames": Field(int, low=1), "warmup_frames": Field(int, low=0),
-        "warmup_policy": Field(str, choices=("policy", "random")),
-    },
-    "replay_buffer": {"size": Field(int, low=1)},
-    "optim": {
-        "batch_size": Field(int, low=1), "utd_ratio": Field(float, gt=0.0), "actor_lr": _pos, "critic_lr": _pos,
-        "weight_decay": Field(float, low=0.0), "gamma": Field(float, gt=0.0, high=1.0),
-        "tau": Field(float, gt=0.0, high=1.0), "max_grad_norm": _pos,
-        "loss_function": Field(str, choices=("l2", "smooth_l1", "l1")), "critic_warmup_updates": Field(int, low=0),
-        "compile": Field(bool, help="torch.compile the update's losses (ddpg.update)"),
-        "bc_weight": Field(float, low=0.0, help="weight of the squared distance to the initial actor's actions"),
-        **TD3_OPTIM,
-    },
-    "logger": {"eval_every": Field(int, low=1), "eval_episodes": Field(int, low=1, high=256), "progress": Field(bool),
-               "checkpoint_every": CHECKPOINT_EVERY},
+    **_LEARNER,
 }
 
 
