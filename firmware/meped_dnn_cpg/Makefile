@@ -19,7 +19,9 @@ ARDUINO_LIBS =
 LOCAL_C_SRCS = dnn_cpg.c motion_core.c bridge_core.c
 CFLAGS_STD = -std=gnu99
 CXXFLAGS_STD = -std=gnu++11
-CPPFLAGS += -Wall -Wextra -I$(abspath $(MODEL_DIR)) -I$(abspath ../meped_servo_bridge) -O2
+CPPFLAGS += -Wall -Wextra -I$(abspath $(MODEL_DIR)) -I$(abspath ../meped_servo_bridge)
+# -O2, measured: arduino-mk's default -Os (after any -O2 here) runs the policy's step 1.2 ms slower.
+OPTIMIZATION_LEVEL = 2
 # A motion frame (66 bytes for the default policy) must fit the receive buffer while a policy step runs.
 CPPFLAGS += -DSERIAL_RX_BUFFER_SIZE=256
 # Debian's arduino-core-avr 1.8.7 (WString.cpp) expects DECIMAL_DIG from <float.h> in C++ (see

@@ -51,10 +51,17 @@ static uint8_t write_ack(uint8_t ack[BRIDGE_ACK_LEN], uint16_t seq, uint8_t stat
  * every value finite and within +-MOTION_VALUE_MAX (a NaN fails both comparisons), each command value within
  * its range, compared as the float32 the frame carries. */
 static uint8_t values_ok(const uint8_t *values) {
+    union {
+        float f;
+        uint32_t u;
+    } max = {MOTION_VALUE_MAX};
     for (uint8_t k = 0; k < DNN_CPG_MOTION_DIM + DNN_CPG_SENSOR_DIM; ++k) {
         float v;
+        uint32_t bits;
         memcpy(&v, values + 4 * k, sizeof(v));
-        if (!(v >= -MOTION_VALUE_MAX && v <= MOTION_VALUE_MAX)) {
+        memcpy(&bits, values + 4 * k, sizeof(bits));
+        /* |v| <= MOTION_VALUE_MAX as the magnitude's bits (IEEE order; NaN and inf compare above) */
+        if ((bits & 0x7FFFFFFFUL) > max.u) {
             return 0;
         }
 #ifdef DNN_CPG_CMD_LOW_INIT
@@ -134,10 +141,10 @@ uint8_t motion_step_due(const motion_t *m, uint32_t now_ms) {
 }
 
 void motion_observation(const motion_t *m, float *obs) {
-    for (uint8_t j = 0; j < BRIDGE_N_JOINTS; ++j) {
-        float now = (float)m->target[j] / 10000.0f;
+    for (uint8_t j = 0; j < BRIDGE_N_JOINTS; ++j) { /* counts times 1e-4 (a float divide costs 4 multiplies) */
+        float now = (float)m->target[j] * 1e-4f;
         obs[DNN_CPG_JOINT_POS_AT + j] = now;
-        obs[DNN_CPG_JOINT_DELTA_AT + j] = m->fresh ? 0.0f : now - (float)m->prev_target[j] / 10000.0f;
+        obs[DNN_CPG_JOINT_DELTA_AT + j] = m->fresh ? 0.0f : now - (float)m->prev_target[j] * 1e-4f;
     }
     for (uint8_t k = 0; k < DNN_CPG_SENSOR_DIM; ++k) {
         obs[SENSOR_OBS_INDEX[k]] = m->sensors[k];

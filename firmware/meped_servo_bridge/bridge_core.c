@@ -3,14 +3,19 @@
 
 #include <string.h>
 
+/* The CRC of each 4-bit value (the reflected polynomial's multiples): two lookups a byte instead of eight
+ * conditional shifts (about 60 cycles a byte on the AVR instead of 150). */
+static const uint32_t CRC_NIBBLE[16] = {
+    0x00000000UL, 0x1DB71064UL, 0x3B6E20C8UL, 0x26D930ACUL, 0x76DC4190UL, 0x6B6B51F4UL, 0x4DB26158UL, 0x5005713CUL,
+    0xEDB88320UL, 0xF00F9344UL, 0xD6D6A3E8UL, 0xCB61B38CUL, 0x9B64C2B0UL, 0x86D3D2D4UL, 0xA00AE278UL, 0xBDBDF21CUL};
+
 uint32_t bridge_crc32(const uint8_t *data, uint8_t n) {
     /* CRC-32/ISO-HDLC (zlib's crc32): reflected poly 0xEDB88320, init and final xor 0xFFFFFFFF. */
     uint32_t crc = 0xFFFFFFFFUL;
     for (uint8_t i = 0; i < n; ++i) {
         crc ^= data[i];
-        for (uint8_t k = 0; k < 8; ++k) {
-            crc = (crc & 1UL) ? (crc >> 1) ^ 0xEDB88320UL : crc >> 1;
-        }
+        crc = (crc >> 4) ^ CRC_NIBBLE[crc & 15u];
+        crc = (crc >> 4) ^ CRC_NIBBLE[crc & 15u];
     }
     return ~crc;
 }

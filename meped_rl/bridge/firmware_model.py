@@ -40,6 +40,7 @@ import numbers
 import numpy as np
 
 from meped_rl.bridge.protocol import (
+    ANGLE_SCALE,
     COMMAND_LEN,
     COMMAND_START,
     MEGA_FIELDS,
@@ -229,8 +230,10 @@ class MotionFirmwareModel(FirmwareModel):
 
     def observation(self) -> np.ndarray:
         """The policy's observation vector (float32, layout order) for the step that is due."""
-        joint = fixed_to_angles(self.targets_q).astype(np.float32)
-        delta = np.zeros_like(joint) if self.fresh else joint - fixed_to_angles(self.prev_targets_q).astype(np.float32)
+        # float32 counts times float32 1e-4, as motion_core.c computes them (a multiply: the AVR divides 4x slower)
+        scale = np.float32(1.0 / ANGLE_SCALE)
+        joint = self.targets_q.astype(np.float32) * scale
+        delta = np.zeros_like(joint) if self.fresh else joint - self.prev_targets_q.astype(np.float32) * scale
         parts, k = [], 0
         for f in self.obs_layout:
             n = int(f["size"])
