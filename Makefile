@@ -6,9 +6,25 @@ PIP := $(VENV)/bin/pip
 export MUJOCO_GL ?= egl
 RUN ?= demo
 
-.PHONY: setup test demo bench lint firmware firmware-sim clean
+.PHONY: setup avr-toolchain test demo bench lint firmware firmware-sim clean
 
-setup: $(VENV)/.installed
+# The firmware tests (sketch builds, simavr runs) need Debian's AVR toolchain: installed with apt-get when it
+# is missing and apt-get is there (as root, or through sudo without a password); otherwise they skip.
+AVR_PACKAGES := gcc-avr binutils-avr avr-libc arduino-core-avr arduino-mk simavr libsimavr-dev
+
+setup: $(VENV)/.installed avr-toolchain
+
+avr-toolchain:
+	@if command -v avr-gcc >/dev/null && command -v simavr >/dev/null && test -f /usr/share/arduino/Arduino.mk \
+	    && test -f /usr/include/simavr/sim_avr.h; then :; \
+	elif command -v apt-get >/dev/null; then \
+	  if [ "$$(id -u)" = 0 ]; then sudo=; elif command -v sudo >/dev/null; then sudo="sudo -n"; else sudo=none; fi; \
+	  if [ "$$sudo" = none ]; then echo "setup: not root and no sudo: the firmware tests will skip"; \
+	  else echo "setup: installing the AVR toolchain ($(AVR_PACKAGES))"; \
+	    ($$sudo apt-get update -qq && $$sudo env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	      --no-install-recommends $(AVR_PACKAGES) >/dev/null) \
+	    || echo "setup: the AVR toolchain was not installed: the firmware tests will skip"; fi; \
+	else echo "setup: no apt-get: install $(AVR_PACKAGES) for the firmware tests (they skip without)"; fi
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
