@@ -4,8 +4,9 @@
 #   make MODEL_DIR=../../outputs/export/dnn_cpg_c         # -> build-mega-atmega2560/meped_dnn_cpg.hex
 #   make upload MODEL_DIR=... MONITOR_PORT=/dev/ttyACM0   # flash it (avrdude)
 # The runtime (dnn_cpg.c) and the motion core are this folder's; the model header comes from the
-# export; joint ranges and servo calibration from ../meped_servo_bridge. sim_main.c is the simavr
-# harness (meped_rl.export.c.avr), not part of the firmware.
+# export; joint ranges and servo calibration from ../meped_servo_bridge. sim_main.c (the policy alone,
+# meped_rl.export.c.avr) and sil_host.c (the whole sketch behind a virtual UART, meped_rl.bridge.sil) are the
+# simavr harnesses, not part of the firmware.
 MODEL_DIR ?= ../../outputs/export/dnn_cpg_c
 ifeq ($(wildcard $(MODEL_DIR)/dnn_cpg_model.h),)
 $(error no $(MODEL_DIR)/dnn_cpg_model.h: export the policy first (python recipes/export.py formats=[c]) and pass MODEL_DIR)

@@ -7,7 +7,8 @@ stays torch + numpy (+ pyserial for ``serial_bridge``):
 - ``firmware_model``: the firmware's specified behaviour (state machine, watchdog), which the C core
   ``firmware/meped_servo_bridge/bridge_core.c`` implements and is tested against;
 - ``serial_bridge`` (+ pyserial): the host side, ``SerialBridge``;
-- ``fake_device``: the firmware model behind a pseudo-terminal, a stand-in for the board.
+- ``fake_device``: the firmware model behind a pseudo-terminal, a stand-in for the board;
+- ``sil``: the DNN-CPG sketch itself in simavr behind a virtual UART, in the loop with the MuJoCo robot.
 
 ``tools/make_firmware_config.py`` generates the firmware's joint-range header from the MJCF.
 """
