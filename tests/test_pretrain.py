@@ -103,7 +103,8 @@ def test_checkpoint_errors(tmp_path):
         load_pretrained_core(truncated)
     foreign = tmp_path / "foreign.pt"
     torch.save({"weights": torch.zeros(3)}, foreign)
-    with pytest.raises(ValueError, match="not a meped_rl pre-training checkpoint"):
+    with pytest.raises(ValueError, match="not a pre-trained DNN-CPG checkpoint .format 'meped_rl.weights/1' of kind "
+                                         "'DNNCPG', or the older 'meped_rl.pretrain/1'"):
         load_pretrained_core(foreign)
     payload = torch.load(good, weights_only=True)
     payload["state_dict"]["mlp.layers.0.weight_real"] = torch.zeros(3, 3)

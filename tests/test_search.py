@@ -284,12 +284,12 @@ def test_tiny_search_training_writes_a_behaviour_the_evaluation_runs(tmp_path, c
 
 
 @pytest.mark.parametrize(("edit", "message"), [
-    (lambda p: p.pop("embedding"), "lacks the 'embedding' entry"),
-    (lambda p: p.update(embedding=4.0), "entry 'embedding' must be an int, got float"),
-    (lambda p: p.update(embedding=10**9), r"entry 'embedding' must be in \[1, 4096\]"),
+    (lambda p: p["config"].pop("embedding"), "lacks the 'embedding' entry"),
+    (lambda p: p["config"].update(embedding=4.0), "entry 'embedding' must be an int, got float"),
+    (lambda p: p["config"].update(embedding=10**9), r"entry 'embedding' must be in \[1, 4096\]"),
     (lambda p: p.update(metrics=[]), "entry 'metrics' must be a dict, got list"),
     (lambda p: p.pop("state_dict"), "lacks the 'state_dict' entry"),
-    (lambda p: p.update(embedding=8), "state_dict does not fit the model: .*size mismatch"),
+    (lambda p: p["config"].update(embedding=8), "state_dict does not fit the model: .*size mismatch"),
     (lambda p: p["state_dict"]["head.1.weight"].fill_(float("inf")), r"state_dict\['head.1.weight'\] holds NaN or inf"),
 ])
 def test_a_broken_detector_checkpoint_is_a_value_error_naming_the_file_and_the_entry(tmp_path, edit, message):
@@ -305,12 +305,12 @@ def test_a_broken_detector_checkpoint_is_a_value_error_naming_the_file_and_the_e
 @pytest.mark.parametrize(("edit", "message"), [
     (lambda p: p.pop("detector"), "lacks the 'detector' entry"),
     (lambda p: p.update(detector=3), "entry 'detector' must be a str, got int"),
-    (lambda p: p.update(prior="yes"), "entry 'prior' must be a bool, got str"),
+    (lambda p: p["config"].update(prior="yes"), "entry 'prior' must be a bool, got str"),
     (lambda p: p.update(keys=None), "entry 'keys' must be a list, got NoneType"),
-    (lambda p: p.update(hidden=[0]), r"entry 'hidden' must list 1 to 64 widths in \[1, 4096\], got \[0\]"),
+    (lambda p: p["config"].update(hidden=[0]), r"entry 'hidden' must list 1 to 64 widths in \[1, 4096\], got \[0\]"),
     (lambda p: p.pop("hold_steps"), "lacks the 'hold_steps' entry"),
     (lambda p: p.update(command_low=(0.0, -0.5)), "entry 'command_low' must be a list, got tuple"),
-    (lambda p: p.update(hidden=[16]), "state_dict does not fit the model: .*size mismatch"),
+    (lambda p: p["config"].update(hidden=[16]), "state_dict does not fit the model: .*size mismatch"),
     (lambda p: p["state_dict"]["net.0.weight"].fill_(float("nan")), r"state_dict\['net.0.weight'\] holds NaN or inf"),
 ])
 def test_a_broken_search_checkpoint_is_a_value_error_naming_the_file_and_the_entry(tmp_path, edit, message):

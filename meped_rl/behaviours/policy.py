@@ -6,8 +6,8 @@ tanh output is the normalised motion command of the frozen locomotion DNN-CPG.
   of ``meped_rl.training.ddpg`` indexes like the DNN-CPG core's), optionally with the homing prior below;
 - :class:`BehaviourActor`: its TensorDict wrapper (``core``, ``transition_inputs``): what ``DDPGLoss``,
   the exploration noise and the collectors of ``meped_rl.training.ddpg`` drive;
-- :func:`save_behaviour` / :func:`load_behaviour`: a checkpoint (weights, widths, hold steps, command box,
-  locomotion checkpoint path);
+- :func:`save_behaviour` / :func:`load_behaviour`: its weights file (``meped_rl.modules.weights``, kind
+  "BehaviourMLP": the widths as its config; keys, hold steps, command box, locomotion checkpoint path beside);
 - :class:`LearnedObstacleBehaviour`: the trained actor as a per-control-step module of
   ``meped_rl.behaviours.evaluation.run_layouts`` (same interface as the scripted baselines), building the
   same observation as ``BehaviourEnv`` at every ``hold_steps``-th call.
@@ -47,16 +47,9 @@ from meped_rl.behaviours.env import (
 )
 from meped_rl.envs.tasks import CONTROL_TIMESTEP
 from meped_rl.modules.encoders import mlp
-from meped_rl.training.pretrain import (
-    checkpoint_entry,
-    checkpoint_size,
-    checkpoint_sizes,
-    load_weights,
-    read_weights_file,
-    write_weights_file,
-)
+from meped_rl.modules.weights import FORMAT, entry, load, save_weights, size_entry
 
-FORMAT = "meped_rl.behaviour/2"
+LEGACY_FORMAT = "meped_rl.behaviour/2"  # the format before the weights format: still read (:func:`load_behaviour`)
 HOMING_SPEED, HOMING_COS, HOMING_YAW = 3.0, 0.7, 2.0  # the homing prior's gains (module docstring)
 
 
@@ -127,13 +120,29 @@ def make_behaviour_actor(observation_spec: Any, hidden: Sequence[int] = (64, 64)
 
 def save_behaviour(path: str | Path, actor: BehaviourActor, hold_steps: int, command_low: Sequence[float],
                    command_high: Sequence[float], locomotion: str, metrics: dict[str, Any] | None = None) -> Path:
-    """Write ``actor`` and what it needs to run (:func:`load_behaviour`), atomically; ``ValueError`` if ``path``
-    is a symlink or a directory (:func:`meped_rl.training.pretrain.write_weights_file`)."""
+    """Write ``actor``'s network and what it needs to run (:func:`load_behaviour`) in the weights format
+    (:func:`meped_rl.modules.weights.save_weights`: kind "BehaviourMLP", config ``obs_dim`` / ``hidden`` /
+    ``beacon_at``; ``keys`` and :func:`behaviour_meta` beside), atomically; ``ValueError`` if ``path`` is a
+    symlink or a directory."""
     core = actor.core
-    return write_weights_file(path, {
-        "format": FORMAT, "obs_dim": core.obs_dim, "hidden": core.hidden, "beacon_at": core.beacon_at,
-        "keys": actor.in_keys, **behaviour_meta(hold_steps, command_low, command_high, locomotion, metrics),
-        "state_dict": core.state_dict()})
+    meta = behaviour_meta(hold_steps, command_low, command_high, locomotion, metrics)
+    return save_weights(path, core, "BehaviourMLP", behaviour_config(core), metrics=meta.pop("metrics"),
+                        extra={"keys": list(actor.in_keys), **meta})
+
+
+def behaviour_config(core: BehaviourMLP) -> dict[str, Any]:
+    """The keyword arguments that rebuild ``core`` (a weights file's ``config``)."""
+    return {"obs_dim": core.obs_dim, "hidden": core.hidden, "beacon_at": core.beacon_at}
+
+
+#: How :func:`load_behaviour` checks the stored config (:data:`meped_rl.modules.weights.ConfigSpec`).
+BEHAVIOUR_SPEC = {"obs_dim": "size", "hidden": "sizes", "beacon_at": (int, type(None))}
+
+
+def _from_behaviour_v2(payload: dict[str, Any]) -> dict[str, Any]:
+    """A :data:`LEGACY_FORMAT` payload (the widths at the top level) in the weights format."""
+    config = {k: payload.pop(k) for k in BEHAVIOUR_SPEC if k in payload}
+    return {**payload, "format": FORMAT, "kind": "BehaviourMLP", "config": config}
 
 
 def behaviour_meta(hold_steps: int, command_low: Sequence[float], command_high: Sequence[float], locomotion: str,
@@ -148,9 +157,9 @@ def read_behaviour_meta(payload: dict[str, Any], path: str | Path) -> dict[str, 
     """``hold_steps``, ``command_low`` / ``command_high``, ``locomotion`` and ``metrics`` of the behaviour
     checkpoint ``path``, checked: a positive integer, a command box :func:`check_command_box` accepts, a path,
     a dict; ``ValueError`` naming the file and the entry otherwise."""
-    hold_steps = checkpoint_size(payload, path, "hold_steps")
-    low = checkpoint_entry(payload, path, "command_low", list)
-    high = checkpoint_entry(payload, path, "command_high", list)
+    hold_steps = size_entry(payload, path, "hold_steps")
+    low = entry(payload, path, "command_low", list)
+    high = entry(payload, path, "command_high", list)
     if not all(type(x) in (int, float) for x in (*low, *high)):
         raise ValueError(f"{str(path)!r}: entries 'command_low' / 'command_high' must list numbers, got {low!r:.80} "
                          f"and {high!r:.80}")
@@ -159,34 +168,27 @@ def read_behaviour_meta(payload: dict[str, Any], path: str | Path) -> dict[str, 
     except ValueError as err:
         raise ValueError(f"{str(path)!r}: entries 'command_low' / 'command_high': {err}") from None
     return {"hold_steps": hold_steps, "command_low": low, "command_high": high,
-            "locomotion": checkpoint_entry(payload, path, "locomotion", str),
-            "metrics": checkpoint_entry(payload, path, "metrics", dict)}
+            "locomotion": entry(payload, path, "locomotion", str),
+            "metrics": entry(payload, path, "metrics", dict)}
 
 
 def load_behaviour(path: str | Path) -> tuple[BehaviourActor, dict[str, Any]]:
-    """The actor saved at ``path`` and its metadata (``hold_steps``, ``command_low``/``high``, ``locomotion``,
-    ``metrics``: :func:`read_behaviour_meta`).
+    """The actor saved at ``path`` (:func:`save_behaviour`, or :data:`LEGACY_FORMAT`) and its metadata
+    (``hold_steps``, ``command_low``/``high``, ``locomotion``, ``metrics``: :func:`read_behaviour_meta`).
 
     ``FileNotFoundError`` for a missing file; ``ValueError`` naming the file (and the entry or the tensor's key)
-    for anything else: what :func:`meped_rl.training.pretrain.read_weights_file` refuses, a missing or mistyped
-    entry, keys of none of :data:`KEY_SETS`, sizes out of range, weights that are non-finite, absurd or do not
-    fit the stored widths (:func:`meped_rl.training.pretrain.load_weights`).
+    for anything else: what :func:`meped_rl.modules.weights.load` refuses (file checks, format and kind, config
+    entries :data:`BEHAVIOUR_SPEC`, weights that are non-finite, absurd or do not fit the stored widths), a
+    missing or mistyped entry beside them, keys of none of :data:`KEY_SETS`.
     """
     path = Path(path)
-    payload = read_weights_file(path, FORMAT, "behaviour", "behaviour")
-    keys = checkpoint_entry(payload, path, "keys", list)
+    core, payload = load(path, lambda c: BehaviourMLP(c["obs_dim"], c["hidden"], c["beacon_at"]), "BehaviourMLP",
+                         "behaviour", spec=BEHAVIOUR_SPEC, legacy={LEGACY_FORMAT: _from_behaviour_v2})
+    keys = entry(payload, path, "keys", list)
     if tuple(keys) not in KEY_SETS.values():
         raise ValueError(f"{str(path)!r}: entry 'keys' is {keys!r:.200}, this version builds one of "
                          f"{[list(v) for v in KEY_SETS.values()]}")
-    obs_dim = checkpoint_size(payload, path, "obs_dim")
-    hidden = checkpoint_sizes(payload, path, "hidden")
-    beacon_at = checkpoint_entry(payload, path, "beacon_at", (int, type(None)))
     meta = read_behaviour_meta(payload, path)
-    try:
-        core = BehaviourMLP(obs_dim, hidden, beacon_at)
-    except ValueError as err:
-        raise ValueError(f"{str(path)!r}: stored behaviour widths are invalid: {err}") from None
-    load_weights(core, checkpoint_entry(payload, path, "state_dict", dict), path)
     actor = BehaviourActor(core, keys)
     actor.eval()
     return actor, meta

@@ -67,15 +67,9 @@ from meped_rl.behaviours.policy import (
 )
 from meped_rl.envs.arena import BEHAVIOUR_TIME_LIMIT, REWARD_TERMS, RewardWeights
 from meped_rl.modules.encoders import VisionEncoder, mlp
-from meped_rl.training.pretrain import (
-    checkpoint_entry,
-    checkpoint_size,
-    checkpoint_sizes,
-    load_weights,
-    read_weights_file,
-    write_weights_file,
-)
+from meped_rl.modules.weights import FORMAT, entry, load, save_weights
 
+#: The formats before the weights format (``meped_rl.modules.weights``): still read.
 DETECTOR_FORMAT = "meped_rl.search_detector/1"
 SEARCH_FORMAT = "meped_rl.search_behaviour/1"
 VISION = 3  # [p visible, bearing, distance] per frame
@@ -171,24 +165,29 @@ def train_detector(pixels: Tensor, labels: Tensor, epochs: int = 20, batch_size:
 
 
 def save_detector(path: str | Path, detector: ObjectDetector, metrics: dict[str, Any] | None = None) -> Path:
-    """Write ``detector`` (:func:`load_detector`), atomically; ``ValueError`` if ``path`` is a symlink or a
-    directory (:func:`meped_rl.training.pretrain.write_weights_file`)."""
-    return write_weights_file(path, {"format": DETECTOR_FORMAT, "embedding": detector.embedding,
-                                     "metrics": metrics or {}, "state_dict": detector.state_dict()})
+    """Write ``detector`` (:func:`load_detector`) in the weights format
+    (:func:`meped_rl.modules.weights.save_weights`: kind "ObjectDetector", config ``embedding``), atomically;
+    ``ValueError`` if ``path`` is a symlink or a directory."""
+    return save_weights(path, detector, "ObjectDetector", {"embedding": detector.embedding}, metrics=metrics)
+
+
+def _from_detector_v1(payload: dict[str, Any]) -> dict[str, Any]:
+    """A :data:`DETECTOR_FORMAT` payload (``embedding`` at the top level) in the weights format."""
+    config = {"embedding": payload.pop("embedding")} if "embedding" in payload else {}
+    return {**payload, "format": FORMAT, "kind": "ObjectDetector", "config": config}
 
 
 def load_detector(path: str | Path) -> ObjectDetector:
-    """The detector saved at ``path`` (eval mode, no gradients).
+    """The detector saved at ``path`` (:func:`save_detector`, or :data:`DETECTOR_FORMAT`), in eval mode, no
+    gradients.
 
     ``FileNotFoundError`` for a missing file; ``ValueError`` naming the file (and the entry or the tensor's key)
-    for anything else: what :func:`meped_rl.training.pretrain.read_weights_file` refuses, a missing or mistyped
-    ``embedding`` / ``state_dict`` / ``metrics``, an embedding out of range, weights that are non-finite, absurd
-    or do not fit (:func:`meped_rl.training.pretrain.load_weights`).
+    for anything else :func:`meped_rl.modules.weights.load` refuses: file checks, format and kind, a missing or
+    mistyped ``embedding`` (in ``[1, MAX_STORED_SIZE]``) / ``state_dict`` / ``metrics``, weights that are
+    non-finite, absurd or do not fit.
     """
-    payload = read_weights_file(path, DETECTOR_FORMAT, "object detector", "search object detector")
-    detector = ObjectDetector(checkpoint_size(payload, path, "embedding"))
-    checkpoint_entry(payload, path, "metrics", dict)
-    load_weights(detector, checkpoint_entry(payload, path, "state_dict", dict), path)
+    detector, _ = load(path, lambda c: ObjectDetector(c["embedding"]), "ObjectDetector", "object detector",
+                       spec={"embedding": "size"}, legacy={DETECTOR_FORMAT: _from_detector_v1})
     detector.eval()
     detector.requires_grad_(False)
     return detector
@@ -288,32 +287,43 @@ def make_search_actor(hidden: Sequence[int] = (64, 64), prior: bool = True) -> B
 def save_search(path: str | Path, actor: BehaviourActor, detector: str | Path, hold_steps: int,
                 command_low: Sequence[float], command_high: Sequence[float], locomotion: str,
                 metrics: dict[str, Any] | None = None) -> Path:
-    """Write the search actor and what it runs with (:func:`load_search`): the detector's checkpoint path,
-    hold steps, command box, locomotion checkpoint path; atomically, ``ValueError`` if ``path`` is a symlink or
-    a directory (:func:`meped_rl.training.pretrain.write_weights_file`)."""
+    """Write the search actor's network and what it runs with (:func:`load_search`) in the weights format
+    (:func:`meped_rl.modules.weights.save_weights`: kind "SearchMLP", config ``hidden`` / ``prior``; beside it
+    ``keys``, the detector's checkpoint path, hold steps, command box, locomotion checkpoint path), atomically;
+    ``ValueError`` if ``path`` is a symlink or a directory."""
     core = actor.core
-    return write_weights_file(path, {
-        "format": SEARCH_FORMAT, "hidden": core.hidden, "prior": core.prior, "keys": list(actor.in_keys),
-        "detector": str(detector), **behaviour_meta(hold_steps, command_low, command_high, locomotion, metrics),
-        "state_dict": core.state_dict()})
+    meta = behaviour_meta(hold_steps, command_low, command_high, locomotion, metrics)
+    return save_weights(path, core, "SearchMLP", {"hidden": core.hidden, "prior": core.prior},
+                        metrics=meta.pop("metrics"),
+                        extra={"keys": list(actor.in_keys), "detector": str(detector), **meta})
+
+
+#: How :func:`load_search` checks the stored config (:data:`meped_rl.modules.weights.ConfigSpec`).
+SEARCH_SPEC = {"hidden": "sizes", "prior": bool}
+
+
+def _from_search_v1(payload: dict[str, Any]) -> dict[str, Any]:
+    """A :data:`SEARCH_FORMAT` payload (the widths and prior at the top level) in the weights format."""
+    config = {k: payload.pop(k) for k in SEARCH_SPEC if k in payload}
+    return {**payload, "format": FORMAT, "kind": "SearchMLP", "config": config}
 
 
 def load_search(path: str | Path) -> tuple[BehaviourActor, dict[str, Any]]:
-    """The search actor saved at ``path`` and its metadata (``detector``, the detector checkpoint's path, and
-    those of :func:`meped_rl.behaviours.policy.read_behaviour_meta`).
+    """The search actor saved at ``path`` (:func:`save_search`, or :data:`SEARCH_FORMAT`) and its metadata
+    (``detector``, the detector checkpoint's path, and those of
+    :func:`meped_rl.behaviours.policy.read_behaviour_meta`).
 
     ``FileNotFoundError`` for a missing file; ``ValueError`` naming the file (and the entry or the tensor's key)
-    for anything else: what :func:`meped_rl.training.pretrain.read_weights_file` refuses, a missing or mistyped
-    entry, keys other than :data:`ACTOR_KEYS`, widths out of range, weights that are non-finite, absurd or do
-    not fit (:func:`meped_rl.training.pretrain.load_weights`).
+    for anything else: what :func:`meped_rl.modules.weights.load` refuses (file checks, format and kind, config
+    entries :data:`SEARCH_SPEC`, weights that are non-finite, absurd or do not fit), a missing or mistyped
+    entry beside them, keys other than :data:`ACTOR_KEYS`.
     """
-    payload = read_weights_file(path, SEARCH_FORMAT, "search behaviour", "search behaviour")
-    keys = checkpoint_entry(payload, path, "keys", list)
+    core, payload = load(path, lambda c: SearchMLP(c["hidden"], c["prior"]), "SearchMLP", "search behaviour",
+                         spec=SEARCH_SPEC, legacy={SEARCH_FORMAT: _from_search_v1})
+    keys = entry(payload, path, "keys", list)
     if keys != list(ACTOR_KEYS):
         raise ValueError(f"{str(path)!r}: entry 'keys' is {keys!r:.200}, this version builds {list(ACTOR_KEYS)}")
-    core = SearchMLP(checkpoint_sizes(payload, path, "hidden"), checkpoint_entry(payload, path, "prior", bool))
-    meta = {"detector": checkpoint_entry(payload, path, "detector", str), **read_behaviour_meta(payload, path)}
-    load_weights(core, checkpoint_entry(payload, path, "state_dict", dict), path)
+    meta = {"detector": entry(payload, path, "detector", str), **read_behaviour_meta(payload, path)}
     actor = BehaviourActor(core, ACTOR_KEYS)
     actor.eval()
     return actor, meta

@@ -86,9 +86,10 @@ from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig
 from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.modules.actor import make_dnn_cpg_actor
 from meped_rl.modules.dnn_cpg import DNNCPG
+from meped_rl.modules.weights import save_weights, weight_problem
 from meped_rl.training.evaluation import heading_steps, set_fixed_commands
 from meped_rl.training.plotting import pyplot, save_figure
-from meped_rl.training.pretrain import read_pretrained, weight_problem, write_weights_file
+from meped_rl.training.pretrain import read_pretrained
 
 #: m/s: with the envelope, a grid speed this close below its column's cap is left out (the cap replaces it).
 ENVELOPE_MARGIN = 0.02
@@ -353,14 +354,15 @@ def grid_summary(history: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 def save_calibrated(source: str | Path, core: DNNCPG, history: Sequence[dict[str, Any]], config: CalibrationConfig,
                     path: str | Path) -> Path:
     """The pre-training checkpoint ``source`` with ``core``'s weights and the calibration's ``history`` and
-    ``config`` under ``metrics["calibration"]``, saved at ``path`` (the same format: DDPG, the evaluation
-    and the export load it like any pre-training checkpoint), atomically.
+    ``config`` under ``metrics["calibration"]``, saved at ``path`` in the weights format of kind "DNNCPG"
+    (:func:`meped_rl.modules.weights.save_weights`, atomically; DDPG, the evaluation and the export load it
+    like any pre-training checkpoint), ``experiment`` "<source's>+calibration".
 
     ``source`` is checked as :func:`meped_rl.training.pretrain.read_pretrained` checks it (action bounds inside
     the actuator ranges among the rest); ``ValueError`` naming the file if it fails, if ``core``'s config
     (architecture, action bounds) is not ``source``'s, if a weight of ``core`` is non-finite or absurd (a
     diverged fit), or if ``path`` is a symlink or a directory
-    (:func:`meped_rl.training.pretrain.write_weights_file`): nothing is written then.
+    (:func:`meped_rl.modules.weights.write_weights_file`): nothing is written then.
     """
     stored, payload = read_pretrained(source)
     ours, theirs = dict(core.config), dict(stored.config)
@@ -368,16 +370,14 @@ def save_calibrated(source: str | Path, core: DNNCPG, history: Sequence[dict[str
         changed = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
         raise ValueError(f"the calibrated core's config differs from that of {str(source)!r} in {changed}: "
                          "calibrate the checkpoint's own core")
-    state = core.state_dict()
-    problem = weight_problem(state)
+    problem = weight_problem(core.state_dict())
     if problem is not None:
         raise ValueError(f"the calibrated core's {problem[0]!r} {problem[1]}: refusing to save it as "
                          f"{str(path)!r}")
-    payload["state_dict"] = state
-    payload["experiment"] = f"{payload.get('experiment')}+calibration"
-    payload["metrics"] = {**payload.get("metrics", {}), "calibration": {
+    metrics = {**payload["metrics"], "calibration": {
         "config": dataclasses.asdict(config), "rounds": json.loads(json.dumps(list(history)))}}
-    return write_weights_file(path, payload)
+    return save_weights(path, core, "DNNCPG", ours, metrics=metrics,
+                        extra={"experiment": f"{payload.get('experiment')}+calibration"})
 
 
 def plot_command_map(history: Sequence[dict[str, Any]], config: CalibrationConfig, path: str | Path) -> Path:

@@ -63,9 +63,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase, TransformedEnv
 
+from meped_rl.modules.weights import check_weights_target, missing_path, path_kind
 from meped_rl.training.config import ConfigError, validate
 from meped_rl.training.ddpg import SCHEMA, frames_per_batch
-from meped_rl.training.pretrain import check_weights_target, load_weights, missing_path, path_kind
+from meped_rl.training.pretrain import load_weights
 
 FORMAT = "meped_rl.ddpg/2"
 OLD_FORMATS = ("meped_rl.ddpg/1",)
@@ -497,7 +498,7 @@ def save_checkpoint(path: str | Path, *, config: dict[str, Any], modules: dict[s
                     counters: dict[str, int | float], rng: dict[str, Any]) -> Path:
     """Write the checkpoint directory ``path`` atomically (see the module docstring); :class:`CheckpointError`
     naming the path, before anything is written, if ``path``, ``<path>.tmp`` or ``<path>.old`` is a symlink or
-    not a directory (:func:`meped_rl.training.pretrain.check_weights_target`)."""
+    not a directory (:func:`meped_rl.modules.weights.check_weights_target`)."""
     path = Path(path)
     tmp, old = path.with_name(path.name + ".tmp"), path.with_name(path.name + ".old")
     for target in (path, tmp, old):

@@ -679,9 +679,15 @@ def make_logger(backend: str, log_dir: str | Path, exp_name: str = "ddpg"):
 
 
 def export_actor(path: str | Path, actor: DNNCPGActor, metrics: dict[str, Any] | None = None) -> Path:
-    """Save the actor's core in the pre-training checkpoint format, so that
-    ``meped_rl.training.pretrain.load_pretrained_core`` (evaluation, export) reads it; atomically, ``ValueError``
-    if ``path`` is a symlink or a directory (:func:`meped_rl.training.pretrain.write_weights_file`)."""
-    from meped_rl.training.pretrain import RunResult, save_checkpoint
+    """Save the actor's network, its :class:`~meped_rl.modules.DNNCPG` core, as a DNN-CPG core weights file:
+    the weights format of kind "DNNCPG" (:func:`meped_rl.modules.weights.save_weights`), the same as a
+    pre-trained core's, with ``experiment`` "ddpg" and ``metrics``; what the actor adds to its core (the
+    TensorDict keys) is rebuilt by the reader. ``meped_rl.training.pretrain.load_pretrained_core`` (evaluation,
+    export, a next DDPG run) reads it. Atomic; ``ValueError`` if ``path`` is a symlink or a directory."""
+    import json
 
-    return save_checkpoint(path, RunResult("ddpg", actor.core, metrics or {}, {}, {}))
+    from meped_rl.modules.weights import save_weights
+
+    core = actor.core
+    return save_weights(path, core, type(core).__name__, dict(core.config),
+                        metrics=json.loads(json.dumps(metrics or {})), extra={"experiment": "ddpg"})

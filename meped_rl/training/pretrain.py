@@ -38,10 +38,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import stat
 import time
-import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,12 +60,10 @@ from meped_rl.gaits import (
 from meped_rl.modules import DNNCPG, ROBOT_STATE_DIM, SimpleDNNCPG
 from meped_rl.modules.actor import INPUT_SCALES
 from meped_rl.modules.keys import DEFAULT_MOTION_KEYS, DEFAULT_ROBOT_STATE_KEYS
+from meped_rl.modules.weights import FORMAT, load, load_state, save_weights
 
-CHECKPOINT_FORMAT = "meped_rl.pretrain/1"
-MAX_STORED_SIZE = 4096  # largest width or count a loaded DNN-CPG config may name (the defaults use <= 64)
-#: Largest |value| a loaded floating tensor may hold: trained weights and buffers stay below 100 (the largest are
-#: the oscillators' harmonic numbers and the encoders' output spans); beyond this a file is forged or diverged.
-MAX_ABS_WEIGHT = 1e6
+CHECKPOINT_FORMAT = FORMAT  # the one weights format (meped_rl.modules.weights)
+LEGACY_FORMAT = "meped_rl.pretrain/1"  # the format before it: still read (:func:`read_pretrained`)
 BOUND_TOLERANCE = 1e-6  # rad: stored action bounds may exceed the actuator ranges by float32 rounding only
 #: State-dict entries derived from the action bounds (a key ending in one of these): the DNN-CPG's output
 #: squashing, the critic's action normalisation. :func:`load_weights` refuses a loaded one that differs.
@@ -450,223 +445,54 @@ def _subset(data: GaitDataset, i: int) -> GaitDataset:
 
 
 # ------------------------------------------------------------------------------------------------
-# Checkpoints
+# Checkpoints: the one weights format of meped_rl.modules.weights, kind "DNNCPG" / "SimpleDNNCPG"
 # ------------------------------------------------------------------------------------------------
-def check_weights_target(path: str | Path, directory: bool = False,
-                         error: type[ValueError] = ValueError) -> Path:
-    """``path`` as a place a checkpoint may be written: nothing yet, or a regular file (a directory when
-    ``directory``) that the save replaces. ``error`` (``ValueError`` or a subclass) naming the path if it is a
-    symlink (a save never writes or deletes through a link: what it names may belong to anyone) or already
-    something else (a directory where a file goes, a file where a directory goes, a pipe)."""
-    path = Path(path)
-    what = "a checkpoint directory" if directory else "a checkpoint file"
-    if path.is_symlink():
-        raise error(f"{str(path)!r} is a symlink (to {os.readlink(path)!r}): refusing to write {what} through it; "
-                    "save to a real path")
-    if path.exists() and not (path.is_dir() if directory else path.is_file()):
-        raise error(f"{str(path)!r} {path_kind(path)}, not {what}: refusing to replace it")
-    return path
+def _from_pretrain_v1(payload: dict[str, Any]) -> dict[str, Any]:
+    """A :data:`LEGACY_FORMAT` payload (format, kind, experiment, config, state_dict, metrics: the layout of
+    :data:`CHECKPOINT_FORMAT` already) in the current format."""
+    return {**payload, "format": CHECKPOINT_FORMAT}
 
 
-def write_weights_file(path: str | Path, payload: dict[str, Any]) -> Path:
-    """``torch.save(payload)`` to ``path`` atomically: into ``<path>.tmp`` (created anew, never through a
-    link), then renamed over ``path``, so a stop mid-save leaves the previous file or none, never a truncated
-    one. ``path`` must pass :func:`check_weights_target`; a stale ``<path>.tmp`` file or link is removed first
-    (a link itself, never what it names), anything else there is refused the same way."""
-    path = check_weights_target(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    if tmp.is_symlink() or tmp.is_file():
-        tmp.unlink()  # a stale partial write (or a link, removed itself: its target is not touched)
-    check_weights_target(tmp)
-    with open(tmp, "xb") as f:
-        try:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        except BaseException:
-            tmp.unlink(missing_ok=True)  # what this call created, half written
-            raise
-    os.replace(tmp, path)
-    return path
+#: The formats :func:`read_pretrained` reads besides :data:`CHECKPOINT_FORMAT`, and how.
+LEGACY_READERS = {LEGACY_FORMAT: _from_pretrain_v1}
+CORE_NAME = "pre-trained DNN-CPG"  # what the messages call the file
 
 
 def save_checkpoint(path: str | Path, result: RunResult) -> Path:
-    """``torch.save`` a dict loadable with ``weights_only=True``: format, kind, config, state_dict, metrics
-    (written by :func:`write_weights_file`: atomic, refused on a symlink or a directory)."""
+    """Save ``result.model`` in the weights format (:func:`meped_rl.modules.weights.save_weights`: atomic,
+    refused on a symlink or a directory; loadable with ``weights_only=True``): kind (the class name), config,
+    state_dict, metrics, and ``experiment`` (``result.name``: where the weights come from)."""
     model = result.model
-    payload = {
-        "format": CHECKPOINT_FORMAT,
-        "kind": type(model).__name__,
-        "experiment": result.name,
-        "config": dict(model.config),
-        "state_dict": model.state_dict(),
-        "metrics": json.loads(json.dumps(result.metrics)),
-    }
-    return write_weights_file(path, payload)
-
-
-def path_kind(path: Path) -> str:
-    """What the existing ``path`` is, as the end of a sentence: "is a directory", "is a regular file", "is not a
-    regular file (a pipe, socket or device)" (a link is followed)."""
-    mode = path.stat().st_mode
-    if stat.S_ISDIR(mode):
-        return "is a directory"
-    if stat.S_ISREG(mode):
-        return "is a regular file"
-    return "is not a regular file (a pipe, socket or device)"
-
-
-def missing_path(path: Path) -> str:
-    """``str(path)!r``, with "(a symlink to the missing ...)" when ``path`` is a dangling link."""
-    dangling = f" (a symlink to the missing {os.readlink(path)!r})" if path.is_symlink() else ""
-    return f"{str(path)!r}{dangling}"
-
-
-def _crc_failure(path: Path) -> str | None:
-    """The first member of the zip archive ``torch.save`` wrote at ``path`` whose CRC-32 fails (torch's reader
-    does not check them: a flipped byte in a tensor loads as a changed weight); ``None`` when every member
-    passes or the file is no zip archive (``torch.load`` then says what it is)."""
-    try:
-        with zipfile.ZipFile(path) as archive:
-            bad = archive.testzip()
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError) as err:
-        return None if isinstance(err, zipfile.BadZipFile) else f"unreadable archive ({err})"
-    return None if bad is None else f"archive member {bad!r} fails its CRC-32 check"
-
-
-def read_weights_file(path: str | Path, fmt: str, name: str, kind: str) -> dict[str, Any]:
-    """The dict saved at ``path`` (``torch.load(weights_only=True)``: no code runs) whose ``format`` is ``fmt``.
-
-    A symlink is followed (reading through it is harmless; only saving refuses links). ``FileNotFoundError``
-    ("no <name> checkpoint at ...") for a missing file or a dangling link, ``ValueError`` naming the file for a
-    directory or another non-regular file, an unreadable (corrupt, truncated) file or one whose archive
-    members fail their CRC-32 check, or one that is not a dict of format ``fmt`` ("not a <kind> checkpoint").
-    """
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no {name} checkpoint at {missing_path(path)}")
-    if not path.is_file():
-        raise ValueError(f"{str(path)!r} {path_kind(path)}, not a {name} checkpoint file")
-    corrupt = _crc_failure(path)
-    if corrupt is not None:
-        raise ValueError(f"{str(path)!r} is corrupt: {corrupt} (the file changed after it was saved)")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many types for a corrupt or foreign file
-        raise ValueError(f"{str(path)!r} is not a readable checkpoint ({type(err).__name__}: {err})") from err
-    if not isinstance(payload, dict) or payload.get("format") != fmt:
-        found = f"; it has format {payload.get('format')!r}" if isinstance(payload, dict) and "format" in payload \
-            else ""
-        raise ValueError(f"{str(path)!r} is not a {kind} checkpoint (format {fmt!r}{found})")
-    return payload
-
-
-def checkpoint_entry(payload: dict[str, Any], path: str | Path, key: str, types: type | tuple[type, ...]) -> Any:
-    """``payload[key]`` of the checkpoint ``path``, a ``types`` instance (``bool`` is no ``int`` here);
-    ``ValueError`` naming the file and the entry otherwise."""
-    if key not in payload:
-        raise ValueError(f"{str(path)!r} lacks the {key!r} entry")
-    value = payload[key]
-    allowed = types if isinstance(types, tuple) else (types,)
-    if (isinstance(value, bool) and bool not in allowed) or not isinstance(value, allowed):
-        names = " or ".join("None" if t is type(None) else t.__name__ for t in allowed)
-        article = "an" if names[0] in "aeiou" else "a"
-        raise ValueError(f"{str(path)!r}: entry {key!r} must be {article} {names}, got {type(value).__name__} "
-                         f"{value!r:.80}")
-    return value
-
-
-def checkpoint_sizes(payload: dict[str, Any], path: str | Path, key: str) -> list[int]:
-    """``payload[key]`` of the checkpoint ``path``: layer widths, a list of 1 to 64 integers in
-    ``[1, MAX_STORED_SIZE]`` (checked before anything is allocated); ``ValueError`` naming the file and the
-    entry otherwise."""
-    sizes = checkpoint_entry(payload, path, key, list)
-    if not 1 <= len(sizes) <= 64 or not all(type(v) is int and 1 <= v <= MAX_STORED_SIZE for v in sizes):
-        raise ValueError(f"{str(path)!r}: entry {key!r} must list 1 to 64 widths in [1, {MAX_STORED_SIZE}], got "
-                         f"{sizes!r:.80}")
-    return sizes
-
-
-def checkpoint_size(payload: dict[str, Any], path: str | Path, key: str) -> int:
-    """``payload[key]`` of the checkpoint ``path``: one width or count, an integer in ``[1, MAX_STORED_SIZE]``;
-    ``ValueError`` naming the file and the entry otherwise."""
-    size = checkpoint_entry(payload, path, key, int)
-    if not 1 <= size <= MAX_STORED_SIZE:
-        raise ValueError(f"{str(path)!r}: entry {key!r} must be in [1, {MAX_STORED_SIZE}], got {size!r}")
-    return size
-
-
-def check_stored_sizes(config: dict[str, Any], path: str | Path, what: str) -> None:
-    """``ValueError`` naming the file and the key if a stored size (an int, or a list of them) of ``what``
-    exceeds :data:`MAX_STORED_SIZE` or a list is longer than 64: checked before anything is allocated."""
-    for key, value in config.items():
-        sizes = value if isinstance(value, list) else [value]
-        if len(sizes) > 64 or any(type(v) is int and v > MAX_STORED_SIZE for v in sizes):
-            raise ValueError(f"{str(path)!r}: stored {what} config {key!r} exceeds the size limit {MAX_STORED_SIZE}")
-
-
-def weight_problem(state: Any, max_abs: float = MAX_ABS_WEIGHT) -> tuple[str, str] | None:
-    """The first ``(key, why)`` of a state_dict-like mapping (nested mappings joined by ``.``) whose floating
-    tensor holds NaN or inf or a value beyond ``max_abs`` in magnitude; ``None`` when every one is fit."""
-    if not isinstance(state, dict):
-        return None
-    for key, value in state.items():
-        if isinstance(value, dict):
-            inner = weight_problem(value, max_abs)
-            if inner is not None:
-                return f"{key}.{inner[0]}", inner[1]
-        elif isinstance(value, torch.Tensor) and (value.is_floating_point() or value.is_complex()) and value.numel():
-            if not bool(torch.isfinite(value).all()):
-                return str(key), "holds NaN or inf"
-            peak = float(value.abs().max())
-            if peak > max_abs:
-                return str(key), f"holds |value| {peak!r}, beyond the bound {max_abs!r} of a trained weight"
-    return None
+    return save_weights(path, model, type(model).__name__, dict(model.config),
+                        metrics=json.loads(json.dumps(result.metrics)), extra={"experiment": result.name})
 
 
 def _is_bound_key(key: str) -> bool:
     return any(key == k or key.endswith("." + k) for k in BOUND_KEYS)
 
 
+def bound_problem(key: str, stored: Tensor, own: Tensor) -> str | None:
+    """Why the loaded tensor ``stored`` of ``key`` is refused when it is an entry derived from the action bounds
+    (:data:`BOUND_KEYS`) that differs from the model's own ``own`` by more than :data:`BOUND_TOLERANCE`
+    (``None``: not such an entry, or equal): the model was built from checked bounds and a loaded entry must
+    not widen, scale or shift them. A :data:`meped_rl.modules.weights.TensorCheck`."""
+    if not _is_bound_key(key):
+        return None
+    wrong = (stored.double() - own.double()).abs() > BOUND_TOLERANCE
+    if not bool(wrong.any()):
+        return None
+    i = int(wrong.flatten().nonzero()[0, 0])
+    joint = f" (joint {ACTUATOR_NAMES[i]})" if own.numel() == len(ACTUATOR_NAMES) else ""
+    return f"[{i}]{joint} is {float(stored.flatten()[i])!r}, the model's action bounds give {float(own.flatten()[i])!r}"
+
+
 def load_weights(module: nn.Module, state: Any, path: str | Path, field: str = "state_dict",
                  error: type[ValueError] = ValueError) -> None:
-    """``module.load_state_dict(state)``, ``state`` being the entry ``field`` of the checkpoint ``path``, after
-    checking that
-
-    - every floating tensor is finite and within :data:`MAX_ABS_WEIGHT` (:func:`weight_problem`), and
-    - every entry derived from the action bounds (:data:`BOUND_KEYS`) equals ``module``'s own, to
-      :data:`BOUND_TOLERANCE`: ``module`` was built from checked bounds (a pre-training checkpoint's
-      :func:`action_bounds_problem`, the env's action spec) and a loaded entry must not widen, scale or
-      shift them.
-
-    ``error`` (``ValueError`` or a subclass) naming the file and the tensor's key otherwise, or what does not
-    fit (a missing, unexpected or wrong-shaped tensor: torch's message, on one line).
-    """
-    where = str(path)
-    if not isinstance(state, dict):
-        raise error(f"{where!r}: entry {field!r} must be a dict of tensors, got {type(state).__name__}")
-    problem = weight_problem(state)
-    if problem is not None:
-        raise error(f"{where!r}: {field}[{problem[0]!r}] {problem[1]}")
-    for key, own in module.state_dict().items():
-        stored = state.get(key)
-        if isinstance(stored, torch.Tensor) and stored.dtype != own.dtype and (
-                own.is_floating_point() or own.is_complex()):
-            # load_state_dict would cast an integer (or other) tensor into the float parameter without a word
-            raise error(f"{where!r}: {field}[{key!r}] has dtype {stored.dtype}, the model's is {own.dtype}")
-        if not (_is_bound_key(key) and isinstance(stored, torch.Tensor) and stored.shape == own.shape):
-            continue  # load_state_dict reports a missing or misshapen entry
-        wrong = (stored.double() - own.double()).abs() > BOUND_TOLERANCE
-        if bool(wrong.any()):
-            i = int(wrong.flatten().nonzero()[0, 0])
-            joint = f" (joint {ACTUATOR_NAMES[i]})" if own.numel() == len(ACTUATOR_NAMES) else ""
-            raise error(f"{where!r}: {field}[{key!r}][{i}]{joint} is {float(stored.flatten()[i])!r}, the model's "
-                        f"action bounds give {float(own.flatten()[i])!r}")
-    try:
-        module.load_state_dict(state)
-    except (RuntimeError, KeyError, TypeError, ValueError) as err:
-        raise error(f"{where!r}: {field} does not fit the model: {' '.join(str(err).split())}") from err
+    """:func:`meped_rl.modules.weights.load_state` (finite, within ``MAX_ABS_WEIGHT``, the model's dtypes, a
+    fit) with the robot's check :func:`bound_problem`: every entry derived from the action bounds
+    (:data:`BOUND_KEYS`) equals ``module``'s own, built from checked bounds (a pre-training checkpoint's
+    :func:`action_bounds_problem`, the env's action spec). ``error`` naming the file and the tensor's key."""
+    load_state(module, state, path, field, error, check=bound_problem)
 
 
 def action_bounds_problem(config: dict[str, Any], variant: str | None = None) -> str | None:
@@ -695,40 +521,29 @@ def action_bounds_problem(config: dict[str, Any], variant: str | None = None) ->
 
 
 def read_pretrained(path: str | Path, variant: str | None = None) -> tuple[DNNCPG, dict[str, Any]]:
-    """The pre-trained :class:`DNNCPG` saved at ``path`` (by the pre-training recipe, the DDPG recipe's
-    ``export_actor`` or the calibration) and the file's whole payload (format, kind, experiment, config,
-    state_dict, metrics).
+    """The :class:`DNNCPG` core saved at ``path`` and the file's whole payload (format, kind, experiment,
+    config, state_dict, metrics): a file of kind "DNNCPG" in the weights format, whoever wrote it (the
+    pre-training recipe, the calibration, the DDPG recipe's ``export_actor``: ``experiment`` says which), or
+    of :data:`LEGACY_FORMAT`.
 
-    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming the file (and the entry or
-    tensor key) for anything else wrong: a directory or non-regular file, not a torch file or corrupt,
-    another format, a Table 3.2 simple DNN-CPG, a missing or mistyped ``config`` / ``state_dict``, stored
-    sizes beyond :data:`MAX_STORED_SIZE`, an invalid config, action bounds outside the actuator ranges of
-    ``variant`` (``None``: every variant; :func:`action_bounds_problem`), or weights :func:`load_weights`
-    refuses (non-finite or absurd, action-bound buffers ``action_center`` / ``action_half_range`` that differ
-    from the stored bounds, tensors that do not fit the stored architecture).
+    :func:`meped_rl.modules.weights.load` with the robot's checks: ``FileNotFoundError`` for a missing file
+    and ``ValueError`` naming the file (and the entry or tensor key) for anything else wrong: a directory or
+    non-regular file, not a torch file or corrupt, another format, a Table 3.2 simple DNN-CPG (kind
+    "SimpleDNNCPG"), a missing or mistyped ``config`` / ``state_dict``, stored sizes beyond
+    :data:`~meped_rl.modules.weights.MAX_STORED_SIZE`, an invalid config, action bounds outside the actuator
+    ranges of ``variant`` (``None``: every variant; :func:`action_bounds_problem`), or weights
+    :func:`load_weights` refuses
+    (non-finite or absurd, action-bound buffers ``action_center`` / ``action_half_range`` that differ from the
+    stored bounds, tensors that do not fit the stored architecture).
     """
-    path = Path(path)
-    payload = read_weights_file(path, CHECKPOINT_FORMAT, "pre-trained DNN-CPG", "meped_rl pre-training")
-    if payload.get("kind") != "DNNCPG":
-        raise ValueError(
-            f"{str(path)!r} holds a {payload.get('kind')!r} ({payload.get('experiment')}), not the full DNN-CPG "
-            "actor core; pre-train one of the experiments exp5..exp10"
-        )
-    config = checkpoint_entry(payload, path, "config", dict)
-    state = checkpoint_entry(payload, path, "state_dict", dict)
-    check_stored_sizes(config, path, "DNN-CPG")  # before DNNCPG allocates them
-    try:
-        core = DNNCPG(**config)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{str(path)!r}: stored DNN-CPG config is invalid: {err}") from err
-    problem = action_bounds_problem(dict(core.config), variant)
-    if problem is not None:
-        raise ValueError(f"{str(path)!r}: the DNN-CPG {problem}")
-    load_weights(core, state, path)
+    core, payload = load(path, lambda config: DNNCPG(**config), "DNNCPG", CORE_NAME, legacy=LEGACY_READERS,
+                         hint=": not the full DNN-CPG actor core; pre-train one of the experiments exp5..exp10",
+                         check_network=lambda core: action_bounds_problem(dict(core.config), variant),
+                         check_tensor=bound_problem, label="DNN-CPG")
     return core, payload
 
 
 def load_pretrained_core(path: str | Path, variant: str | None = None) -> DNNCPG:
-    """The pre-trained :class:`DNNCPG` saved at ``path``, checked as :func:`read_pretrained` says (the same
-    errors)."""
+    """The :class:`DNNCPG` core saved at ``path`` (pre-trained, calibrated or exported from DDPG), checked as
+    :func:`read_pretrained` says (the same errors)."""
     return read_pretrained(path, variant)[0]
