@@ -87,10 +87,10 @@ from meped_rl.envs.arena import (
     OBSTACLE_REWARD_TERMS,
     RewardWeights,
     behaviour_reward,
-    check_training_seeds,
     nearest_obstacles,
 )
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, heading_yaw
+from meped_rl.envs.seeds import check_training_seeds
 from meped_rl.modules.actor import DNNCPGActor
 
 HOLD_STEPS = 10  # control steps per behaviour step (module docstring)
@@ -382,9 +382,9 @@ class BehaviourLayerEnv(EnvBase):
         num_envs: robots, robot ``i`` seeded ``seed + i``.
         seed: the first robot's seed.
         training: the env serves a training run (the default): ``seed .. seed + num_envs - 1``, and every seed
-            :meth:`set_seed` is given later, must lie in :data:`~meped_rl.envs.arena.TRAINING_SEEDS`
+            :meth:`set_seed` is given later, must lie in :data:`~meped_rl.envs.seeds.TRAINING_SEEDS`
             (``ValueError`` otherwise: the evaluation layouts stay unseen). ``False`` for an evaluation, on any
-            seeds (:data:`~meped_rl.envs.arena.EVALUATION_SEEDS` among them).
+            seeds (:data:`~meped_rl.envs.seeds.EVALUATION_SEEDS` among them).
         hold_steps: control steps per behaviour step.
         time_limit: s, a multiple of ``hold_steps`` control steps.
         command_low, command_high: the command box the action maps onto.

@@ -81,8 +81,8 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
-from meped_rl.envs.arena import check_training_seeds
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig
+from meped_rl.envs.seeds import check_training_seeds
 from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.modules.actor import make_dnn_cpg_actor
 from meped_rl.modules.dnn_cpg import DNNCPG
@@ -105,7 +105,7 @@ class CalibrationConfig:
     standing). ``rounds`` measure-correct-fit rounds, ``gain`` λ of the correction; ``smoothing`` of the
     spline fit (in the grid's scaled units); ``samples`` random commands added to the grid for the encoder
     fit, ``iterations`` Adam steps at ``lr`` (cosine-annealed). ``seed``: the first robot's seed; every robot's
-    seed is a training seed (:data:`meped_rl.envs.arena.TRAINING_SEEDS`: the evaluation's, from 10^9, stay
+    seed is a training seed (:data:`meped_rl.envs.seeds.TRAINING_SEEDS`: the evaluation's, from 10^9, stay
     unseen). ``task``/``variant``: the measuring env, a locomotion task (``walk``: flat ground, nominal robot;
     ``rough``). ``envelope``: cap the grid and the served commands at the supported command
     envelope; ``past_peak``: let a correction ask for a faster command than the one the measured map walks
@@ -190,7 +190,7 @@ class CalibrationConfig:
 
 def check_calibration_seeds(config: CalibrationConfig, robots: int) -> None:
     """``ValueError`` naming ``calibration.seed`` unless the seeds ``config.seed .. config.seed + robots - 1`` of
-    a measurement's robots are all training seeds (:func:`meped_rl.envs.arena.check_training_seeds`)."""
+    a measurement's robots are all training seeds (:func:`meped_rl.envs.seeds.check_training_seeds`)."""
     try:
         check_training_seeds(config.seed, robots)
     except ValueError as err:

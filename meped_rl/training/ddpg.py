@@ -55,6 +55,7 @@ from meped_rl.assets import VARIANTS
 from meped_rl.envs import CONTROL_TIMESTEP, EnvSpec
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig
 from meped_rl.envs.config import DomainRandomization, TaskConfig
+from meped_rl.envs.seeds import MAX_RUN_SEED, SELECTION_SEEDS, WORKER_SEED_STRIDE
 from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
 from meped_rl.modules.critic import (
@@ -75,8 +76,9 @@ CRITIC_KEYS = tuple(f.name for f in dataclasses.fields(CriticConfig))
 
 SCHEMA: dict[str, Any] = {
     "run": Field(str, help="outputs go to outputs/<run>/ddpg"),
-    "seed": Field(int, low=0, high=100_000_000, help="robot i of worker w is seeded seed + 1000 w + i; the "
-                  "periodic evaluation seed + 500 000 000 + k, both inside the training seed range"),
+    "seed": Field(int, low=0, high=MAX_RUN_SEED, help=f"robot i of worker w is seeded seed + {WORKER_SEED_STRIDE} w + "
+                  f"i; the periodic evaluation seed + {SELECTION_SEEDS} + k, both inside the training seed range "
+                  "(meped_rl.envs.seeds)"),
     "threads": Field(int, low=1, high=256, help="torch CPU threads"),
     "resume": Field(bool, help="continue from outputs/<run>/ddpg/checkpoint"),
     "env": Section({
@@ -298,8 +300,10 @@ def freeze_actor_parts(actor: DNNCPGActor, trainable: str) -> list[str]:
 
 
 def make_train_env(cfg: Config, actor: DNNCPGActor, worker: int = 0) -> TransformedEnv:
-    """The training env of worker ``worker`` (seeds ``seed + 1000 worker + i``), with the policy transforms."""
-    return env_spec(cfg.env).build(cfg.seed + 1000 * worker, actor.make_tensordict_primer(), cfg.critic.history)
+    """The training env of worker ``worker`` (seeds ``seed + WORKER_SEED_STRIDE worker + i``), with the policy
+    transforms."""
+    return env_spec(cfg.env).build(cfg.seed + WORKER_SEED_STRIDE * worker, actor.make_tensordict_primer(),
+                                   cfg.critic.history)
 
 
 def make_ddpg_critic(critic_cfg: Config, env: EnvBase) -> CriticModule:
@@ -365,7 +369,8 @@ def make_collector(collector_cfg: Config, frames_per_batch: int, env_factory: Ca
 def make_ray_collector(collector_cfg: Config, frames_per_batch: int, env_factory: Callable[[int], EnvBase],
                        policy: TensorDictModuleBase, random_frames: int = 0) -> Any:
     """TorchRL's ``RayCollector`` (``collector.backend=ray``): ``collector.num_workers`` Ray actors, each a
-    ``Collector`` of one env of ``env.num_envs`` robots (``env_factory(worker)``, seeds ``seed + 1000 worker``),
+    ``Collector`` of one env of ``env.num_envs`` robots (``env_factory(worker)``, seeds
+    ``seed + WORKER_SEED_STRIDE worker``),
     one CPU each, anywhere on the cluster; each iteration gathers one episode per robot from every worker
     (``sync=True``, ``frames_per_batch`` frames in all) and ``update_policy_weights_()`` sends the learner's
     weights (and the exploration noise's annealed scale, a buffer) to all of them.

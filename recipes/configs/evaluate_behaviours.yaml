@@ -1,4 +1,4 @@
-# Evaluation of the behaviours (obstacles, search) on unseen arena layouts (meped_rl.envs.arena.EVALUATION_SEEDS).
+# Evaluation of the behaviours (obstacles, search) on unseen arena layouts (meped_rl.envs.seeds.EVALUATION_SEEDS).
 # Every knob with its default; override on the command line, e.g.
 #   .venv/bin/python recipes/evaluate_behaviours.py run=demo episodes=6 behaviours=[obstacles]
 

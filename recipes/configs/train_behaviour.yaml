@@ -7,7 +7,7 @@
 run: default              # outputs go to outputs/<run>/behaviour/<behaviour>/
 behaviour: obstacles      # obstacles (the MLP on range + beacon); the search: recipes/train_search.py
 seed: 0                   # robot i is seeded seed + i, the model-selection episodes seed + 500 000 000 + k:
-                          # both inside meped_rl.envs.arena.TRAINING_SEEDS (the evaluation's seeds stay unseen)
+                          # both inside meped_rl.envs.seeds.TRAINING_SEEDS (the evaluation's seeds stay unseen)
 threads: 1                # torch CPU threads (the env steps in the same process)
 resume: false             # continue from the newest complete checkpoint under the run's folder (checkpoint/)
 

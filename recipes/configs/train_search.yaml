@@ -7,7 +7,7 @@
 
 run: default              # outputs go to outputs/<run>/behaviour/search/
 seed: 0                   # robot i is seeded seed + i, the detector's frames seed + 700 000 000 + i, the model
-                          # selection seed + 500 000 000 + k: all inside meped_rl.envs.arena.TRAINING_SEEDS
+                          # selection seed + 500 000 000 + k: all inside meped_rl.envs.seeds.TRAINING_SEEDS
 threads: 1                # torch CPU threads (the env steps in the same process)
 resume: false             # continue from the newest complete checkpoint under the run's folder (checkpoint/)
 
