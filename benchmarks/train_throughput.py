@@ -23,6 +23,10 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+#: The figures of the first (the initial actor's) and the last periodic evaluation rows printed
+#: (``meped_rl.training.evaluation.evaluate_commands``: mean |speed error| over the moving commands, mean
+#: |yaw-rate error|, falls, COT, stability reward).
+EVAL_KEYS = ("speed_error", "yaw_rate_error_abs", "falls", "cot", "stability")
 
 
 def _pretrain(out: Path) -> Path:
@@ -43,7 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", nargs="*", default=[], help="train_ddpg overrides, e.g. collector.total_frames=8000")
     args = parser.parse_args(argv)
     from meped_rl.training.config import load_config
+    from meped_rl.training.console import quiet_libraries
     from meped_rl.training.ddpg import SCHEMA, check_consistency
+
+    quiet_libraries()  # the JSON line alone on stdout
     from meped_rl.training.ddpg_run import train
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -61,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         "wall_time_to_criterion_s": result.get("criterion_wall_time_s"),
         "criterion_reached": "criterion_wall_time_s" in result,
         "frames": result["frames"], "updates": result["updates"], "wall_time_s": round(result["wall_time_s"], 1),
-        "final_eval": {k: evals[-1][k] for k in ("forward_speed", "falls", "cot", "stability")},
-        "baseline_eval": {k: evals[0][k] for k in ("forward_speed", "falls", "cot", "stability")},
+        "final_eval": {k: evals[-1][k] for k in EVAL_KEYS},
+        "baseline_eval": {k: evals[0][k] for k in EVAL_KEYS},
         "torch_threads": cfg.threads, "cpu_count": os.cpu_count(),
         "load_average_1min": {"start": round(load_before, 2), "end": round(os.getloadavg()[0], 2)},
     }))
