@@ -197,11 +197,6 @@ class EchoMemory:
         return out.reshape(len(out), -1).astype(np.float32)
 
 
-def imu_heading(orientation: torch.Tensor) -> np.ndarray:
-    """``[B]`` heading (rad) of the IMU's orientation quaternions ``[B, 4]`` (w first)."""
-    return heading_yaw(orientation.double().numpy())
-
-
 @dataclass
 class HoldOutcome:
     """What happened to each robot ``[n]`` during one behaviour step's hold (:func:`hold_command`): its episode
@@ -343,7 +338,7 @@ class RangeSensor(Sensor):
         reading = latched["range"].numpy()
         self.range[rows] = reading[rows]
         self.actions[rows] = 0.0
-        self.memory.reset(rows, imu_heading(latched["orientation"])[rows])
+        self.memory.reset(rows, heading_yaw(latched["orientation"].double().numpy())[rows])
         self.memory.record(reading[:, 0], rows)
         self._measure_nearest(self.layouts(), latched)
 
@@ -351,7 +346,8 @@ class RangeSensor(Sensor):
         self._layouts = self.layouts()  # a robot restarted inside the hold keeps its episode's layout here
 
     def hold_step(self, nxt: TensorDictBase, live: np.ndarray, command: torch.Tensor) -> None:
-        self.memory.integrate(command[:, 0].numpy(), imu_heading(nxt["orientation"]), CONTROL_TIMESTEP, rows=live)
+        self.memory.integrate(command[:, 0].numpy(), heading_yaw(nxt["orientation"].double().numpy()), CONTROL_TIMESTEP,
+                              rows=live)
 
     def end_step(self, action: np.ndarray, latched: dict[str, torch.Tensor]) -> None:
         self.range[:, :-1] = self.range[:, 1:]

@@ -43,8 +43,8 @@ from meped_rl.behaviours.env import (
     EchoMemory,
     check_command_box,
     command_from_action,
-    imu_heading,
 )
+from meped_rl.envs.command import heading_yaw
 from meped_rl.envs.tasks import CONTROL_TIMESTEP
 from meped_rl.modules.encoders import mlp
 from meped_rl.modules.weights import FORMAT, entry, load, save_weights, size_entry
@@ -228,7 +228,7 @@ class LearnedObstacleBehaviour(_ScriptedBehaviour):
             if "orientation" not in tensordict.keys():
                 raise KeyError("the echo-memory behaviour reads 'orientation' (the IMU's quaternion) every control "
                                "step; pass it with the range")
-            heading = imu_heading(tensordict.get("orientation"))
+            heading = heading_yaw(tensordict.get("orientation").double().numpy())
             is_init = tensordict.get("is_init", None)
             init = (np.full(self.num_envs, self.calls == 0) if is_init is None
                     else is_init.reshape(self.num_envs).numpy().astype(bool))

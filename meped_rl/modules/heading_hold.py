@@ -2,8 +2,8 @@
 
 The DNN-CPG takes ``[v_forward, yaw_rate]`` open loop: a zero yaw rate is a gait without steering, and any
 asymmetry of the gait, the ground or the payload turns the robot slowly (up to 7.7 deg/m at omega = 0 on the
-evaluation grid, 13.8 for the previous release's network: README "Measured"). Issue 10 asks for less than
-5 deg/m. This loop closes it on the IMU's heading:
+evaluation grid, 13.8 for the network pre-trained for 400 + 150 iterations: docs/RESULTS.md "Heading hold";
+the target is less than 5 deg/m). This loop closes it on the IMU's heading:
 
     psi_k   = atan2(2 (w z + x y), w^2 + x^2 - y^2 - z^2)       heading of the IMU quaternion q_k = (w, x, y, z)
     t_k     = t_{k-1} + w_cmd,k dt                            target heading, the integral of the command
@@ -29,7 +29,7 @@ resets the target to the current heading and the integral to 0 and passes unchan
 standing robot turn in place, and a walk after a stop holds the heading it starts from. ``e_max`` (0.5 rad)
 and the held integral are the anti-windup of a turn the gait cannot follow (e.g. in place at 0.5 rad/s);
 ``w_min``/``w_max`` are the command range the network was trained on (``CommandConfig``'s ±0.5 rad/s).
-The gains are chosen from measurements on the evaluation grid (README "Heading hold"): :data:`DEFAULT_GAINS`.
+The gains are chosen from measurements on the evaluation grid (docs/RESULTS.md "Heading hold"): :data:`DEFAULT_GAINS`.
 
 :class:`HeadingHold` is the plain ``nn.Module`` (tensors in and out, scriptable, torch only: the robot's runner
 uses it, ``meped_rl.export.runner.PolicyRunner.enable_heading_hold``); its TensorDict wrapper
@@ -47,7 +47,7 @@ import numbers
 import torch
 from torch import Tensor, nn
 
-#: ``(k_p (1/s), k_i (1/s^2))``: **[choose]** from the gain sweep of README "Heading hold".
+#: ``(k_p (1/s), k_i (1/s^2))``: **[choose]** from the gain sweep of docs/RESULTS.md "Heading hold".
 DEFAULT_GAINS: tuple[float, float] = (1.0, 0.5)
 STANDING = 1e-3  # |v| (m/s) and |w| (rad/s) below which a command stands still
 
@@ -55,9 +55,9 @@ STANDING = 1e-3  # |v| (m/s) and |w| (rad/s) below which a command stands still
 def heading(orientation: Tensor) -> Tensor:
     """Heading angle (rad, counter-clockwise from world x) of the body x axis projected on the ground, from
     quaternions ``[..., 4]`` (w, x, y, z; need not be normalised): ``atan2`` of the rotation matrix's first
-    column. The same angle as :func:`meped_rl.kinematics.yaw` for unit quaternions; a copy here because this
-    module stays scriptable and importable without the kinematics package (pytorch-kinematics, MuJoCo), which
-    the robot's torch-only runner must not load."""
+    column. The package's one torch implementation of the heading (:func:`meped_rl.kinematics.yaw` is it with a
+    shape check): here because this module stays scriptable and importable without the kinematics package
+    (pytorch-kinematics, MuJoCo), which the robot's torch-only runner must not load."""
     w, x, y, z = orientation.unbind(-1)
     return torch.atan2(2 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
