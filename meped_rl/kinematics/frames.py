@@ -1,12 +1,10 @@
 """Heading of the base: its yaw, its yaw rate and the turn of a heading-frame vector into the world.
 
-For everything that needs the robot's heading in tensors (the rewards' desired velocity, the gait-averaged
-terms, evaluation, the heading hold): the heading is the body x axis made horizontal, (cos ψ, sin ψ, 0), with
-ψ the yaw of the base quaternion (w-first, body → world). The one torch implementation of ψ is
-:func:`meped_rl.modules.heading_hold.heading` (torch only, scriptable: the robot's runner loads it without
-this package's pytorch-kinematics); :func:`yaw` is it with a shape check. Its NumPy twin in
-:mod:`meped_rl.envs.command` serves the env's vectorised NumPy step and is tested against MuJoCo the same way.
-ψ is finite for any quaternion (0 when the body x axis points straight up or down).
+The torch implementation for everything that needs the robot's heading in tensors (the rewards' desired
+velocity, the gait-averaged terms, evaluation; its NumPy twin in :mod:`meped_rl.envs.command` serves the env's
+vectorised NumPy step and is tested against MuJoCo the same way): the heading is the body x axis made
+horizontal, (cos ψ, sin ψ, 0), with ψ the yaw of the base quaternion (w-first, body → world). ψ is finite for
+any quaternion (0 when the body x axis points straight up or down).
 """
 
 from __future__ import annotations
@@ -14,14 +12,13 @@ from __future__ import annotations
 import torch
 
 from meped_rl.checks import check_last_dims
-from meped_rl.modules.heading_hold import heading
 
 
 def yaw(quat: torch.Tensor) -> torch.Tensor:
-    """Yaw ψ ``[...]`` (rad, in (−π, π]) of the body x axis, from ``quat [..., 4]`` (w-first, body → world;
-    need not be normalised): :func:`~meped_rl.modules.heading_hold.heading` after a shape check."""
+    """Yaw ψ ``[...]`` (rad, in (−π, π]) of the body x axis, from ``quat [..., 4]`` (w-first, body → world)."""
     check_last_dims("quat", quat, 4)
-    return heading(quat)
+    w, x, y, z = quat.unbind(-1)
+    return torch.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
 
 
 def heading_to_world(vec: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:

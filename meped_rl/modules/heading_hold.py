@@ -55,9 +55,11 @@ STANDING = 1e-3  # |v| (m/s) and |w| (rad/s) below which a command stands still
 def heading(orientation: Tensor) -> Tensor:
     """Heading angle (rad, counter-clockwise from world x) of the body x axis projected on the ground, from
     quaternions ``[..., 4]`` (w, x, y, z; need not be normalised): ``atan2`` of the rotation matrix's first
-    column. The package's one torch implementation of the heading (:func:`meped_rl.kinematics.yaw` is it with a
-    shape check): here because this module stays scriptable and importable without the kinematics package
-    (pytorch-kinematics, MuJoCo), which the robot's torch-only runner must not load."""
+    column. The same angle as :func:`meped_rl.kinematics.yaw` for unit quaternions, which writes the cosine term
+    as ``1 - 2 (y^2 + z^2)``: the two differ at float rounding, and that rounding moves the calibrated network's
+    evaluation cells by up to 12 points (docs/RESULTS.md), so each keeps its form. A second copy here because
+    this module stays scriptable and importable without the kinematics package (pytorch-kinematics, MuJoCo),
+    which the robot's torch-only runner must not load."""
     w, x, y, z = orientation.unbind(-1)
     return torch.atan2(2 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
