@@ -88,6 +88,7 @@ class VerifiedArchive:
 
 
 def file_sha256(data: bytes) -> str:
+    """The SHA-256 of ``data`` as 64 lowercase hex digits (what ``sha256sum`` prints and a pin holds)."""
     return hashlib.sha256(data).hexdigest()
 
 

@@ -346,20 +346,27 @@ class PolicyRunner:
         costs a few microseconds, where tensor ops would cost more than the step."""
         (f_lo, f_hi), (w_lo, w_hi) = self.forward_range, self.yaw_rate_range
         for row, (v, w) in enumerate(cmd.tolist()):
+            if self._command_ok(v, w):
+                continue
             if not f_lo - COMMAND_TOL <= v <= f_hi + COMMAND_TOL:
                 why = f"v_forward {_f32(v)} m/s outside forward_range [{f_lo!r}, {f_hi!r}] m/s"
             elif not w_lo - COMMAND_TOL <= w <= w_hi + COMMAND_TOL:
                 why = f"yaw_rate {_f32(w)} rad/s outside yaw_rate_range [{w_lo!r}, {w_hi!r}] rad/s"
-            elif v > (cap := envelope_speed(self.command_envelope, w)) + COMMAND_TOL:
+            else:
+                cap = envelope_speed(self.command_envelope, w)
                 why = (f"v_forward {_f32(v)} m/s at yaw_rate {_f32(w)} rad/s is faster than the command envelope's "
                        f"{cap!r} m/s there (the fastest the gaits walk while turning at that rate)")
-            else:
-                continue
             raise ValueError(
                 f"command [{_f32(v)}, {_f32(w)}] (row {row}): {why}; the artefact's command_limits are forward_range "
                 f"{list(self.forward_range)} m/s, yaw_rate_range {list(self.yaw_rate_range)} rad/s, below "
                 f"command_envelope {self.command_envelope} ([|yaw_rate|, v_max] knots)"
             )
+
+    def _command_ok(self, v: float, w: float) -> bool:
+        """Whether ``[v, w]`` lies inside ``command_limits`` and below ``command_envelope`` (NaN does not)."""
+        (f_lo, f_hi), (w_lo, w_hi) = self.forward_range, self.yaw_rate_range
+        return (f_lo - COMMAND_TOL <= v <= f_hi + COMMAND_TOL and w_lo - COMMAND_TOL <= w <= w_hi + COMMAND_TOL
+                and v <= envelope_speed(self.command_envelope, w) + COMMAND_TOL)
 
     def __call__(
         self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor
@@ -450,10 +457,7 @@ class PolicyRunner:
         for x, bound in zip(observation.tolist(), self._obs_bound_list, strict=True):
             if not -bound <= x <= bound:  # NaN fails too
                 return None
-        v, w = command.tolist()
-        (f_lo, f_hi), (w_lo, w_hi) = self.forward_range, self.yaw_rate_range
-        if not (f_lo - COMMAND_TOL <= v <= f_hi + COMMAND_TOL and w_lo - COMMAND_TOL <= w <= w_hi + COMMAND_TOL
-                and v <= envelope_speed(self.command_envelope, w) + COMMAND_TOL):
+        if not self._command_ok(*command.tolist()):
             return None
         # copied into the same two input tensors every step: a program is fastest fed the tensors it saw last
         self._obs_in_np[0] = observation
