@@ -25,6 +25,16 @@ _pos = Field(float, gt=0.0)
 _widths = Field(list, item=int, low=1, min_length=1)
 _weight = Field(float, low=0.0)
 
+#: The ``env`` keys both behaviours share (each adds its reward terms and options).
+_ENV: dict[str, Any] = {
+        "variant": Field(str, choices=("simplified", "meped")),
+        "num_envs": Field(int, low=1, high=1024),
+        "seconds": _pos,
+        "hold_steps": Field(int, low=1, high=100),
+        "command_low": Field(list, item=float, length=2),
+        "command_high": Field(list, item=float, length=2),
+}
+
 #: The learner's sections, the same for both behaviours: exploration, collector, replay buffer, the DDPG / TD3
 #: update and the logger.
 _LEARNER: dict[str, Any] = {
@@ -59,12 +69,7 @@ OBSTACLE_SCHEMA: dict[str, Any] = {
     "threads": Field(int, low=1, high=256),
     "resume": RESUME,
     "env": {
-        "variant": Field(str, choices=("simplified", "meped")),
-        "num_envs": Field(int, low=1, high=1024),
-        "seconds": _pos,
-        "hold_steps": Field(int, low=1, high=100),
-        "command_low": Field(list, item=float, length=2),
-        "command_high": Field(list, item=float, length=2),
+        **_ENV,
         "reward_weights": {k: _weight for k in OBSTACLE_REWARD_TERMS},
         "collision_ends_episode": Field(bool),
         "contact_curriculum": Field(float, low=0.0, high=1.0, help="fraction of the frames after which training "
@@ -84,12 +89,7 @@ SEARCH_SCHEMA: dict[str, Any] = {
     "threads": Field(int, low=1, high=256),
     "resume": RESUME,
     "env": {
-        "variant": Field(str, choices=("simplified", "meped")),
-        "num_envs": Field(int, low=1, high=1024),
-        "seconds": _pos,
-        "hold_steps": Field(int, low=1, high=100),
-        "command_low": Field(list, item=float, length=2),
-        "command_high": Field(list, item=float, length=2),
+        **_ENV,
         "reward_weights": {k: _weight for k in REWARD_TERMS},
         "collision_ends_episode": Field(bool),
     },
