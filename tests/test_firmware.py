@@ -256,22 +256,28 @@ def _motion_core(out_dir: Path, m: int = 4, command_limits: np.ndarray | None = 
     return so, Motion, layout, m, k
 
 
+def _started(so, Motion, layout, m, command_limits=None):
+    """``(C state, MotionFirmwareModel, ack buffer)``: ``motion_core.c``'s state initialised with the joint ranges
+    and the 200 ms watchdog, and the Python model of the same firmware beside it."""
+    from meped_rl.bridge.firmware_model import MotionFirmwareModel
+
+    q = P.ranges_to_fixed(RANGES)
+    c = Motion()
+    so.motion_init(ctypes.byref(c), (ctypes.c_int16 * 8)(*map(int, q[:, 0])), (ctypes.c_int16 * 8)(*map(int, q[:, 1])),
+                   ctypes.c_uint32(200))  # fmt: skip
+    model = MotionFirmwareModel(RANGES, layout, motion_dim=m, command_limits=command_limits)
+    return c, model, ctypes.create_string_buffer(P.ACK_LEN)
+
+
 @pytest.fixture(scope="module")
 def motion(tmp_path_factory):
     return _motion_core(tmp_path_factory.mktemp("export"))
 
 
 def test_motion_core_matches_the_python_model(motion):
-    from meped_rl.bridge.firmware_model import MotionFirmwareModel
-
     so, Motion, layout, m, k = motion
-    q = P.ranges_to_fixed(RANGES)
-    c = Motion()
-    so.motion_init(ctypes.byref(c), (ctypes.c_int16 * 8)(*map(int, q[:, 0])), (ctypes.c_int16 * 8)(*map(int, q[:, 1])),
-                   ctypes.c_uint32(200))  # fmt: skip
-    model = MotionFirmwareModel(RANGES, layout, motion_dim=m)
+    c, model, ack = _started(so, Motion, layout, m)
     rng = np.random.default_rng(0)
-    ack = ctypes.create_string_buffer(P.ACK_LEN)
     obs = (ctypes.c_float * 26)()
     t, seq, steps, states = 0, 100, 0, set()
     for _ in range(2500):
@@ -307,15 +313,8 @@ def test_motion_core_matches_the_python_model(motion):
 
 
 def test_motion_core_drops_forged_frames_as_the_model_does(motion):
-    from meped_rl.bridge.firmware_model import MotionFirmwareModel
-
     so, Motion, layout, m, k = motion
-    q = P.ranges_to_fixed(RANGES)
-    c = Motion()
-    so.motion_init(ctypes.byref(c), (ctypes.c_int16 * 8)(*map(int, q[:, 0])), (ctypes.c_int16 * 8)(*map(int, q[:, 1])),
-                   ctypes.c_uint32(200))  # fmt: skip
-    model = MotionFirmwareModel(RANGES, layout, motion_dim=m)
-    ack = ctypes.create_string_buffer(P.ACK_LEN)
+    c, model, ack = _started(so, Motion, layout, m)
     for seq, bad in enumerate([float("nan"), float("inf"), 1e30]):
         body = struct.pack("<BH", P.PROTOCOL_VERSION, seq) + struct.pack(f"<{m + k}f", bad, *[0.0] * (m + k - 1))
         frame = bytes([P.MOTION_START]) + body + struct.pack("<I", zlib.crc32(body))  # a valid CRC
@@ -338,18 +337,11 @@ def test_motion_core_refuses_commands_outside_the_exports_ranges(tmp_path):
     # motion_core.c reads the export's command ranges (DNN_CPG_CMD_LOW_INIT / HIGH_INIT of dnn_cpg_model.h):
     # a frame whose command lies outside them is dropped unanswered, as MotionFirmwareModel does, a limit itself
     # is met exactly (float32), and random values inside and out agree with the model frame by frame.
-    from meped_rl.bridge.firmware_model import MotionFirmwareModel
-
     limits = np.array([[0.0, 0.235], [-0.5, 0.5]])
     so, Motion, layout, m, k = _motion_core(tmp_path, m=2, command_limits=limits)
     value_max = re.search(r"#define MOTION_VALUE_MAX (\S+)f", (DNN / "motion_core.h").read_text()).group(1)
     assert float(value_max) == P.MOTION_VALUE_MAX
-    q = P.ranges_to_fixed(RANGES)
-    c = Motion()
-    so.motion_init(ctypes.byref(c), (ctypes.c_int16 * 8)(*map(int, q[:, 0])), (ctypes.c_int16 * 8)(*map(int, q[:, 1])),
-                   ctypes.c_uint32(200))  # fmt: skip
-    model = MotionFirmwareModel(RANGES, layout, motion_dim=m, command_limits=limits)
-    ack = ctypes.create_string_buffer(P.ACK_LEN)
+    c, model, ack = _started(so, Motion, layout, m, command_limits=limits)
     rng = np.random.default_rng(1)
     cases = [[0.3, 0.0], [0.1, -0.6], [-0.01, 0.0], [0.235, 0.5], [0.0, -0.5], [0.2350001, 0.0]]
     cases += rng.uniform([-0.1, -0.7], [0.35, 0.7], (200, 2)).tolist()
