@@ -51,14 +51,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from meped_rl.command_limits import FORWARD_LIMITS, YAW_RATE_LIMITS  # the hard bounds of any range
+
 #: The command's fields in order, with units.
 COMMAND_FIELDS: tuple[str, ...] = ("v_forward", "yaw_rate")
 COMMAND_UNITS: tuple[str, ...] = ("m/s", "rad/s")
 COMMAND_SIZE = len(COMMAND_FIELDS)
-#: Hard bounds of any configured range: no library gait walks backwards, and the trot turns in place at
-#: 1.3–1.5 rad/s at most (its fastest schedule positions).
-FORWARD_LIMITS = (0.0, 0.3)  # m/s
-YAW_RATE_LIMITS = (-1.0, 1.0)  # rad/s
 #: **[choose]** The supported command envelope ``((|yaw_rate| rad/s, fastest v_forward m/s), ...)``, linear
 #: between its knots every 0.05 rad/s: at each knot the lowest of the two turning directions and the two model
 #: variants of :func:`meped_rl.gaits.library.command_envelope` (the committed measurements, 3 episodes x 6 s a

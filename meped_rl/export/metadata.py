@@ -17,7 +17,7 @@ Keys (``REQUIRED_KEYS``), all checked by ``loads`` (``validate``) when an artefa
   ``meped_rl.envs.command``);
 - ``command_limits``: what the env accepts (``meped_rl.envs.command.CommandConfig``):
   ``forward_range`` (m/s, >= 0) and ``yaw_rate_range`` (rad/s), each ``[low, high]`` with low <= high;
-  inside the env's hard bounds ``FORWARD_LIMITS`` x ``YAW_RATE_LIMITS`` (``meped_rl.envs.command``); the
+  inside the env's hard bounds ``FORWARD_LIMITS`` x ``YAW_RATE_LIMITS`` (``meped_rl.command_limits``); the
   runner refuses a command outside them;
 - ``command_envelope``: the fastest forward speed the gaits serve at each |yaw rate|
   (``meped_rl.envs.command.SUPPORTED_ENVELOPE``), knots ``[[|yaw_rate| rad/s, v_max m/s], ...]`` with
@@ -46,6 +46,8 @@ import math
 import re
 from typing import Any
 
+from meped_rl.command_limits import FORWARD_LIMITS, YAW_RATE_LIMITS
+
 METADATA_FILE = "meped_rl_metadata.json"
 FORMAT = "meped_rl.policy"
 FORMAT_VERSION = 3
@@ -53,10 +55,6 @@ MAX_CONTROL_PERIOD_S = 0.1
 MAX_CPG_STATE = 10.0
 #: The largest batch an artefact runs: the ``torch.export`` programs' dynamic batch dimension goes up to it.
 MAX_BATCH = 4096
-#: ``meped_rl.envs.command.FORWARD_LIMITS`` / ``YAW_RATE_LIMITS`` (a test checks they agree): this module
-#: imports nothing of the package beyond the standard library.
-FORWARD_LIMITS = (0.0, 0.3)
-YAW_RATE_LIMITS = (-1.0, 1.0)
 ARTEFACT_KINDS: tuple[str, ...] = ("torchscript", "torch.export", "aotinductor")
 COMMAND_FIELDS: tuple[tuple[str, int], ...] = (("v_forward", 1), ("yaw_rate", 1))
 REQUIRED_KEYS: tuple[str, ...] = (
