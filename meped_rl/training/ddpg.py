@@ -366,6 +366,15 @@ def make_collector(collector_cfg: Config, frames_per_batch: int, env_factory: Ca
     return MultiSyncCollector(factories, policy, weight_sync_schemes=schemes, **kwargs)
 
 
+class RayWorkerCollector(Collector):
+    """TorchRL's ``Collector`` as a Ray worker, with a one-line ``repr``: Ray prints each actor's ``repr`` when
+    it starts and prefixes its log lines with it, and a ``Collector``'s is its env's and policy's whole
+    description (about 115 lines a worker)."""
+
+    def __repr__(self) -> str:
+        return "Collector"
+
+
 def make_ray_collector(collector_cfg: Config, frames_per_batch: int, env_factory: Callable[[int], EnvBase],
                        policy: TensorDictModuleBase, random_frames: int = 0) -> Any:
     """TorchRL's ``RayCollector`` (``collector.backend=ray``): ``collector.num_workers`` Ray actors, each a
@@ -390,7 +399,8 @@ def make_ray_collector(collector_cfg: Config, frames_per_batch: int, env_factory
         [functools.partial(env_factory, w) for w in range(workers)], policy,
         frames_per_batch=frames_per_batch, total_frames=collector_cfg.total_frames, reset_at_each_iter=True,
         init_random_frames=random_frames, trust_policy=True, sync=True, num_collectors=workers,
-        ray_init_config={"address": collector_cfg.ray_address}, remote_configs={"num_cpus": 1},
+        collector_class=RayWorkerCollector, ray_init_config={"address": collector_cfg.ray_address},
+        remote_configs={"num_cpus": 1},
     )
     collector.update_policy_weights_(policy)  # the weight sync starts from the learner's policy
     return collector
