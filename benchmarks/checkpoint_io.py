@@ -47,7 +47,7 @@ def main() -> None:
     if args.rows % fpb:
         raise SystemExit(f"--rows must be a multiple of the {fpb} frames per collector iteration")
     actor = make_actor(cfg.actor, make_base_env(cfg.env, cfg.seed))
-    env = make_train_env(cfg, actor)
+    env = make_train_env(cfg.env, cfg.seed, cfg.critic.history, actor)
     with torch.no_grad():
         rollout = env.rollout(10, actor, break_when_any_done=False).reshape(-1)
     rollout.set(("collector", "traj_ids"), torch.zeros(rollout.shape, dtype=torch.int64))

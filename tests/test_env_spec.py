@@ -50,7 +50,7 @@ def test_the_training_env_with_the_policys_transforms():
     cfg = load_config(CONFIG, SCHEMA, TINY)
     probe = make_base_env(cfg.env, cfg.seed)
     actor = make_dnn_cpg_actor(probe)
-    env = make_train_env(cfg, actor)
+    env = make_train_env(cfg.env, cfg.seed, cfg.critic.history, actor)
     names = [type(t).__name__ for t in _transforms(env)]
     assert names[:5] == ["InitTracker", "StepCounter", "LocomotionReward", "ZeroRewardOnDivergence",
                          "TensorDictPrimer"]  # fmt: skip

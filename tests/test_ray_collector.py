@@ -49,7 +49,7 @@ def test_ray_collector_gathers_from_two_workers_and_takes_new_weights(local_clus
     actor = make_actor(cfg.actor, env)
     add_policy_transforms(env, actor, cfg.critic.history)
     policy = make_exploration(cfg.exploration, actor, env.action_spec)
-    env_factory = lambda w: make_train_env(cfg, actor, w)  # noqa: E731 (pickled by Ray's cloudpickle)
+    env_factory = lambda w: make_train_env(cfg.env, cfg.seed, cfg.critic.history, actor, w)  # noqa: E731 (pickled by Ray's cloudpickle)
     collector = make_collector(cfg.collector, frames_per_batch(cfg), env_factory, policy)
     try:
         assert type(collector).__name__ == "RayCollector"

@@ -299,11 +299,10 @@ def freeze_actor_parts(actor: DNNCPGActor, trainable: str) -> list[str]:
     return list(FROZEN_PARTS[trainable])
 
 
-def make_train_env(cfg: Config, actor: DNNCPGActor, worker: int = 0) -> TransformedEnv:
-    """The training env of worker ``worker`` (seeds ``seed + WORKER_SEED_STRIDE worker + i``), with the policy
-    transforms."""
-    return env_spec(cfg.env).build(cfg.seed + WORKER_SEED_STRIDE * worker, actor.make_tensordict_primer(),
-                                   cfg.critic.history)
+def make_train_env(env_cfg: Config, seed: int, history: int, actor: DNNCPGActor, worker: int = 0) -> TransformedEnv:
+    """The training env of ``env_cfg`` (the ``env`` section) for worker ``worker``: robot ``i`` seeded
+    ``seed + WORKER_SEED_STRIDE worker + i``, with the actor's primer and the critic's ``history`` last actions."""
+    return env_spec(env_cfg).build(seed + WORKER_SEED_STRIDE * worker, actor.make_tensordict_primer(), history)
 
 
 def make_ddpg_critic(critic_cfg: Config, env: EnvBase) -> CriticModule:

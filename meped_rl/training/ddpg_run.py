@@ -111,7 +111,8 @@ def train(cfg: Config, out: Path) -> dict[str, Any]:
     learner = Learner(loss, target_net_updater, optimizers, replay, cfg.optim, behaviour_cloning, smoothing, slices)
 
     # the collector is built after the checkpoint is loaded, so that its warm-up counts the frames already collected
-    env_factory = functools.partial(make_train_env, cfg, actor)  # picklable, for worker processes
+    # picklable, for worker processes
+    env_factory = functools.partial(make_train_env, cfg.env, cfg.seed, cfg.critic.history, actor)
     fpb = frames_per_batch(cfg)
 
     def collector(frames_done: int) -> Any:
