@@ -16,6 +16,11 @@ figure on a loaded machine: the modes run one after the other, so a change in lo
 the wall-clock ratios), the ratios to the baseline (and compiled / eager, the one ratio available
 without the baseline checkout), the compile time and the load average.
 
+And the update's arithmetic floor: its floating-point operations (``torch.utils.flop_counter``: the matrix
+products of the forward and backward passes, of an actor update), the rate of one thread's matrix product
+at the update's most frequent shape (the GRU's recurrent step, 256 x 64 by 64 x 192), and the updates/s that
+rate allows if the update did nothing but its matrix products (``floor_updates_per_s``).
+
     .venv/bin/python benchmarks/update_speed.py                 # ~2 min on 2 cores
     .venv/bin/python benchmarks/update_speed.py --updates 100 --critic-only
 """
@@ -66,12 +71,20 @@ def measure(root: Path, mode: str, updates: int, warmup: int, train_actor: bool)
     with torch.no_grad():
         replay.extend(env.rollout(100, actor, break_when_any_done=False).reshape(-1))
     kwargs = {"compile": mode == "compiled"} if "compile" in inspect.signature(update).parameters else {}
-    if mode != "baseline" and not kwargs:
+    if mode not in ("baseline", "flops") and not kwargs:
         raise RuntimeError(f"{root} has no update(compile=...): not the fused update")
 
     def one() -> None:
         update(loss, replay.sample(), optimizers, cfg.optim.max_grad_norm, train_actor, behaviour_cloning, **kwargs)
         target_updater.step()
+
+    if mode == "flops":
+        from torch.utils.flop_counter import FlopCounterMode
+
+        counter = FlopCounterMode(display=False)
+        with counter:
+            one()
+        return {"flops": float(counter.get_total_flops()), "matmul_flops_per_s": matmul_rate()}
 
     tick = time.perf_counter()
     for _ in range(warmup):
@@ -82,6 +95,22 @@ def measure(root: Path, mode: str, updates: int, warmup: int, train_actor: bool)
         one()
     return {"updates_per_s": updates / (time.perf_counter() - tick),
             "updates_per_cpu_s": updates / (time.process_time() - cpu), "warmup_s": warm}
+
+
+def matmul_rate(shape: tuple[int, int, int] = (256, 64, 192), seconds: float = 1.0) -> float:
+    """Floating-point operations per second of one thread's ``(m, k) @ (k, n)`` float32 product."""
+    import torch
+
+    m, k, n = shape
+    a, b = torch.randn(m, k), torch.randn(k, n)
+    for _ in range(20):
+        a @ b
+    count, tick = 0, time.perf_counter()
+    while time.perf_counter() - tick < seconds:
+        for _ in range(50):
+            a @ b
+        count += 50
+    return 2.0 * m * k * n * count / (time.perf_counter() - tick)
 
 
 def run_mode(root: Path, mode: str, args: argparse.Namespace) -> dict[str, float]:
@@ -119,6 +148,11 @@ def main(argv: list[str] | None = None) -> int:
         result[f"{mode}_updates_per_s"] = round(r["updates_per_s"], 1)
         result[f"{mode}_updates_per_cpu_s"] = round(r["updates_per_cpu_s"], 1)
     result["compile_warmup_s"] = round(runs["compiled"]["warmup_s"], 1)
+    flops = run_mode(ROOT, "flops", args)
+    result["gflop_per_update"] = round(flops["flops"] / 1e9, 3)
+    result["matmul_gflop_per_s"] = round(flops["matmul_flops_per_s"] / 1e9, 1)
+    result["floor_updates_per_s"] = round(flops["matmul_flops_per_s"] / flops["flops"], 1)
+    result["compiled_over_floor"] = round(runs["compiled"]["updates_per_s"] / result["floor_updates_per_s"], 2)
     for rate in ("updates_per_s", "updates_per_cpu_s"):
         suffix = "" if rate == "updates_per_s" else "_cpu"
         result[f"compiled_over_eager{suffix}"] = round(runs["compiled"][rate] / runs["eager"][rate], 2)
