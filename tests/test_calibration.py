@@ -9,6 +9,7 @@ import torch
 from recipe_helpers import forge_action_bounds, load_recipe
 
 from meped_rl.assets import actuator_ranges
+from meped_rl.envs.config import DomainRandomization
 from meped_rl.modules import DNNCPG
 from meped_rl.training.calibration import (
     CalibrationConfig,
@@ -176,6 +177,21 @@ def test_measurement_reads_the_robots_own_motion_in_mujoco():
     assert all(math.isfinite(float(x)) for x in torch.cat([first["forward_speed"], first["yaw_rate"]]))
     with pytest.raises(ValueError, match="commands"):
         measure_command_map(core, torch.tensor([0.1, 0.0]), config)
+
+
+def test_the_measurement_under_randomisation_measures_the_randomised_robots():
+    # a payload of the robot's whole mass and half the friction: the same gait on the same seeds moves differently
+    heavy = DomainRandomization(payload=(1.0, 1.0), friction=(0.5, 0.5))
+    nominal = CalibrationConfig(episodes=2, seconds=1.5, settle=0.5, seed=3)
+    randomised = dataclasses.replace(nominal, randomization=heavy)
+    core = _core()
+    commands = torch.tensor([[0.1, 0.0], [0.1, 0.3]])
+    plain, loaded = measure_command_map(core, commands, nominal), measure_command_map(core, commands, randomised)
+    assert not torch.allclose(plain["forward_speed"], loaded["forward_speed"])
+    again = measure_command_map(core, commands, randomised)
+    torch.testing.assert_close(loaded["forward_speed"], again["forward_speed"])  # drawn from the robots' seeds
+    with pytest.raises(ValueError, match="calibration.randomization"):
+        CalibrationConfig(randomization={"payload": (0.0, 0.5)})
 
 
 def test_config_errors_name_the_field():

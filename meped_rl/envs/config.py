@@ -82,6 +82,10 @@ class TerminationConfig:
             raise ValueError(f"termination.min_height must be in [0, 0.1), got {float(self.min_height)!r}")
 
 
+#: The :class:`DomainRandomization` fields the recipes' ``randomization`` sections expose (the others stay nominal).
+RANDOMIZATION_KEYS: tuple[str, ...] = ("friction", "mass_scale", "payload", "servo_gain_scale", "action_delay")
+
+
 @dataclass(frozen=True)
 class DomainRandomization:
     """Sim-to-real randomisation, drawn per episode from the task's seeded RNG. Off by default.

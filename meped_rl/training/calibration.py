@@ -82,6 +82,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig
+from meped_rl.envs.config import DomainRandomization
 from meped_rl.envs.seeds import check_training_seeds
 from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.modules.actor import make_dnn_cpg_actor
@@ -107,9 +108,11 @@ class CalibrationConfig:
     fit, ``iterations`` Adam steps at ``lr`` (cosine-annealed). ``seed``: the first robot's seed; every robot's
     seed is a training seed (:data:`meped_rl.envs.seeds.TRAINING_SEEDS`: the evaluation's, from 10^9, stay
     unseen). ``task``/``variant``: the measuring env, a locomotion task (``walk``: flat ground, nominal robot;
-    ``rough``). ``envelope``: cap the grid and the served commands at the supported command
-    envelope; ``past_peak``: let a correction ask for a faster command than the one the measured map walks
-    fastest at (module docstring: false, the default, stops it there).
+    ``rough``). ``randomization``: the measuring robots' domain randomisation, drawn per robot from its seed (the
+    default: none, the nominal robot); with the training ranges the map is the randomised robots' mean, and the
+    calibrated network tracks on average over them rather than on the nominal robot. ``envelope``: cap the grid
+    and the served commands at the supported command envelope; ``past_peak``: let a correction ask for a faster
+    command than the one the measured map walks fastest at (module docstring: false, the default, stops it there).
     """
 
     speeds: tuple[float, ...] = (0.0, 0.03, 0.06, 0.1, 0.14, 0.18, 0.21, 0.24)
@@ -128,6 +131,7 @@ class CalibrationConfig:
     variant: str = "simplified"
     envelope: bool = True
     past_peak: bool = False
+    randomization: DomainRandomization = DomainRandomization()
 
     def __post_init__(self) -> None:
         for name, values, (lo, hi) in (("speeds", self.speeds, FORWARD_LIMITS),
@@ -153,6 +157,8 @@ class CalibrationConfig:
             if not (isinstance(value, int | float) and math.isfinite(value) and positive):
                 raise ValueError(f"calibration.{name} must be finite and {'> 0' if name == 'lr' else '>= 0'}, "
                                  f"got {value!r}")
+        if not isinstance(self.randomization, DomainRandomization):
+            raise ValueError(f"calibration.randomization must be a DomainRandomization, got {self.randomization!r}")
         for name in ("envelope", "past_peak"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"calibration.{name} must be true or false, got {getattr(self, name)!r}")
@@ -202,11 +208,11 @@ def measure_command_map(core: DNNCPG, commands: torch.Tensor, config: Calibratio
     """What ``core`` achieves at each command of ``commands [N, 2]``: ``forward_speed`` and ``yaw_rate`` ``[N]``
     (means over ``config.episodes`` robots), ``fell [N]`` (any of them fell).
 
-    One batched env of N x episodes robots, robot ``k * episodes + i`` seeded ``config.seed + k * episodes + i``
-    and holding command k (training seeds, else ``ValueError``: :func:`check_calibration_seeds`); from MuJoCo's
-    base pose after ``config.settle`` seconds: the displacement along the
-    heading (each step's, projected on the heading halfway through it) and the unwrapped heading change, over
-    the measured time.
+    One batched env of N x episodes robots (randomised by ``config.randomization``), robot ``k * episodes + i``
+    seeded ``config.seed + k * episodes + i`` and holding command k (training seeds, else ``ValueError``:
+    :func:`check_calibration_seeds`); from MuJoCo's base pose after ``config.settle`` seconds: the displacement
+    along the heading (each step's, projected on the heading halfway through it) and the unwrapped heading
+    change, over the measured time.
     """
     if commands.ndim != 2 or commands.shape[-1] != 2 or not bool(torch.isfinite(commands).all()):
         raise ValueError(f"commands must be finite [N, 2], got shape {tuple(commands.shape)}")
@@ -214,7 +220,7 @@ def measure_command_map(core: DNNCPG, commands: torch.Tensor, config: Calibratio
     check_calibration_seeds(config, per.shape[0])
     env = make_env(config.task, config.variant, seed=config.seed, num_envs=per.shape[0], time_limit=config.seconds,
                    reward="task", command={"forward_range": FORWARD_LIMITS, "yaw_rate_range": YAW_RATE_LIMITS,
-                                           "fixed": tuple(map(float, per[0]))})
+                                           "fixed": tuple(map(float, per[0]))}, randomization=config.randomization)
     set_fixed_commands(env, per.tolist())  # each robot its own command
     actor = make_dnn_cpg_actor(env, core=core)
     env.append_transform(actor.make_tensordict_primer())

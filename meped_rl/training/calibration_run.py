@@ -15,6 +15,7 @@ from typing import Any
 
 import torch
 
+from meped_rl.envs.config import RANDOMIZATION_KEYS, DomainRandomization
 from meped_rl.training.calibration import (
     CalibrationConfig,
     calibrate,
@@ -33,12 +34,18 @@ SCHEMA: dict[str, Any] = {
     "threads": Field(int, low=1, high=256),
     "figures": Field(bool),
     "calibration": dataclass_section(CalibrationConfig, CALIBRATION_KEYS),
+    "randomization": dataclass_section(
+        DomainRandomization, RANDOMIZATION_KEYS, {"enabled": Field(bool, help="measure the command map on randomised "
+                                                                   "robots (false: the nominal robot)")}),
 }
 
 
 def calibration_config(cfg: Config) -> CalibrationConfig:
-    """The :class:`CalibrationConfig` of the validated recipe config."""
-    return build(CalibrationConfig, cfg.calibration, CALIBRATION_KEYS, "calibration.")
+    """The :class:`CalibrationConfig` of the validated recipe config, its ``randomization`` section's ranges when
+    enabled."""
+    randomization = (build(DomainRandomization, cfg.randomization, RANDOMIZATION_KEYS, "randomization.")
+                     if cfg.randomization.enabled else DomainRandomization())
+    return build(CalibrationConfig, cfg.calibration, CALIBRATION_KEYS, "calibration.", randomization=randomization)
 
 
 def run_calibration(cfg: Config, out: Path) -> dict[str, Any]:

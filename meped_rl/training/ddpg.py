@@ -54,7 +54,7 @@ from torchrl.objectives.utils import distance_loss
 from meped_rl.assets import VARIANTS
 from meped_rl.envs import CONTROL_TIMESTEP, EnvSpec
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig
-from meped_rl.envs.config import DomainRandomization, TaskConfig
+from meped_rl.envs.config import RANDOMIZATION_KEYS, DomainRandomization, TaskConfig
 from meped_rl.envs.seeds import MAX_RUN_SEED, SELECTION_SEEDS, WORKER_SEED_STRIDE
 from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.modules.actor import DNNCPGActor, make_dnn_cpg_actor
@@ -71,7 +71,6 @@ _pos = Field(float, gt=0.0)
 #: ``env.randomization`` keys that are its ``DomainRandomization``'s; ``critic``: every ``CriticConfig`` field
 COMMAND_KEYS = {"speed_range": "forward_range", "yaw_rate_range": "yaw_rate_range"}
 TASK_KEYS = ("init_joint_noise",)
-RANDOMIZATION_KEYS = ("friction", "mass_scale", "payload", "servo_gain_scale", "action_delay")
 CRITIC_KEYS = tuple(f.name for f in dataclasses.fields(CriticConfig))
 
 SCHEMA: dict[str, Any] = {

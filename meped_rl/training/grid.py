@@ -30,7 +30,7 @@ import torch
 from meped_rl.assets import VARIANTS
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig, envelope_speed
-from meped_rl.envs.config import DomainRandomization
+from meped_rl.envs.config import RANDOMIZATION_KEYS, DomainRandomization
 from meped_rl.envs.seeds import EVALUATION_SEEDS
 from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.gaits.library import load_gait_library
@@ -60,7 +60,6 @@ POLICIES = ("scripted", "pretrained", "calibrated", "ddpg")
 CHECKPOINT_KEYS = {"pretrained": "pretrained_checkpoint", "calibrated": "calibrated_checkpoint",
                    "ddpg": "ddpg_checkpoint"}
 #: ``randomization_ranges`` keys: the env's ``DomainRandomization`` fields of the same names
-RANDOMIZATION_KEYS = ("friction", "mass_scale", "payload", "servo_gain_scale", "action_delay")
 #: Overrides applied before the command line's (``preset=NAME``).
 PRESETS: dict[str, list[str]] = {
     "full": [],

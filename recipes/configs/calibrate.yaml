@@ -28,3 +28,10 @@ calibration:
                           # (meped_rl.envs.command.SUPPORTED_ENVELOPE): faster commands get the cap's gait
   past_peak: false        # false: no correction asks for a faster command than the one the measured map walks
                           # fastest at
+randomization:            # the measuring robots' domain randomisation, drawn per robot (train_ddpg.yaml's ranges)
+  enabled: false          # false: the nominal robot; true: the map is the randomised robots' mean
+  friction: [0.5, 1.25]
+  mass_scale: [0.8, 1.2]
+  payload: [0.0, 0.5]
+  servo_gain_scale: [0.8, 1.2]
+  action_delay: [1, 2]
