@@ -19,7 +19,10 @@ standardised features, the ridge chosen by 5-fold cross-validation on the traini
 (the last third). R^2 near 0 means the inputs carry no linear trace of the parameter over a gait period; a
 recurrent actor could do better than a linear read-out, none can do better than the information there is.
 
-Also the speed ratio's R^2 on the randomised parameters themselves (what an oracle that knew them could explain
+What an estimate is worth: the share of held-out robots whose speed is within 10 % of the command, as they walk
+and after dividing their speed by the estimated ratio (a first-order bound on a speed loop closed on the
+estimate: the gait at the corrected command is taken to keep its ratio). Also the speed ratio's R^2 on the
+randomised parameters themselves (what an oracle that knew them could explain
 of the speed spread) and the spread of the speed ratio.
 
     .venv/bin/python benchmarks/payload_observability.py --checkpoint outputs/demo/calibrate/checkpoint.pt
@@ -51,6 +54,12 @@ IMU_KEYS = ("orientation", "angular_velocity", "linear_acceleration")
 
 def ridge_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray) -> float:
     """Held-out R^2 of a ridge regression of ``y`` on standardised ``x``, the ridge picked by 5-fold CV."""
+    pred = ridge_predict(x, y, train, test)
+    return float(1.0 - ((pred - y[test]) ** 2).sum() / ((y[test] - y[test].mean()) ** 2).sum())
+
+
+def ridge_predict(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray) -> np.ndarray:
+    """The held-out predictions ``y[test]`` of a ridge regression fitted on ``train`` (:func:`ridge_r2`)."""
     mean, std = x[train].mean(0), x[train].std(0) + 1e-9
     z = (x - mean) / std
     y_mean = y[train].mean()
@@ -68,8 +77,7 @@ def ridge_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray) 
             err += float(((z[fold] @ fit(rest, alpha) + y_mean - y[fold]) ** 2).sum())
         if err < best_err:
             best, best_err = alpha, err
-    pred = z[test] @ fit(train, best) + y_mean
-    return float(1.0 - ((pred - y[test]) ** 2).sum() / ((y[test] - y[test].mean()) ** 2).sum())
+    return z[test] @ fit(train, best) + y_mean
 
 
 def window_features(x: torch.Tensor) -> np.ndarray:
@@ -127,6 +135,10 @@ def main() -> None:
                                  "window_steps": args.window, "seed": args.seed}
     for name, x in features.items():
         result[f"r2_{name}"] = {t: round(ridge_r2(x, y, train, test), 3) for t, y in targets.items()}
+    result["within_10pct_as_walked"] = round(float((np.abs(ratio[test] - 1) <= 0.1).mean()), 3)
+    for name in ("measured", "deployable"):
+        estimate = ridge_predict(features[name], ratio, train, test)
+        result[f"within_10pct_corrected_{name}"] = round(float((np.abs(ratio[test] / estimate - 1) <= 0.1).mean()), 3)
     result["speed_ratio_r2_on_parameters"] = round(ridge_r2(params, ratio, train, test), 3)
     result["speed_ratio_mean"] = round(float(ratio.mean()), 3)
     result["speed_ratio_std"] = round(float(ratio.std()), 3)
