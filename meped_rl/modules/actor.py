@@ -37,7 +37,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
-from torch import Tensor
+from torch import Tensor, nn
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, TensorDictPrimer
 from torchrl.modules import recurrent_mode
@@ -53,6 +53,13 @@ LOOKAHEAD_KEY: tuple[str, str] = ("cpg", "lookahead")
 #: The heading hold's state (target heading, integral) and the command it gives the DNN-CPG.
 HOLD_STATE_KEY: tuple[str, str] = ("heading_hold", "state")
 HOLD_COMMAND_KEY: tuple[str, str] = ("heading_hold", "command")
+#: The speed loop's command to what follows it, and its recurrent state (:class:`SpeedLoopModule`).
+SPEED_COMMAND_KEY: tuple[str, str] = ("speed_loop", "command")
+SPEED_WINDOW_KEY: tuple[str, str] = ("speed_loop", "window")
+SPEED_GAIN_KEY: tuple[str, str] = ("speed_loop", "gain")
+SPEED_LAST_COMMAND_KEY: tuple[str, str] = ("speed_loop", "last_command")
+SPEED_LAST_ACTION_KEY: tuple[str, str] = ("speed_loop", "last_action")
+SPEED_ACTION_BEFORE_KEY: tuple[str, str] = ("speed_loop", "action_before")
 
 
 class DNNCPGActor(TensorDictModuleBase):
@@ -333,3 +340,124 @@ def with_heading_hold(core: DNNCPG, hold: HeadingHold, **actor_kwargs: Any) -> H
     :class:`DNNCPGActor` whose motion state is ``("heading_hold", "command")``."""
     actor = DNNCPGActor(core, motion_keys=[HOLD_COMMAND_KEY], **actor_kwargs)
     return HeadingHoldPolicy(HeadingHoldModule(hold), actor)
+
+
+class SpeedLoopModule(TensorDictModuleBase):
+    """TensorDict wrapper of :class:`~meped_rl.modules.speed_loop.SpeedLoop` and its
+    :class:`~meped_rl.modules.speed_loop.SpeedEstimator`, the part that runs before the actor.
+
+    Reads ``command``, the IMU keys, ``is_init`` and its state: the window of the last W
+    :func:`~meped_rl.modules.speed_loop.step_features` rows ``("speed_loop", "window")`` ``(W, 28)``, the gain and the
+    rows filled ``("speed_loop", "gain")`` ``(2,)``, and what :class:`SpeedLoopActionRecord` kept after the actor at
+    the step before: the command the DNN-CPG received ``("speed_loop", "last_command")`` and the targets of the two
+    steps before. Writes ``("speed_loop", "command")`` for the module after it
+    (the heading hold or the actor) and its next state. At an episode's first step (``is_init``) the state restarts:
+    gain 1, no rows; the first row is appended at the second step, once a target has been sent. ``command`` is left
+    as the env wrote it."""
+
+    def __init__(self, estimator: nn.Module, loop: nn.Module, command_key: NestedKey = "command",
+                 imu_keys: Sequence[NestedKey] = ("orientation", "angular_velocity", "linear_acceleration"),
+                 action_dim: int = 8) -> None:
+        super().__init__()
+        from meped_rl.modules.speed_loop import STEP_FEATURES
+
+        self.estimator, self.loop = estimator, loop
+        self.window, self.features, self.action_dim = int(estimator.window), STEP_FEATURES, int(action_dim)
+        self.imu_keys = list(imu_keys)
+        self.in_keys = [command_key, *self.imu_keys, "is_init", SPEED_WINDOW_KEY, SPEED_GAIN_KEY,
+                        SPEED_LAST_COMMAND_KEY, SPEED_LAST_ACTION_KEY, SPEED_ACTION_BEFORE_KEY]
+        self.out_keys = [SPEED_COMMAND_KEY, ("next", *SPEED_WINDOW_KEY), ("next", *SPEED_GAIN_KEY)]
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """Primer registering the window and the gain (zeros at reset)."""
+        return TensorDictPrimer({SPEED_WINDOW_KEY: Unbounded(shape=(self.window, self.features), dtype=torch.float32),
+                                 SPEED_GAIN_KEY: Unbounded(shape=(2,), dtype=torch.float32)}, expand_specs=True)
+
+    def _state(self, tensordict: TensorDictBase, key: NestedKey, shape: tuple[int, ...]) -> Tensor:
+        value = tensordict.get(key, None)
+        if value is None:
+            is_init = tensordict.get("is_init", None)
+            if is_init is None or not bool(is_init.all()):
+                raise KeyError(f"SpeedLoopModule needs the state {key!r} on every step after the first (is_init "
+                               "True); append the policy's make_tensordict_primer() to the env")
+            return torch.zeros(*tensordict.batch_size, *shape)
+        return value.to(torch.float32)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tuple(tensordict.batch_size)
+        command = tensordict.get(self.in_keys[0]).to(torch.float32)
+        imu = [tensordict.get(k).to(torch.float32) for k in self.imu_keys]
+        is_init = tensordict.get("is_init", None)
+        first = torch.zeros(batch, dtype=torch.bool) if is_init is None else is_init.reshape(batch)
+        window = self._state(tensordict, SPEED_WINDOW_KEY, (self.window, self.features))
+        gain = self._state(tensordict, SPEED_GAIN_KEY, (2,))
+        last_command = self._state(tensordict, SPEED_LAST_COMMAND_KEY, (2,))
+        last_action = self._state(tensordict, SPEED_LAST_ACTION_KEY, (self.action_dim,))
+        action_before = self._state(tensordict, SPEED_ACTION_BEFORE_KEY, (self.action_dim,))
+        from meped_rl.modules.speed_loop import step_features
+
+        row = step_features(*imu, last_action, action_before, last_command)
+        shifted = torch.cat((window[..., 1:, :], row.unsqueeze(-2)), dim=-2)
+        keep = first.reshape(*batch, 1, 1)
+        window = torch.where(keep, torch.zeros_like(window), shifted)
+        filled = torch.where(first, torch.zeros_like(gain[..., 1]), (gain[..., 1] + 1).clamp(max=self.window))
+        g = torch.where(first, torch.ones_like(gain[..., 0]), gain[..., 0])
+        out, g = self.loop(command, self.estimator(window), g, filled >= self.window)
+        tensordict.set(SPEED_COMMAND_KEY, out)
+        tensordict.set(("next", *SPEED_WINDOW_KEY), window)
+        tensordict.set(("next", *SPEED_GAIN_KEY), torch.stack((g, filled), dim=-1))
+        return tensordict
+
+
+class SpeedLoopActionRecord(TensorDictModuleBase):
+    """The part of the speed loop after the actor: keeps, for the next step's row, the command the DNN-CPG received
+    (``command_key``: its motion state, ``("speed_loop", "last_command")``), the targets just sent (``action``,
+    ``("speed_loop", "last_action")``) and the ones before them (``("speed_loop", "action_before")``; at an
+    episode's first step the action itself)."""
+
+    def __init__(self, action_dim: int = 8, command_key: NestedKey = SPEED_COMMAND_KEY,
+                 action_key: NestedKey = "action") -> None:
+        super().__init__()
+        self.action_dim = int(action_dim)
+        self.in_keys = [action_key, command_key, "is_init", SPEED_LAST_ACTION_KEY]
+        self.out_keys = [("next", *SPEED_LAST_ACTION_KEY), ("next", *SPEED_ACTION_BEFORE_KEY),
+                         ("next", *SPEED_LAST_COMMAND_KEY)]
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """Primer registering the two targets and the command (zeros at reset)."""
+        spec = Unbounded(shape=(self.action_dim,), dtype=torch.float32)
+        return TensorDictPrimer({SPEED_LAST_ACTION_KEY: spec, SPEED_ACTION_BEFORE_KEY: spec.clone(),
+                                 SPEED_LAST_COMMAND_KEY: Unbounded(shape=(2,), dtype=torch.float32)},
+                                expand_specs=True)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tuple(tensordict.batch_size)
+        action = tensordict.get(self.in_keys[0]).to(torch.float32)
+        last = tensordict.get(SPEED_LAST_ACTION_KEY, None)
+        is_init = tensordict.get("is_init", None)
+        first = torch.ones(batch, dtype=torch.bool) if is_init is None else is_init.reshape(batch)
+        last = action if last is None else torch.where(first.reshape(*batch, 1), action, last.to(torch.float32))
+        tensordict.set(("next", *SPEED_LAST_ACTION_KEY), action)
+        tensordict.set(("next", *SPEED_ACTION_BEFORE_KEY), last)
+        tensordict.set(("next", *SPEED_LAST_COMMAND_KEY), tensordict.get(self.in_keys[1]).to(torch.float32))
+        return tensordict
+
+
+class SpeedLoopPolicy(HeadingHoldPolicy):
+    """:class:`SpeedLoopModule`, optionally the :class:`HeadingHoldModule`, the DNN-CPG actor, then
+    :class:`SpeedLoopActionRecord`; its :meth:`make_tensordict_primer` registers every state."""
+
+
+def with_speed_loop(core: DNNCPG, estimator: nn.Module, loop: nn.Module, hold: HeadingHold | None = None,
+                    **actor_kwargs: Any) -> SpeedLoopPolicy:
+    """A :class:`SpeedLoopPolicy` around ``core``: the speed loop's command goes to the heading hold (``hold``) and
+    the hold's to the actor, or straight to the actor without one."""
+    loop_module = SpeedLoopModule(estimator, loop, action_dim=core.action_dim)
+    modules: list[TensorDictModuleBase] = [loop_module]
+    motion_key: NestedKey = SPEED_COMMAND_KEY
+    if hold is not None:
+        modules.append(HeadingHoldModule(hold, command_key=SPEED_COMMAND_KEY))
+        motion_key = HOLD_COMMAND_KEY
+    modules += [DNNCPGActor(core, motion_keys=[motion_key], **actor_kwargs),
+                SpeedLoopActionRecord(core.action_dim, command_key=motion_key)]
+    return SpeedLoopPolicy(*modules)

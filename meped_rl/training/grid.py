@@ -29,7 +29,13 @@ import torch
 
 from meped_rl.assets import VARIANTS
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
-from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig, envelope_speed
+from meped_rl.envs.command import (
+    FORWARD_LIMITS,
+    SUPPORTED_ENVELOPE,
+    YAW_RATE_LIMITS,
+    CommandConfig,
+    envelope_speed,
+)
 from meped_rl.envs.config import RANDOMIZATION_KEYS, DomainRandomization
 from meped_rl.envs.seeds import EVALUATION_SEEDS
 from meped_rl.envs.suite import LOCOMOTION_TASKS
@@ -94,6 +100,11 @@ SCHEMA: dict[str, Any] = {
     "heading_hold": {"enabled": Field(list, item=bool, min_length=1,
                                       help="each DNN-CPG policy open loop (false) and/or behind the heading hold"),
                      "k_p": Field(float, low=0.0, high=10.0), "k_i": Field(float, low=0.0, high=10.0)},
+    "speed_loop": {"checkpoint": Field(str, nullable=True, help="recipes/train_speed_estimator.py's estimator: the "
+                                       "DNN-CPG policies behind the heading hold also behind the speed loop (null: "
+                                       "none)"),
+                   "tau": Field(float, gt=0.0, high=100.0), "gain_range": Field(list, item=float, min_length=2),
+                   "v_floor": Field(float, gt=0.0, high=1.0), "v_min": Field(float, low=0.0, high=1.0)},
     "episodes": Field(int, low=1, high=1024),
     "seconds": Field(float, gt=0.0),
     "settle": Field(float, low=0.0, help="seconds after the start left out of the tracking figures"),
@@ -201,7 +212,8 @@ def make_grid_env(cfg: Config, task: str, variant: str, randomized: bool, comman
 
 def make_policy(name: str, cfg: Config, variant: str, num_envs: int, hold: bool = False) -> tuple[Any, Any]:
     """(policy module, primer factory or None) of ``name`` for ``num_envs`` robots of ``variant``; with ``hold``
-    the DNN-CPG behind the heading hold of ``cfg.heading_hold``'s gains."""
+    the DNN-CPG behind the heading hold of ``cfg.heading_hold``'s gains, and behind the speed loop of
+    ``cfg.speed_loop`` first when it names an estimator (:func:`meped_rl.modules.actor.with_speed_loop`)."""
     if name == "scripted":
         if hold:
             raise ValueError("the scripted gait controller has no heading hold (it reads the env's command)")
@@ -216,7 +228,17 @@ def make_policy(name: str, cfg: Config, variant: str, num_envs: int, hold: bool 
         from meped_rl.modules.actor import with_heading_hold
         from meped_rl.modules.heading_hold import HeadingHold
 
-        policy = with_heading_hold(core, HeadingHold(CONTROL_TIMESTEP, cfg.heading_hold.k_p, cfg.heading_hold.k_i))
+        hold_loop = HeadingHold(CONTROL_TIMESTEP, cfg.heading_hold.k_p, cfg.heading_hold.k_i)
+        if cfg.speed_loop.checkpoint is not None:
+            from meped_rl.modules.actor import with_speed_loop
+            from meped_rl.modules.speed_loop import SpeedLoop
+            from meped_rl.training.speed_estimation import load_speed_estimator
+
+            sl = cfg.speed_loop
+            loop = SpeedLoop(CONTROL_TIMESTEP, sl.tau, tuple(sl.gain_range), sl.v_floor, sl.v_min, SUPPORTED_ENVELOPE)
+            policy = with_speed_loop(core, load_speed_estimator(sl.checkpoint), loop, hold_loop)
+        else:
+            policy = with_heading_hold(core, hold_loop)
         return policy, policy.make_tensordict_primer
     probe = make_env("walk", variant, num_envs=1, time_limit=0.1, command={"fixed": (0.0, 0.0)})
     actor = make_dnn_cpg_actor(probe, core=core)
@@ -268,7 +290,8 @@ def evaluate_group(name: str, cfg: Config, task: str, variant: str, randomized: 
         episode = summarize({key: value[cell] for key, value in per_robot_whole.items()})
         summary.update({f"{key}_episode": episode[key] for key in EPISODE_KEYS})
         summary.update(policy=name, task=task, variant=variant, randomization=bool(randomized),
-                       heading_hold=bool(hold), command=[command[0], command[1]])
+                       heading_hold=bool(hold), speed_loop=bool(hold and cfg.speed_loop.checkpoint is not None),
+                       command=[command[0], command[1]])
         rows.append(summary)
     return rows, extras
 

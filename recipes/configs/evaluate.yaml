@@ -29,6 +29,13 @@ heading_hold:              # meped_rl.modules.heading_hold: the IMU heading fed 
   enabled: [false, true]   # each DNN-CPG policy open loop and behind the hold (the scripted controller: open loop)
   k_p: 1.0                 # 1/s, yaw rate per radian of heading error
   k_i: 0.5                 # 1/s^2, on the heading error's integral
+speed_loop:                # meped_rl.modules.speed_loop: a learned IMU speed estimate fed back into the forward command
+  checkpoint: null         # recipes/train_speed_estimator.py's estimator.pt: the policies behind the hold also behind
+                           # the loop (null: no speed loop)
+  tau: 1.5                 # s, the gain's integral time constant
+  gain_range: [0.75, 1.25] # the gain's clip (x the commanded speed)
+  v_floor: 0.06            # m/s, the smallest speed the relative error is divided by
+  v_min: 0.02              # m/s, slower commands leave the gain as it is
 episodes: 20               # per cell
 seconds: 8.0               # per episode
 settle: 2.0                # s left out of the speed, yaw-rate and COT figures (the start from the zero pose; the
