@@ -215,3 +215,21 @@ def test_collected_targets_are_the_bases_own_speed_along_its_heading():
     along = heading_steps(td)[0]
     assert float(data["speed"][0]) == pytest.approx(float(along[0, 1:10].sum() / (9 * DT)), rel=1e-5)
     torch.testing.assert_close(data["statistics"][0], window_statistics(window_rows(td)[0, 1:11]))
+
+
+def test_the_recipe_writes_an_estimator_the_evaluation_loads_and_refuses_bad_values(tmp_path, capsys):
+    from recipe_helpers import load_recipe
+
+    from meped_rl.training.pretrain import RunResult, save_checkpoint
+
+    recipe = load_recipe("train_speed_estimator")
+    source = save_checkpoint(tmp_path / "pre.pt", RunResult("exp9", _core(), {"final": {}}, {}, {}))
+    tiny = [f"checkpoint={source}", "run=tiny", "estimation.tasks=[walk]", "estimation.robots=4",
+            "estimation.seconds=1.0", "estimation.window=10", "estimation.iterations=5"]
+    assert recipe.main(["--out", str(tmp_path), *tiny]) == 0
+    estimator = load_speed_estimator(tmp_path / "tiny" / "speed_estimator" / "estimator.pt")
+    assert estimator.window == 10
+    assert recipe.main(["--out", str(tmp_path), *tiny, "estimation.window=1"]) == 2
+    assert "estimation.window" in capsys.readouterr().err
+    assert recipe.main(["--out", str(tmp_path), *tiny, "checkpoint=missing.pt"]) == 2
+    assert "missing.pt" in capsys.readouterr().err

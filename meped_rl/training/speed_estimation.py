@@ -89,8 +89,9 @@ class SpeedEstimationConfig:
                              f"got {list(self.tasks)}")
         for name in ("robots", "window", "stride", "iterations", "batch_size"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < (2 if name == "window" else 1):
-                raise ValueError(f"speed_estimation.{name} must be a positive integer, got {value!r}")
+            least = 2 if name == "window" else 1
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"speed_estimation.{name} must be an integer >= {least}, got {value!r}")
         for name, (lo, hi), limits in (("speed_range", self.speed_range, FORWARD_LIMITS),
                                        ("yaw_rate_range", self.yaw_rate_range, YAW_RATE_LIMITS)):
             if not (limits[0] <= lo < hi <= limits[1]):
