@@ -17,8 +17,8 @@ def test_quick_demo_writes_the_report(tmp_path):
     report = (root / "report.md").read_text()
     for policy in ("scripted", "pretrained", "calibrated", "ddpg"):
         for task in ("walk", "rough"):
-            assert f"| {policy} | off | {task} |" in report  # open loop
-            assert (f"| {policy} | on | {task} |" in report) == (policy != "scripted")  # the DNN-CPGs held too
+            assert f"| {policy} | off | off | {task} |" in report  # open loop
+            assert (f"| {policy} | on | off | {task} |" in report) == (policy != "scripted")  # the DNN-CPGs held too
     assert "video.mp4" in report and (root / "eval" / "video.mp4").stat().st_size > 0
     assert "training_curves.png" in report and (root / "ddpg" / "training_curves.png").is_file()
     for line in report.splitlines():  # every linked figure exists

@@ -44,7 +44,7 @@ def test_grid_rows_commands_and_outputs(tmp_path):
     for name in ("scripted_command_tracking.png", "scripted_path.png", "cot_vs_speed.png"):
         assert (tmp_path / "plots" / name).stat().st_size > 0
     assert (tmp_path / "plots" / "scripted_simplified_walk_nodr" / "footfall.png").is_file()
-    assert "| scripted | off | walk | simplified | off | 0.100 | +0.40 |" in (tmp_path / "table.md").read_text()
+    assert "| scripted | off | off | walk | simplified | off | 0.100 | +0.40 |" in (tmp_path / "table.md").read_text()
 
 
 def test_dnn_cpg_rows_open_loop_and_behind_the_heading_hold(tmp_path):
@@ -61,9 +61,33 @@ def test_dnn_cpg_rows_open_loop_and_behind_the_heading_hold(tmp_path):
     assert open_loop["command"] == held["command"] == [0.1, 0.0]
     assert open_loop["yaw_rate"] != held["yaw_rate"]  # the loop changed what the network was given
     assert (tmp_path / "eval" / "plots" / "ddpg_hold_simplified_walk_nodr" / "footfall.png").is_file()
-    assert "| ddpg | on | walk |" in (tmp_path / "eval" / "table.md").read_text()
+    assert "| ddpg | on | off | walk |" in (tmp_path / "eval" / "table.md").read_text()
     with pytest.raises(ValueError, match="no heading hold"):
         grid.make_policy("scripted", cfg, "simplified", 1, hold=True)
+
+
+def test_behind_the_speed_loop_the_held_rows_come_twice_and_the_config_needs_an_estimator(tmp_path):
+    from meped_rl.modules.speed_loop import SpeedEstimator
+    from meped_rl.training.speed_estimation import SpeedEstimationConfig, save_speed_estimator
+
+    torch.manual_seed(0)
+    actor = DNNCPGActor(make_dnn_cpg_actor(make_env("walk", num_envs=1)).core)
+    checkpoint = export_actor(tmp_path / "actor.pt", actor)
+    estimator = save_speed_estimator(tmp_path / "estimator.pt", SpeedEstimator(window=10), {}, SpeedEstimationConfig())
+    over = [*TINY, "tasks=[walk]", "policies=[scripted,ddpg]", f"ddpg_checkpoint={checkpoint}", "speeds=[0.1]",
+            "yaw_rates=[0.0]", "heading_hold.enabled=[false,true]"]
+    cfg = grid.load_evaluate_config(CONFIG, [*over, "speed_loop.enabled=[false,true]",
+                                             f"speed_loop.checkpoint={estimator}"])
+    results = grid.run_evaluation(cfg, tmp_path / "eval")
+    assert [(r["policy"], r["heading_hold"], r["speed_loop"]) for r in results] == [
+        ("scripted", False, False), ("ddpg", False, False), ("ddpg", True, False), ("ddpg", True, True)]
+    assert results[2]["forward_speed"] != results[3]["forward_speed"]  # the loop changed the forward command
+    assert "| ddpg | on | on | walk |" in (tmp_path / "eval" / "table.md").read_text()
+    with pytest.raises(grid.ConfigError, match="speed_loop.checkpoint"):
+        grid.load_evaluate_config(CONFIG, [*over, "speed_loop.enabled=[true]"])
+    with pytest.raises(grid.ConfigError, match="speed_loop.enabled"):
+        grid.load_evaluate_config(CONFIG, [*over, "heading_hold.enabled=[false]", "speed_loop.enabled=[true]",
+                                           f"speed_loop.checkpoint={estimator}"])
 
 
 @pytest.mark.parametrize(("scale", "shift"), [(100.0, 0.0), (1.0, 5.0)], ids=["x100", "+5rad"])

@@ -100,9 +100,9 @@ SCHEMA: dict[str, Any] = {
     "heading_hold": {"enabled": Field(list, item=bool, min_length=1,
                                       help="each DNN-CPG policy open loop (false) and/or behind the heading hold"),
                      "k_p": Field(float, low=0.0, high=10.0), "k_i": Field(float, low=0.0, high=10.0)},
-    "speed_loop": {"checkpoint": Field(str, nullable=True, help="recipes/train_speed_estimator.py's estimator: the "
-                                       "DNN-CPG policies behind the heading hold also behind the speed loop (null: "
-                                       "none)"),
+    "speed_loop": {"enabled": Field(list, item=bool, min_length=1, help="each DNN-CPG policy behind the heading "
+                                    "hold without (false) and/or with the speed loop in front of it"),
+                   "checkpoint": Field(str, nullable=True, help="recipes/train_speed_estimator.py's estimator.pt"),
                    "tau": Field(float, gt=0.0, high=100.0), "gain_range": Field(list, item=float, min_length=2),
                    "v_floor": Field(float, gt=0.0, high=1.0), "v_min": Field(float, low=0.0, high=1.0)},
     "episodes": Field(int, low=1, high=1024),
@@ -149,6 +149,12 @@ def check_config(cfg: Config) -> None:
                           "measure; it must be below 'seconds'")
     if not cfg.speeds and not cfg.fastest:
         raise ConfigError("config key 'speeds': empty and fastest is false: no commanded speed to evaluate")
+    if any(cfg.speed_loop.enabled) and cfg.speed_loop.checkpoint is None:
+        raise ConfigError("config key 'speed_loop.checkpoint': null, but speed_loop.enabled asks for the speed loop: "
+                          "name recipes/train_speed_estimator.py's estimator.pt")
+    if any(cfg.speed_loop.enabled) and True not in cfg.heading_hold.enabled:
+        raise ConfigError("config key 'speed_loop.enabled': the speed loop sits in front of the heading hold, and "
+                          "heading_hold.enabled has no true")
 
 
 def path_command(path: Config) -> CommandConfig:
@@ -210,10 +216,11 @@ def make_grid_env(cfg: Config, task: str, variant: str, randomized: bool, comman
     return env
 
 
-def make_policy(name: str, cfg: Config, variant: str, num_envs: int, hold: bool = False) -> tuple[Any, Any]:
+def make_policy(name: str, cfg: Config, variant: str, num_envs: int, hold: bool = False,
+                speed: bool = False) -> tuple[Any, Any]:
     """(policy module, primer factory or None) of ``name`` for ``num_envs`` robots of ``variant``; with ``hold``
-    the DNN-CPG behind the heading hold of ``cfg.heading_hold``'s gains, and behind the speed loop of
-    ``cfg.speed_loop`` first when it names an estimator (:func:`meped_rl.modules.actor.with_speed_loop`)."""
+    the DNN-CPG behind the heading hold of ``cfg.heading_hold``'s gains; with ``speed`` also behind the speed loop
+    of ``cfg.speed_loop`` in front of the hold (:func:`meped_rl.modules.actor.with_speed_loop`)."""
     if name == "scripted":
         if hold:
             raise ValueError("the scripted gait controller has no heading hold (it reads the env's command)")
@@ -229,7 +236,7 @@ def make_policy(name: str, cfg: Config, variant: str, num_envs: int, hold: bool 
         from meped_rl.modules.heading_hold import HeadingHold
 
         hold_loop = HeadingHold(CONTROL_TIMESTEP, cfg.heading_hold.k_p, cfg.heading_hold.k_i)
-        if cfg.speed_loop.checkpoint is not None:
+        if speed:
             from meped_rl.modules.actor import with_speed_loop
             from meped_rl.modules.speed_loop import SpeedLoop
             from meped_rl.training.speed_estimation import load_speed_estimator
@@ -248,10 +255,10 @@ def make_policy(name: str, cfg: Config, variant: str, num_envs: int, hold: bool 
 
 def rollout(name: str, cfg: Config, task: str, variant: str, randomized: bool, commands: list[tuple[float, float]],
             seed: int, seconds: float, sequence: list | None = None, film: Filming | None = None,
-            hold: bool = False) -> tuple[Any, list[np.ndarray]]:
-    """Deterministic rollout ``[robots, steps]`` of policy ``name`` (behind the heading hold with ``hold``) on
-    one grid env (see :func:`make_grid_env`), filmed as ``film`` says."""
-    policy, primer = make_policy(name, cfg, variant, len(commands), hold)
+            hold: bool = False, speed: bool = False) -> tuple[Any, list[np.ndarray]]:
+    """Deterministic rollout ``[robots, steps]`` of policy ``name`` (behind the heading hold with ``hold``, and the
+    speed loop with ``speed``) on one grid env (see :func:`make_grid_env`), filmed as ``film`` says."""
+    policy, primer = make_policy(name, cfg, variant, len(commands), hold, speed)
     env = make_grid_env(cfg, task, variant, randomized, commands, seed, seconds, primer() if primer else None,
                         sequence)
     steps = int(round(seconds / CONTROL_TIMESTEP))
@@ -261,8 +268,9 @@ def rollout(name: str, cfg: Config, task: str, variant: str, randomized: bool, c
 
 
 def evaluate_group(name: str, cfg: Config, task: str, variant: str, randomized: bool,
-                   film: bool, hold: bool = False) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Every cell of one policy (open loop or behind the heading hold) x task x variant x randomisation:
+                   film: bool, hold: bool = False, speed: bool = False) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Every cell of one policy (open loop, behind the heading hold, or behind the speed loop and the hold) x task
+    x variant x randomisation:
     (rows, extras) -- extras holds the first chunk's rollout (``td``), the robots' commands and the video
     frames."""
     cells = grid_commands(cfg, variant)
@@ -274,7 +282,7 @@ def evaluate_group(name: str, cfg: Config, task: str, variant: str, randomized: 
         chunk = robots[start:start + cfg.max_robots]
         video = Filming((cfg.video.height, cfg.video.width), seconds=cfg.video.seconds) if film and start == 0 else None
         td, frames = rollout(name, cfg, task, variant, randomized, chunk, cfg.seed + start, cfg.seconds, film=video,
-                             hold=hold)
+                             hold=hold, speed=speed)
         if start == 0:
             extras.update(td=td, commands=chunk, frames=frames)
         for key, value in episode_metrics(td, variant, cfg.settle).items():
@@ -290,7 +298,7 @@ def evaluate_group(name: str, cfg: Config, task: str, variant: str, randomized: 
         episode = summarize({key: value[cell] for key, value in per_robot_whole.items()})
         summary.update({f"{key}_episode": episode[key] for key in EPISODE_KEYS})
         summary.update(policy=name, task=task, variant=variant, randomization=bool(randomized),
-                       heading_hold=bool(hold), speed_loop=bool(hold and cfg.speed_loop.checkpoint is not None),
+                       heading_hold=bool(hold), speed_loop=bool(speed),
                        command=[command[0], command[1]])
         rows.append(summary)
     return rows, extras
@@ -302,13 +310,13 @@ def run_evaluation(cfg: Config, out: Path) -> list[dict[str, Any]]:
     out.mkdir(parents=True, exist_ok=True)
     results: list[dict[str, Any]] = []
     video_done = False
-    groups = [(name, hold, variant, task, randomized) for name in cfg.policies
-              for hold in holds(cfg, name) for variant in cfg.variants for task in cfg.tasks
-              for randomized in cfg.randomization]
-    for name, hold, variant, task, randomized in groups:
+    groups = [(name, hold, speed, variant, task, randomized) for name in cfg.policies
+              for hold in holds(cfg, name) for speed in speed_loops(cfg, name, hold) for variant in cfg.variants
+              for task in cfg.tasks for randomized in cfg.randomization]
+    for name, hold, speed, variant, task, randomized in groups:
         film = cfg.video.enabled and name == cfg.video.policy and not video_done
         tick = time.perf_counter()
-        rows, extras = evaluate_group(name, cfg, task, variant, randomized, film, hold)
+        rows, extras = evaluate_group(name, cfg, task, variant, randomized, film, hold, speed)
         wall = time.perf_counter() - tick
         for row in rows:
             row["wall_time_s"] = wall / len(rows)
@@ -340,6 +348,12 @@ def holds(cfg: Config, name: str) -> list[bool]:
     return [False] if name == "scripted" else list(dict.fromkeys(cfg.heading_hold.enabled))
 
 
+def speed_loops(cfg: Config, name: str, hold: bool) -> list[bool]:
+    """The speed-loop settings policy ``name`` is evaluated with behind the heading hold setting ``hold``:
+    ``speed_loop.enabled`` behind the hold, none open loop or for the scripted controller."""
+    return list(dict.fromkeys(cfg.speed_loop.enabled)) if hold and name != "scripted" else [False]
+
+
 def _footfall(extras: dict[str, Any], path: Path, title: str) -> Path:
     """Footfall diagram of the group's robot whose command is nearest 0.1 m/s straight ahead."""
     commands = np.asarray(extras["commands"])
@@ -363,11 +377,12 @@ def grid_plots(cfg: Config, results: list[dict[str, Any]], out: Path) -> dict[st
     for name in cfg.policies:
         rows = [r for r in results if r["policy"] == name]
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-        groups = sorted({(r["variant"], r["task"], r["randomization"], r["heading_hold"]) for r in rows})
+        keys = ("variant", "task", "randomization", "heading_hold", "speed_loop")
+        groups = sorted({tuple(r[k] for k in keys) for r in rows})
         for k, group in enumerate(groups):
-            sel = [r for r in rows if (r["variant"], r["task"], r["randomization"], r["heading_hold"]) == group]
-            variant, task, dr, hold = group
-            label = f"{variant} {task}{' DR' if dr else ''}{' hold' if hold else ''}"
+            sel = [r for r in rows if tuple(r[k] for k in keys) == group]
+            variant, task, dr, hold, speed = group
+            label = f"{variant} {task}{' DR' if dr else ''}{' hold' if hold else ''}{' speed loop' if speed else ''}"
             axes[0].plot([r["command"][0] for r in sel], [r["forward_speed"] for r in sel], f"C{k}o", alpha=0.7,
                          label=label)
             axes[1].plot([r["command"][1] for r in sel], [r["yaw_rate"] for r in sel], f"C{k}o", alpha=0.7,
@@ -384,7 +399,7 @@ def grid_plots(cfg: Config, results: list[dict[str, Any]], out: Path) -> dict[st
         figures[name].append(plot_path(cfg, name, out / f"{name}_path.png"))
     variant = cfg.variants[0]
     def label(r: dict[str, Any]) -> str:
-        return (f"{r['policy']}{' + hold' if r['heading_hold'] else ''} "
+        return (f"{r['policy']}{' + hold' if r['heading_hold'] else ''}{' + speed loop' if r['speed_loop'] else ''} "
                 f"({r['task']}{', DR' if r['randomization'] else ''})")
 
     straight: dict[str, list[tuple[float, float]]] = {label(r): [] for r in results if r["variant"] == variant}
@@ -443,10 +458,11 @@ def grid_table(results: list[dict[str, Any]]) -> str:
     def pct(v: float) -> str:
         return "–" if not math.isfinite(v) else f"{100 * v:+.0f} %"
 
-    lines = ["| policy | heading hold | task | variant | DR | v cmd (m/s) | yaw cmd (rad/s) | v (m/s) | v error "
-             "| yaw rate (rad/s) | yaw error | drift (°/m) | falls | COT |", "|" + "---|" * 14]
+    lines = ["| policy | heading hold | speed loop | task | variant | DR | v cmd (m/s) | yaw cmd (rad/s) | v (m/s) "
+             "| v error | yaw rate (rad/s) | yaw error | drift (°/m) | falls | COT |", "|" + "---|" * 15]
     for r in results:
-        lines.append(f"| {r['policy']} | {'on' if r['heading_hold'] else 'off'} | {r['task']} | {r['variant']} "
+        lines.append(f"| {r['policy']} | {'on' if r['heading_hold'] else 'off'} "
+                     f"| {'on' if r.get('speed_loop') else 'off'} | {r['task']} | {r['variant']} "
                      f"| {'on' if r['randomization'] else 'off'} "
                      f"| {r['command'][0]:.3f} | {r['command'][1]:+.2f} | {r['forward_speed']:.3f} "
                      f"| {pct(r['speed_error'])} | {r['yaw_rate']:+.3f} | {pct(r['yaw_rate_error'])} "

@@ -12,7 +12,8 @@ from typing import Any
 from meped_rl.training.evaluation import walks
 
 COLUMNS: tuple[tuple[str, str], ...] = (
-    ("policy", "policy"), ("heading_hold", "heading hold"), ("task", "task"), ("command", "command (m/s, rad/s)"),
+    ("policy", "policy"), ("heading_hold", "heading hold"), ("speed_loop", "speed loop"), ("task", "task"),
+    ("randomization", "randomised"), ("command", "command (m/s, rad/s)"),
     ("forward_speed", "speed (m/s)"), ("speed_error", "speed error"), ("yaw_rate", "yaw rate (rad/s)"),
     ("heading_drift", "heading drift (°/m)"), ("falls", "falls"), ("cot", "COT"), ("stability", "stability M (m)"),
     ("lateral_drift", "lateral drift (m, abs)"), ("zmp_inside", "ZMP in polygon"), ("reward", "reward/step"),
@@ -29,8 +30,10 @@ def _fmt(key: str, value: Any) -> str:
         return f"{100 * value:.0f} %"
     if key == "walks":
         return "yes" if value else "no"
-    if key == "heading_hold" and isinstance(value, bool):
+    if key in ("heading_hold", "speed_loop") and isinstance(value, bool):
         return "on" if value else "off"
+    if key == "randomization" and isinstance(value, bool):
+        return "yes" if value else "no"
     if isinstance(value, float):
         return f"{value:.3f}" if abs(value) < 100 else f"{value:.1f}"
     return str(value)

@@ -30,8 +30,8 @@ heading_hold:              # meped_rl.modules.heading_hold: the IMU heading fed 
   k_p: 1.0                 # 1/s, yaw rate per radian of heading error
   k_i: 0.5                 # 1/s^2, on the heading error's integral
 speed_loop:                # meped_rl.modules.speed_loop: a learned IMU speed estimate fed back into the forward command
-  checkpoint: null         # recipes/train_speed_estimator.py's estimator.pt: the policies behind the hold also behind
-                           # the loop (null: no speed loop)
+  enabled: [false]         # each DNN-CPG policy behind the hold without (false) and/or with (true) the loop in front
+  checkpoint: null         # recipes/train_speed_estimator.py's estimator.pt (needed when enabled has true)
   tau: 1.5                 # s, the gain's integral time constant
   gain_range: [0.75, 1.25] # the gain's clip (x the commanded speed)
   v_floor: 0.06            # m/s, the smallest speed the relative error is divided by
