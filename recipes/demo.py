@@ -1,4 +1,5 @@
-"""`make demo`: short pre-training, DDPG fine-tuning, evaluation and outputs/<run>/report.md, end to end.
+"""`make demo`: short pre-training, calibration, the speed loop's estimator, DDPG fine-tuning, evaluation and
+outputs/<run>/report.md, end to end.
 
     .venv/bin/python recipes/demo.py --run demo           # ~12 min on 2 CPU cores (11.5 measured)
     .venv/bin/python recipes/demo.py --run tiny --quick   # a seconds-long smoke run of the same pipeline
@@ -7,11 +8,13 @@ Stages (each the package's job behind the recipe, with the recipe's config file 
 1. `pretrain.py` Experiment 9 with its config file's 3000 + 600 iterations (a shorter fit, 400 + 150, converged
    on the trajectory loss but left the fastest trot of the gait library out of the calibrated network's reach);
 2. `calibrate.py`: the closed-loop command calibration of that network's motion encoder;
-3. `train_ddpg.py` from the calibrated checkpoint over the whole command space, the first 10 of its config
+3. `train_speed_estimator.py` for the calibrated network (`SPEED_OVERRIDES`: half its config's robots);
+4. `train_ddpg.py` from the calibrated checkpoint over the whole command space, the first 10 of its config
    file's 60 iterations (`DDPG_OVERRIDES`);
-4. `evaluate.py` preset=demo: gait controller, pre-trained, calibrated and fine-tuned DNN-CPG on walk and rough,
-   a small command grid (5 episodes a cell);
-5. the report: comparison table, training curves, plots and the video.
+5. `evaluate.py` preset=demo: gait controller, pre-trained, calibrated and fine-tuned DNN-CPG on walk and rough,
+   a small command grid (5 episodes a cell); then the calibrated network under domain randomisation (the training
+   ranges) behind the heading hold, without and with the speed loop (`ROBUST_OVERRIDES`);
+6. the report: comparison table, training curves, plots and the video.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from pathlib import Path
 import torch
 
 from meped_rl.assets import actuator_ranges
-from meped_rl.training import calibration_run, ddpg_run, grid
+from meped_rl.training import calibration_run, ddpg_run, grid, speed_estimation_run
 from meped_rl.training.config import ConfigError, load_config
 from meped_rl.training.console import quiet_libraries
 from meped_rl.training.ddpg import SCHEMA as DDPG_SCHEMA
@@ -45,6 +48,12 @@ PRETRAIN_OVERRIDES = ["progress=false"]  # pretrain.yaml's Experiment 9 as it is
 #: 0.026 -> 0.042 rad/s. The 60 iterations took 20 min on 2 cores, and 20 of them 16 min for the whole demo,
 #: over its 15-minute budget; the 10 keep the same selected actor and the same evaluation table.
 DDPG_OVERRIDES = ["collector.total_frames=16000"]
+#: 256 robots a task instead of 384: 1.5 min instead of 2.5 on one core (the three 384-robot estimators of
+#: docs/RESULTS.md "The speed loop" held 83-87 % of held-out robots' estimates within 10 %).
+SPEED_OVERRIDES = ["estimation.robots=256"]
+#: The randomised rows: the calibrated network behind the hold, without and with the speed loop.
+ROBUST_OVERRIDES = ["policies=[calibrated]", "randomization=[true]", "heading_hold.enabled=[true]",
+                    "speed_loop.enabled=[false,true]", "plots=false", "video.enabled=false"]
 QUICK = {
     "pretrain": ["full.iterations=10", "full.encoder_iterations=5", "figures=false"],
     "ddpg": ["env.num_envs=2", "env.episode_steps=20", "collector.total_frames=120", "collector.warmup_frames=40",
@@ -53,6 +62,8 @@ QUICK = {
              "logger.eval_yaw_rates=[0.0]", "logger.checkpoint_every=1000",
              "logger.progress=false", "critic.history=2", "critic.state_hidden=[16]", "critic.hidden_size=8",
              "critic.head_hidden=[8]", "optim.compile=false"],
+    "speed": ["estimation.tasks=[walk]", "estimation.robots=4", "estimation.seconds=1.0", "estimation.window=10",
+              "estimation.iterations=5"],
     "calibrate": ["calibration.speeds=[0.0,0.1]", "calibration.yaw_rates=[0.0,0.3]", "calibration.episodes=1",
                   "calibration.seconds=1.2", "calibration.settle=0.2", "calibration.rounds=1",
                   "calibration.samples=20", "calibration.iterations=5", "figures=false"],
@@ -102,23 +113,34 @@ def main(argv: list[str] | None = None) -> int:
                      f"ddpg_checkpoint={root / 'ddpg' / 'actor_best.pt'}", "preset=demo",
                      *(QUICK["eval"] if args.quick else [])]
         eval_cfg = grid.load_evaluate_config(CONFIGS / "evaluate.yaml", eval_over)
+        speed_over = [f"run={args.run}", f"checkpoint={root / 'calibrate' / 'checkpoint.pt'}", *SPEED_OVERRIDES,
+                      *(QUICK["speed"] if args.quick else [])]
+        speed_cfg = load_config(CONFIGS / "train_speed_estimator.yaml", speed_estimation_run.SCHEMA, speed_over)
+        robust_cfg = grid.load_evaluate_config(CONFIGS / "evaluate.yaml", [
+            *eval_over, *ROBUST_OVERRIDES, f"speed_loop.checkpoint={root / 'speed_estimator' / 'estimator.pt'}"])
     except (ConfigError, ValueError) as err:
         print(f"demo: {err}", file=sys.stderr)
         return 2
-    print("== 1/5 pre-training (Experiment 9)", flush=True)
+    print("== 1/6 pre-training (Experiment 9)", flush=True)
     tick = time.perf_counter()
     ranges = torch.as_tensor(actuator_ranges(), dtype=torch.float32)
     pre_metrics = run_pretraining(pre_cfg, [pre_cfg.experiment], root / "pretrain", ranges)
     stage_times["pretrain"] = time.perf_counter() - tick
 
     # 2. command calibration
-    print("== 2/5 command calibration", flush=True)
+    print("== 2/6 command calibration", flush=True)
     tick = time.perf_counter()
     cal_metrics = calibration_run.run_calibration(cal_cfg, root / "calibrate")
     stage_times["calibrate"] = time.perf_counter() - tick
 
-    # 3. DDPG fine-tuning
-    print("== 3/5 DDPG fine-tuning", flush=True)
+    # 3. the speed loop's estimator
+    print("== 3/6 speed estimator", flush=True)
+    tick = time.perf_counter()
+    speed_metrics = speed_estimation_run.run_speed_estimation(speed_cfg, root / "speed_estimator")
+    stage_times["speed_estimator"] = time.perf_counter() - tick
+
+    # 4. DDPG fine-tuning
+    print("== 4/6 DDPG fine-tuning", flush=True)
     tick = time.perf_counter()
     load["ddpg start"] = _load_average()
     ddpg = ddpg_run.train(ddpg_cfg, root / "ddpg")
@@ -127,24 +149,25 @@ def main(argv: list[str] | None = None) -> int:
     if not (root / "ddpg" / "actor_best.pt").is_file():  # no evaluation met the criterion or ran: use the last
         eval_cfg["ddpg_checkpoint"] = str(root / "ddpg" / "actor_final.pt")
 
-    # 4. evaluation
-    print("== 4/5 evaluation", flush=True)
+    # 5. evaluation
+    print("== 5/6 evaluation", flush=True)
     tick = time.perf_counter()
     results = grid.run_evaluation(eval_cfg, root / "eval")
+    results += grid.run_evaluation(robust_cfg, root / "eval_randomised")
     stage_times["evaluate"] = time.perf_counter() - tick
     print(text_table(results), flush=True)
 
-    # 5. report
-    print("== 5/5 report", flush=True)
+    # 6. report
+    print("== 6/6 report", flush=True)
     curves = plot_training_curves(root / "ddpg" / "logs", root / "ddpg" / "training_curves.png",
                                   root / "ddpg" / "eval.jsonl")
     stage_times["total"] = time.perf_counter() - t0
     load["end"] = _load_average()
     report = write_report(
         root / "report.md",
-        title=f"MePed DNN-CPG: pre-training, command calibration, DDPG fine-tuning (run `{args.run}`)",
-        results=results, sections=_sections(args, pre_cfg, pre_metrics, cal_metrics, ddpg, ddpg_cfg, eval_cfg,
-                                            stage_times, load),
+        title=f"MePed DNN-CPG: pre-training, command calibration, speed loop, DDPG fine-tuning (run `{args.run}`)",
+        results=results, sections=_sections(args, pre_cfg, pre_metrics, cal_metrics, speed_metrics, ddpg, ddpg_cfg,
+                                            eval_cfg, stage_times, load),
         figures=_figures(results, curves, pre_cfg, root),
         video=next((r["video"] for r in results if "video" in r), None))
     (root / "demo_summary.json").write_text(json.dumps({"stage_times_s": stage_times, "load_average": load,
@@ -153,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if ddpg["status"] == "done" else 3
 
 
-def _sections(args, pre_cfg, pre_metrics, cal_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times,
+def _sections(args, pre_cfg, pre_metrics, cal_metrics, speed_metrics, ddpg, ddpg_cfg, eval_cfg, stage_times,
               load) -> list[tuple[str, str]]:
     pre = next(iter(pre_metrics.values()))
     env = ddpg_cfg.env
@@ -199,8 +222,17 @@ def _sections(args, pre_cfg, pre_metrics, cal_metrics, ddpg, ddpg_cfg, eval_cfg,
                 f"On that grid: mean |speed error| {first['speed_error_mean']:.0%} → {last['speed_error_mean']:.0%}, "
                 f"mean |yaw-rate error| {first['yaw_rate_error_abs_mean']:.3f} → "
                 f"{last['yaw_rate_error_abs_mean']:.3f} rad/s, {cal_metrics['wall_time_s']:.0f} s.")
+    speed_text = (
+        "Speed loop (`meped_rl/modules/speed_loop.py`): an MLP estimates the forward speed from what the robot senses "
+        "over 0.6 s (IMU, the joint targets it sent, the command), fitted on rollouts of the calibrated network on "
+        f"nominal and randomised robots (training seeds; {speed_metrics['samples']} windows, "
+        f"{speed_metrics['wall_time_s']:.0f} s): held-out RMSE {speed_metrics.get('heldout_rmse', float('nan')):.3f} "
+        f"m/s, {speed_metrics.get('heldout_bias_within_10pct', float('nan')):.0%} of held-out robots' mean estimates "
+        "within 10 % of their speed. The loop integrates the gap to the command into a gain on the forward command. "
+        "The table's randomised rows (`randomised: yes`, the training ranges of domain randomisation) show the "
+        "calibrated network behind the heading hold without and with it.")
     return [("Commands", commands), ("Pre-training", pre_text), ("Command calibration", cal_text),
-            ("Fine-tuning", train_text), ("Machine and timings", machine)]
+            ("Speed loop", speed_text), ("Fine-tuning", train_text), ("Machine and timings", machine)]
 
 
 def _figures(results, curves, pre_cfg, root) -> list[tuple[str, Path]]:

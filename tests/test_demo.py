@@ -1,4 +1,5 @@
-"""`make demo` end to end at tiny sizes: pre-training, calibration, DDPG, evaluation of four policies, the report."""
+"""`make demo` end to end at tiny sizes: pre-training, calibration, the speed estimator, DDPG, evaluation of four
+policies and of the speed loop under randomisation, the report."""
 
 import json
 from pathlib import Path
@@ -26,5 +27,9 @@ def test_quick_demo_writes_the_report(tmp_path):
             assert (root / line.split("](")[1].rstrip(")")).is_file(), line
     results = json.loads((root / "eval" / "results.json").read_text())
     assert len(results) == 14 and all(r["episodes"] == 2 for r in results)  # 4 open-loop policies + 3 held, 2 tasks
+    for task in ("walk", "rough"):  # the calibrated network under randomisation behind the hold, without and with
+        for loop in ("off", "on"):  # the speed loop
+            assert f"| calibrated | on | {loop} | {task} | yes |" in report
+    assert (root / "speed_estimator" / "estimator.pt").is_file() and "Speed loop" in report
     calibration = json.loads((root / "calibrate" / "metrics.json").read_text())
     assert len(calibration["rounds"]) == 2 and "Command calibration" in report
