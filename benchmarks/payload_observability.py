@@ -42,13 +42,11 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS
-from meped_rl.envs.config import DomainRandomization
 from meped_rl.modules.actor import make_dnn_cpg_actor
 from meped_rl.training.evaluation import heading_steps, set_fixed_commands
 from meped_rl.training.pretrain import load_pretrained_core
+from meped_rl.training.speed_estimation import TRAINING_RANDOMIZATION
 
-TRAINING_RANGES = {"friction": (0.5, 1.25), "mass_scale": (0.8, 1.2), "payload": (0.0, 0.5),
-                   "servo_gain_scale": (0.8, 1.2), "action_delay": (1, 2)}
 IMU_KEYS = ("orientation", "angular_velocity", "linear_acceleration")
 
 
@@ -100,7 +98,7 @@ def main() -> None:
     env = make_env("walk", "simplified", seed=args.seed, num_envs=args.robots, time_limit=args.seconds + 1.0,
                    reward="task", command={"forward_range": FORWARD_LIMITS, "yaw_rate_range": YAW_RATE_LIMITS,
                                            "fixed": commands[0]},
-                   randomization=DomainRandomization(**TRAINING_RANGES))
+                   randomization=TRAINING_RANDOMIZATION)
     set_fixed_commands(env, commands)
     actor = make_dnn_cpg_actor(env, core=load_pretrained_core(args.checkpoint))
     env.append_transform(actor.make_tensordict_primer())
