@@ -460,3 +460,46 @@ def test_heading_hold_steps_like_the_loop_in_front_of_the_eager_policy(artefacts
         ref, _ = policy(_yawed(obs, 1.0), torch.tensor([[0.05, 0.1 + 1.5 * e + 0.3 * e * 0.02]]),
                         policy.initial_state(1))
     np.testing.assert_allclose(first, ref[0].numpy(), atol=1e-6)
+
+
+def test_speed_loop_steps_like_the_policy_the_evaluation_measures(artefacts, tmp_path):
+    """The runner's speed loop and heading hold in front of the exported program give the targets the TensorDict
+    policy (with_speed_loop) gives in the simulator, step for step, from the same observations and commands."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from meped_rl.envs import make_env
+    from meped_rl.envs.command import SUPPORTED_ENVELOPE
+    from meped_rl.modules.actor import with_speed_loop
+    from meped_rl.modules.heading_hold import HeadingHold
+    from meped_rl.modules.speed_loop import SpeedEstimator, SpeedLoop
+    from meped_rl.training.speed_estimation import SpeedEstimationConfig, save_speed_estimator
+
+    policy, paths = artefacts
+    torch.manual_seed(3)
+    estimator = SpeedEstimator(window=6)
+    with torch.no_grad():  # an estimate that moves with what the robot senses, so that the gain moves
+        estimator.net[-1].weight.mul_(20.0)
+    file = save_speed_estimator(tmp_path / "estimator.pt", estimator, {}, SpeedEstimationConfig())
+    runner = load_policy(paths["torchscript"])
+    runner.enable_speed_loop(file, tau=0.5)
+    runner.enable_heading_hold()
+    core = _core()
+    env = make_env("walk", "simplified", seed=11, num_envs=1, time_limit=2.0, command={"fixed": (0.1, 0.2)})
+    reference = with_speed_loop(core, estimator, SpeedLoop(0.02, tau=0.5, envelope=SUPPORTED_ENVELOPE),
+                                HeadingHold(0.02, yaw_rate_range=runner.yaw_rate_range))
+    env.append_transform(reference.make_tensordict_primer())
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(40, reference, break_when_any_done=False)
+    env.close()
+    obs = torch.cat([td[k][0].reshape(40, -1) for k, _ in ROBOT_STATE_KEYS], -1)  # the artefact's observation
+    runner.reset()
+    for t in range(40):
+        target = runner.step(obs[t].numpy(), td["command"][0, t].numpy())
+        np.testing.assert_allclose(target, td["action"][0, t].numpy(), atol=2e-5, err_msg=f"step {t}")
+    gains = td["next", "speed_loop", "gain"][0, :, 0]
+    assert float(gains[-1]) != 1.0  # the loop acted
+    assert torch.allclose(runner._speed_state["gain"], gains[-1:], atol=1e-6)
+    runner.reset()  # a new episode restarts the loop
+    assert runner._speed_state is None
+    with pytest.raises(ValueError, match="speed_loop|tau"):
+        runner.enable_speed_loop(file, tau=0.0)

@@ -15,13 +15,18 @@ from meped_rl.envs.command import SUPPORTED_ENVELOPE, envelope_speed
 from meped_rl.modules import DNNCPG
 from meped_rl.modules.actor import SPEED_COMMAND_KEY, SPEED_GAIN_KEY, SPEED_WINDOW_KEY, with_speed_loop
 from meped_rl.modules.heading_hold import HeadingHold
-from meped_rl.modules.speed_loop import STEP_FEATURES, SpeedEstimator, SpeedLoop, window_statistics
+from meped_rl.modules.speed_loop import (
+    STEP_FEATURES,
+    SpeedEstimator,
+    SpeedLoop,
+    load_speed_estimator,
+    window_statistics,
+)
 from meped_rl.training.evaluation import heading_steps
 from meped_rl.training.speed_estimation import (
     SpeedEstimationConfig,
     collect_windows,
     fit_speed_estimator,
-    load_speed_estimator,
     save_speed_estimator,
     window_rows,
 )

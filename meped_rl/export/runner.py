@@ -17,6 +17,13 @@ observation's ``orientation`` quaternion. Its state (target heading, integral) i
 starts from the heading of the first step after ``reset()``, and is left as it was when a step fails. The
 pure ``__call__`` stays open loop.
 
+``enable_speed_loop(estimator)`` puts the speed loop of ``meped_rl.modules.speed_loop`` in front of that (the loop
+``recipes/evaluate.py speed_loop.enabled`` measures; ``estimator`` is ``recipes/train_speed_estimator.py``'s file or
+a ``SpeedEstimator``): the runner keeps the window of what the robot sensed and sent (the observation's IMU fields,
+its own last targets, the command the program got), and the estimated speed's gap to the commanded one scales the
+forward command, capped at the artefact's ``command_envelope``. Its state restarts at ``reset()`` and, like the
+hold's, is left as it was when a step fails.
+
 Both artefacts compute ``forward(observation [B, 26], command [B, 4], cpg_state [B, n, 2]) ->
 (action [B, 8], next_cpg_state [B, n, 2])``; the vector layouts, units, joint order and ranges, the
 command limits and the control period come from the artefact's metadata
@@ -79,6 +86,7 @@ from meped_rl.export.metadata import (
     loads,
 )
 from meped_rl.modules.heading_hold import DEFAULT_GAINS, HeadingHold
+from meped_rl.modules.speed_loop import STEP_FEATURES, SpeedEstimator, SpeedLoop, load_speed_estimator, step_features
 
 ArrayLike = np.ndarray | torch.Tensor
 COMMAND_TOL = 1e-6  # m/s or rad/s beyond forward_range / yaw_rate_range (float32 commands)
@@ -241,6 +249,10 @@ class PolicyRunner:
         self.heading_hold: HeadingHold | None = None
         self._hold_state: torch.Tensor | None = None
         self._orientation = slice(0, 0)  # the observation's quaternion, set by enable_heading_hold
+        self.speed_loop: SpeedLoop | None = None
+        self._estimator: SpeedEstimator | None = None
+        self._imu: list[slice] = []  # the observation's IMU fields, set by enable_speed_loop
+        self._speed_state: dict[str, torch.Tensor] | None = None
 
     def _probe(self) -> None:
         """One step from the initial state on a neutral input: output widths as the metadata says."""
@@ -277,22 +289,64 @@ class PolicyRunner:
         """Restart the oscillators (a new episode), and the heading hold's target at the next step's heading."""
         self.state = self.initial_state(batch)
         self._hold_state = None
+        self._speed_state = None
 
     def enable_heading_hold(self, k_p: float = DEFAULT_GAINS[0], k_i: float = DEFAULT_GAINS[1]) -> HeadingHold:
         """Feed the IMU heading back into the yaw-rate command in :meth:`step` (module docstring) with gains
         ``k_p`` (1/s) and ``k_i`` (1/s^2), the output clipped to the artefact's ``yaw_rate_range``; the loop's
         target restarts at the next step's heading. ``ValueError`` for bad gains or an observation without a
         4-value ``orientation`` field."""
-        starts = np.cumsum([0] + [int(f["size"]) for f in self.obs_layout])
-        found = [(int(start), int(f["size"])) for start, f in zip(starts, self.obs_layout, strict=False)
-                 if f["name"] == "orientation"]
-        if not found or found[0][1] != 4:
-            raise ValueError(f"{self.source}: the heading hold reads the observation's 'orientation' quaternion "
-                             f"(4 values); this artefact's observation is {describe_layout(self.obs_layout)}")
-        self._orientation = slice(found[0][0], found[0][0] + 4)
+        self._orientation = self._field("orientation", 4, "the heading hold")
         self.heading_hold = HeadingHold(self.control_period_s, k_p, k_i, self.yaw_rate_range)
         self._hold_state = None
         return self.heading_hold
+
+    def _field(self, name: str, size: int, what: str) -> slice:
+        """The observation's slice of the layout field ``name`` of ``size`` values; ``ValueError`` naming ``what``
+        needs it otherwise."""
+        starts = np.cumsum([0] + [int(f["size"]) for f in self.obs_layout])
+        found = [(int(start), int(f["size"])) for start, f in zip(starts, self.obs_layout, strict=False)
+                 if f["name"] == name]
+        if not found or found[0][1] != size:
+            raise ValueError(f"{self.source}: {what} reads the observation's {name!r} ({size} values); this "
+                             f"artefact's observation is {describe_layout(self.obs_layout)}")
+        return slice(found[0][0], found[0][0] + size)
+
+    def enable_speed_loop(self, estimator: SpeedEstimator | str | Path, tau: float = 1.5,
+                          gain_range: tuple[float, float] = (0.75, 1.25), v_floor: float = 0.06,
+                          v_min: float = 0.02) -> SpeedLoop:
+        """Feed the estimated forward speed back into the forward command in :meth:`step` (module docstring):
+        ``estimator`` a :class:`~meped_rl.modules.speed_loop.SpeedEstimator` or its file (loaded by
+        :func:`~meped_rl.modules.speed_loop.load_speed_estimator`, torch only), the loop's settings as
+        :class:`~meped_rl.modules.speed_loop.SpeedLoop`'s, its cap the artefact's command envelope. ``ValueError``
+        for bad settings, an estimator file it refuses, or an observation without the IMU fields."""
+        imu = [self._field("orientation", 4, "the speed loop"), self._field("angular_velocity", 3, "the speed loop"),
+               self._field("linear_acceleration", 3, "the speed loop")]
+        if not isinstance(estimator, SpeedEstimator):
+            estimator = load_speed_estimator(estimator)
+        loop = SpeedLoop(self.control_period_s, tau, gain_range, v_floor, v_min,
+                         [tuple(k) for k in self.command_envelope])
+        self._imu, self._estimator, self.speed_loop = imu, estimator.eval(), loop
+        self._speed_state = None
+        return loop
+
+    def _speed_command(self, obs: torch.Tensor, cmd: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The speed loop's command ``[B, 2]`` and its state after this step's row (the targets and the program's
+        command are added by :meth:`_step` once the program has run)."""
+        batch, window = obs.shape[0], self._estimator.window
+        old = self._speed_state
+        if old is None or old["window"].shape[0] != batch:  # the first step after reset(): no row yet
+            rows = torch.zeros(batch, window, STEP_FEATURES)
+            gain, filled = torch.ones(batch), torch.zeros(batch)
+        else:
+            row = step_features(*(obs[:, f] for f in self._imu), old["last_action"], old["action_before"],
+                                old["last_command"])
+            rows = torch.cat((old["window"][:, 1:], row.unsqueeze(1)), dim=1)
+            gain, filled = old["gain"], (old["filled"] + 1).clamp(max=window)
+        with torch.no_grad():
+            out, gain = self.speed_loop(cmd, self._estimator(rows), gain, filled >= window)
+        last = None if old is None or old["window"].shape[0] != batch else old["last_action"]
+        return out, {"window": rows, "gain": gain, "filled": filled, "previous_action": last}
 
     def _refuse(self, a: np.ndarray, layout: list[dict[str, Any]], what: str, bound: np.ndarray | None) -> None:
         """``ValueError`` naming the entries of ``a [B, D]`` (float64) that are non-finite or beyond ``bound``."""
@@ -372,7 +426,7 @@ class PolicyRunner:
         self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Pure step: ``(observation [B, D], command [B, 2], cpg_state [B, n, 2]) -> (action, next_state)``."""
-        action, next_state, _ = self._step(observation, command, cpg_state, check_state=True)
+        action, next_state, _, _ = self._step(observation, command, cpg_state, check_state=True)
         return action, next_state
 
     def _check_state(self, cpg_state: Any, batch: int) -> torch.Tensor:
@@ -393,10 +447,11 @@ class PolicyRunner:
         return state
 
     def _step(self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor, check_state: bool,
-              hold: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:  # fmt: skip
-        """Checked inputs -> (clamped action, next CPG state, next heading-hold state or None); with ``hold``
-        the command, once checked against the artefact's limits as it was asked, goes through
-        :attr:`heading_hold` first."""
+              hold: bool = False, speed: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None,
+                                                                 dict[str, torch.Tensor] | None]:  # fmt: skip
+        """Checked inputs -> (clamped action, next CPG state, next heading-hold state or None, next speed-loop
+        state or None); the command, once checked against the artefact's limits as it was asked, goes through
+        :attr:`speed_loop` (with ``speed``), then :attr:`heading_hold` (with ``hold``)."""
         obs = self._check(observation, self.obs_layout, self.obs_size, "observation", self._obs_bound)
         cmd = self._check(command, self.cmd_layout, self.cmd_size, "command", None)
         state = self._check_state(cpg_state, obs.shape[0]) if check_state else cpg_state
@@ -406,7 +461,9 @@ class PolicyRunner:
                 f"{tuple(state.shape)}; expected (B, {self.obs_size}), (B, {self.cmd_size}), (B, {self.state_shape})"
             )
         self._check_command_limits(cmd)
-        hold_state = None
+        hold_state = speed_state = None
+        if speed:
+            cmd, speed_state = self._speed_command(obs, cmd)
         if hold:
             q = obs[:, self._orientation]
             start = self._hold_state if self._hold_state is not None else self.heading_hold.initial_state(q)
@@ -424,7 +481,11 @@ class PolicyRunner:
         if not (math.isfinite(float(action.sum())) and float(next_state.abs().max()) <= MAX_CPG_STATE):
             self._refuse_output(action, next_state)
         torch.clamp(action, self._action_low_t, self._action_high_t, out=action)
-        return action, next_state, hold_state
+        if speed_state is not None:  # what the next step's row reads: the targets sent and the program's command
+            before = speed_state.pop("previous_action")
+            speed_state.update(last_action=action.clone(), action_before=action.clone() if before is None else before,
+                               last_command=cmd.clone())
+        return action, next_state, hold_state, speed_state
 
     def _refuse_output(self, action: torch.Tensor, next_state: torch.Tensor) -> None:
         """``NonFiniteOutputError`` naming the program's unfit output: a non-finite action, or a next CPG state
@@ -483,7 +544,7 @@ class PolicyRunner:
         if (type(observation) is np.ndarray and observation.dtype == np.float32 and observation.shape
                 == (self.obs_size,) and type(command) is np.ndarray and command.dtype.kind == "f"
                 and command.shape == (2,) and self.cmd_size == 2 and self.heading_hold is None
-                and self.state.shape[0] == 1):
+                and self.speed_loop is None and self.state.shape[0] == 1):
             action = self._step_one(observation, command)
             if action is not None:
                 return action
@@ -491,10 +552,13 @@ class PolicyRunner:
         if single and self.state.shape[0] != 1:
             raise ValueError(f"runner holds a batch of {self.state.shape[0]} states; pass (B, {self.obs_size})")
         # the held state is the program's own last output, already checked finite
-        action, self.state, hold_state = self._step(observation, command, self.state, check_state=False,
-                                                    hold=self.heading_hold is not None)
+        action, self.state, hold_state, speed_state = self._step(
+            observation, command, self.state, check_state=False, hold=self.heading_hold is not None,
+            speed=self.speed_loop is not None)
         if hold_state is not None:
             self._hold_state = hold_state
+        if speed_state is not None:
+            self._speed_state = speed_state
         out = action.numpy()
         return out[0] if single else out
 

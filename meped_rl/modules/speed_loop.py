@@ -36,9 +36,12 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 from torch import Tensor, nn
+
+from meped_rl.modules.weights import load
 
 #: Values of one step's row (:func:`step_features`): IMU 10, targets 8, their change 8, command 2.
 STEP_FEATURES = 28
@@ -171,3 +174,12 @@ class SpeedLoop(nn.Module):
         adapt = adapt & ~((gain * v >= limit) & (error > 0))  # anti-windup at the cap
         gain = torch.where(adapt, (gain + self.dt / self.tau * error).clamp(self.low, self.high), gain)
         return torch.stack((torch.minimum(gain * v, limit), command[..., 1]), dim=-1), gain
+
+
+def load_speed_estimator(path: str | Path) -> SpeedEstimator:
+    """The estimator saved by :func:`meped_rl.training.speed_estimation.save_speed_estimator` (the weights format,
+    kind "SpeedEstimator"); ``FileNotFoundError`` / ``ValueError`` naming the file
+    (:func:`meped_rl.modules.weights.load`). Torch only: the robot's runner loads it."""
+    estimator, _ = load(path, lambda config: SpeedEstimator(**config), "SpeedEstimator", "speed estimator",
+                        spec={"window": "size", "hidden": "sizes"})
+    return estimator

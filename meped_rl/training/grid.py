@@ -238,8 +238,7 @@ def make_policy(name: str, cfg: Config, variant: str, num_envs: int, hold: bool 
         hold_loop = HeadingHold(CONTROL_TIMESTEP, cfg.heading_hold.k_p, cfg.heading_hold.k_i)
         if speed:
             from meped_rl.modules.actor import with_speed_loop
-            from meped_rl.modules.speed_loop import SpeedLoop
-            from meped_rl.training.speed_estimation import load_speed_estimator
+            from meped_rl.modules.speed_loop import SpeedLoop, load_speed_estimator
 
             sl = cfg.speed_loop
             loop = SpeedLoop(CONTROL_TIMESTEP, sl.tau, tuple(sl.gain_range), sl.v_floor, sl.v_min, SUPPORTED_ENVELOPE)

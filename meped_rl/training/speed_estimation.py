@@ -40,7 +40,7 @@ from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.modules.actor import make_dnn_cpg_actor
 from meped_rl.modules.dnn_cpg import DNNCPG
 from meped_rl.modules.speed_loop import DEFAULT_WINDOW, SpeedEstimator, step_features, window_statistics
-from meped_rl.modules.weights import load, save_weights
+from meped_rl.modules.weights import save_weights
 from meped_rl.training.evaluation import heading_steps, set_fixed_commands
 
 IMU_KEYS = ("orientation", "angular_velocity", "linear_acceleration")
@@ -205,10 +205,3 @@ def save_speed_estimator(path: str | Path, estimator: SpeedEstimator, report: di
     """Write the estimator in the weights format (kind "SpeedEstimator"), the report and the config as metrics."""
     metrics = {**report, "config": json.loads(json.dumps(dataclasses.asdict(config)))}
     return save_weights(path, estimator, "SpeedEstimator", estimator.config, metrics=metrics)
-
-
-def load_speed_estimator(path: str | Path) -> SpeedEstimator:
-    """The estimator saved by :func:`save_speed_estimator`; ``FileNotFoundError`` / ``ValueError`` naming the file."""
-    estimator, _ = load(path, lambda config: SpeedEstimator(**config), "SpeedEstimator", "speed estimator",
-                        spec={"window": "size", "hidden": "sizes"})
-    return estimator
