@@ -67,6 +67,41 @@ def test_batched_core_equals_the_dm_control_task_step_for_step(task, variant):
         assert len({tuple(o["command"]) for o in obs}) > 10  # the command changed within the episode
 
 
+@pytest.mark.parametrize(("task", "variant"), [("walk", "simplified"), ("rough", "meped")])
+def test_with_target_feedback_the_joints_observe_the_targets_sent_in_both_envs(task, variant):
+    # joint_feedback="targets": joint_pos is the last target sent (the reset pose first), joint_pos_delta its change
+    same = {"randomization": {"action_delay": (1, 2)}}
+    kwargs = {"joint_feedback": "targets", **same}
+    rng = np.random.default_rng(1)
+    actions = rng.uniform(-0.3, 0.3, size=(20, 2, 8)).astype(np.float32)
+    env, measured = make_env(task, variant, seed=5, num_envs=2, **kwargs), make_env(task, variant, seed=5, num_envs=2,
+                                                                                    **same)
+    td, plain = env.reset(), measured.reset()
+    np.testing.assert_array_equal(td["joint_pos"].numpy(), plain["joint_pos"].numpy())  # the reset pose
+    np.testing.assert_array_equal(td["joint_pos_delta"].numpy(), 0.0)
+    ours, previous = [td], td["joint_pos"].clone()
+    for a in actions:
+        step = env.step(td.set("action", torch.from_numpy(a)))
+        plain = measured.step(plain.set("action", torch.from_numpy(a)))
+        nxt = step["next"]
+        np.testing.assert_array_equal(nxt["joint_pos"].numpy(), a)
+        np.testing.assert_allclose(nxt["joint_pos_delta"].numpy(), (torch.from_numpy(a) - previous).numpy(), atol=1e-6)
+        for key in ("joint_vel", "orientation", "base_pos"):  # the physics is the same: only the two keys differ
+            np.testing.assert_array_equal(nxt[key].numpy(), plain["next", key].numpy())
+        assert not np.array_equal(nxt["joint_pos"].numpy(), plain["next", "joint_pos"].numpy())
+        ours.append(nxt)
+        previous = torch.from_numpy(a)
+        td, plain = env.step_mdp(step), measured.step_mdp(plain)
+    for robot in range(2):  # and the dm-control task observes the same
+        obs, _ = _reference_run(task, variant, 5 + robot, actions[:, robot].astype(np.float64), **kwargs)
+        for k, (ref, got) in enumerate(zip(obs, ours, strict=True)):
+            for key in ("joint_pos", "joint_pos_delta"):
+                np.testing.assert_allclose(got[key][robot].numpy(), np.float32(ref[key]), atol=1e-6,
+                                           err_msg=f"robot {robot} step {k} {key}")
+    with pytest.raises(ValueError, match="joint_feedback"):
+        make_env("walk", joint_feedback="encoders")
+
+
 def test_numbers_do_not_depend_on_the_thread_count():
     def rollout(threads):
         env = make_env("rough", seed=3, num_envs=5, threads=threads)

@@ -82,6 +82,8 @@ class TerminationConfig:
             raise ValueError(f"termination.min_height must be in [0, 0.1), got {float(self.min_height)!r}")
 
 
+#: What the observation's joint keys hold (:attr:`TaskConfig.joint_feedback`).
+JOINT_FEEDBACK: tuple[str, ...] = ("measured", "targets")
 #: The :class:`DomainRandomization` fields the recipes' ``randomization`` sections expose (the others stay nominal).
 RANDOMIZATION_KEYS: tuple[str, ...] = ("friction", "mass_scale", "payload", "servo_gain_scale", "action_delay")
 
@@ -134,6 +136,11 @@ class TaskConfig:
     randomization: DomainRandomization = field(default_factory=DomainRandomization)
     init_joint_noise: float = 0.1  # rad, uniform around the zero pose, clipped to the joint ranges
     roughness: float = 0.01  # m, peak-to-peak terrain height of `rough`
+    #: what ``joint_pos`` / ``joint_pos_delta`` observe: ``"measured"`` (MuJoCo's joint angles and their change)
+    #: or ``"targets"`` (what the robot has: its SG90 servos give no position feedback, so the Mega's
+    #: ``joint_pos`` is the last joint target sent, the reset pose at an episode's start, and ``joint_pos_delta``
+    #: that target's change; firmware/meped_dnn_cpg). ``joint_vel`` and the physics keys stay measured.
+    joint_feedback: str = "measured"
 
     def __post_init__(self) -> None:
         for name, cls in (("command", CommandConfig), ("termination", TerminationConfig),
@@ -148,3 +155,5 @@ class TaskConfig:
             raise ValueError(f"init_joint_noise must be in [0, 0.5] rad, got {float(self.init_joint_noise)!r}")
         if not 0.0 <= self.roughness <= 0.05:
             raise ValueError(f"roughness must be in [0, 0.05] m, got {float(self.roughness)!r}")
+        if self.joint_feedback not in JOINT_FEEDBACK:
+            raise ValueError(f"joint_feedback must be one of {', '.join(JOINT_FEEDBACK)}, got {self.joint_feedback!r}")

@@ -36,6 +36,8 @@ _NOISY_KEYS = ("joint_pos", "joint_vel", "angular_velocity", "linear_acceleratio
 _NOISY = np.concatenate([np.arange(_OFFSETS[i], _OFFSETS[i + 1])
                          for i, (k, _) in enumerate(OBSERVATION_LAYOUT) if k in _NOISY_KEYS])
 _QUAT = slice(int(_OFFSETS[3]), int(_OFFSETS[4]))
+_JOINT_POS = slice(int(_OFFSETS[0]), int(_OFFSETS[1]))
+_JOINT_POS_DELTA = slice(int(_OFFSETS[2]), int(_OFFSETS[3]))
 _GAUSSIAN_SCALE = math.sqrt(-2.0 * math.log(0.1))  # dm-control's gaussian tolerance at value_at_margin=0.1
 
 
@@ -169,6 +171,8 @@ class Walk(base.Task):
             d.ctrl[:] = joint_pos
         self._prev_joint_pos = physics.joint_pos().copy()
         self._joint_pos_delta = np.zeros(8)
+        self._last_target = joint_pos.copy()
+        self._target_delta = np.zeros(8)
         lo_delay, hi_delay = self.config.randomization.action_delay
         delay = int(self.random.randint(lo_delay, hi_delay + 1))
         self._actions = deque([joint_pos.copy() for _ in range(delay)], maxlen=delay + 1)
@@ -228,6 +232,8 @@ class Walk(base.Task):
                              f"got shape {action.shape}")
         if not np.all(np.isfinite(action)):
             raise ValueError(f"MePed action contains NaN or inf: {action.tolist()}")
+        self._target_delta = action - self._last_target
+        self._last_target = action.copy()
         self._actions.append(action)  # the queue holds `delay` actions before this one
         physics.set_control(self._actions.popleft())
         self._steps += 1  # counted here: dm-control's Task.initialize_episode calls after_step too
@@ -249,6 +255,9 @@ class Walk(base.Task):
             sd[idx["touch"]] > 0.0, physics.range(), self._command, qpos[0:7],
             qvel[0:6], sd[idx["whole_body"]], d.actuator_force, d.site_xpos[idx["foot_sites"]].ravel(),
         ])
+        if self.config.joint_feedback == "targets":
+            vector[_JOINT_POS] = self._last_target
+            vector[_JOINT_POS_DELTA] = self._target_delta
         self.last_vector = vector
         std = self.config.randomization.obs_noise_std
         if std > 0.0:

@@ -153,6 +153,8 @@ class MePedEnv(EnvBase):
         self._knot_times = np.zeros((num_envs, knots))  # every robot's command schedule (padded knots)
         self._knot_values = np.zeros((num_envs, knots, 2))
         self._prev_joint_pos = np.zeros((num_envs, 8))
+        self._last_target = np.zeros((num_envs, 8))  # joint_feedback "targets": the targets sent last
+        self._targets = self.config.joint_feedback == "targets"
         self._obs = np.zeros((num_envs, OBSERVATION_SIZE))
         self._step_count = np.zeros(num_envs, dtype=np.int64)
         self._done = np.zeros(num_envs, dtype=bool)
@@ -268,6 +270,7 @@ class MePedEnv(EnvBase):
             self.batch.forward(rows)
             obs = self._observe(rows, np.zeros((len(rows), 8)))
             self._prev_joint_pos[rows] = obs[:, _SLOT["joint_pos"]]
+            self._last_target[rows] = obs[:, _SLOT["joint_pos"]]  # the reset pose is the first target
             self._add_noise(obs)
             self._obs[rows] = obs
             self._step_count[rows] = 0
@@ -326,6 +329,10 @@ class MePedEnv(EnvBase):
         joint_pos = qpos[:, lay.qpos]
         obs = self._observe(slice(None), joint_pos - self._prev_joint_pos)
         self._prev_joint_pos[:] = joint_pos
+        if self._targets:  # what the robot has: the targets it sent (TaskConfig.joint_feedback)
+            obs[:, _SLOT["joint_pos_delta"]] = action - self._last_target
+            obs[:, _SLOT["joint_pos"]] = action
+            self._last_target[:] = action
         upright = sd[:, lay.upright]
         quat, qvel = qpos[:, 3:7], self._qvel
         reward = tracking_reward(cmd, forward_speed(qvel[:, 0:3], quat), yaw_rate(qvel[:, 3:6], quat), upright)

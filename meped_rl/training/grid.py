@@ -36,7 +36,7 @@ from meped_rl.envs.command import (
     CommandConfig,
     envelope_speed,
 )
-from meped_rl.envs.config import RANDOMIZATION_KEYS, DomainRandomization
+from meped_rl.envs.config import JOINT_FEEDBACK, RANDOMIZATION_KEYS, DomainRandomization
 from meped_rl.envs.seeds import EVALUATION_SEEDS
 from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.gaits.library import load_gait_library
@@ -96,6 +96,8 @@ SCHEMA: dict[str, Any] = {
     "fastest": Field(bool, help="add a cell per yaw rate at the fastest supported speed (library, envelope)"),
     "yaw_rates": Field(list, item=float, low=YAW_RATE_LIMITS[0], high=YAW_RATE_LIMITS[1], min_length=1),
     "randomization": Field(list, item=bool, min_length=1),
+    "joint_feedback": Field(str, choices=JOINT_FEEDBACK, help="what joint_pos observes: measured (MuJoCo) or targets "
+                            "(the last target sent, what the robot has)"),
     "randomization_ranges": dataclass_section(DomainRandomization, RANDOMIZATION_KEYS),
     "heading_hold": {"enabled": Field(list, item=bool, min_length=1,
                                       help="each DNN-CPG policy open loop (false) and/or behind the heading hold"),
@@ -208,7 +210,7 @@ def make_grid_env(cfg: Config, task: str, variant: str, randomized: bool, comman
         command.update(sequence=tuple(map(tuple, sequence)), ramp_duration=cfg.path.ramp_duration)
     env = make_env(task, variant, seed=seed, num_envs=len(commands), time_limit=seconds, reward="locomotion",
                    reward_weights=dict(cfg.reward_weights), command=command,
-                   randomization=randomization(cfg, randomized))
+                   randomization=randomization(cfg, randomized), joint_feedback=cfg.joint_feedback)
     if sequence is None:
         set_fixed_commands(env, commands)  # each robot's own fixed command
     if primer is not None:

@@ -19,6 +19,8 @@ fastest: true              # also, per yaw rate, the fastest supported speed: th
                            # capped by the command envelope (0.240 m/s straight, 0.188 m/s at |yaw rate| >= 0.15)
 yaw_rates: [-0.4, -0.2, 0.0, 0.2, 0.4]  # rad/s; every speed x every yaw rate is a cell
 randomization: [false, true]            # each cell with the ranges below off and on
+joint_feedback: measured   # what joint_pos / joint_pos_delta observe: measured (MuJoCo's angles) | targets (the last
+                           # joint target sent and its change: what the MePed's servos let the robot know)
 randomization_ranges:      # those of train_ddpg.yaml's env.randomization (drawn per episode)
   friction: [0.5, 1.25]    # x the nominal sliding friction
   mass_scale: [0.8, 1.2]   # x each body's mass and inertia
