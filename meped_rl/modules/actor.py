@@ -45,6 +45,7 @@ from torchrl.modules import recurrent_mode
 from meped_rl.modules.dnn_cpg import DNNCPG
 from meped_rl.modules.heading_hold import HeadingHold
 from meped_rl.modules.keys import DEFAULT_MOTION_KEYS, DEFAULT_ROBOT_STATE_KEYS
+from meped_rl.modules.speed_loop import STEP_FEATURES, step_features
 
 STATE_KEY: tuple[str, str] = ("cpg", "z")
 OMEGA_KEY: tuple[str, str] = ("cpg", "omega")
@@ -359,8 +360,6 @@ class SpeedLoopModule(TensorDictModuleBase):
                  imu_keys: Sequence[NestedKey] = ("orientation", "angular_velocity", "linear_acceleration"),
                  action_dim: int = 8) -> None:
         super().__init__()
-        from meped_rl.modules.speed_loop import STEP_FEATURES
-
         self.estimator, self.loop = estimator, loop
         self.window, self.features, self.action_dim = int(estimator.window), STEP_FEATURES, int(action_dim)
         self.imu_keys = list(imu_keys)
@@ -394,8 +393,6 @@ class SpeedLoopModule(TensorDictModuleBase):
         last_command = self._state(tensordict, SPEED_LAST_COMMAND_KEY, (2,))
         last_action = self._state(tensordict, SPEED_LAST_ACTION_KEY, (self.action_dim,))
         action_before = self._state(tensordict, SPEED_ACTION_BEFORE_KEY, (self.action_dim,))
-        from meped_rl.modules.speed_loop import step_features
-
         row = step_features(*imu, last_action, action_before, last_command)
         shifted = torch.cat((window[..., 1:, :], row.unsqueeze(-2)), dim=-2)
         keep = first.reshape(*batch, 1, 1)
