@@ -29,6 +29,7 @@ from meped_rl.modules.hopf import (
     hopf_vector_field,
 )
 from meped_rl.modules.keys import MOTION_STATE_DIM, MOTION_STATE_KEYS, ROBOT_STATE_DIM, ROBOT_STATE_KEYS
+from meped_rl.modules.speed_loop import SpeedEstimator, SpeedLoop, load_speed_estimator
 
 __all__ = [
     "ACTIVATIONS",
@@ -48,18 +49,22 @@ __all__ = [
     "RobotStateEncoder",
     "SimpleDNNCPG",
     "SimpleDNNCPGConfig",
+    "SpeedEstimator",
+    "SpeedLoop",
     "VisionEncoder",
     "hopf_euler_step",
     "hopf_exact_step",
     "hopf_rk4_step",
     "hopf_vector_field",
+    "load_speed_estimator",
 ]
 
 #: Names exported from the TorchRL-dependent modules, imported on first access (module ``__getattr__``).
 _LAZY: dict[str, str] = {
     **dict.fromkeys(("DNNCPGActor", "make_dnn_cpg_actor", "env_specs", "INPUT_SCALES", "STATE_KEY", "OMEGA_KEY",
                      "MU_KEY", "LOOKAHEAD_KEY", "HeadingHoldModule", "HeadingHoldPolicy", "with_heading_hold",
-                     "HOLD_STATE_KEY", "HOLD_COMMAND_KEY"), "meped_rl.modules.actor"),
+                     "HOLD_STATE_KEY", "HOLD_COMMAND_KEY", "SpeedLoopModule", "SpeedLoopActionRecord",
+                     "SpeedLoopPolicy", "with_speed_loop", "SPEED_COMMAND_KEY"), "meped_rl.modules.actor"),
     **dict.fromkeys(("RecurrentCritic", "MLPCritic", "CriticModule", "GRU", "make_critic",
                      "make_action_history_transform", "default_state_keys", "CRITIC_KINDS", "HISTORY_KEY",
                      "VALUE_KEY"), "meped_rl.modules.critic"),
