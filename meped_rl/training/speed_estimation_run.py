@@ -27,18 +27,20 @@ from meped_rl.training.speed_estimation import (
 )
 
 ESTIMATION_KEYS = tuple(f.name for f in dataclasses.fields(SpeedEstimationConfig) if f.name != "randomization")
+#: The randomised robots' ranges, and the observation noise of their sensors.
+ESTIMATION_RANDOMIZATION_KEYS = (*RANDOMIZATION_KEYS, "obs_noise_std")
 SCHEMA: dict[str, Any] = {
     "run": Field(str, help="outputs go to outputs/<run>/speed_estimator"),
     "checkpoint": Field(str, help="the DNN-CPG the speed loop will drive (calibrate.py's checkpoint)"),
     "threads": Field(int, low=1, high=256),
     "estimation": dataclass_section(SpeedEstimationConfig, ESTIMATION_KEYS),
-    "randomization": dataclass_section(DomainRandomization, RANDOMIZATION_KEYS),
+    "randomization": dataclass_section(DomainRandomization, ESTIMATION_RANDOMIZATION_KEYS),
 }
 
 
 def estimation_config(cfg: Config) -> SpeedEstimationConfig:
     """The :class:`SpeedEstimationConfig` of the validated recipe config."""
-    randomization = build(DomainRandomization, cfg.randomization, RANDOMIZATION_KEYS, "randomization.")
+    randomization = build(DomainRandomization, cfg.randomization, ESTIMATION_RANDOMIZATION_KEYS, "randomization.")
     return build(SpeedEstimationConfig, cfg.estimation, ESTIMATION_KEYS, "estimation.", randomization=randomization)
 
 

@@ -33,3 +33,5 @@ randomization:            # the randomised robots' ranges (train_ddpg.yaml's)
   payload: [0.0, 0.5]
   servo_gain_scale: [0.8, 1.2]
   action_delay: [1, 2]
+  obs_noise_std: 0.0      # Gaussian noise on the IMU (and joint) readings, in their units; fitted with 0.02 the
+                          # loop keeps most of its gain under that noise (docs/RESULTS.md "The speed loop")
