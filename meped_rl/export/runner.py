@@ -86,7 +86,14 @@ from meped_rl.export.metadata import (
     loads,
 )
 from meped_rl.modules.heading_hold import DEFAULT_GAINS, HeadingHold
-from meped_rl.modules.speed_loop import STEP_FEATURES, SpeedEstimator, SpeedLoop, load_speed_estimator, step_features
+from meped_rl.modules.speed_loop import (
+    STEP_FEATURES,
+    SpeedEstimator,
+    SpeedLoop,
+    advance,
+    load_speed_estimator,
+    step_features,
+)
 
 ArrayLike = np.ndarray | torch.Tensor
 COMMAND_TOL = 1e-6  # m/s or rad/s beyond forward_range / yaw_rate_range (float32 commands)
@@ -331,22 +338,24 @@ class PolicyRunner:
         return loop
 
     def _speed_command(self, obs: torch.Tensor, cmd: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """The speed loop's command ``[B, 2]`` and its state after this step's row (the targets and the program's
-        command are added by :meth:`_step` once the program has run)."""
-        batch, window = obs.shape[0], self._estimator.window
+        """The speed loop's command ``[B, 2]`` and its state after this step's row (:func:`advance`); the targets
+        and the program's command are added by :meth:`_step` once the program has run (``action_before`` is
+        ``None`` at the first step after ``reset()``: the targets themselves then)."""
+        batch = obs.shape[0]
         old = self._speed_state
-        if old is None or old["window"].shape[0] != batch:  # the first step after reset(): no row yet
-            rows = torch.zeros(batch, window, STEP_FEATURES)
-            gain, filled = torch.ones(batch), torch.zeros(batch)
-        else:
-            row = step_features(*(obs[:, f] for f in self._imu), old["last_action"], old["action_before"],
-                                old["last_command"])
-            rows = torch.cat((old["window"][:, 1:], row.unsqueeze(1)), dim=1)
-            gain, filled = old["gain"], (old["filled"] + 1).clamp(max=window)
+        first = old is None or old["window"].shape[0] != batch
+        if first:  # no row yet: the window restarts empty, whatever the row holds
+            zeros = torch.zeros(batch, len(self.joint_names))
+            old = {"window": torch.zeros(batch, self._estimator.window, STEP_FEATURES), "gain": torch.ones(batch),
+                   "filled": torch.zeros(batch), "last_action": zeros, "action_before": zeros,
+                   "last_command": torch.zeros(batch, 2)}
+        row = step_features(*(obs[:, f] for f in self._imu), old["last_action"], old["action_before"],
+                            old["last_command"])
         with torch.no_grad():
-            out, gain = self.speed_loop(cmd, self._estimator(rows), gain, filled >= window)
-        last = None if old is None or old["window"].shape[0] != batch else old["last_action"]
-        return out, {"window": rows, "gain": gain, "filled": filled, "previous_action": last}
+            out, window, gain, filled = advance(self._estimator, self.speed_loop, cmd, row, old["window"],
+                                                old["gain"], old["filled"], torch.full((batch,), first))
+        return out, {"window": window, "gain": gain, "filled": filled,
+                     "action_before": None if first else old["last_action"]}
 
     def _refuse(self, a: np.ndarray, layout: list[dict[str, Any]], what: str, bound: np.ndarray | None) -> None:
         """``ValueError`` naming the entries of ``a [B, D]`` (float64) that are non-finite or beyond ``bound``."""
@@ -482,7 +491,7 @@ class PolicyRunner:
             self._refuse_output(action, next_state)
         torch.clamp(action, self._action_low_t, self._action_high_t, out=action)
         if speed_state is not None:  # what the next step's row reads: the targets sent and the program's command
-            before = speed_state.pop("previous_action")
+            before = speed_state["action_before"]
             speed_state.update(last_action=action.clone(), action_before=action.clone() if before is None else before,
                                last_command=cmd.clone())
         return action, next_state, hold_state, speed_state

@@ -45,7 +45,7 @@ from torchrl.modules import recurrent_mode
 from meped_rl.modules.dnn_cpg import DNNCPG
 from meped_rl.modules.heading_hold import HeadingHold
 from meped_rl.modules.keys import DEFAULT_MOTION_KEYS, DEFAULT_ROBOT_STATE_KEYS
-from meped_rl.modules.speed_loop import STEP_FEATURES, step_features
+from meped_rl.modules.speed_loop import STEP_FEATURES, advance, step_features
 
 STATE_KEY: tuple[str, str] = ("cpg", "z")
 OMEGA_KEY: tuple[str, str] = ("cpg", "omega")
@@ -394,12 +394,8 @@ class SpeedLoopModule(TensorDictModuleBase):
         last_action = self._state(tensordict, SPEED_LAST_ACTION_KEY, (self.action_dim,))
         action_before = self._state(tensordict, SPEED_ACTION_BEFORE_KEY, (self.action_dim,))
         row = step_features(*imu, last_action, action_before, last_command)
-        shifted = torch.cat((window[..., 1:, :], row.unsqueeze(-2)), dim=-2)
-        keep = first.reshape(*batch, 1, 1)
-        window = torch.where(keep, torch.zeros_like(window), shifted)
-        filled = torch.where(first, torch.zeros_like(gain[..., 1]), (gain[..., 1] + 1).clamp(max=self.window))
-        g = torch.where(first, torch.ones_like(gain[..., 0]), gain[..., 0])
-        out, g = self.loop(command, self.estimator(window), g, filled >= self.window)
+        out, window, g, filled = advance(self.estimator, self.loop, command, row, window, gain[..., 0], gain[..., 1],
+                                         first)
         tensordict.set(SPEED_COMMAND_KEY, out)
         tensordict.set(("next", *SPEED_WINDOW_KEY), window)
         tensordict.set(("next", *SPEED_GAIN_KEY), torch.stack((g, filled), dim=-1))

@@ -111,6 +111,21 @@ class SpeedEstimator(nn.Module):
         return self.net((window_statistics(window) - self.center) / self.scale).squeeze(-1)
 
 
+def advance(estimator: SpeedEstimator, loop: SpeedLoop, command: Tensor, row: Tensor, window: Tensor, gain: Tensor,
+            filled: Tensor, first: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """One control step of the speed loop: ``(command for what follows [..., 2], window [..., W, 28], gain [...],
+    rows filled [...])`` after appending ``row [..., 28]`` to ``window`` and updating ``gain``; where ``first`` (an
+    episode's first step) the window restarts empty (``row`` not appended: no target has been sent yet), the gain
+    at 1 and no row is counted. The estimate is used once ``filled`` reaches W."""
+    size = window.shape[-2]
+    shifted = torch.cat((window[..., 1:, :], row.unsqueeze(-2)), dim=-2)
+    window = torch.where(first[..., None, None], torch.zeros_like(window), shifted)
+    filled = torch.where(first, torch.zeros_like(filled), (filled + 1).clamp(max=size))
+    gain = torch.where(first, torch.ones_like(gain), gain)
+    out, gain = loop(command, estimator(window), gain, filled >= size)
+    return out, window, gain, filled
+
+
 def _is_real(value: object) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(float(value))
 
@@ -149,18 +164,20 @@ class SpeedLoop(nn.Module):
             raise ValueError(f"SpeedLoop: envelope must be (|yaw rate|, speed > 0) knots from |yaw rate| 0, "
                              f"increasing, got {envelope!r}")
         self.capped = envelope is not None
-        self.register_buffer("knot_rates", torch.tensor([k[0] for k in knots], dtype=torch.float32))
-        self.register_buffer("knot_speeds", torch.tensor([k[1] for k in knots], dtype=torch.float32))
+        rates = torch.tensor([k[0] for k in knots], dtype=torch.float32)
+        speeds = torch.tensor([k[1] for k in knots], dtype=torch.float32)
+        # the piecewise-linear cap, segment by segment: first speed + slope_i x clip(|w| - rate_i, 0, width_i)
+        self.register_buffer("first_speed", speeds[0])
+        self.segments = [(float(x0), float(x1 - x0), float((y1 - y0) / (x1 - x0)))
+                         for x0, x1, y0, y1 in zip(rates[:-1], rates[1:], speeds[:-1], speeds[1:], strict=True)]
 
     def cap(self, yaw_rate: Tensor) -> Tensor:
         """The envelope's fastest speed ``[...]`` at each ``yaw_rate [...]`` (linear in |yaw rate| between the
         knots, the last one's beyond it)."""
         w = yaw_rate.abs()
-        speed = self.knot_speeds[0].expand_as(w)
-        for i in range(self.knot_rates.shape[0] - 1):
-            x0, x1 = self.knot_rates[i], self.knot_rates[i + 1]
-            slope = (self.knot_speeds[i + 1] - self.knot_speeds[i]) / (x1 - x0)
-            speed = speed + slope * (w - x0).clamp(min=0).clamp(max=x1 - x0)
+        speed = self.first_speed.expand_as(w)
+        for start, width, slope in self.segments:
+            speed = speed + slope * (w - start).clamp(min=0).clamp(max=width)
         return speed
 
     def forward(self, command: Tensor, estimate: Tensor, gain: Tensor, active: Tensor) -> tuple[Tensor, Tensor]:

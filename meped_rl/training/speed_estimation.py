@@ -189,10 +189,11 @@ def fit_speed_estimator(data: dict[str, torch.Tensor], config: SpeedEstimationCo
     report: dict[str, Any] = {"samples": int(x.shape[0]), "heldout_samples": int(held.sum()),
                               "train_rmse": float((predicted - y)[~held].square().mean().sqrt())}
     if bool(held.any()):
-        count = torch.bincount(data["robot"][held], minlength=robots).clamp_min(1)
+        samples = torch.bincount(data["robot"][held], minlength=robots)
+        count = samples.clamp_min(1)
         bias = torch.zeros(robots).index_add_(0, data["robot"][held], (predicted - y)[held]) / count
         speed = torch.zeros(robots).index_add_(0, data["robot"][held], y[held]) / count
-        rel = (bias / speed.abs().clamp_min(0.02))[torch.bincount(data["robot"][held], minlength=robots) > 0].abs()
+        rel = (bias / speed.abs().clamp_min(0.02))[samples > 0].abs()
         report.update(heldout_rmse=float((predicted - y)[held].square().mean().sqrt()),
                       heldout_robots=int(rel.numel()), heldout_bias_within_5pct=float((rel <= 0.05).float().mean()),
                       heldout_bias_within_10pct=float((rel <= 0.1).float().mean()),
