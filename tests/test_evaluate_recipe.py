@@ -85,6 +85,8 @@ def test_behind_the_speed_loop_the_held_rows_come_twice_and_the_config_needs_an_
     assert "| ddpg | on | on | walk |" in (tmp_path / "eval" / "table.md").read_text()
     with pytest.raises(grid.ConfigError, match="speed_loop.checkpoint"):
         grid.load_evaluate_config(CONFIG, [*over, "speed_loop.enabled=[true]"])
+    with pytest.raises(grid.ConfigError, match="speed_loop.*gain_range"):  # refused at start-up
+        grid.load_evaluate_config(CONFIG, [*over, "speed_loop.gain_range=[1.1,1.2]"])
     with pytest.raises(grid.ConfigError, match="speed_loop.enabled"):
         grid.load_evaluate_config(CONFIG, [*over, "heading_hold.enabled=[false]", "speed_loop.enabled=[true]",
                                            f"speed_loop.checkpoint={estimator}"])

@@ -40,6 +40,7 @@ from meped_rl.envs.config import JOINT_FEEDBACK, RANDOMIZATION_KEYS, DomainRando
 from meped_rl.envs.seeds import EVALUATION_SEEDS
 from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.gaits.library import load_gait_library
+from meped_rl.modules.speed_loop import SpeedLoop, load_speed_estimator
 from meped_rl.training.config import (
     Config,
     ConfigError,
@@ -157,6 +158,17 @@ def check_config(cfg: Config) -> None:
     if any(cfg.speed_loop.enabled) and True not in cfg.heading_hold.enabled:
         raise ConfigError("config key 'speed_loop.enabled': the speed loop sits in front of the heading hold, and "
                           "heading_hold.enabled has no true")
+    speed_loop_settings(cfg)  # its gains checked at start-up, not when the first group is evaluated
+
+
+def speed_loop_settings(cfg: Config) -> SpeedLoop:
+    """The :class:`~meped_rl.modules.speed_loop.SpeedLoop` of ``cfg.speed_loop`` (capped at the command envelope);
+    ``ConfigError`` naming ``speed_loop`` for settings it refuses."""
+    sl = cfg.speed_loop
+    try:
+        return SpeedLoop(CONTROL_TIMESTEP, sl.tau, tuple(sl.gain_range), sl.v_floor, sl.v_min, SUPPORTED_ENVELOPE)
+    except ValueError as err:
+        raise ConfigError(f"config section 'speed_loop': {err}") from None
 
 
 def path_command(path: Config) -> CommandConfig:
@@ -240,11 +252,9 @@ def make_policy(name: str, cfg: Config, variant: str, num_envs: int, hold: bool 
         hold_loop = HeadingHold(CONTROL_TIMESTEP, cfg.heading_hold.k_p, cfg.heading_hold.k_i)
         if speed:
             from meped_rl.modules.actor import with_speed_loop
-            from meped_rl.modules.speed_loop import SpeedLoop, load_speed_estimator
 
-            sl = cfg.speed_loop
-            loop = SpeedLoop(CONTROL_TIMESTEP, sl.tau, tuple(sl.gain_range), sl.v_floor, sl.v_min, SUPPORTED_ENVELOPE)
-            policy = with_speed_loop(core, load_speed_estimator(sl.checkpoint), loop, hold_loop)
+            estimator = load_speed_estimator(cfg.speed_loop.checkpoint)
+            policy = with_speed_loop(core, estimator, speed_loop_settings(cfg), hold_loop)
         else:
             policy = with_heading_hold(core, hold_loop)
         return policy, policy.make_tensordict_primer
