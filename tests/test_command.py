@@ -112,7 +112,7 @@ def test_a_ramp_longer_than_a_segment_it_ramps_into_is_refused():
     assert bool(np.all(np.diff(times) >= 0.0))
 
 
-# ---- the command envelope (issue 10: commands outside the supported range get a clear error) -------------
+# ---- the command envelope: commands outside the supported range get a clear error ------------------------
 def test_the_supported_envelope_is_the_slowest_measured_cap_of_both_variants_and_directions():
     """Independent truth: the committed MuJoCo measurements of the gait library and its finer envelope grid
     (``tests/test_gait_library.py`` re-measures rows of both); each knot is the running minimum over |yaw rate|

@@ -173,7 +173,7 @@ def test_value_pair_is_two_critic_values_with_the_second_held(kind):
 
 @pytest.mark.parametrize("kind", ["recurrent", "mlp"])
 def test_twin_critic_values_with_both_members_and_the_first_for_the_actor(kind):
-    """TwinCritic (TD3, issue 10): forward = [Q_1, Q_2] of its members run alone; value_pair = (both values of
+    """TwinCritic (TD3): forward = [Q_1, Q_2] of its members run alone; value_pair = (both values of
     a, Q_1 of a_pi with the parameters held: gradient to a_pi only, none to either member)."""
     torch.manual_seed(0)
     cls, config = (RecurrentCritic, SMALL) if kind == "recurrent" else (MLPCritic, SMALL_MLP)

@@ -375,7 +375,7 @@ def test_compiled_update_gives_the_eager_numbers():
     torch.testing.assert_close(_flat_params(compiled[0]), _flat_params(eager[0]), rtol=1e-5, atol=1e-6)
 
 
-# ---- TD3 (issue 10): twin critics, target-policy smoothing, delayed actor and target updates -------------
+# ---- TD3: twin critics, target-policy smoothing, delayed actor and target updates -------------
 def _td3_setup(kind, *overrides):
     """A tiny actor, twin critic and loss whose targets differ from the online networks, and replay data."""
     torch.manual_seed(0)

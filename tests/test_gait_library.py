@@ -1,4 +1,4 @@
-"""The gait library (issue 10): trot and steering drive functions, and labels measured in MuJoCo."""
+"""The gait library: trot and steering drive functions, and labels measured in MuJoCo."""
 
 import math
 

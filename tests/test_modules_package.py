@@ -1,4 +1,4 @@
-"""meped_rl.modules' public API (issue 13 item 3): the cores import with torch alone, the TorchRL actor,
+"""meped_rl.modules' public API: the cores import with torch alone, the TorchRL actor,
 the critics and their factories are exported lazily."""
 
 import subprocess

@@ -1,4 +1,4 @@
-"""Domain randomisation's payload (issue 10 item 4): a load of a fraction of the robot's mass on the base."""
+"""Domain randomisation's payload: a load of a fraction of the robot's mass on the base."""
 
 import mujoco
 import numpy as np

@@ -260,7 +260,7 @@ def test_a_single_experiment_job_writes_the_ddpg_checkpoint_for_that_experiment(
 
 
 @pytest.mark.slow
-def test_quality_bars_of_the_issue():
+def test_quality_bars_of_table_3_2_and_experiment_9():
     """Table 3.2 ID 1 and Experiment 9 at the recipe's default budget (the full numbers: the recipe).
 
     Experiment 9 trains on the measured gait library (trot family + stand, steering included): held out,

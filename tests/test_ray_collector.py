@@ -1,4 +1,4 @@
-"""collector.backend=ray (issue 9 item 5): TorchRL's RayCollector on a local Ray cluster of 2 workers.
+"""collector.backend=ray: TorchRL's RayCollector on a local Ray cluster of 2 workers.
 
 Skipped when Ray is not installed (``pip install -e '.[distributed]'``; ``make setup`` installs it).
 """

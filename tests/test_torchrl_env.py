@@ -249,7 +249,7 @@ def test_action_specs_are_float32_for_every_batch_size():
         assert spec.dtype == torch.float32 and spec.shape == (n, 8)
 
 
-# ---- issue 14 item 8: env arguments ----------------------------------------------------------------
+# ---- env arguments ----------------------------------------------------------------
 
 
 @pytest.mark.parametrize("num_envs", [0, -1, 1.5, True])

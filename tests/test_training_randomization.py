@@ -1,4 +1,4 @@
-"""train_ddpg.yaml: domain randomisation on by default (issue 10 item 4), off with env.randomization.enabled=false."""
+"""train_ddpg.yaml: domain randomisation on by default, off with env.randomization.enabled=false."""
 
 from pathlib import Path
 

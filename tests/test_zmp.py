@@ -86,7 +86,7 @@ def test_bad_shapes_name_the_argument():
 
 
 def test_one_plane_and_one_acceleration_broadcast_over_a_batch_of_coms():
-    # issue 13: one plane for a batch of CoMs raised "linalg.cross: inputs must have the same number of dims"
+    # regression: one plane for a batch of CoMs raised "linalg.cross: inputs must have the same number of dims"
     coms = torch.tensor([[0.01, 0.02, 0.1], [-0.03, 0.0, 0.12], [0.0, 0.05, 0.08]], dtype=torch.float64)
     acc, dl = _t(0.5, -0.2, 0.1), _t(0.001, -0.002, 0.0005)
     batched = zero_moment_point(coms, acc, dl, 0.345, _t(0, 0, 0), _t(0, 0, 1), G)

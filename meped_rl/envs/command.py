@@ -11,7 +11,7 @@ library of the simplified model measures 0.240 m/s, the four-bar model's 0.244 m
 A command outside the configured ranges is an error at construction (``ValueError`` naming the field); nothing
 is clipped silently.
 
-The command envelope (issue 10: "commands outside the supported range get a clear error"): steering the
+The command envelope (commands outside the supported range get a clear error): steering the
 library's gaits costs forward speed (differential stride shortens one side's stride), so the box's fast
 corners are out of reach: no measured gait turns at 0.4 rad/s faster than 0.20 m/s, against 0.24 m/s
 straight ahead. :data:`SUPPORTED_ENVELOPE` is the measured cap, the fastest forward speed at each |yaw rate|
@@ -24,7 +24,7 @@ box already does. ``envelope`` is ``False`` by default (the box alone, as before
 grid and the calibration probe commands beyond the envelope on purpose;
 :meth:`CommandConfig.nearest_supported` is the supported command a caller should send instead.
 
-Schedules (SPEC-free, the issue's "commands change within an episode"): an episode's command is a
+Schedules (SPEC-free: commands change within an episode): an episode's command is a
 piecewise-linear function of time, drawn at the episode's start from the robot's own RNG and stored as
 knots (:class:`CommandSchedule`). **[choose]** Sampled schedules are segments of ``segment_duration``
 seconds (uniform in the range, default 2-4 s), each holding one command, with a linear ramp of

@@ -1,5 +1,5 @@
-"""Closed-loop command calibration of a DNN-CPG's motion encoder (issue 10: each gait paired with the command
-it really achieves).
+"""Closed-loop command calibration of a DNN-CPG's motion encoder: each gait paired with the command
+it really achieves.
 
 The command ``[v_forward, yaw_rate]`` reaches the DNN-CPG only through its motion encoder ME: c ↦ (ω0, μ, e)
 (:class:`meped_rl.modules.encoders.MotionEncoder`); the oscillators, the complex MLP and the robot-state
@@ -31,7 +31,7 @@ iterative learning control on the command:
 Each round re-measures the calibrated network (:func:`calibrate`); the history of every round's measured
 errors is returned, so that what calibration bought is on record in ``metrics.json``.
 
-**The command envelope** (issue 10, ``envelope=True``, the default; ``meped_rl.envs.command.SUPPORTED_ENVELOPE``):
+**The command envelope** (``envelope=True``, the default; ``meped_rl.envs.command.SUPPORTED_ENVELOPE``):
 steering costs the gaits forward speed, and no measured gait turns at 0.25-0.5 rad/s faster than 0.188 m/s
 (0.24 m/s straight ahead). The uncapped grid's fast turning corners ([0.235, +-0.5], [0.235, +-0.25], ...) were
 infeasible targets: their corrections ran into the box's corner whatever the network did, and the spline through

@@ -1,5 +1,5 @@
 """Gait analysis from foot contacts and energy: duty factor, phase pattern, gait class, transition speed,
-footfall diagrams and cost-of-transport curves (issue 10 item 3; SPEC §3 gaits, §5 cost of transport).
+footfall diagrams and cost-of-transport curves (SPEC §3 gaits, §5 cost of transport).
 
 From a rollout's ``foot_contact [..., T, 4]`` (legs FR, BR, FL, BL; the touch sensors, 1 = down):
 

@@ -14,7 +14,7 @@ Two families of runs, each selectable by name:
   The trained core is the checkpoint the DDPG recipe starts from (:func:`load_pretrained_core`).
 
 Losses (**[choose]** normalisations, so that the terms are comparable and the numbers mean something):
-trajectory MSE divided by the variance of the ideal trajectories (the issue's "normalised MSE"),
+trajectory MSE divided by the variance of the ideal trajectories (the "normalised MSE"),
 omega and mu as mean squared relative errors (0.0025 is 5 %), so slow and fast gaits count alike.
 "MSE(omega, mu)" is the sum of those two.
 
