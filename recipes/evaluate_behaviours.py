@@ -24,6 +24,13 @@ the search layouts as ``search_learned``, its prior alone (the same detector, th
 ``search_prior``, both walked by the frozen DNN-CPG it was trained over (or ``locomotion``); with
 ``learned_obstacles`` as well, the combined controller with the learned search as its search layer runs
 as ``search_combined_learned``.
+``arena_family`` picks the search layouts' family (``meped_rl.envs.arena``: ``open``, the default, or
+``occluded``: a wall hides the ball in most layouts, distractors of other colours and shapes stand around);
+the obstacles layouts have only ``open``.
+With ``learned_explorer`` (a ``recipes/train_search.py learner=explorer`` checkpoint) the search with learned
+exploration (``meped_rl.behaviours.search.ExplorerSearch``: scan, the learned pick of where to walk, homing on
+the detector) runs as ``search_explorer``, with ``explorer_longest`` the same cycle walking the longest range
+(``search_explorer_longest``), and with ``search_prior`` the search prior alone on its detector.
 Writes outputs/<run>/behaviours/: results.json (per entry the summary and every episode's metrics),
 <entry>_paths.png (top-down paths with the obstacles) and, for the search entries, <entry>_camera.png (robot
 0's camera every ``strip_every`` s) and, with ``video``, <entry>_camera.mp4 (robot 0's camera at every 5 Hz
@@ -48,7 +55,14 @@ from meped_rl.behaviours.combined import SubsumptionSearch
 from meped_rl.behaviours.evaluation import plot_paths, run_layouts, save_strip, summarize
 from meped_rl.behaviours.evaluation_config import BASELINES, SCHEMA
 from meped_rl.behaviours.policy import LearnedObstacleBehaviour, load_behaviour
-from meped_rl.behaviours.search import LearnedSearchBehaviour, load_detector, load_search, make_search_actor
+from meped_rl.behaviours.search import (
+    ExplorerSearch,
+    LearnedSearchBehaviour,
+    load_detector,
+    load_explorer,
+    load_search,
+    make_search_actor,
+)
 from meped_rl.envs.seeds import EVALUATION_SEEDS
 from meped_rl.training.config import Config, ConfigError, load_config
 from meped_rl.training.console import quiet_libraries
@@ -88,15 +102,20 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     seed = EVALUATION_SEEDS.start + cfg.seed_offset
     results: dict[str, Any] = {}
+
+    def family(task: str) -> str:
+        return cfg.arena_family if task == "search" else "open"
+
     for task in cfg.behaviours:
         baseline = BASELINES[task]
         make = partial(RandomWalkSearch, seed=seed) if task == "search" else baseline  # its walk seeded too
         if cfg.baselines:
             start = time.perf_counter()
             run = run_layouts(task, make, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
-                              strip_every=_strip_every(cfg) if task == "search" else 0.0)
+                              strip_every=_strip_every(cfg) if task == "search" else 0.0, family=family(task))
             summary = summarize(run["metrics"]) | {"baseline": baseline.__name__, "seed": seed,
-                                                   "seconds": cfg.seconds, "wall_time_s": time.perf_counter() - start}
+                                                   "seconds": cfg.seconds, "arena_family": family(task),
+                                                   "wall_time_s": time.perf_counter() - start}
             results[task] = _record(out, task, f"{baseline.__name__} on {task}", run, summary, cfg)
         if task == "obstacles" and cfg.learned_obstacles:
             actor, meta = load_behaviour(cfg.learned_obstacles)
@@ -122,7 +141,8 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
             locomotion = cfg.locomotion or meta["locomotion"]
             start = time.perf_counter()
             run = run_layouts(task, partial(SubsumptionSearch, actor=actor, meta=meta, seed=seed), cfg.episodes,
-                              seed, cfg.seconds, cfg.variant, cfg.threads, locomotion=locomotion)
+                              seed, cfg.seconds, cfg.variant, cfg.threads, locomotion=locomotion,
+                              family=cfg.arena_family)
             summary = summarize(run["metrics"]) | {"behaviour": "SubsumptionSearch", "obstacle_layer":
                                                    str(cfg.learned_obstacles), "locomotion": locomotion, "seed": seed,
                                                    "seconds": cfg.seconds, "wall_time_s": time.perf_counter() - start}
@@ -139,9 +159,10 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
                 start = time.perf_counter()
                 make = partial(LearnedSearchBehaviour, actor=search_actor, meta=meta, detector=detector)
                 run = run_layouts(task, make, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
-                                  strip_every=_strip_every(cfg), locomotion=locomotion)
+                                  strip_every=_strip_every(cfg), locomotion=locomotion, family=cfg.arena_family)
                 summary = summarize(run["metrics"]) | {"behaviour": str(cfg.learned_search), "actor": name,
                                                        "locomotion": locomotion, "seed": seed, "seconds": cfg.seconds,
+                                                       "arena_family": cfg.arena_family,
                                                        "wall_time_s": time.perf_counter() - start}
                 results[name] = _record(out, name, title, run, summary, cfg)
             if cfg.learned_obstacles:
@@ -150,7 +171,7 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
                                    obstacle_actor=obstacle_actor, obstacle_meta=obstacle_meta, seed=seed)
                 start = time.perf_counter()
                 run = run_layouts(task, combined, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
-                                  strip_every=_strip_every(cfg), locomotion=locomotion)
+                                  strip_every=_strip_every(cfg), locomotion=locomotion, family=cfg.arena_family)
                 summary = summarize(run["metrics"]) | {"behaviour": "SubsumptionSearch", "search_layer":
                                                        str(cfg.learned_search), "obstacle_layer":
                                                        str(cfg.learned_obstacles), "locomotion": locomotion,
@@ -159,6 +180,28 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
                 results["search_combined_learned"] = _record(out, "search_combined_learned", "learned search "
                                                              "subsumed by the learned obstacle behaviour", run,
                                                              summary, cfg)
+        if task == "search" and cfg.learned_explorer:
+            net, meta = load_explorer(cfg.learned_explorer)
+            detector = load_detector(meta["detector"])
+            locomotion = cfg.locomotion or meta["locomotion"]
+            entries = [("search_explorer", "search with learned exploration (detector CNN + ExplorerNet)",
+                        partial(ExplorerSearch, net=net, meta=meta, detector=detector))]
+            if cfg.explorer_longest:
+                entries.append(("search_explorer_longest", "the same cycle walking the longest range (nothing "
+                                "learned)", partial(ExplorerSearch, net=None, meta=meta, detector=detector)))
+            if cfg.search_prior and "search_prior" not in results:
+                entries.append(("search_prior", "the search prior alone (detector CNN)",
+                                partial(LearnedSearchBehaviour, actor=make_search_actor(), meta=meta,
+                                        detector=detector)))
+            for name, title, make in entries:
+                start = time.perf_counter()
+                run = run_layouts(task, make, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
+                                  strip_every=_strip_every(cfg), locomotion=locomotion, family=cfg.arena_family)
+                summary = summarize(run["metrics"]) | {"behaviour": str(cfg.learned_explorer), "actor": name,
+                                                       "locomotion": locomotion, "seed": seed, "seconds": cfg.seconds,
+                                                       "arena_family": cfg.arena_family,
+                                                       "wall_time_s": time.perf_counter() - start}
+                results[name] = _record(out, name, title, run, summary, cfg)
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     return {task: r["summary"] for task, r in results.items()}
 

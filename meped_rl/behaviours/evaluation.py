@@ -35,7 +35,16 @@ from meped_rl.behaviours.baselines import EVERY
 from meped_rl.behaviours.camera import HeadCameras
 from meped_rl.behaviours.locomotion import load_locomotion
 from meped_rl.envs import make_env
-from meped_rl.envs.arena import OBSTACLE_POOL, SUCCESS_RADIUS, Layout, footprint_nearest, obstacle_shapes
+from meped_rl.envs.arena import (
+    DISTRACTORS,
+    OBSTACLE_POOL,
+    SUCCESS_RADIUS,
+    Layout,
+    check_family,
+    footprint_nearest,
+    obstacle_shapes,
+    set_arena_family,
+)
 from meped_rl.envs.command import heading_yaw
 from meped_rl.envs.tasks import CONTROL_TIMESTEP
 from meped_rl.gaits.controller import GaitController
@@ -153,15 +162,19 @@ def collision_classes(events: list[dict[str, Any]]) -> dict[str, int]:
 
 def run_layouts(task: str, make_behaviour: Callable[[int], Any], episodes: int, seed: int, seconds: float,
                 variant: str = "simplified", threads: int = 1, strip_every: float = 0.0,
-                locomotion: str | Path | None = None, record_contacts: bool = False) -> dict[str, Any]:
-    """Run ``episodes`` layouts of ``task`` (robot ``i`` seeded ``seed + i``) under ``make_behaviour(num_envs)``,
-    walked by the scripted gait controller (``locomotion=None``) or the frozen DNN-CPG of the checkpoint
-    ``locomotion``.
+                locomotion: str | Path | None = None, record_contacts: bool = False,
+                family: str = "open") -> dict[str, Any]:
+    """Run ``episodes`` layouts of ``task`` in the arena ``family`` (``meped_rl.envs.arena.ARENA_FAMILIES``;
+    robot ``i`` seeded ``seed + i``) under ``make_behaviour(num_envs)``, walked by the scripted gait controller
+    (``locomotion=None``) or the frozen DNN-CPG of the checkpoint ``locomotion``.
 
     Returns per-episode ``metrics`` (lists), the ``layouts`` and ``paths`` (xy ``[T_i, 2]``) for plots and,
     when ``strip_every`` > 0, robot 0's camera frames every ``strip_every`` seconds (``strip``); with
     ``record_contacts`` also ``contacts``, a :class:`ContactLog` record per counted collision."""
+    check_family(task, family)
     env = make_env(task, variant=variant, seed=seed, num_envs=episodes, time_limit=seconds, threads=threads)
+    if task == "search":
+        set_arena_family(env, family, seed)
     behaviour = make_behaviour(episodes)
     if locomotion is None:
         controller = GaitController(episodes, variant, CONTROL_TIMESTEP)
@@ -248,15 +261,16 @@ def _draw_layout(ax, layout: Layout) -> None:
     import matplotlib.patches as patches
     import matplotlib.transforms as mtransforms
 
-    for k, (_, kind, size) in enumerate(OBSTACLE_POOL):
+    for k, (name, kind, size) in enumerate(OBSTACLE_POOL):
         if not layout.active[k]:
             continue
         x, y, yaw = layout.obstacles[k]
+        colour = DISTRACTORS[name][:3] if layout.family == "occluded" and name in DISTRACTORS else "0.45"
         if kind == "box":
-            patch = patches.Rectangle((-size[0], -size[1]), 2 * size[0], 2 * size[1], color="0.45")
+            patch = patches.Rectangle((-size[0], -size[1]), 2 * size[0], 2 * size[1], color=colour)
             patch.set_transform(mtransforms.Affine2D().rotate(yaw).translate(x, y) + ax.transData)
         else:
-            patch = patches.Circle((x, y), size[0], color="0.45")
+            patch = patches.Circle((x, y), size[0], color=colour)
         ax.add_patch(patch)
 
 

@@ -7,6 +7,7 @@ from typing import Any
 
 from meped_rl.assets import VARIANTS
 from meped_rl.behaviours.baselines import BraitenbergAvoidance, RandomWalkSearch
+from meped_rl.envs.arena import ARENA_FAMILIES
 from meped_rl.training.config import Field
 
 #: The scripted baseline of each behaviour (``behaviours`` picks among these keys).
@@ -26,7 +27,14 @@ SCHEMA: dict[str, Any] = {
     "baselines": Field(bool, help="run the scripted baselines on the gait controller (false: only the learned)"),
     "learned_obstacles": Field(str, nullable=True, help="behaviour checkpoint of recipes/train_behaviour.py"),
     "learned_search": Field(str, nullable=True, help="search checkpoint of recipes/train_search.py"),
-    "search_prior": Field(bool, help="with learned_search: also run its prior alone (search_prior)"),
+    "search_prior": Field(bool, help="with learned_search or learned_explorer: also run the search prior alone on "
+                          "its detector (search_prior)"),
+    "learned_explorer": Field(str, nullable=True, help="explorer checkpoint of recipes/train_search.py "
+                              "learner=explorer (explorer.pt)"),
+    "explorer_longest": Field(bool, help="with learned_explorer: also run its cycle choosing the longest range "
+                              "(search_explorer_longest: nothing learned)"),
     "random_walk_combined": Field(bool, help="with learned_obstacles: run search_combined (the random-walk layer)"),
     "locomotion": Field(str, nullable=True, help="DNN-CPG checkpoint under the learned behaviour (null: its own)"),
+    "arena_family": Field(str, choices=ARENA_FAMILIES, help="the search layouts' arena family "
+                          "(meped_rl.envs.arena: open, or occluded with walls hiding the ball and distractors)"),
 }

@@ -38,6 +38,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import mujoco
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -65,7 +66,21 @@ from meped_rl.behaviours.policy import (
     behaviour_meta,
     read_behaviour_meta,
 )
-from meped_rl.envs.arena import BEHAVIOUR_TIME_LIMIT, REWARD_TERMS, RewardWeights
+from meped_rl.envs.arena import (
+    BEHAVIOUR_TIME_LIMIT,
+    DISTRACTORS,
+    OBJECT_RADIUS,
+    REWARD_TERMS,
+    RewardWeights,
+    apply_layout,
+    draw_layout,
+    footprint_nearest,
+    make_arena_physics,
+    obstacle_shapes,
+    set_arena_family,
+)
+from meped_rl.envs.command import heading_yaw
+from meped_rl.envs.seeds import check_training_seeds
 from meped_rl.modules.encoders import VisionEncoder, mlp
 from meped_rl.modules.weights import FORMAT, entry, load, save_weights
 
@@ -120,14 +135,22 @@ def detector_loss(output: Tensor, labels: Tensor) -> tuple[Tensor, dict[str, flo
     return bce + bearing + distance, {"bce": bce.item(), "bearing_mse": bearing.item(), "distance_mse": distance.item()}
 
 
-def detector_metrics(detector: ObjectDetector, pixels: Tensor, labels: Tensor, batch: int = 512) -> dict[str, float]:
+def detector_metrics(detector: ObjectDetector, pixels: Tensor, labels: Tensor, batch: int = 512,
+                     distractors: Tensor | None = None) -> dict[str, float]:
     """Visibility accuracy and, on frames with the ball visible, the bearing's and distance's mean absolute
-    errors (deg, m) of ``detector`` on labelled frames."""
+    errors (deg, m) of ``detector`` on labelled frames; with ``distractors [N]`` (a distractor in view,
+    :func:`collect_frames`) also the frames with a distractor and no ball and the fraction of them the detector
+    calls the ball (``distractor_false_positive``)."""
     outs = torch.cat([detector.features(pixels[k:k + batch]) for k in range(0, len(pixels), batch)])
     visible = labels[:, 0] > 0.5
     predicted = outs[:, 0] > 0.5
     both = visible & predicted
-    return {"frames": len(labels), "visible_fraction": float(visible.float().mean()),
+    extra = {}
+    if distractors is not None:
+        lure = distractors.bool() & ~visible
+        extra = {"distractor_frames": int(lure.sum()),
+                 "distractor_false_positive": float(predicted[lure].float().mean()) if lure.any() else math.nan}
+    return extra | {"frames": len(labels), "visible_fraction": float(visible.float().mean()),
             "accuracy": float((predicted == visible).float().mean()),
             "recall": float(both.sum() / visible.sum().clamp(min=1)),
             "precision": float(both.sum() / predicted.sum().clamp(min=1)),
@@ -233,14 +256,20 @@ class SearchMemory:
                 "action_history": torch.from_numpy(self.actions.reshape(n, -1).copy())}
 
 
+def close_sighting(vision: Tensor) -> Tensor:
+    """``[...]``: whether ``vision [..., HISTORY, 3]`` holds a sighting closer than ``LOST_CLOSE`` m within the last
+    ``MEMORY`` s (the ball lost at the bottom of the view: walk straight on)."""
+    window = vision[..., -int(round(MEMORY / DECISION_DT)):, :]
+    sighted = torch.where(window[..., 0] > 0.5, window[..., 2], torch.full_like(window[..., 2], math.inf))
+    return sighted.min(dim=-1).values < LOST_CLOSE
+
+
 def search_prior(vision: Tensor, unseen: Tensor, reading: Tensor) -> Tensor:
     """The prior's pre-activation ``[..., 2]`` (module docstring) from ``vision [..., HISTORY, 3]``, ``unseen
     [...]`` (s) and the last range ``reading [...]`` (m)."""
     p, bearing = vision[..., -1, 0], vision[..., -1, 1]
     homing = torch.stack((HOMING_SPEED * (torch.cos(bearing) - HOMING_COS), HOMING_YAW * bearing), dim=-1)
-    window = vision[..., -int(round(MEMORY / DECISION_DT)):, :]
-    sighted = torch.where(window[..., 0] > 0.5, window[..., 2], torch.full_like(window[..., 2], math.inf))
-    close = sighted.min(dim=-1).values < LOST_CLOSE  # a close-up sighting within MEMORY s
+    close = close_sighting(vision)
     straight = torch.stack((torch.full_like(p, FULL), torch.zeros_like(p)), dim=-1)
     turn = torch.stack((torch.full_like(p, -FULL), torch.full_like(p, FULL)), dim=-1)
     phase = torch.remainder(unseen - SCAN_TIME, WANDER_WALK + WANDER_TURN)
@@ -390,7 +419,8 @@ class CameraSensor(Sensor):
 class SearchEnv(BehaviourLayerEnv):
     """Behaviour steps of the ``search`` task over the frozen locomotion DNN-CPG, with the camera (module
     docstring): ``meped_rl.behaviours.env.BehaviourLayerEnv`` on a :class:`CameraSensor` of ``detector``,
-    collisions paid per behaviour step in contact. The other arguments are ``BehaviourLayerEnv``'s (the training
+    collisions paid per behaviour step in contact, in the search arena ``family``
+    (``meped_rl.envs.arena.ARENA_FAMILIES``). The other arguments are ``BehaviourLayerEnv``'s (the training
     seeds checked unless ``training=False``)."""
 
     def __init__(self, locomotion: str | Path | nn.Module, detector: ObjectDetector | None = None,
@@ -398,11 +428,12 @@ class SearchEnv(BehaviourLayerEnv):
                  time_limit: float = BEHAVIOUR_TIME_LIMIT, command_low: Sequence[float] = COMMAND_LOW,
                  command_high: Sequence[float] = COMMAND_HIGH,
                  weights: RewardWeights | Mapping[str, float] | None = None, collision_ends_episode: bool = False,
-                 threads: int = 1, training: bool = True) -> None:
+                 threads: int = 1, training: bool = True, family: str = "open") -> None:
         super().__init__(CameraSensor(detector), locomotion, num_envs, seed, variant, hold_steps, time_limit,
                          command_low, command_high, weights, collision_ends_episode, threads, training,
                          collision_onsets=False)
-        self.detector = detector
+        set_arena_family(self.inner, family, seed)
+        self.detector, self.family = detector, family
 
     @property
     def cameras(self) -> HeadCameras:
@@ -415,23 +446,28 @@ class SearchEnv(BehaviourLayerEnv):
 
 # ---- the detector's training frames ----------------------------------------------------------------------
 def collect_frames(locomotion: str | Path | nn.Module, num_envs: int, steps: int, seed: int,
-                   variant: str = "simplified", time_limit: float = 30.0) -> tuple[Tensor, Tensor]:
-    """``(pixels uint8 [N, 48, 64, 3], labels [N, 3])`` with ``N = num_envs x steps``: the head camera at every
-    behaviour step of :class:`SearchEnv` episodes (robots seeded ``seed + i``, training seeds) and the
-    simulator's ``[visible, bearing, distance]`` of the ball.
+                   variant: str = "simplified", time_limit: float = 30.0,
+                   family: str = "open") -> tuple[Tensor, Tensor, Tensor]:
+    """``(pixels uint8 [N, 48, 64, 3], labels [N, 3], distractors bool [N])`` with ``N = num_envs x steps``: the
+    head camera at every behaviour step of :class:`SearchEnv` episodes in the arena ``family`` (robots seeded
+    ``seed + i``, training seeds), the simulator's ``[visible, bearing, distance]`` of the ball and whether the
+    centre of a distractor (``meped_rl.envs.arena.DISTRACTORS``, active in the ``occluded`` family) is in view.
 
     **[choose] The collecting behaviour**: half the robots home on the ball's true bearing (privileged:
     frames of the ball at every distance and bearing in view, walking as the search does) with an
     exploration noise of 0.5 in action units; the other half act uniformly at random (frames without the
     ball, turning and near obstacles)."""
-    env = SearchEnv(locomotion, None, num_envs=num_envs, seed=seed, variant=variant, time_limit=time_limit)
+    env = SearchEnv(locomotion, None, num_envs=num_envs, seed=seed, variant=variant, time_limit=time_limit,
+                    family=family)
     generator = torch.Generator().manual_seed(seed)
     homing = torch.arange(num_envs) % 2 == 0
     td = env.reset()
-    frames, labels = [], []
+    frames, labels, lures = [], [], []
     for _ in range(steps):
         privileged = td["object_privileged"]
         frames.append(td["pixels"].clone())
+        seen = [env.cameras.project(f"{name}_geom")[:, 0] for name in DISTRACTORS] if family == "occluded" else []
+        lures.append(torch.as_tensor(np.any(seen, axis=0) if seen else np.zeros(num_envs, dtype=bool)))
         bearing = torch.atan2(privileged[:, 1], privileged[:, 0])
         labels.append(torch.stack((privileged[:, 3], bearing, privileged[:, 2]), dim=-1))
         home = torch.tanh(torch.stack((HOMING_SPEED * (torch.cos(bearing) - HOMING_COS), HOMING_YAW * bearing), -1))
@@ -440,7 +476,7 @@ def collect_frames(locomotion: str | Path | nn.Module, num_envs: int, steps: int
         td.set("action", torch.where(homing[:, None], (home + noise).clamp(-1.0, 1.0), uniform))
         _, td = env.step_and_maybe_reset(td)
     env.close()
-    return torch.cat(frames), torch.cat(labels)
+    return torch.cat(frames), torch.cat(labels), torch.cat(lures).bool()
 
 
 # ---- the evaluation's behaviour ---------------------------------------------------------------------------
@@ -486,3 +522,317 @@ class LearnedSearchBehaviour(_ScriptedBehaviour):
             action = self.actor(obs)["action"].clamp(-1.0, 1.0)
         self.memory.act(action.numpy())
         self.command[:] = command_from_action(action, self.low, self.high).double().numpy()
+
+
+# ---- the learned exploration: where to look next -------------------------------------------------------
+#: The explorer's range map: sectors of a full turn, each the least range read while the heading was in it.
+SECTORS = 16
+SECTOR = 2.0 * math.pi / SECTORS  # rad
+RANGE_CAP = 4.5  # m, the range finder's clamp (``meped_rl.envs.physics``)
+# m: the walk's longest leg, its stop distance ahead, the least leg; the lateral half-width its path must clear
+WALK_MAX, WALK_STOP, WALK_MIN, WALK_HALF_WIDTH = 1.2, 0.35, 0.3, 0.1
+TURN_DONE = 0.15  # rad: a turn toward the chosen heading ends within this
+EXPLORER_FORMAT_KIND = "ExplorerNet"
+SENSOR_HEIGHT, CAMERA_HEIGHT, CAMERA_AHEAD = 0.105, 0.115, 0.064  # m, at the start pose (the MJCF's sites)
+# the teacher's cost (m of walking): per rad turned (0.5 rad/s against 0.1 m/s), and a leg that never sees the ball
+TURN_COST, UNSEEN_COST = 0.2, 1.5
+SCAN, TURN_TO, GO = 0, 1, 2
+
+
+class ExplorerNet(nn.Module):
+    """``forward(ranges [..., SECTORS]) -> logits [..., SECTORS]``: which sector of the range map to walk into
+    (sector ``j`` at ``j x SECTOR`` rad left of the current heading), from the map's ranges (m; entering as
+    ``range / RANGE_CAP``), trained on the privileged teacher's soft choice (:func:`explorer_samples`)."""
+
+    def __init__(self, hidden: Sequence[int] = (64, 64)) -> None:
+        super().__init__()
+        if not hidden or min(hidden) < 1:
+            raise ValueError(f"hidden widths must be >= 1, got {list(hidden)}")
+        self.hidden = [int(h) for h in hidden]
+        self.net = mlp(SECTORS, self.hidden, SECTORS)
+
+    def forward(self, ranges: Tensor) -> Tensor:
+        if ranges.shape[-1] != SECTORS:
+            raise ValueError(f"ExplorerNet reads {SECTORS} sector ranges, got {ranges.shape[-1]}")
+        return self.net(ranges.clamp(0.0, RANGE_CAP) / RANGE_CAP)
+
+
+def _ray(model: Any, data: Any, origin: np.ndarray, direction: np.ndarray) -> tuple[float, int]:
+    """``mj_ray`` from ``origin`` along ``direction`` over every geom: (distance or -1, geom id or -1)."""
+    hit = np.zeros(1, dtype=np.int32)
+    distance = mujoco.mj_ray(model, data, origin, direction, None, 1, -1, hit)
+    return float(distance), int(hit[0])
+
+
+def sector_ranges(model: Any, data: Any, xy: np.ndarray, yaw: float) -> np.ndarray:
+    """``[SECTORS]``: the range map a full turn in place at ``xy`` would read, relative to heading ``yaw`` (sector
+    ``j`` the least of four horizontal range-finder rays across ``[j - 1/2, j + 1/2] x SECTOR``, clamped to
+    ``RANGE_CAP``), on an arena model whose robot is out of the way."""
+    out = np.full(SECTORS, RANGE_CAP)
+    for j in range(SECTORS):
+        for offset in (-0.375, -0.125, 0.125, 0.375):
+            h = yaw + (j + offset) * SECTOR
+            d = np.array([math.cos(h), math.sin(h), 0.0])
+            origin = np.array([xy[0], xy[1], SENSOR_HEIGHT]) + 0.062 * d
+            r, _ = _ray(model, data, origin, d)
+            if r >= 0.0:
+                out[j] = min(out[j], r)
+    return out
+
+
+def ball_visible(model: Any, data: Any, xy: np.ndarray, ball: np.ndarray, ball_geom: int) -> bool:
+    """Whether the head camera of a robot at ``xy`` turned toward the ball at ``ball`` (xyz) sees its centre."""
+    delta = ball[:2] - xy
+    heading = delta / max(float(np.hypot(*delta)), 1e-9)
+    origin = np.array([*(xy + CAMERA_AHEAD * heading), CAMERA_HEIGHT])
+    _, geom = _ray(model, data, origin, ball - origin)
+    return geom == ball_geom
+
+
+def teacher_costs(model: Any, data: Any, xy: np.ndarray, yaw: float, ball: np.ndarray, ball_geom: int,
+                  ranges: np.ndarray) -> np.ndarray:
+    """``[SECTORS]``: the privileged teacher's cost (m) of walking into each sector from ``xy`` at ``yaw``: the
+    turn (``TURN_COST`` per rad), then a straight leg (up to ``WALK_MAX``, ending ``WALK_STOP`` before what the
+    sector's range and two rays ``WALK_HALF_WIDTH`` beside the path meet) walked until the camera sees the
+    ball, plus the straight line from there to the ball; a leg that never sees it costs ``UNSEEN_COST`` more."""
+    costs = np.zeros(SECTORS)
+    for j in range(SECTORS):
+        angle = j * SECTOR
+        turn = abs(math.remainder(angle, 2.0 * math.pi))
+        h = yaw + angle
+        d = np.array([math.cos(h), math.sin(h)])
+        side = np.array([-d[1], d[0]])
+        free = ranges[j]
+        for lateral in (-WALK_HALF_WIDTH, WALK_HALF_WIDTH):
+            origin = np.array([*(xy + lateral * side), SENSOR_HEIGHT])
+            r, _ = _ray(model, data, origin, np.array([*d, 0.0]))
+            if r >= 0.0:
+                free = min(free, r)
+        leg = float(np.clip(free - WALK_STOP, 0.0, WALK_MAX))
+        cost = None
+        for s in np.arange(0.0, leg + 1e-9, 0.1):
+            p = xy + s * d
+            if ball_visible(model, data, p, ball, ball_geom):
+                cost = s + float(np.hypot(*(ball[:2] - p)))
+                break
+        if cost is None:
+            cost = leg + UNSEEN_COST + float(np.hypot(*(ball[:2] - (xy + leg * d))))
+        costs[j] = TURN_COST * turn + cost
+    return costs
+
+
+#: The explorer's training layouts: ``seed + EXPLORER_SEEDS + i`` (training seeds, apart from the robots', the
+#: model selection's and the detector's).
+EXPLORER_SEEDS = 800_000_000
+
+
+def explorer_samples(layouts: int, seed: int, family: str = "occluded", poses: int = 4,
+                     variant: str = "simplified") -> tuple[Tensor, Tensor]:
+    """``(ranges [N, SECTORS], costs [N, SECTORS])``: range maps and the teacher's sector costs
+    (:func:`sector_ranges`, :func:`teacher_costs`) at up to ``poses`` poses of each of ``layouts`` search layouts
+    of ``family`` (layout ``i`` drawn from seed ``seed + EXPLORER_SEEDS + i``, training seeds): the start (the
+    heading after the first turn in place: 0 +- 0.2 rad) and random free places within 1.5 m of it (0.25 m from
+    every obstacle, any heading); poses that see the ball are left out (the search homes there)."""
+    check_training_seeds(seed + EXPLORER_SEEDS, layouts)
+    model = make_arena_physics(variant).model.ptr
+    data = mujoco.MjData(model)
+    data.qpos[0:3] = (-50.0, -50.0, 0.1)  # the robot out of every ray's way
+    ball_geom = model.geom("object").id
+    maps, costs = [], []
+    for i in range(layouts):
+        random = np.random.RandomState(seed + EXPLORER_SEEDS + i)
+        layout = draw_layout("search", random, family)
+        apply_layout(model, layout)
+        mujoco.mj_kinematics(model, data)
+        ball = np.array([*layout.target, OBJECT_RADIUS])
+        shapes = list(obstacle_shapes(layout).values())
+        for k in range(poses):
+            if k == 0:
+                xy, yaw = np.zeros(2), random.normal(0.0, 0.2)
+            else:
+                for _ in range(50):
+                    xy = random.uniform(-1.5, 1.5, size=2)
+                    if np.hypot(*xy) <= 1.5 and all(np.hypot(*(footprint_nearest(s, xy) - xy)) > 0.25 for s in shapes):
+                        break
+                else:
+                    continue
+                yaw = random.uniform(-math.pi, math.pi)
+            if ball_visible(model, data, xy, ball, ball_geom):
+                continue
+            ranges = sector_ranges(model, data, xy, yaw)
+            maps.append(ranges)
+            costs.append(teacher_costs(model, data, xy, yaw, ball, ball_geom, ranges))
+    return torch.as_tensor(np.array(maps), dtype=torch.float32), torch.as_tensor(np.array(costs), dtype=torch.float32)
+
+
+def mirror_sectors(x: Tensor) -> Tensor:
+    """``[..., SECTORS]`` seen in a mirror about the heading: sector ``j`` -> ``-j``."""
+    return torch.roll(torch.flip(x, dims=(-1,)), 1, dims=-1)
+
+
+def train_explorer(ranges: Tensor, costs: Tensor, hidden: Sequence[int] = (64, 64), epochs: int = 200,
+                   batch_size: int = 256, lr: float = 2e-3, temperature: float = 0.25,
+                   seed: int = 0) -> tuple[ExplorerNet, list[float]]:
+    """A fresh :class:`ExplorerNet` fitted by Adam (cosine-annealed) to the teacher's soft choice
+    ``softmax(-costs / temperature)`` by cross-entropy, on the samples and their mirror images; seeded. Returns
+    it in eval mode and each epoch's mean loss."""
+    if ranges.ndim != 2 or ranges.shape[-1] != SECTORS or costs.shape != ranges.shape:
+        raise ValueError(f"need ranges and costs [N, {SECTORS}], got {list(ranges.shape)}, {list(costs.shape)}")
+    torch.manual_seed(seed)
+    generator = torch.Generator().manual_seed(seed)
+    x = torch.cat((ranges, mirror_sectors(ranges)))
+    target = torch.softmax(-torch.cat((costs, mirror_sectors(costs))) / temperature, dim=-1)
+    net = ExplorerNet(hidden)
+    optimiser = torch.optim.Adam(net.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, epochs)
+    history = []
+    for _ in range(epochs):
+        order = torch.randperm(len(x), generator=generator)
+        losses = []
+        for k in range(0, len(order), batch_size):
+            rows = order[k:k + batch_size]
+            loss = -(target[rows] * torch.log_softmax(net(x[rows]), dim=-1)).sum(-1).mean()
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            losses.append(loss.item())
+        schedule.step()
+        history.append(float(np.mean(losses)))
+    net.eval()
+    return net, history
+
+
+def explorer_metrics(net: ExplorerNet | None, ranges: Tensor, costs: Tensor) -> dict[str, float]:
+    """On held-out samples: the mean teacher cost (m) of the sector ``net`` picks (``None``: the sector with the
+    longest range, the unlearned rule), against the best sector's and a uniformly random one's."""
+    with torch.no_grad():
+        pick = (net(ranges) if net is not None else ranges).argmax(-1)
+    chosen = costs.gather(-1, pick[:, None])[:, 0]
+    best = costs.min(-1).values
+    return {"samples": len(costs), "chosen_cost_m": float(chosen.mean()), "best_cost_m": float(best.mean()),
+            "random_cost_m": float(costs.mean()),
+            "best_pick_fraction": float((chosen <= best + 1e-6).float().mean())}
+
+
+def save_explorer(path: str | Path, net: ExplorerNet, detector: str | Path, hold_steps: int,
+                  command_low: Sequence[float], command_high: Sequence[float], locomotion: str,
+                  metrics: dict[str, Any] | None = None) -> Path:
+    """Write the explorer network and what it runs with (:func:`load_explorer`) in the weights format
+    (``meped_rl.modules.weights.save_weights``: kind "ExplorerNet", config ``hidden``; beside it the detector's
+    checkpoint path, hold steps, command box, locomotion checkpoint path), atomically."""
+    meta = behaviour_meta(hold_steps, command_low, command_high, locomotion, metrics)
+    return save_weights(path, net, EXPLORER_FORMAT_KIND, {"hidden": net.hidden}, metrics=meta.pop("metrics"),
+                        extra={"detector": str(detector), **meta})
+
+
+def load_explorer(path: str | Path) -> tuple[ExplorerNet, dict[str, Any]]:
+    """The explorer saved at ``path`` (:func:`save_explorer`), in eval mode, and its metadata (``detector`` and
+    those of ``meped_rl.behaviours.policy.read_behaviour_meta``); ``FileNotFoundError`` for a missing file,
+    ``ValueError`` naming the file and the entry for anything ``meped_rl.modules.weights.load`` refuses or a
+    missing or mistyped entry."""
+    net, payload = load(path, lambda c: ExplorerNet(c["hidden"]), EXPLORER_FORMAT_KIND, "search explorer",
+                        spec={"hidden": "sizes"})
+    meta = {"detector": entry(payload, path, "detector", str), **read_behaviour_meta(payload, path)}
+    net.eval()
+    net.requires_grad_(False)
+    return net, meta
+
+
+class ExplorerSearch(_ScriptedBehaviour):
+    """The search with learned exploration, deciding every :data:`~meped_rl.behaviours.baselines.EVERY` control
+    steps; reads ``pixels``, ``range``, ``orientation`` (the IMU's, for the heading), ``is_init``; writes
+    ``command``.
+
+    While the detector sees the ball, or within ``MEMORY`` s of a close-up sighting, it homes as the search prior
+    does (:func:`search_prior`). Otherwise it runs a cycle: **scan** -- turn in place (left) one revolution and a
+    half sector, keeping per sector of the heading the least range read (the range map, :data:`SECTORS`
+    sectors); **choose** -- ``net`` (an :class:`ExplorerNet`) picks a sector of the map, relative to the
+    heading; ``net=None`` picks the sector with the longest range (the same cycle, nothing learned);
+    **turn** toward it; **go** straight along it (holding the heading) for the map's range less ``WALK_STOP``
+    (``WALK_MIN`` .. ``WALK_MAX`` m, by the commanded speed) or until the range reads below ``WALK_STOP``; then
+    scan again. A lost ball starts a new cycle. ``meta``: the checkpoint's (command box, hold steps)."""
+
+    in_keys = ["pixels", "range", "orientation", "is_init"]
+
+    def __init__(self, num_envs: int, net: ExplorerNet | None, meta: dict[str, Any],
+                 detector: ObjectDetector | None = None) -> None:
+        super().__init__(num_envs)
+        if meta["hold_steps"] != EVERY:
+            raise ValueError(f"the behaviour was trained holding each command {meta['hold_steps']} control steps; "
+                             f"the evaluation decides every {EVERY}")
+        self.net = net
+        self.detector = detector if detector is not None else load_detector(meta["detector"])
+        self.low, self.high = check_command_box(meta["command_low"], meta["command_high"])
+        self.memory = SearchMemory(num_envs)
+        self.fresh = np.ones(num_envs, dtype=bool)
+        self.mode = np.full(num_envs, SCAN)
+        self.turned, self.last_yaw, self.reference = np.zeros(num_envs), np.zeros(num_envs), np.zeros(num_envs)
+        self.map = np.full((num_envs, SECTORS), RANGE_CAP)
+        self.target, self.leg, self.walked = np.zeros(num_envs), np.zeros(num_envs), np.zeros(num_envs)
+        self.homing = np.zeros(num_envs, dtype=bool)
+
+    def restart(self, rows: np.ndarray) -> None:
+        super().restart(rows)
+        self.fresh[rows] = True
+
+    def _scan(self, rows: np.ndarray, yaw: np.ndarray) -> None:
+        """Robots ``rows`` (a mask) start a scan at heading ``yaw``."""
+        self.mode[rows], self.turned[rows], self.reference[rows] = SCAN, 0.0, yaw[rows]
+        self.map[rows] = RANGE_CAP
+
+    def _choose(self, rows: np.ndarray, yaw: np.ndarray) -> None:
+        """Robots ``rows`` (indices) pick their sector from the map (class docstring) and start turning to it."""
+        current = np.round(np.remainder(yaw[rows] - self.reference[rows], 2 * math.pi) / SECTOR).astype(int)
+        relative = self.map[rows[:, None], (current[:, None] + np.arange(SECTORS)) % SECTORS]
+        if self.net is not None:
+            with torch.no_grad():
+                pick = self.net(torch.as_tensor(relative, dtype=torch.float32)).argmax(-1).numpy()
+        else:
+            pick = relative.argmax(-1)
+        self.target[rows] = self.reference[rows] + (current + pick) * SECTOR
+        self.leg[rows] = np.clip(relative[np.arange(len(rows)), pick] - WALK_STOP, WALK_MIN, WALK_MAX)
+        self.mode[rows] = TURN_TO
+
+    def decide(self, tensordict: TensorDictBase) -> None:
+        n = self.num_envs
+        reading = tensordict.get("range").reshape(n).numpy()
+        yaw = heading_yaw(tensordict.get("orientation").double().numpy()).reshape(n)
+        vision = self.detector.features(tensordict.get("pixels")).numpy()
+        fresh = self.fresh.copy()
+        self.memory.push(reading, vision)
+        self.memory.restart(fresh, reading, vision)
+        self.fresh[:] = False
+        history = torch.from_numpy(self.memory.vision)
+        homing = ((history[:, -1, 0] > 0.5) | close_sighting(history)).numpy()
+        self._scan(fresh | (self.homing & ~homing), yaw)  # a new episode or a lost ball: a new cycle
+        self.last_yaw[fresh] = yaw[fresh]
+        self.homing = homing
+        action = np.zeros((n, 2))
+        scanning = (self.mode == SCAN) & ~homing
+        self.turned[scanning] += np.remainder(yaw - self.last_yaw + math.pi, 2 * math.pi)[scanning] - math.pi
+        sector = np.round(np.remainder(yaw - self.reference, 2 * math.pi) / SECTOR).astype(int) % SECTORS
+        rows = np.flatnonzero(scanning)
+        self.map[rows, sector[rows]] = np.minimum(self.map[rows, sector[rows]], reading[rows])
+        action[scanning] = (-1.0, 1.0)
+        done = np.flatnonzero(scanning & (self.turned >= 2 * math.pi + SECTOR / 2))
+        if len(done):
+            self._choose(done, yaw)
+        error = np.remainder(self.target - yaw + math.pi, 2 * math.pi) - math.pi
+        turning = (self.mode == TURN_TO) & ~homing
+        arrived = turning & (np.abs(error) < TURN_DONE)
+        self.mode[arrived], self.walked[arrived] = GO, 0.0
+        action[turning & ~arrived] = np.stack((-np.ones(n), np.clip(3.0 * error, -1.0, 1.0)), -1)[turning & ~arrived]
+        going = (self.mode == GO) & ~homing
+        stop = going & ((self.walked >= self.leg) | (reading < WALK_STOP))
+        self._scan(stop, yaw)
+        going &= ~stop
+        action[going] = np.stack((np.ones(n), np.clip(2.0 * error, -1.0, 1.0)), -1)[going]
+        self.walked[going] += float(self.high[0]) * DECISION_DT
+        action[stop] = (-1.0, 1.0)
+        if homing.any():
+            pre = search_prior(history[homing], torch.zeros(int(homing.sum())), torch.full((int(homing.sum()),), 4.5))
+            action[homing] = torch.tanh(pre).numpy()
+        self.last_yaw[:] = yaw
+        self.memory.act(action.astype(np.float32))
+        self.command[:] = command_from_action(torch.as_tensor(action, dtype=torch.float32), self.low,
+                                              self.high).double().numpy()

@@ -29,6 +29,21 @@ facing +x.
   ``[cos b, sin b, d]``) is for a critic only. Success: ``d <= SUCCESS_RADIUS`` and ``|b| <=
   FACING_ANGLE`` (30 deg).
 
+**Search arena families** (:data:`ARENA_FAMILIES`, :attr:`ArenaTask.family`, :func:`set_arena_family`; the
+obstacles task has only ``open``):
+
+- ``open`` (the default): the search layout above, the pool in its own colours.
+- ``occluded``: where looking matters. The ball 1.6-2.6 m away at a bearing of 60-180 deg either side; with
+  probability :data:`OCCLUDED_FRACTION` (0.75) the 1.2 m wall ``wall_1`` stands across the line of sight, its
+  centre 45-65 % of the way to the ball and up to 0.2 m beside the line, so the ball is behind it from the
+  start (and from anywhere within ~0.5 m of it); otherwise that wall stands anywhere. Every other pool body is
+  active: ``wall_0`` and the grey-blue ``box_0``, ``box_3``, ``cylinder_2`` anywhere, and the four
+  **distractors** (:data:`DISTRACTORS`: a red box -- the ball's colour, not its shape --, a yellow box, an
+  orange and a magenta cylinder, each coloured so in every robot's model) 0.7-2.5 m from the start in a
+  uniform direction, where a colour threshold or a careless detector takes them for the ball. All clear the
+  start by 0.35 m, the ball by 0.25 m and each other. Measured (``tests/test_search_arena.py``, MuJoCo's
+  ``mj_ray`` from the head camera at the start pose): the ball is hidden in 75-80 % of 400 seeded layouts.
+
 **Collision**: any contact between the arena's geoms (walls, obstacles) and a robot geom other than a
 foot: contact sensors ``arena_contacts`` (the robot's subtree against the arena's) minus
 ``<leg>_foot_arena`` (each foot against the arena), all ``data="found"`` (the number of contacts).
@@ -105,6 +120,18 @@ BOUNDARY: tuple[tuple[float, float, float, float], ...] = (
 #: Radius (m) of the disc each pool obstacle covers in the ground plane, whatever its yaw.
 POOL_RADII = np.array([math.hypot(*size) if kind == "box" else size[0] for _, kind, size in OBSTACLE_POOL])
 START_CLEARANCE, GOAL_CLEARANCE, GAP = 0.35, 0.25, 0.05  # m
+#: The search arena families (module docstring); the first is the default.
+ARENA_FAMILIES: tuple[str, ...] = ("open", "occluded")
+OCCLUDED_FRACTION = 0.75  # of occluded-family layouts with the wall across the line of sight
+OCCLUDER = "wall_1"
+#: The occluded family's distractors: pool body -> rgba (the other bodies keep :data:`POOL_RGBA`'s colours).
+DISTRACTORS: dict[str, tuple[float, float, float, float]] = {
+    "box_1": (0.9, 0.05, 0.05, 1.0), "box_2": (0.9, 0.8, 0.1, 1.0),
+    "cylinder_0": (0.95, 0.45, 0.05, 1.0), "cylinder_1": (0.85, 0.1, 0.55, 1.0),
+}
+#: Each pool body's own colour (boxes and walls grey-blue, cylinders ochre).
+POOL_RGBA: tuple[tuple[float, float, float, float], ...] = tuple(
+    (0.35, 0.45, 0.6, 1.0) if kind == "box" else (0.6, 0.55, 0.3, 1.0) for _, kind, _ in OBSTACLE_POOL)
 _GEOM_TYPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER}
 
 
@@ -121,7 +148,7 @@ def make_arena_physics(variant: str = "simplified") -> MePedPhysics:
         body = arena.add_body(name=name, pos=[PARKED + 2 * k, PARKED, OBSTACLE_HALF_HEIGHT])
         full = [*size, OBSTACLE_HALF_HEIGHT] if kind == "box" else [size[0], OBSTACLE_HALF_HEIGHT, 0.0]
         body.add_geom(name=f"{name}_geom", type=_GEOM_TYPES[kind], size=full, contype=1, conaffinity=2,
-                      rgba=[0.35, 0.45, 0.6, 1.0] if kind == "box" else [0.6, 0.55, 0.3, 1.0])
+                      rgba=list(POOL_RGBA[k]))
     target = spec.worldbody.add_body(name="target", pos=[PARKED, -PARKED, 0.0])
     target.add_site(name="goal", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[SUCCESS_RADIUS, 0.002, 0],
                     rgba=[0.1, 0.8, 0.2, 0.6], group=5)  # group 5: not drawn by default (no camera cue)
@@ -255,11 +282,13 @@ def nearest_obstacles(layout: Layout, base_pos: np.ndarray, base_quat: np.ndarra
 @dataclass(frozen=True)
 class Layout:
     """One arena: ``obstacles [N, 3]`` (x, y, yaw) of the pool (parked ones at ``PARKED``), ``active [N]``,
-    and the ``target [2]`` (goal or ball, world xy)."""
+    the ``target [2]`` (goal or ball, world xy) and the arena ``family`` (:data:`ARENA_FAMILIES`: the pool's
+    colours)."""
 
     obstacles: np.ndarray
     active: np.ndarray
     target: np.ndarray
+    family: str = "open"
 
 
 def _place(k: int, sample, placed: list[int], xy: np.ndarray, target: np.ndarray) -> bool:
@@ -278,8 +307,55 @@ def _place(k: int, sample, placed: list[int], xy: np.ndarray, target: np.ndarray
     return False
 
 
-def draw_layout(task: str, random: np.random.RandomState) -> Layout:
-    """The layout of ``task`` drawn from ``random`` (module docstring)."""
+def check_family(task: str, family: str) -> str:
+    """``family`` if ``task`` has it (:data:`ARENA_FAMILIES` for ``search``, ``open`` for ``obstacles``), else
+    ``ValueError`` naming the valid ones."""
+    valid = ARENA_FAMILIES if task == "search" else ARENA_FAMILIES[:1]
+    if family not in valid:
+        raise ValueError(f"unknown arena family {family!r} for the {task} task; valid: {', '.join(valid)}")
+    return family
+
+
+def _draw_occluded(random: np.random.RandomState) -> Layout:
+    """An ``occluded``-family search layout drawn from ``random`` (module docstring)."""
+    n = len(OBSTACLE_POOL)
+    names = [name for name, _, _ in OBSTACLE_POOL]
+    angle = random.choice([-1.0, 1.0]) * random.uniform(math.radians(60.0), math.pi)
+    direction = np.array([math.cos(angle), math.sin(angle)])
+    target = random.uniform(1.6, 2.6) * direction
+    yaw = random.uniform(-math.pi, math.pi, size=n)
+    xy = np.zeros((n, 2))
+    placed: list[int] = []
+    wall = names.index(OCCLUDER)
+    if random.uniform() < OCCLUDED_FRACTION:  # across the line of sight, its long axis along the normal
+        normal = np.array([-direction[1], direction[0]])
+        xy[wall] = random.uniform(0.45, 0.65) * target + random.uniform(-0.2, 0.2) * normal
+        yaw[wall] = angle + math.pi / 2.0
+        placed.append(wall)
+
+    def anywhere():
+        return random.uniform(-ARENA_HALF, ARENA_HALF, size=2)
+
+    def around():
+        a = random.uniform(-math.pi, math.pi)
+        return random.uniform(0.7, 2.5) * np.array([math.cos(a), math.sin(a)])
+
+    for k in random.permutation(n):
+        k = int(k)
+        if k not in placed:
+            _place(k, around if names[k] in DISTRACTORS else anywhere, placed, xy, target)
+    active = np.zeros(n, dtype=bool)
+    active[placed] = True
+    parked = np.stack([PARKED + 2.0 * np.arange(n), np.full(n, PARKED)], axis=1)
+    obstacles = np.concatenate([np.where(active[:, None], xy, parked), yaw[:, None]], axis=1)
+    return Layout(obstacles=obstacles, active=active, target=target, family="occluded")
+
+
+def draw_layout(task: str, random: np.random.RandomState, family: str = "open") -> Layout:
+    """The layout of ``task`` in the arena ``family`` drawn from ``random`` (module docstring); the ``open``
+    family's draws are those of every earlier version."""
+    if task == "search" and check_family(task, family) == "occluded":
+        return _draw_occluded(random)
     n = len(OBSTACLE_POOL)
     xy = np.zeros((n, 2))
     if task == "obstacles":
@@ -295,7 +371,9 @@ def draw_layout(task: str, random: np.random.RandomState) -> Layout:
         chosen, near_path, normal = random.permutation(n)[:4], set(), np.zeros(2)
     else:
         raise ValueError(f"unknown arena task {task!r}; valid: obstacles, search")
+    check_family(task, family)
     placed: list[int] = []
+
     def near():
         return random.uniform(0.2, 0.8) * target + random.uniform(-0.4, 0.4) * normal
 
@@ -315,26 +393,33 @@ def draw_layout(task: str, random: np.random.RandomState) -> Layout:
 
 
 def apply_layout(model: mujoco.MjModel, layout: Layout) -> None:
-    """Move the pool bodies and the target of ``model`` (an arena model) to ``layout``."""
+    """Move the pool bodies and the target of ``model`` (an arena model) to ``layout`` and colour the pool as
+    its family does (:data:`DISTRACTORS` in the ``occluded`` family, :data:`POOL_RGBA` otherwise)."""
     for k, (name, _, _) in enumerate(OBSTACLE_POOL):
         body = model.body(name)
         x, y, yaw = layout.obstacles[k]
         body.pos[:] = (x, y, OBSTACLE_HALF_HEIGHT)
         body.quat[:] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        rgba = DISTRACTORS.get(name, POOL_RGBA[k]) if layout.family == "occluded" else POOL_RGBA[k]
+        model.geom(f"{name}_geom").rgba[:] = rgba
     model.body("target").pos[:] = (*layout.target, 0.0)
 
 
 class ArenaTask(Walk):
-    """``Walk`` in the arena of ``kind`` (``obstacles`` / ``search``): module docstring.
+    """``Walk`` in the arena of ``kind`` (``obstacles`` / ``search``) and ``family`` (:data:`ARENA_FAMILIES`):
+    module docstring.
 
     The command stays the task's (fixed ``[0, 0]`` by default): a behaviour writes it for the
-    locomotion controller. ``layout`` is the episode's :class:`Layout`."""
+    locomotion controller. ``layout`` is the episode's :class:`Layout`; ``family`` may be changed between
+    episodes (:func:`set_arena_family`)."""
 
-    def __init__(self, kind: str, config=None, random: int | np.random.RandomState | None = None) -> None:
+    def __init__(self, kind: str, config=None, random: int | np.random.RandomState | None = None,
+                 family: str = "open") -> None:
         if kind not in ("obstacles", "search"):
             raise ValueError(f"unknown arena task {kind!r}; valid: obstacles, search")
         super().__init__(config, random=random)
         self.kind = kind
+        self.family = check_family(kind, family)
         self.layout: Layout | None = None
         self._columns: tuple[int, np.ndarray] | None = None
         self._physics: MePedPhysics | None = None
@@ -347,7 +432,7 @@ class ArenaTask(Walk):
         return self.layout.target.copy()
 
     def initialize_episode(self, physics: MePedPhysics) -> None:
-        self.layout = draw_layout(self.kind, self.random)
+        self.layout = draw_layout(self.kind, self.random, self.family)
         apply_layout(physics.model.ptr, self.layout)
         self._columns = sensor_columns(physics.model.ptr)
         self._physics = physics
@@ -365,6 +450,23 @@ class ArenaTask(Walk):
         observation = super().observation_from_vector(vector)
         observation.update(self.extra_observation(self._physics))
         return observation
+
+
+def set_arena_family(env: Any, family: str, seed: int) -> None:
+    """Make every robot of the search env ``env`` (a ``make_env("search", ...)`` env, transformed or not) draw
+    its layouts from the arena ``family`` (:data:`ARENA_FAMILIES`), reseeded with ``seed`` (robot ``i``: ``seed +
+    i``, as ``make_env`` seeds) so its layouts are those of that seed from the first episode on. ``open`` leaves
+    ``env`` untouched (its draws are a fresh env's). ``ValueError`` for an unknown family or a non-search env."""
+    base = env.base_env if hasattr(env, "base_env") else env
+    task = base.robots[0].task
+    if not isinstance(task, ArenaTask) or task.kind != "search":
+        raise ValueError("set_arena_family: arena families are the search task's")
+    check_family("search", family)
+    if family == "open" and all(robot.task.family == "open" for robot in base.robots):
+        return
+    for robot in base.robots:
+        robot.task.family = family
+    env.set_seed(int(seed))
 
 
 class ArenaObservations(Transform):

@@ -13,6 +13,8 @@ resume: false             # continue from the newest complete checkpoint under t
 
 env:
   variant: simplified
+  arena_family: open      # the layouts (meped_rl.envs.arena): open | occluded (a wall hides the ball in most
+                          # layouts; distractors of other colours and shapes)
   num_envs: 8             # robots in one batched env
   seconds: 60.0           # episode time limit (s): 300 behaviour steps = one collector iteration
   hold_steps: 10          # control steps (20 ms) a command is held: 5 Hz, a camera frame at each
@@ -40,6 +42,19 @@ detector:
   batch_size: 64
   lr: 2.0e-3              # Adam, cosine-annealed to 0 over the epochs
   embedding: 32           # VisionEncoder output (spatial softmax of 32 channels -> 96 -> 32)
+
+learner: ddpg             # ddpg: the search actor below by DDPG | explorer: the exploration network (explorer
+                          # section) by supervision from a privileged teacher, no DDPG (recipes/train_search.py)
+
+explorer:
+  layouts: 4000           # training layouts of env.arena_family (seeds seed + 800 000 000 + i), range maps by mj_ray
+  validation_layouts: 400 # held-out layouts (+ 100 000) measuring its picks
+  poses: 4                # the start and up to 3 free places within 1.5 m, per layout (those seeing the ball left out)
+  hidden: [128, 128]      # ELU MLP widths: 16 sector ranges -> 16 sector logits
+  epochs: 40
+  batch_size: 256
+  lr: 2.0e-3              # Adam, cosine-annealed to 0 over the epochs
+  temperature: 0.25       # m: the teacher's soft choice softmax(-cost / temperature)
 
 actor:
   hidden: [64, 64]        # ELU MLP widths, tanh output
