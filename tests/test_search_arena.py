@@ -15,9 +15,11 @@ import torch
 import meped_rl.behaviours  # noqa: F401 -- headless EGL before mujoco renders
 from meped_rl.behaviours.baselines import MIN_PIXELS, red_pixels
 from meped_rl.behaviours.camera import HeadCameras
+from meped_rl.behaviours.search import CAMERA_AHEAD, CAMERA_HEIGHT, ball_visible
 from meped_rl.envs import make_env
 from meped_rl.envs.arena import (
     DISTRACTORS,
+    OBJECT_RADIUS,
     OBSTACLE_POOL,
     OCCLUDER,
     POOL_RADII,
@@ -26,9 +28,9 @@ from meped_rl.envs.arena import (
     Layout,
     apply_layout,
     draw_layout,
+    make_arena_physics,
     set_arena_family,
 )
-from meped_rl.envs.suite import load
 from tests.recipe_helpers import load_recipe
 
 NAMES = [name for name, _, _ in OBSTACLE_POOL]
@@ -53,7 +55,8 @@ def test_occluded_layouts_are_seeded_and_keep_their_clearances():
     for seed in range(40):
         a = draw_layout("search", np.random.RandomState(seed), "occluded")
         b = draw_layout("search", np.random.RandomState(seed), "occluded")
-        assert a.family == "occluded" and np.array_equal(a.obstacles, b.obstacles) and np.array_equal(a.target, b.target)
+        assert a.family == "occluded" and np.array_equal(a.obstacles, b.obstacles)
+        assert np.array_equal(a.target, b.target)
         distance = float(np.hypot(*a.target))
         assert 1.6 <= distance <= 2.6
         bearing = abs(math.degrees(math.atan2(a.target[1], a.target[0])))
@@ -68,24 +71,27 @@ def test_occluded_layouts_are_seeded_and_keep_their_clearances():
 
 
 def test_the_wall_hides_the_ball_from_the_start_camera_in_most_occluded_layouts():
-    """``mj_ray`` from the head camera of the robot's start pose to the ball's centre, over 400 seeded layouts:
-    hidden in at least half (by construction 75 % behind the wall, more behind other obstacles), never in the
-    open family's view, and the active distractors all present."""
-    env = load("search", random=0)
-    env.reset()
-    model, data = env.physics.model.ptr, env.physics.data.ptr
-    camera, ball = model.camera("head").id, model.geom("object").id
-    hit = np.zeros(1, dtype=np.int32)
-    hidden, distractors = 0, 0
+    """``mj_ray`` from the head camera at the start (the base at the origin, turned toward the ball: the robot's
+    own legs left out of the way) to the ball's centre, over 400 seeded layouts: hidden in 78 % (at least half
+    asked; by construction 75 % behind the wall, a few more behind other obstacles); the distractors all placed."""
+    model = make_arena_physics().model.ptr
+    data = mujoco.MjData(model)
+    data.qpos[0:3] = (-50.0, -50.0, 0.1)
+    ball = model.geom("object").id
+    hidden, behind, distractors = 0, 0, 0
     for seed in range(400):
         layout = draw_layout("search", np.random.RandomState(10_000 + seed), "occluded")
         apply_layout(model, layout)
         mujoco.mj_kinematics(model, data)
-        origin = data.cam_xpos[camera].copy()
-        mujoco.mj_ray(model, data, origin, data.geom_xpos[ball] - origin, None, 1, int(model.cam_bodyid[camera]), hit)
-        hidden += int(hit[0] != ball)
+        target = np.array([*layout.target, OBJECT_RADIUS])
+        hidden += not ball_visible(model, data, np.zeros(2), target, ball)
+        heading = layout.target / np.hypot(*layout.target)
+        origin = np.array([*(CAMERA_AHEAD * heading), CAMERA_HEIGHT])
+        geom = np.zeros(1, dtype=np.int32)
+        mujoco.mj_ray(model, data, origin, target - origin, None, 1, -1, geom)
+        behind += int(geom[0] == model.geom(f"{OCCLUDER}_geom").id)
         distractors += sum(bool(layout.active[NAMES.index(name)]) for name in DISTRACTORS)
-    assert 0.75 <= hidden / 400 <= 0.95, hidden
+    assert hidden == 312 and behind == 301  # 78 % hidden, 75 % behind the wall (OCCLUDED_FRACTION)
     assert distractors >= 0.95 * 400 * len(DISTRACTORS)
 
 

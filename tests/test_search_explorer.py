@@ -19,7 +19,6 @@ from meped_rl.behaviours.search import (
     SECTOR,
     SECTORS,
     WALK_MAX,
-    ExplorerNet,
     ExplorerSearch,
     explorer_metrics,
     explorer_samples,

@@ -42,7 +42,8 @@ obstacles task has only ``open``):
   orange and a magenta cylinder, each coloured so in every robot's model) 0.7-2.5 m from the start in a
   uniform direction, where a colour threshold or a careless detector takes them for the ball. All clear the
   start by 0.35 m, the ball by 0.25 m and each other. Measured (``tests/test_search_arena.py``, MuJoCo's
-  ``mj_ray`` from the head camera at the start pose): the ball is hidden in 75-80 % of 400 seeded layouts.
+  ``mj_ray`` from the head camera at the start, turned toward the ball): the ball is hidden in 312 of 400
+  seeded layouts (78 %), 301 of them behind the wall.
 
 **Collision**: any contact between the arena's geoms (walls, obstacles) and a robot geom other than a
 foot: contact sensors ``arena_contacts`` (the robot's subtree against the arena's) minus
