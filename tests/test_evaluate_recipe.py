@@ -159,3 +159,17 @@ def test_bad_config_exits_2_naming_the_key(override, message, capsys):
                           "/nonexistent"])
     assert code == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_standing_cell_stands_behind_the_stance_gate_and_bad_gate_settings_are_refused(tmp_path):
+    torch.manual_seed(0)
+    actor = make_dnn_cpg_actor(make_env("walk", num_envs=1), num_oscillators=4)
+    checkpoint = export_actor(tmp_path / "actor.pt", actor)
+    over = [*TINY, "tasks=[walk]", "policies=[ddpg]", f"ddpg_checkpoint={checkpoint}", "speeds=[0.0]",
+            "yaw_rates=[0.0]", "heading_hold.enabled=[true]", "seconds=2.0", "settle=1.0"]
+    gated = grid.run_evaluation(grid.load_evaluate_config(CONFIG, over), tmp_path / "on")
+    free = grid.run_evaluation(grid.load_evaluate_config(CONFIG, [*over, "stance.enabled=false"]), tmp_path / "off")
+    assert abs(gated[0]["forward_speed"]) < 1e-3 and abs(gated[0]["yaw_rate"]) < 5e-3  # m/s, rad/s
+    assert abs(free[0]["forward_speed"]) > abs(gated[0]["forward_speed"])  # the network alone does not stand
+    with pytest.raises(grid.ConfigError, match="stance.blend_time"):
+        grid.load_evaluate_config(CONFIG, [*over, "stance.blend_time=0.0"])

@@ -15,7 +15,7 @@ at every schedule position and steering value of the library are bilinearly inte
 0.875, and the search simply finds the turn elsewhere; the straight trot at 1.0 is the library's fastest,
 0.24 m/s) in the metric ``(dv / 0.05 m/s)^2 + (dw / 0.25 rad/s)^2``. A command with
 ``|v| < STAND_SPEED`` and ``|yaw_rate| < STAND_YAW_RATE`` (about half of the slowest trot's speed and of
-the smallest steered yaw rate) stands: hip and knee amplitudes 0.
+the smallest steered yaw rate; ``meped_rl.command_limits``) stands: hip and knee amplitudes 0.
 
 **Smooth changes.** Each robot keeps a phase accumulator ``phi`` in [0, 1) (``phi += dt / T``, so a
 period change never jumps the phase) and its current gait ``(position, steer, amplitude)`` slews toward
@@ -38,6 +38,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
+from meped_rl.command_limits import STAND_SPEED, STAND_YAW_RATE
 from meped_rl.gaits.dataset import gait_schedule
 from meped_rl.gaits.drive import TROT_OFFSETS, drive_function, steering_hip_scale
 from meped_rl.gaits.library import SCHEDULES, load_gait_library
@@ -47,8 +48,6 @@ MAX_POSITION = 1.0  # the fastest trot position used (see the module docstring)
 FINE_POSITIONS = 57  # interpolation grid: positions 0 .. MAX_POSITION
 FINE_STEERS = 81  # steering values -1 .. 1
 METRIC = (0.05, 0.25)  # (m/s, rad/s): the scale of a speed and a yaw-rate error in the nearest-gait search
-STAND_SPEED = 0.012  # m/s
-STAND_YAW_RATE = 0.05  # rad/s
 #: per second: schedule position, steering, amplitude (a full stop-to-walk ramp takes 0.5 s, about a period)
 SLEW_RATES = (1.0, 4.0, 2.0)
 

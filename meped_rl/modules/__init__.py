@@ -30,6 +30,7 @@ from meped_rl.modules.hopf import (
 )
 from meped_rl.modules.keys import MOTION_STATE_DIM, MOTION_STATE_KEYS, ROBOT_STATE_DIM, ROBOT_STATE_KEYS
 from meped_rl.modules.speed_loop import SpeedEstimator, SpeedLoop, load_speed_estimator
+from meped_rl.modules.stance import StanceGate
 
 __all__ = [
     "ACTIVATIONS",
@@ -51,6 +52,7 @@ __all__ = [
     "SimpleDNNCPGConfig",
     "SpeedEstimator",
     "SpeedLoop",
+    "StanceGate",
     "VisionEncoder",
     "hopf_euler_step",
     "hopf_exact_step",
@@ -64,7 +66,8 @@ _LAZY: dict[str, str] = {
     **dict.fromkeys(("DNNCPGActor", "make_dnn_cpg_actor", "env_specs", "INPUT_SCALES", "STATE_KEY", "OMEGA_KEY",
                      "MU_KEY", "LOOKAHEAD_KEY", "HeadingHoldModule", "HeadingHoldPolicy", "with_heading_hold",
                      "HOLD_STATE_KEY", "HOLD_COMMAND_KEY", "SpeedLoopModule", "SpeedLoopActionRecord",
-                     "SpeedLoopPolicy", "with_speed_loop", "SPEED_COMMAND_KEY"), "meped_rl.modules.actor"),
+                     "SpeedLoopPolicy", "with_speed_loop", "SPEED_COMMAND_KEY", "StanceGateModule",
+                     "StancePolicy", "with_stance", "STANCE_BLEND_KEY"), "meped_rl.modules.actor"),
     **dict.fromkeys(("RecurrentCritic", "MLPCritic", "CriticModule", "GRU", "make_critic",
                      "make_action_history_transform", "default_state_keys", "CRITIC_KINDS", "HISTORY_KEY",
                      "VALUE_KEY"), "meped_rl.modules.critic"),

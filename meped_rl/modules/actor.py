@@ -2,7 +2,10 @@
 
 :class:`HeadingHoldPolicy` (:func:`with_heading_hold`) puts the heading hold of
 :mod:`meped_rl.modules.heading_hold` in front of the actor: the actor then reads the loop's command
-``("heading_hold", "command")`` instead of the env's ``command``.
+``("heading_hold", "command")`` instead of the env's ``command``. :func:`with_speed_loop` adds the speed loop of
+:mod:`meped_rl.modules.speed_loop` in front of the hold, and :func:`with_stance` the stance gate of
+:mod:`meped_rl.modules.stance` after the actor of any of them (a standing command blends the targets into the
+stand pose).
 
 Recurrent-state contract (the one TorchRL's ``LSTMModule`` follows):
 
@@ -46,6 +49,7 @@ from meped_rl.modules.dnn_cpg import DNNCPG
 from meped_rl.modules.heading_hold import HeadingHold
 from meped_rl.modules.keys import DEFAULT_MOTION_KEYS, DEFAULT_ROBOT_STATE_KEYS
 from meped_rl.modules.speed_loop import STEP_FEATURES, advance, step_features
+from meped_rl.modules.stance import StanceGate
 
 STATE_KEY: tuple[str, str] = ("cpg", "z")
 OMEGA_KEY: tuple[str, str] = ("cpg", "omega")
@@ -61,6 +65,8 @@ SPEED_GAIN_KEY: tuple[str, str] = ("speed_loop", "gain")
 SPEED_LAST_COMMAND_KEY: tuple[str, str] = ("speed_loop", "last_command")
 SPEED_LAST_ACTION_KEY: tuple[str, str] = ("speed_loop", "last_action")
 SPEED_ACTION_BEFORE_KEY: tuple[str, str] = ("speed_loop", "action_before")
+#: The stance gate's blend (:class:`StanceGateModule`).
+STANCE_BLEND_KEY: tuple[str, str] = ("stance", "blend")
 
 
 class DNNCPGActor(TensorDictModuleBase):
@@ -454,3 +460,61 @@ def with_speed_loop(core: DNNCPG, estimator: nn.Module, loop: nn.Module, hold: H
     modules += [DNNCPGActor(core, motion_keys=[motion_key], **actor_kwargs),
                 SpeedLoopActionRecord(core.action_dim, command_key=motion_key)]
     return SpeedLoopPolicy(*modules)
+
+
+class StanceGateModule(TensorDictModuleBase):
+    """TensorDict wrapper of :class:`~meped_rl.modules.stance.StanceGate`, after the DNN-CPG actor: reads the env's
+    ``command`` (what was asked, not what a heading hold or speed loop made of it), ``action``, the lookahead when
+    the actor wrote one, ``("stance", "blend")`` and ``is_init`` (where set, the blend restarts at
+    :meth:`~meped_rl.modules.stance.StanceGate.initial_state`); overwrites ``action`` (and the lookahead) with the
+    gated targets and writes ``("next", "stance", "blend")``."""
+
+    def __init__(self, gate: StanceGate, command_key: NestedKey = "command", action_key: NestedKey = "action") -> None:
+        super().__init__()
+        self.gate = gate
+        self.in_keys = [command_key, action_key, STANCE_BLEND_KEY, "is_init"]
+        self.out_keys = [action_key, ("next", *STANCE_BLEND_KEY)]
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """Primer registering ``("stance", "blend")`` ``(1,)`` float32 with the env (zeros at reset)."""
+        return TensorDictPrimer({STANCE_BLEND_KEY: Unbounded(shape=(1,), dtype=torch.float32)}, expand_specs=True)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        command_key, action_key = self.in_keys[:2]
+        batch = tuple(tensordict.batch_size)
+        command = tensordict.get(command_key).to(torch.float32)
+        first = self.gate.initial_state(command)
+        blend = tensordict.get(STANCE_BLEND_KEY, None)
+        is_init = tensordict.get("is_init", None)
+        if blend is None:
+            if is_init is None or not bool(is_init.all()):
+                raise KeyError(f"StanceGateModule needs the state {STANCE_BLEND_KEY!r} on every step after the first "
+                               "(is_init True); append the policy's make_tensordict_primer() to the env")
+            blend = first
+        elif is_init is not None:
+            blend = torch.where(is_init.reshape(*batch, 1), first, blend.to(torch.float32))
+        lookahead = tensordict.get(LOOKAHEAD_KEY, None)
+        action, blend, lookahead = self.gate(command, tensordict.get(action_key), blend, lookahead)
+        tensordict.set(action_key, action)
+        if lookahead is not None:
+            tensordict.set(LOOKAHEAD_KEY, lookahead)
+        tensordict.set(("next", *STANCE_BLEND_KEY), blend)
+        return tensordict
+
+
+class StancePolicy(HeadingHoldPolicy):
+    """A DNN-CPG policy with a :class:`StanceGateModule` right after its actor; :meth:`make_tensordict_primer`
+    registers every state."""
+
+
+def with_stance(policy: TensorDictModuleBase, gate: StanceGate) -> StancePolicy:
+    """``policy`` (a :class:`DNNCPGActor`, or a sequence holding one: :class:`HeadingHoldPolicy`,
+    :class:`SpeedLoopPolicy`) with the stance gate right after its actor, so that what follows the actor (the speed
+    loop's record of the targets sent) sees the gated targets."""
+    modules = list(policy.module) if isinstance(policy, TensorDictSequential) else [policy]
+    actors = [i for i, module in enumerate(modules) if isinstance(module, DNNCPGActor)]
+    if len(actors) != 1:
+        raise TypeError(f"with_stance needs a policy with one DNNCPGActor, got {type(policy).__name__} with "
+                        f"{len(actors)}")
+    modules.insert(actors[0] + 1, StanceGateModule(gate, action_key=modules[actors[0]].action_key))
+    return StancePolicy(*modules)

@@ -3,7 +3,8 @@
 
 Policies (:data:`POLICIES`): ``scripted`` (the gait controller of :mod:`meped_rl.gaits.controller` on the measured
 gait library, open loop only), ``pretrained``, ``calibrated`` and ``ddpg`` (DNN-CPG checkpoints named by the keys
-of :data:`CHECKPOINT_KEYS`), each DNN-CPG open loop and/or behind the heading hold (``heading_hold.enabled``).
+of :data:`CHECKPOINT_KEYS`), each DNN-CPG open loop and/or behind the heading hold (``heading_hold.enabled``), and
+through the stance gate with ``stance.enabled`` (it changes only commands that stand: none of the default cells).
 Cells (:func:`grid_commands`): every speed of ``speeds`` x every yaw rate of ``yaw_rates``, plus with ``fastest``
 one cell per yaw rate at the fastest supported speed. All episodes of all cells of one policy x task x variant x
 randomisation group run as robots of batched envs of at most ``max_robots`` robots (:func:`evaluate_group`):
@@ -41,6 +42,7 @@ from meped_rl.envs.seeds import EVALUATION_SEEDS
 from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.gaits.library import load_gait_library
 from meped_rl.modules.speed_loop import SpeedLoop, load_speed_estimator
+from meped_rl.modules.stance import StanceGate
 from meped_rl.training.config import (
     Config,
     ConfigError,
@@ -108,6 +110,9 @@ SCHEMA: dict[str, Any] = {
                    "checkpoint": Field(str, nullable=True, help="recipes/train_speed_estimator.py's estimator.pt"),
                    "tau": Field(float, gt=0.0, high=100.0), "gain_range": Field(list, item=float, min_length=2),
                    "v_floor": Field(float, gt=0.0, high=1.0), "v_min": Field(float, low=0.0, high=1.0)},
+    "stance": {"enabled": Field(bool, help="each DNN-CPG policy behind the stance gate (stands at a standing "
+                                "command)"),
+               "blend_time": Field(float, gt=0.0, high=10.0, help="s from the gait to the stand pose and back")},
     "episodes": Field(int, low=1, high=1024),
     "seconds": Field(float, gt=0.0),
     "settle": Field(float, low=0.0, help="seconds after the start left out of the tracking figures"),
@@ -234,7 +239,9 @@ def make_policy(name: str, cfg: Config, variant: str, num_envs: int, hold: bool 
                 speed: bool = False) -> tuple[Any, Any]:
     """(policy module, primer factory or None) of ``name`` for ``num_envs`` robots of ``variant``; with ``hold``
     the DNN-CPG behind the heading hold of ``cfg.heading_hold``'s gains; with ``speed`` also behind the speed loop
-    of ``cfg.speed_loop`` in front of the hold (:func:`meped_rl.modules.actor.with_speed_loop`)."""
+    of ``cfg.speed_loop`` in front of the hold (:func:`meped_rl.modules.actor.with_speed_loop`); with
+    ``cfg.stance.enabled`` the DNN-CPG's targets go through the stance gate (:func:`meped_rl.modules.actor.with_stance`;
+    the scripted controller stands on its own)."""
     if name == "scripted":
         if hold:
             raise ValueError("the scripted gait controller has no heading hold (it reads the env's command)")
@@ -257,11 +264,15 @@ def make_policy(name: str, cfg: Config, variant: str, num_envs: int, hold: bool 
             policy = with_speed_loop(core, estimator, speed_loop_settings(cfg), hold_loop)
         else:
             policy = with_heading_hold(core, hold_loop)
-        return policy, policy.make_tensordict_primer
-    probe = make_env("walk", variant, num_envs=1, time_limit=0.1, command={"fixed": (0.0, 0.0)})
-    actor = make_dnn_cpg_actor(probe, core=core)
-    probe.close()
-    return actor, actor.make_tensordict_primer
+    else:
+        probe = make_env("walk", variant, num_envs=1, time_limit=0.1, command={"fixed": (0.0, 0.0)})
+        policy = make_dnn_cpg_actor(probe, core=core)
+        probe.close()
+    if cfg.stance.enabled:
+        from meped_rl.modules.actor import with_stance
+
+        policy = with_stance(policy, StanceGate(CONTROL_TIMESTEP, cfg.stance.blend_time, action_dim=core.action_dim))
+    return policy, policy.make_tensordict_primer
 
 
 def rollout(name: str, cfg: Config, task: str, variant: str, randomized: bool, commands: list[tuple[float, float]],

@@ -38,6 +38,9 @@ speed_loop:                # meped_rl.modules.speed_loop: a learned IMU speed es
   gain_range: [0.75, 1.25] # the gain's clip (x the commanded speed)
   v_floor: 0.06            # m/s, the smallest speed the relative error is divided by
   v_min: 0.02              # m/s, slower commands leave the gain as it is
+stance:                    # meped_rl.modules.stance: a standing command (|v| < 0.012 m/s, |w| < 0.05 rad/s) holds the
+  enabled: true            # stand pose; each DNN-CPG policy's targets blend into it (the scripted controller stands
+  blend_time: 0.5          # on its own); s from the gait to the stand pose and back
 episodes: 20               # per cell
 seconds: 8.0               # per episode
 settle: 2.0                # s left out of the speed, yaw-rate and COT figures (the start from the zero pose; the
