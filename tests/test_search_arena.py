@@ -123,6 +123,28 @@ def test_the_occluded_familys_colours_and_the_colour_detectors_lure():
     env.close()
 
 
+def test_each_robot_is_rendered_in_its_own_familys_colours():
+    """Robot 0 in an occluded layout, robot 1 in an open one, the red box 1 m ahead of both: only robot 0's camera
+    shows it red (the renderer takes each robot's geom colours)."""
+    env = make_env("search", num_envs=2, seed=3)
+    set_arena_family(env, ["occluded", "open"], 3)
+    cameras = HeadCameras(env)
+    zero = env.reset().set("action", torch.zeros(2, *env.action_spec.shape[1:]))
+    obstacles = np.tile([100.0, 100.0, 0.0], (len(OBSTACLE_POOL), 1))
+    active = np.zeros(len(OBSTACLE_POOL), dtype=bool)
+    k = NAMES.index("box_1")
+    obstacles[k], active[k] = (1.0, 0.0, 0.0), True
+    for robot, family in zip(env.base_env.robots, ("occluded", "open"), strict=True):
+        apply_layout(robot.physics.model.ptr, Layout(obstacles, active, np.array([-2.0, 0.0]), family))
+    env.step(zero)
+    count, _, _ = red_pixels(cameras.render())
+    assert count[0] >= MIN_PIXELS and count[1] == 0
+    with pytest.raises(ValueError, match="1 families for 2 robots"):
+        set_arena_family(env, ["occluded"], 3)
+    cameras.close()
+    env.close()
+
+
 def test_set_arena_family_refuses_other_tasks_and_unknown_families():
     env = make_env("search", num_envs=2, seed=5)
     with pytest.raises(ValueError, match="unknown arena family 'walls'.*open, occluded"):

@@ -13,7 +13,9 @@ OV7670 does not antialias. ``benchmarks/camera_throughput.py`` measures it.
 MuJoCo's default option drew them as yellow bars over the lower middle third of the view (a ball straight
 ahead beyond ~0.5 m was hidden) -- a camera on the robot sees the world, not the simulator's markers.
 One ``mujoco.Renderer`` serves every robot: the arena models share their structure and assets, and
-the scene is built from each robot's own ``MjData`` (copied out of the env's ``mujoco.batch.Batch``).
+the scene is built from each robot's own ``MjData`` (copied out of the env's ``mujoco.batch.Batch``) and its
+own geom colours (an arena family colours its distractors in its robots' models; the renderer keeps a copy of
+the first robot's model and takes each robot's ``geom_rgba`` into it).
 
 :meth:`HeadCameras.project` tells, for the state of the last :meth:`~HeadCameras.render`, where a geom's
 centre falls in each robot's image (the pinhole model of MuJoCo's camera: ``cam_xpos``, ``cam_xmat``,
@@ -24,6 +26,8 @@ tests.
 """
 
 from __future__ import annotations
+
+import copy
 
 import mujoco
 import numpy as np
@@ -39,14 +43,12 @@ class HeadCameras:
 
     def __init__(self, env: EnvBase, size: tuple[int, int] = CAMERA_SIZE) -> None:
         self.base = env.base_env if isinstance(env, TransformedEnv) else env
-        model = self.base.robots[0].physics.model.ptr
+        model = copy.copy(self.base.robots[0].physics.model.ptr)  # the renderer's own: each robot's colours
+        self._models = [robot.physics.model.ptr for robot in self.base.robots]
         self.size = (int(size[0]), int(size[1]))
-        samples = model.vis.quality.offsamples
         model.vis.quality.offsamples = 0  # read when the renderer's GL context is made (module docstring)
-        try:
-            self.renderer = mujoco.Renderer(model, *self.size)
-        finally:
-            model.vis.quality.offsamples = samples
+        self.renderer = mujoco.Renderer(model, *self.size)
+        self._rgba = model.geom_rgba
         self._data = [mujoco.MjData(robot.physics.model.ptr) for robot in self.base.robots]
         self._option = mujoco.MjvOption()
         self._option.sitegroup[:] = 0  # no markers (module docstring)
@@ -56,6 +58,7 @@ class HeadCameras:
         frames = []
         for i, data in enumerate(self._data):
             self.base.batch.get_data(i, data)
+            self._rgba[:] = self._models[i].geom_rgba
             self.renderer.update_scene(data, camera=CAMERA_NAME, scene_option=self._option)
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0

@@ -420,15 +420,15 @@ class SearchEnv(BehaviourLayerEnv):
     """Behaviour steps of the ``search`` task over the frozen locomotion DNN-CPG, with the camera (module
     docstring): ``meped_rl.behaviours.env.BehaviourLayerEnv`` on a :class:`CameraSensor` of ``detector``,
     collisions paid per behaviour step in contact, in the search arena ``family``
-    (``meped_rl.envs.arena.ARENA_FAMILIES``). The other arguments are ``BehaviourLayerEnv``'s (the training
-    seeds checked unless ``training=False``)."""
+    (``meped_rl.envs.arena.ARENA_FAMILIES``, or one per robot). The other arguments are ``BehaviourLayerEnv``'s
+    (the training seeds checked unless ``training=False``)."""
 
     def __init__(self, locomotion: str | Path | nn.Module, detector: ObjectDetector | None = None,
                  num_envs: int = 1, seed: int = 0, variant: str = "simplified", hold_steps: int = HOLD_STEPS,
                  time_limit: float = BEHAVIOUR_TIME_LIMIT, command_low: Sequence[float] = COMMAND_LOW,
                  command_high: Sequence[float] = COMMAND_HIGH,
                  weights: RewardWeights | Mapping[str, float] | None = None, collision_ends_episode: bool = False,
-                 threads: int = 1, training: bool = True, family: str = "open") -> None:
+                 threads: int = 1, training: bool = True, family: str | Sequence[str] = "open") -> None:
         super().__init__(CameraSensor(detector), locomotion, num_envs, seed, variant, hold_steps, time_limit,
                          command_low, command_high, weights, collision_ends_episode, threads, training,
                          collision_onsets=False)
@@ -456,11 +456,15 @@ def collect_frames(locomotion: str | Path | nn.Module, num_envs: int, steps: int
     **[choose] The collecting behaviour**: half the robots home on the ball's true bearing (privileged:
     frames of the ball at every distance and bearing in view, walking as the search does) with an
     exploration noise of 0.5 in action units; the other half act uniformly at random (frames without the
-    ball, turning and near obstacles)."""
-    env = SearchEnv(locomotion, None, num_envs=num_envs, seed=seed, variant=variant, time_limit=time_limit,
-                    family=family)
-    generator = torch.Generator().manual_seed(seed)
+    ball, turning and near obstacles). **[choose]** The homing half walks ``open`` layouts whatever ``family``:
+    behind an ``occluded`` family's wall the true bearing leads into the wall, and the held-out recall of a
+    detector fitted on ``occluded`` frames alone was 0.27 (74 frames with the ball of 960); the random half walks
+    ``family``'s layouts (its walls and distractors)."""
     homing = torch.arange(num_envs) % 2 == 0
+    families = ["open" if home else family for home in homing.tolist()]
+    env = SearchEnv(locomotion, None, num_envs=num_envs, seed=seed, variant=variant, time_limit=time_limit,
+                    family=families)
+    generator = torch.Generator().manual_seed(seed)
     td = env.reset()
     frames, labels, lures = [], [], []
     for _ in range(steps):

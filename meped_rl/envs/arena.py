@@ -82,6 +82,7 @@ from __future__ import annotations
 
 import collections
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -453,20 +454,25 @@ class ArenaTask(Walk):
         return observation
 
 
-def set_arena_family(env: Any, family: str, seed: int) -> None:
-    """Make every robot of the search env ``env`` (a ``make_env("search", ...)`` env, transformed or not) draw
-    its layouts from the arena ``family`` (:data:`ARENA_FAMILIES`), reseeded with ``seed`` (robot ``i``: ``seed +
-    i``, as ``make_env`` seeds) so its layouts are those of that seed from the first episode on. ``open`` leaves
-    ``env`` untouched (its draws are a fresh env's). ``ValueError`` for an unknown family or a non-search env."""
+def set_arena_family(env: Any, family: str | Sequence[str], seed: int) -> None:
+    """Make the robots of the search env ``env`` (a ``make_env("search", ...)`` env, transformed or not) draw
+    their layouts from the arena ``family`` (:data:`ARENA_FAMILIES`; or one family per robot), reseeded with
+    ``seed`` (robot ``i``: ``seed + i``, as ``make_env`` seeds) so their layouts are those of that seed from the
+    first episode on. All ``open`` leaves ``env`` untouched (its draws are a fresh env's). ``ValueError`` for an
+    unknown family, a family list of another length or a non-search env."""
     base = env.base_env if hasattr(env, "base_env") else env
     task = base.robots[0].task
     if not isinstance(task, ArenaTask) or task.kind != "search":
         raise ValueError("set_arena_family: arena families are the search task's")
-    check_family("search", family)
-    if family == "open" and all(robot.task.family == "open" for robot in base.robots):
+    families = [family] * len(base.robots) if isinstance(family, str) else list(family)
+    if len(families) != len(base.robots):
+        raise ValueError(f"set_arena_family: {len(families)} families for {len(base.robots)} robots")
+    for name in families:
+        check_family("search", name)
+    if all(name == robot.task.family == "open" for name, robot in zip(families, base.robots, strict=True)):
         return
-    for robot in base.robots:
-        robot.task.family = family
+    for name, robot in zip(families, base.robots, strict=True):
+        robot.task.family = name
     env.set_seed(int(seed))
 
 
