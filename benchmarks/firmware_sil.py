@@ -140,9 +140,11 @@ def main() -> None:
             from meped_rl.envs import make_env
             from meped_rl.envs.command import CommandConfig
             from meped_rl.export.c.publish import export_c
+            from meped_rl.export.pipeline import DeployTarget
 
             command = CommandConfig(forward_range=tuple(LIMITS[0]), yaw_rate_range=tuple(LIMITS[1]), envelope=True)
-            export = export_c(core, tmp, lambda: make_env("walk", variant="simplified", seed=0, command=command))
+            export = export_c(core, tmp, lambda: make_env("walk", variant="simplified", seed=0, command=command),
+                              target=DeployTarget.of_variant("simplified", command))
         with sil.SketchSim(export, Path(tmp) / "sil", int(core.motion_dim), sensors) as sim:
             env = make_eval_env(spec)
             td_sil, log = sil.walk(sim, env, steps, layout, LIMITS)

@@ -194,6 +194,35 @@ def test_a_three_number_command_follows_the_core(tmp_path):
     assert np.abs(ours - _torch_actions(core, obs, cmd)).max() < TOL_RAD
 
 
+def test_the_joint_terms_prepared_between_steps_give_the_same_targets_to_the_bit(tmp_path):
+    # The firmware computes the next step's terms of the robot's own joint fields between steps
+    # (dnn_cpg_prepare, the first robot layer split by columns: render.split_own); a step after it gives the
+    # targets of a step without it, count for count, and one whose observation's joint fields differ from those
+    # prepared (a restart zeroes joint_pos_delta) computes them itself: the same targets again.
+    _need_cc()
+    core = _core()
+    obs, cmd = _inputs(60)
+    d = _export(core, tmp_path, obs, cmd)
+    assert "#define DNN_CPG_OWN_DIM 16 " in (d / render.MODEL_HEADER).read_text()
+    plain, prepared, stale = (host.load_host_policy(d) for _ in range(3))
+    rng = np.random.default_rng(5)
+    for o, c in zip(obs, cmd, strict=True):
+        want = plain.step_q(o, c)
+        prepared.prepare(o)
+        other = o.copy()
+        other[rng.integers(0, 16)] += 0.01
+        stale.prepare(other)
+        np.testing.assert_array_equal(prepared.step_q(o, c), want)
+        np.testing.assert_array_equal(stale.step_q(o, c), want)
+    head, rest = render.split_own(quantize.QLayer(np.ones((4, 5), np.int64), None, np.zeros(4, np.int64), "ELU", 8,
+                                                  8), 2)  # fmt: skip
+    assert (head.w.shape, head.act, head.b, rest.w.shape, rest.act) == ((4, 2), "RAW", None, (4, 3), "ELU")
+    with pytest.raises(ValueError, match=r"own must lie in 1..2 \(the layer.s columns\), got 3"):
+        render.split_own(rest, 3)
+    assert render.own_dim(OBS_LAYOUT) == 16 and render.own_dim(OBS_LAYOUT[2:]) == 0
+    assert render.own_dim(OBS_LAYOUT[:2]) == 0  # nothing left for the host's frame: no split
+
+
 def test_header_offsets_follow_the_observation_layout(tmp_path):
     core = _core()
     obs, cmd = _inputs(10)

@@ -235,9 +235,10 @@ def _motion_core(out_dir: Path, m: int = 4, command_limits: np.ndarray | None = 
 
     class Motion(ctypes.Structure):
         _fields_ = [("buf", ctypes.c_uint8 * P.motion_frame_len(m, k)), ("len", ctypes.c_uint8),
-                    ("state", ctypes.c_uint8), ("fresh", ctypes.c_uint8), ("last_seq", ctypes.c_uint16),
-                    ("last_accept_ms", ctypes.c_uint32), ("watchdog_ms", ctypes.c_uint32),
-                    ("last_step_ms", ctypes.c_uint32), ("lo", ctypes.c_int16 * 8), ("hi", ctypes.c_int16 * 8),
+                    ("state", ctypes.c_uint8), ("fresh", ctypes.c_uint8), ("pending", ctypes.c_uint8),
+                    ("last_seq", ctypes.c_uint16), ("last_accept_ms", ctypes.c_uint32),
+                    ("watchdog_ms", ctypes.c_uint32), ("last_step_ms", ctypes.c_uint32), ("crc", ctypes.c_uint32),
+                    ("lo", ctypes.c_int16 * 8), ("hi", ctypes.c_int16 * 8),
                     ("target", ctypes.c_int16 * 8), ("prev_target", ctypes.c_int16 * 8),
                     ("command", ctypes.c_float * m), ("sensors", ctypes.c_float * k),
                     ("accepted", ctypes.c_uint32), ("stale", ctypes.c_uint32), ("discarded", ctypes.c_uint32),
@@ -281,7 +282,7 @@ def test_motion_core_matches_the_python_model(motion):
     obs = (ctypes.c_float * 26)()
     t, seq, steps, states = 0, 100, 0, set()
     for _ in range(2500):
-        t += int(rng.choice([1, 7, 20, 20, 21, 150, 250]))
+        t += int(rng.choice([1, 7, 14, 15, 20, 20, 21, 25, 150, 250]))
         seq = (seq + int(rng.choice([1, 1, 1, 0, -2, 3]))) % 65536
         data = P.encode_motion(seq, rng.normal(size=m), rng.normal(size=k))
         kind = rng.integers(0, 8)
@@ -308,6 +309,7 @@ def test_motion_core_matches_the_python_model(motion):
         assert list(c.target) == model.targets_q.tolist()
         assert (c.accepted, c.stale, c.restarts, c.steps) == (model.accepted, model.stale, model.restarts, model.steps)
         assert c.discarded + c.len == model.parser.discarded + model.parser.pending
+        assert (bool(c.pending), bool(c.fresh)) == (model.pending, model.fresh)
         states.add(int(model.state))
     assert states == {1, 2} and steps > 100 and model.restarts > 1 and model.stale > 0
 

@@ -49,10 +49,11 @@ def _frame(seq: int, values: list[float]) -> bytes:
 
 
 def test_the_sketch_walks_in_the_loop_as_its_model_and_the_host_build_specify(built):
-    # One second of MuJoCo walking with a command change, the sketch driving: every frame acked, a step every
-    # 20 ms of the AVR's clock, every step's targets those of MotionFirmwareModel (the link's specification)
-    # with the host build of the same C export fed the same frames, the servo pulses those targets, and every
-    # loop() iteration that ran a step (serial parsing, the step, the PWM write, interrupts) inside one period.
+    # One second of MuJoCo walking with a command change, the sketch driving: every frame acked, a step on every
+    # frame (the host's, every 20 ms of the AVR's clock), every step's targets those of MotionFirmwareModel (the
+    # link's specification) with the host build of the same C export fed the same frames, the servo pulses those
+    # targets, and every loop() iteration that ran a step (serial parsing, the step, the PWM write, interrupts)
+    # inside one period.
     from meped_rl.assets import actuator_ranges
     from meped_rl.bridge.firmware_model import MotionFirmwareModel
     from meped_rl.export.c.host import load_host_policy
@@ -68,7 +69,8 @@ def test_the_sketch_walks_in_the_loop_as_its_model_and_the_host_build_specify(bu
     assert [a.seq for a in acks] == log.frame_seq[: len(acks)] and len(acks) >= 49
     assert acks[0].status == P.AckStatus.RESYNC and all(a.status == P.AckStatus.ACCEPTED for a in acks[1:])
     it = log.step_iterations()
-    assert len(it) >= 48 and np.all(np.diff(it[:, 0]) > 0.9 * sil.PERIOD_CYCLES)
+    gaps_ms = np.diff(it[:, 0]) / 16000
+    assert len(it) >= 48 and gaps_ms.min() > 14.0 and np.all(np.abs(gaps_ms[1:] - 20.0) < 1.5)  # paced by the frames
     assert np.all(it[:, 1] - it[:, 0] < sil.PERIOD_CYCLES), (it[:, 1] - it[:, 0]).max()
     # the specification replayed: each step ran on the last frame whose ack had gone out before it
     model = MotionFirmwareModel(actuator_ranges("meped"), layout, motion_dim=2, command_limits=LIMITS)

@@ -318,7 +318,7 @@ def _motion(seq, cmd=(1.0, 0.0, 0.05, 0.0), sen=None):
     return P.encode_motion(seq, cmd, np.arange(10, dtype=float) if sen is None else sen)
 
 
-def test_motion_model_steps_at_the_period_and_builds_the_observation():
+def test_motion_model_steps_on_the_hosts_frames_and_builds_the_observation():
     from meped_rl.bridge.firmware_model import MotionFirmwareModel
 
     m = MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4)
@@ -332,18 +332,21 @@ def test_motion_model_steps_at_the_period_and_builds_the_observation():
     assert np.array_equal(obs[16:], np.arange(10, dtype=np.float32))  # the host's readings, in layout order
     first = np.array([1000, -2000, 0, 0, 0, 0, 0, 30000], dtype=np.int16)  # the last one beyond the range
     assert m.apply(first, 3) == 1 << 7
-    assert not m.step_due(22) and m.step_due(23)  # then every 20 ms
+    assert not m.step_due(27) and m.step_due(28)  # no frame since: 25 ms after the last step
+    m.feed(_motion(6), 10)
+    assert not m.step_due(17) and m.step_due(18)  # a frame since: at once, but not before 15 ms after the last step
     obs = m.observation()
     np.testing.assert_allclose(obs[:8], m.targets, atol=1e-7)
     np.testing.assert_allclose(obs[8:16], m.targets, atol=1e-7)  # change since the previous step (from 0)
     m.apply(first // 2, 23)
+    assert not m.pending and not m.step_due(47) and m.step_due(48)
     moved = (m.targets_q.astype(int) - m.prev_targets_q) / P.ANGLE_SCALE  # the clamped targets' change
     assert moved[0] == -0.05 and moved[7] == 0.0
     np.testing.assert_allclose(m.observation()[8:16], moved, atol=1e-6)
     # A stale frame changes nothing; a newer one replaces the command and sensors.
     m.feed(_motion(4, cmd=(1.0, 0.0, 0.09, 0.0)), 30)
-    assert m.command[2] == np.float32(0.05)
-    m.feed(_motion(6, cmd=(1.0, 0.0, 0.09, 0.0)), 31)
+    assert m.command[2] == np.float32(0.05) and not m.pending  # a stale frame does not pace a step
+    m.feed(_motion(8, cmd=(1.0, 0.0, 0.09, 0.0)), 31)
     assert m.command[2] == np.float32(0.09)
 
 
@@ -351,6 +354,9 @@ def test_motion_model_holds_after_the_watchdog_and_restarts_the_policy():
     from meped_rl.bridge.firmware_model import MotionFirmwareModel
 
     m = MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4)
+    for bad in ((0, 25), (16, 15), (15.0, 25), (True, 25)):
+        with pytest.raises(ValueError, match="step_min_ms and step_max_ms"):
+            MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4, step_min_ms=bad[0], step_max_ms=bad[1])
     m.feed(_motion(1), 0)
     m.apply(np.full(8, 500, np.int16), 0)
     m.tick(200)

@@ -437,6 +437,11 @@ static void run_qlayer(const dnn_qlayer_t *desc, const int32_t *bias_add, const 
         for (uint8_t i = 0; i < L.rows; ++i) {
             y[i] = activate((int32_t)dnn_cpg_layer_acc[i], DNN_PGM_I8(fp++), DNN_ACT_TANH, 0);
         }
+    } else if (bias_add) {
+        for (uint8_t i = 0; i < L.rows; ++i) {
+            y[i] = activate((int32_t)(dnn_cpg_layer_acc[i] + (uint32_t)bias_add[i]), DNN_PGM_I8(fp++), L.act,
+                            L.out_frac);
+        }
     } else {
         for (uint8_t i = 0; i < L.rows; ++i) {
             y[i] = activate((int32_t)dnn_cpg_layer_acc[i], DNN_PGM_I8(fp++), L.act, L.out_frac);
@@ -648,6 +653,29 @@ static void oscillators(dnn_cpg_t *s) {
     MARK(2);
 }
 
+#if DNN_CPG_OWN_DIM > 0
+/* The first robot layer's terms of obs[0 .. DNN_CPG_OWN_DIM - 1] (ROBOT0_OWN, no bias) into s->own_acc; the rest of
+ * the layer (DNN_CPG_ROBOT[0]: the other columns, the bias, the activation) adds them as its bias. */
+static void own_terms(dnn_cpg_t *s, const float *obs) {
+    for (uint8_t j = 0; j < DNN_CPG_OWN_DIM; ++j) {
+        buf_a[j] = float_to_q(obs[j], DNN_PGM_FLOAT(DNN_CPG_ROBOT_IN_MULT + j));
+    }
+    raw_acc(&DNN_CPG_ROBOT0_OWN, buf_a);
+    memcpy(s->own_acc, dnn_cpg_layer_acc, sizeof(s->own_acc));
+    memcpy(s->own_obs, obs, sizeof(s->own_obs));
+    s->prepared = 1;
+}
+#endif
+
+void dnn_cpg_prepare(dnn_cpg_t *s, const float *obs) {
+#if DNN_CPG_OWN_DIM > 0
+    own_terms(s, obs);
+#else
+    (void)s;
+    (void)obs;
+#endif
+}
+
 void dnn_cpg_step(dnn_cpg_t *s, const float *obs, int16_t *target_q) {
     if (!s->have_cmd) { /* no command given: none to run on */
         memset(target_q, 0, DNN_CPG_ACTION_DIM * sizeof(int16_t));
@@ -661,12 +689,26 @@ void dnn_cpg_step(dnn_cpg_t *s, const float *obs, int16_t *target_q) {
     oscillators(s);
     MARK(3);
     /* Robot-state encoder; its last layer gives the robot embedding. */
+#if DNN_CPG_OWN_DIM > 0
+    if (!s->prepared || memcmp(s->own_obs, obs, sizeof(s->own_obs)) != 0) {
+        own_terms(s, obs);
+    }
+    s->prepared = 0;
+    for (uint8_t j = DNN_CPG_OWN_DIM; j < DNN_CPG_OBS_DIM; ++j) {
+        buf_a[j - DNN_CPG_OWN_DIM] = float_to_q(obs[j], DNN_PGM_FLOAT(DNN_CPG_ROBOT_IN_MULT + j));
+    }
+    MARK(4);
+    run_qlayer(DNN_CPG_ROBOT, s->own_acc, buf_a, buf_b, NULL);
+    int16_t *x = buf_b, *y = buf_a;
+    for (uint8_t l = 1; l < DNN_CPG_N_ROBOT_LAYERS; ++l) {
+#else
     for (uint8_t j = 0; j < DNN_CPG_OBS_DIM; ++j) {
         buf_a[j] = float_to_q(obs[j], DNN_PGM_FLOAT(DNN_CPG_ROBOT_IN_MULT + j));
     }
     MARK(4);
     int16_t *x = buf_a, *y = buf_b;
     for (uint8_t l = 0; l < DNN_CPG_N_ROBOT_LAYERS; ++l) {
+#endif
         run_qlayer(DNN_CPG_ROBOT + l, NULL, x, y, NULL);
         int16_t *t = x;
         x = y;

@@ -44,6 +44,12 @@ typedef struct {
     float radius;
     uint32_t phase;
     uint8_t have_cmd, started;
+#if DNN_CPG_OWN_DIM > 0
+    /* the first robot layer's terms of the observation's leading DNN_CPG_OWN_DIM values (dnn_cpg_prepare) */
+    uint8_t prepared;
+    float own_obs[DNN_CPG_OWN_DIM];
+    int32_t own_acc[DNN_CPG_OWN_ROWS4];
+#endif
 } dnn_cpg_t;
 
 /* Restart the oscillators (an episode start: the next step starts on the cycle at phase 0). */
@@ -56,6 +62,11 @@ uint8_t dnn_cpg_set_command(dnn_cpg_t *s, const float *cmd);
  * targets in 1e-4 rad (DNN_CPG_ACTION_DIM values). Call dnn_cpg_set_command first (without a
  * command the targets are 0). */
 void dnn_cpg_step(dnn_cpg_t *s, const float *obs, int16_t *target_q);
+/* Ahead of the next step: the first robot layer's terms of the observation's leading DNN_CPG_OWN_DIM values (the
+ * robot's own joint fields, known before the host's frame; only obs[0 .. DNN_CPG_OWN_DIM - 1] is read). The next
+ * dnn_cpg_step uses them when its observation begins with the same values (byte for byte) and computes them
+ * itself otherwise: its targets are the same either way, to the bit. Nothing to do when DNN_CPG_OWN_DIM is 0. */
+void dnn_cpg_prepare(dnn_cpg_t *s, const float *obs);
 /* The command in effect (DNN_CPG_MOTION_DIM values): the one the next step runs on. */
 void dnn_cpg_command_in_effect(const dnn_cpg_t *s, float *cmd);
 /* What the table gave for it: out[0] = omega0 (rad/s), out[1] = mu, out[2 + j] = the motion embedding's

@@ -2,10 +2,11 @@
  *
  * The host streams motion frames over USB serial (115200 baud): the policy's motion command and its
  * IMU readings (orientation, angular velocity, linear acceleration: the observation fields the Mega
- * lacks, meped_rl.bridge.protocol.encode_motion). Every 20 ms the Mega runs the exported DNN-CPG
- * (dnn_cpg.c, model header from recipes/export.py formats=[c]) on them and on its own joint targets
+ * lacks, meped_rl.bridge.protocol.encode_motion), one every 20 ms. On each frame the Mega runs the exported
+ * DNN-CPG (dnn_cpg.c, model header from recipes/export.py formats=[c]) on them and on its own joint targets
  * (the SG90s give no position feedback: joint_pos is the last target, joint_pos_delta its change
- * over the step) and drives the eight servos. Each valid frame is acknowledged; when none is
+ * over the step) and drives the eight servos: the host's frames pace the steps (motion_core.h: at least
+ * 15 ms apart, 25 ms after the last step when no frame came). Each valid frame is acknowledged; when none is
  * accepted for 200 ms the watchdog holds the servos at their last targets and stops the policy;
  * the next newer frame restarts it (oscillators from their initial state). Before the first frame
  * the servo outputs stay off.
@@ -14,7 +15,8 @@
  * motion_core.c implements and is tested against; a frame with values the policy must not see (not
  * finite, beyond MOTION_VALUE_MAX, a command outside the export's ranges) is dropped unanswered. A new
  * command is encoded from the export's motion table in dnn_cpg_set_command and the step that follows
- * runs on it. Measured in simavr: the policy (benchmarks/firmware_sim.py) and this whole sketch, serial
+ * runs on it. Between steps the loop computes the next step's terms of the Mega's own joint fields
+ * (dnn_cpg_prepare), so a frame's step does less; the targets are the same to the bit. Measured in simavr: the policy (benchmarks/firmware_sim.py) and this whole sketch, serial
  * link and PWM included (benchmarks/firmware_sil.py).
  * Build: `make MODEL_DIR=<export folder>` here (Debian: gcc-avr avr-libc arduino-core-avr arduino-mk).
  */
@@ -27,8 +29,22 @@
 #include "servo_config.h"
 #include "servo_pwm.h"
 
+/* Byte times (at 115200 baud, 87 us) the preparation between steps takes, with margin (about 32 000 cycles, 2 ms,
+ * in simavr): it is left to the step when fewer bytes of a frame are still to come. */
+#define PREPARE_BYTES 26
+
 static motion_t link_state;
 static dnn_cpg_t policy;
+static float obs[DNN_CPG_OBS_DIM]; /* the next step's observation; its joint fields filled between steps */
+/* what obs's joint fields and the policy's prepared terms are for: the step count and whether the next step
+ * restarts the policy */
+static uint32_t prepared_steps = 0xFFFFFFFFUL;
+static uint8_t prepared_restart;
+
+/* Whether obs's joint fields and the prepared terms are the next step's. */
+static uint8_t prepared(void) {
+    return link_state.steps == prepared_steps && motion_restart_next(&link_state) == prepared_restart;
+}
 
 void setup() {
     servo_pwm_setup();
@@ -39,8 +55,9 @@ void setup() {
 
 void loop() {
     uint8_t ack[BRIDGE_ACK_LEN];
-    while (Serial.available() > 0) {
-        uint8_t n = motion_feed(&link_state, (uint8_t)Serial.read(), millis(), ack);
+    int c;
+    while ((c = Serial.read()) >= 0) { /* -1: nothing received (one call a byte, not two with available()) */
+        uint8_t n = motion_feed(&link_state, (uint8_t)c, millis(), ack);
         if (n > 0) {
             Serial.write(ack, n);
         }
@@ -48,15 +65,25 @@ void loop() {
     uint32_t now = millis();
     motion_tick(&link_state, now);
     if (motion_step_due(&link_state, now)) {
-        float obs[DNN_CPG_OBS_DIM];
         int16_t target[DNN_CPG_ACTION_DIM];
         if (link_state.fresh) {
             dnn_cpg_reset(&policy);
         }
         dnn_cpg_set_command(&policy, link_state.command);
-        motion_observation(&link_state, obs);
+        if (prepared()) {
+            motion_sensors(&link_state, obs);
+        } else {
+            motion_observation(&link_state, obs);
+        }
         dnn_cpg_step(&policy, obs, target);
         motion_apply(&link_state, target, now);
         servo_pwm_write(link_state.target);
+    } else if (!prepared() && (link_state.len == 0 || MOTION_FRAME_LEN - link_state.len > PREPARE_BYTES)) {
+        /* between steps, when it ends before the frame being received does: the next step's joint fields (the
+         * Mega's targets) and the policy's terms of them */
+        motion_observation(&link_state, obs);
+        dnn_cpg_prepare(&policy, obs);
+        prepared_steps = link_state.steps;
+        prepared_restart = motion_restart_next(&link_state);
     }
 }

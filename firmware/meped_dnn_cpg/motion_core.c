@@ -91,6 +91,7 @@ static uint8_t on_frame(motion_t *m, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN
         m->fresh = 1;
         m->restarts++;
     }
+    m->pending = 1;
     m->last_seq = seq;
     m->last_accept_ms = now_ms;
     m->state = BRIDGE_RUN;
@@ -99,7 +100,8 @@ static uint8_t on_frame(motion_t *m, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN
 }
 
 /* Drop the start byte and resume at the next start byte; again while the byte after it is not the
- * version byte (the joint-target bridge's resynchronisation, bridge_core.c). */
+ * version byte (the joint-target bridge's resynchronisation, bridge_core.c). The CRC register is then
+ * computed again over what is kept. */
 static void drop_start(motion_t *m) {
     do {
         uint8_t i = 1;
@@ -110,12 +112,23 @@ static void drop_start(motion_t *m) {
         m->len = (uint8_t)(m->len - i);
         memmove(m->buf, m->buf + i, m->len);
     } while (m->len >= 2 && m->buf[1] != BRIDGE_PROTOCOL_VERSION);
+    m->crc = BRIDGE_CRC32_INIT;
+    for (uint8_t i = 1; i < m->len && i < MOTION_FRAME_LEN - 4; ++i) {
+        m->crc = bridge_crc32_step(m->crc, m->buf[i]);
+    }
 }
 
+/* The CRC is taken byte by byte as the frame comes in, so the byte that completes a frame costs no more than the
+ * others (a whole frame's CRC at its end costs about 3000 cycles). */
 uint8_t motion_feed(motion_t *m, uint8_t byte, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN]) {
-    if (m->len == 0 && byte != MOTION_START) {
-        m->discarded++;
-        return 0;
+    if (m->len == 0) {
+        if (byte != MOTION_START) {
+            m->discarded++;
+            return 0;
+        }
+        m->crc = BRIDGE_CRC32_INIT;
+    } else if (m->len < MOTION_FRAME_LEN - 4) {
+        m->crc = bridge_crc32_step(m->crc, byte);
     }
     m->buf[m->len++] = byte;
     if (m->len == 2 && m->buf[1] != BRIDGE_PROTOCOL_VERSION) {
@@ -127,7 +140,7 @@ uint8_t motion_feed(motion_t *m, uint8_t byte, uint32_t now_ms, uint8_t ack[BRID
     }
     const uint8_t *c = m->buf + MOTION_FRAME_LEN - 4;
     uint32_t crc = (uint32_t)c[0] | ((uint32_t)c[1] << 8) | ((uint32_t)c[2] << 16) | ((uint32_t)c[3] << 24);
-    if (crc == bridge_crc32(m->buf + 1, MOTION_FRAME_LEN - 5)) {
+    if (crc == ~m->crc) {
         uint8_t n = on_frame(m, now_ms, ack);
         m->len = 0;
         return n;
@@ -137,15 +150,26 @@ uint8_t motion_feed(motion_t *m, uint8_t byte, uint32_t now_ms, uint8_t ack[BRID
 }
 
 uint8_t motion_step_due(const motion_t *m, uint32_t now_ms) {
-    return m->state == BRIDGE_RUN && (m->fresh || (uint32_t)(now_ms - m->last_step_ms) >= MOTION_PERIOD_MS);
+    if (m->state != BRIDGE_RUN) {
+        return 0;
+    }
+    uint32_t since = now_ms - m->last_step_ms;
+    return m->fresh || (m->pending && since >= MOTION_STEP_MIN_MS) || since >= MOTION_STEP_MAX_MS;
 }
 
+uint8_t motion_restart_next(const motion_t *m) { return m->fresh || m->state != BRIDGE_RUN; }
+
 void motion_observation(const motion_t *m, float *obs) {
+    uint8_t restart = motion_restart_next(m);
     for (uint8_t j = 0; j < BRIDGE_N_JOINTS; ++j) { /* counts times 1e-4 (a float divide costs 4 multiplies) */
         float now = (float)m->target[j] * 1e-4f;
         obs[DNN_CPG_JOINT_POS_AT + j] = now;
-        obs[DNN_CPG_JOINT_DELTA_AT + j] = m->fresh ? 0.0f : now - (float)m->prev_target[j] * 1e-4f;
+        obs[DNN_CPG_JOINT_DELTA_AT + j] = restart ? 0.0f : now - (float)m->prev_target[j] * 1e-4f;
     }
+    motion_sensors(m, obs);
+}
+
+void motion_sensors(const motion_t *m, float *obs) {
     for (uint8_t k = 0; k < DNN_CPG_SENSOR_DIM; ++k) {
         obs[SENSOR_OBS_INDEX[k]] = m->sensors[k];
     }
@@ -167,6 +191,7 @@ uint8_t motion_apply(motion_t *m, const int16_t target[BRIDGE_N_JOINTS], uint32_
     }
     m->last_step_ms = now_ms;
     m->fresh = 0;
+    m->pending = 0;
     m->steps++;
     return mask;
 }

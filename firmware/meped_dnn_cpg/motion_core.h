@@ -26,7 +26,12 @@ extern "C" {
 
 #define MOTION_START 0xA6
 #define MOTION_FRAME_LEN (4 + 4 * (DNN_CPG_MOTION_DIM + DNN_CPG_SENSOR_DIM) + 4)
-#define MOTION_PERIOD_MS 20UL /* the control period: the policy steps every 20 ms */
+/* The step schedule: the host's frames pace the policy (it sends one every control period, 20 ms). A step is due
+ * at a (re)start; when a frame was accepted since the last step and MOTION_STEP_MIN_MS have passed since it (the
+ * frame's step follows it at once, whatever the phase of the Mega's clock against the host's); and
+ * MOTION_STEP_MAX_MS after the last step when no frame came (on the last frame's values, until the watchdog). */
+#define MOTION_STEP_MIN_MS 15UL
+#define MOTION_STEP_MAX_MS 25UL
 /* A frame's values must be finite and within +-MOTION_VALUE_MAX (meped_rl.bridge.protocol.MOTION_VALUE_MAX), its
  * command values within the export's command ranges (DNN_CPG_CMD_LOW_INIT / DNN_CPG_CMD_HIGH_INIT, when the
  * export records them); a frame that breaks this is dropped as a corrupt one is (no ack, counted in rejected). */
@@ -36,9 +41,11 @@ typedef struct {
     uint8_t buf[MOTION_FRAME_LEN]; /* frame being received */
     uint8_t len;
     uint8_t state; /* enum bridge_state */
-    uint8_t fresh; /* a (re)start: the next step restarts the policy, joint change 0 */
+    uint8_t fresh;   /* a (re)start: the next step restarts the policy, joint change 0 */
+    uint8_t pending; /* a frame was accepted since the last step */
     uint16_t last_seq;
     uint32_t last_accept_ms, watchdog_ms, last_step_ms;
+    uint32_t crc; /* the CRC-32 register over buf[1 .. len - 1] (the frame's CRC field excluded) */
     int16_t lo[BRIDGE_N_JOINTS], hi[BRIDGE_N_JOINTS];                /* joint ranges, 1e-4 rad */
     int16_t target[BRIDGE_N_JOINTS], prev_target[BRIDGE_N_JOINTS];   /* servo targets, 1e-4 rad */
     float command[DNN_CPG_MOTION_DIM], sensors[DNN_CPG_SENSOR_DIM]; /* from the last accepted frame */
@@ -51,10 +58,17 @@ void motion_init(motion_t *m, const int16_t lo[BRIDGE_N_JOINTS], const int16_t h
 uint8_t motion_feed(motion_t *m, uint8_t byte, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN]);
 /* Watchdog: RUN -> HOLD when no frame was accepted for watchdog_ms. */
 void motion_tick(motion_t *m, uint32_t now_ms);
-/* Whether the policy steps now: RUN, and a (re)start or MOTION_PERIOD_MS since the last step. */
+/* Whether the policy steps now: RUN, and a (re)start, a frame accepted since the last step and MOTION_STEP_MIN_MS
+ * since it, or MOTION_STEP_MAX_MS since it. */
 uint8_t motion_step_due(const motion_t *m, uint32_t now_ms);
-/* The observation vector (DNN_CPG_OBS_DIM) of the step that is due. */
+/* Whether the next step restarts the policy: a RESYNC frame came since the last step, or no step can run before
+ * one does (BOOT, HOLD). */
+uint8_t motion_restart_next(const motion_t *m);
+/* The observation vector (DNN_CPG_OBS_DIM) of the next step: joint_pos the targets, joint_pos_delta their change
+ * over the last step (0 when the next step restarts the policy), the sensors of the last accepted frame. */
 void motion_observation(const motion_t *m, float *obs);
+/* Only the sensor fields of that observation (the last accepted frame's), into an obs that has the rest. */
+void motion_sensors(const motion_t *m, float *obs);
 /* The step's targets become the servo targets, clamped; returns the clamp mask. */
 uint8_t motion_apply(motion_t *m, const int16_t target[BRIDGE_N_JOINTS], uint32_t now_ms);
 uint16_t motion_sizeof(void);

@@ -41,6 +41,10 @@ typedef struct {
 } bridge_t;
 
 uint32_t bridge_crc32(const uint8_t *data, uint8_t n);
+/* The CRC-32 byte by byte: the register starts at BRIDGE_CRC32_INIT, takes each byte with bridge_crc32_step, and
+ * its complement is bridge_crc32's value. */
+#define BRIDGE_CRC32_INIT 0xFFFFFFFFUL
+uint32_t bridge_crc32_step(uint32_t crc, uint8_t byte);
 void bridge_init(bridge_t *b, const int16_t lo[BRIDGE_N_JOINTS], const int16_t hi[BRIDGE_N_JOINTS],
                  uint32_t watchdog_ms);
 /* Feed one received byte at time now_ms. Returns the number of bytes written to ack (0 or

@@ -41,17 +41,26 @@ static void servo_pwm_setup(void) {
     PORTL &= (uint8_t)~(_BV(PL3) | _BV(PL4));
 }
 
-static uint16_t servo_pulse_us(uint8_t j, int16_t angle_q) {
-    int32_t us = SERVO_CENTER_US[j] + (int32_t)SERVO_SIGN[j] * (int32_t)angle_q * SERVO_US_PER_RAD / 10000L;
-    if (us < SERVO_MIN_US) us = SERVO_MIN_US;
-    if (us > SERVO_MAX_US) us = SERVO_MAX_US;
-    return (uint16_t)us;
+/* SERVO_US_PER_RAD as 0.5 us timer ticks per 1e-4 rad count, times 2^16 and rounded (8349 for 637 us/rad): a
+ * 16 x 16-bit product a joint instead of a 32-bit division (about 700 cycles on the AVR). */
+#define SERVO_TICKS_PER_COUNT_Q16 ((int16_t)((2L * SERVO_US_PER_RAD * 65536L + 5000L) / 10000L))
+
+/* The pulse width in 0.5 us ticks (the timers' OCR unit) for a joint target (1e-4 rad), to the nearest tick. */
+static uint16_t servo_pulse_ticks(uint8_t j, int16_t angle_q) {
+    int32_t p = (int32_t)angle_q * SERVO_TICKS_PER_COUNT_Q16;
+    if (SERVO_SIGN[j] < 0) {
+        p = -p;
+    }
+    int32_t ticks = 2L * SERVO_CENTER_US[j] + ((p + 32768L) >> 16);
+    if (ticks < 2L * SERVO_MIN_US) ticks = 2L * SERVO_MIN_US;
+    if (ticks > 2L * SERVO_MAX_US) ticks = 2L * SERVO_MAX_US;
+    return (uint16_t)ticks;
 }
 
 /* Set the eight pulse widths from joint targets (1e-4 rad) and, the first time, connect the outputs. */
 static void servo_pwm_write(const int16_t *target) {
     for (uint8_t j = 0; j < 8; ++j) {
-        *SERVO_PWM_OCR[j] = (uint16_t)(servo_pulse_us(j, target[j]) * 2U);
+        *SERVO_PWM_OCR[j] = servo_pulse_ticks(j, target[j]);
     }
     if (!servo_pwm_outputs_on) {
         TCCR3A |= _BV(COM3A1) | _BV(COM3B1) | _BV(COM3C1);

@@ -61,6 +61,8 @@ from meped_rl.bridge.protocol import (
 )
 
 WATCHDOG_MS = 200
+STEP_MIN_MS = 15  # the DNN-CPG firmware's step schedule (motion_core.h: MOTION_STEP_MIN_MS, MOTION_STEP_MAX_MS)
+STEP_MAX_MS = 25
 _U32 = 0xFFFFFFFF
 
 
@@ -158,8 +160,11 @@ class MotionFirmwareModel(FirmwareModel):
     - an accepted frame's command and sensors become the policy's inputs (ack clamp mask 0);
     - a RESYNC (the first frame after boot or after a hold) restarts the policy: ``restarts`` counts
       them, the oscillators start again and ``joint_pos_delta`` is 0 at the first step;
-    - in RUN, a policy step is due (``step_due``) at the first ``tick`` after a (re)start and then
-      every ``period_ms``; the step reads ``observation()`` (``joint_pos`` = the current targets,
+    - in RUN, the host's frames pace the policy: a step is due (``step_due``) at the first ``tick`` after a
+      (re)start; when a frame was accepted since the last step and ``step_min_ms`` have passed since that step
+      (a frame's step follows it at once when the host sends one every control period, whatever the phase of
+      the two clocks); and ``step_max_ms`` after the last step when no frame came (on the last frame's values,
+      until the watchdog holds). The step reads ``observation()`` (``joint_pos`` = the current targets,
       ``joint_pos_delta`` = their change over the last step, the other fields from the last frame, in
       the policy's observation layout) and its targets go through ``apply`` (clamped to the ranges);
     - in HOLD no step runs: the servos keep the last targets, as with the joint-target bridge. Before
@@ -175,23 +180,27 @@ class MotionFirmwareModel(FirmwareModel):
         ranges: joint ranges ``[8, 2]`` (rad) compiled into the firmware.
         obs_layout: the policy's observation layout (with ``joint_pos`` and ``joint_pos_delta``).
         motion_dim: the command's width M.
-        watchdog_ms, period_ms: the watchdog and the control period (ms).
+        watchdog_ms: the watchdog (ms).
+        step_min_ms, step_max_ms: the step schedule's bounds (ms; ``motion_core.h``'s ``MOTION_STEP_MIN_MS`` and
+            ``MOTION_STEP_MAX_MS``: a quarter of the 20 ms control period either side of it).
         command_limits: ``[M, 2]`` low and high of each command value, the export's command ranges
             (``dnn_cpg_model.h``: ``DNN_CPG_CMD_LOW_INIT`` / ``DNN_CPG_CMD_HIGH_INIT``); None: each
             value within +-``MOTION_VALUE_MAX``.
     """
 
     def __init__(self, ranges: np.ndarray, obs_layout: list[dict], motion_dim: int,
-                 watchdog_ms: int = WATCHDOG_MS, period_ms: int = 20,
+                 watchdog_ms: int = WATCHDOG_MS, step_min_ms: int = STEP_MIN_MS, step_max_ms: int = STEP_MAX_MS,
                  command_limits: np.ndarray | None = None) -> None:  # fmt: skip
         super().__init__(ranges, watchdog_ms)
-        if period_ms <= 0:
-            raise ValueError(f"period_ms must be positive, got {period_ms}")
+        if not (_is_int(step_min_ms) and _is_int(step_max_ms) and 0 < step_min_ms <= step_max_ms):
+            raise ValueError(f"step_min_ms and step_max_ms must be integers (ms) with 0 < step_min_ms <= step_max_ms, "
+                             f"got {step_min_ms!r}, {step_max_ms!r}")
         names = [f["name"] for f in obs_layout]
         missing = [n for n in MEGA_FIELDS if n not in names]
         if missing:
             raise ValueError(f"the observation layout lacks {missing}: the Mega computes them from its targets")
-        self.obs_layout, self.motion_dim, self.period_ms = obs_layout, int(motion_dim), int(period_ms)
+        self.obs_layout, self.motion_dim = obs_layout, int(motion_dim)
+        self.step_min_ms, self.step_max_ms = int(step_min_ms), int(step_max_ms)
         self.sensor_dim = sum(int(f["size"]) for f in sensor_layout(obs_layout))
         self.sensor_names = [f["name"] if int(f["size"]) == 1 else f"{f['name']}[{i}]"
                              for f in sensor_layout(obs_layout) for i in range(int(f["size"]))]  # fmt: skip
@@ -204,6 +213,7 @@ class MotionFirmwareModel(FirmwareModel):
         self.prev_targets_q = self.targets_q.copy()
         self.last_step_ms = 0
         self.fresh = False  # a (re)start happened: the next step restarts the policy
+        self.pending = False  # a frame was accepted since the last step
         self.restarts = 0
         self.steps = 0
 
@@ -217,23 +227,33 @@ class MotionFirmwareModel(FirmwareModel):
         status = self._sequence(frame.seq, now_ms)
         if status != AckStatus.STALE:
             self.command, self.sensors = frame.command, frame.sensors
+            self.pending = True
             if status == AckStatus.RESYNC:
                 self.fresh = True
                 self.restarts += 1
         return encode_ack(frame.seq, status, 0, self.last_seq)
 
     def step_due(self, now_ms: int) -> bool:
-        """Whether the policy steps now (call after ``tick``): RUN, and a (re)start or a period elapsed."""
-        now_ms &= _U32
-        return self.state == BridgeState.RUN and (self.fresh or ((now_ms - self.last_step_ms) & _U32)
-                                                   >= self.period_ms)  # fmt: skip
+        """Whether the policy steps now (call after ``tick``): RUN, and a (re)start, a frame accepted since the last
+        step and ``step_min_ms`` since it, or ``step_max_ms`` since it."""
+        if self.state != BridgeState.RUN:
+            return False
+        since = ((now_ms & _U32) - self.last_step_ms) & _U32
+        return self.fresh or (self.pending and since >= self.step_min_ms) or since >= self.step_max_ms
+
+    @property
+    def restart_next(self) -> bool:
+        """Whether the next step restarts the policy: a RESYNC frame came since the last step, or no step can run
+        before one does (BOOT, HOLD)."""
+        return self.fresh or self.state != BridgeState.RUN
 
     def observation(self) -> np.ndarray:
-        """The policy's observation vector (float32, layout order) for the step that is due."""
+        """The policy's observation vector (float32, layout order) for the next step: ``joint_pos_delta`` is 0
+        when it restarts the policy (:attr:`restart_next`)."""
         # float32 counts times float32 1e-4, as motion_core.c computes them (a multiply: the AVR divides 4x slower)
         scale = np.float32(1.0 / ANGLE_SCALE)
         joint = self.targets_q.astype(np.float32) * scale
-        delta = np.zeros_like(joint) if self.fresh else joint - self.prev_targets_q.astype(np.float32) * scale
+        delta = np.zeros_like(joint) if self.restart_next else joint - self.prev_targets_q.astype(np.float32) * scale
         parts, k = [], 0
         for f in self.obs_layout:
             n = int(f["size"])
@@ -252,5 +272,6 @@ class MotionFirmwareModel(FirmwareModel):
         self.targets_q, mask = clamp_fixed(np.asarray(targets_q), self.ranges_q)
         self.last_step_ms = now_ms & _U32
         self.fresh = False
+        self.pending = False
         self.steps += 1
         return mask

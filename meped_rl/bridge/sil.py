@@ -64,7 +64,7 @@ def sil_missing() -> str | None:
 
 #: The functions whose entry :class:`SketchSim` records in every ``loop()`` iteration that ran a step (the first
 #: two mark it: dnn_cpg_step entered), in the order of ``Window.steps``' columns after start and end.
-PROBES: tuple[str, ...] = ("dnn_cpg_set_command", "dnn_cpg_step", "motion_observation", "motion_apply")
+PROBES: tuple[str, ...] = ("dnn_cpg_set_command", "dnn_cpg_step", "motion_sensors", "motion_apply")
 
 
 @dataclass
@@ -123,11 +123,12 @@ def _motion_layout(motion_dim: int, sensor_dim: int) -> tuple[str, list[tuple[st
     from meped_rl.bridge.protocol import motion_frame_len
 
     n = motion_frame_len(motion_dim, sensor_dim)
-    fields = [("buf", n), ("len", 1), ("state", 1), ("fresh", 1), ("last_seq", 1), ("last_accept_ms", 1),
-              ("watchdog_ms", 1), ("last_step_ms", 1), ("lo", 8), ("hi", 8), ("target", 8), ("prev_target", 8),
+    fields = [("buf", n), ("len", 1), ("state", 1), ("fresh", 1), ("pending", 1), ("last_seq", 1),
+              ("last_accept_ms", 1), ("watchdog_ms", 1), ("last_step_ms", 1), ("crc", 1), ("lo", 8), ("hi", 8),
+              ("target", 8), ("prev_target", 8),
               ("command", motion_dim), ("sensors", sensor_dim), ("accepted", 1), ("stale", 1), ("discarded", 1),
               ("restarts", 1), ("steps", 1), ("rejected", 1)]  # fmt: skip
-    fmt = f"<{n}sBBBHIII8h8h8h8h{motion_dim}f{sensor_dim}fIIIIII"
+    fmt = f"<{n}sBBBBHIIII8h8h8h8h{motion_dim}f{sensor_dim}fIIIIII"
     return fmt, fields
 
 

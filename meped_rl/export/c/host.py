@@ -120,6 +120,16 @@ class HostPolicy:
         self.lib.dnn_cpg_step(self._state, self._obs, self._out)
         return np.frombuffer(self._out, dtype=np.int16).copy()
 
+    def prepare(self, obs: np.ndarray) -> None:
+        """What the firmware does between steps (``dnn_cpg_prepare``): the next step's terms of the observation's
+        leading joint fields (``DNN_CPG_OWN_DIM`` values: the robot's own, known before the host's frame). The next
+        :meth:`step_q` uses them when its observation begins with the same values and computes them itself
+        otherwise: its targets are the same either way. ``obs`` is checked as :meth:`step_q`'s is."""
+        obs, _ = self.check_inputs(obs, np.zeros(self.cmd_dim) if self.command_limits is None
+                                   else self.command_limits[:, 0])  # fmt: skip
+        self._obs[:] = obs.tolist()
+        self.lib.dnn_cpg_prepare(self._state, self._obs)
+
     def command_in_effect(self) -> np.ndarray:
         """The command the last step ran on (float32)."""
         self.lib.dnn_cpg_command_in_effect(self._state, self._effect)
