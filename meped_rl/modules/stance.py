@@ -4,9 +4,10 @@
 Why: the DNN-CPG has no rest state. Its Hopf oscillators run on a limit cycle of radius sqrt(mu) > 0 for every
 command (SPEC §2: a Hopf oscillator stops only for mu <= 0, outside the motion encoder's range), so at the command
 [0, 0] the complex MLP has to cancel the harmonics with the motion embedding alone, and it does so only
-approximately: the calibrated network keeps stepping there with 0.026 rad RMS of joint-target motion, creeps
-4-5 mm/s forward and turns up to 0.01 rad/s (docs/RESULTS.md "Standing at a zero command"). The scripted gait
-controller stands still, because its stand gait has zero amplitudes.
+approximately: the calibrated network keeps stepping there with 0.024 rad RMS of joint motion, creeps 4-6 mm/s
+forward and turns up to 0.01 rad/s, and after a walk, while its oscillators decay at the slow rate 2 mu, 18-25
+mm/s (docs/RESULTS.md "Standing at a zero command"). The scripted gait controller stands still, because its stand
+gait has zero amplitudes.
 
 The gate gives the network the same rest state, between the actor and the servos:
 
