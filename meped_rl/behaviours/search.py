@@ -536,6 +536,7 @@ RANGE_CAP = 4.5  # m, the range finder's clamp (``meped_rl.envs.physics``)
 # m: the walk's longest leg, its stop distance ahead, the least leg; the lateral half-width its path must clear
 WALK_MAX, WALK_STOP, WALK_MIN, WALK_HALF_WIDTH = 1.2, 0.35, 0.3, 0.1
 TURN_DONE = 0.15  # rad: a turn toward the chosen heading ends within this
+REHOME = 2.0  # s: a ball lost after homing this long starts a new cycle (a shorter sighting resumes the old one)
 EXPLORER_FORMAT_KIND = "ExplorerNet"
 SENSOR_HEIGHT, CAMERA_HEIGHT, CAMERA_AHEAD = 0.105, 0.115, 0.064  # m, at the start pose (the MJCF's sites)
 # the teacher's cost (m of walking): per rad turned (0.5 rad/s against 0.1 m/s), and a leg that never sees the ball
@@ -754,7 +755,9 @@ class ExplorerSearch(_ScriptedBehaviour):
     heading; ``net=None`` picks the sector with the longest range (the same cycle, nothing learned);
     **turn** toward it; **go** straight along it (holding the heading) for the map's range less ``WALK_STOP``
     (``WALK_MIN`` .. ``WALK_MAX`` m, by the commanded speed) or until the range reads below ``WALK_STOP``; then
-    scan again. A lost ball starts a new cycle. ``meta``: the checkpoint's (command box, hold steps)."""
+    scan again. A ball lost after ``REHOME`` s of homing starts a new cycle; a shorter sighting (a far ball seen
+    in one frame, a false detection) resumes the cycle where it was. ``meta``: the checkpoint's (command box,
+    hold steps)."""
 
     in_keys = ["pixels", "range", "orientation", "is_init"]
 
@@ -773,7 +776,7 @@ class ExplorerSearch(_ScriptedBehaviour):
         self.turned, self.last_yaw, self.reference = np.zeros(num_envs), np.zeros(num_envs), np.zeros(num_envs)
         self.map = np.full((num_envs, SECTORS), RANGE_CAP)
         self.target, self.leg, self.walked = np.zeros(num_envs), np.zeros(num_envs), np.zeros(num_envs)
-        self.homing = np.zeros(num_envs, dtype=bool)
+        self.homing, self.homed = np.zeros(num_envs, dtype=bool), np.zeros(num_envs)
 
     def restart(self, rows: np.ndarray) -> None:
         super().restart(rows)
@@ -808,7 +811,9 @@ class ExplorerSearch(_ScriptedBehaviour):
         self.fresh[:] = False
         history = torch.from_numpy(self.memory.vision)
         homing = ((history[:, -1, 0] > 0.5) | close_sighting(history)).numpy()
-        self._scan(fresh | (self.homing & ~homing), yaw)  # a new episode or a lost ball: a new cycle
+        lost = self.homing & ~homing & (self.homed >= REHOME)
+        self._scan(fresh | lost, yaw)  # a new episode, or a ball lost after homing on it: a new cycle
+        self.homed = np.where(homing & ~fresh, self.homed + DECISION_DT, 0.0)
         self.last_yaw[fresh] = yaw[fresh]
         self.homing = homing
         action = np.zeros((n, 2))
