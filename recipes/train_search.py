@@ -37,8 +37,9 @@ detector stage, ``explorer.layouts`` layouts of the arena family (seeds ``seed +
 ``+ 100 000``) give range maps (the least range per 22.5 deg sector of a turn in place) at ``explorer.poses``
 poses each, from MuJoCo's ``mj_ray`` -- the start and free places within 1.5 m --, labelled with a privileged
 teacher's cost of walking into each sector (turning, then a straight leg until the camera sees the ball, then
-straight to it); ``ExplorerNet`` (an MLP, ``explorer.hidden``) learns the teacher's soft choice
-(``softmax(-cost / explorer.temperature)``) by cross-entropy. Writes explorer.pt
+straight to it) and the side the ball then lies on; ``ExplorerNet`` (an MLP, ``explorer.hidden``) learns the
+teacher's soft choice (``softmax(-cost / explorer.temperature)``) by cross-entropy and the side by binary
+cross-entropy. Writes explorer.pt
 (``meped_rl.behaviours.search.load_explorer``) and explorer.json (the held-out mean cost of its picks against
 the best sector's, a random one's and the longest range's).
 
@@ -156,15 +157,14 @@ def fit_explorer(cfg: Config, out: Path, detector_path: Path, start: float) -> d
     ``out/summary.json``."""
     x = cfg.explorer
     tick = time.perf_counter()
-    ranges, costs = explorer_samples(x.layouts, cfg.seed, cfg.env.arena_family, x.poses, cfg.env.variant)
-    held_ranges, held_costs = explorer_samples(x.validation_layouts, cfg.seed + EXPLORER_VALIDATION_OFFSET,
-                                               cfg.env.arena_family, x.poses, cfg.env.variant)
+    train_set = explorer_samples(x.layouts, cfg.seed, cfg.env.arena_family, x.poses, cfg.env.variant)
+    held = explorer_samples(x.validation_layouts, cfg.seed + EXPLORER_VALIDATION_OFFSET, cfg.env.arena_family,
+                            x.poses, cfg.env.variant)
     samples_s = time.perf_counter() - tick
     tick = time.perf_counter()
-    net, history = train_explorer(ranges, costs, x.hidden, x.epochs, x.batch_size, x.lr, x.temperature, cfg.seed)
-    metrics = {"validation": explorer_metrics(net, held_ranges, held_costs),
-               "validation_longest_range": explorer_metrics(None, held_ranges, held_costs),
-               "train": explorer_metrics(net, ranges, costs), "loss": history, "samples_s": samples_s,
+    net, history = train_explorer(*train_set, x.hidden, x.epochs, x.batch_size, x.lr, x.temperature, cfg.seed)
+    metrics = {"validation": explorer_metrics(net, *held), "validation_longest_range": explorer_metrics(None, *held),
+               "train": explorer_metrics(net, *train_set), "loss": history, "samples_s": samples_s,
                "fit_s": time.perf_counter() - tick}
     (out / "explorer.json").write_text(json.dumps(metrics, indent=1))
     if cfg.logger.progress:

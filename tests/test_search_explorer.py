@@ -56,8 +56,9 @@ def test_the_teacher_walks_round_the_end_of_the_wall_that_hides_the_ball():
     ranges = sector_ranges(model, data, np.zeros(2), 0.0)
     assert 0.85 < ranges[0] < 1.0  # the wall, 1 m ahead less its half-thickness and the sensor's offset
     assert ranges[SECTORS // 4] > 3.0 and ranges[SECTORS // 2] > 3.0  # the boundary, 3.6 m to the side and behind
-    costs = teacher_costs(model, data, np.zeros(2), 0.0, ball, geom, ranges)
+    costs, right = teacher_costs(model, data, np.zeros(2), 0.0, ball, geom, ranges)
     assert np.allclose(costs[1:], costs[1:][::-1], atol=0.05)  # the layout is symmetric about the heading
+    assert right[1:4].all() and not right[SECTORS - 3:].any()  # past the left end, the ball is to the right
     best = int(costs.argmin())
     assert best in (1, 2, 3, SECTORS - 1, SECTORS - 2, SECTORS - 3)  # past an end of the wall, not into it
     assert costs[0] > costs[best] + 0.5
@@ -78,12 +79,15 @@ def test_the_explorer_net_learns_the_teachers_choice_and_round_trips(tmp_path):
     def teacher(r: torch.Tensor) -> torch.Tensor:  # a long way free, and little to turn
         return turn - r
 
-    net, history = train_explorer(ranges, teacher(ranges), hidden=(64,), epochs=30, seed=0)
+    def side(r: torch.Tensor) -> torch.Tensor:  # right where the sector to the left is the longer (mirrors to left)
+        return (torch.roll(r, -1, -1) > torch.roll(r, 1, -1)).float()
+
+    net, history = train_explorer(ranges, teacher(ranges), side(ranges), hidden=(64,), epochs=30, seed=0)
     assert history[-1] < history[0]
     held = RANGE_CAP * torch.rand((300, SECTORS), generator=generator)
-    metrics = explorer_metrics(net, held, teacher(held))
+    metrics = explorer_metrics(net, held, teacher(held), side(held))
     assert metrics["chosen_cost_m"] < metrics["best_cost_m"] + 0.2 < metrics["random_cost_m"] - 1.0
-    assert metrics["best_pick_fraction"] > 0.5
+    assert metrics["best_pick_fraction"] > 0.5 and metrics["side_accuracy"] > 0.7
     path = save_explorer(tmp_path / "explorer.pt", net, "det.pt", 10, [0.0, -0.5], [0.1, 0.5], "loco.pt",
                          {"chosen_cost_m": metrics["chosen_cost_m"]})
     loaded, meta = load_explorer(path)
@@ -95,9 +99,10 @@ def test_the_explorer_net_learns_the_teachers_choice_and_round_trips(tmp_path):
 
 
 def test_explorer_samples_are_seeded_training_layouts():
-    a, costs = explorer_samples(4, 0, poses=2)
-    b, _ = explorer_samples(4, 0, poses=2)
-    assert a.shape[1] == SECTORS and costs.shape == a.shape and 1 <= len(a) <= 8 and torch.equal(a, b)
+    a, costs, right = explorer_samples(4, 0, poses=2)
+    b, _, _ = explorer_samples(4, 0, poses=2)
+    assert a.shape[1] == SECTORS and costs.shape == right.shape == a.shape and 1 <= len(a) <= 8
+    assert torch.equal(a, b) and set(right.unique().tolist()) <= {0.0, 1.0}
     with pytest.raises(ValueError, match="training seeds"):
         explorer_samples(4, 300_000_000)
 
@@ -113,8 +118,11 @@ class _Blind:
 
 
 class _Pick(torch.nn.Module):
+    """Sector 4, and the ball to the right at the leg's end."""
+
     def forward(self, ranges: torch.Tensor) -> torch.Tensor:
-        return torch.nn.functional.one_hot(torch.full(ranges.shape[:-1], 4), SECTORS).float()
+        pick = torch.nn.functional.one_hot(torch.full(ranges.shape[:-1], 4), SECTORS).float()
+        return torch.cat((pick, torch.ones_like(pick)), -1)
 
 
 def test_the_explorer_scans_a_revolution_turns_to_its_pick_walks_and_homes_on_a_sighting():
@@ -148,7 +156,7 @@ def test_the_explorer_scans_a_revolution_turns_to_its_pick_walks_and_homes_on_a_
             break
         walked += command[0] * DECISION_DT
     assert walked == pytest.approx(min(3.0 - 0.35, WALK_MAX), abs=0.03)  # the leg, then a new scan
-    assert np.allclose(step(), (0.0, 0.5))
+    assert np.allclose(commands[-1], (0.0, -0.5)) and np.allclose(step(), (0.0, -0.5))  # to the right
     detector.seen = True
     command = step()
     assert command[0] > 0.05 and abs(command[1]) < 0.05  # homing on the ball straight ahead

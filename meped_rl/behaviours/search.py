@@ -545,16 +545,17 @@ SCAN, TURN_TO, GO = 0, 1, 2
 
 
 class ExplorerNet(nn.Module):
-    """``forward(ranges [..., SECTORS]) -> logits [..., SECTORS]``: which sector of the range map to walk into
-    (sector ``j`` at ``j x SECTOR`` rad left of the current heading), from the map's ranges (m; entering as
-    ``range / RANGE_CAP``), trained on the privileged teacher's soft choice (:func:`explorer_samples`)."""
+    """``forward(ranges [..., SECTORS]) -> [..., 2 SECTORS]``: the logits of which sector of the range map to walk
+    into (sector ``j`` at ``j x SECTOR`` rad left of the current heading), then per sector the logit that the
+    ball will lie to the right at the leg's end (the way the next scan turns), from the map's ranges (m;
+    entering as ``range / RANGE_CAP``), trained on the privileged teacher's choices (:func:`explorer_samples`)."""
 
     def __init__(self, hidden: Sequence[int] = (64, 64)) -> None:
         super().__init__()
         if not hidden or min(hidden) < 1:
             raise ValueError(f"hidden widths must be >= 1, got {list(hidden)}")
         self.hidden = [int(h) for h in hidden]
-        self.net = mlp(SECTORS, self.hidden, SECTORS)
+        self.net = mlp(SECTORS, self.hidden, 2 * SECTORS)
 
     def forward(self, ranges: Tensor) -> Tensor:
         if ranges.shape[-1] != SECTORS:
@@ -595,12 +596,14 @@ def ball_visible(model: Any, data: Any, xy: np.ndarray, ball: np.ndarray, ball_g
 
 
 def teacher_costs(model: Any, data: Any, xy: np.ndarray, yaw: float, ball: np.ndarray, ball_geom: int,
-                  ranges: np.ndarray) -> np.ndarray:
-    """``[SECTORS]``: the privileged teacher's cost (m) of walking into each sector from ``xy`` at ``yaw``: the
-    turn (``TURN_COST`` per rad), then a straight leg (up to ``WALK_MAX``, ending ``WALK_STOP`` before what the
-    sector's range and two rays ``WALK_HALF_WIDTH`` beside the path meet) walked until the camera sees the
-    ball, plus the straight line from there to the ball; a leg that never sees it costs ``UNSEEN_COST`` more."""
-    costs = np.zeros(SECTORS)
+                  ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(costs [SECTORS], right [SECTORS])``: the privileged teacher's cost (m) of walking into each sector from
+    ``xy`` at ``yaw``: the turn (``TURN_COST`` per rad), then a straight leg (up to ``WALK_MAX``, ending
+    ``WALK_STOP`` before what the sector's range and two rays ``WALK_HALF_WIDTH`` beside the path meet) walked
+    until the camera sees the ball, plus the straight line from there to the ball; a leg that never sees it
+    costs ``UNSEEN_COST`` more. ``right``: 1 where the ball lies to the right of the leg's heading from where the
+    leg ends (where it first sees the ball, or its end), 0 to the left: the way to turn to look for it."""
+    costs, right = np.zeros(SECTORS), np.zeros(SECTORS)
     for j in range(SECTORS):
         angle = j * SECTOR
         turn = abs(math.remainder(angle, 2.0 * math.pi))
@@ -614,16 +617,18 @@ def teacher_costs(model: Any, data: Any, xy: np.ndarray, yaw: float, ball: np.nd
             if r >= 0.0:
                 free = min(free, r)
         leg = float(np.clip(free - WALK_STOP, 0.0, WALK_MAX))
-        cost = None
+        cost, end = None, xy + leg * d
         for s in np.arange(0.0, leg + 1e-9, 0.1):
             p = xy + s * d
             if ball_visible(model, data, p, ball, ball_geom):
-                cost = s + float(np.hypot(*(ball[:2] - p)))
+                cost, end = s + float(np.hypot(*(ball[:2] - p))), p
                 break
         if cost is None:
-            cost = leg + UNSEEN_COST + float(np.hypot(*(ball[:2] - (xy + leg * d))))
+            cost = leg + UNSEEN_COST + float(np.hypot(*(ball[:2] - end)))
         costs[j] = TURN_COST * turn + cost
-    return costs
+        delta = ball[:2] - end
+        right[j] = float(d[0] * delta[1] - d[1] * delta[0] < 0.0)
+    return costs, right
 
 
 #: The explorer's training layouts: ``seed + EXPLORER_SEEDS + i`` (training seeds, apart from the robots', the
@@ -632,18 +637,19 @@ EXPLORER_SEEDS = 800_000_000
 
 
 def explorer_samples(layouts: int, seed: int, family: str = "occluded", poses: int = 4,
-                     variant: str = "simplified") -> tuple[Tensor, Tensor]:
-    """``(ranges [N, SECTORS], costs [N, SECTORS])``: range maps and the teacher's sector costs
-    (:func:`sector_ranges`, :func:`teacher_costs`) at up to ``poses`` poses of each of ``layouts`` search layouts
-    of ``family`` (layout ``i`` drawn from seed ``seed + EXPLORER_SEEDS + i``, training seeds): the start (the
-    heading after the first turn in place: 0 +- 0.2 rad) and random free places within 1.5 m of it (0.25 m from
-    every obstacle, any heading); poses that see the ball are left out (the search homes there)."""
+                     variant: str = "simplified") -> tuple[Tensor, Tensor, Tensor]:
+    """``(ranges [N, SECTORS], costs [N, SECTORS], right [N, SECTORS])``: range maps, the teacher's sector costs
+    and turning sides (:func:`sector_ranges`, :func:`teacher_costs`) at up to ``poses`` poses of each of
+    ``layouts`` search layouts of ``family`` (layout ``i`` drawn from seed ``seed + EXPLORER_SEEDS + i``, training
+    seeds): the start (the heading after the first turn in place: 0 +- 0.2 rad) and random free places within
+    1.5 m of it (0.25 m from every obstacle, any heading); poses that see the ball are left out (the search homes
+    there)."""
     check_training_seeds(seed + EXPLORER_SEEDS, layouts)
     model = make_arena_physics(variant).model.ptr
     data = mujoco.MjData(model)
     data.qpos[0:3] = (-50.0, -50.0, 0.1)  # the robot out of every ray's way
     ball_geom = model.geom("object").id
-    maps, costs = [], []
+    maps, costs, sides = [], [], []
     for i in range(layouts):
         random = np.random.RandomState(seed + EXPLORER_SEEDS + i)
         layout = draw_layout("search", random, family)
@@ -665,9 +671,11 @@ def explorer_samples(layouts: int, seed: int, family: str = "occluded", poses: i
             if ball_visible(model, data, xy, ball, ball_geom):
                 continue
             ranges = sector_ranges(model, data, xy, yaw)
+            cost, right = teacher_costs(model, data, xy, yaw, ball, ball_geom, ranges)
             maps.append(ranges)
-            costs.append(teacher_costs(model, data, xy, yaw, ball, ball_geom, ranges))
-    return torch.as_tensor(np.array(maps), dtype=torch.float32), torch.as_tensor(np.array(costs), dtype=torch.float32)
+            costs.append(cost)
+            sides.append(right)
+    return tuple(torch.as_tensor(np.array(x), dtype=torch.float32) for x in (maps, costs, sides))
 
 
 def mirror_sectors(x: Tensor) -> Tensor:
@@ -675,18 +683,21 @@ def mirror_sectors(x: Tensor) -> Tensor:
     return torch.roll(torch.flip(x, dims=(-1,)), 1, dims=-1)
 
 
-def train_explorer(ranges: Tensor, costs: Tensor, hidden: Sequence[int] = (64, 64), epochs: int = 200,
+def train_explorer(ranges: Tensor, costs: Tensor, right: Tensor, hidden: Sequence[int] = (64, 64), epochs: int = 200,
                    batch_size: int = 256, lr: float = 2e-3, temperature: float = 0.25,
                    seed: int = 0) -> tuple[ExplorerNet, list[float]]:
     """A fresh :class:`ExplorerNet` fitted by Adam (cosine-annealed) to the teacher's soft choice
-    ``softmax(-costs / temperature)`` by cross-entropy, on the samples and their mirror images; seeded. Returns
-    it in eval mode and each epoch's mean loss."""
-    if ranges.ndim != 2 or ranges.shape[-1] != SECTORS or costs.shape != ranges.shape:
-        raise ValueError(f"need ranges and costs [N, {SECTORS}], got {list(ranges.shape)}, {list(costs.shape)}")
+    ``q = softmax(-costs / temperature)`` by cross-entropy, and to its sides ``right`` by binary cross-entropy
+    weighted by ``q``, on the samples and their mirror images; seeded. Returns it in eval mode and each epoch's
+    mean loss."""
+    if ranges.ndim != 2 or ranges.shape[-1] != SECTORS or costs.shape != ranges.shape or right.shape != ranges.shape:
+        raise ValueError(f"need ranges, costs and right [N, {SECTORS}], got {list(ranges.shape)}, "
+                         f"{list(costs.shape)}, {list(right.shape)}")
     torch.manual_seed(seed)
     generator = torch.Generator().manual_seed(seed)
     x = torch.cat((ranges, mirror_sectors(ranges)))
     target = torch.softmax(-torch.cat((costs, mirror_sectors(costs))) / temperature, dim=-1)
+    sides = torch.cat((right, 1.0 - mirror_sectors(right)))
     net = ExplorerNet(hidden)
     optimiser = torch.optim.Adam(net.parameters(), lr=lr)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, epochs)
@@ -696,7 +707,10 @@ def train_explorer(ranges: Tensor, costs: Tensor, hidden: Sequence[int] = (64, 6
         losses = []
         for k in range(0, len(order), batch_size):
             rows = order[k:k + batch_size]
-            loss = -(target[rows] * torch.log_softmax(net(x[rows]), dim=-1)).sum(-1).mean()
+            out = net(x[rows])
+            pick, side = out[:, :SECTORS], out[:, SECTORS:]
+            bce = nn.functional.binary_cross_entropy_with_logits(side, sides[rows], reduction="none")
+            loss = (-(target[rows] * torch.log_softmax(pick, dim=-1)) + target[rows] * bce).sum(-1).mean()
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -707,16 +721,20 @@ def train_explorer(ranges: Tensor, costs: Tensor, hidden: Sequence[int] = (64, 6
     return net, history
 
 
-def explorer_metrics(net: ExplorerNet | None, ranges: Tensor, costs: Tensor) -> dict[str, float]:
+def explorer_metrics(net: ExplorerNet | None, ranges: Tensor, costs: Tensor, right: Tensor) -> dict[str, float]:
     """On held-out samples: the mean teacher cost (m) of the sector ``net`` picks (``None``: the sector with the
-    longest range, the unlearned rule), against the best sector's and a uniformly random one's."""
+    longest range, the unlearned rule), against the best sector's and a uniformly random one's; how often the
+    pick is the best, and how often the side it would turn at the leg's end is the teacher's (``None``: left)."""
     with torch.no_grad():
-        pick = (net(ranges) if net is not None else ranges).argmax(-1)
+        out = net(ranges) if net is not None else torch.cat((ranges, torch.full_like(ranges, -1.0)), -1)
+    pick = out[:, :SECTORS].argmax(-1)
     chosen = costs.gather(-1, pick[:, None])[:, 0]
+    side = out[:, SECTORS:].gather(-1, pick[:, None])[:, 0] > 0.0
     best = costs.min(-1).values
     return {"samples": len(costs), "chosen_cost_m": float(chosen.mean()), "best_cost_m": float(best.mean()),
             "random_cost_m": float(costs.mean()),
-            "best_pick_fraction": float((chosen <= best + 1e-6).float().mean())}
+            "best_pick_fraction": float((chosen <= best + 1e-6).float().mean()),
+            "side_accuracy": float((side == (right.gather(-1, pick[:, None])[:, 0] > 0.5)).float().mean())}
 
 
 def save_explorer(path: str | Path, net: ExplorerNet, detector: str | Path, hold_steps: int,
@@ -755,9 +773,10 @@ class ExplorerSearch(_ScriptedBehaviour):
     heading; ``net=None`` picks the sector with the longest range (the same cycle, nothing learned);
     **turn** toward it; **go** straight along it (holding the heading) for the map's range less ``WALK_STOP``
     (``WALK_MIN`` .. ``WALK_MAX`` m, by the commanded speed) or until the range reads below ``WALK_STOP``; then
-    scan again. A ball lost after ``REHOME`` s of homing starts a new cycle; a shorter sighting (a far ball seen
-    in one frame, a false detection) resumes the cycle where it was. ``meta``: the checkpoint's (command box,
-    hold steps)."""
+    scan again, turning the way ``net`` expects the ball (its side logit of the sector; left without ``net``).
+    A ball lost after ``REHOME`` s of homing starts a new cycle; a shorter sighting (a far ball seen in one
+    frame, a false detection) resumes the cycle where it was. ``meta``: the checkpoint's (command box, hold
+    steps)."""
 
     in_keys = ["pixels", "range", "orientation", "is_init"]
 
@@ -777,14 +796,16 @@ class ExplorerSearch(_ScriptedBehaviour):
         self.map = np.full((num_envs, SECTORS), RANGE_CAP)
         self.target, self.leg, self.walked = np.zeros(num_envs), np.zeros(num_envs), np.zeros(num_envs)
         self.homing, self.homed = np.zeros(num_envs, dtype=bool), np.zeros(num_envs)
+        self.direction, self.next_direction = np.ones(num_envs), np.ones(num_envs)  # +1 left, -1 right
 
     def restart(self, rows: np.ndarray) -> None:
         super().restart(rows)
         self.fresh[rows] = True
 
-    def _scan(self, rows: np.ndarray, yaw: np.ndarray) -> None:
-        """Robots ``rows`` (a mask) start a scan at heading ``yaw``."""
+    def _scan(self, rows: np.ndarray, yaw: np.ndarray, direction: np.ndarray) -> None:
+        """Robots ``rows`` (a mask) start a scan at heading ``yaw``, turning ``direction`` (+1 left, -1 right)."""
         self.mode[rows], self.turned[rows], self.reference[rows] = SCAN, 0.0, yaw[rows]
+        self.direction[rows] = direction[rows]
         self.map[rows] = RANGE_CAP
 
     def _choose(self, rows: np.ndarray, yaw: np.ndarray) -> None:
@@ -793,9 +814,12 @@ class ExplorerSearch(_ScriptedBehaviour):
         relative = self.map[rows[:, None], (current[:, None] + np.arange(SECTORS)) % SECTORS]
         if self.net is not None:
             with torch.no_grad():
-                pick = self.net(torch.as_tensor(relative, dtype=torch.float32)).argmax(-1).numpy()
+                out = self.net(torch.as_tensor(relative, dtype=torch.float32)).numpy()
+            pick = out[:, :SECTORS].argmax(-1)
+            self.next_direction[rows] = np.where(out[np.arange(len(rows)), SECTORS + pick] > 0.0, -1.0, 1.0)
         else:
             pick = relative.argmax(-1)
+            self.next_direction[rows] = 1.0
         self.target[rows] = self.reference[rows] + (current + pick) * SECTOR
         self.leg[rows] = np.clip(relative[np.arange(len(rows)), pick] - WALK_STOP, WALK_MIN, WALK_MAX)
         self.mode[rows] = TURN_TO
@@ -812,17 +836,18 @@ class ExplorerSearch(_ScriptedBehaviour):
         history = torch.from_numpy(self.memory.vision)
         homing = ((history[:, -1, 0] > 0.5) | close_sighting(history)).numpy()
         lost = self.homing & ~homing & (self.homed >= REHOME)
-        self._scan(fresh | lost, yaw)  # a new episode, or a ball lost after homing on it: a new cycle
+        self._scan(fresh | lost, yaw, np.ones(n))  # a new episode, or a ball lost after homing on it: a new cycle
         self.homed = np.where(homing & ~fresh, self.homed + DECISION_DT, 0.0)
         self.last_yaw[fresh] = yaw[fresh]
         self.homing = homing
         action = np.zeros((n, 2))
         scanning = (self.mode == SCAN) & ~homing
-        self.turned[scanning] += np.remainder(yaw - self.last_yaw + math.pi, 2 * math.pi)[scanning] - math.pi
+        step = np.remainder(yaw - self.last_yaw + math.pi, 2 * math.pi) - math.pi
+        self.turned[scanning] += (self.direction * step)[scanning]
         sector = np.round(np.remainder(yaw - self.reference, 2 * math.pi) / SECTOR).astype(int) % SECTORS
         rows = np.flatnonzero(scanning)
         self.map[rows, sector[rows]] = np.minimum(self.map[rows, sector[rows]], reading[rows])
-        action[scanning] = (-1.0, 1.0)
+        action[scanning] = np.stack((-np.ones(n), self.direction), -1)[scanning]
         done = np.flatnonzero(scanning & (self.turned >= 2 * math.pi + SECTOR / 2))
         if len(done):
             self._choose(done, yaw)
@@ -833,11 +858,11 @@ class ExplorerSearch(_ScriptedBehaviour):
         action[turning & ~arrived] = np.stack((-np.ones(n), np.clip(3.0 * error, -1.0, 1.0)), -1)[turning & ~arrived]
         going = (self.mode == GO) & ~homing
         stop = going & ((self.walked >= self.leg) | (reading < WALK_STOP))
-        self._scan(stop, yaw)
+        self._scan(stop, yaw, self.next_direction)
         going &= ~stop
         action[going] = np.stack((np.ones(n), np.clip(2.0 * error, -1.0, 1.0)), -1)[going]
         self.walked[going] += float(self.high[0]) * DECISION_DT
-        action[stop] = (-1.0, 1.0)
+        action[stop] = np.stack((-np.ones(n), self.direction), -1)[stop]
         if homing.any():
             pre = search_prior(history[homing], torch.zeros(int(homing.sum())), torch.full((int(homing.sum()),), 4.5))
             action[homing] = torch.tanh(pre).numpy()
