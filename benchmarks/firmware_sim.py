@@ -6,12 +6,14 @@ robot-state encoder made used, as after RL) is exported with the deploy signatur
 (``[v_forward, yaw_rate]``, ``--limits``, the motion table over them) and the formats calibrated on a torch
 closed-loop rollout of ``--steps`` steps in MuJoCo, whose observations and commands (the command changed
 half-way, ``--command-change``, and restarted with another command at three quarters) are then replayed in
-simavr and on the host build, the firmware's loop order (set the command, step):
+simavr and on the host build, the firmware's loop order (between steps the terms of the observation's joint
+fields, ``dnn_cpg_prepare``; then set the command, step):
 
 - ``cycles_per_step`` (median over the steps that keep their command), ``cycles_per_step_max``,
-  ``ms_per_step`` at 16 MHz; ``command_change_ms``: set-command + step of a step that brings a new command
-  (the largest); ``first_step_ms``: the first step after a (re)start with its command; ``period_ms_max``: the
-  largest set-command + step of any step, against ``period_ms`` (20);
+  ``ms_per_step`` at 16 MHz, ``prepare_cycles`` (median of ``dnn_cpg_prepare``, outside the step);
+  ``command_change_ms``: set-command + step of a step that brings a new command (the largest);
+  ``first_step_ms``: the first step after a (re)start with its command; ``period_ms_max``: the largest
+  set-command + step of any step, against ``period_ms`` (20);
 - ``command_latency_steps``: 0 when the targets of the step that brings the new command are those of the
   tabulated core given it (closer than given the previous command, ``latency_check``);
 - ``profile``: median cycles of each stage (``meped_rl.export.c.avr.PROFILE_STAGES`` and ``ENCODE_STAGES``);
@@ -119,6 +121,7 @@ def measure(core: torch.nn.Module, rec: tuple[np.ndarray, np.ndarray, np.ndarray
     return {
         "cycles_per_step": int(np.median(sim.step_cycles[kept])),
         "cycles_per_step_max": int(sim.step_cycles.max()),
+        "prepare_cycles": int(np.median(sim.prepare_cycles)),
         "ms_per_step": _ms(np.median(sim.step_cycles[kept])),
         "command_change_ms": _ms(period[changes].max()) if len(changes) else None,
         "first_step_ms": _ms(period[0]),

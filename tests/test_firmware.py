@@ -236,7 +236,7 @@ def _motion_core(out_dir: Path, m: int = 4, command_limits: np.ndarray | None = 
     class Motion(ctypes.Structure):
         _fields_ = [("buf", ctypes.c_uint8 * P.motion_frame_len(m, k)), ("len", ctypes.c_uint8),
                     ("state", ctypes.c_uint8), ("fresh", ctypes.c_uint8), ("pending", ctypes.c_uint8),
-                    ("last_seq", ctypes.c_uint16), ("last_accept_ms", ctypes.c_uint32),
+                    ("last_seq", ctypes.c_uint16), ("echo_us", ctypes.c_uint16), ("last_accept_ms", ctypes.c_uint32),
                     ("watchdog_ms", ctypes.c_uint32), ("last_step_ms", ctypes.c_uint32), ("crc", ctypes.c_uint32),
                     ("lo", ctypes.c_int16 * 8), ("hi", ctypes.c_int16 * 8),
                     ("target", ctypes.c_int16 * 8), ("prev_target", ctypes.c_int16 * 8),
@@ -267,7 +267,7 @@ def _started(so, Motion, layout, m, command_limits=None):
     so.motion_init(ctypes.byref(c), (ctypes.c_int16 * 8)(*map(int, q[:, 0])), (ctypes.c_int16 * 8)(*map(int, q[:, 1])),
                    ctypes.c_uint32(200))  # fmt: skip
     model = MotionFirmwareModel(RANGES, layout, motion_dim=m, command_limits=command_limits)
-    return c, model, ctypes.create_string_buffer(P.ACK_LEN)
+    return c, model, ctypes.create_string_buffer(P.MOTION_ACK_LEN)
 
 
 @pytest.fixture(scope="module")
@@ -289,6 +289,10 @@ def test_motion_core_matches_the_python_model(motion):
         data = _truncate_or_flip(data, kind, rng)
         if kind == 2:
             data = bytes([P.MOTION_START]) + bytes(rng.integers(0, 256, 9, dtype=np.uint8)) + data
+        if rng.random() < 0.05:  # the HC-SR04 measured (or timed out): every ack from then on carries it
+            echo = None if rng.random() < 0.3 else int(rng.integers(0, 30000))
+            model.measure_echo(echo)
+            c.echo_us = P.ECHO_NONE if echo is None else echo
         model.tick(t)
         expected = b"".join(model.feed(data, t))
         got = b""
@@ -318,7 +322,7 @@ def test_motion_core_drops_forged_frames_as_the_model_does(motion):
     so, Motion, layout, m, k = motion
     c, model, ack = _started(so, Motion, layout, m)
     for seq, bad in enumerate([float("nan"), float("inf"), 1e30]):
-        body = struct.pack("<BH", P.PROTOCOL_VERSION, seq) + struct.pack(f"<{m + k}f", bad, *[0.0] * (m + k - 1))
+        body = struct.pack("<BH", P.MOTION_PROTOCOL_VERSION, seq) + struct.pack(f"<{m + k}f", bad, *[0.0] * (m + k - 1))
         frame = bytes([P.MOTION_START]) + body + struct.pack("<I", zlib.crc32(body))  # a valid CRC
         expected = b"".join(model.feed(frame, seq))
         got = b""
@@ -331,7 +335,7 @@ def test_motion_core_drops_forged_frames_as_the_model_does(motion):
 
 
 def _frame(seq: int, values: list[float]) -> bytes:
-    body = struct.pack("<BH", P.PROTOCOL_VERSION, seq) + struct.pack(f"<{len(values)}f", *values)
+    body = struct.pack("<BH", P.MOTION_PROTOCOL_VERSION, seq) + struct.pack(f"<{len(values)}f", *values)
     return bytes([P.MOTION_START]) + body + struct.pack("<I", zlib.crc32(body))  # a valid CRC
 
 

@@ -44,7 +44,7 @@ def built(tmp_path_factory):
 
 
 def _frame(seq: int, values: list[float]) -> bytes:
-    body = struct.pack("<BH", P.PROTOCOL_VERSION, seq) + struct.pack(f"<{len(values)}f", *values)
+    body = struct.pack("<BH", P.MOTION_PROTOCOL_VERSION, seq) + struct.pack(f"<{len(values)}f", *values)
     return bytes([P.MOTION_START]) + body + struct.pack("<I", zlib.crc32(body))  # a valid CRC whatever the values
 
 
@@ -65,7 +65,7 @@ def test_the_sketch_walks_in_the_loop_as_its_model_and_the_host_build_specify(bu
         td, log = sil.walk(sim, env, 50, layout, LIMITS)
     env.close()
     assert td.shape == (1, 50) and not bool(td["next", "terminated"].any())
-    acks = [P.decode_ack(raw) for raw, _ in log.acks]
+    acks = [P.decode_motion_ack(raw) for raw, _ in log.acks]
     assert [a.seq for a in acks] == log.frame_seq[: len(acks)] and len(acks) >= 49
     assert acks[0].status == P.AckStatus.RESYNC and all(a.status == P.AckStatus.ACCEPTED for a in acks[1:])
     it = log.step_iterations()
@@ -77,7 +77,8 @@ def test_the_sketch_walks_in_the_loop_as_its_model_and_the_host_build_specify(bu
     host = load_host_policy(export)
     ack_end, fed = [end for _, end in log.acks], 0
     for n, row in enumerate(it):
-        while fed < len(ack_end) and ack_end[fed] - P.ACK_LEN * sil.BYTE_CYCLES < row[2]:
+        while fed < len(ack_end) and ack_end[fed] - P.MOTION_ACK_LEN * sil.BYTE_CYCLES < row[2]:
+            model.measure_echo(None if acks[fed].echo_us == P.ECHO_NONE else acks[fed].echo_us)  # checked below
             assert model.feed(log.frames[fed], int(row[2] // 16000)) == [log.acks[fed][0]]
             fed += 1
         if model.fresh:
@@ -89,6 +90,14 @@ def test_the_sketch_walks_in_the_loop_as_its_model_and_the_host_build_specify(bu
     assert np.abs(pulses - np.stack(log.step_targets) / 1e4).max() <= 1.6e-3  # 1 us of pulse
     timing = sil.walk_timing(log)
     assert timing["command_changes"] > 0 and timing["round_trip_ms_max"] < 20.0
+    # The HC-SR04 fed from MuJoCo's range finder: a measurement every 100 ms from the first; each ack's range is
+    # that of one of the windows before it (a trigger's window, the echo up to 26 ms later, the ack after that)
+    # within the sensor's resolution (0.3 cm; the sketch times the echo to micros()'s 4 us, 0.7 mm)
+    measured = [(k, a.range_m) for k, a in enumerate(acks) if a.echo_us != P.ECHO_NONE]
+    assert measured and measured[0][0] <= 8 and len(measured) == len(acks) - measured[0][0]
+    given = td["range"][0, :, 0].double().numpy()  # MuJoCo's range finder at each window's start (m)
+    for k, r in measured:
+        assert np.abs(given[max(0, k - 8) : k + 1] - r).min() <= P.ECHO_RESOLUTION_M, (k, r)
 
 
 def test_the_sketch_refuses_random_truncated_and_forged_frames_and_holds(built):
@@ -134,7 +143,7 @@ def test_the_sketch_refuses_random_truncated_and_forged_frames_and_holds(built):
         expected += b"".join(model.feed(data, int(t_ms + len(data) * sil.BYTE_CYCLES / 16000)))
     model.tick(820)
     assert got == expected
-    acks = [P.decode_ack(got[i : i + P.ACK_LEN]) for i in range(0, len(got), P.ACK_LEN)]
+    acks = [P.decode_motion_ack(got[i : i + P.MOTION_ACK_LEN]) for i in range(0, len(got), P.MOTION_ACK_LEN)]
     statuses = [(a.seq, a.status) for a in acks]
     assert statuses[0] == (10, P.AckStatus.RESYNC) and (15, P.AckStatus.STALE) in statuses
     assert (30, P.AckStatus.RESYNC) in statuses

@@ -286,7 +286,8 @@ def test_motion_frame_layout_and_round_trip():
     cmd, sen = np.array([1.0, 0.0, 0.06, 0.0]), np.arange(10) * 0.5 - 2.0
     frame = P.encode_motion(258, cmd, sen)
     assert len(frame) == P.motion_frame_len(4, 10) == 4 + 56 + 4
-    assert frame[0] == P.MOTION_START == 0xA6 and frame[1] == P.PROTOCOL_VERSION and frame[2:4] == bytes([2, 1])
+    assert frame[0] == P.MOTION_START == 0xA6 and frame[1] == P.MOTION_PROTOCOL_VERSION == 3
+    assert frame[2:4] == bytes([2, 1])
     assert struct.unpack("<4f", frame[4:20]) == tuple(np.float32(cmd))  # float32 little-endian
     assert struct.unpack("<f", frame[20:24])[0] == -2.0
     assert int.from_bytes(frame[-4:], "little") == zlib.crc32(frame[1:-4])
@@ -311,7 +312,40 @@ def test_motion_frame_refuses_bad_values_and_flipped_bits():
         for bit in range(8):
             bad = bytearray(frame)
             bad[i] ^= 1 << bit
-            assert P.FrameParser(P.MOTION_START, len(frame)).feed(bytes(bad)) == []
+            assert P.FrameParser(P.MOTION_START, len(frame), P.MOTION_PROTOCOL_VERSION).feed(bytes(bad)) == []
+    assert P.FrameParser(P.MOTION_START, len(frame), P.MOTION_PROTOCOL_VERSION).feed(frame) == [frame]
+
+
+def test_motion_ack_carries_the_echo_and_version_2_is_refused():
+    # Protocol version 3 of the motion link: the 14-byte ack adds the HC-SR04's echo (us) to the command ack's
+    # fields; the range is the echo's sound path halved (343 m/s), ECHO_NONE none. A version-2 motion frame or ack
+    # (the firmware before the echo) is refused by name, and the command link keeps version 2.
+    ack = P.encode_motion_ack(513, P.AckStatus.ACCEPTED, 512, 5831)
+    assert len(ack) == P.MOTION_ACK_LEN == 14 and ack[0] == P.ACK_START and ack[1] == 3
+    assert struct.unpack("<BHBBHH", ack[1:10]) == (3, 513, 0, 0, 512, 5831)
+    assert int.from_bytes(ack[-4:], "little") == zlib.crc32(ack[1:-4])
+    a = P.decode_motion_ack(ack)
+    assert (a.seq, a.status, a.reference, a.echo_us) == (513, P.AckStatus.ACCEPTED, 512, 5831)
+    assert abs(a.range_m - 1.0) < 1e-4 and P.decode_ack(P.encode_ack(1, P.AckStatus.ACCEPTED)).range_m is None
+    assert P.decode_motion_ack(P.encode_motion_ack(1, P.AckStatus.RESYNC)).range_m is None  # ECHO_NONE
+    for r in (0.02, 0.5, 1.234, 4.5):
+        assert abs(P.echo_to_range(P.range_to_echo(r)) - r) <= 0.5e-6 * P.SPEED_OF_SOUND / 2 + 1e-12
+    for bad in (-0.1, float("nan"), 6.0):
+        with pytest.raises(ValueError, match="range_m must be finite"):
+            P.range_to_echo(bad)
+    for bad in (-1, 65536, 1.5, True):
+        with pytest.raises(ValueError, match="echo_us must be an integer"):
+            P.encode_motion_ack(1, P.AckStatus.ACCEPTED, 0, bad)
+    body = struct.pack("<BHBBHH", 2, 513, 0, 0, 512, 5831)
+    with pytest.raises(P.ProtocolVersionError, match="motion ack frame has protocol version 2; this side speaks "
+                                                     "version 3"):  # fmt: skip
+        P.decode_motion_ack(bytes([P.ACK_START]) + body + struct.pack("<I", zlib.crc32(body)))
+    v2 = _forged_motion(4, _good(4), version=2)
+    with pytest.raises(P.ProtocolVersionError, match="motion frame has protocol version 2"):
+        P.decode_motion(v2, 4, 10)
+    assert P.FrameParser(P.MOTION_START, len(v2), P.MOTION_PROTOCOL_VERSION).feed(v2) == []
+    with pytest.raises(P.FrameError, match="must be 14 bytes"):
+        P.decode_motion_ack(P.encode_ack(1, P.AckStatus.ACCEPTED))
 
 
 def _motion(seq, cmd=(1.0, 0.0, 0.05, 0.0), sen=None):
@@ -325,7 +359,8 @@ def test_motion_model_steps_on_the_hosts_frames_and_builds_the_observation():
     m.tick(0)
     assert not m.step_due(0) and not m.servos_enabled  # BOOT: no policy, servos limp
     (ack,) = m.feed(_motion(5), 3)
-    assert P.decode_ack(ack).status == P.AckStatus.RESYNC and m.restarts == 1
+    assert P.decode_motion_ack(ack).status == P.AckStatus.RESYNC and m.restarts == 1
+    assert P.decode_motion_ack(ack).echo_us == P.ECHO_NONE  # no HC-SR04 reading yet
     assert m.step_due(3)  # a (re)start steps at once
     obs = m.observation()
     assert obs.shape == (26,) and np.all(obs[:16] == 0)
@@ -344,8 +379,15 @@ def test_motion_model_steps_on_the_hosts_frames_and_builds_the_observation():
     assert moved[0] == -0.05 and moved[7] == 0.0
     np.testing.assert_allclose(m.observation()[8:16], moved, atol=1e-6)
     # A stale frame changes nothing; a newer one replaces the command and sensors.
-    m.feed(_motion(4, cmd=(1.0, 0.0, 0.09, 0.0)), 30)
+    m.measure_echo(2915)  # the HC-SR04 read 0.5 m: every ack from then on carries it, the stale one's too
+    (ack,) = m.feed(_motion(4, cmd=(1.0, 0.0, 0.09, 0.0)), 30)
     assert m.command[2] == np.float32(0.05) and not m.pending  # a stale frame does not pace a step
+    assert P.decode_motion_ack(ack).echo_us == 2915 and abs(P.decode_motion_ack(ack).range_m - 0.5) < 1e-3
+    for bad in (-1, 65535, 2.5, True):
+        with pytest.raises(ValueError, match="echo_us must be None or an integer"):
+            m.measure_echo(bad)
+    m.measure_echo(None)
+    assert m.echo_us == P.ECHO_NONE
     m.feed(_motion(8, cmd=(1.0, 0.0, 0.09, 0.0)), 31)
     assert m.command[2] == np.float32(0.09)
 
@@ -363,16 +405,16 @@ def test_motion_model_holds_after_the_watchdog_and_restarts_the_policy():
     assert m.state == BridgeState.HOLD and not m.step_due(400)  # no policy step: the targets hold
     assert np.all(m.targets_q == 500)
     (ack,) = m.feed(_motion(1), 401)  # the old frame again: ignored
-    assert P.decode_ack(ack).status == P.AckStatus.STALE and m.state == BridgeState.HOLD
+    assert P.decode_motion_ack(ack).status == P.AckStatus.STALE and m.state == BridgeState.HOLD
     (ack,) = m.feed(_motion(2), 402)
-    assert P.decode_ack(ack).status == P.AckStatus.RESYNC and m.restarts == 2 and m.step_due(402)
+    assert P.decode_motion_ack(ack).status == P.AckStatus.RESYNC and m.restarts == 2 and m.step_due(402)
     assert np.all(m.observation()[8:16] == 0)  # restart: no joint change carried over the hold
     with pytest.raises(ValueError, match="lacks"):
         MotionFirmwareModel(RANGES, OBS_LAYOUT[2:], motion_dim=4)
 
 
 # -- forged motion frames: valid CRC, values the firmware must not act on ------------------------------------
-def _forged_motion(seq, values, start=P.MOTION_START, version=P.PROTOCOL_VERSION):
+def _forged_motion(seq, values, start=P.MOTION_START, version=P.MOTION_PROTOCOL_VERSION):
     """A motion frame built from the wire format alone (struct, zlib), bypassing encode_motion's checks."""
     body = struct.pack("<BH", version, seq) + struct.pack(f"<{len(values)}f", *values)
     return bytes([start]) + body + struct.pack("<I", zlib.crc32(body))
@@ -406,7 +448,7 @@ def test_forged_motion_frames_are_dropped_like_corrupt_ones(at, value, field, wh
     carried = re.escape(repr(float(np.float32(value))))  # the value as the frame carries it (float32)
     assert re.match(rf"motion frame 7 dropped: {field} = {carried} {why}", m.last_rejection), m.last_rejection
     (ack,) = m.feed(_forged_motion(8, _good(8)), 10)  # the next good frame: accepted, from BOOT
-    assert P.decode_ack(ack).status == P.AckStatus.RESYNC and m.command[2] == np.float32(0.05)
+    assert P.decode_motion_ack(ack).status == P.AckStatus.RESYNC and m.command[2] == np.float32(0.05)
     # In RUN: the forged frame is not applied, its sequence number not taken, the watchdog not fed.
     assert m.feed(_forged_motion(9, forged), 150) == []
     assert m.command[2] == np.float32(0.05) and np.array_equal(m.sensors, np.arange(10, dtype=np.float32))
@@ -414,7 +456,7 @@ def test_forged_motion_frames_are_dropped_like_corrupt_ones(at, value, field, wh
     m.tick(10 + WATCHDOG_MS)
     assert m.state == BridgeState.HOLD  # as if nothing had come since the good frame
     (ack,) = m.feed(_forged_motion(9, _good(9, 0.06)), 220)  # the dropped number is still free
-    assert P.decode_ack(ack).status == P.AckStatus.RESYNC and m.command[2] == np.float32(0.06)
+    assert P.decode_motion_ack(ack).status == P.AckStatus.RESYNC and m.command[2] == np.float32(0.06)
     # The host refuses to send what the firmware would drop, naming the value as it was given (the
     # host's encoder knows no layout: sensors by index).
     host_field = field if at < 4 else rf"sensors\[{at - 4}\]"
@@ -429,7 +471,7 @@ def test_the_command_limits_are_met_exactly():
     m = MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4, command_limits=LIMITS)
     edge = [-1.0, 1.0, 0.235, -0.5] + [-1e4, 1e4] + [0.0] * 8  # float32(0.235) is the limit's float32
     (ack,) = m.feed(P.encode_motion(1, edge[:4], edge[4:], command_limits=LIMITS), 0)
-    assert P.decode_ack(ack).status == P.AckStatus.RESYNC and m.command[2] == np.float32(0.235)
+    assert P.decode_motion_ack(ack).status == P.AckStatus.RESYNC and m.command[2] == np.float32(0.235)
     beyond = list(edge)
     beyond[2] = float(np.nextafter(np.float32(0.235), np.float32(1)))  # one float32 step above
     assert m.feed(_forged_motion(2, beyond), 5) == [] and m.rejected == 1
@@ -447,7 +489,7 @@ def test_motion_frames_of_another_shape_or_a_bad_crc_or_sequence_are_not_applied
 
     m = MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4, command_limits=LIMITS)
     (ack,) = m.feed(_forged_motion(5, _good(5)), 0)
-    assert P.decode_ack(ack).status == P.AckStatus.RESYNC
+    assert P.decode_motion_ack(ack).status == P.AckStatus.RESYNC
     crc_bad = bytearray(_forged_motion(6, _good(6, 0.2)))
     crc_bad[-1] ^= 0x01
     forged = [
@@ -463,7 +505,7 @@ def test_motion_frames_of_another_shape_or_a_bad_crc_or_sequence_are_not_applied
     assert m.feed(_forged_motion(5, _good(5, 0.2)), 10) != []  # a replay: acked STALE ...
     assert m.stale == 1 and m.accepted == 1 and m.command[2] == np.float32(0.05)  # ... nothing applied
     (ack,) = m.feed(b"\x00" * 3 + _forged_motion(6, _good(6, 0.1)), 20)  # a good frame after all that is found
-    assert P.decode_ack(ack).status == P.AckStatus.ACCEPTED and m.command[2] == np.float32(0.1)
+    assert P.decode_motion_ack(ack).status == P.AckStatus.ACCEPTED and m.command[2] == np.float32(0.1)
 
 
 @pytest.mark.parametrize(("command", "what"), [

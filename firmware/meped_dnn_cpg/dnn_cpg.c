@@ -136,7 +136,7 @@ __attribute__((noinline)) static void layer_u8(const uint8_t *w, const int16_t *
         : [zero] "r"(zero)
         : "r0", "memory");
 #else
-    uint32_t *out = dnn_cpg_layer_acc;
+    uint32_t *out = layer_out;
     for (uint8_t g = 0; g < layer_groups; ++g, out += 4) {
         for (uint8_t r = 0; r < 4; ++r, w += 4) {
             out[r] = layer_corr + ((uint32_t)w[0] | ((uint32_t)w[1] << 8) | ((uint32_t)w[2] << 16) | ((uint32_t)w[3] << 24));
@@ -189,7 +189,7 @@ __attribute__((noinline)) static void layer_u16(const uint8_t *w, const int16_t 
         __asm__ volatile(DNN_U16_ASM(DNN_ROW16_HI) DNN_U16_OPERANDS);
     }
 #else
-    uint32_t *out = dnn_cpg_layer_acc;
+    uint32_t *out = layer_out;
     for (uint8_t g = 0; g < layer_groups; ++g, out += 4) {
         for (uint8_t r = 0; r < 4; ++r, w += 4) {
             out[r] = layer_corr + ((uint32_t)w[0] | ((uint32_t)w[1] << 8) | ((uint32_t)w[2] << 16) | ((uint32_t)w[3] << 24));
@@ -400,8 +400,8 @@ static inline __attribute__((always_inline)) int16_t activate(int32_t a, int8_t 
     return sat16(shift_round(a, (int8_t)(fa - out_frac)));
 }
 
-/* The accumulators of row groups g0 .. g0 + ng - 1 (four rows each) of a layer into dnn_cpg_layer_acc. */
-static void layer_groups_acc(const dnn_qlayer_t *L, uint8_t g0, uint8_t ng, const int16_t *x) {
+/* The accumulators of row groups g0 .. g0 + ng - 1 (four rows each) of a layer into out (4 ng values). */
+static void layer_groups_acc(const dnn_qlayer_t *L, uint8_t g0, uint8_t ng, const int16_t *x, uint32_t *out) {
     uint32_t sx = 0;
     for (uint8_t j = 0; j < L->cols; ++j) {
         sx += (uint16_t)((uint16_t)x[j] ^ 0x8000u);
@@ -409,7 +409,7 @@ static void layer_groups_acc(const dnn_qlayer_t *L, uint8_t g0, uint8_t ng, cons
     layer_corr = (uint32_t)0 - (L->bits == DNN_W8 ? sx << 7 : sx << 15);
     layer_cols = L->cols;
     layer_groups = ng;
-    layer_out = dnn_cpg_layer_acc;
+    layer_out = out;
     const uint8_t *w = L->w + g0 * (uint16_t)(16u + 4u * L->cols * (L->bits == DNN_W8 ? 1u : 2u));
     if (L->bits == DNN_W8) {
         layer_u8(w, x);
@@ -423,7 +423,7 @@ static void run_qlayer(const dnn_qlayer_t *desc, const int32_t *bias_add, const 
                        int32_t *y32) {
     dnn_qlayer_t L;
     DNN_PGM_COPY(&L, desc, sizeof(L));
-    layer_groups_acc(&L, 0, (uint8_t)((L.rows + 3u) / 4u), x);
+    layer_groups_acc(&L, 0, (uint8_t)((L.rows + 3u) / 4u), x, dnn_cpg_layer_acc);
     const int8_t *fp = L.facc;
     if (L.act == DNN_ACT_RAW) {
         for (uint8_t i = 0; i < L.rows; ++i) {
@@ -449,11 +449,11 @@ static void run_qlayer(const dnn_qlayer_t *desc, const int32_t *bias_add, const 
     }
 }
 
-/* A RAW layer's accumulators (descriptor in flash) into dnn_cpg_layer_acc. */
-static void raw_acc(const dnn_qlayer_t *desc, const int16_t *x) {
+/* A RAW layer's accumulators (descriptor in flash) into out (its rows padded to four). */
+static void raw_acc(const dnn_qlayer_t *desc, const int16_t *x, uint32_t *out) {
     dnn_qlayer_t L;
     DNN_PGM_COPY(&L, desc, sizeof(L));
-    layer_groups_acc(&L, 0, (uint8_t)((L.rows + 3u) / 4u), x);
+    layer_groups_acc(&L, 0, (uint8_t)((L.rows + 3u) / 4u), x, out);
 }
 
 static int16_t buf_a[DNN_CPG_MAX_WIDTH], buf_b[DNN_CPG_MAX_WIDTH];
@@ -553,7 +553,7 @@ static void encode(dnn_cpg_t *s, const float *cmd) {
     s->growth = (1.0f - s->decay) / s->mu;
     s->dphase = (uint32_t)(s->omega0 * DNN_CPG_DT * DNN_CPG_TURN_COUNTS + 0.5f);
     MARK(10);
-    raw_acc(&DNN_CPG_C1M, s->memb);
+    raw_acc(&DNN_CPG_C1M, s->memb, dnn_cpg_layer_acc);
     for (uint8_t i = 0; i < DNN_CPG_C1_ROWS; ++i) {
         s->c1_bias[i] = shift_round((int32_t)dnn_cpg_layer_acc[i], DNN_PGM_I8(DNN_CPG_C1M_SHIFT + i)) +
                         DNN_PGM_I32(DNN_CPG_C1_BIAS + i);
@@ -660,8 +660,7 @@ static void own_terms(dnn_cpg_t *s, const float *obs) {
     for (uint8_t j = 0; j < DNN_CPG_OWN_DIM; ++j) {
         buf_a[j] = float_to_q(obs[j], DNN_PGM_FLOAT(DNN_CPG_ROBOT_IN_MULT + j));
     }
-    raw_acc(&DNN_CPG_ROBOT0_OWN, buf_a);
-    memcpy(s->own_acc, dnn_cpg_layer_acc, sizeof(s->own_acc));
+    raw_acc(&DNN_CPG_ROBOT0_OWN, buf_a, (uint32_t *)s->own_acc);
     memcpy(s->own_obs, obs, sizeof(s->own_obs));
     s->prepared = 1;
 }

@@ -9,7 +9,8 @@
  * 15 ms apart, 25 ms after the last step when no frame came). Each valid frame is acknowledged; when none is
  * accepted for 200 ms the watchdog holds the servos at their last targets and stops the policy;
  * the next newer frame restarts it (oscillators from their initial state). Before the first frame
- * the servo outputs stay off.
+ * the servo outputs stay off. The HC-SR04's last echo (every 100 ms) rides in every ack (motion link protocol
+ * version 3: meped_rl.bridge.protocol.encode_motion_ack).
  *
  * Behaviour: meped_rl/bridge/firmware_model.py (MotionFirmwareModel, the specification), which
  * motion_core.c implements and is tested against; a frame with values the policy must not see (not
@@ -41,6 +42,65 @@ static float obs[DNN_CPG_OBS_DIM]; /* the next step's observation; its joint fie
 static uint32_t prepared_steps = 0xFFFFFFFFUL;
 static uint8_t prepared_restart;
 
+/* The HC-SR04 ultrasonic range finder, [choose] wired to D12 (PB6: trigger) and D11 (PB5: echo, pin-change
+ * interrupt PCINT5). Every SONAR_PERIOD_MS a 10 us trigger pulse; the pin-change interrupt times the echo pulse
+ * with micros() (4 us steps, 0.7 mm of range); its width, or MOTION_ECHO_NONE when it has not ended within
+ * SONAR_TIMEOUT_US (the sensor holds the echo about 38 ms when nothing answers), goes into every ack. */
+#define SONAR_TRIG_BIT _BV(PB6)
+#define SONAR_ECHO_BIT _BV(PB5)
+#define SONAR_PERIOD_MS 100UL
+#define SONAR_TIMEOUT_US 30000UL /* meped_rl.bridge.protocol.ECHO_TIMEOUT_US: 5.1 m there and back */
+enum { ECHO_WAIT = 0, ECHO_HIGH = 1, ECHO_ENDED = 2 }; /* since the last trigger */
+static volatile uint8_t echo_state;
+static volatile uint32_t echo_rise_us, echo_width_us;
+static uint32_t sonar_trigger_ms, sonar_trigger_us;
+static uint8_t sonar_waiting;
+
+ISR(PCINT0_vect) {
+    uint32_t now = micros();
+    if (PINB & SONAR_ECHO_BIT) {
+        if (echo_state == ECHO_WAIT) {
+            echo_rise_us = now;
+            echo_state = ECHO_HIGH;
+        }
+    } else if (echo_state == ECHO_HIGH) {
+        echo_width_us = now - echo_rise_us;
+        echo_state = ECHO_ENDED;
+    }
+}
+
+static void sonar_setup(void) {
+    DDRB |= SONAR_TRIG_BIT;
+    PORTB &= (uint8_t)~SONAR_TRIG_BIT;
+    DDRB &= (uint8_t)~SONAR_ECHO_BIT;
+    PCMSK0 |= _BV(PCINT5);
+    PCICR |= _BV(PCIE0);
+}
+
+/* The measurement that ended (or timed out) into link_state.echo_us; the next trigger when it is due. */
+static void sonar_poll(void) {
+    if (sonar_waiting) {
+        if (echo_state == ECHO_ENDED) {
+            uint32_t w = echo_width_us;
+            link_state.echo_us = (uint16_t)(w < MOTION_ECHO_NONE ? w : MOTION_ECHO_NONE);
+            sonar_waiting = 0;
+        } else if ((uint32_t)(micros() - sonar_trigger_us) > SONAR_TIMEOUT_US) {
+            link_state.echo_us = MOTION_ECHO_NONE;
+            sonar_waiting = 0;
+        }
+    }
+    uint32_t now = millis();
+    if (!sonar_waiting && (uint32_t)(now - sonar_trigger_ms) >= SONAR_PERIOD_MS) {
+        echo_state = ECHO_WAIT; /* from here a falling edge counts only after a rising one */
+        PORTB |= SONAR_TRIG_BIT;
+        delayMicroseconds(10);
+        PORTB &= (uint8_t)~SONAR_TRIG_BIT;
+        sonar_trigger_ms = now;
+        sonar_trigger_us = micros();
+        sonar_waiting = 1;
+    }
+}
+
 /* Whether obs's joint fields and the prepared terms are the next step's. */
 static uint8_t prepared(void) {
     return link_state.steps == prepared_steps && motion_restart_next(&link_state) == prepared_restart;
@@ -50,11 +110,13 @@ void setup() {
     servo_pwm_setup();
     motion_init(&link_state, JOINT_LO_Q, JOINT_HI_Q, BRIDGE_WATCHDOG_MS);
     dnn_cpg_reset(&policy);
+    sonar_setup();
     Serial.begin(BRIDGE_BAUD);
 }
 
 void loop() {
-    uint8_t ack[BRIDGE_ACK_LEN];
+    uint8_t ack[MOTION_ACK_LEN];
+    sonar_poll();
     int c;
     while ((c = Serial.read()) >= 0) { /* -1: nothing received (one call a byte, not two with available()) */
         uint8_t n = motion_feed(&link_state, (uint8_t)c, millis(), ack);

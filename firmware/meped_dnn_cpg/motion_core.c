@@ -16,6 +16,7 @@ void motion_init(motion_t *m, const int16_t lo[BRIDGE_N_JOINTS], const int16_t h
     memcpy(m->hi, hi, sizeof(m->hi));
     m->watchdog_ms = watchdog_ms;
     m->state = BRIDGE_BOOT;
+    m->echo_us = MOTION_ECHO_NONE;
 }
 
 uint16_t motion_sizeof(void) { return (uint16_t)sizeof(motion_t); }
@@ -31,20 +32,24 @@ static uint8_t seq_newer(uint16_t seq, uint16_t last) {
     return d != 0 && d < 0x8000;
 }
 
-static uint8_t write_ack(uint8_t ack[BRIDGE_ACK_LEN], uint16_t seq, uint8_t status, uint16_t reference) {
+/* protocol.encode_motion_ack: start, version, seq, status, 0, reference, the echo, CRC-32 */
+static uint8_t write_ack(const motion_t *m, uint8_t ack[MOTION_ACK_LEN], uint16_t seq, uint8_t status,
+                         uint16_t reference) {
     ack[0] = BRIDGE_ACK_START;
-    ack[1] = BRIDGE_PROTOCOL_VERSION;
+    ack[1] = MOTION_PROTOCOL_VERSION;
     ack[2] = (uint8_t)(seq & 0xFF);
     ack[3] = (uint8_t)(seq >> 8);
     ack[BRIDGE_ACK_STATUS_AT] = status;
     ack[5] = 0;
     ack[6] = (uint8_t)(reference & 0xFF);
     ack[7] = (uint8_t)(reference >> 8);
-    uint32_t crc = bridge_crc32(ack + 1, 7);
+    ack[8] = (uint8_t)(m->echo_us & 0xFF);
+    ack[9] = (uint8_t)(m->echo_us >> 8);
+    uint32_t crc = bridge_crc32(ack + 1, 9);
     for (uint8_t k = 0; k < 4; ++k) {
-        ack[8 + k] = (uint8_t)(crc >> (8 * k));
+        ack[10 + k] = (uint8_t)(crc >> (8 * k));
     }
-    return BRIDGE_ACK_LEN;
+    return MOTION_ACK_LEN;
 }
 
 /* Whether a frame's values may reach the policy (motion_core.h; the model's protocol.check_motion_values):
@@ -73,7 +78,7 @@ static uint8_t values_ok(const uint8_t *values) {
     return 1;
 }
 
-static uint8_t on_frame(motion_t *m, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN]) {
+static uint8_t on_frame(motion_t *m, uint32_t now_ms, uint8_t ack[MOTION_ACK_LEN]) {
     uint16_t seq = (uint16_t)(m->buf[2] | ((uint16_t)m->buf[3] << 8));
     if (!values_ok(m->buf + 4)) { /* dropped as a corrupt frame: no ack, the watchdog not fed */
         m->rejected++;
@@ -82,7 +87,7 @@ static uint8_t on_frame(motion_t *m, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN
     motion_tick(m, now_ms);
     if (m->state != BRIDGE_BOOT && !seq_newer(seq, m->last_seq)) {
         m->stale++;
-        return write_ack(ack, seq, BRIDGE_ACK_STALE, m->last_seq);
+        return write_ack(m, ack, seq, BRIDGE_ACK_STALE, m->last_seq);
     }
     uint8_t status = (m->state == BRIDGE_RUN) ? BRIDGE_ACK_ACCEPTED : BRIDGE_ACK_RESYNC;
     memcpy(m->command, m->buf + 4, sizeof(m->command)); /* float32 little-endian, as the AVR and x86 */
@@ -96,7 +101,7 @@ static uint8_t on_frame(motion_t *m, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN
     m->last_accept_ms = now_ms;
     m->state = BRIDGE_RUN;
     m->accepted++;
-    return write_ack(ack, seq, status, seq);
+    return write_ack(m, ack, seq, status, seq);
 }
 
 /* Drop the start byte and resume at the next start byte; again while the byte after it is not the
@@ -111,7 +116,7 @@ static void drop_start(motion_t *m) {
         m->discarded += i;
         m->len = (uint8_t)(m->len - i);
         memmove(m->buf, m->buf + i, m->len);
-    } while (m->len >= 2 && m->buf[1] != BRIDGE_PROTOCOL_VERSION);
+    } while (m->len >= 2 && m->buf[1] != MOTION_PROTOCOL_VERSION);
     m->crc = BRIDGE_CRC32_INIT;
     for (uint8_t i = 1; i < m->len && i < MOTION_FRAME_LEN - 4; ++i) {
         m->crc = bridge_crc32_step(m->crc, m->buf[i]);
@@ -120,7 +125,7 @@ static void drop_start(motion_t *m) {
 
 /* The CRC is taken byte by byte as the frame comes in, so the byte that completes a frame costs no more than the
  * others (a whole frame's CRC at its end costs about 3000 cycles). */
-uint8_t motion_feed(motion_t *m, uint8_t byte, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN]) {
+uint8_t motion_feed(motion_t *m, uint8_t byte, uint32_t now_ms, uint8_t ack[MOTION_ACK_LEN]) {
     if (m->len == 0) {
         if (byte != MOTION_START) {
             m->discarded++;
@@ -131,7 +136,7 @@ uint8_t motion_feed(motion_t *m, uint8_t byte, uint32_t now_ms, uint8_t ack[BRID
         m->crc = bridge_crc32_step(m->crc, byte);
     }
     m->buf[m->len++] = byte;
-    if (m->len == 2 && m->buf[1] != BRIDGE_PROTOCOL_VERSION) {
+    if (m->len == 2 && m->buf[1] != MOTION_PROTOCOL_VERSION) {
         drop_start(m);
         return 0;
     }

@@ -25,6 +25,11 @@ extern "C" {
 #endif
 
 #define MOTION_START 0xA6
+/* The motion link's protocol version (meped_rl.bridge.protocol.MOTION_PROTOCOL_VERSION): motion frames and their
+ * acks; version 3's ack carries the HC-SR04's echo. Frames of another version are discarded. */
+#define MOTION_PROTOCOL_VERSION 3
+#define MOTION_ACK_LEN 14 /* protocol.encode_motion_ack */
+#define MOTION_ECHO_NONE 0xFFFFu /* no echo measured (none yet, or none within the sensor's timeout) */
 #define MOTION_FRAME_LEN (4 + 4 * (DNN_CPG_MOTION_DIM + DNN_CPG_SENSOR_DIM) + 4)
 /* The step schedule: the host's frames pace the policy (it sends one every control period, 20 ms). A step is due
  * at a (re)start; when a frame was accepted since the last step and MOTION_STEP_MIN_MS have passed since it (the
@@ -44,6 +49,7 @@ typedef struct {
     uint8_t fresh;   /* a (re)start: the next step restarts the policy, joint change 0 */
     uint8_t pending; /* a frame was accepted since the last step */
     uint16_t last_seq;
+    uint16_t echo_us; /* the HC-SR04's last echo (us; MOTION_ECHO_NONE: none), sent in every ack */
     uint32_t last_accept_ms, watchdog_ms, last_step_ms;
     uint32_t crc; /* the CRC-32 register over buf[1 .. len - 1] (the frame's CRC field excluded) */
     int16_t lo[BRIDGE_N_JOINTS], hi[BRIDGE_N_JOINTS];                /* joint ranges, 1e-4 rad */
@@ -54,8 +60,8 @@ typedef struct {
 
 void motion_init(motion_t *m, const int16_t lo[BRIDGE_N_JOINTS], const int16_t hi[BRIDGE_N_JOINTS],
                  uint32_t watchdog_ms);
-/* Feed one received byte; returns the ack length written (0 or BRIDGE_ACK_LEN). */
-uint8_t motion_feed(motion_t *m, uint8_t byte, uint32_t now_ms, uint8_t ack[BRIDGE_ACK_LEN]);
+/* Feed one received byte; returns the ack length written (0 or MOTION_ACK_LEN). */
+uint8_t motion_feed(motion_t *m, uint8_t byte, uint32_t now_ms, uint8_t ack[MOTION_ACK_LEN]);
 /* Watchdog: RUN -> HOLD when no frame was accepted for watchdog_ms. */
 void motion_tick(motion_t *m, uint32_t now_ms);
 /* Whether the policy steps now: RUN, and a (re)start, a frame accepted since the last step and MOTION_STEP_MIN_MS

@@ -8,9 +8,10 @@
  * each run and at the end of every iteration that ran a step (the sketch's motion_t), and up to 8 probes
  * (function entries: dnn_cpg_set_command, dnn_cpg_step, ...; the second marks a step iteration). Requests on
  * stdin, little endian:
- *   'R' <u64 until_cycle> <u32 n> <n bytes>: queue the bytes for the AVR's receive line (one every byte time
- *       at the sketch's baud rate, after those queued before), run the AVR until its cycle counter reaches
- *       until_cycle, then reply;
+ *   'R' <u64 until_cycle> <u16 echo_us> <u32 n> <n bytes>: queue the bytes for the AVR's receive line (one every
+ *       byte time at the sketch's baud rate, after those queued before), run the AVR until its cycle counter
+ *       reaches until_cycle, then reply; echo_us: the HC-SR04's echo for the triggers in this run (0xFFFF: no
+ *       echo, the sensor's 38 ms pulse);
  *   'Q': quit.
  * Reply on stdout (simavr's own messages go to stderr):
  *   'O' <u64 cycle> <u8 cpu state>
@@ -22,13 +23,16 @@
  *   <u32 count> <u64 longest>: the other loop() iterations, their number and longest duration in cycles
  *   <u16 x 8>: OCR3A, OCR3B, OCR3C, OCR4A, OCR4B, OCR4C, OCR5A, OCR5B (the servo pulse widths, 0.5 us)
  *   <ram bytes>: the data-space window.
- * Interrupts run within the iteration they interrupt: an iteration's cycles are the whole sketch's. */
+ * Interrupts run within the iteration they interrupt: an iteration's cycles are the whole sketch's.
+ * The HC-SR04 (the sketch's trigger PB6, echo PB5): 250 us after a trigger pulse ends the echo pin rises, and
+ * falls echo_us later. */
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 #include <unistd.h>
 
+#include <simavr/avr_ioport.h>
 #include <simavr/avr_uart.h>
 #include <simavr/sim_avr.h>
 #include <simavr/sim_elf.h>
@@ -81,6 +85,33 @@ static void on_xon(struct avr_irq_t *irq, uint32_t value, void *param) {
 static void on_xoff(struct avr_irq_t *irq, uint32_t value, void *param) {
     (void)irq, (void)value, (void)param;
     xon = 0;
+}
+
+/* The HC-SR04: the echo of the triggers in the current run, the echo pin, the trigger pin's last level. */
+#define ECHO_DELAY_CYCLES (F_CPU / 1000000UL * 250UL)
+#define NO_ECHO_US 38000UL
+static uint16_t echo_us = 0xFFFF;
+static avr_irq_t *echo_pin;
+static uint32_t trig_level;
+
+static avr_cycle_count_t echo_fall(avr_t *a, avr_cycle_count_t when, void *param) {
+    (void)a, (void)when, (void)param;
+    avr_raise_irq(echo_pin, 0);
+    return 0;
+}
+static avr_cycle_count_t echo_rise(avr_t *a, avr_cycle_count_t when, void *param) {
+    (void)when;
+    avr_raise_irq(echo_pin, 1);
+    avr_cycle_timer_register(a, (avr_cycle_count_t)(uintptr_t)param * (F_CPU / 1000000UL), echo_fall, NULL);
+    return 0;
+}
+static void on_trigger(struct avr_irq_t *irq, uint32_t value, void *param) {
+    (void)irq, (void)param;
+    if (trig_level && !value) { /* the trigger pulse ended */
+        uintptr_t us = echo_us == 0xFFFF ? NO_ECHO_US : echo_us;
+        avr_cycle_timer_register(avr, ECHO_DELAY_CYCLES, echo_rise, (void *)us);
+    }
+    trig_level = value;
 }
 
 static void read_exact(void *dst, size_t n) {
@@ -159,6 +190,8 @@ int main(int argc, char **argv) {
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT), on_output, NULL);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XON), on_xon, NULL);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XOFF), on_xoff, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 6), on_trigger, NULL);
+    echo_pin = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 5);
     for (;;) {
         char op;
         read_exact(&op, 1);
@@ -172,6 +205,7 @@ int main(int argc, char **argv) {
         uint64_t until;
         uint32_t n;
         read_exact(&until, 8);
+        read_exact(&echo_us, 2);
         read_exact(&n, 4);
         for (uint32_t i = 0; i < n; ++i) {
             uint8_t b;

@@ -1,10 +1,12 @@
 /* simavr harness of the DNN-CPG (meped_rl/export/c/avr.py builds and runs it): runs the policy as
- * the firmware's loop does on the recorded inputs of sim_inputs.h (set the command, then step) and
- * prints, per step, the cycles of dnn_cpg_set_command and dnn_cpg_step (Timer1 at the CPU clock),
+ * the firmware's loop does on the recorded inputs of sim_inputs.h (between steps the terms of the
+ * observation's joint fields, dnn_cpg_prepare; then set the command and step) and prints, per step, the
+ * cycles of dnn_cpg_set_command and dnn_cpg_step (Timer1 at the CPU clock),
  * whether the command was encoded (it differed from the one before), and the joint targets; at the
  * end the peak stack depth (the free RAM is painted at start-up) and the policy state's size.
  * Output on USART0:
  *   S <step> <command cycles> <step cycles> <encoded> <target 0> ... <target A-1>
+ *   R <step> <dnn_cpg_prepare cycles>
  *   P <step> <cycles between MARK k-1 and k, k = 1..7>   (profile build, -DDNN_CPG_PROFILE: dnn_cpg.c)
  *   E <step> <cycles between MARK k-1 and k, k = 9..11>  (profile build, a step whose command was encoded)
  *   STACK <bytes used below RAMEND at the deepest>
@@ -86,6 +88,8 @@ int main(void) {
         if (pgm_read_byte(SIM_RESET + i)) {
             dnn_cpg_reset(&policy);
         }
+        uint32_t tp = cycles();
+        dnn_cpg_prepare(&policy, obs);
         uint32_t t0 = cycles();
         uint8_t encoded = dnn_cpg_set_command(&policy, cmd);
         uint32_t t1 = cycles();
@@ -101,7 +105,7 @@ int main(void) {
         for (uint8_t j = 0; j < DNN_CPG_ACTION_DIM; ++j) {
             printf(" %d", target[j]);
         }
-        printf("\n");
+        printf("\nR %u %lu\n", i, (unsigned long)(t0 - tp));
 #ifdef DNN_CPG_PROFILE
         printf("P %u", i);
         for (uint8_t k = 1; k < 8; ++k) {

@@ -43,7 +43,9 @@ from meped_rl.bridge.protocol import (
     ANGLE_SCALE,
     COMMAND_LEN,
     COMMAND_START,
+    ECHO_NONE,
     MEGA_FIELDS,
+    MOTION_PROTOCOL_VERSION,
     MOTION_START,
     AckStatus,
     FrameParser,
@@ -53,6 +55,7 @@ from meped_rl.bridge.protocol import (
     decode_command,
     decode_motion,
     encode_ack,
+    encode_motion_ack,
     fixed_to_angles,
     motion_frame_len,
     ranges_to_fixed,
@@ -169,6 +172,10 @@ class MotionFirmwareModel(FirmwareModel):
       the policy's observation layout) and its targets go through ``apply`` (clamped to the ranges);
     - in HOLD no step runs: the servos keep the last targets, as with the joint-target bridge. Before
       the first frame the targets are 0 (the neutral pose) and the outputs off;
+    - the link is the motion link's protocol version 3 (``protocol.MOTION_PROTOCOL_VERSION``): frames of
+      another version are discarded as corrupt ones are; every ack is ``encode_motion_ack`` with the last
+      HC-SR04 echo (``echo_us``: the Mega's last measurement, ``ECHO_NONE`` before the first or after one that
+      timed out; set it as the sensor would, ``measure_echo``);
     - a frame whose version byte and CRC are valid but whose values must not reach the policy
       (``protocol.check_motion_values``: a value not finite or beyond ``MOTION_VALUE_MAX``, a command
       value outside ``command_limits``) is dropped as a corrupt frame is: no ack, its sequence number
@@ -207,7 +214,9 @@ class MotionFirmwareModel(FirmwareModel):
         self.command_limits = None if command_limits is None else check_command_limits(command_limits, self.motion_dim)
         self.rejected = 0
         self.last_rejection: str | None = None
-        self.parser = FrameParser(MOTION_START, motion_frame_len(self.motion_dim, self.sensor_dim))
+        self.parser = FrameParser(MOTION_START, motion_frame_len(self.motion_dim, self.sensor_dim),
+                                  MOTION_PROTOCOL_VERSION)  # fmt: skip
+        self.echo_us = ECHO_NONE
         self.command = np.zeros(self.motion_dim, dtype=np.float32)
         self.sensors = np.zeros(self.sensor_dim, dtype=np.float32)
         self.prev_targets_q = self.targets_q.copy()
@@ -231,7 +240,17 @@ class MotionFirmwareModel(FirmwareModel):
             if status == AckStatus.RESYNC:
                 self.fresh = True
                 self.restarts += 1
-        return encode_ack(frame.seq, status, 0, self.last_seq)
+        return encode_motion_ack(frame.seq, status, self.last_seq, self.echo_us)
+
+    def measure_echo(self, echo_us: int | None) -> None:
+        """The HC-SR04 measured an echo of ``echo_us`` microseconds (None: none within
+        ``protocol.ECHO_TIMEOUT_US``): the acks from now on carry it."""
+        if echo_us is None:
+            self.echo_us = ECHO_NONE
+            return
+        if isinstance(echo_us, bool) or not isinstance(echo_us, numbers.Integral) or not 0 <= echo_us < ECHO_NONE:
+            raise ValueError(f"echo_us must be None or an integer in [0, {ECHO_NONE - 1}] (us), got {echo_us!r}")
+        self.echo_us = int(echo_us)
 
     def step_due(self, now_ms: int) -> bool:
         """Whether the policy steps now (call after ``tick``): RUN, and a (re)start, a frame accepted since the last

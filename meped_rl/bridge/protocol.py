@@ -45,6 +45,9 @@ if each of the 11520 bytes/s of a 115200-baud line began a candidate frame, one 
 a CRC-16 and no version byte, accepted one per 2^16 start bytes: every 6 s). ``tests/test_protocol.py``
 measures the parts on simulated noise and ``benchmarks/serial_false_accept.py`` prints the figures.
 
+The motion link of the DNN-CPG firmware (``encode_motion``, ``encode_motion_ack``) is at its own version 3
+(``MOTION_PROTOCOL_VERSION``): its ack carries the HC-SR04's echo.
+
 Protocol version 1 (21-byte command and 7-byte ack frames with a CRC-16) is not spoken: the firmware
 never acts on a v1 frame (its second byte is not the version byte, so it is discarded), and
 ``decode_command`` / ``decode_ack`` and ``SerialBridge`` recognise a v1 frame and raise
@@ -67,6 +70,7 @@ from __future__ import annotations
 
 import binascii
 import enum
+import math
 import numbers
 import struct
 import zlib
@@ -127,6 +131,12 @@ class AckFrame:
     status: AckStatus
     clamped_mask: int
     reference: int = 0
+    echo_us: int | None = None  # a motion ack's HC-SR04 echo (``encode_motion_ack``); None in a command ack
+
+    @property
+    def range_m(self) -> float | None:
+        """A motion ack's ultrasonic range (m) from its echo (``echo_to_range``); None without an echo."""
+        return None if self.echo_us is None else echo_to_range(self.echo_us)
 
     @property
     def clamped_joints(self) -> tuple[int, ...]:
@@ -247,7 +257,8 @@ def _v1_message(kind: str) -> str:
     )
 
 
-def _split(frame: bytes, start: int, length: int, v1_length: int, kind: str) -> bytes:
+def _split(frame: bytes, start: int, length: int, v1_length: int, kind: str,
+           version: int = PROTOCOL_VERSION) -> bytes:  # fmt: skip
     if not isinstance(frame, bytes | bytearray | memoryview):
         raise FrameError(f"{kind} frame must be bytes (as read from the serial port), got {type(frame).__name__}")
     if is_v1_frame(frame, start, v1_length):
@@ -261,9 +272,10 @@ def _split(frame: bytes, start: int, length: int, v1_length: int, kind: str) -> 
     expected = crc32(body)
     if crc != expected:
         raise FrameError(f"{kind} frame CRC mismatch: frame says 0x{crc:08X}, body gives 0x{expected:08X}")
-    if body[0] != PROTOCOL_VERSION:
+    if body[0] != version:
         raise ProtocolVersionError(
-            f"{kind} frame has protocol version {body[0]}; this side speaks version {PROTOCOL_VERSION}"
+            f"{kind} frame has protocol version {body[0]}; this side speaks version {version}: host and firmware "
+            "must be updated together"
         )
     return body
 
@@ -315,8 +327,8 @@ class FrameParser:
     far; ``discarded`` counts the bytes thrown away while hunting for a valid frame.
     """
 
-    def __init__(self, start: int, length: int) -> None:
-        self.start, self.length = start, length
+    def __init__(self, start: int, length: int, version: int = PROTOCOL_VERSION) -> None:
+        self.start, self.length, self.version = start, length, version
         self._buf = bytearray()
         self.discarded = 0
 
@@ -334,7 +346,7 @@ class FrameParser:
                 del self._buf[:i]
             if len(self._buf) < 2:
                 return frames
-            if self._buf[1] == PROTOCOL_VERSION:
+            if self._buf[1] == self.version:
                 if len(self._buf) < self.length:
                     return frames
                 cand = bytes(self._buf[: self.length])
@@ -354,6 +366,69 @@ class FrameParser:
 
 # -- the motion-command frame (firmware/meped_dnn_cpg: the Mega runs the DNN-CPG itself) ------------------
 MOTION_START = 0xA6
+#: The motion link's protocol version (motion frames and their acks; the joint-target link stays at
+#: ``PROTOCOL_VERSION``). Version 3 added the HC-SR04's echo to the ack (``encode_motion_ack``): a version-2
+#: motion frame or ack is refused by a version-3 peer (no ack; ``ProtocolVersionError`` when decoded).
+MOTION_PROTOCOL_VERSION = 3
+_MOTION_ACK_BODY = struct.Struct("<BHBBHH")  # version, seq, status, 0, reference, echo (us)
+MOTION_ACK_LEN = 1 + _MOTION_ACK_BODY.size + _CRC.size  # 14
+#: The echo field when the HC-SR04 gave none (no reading yet, or no echo within ``ECHO_TIMEOUT_US``).
+ECHO_NONE = 0xFFFF
+ECHO_TIMEOUT_US = 30_000  # the firmware's wait for an echo: 5.1 m there and back, beyond the sensor's 4 m
+#: The speed of sound the range is computed with (m/s, dry air at 20 degrees C): the HC-SR04's echo lasts
+#: the sound's way there and back, 5831 us a metre.
+SPEED_OF_SOUND = 343.0
+#: The HC-SR04's resolution (its datasheet: 0.3 cm); the firmware times the echo to micros()'s 4 us (0.7 mm).
+ECHO_RESOLUTION_M = 0.003
+
+
+def echo_to_range(echo_us: int) -> float | None:
+    """The range (m) an HC-SR04 echo of ``echo_us`` microseconds stands for; None for ``ECHO_NONE``."""
+    if isinstance(echo_us, bool) or not isinstance(echo_us, numbers.Integral) or not 0 <= echo_us <= ECHO_NONE:
+        raise ValueError(f"echo_us must be an integer in [0, {ECHO_NONE}], got {echo_us!r}")
+    return None if echo_us == ECHO_NONE else echo_us * 1e-6 * SPEED_OF_SOUND / 2.0
+
+
+def range_to_echo(range_m: float) -> int:
+    """The HC-SR04 echo (us, rounded) of a target ``range_m`` metres away (the inverse of ``echo_to_range``);
+    ``ValueError`` unless finite with 0 <= range_m and the echo within ``ECHO_TIMEOUT_US``."""
+    r = float(range_m)
+    us = r * 2.0 / SPEED_OF_SOUND * 1e6 if math.isfinite(r) else math.inf
+    if not 0.0 <= us <= ECHO_TIMEOUT_US:
+        raise ValueError(f"range_m must be finite in [0, {ECHO_TIMEOUT_US * 1e-6 * SPEED_OF_SOUND / 2:.3f}] m (an "
+                         f"echo within {ECHO_TIMEOUT_US} us), got {range_m!r}")  # fmt: skip
+    return int(round(us))
+
+
+def encode_motion_ack(seq: int, status: AckStatus, reference: int = 0, echo_us: int = ECHO_NONE) -> bytes:
+    """Acknowledgement of a motion frame (what the DNN-CPG firmware sends back), protocol version 3::
+
+        offset size field
+        0      1    start byte 0x5A (ACK_START)
+        1      1    protocol version, 3 (MOTION_PROTOCOL_VERSION)
+        2      2    sequence number of the motion frame answered
+        4      1    status (AckStatus)
+        5      1    0 (the command ack's clamp mask: the Mega clamps its own targets)
+        6      2    reference: the last accepted sequence number
+        8      2    the HC-SR04's last echo (us, uint16; ECHO_NONE: none), ``echo_to_range`` gives metres
+        10     4    CRC-32 over bytes 1..9
+    """
+    echo_to_range(echo_us)
+    body = _MOTION_ACK_BODY.pack(MOTION_PROTOCOL_VERSION, _check_seq(seq), int(AckStatus(status)), 0,
+                                 _check_seq(reference, "reference"), int(echo_us))  # fmt: skip
+    return _framed(ACK_START, body)
+
+
+def decode_motion_ack(frame: bytes) -> AckFrame:
+    """Parse one motion acknowledgement (``encode_motion_ack``); ``FrameError`` on a wrong length, start byte, CRC
+    or status, ``ProtocolVersionError`` for a frame of another protocol version."""
+    body = _split(frame, ACK_START, MOTION_ACK_LEN, -1, "motion ack", MOTION_PROTOCOL_VERSION)
+    _, seq, status, mask, ref, echo = _MOTION_ACK_BODY.unpack(body)
+    try:
+        st = AckStatus(status)
+    except ValueError as e:
+        raise FrameError(f"motion ack frame has unknown status {status}") from e
+    return AckFrame(seq=seq, status=st, clamped_mask=mask, reference=ref, echo_us=echo)
 #: Observation fields the Mega computes itself from the joint targets it drives (the SG90s have no
 #: position feedback): ``joint_pos`` = its current targets, ``joint_pos_delta`` = their change over the
 #: last control step. Every other field of the policy's observation layout comes from the host.
@@ -392,19 +467,19 @@ class MotionFrame:
 
 def encode_motion(seq: int, command: np.ndarray, sensors: np.ndarray,
                   command_limits: np.ndarray | None = None) -> bytes:  # fmt: skip
-    """Motion frame, host -> Arduino (protocol version 2, firmware/meped_dnn_cpg)::
+    """Motion frame, host -> Arduino (protocol version 3, ``MOTION_PROTOCOL_VERSION``, firmware/meped_dnn_cpg)::
 
         offset   size  field
         0        1     start byte 0xA6 (MOTION_START)
-        1        1     protocol version, 2
+        1        1     protocol version, 3
         2        2     sequence number, uint16 (as the command frame)
         4        4 M   the motion command, float32 little-endian, the policy's command layout
         4 + 4 M  4 K   the host's readings of the observation fields the Mega lacks (``sensor_layout``:
                        orientation, angular velocity, linear acceleration), float32
         end - 4  4     CRC-32 over bytes 1 .. end - 5
 
-    M and K are the policy's (the firmware compiles them from the export's metadata); acks are the
-    command frame's. ``ValueError`` (``check_motion_values``) for values the firmware would drop: not
+    M and K are the policy's (the firmware compiles them from the export's metadata); acks are
+    ``encode_motion_ack``'s. ``ValueError`` (``check_motion_values``) for values the firmware would drop: not
     real numbers (booleans and complex numbers are refused, not cast), not finite, beyond
     ``MOTION_VALUE_MAX``, a command outside ``command_limits`` (``[M, 2]``, low and high of each
     value, when given), or more than ``MAX_MOTION_VALUES`` values.
@@ -415,7 +490,7 @@ def encode_motion(seq: int, command: np.ndarray, sensors: np.ndarray,
     if problem:
         raise ValueError(f"motion frame refused: {problem}")
     values = np.concatenate([cmd, sen])
-    body = struct.pack("<BH", PROTOCOL_VERSION, _check_seq(seq)) + values.astype("<f4").tobytes()
+    body = struct.pack("<BH", MOTION_PROTOCOL_VERSION, _check_seq(seq)) + values.astype("<f4").tobytes()
     return _framed(MOTION_START, body)
 
 
@@ -424,7 +499,7 @@ def decode_motion(frame: bytes, motion_dim: int, sensor_dim: int) -> MotionFrame
     ``FrameError`` on a wrong length, start byte or CRC, ``ProtocolVersionError`` for another version.
     The values are not judged here: ``check_motion_values`` says whether the firmware may act on them."""
     n = motion_frame_len(motion_dim, sensor_dim)
-    body = _split(frame, MOTION_START, n, -1, "motion")
+    body = _split(frame, MOTION_START, n, -1, "motion", MOTION_PROTOCOL_VERSION)
     _, seq = struct.unpack_from("<BH", body)
     values = np.frombuffer(body[3:], dtype="<f4").astype(np.float32)
     return MotionFrame(seq=seq, command=values[:motion_dim].copy(), sensors=values[motion_dim:].copy())

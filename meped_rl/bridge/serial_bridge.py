@@ -69,6 +69,8 @@ import serial
 from meped_rl.bridge.protocol import (
     ACK_LEN,
     ACK_START,
+    MOTION_ACK_LEN,
+    MOTION_PROTOCOL_VERSION,
     PROTOCOL_VERSION,
     SEQ_MODULUS,
     AckFrame,
@@ -77,6 +79,7 @@ from meped_rl.bridge.protocol import (
     ProtocolVersionError,
     check_ranges,
     decode_ack,
+    decode_motion_ack,
     encode_command,
     encode_motion,
     find_v1_ack,
@@ -203,6 +206,7 @@ class SerialBridge:
         self._opener = opener or open_port
         self._port: serial.SerialBase | None = None
         self._parser = FrameParser(ACK_START, ACK_LEN)
+        self._motion_parser = FrameParser(ACK_START, MOTION_ACK_LEN, MOTION_PROTOCOL_VERSION)
         self._received = bytearray()  # bytes read while waiting for the current ack
         self.seq = 0
         self._missed_in_row = 0
@@ -269,6 +273,7 @@ class SerialBridge:
             time.sleep(self.boot_wait_s)
         self._port.reset_input_buffer()
         self._parser = FrameParser(ACK_START, ACK_LEN)
+        self._motion_parser = FrameParser(ACK_START, MOTION_ACK_LEN, MOTION_PROTOCOL_VERSION)
         self._missed_in_row = 0
         return self
 
@@ -305,18 +310,19 @@ class SerialBridge:
         cannot be encoded (wrong shape, NaN), ``ConnectionError`` when re-opening fails and
         ``ProtocolVersionError`` when the board answers in protocol version 1.
         """
-        return self._send_frame(lambda seq: encode_command(seq, angles, self.ranges))
+        return self._send_frame(lambda seq: encode_command(seq, angles, self.ranges), motion=False)
 
     def send_motion(self, command: np.ndarray, sensors: np.ndarray,
                     command_limits: np.ndarray | None = None) -> AckFrame | None:  # fmt: skip
         """Send a motion frame (``protocol.encode_motion``: the policy's command and the host's IMU
         readings) to the DNN-CPG firmware (``firmware/meped_dnn_cpg``), which runs the policy itself;
-        acks, reconnects and sequence numbers as ``send``. Values the firmware would drop (not finite,
-        beyond ``protocol.MOTION_VALUE_MAX``, a command outside ``command_limits`` ``[M, 2]`` when
-        given: the export's command ranges) are a ``ValueError`` before anything is written."""
-        return self._send_frame(lambda seq: encode_motion(seq, command, sensors, command_limits))
+        acks (``protocol.encode_motion_ack``: with the HC-SR04's echo, ``AckFrame.range_m``), reconnects and
+        sequence numbers as ``send``. Values the firmware would drop (not finite, beyond
+        ``protocol.MOTION_VALUE_MAX``, a command outside ``command_limits`` ``[M, 2]`` when given: the
+        export's command ranges) are a ``ValueError`` before anything is written."""
+        return self._send_frame(lambda seq: encode_motion(seq, command, sensors, command_limits), motion=True)
 
-    def _send_frame(self, encode: Callable[[int], bytes]) -> AckFrame | None:
+    def _send_frame(self, encode: Callable[[int], bytes], motion: bool) -> AckFrame | None:
         frame = encode(self.seq)
         seq = self.seq
         self.seq = (self.seq + 1) % SEQ_MODULUS
@@ -325,7 +331,7 @@ class SerialBridge:
         try:
             self._port.write(frame)
             self.stats.sent += 1
-            ack = self._wait_ack(seq)
+            ack = self._wait_ack(seq, motion)
         except (serial.SerialException, OSError):
             self.reconnect()
             return None
@@ -343,7 +349,8 @@ class SerialBridge:
             self.seq = (ack.reference + 1) % SEQ_MODULUS  # continue after the Arduino's reference
         return ack
 
-    def _wait_ack(self, seq: int) -> AckFrame | None:
+    def _wait_ack(self, seq: int, motion: bool) -> AckFrame | None:
+        parser, decode = (self._motion_parser, decode_motion_ack) if motion else (self._parser, decode_ack)
         deadline = time.monotonic() + self.ack_timeout_s
         self._received.clear()
         while True:
@@ -358,7 +365,7 @@ class SerialBridge:
             self._port.timeout = remaining
             data = self._port.read(max(1, self._port.in_waiting))
             self._received.extend(data)
-            for raw in self._parser.feed(data):
-                ack = decode_ack(raw)
+            for raw in parser.feed(data):
+                ack = decode(raw)
                 if ack.seq == seq:
                     return ack

@@ -15,7 +15,9 @@ joint angles the servo pulses stand for (``servo_config.h`` read back: 1 us of p
 keeps its own 20 ms schedule (``millis()``); the physics window of step k runs with the pulses in effect at its
 end, so a step of the Mega that is not done by then (one that brings a new command) reaches the physics one
 window later; the observation the Mega's policy sees is its own: ``joint_pos`` are its last targets
-(``MotionFirmwareModel``).
+(``MotionFirmwareModel``). The sketch's HC-SR04 is answered from the env's range finder: each window's triggers
+get the echo of the env's ``range`` at the window's start (``protocol.range_to_echo``), and the acks carry what
+the sketch measured (``WalkLog.acks``, ``protocol.decode_motion_ack``).
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from meped_rl.bridge.protocol import ECHO_NONE
 
 F_CPU = 16_000_000
 PERIOD_CYCLES = F_CPU // 50  # the 20 ms control period
@@ -124,11 +128,11 @@ def _motion_layout(motion_dim: int, sensor_dim: int) -> tuple[str, list[tuple[st
 
     n = motion_frame_len(motion_dim, sensor_dim)
     fields = [("buf", n), ("len", 1), ("state", 1), ("fresh", 1), ("pending", 1), ("last_seq", 1),
-              ("last_accept_ms", 1), ("watchdog_ms", 1), ("last_step_ms", 1), ("crc", 1), ("lo", 8), ("hi", 8),
-              ("target", 8), ("prev_target", 8),
+              ("echo_us", 1), ("last_accept_ms", 1), ("watchdog_ms", 1), ("last_step_ms", 1), ("crc", 1),
+              ("lo", 8), ("hi", 8), ("target", 8), ("prev_target", 8),
               ("command", motion_dim), ("sensors", sensor_dim), ("accepted", 1), ("stale", 1), ("discarded", 1),
               ("restarts", 1), ("steps", 1), ("rejected", 1)]  # fmt: skip
-    fmt = f"<{n}sBBBBHIIII8h8h8h8h{motion_dim}f{sensor_dim}fIIIIII"
+    fmt = f"<{n}sBBBBHHIIII8h8h8h8h{motion_dim}f{sensor_dim}fIIIIII"
     return fmt, fields
 
 
@@ -178,9 +182,13 @@ class SketchSim:
             raise RuntimeError(f"the simavr host stopped (exit status {self.proc.poll()})")
         return data
 
-    def run(self, until_cycle: int, data: bytes = b"") -> Window:
-        """Queue ``data`` for the receive line and run the AVR until its cycle counter reaches ``until_cycle``."""
-        self.proc.stdin.write(b"R" + struct.pack("<QI", int(until_cycle), len(data)) + bytes(data))
+    def run(self, until_cycle: int, data: bytes = b"", echo_us: int = ECHO_NONE) -> Window:
+        """Queue ``data`` for the receive line and run the AVR until its cycle counter reaches ``until_cycle``; the
+        HC-SR04 answers the sketch's triggers in this run with an echo of ``echo_us`` (``protocol.range_to_echo``;
+        ``ECHO_NONE``: none, the sensor's 38 ms pulse)."""
+        if isinstance(echo_us, bool) or not isinstance(echo_us, int) or not 0 <= echo_us <= ECHO_NONE:
+            raise ValueError(f"echo_us must be an integer in [0, {ECHO_NONE}], got {echo_us!r}")
+        self.proc.stdin.write(b"R" + struct.pack("<QHI", int(until_cycle), echo_us, len(data)) + bytes(data))
         self.proc.stdin.flush()
         if self._read(1) != b"O":
             raise RuntimeError("the simavr host answered out of step")
@@ -238,6 +246,7 @@ class WalkLog:
     the cycle its last byte ended) and every step iteration with the targets and pulses at its end."""
 
     frames: list[bytes] = field(default_factory=list)
+    echoes: list[int] = field(default_factory=list)  # the HC-SR04 echo (us) of the env's range in each window
     frame_start: list[int] = field(default_factory=list)
     frame_seq: list[int] = field(default_factory=list)
     commands: list[np.ndarray] = field(default_factory=list)
@@ -256,8 +265,9 @@ class WalkLog:
 
 
 def _acks(sent: Sequence[tuple[int, int]], pending: bytearray, pending_start: list[int]) -> list[tuple[bytes, int]]:
-    """Complete ack frames (12 bytes from a 0x5A start) in the stream, with the cycle their last byte ended."""
-    from meped_rl.bridge.protocol import ACK_LEN, ACK_START
+    """Complete motion acks (``MOTION_ACK_LEN`` bytes from a 0x5A start) in the stream, with the cycle their last
+    byte ended."""
+    from meped_rl.bridge.protocol import ACK_START, MOTION_ACK_LEN
 
     out = []
     for byte, cycle in sent:
@@ -265,7 +275,7 @@ def _acks(sent: Sequence[tuple[int, int]], pending: bytearray, pending_start: li
             continue
         pending.append(byte)
         pending_start.append(cycle)
-        if len(pending) == ACK_LEN:
+        if len(pending) == MOTION_ACK_LEN:
             out.append((bytes(pending), pending_start[-1] + BYTE_CYCLES))
             pending.clear()
             pending_start.clear()
@@ -280,7 +290,7 @@ def walk(sim: SketchSim, env: Any, steps: int, obs_layout: list[dict], command_l
     period follows from it); before the servo outputs are on, the env holds its initial joint angles."""
     import torch
 
-    from meped_rl.bridge.protocol import MEGA_FIELDS, encode_motion
+    from meped_rl.bridge.protocol import MEGA_FIELDS, encode_motion, range_to_echo
     from meped_rl.export.simulate import observation_vector
 
     config = servo_config()
@@ -298,9 +308,10 @@ def walk(sim: SketchSim, env: Any, steps: int, obs_layout: list[dict], command_l
         cmd = td["command"][0].numpy().astype(np.float64)
         seq = (seq0 + k) % 65536
         frame = encode_motion(seq, cmd, obs[sensor_idx], command_limits)
+        echo = range_to_echo(float(td["range"].reshape(-1)[0])) if "range" in td.keys() else ECHO_NONE
         start = k * PERIOD_CYCLES + (first_phase_cycles if k == 0 else 0)
-        w0 = sim.run(start)
-        w1 = sim.run((k + 1) * PERIOD_CYCLES, frame)
+        w0 = sim.run(start, echo_us=echo)
+        w1 = sim.run((k + 1) * PERIOD_CYCLES, frame, echo)
         for w in (w0, w1):
             log.acks += _acks(w.sent, pending, pending_start)
             log.steps.append(w.steps)
@@ -310,6 +321,7 @@ def walk(sim: SketchSim, env: Any, steps: int, obs_layout: list[dict], command_l
         if w1.cpu_state in ("done", "crashed"):
             raise RuntimeError(f"the sketch stopped ({w1.cpu_state}) at cycle {w1.cycle}")
         log.frames.append(frame)
+        log.echoes.append(echo)
         log.frame_start.append(w1.injected[0] if w1.injected else start)
         log.frame_seq.append(seq)
         log.commands.append(cmd)
@@ -334,20 +346,20 @@ def walk_timing(log: WalkLog) -> dict[str, Any]:
     - ``command_latency_ms_*``: from a frame with a new command fully received to the end of the first step
       iteration that began after it (the step runs on the latest frame's command: its PWM write);
     - ``zero_window_latency``: the share of frames whose step ended inside the frame's own 20 ms window."""
-    from meped_rl.bridge.protocol import decode_ack
+    from meped_rl.bridge.protocol import MOTION_ACK_LEN, decode_motion_ack
 
     ms = 1e3 / F_CPU
     it = log.step_iterations()
     acks = {}
     for raw, end in log.acks:
-        a = decode_ack(raw)
+        a = decode_motion_ack(raw)
         acks.setdefault(a.seq, end)
     rtt = [acks[s] - t0 for s, t0 in zip(log.frame_seq, log.frame_start, strict=True) if s in acks]
     lat, same_window = [], 0
     for k, (s, t0) in enumerate(zip(log.frame_seq, log.frame_start, strict=True)):
         if s not in acks:
             continue
-        accepted = acks[s] - 12 * BYTE_CYCLES  # the frame was in when the ack began
+        accepted = acks[s] - MOTION_ACK_LEN * BYTE_CYCLES  # the frame was in when the ack began
         later = it[it[:, 2] > accepted]
         if len(later) == 0:
             continue

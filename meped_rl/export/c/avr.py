@@ -84,12 +84,13 @@ class SimResult:
     """A simavr run of the harness: per-step cycles and targets, the peak stack, the sizes."""
 
     command_cycles: np.ndarray  # [N] dnn_cpg_set_command (the motion table and the embedding's term, when encoded)
-    step_cycles: np.ndarray  # [N] dnn_cpg_step
+    step_cycles: np.ndarray  # [N] dnn_cpg_step (the joint fields' terms prepared before it, as the firmware does)
     encoded: np.ndarray  # [N] bool: the step's command differed from the one before (it was encoded)
     targets_q: np.ndarray  # [N, A] joint targets, 1e-4 rad
     stack_bytes: int  # peak stack depth over the run (painted RAM)
     state_bytes: int
     policy_sizes: dict[str, int]  # avr-size of the policy-only program (text, data, bss)
+    prepare_cycles: np.ndarray  # [N] dnn_cpg_prepare before each step (the firmware runs it between steps)
 
 
 # dnn_cpg.c's MARKs in the step: the Hopf step, the harmonics' part of the first complex layer, then the rest
@@ -139,11 +140,13 @@ def simulate_avr(export_dir: str | Path, obs: np.ndarray, cmd: np.ndarray, reset
     steps = [list(map(int, m.group(1).split())) for m in re.finditer(r"^S ([-\d ]+?)\.?$", text, re.M)]
     stack = re.search(r"^STACK (\d+)", text, re.M)
     state = re.search(r"^STATE (\d+)", text, re.M)
-    if len(steps) != len(obs) or stack is None or state is None:
+    prep = [int(m.group(1)) for m in re.finditer(r"^R \d+ (\d+)\.?$", text, re.M)]
+    if len(steps) != len(obs) or len(prep) != len(obs) or stack is None or state is None:
         raise RuntimeError(f"simavr output incomplete ({len(steps)} of {len(obs)} steps):\n{text[-2000:]}")
     arr = np.asarray(steps, dtype=np.int64)
     return SimResult(arr[:, 1], arr[:, 2], arr[:, 3].astype(bool), arr[:, 4:].astype(np.int16),
-                     int(stack.group(1)), int(state.group(1)), _avr_sizes(size_elf))  # fmt: skip
+                     int(stack.group(1)), int(state.group(1)), _avr_sizes(size_elf),
+                     np.asarray(prep, dtype=np.int64))  # fmt: skip
 
 
 def profile_avr(export_dir: str | Path, obs: np.ndarray, cmd: np.ndarray, reset: np.ndarray,
