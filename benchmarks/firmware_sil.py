@@ -3,7 +3,8 @@
 Prints one JSON line. The policy (``--checkpoint``, default the pre-training checkpoint of ``recipes/pretrain.py``)
 is exported as ``recipes/export.py formats=[c]`` does (validated in closed loop; ``--export`` takes an existing
 export folder instead), the sketch of ``firmware/meped_dnn_cpg`` is built with it (arduino-mk, as for the board)
-and run in simavr (``meped_rl.bridge.sil``): the host sends a motion frame every 20 ms of the AVR's clock with
+and run in simavr (``meped_rl.bridge.sil``): the host sends a motion frame every 20 ms of the AVR's clock
+(``--host-period-us``: a host clock that runs slow or fast against the Mega's) with
 the env's command and IMU readings, the env steps with the joint angles of the servo pulses the sketch
 produces. The command follows the demo's path (``recipes/configs/evaluate.yaml``'s ``path``: straight, left
 turn, right turn, stop, 0.5 s ramps), and the torch policy walks the same env and seed. Reported:
@@ -111,6 +112,9 @@ def main() -> None:
     p.add_argument("--export", type=Path, default=None, help="an existing C export folder (skips the export)")
     p.add_argument("--seed", type=int, default=12345, help="the env's seed (the evaluation's first)")
     p.add_argument("--seconds", type=float, default=None, help="walk only this long (default: the whole path)")
+    p.add_argument("--host-period-us", type=int, default=20_000,
+                   help="the host's frame period in us of the AVR's clock (20000: the clocks agree; 20100: the host's "
+                        "runs 0.5 %% slow)")  # fmt: skip
     args = p.parse_args()
     from meped_rl.bridge import protocol, sil
 
@@ -147,7 +151,7 @@ def main() -> None:
                               target=DeployTarget.of_variant("simplified", command))
         with sil.SketchSim(export, Path(tmp) / "sil", int(core.motion_dim), sensors) as sim:
             env = make_eval_env(spec)
-            td_sil, log = sil.walk(sim, env, steps, layout, LIMITS)
+            td_sil, log = sil.walk(sim, env, steps, layout, LIMITS, frame_period_cycles=args.host_period_us * 16)
             env.close()
         wall = time.perf_counter() - t0
         from meped_rl.export.c.host import load_host_policy
@@ -188,7 +192,8 @@ def main() -> None:
     pulses = sil.pulses_to_angles(np.stack(log.step_pulses))
     link["pulse_vs_target_max_rad"] = round(float(np.abs(pulses - np.stack(log.step_targets) / 1e4).max()), 5)
     print(json.dumps({"benchmark": "firmware_sil", "policy": str(ckpt), "export": str(args.export or "exported here"),
-                      "seed": args.seed, "steps": steps, "segments": segments, "falls": falls,
+                      "seed": args.seed, "steps": steps, "host_period_us": args.host_period_us, "segments": segments,
+                      "falls": falls,
                       "timing": sil.walk_timing(log), "link": link, "plain_sim": plain_sim,
                       "wall_s": round(wall, 1)}))  # fmt: skip
 

@@ -283,12 +283,18 @@ def _acks(sent: Sequence[tuple[int, int]], pending: bytearray, pending_start: li
 
 
 def walk(sim: SketchSim, env: Any, steps: int, obs_layout: list[dict], command_limits: np.ndarray | None = None,
-         first_phase_cycles: int = 24_000, seq0: int = 1) -> tuple[Any, WalkLog]:  # fmt: skip
+         first_phase_cycles: int = 24_000, seq0: int = 1,
+         frame_period_cycles: int = PERIOD_CYCLES) -> tuple[Any, WalkLog]:  # fmt: skip
     """``steps`` control steps of ``env`` (one robot) driven by the sketch in ``sim`` (module docstring); returns
     the rollout (``[1, steps]``, as ``env.rollout`` stacks it) and the :class:`WalkLog`. Frame k goes onto the
-    line at cycle ``k * PERIOD_CYCLES`` (the first at ``first_phase_cycles``: where the Mega's steps fall in the
-    period follows from it); before the servo outputs are on, the env holds its initial joint angles."""
+    line at cycle ``k * frame_period_cycles`` (the first at ``first_phase_cycles``: where the Mega's steps fall in
+    the period follows from it; a period other than ``PERIOD_CYCLES`` is a host clock that runs slow or fast
+    against the Mega's); before the servo outputs are on, the env holds its initial joint angles."""
     import torch
+
+    if not isinstance(frame_period_cycles, int) or not PERIOD_CYCLES // 2 <= frame_period_cycles <= 2 * PERIOD_CYCLES:
+        raise ValueError(f"frame_period_cycles must be an integer in [{PERIOD_CYCLES // 2}, {2 * PERIOD_CYCLES}] "
+                         f"(cycles of the AVR's clock), got {frame_period_cycles!r}")  # fmt: skip
 
     from meped_rl.bridge.protocol import MEGA_FIELDS, encode_motion, range_to_echo
     from meped_rl.export.simulate import observation_vector
@@ -309,9 +315,9 @@ def walk(sim: SketchSim, env: Any, steps: int, obs_layout: list[dict], command_l
         seq = (seq0 + k) % 65536
         frame = encode_motion(seq, cmd, obs[sensor_idx], command_limits)
         echo = range_to_echo(float(td["range"].reshape(-1)[0])) if "range" in td.keys() else ECHO_NONE
-        start = k * PERIOD_CYCLES + (first_phase_cycles if k == 0 else 0)
+        start = k * frame_period_cycles + (first_phase_cycles if k == 0 else 0)
         w0 = sim.run(start, echo_us=echo)
-        w1 = sim.run((k + 1) * PERIOD_CYCLES, frame, echo)
+        w1 = sim.run((k + 1) * frame_period_cycles, frame, echo)
         for w in (w0, w1):
             log.acks += _acks(w.sent, pending, pending_start)
             log.steps.append(w.steps)
@@ -343,8 +349,10 @@ def walk_timing(log: WalkLog) -> dict[str, Any]:
     - ``loop_ms_max`` / ``loop_ms_mean``: the ``loop()`` iterations that ran a step, whole (serial parsing, the
       step, the PWM write and the interrupts in between); ``other_loop_ms_max``: the longest of the others;
     - ``round_trip_ms_*``: from a frame's first byte on the line to its ack's last byte back;
-    - ``command_latency_ms_*``: from a frame with a new command fully received to the end of the first step
-      iteration that began after it (the step runs on the latest frame's command: its PWM write);
+    - ``command_latency_ms_*``: from a frame with a new command fully received (its last byte off the line) to
+      the end of the first step iteration that began after it was parsed (the step runs on the latest frame's
+      command: its PWM write);
+    - ``frame_latency_ms_*``: the same for every frame (its IMU readings' way to the servo pulses);
     - ``zero_window_latency``: the share of frames whose step ended inside the frame's own 20 ms window."""
     from meped_rl.bridge.protocol import MOTION_ACK_LEN, decode_motion_ack
 
@@ -355,18 +363,20 @@ def walk_timing(log: WalkLog) -> dict[str, Any]:
         a = decode_motion_ack(raw)
         acks.setdefault(a.seq, end)
     rtt = [acks[s] - t0 for s, t0 in zip(log.frame_seq, log.frame_start, strict=True) if s in acks]
-    lat, same_window = [], 0
+    lat, frame_lat, same_window = [], [], 0
     for k, (s, t0) in enumerate(zip(log.frame_seq, log.frame_start, strict=True)):
         if s not in acks:
             continue
+        arrived = t0 + len(log.frames[k]) * BYTE_CYCLES  # its last byte off the line
         accepted = acks[s] - MOTION_ACK_LEN * BYTE_CYCLES  # the frame was in when the ack began
         later = it[it[:, 2] > accepted]
         if len(later) == 0:
             continue
         if (later[0, 1] // PERIOD_CYCLES) == (t0 // PERIOD_CYCLES):
             same_window += 1
+        frame_lat.append(later[0, 1] - arrived)
         if k > 0 and not np.array_equal(log.commands[k], log.commands[k - 1]):
-            lat.append(later[0, 1] - accepted)
+            lat.append(later[0, 1] - arrived)
     durations = (it[:, 1] - it[:, 0]) * ms if len(it) else np.zeros(0)
     return {"steps_run": int(len(it)),
             "loop_ms_max": round(float(durations.max()), 3) if len(durations) else None,
@@ -374,6 +384,8 @@ def walk_timing(log: WalkLog) -> dict[str, Any]:
             "other_loop_ms_max": round(log.other_longest * ms, 3),
             "round_trip_ms_mean": round(float(np.mean(rtt)) * ms, 3) if rtt else None,
             "round_trip_ms_max": round(float(np.max(rtt)) * ms, 3) if rtt else None,
+            "frame_latency_ms_mean": round(float(np.mean(frame_lat)) * ms, 3) if frame_lat else None,
+            "frame_latency_ms_max": round(float(np.max(frame_lat)) * ms, 3) if frame_lat else None,
             "command_changes": len(lat),
             "command_latency_ms_mean": round(float(np.mean(lat)) * ms, 3) if lat else None,
             "command_latency_ms_max": round(float(np.max(lat)) * ms, 3) if lat else None,
