@@ -24,19 +24,20 @@ pre-trained, docs/RESULTS.md):
   point it would take ~140 k cycles (int16 weights) on top of the step. What the table costs in accuracy (its error
   against the float encoder is recorded in the published metadata): between its nodes ``omega0`` is off by up
   to 0.019 rad/s, so the gait's phase drifts from the float encoder's while a command is held;
-- **the step** (``dnn_cpg_step``, 183 k cycles = 11.4 ms; with a new command 16.9 ms, the first step after a
-  (re)start 16.8 ms): the exact Hopf step (every harmonic shares one float radius; the k-th has the phase
-  k phi, phi a 32-bit fraction of a turn advanced by omega0 dt, 4.5 k cycles) and the harmonics' term of the
-  first complex layer, which is ``r G(phi)``: ``G`` is read from a table of 128 phases over one turn with a
-  Catmull-Rom cubic (``quantize.phase_table``, 33 kB; four multiply-adds a row in assembly, 25 k cycles; the
-  complex product over the 12 harmonics takes 88 k). Then the robot-state encoder and the rest of the complex
-  MLP in fixed point: int8 weights (int16 in the last layer) with a power-of-two scale per output row,
-  int16 activations, 32-bit accumulators; an AVR assembly kernel over a whole layer, four rows per
-  activation load, on offset-binary operands (unsigned products: no sign extension): 14 cycles per row and
-  column with int8 weights, 26 with int16, plus 8 per column and ~130 per four rows. tanh / expm1 by
-  257-entry table with linear interpolation (assembly, ~60 cycles a row); the squash folded into the last
-  layer: targets in 1e-4 rad counts (``meped_rl.bridge.protocol`` units). int8 weights in the last layer
-  would save 0.8 ms but moved the pre-trained core's targets by 0.016 rad; int16 everywhere takes 15.3 ms.
+- **the step** (``dnn_cpg_step``, 165 k cycles = 10.3 ms with the terms of the observation's leading joint fields
+  computed before it, ``dnn_cpg_prepare``, 24 k cycles, as the firmware does between steps; 188 k without; with a new
+  command 15.8 ms, the first step after a (re)start 15.7 ms): the exact Hopf step (every harmonic shares one float
+  radius; the k-th has the phase k phi, phi a 32-bit fraction of a turn advanced by omega0 dt, 4.5 k cycles) and the
+  harmonics' term of the first complex layer, which is ``r G(phi)``: ``G`` is read from a table of 128 phases over one
+  turn with a Catmull-Rom cubic (``quantize.phase_table``, 33 kB; four multiply-adds a row in assembly, 25 k cycles;
+  the complex product over the 12 harmonics takes 88 k). Then the robot-state encoder and the rest of the complex MLP
+  in fixed point: int8 weights (int16 in the last layer) with a power-of-two scale per output row, int16 activations,
+  32-bit accumulators; an AVR assembly kernel over a whole layer, four rows per activation load, on offset-binary
+  operands (unsigned products: no sign extension): 14 cycles per row and column with int8 weights, 26 with int16, plus
+  8 per column and ~130 per four rows. tanh / expm1 by 257-entry table with linear interpolation (assembly, ~60 cycles
+  a row); the squash folded into the last layer: targets in 1e-4 rad counts (``meped_rl.bridge.protocol`` units). int8
+  weights in the last layer would save 0.8 ms but moved the pre-trained core's targets by 0.016 rad; int16 everywhere
+  takes 15.3 ms.
 
 Measured against the specification, the torch core with its motion encoder tabulated
 (``table.tabulated_core``, what the C computes up to its fixed-point arithmetic): 0.0014 rad over 1000
