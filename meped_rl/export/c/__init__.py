@@ -37,7 +37,7 @@ pre-trained, docs/RESULTS.md):
   8 per column and ~130 per four rows. tanh / expm1 by 257-entry table with linear interpolation (assembly, ~60 cycles
   a row); the squash folded into the last layer: targets in 1e-4 rad counts (``meped_rl.bridge.protocol`` units). int8
   weights in the last layer would save 0.8 ms but moved the pre-trained core's targets by 0.016 rad; int16 everywhere
-  takes 15.3 ms.
+  takes 13.4 ms (both with the joint terms prepared).
 
 Measured against the specification, the torch core with its motion encoder tabulated
 (``table.tabulated_core``, what the C computes up to its fixed-point arithmetic): 0.0014 rad over 1000
