@@ -1776,9 +1776,9 @@ def _motion_frame(seq: int, values: list[float]) -> bytes:
 
     import numpy as np
 
-    from meped_rl.bridge.protocol import MOTION_START, PROTOCOL_VERSION, crc32
+    from meped_rl.bridge.protocol import MOTION_PROTOCOL_VERSION, MOTION_START, crc32
 
-    body = struct.pack("<BH", PROTOCOL_VERSION, seq % 65536) + np.asarray(values, dtype="<f4").tobytes()
+    body = struct.pack("<BH", MOTION_PROTOCOL_VERSION, seq % 65536) + np.asarray(values, dtype="<f4").tobytes()
     return bytes([MOTION_START]) + body + struct.pack("<I", crc32(body))
 
 
@@ -2236,8 +2236,8 @@ def gen_bridge(fx: Fx, rng: Any, count: int = 200) -> list[Case]:
                     ("FirmwareModel", {"watchdog_ms": "200"}, "watchdog_ms"),
                     ("FirmwareModel", {"watchdog_ms": None}, "watchdog_ms"),
                     ("FirmwareModel", {"ranges": np.full((8, 2), NAN)}, "ranges"),
-                    ("MotionFirmwareModel", {"period_ms": 0}, "period_ms"),
-                    ("MotionFirmwareModel", {"period_ms": NAN}, "period_ms"),
+                    ("MotionFirmwareModel", {"step_min_ms": 0}, "step_min_ms"),
+                    ("MotionFirmwareModel", {"step_max_ms": NAN}, "step_min_ms"),
                     ("MotionFirmwareModel", {"motion_dim": 0, "command_limits": None}, "motion"),
                     ("MotionFirmwareModel", {"motion_dim": 100, "command_limits": None}, "motion"),
                     ("MotionFirmwareModel", {"command_limits": np.array([[0.0, NAN], [0.0, 1.0]])}, "command_limits"),

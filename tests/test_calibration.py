@@ -9,6 +9,7 @@ import torch
 from recipe_helpers import forge_action_bounds, load_recipe
 
 from meped_rl.assets import actuator_ranges
+from meped_rl.envs import make_env
 from meped_rl.envs.config import DomainRandomization
 from meped_rl.modules import DNNCPG
 from meped_rl.training.calibration import (
@@ -205,6 +206,25 @@ def test_config_errors_name_the_field():
         CalibrationConfig(seconds=2.0, settle=2.5)
     with pytest.raises(ValueError, match="calibration.rounds"):
         CalibrationConfig(rounds=0)
+    with pytest.raises(ValueError, match="calibration.joint_feedback"):
+        CalibrationConfig(joint_feedback="imu")
+
+
+def test_the_measurement_observes_the_joints_as_the_config_says(monkeypatch):
+    # the measuring env gets the config's joint feedback (the env's targets observation: tests/test_envs.py)
+    import meped_rl.training.calibration as calibration
+
+    built = []
+
+    def spy(*args, **kwargs):
+        env = make_env(*args, **kwargs)
+        built.append(env)
+        return env
+
+    monkeypatch.setattr(calibration, "make_env", spy)
+    targets = CalibrationConfig(episodes=1, seconds=1.2, settle=0.2, seed=3, joint_feedback="targets")
+    measure_command_map(_core(), torch.tensor([[0.1, 0.0]]), targets)
+    assert [env.config.joint_feedback for env in built] == ["targets"]
 
 
 def test_the_measurement_stays_on_training_seeds_and_locomotion_tasks():

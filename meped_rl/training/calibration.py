@@ -82,7 +82,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from meped_rl.envs import CONTROL_TIMESTEP, make_env
 from meped_rl.envs.command import FORWARD_LIMITS, YAW_RATE_LIMITS, CommandConfig
-from meped_rl.envs.config import DomainRandomization
+from meped_rl.envs.config import JOINT_FEEDBACK, DomainRandomization
 from meped_rl.envs.seeds import check_training_seeds
 from meped_rl.envs.suite import LOCOMOTION_TASKS
 from meped_rl.modules.actor import make_dnn_cpg_actor
@@ -110,8 +110,10 @@ class CalibrationConfig:
     unseen). ``task``/``variant``: the measuring env, a locomotion task (``walk``: flat ground, nominal robot;
     ``rough``). ``randomization``: the measuring robots' domain randomisation, drawn per robot from its seed (the
     default: none, the nominal robot); with the training ranges the map is the randomised robots' mean, and the
-    calibrated network tracks on average over them rather than on the nominal robot. ``envelope``: cap the grid
-    and the served commands at the supported command envelope; ``past_peak``: let a correction ask for a faster
+    calibrated network tracks on average over them rather than on the nominal robot. ``joint_feedback``: what the
+    network's ``joint_pos`` observes while it is measured (:attr:`meped_rl.envs.config.TaskConfig.joint_feedback`:
+    ``measured``, MuJoCo's angles, or ``targets``, the last targets sent, what the robot has). ``envelope``: cap the
+    grid and the served commands at the supported command envelope; ``past_peak``: let a correction ask for a faster
     command than the one the measured map walks fastest at (module docstring: false, the default, stops it there).
     """
 
@@ -132,6 +134,7 @@ class CalibrationConfig:
     envelope: bool = True
     past_peak: bool = False
     randomization: DomainRandomization = DomainRandomization()
+    joint_feedback: str = "measured"
 
     def __post_init__(self) -> None:
         for name, values, (lo, hi) in (("speeds", self.speeds, FORWARD_LIMITS),
@@ -159,6 +162,9 @@ class CalibrationConfig:
                                  f"got {value!r}")
         if not isinstance(self.randomization, DomainRandomization):
             raise ValueError(f"calibration.randomization must be a DomainRandomization, got {self.randomization!r}")
+        if self.joint_feedback not in JOINT_FEEDBACK:
+            raise ValueError(f"calibration.joint_feedback must be one of {', '.join(JOINT_FEEDBACK)}, got "
+                             f"{self.joint_feedback!r}")
         for name in ("envelope", "past_peak"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"calibration.{name} must be true or false, got {getattr(self, name)!r}")
@@ -220,7 +226,8 @@ def measure_command_map(core: DNNCPG, commands: torch.Tensor, config: Calibratio
     check_calibration_seeds(config, per.shape[0])
     env = make_env(config.task, config.variant, seed=config.seed, num_envs=per.shape[0], time_limit=config.seconds,
                    reward="task", command={"forward_range": FORWARD_LIMITS, "yaw_rate_range": YAW_RATE_LIMITS,
-                                           "fixed": tuple(map(float, per[0]))}, randomization=config.randomization)
+                                           "fixed": tuple(map(float, per[0]))}, randomization=config.randomization,
+                   joint_feedback=config.joint_feedback)
     set_fixed_commands(env, per.tolist())  # each robot its own command
     actor = make_dnn_cpg_actor(env, core=core)
     env.append_transform(actor.make_tensordict_primer())

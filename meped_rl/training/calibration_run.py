@@ -27,7 +27,7 @@ from meped_rl.training.pretrain import load_pretrained_core
 
 CALIBRATION_KEYS = ("speeds", "yaw_rates", "episodes", "seconds", "settle", "rounds", "gain", "smoothing",
                     "samples", "iterations", "lr", "seed", "task", "variant", "envelope",
-                    "past_peak")
+                    "past_peak", "joint_feedback")
 SCHEMA: dict[str, Any] = {
     "run": Field(str, help="outputs go to outputs/<run>/calibrate"),
     "checkpoint": Field(str, help="the pre-training checkpoint to calibrate"),

@@ -28,6 +28,8 @@ calibration:
                           # (meped_rl.envs.command.SUPPORTED_ENVELOPE): faster commands get the cap's gait
   past_peak: false        # false: no correction asks for a faster command than the one the measured map walks
                           # fastest at
+  joint_feedback: measured  # what joint_pos observes while measuring: measured (MuJoCo's angles) | targets (the
+                          # last target sent: what the MePed's servos let the robot know)
 randomization:            # the measuring robots' domain randomisation, drawn per robot (train_ddpg.yaml's ranges)
   enabled: false          # false: the nominal robot; true: the map is the randomised robots' mean
   friction: [0.5, 1.25]
