@@ -503,3 +503,39 @@ def test_speed_loop_steps_like_the_policy_the_evaluation_measures(artefacts, tmp
     assert runner._speed_state is None
     with pytest.raises(ValueError, match="speed_loop|tau"):
         runner.enable_speed_loop(file, tau=0.0)
+
+
+def test_stance_gate_steps_like_the_policy_the_evaluation_measures(artefacts):
+    """The runner's stance gate after the exported program (behind the heading hold) gives the targets the TensorDict
+    policy (with_stance) gives in the simulator, step for step, through a walk, a stop and the stand pose."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from meped_rl.envs import make_env
+    from meped_rl.modules.actor import with_heading_hold, with_stance
+    from meped_rl.modules.heading_hold import HeadingHold
+    from meped_rl.modules.stance import StanceGate
+
+    policy, paths = artefacts
+    runner = load_policy(paths["torchscript"])
+    runner.enable_heading_hold()
+    gate = runner.enable_stance(blend_time=0.3)
+    assert torch.equal(gate.pose, torch.zeros(8))  # every joint's range holds 0
+    env = make_env("walk", "simplified", seed=11, num_envs=1, time_limit=2.0,
+                   command={"sequence": ((0.4, 0.1, 0.0), (1.6, 0.0, 0.0)), "ramp_duration": 0.0})
+    reference = with_stance(with_heading_hold(_core(), HeadingHold(0.02, yaw_rate_range=runner.yaw_rate_range)),
+                            StanceGate(0.02, blend_time=0.3))
+    env.append_transform(reference.make_tensordict_primer())
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(50, reference, break_when_any_done=False)
+    env.close()
+    obs = torch.cat([td[k][0].reshape(50, -1) for k, _ in ROBOT_STATE_KEYS], -1)
+    runner.reset()
+    for t in range(50):
+        target = runner.step(obs[t].numpy(), td["command"][0, t].numpy())
+        np.testing.assert_allclose(target, td["action"][0, t].numpy(), atol=2e-5, err_msg=f"step {t}")
+    assert np.array_equal(target, np.zeros(8, dtype=np.float32))  # 0.3 s after the stop: the stand pose
+    assert float(td["action"][0, 10].abs().max()) > 0.01  # it was walking before
+    runner.reset()  # a new episode restarts the blend from its first command
+    assert runner._stance_blend is None
+    with pytest.raises(ValueError, match="blend_time"):
+        runner.enable_stance(blend_time=0.0)

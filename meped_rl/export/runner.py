@@ -24,6 +24,12 @@ its own last targets, the command the program got), and the estimated speed's ga
 forward command, capped at the artefact's ``command_envelope``. Its state restarts at ``reset()`` and, like the
 hold's, is left as it was when a step fails.
 
+``enable_stance(blend_time)`` puts the stance gate of ``meped_rl.modules.stance`` after the program (the gate
+``recipes/evaluate.py stance.enabled`` measures): while the command as asked stands (|v| < 0.012 m/s and
+|w| < 0.05 rad/s) the targets blend into the stand pose (every joint at 0, inside the artefact's ``joint_ranges``)
+along a smoothstep over ``blend_time`` seconds, and back out at a start; the program keeps running underneath. The
+blend restarts at ``reset()`` (1 if the first command stands, else 0) and is left as it was when a step fails.
+
 Both artefacts compute ``forward(observation [B, 26], command [B, 4], cpg_state [B, n, 2]) ->
 (action [B, 8], next_cpg_state [B, n, 2])``; the vector layouts, units, joint order and ranges, the
 command limits and the control period come from the artefact's metadata
@@ -94,6 +100,7 @@ from meped_rl.modules.speed_loop import (
     load_speed_estimator,
     step_features,
 )
+from meped_rl.modules.stance import DEFAULT_BLEND_TIME, StanceGate
 
 ArrayLike = np.ndarray | torch.Tensor
 COMMAND_TOL = 1e-6  # m/s or rad/s beyond forward_range / yaw_rate_range (float32 commands)
@@ -260,6 +267,8 @@ class PolicyRunner:
         self._estimator: SpeedEstimator | None = None
         self._imu: list[slice] = []  # the observation's IMU fields, set by enable_speed_loop
         self._speed_state: dict[str, torch.Tensor] | None = None
+        self.stance: StanceGate | None = None
+        self._stance_blend: torch.Tensor | None = None
 
     def _probe(self) -> None:
         """One step from the initial state on a neutral input: output widths as the metadata says."""
@@ -297,6 +306,17 @@ class PolicyRunner:
         self.state = self.initial_state(batch)
         self._hold_state = None
         self._speed_state = None
+        self._stance_blend = None
+
+    def enable_stance(self, blend_time: float = DEFAULT_BLEND_TIME) -> StanceGate:
+        """Put the stance gate (:class:`~meped_rl.modules.stance.StanceGate`, this artefact's control period, the
+        stand pose every joint at 0 clamped into its range) after the program in :meth:`step`; ``ValueError`` for a
+        ``blend_time`` it refuses. Returns the gate."""
+        pose = torch.clamp(torch.zeros(len(self.joint_names)), self._action_low_t.reshape(-1),
+                           self._action_high_t.reshape(-1))
+        self.stance = StanceGate(self.control_period_s, blend_time, pose=pose)
+        self._stance_blend = None
+        return self.stance
 
     def enable_heading_hold(self, k_p: float = DEFAULT_GAINS[0], k_i: float = DEFAULT_GAINS[1]) -> HeadingHold:
         """Feed the IMU heading back into the yaw-rate command in :meth:`step` (module docstring) with gains
@@ -435,7 +455,7 @@ class PolicyRunner:
         self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Pure step: ``(observation [B, D], command [B, 2], cpg_state [B, n, 2]) -> (action, next_state)``."""
-        action, next_state, _, _ = self._step(observation, command, cpg_state, check_state=True)
+        action, next_state, _, _, _ = self._step(observation, command, cpg_state, check_state=True)
         return action, next_state
 
     def _check_state(self, cpg_state: Any, batch: int) -> torch.Tensor:
@@ -456,11 +476,13 @@ class PolicyRunner:
         return state
 
     def _step(self, observation: ArrayLike, command: ArrayLike, cpg_state: torch.Tensor, check_state: bool,
-              hold: bool = False, speed: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None,
-                                                                 dict[str, torch.Tensor] | None]:  # fmt: skip
+              hold: bool = False, speed: bool = False, stance: bool = False
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, dict[str, torch.Tensor] | None,
+                         torch.Tensor | None]:  # fmt: skip
         """Checked inputs -> (clamped action, next CPG state, next heading-hold state or None, next speed-loop
-        state or None); the command, once checked against the artefact's limits as it was asked, goes through
-        :attr:`speed_loop` (with ``speed``), then :attr:`heading_hold` (with ``hold``)."""
+        state or None, next stance blend or None); the command, once checked against the artefact's limits as it
+        was asked, goes through :attr:`speed_loop` (with ``speed``), then :attr:`heading_hold` (with ``hold``); the
+        program's clamped targets through :attr:`stance` (with ``stance``, on the command as asked)."""
         obs = self._check(observation, self.obs_layout, self.obs_size, "observation", self._obs_bound)
         cmd = self._check(command, self.cmd_layout, self.cmd_size, "command", None)
         state = self._check_state(cpg_state, obs.shape[0]) if check_state else cpg_state
@@ -470,7 +492,8 @@ class PolicyRunner:
                 f"{tuple(state.shape)}; expected (B, {self.obs_size}), (B, {self.cmd_size}), (B, {self.state_shape})"
             )
         self._check_command_limits(cmd)
-        hold_state = speed_state = None
+        asked = cmd
+        hold_state = speed_state = blend = None
         if speed:
             cmd, speed_state = self._speed_command(obs, cmd)
         if hold:
@@ -490,11 +513,15 @@ class PolicyRunner:
         if not (math.isfinite(float(action.sum())) and float(next_state.abs().max()) <= MAX_CPG_STATE):
             self._refuse_output(action, next_state)
         torch.clamp(action, self._action_low_t, self._action_high_t, out=action)
+        if stance:
+            old = self._stance_blend
+            start = old if old is not None and old.shape[0] == obs.shape[0] else self.stance.initial_state(asked)
+            action, blend, _ = self.stance(asked, action, start)
         if speed_state is not None:  # what the next step's row reads: the targets sent and the program's command
             before = speed_state["action_before"]
             speed_state.update(last_action=action.clone(), action_before=action.clone() if before is None else before,
                                last_command=cmd.clone())
-        return action, next_state, hold_state, speed_state
+        return action, next_state, hold_state, speed_state, blend
 
     def _refuse_output(self, action: torch.Tensor, next_state: torch.Tensor) -> None:
         """``NonFiniteOutputError`` naming the program's unfit output: a non-finite action, or a next CPG state
@@ -553,7 +580,7 @@ class PolicyRunner:
         if (type(observation) is np.ndarray and observation.dtype == np.float32 and observation.shape
                 == (self.obs_size,) and type(command) is np.ndarray and command.dtype.kind == "f"
                 and command.shape == (2,) and self.cmd_size == 2 and self.heading_hold is None
-                and self.speed_loop is None and self.state.shape[0] == 1):
+                and self.speed_loop is None and self.stance is None and self.state.shape[0] == 1):
             action = self._step_one(observation, command)
             if action is not None:
                 return action
@@ -561,13 +588,15 @@ class PolicyRunner:
         if single and self.state.shape[0] != 1:
             raise ValueError(f"runner holds a batch of {self.state.shape[0]} states; pass (B, {self.obs_size})")
         # the held state is the program's own last output, already checked finite
-        action, self.state, hold_state, speed_state = self._step(
+        action, self.state, hold_state, speed_state, blend = self._step(
             observation, command, self.state, check_state=False, hold=self.heading_hold is not None,
-            speed=self.speed_loop is not None)
+            speed=self.speed_loop is not None, stance=self.stance is not None)
         if hold_state is not None:
             self._hold_state = hold_state
         if speed_state is not None:
             self._speed_state = speed_state
+        if blend is not None:
+            self._stance_blend = blend
         out = action.numpy()
         return out[0] if single else out
 
