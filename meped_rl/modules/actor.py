@@ -295,6 +295,22 @@ def make_dnn_cpg_actor(
     return DNNCPGActor(core, motion_keys, robot_state_keys, pixels_key, horizon)
 
 
+def recurrent_state(tensordict: TensorDictBase, key: NestedKey, first: Tensor, owner: str) -> Tensor:
+    """The state ``[..., S]`` a loop module reads at ``key``: ``first`` (its episode start) where ``is_init`` is set,
+    and on a first step that carries none; ``KeyError`` naming ``owner`` and ``key`` when a later step has none (the
+    env lacks the module's primer)."""
+    state = tensordict.get(key, None)
+    is_init = tensordict.get("is_init", None)
+    if state is None:
+        if is_init is None or not bool(is_init.all()):
+            raise KeyError(f"{owner} needs the state {key!r} on every step after the first (is_init True); append "
+                           "the policy's make_tensordict_primer() to the env")
+        return first
+    if is_init is None:
+        return state
+    return torch.where(is_init.reshape(*tensordict.batch_size, 1), first, state.to(first.dtype))
+
+
 class HeadingHoldModule(TensorDictModuleBase):
     """TensorDict wrapper of :class:`~meped_rl.modules.heading_hold.HeadingHold`: reads ``command``,
     ``orientation`` and ``("heading_hold", "state")`` (re-initialised to the current heading where ``is_init``), writes
@@ -315,18 +331,8 @@ class HeadingHoldModule(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         command_key, orientation_key = self.in_keys[:2]
-        batch = tuple(tensordict.batch_size)
         orientation = tensordict.get(orientation_key).to(torch.float32)
-        first = self.hold.initial_state(orientation)
-        state = tensordict.get(HOLD_STATE_KEY, None)
-        is_init = tensordict.get("is_init", None)
-        if state is None:
-            if is_init is None or not bool(is_init.all()):
-                raise KeyError(f"HeadingHoldModule needs the state {HOLD_STATE_KEY!r} on every step after the first "
-                               "(is_init True); append its make_tensordict_primer() to the env")
-            state = first
-        elif is_init is not None:
-            state = torch.where(is_init.reshape(*batch, 1), first, state)
+        state = recurrent_state(tensordict, HOLD_STATE_KEY, self.hold.initial_state(orientation), "HeadingHoldModule")
         command, state = self.hold(tensordict.get(command_key).to(torch.float32), orientation, state)
         tensordict.set(self.out_keys[0], command)
         tensordict.set(self.out_keys[1], state)
@@ -481,18 +487,8 @@ class StanceGateModule(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         command_key, action_key = self.in_keys[:2]
-        batch = tuple(tensordict.batch_size)
         command = tensordict.get(command_key).to(torch.float32)
-        first = self.gate.initial_state(command)
-        blend = tensordict.get(STANCE_BLEND_KEY, None)
-        is_init = tensordict.get("is_init", None)
-        if blend is None:
-            if is_init is None or not bool(is_init.all()):
-                raise KeyError(f"StanceGateModule needs the state {STANCE_BLEND_KEY!r} on every step after the first "
-                               "(is_init True); append the policy's make_tensordict_primer() to the env")
-            blend = first
-        elif is_init is not None:
-            blend = torch.where(is_init.reshape(*batch, 1), first, blend.to(torch.float32))
+        blend = recurrent_state(tensordict, STANCE_BLEND_KEY, self.gate.initial_state(command), "StanceGateModule")
         lookahead = tensordict.get(LOOKAHEAD_KEY, None)
         action, blend, lookahead = self.gate(command, tensordict.get(action_key), blend, lookahead)
         tensordict.set(action_key, action)
