@@ -207,9 +207,11 @@ def test_sketch_builds_for_atmega2560(tmp_path):
 DNN = ROOT / "firmware" / "meped_dnn_cpg"
 
 
-def _motion_core(out_dir: Path, m: int = 4, command_limits: np.ndarray | None = None):
-    """The motion core compiled for the host with the C export of a small core of an ``m``-number command (with
-    ``command_limits`` recorded when given), and its layout."""
+def _motion_core(out_dir: Path, m: int = 4, command_limits: np.ndarray | None = None,
+                 cmd_layout: list[dict] | None = None):  # fmt: skip
+    """The motion core compiled for the host with the C export of a small core of an ``m``-number command (one field
+    ``command``, no stance gate, unless ``cmd_layout`` is given; with ``command_limits`` recorded when given), and
+    its layout."""
     import torch
 
     from meped_rl.export.c import render
@@ -221,7 +223,7 @@ def _motion_core(out_dir: Path, m: int = 4, command_limits: np.ndarray | None = 
         pytest.skip("no host C compiler (cc/gcc) to build firmware/meped_dnn_cpg/motion_core.c")
     torch.manual_seed(0)
     core = DNNCPG(num_oscillators=4, motion_dim=m, motion_hidden=(8,), robot_hidden=(8,), mlp_hidden=(8,)).eval()
-    cmd_layout = [{"name": "command", "size": m, "unit": "-"}]
+    cmd_layout = cmd_layout or [{"name": "command", "size": m, "unit": "-"}]
     layout = observation_layout(ROBOT_STATE_KEYS)
     rng = np.random.default_rng(0)
     d = render.write_c_export(core, out_dir, (rng.normal(size=(20, 26)), np.full((20, m), 0.1)), layout, cmd_layout,
@@ -243,7 +245,7 @@ def _motion_core(out_dir: Path, m: int = 4, command_limits: np.ndarray | None = 
                     ("command", ctypes.c_float * m), ("sensors", ctypes.c_float * k),
                     ("accepted", ctypes.c_uint32), ("stale", ctypes.c_uint32), ("discarded", ctypes.c_uint32),
                     ("restarts", ctypes.c_uint32), ("steps", ctypes.c_uint32),
-                    ("rejected", ctypes.c_uint32)]  # fmt: skip
+                    ("rejected", ctypes.c_uint32), ("stance", ctypes.c_uint8)]  # fmt: skip
 
     so.motion_sizeof.restype = ctypes.c_uint16
     assert so.motion_sizeof() == ctypes.sizeof(Motion)
@@ -399,3 +401,139 @@ def test_dnn_cpg_firmware_builds_and_fits(tmp_path):
     assert text + data <= 128 * 1024 and data + bss <= 6 * 1024 - 1024
     if shutil.which("avr-nm"):
         avr._check_low_flash(elf)
+
+
+# -- the stance gate (motion_core.c motion_apply; MotionFirmwareModel's StanceGateSpec; torch StanceGate) -----------
+def _torch_gate(targets: np.ndarray, commands: np.ndarray, restarts: np.ndarray, dt: float) -> np.ndarray:
+    """``meped_rl.modules.stance.StanceGate`` (its defaults: the thresholds of ``meped_rl.command_limits``,
+    ``DEFAULT_BLEND_TIME``) over a sequence of targets ``[T, 8]`` (rad) and commands ``[T, 2]``, its blend restarted
+    at each ``restarts[t]`` (the step an episode begins with)."""
+    import torch
+
+    from meped_rl.modules.stance import StanceGate
+
+    gate, out, blend = StanceGate(dt), [], None
+    for a, c, first in zip(targets, commands, restarts, strict=True):
+        cmd = torch.as_tensor(c, dtype=torch.float32)[None]
+        if first or blend is None:
+            blend = gate.initial_state(cmd)
+        y, blend, _ = gate(cmd, torch.as_tensor(a, dtype=torch.float32)[None], blend)
+        out.append(y[0].double().numpy())
+    return np.stack(out)
+
+
+def test_the_stance_gate_spec_is_the_torch_gate_within_0_75_count():
+    # StanceGateSpec (integer arithmetic on 1e-4 rad counts) against the torch StanceGate on the same targets over
+    # stops, starts and restarts: within 0.75 count (the Q16 weight's rounding, 0.25 count at |a| <= 2^15, and the
+    # result's, 0.5); the network's targets exactly where the blend is 0, exactly the pose (0) where it is 1; a
+    # command exactly at a threshold (float32) does not stand, one just below does, as in torch.
+    from meped_rl.export.c.render import stance_gate
+    from meped_rl.export.pipeline import COMMAND_LAYOUT
+
+    spec = stance_gate(COMMAND_LAYOUT, 0.02)
+    assert (spec.steps, spec.v_at, spec.w_at) == (25, 0, 1)
+    w = spec.weights()
+    assert w[0] == 1 << 16 and w[-1] == 0 and np.all(np.diff(w) < 0)
+    rng = np.random.default_rng(4)
+    walk, stop = [0.1, 0.2], [0.0, 0.0]
+    edge = [[np.float32(0.012), 0.0], [np.nextafter(np.float32(0.012), np.float32(0)), -0.0],
+            [0.0, np.float32(0.05)], [-0.005, np.nextafter(np.float32(-0.05), np.float32(0))]]
+    plan = [walk] * 5 + [stop] * 30 + [walk] * 12 + [stop] * 8 + [walk] * 30 + edge * 10 + [stop] * 3 + [walk] * 3
+    cmds = np.asarray(plan, dtype=np.float32)
+    restarts = np.zeros(len(cmds), bool)
+    restarts[[0, 100]] = True  # a restart while walking, one while standing
+    cmds[100] = stop
+    a_q = rng.integers(-15000, 15000, (len(cmds), 8)).astype(np.int16)
+    a_q[::17] = [32767, -32768, 0, 1, -1, 2, 12345, -12345]  # extremes of the counts
+    k, got, ks = 0, [], []
+    for q, c, first in zip(a_q, cmds, restarts, strict=True):
+        k = spec.next_k(k, c, bool(first))
+        ks.append(k)
+        got.append(spec.gate(q, k))
+    got, ks = np.stack(got).astype(np.int64), np.asarray(ks)
+    ref = _torch_gate(a_q / 1e4, cmds, restarts, 0.02)
+    assert np.abs(got / 1e4 - ref).max() <= 0.75e-4 + 1e-9
+    assert np.array_equal(got[ks == 0], a_q[ks == 0]) and np.all(got[ks == 25] == 0)
+    assert set(ks) == set(range(26)) and ks[100] == 25 and ks[0] == 0  # every blend reached; restarts all or nothing
+    assert [spec.standing(c) for c in edge] == [False, True, False, True]
+
+
+@pytest.fixture(scope="module")
+def gated(tmp_path_factory):
+    """The motion core built with the C export of a small core of the deploy command ``[v_forward, yaw_rate]`` (its
+    stance gate in the header), the export folder, and the core."""
+    import torch
+
+    from meped_rl.export.pipeline import COMMAND_LAYOUT
+    from meped_rl.modules import DNNCPG
+
+    d = tmp_path_factory.mktemp("gated")
+    built = _motion_core(d, m=2, cmd_layout=COMMAND_LAYOUT)
+    torch.manual_seed(0)  # the core _motion_core exported
+    core = DNNCPG(num_oscillators=4, motion_dim=2, motion_hidden=(8,), robot_hidden=(8,), mlp_hidden=(8,)).eval()
+    return built, d, core
+
+
+def test_the_host_build_gates_a_stop_and_a_start_as_the_torch_stance_gate(gated):
+    # The firmware's step on the host (motion_core.c with the export's host build, fed frames as the sketch is)
+    # through walk, stop, start, a short stop, walk, a restart standing and one walking: every step's targets those
+    # of MotionFirmwareModel with the header's stance gate (bit for bit, the blend too), and within the host
+    # build's own difference from the torch core (times 1 - s, the gate contracts it) plus 0.75 count of the torch
+    # StanceGate applied to the torch core's targets (the tabulated core, what the C computes); while the blend is
+    # 1 the targets are exactly the stand pose (0), while it is 0 exactly the network's.
+    import torch
+
+    from meped_rl.bridge.firmware_model import MotionFirmwareModel
+    from meped_rl.export.c.host import load_host_policy
+    from meped_rl.export.c.table import tabulated_core
+
+    (so, Motion, layout, m, k), d, core = gated
+    host = load_host_policy(d)
+    assert host.stance is not None and host.stance.steps == 25
+    ref_core = tabulated_core(core, host.motion_table)
+    c, _, ack = _started(so, Motion, layout, m)
+    model = MotionFirmwareModel(RANGES, layout, motion_dim=m, stance=host.stance)
+    rng = np.random.default_rng(5)
+    walk, turn, stop = [0.1, 0.0], [0.08, 0.3], [0.0, 0.0]
+    plan = [walk] * 10 + [stop] * 40 + [turn] * 15 + [stop] * 10 + [walk] * 30 + [None] + [stop] * 30 + [None]
+    plan += [walk] * 10
+    t, seq, state, rows = 0, 1, None, []
+    for cmd in plan:
+        if cmd is None:  # a gap beyond the watchdog: the next frame restarts the policy
+            t += 300
+            continue
+        t += 20
+        seq += 1
+        data = P.encode_motion(seq, cmd, rng.normal(size=k) * 0.2)
+        expected = b"".join(model.feed(data, t))
+        got = b""
+        for b in data:
+            n = so.motion_feed(ctypes.byref(c), b, t, ack)
+            got += ack.raw[:n]
+        so.motion_tick(ctypes.byref(c), t)
+        assert got == expected and so.motion_step_due(ctypes.byref(c), t) and model.step_due(t)
+        restart = model.restart_next
+        obs = model.observation()
+        if restart:
+            host.reset()
+        q = host.step_q(obs, model.command)
+        with torch.no_grad():
+            if restart or state is None:
+                state = torch.zeros(1, ref_core.num_oscillators, 2)
+            a, state, _, _ = ref_core(torch.as_tensor(model.command)[None], torch.as_tensor(obs)[None], state)
+        model.apply(q, t)
+        so.motion_apply(ctypes.byref(c), q.ctypes.data_as(ctypes.POINTER(ctypes.c_int16)), t)
+        assert list(c.target) == model.targets_q.tolist() and c.stance == model.stance_k
+        rows.append((q.astype(np.float64) / 1e4, a[0].double().numpy(), model.targets_q / 1e4, model.command.copy(),
+                     restart, model.stance_k))  # fmt: skip
+    net_c, net_t, out, cmds, restarts, ks = (np.stack(v) for v in zip(*rows, strict=True))
+    gate_torch = _torch_gate(net_t, cmds, restarts, 0.02)  # the control period the core was built for
+    s = 3 * (ks / 25) ** 2 - 2 * (ks / 25) ** 3
+    bound = (1 - s)[:, None] * np.abs(net_c - net_t) + 0.75e-4 + 1e-9
+    assert np.all(np.abs(out - gate_torch) <= bound), np.abs(out - gate_torch).max()
+    assert np.abs(out - gate_torch).max() < 0.01  # the export's tolerance of the C policy against the torch core
+    assert np.all(out[ks == 25] == 0) and np.array_equal(out[ks == 0], np.clip(net_c[ks == 0], RANGES[:, 0],
+                                                                               RANGES[:, 1]).round(4))  # fmt: skip
+    assert (ks == 25).sum() > 40 and 0 < ks[50:75].min() < 25  # stood still, and a start left part of the way
+    assert ks[np.flatnonzero(restarts)].tolist() == [0, 25, 0]
+    assert np.abs(net_c[ks == 25]).max() > 0.01  # the network runs on underneath

@@ -53,29 +53,33 @@ def test_the_sketch_walks_in_the_loop_as_its_model_and_the_host_build_specify(bu
     # frame (the host's, every 20 ms of the AVR's clock), every step's targets those of MotionFirmwareModel (the
     # link's specification) with the host build of the same C export fed the same frames, the servo pulses those
     # targets, and every loop() iteration that ran a step (serial parsing, the step, the PWM write, interrupts)
-    # inside one period.
+    # inside one period. Then a stop: the stance gate (the export's, in motion_core.c) blends the targets into the
+    # stand pose over its 25 steps, after which every step's targets are the pose exactly and the pulses hold it.
     from meped_rl.assets import actuator_ranges
     from meped_rl.bridge.firmware_model import MotionFirmwareModel
     from meped_rl.export.c.host import load_host_policy
     from meped_rl.training.evaluation import EvalEpisodes, make_eval_env
 
     export, layout, make = built
-    env = make_eval_env(EvalEpisodes("walk", 0.0, 1, 1.0, 0, sequence=((0.5, 0.1, 0.0), (0.5, 0.12, 0.3))))
+    walk = ((0.5, 0.1, 0.0), (0.5, 0.12, 0.3), (1.2, 0.0, 0.0))  # the env ramps the command over 0.5 s
+    env = make_eval_env(EvalEpisodes("walk", 0.0, 1, 2.2, 0, sequence=walk))
     with make() as sim:
-        td, log = sil.walk(sim, env, 50, layout, LIMITS)
+        td, log = sil.walk(sim, env, 110, layout, LIMITS)
     env.close()
-    assert td.shape == (1, 50) and not bool(td["next", "terminated"].any())
+    assert td.shape == (1, 110) and not bool(td["next", "terminated"].any())
     acks = [P.decode_motion_ack(raw) for raw, _ in log.acks]
     assert [a.seq for a in acks] == log.frame_seq[: len(acks)] and len(acks) >= 49
     assert acks[0].status == P.AckStatus.RESYNC and all(a.status == P.AckStatus.ACCEPTED for a in acks[1:])
     it = log.step_iterations()
     gaps_ms = np.diff(it[:, 0]) / 16000
-    assert len(it) >= 48 and gaps_ms.min() > 14.0 and np.all(np.abs(gaps_ms[1:] - 20.0) < 1.5)  # paced by the frames
+    assert len(it) >= 108 and gaps_ms.min() > 14.0 and np.all(np.abs(gaps_ms[1:] - 20.0) < 1.5)  # paced by the frames
     assert np.all(it[:, 1] - it[:, 0] < sil.PERIOD_CYCLES), (it[:, 1] - it[:, 0]).max()
     # the specification replayed: each step ran on the last frame whose ack had gone out before it
-    model = MotionFirmwareModel(actuator_ranges("meped"), layout, motion_dim=2, command_limits=LIMITS)
     host = load_host_policy(export)
-    ack_end, fed = [end for _, end in log.acks], 0
+    assert host.stance is not None and host.stance.steps == 25
+    model = MotionFirmwareModel(actuator_ranges("meped"), layout, motion_dim=2, command_limits=LIMITS,
+                                stance=host.stance)  # fmt: skip
+    ack_end, fed, blend = [end for _, end in log.acks], 0, []
     for n, row in enumerate(it):
         while fed < len(ack_end) and ack_end[fed] - P.MOTION_ACK_LEN * sil.BYTE_CYCLES < row[2]:
             model.measure_echo(None if acks[fed].echo_us == P.ECHO_NONE else acks[fed].echo_us)  # checked below
@@ -86,8 +90,16 @@ def test_the_sketch_walks_in_the_loop_as_its_model_and_the_host_build_specify(bu
         q = host.step_q(model.observation(), model.command)
         model.apply(q, int(row[2] // 16000))
         np.testing.assert_array_equal(log.step_targets[n], model.targets_q, err_msg=f"step {n}")
+        blend.append(model.stance_k)
     pulses = sil.pulses_to_angles(np.stack(log.step_pulses))
     assert np.abs(pulses - np.stack(log.step_targets) / 1e4).max() <= 1.6e-3  # 1 us of pulse
+    # the stop: from the first frame whose command stands, blended in over 25 steps, then the pose held
+    blend, stood = np.asarray(blend), int(np.flatnonzero([host.stance.standing(c) for c in log.commands])[0])
+    assert 60 < stood < 80 and blend[:stood].max() == 0 and blend[stood : stood + 25].tolist() == list(range(1, 26))
+    assert np.all(blend[stood + 25 :] == 25) and len(blend) == len(log.commands)
+    rest = np.stack(log.step_targets)[blend == 25]
+    assert len(rest) >= 8 and np.all(rest == 0) and np.abs(np.stack(log.step_targets)[40:50]).max() > 500
+    assert np.abs(pulses[blend == 25]).max() <= 1.6e-3 and np.ptp(np.stack(log.step_pulses)[blend == 25], 0).max() == 0
     timing = sil.walk_timing(log)
     assert timing["command_changes"] > 0 and timing["round_trip_ms_max"] < 20.0
     # The HC-SR04 fed from MuJoCo's range finder: a measurement every 100 ms from the first; each ack's range is

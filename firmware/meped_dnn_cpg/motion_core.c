@@ -180,8 +180,49 @@ void motion_sensors(const motion_t *m, float *obs) {
     }
 }
 
-uint8_t motion_apply(motion_t *m, const int16_t target[BRIDGE_N_JOINTS], uint32_t now_ms) {
+#if DNN_CPG_STANCE
+/* w_k = round((1 - s_k) 2^16) for k = 1 .. DNN_CPG_STANCE_STEPS (s_k the smoothstep of k / DNN_CPG_STANCE_STEPS) */
+static const uint16_t STANCE_WEIGHT[DNN_CPG_STANCE_STEPS] PROGMEM = DNN_CPG_STANCE_WEIGHT_INIT;
+
+/* |v| < limit for a finite v and a limit > 0, as the magnitude's bits (IEEE order; a float compare costs more) */
+static uint8_t below(float v, float limit) {
+    union {
+        float f;
+        uint32_t u;
+    } a = {v}, b = {limit};
+    return (a.u & 0x7FFFFFFFUL) < b.u;
+}
+
+/* The stance gate (motion_core.h): the blend stepped on the command, the targets blended into the pose (0). */
+static void stance_gate(motion_t *m, int16_t target[BRIDGE_N_JOINTS]) {
+    uint8_t up = below(m->command[DNN_CPG_STANCE_V_AT], DNN_CPG_STANCE_SPEED) &&
+                 below(m->command[DNN_CPG_STANCE_W_AT], DNN_CPG_STANCE_YAW_RATE);
+    if (m->fresh) {
+        m->stance = up ? DNN_CPG_STANCE_STEPS : 0;
+    } else if (up) {
+        if (m->stance < DNN_CPG_STANCE_STEPS) {
+            m->stance++;
+        }
+    } else if (m->stance > 0) {
+        m->stance--;
+    }
+    if (m->stance == 0) { /* the network's targets as they are */
+        return;
+    }
+    int32_t w = (int32_t)(uint16_t)DNN_PGM_I16(STANCE_WEIGHT + m->stance - 1);
+    for (uint8_t j = 0; j < BRIDGE_N_JOINTS; ++j) {
+        target[j] = (int16_t)(((int32_t)target[j] * w + 32768L) >> 16); /* |a| w + 2^15 < 2^31 */
+    }
+}
+#endif
+
+uint8_t motion_apply(motion_t *m, const int16_t policy_target[BRIDGE_N_JOINTS], uint32_t now_ms) {
     uint8_t mask = 0;
+    int16_t target[BRIDGE_N_JOINTS];
+    memcpy(target, policy_target, sizeof(target));
+#if DNN_CPG_STANCE
+    stance_gate(m, target);
+#endif
     memcpy(m->prev_target, m->target, sizeof(m->target));
     for (uint8_t j = 0; j < BRIDGE_N_JOINTS; ++j) {
         int16_t a = target[j];

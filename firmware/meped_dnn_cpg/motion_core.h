@@ -16,6 +16,9 @@
 #ifndef DNN_CPG_JOINT_POS_AT
 #error "the policy's observation layout has no joint_pos / joint_pos_delta for the Mega to fill in"
 #endif
+#ifndef DNN_CPG_STANCE
+#error "the export's dnn_cpg_model.h does not say whether the firmware has a stance gate: export the policy again"
+#endif
 #if DNN_CPG_ACTION_DIM != BRIDGE_N_JOINTS
 #error "the policy's action is not the 8 joint targets the servo outputs drive"
 #endif
@@ -56,6 +59,7 @@ typedef struct {
     int16_t target[BRIDGE_N_JOINTS], prev_target[BRIDGE_N_JOINTS];   /* servo targets, 1e-4 rad */
     float command[DNN_CPG_MOTION_DIM], sensors[DNN_CPG_SENSOR_DIM]; /* from the last accepted frame */
     uint32_t accepted, stale, discarded, restarts, steps, rejected;
+    uint8_t stance; /* the stance gate's blend, stance / DNN_CPG_STANCE_STEPS (motion_apply) */
 } motion_t;
 
 void motion_init(motion_t *m, const int16_t lo[BRIDGE_N_JOINTS], const int16_t hi[BRIDGE_N_JOINTS],
@@ -75,7 +79,12 @@ uint8_t motion_restart_next(const motion_t *m);
 void motion_observation(const motion_t *m, float *obs);
 /* Only the sensor fields of that observation (the last accepted frame's), into an obs that has the rest. */
 void motion_sensors(const motion_t *m, float *obs);
-/* The step's targets become the servo targets, clamped; returns the clamp mask. */
+/* The policy's targets of the step (1e-4 rad) become the servo targets: through the stance gate (when the export has
+ * one, DNN_CPG_STANCE: while the command of the last accepted frame stands, |v| < DNN_CPG_STANCE_SPEED and |w| <
+ * DNN_CPG_STANCE_YAW_RATE, the blend steps up by one of DNN_CPG_STANCE_STEPS, otherwise down; at a (re)start's step
+ * it is all or nothing as the command stands or not; the targets are blended along its smoothstep into the stand
+ * pose, every target 0), then clamped; returns the clamp mask. Specification:
+ * meped_rl.bridge.firmware_model.StanceGateSpec (meped_rl.modules.stance.StanceGate in integer arithmetic). */
 uint8_t motion_apply(motion_t *m, const int16_t target[BRIDGE_N_JOINTS], uint32_t now_ms);
 uint16_t motion_sizeof(void);
 

@@ -36,6 +36,9 @@ from __future__ import annotations
 
 import enum
 import numbers
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -62,11 +65,105 @@ from meped_rl.bridge.protocol import (
     sensor_layout,
     seq_newer,
 )
+from meped_rl.command_limits import STAND_SPEED, STAND_YAW_RATE
 
 WATCHDOG_MS = 200
 STEP_MIN_MS = 15  # the DNN-CPG firmware's step schedule (motion_core.h: MOTION_STEP_MIN_MS, MOTION_STEP_MAX_MS)
 STEP_MAX_MS = 25
 _U32 = 0xFFFFFFFF
+
+
+#: The stance gate's weights of the network's targets: Q16 (``STANCE_WEIGHT_ONE`` is 1).
+STANCE_WEIGHT_BITS = 16
+STANCE_WEIGHT_ONE = 1 << STANCE_WEIGHT_BITS
+
+
+@dataclass(frozen=True)
+class StanceGateSpec:
+    """The DNN-CPG firmware's stance gate (``motion_core.c``, ``motion_apply``): ``meped_rl.modules.stance.StanceGate``
+    in integer arithmetic, on the policy's targets in 1e-4 rad counts, with the stand pose every target 0.
+
+    The blend ``b`` moves by ``dt / T_blend = 1 / steps`` a step, so it is ``k / steps`` with an integer ``k`` in
+    ``[0, steps]`` (the gate's state): up while the command stands, down otherwise, and at a (re)start's step ``steps``
+    if the command stands, else 0. With ``s = 3 b^2 - 2 b^3 = k^2 (3 N - 2 k) / N^3`` (N = ``steps``) a target ``a``
+    becomes ``(a w_k + 2^15) >> 16``, ``w_k = round((1 - s) 2^16)`` (:meth:`weights`; round half up, floor shift):
+    within 0.75 count of ``(1 - s) a`` (the weight's rounding 0.25 at ``|a| <= 2^15``, the result's 0.5), exactly
+    ``a`` at ``k = 0`` (the network's targets untouched) and exactly 0 at ``k = N`` (the pose). A command stands when
+    ``|v| < stand_speed`` and ``|w| < stand_yaw_rate``, compared in float32 as the torch gate compares its float32
+    command.
+
+    Args:
+        v_at, w_at: the indices of ``v_forward`` and ``yaw_rate`` in the command.
+        stand_speed, stand_yaw_rate: the thresholds (m/s, rad/s), held as float32.
+        steps: N, control steps of a full blend (``T_blend / dt``).
+    """
+
+    v_at: int
+    w_at: int
+    stand_speed: float
+    stand_yaw_rate: float
+    steps: int
+
+    def __post_init__(self) -> None:
+        if not (_is_int(self.steps) and 1 <= self.steps <= 255):
+            raise ValueError(f"steps must be an integer in [1, 255] (the firmware holds k in a byte), got "
+                             f"{self.steps!r}")  # fmt: skip
+        indices = _is_int(self.v_at) and _is_int(self.w_at) and min(self.v_at, self.w_at) >= 0
+        if not indices or self.v_at == self.w_at:
+            raise ValueError(f"v_at and w_at must be two different command indices, got {self.v_at!r}, {self.w_at!r}")
+        for name in ("stand_speed", "stand_yaw_rate"):
+            value = getattr(self, name)
+            if not (isinstance(value, numbers.Real) and not isinstance(value, bool) and 0 < float(value) < 1e4):
+                raise ValueError(f"{name} must be a number in (0, 1e4), got {value!r}")
+            object.__setattr__(self, name, float(np.float32(value)))
+
+    @classmethod
+    def for_command(cls, command_layout: Sequence[dict[str, Any]], dt: float, blend_time: float,
+                    stand_speed: float = STAND_SPEED, stand_yaw_rate: float = STAND_YAW_RATE) -> StanceGateSpec | None:
+        """The gate of a policy whose command has the layout ``command_layout`` (fields ``name``, ``size``) at the
+        control period ``dt`` (s), blending over ``blend_time`` (s); None when the layout has no one-value
+        ``v_forward`` and ``yaw_rate`` fields (nothing to tell a standing command by: the firmware has no gate).
+        ``ValueError`` unless ``blend_time`` is a whole number of control steps (within 1e-6 of one)."""
+        at, offsets = 0, {}
+        for f in command_layout:
+            offsets[f["name"]] = (at, int(f["size"]))
+            at += int(f["size"])
+        if offsets.get("v_forward", (0, 0))[1] != 1 or offsets.get("yaw_rate", (0, 0))[1] != 1:
+            return None
+        steps = round(blend_time / dt)
+        if steps < 1 or abs(steps * dt - blend_time) > 1e-6 * blend_time:
+            raise ValueError(f"the stance gate's blend time {blend_time!r} s is not a whole number of control steps "
+                             f"of {dt!r} s")  # fmt: skip
+        return cls(offsets["v_forward"][0], offsets["yaw_rate"][0], stand_speed, stand_yaw_rate, int(steps))
+
+    def weights(self) -> np.ndarray:
+        """``[steps + 1]`` int64: ``w_k = round((1 - s_k) 2^16)`` for ``k = 0 .. steps`` (``w_0 = 2^16``), in exact
+        integer arithmetic (half up)."""
+        n = self.steps
+        k = np.arange(n + 1, dtype=np.int64)
+        num = n**3 - k * k * (3 * n - 2 * k)  # (1 - s_k) n^3
+        return (2 * STANCE_WEIGHT_ONE * num + n**3) // (2 * n**3)
+
+    def standing(self, command: np.ndarray) -> bool:
+        """Whether ``command`` stands (its float32 ``|v|`` and ``|w|`` below the float32 thresholds)."""
+        c = np.asarray(command, dtype=np.float32)
+        return bool(abs(c[self.v_at]) < np.float32(self.stand_speed)
+                    and abs(c[self.w_at]) < np.float32(self.stand_yaw_rate))  # fmt: skip
+
+    def next_k(self, k: int, command: np.ndarray, restart: bool) -> int:
+        """The blend's ``k`` at a step on ``command`` after ``k``; at a (re)start's step ``steps`` or 0."""
+        up = self.standing(command)
+        if restart:
+            return self.steps if up else 0
+        return min(k + 1, self.steps) if up else max(k - 1, 0)
+
+    def gate(self, targets_q: np.ndarray, k: int) -> np.ndarray:
+        """``targets_q`` (1e-4 rad counts) blended at ``k`` into the pose (class docstring), int16."""
+        a = np.asarray(targets_q, dtype=np.int64)
+        if k == 0:
+            return a.astype(np.int16)
+        w = int(self.weights()[k])
+        return ((a * w + STANCE_WEIGHT_ONE // 2) >> STANCE_WEIGHT_BITS).astype(np.int16)
 
 
 class BridgeState(enum.IntEnum):
@@ -169,7 +266,9 @@ class MotionFirmwareModel(FirmwareModel):
       the two clocks); and ``step_max_ms`` after the last step when no frame came (on the last frame's values,
       until the watchdog holds). The step reads ``observation()`` (``joint_pos`` = the current targets,
       ``joint_pos_delta`` = their change over the last step, the other fields from the last frame, in
-      the policy's observation layout) and its targets go through ``apply`` (clamped to the ranges);
+      the policy's observation layout) and its targets go through ``apply``: the stance gate (``stance``, a
+      :class:`StanceGateSpec`: on the step's command, the last accepted frame's, blended into the stand pose while
+      it stands), then clamped to the ranges;
     - in HOLD no step runs: the servos keep the last targets, as with the joint-target bridge. Before
       the first frame the targets are 0 (the neutral pose) and the outputs off;
     - the link is the motion link's protocol version 3 (``protocol.MOTION_PROTOCOL_VERSION``): frames of
@@ -193,11 +292,14 @@ class MotionFirmwareModel(FirmwareModel):
         command_limits: ``[M, 2]`` low and high of each command value, the export's command ranges
             (``dnn_cpg_model.h``: ``DNN_CPG_CMD_LOW_INIT`` / ``DNN_CPG_CMD_HIGH_INIT``); None: each
             value within +-``MOTION_VALUE_MAX``.
+        stance: the stance gate the firmware was built with (its export's ``dnn_cpg_model.h``:
+            ``meped_rl.export.c.host.HostPolicy.stance``); None: none (a command without ``v_forward`` and
+            ``yaw_rate``), the policy's targets go to the servos as they are.
     """
 
     def __init__(self, ranges: np.ndarray, obs_layout: list[dict], motion_dim: int,
                  watchdog_ms: int = WATCHDOG_MS, step_min_ms: int = STEP_MIN_MS, step_max_ms: int = STEP_MAX_MS,
-                 command_limits: np.ndarray | None = None) -> None:  # fmt: skip
+                 command_limits: np.ndarray | None = None, stance: StanceGateSpec | None = None) -> None:  # fmt: skip
         super().__init__(ranges, watchdog_ms)
         if not (_is_int(step_min_ms) and _is_int(step_max_ms) and 0 < step_min_ms <= step_max_ms):
             raise ValueError(f"step_min_ms and step_max_ms must be integers (ms) with 0 < step_min_ms <= step_max_ms, "
@@ -212,6 +314,12 @@ class MotionFirmwareModel(FirmwareModel):
         self.sensor_names = [f["name"] if int(f["size"]) == 1 else f"{f['name']}[{i}]"
                              for f in sensor_layout(obs_layout) for i in range(int(f["size"]))]  # fmt: skip
         self.command_limits = None if command_limits is None else check_command_limits(command_limits, self.motion_dim)
+        if stance is not None and not (isinstance(stance, StanceGateSpec) and max(stance.v_at, stance.w_at)
+                                       < self.motion_dim):  # fmt: skip
+            raise ValueError(f"stance must be None or a StanceGateSpec within the command's {self.motion_dim} values, "
+                             f"got {stance!r}")  # fmt: skip
+        self.stance = stance
+        self.stance_k = 0  # the gate's blend, k / stance.steps
         self.rejected = 0
         self.last_rejection: str | None = None
         self.parser = FrameParser(MOTION_START, motion_frame_len(self.motion_dim, self.sensor_dim),
@@ -286,9 +394,15 @@ class MotionFirmwareModel(FirmwareModel):
         return np.concatenate(parts).astype(np.float32)
 
     def apply(self, targets_q: np.ndarray, now_ms: int) -> int:
-        """The step's targets (1e-4 rad counts) become the servo targets, clamped; returns the clamp mask."""
+        """The policy's targets of the step (1e-4 rad counts) through the stance gate (``stance``: its blend
+        stepped on the step's command, restarted where the step restarts the policy) become the servo targets,
+        clamped; returns the clamp mask."""
         self.prev_targets_q = self.targets_q.copy()
-        self.targets_q, mask = clamp_fixed(np.asarray(targets_q), self.ranges_q)
+        targets_q = np.asarray(targets_q)
+        if self.stance is not None:
+            self.stance_k = self.stance.next_k(self.stance_k, self.command, self.restart_next)
+            targets_q = self.stance.gate(targets_q, self.stance_k)
+        self.targets_q, mask = clamp_fixed(targets_q, self.ranges_q)
         self.last_step_ms = now_ms & _U32
         self.fresh = False
         self.pending = False

@@ -131,8 +131,8 @@ def _motion_layout(motion_dim: int, sensor_dim: int) -> tuple[str, list[tuple[st
               ("echo_us", 1), ("last_accept_ms", 1), ("watchdog_ms", 1), ("last_step_ms", 1), ("crc", 1),
               ("lo", 8), ("hi", 8), ("target", 8), ("prev_target", 8),
               ("command", motion_dim), ("sensors", sensor_dim), ("accepted", 1), ("stale", 1), ("discarded", 1),
-              ("restarts", 1), ("steps", 1), ("rejected", 1)]  # fmt: skip
-    fmt = f"<{n}sBBBBHHIIII8h8h8h8h{motion_dim}f{sensor_dim}fIIIIII"
+              ("restarts", 1), ("steps", 1), ("rejected", 1), ("stance", 1)]  # fmt: skip
+    fmt = f"<{n}sBBBBHHIIII8h8h8h8h{motion_dim}f{sensor_dim}fIIIIIIB"
     return fmt, fields
 
 

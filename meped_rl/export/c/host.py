@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from meped_rl.bridge.firmware_model import StanceGateSpec
 from meped_rl.bridge.protocol import MOTION_VALUE_MAX, check_command_limits, real_values
 from meped_rl.export.c.quantize import ANGLE_SCALE
 from meped_rl.export.c.render import MODEL_HEADER, SOURCES_MANIFEST, parse_manifest, render_manifest
@@ -52,11 +53,15 @@ class HostPolicy:
             None: each value within +-``MOTION_VALUE_MAX``.
         obs_names, cmd_names: one name per value, for the messages (default ``observation[k]``, ``command[j]``).
         motion_table: the export's motion table (``meped_rl.export.c.table.MotionTable``), for :meth:`motion`.
+        stance: the stance gate the motion firmware built with this export applies after the policy (its header's
+            ``DNN_CPG_STANCE_*``; None: none). The policy's :meth:`step_q` does not apply it: the firmware's
+            ``motion_apply`` does, as ``meped_rl.bridge.firmware_model.MotionFirmwareModel(stance=...)`` specifies.
     """
 
     def __init__(self, library: Path, obs_dim: int, cmd_dim: int, action_dim: int,
                  command_limits: np.ndarray | None = None, obs_names: Sequence[str] | None = None,
-                 cmd_names: Sequence[str] | None = None, motion_table: MotionTable | None = None) -> None:  # fmt: skip
+                 cmd_names: Sequence[str] | None = None, motion_table: MotionTable | None = None,
+                 stance: StanceGateSpec | None = None) -> None:  # fmt: skip
         import ctypes
 
         self.obs_dim, self.cmd_dim, self.action_dim = obs_dim, cmd_dim, action_dim
@@ -71,6 +76,7 @@ class HostPolicy:
         self.lib.dnn_cpg_sizeof.restype = ctypes.c_uint16
         self.lib.dnn_cpg_set_command.restype = ctypes.c_uint8
         self.motion_table = motion_table
+        self.stance = stance
         self._state = ctypes.create_string_buffer(int(self.lib.dnn_cpg_sizeof()))
         self._obs = (ctypes.c_float * obs_dim)()
         self._cmd = (ctypes.c_float * cmd_dim)()
@@ -261,9 +267,41 @@ def _float_list(header: str, name: str, source: str) -> list[float] | None:
         raise ValueError(f"{source}: {name} is not a list of floats") from None
 
 
+def _stance(header: str, source: str) -> StanceGateSpec | None:
+    """The stance gate of the header's ``DNN_CPG_STANCE_*`` (None where ``DNN_CPG_STANCE`` is 0); ``ValueError``
+    where the header has no ``DNN_CPG_STANCE`` or its weights are not the gate's (``StanceGateSpec.weights``)."""
+    values = dict(re.findall(r"^#define (DNN_CPG_STANCE\w*) (.+?)f?$", header, re.M))
+    if values.get("DNN_CPG_STANCE") not in ("0", "1"):
+        raise ValueError(f"{source} has no DNN_CPG_STANCE 0 / 1: an export without the stance gate's settings; "
+                         "export it again")  # fmt: skip
+    if values["DNN_CPG_STANCE"] == "0":
+        return None
+    try:
+        gate = StanceGateSpec(int(values["DNN_CPG_STANCE_V_AT"]), int(values["DNN_CPG_STANCE_W_AT"]),
+                              float(values["DNN_CPG_STANCE_SPEED"]), float(values["DNN_CPG_STANCE_YAW_RATE"]),
+                              int(values["DNN_CPG_STANCE_STEPS"]))  # fmt: skip
+    except (KeyError, ValueError) as err:
+        raise ValueError(f"{source}: its stance gate's settings are incomplete or invalid ({err})") from None
+    weights = _int_list(header, "DNN_CPG_STANCE_WEIGHT_INIT")
+    if weights != gate.weights()[1:].tolist():
+        raise ValueError(f"{source}: DNN_CPG_STANCE_WEIGHT_INIT is not the stance gate's weights for "
+                         f"{gate.steps} steps")  # fmt: skip
+    return gate
+
+
+def _int_list(header: str, name: str) -> list[int] | None:
+    """The integers of the header's ``#define <name> {.., ..}``, or None where it has none (or not integers)."""
+    m = re.search(rf"^#define {name} \{{([^}}]*)\}}$", header, re.M)
+    try:
+        return None if m is None else [int(v) for v in m.group(1).split(",")]
+    except ValueError:
+        return None
+
+
 def load_host_policy(export_dir: str | Path, manifest: Mapping[str, str] | None = None) -> HostPolicy:
     """Verify (:func:`verify_sources`), build (into the folder) and load the host library of a C export, with
-    its widths, layout names, command ranges and motion table read from the verified ``dnn_cpg_model.h``."""
+    its widths, layout names, command ranges, motion table and stance gate read from the verified
+    ``dnn_cpg_model.h``."""
     src = Path(export_dir)
     sources = verify_sources(src, manifest)
     source = f"{src}/{MODEL_HEADER}"
@@ -280,7 +318,7 @@ def load_host_policy(export_dir: str | Path, manifest: Mapping[str, str] | None 
     obs_dim, cmd_dim = define("DNN_CPG_OBS_DIM"), define("DNN_CPG_MOTION_DIM")
     low, high = (_float_list(header, f"DNN_CPG_CMD_{end}_INIT", source) for end in ("LOW", "HIGH"))
     limits = None if low is None or high is None else np.stack([low, high], axis=1)
-    table = parse_table(header, source)
+    table, stance = parse_table(header, source), _stance(header, source)
     lib = compile_sources(sources, src / "libdnn_cpg.so")  # the bytes verified and read here
     return HostPolicy(lib, obs_dim, cmd_dim, define("DNN_CPG_ACTION_DIM"), limits, _layout(header, "OBS", obs_dim,
-                      source), _layout(header, "CMD", cmd_dim, source), table)  # fmt: skip
+                      source), _layout(header, "CMD", cmd_dim, source), table, stance)  # fmt: skip

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from torch import nn
 
+from meped_rl.bridge.firmware_model import StanceGateSpec
 from meped_rl.export.c.graph import CGraph, extract
 from meped_rl.export.c.quantize import (
     ANGLE_SCALE,
@@ -103,6 +104,33 @@ def _command_limit_macros(command_limits: np.ndarray | None, cmd_dim: int) -> li
     return ["/* The export's command ranges (low, high of each command value): what the policy was validated on. */",
             f"#define DNN_CPG_CMD_LOW_INIT {{{floats(r[:, 0])}}}",
             f"#define DNN_CPG_CMD_HIGH_INIT {{{floats(r[:, 1])}}}"]
+
+
+def stance_gate(cmd_layout: Sequence[dict[str, Any]], dt: float) -> StanceGateSpec | None:
+    """The stance gate the motion firmware applies to the policy's targets (``motion_core.c``): the torch
+    ``meped_rl.modules.stance.StanceGate``'s settings (``DEFAULT_BLEND_TIME``, ``meped_rl.command_limits``'s
+    ``STAND_SPEED`` and ``STAND_YAW_RATE``) at the core's control period; None for a command without
+    ``v_forward`` and ``yaw_rate``."""
+    from meped_rl.modules.stance import DEFAULT_BLEND_TIME
+
+    return StanceGateSpec.for_command(cmd_layout, dt, DEFAULT_BLEND_TIME)
+
+
+def _stance_macros(gate: StanceGateSpec | None) -> list[str]:
+    """``DNN_CPG_STANCE`` (0 or 1) and, with a gate, its command indices, thresholds, steps and weights."""
+    if gate is None:
+        return ["/* No stance gate: the command has no v_forward and yaw_rate (motion_core.c). */",
+                "#define DNN_CPG_STANCE 0"]  # fmt: skip
+    return ["/* The stance gate of the motion firmware (motion_core.c; meped_rl.bridge.firmware_model.StanceGateSpec):",
+            " * a command stands when |v| < SPEED and |w| < YAW_RATE; a full blend takes STEPS steps; the weights of",
+            " * the policy's targets, Q16, for k = 1 .. STEPS. */",
+            "#define DNN_CPG_STANCE 1",
+            f"#define DNN_CPG_STANCE_V_AT {gate.v_at}",
+            f"#define DNN_CPG_STANCE_W_AT {gate.w_at}",
+            f"#define DNN_CPG_STANCE_SPEED {np.float32(gate.stand_speed)!s}f",
+            f"#define DNN_CPG_STANCE_YAW_RATE {np.float32(gate.stand_yaw_rate)!s}f",
+            f"#define DNN_CPG_STANCE_STEPS {gate.steps}",
+            f"#define DNN_CPG_STANCE_WEIGHT_INIT {{{', '.join(str(int(w)) for w in gate.weights()[1:])}}}"]
 
 
 def own_dim(obs_layout: Sequence[dict[str, Any]]) -> int:
@@ -199,6 +227,7 @@ def render_header(g: CGraph, q: QModel, table: MotionTable, obs_layout: Sequence
         *_layout_macros("DNN_CPG_CMD", cmd_layout),
         *limit_macros,
         *_motion_firmware_macros(obs_layout),
+        *_stance_macros(stance_gate(cmd_layout, g.dt)),
         "",
         f"static const int16_t DNN_CPG_TANH_LUT[257] PROGMEM = {{\n    {c_ints(lut_table_q14(np.tanh))}}};",
         f"static const int16_t DNN_CPG_EXPM1_LUT[257] PROGMEM = "
