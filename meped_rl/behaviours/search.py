@@ -19,6 +19,11 @@
   Reward: ``meped_rl.envs.arena.behaviour_reward`` with progress = the fall of the ball's distance, the
   collision term per behaviour step in contact.
 - :class:`SearchMLP`: ``action = tanh(MLP(obs) + prior(obs))``, the MLP's last layer zero at the start.
+- :class:`ExplorerSearch` (for the ``occluded`` arenas, where the ball hides behind a wall): a scan-and-walk cycle
+  whose choice of where to walk next is learned -- :class:`ExplorerNet` reads the range map of the last turn in
+  place (the least range per :data:`SECTORS` sector) and picks the sector and the way to turn at the leg's end;
+  it is fitted (:func:`train_explorer`) to a privileged teacher's choices on range maps cast by ``mj_ray`` in
+  training layouts (:func:`explorer_samples`, :func:`teacher_costs`). Homing is the prior's.
 
 **[choose] The search prior** (:func:`search_prior`, a fixed pre-activation of the two commands, from the
 actor's own inputs): while the detector sees the ball (``p > 0.5``) home on its predicted bearing (the
