@@ -7,7 +7,9 @@ and run in simavr (``meped_rl.bridge.sil``): the host sends a motion frame every
 (``--host-period-us``: a host clock that runs slow or fast against the Mega's) with
 the env's command and IMU readings, the env steps with the joint angles of the servo pulses the sketch
 produces. The command follows the demo's path (``recipes/configs/evaluate.yaml``'s ``path``: straight, left
-turn, right turn, stop, 0.5 s ramps), and the torch policy walks the same env and seed. Reported:
+turn, right turn, stop, 0.5 s ramps; ``--then`` appends segments), and the torch policy walks the same env and seed
+behind the torch stance gate (``meped_rl.modules.stance.StanceGate``, as the sketch's ``motion_apply`` gates its
+policy's targets). Reported:
 
 - per segment (its first second left out: the ramp and the settling) forward speed and yaw rate of the SIL
   walk and of the torch policy, their ratio, and the heading at the segment's end; falls of each;
@@ -16,10 +18,12 @@ turn, right turn, stop, 0.5 s ramps), and the torch policy walks the same env an
   byte on the line to its ack's last byte); the command latency (a frame with a new command received to the
   PWM write of the step that ran on it); the share of frames whose step finished inside their own 20 ms window;
 - ``link``: the sketch's counters at the end (frames accepted, stale, discarded bytes, rejected, restarts,
-  steps) and the largest difference between the targets it holds and the angles its pulses stand for;
+  steps), the largest difference between the targets it holds and the angles its pulses stand for, and the steps
+  whose targets were the stand pose exactly (the stance gate at rest);
 - ``plain_sim``: the same walk in plain simulation (no AVR, no link), to tell apart what the SIL walk's
   difference from the torch policy comes from: ``c_host``: the host build of the C export in the torch
-  policy's loop (the motion table and the fixed point); ``c_host_own_targets``: that, with the observation the
+  policy's loop (the motion table and the fixed point), behind the firmware's stance gate (``HostPolicy.stance``,
+  ``StanceGateSpec``); ``c_host_own_targets``: that, with the observation the
   Mega gives its policy (``joint_pos`` its own last targets, ``joint_pos_delta`` their change:
   ``MotionFirmwareModel``); the SIL walk adds the link's timing (a frame, 4.9 ms on the line, then the Mega's
   next step) to it;
@@ -72,8 +76,9 @@ def _segments(td, durations: list[float], dt: float, settle_s: float = 1.0) -> l
 
 
 class _HostDriver:
-    """The C export's host build as a rollout policy, optionally with the Mega's own joint angles as its
-    ``joint_pos`` / ``joint_pos_delta`` (its last targets and their change, clamped to the joint ranges)."""
+    """The C export's host build behind the firmware's stance gate (``policy.stance``, where the export has one) as a
+    rollout policy, optionally with the Mega's own joint angles as its ``joint_pos`` / ``joint_pos_delta`` (its last
+    targets and their change, clamped to the joint ranges)."""
 
     def __init__(self, policy, layout: list[dict], own_targets: bool) -> None:
         from meped_rl.assets import actuator_ranges
@@ -86,12 +91,14 @@ class _HostDriver:
             self.offsets[f["name"]] = at
             at += int(f["size"])
         self.targets = self.prev = None
+        self.blend = 0
 
     def __call__(self, td):
         from meped_rl.export.simulate import observation_vector
 
         obs = observation_vector(td, self.layout)[0].numpy().astype(np.float32)
-        if bool(td["is_init"].any()):
+        restart = bool(td["is_init"].any())
+        if restart:
             self.policy.reset()
             self.targets = self.prev = None
         if self.own and self.targets is not None:
@@ -100,9 +107,33 @@ class _HostDriver:
             obs[j : j + 8] = self.targets.astype(np.float32) * scale
             first = self.prev is None
             obs[d : d + 8] = 0.0 if first else obs[j : j + 8] - self.prev.astype(np.float32) * scale
-        q = np.clip(self.policy.step_q(obs, td["command"][0].numpy()), self.ranges_q[:, 0], self.ranges_q[:, 1])
+        cmd = td["command"][0].numpy()
+        q = self.policy.step_q(obs, cmd)
+        if self.policy.stance is not None:
+            self.blend = self.policy.stance.next_k(self.blend, cmd, restart)
+            q = self.policy.stance.gate(q, self.blend)
+        q = np.clip(q, self.ranges_q[:, 0], self.ranges_q[:, 1])
         self.prev, self.targets = self.targets, q
         td["action"] = torch.as_tensor(q / 1e4, dtype=torch.float32)[None]
+        return td
+
+
+class _StanceTorchDriver:
+    """The torch core behind ``meped_rl.modules.stance.StanceGate`` (its defaults) as a rollout policy: the torch
+    policy whose gate the sketch's follows."""
+
+    def __init__(self, core, dt: float) -> None:
+        from meped_rl.export.c import closed_loop
+        from meped_rl.modules.stance import StanceGate
+
+        self.core, self.gate, self.blend = closed_loop._TorchDriver(core), StanceGate(dt), None
+
+    def __call__(self, td):
+        cmd = td["command"].to(torch.float32)
+        action = self.core.act(td)
+        if self.blend is None or bool(td["is_init"].any()):
+            self.blend = self.gate.initial_state(cmd)
+        td["action"], self.blend, _ = self.gate(cmd, action, self.blend)
         return td
 
 
@@ -115,6 +146,9 @@ def main() -> None:
     p.add_argument("--host-period-us", type=int, default=20_000,
                    help="the host's frame period in us of the AVR's clock (20000: the clocks agree; 20100: the host's "
                         "runs 0.5 %% slow)")  # fmt: skip
+    p.add_argument("--then", type=float, nargs=3, action="append", default=[], metavar=("V", "W", "SECONDS"),
+                   help="a segment [v, w] of SECONDS after the path's (repeatable): a start after the stop, whose "
+                        "ramp steps with a new command while the stance gate blends out")  # fmt: skip
     args = p.parse_args()
     from meped_rl.bridge import protocol, sil
 
@@ -123,7 +157,6 @@ def main() -> None:
         print(json.dumps({"benchmark": "firmware_sil", "skipped": why}))
         return
     from meped_rl.envs import CONTROL_TIMESTEP
-    from meped_rl.export.c import closed_loop
     from meped_rl.export.pipeline import load_core, observation_layout
     from meped_rl.modules import ROBOT_STATE_KEYS
     from meped_rl.training.evaluation import EvalEpisodes, make_eval_env, run_episodes
@@ -132,6 +165,9 @@ def main() -> None:
     ckpt = args.checkpoint or DEFAULT_CHECKPOINT
     core = load_core(ckpt)
     durations, speeds, rates, _ramp = _path()
+    names = ["straight", "left", "right", "stop"] + [f"then_{k + 1}" for k in range(len(args.then))]
+    for v, w, seconds in args.then:
+        durations, speeds, rates = [*durations, seconds], [*speeds, v], [*rates, w]
     total = sum(durations) if args.seconds is None else args.seconds
     steps = int(round(total / CONTROL_TIMESTEP))
     spec = EvalEpisodes("walk", 0.0, 1, total, args.seed, sequence=tuple(zip(durations, speeds, rates, strict=True)))
@@ -164,13 +200,12 @@ def main() -> None:
             env.close()
             plain[name] = _segments(td, durations, CONTROL_TIMESTEP)
     env = make_eval_env(spec)
-    td_torch, _ = run_episodes(env, closed_loop._TorchDriver(core), steps)
+    td_torch, _ = run_episodes(env, _StanceTorchDriver(core, CONTROL_TIMESTEP), steps)
     env.close()
     seg_sil = _segments(td_sil, durations, CONTROL_TIMESTEP)
     seg_torch = _segments(td_torch, durations, CONTROL_TIMESTEP)
     segments = []
-    for name, cmd_v, cmd_w, a, b in zip(("straight", "left", "right", "stop"), speeds, rates, seg_sil, seg_torch,
-                                         strict=False):  # fmt: skip
+    for name, cmd_v, cmd_w, a, b in zip(names, speeds, rates, seg_sil, seg_torch, strict=False):
         segments.append({"segment": name, "command": [cmd_v, cmd_w],
                          **{f"{k}_sil": round(v, 4) for k, v in a.items()},
                          **{f"{k}_torch": round(v, 4) for k, v in b.items()},
@@ -191,6 +226,7 @@ def main() -> None:
     link = {k: int(m[k]) for k in ("accepted", "stale", "discarded", "rejected", "restarts", "steps")}
     pulses = sil.pulses_to_angles(np.stack(log.step_pulses))
     link["pulse_vs_target_max_rad"] = round(float(np.abs(pulses - np.stack(log.step_targets) / 1e4).max()), 5)
+    link["steps_at_stand_pose"] = int((np.stack(log.step_targets) == 0).all(1).sum())  # the stance gate's rest
     print(json.dumps({"benchmark": "firmware_sil", "policy": str(ckpt), "export": str(args.export or "exported here"),
                       "seed": args.seed, "steps": steps, "host_period_us": args.host_period_us, "segments": segments,
                       "falls": falls,

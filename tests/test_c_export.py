@@ -238,6 +238,41 @@ def test_header_offsets_follow_the_observation_layout(tmp_path):
         _export(core, tmp_path, obs, cmd, cmd_layout=[{"name": "v", "size": 3, "unit": "m/s"}])
 
 
+def test_the_header_carries_the_stance_gate_of_the_torch_modules_settings(tmp_path):
+    # The motion firmware's stance gate (motion_core.c) reads its settings from dnn_cpg_model.h, written from the
+    # one definition of each (meped_rl.command_limits, meped_rl.modules.stance.DEFAULT_BLEND_TIME, the core's
+    # control period); the host policy reads them back. A command without v_forward and yaw_rate has no gate; a
+    # header without DNN_CPG_STANCE (an export from before the gate) or with other weights is refused.
+    from meped_rl.command_limits import STAND_SPEED, STAND_YAW_RATE
+    from meped_rl.export.pipeline import COMMAND_LAYOUT as DEPLOY_COMMAND
+    from meped_rl.modules.stance import DEFAULT_BLEND_TIME
+
+    _need_cc()
+    torch.manual_seed(0)
+    core = DNNCPG(num_oscillators=4, motion_dim=2, motion_hidden=(8,), robot_hidden=(8,), mlp_hidden=(8,)).eval()
+    obs, _ = _inputs(10)
+    d = _export(core, tmp_path, obs, np.full((10, 2), 0.1), cmd_layout=DEPLOY_COMMAND)
+    header = (d / render.MODEL_HEADER).read_text()
+    assert "#define DNN_CPG_STANCE 1" in header
+    gate = host.load_host_policy(d).stance
+    assert (gate.v_at, gate.w_at) == (0, 1)  # v_forward, yaw_rate in the deploy command
+    assert gate.stand_speed == float(np.float32(STAND_SPEED))
+    assert gate.stand_yaw_rate == float(np.float32(STAND_YAW_RATE))
+    assert gate.steps == round(DEFAULT_BLEND_TIME / 0.02) == 25
+    swapped = [DEPLOY_COMMAND[1], DEPLOY_COMMAND[0]]
+    assert render.stance_gate(swapped, 0.02).v_at == 1
+    with pytest.raises(ValueError, match="not a whole number of control steps"):
+        render.stance_gate(DEPLOY_COMMAND, 0.03)
+    (d / render.MODEL_HEADER).write_text(header.replace("#define DNN_CPG_STANCE 1", "#define DNN_CPG_STANCE 2"))
+    with pytest.raises(ValueError, match="no DNN_CPG_STANCE 0 / 1"):
+        host._stance((d / render.MODEL_HEADER).read_text(), "header")
+    with pytest.raises(ValueError, match="not the stance gate's weights"):
+        host._stance(header.replace("{65230, ", "{65231, "), "header")
+    other = _export(_core(), tmp_path / "other", *_inputs(10))  # heading, velocity: nothing to tell a stop by
+    assert "#define DNN_CPG_STANCE 0" in (other / render.MODEL_HEADER).read_text()
+    assert host.load_host_policy(other).stance is None
+
+
 @pytest.mark.parametrize(("bits", "low_products"), [(8, True), (16, True), (16, False)])
 def test_kernel_tables_give_the_integer_layer(bits, low_products):
     # The runtime's tables (offset-binary weights in groups of four rows, biases with the offsets'

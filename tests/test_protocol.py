@@ -413,6 +413,32 @@ def test_motion_model_holds_after_the_watchdog_and_restarts_the_policy():
         MotionFirmwareModel(RANGES, OBS_LAYOUT[2:], motion_dim=4)
 
 
+def test_motion_model_gates_its_targets_into_the_stand_pose_while_the_command_stands():
+    # MotionFirmwareModel(stance=...): a step on a standing command moves the blend up by one of its steps, a walking
+    # one down; a (re)start's step starts all or nothing; the targets are blended before the clamp.
+    from meped_rl.bridge.firmware_model import MotionFirmwareModel, StanceGateSpec
+
+    gate = StanceGateSpec(v_at=2, w_at=0, stand_speed=0.012, stand_yaw_rate=0.05, steps=4)
+    assert gate.weights().tolist() == [65536, 55296, 32768, 10240, 0]  # (1 - s) 2^16 at b = 0, 1/4, ... 1
+    m = MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4, stance=gate)
+    a = np.array([1000, -2000, 0, 0, 0, 0, 0, 30000], dtype=np.int16)  # the last beyond its range
+    m.feed(_motion(1, cmd=(0.0, 0.0, 0.0, 0.0)), 0)  # a restart standing: the pose at once
+    assert m.apply(a, 0) == 0 and np.all(m.targets_q == 0) and m.stance_k == 4
+    ks, t = [], 0
+    for seq, v in enumerate([0.1] * 5 + [0.011] * 2, start=2):
+        t += 20
+        m.feed(_motion(seq, cmd=(0.0, 0.0, v, 0.0)), t)
+        m.apply(a, t)
+        ks.append(m.stance_k)
+    assert ks == [3, 2, 1, 0, 0, 1, 2] and m.targets_q.tolist() == [500, -1000, 0, 0, 0, 0, 0, m.ranges_q[7, 1]]
+    for bad in (dict(steps=0), dict(steps=256), dict(v_at=1, w_at=1), dict(stand_speed=0.0), dict(steps=2.0)):
+        with pytest.raises(ValueError):
+            StanceGateSpec(**{**dict(v_at=0, w_at=1, stand_speed=0.012, stand_yaw_rate=0.05, steps=25), **bad})
+    with pytest.raises(ValueError, match="within the command's 4 values"):
+        MotionFirmwareModel(RANGES, OBS_LAYOUT, motion_dim=4, stance=StanceGateSpec(0, 4, 0.012, 0.05, 25))
+    assert StanceGateSpec.for_command([{"name": "command", "size": 2}], 0.02, 0.5) is None
+
+
 # -- forged motion frames: valid CRC, values the firmware must not act on ------------------------------------
 def _forged_motion(seq, values, start=P.MOTION_START, version=P.MOTION_PROTOCOL_VERSION):
     """A motion frame built from the wire format alone (struct, zlib), bypassing encode_motion's checks."""

@@ -8,8 +8,10 @@
  * over the step) and drives the eight servos: the host's frames pace the steps (motion_core.h: at least
  * 15 ms apart, 25 ms after the last step when no frame came). Each valid frame is acknowledged; when none is
  * accepted for 200 ms the watchdog holds the servos at their last targets and stops the policy;
- * the next newer frame restarts it (oscillators from their initial state). Before the first frame
- * the servo outputs stay off. The HC-SR04's last echo (every 100 ms) rides in every ack (motion link protocol
+ * the next newer frame restarts it (oscillators from their initial state). While the command stands
+ * (|v| < 0.012 m/s, |w| < 0.05 rad/s: the export's DNN_CPG_STANCE_*) the stance gate (motion_apply) blends the
+ * policy's targets into the stand pose (every target 0) over 0.5 s, and back out at a start; the policy runs on
+ * underneath. Before the first frame the servo outputs stay off. The HC-SR04's last echo (every 100 ms) rides in every ack (motion link protocol
  * version 3: meped_rl.bridge.protocol.encode_motion_ack).
  *
  * Behaviour: meped_rl/bridge/firmware_model.py (MotionFirmwareModel, the specification), which
