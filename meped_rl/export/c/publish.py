@@ -14,8 +14,13 @@
    of the other artefacts (layouts, joint names and ranges, control period, command limits, weights
    hash) with ``artefact: "c"``, the C build's figures, the motion table (nodes, flash bytes, its error
    against the float encoder over the command box, ``c.motion_table``), the SHA-256 of every C source of the
-   folder (``c.sources_sha256``, also the folder's ``SHA256SUMS``) and the measured check. A failed folder is
-   deleted.
+   folder (``c.sources_sha256``, also the folder's ``SHA256SUMS``), the stance gate the motion firmware applies
+   after the policy (``c.stance_gate``: the header's ``DNN_CPG_STANCE_*``, or None) and the measured check. A failed
+   folder is deleted.
+
+The validation is the policy's (``dnn_cpg_step``): the stance gate is the firmware's (``motion_core.c``), outside
+it, as ``meped_rl.modules.stance.StanceGate`` is outside the torch core; ``tests/test_firmware.py`` checks the
+firmware's against the torch gate.
 
 The header records the command limits (``DNN_CPG_CMD_LOW_INIT`` / ``DNN_CPG_CMD_HIGH_INIT``, in the
 command layout's order): the host policy refuses a command outside them (``meped_rl.export.c.host``), and
@@ -167,6 +172,11 @@ def export_c(core: nn.Module, out_dir: str | Path, env_factory: Callable[[], Any
                  "command_latency_steps": 0, "sources_manifest": SOURCES_MANIFEST, "sources_sha256": sources,
                  "vs_eager": {"max_abs_action_diff": eager.max_diff_eager, "closed_loop_steps": steps},
                  "motion_table": {"nodes": host.motion_table.counts, "flash_bytes": host.motion_table.flash_bytes(),
-                                  "error_vs_float_encoder": table_error}}  # fmt: skip
+                                  "error_vs_float_encoder": table_error},
+                 "stance_gate": None if host.stance is None else {
+                     "applied_by": "the motion firmware (motion_core.c motion_apply), after the policy",
+                     "command_index": {"v_forward": host.stance.v_at, "yaw_rate": host.stance.w_at},
+                     "stand_speed": host.stance.stand_speed, "stand_yaw_rate": host.stance.stand_yaw_rate,
+                     "blend_steps": host.stance.steps, "stand_pose": "every target 0"}}  # fmt: skip
     Path(f"{final}.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
     return final
