@@ -19,6 +19,10 @@
 #ifndef DNN_CPG_STANCE
 #error "the export's dnn_cpg_model.h does not say whether the firmware has a stance gate: export the policy again"
 #endif
+#if DNN_CPG_STANCE && (DNN_CPG_STANCE_V_AT >= DNN_CPG_MOTION_DIM || DNN_CPG_STANCE_W_AT >= DNN_CPG_MOTION_DIM || \
+                       DNN_CPG_STANCE_STEPS < 1 || DNN_CPG_STANCE_STEPS > 255)
+#error "the stance gate's command indices or steps do not fit the policy's command and the blend's byte"
+#endif
 #if DNN_CPG_ACTION_DIM != BRIDGE_N_JOINTS
 #error "the policy's action is not the 8 joint targets the servo outputs drive"
 #endif
