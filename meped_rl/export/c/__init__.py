@@ -6,7 +6,8 @@
 - ``dnn_cpg_model.h``: generated here: sizes, the observation and command layouts (offsets of each
   field, from the metadata, so the C side follows whatever the core reads), the command ranges when
   given, the number formats, the weights in flash (``PROGMEM``), the tanh / expm1 tables, the harmonics'
-  phase table and the motion table;
+  phase table and the motion table, and the settings of the stance gate the motion firmware applies after the
+  policy (``DNN_CPG_STANCE_*``: ``render.stance_gate``, ``meped_rl.bridge.firmware_model.StanceGateSpec``);
 - ``SHA256SUMS``: the SHA-256 of those four files (``sha256sum -c``); the host and AVR builds
   (``host``, ``avr``) compile nothing that does not match it.
 
