@@ -1,4 +1,4 @@
-"""The behaviour layer of issue 11 (meped_rl.behaviours.env / policy, recipes/train_behaviour.py): the command
+"""The behaviour layer (meped_rl.behaviours.env / policy, recipes/train_behaviour.py): the command
 held for N locomotion steps, the action bounds, the reward against MuJoCo's geometry, the training seeds
 and a tiny training run."""
 

@@ -409,7 +409,7 @@ def test_default_core_first_step_and_a_command_change_fit_one_period_in_simavr(t
 
 @pytest.mark.parametrize("steps", [200, pytest.param(1000, marks=pytest.mark.slow)])
 def test_closed_loop_in_mujoco_against_the_torch_core(tmp_path, steps):
-    """The C policy drives the robot for ``steps`` steps (the issue's 1000 in the slow suite: about
+    """The C policy drives the robot for ``steps`` steps (1000 in the slow suite: about
     25 s here) with the torch core alongside on the same
     observations: every joint target within the bound, no fall either way. (The walking metrics of
     a trained policy, C against torch, are benchmarks/c_policy_closed_loop.py's: a random core does

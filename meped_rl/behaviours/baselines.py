@@ -1,4 +1,4 @@
-"""Scripted behaviour baselines of issue 11 item 3: they write ``command = [v_forward, yaw_rate]`` for the
+"""Scripted behaviour baselines: they write ``command = [v_forward, yaw_rate]`` for the
 locomotion layer (``meped_rl.gaits.controller.GaitController``) at :data:`BEHAVIOUR_RATE`.
 
 **[choose] Rate.** 5 Hz (every 10th 50 Hz control step): a tenth of a trot period at its fastest, so a

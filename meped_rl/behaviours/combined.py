@@ -1,4 +1,4 @@
-"""The combined controller of issue 11 item 2 (report §3.2.4, Fig. 3.9): subsumption of the search by the
+"""The combined controller (report §3.2.4, Fig. 3.9): subsumption of the search by the
 learned obstacle negotiation.
 
 **[choose] Subsumption, not learned arbitration.** Fig. 3.9's multi-loop hierarchy adds behaviours in

@@ -1,4 +1,4 @@
-"""The behaviour layer of issue 11 item 2 (report §3.2.4, Fig. 3.9): a TorchRL env whose action is the
+"""The behaviour layer (report §3.2.4, Fig. 3.9): a TorchRL env whose action is the
 motion command of the frozen locomotion DNN-CPG, held for :data:`HOLD_STEPS` control steps.
 
 :class:`BehaviourLayerEnv` is that env for any :class:`Sensor`: the sensor names the arena task, the inner keys it
@@ -53,7 +53,7 @@ step) for logging.
 The reward is :func:`meped_rl.envs.arena.behaviour_reward` (``reward_terms`` holds its terms); its
 ``clearance`` term reads the nearest obstacle's clearance (``obstacle_privileged``'s first row).
 
-**[choose] The echo memory** (issue 11 helper-D diagnosis): on 50 unseen layouts 285 of 325 contacts of
+**[choose] The echo memory** (from a diagnosis of the contacts): on 50 unseen layouts 285 of 325 contacts of
 the Braitenberg baseline over the calibrated DNN-CPG were a front shin touching an obstacle 60-90 deg to the
 side -- an obstacle the 15 deg cone had seen or passed seconds earlier and no longer sees. The range
 history says when something was ahead, not where it is now. :class:`EchoMemory` dead-reckons each echo

@@ -1,4 +1,4 @@
-"""The learned obstacle-negotiation behaviour (issue 11 item 2, report §4.4 behaviour 3): an MLP on the
+"""The learned obstacle-negotiation behaviour (report §4.4 behaviour 3): an MLP on the
 range history, the beacon and a few proprioceptive keys (``meped_rl.behaviours.env.ACTOR_KEYS``) whose
 tanh output is the normalised motion command of the frozen locomotion DNN-CPG.
 
