@@ -1,4 +1,4 @@
-"""The learned object search of issue 11 (meped_rl.behaviours.search, the spatial-softmax VisionEncoder, the
+"""The learned object search (meped_rl.behaviours.search, the spatial-softmax VisionEncoder, the
 camera's projection, recipes/train_search.py): checked against MuJoCo's renderer and geometry."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The head camera of a batch of MePed robots, rendered at the behaviour rate (issue 11: OV7670-like).
+"""The head camera of a batch of MePed robots, rendered at the behaviour rate (OV7670-like).
 
 **[choose]** 64 x 48 pixels (:data:`CAMERA_SIZE`, height x width 48 x 64), rendered only when a behaviour
 reads it (5 Hz for the scripted baselines, below the OV7670's 15 frames/s at this size), with MuJoCo's

@@ -1,4 +1,4 @@
-"""Evaluation of a behaviour on seeded arena layouts (issue 11 item 4): one robot per layout, all in one
+"""Evaluation of a behaviour on seeded arena layouts: one robot per layout, all in one
 batched env, the behaviour writing the command of the scripted gait controller or of the frozen
 locomotion DNN-CPG (``locomotion``: its checkpoint).
 
@@ -84,8 +84,8 @@ SEEN_RANGE, SEEN_WINDOW, REPEAT_WINDOW = 0.45, 1.0, 3.0
 
 
 class ContactLog:
-    """A record per counted collision of every robot of a batched arena env (helper D's diagnosis of issue
-    11): the time, the command, the arena geom touched and the robot geoms touching it (MuJoCo's contact
+    """A record per counted collision of every robot of a batched arena env (the contact diagnosis): the time,
+    the command, the arena geom touched and the robot geoms touching it (MuJoCo's contact
     list), the bearing of the obstacle's nearest footprint point from the heading (deg), the least range of
     the last ``SEEN_WINDOW`` s, and whether it repeats a contact with the same obstacle."""
 

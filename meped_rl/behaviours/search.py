@@ -1,4 +1,4 @@
-"""The learned object search of issue 11 (report §3.2.3, §4.4 behaviour 4): the DNN-CPG's convolutional
+"""The learned object search (report §3.2.3, §4.4 behaviour 4): the DNN-CPG's convolutional
 ``VisionEncoder`` on the head camera, a behaviour MLP writing the frozen locomotion DNN-CPG's command.
 
 - :class:`ObjectDetector`: ``VisionEncoder(pooling="spatial_softmax")`` and a linear head: a frame ``uint8
