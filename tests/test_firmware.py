@@ -143,6 +143,15 @@ def _feed(core, c, data, t, ack):
     return out
 
 
+def _motion_feed(so, c, data, t, ack):
+    """The acknowledgements motion_core.c answers ``data`` with, fed a byte at a time at ``t`` ms."""
+    out = b""
+    for byte in data:
+        n = so.motion_feed(ctypes.byref(c), byte, t, ack)
+        out += ack.raw[:n]
+    return out
+
+
 def test_c_core_ignores_noise_rich_in_start_bytes_and_old_frames(core):
     # Half the bytes are start bytes: version 1 (CRC-16) took one window in 2^16 for a frame and
     # switched the servos on; version 2 needs the version byte and a CRC-32 (see test_protocol.py).
@@ -297,10 +306,7 @@ def test_motion_core_matches_the_python_model(motion):
             c.echo_us = P.ECHO_NONE if echo is None else echo
         model.tick(t)
         expected = b"".join(model.feed(data, t))
-        got = b""
-        for b in data:
-            n = so.motion_feed(ctypes.byref(c), b, t, ack)
-            got += ack.raw[:n]
+        got = _motion_feed(so, c, data, t, ack)
         so.motion_tick(ctypes.byref(c), t)
         assert got == expected and c.state == int(model.state)
         due = model.step_due(t)
@@ -327,10 +333,7 @@ def test_motion_core_drops_forged_frames_as_the_model_does(motion):
         body = struct.pack("<BH", P.MOTION_PROTOCOL_VERSION, seq) + struct.pack(f"<{m + k}f", bad, *[0.0] * (m + k - 1))
         frame = bytes([P.MOTION_START]) + body + struct.pack("<I", zlib.crc32(body))  # a valid CRC
         expected = b"".join(model.feed(frame, seq))
-        got = b""
-        for b in frame:
-            n = so.motion_feed(ctypes.byref(c), b, seq, ack)
-            got += ack.raw[:n]
+        got = _motion_feed(so, c, frame, seq, ack)
         assert expected == b"" and model.rejected == seq + 1
         assert got == expected and c.state == int(model.state) == 0, f"the C core acted on a frame carrying {bad}"
         assert c.rejected == model.rejected and c.accepted == 0
@@ -357,10 +360,7 @@ def test_motion_core_refuses_commands_outside_the_exports_ranges(tmp_path):
     for seq, cmd in enumerate(cases):
         frame = _frame(seq, [*cmd, *sensors])
         expected = b"".join(model.feed(frame, seq))
-        got = b""
-        for b in frame:
-            n = so.motion_feed(ctypes.byref(c), b, seq, ack)
-            got += ack.raw[:n]
+        got = _motion_feed(so, c, frame, seq, ack)
         assert got == expected, (seq, cmd, model.last_rejection)
         assert (c.accepted, c.rejected) == (model.accepted, model.rejected)
     assert model.rejected > 50 and model.accepted > 50
@@ -506,10 +506,7 @@ def test_the_host_build_gates_a_stop_and_a_start_as_the_torch_stance_gate(gated)
         seq += 1
         data = P.encode_motion(seq, cmd, rng.normal(size=k) * 0.2)
         expected = b"".join(model.feed(data, t))
-        got = b""
-        for b in data:
-            n = so.motion_feed(ctypes.byref(c), b, t, ack)
-            got += ack.raw[:n]
+        got = _motion_feed(so, c, data, t, ack)
         so.motion_tick(ctypes.byref(c), t)
         assert got == expected and so.motion_step_due(ctypes.byref(c), t) and model.step_due(t)
         restart = model.restart_next
