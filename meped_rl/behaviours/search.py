@@ -489,7 +489,37 @@ def collect_frames(locomotion: str | Path | nn.Module, num_envs: int, steps: int
 
 
 # ---- the evaluation's behaviour ---------------------------------------------------------------------------
-class LearnedSearchBehaviour(_ScriptedBehaviour):
+class _DetectorSearch(_ScriptedBehaviour):
+    """What the camera searches share: the detector (``meta["detector"]``'s unless given), the command box of
+    ``meta``, the :class:`SearchMemory` of the detector's outputs, and its restart at each robot's new episode."""
+
+    def __init__(self, num_envs: int, meta: dict[str, Any], detector: ObjectDetector | None = None) -> None:
+        super().__init__(num_envs)
+        if meta["hold_steps"] != EVERY:
+            raise ValueError(f"the behaviour was trained holding each command {meta['hold_steps']} control steps; "
+                             f"the evaluation decides every {EVERY}")
+        self.detector = detector if detector is not None else load_detector(meta["detector"])
+        self.low, self.high = check_command_box(meta["command_low"], meta["command_high"])
+        self.memory = SearchMemory(num_envs)
+        self.fresh = np.ones(num_envs, dtype=bool)
+
+    def restart(self, rows: np.ndarray) -> None:
+        super().restart(rows)
+        self.fresh[rows] = True
+
+    def _sense(self, tensordict: TensorDictBase) -> tuple[np.ndarray, np.ndarray]:
+        """(the range ``[n]``, which robots' episodes just started ``[n]``) of this decision, once the range and
+        the detector's outputs on ``pixels`` are in the memory (restarted for those robots)."""
+        reading = tensordict.get("range").reshape(self.num_envs).numpy()
+        vision = self.detector.features(tensordict.get("pixels")).numpy()
+        fresh = self.fresh.copy()
+        self.memory.push(reading, vision)
+        self.memory.restart(fresh, reading, vision)
+        self.fresh[:] = False
+        return reading, fresh
+
+
+class LearnedSearchBehaviour(_DetectorSearch):
     """The trained search actor deciding every :data:`~meped_rl.behaviours.baselines.EVERY` control steps on
     the observation :class:`SearchEnv` builds (:class:`SearchMemory` of the detector's outputs on ``pixels``,
     the range, the actions); reads ``pixels``, ``range``, ``angular_velocity``, ``is_init``; writes
@@ -500,31 +530,15 @@ class LearnedSearchBehaviour(_ScriptedBehaviour):
 
     def __init__(self, num_envs: int, actor: BehaviourActor, meta: dict[str, Any],
                  detector: ObjectDetector | None = None) -> None:
-        super().__init__(num_envs)
-        if meta["hold_steps"] != EVERY:
-            raise ValueError(f"the behaviour was trained holding each command {meta['hold_steps']} control steps; "
-                             f"the evaluation decides every {EVERY}")
+        super().__init__(num_envs, meta, detector)
         self.actor = actor
-        self.detector = detector if detector is not None else load_detector(meta["detector"])
-        self.low, self.high = check_command_box(meta["command_low"], meta["command_high"])
-        self.memory = SearchMemory(num_envs)
-        self.fresh = np.ones(num_envs, dtype=bool)
-
-    def restart(self, rows: np.ndarray) -> None:
-        super().restart(rows)
-        self.fresh[rows] = True
 
     @property
     def seen(self) -> np.ndarray:
         return self.memory.unseen.astype(np.float64)
 
     def decide(self, tensordict: TensorDictBase) -> None:
-        reading = tensordict.get("range").reshape(self.num_envs).numpy()
-        vision = self.detector.features(tensordict.get("pixels")).numpy()
-        fresh = self.fresh.copy()
-        self.memory.push(reading, vision)
-        self.memory.restart(fresh, reading, vision)
-        self.fresh[:] = False
+        self._sense(tensordict)
         obs = TensorDict(self.memory.observation(), batch_size=[self.num_envs])
         obs.set("angular_velocity", tensordict.get("angular_velocity"))
         with torch.no_grad():
@@ -766,7 +780,7 @@ def load_explorer(path: str | Path) -> tuple[ExplorerNet, dict[str, Any]]:
     return net, meta
 
 
-class ExplorerSearch(_ScriptedBehaviour):
+class ExplorerSearch(_DetectorSearch):
     """The search with learned exploration, deciding every :data:`~meped_rl.behaviours.baselines.EVERY` control
     steps; reads ``pixels``, ``range``, ``orientation`` (the IMU's, for the heading), ``is_init``; writes
     ``command``.
@@ -787,25 +801,14 @@ class ExplorerSearch(_ScriptedBehaviour):
 
     def __init__(self, num_envs: int, net: ExplorerNet | None, meta: dict[str, Any],
                  detector: ObjectDetector | None = None) -> None:
-        super().__init__(num_envs)
-        if meta["hold_steps"] != EVERY:
-            raise ValueError(f"the behaviour was trained holding each command {meta['hold_steps']} control steps; "
-                             f"the evaluation decides every {EVERY}")
+        super().__init__(num_envs, meta, detector)
         self.net = net
-        self.detector = detector if detector is not None else load_detector(meta["detector"])
-        self.low, self.high = check_command_box(meta["command_low"], meta["command_high"])
-        self.memory = SearchMemory(num_envs)
-        self.fresh = np.ones(num_envs, dtype=bool)
         self.mode = np.full(num_envs, SCAN)
         self.turned, self.last_yaw, self.reference = np.zeros(num_envs), np.zeros(num_envs), np.zeros(num_envs)
         self.map = np.full((num_envs, SECTORS), RANGE_CAP)
         self.target, self.leg, self.walked = np.zeros(num_envs), np.zeros(num_envs), np.zeros(num_envs)
         self.homing, self.homed = np.zeros(num_envs, dtype=bool), np.zeros(num_envs)
         self.direction, self.next_direction = np.ones(num_envs), np.ones(num_envs)  # +1 left, -1 right
-
-    def restart(self, rows: np.ndarray) -> None:
-        super().restart(rows)
-        self.fresh[rows] = True
 
     def _scan(self, rows: np.ndarray, yaw: np.ndarray, direction: np.ndarray) -> None:
         """Robots ``rows`` (a mask) start a scan at heading ``yaw``, turning ``direction`` (+1 left, -1 right)."""
@@ -831,13 +834,8 @@ class ExplorerSearch(_ScriptedBehaviour):
 
     def decide(self, tensordict: TensorDictBase) -> None:
         n = self.num_envs
-        reading = tensordict.get("range").reshape(n).numpy()
+        reading, fresh = self._sense(tensordict)
         yaw = heading_yaw(tensordict.get("orientation").double().numpy()).reshape(n)
-        vision = self.detector.features(tensordict.get("pixels")).numpy()
-        fresh = self.fresh.copy()
-        self.memory.push(reading, vision)
-        self.memory.restart(fresh, reading, vision)
-        self.fresh[:] = False
         history = torch.from_numpy(self.memory.vision)
         homing = ((history[:, -1, 0] > 0.5) | close_sighting(history)).numpy()
         lost = self.homing & ~homing & (self.homed >= REHOME)
