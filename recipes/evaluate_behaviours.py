@@ -83,6 +83,20 @@ def _strip_every(cfg: Config) -> float:
     return DECISION_DT if cfg.video else cfg.strip_every
 
 
+def _evaluate_searches(entries: list[tuple[str, str, Any]], behaviour: str, seed: int, locomotion: str, cfg: Config,
+                       out: Path, results: dict[str, Any]) -> None:
+    """Each ``(name, title, make)`` of ``entries`` on the search layouts from ``seed``, recorded in ``results[name]``
+    (``behaviour``: the checkpoint the summary names)."""
+    for name, title, make in entries:
+        start = time.perf_counter()
+        run = run_layouts("search", make, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
+                          strip_every=_strip_every(cfg), locomotion=locomotion, family=cfg.arena_family)
+        summary = summarize(run["metrics"]) | {"behaviour": behaviour, "actor": name, "locomotion": locomotion,
+                                               "seed": seed, "seconds": cfg.seconds, "arena_family": cfg.arena_family,
+                                               "wall_time_s": time.perf_counter() - start}
+        results[name] = _record(out, name, title, run, summary, cfg)
+
+
 def _record(out: Path, name: str, title: str, run: dict[str, Any], summary: dict[str, Any], cfg: Config) -> dict:
     files = []
     if cfg.plot_episodes:
@@ -152,19 +166,13 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
             actor, meta = load_search(cfg.learned_search)
             detector = load_detector(meta["detector"])
             locomotion = cfg.locomotion or meta["locomotion"]
-            entries = [("search_learned", "learned search (detector CNN + DDPG actor)", actor)]
+            entries = [("search_learned", "learned search (detector CNN + DDPG actor)",
+                        partial(LearnedSearchBehaviour, actor=actor, meta=meta, detector=detector))]
             if cfg.search_prior:
-                entries.append(("search_prior", "the search prior alone (detector CNN)", make_search_actor()))
-            for name, title, search_actor in entries:
-                start = time.perf_counter()
-                make = partial(LearnedSearchBehaviour, actor=search_actor, meta=meta, detector=detector)
-                run = run_layouts(task, make, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
-                                  strip_every=_strip_every(cfg), locomotion=locomotion, family=cfg.arena_family)
-                summary = summarize(run["metrics"]) | {"behaviour": str(cfg.learned_search), "actor": name,
-                                                       "locomotion": locomotion, "seed": seed, "seconds": cfg.seconds,
-                                                       "arena_family": cfg.arena_family,
-                                                       "wall_time_s": time.perf_counter() - start}
-                results[name] = _record(out, name, title, run, summary, cfg)
+                entries.append(("search_prior", "the search prior alone (detector CNN)",
+                                partial(LearnedSearchBehaviour, actor=make_search_actor(), meta=meta,
+                                        detector=detector)))
+            _evaluate_searches(entries, str(cfg.learned_search), seed, locomotion, cfg, out, results)
             if cfg.learned_obstacles:
                 obstacle_actor, obstacle_meta = load_behaviour(cfg.learned_obstacles)
                 combined = partial(_combined, search_actor=actor, search_meta=meta, detector=detector,
@@ -193,15 +201,7 @@ def evaluate(cfg: Config, out: Path) -> dict[str, Any]:
                 entries.append(("search_prior", "the search prior alone (detector CNN)",
                                 partial(LearnedSearchBehaviour, actor=make_search_actor(), meta=meta,
                                         detector=detector)))
-            for name, title, make in entries:
-                start = time.perf_counter()
-                run = run_layouts(task, make, cfg.episodes, seed, cfg.seconds, cfg.variant, cfg.threads,
-                                  strip_every=_strip_every(cfg), locomotion=locomotion, family=cfg.arena_family)
-                summary = summarize(run["metrics"]) | {"behaviour": str(cfg.learned_explorer), "actor": name,
-                                                       "locomotion": locomotion, "seed": seed, "seconds": cfg.seconds,
-                                                       "arena_family": cfg.arena_family,
-                                                       "wall_time_s": time.perf_counter() - start}
-                results[name] = _record(out, name, title, run, summary, cfg)
+            _evaluate_searches(entries, str(cfg.learned_explorer), seed, locomotion, cfg, out, results)
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     return {task: r["summary"] for task, r in results.items()}
 
