@@ -14,6 +14,9 @@ recognises a divergence by that wording.
 
 from __future__ import annotations
 
+import math
+import numbers
+
 import torch
 from torch import Tensor
 
@@ -25,6 +28,11 @@ def eager() -> bool:
     a branch the script compiler drops.
     """
     return not (torch.jit.is_tracing() or torch.compiler.is_compiling())
+
+
+def is_finite_real(value: object) -> bool:
+    """Whether ``value`` is a finite real number (a setting, not a tensor; bools excluded: ``True`` is no gain)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(float(value))
 
 
 def check_last_dims(name: str, x: object, *size: int) -> Tensor:

@@ -34,13 +34,13 @@ so a loop asking for more there would slow the robot down.
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 from torch import Tensor, nn
 
+from meped_rl.checks import is_finite_real
 from meped_rl.modules.weights import load
 
 #: Values of one step's row (:func:`step_features`): IMU 10, targets 8, their change 8, command 2.
@@ -126,10 +126,6 @@ def advance(estimator: SpeedEstimator, loop: SpeedLoop, command: Tensor, row: Te
     return out, window, gain, filled
 
 
-def _is_real(value: object) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(float(value))
-
-
 class SpeedLoop(nn.Module):
     """The gain update of the module docstring on ``[..., 2]`` commands.
 
@@ -148,18 +144,18 @@ class SpeedLoop(nn.Module):
                  envelope: Sequence[tuple[float, float]] | None = None) -> None:
         super().__init__()
         for name, value in (("dt", dt), ("tau", tau), ("v_floor", v_floor)):
-            if not _is_real(value) or value <= 0:
+            if not is_finite_real(value) or value <= 0:
                 raise ValueError(f"SpeedLoop: {name} must be a finite number > 0, got {value!r}")
-        if not _is_real(v_min) or v_min < 0:
+        if not is_finite_real(v_min) or v_min < 0:
             raise ValueError(f"SpeedLoop: v_min must be a finite number >= 0, got {v_min!r}")
-        if (not isinstance(gain_range, (tuple, list)) or len(gain_range) != 2 or not all(map(_is_real, gain_range))
-                or not 0 < gain_range[0] <= 1 <= gain_range[1]):
+        if (not isinstance(gain_range, (tuple, list)) or len(gain_range) != 2
+                or not all(map(is_finite_real, gain_range)) or not 0 < gain_range[0] <= 1 <= gain_range[1]):
             raise ValueError(f"SpeedLoop: gain_range must be (g_min, g_max) with 0 < g_min <= 1 <= g_max, "
                              f"got {gain_range!r}")
         self.dt, self.tau, self.v_floor, self.v_min = float(dt), float(tau), float(v_floor), float(v_min)
         self.low, self.high = float(gain_range[0]), float(gain_range[1])
         knots = [(0.0, 1.0)] if envelope is None else [tuple(k) for k in envelope]
-        well_formed = bool(knots) and all(len(k) == 2 and all(map(_is_real, k)) and k[1] > 0 for k in knots)
+        well_formed = bool(knots) and all(len(k) == 2 and all(map(is_finite_real, k)) and k[1] > 0 for k in knots)
         if not well_formed or knots[0][0] != 0 or any(b[0] <= a[0] for a, b in zip(knots, knots[1:], strict=False)):
             raise ValueError(f"SpeedLoop: envelope must be (|yaw rate|, speed > 0) knots from |yaw rate| 0, "
                              f"increasing, got {envelope!r}")

@@ -36,12 +36,10 @@ With a lookahead ``[..., H, A]`` (the actor RNN's predicted targets, row 0 the a
 
 from __future__ import annotations
 
-import math
-import numbers
-
 import torch
 from torch import Tensor, nn
 
+from meped_rl.checks import is_finite_real
 from meped_rl.command_limits import STAND_SPEED, STAND_YAW_RATE
 
 #: **[choose]** seconds from walking to the stand pose and back (module docstring).
@@ -49,7 +47,7 @@ DEFAULT_BLEND_TIME = 0.5
 
 
 def _positive(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) or value <= 0:
+    if not is_finite_real(value) or value <= 0:
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     return float(value)
 
